@@ -1,0 +1,74 @@
+cmake_minimum_required(VERSION 3.22)
+project(clgraph LANGUAGES CXX)
+
+set(CMAKE_CXX_STANDARD 20)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+set(CMAKE_EXPORT_COMPILE_COMMANDS ON)
+if(NOT CMAKE_BUILD_TYPE)
+  set(CMAKE_BUILD_TYPE Release)
+endif()
+
+option(CLGRAPH_SANITIZE "Build with AddressSanitizer and UndefinedBehaviorSanitizer" OFF)
+option(CLGRAPH_WERROR "Treat warnings in project code as errors" OFF)
+
+set(CLGRAPH_WARNINGS -Wall -Wextra -Wpedantic -Wshadow -Wconversion -Wno-sign-conversion)
+if(CLGRAPH_WERROR)
+  list(APPEND CLGRAPH_WARNINGS -Werror)
+endif()
+if(CLGRAPH_SANITIZE)
+  add_compile_options(-fsanitize=address,undefined -fno-omit-frame-pointer -fno-sanitize-recover=undefined)
+  add_link_options(-fsanitize=address,undefined)
+endif()
+
+find_package(OpenCL REQUIRED)
+find_package(Threads REQUIRED)
+find_package(nlohmann_json REQUIRED)
+find_package(GTest REQUIRED)
+find_library(CLBLAST_LIBRARY clblast REQUIRED)
+find_path(CLBLAST_INCLUDE_DIR clblast.h REQUIRED)
+
+# OpenCL C sources are embedded into the binary so that it runs from any directory.
+file(GLOB CLGRAPH_KERNEL_SOURCES CONFIGURE_DEPENDS ${CMAKE_SOURCE_DIR}/kernels/*.cl)
+set(CLGRAPH_EMBEDDED ${CMAKE_BINARY_DIR}/generated/embedded_kernels.cpp)
+string(REPLACE ";" "|" CLGRAPH_KERNEL_LIST "${CLGRAPH_KERNEL_SOURCES}")
+add_custom_command(
+  OUTPUT ${CLGRAPH_EMBEDDED}
+  COMMAND ${CMAKE_COMMAND} -DOUT=${CLGRAPH_EMBEDDED} "-DSOURCES=${CLGRAPH_KERNEL_LIST}"
+          -P ${CMAKE_SOURCE_DIR}/cmake/embed_kernels.cmake
+  DEPENDS ${CLGRAPH_KERNEL_SOURCES} ${CMAKE_SOURCE_DIR}/cmake/embed_kernels.cmake
+  COMMENT "Embedding OpenCL kernels"
+  VERBATIM)
+
+file(GLOB CLGRAPH_RUNTIME_SOURCES CONFIGURE_DEPENDS runtime/*.cpp)
+add_library(clgraph_runtime STATIC ${CLGRAPH_RUNTIME_SOURCES} ${CLGRAPH_EMBEDDED})
+target_include_directories(clgraph_runtime PUBLIC ${CMAKE_SOURCE_DIR})
+target_compile_definitions(clgraph_runtime PUBLIC CL_TARGET_OPENCL_VERSION=120)
+target_link_libraries(clgraph_runtime PUBLIC OpenCL::OpenCL Threads::Threads)
+target_compile_options(clgraph_runtime PRIVATE ${CLGRAPH_WARNINGS})
+
+# Ops register themselves from static initialisers, so the graph library is an
+# object library: a static archive would let the linker drop unreferenced ops.
+file(GLOB CLGRAPH_GRAPH_SOURCES CONFIGURE_DEPENDS graph/*.cpp graph/ops/*.cpp)
+add_library(clgraph_graph OBJECT ${CLGRAPH_GRAPH_SOURCES})
+target_include_directories(clgraph_graph PUBLIC ${CMAKE_SOURCE_DIR} ${CLBLAST_INCLUDE_DIR})
+target_link_libraries(clgraph_graph PUBLIC clgraph_runtime nlohmann_json::nlohmann_json ${CLBLAST_LIBRARY})
+target_compile_options(clgraph_graph PRIVATE ${CLGRAPH_WARNINGS})
+
+file(GLOB CLGRAPH_MODEL_SOURCES CONFIGURE_DEPENDS models/*.cpp)
+add_library(clgraph_models STATIC ${CLGRAPH_MODEL_SOURCES})
+target_link_libraries(clgraph_models PUBLIC clgraph_graph)
+target_compile_options(clgraph_models PRIVATE ${CLGRAPH_WARNINGS})
+
+file(GLOB CLGRAPH_TRAIN_SOURCES CONFIGURE_DEPENDS train/*.cpp)
+add_library(clgraph_train STATIC ${CLGRAPH_TRAIN_SOURCES})
+target_link_libraries(clgraph_train PUBLIC clgraph_models)
+target_compile_options(clgraph_train PRIVATE ${CLGRAPH_WARNINGS})
+
+file(GLOB CLGRAPH_BENCH_SOURCES CONFIGURE_DEPENDS bench/*.cpp)
+file(GLOB CLGRAPH_APP_SOURCES CONFIGURE_DEPENDS app/*.cpp)
+add_executable(clgraph ${CLGRAPH_APP_SOURCES} ${CLGRAPH_BENCH_SOURCES})
+target_link_libraries(clgraph PRIVATE clgraph_train)
+target_compile_options(clgraph PRIVATE ${CLGRAPH_WARNINGS})
+
+enable_testing()
+add_subdirectory(tests)

@@ -1,0 +1,278 @@
+#include "graph/executor.h"
+
+#include <chrono>
+
+#include "runtime/cl_error.h"
+
+namespace clg {
+namespace {
+
+std::vector<unsigned char> encode(const std::vector<double>& v, DType t) {
+  std::vector<unsigned char> out(v.size() * dtype_size(t));
+  if (t == DType::F64) {
+    std::memcpy(out.data(), v.data(), out.size());
+  } else {
+    auto* f = reinterpret_cast<float*>(out.data());
+    for (size_t i = 0; i < v.size(); ++i) f[i] = static_cast<float>(v[i]);
+  }
+  return out;
+}
+
+std::vector<double> decode(const std::vector<unsigned char>& bytes, DType t) {
+  size_t n = bytes.size() / dtype_size(t);
+  std::vector<double> out(n);
+  if (t == DType::F64) {
+    std::memcpy(out.data(), bytes.data(), bytes.size());
+  } else {
+    const auto* f = reinterpret_cast<const float*>(bytes.data());
+    for (size_t i = 0; i < n; ++i) out[i] = f[i];
+  }
+  return out;
+}
+
+}  // namespace
+
+cl_mem StateStore::bind(const TensorInfo& t) {
+  auto it = entries_.find(t.name);
+  if (it != entries_.end()) {
+    if (it->second.shape != t.shape || it->second.dtype != t.dtype)
+      throw GraphError("persistent tensor '" + t.name + "' is " + shape_str(it->second.shape) + " " +
+                       dtype_name(it->second.dtype) + " in the state store but the graph wants " + shape_str(t.shape) +
+                       " " + dtype_name(t.dtype));
+    return it->second.buf->mem;
+  }
+  Entry e{rt_.alloc(t.bytes(), "'" + t.name + "'"), t.shape, t.dtype};
+  auto bytes = encode(t.init.materialise(numel(t.shape)), t.dtype);
+  rt_.write(e.buf->mem, 0, bytes.size(), bytes.data(), "initial value of '" + t.name + "'");
+  cl_mem m = e.buf->mem;
+  entries_.emplace(t.name, std::move(e));
+  return m;
+}
+
+std::vector<std::string> StateStore::names() const {
+  std::vector<std::string> out;
+  for (const auto& [k, v] : entries_) out.push_back(k);
+  return out;
+}
+
+const StateStore::Entry& StateStore::entry(const std::string& name) const {
+  auto it = entries_.find(name);
+  if (it == entries_.end()) throw GraphError("state store has no tensor named '" + name + "'");
+  return it->second;
+}
+
+const Shape& StateStore::shape(const std::string& name) const { return entry(name).shape; }
+DType StateStore::dtype(const std::string& name) const { return entry(name).dtype; }
+
+std::vector<double> StateStore::read(const std::string& name) {
+  const Entry& e = entry(name);
+  std::vector<unsigned char> bytes(static_cast<size_t>(numel(e.shape)) * dtype_size(e.dtype));
+  rt_.read(e.buf->mem, 0, bytes.size(), bytes.data(), "'" + name + "'");
+  return decode(bytes, e.dtype);
+}
+
+void StateStore::write(const std::string& name, const std::vector<double>& values) {
+  const Entry& e = entry(name);
+  if (static_cast<int64_t>(values.size()) != numel(e.shape))
+    throw GraphError("writing " + std::to_string(values.size()) + " values into '" + name + "' of shape " +
+                     shape_str(e.shape));
+  auto bytes = encode(values, e.dtype);
+  rt_.write(e.buf->mem, 0, bytes.size(), bytes.data(), "'" + name + "'");
+}
+
+Executable::Executable(Runtime& rt, const Graph& g, StateStore& store, const CompileOptions& opts)
+    : rt_(rt), g_(g), store_(store) {
+  auto t0 = std::chrono::steady_clock::now();
+  for (const auto& t : opts.outputs) {
+    if (!t.valid() || &t.graph() != &g) throw GraphError("an output of the compiled graph is not a tensor of it");
+    outputs_.push_back(t.id());
+  }
+  schedule_ = schedule_nodes(g, outputs_);
+  size_t align = std::max<size_t>(rt.device().mem_base_addr_align_bytes, 256);
+  plan_ = plan_memory(g, schedule_, outputs_, align, opts.reuse_memory);
+  allocate();
+  record();
+  compile_seconds_ = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+}
+
+Executable::~Executable() {
+  clFinish(rt_.queue());
+  for (auto& l : launches_)
+    if (l.kernel) clReleaseKernel(l.kernel);
+  for (cl_mem m : sub_buffers_) clReleaseMemObject(m);
+}
+
+void Executable::allocate() {
+  buffer_of_.assign(g_.num_tensors(), nullptr);
+  if (plan_.arena_bytes) arena_ = rt_.alloc(plan_.arena_bytes, "activation arena");
+  if (plan_.grad_bytes) {
+    grad_arena_ = rt_.alloc(plan_.grad_bytes, "gradient arena");
+    // Gradients that are only accumulated into must start from zero.
+    rt_.fill_zero(grad_arena_->mem, 0, plan_.grad_bytes, "gradient arena");
+  }
+  auto sub = [&](cl_mem parent, int64_t offset, size_t bytes, const std::string& what) {
+    cl_buffer_region region{static_cast<size_t>(offset), bytes};
+    cl_int err = CL_SUCCESS;
+    cl_mem m = clCreateSubBuffer(parent, CL_MEM_READ_WRITE, CL_BUFFER_CREATE_TYPE_REGION, &region, &err);
+    if (err != CL_SUCCESS) throw_cl_error(err, "clCreateSubBuffer for " + what);
+    sub_buffers_.push_back(m);
+    return m;
+  };
+  std::vector<char> used(g_.num_tensors(), 0);
+  for (int nid : schedule_) {
+    const Node& n = g_.node(nid);
+    for (int t : n.inputs) used[static_cast<size_t>(t)] = 1;
+    for (int t : n.outputs) used[static_cast<size_t>(t)] = 1;
+    for (int t : n.mutates) used[static_cast<size_t>(t)] = 1;
+  }
+  for (int t : outputs_) used[static_cast<size_t>(t)] = 1;
+  for (size_t id = 0; id < g_.num_tensors(); ++id) {
+    if (!used[id]) continue;
+    const TensorInfo& t = g_.tensor(static_cast<int>(id));
+    switch (t.kind) {
+      case TensorKind::Param:
+      case TensorKind::State:
+        buffer_of_[id] = store_.bind(t);
+        break;
+      case TensorKind::Input:
+        owned_.push_back(rt_.alloc(t.bytes(), "input '" + t.name + "'"));
+        rt_.fill_zero(owned_.back()->mem, 0, t.bytes(), "input '" + t.name + "'");
+        buffer_of_[id] = owned_.back()->mem;
+        break;
+      case TensorKind::Const: {
+        owned_.push_back(rt_.alloc(t.bytes(), "constant '" + t.name + "'"));
+        auto bytes = encode(t.init.materialise(numel(t.shape)), t.dtype);
+        rt_.write(owned_.back()->mem, 0, bytes.size(), bytes.data(), "constant '" + t.name + "'");
+        buffer_of_[id] = owned_.back()->mem;
+        break;
+      }
+      case TensorKind::Intermediate:
+        if (plan_.grad_offset[id] >= 0)
+          buffer_of_[id] = sub(grad_arena_->mem, plan_.grad_offset[id], t.bytes(), "gradient " + t.name);
+        else if (plan_.arena_offset[id] >= 0)
+          buffer_of_[id] = sub(arena_->mem, plan_.arena_offset[id], t.bytes(), t.name);
+        break;
+    }
+  }
+  // Views take their root's memory (roots precede views in creation order).
+  for (size_t id = 0; id < g_.num_tensors(); ++id) {
+    int r = plan_.alias_root[id];
+    if (r != static_cast<int>(id) && used[id]) buffer_of_[id] = buffer_of_[static_cast<size_t>(r)];
+  }
+}
+
+void Executable::record() {
+  auto buffer_of = [this](int id) -> cl_mem {
+    cl_mem m = buffer_of_.at(static_cast<size_t>(id));
+    if (!m) throw GraphError("tensor '" + g_.tensor(id).name + "' has no memory in this executable");
+    return m;
+  };
+  // Pass 1 collects every program the step needs and builds them in parallel.
+  std::vector<std::pair<std::string, std::string>> programs;
+  for (int nid : schedule_) {
+    const Node& n = g_.node(nid);
+    EmitContext ctx(rt_, g_, n, buffer_of, true, nullptr, &programs, nullptr);
+    n.def->emit(ctx);
+  }
+  std::sort(programs.begin(), programs.end());
+  programs.erase(std::unique(programs.begin(), programs.end()), programs.end());
+  rt_.prebuild(programs);
+  // Pass 2 records the launches with their arguments bound.
+  for (int nid : schedule_) {
+    const Node& n = g_.node(nid);
+    size_t before = launches_.size();
+    EmitContext ctx(rt_, g_, n, buffer_of, false, &launches_, nullptr, &scratch_);
+    n.def->emit(ctx);
+    // Unless the op split its counts itself, the node's totals are spread
+    // over its launches so that profiles add up per node.
+    size_t count = launches_.size() - before;
+    if (count == 0) continue;
+    double f = n.def->flops(g_, n), b = n.def->bytes(g_, n);
+    for (size_t i = before; i < launches_.size(); ++i) {
+      if (launches_[i].flops < 0) launches_[i].flops = f / static_cast<double>(count);
+      if (launches_[i].bytes < 0) launches_[i].bytes = b / static_cast<double>(count);
+    }
+  }
+}
+
+void Executable::run() {
+  cl_command_queue q = rt_.queue();
+  bool prof = rt_.profiling();
+  for (auto& l : launches_) {
+    cl_event ev = nullptr;
+    cl_event* evp = prof ? &ev : nullptr;
+    cl_int err = CL_SUCCESS;
+    switch (l.kind) {
+      case Launch::Kernel:
+        err = clEnqueueNDRangeKernel(q, l.kernel, l.dims, nullptr, l.global, l.local[0] ? l.local : nullptr, 0, nullptr,
+                                     evp);
+        break;
+      case Launch::Copy:
+        err = clEnqueueCopyBuffer(q, l.src, l.dst, l.src_offset, l.dst_offset, l.bytes_moved, 0, nullptr, evp);
+        break;
+      case Launch::Fill: {
+        cl_uchar zero = 0;
+        err = clEnqueueFillBuffer(q, l.dst, &zero, 1, l.dst_offset, l.bytes_moved, 0, nullptr, evp);
+        break;
+      }
+      case Launch::Host:
+        try {
+          l.host(q);
+        } catch (const std::exception& e) {
+          throw GraphError(l.name + ": " + e.what());
+        }
+        break;
+    }
+    if (err != CL_SUCCESS) throw_cl_error(err, "enqueueing " + l.name);
+    if (ev) rt_.profiler().record(l.name, ev, l.flops, l.bytes);
+  }
+  if (prof) rt_.profiler().collect();
+}
+
+void Executable::check_readable(Tensor t) const {
+  if (!t.valid() || &t.graph() != &g_) throw GraphError("tensor is not part of the compiled graph");
+  if (!buffer_of_.at(static_cast<size_t>(t.id())))
+    throw GraphError("tensor '" + t.name() + "' is not used by this executable; list it in CompileOptions::outputs");
+  const auto& info = t.info();
+  bool persistent = info.kind != TensorKind::Intermediate;
+  bool out = std::find(outputs_.begin(), outputs_.end(), t.id()) != outputs_.end();
+  if (!persistent && !out && info.grad_of < 0)
+    throw GraphError("tensor '" + t.name() + "' may be overwritten during the step; list it in CompileOptions::outputs");
+}
+
+cl_mem Executable::buffer(Tensor t) const {
+  check_readable(t);
+  return buffer_of_[static_cast<size_t>(t.id())];
+}
+
+void Executable::set_input(Tensor t, const std::vector<double>& values) {
+  if (!t.valid() || &t.graph() != &g_) throw GraphError("set_input: tensor is not part of the compiled graph");
+  const auto& info = t.info();
+  if (info.kind != TensorKind::Input)
+    throw GraphError("set_input: '" + info.name + "' is a " + tensor_kind_name(info.kind) + ", not an input");
+  if (static_cast<int64_t>(values.size()) != t.numel())
+    throw GraphError("set_input: '" + info.name + "' has shape " + shape_str(info.shape) + " (" +
+                     std::to_string(t.numel()) + " values) but " + std::to_string(values.size()) + " were given");
+  cl_mem m = buffer_of_[static_cast<size_t>(t.id())];
+  if (!m) return;  // an input the scheduled step never reads
+  auto bytes = encode(values, info.dtype);
+  rt_.write(m, 0, bytes.size(), bytes.data(), "input '" + info.name + "'");
+}
+
+void Executable::set_input(Tensor t, const std::vector<float>& values) {
+  set_input(t, std::vector<double>(values.begin(), values.end()));
+}
+
+std::vector<double> Executable::read(Tensor t) {
+  check_readable(t);
+  std::vector<unsigned char> bytes(t.info().bytes());
+  rt_.read(buffer_of_[static_cast<size_t>(t.id())], 0, bytes.size(), bytes.data(), "'" + t.name() + "'");
+  return decode(bytes, t.dtype());
+}
+
+std::vector<float> Executable::read_f32(Tensor t) {
+  auto d = read(t);
+  return std::vector<float>(d.begin(), d.end());
+}
+
+}  // namespace clg

@@ -1,0 +1,91 @@
+#pragma once
+// Compiles a graph into a recorded list of launches with bound arguments, and
+// replays it. Persistent tensors (params, state) live in a StateStore that
+// several executables (training step, evaluation) share.
+#include <map>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "graph/graph.h"
+#include "graph/op.h"
+#include "graph/plan.h"
+#include "runtime/runtime.h"
+
+namespace clg {
+
+class StateStore {
+ public:
+  explicit StateStore(Runtime& rt) : rt_(rt) {}
+  // The buffer of a persistent tensor, created and initialised on first use.
+  // A tensor of the same name but another shape or dtype is an error.
+  cl_mem bind(const TensorInfo& t);
+  bool has(const std::string& name) const { return entries_.count(name) != 0; }
+  std::vector<std::string> names() const;
+  const Shape& shape(const std::string& name) const;
+  DType dtype(const std::string& name) const;
+  std::vector<double> read(const std::string& name);
+  void write(const std::string& name, const std::vector<double>& values);
+  Runtime& runtime() { return rt_; }
+
+ private:
+  struct Entry {
+    DeviceBuffer buf;
+    Shape shape;
+    DType dtype;
+  };
+  const Entry& entry(const std::string& name) const;
+  Runtime& rt_;
+  std::map<std::string, Entry> entries_;
+};
+
+struct CompileOptions {
+  std::vector<Tensor> outputs;  // tensors to read back after a run
+  bool reuse_memory = true;     // false gives every tensor its own bytes
+};
+
+class Executable {
+ public:
+  Executable(Runtime& rt, const Graph& g, StateStore& store, const CompileOptions& opts);
+  ~Executable();
+  Executable(const Executable&) = delete;
+  Executable& operator=(const Executable&) = delete;
+
+  // Enqueues the whole step and returns; reads wait for it.
+  void run();
+  void set_input(Tensor t, const std::vector<double>& values);
+  void set_input(Tensor t, const std::vector<float>& values);
+  std::vector<double> read(Tensor t);
+  std::vector<float> read_f32(Tensor t);
+  void finish() { rt_.finish(); }
+
+  const MemoryPlan& plan() const { return plan_; }
+  const std::vector<int>& schedule() const { return schedule_; }
+  const std::vector<Launch>& launches() const { return launches_; }
+  double compile_seconds() const { return compile_seconds_; }
+  // All parameter gradients, one contiguous buffer (a view per parameter).
+  cl_mem gradient_buffer() const { return grad_arena_ ? grad_arena_->mem : nullptr; }
+  size_t gradient_bytes() const { return plan_.grad_bytes; }
+  cl_mem buffer(Tensor t) const;
+
+ private:
+  void allocate();
+  void record();
+  void check_readable(Tensor t) const;
+
+  Runtime& rt_;
+  const Graph& g_;
+  StateStore& store_;
+  std::vector<int> outputs_;
+  std::vector<int> schedule_;
+  MemoryPlan plan_;
+  DeviceBuffer arena_, grad_arena_;
+  std::vector<DeviceBuffer> owned_;     // inputs and consts
+  std::vector<DeviceBuffer> scratch_;   // per-node private memory
+  std::vector<cl_mem> sub_buffers_;     // released on destruction
+  std::vector<cl_mem> buffer_of_;       // per tensor id
+  std::vector<Launch> launches_;
+  double compile_seconds_ = 0;
+};
+
+}  // namespace clg

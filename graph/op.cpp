@@ -1,0 +1,204 @@
+#include "graph/op.h"
+
+#include <map>
+#include <mutex>
+
+#include "graph/ops.h"
+#include "runtime/cl_error.h"
+#include "runtime/runtime.h"
+
+namespace clg {
+namespace {
+std::map<std::string, std::unique_ptr<OpDef>>& registry() {
+  static std::map<std::string, std::unique_ptr<OpDef>> r;
+  return r;
+}
+}  // namespace
+
+void register_op(std::unique_ptr<OpDef> def) {
+  std::string name = def->name();
+  if (registry().count(name)) throw GraphError("op '" + name + "' is registered twice");
+  registry()[name] = std::move(def);
+}
+
+const OpDef* find_op(const std::string& name) {
+  auto it = registry().find(name);
+  return it == registry().end() ? nullptr : it->second.get();
+}
+
+const OpDef& get_op(const std::string& name) {
+  if (const OpDef* d = find_op(name)) return *d;
+  std::string known;
+  for (const auto& [k, v] : registry()) known += (known.empty() ? "" : ", ") + k;
+  throw GraphError("unknown op '" + name + "'; registered ops: " + known);
+}
+
+std::vector<std::string> registered_ops() {
+  std::vector<std::string> out;
+  for (const auto& [k, v] : registry()) out.push_back(k);
+  return out;
+}
+
+void InferContext::fail(const std::string& expected) const {
+  std::string shapes;
+  for (size_t i = 0; i < inputs_.size(); ++i) {
+    const auto& t = g_.tensor(inputs_[i]);
+    shapes += (i ? ", " : "") + t.name + " " + shape_str(t.shape) + " " + dtype_name(t.dtype);
+  }
+  throw GraphError("op " + op_ + " (" + label_ + "): " + expected + "; inputs: " + (shapes.empty() ? "none" : shapes));
+}
+
+void InferContext::expect_inputs(size_t n) const {
+  if (inputs_.size() != n) fail("expected " + std::to_string(n) + " inputs, got " + std::to_string(inputs_.size()));
+}
+
+void InferContext::expect_same_dtype() const {
+  for (size_t i = 1; i < inputs_.size(); ++i)
+    if (dtype(i) != dtype(0)) fail("all inputs must have the same dtype");
+}
+
+KernelArg KernelArg::i32(int64_t v) {
+  if (v > INT32_MAX || v < INT32_MIN) throw GraphError("kernel argument " + std::to_string(v) + " overflows int32");
+  return of(static_cast<cl_int>(v));
+}
+
+KernelArg KernelArg::real(double v, DType t) {
+  return t == DType::F64 ? of(static_cast<cl_double>(v)) : of(static_cast<cl_float>(v));
+}
+
+EmitContext::EmitContext(Runtime& rt, const Graph& g, const Node& n, std::function<cl_mem(int)> buffer_of,
+                         bool collect_only, std::vector<Launch>* out,
+                         std::vector<std::pair<std::string, std::string>>* programs, std::vector<DeviceBuffer>* scratch)
+    : rt_(rt),
+      g_(g),
+      n_(n),
+      buffer_of_(std::move(buffer_of)),
+      collect_only_(collect_only),
+      out_(out),
+      programs_(programs),
+      scratch_(scratch) {}
+
+std::string EmitContext::dtype_options(DType t) const { return rt_.dtype_options(t == DType::F64); }
+
+cl_kernel EmitContext::kernel(const std::string& family, const std::string& name, const std::string& options) {
+  if (collect_only_) {
+    if (programs_) programs_->emplace_back(family, options);
+    return nullptr;
+  }
+  try {
+    return rt_.create_kernel(family, name, options);
+  } catch (const std::exception& e) {
+    throw GraphError("op " + n_.op + " (" + n_.label + "): " + e.what());
+  }
+}
+
+size_t EmitContext::max_work_group(cl_kernel k) const {
+  if (!k) return rt_.device().max_work_group_size;
+  size_t wg = 0;
+  CLG_CHECK(clGetKernelWorkGroupInfo(k, rt_.device().id, CL_KERNEL_WORK_GROUP_SIZE, sizeof wg, &wg, nullptr),
+            n_.label);
+  return wg;
+}
+
+void EmitContext::push(Launch l, double flops, double bytes) {
+  if (collect_only_) return;
+  l.flops = flops;
+  l.bytes = bytes;
+  out_->push_back(std::move(l));
+}
+
+void EmitContext::launch(cl_kernel k, std::vector<size_t> global, std::vector<size_t> local,
+                         std::vector<KernelArg> args, double flops, double bytes) {
+  if (collect_only_) return;
+  Launch l;
+  l.kind = Launch::Kernel;
+  size_t namelen = 0;
+  clGetKernelInfo(k, CL_KERNEL_FUNCTION_NAME, 0, nullptr, &namelen);
+  std::string kname(namelen, '\0');
+  clGetKernelInfo(k, CL_KERNEL_FUNCTION_NAME, namelen, kname.data(), nullptr);
+  while (!kname.empty() && kname.back() == '\0') kname.pop_back();
+  l.name = n_.label + ":" + kname;
+  l.kernel = k;
+  if (global.empty() || global.size() > 3) throw GraphError(l.name + ": launch needs 1 to 3 dimensions");
+  if (!local.empty() && local.size() != global.size())
+    throw GraphError(l.name + ": local and global sizes differ in rank");
+  l.dims = static_cast<cl_uint>(global.size());
+  for (size_t i = 0; i < global.size(); ++i) {
+    size_t g = std::max<size_t>(global[i], 1);
+    if (!local.empty()) {
+      size_t lo = std::max<size_t>(local[i], 1);
+      g = (g + lo - 1) / lo * lo;
+      l.local[i] = lo;
+    }
+    l.global[i] = g;
+  }
+  for (size_t i = 0; i < args.size(); ++i) {
+    const auto& a = args[i];
+    cl_int err = CL_SUCCESS;
+    if (a.kind == KernelArg::Mem) {
+      err = clSetKernelArg(k, static_cast<cl_uint>(i), sizeof(cl_mem), &a.mem);
+    } else if (a.kind == KernelArg::Local) {
+      err = clSetKernelArg(k, static_cast<cl_uint>(i), a.local_bytes, nullptr);
+    } else {
+      err = clSetKernelArg(k, static_cast<cl_uint>(i), a.value.size(), a.value.data());
+    }
+    if (err != CL_SUCCESS) throw_cl_error(err, "clSetKernelArg " + std::to_string(i) + " of " + l.name);
+  }
+  push(std::move(l), flops, bytes);
+}
+
+void EmitContext::copy(cl_mem src, size_t src_offset, cl_mem dst, size_t dst_offset, size_t bytes) {
+  Launch l;
+  l.kind = Launch::Copy;
+  l.name = n_.label + ":copy";
+  l.src = src;
+  l.dst = dst;
+  l.src_offset = src_offset;
+  l.dst_offset = dst_offset;
+  l.bytes_moved = bytes;
+  push(std::move(l), 0, 2.0 * static_cast<double>(bytes));
+}
+
+void EmitContext::fill_zero(cl_mem dst, size_t offset, size_t bytes) {
+  Launch l;
+  l.kind = Launch::Fill;
+  l.name = n_.label + ":fill";
+  l.dst = dst;
+  l.dst_offset = offset;
+  l.bytes_moved = bytes;
+  push(std::move(l), 0, static_cast<double>(bytes));
+}
+
+void EmitContext::host(const std::string& what, std::function<void(cl_command_queue)> fn, double flops, double bytes) {
+  Launch l;
+  l.kind = Launch::Host;
+  l.name = n_.label + ":" + what;
+  l.host = std::move(fn);
+  push(std::move(l), flops, bytes);
+}
+
+cl_mem EmitContext::scratch(size_t bytes) {
+  if (collect_only_) return nullptr;
+  scratch_->push_back(rt_.alloc(std::max<size_t>(bytes, 4), n_.label + " scratch"));
+  return scratch_->back()->mem;
+}
+
+Tensor GradContext::grad_output_or_zeros(size_t i) {
+  if (grad_outputs_.at(i).valid()) return grad_outputs_[i];
+  return zeros_like(output(i));
+}
+
+std::vector<Tensor> OpDef::gradient(GradContext& c) const {
+  throw GraphError("op " + std::string(name()) + " (" + c.node().label + ") has no gradient");
+}
+
+double OpDef::flops(const Graph&, const Node&) const { return 0; }
+
+double OpDef::bytes(const Graph& g, const Node& n) const {
+  double b = 0;
+  for (int id : n.inputs) b += static_cast<double>(g.tensor(id).bytes());
+  for (int id : n.outputs) b += static_cast<double>(g.tensor(id).bytes());
+  return b;
+}
+
+}  // namespace clg

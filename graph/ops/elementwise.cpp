@@ -1,0 +1,284 @@
+// Elementwise ops: kernels/elementwise.cl. Binary ops broadcast NumPy-style.
+#include <functional>
+
+#include "graph/op.h"
+#include "graph/ops.h"
+#include "runtime/runtime.h"
+
+namespace clg {
+
+Shape broadcast_shapes(const Shape& a, const Shape& b, const std::string& what) {
+  size_t r = std::max(a.size(), b.size());
+  Shape out(r);
+  for (size_t i = 0; i < r; ++i) {
+    int64_t da = i < r - a.size() ? 1 : a[i - (r - a.size())];
+    int64_t db = i < r - b.size() ? 1 : b[i - (r - b.size())];
+    if (da != db && da != 1 && db != 1)
+      throw GraphError(what + ": shapes " + shape_str(a) + " and " + shape_str(b) + " do not broadcast (axis " +
+                       std::to_string(i) + ": " + std::to_string(da) + " vs " + std::to_string(db) + ")");
+    out[i] = std::max(da, db);
+  }
+  return out;
+}
+
+namespace {
+
+constexpr size_t kGroup = 256;
+
+size_t group_for(EmitContext& c, cl_kernel k) { return std::min(kGroup, c.max_work_group(k)); }
+
+std::vector<KernelArg> params(const EmitContext& c, DType t) {
+  return {KernelArg::real(c.attrs().f("p0", 0.0), t), KernelArg::real(c.attrs().f("p1", 0.0), t)};
+}
+
+using GradFn = std::function<std::vector<Tensor>(GradContext&)>;
+
+class UnaryOp : public OpDef {
+ public:
+  UnaryOp(const char* name, GradFn grad, bool differentiable = true)
+      : name_(name), grad_(std::move(grad)), differentiable_(differentiable) {}
+  const char* name() const override { return name_; }
+  std::vector<TensorType> infer(const InferContext& c) const override {
+    c.expect_inputs(1);
+    return {{c.shape(0), c.dtype(0)}};
+  }
+  void emit(EmitContext& c) const override {
+    DType t = c.in(0).dtype;
+    cl_kernel k = c.kernel("elementwise", std::string("unary_") + name_, c.dtype_options(t));
+    int64_t n = numel(c.out().shape);
+    std::vector<KernelArg> args = {KernelArg::i32(n), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.out_buf())};
+    for (auto& p : params(c, t)) args.push_back(p);
+    c.launch(k, {static_cast<size_t>(n)}, {group_for(c, k)}, std::move(args));
+  }
+  std::vector<Tensor> gradient(GradContext& c) const override {
+    if (!grad_) return OpDef::gradient(c);
+    return grad_(c);
+  }
+  bool differentiable() const override { return differentiable_; }
+  double flops(const Graph& g, const Node& n) const override {
+    return static_cast<double>(numel(g.tensor(n.outputs[0]).shape));
+  }
+
+ private:
+  const char* name_;
+  GradFn grad_;
+  bool differentiable_;
+};
+
+class BinaryOp : public OpDef {
+ public:
+  BinaryOp(const char* name, GradFn grad, bool differentiable = true)
+      : name_(name), grad_(std::move(grad)), differentiable_(differentiable) {}
+  const char* name() const override { return name_; }
+  std::vector<TensorType> infer(const InferContext& c) const override {
+    c.expect_inputs(2);
+    c.expect_same_dtype();
+    Shape s;
+    try {
+      s = broadcast_shapes(c.shape(0), c.shape(1), name_);
+    } catch (const GraphError&) {
+      c.fail("operand shapes must broadcast");
+    }
+    if (s.size() > 8) c.fail("at most 8 dimensions");
+    return {{s, c.dtype(0)}};
+  }
+  void emit(EmitContext& c) const override {
+    DType t = c.in(0).dtype;
+    const Shape& out = c.out().shape;
+    int64_t n = numel(out);
+    bool same = c.in(0).shape == out && c.in(1).shape == out;
+    std::vector<KernelArg> args = {KernelArg::i32(n)};
+    cl_kernel k = nullptr;
+    if (same) {
+      k = c.kernel("elementwise", std::string("binary_") + name_, c.dtype_options(t));
+    } else {
+      k = c.kernel("elementwise", std::string("bcast_") + name_, c.dtype_options(t));
+      cl_int dims[8] = {1, 1, 1, 1, 1, 1, 1, 1}, sa[8] = {0}, sb[8] = {0};
+      int r = static_cast<int>(out.size());
+      auto strides = [&](const Shape& s, cl_int* st) {
+        int64_t acc = 1;
+        for (int i = r - 1; i >= 0; --i) {
+          int j = i - (r - static_cast<int>(s.size()));
+          int64_t d = j >= 0 ? s[static_cast<size_t>(j)] : 1;
+          st[i] = d == 1 ? 0 : static_cast<cl_int>(acc);
+          acc *= d;
+        }
+      };
+      for (int i = 0; i < r; ++i) dims[i] = static_cast<cl_int>(out[static_cast<size_t>(i)]);
+      strides(c.in(0).shape, sa);
+      strides(c.in(1).shape, sb);
+      args.push_back(KernelArg::i32(r));
+      args.push_back(KernelArg::of(dims));
+      args.push_back(KernelArg::of(sa));
+      args.push_back(KernelArg::of(sb));
+    }
+    args.push_back(KernelArg::buffer(c.in_buf(0)));
+    args.push_back(KernelArg::buffer(c.in_buf(1)));
+    args.push_back(KernelArg::buffer(c.out_buf()));
+    for (auto& p : params(c, t)) args.push_back(p);
+    c.launch(k, {static_cast<size_t>(n)}, {group_for(c, k)}, std::move(args));
+  }
+  std::vector<Tensor> gradient(GradContext& c) const override {
+    if (!grad_) return OpDef::gradient(c);
+    return grad_(c);
+  }
+  bool differentiable() const override { return differentiable_; }
+  double flops(const Graph& g, const Node& n) const override {
+    return static_cast<double>(numel(g.tensor(n.outputs[0]).shape));
+  }
+
+ private:
+  const char* name_;
+  GradFn grad_;
+  bool differentiable_;
+};
+
+class FillOp : public OpDef {
+ public:
+  const char* name() const override { return "fill"; }
+  std::vector<TensorType> infer(const InferContext& c) const override {
+    c.expect_inputs(0);
+    return {{c.attrs().ints("shape"), static_cast<DType>(c.attrs().i("dtype"))}};
+  }
+  void emit(EmitContext& c) const override {
+    DType t = c.out().dtype;
+    cl_kernel k = c.kernel("elementwise", "fill", c.dtype_options(t));
+    int64_t n = numel(c.out().shape);
+    c.launch(k, {static_cast<size_t>(n)}, {group_for(c, k)},
+             {KernelArg::i32(n), KernelArg::buffer(c.out_buf()), KernelArg::real(c.attrs().f("value"), t)});
+  }
+  bool differentiable() const override { return false; }
+  double bytes(const Graph& g, const Node& n) const override {
+    return static_cast<double>(g.tensor(n.outputs[0]).bytes());
+  }
+};
+
+Tensor unary(const char* op, Tensor x, double p0 = 0, double p1 = 0) {
+  return x.graph().apply1(op, {x}, {{"p0", p0}, {"p1", p1}});
+}
+Tensor binary(const char* op, Tensor a, Tensor b, double p0 = 0, double p1 = 0) {
+  return a.graph().apply1(op, {a, b}, {{"p0", p0}, {"p1", p1}});
+}
+
+// The gradient of a unary op computed by a fused *_grad kernel from the
+// forward input (or output) and the incoming gradient.
+GradFn fused(const char* grad_op, bool from_output) {
+  return [grad_op, from_output](GradContext& c) -> std::vector<Tensor> {
+    Tensor src = from_output ? c.output() : c.input(0);
+    return {binary(grad_op, src, c.grad_output(), c.attrs().f("p0", 0), c.attrs().f("p1", 0))};
+  };
+}
+
+}  // namespace
+
+CLG_REGISTER_OP(new UnaryOp("neg", [](GradContext& c) -> std::vector<Tensor> { return {neg(c.grad_output())}; }));
+CLG_REGISTER_OP(new UnaryOp("exp", [](GradContext& c) -> std::vector<Tensor> {
+  return {mul(c.grad_output(), c.output())};
+}));
+CLG_REGISTER_OP(new UnaryOp("log", [](GradContext& c) -> std::vector<Tensor> {
+  return {div(c.grad_output(), c.input(0))};
+}));
+CLG_REGISTER_OP(new UnaryOp("abs", fused("abs_grad", false)));
+CLG_REGISTER_OP(new UnaryOp("sqrt", fused("sqrt_grad", true)));
+CLG_REGISTER_OP(new UnaryOp("square", fused("square_grad", false)));
+CLG_REGISTER_OP(new UnaryOp("clamp", fused("clamp_grad", false)));
+CLG_REGISTER_OP(new UnaryOp("pow_scalar", fused("pow_grad", false)));
+CLG_REGISTER_OP(new UnaryOp("relu", fused("relu_grad", false)));
+CLG_REGISTER_OP(new UnaryOp("sigmoid", fused("sigmoid_grad", true)));
+CLG_REGISTER_OP(new UnaryOp("tanh", fused("tanh_grad", true)));
+CLG_REGISTER_OP(new UnaryOp("elu", fused("elu_grad", false)));
+CLG_REGISTER_OP(new UnaryOp("softplus", fused("softplus_grad", false)));
+CLG_REGISTER_OP(new UnaryOp("add_scalar", [](GradContext& c) -> std::vector<Tensor> { return {c.grad_output()}; }));
+CLG_REGISTER_OP(new UnaryOp("copy", [](GradContext& c) -> std::vector<Tensor> { return {c.grad_output()}; }));
+CLG_REGISTER_OP(new UnaryOp("mul_scalar", [](GradContext& c) -> std::vector<Tensor> {
+  return {mul_scalar(c.grad_output(), c.attrs().f("p0"))};
+}));
+CLG_REGISTER_OP(new UnaryOp("rsub_scalar", [](GradContext& c) -> std::vector<Tensor> {
+  return {neg(c.grad_output())};
+}));
+CLG_REGISTER_OP(new UnaryOp("sign", nullptr, false));
+CLG_REGISTER_OP(new UnaryOp("heaviside", nullptr, false));
+
+CLG_REGISTER_OP(new BinaryOp("add", [](GradContext& c) -> std::vector<Tensor> {
+  Tensor g = c.grad_output();
+  return {c.needs_grad(0) ? sum_to(g, c.input(0).shape()) : Tensor(),
+          c.needs_grad(1) ? sum_to(g, c.input(1).shape()) : Tensor()};
+}));
+CLG_REGISTER_OP(new BinaryOp("sub", [](GradContext& c) -> std::vector<Tensor> {
+  Tensor g = c.grad_output();
+  return {c.needs_grad(0) ? sum_to(g, c.input(0).shape()) : Tensor(),
+          c.needs_grad(1) ? sum_to(neg(g), c.input(1).shape()) : Tensor()};
+}));
+CLG_REGISTER_OP(new BinaryOp("mul", [](GradContext& c) -> std::vector<Tensor> {
+  Tensor g = c.grad_output();
+  return {c.needs_grad(0) ? sum_to(mul(g, c.input(1)), c.input(0).shape()) : Tensor(),
+          c.needs_grad(1) ? sum_to(mul(g, c.input(0)), c.input(1).shape()) : Tensor()};
+}));
+CLG_REGISTER_OP(new BinaryOp("div", [](GradContext& c) -> std::vector<Tensor> {
+  Tensor g = c.grad_output();
+  return {c.needs_grad(0) ? sum_to(div(g, c.input(1)), c.input(0).shape()) : Tensor(),
+          c.needs_grad(1) ? sum_to(neg(div(mul(g, c.output()), c.input(1))), c.input(1).shape()) : Tensor()};
+}));
+// Ties split the gradient equally, as PyTorch's maximum and minimum do.
+CLG_REGISTER_OP(new BinaryOp("maximum", [](GradContext& c) -> std::vector<Tensor> {
+  Tensor g = c.grad_output();
+  Tensor a = c.input(0), b = c.input(1);
+  return {c.needs_grad(0) ? sum_to(mul(g, unary("heaviside", sub(a, b))), a.shape()) : Tensor(),
+          c.needs_grad(1) ? sum_to(mul(g, unary("heaviside", sub(b, a))), b.shape()) : Tensor()};
+}));
+CLG_REGISTER_OP(new BinaryOp("minimum", [](GradContext& c) -> std::vector<Tensor> {
+  Tensor g = c.grad_output();
+  Tensor a = c.input(0), b = c.input(1);
+  return {c.needs_grad(0) ? sum_to(mul(g, unary("heaviside", sub(b, a))), a.shape()) : Tensor(),
+          c.needs_grad(1) ? sum_to(mul(g, unary("heaviside", sub(a, b))), b.shape()) : Tensor()};
+}));
+CLG_REGISTER_OP(new BinaryOp("equal", nullptr, false));
+// Fused gradient kernels; second derivatives are not needed by training.
+CLG_REGISTER_OP(new BinaryOp("relu_grad", nullptr, false));
+CLG_REGISTER_OP(new BinaryOp("clamp_grad", nullptr, false));
+CLG_REGISTER_OP(new BinaryOp("abs_grad", nullptr, false));
+CLG_REGISTER_OP(new BinaryOp("sqrt_grad", nullptr, false));
+CLG_REGISTER_OP(new BinaryOp("square_grad", nullptr, false));
+CLG_REGISTER_OP(new BinaryOp("pow_grad", nullptr, false));
+CLG_REGISTER_OP(new BinaryOp("sigmoid_grad", nullptr, false));
+CLG_REGISTER_OP(new BinaryOp("tanh_grad", nullptr, false));
+CLG_REGISTER_OP(new BinaryOp("elu_grad", nullptr, false));
+CLG_REGISTER_OP(new BinaryOp("softplus_grad", nullptr, false));
+CLG_REGISTER_OP(new FillOp());
+
+Tensor add(Tensor a, Tensor b) { return binary("add", a, b); }
+Tensor sub(Tensor a, Tensor b) { return binary("sub", a, b); }
+Tensor mul(Tensor a, Tensor b) { return binary("mul", a, b); }
+Tensor div(Tensor a, Tensor b) { return binary("div", a, b); }
+Tensor maximum(Tensor a, Tensor b) { return binary("maximum", a, b); }
+Tensor minimum(Tensor a, Tensor b) { return binary("minimum", a, b); }
+Tensor equal(Tensor a, Tensor b) { return binary("equal", a, b); }
+Tensor add_scalar(Tensor x, double s) { return unary("add_scalar", x, s); }
+Tensor mul_scalar(Tensor x, double s) { return unary("mul_scalar", x, s); }
+Tensor rsub_scalar(Tensor x, double s) { return unary("rsub_scalar", x, s); }
+Tensor pow_scalar(Tensor x, double p) { return unary("pow_scalar", x, p); }
+Tensor neg(Tensor x) { return unary("neg", x); }
+Tensor exp(Tensor x) { return unary("exp", x); }
+Tensor log(Tensor x) { return unary("log", x); }
+Tensor abs(Tensor x) { return unary("abs", x); }
+Tensor sqrt(Tensor x) { return unary("sqrt", x); }
+Tensor square(Tensor x) { return unary("square", x); }
+Tensor clamp(Tensor x, double lo, double hi) {
+  if (lo > hi) throw GraphError("clamp: lower bound " + std::to_string(lo) + " exceeds upper bound " + std::to_string(hi));
+  return unary("clamp", x, lo, hi);
+}
+Tensor relu(Tensor x) { return unary("relu", x); }
+Tensor sigmoid(Tensor x) { return unary("sigmoid", x); }
+Tensor tanh(Tensor x) { return unary("tanh", x); }
+Tensor elu(Tensor x, double alpha) { return unary("elu", x, alpha); }
+Tensor softplus(Tensor x) { return unary("softplus", x); }
+Tensor sign(Tensor x) { return unary("sign", x); }
+Tensor copy(Tensor x) { return unary("copy", x); }
+
+Tensor full(Graph& g, const Shape& shape, double value, DType dtype) {
+  return g.apply1("fill", {}, {{"shape", shape}, {"dtype", static_cast<int64_t>(dtype)}, {"value", value}});
+}
+Tensor zeros_like(Tensor x) { return full(x.graph(), x.shape(), 0.0, x.dtype()); }
+Tensor ones_like(Tensor x) { return full(x.graph(), x.shape(), 1.0, x.dtype()); }
+
+}  // namespace clg

@@ -1,0 +1,36 @@
+#pragma once
+// Schedule and memory plan of a graph.
+#include <cstdint>
+#include <set>
+#include <vector>
+
+#include "graph/graph.h"
+
+namespace clg {
+
+// The nodes to run, in order: every node that the outputs need, plus every
+// node that updates persistent state (optimizer steps, running statistics).
+std::vector<int> schedule_nodes(const Graph& g, const std::vector<int>& outputs);
+
+struct MemoryPlan {
+  // Per tensor id: byte offset in the activation arena, or -1 when the tensor
+  // is not planned there (persistent, gradient arena, alias).
+  std::vector<int64_t> arena_offset;
+  // Per tensor id: byte offset in the parameter-gradient arena, or -1.
+  std::vector<int64_t> grad_offset;
+  // Per tensor id: the tensor whose memory it shares (itself when none).
+  std::vector<int> alias_root;
+  size_t arena_bytes = 0;   // planned peak of intermediates
+  size_t naive_bytes = 0;   // sum of all planned intermediates, no reuse
+  size_t grad_bytes = 0;    // gradient arena size
+  size_t alignment = 0;
+  int planned_tensors = 0;
+};
+
+// Liveness-based offset assignment: tensors whose lifetimes overlap never
+// share bytes; the rest reuse memory (largest first, lowest fitting offset).
+// Outputs stay live to the end of the step.
+MemoryPlan plan_memory(const Graph& g, const std::vector<int>& schedule, const std::vector<int>& outputs,
+                       size_t alignment, bool reuse = true);
+
+}  // namespace clg

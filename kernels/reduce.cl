@@ -1,0 +1,69 @@
+// Reductions over arbitrary axes. The host merges adjacent axes so that the
+// kept and the reduced index spaces have few dimensions each; an output
+// element's inputs are then base(kept index) + offset(reduced index).
+
+inline int offset_of(int i, const int rank, const int8 dims, const int8 strides) {
+  const int d[8] = {dims.s0, dims.s1, dims.s2, dims.s3, dims.s4, dims.s5, dims.s6, dims.s7};
+  const int s[8] = {strides.s0, strides.s1, strides.s2, strides.s3, strides.s4, strides.s5, strides.s6, strides.s7};
+  int off = 0;
+  for (int k = rank - 1; k >= 0; --k) {
+    off += (i % d[k]) * s[k];
+    i /= d[k];
+  }
+  return off;
+}
+
+#define SUM_INIT (real)0
+#define SUM_COMBINE(acc, v) ((acc) + (v))
+#define MAX_INIT (-INFINITY)
+#define MAX_COMBINE(acc, v) ((isnan(v) || (v) > (acc)) ? (v) : (acc))
+#define MIN_INIT (INFINITY)
+#define MIN_COMBINE(acc, v) ((isnan(v) || (v) < (acc)) ? (v) : (acc))
+
+// Small reductions: one work-item per output element.
+// Large reductions: one work-group per output element, a tree in local memory.
+#define DEFINE_REDUCE(name, INIT, COMBINE)                                                                     \
+  __kernel void reduce_small_##name(const int n_out, const int n_red, const int krank, const int8 kdims,       \
+                                    const int8 kstr, const int rrank, const int8 rdims, const int8 rstr,       \
+                                    __global const real* restrict X, __global real* restrict Y,                \
+                                    const real scale) {                                                        \
+    const int o = get_global_id(0);                                                                            \
+    if (o >= n_out) return;                                                                                    \
+    const int base = offset_of(o, krank, kdims, kstr);                                                         \
+    real acc = INIT;                                                                                           \
+    for (int r = 0; r < n_red; ++r) acc = COMBINE(acc, X[base + offset_of(r, rrank, rdims, rstr)]);           \
+    Y[o] = acc * scale;                                                                                        \
+  }                                                                                                            \
+  __kernel void reduce_group_##name(const int n_out, const int n_red, const int krank, const int8 kdims,       \
+                                    const int8 kstr, const int rrank, const int8 rdims, const int8 rstr,       \
+                                    __global const real* restrict X, __global real* restrict Y,                \
+                                    const real scale, __local real* partial) {                                 \
+    const int o = get_group_id(0);                                                                             \
+    const int lid = get_local_id(0);                                                                           \
+    const int lsz = get_local_size(0);                                                                         \
+    const int base = offset_of(o, krank, kdims, kstr);                                                         \
+    real acc = INIT;                                                                                           \
+    if (rrank == 1 && rstr.s0 == 1) {                                                                          \
+      for (int r = lid; r < n_red; r += lsz) acc = COMBINE(acc, X[base + r]);                                  \
+    } else {                                                                                                   \
+      for (int r = lid; r < n_red; r += lsz) acc = COMBINE(acc, X[base + offset_of(r, rrank, rdims, rstr)]);   \
+    }                                                                                                          \
+    partial[lid] = acc;                                                                                        \
+    barrier(CLK_LOCAL_MEM_FENCE);                                                                              \
+    for (int step = lsz / 2; step > 0; step /= 2) {                                                            \
+      if (lid < step) partial[lid] = COMBINE(partial[lid], partial[lid + step]);                               \
+      barrier(CLK_LOCAL_MEM_FENCE);                                                                            \
+    }                                                                                                          \
+    if (lid == 0) Y[o] = partial[0] * scale;                                                                   \
+  }
+
+DEFINE_REDUCE(sum, SUM_INIT, SUM_COMBINE)
+DEFINE_REDUCE(max, MAX_INIT, MAX_COMBINE)
+DEFINE_REDUCE(min, MIN_INIT, MIN_COMBINE)
+
+// Y (shape dims) reads X broadcast along axes whose stride is 0.
+__kernel void broadcast(const int n, const int rank, const int8 dims, const int8 xstr, __global const real* restrict X,
+                        __global real* restrict Y) {
+  const int i = get_global_id(0);
+  if (i < n) Y[i] = X[offset_of(i, rank, dims, xstr)];
+}

@@ -1,0 +1,50 @@
+#pragma once
+// Device buffers come from a pool keyed by size class, so that graphs that are
+// compiled and dropped repeatedly (tests, benchmarks, evaluation) do not pay
+// for clCreateBuffer and page faults each time.
+#include <CL/cl.h>
+
+#include <cstddef>
+#include <map>
+#include <memory>
+#include <mutex>
+#include <string>
+#include <vector>
+
+namespace clg {
+
+class BufferPool;
+
+struct BufferBlock {
+  cl_mem mem = nullptr;
+  size_t bytes = 0;     // usable size (the size class)
+  BufferPool* pool = nullptr;
+};
+
+// Shared ownership of a pooled buffer; the last owner returns it to the pool.
+using DeviceBuffer = std::shared_ptr<BufferBlock>;
+
+class BufferPool {
+ public:
+  explicit BufferPool(cl_context ctx) : ctx_(ctx) {}
+  ~BufferPool();
+  BufferPool(const BufferPool&) = delete;
+  BufferPool& operator=(const BufferPool&) = delete;
+
+  DeviceBuffer acquire(size_t bytes, const std::string& what);
+  size_t bytes_in_use() const { return in_use_; }
+  size_t bytes_pooled() const { return pooled_; }
+  void trim();  // release every idle buffer to the driver
+
+  static size_t size_class(size_t bytes);
+
+ private:
+  void release(BufferBlock* b);
+  cl_context ctx_;
+  std::mutex mu_;
+  std::multimap<size_t, cl_mem> idle_;
+  size_t in_use_ = 0;
+  size_t pooled_ = 0;
+};
+
+}  // namespace clg

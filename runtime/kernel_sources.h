@@ -1,0 +1,8 @@
+#pragma once
+#include <map>
+#include <string>
+
+namespace clg {
+// kernels/<family>.cl, embedded at build time (see cmake/embed_kernels.cmake).
+const std::map<std::string, std::string>& embedded_kernel_sources();
+}  // namespace clg

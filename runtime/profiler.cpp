@@ -1,0 +1,69 @@
+#include "runtime/profiler.h"
+
+#include <algorithm>
+#include <cstdio>
+
+#include "runtime/cl_error.h"
+
+namespace clg {
+
+void Profiler::record(const std::string& name, cl_event ev, double flops, double bytes) {
+  pending_.push_back({name, ev, flops, bytes});
+}
+
+void Profiler::add(const std::string& name, double ns, double flops, double bytes) {
+  auto& s = by_name_[name];
+  s.name = name;
+  s.calls += 1;
+  s.total_ns += ns;
+  s.flops += flops;
+  s.bytes += bytes;
+}
+
+void Profiler::collect() {
+  for (auto& p : pending_) {
+    CLG_CHECK(clWaitForEvents(1, &p.ev), "waiting for profiled kernel " + p.name);
+    cl_ulong t0 = 0, t1 = 0;
+    CLG_CHECK(clGetEventProfilingInfo(p.ev, CL_PROFILING_COMMAND_START, sizeof t0, &t0, nullptr), p.name);
+    CLG_CHECK(clGetEventProfilingInfo(p.ev, CL_PROFILING_COMMAND_END, sizeof t1, &t1, nullptr), p.name);
+    clReleaseEvent(p.ev);
+    add(p.name, static_cast<double>(t1 - t0), p.flops, p.bytes);
+  }
+  pending_.clear();
+}
+
+void Profiler::reset() {
+  for (auto& p : pending_) clReleaseEvent(p.ev);
+  pending_.clear();
+  by_name_.clear();
+}
+
+std::vector<KernelStats> Profiler::stats() const {
+  std::vector<KernelStats> v;
+  for (const auto& [k, s] : by_name_) v.push_back(s);
+  std::sort(v.begin(), v.end(), [](const KernelStats& a, const KernelStats& b) { return a.total_ns > b.total_ns; });
+  return v;
+}
+
+std::string Profiler::table() const {
+  auto v = stats();
+  std::string out;
+  char line[256];
+  std::snprintf(line, sizeof line, "%-44s %8s %11s %10s %9s %9s\n", "kernel", "calls", "total ms", "mean ms", "GFLOP/s",
+                "GB/s");
+  out += line;
+  double total = 0;
+  for (const auto& s : v) {
+    double sec = s.total_ns * 1e-9;
+    total += s.total_ns;
+    std::snprintf(line, sizeof line, "%-44.44s %8ld %11.3f %10.4f %9.2f %9.2f\n", s.name.c_str(), s.calls,
+                  s.total_ns * 1e-6, s.total_ns * 1e-6 / static_cast<double>(std::max(1L, s.calls)),
+                  sec > 0 ? s.flops / sec * 1e-9 : 0.0, sec > 0 ? s.bytes / sec * 1e-9 : 0.0);
+    out += line;
+  }
+  std::snprintf(line, sizeof line, "%-44s %8s %11.3f\n", "total", "", total * 1e-6);
+  out += line;
+  return out;
+}
+
+}  // namespace clg

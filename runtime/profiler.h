@@ -1,0 +1,41 @@
+#pragma once
+// Per-kernel timing from OpenCL profiling events, with FLOP and byte counts so
+// that the table reports achieved GFLOP/s and GB/s.
+#include <CL/cl.h>
+
+#include <map>
+#include <string>
+#include <vector>
+
+namespace clg {
+
+struct KernelStats {
+  std::string name;
+  long calls = 0;
+  double total_ns = 0;
+  double flops = 0;
+  double bytes = 0;
+};
+
+class Profiler {
+ public:
+  // Takes ownership of the event; resolved at collect().
+  void record(const std::string& name, cl_event ev, double flops, double bytes);
+  void add(const std::string& name, double ns, double flops, double bytes);
+  void collect();  // waits for pending events and folds them into the stats
+  void reset();
+  std::vector<KernelStats> stats() const;  // sorted by total time, descending
+  std::string table() const;
+  bool empty() const { return by_name_.empty() && pending_.empty(); }
+
+ private:
+  struct Pending {
+    std::string name;
+    cl_event ev;
+    double flops, bytes;
+  };
+  std::vector<Pending> pending_;
+  std::map<std::string, KernelStats> by_name_;
+};
+
+}  // namespace clg

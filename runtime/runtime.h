@@ -1,0 +1,93 @@
+#pragma once
+// One OpenCL device in use: context, in-order queue, buffer pool, program
+// builds with an on-disk binary cache, and optional profiling.
+#include <CL/cl.h>
+
+#include <atomic>
+#include <map>
+#include <memory>
+#include <mutex>
+#include <string>
+#include <utility>
+#include <vector>
+
+#include "runtime/buffer_pool.h"
+#include "runtime/device.h"
+#include "runtime/profiler.h"
+
+namespace clg {
+
+struct RuntimeOptions {
+  std::string device;     // selector; empty: $CLGRAPH_DEVICE, then GPU, then first device
+  bool profile = false;   // enable per-kernel profiling events
+  std::string cache_dir;  // empty: $CLGRAPH_CACHE_DIR, then ~/.cache/clgraph
+  bool disk_cache = true;
+};
+
+struct ProgramCacheStats {
+  long memory_hits = 0;
+  long disk_hits = 0;
+  long source_builds = 0;
+  long rejected_entries = 0;  // corrupt or stale files that were rebuilt
+  double build_seconds = 0;   // wall time spent in clBuildProgram
+};
+
+class Runtime {
+ public:
+  explicit Runtime(const RuntimeOptions& opts = {});
+  ~Runtime();
+  Runtime(const Runtime&) = delete;
+  Runtime& operator=(const Runtime&) = delete;
+
+  const DeviceInfo& device() const { return dev_; }
+  cl_context context() const { return ctx_; }
+  cl_command_queue queue() const { return queue_; }
+  bool profiling() const { return profile_; }
+  Profiler& profiler() { return profiler_; }
+  BufferPool& pool() { return *pool_; }
+  const std::string& cache_dir() const { return cache_dir_; }
+
+  DeviceBuffer alloc(size_t bytes, const std::string& what) { return pool_->acquire(bytes, what); }
+  void write(cl_mem buf, size_t offset, size_t bytes, const void* src, const std::string& what);
+  void read(cl_mem buf, size_t offset, size_t bytes, void* dst, const std::string& what);
+  void fill_zero(cl_mem buf, size_t offset, size_t bytes, const std::string& what);
+  void finish();
+
+  // A built program for kernels/<family>.cl with the given build options.
+  // Programs are built once per process and cached on disk across processes.
+  cl_program program(const std::string& family, const std::string& options);
+  // Builds several programs in parallel threads (the cold start of a graph).
+  void prebuild(const std::vector<std::pair<std::string, std::string>>& programs);
+  // A fresh kernel object: each recorded launch owns one, so that its bound
+  // arguments survive from record to replay.
+  cl_kernel create_kernel(const std::string& family, const std::string& kernel, const std::string& options);
+  ProgramCacheStats cache_stats() const;
+  // The file an entry would be cached in (for tests of cache recovery).
+  std::string cache_path(const std::string& family, const std::string& options) const;
+
+  // Per-device default for double-precision support in build options.
+  std::string dtype_options(bool double_precision) const;
+
+ private:
+  std::string full_source(const std::string& family) const;
+  std::string cache_key(const std::string& family, const std::string& options) const;
+  cl_program build(const std::string& family, const std::string& options);
+  cl_program load_cached(const std::string& path, const std::string& key, const std::string& what);
+  void store_cached(const std::string& path, const std::string& key, cl_program prog);
+
+  DeviceInfo dev_;
+  cl_context ctx_ = nullptr;
+  cl_command_queue queue_ = nullptr;
+  bool profile_ = false;
+  bool disk_cache_ = true;
+  std::string cache_dir_;
+  std::unique_ptr<BufferPool> pool_;
+  Profiler profiler_;
+
+  mutable std::mutex mu_;
+  std::map<std::string, cl_program> programs_;
+  std::map<std::string, std::shared_ptr<std::mutex>> building_;
+  ProgramCacheStats stats_;
+};
+
+}  // namespace clg

@@ -1,0 +1,64 @@
+#pragma once
+// Shared test harness: run a small graph, compare an op with a plain C++
+// reference, check gradients against central finite differences in double
+// precision, and check the float build against the double one.
+#include <gtest/gtest.h>
+
+#include <functional>
+#include <random>
+#include <string>
+#include <vector>
+
+#include "graph/autodiff.h"
+#include "graph/executor.h"
+#include "graph/graph.h"
+#include "graph/ops.h"
+#include "runtime/runtime.h"
+
+namespace clg::test {
+
+// One runtime per test process (device from $CLGRAPH_DEVICE, else default).
+Runtime& runtime();
+bool device_has_fp64();
+// Skips the calling test with a message when the device lacks fp64.
+#define CLG_REQUIRE_FP64()                                                              \
+  do {                                                                                  \
+    if (!::clg::test::device_has_fp64()) GTEST_SKIP() << "device has no fp64 support"; \
+  } while (0)
+
+using BuildFn = std::function<Tensor(Graph&, const std::vector<Tensor>&)>;
+
+struct InputSpec {
+  Shape shape;
+  double lo = -1.0, hi = 1.0;  // uniform range of the random values
+};
+
+std::vector<double> random_values(int64_t n, double lo, double hi, uint64_t seed);
+
+// Builds the graph with inputs of the given shapes and dtype, runs it with
+// the given values, and returns the output.
+std::vector<double> run_op(DType dtype, const BuildFn& build, const std::vector<Shape>& shapes,
+                           const std::vector<std::vector<double>>& values, Shape* out_shape = nullptr);
+
+// Gradients of sum(out * w) with respect to each input, w random, compared
+// with central differences (double precision). Checks up to max_checks
+// elements per input, chosen at random.
+struct GradCheckOptions {
+  double eps = 1e-6;
+  double rtol = 1e-5;
+  double atol = 1e-7;
+  int max_checks = 48;
+  uint64_t seed = 7;
+};
+void expect_gradients_match(const BuildFn& build, const std::vector<InputSpec>& inputs,
+                            const GradCheckOptions& opts = {});
+
+// The float build of the graph agrees with the double one (relative to the
+// largest magnitude of the double result), forward and gradients.
+void expect_f32_matches_f64(const BuildFn& build, const std::vector<InputSpec>& inputs, double rtol = 1e-5,
+                            bool check_gradients = true);
+
+// max |a - b| / max(1, max |b|)
+double max_rel_error(const std::vector<double>& a, const std::vector<double>& b);
+
+}  // namespace clg::test

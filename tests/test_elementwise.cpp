@@ -1,0 +1,190 @@
+// Elementwise ops against plain C++ references, broadcasting, gradients by
+// central differences (double) and float-versus-double agreement.
+#include <cmath>
+#include <functional>
+
+#include "op_test_util.h"
+
+namespace clg::test {
+namespace {
+
+using Ref1 = std::function<double(double)>;
+using Ref2 = std::function<double(double, double)>;
+
+struct UnaryCase {
+  const char* name;
+  std::function<Tensor(Tensor)> op;
+  Ref1 ref;
+  double lo, hi;  // input range the op is defined (and smooth) on
+};
+
+std::vector<UnaryCase> unary_cases() {
+  return {
+      {"neg", [](Tensor x) { return neg(x); }, [](double x) { return -x; }, -2, 2},
+      {"exp", [](Tensor x) { return exp(x); }, [](double x) { return std::exp(x); }, -2, 2},
+      {"log", [](Tensor x) { return log(x); }, [](double x) { return std::log(x); }, 0.2, 3},
+      {"abs", [](Tensor x) { return abs(x); }, [](double x) { return std::fabs(x); }, -2, 2},
+      {"sqrt", [](Tensor x) { return sqrt(x); }, [](double x) { return std::sqrt(x); }, 0.2, 3},
+      {"square", [](Tensor x) { return square(x); }, [](double x) { return x * x; }, -2, 2},
+      {"clamp", [](Tensor x) { return clamp(x, -0.5, 0.7); }, [](double x) { return std::min(std::max(x, -0.5), 0.7); }, -2, 2},
+      {"add_scalar", [](Tensor x) { return x + 1.25; }, [](double x) { return x + 1.25; }, -2, 2},
+      {"mul_scalar", [](Tensor x) { return x * -3.0; }, [](double x) { return -3 * x; }, -2, 2},
+      {"rsub_scalar", [](Tensor x) { return 2.0 - x; }, [](double x) { return 2 - x; }, -2, 2},
+      {"pow_scalar", [](Tensor x) { return pow_scalar(x, 2.5); }, [](double x) { return std::pow(x, 2.5); }, 0.2, 2},
+      {"relu", [](Tensor x) { return relu(x); }, [](double x) { return x > 0 ? x : 0; }, -2, 2},
+      {"sigmoid", [](Tensor x) { return sigmoid(x); }, [](double x) { return 1 / (1 + std::exp(-x)); }, -4, 4},
+      {"tanh", [](Tensor x) { return tanh(x); }, [](double x) { return std::tanh(x); }, -3, 3},
+      {"elu", [](Tensor x) { return elu(x, 1.0); }, [](double x) { return x > 0 ? x : std::exp(x) - 1; }, -3, 3},
+      {"softplus", [](Tensor x) { return softplus(x); }, [](double x) { return std::log1p(std::exp(x)); }, -4, 4},
+  };
+}
+
+// Odd sizes that are no multiple of the work-group size (256).
+const Shape kAwkward = {3, 5, 7, 11};
+
+TEST(Elementwise, UnaryMatchesReference) {
+  for (const auto& c : unary_cases()) {
+    auto x = random_values(numel(kAwkward), c.lo, c.hi, 1);
+    auto y = run_op(DType::F32, [&](Graph&, const std::vector<Tensor>& in) { return c.op(in[0]); }, {kAwkward}, {x});
+    ASSERT_EQ(y.size(), x.size()) << c.name;
+    for (size_t i = 0; i < x.size(); ++i)
+      ASSERT_NEAR(y[i], c.ref(static_cast<float>(x[i])), 2e-6 * std::max(1.0, std::fabs(c.ref(x[i])))) << c.name << " at " << i;
+  }
+}
+
+TEST(Elementwise, UnaryGradients) {
+  for (const auto& c : unary_cases()) {
+    SCOPED_TRACE(c.name);
+    // Kinks (relu, abs, clamp) are avoided by the finite-difference step being
+    // far smaller than the typical distance of a random value to the kink.
+    expect_gradients_match([&](Graph&, const std::vector<Tensor>& in) { return c.op(in[0]); },
+                           {{{7, 13}, c.lo, c.hi}});
+  }
+}
+
+TEST(Elementwise, UnaryFloatMatchesDouble) {
+  for (const auto& c : unary_cases()) {
+    SCOPED_TRACE(c.name);
+    expect_f32_matches_f64([&](Graph&, const std::vector<Tensor>& in) { return c.op(in[0]); }, {{{5, 67}, c.lo, c.hi}},
+                           2e-6);
+  }
+}
+
+struct BinaryCase {
+  const char* name;
+  std::function<Tensor(Tensor, Tensor)> op;
+  Ref2 ref;
+};
+
+std::vector<BinaryCase> binary_cases() {
+  return {
+      {"add", [](Tensor a, Tensor b) { return a + b; }, [](double a, double b) { return a + b; }},
+      {"sub", [](Tensor a, Tensor b) { return a - b; }, [](double a, double b) { return a - b; }},
+      {"mul", [](Tensor a, Tensor b) { return a * b; }, [](double a, double b) { return a * b; }},
+      {"div", [](Tensor a, Tensor b) { return a / b; }, [](double a, double b) { return a / b; }},
+      {"maximum", [](Tensor a, Tensor b) { return maximum(a, b); }, [](double a, double b) { return std::max(a, b); }},
+      {"minimum", [](Tensor a, Tensor b) { return minimum(a, b); }, [](double a, double b) { return std::min(a, b); }},
+  };
+}
+
+// Reference broadcasting: index of the output mapped into an operand.
+std::vector<double> broadcast_ref(const Ref2& f, const std::vector<double>& a, const Shape& sa,
+                                  const std::vector<double>& b, const Shape& sb, const Shape& so) {
+  auto at = [&](const std::vector<double>& v, const Shape& s, int64_t flat) {
+    int64_t off = 0, stride = 1;
+    int r = static_cast<int>(so.size()), rs = static_cast<int>(s.size());
+    for (int k = r - 1; k >= 0; --k) {
+      int64_t c = flat % so[static_cast<size_t>(k)];
+      flat /= so[static_cast<size_t>(k)];
+      int j = k - (r - rs);
+      if (j < 0) continue;
+      int64_t d = s[static_cast<size_t>(j)];
+      if (d != 1) off += c * stride;
+      stride *= d;
+    }
+    return v[static_cast<size_t>(off)];
+  };
+  std::vector<double> out(static_cast<size_t>(numel(so)));
+  for (int64_t i = 0; i < numel(so); ++i) out[static_cast<size_t>(i)] = f(at(a, sa, i), at(b, sb, i));
+  return out;
+}
+
+const std::vector<std::pair<Shape, Shape>> kBroadcastPairs = {
+    {{3, 5, 7, 9}, {3, 5, 7, 9}},  // same shape
+    {{3, 5, 7, 9}, {1, 5, 1, 1}},  // NCHW with a per-channel operand
+    {{3, 5, 7, 9}, {5, 1, 1}},     // channel operand of lower rank
+    {{3, 5, 7, 9}, {1}},           // scalar
+    {{1, 5, 1, 9}, {3, 1, 7, 1}},  // both stretched
+    {{2, 1, 33}, {2, 17, 1}},
+};
+
+TEST(Elementwise, BinaryBroadcastMatchesReference) {
+  for (const auto& c : binary_cases()) {
+    for (const auto& [sa, sb] : kBroadcastPairs) {
+      auto a = random_values(numel(sa), -2, 2, 3);
+      auto b = random_values(numel(sb), 0.5, 2, 4);  // positive: division is safe
+      for (auto& v : a) v = static_cast<float>(v);
+      for (auto& v : b) v = static_cast<float>(v);
+      Shape so;
+      auto y = run_op(DType::F32, [&](Graph&, const std::vector<Tensor>& in) { return c.op(in[0], in[1]); }, {sa, sb},
+                      {a, b}, &so);
+      EXPECT_EQ(so, broadcast_shapes(sa, sb, "test"));
+      auto ref = broadcast_ref(c.ref, a, sa, b, sb, so);
+      EXPECT_LE(max_rel_error(y, ref), 1e-6) << c.name << " " << shape_str(sa) << " with " << shape_str(sb);
+    }
+  }
+}
+
+TEST(Elementwise, BinaryGradientsWithBroadcasting) {
+  for (const auto& c : binary_cases()) {
+    for (const auto& [sa, sb] : kBroadcastPairs) {
+      SCOPED_TRACE(std::string(c.name) + " " + shape_str(sa) + " with " + shape_str(sb));
+      expect_gradients_match([&](Graph&, const std::vector<Tensor>& in) { return c.op(in[0], in[1]); },
+                             {{sa, -2, 2}, {sb, 0.5, 2}}, {1e-6, 1e-5, 1e-7, 24});
+    }
+  }
+}
+
+TEST(Elementwise, BinaryFloatMatchesDouble) {
+  for (const auto& c : binary_cases()) {
+    SCOPED_TRACE(c.name);
+    expect_f32_matches_f64([&](Graph&, const std::vector<Tensor>& in) { return c.op(in[0], in[1]); },
+                           {{{3, 5, 7, 9}, -2, 2}, {{5, 1, 1}, 0.5, 2}}, 3e-6);
+  }
+}
+
+TEST(Elementwise, MaximumTiesSplitTheGradient) {
+  Graph g(DType::F64);
+  Tensor a = g.input("a", {4});
+  Tensor b = g.input("b", {4});
+  Tensor loss = sum(maximum(a, b));
+  auto gr = backward(loss, {a, b});
+  StateStore store(runtime());
+  if (!device_has_fp64()) GTEST_SKIP() << "device has no fp64 support";
+  Executable exe(runtime(), g, store, {{loss, gr[a], gr[b]}});
+  exe.set_input(a, std::vector<double>{1, 2, 3, 4});
+  exe.set_input(b, std::vector<double>{1, 5, 0, 4});
+  exe.run();
+  EXPECT_EQ(exe.read(gr[a]), (std::vector<double>{0.5, 0, 1, 0.5}));
+  EXPECT_EQ(exe.read(gr[b]), (std::vector<double>{0.5, 1, 0, 0.5}));
+  EXPECT_DOUBLE_EQ(exe.read(loss)[0], 1 + 5 + 3 + 4);
+}
+
+TEST(Elementwise, ShapeErrorsNameTheOpAndShapes) {
+  Graph g;
+  Tensor a = g.input("a", {2, 3});
+  Tensor b = g.input("b", {4, 3});
+  try {
+    add(a, b);
+    FAIL() << "mismatched shapes were accepted";
+  } catch (const GraphError& e) {
+    std::string msg = e.what();
+    EXPECT_NE(msg.find("op add"), std::string::npos) << msg;
+    EXPECT_NE(msg.find("[2,3]"), std::string::npos) << msg;
+    EXPECT_NE(msg.find("[4,3]"), std::string::npos) << msg;
+  }
+  EXPECT_THROW(clamp(a, 1.0, 0.0), GraphError);
+}
+
+}  // namespace
+}  // namespace clg::test
