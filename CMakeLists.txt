@@ -12,6 +12,11 @@ option(CLGRAPH_SANITIZE "Build with AddressSanitizer and UndefinedBehaviorSaniti
 option(CLGRAPH_WERROR "Treat warnings in project code as errors" OFF)
 
 set(CLGRAPH_WARNINGS -Wall -Wextra -Wpedantic -Wshadow -Wconversion -Wno-sign-conversion)
+# GCC 12 reports -Wrestrict inside libstdc++ for "literal" + std::string at -O2
+# (GCC bug 105651), a false positive in code that is not ours.
+if(CMAKE_CXX_COMPILER_ID STREQUAL "GNU" AND CMAKE_CXX_COMPILER_VERSION VERSION_LESS 13)
+  list(APPEND CLGRAPH_WARNINGS -Wno-restrict)
+endif()
 if(CLGRAPH_WERROR)
   list(APPEND CLGRAPH_WARNINGS -Werror)
 endif()

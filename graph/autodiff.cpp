@@ -1,5 +1,7 @@
 #include "graph/autodiff.h"
 
+#include <memory>
+
 #include "graph/op.h"
 #include "graph/ops.h"
 
@@ -20,8 +22,6 @@ Gradients backward(Tensor loss, const std::vector<Tensor>& wrt_in) {
 
   // Only nodes on a path from a wanted tensor to the loss need gradients.
   size_t nt = g.num_tensors();
-  std::vector<char> wanted(nt, 0), reaches(nt, 0);
-  for (const auto& t : wrt) wanted[static_cast<size_t>(t.id())] = 1;
   std::vector<char> from_wrt(nt, 0);
   for (const auto& t : wrt) from_wrt[static_cast<size_t>(t.id())] = 1;
   for (const auto& n : g.nodes()) {
@@ -52,7 +52,10 @@ Gradients backward(Tensor loss, const std::vector<Tensor>& wrt_in) {
     return total[static_cast<size_t>(id)];
   };
 
-  contributions[static_cast<size_t>(loss.id())].push_back(ones_like(loss));
+  {
+    Graph::Scope scope(g, "grad");
+    contributions[static_cast<size_t>(loss.id())].push_back(ones_like(loss));
+  }
   int last_forward = g.tensor(loss.id()).producer;
   for (int nid = last_forward; nid >= 0; --nid) {
     const Node& n = g.node(nid);
@@ -77,7 +80,14 @@ Gradients backward(Tensor loss, const std::vector<Tensor>& wrt_in) {
     Node node_copy = n;
     GradContext ctx(g, node_copy, gouts, needs);
     {
-      Graph::Scope scope(g, "grad");
+      // Gradient nodes are named after the forward node's scope, under grad/.
+      std::vector<std::unique_ptr<Graph::Scope>> scopes;
+      scopes.push_back(std::make_unique<Graph::Scope>(g, "grad"));
+      std::string path = node_copy.label;
+      for (size_t pos = path.find('/'); pos != std::string::npos; pos = path.find('/')) {
+        scopes.push_back(std::make_unique<Graph::Scope>(g, path.substr(0, pos)));
+        path = path.substr(pos + 1);
+      }
       std::vector<Tensor> gins = node_copy.def->gradient(ctx);
       if (gins.size() != node_copy.inputs.size())
         throw GraphError("gradient of op " + node_copy.op + " (" + node_copy.label + ") returned " +

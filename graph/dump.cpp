@@ -103,7 +103,7 @@ std::string to_dot(const Graph& g, const DumpOptions& opts) {
       for (int o : n.outputs) out_shapes += (out_shapes.empty() ? "" : " ") + shape_str(g.tensor(o).shape);
       os << indent << "n" << nid << " [shape=box, style=\"" << (n.is_grad ? "filled,dashed" : "filled,rounded")
          << "\", fillcolor=\"" << (n.is_grad ? "#fbd3d3" : (n.mutates.empty() ? "#ffffff" : "#d8f0d0"))
-         << "\", label=\"" << escape(n.op) << "\\n" << escape(n.label) << (out_shapes.empty() ? "" : "\\n" + out_shapes)
+         << "\", label=\"" << escape(n.op) << (n.label == n.op ? "" : "\\n" + escape(n.label)) << (out_shapes.empty() ? "" : "\\n" + out_shapes)
          << (f > 0 ? "\\n" + human_flops(f) : "") << "\"];\n";
     }
     if (!scope.empty()) os << "  }\n";

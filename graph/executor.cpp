@@ -87,7 +87,7 @@ Executable::Executable(Runtime& rt, const Graph& g, StateStore& store, const Com
     if (!t.valid() || &t.graph() != &g) throw GraphError("an output of the compiled graph is not a tensor of it");
     outputs_.push_back(t.id());
   }
-  schedule_ = schedule_nodes(g, outputs_);
+  schedule_ = schedule_nodes(g, outputs_, opts.gradients);
   size_t align = std::max<size_t>(rt.device().mem_base_addr_align_bytes, 256);
   plan_ = plan_memory(g, schedule_, outputs_, align, opts.reuse_memory);
   allocate();

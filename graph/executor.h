@@ -42,6 +42,7 @@ class StateStore {
 struct CompileOptions {
   std::vector<Tensor> outputs;  // tensors to read back after a run
   bool reuse_memory = true;     // false gives every tensor its own bytes
+  bool gradients = true;        // compute parameter gradients even if unused
 };
 
 class Executable {

@@ -19,8 +19,12 @@ int64_t numel(const Shape& s) {
 
 std::string shape_str(const Shape& s) {
   std::string out = "[";
-  for (size_t i = 0; i < s.size(); ++i) out += (i ? "," : "") + std::to_string(s[i]);
-  return out + "]";
+  for (size_t i = 0; i < s.size(); ++i) {
+    if (i) out += ',';
+    out += std::to_string(s[i]);
+  }
+  out += ']';
+  return out;
 }
 
 const char* tensor_kind_name(TensorKind k) {
@@ -225,7 +229,8 @@ std::vector<Tensor> Graph::apply(const std::string& op, const std::vector<Tensor
     TensorInfo t;
     t.shape = outs[i].shape;
     t.dtype = outs[i].dtype;
-    t.name = n.label + (outs.size() > 1 ? ":" + std::to_string(i) : "");
+    t.name = n.label;
+    if (outs.size() > 1) t.name += ":" + std::to_string(i);
     t.kind = TensorKind::Intermediate;
     t.producer = n.id;
     t.output_index = static_cast<int>(i);

@@ -7,9 +7,12 @@
 
 namespace clg {
 
-std::vector<int> schedule_nodes(const Graph& g, const std::vector<int>& outputs) {
+std::vector<int> schedule_nodes(const Graph& g, const std::vector<int>& outputs, bool gradients) {
   std::vector<char> needed_tensor(g.num_tensors(), 0), needed_node(g.num_nodes(), 0);
   for (int t : outputs) needed_tensor.at(static_cast<size_t>(t)) = 1;
+  if (gradients)
+    for (const auto& t : g.tensors())
+      if (t.grad_of >= 0) needed_tensor[static_cast<size_t>(t.id)] = 1;
   for (const auto& n : g.nodes())
     if (!n.mutates.empty()) needed_node[static_cast<size_t>(n.id)] = 1;
   // Creation order is topological, so one backward sweep finds every

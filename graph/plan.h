@@ -9,8 +9,10 @@
 namespace clg {
 
 // The nodes to run, in order: every node that the outputs need, plus every
-// node that updates persistent state (optimizer steps, running statistics).
-std::vector<int> schedule_nodes(const Graph& g, const std::vector<int>& outputs);
+// node that updates persistent state (optimizer steps, running statistics),
+// plus, with `gradients`, every parameter gradient (they feed optimizers and
+// cross-process reductions that may live outside the graph).
+std::vector<int> schedule_nodes(const Graph& g, const std::vector<int>& outputs, bool gradients = true);
 
 struct MemoryPlan {
   // Per tensor id: byte offset in the activation arena, or -1 when the tensor

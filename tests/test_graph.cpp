@@ -1,0 +1,265 @@
+// Graph passes: autodiff (fan-out, skipped branches, shared gradients), the
+// schedule, the memory planner (reuse without overlap of live tensors), the
+// gradient arena, persistent state shared between executables, optimizers.
+#include <cmath>
+#include <random>
+
+#include "graph/ops/optim.h"
+#include "op_test_util.h"
+#include "train/optimizer.h"
+
+namespace clg::test {
+namespace {
+
+TEST(Autodiff, FanOutAccumulates) {
+  CLG_REQUIRE_FP64();
+  Graph g(DType::F64);
+  Tensor x = g.input("x", {5});
+  Tensor loss = sum(x * x + x * 3.0 + exp(x));
+  auto gr = backward(loss, {x});
+  StateStore store(runtime());
+  Executable exe(runtime(), g, store, {{gr[x]}});
+  std::vector<double> v = {-1, -0.5, 0, 0.5, 2};
+  exe.set_input(x, v);
+  exe.run();
+  auto d = exe.read(gr[x]);
+  for (size_t i = 0; i < v.size(); ++i) EXPECT_NEAR(d[i], 2 * v[i] + 3 + std::exp(v[i]), 1e-12);
+}
+
+TEST(Autodiff, SkipsBranchesThatNeedNoGradient) {
+  auto count_grad_nodes = [](const Graph& g) {
+    int n = 0;
+    for (const auto& node : g.nodes()) n += node.is_grad;
+    return n;
+  };
+  Graph g1, g2;
+  for (Graph* g : {&g1, &g2}) {
+    Tensor x = g->input("x", {4});
+    Tensor c = g->input("c", {4});
+    Tensor loss = sum(mul(exp(x), log(c)));
+    auto gr = g == &g1 ? backward(loss, {x}) : backward(loss, {x, c});
+    EXPECT_TRUE(gr[x].valid());
+    EXPECT_EQ(gr[c].valid(), g == &g2);
+  }
+  EXPECT_LT(count_grad_nodes(g1), count_grad_nodes(g2));
+  Graph g3;
+  Tensor a = g3.input("a", {3});
+  Tensor b = g3.input("b", {3});
+  EXPECT_TRUE(backward(sum(b), {a}).of_param.empty()) << "a loss independent of a has no gradient for it";
+  EXPECT_THROW(backward(exp(a), {a}), GraphError) << "a non-scalar loss must be refused";
+}
+
+TEST(Autodiff, ParameterGradientsLiveInOneContiguousBuffer) {
+  CLG_REQUIRE_FP64();
+  Graph g(DType::F64);
+  Tensor x = g.input("x", {3, 4});
+  Tensor p1 = g.param("p1", {4}, Init::constant(0.5));
+  Tensor p2 = g.param("p2", {4}, Init::constant(-1.0));
+  Tensor p3 = g.param("p3", {3, 1}, Init::constant(2.0));
+  // p1 + p2 makes one gradient tensor serve two parameters: the engine must
+  // give each its own copy in the arena.
+  Tensor loss = sum((x * p1 + p1 + p2) * p3);
+  auto gr = backward(loss);
+  ASSERT_EQ(gr.of_param.size(), 3u);
+  StateStore store(runtime());
+  Executable exe(runtime(), g, store, {{loss}});
+  std::vector<double> xv(12);
+  for (size_t i = 0; i < 12; ++i) xv[i] = 0.1 * static_cast<double>(i);
+  exe.set_input(x, xv);
+  exe.run();
+  EXPECT_EQ(exe.gradient_bytes(), 3 * exe.plan().alignment) << "three small gradients, each aligned";
+  std::vector<double> g1 = exe.read(gr[p1]), g2 = exe.read(gr[p2]), g3 = exe.read(gr[p3]);
+  for (int j = 0; j < 4; ++j) {
+    double sx = 0;
+    for (int i = 0; i < 3; ++i) sx += xv[static_cast<size_t>(i * 4 + j)] * 2.0;
+    EXPECT_NEAR(g1[static_cast<size_t>(j)], sx + 3 * 2.0, 1e-12);
+    EXPECT_NEAR(g2[static_cast<size_t>(j)], 3 * 2.0, 1e-12);
+  }
+  for (int i = 0; i < 3; ++i) {
+    double s = 0;
+    for (int j = 0; j < 4; ++j) s += xv[static_cast<size_t>(i * 4 + j)] * 0.5 + 0.5 - 1.0;
+    EXPECT_NEAR(g3[static_cast<size_t>(i)], s, 1e-12);
+  }
+  // The same values through the single arena buffer, each at its offset.
+  std::vector<double> arena(exe.gradient_bytes() / 8);
+  runtime().read(exe.gradient_buffer(), 0, exe.gradient_bytes(), arena.data(), "gradient arena");
+  size_t stride = exe.plan().alignment / 8;
+  std::vector<std::vector<double>*> by_param = {&g1, &g2, &g3};
+  for (size_t k = 0; k < 3; ++k)
+    for (size_t i = 0; i < by_param[k]->size(); ++i) EXPECT_EQ(arena[k * stride + i], (*by_param[k])[i]);
+}
+
+// A random chain-and-branch graph: every planned tensor that is live at the
+// same time as another must not share bytes with it, and results must equal
+// those of a plan without reuse.
+TEST(MemoryPlanner, ReusesMemoryWithoutOverlappingLiveTensors) {
+  for (uint64_t seed = 1; seed <= 5; ++seed) {
+    Graph g;
+    Tensor x = g.input("x", {64, 65});
+    std::vector<Tensor> pool = {x};
+    std::mt19937_64 rng(seed);
+    for (int i = 0; i < 40; ++i) {
+      Tensor a = pool[rng() % pool.size()];
+      Tensor b = pool[rng() % pool.size()];
+      switch (rng() % 4) {
+        case 0: pool.push_back(a + b); break;
+        case 1: pool.push_back(tanh(a)); break;
+        case 2: pool.push_back(a * b * 0.5); break;
+        default: pool.push_back(sum(a, {1}, true) + b); break;
+      }
+      if (pool.size() > 6) pool.erase(pool.begin() + static_cast<long>(rng() % (pool.size() - 1)));
+    }
+    Tensor out = mean(pool.back());
+    std::vector<int> outs = {out.id()};
+    auto sched = schedule_nodes(g, outs);
+    auto plan = plan_memory(g, sched, outs, 256);
+    EXPECT_LT(plan.arena_bytes, plan.naive_bytes) << "seed " << seed;
+    // Lifetimes, recomputed independently.
+    std::vector<int> first(g.num_tensors(), -1), last(g.num_tensors(), -1);
+    for (int s = 0; s < static_cast<int>(sched.size()); ++s) {
+      const Node& n = g.node(sched[static_cast<size_t>(s)]);
+      for (int o : n.outputs) {
+        int r = plan.alias_root[static_cast<size_t>(o)];
+        if (first[static_cast<size_t>(r)] < 0) first[static_cast<size_t>(r)] = s;
+        last[static_cast<size_t>(r)] = std::max(last[static_cast<size_t>(r)], s);
+      }
+      for (int in : n.inputs) {
+        int r = plan.alias_root[static_cast<size_t>(in)];
+        last[static_cast<size_t>(r)] = std::max(last[static_cast<size_t>(r)], s);
+      }
+    }
+    last[static_cast<size_t>(out.id())] = static_cast<int>(sched.size());
+    for (size_t a = 0; a < g.num_tensors(); ++a)
+      for (size_t b = a + 1; b < g.num_tensors(); ++b) {
+        if (plan.arena_offset[a] < 0 || plan.arena_offset[b] < 0) continue;
+        bool live_together = first[a] <= last[b] && first[b] <= last[a];
+        auto a0 = plan.arena_offset[a], a1 = a0 + static_cast<int64_t>(g.tensor(static_cast<int>(a)).bytes());
+        auto b0 = plan.arena_offset[b], b1 = b0 + static_cast<int64_t>(g.tensor(static_cast<int>(b)).bytes());
+        if (live_together) EXPECT_TRUE(a1 <= b0 || b1 <= a0) << "tensors " << a << " and " << b << " overlap";
+      }
+    std::vector<double> results[2];
+    auto xv = random_values(64 * 65, -1, 1, seed);
+    for (int reuse = 0; reuse < 2; ++reuse) {
+      StateStore store(runtime());
+      CompileOptions co{{out}, reuse == 1};
+      Executable exe(runtime(), g, store, co);
+      exe.set_input(x, xv);
+      exe.run();
+      results[reuse] = exe.read(out);
+    }
+    EXPECT_EQ(results[0], results[1]) << "seed " << seed;
+  }
+}
+
+TEST(MemoryPlanner, ChainReusesTwoBuffers) {
+  Graph g;
+  Tensor x = g.input("x", {1000});
+  Tensor y = x;
+  for (int i = 0; i < 20; ++i) y = tanh(y);
+  auto outs = std::vector<int>{y.id()};
+  auto plan = plan_memory(g, schedule_nodes(g, outs), outs, 256);
+  size_t one = (4000 + 255) / 256 * 256;
+  EXPECT_EQ(plan.naive_bytes, 20 * one);
+  EXPECT_EQ(plan.arena_bytes, 2 * one);
+}
+
+TEST(Schedule, KeepsOnlyNeededNodesAndStateUpdates) {
+  Graph g;
+  Tensor x = g.input("x", {8});
+  Tensor used = exp(x);
+  Tensor unused = log(x);
+  Tensor p = g.param("p", {8}, Init::zeros());
+  Tensor buf = g.state("buf", {8}, Init::zeros());
+  Tensor hyper = g.state("hyper", {static_cast<int64_t>(kSgdHyperSize)}, Init::zeros());
+  sgd_momentum_update(p, used, buf, hyper);
+  auto sched = schedule_nodes(g, {});
+  ASSERT_EQ(sched.size(), 2u) << "exp and the update, not the unused log";
+  EXPECT_EQ(g.node(sched[0]).op, "exp");
+  EXPECT_EQ(g.node(sched[1]).op, "sgd_momentum");
+  (void)unused;
+}
+
+TEST(Executor, ReadingAnOverwrittenIntermediateIsAnError) {
+  Graph g;
+  Tensor x = g.input("x", {8});
+  Tensor a = exp(x);
+  Tensor b = log(a);
+  StateStore store(runtime());
+  Executable exe(runtime(), g, store, {{b}});
+  exe.run();
+  try {
+    exe.read(a);
+    FAIL() << "an intermediate that is not an output was readable";
+  } catch (const GraphError& e) {
+    EXPECT_NE(std::string(e.what()).find("CompileOptions::outputs"), std::string::npos) << e.what();
+  }
+  EXPECT_THROW(exe.set_input(x, std::vector<double>(7)), GraphError);
+}
+
+TEST(StateStore, SharedBetweenExecutables) {
+  Graph train, eval;
+  Tensor p = train.param("w", {3}, Init::constant(1.0));
+  Tensor loss = sum(p * p);
+  auto gr = backward(loss);
+  Optimizer opt({"sgd", 0.1, 0.9, 0.999, 1e-8, 0.0, 0.0});
+  opt.build(train, gr);
+  Tensor pe = eval.param("w", {3}, Init::constant(123.0));  // the store's value wins
+  Tensor out = pe * 2.0;
+  StateStore store(runtime());
+  Executable step(runtime(), train, store, {{loss}});
+  Executable infer(runtime(), eval, store, {{out}});
+  opt.prepare_step(store, 1, 0.1);
+  step.run();
+  infer.run();
+  for (double v : infer.read(out)) EXPECT_NEAR(v, 2 * (1.0 - 0.1 * 2.0), 1e-6);
+  Graph bad;
+  Tensor wrong = bad.param("w", {4}, Init::zeros());
+  Tensor o = wrong * 1.0;
+  EXPECT_THROW(Executable(runtime(), bad, store, {{o}}), GraphError);
+}
+
+// torch.optim.Adam and SGD(momentum), written out in plain C++.
+TEST(Optimizer, AdamAndSgdMatchTheirReferences) {
+  CLG_REQUIRE_FP64();
+  for (std::string kind : {"adam", "sgd"}) {
+    Graph g(DType::F64);
+    Tensor x = g.input("x", {6});
+    Tensor p = g.param("p", {6}, Init::uniform(-1, 1, 3));
+    Tensor loss = sum(square(p - x) * p);
+    auto gr = backward(loss);
+    OptimizerConfig cfg;
+    cfg.kind = kind;
+    cfg.lr = 0.05;
+    cfg.weight_decay = 0.01;
+    Optimizer opt(cfg);
+    opt.build(g, gr);
+    StateStore store(runtime());
+    Executable step(runtime(), g, store, {{loss}});
+    std::vector<double> pv = Init::uniform(-1, 1, 3).materialise(6), xv = random_values(6, -1, 1, 8);
+    std::vector<double> m(6, 0), v(6, 0);
+    step.set_input(x, xv);
+    for (int t = 1; t <= 5; ++t) {
+      opt.prepare_step(store, t, cfg.lr);
+      step.run();
+      for (size_t i = 0; i < 6; ++i) {
+        double d = pv[i] - xv[i];
+        double grad = 2 * d * pv[i] + d * d + cfg.weight_decay * pv[i];
+        if (kind == "adam") {
+          m[i] = cfg.beta1 * m[i] + (1 - cfg.beta1) * grad;
+          v[i] = cfg.beta2 * v[i] + (1 - cfg.beta2) * grad * grad;
+          double bc1 = 1 - std::pow(cfg.beta1, t), bc2 = 1 - std::pow(cfg.beta2, t);
+          pv[i] -= cfg.lr / bc1 * m[i] / (std::sqrt(v[i]) / std::sqrt(bc2) + cfg.eps);
+        } else {
+          m[i] = cfg.momentum * m[i] + grad;
+          pv[i] -= cfg.lr * m[i];
+        }
+      }
+      auto got = store.read("p");
+      for (size_t i = 0; i < 6; ++i) ASSERT_NEAR(got[i], pv[i], 1e-12) << kind << " step " << t << " element " << i;
+    }
+  }
+  EXPECT_THROW(Optimizer({"adagrad"}), GraphError);
+}
+
+}  // namespace
+}  // namespace clg::test

@@ -1,0 +1,189 @@
+// Runtime: device selection, the on-disk program cache (hit, corrupt entry,
+// stale key), build errors with logs, and error names.
+#include <gtest/gtest.h>
+
+#include <cstdlib>
+#include <filesystem>
+#include <fstream>
+
+#include "runtime/cl_error.h"
+#include "runtime/device.h"
+#include "runtime/runtime.h"
+
+namespace clg {
+namespace {
+namespace fs = std::filesystem;
+
+fs::path fresh_dir(const std::string& name) {
+  fs::path p = fs::temp_directory_path() / ("clgraph-test-" + name + "-" + std::to_string(::getpid()));
+  fs::remove_all(p);
+  fs::create_directories(p);
+  return p;
+}
+
+TEST(Devices, ListedWithLimits) {
+  auto devs = list_devices();
+  ASSERT_FALSE(devs.empty()) << "no OpenCL device: is pocl-opencl-icd installed?";
+  for (const auto& d : devs) {
+    EXPECT_FALSE(d.name.empty());
+    EXPECT_GT(d.max_work_group_size, 0u);
+    EXPECT_GT(d.global_mem_bytes, 0u);
+    EXPECT_GT(d.mem_base_addr_align_bytes, 0u);
+  }
+}
+
+TEST(Devices, SelectorByIndexAndName) {
+  auto devs = list_devices();
+  ASSERT_FALSE(devs.empty());
+  EXPECT_EQ(select_device("0").name, devs[0].name);
+  std::string part = devs[0].name.substr(0, std::min<size_t>(6, devs[0].name.size()));
+  EXPECT_EQ(select_device(part).id, devs[0].id);
+}
+
+TEST(Devices, BadSelectorGivesClearError) {
+  try {
+    select_device("no-such-device-xyz");
+    FAIL() << "an unmatched selector was accepted";
+  } catch (const Error& e) {
+    std::string msg = e.what();
+    EXPECT_NE(msg.find("no-such-device-xyz"), std::string::npos) << msg;
+    EXPECT_NE(msg.find("[0]"), std::string::npos) << "the message should list the devices: " << msg;
+  }
+  EXPECT_THROW(select_device("99"), Error);
+  setenv("CLGRAPH_DEVICE", "nothing-matches-this", 1);
+  EXPECT_THROW(select_device(""), Error);
+  unsetenv("CLGRAPH_DEVICE");
+}
+
+TEST(ProgramCache, SecondProcessHitsTheDiskCache) {
+  fs::path dir = fresh_dir("cache-hit");
+  RuntimeOptions o;
+  o.cache_dir = dir.string();
+  {
+    Runtime rt(o);
+    rt.program("elementwise", "-DOP_add");
+    EXPECT_EQ(rt.cache_stats().source_builds, 1);
+    EXPECT_EQ(rt.cache_stats().disk_hits, 0);
+    rt.program("elementwise", "-DOP_add");
+    EXPECT_EQ(rt.cache_stats().memory_hits, 1);
+    EXPECT_TRUE(fs::exists(rt.cache_path("elementwise", "-DOP_add")));
+  }
+  Runtime rt2(o);
+  rt2.program("elementwise", "-DOP_add");
+  EXPECT_EQ(rt2.cache_stats().disk_hits, 1);
+  EXPECT_EQ(rt2.cache_stats().source_builds, 0);
+  // Other options are another entry.
+  rt2.program("elementwise", "-DOP_sub");
+  EXPECT_EQ(rt2.cache_stats().source_builds, 1);
+  fs::remove_all(dir);
+}
+
+TEST(ProgramCache, CorruptEntryIsRebuiltNotTrusted) {
+  fs::path dir = fresh_dir("cache-corrupt");
+  RuntimeOptions o;
+  o.cache_dir = dir.string();
+  std::string path;
+  {
+    Runtime rt(o);
+    rt.program("shape", "");
+    path = rt.cache_path("shape", "");
+  }
+  ASSERT_TRUE(fs::exists(path));
+  auto size = fs::file_size(path);
+  {
+    // Flip bytes in the middle of the binary payload.
+    std::fstream f(path, std::ios::in | std::ios::out | std::ios::binary);
+    f.seekp(static_cast<std::streamoff>(size / 2));
+    std::string junk(64, '\x5a');
+    f.write(junk.data(), static_cast<std::streamsize>(junk.size()));
+  }
+  {
+    Runtime rt(o);
+    cl_kernel k = rt.create_kernel("shape", "permute", "");
+    EXPECT_NE(k, nullptr);
+    clReleaseKernel(k);
+    EXPECT_EQ(rt.cache_stats().rejected_entries, 1);
+    EXPECT_EQ(rt.cache_stats().source_builds, 1);
+  }
+  // Truncated entry.
+  fs::resize_file(path, 20);
+  {
+    Runtime rt(o);
+    rt.program("shape", "");
+    EXPECT_EQ(rt.cache_stats().rejected_entries, 1);
+    EXPECT_EQ(rt.cache_stats().source_builds, 1);
+  }
+  // The rebuilt entry is good again.
+  Runtime rt(o);
+  rt.program("shape", "");
+  EXPECT_EQ(rt.cache_stats().disk_hits, 1);
+  fs::remove_all(dir);
+}
+
+TEST(ProgramCache, UnwritableCacheDirOnlyCostsSpeed) {
+  RuntimeOptions o;
+  o.cache_dir = "/proc/clgraph-cannot-write-here";
+  Runtime rt(o);
+  EXPECT_NE(rt.program("reduce", ""), nullptr);
+}
+
+TEST(ProgramCache, ParallelPrebuild) {
+  fs::path dir = fresh_dir("cache-parallel");
+  RuntimeOptions o;
+  o.cache_dir = dir.string();
+  Runtime rt(o);
+  rt.prebuild({{"elementwise", "-DOP_mul"}, {"reduce", ""}, {"shape", ""}, {"optim", ""}, {"reduce", ""}});
+  EXPECT_EQ(rt.cache_stats().source_builds, 4);
+  fs::remove_all(dir);
+}
+
+TEST(Errors, BuildFailureReportsTheLogAndKernel) {
+  Runtime rt;
+  try {
+    rt.program("elementwise", "-DOP_neg -Dx=))");
+    FAIL() << "a broken build succeeded";
+  } catch (const ClError& e) {
+    std::string msg = e.what();
+    EXPECT_EQ(e.code(), CL_BUILD_PROGRAM_FAILURE) << msg;
+    EXPECT_NE(msg.find("CL_BUILD_PROGRAM_FAILURE"), std::string::npos) << msg;
+    EXPECT_NE(msg.find("kernels/elementwise.cl"), std::string::npos) << msg;
+    EXPECT_NE(msg.find("build log"), std::string::npos) << msg;
+  }
+  EXPECT_THROW(rt.program("no_such_family", ""), Error);
+  try {
+    rt.create_kernel("elementwise", "no_such_kernel", "-DOP_add");
+    FAIL();
+  } catch (const ClError& e) {
+    EXPECT_NE(std::string(e.what()).find("CL_INVALID_KERNEL_NAME"), std::string::npos) << e.what();
+    EXPECT_NE(std::string(e.what()).find("no_such_kernel"), std::string::npos) << e.what();
+  }
+}
+
+TEST(Errors, NamesOfOpenCLErrors) {
+  EXPECT_STREQ(cl_error_name(CL_OUT_OF_RESOURCES), "CL_OUT_OF_RESOURCES");
+  EXPECT_STREQ(cl_error_name(CL_INVALID_WORK_GROUP_SIZE), "CL_INVALID_WORK_GROUP_SIZE");
+  ClError e(CL_MEM_OBJECT_ALLOCATION_FAILURE, "op conv2d (encoder/conv1)");
+  EXPECT_NE(std::string(e.what()).find("CL_MEM_OBJECT_ALLOCATION_FAILURE"), std::string::npos);
+  EXPECT_NE(std::string(e.what()).find("encoder/conv1"), std::string::npos);
+}
+
+TEST(BufferPool, ReusesFreedBuffers) {
+  Runtime rt;
+  cl_mem first;
+  {
+    auto a = rt.alloc(10000, "test");
+    first = a->mem;
+    EXPECT_GE(a->bytes, 10000u);
+    EXPECT_GE(rt.pool().bytes_in_use(), 10000u);
+  }
+  auto b = rt.alloc(9999, "test");
+  EXPECT_EQ(b->mem, first) << "a buffer of the same size class should be reused";
+  EXPECT_LE(BufferPool::size_class(10000), 10000u * 5 / 4);
+  std::vector<float> host(2500, 3.0f), back(2500);
+  rt.write(b->mem, 0, 10000, host.data(), "test");
+  rt.read(b->mem, 0, 10000, back.data(), "test");
+  EXPECT_EQ(host, back);
+}
+
+}  // namespace
+}  // namespace clg
