@@ -1,0 +1,110 @@
+// The clgraph program: every subcommand answers --help, output flags work,
+// bad input gives a clear error and a non-zero exit, never a crash.
+#include <gtest/gtest.h>
+
+#include <array>
+#include <cstdio>
+#include <cstdlib>
+#include <filesystem>
+#include <fstream>
+#include <nlohmann/json.hpp>
+#include <string>
+
+namespace {
+
+std::string binary() {
+  const char* dir = std::getenv("CLGRAPH_BINARY_DIR");
+  return std::string(dir ? dir : ".") + "/clgraph";
+}
+
+struct Result {
+  int code;
+  std::string out;
+};
+
+Result run(const std::string& args) {
+  std::string cmd = binary() + " " + args + " 2>&1";
+  FILE* p = popen(cmd.c_str(), "r");
+  if (!p) return {-1, ""};
+  std::string out;
+  std::array<char, 4096> buf;
+  size_t n;
+  while ((n = fread(buf.data(), 1, buf.size(), p)) > 0) out.append(buf.data(), n);
+  int status = pclose(p);
+  return {WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status), out};
+}
+
+TEST(Cli, EverySubcommandHasHelp) {
+  if (!std::filesystem::exists(binary())) GTEST_SKIP() << binary() << " is not built";
+  auto top = run("--help");
+  EXPECT_EQ(top.code, 0);
+  for (std::string cmd : {"devices", "train", "dump", "bench", "bench gemm", "bench peak"}) {
+    auto r = run(cmd + " --help");
+    EXPECT_EQ(r.code, 0) << cmd << ": " << r.out;
+    EXPECT_NE(r.out.find("usage: clgraph"), std::string::npos) << cmd << ": " << r.out;
+    EXPECT_NE(top.out.find(cmd.substr(0, cmd.find(' '))), std::string::npos) << "top-level help lists " << cmd;
+  }
+}
+
+TEST(Cli, DevicesJson) {
+  if (!std::filesystem::exists(binary())) GTEST_SKIP() << binary() << " is not built";
+  auto r = run("devices --json");
+  ASSERT_EQ(r.code, 0) << r.out;
+  auto j = nlohmann::json::parse(r.out);
+  ASSERT_TRUE(j.is_array());
+  ASSERT_FALSE(j.empty());
+  EXPECT_TRUE(j[0].contains("max_work_group_size"));
+  EXPECT_TRUE(j[0].contains("fp64"));
+}
+
+TEST(Cli, BadInputGivesClearErrors) {
+  if (!std::filesystem::exists(binary())) GTEST_SKIP() << binary() << " is not built";
+  auto r = run("train --device no-such-device-qq --steps 1");
+  EXPECT_EQ(r.code, 1) << r.out;
+  EXPECT_NE(r.out.find("no-such-device-qq"), std::string::npos) << r.out;
+  r = run("train --steps ten");
+  EXPECT_EQ(r.code, 1);
+  EXPECT_NE(r.out.find("--steps expects an integer"), std::string::npos) << r.out;
+  r = run("train --no-such-option");
+  EXPECT_EQ(r.code, 1);
+  EXPECT_NE(r.out.find("unknown option --no-such-option"), std::string::npos) << r.out;
+  r = run("frobnicate");
+  EXPECT_EQ(r.code, 2);
+  EXPECT_NE(r.out.find("unknown command"), std::string::npos) << r.out;
+  r = run("dump --model nothing");
+  EXPECT_EQ(r.code, 1);
+  EXPECT_NE(r.out.find("unknown --model"), std::string::npos) << r.out;
+}
+
+TEST(Cli, TrainJsonReportsFallingLoss) {
+  if (!std::filesystem::exists(binary())) GTEST_SKIP() << binary() << " is not built";
+  auto r = run("train --steps 60 --json");
+  ASSERT_EQ(r.code, 0) << r.out;
+  auto j = nlohmann::json::parse(r.out);
+  EXPECT_EQ(j["losses"].size(), 60u);
+  EXPECT_LT(j["final_loss"].get<double>(), j["first_loss"].get<double>() / 3);
+}
+
+TEST(Cli, DumpWritesDotAndJson) {
+  if (!std::filesystem::exists(binary())) GTEST_SKIP() << binary() << " is not built";
+  auto dir = std::filesystem::temp_directory_path();
+  std::string dot = (dir / "clgraph_cli_demo.dot").string(), js = (dir / "clgraph_cli_demo.json").string();
+  auto r = run("dump --model demo --backward --out " + dot);
+  ASSERT_EQ(r.code, 0) << r.out;
+  EXPECT_GT(std::filesystem::file_size(dot), 1000u);
+  if (std::system("command -v dot >/dev/null 2>&1") == 0)
+    EXPECT_EQ(std::system(("dot -Tsvg " + dot + " -o /dev/null").c_str()), 0) << "dot rejected the dump";
+  r = run("dump --model demo --backward --json --out " + js);
+  ASSERT_EQ(r.code, 0) << r.out;
+  FILE* f = std::fopen(js.c_str(), "r");
+  ASSERT_NE(f, nullptr);
+  std::fclose(f);
+  std::ifstream in(js);
+  auto j = nlohmann::json::parse(in);
+  // 2-64-64-1 MLP: 2*64+64 + 64*64+64 + 64+1 parameters.
+  EXPECT_EQ(j["totals"]["parameters"].get<int64_t>(), 192 + 4160 + 65);
+  EXPECT_GT(j["totals"]["planned_peak_bytes"].get<int64_t>(), 0);
+  EXPECT_LE(j["totals"]["planned_peak_bytes"].get<int64_t>(), j["totals"]["naive_bytes"].get<int64_t>());
+}
+
+}  // namespace
