@@ -31,6 +31,8 @@ find_package(nlohmann_json REQUIRED)
 find_package(GTest REQUIRED)
 find_library(CLBLAST_LIBRARY clblast REQUIRED)
 find_path(CLBLAST_INCLUDE_DIR clblast.h REQUIRED)
+find_package(OpenCV REQUIRED COMPONENTS core imgproc imgcodecs videoio calib3d)
+find_package(Eigen3 REQUIRED NO_MODULE)
 
 # OpenCL C sources are embedded into the binary so that it runs from any directory.
 file(GLOB CLGRAPH_KERNEL_SOURCES CONFIGURE_DEPENDS ${CMAKE_SOURCE_DIR}/kernels/*.cl)
@@ -66,7 +68,8 @@ target_compile_options(clgraph_models PRIVATE ${CLGRAPH_WARNINGS})
 
 file(GLOB CLGRAPH_TRAIN_SOURCES CONFIGURE_DEPENDS train/*.cpp)
 add_library(clgraph_train STATIC ${CLGRAPH_TRAIN_SOURCES})
-target_link_libraries(clgraph_train PUBLIC clgraph_models)
+target_link_libraries(clgraph_train PUBLIC clgraph_models ${OpenCV_LIBS} Eigen3::Eigen)
+target_include_directories(clgraph_train PUBLIC ${OpenCV_INCLUDE_DIRS})
 target_compile_options(clgraph_train PRIVATE ${CLGRAPH_WARNINGS})
 
 file(GLOB CLGRAPH_BENCH_SOURCES CONFIGURE_DEPENDS bench/*.cpp)

@@ -36,6 +36,7 @@ Tensor softplus(Tensor x);
 Tensor equal(Tensor a, Tensor b);
 Tensor sign(Tensor x);
 Tensor copy(Tensor x);
+Tensor detach(Tensor x);  // the same values; no gradient flows through
 Tensor full(Graph& g, const Shape& shape, double value, DType dtype);
 Tensor zeros_like(Tensor x);
 Tensor ones_like(Tensor x);

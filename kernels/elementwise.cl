@@ -71,6 +71,9 @@ DEFINE_UNARY(softplus, x > (real)20 ? x : log1p(exp(x)))
 #ifdef OP_copy
 DEFINE_UNARY(copy, x)
 #endif
+#ifdef OP_detach
+DEFINE_UNARY(detach, x)
+#endif
 
 // Decomposes a flat output index over up to 8 dimensions and returns the
 // offsets into two broadcast operands (stride 0 along stretched axes).

@@ -203,6 +203,8 @@ CLG_REGISTER_OP(new UnaryOp("rsub_scalar", [](GradContext& c) -> std::vector<Ten
   return {neg(c.grad_output())};
 }));
 CLG_REGISTER_OP(new UnaryOp("sign", nullptr, false));
+// A copy that gradients do not flow through (torch's .detach()).
+CLG_REGISTER_OP(new UnaryOp("detach", nullptr, false));
 CLG_REGISTER_OP(new UnaryOp("heaviside", nullptr, false));
 
 CLG_REGISTER_OP(new BinaryOp("add", [](GradContext& c) -> std::vector<Tensor> {
@@ -280,6 +282,7 @@ Tensor elu(Tensor x, double alpha) { return unary("elu", x, alpha); }
 Tensor softplus(Tensor x) { return unary("softplus", x); }
 Tensor sign(Tensor x) { return unary("sign", x); }
 Tensor copy(Tensor x) { return unary("copy", x); }
+Tensor detach(Tensor x) { return unary("detach", x); }
 
 Tensor full(Graph& g, const Shape& shape, double value, DType dtype) {
   return g.apply1("fill", {}, {{"shape", shape}, {"dtype", static_cast<int64_t>(dtype)}, {"value", value}});

@@ -1,0 +1,235 @@
+#include "graph/safetensors.h"
+
+#include <cmath>
+#include <cstdio>
+#include <cstring>
+#include <filesystem>
+#include <fstream>
+#include <nlohmann/json.hpp>
+#include <set>
+#include <unistd.h>
+
+#include "graph/executor.h"
+
+namespace clg {
+namespace {
+
+size_t dtype_bytes(const std::string& d) {
+  static const std::map<std::string, size_t> sizes = {{"F64", 8}, {"F32", 4}, {"F16", 2}, {"BF16", 2}, {"I64", 8},
+                                                      {"I32", 4}, {"I16", 2}, {"I8", 1},  {"U8", 1},   {"BOOL", 1}};
+  auto it = sizes.find(d);
+  return it == sizes.end() ? 0 : it->second;
+}
+
+double half_to_double(uint16_t h) {
+  int sign = (h >> 15) & 1, exp = (h >> 10) & 0x1f, mant = h & 0x3ff;
+  double v;
+  if (exp == 0)
+    v = std::ldexp(mant, -24);
+  else if (exp == 31)
+    v = mant ? NAN : INFINITY;
+  else
+    v = std::ldexp(mant + 1024, exp - 25);
+  return sign ? -v : v;
+}
+
+}  // namespace
+
+std::vector<double> StoredTensor::to_doubles() const {
+  size_t n = static_cast<size_t>(numel(shape));
+  std::vector<double> out(n);
+  const unsigned char* p = data.data();
+  for (size_t i = 0; i < n; ++i) {
+    if (dtype == "F64") {
+      double v;
+      std::memcpy(&v, p + 8 * i, 8);
+      out[i] = v;
+    } else if (dtype == "F32") {
+      float v;
+      std::memcpy(&v, p + 4 * i, 4);
+      out[i] = v;
+    } else if (dtype == "F16") {
+      uint16_t v;
+      std::memcpy(&v, p + 2 * i, 2);
+      out[i] = half_to_double(v);
+    } else if (dtype == "BF16") {
+      uint16_t v;
+      std::memcpy(&v, p + 2 * i, 2);
+      uint32_t bits = static_cast<uint32_t>(v) << 16;
+      float f;
+      std::memcpy(&f, &bits, 4);
+      out[i] = f;
+    } else if (dtype == "I64") {
+      int64_t v;
+      std::memcpy(&v, p + 8 * i, 8);
+      out[i] = static_cast<double>(v);
+    } else if (dtype == "I32") {
+      int32_t v;
+      std::memcpy(&v, p + 4 * i, 4);
+      out[i] = v;
+    } else {
+      throw GraphError("tensor of dtype " + dtype + " cannot be converted to floating point");
+    }
+  }
+  return out;
+}
+
+StoredTensor StoredTensor::from_doubles(const std::vector<double>& v, const Shape& shape, DType dtype) {
+  StoredTensor t;
+  t.shape = shape;
+  if (dtype == DType::F64) {
+    t.dtype = "F64";
+    t.data.resize(v.size() * 8);
+    std::memcpy(t.data.data(), v.data(), t.data.size());
+  } else {
+    t.dtype = "F32";
+    t.data.resize(v.size() * 4);
+    for (size_t i = 0; i < v.size(); ++i) {
+      float f = static_cast<float>(v[i]);
+      std::memcpy(t.data.data() + 4 * i, &f, 4);
+    }
+  }
+  return t;
+}
+
+SafeTensors read_safetensors(const std::string& path) {
+  std::ifstream f(path, std::ios::binary);
+  if (!f) throw GraphError(path + ": cannot open safetensors file");
+  std::string bytes((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
+  auto fail = [&](const std::string& why) -> void { throw GraphError(path + ": not a valid safetensors file: " + why); };
+  if (bytes.size() < 8) fail("shorter than the 8-byte header length");
+  uint64_t header_len = 0;
+  for (int i = 7; i >= 0; --i) header_len = (header_len << 8) | static_cast<unsigned char>(bytes[static_cast<size_t>(i)]);
+  if (header_len > bytes.size() - 8)
+    fail("header claims " + std::to_string(header_len) + " bytes but the file has " + std::to_string(bytes.size() - 8) +
+         " after the length (truncated?)");
+  nlohmann::json header;
+  try {
+    header = nlohmann::json::parse(bytes.substr(8, header_len));
+  } catch (const std::exception& e) {
+    fail(std::string("header is not JSON: ") + e.what());
+  }
+  if (!header.is_object()) fail("header is not a JSON object");
+  size_t data_start = 8 + header_len, data_len = bytes.size() - data_start;
+  SafeTensors st;
+  for (auto it = header.begin(); it != header.end(); ++it) {
+    if (it.key() == "__metadata__") {
+      if (!it.value().is_object()) fail("__metadata__ is not an object");
+      for (auto m = it.value().begin(); m != it.value().end(); ++m) {
+        if (!m.value().is_string()) fail("metadata value '" + m.key() + "' is not a string");
+        st.metadata[m.key()] = m.value().get<std::string>();
+      }
+      continue;
+    }
+    const auto& e = it.value();
+    const std::string& name = it.key();
+    if (!e.is_object() || !e.contains("dtype") || !e.contains("shape") || !e.contains("data_offsets"))
+      fail("tensor '" + name + "' lacks dtype, shape or data_offsets");
+    StoredTensor t;
+    t.dtype = e["dtype"].get<std::string>();
+    size_t esize = dtype_bytes(t.dtype);
+    if (!esize) fail("tensor '" + name + "' has unknown dtype " + t.dtype);
+    for (const auto& d : e["shape"]) {
+      if (!d.is_number_integer() || d.get<int64_t>() < 0) fail("tensor '" + name + "' has a bad shape");
+      t.shape.push_back(d.get<int64_t>());
+    }
+    const auto& off = e["data_offsets"];
+    if (!off.is_array() || off.size() != 2) fail("tensor '" + name + "' has bad data_offsets");
+    uint64_t b = off[0].get<uint64_t>(), en = off[1].get<uint64_t>();
+    uint64_t want = static_cast<uint64_t>(numel(t.shape)) * esize;
+    if (en < b || en - b != want)
+      fail("tensor '" + name + "' of shape " + shape_str(t.shape) + " " + t.dtype + " needs " + std::to_string(want) +
+           " bytes but its data_offsets span " + std::to_string(en - b));
+    if (en > data_len)
+      fail("tensor '" + name + "' needs bytes up to " + std::to_string(en) + " but the data section has only " +
+           std::to_string(data_len) + " (truncated file)");
+    t.data.assign(bytes.begin() + static_cast<long>(data_start + b), bytes.begin() + static_cast<long>(data_start + en));
+    st.tensors.emplace(name, std::move(t));
+  }
+  return st;
+}
+
+void write_safetensors(const std::string& path, const SafeTensors& st) {
+  nlohmann::json header = nlohmann::json::object();
+  if (!st.metadata.empty()) header["__metadata__"] = st.metadata;
+  uint64_t offset = 0;
+  for (const auto& [name, t] : st.tensors) {
+    size_t esize = dtype_bytes(t.dtype);
+    if (!esize) throw GraphError("cannot write tensor '" + name + "' of unknown dtype " + t.dtype);
+    if (t.data.size() != static_cast<size_t>(numel(t.shape)) * esize)
+      throw GraphError("tensor '" + name + "' has " + std::to_string(t.data.size()) + " bytes for shape " +
+                       shape_str(t.shape));
+    header[name] = {{"dtype", t.dtype}, {"shape", t.shape}, {"data_offsets", {offset, offset + t.data.size()}}};
+    offset += t.data.size();
+  }
+  std::string h = header.dump();
+  while ((h.size() + 8) % 8) h += ' ';  // keeps the data section 8-byte aligned
+  std::string tmp = path + ".tmp." + std::to_string(::getpid());
+  {
+    std::ofstream out(tmp, std::ios::binary | std::ios::trunc);
+    if (!out) throw GraphError(path + ": cannot create " + tmp);
+    uint64_t len = h.size();
+    unsigned char lb[8];
+    for (int i = 0; i < 8; ++i) lb[i] = static_cast<unsigned char>(len >> (8 * i));
+    out.write(reinterpret_cast<const char*>(lb), 8);
+    out.write(h.data(), static_cast<std::streamsize>(h.size()));
+    for (const auto& [name, t] : st.tensors)
+      out.write(reinterpret_cast<const char*>(t.data.data()), static_cast<std::streamsize>(t.data.size()));
+    out.flush();
+    if (!out) {
+      std::filesystem::remove(tmp);
+      throw GraphError(path + ": write failed (disk full?); the previous file is untouched");
+    }
+  }
+  // Flush to disk before the rename so a crash cannot leave an empty file.
+  if (FILE* fp = std::fopen(tmp.c_str(), "rb")) {
+    ::fsync(::fileno(fp));
+    std::fclose(fp);
+  }
+  std::error_code ec;
+  std::filesystem::rename(tmp, path, ec);
+  if (ec) {
+    std::filesystem::remove(tmp);
+    throw GraphError(path + ": cannot rename the temporary file into place: " + ec.message());
+  }
+}
+
+void save_state(const std::string& path, StateStore& store, const std::vector<std::string>& names,
+                const std::map<std::string, std::string>& metadata) {
+  SafeTensors st;
+  st.metadata = metadata;
+  for (const auto& n : names) st.tensors[n] = StoredTensor::from_doubles(store.read(n), store.shape(n), store.dtype(n));
+  write_safetensors(path, st);
+}
+
+LoadReport load_state(const std::string& path, StateStore& store, bool strict,
+                      std::map<std::string, std::string>* metadata) {
+  SafeTensors st = read_safetensors(path);
+  LoadReport rep;
+  std::set<std::string> in_store;
+  for (const auto& n : store.names()) in_store.insert(n);
+  // Check everything first: a refused file leaves the store as it was.
+  for (const auto& [name, t] : st.tensors) {
+    if (!in_store.count(name)) {
+      rep.unused.push_back(name);
+      continue;
+    }
+    if (t.shape != store.shape(name))
+      throw GraphError(path + ": tensor '" + name + "' has shape " + shape_str(t.shape) + " but the model expects " +
+                       shape_str(store.shape(name)));
+    rep.loaded.push_back(name);
+  }
+  for (const auto& n : in_store)
+    if (!st.tensors.count(n)) rep.missing.push_back(n);
+  if (strict && (!rep.unused.empty() || !rep.missing.empty())) {
+    std::string msg = path + ": does not match the model:";
+    if (!rep.missing.empty()) msg += " missing '" + rep.missing.front() + "'" + (rep.missing.size() > 1 ? " and " + std::to_string(rep.missing.size() - 1) + " more" : "");
+    if (!rep.unused.empty()) msg += " unexpected '" + rep.unused.front() + "'" + (rep.unused.size() > 1 ? " and " + std::to_string(rep.unused.size() - 1) + " more" : "");
+    throw GraphError(msg);
+  }
+  for (const auto& n : rep.loaded) store.write(n, st.tensors.at(n).to_doubles());
+  if (metadata) *metadata = st.metadata;
+  return rep;
+}
+
+}  // namespace clg

@@ -1,0 +1,330 @@
+#include "models/monoindoor.h"
+
+#include <cmath>
+#include <functional>
+#include <map>
+
+#include "graph/op.h"
+#include "graph/ops.h"
+#include "graph/ops/geometry.h"
+#include "graph/ops/loss.h"
+#include "graph/ops/resample.h"
+
+namespace clg::models {
+
+MonoIndoorConfig MonoIndoorConfig::monodepth2() {
+  MonoIndoorConfig c;
+  c.residual_pose = false;
+  c.depth_factorization = false;
+  c.coord_encoding = false;
+  c.depth_consistency = false;
+  c.scale.attention = false;
+  c.scale.probabilistic = false;
+  return c;
+}
+
+nlohmann::json MonoIndoorConfig::to_json() const {
+  return {{"height", height},
+          {"width", width},
+          {"batch", batch},
+          {"num_scales", num_scales},
+          {"residual_pose", residual_pose},
+          {"residual_iterations", residual_iterations},
+          {"depth_factorization", depth_factorization},
+          {"factorization_alt_b", factorization_alt_b},
+          {"coord_encoding", coord_encoding},
+          {"depth_consistency", depth_consistency},
+          {"consistency_weight", consistency_weight},
+          {"scale_attention", scale.attention},
+          {"scale_probabilistic", scale.probabilistic},
+          {"scale_d_max", scale.d_max},
+          {"scale_bins", scale.bins},
+          {"attention_heads", scale.heads},
+          {"attention_key_dim", scale.key_dim},
+          {"attention_scale_logits", scale.scale_logits},
+          {"scale_dropout", scale.dropout},
+          {"scale_min_fraction", scale.min_scale_fraction},
+          {"ssim_weight", ssim_weight},
+          {"smoothness_weight", smoothness_weight},
+          {"min_depth", min_depth},
+          {"max_depth", max_depth},
+          {"relative_min_depth", relative_min_depth},
+          {"automask_noise", automask_noise},
+          {"automask_noise_std", automask_noise_std},
+          {"detach_virtual_views", detach_virtual_views},
+          {"intermediate_view_loss", intermediate_view_loss},
+          {"random_coord_init", random_coord_init},
+          {"seed", seed}};
+}
+
+MonoIndoorConfig MonoIndoorConfig::from_json(const nlohmann::json& j) {
+  MonoIndoorConfig c;
+  if (!j.is_object()) throw GraphError("model configuration must be a JSON object");
+  std::map<std::string, std::function<void(const nlohmann::json&)>> set = {
+      {"height", [&](const auto& v) { c.height = v.template get<int64_t>(); }},
+      {"width", [&](const auto& v) { c.width = v.template get<int64_t>(); }},
+      {"batch", [&](const auto& v) { c.batch = v.template get<int64_t>(); }},
+      {"num_scales", [&](const auto& v) { c.num_scales = v.template get<int>(); }},
+      {"residual_pose", [&](const auto& v) { c.residual_pose = v.template get<bool>(); }},
+      {"residual_iterations", [&](const auto& v) { c.residual_iterations = v.template get<int>(); }},
+      {"depth_factorization", [&](const auto& v) { c.depth_factorization = v.template get<bool>(); }},
+      {"factorization_alt_b", [&](const auto& v) { c.factorization_alt_b = v.template get<bool>(); }},
+      {"coord_encoding", [&](const auto& v) { c.coord_encoding = v.template get<bool>(); }},
+      {"depth_consistency", [&](const auto& v) { c.depth_consistency = v.template get<bool>(); }},
+      {"consistency_weight", [&](const auto& v) { c.consistency_weight = v.template get<double>(); }},
+      {"scale_attention", [&](const auto& v) { c.scale.attention = v.template get<bool>(); }},
+      {"scale_probabilistic", [&](const auto& v) { c.scale.probabilistic = v.template get<bool>(); }},
+      {"scale_d_max", [&](const auto& v) { c.scale.d_max = v.template get<double>(); }},
+      {"scale_bins", [&](const auto& v) { c.scale.bins = v.template get<int64_t>(); }},
+      {"attention_heads", [&](const auto& v) { c.scale.heads = v.template get<int>(); }},
+      {"attention_key_dim", [&](const auto& v) { c.scale.key_dim = v.template get<int64_t>(); }},
+      {"attention_scale_logits", [&](const auto& v) { c.scale.scale_logits = v.template get<bool>(); }},
+      {"scale_dropout", [&](const auto& v) { c.scale.dropout = v.template get<double>(); }},
+      {"scale_min_fraction", [&](const auto& v) { c.scale.min_scale_fraction = v.template get<double>(); }},
+      {"ssim_weight", [&](const auto& v) { c.ssim_weight = v.template get<double>(); }},
+      {"smoothness_weight", [&](const auto& v) { c.smoothness_weight = v.template get<double>(); }},
+      {"min_depth", [&](const auto& v) { c.min_depth = v.template get<double>(); }},
+      {"max_depth", [&](const auto& v) { c.max_depth = v.template get<double>(); }},
+      {"relative_min_depth", [&](const auto& v) { c.relative_min_depth = v.template get<double>(); }},
+      {"automask_noise", [&](const auto& v) { c.automask_noise = v.template get<bool>(); }},
+      {"automask_noise_std", [&](const auto& v) { c.automask_noise_std = v.template get<double>(); }},
+      {"detach_virtual_views", [&](const auto& v) { c.detach_virtual_views = v.template get<bool>(); }},
+      {"intermediate_view_loss", [&](const auto& v) { c.intermediate_view_loss = v.template get<bool>(); }},
+      {"random_coord_init", [&](const auto& v) { c.random_coord_init = v.template get<bool>(); }},
+      {"seed", [&](const auto& v) { c.seed = v.template get<uint64_t>(); }},
+  };
+  for (auto it = j.begin(); it != j.end(); ++it) {
+    auto s = set.find(it.key());
+    if (s == set.end()) throw GraphError("unknown model setting '" + it.key() + "'");
+    try {
+      s->second(it.value());
+    } catch (const nlohmann::json::exception& e) {
+      throw GraphError("model setting '" + it.key() + "' has the wrong type: " + e.what());
+    }
+  }
+  c.validate();
+  return c;
+}
+
+void MonoIndoorConfig::validate() const {
+  auto bad = [](const std::string& m) { throw GraphError("model configuration: " + m); };
+  if (height <= 0 || width <= 0 || height % 32 || width % 32)
+    bad("height and width must be positive multiples of 32, got " + std::to_string(height) + "x" + std::to_string(width));
+  if (batch < 1) bad("batch must be at least 1");
+  if (num_scales < 1 || num_scales > 4) bad("num_scales must be 1 to 4");
+  if (residual_pose && residual_iterations < 1) bad("residual_iterations must be at least 1");
+  if (!(min_depth > 0 && max_depth > min_depth)) bad("need 0 < min_depth < max_depth");
+  if (!(relative_min_depth > 0 && relative_min_depth < 1)) bad("relative_min_depth must lie in (0, 1)");
+  if (scale.bins < 2 && scale.probabilistic) bad("the probabilistic scale head needs at least 2 bins");
+  if (scale.dropout < 0 || scale.dropout >= 1) bad("scale_dropout must lie in [0, 1)");
+  if (scale.key_dim % scale.heads || 512 % scale.heads) bad("attention_key_dim and 512 must be divisible by the heads");
+}
+
+namespace {
+
+Tensor normalise(Tensor x) { return (x - 0.45) * (1.0 / 0.225); }
+
+// Pose encoder conv1 of a multi-image input with coordinate channels: the
+// RGB kernels are drawn as torchvision does, the coordinate ones start at 0.
+void zero_coordinate_kernels(Graph& g, const ResNet18& enc) {
+  TensorInfo& w = g.tensor_mut(enc.conv1.weight.id());
+  auto values = w.init.materialise(numel(w.shape));
+  int64_t out = w.shape[0], in = w.shape[1], k2 = w.shape[2] * w.shape[3];
+  for (int64_t o = 0; o < out; ++o)
+    for (int64_t c = in - 2; c < in; ++c)
+      for (int64_t i = 0; i < k2; ++i) values[static_cast<size_t>((o * in + c) * k2 + i)] = 0.0;
+  w.init = Init::values(std::move(values));
+}
+
+}  // namespace
+
+MonoIndoorNets make_monoindoor_nets(Graph& g, const MonoIndoorConfig& cfg) {
+  cfg.validate();
+  MonoIndoorNets n;
+  n.cfg = cfg;
+  n.encoder = make_resnet18(g, "encoder", 3, cfg.seed);
+  n.depth_decoder = make_depth_decoder(g, "decoder", ResNet18::kChannels, cfg.seed);
+  if (cfg.depth_factorization)
+    n.scale = make_scale_regressor(g, "scale", 512, cfg.height / 32, cfg.width / 32, cfg.scale, cfg.seed);
+  n.pose_encoder = make_resnet18(g, "pose_encoder.encoder", cfg.pose_input_channels(), cfg.seed);
+  if (cfg.coord_encoding && !cfg.random_coord_init) zero_coordinate_kernels(g, n.pose_encoder);
+  n.pose = make_pose_decoder(g, "pose", 512, cfg.seed);
+  if (cfg.residual_pose) n.pose_residual = make_pose_decoder(g, "pose_residual", 512, cfg.seed);
+  return n;
+}
+
+MonoIndoorInputs make_monoindoor_inputs(Graph& g, const MonoIndoorConfig& cfg) {
+  MonoIndoorInputs in;
+  const char* names[3] = {"0", "-1", "+1"};
+  for (int f = 0; f < 3; ++f) {
+    in.color[static_cast<size_t>(f)] = g.input(std::string("color_") + names[f], {cfg.batch, 3, cfg.height, cfg.width});
+    in.color_aug[static_cast<size_t>(f)] =
+        g.input(std::string("color_aug_") + names[f], {cfg.batch, 3, cfg.height, cfg.width});
+  }
+  in.target_scaled[0] = in.color[0];
+  for (int s = 1; s < 4; ++s)
+    in.target_scaled[static_cast<size_t>(s)] =
+        g.input("color_0_scale" + std::to_string(s), {cfg.batch, 3, cfg.height >> s, cfg.width >> s});
+  in.K = g.input("K", {cfg.batch, 4, 4});
+  in.inv_K = g.input("inv_K", {cfg.batch, 4, 4});
+  in.step = g.input("step", {1});
+  return in;
+}
+
+DepthPrediction predict_depth(const MonoIndoorNets& nets, Tensor color_aug, bool training, int num_scales) {
+  Graph& g = color_aug.graph();
+  const auto& cfg = nets.cfg;
+  DepthPrediction p;
+  std::vector<Tensor> feats;
+  {
+    Graph::Scope s(g, "depth_encoder");
+    feats = nets.encoder(normalise(color_aug), training);
+  }
+  std::vector<Tensor> disps = nets.depth_decoder(feats);
+  if (nets.scale) p.scale = (*nets.scale)(feats[4], training, cfg.seed + 17);
+  int64_t h = color_aug.dim(2), w = color_aug.dim(3);
+  Graph::Scope s(g, "depth");
+  for (int sc = 0; sc < num_scales; ++sc) {
+    Tensor d = disps[static_cast<size_t>(sc)];
+    p.disp.push_back(d);
+    // Spec 1.8: coarse disparities are upsampled before disp_to_depth.
+    Tensor up = sc == 0 ? d : resize_bilinear(d, h, w);
+    Tensor depth;
+    if (!cfg.depth_factorization)
+      depth = disp_to_depth(up, cfg.min_depth, cfg.max_depth).depth;
+    else if (cfg.factorization_alt_b)
+      depth = disp_to_depth_scale_max(up, p.scale, cfg.min_depth).depth;
+    else
+      depth = factorised_depth(up, p.scale, cfg.relative_min_depth);
+    p.depth.push_back(depth);
+  }
+  return p;
+}
+
+namespace {
+
+struct PoseCall {
+  const MonoIndoorNets& nets;
+  Tensor coords;  // [N,2,H,W] or invalid
+  // The pose encoder on an ordered pair, then a decoder; returns [N,4,4].
+  Tensor operator()(Tensor first, Tensor second, const PoseDecoder& decoder, bool invert, bool training) const {
+    Graph& g = first.graph();
+    Graph::Scope s(g, "pose");
+    Tensor x = normalise(concat({first, second}, 1));
+    if (coords.valid()) x = concat({x, coords}, 1);
+    std::vector<Tensor> feats = nets.pose_encoder(x, training);
+    auto out = decoder(feats[4]);
+    return transformation_from_parameters(out.axisangle, out.translation, invert);
+  }
+};
+
+}  // namespace
+
+MonoIndoorStep build_monoindoor_step(Graph& g, const MonoIndoorNets& nets, const MonoIndoorInputs& in) {
+  const auto& cfg = nets.cfg;
+  MonoIndoorStep st;
+  const bool training = true;
+  st.target = predict_depth(nets, in.color_aug[0], training, cfg.num_scales);
+  Tensor depth_t = st.target.depth[0];
+
+  PoseCall pose{nets, cfg.coord_encoding ? coord_channels(g, cfg.batch, cfg.height, cfg.width) : Tensor()};
+  // Every candidate pose used by the loss, per source: T_0 (T_0 dT_1) ... T_final.
+  std::array<std::vector<Tensor>, 2> chain;
+  for (int s = 0; s < 2; ++s) {
+    size_t f = static_cast<size_t>(s + 1);
+    bool before = s == 0;  // frame -1
+    // Spec 1.3: pairs are always in temporal order; frame -1's pose is inverted.
+    Tensor t0 = before ? pose(in.color_aug[f], in.color_aug[0], nets.pose, true, training)
+                       : pose(in.color_aug[0], in.color_aug[f], nets.pose, false, training);
+    st.initial_pose[static_cast<size_t>(s)] = t0;
+    Tensor total = t0, view = in.color_aug[f];
+    chain[static_cast<size_t>(s)].push_back(t0);
+    if (cfg.residual_pose) {
+      Tensor step_pose = t0;
+      for (int k = 0; k < cfg.residual_iterations; ++k) {
+        Graph::Scope rs(g, "residual" + std::to_string(k + 1));
+        view = warp(view, depth_t, in.K, in.inv_K, step_pose);
+        if (cfg.detach_virtual_views) view = detach(view);
+        Tensor delta = pose(in.color_aug[0], view, nets.pose_residual, false, training);
+        total = compose(total, delta);
+        chain[static_cast<size_t>(s)].push_back(total);
+        step_pose = delta;
+      }
+    }
+    st.pose[static_cast<size_t>(s)] = total;
+  }
+
+  // Depth of the sources (spec 2.6), one depth-network call per frame.
+  std::array<DepthPrediction, 2> source_depth;
+  if (cfg.depth_consistency)
+    for (int s = 0; s < 2; ++s) {
+      Graph::Scope sc(g, s == 0 ? "source_-1" : "source_+1");
+      source_depth[static_cast<size_t>(s)] = predict_depth(nets, in.color_aug[static_cast<size_t>(s + 1)], training, cfg.num_scales);
+    }
+
+  Graph::Scope ls(g, "loss");
+  // Identity reprojection: the raw sources against the target (spec 1.10).
+  Tensor identity = concat({photometric_error(in.color[1], in.color[0], cfg.ssim_weight),
+                            photometric_error(in.color[2], in.color[0], cfg.ssim_weight)},
+                           1);
+  AutomaskOptions mask_opts;
+  mask_opts.noise_std = cfg.automask_noise ? cfg.automask_noise_std : 0.0;
+  mask_opts.seed = static_cast<uint32_t>(cfg.seed);
+  mask_opts.counter = in.step;
+  std::vector<Tensor> photometric, smoothness, consistency;
+  for (int sc = 0; sc < cfg.num_scales; ++sc) {
+    Graph::Scope ss(g, "scale" + std::to_string(sc));
+    Tensor depth = st.target.depth[static_cast<size_t>(sc)];
+    std::vector<Tensor> reproj;
+    for (int s = 0; s < 2; ++s) {
+      const auto& poses = chain[static_cast<size_t>(s)];
+      // The final pose always; the intermediate ones only with the option.
+      size_t first = cfg.intermediate_view_loss ? 0 : poses.size() - 1;
+      for (size_t k = first; k < poses.size(); ++k)
+        reproj.push_back(photometric_error(warp(in.color[static_cast<size_t>(s + 1)], depth, in.K, in.inv_K, poses[k]),
+                                           in.color[0], cfg.ssim_weight));
+    }
+    auto m = min_reprojection(identity, concat(reproj, 1), mask_opts);
+    if (sc == 0) st.automask = m.mask;
+    Tensor loss_s = mean(m.min);
+    photometric.push_back(loss_s);
+    Tensor smooth_s = edge_aware_smoothness(st.target.disp[static_cast<size_t>(sc)], in.target_scaled[static_cast<size_t>(sc)]);
+    smoothness.push_back(smooth_s);
+    Tensor total_s = loss_s + smooth_s * (cfg.smoothness_weight / std::pow(2.0, sc));
+    if (cfg.depth_consistency) {
+      Tensor ld = (depth_consistency(depth, source_depth[0].depth[static_cast<size_t>(sc)], in.K, in.inv_K, st.pose[0]).loss +
+                   depth_consistency(depth, source_depth[1].depth[static_cast<size_t>(sc)], in.K, in.inv_K, st.pose[1]).loss) *
+                  0.5;
+      consistency.push_back(ld);
+      total_s = total_s + ld * cfg.consistency_weight;
+    }
+    st.scale_losses.push_back(total_s);
+  }
+  auto average = [](const std::vector<Tensor>& v) {
+    Tensor s = v[0];
+    for (size_t i = 1; i < v.size(); ++i) s = s + v[i];
+    return s * (1.0 / static_cast<double>(v.size()));
+  };
+  st.loss = average(st.scale_losses);
+  st.photometric = average(photometric);
+  st.smoothness = average(smoothness);
+  if (!consistency.empty()) st.consistency = average(consistency);
+  return st;
+}
+
+std::vector<std::pair<std::string, int64_t>> parameter_counts(const Graph& g) {
+  std::vector<std::pair<std::string, int64_t>> out;
+  std::map<std::string, size_t> index;
+  for (const auto& t : g.tensors()) {
+    if (t.kind != TensorKind::Param) continue;
+    std::string module = t.name.substr(0, t.name.find('.'));
+    if (!index.count(module)) {
+      index[module] = out.size();
+      out.emplace_back(module, 0);
+    }
+    out[index[module]].second += numel(t.shape);
+  }
+  return out;
+}
+
+}  // namespace clg::models
