@@ -12,6 +12,7 @@
 #include "graph/dump.h"
 #include "graph/plan.h"
 #include "models/demo.h"
+#include "models/monoindoor.h"
 #include "runtime/cl_error.h"
 #include "runtime/runtime.h"
 #include "train/demo.h"
@@ -126,36 +127,107 @@ int cmd_train(int argc, char** argv) {
   return 0;
 }
 
+// The MonoIndoor++ training graph: forward, loss, backward and Adam.
+struct MonoIndoorGraph {
+  clg::models::MonoIndoorStep step;
+};
+
+MonoIndoorGraph build_monoindoor_graph(clg::Graph& g, const clg::models::MonoIndoorConfig& cfg, bool backward) {
+  auto nets = clg::models::make_monoindoor_nets(g, cfg);
+  auto inputs = clg::models::make_monoindoor_inputs(g, cfg);
+  MonoIndoorGraph m{clg::models::build_monoindoor_step(g, nets, inputs)};
+  if (backward) {
+    auto grads = clg::backward(m.step.loss);
+    clg::Optimizer opt({"adam", 1e-4});
+    opt.build(g, grads);
+  }
+  return m;
+}
+
 int cmd_dump(int argc, char** argv) {
-  Args a("dump", "Writes a model's graph as DOT (render with dot -Tsvg) or JSON.",
-         {{"model", "NAME", "graph to dump: demo", "demo"},
+  Args a("dump", "Writes a model's graph as DOT (render with dot -Tsvg) or JSON, or prints its parameter summary.",
+         {{"model", "NAME", "graph to dump: demo | monoindoor | monodepth2", "demo"},
           {"backward", "", "include the backward pass and optimizer", ""},
           {"format", "dot|json", "output format", "dot"},
           {"json", "", "same as --format json", ""},
+          {"summary", "", "print parameters per module and totals instead of the graph", ""},
           {"out", "FILE", "write to FILE instead of standard output", ""},
-          {"batch", "N", "batch size", "256"}});
+          {"batch", "N", "batch size", ""},
+          {"height", "H", "input height (monoindoor)", "256"},
+          {"width", "W", "input width (monoindoor)", "320"}});
   if (!a.parse(argc, argv)) return 0;
   std::string model = a.str("model");
-  if (model != "demo") throw clg::Error("dump: unknown --model '" + model + "' (available: demo)");
   std::string format = a.flag("json") ? "json" : a.str("format");
   if (format != "dot" && format != "json") throw clg::Error("dump: --format must be dot or json, not '" + format + "'");
-  clg::Graph g;
-  auto net = clg::models::build_demo_net(g, a.integer("batch"), 64, 1);
   bool bwd = a.flag("backward");
-  if (bwd) {
-    auto grads = clg::backward(net.loss);
-    clg::Optimizer opt({"adam", 1e-2});
-    opt.build(g, grads);
+  clg::Graph g;
+  std::vector<int> outputs;
+  if (model == "demo") {
+    auto net = clg::models::build_demo_net(g, a.given("batch") ? a.integer("batch") : 256, 64, 1);
+    if (bwd) {
+      auto grads = clg::backward(net.loss);
+      clg::Optimizer opt({"adam", 1e-2});
+      opt.build(g, grads);
+    }
+    outputs = {net.loss.id(), net.pred.id()};
+  } else if (model == "monoindoor" || model == "monodepth2") {
+    auto cfg = model == "monoindoor" ? clg::models::MonoIndoorConfig{} : clg::models::MonoIndoorConfig::monodepth2();
+    cfg.batch = a.given("batch") ? a.integer("batch") : 1;
+    cfg.height = a.integer("height");
+    cfg.width = a.integer("width");
+    auto m = build_monoindoor_graph(g, cfg, bwd);
+    outputs = {m.step.loss.id()};
+  } else {
+    throw clg::Error("dump: unknown --model '" + model + "' (available: demo, monoindoor, monodepth2)");
   }
   clg::DumpOptions d;
   d.include_gradients = bwd;
   std::string text;
-  if (format == "dot") {
+  auto sched = clg::schedule_nodes(g, outputs);
+  auto plan = clg::plan_memory(g, sched, outputs, 256);
+  if (a.flag("summary")) {
+    auto j = clg::to_json(g, d, &plan);
+    json modules = json::object();
+    int64_t total = 0;
+    for (const auto& [name, count] : clg::models::parameter_counts(g)) {
+      modules[name] = count;
+      total += count;
+    }
+    json summary = {{"model", model},
+                    {"parameters", modules},
+                    {"total_parameters", total},
+                    {"flops_per_step", j["totals"]["flops"]},
+                    {"planned_peak_bytes", plan.arena_bytes},
+                    {"naive_bytes", plan.naive_bytes},
+                    {"gradient_bytes", plan.grad_bytes},
+                    {"nodes", g.num_nodes()}};
+    if (format == "json") {
+      text = summary.dump(2) + "\n";
+    } else {
+      char line[256];
+      text = "module                 parameters\n";
+      for (const auto& [name, count] : clg::models::parameter_counts(g)) {
+        std::snprintf(line, sizeof line, "%-20s %12lld  (%.2f M)\n", name.c_str(), static_cast<long long>(count),
+                      static_cast<double>(count) * 1e-6);
+        text += line;
+      }
+      std::snprintf(line, sizeof line,
+                    "%-20s %12lld  (%.2f M)\n%.2f GFLOP per %s, planned activation memory %.1f MiB (%.1f MiB without "
+                    "reuse), %zu nodes\n",
+                    "total", static_cast<long long>(total), static_cast<double>(total) * 1e-6,
+                    j["totals"]["flops"].get<double>() * 1e-9, bwd ? "training step" : "forward pass",
+                    static_cast<double>(plan.arena_bytes) / (1 << 20), static_cast<double>(plan.naive_bytes) / (1 << 20),
+                    g.num_nodes());
+      text += line;
+    }
+  } else if (format == "dot") {
     text = clg::to_dot(g, d);
   } else {
-    auto sched = clg::schedule_nodes(g, {net.loss.id(), net.pred.id()});
-    auto plan = clg::plan_memory(g, sched, {net.loss.id(), net.pred.id()}, 256);
-    text = clg::to_json(g, d, &plan).dump(1) + "\n";
+    auto j = clg::to_json(g, d, &plan);
+    json modules = json::object();
+    for (const auto& [name, count] : clg::models::parameter_counts(g)) modules[name] = count;
+    j["totals"]["parameters_per_module"] = modules;
+    text = j.dump(1) + "\n";
   }
   std::string out = a.str("out");
   if (out.empty()) {

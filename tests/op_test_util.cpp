@@ -80,11 +80,16 @@ void expect_gradients_match(const BuildFn& build, const std::vector<InputSpec>& 
   Executable exe(runtime(), p.g, store, {outs});
   for (size_t i = 0; i < p.ins.size(); ++i) exe.set_input(p.ins[i], values[i]);
   exe.run();
+  // Every analytic gradient is read before any input is perturbed.
+  std::vector<std::vector<double>> analytic_all;
+  for (size_t i = 0; i < p.ins.size(); ++i) {
+    ASSERT_TRUE(p.grads[i].valid()) << "input " << i << " received no gradient";
+    analytic_all.push_back(exe.read(p.grads[i]));
+  }
   std::mt19937_64 rng(opts.seed);
   int checked = 0;
   for (size_t i = 0; i < p.ins.size(); ++i) {
-    ASSERT_TRUE(p.grads[i].valid()) << "input " << i << " received no gradient";
-    std::vector<double> analytic = exe.read(p.grads[i]);
+    const std::vector<double>& analytic = analytic_all[i];
     int64_t n = p.ins[i].numel();
     std::vector<int64_t> idx(static_cast<size_t>(n));
     for (int64_t k = 0; k < n; ++k) idx[static_cast<size_t>(k)] = k;
