@@ -1,0 +1,293 @@
+// Batch normalisation: kernels/norm.cl.
+//   batch_norm2d                 training forward: (x, weight, bias) -> (y, batch mean, batch invstd);
+//                                updates the running statistics it mutates
+//   batch_norm2d_eval            evaluation forward: (x, weight, bias, running_mean, running_var) -> y
+//   batch_norm2d_backward_reduce (x, g, mean, s) -> (sum g, sum g xhat), per channel
+//   batch_norm2d_backward_input  (x, g, mean, s, weight[, sum g, sum g xhat]) -> dx
+// "s" is the batch invstd in training and the running variance in evaluation
+// (attr from_var), so that both modes share the backward kernels.
+#include "graph/ops/norm.h"
+
+#include <algorithm>
+
+#include "graph/op.h"
+#include "graph/ops.h"
+
+namespace clg {
+namespace {
+
+struct Nchw {
+  int64_t n, c, hw;
+};
+
+Nchw nchw(const Shape& s) { return {s[0], s[1], s[2] * s[3]}; }
+
+// A power-of-two group for the per-channel reductions, no larger than the
+// data it reduces (small feature maps would leave most lanes idle).
+size_t reduce_group(EmitContext& c, cl_kernel k, int64_t count) {
+  size_t limit = std::min<size_t>(256, c.max_work_group(k));
+  size_t g = 1;
+  while (g * 2 <= limit) g *= 2;
+  while (g > 16 && static_cast<int64_t>(g / 2) >= count) g /= 2;
+  return g;
+}
+
+// A work-group extent along an axis of length n: the whole axis when it fits,
+// else its largest divisor in [32, limit] (no padded work-items), else limit.
+size_t group_extent(size_t n, size_t limit) {
+  if (n <= limit) return n;
+  for (size_t d = limit; d >= 32; --d)
+    if (n % d == 0) return d;
+  return limit;
+}
+
+// The elementwise passes run over (pixel, channel, image); PoCL pays a fixed
+// cost per work-group, so groups are as wide as the plane allows (<= 256).
+std::vector<size_t> rows_global(const Nchw& d) {
+  return {static_cast<size_t>(d.hw), static_cast<size_t>(d.c), static_cast<size_t>(d.n)};
+}
+std::vector<size_t> rows_local(EmitContext& c, cl_kernel k, const Nchw& d) {
+  return {group_extent(static_cast<size_t>(d.hw), std::min<size_t>(256, c.max_work_group(k))), 1, 1};
+}
+
+void expect_nchw(const InferContext& c) {
+  if (c.shape(0).size() != 4) c.fail("x must be NCHW (rank 4)");
+}
+
+void expect_channel_vector(const InferContext& c, size_t i, const char* what) {
+  const Shape& s = c.shape(i);
+  if (s.size() != 1 || s[0] != c.shape(0)[1])
+    c.fail(std::string(what) + " must be [C] with C = " + std::to_string(c.shape(0)[1]) + " channels of x");
+}
+
+class BatchNormTrainOp : public OpDef {
+ public:
+  const char* name() const override { return "batch_norm2d"; }
+  std::vector<TensorType> infer(const InferContext& c) const override {
+    c.expect_inputs(3);
+    c.expect_same_dtype();
+    expect_nchw(c);
+    expect_channel_vector(c, 1, "weight");
+    expect_channel_vector(c, 2, "bias");
+    const Shape& s = c.shape(0);
+    if (s[0] * s[2] * s[3] < 2) c.fail("training needs more than one value per channel (N*H*W >= 2)");
+    Shape ch = {s[1]};
+    return {{s, c.dtype(0)}, {ch, c.dtype(0)}, {ch, c.dtype(0)}};
+  }
+  void emit(EmitContext& c) const override {
+    DType t = c.in(0).dtype;
+    Nchw d = nchw(c.in(0).shape);
+    bool update = c.node().mutates.size() == 2;
+    if (!update && !c.node().mutates.empty())
+      throw GraphError("op batch_norm2d (" + c.node().label + ") mutates both running statistics or neither");
+    if (update)
+      for (size_t i = 0; i < 2; ++i)
+        if (c.mutated(i).shape != Shape{d.c} || c.mutated(i).dtype != t)
+          throw GraphError("op batch_norm2d (" + c.node().label + "): running statistic '" + c.mutated(i).name +
+                           "' must be [" + std::to_string(d.c) + "] of the input's dtype, got " +
+                           shape_str(c.mutated(i).shape));
+    // Without running statistics the kernel's update branch is off and the
+    // statistic outputs stand in as (unused) buffers.
+    cl_mem rm = update ? c.mutated_buf(0) : c.out_buf(1);
+    cl_mem rv = update ? c.mutated_buf(1) : c.out_buf(2);
+    double momentum = c.attrs().f("momentum"), eps = c.attrs().f("eps");
+    cl_kernel ks = c.kernel("norm", "bn_stats", c.dtype_options(t));
+    size_t group = reduce_group(c, ks, d.n * d.hw);
+    double xbytes = static_cast<double>(c.in(0).bytes());
+    c.launch(ks, {static_cast<size_t>(d.c) * group}, {group},
+             {KernelArg::i32(d.n), KernelArg::i32(d.c), KernelArg::i32(d.hw), KernelArg::buffer(c.in_buf(0)),
+              KernelArg::buffer(c.out_buf(1)), KernelArg::buffer(c.out_buf(2)), KernelArg::buffer(rm),
+              KernelArg::buffer(rv), KernelArg::real(momentum, t), KernelArg::real(eps, t),
+              KernelArg::i32(update ? 1 : 0), KernelArg::local(group * dtype_size(t))},
+             4.0 * static_cast<double>(numel(c.in(0).shape)), 2.0 * xbytes);
+    cl_kernel ka = c.kernel("norm", "bn_apply", c.dtype_options(t));
+    c.launch(ka, rows_global(d), rows_local(c, ka, d),
+             {KernelArg::i32(d.c), KernelArg::i32(d.hw), KernelArg::i32(0), KernelArg::real(eps, t),
+              KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.out_buf(1)), KernelArg::buffer(c.out_buf(2)),
+              KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.out_buf(0))},
+             3.0 * static_cast<double>(numel(c.in(0).shape)), 2.0 * xbytes);
+  }
+  std::vector<Tensor> gradient(GradContext& c) const override;
+  double flops(const Graph& g, const Node& n) const override {
+    return 7.0 * static_cast<double>(numel(g.tensor(n.inputs[0]).shape));
+  }
+  double bytes(const Graph& g, const Node& n) const override {
+    return 4.0 * static_cast<double>(g.tensor(n.inputs[0]).bytes());
+  }
+};
+
+class BatchNormEvalOp : public OpDef {
+ public:
+  const char* name() const override { return "batch_norm2d_eval"; }
+  std::vector<TensorType> infer(const InferContext& c) const override {
+    c.expect_inputs(5);
+    c.expect_same_dtype();
+    expect_nchw(c);
+    expect_channel_vector(c, 1, "weight");
+    expect_channel_vector(c, 2, "bias");
+    expect_channel_vector(c, 3, "running_mean");
+    expect_channel_vector(c, 4, "running_var");
+    return {{c.shape(0), c.dtype(0)}};
+  }
+  void emit(EmitContext& c) const override {
+    DType t = c.in(0).dtype;
+    Nchw d = nchw(c.in(0).shape);
+    cl_kernel k = c.kernel("norm", "bn_apply", c.dtype_options(t));
+    c.launch(k, rows_global(d), rows_local(c, k, d),
+             {KernelArg::i32(d.c), KernelArg::i32(d.hw), KernelArg::i32(1), KernelArg::real(c.attrs().f("eps"), t),
+              KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(3)), KernelArg::buffer(c.in_buf(4)),
+              KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.out_buf())});
+  }
+  std::vector<Tensor> gradient(GradContext& c) const override;
+  double flops(const Graph& g, const Node& n) const override {
+    return 3.0 * static_cast<double>(numel(g.tensor(n.inputs[0]).shape));
+  }
+  double bytes(const Graph& g, const Node& n) const override {
+    return 2.0 * static_cast<double>(g.tensor(n.inputs[0]).bytes());
+  }
+};
+
+class BatchNormBackwardReduceOp : public OpDef {
+ public:
+  const char* name() const override { return "batch_norm2d_backward_reduce"; }
+  std::vector<TensorType> infer(const InferContext& c) const override {
+    c.expect_inputs(4);
+    c.expect_same_dtype();
+    expect_nchw(c);
+    if (c.shape(1) != c.shape(0)) c.fail("the incoming gradient must have the shape of x");
+    expect_channel_vector(c, 2, "mean");
+    expect_channel_vector(c, 3, "scale");
+    Shape ch = {c.shape(0)[1]};
+    return {{ch, c.dtype(0)}, {ch, c.dtype(0)}};
+  }
+  void emit(EmitContext& c) const override {
+    DType t = c.in(0).dtype;
+    Nchw d = nchw(c.in(0).shape);
+    cl_kernel k = c.kernel("norm", "bn_backward_reduce", c.dtype_options(t));
+    size_t group = reduce_group(c, k, d.n * d.hw);
+    c.launch(k, {static_cast<size_t>(d.c) * group}, {group},
+             {KernelArg::i32(d.n), KernelArg::i32(d.c), KernelArg::i32(d.hw), KernelArg::i32(c.attrs().i("from_var")),
+              KernelArg::real(c.attrs().f("eps"), t), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)),
+              KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.in_buf(3)), KernelArg::buffer(c.out_buf(0)),
+              KernelArg::buffer(c.out_buf(1)), KernelArg::local(group * dtype_size(t))});
+  }
+  bool differentiable() const override { return false; }
+  double flops(const Graph& g, const Node& n) const override {
+    return 4.0 * static_cast<double>(numel(g.tensor(n.inputs[0]).shape));
+  }
+};
+
+class BatchNormBackwardInputOp : public OpDef {
+ public:
+  const char* name() const override { return "batch_norm2d_backward_input"; }
+  std::vector<TensorType> infer(const InferContext& c) const override {
+    bool train = c.attrs().i("train") != 0;
+    c.expect_inputs(train ? 7 : 5);
+    c.expect_same_dtype();
+    expect_nchw(c);
+    if (c.shape(1) != c.shape(0)) c.fail("the incoming gradient must have the shape of x");
+    expect_channel_vector(c, 2, "mean");
+    expect_channel_vector(c, 3, "scale");
+    expect_channel_vector(c, 4, "weight");
+    if (train) {
+      expect_channel_vector(c, 5, "sum_g");
+      expect_channel_vector(c, 6, "sum_gxhat");
+    }
+    return {{c.shape(0), c.dtype(0)}};
+  }
+  void emit(EmitContext& c) const override {
+    DType t = c.in(0).dtype;
+    Nchw d = nchw(c.in(0).shape);
+    bool train = c.attrs().i("train") != 0;
+    cl_kernel k = c.kernel("norm", "bn_backward_input", c.dtype_options(t));
+    // Evaluation reads neither sum; any buffer fills the unused slots.
+    cl_mem sg = train ? c.in_buf(5) : c.in_buf(4);
+    cl_mem sgx = train ? c.in_buf(6) : c.in_buf(4);
+    c.launch(k, rows_global(d), rows_local(c, k, d),
+             {KernelArg::i32(d.c), KernelArg::i32(d.hw), KernelArg::i32(train ? 1 : 0),
+              KernelArg::i32(c.attrs().i("from_var")), KernelArg::real(c.attrs().f("eps"), t),
+              KernelArg::real(1.0 / static_cast<double>(d.n * d.hw), t), KernelArg::buffer(c.in_buf(0)),
+              KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.in_buf(3)),
+              KernelArg::buffer(c.in_buf(4)), KernelArg::buffer(sg), KernelArg::buffer(sgx),
+              KernelArg::buffer(c.out_buf())});
+  }
+  bool differentiable() const override { return false; }
+  double flops(const Graph& g, const Node& n) const override {
+    return 6.0 * static_cast<double>(numel(g.tensor(n.inputs[0]).shape));
+  }
+};
+
+// Shared by both modes: mean/scale are (batch mean, invstd) in training and
+// (running mean, running var) in evaluation.
+std::vector<Tensor> bn_gradient(GradContext& c, Tensor mean, Tensor scale, bool train, bool from_var, double eps) {
+  Graph& g = c.graph();
+  Tensor x = c.input(0), w = c.input(1);
+  Tensor gy = c.grad_output_or_zeros(0);
+  bool need_sums = train || c.needs_grad(1) || c.needs_grad(2);
+  Attrs ra{{"from_var", int64_t{from_var}}, {"eps", eps}};
+  std::vector<Tensor> sums;
+  if (need_sums) sums = g.apply("batch_norm2d_backward_reduce", {x, gy, mean, scale}, ra);
+  Tensor dx;
+  if (c.needs_grad(0)) {
+    Attrs ia{{"train", int64_t{train}}, {"from_var", int64_t{from_var}}, {"eps", eps}};
+    std::vector<Tensor> ins = {x, gy, mean, scale, w};
+    if (train) {
+      ins.push_back(sums[0]);
+      ins.push_back(sums[1]);
+    }
+    dx = g.apply1("batch_norm2d_backward_input", ins, ia);
+  }
+  std::vector<Tensor> out = {dx, c.needs_grad(1) ? sums[1] : Tensor(), c.needs_grad(2) ? sums[0] : Tensor()};
+  out.resize(c.node().inputs.size());  // no gradient to the running statistics
+  return out;
+}
+
+std::vector<Tensor> BatchNormTrainOp::gradient(GradContext& c) const {
+  // The batch statistics are outputs 1 and 2: their own incoming gradients
+  // are not used (the builder never exposes them).
+  return bn_gradient(c, c.output(1), c.output(2), true, false, c.attrs().f("eps"));
+}
+
+std::vector<Tensor> BatchNormEvalOp::gradient(GradContext& c) const {
+  return bn_gradient(c, c.input(3), c.input(4), false, true, c.attrs().f("eps"));
+}
+
+}  // namespace
+
+CLG_REGISTER_OP(new BatchNormTrainOp());
+CLG_REGISTER_OP(new BatchNormEvalOp());
+CLG_REGISTER_OP(new BatchNormBackwardReduceOp());
+CLG_REGISTER_OP(new BatchNormBackwardInputOp());
+
+Tensor batch_norm2d(Tensor x, Tensor weight, Tensor bias, Tensor running_mean, Tensor running_var, bool training,
+                    double momentum, double eps) {
+  if (!weight.valid() || !bias.valid())
+    throw GraphError("batch_norm2d of '" + x.name() + "': weight and bias are required (use ones and zeros for affine=False)");
+  if (running_mean.valid() != running_var.valid())
+    throw GraphError("batch_norm2d of '" + x.name() + "': give both running statistics or neither");
+  if (!(eps > 0)) throw GraphError("batch_norm2d of '" + x.name() + "': eps must be positive");
+  Graph& g = x.graph();
+  Attrs attrs{{"momentum", momentum}, {"eps", eps}};
+  if (training) {
+    if (!(momentum >= 0 && momentum <= 1))
+      throw GraphError("batch_norm2d of '" + x.name() + "': momentum " + std::to_string(momentum) +
+                       " must be in [0, 1]");
+    std::vector<Tensor> mut;
+    if (running_mean.valid()) mut = {running_mean, running_var};
+    return g.apply("batch_norm2d", {x, weight, bias}, attrs, mut)[0];
+  }
+  if (!running_mean.valid())
+    throw GraphError("batch_norm2d of '" + x.name() + "': evaluation mode needs the running statistics");
+  return g.apply1("batch_norm2d_eval", {x, weight, bias, running_mean, running_var}, attrs);
+}
+
+BatchNorm2d make_batch_norm2d(Graph& g, const std::string& prefix, int64_t channels) {
+  BatchNorm2d bn;
+  bn.weight = g.param(prefix + ".weight", {channels}, Init::constant(1.0));
+  bn.bias = g.param(prefix + ".bias", {channels}, Init::zeros());
+  bn.running_mean = g.state(prefix + ".running_mean", {channels}, Init::zeros());
+  bn.running_var = g.state(prefix + ".running_var", {channels}, Init::constant(1.0));
+  return bn;
+}
+
+}  // namespace clg

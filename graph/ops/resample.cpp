@@ -1,0 +1,215 @@
+// Resampling: kernels/resample.cl.
+//   upsample_nearest           x -> y, attr factor
+//   upsample_nearest_backward  g -> dx
+//   resize_bilinear            x -> y, attrs height, width (align_corners=False)
+//   resize_bilinear_backward   g -> dx, attr in_shape
+//   coord_channels             () -> [N,2,H,W]
+#include "graph/ops/resample.h"
+
+#include <algorithm>
+
+#include "graph/op.h"
+#include "graph/ops.h"
+
+namespace clg {
+namespace {
+
+void expect_nchw(const InferContext& c, const Shape& s) {
+  if (s.size() != 4) c.fail("an NCHW (rank 4) tensor");
+}
+
+// A work-group extent along an axis of length n: the whole axis when it fits,
+// else its largest divisor in [32, limit] (no padded work-items), else limit.
+size_t group_extent(size_t n, size_t limit) {
+  if (n <= limit) return n;
+  for (size_t d = limit; d >= 32; --d)
+    if (n % d == 0) return d;
+  return limit;
+}
+
+// (column, row, plane) launch over the pixels of `shape`. PoCL pays a fixed
+// cost per work-group, so groups span whole rows (and several rows of small
+// maps), up to 256 work-items.
+void launch_planes(EmitContext& c, cl_kernel k, const Shape& shape, std::vector<KernelArg> args) {
+  size_t W = static_cast<size_t>(shape[3]), H = static_cast<size_t>(shape[2]);
+  size_t limit = std::min<size_t>(256, c.max_work_group(k));
+  size_t lx = group_extent(W, limit);
+  size_t ly = 1;
+  for (size_t d = limit / lx; d > 1; --d)
+    if (H % d == 0) {
+      ly = d;
+      break;
+    }
+  c.launch(k, {W, H, static_cast<size_t>(shape[0] * shape[1])}, {lx, ly, 1}, std::move(args));
+}
+
+class UpsampleNearestOp : public OpDef {
+ public:
+  const char* name() const override { return "upsample_nearest"; }
+  std::vector<TensorType> infer(const InferContext& c) const override {
+    c.expect_inputs(1);
+    expect_nchw(c, c.shape(0));
+    int64_t f = c.attrs().i("factor");
+    if (f < 1) c.fail("an integer factor >= 1, got " + std::to_string(f));
+    const Shape& s = c.shape(0);
+    return {{{s[0], s[1], s[2] * f, s[3] * f}, c.dtype(0)}};
+  }
+  void emit(EmitContext& c) const override {
+    const Shape& s = c.in(0).shape;
+    cl_kernel k = c.kernel("resample", "upsample_nearest_forward", c.dtype_options(c.in(0).dtype));
+    launch_planes(c, k, s,
+                  {KernelArg::i32(s[2]), KernelArg::i32(s[3]), KernelArg::i32(c.attrs().i("factor")),
+                   KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.out_buf())});
+  }
+  std::vector<Tensor> gradient(GradContext& c) const override {
+    return {c.graph().apply1("upsample_nearest_backward", {c.grad_output()}, c.attrs())};
+  }
+  double flops(const Graph&, const Node&) const override { return 0; }
+};
+
+class UpsampleNearestBackwardOp : public OpDef {
+ public:
+  const char* name() const override { return "upsample_nearest_backward"; }
+  std::vector<TensorType> infer(const InferContext& c) const override {
+    c.expect_inputs(1);
+    expect_nchw(c, c.shape(0));
+    int64_t f = c.attrs().i("factor");
+    const Shape& s = c.shape(0);
+    if (f < 1 || s[2] % f || s[3] % f) c.fail("a gradient whose H and W are multiples of the factor " + std::to_string(f));
+    return {{{s[0], s[1], s[2] / f, s[3] / f}, c.dtype(0)}};
+  }
+  void emit(EmitContext& c) const override {
+    const Shape& s = c.out().shape;
+    cl_kernel k = c.kernel("resample", "upsample_nearest_backward", c.dtype_options(c.out().dtype));
+    launch_planes(c, k, s,
+                  {KernelArg::i32(s[2]), KernelArg::i32(s[3]), KernelArg::i32(c.attrs().i("factor")),
+                   KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.out_buf())});
+  }
+  bool differentiable() const override { return false; }
+  double flops(const Graph& g, const Node& n) const override {
+    return static_cast<double>(numel(g.tensor(n.inputs[0]).shape));
+  }
+};
+
+// in -> out scale of PyTorch's area_pixel_compute_scale (align_corners=False).
+double resize_scale(int64_t in, int64_t out) { return static_cast<double>(in) / static_cast<double>(out); }
+
+std::vector<KernelArg> bilinear_args(const Shape& in, const Shape& out, DType t) {
+  return {KernelArg::i32(in[2]),
+          KernelArg::i32(in[3]),
+          KernelArg::i32(out[2]),
+          KernelArg::i32(out[3]),
+          KernelArg::real(resize_scale(in[2], out[2]), t),
+          KernelArg::real(resize_scale(in[3], out[3]), t)};
+}
+
+class ResizeBilinearOp : public OpDef {
+ public:
+  const char* name() const override { return "resize_bilinear"; }
+  std::vector<TensorType> infer(const InferContext& c) const override {
+    c.expect_inputs(1);
+    expect_nchw(c, c.shape(0));
+    int64_t h = c.attrs().i("height"), w = c.attrs().i("width");
+    if (h < 1 || w < 1) c.fail("a positive output size, got " + std::to_string(h) + "x" + std::to_string(w));
+    const Shape& s = c.shape(0);
+    return {{{s[0], s[1], h, w}, c.dtype(0)}};
+  }
+  void emit(EmitContext& c) const override {
+    DType t = c.in(0).dtype;
+    cl_kernel k = c.kernel("resample", "bilinear_forward", c.dtype_options(t));
+    auto args = bilinear_args(c.in(0).shape, c.out().shape, t);
+    args.push_back(KernelArg::buffer(c.in_buf(0)));
+    args.push_back(KernelArg::buffer(c.out_buf()));
+    launch_planes(c, k, c.out().shape, std::move(args));
+  }
+  std::vector<Tensor> gradient(GradContext& c) const override {
+    Attrs a = c.attrs();
+    a.set("in_shape", c.input(0).shape());
+    return {c.graph().apply1("resize_bilinear_backward", {c.grad_output()}, a)};
+  }
+  double flops(const Graph& g, const Node& n) const override {
+    return 11.0 * static_cast<double>(numel(g.tensor(n.outputs[0]).shape));
+  }
+  double bytes(const Graph& g, const Node& n) const override {
+    // Each output reads four taps (cached for upsampling) and writes once.
+    return static_cast<double>(g.tensor(n.inputs[0]).bytes() + g.tensor(n.outputs[0]).bytes());
+  }
+};
+
+class ResizeBilinearBackwardOp : public OpDef {
+ public:
+  const char* name() const override { return "resize_bilinear_backward"; }
+  std::vector<TensorType> infer(const InferContext& c) const override {
+    c.expect_inputs(1);
+    expect_nchw(c, c.shape(0));
+    const Shape& in = c.attrs().ints("in_shape");
+    const Shape& g = c.shape(0);
+    if (in.size() != 4 || g[0] != in[0] || g[1] != in[1] || g[2] != c.attrs().i("height") || g[3] != c.attrs().i("width"))
+      c.fail("a gradient of the resized shape of " + shape_str(in));
+    return {{in, c.dtype(0)}};
+  }
+  void emit(EmitContext& c) const override {
+    DType t = c.out().dtype;
+    cl_kernel k = c.kernel("resample", "bilinear_backward", c.dtype_options(t));
+    auto args = bilinear_args(c.out().shape, c.in(0).shape, t);
+    args.push_back(KernelArg::buffer(c.in_buf(0)));
+    args.push_back(KernelArg::buffer(c.out_buf()));
+    launch_planes(c, k, c.out().shape, std::move(args));
+  }
+  bool differentiable() const override { return false; }
+  double flops(const Graph& g, const Node& n) const override {
+    // Every output pixel is visited by the ~2x2 input pixels it reads (more
+    // candidates are scanned and rejected when upsampling).
+    return 8.0 * static_cast<double>(numel(g.tensor(n.inputs[0]).shape));
+  }
+};
+
+class CoordChannelsOp : public OpDef {
+ public:
+  const char* name() const override { return "coord_channels"; }
+  std::vector<TensorType> infer(const InferContext& c) const override {
+    c.expect_inputs(0);
+    int64_t n = c.attrs().i("n"), h = c.attrs().i("height"), w = c.attrs().i("width");
+    if (n < 1 || h < 1 || w < 1)
+      c.fail("positive N, H, W, got " + std::to_string(n) + ", " + std::to_string(h) + ", " + std::to_string(w));
+    return {{{n, 2, h, w}, static_cast<DType>(c.attrs().i("dtype"))}};
+  }
+  void emit(EmitContext& c) const override {
+    const Shape& s = c.out().shape;
+    cl_kernel k = c.kernel("resample", "coord_channels", c.dtype_options(c.out().dtype));
+    launch_planes(c, k, s, {KernelArg::i32(s[2]), KernelArg::i32(s[3]), KernelArg::buffer(c.out_buf())});
+  }
+  bool differentiable() const override { return false; }
+  double bytes(const Graph& g, const Node& n) const override {
+    return static_cast<double>(g.tensor(n.outputs[0]).bytes());
+  }
+};
+
+}  // namespace
+
+CLG_REGISTER_OP(new UpsampleNearestOp());
+CLG_REGISTER_OP(new UpsampleNearestBackwardOp());
+CLG_REGISTER_OP(new ResizeBilinearOp());
+CLG_REGISTER_OP(new ResizeBilinearBackwardOp());
+CLG_REGISTER_OP(new CoordChannelsOp());
+
+Tensor upsample_nearest(Tensor x, int factor) {
+  if (factor == 1) return x;
+  return x.graph().apply1("upsample_nearest", {x}, {{"factor", int64_t{factor}}});
+}
+
+Tensor resize_bilinear(Tensor x, int64_t height, int64_t width) {
+  if (x.rank() == 4 && x.dim(2) == height && x.dim(3) == width) return x;  // the identity at align_corners=False
+  return x.graph().apply1("resize_bilinear", {x}, {{"height", height}, {"width", width}});
+}
+
+Tensor coord_channels(Graph& g, int64_t n, int64_t height, int64_t width) {
+  return coord_channels(g, n, height, width, g.default_dtype());
+}
+
+Tensor coord_channels(Graph& g, int64_t n, int64_t height, int64_t width, DType dtype) {
+  return g.apply1("coord_channels", {},
+                  {{"n", n}, {"height", height}, {"width", width}, {"dtype", static_cast<int64_t>(dtype)}});
+}
+
+}  // namespace clg

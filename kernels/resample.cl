@@ -1,0 +1,105 @@
+// Spatial resampling of NCHW planes (nearest x f, bilinear resize with
+// align_corners=False) and the CoordConv coordinate channels. Launches are
+// 2-D: (pixel of a plane, plane index). Backward passes are gathers over the
+// output pixels that read each input pixel: no atomics.
+
+// One work-item per INPUT pixel writes its f x f output block: no division
+// maps an output pixel back to its source.
+__kernel void upsample_nearest_forward(const int H, const int W, const int f, __global const real* restrict x,
+                                       __global real* restrict y) {
+  const int iw = get_global_id(0), ih = get_global_id(1), plane = get_global_id(2);
+  if (iw >= W || ih >= H) return;
+  const int OW = W * f;
+  const real v = x[(size_t)plane * H * W + ih * W + iw];
+  __global real* yp = y + (size_t)plane * H * f * OW + (size_t)ih * f * OW + iw * f;
+  for (int a = 0; a < f; ++a)
+    for (int b = 0; b < f; ++b) yp[a * OW + b] = v;
+}
+
+__kernel void upsample_nearest_backward(const int H, const int W, const int f, __global const real* restrict g,
+                                        __global real* restrict dx) {
+  const int iw = get_global_id(0), ih = get_global_id(1), plane = get_global_id(2);
+  if (iw >= W || ih >= H) return;
+  const int i = ih * W + iw;
+  const int OW = W * f;
+  __global const real* gp = g + (size_t)plane * H * f * OW + (size_t)ih * f * OW + iw * f;
+  real acc = (real)0;
+  for (int a = 0; a < f; ++a)
+    for (int b = 0; b < f; ++b) acc += gp[a * OW + b];
+  dx[(size_t)plane * H * W + i] = acc;
+}
+
+// PyTorch's source index for align_corners=False: (o + 0.5) * in/out - 0.5,
+// negative values clamped to 0. The two taps are i0 and min(i0 + 1, n - 1).
+typedef struct {
+  int i0, i1;
+  real l;  // weight of i1; i0 gets 1 - l
+} taps;
+
+inline taps taps_of(const int o, const real scale, const int n) {
+  real src = ((real)o + (real)0.5) * scale - (real)0.5;
+  src = fmax(src, (real)0);
+  taps t;
+  t.i0 = min((int)src, n - 1);
+  t.i1 = min(t.i0 + 1, n - 1);
+  t.l = src - (real)t.i0;
+  return t;
+}
+
+// The weight output o gives input i (both taps may be i at the border).
+inline real tap_weight(const taps t, const int i) {
+  return (t.i0 == i ? (real)1 - t.l : (real)0) + (t.i1 == i ? t.l : (real)0);
+}
+
+__kernel void bilinear_forward(const int H, const int W, const int OH, const int OW, const real sh, const real sw,
+                               __global const real* restrict x, __global real* restrict y) {
+  const int ow = get_global_id(0), oh = get_global_id(1), plane = get_global_id(2);
+  if (ow >= OW || oh >= OH) return;
+  const int o = oh * OW + ow;
+  const taps th = taps_of(oh, sh, H), tw = taps_of(ow, sw, W);
+  __global const real* xp = x + (size_t)plane * H * W;
+  const real top = ((real)1 - tw.l) * xp[th.i0 * W + tw.i0] + tw.l * xp[th.i0 * W + tw.i1];
+  const real bot = ((real)1 - tw.l) * xp[th.i1 * W + tw.i0] + tw.l * xp[th.i1 * W + tw.i1];
+  y[(size_t)plane * OH * OW + o] = ((real)1 - th.l) * top + th.l * bot;
+}
+
+// A conservative range of outputs that can read input i: those with source
+// coordinate in [i - 1, i + 1), widened by one on each side so that rounding
+// cannot drop one; tap_weight() then decides exactly, with the same
+// arithmetic as the forward pass.
+inline int2 reader_range(const int i, const real scale, const int n_out) {
+  const real lo = ((real)i - (real)0.5) / scale - (real)0.5;
+  const real hi = ((real)i + (real)1.5) / scale - (real)0.5;
+  return (int2)(max((int)floor(lo) - 1, 0), min((int)ceil(hi) + 1, n_out - 1));
+}
+
+__kernel void bilinear_backward(const int H, const int W, const int OH, const int OW, const real sh, const real sw,
+                                __global const real* restrict g, __global real* restrict dx) {
+  const int iw = get_global_id(0), ih = get_global_id(1), plane = get_global_id(2);
+  if (iw >= W || ih >= H) return;
+  const int i = ih * W + iw;
+  const int2 rh = reader_range(ih, sh, OH), rw = reader_range(iw, sw, OW);
+  __global const real* gp = g + (size_t)plane * OH * OW;
+  real acc = (real)0;
+  for (int oh = rh.x; oh <= rh.y; ++oh) {
+    const real wy = tap_weight(taps_of(oh, sh, H), ih);
+    if (wy == (real)0) continue;
+    real row = (real)0;
+    for (int ow = rw.x; ow <= rw.y; ++ow) row += tap_weight(taps_of(ow, sw, W), iw) * gp[oh * OW + ow];
+    acc += wy * row;
+  }
+  dx[(size_t)plane * H * W + i] = acc;
+}
+
+// Channel 0: the row index, channel 1: the column index, each mapped
+// linearly onto [-1, 1] (a size-1 axis gives -1, as torch.linspace).
+__kernel void coord_channels(const int H, const int W, __global real* restrict y) {
+  const int w = get_global_id(0), h = get_global_id(1);
+  const int plane = get_global_id(2);  // n * 2 + channel
+  if (w >= W || h >= H) return;
+  const int o = h * W + w;
+  const int ch = plane & 1;
+  const int idx = ch ? w : h;
+  const int n = ch ? W : H;
+  y[(size_t)plane * H * W + o] = n > 1 ? (real)-1 + (real)(2 * idx) / (real)(n - 1) : (real)-1;
+}
