@@ -8,6 +8,7 @@
 
 #include "app/cli.h"
 #include "bench/bench.h"
+#include "bench/bench_losses.h"
 #include "graph/autodiff.h"
 #include "graph/dump.h"
 #include "graph/plan.h"
@@ -259,7 +260,8 @@ int cmd_bench(int argc, char** argv) {
   const char* usage =
       "usage: clgraph bench <kernel> [options]\n\nkernels:\n"
       "  gemm    matrix product: own tiled kernel and CLBlast, GFLOP/s and share of peak\n"
-      "  peak    the machine's measured fp32 FMA peak\n\n"
+      "  peak    the machine's measured fp32 FMA peak\n"
+      "  losses  warp, SSIM, photometric, smoothness forward/backward: GB/s vs measured bandwidth\n\n"
       "Run 'clgraph bench <kernel> --help' for its options.\n";
   if (argc < 1 || !std::strcmp(argv[0], "--help") || !std::strcmp(argv[0], "-h")) {
     std::fputs(usage, argc < 1 ? stderr : stdout);
@@ -268,6 +270,7 @@ int cmd_bench(int argc, char** argv) {
   std::string which = argv[0];
   if (which == "gemm") return clg::bench_gemm_main(argc, argv);
   if (which == "peak") return cmd_bench_peak(argc - 1, argv + 1);
+  if (which == "losses") return clg::bench::bench_losses_main(argc - 1, argv + 1);
   std::fprintf(stderr, "clgraph bench: unknown kernel '%s'\n%s", which.c_str(), usage);
   return 2;
 }

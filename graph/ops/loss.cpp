@@ -1,0 +1,435 @@
+// Self-supervised losses (spec 1.9-1.11, 2.6): kernels/loss.cl. The SSIM
+// family is fused (memory-bound, 16 instances per training step): the
+// forward reads each image once; the backward is two kernels, the gradient
+// with respect to the window means, then its gather through the reflected
+// pool, with the means' intermediate a planned graph tensor.
+#include "graph/ops/loss.h"
+
+#include <algorithm>
+
+#include "graph/op.h"
+#include "graph/ops.h"
+#include "graph/ops/geometry.h"
+#include "runtime/runtime.h"
+
+namespace clg {
+namespace {
+
+constexpr const char* kFamily = "loss";
+
+size_t group(EmitContext& c, cl_kernel k, size_t want = 64) { return std::min(want, c.max_work_group(k)); }
+size_t sz(int64_t v) { return static_cast<size_t>(v); }
+
+void expect_image_pair(const InferContext& c) {
+  const Shape &x = c.shape(0), &y = c.shape(1);
+  if (x.size() != 4) c.fail("images must be [N,C,H,W]");
+  if (x != y) c.fail("both images must have the same shape");
+  if (x[2] < 2 || x[3] < 2) c.fail("SSIM's reflection padding needs H, W >= 2");
+}
+
+// ---------------------------------------------------------------- SSIM and photometric error
+
+class SsimOp : public OpDef {
+ public:
+  const char* name() const override { return "ssim"; }
+  std::vector<TensorType> infer(const InferContext& c) const override {
+    c.expect_inputs(2);
+    c.expect_same_dtype();
+    expect_image_pair(c);
+    return {{c.shape(0), c.dtype(0)}};
+  }
+  void emit(EmitContext& c) const override {
+    const Shape& s = c.in(0).shape;
+    int64_t P = s[2] * s[3];
+    cl_kernel k = c.kernel(kFamily, "ssim_map", c.dtype_options(c.in(0).dtype));
+    c.launch(k, {sz(P), sz(s[0] * s[1])}, {group(c, k), 1},
+             {KernelArg::i32(P), KernelArg::i32(s[3]), KernelArg::i32(s[2]), KernelArg::buffer(c.in_buf(0)),
+              KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.out_buf())});
+  }
+  std::vector<Tensor> gradient(GradContext& c) const override {
+    Graph& g = c.graph();
+    Attrs a = {{"per_pixel", int64_t{0}}, {"scale", 1.0}, {"l1", 0.0}};
+    Tensor coef = g.apply1("ssim_grad_stats", {c.input(0), c.input(1), c.grad_output()}, a);
+    auto r = g.apply("ssim_grad_apply", {c.input(0), c.input(1), c.grad_output(), coef}, a);
+    return {r[0], r[1]};
+  }
+  double flops(const Graph& g, const Node& n) const override {
+    return 75.0 * static_cast<double>(numel(g.tensor(n.inputs[0]).shape));
+  }
+};
+
+class PhotometricOp : public OpDef {
+ public:
+  const char* name() const override { return "photometric_error"; }
+  std::vector<TensorType> infer(const InferContext& c) const override {
+    c.expect_inputs(2);
+    c.expect_same_dtype();
+    expect_image_pair(c);
+    double alpha = c.attrs().f("alpha");
+    if (alpha < 0 || alpha > 1) c.fail("alpha must be in [0, 1]");
+    const Shape& s = c.shape(0);
+    return {{{s[0], 1, s[2], s[3]}, c.dtype(0)}};
+  }
+  void emit(EmitContext& c) const override {
+    const Shape& s = c.in(0).shape;
+    DType t = c.in(0).dtype;
+    int64_t P = s[2] * s[3];
+    cl_kernel k = c.kernel(kFamily, "photometric_error", c.dtype_options(t));
+    c.launch(k, {sz(P), sz(s[0])}, {group(c, k), 1},
+             {KernelArg::i32(P), KernelArg::i32(s[3]), KernelArg::i32(s[2]), KernelArg::i32(s[1]),
+              KernelArg::real(c.attrs().f("alpha"), t), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)),
+              KernelArg::buffer(c.out_buf())});
+  }
+  std::vector<Tensor> gradient(GradContext& c) const override {
+    Graph& g = c.graph();
+    double alpha = c.attrs().f("alpha"), C = static_cast<double>(c.input(0).dim(1));
+    Attrs a = {{"per_pixel", int64_t{1}}, {"scale", alpha / C}, {"l1", (1 - alpha) / C}};
+    Tensor coef = g.apply1("ssim_grad_stats", {c.input(0), c.input(1), c.grad_output()}, a);
+    auto r = g.apply("ssim_grad_apply", {c.input(0), c.input(1), c.grad_output(), coef}, a);
+    return {r[0], r[1]};
+  }
+  double flops(const Graph& g, const Node& n) const override {
+    return 78.0 * static_cast<double>(numel(g.tensor(n.inputs[0]).shape));
+  }
+};
+
+void expect_ssim_grad_inputs(const InferContext& c, size_t n) {
+  c.expect_inputs(n);
+  const Shape &x = c.shape(0), &gs = c.shape(2);
+  bool per_pixel = c.attrs().i("per_pixel") != 0;
+  Shape want = x;
+  if (per_pixel) want[1] = 1;
+  if (x.size() != 4 || c.shape(1) != x || gs != want) c.fail("x, y [N,C,H,W] and a gradient " + shape_str(want));
+}
+
+class SsimGradStatsOp : public OpDef {
+ public:
+  const char* name() const override { return "ssim_grad_stats"; }
+  std::vector<TensorType> infer(const InferContext& c) const override {
+    expect_ssim_grad_inputs(c, 3);
+    Shape s = c.shape(0);
+    s.insert(s.begin(), 5);
+    return {{s, c.dtype(0)}};
+  }
+  void emit(EmitContext& c) const override {
+    const Shape& s = c.in(0).shape;
+    DType t = c.in(0).dtype;
+    int64_t P = s[2] * s[3], planes = s[0] * s[1];
+    cl_kernel k = c.kernel(kFamily, "ssim_grad_stats", c.dtype_options(t));
+    c.launch(k, {sz(P), sz(planes)}, {group(c, k), 1},
+             {KernelArg::i32(P), KernelArg::i32(s[3]), KernelArg::i32(s[2]), KernelArg::i32(s[1]),
+              KernelArg::i32(c.attrs().i("per_pixel")), KernelArg::real(c.attrs().f("scale"), t), KernelArg::i32(planes),
+              KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.in_buf(2)),
+              KernelArg::buffer(c.out_buf())});
+  }
+  bool differentiable() const override { return false; }
+  double flops(const Graph& g, const Node& n) const override {
+    return 100.0 * static_cast<double>(numel(g.tensor(n.inputs[0]).shape));
+  }
+};
+
+class SsimGradApplyOp : public OpDef {
+ public:
+  const char* name() const override { return "ssim_grad_apply"; }
+  std::vector<TensorType> infer(const InferContext& c) const override {
+    expect_ssim_grad_inputs(c, 4);
+    return {{c.shape(0), c.dtype(0)}, {c.shape(0), c.dtype(0)}};
+  }
+  void emit(EmitContext& c) const override {
+    const Shape& s = c.in(0).shape;
+    DType t = c.in(0).dtype;
+    int64_t P = s[2] * s[3], planes = s[0] * s[1];
+    cl_kernel k = c.kernel(kFamily, "ssim_grad_apply", c.dtype_options(t));
+    c.launch(k, {sz(P), sz(planes)}, {group(c, k), 1},
+             {KernelArg::i32(P), KernelArg::i32(s[3]), KernelArg::i32(s[2]), KernelArg::i32(s[1]),
+              KernelArg::i32(c.attrs().i("per_pixel")), KernelArg::real(c.attrs().f("l1"), t), KernelArg::i32(planes),
+              KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.in_buf(2)),
+              KernelArg::buffer(c.in_buf(3)), KernelArg::buffer(c.out_buf(0)), KernelArg::buffer(c.out_buf(1))});
+  }
+  bool differentiable() const override { return false; }
+  double flops(const Graph& g, const Node& n) const override {
+    return 60.0 * static_cast<double>(numel(g.tensor(n.inputs[0]).shape));
+  }
+};
+
+// ---------------------------------------------------------------- auto-mask minimum
+
+// Inputs: reprojection [, identity] [, counter], as flagged by the attrs.
+struct AutomaskInputs {
+  size_t identity = 0, counter = 0;  // 0: absent
+};
+AutomaskInputs automask_layout(const Attrs& a) {
+  AutomaskInputs l;
+  size_t next = 1;
+  if (a.i("has_identity")) l.identity = next++;
+  if (a.i("has_counter")) l.counter = next++;
+  return l;
+}
+
+void expect_automask_inputs(const InferContext& c, size_t extra) {
+  AutomaskInputs l = automask_layout(c.attrs());
+  size_t n = 1 + (l.identity ? 1 : 0) + (l.counter ? 1 : 0);
+  c.expect_inputs(n + extra);
+  const Shape& rp = c.shape(0);
+  if (rp.size() != 4 || rp[1] < 1) c.fail("reprojection errors must be [N,K,H,W] with K >= 1");
+  if (l.identity) {
+    const Shape& id = c.shape(l.identity);
+    if (id.size() != 4 || id[0] != rp[0] || id[2] != rp[2] || id[3] != rp[3])
+      c.fail("identity errors must be [N,K',H,W] with N, H, W of the reprojection errors");
+  }
+  if (l.counter && numel(c.shape(l.counter)) != 1) c.fail("the noise counter must hold one value");
+}
+
+std::vector<KernelArg> automask_args(EmitContext& c) {
+  AutomaskInputs l = automask_layout(c.attrs());
+  const Shape& rp = c.in(0).shape;
+  int64_t Ki = l.identity ? c.in(l.identity).shape[1] : 0;
+  DType t = c.in(0).dtype;
+  // Absent inputs are never read by the kernel; any bound buffer will do.
+  return {KernelArg::i32(rp[2] * rp[3]),
+          KernelArg::i32(Ki),
+          KernelArg::i32(rp[1]),
+          KernelArg::of(static_cast<cl_uint>(c.attrs().i("seed"))),
+          KernelArg::real(c.attrs().f("noise_std"), t),
+          KernelArg::i32(l.counter ? 1 : 0),
+          KernelArg::buffer(c.in_buf(l.identity)),
+          KernelArg::buffer(c.in_buf(0)),
+          KernelArg::buffer(c.in_buf(l.counter))};
+}
+
+class AutomaskMinOp : public OpDef {
+ public:
+  const char* name() const override { return "automask_min"; }
+  std::vector<TensorType> infer(const InferContext& c) const override {
+    expect_automask_inputs(c, 0);
+    const Shape& rp = c.shape(0);
+    Shape o = {rp[0], 1, rp[2], rp[3]};
+    return {{o, c.dtype(0)}, {o, c.dtype(0)}};
+  }
+  void emit(EmitContext& c) const override {
+    const Shape& rp = c.in(0).shape;
+    cl_kernel k = c.kernel(kFamily, "automask_min", c.dtype_options(c.in(0).dtype));
+    auto args = automask_args(c);
+    args.push_back(KernelArg::buffer(c.out_buf(0)));
+    args.push_back(KernelArg::buffer(c.out_buf(1)));
+    c.launch(k, {sz(rp[2] * rp[3]), sz(rp[0])}, {group(c, k), 1}, std::move(args));
+  }
+  std::vector<Tensor> gradient(GradContext& c) const override {
+    // The mask is piecewise constant: only the minimum carries a gradient.
+    Tensor g = c.grad_output(0);
+    if (!g.valid()) return std::vector<Tensor>(c.node().inputs.size());
+    std::vector<Tensor> ins;
+    for (size_t i = 0; i < c.node().inputs.size(); ++i) ins.push_back(c.input(i));
+    ins.push_back(g);
+    auto r = c.graph().apply("automask_min_grad", ins, c.attrs());
+    std::vector<Tensor> out(c.node().inputs.size());
+    AutomaskInputs l = automask_layout(c.attrs());
+    out[0] = r[1];
+    if (l.identity) out[l.identity] = r[0];
+    return out;
+  }
+  double flops(const Graph& g, const Node& n) const override {
+    double f = 0;
+    for (int id : n.inputs) f += static_cast<double>(numel(g.tensor(id).shape));
+    return f;
+  }
+};
+
+class AutomaskMinGradOp : public OpDef {
+ public:
+  const char* name() const override { return "automask_min_grad"; }
+  std::vector<TensorType> infer(const InferContext& c) const override {
+    expect_automask_inputs(c, 1);
+    AutomaskInputs l = automask_layout(c.attrs());
+    // Without identity terms output 0 is an empty placeholder.
+    Shape id = l.identity ? c.shape(l.identity) : Shape{1};
+    return {{id, c.dtype(0)}, {c.shape(0), c.dtype(0)}};
+  }
+  void emit(EmitContext& c) const override {
+    const Shape& rp = c.in(0).shape;
+    cl_kernel k = c.kernel(kFamily, "automask_min_grad", c.dtype_options(c.in(0).dtype));
+    auto args = automask_args(c);
+    args.push_back(KernelArg::buffer(c.in_buf(c.node().inputs.size() - 1)));
+    args.push_back(KernelArg::buffer(c.out_buf(0)));
+    args.push_back(KernelArg::buffer(c.out_buf(1)));
+    c.launch(k, {sz(rp[2] * rp[3]), sz(rp[0])}, {group(c, k), 1}, std::move(args));
+  }
+  bool differentiable() const override { return false; }
+};
+
+// ---------------------------------------------------------------- smoothness
+
+void expect_smoothness_inputs(const InferContext& c, size_t n) {
+  c.expect_inputs(n);
+  c.expect_same_dtype();
+  const Shape &d = c.shape(0), &im = c.shape(1);
+  if (d.size() != 4 || d[1] != 1) c.fail("disparity must be [N,1,H,W]");
+  if (im.size() != 4 || im[0] != d[0] || im[2] != d[2] || im[3] != d[3])
+    c.fail("image must be [N,C,H,W] with N, H, W of the disparity");
+}
+
+std::vector<KernelArg> smoothness_args(EmitContext& c) {
+  const Shape &d = c.in(0).shape, &im = c.in(1).shape;
+  DType t = c.in(0).dtype;
+  int64_t N = d[0], H = d[2], W = d[3];
+  // Each term is a mean over its own count; an axis of size 1 has no terms.
+  double sx = W > 1 ? 1.0 / static_cast<double>(N * H * (W - 1)) : 0.0;
+  double sy = H > 1 ? 1.0 / static_cast<double>(N * (H - 1) * W) : 0.0;
+  return {KernelArg::i32(H * W), KernelArg::i32(W), KernelArg::i32(H), KernelArg::i32(im[1]),
+          KernelArg::real(sx, t), KernelArg::real(sy, t)};
+}
+
+class SmoothnessMapOp : public OpDef {
+ public:
+  const char* name() const override { return "smoothness_map"; }
+  std::vector<TensorType> infer(const InferContext& c) const override {
+    expect_smoothness_inputs(c, 2);
+    return {{c.shape(0), c.dtype(0)}};
+  }
+  void emit(EmitContext& c) const override {
+    const Shape& d = c.in(0).shape;
+    cl_kernel k = c.kernel(kFamily, "smoothness_map", c.dtype_options(c.in(0).dtype));
+    auto args = smoothness_args(c);
+    for (size_t i = 0; i < 2; ++i) args.push_back(KernelArg::buffer(c.in_buf(i)));
+    args.push_back(KernelArg::buffer(c.out_buf()));
+    c.launch(k, {sz(d[2] * d[3]), sz(d[0])}, {group(c, k), 1}, std::move(args));
+  }
+  std::vector<Tensor> gradient(GradContext& c) const override {
+    std::vector<Tensor> ins = {c.input(0), c.input(1), c.grad_output()};
+    Tensor gd, gi;
+    if (c.needs_grad(0)) gd = c.graph().apply1("smoothness_grad_disp", ins);
+    if (c.needs_grad(1)) gi = c.graph().apply1("smoothness_grad_image", ins);
+    return {gd, gi};
+  }
+  double flops(const Graph& g, const Node& n) const override {
+    return 10.0 * static_cast<double>(numel(g.tensor(n.inputs[1]).shape));
+  }
+};
+
+class SmoothnessGradOp : public OpDef {
+ public:
+  SmoothnessGradOp(const char* name, bool image) : name_(name), image_(image) {}
+  const char* name() const override { return name_; }
+  std::vector<TensorType> infer(const InferContext& c) const override {
+    expect_smoothness_inputs(c, 3);
+    if (c.shape(2) != c.shape(0)) c.fail("gradient must have the disparity's shape");
+    return {{c.shape(image_ ? 1 : 0), c.dtype(0)}};
+  }
+  void emit(EmitContext& c) const override {
+    const Shape& d = c.in(0).shape;
+    cl_kernel k = c.kernel(kFamily, name_, c.dtype_options(c.in(0).dtype));
+    auto args = smoothness_args(c);
+    for (size_t i = 0; i < 3; ++i) args.push_back(KernelArg::buffer(c.in_buf(i)));
+    args.push_back(KernelArg::buffer(c.out_buf()));
+    c.launch(k, {sz(d[2] * d[3]), sz(d[0])}, {group(c, k), 1}, std::move(args));
+  }
+  bool differentiable() const override { return false; }
+
+ private:
+  const char* name_;
+  bool image_;
+};
+
+// ---------------------------------------------------------------- depth consistency
+
+class DepthConsistencyMapOp : public OpDef {
+ public:
+  const char* name() const override { return "depth_consistency_map"; }
+  std::vector<TensorType> infer(const InferContext& c) const override {
+    c.expect_inputs(3);
+    c.expect_same_dtype();
+    if (c.shape(1) != c.shape(0) || c.shape(2) != c.shape(0)) c.fail("z, sampled depth and mask must have one shape");
+    return {{c.shape(0), c.dtype(0)}};
+  }
+  void emit(EmitContext& c) const override {
+    int64_t n = numel(c.in(0).shape);
+    cl_kernel k = c.kernel(kFamily, "depth_consistency_map", c.dtype_options(c.in(0).dtype));
+    c.launch(k, {sz(n)}, {group(c, k)},
+             {KernelArg::i32(n), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)),
+              KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.out_buf())});
+  }
+  std::vector<Tensor> gradient(GradContext& c) const override {
+    auto r = c.graph().apply("depth_consistency_grad", {c.input(0), c.input(1), c.input(2), c.grad_output()});
+    return {r[0], r[1], Tensor()};
+  }
+  double flops(const Graph& g, const Node& n) const override {
+    return 5.0 * static_cast<double>(numel(g.tensor(n.inputs[0]).shape));
+  }
+};
+
+class DepthConsistencyGradOp : public OpDef {
+ public:
+  const char* name() const override { return "depth_consistency_grad"; }
+  std::vector<TensorType> infer(const InferContext& c) const override {
+    c.expect_inputs(4);
+    for (size_t i = 1; i < 4; ++i)
+      if (c.shape(i) != c.shape(0)) c.fail("all inputs must have one shape");
+    return {{c.shape(0), c.dtype(0)}, {c.shape(0), c.dtype(0)}};
+  }
+  void emit(EmitContext& c) const override {
+    int64_t n = numel(c.in(0).shape);
+    cl_kernel k = c.kernel(kFamily, "depth_consistency_grad", c.dtype_options(c.in(0).dtype));
+    c.launch(k, {sz(n)}, {group(c, k)},
+             {KernelArg::i32(n), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)),
+              KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.in_buf(3)), KernelArg::buffer(c.out_buf(0)),
+              KernelArg::buffer(c.out_buf(1))});
+  }
+  bool differentiable() const override { return false; }
+};
+
+}  // namespace
+
+CLG_REGISTER_OP(new SsimOp());
+CLG_REGISTER_OP(new PhotometricOp());
+CLG_REGISTER_OP(new SsimGradStatsOp());
+CLG_REGISTER_OP(new SsimGradApplyOp());
+CLG_REGISTER_OP(new AutomaskMinOp());
+CLG_REGISTER_OP(new AutomaskMinGradOp());
+CLG_REGISTER_OP(new SmoothnessMapOp());
+CLG_REGISTER_OP(new SmoothnessGradOp("smoothness_grad_disp", false));
+CLG_REGISTER_OP(new SmoothnessGradOp("smoothness_grad_image", true));
+CLG_REGISTER_OP(new DepthConsistencyMapOp());
+CLG_REGISTER_OP(new DepthConsistencyGradOp());
+
+Tensor ssim(Tensor x, Tensor y) { return x.graph().apply1("ssim", {x, y}); }
+
+Tensor photometric_error(Tensor pred, Tensor target, double alpha) {
+  return pred.graph().apply1("photometric_error", {pred, target}, {{"alpha", alpha}});
+}
+
+MinReprojection min_reprojection(Tensor identity, Tensor reprojection, const AutomaskOptions& opts) {
+  std::vector<Tensor> ins = {reprojection};
+  if (identity.valid()) ins.push_back(identity);
+  if (opts.counter.valid()) ins.push_back(opts.counter);
+  Attrs a = {{"has_identity", static_cast<int64_t>(identity.valid())},
+             {"has_counter", static_cast<int64_t>(opts.counter.valid())},
+             {"seed", static_cast<int64_t>(opts.seed)},
+             {"noise_std", opts.noise_std}};
+  auto r = reprojection.graph().apply("automask_min", ins, a);
+  return {r[0], r[1]};
+}
+
+Tensor edge_aware_smoothness(Tensor disp, Tensor image) {
+  Tensor norm = div(disp, add_scalar(mean(disp, {2, 3}, true), 1e-7));
+  return sum(disp.graph().apply1("smoothness_map", {norm, image}));
+}
+
+Tensor depth_consistency_map(Tensor z, Tensor sampled, Tensor mask) {
+  return z.graph().apply1("depth_consistency_map", {z, sampled, mask});
+}
+
+DepthConsistency depth_consistency(Tensor depth_target, Tensor depth_source, Tensor K, Tensor inv_K, Tensor T,
+                                   const DepthConsistencyOptions& opts) {
+  if (depth_target.shape() != depth_source.shape())
+    throw GraphError("depth_consistency: target depth " + shape_str(depth_target.shape()) + " and source depth " +
+                     shape_str(depth_source.shape()) + " must have one shape");
+  int64_t H = depth_target.dim(2), W = depth_target.dim(3);
+  Projection pr = project_with_depth(backproject(depth_target, inv_K), K, T, H, W);
+  Tensor valid = inside_image_mask(pr.coords, H, W, opts.require_positive_z ? pr.depth : Tensor());
+  Tensor sampled = bilinear_sample(depth_source, pr.coords);
+  Tensor map = depth_consistency_map(pr.depth, sampled, valid);
+  Tensor count = maximum(sum(valid), full(depth_target.graph(), {1}, 1.0, depth_target.dtype()));
+  return {div(sum(map), count), valid, map};
+}
+
+}  // namespace clg

@@ -1,0 +1,329 @@
+// Self-supervised losses (spec 1.9-1.11, 2.6): SSIM and the photometric
+// error, the per-pixel minimum with the auto-mask, edge-aware smoothness and
+// the depth-consistency term. Images are N x C x H x W; per-pixel kernels run
+// over (pixel, image or plane) so that PoCL vectorises along the pixels.
+
+#define SSIM_C1 ((real)0.0001)
+#define SSIM_C2 ((real)0.0009)
+
+// Reflection padding by one (ReflectionPad2d(1)): -1 -> 1, n -> n-2.
+inline int reflect1(const int i, const int n) { return i < 0 ? -i : (i >= n ? 2 * n - 2 - i : i); }
+
+// The five 3x3 window means around (x, y): mu_x, mu_y, E[x^2], E[y^2], E[xy].
+inline void ssim_stats(__global const real* X, __global const real* Y, const int x, const int y, const int H,
+                       const int W, real* s) {
+  real mx = 0, my = 0, xx = 0, yy = 0, xy = 0;
+  for (int dy = -1; dy <= 1; ++dy) {
+    const int r = reflect1(y + dy, H) * W;
+    for (int dx = -1; dx <= 1; ++dx) {
+      const int i = r + reflect1(x + dx, W);
+      const real a = X[i], b = Y[i];
+      mx += a;
+      my += b;
+      xx += a * a;
+      yy += b * b;
+      xy += a * b;
+    }
+  }
+  const real k = (real)1 / (real)9;
+  s[0] = mx * k;
+  s[1] = my * k;
+  s[2] = xx * k;
+  s[3] = yy * k;
+  s[4] = xy * k;
+}
+
+// clamp((1 - SSIM) / 2, 0, 1) and, when grad is given, d/d(stats) scaled by
+// g (zero where the clamp is active, as torch.clamp's backward).
+inline real ssim_loss(const real* s, const real g, real* grad) {
+  const real mx = s[0], my = s[1];
+  const real sx = s[2] - mx * mx, sy = s[3] - my * my, sxy = s[4] - mx * my;
+  const real A1 = (real)2 * mx * my + SSIM_C1, A2 = (real)2 * sxy + SSIM_C2;
+  const real B1 = mx * mx + my * my + SSIM_C1, B2 = sx + sy + SSIM_C2;
+  const real num = A1 * A2, den = B1 * B2;
+  const real v = ((real)1 - num / den) * (real)0.5;
+  if (grad) {
+    const bool pass = v >= (real)0 && v <= (real)1;
+    const real dn = pass ? -g * (real)0.5 / den : (real)0;
+    const real dd = pass ? g * (real)0.5 * num / (den * den) : (real)0;
+    grad[0] = dn * (real)2 * my * (A2 - A1) + dd * (real)2 * mx * (B2 - B1);
+    grad[1] = dn * (real)2 * mx * (A2 - A1) + dd * (real)2 * my * (B2 - B1);
+    grad[2] = dd * B1;
+    grad[3] = dd * B1;
+    grad[4] = dn * (real)2 * A1;
+  }
+  return fmin(fmax(v, (real)0), (real)1);
+}
+
+// Per channel: out [N,C,H,W].
+__kernel void ssim_map(const int P, const int W, const int H, __global const real* restrict X,
+                       __global const real* restrict Y, __global real* restrict out) {
+  const int p = get_global_id(0), plane = get_global_id(1);
+  if (p >= P) return;
+  real s[5];
+  ssim_stats(X + plane * P, Y + plane * P, p % W, p / W, H, W, s);
+  out[plane * P + p] = ssim_loss(s, (real)0, 0);
+}
+
+// alpha mean_c(SSIM) + (1 - alpha) mean_c |x - y|: out [N,1,H,W].
+__kernel void photometric_error(const int P, const int W, const int H, const int C, const real alpha,
+                                __global const real* restrict X, __global const real* restrict Y,
+                                __global real* restrict out) {
+  const int p = get_global_id(0), n = get_global_id(1);
+  if (p >= P) return;
+  real ss = 0, l1 = 0;
+  for (int c = 0; c < C; ++c) {
+    __global const real* x = X + (n * C + c) * P;
+    __global const real* y = Y + (n * C + c) * P;
+    real s[5];
+    ssim_stats(x, y, p % W, p / W, H, W, s);
+    ss += ssim_loss(s, (real)0, 0);
+    l1 += fabs(x[p] - y[p]);
+  }
+  out[n * P + p] = (alpha * ss + ((real)1 - alpha) * l1) / (real)C;
+}
+
+// Backward pass 1: the gradient with respect to the five window means of
+// every pixel, divided by 9 (the pool), written as 5 planes of [N*C*H*W].
+// g_per_pixel: g is [N,1,H,W] shared by the C channels (photometric error),
+// else [N,C,H,W]. scale multiplies g (alpha / C for the photometric error).
+__kernel void ssim_grad_stats(const int P, const int W, const int H, const int C, const int g_per_pixel,
+                              const real scale, const int planes, __global const real* restrict X, __global const real* restrict Y,
+                              __global const real* restrict G, __global real* restrict coef) {
+  const int p = get_global_id(0), plane = get_global_id(1);
+  if (p >= P) return;
+  real s[5], d[5];
+  ssim_stats(X + plane * P, Y + plane * P, p % W, p / W, H, W, s);
+  const real g = (g_per_pixel ? G[(plane / C) * P + p] : G[plane * P + p]) * scale;
+  ssim_loss(s, g, d);
+  const int NCP = planes * P;
+  const real k = (real)1 / (real)9;
+  for (int j = 0; j < 5; ++j) coef[j * NCP + plane * P + p] = d[j] * k;
+}
+
+// How many taps of the reflected 3-window centred at p read index q.
+inline int reflect_taps(const int p, const int q, const int n) {
+  return (reflect1(p - 1, n) == q) + (p == q) + (reflect1(p + 1, n) == q);
+}
+
+// Backward pass 2: the transpose of the reflected pool, gathered: a pixel q
+// receives from the windows (at most 3 x 3 centres) that read it, counting
+// reflected taps twice. Then the chain rule through the window means, and
+// the L1 term's sign(x - y).
+__kernel void ssim_grad_apply(const int P, const int W, const int H, const int C, const int g_per_pixel,
+                              const real l1_scale, const int planes, __global const real* restrict X,
+                              __global const real* restrict Y, __global const real* restrict G,
+                              __global const real* restrict coef, __global real* restrict GX,
+                              __global real* restrict GY) {
+  const int q = get_global_id(0), plane = get_global_id(1);
+  if (q >= P) return;
+  const int NCP = planes * P;
+  const int qx = q % W, qy = q / W;
+  real S[5] = {0, 0, 0, 0, 0};
+  for (int py = max(qy - 1, 0); py <= min(qy + 1, H - 1); ++py) {
+    const int wy = reflect_taps(py, qy, H);
+    if (!wy) continue;
+    for (int px = max(qx - 1, 0); px <= min(qx + 1, W - 1); ++px) {
+      const int w = wy * reflect_taps(px, qx, W);
+      if (!w) continue;
+      const int i = plane * P + py * W + px;
+      for (int j = 0; j < 5; ++j) S[j] += (real)w * coef[j * NCP + i];
+    }
+  }
+  const int i = plane * P + q;
+  const real x = X[i], y = Y[i];
+  real gx = S[0] + (real)2 * x * S[2] + y * S[4];
+  real gy = S[1] + (real)2 * y * S[3] + x * S[4];
+  if (l1_scale != (real)0) {
+    const real g = g_per_pixel ? G[(plane / C) * P + q] : G[i];
+    const real d = x - y;
+    const real sg = d > (real)0 ? (real)1 : (d < (real)0 ? (real)-1 : (real)0);
+    gx += l1_scale * g * sg;
+    gy -= l1_scale * g * sg;
+  }
+  GX[i] = gx;
+  GY[i] = gy;
+}
+
+// ---------------------------------------------------------------- auto-mask minimum
+
+// murmur3's finaliser: a full-avalanche 32-bit mix.
+inline uint mix32(uint h) {
+  h ^= h >> 16;
+  h *= 0x85ebca6bu;
+  h ^= h >> 13;
+  h *= 0xc2b2ae35u;
+  h ^= h >> 16;
+  return h;
+}
+
+// N(0,1) for element `index` of the run keyed by (seed, counter): two
+// hashed uniforms through Box-Muller. Stateless, so the backward pass
+// regenerates exactly the noise of the forward pass.
+inline real gauss_noise(const uint seed, const uint counter, const uint index) {
+  const uint base = mix32(seed ^ mix32(counter + 0x9e3779b9u));
+  const uint h1 = mix32(base ^ (index * 2u + 1u));
+  const uint h2 = mix32(base ^ (index * 2u + 2u));
+  const real u1 = ((real)(h1 >> 8) + (real)1) * (real)(1.0 / 16777216.0);  // (0, 1]
+  const real u2 = (real)(h2 >> 8) * (real)(1.0 / 16777216.0);              // [0, 1)
+  return sqrt((real)-2 * log(u1)) * cos((real)6.283185307179586 * u2);
+}
+
+// Index of the smallest candidate (first on ties): identity terms (with the
+// noise) first, then the reprojection terms, as Monodepth2 concatenates them.
+inline int automask_argmin(const int P, const int p, const int n, const int Ki, const int Kr,
+                           __global const real* ID, __global const real* RP, const uint seed, const uint counter,
+                           const real noise_std, real* best_value) {
+  int best = -1;
+  real bv = (real)0;
+  for (int k = 0; k < Ki; ++k) {
+    const int i = (n * Ki + k) * P + p;
+    real v = ID[i];
+    if (noise_std != (real)0) v += noise_std * gauss_noise(seed, counter, (uint)i);
+    if (best < 0 || v < bv) {
+      best = k;
+      bv = v;
+    }
+  }
+  for (int k = 0; k < Kr; ++k) {
+    const real v = RP[(n * Kr + k) * P + p];
+    if (best < 0 || v < bv) {
+      best = Ki + k;
+      bv = v;
+    }
+  }
+  *best_value = bv;
+  return best;
+}
+
+inline uint counter_value(const int has_counter, __global const real* CNT) {
+  return has_counter ? (uint)(long)CNT[0] : 0u;
+}
+
+__kernel void automask_min(const int P, const int Ki, const int Kr, const uint seed, const real noise_std,
+                           const int has_counter, __global const real* restrict ID, __global const real* restrict RP,
+                           __global const real* restrict CNT, __global real* restrict out,
+                           __global real* restrict mask) {
+  const int p = get_global_id(0), n = get_global_id(1);
+  if (p >= P) return;
+  real v;
+  const int k = automask_argmin(P, p, n, Ki, Kr, ID, RP, seed, counter_value(has_counter, CNT), noise_std, &v);
+  out[n * P + p] = v;
+  mask[n * P + p] = k >= Ki ? (real)1 : (real)0;
+}
+
+__kernel void automask_min_grad(const int P, const int Ki, const int Kr, const uint seed, const real noise_std,
+                                const int has_counter, __global const real* restrict ID,
+                                __global const real* restrict RP, __global const real* restrict CNT,
+                                __global const real* restrict G, __global real* restrict GID,
+                                __global real* restrict GRP) {
+  const int p = get_global_id(0), n = get_global_id(1);
+  if (p >= P) return;
+  real v;
+  const int k = automask_argmin(P, p, n, Ki, Kr, ID, RP, seed, counter_value(has_counter, CNT), noise_std, &v);
+  const real g = G[n * P + p];
+  for (int j = 0; j < Ki; ++j) GID[(n * Ki + j) * P + p] = j == k ? g : (real)0;
+  for (int j = 0; j < Kr; ++j) GRP[(n * Kr + j) * P + p] = Ki + j == k ? g : (real)0;
+}
+
+// ---------------------------------------------------------------- edge-aware smoothness
+
+// exp(-mean_c |I(a) - I(b)|) for two pixel offsets of image n.
+inline real edge_weight(__global const real* I, const int C, const int P, const int a, const int b) {
+  real s = 0;
+  for (int c = 0; c < C; ++c) s += fabs(I[c * P + a] - I[c * P + b]);
+  return exp(-s / (real)C);
+}
+
+inline real sgn(const real d) { return d > (real)0 ? (real)1 : (d < (real)0 ? (real)-1 : (real)0); }
+
+// Per pixel: sx |d(x) - d(x+1)| e_x + sy |d(y) - d(y+1)| e_y, where sx, sy
+// are 1 / (number of terms), so the sum over all pixels is
+// mean(g_x) + mean(g_y).
+__kernel void smoothness_map(const int P, const int W, const int H, const int C, const real sx, const real sy,
+                             __global const real* restrict D, __global const real* restrict I,
+                             __global real* restrict out) {
+  const int p = get_global_id(0), n = get_global_id(1);
+  if (p >= P) return;
+  const int x = p % W, y = p / W;
+  __global const real* d = D + n * P;
+  __global const real* im = I + n * C * P;
+  real v = 0;
+  if (x + 1 < W) v += sx * fabs(d[p] - d[p + 1]) * edge_weight(im, C, P, p, p + 1);
+  if (y + 1 < H) v += sy * fabs(d[p] - d[p + W]) * edge_weight(im, C, P, p, p + W);
+  out[n * P + p] = v;
+}
+
+// Gather form: pixel q is in the x term of q and q-1 and the y term of q and
+// q-W.
+__kernel void smoothness_grad_disp(const int P, const int W, const int H, const int C, const real sx, const real sy,
+                                   __global const real* restrict D, __global const real* restrict I,
+                                   __global const real* restrict G, __global real* restrict GD) {
+  const int q = get_global_id(0), n = get_global_id(1);
+  if (q >= P) return;
+  const int x = q % W, y = q / W;
+  __global const real* d = D + n * P;
+  __global const real* im = I + n * C * P;
+  __global const real* g = G + n * P;
+  real s = 0;
+  if (x + 1 < W) s += sx * g[q] * edge_weight(im, C, P, q, q + 1) * sgn(d[q] - d[q + 1]);
+  if (x > 0) s -= sx * g[q - 1] * edge_weight(im, C, P, q - 1, q) * sgn(d[q - 1] - d[q]);
+  if (y + 1 < H) s += sy * g[q] * edge_weight(im, C, P, q, q + W) * sgn(d[q] - d[q + W]);
+  if (y > 0) s -= sy * g[q - W] * edge_weight(im, C, P, q - W, q) * sgn(d[q - W] - d[q]);
+  GD[n * P + q] = s;
+}
+
+// d/dI of t = s |dd| exp(-mean_c |I(a) - I(b)|): -t/C sgn(I(a) - I(b)) at a, the
+// opposite at b.
+__kernel void smoothness_grad_image(const int P, const int W, const int H, const int C, const real sx,
+                                    const real sy, __global const real* restrict D, __global const real* restrict I,
+                                    __global const real* restrict G, __global real* restrict GI) {
+  const int q = get_global_id(0), n = get_global_id(1);
+  if (q >= P) return;
+  const int x = q % W, y = q / W;
+  __global const real* d = D + n * P;
+  __global const real* im = I + n * C * P;
+  __global const real* g = G + n * P;
+  const real invC = (real)1 / (real)C;
+  real tr = 0, tl = 0, td = 0, tu = 0;  // terms with the right, left, lower, upper neighbour
+  if (x + 1 < W) tr = sx * g[q] * fabs(d[q] - d[q + 1]) * edge_weight(im, C, P, q, q + 1) * invC;
+  if (x > 0) tl = sx * g[q - 1] * fabs(d[q - 1] - d[q]) * edge_weight(im, C, P, q - 1, q) * invC;
+  if (y + 1 < H) td = sy * g[q] * fabs(d[q] - d[q + W]) * edge_weight(im, C, P, q, q + W) * invC;
+  if (y > 0) tu = sy * g[q - W] * fabs(d[q - W] - d[q]) * edge_weight(im, C, P, q - W, q) * invC;
+  for (int c = 0; c < C; ++c) {
+    __global const real* ic = im + c * P;
+    real s = 0;
+    if (x + 1 < W) s -= tr * sgn(ic[q] - ic[q + 1]);
+    if (x > 0) s += tl * sgn(ic[q - 1] - ic[q]);
+    if (y + 1 < H) s -= td * sgn(ic[q] - ic[q + W]);
+    if (y > 0) s += tu * sgn(ic[q - W] - ic[q]);
+    GI[(n * C + c) * P + q] = s;
+  }
+}
+
+// ---------------------------------------------------------------- depth consistency
+
+// mask |z - s| / (z + s), exactly 0 (not NaN) where the mask is 0.
+__kernel void depth_consistency_map(const int n, __global const real* restrict Z, __global const real* restrict S,
+                                    __global const real* restrict M, __global real* restrict out) {
+  const int i = get_global_id(0);
+  if (i >= n) return;
+  const real z = Z[i], s = S[i];
+  out[i] = M[i] > (real)0 ? M[i] * fabs(z - s) / (z + s) : (real)0;
+}
+
+__kernel void depth_consistency_grad(const int n, __global const real* restrict Z, __global const real* restrict S,
+                                     __global const real* restrict M, __global const real* restrict G,
+                                     __global real* restrict GZ, __global real* restrict GS) {
+  const int i = get_global_id(0);
+  if (i >= n) return;
+  if (!(M[i] > (real)0)) {
+    GZ[i] = (real)0;
+    GS[i] = (real)0;
+    return;
+  }
+  const real z = Z[i], s = S[i], r = z - s, inv = (real)1 / (z + s);
+  const real f = fabs(r) * inv * inv, sg = sgn(r) * inv, g = G[i] * M[i];
+  GZ[i] = g * (sg - f);
+  GS[i] = g * (-sg - f);
+}

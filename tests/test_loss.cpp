@@ -1,0 +1,419 @@
+// Loss ops (graph/ops/loss.h) against plain C++ references on odd,
+// non-square, batched shapes; gradients by central differences in double;
+// float against double.
+#include "graph/ops/loss.h"
+
+#include <cmath>
+#include <cstdint>
+
+#include "graph/ops/geometry.h"
+#include "op_test_util.h"
+
+namespace clg::test {
+namespace {
+
+// expect_gradients_match one input at a time, the others held as constants
+// with the values the harness would give them: the harness reads the
+// analytic gradient of input i > 0 only after the finite-difference runs of
+// the earlier inputs, whose last run left input i-1 at x0 - eps, so a
+// gradient that depends on another input would be stale by O(eps).
+void check_gradients(const BuildFn& build, const std::vector<InputSpec>& inputs, const GradCheckOptions& opts = {}) {
+  for (size_t i = 0; i < inputs.size(); ++i) {
+    SCOPED_TRACE("gradient with respect to input " + std::to_string(i));
+    GradCheckOptions o = opts;
+    o.seed = opts.seed + i;
+    expect_gradients_match(
+        [&](Graph& g, const std::vector<Tensor>& in) {
+          std::vector<Tensor> all;
+          for (size_t j = 0; j < inputs.size(); ++j)
+            all.push_back(j == i ? in[0]
+                                 : g.constant("held_input" + std::to_string(j), inputs[j].shape,
+                                              random_values(numel(inputs[j].shape), inputs[j].lo, inputs[j].hi,
+                                                            opts.seed + j)));
+          return build(g, all);
+        },
+        {inputs[i]}, o);
+  }
+}
+
+int reflect(int i, int n) { return i < 0 ? -i : (i >= n ? 2 * n - 2 - i : i); }
+
+// Monodepth2's SSIM module, per plane: ReflectionPad2d(1), AvgPool2d(3, 1).
+std::vector<double> ssim_ref(const std::vector<double>& x, const std::vector<double>& y, int planes, int H, int W) {
+  std::vector<double> out(x.size());
+  const double C1 = 0.01 * 0.01, C2 = 0.03 * 0.03;
+  for (int p = 0; p < planes; ++p)
+    for (int r = 0; r < H; ++r)
+      for (int c = 0; c < W; ++c) {
+        double mx = 0, my = 0, xx = 0, yy = 0, xy = 0;
+        for (int dr = -1; dr <= 1; ++dr)
+          for (int dc = -1; dc <= 1; ++dc) {
+            size_t i = static_cast<size_t>((p * H + reflect(r + dr, H)) * W + reflect(c + dc, W));
+            mx += x[i] / 9;
+            my += y[i] / 9;
+            xx += x[i] * x[i] / 9;
+            yy += y[i] * y[i] / 9;
+            xy += x[i] * y[i] / 9;
+          }
+        double sx = xx - mx * mx, sy = yy - my * my, sxy = xy - mx * my;
+        double n = (2 * mx * my + C1) * (2 * sxy + C2), d = (mx * mx + my * my + C1) * (sx + sy + C2);
+        out[static_cast<size_t>((p * H + r) * W + c)] = std::min(std::max((1 - n / d) / 2, 0.0), 1.0);
+      }
+  return out;
+}
+
+TEST(Loss, SsimMatchesReference) {
+  CLG_REQUIRE_FP64();
+  for (Shape s : {Shape{2, 3, 5, 7}, Shape{1, 2, 9, 4}, Shape{3, 1, 2, 3}}) {
+    auto x = random_values(numel(s), 0, 1, 1), y = random_values(numel(s), 0, 1, 2);
+    for (size_t i = 0; i < x.size(); i += 3) y[i] = x[i] + 0.05 * y[i];  // partly similar images
+    auto out = run_op(DType::F64, [](Graph&, const std::vector<Tensor>& in) { return ssim(in[0], in[1]); }, {s, s}, {x, y});
+    auto ref = ssim_ref(x, y, static_cast<int>(s[0] * s[1]), static_cast<int>(s[2]), static_cast<int>(s[3]));
+    ASSERT_EQ(out.size(), ref.size());
+    for (size_t i = 0; i < ref.size(); ++i) ASSERT_NEAR(out[i], ref[i], 1e-12) << shape_str(s) << " at " << i;
+  }
+}
+
+TEST(Loss, SsimGradients) {
+  auto f = [](Graph&, const std::vector<Tensor>& in) { return ssim(in[0], in[1]); };
+  // 2 x 3 exercises both reflections of every index; 5 x 7 the interior.
+  for (Shape s : {Shape{2, 3, 5, 7}, Shape{1, 1, 2, 3}, Shape{1, 2, 4, 2}})
+    check_gradients(f, {{s, 0, 1}, {s, 0, 1}}, {1e-6, 1e-5, 1e-8, 64, 7});
+  expect_f32_matches_f64(f, {{{2, 3, 17, 23}, 0, 1}, {{2, 3, 17, 23}, 0, 1}}, 1e-5);
+}
+
+// The clamp cannot bind for real inputs (SSIM lies in [-1, 1]); the ends of
+// the range are checked instead: identical images give 0 (to rounding) with a zero
+// gradient (the maximum of SSIM), opposite ones the largest values.
+TEST(Loss, SsimAtIdenticalAndOppositeImages) {
+  CLG_REQUIRE_FP64();
+  Graph g(DType::F64);
+  Tensor x = g.input("x", {1, 1, 3, 4}), y = g.input("y", {1, 1, 3, 4});
+  Tensor out = ssim(x, y);
+  auto gr = backward(sum(out), {x, y});
+  StateStore store(runtime());
+  Executable exe(runtime(), g, store, {{out, gr[x], gr[y]}});
+  auto a = random_values(12, 0, 1, 5);
+  exe.set_input(x, a);
+  exe.set_input(y, a);
+  exe.run();
+  for (double v : exe.read(out)) EXPECT_NEAR(v, 0.0, 1e-15);
+  for (double v : exe.read(gr[x])) EXPECT_NEAR(v, 0.0, 1e-12);
+  for (double v : exe.read(gr[y])) EXPECT_NEAR(v, 0.0, 1e-12);
+  std::vector<double> c = {1, 0, 1, 0, 0, 1, 0, 1, 1, 0, 1, 0}, d(12);
+  for (int i = 0; i < 12; ++i) d[i] = 1 - c[i];
+  exe.set_input(x, c);
+  exe.set_input(y, d);
+  exe.run();
+  auto o = exe.read(out);
+  auto ref = ssim_ref(c, d, 1, 3, 4);
+  for (int i = 0; i < 12; ++i) {
+    EXPECT_NEAR(o[i], ref[i], 1e-12);
+    EXPECT_GT(o[i], 0.5);
+    EXPECT_LE(o[i], 1.0);
+  }
+}
+
+TEST(Loss, PhotometricErrorMatchesReference) {
+  CLG_REQUIRE_FP64();
+  const Shape s = {2, 3, 6, 11};
+  auto x = random_values(numel(s), 0, 1, 3), y = random_values(numel(s), 0, 1, 4);
+  auto out = run_op(DType::F64, [](Graph&, const std::vector<Tensor>& in) { return photometric_error(in[0], in[1]); }, {s, s}, {x, y});
+  auto ss = ssim_ref(x, y, 6, 6, 11);
+  ASSERT_EQ(out.size(), size_t(2 * 66));
+  for (int n = 0; n < 2; ++n)
+    for (int p = 0; p < 66; ++p) {
+      double a = 0, l1 = 0;
+      for (int c = 0; c < 3; ++c) {
+        size_t i = static_cast<size_t>((n * 3 + c) * 66 + p);
+        a += ss[i] / 3;
+        l1 += std::fabs(x[i] - y[i]) / 3;
+      }
+      EXPECT_NEAR(out[n * 66 + p], 0.85 * a + 0.15 * l1, 1e-12);
+    }
+  auto f = [](Graph&, const std::vector<Tensor>& in) { return photometric_error(in[0], in[1]); };
+  check_gradients(f, {{s, 0, 1}, {s, 0, 1}}, {1e-6, 1e-5, 1e-8, 64, 7});
+  check_gradients([](Graph&, const std::vector<Tensor>& in) { return photometric_error(in[0], in[1], 0.3); },
+                  {{{1, 2, 3, 2}, 0, 1}, {{1, 2, 3, 2}, 0, 1}}, {1e-6, 1e-5, 1e-8, 64, 7});
+  expect_f32_matches_f64(f, {{{2, 3, 33, 41}, 0, 1}, {{2, 3, 33, 41}, 0, 1}}, 1e-5);
+}
+
+// ---------------------------------------------------------------- auto-mask minimum
+
+uint32_t mix32(uint32_t h) {
+  h ^= h >> 16;
+  h *= 0x85ebca6bu;
+  h ^= h >> 13;
+  h *= 0xc2b2ae35u;
+  h ^= h >> 16;
+  return h;
+}
+// The kernel's noise, in double.
+double gauss_ref(uint32_t seed, uint32_t counter, uint32_t index) {
+  uint32_t base = mix32(seed ^ mix32(counter + 0x9e3779b9u));
+  uint32_t h1 = mix32(base ^ (index * 2u + 1u)), h2 = mix32(base ^ (index * 2u + 2u));
+  double u1 = (double(h1 >> 8) + 1) / 16777216.0, u2 = double(h2 >> 8) / 16777216.0;
+  return std::sqrt(-2 * std::log(u1)) * std::cos(6.283185307179586 * u2);
+}
+
+struct AutomaskRef {
+  std::vector<double> min, mask;
+  std::vector<int> arg;
+};
+AutomaskRef automask_ref(const std::vector<double>& id, const std::vector<double>& rp, int N, int Ki, int Kr, int P,
+                         double std_, uint32_t seed, uint32_t counter) {
+  AutomaskRef r;
+  for (int n = 0; n < N; ++n)
+    for (int p = 0; p < P; ++p) {
+      int best = -1;
+      double bv = 0;
+      for (int k = 0; k < Ki + Kr; ++k) {
+        double v;
+        if (k < Ki) {
+          int i = (n * Ki + k) * P + p;
+          v = id[i] + (std_ != 0 ? std_ * gauss_ref(seed, counter, uint32_t(i)) : 0);
+        } else {
+          v = rp[(n * Kr + k - Ki) * P + p];
+        }
+        if (best < 0 || v < bv) best = k, bv = v;
+      }
+      r.min.push_back(bv);
+      r.mask.push_back(best >= Ki ? 1 : 0);
+      r.arg.push_back(best);
+    }
+  return r;
+}
+
+TEST(Loss, NoiseIsStandardNormal) {
+  // The reference noise itself: mean 0, variance 1 over many draws.
+  double s = 0, s2 = 0;
+  const int n = 200000;
+  for (int i = 0; i < n; ++i) {
+    double z = gauss_ref(3, 0, uint32_t(i));
+    s += z;
+    s2 += z * z;
+  }
+  EXPECT_NEAR(s / n, 0.0, 0.01);
+  EXPECT_NEAR(s2 / n, 1.0, 0.01);
+}
+
+TEST(Loss, MinReprojectionMatchesReference) {
+  CLG_REQUIRE_FP64();
+  const int N = 2, Ki = 2, Kr = 2, H = 5, W = 7, P = H * W;
+  auto id = random_values(N * Ki * P, 0, 1, 5), rp = random_values(N * Kr * P, 0, 1, 6);
+  // Exact ties between an identity and a reprojection term at a few pixels.
+  for (int p = 0; p < 6; ++p) rp[p] = id[p];
+  for (double std_ : {0.0, 1e-5, 0.3}) {
+    for (int counter : {-1, 0, 17}) {
+      auto build = [&](Graph& g, const std::vector<Tensor>& in, bool mask) {
+        AutomaskOptions o;
+        o.noise_std = std_;
+        o.seed = 1234;
+        if (counter >= 0) o.counter = g.constant("counter", {1}, {double(counter)});
+        auto r = min_reprojection(in[0], in[1], o);
+        return mask ? r.mask : r.min;
+      };
+      auto mn = run_op(DType::F64, [&](Graph& g, const std::vector<Tensor>& in) { return build(g, in, false); },
+                       {{N, Ki, H, W}, {N, Kr, H, W}}, {id, rp});
+      auto mk = run_op(DType::F64, [&](Graph& g, const std::vector<Tensor>& in) { return build(g, in, true); },
+                       {{N, Ki, H, W}, {N, Kr, H, W}}, {id, rp});
+      auto ref = automask_ref(id, rp, N, Ki, Kr, P, std_, 1234, counter < 0 ? 0u : uint32_t(counter));
+      for (int i = 0; i < N * P; ++i) {
+        ASSERT_NEAR(mn[i], ref.min[i], 1e-12) << "std " << std_ << " counter " << counter << " at " << i;
+        ASSERT_EQ(mk[i], ref.mask[i]) << "std " << std_ << " counter " << counter << " at " << i;
+      }
+      if (std_ == 0)  // ties go to the first candidate: an identity term
+        for (int p = 0; p < 6; ++p) EXPECT_EQ(mk[p], 0.0) << p;
+    }
+  }
+  // The counter changes the noise; the same counter reproduces it.
+  auto r0 = automask_ref(id, rp, N, Ki, Kr, P, 0.3, 1234, 0), r1 = automask_ref(id, rp, N, Ki, Kr, P, 0.3, 1234, 1);
+  EXPECT_NE(r0.min, r1.min);
+  // Without identity terms: a plain minimum, every pixel masked in.
+  auto plain = run_op(DType::F64, [&](Graph&, const std::vector<Tensor>& in) { return min_reprojection({}, in[0]).min; },
+                      {{N, Kr, H, W}}, {rp});
+  for (int n = 0; n < N; ++n)
+    for (int p = 0; p < P; ++p) EXPECT_EQ(plain[n * P + p], std::min(rp[(n * 2) * P + p], rp[(n * 2 + 1) * P + p]));
+}
+
+TEST(Loss, MinReprojectionGradientGoesToTheWinner) {
+  CLG_REQUIRE_FP64();
+  const int N = 2, Ki = 2, Kr = 2, P = 3 * 4;
+  Graph g(DType::F64);
+  Tensor id = g.input("id", {N, Ki, 3, 4}), rp = g.input("rp", {N, Kr, 3, 4});
+  AutomaskOptions o;
+  o.seed = 99;
+  auto r = min_reprojection(id, rp, o);
+  auto w = random_values(N * P, -1, 1, 7);
+  auto gr = backward(sum(mul(r.min, g.constant("w", {N, 1, 3, 4}, w))), {id, rp});
+  StateStore store(runtime());
+  Executable exe(runtime(), g, store, {{r.min, gr[id], gr[rp]}});
+  auto a = random_values(N * Ki * P, 0, 1, 8), b = random_values(N * Kr * P, 0, 1, 9);
+  b[1] = a[1];  // a tie between identity 0 and reprojection 0 at pixel 1 (broken by the noise)
+  b[2] = b[P + 2] = -1;  // a tie between the two reprojection terms: the first wins
+  exe.set_input(id, a);
+  exe.set_input(rp, b);
+  exe.run();
+  auto ref = automask_ref(a, b, N, Ki, Kr, P, 1e-5, 99, 0);
+  auto gi = exe.read(gr[id]), gp = exe.read(gr[rp]);
+  for (int n = 0; n < N; ++n)
+    for (int p = 0; p < P; ++p) {
+      int k = ref.arg[n * P + p];
+      for (int j = 0; j < Ki; ++j) EXPECT_EQ(gi[(n * Ki + j) * P + p], j == k ? w[n * P + p] : 0.0);
+      for (int j = 0; j < Kr; ++j) EXPECT_EQ(gp[(n * Kr + j) * P + p], Ki + j == k ? w[n * P + p] : 0.0);
+    }
+  EXPECT_EQ(ref.arg[2], Ki);
+  // And by finite differences, away from ties.
+  check_gradients([](Graph&, const std::vector<Tensor>& in) { return min_reprojection(in[0], in[1]).min; },
+                  {{{2, 2, 3, 5}, 0, 1}, {{2, 3, 3, 5}, 0, 1}});
+  expect_f32_matches_f64([](Graph&, const std::vector<Tensor>& in) { return min_reprojection(in[0], in[1]).min; },
+                         {{{2, 2, 13, 17}, 0, 1}, {{2, 2, 13, 17}, 0, 1}}, 1e-6);
+}
+
+// ---------------------------------------------------------------- smoothness
+
+double smoothness_ref(const std::vector<double>& d, const std::vector<double>& im, int N, int C, int H, int W) {
+  double gx = 0, gy = 0;
+  for (int n = 0; n < N; ++n) {
+    double m = 0;
+    for (int p = 0; p < H * W; ++p) m += d[n * H * W + p] / (H * W);
+    auto dn = [&](int r, int c) { return d[(n * H + r) * W + c] / (m + 1e-7); };
+    auto edge = [&](int r0, int c0, int r1, int c1) {
+      double s = 0;
+      for (int c = 0; c < C; ++c) s += std::fabs(im[((n * C + c) * H + r0) * W + c0] - im[((n * C + c) * H + r1) * W + c1]);
+      return std::exp(-s / C);
+    };
+    for (int r = 0; r < H; ++r)
+      for (int c = 0; c + 1 < W; ++c) gx += std::fabs(dn(r, c) - dn(r, c + 1)) * edge(r, c, r, c + 1);
+    for (int r = 0; r + 1 < H; ++r)
+      for (int c = 0; c < W; ++c) gy += std::fabs(dn(r, c) - dn(r + 1, c)) * edge(r, c, r + 1, c);
+  }
+  return gx / (N * H * (W - 1)) + gy / (N * (H - 1) * W);
+}
+
+TEST(Loss, SmoothnessMatchesReference) {
+  CLG_REQUIRE_FP64();
+  struct Case {
+    int N, C, H, W;
+  };
+  for (Case c : {Case{2, 3, 5, 7}, Case{3, 1, 4, 9}, Case{1, 3, 8, 10}}) {
+    Shape ds = {c.N, 1, c.H, c.W}, is = {c.N, c.C, c.H, c.W};
+    auto d = random_values(numel(ds), 0.01, 1, 10), im = random_values(numel(is), 0, 1, 11);
+    auto out = run_op(DType::F64, [](Graph&, const std::vector<Tensor>& in) { return edge_aware_smoothness(in[0], in[1]); },
+                      {ds, is}, {d, im});
+    ASSERT_EQ(out.size(), 1u);
+    EXPECT_NEAR(out[0], smoothness_ref(d, im, c.N, c.C, c.H, c.W), 1e-12);
+    check_gradients([](Graph&, const std::vector<Tensor>& in) { return edge_aware_smoothness(in[0], in[1]); },
+                    {{ds, 0.01, 1}, {is, 0, 1}}, {1e-6, 1e-5, 1e-9, 48, 7});
+  }
+  expect_f32_matches_f64([](Graph&, const std::vector<Tensor>& in) { return edge_aware_smoothness(in[0], in[1]); },
+                         {{{2, 1, 32, 40}, 0.01, 1}, {{2, 3, 32, 40}, 0, 1}}, 1e-5);
+}
+
+// ---------------------------------------------------------------- depth consistency
+
+TEST(Loss, DepthConsistencyMapAndMask) {
+  CLG_REQUIRE_FP64();
+  const Shape s = {2, 1, 3, 5};
+  auto z = random_values(30, 0.5, 3, 12), d = random_values(30, 0.5, 3, 13), m = random_values(30, 0, 1, 14);
+  for (auto& v : m) v = v > 0.4 ? 1 : 0;
+  z[0] = -d[0];  // z + s = 0 where masked out must still give 0, not NaN
+  m[0] = 0;
+  auto out = run_op(DType::F64, [](Graph&, const std::vector<Tensor>& in) { return depth_consistency_map(in[0], in[1], in[2]); },
+                    {s, s, s}, {z, d, m});
+  for (int i = 0; i < 30; ++i) EXPECT_NEAR(out[i], m[i] ? std::fabs(z[i] - d[i]) / (z[i] + d[i]) : 0.0, 1e-14) << i;
+  auto f = [&](Graph& g, const std::vector<Tensor>& in) { return depth_consistency_map(in[0], in[1], g.constant("m", s, m)); };
+  check_gradients(f, {{s, 0.5, 3}, {s, 0.5, 3}});
+}
+
+TEST(Loss, DepthConsistencyWholeChain) {
+  CLG_REQUIRE_FP64();
+  const int N = 2, H = 6, W = 9;
+  const Shape ds = {N, 1, H, W}, vs = {N, 1, 3};
+  std::vector<double> K = {8, 0, 4.3, 0, 0, 7.5, 2.6, 0, 0, 0, 1, 0, 0, 0, 0, 1};
+  std::vector<double> iK = {1 / 8.0, 0, -4.3 / 8, 0, 0, 1 / 7.5, -2.6 / 7.5, 0, 0, 0, 1, 0, 0, 0, 0, 1};
+  std::vector<double> Kb, iKb;
+  for (int n = 0; n < N; ++n) Kb.insert(Kb.end(), K.begin(), K.end()), iKb.insert(iKb.end(), iK.begin(), iK.end());
+  auto loss_of = [&](bool positive_z) {
+    return [&, positive_z](Graph& g, const std::vector<Tensor>& in) {
+      Tensor T = transformation_from_parameters(in[2], in[3], false);
+      DepthConsistencyOptions o;
+      o.require_positive_z = positive_z;
+      return depth_consistency(in[0], in[1], g.constant("K", {N, 4, 4}, Kb), g.constant("iK", {N, 4, 4}, iKb), T, o).loss;
+    };
+  };
+  // Reference: the same chain on the host.
+  auto dt = random_values(N * H * W, 1, 3, 20), dsrc = random_values(N * H * W, 1, 3, 21);
+  auto v = random_values(6, -0.1, 0.1, 22), t = random_values(6, -0.5, 0.5, 23);
+  auto got = run_op(DType::F64, loss_of(false), {ds, ds, vs, vs}, {dt, dsrc, v, t});
+  double sum = 0, count = 0;
+  for (int n = 0; n < N; ++n) {
+    double th = std::sqrt(v[n * 3] * v[n * 3] + v[n * 3 + 1] * v[n * 3 + 1] + v[n * 3 + 2] * v[n * 3 + 2]), s = th + 1e-7;
+    double a[3] = {v[n * 3] / s, v[n * 3 + 1] / s, v[n * 3 + 2] / s}, ca = std::cos(th), sa = std::sin(th), C = 1 - ca;
+    double R[9] = {a[0] * a[0] * C + ca,        a[0] * a[1] * C - a[2] * sa, a[0] * a[2] * C + a[1] * sa,
+                   a[1] * a[0] * C + a[2] * sa, a[1] * a[1] * C + ca,        a[1] * a[2] * C - a[0] * sa,
+                   a[2] * a[0] * C - a[1] * sa, a[2] * a[1] * C + a[0] * sa, a[2] * a[2] * C + ca};
+    for (int p = 0; p < H * W; ++p) {
+      double D = dt[n * H * W + p], X[3] = {D * (p % W - 4.3) / 8, D * (p / W - 2.6) / 7.5, D}, Y[3];
+      for (int i = 0; i < 3; ++i) Y[i] = R[i * 3] * X[0] + R[i * 3 + 1] * X[1] + R[i * 3 + 2] * X[2] + t[n * 3 + i];
+      double u = (8 * Y[0] + 4.3 * Y[2]) / (Y[2] + 1e-7), w = (7.5 * Y[1] + 2.6 * Y[2]) / (Y[2] + 1e-7);
+      if (!(u >= 0 && u <= W - 1 && w >= 0 && w <= H - 1)) continue;
+      int x0 = int(std::floor(u)), y0 = int(std::floor(w)), x1 = std::min(x0 + 1, W - 1), y1 = std::min(y0 + 1, H - 1);
+      double fx = u - x0, fy = w - y0;
+      auto S = [&](int r, int c) { return dsrc[n * H * W + r * W + c]; };
+      double sd = (1 - fy) * ((1 - fx) * S(y0, x0) + fx * S(y0, x1)) + fy * ((1 - fx) * S(y1, x0) + fx * S(y1, x1));
+      sum += std::fabs(Y[2] - sd) / (Y[2] + sd);
+      count += 1;
+    }
+  }
+  ASSERT_GT(count, 10);
+  ASSERT_LT(count, N * H * W) << "some pixels must project outside for the mask to matter";
+  EXPECT_NEAR(got[0], sum / count, 1e-12);
+  check_gradients(loss_of(false), {{ds, 1, 3}, {ds, 1, 3}, {vs, -0.1, 0.1}, {vs, -0.5, 0.5}}, {1e-6, 1e-5, 1e-9, 48, 7});
+  check_gradients(loss_of(true), {{ds, 1, 3}, {ds, 1, 3}, {vs, -0.1, 0.1}, {vs, -0.5, 0.5}}, {1e-6, 1e-5, 1e-9, 48, 7});
+  expect_f32_matches_f64(loss_of(false), {{ds, 1, 3}, {ds, 1, 3}, {vs, -0.1, 0.1}, {vs, -0.5, 0.5}}, 1e-4);
+}
+
+// The whole photometric objective of one scale: warp, photometric error,
+// identity terms, per-pixel minimum with the auto-mask, plus smoothness.
+TEST(Loss, ScaleLossGradientThroughEverything) {
+  const int N = 2, C = 3, H = 6, W = 8;
+  const Shape ds = {N, 1, H, W}, vs = {N, 1, 3};
+  std::vector<double> K = {7, 0, 3.6, 0, 0, 6.5, 2.4, 0, 0, 0, 1, 0, 0, 0, 0, 1};
+  std::vector<double> iK = {1 / 7.0, 0, -3.6 / 7, 0, 0, 1 / 6.5, -2.4 / 6.5, 0, 0, 0, 1, 0, 0, 0, 0, 1};
+  std::vector<double> Kb, iKb;
+  for (int n = 0; n < N; ++n) Kb.insert(Kb.end(), K.begin(), K.end()), iKb.insert(iKb.end(), iK.begin(), iK.end());
+  auto tgt = random_values(N * C * H * W, 0, 1, 30), sm = random_values(N * C * H * W, 0, 1, 31),
+       sp = random_values(N * C * H * W, 0, 1, 32);
+  auto build = [&](Graph& g, const std::vector<Tensor>& in) {
+    Tensor Kt = g.constant("K", {N, 4, 4}, Kb), iKt = g.constant("iK", {N, 4, 4}, iKb);
+    Tensor I0 = g.constant("I0", {N, C, H, W}, tgt), Im = g.constant("Im", {N, C, H, W}, sm),
+           Ip = g.constant("Ip", {N, C, H, W}, sp);
+    Tensor depth = disp_to_depth(in[0], 0.1, 10).depth;
+    Tensor Tm = transformation_from_parameters(in[1], in[2], true), Tp = transformation_from_parameters(in[1], in[2], false);
+    Tensor rep = concat({photometric_error(warp(Im, depth, Kt, iKt, Tm), I0), photometric_error(warp(Ip, depth, Kt, iKt, Tp), I0)}, 1);
+    Tensor idn = concat({photometric_error(Im, I0), photometric_error(Ip, I0)}, 1);
+    Tensor l = mean(min_reprojection(idn, rep).min);
+    return add(l, mul_scalar(edge_aware_smoothness(in[0], I0), 1e-3));
+  };
+  check_gradients(build, {{ds, 0.05, 0.3}, {vs, -0.1, 0.1}, {vs, -0.3, 0.3}}, {1e-6, 1e-4, 1e-9, 48, 7});
+}
+
+TEST(Loss, ErrorsNameTheOpAndShapes) {
+  Graph g;
+  try {
+    ssim(g.input("a", {2, 3, 4, 5}), g.input("b", {2, 3, 4, 6}));
+    FAIL() << "mismatched images were accepted";
+  } catch (const GraphError& e) {
+    std::string m = e.what();
+    EXPECT_NE(m.find("ssim"), std::string::npos) << m;
+    EXPECT_NE(m.find("[2,3,4,6]"), std::string::npos) << m;
+  }
+  EXPECT_THROW(ssim(g.input("c", {1, 1, 1, 5}), g.input("d", {1, 1, 1, 5})), GraphError);
+  EXPECT_THROW(min_reprojection(g.input("e", {2, 2, 4, 5}), g.input("f", {2, 2, 4, 6})), GraphError);
+  EXPECT_THROW(edge_aware_smoothness(g.input("h", {2, 2, 4, 5}), g.input("i", {2, 3, 4, 5})), GraphError);
+  EXPECT_THROW(photometric_error(g.input("j", {2, 3, 4, 5}), g.input("k", {2, 3, 4, 5}), 1.5), GraphError);
+}
+
+}  // namespace
+}  // namespace clg::test
