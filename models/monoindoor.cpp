@@ -201,24 +201,38 @@ DepthPrediction predict_depth(const MonoIndoorNets& nets, Tensor color_aug, bool
   return p;
 }
 
-namespace {
-
-struct PoseCall {
-  const MonoIndoorNets& nets;
-  Tensor coords;  // [N,2,H,W] or invalid
+std::vector<Tensor> pose_chain(const MonoIndoorNets& nets, Tensor target_aug, Tensor source_aug, bool source_before,
+                               Tensor depth_t, Tensor K, Tensor inv_K, bool training) {
+  Graph& g = target_aug.graph();
+  const auto& cfg = nets.cfg;
+  Tensor coords = cfg.coord_encoding ? coord_channels(g, target_aug.dim(0), target_aug.dim(2), target_aug.dim(3)) : Tensor();
   // The pose encoder on an ordered pair, then a decoder; returns [N,4,4].
-  Tensor operator()(Tensor first, Tensor second, const PoseDecoder& decoder, bool invert, bool training) const {
-    Graph& g = first.graph();
+  auto pose = [&](Tensor first, Tensor second, const PoseDecoder& decoder, bool invert) {
     Graph::Scope s(g, "pose");
     Tensor x = normalise(concat({first, second}, 1));
     if (coords.valid()) x = concat({x, coords}, 1);
     std::vector<Tensor> feats = nets.pose_encoder(x, training);
     auto out = decoder(feats[4]);
     return transformation_from_parameters(out.axisangle, out.translation, invert);
+  };
+  // Spec 1.3: pairs are always in temporal order; an earlier source's pose is inverted.
+  Tensor t0 = source_before ? pose(source_aug, target_aug, nets.pose, true) : pose(target_aug, source_aug, nets.pose, false);
+  std::vector<Tensor> chain = {t0};
+  if (cfg.residual_pose) {
+    Tensor total = t0, step_pose = t0, view = source_aug;
+    for (int k = 0; k < cfg.residual_iterations; ++k) {
+      Graph::Scope rs(g, "residual" + std::to_string(k + 1));
+      view = warp(view, depth_t, K, inv_K, step_pose);
+      if (cfg.detach_virtual_views) view = detach(view);
+      // Spec 2.8: the residual pair is [target, virtual view]; its pose is used as is.
+      Tensor delta = pose(target_aug, view, nets.pose_residual, false);
+      total = compose(total, delta);
+      chain.push_back(total);
+      step_pose = delta;
+    }
   }
-};
-
-}  // namespace
+  return chain;
+}
 
 MonoIndoorStep build_monoindoor_step(Graph& g, const MonoIndoorNets& nets, const MonoIndoorInputs& in) {
   const auto& cfg = nets.cfg;
@@ -227,31 +241,13 @@ MonoIndoorStep build_monoindoor_step(Graph& g, const MonoIndoorNets& nets, const
   st.target = predict_depth(nets, in.color_aug[0], training, cfg.num_scales);
   Tensor depth_t = st.target.depth[0];
 
-  PoseCall pose{nets, cfg.coord_encoding ? coord_channels(g, cfg.batch, cfg.height, cfg.width) : Tensor()};
-  // Every candidate pose used by the loss, per source: T_0 (T_0 dT_1) ... T_final.
+  // Every candidate pose used by the loss, per source: T_0, T_0 dT_1, ..., T_final.
   std::array<std::vector<Tensor>, 2> chain;
   for (int s = 0; s < 2; ++s) {
-    size_t f = static_cast<size_t>(s + 1);
-    bool before = s == 0;  // frame -1
-    // Spec 1.3: pairs are always in temporal order; frame -1's pose is inverted.
-    Tensor t0 = before ? pose(in.color_aug[f], in.color_aug[0], nets.pose, true, training)
-                       : pose(in.color_aug[0], in.color_aug[f], nets.pose, false, training);
-    st.initial_pose[static_cast<size_t>(s)] = t0;
-    Tensor total = t0, view = in.color_aug[f];
-    chain[static_cast<size_t>(s)].push_back(t0);
-    if (cfg.residual_pose) {
-      Tensor step_pose = t0;
-      for (int k = 0; k < cfg.residual_iterations; ++k) {
-        Graph::Scope rs(g, "residual" + std::to_string(k + 1));
-        view = warp(view, depth_t, in.K, in.inv_K, step_pose);
-        if (cfg.detach_virtual_views) view = detach(view);
-        Tensor delta = pose(in.color_aug[0], view, nets.pose_residual, false, training);
-        total = compose(total, delta);
-        chain[static_cast<size_t>(s)].push_back(total);
-        step_pose = delta;
-      }
-    }
-    st.pose[static_cast<size_t>(s)] = total;
+    chain[static_cast<size_t>(s)] =
+        pose_chain(nets, in.color_aug[0], in.color_aug[static_cast<size_t>(s + 1)], s == 0, depth_t, in.K, in.inv_K, training);
+    st.initial_pose[static_cast<size_t>(s)] = chain[static_cast<size_t>(s)].front();
+    st.pose[static_cast<size_t>(s)] = chain[static_cast<size_t>(s)].back();
   }
 
   // Depth of the sources (spec 2.6), one depth-network call per frame.

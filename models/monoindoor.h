@@ -82,6 +82,13 @@ struct DepthPrediction {
 // The depth network (+ scale network) on one image batch.
 DepthPrediction predict_depth(const MonoIndoorNets& nets, Tensor color_aug, bool training, int num_scales);
 
+// The poses of an ordered pair (target, source), target-to-source (X_src =
+// T X_tgt), as used by the loss: {T_0, T_0 dT_1, ..., T_final}; one entry
+// without residual pose. depth_t [N,1,H,W] is the target's full-resolution
+// depth (for the virtual views of the residual stages).
+std::vector<Tensor> pose_chain(const MonoIndoorNets& nets, Tensor target_aug, Tensor source_aug, bool source_before,
+                               Tensor depth_t, Tensor K, Tensor inv_K, bool training);
+
 struct MonoIndoorStep {
   DepthPrediction target;
   std::array<Tensor, 2> pose;           // final target-to-source transforms [N,4,4] for -1 and +1

@@ -1,0 +1,73 @@
+#pragma once
+// The embedded default dataset: a procedurally textured room with furniture
+// boxes, seen by a hand-held camera, rendered by a CPU ray caster with exact
+// z-depth and camera-to-world poses. Needs no files; deterministic by seed.
+//
+// Coordinates follow the camera convention: x right, y down, z forward; the
+// world uses the same axes (floor at larger y).
+#include <Eigen/Core>
+#include <cstdint>
+#include <opencv2/core.hpp>
+#include <vector>
+
+#include "train/dataset.h"
+
+namespace clg::data {
+
+class SyntheticScene {
+ public:
+  struct Box {
+    Eigen::Vector3d lo, hi;
+    int material;
+  };
+  struct Hit {
+    double t = 0;  // along the (unnormalised) ray direction
+    Eigen::Vector3d point, normal;
+    int material = -1;
+  };
+
+  explicit SyntheticScene(uint64_t seed);
+
+  const Eigen::Vector3d& room_lo() const { return room_lo_; }
+  const Eigen::Vector3d& room_hi() const { return room_hi_; }
+  const std::vector<Box>& furniture() const { return boxes_; }
+  void add_box(const Box& b) { boxes_.push_back(b); }
+  void clear_furniture() { boxes_.clear(); }
+
+  // Nearest surface along o + t d (t > 0); the ray starts inside the room.
+  Hit intersect(const Eigen::Vector3d& o, const Eigen::Vector3d& d) const;
+  // Albedo times a view-independent (Lambertian) shading, RGB in [0, 1];
+  // footprint (metres of surface per pixel) band-limits the texture.
+  Eigen::Vector3f shade(const Hit& h, double footprint = 0.0) const;
+
+  // Renders RGB8 (CV_8UC3, RGB) and z-depth in metres (CV_32F) for pixel
+  // coordinates u = 0..W-1 (no +0.5 offset, as spec 1.1). Colour is averaged
+  // over supersample^2 rays around the pixel; depth is that of the centre ray.
+  void render(const Eigen::Matrix4d& cam_to_world, const Eigen::Matrix3d& K, int height, int width, int supersample,
+              int threads, cv::Mat* rgb, cv::Mat* depth) const;
+
+  // A smooth hand-held loop around the room: yaw follows the walk plus sway,
+  // with pitch and roll wobble, staying clear of the furniture.
+  std::vector<Eigen::Matrix4d> camera_path(int frames, uint64_t seed) const;
+
+  static Eigen::Matrix3d default_intrinsics(int height, int width);
+
+ private:
+  Eigen::Vector3f albedo(int material, const Eigen::Vector3d& p, const Eigen::Vector3d& n, double footprint) const;
+
+  Eigen::Vector3d room_lo_, room_hi_;
+  std::vector<Box> boxes_;
+  struct Material {
+    int pattern;
+    Eigen::Vector3f c0, c1;
+    double scale;
+    uint32_t salt;
+  };
+  std::vector<Material> materials_;
+  Eigen::Vector3d light_;
+};
+
+// The synthetic room as a Sequence (frames in memory, GT depth and poses).
+Sequence make_synthetic_sequence(const SyntheticOptions& o);
+
+}  // namespace clg::data
