@@ -9,6 +9,8 @@
 #include "app/cli.h"
 #include "bench/bench.h"
 #include "bench/bench_losses.h"
+#include "bench/bench_conv.h"
+#include "train/synthetic_scene.h"
 #include "graph/autodiff.h"
 #include "graph/dump.h"
 #include "graph/plan.h"
@@ -17,6 +19,16 @@
 #include "runtime/cl_error.h"
 #include "runtime/runtime.h"
 #include "train/demo.h"
+#include "train/evaluate.h"
+#include "train/eval_io.h"
+#include "train/predictor.h"
+#include "train/trainer.h"
+#include "graph/safetensors.h"
+#include <csignal>
+#include <filesystem>
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+#include <opencv2/videoio.hpp>
 #include "train/optimizer.h"
 
 namespace {
@@ -28,9 +40,11 @@ const char* kUsage =
     "usage: clgraph <command> [options]\n\n"
     "commands:\n"
     "  devices   list OpenCL devices and their limits\n"
-    "  train     train a network (today: the engine demo MLP) and print the falling loss\n"
+    "  train     train MonoIndoor++ (default: on the embedded synthetic room), or the engine demo\n"
+    "  eval      depth and pose metrics of trained weights against ground truth\n"
+    "  infer     depth maps (16-bit PNG, colour PNG, .npy, PLY) from images, folders or videos\n"
     "  dump      write a graph as DOT (for dot -Tsvg) or JSON\n"
-    "  bench     kernel benchmarks (gemm, peak)\n\n"
+    "  bench     kernel benchmarks (gemm, conv, losses, peak)\n\n"
     "Run 'clgraph <command> --help' for the options of a command.\n"
     "Environment: CLGRAPH_DEVICE (device index or name), CLGRAPH_CACHE_DIR (kernel binary cache).\n";
 
@@ -82,8 +96,8 @@ int cmd_devices(int argc, char** argv) {
   return 0;
 }
 
-int cmd_train(int argc, char** argv) {
-  Args a("train",
+int cmd_train_demo(int argc, char** argv) {
+  Args a("train --demo",
          "Trains the engine demo: an MLP (2-64-64-1, tanh) regressing sin(1.5x)cos(1.5y) with Adam on the device.",
          {{"device", "SEL", "device index or name substring", ""},
           {"steps", "N", "training steps", "300"},
@@ -92,7 +106,8 @@ int cmd_train(int argc, char** argv) {
           {"lr", "X", "Adam learning rate", "0.01"},
           {"seed", "N", "seed of weights and data", "1"},
           {"profile", "", "print a per-kernel time table at the end", ""},
-          {"json", "", "print the result as JSON", ""}});
+          {"json", "", "print the result as JSON", ""},
+          {"demo", "", "(selects this demo)", ""}});
   if (!a.parse(argc, argv)) return 0;
   clg::RuntimeOptions ro;
   ro.device = a.str("device");
@@ -125,6 +140,292 @@ int cmd_train(int argc, char** argv) {
                 r.compile_seconds);
   }
   if (ro.profile) std::fputs(rt.profiler().table().c_str(), stdout);
+  return 0;
+}
+
+
+void on_sigint(int) { clg::g_stop_training = true; }
+
+std::vector<clg::cli::Option> model_switches() {
+  return {{"monodepth2", "", "every MonoIndoor++ switch off: exactly Monodepth2", ""},
+          {"residual-pose", "on|off", "residual pose module", "on"},
+          {"residual-iterations", "K", "residual pose iterations", "1"},
+          {"depth-factorization", "on|off", "scale network and depth factorisation", "on"},
+          {"attention", "on|off", "self-attention in the scale network", "on"},
+          {"probabilistic-scale", "on|off", "probabilistic (soft-argmin) scale head", "on"},
+          {"coords", "on|off", "coordinate channels in the pose encoder", "on"},
+          {"depth-consistency", "on|off", "depth consistency loss", "on"},
+          {"gamma", "X", "depth consistency weight", "0.035"},
+          {"height", "H", "training height (multiple of 32)", "256"},
+          {"width", "W", "training width (multiple of 32)", "320"},
+          {"batch", "N", "batch size", "12"}};
+}
+
+bool on_off(const Args& a, const std::string& name) {
+  std::string v = a.str(name);
+  if (v == "on" || v == "1" || v == "true") return true;
+  if (v == "off" || v == "0" || v == "false") return false;
+  throw clg::Error("--" + name + " expects on or off, got '" + v + "'");
+}
+
+clg::models::MonoIndoorConfig apply_model_switches(const Args& a, clg::models::MonoIndoorConfig c) {
+  if (a.flag("monodepth2")) {
+    auto m = clg::models::MonoIndoorConfig::monodepth2();
+    m.height = c.height, m.width = c.width, m.batch = c.batch, m.seed = c.seed;
+    c = m;
+  }
+  if (a.given("residual-pose")) c.residual_pose = on_off(a, "residual-pose");
+  if (a.given("residual-iterations")) c.residual_iterations = static_cast<int>(a.integer("residual-iterations"));
+  if (a.given("depth-factorization")) c.depth_factorization = on_off(a, "depth-factorization");
+  if (a.given("attention")) c.scale.attention = on_off(a, "attention");
+  if (a.given("probabilistic-scale")) c.scale.probabilistic = on_off(a, "probabilistic-scale");
+  if (a.given("coords")) c.coord_encoding = on_off(a, "coords");
+  if (a.given("depth-consistency")) c.depth_consistency = on_off(a, "depth-consistency");
+  if (a.given("gamma")) c.consistency_weight = a.number("gamma");
+  if (a.given("height")) c.height = a.integer("height");
+  if (a.given("width")) c.width = a.integer("width");
+  if (a.given("batch")) c.batch = a.integer("batch");
+  c.validate();
+  return c;
+}
+
+int cmd_train(int argc, char** argv) {
+  for (int i = 0; i < argc; ++i)
+    if (std::string(argv[i]) == "--demo") return cmd_train_demo(argc, argv);
+  std::vector<clg::cli::Option> opts = {
+      {"demo", "", "train the engine demo MLP instead (see train --demo --help)", ""},
+      {"config", "FILE", "JSON file of training settings (the command line overrides it)", ""},
+      {"data", "PATH", "dataset folder or video, or 'synthetic' for the embedded room", "synthetic"},
+      {"format", "NAME", "dataset layout (auto, dvmvs, tum, 7scenes, scannet, euroc, nyu_raw, nyu_labelled, folder, video)", "auto"},
+      {"frame-stride", "N", "distance of the source frames from the target", "1"},
+      {"synthetic-frames", "N", "frames of the embedded room", "90"},
+      {"steps", "N", "stop after N steps (0: run the epochs)", "0"},
+      {"epochs", "N", "epochs", "40"},
+      {"lr", "X", "Adam learning rate", "1e-4"},
+      {"lr-drop-epoch", "N", "epoch from which the learning rate is multiplied by 0.1", "20"},
+      {"checkpoint-every", "N", "write a checkpoint every N steps (always at the end)", "0"},
+      {"out", "DIR", "output folder: checkpoint, log.jsonl, loss.png, depth.png", "runs/latest"},
+      {"resume", "FILE", "continue from a checkpoint", ""},
+      {"no-eval", "", "skip the metrics before and after training", ""},
+      {"workers", "N", "data loader threads", "2"},
+      {"seed", "N", "seed of weights, data order and augmentation", "0"},
+      {"device", "SEL", "device index or name substring", ""},
+      {"profile", "", "print a per-kernel time table at the end", ""},
+      {"json", "", "print the result as JSON at the end", ""}};
+  for (auto& o : model_switches()) opts.push_back(o);
+  Args a("train", "Trains MonoIndoor++ (spec sections 1-2) self-supervised on a video; prints metrics before and after.",
+         opts);
+  if (!a.parse(argc, argv)) return 0;
+  clg::TrainOptions t;
+  if (a.given("config")) {
+    std::ifstream f(a.str("config"));
+    if (!f) throw clg::Error("cannot read --config " + a.str("config"));
+    nlohmann::json j;
+    try {
+      j = nlohmann::json::parse(f);
+    } catch (const std::exception& e) {
+      throw clg::Error(a.str("config") + ": not valid JSON: " + e.what());
+    }
+    t = clg::TrainOptions::from_json(j, t);
+  }
+  if (a.given("data")) t.data = a.str("data");
+  if (a.given("format")) t.format = a.str("format");
+  if (a.given("frame-stride")) t.frame_stride = static_cast<int>(a.integer("frame-stride"));
+  if (a.given("synthetic-frames")) t.synthetic_frames = static_cast<int>(a.integer("synthetic-frames"));
+  if (a.given("steps")) t.steps = a.integer("steps");
+  if (a.given("epochs")) t.epochs = static_cast<int>(a.integer("epochs"));
+  if (a.given("lr")) t.lr = a.number("lr");
+  if (a.given("lr-drop-epoch")) t.lr_drop_epoch = static_cast<int>(a.integer("lr-drop-epoch"));
+  if (a.given("checkpoint-every")) t.checkpoint_every = static_cast<int>(a.integer("checkpoint-every"));
+  if (a.given("out")) t.out_dir = a.str("out");
+  if (a.given("resume")) t.resume = a.str("resume");
+  if (a.flag("no-eval")) t.evaluate = false;
+  if (a.given("workers")) t.loader_workers = static_cast<int>(a.integer("workers"));
+  if (a.given("seed")) t.seed = static_cast<uint64_t>(a.integer("seed"));
+  t.model.seed = t.seed;
+  t.model = apply_model_switches(a, t.model);
+  if (t.steps < 0 || t.epochs < 1 || t.lr <= 0) throw clg::Error("train: --steps >= 0, --epochs >= 1 and --lr > 0 are required");
+  clg::RuntimeOptions ro;
+  ro.device = a.str("device");
+  ro.profile = a.flag("profile");
+  clg::Runtime rt(ro);
+  std::cout << "device: " << rt.device().name << "\nconfiguration: " << t.to_json().dump() << "\n";
+  std::signal(SIGINT, on_sigint);
+  auto r = clg::train(rt, t, std::cout);
+  if (ro.profile) std::fputs(rt.profiler().table().c_str(), stdout);
+  if (a.flag("json"))
+    std::cout << json{{"steps", r.steps}, {"seconds", r.seconds}, {"compile_seconds", r.compile_seconds},
+                      {"losses", r.losses}, {"interrupted", r.interrupted}, {"checkpoint", r.checkpoint},
+                      {"before", r.before}, {"after", r.after}}
+                     .dump(2)
+              << "\n";
+  return r.interrupted ? 130 : 0;
+}
+
+// The model configuration a weights file was written with (a checkpoint's
+// metadata), else the default of --model.
+clg::models::MonoIndoorConfig config_of(const std::string& weights, const Args& a) {
+  clg::models::MonoIndoorConfig c;
+  auto st = clg::read_safetensors(weights);
+  auto it = st.metadata.find("config");
+  if (it != st.metadata.end()) {
+    auto j = json::parse(it->second);
+    c = clg::models::MonoIndoorConfig::from_json(j.contains("model") ? j["model"] : j);
+  } else if (a.str("model") == "monodepth2") {
+    c = clg::models::MonoIndoorConfig::monodepth2();
+  }
+  if (a.given("height")) c.height = a.integer("height");
+  if (a.given("width")) c.width = a.integer("width");
+  c.validate();
+  return c;
+}
+
+void load_weights(const std::string& path, clg::StateStore& store) {
+  auto rep = clg::load_state(path, store, false);
+  if (!rep.missing.empty())
+    throw clg::Error(path + ": lacks " + std::to_string(rep.missing.size()) + " tensors the model needs, e.g. '" +
+                     rep.missing.front() + "'");
+}
+
+int cmd_eval(int argc, char** argv) {
+  Args a("eval", "Depth (abs_rel, sq_rel, rmse, rmse_log, log10, delta1-3, median scaling) and pose (ATE, snippet ATE, RPE) metrics.",
+         {{"weights", "FILE", "checkpoint or converted weights (.safetensors)", ""},
+          {"data", "PATH", "dataset with ground truth, or 'synthetic'", ""},
+          {"format", "NAME", "dataset layout", "auto"},
+          {"protocol", "NAME", "nyu | euroc | scannet | 7scenes | generic", "generic"},
+          {"cap", "M", "depth cap in metres (0: the protocol's)", "0"},
+          {"max-frames", "N", "frames per sequence, evenly spaced (0: all)", "0"},
+          {"save-pred", "DIR", "write every prediction as float32 .npy named after its frame", ""},
+          {"model", "NAME", "monoindoor | monodepth2, for weights without a stored configuration", "monoindoor"},
+          {"height", "H", "network input height", ""},
+          {"width", "W", "network input width", ""},
+          {"device", "SEL", "device index or name substring", ""},
+          {"json", "", "machine-readable output", ""}});
+  if (!a.parse(argc, argv)) return 0;
+  if (a.str("weights").empty() || a.str("data").empty()) throw clg::Error("eval: --weights and --data are required");
+  auto cfg = config_of(a.str("weights"), a);
+  clg::RuntimeOptions ro;
+  ro.device = a.str("device");
+  clg::Runtime rt(ro);
+  clg::StateStore store(rt);
+  clg::Predictor model(rt, store, cfg);
+  load_weights(a.str("weights"), store);
+  std::vector<clg::data::Sequence> seqs;
+  if (a.str("data") == "synthetic") {
+    clg::data::SyntheticOptions so;
+    so.height = static_cast<int>(cfg.height), so.width = static_cast<int>(cfg.width);
+    seqs = {clg::data::make_synthetic_sequence(so)};
+  } else {
+    clg::data::ReaderOptions r;
+    r.format = clg::data::parse_format(a.str("format"));
+    seqs = clg::data::open_dataset(a.str("data"), r);
+  }
+  clg::EvalOptions eo;
+  eo.protocol = a.str("protocol");
+  eo.cap = a.number("cap");
+  eo.max_frames = static_cast<int>(a.integer("max-frames"));
+  eo.save_pred_dir = a.str("save-pred");
+  auto rep = clg::evaluate(model, seqs, eo);
+  if (a.flag("json"))
+    std::cout << rep.to_json().dump(2) << "\n";
+  else
+    std::cout << rep.to_text();
+  return 0;
+}
+
+int cmd_infer(int argc, char** argv) {
+  Args a("infer", "Depth maps from an image, a folder of images or a video: 16-bit depth PNG (mm) and colour-mapped disparity PNG.",
+         {{"weights", "FILE", "checkpoint or converted weights (.safetensors)", ""},
+          {"input", "PATH", "image, folder of images, or video file", ""},
+          {"out", "DIR", "output folder", "infer_out"},
+          {"save-raw", "", "also write float32 disparity and depth as .npy", ""},
+          {"ply", "", "also write a PLY point cloud (needs --intrinsics)", ""},
+          {"intrinsics", "FILE", "camera intrinsics for the PLY (fx fy cx cy, or 3x3)", ""},
+          {"model", "NAME", "monoindoor | monodepth2, for weights without a stored configuration", "monoindoor"},
+          {"height", "H", "network input height", ""},
+          {"width", "W", "network input width", ""},
+          {"device", "SEL", "device index or name substring", ""},
+          {"json", "", "print the written files as JSON", ""}});
+  if (!a.parse(argc, argv)) return 0;
+  if (a.str("weights").empty() || a.str("input").empty()) throw clg::Error("infer: --weights and --input are required");
+  namespace fs = std::filesystem;
+  auto cfg = config_of(a.str("weights"), a);
+  clg::RuntimeOptions ro;
+  ro.device = a.str("device");
+  clg::Runtime rt(ro);
+  clg::StateStore store(rt);
+  clg::Predictor model(rt, store, cfg);
+  load_weights(a.str("weights"), store);
+  std::string out = a.str("out");
+  fs::create_directories(out);
+  std::vector<std::pair<std::string, cv::Mat>> frames;  // name, RGB
+  std::string input = a.str("input");
+  auto read_rgb = [](const std::string& p) {
+    cv::Mat bgr = cv::imread(p, cv::IMREAD_COLOR);
+    if (bgr.empty()) throw clg::Error(p + ": cannot decode the image");
+    cv::Mat rgb;
+    cv::cvtColor(bgr, rgb, cv::COLOR_BGR2RGB);
+    return rgb;
+  };
+  if (!fs::exists(input)) throw clg::Error("infer: " + input + " does not exist");
+  std::vector<std::string> images;
+  if (fs::is_directory(input)) {
+    for (const auto& e : fs::directory_iterator(input)) {
+      std::string ext = e.path().extension().string();
+      for (auto& ch : ext) ch = static_cast<char>(std::tolower(static_cast<unsigned char>(ch)));
+      if (ext == ".png" || ext == ".jpg" || ext == ".jpeg" || ext == ".bmp" || ext == ".ppm") images.push_back(e.path().string());
+    }
+    std::sort(images.begin(), images.end());
+    if (images.empty()) throw clg::Error("infer: " + input + " holds no images (.png, .jpg, .jpeg, .bmp, .ppm)");
+  } else {
+    cv::Mat probe = cv::imread(input, cv::IMREAD_COLOR);
+    if (!probe.empty()) images.push_back(input);
+  }
+  Eigen::Matrix3d K = Eigen::Matrix3d::Identity();
+  bool has_K = !a.str("intrinsics").empty();
+  if (has_K) K = clg::data::read_intrinsics_file(a.str("intrinsics"));
+  if (a.flag("ply") && !has_K) throw clg::Error("infer: --ply needs --intrinsics");
+  json written = json::array();
+  auto process = [&](const std::string& name, const cv::Mat& rgb) {
+    auto pred = model.depth(rgb);
+    cv::Mat disp, depth;
+    cv::resize(pred.disp, disp, rgb.size(), 0, 0, cv::INTER_LINEAR);
+    cv::Mat inv = 1.0 / pred.depth, inv_full;
+    cv::resize(inv, inv_full, rgb.size(), 0, 0, cv::INTER_LINEAR);
+    depth = 1.0 / inv_full;
+    std::string base = out + "/" + name;
+    clg::data::save_depth_png16(base + "_depth.png", depth);
+    clg::data::save_colormapped_disparity(base + "_disp.png", disp);
+    json files = {base + "_depth.png", base + "_disp.png"};
+    if (a.flag("save-raw")) {
+      clg::data::save_npy(base + "_disp.npy", pred.disp.ptr<float>(), {pred.disp.rows, pred.disp.cols});
+      clg::data::save_npy(base + "_depth.npy", pred.depth.ptr<float>(), {pred.depth.rows, pred.depth.cols});
+      files.push_back(base + "_disp.npy");
+      files.push_back(base + "_depth.npy");
+    }
+    if (a.flag("ply")) {
+      clg::data::save_ply(base + ".ply", depth, K, &rgb);
+      files.push_back(base + ".ply");
+    }
+    written.push_back({{"input", name}, {"files", files}});
+    if (!a.flag("json")) std::cout << name << " -> " << base << "_depth.png, " << base << "_disp.png\n";
+  };
+  if (!images.empty()) {
+    for (const auto& p : images) process(fs::path(p).stem().string(), read_rgb(p));
+  } else {
+    cv::VideoCapture cap(input);
+    if (!cap.isOpened()) throw clg::Error("infer: " + input + " is neither an image, a folder of images nor a readable video");
+    cv::Mat bgr;
+    for (int i = 0; cap.read(bgr); ++i) {
+      cv::Mat rgb;
+      cv::cvtColor(bgr, rgb, cv::COLOR_BGR2RGB);
+      char name[32];
+      std::snprintf(name, sizeof name, "frame_%06d", i);
+      process(name, rgb);
+    }
+    if (written.empty()) throw clg::Error("infer: " + input + " has no decodable frames");
+  }
+  if (a.flag("json")) std::cout << written.dump(2) << "\n";
   return 0;
 }
 
@@ -261,6 +562,7 @@ int cmd_bench(int argc, char** argv) {
       "usage: clgraph bench <kernel> [options]\n\nkernels:\n"
       "  gemm    matrix product: own tiled kernel and CLBlast, GFLOP/s and share of peak\n"
       "  peak    the machine's measured fp32 FMA peak\n"
+      "  conv    conv2d forward / input-grad / weight-grad, GFLOP/s, share of peak\n"
       "  losses  warp, SSIM, photometric, smoothness forward/backward: GB/s vs measured bandwidth\n\n"
       "Run 'clgraph bench <kernel> --help' for its options.\n";
   if (argc < 1 || !std::strcmp(argv[0], "--help") || !std::strcmp(argv[0], "-h")) {
@@ -270,6 +572,7 @@ int cmd_bench(int argc, char** argv) {
   std::string which = argv[0];
   if (which == "gemm") return clg::bench_gemm_main(argc, argv);
   if (which == "peak") return cmd_bench_peak(argc - 1, argv + 1);
+  if (which == "conv") return clg::bench::bench_conv_main(argc - 1, argv + 1);
   if (which == "losses") return clg::bench::bench_losses_main(argc - 1, argv + 1);
   std::fprintf(stderr, "clgraph bench: unknown kernel '%s'\n%s", which.c_str(), usage);
   return 2;
@@ -291,6 +594,8 @@ int main(int argc, char** argv) {
     if (cmd == "devices") return cmd_devices(argc - 2, argv + 2);
     if (cmd == "train") return cmd_train(argc - 2, argv + 2);
     if (cmd == "dump") return cmd_dump(argc - 2, argv + 2);
+    if (cmd == "eval") return cmd_eval(argc - 2, argv + 2);
+    if (cmd == "infer") return cmd_infer(argc - 2, argv + 2);
     if (cmd == "bench") return cmd_bench(argc - 2, argv + 2);
     std::fprintf(stderr, "clgraph: unknown command '%s'\n\n%s", cmd.c_str(), kUsage);
     return 2;

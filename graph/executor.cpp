@@ -224,7 +224,7 @@ void Executable::run() {
         break;
     }
     if (err != CL_SUCCESS) throw_cl_error(err, "enqueueing " + l.name);
-    if (ev) rt_.profiler().record(l.name, ev, l.flops, l.bytes);
+    if (ev) rt_.profiler().record(l.profile, ev, l.flops, l.bytes);
   }
   if (prof) rt_.profiler().collect();
 }
@@ -260,6 +260,13 @@ void Executable::set_input(Tensor t, const std::vector<double>& values) {
 }
 
 void Executable::set_input(Tensor t, const std::vector<float>& values) {
+  // Float inputs of float tensors (images, every step) skip the conversion.
+  if (t.valid() && &t.graph() == &g_ && t.info().kind == TensorKind::Input && t.dtype() == DType::F32 &&
+      static_cast<int64_t>(values.size()) == t.numel()) {
+    if (cl_mem m = buffer_of_[static_cast<size_t>(t.id())])
+      rt_.write(m, 0, values.size() * sizeof(float), values.data(), "input '" + t.name() + "'");
+    return;
+  }
   set_input(t, std::vector<double>(values.begin(), values.end()));
 }
 

@@ -118,6 +118,7 @@ void EmitContext::launch(cl_kernel k, std::vector<size_t> global, std::vector<si
   clGetKernelInfo(k, CL_KERNEL_FUNCTION_NAME, namelen, kname.data(), nullptr);
   while (!kname.empty() && kname.back() == '\0') kname.pop_back();
   l.name = n_.label + ":" + kname;
+  l.profile = n_.op + ":" + kname;
   l.kernel = k;
   if (global.empty() || global.size() > 3) throw GraphError(l.name + ": launch needs 1 to 3 dimensions");
   if (!local.empty() && local.size() != global.size())
@@ -151,6 +152,7 @@ void EmitContext::copy(cl_mem src, size_t src_offset, cl_mem dst, size_t dst_off
   Launch l;
   l.kind = Launch::Copy;
   l.name = n_.label + ":copy";
+  l.profile = n_.op + ":copy";
   l.src = src;
   l.dst = dst;
   l.src_offset = src_offset;
@@ -163,6 +165,7 @@ void EmitContext::fill_zero(cl_mem dst, size_t offset, size_t bytes) {
   Launch l;
   l.kind = Launch::Fill;
   l.name = n_.label + ":fill";
+  l.profile = n_.op + ":fill";
   l.dst = dst;
   l.dst_offset = offset;
   l.bytes_moved = bytes;
@@ -173,6 +176,7 @@ void EmitContext::host(const std::string& what, std::function<void(cl_command_qu
   Launch l;
   l.kind = Launch::Host;
   l.name = n_.label + ":" + what;
+  l.profile = n_.op + ":" + what;
   l.host = std::move(fn);
   push(std::move(l), flops, bytes);
 }

@@ -73,7 +73,8 @@ struct KernelArg {
 // arguments and replayed every run.
 struct Launch {
   enum Kind { Kernel, Copy, Fill, Host } kind = Kernel;
-  std::string name;  // "node label:kernel" for profiles and errors
+  std::string name;     // "node label:kernel", for errors
+  std::string profile;  // "op:kernel", the row of the profile table
   cl_kernel kernel = nullptr;
   cl_uint dims = 1;
   size_t global[3] = {1, 1, 1};

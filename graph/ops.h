@@ -19,7 +19,8 @@ Tensor minimum(Tensor a, Tensor b);
 Tensor add_scalar(Tensor x, double s);
 Tensor mul_scalar(Tensor x, double s);
 Tensor rsub_scalar(Tensor x, double s);  // s - x
-Tensor pow_scalar(Tensor x, double p);
+Tensor pow_scalar(Tensor x, double p);  // integer p uses pown (negative bases allowed)
+Tensor reciprocal(Tensor x);
 Tensor neg(Tensor x);
 Tensor exp(Tensor x);
 Tensor log(Tensor x);

@@ -50,6 +50,12 @@ DEFINE_UNARY(mul_scalar, x * p0)
 #ifdef OP_rsub_scalar
 DEFINE_UNARY(rsub_scalar, p0 - x)
 #endif
+#ifdef OP_reciprocal
+DEFINE_UNARY(reciprocal, (real)1 / x)
+#endif
+#ifdef OP_pown_scalar
+DEFINE_UNARY(pown_scalar, pown(x, (int)p0))
+#endif
 #ifdef OP_pow_scalar
 DEFINE_UNARY(pow_scalar, pow(x, p0))
 #endif
@@ -152,6 +158,12 @@ DEFINE_BINARY(sqrt_grad, (real)0.5 * b / a)
 #endif
 #ifdef OP_square_grad
 DEFINE_BINARY(square_grad, (real)2 * a * b)
+#endif
+#ifdef OP_reciprocal_grad
+DEFINE_BINARY(reciprocal_grad, -b * a * a)
+#endif
+#ifdef OP_pown_grad
+DEFINE_BINARY(pown_grad, p0 * pown(a, (int)p0 - 1) * b)
 #endif
 #ifdef OP_pow_grad
 DEFINE_BINARY(pow_grad, p0 * pow(a, p0 - (real)1) * b)

@@ -1,4 +1,5 @@
 // Elementwise ops: kernels/elementwise.cl. Binary ops broadcast NumPy-style.
+#include <cmath>
 #include <functional>
 
 #include "graph/op.h"
@@ -189,6 +190,10 @@ CLG_REGISTER_OP(new UnaryOp("sqrt", fused("sqrt_grad", true)));
 CLG_REGISTER_OP(new UnaryOp("square", fused("square_grad", false)));
 CLG_REGISTER_OP(new UnaryOp("clamp", fused("clamp_grad", false)));
 CLG_REGISTER_OP(new UnaryOp("pow_scalar", fused("pow_grad", false)));
+// Integer powers and the reciprocal avoid pow(), which is slow on CPUs and
+// undefined for negative bases.
+CLG_REGISTER_OP(new UnaryOp("pown_scalar", fused("pown_grad", false)));
+CLG_REGISTER_OP(new UnaryOp("reciprocal", fused("reciprocal_grad", true)));
 CLG_REGISTER_OP(new UnaryOp("relu", fused("relu_grad", false)));
 CLG_REGISTER_OP(new UnaryOp("sigmoid", fused("sigmoid_grad", true)));
 CLG_REGISTER_OP(new UnaryOp("tanh", fused("tanh_grad", true)));
@@ -248,6 +253,8 @@ CLG_REGISTER_OP(new BinaryOp("abs_grad", nullptr, false));
 CLG_REGISTER_OP(new BinaryOp("sqrt_grad", nullptr, false));
 CLG_REGISTER_OP(new BinaryOp("square_grad", nullptr, false));
 CLG_REGISTER_OP(new BinaryOp("pow_grad", nullptr, false));
+CLG_REGISTER_OP(new BinaryOp("pown_grad", nullptr, false));
+CLG_REGISTER_OP(new BinaryOp("reciprocal_grad", nullptr, false));
 CLG_REGISTER_OP(new BinaryOp("sigmoid_grad", nullptr, false));
 CLG_REGISTER_OP(new BinaryOp("tanh_grad", nullptr, false));
 CLG_REGISTER_OP(new BinaryOp("elu_grad", nullptr, false));
@@ -264,7 +271,14 @@ Tensor equal(Tensor a, Tensor b) { return binary("equal", a, b); }
 Tensor add_scalar(Tensor x, double s) { return unary("add_scalar", x, s); }
 Tensor mul_scalar(Tensor x, double s) { return unary("mul_scalar", x, s); }
 Tensor rsub_scalar(Tensor x, double s) { return unary("rsub_scalar", x, s); }
-Tensor pow_scalar(Tensor x, double p) { return unary("pow_scalar", x, p); }
+Tensor pow_scalar(Tensor x, double p) {
+  if (p == 1.0) return x;
+  if (p == 2.0) return square(x);
+  if (p == -1.0) return reciprocal(x);
+  if (p == std::floor(p) && std::fabs(p) < 64) return unary("pown_scalar", x, p);
+  return unary("pow_scalar", x, p);
+}
+Tensor reciprocal(Tensor x) { return unary("reciprocal", x); }
 Tensor neg(Tensor x) { return unary("neg", x); }
 Tensor exp(Tensor x) { return unary("exp", x); }
 Tensor log(Tensor x) { return unary("log", x); }

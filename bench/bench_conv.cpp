@@ -1,0 +1,188 @@
+// `clgraph bench conv`: times the three passes of one convolution as the
+// training graph runs them (conv2d, then clg::backward with respect to input
+// and weight, compiled into one Executable), from OpenCL profiling events of
+// each pass's launches (gathers and weight repacks included), median of the
+// repeats after warm-up runs.
+#include "bench/bench_conv.h"
+
+#include <nlohmann/json.hpp>
+
+#include <algorithm>
+#include <chrono>
+#include <cstdio>
+#include <cstdlib>
+#include <map>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+#include "bench/bench.h"
+#include "graph/autodiff.h"
+#include "graph/executor.h"
+#include "graph/ops.h"
+#include "graph/ops/conv.h"
+#include "runtime/runtime.h"
+
+namespace clg::bench {
+namespace {
+
+void usage(FILE* f) {
+  std::fprintf(f,
+               "usage: clgraph bench conv [--n N] [--c C] [--k K] [--h H] [--w W] [--kernel KS] [--stride S]\n"
+               "                          [--padding P] [--mode zeros|reflect] [--bias] [--repeat R]\n"
+               "                          [--device SEL] [--json]\n"
+               "Times forward, input gradient and weight gradient of conv2d(x [N,C,H,W], w [K,C,KS,KS]).\n"
+               "Defaults: N 4, C 64, K 64, H 64, W 80, kernel 3, stride 1, padding kernel/2, zeros, 10 repeats.\n");
+}
+
+int64_t positive(const std::string& flag, const char* v, bool allow_zero = false) {
+  char* end = nullptr;
+  long long x = std::strtoll(v, &end, 10);
+  if (!end || *end || x < (allow_zero ? 0 : 1))
+    throw std::runtime_error(flag + " needs a " + (allow_zero ? "non-negative" : "positive") + " integer, got '" + v +
+                             "'");
+  return x;
+}
+
+double median(std::vector<double> v) {
+  std::sort(v.begin(), v.end());
+  return v.empty() ? 0 : v[v.size() / 2];
+}
+
+}  // namespace
+
+int bench_conv_main(int argc, char** argv) {
+  int64_t N = 4, C = 64, K = 64, H = 64, W = 80, ks = 3, stride = 1, pad = -1;
+  int repeat = 10;
+  bool json = false, bias = false;
+  PaddingMode mode = PaddingMode::Zeros;
+  std::string device;
+  try {
+    for (int i = 1; i < argc; ++i) {
+      std::string a = argv[i];
+      auto value = [&]() -> const char* {
+        if (i + 1 >= argc) throw std::runtime_error(a + " needs a value");
+        return argv[++i];
+      };
+      if (a == "--n") N = positive(a, value());
+      else if (a == "--c") C = positive(a, value());
+      else if (a == "--k") K = positive(a, value());
+      else if (a == "--h") H = positive(a, value());
+      else if (a == "--w") W = positive(a, value());
+      else if (a == "--kernel") ks = positive(a, value());
+      else if (a == "--stride") stride = positive(a, value());
+      else if (a == "--padding") pad = positive(a, value(), true);
+      else if (a == "--repeat") repeat = static_cast<int>(positive(a, value()));
+      else if (a == "--device") device = value();
+      else if (a == "--json") json = true;
+      else if (a == "--bias") bias = true;
+      else if (a == "--mode") {
+        std::string m = value();
+        if (m != "zeros" && m != "reflect") throw std::runtime_error("--mode is zeros or reflect, got '" + m + "'");
+        mode = m == "reflect" ? PaddingMode::Reflect : PaddingMode::Zeros;
+      } else if (a == "--help" || a == "-h") {
+        usage(stdout);
+        return 0;
+      } else {
+        throw std::runtime_error("unknown option '" + a + "'");
+      }
+    }
+  } catch (const std::exception& e) {
+    std::fprintf(stderr, "clgraph bench conv: %s\n", e.what());
+    usage(stderr);
+    return 2;
+  }
+  if (pad < 0) pad = ks / 2;
+
+  try {
+    RuntimeOptions ro;
+    ro.device = device;
+    ro.profile = true;
+    Runtime rt(ro);
+    Graph g(DType::F32);
+    Tensor x = g.input("x", {N, C, H, W});
+    Tensor w = g.param("w", {K, C, ks, ks}, Init::uniform(-0.1, 0.1, 1));
+    Tensor b = bias ? g.param("b", {K}, Init::uniform(-0.1, 0.1, 2)) : Tensor();
+    Tensor y = conv2d(x, w, b, static_cast<int>(stride), static_cast<int>(pad), mode);
+    // A fixed upstream gradient: sum(y * gy) has gradient gy with respect to y.
+    Tensor gy = g.input("gy", y.shape());
+    Tensor loss = sum(mul(y, gy));
+    Gradients grads = backward(loss, {x, w});
+    StateStore store(rt);
+    auto t0 = std::chrono::steady_clock::now();
+    Executable exe(rt, g, store, {{loss, grads[x], grads[w]}});
+    double compile_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+    std::vector<float> xv(static_cast<size_t>(x.numel())), gv(static_cast<size_t>(gy.numel()));
+    for (size_t i = 0; i < xv.size(); ++i) xv[i] = static_cast<float>(static_cast<double>(i * 7919 % 1000) * 0.002 - 1.0);
+    for (size_t i = 0; i < gv.size(); ++i) gv[i] = static_cast<float>(static_cast<double>(i * 104729 % 1000) * 0.002 - 1.0);
+    exe.set_input(x, xv);
+    exe.set_input(gy, gv);
+
+    // Node label -> pass.
+    std::map<std::string, std::string> pass_of;
+    for (const auto& n : g.nodes()) {
+      if (n.op == "conv2d") pass_of[n.label] = "forward";
+      if (n.op == "conv2d_grad_input" || n.op == "reflect_pad2d_grad") pass_of[n.label] = "input_grad";
+      if (n.op == "conv2d_grad_weight") pass_of[n.label] = "weight_grad";
+    }
+    const std::vector<std::string> passes = {"forward", "input_grad", "weight_grad"};
+    std::map<std::string, std::vector<double>> seconds;
+    std::vector<double> step;
+    for (int r = 0; r < repeat + 2; ++r) {
+      rt.profiler().reset();
+      auto s0 = std::chrono::steady_clock::now();
+      exe.run();
+      exe.finish();
+      double wall = std::chrono::duration<double>(std::chrono::steady_clock::now() - s0).count();
+      rt.profiler().collect();
+      if (r < 2) continue;  // warm-up: page faults of fresh buffers, frequency ramp
+      step.push_back(wall);
+      std::map<std::string, double> ns;
+      for (const auto& st : rt.profiler().stats()) {
+        std::string label = st.name.substr(0, st.name.rfind(':'));
+        auto it = pass_of.find(label);
+        if (it != pass_of.end()) ns[it->second] += st.total_ns;
+      }
+      for (const auto& p : passes) seconds[p].push_back(ns[p] * 1e-9);
+    }
+    double peak = measure_fp32_peak_gflops(0);
+    double flops = 2.0 * static_cast<double>(N * K * C * ks * ks) * static_cast<double>(y.dim(2) * y.dim(3));
+
+    nlohmann::json out = {{"device", rt.device().name},
+                          {"shape",
+                           {{"n", N}, {"c", C}, {"k", K}, {"h", H}, {"w", W}, {"kernel", ks}, {"stride", stride},
+                            {"padding", pad}, {"mode", mode == PaddingMode::Reflect ? "reflect" : "zeros"},
+                            {"bias", bias}, {"hout", y.dim(2)}, {"wout", y.dim(3)}}},
+                          {"flops_per_pass", flops},
+                          {"peak_gflops", peak},
+                          {"peak_isa", fp32_peak_isa()},
+                          {"repeat", repeat},
+                          {"compile_seconds", compile_s},
+                          {"step_wall_seconds", median(step)}};
+    if (!json) {
+      std::printf("conv2d x[%lld,%lld,%lld,%lld] w[%lld,%lld,%lld,%lld] stride %lld pad %lld -> [%lld,%lld,%lld,%lld] on %s\n",
+                  (long long)N, (long long)C, (long long)H, (long long)W, (long long)K, (long long)C, (long long)ks,
+                  (long long)ks, (long long)stride, (long long)pad, (long long)N, (long long)K,
+                  (long long)y.dim(2), (long long)y.dim(3), rt.device().name.c_str());
+      std::printf("%.3f GFLOP per pass; measured fp32 peak %.0f GFLOP/s (%s); median of %d runs\n", flops * 1e-9,
+                  peak, fp32_peak_isa(), repeat);
+      std::printf("%-12s %10s %10s %8s\n", "pass", "ms", "GFLOP/s", "% peak");
+    }
+    for (const auto& p : passes) {
+      double s = median(seconds[p]);
+      double gf = s > 0 ? flops / s * 1e-9 : 0;
+      out["passes"][p] = {{"seconds", s}, {"gflops", gf}, {"share_of_peak", gf / peak}};
+      if (!json) std::printf("%-12s %10.3f %10.1f %7.1f%%\n", p.c_str(), s * 1e3, gf, 100 * gf / peak);
+    }
+    if (json)
+      std::printf("%s\n", out.dump(2).c_str());
+    else
+      std::printf("whole step (wall, incl. loss and sums) %.3f ms\n", median(step) * 1e3);
+    return 0;
+  } catch (const std::exception& e) {
+    std::fprintf(stderr, "clgraph bench conv: %s\n", e.what());
+    return 1;
+  }
+}
+
+}  // namespace clg::bench

@@ -1,0 +1,125 @@
+#!/usr/bin/python3
+"""ResNet-18 convolutions at 256x320 input, batch 4: clgraph against PyTorch.
+
+For every shape, runs `clgraph bench conv --json` (forward, input gradient,
+weight gradient through the graph executor) and times the same three passes
+with torch.nn.functional.conv2d and autograd on the same machine in the same
+run, then prints the clgraph/PyTorch time ratio per shape and pass (below 1:
+clgraph is faster).
+
+usage: /usr/bin/python3 bench/conv_vs_torch.py [--clgraph build/clgraph]
+           [--repeat R] [--threads 2] [--batch 4] [--json out.json]
+"""
+import argparse
+import json
+import subprocess
+import sys
+import time
+
+# (name, C, K, H, W, kernel, stride, padding): inputs of the ResNet-18 encoder
+# convolutions for a 256x320 image.
+SHAPES = [
+    ("conv1 7x7 s2", 3, 64, 256, 320, 7, 2, 3),
+    ("layer1 64 3x3", 64, 64, 64, 80, 3, 1, 1),
+    ("layer2 64->128 s2", 64, 128, 64, 80, 3, 2, 1),
+    ("layer2 down 1x1 s2", 64, 128, 64, 80, 1, 2, 0),
+    ("layer2 128 3x3", 128, 128, 32, 40, 3, 1, 1),
+    ("layer3 128->256 s2", 128, 256, 32, 40, 3, 2, 1),
+    ("layer3 down 1x1 s2", 128, 256, 32, 40, 1, 2, 0),
+    ("layer3 256 3x3", 256, 256, 16, 20, 3, 1, 1),
+    ("layer4 256->512 s2", 256, 512, 16, 20, 3, 2, 1),
+    ("layer4 down 1x1 s2", 256, 512, 16, 20, 1, 2, 0),
+    ("layer4 512 3x3", 512, 512, 8, 10, 3, 1, 1),
+]
+PASSES = ["forward", "input_grad", "weight_grad"]
+
+
+def median(v):
+    v = sorted(v)
+    return v[len(v) // 2]
+
+
+def time_torch(torch, F, n, c, k, h, w, ks, s, p, repeat):
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(n, c, h, w, generator=g) * 2 - 1
+    wt = (torch.rand(k, c, ks, ks, generator=g) * 2 - 1) * 0.1
+    out = {}
+
+    def bench(fn):
+        fn()
+        fn()
+        ts = []
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t0)
+        return median(ts)
+
+    with torch.no_grad():
+        out["forward"] = bench(lambda: F.conv2d(x, wt, stride=s, padding=p))
+    xg = x.clone().requires_grad_(True)
+    y = F.conv2d(xg, wt, stride=s, padding=p)
+    gy = torch.rand(y.shape, generator=g) * 2 - 1
+    out["input_grad"] = bench(lambda: torch.autograd.grad(y, xg, gy, retain_graph=True))
+    wg = wt.clone().requires_grad_(True)
+    y2 = F.conv2d(x, wg, stride=s, padding=p)
+    out["weight_grad"] = bench(lambda: torch.autograd.grad(y2, wg, gy, retain_graph=True))
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--clgraph", default="build/clgraph", help="the clgraph executable")
+    ap.add_argument("--repeat", type=int, default=10)
+    ap.add_argument("--threads", type=int, default=2, help="torch.set_num_threads")
+    ap.add_argument("--batch", type=int, default=4)
+    ap.add_argument("--only", default="", help="run the shapes whose name contains this")
+    ap.add_argument("--json", default="", help="also write the results here")
+    a = ap.parse_args()
+    try:
+        import torch
+        import torch.nn.functional as F
+    except ImportError as e:
+        sys.exit("PyTorch is needed (/usr/bin/python3 -c 'import torch'): %s" % e)
+    torch.set_num_threads(a.threads)
+    # Warm-up: the first fresh large outputs page-fault in glibc malloc and
+    # would make the first timings several times slower.
+    with torch.no_grad():
+        for _ in range(3):
+            F.conv2d(torch.rand(a.batch, 64, 128, 160), torch.rand(64, 64, 3, 3), padding=1)
+
+    results = []
+    hdr = "%-20s %-11s %9s %9s %7s %9s %7s" % ("shape", "pass", "clg ms", "torch ms", "ratio", "clg GF/s", "% peak")
+    print("torch %s, %d threads; ratio = clgraph time / PyTorch time" % (torch.__version__, a.threads))
+    print(hdr)
+    print("-" * len(hdr))
+    for name, c, k, h, w, ks, s, p in SHAPES:
+        if a.only and a.only not in name:
+            continue
+        cmd = [a.clgraph, "bench", "conv", "--json", "--n", str(a.batch), "--c", str(c), "--k", str(k), "--h", str(h),
+               "--w", str(w), "--kernel", str(ks), "--stride", str(s), "--padding", str(p), "--repeat", str(a.repeat)]
+        r = subprocess.run(cmd, capture_output=True, text=True)
+        if r.returncode != 0:
+            sys.exit("%s failed (%d):\n%s%s" % (" ".join(cmd), r.returncode, r.stdout, r.stderr))
+        clg = json.loads(r.stdout)
+        tt = time_torch(torch, F, a.batch, c, k, h, w, ks, s, p, a.repeat)
+        row = {"shape": name, "command": " ".join(cmd), "clgraph": clg, "torch_seconds": tt}
+        results.append(row)
+        for ps in PASSES:
+            cs = clg["passes"][ps]["seconds"]
+            print("%-20s %-11s %9.3f %9.3f %7.2f %9.1f %6.1f%%" % (name, ps, cs * 1e3, tt[ps] * 1e3, cs / tt[ps],
+                                                                   clg["passes"][ps]["gflops"],
+                                                                   100 * clg["passes"][ps]["share_of_peak"]))
+        sys.stdout.flush()
+    if results:
+        tot_c = sum(r["clgraph"]["passes"][ps]["seconds"] for r in results for ps in PASSES)
+        tot_t = sum(r["torch_seconds"][ps] for r in results for ps in PASSES)
+        print("total: clgraph %.1f ms, PyTorch %.1f ms, ratio %.2f; peak measured by clgraph %.0f GFLOP/s" %
+              (tot_c * 1e3, tot_t * 1e3, tot_c / tot_t, results[0]["clgraph"]["peak_gflops"]))
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(results, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()

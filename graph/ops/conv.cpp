@@ -1,0 +1,493 @@
+// 2-D convolution (forward, input gradient, weight gradient) and reflection
+// padding: kernels/conv.cl. See the comment at the top of conv.cl for the
+// phase-plane layout every convolution kernel works on.
+#include "graph/ops/conv.h"
+
+#include <algorithm>
+#include <string>
+
+#include "graph/op.h"
+#include "graph/ops.h"
+
+namespace clg {
+namespace {
+
+int64_t ceil_div(int64_t a, int64_t b) { return (a + b - 1) / b; }
+int64_t round_up(int64_t a, int64_t b) { return ceil_div(a, b) * b; }
+
+// One direct convolution as conv_fwd computes it: out[n][ko][oy][ox] = sum
+// over ci, ky, kx of wt(ko, ci, ky, kx) * V[n][ci][oy*S+ky][ox*S+kx], where V
+// is the virtual padded (and possibly upsampled) source image.
+struct Core {
+  int64_t N = 0, Cin = 0, Kout = 0;
+  int64_t H = 0, W = 0;          // source image
+  int64_t Hp = 0, Wp = 0;        // extent of the virtual image
+  int64_t pad_t = 0, pad_l = 0;  // where the source starts in it (may be < 0)
+  int64_t up = 1;                // source samples are `up` apart
+  int64_t mode = 0;              // 0 zeros, 1 reflect
+  int64_t S = 1, kh = 1, kw = 1, Hout = 0, Wout = 0;
+  // Weights given as [Cin][Kout][wkh][wkw] (an input gradient): the taps used
+  // are (ry + ws*(kh-1-ty), rx + ws*(kw-1-tx)), flipped and strided.
+  bool transpose = false;
+  int64_t wkh = 1, wkw = 1, ws = 1, ry = 0, rx = 0;
+  // Where output (oy, ox) of channel plane Hfull x Wfull lands:
+  // (oy*osy + oa, ox*osx + ob), the phases of a strided input gradient.
+  int64_t Hfull = 0, Wfull = 0, osy = 1, osx = 1, oa = 0, ob = 0;
+  // Derived by plan().
+  int KB = 8, PX = 2;
+  int64_t Hq = 0, Wq = 0, plane = 0, ntiles = 0, body = 0, total = 0, wp_elems = 0;
+};
+
+void plan(Core& a) {
+  // Register tiles: KB accumulating channels x PX 16-lane vectors, about 16
+  // vector registers of accumulators, fewer channels when there are few.
+  if (a.Kout >= 8) {
+    a.KB = 8, a.PX = 2;
+  } else if (a.Kout >= 3) {
+    a.KB = 4, a.PX = 4;
+  } else if (a.Kout == 2) {
+    a.KB = 2, a.PX = 6;
+  } else {
+    a.KB = 1, a.PX = 8;
+  }
+  a.Hq = ceil_div(a.Hp, a.S);
+  a.Wq = ceil_div(a.Wp, a.S);
+  a.plane = a.Hq * a.Wq;
+  a.ntiles = ceil_div(a.Hout * a.Wq, 16 * a.PX);
+  a.body = a.N * a.Cin * a.S * a.S * a.plane;
+  int64_t offmax = (a.kh - 1) / a.S * a.Wq + (a.kw - 1) / a.S;
+  // The last tile's vector loads run past the last plane by up to this much.
+  int64_t slack = std::max<int64_t>(0, a.ntiles * 16 * a.PX + offmax - a.plane) + 16;
+  a.total = a.body + slack;
+  a.wp_elems = ceil_div(a.Kout, a.KB) * a.KB * a.Cin * a.kh * a.kw;
+  if (a.Hfull == 0) a.Hfull = a.Hout, a.Wfull = a.Wout;
+}
+
+struct CoreBytes {
+  double gather, repack, conv;
+};
+
+CoreBytes core_bytes(const Core& a, size_t es) {
+  double e = static_cast<double>(es);
+  double src = static_cast<double>(a.N * a.Cin * a.H * a.W);
+  double w = static_cast<double>(a.Kout * a.Cin * a.kh * a.kw);
+  double out = static_cast<double>(a.N * a.Kout * a.Hout * a.Wout);
+  return {e * (src + static_cast<double>(a.total)), e * (w + static_cast<double>(a.wp_elems)),
+          e * (static_cast<double>(a.body) + static_cast<double>(a.wp_elems) + out + static_cast<double>(a.Kout))};
+}
+
+double conv_flops(int64_t N, int64_t K, int64_t C, int64_t kh, int64_t kw, int64_t Hout, int64_t Wout) {
+  return 2.0 * static_cast<double>(N * K * C * kh * kw) * static_cast<double>(Hout * Wout);
+}
+
+size_t group1d(EmitContext& c, cl_kernel k) { return std::min<size_t>(256, c.max_work_group(k)); }
+
+// Gathers `src` into `dst` (a.total elements) in the phase-plane layout; the
+// read slack past the last plane is zeroed.
+void emit_gather(EmitContext& c, const Core& a, cl_mem src, cl_mem dst, DType t, double bytes) {
+  cl_kernel k = c.kernel("conv", "conv_gather", c.dtype_options(t));
+  if (a.total > INT32_MAX) throw GraphError("op " + c.node().op + " (" + c.node().label + "): tensor too large");
+  int64_t rows = ceil_div(a.plane, a.Wq);
+  int64_t planes = a.N * a.Cin * a.S * a.S;
+  c.launch(k, {static_cast<size_t>(rows), static_cast<size_t>(planes)}, {std::min<size_t>(8, c.max_work_group(k)), 1},
+           {KernelArg::i32(rows), KernelArg::i32(planes), KernelArg::i32(a.S), KernelArg::i32(a.plane),
+            KernelArg::i32(a.Wq), KernelArg::i32(a.Hq), KernelArg::i32(a.H), KernelArg::i32(a.W),
+            KernelArg::i32(a.Hp), KernelArg::i32(a.Wp), KernelArg::i32(a.pad_t), KernelArg::i32(a.pad_l),
+            KernelArg::i32(a.up), KernelArg::i32(a.mode), KernelArg::buffer(src), KernelArg::buffer(dst)},
+           0, bytes);
+  size_t es = dtype_size(t);
+  if (a.total > a.body)
+    c.fill_zero(dst, static_cast<size_t>(a.body) * es, static_cast<size_t>(a.total - a.body) * es);
+}
+
+// The whole convolution: gather, weight repack, register-tiled kernel.
+void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias, cl_mem out, DType t, double flops) {
+  CoreBytes b = core_bytes(a, dtype_size(t));
+  cl_mem xq = c.scratch(static_cast<size_t>(a.total) * dtype_size(t));
+  cl_mem wp = c.scratch(static_cast<size_t>(a.wp_elems) * dtype_size(t));
+  emit_gather(c, a, src, xq, t, b.gather);
+  cl_kernel kr = c.kernel("conv", "conv_repack", c.dtype_options(t));
+  c.launch(kr, {static_cast<size_t>(a.KB), static_cast<size_t>(a.kh * a.kw), static_cast<size_t>(a.Cin)}, {},
+           {KernelArg::i32(ceil_div(a.Kout, a.KB)), KernelArg::i32(a.Kout), KernelArg::i32(a.Cin), KernelArg::i32(a.kh),
+            KernelArg::i32(a.kw), KernelArg::i32(a.KB), KernelArg::i32(a.transpose ? 1 : 0), KernelArg::i32(a.wkh),
+            KernelArg::i32(a.wkw), KernelArg::i32(a.ws), KernelArg::i32(a.ry), KernelArg::i32(a.rx),
+            KernelArg::buffer(w), KernelArg::buffer(wp)},
+           0, b.repack);
+  std::string opts = c.dtype_options(t) + " -DKB=" + std::to_string(a.KB) + " -DPX=" + std::to_string(a.PX) +
+                     " -DKH=" + std::to_string(a.kh) + " -DKW=" + std::to_string(a.kw) +
+                     " -DSTRIDE=" + std::to_string(a.S);
+  cl_kernel kf = c.kernel("conv", "conv_fwd", opts);
+  // Work-groups of one work-item: the tile already fills the vector registers
+  // and there is nothing to share between work-items.
+  c.launch(kf, {static_cast<size_t>(a.ntiles), static_cast<size_t>(ceil_div(a.Kout, a.KB)), static_cast<size_t>(a.N)},
+           {1, 1, 1},
+           {KernelArg::i32(a.Cin), KernelArg::i32(a.Kout), KernelArg::i32(a.Hout), KernelArg::i32(a.Wout),
+            KernelArg::i32(a.Wq), KernelArg::i32(a.plane), KernelArg::i32(a.ntiles), KernelArg::buffer(xq),
+            KernelArg::buffer(wp), KernelArg::buffer(bias ? bias : wp), KernelArg::i32(bias ? 1 : 0),
+            KernelArg::i32(a.Hfull), KernelArg::i32(a.Wfull), KernelArg::i32(a.osy), KernelArg::i32(a.osx),
+            KernelArg::i32(a.oa * a.Wfull + a.ob), KernelArg::buffer(out)},
+           flops, b.conv);
+}
+
+struct Geometry {
+  int64_t N, C, H, W, K, kh, kw, s, p, mode, Hp, Wp, Hout, Wout;
+};
+
+Geometry geometry(const Shape& x, const Shape& w, const Attrs& at) {
+  Geometry g{};
+  g.N = x[0], g.C = x[1], g.H = x[2], g.W = x[3];
+  g.K = w[0], g.kh = w[2], g.kw = w[3];
+  g.s = at.i("stride"), g.p = at.i("padding"), g.mode = at.i("mode", 0);
+  g.Hp = g.H + 2 * g.p, g.Wp = g.W + 2 * g.p;
+  g.Hout = (g.Hp - g.kh) / g.s + 1;
+  g.Wout = (g.Wp - g.kw) / g.s + 1;
+  return g;
+}
+
+Core forward_core(const Geometry& g) {
+  Core a;
+  a.N = g.N, a.Cin = g.C, a.Kout = g.K, a.H = g.H, a.W = g.W, a.Hp = g.Hp, a.Wp = g.Wp, a.pad_t = g.p, a.pad_l = g.p;
+  a.mode = g.mode, a.S = g.s, a.kh = g.kh, a.kw = g.kw, a.Hout = g.Hout, a.Wout = g.Wout;
+  plan(a);
+  return a;
+}
+
+// The input gradient of a zero-padded conv, split by the phase (a, b) of the
+// input pixel (s*u + a, s*v + b): only taps ky = r + s*t with r = (a+p) mod s
+// reach phase a, so each phase is a stride-1 conv of the output gradient
+// with a flipped sub-kernel of ceil((kh - r)/s) taps, written with stride s.
+// (Upsampling dy by s instead would multiply zeros in 1 - 1/s^2 of the FMAs.)
+// Output [N,C,h,w]; phases without taps (kernel smaller than the stride)
+// are zero.
+struct InputGrad {
+  std::vector<Core> phases;
+  bool zero_fill = false;
+};
+
+InputGrad input_grad_plan(const Shape& dy, const Shape& w, int64_t s, int64_t p, int64_t h, int64_t wd) {
+  InputGrad g;
+  for (int64_t pa = 0; pa < s; ++pa)
+    for (int64_t pb = 0; pb < s; ++pb) {
+      Core a;
+      a.N = dy[0], a.Cin = dy[1], a.Kout = w[1], a.H = dy[2], a.W = dy[3];
+      a.transpose = true, a.wkh = w[2], a.wkw = w[3], a.ws = s;
+      a.ry = (pa + p) % s, a.rx = (pb + p) % s;
+      a.kh = a.ry < w[2] ? ceil_div(w[2] - a.ry, s) : 0;
+      a.kw = a.rx < w[3] ? ceil_div(w[3] - a.rx, s) : 0;
+      a.Hout = pa < h ? ceil_div(h - pa, s) : 0;
+      a.Wout = pb < wd ? ceil_div(wd - pb, s) : 0;
+      if (a.Hout == 0 || a.Wout == 0) continue;
+      if (a.kh == 0 || a.kw == 0) {
+        g.zero_fill = true;
+        continue;
+      }
+      int64_t dya = (pa + p - a.ry) / s, dxb = (pb + p - a.rx) / s;
+      a.pad_t = a.kh - 1 - dya, a.pad_l = a.kw - 1 - dxb;
+      a.Hp = a.Hout + a.kh - 1, a.Wp = a.Wout + a.kw - 1;
+      a.up = 1, a.mode = 0, a.S = 1;
+      a.Hfull = h, a.Wfull = wd, a.osy = s, a.osx = s, a.oa = pa, a.ob = pb;
+      plan(a);
+      g.phases.push_back(a);
+    }
+  return g;
+}
+
+void check_conv_attrs(const InferContext& c) {
+  const Attrs& at = c.attrs();
+  c.expect(at.has("stride") && at.has("padding"), "attributes stride and padding");
+  c.expect(at.i("stride") >= 1, "stride >= 1 (got " + std::to_string(at.i("stride")) + ")");
+  c.expect(at.i("padding") >= 0, "padding >= 0 (got " + std::to_string(at.i("padding")) + ")");
+}
+
+class Conv2dOp : public OpDef {
+ public:
+  const char* name() const override { return "conv2d"; }
+  std::vector<TensorType> infer(const InferContext& c) const override {
+    c.expect(c.num_inputs() == 2 || c.num_inputs() == 3, "inputs x [N,C,H,W], weight [K,C,kh,kw], optional bias [K]");
+    c.expect_same_dtype();
+    check_conv_attrs(c);
+    const Shape& x = c.shape(0);
+    const Shape& w = c.shape(1);
+    c.expect(x.size() == 4, "x of rank 4 [N,C,H,W]");
+    c.expect(w.size() == 4, "weight of rank 4 [K,C,kh,kw]");
+    c.expect(w[1] == x[1], "weight input channels (dim 1) equal to x channels (dim 1)");
+    for (auto d : x) c.expect(d >= 1, "non-empty x");
+    for (auto d : w) c.expect(d >= 1, "non-empty weight");
+    if (c.num_inputs() == 3) c.expect(c.shape(2) == Shape{w[0]}, "bias of shape [K] = [" + std::to_string(w[0]) + "]");
+    Geometry g = geometry(x, w, c.attrs());
+    c.expect(g.mode == 0 || g.mode == 1, "padding mode zeros (0) or reflect (1)");
+    if (g.mode == 1) c.expect(g.p < g.H && g.p < g.W, "reflect padding smaller than the input height and width");
+    c.expect(g.Hp >= g.kh && g.Wp >= g.kw, "a kernel no larger than the padded input");
+    return {{{g.N, g.K, g.Hout, g.Wout}, c.dtype(0)}};
+  }
+  void emit(EmitContext& c) const override {
+    Geometry g = geometry(c.in(0).shape, c.in(1).shape, c.attrs());
+    Core a = forward_core(g);
+    emit_core(c, a, c.in_buf(0), c.in_buf(1), c.node().inputs.size() == 3 ? c.in_buf(2) : nullptr, c.out_buf(),
+              c.in(0).dtype, flops(c.graph(), c.node()));
+  }
+  std::vector<Tensor> gradient(GradContext& c) const override {
+    Tensor dy = c.grad_output();
+    Tensor x = c.input(0), w = c.input(1);
+    Geometry g = geometry(x.shape(), w.shape(), c.attrs());
+    Graph& gr = c.graph();
+    std::vector<Tensor> out(c.node().inputs.size());
+    if (c.needs_grad(0)) {
+      if (g.mode == 0) {
+        out[0] = gr.apply1("conv2d_grad_input", {dy, w}, {{"stride", g.s}, {"padding", g.p}, {"h", g.H}, {"w", g.W}});
+      } else {
+        // Gradient on the padded image, then folded back by the reflection.
+        Tensor dxp =
+            gr.apply1("conv2d_grad_input", {dy, w}, {{"stride", g.s}, {"padding", int64_t{0}}, {"h", g.Hp}, {"w", g.Wp}});
+        out[0] = gr.apply1("reflect_pad2d_grad", {dxp}, {{"pad", g.p}});
+      }
+    }
+    if (c.needs_grad(1))
+      out[1] = gr.apply1("conv2d_grad_weight", {dy, x},
+                         {{"stride", g.s}, {"padding", g.p}, {"mode", g.mode}, {"kh", g.kh}, {"kw", g.kw}});
+    if (out.size() == 3 && c.needs_grad(2)) out[2] = sum(dy, {0, 2, 3});
+    return out;
+  }
+  double flops(const Graph& gr, const Node& n) const override {
+    Geometry g = geometry(gr.tensor(n.inputs[0]).shape, gr.tensor(n.inputs[1]).shape, n.attrs);
+    return conv_flops(g.N, g.K, g.C, g.kh, g.kw, g.Hout, g.Wout);
+  }
+  double bytes(const Graph& gr, const Node& n) const override {
+    const TensorInfo& x = gr.tensor(n.inputs[0]);
+    Core a = forward_core(geometry(x.shape, gr.tensor(n.inputs[1]).shape, n.attrs));
+    CoreBytes b = core_bytes(a, dtype_size(x.dtype));
+    return b.gather + b.repack + b.conv;
+  }
+};
+
+class Conv2dGradInputOp : public OpDef {
+ public:
+  const char* name() const override { return "conv2d_grad_input"; }
+  std::vector<TensorType> infer(const InferContext& c) const override {
+    c.expect_inputs(2);
+    c.expect_same_dtype();
+    check_conv_attrs(c);
+    const Shape& dy = c.shape(0);
+    const Shape& w = c.shape(1);
+    c.expect(dy.size() == 4 && w.size() == 4, "dy [N,K,Hout,Wout] and weight [K,C,kh,kw]");
+    c.expect(dy[1] == w[0], "dy channels equal to weight output channels");
+    int64_t h = c.attrs().i("h"), wd = c.attrs().i("w"), s = c.attrs().i("stride"), p = c.attrs().i("padding");
+    c.expect(h + 2 * p >= w[2] && wd + 2 * p >= w[3] && (h + 2 * p - w[2]) / s + 1 == dy[2] &&
+                 (wd + 2 * p - w[3]) / s + 1 == dy[3],
+             "dy spatial size matching the convolution of an " + std::to_string(h) + "x" + std::to_string(wd) +
+                 " input");
+    return {{{dy[0], w[1], h, wd}, c.dtype(0)}};
+  }
+  void emit(EmitContext& c) const override {
+    const Attrs& at = c.attrs();
+    InputGrad ig = input_grad_plan(c.in(0).shape, c.in(1).shape, at.i("stride"), at.i("padding"), at.i("h"), at.i("w"));
+    if (ig.zero_fill) c.fill_zero(c.out_buf(), 0, c.out().bytes());
+    double taps = 0;
+    for (const Core& a : ig.phases) taps += static_cast<double>(a.kh * a.kw * a.Hout * a.Wout);
+    for (const Core& a : ig.phases)
+      emit_core(c, a, c.in_buf(0), c.in_buf(1), nullptr, c.out_buf(), c.in(0).dtype,
+                flops(c.graph(), c.node()) * static_cast<double>(a.kh * a.kw * a.Hout * a.Wout) / taps);
+  }
+  bool differentiable() const override { return false; }
+  double flops(const Graph& gr, const Node& n) const override {
+    const Shape& dy = gr.tensor(n.inputs[0]).shape;
+    const Shape& w = gr.tensor(n.inputs[1]).shape;
+    return conv_flops(dy[0], w[0], w[1], w[2], w[3], dy[2], dy[3]);
+  }
+  double bytes(const Graph& gr, const Node& n) const override {
+    const TensorInfo& dy = gr.tensor(n.inputs[0]);
+    InputGrad ig = input_grad_plan(dy.shape, gr.tensor(n.inputs[1]).shape, n.attrs.i("stride"),
+                                   n.attrs.i("padding"), n.attrs.i("h"), n.attrs.i("w"));
+    double b = ig.zero_fill ? static_cast<double>(gr.tensor(n.outputs[0]).bytes()) : 0;
+    for (const Core& a : ig.phases) {
+      CoreBytes cb = core_bytes(a, dtype_size(dy.dtype));
+      b += cb.gather + cb.repack + cb.conv;
+    }
+    return b;
+  }
+};
+
+// The weight gradient: dw[k][c][tap] = sum over (n, oy, ox) of dy * x at the
+// tap, a GEMM-like reduction of length N*Hout*Wq over the flattened grid,
+// split into chunks whose partial sums a second pass adds (no atomics).
+struct Wgrad {
+  Geometry g{};
+  Core x;  // the gather of x (its conv plan fields are unused)
+  int KB = 4, CB = 6;
+  int64_t plane_dy = 0, nvec = 0, total_vec = 0, chunk_vec = 0, nchunks = 0, dy_total = 0;
+};
+
+Wgrad wgrad_plan(const Shape& dy, const Shape& xs, const Attrs& at) {
+  Wgrad p;
+  Shape w = {dy[1], xs[1], at.i("kh"), at.i("kw")};
+  p.g = geometry(xs, w, at);
+  p.x = forward_core(p.g);
+  p.plane_dy = round_up(p.g.Hout * p.x.Wq, 16);
+  p.nvec = p.plane_dy / 16;
+  p.total_vec = p.g.N * p.nvec;
+  // Chunks of ~64 vectors keep the KB+CB streamed rows (4 KiB each) in L1
+  // while the work-items of neighbouring taps reuse them.
+  p.chunk_vec = 64;
+  p.nchunks = ceil_div(p.total_vec, p.chunk_vec);
+  p.dy_total = p.g.N * p.g.K * p.plane_dy;
+  // The x gather must cover reads of plane_dy past any plane start.
+  int64_t offmax = (p.g.kh - 1) / p.g.s * p.x.Wq + (p.g.kw - 1) / p.g.s;
+  p.x.total = p.x.body + std::max<int64_t>(0, p.plane_dy + offmax - p.x.plane) + 16;
+  return p;
+}
+
+double wgrad_bytes(const Wgrad& p, size_t es, double* gather_x, double* gather_dy, double* partial) {
+  double e = static_cast<double>(es);
+  const Geometry& g = p.g;
+  double out = static_cast<double>(g.K * g.C * g.kh * g.kw);
+  double gx = e * static_cast<double>(g.N * g.C * g.H * g.W + p.x.total);
+  double gd = e * static_cast<double>(g.N * g.K * g.Hout * g.Wout + p.dy_total);
+  double part = e * (static_cast<double>(p.x.body + p.dy_total) + out * static_cast<double>(p.nchunks));
+  double red = p.nchunks > 1 ? e * out * static_cast<double>(p.nchunks + 1) : 0;
+  if (gather_x) *gather_x = gx;
+  if (gather_dy) *gather_dy = gd;
+  if (partial) *partial = part;
+  return gx + gd + part + red;
+}
+
+class Conv2dGradWeightOp : public OpDef {
+ public:
+  const char* name() const override { return "conv2d_grad_weight"; }
+  std::vector<TensorType> infer(const InferContext& c) const override {
+    c.expect_inputs(2);
+    c.expect_same_dtype();
+    check_conv_attrs(c);
+    const Shape& dy = c.shape(0);
+    const Shape& x = c.shape(1);
+    c.expect(dy.size() == 4 && x.size() == 4, "dy [N,K,Hout,Wout] and x [N,C,H,W]");
+    int64_t kh = c.attrs().i("kh"), kw = c.attrs().i("kw");
+    c.expect(kh >= 1 && kw >= 1, "kernel size >= 1");
+    Geometry g = geometry(x, {dy[1], x[1], kh, kw}, c.attrs());
+    c.expect(dy[0] == x[0] && g.Hp >= kh && g.Wp >= kw && dy[2] == g.Hout && dy[3] == g.Wout,
+             "dy of the convolution's output shape [" + std::to_string(x[0]) + "," + std::to_string(dy[1]) + "," +
+                 std::to_string(g.Hout) + "," + std::to_string(g.Wout) + "]");
+    return {{{dy[1], x[1], kh, kw}, c.dtype(0)}};
+  }
+  void emit(EmitContext& c) const override {
+    DType t = c.in(0).dtype;
+    Wgrad p = wgrad_plan(c.in(0).shape, c.in(1).shape, c.attrs());
+    const Geometry& g = p.g;
+    double bx = 0, bd = 0, bp = 0;
+    double total_bytes = wgrad_bytes(p, dtype_size(t), &bx, &bd, &bp);
+    size_t es = dtype_size(t);
+    cl_mem xq = c.scratch(static_cast<size_t>(p.x.total) * es);
+    emit_gather(c, p.x, c.in_buf(1), xq, t, bx);
+    // dy onto the Wq-wide grid, zeros in the dropped columns and tail.
+    Core d;
+    d.N = g.N, d.Cin = g.K, d.H = g.Hout, d.W = g.Wout, d.Hp = g.Hout, d.Wp = g.Wout, d.S = 1;
+    d.Hq = g.Hout, d.Wq = p.x.Wq, d.plane = p.plane_dy, d.body = p.dy_total, d.total = p.dy_total;
+    cl_mem dyf = c.scratch(static_cast<size_t>(p.dy_total) * es);
+    emit_gather(c, d, c.in_buf(0), dyf, t, bd);
+    int64_t T = g.kh * g.kw;
+    int64_t nkb = ceil_div(g.K, p.KB);
+    int64_t outn = g.K * g.C * T;
+    cl_mem partial = p.nchunks > 1 ? c.scratch(static_cast<size_t>(outn * p.nchunks) * es) : c.out_buf();
+    std::string opts = c.dtype_options(t) + " -DWKB=" + std::to_string(p.KB) + " -DWCB=" + std::to_string(p.CB);
+    cl_kernel kw = c.kernel("conv", "conv_wgrad", opts);
+    c.launch(kw,
+             {static_cast<size_t>(T), static_cast<size_t>(ceil_div(g.C, p.CB)),
+              static_cast<size_t>(nkb * p.nchunks)},
+             {1, 1, 1},
+             {KernelArg::i32(g.C), KernelArg::i32(g.K), KernelArg::i32(T), KernelArg::i32(g.kw), KernelArg::i32(g.s),
+              KernelArg::i32(p.x.Wq), KernelArg::i32(p.x.plane), KernelArg::i32(p.plane_dy), KernelArg::i32(p.nvec),
+              KernelArg::i32(p.total_vec), KernelArg::i32(p.chunk_vec), KernelArg::i32(nkb), KernelArg::buffer(xq),
+              KernelArg::buffer(dyf), KernelArg::buffer(partial)},
+             flops(c.graph(), c.node()), bp);
+    if (p.nchunks > 1) {
+      cl_kernel kr = c.kernel("conv", "conv_wgrad_reduce", c.dtype_options(t));
+      c.launch(kr, {static_cast<size_t>(outn)}, {group1d(c, kr)},
+               {KernelArg::i32(outn), KernelArg::i32(p.nchunks), KernelArg::buffer(partial),
+                KernelArg::buffer(c.out_buf())},
+               0, total_bytes - bx - bd - bp);
+    }
+  }
+  bool differentiable() const override { return false; }
+  double flops(const Graph& gr, const Node& n) const override {
+    const Shape& dy = gr.tensor(n.inputs[0]).shape;
+    const Shape& x = gr.tensor(n.inputs[1]).shape;
+    return conv_flops(dy[0], dy[1], x[1], n.attrs.i("kh"), n.attrs.i("kw"), dy[2], dy[3]);
+  }
+  double bytes(const Graph& gr, const Node& n) const override {
+    const TensorInfo& dy = gr.tensor(n.inputs[0]);
+    return wgrad_bytes(wgrad_plan(dy.shape, gr.tensor(n.inputs[1]).shape, n.attrs), dtype_size(dy.dtype), nullptr,
+                       nullptr, nullptr);
+  }
+};
+
+void emit_reflect(EmitContext& c, const char* kernel, int64_t H, int64_t W) {
+  DType t = c.in(0).dtype;
+  cl_kernel k = c.kernel("conv", kernel, c.dtype_options(t));
+  int64_t n = numel(c.out().shape);
+  c.launch(k, {static_cast<size_t>(n)}, {group1d(c, k)},
+           {KernelArg::i32(n), KernelArg::i32(H), KernelArg::i32(W), KernelArg::i32(c.attrs().i("pad")),
+            KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.out_buf())});
+}
+
+class ReflectPad2dOp : public OpDef {
+ public:
+  const char* name() const override { return "reflect_pad2d"; }
+  std::vector<TensorType> infer(const InferContext& c) const override {
+    c.expect_inputs(1);
+    Shape s = c.shape(0);
+    int64_t p = c.attrs().i("pad");
+    c.expect(s.size() >= 2, "x of rank >= 2 (padded on the last two axes)");
+    c.expect(p >= 0, "pad >= 0");
+    c.expect(p < s[s.size() - 2] && p < s[s.size() - 1], "pad (" + std::to_string(p) + ") smaller than height and width");
+    s[s.size() - 2] += 2 * p;
+    s[s.size() - 1] += 2 * p;
+    return {{s, c.dtype(0)}};
+  }
+  void emit(EmitContext& c) const override {
+    const Shape& s = c.in(0).shape;
+    emit_reflect(c, "reflect_pad2d_fwd", s[s.size() - 2], s[s.size() - 1]);
+  }
+  std::vector<Tensor> gradient(GradContext& c) const override {
+    return {c.graph().apply1("reflect_pad2d_grad", {c.grad_output()}, {{"pad", c.attrs().i("pad")}})};
+  }
+};
+
+class ReflectPad2dGradOp : public OpDef {
+ public:
+  const char* name() const override { return "reflect_pad2d_grad"; }
+  std::vector<TensorType> infer(const InferContext& c) const override {
+    c.expect_inputs(1);
+    Shape s = c.shape(0);
+    int64_t p = c.attrs().i("pad");
+    c.expect(s.size() >= 2 && p >= 0, "dy of rank >= 2 and pad >= 0");
+    s[s.size() - 2] -= 2 * p;
+    s[s.size() - 1] -= 2 * p;
+    c.expect(p < s[s.size() - 2] && p < s[s.size() - 1], "a padded gradient of a pad smaller than the input");
+    return {{s, c.dtype(0)}};
+  }
+  void emit(EmitContext& c) const override {
+    const Shape& s = c.out().shape;
+    emit_reflect(c, "reflect_pad2d_bwd", s[s.size() - 2], s[s.size() - 1]);
+  }
+  bool differentiable() const override { return false; }
+};
+
+}  // namespace
+
+CLG_REGISTER_OP(new Conv2dOp());
+CLG_REGISTER_OP(new Conv2dGradInputOp());
+CLG_REGISTER_OP(new Conv2dGradWeightOp());
+CLG_REGISTER_OP(new ReflectPad2dOp());
+CLG_REGISTER_OP(new ReflectPad2dGradOp());
+
+Tensor conv2d(Tensor x, Tensor weight, Tensor bias, int stride, int padding, PaddingMode mode) {
+  std::vector<Tensor> ins = {x, weight};
+  if (bias.valid()) ins.push_back(bias);
+  return x.graph().apply1("conv2d", ins,
+                          {{"stride", int64_t{stride}},
+                           {"padding", int64_t{padding}},
+                           {"mode", int64_t{mode == PaddingMode::Reflect ? 1 : 0}}});
+}
+
+Tensor reflect_pad2d(Tensor x, int pad) { return x.graph().apply1("reflect_pad2d", {x}, {{"pad", int64_t{pad}}}); }
+
+}  // namespace clg

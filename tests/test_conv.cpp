@@ -1,0 +1,293 @@
+// conv2d and reflect_pad2d against plain C++ references on awkward shapes,
+// gradients against a reference backward and against central differences
+// (double), float versus double, and shape errors.
+#include <cmath>
+#include <string>
+
+#include "graph/ops/conv.h"
+#include "op_test_util.h"
+
+namespace clg::test {
+namespace {
+
+struct ConvCase {
+  int64_t N, C, K, H, W, kh, kw;
+  int stride, pad;
+  PaddingMode mode;
+  bool bias;
+  std::string str() const {
+    return "N" + std::to_string(N) + " C" + std::to_string(C) + " K" + std::to_string(K) + " " + std::to_string(H) +
+           "x" + std::to_string(W) + " k" + std::to_string(kh) + "x" + std::to_string(kw) + " s" +
+           std::to_string(stride) + " p" + std::to_string(pad) + (mode == PaddingMode::Reflect ? " reflect" : " zeros") +
+           (bias ? " bias" : "");
+  }
+  int64_t hout() const { return (H + 2 * pad - kh) / stride + 1; }
+  int64_t wout() const { return (W + 2 * pad - kw) / stride + 1; }
+};
+
+// Kernel sizes 1/3/5/7 and a non-square one, strides 1 and 2, both padding
+// modes, channel counts that are no multiple of the register tiles (8 output
+// channels, 16 pixels), 1 to 3 output channels (the narrow tiles), and a
+// padding larger than the kernel (the input gradient then crops).
+const std::vector<ConvCase> kCases = {
+    {2, 3, 7, 9, 13, 3, 3, 1, 1, PaddingMode::Zeros, true},
+    {2, 5, 16, 9, 13, 5, 5, 2, 2, PaddingMode::Reflect, false},
+    {2, 8, 16, 11, 7, 7, 7, 2, 3, PaddingMode::Zeros, false},
+    {2, 3, 16, 13, 9, 7, 7, 1, 3, PaddingMode::Reflect, true},
+    {1, 8, 1, 9, 13, 3, 3, 1, 1, PaddingMode::Reflect, true},
+    {2, 5, 2, 9, 13, 1, 1, 2, 0, PaddingMode::Zeros, false},
+    {3, 16, 3, 13, 9, 3, 3, 2, 1, PaddingMode::Zeros, true},
+    {2, 19, 37, 17, 23, 3, 3, 1, 1, PaddingMode::Zeros, true},
+    {2, 4, 9, 10, 12, 3, 5, 1, 1, PaddingMode::Reflect, false},
+    {2, 6, 5, 8, 11, 1, 1, 1, 1, PaddingMode::Zeros, true},
+    {2, 7, 11, 12, 10, 4, 4, 2, 1, PaddingMode::Zeros, false},
+};
+
+int64_t reflect(int64_t i, int64_t n) { return i < 0 ? -i : (i >= n ? 2 * (n - 1) - i : i); }
+
+// The source pixel a padded position reads, or -1 for a zero.
+int64_t source(int64_t i, int64_t n, int pad, PaddingMode mode) {
+  int64_t s = i - pad;
+  if (mode == PaddingMode::Reflect) return reflect(s, n);
+  return s >= 0 && s < n ? s : -1;
+}
+
+struct Ref {
+  std::vector<double> y, dx, dw, db;
+};
+
+// Forward, and the gradients of sum(y * g).
+Ref reference(const ConvCase& k, const std::vector<double>& x, const std::vector<double>& w,
+              const std::vector<double>& b, const std::vector<double>& g) {
+  int64_t Ho = k.hout(), Wo = k.wout();
+  Ref r;
+  r.y.assign(static_cast<size_t>(k.N * k.K * Ho * Wo), 0.0);
+  r.dx.assign(x.size(), 0.0);
+  r.dw.assign(w.size(), 0.0);
+  r.db.assign(static_cast<size_t>(k.K), 0.0);
+  for (int64_t n = 0; n < k.N; ++n)
+    for (int64_t o = 0; o < k.K; ++o)
+      for (int64_t oy = 0; oy < Ho; ++oy)
+        for (int64_t ox = 0; ox < Wo; ++ox) {
+          size_t yi = static_cast<size_t>(((n * k.K + o) * Ho + oy) * Wo + ox);
+          double acc = k.bias ? b[static_cast<size_t>(o)] : 0.0;
+          double gv = g.empty() ? 0.0 : g[yi];
+          for (int64_t c = 0; c < k.C; ++c)
+            for (int64_t ky = 0; ky < k.kh; ++ky) {
+              int64_t iy = source(oy * k.stride + ky, k.H, k.pad, k.mode);
+              if (iy < 0) continue;
+              for (int64_t kx = 0; kx < k.kw; ++kx) {
+                int64_t ix = source(ox * k.stride + kx, k.W, k.pad, k.mode);
+                if (ix < 0) continue;
+                size_t xi = static_cast<size_t>(((n * k.C + c) * k.H + iy) * k.W + ix);
+                size_t wi = static_cast<size_t>(((o * k.C + c) * k.kh + ky) * k.kw + kx);
+                acc += x[xi] * w[wi];
+                r.dx[xi] += gv * w[wi];
+                r.dw[wi] += gv * x[xi];
+              }
+            }
+          r.y[yi] = acc;
+          r.db[static_cast<size_t>(o)] += gv;
+        }
+  return r;
+}
+
+std::vector<double> floats(int64_t n, double lo, double hi, uint64_t seed) {
+  auto v = random_values(n, lo, hi, seed);
+  for (auto& e : v) e = static_cast<float>(e);
+  return v;
+}
+
+Tensor build_conv(const ConvCase& k, const std::vector<Tensor>& in) {
+  return conv2d(in[0], in[1], k.bias ? in[2] : Tensor(), k.stride, k.pad, k.mode);
+}
+
+std::vector<InputSpec> specs(const ConvCase& k) {
+  std::vector<InputSpec> s = {{{k.N, k.C, k.H, k.W}, -1, 1}, {{k.K, k.C, k.kh, k.kw}, -0.5, 0.5}};
+  if (k.bias) s.push_back({{k.K}, -1, 1});
+  return s;
+}
+
+void check_against_reference(DType dtype, const std::vector<ConvCase>& cases, double tol) {
+  for (const auto& k : cases) {
+    SCOPED_TRACE(k.str() + " " + dtype_name(dtype));
+    auto x = floats(k.N * k.C * k.H * k.W, -1, 1, 1);
+    auto w = floats(k.K * k.C * k.kh * k.kw, -0.5, 0.5, 2);
+    auto b = floats(k.K, -1, 1, 3);
+    auto gw = floats(k.N * k.K * k.hout() * k.wout(), -1, 1, 4);
+    Graph g(dtype);
+    std::vector<Tensor> ins = {g.input("x", {k.N, k.C, k.H, k.W}), g.input("w", {k.K, k.C, k.kh, k.kw})};
+    if (k.bias) ins.push_back(g.input("b", {k.K}));
+    Tensor y = build_conv(k, ins);
+    ASSERT_EQ(y.shape(), (Shape{k.N, k.K, k.hout(), k.wout()}));
+    Tensor loss = sum(mul(y, g.constant("g", y.shape(), gw)));
+    Gradients gr = backward(loss, ins);
+    std::vector<Tensor> outs = {y, gr[ins[0]], gr[ins[1]]};
+    if (k.bias) outs.push_back(gr[ins[2]]);
+    StateStore store(runtime());
+    Executable exe(runtime(), g, store, {outs});
+    exe.set_input(ins[0], x);
+    exe.set_input(ins[1], w);
+    if (k.bias) exe.set_input(ins[2], b);
+    exe.run();
+    Ref r = reference(k, x, w, b, gw);
+    EXPECT_LE(max_rel_error(exe.read(y), r.y), tol) << "forward";
+    EXPECT_LE(max_rel_error(exe.read(gr[ins[0]]), r.dx), tol) << "input gradient";
+    EXPECT_LE(max_rel_error(exe.read(gr[ins[1]]), r.dw), 2 * tol) << "weight gradient";
+    if (k.bias) {
+      EXPECT_LE(max_rel_error(exe.read(gr[ins[2]]), r.db), tol) << "bias gradient";
+    }
+  }
+}
+
+TEST(Conv2d, ForwardAndGradientsMatchReference) { check_against_reference(DType::F32, kCases, 2e-6); }
+
+// In double the kernels must agree with the reference to rounding.
+TEST(Conv2d, DoubleMatchesReferenceClosely) {
+  CLG_REQUIRE_FP64();
+  check_against_reference(DType::F64, {kCases[0], kCases[1], {2, 3, 4, 9, 7, 3, 3, 2, 1, PaddingMode::Reflect, true}},
+                          1e-12);
+}
+
+// Many output pixels: several forward tiles per row and several weight-
+// gradient chunks (the two-pass reduction), with 64 channels as in ResNet.
+TEST(Conv2d, LargerShapesMatchReference) {
+  const std::vector<ConvCase> cases = {
+      {2, 24, 40, 30, 37, 3, 3, 1, 1, PaddingMode::Zeros, false},
+      {3, 16, 24, 33, 29, 3, 3, 2, 1, PaddingMode::Reflect, true},
+  };
+  for (const auto& k : cases) {
+    SCOPED_TRACE(k.str());
+    auto x = floats(k.N * k.C * k.H * k.W, -1, 1, 5);
+    auto w = floats(k.K * k.C * k.kh * k.kw, -0.5, 0.5, 6);
+    auto b = floats(k.K, -1, 1, 7);
+    auto gw = floats(k.N * k.K * k.hout() * k.wout(), -1, 1, 8);
+    Graph g(DType::F32);
+    std::vector<Tensor> ins = {g.input("x", {k.N, k.C, k.H, k.W}), g.input("w", {k.K, k.C, k.kh, k.kw})};
+    if (k.bias) ins.push_back(g.input("b", {k.K}));
+    Tensor y = build_conv(k, ins);
+    Tensor loss = sum(mul(y, g.constant("g", y.shape(), gw)));
+    Gradients gr = backward(loss, {ins[0], ins[1]});
+    StateStore store(runtime());
+    Executable exe(runtime(), g, store, {{y, gr[ins[0]], gr[ins[1]]}});
+    exe.set_input(ins[0], x);
+    exe.set_input(ins[1], w);
+    if (k.bias) exe.set_input(ins[2], b);
+    exe.run();
+    Ref r = reference(k, x, w, b, gw);
+    EXPECT_LE(max_rel_error(exe.read(y), r.y), 2e-6) << "forward";
+    EXPECT_LE(max_rel_error(exe.read(gr[ins[0]]), r.dx), 2e-6) << "input gradient";
+    EXPECT_LE(max_rel_error(exe.read(gr[ins[1]]), r.dw), 4e-6) << "weight gradient";
+  }
+}
+
+TEST(Conv2d, GradientsMatchFiniteDifferences) {
+  const std::vector<ConvCase> cases = {
+      {2, 3, 5, 7, 9, 3, 3, 1, 1, PaddingMode::Zeros, true},
+      {2, 3, 4, 9, 7, 3, 3, 2, 1, PaddingMode::Reflect, true},
+      {1, 2, 3, 11, 10, 7, 7, 2, 3, PaddingMode::Zeros, false},
+      {2, 4, 1, 6, 7, 5, 5, 1, 2, PaddingMode::Reflect, true},
+      {2, 5, 9, 5, 6, 1, 1, 2, 0, PaddingMode::Zeros, true},
+  };
+  for (const auto& k : cases) {
+    auto sp = specs(k);
+    // One input at a time, the others constants: expect_gradients_match reads
+    // the analytic gradient of input i after the finite-difference runs of
+    // the inputs before it (from the last perturbed run), and dx depends on w,
+    // dw on x.
+    for (size_t which = 0; which < sp.size(); ++which) {
+      SCOPED_TRACE(k.str() + " wrt input " + std::to_string(which));
+      auto build = [&](Graph& g, const std::vector<Tensor>& in) {
+        std::vector<Tensor> all;
+        for (size_t i = 0; i < sp.size(); ++i)
+          all.push_back(i == which ? in[0]
+                                   : g.constant("fixed" + std::to_string(i), sp[i].shape,
+                                                random_values(numel(sp[i].shape), sp[i].lo, sp[i].hi, 50 + i)));
+        return build_conv(k, all);
+      };
+      expect_gradients_match(build, {sp[which]}, {1e-6, 1e-6, 1e-8, 20, 7});
+    }
+  }
+}
+
+TEST(Conv2d, FloatMatchesDouble) {
+  const std::vector<ConvCase> cases = {
+      {2, 32, 24, 15, 19, 3, 3, 1, 1, PaddingMode::Zeros, true},
+      {2, 8, 16, 21, 17, 7, 7, 2, 3, PaddingMode::Reflect, false},
+  };
+  for (const auto& k : cases) {
+    SCOPED_TRACE(k.str());
+    expect_f32_matches_f64([&](Graph&, const std::vector<Tensor>& in) { return build_conv(k, in); }, specs(k), 1e-5);
+  }
+}
+
+void expect_error(const std::function<void()>& f, const std::vector<std::string>& parts) {
+  try {
+    f();
+    ADD_FAILURE() << "no GraphError";
+  } catch (const GraphError& e) {
+    std::string msg = e.what();
+    for (const auto& p : parts) EXPECT_NE(msg.find(p), std::string::npos) << "'" << p << "' missing in: " << msg;
+  }
+}
+
+TEST(Conv2d, BadShapesGiveClearErrors) {
+  Graph g;
+  Tensor x = g.input("x", {2, 3, 9, 13});
+  Tensor w = g.input("w", {8, 4, 3, 3});
+  Tensor w3 = g.input("w3", {8, 3, 3, 3});
+  expect_error([&] { conv2d(x, w); }, {"op conv2d", "[2,3,9,13]", "[8,4,3,3]", "channels"});
+  expect_error([&] { conv2d(g.input("x3", {3, 9, 13}), w3); }, {"op conv2d", "rank 4", "[3,9,13]"});
+  expect_error([&] { conv2d(x, w3, g.input("b", {7})); }, {"op conv2d", "bias", "[7]"});
+  expect_error([&] { conv2d(x, w3, {}, 0, 1); }, {"op conv2d", "stride"});
+  expect_error([&] { conv2d(x, g.input("w11", {8, 3, 11, 11})); }, {"op conv2d", "kernel", "[8,3,11,11]"});
+  expect_error([&] { conv2d(x, w3, {}, 1, 9, PaddingMode::Reflect); }, {"op conv2d", "reflect"});
+  expect_error([&] { reflect_pad2d(x, 9); }, {"op reflect_pad2d", "[2,3,9,13]", "pad"});
+  expect_error([&] { reflect_pad2d(g.input("v", {5}), 1); }, {"op reflect_pad2d", "rank"});
+  // What is valid is accepted and has PyTorch's output size.
+  EXPECT_EQ(conv2d(x, w3, {}, 2, 1).shape(), (Shape{2, 8, 5, 7}));
+  EXPECT_EQ(reflect_pad2d(x, 3).shape(), (Shape{2, 3, 15, 19}));
+}
+
+std::vector<double> ref_reflect_pad(const std::vector<double>& x, int64_t planes, int64_t H, int64_t W, int p) {
+  int64_t Hp = H + 2 * p, Wp = W + 2 * p;
+  std::vector<double> y(static_cast<size_t>(planes * Hp * Wp));
+  for (int64_t q = 0; q < planes; ++q)
+    for (int64_t Y = 0; Y < Hp; ++Y)
+      for (int64_t X = 0; X < Wp; ++X)
+        y[static_cast<size_t>((q * Hp + Y) * Wp + X)] =
+            x[static_cast<size_t>((q * H + reflect(Y - p, H)) * W + reflect(X - p, W))];
+  return y;
+}
+
+TEST(ReflectPad2d, MatchesReference) {
+  struct Case {
+    Shape s;
+    int pad;
+  };
+  for (const auto& c : std::vector<Case>{{{2, 3, 9, 13}, 1}, {{2, 3, 9, 13}, 4}, {{5, 7, 6}, 5}, {{4, 2}, 1}, {{3, 3, 17, 2}, 1}}) {
+    SCOPED_TRACE(shape_str(c.s) + " pad " + std::to_string(c.pad));
+    auto x = floats(numel(c.s), -1, 1, 9);
+    auto y = run_op(DType::F32, [&](Graph&, const std::vector<Tensor>& in) { return reflect_pad2d(in[0], c.pad); }, {c.s},
+                    {x});
+    int64_t H = c.s[c.s.size() - 2], W = c.s.back();
+    EXPECT_EQ(y, ref_reflect_pad(x, numel(c.s) / (H * W), H, W, c.pad));
+  }
+}
+
+TEST(ReflectPad2d, GradientsMatchFiniteDifferences) {
+  // Pads up to H-1 make each pixel appear up to three times per axis.
+  for (int pad : {1, 3, 4}) {
+    SCOPED_TRACE(pad);
+    expect_gradients_match([&](Graph&, const std::vector<Tensor>& in) { return reflect_pad2d(in[0], pad); },
+                           {{{2, 3, 5, 7}, -1, 1}}, {1e-6, 1e-6, 1e-8, 64, 3});
+  }
+}
+
+TEST(ReflectPad2d, FloatMatchesDouble) {
+  expect_f32_matches_f64([&](Graph&, const std::vector<Tensor>& in) { return reflect_pad2d(in[0], 2); },
+                         {{{3, 4, 11, 9}, -1, 1}}, 1e-6);
+}
+
+}  // namespace
+}  // namespace clg::test

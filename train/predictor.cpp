@@ -1,0 +1,115 @@
+#include "train/predictor.h"
+
+#include <Eigen/LU>
+#include <opencv2/imgproc.hpp>
+
+#include "graph/ops.h"
+#include "runtime/cl_error.h"
+#include "train/data_loader.h"
+
+namespace clg {
+
+std::vector<float> image_to_chw(const cv::Mat& rgb, int height, int width) {
+  if (rgb.empty() || rgb.channels() != 3)
+    throw Error("expected a 3-channel RGB image, got " + std::to_string(rgb.channels()) + " channels");
+  cv::Mat f;
+  if (rgb.depth() == CV_8U)
+    rgb.convertTo(f, CV_32FC3, 1.0 / 255.0);
+  else
+    rgb.convertTo(f, CV_32FC3);
+  if (f.rows != height || f.cols != width) {
+    cv::Mat r;
+    cv::resize(f, r, cv::Size(width, height), 0, 0, cv::INTER_AREA);
+    f = r;
+  }
+  std::vector<float> out(static_cast<size_t>(3 * height * width));
+  for (int y = 0; y < height; ++y)
+    for (int x = 0; x < width; ++x) {
+      const auto& p = f.at<cv::Vec3f>(y, x);
+      for (int c = 0; c < 3; ++c) out[static_cast<size_t>((c * height + y) * width + x)] = p[c];
+    }
+  return out;
+}
+
+struct Predictor::DepthGraph {
+  Graph g;
+  Tensor image, disp, depth;
+  std::unique_ptr<Executable> exe;
+};
+
+struct Predictor::PoseGraph {
+  Graph g;
+  Tensor target, source, K, inv_K, pose;
+  std::unique_ptr<Executable> exe;
+};
+
+Predictor::Predictor(Runtime& rt, StateStore& store, const models::MonoIndoorConfig& cfg_in)
+    : rt_(rt), store_(store), cfg_(cfg_in) {
+  cfg_.batch = 1;
+  depth_ = std::make_unique<DepthGraph>();
+  {
+    auto& d = *depth_;
+    auto nets = models::make_monoindoor_nets(d.g, cfg_);
+    d.image = d.g.input("image", {1, 3, cfg_.height, cfg_.width});
+    auto p = models::predict_depth(nets, d.image, false, 1);
+    d.disp = p.disp[0];
+    d.depth = p.depth[0];
+    d.exe = std::make_unique<Executable>(rt_, d.g, store_, CompileOptions{{d.disp, d.depth}, true, false});
+  }
+  pose_ = std::make_unique<PoseGraph>();
+  {
+    auto& q = *pose_;
+    auto nets = models::make_monoindoor_nets(q.g, cfg_);
+    q.target = q.g.input("target", {1, 3, cfg_.height, cfg_.width});
+    q.source = q.g.input("source", {1, 3, cfg_.height, cfg_.width});
+    q.K = q.g.input("K", {1, 4, 4});
+    q.inv_K = q.g.input("inv_K", {1, 4, 4});
+    Tensor depth_t = cfg_.residual_pose ? models::predict_depth(nets, q.target, false, 1).depth[0] : Tensor();
+    q.pose = models::pose_chain(nets, q.target, q.source, false, depth_t, q.K, q.inv_K, false).back();
+    q.exe = std::make_unique<Executable>(rt_, q.g, store_, CompileOptions{{q.pose}, true, false});
+  }
+}
+
+Predictor::~Predictor() = default;
+
+namespace {
+cv::Mat to_mat(const std::vector<float>& v, int h, int w) {
+  cv::Mat m(h, w, CV_32F);
+  std::memcpy(m.ptr<float>(), v.data(), v.size() * sizeof(float));
+  return m;
+}
+}  // namespace
+
+Predictor::Depth Predictor::depth(const cv::Mat& rgb) {
+  auto& d = *depth_;
+  int h = static_cast<int>(cfg_.height), w = static_cast<int>(cfg_.width);
+  d.exe->set_input(d.image, image_to_chw(rgb, h, w));
+  d.exe->run();
+  return {to_mat(d.exe->read_f32(d.disp), h, w), to_mat(d.exe->read_f32(d.depth), h, w)};
+}
+
+Eigen::Matrix4d Predictor::relative_pose(const cv::Mat& target_rgb, const cv::Mat& source_rgb, const Eigen::Matrix3d& K) {
+  auto& q = *pose_;
+  int h = static_cast<int>(cfg_.height), w = static_cast<int>(cfg_.width);
+  if (target_rgb.size() != source_rgb.size()) throw Error("relative_pose: the two frames differ in size");
+  Eigen::Matrix4d Ks = data::scale_K(data::normalized_K(K, target_rgb.cols, target_rgb.rows), w, h, 0);
+  Eigen::Matrix4d inv = Ks.inverse();
+  auto flat = [](const Eigen::Matrix4d& m) {
+    std::vector<double> v(16);
+    for (int r = 0; r < 4; ++r)
+      for (int c = 0; c < 4; ++c) v[static_cast<size_t>(r * 4 + c)] = m(r, c);
+    return v;
+  };
+  q.exe->set_input(q.target, image_to_chw(target_rgb, h, w));
+  q.exe->set_input(q.source, image_to_chw(source_rgb, h, w));
+  q.exe->set_input(q.K, flat(Ks));
+  q.exe->set_input(q.inv_K, flat(inv));
+  q.exe->run();
+  auto v = q.exe->read(q.pose);
+  Eigen::Matrix4d T;
+  for (int r = 0; r < 4; ++r)
+    for (int c = 0; c < 4; ++c) T(r, c) = v[static_cast<size_t>(r * 4 + c)];
+  return T;
+}
+
+}  // namespace clg

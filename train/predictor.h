@@ -1,0 +1,45 @@
+#pragma once
+// Depth and pose prediction with a trained MonoIndoor++: evaluation-mode
+// graphs (batch-norm running statistics, no dropout) sharing the parameters
+// of a StateStore, used by `clgraph eval`, `clgraph infer` and the trainer's
+// before/after metrics.
+#include <Eigen/Core>
+#include <memory>
+#include <opencv2/core.hpp>
+
+#include "graph/executor.h"
+#include "models/monoindoor.h"
+
+namespace clg {
+
+class Predictor {
+ public:
+  Predictor(Runtime& rt, StateStore& store, const models::MonoIndoorConfig& cfg);
+  ~Predictor();
+  struct Depth {
+    cv::Mat disp;   // CV_32F sigmoid output at the network size
+    cv::Mat depth;  // CV_32F depth at the network size (up to the scale the model learnt)
+  };
+  // An RGB image (CV_8UC3, or CV_32FC3 in [0,1]) of any size, resized with
+  // area interpolation to the network size.
+  Depth depth(const cv::Mat& rgb);
+  // Target-to-source transform (X_src = T X_tgt) for an ordered pair of
+  // frames with intrinsics K at the images' native size, with the residual
+  // refinement when the model has it.
+  Eigen::Matrix4d relative_pose(const cv::Mat& target_rgb, const cv::Mat& source_rgb, const Eigen::Matrix3d& K);
+  const models::MonoIndoorConfig& config() const { return cfg_; }
+
+ private:
+  struct DepthGraph;
+  struct PoseGraph;
+  Runtime& rt_;
+  StateStore& store_;
+  models::MonoIndoorConfig cfg_;
+  std::unique_ptr<DepthGraph> depth_;
+  std::unique_ptr<PoseGraph> pose_;
+};
+
+// CHW float RGB in [0,1] at the given size (area interpolation).
+std::vector<float> image_to_chw(const cv::Mat& rgb, int height, int width);
+
+}  // namespace clg

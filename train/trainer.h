@@ -1,0 +1,61 @@
+#pragma once
+// The training run: MonoIndoor++ on a dataset (or the embedded synthetic
+// room), with the schedule of spec 2.1, progress, logs, plots, atomic
+// checkpoints with exact resume, Ctrl-C and NaN handling.
+#include <atomic>
+#include <nlohmann/json.hpp>
+#include <ostream>
+#include <string>
+#include <vector>
+
+#include "models/monoindoor.h"
+#include "runtime/runtime.h"
+#include "train/optimizer.h"
+
+namespace clg {
+
+struct TrainOptions {
+  models::MonoIndoorConfig model;
+  std::string data = "synthetic";  // a dataset path, or "synthetic" for the embedded room
+  std::string format = "auto";
+  int frame_stride = 1;
+  int synthetic_frames = 90;
+  int loader_workers = 2;
+  // Schedule (spec 2.1): epochs, with the learning rate multiplied by
+  // lr_gamma from lr_drop_epoch on. `steps` > 0 stops after that many steps.
+  int epochs = 40;
+  int lr_drop_epoch = 20;
+  double lr = 1e-4;
+  double lr_gamma = 0.1;
+  int64_t steps = 0;
+  int checkpoint_every = 0;  // steps; 0: only at the end
+  std::string out_dir = "runs/latest";
+  std::string resume;        // checkpoint to continue from
+  bool evaluate = true;      // metrics before and after training
+  int eval_frames = 12;
+  bool progress = true;
+  uint64_t seed = 0;
+
+  nlohmann::json to_json() const;
+  // Keys of to_json(); the model's keys are nested under "model".
+  static TrainOptions from_json(const nlohmann::json& j, TrainOptions base);
+};
+
+struct TrainResult {
+  int64_t steps = 0;           // steps completed (including resumed ones)
+  std::vector<double> losses;  // total loss of each step run in this process
+  double seconds = 0, compile_seconds = 0;
+  bool interrupted = false;
+  std::string checkpoint;      // last checkpoint written
+  nlohmann::json before, after;  // evaluation reports
+};
+
+// Set from a SIGINT handler: the run checkpoints and returns.
+extern std::atomic<bool> g_stop_training;
+
+TrainResult train(Runtime& rt, const TrainOptions& opts, std::ostream& out);
+
+// A picture of the loss curves (PNG), from the JSONL log's records.
+void plot_losses(const std::string& path, const std::vector<nlohmann::json>& records);
+
+}  // namespace clg
