@@ -1,0 +1,121 @@
+// The training run end to end on the embedded synthetic room: the loss falls,
+// a resumed run continues with exactly the losses of an uninterrupted one,
+// and bad settings are refused with clear errors.
+#include <filesystem>
+#include <fstream>
+#include <sstream>
+
+#include "graph/safetensors.h"
+#include "op_test_util.h"
+#include "train/trainer.h"
+
+namespace clg::test {
+namespace {
+namespace fs = std::filesystem;
+
+TrainOptions small_run(const std::string& name, bool monodepth2) {
+  TrainOptions o;
+  if (monodepth2) o.model = models::MonoIndoorConfig::monodepth2();
+  o.model.height = 64;
+  o.model.width = 96;
+  o.model.batch = 2;
+  o.synthetic_frames = 16;
+  o.evaluate = false;
+  o.progress = false;
+  o.loader_workers = 1;
+  o.out_dir = (fs::temp_directory_path() / ("clgraph_train_" + name + "_" + std::to_string(::getpid()))).string();
+  return o;
+}
+
+TEST(Train, LossFallsOnTheSyntheticRoom) {
+  TrainOptions o = small_run("falls", true);
+  o.synthetic_frames = 6;  // four triplets: a few dozen steps see each many times
+  o.steps = 40;
+  o.lr = 3e-4;
+  std::ostringstream log;
+  auto r = train(runtime(), o, log);
+  ASSERT_EQ(r.losses.size(), 40u) << log.str();
+  auto avg = [&](size_t from, size_t to) {
+    double s = 0;
+    for (size_t i = from; i < to; ++i) s += r.losses[i];
+    return s / static_cast<double>(to - from);
+  };
+  // Measured here (PoCL, seed 0): mean of the first five losses 0.185, of the
+  // last five 0.166 (10% lower). Networks trained from scratch start slowly;
+  // the test asks for 5%.
+  double first = avg(0, 5), last = avg(35, 40);
+  EXPECT_LT(last, 0.95 * first) << "first " << first << ", last " << last;
+  EXPECT_TRUE(fs::exists(o.out_dir + "/checkpoint.safetensors"));
+  EXPECT_TRUE(fs::exists(o.out_dir + "/loss.png"));
+  std::ifstream jl(o.out_dir + "/log.jsonl");
+  int lines = 0;
+  for (std::string line; std::getline(jl, line);) {
+    auto j = nlohmann::json::parse(line);
+    EXPECT_TRUE(j.contains("photometric") && j.contains("smoothness") && j.contains("lr"));
+    ++lines;
+  }
+  EXPECT_EQ(lines, 40);
+  fs::remove_all(o.out_dir);
+}
+
+TEST(Train, ResumeGivesTheSameLossesAsAnUninterruptedRun) {
+  TrainOptions full = small_run("full", false);
+  full.steps = 4;
+  std::ostringstream log;
+  auto a = train(runtime(), full, log);
+  ASSERT_EQ(a.losses.size(), 4u);
+
+  TrainOptions first = small_run("first", false);
+  first.steps = 2;
+  auto b = train(runtime(), first, log);
+  ASSERT_EQ(b.losses.size(), 2u);
+  TrainOptions second = small_run("second", false);
+  second.steps = 4;
+  second.resume = first.out_dir + "/checkpoint.safetensors";
+  auto c = train(runtime(), second, log);
+  ASSERT_EQ(c.losses.size(), 2u) << log.str();
+  EXPECT_EQ(b.losses[0], a.losses[0]);
+  EXPECT_EQ(b.losses[1], a.losses[1]);
+  EXPECT_EQ(c.losses[0], a.losses[2]) << "the first resumed step differs";
+  EXPECT_EQ(c.losses[1], a.losses[3]);
+  auto meta = read_safetensors(c.checkpoint).metadata;
+  EXPECT_EQ(meta.at("step"), "4");
+  EXPECT_TRUE(nlohmann::json::parse(meta.at("config")).contains("model"));
+
+  // A checkpoint of another model configuration is refused by name.
+  TrainOptions other = small_run("other", false);
+  other.model.depth_consistency = false;
+  other.steps = 3;
+  other.resume = second.resume;
+  try {
+    train(runtime(), other, log);
+    ADD_FAILURE() << "resumed a checkpoint of another configuration";
+  } catch (const std::exception& e) {
+    EXPECT_NE(std::string(e.what()).find("depth_consistency"), std::string::npos) << e.what();
+  }
+  for (const auto& d : {full.out_dir, first.out_dir, second.out_dir, other.out_dir}) fs::remove_all(d);
+}
+
+TEST(Train, BadSettingsAreRefused) {
+  TrainOptions o = small_run("bad", true);
+  o.model.height = 50;
+  std::ostringstream log;
+  EXPECT_THROW(train(runtime(), o, log), GraphError);
+  o = small_run("bad2", true);
+  o.data = "/nonexistent/dataset/folder";
+  try {
+    train(runtime(), o, log);
+    ADD_FAILURE() << "a missing dataset was accepted";
+  } catch (const std::exception& e) {
+    EXPECT_NE(std::string(e.what()).find("/nonexistent/dataset/folder"), std::string::npos) << e.what();
+  }
+  EXPECT_THROW(TrainOptions::from_json(nlohmann::json{{"lerning_rate", 1}}, TrainOptions{}), std::exception);
+  EXPECT_THROW(TrainOptions::from_json(nlohmann::json{{"model", {{"no_such", 1}}}}, TrainOptions{}), std::exception);
+  auto ok = TrainOptions::from_json(nlohmann::json{{"lr", 3e-4}, {"model", {{"residual_pose", false}}}}, TrainOptions{});
+  EXPECT_DOUBLE_EQ(ok.lr, 3e-4);
+  EXPECT_FALSE(ok.model.residual_pose);
+  fs::remove_all(o.out_dir);
+}
+
+}  // namespace
+}  // namespace clg::test
