@@ -572,7 +572,7 @@ int cmd_bench(int argc, char** argv) {
   std::string which = argv[0];
   if (which == "gemm") return clg::bench_gemm_main(argc, argv);
   if (which == "peak") return cmd_bench_peak(argc - 1, argv + 1);
-  if (which == "conv") return clg::bench::bench_conv_main(argc - 1, argv + 1);
+  if (which == "conv") return clg::bench::bench_conv_main(argc, argv);
   if (which == "losses") return clg::bench::bench_losses_main(argc - 1, argv + 1);
   std::fprintf(stderr, "clgraph bench: unknown kernel '%s'\n%s", which.c_str(), usage);
   return 2;

@@ -57,6 +57,20 @@ int bench_conv_main(int argc, char** argv) {
   bool json = false, bias = false;
   PaddingMode mode = PaddingMode::Zeros;
   std::string device;
+  for (int i = 1; i < argc; ++i)
+    if (std::string(argv[i]) == "--help" || std::string(argv[i]) == "-h") {
+      std::printf(
+          "usage: clgraph bench conv [options]\n\n"
+          "Times forward, input-gradient and weight-gradient of one conv2d and prints GFLOP/s and the share of the\n"
+          "machine's measured fp32 peak.\n\noptions:\n"
+          "  --n N --c C --k K --h H --w W   batch, input channels, output channels, input size (4 64 64 64 80)\n"
+          "  --kernel S --stride S            kernel size and stride (3, 1)\n"
+          "  --padding P                      padding (default: kernel/2)\n"
+          "  --mode zeros|reflect --bias     padding mode, with bias\n"
+          "  --repeat R                       timed runs (10)\n"
+          "  --device SEL --json              device, machine-readable output\n");
+      return 0;
+    }
   try {
     for (int i = 1; i < argc; ++i) {
       std::string a = argv[i];

@@ -38,7 +38,8 @@ TEST(Cli, EverySubcommandHasHelp) {
   if (!std::filesystem::exists(binary())) GTEST_SKIP() << binary() << " is not built";
   auto top = run("--help");
   EXPECT_EQ(top.code, 0);
-  for (std::string cmd : {"devices", "train", "dump", "bench", "bench gemm", "bench peak"}) {
+  for (std::string cmd : {"devices", "train", "train --demo", "eval", "infer", "dump", "bench", "bench gemm", "bench peak",
+                          "bench conv", "bench losses"}) {
     auto r = run(cmd + " --help");
     EXPECT_EQ(r.code, 0) << cmd << ": " << r.out;
     EXPECT_NE(r.out.find("usage: clgraph"), std::string::npos) << cmd << ": " << r.out;
@@ -71,6 +72,15 @@ TEST(Cli, BadInputGivesClearErrors) {
   r = run("frobnicate");
   EXPECT_EQ(r.code, 2);
   EXPECT_NE(r.out.find("unknown command"), std::string::npos) << r.out;
+  r = run("eval --weights /nonexistent.safetensors --data synthetic");
+  EXPECT_EQ(r.code, 1);
+  EXPECT_NE(r.out.find("/nonexistent.safetensors"), std::string::npos) << r.out;
+  r = run("train --residual-pose maybe");
+  EXPECT_EQ(r.code, 1);
+  EXPECT_NE(r.out.find("--residual-pose expects on or off"), std::string::npos) << r.out;
+  r = run("train --height 50");
+  EXPECT_EQ(r.code, 1);
+  EXPECT_NE(r.out.find("multiples of 32"), std::string::npos) << r.out;
   r = run("dump --model nothing");
   EXPECT_EQ(r.code, 1);
   EXPECT_NE(r.out.find("unknown --model"), std::string::npos) << r.out;
@@ -78,7 +88,7 @@ TEST(Cli, BadInputGivesClearErrors) {
 
 TEST(Cli, TrainJsonReportsFallingLoss) {
   if (!std::filesystem::exists(binary())) GTEST_SKIP() << binary() << " is not built";
-  auto r = run("train --steps 60 --json");
+  auto r = run("train --demo --steps 60 --json");
   ASSERT_EQ(r.code, 0) << r.out;
   auto j = nlohmann::json::parse(r.out);
   EXPECT_EQ(j["losses"].size(), 60u);
