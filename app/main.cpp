@@ -135,9 +135,11 @@ int cmd_train_demo(int argc, char** argv) {
                      .dump(2)
               << "\n";
   } else {
-    std::printf("loss %.6f -> %.6f (%.1fx lower) in %d steps, %.2f s (%.1f steps/s), graph compiled in %.2f s\n",
+    auto cs = rt.cache_stats();
+    std::printf("loss %.6f -> %.6f (%.1fx lower) in %d steps, %.2f s (%.1f steps/s), graph compiled in %.3f s\n"
+                "kernel programs: %ld from the disk cache, %ld built from source, %.3f s in program builds\n",
                 r.first_loss, r.final_loss, r.first_loss / r.final_loss, o.steps, r.seconds, o.steps / r.seconds,
-                r.compile_seconds);
+                r.compile_seconds, cs.disk_hits, cs.source_builds, cs.build_seconds);
   }
   if (ro.profile) std::fputs(rt.profiler().table().c_str(), stdout);
   return 0;
@@ -252,6 +254,9 @@ int cmd_train(int argc, char** argv) {
   std::cout << "device: " << rt.device().name << "\nconfiguration: " << t.to_json().dump() << "\n";
   std::signal(SIGINT, on_sigint);
   auto r = clg::train(rt, t, std::cout);
+  auto cs = rt.cache_stats();
+  std::printf("kernel programs: %ld from the disk cache, %ld built from source, %.2f s in program builds\n",
+              cs.disk_hits, cs.source_builds, cs.build_seconds);
   if (ro.profile) std::fputs(rt.profiler().table().c_str(), stdout);
   if (a.flag("json"))
     std::cout << json{{"steps", r.steps}, {"seconds", r.seconds}, {"compile_seconds", r.compile_seconds},
@@ -296,20 +301,28 @@ int cmd_eval(int argc, char** argv) {
           {"cap", "M", "depth cap in metres (0: the protocol's)", "0"},
           {"max-frames", "N", "frames per sequence, evenly spaced (0: all)", "0"},
           {"save-pred", "DIR", "write every prediction as float32 .npy named after its frame", ""},
+          {"baseline", "", "score a constant depth and zero motion instead of the weights", ""},
           {"model", "NAME", "monoindoor | monodepth2, for weights without a stored configuration", "monoindoor"},
           {"height", "H", "network input height", ""},
           {"width", "W", "network input width", ""},
           {"device", "SEL", "device index or name substring", ""},
           {"json", "", "machine-readable output", ""}});
   if (!a.parse(argc, argv)) return 0;
-  if (a.str("weights").empty() || a.str("data").empty()) throw clg::Error("eval: --weights and --data are required");
-  auto cfg = config_of(a.str("weights"), a);
+  if ((a.str("weights").empty() && !a.flag("baseline")) || a.str("data").empty())
+    throw clg::Error("eval: --weights (or --baseline) and --data are required");
+  clg::models::MonoIndoorConfig cfg;
+  if (!a.str("weights").empty()) {
+    cfg = config_of(a.str("weights"), a);
+  } else {
+    if (a.given("height")) cfg.height = a.integer("height");
+    if (a.given("width")) cfg.width = a.integer("width");
+  }
   clg::RuntimeOptions ro;
   ro.device = a.str("device");
   clg::Runtime rt(ro);
   clg::StateStore store(rt);
   clg::Predictor model(rt, store, cfg);
-  load_weights(a.str("weights"), store);
+  if (!a.str("weights").empty()) load_weights(a.str("weights"), store);
   std::vector<clg::data::Sequence> seqs;
   if (a.str("data") == "synthetic") {
     clg::data::SyntheticOptions so;
@@ -325,6 +338,7 @@ int cmd_eval(int argc, char** argv) {
   eo.cap = a.number("cap");
   eo.max_frames = static_cast<int>(a.integer("max-frames"));
   eo.save_pred_dir = a.str("save-pred");
+  eo.constant_baseline = a.flag("baseline");
   auto rep = clg::evaluate(model, seqs, eo);
   if (a.flag("json"))
     std::cout << rep.to_json().dump(2) << "\n";

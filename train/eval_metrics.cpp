@@ -176,8 +176,16 @@ Sim3 umeyama_alignment(const std::vector<Eigen::Vector3d>& src, const std::vecto
     a.col(static_cast<long>(i)) = src[i];
     b.col(static_cast<long>(i)) = dst[i];
   }
-  const Eigen::Matrix4d T = Eigen::umeyama(a, b, with_scale);
   Sim3 s;
+  // A trajectory that does not move (the zero-motion baseline) has no
+  // rotation to fit: the best similarity maps it onto the GT centroid.
+  if ((a.colwise() - a.rowwise().mean()).squaredNorm() < 1e-24) {
+    s.s = with_scale ? 0.0 : 1.0;
+    s.R = Eigen::Matrix3d::Identity();
+    s.t = b.rowwise().mean() - s.s * a.col(0);
+    return s;
+  }
+  const Eigen::Matrix4d T = Eigen::umeyama(a, b, with_scale);
   const Eigen::Matrix3d sR = T.topLeftCorner<3, 3>();
   s.s = std::cbrt(sR.determinant());
   s.R = sR / s.s;

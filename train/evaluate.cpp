@@ -64,8 +64,12 @@ EvalReport evaluate(Predictor& model, const std::vector<data::Sequence>& seqs, c
     for (size_t i : frames) {
       if (!seq.has_depth(i) && opts.save_pred_dir.empty()) continue;
       cv::Mat rgb = seq.load_image(i);
-      auto pred = model.depth(rgb);
-      cv::Mat disp = 1.0 / pred.depth;  // spec 1.14: the scaled disparity is resized, then inverted
+      cv::Mat disp;  // spec 1.14: the scaled disparity (1/depth) is resized, then inverted
+      if (opts.constant_baseline) {
+        disp = cv::Mat::ones(static_cast<int>(model.config().height), static_cast<int>(model.config().width), CV_32F);
+      } else {
+        disp = 1.0 / model.depth(rgb).depth;
+      }
       if (!opts.save_pred_dir.empty()) {
         cv::Mat full = 1.0 / data::prediction_to_gt_depth(disp, rgb.size());
         cv::Mat depth_full = 1.0 / full;
@@ -86,7 +90,7 @@ EvalReport evaluate(Predictor& model, const std::vector<data::Sequence>& seqs, c
     for (size_t i = 1; i < count; ++i) {
       if (!seq.frames[i].has_pose) break;
       cv::Mat cur = seq.load_image(i);
-      rel.push_back(model.relative_pose(prev, cur, seq.K));
+      rel.push_back(opts.constant_baseline ? Eigen::Matrix4d::Identity() : model.relative_pose(prev, cur, seq.K));
       gt.push_back(seq.frames[i].cam_to_world);
       prev = cur;
     }

@@ -17,6 +17,9 @@ struct EvalOptions {
   int max_frames = 0;                // per sequence, evenly spaced; 0: all
   bool pose = true;                  // pose metrics where GT poses exist
   std::string save_pred_dir;         // per-frame float32 .npy depth predictions
+  // Score a constant depth and zero motion instead of the model: the
+  // baseline that any trained model has to beat.
+  bool constant_baseline = false;
 };
 
 struct EvalReport {
