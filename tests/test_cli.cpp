@@ -3,6 +3,10 @@
 #include <gtest/gtest.h>
 
 #include <array>
+#include <csignal>
+#include <fcntl.h>
+#include <sys/wait.h>
+#include <unistd.h>
 #include <cstdio>
 #include <cstdlib>
 #include <filesystem>
@@ -93,6 +97,43 @@ TEST(Cli, TrainJsonReportsFallingLoss) {
   auto j = nlohmann::json::parse(r.out);
   EXPECT_EQ(j["losses"].size(), 60u);
   EXPECT_LT(j["final_loss"].get<double>(), j["first_loss"].get<double>() / 3);
+}
+
+// Ctrl-C during training writes a checkpoint of the completed steps and exits.
+TEST(Cli, InterruptWritesACheckpointAndExitsCleanly) {
+  if (!std::filesystem::exists(binary())) GTEST_SKIP() << binary() << " is not built";
+  auto dir = std::filesystem::temp_directory_path() / ("clgraph_sigint_" + std::to_string(::getpid()));
+  std::filesystem::remove_all(dir);
+  pid_t pid = fork();
+  ASSERT_GE(pid, 0);
+  if (pid == 0) {
+    std::string out = dir.string();
+    int null = ::open("/dev/null", O_WRONLY);
+    dup2(null, 1);
+    execl(binary().c_str(), "clgraph", "train", "--monodepth2", "--height", "64", "--width", "96", "--batch", "2",
+          "--steps", "100000", "--synthetic-frames", "6", "--no-eval", "--out", out.c_str(), static_cast<char*>(nullptr));
+    _exit(127);
+  }
+  // Wait for two logged steps, then interrupt.
+  auto log = dir / "log.jsonl";
+  for (int i = 0; i < 1200; ++i) {
+    std::ifstream f(log);
+    int lines = 0;
+    for (std::string l; std::getline(f, l);) ++lines;
+    if (lines >= 2) break;
+    usleep(100000);
+  }
+  kill(pid, SIGINT);
+  int status = 0;
+  waitpid(pid, &status, 0);
+  ASSERT_TRUE(WIFEXITED(status)) << "the run crashed on SIGINT";
+  EXPECT_EQ(WEXITSTATUS(status), 130);
+  ASSERT_TRUE(std::filesystem::exists(dir / "checkpoint.safetensors"));
+  std::ifstream f(log);
+  int lines = 0;
+  for (std::string l; std::getline(f, l);) ++lines;
+  EXPECT_GE(lines, 2);
+  std::filesystem::remove_all(dir);
 }
 
 TEST(Cli, DumpWritesDotAndJson) {

@@ -1,6 +1,7 @@
 // The training run end to end on the embedded synthetic room: the loss falls,
 // a resumed run continues with exactly the losses of an uninterrupted one,
 // and bad settings are refused with clear errors.
+#include <cmath>
 #include <filesystem>
 #include <fstream>
 #include <sstream>
@@ -94,6 +95,30 @@ TEST(Train, ResumeGivesTheSameLossesAsAnUninterruptedRun) {
     EXPECT_NE(std::string(e.what()).find("depth_consistency"), std::string::npos) << e.what();
   }
   for (const auto& d : {full.out_dir, first.out_dir, second.out_dir, other.out_dir}) fs::remove_all(d);
+}
+
+TEST(Train, NonFiniteLossStopsAndKeepsTheLastGoodCheckpoint) {
+  TrainOptions o = small_run("nan", true);
+  o.synthetic_frames = 6;
+  o.steps = 8;
+  o.lr = 1e30;  // the first update sends the weights to about 1e30
+  o.checkpoint_every = 1;
+  std::ostringstream log;
+  try {
+    train(runtime(), o, log);
+    ADD_FAILURE() << "training went on with a non-finite loss";
+  } catch (const std::exception& e) {
+    std::string msg = e.what();
+    EXPECT_TRUE(msg.find("NaN") != std::string::npos || msg.find("infinite") != std::string::npos) << msg;
+    EXPECT_NE(msg.find("last good checkpoint"), std::string::npos) << msg;
+  }
+  std::string ckpt = o.out_dir + "/checkpoint.safetensors";
+  ASSERT_TRUE(fs::exists(ckpt));
+  auto st = read_safetensors(ckpt);
+  EXPECT_GE(std::stoi(st.metadata.at("step")), 1);
+  for (const auto& [name, t] : st.tensors)
+    for (double v : t.to_doubles()) ASSERT_TRUE(std::isfinite(v)) << name << " in the kept checkpoint is not finite";
+  fs::remove_all(o.out_dir);
 }
 
 TEST(Train, BadSettingsAreRefused) {
