@@ -224,7 +224,7 @@ void Executable::run() {
         break;
     }
     if (err != CL_SUCCESS) throw_cl_error(err, "enqueueing " + l.name);
-    if (ev) rt_.profiler().record(l.profile, ev, l.flops, l.bytes);
+    if (ev) rt_.profiler().record(l.name, l.profile, ev, l.flops, l.bytes);
   }
   if (prof) rt_.profiler().collect();
 }

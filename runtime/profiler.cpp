@@ -7,17 +7,20 @@
 
 namespace clg {
 
-void Profiler::record(const std::string& name, cl_event ev, double flops, double bytes) {
-  pending_.push_back({name, ev, flops, bytes});
+void Profiler::record(const std::string& name, const std::string& group, cl_event ev, double flops, double bytes) {
+  pending_.push_back({name, group, ev, flops, bytes});
 }
 
-void Profiler::add(const std::string& name, double ns, double flops, double bytes) {
-  auto& s = by_name_[name];
-  s.name = name;
-  s.calls += 1;
-  s.total_ns += ns;
-  s.flops += flops;
-  s.bytes += bytes;
+void Profiler::add(const std::string& name, const std::string& group, double ns, double flops, double bytes) {
+  for (auto* m : {&by_name_, &by_group_}) {
+    const std::string& key = m == &by_name_ || group.empty() ? name : group;
+    auto& s = (*m)[key];
+    s.name = key;
+    s.calls += 1;
+    s.total_ns += ns;
+    s.flops += flops;
+    s.bytes += bytes;
+  }
 }
 
 void Profiler::collect() {
@@ -27,7 +30,7 @@ void Profiler::collect() {
     CLG_CHECK(clGetEventProfilingInfo(p.ev, CL_PROFILING_COMMAND_START, sizeof t0, &t0, nullptr), p.name);
     CLG_CHECK(clGetEventProfilingInfo(p.ev, CL_PROFILING_COMMAND_END, sizeof t1, &t1, nullptr), p.name);
     clReleaseEvent(p.ev);
-    add(p.name, static_cast<double>(t1 - t0), p.flops, p.bytes);
+    add(p.name, p.group, static_cast<double>(t1 - t0), p.flops, p.bytes);
   }
   pending_.clear();
 }
@@ -36,6 +39,7 @@ void Profiler::reset() {
   for (auto& p : pending_) clReleaseEvent(p.ev);
   pending_.clear();
   by_name_.clear();
+  by_group_.clear();
 }
 
 std::vector<KernelStats> Profiler::stats() const {
@@ -46,7 +50,9 @@ std::vector<KernelStats> Profiler::stats() const {
 }
 
 std::string Profiler::table() const {
-  auto v = stats();
+  std::vector<KernelStats> v;
+  for (const auto& [k, s] : by_group_) v.push_back(s);
+  std::sort(v.begin(), v.end(), [](const KernelStats& a, const KernelStats& b) { return a.total_ns > b.total_ns; });
   std::string out;
   char line[256];
   std::snprintf(line, sizeof line, "%-44s %8s %11s %10s %9s %9s\n", "kernel", "calls", "total ms", "mean ms", "GFLOP/s",

@@ -19,23 +19,24 @@ struct KernelStats {
 
 class Profiler {
  public:
-  // Takes ownership of the event; resolved at collect().
-  void record(const std::string& name, cl_event ev, double flops, double bytes);
-  void add(const std::string& name, double ns, double flops, double bytes);
+  // Takes ownership of the event; resolved at collect(). `name` identifies
+  // the launch (stats()); `group` is its row in table() (empty: the name).
+  void record(const std::string& name, const std::string& group, cl_event ev, double flops, double bytes);
+  void add(const std::string& name, const std::string& group, double ns, double flops, double bytes);
   void collect();  // waits for pending events and folds them into the stats
   void reset();
-  std::vector<KernelStats> stats() const;  // sorted by total time, descending
-  std::string table() const;
+  std::vector<KernelStats> stats() const;  // per launch name, sorted by total time, descending
+  std::string table() const;               // per group (kernel), with GFLOP/s and GB/s
   bool empty() const { return by_name_.empty() && pending_.empty(); }
 
  private:
   struct Pending {
-    std::string name;
+    std::string name, group;
     cl_event ev;
     double flops, bytes;
   };
   std::vector<Pending> pending_;
-  std::map<std::string, KernelStats> by_name_;
+  std::map<std::string, KernelStats> by_name_, by_group_;
 };
 
 }  // namespace clg
