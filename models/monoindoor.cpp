@@ -54,6 +54,7 @@ nlohmann::json MonoIndoorConfig::to_json() const {
           {"detach_virtual_views", detach_virtual_views},
           {"intermediate_view_loss", intermediate_view_loss},
           {"random_coord_init", random_coord_init},
+          {"batch_pose_calls", batch_pose_calls},
           {"seed", seed}};
 }
 
@@ -91,6 +92,7 @@ MonoIndoorConfig MonoIndoorConfig::from_json(const nlohmann::json& j) {
       {"detach_virtual_views", [&](const auto& v) { c.detach_virtual_views = v.template get<bool>(); }},
       {"intermediate_view_loss", [&](const auto& v) { c.intermediate_view_loss = v.template get<bool>(); }},
       {"random_coord_init", [&](const auto& v) { c.random_coord_init = v.template get<bool>(); }},
+      {"batch_pose_calls", [&](const auto& v) { c.batch_pose_calls = v.template get<bool>(); }},
       {"seed", [&](const auto& v) { c.seed = v.template get<uint64_t>(); }},
   };
   for (auto it = j.begin(); it != j.end(); ++it) {
@@ -234,6 +236,58 @@ std::vector<Tensor> pose_chain(const MonoIndoorNets& nets, Tensor target_aug, Te
   return chain;
 }
 
+std::array<std::vector<Tensor>, 2> pose_chains_batched(const MonoIndoorNets& nets, Tensor target_aug,
+                                                       std::array<Tensor, 2> sources, Tensor depth_t, Tensor K,
+                                                       Tensor inv_K, bool training) {
+  Graph& g = target_aug.graph();
+  const auto& cfg = nets.cfg;
+  int64_t n = target_aug.dim(0);
+  Tensor coords = cfg.coord_encoding ? coord_channels(g, n, target_aug.dim(2), target_aug.dim(3)) : Tensor();
+  // Pose of two ordered pairs in one encoder call of batch 2N; returns the
+  // two [N,1,3] parameter pairs.
+  auto pose2 = [&](std::array<std::array<Tensor, 2>, 2> pairs, const PoseDecoder& decoder) {
+    Graph::Scope s(g, "pose");
+    std::vector<Tensor> inputs;
+    for (auto& p : pairs) {
+      Tensor x = normalise(concat({p[0], p[1]}, 1));
+      if (coords.valid()) x = concat({x, coords}, 1);
+      inputs.push_back(x);
+    }
+    auto out = decoder(nets.pose_encoder(concat(inputs, 0), training, 2)[4]);
+    std::array<std::pair<Tensor, Tensor>, 2> r;
+    for (int i = 0; i < 2; ++i)
+      r[static_cast<size_t>(i)] = {slice(out.axisangle, 0, i * n, (i + 1) * n), slice(out.translation, 0, i * n, (i + 1) * n)};
+    return r;
+  };
+  // Spec 1.3: temporal order; frame -1's pose is inverted.
+  auto p0 = pose2({{{sources[0], target_aug}, {target_aug, sources[1]}}}, nets.pose);
+  std::array<std::vector<Tensor>, 2> chain;
+  std::array<Tensor, 2> total, step_pose, view;
+  for (int s = 0; s < 2; ++s) {
+    auto& pr = p0[static_cast<size_t>(s)];
+    total[static_cast<size_t>(s)] = transformation_from_parameters(pr.first, pr.second, s == 0);
+    chain[static_cast<size_t>(s)].push_back(total[static_cast<size_t>(s)]);
+    step_pose[static_cast<size_t>(s)] = total[static_cast<size_t>(s)];
+    view[static_cast<size_t>(s)] = sources[static_cast<size_t>(s)];
+  }
+  if (!cfg.residual_pose) return chain;
+  for (int k = 0; k < cfg.residual_iterations; ++k) {
+    Graph::Scope rs(g, "residual" + std::to_string(k + 1));
+    for (int s = 0; s < 2; ++s) {
+      view[static_cast<size_t>(s)] = warp(view[static_cast<size_t>(s)], depth_t, K, inv_K, step_pose[static_cast<size_t>(s)]);
+      if (cfg.detach_virtual_views) view[static_cast<size_t>(s)] = detach(view[static_cast<size_t>(s)]);
+    }
+    auto d = pose2({{{target_aug, view[0]}, {target_aug, view[1]}}}, nets.pose_residual);
+    for (int s = 0; s < 2; ++s) {
+      Tensor delta = transformation_from_parameters(d[static_cast<size_t>(s)].first, d[static_cast<size_t>(s)].second, false);
+      total[static_cast<size_t>(s)] = compose(total[static_cast<size_t>(s)], delta);
+      chain[static_cast<size_t>(s)].push_back(total[static_cast<size_t>(s)]);
+      step_pose[static_cast<size_t>(s)] = delta;
+    }
+  }
+  return chain;
+}
+
 MonoIndoorStep build_monoindoor_step(Graph& g, const MonoIndoorNets& nets, const MonoIndoorInputs& in) {
   const auto& cfg = nets.cfg;
   MonoIndoorStep st;
@@ -242,10 +296,14 @@ MonoIndoorStep build_monoindoor_step(Graph& g, const MonoIndoorNets& nets, const
   Tensor depth_t = st.target.depth[0];
 
   // Every candidate pose used by the loss, per source: T_0, T_0 dT_1, ..., T_final.
-  std::array<std::vector<Tensor>, 2> chain;
+  std::array<std::vector<Tensor>, 2> chain =
+      cfg.batch_pose_calls ? pose_chains_batched(nets, in.color_aug[0], {in.color_aug[1], in.color_aug[2]}, depth_t, in.K,
+                                                 in.inv_K, training)
+                           : std::array<std::vector<Tensor>, 2>{};
   for (int s = 0; s < 2; ++s) {
-    chain[static_cast<size_t>(s)] =
-        pose_chain(nets, in.color_aug[0], in.color_aug[static_cast<size_t>(s + 1)], s == 0, depth_t, in.K, in.inv_K, training);
+    if (!cfg.batch_pose_calls)
+      chain[static_cast<size_t>(s)] = pose_chain(nets, in.color_aug[0], in.color_aug[static_cast<size_t>(s + 1)], s == 0,
+                                                 depth_t, in.K, in.inv_K, training);
     st.initial_pose[static_cast<size_t>(s)] = chain[static_cast<size_t>(s)].front();
     st.pose[static_cast<size_t>(s)] = chain[static_cast<size_t>(s)].back();
   }

@@ -42,6 +42,10 @@ struct MonoIndoorConfig {
   bool detach_virtual_views = false;   // [DECISION] off: gradients flow through virtual views
   bool intermediate_view_loss = false; // [DECISION] off: only the final pose is warped for the loss
   bool random_coord_init = false;      // [DECISION] off: coordinate kernels of conv1 start at zero
+  // Both sources' pose-encoder calls of a stage run as one batch of 2N, with
+  // batch norm still taking statistics per call: the same maths as separate
+  // calls (spec section 5: the pose encoder is most of the cost).
+  bool batch_pose_calls = true;
 
   uint64_t seed = 0;
 
@@ -88,6 +92,12 @@ DepthPrediction predict_depth(const MonoIndoorNets& nets, Tensor color_aug, bool
 // depth (for the virtual views of the residual stages).
 std::vector<Tensor> pose_chain(const MonoIndoorNets& nets, Tensor target_aug, Tensor source_aug, bool source_before,
                                Tensor depth_t, Tensor K, Tensor inv_K, bool training);
+
+// pose_chain for the two sources {-1, +1} at once: each stage's two
+// pose-encoder calls run as one batch (grouped batch norm keeps the maths).
+std::array<std::vector<Tensor>, 2> pose_chains_batched(const MonoIndoorNets& nets, Tensor target_aug,
+                                                       std::array<Tensor, 2> sources, Tensor depth_t, Tensor K,
+                                                       Tensor inv_K, bool training);
 
 struct MonoIndoorStep {
   DepthPrediction target;

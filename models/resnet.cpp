@@ -5,25 +5,35 @@
 
 namespace clg::models {
 
-Tensor BasicBlock::operator()(Tensor x, bool training) const {
-  Tensor out = relu(bn1(conv1(x), training));
-  out = bn2(conv2(out), training);
-  Tensor identity = has_downsample ? downsample_bn(downsample(x), training) : x;
+Tensor grouped_batch_norm(const BatchNorm2d& bn, Tensor x, int groups, bool training) {
+  if (groups <= 1 || !training) return bn(x, training);
+  int64_t n = x.dim(0);
+  if (n % groups) throw GraphError("grouped batch norm: batch " + std::to_string(n) + " is not divisible by " + std::to_string(groups));
+  int64_t per = n / groups;
+  std::vector<Tensor> parts;
+  for (int gi = 0; gi < groups; ++gi) parts.push_back(bn(slice(x, 0, gi * per, (gi + 1) * per), training));
+  return concat(parts, 0);
+}
+
+Tensor BasicBlock::operator()(Tensor x, bool training, int groups) const {
+  Tensor out = relu(grouped_batch_norm(bn1, conv1(x), groups, training));
+  out = grouped_batch_norm(bn2, conv2(out), groups, training);
+  Tensor identity = has_downsample ? grouped_batch_norm(downsample_bn, downsample(x), groups, training) : x;
   return relu(out + identity);
 }
 
-std::vector<Tensor> ResNet18::operator()(Tensor x, bool training) const {
+std::vector<Tensor> ResNet18::operator()(Tensor x, bool training, int groups) const {
   Graph& g = x.graph();
   std::vector<Tensor> f;
   {
     Graph::Scope s(g, "stem");
-    f.push_back(relu(bn1(conv1(x), training)));
+    f.push_back(relu(grouped_batch_norm(bn1, conv1(x), groups, training)));
   }
   Tensor h = max_pool2d(f[0], 3, 2, 1);
   for (int layer = 0; layer < 4; ++layer) {
     Graph::Scope s(g, "layer" + std::to_string(layer + 1));
-    h = blocks[static_cast<size_t>(2 * layer)](h, training);
-    h = blocks[static_cast<size_t>(2 * layer + 1)](h, training);
+    h = blocks[static_cast<size_t>(2 * layer)](h, training, groups);
+    h = blocks[static_cast<size_t>(2 * layer + 1)](h, training, groups);
     f.push_back(h);
   }
   return f;

@@ -11,11 +11,17 @@
 
 namespace clg::models {
 
+// Batch norm over a batch that stacks `groups` independent calls along the
+// batch axis: each group is normalised with its own statistics (and updates
+// the running statistics in turn), exactly as separate calls would, so that
+// the convolutions between can run on the whole batch at once.
+Tensor grouped_batch_norm(const BatchNorm2d& bn, Tensor x, int groups, bool training);
+
 struct BasicBlock {
   nn::Conv2d conv1, conv2, downsample;
   BatchNorm2d bn1, bn2, downsample_bn;
   bool has_downsample = false;
-  Tensor operator()(Tensor x, bool training) const;
+  Tensor operator()(Tensor x, bool training, int groups = 1) const;
 };
 
 struct ResNet18 {
@@ -26,7 +32,9 @@ struct ResNet18 {
   static constexpr std::array<int64_t, 5> kChannels = {64, 64, 128, 256, 512};
   // Features f0..f4 (spec 1.2 table). The input is used as given: callers
   // apply the (x - 0.45) / 0.225 normalisation.
-  std::vector<Tensor> operator()(Tensor x, bool training) const;
+  // With groups > 1, x stacks that many independent inputs along the batch
+  // axis (see grouped_batch_norm).
+  std::vector<Tensor> operator()(Tensor x, bool training, int groups = 1) const;
 };
 
 // Parameters are named <prefix>.conv1.weight, <prefix>.bn1.*,

@@ -81,6 +81,10 @@ DEFAULTS = {
     "detach_virtual_views": False,
     "intermediate_view_loss": False,
     "random_coord_init": False,
+    # The engine may batch both sources' pose-encoder calls (with per-call
+    # batch-norm statistics); the reference always makes separate calls,
+    # which is the same maths, so the parity test checks the batching.
+    "batch_pose_calls": True,
     "seed": 0,
 }
 
