@@ -10,8 +10,8 @@ DATA=${CLGRAPH_SHARED_DIR:-../shared}/data/hololens_dvmvs_000
 STEPS=${1:-300}
 shift || true
 OUT=runs/hololens
-H=128
-W=192
+H=${CLGRAPH_H:-128}
+W=${CLGRAPH_W:-192}
 build/clgraph train --data "$DATA" --height $H --width $W --batch 4 --steps "$STEPS" --lr 1e-4 \
   --no-eval --out $OUT "$@"
 echo "== trained ($STEPS steps)"
