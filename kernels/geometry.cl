@@ -457,68 +457,6 @@ __kernel void sum_bands(const int count, const int bands, __global const real* r
 
 // ---------------------------------------------------------------- bilinear resize (align_corners=False)
 
-// PyTorch's upsample_bilinear2d source index with align_corners=False:
-// src = max(scale (dst + 0.5) - 0.5, 0), scale = in / out.
-inline void resize_tap(const int dst, const real scale, const int in, int* i0, int* i1, real* lam) {
-  const real s = fmax(scale * ((real)dst + (real)0.5) - (real)0.5, (real)0);
-  int i = min((int)s, in - 1);
-  *i0 = i;
-  *i1 = i + (i < in - 1 ? 1 : 0);
-  *lam = s - (real)i;
-}
-
-__kernel void upsample_bilinear(const int Hi, const int Wi, const int Ho, const int Wo, const real sh, const real sw,
-                                __global const real* restrict in, __global real* restrict out) {
-  const int p = get_global_id(0), nc = get_global_id(1);
-  if (p >= Ho * Wo) return;
-  const int x = p % Wo, y = p / Wo;
-  int x0, x1, y0, y1;
-  real lx, ly;
-  resize_tap(x, sw, Wi, &x0, &x1, &lx);
-  resize_tap(y, sh, Hi, &y0, &y1, &ly);
-  __global const real* I = in + nc * Hi * Wi;
-  const real top = ((real)1 - lx) * I[y0 * Wi + x0] + lx * I[y0 * Wi + x1];
-  const real bot = ((real)1 - lx) * I[y1 * Wi + x0] + lx * I[y1 * Wi + x1];
-  out[nc * Ho * Wo + p] = ((real)1 - ly) * top + ly * bot;
-}
-
-// The weight of input index i in output index j along one axis.
-inline real resize_weight(const int j, const int i, const real scale, const int in) {
-  int i0, i1;
-  real lam;
-  resize_tap(j, scale, in, &i0, &i1, &lam);
-  return (i0 == i ? (real)1 - lam : (real)0) + (i1 == i ? lam : (real)0);
-}
-
-// Gather form of the gradient: an input pixel is touched only by the output
-// pixels whose source index lies within one of it, a range found by
-// inverting the monotonic src(dst) map (with one index of slack each side).
-inline void resize_range(const int i, const real scale, const int out_size, int* lo, int* hi) {
-  *lo = max(0, (int)floor(((real)i - (real)0.5) / scale - (real)0.5) - 1);
-  *hi = min(out_size - 1, (int)ceil(((real)i + (real)1.5) / scale - (real)0.5) + 1);
-  if (i == 0) *lo = 0;
-}
-
-__kernel void upsample_bilinear_grad(const int Hi, const int Wi, const int Ho, const int Wo, const real sh,
-                                     const real sw, __global const real* restrict g, __global real* restrict gin) {
-  const int q = get_global_id(0), nc = get_global_id(1);
-  if (q >= Hi * Wi) return;
-  const int ix = q % Wi, iy = q / Wi;
-  int xlo, xhi, ylo, yhi;
-  resize_range(ix, sw, Wo, &xlo, &xhi);
-  resize_range(iy, sh, Ho, &ylo, &yhi);
-  __global const real* G = g + nc * Ho * Wo;
-  real s = (real)0;
-  for (int y = ylo; y <= yhi; ++y) {
-    const real wy = resize_weight(y, iy, sh, Hi);
-    if (wy == (real)0) continue;
-    real row = (real)0;
-    for (int x = xlo; x <= xhi; ++x) row += resize_weight(x, ix, sw, Wi) * G[y * Wo + x];
-    s += wy * row;
-  }
-  gin[nc * Hi * Wi + q] = s;
-}
-
 // ---------------------------------------------------------------- validity
 
 // 1 where the projected pixel lies inside [0, W-1] x [0, H-1] (and, when

@@ -222,8 +222,9 @@ TEST(Loss, MinReprojectionMatchesReference) {
         ASSERT_NEAR(mn[i], ref.min[i], 1e-12) << "std " << std_ << " counter " << counter << " at " << i;
         ASSERT_EQ(mk[i], ref.mask[i]) << "std " << std_ << " counter " << counter << " at " << i;
       }
-      if (std_ == 0)  // ties go to the first candidate: an identity term
+      if (std_ == 0) {  // ties go to the first candidate: an identity term
         for (int p = 0; p < 6; ++p) EXPECT_EQ(mk[p], 0.0) << p;
+      }
     }
   }
   // The counter changes the noise; the same counter reproduces it.

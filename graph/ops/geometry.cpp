@@ -4,6 +4,7 @@
 // pose and intrinsics gradients) are two-pass: per-chunk partial sums, then a
 // fixed-order sum, so results are deterministic and need no float atomics.
 #include "graph/ops/geometry.h"
+#include "graph/ops/resample.h"
 
 #include <algorithm>
 #include <cmath>
@@ -487,55 +488,6 @@ class BilinearSampleGradImageOp : public OpDef {
 
 // ---------------------------------------------------------------- upsampling
 
-class UpsampleBilinearOp : public OpDef {
- public:
-  const char* name() const override { return "upsample_bilinear"; }
-  std::vector<TensorType> infer(const InferContext& c) const override {
-    c.expect_inputs(1);
-    if (c.shape(0).size() != 4) c.fail("input must be [N,C,H,W]");
-    int64_t H = c.attrs().i("height"), W = c.attrs().i("width");
-    if (H <= 0 || W <= 0) c.fail("output size must be positive");
-    return {{{c.shape(0)[0], c.shape(0)[1], H, W}, c.dtype(0)}};
-  }
-  void emit(EmitContext& c) const override {
-    const Shape &in = c.in(0).shape, &out = c.out().shape;
-    DType t = c.in(0).dtype;
-    cl_kernel k = c.kernel(kFamily, "upsample_bilinear", c.dtype_options(t));
-    c.launch(k, {sz(out[2] * out[3]), sz(in[0] * in[1])}, {group(c, k), 1},
-             {KernelArg::i32(in[2]), KernelArg::i32(in[3]), KernelArg::i32(out[2]), KernelArg::i32(out[3]),
-              KernelArg::real(static_cast<double>(in[2]) / static_cast<double>(out[2]), t),
-              KernelArg::real(static_cast<double>(in[3]) / static_cast<double>(out[3]), t),
-              KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.out_buf())});
-  }
-  std::vector<Tensor> gradient(GradContext& c) const override {
-    return {c.graph().apply1("upsample_bilinear_grad", {c.grad_output()},
-                             {{"height", c.input(0).dim(2)}, {"width", c.input(0).dim(3)}})};
-  }
-  double flops(const Graph& g, const Node& n) const override {
-    return 8.0 * static_cast<double>(numel(g.tensor(n.outputs[0]).shape));
-  }
-};
-
-class UpsampleBilinearGradOp : public OpDef {
- public:
-  const char* name() const override { return "upsample_bilinear_grad"; }
-  std::vector<TensorType> infer(const InferContext& c) const override {
-    c.expect_inputs(1);
-    return {{{c.shape(0)[0], c.shape(0)[1], c.attrs().i("height"), c.attrs().i("width")}, c.dtype(0)}};
-  }
-  void emit(EmitContext& c) const override {
-    const Shape &g = c.in(0).shape, &out = c.out().shape;
-    DType t = c.in(0).dtype;
-    cl_kernel k = c.kernel(kFamily, "upsample_bilinear_grad", c.dtype_options(t));
-    c.launch(k, {sz(out[2] * out[3]), sz(out[0] * out[1])}, {group(c, k), 1},
-             {KernelArg::i32(out[2]), KernelArg::i32(out[3]), KernelArg::i32(g[2]), KernelArg::i32(g[3]),
-              KernelArg::real(static_cast<double>(out[2]) / static_cast<double>(g[2]), t),
-              KernelArg::real(static_cast<double>(out[3]) / static_cast<double>(g[3]), t),
-              KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.out_buf())});
-  }
-  bool differentiable() const override { return false; }
-};
-
 // ---------------------------------------------------------------- validity mask
 
 class InsideImageMaskOp : public OpDef {
@@ -580,8 +532,6 @@ CLG_REGISTER_OP(new RigidInverseGradOp());
 CLG_REGISTER_OP(new BilinearSampleOp());
 CLG_REGISTER_OP(new BilinearSampleGradCoordsOp());
 CLG_REGISTER_OP(new BilinearSampleGradImageOp());
-CLG_REGISTER_OP(new UpsampleBilinearOp());
-CLG_REGISTER_OP(new UpsampleBilinearGradOp());
 CLG_REGISTER_OP(new InsideImageMaskOp());
 
 DispDepth disp_to_depth(Tensor sigma, double min_depth, double max_depth) {
@@ -644,7 +594,8 @@ Tensor rigid_inverse(Tensor m) { return m.graph().apply1("rigid_inverse", {m}); 
 Tensor bilinear_sample(Tensor image, Tensor coords) { return image.graph().apply1("bilinear_sample", {image, coords}); }
 
 Tensor upsample_bilinear_to(Tensor x, int64_t height, int64_t width) {
-  return x.graph().apply1("upsample_bilinear", {x}, {{"height", height}, {"width", width}});
+  // One bilinear resize serves the model and the losses (graph/ops/resample.h).
+  return resize_bilinear(x, height, width);
 }
 
 Tensor inside_image_mask(Tensor coords, int64_t height, int64_t width, Tensor z) {

@@ -11,6 +11,7 @@
 #include <algorithm>
 
 #include "graph/op.h"
+#include "graph/ops/launch.h"
 #include "graph/ops.h"
 
 namespace clg {
@@ -30,15 +31,6 @@ size_t reduce_group(EmitContext& c, cl_kernel k, int64_t count) {
   while (g * 2 <= limit) g *= 2;
   while (g > 16 && static_cast<int64_t>(g / 2) >= count) g /= 2;
   return g;
-}
-
-// A work-group extent along an axis of length n: the whole axis when it fits,
-// else its largest divisor in [32, limit] (no padded work-items), else limit.
-size_t group_extent(size_t n, size_t limit) {
-  if (n <= limit) return n;
-  for (size_t d = limit; d >= 32; --d)
-    if (n % d == 0) return d;
-  return limit;
 }
 
 // The elementwise passes run over (pixel, channel, image); PoCL pays a fixed

@@ -9,6 +9,7 @@
 #include <algorithm>
 
 #include "graph/op.h"
+#include "graph/ops/launch.h"
 #include "graph/ops.h"
 
 namespace clg {
@@ -40,31 +41,6 @@ Shape pooled_shape(const InferContext& c, const Shape& in, bool is_max) {
 std::vector<KernelArg> geometry(const Shape& in, const Shape& out, const Window& w) {
   return {KernelArg::i32(in[2]), KernelArg::i32(in[3]), KernelArg::i32(out[2]), KernelArg::i32(out[3]),
           KernelArg::i32(w.k),   KernelArg::i32(w.s),   KernelArg::i32(w.p)};
-}
-
-// A work-group extent along an axis of length n: the whole axis when it fits,
-// else its largest divisor in [32, limit] (no padded work-items), else limit.
-size_t group_extent(size_t n, size_t limit) {
-  if (n <= limit) return n;
-  for (size_t d = limit; d >= 32; --d)
-    if (n % d == 0) return d;
-  return limit;
-}
-
-// (column, row, plane) launch over the pixels of `shape`. PoCL pays a fixed
-// cost per work-group, so groups span whole rows (and several rows of small
-// maps), up to 256 work-items.
-void launch_planes(EmitContext& c, cl_kernel k, const Shape& shape, std::vector<KernelArg> args) {
-  size_t W = static_cast<size_t>(shape[3]), H = static_cast<size_t>(shape[2]);
-  size_t limit = std::min<size_t>(256, c.max_work_group(k));
-  size_t lx = group_extent(W, limit);
-  size_t ly = 1;
-  for (size_t d = limit / lx; d > 1; --d)
-    if (H % d == 0) {
-      ly = d;
-      break;
-    }
-  c.launch(k, {W, H, static_cast<size_t>(shape[0] * shape[1])}, {lx, ly, 1}, std::move(args));
 }
 
 double window_work(const Graph& g, const Node& n, int out_index) {
