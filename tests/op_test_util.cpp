@@ -2,6 +2,8 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstdlib>
+#include <string>
 
 namespace clg::test {
 
@@ -11,6 +13,17 @@ Runtime& runtime() {
 }
 
 bool device_has_fp64() { return runtime().device().has_fp64; }
+
+std::string source_dir() {
+  if (const char* s = std::getenv("CLGRAPH_SOURCE_DIR")) return s;
+  return CLGRAPH_TEST_SOURCE_DIR;
+}
+
+bool python_has_torch() {
+  static const bool ok =
+      std::system((std::string(kPython) + " -c 'import torch, torchvision' >/dev/null 2>&1").c_str()) == 0;
+  return ok;
+}
 
 std::vector<double> random_values(int64_t n, double lo, double hi, uint64_t seed) {
   return Init::uniform(lo, hi, seed).materialise(n);

@@ -58,6 +58,21 @@ void expect_gradients_match(const BuildFn& build, const std::vector<InputSpec>& 
 void expect_f32_matches_f64(const BuildFn& build, const std::vector<InputSpec>& inputs, double rtol = 1e-5,
                             bool check_gradients = true);
 
+// The Python that runs the PyTorch reference and tools/ (Debian's python3-torch).
+inline constexpr const char* kPython = "/usr/bin/python3";
+// The repository root ($CLGRAPH_SOURCE_DIR, set by CTest).
+std::string source_dir();
+// Whether kPython can import torch and torchvision (checked once).
+bool python_has_torch();
+#define CLG_REQUIRE_TORCH(what)                                                                            \
+  do {                                                                                                     \
+    if (!::clg::test::python_has_torch())                                                                  \
+      GTEST_SKIP() << ::clg::test::kPython                                                                 \
+                   << " cannot import torch and torchvision (Debian: apt install python3-torch "          \
+                      "python3-torchvision): "                                                             \
+                   << what << " is not checked";                                                           \
+  } while (0)
+
 // max |a - b| / max(1, max |b|)
 double max_rel_error(const std::vector<double>& a, const std::vector<double>& b);
 

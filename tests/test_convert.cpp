@@ -23,25 +23,6 @@ namespace {
 namespace fs = std::filesystem;
 using models::MonoIndoorConfig;
 
-const char* kPython = "/usr/bin/python3";
-
-fs::path source_dir() {
-  if (const char* s = std::getenv("CLGRAPH_SOURCE_DIR")) return s;
-  return fs::path(__FILE__).parent_path().parent_path();
-}
-
-bool have_torch() {
-  static const bool ok =
-      std::system((std::string(kPython) + " -c 'import torch, torchvision' >/dev/null 2>&1").c_str()) == 0;
-  return ok;
-}
-
-#define REQUIRE_TORCH()                                                                                   \
-  do {                                                                                                    \
-    if (!have_torch())                                                                                    \
-      GTEST_SKIP() << kPython << " cannot import torch and torchvision (Debian: apt install python3-torch " \
-                                 "python3-torchvision): the converter is not checked";                     \
-  } while (0)
 
 // Writes Monodepth2-layout checkpoints with random weights (the layout of
 // its networks/*.py: ResnetEncoder keeps torchvision's fc; the decoder is
@@ -129,7 +110,7 @@ int run(const std::string& cmd, std::string* output) {
   return rc;
 }
 
-std::string tools() { return (source_dir() / "tools").string(); }
+std::string tools() { return (fs::path(source_dir()) / "tools").string(); }
 
 // The checkpoints are made once per process (torch start-up is seconds).
 const Workdir& checkpoints() {
@@ -195,7 +176,7 @@ double max_diff(const std::vector<double>& a, const std::vector<double>& b) {
 }
 
 TEST(Convert, Monodepth2FilesToCoordinatePoseEncoder) {
-  REQUIRE_TORCH();
+  CLG_REQUIRE_TORCH("the converter");
   const auto& d = checkpoints();
   std::string out;
   ASSERT_EQ(convert("--encoder " + (d / "encoder.pth") + " --depth " + (d / "depth.pth") + " --pose-encoder " +
@@ -245,7 +226,7 @@ TEST(Convert, Monodepth2FilesToCoordinatePoseEncoder) {
 }
 
 TEST(Convert, ImageNetResNetInitialisesBothEncoders) {
-  REQUIRE_TORCH();
+  CLG_REQUIRE_TORCH("the converter");
   const auto& d = checkpoints();
   auto orig = read(d / "originals.safetensors");
   auto w3 = values(orig, "resnet18.pth:conv1.weight");
@@ -307,7 +288,7 @@ TEST(Convert, ImageNetResNetInitialisesBothEncoders) {
 }
 
 TEST(Convert, RefusesMismatchedFiles) {
-  REQUIRE_TORCH();
+  CLG_REQUIRE_TORCH("the converter");
   const auto& d = checkpoints();
   std::string out;
   EXPECT_NE(convert("--depth " + (d / "bad_depth.pth") + " --out " + (d / "bad.safetensors"), &out), 0);
@@ -324,7 +305,7 @@ TEST(Convert, RefusesMismatchedFiles) {
 // Spec issue #5 item 4: a converted Monodepth2 checkpoint in the C++ depth
 // network (eval mode) gives PyTorch's disparity.
 TEST(Convert, ConvertedMonodepth2InferenceMatchesPyTorch) {
-  REQUIRE_TORCH();
+  CLG_REQUIRE_TORCH("the converter");
   const auto& d = checkpoints();
   std::string out;
   ASSERT_EQ(convert("--encoder " + (d / "encoder.pth") + " --depth " + (d / "depth.pth") + " --out " +

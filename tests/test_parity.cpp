@@ -28,25 +28,6 @@ namespace {
 namespace fs = std::filesystem;
 using models::MonoIndoorConfig;
 
-const char* kPython = "/usr/bin/python3";
-
-fs::path source_dir() {
-  if (const char* s = std::getenv("CLGRAPH_SOURCE_DIR")) return s;
-  return fs::path(__FILE__).parent_path().parent_path();
-}
-
-bool have_torch() {
-  static const bool ok =
-      std::system((std::string(kPython) + " -c 'import torch, torchvision' >/dev/null 2>&1").c_str()) == 0;
-  return ok;
-}
-
-#define REQUIRE_TORCH()                                                                                   \
-  do {                                                                                                    \
-    if (!have_torch())                                                                                    \
-      GTEST_SKIP() << kPython << " cannot import torch and torchvision (Debian: apt install python3-torch " \
-                                 "python3-torchvision): parity with the PyTorch reference is not checked"; \
-  } while (0)
 
 // A scratch directory per test, removed afterwards unless CLGRAPH_KEEP_PARITY
 // is set (then its path is printed, to rerun the reference by hand).
@@ -67,7 +48,7 @@ struct TempDir {
 };
 
 void run_reference(const std::string& args, const std::string& log) {
-  std::string cmd = std::string(kPython) + " " + (source_dir() / "tools" / "torch_reference.py").string() + " " + args +
+  std::string cmd = std::string(kPython) + " " + (fs::path(source_dir()) / "tools" / "torch_reference.py").string() + " " + args +
                     " > " + log + " 2>&1";
   int rc = std::system(cmd.c_str());
   if (rc != 0) {
@@ -439,7 +420,7 @@ void check_training_parity(const MonoIndoorConfig& cfg, const std::string& name,
 }
 
 TEST(Parity, TrainingStepAllSwitchesOn) {
-  REQUIRE_TORCH();
+  CLG_REQUIRE_TORCH("parity with the PyTorch reference");
   MonoIndoorConfig cfg = tiny(MonoIndoorConfig{});
   ASSERT_TRUE(cfg.residual_pose && cfg.depth_factorization && cfg.coord_encoding && cfg.depth_consistency &&
               cfg.scale.attention && cfg.scale.probabilistic);
@@ -448,14 +429,14 @@ TEST(Parity, TrainingStepAllSwitchesOn) {
 }
 
 TEST(Parity, TrainingStepMonodepth2) {
-  REQUIRE_TORCH();
+  CLG_REQUIRE_TORCH("parity with the PyTorch reference");
   check_training_parity(tiny(MonoIndoorConfig::monodepth2()), "monodepth2", false);
 }
 
 // The depth and scale networks in eval mode (BN running statistics, no
 // dropout) on one image batch, all switches on.
 TEST(Parity, InferenceDepthNetwork) {
-  REQUIRE_TORCH();
+  CLG_REQUIRE_TORCH("parity with the PyTorch reference");
   TempDir dir("infer");
   MonoIndoorConfig cfg = tiny(MonoIndoorConfig{});
   cfg.scale.dropout = 0.5;  // eval mode: dropout must be the identity on both sides
