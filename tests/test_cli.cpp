@@ -12,6 +12,9 @@
 #include <filesystem>
 #include <fstream>
 #include <nlohmann/json.hpp>
+#include <opencv2/imgcodecs.hpp>
+
+#include "train/eval_io.h"
 #include <string>
 
 namespace {
@@ -133,6 +136,56 @@ TEST(Cli, InterruptWritesACheckpointAndExitsCleanly) {
   int lines = 0;
   for (std::string l; std::getline(f, l);) ++lines;
   EXPECT_GE(lines, 2);
+  std::filesystem::remove_all(dir);
+}
+
+// A tiny training run, then eval and infer on its checkpoint.
+TEST(Cli, EvalAndInferUseTheCheckpoint) {
+  if (!std::filesystem::exists(binary())) GTEST_SKIP() << binary() << " is not built";
+  auto dir = std::filesystem::temp_directory_path() / ("clgraph_evalinfer_" + std::to_string(::getpid()));
+  std::filesystem::remove_all(dir);
+  std::string run_dir = (dir / "run").string();
+  auto r = run("train --monodepth2 --height 64 --width 96 --batch 2 --steps 2 --synthetic-frames 6 --no-eval --out " +
+               run_dir);
+  ASSERT_EQ(r.code, 0) << r.out;
+  std::string ckpt = run_dir + "/checkpoint.safetensors";
+  r = run("eval --weights " + ckpt + " --data synthetic --max-frames 4 --json");
+  ASSERT_EQ(r.code, 0) << r.out;
+  auto j = nlohmann::json::parse(r.out.substr(r.out.find('{')));
+  EXPECT_EQ(j["depth"]["images"].get<int>(), 4);
+  double abs_rel = j["depth"]["abs_rel"].get<double>();
+  EXPECT_GT(abs_rel, 0.0);
+  EXPECT_LT(abs_rel, 1.0);
+  EXPECT_TRUE(j.contains("pose"));
+  r = run("eval --baseline --height 64 --width 96 --data synthetic --max-frames 4 --json");
+  ASSERT_EQ(r.code, 0) << r.out;
+  r = run("eval --weights " + ckpt + " --data synthetic --max-frames 2 --save-pred " + (dir / "pred").string());
+  ASSERT_EQ(r.code, 0) << r.out;
+  int npy = 0;
+  for (const auto& e : std::filesystem::directory_iterator(dir / "pred")) npy += e.path().extension() == ".npy";
+  EXPECT_EQ(npy, 2);
+  // Infer on a real image of another size than the network's.
+  std::string img = (dir / "frame.png").string();
+  cv::Mat pic(90, 150, CV_8UC3);
+  for (int y = 0; y < pic.rows; ++y)
+    for (int x = 0; x < pic.cols; ++x) pic.at<cv::Vec3b>(y, x) = cv::Vec3b(x % 256, (y * 3) % 256, (x ^ y) % 256);
+  ASSERT_TRUE(cv::imwrite(img, pic));
+  std::string out = (dir / "out").string();
+  r = run("infer --weights " + ckpt + " --input " + img + " --out " + out + " --save-raw");
+  ASSERT_EQ(r.code, 0) << r.out;
+  cv::Mat depth16 = cv::imread(out + "/frame_depth.png", cv::IMREAD_UNCHANGED);
+  ASSERT_FALSE(depth16.empty());
+  EXPECT_EQ(depth16.type(), CV_16U);
+  EXPECT_EQ(depth16.size(), pic.size()) << "depth is written at the input's size";
+  EXPECT_FALSE(cv::imread(out + "/frame_disp.png").empty());
+  auto raw = clg::data::load_npy(out + "/frame_disp.npy");
+  EXPECT_EQ(raw.shape, (std::vector<int64_t>{64, 96}));
+  // A file that is no image is refused by name.
+  std::string bad = (dir / "broken.png").string();
+  std::ofstream(bad) << "not a png";
+  r = run("infer --weights " + ckpt + " --input " + bad + " --out " + out);
+  EXPECT_EQ(r.code, 1) << r.out;
+  EXPECT_NE(r.out.find("broken.png"), std::string::npos) << r.out;
   std::filesystem::remove_all(dir);
 }
 
