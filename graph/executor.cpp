@@ -169,10 +169,18 @@ void Executable::record() {
   };
   // Pass 1 collects every program the step needs and builds them in parallel.
   std::vector<std::pair<std::string, std::string>> programs;
+  ScratchArena arena;
+  arena.alignment = plan_.alignment;
+  arena.sub_buffers = &sub_buffers_;
   for (int nid : schedule_) {
     const Node& n = g_.node(nid);
-    EmitContext ctx(rt_, g_, n, buffer_of, true, nullptr, &programs, nullptr);
+    arena.cursor = 0;
+    EmitContext ctx(rt_, g_, n, buffer_of, true, nullptr, &programs, &arena);
     n.def->emit(ctx);
+  }
+  if (arena.needed) {
+    scratch_ = rt_.alloc(arena.needed, "node scratch");
+    arena.mem = scratch_->mem;
   }
   std::sort(programs.begin(), programs.end());
   programs.erase(std::unique(programs.begin(), programs.end()), programs.end());
@@ -181,7 +189,8 @@ void Executable::record() {
   for (int nid : schedule_) {
     const Node& n = g_.node(nid);
     size_t before = launches_.size();
-    EmitContext ctx(rt_, g_, n, buffer_of, false, &launches_, nullptr, &scratch_);
+    arena.cursor = 0;
+    EmitContext ctx(rt_, g_, n, buffer_of, false, &launches_, nullptr, &arena);
     n.def->emit(ctx);
     // Unless the op split its counts itself, the node's totals are spread
     // over its launches so that profiles add up per node.

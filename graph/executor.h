@@ -67,6 +67,7 @@ class Executable {
   // All parameter gradients, one contiguous buffer (a view per parameter).
   cl_mem gradient_buffer() const { return grad_arena_ ? grad_arena_->mem : nullptr; }
   size_t gradient_bytes() const { return plan_.grad_bytes; }
+  size_t scratch_bytes() const { return scratch_ ? scratch_->bytes : 0; }
   cl_mem buffer(Tensor t) const;
 
  private:
@@ -82,7 +83,7 @@ class Executable {
   MemoryPlan plan_;
   DeviceBuffer arena_, grad_arena_;
   std::vector<DeviceBuffer> owned_;     // inputs and consts
-  std::vector<DeviceBuffer> scratch_;   // per-node private memory
+  DeviceBuffer scratch_;                // node-private memory, shared over time
   std::vector<cl_mem> sub_buffers_;     // released on destruction
   std::vector<cl_mem> buffer_of_;       // per tensor id
   std::vector<Launch> launches_;

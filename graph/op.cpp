@@ -68,7 +68,7 @@ KernelArg KernelArg::real(double v, DType t) {
 
 EmitContext::EmitContext(Runtime& rt, const Graph& g, const Node& n, std::function<cl_mem(int)> buffer_of,
                          bool collect_only, std::vector<Launch>* out,
-                         std::vector<std::pair<std::string, std::string>>* programs, std::vector<DeviceBuffer>* scratch)
+                         std::vector<std::pair<std::string, std::string>>* programs, ScratchArena* scratch)
     : rt_(rt),
       g_(g),
       n_(n),
@@ -182,9 +182,21 @@ void EmitContext::host(const std::string& what, std::function<void(cl_command_qu
 }
 
 cl_mem EmitContext::scratch(size_t bytes) {
-  if (collect_only_) return nullptr;
-  scratch_->push_back(rt_.alloc(std::max<size_t>(bytes, 4), n_.label + " scratch"));
-  return scratch_->back()->mem;
+  if (!scratch_) throw GraphError(n_.label + ": scratch memory requested outside an executable");
+  size_t a = scratch_->alignment;
+  size_t size = (std::max<size_t>(bytes, 4) + a - 1) / a * a;
+  size_t offset = scratch_->cursor;
+  scratch_->cursor += size;
+  if (collect_only_) {
+    scratch_->needed = std::max(scratch_->needed, scratch_->cursor);
+    return nullptr;
+  }
+  cl_buffer_region region{offset, size};
+  cl_int err = CL_SUCCESS;
+  cl_mem m = clCreateSubBuffer(scratch_->mem, CL_MEM_READ_WRITE, CL_BUFFER_CREATE_TYPE_REGION, &region, &err);
+  if (err != CL_SUCCESS) throw_cl_error(err, "clCreateSubBuffer of scratch for " + n_.label);
+  scratch_->sub_buffers->push_back(m);
+  return m;
 }
 
 Tensor GradContext::grad_output_or_zeros(size_t i) {

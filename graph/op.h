@@ -86,11 +86,22 @@ struct Launch {
   double bytes = 0;
 };
 
+// Private device memory of nodes. Nodes run one after another on an
+// in-order queue, so every node's scratch starts at offset 0 of one shared
+// buffer, sized in the collecting pass to the largest node's need.
+struct ScratchArena {
+  size_t alignment = 256;
+  size_t needed = 0;         // collecting pass: the largest node's total
+  cl_mem mem = nullptr;      // recording pass: the shared buffer
+  size_t cursor = 0;         // this node's next free byte
+  std::vector<cl_mem>* sub_buffers = nullptr;  // released by the owner
+};
+
 class EmitContext {
  public:
   EmitContext(Runtime& rt, const Graph& g, const Node& n, std::function<cl_mem(int)> buffer_of, bool collect_only,
               std::vector<Launch>* out, std::vector<std::pair<std::string, std::string>>* programs,
-              std::vector<DeviceBuffer>* scratch);
+              ScratchArena* scratch);
   Runtime& runtime() { return rt_; }
   const Graph& graph() const { return g_; }
   const Node& node() const { return n_; }
@@ -114,7 +125,8 @@ class EmitContext {
   void copy(cl_mem src, size_t src_offset, cl_mem dst, size_t dst_offset, size_t bytes);
   void fill_zero(cl_mem dst, size_t offset, size_t bytes);
   void host(const std::string& what, std::function<void(cl_command_queue)> fn, double flops = -1, double bytes = -1);
-  // Device memory owned by the executable for this node's private use.
+  // Device memory for this node's private use during its own launches
+  // (shared with other nodes' scratch, which runs at other times).
   cl_mem scratch(size_t bytes);
   bool collecting() const { return collect_only_; }
   // Largest work-group size usable with this kernel on this device.
@@ -129,7 +141,7 @@ class EmitContext {
   bool collect_only_;
   std::vector<Launch>* out_;
   std::vector<std::pair<std::string, std::string>>* programs_;
-  std::vector<DeviceBuffer>* scratch_;
+  ScratchArena* scratch_;
 };
 
 class GradContext {
