@@ -100,31 +100,6 @@ void expect_close(const std::vector<double>& got, const std::vector<double>& wan
   for (size_t i = 0; i < got.size(); ++i) ASSERT_NEAR(got[i], want[i], tol) << what << " at " << i;
 }
 
-// expect_gradients_match one input at a time, the others held as constants
-// with the values the harness would give them. Needed because the harness
-// reads the analytic gradient of input i > 0 only after the finite-difference
-// runs of the earlier inputs, whose last run left input i-1 at x0 - eps:
-// where a gradient depends on another input (every product) it is then
-// stale by O(eps).
-void check_gradients(const BuildFn& build, const std::vector<InputSpec>& inputs, const GradCheckOptions& opts = {}) {
-  for (size_t i = 0; i < inputs.size(); ++i) {
-    SCOPED_TRACE("gradient with respect to input " + std::to_string(i));
-    GradCheckOptions o = opts;
-    o.seed = opts.seed + i;  // input i keeps the values random_values(seed + i) of the harness
-    expect_gradients_match(
-        [&](Graph& g, const std::vector<Tensor>& in) {
-          std::vector<Tensor> all;
-          for (size_t j = 0; j < inputs.size(); ++j)
-            all.push_back(j == i ? in[0]
-                                 : g.constant("held_input" + std::to_string(j), inputs[j].shape,
-                                              random_values(numel(inputs[j].shape), inputs[j].lo, inputs[j].hi,
-                                                            opts.seed + j)));
-          return build(g, all);
-        },
-        {inputs[i]}, o);
-  }
-}
-
 // ---------------------------------------------------------------- depth
 
 TEST(Geometry, DispToDepthAndFactorisations) {
@@ -146,9 +121,9 @@ TEST(Geometry, DispToDepthAndFactorisations) {
     EXPECT_NEAR(fd[i], n / (1 + (100 - 1) * sig[i]), 1e-12);
     EXPECT_NEAR(alt[i], 1 / (1 / n + (10 - 1 / n) * sig[i]), 1e-12);
   }
-  check_gradients([](Graph&, const std::vector<Tensor>& in) { return factorised_depth(in[0], in[1]); },
+  expect_gradients_match([](Graph&, const std::vector<Tensor>& in) { return factorised_depth(in[0], in[1]); },
                          {{s, 0, 1}, {{3}, 2, 10}});
-  check_gradients([](Graph&, const std::vector<Tensor>& in) { return disp_to_depth_scale_max(in[0], in[1], 0.1).depth; },
+  expect_gradients_match([](Graph&, const std::vector<Tensor>& in) { return disp_to_depth_scale_max(in[0], in[1], 0.1).depth; },
                          {{s, 0, 1}, {{3}, 2, 10}});
   EXPECT_THROW(disp_to_depth(Graph().input("x", s), 1.0, 0.5), GraphError);
 }
@@ -178,7 +153,7 @@ TEST(Geometry, BackprojectMatchesReference) {
 }
 
 TEST(Geometry, BackprojectGradients) {
-  check_gradients([](Graph&, const std::vector<Tensor>& in) { return backproject(in[0], in[1]); },
+  expect_gradients_match([](Graph&, const std::vector<Tensor>& in) { return backproject(in[0], in[1]); },
                          {{{2, 1, 5, 9}, 0.5, 3}, {{2, 4, 4}, -1, 1}});
   expect_f32_matches_f64([](Graph&, const std::vector<Tensor>& in) { return backproject(in[0], in[1]); },
                          {{{2, 1, 17, 23}, 0.5, 3}, {{2, 4, 4}, -1, 1}}, 1e-6);
@@ -245,9 +220,9 @@ TEST(Geometry, ProjectGradientsToPointsAndPose) {
     // Both outputs feed the loss, so the depth path's gradient is checked too.
     return add(mul_scalar(reshape(pr.coords, {2, H * W * 2}), 0.5), reshape(broadcast_to(pr.depth, {2, 2, H, W}), {2, H * W * 2}));
   };
-  check_gradients(build, {{{2, 4, H * W}, -1, 1}, {{2, 4, 4}, -0.2, 0.2}, {{2, 4, 4}, -0.2, 0.2}});
+  expect_gradients_match(build, {{{2, 4, H * W}, -1, 1}, {{2, 4, 4}, -0.2, 0.2}, {{2, 4, 4}, -0.2, 0.2}});
   // Coordinates alone (no depth output consumed).
-  check_gradients([&](Graph& g, const std::vector<Tensor>& in) {
+  expect_gradients_match([&](Graph& g, const std::vector<Tensor>& in) {
     return project(lift_points(g, in[0]), around(g, in[1], kK, "K0"), around(g, in[2], kI, "T0"), H, W);
   }, {{{2, 4, H * W}, -1, 1}, {{2, 4, 4}, -0.2, 0.2}, {{2, 4, 4}, -0.2, 0.2}});
   expect_f32_matches_f64([&](Graph& g, const std::vector<Tensor>& in) {
@@ -343,7 +318,7 @@ TEST(Geometry, TransformationFromParameters) {
       Mat4 ref = transform_ref(&v[n * 3], &t[n * 3], inv);
       for (int i = 0; i < 16; ++i) EXPECT_NEAR(M[n * 16 + i], ref[i], 1e-13) << inv << " " << n << "," << i;
     }
-    check_gradients([&](Graph&, const std::vector<Tensor>& in) { return transformation_from_parameters(in[0], in[1], inv); },
+    expect_gradients_match([&](Graph&, const std::vector<Tensor>& in) { return transformation_from_parameters(in[0], in[1], inv); },
                            {{{N, 1, 3}, -1, 1}, {{N, 1, 3}, -2, 2}});
     expect_f32_matches_f64([&](Graph&, const std::vector<Tensor>& in) { return transformation_from_parameters(in[0], in[1], inv); },
                            {{{N, 1, 3}, -1, 1}, {{N, 1, 3}, -2, 2}}, 1e-5);
@@ -372,9 +347,9 @@ TEST(Geometry, Mat4MulAndRigidInverse) {
               r += (ta ? a[n * 16 + k * 4 + i] : a[n * 16 + i * 4 + k]) * (tb ? s[j * 4 + k] : s[k * 4 + j]);
             EXPECT_NEAR(c[n * 16 + i * 4 + j], r, 1e-13);
           }
-      check_gradients([&](Graph&, const std::vector<Tensor>& in) { return mat4_mul(in[0], in[1], ta, tb); },
+      expect_gradients_match([&](Graph&, const std::vector<Tensor>& in) { return mat4_mul(in[0], in[1], ta, tb); },
                              {{{N, 4, 4}, -1, 1}, {{N, 4, 4}, -1, 1}});
-      check_gradients([&](Graph&, const std::vector<Tensor>& in) { return mat4_mul(in[0], in[1], ta, tb); },
+      expect_gradients_match([&](Graph&, const std::vector<Tensor>& in) { return mat4_mul(in[0], in[1], ta, tb); },
                              {{{4, 4}, -1, 1}, {{N, 4, 4}, -1, 1}});
     }
   // Second order: the gradient of mat4_mul is mat4_mul, itself differentiable.
@@ -387,7 +362,7 @@ TEST(Geometry, Mat4MulAndRigidInverse) {
     for (int i = 0; i < 16; ++i) EXPECT_NEAR(inv[n * 16 + i], ref[i], 1e-13);
   }
   expect_gradients_match([](Graph&, const std::vector<Tensor>& in) { return rigid_inverse(in[0]); }, {{{N, 4, 4}, -1, 1}});
-  check_gradients([](Graph&, const std::vector<Tensor>& in) {
+  expect_gradients_match([](Graph&, const std::vector<Tensor>& in) {
     return rigid_inverse(transformation_from_parameters(in[0], in[1], false));
   }, {{{N, 1, 3}, -1, 1}, {{N, 1, 3}, -1, 1}});
   expect_f32_matches_f64([](Graph&, const std::vector<Tensor>& in) { return compose(rigid_inverse(in[0]), in[1]); },
@@ -425,12 +400,12 @@ TEST(Geometry, BilinearSampleGradients) {
   auto f = [](Graph&, const std::vector<Tensor>& in) { return bilinear_sample(in[0], in[1]); };
   // Gradient to the image (scatter) and to the coordinates, sub-pixel and
   // outside the image.
-  check_gradients(f, {{{2, 3, 5, 8}, -1, 1}, {{2, 6, 7, 2}, -2, 9}});
+  expect_gradients_match(f, {{{2, 3, 5, 8}, -1, 1}, {{2, 6, 7, 2}, -2, 9}});
   // Several bands: the deterministic two-pass image gradient.
   auto banded = [](Graph& g, const std::vector<Tensor>& in) {
     return g.apply1("bilinear_sample", {in[0], in[1]}, {{"bands", int64_t{3}}});
   };
-  check_gradients(banded, {{{2, 2, 5, 8}, -1, 1}, {{2, 6, 7, 2}, -2, 9}});
+  expect_gradients_match(banded, {{{2, 2, 5, 8}, -1, 1}, {{2, 6, 7, 2}, -2, 9}});
   expect_f32_matches_f64(f, {{{2, 3, 13, 17}, -1, 1}, {{2, 11, 19, 2}, -2, 18}}, 2e-6);
   expect_f32_matches_f64(banded, {{{2, 3, 13, 17}, -1, 1}, {{2, 11, 19, 2}, -2, 18}}, 2e-6);
 }
@@ -540,7 +515,7 @@ TEST(Geometry, ChainGradientsDepthAxisAngleTranslation) {
   const Shape ds = {ChainSetup::N, 1, ChainSetup::H, ChainSetup::W}, vs = {ChainSetup::N, 1, 3};
   for (bool invert : {false, true}) {
     SCOPED_TRACE(invert ? "inverted pose" : "pose as is");
-    check_gradients([&](Graph& g, const std::vector<Tensor>& in) { return chain(g, in[0], in[1], in[2], s, invert); },
+    expect_gradients_match([&](Graph& g, const std::vector<Tensor>& in) { return chain(g, in[0], in[1], in[2], s, invert); },
                            {{ds, 1, 3}, {vs, -0.1, 0.1}, {vs, -0.5, 0.5}}, {1e-6, 1e-4, 1e-7, 48, 7});
   }
   expect_f32_matches_f64([&](Graph& g, const std::vector<Tensor>& in) { return chain(g, in[0], in[1], in[2], s, false); },
@@ -551,7 +526,7 @@ TEST(Geometry, ChainGradientsAtZeroRotation) {
   ChainSetup s;
   const Shape ds = {ChainSetup::N, 1, ChainSetup::H, ChainSetup::W}, vs = {ChainSetup::N, 1, 3};
   // Axis-angle exactly zero (a constant), gradients to depth and translation.
-  check_gradients([&](Graph& g, const std::vector<Tensor>& in) {
+  expect_gradients_match([&](Graph& g, const std::vector<Tensor>& in) {
     return chain(g, in[0], g.constant("zero_rotation", vs, std::vector<double>(6, 0.0)), in[1], s, false);
   }, {{ds, 1, 3}, {vs, -0.5, 0.5}}, {1e-6, 1e-4, 1e-7, 48, 7});
   // Axis-angle near zero (|v| ~ 1e-5): the rotation gradient is the

@@ -12,30 +12,6 @@
 namespace clg::test {
 namespace {
 
-// expect_gradients_match one input at a time, the others held as constants
-// with the values the harness would give them: the harness reads the
-// analytic gradient of input i > 0 only after the finite-difference runs of
-// the earlier inputs, whose last run left input i-1 at x0 - eps, so a
-// gradient that depends on another input would be stale by O(eps).
-void check_gradients(const BuildFn& build, const std::vector<InputSpec>& inputs, const GradCheckOptions& opts = {}) {
-  for (size_t i = 0; i < inputs.size(); ++i) {
-    SCOPED_TRACE("gradient with respect to input " + std::to_string(i));
-    GradCheckOptions o = opts;
-    o.seed = opts.seed + i;
-    expect_gradients_match(
-        [&](Graph& g, const std::vector<Tensor>& in) {
-          std::vector<Tensor> all;
-          for (size_t j = 0; j < inputs.size(); ++j)
-            all.push_back(j == i ? in[0]
-                                 : g.constant("held_input" + std::to_string(j), inputs[j].shape,
-                                              random_values(numel(inputs[j].shape), inputs[j].lo, inputs[j].hi,
-                                                            opts.seed + j)));
-          return build(g, all);
-        },
-        {inputs[i]}, o);
-  }
-}
-
 int reflect(int i, int n) { return i < 0 ? -i : (i >= n ? 2 * n - 2 - i : i); }
 
 // Monodepth2's SSIM module, per plane: ReflectionPad2d(1), AvgPool2d(3, 1).
@@ -78,7 +54,7 @@ TEST(Loss, SsimGradients) {
   auto f = [](Graph&, const std::vector<Tensor>& in) { return ssim(in[0], in[1]); };
   // 2 x 3 exercises both reflections of every index; 5 x 7 the interior.
   for (Shape s : {Shape{2, 3, 5, 7}, Shape{1, 1, 2, 3}, Shape{1, 2, 4, 2}})
-    check_gradients(f, {{s, 0, 1}, {s, 0, 1}}, {1e-6, 1e-5, 1e-8, 64, 7});
+    expect_gradients_match(f, {{s, 0, 1}, {s, 0, 1}}, {1e-6, 1e-5, 1e-8, 64, 7});
   expect_f32_matches_f64(f, {{{2, 3, 17, 23}, 0, 1}, {{2, 3, 17, 23}, 0, 1}}, 1e-5);
 }
 
@@ -132,8 +108,8 @@ TEST(Loss, PhotometricErrorMatchesReference) {
       EXPECT_NEAR(out[n * 66 + p], 0.85 * a + 0.15 * l1, 1e-12);
     }
   auto f = [](Graph&, const std::vector<Tensor>& in) { return photometric_error(in[0], in[1]); };
-  check_gradients(f, {{s, 0, 1}, {s, 0, 1}}, {1e-6, 1e-5, 1e-8, 64, 7});
-  check_gradients([](Graph&, const std::vector<Tensor>& in) { return photometric_error(in[0], in[1], 0.3); },
+  expect_gradients_match(f, {{s, 0, 1}, {s, 0, 1}}, {1e-6, 1e-5, 1e-8, 64, 7});
+  expect_gradients_match([](Graph&, const std::vector<Tensor>& in) { return photometric_error(in[0], in[1], 0.3); },
                   {{{1, 2, 3, 2}, 0, 1}, {{1, 2, 3, 2}, 0, 1}}, {1e-6, 1e-5, 1e-8, 64, 7});
   expect_f32_matches_f64(f, {{{2, 3, 33, 41}, 0, 1}, {{2, 3, 33, 41}, 0, 1}}, 1e-5);
 }
@@ -265,7 +241,7 @@ TEST(Loss, MinReprojectionGradientGoesToTheWinner) {
     }
   EXPECT_EQ(ref.arg[2], Ki);
   // And by finite differences, away from ties.
-  check_gradients([](Graph&, const std::vector<Tensor>& in) { return min_reprojection(in[0], in[1]).min; },
+  expect_gradients_match([](Graph&, const std::vector<Tensor>& in) { return min_reprojection(in[0], in[1]).min; },
                   {{{2, 2, 3, 5}, 0, 1}, {{2, 3, 3, 5}, 0, 1}});
   expect_f32_matches_f64([](Graph&, const std::vector<Tensor>& in) { return min_reprojection(in[0], in[1]).min; },
                          {{{2, 2, 13, 17}, 0, 1}, {{2, 2, 13, 17}, 0, 1}}, 1e-6);
@@ -304,7 +280,7 @@ TEST(Loss, SmoothnessMatchesReference) {
                       {ds, is}, {d, im});
     ASSERT_EQ(out.size(), 1u);
     EXPECT_NEAR(out[0], smoothness_ref(d, im, c.N, c.C, c.H, c.W), 1e-12);
-    check_gradients([](Graph&, const std::vector<Tensor>& in) { return edge_aware_smoothness(in[0], in[1]); },
+    expect_gradients_match([](Graph&, const std::vector<Tensor>& in) { return edge_aware_smoothness(in[0], in[1]); },
                     {{ds, 0.01, 1}, {is, 0, 1}}, {1e-6, 1e-5, 1e-9, 48, 7});
   }
   expect_f32_matches_f64([](Graph&, const std::vector<Tensor>& in) { return edge_aware_smoothness(in[0], in[1]); },
@@ -324,7 +300,7 @@ TEST(Loss, DepthConsistencyMapAndMask) {
                     {s, s, s}, {z, d, m});
   for (int i = 0; i < 30; ++i) EXPECT_NEAR(out[i], m[i] ? std::fabs(z[i] - d[i]) / (z[i] + d[i]) : 0.0, 1e-14) << i;
   auto f = [&](Graph& g, const std::vector<Tensor>& in) { return depth_consistency_map(in[0], in[1], g.constant("m", s, m)); };
-  check_gradients(f, {{s, 0.5, 3}, {s, 0.5, 3}});
+  expect_gradients_match(f, {{s, 0.5, 3}, {s, 0.5, 3}});
 }
 
 TEST(Loss, DepthConsistencyWholeChain) {
@@ -370,8 +346,8 @@ TEST(Loss, DepthConsistencyWholeChain) {
   ASSERT_GT(count, 10);
   ASSERT_LT(count, N * H * W) << "some pixels must project outside for the mask to matter";
   EXPECT_NEAR(got[0], sum / count, 1e-12);
-  check_gradients(loss_of(false), {{ds, 1, 3}, {ds, 1, 3}, {vs, -0.1, 0.1}, {vs, -0.5, 0.5}}, {1e-6, 1e-5, 1e-9, 48, 7});
-  check_gradients(loss_of(true), {{ds, 1, 3}, {ds, 1, 3}, {vs, -0.1, 0.1}, {vs, -0.5, 0.5}}, {1e-6, 1e-5, 1e-9, 48, 7});
+  expect_gradients_match(loss_of(false), {{ds, 1, 3}, {ds, 1, 3}, {vs, -0.1, 0.1}, {vs, -0.5, 0.5}}, {1e-6, 1e-5, 1e-9, 48, 7});
+  expect_gradients_match(loss_of(true), {{ds, 1, 3}, {ds, 1, 3}, {vs, -0.1, 0.1}, {vs, -0.5, 0.5}}, {1e-6, 1e-5, 1e-9, 48, 7});
   expect_f32_matches_f64(loss_of(false), {{ds, 1, 3}, {ds, 1, 3}, {vs, -0.1, 0.1}, {vs, -0.5, 0.5}}, 1e-4);
 }
 
@@ -397,7 +373,7 @@ TEST(Loss, ScaleLossGradientThroughEverything) {
     Tensor l = mean(min_reprojection(idn, rep).min);
     return add(l, mul_scalar(edge_aware_smoothness(in[0], I0), 1e-3));
   };
-  check_gradients(build, {{ds, 0.05, 0.3}, {vs, -0.1, 0.1}, {vs, -0.3, 0.3}}, {1e-6, 1e-4, 1e-9, 48, 7});
+  expect_gradients_match(build, {{ds, 0.05, 0.3}, {vs, -0.1, 0.1}, {vs, -0.3, 0.3}}, {1e-6, 1e-4, 1e-9, 48, 7});
 }
 
 TEST(Loss, ErrorsNameTheOpAndShapes) {
