@@ -380,24 +380,38 @@ constexpr double kOutputTol = 1e-4;    // disparities, loss and the other forwar
 constexpr double kGradTol = 1e-3;      // ||g_cpp - g_torch|| / ||g_torch|| per parameter
 constexpr double kRoundingCap = 1e-2;  // the most a float32 rounding effect may move a gradient
 constexpr double kF64OutputTol = 1e-9, kF64GradTol = 1e-7;
+// The C++ float32 gradients, measured against the exact (float64) ones, may
+// be at most this much less accurate than PyTorch's float32 gradients are
+// (median over all parameters).
+constexpr double kAccuracyRatio = 3.0;
 
-// float32 on both sides (the requirement). A gradient beyond kGradTol is
-// accepted only as float32 rounding, proven per parameter: both sides rerun
-// in float64 on the same weights and inputs agree to kF64GradTol, and the
-// float32 error stays under kRoundingCap. Two such effects are seen:
-//  - a ReLU whose input lies within float32 rounding of 0 flips between the
-//    two float32 runs, and the one element's gradient spreads into every
-//    earlier layer (~3e-3 in the depth encoder below layer4.1 with all
-//    switches on: 99.99% of the error sits in one channel);
-//  - PyTorch's own float32 conv1 weight gradient is off by ~6e-3 from its
-//    float64 one (training-mode BN makes conv1's output gradient sum to zero
-//    per channel, so the weight gradient is a small difference of large
-//    float32 sums); the C++ one is within 5e-4 of float64 there.
-void check_training_parity(const MonoIndoorConfig& cfg, const std::string& name, bool always_f64) {
+double median(std::vector<double> v) {
+  if (v.empty()) return 0.0;
+  std::sort(v.begin(), v.end());
+  return v[v.size() / 2];
+}
+
+// Both sides run the step in float64 on the same weights and inputs (the
+// maths check: every gradient within kF64GradTol, far inside the required
+// 1e-3), and in float32 (outputs within kOutputTol, gradients within
+// kGradTol).
+//
+// Float32 gradients of this network are not a smooth function of rounding:
+// a ReLU input or a max-pool near-tie within float32 rounding of its kink
+// goes one way in one run and the other way in the other, and when that
+// happens in layer3/layer4 (12 values per channel at 64x96, batch 2) the
+// single element moves every earlier encoder gradient by 2e-3..2e-2.
+// PyTorch does this against itself: on these inputs its float32 conv1
+// weight gradient is 6e-3 from its float64 one, and with 2% pixel noise
+// added 66 and 78 of its 191 float32 gradients are beyond 1e-3 of float64
+// (docs/parity.md). So a float32 gradient beyond kGradTol is accepted only
+// when the float64 run proves both sides compute the same gradient and the
+// float32 difference stays under kRoundingCap; and overall the C++ float32
+// gradients must be about as close to the exact ones as PyTorch's are.
+void check_training_parity(const MonoIndoorConfig& cfg, const std::string& name) {
   Step s32 = run_step(cfg, DType::F32, name + "_f32");
   if (::testing::Test::HasFatalFailure()) return;
   Report r32 = compare(s32, name + "_f32", kOutputTol, kGradTol);
-  if (r32.over.empty() && !always_f64) return;
   if (!device_has_fp64()) {
     for (const auto& p : r32.over)
       ADD_FAILURE() << name << ": gradient of " << p << " differs by "
@@ -410,12 +424,34 @@ void check_training_parity(const MonoIndoorConfig& cfg, const std::string& name,
   Report r64 = compare(s64, name + "_f64", kF64OutputTol, kF64GradTol);
   EXPECT_TRUE(r64.over.empty()) << name << ": in float64 the gradients of " << r64.over.size()
                                 << " parameters differ, first " << (r64.over.empty() ? "" : r64.over[0]);
+
+  // Distance of each side's float32 gradients from the exact ones.
+  std::vector<double> cpp_err, torch_err;
+  size_t torch_over = 0;
+  for (const auto& p : s32.with_grad) {
+    const std::string k = "grad." + p;
+    if (p == kZeroGradient || !s64.ref.count(k) || !s32.ref.count(k)) continue;
+    cpp_err.push_back(rel_norm(s32.cpp.at(k), s64.ref.at(k)));
+    torch_err.push_back(rel_norm(s32.ref.at(k), s64.ref.at(k)));
+    if (torch_err.back() > kGradTol) ++torch_over;
+  }
+  double cpp_median = median(cpp_err), torch_median = median(torch_err);
+  std::printf(
+      "[parity %s] float32 against float64: C++ median %.3g, PyTorch median %.3g; PyTorch float32 beyond %.0e of "
+      "float64 on %zu of %zu gradients\n",
+      name.c_str(), cpp_median, torch_median, kGradTol, torch_over, torch_err.size());
+  EXPECT_LE(cpp_median, kAccuracyRatio * torch_median)
+      << name << ": the C++ float32 gradients are much further from float64 than PyTorch's";
+  EXPECT_LE(cpp_median, kGradTol) << name;
+
   for (const auto& p : r32.over) {
     const std::string k = "grad." + p;
     double e32 = rel_norm(s32.cpp.at(k), s32.ref.at(k)), e64 = rel_norm(s64.cpp.at(k), s64.ref.at(k));
     EXPECT_TRUE(e32 <= kRoundingCap && e64 <= kF64GradTol)
         << name << ": gradient of " << p << " differs by " << e32 << " in float32 and " << e64 << " in float64";
-    std::printf("[parity %s] %s: float32 %.3g (accepted as rounding), float64 %.3g\n", name.c_str(), p.c_str(), e32, e64);
+    std::printf("[parity %s] %s: float32 %.3g (C++ %.3g and PyTorch %.3g from float64), float64 %.3g\n",
+                name.c_str(), p.c_str(), e32, rel_norm(s32.cpp.at(k), s64.ref.at(k)),
+                rel_norm(s32.ref.at(k), s64.ref.at(k)), e64);
   }
 }
 
@@ -424,13 +460,12 @@ TEST(Parity, TrainingStepAllSwitchesOn) {
   MonoIndoorConfig cfg = tiny(MonoIndoorConfig{});
   ASSERT_TRUE(cfg.residual_pose && cfg.depth_factorization && cfg.coord_encoding && cfg.depth_consistency &&
               cfg.scale.attention && cfg.scale.probabilistic);
-  // float64 always: this is also the maths check of every MonoIndoor++ part.
-  check_training_parity(cfg, "monoindoor", true);
+  check_training_parity(cfg, "monoindoor");
 }
 
 TEST(Parity, TrainingStepMonodepth2) {
   CLG_REQUIRE_TORCH("parity with the PyTorch reference");
-  check_training_parity(tiny(MonoIndoorConfig::monodepth2()), "monodepth2", false);
+  check_training_parity(tiny(MonoIndoorConfig::monodepth2()), "monodepth2");
 }
 
 // The depth and scale networks in eval mode (BN running statistics, no
