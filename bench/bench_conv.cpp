@@ -54,7 +54,7 @@ double median(std::vector<double> v) {
 int bench_conv_main(int argc, char** argv) {
   int64_t N = 4, C = 64, K = 64, H = 64, W = 80, ks = 3, stride = 1, pad = -1;
   int repeat = 10;
-  bool json = false, bias = false;
+  bool json = false, bias = false, kernels = false;
   PaddingMode mode = PaddingMode::Zeros;
   std::string device;
   for (int i = 1; i < argc; ++i)
@@ -68,6 +68,7 @@ int bench_conv_main(int argc, char** argv) {
           "  --padding P                      padding (default: kernel/2)\n"
           "  --mode zeros|reflect --bias     padding mode, with bias\n"
           "  --repeat R                       timed runs (10)\n"
+          "  --kernels                        also each kernel's share of its pass (gather, repack, conv, ...)\n"
           "  --device SEL --json              device, machine-readable output\n");
       return 0;
     }
@@ -90,6 +91,7 @@ int bench_conv_main(int argc, char** argv) {
       else if (a == "--device") device = value();
       else if (a == "--json") json = true;
       else if (a == "--bias") bias = true;
+      else if (a == "--kernels") kernels = true;
       else if (a == "--mode") {
         std::string m = value();
         if (m != "zeros" && m != "reflect") throw std::runtime_error("--mode is zeros or reflect, got '" + m + "'");
@@ -141,6 +143,9 @@ int bench_conv_main(int argc, char** argv) {
     }
     const std::vector<std::string> passes = {"forward", "input_grad", "weight_grad"};
     std::map<std::string, std::vector<double>> seconds;
+    // "pass/kernel" -> seconds per run, and the kernel's FLOPs and bytes per run.
+    std::map<std::string, std::vector<double>> kernel_seconds;
+    std::map<std::string, std::pair<double, double>> kernel_work;
     std::vector<double> step;
     for (int r = 0; r < repeat + 2; ++r) {
       rt.profiler().reset();
@@ -151,12 +156,20 @@ int bench_conv_main(int argc, char** argv) {
       rt.profiler().collect();
       if (r < 2) continue;  // warm-up: page faults of fresh buffers, frequency ramp
       step.push_back(wall);
-      std::map<std::string, double> ns;
+      std::map<std::string, double> ns, kns;
+      std::map<std::string, std::pair<double, double>> kwork;
       for (const auto& st : rt.profiler().stats()) {
         std::string label = st.name.substr(0, st.name.rfind(':'));
         auto it = pass_of.find(label);
-        if (it != pass_of.end()) ns[it->second] += st.total_ns;
+        if (it == pass_of.end()) continue;
+        ns[it->second] += st.total_ns;
+        std::string key = it->second + "/" + st.name.substr(st.name.rfind(':') + 1);
+        kns[key] += st.total_ns * 1e-9;
+        kwork[key].first += st.flops;
+        kwork[key].second += st.bytes;
       }
+      for (const auto& [key, v] : kns) kernel_seconds[key].push_back(v);
+      kernel_work = kwork;
       for (const auto& p : passes) seconds[p].push_back(ns[p] * 1e-9);
     }
     double peak = measure_fp32_peak_gflops(0);
@@ -187,6 +200,16 @@ int bench_conv_main(int argc, char** argv) {
       double gf = s > 0 ? flops / s * 1e-9 : 0;
       out["passes"][p] = {{"seconds", s}, {"gflops", gf}, {"share_of_peak", gf / peak}};
       if (!json) std::printf("%-12s %10.3f %10.1f %7.1f%%\n", p.c_str(), s * 1e3, gf, 100 * gf / peak);
+    }
+    if (kernels) {
+      if (!json) std::printf("%-34s %10s %10s %10s\n", "pass/kernel", "ms", "GFLOP/s", "GB/s");
+      for (const auto& [key, v] : kernel_seconds) {
+        double s = median(v);
+        auto [kf, kb] = kernel_work[key];
+        double gf = s > 0 ? kf / s * 1e-9 : 0, gb = s > 0 ? kb / s * 1e-9 : 0;
+        out["kernels"][key] = {{"seconds", s}, {"gflops", gf}, {"gbytes_per_s", gb}};
+        if (!json) std::printf("%-34s %10.3f %10.1f %10.1f\n", key.c_str(), s * 1e3, gf, gb);
+      }
     }
     if (json)
       std::printf("%s\n", out.dump(2).c_str());

@@ -10,46 +10,79 @@
 // flattened grid are computed and dropped (a 2p/(W+2p) overhead).
 
 // ---------------------------------------------------------------------------
-// Gather: dst[n][c][py*S+px][r] for r < plane, r = u*Wq + v, takes the virtual
-// padded image at (Y, X) = (u*S+py, v*S+px). The virtual image is the source
-// shifted by (pad_t, pad_l), optionally upsampled by `up` (zeros between the
-// samples: the input gradient of a strided conv), with zeros (mode 0) or
-// reflections (mode 1) outside it and zeros beyond Hp x Wp and past row Hq.
-// One work-item per plane row: the index arithmetic (integer divisions do
-// not vectorize) is done once per row, not per element.
-__kernel void conv_gather(const int rows, const int planes, const int S, const int plane, const int Wq,
-                          const int Hq, const int H, const int W, const int Hp, const int Wp, const int pad_t,
-                          const int pad_l, const int up, const int mode, __global const real* src,
-                          __global real* dst) {
-  const int u = get_global_id(0);
-  const int q = get_global_id(1);
-  if (u >= rows || q >= planes) return;
-  const int ph = q % (S * S);
-  const int nc = q / (S * S);
-  const int px = ph % S;
-  const int Y = u * S + ph / S;
-  int yi = Y - pad_t;
-  bool rowok = u < Hq && Y < Hp;
+// Gather: dst[n][c][py*phx+px][r] for r < plane, r = u*Wq + v, takes the
+// virtual padded image at (Y, X) = (u*S+py, v*S+px). The virtual image is the
+// source shifted by (pad_t, pad_l), optionally upsampled by `up` (zeros
+// between the samples), with zeros (mode 0) or reflections (mode 1) outside
+// it and zeros beyond Hp x Wp and past row Hq. Only the phases some tap
+// reads are kept: phx x (nph/phx) of the S x S.
+
+// One element of a gathered row, every case handled (the row's edges).
+inline real gather_one(__global const real* restrict srow, const int v, const int S, const int px, const int W,
+                       const int Wp, const int pad_l, const int up, const int mode) {
+  const int X = v * S + px;
+  int xi = X - pad_l;
+  bool ok = X < Wp;
   if (up > 1) {
-    rowok = rowok && yi >= 0 && yi % up == 0;
-    yi /= up;
+    ok = ok && xi >= 0 && xi % up == 0;
+    xi /= up;
   }
-  if (mode == 1) yi = yi < 0 ? -yi : (yi >= H ? 2 * (H - 1) - yi : yi);
-  rowok = rowok && yi >= 0 && yi < H;
-  __global const real* srow = src + ((size_t)nc * H + (rowok ? yi : 0)) * W;
-  __global real* drow = dst + (size_t)q * plane + u * Wq;
-  const int nv = min(Wq, plane - u * Wq);
-  for (int v = 0; v < nv; ++v) {
-    const int X = v * S + px;
-    int xi = X - pad_l;
-    bool ok = rowok && X < Wp;
+  if (mode == 1) xi = xi < 0 ? -xi : (xi >= W ? 2 * (W - 1) - xi : xi);
+  ok = ok && xi >= 0 && xi < W;
+  return ok ? srow[xi] : (real)0;
+}
+
+// One work-item per phase plane (work-groups of one: PoCL's cost per
+// work-group is paid per plane, not per row, which made the per-row version
+// run at 6-8 GB/s); the index arithmetic is done once per row, and the row's
+// interior, where every column reads the source directly, is a plain copy
+// that LLVM vectorises.
+__kernel void conv_gather(const int rows, const int planes, const int S, const int phx, const int nph,
+                          const int plane, const int Wq, const int Hq, const int H, const int W, const int Hp,
+                          const int Wp, const int pad_t, const int pad_l, const int up, const int mode,
+                          __global const real* restrict src, __global real* restrict dst) {
+  const int q = get_global_id(0);
+  if (q >= planes) return;
+  const int ph = q % nph;
+  const int nc = q / nph;
+  const int px = ph % phx;
+  const int py = ph / phx;
+  // Interior columns: 0 <= v*S + px - pad_l < W and X < Wp.
+  int v0 = Wq, v1 = Wq;
+  if (up == 1) {
+    v0 = clamp((pad_l - px + S - 1) / S, 0, Wq);
+    v1 = clamp((min(pad_l + W, Wp) - px + S - 1) / S, v0, Wq);
+  }
+  for (int u = 0; u < rows; ++u) {
+    const int Y = u * S + py;
+    int yi = Y - pad_t;
+    bool rowok = u < Hq && Y < Hp;
     if (up > 1) {
-      ok = ok && xi >= 0 && xi % up == 0;
-      xi /= up;
+      rowok = rowok && yi >= 0 && yi % up == 0;
+      yi /= up;
     }
-    if (mode == 1) xi = xi < 0 ? -xi : (xi >= W ? 2 * (W - 1) - xi : xi);
-    ok = ok && xi >= 0 && xi < W;
-    drow[v] = ok ? srow[ok ? xi : 0] : (real)0;
+    if (mode == 1) yi = yi < 0 ? -yi : (yi >= H ? 2 * (H - 1) - yi : yi);
+    rowok = rowok && yi >= 0 && yi < H;
+    __global real* restrict drow = dst + (size_t)q * plane + u * Wq;
+    const int nv = min(Wq, plane - u * Wq);
+    if (!rowok) {
+      for (int v = 0; v < nv; ++v) drow[v] = (real)0;
+      continue;
+    }
+    __global const real* restrict srow = src + ((size_t)nc * H + yi) * W;
+    const int a = min(v0, nv), b = min(v1, nv);
+    for (int v = 0; v < a; ++v) drow[v] = gather_one(srow, v, S, px, W, Wp, pad_l, up, mode);
+    __global const real* restrict sp = srow + px - pad_l;
+    // Constant strides for the common cases: LLVM turns a known stride 2
+    // into wide loads and shuffles, an unknown one into scalar loads.
+    if (S == 1) {
+      for (int v = a; v < b; ++v) drow[v] = sp[v];
+    } else if (S == 2) {
+      for (int v = a; v < b; ++v) drow[v] = sp[2 * v];
+    } else {
+      for (int v = a; v < b; ++v) drow[v] = sp[v * S];
+    }
+    for (int v = b; v < nv; ++v) drow[v] = gather_one(srow, v, S, px, W, Wp, pad_l, up, mode);
   }
 }
 
@@ -61,25 +94,39 @@ __kernel void conv_gather(const int rows, const int planes, const int S, const i
 // for a strided conv only the taps reaching one phase of the input.
 __kernel void conv_repack(const int nkb, const int Kout, const int Cin, const int KH_, const int KW_,
                           const int KBv, const int transpose, const int wkh, const int wkw, const int ws,
-                          const int ry, const int rx, __global const real* w, __global real* wp) {
-  // One work-item per (kk, tap, ci), looping over the output-channel blocks:
-  // integer division is emulated on CPUs, so the index maths stays outside.
-  const int kk = get_global_id(0);
-  const int tap = get_global_id(1);
-  const int ci = get_global_id(2);
+                          const int ry, const int rx, __global const real* restrict w, __global real* restrict wp) {
+  // Work-groups of one, each writing whole runs in order from sequential
+  // source runs: a work-item per output-channel block for the forward
+  // weights ([K][C][taps] rows), a work-item per input channel for the
+  // transposed ones (w's [Cin][Kout][taps] rows). (A work-item per element
+  // ran at 3 GB/s: strided reads and PoCL's cost per work-group.)
   const int T = KH_ * KW_;
-  if (kk >= KBv || tap >= T || ci >= Cin) return;
-  int src_tap = tap;
-  if (transpose) {
-    const int ty = tap / KW_, tx = tap - ty * KW_;
-    src_tap = (ry + ws * (KH_ - 1 - ty)) * wkw + rx + ws * (KW_ - 1 - tx);
-  }
-  for (int kb = 0; kb < nkb; ++kb) {
-    const int ko = kb * KBv + kk;
-    real v = 0;
-    if (ko < Kout)
-      v = transpose ? w[((size_t)ci * Kout + ko) * (wkh * wkw) + src_tap] : w[((size_t)ko * Cin + ci) * T + tap];
-    wp[(((size_t)kb * Cin + ci) * T + tap) * KBv + kk] = v;
+  if (!transpose) {
+    const int kb = get_global_id(0);
+    if (kb >= nkb) return;
+    const int kvalid = min(KBv, Kout - kb * KBv);
+    __global real* restrict dst = wp + (size_t)kb * Cin * T * KBv;
+    __global const real* restrict src = w + (size_t)kb * KBv * Cin * T;
+    for (int i = 0; i < Cin * T; ++i) {
+      for (int kk = 0; kk < kvalid; ++kk) dst[(size_t)i * KBv + kk] = src[(size_t)kk * Cin * T + i];
+      for (int kk = kvalid; kk < KBv; ++kk) dst[(size_t)i * KBv + kk] = (real)0;
+    }
+  } else {
+    const int ci = get_global_id(0);
+    if (ci >= Cin) return;
+    const int wt = wkh * wkw;
+    __global const real* restrict src = w + (size_t)ci * Kout * wt;
+    for (int kb = 0; kb < nkb; ++kb) {
+      const int kvalid = min(KBv, Kout - kb * KBv);
+      __global real* restrict dst = wp + ((size_t)kb * Cin + ci) * T * KBv;
+      for (int ty = 0; ty < KH_; ++ty)
+        for (int tx = 0; tx < KW_; ++tx) {
+          const int src_tap = (ry + ws * (KH_ - 1 - ty)) * wkw + rx + ws * (KW_ - 1 - tx);
+          __global real* restrict d = dst + (ty * KW_ + tx) * KBv;
+          for (int kk = 0; kk < kvalid; ++kk) d[kk] = src[(kb * KBv + kk) * wt + src_tap];
+          for (int kk = kvalid; kk < KBv; ++kk) d[kk] = (real)0;
+        }
+    }
   }
 }
 
@@ -91,13 +138,21 @@ __kernel void conv_repack(const int nkb, const int Kout, const int Cin, const in
 __kernel void conv_fwd(const int C, const int K, const int Hout, const int Wout, const int Wq, const int plane,
                        const int ntiles, __global const real* xq, __global const real* wp,
                        __global const real* bias, const int has_bias, const int Hfull, const int Wfull,
-                       const int osy, const int osx, const int ooff, __global real* out) {
-  const int tile = get_global_id(0);
-  const int kb = get_global_id(1);
-  const int n = get_global_id(2);
+                       const int osy, const int osx, const int ooff, const int weights_outer,
+                       __global real* out) {
+  // Launch order (dimension 0 runs fastest): output-channel blocks innermost
+  // (neighbouring work-items share the input tile) or, where the weights are
+  // the larger operand, pixel tiles and samples innermost (they share the
+  // weight block).
+  // (Arithmetic, not a ?: of get_global_id calls: PoCL 3.1 then emits a
+  // kernel whose .so misses the symbol _group_id_x.)
+  const int g0 = get_global_id(0), g2 = get_global_id(2);
+  const int kb = g0 + weights_outer * (g2 - g0);
+  const int tile = get_global_id(1);
+  const int n = g2 + weights_outer * (g0 - g2);
   if (tile >= ntiles) return;
   const int j0 = tile * (16 * PX);
-  const int SS = STRIDE * STRIDE;
+  const int SS = PHY * PHX;
   __global const real* xn = xq + (size_t)n * C * SS * plane + j0;
   __global const real* wk = wp + (size_t)kb * C * (KH * KW * KB);
   real16 acc[KB][PX];
@@ -115,7 +170,7 @@ __kernel void conv_fwd(const int C, const int K, const int Hout, const int Wout,
     for (int ky = 0; ky < KH; ++ky) {
 #pragma unroll
       for (int kx = 0; kx < KW; ++kx) {
-        __global const real* s = xc + ((ky % STRIDE) * STRIDE + kx % STRIDE) * plane + (ky / STRIDE) * Wq + kx / STRIDE;
+        __global const real* s = xc + ((ky % STRIDE) * PHX + kx % STRIDE) * plane + (ky / STRIDE) * Wq + kx / STRIDE;
         real16 v[PX];
 #pragma unroll
         for (int p = 0; p < PX; ++p) v[p] = vload16(p, s);
@@ -170,18 +225,23 @@ __kernel void conv_fwd(const int C, const int K, const int Hout, const int Wout,
 // dropped columns, so the garbage columns of x contribute nothing. One
 // work-item holds a KB x CB register tile of 16-lane partial sums.
 #ifdef WKB
-__kernel void conv_wgrad(const int C, const int K, const int T, const int KW_, const int S, const int Wq,
+__kernel void conv_wgrad(const int C, const int K, const int T, const int KW_, const int S, const int phx,
+                         const int nph, const int Wq,
                          const int plane_x, const int plane_dy, const int nvec, const int total_vec,
-                         const int chunk_vec, const int nkb, __global const real* xq, __global const real* dyf,
-                         __global real* partial) {
-  const int tap = get_global_id(0);
+                         const int chunk_vec, const int nkb, const int taps_per_item, __global const real* xq,
+                         __global const real* dyf, __global real* partial) {
+  const int t0 = get_global_id(0) * taps_per_item;
   const int cb = get_global_id(1);
   const int z = get_global_id(2);
-  if (tap >= T) return;
+  if (t0 >= T) return;
   const int kb = z % nkb, chunk = z / nkb;
+  // Several taps per work-item where the reduction is short (small maps):
+  // PoCL's fixed cost per work-group would otherwise dominate.
+#pragma unroll 1
+  for (int tap = t0; tap < min(T, t0 + taps_per_item); ++tap) {
   const int ky = tap / KW_, kx = tap - ky * KW_;
-  const int off = ((ky % S) * S + kx % S) * plane_x + (ky / S) * Wq + kx / S;
-  const int SS = S * S;
+  const int off = ((ky % S) * phx + kx % S) * plane_x + (ky / S) * Wq + kx / S;
+  const int SS = nph;
   int kidx[WKB], cidx[WCB];
 #pragma unroll
   for (int k = 0; k < WKB; ++k) kidx[k] = min(kb * WKB + k, K - 1);
@@ -233,6 +293,7 @@ __kernel void conv_wgrad(const int C, const int K, const int T, const int KW_, c
         pc[((size_t)kk * C + cc) * T + tap] = h2.x + h2.y;
       }
     }
+  }
   }
 }
 #endif

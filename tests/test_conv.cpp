@@ -41,6 +41,11 @@ const std::vector<ConvCase> kCases = {
     {2, 4, 9, 10, 12, 3, 5, 1, 1, PaddingMode::Reflect, false},
     {2, 6, 5, 8, 11, 1, 1, 1, 1, PaddingMode::Zeros, true},
     {2, 7, 11, 12, 10, 4, 4, 2, 1, PaddingMode::Zeros, false},
+    // Kernels smaller than the stride: only the phase planes a tap reads
+    // are gathered (one of four for 1x1 stride 2).
+    {2, 9, 12, 11, 13, 1, 1, 2, 0, PaddingMode::Zeros, true},
+    {2, 5, 10, 11, 14, 1, 3, 2, 1, PaddingMode::Zeros, false},
+    {1, 4, 9, 13, 11, 2, 2, 3, 1, PaddingMode::Reflect, true},
 };
 
 int64_t reflect(int64_t i, int64_t n) { return i < 0 ? -i : (i >= n ? 2 * (n - 1) - i : i); }

@@ -1,6 +1,8 @@
 // 2-D convolution (forward, input gradient, weight gradient) and reflection
 // padding: kernels/conv.cl. See the comment at the top of conv.cl for the
 // phase-plane layout every convolution kernel works on.
+#include <cstdio>
+#include <cstdlib>
 #include "graph/ops/conv.h"
 
 #include <algorithm>
@@ -35,14 +37,24 @@ struct Core {
   int64_t Hfull = 0, Wfull = 0, osy = 1, osx = 1, oa = 0, ob = 0;
   // Derived by plan().
   int KB = 8, PX = 2;
+  // Phase planes kept per channel: only those some tap reads (a 1x1 stride-2
+  // conv needs one of the four).
+  int64_t phy = 1, phx = 1;
   int64_t Hq = 0, Wq = 0, plane = 0, ntiles = 0, body = 0, total = 0, wp_elems = 0;
 };
 
 void plan(Core& a) {
-  // Register tiles: KB accumulating channels x PX 16-lane vectors, about 16
-  // vector registers of accumulators, fewer channels when there are few.
+  a.Hq = ceil_div(a.Hp, a.S);
+  a.Wq = ceil_div(a.Wp, a.S);
+  // Register tiles: KB accumulating channels x PX 16-lane vectors. 8 x 3
+  // (24 of the 32 AVX-512 registers) ran fastest at 64x80 (72% of peak against
+  // 61% for 8 x 2); 8 x 2 where the flattened map fits 32-pixel tiles much
+  // better (8x10: 96 of 80 lanes used either way, so 8 x 2 for its three
+  // times the work-items); fewer channels when there are few.
   if (a.Kout >= 8) {
-    a.KB = 8, a.PX = 2;
+    int64_t flat = a.Hout * a.Wq;
+    int64_t lanes3 = round_up(flat, 48), lanes2 = round_up(flat, 32);
+    a.KB = 8, a.PX = static_cast<double>(lanes3) <= 1.1 * static_cast<double>(lanes2) ? 3 : 2;
   } else if (a.Kout >= 3) {
     a.KB = 4, a.PX = 4;
   } else if (a.Kout == 2) {
@@ -50,11 +62,10 @@ void plan(Core& a) {
   } else {
     a.KB = 1, a.PX = 8;
   }
-  a.Hq = ceil_div(a.Hp, a.S);
-  a.Wq = ceil_div(a.Wp, a.S);
   a.plane = a.Hq * a.Wq;
   a.ntiles = ceil_div(a.Hout * a.Wq, 16 * a.PX);
-  a.body = a.N * a.Cin * a.S * a.S * a.plane;
+  a.phy = std::min(a.S, a.kh), a.phx = std::min(a.S, a.kw);
+  a.body = a.N * a.Cin * a.phy * a.phx * a.plane;
   int64_t offmax = (a.kh - 1) / a.S * a.Wq + (a.kw - 1) / a.S;
   // The last tile's vector loads run past the last plane by up to this much.
   int64_t slack = std::max<int64_t>(0, a.ntiles * 16 * a.PX + offmax - a.plane) + 16;
@@ -88,9 +99,10 @@ void emit_gather(EmitContext& c, const Core& a, cl_mem src, cl_mem dst, DType t,
   cl_kernel k = c.kernel("conv", "conv_gather", c.dtype_options(t));
   if (a.total > INT32_MAX) throw GraphError("op " + c.node().op + " (" + c.node().label + "): tensor too large");
   int64_t rows = ceil_div(a.plane, a.Wq);
-  int64_t planes = a.N * a.Cin * a.S * a.S;
-  c.launch(k, {static_cast<size_t>(rows), static_cast<size_t>(planes)}, {std::min<size_t>(8, c.max_work_group(k)), 1},
-           {KernelArg::i32(rows), KernelArg::i32(planes), KernelArg::i32(a.S), KernelArg::i32(a.plane),
+  int64_t planes = a.N * a.Cin * a.phy * a.phx;
+  c.launch(k, {static_cast<size_t>(planes)}, {1},
+           {KernelArg::i32(rows), KernelArg::i32(planes), KernelArg::i32(a.S), KernelArg::i32(a.phx),
+            KernelArg::i32(a.phy * a.phx), KernelArg::i32(a.plane),
             KernelArg::i32(a.Wq), KernelArg::i32(a.Hq), KernelArg::i32(a.H), KernelArg::i32(a.W),
             KernelArg::i32(a.Hp), KernelArg::i32(a.Wp), KernelArg::i32(a.pad_t), KernelArg::i32(a.pad_l),
             KernelArg::i32(a.up), KernelArg::i32(a.mode), KernelArg::buffer(src), KernelArg::buffer(dst)},
@@ -100,6 +112,15 @@ void emit_gather(EmitContext& c, const Core& a, cl_mem src, cl_mem dst, DType t,
     c.fill_zero(dst, static_cast<size_t>(a.body) * es, static_cast<size_t>(a.total - a.body) * es);
 }
 
+// Whether the forward kernel's launch keeps one weight block across the
+// pixel tiles and samples (weights larger than the input) rather than one
+// input tile across the output-channel blocks.
+bool weights_outer_order(const Core& a) {
+  double weights = static_cast<double>(a.Kout * a.Cin * a.kh * a.kw);
+  double input = static_cast<double>(a.N * a.Cin * a.phy * a.phx * a.plane);
+  return weights > input;
+}
+
 // The whole convolution: gather, weight repack, register-tiled kernel.
 void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias, cl_mem out, DType t, double flops) {
   CoreBytes b = core_bytes(a, dtype_size(t));
@@ -107,7 +128,7 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
   cl_mem wp = c.scratch(static_cast<size_t>(a.wp_elems) * dtype_size(t));
   emit_gather(c, a, src, xq, t, b.gather);
   cl_kernel kr = c.kernel("conv", "conv_repack", c.dtype_options(t));
-  c.launch(kr, {static_cast<size_t>(a.KB), static_cast<size_t>(a.kh * a.kw), static_cast<size_t>(a.Cin)}, {},
+  c.launch(kr, {static_cast<size_t>(a.transpose ? a.Cin : ceil_div(a.Kout, a.KB))}, {1},
            {KernelArg::i32(ceil_div(a.Kout, a.KB)), KernelArg::i32(a.Kout), KernelArg::i32(a.Cin), KernelArg::i32(a.kh),
             KernelArg::i32(a.kw), KernelArg::i32(a.KB), KernelArg::i32(a.transpose ? 1 : 0), KernelArg::i32(a.wkh),
             KernelArg::i32(a.wkw), KernelArg::i32(a.ws), KernelArg::i32(a.ry), KernelArg::i32(a.rx),
@@ -115,17 +136,20 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
            0, b.repack);
   std::string opts = c.dtype_options(t) + " -DKB=" + std::to_string(a.KB) + " -DPX=" + std::to_string(a.PX) +
                      " -DKH=" + std::to_string(a.kh) + " -DKW=" + std::to_string(a.kw) +
-                     " -DSTRIDE=" + std::to_string(a.S);
+                     " -DSTRIDE=" + std::to_string(a.S) + " -DPHY=" + std::to_string(a.phy) +
+                     " -DPHX=" + std::to_string(a.phx);
   cl_kernel kf = c.kernel("conv", "conv_fwd", opts);
   // Work-groups of one work-item: the tile already fills the vector registers
   // and there is nothing to share between work-items.
-  c.launch(kf, {static_cast<size_t>(a.ntiles), static_cast<size_t>(ceil_div(a.Kout, a.KB)), static_cast<size_t>(a.N)},
-           {1, 1, 1},
+  bool weights_outer = weights_outer_order(a);
+  size_t nkb = static_cast<size_t>(ceil_div(a.Kout, a.KB)), nt = static_cast<size_t>(a.ntiles),
+         nn = static_cast<size_t>(a.N);
+  c.launch(kf, {weights_outer ? nn : nkb, nt, weights_outer ? nkb : nn}, {1, 1, 1},
            {KernelArg::i32(a.Cin), KernelArg::i32(a.Kout), KernelArg::i32(a.Hout), KernelArg::i32(a.Wout),
             KernelArg::i32(a.Wq), KernelArg::i32(a.plane), KernelArg::i32(a.ntiles), KernelArg::buffer(xq),
             KernelArg::buffer(wp), KernelArg::buffer(bias ? bias : wp), KernelArg::i32(bias ? 1 : 0),
             KernelArg::i32(a.Hfull), KernelArg::i32(a.Wfull), KernelArg::i32(a.osy), KernelArg::i32(a.osx),
-            KernelArg::i32(a.oa * a.Wfull + a.ob), KernelArg::buffer(out)},
+            KernelArg::i32(a.oa * a.Wfull + a.ob), KernelArg::i32(weights_outer ? 1 : 0), KernelArg::buffer(out)},
            flops, b.conv);
 }
 
@@ -314,6 +338,7 @@ struct Wgrad {
   Geometry g{};
   Core x;  // the gather of x (its conv plan fields are unused)
   int KB = 4, CB = 6;
+  int64_t taps_per_item = 1;
   int64_t plane_dy = 0, nvec = 0, total_vec = 0, chunk_vec = 0, nchunks = 0, dy_total = 0;
 };
 
@@ -329,6 +354,11 @@ Wgrad wgrad_plan(const Shape& dy, const Shape& xs, const Attrs& at) {
   // while the work-items of neighbouring taps reuse them.
   p.chunk_vec = 64;
   p.nchunks = ceil_div(p.total_vec, p.chunk_vec);
+  // A work-item's reduction of under a chunk (small maps, e.g. 8x10 at
+  // batch 4: 20 vectors) covers all taps, so that each work-group does
+  // enough work to pay for itself.
+  int64_t T = p.g.kh * p.g.kw;
+  if (p.total_vec < p.chunk_vec) p.taps_per_item = T;
   p.dy_total = p.g.N * p.g.K * p.plane_dy;
   // The x gather must cover reads of plane_dy past any plane start.
   int64_t offmax = (p.g.kh - 1) / p.g.s * p.x.Wq + (p.g.kw - 1) / p.g.s;
@@ -390,12 +420,13 @@ class Conv2dGradWeightOp : public OpDef {
     std::string opts = c.dtype_options(t) + " -DWKB=" + std::to_string(p.KB) + " -DWCB=" + std::to_string(p.CB);
     cl_kernel kw = c.kernel("conv", "conv_wgrad", opts);
     c.launch(kw,
-             {static_cast<size_t>(T), static_cast<size_t>(ceil_div(g.C, p.CB)),
+             {static_cast<size_t>(ceil_div(T, p.taps_per_item)), static_cast<size_t>(ceil_div(g.C, p.CB)),
               static_cast<size_t>(nkb * p.nchunks)},
              {1, 1, 1},
              {KernelArg::i32(g.C), KernelArg::i32(g.K), KernelArg::i32(T), KernelArg::i32(g.kw), KernelArg::i32(g.s),
-              KernelArg::i32(p.x.Wq), KernelArg::i32(p.x.plane), KernelArg::i32(p.plane_dy), KernelArg::i32(p.nvec),
-              KernelArg::i32(p.total_vec), KernelArg::i32(p.chunk_vec), KernelArg::i32(nkb), KernelArg::buffer(xq),
+              KernelArg::i32(p.x.phx), KernelArg::i32(p.x.phy * p.x.phx), KernelArg::i32(p.x.Wq), KernelArg::i32(p.x.plane), KernelArg::i32(p.plane_dy), KernelArg::i32(p.nvec),
+              KernelArg::i32(p.total_vec), KernelArg::i32(p.chunk_vec), KernelArg::i32(nkb),
+              KernelArg::i32(p.taps_per_item), KernelArg::buffer(xq),
               KernelArg::buffer(dyf), KernelArg::buffer(partial)},
              flops(c.graph(), c.node()), bp);
     if (p.nchunks > 1) {
