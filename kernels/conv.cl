@@ -298,6 +298,31 @@ __kernel void conv_wgrad(const int C, const int K, const int T, const int KW_, c
 }
 #endif
 
+// Input gradient of a strided conv: dx[nc][y][x] = phase (y%S, x%S) plane
+// nc at (y/S, x/S). One work-item per (sample, channel) plane (work-groups
+// of one); the x loop for S == 2 reads the two phase rows in order.
+__kernel void conv_merge_phases(const int planes, const int S, const int h, const int w, const int Hph,
+                                const int Wph, const int phase_elems, __global const real* restrict ph,
+                                __global real* restrict dx) {
+  const int nc = get_global_id(0);
+  if (nc >= planes) return;
+  for (int y = 0; y < h; ++y) {
+    __global real* restrict drow = dx + ((size_t)nc * h + y) * w;
+    const int a = y % S;
+    __global const real* restrict row0 = ph + (size_t)(a * S) * phase_elems + ((size_t)nc * Hph + y / S) * Wph;
+    if (S == 2) {
+      __global const real* restrict row1 = row0 + phase_elems;
+      for (int x = 0; x + 1 < w; x += 2) {
+        drow[x] = row0[x / 2];
+        drow[x + 1] = row1[x / 2];
+      }
+      if (w % 2) drow[w - 1] = row0[w / 2];
+    } else {
+      for (int x = 0; x < w; ++x) drow[x] = row0[(size_t)(x % S) * phase_elems + x / S];
+    }
+  }
+}
+
 // Weight gradient, second pass: the sum over chunks, in a fixed order.
 __kernel void conv_wgrad_reduce(const int n, const int nchunks, __global const real* partial, __global real* dw) {
   const int i = get_global_id(0);

@@ -35,6 +35,7 @@ struct Core {
   // Where output (oy, ox) of channel plane Hfull x Wfull lands:
   // (oy*osy + oa, ox*osx + ob), the phases of a strided input gradient.
   int64_t Hfull = 0, Wfull = 0, osy = 1, osx = 1, oa = 0, ob = 0;
+  int64_t phase_offset = 0;  // added to the output offset (a phase's own planes)
   // Derived by plan().
   int KB = 8, PX = 2;
   // Phase planes kept per channel: only those some tap reads (a 1x1 stride-2
@@ -149,7 +150,8 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
             KernelArg::i32(a.Wq), KernelArg::i32(a.plane), KernelArg::i32(a.ntiles), KernelArg::buffer(xq),
             KernelArg::buffer(wp), KernelArg::buffer(bias ? bias : wp), KernelArg::i32(bias ? 1 : 0),
             KernelArg::i32(a.Hfull), KernelArg::i32(a.Wfull), KernelArg::i32(a.osy), KernelArg::i32(a.osx),
-            KernelArg::i32(a.oa * a.Wfull + a.ob), KernelArg::i32(weights_outer ? 1 : 0), KernelArg::buffer(out)},
+            KernelArg::i32(a.phase_offset + a.oa * a.Wfull + a.ob), KernelArg::i32(weights_outer ? 1 : 0),
+            KernelArg::buffer(out)},
            flops, b.conv);
 }
 
@@ -305,12 +307,35 @@ class Conv2dGradInputOp : public OpDef {
   void emit(EmitContext& c) const override {
     const Attrs& at = c.attrs();
     InputGrad ig = input_grad_plan(c.in(0).shape, c.in(1).shape, at.i("stride"), at.i("padding"), at.i("h"), at.i("w"));
-    if (ig.zero_fill) c.fill_zero(c.out_buf(), 0, c.out().bytes());
     double taps = 0;
     for (const Core& a : ig.phases) taps += static_cast<double>(a.kh * a.kw * a.Hout * a.Wout);
-    for (const Core& a : ig.phases)
-      emit_core(c, a, c.in_buf(0), c.in_buf(1), nullptr, c.out_buf(), c.in(0).dtype,
+    const int64_t st = at.i("stride"), h = at.i("h"), wd = at.i("w");
+    DType t = c.in(0).dtype;
+    size_t es = dtype_size(t);
+    if (st == 1) {
+      for (const Core& a : ig.phases)
+        emit_core(c, a, c.in_buf(0), c.in_buf(1), nullptr, c.out_buf(), t, flops(c.graph(), c.node()));
+      return;
+    }
+    // Strided: each phase writes its own dense [N,C,h/s,w/s] plane set (whole
+    // vector stores; writing with stride s took the element-by-element path),
+    // then one pass interleaves the phases into dx.
+    const int64_t N = c.out().shape[0], C = c.out().shape[1];
+    const int64_t Hph = ceil_div(h, st), Wph = ceil_div(wd, st), phase_elems = N * C * Hph * Wph;
+    cl_mem phases = c.scratch(static_cast<size_t>(st * st * phase_elems) * es);
+    if (ig.zero_fill) c.fill_zero(phases, 0, static_cast<size_t>(st * st * phase_elems) * es);
+    for (Core a : ig.phases) {
+      int64_t index = a.oa * st + a.ob;
+      a.Hfull = Hph, a.Wfull = Wph, a.osy = 1, a.osx = 1, a.oa = 0, a.ob = 0;
+      a.phase_offset = index * phase_elems;
+      emit_core(c, a, c.in_buf(0), c.in_buf(1), nullptr, phases, t,
                 flops(c.graph(), c.node()) * static_cast<double>(a.kh * a.kw * a.Hout * a.Wout) / taps);
+    }
+    cl_kernel km = c.kernel("conv", "conv_merge_phases", c.dtype_options(t));
+    c.launch(km, {static_cast<size_t>(N * C)}, {1},
+             {KernelArg::i32(N * C), KernelArg::i32(st), KernelArg::i32(h), KernelArg::i32(wd), KernelArg::i32(Hph),
+              KernelArg::i32(Wph), KernelArg::i32(phase_elems), KernelArg::buffer(phases), KernelArg::buffer(c.out_buf())},
+             0, 2.0 * static_cast<double>(c.out().bytes()));
   }
   bool differentiable() const override { return false; }
   double flops(const Graph& gr, const Node& n) const override {
@@ -353,6 +378,9 @@ Wgrad wgrad_plan(const Shape& dy, const Shape& xs, const Attrs& at) {
   // Chunks of ~64 vectors keep the KB+CB streamed rows (4 KiB each) in L1
   // while the work-items of neighbouring taps reuse them.
   p.chunk_vec = 64;
+  // Few input channels (the 3-channel image of conv1): 8 output channels by
+  // all of them, so that no accumulator of the 4 x 6 tile sits idle.
+  if (p.g.C < p.CB) p.CB = static_cast<int>(p.g.C), p.KB = 8;
   p.nchunks = ceil_div(p.total_vec, p.chunk_vec);
   // A work-item's reduction of under a chunk (small maps, e.g. 8x10 at
   // batch 4: 20 vectors) covers all taps, so that each work-group does
