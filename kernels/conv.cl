@@ -323,6 +323,107 @@ __kernel void conv_merge_phases(const int planes, const int S, const int h, cons
   }
 }
 
+// Weight gradient with output channels in the vector lanes. dyt is the
+// output gradient channels-last on the Wq-wide flattened grid,
+// dyt[n][j][Kpad] (zeros in the dropped columns and past K). Per position j
+// the tile (TKV vectors of 16 output channels) x (TCB input channels) costs
+// TKV vector loads and TCB broadcasts for TKV*TCB FMAs, like the forward
+// kernel, with no horizontal sums. A work-item runs its chunk in blocks of
+// SUB positions and, per block, every tap: the block's dy (SUB*TKV*64
+// bytes) stays in L1 for all TT taps, whose accumulators wait in private
+// memory between blocks.
+#ifdef TKV
+#define SUB 64
+__kernel void conv_wgrad_t(const int C, const int K, const int Kpad, const int KW_, const int S, const int phx,
+                           const int nph, const int Wq, const int plane_x, const int plane_dy, const int total_pos,
+                           const int chunk_pos, const int nkvb, __global const real* restrict xq,
+                           __global const real* restrict dyt, __global real* restrict partial) {
+  const int cb = get_global_id(0);
+  const int z = get_global_id(1);
+  const int kvb = z % nkvb, chunk = z / nkvb;
+  int cidx[TCB];
+#pragma unroll
+  for (int c = 0; c < TCB; ++c) cidx[c] = min(cb * TCB + c, C - 1);
+  int offs[TT];
+  for (int tap = 0; tap < TT; ++tap) {
+    const int ky = tap / KW_, kx = tap - ky * KW_;
+    offs[tap] = ((ky % S) * phx + kx % S) * plane_x + (ky / S) * Wq + kx / S;
+  }
+  real16 saved[TT][TKV][TCB];
+  for (int tap = 0; tap < TT; ++tap)
+#pragma unroll
+    for (int v = 0; v < TKV; ++v)
+#pragma unroll
+      for (int c = 0; c < TCB; ++c) saved[tap][v][c] = (real16)0;
+  const int g1 = min((chunk + 1) * chunk_pos, total_pos);
+  for (int b0 = chunk * chunk_pos; b0 < g1;) {
+    // A block of up to SUB positions inside one sample.
+    const int n = b0 / plane_dy;
+    const int j0 = b0 - n * plane_dy;
+    const int j1 = min(min(plane_dy, j0 + SUB), j0 + (g1 - b0));
+    __global const real* dp = dyt + (size_t)n * plane_dy * Kpad + kvb * (TKV * 16);
+#pragma unroll 1
+    for (int tap = 0; tap < TT; ++tap) {
+      real16 acc[TKV][TCB];
+#pragma unroll
+      for (int v = 0; v < TKV; ++v)
+#pragma unroll
+        for (int c = 0; c < TCB; ++c) acc[v][c] = saved[tap][v][c];
+      __global const real* xp[TCB];
+#pragma unroll
+      for (int c = 0; c < TCB; ++c) xp[c] = xq + (size_t)(n * C + cidx[c]) * nph * plane_x + offs[tap];
+      for (int j = j0; j < j1; ++j) {
+        real16 d[TKV];
+#pragma unroll
+        for (int v = 0; v < TKV; ++v) d[v] = vload16(v, dp + (size_t)j * Kpad);
+#pragma unroll
+        for (int c = 0; c < TCB; ++c) {
+          const real16 xv = (real16)xp[c][j];
+#pragma unroll
+          for (int v = 0; v < TKV; ++v) acc[v][c] = fma(d[v], xv, acc[v][c]);
+        }
+      }
+#pragma unroll
+      for (int v = 0; v < TKV; ++v)
+#pragma unroll
+        for (int c = 0; c < TCB; ++c) saved[tap][v][c] = acc[v][c];
+    }
+    b0 += j1 - j0;
+  }
+  // Written in dw's order: per output channel, the tile's (c, tap) block is
+  // one contiguous run of TCB*TT values.
+  __global real* restrict pc = partial + (size_t)chunk * K * C * TT;
+  const int nc = min(TCB, C - cb * TCB);
+  for (int v = 0; v < TKV; ++v)
+    for (int l = 0; l < 16; ++l) {
+      const int k = (kvb * TKV + v) * 16 + l;
+      if (k >= K) break;
+      __global real* restrict row = pc + ((size_t)k * C + cb * TCB) * TT;
+      for (int c = 0; c < nc; ++c)
+        for (int tap = 0; tap < TT; ++tap) row[c * TT + tap] = ((const real*)&saved[tap][v][c])[l];
+    }
+}
+#undef SUB
+#endif
+
+// dy [N][K][Hout][Wout] -> dyt [N][Hout*Wq][Kpad], zeros in the columns
+// ox >= Wout and the channels k >= K. One work-item per output row (work-
+// groups of one); contiguous reads, writes within the row's block.
+__kernel void conv_dy_channels_last(const int rows, const int K, const int Kpad, const int Hout, const int Wout,
+                                    const int Wq, __global const real* restrict dy, __global real* restrict dyt) {
+  const int r = get_global_id(0);
+  if (r >= rows) return;
+  const int n = r / Hout, oy = r - n * Hout;
+  __global real* restrict dst = dyt + ((size_t)n * Hout * Wq + (size_t)oy * Wq) * Kpad;
+  for (int k = 0; k < K; ++k) {
+    __global const real* restrict src = dy + (((size_t)n * K + k) * Hout + oy) * Wout;
+    for (int ox = 0; ox < Wout; ++ox) dst[(size_t)ox * Kpad + k] = src[ox];
+    for (int ox = Wout; ox < Wq; ++ox) dst[(size_t)ox * Kpad + k] = (real)0;
+  }
+  for (int k = K; k < Kpad; ++k)
+    for (int ox = 0; ox < Wq; ++ox) dst[(size_t)ox * Kpad + k] = (real)0;
+}
+
 // Weight gradient, second pass: the sum over chunks, in a fixed order.
 __kernel void conv_wgrad_reduce(const int n, const int nchunks, __global const real* partial, __global real* dw) {
   const int i = get_global_id(0);

@@ -150,7 +150,10 @@ TEST(Conv2d, ForwardAndGradientsMatchReference) { check_against_reference(DType:
 // In double the kernels must agree with the reference to rounding.
 TEST(Conv2d, DoubleMatchesReferenceClosely) {
   CLG_REQUIRE_FP64();
-  check_against_reference(DType::F64, {kCases[0], kCases[1], {2, 3, 4, 9, 7, 3, 3, 2, 1, PaddingMode::Reflect, true}},
+  // The last case takes the channels-last weight gradient (K >= 32, C >= 6).
+  check_against_reference(DType::F64,
+                          {kCases[0], kCases[1], {2, 3, 4, 9, 7, 3, 3, 2, 1, PaddingMode::Reflect, true},
+                           {2, 7, 37, 9, 11, 3, 3, 1, 1, PaddingMode::Zeros, true}},
                           1e-12);
 }
 
@@ -160,6 +163,9 @@ TEST(Conv2d, LargerShapesMatchReference) {
   const std::vector<ConvCase> cases = {
       {2, 24, 40, 30, 37, 3, 3, 1, 1, PaddingMode::Zeros, false},
       {3, 16, 24, 33, 29, 3, 3, 2, 1, PaddingMode::Reflect, true},
+      // The channels-last weight gradient with 64-channel vectors, a tail of
+      // 6 channels and stride 2.
+      {2, 8, 70, 40, 44, 3, 3, 2, 1, PaddingMode::Zeros, false},
   };
   for (const auto& k : cases) {
     SCOPED_TRACE(k.str());
@@ -193,6 +199,7 @@ TEST(Conv2d, GradientsMatchFiniteDifferences) {
       {1, 2, 3, 11, 10, 7, 7, 2, 3, PaddingMode::Zeros, false},
       {2, 4, 1, 6, 7, 5, 5, 1, 2, PaddingMode::Reflect, true},
       {2, 5, 9, 5, 6, 1, 1, 2, 0, PaddingMode::Zeros, true},
+      {1, 6, 32, 4, 5, 3, 3, 1, 1, PaddingMode::Zeros, false},  // channels-last weight gradient
   };
   for (const auto& k : cases) {
     auto sp = specs(k);
@@ -219,6 +226,7 @@ TEST(Conv2d, FloatMatchesDouble) {
   const std::vector<ConvCase> cases = {
       {2, 32, 24, 15, 19, 3, 3, 1, 1, PaddingMode::Zeros, true},
       {2, 8, 16, 21, 17, 7, 7, 2, 3, PaddingMode::Reflect, false},
+      {2, 12, 40, 11, 13, 3, 3, 2, 1, PaddingMode::Zeros, false},
   };
   for (const auto& k : cases) {
     SCOPED_TRACE(k.str());

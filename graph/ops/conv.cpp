@@ -364,6 +364,11 @@ struct Wgrad {
   Core x;  // the gather of x (its conv plan fields are unused)
   int KB = 4, CB = 6;
   int64_t taps_per_item = 1;
+  // Output channels in the vector lanes (dy channels-last): TKV vectors of
+  // 16 output channels x TCB input channels, chunks of chunk_pos positions.
+  bool lanes_k = false;
+  int TKV = 4, TCB = 6;
+  int64_t Kpad = 0, nkvb = 0, total_pos = 0, chunk_pos = 0;
   int64_t plane_dy = 0, nvec = 0, total_vec = 0, chunk_vec = 0, nchunks = 0, dy_total = 0;
 };
 
@@ -388,6 +393,20 @@ Wgrad wgrad_plan(const Shape& dy, const Shape& xs, const Attrs& at) {
   int64_t T = p.g.kh * p.g.kw;
   if (p.total_vec < p.chunk_vec) p.taps_per_item = T;
   p.dy_total = p.g.N * p.g.K * p.plane_dy;
+  // Enough output and input channels for the channels-last kernel (every
+  // accumulator of its 24-register tile does useful work), and a kernel
+  // small enough for its taps' accumulators to wait in L1.
+  if (p.g.K >= 32 && p.g.C >= 6 && T <= 9) {
+    p.lanes_k = true;
+    p.TKV = p.g.K >= 64 ? 4 : 2;
+    p.TCB = 24 / p.TKV;
+    p.nkvb = ceil_div(p.g.K, 16 * p.TKV);
+    p.Kpad = p.nkvb * p.TKV * 16;
+    p.total_pos = p.g.N * p.g.Hout * p.x.Wq;
+    p.chunk_pos = 2048;
+    p.nchunks = ceil_div(p.total_pos, p.chunk_pos);
+    p.dy_total = p.total_pos * p.Kpad;
+  }
   // The x gather must cover reads of plane_dy past any plane start.
   int64_t offmax = (p.g.kh - 1) / p.g.s * p.x.Wq + (p.g.kw - 1) / p.g.s;
   p.x.total = p.x.body + std::max<int64_t>(0, p.plane_dy + offmax - p.x.plane) + 16;
@@ -435,15 +454,42 @@ class Conv2dGradWeightOp : public OpDef {
     size_t es = dtype_size(t);
     cl_mem xq = c.scratch(static_cast<size_t>(p.x.total) * es);
     emit_gather(c, p.x, c.in_buf(1), xq, t, bx);
+    int64_t T = g.kh * g.kw;
+    int64_t outn = g.K * g.C * T;
+    if (p.lanes_k) {
+      cl_mem dyt = c.scratch(static_cast<size_t>(p.dy_total) * es);
+      cl_kernel kt = c.kernel("conv", "conv_dy_channels_last", c.dtype_options(t));
+      c.launch(kt, {static_cast<size_t>(g.N * g.Hout)}, {1},
+               {KernelArg::i32(g.N * g.Hout), KernelArg::i32(g.K), KernelArg::i32(p.Kpad), KernelArg::i32(g.Hout),
+                KernelArg::i32(g.Wout), KernelArg::i32(p.x.Wq), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(dyt)},
+               0, bd);
+      cl_mem partial = p.nchunks > 1 ? c.scratch(static_cast<size_t>(outn * p.nchunks) * es) : c.out_buf();
+      std::string opts = c.dtype_options(t) + " -DTKV=" + std::to_string(p.TKV) + " -DTCB=" + std::to_string(p.TCB) +
+                         " -DTT=" + std::to_string(T);
+      cl_kernel kw = c.kernel("conv", "conv_wgrad_t", opts);
+      c.launch(kw, {static_cast<size_t>(ceil_div(g.C, p.TCB)), static_cast<size_t>(p.nkvb * p.nchunks)}, {1, 1},
+               {KernelArg::i32(g.C), KernelArg::i32(g.K), KernelArg::i32(p.Kpad), KernelArg::i32(g.kw),
+                KernelArg::i32(g.s), KernelArg::i32(p.x.phx), KernelArg::i32(p.x.phy * p.x.phx), KernelArg::i32(p.x.Wq),
+                KernelArg::i32(p.x.plane), KernelArg::i32(g.Hout * p.x.Wq), KernelArg::i32(p.total_pos),
+                KernelArg::i32(p.chunk_pos), KernelArg::i32(p.nkvb), KernelArg::buffer(xq), KernelArg::buffer(dyt),
+                KernelArg::buffer(partial)},
+               flops(c.graph(), c.node()), bp);
+      if (p.nchunks > 1) {
+        cl_kernel kr = c.kernel("conv", "conv_wgrad_reduce", c.dtype_options(t));
+        c.launch(kr, {static_cast<size_t>(outn)}, {group1d(c, kr)},
+                 {KernelArg::i32(outn), KernelArg::i32(p.nchunks), KernelArg::buffer(partial),
+                  KernelArg::buffer(c.out_buf())},
+                 0, total_bytes - bx - bd - bp);
+      }
+      return;
+    }
     // dy onto the Wq-wide grid, zeros in the dropped columns and tail.
     Core d;
     d.N = g.N, d.Cin = g.K, d.H = g.Hout, d.W = g.Wout, d.Hp = g.Hout, d.Wp = g.Wout, d.S = 1;
     d.Hq = g.Hout, d.Wq = p.x.Wq, d.plane = p.plane_dy, d.body = p.dy_total, d.total = p.dy_total;
     cl_mem dyf = c.scratch(static_cast<size_t>(p.dy_total) * es);
     emit_gather(c, d, c.in_buf(0), dyf, t, bd);
-    int64_t T = g.kh * g.kw;
     int64_t nkb = ceil_div(g.K, p.KB);
-    int64_t outn = g.K * g.C * T;
     cl_mem partial = p.nchunks > 1 ? c.scratch(static_cast<size_t>(outn * p.nchunks) * es) : c.out_buf();
     std::string opts = c.dtype_options(t) + " -DWKB=" + std::to_string(p.KB) + " -DWCB=" + std::to_string(p.CB);
     cl_kernel kw = c.kernel("conv", "conv_wgrad", opts);
