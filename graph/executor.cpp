@@ -182,6 +182,11 @@ void Executable::record() {
     scratch_ = rt_.alloc(arena.needed, "node scratch");
     arena.mem = scratch_->mem;
   }
+  if (arena.kept_bytes) {
+    kept_ = rt_.alloc(arena.kept_bytes, "kept node memory");
+    arena.kept_mem = kept_->mem;
+  }
+  arena.kept_produced.clear();
   std::sort(programs.begin(), programs.end());
   programs.erase(std::unique(programs.begin(), programs.end()), programs.end());
   rt_.prebuild(programs);

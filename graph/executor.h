@@ -68,6 +68,7 @@ class Executable {
   cl_mem gradient_buffer() const { return grad_arena_ ? grad_arena_->mem : nullptr; }
   size_t gradient_bytes() const { return plan_.grad_bytes; }
   size_t scratch_bytes() const { return scratch_ ? scratch_->bytes : 0; }
+  size_t kept_bytes() const { return kept_ ? kept_->bytes : 0; }
   cl_mem buffer(Tensor t) const;
 
  private:
@@ -84,6 +85,7 @@ class Executable {
   DeviceBuffer arena_, grad_arena_;
   std::vector<DeviceBuffer> owned_;     // inputs and consts
   DeviceBuffer scratch_;                // node-private memory, shared over time
+  DeviceBuffer kept_;                   // memory one node writes and later nodes read (packed weights)
   std::vector<cl_mem> sub_buffers_;     // released on destruction
   std::vector<cl_mem> buffer_of_;       // per tensor id
   std::vector<Launch> launches_;

@@ -199,6 +199,28 @@ cl_mem EmitContext::scratch(size_t bytes) {
   return m;
 }
 
+cl_mem EmitContext::kept(const std::string& key, size_t bytes, bool* produce) {
+  if (!scratch_) throw GraphError(n_.label + ": kept memory requested outside an executable");
+  size_t a = scratch_->alignment;
+  size_t size = (std::max<size_t>(bytes, 4) + a - 1) / a * a;
+  auto it = scratch_->kept.find(key);
+  if (it == scratch_->kept.end()) {
+    if (!collect_only_) throw GraphError(n_.label + ": kept memory '" + key + "' was not requested when collecting");
+    it = scratch_->kept.emplace(key, std::make_pair(scratch_->kept_bytes, size)).first;
+    scratch_->kept_bytes += size;
+  } else if (it->second.second != size) {
+    throw GraphError(n_.label + ": kept memory '" + key + "' requested with two sizes");
+  }
+  *produce = scratch_->kept_produced.insert(key).second;
+  if (collect_only_) return nullptr;
+  cl_buffer_region region{it->second.first, size};
+  cl_int err = CL_SUCCESS;
+  cl_mem m = clCreateSubBuffer(scratch_->kept_mem, CL_MEM_READ_WRITE, CL_BUFFER_CREATE_TYPE_REGION, &region, &err);
+  if (err != CL_SUCCESS) throw_cl_error(err, "clCreateSubBuffer of kept memory for " + n_.label);
+  scratch_->sub_buffers->push_back(m);
+  return m;
+}
+
 Tensor GradContext::grad_output_or_zeros(size_t i) {
   if (grad_outputs_.at(i).valid()) return grad_outputs_[i];
   return zeros_like(output(i));

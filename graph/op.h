@@ -6,6 +6,8 @@
 
 #include <cstring>
 #include <functional>
+#include <map>
+#include <set>
 #include <memory>
 #include <string>
 #include <vector>
@@ -95,6 +97,13 @@ struct ScratchArena {
   cl_mem mem = nullptr;      // recording pass: the shared buffer
   size_t cursor = 0;         // this node's next free byte
   std::vector<cl_mem>* sub_buffers = nullptr;  // released by the owner
+  // Memory kept for the whole run under a key, produced by the first node
+  // that asks and read by later ones (weights packed once per step for all
+  // the nodes that use them). Offsets are assigned in the collecting pass.
+  std::map<std::string, std::pair<size_t, size_t>> kept;  // key -> (offset, bytes)
+  size_t kept_bytes = 0;
+  cl_mem kept_mem = nullptr;                  // recording pass
+  std::set<std::string> kept_produced;        // keys produced so far in this pass
 };
 
 class EmitContext {
@@ -128,6 +137,11 @@ class EmitContext {
   // Device memory for this node's private use during its own launches
   // (shared with other nodes' scratch, which runs at other times).
   cl_mem scratch(size_t bytes);
+  // Memory under `key` that lives for the whole run. *produce is true for
+  // the first node of the run that asks (it must write the contents), false
+  // for later ones (which read what it wrote). Only for contents that do not
+  // change during a run before their last reader.
+  cl_mem kept(const std::string& key, size_t bytes, bool* produce);
   bool collecting() const { return collect_only_; }
   // Largest work-group size usable with this kernel on this device.
   size_t max_work_group(cl_kernel k) const;

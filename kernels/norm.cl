@@ -3,20 +3,15 @@
 // elementwise passes run on a 3-D range (pixel, channel, image) so that no
 // work-item divides to find its channel.
 
-// Tree sum over a power-of-two work-group; every work-item gets the total.
-inline real group_sum(__local real* buf, const real v) {
-  const int lid = get_local_id(0);
-  const int lsz = get_local_size(0);
-  buf[lid] = v;
-  barrier(CLK_LOCAL_MEM_FENCE);
-  for (int s = lsz / 2; s > 0; s >>= 1) {
-    if (lid < s) buf[lid] += buf[lid + s];
-    barrier(CLK_LOCAL_MEM_FENCE);
-  }
-  const real total = buf[0];
-  // The buffer is reused by the next reduction of the same kernel.
-  barrier(CLK_LOCAL_MEM_FENCE);
-  return total;
+// The per-channel reductions run one work-item per channel (work-groups of
+// one) over 16-lane partial sums: explicit vectors because OpenCL C may not
+// reassociate a scalar float sum, and one work-item because PoCL's barriers
+// split a work-group into loops (the local-memory tree ran at 1.7 GB/s).
+inline real hsum16(const real16 a) {
+  const real8 h8 = a.lo + a.hi;
+  const real4 h4 = h8.lo + h8.hi;
+  const real2 h2 = h4.lo + h4.hi;
+  return h2.x + h2.y;
 }
 
 // The per-channel factor 1/sqrt(var + eps): stored directly by the training
@@ -32,33 +27,38 @@ inline real bn_scale(__global const real* restrict s, const int c, const int fro
 __kernel void bn_stats(const int N, const int C, const int HW, __global const real* restrict x,
                        __global real* restrict mean_out, __global real* restrict invstd_out,
                        __global real* restrict run_mean, __global real* restrict run_var, const real momentum,
-                       const real eps, const int update, __local real* buf) {
-  const int c = get_group_id(0);
-  const int lid = get_local_id(0);
-  const int lsz = get_local_size(0);
+                       const real eps, const int update) {
+  const int c = get_global_id(0);
+  if (c >= C) return;
   const real count = (real)N * (real)HW;
-  real s = (real)0;
+  const int nv = HW / 16;
+  real16 s16 = (real16)0;
+  real s1 = (real)0;
   for (int n = 0; n < N; ++n) {
     __global const real* p = x + ((size_t)n * C + c) * HW;
-    for (int i = lid; i < HW; i += lsz) s += p[i];
+    for (int v = 0; v < nv; ++v) s16 += vload16(v, p);
+    for (int i = nv * 16; i < HW; ++i) s1 += p[i];
   }
-  const real mean = group_sum(buf, s) / count;
-  real q = (real)0;
+  const real mean = (hsum16(s16) + s1) / count;
+  real16 q16 = (real16)0;
+  real q1 = (real)0;
   for (int n = 0; n < N; ++n) {
     __global const real* p = x + ((size_t)n * C + c) * HW;
-    for (int i = lid; i < HW; i += lsz) {
+    for (int v = 0; v < nv; ++v) {
+      const real16 d = vload16(v, p) - mean;
+      q16 = fma(d, d, q16);
+    }
+    for (int i = nv * 16; i < HW; ++i) {
       const real d = p[i] - mean;
-      q += d * d;
+      q1 += d * d;
     }
   }
-  const real var = group_sum(buf, q) / count;
-  if (lid == 0) {
-    mean_out[c] = mean;
-    invstd_out[c] = rsqrt(var + eps);
-    if (update) {
-      run_mean[c] = ((real)1 - momentum) * run_mean[c] + momentum * mean;
-      run_var[c] = ((real)1 - momentum) * run_var[c] + momentum * var * count / (count - (real)1);
-    }
+  const real var = (hsum16(q16) + q1) / count;
+  mean_out[c] = mean;
+  invstd_out[c] = rsqrt(var + eps);
+  if (update) {
+    run_mean[c] = ((real)1 - momentum) * run_mean[c] + momentum * mean;
+    run_var[c] = ((real)1 - momentum) * run_var[c] + momentum * var * count / (count - (real)1);
   }
 }
 
@@ -80,27 +80,29 @@ __kernel void bn_apply(const int C, const int HW, const int from_var, const real
 __kernel void bn_backward_reduce(const int N, const int C, const int HW, const int from_var, const real eps,
                                  __global const real* restrict x, __global const real* restrict g,
                                  __global const real* restrict mean, __global const real* restrict scale,
-                                 __global real* restrict sum_g, __global real* restrict sum_gxhat,
-                                 __local real* buf) {
-  const int c = get_group_id(0);
-  const int lid = get_local_id(0);
-  const int lsz = get_local_size(0);
+                                 __global real* restrict sum_g, __global real* restrict sum_gxhat) {
+  const int c = get_global_id(0);
+  if (c >= C) return;
   const real m = mean[c];
+  const int nv = HW / 16;
+  real16 sg16 = (real16)0, sgx16 = (real16)0;
   real sg = (real)0, sgx = (real)0;
   for (int n = 0; n < N; ++n) {
     const size_t base = ((size_t)n * C + c) * HW;
-    for (int i = lid; i < HW; i += lsz) {
-      const real gv = g[base + i];
-      sg += gv;
-      sgx += gv * (x[base + i] - m);
+    __global const real* gp = g + base;
+    __global const real* xp = x + base;
+    for (int v = 0; v < nv; ++v) {
+      const real16 gv = vload16(v, gp);
+      sg16 += gv;
+      sgx16 = fma(gv, vload16(v, xp) - m, sgx16);
+    }
+    for (int i = nv * 16; i < HW; ++i) {
+      sg += gp[i];
+      sgx += gp[i] * (xp[i] - m);
     }
   }
-  const real tg = group_sum(buf, sg);
-  const real tgx = group_sum(buf, sgx);
-  if (lid == 0) {
-    sum_g[c] = tg;
-    sum_gxhat[c] = tgx * bn_scale(scale, c, from_var, eps);
-  }
+  sum_g[c] = hsum16(sg16) + sg;
+  sum_gxhat[c] = (hsum16(sgx16) + sgx) * bn_scale(scale, c, from_var, eps);
 }
 
 // Training: dx = w s (g - sum_g / M - xhat sum_gxhat / M), the gradient

@@ -4,89 +4,117 @@
 // not vectorise on CPUs). Backward passes are gathers: each
 // input pixel visits the few windows that contain it, so no atomics.
 
-// The output rows [lo, hi] whose windows cover input row i.
-inline int2 covering(const int i, const int k, const int s, const int p, const int out) {
-  const int a = i + p - k + 1;  // first window start that still reaches i
-  const int lo = a <= 0 ? 0 : (a + s - 1) / s;
-  const int hi = min((i + p) / s, out - 1);
-  return (int2)(lo, hi);
-}
+// The window (POOL_K, POOL_S, POOL_P) is a build constant, and every loop
+// below runs a constant number of times with the range checks inside: the
+// loops unroll and PoCL vectorises across work-items (loops bounded by
+// per-pixel clamps did neither and ran at 1.5 GB/s).
+#define TAPS_PER_AXIS ((POOL_K + POOL_S - 1) / POOL_S)  // windows covering one input pixel, per axis
 
 // Padding never wins: only in-range pixels are scanned. Ties keep the first
 // maximum in scan order and NaN propagates, as PyTorch's CPU kernel. The
 // argmax is stored as the flat index within the input plane (exact in float
 // for planes below 2^24 pixels, which the op checks).
-__kernel void max_pool2d_forward(const int H, const int W, const int OH, const int OW, const int k, const int s,
-                                 const int p, __global const real* restrict x, __global real* restrict y,
+__kernel void max_pool2d_forward(const int H, const int W, const int OH, const int OW, const int k_arg, const int s_arg,
+                                 const int p_arg, __global const real* restrict x, __global real* restrict y,
                                  __global real* restrict arg) {
   const int ow = get_global_id(0), oh = get_global_id(1), plane = get_global_id(2);
   if (ow >= OW || oh >= OH) return;
-  const int o = oh * OW + ow;
-  const int h0 = oh * s - p, w0 = ow * s - p;
-  const int hs = max(h0, 0), he = min(h0 + k, H);
-  const int ws = max(w0, 0), we = min(w0 + k, W);
+  const int h0 = oh * POOL_S - POOL_P, w0 = ow * POOL_S - POOL_P;
   __global const real* xp = x + (size_t)plane * H * W;
   real best = -INFINITY;
-  int bi = hs * W + ws;
-  for (int h = hs; h < he; ++h)
-    for (int w = ws; w < we; ++w) {
-      const real v = xp[h * W + w];
-      if (v > best || isnan(v)) {
+  int bi = max(h0, 0) * W + max(w0, 0);
+#pragma unroll
+  for (int dh = 0; dh < POOL_K; ++dh) {
+    const int h = h0 + dh;
+    const bool hok = h >= 0 && h < H;
+#pragma unroll
+    for (int dw = 0; dw < POOL_K; ++dw) {
+      const int w = w0 + dw;
+      const bool ok = hok && w >= 0 && w < W;
+      const int idx = ok ? h * W + w : 0;
+      const real v = xp[idx];
+      if (ok && (v > best || isnan(v))) {
         best = v;
-        bi = h * W + w;
+        bi = idx;
       }
     }
-  const size_t oo = (size_t)plane * OH * OW + o;
+  }
+  const size_t oo = (size_t)plane * OH * OW + oh * OW + ow;
   y[oo] = best;
   arg[oo] = (real)bi;
 }
 
-__kernel void max_pool2d_backward(const int H, const int W, const int OH, const int OW, const int k, const int s,
-                                  const int p, __global const real* restrict g, __global const real* restrict arg,
+// The window starts ws(o) = o*s - p that contain input i: o from
+// (i + p)/s downwards, TAPS_PER_AXIS candidates, each checked.
+__kernel void max_pool2d_backward(const int H, const int W, const int OH, const int OW, const int k_arg, const int s_arg,
+                                  const int p_arg, __global const real* restrict g, __global const real* restrict arg,
                                   __global real* restrict dx) {
   const int iw = get_global_id(0), ih = get_global_id(1), plane = get_global_id(2);
   if (iw >= W || ih >= H) return;
   const int i = ih * W + iw;
-  const int2 rh = covering(ih, k, s, p, OH), rw = covering(iw, k, s, p, OW);
   const size_t base = (size_t)plane * OH * OW;
   const real me = (real)i;
+  const int oh_hi = (ih + POOL_P) / POOL_S, ow_hi = (iw + POOL_P) / POOL_S;
   real acc = (real)0;
-  for (int oh = rh.x; oh <= rh.y; ++oh)
-    for (int ow = rw.x; ow <= rw.y; ++ow) {
-      const size_t oo = base + oh * OW + ow;
-      if (arg[oo] == me) acc += g[oo];
+  // Scanned in increasing output order, as the sum of the clamped version.
+#pragma unroll
+  for (int th = TAPS_PER_AXIS - 1; th >= 0; --th) {
+    const int oh = oh_hi - th;
+    const bool hok = oh >= 0 && oh < OH && oh * POOL_S - POOL_P + POOL_K > ih;
+#pragma unroll
+    for (int tw = TAPS_PER_AXIS - 1; tw >= 0; --tw) {
+      const int ow = ow_hi - tw;
+      const bool ok = hok && ow >= 0 && ow < OW && ow * POOL_S - POOL_P + POOL_K > iw;
+      const size_t oo = base + (ok ? oh * OW + ow : 0);
+      const real gv = g[oo];
+      if (ok && arg[oo] == me) acc += gv;
     }
+  }
   dx[(size_t)plane * H * W + i] = acc;
 }
 
-// count_include_pad=True: the divisor is always k*k (with floor output sizes
-// no window reaches past the padding).
-__kernel void avg_pool2d_forward(const int H, const int W, const int OH, const int OW, const int k, const int s,
-                                 const int p, const real inv_area, __global const real* restrict x,
+__kernel void avg_pool2d_forward(const int H, const int W, const int OH, const int OW, const int k_arg, const int s_arg,
+                                 const int p_arg, const real inv_area, __global const real* restrict x,
                                  __global real* restrict y) {
   const int ow = get_global_id(0), oh = get_global_id(1), plane = get_global_id(2);
   if (ow >= OW || oh >= OH) return;
-  const int o = oh * OW + ow;
-  const int h0 = oh * s - p, w0 = ow * s - p;
-  const int hs = max(h0, 0), he = min(h0 + k, H);
-  const int ws = max(w0, 0), we = min(w0 + k, W);
+  const int h0 = oh * POOL_S - POOL_P, w0 = ow * POOL_S - POOL_P;
   __global const real* xp = x + (size_t)plane * H * W;
   real acc = (real)0;
-  for (int h = hs; h < he; ++h)
-    for (int w = ws; w < we; ++w) acc += xp[h * W + w];
-  y[(size_t)plane * OH * OW + o] = acc * inv_area;
+#pragma unroll
+  for (int dh = 0; dh < POOL_K; ++dh) {
+    const int h = h0 + dh;
+    const bool hok = h >= 0 && h < H;
+#pragma unroll
+    for (int dw = 0; dw < POOL_K; ++dw) {
+      const int w = w0 + dw;
+      const bool ok = hok && w >= 0 && w < W;
+      const real v = xp[ok ? h * W + w : 0];
+      acc += ok ? v : (real)0;
+    }
+  }
+  y[(size_t)plane * OH * OW + oh * OW + ow] = acc * inv_area;
 }
 
-__kernel void avg_pool2d_backward(const int H, const int W, const int OH, const int OW, const int k, const int s,
-                                  const int p, const real inv_area, __global const real* restrict g,
+__kernel void avg_pool2d_backward(const int H, const int W, const int OH, const int OW, const int k_arg, const int s_arg,
+                                  const int p_arg, const real inv_area, __global const real* restrict g,
                                   __global real* restrict dx) {
   const int iw = get_global_id(0), ih = get_global_id(1), plane = get_global_id(2);
   if (iw >= W || ih >= H) return;
-  const int i = ih * W + iw;
-  const int2 rh = covering(ih, k, s, p, OH), rw = covering(iw, k, s, p, OW);
   __global const real* gp = g + (size_t)plane * OH * OW;
+  const int oh_hi = (ih + POOL_P) / POOL_S, ow_hi = (iw + POOL_P) / POOL_S;
   real acc = (real)0;
-  for (int oh = rh.x; oh <= rh.y; ++oh)
-    for (int ow = rw.x; ow <= rw.y; ++ow) acc += gp[oh * OW + ow];
-  dx[(size_t)plane * H * W + i] = acc * inv_area;
+#pragma unroll
+  for (int th = TAPS_PER_AXIS - 1; th >= 0; --th) {
+    const int oh = oh_hi - th;
+    const bool hok = oh >= 0 && oh < OH && oh * POOL_S - POOL_P + POOL_K > ih;
+#pragma unroll
+    for (int tw = TAPS_PER_AXIS - 1; tw >= 0; --tw) {
+      const int ow = ow_hi - tw;
+      const bool ok = hok && ow >= 0 && ow < OW && ow * POOL_S - POOL_P + POOL_K > iw;
+      const real gv = gp[ok ? oh * OW + ow : 0];
+      acc += ok ? gv : (real)0;
+    }
+  }
+  dx[(size_t)plane * H * W + ih * W + iw] = acc * inv_area;
 }

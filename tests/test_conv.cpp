@@ -244,6 +244,42 @@ void expect_error(const std::function<void()>& f, const std::vector<std::string>
   }
 }
 
+// A parameter's packed weights are made once per run and read by every
+// conv that uses it: two convolutions of one weight (stride 1 and stride 2,
+// so both the plain and the phase-split transposed packings are shared), run
+// twice with the weight changed in between (the packing must follow it).
+TEST(Conv2d, SharedParameterWeightsArePackedOncePerRun) {
+  const ConvCase a{2, 6, 40, 11, 13, 3, 3, 1, 1, PaddingMode::Zeros, false};
+  const ConvCase b{2, 6, 40, 12, 9, 3, 3, 2, 1, PaddingMode::Zeros, false};
+  Graph g(DType::F32);
+  Tensor xa = g.input("xa", {a.N, a.C, a.H, a.W}), xb = g.input("xb", {b.N, b.C, b.H, b.W});
+  Tensor w = g.param("w", {a.K, a.C, a.kh, a.kw}, Init::uniform(-0.5, 0.5, 3));
+  Tensor ya = conv2d(xa, w, {}, a.stride, a.pad), yb = conv2d(xb, w, {}, b.stride, b.pad);
+  auto ga = floats(a.N * a.K * a.hout() * a.wout(), -1, 1, 21), gb = floats(b.N * b.K * b.hout() * b.wout(), -1, 1, 22);
+  Tensor loss = sum(mul(ya, g.constant("ga", ya.shape(), ga))) + sum(mul(yb, g.constant("gb", yb.shape(), gb)));
+  Gradients gr = backward(loss, {xa, xb, w});
+  StateStore store(runtime());
+  Executable exe(runtime(), g, store, {{ya, yb, gr[xa], gr[xb], gr[w]}});
+  EXPECT_GT(exe.kept_bytes(), 0u);
+  auto x1 = floats(a.N * a.C * a.H * a.W, -1, 1, 23), x2 = floats(b.N * b.C * b.H * b.W, -1, 1, 24);
+  exe.set_input(xa, x1);
+  exe.set_input(xb, x2);
+  for (int run = 0; run < 2; ++run) {
+    SCOPED_TRACE("run " + std::to_string(run));
+    auto wv = floats(a.K * a.C * a.kh * a.kw, -0.5, 0.5, 30 + static_cast<uint64_t>(run));
+    store.write("w", wv);
+    exe.run();
+    Ref ra = reference(a, x1, wv, {}, ga), rb = reference(b, x2, wv, {}, gb);
+    std::vector<double> dw(ra.dw.size());
+    for (size_t i = 0; i < dw.size(); ++i) dw[i] = ra.dw[i] + rb.dw[i];
+    EXPECT_LE(max_rel_error(exe.read(ya), ra.y), 2e-5) << "ya";
+    EXPECT_LE(max_rel_error(exe.read(yb), rb.y), 2e-5) << "yb";
+    EXPECT_LE(max_rel_error(exe.read(gr[xa]), ra.dx), 2e-5) << "dxa";
+    EXPECT_LE(max_rel_error(exe.read(gr[xb]), rb.dx), 2e-5) << "dxb";
+    EXPECT_LE(max_rel_error(exe.read(gr[w]), dw), 5e-5) << "dw";
+  }
+}
+
 TEST(Conv2d, BadShapesGiveClearErrors) {
   Graph g;
   Tensor x = g.input("x", {2, 3, 9, 13});

@@ -135,7 +135,9 @@ TEST(MemoryPlanner, ReusesMemoryWithoutOverlappingLiveTensors) {
         bool live_together = first[a] <= last[b] && first[b] <= last[a];
         auto a0 = plan.arena_offset[a], a1 = a0 + static_cast<int64_t>(g.tensor(static_cast<int>(a)).bytes());
         auto b0 = plan.arena_offset[b], b1 = b0 + static_cast<int64_t>(g.tensor(static_cast<int>(b)).bytes());
-        if (live_together) EXPECT_TRUE(a1 <= b0 || b1 <= a0) << "tensors " << a << " and " << b << " overlap";
+        if (live_together) {
+          EXPECT_TRUE(a1 <= b0 || b1 <= a0) << "tensors " << a << " and " << b << " overlap";
+        }
       }
     std::vector<double> results[2];
     auto xv = random_values(64 * 65, -1, 1, seed);

@@ -123,13 +123,29 @@ bool weights_outer_order(const Core& a) {
 }
 
 // The whole convolution: gather, weight repack, register-tiled kernel.
-void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias, cl_mem out, DType t, double flops) {
+// A parameter's packed weights are made once per run and shared by every
+// node that convolves with it (the pose encoder runs several times a step,
+// and each input gradient reads the same packing): parameters change only
+// in the optimizer's update, after their last reader. Other weights (graph
+// values) are packed by each node into its scratch.
+std::string weight_pack_key(EmitContext& c, size_t weight_input, const Core& a) {
+  const TensorInfo& w = c.in(weight_input);
+  if (w.kind != TensorKind::Param) return {};
+  return "conv weights " + w.name + (a.transpose ? " transposed" : "") + " KB" + std::to_string(a.KB) + " taps " +
+         std::to_string(a.kh) + "x" + std::to_string(a.kw) + " stride " + std::to_string(a.ws) + " phase " +
+         std::to_string(a.ry) + "," + std::to_string(a.rx);
+}
+
+void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias, cl_mem out, DType t, double flops,
+               const std::string& pack_key = {}) {
   CoreBytes b = core_bytes(a, dtype_size(t));
   cl_mem xq = c.scratch(static_cast<size_t>(a.total) * dtype_size(t));
-  cl_mem wp = c.scratch(static_cast<size_t>(a.wp_elems) * dtype_size(t));
+  size_t wp_bytes = static_cast<size_t>(a.wp_elems) * dtype_size(t);
+  bool pack = true;
+  cl_mem wp = pack_key.empty() ? c.scratch(wp_bytes) : c.kept(pack_key, wp_bytes, &pack);
   emit_gather(c, a, src, xq, t, b.gather);
   cl_kernel kr = c.kernel("conv", "conv_repack", c.dtype_options(t));
-  c.launch(kr, {static_cast<size_t>(a.transpose ? a.Cin : ceil_div(a.Kout, a.KB))}, {1},
+  if (pack) c.launch(kr, {static_cast<size_t>(a.transpose ? a.Cin : ceil_div(a.Kout, a.KB))}, {1},
            {KernelArg::i32(ceil_div(a.Kout, a.KB)), KernelArg::i32(a.Kout), KernelArg::i32(a.Cin), KernelArg::i32(a.kh),
             KernelArg::i32(a.kw), KernelArg::i32(a.KB), KernelArg::i32(a.transpose ? 1 : 0), KernelArg::i32(a.wkh),
             KernelArg::i32(a.wkw), KernelArg::i32(a.ws), KernelArg::i32(a.ry), KernelArg::i32(a.rx),
@@ -250,7 +266,7 @@ class Conv2dOp : public OpDef {
     Geometry g = geometry(c.in(0).shape, c.in(1).shape, c.attrs());
     Core a = forward_core(g);
     emit_core(c, a, c.in_buf(0), c.in_buf(1), c.node().inputs.size() == 3 ? c.in_buf(2) : nullptr, c.out_buf(),
-              c.in(0).dtype, flops(c.graph(), c.node()));
+              c.in(0).dtype, flops(c.graph(), c.node()), weight_pack_key(c, 1, a));
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     Tensor dy = c.grad_output();
@@ -314,7 +330,8 @@ class Conv2dGradInputOp : public OpDef {
     size_t es = dtype_size(t);
     if (st == 1) {
       for (const Core& a : ig.phases)
-        emit_core(c, a, c.in_buf(0), c.in_buf(1), nullptr, c.out_buf(), t, flops(c.graph(), c.node()));
+        emit_core(c, a, c.in_buf(0), c.in_buf(1), nullptr, c.out_buf(), t, flops(c.graph(), c.node()),
+                  weight_pack_key(c, 1, a));
       return;
     }
     // Strided: each phase writes its own dense [N,C,h/s,w/s] plane set (whole
@@ -329,7 +346,8 @@ class Conv2dGradInputOp : public OpDef {
       a.Hfull = Hph, a.Wfull = Wph, a.osy = 1, a.osx = 1, a.oa = 0, a.ob = 0;
       a.phase_offset = index * phase_elems;
       emit_core(c, a, c.in_buf(0), c.in_buf(1), nullptr, phases, t,
-                flops(c.graph(), c.node()) * static_cast<double>(a.kh * a.kw * a.Hout * a.Wout) / taps);
+                flops(c.graph(), c.node()) * static_cast<double>(a.kh * a.kw * a.Hout * a.Wout) / taps,
+                weight_pack_key(c, 1, a));
     }
     cl_kernel km = c.kernel("conv", "conv_merge_phases", c.dtype_options(t));
     c.launch(km, {static_cast<size_t>(N * C)}, {1},

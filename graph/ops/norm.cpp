@@ -23,16 +23,6 @@ struct Nchw {
 
 Nchw nchw(const Shape& s) { return {s[0], s[1], s[2] * s[3]}; }
 
-// A power-of-two group for the per-channel reductions, no larger than the
-// data it reduces (small feature maps would leave most lanes idle).
-size_t reduce_group(EmitContext& c, cl_kernel k, int64_t count) {
-  size_t limit = std::min<size_t>(256, c.max_work_group(k));
-  size_t g = 1;
-  while (g * 2 <= limit) g *= 2;
-  while (g > 16 && static_cast<int64_t>(g / 2) >= count) g /= 2;
-  return g;
-}
-
 // The elementwise passes run over (pixel, channel, image); PoCL pays a fixed
 // cost per work-group, so groups are as wide as the plane allows (<= 256).
 std::vector<size_t> rows_global(const Nchw& d) {
@@ -84,13 +74,12 @@ class BatchNormTrainOp : public OpDef {
     cl_mem rv = update ? c.mutated_buf(1) : c.out_buf(2);
     double momentum = c.attrs().f("momentum"), eps = c.attrs().f("eps");
     cl_kernel ks = c.kernel("norm", "bn_stats", c.dtype_options(t));
-    size_t group = reduce_group(c, ks, d.n * d.hw);
     double xbytes = static_cast<double>(c.in(0).bytes());
-    c.launch(ks, {static_cast<size_t>(d.c) * group}, {group},
+    c.launch(ks, {static_cast<size_t>(d.c)}, {1},
              {KernelArg::i32(d.n), KernelArg::i32(d.c), KernelArg::i32(d.hw), KernelArg::buffer(c.in_buf(0)),
               KernelArg::buffer(c.out_buf(1)), KernelArg::buffer(c.out_buf(2)), KernelArg::buffer(rm),
               KernelArg::buffer(rv), KernelArg::real(momentum, t), KernelArg::real(eps, t),
-              KernelArg::i32(update ? 1 : 0), KernelArg::local(group * dtype_size(t))},
+              KernelArg::i32(update ? 1 : 0)},
              4.0 * static_cast<double>(numel(c.in(0).shape)), 2.0 * xbytes);
     cl_kernel ka = c.kernel("norm", "bn_apply", c.dtype_options(t));
     c.launch(ka, rows_global(d), rows_local(c, ka, d),
@@ -156,12 +145,11 @@ class BatchNormBackwardReduceOp : public OpDef {
     DType t = c.in(0).dtype;
     Nchw d = nchw(c.in(0).shape);
     cl_kernel k = c.kernel("norm", "bn_backward_reduce", c.dtype_options(t));
-    size_t group = reduce_group(c, k, d.n * d.hw);
-    c.launch(k, {static_cast<size_t>(d.c) * group}, {group},
+    c.launch(k, {static_cast<size_t>(d.c)}, {1},
              {KernelArg::i32(d.n), KernelArg::i32(d.c), KernelArg::i32(d.hw), KernelArg::i32(c.attrs().i("from_var")),
               KernelArg::real(c.attrs().f("eps"), t), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)),
               KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.in_buf(3)), KernelArg::buffer(c.out_buf(0)),
-              KernelArg::buffer(c.out_buf(1)), KernelArg::local(group * dtype_size(t))});
+              KernelArg::buffer(c.out_buf(1))});
   }
   bool differentiable() const override { return false; }
   double flops(const Graph& g, const Node& n) const override {

@@ -54,6 +54,13 @@ Attrs with_input_shape(const Attrs& a, const Shape& in) {
   return b;
 }
 
+// Kernel options: the window (size, stride, padding) baked in.
+std::string window_options(EmitContext& c, DType t) {
+  Window w = window_of(c.attrs());
+  return c.dtype_options(t) + " -DPOOL_K=" + std::to_string(w.k) + " -DPOOL_S=" + std::to_string(w.s) +
+         " -DPOOL_P=" + std::to_string(w.p);
+}
+
 class MaxPoolOp : public OpDef {
  public:
   const char* name() const override { return "max_pool2d"; }
@@ -65,7 +72,7 @@ class MaxPoolOp : public OpDef {
   void emit(EmitContext& c) const override {
     const Shape& in = c.in(0).shape;
     const Shape& out = c.out(0).shape;
-    cl_kernel k = c.kernel("pool", "max_pool2d_forward", c.dtype_options(c.in(0).dtype));
+    cl_kernel k = c.kernel("pool", "max_pool2d_forward", window_options(c, c.in(0).dtype));
     auto args = geometry(in, out, window_of(c.attrs()));
     for (cl_mem m : {c.in_buf(0), c.out_buf(0), c.out_buf(1)}) args.push_back(KernelArg::buffer(m));
     launch_planes(c, k, out, std::move(args));
@@ -90,7 +97,7 @@ class MaxPoolBackwardOp : public OpDef {
   }
   void emit(EmitContext& c) const override {
     const Shape& in = c.out().shape;
-    cl_kernel k = c.kernel("pool", "max_pool2d_backward", c.dtype_options(c.out().dtype));
+    cl_kernel k = c.kernel("pool", "max_pool2d_backward", window_options(c, c.out().dtype));
     auto args = geometry(in, c.in(0).shape, window_of(c.attrs()));
     for (cl_mem m : {c.in_buf(0), c.in_buf(1), c.out_buf()}) args.push_back(KernelArg::buffer(m));
     launch_planes(c, k, in, std::move(args));
@@ -109,7 +116,7 @@ class AvgPoolOp : public OpDef {
   void emit(EmitContext& c) const override {
     DType t = c.in(0).dtype;
     Window w = window_of(c.attrs());
-    cl_kernel k = c.kernel("pool", "avg_pool2d_forward", c.dtype_options(t));
+    cl_kernel k = c.kernel("pool", "avg_pool2d_forward", window_options(c, t));
     auto args = geometry(c.in(0).shape, c.out().shape, w);
     args.push_back(KernelArg::real(1.0 / static_cast<double>(w.k * w.k), t));
     args.push_back(KernelArg::buffer(c.in_buf(0)));
@@ -135,7 +142,7 @@ class AvgPoolBackwardOp : public OpDef {
     DType t = c.out().dtype;
     Window w = window_of(c.attrs());
     const Shape& in = c.out().shape;
-    cl_kernel k = c.kernel("pool", "avg_pool2d_backward", c.dtype_options(t));
+    cl_kernel k = c.kernel("pool", "avg_pool2d_backward", window_options(c, t));
     auto args = geometry(in, c.in(0).shape, w);
     args.push_back(KernelArg::real(1.0 / static_cast<double>(w.k * w.k), t));
     args.push_back(KernelArg::buffer(c.in_buf(0)));
