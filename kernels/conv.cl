@@ -435,42 +435,37 @@ __kernel void conv_wgrad_reduce(const int n, const int nchunks, __global const r
 
 // ---------------------------------------------------------------------------
 // Reflection padding as PyTorch's ReflectionPad2d (the edge is not repeated).
-__kernel void reflect_pad2d_fwd(const int total, const int H, const int W, const int pad, __global const real* x,
-                                __global real* y) {
-  const int i = get_global_id(0);
-  if (i >= total) return;
+// Both run on (column, row, plane) launches of their output: no work-item
+// divides to find its pixel (the flat version did not vectorise).
+__kernel void reflect_pad2d_fwd(const int H, const int W, const int pad, __global const real* restrict x,
+                                __global real* restrict y) {
+  const int X = get_global_id(0), Y = get_global_id(1), q = get_global_id(2);
   const int Wp = W + 2 * pad, Hp = H + 2 * pad;
-  const int X = i % Wp;
-  const int Y = (i / Wp) % Hp;
-  const int q = i / (Wp * Hp);
+  if (X >= Wp || Y >= Hp) return;
   int yi = Y - pad, xi = X - pad;
   yi = yi < 0 ? -yi : (yi >= H ? 2 * (H - 1) - yi : yi);
   xi = xi < 0 ? -xi : (xi >= W ? 2 * (W - 1) - xi : xi);
-  y[i] = x[((size_t)q * H + yi) * W + xi];
+  y[((size_t)q * Hp + Y) * Wp + X] = x[((size_t)q * H + yi) * W + xi];
 }
-
-// Its gradient as a gather: source pixel y appears at padded rows y+pad,
-// pad-y (when 1 <= y <= pad) and 2(H-1)-y+pad (when H-1-pad <= y <= H-2);
-// pad < H keeps these distinct.
-__kernel void reflect_pad2d_bwd(const int total, const int H, const int W, const int pad, __global const real* dy,
-                                __global real* dx) {
-  const int i = get_global_id(0);
-  if (i >= total) return;
+// Each input pixel sums the (up to 3 x 3) padded pixels that copy it.
+__kernel void reflect_pad2d_bwd(const int H, const int W, const int pad, __global const real* restrict dy,
+                                __global real* restrict dx) {
+  const int x = get_global_id(0), y = get_global_id(1), q = get_global_id(2);
+  if (x >= W || y >= H) return;
   const int Wp = W + 2 * pad, Hp = H + 2 * pad;
-  const int x = i % W;
-  const int y = (i / W) % H;
-  const int q = i / (W * H);
-  int rows[3], cols[3];
-  int nr = 0, nc = 0;
-  rows[nr++] = y + pad;
-  if (y >= 1 && y <= pad) rows[nr++] = pad - y;
-  if (y >= H - 1 - pad && y <= H - 2) rows[nr++] = 2 * (H - 1) - y + pad;
-  cols[nc++] = x + pad;
-  if (x >= 1 && x <= pad) cols[nc++] = pad - x;
-  if (x >= W - 1 - pad && x <= W - 2) cols[nc++] = 2 * (W - 1) - x + pad;
+  const int rows[3] = {y + pad, pad - y, 2 * (H - 1) - y + pad};
+  const bool row_ok[3] = {true, y >= 1 && y <= pad, y >= H - 1 - pad && y <= H - 2};
+  const int cols[3] = {x + pad, pad - x, 2 * (W - 1) - x + pad};
+  const bool col_ok[3] = {true, x >= 1 && x <= pad, x >= W - 1 - pad && x <= W - 2};
   __global const real* g = dy + (size_t)q * Hp * Wp;
   real s = 0;
-  for (int a = 0; a < nr; ++a)
-    for (int b = 0; b < nc; ++b) s += g[rows[a] * Wp + cols[b]];
-  dx[i] = s;
+#pragma unroll
+  for (int a = 0; a < 3; ++a)
+#pragma unroll
+    for (int b = 0; b < 3; ++b) {
+      const bool ok = row_ok[a] && col_ok[b];
+      const real v = g[ok ? rows[a] * Wp + cols[b] : 0];
+      s += ok ? v : (real)0;
+    }
+  dx[((size_t)q * H + y) * W + x] = s;
 }

@@ -25,10 +25,10 @@ __kernel void permute(const int n, const int rank, const int8 out_dims, const in
 __kernel void copy_block(const int outer, const int count, const int inner, const int src_axis, const int src_start,
                          const int dst_axis, const int dst_start, __global const real* restrict src,
                          __global real* restrict dst) {
+  // The count x inner block is contiguous on both sides: a straight copy
+  // per outer index (no division to find the row, which did not vectorise).
   const int i = get_global_id(0);
   const int o = get_global_id(1);
   if (i >= count * inner || o >= outer) return;
-  const int j = i / inner;
-  const int k = i - j * inner;
-  dst[(o * dst_axis + dst_start + j) * inner + k] = src[(o * src_axis + src_start + j) * inner + k];
+  dst[((size_t)o * dst_axis + dst_start) * inner + i] = src[((size_t)o * src_axis + src_start) * inner + i];
 }

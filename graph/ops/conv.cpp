@@ -1,14 +1,13 @@
 // 2-D convolution (forward, input gradient, weight gradient) and reflection
 // padding: kernels/conv.cl. See the comment at the top of conv.cl for the
 // phase-plane layout every convolution kernel works on.
-#include <cstdio>
-#include <cstdlib>
 #include "graph/ops/conv.h"
 
 #include <algorithm>
 #include <string>
 
 #include "graph/op.h"
+#include "graph/ops/launch.h"
 #include "graph/ops.h"
 
 namespace clg {
@@ -545,10 +544,11 @@ class Conv2dGradWeightOp : public OpDef {
 void emit_reflect(EmitContext& c, const char* kernel, int64_t H, int64_t W) {
   DType t = c.in(0).dtype;
   cl_kernel k = c.kernel("conv", kernel, c.dtype_options(t));
-  int64_t n = numel(c.out().shape);
-  c.launch(k, {static_cast<size_t>(n)}, {group1d(c, k)},
-           {KernelArg::i32(n), KernelArg::i32(H), KernelArg::i32(W), KernelArg::i32(c.attrs().i("pad")),
-            KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.out_buf())});
+  const Shape& o = c.out().shape;
+  int64_t oh = o[o.size() - 2], ow = o[o.size() - 1];
+  launch_planes(c, k, {numel(o) / (oh * ow), 1, oh, ow},
+                {KernelArg::i32(H), KernelArg::i32(W), KernelArg::i32(c.attrs().i("pad")), KernelArg::buffer(c.in_buf(0)),
+                 KernelArg::buffer(c.out_buf())});
 }
 
 class ReflectPad2dOp : public OpDef {
