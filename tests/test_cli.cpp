@@ -196,8 +196,9 @@ TEST(Cli, DumpWritesDotAndJson) {
   auto r = run("dump --model demo --backward --out " + dot);
   ASSERT_EQ(r.code, 0) << r.out;
   EXPECT_GT(std::filesystem::file_size(dot), 1000u);
-  if (std::system("command -v dot >/dev/null 2>&1") == 0)
+  if (std::system("command -v dot >/dev/null 2>&1") == 0) {
     EXPECT_EQ(std::system(("dot -Tsvg " + dot + " -o /dev/null").c_str()), 0) << "dot rejected the dump";
+  }
   r = run("dump --model demo --backward --json --out " + js);
   ASSERT_EQ(r.code, 0) << r.out;
   FILE* f = std::fopen(js.c_str(), "r");
