@@ -45,6 +45,13 @@ inline int offset_of(int i, const int rank, const int8 dims, const int8 strides)
     real acc = INIT;                                                                                           \
     if (rrank == 1 && rstr.s0 == 1) {                                                                          \
       for (int r = lid; r < n_red; r += lsz) acc = COMBINE(acc, X[base + r]);                                  \
+    } else if (rrank == 2 && rstr.s1 == 1) {                                                                   \
+      /* Rows of contiguous elements (a bias gradient: N rows of H*W): no */                                  \
+      /* division per element, which does not vectorise. */                                                   \
+      for (int r0 = 0; r0 < rdims.s0; ++r0) {                                                                  \
+        __global const real* row = X + base + r0 * rstr.s0;                                                    \
+        for (int r = lid; r < rdims.s1; r += lsz) acc = COMBINE(acc, row[r]);                                  \
+      }                                                                                                        \
     } else {                                                                                                   \
       for (int r = lid; r < n_red; r += lsz) acc = COMBINE(acc, X[base + offset_of(r, rrank, rdims, rstr)]);   \
     }                                                                                                          \

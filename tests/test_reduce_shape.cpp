@@ -48,6 +48,7 @@ Tensor reduce_by(const std::string& kind, Tensor x, std::vector<int> axes, bool 
 
 const std::vector<std::pair<Shape, std::vector<int>>> kReductions = {
     {{3, 5, 7, 9}, {0, 2, 3}},  // bias gradient of NCHW
+    {{2, 3, 33, 40}, {0, 2, 3}},  // the same, rows longer than a work-group
     {{3, 5, 7, 9}, {2, 3}},     // spatial mean
     {{3, 5, 7, 9}, {1}},        // over channels
     {{3, 5, 7, 9}, {}},         // everything
