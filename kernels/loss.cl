@@ -9,15 +9,33 @@
 // Reflection padding by one (ReflectionPad2d(1)): -1 -> 1, n -> n-2.
 inline int reflect1(const int i, const int n) { return i < 0 ? -i : (i >= n ? 2 * n - 2 - i : i); }
 
-// The five 3x3 window means around (x, y): mu_x, mu_y, E[x^2], E[y^2], E[xy].
-inline void ssim_stats(__global const real* X, __global const real* Y, const int x, const int y, const int H,
-                       const int W, real* s) {
+// SSIM reads its windows from reflection-padded copies (ReflectionPad2d(1),
+// made by ssim_pad) on (column, row, plane) launches: the taps of
+// neighbouring work-items are then neighbouring addresses, which PoCL loads
+// as vectors (reflected indices computed per pixel became vector gathers and
+// ran at 0.6 GB/s).
+__kernel void ssim_pad(const int H, const int W, __global const real* restrict X, __global const real* restrict Y,
+                       __global real* restrict Xp, __global real* restrict Yp) {
+  const int xo = get_global_id(0), yo = get_global_id(1), q = get_global_id(2);
+  const int Wp = W + 2, Hp = H + 2;
+  if (xo >= Wp || yo >= Hp) return;
+  const size_t src = ((size_t)q * H + reflect1(yo - 1, H)) * W + reflect1(xo - 1, W);
+  const size_t dst = ((size_t)q * Hp + yo) * Wp + xo;
+  Xp[dst] = X[src];
+  Yp[dst] = Y[src];
+}
+
+// The five 3x3 window means around (x, y) of a padded plane (Wp = W + 2
+// wide): mu_x, mu_y, E[x^2], E[y^2], E[xy].
+inline void ssim_stats(__global const real* Xp, __global const real* Yp, const int x, const int y, const int Wp,
+                       real* s) {
   real mx = 0, my = 0, xx = 0, yy = 0, xy = 0;
-  for (int dy = -1; dy <= 1; ++dy) {
-    const int r = reflect1(y + dy, H) * W;
-    for (int dx = -1; dx <= 1; ++dx) {
-      const int i = r + reflect1(x + dx, W);
-      const real a = X[i], b = Y[i];
+#pragma unroll
+  for (int dy = 0; dy < 3; ++dy) {
+    const int r = (y + dy) * Wp + x;
+#pragma unroll
+    for (int dx = 0; dx < 3; ++dx) {
+      const real a = Xp[r + dx], b = Yp[r + dx];
       mx += a;
       my += b;
       xx += a * a;
@@ -56,48 +74,53 @@ inline real ssim_loss(const real* s, const real g, real* grad) {
 }
 
 // Per channel: out [N,C,H,W].
-__kernel void ssim_map(const int P, const int W, const int H, __global const real* restrict X,
-                       __global const real* restrict Y, __global real* restrict out) {
-  const int p = get_global_id(0), plane = get_global_id(1);
-  if (p >= P) return;
+__kernel void ssim_map(const int H, const int W, __global const real* restrict Xp, __global const real* restrict Yp,
+                       __global real* restrict out) {
+  const int x = get_global_id(0), y = get_global_id(1), plane = get_global_id(2);
+  if (x >= W || y >= H) return;
+  const size_t pp = (size_t)plane * (H + 2) * (W + 2);
   real s[5];
-  ssim_stats(X + plane * P, Y + plane * P, p % W, p / W, H, W, s);
-  out[plane * P + p] = ssim_loss(s, (real)0, 0);
+  ssim_stats(Xp + pp, Yp + pp, x, y, W + 2, s);
+  out[((size_t)plane * H + y) * W + x] = ssim_loss(s, (real)0, 0);
 }
 
 // alpha mean_c(SSIM) + (1 - alpha) mean_c |x - y|: out [N,1,H,W].
-__kernel void photometric_error(const int P, const int W, const int H, const int C, const real alpha,
-                                __global const real* restrict X, __global const real* restrict Y,
+__kernel void photometric_error(const int H, const int W, const int C, const real alpha,
+                                __global const real* restrict Xp, __global const real* restrict Yp,
                                 __global real* restrict out) {
-  const int p = get_global_id(0), n = get_global_id(1);
-  if (p >= P) return;
+  const int x = get_global_id(0), y = get_global_id(1), n = get_global_id(2);
+  if (x >= W || y >= H) return;
+  const int Wp = W + 2;
   real ss = 0, l1 = 0;
   for (int c = 0; c < C; ++c) {
-    __global const real* x = X + (n * C + c) * P;
-    __global const real* y = Y + (n * C + c) * P;
+    const size_t pp = (size_t)(n * C + c) * (H + 2) * Wp;
     real s[5];
-    ssim_stats(x, y, p % W, p / W, H, W, s);
+    ssim_stats(Xp + pp, Yp + pp, x, y, Wp, s);
     ss += ssim_loss(s, (real)0, 0);
-    l1 += fabs(x[p] - y[p]);
+    const size_t centre = pp + (size_t)(y + 1) * Wp + x + 1;
+    l1 += fabs(Xp[centre] - Yp[centre]);
   }
-  out[n * P + p] = (alpha * ss + ((real)1 - alpha) * l1) / (real)C;
+  out[((size_t)n * H + y) * W + x] = (alpha * ss + ((real)1 - alpha) * l1) / (real)C;
 }
 
 // Backward pass 1: the gradient with respect to the five window means of
 // every pixel, divided by 9 (the pool), written as 5 planes of [N*C*H*W].
 // g_per_pixel: g is [N,1,H,W] shared by the C channels (photometric error),
 // else [N,C,H,W]. scale multiplies g (alpha / C for the photometric error).
-__kernel void ssim_grad_stats(const int P, const int W, const int H, const int C, const int g_per_pixel,
-                              const real scale, const int planes, __global const real* restrict X, __global const real* restrict Y,
+__kernel void ssim_grad_stats(const int H, const int W, const int C, const int g_per_pixel, const real scale,
+                              const int planes, __global const real* restrict Xp, __global const real* restrict Yp,
                               __global const real* restrict G, __global real* restrict coef) {
-  const int p = get_global_id(0), plane = get_global_id(1);
-  if (p >= P) return;
+  const int x = get_global_id(0), y = get_global_id(1), plane = get_global_id(2);
+  if (x >= W || y >= H) return;
+  const int P = H * W, p = y * W + x;
+  const size_t pp = (size_t)plane * (H + 2) * (W + 2);
   real s[5], d[5];
-  ssim_stats(X + plane * P, Y + plane * P, p % W, p / W, H, W, s);
+  ssim_stats(Xp + pp, Yp + pp, x, y, W + 2, s);
   const real g = (g_per_pixel ? G[(plane / C) * P + p] : G[plane * P + p]) * scale;
   ssim_loss(s, g, d);
   const int NCP = planes * P;
   const real k = (real)1 / (real)9;
+#pragma unroll
   for (int j = 0; j < 5; ++j) coef[j * NCP + plane * P + p] = d[j] * k;
 }
 

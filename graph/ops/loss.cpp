@@ -10,6 +10,7 @@
 #include "graph/op.h"
 #include "graph/ops.h"
 #include "graph/ops/geometry.h"
+#include "graph/ops/launch.h"
 #include "runtime/runtime.h"
 
 namespace clg {
@@ -29,6 +30,18 @@ void expect_image_pair(const InferContext& c) {
 
 // ---------------------------------------------------------------- SSIM and photometric error
 
+// Reflection-padded (by one) copies of both images in this node's scratch,
+// which the SSIM kernels read their windows from.
+std::pair<cl_mem, cl_mem> ssim_padded(EmitContext& c, const Shape& s, DType t) {
+  size_t bytes = sz(s[0] * s[1] * (s[2] + 2) * (s[3] + 2)) * dtype_size(t);
+  cl_mem xp = c.scratch(bytes), yp = c.scratch(bytes);
+  cl_kernel k = c.kernel(kFamily, "ssim_pad", c.dtype_options(t));
+  launch_planes(c, k, {s[0], s[1], s[2] + 2, s[3] + 2},
+                {KernelArg::i32(s[2]), KernelArg::i32(s[3]), KernelArg::buffer(c.in_buf(0)),
+                 KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(xp), KernelArg::buffer(yp)});
+  return {xp, yp};
+}
+
 class SsimOp : public OpDef {
  public:
   const char* name() const override { return "ssim"; }
@@ -40,11 +53,11 @@ class SsimOp : public OpDef {
   }
   void emit(EmitContext& c) const override {
     const Shape& s = c.in(0).shape;
-    int64_t P = s[2] * s[3];
+    auto [xp, yp] = ssim_padded(c, s, c.in(0).dtype);
     cl_kernel k = c.kernel(kFamily, "ssim_map", c.dtype_options(c.in(0).dtype));
-    c.launch(k, {sz(P), sz(s[0] * s[1])}, {group(c, k), 1},
-             {KernelArg::i32(P), KernelArg::i32(s[3]), KernelArg::i32(s[2]), KernelArg::buffer(c.in_buf(0)),
-              KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.out_buf())});
+    launch_planes(c, k, s,
+                  {KernelArg::i32(s[2]), KernelArg::i32(s[3]), KernelArg::buffer(xp), KernelArg::buffer(yp),
+                   KernelArg::buffer(c.out_buf())});
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     Graph& g = c.graph();
@@ -73,12 +86,12 @@ class PhotometricOp : public OpDef {
   void emit(EmitContext& c) const override {
     const Shape& s = c.in(0).shape;
     DType t = c.in(0).dtype;
-    int64_t P = s[2] * s[3];
+    auto [xp, yp] = ssim_padded(c, s, t);
     cl_kernel k = c.kernel(kFamily, "photometric_error", c.dtype_options(t));
-    c.launch(k, {sz(P), sz(s[0])}, {group(c, k), 1},
-             {KernelArg::i32(P), KernelArg::i32(s[3]), KernelArg::i32(s[2]), KernelArg::i32(s[1]),
-              KernelArg::real(c.attrs().f("alpha"), t), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)),
-              KernelArg::buffer(c.out_buf())});
+    launch_planes(c, k, {s[0], 1, s[2], s[3]},
+                  {KernelArg::i32(s[2]), KernelArg::i32(s[3]), KernelArg::i32(s[1]),
+                   KernelArg::real(c.attrs().f("alpha"), t), KernelArg::buffer(xp), KernelArg::buffer(yp),
+                   KernelArg::buffer(c.out_buf())});
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     Graph& g = c.graph();
@@ -114,13 +127,14 @@ class SsimGradStatsOp : public OpDef {
   void emit(EmitContext& c) const override {
     const Shape& s = c.in(0).shape;
     DType t = c.in(0).dtype;
-    int64_t P = s[2] * s[3], planes = s[0] * s[1];
+    int64_t planes = s[0] * s[1];
+    auto [xp, yp] = ssim_padded(c, s, t);
     cl_kernel k = c.kernel(kFamily, "ssim_grad_stats", c.dtype_options(t));
-    c.launch(k, {sz(P), sz(planes)}, {group(c, k), 1},
-             {KernelArg::i32(P), KernelArg::i32(s[3]), KernelArg::i32(s[2]), KernelArg::i32(s[1]),
-              KernelArg::i32(c.attrs().i("per_pixel")), KernelArg::real(c.attrs().f("scale"), t), KernelArg::i32(planes),
-              KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.in_buf(2)),
-              KernelArg::buffer(c.out_buf())});
+    launch_planes(c, k, s,
+                  {KernelArg::i32(s[2]), KernelArg::i32(s[3]), KernelArg::i32(s[1]),
+                   KernelArg::i32(c.attrs().i("per_pixel")), KernelArg::real(c.attrs().f("scale"), t),
+                   KernelArg::i32(planes), KernelArg::buffer(xp), KernelArg::buffer(yp), KernelArg::buffer(c.in_buf(2)),
+                   KernelArg::buffer(c.out_buf())});
   }
   bool differentiable() const override { return false; }
   double flops(const Graph& g, const Node& n) const override {
