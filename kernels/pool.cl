@@ -10,6 +10,24 @@
 // per-pixel clamps did neither and ran at 1.5 GB/s).
 #define TAPS_PER_AXIS ((POOL_K + POOL_S - 1) / POOL_S)  // windows covering one input pixel, per axis
 
+// Tap (dh, dw) of the window starting at (h0, w0): its flat index in the
+// plane, and whether it lies inside (index 0 otherwise, a safe address).
+inline int window_tap(const int h0, const int w0, const int dh, const int dw, const int H, const int W, bool* ok) {
+  const int h = h0 + dh, w = w0 + dw;
+  *ok = h >= 0 && h < H && w >= 0 && w < W;
+  return *ok ? h * W + w : 0;
+}
+
+// Candidate (th, tw) of the windows covering input (ih, iw): its flat index
+// in the output plane, and whether that window exists and reaches the pixel.
+inline int covering_window(const int ih, const int iw, const int th, const int tw, const int OH, const int OW,
+                           bool* ok) {
+  const int oh = (ih + POOL_P) / POOL_S - th, ow = (iw + POOL_P) / POOL_S - tw;
+  *ok = oh >= 0 && oh < OH && oh * POOL_S - POOL_P + POOL_K > ih && ow >= 0 && ow < OW &&
+        ow * POOL_S - POOL_P + POOL_K > iw;
+  return *ok ? oh * OW + ow : 0;
+}
+
 // Padding never wins: only in-range pixels are scanned. Ties keep the first
 // maximum in scan order and NaN propagates, as PyTorch's CPU kernel. The
 // argmax is stored as the flat index within the input plane (exact in float
@@ -24,21 +42,17 @@ __kernel void max_pool2d_forward(const int H, const int W, const int OH, const i
   real best = -INFINITY;
   int bi = max(h0, 0) * W + max(w0, 0);
 #pragma unroll
-  for (int dh = 0; dh < POOL_K; ++dh) {
-    const int h = h0 + dh;
-    const bool hok = h >= 0 && h < H;
+  for (int dh = 0; dh < POOL_K; ++dh)
 #pragma unroll
     for (int dw = 0; dw < POOL_K; ++dw) {
-      const int w = w0 + dw;
-      const bool ok = hok && w >= 0 && w < W;
-      const int idx = ok ? h * W + w : 0;
+      bool ok;
+      const int idx = window_tap(h0, w0, dh, dw, H, W, &ok);
       const real v = xp[idx];
       if (ok && (v > best || isnan(v))) {
         best = v;
         bi = idx;
       }
     }
-  }
   const size_t oo = (size_t)plane * OH * OW + oh * OW + ow;
   y[oo] = best;
   arg[oo] = (real)bi;
@@ -54,22 +68,17 @@ __kernel void max_pool2d_backward(const int H, const int W, const int OH, const 
   const int i = ih * W + iw;
   const size_t base = (size_t)plane * OH * OW;
   const real me = (real)i;
-  const int oh_hi = (ih + POOL_P) / POOL_S, ow_hi = (iw + POOL_P) / POOL_S;
   real acc = (real)0;
   // Scanned in increasing output order, as the sum of the clamped version.
 #pragma unroll
-  for (int th = TAPS_PER_AXIS - 1; th >= 0; --th) {
-    const int oh = oh_hi - th;
-    const bool hok = oh >= 0 && oh < OH && oh * POOL_S - POOL_P + POOL_K > ih;
+  for (int th = TAPS_PER_AXIS - 1; th >= 0; --th)
 #pragma unroll
     for (int tw = TAPS_PER_AXIS - 1; tw >= 0; --tw) {
-      const int ow = ow_hi - tw;
-      const bool ok = hok && ow >= 0 && ow < OW && ow * POOL_S - POOL_P + POOL_K > iw;
-      const size_t oo = base + (ok ? oh * OW + ow : 0);
+      bool ok;
+      const size_t oo = base + covering_window(ih, iw, th, tw, OH, OW, &ok);
       const real gv = g[oo];
       if (ok && arg[oo] == me) acc += gv;
     }
-  }
   dx[(size_t)plane * H * W + i] = acc;
 }
 
@@ -82,17 +91,13 @@ __kernel void avg_pool2d_forward(const int H, const int W, const int OH, const i
   __global const real* xp = x + (size_t)plane * H * W;
   real acc = (real)0;
 #pragma unroll
-  for (int dh = 0; dh < POOL_K; ++dh) {
-    const int h = h0 + dh;
-    const bool hok = h >= 0 && h < H;
+  for (int dh = 0; dh < POOL_K; ++dh)
 #pragma unroll
     for (int dw = 0; dw < POOL_K; ++dw) {
-      const int w = w0 + dw;
-      const bool ok = hok && w >= 0 && w < W;
-      const real v = xp[ok ? h * W + w : 0];
+      bool ok;
+      const real v = xp[window_tap(h0, w0, dh, dw, H, W, &ok)];
       acc += ok ? v : (real)0;
     }
-  }
   y[(size_t)plane * OH * OW + oh * OW + ow] = acc * inv_area;
 }
 
@@ -102,19 +107,14 @@ __kernel void avg_pool2d_backward(const int H, const int W, const int OH, const 
   const int iw = get_global_id(0), ih = get_global_id(1), plane = get_global_id(2);
   if (iw >= W || ih >= H) return;
   __global const real* gp = g + (size_t)plane * OH * OW;
-  const int oh_hi = (ih + POOL_P) / POOL_S, ow_hi = (iw + POOL_P) / POOL_S;
   real acc = (real)0;
 #pragma unroll
-  for (int th = TAPS_PER_AXIS - 1; th >= 0; --th) {
-    const int oh = oh_hi - th;
-    const bool hok = oh >= 0 && oh < OH && oh * POOL_S - POOL_P + POOL_K > ih;
+  for (int th = TAPS_PER_AXIS - 1; th >= 0; --th)
 #pragma unroll
     for (int tw = TAPS_PER_AXIS - 1; tw >= 0; --tw) {
-      const int ow = ow_hi - tw;
-      const bool ok = hok && ow >= 0 && ow < OW && ow * POOL_S - POOL_P + POOL_K > iw;
-      const real gv = gp[ok ? oh * OW + ow : 0];
+      bool ok;
+      const real gv = gp[covering_window(ih, iw, th, tw, OH, OW, &ok)];
       acc += ok ? gv : (real)0;
     }
-  }
   dx[(size_t)plane * H * W + ih * W + iw] = acc * inv_area;
 }

@@ -473,6 +473,7 @@ class Conv2dGradWeightOp : public OpDef {
     emit_gather(c, p.x, c.in_buf(1), xq, t, bx);
     int64_t T = g.kh * g.kw;
     int64_t outn = g.K * g.C * T;
+    cl_mem partial = p.nchunks > 1 ? c.scratch(static_cast<size_t>(outn * p.nchunks) * es) : c.out_buf();
     if (p.lanes_k) {
       cl_mem dyt = c.scratch(static_cast<size_t>(p.dy_total) * es);
       cl_kernel kt = c.kernel("conv", "conv_dy_channels_last", c.dtype_options(t));
@@ -480,7 +481,6 @@ class Conv2dGradWeightOp : public OpDef {
                {KernelArg::i32(g.N * g.Hout), KernelArg::i32(g.K), KernelArg::i32(p.Kpad), KernelArg::i32(g.Hout),
                 KernelArg::i32(g.Wout), KernelArg::i32(p.x.Wq), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(dyt)},
                0, bd);
-      cl_mem partial = p.nchunks > 1 ? c.scratch(static_cast<size_t>(outn * p.nchunks) * es) : c.out_buf();
       std::string opts = c.dtype_options(t) + " -DTKV=" + std::to_string(p.TKV) + " -DTCB=" + std::to_string(p.TCB) +
                          " -DTT=" + std::to_string(T);
       cl_kernel kw = c.kernel("conv", "conv_wgrad_t", opts);
@@ -491,35 +491,28 @@ class Conv2dGradWeightOp : public OpDef {
                 KernelArg::i32(p.chunk_pos), KernelArg::i32(p.nkvb), KernelArg::buffer(xq), KernelArg::buffer(dyt),
                 KernelArg::buffer(partial)},
                flops(c.graph(), c.node()), bp);
-      if (p.nchunks > 1) {
-        cl_kernel kr = c.kernel("conv", "conv_wgrad_reduce", c.dtype_options(t));
-        c.launch(kr, {static_cast<size_t>(outn)}, {group1d(c, kr)},
-                 {KernelArg::i32(outn), KernelArg::i32(p.nchunks), KernelArg::buffer(partial),
-                  KernelArg::buffer(c.out_buf())},
-                 0, total_bytes - bx - bd - bp);
-      }
-      return;
+    } else {
+      // dy onto the Wq-wide grid, zeros in the dropped columns and tail.
+      Core d;
+      d.N = g.N, d.Cin = g.K, d.H = g.Hout, d.W = g.Wout, d.Hp = g.Hout, d.Wp = g.Wout, d.S = 1;
+      d.Hq = g.Hout, d.Wq = p.x.Wq, d.plane = p.plane_dy, d.body = p.dy_total, d.total = p.dy_total;
+      cl_mem dyf = c.scratch(static_cast<size_t>(p.dy_total) * es);
+      emit_gather(c, d, c.in_buf(0), dyf, t, bd);
+      int64_t nkb = ceil_div(g.K, p.KB);
+      std::string opts = c.dtype_options(t) + " -DWKB=" + std::to_string(p.KB) + " -DWCB=" + std::to_string(p.CB);
+      cl_kernel kw = c.kernel("conv", "conv_wgrad", opts);
+      c.launch(kw,
+               {static_cast<size_t>(ceil_div(T, p.taps_per_item)), static_cast<size_t>(ceil_div(g.C, p.CB)),
+                static_cast<size_t>(nkb * p.nchunks)},
+               {1, 1, 1},
+               {KernelArg::i32(g.C), KernelArg::i32(g.K), KernelArg::i32(T), KernelArg::i32(g.kw),
+                KernelArg::i32(g.s), KernelArg::i32(p.x.phx), KernelArg::i32(p.x.phy * p.x.phx),
+                KernelArg::i32(p.x.Wq), KernelArg::i32(p.x.plane), KernelArg::i32(p.plane_dy), KernelArg::i32(p.nvec),
+                KernelArg::i32(p.total_vec), KernelArg::i32(p.chunk_vec), KernelArg::i32(nkb),
+                KernelArg::i32(p.taps_per_item), KernelArg::buffer(xq), KernelArg::buffer(dyf),
+                KernelArg::buffer(partial)},
+               flops(c.graph(), c.node()), bp);
     }
-    // dy onto the Wq-wide grid, zeros in the dropped columns and tail.
-    Core d;
-    d.N = g.N, d.Cin = g.K, d.H = g.Hout, d.W = g.Wout, d.Hp = g.Hout, d.Wp = g.Wout, d.S = 1;
-    d.Hq = g.Hout, d.Wq = p.x.Wq, d.plane = p.plane_dy, d.body = p.dy_total, d.total = p.dy_total;
-    cl_mem dyf = c.scratch(static_cast<size_t>(p.dy_total) * es);
-    emit_gather(c, d, c.in_buf(0), dyf, t, bd);
-    int64_t nkb = ceil_div(g.K, p.KB);
-    cl_mem partial = p.nchunks > 1 ? c.scratch(static_cast<size_t>(outn * p.nchunks) * es) : c.out_buf();
-    std::string opts = c.dtype_options(t) + " -DWKB=" + std::to_string(p.KB) + " -DWCB=" + std::to_string(p.CB);
-    cl_kernel kw = c.kernel("conv", "conv_wgrad", opts);
-    c.launch(kw,
-             {static_cast<size_t>(ceil_div(T, p.taps_per_item)), static_cast<size_t>(ceil_div(g.C, p.CB)),
-              static_cast<size_t>(nkb * p.nchunks)},
-             {1, 1, 1},
-             {KernelArg::i32(g.C), KernelArg::i32(g.K), KernelArg::i32(T), KernelArg::i32(g.kw), KernelArg::i32(g.s),
-              KernelArg::i32(p.x.phx), KernelArg::i32(p.x.phy * p.x.phx), KernelArg::i32(p.x.Wq), KernelArg::i32(p.x.plane), KernelArg::i32(p.plane_dy), KernelArg::i32(p.nvec),
-              KernelArg::i32(p.total_vec), KernelArg::i32(p.chunk_vec), KernelArg::i32(nkb),
-              KernelArg::i32(p.taps_per_item), KernelArg::buffer(xq),
-              KernelArg::buffer(dyf), KernelArg::buffer(partial)},
-             flops(c.graph(), c.node()), bp);
     if (p.nchunks > 1) {
       cl_kernel kr = c.kernel("conv", "conv_wgrad_reduce", c.dtype_options(t));
       c.launch(kr, {static_cast<size_t>(outn)}, {group1d(c, kr)},
