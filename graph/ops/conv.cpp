@@ -143,8 +143,9 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
   bool pack = true;
   cl_mem wp = pack_key.empty() ? c.scratch(wp_bytes) : c.kept(pack_key, wp_bytes, &pack);
   emit_gather(c, a, src, xq, t, b.gather);
-  cl_kernel kr = c.kernel("conv", "conv_repack", c.dtype_options(t));
-  if (pack) c.launch(kr, {static_cast<size_t>(a.transpose ? a.Cin : ceil_div(a.Kout, a.KB))}, {1},
+  // (A kernel object is created only for a launch: the executable releases
+  // the kernels of its launches, and an unlaunched one would leak.)
+  if (pack) c.launch(c.kernel("conv", "conv_repack", c.dtype_options(t)), {static_cast<size_t>(a.transpose ? a.Cin : ceil_div(a.Kout, a.KB))}, {1},
            {KernelArg::i32(ceil_div(a.Kout, a.KB)), KernelArg::i32(a.Kout), KernelArg::i32(a.Cin), KernelArg::i32(a.kh),
             KernelArg::i32(a.kw), KernelArg::i32(a.KB), KernelArg::i32(a.transpose ? 1 : 0), KernelArg::i32(a.wkh),
             KernelArg::i32(a.wkw), KernelArg::i32(a.ws), KernelArg::i32(a.ry), KernelArg::i32(a.rx),
