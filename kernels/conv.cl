@@ -219,6 +219,77 @@ __kernel void conv_fwd(const int C, const int K, const int Hout, const int Wout,
 #endif
 
 // ---------------------------------------------------------------------------
+// Forward with output channels in the vector lanes, for maps too small to
+// fill conv_fwd's 16-pixel vectors (layers 3 and 4: an 8x10 map on a 12-wide
+// flattened grid uses 83% of them) and kernels over 3x3: one work-item
+// computes FKV vectors of 16 output channels x FP pixels of one output row,
+// so that per (c, tap) FKV vector loads of the packed weights
+// ([K/(16 FKV)][C][tap][16 FKV]) and FP scalar broadcasts feed FKV*FP FMAs,
+// and every lane is an output channel. Pixels need not be contiguous, so
+// only real output pixels are computed; the last tile of a row is moved back
+// to end at Wout (its overlap is computed twice, written twice with equal
+// values). Stores are scalar (FKV*16*FP per work-item against C*KH*KW times
+// that many FMAs), which lets a strided input gradient's phase write
+// straight into dx. xoff shifts every read (a phase's window in a gather
+// shared by all phases).
+#ifdef FKV
+__kernel void conv_fwd_t(const int C, const int K, const int Hout, const int Wout, const int Wq, const int plane,
+                         const int xoff, __global const real* xq, __global const real* wp, __global const real* bias,
+                         const int has_bias, const int Hfull, const int Wfull, const int osy, const int osx,
+                         const int ooff, __global real* out) {
+  // Pixel tiles fastest, output-channel blocks slowest: consecutive
+  // work-groups (which PoCL deals to a thread in runs) share one weight block.
+  const int tile = get_global_id(0), row = get_global_id(1), kvb = get_global_id(2);
+  const int n = row / Hout, oy = row - n * Hout;
+  const int ox0 = max(0, min(tile * FP, Wout - FP));
+  const int SS = PHY * PHX;
+  __global const real* xn = xq + (size_t)n * C * SS * plane + oy * Wq + ox0 + xoff;
+  __global const real* wk = wp + (size_t)kvb * C * (KH * KW * FKV * 16);
+  real16 acc[FP][FKV];
+#pragma unroll
+  for (int p = 0; p < FP; ++p)
+#pragma unroll
+    for (int v = 0; v < FKV; ++v) acc[p][v] = (real16)0;
+#pragma unroll 1
+  for (int c = 0; c < C; ++c) {
+    __global const real* xc = xn + (size_t)c * SS * plane;
+    __global const real* wc = wk + c * (KH * KW * FKV * 16);
+#pragma unroll
+    for (int ky = 0; ky < KH; ++ky) {
+#pragma unroll
+      for (int kx = 0; kx < KW; ++kx) {
+        __global const real* s = xc + ((ky % STRIDE) * PHX + kx % STRIDE) * plane + (ky / STRIDE) * Wq + kx / STRIDE;
+        __global const real* wt = wc + (ky * KW + kx) * (FKV * 16);
+        real16 wv[FKV];
+#pragma unroll
+        for (int v = 0; v < FKV; ++v) wv[v] = vload16(v, wt);
+#pragma unroll
+        for (int p = 0; p < FP; ++p) {
+          const real16 xv = (real16)s[p];
+#pragma unroll
+          for (int v = 0; v < FKV; ++v) acc[p][v] = fma(wv[v], xv, acc[p][v]);
+        }
+      }
+    }
+  }
+  const int np = min(FP, Wout - ox0);
+#pragma unroll
+  for (int v = 0; v < FKV; ++v) {
+    real tile_v[FP][16];
+#pragma unroll
+    for (int p = 0; p < FP; ++p) vstore16(acc[p][v], 0, tile_v[p]);
+    for (int l = 0; l < 16; ++l) {
+      const int k = (kvb * FKV + v) * 16 + l;
+      if (k >= K) break;
+      const real b = has_bias ? bias[k] : (real)0;
+      __global real* o = out + (size_t)(n * K + k) * Hfull * Wfull + ooff + oy * osy * Wfull + ox0 * osx;
+      for (int p = 0; p < np; ++p) o[p * osx] = tile_v[p][l] + b;
+    }
+  }
+}
+#endif
+
+// ---------------------------------------------------------------------------
 // Weight gradient, first pass: partial[chunk][k][c][tap] = sum over the
 // chunk's flattened (sample, pixel) vectors of dy * x(shifted by the tap).
 // dyf is the output gradient on the Wq-wide flattened grid with zeros in the

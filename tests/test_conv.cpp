@@ -46,6 +46,17 @@ const std::vector<ConvCase> kCases = {
     {2, 9, 12, 11, 13, 1, 1, 2, 0, PaddingMode::Zeros, true},
     {2, 5, 10, 11, 14, 1, 3, 2, 1, PaddingMode::Zeros, false},
     {1, 4, 9, 13, 11, 2, 2, 3, 1, PaddingMode::Reflect, true},
+    // Output channels in the lanes (conv_fwd_t: 32+ output channels on a
+    // small map, or a kernel over 3x3): a 33rd channel, a row narrower than
+    // the pixel tile (7x7 stride 2 -> 4 wide), strided input gradients whose
+    // phases share one gather of dy, one with phases without taps (1x1
+    // stride 2) and stride 3.
+    {2, 37, 40, 7, 9, 3, 3, 1, 1, PaddingMode::Zeros, true},
+    {2, 40, 33, 9, 11, 3, 3, 2, 1, PaddingMode::Zeros, false},
+    {1, 6, 35, 13, 12, 5, 5, 2, 2, PaddingMode::Reflect, true},
+    {1, 4, 34, 9, 7, 7, 7, 2, 3, PaddingMode::Zeros, false},
+    {2, 33, 40, 9, 11, 1, 1, 2, 0, PaddingMode::Zeros, true},
+    {1, 32, 32, 13, 11, 2, 2, 3, 1, PaddingMode::Zeros, false},
 };
 
 int64_t reflect(int64_t i, int64_t n) { return i < 0 ? -i : (i >= n ? 2 * (n - 1) - i : i); }
@@ -200,6 +211,7 @@ TEST(Conv2d, GradientsMatchFiniteDifferences) {
       {2, 4, 1, 6, 7, 5, 5, 1, 2, PaddingMode::Reflect, true},
       {2, 5, 9, 5, 6, 1, 1, 2, 0, PaddingMode::Zeros, true},
       {1, 6, 32, 4, 5, 3, 3, 1, 1, PaddingMode::Zeros, false},  // channels-last weight gradient
+      {1, 32, 33, 5, 6, 3, 3, 2, 1, PaddingMode::Zeros, true},  // channels in the lanes, shared dy gather
   };
   for (const auto& k : cases) {
     auto sp = specs(k);
@@ -227,6 +239,7 @@ TEST(Conv2d, FloatMatchesDouble) {
       {2, 32, 24, 15, 19, 3, 3, 1, 1, PaddingMode::Zeros, true},
       {2, 8, 16, 21, 17, 7, 7, 2, 3, PaddingMode::Reflect, false},
       {2, 12, 40, 11, 13, 3, 3, 2, 1, PaddingMode::Zeros, false},
+      {2, 33, 36, 7, 9, 3, 3, 2, 1, PaddingMode::Reflect, true},
   };
   for (const auto& k : cases) {
     SCOPED_TRACE(k.str());

@@ -4,6 +4,7 @@
 #include "graph/ops/conv.h"
 
 #include <algorithm>
+#include <cstdlib>
 #include <string>
 
 #include "graph/op.h"
@@ -35,13 +36,29 @@ struct Core {
   // (oy*osy + oa, ox*osx + ob), the phases of a strided input gradient.
   int64_t Hfull = 0, Wfull = 0, osy = 1, osx = 1, oa = 0, ob = 0;
   int64_t phase_offset = 0;  // added to the output offset (a phase's own planes)
+  int64_t xoff = 0;          // added to every read of the gathered input
   // Derived by plan().
   int KB = 8, PX = 2;
+  // Output channels in the lanes (conv_fwd_t): FKV vectors of 16 channels x
+  // FP pixels of a row, row_tiles tiles per output row.
+  bool lanes = false;
+  int FKV = 2, FP = 10;
+  int64_t row_tiles = 0;
   // Phase planes kept per channel: only those some tap reads (a 1x1 stride-2
   // conv needs one of the four).
   int64_t phy = 1, phx = 1;
   int64_t Hq = 0, Wq = 0, plane = 0, ntiles = 0, body = 0, total = 0, wp_elems = 0;
 };
+
+// Whether conv_fwd_t (output channels in the lanes) computes this conv
+// rather than conv_fwd (pixels in the lanes).
+bool use_lanes_kernel(const Core& a) {
+  if (const char* e = std::getenv("CLGRAPH_CONV_LANES")) if (std::atoi(e) < 2) return a.Kout >= 32 && std::atoi(e) != 0;
+  if (a.Kout < 32) return false;
+  double useful = static_cast<double>(a.Hout * a.Wout);
+  double computed = static_cast<double>(a.ntiles * 16 * a.PX);
+  return useful < 0.9 * computed || a.kh * a.kw > 9;
+}
 
 void plan(Core& a) {
   a.Hq = ceil_div(a.Hp, a.S);
@@ -64,11 +81,25 @@ void plan(Core& a) {
   }
   a.plane = a.Hq * a.Wq;
   a.ntiles = ceil_div(a.Hout * a.Wq, 16 * a.PX);
+  a.lanes = use_lanes_kernel(a);
+  if (a.lanes) {
+    // The pixel tile that wastes the fewest computed pixels per row, the
+    // longer one on ties.
+    int64_t best = INT64_MAX;
+    a.FKV = std::getenv("CLGRAPH_CONV_FKV") ? std::atoi(std::getenv("CLGRAPH_CONV_FKV")) : 2;
+    std::vector<int> fps = a.FKV == 2 ? std::vector<int>{12, 10, 8, 6} : a.FKV == 3 ? std::vector<int>{8, 7, 6, 5} : std::vector<int>{6, 5, 4};
+    for (int fp : fps) {
+      int64_t waste = ceil_div(a.Wout, fp) * fp - a.Wout;
+      if (waste < best) best = waste, a.FP = fp;
+    }
+    a.KB = 16 * a.FKV;
+    a.row_tiles = ceil_div(a.Wout, a.FP);
+  }
   a.phy = std::min(a.S, a.kh), a.phx = std::min(a.S, a.kw);
   a.body = a.N * a.Cin * a.phy * a.phx * a.plane;
   int64_t offmax = (a.kh - 1) / a.S * a.Wq + (a.kw - 1) / a.S;
   // The last tile's vector loads run past the last plane by up to this much.
-  int64_t slack = std::max<int64_t>(0, a.ntiles * 16 * a.PX + offmax - a.plane) + 16;
+  int64_t slack = a.lanes ? a.FP + 16 : std::max<int64_t>(0, a.ntiles * 16 * a.PX + offmax - a.plane) + 16;
   a.total = a.body + slack;
   a.wp_elems = ceil_div(a.Kout, a.KB) * a.KB * a.Cin * a.kh * a.kw;
   if (a.Hfull == 0) a.Hfull = a.Hout, a.Wfull = a.Wout;
@@ -136,13 +167,16 @@ std::string weight_pack_key(EmitContext& c, size_t weight_input, const Core& a) 
 }
 
 void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias, cl_mem out, DType t, double flops,
-               const std::string& pack_key = {}) {
+               const std::string& pack_key = {}, cl_mem gathered = nullptr) {
   CoreBytes b = core_bytes(a, dtype_size(t));
-  cl_mem xq = c.scratch(static_cast<size_t>(a.total) * dtype_size(t));
   size_t wp_bytes = static_cast<size_t>(a.wp_elems) * dtype_size(t);
   bool pack = true;
   cl_mem wp = pack_key.empty() ? c.scratch(wp_bytes) : c.kept(pack_key, wp_bytes, &pack);
-  emit_gather(c, a, src, xq, t, b.gather);
+  cl_mem xq = gathered;
+  if (!xq) {
+    xq = c.scratch(static_cast<size_t>(a.total) * dtype_size(t));
+    emit_gather(c, a, src, xq, t, b.gather);
+  }
   // (A kernel object is created only for a launch: the executable releases
   // the kernels of its launches, and an unlaunched one would leak.)
   if (pack) c.launch(c.kernel("conv", "conv_repack", c.dtype_options(t)), {static_cast<size_t>(a.transpose ? a.Cin : ceil_div(a.Kout, a.KB))}, {1},
@@ -151,6 +185,23 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
             KernelArg::i32(a.wkw), KernelArg::i32(a.ws), KernelArg::i32(a.ry), KernelArg::i32(a.rx),
             KernelArg::buffer(w), KernelArg::buffer(wp)},
            0, b.repack);
+  if (a.lanes) {
+    std::string opts = c.dtype_options(t) + " -DFKV=" + std::to_string(a.FKV) + " -DFP=" + std::to_string(a.FP) +
+                       " -DKH=" + std::to_string(a.kh) + " -DKW=" + std::to_string(a.kw) +
+                       " -DSTRIDE=" + std::to_string(a.S) + " -DPHY=" + std::to_string(a.phy) +
+                       " -DPHX=" + std::to_string(a.phx);
+    c.launch(c.kernel("conv", "conv_fwd_t", opts),
+             {static_cast<size_t>(a.row_tiles), static_cast<size_t>(a.N * a.Hout),
+              static_cast<size_t>(ceil_div(a.Kout, a.KB))},
+             {1, 1, 1},
+             {KernelArg::i32(a.Cin), KernelArg::i32(a.Kout), KernelArg::i32(a.Hout), KernelArg::i32(a.Wout),
+              KernelArg::i32(a.Wq), KernelArg::i32(a.plane), KernelArg::i32(a.xoff), KernelArg::buffer(xq),
+              KernelArg::buffer(wp), KernelArg::buffer(bias ? bias : wp), KernelArg::i32(bias ? 1 : 0),
+              KernelArg::i32(a.Hfull), KernelArg::i32(a.Wfull), KernelArg::i32(a.osy), KernelArg::i32(a.osx),
+              KernelArg::i32(a.phase_offset + a.oa * a.Wfull + a.ob), KernelArg::buffer(out)},
+             flops, b.conv);
+    return;
+  }
   std::string opts = c.dtype_options(t) + " -DKB=" + std::to_string(a.KB) + " -DPX=" + std::to_string(a.PX) +
                      " -DKH=" + std::to_string(a.kh) + " -DKW=" + std::to_string(a.kw) +
                      " -DSTRIDE=" + std::to_string(a.S) + " -DPHY=" + std::to_string(a.phy) +
@@ -231,6 +282,25 @@ InputGrad input_grad_plan(const Shape& dy, const Shape& w, int64_t s, int64_t p,
       plan(a);
       g.phases.push_back(a);
     }
+  return g;
+}
+
+// One gather of dy for all phases of a strided input gradient (stride 1,
+// every phase's window inside it): padded by the largest top and left pads,
+// as tall and wide as the phase that reaches furthest.
+Core shared_dy_gather(const std::vector<Core>& phases) {
+  Core g = phases.front();
+  for (const Core& a : phases) g.pad_t = std::max(g.pad_t, a.pad_t), g.pad_l = std::max(g.pad_l, a.pad_l);
+  g.Hp = 0, g.Wp = 0;
+  int fp = 0;
+  for (const Core& a : phases) {
+    g.Hp = std::max(g.Hp, a.Hp + g.pad_t - a.pad_t);
+    g.Wp = std::max(g.Wp, a.Wp + g.pad_l - a.pad_l);
+    fp = std::max(fp, a.FP);
+  }
+  g.S = 1, g.phy = 1, g.phx = 1, g.Hq = g.Hp, g.Wq = g.Wp, g.plane = g.Hq * g.Wq;
+  g.body = g.N * g.Cin * g.plane;
+  g.total = g.body + fp + 16;
   return g;
 }
 
@@ -332,6 +402,25 @@ class Conv2dGradInputOp : public OpDef {
       for (const Core& a : ig.phases)
         emit_core(c, a, c.in_buf(0), c.in_buf(1), nullptr, c.out_buf(), t, flops(c.graph(), c.node()),
                   weight_pack_key(c, 1, a));
+      return;
+    }
+    // Strided, output channels in the lanes: the kernel's scalar stores put
+    // each phase straight into its pixels of dx.
+    // All phases read one copy of dy, padded for the phase that needs the
+    // most, each at its own offset (a gather per phase cost as much as the
+    // 1x1 phase's arithmetic).
+    if (std::all_of(ig.phases.begin(), ig.phases.end(), [](const Core& a) { return a.lanes; })) {
+      if (ig.zero_fill) c.fill_zero(c.out_buf(), 0, c.out().bytes());
+      Core shared = shared_dy_gather(ig.phases);
+      cl_mem dyq = c.scratch(static_cast<size_t>(shared.total) * es);
+      emit_gather(c, shared, c.in_buf(0), dyq, t, core_bytes(shared, es).gather);
+      for (Core a : ig.phases) {
+        a.Wq = shared.Wq, a.plane = shared.plane;
+        a.xoff = (shared.pad_t - a.pad_t) * shared.Wq + (shared.pad_l - a.pad_l);
+        emit_core(c, a, c.in_buf(0), c.in_buf(1), nullptr, c.out_buf(), t,
+                  flops(c.graph(), c.node()) * static_cast<double>(a.kh * a.kw * a.Hout * a.Wout) / taps,
+                  weight_pack_key(c, 1, a), dyq);
+      }
       return;
     }
     // Strided: each phase writes its own dense [N,C,h/s,w/s] plane set (whole
