@@ -8,6 +8,7 @@ typedef double2 real2;
 typedef double4 real4;
 typedef double8 real8;
 typedef double16 real16;
+typedef ulong16 mask16;  // shuffle2 masks of real16
 #define REAL_MAX DBL_MAX
 #define REAL_EPS DBL_EPSILON
 #else
@@ -16,6 +17,7 @@ typedef float2 real2;
 typedef float4 real4;
 typedef float8 real8;
 typedef float16 real16;
+typedef uint16 mask16;
 #define REAL_MAX FLT_MAX
 #define REAL_EPS FLT_EPSILON
 #endif

@@ -405,6 +405,11 @@ __kernel void conv_merge_phases(const int planes, const int S, const int h, cons
 // memory between blocks.
 #ifdef TKV
 #define SUB 64
+// TTP taps per pass over a block: with few input channels (conv1's 3) the
+// tile is TCB channels x TTP taps, so that it still holds 24 accumulators.
+// TTR is TT rounded up to whole passes; the padding taps repeat the last
+// tap and are not written.
+#define TTR (((TT + TTP - 1) / TTP) * TTP)
 __kernel void conv_wgrad_t(const int C, const int K, const int Kpad, const int KW_, const int S, const int phx,
                            const int nph, const int Wq, const int plane_x, const int plane_dy, const int total_pos,
                            const int chunk_pos, const int nkvb, __global const real* restrict xq,
@@ -415,13 +420,14 @@ __kernel void conv_wgrad_t(const int C, const int K, const int Kpad, const int K
   int cidx[TCB];
 #pragma unroll
   for (int c = 0; c < TCB; ++c) cidx[c] = min(cb * TCB + c, C - 1);
-  int offs[TT];
-  for (int tap = 0; tap < TT; ++tap) {
+  int offs[TTR];
+  for (int t = 0; t < TTR; ++t) {
+    const int tap = min(t, TT - 1);
     const int ky = tap / KW_, kx = tap - ky * KW_;
-    offs[tap] = ((ky % S) * phx + kx % S) * plane_x + (ky / S) * Wq + kx / S;
+    offs[t] = ((ky % S) * phx + kx % S) * plane_x + (ky / S) * Wq + kx / S;
   }
-  real16 saved[TT][TKV][TCB];
-  for (int tap = 0; tap < TT; ++tap)
+  real16 saved[TTR][TKV][TCB];
+  for (int tap = 0; tap < TTR; ++tap)
 #pragma unroll
     for (int v = 0; v < TKV; ++v)
 #pragma unroll
@@ -434,30 +440,38 @@ __kernel void conv_wgrad_t(const int C, const int K, const int Kpad, const int K
     const int j1 = min(min(plane_dy, j0 + SUB), j0 + (g1 - b0));
     __global const real* dp = dyt + (size_t)n * plane_dy * Kpad + kvb * (TKV * 16);
 #pragma unroll 1
-    for (int tap = 0; tap < TT; ++tap) {
-      real16 acc[TKV][TCB];
+    for (int t0 = 0; t0 < TTR; t0 += TTP) {
+      real16 acc[TTP][TKV][TCB];
+      __global const real* xp[TTP][TCB];
 #pragma unroll
-      for (int v = 0; v < TKV; ++v)
+      for (int q = 0; q < TTP; ++q)
 #pragma unroll
-        for (int c = 0; c < TCB; ++c) acc[v][c] = saved[tap][v][c];
-      __global const real* xp[TCB];
+        for (int v = 0; v < TKV; ++v)
 #pragma unroll
-      for (int c = 0; c < TCB; ++c) xp[c] = xq + (size_t)(n * C + cidx[c]) * nph * plane_x + offs[tap];
+          for (int c = 0; c < TCB; ++c) acc[q][v][c] = saved[t0 + q][v][c];
+#pragma unroll
+      for (int q = 0; q < TTP; ++q)
+#pragma unroll
+        for (int c = 0; c < TCB; ++c) xp[q][c] = xq + (size_t)(n * C + cidx[c]) * nph * plane_x + offs[t0 + q];
       for (int j = j0; j < j1; ++j) {
         real16 d[TKV];
 #pragma unroll
         for (int v = 0; v < TKV; ++v) d[v] = vload16(v, dp + (size_t)j * Kpad);
 #pragma unroll
-        for (int c = 0; c < TCB; ++c) {
-          const real16 xv = (real16)xp[c][j];
+        for (int q = 0; q < TTP; ++q)
 #pragma unroll
-          for (int v = 0; v < TKV; ++v) acc[v][c] = fma(d[v], xv, acc[v][c]);
-        }
+          for (int c = 0; c < TCB; ++c) {
+            const real16 xv = (real16)xp[q][c][j];
+#pragma unroll
+            for (int v = 0; v < TKV; ++v) acc[q][v][c] = fma(d[v], xv, acc[q][v][c]);
+          }
       }
 #pragma unroll
-      for (int v = 0; v < TKV; ++v)
+      for (int q = 0; q < TTP; ++q)
 #pragma unroll
-        for (int c = 0; c < TCB; ++c) saved[tap][v][c] = acc[v][c];
+        for (int v = 0; v < TKV; ++v)
+#pragma unroll
+          for (int c = 0; c < TCB; ++c) saved[t0 + q][v][c] = acc[q][v][c];
     }
     b0 += j1 - j0;
   }
@@ -474,25 +488,61 @@ __kernel void conv_wgrad_t(const int C, const int K, const int Kpad, const int K
         for (int tap = 0; tap < TT; ++tap) row[c * TT + tap] = ((const real*)&saved[tap][v][c])[l];
     }
 }
+#undef TTR
 #undef SUB
 #endif
 
+// Transposes the 16 x 16 block r in registers: four perfect-shuffle passes
+// (each interleaving rows i and i+8) rotate the 8-bit element address by
+// one bit each, and four rotations swap row and column.
+inline void transpose16(real16 r[16]) {
+  const mask16 lo = (mask16)(0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
+  const mask16 hi = (mask16)(8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31);
+#pragma unroll
+  for (int pass = 0; pass < 4; ++pass) {
+    real16 t[16];
+#pragma unroll
+    for (int i = 0; i < 8; ++i) {
+      t[2 * i] = shuffle2(r[i], r[i + 8], lo);
+      t[2 * i + 1] = shuffle2(r[i], r[i + 8], hi);
+    }
+#pragma unroll
+    for (int i = 0; i < 16; ++i) r[i] = t[i];
+  }
+}
+
 // dy [N][K][Hout][Wout] -> dyt [N][Hout*Wq][Kpad], zeros in the columns
-// ox >= Wout and the channels k >= K. One work-item per output row (work-
-// groups of one); contiguous reads, writes within the row's block.
+// ox >= Wout and the channels k >= K. One work-item per output row and block
+// of 16 channels (work-groups of one): 16 x 16 blocks are read as 16 row
+// vectors, transposed in registers and written as 16 channel vectors
+// (element-by-element stores 256 bytes apart ran at 6-8 GB/s).
 __kernel void conv_dy_channels_last(const int rows, const int K, const int Kpad, const int Hout, const int Wout,
                                     const int Wq, __global const real* restrict dy, __global real* restrict dyt) {
   const int r = get_global_id(0);
   if (r >= rows) return;
   const int n = r / Hout, oy = r - n * Hout;
-  __global real* restrict dst = dyt + ((size_t)n * Hout * Wq + (size_t)oy * Wq) * Kpad;
-  for (int k = 0; k < K; ++k) {
-    __global const real* restrict src = dy + (((size_t)n * K + k) * Hout + oy) * Wout;
-    for (int ox = 0; ox < Wout; ++ox) dst[(size_t)ox * Kpad + k] = src[ox];
-    for (int ox = Wout; ox < Wq; ++ox) dst[(size_t)ox * Kpad + k] = (real)0;
+  const size_t kstride = (size_t)Hout * Wout;
+  for (int k0 = 0; k0 < Kpad; k0 += 16)
+  for (int x0 = 0; x0 < Wq; x0 += 16) {
+    __global real* restrict dst = dyt + ((size_t)n * Hout * Wq + (size_t)oy * Wq) * Kpad + k0;
+    __global const real* restrict src = dy + (((size_t)n * K + k0) * Hout + oy) * Wout;
+    const int kn = min(16, K - k0);
+    real16 b[16];
+    const int xn = clamp(Wout - x0, 0, 16);
+    if (kn == 16 && xn == 16) {
+#pragma unroll
+      for (int k = 0; k < 16; ++k) b[k] = vload16(0, src + k * kstride + x0);
+    } else {
+      for (int k = 0; k < 16; ++k) {
+        real t[16];
+        for (int x = 0; x < 16; ++x) t[x] = k < kn && x < xn ? src[k * kstride + x0 + x] : (real)0;
+        b[k] = vload16(0, t);
+      }
+    }
+    transpose16(b);
+    const int xw = min(16, Wq - x0);
+    for (int x = 0; x < xw; ++x) vstore16(b[x], 0, dst + (size_t)(x0 + x) * Kpad);
   }
-  for (int k = K; k < Kpad; ++k)
-    for (int ox = 0; ox < Wq; ++ox) dst[(size_t)ox * Kpad + k] = (real)0;
 }
 
 // Weight gradient, second pass: the sum over chunks, in a fixed order.

@@ -177,6 +177,10 @@ TEST(Conv2d, LargerShapesMatchReference) {
       // The channels-last weight gradient with 64-channel vectors, a tail of
       // 6 channels and stride 2.
       {2, 8, 70, 40, 44, 3, 3, 2, 1, PaddingMode::Zeros, false},
+      // The channels-last weight gradient with channels x taps tiles (conv1:
+      // 3 channels, 7x7 stride 2, two chunks; 1 channel, 5x5 reflect).
+      {2, 3, 33, 80, 90, 7, 7, 2, 3, PaddingMode::Zeros, true},
+      {1, 1, 32, 20, 24, 5, 5, 1, 2, PaddingMode::Reflect, false},
   };
   for (const auto& k : cases) {
     SCOPED_TRACE(k.str());
@@ -212,6 +216,7 @@ TEST(Conv2d, GradientsMatchFiniteDifferences) {
       {2, 5, 9, 5, 6, 1, 1, 2, 0, PaddingMode::Zeros, true},
       {1, 6, 32, 4, 5, 3, 3, 1, 1, PaddingMode::Zeros, false},  // channels-last weight gradient
       {1, 32, 33, 5, 6, 3, 3, 2, 1, PaddingMode::Zeros, true},  // channels in the lanes, shared dy gather
+      {1, 2, 32, 6, 7, 3, 3, 2, 1, PaddingMode::Zeros, false},  // weight gradient tile of channels x taps
   };
   for (const auto& k : cases) {
     auto sp = specs(k);

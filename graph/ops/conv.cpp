@@ -474,7 +474,7 @@ struct Wgrad {
   // Output channels in the vector lanes (dy channels-last): TKV vectors of
   // 16 output channels x TCB input channels, chunks of chunk_pos positions.
   bool lanes_k = false;
-  int TKV = 4, TCB = 6;
+  int TKV = 4, TCB = 6, TTP = 1;
   int64_t Kpad = 0, nkvb = 0, total_pos = 0, chunk_pos = 0;
   int64_t plane_dy = 0, nvec = 0, total_vec = 0, chunk_vec = 0, nchunks = 0, dy_total = 0;
 };
@@ -507,6 +507,15 @@ Wgrad wgrad_plan(const Shape& dy, const Shape& xs, const Attrs& at) {
     p.lanes_k = true;
     p.TKV = p.g.K >= 64 ? 4 : 2;
     p.TCB = 24 / p.TKV;
+  } else if (p.g.K >= 32 && p.g.C <= 3 && T <= 64) {
+    // conv1 (3 channels, 7x7): the tile is all channels x TTP taps, and
+    // every tap's accumulators wait in private memory (up to 48 KiB).
+    p.lanes_k = true;
+    p.TKV = p.g.K >= 64 ? 4 : 2;
+    p.TCB = static_cast<int>(p.g.C);
+    p.TTP = static_cast<int>(24 / p.TKV / p.g.C);
+  }
+  if (p.lanes_k) {
     p.nkvb = ceil_div(p.g.K, 16 * p.TKV);
     p.Kpad = p.nkvb * p.TKV * 16;
     p.total_pos = p.g.N * p.g.Hout * p.x.Wq;
@@ -572,7 +581,7 @@ class Conv2dGradWeightOp : public OpDef {
                 KernelArg::i32(g.Wout), KernelArg::i32(p.x.Wq), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(dyt)},
                0, bd);
       std::string opts = c.dtype_options(t) + " -DTKV=" + std::to_string(p.TKV) + " -DTCB=" + std::to_string(p.TCB) +
-                         " -DTT=" + std::to_string(T);
+                         " -DTT=" + std::to_string(T) + " -DTTP=" + std::to_string(p.TTP);
       cl_kernel kw = c.kernel("conv", "conv_wgrad_t", opts);
       c.launch(kw, {static_cast<size_t>(ceil_div(g.C, p.TCB)), static_cast<size_t>(p.nkvb * p.nchunks)}, {1, 1},
                {KernelArg::i32(g.C), KernelArg::i32(g.K), KernelArg::i32(p.Kpad), KernelArg::i32(g.kw),
