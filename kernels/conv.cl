@@ -136,7 +136,7 @@ __kernel void conv_repack(const int nkb, const int Kout, const int Cin, const in
 // constants so that the tap loop unrolls into constant offsets.
 #ifdef KB
 __kernel void conv_fwd(const int C, const int K, const int Hout, const int Wout, const int Wq, const int plane,
-                       const int ntiles, __global const real* xq, __global const real* wp,
+                       const int ntiles, const int xoff, __global const real* xq, __global const real* wp,
                        __global const real* bias, const int has_bias, const int Hfull, const int Wfull,
                        const int osy, const int osx, const int ooff, const int weights_outer,
                        __global real* out) {
@@ -153,7 +153,7 @@ __kernel void conv_fwd(const int C, const int K, const int Hout, const int Wout,
   if (tile >= ntiles) return;
   const int j0 = tile * (16 * PX);
   const int SS = PHY * PHX;
-  __global const real* xn = xq + (size_t)n * C * SS * plane + j0;
+  __global const real* xn = xq + (size_t)n * C * SS * plane + j0 + xoff;
   __global const real* wk = wp + (size_t)kb * C * (KH * KW * KB);
   real16 acc[KB][PX];
 #pragma unroll

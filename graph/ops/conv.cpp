@@ -214,7 +214,8 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
          nn = static_cast<size_t>(a.N);
   c.launch(kf, {weights_outer ? nn : nkb, nt, weights_outer ? nkb : nn}, {1, 1, 1},
            {KernelArg::i32(a.Cin), KernelArg::i32(a.Kout), KernelArg::i32(a.Hout), KernelArg::i32(a.Wout),
-            KernelArg::i32(a.Wq), KernelArg::i32(a.plane), KernelArg::i32(a.ntiles), KernelArg::buffer(xq),
+            KernelArg::i32(a.Wq), KernelArg::i32(a.plane), KernelArg::i32(a.ntiles), KernelArg::i32(a.xoff),
+            KernelArg::buffer(xq),
             KernelArg::buffer(wp), KernelArg::buffer(bias ? bias : wp), KernelArg::i32(bias ? 1 : 0),
             KernelArg::i32(a.Hfull), KernelArg::i32(a.Wfull), KernelArg::i32(a.osy), KernelArg::i32(a.osx),
             KernelArg::i32(a.phase_offset + a.oa * a.Wfull + a.ob), KernelArg::i32(weights_outer ? 1 : 0),
@@ -245,6 +246,33 @@ Core forward_core(const Geometry& g) {
   return a;
 }
 
+// One gather of dy for all phases of a strided input gradient (stride 1,
+// every phase's window inside it): padded by the largest top and left pads,
+// as tall and wide as the phase that reaches furthest. Each phase is
+// re-planned onto its width, reading at its offset.
+Core shared_dy_gather(std::vector<Core>& phases) {
+  Core g = phases.front();
+  for (const Core& a : phases) g.pad_t = std::max(g.pad_t, a.pad_t), g.pad_l = std::max(g.pad_l, a.pad_l);
+  g.Hp = 0, g.Wp = 0;
+  for (const Core& a : phases) {
+    g.Hp = std::max(g.Hp, a.Hp + g.pad_t - a.pad_t);
+    g.Wp = std::max(g.Wp, a.Wp + g.pad_l - a.pad_l);
+  }
+  g.S = 1, g.phy = 1, g.phx = 1, g.Hq = g.Hp, g.Wq = g.Wp, g.plane = g.Hq * g.Wq;
+  g.body = g.N * g.Cin * g.plane;
+  int64_t slack = 0;
+  for (Core& a : phases) {
+    a.Wq = g.Wq, a.plane = g.plane;
+    a.xoff = (g.pad_t - a.pad_t) * g.Wq + (g.pad_l - a.pad_l);
+    a.ntiles = ceil_div(a.Hout * a.Wq, 16 * a.PX);
+    int64_t offmax = (a.kh - 1) * a.Wq + (a.kw - 1);
+    int64_t reach = a.lanes ? a.FP : std::max<int64_t>(0, a.ntiles * 16 * a.PX + offmax + a.xoff - a.plane);
+    slack = std::max(slack, reach);
+  }
+  g.total = g.body + slack + 16;
+  return g;
+}
+
 // The input gradient of a zero-padded conv, split by the phase (a, b) of the
 // input pixel (s*u + a, s*v + b): only taps ky = r + s*t with r = (a+p) mod s
 // reach phase a, so each phase is a stride-1 conv of the output gradient
@@ -255,6 +283,11 @@ Core forward_core(const Geometry& g) {
 struct InputGrad {
   std::vector<Core> phases;
   bool zero_fill = false;
+  // Two or more phases read one gather of dy (shared_dy_gather), each at
+  // its offset xoff; a gather per phase cost as much as the 1x1 phase's
+  // arithmetic.
+  bool shared = false;
+  Core dy_gather;
 };
 
 InputGrad input_grad_plan(const Shape& dy, const Shape& w, int64_t s, int64_t p, int64_t h, int64_t wd) {
@@ -282,25 +315,10 @@ InputGrad input_grad_plan(const Shape& dy, const Shape& w, int64_t s, int64_t p,
       plan(a);
       g.phases.push_back(a);
     }
-  return g;
-}
-
-// One gather of dy for all phases of a strided input gradient (stride 1,
-// every phase's window inside it): padded by the largest top and left pads,
-// as tall and wide as the phase that reaches furthest.
-Core shared_dy_gather(const std::vector<Core>& phases) {
-  Core g = phases.front();
-  for (const Core& a : phases) g.pad_t = std::max(g.pad_t, a.pad_t), g.pad_l = std::max(g.pad_l, a.pad_l);
-  g.Hp = 0, g.Wp = 0;
-  int fp = 0;
-  for (const Core& a : phases) {
-    g.Hp = std::max(g.Hp, a.Hp + g.pad_t - a.pad_t);
-    g.Wp = std::max(g.Wp, a.Wp + g.pad_l - a.pad_l);
-    fp = std::max(fp, a.FP);
+  if (g.phases.size() > 1) {
+    g.shared = true;
+    g.dy_gather = shared_dy_gather(g.phases);
   }
-  g.S = 1, g.phy = 1, g.phx = 1, g.Hq = g.Hp, g.Wq = g.Wp, g.plane = g.Hq * g.Wq;
-  g.body = g.N * g.Cin * g.plane;
-  g.total = g.body + fp + 16;
   return g;
 }
 
@@ -404,28 +422,26 @@ class Conv2dGradInputOp : public OpDef {
                   weight_pack_key(c, 1, a));
       return;
     }
-    // Strided, output channels in the lanes: the kernel's scalar stores put
-    // each phase straight into its pixels of dx.
-    // All phases read one copy of dy, padded for the phase that needs the
-    // most, each at its own offset (a gather per phase cost as much as the
-    // 1x1 phase's arithmetic).
+    cl_mem dyq = nullptr;
+    if (ig.shared) {
+      dyq = c.scratch(static_cast<size_t>(ig.dy_gather.total) * es);
+      emit_gather(c, ig.dy_gather, c.in_buf(0), dyq, t, core_bytes(ig.dy_gather, es).gather);
+    }
+    auto phase_flops = [&](const Core& a) {
+      return flops(c.graph(), c.node()) * static_cast<double>(a.kh * a.kw * a.Hout * a.Wout) / taps;
+    };
+    // Output channels in the lanes: the kernel's scalar stores put each
+    // phase straight into its pixels of dx.
     if (std::all_of(ig.phases.begin(), ig.phases.end(), [](const Core& a) { return a.lanes; })) {
       if (ig.zero_fill) c.fill_zero(c.out_buf(), 0, c.out().bytes());
-      Core shared = shared_dy_gather(ig.phases);
-      cl_mem dyq = c.scratch(static_cast<size_t>(shared.total) * es);
-      emit_gather(c, shared, c.in_buf(0), dyq, t, core_bytes(shared, es).gather);
-      for (Core a : ig.phases) {
-        a.Wq = shared.Wq, a.plane = shared.plane;
-        a.xoff = (shared.pad_t - a.pad_t) * shared.Wq + (shared.pad_l - a.pad_l);
-        emit_core(c, a, c.in_buf(0), c.in_buf(1), nullptr, c.out_buf(), t,
-                  flops(c.graph(), c.node()) * static_cast<double>(a.kh * a.kw * a.Hout * a.Wout) / taps,
-                  weight_pack_key(c, 1, a), dyq);
-      }
+      for (const Core& a : ig.phases)
+        emit_core(c, a, c.in_buf(0), c.in_buf(1), nullptr, c.out_buf(), t, phase_flops(a), weight_pack_key(c, 1, a),
+                  dyq);
       return;
     }
-    // Strided: each phase writes its own dense [N,C,h/s,w/s] plane set (whole
-    // vector stores; writing with stride s took the element-by-element path),
-    // then one pass interleaves the phases into dx.
+    // Pixels in the lanes: each phase writes its own dense [N,C,h/s,w/s]
+    // plane set (whole vector stores; writing with stride s took the
+    // element-by-element path), then one pass interleaves them into dx.
     const int64_t N = c.out().shape[0], C = c.out().shape[1];
     const int64_t Hph = ceil_div(h, st), Wph = ceil_div(wd, st), phase_elems = N * C * Hph * Wph;
     cl_mem phases = c.scratch(static_cast<size_t>(st * st * phase_elems) * es);
@@ -434,9 +450,7 @@ class Conv2dGradInputOp : public OpDef {
       int64_t index = a.oa * st + a.ob;
       a.Hfull = Hph, a.Wfull = Wph, a.osy = 1, a.osx = 1, a.oa = 0, a.ob = 0;
       a.phase_offset = index * phase_elems;
-      emit_core(c, a, c.in_buf(0), c.in_buf(1), nullptr, phases, t,
-                flops(c.graph(), c.node()) * static_cast<double>(a.kh * a.kw * a.Hout * a.Wout) / taps,
-                weight_pack_key(c, 1, a));
+      emit_core(c, a, c.in_buf(0), c.in_buf(1), nullptr, phases, t, phase_flops(a), weight_pack_key(c, 1, a), dyq);
     }
     cl_kernel km = c.kernel("conv", "conv_merge_phases", c.dtype_options(t));
     c.launch(km, {static_cast<size_t>(N * C)}, {1},
@@ -455,9 +469,10 @@ class Conv2dGradInputOp : public OpDef {
     InputGrad ig = input_grad_plan(dy.shape, gr.tensor(n.inputs[1]).shape, n.attrs.i("stride"),
                                    n.attrs.i("padding"), n.attrs.i("h"), n.attrs.i("w"));
     double b = ig.zero_fill ? static_cast<double>(gr.tensor(n.outputs[0]).bytes()) : 0;
+    if (ig.shared) b += core_bytes(ig.dy_gather, dtype_size(dy.dtype)).gather;
     for (const Core& a : ig.phases) {
       CoreBytes cb = core_bytes(a, dtype_size(dy.dtype));
-      b += cb.gather + cb.repack + cb.conv;
+      b += (ig.shared ? 0 : cb.gather) + cb.repack + cb.conv;
     }
     return b;
   }
