@@ -46,7 +46,21 @@ const char* kUsage =
     "  dump      write a graph as DOT (for dot -Tsvg) or JSON\n"
     "  bench     kernel benchmarks (gemm, conv, losses, peak)\n\n"
     "Run 'clgraph <command> --help' for the options of a command.\n"
-    "Environment: CLGRAPH_DEVICE (device index or name), CLGRAPH_CACHE_DIR (kernel binary cache).\n";
+    "Environment: CLGRAPH_DEVICE (device index or name), CLGRAPH_CACHE_DIR (kernel binary cache),\n"
+    "  CLGRAPH_DISK_CACHE=0/1 (binary cache off/on; by default off on PoCL, which keeps its own).\n";
+
+std::string program_stats_line(const clg::Runtime& rt) {
+  auto cs = rt.cache_stats();
+  char buf[256];
+  if (rt.disk_cache_enabled())
+    std::snprintf(buf, sizeof buf, "kernel programs: %ld from the disk cache, %ld built from source, %.2f s in program builds",
+                  cs.disk_hits, cs.source_builds, cs.build_seconds);
+  else
+    std::snprintf(buf, sizeof buf,
+                  "kernel programs: %ld built, %.2f s in program builds (binary cache off: the driver keeps its own)",
+                  cs.source_builds, cs.build_seconds);
+  return buf;
+}
 
 int cmd_devices(int argc, char** argv) {
   Args a("devices", "Lists every OpenCL device of every platform with its key limits.",
@@ -135,11 +149,9 @@ int cmd_train_demo(int argc, char** argv) {
                      .dump(2)
               << "\n";
   } else {
-    auto cs = rt.cache_stats();
-    std::printf("loss %.6f -> %.6f (%.1fx lower) in %d steps, %.2f s (%.1f steps/s), graph compiled in %.3f s\n"
-                "kernel programs: %ld from the disk cache, %ld built from source, %.3f s in program builds\n",
+    std::printf("loss %.6f -> %.6f (%.1fx lower) in %d steps, %.2f s (%.1f steps/s), graph compiled in %.3f s\n%s\n",
                 r.first_loss, r.final_loss, r.first_loss / r.final_loss, o.steps, r.seconds, o.steps / r.seconds,
-                r.compile_seconds, cs.disk_hits, cs.source_builds, cs.build_seconds);
+                r.compile_seconds, program_stats_line(rt).c_str());
   }
   if (ro.profile) std::fputs(rt.profiler().table().c_str(), stdout);
   return 0;
@@ -254,9 +266,7 @@ int cmd_train(int argc, char** argv) {
   std::cout << "device: " << rt.device().name << "\nconfiguration: " << t.to_json().dump() << "\n";
   std::signal(SIGINT, on_sigint);
   auto r = clg::train(rt, t, std::cout);
-  auto cs = rt.cache_stats();
-  std::printf("kernel programs: %ld from the disk cache, %ld built from source, %.2f s in program builds\n",
-              cs.disk_hits, cs.source_builds, cs.build_seconds);
+  std::printf("%s\n", program_stats_line(rt).c_str());
   if (ro.profile) std::fputs(rt.profiler().table().c_str(), stdout);
   if (a.flag("json"))
     std::cout << json{{"steps", r.steps}, {"seconds", r.seconds}, {"compile_seconds", r.compile_seconds},

@@ -43,12 +43,28 @@ bool get_u64(const std::string& s, size_t& pos, uint64_t& v) {
   return true;
 }
 
+bool env_set(const char* name, const char* value) {
+  const char* env = std::getenv(name);
+  return env && std::string(env) == value;
+}
+
+bool disk_cache_wanted(DiskCache mode, const DeviceInfo& dev) {
+  if (const char* env = std::getenv("CLGRAPH_NO_DISK_CACHE"); env && *env && std::string(env) != "0") return false;
+  if (mode == DiskCache::Auto) {
+    if (env_set("CLGRAPH_DISK_CACHE", "1")) return true;
+    if (env_set("CLGRAPH_DISK_CACHE", "0")) return false;
+  }
+  if (mode != DiskCache::Auto) return mode == DiskCache::On;
+  bool pocl = dev.platform_name.find("Portable Computing Language") != std::string::npos;
+  return !pocl || env_set("POCL_KERNEL_CACHE", "0");
+}
+
 }  // namespace
 
 Runtime::Runtime(const RuntimeOptions& opts)
-    : dev_(select_device(opts.device)), profile_(opts.profile), disk_cache_(opts.disk_cache) {
+    : dev_(select_device(opts.device)), profile_(opts.profile) {
   cache_dir_ = opts.cache_dir.empty() ? default_cache_dir() : opts.cache_dir;
-  if (const char* env = std::getenv("CLGRAPH_NO_DISK_CACHE"); env && *env && std::string(env) != "0") disk_cache_ = false;
+  disk_cache_ = disk_cache_wanted(opts.disk_cache, dev_);
   cl_int err = CL_SUCCESS;
   cl_context_properties props[] = {CL_CONTEXT_PLATFORM, reinterpret_cast<cl_context_properties>(dev_.platform), 0};
   ctx_ = clCreateContext(props, 1, &dev_.id, nullptr, nullptr, &err);

@@ -17,11 +17,19 @@
 
 namespace clg {
 
+// The on-disk program cache. Auto: on, except on PoCL with its own kernel
+// cache on: there, exporting a program binary (clGetProgramInfo
+// CL_PROGRAM_BINARIES) makes PoCL compile every kernel of the program for a
+// dynamic work-group size, which made the cold start of the training graph
+// 5x slower (docs/performance.md), while PoCL's cache already keeps the
+// compiled kernels between processes.
+enum class DiskCache { Auto, On, Off };
+
 struct RuntimeOptions {
   std::string device;     // selector; empty: $CLGRAPH_DEVICE, then GPU, then first device
   bool profile = false;   // enable per-kernel profiling events
   std::string cache_dir;  // empty: $CLGRAPH_CACHE_DIR, then ~/.cache/clgraph
-  bool disk_cache = true;
+  DiskCache disk_cache = DiskCache::Auto;  // $CLGRAPH_DISK_CACHE=0/1 overrides Auto
 };
 
 struct ProgramCacheStats {
@@ -38,6 +46,7 @@ class Runtime {
   ~Runtime();
   Runtime(const Runtime&) = delete;
   Runtime& operator=(const Runtime&) = delete;
+  bool disk_cache_enabled() const { return disk_cache_; }
 
   const DeviceInfo& device() const { return dev_; }
   cl_context context() const { return ctx_; }

@@ -58,6 +58,7 @@ TEST(Devices, BadSelectorGivesClearError) {
 TEST(ProgramCache, SecondProcessHitsTheDiskCache) {
   fs::path dir = fresh_dir("cache-hit");
   RuntimeOptions o;
+  o.disk_cache = DiskCache::On;
   o.cache_dir = dir.string();
   {
     Runtime rt(o);
@@ -81,6 +82,7 @@ TEST(ProgramCache, SecondProcessHitsTheDiskCache) {
 TEST(ProgramCache, CorruptEntryIsRebuiltNotTrusted) {
   fs::path dir = fresh_dir("cache-corrupt");
   RuntimeOptions o;
+  o.disk_cache = DiskCache::On;
   o.cache_dir = dir.string();
   std::string path;
   {
@@ -122,6 +124,7 @@ TEST(ProgramCache, CorruptEntryIsRebuiltNotTrusted) {
 
 TEST(ProgramCache, UnwritableCacheDirOnlyCostsSpeed) {
   RuntimeOptions o;
+  o.disk_cache = DiskCache::On;
   o.cache_dir = "/proc/clgraph-cannot-write-here";
   Runtime rt(o);
   EXPECT_NE(rt.program("reduce", ""), nullptr);
@@ -130,6 +133,7 @@ TEST(ProgramCache, UnwritableCacheDirOnlyCostsSpeed) {
 TEST(ProgramCache, ParallelPrebuild) {
   fs::path dir = fresh_dir("cache-parallel");
   RuntimeOptions o;
+  o.disk_cache = DiskCache::On;
   o.cache_dir = dir.string();
   Runtime rt(o);
   rt.prebuild({{"elementwise", "-DOP_mul"}, {"reduce", ""}, {"shape", ""}, {"optim", ""}, {"reduce", ""}});
