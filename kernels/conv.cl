@@ -41,17 +41,27 @@ __kernel void conv_gather(const int rows, const int planes, const int S, const i
                           const int plane, const int Wq, const int Hq, const int H, const int W, const int Hp,
                           const int Wp, const int pad_t, const int pad_l, const int up, const int mode,
                           __global const real* restrict src, __global real* restrict dst) {
+  // planes counts work-items: one per phase plane, or, for stride 2 with
+  // both column phases kept (pairs), one per pair of column phases, which
+  // reads each source row once, contiguously, and splits it into the two
+  // planes (each phase reading every other element ran at 10 GB/s).
+  const int pairs = S == 2 && phx == 2 && up == 1;
   const int q = get_global_id(0);
   if (q >= planes) return;
-  const int ph = q % nph;
-  const int nc = q / nph;
+  const int ph = pairs ? 2 * (q % (nph / 2)) : q % nph;
+  const int nc = pairs ? q / (nph / 2) : q / nph;
   const int px = ph % phx;
   const int py = ph / phx;
-  // Interior columns: 0 <= v*S + px - pad_l < W and X < Wp.
+  // Interior columns: 0 <= v*S + px - pad_l < W and X < Wp (for a pair:
+  // of both phases).
   int v0 = Wq, v1 = Wq;
   if (up == 1) {
     v0 = clamp((pad_l - px + S - 1) / S, 0, Wq);
     v1 = clamp((min(pad_l + W, Wp) - px + S - 1) / S, v0, Wq);
+    if (pairs) {
+      v0 = max(v0, clamp((pad_l - 1 + S - 1) / S, 0, Wq));
+      v1 = max(v0, min(v1, clamp((min(pad_l + W, Wp) - 1 + S - 1) / S, 0, Wq)));
+    }
   }
   for (int u = 0; u < rows; ++u) {
     const int Y = u * S + py;
@@ -63,19 +73,30 @@ __kernel void conv_gather(const int rows, const int planes, const int S, const i
     }
     if (mode == 1) yi = yi < 0 ? -yi : (yi >= H ? 2 * (H - 1) - yi : yi);
     rowok = rowok && yi >= 0 && yi < H;
-    __global real* restrict drow = dst + (size_t)q * plane + u * Wq;
+    const size_t q0 = (size_t)nc * nph + ph;
+    __global real* restrict drow = dst + q0 * plane + u * Wq;
+    __global real* restrict drow1 = drow + plane;
     const int nv = min(Wq, plane - u * Wq);
     if (!rowok) {
       for (int v = 0; v < nv; ++v) drow[v] = (real)0;
+      if (pairs)
+        for (int v = 0; v < nv; ++v) drow1[v] = (real)0;
       continue;
     }
     __global const real* restrict srow = src + ((size_t)nc * H + yi) * W;
     const int a = min(v0, nv), b = min(v1, nv);
     for (int v = 0; v < a; ++v) drow[v] = gather_one(srow, v, S, px, W, Wp, pad_l, up, mode);
+    if (pairs)
+      for (int v = 0; v < a; ++v) drow1[v] = gather_one(srow, v, S, 1, W, Wp, pad_l, up, mode);
     __global const real* restrict sp = srow + px - pad_l;
     // Constant strides for the common cases: LLVM turns a known stride 2
     // into wide loads and shuffles, an unknown one into scalar loads.
-    if (S == 1) {
+    if (pairs) {
+      for (int v = a; v < b; ++v) {
+        drow[v] = sp[2 * v];
+        drow1[v] = sp[2 * v + 1];
+      }
+    } else if (S == 1) {
       for (int v = a; v < b; ++v) drow[v] = sp[v];
     } else if (S == 2) {
       for (int v = a; v < b; ++v) drow[v] = sp[2 * v];
@@ -83,6 +104,8 @@ __kernel void conv_gather(const int rows, const int planes, const int S, const i
       for (int v = a; v < b; ++v) drow[v] = sp[v * S];
     }
     for (int v = b; v < nv; ++v) drow[v] = gather_one(srow, v, S, px, W, Wp, pad_l, up, mode);
+    if (pairs)
+      for (int v = b; v < nv; ++v) drow1[v] = gather_one(srow, v, S, 1, W, Wp, pad_l, up, mode);
   }
 }
 
@@ -370,11 +393,14 @@ __kernel void conv_wgrad(const int C, const int K, const int T, const int KW_, c
 #endif
 
 // Input gradient of a strided conv: dx[nc][y][x] = phase (y%S, x%S) plane
-// nc at (y/S, x/S). One work-item per (sample, channel) plane (work-groups
-// of one); the x loop for S == 2 reads the two phase rows in order.
+// nc at (y/S, x/S), or zero for the phases no tap reaches (bit a*S+b of
+// present clear: a kernel smaller than the stride), which are neither
+// computed nor zero-filled. One work-item per (sample, channel) plane
+// (work-groups of one); the x loop for S == 2 reads the two phase rows in
+// order.
 __kernel void conv_merge_phases(const int planes, const int S, const int h, const int w, const int Hph,
-                                const int Wph, const int phase_elems, __global const real* restrict ph,
-                                __global real* restrict dx) {
+                                const int Wph, const int phase_elems, const int present,
+                                __global const real* restrict ph, __global real* restrict dx) {
   const int nc = get_global_id(0);
   if (nc >= planes) return;
   for (int y = 0; y < h; ++y) {
@@ -383,13 +409,22 @@ __kernel void conv_merge_phases(const int planes, const int S, const int h, cons
     __global const real* restrict row0 = ph + (size_t)(a * S) * phase_elems + ((size_t)nc * Hph + y / S) * Wph;
     if (S == 2) {
       __global const real* restrict row1 = row0 + phase_elems;
-      for (int x = 0; x + 1 < w; x += 2) {
-        drow[x] = row0[x / 2];
-        drow[x + 1] = row1[x / 2];
+      const int m = (present >> (2 * a)) & 3;
+      if (m == 3) {
+        for (int x = 0; x + 1 < w; x += 2) {
+          drow[x] = row0[x / 2];
+          drow[x + 1] = row1[x / 2];
+        }
+      } else {
+        for (int x = 0; x + 1 < w; x += 2) {
+          drow[x] = (m & 1) ? row0[x / 2] : (real)0;
+          drow[x + 1] = (m & 2) ? row1[x / 2] : (real)0;
+        }
       }
-      if (w % 2) drow[w - 1] = row0[w / 2];
+      if (w % 2) drow[w - 1] = (m & 1) ? row0[w / 2] : (real)0;
     } else {
-      for (int x = 0; x < w; ++x) drow[x] = row0[(size_t)(x % S) * phase_elems + x / S];
+      for (int x = 0; x < w; ++x)
+        drow[x] = (present >> (a * S + x % S)) & 1 ? row0[(size_t)(x % S) * phase_elems + x / S] : (real)0;
     }
   }
 }

@@ -57,6 +57,8 @@ const std::vector<ConvCase> kCases = {
     {1, 4, 34, 9, 7, 7, 7, 2, 3, PaddingMode::Zeros, false},
     {2, 33, 40, 9, 11, 1, 1, 2, 0, PaddingMode::Zeros, true},
     {1, 32, 32, 13, 11, 2, 2, 3, 1, PaddingMode::Zeros, false},
+    // Stride 6: 36 input-gradient phases, more than the merge's bit mask.
+    {1, 3, 4, 20, 19, 3, 3, 6, 1, PaddingMode::Zeros, true},
 };
 
 int64_t reflect(int64_t i, int64_t n) { return i < 0 ? -i : (i >= n ? 2 * (n - 1) - i : i); }

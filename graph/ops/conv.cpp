@@ -130,7 +130,10 @@ void emit_gather(EmitContext& c, const Core& a, cl_mem src, cl_mem dst, DType t,
   cl_kernel k = c.kernel("conv", "conv_gather", c.dtype_options(t));
   if (a.total > INT32_MAX) throw GraphError("op " + c.node().op + " (" + c.node().label + "): tensor too large");
   int64_t rows = ceil_div(a.plane, a.Wq);
-  int64_t planes = a.N * a.Cin * a.phy * a.phx;
+  // Stride 2 with both column phases: a work-item per pair of them (the
+  // kernel splits each source row once).
+  bool pairs = a.S == 2 && a.phx == 2 && a.up == 1;
+  int64_t planes = a.N * a.Cin * a.phy * a.phx / (pairs ? 2 : 1);
   c.launch(k, {static_cast<size_t>(planes)}, {1},
            {KernelArg::i32(rows), KernelArg::i32(planes), KernelArg::i32(a.S), KernelArg::i32(a.phx),
             KernelArg::i32(a.phy * a.phx), KernelArg::i32(a.plane),
@@ -445,9 +448,17 @@ class Conv2dGradInputOp : public OpDef {
     const int64_t N = c.out().shape[0], C = c.out().shape[1];
     const int64_t Hph = ceil_div(h, st), Wph = ceil_div(wd, st), phase_elems = N * C * Hph * Wph;
     cl_mem phases = c.scratch(static_cast<size_t>(st * st * phase_elems) * es);
-    if (ig.zero_fill) c.fill_zero(phases, 0, static_cast<size_t>(st * st * phase_elems) * es);
+    // Phases without taps are zeros that the merge writes, unless there are
+    // too many phases for the bit mask: then they are zero-filled and all
+    // read (OpenCL masks shift counts, and all bits set reads every phase).
+    int present = 0;
+    if (st * st > 31) {
+      present = -1;
+      if (ig.zero_fill) c.fill_zero(phases, 0, static_cast<size_t>(st * st * phase_elems) * es);
+    }
     for (Core a : ig.phases) {
       int64_t index = a.oa * st + a.ob;
+      if (st * st <= 31) present |= 1 << index;
       a.Hfull = Hph, a.Wfull = Wph, a.osy = 1, a.osx = 1, a.oa = 0, a.ob = 0;
       a.phase_offset = index * phase_elems;
       emit_core(c, a, c.in_buf(0), c.in_buf(1), nullptr, phases, t, phase_flops(a), weight_pack_key(c, 1, a), dyq);
@@ -455,7 +466,8 @@ class Conv2dGradInputOp : public OpDef {
     cl_kernel km = c.kernel("conv", "conv_merge_phases", c.dtype_options(t));
     c.launch(km, {static_cast<size_t>(N * C)}, {1},
              {KernelArg::i32(N * C), KernelArg::i32(st), KernelArg::i32(h), KernelArg::i32(wd), KernelArg::i32(Hph),
-              KernelArg::i32(Wph), KernelArg::i32(phase_elems), KernelArg::buffer(phases), KernelArg::buffer(c.out_buf())},
+              KernelArg::i32(Wph), KernelArg::i32(phase_elems), KernelArg::i32(present), KernelArg::buffer(phases),
+              KernelArg::buffer(c.out_buf())},
              0, 2.0 * static_cast<double>(c.out().bytes()));
   }
   bool differentiable() const override { return false; }
