@@ -162,7 +162,7 @@ __kernel void conv_fwd(const int C, const int K, const int Hout, const int Wout,
                        const int ntiles, const int xoff, __global const real* xq, __global const real* wp,
                        __global const real* bias, const int has_bias, const int Hfull, const int Wfull,
                        const int osy, const int osx, const int ooff, const int weights_outer,
-                       __global real* out) {
+                       const int kb_per_item, __global real* out) {
   // Launch order (dimension 0 runs fastest): output-channel blocks innermost
   // (neighbouring work-items share the input tile) or, where the weights are
   // the larger operand, pixel tiles and samples innermost (they share the
@@ -170,13 +170,18 @@ __kernel void conv_fwd(const int C, const int K, const int Hout, const int Wout,
   // (Arithmetic, not a ?: of get_global_id calls: PoCL 3.1 then emits a
   // kernel whose .so misses the symbol _group_id_x.)
   const int g0 = get_global_id(0), g2 = get_global_id(2);
-  const int kb = g0 + weights_outer * (g2 - g0);
+  const int kbg = g0 + weights_outer * (g2 - g0);
   const int tile = get_global_id(1);
   const int n = g2 + weights_outer * (g0 - g2);
   if (tile >= ntiles) return;
   const int j0 = tile * (16 * PX);
   const int SS = PHY * PHX;
   __global const real* xn = xq + (size_t)n * C * SS * plane + j0 + xoff;
+  // kb_per_item output-channel blocks one after the other: with few taps
+  // the input tile is used by few FMAs per load, and kept in L1 for the
+  // next block it is not fetched again from L2 by another work-item.
+#pragma unroll 1
+  for (int kb = kbg * kb_per_item; kb < min((kbg + 1) * kb_per_item, (K + KB - 1) / KB); ++kb) {
   __global const real* wk = wp + (size_t)kb * C * (KH * KW * KB);
   real16 acc[KB][PX];
 #pragma unroll
@@ -237,6 +242,7 @@ __kernel void conv_fwd(const int C, const int K, const int Hout, const int Wout,
         }
       }
     }
+  }
   }
 }
 #endif

@@ -44,6 +44,9 @@ struct Core {
   bool lanes = false;
   int FKV = 2, FP = 10;
   int64_t row_tiles = 0;
+  // conv_fwd: output-channel blocks per work-item, run one after another
+  // over an input tile that stays in L1.
+  int64_t kb_per_item = 1;
   // Phase planes kept per channel: only those some tap reads (a 1x1 stride-2
   // conv needs one of the four).
   int64_t phy = 1, phx = 1;
@@ -99,6 +102,17 @@ void plan(Core& a) {
   a.body = a.N * a.Cin * a.phy * a.phx * a.plane;
   int64_t offmax = (a.kh - 1) / a.S * a.Wq + (a.kw - 1) / a.S;
   // The last tile's vector loads run past the last plane by up to this much.
+  // Few taps (1x1 convs, the phases of strided input gradients) use each
+  // loaded input vector for only KB FMAs per tap: 1x1 and 2x2 ran at half
+  // the GFLOP/s of 3x3 with a work-item per block. Blocks in sequence over
+  // one tile, where the tile (Cin x 16*PX values, double precision counted
+  // as float) fits in 24 KiB of L1 and enough work-items remain for both
+  // cores.
+  if (!a.lanes && a.kh * a.kw <= 4 && a.Cin * 16 * a.PX * 4 <= 24 * 1024) {
+    int64_t nkb = ceil_div(a.Kout, a.KB);
+    int64_t items = a.ntiles * a.N;
+    a.kb_per_item = std::max<int64_t>(1, std::min<int64_t>(nkb, items * nkb / 64));
+  }
   int64_t slack = a.lanes ? a.FP + 16 : std::max<int64_t>(0, a.ntiles * 16 * a.PX + offmax - a.plane) + 16;
   a.total = a.body + slack;
   a.wp_elems = ceil_div(a.Kout, a.KB) * a.KB * a.Cin * a.kh * a.kw;
@@ -213,7 +227,7 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
   // Work-groups of one work-item: the tile already fills the vector registers
   // and there is nothing to share between work-items.
   bool weights_outer = weights_outer_order(a);
-  size_t nkb = static_cast<size_t>(ceil_div(a.Kout, a.KB)), nt = static_cast<size_t>(a.ntiles),
+  size_t nkb = static_cast<size_t>(ceil_div(ceil_div(a.Kout, a.KB), a.kb_per_item)), nt = static_cast<size_t>(a.ntiles),
          nn = static_cast<size_t>(a.N);
   c.launch(kf, {weights_outer ? nn : nkb, nt, weights_outer ? nkb : nn}, {1, 1, 1},
            {KernelArg::i32(a.Cin), KernelArg::i32(a.Kout), KernelArg::i32(a.Hout), KernelArg::i32(a.Wout),
@@ -222,7 +236,7 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
             KernelArg::buffer(wp), KernelArg::buffer(bias ? bias : wp), KernelArg::i32(bias ? 1 : 0),
             KernelArg::i32(a.Hfull), KernelArg::i32(a.Wfull), KernelArg::i32(a.osy), KernelArg::i32(a.osx),
             KernelArg::i32(a.phase_offset + a.oa * a.Wfull + a.ob), KernelArg::i32(weights_outer ? 1 : 0),
-            KernelArg::buffer(out)},
+            KernelArg::i32(a.kb_per_item), KernelArg::buffer(out)},
            flops, b.conv);
 }
 
