@@ -183,6 +183,9 @@ TEST(Conv2d, LargerShapesMatchReference) {
       // 3 channels, 7x7 stride 2, two chunks; 1 channel, 5x5 reflect).
       {2, 3, 33, 80, 90, 7, 7, 2, 3, PaddingMode::Zeros, true},
       {1, 1, 32, 20, 24, 5, 5, 1, 2, PaddingMode::Reflect, false},
+      // A 1x1 conv with 2 of its 5 output-channel blocks per work-item (the
+      // last work-item gets one).
+      {2, 8, 40, 30, 30, 1, 1, 1, 0, PaddingMode::Zeros, true},
   };
   for (const auto& k : cases) {
     SCOPED_TRACE(k.str());
