@@ -4,7 +4,6 @@
 #include "graph/ops/conv.h"
 
 #include <algorithm>
-#include <cstdlib>
 #include <string>
 
 #include "graph/op.h"
@@ -54,9 +53,13 @@ struct Core {
 };
 
 // Whether conv_fwd_t (output channels in the lanes) computes this conv
-// rather than conv_fwd (pixels in the lanes).
+// rather than conv_fwd (pixels in the lanes): where conv_fwd's vectors hold
+// under 90% real pixels (the 16x20 and 8x10 maps of layers 3 and 4: 0.7x
+// the time there), and for kernels over 3x3 (conv1's 7x7: 0.75x). On
+// 64x80 and 32x40 maps conv_fwd was as fast or faster (1x1 stride 2 at
+// 32x40: 0.6x the time of conv_fwd_t, whose element-by-element stores
+// weigh on few FMAs). Both need 32+ output channels to fill the lanes.
 bool use_lanes_kernel(const Core& a) {
-  if (const char* e = std::getenv("CLGRAPH_CONV_LANES")) if (std::atoi(e) < 2) return a.Kout >= 32 && std::atoi(e) != 0;
   if (a.Kout < 32) return false;
   double useful = static_cast<double>(a.Hout * a.Wout);
   double computed = static_cast<double>(a.ntiles * 16 * a.PX);
@@ -89,9 +92,9 @@ void plan(Core& a) {
     // The pixel tile that wastes the fewest computed pixels per row, the
     // longer one on ties.
     int64_t best = INT64_MAX;
-    a.FKV = std::getenv("CLGRAPH_CONV_FKV") ? std::atoi(std::getenv("CLGRAPH_CONV_FKV")) : 2;
-    std::vector<int> fps = a.FKV == 2 ? std::vector<int>{12, 10, 8, 6} : a.FKV == 3 ? std::vector<int>{8, 7, 6, 5} : std::vector<int>{6, 5, 4};
-    for (int fp : fps) {
+    // 2 x 12 or 2 x 10 (24 or 20 accumulators); 4 x 6 ran 10-20% slower.
+    a.FKV = 2;
+    for (int fp : {12, 10, 8, 6}) {
       int64_t waste = ceil_div(a.Wout, fp) * fp - a.Wout;
       if (waste < best) best = waste, a.FP = fp;
     }
