@@ -312,6 +312,16 @@ __kernel void conv_fwd_t(const int C, const int K, const int Hout, const int Wou
       if (k >= K) break;
       const real b = has_bias ? bias[k] : (real)0;
       __global real* o = out + (size_t)(n * K + k) * Hfull * Wfull + ooff + oy * osy * Wfull + ox0 * osx;
+#if KH * KW == 1
+      // 1x1: the stores weigh on few FMAs; a whole contiguous run gets
+      // constant-trip stores LLVM can merge (1.47 -> 1.24 ms at 16x20). With
+      // more taps the same code made the main loop 8-10% slower.
+      if (np == FP && osx == 1) {
+#pragma unroll
+        for (int p = 0; p < FP; ++p) o[p] = tile_v[p][l] + b;
+        continue;
+      }
+#endif
       for (int p = 0; p < np; ++p) o[p * osx] = tile_v[p][l] + b;
     }
   }
