@@ -7,12 +7,11 @@ scripts/setup.sh "$BUILD_DIR"
 # Kernel binaries are cached per checkout so that a run never trusts a cache
 # another build wrote; the cache itself is exercised by the runtime tests.
 export CLGRAPH_CACHE_DIR="${CLGRAPH_CACHE_DIR:-$PWD/$BUILD_DIR/kernel-cache}"
-# Under the sanitizers, programs come from our binary cache (off by default
-# on PoCL): PoCL's path that generates kernels lazily at their first launch
-# leaks about 1.8 MB of its own allocations per process and twice crashed
-# LeakSanitizer's tracer, so only the binary path is clean enough to check
-# our own code. (No suppressions: a kernel we forget to release also shows
-# as a leak inside PoCL.)
-if [ "${CLGRAPH_SANITIZE:-0}" = "1" ]; then export CLGRAPH_DISK_CACHE="${CLGRAPH_DISK_CACHE:-1}"; fi
+# Under the sanitizers (CLGRAPH_SANITIZE=1), run this once without them
+# first: PoCL's kernel compiler (LLVM 15) leaks its own allocations each time
+# it compiles, which LeakSanitizer reports (the stacks are all inside
+# libpocl and libLLVM); with PoCL's kernel cache warm it compiles nothing.
+# No suppressions: a kernel we forget to release also shows as a leak
+# inside PoCL.
 cd "$BUILD_DIR"
 ctest --output-on-failure -j "$(nproc)" "$@"
