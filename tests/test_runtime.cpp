@@ -122,6 +122,35 @@ TEST(ProgramCache, CorruptEntryIsRebuiltNotTrusted) {
   fs::remove_all(dir);
 }
 
+// Auto: off on PoCL with its kernel cache on (PoCL keeps generated code; our
+// binary export made it generate every kernel again), on elsewhere; the
+// environment overrides Auto, CLGRAPH_NO_DISK_CACHE every mode.
+TEST(ProgramCache, DiskCacheModeFollowsDriverAndEnvironment) {
+  unsetenv("CLGRAPH_DISK_CACHE");
+  unsetenv("CLGRAPH_NO_DISK_CACHE");
+  RuntimeOptions o;
+  bool expect_auto;
+  {
+    Runtime rt(o);
+    const char* pc = std::getenv("POCL_KERNEL_CACHE");
+    bool pocl = rt.device().platform_name.find("Portable Computing Language") != std::string::npos;
+    expect_auto = !pocl || (pc && std::string(pc) == "0");
+    EXPECT_EQ(rt.disk_cache_enabled(), expect_auto) << rt.device().platform_name;
+  }
+  setenv("CLGRAPH_DISK_CACHE", expect_auto ? "0" : "1", 1);
+  EXPECT_EQ(Runtime(o).disk_cache_enabled(), !expect_auto);
+  o.disk_cache = DiskCache::On;
+  setenv("CLGRAPH_DISK_CACHE", "0", 1);
+  EXPECT_TRUE(Runtime(o).disk_cache_enabled()) << "an explicit mode is not overridden by CLGRAPH_DISK_CACHE";
+  setenv("CLGRAPH_NO_DISK_CACHE", "1", 1);
+  EXPECT_FALSE(Runtime(o).disk_cache_enabled());
+  unsetenv("CLGRAPH_NO_DISK_CACHE");
+  o.disk_cache = DiskCache::Off;
+  setenv("CLGRAPH_DISK_CACHE", "1", 1);
+  EXPECT_FALSE(Runtime(o).disk_cache_enabled());
+  unsetenv("CLGRAPH_DISK_CACHE");
+}
+
 TEST(ProgramCache, UnwritableCacheDirOnlyCostsSpeed) {
   RuntimeOptions o;
   o.disk_cache = DiskCache::On;
