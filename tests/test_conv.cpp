@@ -57,6 +57,9 @@ const std::vector<ConvCase> kCases = {
     {1, 4, 34, 9, 7, 7, 7, 2, 3, PaddingMode::Zeros, false},
     {2, 33, 40, 9, 11, 1, 1, 2, 0, PaddingMode::Zeros, true},
     {1, 32, 32, 13, 11, 2, 2, 3, 1, PaddingMode::Zeros, false},
+    // conv1's weight-gradient tile (3 channels x 2 taps, 49 taps' sums in
+    // private memory: 77 KiB per work-item in double precision).
+    {1, 3, 64, 12, 14, 7, 7, 2, 3, PaddingMode::Zeros, false},
     // Stride 6: 36 input-gradient phases, more than the merge's bit mask.
     {1, 3, 4, 20, 19, 3, 3, 6, 1, PaddingMode::Zeros, true},
 };
