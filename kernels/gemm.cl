@@ -25,6 +25,7 @@
 #define TM 6
 #endif
 #define TN 32
+#define PACK_ROWS 64  // rows of B per gemm_pack_b work-item (graph/ops/matmul.cpp: kPackRows)
 
 #if defined(GEMM_K) != defined(GEMM_AK)
 #error "GEMM_K and GEMM_AK are set together"
@@ -40,24 +41,29 @@
 #endif
 
 // Bp[z][nb][k][j] = B(k, nb*32 + j) with B(k, n) = B[k*bk + n*bn], zero where
-// nb*32 + j >= N. One work-item per panel row, so that an untransposed B is
-// copied with two vector loads; a transposed one is gathered with consecutive
-// work-items (dim 0 is k) touching consecutive addresses.
-// Global: (K, ceil(N/32), batch).
+// nb*32 + j >= N. Each panel row of an untransposed B is copied with two
+// vector loads; a transposed one is gathered, the work-item's consecutive
+// rows reading consecutive addresses of each of the 32 columns.
+// Global: (ceil(K/PACK_ROWS), ceil(N/32), batch).
 __kernel void gemm_pack_b(const int N, const int K, __global const real* restrict B, const int bk, const int bn,
                           const long b_batch, __global real* restrict Bp) {
-  const int k = get_global_id(0);
+  // A work-item packs PACK_ROWS rows of one panel (work-groups of one on
+  // CPUs): one work-group size for every GEMM, so PoCL generates this
+  // kernel's code once, and enough work per work-group to pay for it.
+  const int kc = get_global_id(0);
   const int nb = get_global_id(1);
   const int z = get_global_id(2);
   const int n0 = nb * TN;
-  if (k >= K || n0 >= N) return;
-  const __global real* src = B + z * b_batch + (long)k * bk + (long)n0 * bn;
-  __global real* dst = Bp + (long)z * ((N + TN - 1) / TN) * TN * K + ((long)nb * K + k) * TN;
-  if (bn == 1 && n0 + TN <= N) {
-    vstore16(vload16(0, src), 0, dst);
-    vstore16(vload16(1, src), 1, dst);
-  } else {
-    for (int j = 0; j < TN; ++j) dst[j] = n0 + j < N ? src[(long)j * bn] : (real)0;
+  if (n0 >= N) return;
+  for (int k = kc * PACK_ROWS; k < min(K, (kc + 1) * PACK_ROWS); ++k) {
+    const __global real* src = B + z * b_batch + (long)k * bk + (long)n0 * bn;
+    __global real* dst = Bp + (long)z * ((N + TN - 1) / TN) * TN * K + ((long)nb * K + k) * TN;
+    if (bn == 1 && n0 + TN <= N) {
+      vstore16(vload16(0, src), 0, dst);
+      vstore16(vload16(1, src), 1, dst);
+    } else {
+      for (int j = 0; j < TN; ++j) dst[j] = n0 + j < N ? src[(long)j * bn] : (real)0;
+    }
   }
 }
 

@@ -27,6 +27,7 @@ namespace {
 // Must match TM and TN in kernels/gemm.cl.
 constexpr int64_t kTileM = 6;
 constexpr int64_t kTileN = 32;
+constexpr int64_t kPackRows = 64;  // kernels/gemm.cl PACK_ROWS
 
 // -1: not set by set_gemm_backend, read $CLGRAPH_GEMM.
 std::atomic<int> g_backend{-1};
@@ -94,9 +95,15 @@ struct KernelCall {
   const char* kernel;
   std::vector<size_t> global, local;
   std::vector<KernelArg> args;
+  // The pack kernel builds from the plain (dtype-only) program, so that
+  // all GEMM sizes share its compiled code (PoCL generates code per program,
+  // kernel and work-group size).
+  bool plain_program = false;
 };
 
 KernelArg i64(int64_t v) { return KernelArg::of(static_cast<cl_long>(v)); }
+
+std::string plain_options(const Runtime& rt, const GemmDims& d) { return rt.dtype_options(d.dtype == DType::F64); }
 
 struct OwnPlan {
   std::string options;
@@ -116,15 +123,16 @@ OwnPlan own_plan(const Runtime& rt, const GemmDims& d, cl_mem a, cl_mem b, cl_me
   p.options = rt.dtype_options(d.dtype == DType::F64) + " -DGEMM_K=" + std::to_string(d.k) +
               " -DGEMM_AK=" + std::to_string(ak);
   auto sz = [](int64_t v) { return static_cast<size_t>(v); };
-  p.calls.push_back({"gemm_pack_b",
-                     {sz(d.k), sz(npanels), sz(zb)},
-                     {},
-                     {KernelArg::i32(d.n), KernelArg::i32(d.k), KernelArg::buffer(b), KernelArg::i32(bk),
-                      KernelArg::i32(bn), i64(d.b_batched ? d.k * d.n : 0), KernelArg::buffer(packed)}});
-  // One work-item per group on CPUs (see kernels/gemm.cl); other devices
-  // choose their own group size.
   std::vector<size_t> local;
   if (rt.device().is_cpu) local = {1, 1, 1};
+  p.calls.push_back({"gemm_pack_b",
+                     {sz((d.k + kPackRows - 1) / kPackRows), sz(npanels), sz(zb)},
+                     local,
+                     {KernelArg::i32(d.n), KernelArg::i32(d.k), KernelArg::buffer(b), KernelArg::i32(bk),
+                      KernelArg::i32(bn), i64(d.b_batched ? d.k * d.n : 0), KernelArg::buffer(packed)},
+                     true});
+  // One work-item per group on CPUs (see kernels/gemm.cl); other devices
+  // choose their own group size.
   p.calls.push_back({"gemm_tile",
                      {sz((d.m + kTileM - 1) / kTileM), sz(npanels), sz(d.batch)},
                      local,
@@ -189,7 +197,7 @@ class DirectOwn {
       for (auto& arg : call.args)
         if (arg.kind == KernelArg::Mem && arg.mem == nullptr) arg.mem = packed_->mem;
     for (auto& call : plan_.calls) {
-      kernels_.push_back(rt.create_kernel("gemm", call.kernel, plan_.options));
+      kernels_.push_back(rt.create_kernel("gemm", call.kernel, call.plain_program ? plain_options(rt, d) : plan_.options));
       set_args(kernels_.back(), call.args, call.kernel);
     }
   }
@@ -280,7 +288,7 @@ class MatmulOp : public OpDef {
     const double pack_bytes = 2.0 * static_cast<double>(p.packed_bytes);
     for (size_t i = 0; i < p.calls.size(); ++i) {
       auto& call = p.calls[i];
-      cl_kernel k = c.kernel("gemm", call.kernel, p.options);
+      cl_kernel k = c.kernel("gemm", call.kernel, call.plain_program ? plain_options(c.runtime(), d) : p.options);
       if (c.collecting()) continue;
       const bool tile = i + 1 == p.calls.size();
       c.launch(k, call.global, call.local, std::move(call.args), tile ? fl : 0, tile ? by : pack_bytes);
