@@ -89,10 +89,10 @@ void plan(Core& a) {
   a.ntiles = ceil_div(a.Hout * a.Wq, 16 * a.PX);
   a.lanes = use_lanes_kernel(a);
   if (a.lanes) {
-    // The pixel tile that wastes the fewest computed pixels per row, the
-    // longer one on ties.
+    // 2 vectors x the pixel tile that wastes the fewest computed pixels per
+    // row, the longer one on ties (2 x 12, 2 x 10: 24 or 20 accumulators;
+    // 4 x 6 ran 10-20% slower).
     int64_t best = INT64_MAX;
-    // 2 x 12 or 2 x 10 (24 or 20 accumulators); 4 x 6 ran 10-20% slower.
     a.FKV = 2;
     for (int fp : {12, 10, 8, 6}) {
       int64_t waste = ceil_div(a.Wout, fp) * fp - a.Wout;
@@ -103,8 +103,6 @@ void plan(Core& a) {
   }
   a.phy = std::min(a.S, a.kh), a.phx = std::min(a.S, a.kw);
   a.body = a.N * a.Cin * a.phy * a.phx * a.plane;
-  int64_t offmax = (a.kh - 1) / a.S * a.Wq + (a.kw - 1) / a.S;
-  // The last tile's vector loads run past the last plane by up to this much.
   // Few taps (1x1 convs, the phases of strided input gradients) use each
   // loaded input vector for only KB FMAs per tap: 1x1 and 2x2 ran at half
   // the GFLOP/s of 3x3 with a work-item per block. Blocks in sequence over
@@ -116,6 +114,8 @@ void plan(Core& a) {
     int64_t items = a.ntiles * a.N;
     a.kb_per_item = std::max<int64_t>(1, std::min<int64_t>(nkb, items * nkb / 64));
   }
+  int64_t offmax = (a.kh - 1) / a.S * a.Wq + (a.kw - 1) / a.S;
+  // The last tile's vector loads run past the last plane by up to this much.
   int64_t slack = a.lanes ? a.FP + 16 : std::max<int64_t>(0, a.ntiles * 16 * a.PX + offmax - a.plane) + 16;
   a.total = a.body + slack;
   a.wp_elems = ceil_div(a.Kout, a.KB) * a.KB * a.Cin * a.kh * a.kw;
@@ -186,6 +186,12 @@ std::string weight_pack_key(EmitContext& c, size_t weight_input, const Core& a) 
          std::to_string(a.ry) + "," + std::to_string(a.rx);
 }
 
+// The build constants both forward kernels take: taps, stride, phases.
+std::string tap_options(const Core& a) {
+  return " -DKH=" + std::to_string(a.kh) + " -DKW=" + std::to_string(a.kw) + " -DSTRIDE=" + std::to_string(a.S) +
+         " -DPHY=" + std::to_string(a.phy) + " -DPHX=" + std::to_string(a.phx);
+}
+
 void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias, cl_mem out, DType t, double flops,
                const std::string& pack_key = {}, cl_mem gathered = nullptr) {
   CoreBytes b = core_bytes(a, dtype_size(t));
@@ -207,9 +213,7 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
            0, b.repack);
   if (a.lanes) {
     std::string opts = c.dtype_options(t) + " -DFKV=" + std::to_string(a.FKV) + " -DFP=" + std::to_string(a.FP) +
-                       " -DKH=" + std::to_string(a.kh) + " -DKW=" + std::to_string(a.kw) +
-                       " -DSTRIDE=" + std::to_string(a.S) + " -DPHY=" + std::to_string(a.phy) +
-                       " -DPHX=" + std::to_string(a.phx);
+                       tap_options(a);
     c.launch(c.kernel("conv", "conv_fwd_t", opts),
              {static_cast<size_t>(a.row_tiles), static_cast<size_t>(a.N * a.Hout),
               static_cast<size_t>(ceil_div(a.Kout, a.KB))},
@@ -223,9 +227,7 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
     return;
   }
   std::string opts = c.dtype_options(t) + " -DKB=" + std::to_string(a.KB) + " -DPX=" + std::to_string(a.PX) +
-                     " -DKH=" + std::to_string(a.kh) + " -DKW=" + std::to_string(a.kw) +
-                     " -DSTRIDE=" + std::to_string(a.S) + " -DPHY=" + std::to_string(a.phy) +
-                     " -DPHX=" + std::to_string(a.phx);
+                     tap_options(a);
   cl_kernel kf = c.kernel("conv", "conv_fwd", opts);
   // Work-groups of one work-item: the tile already fills the vector registers
   // and there is nothing to share between work-items.
@@ -553,7 +555,8 @@ Wgrad wgrad_plan(const Shape& dy, const Shape& xs, const Attrs& at) {
     p.TCB = 24 / p.TKV;
   } else if (p.g.K >= 32 && p.g.C <= 3 && T <= 64) {
     // conv1 (3 channels, 7x7): the tile is all channels x TTP taps, and
-    // every tap's accumulators wait in private memory (up to 48 KiB).
+    // every tap's accumulators wait in private memory (up to 48 KiB in
+    // float, 96 in double).
     p.lanes_k = true;
     p.TKV = p.g.K >= 64 ? 4 : 2;
     p.TCB = static_cast<int>(p.g.C);
