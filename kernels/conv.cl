@@ -9,6 +9,13 @@
 // vector load, no bounds checks and no stride. Columns ox >= Wout of the
 // flattened grid are computed and dropped (a 2p/(W+2p) overhead).
 
+// Where tap (ky, kx) of output j = 0 reads in the gathered phase planes of
+// one channel: phase plane (ky%S, kx%S) of the phx kept per row, shifted by
+// (ky/S, kx/S). (Constant when its arguments are build constants.)
+inline int tap_offset(const int ky, const int kx, const int S, const int phx, const int plane, const int Wq) {
+  return ((ky % S) * phx + kx % S) * plane + (ky / S) * Wq + kx / S;
+}
+
 // ---------------------------------------------------------------------------
 // Gather: dst[n][c][py*phx+px][r] for r < plane, r = u*Wq + v, takes the
 // virtual padded image at (Y, X) = (u*S+py, v*S+px). The virtual image is the
@@ -198,7 +205,7 @@ __kernel void conv_fwd(const int C, const int K, const int Hout, const int Wout,
     for (int ky = 0; ky < KH; ++ky) {
 #pragma unroll
       for (int kx = 0; kx < KW; ++kx) {
-        __global const real* s = xc + ((ky % STRIDE) * PHX + kx % STRIDE) * plane + (ky / STRIDE) * Wq + kx / STRIDE;
+        __global const real* s = xc + tap_offset(ky, kx, STRIDE, PHX, plane, Wq);
         real16 v[PX];
 #pragma unroll
         for (int p = 0; p < PX; ++p) v[p] = vload16(p, s);
@@ -287,7 +294,7 @@ __kernel void conv_fwd_t(const int C, const int K, const int Hout, const int Wou
     for (int ky = 0; ky < KH; ++ky) {
 #pragma unroll
       for (int kx = 0; kx < KW; ++kx) {
-        __global const real* s = xc + ((ky % STRIDE) * PHX + kx % STRIDE) * plane + (ky / STRIDE) * Wq + kx / STRIDE;
+        __global const real* s = xc + tap_offset(ky, kx, STRIDE, PHX, plane, Wq);
         __global const real* wt = wc + (ky * KW + kx) * (FKV * 16);
         real16 wv[FKV];
 #pragma unroll
@@ -350,7 +357,7 @@ __kernel void conv_wgrad(const int C, const int K, const int T, const int KW_, c
 #pragma unroll 1
   for (int tap = t0; tap < min(T, t0 + taps_per_item); ++tap) {
   const int ky = tap / KW_, kx = tap - ky * KW_;
-  const int off = ((ky % S) * phx + kx % S) * plane_x + (ky / S) * Wq + kx / S;
+  const int off = tap_offset(ky, kx, S, phx, plane_x, Wq);
   const int SS = nph;
   int kidx[WKB], cidx[WCB];
 #pragma unroll
@@ -475,7 +482,7 @@ __kernel void conv_wgrad_t(const int C, const int K, const int Kpad, const int K
   for (int t = 0; t < TTR; ++t) {
     const int tap = min(t, TT - 1);
     const int ky = tap / KW_, kx = tap - ky * KW_;
-    offs[t] = ((ky % S) * phx + kx % S) * plane_x + (ky / S) * Wq + kx / S;
+    offs[t] = tap_offset(ky, kx, S, phx, plane_x, Wq);
   }
   real16 saved[TTR][TKV][TCB];
   for (int tap = 0; tap < TTR; ++tap)
