@@ -50,11 +50,9 @@ bool env_set(const char* name, const char* value) {
 
 bool disk_cache_wanted(DiskCache mode, const DeviceInfo& dev) {
   if (const char* env = std::getenv("CLGRAPH_NO_DISK_CACHE"); env && *env && std::string(env) != "0") return false;
-  if (mode == DiskCache::Auto) {
-    if (env_set("CLGRAPH_DISK_CACHE", "1")) return true;
-    if (env_set("CLGRAPH_DISK_CACHE", "0")) return false;
-  }
   if (mode != DiskCache::Auto) return mode == DiskCache::On;
+  if (env_set("CLGRAPH_DISK_CACHE", "1")) return true;
+  if (env_set("CLGRAPH_DISK_CACHE", "0")) return false;
   bool pocl = dev.platform_name.find("Portable Computing Language") != std::string::npos;
   return !pocl || env_set("POCL_KERNEL_CACHE", "0");
 }
