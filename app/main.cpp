@@ -47,9 +47,20 @@ const char* kUsage =
     "  bench     kernel benchmarks (gemm, conv, losses, peak)\n\n"
     "Run 'clgraph <command> --help' for the options of a command.\n"
     "Environment: CLGRAPH_DEVICE (device index or name), CLGRAPH_CACHE_DIR (kernel binary cache),\n"
-    "  CLGRAPH_DISK_CACHE=0/1 (binary cache off/on; by default off on PoCL, which keeps its own).\n";
+    "  CLGRAPH_DISK_CACHE=0/1 (binary cache off/on; by default off on PoCL, which keeps its own),\n"
+    "  CLGRAPH_BUILD_HELPER=0/1 (a second process compiling kernels in a cold start; by default on PoCL\n"
+    "  with two or more cores).\n";
 
-std::string program_stats_line(const clg::Runtime& rt) {
+// A cold start builds kernels in a helper process too: this executable,
+// rerun with kBuildHelperFlag (runtime/build_helper.h).
+clg::RuntimeOptions runtime_options(const std::string& device) {
+  clg::RuntimeOptions ro;
+  ro.device = device;
+  ro.build_helper = clg::this_executable();
+  return ro;
+}
+
+std::string program_stats_line(clg::Runtime& rt) {
   auto cs = rt.cache_stats();
   char buf[256];
   if (rt.disk_cache_enabled())
@@ -59,7 +70,21 @@ std::string program_stats_line(const clg::Runtime& rt) {
     std::snprintf(buf, sizeof buf,
                   "kernel programs: %ld built, %.2f s in program builds (binary cache off: the driver keeps its own)",
                   cs.source_builds, cs.build_seconds);
-  return buf;
+  std::string line = buf;
+  auto h = rt.helper_report();
+  if (h.started) {
+    line += "; build helper process: " + std::to_string(h.programs) + " programs, " + std::to_string(h.kernels) +
+            " kernel launches";
+    if (h.errors) line += ", " + std::to_string(h.errors) + " errors (first: " + h.first_error + ")";
+  }
+  return line;
+}
+
+// What the build helper did, for --json (null when none ran).
+json helper_json(clg::Runtime& rt) {
+  auto h = rt.helper_report();
+  if (!h.started) return nullptr;
+  return json{{"programs", h.programs}, {"kernel_launches", h.kernels}, {"errors", h.errors}, {"first_error", h.first_error}};
 }
 
 int cmd_devices(int argc, char** argv) {
@@ -123,8 +148,7 @@ int cmd_train_demo(int argc, char** argv) {
           {"json", "", "print the result as JSON", ""},
           {"demo", "", "(selects this demo)", ""}});
   if (!a.parse(argc, argv)) return 0;
-  clg::RuntimeOptions ro;
-  ro.device = a.str("device");
+  clg::RuntimeOptions ro = runtime_options(a.str("device"));
   ro.profile = a.flag("profile");
   clg::Runtime rt(ro);
   clg::DemoOptions o;
@@ -145,6 +169,7 @@ int cmd_train_demo(int argc, char** argv) {
                       {"loss_ratio", r.first_loss / r.final_loss},
                       {"seconds", r.seconds},
                       {"compile_seconds", r.compile_seconds},
+                      {"build_helper", helper_json(rt)},
                       {"losses", r.losses}}
                      .dump(2)
               << "\n";
@@ -259,8 +284,7 @@ int cmd_train(int argc, char** argv) {
   t.model.seed = t.seed;
   t.model = apply_model_switches(a, t.model);
   if (t.steps < 0 || t.epochs < 1 || t.lr <= 0) throw clg::Error("train: --steps >= 0, --epochs >= 1 and --lr > 0 are required");
-  clg::RuntimeOptions ro;
-  ro.device = a.str("device");
+  clg::RuntimeOptions ro = runtime_options(a.str("device"));
   ro.profile = a.flag("profile");
   clg::Runtime rt(ro);
   std::cout << "device: " << rt.device().name << "\nconfiguration: " << t.to_json().dump() << "\n";
@@ -270,6 +294,7 @@ int cmd_train(int argc, char** argv) {
   if (ro.profile) std::fputs(rt.profiler().table().c_str(), stdout);
   if (a.flag("json"))
     std::cout << json{{"steps", r.steps}, {"seconds", r.seconds}, {"compile_seconds", r.compile_seconds},
+                      {"build_helper", helper_json(rt)},
                       {"losses", r.losses}, {"interrupted", r.interrupted}, {"checkpoint", r.checkpoint},
                       {"before", r.before}, {"after", r.after}}
                      .dump(2)
@@ -327,8 +352,7 @@ int cmd_eval(int argc, char** argv) {
     if (a.given("height")) cfg.height = a.integer("height");
     if (a.given("width")) cfg.width = a.integer("width");
   }
-  clg::RuntimeOptions ro;
-  ro.device = a.str("device");
+  clg::RuntimeOptions ro = runtime_options(a.str("device"));
   clg::Runtime rt(ro);
   clg::StateStore store(rt);
   clg::Predictor model(rt, store, cfg);
@@ -374,8 +398,7 @@ int cmd_infer(int argc, char** argv) {
   if (a.str("weights").empty() || a.str("input").empty()) throw clg::Error("infer: --weights and --input are required");
   namespace fs = std::filesystem;
   auto cfg = config_of(a.str("weights"), a);
-  clg::RuntimeOptions ro;
-  ro.device = a.str("device");
+  clg::RuntimeOptions ro = runtime_options(a.str("device"));
   clg::Runtime rt(ro);
   clg::StateStore store(rt);
   clg::Predictor model(rt, store, cfg);
@@ -610,6 +633,7 @@ int main(int argc, char** argv) {
     return 2;
   }
   std::string cmd = argv[1];
+  if (cmd == clg::kBuildHelperFlag) return clg::build_helper_main(argc, argv);
   try {
     if (cmd == "--help" || cmd == "-h" || cmd == "help") {
       std::fputs(kUsage, stdout);

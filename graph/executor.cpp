@@ -207,6 +207,7 @@ void Executable::record() {
       if (launches_[i].bytes < 0) launches_[i].bytes = b / static_cast<double>(count);
     }
   }
+  rt_.send_noted_launches();
 }
 
 void Executable::run() {
@@ -241,6 +242,13 @@ void Executable::run() {
     if (ev) rt_.profiler().record(l.name, l.profile, ev, l.flops, l.bytes);
   }
   if (prof) rt_.profiler().collect();
+  // The first run compiles every kernel variant the helper has not; after
+  // it the helper has nothing left to do.
+  if (!ran_ && rt_.helper_running()) {
+    rt_.finish();
+    rt_.release_helper();
+  }
+  ran_ = true;
 }
 
 void Executable::check_readable(Tensor t) const {

@@ -145,6 +145,22 @@ void EmitContext::launch(cl_kernel k, std::vector<size_t> global, std::vector<si
     }
     if (err != CL_SUCCESS) throw_cl_error(err, "clSetKernelArg " + std::to_string(i) + " of " + l.name);
   }
+  if (rt_.helper_running()) {
+    std::vector<HelperArg> hargs(args.size());
+    for (size_t i = 0; i < args.size(); ++i) {
+      const auto& a = args[i];
+      if (a.kind == KernelArg::Mem) {
+        hargs[i].kind = HelperArg::Mem;
+        clGetMemObjectInfo(a.mem, CL_MEM_SIZE, sizeof hargs[i].bytes, &hargs[i].bytes, nullptr);
+      } else if (a.kind == KernelArg::Local) {
+        hargs[i].kind = HelperArg::Local;
+        hargs[i].bytes = a.local_bytes;
+      } else {
+        hargs[i].value = a.value;
+      }
+    }
+    rt_.note_launch(k, l.dims, l.global, local.empty() ? nullptr : l.local, std::move(hargs));
+  }
   push(std::move(l), flops, bytes);
 }
 

@@ -57,12 +57,24 @@ bool disk_cache_wanted(DiskCache mode, const DeviceInfo& dev) {
   return !pocl || env_set("POCL_KERNEL_CACHE", "0");
 }
 
+bool build_helper_wanted(const RuntimeOptions& opts, const DeviceInfo& dev) {
+  if (opts.build_helper.empty() || env_set("CLGRAPH_BUILD_HELPER", "0")) return false;
+  if (env_set("CLGRAPH_BUILD_HELPER", "1")) return true;
+  // Only PoCL compiles at launch under one lock per process and hands
+  // results between processes through its cache; other drivers build in
+  // clBuildProgram, and prebuild's threads already overlap them.
+  bool pocl = dev.platform_name.find("Portable Computing Language") != std::string::npos;
+  return pocl && !env_set("POCL_KERNEL_CACHE", "0") && std::thread::hardware_concurrency() >= 2;
+}
+
 }  // namespace
 
 Runtime::Runtime(const RuntimeOptions& opts)
     : dev_(select_device(opts.device)), profile_(opts.profile) {
   cache_dir_ = opts.cache_dir.empty() ? default_cache_dir() : opts.cache_dir;
   disk_cache_ = disk_cache_wanted(opts.disk_cache, dev_);
+  helper_wanted_ = build_helper_wanted(opts, dev_);
+  helper_exe_ = opts.build_helper;
   cl_int err = CL_SUCCESS;
   cl_context_properties props[] = {CL_CONTEXT_PLATFORM, reinterpret_cast<cl_context_properties>(dev_.platform), 0};
   ctx_ = clCreateContext(props, 1, &dev_.id, nullptr, nullptr, &err);
@@ -82,6 +94,7 @@ Runtime::Runtime(const RuntimeOptions& opts)
 }
 
 Runtime::~Runtime() {
+  helper_.reset();
   if (queue_) clFinish(queue_);
   profiler_.reset();
   for (auto& [k, p] : programs_) clReleaseProgram(p);
@@ -257,11 +270,17 @@ cl_program Runtime::program(const std::string& family, const std::string& option
   cl_program prog = build(family, options);
   std::lock_guard<std::mutex> lock(mu_);
   programs_[id] = prog;
+  program_ids_[prog] = {family, options};
   return prog;
 }
 
 void Runtime::prebuild(const std::vector<std::pair<std::string, std::string>>& programs) {
   if (programs.empty()) return;
+  if (helper_wanted_) {
+    if (helper_ && !helper_->running()) collect_helper();
+    if (!helper_) helper_ = std::make_unique<BuildHelper>(helper_exe_, dev_.index);
+    helper_->send_programs(programs);
+  }
   unsigned n = std::max(1u, std::min<unsigned>(std::thread::hardware_concurrency(), static_cast<unsigned>(programs.size())));
   std::atomic<size_t> next{0};
   std::vector<std::exception_ptr> errors(n);
@@ -286,6 +305,66 @@ cl_kernel Runtime::create_kernel(const std::string& family, const std::string& k
   cl_kernel k = clCreateKernel(prog, kernel.c_str(), &err);
   if (err != CL_SUCCESS) throw_cl_error(err, "clCreateKernel '" + kernel + "' from kernels/" + family + ".cl");
   return k;
+}
+
+void Runtime::note_launch(cl_kernel k, cl_uint dims, const size_t* global, const size_t* local,
+                          std::vector<HelperArg> args) {
+  if (!helper_running()) return;
+  cl_program prog = nullptr;
+  if (clGetKernelInfo(k, CL_KERNEL_PROGRAM, sizeof prog, &prog, nullptr) != CL_SUCCESS) return;
+  HelperLaunch l;
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    auto it = program_ids_.find(prog);
+    if (it == program_ids_.end()) return;
+    l.family = it->second.first;
+    l.options = it->second.second;
+  }
+  size_t namelen = 0;
+  clGetKernelInfo(k, CL_KERNEL_FUNCTION_NAME, 0, nullptr, &namelen);
+  l.kernel.assign(namelen, '\0');
+  clGetKernelInfo(k, CL_KERNEL_FUNCTION_NAME, namelen, l.kernel.data(), nullptr);
+  while (!l.kernel.empty() && l.kernel.back() == '\0') l.kernel.pop_back();
+  l.dims = dims;
+  for (cl_uint d = 0; d < dims; ++d) l.global[d] = global[d], l.local[d] = local ? local[d] : 0;
+  // PoCL compiles one variant per program, kernel and work-group size (the
+  // global size matters only where the driver picks the work-group size).
+  std::string key = l.family + '\n' + l.options + '\n' + l.kernel + '\n' + std::to_string(dims);
+  for (int d = 0; d < 3; ++d) key += ' ' + std::to_string(l.local[d]);
+  if (!local || !local[0])
+    for (int d = 0; d < 3; ++d) key += ' ' + std::to_string(l.global[d]);
+  if (!noted_keys_.insert(key).second) return;
+  l.args = std::move(args);
+  noted_.push_back(std::move(l));
+  // In batches while the step is being recorded, so that the helper starts
+  // compiling before this process starts running.
+  if (noted_.size() >= 16) send_noted_launches();
+}
+
+void Runtime::send_noted_launches() {
+  if (helper_running() && !noted_.empty()) helper_->send_launches(noted_);
+  noted_.clear();
+}
+
+void Runtime::release_helper() {
+  if (helper_) helper_->request_stop();
+}
+
+void Runtime::collect_helper() {
+  if (!helper_) return;
+  helper_->stop();
+  const auto& r = helper_->report();
+  helper_done_.started = helper_done_.started || r.started;
+  helper_done_.programs += r.programs;
+  helper_done_.kernels += r.kernels;
+  helper_done_.errors += r.errors;
+  if (helper_done_.first_error.empty()) helper_done_.first_error = r.first_error;
+  helper_.reset();
+}
+
+BuildHelperReport Runtime::helper_report() {
+  collect_helper();
+  return helper_done_;
 }
 
 ProgramCacheStats Runtime::cache_stats() const {

@@ -7,11 +7,13 @@
 #include <map>
 #include <memory>
 #include <mutex>
+#include <set>
 #include <string>
 #include <utility>
 #include <vector>
 
 #include "runtime/buffer_pool.h"
+#include "runtime/build_helper.h"
 #include "runtime/device.h"
 #include "runtime/profiler.h"
 
@@ -30,6 +32,12 @@ struct RuntimeOptions {
   bool profile = false;   // enable per-kernel profiling events
   std::string cache_dir;  // empty: $CLGRAPH_CACHE_DIR, then ~/.cache/clgraph
   DiskCache disk_cache = DiskCache::Auto;  // $CLGRAPH_DISK_CACHE=0/1 overrides Auto
+  // An executable that runs build_helper_main when its first argument is
+  // kBuildHelperFlag (the clgraph CLI). Set, and on PoCL with its kernel
+  // cache on and two or more cores, cold builds get a helper process
+  // (runtime/build_helper.h); $CLGRAPH_BUILD_HELPER=0 turns it off, =1 on
+  // whatever the driver and core count.
+  std::string build_helper;
 };
 
 struct ProgramCacheStats {
@@ -71,6 +79,22 @@ class Runtime {
   // arguments survive from record to replay.
   cl_kernel create_kernel(const std::string& family, const std::string& kernel, const std::string& options);
   ProgramCacheStats cache_stats() const;
+
+  // The build helper, if this runtime has one (RuntimeOptions::build_helper).
+  // prebuild() starts it with the programs; note_launch() collects one
+  // launch per kernel variant and hands them over in batches,
+  // send_noted_launches() the rest, and
+  // release_helper() asks it to stop once this process has compiled its
+  // own (after the first run of a step).
+  bool helper_running() const { return helper_ && helper_->running(); }
+  void note_launch(cl_kernel k, cl_uint dims, const size_t* global, const size_t* local, std::vector<HelperArg> args);
+  void send_noted_launches();
+  void release_helper();
+  // Waits for the helper to work through what it was sent (tests); false if
+  // there is none or it died.
+  bool wait_for_helper(double seconds) { return helper_ && helper_->wait_idle(seconds); }
+  // What the helpers of this runtime did, so far (waits for a stopping one).
+  BuildHelperReport helper_report();
   // The file an entry would be cached in (for tests of cache recovery).
   std::string cache_path(const std::string& family, const std::string& options) const;
 
@@ -97,6 +121,15 @@ class Runtime {
   std::map<std::string, cl_program> programs_;
   std::map<std::string, std::shared_ptr<std::mutex>> building_;
   ProgramCacheStats stats_;
+
+  bool helper_wanted_ = false;
+  std::string helper_exe_;
+  std::unique_ptr<BuildHelper> helper_;
+  BuildHelperReport helper_done_;  // helpers already stopped
+  std::map<cl_program, std::pair<std::string, std::string>> program_ids_;
+  std::vector<HelperLaunch> noted_;
+  std::set<std::string> noted_keys_;
+  void collect_helper();
 };
 
 }  // namespace clg

@@ -29,8 +29,8 @@ struct Result {
   std::string out;
 };
 
-Result run(const std::string& args) {
-  std::string cmd = binary() + " " + args + " 2>&1";
+Result run_cmd(const std::string& command) {
+  std::string cmd = command + " 2>&1";
   FILE* p = popen(cmd.c_str(), "r");
   if (!p) return {-1, ""};
   std::string out;
@@ -40,6 +40,10 @@ Result run(const std::string& args) {
   int status = pclose(p);
   return {WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status), out};
 }
+
+Result run(const std::string& args) { return run_cmd(binary() + " " + args); }
+
+Result run_env(const std::string& env, const std::string& args) { return run_cmd("env " + env + " " + binary() + " " + args); }
 
 TEST(Cli, EverySubcommandHasHelp) {
   if (!std::filesystem::exists(binary())) GTEST_SKIP() << binary() << " is not built";
@@ -100,6 +104,33 @@ TEST(Cli, TrainJsonReportsFallingLoss) {
   auto j = nlohmann::json::parse(r.out);
   EXPECT_EQ(j["losses"].size(), 60u);
   EXPECT_LT(j["final_loss"].get<double>(), j["first_loss"].get<double>() / 3);
+}
+
+// A cold start with a build helper process: it builds and compiles beside
+// the trainer, the results are the trainer's own (the helper's computations
+// are never read), and it reports what it did.
+TEST(Cli, BuildHelperCompilesBesideAColdStart) {
+  if (!std::filesystem::exists(binary())) GTEST_SKIP() << binary() << " is not built";
+  auto dir = std::filesystem::temp_directory_path() / ("clg-helper-" + std::to_string(getpid()));
+  std::filesystem::remove_all(dir);
+  std::filesystem::create_directories(dir / "tmp");
+  std::string cold = "POCL_CACHE_DIR=" + (dir / "pocl").string() + " CLGRAPH_CACHE_DIR=" + (dir / "clg").string() +
+                     " TMPDIR=" + (dir / "tmp").string();
+  auto with = run_env(cold + " CLGRAPH_BUILD_HELPER=1", "train --demo --steps 5 --json");
+  ASSERT_EQ(with.code, 0) << with.out;
+  auto jw = nlohmann::json::parse(with.out);
+  ASSERT_TRUE(jw["build_helper"].is_object()) << with.out;
+  EXPECT_GT(jw["build_helper"]["programs"].get<long>(), 0) << with.out;
+  EXPECT_GT(jw["build_helper"]["kernel_launches"].get<long>(), 0) << with.out;
+  EXPECT_EQ(jw["build_helper"]["errors"].get<long>(), 0) << jw["build_helper"]["first_error"];
+  auto without = run_env(cold + " CLGRAPH_BUILD_HELPER=0", "train --demo --steps 5 --json");
+  ASSERT_EQ(without.code, 0) << without.out;
+  auto jo = nlohmann::json::parse(without.out);
+  EXPECT_TRUE(jo["build_helper"].is_null());
+  EXPECT_EQ(jw["losses"], jo["losses"]);
+  // The helper's work files are gone with it.
+  for (const auto& e : std::filesystem::directory_iterator(dir / "tmp")) ADD_FAILURE() << "left behind: " << e.path();
+  std::filesystem::remove_all(dir);
 }
 
 // Ctrl-C during training writes a checkpoint of the completed steps and exits.

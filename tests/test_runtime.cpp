@@ -4,7 +4,9 @@
 
 #include <cstdlib>
 #include <filesystem>
+#include <cstring>
 #include <fstream>
+#include <unistd.h>
 
 #include "runtime/cl_error.h"
 #include "runtime/device.h"
@@ -168,6 +170,96 @@ TEST(ProgramCache, ParallelPrebuild) {
   rt.prebuild({{"elementwise", "-DOP_mul"}, {"reduce", ""}, {"shape", ""}, {"optim", ""}, {"reduce", ""}});
   EXPECT_EQ(rt.cache_stats().source_builds, 4);
   fs::remove_all(dir);
+}
+
+std::string clgraph_binary() {
+  const char* dir = std::getenv("CLGRAPH_BINARY_DIR");
+  return std::string(dir ? dir : ".") + "/clgraph";
+}
+
+// Sets an environment variable for one scope.
+struct ScopedEnv {
+  std::string name;
+  std::string old;
+  bool had;
+  ScopedEnv(const char* n, const char* v) : name(n) {
+    const char* o = std::getenv(n);
+    had = o != nullptr;
+    if (o) old = o;
+    setenv(n, v, 1);
+  }
+  ~ScopedEnv() {
+    if (had)
+      setenv(name.c_str(), old.c_str(), 1);
+    else
+      unsetenv(name.c_str());
+  }
+};
+
+// The helper protocol end to end: programs and one launch (buffer, scalar
+// and local-memory arguments) reach the helper process, which builds and
+// runs them and reports back; the launch's own buffers are untouched.
+TEST(BuildHelper, BuildsAndLaunchesWhatItIsSent) {
+  if (!fs::exists(clgraph_binary())) GTEST_SKIP() << clgraph_binary() << " is not built";
+  ScopedEnv force("CLGRAPH_BUILD_HELPER", "1");
+  RuntimeOptions o;
+  o.build_helper = clgraph_binary();
+  Runtime rt(o);
+  rt.prebuild({{"elementwise", "-DOP_fill"}, {"reduce", ""}});
+  ASSERT_TRUE(rt.helper_running()) << rt.helper_report().first_error;
+  cl_kernel k = rt.create_kernel("elementwise", "fill", "-DOP_fill");
+  DeviceBuffer out = rt.alloc(37 * sizeof(float), "fill output");
+  std::vector<float> before(37, 5.0f);
+  rt.write(out->mem, 0, before.size() * sizeof(float), before.data(), "fill output");
+  const size_t global[1] = {40}, local[1] = {8};
+  std::vector<HelperArg> args(3);
+  args[0].value = {37, 0, 0, 0};
+  args[1].kind = HelperArg::Mem;
+  args[1].bytes = 37 * sizeof(float);
+  float one = 1.0f;
+  args[2].value.resize(sizeof one);
+  std::memcpy(args[2].value.data(), &one, sizeof one);
+  rt.note_launch(k, 1, global, local, args);
+  rt.note_launch(k, 1, global, local, args);  // the same variant: sent once
+  rt.send_noted_launches();
+  EXPECT_TRUE(rt.wait_for_helper(120));
+  auto r = rt.helper_report();
+  EXPECT_TRUE(r.started);
+  EXPECT_EQ(r.errors, 0) << r.first_error;
+  EXPECT_EQ(r.programs, 2);
+  EXPECT_EQ(r.kernels, 1);
+  std::vector<float> after(37);
+  rt.read(out->mem, 0, after.size() * sizeof(float), after.data(), "fill output");
+  EXPECT_EQ(after, before);
+  clReleaseKernel(k);
+}
+
+// A helper that cannot start, or dies, costs nothing but its help: no
+// signal, no hang, the reason in the report.
+TEST(BuildHelper, MissingOrDeadHelperIsHarmless) {
+  {
+    BuildHelper h("/nonexistent/clgraph-helper", 0);
+    h.send_programs({{"elementwise", "-DOP_fill"}});
+    h.stop();
+    EXPECT_EQ(h.report().programs, 0);
+    EXPECT_NE(h.report().first_error.find("could not be started"), std::string::npos) << h.report().first_error;
+  }
+  {
+    BuildHelper h("/bin/true", 0);  // exits at once, reading nothing
+    ::usleep(300000);
+    h.send_programs({{"elementwise", "-DOP_fill"}});  // to a dead process: no SIGPIPE
+    h.stop();
+    EXPECT_EQ(h.report().programs, 0);
+    EXPECT_GE(h.report().errors, 1);
+    EXPECT_NE(h.report().first_error.find("stopped reading"), std::string::npos) << h.report().first_error;
+  }
+  ScopedEnv off("CLGRAPH_BUILD_HELPER", "0");
+  RuntimeOptions o;
+  o.build_helper = clgraph_binary();
+  Runtime rt(o);
+  rt.prebuild({{"elementwise", "-DOP_fill"}});
+  EXPECT_FALSE(rt.helper_running());
+  EXPECT_FALSE(rt.helper_report().started);
 }
 
 TEST(Errors, BuildFailureReportsTheLogAndKernel) {
