@@ -7,8 +7,15 @@ with torch.nn.functional.conv2d and autograd on the same machine in the same
 run, then prints the clgraph/PyTorch time ratio per shape and pass (below 1:
 clgraph is faster).
 
+Shared machines drift by 2x and more within a minute, so a single pair of
+timings can say anything. Each shape is measured in --rounds rounds, the two
+sides back to back in each (in alternating order); a round's ratio compares
+timings taken seconds apart, and the table shows the median ratio over the
+rounds with its range (lowest-highest): a range that straddles 1 says the
+two are not told apart on this machine today.
+
 usage: /usr/bin/python3 bench/conv_vs_torch.py [--clgraph build/clgraph]
-           [--repeat R] [--threads 2] [--batch 4] [--json out.json]
+           [--repeat R] [--rounds N] [--threads 2] [--batch 4] [--json out.json]
 """
 import argparse
 import json
@@ -70,12 +77,15 @@ def time_torch(torch, F, n, c, k, h, w, ks, s, p, repeat):
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--clgraph", default="build/clgraph", help="the clgraph executable")
-    ap.add_argument("--repeat", type=int, default=10)
+    ap.add_argument("--repeat", type=int, default=10, help="timed runs per pass (median)")
+    ap.add_argument("--rounds", type=int, default=3, help="rounds of both sides per shape (median ratio, range)")
     ap.add_argument("--threads", type=int, default=2, help="torch.set_num_threads")
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--only", default="", help="run the shapes whose name contains this")
     ap.add_argument("--json", default="", help="also write the results here")
     a = ap.parse_args()
+    if a.rounds < 1 or a.repeat < 1:
+        sys.exit("--rounds and --repeat must be at least 1")
     try:
         import torch
         import torch.nn.functional as F
@@ -89,8 +99,10 @@ def main():
             F.conv2d(torch.rand(a.batch, 64, 128, 160), torch.rand(64, 64, 3, 3), padding=1)
 
     results = []
-    hdr = "%-20s %-11s %9s %9s %7s %9s %7s" % ("shape", "pass", "clg ms", "torch ms", "ratio", "clg GF/s", "% peak")
-    print("torch %s, %d threads; ratio = clgraph time / PyTorch time" % (torch.__version__, a.threads))
+    hdr = "%-20s %-11s %9s %9s %7s %11s %9s %7s" % ("shape", "pass", "clg ms", "torch ms", "ratio", "range",
+                                                   "clg GF/s", "% peak")
+    print("torch %s, %d threads; ratio = clgraph time / PyTorch time, median of %d rounds (range: lowest-highest)" %
+          (torch.__version__, a.threads, a.rounds))
     print(hdr)
     print("-" * len(hdr))
     for name, c, k, h, w, ks, s, p in SHAPES:
@@ -98,24 +110,47 @@ def main():
             continue
         cmd = [a.clgraph, "bench", "conv", "--json", "--n", str(a.batch), "--c", str(c), "--k", str(k), "--h", str(h),
                "--w", str(w), "--kernel", str(ks), "--stride", str(s), "--padding", str(p), "--repeat", str(a.repeat)]
-        r = subprocess.run(cmd, capture_output=True, text=True)
-        if r.returncode != 0:
-            sys.exit("%s failed (%d):\n%s%s" % (" ".join(cmd), r.returncode, r.stdout, r.stderr))
-        clg = json.loads(r.stdout)
-        tt = time_torch(torch, F, a.batch, c, k, h, w, ks, s, p, a.repeat)
-        row = {"shape": name, "command": " ".join(cmd), "clgraph": clg, "torch_seconds": tt}
-        results.append(row)
+
+        def run_clgraph():
+            r = subprocess.run(cmd, capture_output=True, text=True)
+            if r.returncode != 0:
+                sys.exit("%s failed (%d):\n%s%s" % (" ".join(cmd), r.returncode, r.stdout, r.stderr))
+            return json.loads(r.stdout)
+
+        rounds = []
+        for i in range(a.rounds):
+            if i % 2 == 0:
+                clg = run_clgraph()
+                tt = time_torch(torch, F, a.batch, c, k, h, w, ks, s, p, a.repeat)
+            else:
+                tt = time_torch(torch, F, a.batch, c, k, h, w, ks, s, p, a.repeat)
+                clg = run_clgraph()
+            rounds.append({"clgraph": clg, "torch_seconds": tt})
+        row = {"shape": name, "command": " ".join(cmd), "rounds": rounds, "passes": {}}
         for ps in PASSES:
-            cs = clg["passes"][ps]["seconds"]
-            print("%-20s %-11s %9.3f %9.3f %7.2f %9.1f %6.1f%%" % (name, ps, cs * 1e3, tt[ps] * 1e3, cs / tt[ps],
-                                                                   clg["passes"][ps]["gflops"],
-                                                                   100 * clg["passes"][ps]["share_of_peak"]))
+            cs = [r["clgraph"]["passes"][ps]["seconds"] for r in rounds]
+            ts = [r["torch_seconds"][ps] for r in rounds]
+            ratios = [x / y for x, y in zip(cs, ts)]
+            mid = sorted(range(len(cs)), key=lambda i: cs[i])[len(cs) // 2]
+            best = rounds[mid]["clgraph"]["passes"][ps]
+            row["passes"][ps] = {"clgraph_seconds": median(cs), "torch_seconds": median(ts), "ratio": median(ratios),
+                                 "ratio_low": min(ratios), "ratio_high": max(ratios)}
+            print("%-20s %-11s %9.3f %9.3f %7.2f %5.2f-%-5.2f %9.1f %6.1f%%" %
+                  (name, ps, median(cs) * 1e3, median(ts) * 1e3, median(ratios), min(ratios), max(ratios),
+                   best["gflops"], 100 * best["share_of_peak"]))
+        results.append(row)
         sys.stdout.flush()
     if results:
-        tot_c = sum(r["clgraph"]["passes"][ps]["seconds"] for r in results for ps in PASSES)
-        tot_t = sum(r["torch_seconds"][ps] for r in results for ps in PASSES)
-        print("total: clgraph %.1f ms, PyTorch %.1f ms, ratio %.2f; peak measured by clgraph %.0f GFLOP/s" %
-              (tot_c * 1e3, tot_t * 1e3, tot_c / tot_t, results[0]["clgraph"]["peak_gflops"]))
+        # Per round, the sum over shapes and passes: the ratio of the whole
+        # encoder's convolutions, with its spread.
+        tot = [(sum(r["rounds"][i]["clgraph"]["passes"][ps]["seconds"] for r in results for ps in PASSES),
+                sum(r["rounds"][i]["torch_seconds"][ps] for r in results for ps in PASSES)) for i in range(a.rounds)]
+        ratios = [x / y for x, y in tot]
+        peaks = [r["rounds"][i]["clgraph"]["peak_gflops"] for r in results for i in range(a.rounds)]
+        print("total: clgraph %.1f ms, PyTorch %.1f ms (medians over rounds), ratio %.2f (range %.2f-%.2f); "
+              "peak measured by clgraph %.0f-%.0f GFLOP/s" %
+              (median([x for x, _ in tot]) * 1e3, median([y for _, y in tot]) * 1e3, median(ratios), min(ratios),
+               max(ratios), min(peaks), max(peaks)))
     if a.json:
         with open(a.json, "w") as f:
             json.dump(results, f, indent=2)
