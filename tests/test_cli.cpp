@@ -116,6 +116,12 @@ TEST(Cli, BuildHelperCompilesBesideAColdStart) {
   std::filesystem::create_directories(dir / "tmp");
   std::string cold = "POCL_CACHE_DIR=" + (dir / "pocl").string() + " CLGRAPH_CACHE_DIR=" + (dir / "clg").string() +
                      " TMPDIR=" + (dir / "tmp").string();
+#ifdef __SANITIZE_ADDRESS__
+  // PoCL's kernel compiler (LLVM 15) leaks each time it compiles, and these
+  // two runs compile on purpose (an empty PoCL cache): leak checks off for
+  // them only (scripts/run_tests.sh).
+  cold += " ASAN_OPTIONS=detect_leaks=0";
+#endif
   auto with = run_env(cold + " CLGRAPH_BUILD_HELPER=1", "train --demo --steps 5 --json");
   ASSERT_EQ(with.code, 0) << with.out;
   auto jw = nlohmann::json::parse(with.out);
