@@ -1,8 +1,9 @@
 // Elementwise maths. Each op is one expression stamped into a contiguous
-// kernel and a broadcasting kernel by the macros below. The host builds one
-// small program per op (-DOP_<name>): a single program with every op took
-// PoCL over 15 s to build, while per-op programs build in a fraction of a
-// second each and in parallel.
+// kernel and a broadcasting kernel by the macros below, all in one program:
+// on PoCL (which generates a kernel's code at its first launch) it builds in
+// 0.35 s and loads from PoCL's cache in 0.05 s, against 3.7 s and 0.76 s for
+// 18 one-op programs (docs/performance.md). (With a binary export, as our
+// disk cache does, PoCL generates every kernel at once: 15 s.)
 
 #define DEFINE_UNARY(name, expr)                                                              \
   __kernel void unary_##name(const int n, __global const real* restrict X_,                  \
@@ -14,72 +15,28 @@
     }                                                                                         \
   }
 // Unary: x is the input, p0 and p1 are scalar parameters.
-#ifdef OP_neg
 DEFINE_UNARY(neg, -x)
-#endif
-#ifdef OP_exp
 DEFINE_UNARY(exp, exp(x))
-#endif
-#ifdef OP_log
 DEFINE_UNARY(log, log(x))
-#endif
-#ifdef OP_abs
 DEFINE_UNARY(abs, fabs(x))
-#endif
-#ifdef OP_sqrt
 DEFINE_UNARY(sqrt, sqrt(x))
-#endif
-#ifdef OP_square
 DEFINE_UNARY(square, x * x)
-#endif
-#ifdef OP_sign
 DEFINE_UNARY(sign, (x > (real)0) ? (real)1 : ((x < (real)0) ? (real)-1 : (real)0))
-#endif
-#ifdef OP_heaviside
 DEFINE_UNARY(heaviside, (x > (real)0) ? (real)1 : ((x < (real)0) ? (real)0 : (real)0.5))
-#endif
-#ifdef OP_clamp
 DEFINE_UNARY(clamp, fmin(fmax(x, p0), p1))
-#endif
-#ifdef OP_add_scalar
 DEFINE_UNARY(add_scalar, x + p0)
-#endif
-#ifdef OP_mul_scalar
 DEFINE_UNARY(mul_scalar, x * p0)
-#endif
-#ifdef OP_rsub_scalar
 DEFINE_UNARY(rsub_scalar, p0 - x)
-#endif
-#ifdef OP_reciprocal
 DEFINE_UNARY(reciprocal, (real)1 / x)
-#endif
-#ifdef OP_pown_scalar
 DEFINE_UNARY(pown_scalar, pown(x, (int)p0))
-#endif
-#ifdef OP_pow_scalar
 DEFINE_UNARY(pow_scalar, pow(x, p0))
-#endif
-#ifdef OP_relu
 DEFINE_UNARY(relu, x > (real)0 ? x : (real)0)
-#endif
-#ifdef OP_sigmoid
 DEFINE_UNARY(sigmoid, (real)1 / ((real)1 + exp(-x)))
-#endif
-#ifdef OP_tanh
 DEFINE_UNARY(tanh, tanh(x))
-#endif
-#ifdef OP_elu
 DEFINE_UNARY(elu, x > (real)0 ? x : p0 * (exp(x) - (real)1))
-#endif
-#ifdef OP_softplus
 DEFINE_UNARY(softplus, x > (real)20 ? x : log1p(exp(x)))
-#endif
-#ifdef OP_copy
 DEFINE_UNARY(copy, x)
-#endif
-#ifdef OP_detach
 DEFINE_UNARY(detach, x)
-#endif
 
 // Decomposes a flat output index over up to 8 dimensions and returns the
 // offsets into two broadcast operands (stride 0 along stretched axes).
@@ -123,67 +80,27 @@ inline void broadcast_offsets(int i, const int rank, const int8 dims, const int8
   }
 // Binary: a and b are the operands (for the *_grad ops, a is the forward
 // input or output and b the incoming gradient).
-#ifdef OP_add
 DEFINE_BINARY(add, a + b)
-#endif
-#ifdef OP_sub
 DEFINE_BINARY(sub, a - b)
-#endif
-#ifdef OP_mul
 DEFINE_BINARY(mul, a * b)
-#endif
-#ifdef OP_div
 DEFINE_BINARY(div, a / b)
-#endif
-#ifdef OP_maximum
 DEFINE_BINARY(maximum, (isnan(a) || a > b) ? a : b)
-#endif
-#ifdef OP_minimum
 DEFINE_BINARY(minimum, (isnan(a) || a < b) ? a : b)
-#endif
-#ifdef OP_equal
 DEFINE_BINARY(equal, (a == b) ? (real)1 : (real)0)
-#endif
-#ifdef OP_relu_grad
 DEFINE_BINARY(relu_grad, a > (real)0 ? b : (real)0)
-#endif
-#ifdef OP_clamp_grad
 DEFINE_BINARY(clamp_grad, (a >= p0 && a <= p1) ? b : (real)0)
-#endif
-#ifdef OP_abs_grad
 DEFINE_BINARY(abs_grad, (a > (real)0) ? b : ((a < (real)0) ? -b : (real)0))
-#endif
-#ifdef OP_sqrt_grad
 DEFINE_BINARY(sqrt_grad, (real)0.5 * b / a)
-#endif
-#ifdef OP_square_grad
 DEFINE_BINARY(square_grad, (real)2 * a * b)
-#endif
-#ifdef OP_reciprocal_grad
 DEFINE_BINARY(reciprocal_grad, -b * a * a)
-#endif
-#ifdef OP_pown_grad
 DEFINE_BINARY(pown_grad, p0 * pown(a, (int)p0 - 1) * b)
-#endif
-#ifdef OP_pow_grad
 DEFINE_BINARY(pow_grad, p0 * pow(a, p0 - (real)1) * b)
-#endif
-#ifdef OP_sigmoid_grad
 DEFINE_BINARY(sigmoid_grad, b * a * ((real)1 - a))
-#endif
-#ifdef OP_tanh_grad
 DEFINE_BINARY(tanh_grad, b * ((real)1 - a * a))
-#endif
-#ifdef OP_elu_grad
 DEFINE_BINARY(elu_grad, a > (real)0 ? b : b * p0 * exp(a))
-#endif
-#ifdef OP_softplus_grad
 DEFINE_BINARY(softplus_grad, a > (real)20 ? b : b / ((real)1 + exp(-a)))
-#endif
 
-#ifdef OP_fill
 __kernel void fill(const int n, __global real* restrict Y_, const real value) {
   const int i = get_global_id(0);
   if (i < n) Y_[i] = value;
 }
-#endif

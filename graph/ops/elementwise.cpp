@@ -32,11 +32,7 @@ std::vector<KernelArg> params(const EmitContext& c, DType t) {
   return {KernelArg::real(c.attrs().f("p0", 0.0), t), KernelArg::real(c.attrs().f("p1", 0.0), t)};
 }
 
-// One small program per op (see kernels/elementwise.cl).
-std::string op_options(const EmitContext& c, DType t, const char* op) {
-  std::string o = c.dtype_options(t);
-  return (o.empty() ? "" : o + " ") + "-DOP_" + op;
-}
+// Every op is in one program per precision (see kernels/elementwise.cl).
 
 using GradFn = std::function<std::vector<Tensor>(GradContext&)>;
 
@@ -51,7 +47,7 @@ class UnaryOp : public OpDef {
   }
   void emit(EmitContext& c) const override {
     DType t = c.in(0).dtype;
-    cl_kernel k = c.kernel("elementwise", std::string("unary_") + name_, op_options(c, t, name_));
+    cl_kernel k = c.kernel("elementwise", std::string("unary_") + name_, c.dtype_options(t));
     int64_t n = numel(c.out().shape);
     std::vector<KernelArg> args = {KernelArg::i32(n), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.out_buf())};
     for (auto& p : params(c, t)) args.push_back(p);
@@ -97,9 +93,9 @@ class BinaryOp : public OpDef {
     std::vector<KernelArg> args = {KernelArg::i32(n)};
     cl_kernel k = nullptr;
     if (same) {
-      k = c.kernel("elementwise", std::string("binary_") + name_, op_options(c, t, name_));
+      k = c.kernel("elementwise", std::string("binary_") + name_, c.dtype_options(t));
     } else {
-      k = c.kernel("elementwise", std::string("bcast_") + name_, op_options(c, t, name_));
+      k = c.kernel("elementwise", std::string("bcast_") + name_, c.dtype_options(t));
       cl_int dims[8] = {1, 1, 1, 1, 1, 1, 1, 1}, sa[8] = {0}, sb[8] = {0};
       int r = static_cast<int>(out.size());
       auto strides = [&](const Shape& s, cl_int* st) {
@@ -149,7 +145,7 @@ class FillOp : public OpDef {
   }
   void emit(EmitContext& c) const override {
     DType t = c.out().dtype;
-    cl_kernel k = c.kernel("elementwise", "fill", op_options(c, t, "fill"));
+    cl_kernel k = c.kernel("elementwise", "fill", c.dtype_options(t));
     int64_t n = numel(c.out().shape);
     c.launch(k, {static_cast<size_t>(n)}, {group_for(c, k)},
              {KernelArg::i32(n), KernelArg::buffer(c.out_buf()), KernelArg::real(c.attrs().f("value"), t)});
