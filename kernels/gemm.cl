@@ -17,9 +17,12 @@
 // re-read row M-1 and their results are dropped at the store, which keeps the
 // K loop branch-free for M not a multiple of TM.
 //
-// GEMM_K and GEMM_AK are build-time constants: the constant trip count and
-// stride let the compiler use one induction variable and constant offsets in
-// the K loop (about 10% on PoCL), at the cost of one program per (K, ak).
+// GEMM_K and GEMM_AK can be build-time constants: the constant trip count
+// and stride let the compiler use one induction variable and constant
+// offsets in the K loop (about 10% on PoCL), at the cost of one program per
+// (K, ak). The host sets them only for products large enough for that to
+// pay (graph/ops/matmul.cpp); without them K and ak are arguments, and every
+// small product shares one program.
 
 #ifndef TM
 #define TM 6
@@ -29,11 +32,6 @@
 
 #if defined(GEMM_K) != defined(GEMM_AK)
 #error "GEMM_K and GEMM_AK are set together"
-#endif
-#ifndef GEMM_K
-// Without them (a build check of every kernel family) the program is still valid.
-#define GEMM_K 1
-#define GEMM_AK 1
 #endif
 
 #if TM < 1 || TM > 14
@@ -71,9 +69,15 @@ __kernel void gemm_pack_b(const int N, const int K, __global const real* restric
 // b_batch its per-batch stride (0 for a B shared by the batch).
 __kernel void gemm_tile(const int M, const int N, __global const real* restrict A, const int apanel, const int am,
                         const long a_batch, __global const real* restrict Bp, const long b_batch,
-                        __global real* restrict C, const int ldc, const long c_batch) {
+                        __global real* restrict C, const int ldc, const long c_batch, const int K_arg,
+                        const int ak_arg) {
+#ifdef GEMM_K
   const int K = GEMM_K;
   const int ak = GEMM_AK;
+#else
+  const int K = K_arg;
+  const int ak = ak_arg;
+#endif
   const int mb = get_global_id(0);
   const int nb = get_global_id(1);
   const int z = get_global_id(2);
@@ -88,7 +92,10 @@ __kernel void gemm_tile(const int M, const int N, __global const real* restrict 
   real16 acc[TM][2];
 #pragma unroll
   for (int i = 0; i < TM; ++i) acc[i][0] = acc[i][1] = (real16)(0);
+#ifdef GEMM_K
+  // (With K an argument LLVM declines the request and PoCL prints a warning.)
 #pragma unroll 2
+#endif
   for (int k = 0; k < K; ++k) {
     const real16 b0 = vload16(0, B + k * TN);
     const real16 b1 = vload16(1, B + k * TN);

@@ -86,6 +86,14 @@ TEST(Matmul, OwnKernelAwkwardShapes) {
   for (int64_t k : kAwkward) expect_matches_reference({0, 0, 33, 65, k, false, false}, "own", DType::F32);
 }
 
+// Products of 8 MFLOP and more get K baked into their program; the small
+// ones above share one program with K as an argument.
+TEST(Matmul, OwnKernelWithBakedK) {
+  expect_matches_reference({0, 0, 131, 97, 333, false, false}, "own", DType::F32);
+  expect_matches_reference({0, 0, 131, 97, 333, true, true}, "own", DType::F32);
+  expect_matches_reference({3, 0, 61, 97, 231, false, false}, "own", DType::F64);
+}
+
 TEST(Matmul, OwnKernelTransposes) {
   for (bool ta : {false, true})
     for (bool tb : {false, true}) {

@@ -28,6 +28,8 @@ namespace {
 constexpr int64_t kTileM = 6;
 constexpr int64_t kTileN = 32;
 constexpr int64_t kPackRows = 64;  // kernels/gemm.cl PACK_ROWS
+// Products of at least this many FLOPs get K baked into their program.
+constexpr double kSpecializeMinFlops = 8e6;
 
 // -1: not set by set_gemm_backend, read $CLGRAPH_GEMM.
 std::atomic<int> g_backend{-1};
@@ -120,8 +122,11 @@ OwnPlan own_plan(const Runtime& rt, const GemmDims& d, cl_mem a, cl_mem b, cl_me
   const int64_t zb = d.b_batched ? d.batch : 1;
   const int64_t packed_batch = d.b_batched ? npanels * kTileN * d.k : 0;
   p.packed_bytes = static_cast<size_t>(zb * npanels * kTileN * d.k) * dtype_size(d.dtype);
-  p.options = rt.dtype_options(d.dtype == DType::F64) + " -DGEMM_K=" + std::to_string(d.k) +
-              " -DGEMM_AK=" + std::to_string(ak);
+  // K and ak baked in (about 10%) only where that is worth one more program
+  // build and code generation (0.4 s on PoCL).
+  p.options = rt.dtype_options(d.dtype == DType::F64);
+  if (2.0 * static_cast<double>(d.batch * d.m * d.n * d.k) >= kSpecializeMinFlops)
+    p.options += " -DGEMM_K=" + std::to_string(d.k) + " -DGEMM_AK=" + std::to_string(ak);
   auto sz = [](int64_t v) { return static_cast<size_t>(v); };
   std::vector<size_t> local;
   if (rt.device().is_cpu) local = {1, 1, 1};
@@ -138,7 +143,8 @@ OwnPlan own_plan(const Runtime& rt, const GemmDims& d, cl_mem a, cl_mem b, cl_me
                      local,
                      {KernelArg::i32(d.m), KernelArg::i32(d.n), KernelArg::buffer(a), KernelArg::i32(kTileM * am),
                       KernelArg::i32(am), i64(d.a_batched ? d.m * d.k : 0), KernelArg::buffer(packed),
-                      i64(packed_batch), KernelArg::buffer(c), KernelArg::i32(d.n), i64(d.m * d.n)}});
+                      i64(packed_batch), KernelArg::buffer(c), KernelArg::i32(d.n), i64(d.m * d.n),
+                      KernelArg::i32(d.k), KernelArg::i32(ak)}});
   return p;
 }
 
