@@ -96,6 +96,7 @@ Executable::Executable(Runtime& rt, const Graph& g, StateStore& store, const Com
 }
 
 Executable::~Executable() {
+  if (recorded_ && !ran_) rt_.step_ran();  // a step that will never run needs no help
   clFinish(rt_.queue());
   for (auto& l : launches_)
     if (l.kernel) clReleaseKernel(l.kernel);
@@ -207,7 +208,8 @@ void Executable::record() {
       if (launches_[i].bytes < 0) launches_[i].bytes = b / static_cast<double>(count);
     }
   }
-  rt_.send_noted_launches();
+  rt_.step_recorded();
+  recorded_ = true;
 }
 
 void Executable::run() {
@@ -242,11 +244,11 @@ void Executable::run() {
     if (ev) rt_.profiler().record(l.name, l.profile, ev, l.flops, l.bytes);
   }
   if (prof) rt_.profiler().collect();
-  // The first run compiles every kernel variant the helper has not; after
-  // it the helper has nothing left to do.
-  if (!ran_ && rt_.helper_running()) {
-    rt_.finish();
-    rt_.release_helper();
+  // The first run compiles every kernel variant of this step that the
+  // helper has not.
+  if (!ran_) {
+    if (rt_.helper_running()) rt_.finish();
+    rt_.step_ran();
   }
   ran_ = true;
 }

@@ -90,7 +90,7 @@ class Executable {
   std::vector<cl_mem> buffer_of_;       // per tensor id
   std::vector<Launch> launches_;
   double compile_seconds_ = 0;
-  bool ran_ = false;
+  bool recorded_ = false, ran_ = false;
 };
 
 }  // namespace clg

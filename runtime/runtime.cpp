@@ -346,8 +346,13 @@ void Runtime::send_noted_launches() {
   noted_.clear();
 }
 
-void Runtime::release_helper() {
-  if (helper_) helper_->request_stop();
+void Runtime::step_recorded() {
+  send_noted_launches();
+  ++steps_not_run_;
+}
+
+void Runtime::step_ran() {
+  if (--steps_not_run_ <= 0 && helper_) helper_->request_stop();
 }
 
 void Runtime::collect_helper() {

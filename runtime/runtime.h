@@ -83,13 +83,16 @@ class Runtime {
   // The build helper, if this runtime has one (RuntimeOptions::build_helper).
   // prebuild() starts it with the programs; note_launch() collects one
   // launch per kernel variant and hands them over in batches,
-  // send_noted_launches() the rest, and
-  // release_helper() asks it to stop once this process has compiled its
-  // own (after the first run of a step).
+  // send_noted_launches() the rest. A recorded step calls step_recorded(),
+  // its first run step_ran(): once every recorded step has run once, this
+  // process has compiled all it needs and the helper is asked to stop
+  // (train records its training and evaluation steps, then runs the
+  // evaluation first).
   bool helper_running() const { return helper_ && helper_->running(); }
   void note_launch(cl_kernel k, cl_uint dims, const size_t* global, const size_t* local, std::vector<HelperArg> args);
   void send_noted_launches();
-  void release_helper();
+  void step_recorded();
+  void step_ran();
   // Waits for the helper to work through what it was sent (tests); false if
   // there is none or it died.
   bool wait_for_helper(double seconds) { return helper_ && helper_->wait_idle(seconds); }
@@ -129,6 +132,7 @@ class Runtime {
   std::map<cl_program, std::pair<std::string, std::string>> program_ids_;
   std::vector<HelperLaunch> noted_;
   std::set<std::string> noted_keys_;
+  int steps_not_run_ = 0;
   void collect_helper();
 };
 
