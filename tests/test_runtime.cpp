@@ -234,6 +234,25 @@ TEST(BuildHelper, BuildsAndLaunchesWhatItIsSent) {
   clReleaseKernel(k);
 }
 
+// train records a training and an evaluation step and runs the evaluation
+// first: the helper must keep working until both have run once.
+TEST(BuildHelper, StopsOnceEveryRecordedStepHasRun) {
+  if (!fs::exists(clgraph_binary())) GTEST_SKIP() << clgraph_binary() << " is not built";
+  ScopedEnv force("CLGRAPH_BUILD_HELPER", "1");
+  RuntimeOptions o;
+  o.build_helper = clgraph_binary();
+  Runtime rt(o);
+  rt.prebuild({{"shape", ""}});
+  ASSERT_TRUE(rt.helper_running()) << rt.helper_report().first_error;
+  rt.step_recorded();
+  rt.step_recorded();
+  rt.step_ran();
+  EXPECT_TRUE(rt.helper_running());
+  rt.step_ran();
+  EXPECT_FALSE(rt.helper_running());
+  EXPECT_EQ(rt.helper_report().errors, 0) << rt.helper_report().first_error;
+}
+
 // A helper that cannot start, or dies, costs nothing but its help: no
 // signal, no hang, the reason in the report.
 TEST(BuildHelper, MissingOrDeadHelperIsHarmless) {
