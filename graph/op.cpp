@@ -112,11 +112,7 @@ void EmitContext::launch(cl_kernel k, std::vector<size_t> global, std::vector<si
   if (collect_only_) return;
   Launch l;
   l.kind = Launch::Kernel;
-  size_t namelen = 0;
-  clGetKernelInfo(k, CL_KERNEL_FUNCTION_NAME, 0, nullptr, &namelen);
-  std::string kname(namelen, '\0');
-  clGetKernelInfo(k, CL_KERNEL_FUNCTION_NAME, namelen, kname.data(), nullptr);
-  while (!kname.empty() && kname.back() == '\0') kname.pop_back();
+  const std::string kname = kernel_name(k);
   l.name = n_.label + ":" + kname;
   l.profile = n_.op + ":" + kname;
   l.kernel = k;

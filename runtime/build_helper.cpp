@@ -142,7 +142,6 @@ class Channel {
   }
   // Between items: has the parent closed its end?
   bool stop_requested() {
-    std::string ignored;
     if (!eof_) {
       pollfd p{fd_, POLLIN, 0};
       if (poll(&p, 1, 0) > 0) {

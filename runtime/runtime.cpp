@@ -69,6 +69,15 @@ bool build_helper_wanted(const RuntimeOptions& opts, const DeviceInfo& dev) {
 
 }  // namespace
 
+std::string kernel_name(cl_kernel k) {
+  size_t len = 0;
+  clGetKernelInfo(k, CL_KERNEL_FUNCTION_NAME, 0, nullptr, &len);
+  std::string name(len, '\0');
+  clGetKernelInfo(k, CL_KERNEL_FUNCTION_NAME, len, name.data(), nullptr);
+  while (!name.empty() && name.back() == '\0') name.pop_back();
+  return name;
+}
+
 Runtime::Runtime(const RuntimeOptions& opts)
     : dev_(select_device(opts.device)), profile_(opts.profile) {
   cache_dir_ = opts.cache_dir.empty() ? default_cache_dir() : opts.cache_dir;
@@ -320,11 +329,7 @@ void Runtime::note_launch(cl_kernel k, cl_uint dims, const size_t* global, const
     l.family = it->second.first;
     l.options = it->second.second;
   }
-  size_t namelen = 0;
-  clGetKernelInfo(k, CL_KERNEL_FUNCTION_NAME, 0, nullptr, &namelen);
-  l.kernel.assign(namelen, '\0');
-  clGetKernelInfo(k, CL_KERNEL_FUNCTION_NAME, namelen, l.kernel.data(), nullptr);
-  while (!l.kernel.empty() && l.kernel.back() == '\0') l.kernel.pop_back();
+  l.kernel = kernel_name(k);
   l.dims = dims;
   for (cl_uint d = 0; d < dims; ++d) l.global[d] = global[d], l.local[d] = local ? local[d] : 0;
   // PoCL compiles one variant per program, kernel and work-group size (the

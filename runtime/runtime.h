@@ -48,6 +48,9 @@ struct ProgramCacheStats {
   double build_seconds = 0;   // wall time spent in clBuildProgram
 };
 
+// The function name of a kernel object.
+std::string kernel_name(cl_kernel k);
+
 class Runtime {
  public:
   explicit Runtime(const RuntimeOptions& opts = {});
