@@ -6,6 +6,7 @@
 #include <filesystem>
 #include <cstring>
 #include <fstream>
+#include <memory>
 #include <unistd.h>
 
 #include "runtime/cl_error.h"
@@ -196,15 +197,24 @@ struct ScopedEnv {
   }
 };
 
+// A runtime with the build helper forced on, whatever the driver and cores.
+class ForcedHelper : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    if (!fs::exists(clgraph_binary())) GTEST_SKIP() << clgraph_binary() << " is not built";
+    RuntimeOptions o;
+    o.build_helper = clgraph_binary();
+    rt_ = std::make_unique<Runtime>(o);
+  }
+  ScopedEnv force_{"CLGRAPH_BUILD_HELPER", "1"};
+  std::unique_ptr<Runtime> rt_;
+};
+
 // The helper protocol end to end: programs and one launch (buffer, scalar
 // and local-memory arguments) reach the helper process, which builds and
 // runs them and reports back; the launch's own buffers are untouched.
-TEST(BuildHelper, BuildsAndLaunchesWhatItIsSent) {
-  if (!fs::exists(clgraph_binary())) GTEST_SKIP() << clgraph_binary() << " is not built";
-  ScopedEnv force("CLGRAPH_BUILD_HELPER", "1");
-  RuntimeOptions o;
-  o.build_helper = clgraph_binary();
-  Runtime rt(o);
+TEST_F(ForcedHelper, BuildsAndLaunchesWhatItIsSent) {
+  Runtime& rt = *rt_;
   rt.prebuild({{"elementwise", "-DOP_fill"}, {"reduce", ""}});
   ASSERT_TRUE(rt.helper_running()) << rt.helper_report().first_error;
   cl_kernel k = rt.create_kernel("elementwise", "fill", "-DOP_fill");
@@ -236,12 +246,8 @@ TEST(BuildHelper, BuildsAndLaunchesWhatItIsSent) {
 
 // train records a training and an evaluation step and runs the evaluation
 // first: the helper must keep working until both have run once.
-TEST(BuildHelper, StopsOnceEveryRecordedStepHasRun) {
-  if (!fs::exists(clgraph_binary())) GTEST_SKIP() << clgraph_binary() << " is not built";
-  ScopedEnv force("CLGRAPH_BUILD_HELPER", "1");
-  RuntimeOptions o;
-  o.build_helper = clgraph_binary();
-  Runtime rt(o);
+TEST_F(ForcedHelper, StopsOnceEveryRecordedStepHasRun) {
+  Runtime& rt = *rt_;
   rt.prebuild({{"shape", ""}});
   ASSERT_TRUE(rt.helper_running()) << rt.helper_report().first_error;
   rt.step_recorded();
