@@ -9,6 +9,14 @@
 // vector load, no bounds checks and no stride. Columns ox >= Wout of the
 // flattened grid are computed and dropped (a 2p/(W+2p) overhead).
 
+// A program built for one kernel variant (the -D constants below) holds
+// that kernel alone: the shared kernels come from the base program, and
+// compiling them into each of the ~30 variants of a training graph cost
+// a clang and LLVM pass over them per variant on a cold start.
+#if defined(KB) || defined(FKV) || defined(TKV) || defined(WKB)
+#define CONV_VARIANT
+#endif
+
 // Where tap (ky, kx) of output j = 0 reads in the gathered phase planes of
 // one channel: phase plane (ky%S, kx%S) of the phx kept per row, shifted by
 // (ky/S, kx/S). (Constant when its arguments are build constants.)
@@ -16,6 +24,7 @@ inline int tap_offset(const int ky, const int kx, const int S, const int phx, co
   return ((ky % S) * phx + kx % S) * plane + (ky / S) * Wq + kx / S;
 }
 
+#ifndef CONV_VARIANT
 // ---------------------------------------------------------------------------
 // Gather: dst[n][c][py*phx+px][r] for r < plane, r = u*Wq + v, takes the
 // virtual padded image at (Y, X) = (u*S+py, v*S+px). The virtual image is the
@@ -159,6 +168,8 @@ __kernel void conv_repack(const int nkb, const int Kout, const int Cin, const in
     }
   }
 }
+
+#endif  // CONV_VARIANT
 
 // ---------------------------------------------------------------------------
 // Forward: one work-item computes KB output channels x PX*16 flattened output
@@ -415,6 +426,7 @@ __kernel void conv_wgrad(const int C, const int K, const int T, const int KW_, c
 }
 #endif
 
+#ifndef CONV_VARIANT
 // Input gradient of a strided conv: dx[nc][y][x] = phase (y%S, x%S) plane
 // nc at (y/S, x/S), or zero for the phases no tap reaches (bit a*S+b of
 // present clear: a kernel smaller than the stride), which are neither
@@ -451,6 +463,7 @@ __kernel void conv_merge_phases(const int planes, const int S, const int h, cons
     }
   }
 }
+#endif  // CONV_VARIANT
 
 // Weight gradient with output channels in the vector lanes. dyt is the
 // output gradient channels-last on the Wq-wide flattened grid,
@@ -550,6 +563,7 @@ __kernel void conv_wgrad_t(const int C, const int K, const int Kpad, const int K
 #undef SUB
 #endif
 
+#ifndef CONV_VARIANT
 // Transposes the 16 x 16 block r in registers: four perfect-shuffle passes
 // (each interleaving rows i and i+8) rotate the 8-bit element address by
 // one bit each, and four rotations swap row and column.
@@ -648,3 +662,4 @@ __kernel void reflect_pad2d_bwd(const int H, const int W, const int pad, __globa
     }
   dx[((size_t)q * H + y) * W + x] = s;
 }
+#endif  // CONV_VARIANT
