@@ -1,8 +1,9 @@
 // 2-D max and average pooling over NCHW planes (square window k, stride s,
 // zero padding p, floor output size). Launches are 3-D: (column, row, plane
 // n*C + c), so no work-item divides to find its pixel (integer division does
-// not vectorise on CPUs). Backward passes are gathers: each
-// input pixel visits the few windows that contain it, so no atomics.
+// not vectorise on CPUs). The average pool's backward pass is a gather (each
+// input pixel visits the few windows that contain it) and max pool's a
+// scatter within one work-item per plane: no atomics either way.
 
 // The window (POOL_K, POOL_S, POOL_P) is a build constant, and every loop
 // below runs a constant number of times with the range checks inside: the
@@ -58,28 +59,22 @@ __kernel void max_pool2d_forward(const int H, const int W, const int OH, const i
   arg[oo] = (real)bi;
 }
 
-// The window starts ws(o) = o*s - p that contain input i: o from
-// (i + p)/s downwards, TAPS_PER_AXIS candidates, each checked.
+// A scatter of each output's gradient to its argmax, one work-item per
+// plane (work-groups of one) that first zeroes its plane: within a plane the
+// outputs are taken in increasing order, so every input sums its windows in
+// that order, deterministically. (A gather per input pixel over the windows
+// covering it compared four argmaxes per pixel through vector gathers and
+// ran at 0.7 GB/s.)
 __kernel void max_pool2d_backward(const int H, const int W, const int OH, const int OW, const int k_arg, const int s_arg,
-                                  const int p_arg, __global const real* restrict g, __global const real* restrict arg,
-                                  __global real* restrict dx) {
-  const int iw = get_global_id(0), ih = get_global_id(1), plane = get_global_id(2);
-  if (iw >= W || ih >= H) return;
-  const int i = ih * W + iw;
-  const size_t base = (size_t)plane * OH * OW;
-  const real me = (real)i;
-  real acc = (real)0;
-  // Scanned in increasing output order, as the sum of the clamped version.
-#pragma unroll
-  for (int th = TAPS_PER_AXIS - 1; th >= 0; --th)
-#pragma unroll
-    for (int tw = TAPS_PER_AXIS - 1; tw >= 0; --tw) {
-      bool ok;
-      const size_t oo = base + covering_window(ih, iw, th, tw, OH, OW, &ok);
-      const real gv = g[oo];
-      if (ok && arg[oo] == me) acc += gv;
-    }
-  dx[(size_t)plane * H * W + i] = acc;
+                                  const int p_arg, const int planes, __global const real* restrict g,
+                                  __global const real* restrict arg, __global real* restrict dx) {
+  const int plane = get_global_id(0);
+  if (plane >= planes) return;
+  __global real* restrict d = dx + (size_t)plane * H * W;
+  for (int i = 0; i < H * W; ++i) d[i] = (real)0;
+  __global const real* restrict gp = g + (size_t)plane * OH * OW;
+  __global const real* restrict ap = arg + (size_t)plane * OH * OW;
+  for (int o = 0; o < OH * OW; ++o) d[(int)ap[o]] += gp[o];
 }
 
 __kernel void avg_pool2d_forward(const int H, const int W, const int OH, const int OW, const int k_arg, const int s_arg,

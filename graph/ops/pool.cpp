@@ -99,8 +99,10 @@ class MaxPoolBackwardOp : public OpDef {
     const Shape& in = c.out().shape;
     cl_kernel k = c.kernel("pool", "max_pool2d_backward", window_options(c, c.out().dtype));
     auto args = geometry(in, c.in(0).shape, window_of(c.attrs()));
+    const int64_t planes = in[0] * in[1];
+    args.push_back(KernelArg::i32(planes));
     for (cl_mem m : {c.in_buf(0), c.in_buf(1), c.out_buf()}) args.push_back(KernelArg::buffer(m));
-    launch_planes(c, k, in, std::move(args));
+    c.launch(k, {static_cast<size_t>(planes)}, {1}, std::move(args));
   }
   bool differentiable() const override { return false; }
   double flops(const Graph& g, const Node& n) const override { return window_work(g, n, 0); }
