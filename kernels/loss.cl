@@ -229,27 +229,28 @@ inline uint counter_value(const int has_counter, __global const real* CNT) {
   return has_counter ? (uint)(long)CNT[0] : 0u;
 }
 
+// The winner's index is kept for the gradient, which so needs neither the
+// candidates nor the noise (regenerating the noise took as long as the
+// forward pass: a logarithm and a cosine per identity term).
 __kernel void automask_min(const int P, const int Ki, const int Kr, const uint seed, const real noise_std,
                            const int has_counter, __global const real* restrict ID, __global const real* restrict RP,
                            __global const real* restrict CNT, __global real* restrict out,
-                           __global real* restrict mask) {
+                           __global real* restrict mask, __global real* restrict winner) {
   const int p = get_global_id(0), n = get_global_id(1);
   if (p >= P) return;
   real v;
   const int k = automask_argmin(P, p, n, Ki, Kr, ID, RP, seed, counter_value(has_counter, CNT), noise_std, &v);
   out[n * P + p] = v;
   mask[n * P + p] = k >= Ki ? (real)1 : (real)0;
+  winner[n * P + p] = (real)k;
 }
 
-__kernel void automask_min_grad(const int P, const int Ki, const int Kr, const uint seed, const real noise_std,
-                                const int has_counter, __global const real* restrict ID,
-                                __global const real* restrict RP, __global const real* restrict CNT,
+__kernel void automask_min_grad(const int P, const int Ki, const int Kr, __global const real* restrict winner,
                                 __global const real* restrict G, __global real* restrict GID,
                                 __global real* restrict GRP) {
   const int p = get_global_id(0), n = get_global_id(1);
   if (p >= P) return;
-  real v;
-  const int k = automask_argmin(P, p, n, Ki, Kr, ID, RP, seed, counter_value(has_counter, CNT), noise_std, &v);
+  const int k = (int)winner[n * P + p];
   const real g = G[n * P + p];
   for (int j = 0; j < Ki; ++j) GID[(n * Ki + j) * P + p] = j == k ? g : (real)0;
   for (int j = 0; j < Kr; ++j) GRP[(n * Kr + j) * P + p] = Ki + j == k ? g : (real)0;

@@ -180,10 +180,10 @@ AutomaskInputs automask_layout(const Attrs& a) {
   return l;
 }
 
-void expect_automask_inputs(const InferContext& c, size_t extra) {
+void expect_automask_inputs(const InferContext& c) {
   AutomaskInputs l = automask_layout(c.attrs());
   size_t n = 1 + (l.identity ? 1 : 0) + (l.counter ? 1 : 0);
-  c.expect_inputs(n + extra);
+  c.expect_inputs(n);
   const Shape& rp = c.shape(0);
   if (rp.size() != 4 || rp[1] < 1) c.fail("reprojection errors must be [N,K,H,W] with K >= 1");
   if (l.identity) {
@@ -215,29 +215,28 @@ class AutomaskMinOp : public OpDef {
  public:
   const char* name() const override { return "automask_min"; }
   std::vector<TensorType> infer(const InferContext& c) const override {
-    expect_automask_inputs(c, 0);
+    expect_automask_inputs(c);
     const Shape& rp = c.shape(0);
     Shape o = {rp[0], 1, rp[2], rp[3]};
-    return {{o, c.dtype(0)}, {o, c.dtype(0)}};
+    // The minimum, the mask, and the winner's index (for the gradient).
+    return {{o, c.dtype(0)}, {o, c.dtype(0)}, {o, c.dtype(0)}};
   }
   void emit(EmitContext& c) const override {
     const Shape& rp = c.in(0).shape;
     cl_kernel k = c.kernel(kFamily, "automask_min", c.dtype_options(c.in(0).dtype));
     auto args = automask_args(c);
-    args.push_back(KernelArg::buffer(c.out_buf(0)));
-    args.push_back(KernelArg::buffer(c.out_buf(1)));
+    for (int i = 0; i < 3; ++i) args.push_back(KernelArg::buffer(c.out_buf(i)));
     c.launch(k, {sz(rp[2] * rp[3]), sz(rp[0])}, {group(c, k), 1}, std::move(args));
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     // The mask is piecewise constant: only the minimum carries a gradient.
     Tensor g = c.grad_output(0);
     if (!g.valid()) return std::vector<Tensor>(c.node().inputs.size());
-    std::vector<Tensor> ins;
-    for (size_t i = 0; i < c.node().inputs.size(); ++i) ins.push_back(c.input(i));
-    ins.push_back(g);
-    auto r = c.graph().apply("automask_min_grad", ins, c.attrs());
-    std::vector<Tensor> out(c.node().inputs.size());
     AutomaskInputs l = automask_layout(c.attrs());
+    Attrs a = {{"identity_channels", l.identity ? c.input(l.identity).shape()[1] : int64_t{0}},
+               {"reprojection_channels", c.input(0).shape()[1]}};
+    auto r = c.graph().apply("automask_min_grad", {c.output(2), g}, a);
+    std::vector<Tensor> out(c.node().inputs.size());
     out[0] = r[1];
     if (l.identity) out[l.identity] = r[0];
     return out;
@@ -249,24 +248,28 @@ class AutomaskMinOp : public OpDef {
   }
 };
 
+// Inputs: the winner indices of automask_min and the gradient of its minimum.
 class AutomaskMinGradOp : public OpDef {
  public:
   const char* name() const override { return "automask_min_grad"; }
   std::vector<TensorType> infer(const InferContext& c) const override {
-    expect_automask_inputs(c, 1);
-    AutomaskInputs l = automask_layout(c.attrs());
+    c.expect_inputs(2);
+    c.expect_same_dtype();
+    const Shape& w = c.shape(0);
+    if (w.size() != 4 || w[1] != 1 || c.shape(1) != w) c.fail("winner and gradient must both be [N,1,H,W]");
+    int64_t ki = c.attrs().i("identity_channels"), kr = c.attrs().i("reprojection_channels");
+    if (ki < 0 || kr < 1) c.fail("needs identity_channels >= 0 and reprojection_channels >= 1");
     // Without identity terms output 0 is an empty placeholder.
-    Shape id = l.identity ? c.shape(l.identity) : Shape{1};
-    return {{id, c.dtype(0)}, {c.shape(0), c.dtype(0)}};
+    Shape id = ki ? Shape{w[0], ki, w[2], w[3]} : Shape{1};
+    return {{id, c.dtype(0)}, {{w[0], kr, w[2], w[3]}, c.dtype(0)}};
   }
   void emit(EmitContext& c) const override {
-    const Shape& rp = c.in(0).shape;
+    const Shape& w = c.in(0).shape;
     cl_kernel k = c.kernel(kFamily, "automask_min_grad", c.dtype_options(c.in(0).dtype));
-    auto args = automask_args(c);
-    args.push_back(KernelArg::buffer(c.in_buf(c.node().inputs.size() - 1)));
-    args.push_back(KernelArg::buffer(c.out_buf(0)));
-    args.push_back(KernelArg::buffer(c.out_buf(1)));
-    c.launch(k, {sz(rp[2] * rp[3]), sz(rp[0])}, {group(c, k), 1}, std::move(args));
+    c.launch(k, {sz(w[2] * w[3]), sz(w[0])}, {group(c, k), 1},
+             {KernelArg::i32(w[2] * w[3]), KernelArg::i32(c.attrs().i("identity_channels")),
+              KernelArg::i32(c.attrs().i("reprojection_channels")), KernelArg::buffer(c.in_buf(0)),
+              KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.out_buf(0)), KernelArg::buffer(c.out_buf(1))});
   }
   bool differentiable() const override { return false; }
 };
