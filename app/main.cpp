@@ -247,6 +247,8 @@ int cmd_train(int argc, char** argv) {
       {"resume", "FILE", "continue from a checkpoint", ""},
       {"no-eval", "", "skip the metrics before and after training", ""},
       {"workers", "N", "data loader threads", "2"},
+      {"low-memory", "", "keep no forward intermediates for the gradients: about a quarter less activation memory, "
+                         "slower steps", ""},
       {"seed", "N", "seed of weights, data order and augmentation", "0"},
       {"device", "SEL", "device index or name substring", ""},
       {"profile", "", "print a per-kernel time table at the end", ""},
@@ -280,6 +282,7 @@ int cmd_train(int argc, char** argv) {
   if (a.given("resume")) t.resume = a.str("resume");
   if (a.flag("no-eval")) t.evaluate = false;
   if (a.given("workers")) t.loader_workers = static_cast<int>(a.integer("workers"));
+  if (a.flag("low-memory")) t.keep_intermediates = false;
   if (a.given("seed")) t.seed = static_cast<uint64_t>(a.integer("seed"));
   t.model.seed = t.seed;
   t.model = apply_model_switches(a, t.model);
@@ -503,13 +506,15 @@ int cmd_dump(int argc, char** argv) {
           {"out", "FILE", "write to FILE instead of standard output", ""},
           {"batch", "N", "batch size", ""},
           {"height", "H", "input height (monoindoor)", "256"},
-          {"width", "W", "input width (monoindoor)", "320"}});
+          {"width", "W", "input width (monoindoor)", "320"},
+          {"low-memory", "", "plan the backward pass without kept intermediates (as train --low-memory)", ""}});
   if (!a.parse(argc, argv)) return 0;
   std::string model = a.str("model");
   std::string format = a.flag("json") ? "json" : a.str("format");
   if (format != "dot" && format != "json") throw clg::Error("dump: --format must be dot or json, not '" + format + "'");
   bool bwd = a.flag("backward");
   clg::Graph g;
+  g.options().keep_intermediates = !a.flag("low-memory");
   std::vector<int> outputs;
   if (model == "demo") {
     auto net = clg::models::build_demo_net(g, a.given("batch") ? a.integer("batch") : 256, 64, 1);

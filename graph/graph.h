@@ -127,6 +127,17 @@ class Tensor {
   int id_ = -1;
 };
 
+// Choices that trade memory for speed, read by ops as they build gradients.
+struct GraphOptions {
+  // Ops may keep an intermediate result of their forward pass for their
+  // gradient instead of computing it again: conv2d keeps its gathered
+  // (padded, phase-split) input for the weight gradient, which then skips
+  // its own gather. Faster training steps (a 64x80 stride-2 layer's weight
+  // gradient 5.9 -> 4.7 ms), and more activation memory (MonoIndoor++ at
+  // 256x320: 525 -> 704 MiB per image).
+  bool keep_intermediates = true;
+};
+
 class Graph {
  public:
   explicit Graph(DType default_dtype = DType::F32) : default_dtype_(default_dtype) {}
@@ -134,6 +145,9 @@ class Graph {
   Graph& operator=(const Graph&) = delete;
 
   DType default_dtype() const { return default_dtype_; }
+  // Set before backward() builds the gradients.
+  GraphOptions& options() { return options_; }
+  const GraphOptions& options() const { return options_; }
 
   Tensor input(const std::string& name, const Shape& shape);
   Tensor input(const std::string& name, const Shape& shape, DType dtype);
@@ -178,6 +192,7 @@ class Graph {
  private:
   int add_tensor(TensorInfo t);
   DType default_dtype_;
+  GraphOptions options_;
   std::deque<TensorInfo> tensors_;
   std::deque<Node> nodes_;
   std::vector<std::string> scopes_;

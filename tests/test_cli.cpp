@@ -249,4 +249,19 @@ TEST(Cli, DumpWritesDotAndJson) {
   EXPECT_LE(j["totals"]["planned_peak_bytes"].get<int64_t>(), j["totals"]["naive_bytes"].get<int64_t>());
 }
 
+// --low-memory: the convolutions' weight gradients gather their input again
+// instead of reading the forward pass's gather, so less is planned.
+TEST(Cli, LowMemoryPlansLessActivationMemory) {
+  if (!std::filesystem::exists(binary())) GTEST_SKIP() << binary() << " is not built";
+  int64_t planned[2] = {0, 0};
+  for (int low = 0; low < 2; ++low) {
+    auto r = run(std::string("dump --model monoindoor --summary --json --backward --height 64 --width 96") +
+                 (low ? " --low-memory" : ""));
+    ASSERT_EQ(r.code, 0) << r.out;
+    planned[low] = nlohmann::json::parse(r.out)["planned_peak_bytes"].get<int64_t>();
+  }
+  EXPECT_GT(planned[1], 0);
+  EXPECT_LT(planned[1], planned[0]);
+}
+
 }  // namespace

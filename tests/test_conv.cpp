@@ -129,9 +129,12 @@ std::vector<InputSpec> specs(const ConvCase& k) {
   return s;
 }
 
-void check_against_reference(DType dtype, const std::vector<ConvCase>& cases, double tol) {
+// keep_intermediates: whether the weight gradient reads the input as the
+// forward pass gathered it (GraphOptions), or gathers it itself.
+void check_against_reference(DType dtype, const std::vector<ConvCase>& cases, double tol,
+                             bool keep_intermediates = true) {
   for (const auto& k : cases) {
-    SCOPED_TRACE(k.str() + " " + dtype_name(dtype));
+    SCOPED_TRACE(k.str() + " " + dtype_name(dtype) + (keep_intermediates ? "" : " without kept gathers"));
     auto x = floats(k.N * k.C * k.H * k.W, -1, 1, 1);
     auto w = floats(k.K * k.C * k.kh * k.kw, -0.5, 0.5, 2);
     auto b = floats(k.K, -1, 1, 3);
@@ -142,7 +145,15 @@ void check_against_reference(DType dtype, const std::vector<ConvCase>& cases, do
     Tensor y = build_conv(k, ins);
     ASSERT_EQ(y.shape(), (Shape{k.N, k.K, k.hout(), k.wout()}));
     Tensor loss = sum(mul(y, g.constant("g", y.shape(), gw)));
+    g.options().keep_intermediates = keep_intermediates;
     Gradients gr = backward(loss, ins);
+    int weight_gradients = 0;
+    for (const Node& n : g.nodes())
+      if (n.op == "conv2d_grad_weight") {
+        ++weight_gradients;
+        EXPECT_EQ(n.inputs.size(), keep_intermediates ? 3u : 2u) << "weight gradient inputs";
+      }
+    EXPECT_EQ(weight_gradients, 1);
     std::vector<Tensor> outs = {y, gr[ins[0]], gr[ins[1]]};
     if (k.bias) outs.push_back(gr[ins[2]]);
     StateStore store(runtime());
@@ -162,6 +173,8 @@ void check_against_reference(DType dtype, const std::vector<ConvCase>& cases, do
 }
 
 TEST(Conv2d, ForwardAndGradientsMatchReference) { check_against_reference(DType::F32, kCases, 2e-6); }
+
+TEST(Conv2d, WithoutKeptGathersMatchesReference) { check_against_reference(DType::F32, kCases, 2e-6, false); }
 
 // In double the kernels must agree with the reference to rounding.
 TEST(Conv2d, DoubleMatchesReferenceClosely) {

@@ -31,6 +31,7 @@ nlohmann::json TrainOptions::to_json() const {
           {"frame_stride", frame_stride},
           {"synthetic_frames", synthetic_frames},
           {"loader_workers", loader_workers},
+          {"keep_intermediates", keep_intermediates},
           {"epochs", epochs},
           {"lr_drop_epoch", lr_drop_epoch},
           {"lr", lr},
@@ -61,6 +62,7 @@ TrainOptions TrainOptions::from_json(const nlohmann::json& j, TrainOptions o) {
       else if (k == "frame_stride") o.frame_stride = v.get<int>();
       else if (k == "synthetic_frames") o.synthetic_frames = v.get<int>();
       else if (k == "loader_workers") o.loader_workers = v.get<int>();
+      else if (k == "keep_intermediates") o.keep_intermediates = v.get<bool>();
       else if (k == "epochs") o.epochs = v.get<int>();
       else if (k == "lr_drop_epoch") o.lr_drop_epoch = v.get<int>();
       else if (k == "lr") o.lr = v.get<double>();
@@ -200,6 +202,7 @@ TrainResult train(Runtime& rt, const TrainOptions& o, std::ostream& out) {
   data::DataLoader loader(ds, lo);
 
   Graph g;
+  g.options().keep_intermediates = o.keep_intermediates;
   auto nets = models::make_monoindoor_nets(g, cfg);
   auto in = models::make_monoindoor_inputs(g, cfg);
   auto step = models::build_monoindoor_step(g, nets, in);

@@ -21,6 +21,7 @@ struct TrainOptions {
   int frame_stride = 1;
   int synthetic_frames = 90;
   int loader_workers = 2;
+  bool keep_intermediates = true;  // GraphOptions::keep_intermediates
   // Schedule (spec 2.1): epochs, with the learning rate multiplied by
   // lr_gamma from lr_drop_epoch on. `steps` > 0 stops after that many steps.
   int epochs = 40;

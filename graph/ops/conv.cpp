@@ -268,6 +268,16 @@ Core forward_core(const Geometry& g) {
   return a;
 }
 
+// The forward pass gathers its input into a tensor of its own (a second
+// output) that the weight gradient reads again instead of gathering the
+// same image a second time (a pass at 10-17 GB/s: 0.7-1.0 ms of a 64x80 or
+// 32x40 layer's 6-10 ms). Its slack covers the reads of both.
+int64_t shared_gather_total(const Core& a) {
+  int64_t plane_dy = round_up(a.Hout * a.Wq, 16);
+  int64_t offmax = (a.kh - 1) / a.S * a.Wq + (a.kw - 1) / a.S;
+  return std::max(a.total, a.body + std::max<int64_t>(0, plane_dy + offmax - a.plane) + 16);
+}
+
 // One gather of dy for all phases of a strided input gradient (stride 1,
 // every phase's window inside it): padded by the largest top and left pads,
 // as tall and wide as the phase that reaches furthest. Each phase is
@@ -370,13 +380,18 @@ class Conv2dOp : public OpDef {
     c.expect(g.mode == 0 || g.mode == 1, "padding mode zeros (0) or reflect (1)");
     if (g.mode == 1) c.expect(g.p < g.H && g.p < g.W, "reflect padding smaller than the input height and width");
     c.expect(g.Hp >= g.kh && g.Wp >= g.kw, "a kernel no larger than the padded input");
-    return {{{g.N, g.K, g.Hout, g.Wout}, c.dtype(0)}};
+    // y, and the gathered input for the weight gradient.
+    return {{{g.N, g.K, g.Hout, g.Wout}, c.dtype(0)}, {{shared_gather_total(forward_core(g))}, c.dtype(0)}};
   }
   void emit(EmitContext& c) const override {
     Geometry g = geometry(c.in(0).shape, c.in(1).shape, c.attrs());
     Core a = forward_core(g);
-    emit_core(c, a, c.in_buf(0), c.in_buf(1), c.node().inputs.size() == 3 ? c.in_buf(2) : nullptr, c.out_buf(),
-              c.in(0).dtype, flops(c.graph(), c.node()), weight_pack_key(c, 1, a));
+    a.total = shared_gather_total(a);
+    DType t = c.in(0).dtype;
+    cl_mem xq = c.out_buf(1);
+    emit_gather(c, a, c.in_buf(0), xq, t, core_bytes(a, dtype_size(t)).gather);
+    emit_core(c, a, c.in_buf(0), c.in_buf(1), c.node().inputs.size() == 3 ? c.in_buf(2) : nullptr, c.out_buf(0), t,
+              flops(c.graph(), c.node()), weight_pack_key(c, 1, a), xq);
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     Tensor dy = c.grad_output();
@@ -395,7 +410,9 @@ class Conv2dOp : public OpDef {
       }
     }
     if (c.needs_grad(1))
-      out[1] = gr.apply1("conv2d_grad_weight", {dy, x},
+      out[1] = gr.apply1("conv2d_grad_weight",
+                         gr.options().keep_intermediates ? std::vector<Tensor>{dy, x, c.output(1)}
+                                                         : std::vector<Tensor>{dy, x},
                          {{"stride", g.s}, {"padding", g.p}, {"mode", g.mode}, {"kh", g.kh}, {"kw", g.kw}});
     if (out.size() == 3 && c.needs_grad(2)) out[2] = sum(dy, {0, 2, 3});
     return out;
@@ -571,8 +588,7 @@ Wgrad wgrad_plan(const Shape& dy, const Shape& xs, const Attrs& at) {
     p.dy_total = p.total_pos * p.Kpad;
   }
   // The x gather must cover reads of plane_dy past any plane start.
-  int64_t offmax = (p.g.kh - 1) / p.g.s * p.x.Wq + (p.g.kw - 1) / p.g.s;
-  p.x.total = p.x.body + std::max<int64_t>(0, p.plane_dy + offmax - p.x.plane) + 16;
+  p.x.total = shared_gather_total(p.x);
   return p;
 }
 
@@ -593,8 +609,9 @@ double wgrad_bytes(const Wgrad& p, size_t es, double* gather_x, double* gather_d
 class Conv2dGradWeightOp : public OpDef {
  public:
   const char* name() const override { return "conv2d_grad_weight"; }
+  // Inputs dy, x, and optionally x as the forward pass gathered it.
   std::vector<TensorType> infer(const InferContext& c) const override {
-    c.expect_inputs(2);
+    c.expect(c.num_inputs() == 2 || c.num_inputs() == 3, "inputs dy, x and optionally the gathered x");
     c.expect_same_dtype();
     check_conv_attrs(c);
     const Shape& dy = c.shape(0);
@@ -606,6 +623,10 @@ class Conv2dGradWeightOp : public OpDef {
     c.expect(dy[0] == x[0] && g.Hp >= kh && g.Wp >= kw && dy[2] == g.Hout && dy[3] == g.Wout,
              "dy of the convolution's output shape [" + std::to_string(x[0]) + "," + std::to_string(dy[1]) + "," +
                  std::to_string(g.Hout) + "," + std::to_string(g.Wout) + "]");
+    if (c.num_inputs() == 3) {
+      int64_t total = shared_gather_total(forward_core(g));
+      c.expect(c.shape(2) == Shape{total}, "the gathered x of the forward pass, [" + std::to_string(total) + "]");
+    }
     return {{{dy[1], x[1], kh, kw}, c.dtype(0)}};
   }
   void emit(EmitContext& c) const override {
@@ -615,8 +636,9 @@ class Conv2dGradWeightOp : public OpDef {
     double bx = 0, bd = 0, bp = 0;
     double total_bytes = wgrad_bytes(p, dtype_size(t), &bx, &bd, &bp);
     size_t es = dtype_size(t);
-    cl_mem xq = c.scratch(static_cast<size_t>(p.x.total) * es);
-    emit_gather(c, p.x, c.in_buf(1), xq, t, bx);
+    const bool gathered = c.node().inputs.size() == 3;
+    cl_mem xq = gathered ? c.in_buf(2) : c.scratch(static_cast<size_t>(p.x.total) * es);
+    if (!gathered) emit_gather(c, p.x, c.in_buf(1), xq, t, bx);
     int64_t T = g.kh * g.kw;
     int64_t outn = g.K * g.C * T;
     cl_mem partial = p.nchunks > 1 ? c.scratch(static_cast<size_t>(outn * p.nchunks) * es) : c.out_buf();
@@ -675,8 +697,10 @@ class Conv2dGradWeightOp : public OpDef {
   }
   double bytes(const Graph& gr, const Node& n) const override {
     const TensorInfo& dy = gr.tensor(n.inputs[0]);
-    return wgrad_bytes(wgrad_plan(dy.shape, gr.tensor(n.inputs[1]).shape, n.attrs), dtype_size(dy.dtype), nullptr,
-                       nullptr, nullptr);
+    double gather_x = 0;
+    double all = wgrad_bytes(wgrad_plan(dy.shape, gr.tensor(n.inputs[1]).shape, n.attrs), dtype_size(dy.dtype),
+                             &gather_x, nullptr, nullptr);
+    return n.inputs.size() == 3 ? all - gather_x : all;
   }
 };
 
@@ -744,10 +768,10 @@ CLG_REGISTER_OP(new ReflectPad2dGradOp());
 Tensor conv2d(Tensor x, Tensor weight, Tensor bias, int stride, int padding, PaddingMode mode) {
   std::vector<Tensor> ins = {x, weight};
   if (bias.valid()) ins.push_back(bias);
-  return x.graph().apply1("conv2d", ins,
-                          {{"stride", int64_t{stride}},
-                           {"padding", int64_t{padding}},
-                           {"mode", int64_t{mode == PaddingMode::Reflect ? 1 : 0}}});
+  return x.graph().apply("conv2d", ins,
+                         {{"stride", int64_t{stride}},
+                          {"padding", int64_t{padding}},
+                          {"mode", int64_t{mode == PaddingMode::Reflect ? 1 : 0}}})[0];
 }
 
 Tensor reflect_pad2d(Tensor x, int pad) { return x.graph().apply1("reflect_pad2d", {x}, {{"pad", int64_t{pad}}}); }
