@@ -139,7 +139,17 @@ TEST(Train, BadSettingsAreRefused) {
   auto ok = TrainOptions::from_json(nlohmann::json{{"lr", 3e-4}, {"model", {{"residual_pose", false}}}}, TrainOptions{});
   EXPECT_DOUBLE_EQ(ok.lr, 3e-4);
   EXPECT_FALSE(ok.model.residual_pose);
+  EXPECT_TRUE(ok.keep_intermediates);
+  EXPECT_FALSE(TrainOptions::from_json(nlohmann::json{{"keep_intermediates", false}}, TrainOptions{}).keep_intermediates);
   fs::remove_all(o.out_dir);
+}
+
+// The step keeps forward intermediates only where they fit the device: the
+// 64x96 step (about 0.4 GB planned) fits 24 GiB, not 256 MiB.
+TEST(Train, KeptIntermediatesOnlyWhereTheyFit) {
+  models::MonoIndoorConfig cfg = small_run("fit", false).model;
+  EXPECT_TRUE(kept_intermediates_fit(cfg, uint64_t{24} << 30));
+  EXPECT_FALSE(kept_intermediates_fit(cfg, uint64_t{256} << 20));
 }
 
 }  // namespace

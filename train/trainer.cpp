@@ -13,6 +13,7 @@
 #include "graph/autodiff.h"
 #include "runtime/cl_error.h"
 #include "graph/executor.h"
+#include "graph/plan.h"
 #include "graph/safetensors.h"
 #include "train/data_loader.h"
 #include "train/eval_io.h"
@@ -176,6 +177,21 @@ void plot_losses(const std::string& path, const std::vector<nlohmann::json>& rec
   if (!cv::imwrite(path, img)) throw Error("cannot write " + path);
 }
 
+bool kept_intermediates_fit(const models::MonoIndoorConfig& cfg, uint64_t device_bytes) {
+  Graph g;
+  g.options().keep_intermediates = true;
+  auto nets = models::make_monoindoor_nets(g, cfg);
+  auto in = models::make_monoindoor_inputs(g, cfg);
+  auto step = models::build_monoindoor_step(g, nets, in);
+  backward(step.loss);
+  std::vector<int> outs = {step.loss.id()};
+  MemoryPlan plan = plan_memory(g, schedule_nodes(g, outs), outs, 256);
+  double params = 0;
+  for (const Tensor& p : g.params(false)) params += static_cast<double>(p.numel() * dtype_size(p.dtype()));
+  double need = static_cast<double>(plan.arena_bytes + plan.grad_bytes) + 3 * params;
+  return need <= 0.8 * static_cast<double>(device_bytes);
+}
+
 TrainResult train(Runtime& rt, const TrainOptions& o, std::ostream& out) {
   const auto& cfg = o.model;
   cfg.validate();
@@ -202,7 +218,10 @@ TrainResult train(Runtime& rt, const TrainOptions& o, std::ostream& out) {
   data::DataLoader loader(ds, lo);
 
   Graph g;
-  g.options().keep_intermediates = o.keep_intermediates;
+  g.options().keep_intermediates = o.keep_intermediates && kept_intermediates_fit(cfg, rt.device().global_mem_bytes);
+  if (o.keep_intermediates && !g.options().keep_intermediates)
+    out << "note: the step with kept intermediates would not fit in the device's "
+        << rt.device().global_mem_bytes / (1 << 20) << " MiB; training as with --low-memory\n";
   auto nets = models::make_monoindoor_nets(g, cfg);
   auto in = models::make_monoindoor_inputs(g, cfg);
   auto step = models::build_monoindoor_step(g, nets, in);

@@ -56,6 +56,12 @@ extern std::atomic<bool> g_stop_training;
 
 TrainResult train(Runtime& rt, const TrainOptions& opts, std::ostream& out);
 
+// Whether a training step of `cfg` that keeps forward intermediates for its
+// gradients (GraphOptions::keep_intermediates) fits in device_bytes: its
+// activation plan, the gradients, and the parameters with Adam's two
+// moments within 80% of it. train() recomputes them where it would not.
+bool kept_intermediates_fit(const models::MonoIndoorConfig& cfg, uint64_t device_bytes);
+
 // A picture of the loss curves (PNG), from the JSONL log's records.
 void plot_losses(const std::string& path, const std::vector<nlohmann::json>& records);
 
