@@ -288,7 +288,17 @@ void Runtime::prebuild(const std::vector<std::pair<std::string, std::string>>& p
   if (helper_wanted_) {
     if (helper_ && !helper_->running()) collect_helper();
     if (!helper_) helper_ = std::make_unique<BuildHelper>(helper_exe_, dev_.index);
-    helper_->send_programs(programs);
+    // Only what neither process has yet: a second graph (train's
+    // evaluation step) shares most programs with the first.
+    std::vector<std::pair<std::string, std::string>> fresh;
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      for (const auto& p : programs) {
+        std::string id = p.first + '\n' + p.second;
+        if (!programs_.count(id) && helper_programs_.insert(id).second) fresh.push_back(p);
+      }
+    }
+    if (!fresh.empty()) helper_->send_programs(fresh);
   }
   unsigned n = std::max(1u, std::min<unsigned>(std::thread::hardware_concurrency(), static_cast<unsigned>(programs.size())));
   std::atomic<size_t> next{0};

@@ -135,6 +135,7 @@ class Runtime {
   std::map<cl_program, std::pair<std::string, std::string>> program_ids_;
   std::vector<HelperLaunch> noted_;
   std::set<std::string> noted_keys_;
+  std::set<std::string> helper_programs_;  // programs sent to a helper
   int steps_not_run_ = 0;
   void collect_helper();
 };

@@ -231,6 +231,9 @@ TEST_F(ForcedHelper, BuildsAndLaunchesWhatItIsSent) {
   std::memcpy(args[2].value.data(), &one, sizeof one);
   rt.note_launch(k, 1, global, local, args);
   rt.note_launch(k, 1, global, local, args);  // the same variant: sent once
+  // Programs already sent, or built here, are not sent again (a second
+  // graph shares most of the first's).
+  rt.prebuild({{"elementwise", "-DOP_fill"}, {"reduce", ""}});
   rt.send_noted_launches();
   EXPECT_TRUE(rt.wait_for_helper(120));
   auto r = rt.helper_report();
