@@ -176,6 +176,32 @@ TEST(Conv2d, ForwardAndGradientsMatchReference) { check_against_reference(DType:
 
 TEST(Conv2d, WithoutKeptGathersMatchesReference) { check_against_reference(DType::F32, kCases, 2e-6, false); }
 
+// The kept gather holds exactly what the weight gradient would gather: the
+// weight gradients agree bit for bit (stride 1 and 2, both paddings).
+TEST(Conv2d, KeptGatherGivesTheSameWeightGradient) {
+  for (const ConvCase& k : {kCases[0], kCases[1], kCases[6], kCases[16]}) {
+    SCOPED_TRACE(k.str());
+    auto x = floats(k.N * k.C * k.H * k.W, -1, 1, 41);
+    auto w = floats(k.K * k.C * k.kh * k.kw, -0.5, 0.5, 42);
+    auto gy = floats(k.N * k.K * k.hout() * k.wout(), -1, 1, 43);
+    std::vector<double> dw[2];
+    for (int keep = 0; keep < 2; ++keep) {
+      Graph g(DType::F32);
+      g.options().keep_intermediates = keep == 1;
+      Tensor xi = g.input("x", {k.N, k.C, k.H, k.W}), wi = g.input("w", {k.K, k.C, k.kh, k.kw});
+      Tensor y = conv2d(xi, wi, Tensor(), k.stride, k.pad, k.mode);
+      Gradients gr = backward(sum(mul(y, g.constant("g", y.shape(), gy))), {wi});
+      StateStore store(runtime());
+      Executable exe(runtime(), g, store, {{gr[wi]}});
+      exe.set_input(xi, x);
+      exe.set_input(wi, w);
+      exe.run();
+      dw[keep] = exe.read(gr[wi]);
+    }
+    EXPECT_EQ(dw[0], dw[1]);
+  }
+}
+
 // In double the kernels must agree with the reference to rounding.
 TEST(Conv2d, DoubleMatchesReferenceClosely) {
   CLG_REQUIRE_FP64();
