@@ -212,7 +212,13 @@ __kernel void conv_fwd(const int C, const int K, const int Hout, const int Wout,
   for (int c = 0; c < C; ++c) {
     __global const real* xc = xn + (size_t)c * SS * plane;
     __global const real* wc = wk + c * (KH * KW * KB);
+// Over 3x3 taps (the input gradients' phases of a 7x7 stride-2 conv: up
+// to 4x4) the row loop stays, as in conv_fwd_t.
+#if KH * KW > 9
+#pragma unroll 1
+#else
 #pragma unroll
+#endif
     for (int ky = 0; ky < KH; ++ky) {
 #pragma unroll
       for (int kx = 0; kx < KW; ++kx) {
@@ -306,7 +312,14 @@ __kernel void conv_fwd_t(const int C, const int K, const int Hout, const int Wou
   for (int c = 0; c < C; ++c) {
     __global const real* xc = xn + (size_t)c * SS * plane;
     __global const real* wc = wk + c * (KH * KW * FKV * 16);
+// Kernels over 3x3 (conv1's 7x7: 49 taps x 24 FMAs) keep the row loop:
+// unrolled, its code generation alone took 2.3 s of a cold start, and one
+// row is already KW*FP*FKV FMAs per iteration.
+#if KH * KW > 9
+#pragma unroll 1
+#else
 #pragma unroll
+#endif
     for (int ky = 0; ky < KH; ++ky) {
 #pragma unroll
       for (int kx = 0; kx < KW; ++kx) {
