@@ -358,6 +358,12 @@ TEST(Conv2d, BadShapesGiveClearErrors) {
   expect_error([&] { conv2d(x, w3, {}, 1, 9, PaddingMode::Reflect); }, {"op conv2d", "reflect"});
   expect_error([&] { reflect_pad2d(x, 9); }, {"op reflect_pad2d", "[2,3,9,13]", "pad"});
   expect_error([&] { reflect_pad2d(g.input("v", {5}), 1); }, {"op reflect_pad2d", "rank"});
+  // A gathered input of the wrong size for the weight gradient.
+  Tensor dy = g.input("dy", {2, 8, 9, 13});
+  expect_error([&] {
+    g.apply("conv2d_grad_weight", {dy, x, g.input("xq", {100})},
+            {{"stride", int64_t{1}}, {"padding", int64_t{1}}, {"kh", int64_t{3}}, {"kw", int64_t{3}}});
+  }, {"op conv2d_grad_weight", "gathered x", "[100]"});
   // What is valid is accepted and has PyTorch's output size.
   EXPECT_EQ(conv2d(x, w3, {}, 2, 1).shape(), (Shape{2, 8, 5, 7}));
   EXPECT_EQ(reflect_pad2d(x, 3).shape(), (Shape{2, 3, 15, 19}));

@@ -243,6 +243,9 @@ TEST(Loss, MinReprojectionGradientGoesToTheWinner) {
   // And by finite differences, away from ties.
   expect_gradients_match([](Graph&, const std::vector<Tensor>& in) { return min_reprojection(in[0], in[1]).min; },
                   {{{2, 2, 3, 5}, 0, 1}, {{2, 3, 3, 5}, 0, 1}});
+  // Without identity terms (the gradient's first output is a placeholder).
+  expect_gradients_match([](Graph&, const std::vector<Tensor>& in) { return min_reprojection({}, in[0]).min; },
+                  {{{2, 3, 3, 5}, 0, 1}});
   expect_f32_matches_f64([](Graph&, const std::vector<Tensor>& in) { return min_reprojection(in[0], in[1]).min; },
                          {{{2, 2, 13, 17}, 0, 1}, {{2, 2, 13, 17}, 0, 1}}, 1e-6);
 }
@@ -390,6 +393,16 @@ TEST(Loss, ErrorsNameTheOpAndShapes) {
   EXPECT_THROW(min_reprojection(g.input("e", {2, 2, 4, 5}), g.input("f", {2, 2, 4, 6})), GraphError);
   EXPECT_THROW(edge_aware_smoothness(g.input("h", {2, 2, 4, 5}), g.input("i", {2, 3, 4, 5})), GraphError);
   EXPECT_THROW(photometric_error(g.input("j", {2, 3, 4, 5}), g.input("k", {2, 3, 4, 5}), 1.5), GraphError);
+  // The gradient's own shape rule: winner and gradient of one [N,1,H,W].
+  try {
+    g.apply("automask_min_grad", {g.input("win", {2, 1, 4, 5}), g.input("gm", {2, 1, 4, 6})},
+            {{"identity_channels", int64_t{2}}, {"reprojection_channels", int64_t{2}}});
+    FAIL() << "mismatched winner and gradient were accepted";
+  } catch (const GraphError& e) {
+    std::string m = e.what();
+    EXPECT_NE(m.find("automask_min_grad"), std::string::npos) << m;
+    EXPECT_NE(m.find("[2,1,4,6]"), std::string::npos) << m;
+  }
 }
 
 }  // namespace
