@@ -249,7 +249,8 @@ __kernel void conv_fwd(const int C, const int K, const int Hout, const int Wout,
     // end, rows then being contiguous in both grids. (Moving the lanes of
     // a vector across 1 or 2 dropped columns with a shuffle and storing it
     // whole made 3x3 convs slower: 4.9-5.3 -> 5.1-6.3 ms at 64x80 stride 2.)
-    const bool whole = osx == 1 && (ox + 16 <= Wout || (osy == 1 && Wfull == Wout && Wq == Wout && j + 16 <= Hout * Wq));
+    const bool no_gaps = osy == 1 && Wfull == Wout && Wq == Wout;
+    const bool whole = osx == 1 && (ox + 16 <= Wout || (no_gaps && j + 16 <= Hout * Wq));
 #pragma unroll
     for (int k = 0; k < KB; ++k) {
       if (k0 + k >= K) break;

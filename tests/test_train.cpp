@@ -140,7 +140,8 @@ TEST(Train, BadSettingsAreRefused) {
   EXPECT_DOUBLE_EQ(ok.lr, 3e-4);
   EXPECT_FALSE(ok.model.residual_pose);
   EXPECT_TRUE(ok.keep_intermediates);
-  EXPECT_FALSE(TrainOptions::from_json(nlohmann::json{{"keep_intermediates", false}}, TrainOptions{}).keep_intermediates);
+  auto low = TrainOptions::from_json(nlohmann::json{{"keep_intermediates", false}}, TrainOptions{});
+  EXPECT_FALSE(low.keep_intermediates);
   fs::remove_all(o.out_dir);
 }
 
