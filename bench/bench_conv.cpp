@@ -2,7 +2,10 @@
 // training graph runs them (conv2d, then clg::backward with respect to input
 // and weight, compiled into one Executable), from OpenCL profiling events of
 // each pass's launches (gathers and weight repacks included), median of the
-// repeats after warm-up runs.
+// repeats after warm-up runs. Each pass is timed twice: inside whole steps,
+// where it finds its inputs wherever the rest of the step left them, and
+// looped (its launches replayed back to back), the way a timing loop over
+// one call (PyTorch's in bench/conv_vs_torch.py) finds them: in cache.
 #include "bench/bench_conv.h"
 
 #include <nlohmann/json.hpp>
@@ -172,6 +175,32 @@ int bench_conv_main(int argc, char** argv) {
       kernel_work = kwork;
       for (const auto& p : passes) seconds[p].push_back(ns[p] * 1e-9);
     }
+    // The same passes looped: each one's launches replayed `repeat` times
+    // after two warm-up replays.
+    std::map<std::string, std::vector<size_t>> launches_of;
+    const auto& launches = exe.launches();
+    for (size_t i = 0; i < launches.size(); ++i) {
+      auto it = pass_of.find(launches[i].name.substr(0, launches[i].name.rfind(':')));
+      if (it != pass_of.end()) launches_of[it->second].push_back(i);
+    }
+    std::map<std::string, std::vector<double>> loop_seconds, loop_kernel_seconds;
+    for (const auto& p : passes) {
+      for (int r = 0; r < repeat + 2; ++r) {
+        rt.profiler().reset();
+        exe.replay(launches_of[p]);
+        exe.finish();
+        rt.profiler().collect();
+        if (r < 2) continue;
+        double ns = 0;
+        std::map<std::string, double> kns;
+        for (const auto& st : rt.profiler().stats()) {
+          ns += st.total_ns;
+          kns[p + "/" + st.name.substr(st.name.rfind(':') + 1)] += st.total_ns * 1e-9;
+        }
+        loop_seconds[p].push_back(ns * 1e-9);
+        for (const auto& [key, v] : kns) loop_kernel_seconds[key].push_back(v);
+      }
+    }
     double peak = measure_fp32_peak_gflops(0);
     double flops = 2.0 * static_cast<double>(N * K * C * ks * ks) * static_cast<double>(y.dim(2) * y.dim(3));
 
@@ -193,22 +222,32 @@ int bench_conv_main(int argc, char** argv) {
                   (long long)y.dim(2), (long long)y.dim(3), rt.device().name.c_str());
       std::printf("%.3f GFLOP per pass; measured fp32 peak %.0f GFLOP/s (%s); median of %d runs\n", flops * 1e-9,
                   peak, fp32_peak_isa(), repeat);
-      std::printf("%-12s %10s %10s %8s\n", "pass", "ms", "GFLOP/s", "% peak");
+      std::printf("in step: each pass inside whole steps; looped: the pass repeated back to back\n");
+      std::printf("%-12s %10s %10s %8s %10s %10s %8s\n", "pass", "step ms", "GFLOP/s", "% peak", "looped ms",
+                  "GFLOP/s", "% peak");
     }
     for (const auto& p : passes) {
-      double s = median(seconds[p]);
-      double gf = s > 0 ? flops / s * 1e-9 : 0;
-      out["passes"][p] = {{"seconds", s}, {"gflops", gf}, {"share_of_peak", gf / peak}};
-      if (!json) std::printf("%-12s %10.3f %10.1f %7.1f%%\n", p.c_str(), s * 1e3, gf, 100 * gf / peak);
+      double s = median(seconds[p]), sl = median(loop_seconds[p]);
+      double gf = s > 0 ? flops / s * 1e-9 : 0, gfl = sl > 0 ? flops / sl * 1e-9 : 0;
+      out["passes"][p] = {{"seconds", s},
+                          {"gflops", gf},
+                          {"share_of_peak", gf / peak},
+                          {"looped_seconds", sl},
+                          {"looped_gflops", gfl},
+                          {"looped_share_of_peak", gfl / peak}};
+      if (!json)
+        std::printf("%-12s %10.3f %10.1f %7.1f%% %10.3f %10.1f %7.1f%%\n", p.c_str(), s * 1e3, gf, 100 * gf / peak,
+                    sl * 1e3, gfl, 100 * gfl / peak);
     }
     if (kernels) {
-      if (!json) std::printf("%-34s %10s %10s %10s\n", "pass/kernel", "ms", "GFLOP/s", "GB/s");
+      if (!json)
+        std::printf("%-34s %10s %10s %10s %10s\n", "pass/kernel", "step ms", "GFLOP/s", "GB/s", "looped ms");
       for (const auto& [key, v] : kernel_seconds) {
-        double s = median(v);
+        double s = median(v), sl = median(loop_kernel_seconds[key]);
         auto [kf, kb] = kernel_work[key];
         double gf = s > 0 ? kf / s * 1e-9 : 0, gb = s > 0 ? kb / s * 1e-9 : 0;
-        out["kernels"][key] = {{"seconds", s}, {"gflops", gf}, {"gbytes_per_s", gb}};
-        if (!json) std::printf("%-34s %10.3f %10.1f %10.1f\n", key.c_str(), s * 1e3, gf, gb);
+        out["kernels"][key] = {{"seconds", s}, {"gflops", gf}, {"gbytes_per_s", gb}, {"looped_seconds", sl}};
+        if (!json) std::printf("%-34s %10.3f %10.1f %10.1f %10.3f\n", key.c_str(), s * 1e3, gf, gb, sl * 1e3);
       }
     }
     if (json)

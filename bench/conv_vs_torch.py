@@ -7,6 +7,13 @@ with torch.nn.functional.conv2d and autograd on the same machine in the same
 run, then prints the clgraph/PyTorch time ratio per shape and pass (below 1:
 clgraph is faster).
 
+Like for like: PyTorch's side times one call repeated back to back, so its
+inputs are in cache; the ratio uses clgraph's looped timing of each pass
+(its launches replayed back to back, `looped_seconds` of `clgraph bench
+conv --json`). clgraph's timing of the same pass inside whole training-graph
+steps, where inputs come from wherever the step left them, is printed
+beside it ("step ms") with its own total.
+
 Shared machines drift by 2x and more within a minute, so a single pair of
 timings can say anything. Each shape is measured in --rounds rounds, the two
 sides back to back in each (in alternating order); a round's ratio compares
@@ -99,8 +106,8 @@ def main():
             F.conv2d(torch.rand(a.batch, 64, 128, 160), torch.rand(64, 64, 3, 3), padding=1)
 
     results = []
-    hdr = "%-20s %-11s %9s %9s %7s %11s %9s %7s" % ("shape", "pass", "clg ms", "torch ms", "ratio", "range",
-                                                   "clg GF/s", "% peak")
+    hdr = "%-20s %-11s %9s %9s %7s %11s %9s %7s %9s" % ("shape", "pass", "clg ms", "torch ms", "ratio", "range",
+                                                         "clg GF/s", "% peak", "step ms")
     print("torch %s, %d threads; ratio = clgraph time / PyTorch time, median of %d rounds (range: lowest-highest)" %
           (torch.__version__, a.threads, a.rounds))
     print(hdr)
@@ -128,29 +135,36 @@ def main():
             rounds.append({"clgraph": clg, "torch_seconds": tt})
         row = {"shape": name, "command": " ".join(cmd), "rounds": rounds, "passes": {}}
         for ps in PASSES:
-            cs = [r["clgraph"]["passes"][ps]["seconds"] for r in rounds]
+            cs = [r["clgraph"]["passes"][ps]["looped_seconds"] for r in rounds]
+            steps = [r["clgraph"]["passes"][ps]["seconds"] for r in rounds]
             ts = [r["torch_seconds"][ps] for r in rounds]
             ratios = [x / y for x, y in zip(cs, ts)]
             mid = sorted(range(len(cs)), key=lambda i: cs[i])[len(cs) // 2]
             best = rounds[mid]["clgraph"]["passes"][ps]
             row["passes"][ps] = {"clgraph_seconds": median(cs), "torch_seconds": median(ts), "ratio": median(ratios),
-                                 "ratio_low": min(ratios), "ratio_high": max(ratios)}
-            print("%-20s %-11s %9.3f %9.3f %7.2f %5.2f-%-5.2f %9.1f %6.1f%%" %
+                                 "ratio_low": min(ratios), "ratio_high": max(ratios),
+                                 "clgraph_step_seconds": median(steps)}
+            print("%-20s %-11s %9.3f %9.3f %7.2f %5.2f-%-5.2f %9.1f %6.1f%% %9.3f" %
                   (name, ps, median(cs) * 1e3, median(ts) * 1e3, median(ratios), min(ratios), max(ratios),
-                   best["gflops"], 100 * best["share_of_peak"]))
+                   best["looped_gflops"], 100 * best["looped_share_of_peak"], median(steps) * 1e3))
         results.append(row)
         sys.stdout.flush()
     if results:
         # Per round, the sum over shapes and passes: the ratio of the whole
         # encoder's convolutions, with its spread.
-        tot = [(sum(r["rounds"][i]["clgraph"]["passes"][ps]["seconds"] for r in results for ps in PASSES),
-                sum(r["rounds"][i]["torch_seconds"][ps] for r in results for ps in PASSES)) for i in range(a.rounds)]
-        ratios = [x / y for x, y in tot]
+        def totals(key):
+            return [(sum(r["rounds"][i]["clgraph"]["passes"][ps][key] for r in results for ps in PASSES),
+                     sum(r["rounds"][i]["torch_seconds"][ps] for r in results for ps in PASSES))
+                    for i in range(a.rounds)]
+
         peaks = [r["rounds"][i]["clgraph"]["peak_gflops"] for r in results for i in range(a.rounds)]
-        print("total: clgraph %.1f ms, PyTorch %.1f ms (medians over rounds), ratio %.2f (range %.2f-%.2f); "
-              "peak measured by clgraph %.0f-%.0f GFLOP/s" %
-              (median([x for x, _ in tot]) * 1e3, median([y for _, y in tot]) * 1e3, median(ratios), min(ratios),
-               max(ratios), min(peaks), max(peaks)))
+        for label, key in (("total (looped, like for like)", "looped_seconds"), ("total (clgraph in step)", "seconds")):
+            tot = totals(key)
+            ratios = [x / y for x, y in tot]
+            print("%s: clgraph %.1f ms, PyTorch %.1f ms (medians over rounds), ratio %.2f (range %.2f-%.2f)" %
+                  (label, median([x for x, _ in tot]) * 1e3, median([y for _, y in tot]) * 1e3, median(ratios),
+                   min(ratios), max(ratios)))
+        print("peak measured by clgraph %.0f-%.0f GFLOP/s" % (min(peaks), max(peaks)))
     if a.json:
         with open(a.json, "w") as f:
             json.dump(results, f, indent=2)

@@ -213,37 +213,8 @@ void Executable::record() {
 }
 
 void Executable::run() {
-  cl_command_queue q = rt_.queue();
-  bool prof = rt_.profiling();
-  for (auto& l : launches_) {
-    cl_event ev = nullptr;
-    cl_event* evp = prof ? &ev : nullptr;
-    cl_int err = CL_SUCCESS;
-    switch (l.kind) {
-      case Launch::Kernel:
-        err = clEnqueueNDRangeKernel(q, l.kernel, l.dims, nullptr, l.global, l.local[0] ? l.local : nullptr, 0, nullptr,
-                                     evp);
-        break;
-      case Launch::Copy:
-        err = clEnqueueCopyBuffer(q, l.src, l.dst, l.src_offset, l.dst_offset, l.bytes_moved, 0, nullptr, evp);
-        break;
-      case Launch::Fill: {
-        cl_uchar zero = 0;
-        err = clEnqueueFillBuffer(q, l.dst, &zero, 1, l.dst_offset, l.bytes_moved, 0, nullptr, evp);
-        break;
-      }
-      case Launch::Host:
-        try {
-          l.host(q);
-        } catch (const std::exception& e) {
-          throw GraphError(l.name + ": " + e.what());
-        }
-        break;
-    }
-    if (err != CL_SUCCESS) throw_cl_error(err, "enqueueing " + l.name);
-    if (ev) rt_.profiler().record(l.name, l.profile, ev, l.flops, l.bytes);
-  }
-  if (prof) rt_.profiler().collect();
+  for (const auto& l : launches_) enqueue(l);
+  if (rt_.profiling()) rt_.profiler().collect();
   // The first run compiles every kernel variant of this step that the
   // helper has not.
   if (!ran_) {
@@ -251,6 +222,46 @@ void Executable::run() {
     rt_.step_ran();
   }
   ran_ = true;
+}
+
+void Executable::replay(const std::vector<size_t>& which) {
+  if (!ran_) throw GraphError("replay before the first run of the step");
+  for (size_t i : which) {
+    if (i >= launches_.size()) throw GraphError("replay: launch " + std::to_string(i) + " of " + std::to_string(launches_.size()));
+    enqueue(launches_[i]);
+  }
+  if (rt_.profiling()) rt_.profiler().collect();
+}
+
+void Executable::enqueue(const Launch& l) {
+  cl_command_queue q = rt_.queue();
+  bool prof = rt_.profiling();
+  cl_event ev = nullptr;
+  cl_event* evp = prof ? &ev : nullptr;
+  cl_int err = CL_SUCCESS;
+  switch (l.kind) {
+    case Launch::Kernel:
+      err = clEnqueueNDRangeKernel(q, l.kernel, l.dims, nullptr, l.global, l.local[0] ? l.local : nullptr, 0, nullptr,
+                                   evp);
+      break;
+    case Launch::Copy:
+      err = clEnqueueCopyBuffer(q, l.src, l.dst, l.src_offset, l.dst_offset, l.bytes_moved, 0, nullptr, evp);
+      break;
+    case Launch::Fill: {
+      cl_uchar zero = 0;
+      err = clEnqueueFillBuffer(q, l.dst, &zero, 1, l.dst_offset, l.bytes_moved, 0, nullptr, evp);
+      break;
+    }
+    case Launch::Host:
+      try {
+        l.host(q);
+      } catch (const std::exception& e) {
+        throw GraphError(l.name + ": " + e.what());
+      }
+      break;
+  }
+  if (err != CL_SUCCESS) throw_cl_error(err, "enqueueing " + l.name);
+  if (ev) rt_.profiler().record(l.name, l.profile, ev, l.flops, l.bytes);
 }
 
 void Executable::check_readable(Tensor t) const {

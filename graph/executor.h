@@ -54,6 +54,9 @@ class Executable {
 
   // Enqueues the whole step and returns; reads wait for it.
   void run();
+  // Enqueues only the given launches (indices into launches()), in that
+  // order, after a first run(): a benchmark repeats one pass back to back.
+  void replay(const std::vector<size_t>& which);
   void set_input(Tensor t, const std::vector<double>& values);
   void set_input(Tensor t, const std::vector<float>& values);
   std::vector<double> read(Tensor t);
@@ -74,6 +77,7 @@ class Executable {
  private:
   void allocate();
   void record();
+  void enqueue(const Launch& l);
   void check_readable(Tensor t) const;
 
   Runtime& rt_;

@@ -226,6 +226,24 @@ TEST(Cli, EvalAndInferUseTheCheckpoint) {
   std::filesystem::remove_all(dir);
 }
 
+// bench conv --json: every pass timed both inside steps and looped, with
+// GFLOP/s that follow from the FLOP count and the time.
+TEST(Cli, BenchConvTimesEachPassInStepAndLooped) {
+  if (!std::filesystem::exists(binary())) GTEST_SKIP() << binary() << " is not built";
+  auto r = run("bench conv --json --n 1 --c 5 --k 7 --h 9 --w 11 --kernel 3 --stride 2 --repeat 2");
+  ASSERT_EQ(r.code, 0) << r.out;
+  auto j = nlohmann::json::parse(r.out.substr(r.out.find('{')));
+  double flops = j.at("flops_per_pass").get<double>();
+  EXPECT_DOUBLE_EQ(flops, 2.0 * 1 * 7 * 5 * 9 * 5 * 6);
+  for (const char* pass : {"forward", "input_grad", "weight_grad"}) {
+    const auto& p = j.at("passes").at(pass);
+    double s = p.at("seconds").get<double>(), sl = p.at("looped_seconds").get<double>();
+    EXPECT_GT(s, 0) << pass;
+    EXPECT_GT(sl, 0) << pass;
+    EXPECT_NEAR(p.at("looped_gflops").get<double>(), flops / sl * 1e-9, 1e-9 * flops / sl * 1e-9) << pass;
+  }
+}
+
 TEST(Cli, DumpWritesDotAndJson) {
   if (!std::filesystem::exists(binary())) GTEST_SKIP() << binary() << " is not built";
   auto dir = std::filesystem::temp_directory_path();

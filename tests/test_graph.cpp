@@ -198,6 +198,36 @@ TEST(Executor, ReadingAnOverwrittenIntermediateIsAnError) {
   EXPECT_THROW(exe.set_input(x, std::vector<double>(7)), GraphError);
 }
 
+// Replaying a subset of the recorded launches (what `clgraph bench conv`
+// loops) recomputes exactly what the full run computed for them, and is
+// refused before the first run or with an index past the list.
+TEST(Executor, ReplayRecomputesTheChosenLaunches) {
+  Graph g;
+  Tensor x = g.input("x", {37});
+  Tensor y = exp(x);
+  Tensor z = y * 3.0;
+  StateStore store(runtime());
+  Executable exe(runtime(), g, store, {{y, z}});
+  std::vector<double> xv(37);
+  for (size_t i = 0; i < xv.size(); ++i) xv[i] = 0.05 * static_cast<double>(i) - 0.9;
+  exe.set_input(x, xv);
+  EXPECT_THROW(exe.replay({0}), GraphError);
+  exe.run();
+  std::vector<double> y0 = exe.read(y), z0 = exe.read(z);
+  ASSERT_GE(exe.launches().size(), 2u);
+  std::vector<size_t> all(exe.launches().size());
+  for (size_t i = 0; i < all.size(); ++i) all[i] = i;
+  exe.set_input(x, std::vector<double>(37, 0.0));
+  exe.replay(all);
+  std::vector<double> y1 = exe.read(y), z1 = exe.read(z);
+  for (size_t i = 0; i < y1.size(); ++i) {
+    EXPECT_NEAR(y1[i], 1.0, 1e-6) << i;  // recomputed from the new input
+    EXPECT_NEAR(z1[i], 3.0, 1e-6) << i;
+  }
+  EXPECT_NE(y0, y1);
+  EXPECT_THROW(exe.replay({all.size()}), GraphError);
+}
+
 TEST(StateStore, SharedBetweenExecutables) {
   Graph train, eval;
   Tensor p = train.param("w", {3}, Init::constant(1.0));
