@@ -41,9 +41,10 @@ cl_mem StateStore::bind(const TensorInfo& t) {
                        " " + dtype_name(t.dtype));
     return it->second.buf->mem;
   }
-  Entry e{rt_.alloc(t.bytes(), "'" + t.name + "'"), t.shape, t.dtype};
+  Entry e{rt_.alloc(t.bytes() + kReadSlackBytes, "'" + t.name + "'"), t.shape, t.dtype};
   auto bytes = encode(t.init.materialise(numel(t.shape)), t.dtype);
   rt_.write(e.buf->mem, 0, bytes.size(), bytes.data(), "initial value of '" + t.name + "'");
+  rt_.fill_zero(e.buf->mem, t.bytes(), kReadSlackBytes, "'" + t.name + "'");
   cl_mem m = e.buf->mem;
   entries_.emplace(t.name, std::move(e));
   return m;
@@ -105,11 +106,16 @@ Executable::~Executable() {
 
 void Executable::allocate() {
   buffer_of_.assign(g_.num_tensors(), nullptr);
-  if (plan_.arena_bytes) arena_ = rt_.alloc(plan_.arena_bytes, "activation arena");
+  if (plan_.arena_bytes) {
+    arena_ = rt_.alloc(plan_.arena_bytes + kReadSlackBytes, "activation arena");
+    // Reads past the last tensor land in zeros, not in whatever the pool
+    // left there (denormal garbage would slow the lanes that are dropped).
+    rt_.fill_zero(arena_->mem, plan_.arena_bytes, kReadSlackBytes, "activation arena");
+  }
   if (plan_.grad_bytes) {
-    grad_arena_ = rt_.alloc(plan_.grad_bytes, "gradient arena");
+    grad_arena_ = rt_.alloc(plan_.grad_bytes + kReadSlackBytes, "gradient arena");
     // Gradients that are only accumulated into must start from zero.
-    rt_.fill_zero(grad_arena_->mem, 0, plan_.grad_bytes, "gradient arena");
+    rt_.fill_zero(grad_arena_->mem, 0, plan_.grad_bytes + kReadSlackBytes, "gradient arena");
   }
   auto sub = [&](cl_mem parent, int64_t offset, size_t bytes, const std::string& what) {
     cl_buffer_region region{static_cast<size_t>(offset), bytes};
@@ -136,14 +142,15 @@ void Executable::allocate() {
         buffer_of_[id] = store_.bind(t);
         break;
       case TensorKind::Input:
-        owned_.push_back(rt_.alloc(t.bytes(), "input '" + t.name + "'"));
-        rt_.fill_zero(owned_.back()->mem, 0, t.bytes(), "input '" + t.name + "'");
+        owned_.push_back(rt_.alloc(t.bytes() + kReadSlackBytes, "input '" + t.name + "'"));
+        rt_.fill_zero(owned_.back()->mem, 0, t.bytes() + kReadSlackBytes, "input '" + t.name + "'");
         buffer_of_[id] = owned_.back()->mem;
         break;
       case TensorKind::Const: {
-        owned_.push_back(rt_.alloc(t.bytes(), "constant '" + t.name + "'"));
+        owned_.push_back(rt_.alloc(t.bytes() + kReadSlackBytes, "constant '" + t.name + "'"));
         auto bytes = encode(t.init.materialise(numel(t.shape)), t.dtype);
         rt_.write(owned_.back()->mem, 0, bytes.size(), bytes.data(), "constant '" + t.name + "'");
+        rt_.fill_zero(owned_.back()->mem, t.bytes(), kReadSlackBytes, "constant '" + t.name + "'");
         buffer_of_[id] = owned_.back()->mem;
         break;
       }

@@ -106,6 +106,13 @@ struct ScratchArena {
   std::set<std::string> kept_produced;        // keys produced so far in this pass
 };
 
+// Every buffer the executor binds to a kernel (activation and gradient
+// arenas, inputs, constants, the state store) has at least this many bytes
+// after it that may be read, never written: kernels whose vector loads run
+// over a flattened image (conv2d reading a 1x1 conv's input in place) need
+// not bound the loads of their last tile, whose extra lanes are dropped.
+constexpr size_t kReadSlackBytes = 1024;
+
 class EmitContext {
  public:
   EmitContext(Runtime& rt, const Graph& g, const Node& n, std::function<cl_mem(int)> buffer_of, bool collect_only,

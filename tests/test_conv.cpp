@@ -2,6 +2,7 @@
 // gradients against a reference backward and against central differences
 // (double), float versus double, and shape errors.
 #include <cmath>
+#include <map>
 #include <string>
 
 #include "graph/ops/conv.h"
@@ -62,7 +63,16 @@ const std::vector<ConvCase> kCases = {
     {1, 3, 64, 12, 14, 7, 7, 2, 3, PaddingMode::Zeros, false},
     // Stride 6: 36 input-gradient phases, more than the merge's bit mask.
     {1, 3, 4, 20, 19, 3, 3, 6, 1, PaddingMode::Zeros, true},
+    // 1x1 without padding, stride 1: every pass reads its source in place
+    // (no gather; the last tile's vectors run into the executor's read
+    // slack), with pixel vectors and with channels in the lanes.
+    {2, 6, 9, 7, 11, 1, 1, 1, 0, PaddingMode::Zeros, true},
+    {1, 12, 35, 5, 7, 1, 1, 1, 0, PaddingMode::Zeros, false},
 };
+
+// Whether conv2d reads x in place (so keeps no gather for the weight
+// gradient): 1x1, stride 1, no padding.
+bool reads_x_in_place(const ConvCase& k) { return k.kh == 1 && k.kw == 1 && k.stride == 1 && k.pad == 0; }
 
 int64_t reflect(int64_t i, int64_t n) { return i < 0 ? -i : (i >= n ? 2 * (n - 1) - i : i); }
 
@@ -151,7 +161,7 @@ void check_against_reference(DType dtype, const std::vector<ConvCase>& cases, do
     for (const Node& n : g.nodes())
       if (n.op == "conv2d_grad_weight") {
         ++weight_gradients;
-        EXPECT_EQ(n.inputs.size(), keep_intermediates ? 3u : 2u) << "weight gradient inputs";
+        EXPECT_EQ(n.inputs.size(), keep_intermediates && !reads_x_in_place(k) ? 3u : 2u) << "weight gradient inputs";
       }
     EXPECT_EQ(weight_gradients, 1);
     std::vector<Tensor> outs = {y, gr[ins[0]], gr[ins[1]]};
@@ -202,13 +212,49 @@ TEST(Conv2d, KeptGatherGivesTheSameWeightGradient) {
   }
 }
 
+// The passes whose gather would be a plain copy launch none: the forward
+// and weight gradient of a 1x1 stride-1 conv without padding, and the input
+// gradient of a 1x1 stride-2 conv (a 1x1 conv of dy into one phase).
+// Without kept gathers, so that the weight gradient would gather x itself.
+TEST(Conv2d, OneByOneConvsReadTheirSourceInPlace) {
+  struct Want {
+    ConvCase k;
+    int fwd, dx, dw;  // gathers launched by each pass
+  };
+  // dw: x's gather (none in place) and, without the lanes kernel (K < 32),
+  // dy's gather onto x's grid.
+  for (const Want& c : {Want{kCases[kCases.size() - 2], 0, 0, 1}, Want{kCases.back(), 0, 0, 0},
+                        Want{kCases[11], 1, 0, 2}, Want{kCases[0], 1, 1, 2}}) {
+    const ConvCase& k = c.k;
+    SCOPED_TRACE(k.str());
+    Graph g(DType::F32);
+    g.options().keep_intermediates = false;
+    Tensor x = g.input("x", {k.N, k.C, k.H, k.W}), w = g.input("w", {k.K, k.C, k.kh, k.kw});
+    Tensor y = conv2d(x, w, Tensor(), k.stride, k.pad, k.mode);
+    Gradients gr = backward(sum(mul(y, g.constant("g", y.shape(), floats(y.numel(), -1, 1, 5)))), {x, w});
+    StateStore store(runtime());
+    Executable exe(runtime(), g, store, {{y, gr[x], gr[w]}});
+    std::map<std::string, std::string> op_of;
+    for (const Node& n : g.nodes()) op_of[n.label] = n.op;
+    std::map<std::string, int> gathers;
+    const std::string gather = ":conv_gather";
+    for (const Launch& l : exe.launches())
+      if (l.name.size() > gather.size() && l.name.compare(l.name.size() - gather.size(), gather.size(), gather) == 0)
+        ++gathers[op_of[l.name.substr(0, l.name.rfind(':'))]];
+    EXPECT_EQ(gathers["conv2d"], c.fwd);
+    EXPECT_EQ(gathers["conv2d_grad_input"], c.dx);
+    EXPECT_EQ(gathers["conv2d_grad_weight"], c.dw);
+  }
+}
+
 // In double the kernels must agree with the reference to rounding.
 TEST(Conv2d, DoubleMatchesReferenceClosely) {
   CLG_REQUIRE_FP64();
   // The last case takes the channels-last weight gradient (K >= 32, C >= 6).
   check_against_reference(DType::F64,
                           {kCases[0], kCases[1], {2, 3, 4, 9, 7, 3, 3, 2, 1, PaddingMode::Reflect, true},
-                           {2, 7, 37, 9, 11, 3, 3, 1, 1, PaddingMode::Zeros, true}},
+                           {2, 7, 37, 9, 11, 3, 3, 1, 1, PaddingMode::Zeros, true}, kCases[kCases.size() - 2],
+                           kCases.back()},
                           1e-12);
 }
 

@@ -228,6 +228,30 @@ TEST(Executor, ReplayRecomputesTheChosenLaunches) {
   EXPECT_THROW(exe.replay({all.size()}), GraphError);
 }
 
+// The read slack kernels may rely on (kReadSlackBytes): after every input,
+// parameter and intermediate there are that many bytes of its allocation.
+TEST(Executor, EveryBufferHasReadSlackAfterIt) {
+  Graph g;
+  Tensor x = g.input("x", {5, 7});
+  Tensor p = g.param("p", {7}, Init::constant(0.5));
+  Tensor y = exp(x) * p;
+  Tensor z = log(y + 3.0);
+  StateStore store(runtime());
+  Executable exe(runtime(), g, store, {{y, z}});
+  for (Tensor t : {x, p, y, z}) {
+    SCOPED_TRACE(t.name());
+    cl_mem m = exe.buffer(t), parent = nullptr;
+    size_t size = 0, offset = 0;
+    ASSERT_EQ(clGetMemObjectInfo(m, CL_MEM_ASSOCIATED_MEMOBJECT, sizeof(parent), &parent, nullptr), CL_SUCCESS);
+    if (parent) {
+      ASSERT_EQ(clGetMemObjectInfo(m, CL_MEM_OFFSET, sizeof(offset), &offset, nullptr), CL_SUCCESS);
+      m = parent;
+    }
+    ASSERT_EQ(clGetMemObjectInfo(m, CL_MEM_SIZE, sizeof(size), &size, nullptr), CL_SUCCESS);
+    EXPECT_GE(size, offset + t.info().bytes() + kReadSlackBytes);
+  }
+}
+
 TEST(StateStore, SharedBetweenExecutables) {
   Graph train, eval;
   Tensor p = train.param("w", {3}, Init::constant(1.0));

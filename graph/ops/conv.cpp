@@ -126,12 +126,25 @@ struct CoreBytes {
   double gather, repack, conv;
 };
 
+// Whether the gather would copy the source unchanged (stride 1, no padding,
+// one phase: 1x1 convs, and the input gradient of a 1x1 stride-2 conv,
+// whose one phase with taps is a 1x1 conv of dy): the kernels then read
+// the source in place (a pass at 10-25 GB/s saved), their last tile's
+// vector loads running into the read slack the executor leaves after
+// every buffer (kReadSlackBytes).
+bool reads_source_in_place(const Core& a, int64_t total, size_t es) {
+  return a.S == 1 && a.up == 1 && a.pad_t == 0 && a.pad_l == 0 && a.Hp == a.H && a.Wp == a.W && a.Hq == a.H &&
+         a.Wq == a.W && a.phy == 1 && a.phx == 1 && a.xoff == 0 &&
+         static_cast<size_t>(total - a.body) * es <= kReadSlackBytes;
+}
+
 CoreBytes core_bytes(const Core& a, size_t es) {
   double e = static_cast<double>(es);
   double src = static_cast<double>(a.N * a.Cin * a.H * a.W);
   double w = static_cast<double>(a.Kout * a.Cin * a.kh * a.kw);
   double out = static_cast<double>(a.N * a.Kout * a.Hout * a.Wout);
-  return {e * (src + static_cast<double>(a.total)), e * (w + static_cast<double>(a.wp_elems)),
+  double gather = reads_source_in_place(a, a.total, es) ? 0 : e * (src + static_cast<double>(a.total));
+  return {gather, e * (w + static_cast<double>(a.wp_elems)),
           e * (static_cast<double>(a.body) + static_cast<double>(a.wp_elems) + out + static_cast<double>(a.Kout))};
 }
 
@@ -199,6 +212,7 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
   bool pack = true;
   cl_mem wp = pack_key.empty() ? c.scratch(wp_bytes) : c.kept(pack_key, wp_bytes, &pack);
   cl_mem xq = gathered;
+  if (!xq && reads_source_in_place(a, a.total, dtype_size(t))) xq = src;
   if (!xq) {
     xq = c.scratch(static_cast<size_t>(a.total) * dtype_size(t));
     emit_gather(c, a, src, xq, t, b.gather);
@@ -276,6 +290,19 @@ int64_t shared_gather_total(const Core& a) {
   int64_t plane_dy = round_up(a.Hout * a.Wq, 16);
   int64_t offmax = (a.kh - 1) / a.S * a.Wq + (a.kw - 1) / a.S;
   return std::max(a.total, a.body + std::max<int64_t>(0, plane_dy + offmax - a.plane) + 16);
+}
+
+// The forward pass's gathered input as conv2d keeps it for the weight
+// gradient: none (a one-element placeholder output) where the kernels read
+// x in place.
+Core forward_gather(const Geometry& g) {
+  Core a = forward_core(g);
+  a.total = shared_gather_total(a);
+  return a;
+}
+bool forward_in_place(const Geometry& g, DType t) {
+  Core a = forward_gather(g);
+  return reads_source_in_place(a, a.total, dtype_size(t));
 }
 
 // One gather of dy for all phases of a strided input gradient (stride 1,
@@ -381,15 +408,18 @@ class Conv2dOp : public OpDef {
     if (g.mode == 1) c.expect(g.p < g.H && g.p < g.W, "reflect padding smaller than the input height and width");
     c.expect(g.Hp >= g.kh && g.Wp >= g.kw, "a kernel no larger than the padded input");
     // y, and the gathered input for the weight gradient.
-    return {{{g.N, g.K, g.Hout, g.Wout}, c.dtype(0)}, {{shared_gather_total(forward_core(g))}, c.dtype(0)}};
+    int64_t kept = forward_in_place(g, c.dtype(0)) ? 1 : forward_gather(g).total;
+    return {{{g.N, g.K, g.Hout, g.Wout}, c.dtype(0)}, {{kept}, c.dtype(0)}};
   }
   void emit(EmitContext& c) const override {
     Geometry g = geometry(c.in(0).shape, c.in(1).shape, c.attrs());
-    Core a = forward_core(g);
-    a.total = shared_gather_total(a);
+    Core a = forward_gather(g);
     DType t = c.in(0).dtype;
-    cl_mem xq = c.out_buf(1);
-    emit_gather(c, a, c.in_buf(0), xq, t, core_bytes(a, dtype_size(t)).gather);
+    cl_mem xq = c.in_buf(0);
+    if (!forward_in_place(g, t)) {
+      xq = c.out_buf(1);
+      emit_gather(c, a, c.in_buf(0), xq, t, core_bytes(a, dtype_size(t)).gather);
+    }
     emit_core(c, a, c.in_buf(0), c.in_buf(1), c.node().inputs.size() == 3 ? c.in_buf(2) : nullptr, c.out_buf(0), t,
               flops(c.graph(), c.node()), weight_pack_key(c, 1, a), xq);
   }
@@ -411,8 +441,9 @@ class Conv2dOp : public OpDef {
     }
     if (c.needs_grad(1))
       out[1] = gr.apply1("conv2d_grad_weight",
-                         gr.options().keep_intermediates ? std::vector<Tensor>{dy, x, c.output(1)}
-                                                         : std::vector<Tensor>{dy, x},
+                         gr.options().keep_intermediates && !forward_in_place(g, x.dtype())
+                             ? std::vector<Tensor>{dy, x, c.output(1)}
+                             : std::vector<Tensor>{dy, x},
                          {{"stride", g.s}, {"padding", g.p}, {"mode", g.mode}, {"kh", g.kh}, {"kw", g.kw}});
     if (out.size() == 3 && c.needs_grad(2)) out[2] = sum(dy, {0, 2, 3});
     return out;
@@ -596,7 +627,7 @@ double wgrad_bytes(const Wgrad& p, size_t es, double* gather_x, double* gather_d
   double e = static_cast<double>(es);
   const Geometry& g = p.g;
   double out = static_cast<double>(g.K * g.C * g.kh * g.kw);
-  double gx = e * static_cast<double>(g.N * g.C * g.H * g.W + p.x.total);
+  double gx = reads_source_in_place(p.x, p.x.total, es) ? 0 : e * static_cast<double>(g.N * g.C * g.H * g.W + p.x.total);
   double gd = e * static_cast<double>(g.N * g.K * g.Hout * g.Wout + p.dy_total);
   double part = e * (static_cast<double>(p.x.body + p.dy_total) + out * static_cast<double>(p.nchunks));
   double red = p.nchunks > 1 ? e * out * static_cast<double>(p.nchunks + 1) : 0;
@@ -624,7 +655,8 @@ class Conv2dGradWeightOp : public OpDef {
              "dy of the convolution's output shape [" + std::to_string(x[0]) + "," + std::to_string(dy[1]) + "," +
                  std::to_string(g.Hout) + "," + std::to_string(g.Wout) + "]");
     if (c.num_inputs() == 3) {
-      int64_t total = shared_gather_total(forward_core(g));
+      int64_t total = forward_gather(g).total;
+      c.expect(!forward_in_place(g, c.dtype(0)), "no gathered x (this conv reads x in place)");
       c.expect(c.shape(2) == Shape{total}, "the gathered x of the forward pass, [" + std::to_string(total) + "]");
     }
     return {{{dy[1], x[1], kh, kw}, c.dtype(0)}};
@@ -637,8 +669,9 @@ class Conv2dGradWeightOp : public OpDef {
     double total_bytes = wgrad_bytes(p, dtype_size(t), &bx, &bd, &bp);
     size_t es = dtype_size(t);
     const bool gathered = c.node().inputs.size() == 3;
-    cl_mem xq = gathered ? c.in_buf(2) : c.scratch(static_cast<size_t>(p.x.total) * es);
-    if (!gathered) emit_gather(c, p.x, c.in_buf(1), xq, t, bx);
+    const bool in_place = reads_source_in_place(p.x, p.x.total, es);
+    cl_mem xq = gathered ? c.in_buf(2) : in_place ? c.in_buf(1) : c.scratch(static_cast<size_t>(p.x.total) * es);
+    if (!gathered && !in_place) emit_gather(c, p.x, c.in_buf(1), xq, t, bx);
     int64_t T = g.kh * g.kw;
     int64_t outn = g.K * g.C * T;
     cl_mem partial = p.nchunks > 1 ? c.scratch(static_cast<size_t>(outn * p.nchunks) * es) : c.out_buf();
