@@ -659,26 +659,32 @@ __kernel void reflect_pad2d_fwd(const int H, const int W, const int pad, __globa
   xi = xi < 0 ? -xi : (xi >= W ? 2 * (W - 1) - xi : xi);
   y[((size_t)q * Hp + Y) * Wp + X] = x[((size_t)q * H + yi) * W + xi];
 }
-// Each input pixel sums the (up to 3 x 3) padded pixels that copy it.
-__kernel void reflect_pad2d_bwd(const int H, const int W, const int pad, __global const real* restrict dy,
-                                __global real* restrict dx) {
-  const int x = get_global_id(0), y = get_global_id(1), q = get_global_id(2);
-  if (x >= W || y >= H) return;
+// One padded row folded into one row of dx: its interior, then the
+// columns the reflection copied (1..pad from the left pad, W-1-pad..W-2
+// from the right one). `add` accumulates rather than assigns.
+inline void reflect_fold_row(__global real* restrict d, __global const real* restrict g, const int W, const int pad,
+                             const int add) {
+  if (add)
+    for (int x = 0; x < W; ++x) d[x] += g[x + pad];
+  else
+    for (int x = 0; x < W; ++x) d[x] = g[x + pad];
+  for (int x = 1; x <= pad; ++x) d[x] += g[pad - x];
+  for (int x = W - 1 - pad; x <= W - 2; ++x) d[x] += g[2 * (W - 1) - x + pad];
+}
+
+// Gradient of reflection padding: each input pixel sums the (up to 3 x 3)
+// padded pixels that copy it. One work-item per plane folds whole rows:
+// contiguous copies that LLVM vectorises, where a work-item per pixel with
+// nine conditional loads ran at 2-5 GB/s (gathers).
+__kernel void reflect_pad2d_bwd(const int H, const int W, const int pad, const int planes,
+                                __global const real* restrict dy, __global real* restrict dx) {
+  const int q = get_global_id(0);
+  if (q >= planes) return;
   const int Wp = W + 2 * pad, Hp = H + 2 * pad;
-  const int rows[3] = {y + pad, pad - y, 2 * (H - 1) - y + pad};
-  const bool row_ok[3] = {true, y >= 1 && y <= pad, y >= H - 1 - pad && y <= H - 2};
-  const int cols[3] = {x + pad, pad - x, 2 * (W - 1) - x + pad};
-  const bool col_ok[3] = {true, x >= 1 && x <= pad, x >= W - 1 - pad && x <= W - 2};
-  __global const real* g = dy + (size_t)q * Hp * Wp;
-  real s = 0;
-#pragma unroll
-  for (int a = 0; a < 3; ++a)
-#pragma unroll
-    for (int b = 0; b < 3; ++b) {
-      const bool ok = row_ok[a] && col_ok[b];
-      const real v = g[ok ? rows[a] * Wp + cols[b] : 0];
-      s += ok ? v : (real)0;
-    }
-  dx[((size_t)q * H + y) * W + x] = s;
+  __global const real* restrict g = dy + (size_t)q * Hp * Wp;
+  __global real* restrict d = dx + (size_t)q * H * W;
+  for (int y = 0; y < H; ++y) reflect_fold_row(d + y * W, g + (y + pad) * Wp, W, pad, 0);
+  for (int y = 1; y <= pad; ++y) reflect_fold_row(d + y * W, g + (pad - y) * Wp, W, pad, 1);
+  for (int y = H - 1 - pad; y <= H - 2; ++y) reflect_fold_row(d + y * W, g + (2 * (H - 1) - y + pad) * Wp, W, pad, 1);
 }
 #endif  // CONV_VARIANT

@@ -785,7 +785,11 @@ class ReflectPad2dGradOp : public OpDef {
   }
   void emit(EmitContext& c) const override {
     const Shape& s = c.out().shape;
-    emit_reflect(c, "reflect_pad2d_bwd", s[s.size() - 2], s[s.size() - 1]);
+    int64_t H = s[s.size() - 2], W = s[s.size() - 1], planes = numel(s) / (H * W);
+    DType t = c.in(0).dtype;
+    c.launch(c.kernel("conv", "reflect_pad2d_bwd", c.dtype_options(t)), {static_cast<size_t>(planes)}, {1},
+             {KernelArg::i32(H), KernelArg::i32(W), KernelArg::i32(c.attrs().i("pad")), KernelArg::i32(planes),
+              KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.out_buf())});
   }
   bool differentiable() const override { return false; }
 };
