@@ -65,7 +65,8 @@ int bench_conv_main(int argc, char** argv) {
       std::printf(
           "usage: clgraph bench conv [options]\n\n"
           "Times forward, input-gradient and weight-gradient of one conv2d and prints GFLOP/s and the share of the\n"
-          "machine's measured fp32 peak.\n\noptions:\n"
+          "machine's measured fp32 peak. Each pass is timed inside whole steps (in step) and with its launches\n"
+          "replayed back to back (looped, inputs in cache, as a timing loop over one call finds them).\n\noptions:\n"
           "  --n N --c C --k K --h H --w W   batch, input channels, output channels, input size (4 64 64 64 80)\n"
           "  --kernel S --stride S            kernel size and stride (3, 1)\n"
           "  --padding P                      padding (default: kernel/2)\n"
