@@ -244,13 +244,15 @@ __kernel void conv_fwd(const int C, const int K, const int Hout, const int Wout,
     const int j = j0 + p * 16;
     const int oy = j / Wq, ox = j - oy * Wq;
     if (oy >= Hout) break;
-    // Whole vector stores: inside a row, or, where no columns are dropped
-    // (Wq == Wout: 1x1 convs without padding), anywhere before the plane's
-    // end, rows then being contiguous in both grids. (Moving the lanes of
-    // a vector across 1 or 2 dropped columns with a shuffle and storing it
-    // whole made 3x3 convs slower: 4.9-5.3 -> 5.1-6.3 ms at 64x80 stride 2.)
-    const bool no_gaps = osy == 1 && Wfull == Wout && Wq == Wout;
-    const bool whole = osx == 1 && (ox + 16 <= Wout || (no_gaps && j + 16 <= Hout * Wq));
+    // Whole vector stores: inside a row, or, where the output rows are as
+    // wide as the flattened grid's (Wfull == Wq: a 1x1 conv without padding,
+    // whose grid drops no columns, or a strided input gradient's phase
+    // planes, which keep the dropped columns as row padding), anywhere
+    // before the plane's end. (Moving the lanes of a vector across 1 or 2
+    // dropped columns with a shuffle and storing it whole made 3x3 convs
+    // slower: 4.9-5.3 -> 5.1-6.3 ms at 64x80 stride 2.)
+    const bool flat = osy == 1 && Wfull == Wq;
+    const bool whole = osx == 1 && (ox + 16 <= Wout || (flat && j + 16 <= Hout * Wq));
 #pragma unroll
     for (int k = 0; k < KB; ++k) {
       if (k0 + k >= K) break;

@@ -509,11 +509,19 @@ class Conv2dGradInputOp : public OpDef {
                   dyq);
       return;
     }
-    // Pixels in the lanes: each phase writes its own dense [N,C,h/s,w/s]
-    // plane set (whole vector stores; writing with stride s took the
+    // Pixels in the lanes: each phase writes its own [N,C,h/s,w/s] plane
+    // set (whole vector stores; writing with stride s took the
     // element-by-element path), then one pass interleaves them into dx.
+    // Where the phases share one flattened grid (the shared dy gather), the
+    // planes' rows are as wide as it, so that vectors crossing the dropped
+    // columns are stored whole too (garbage in the padding, which the merge
+    // skips): element by element, their stores were a third of a 1-tap
+    // phase's time.
     const int64_t N = c.out().shape[0], C = c.out().shape[1];
-    const int64_t Hph = ceil_div(h, st), Wph = ceil_div(wd, st), phase_elems = N * C * Hph * Wph;
+    const int64_t Hph = ceil_div(h, st);
+    int64_t Wph = ceil_div(wd, st);
+    if (ig.shared && ig.dy_gather.Wq >= Wph) Wph = ig.dy_gather.Wq;
+    const int64_t phase_elems = N * C * Hph * Wph;
     cl_mem phases = c.scratch(static_cast<size_t>(st * st * phase_elems) * es);
     // Phases without taps are zeros that the merge writes, unless there are
     // too many phases for the bit mask: then they are zero-filled and all
