@@ -234,7 +234,8 @@ void Executable::run() {
 void Executable::replay(const std::vector<size_t>& which) {
   if (!ran_) throw GraphError("replay before the first run of the step");
   for (size_t i : which) {
-    if (i >= launches_.size()) throw GraphError("replay: launch " + std::to_string(i) + " of " + std::to_string(launches_.size()));
+    if (i >= launches_.size())
+      throw GraphError("replay: launch " + std::to_string(i) + " of " + std::to_string(launches_.size()));
     enqueue(launches_[i]);
   }
   if (rt_.profiling()) rt_.profiler().collect();

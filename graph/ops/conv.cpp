@@ -635,7 +635,8 @@ double wgrad_bytes(const Wgrad& p, size_t es, double* gather_x, double* gather_d
   double e = static_cast<double>(es);
   const Geometry& g = p.g;
   double out = static_cast<double>(g.K * g.C * g.kh * g.kw);
-  double gx = reads_source_in_place(p.x, p.x.total, es) ? 0 : e * static_cast<double>(g.N * g.C * g.H * g.W + p.x.total);
+  double gx =
+      reads_source_in_place(p.x, p.x.total, es) ? 0 : e * static_cast<double>(g.N * g.C * g.H * g.W + p.x.total);
   double gd = e * static_cast<double>(g.N * g.K * g.Hout * g.Wout + p.dy_total);
   double part = e * (static_cast<double>(p.x.body + p.dy_total) + out * static_cast<double>(p.nchunks));
   double red = p.nchunks > 1 ? e * out * static_cast<double>(p.nchunks + 1) : 0;
