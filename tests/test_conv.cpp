@@ -310,6 +310,8 @@ TEST(Conv2d, GradientsMatchFiniteDifferences) {
       {1, 6, 32, 4, 5, 3, 3, 1, 1, PaddingMode::Zeros, false},  // channels-last weight gradient
       {1, 32, 33, 5, 6, 3, 3, 2, 1, PaddingMode::Zeros, true},  // channels in the lanes, shared dy gather
       {1, 2, 32, 6, 7, 3, 3, 2, 1, PaddingMode::Zeros, false},  // weight gradient tile of channels x taps
+      {2, 4, 5, 5, 7, 1, 1, 1, 0, PaddingMode::Zeros, true},    // 1x1 passes reading their source in place
+      {1, 6, 33, 4, 5, 1, 1, 1, 0, PaddingMode::Zeros, false},  // the same with channels in the lanes
   };
   for (const auto& k : cases) {
     auto sp = specs(k);
@@ -410,6 +412,12 @@ TEST(Conv2d, BadShapesGiveClearErrors) {
     g.apply("conv2d_grad_weight", {dy, x, g.input("xq", {100})},
             {{"stride", int64_t{1}}, {"padding", int64_t{1}}, {"kh", int64_t{3}}, {"kw", int64_t{3}}});
   }, {"op conv2d_grad_weight", "gathered x", "[100]"});
+  // A 1x1 stride-1 conv without padding reads x in place: it has no
+  // gathered x to pass.
+  expect_error([&] {
+    g.apply("conv2d_grad_weight", {dy, x, g.input("xq1", {100})},
+            {{"stride", int64_t{1}}, {"padding", int64_t{0}}, {"kh", int64_t{1}}, {"kw", int64_t{1}}});
+  }, {"op conv2d_grad_weight", "in place"});
   // What is valid is accepted and has PyTorch's output size.
   EXPECT_EQ(conv2d(x, w3, {}, 2, 1).shape(), (Shape{2, 8, 5, 7}));
   EXPECT_EQ(reflect_pad2d(x, 3).shape(), (Shape{2, 3, 15, 19}));
