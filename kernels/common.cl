@@ -21,3 +21,12 @@ typedef uint16 mask16;
 #define REAL_MAX FLT_MAX
 #define REAL_EPS FLT_EPSILON
 #endif
+
+// The flat index of a work-item launched by launch_flat (graph/ops/launch.h),
+// which folds a long axis into dimensions 0 and 1: PoCL generates a second
+// copy of a kernel's code for launches 65535 or more work-items wide, so no
+// dimension is. Dimension 2 is the kernel's own (an image, a plane).
+inline int flat_global_id(void) { return (int)(get_global_id(1) * get_global_size(0) + get_global_id(0)); }
+// The same for work-groups: the flat index of this work-group.
+inline int flat_group_id(void) { return (int)(get_group_id(1) * get_num_groups(0) + get_group_id(0)); }
+

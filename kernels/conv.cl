@@ -640,7 +640,7 @@ __kernel void conv_dy_channels_last(const int rows, const int K, const int Kpad,
 
 // Weight gradient, second pass: the sum over chunks, in a fixed order.
 __kernel void conv_wgrad_reduce(const int n, const int nchunks, __global const real* partial, __global real* dw) {
-  const int i = get_global_id(0);
+  const int i = flat_global_id();
   if (i >= n) return;
   real s = 0;
   for (int ch = 0; ch < nchunks; ++ch) s += partial[(size_t)ch * n + i];

@@ -8,7 +8,7 @@
 #define DEFINE_UNARY(name, expr)                                                              \
   __kernel void unary_##name(const int n, __global const real* restrict X_,                  \
                              __global real* restrict Y_, const real p0, const real p1) {      \
-    const int i = get_global_id(0);                                                           \
+    const int i = flat_global_id();                                                           \
     if (i < n) {                                                                              \
       const real x = X_[i];                                                                   \
       Y_[i] = (expr);                                                                         \
@@ -60,7 +60,7 @@ inline void broadcast_offsets(int i, const int rank, const int8 dims, const int8
   __kernel void binary_##name(const int n, __global const real* restrict A_,                      \
                               __global const real* restrict B_, __global real* restrict Y_,       \
                               const real p0, const real p1) {                                     \
-    const int i = get_global_id(0);                                                                \
+    const int i = flat_global_id();                                                                \
     if (i < n) {                                                                                   \
       const real a = A_[i], b = B_[i];                                                             \
       Y_[i] = (expr);                                                                              \
@@ -70,7 +70,7 @@ inline void broadcast_offsets(int i, const int rank, const int8 dims, const int8
                              const int8 sb, __global const real* restrict A_,                      \
                              __global const real* restrict B_, __global real* restrict Y_,         \
                              const real p0, const real p1) {                                       \
-    const int i = get_global_id(0);                                                                \
+    const int i = flat_global_id();                                                                \
     if (i < n) {                                                                                   \
       int oa, ob;                                                                                  \
       broadcast_offsets(i, rank, dims, sa, sb, &oa, &ob);                                          \
@@ -101,6 +101,6 @@ DEFINE_BINARY(elu_grad, a > (real)0 ? b : b * p0 * exp(a))
 DEFINE_BINARY(softplus_grad, a > (real)20 ? b : b / ((real)1 + exp(-a)))
 
 __kernel void fill(const int n, __global real* restrict Y_, const real value) {
-  const int i = get_global_id(0);
+  const int i = flat_global_id();
   if (i < n) Y_[i] = value;
 }

@@ -10,7 +10,7 @@
 
 __kernel void backproject(const int P, const int W, __global const real* restrict depth,
                           __global const real* restrict invK, __global real* restrict out) {
-  const int p = get_global_id(0), n = get_global_id(1);
+  const int p = flat_global_id(), n = get_global_id(2);
   if (p >= P) return;
   __global const real* k = invK + n * 16;
   const real u = (real)(p % W), v = (real)(p / W);
@@ -24,7 +24,7 @@ __kernel void backproject(const int P, const int W, __global const real* restric
 
 __kernel void backproject_grad_depth(const int P, const int W, __global const real* restrict invK,
                                      __global const real* restrict g, __global real* restrict gdepth) {
-  const int p = get_global_id(0), n = get_global_id(1);
+  const int p = flat_global_id(), n = get_global_id(2);
   if (p >= P) return;
   __global const real* k = invK + n * 16;
   __global const real* gp = g + n * 4 * P;
@@ -82,7 +82,7 @@ inline void proj_matrix(__global const real* K, __global const real* T, real* Pm
 
 __kernel void project(const int P, __global const real* restrict X, __global const real* restrict K,
                       __global const real* restrict T, __global real* restrict coords, __global real* restrict z) {
-  const int p = get_global_id(0), n = get_global_id(1);
+  const int p = flat_global_id(), n = get_global_id(2);
   if (p >= P) return;
   real Pm[12];
   __global const real* t = T + n * 16;
@@ -114,7 +114,7 @@ __kernel void project_grad_points(const int P, const int has_gz, __global const 
                                   __global const real* restrict K, __global const real* restrict T,
                                   __global const real* restrict gc, __global const real* restrict gz,
                                   __global real* restrict gX) {
-  const int p = get_global_id(0), n = get_global_id(1);
+  const int p = flat_global_id(), n = get_global_id(2);
   if (p >= P) return;
   real Pm[12];
   __global const real* t = T + n * 16;
@@ -375,7 +375,7 @@ inline void border_tap(const real c, const int size, int* i0, int* i1, real* w, 
 __kernel void bilinear_sample(const int C, const int Hs, const int Ws, const int Po,
                               __global const real* restrict img, __global const real* restrict coords,
                               __global real* restrict out) {
-  const int p = get_global_id(0), n = get_global_id(1);
+  const int p = flat_global_id(), n = get_global_id(2);
   if (p >= Po) return;
   int x0, x1, y0, y1;
   real wx, wy, mx, my;
@@ -393,7 +393,7 @@ __kernel void bilinear_sample(const int C, const int Hs, const int Ws, const int
 __kernel void bilinear_sample_grad_coords(const int C, const int Hs, const int Ws, const int Po,
                                           __global const real* restrict img, __global const real* restrict coords,
                                           __global const real* restrict g, __global real* restrict gcoords) {
-  const int p = get_global_id(0), n = get_global_id(1);
+  const int p = flat_global_id(), n = get_global_id(2);
   if (p >= Po) return;
   int x0, x1, y0, y1;
   real wx, wy, mx, my;
@@ -448,7 +448,7 @@ __kernel void bilinear_sample_grad_image_partial(const int C, const int Hs, cons
 // Pass 2 (only with several bands): the partials summed in band order.
 __kernel void sum_bands(const int count, const int bands, __global const real* restrict partial,
                         __global real* restrict out) {
-  const int i = get_global_id(0), n = get_global_id(1);
+  const int i = flat_global_id(), n = get_global_id(2);
   if (i >= count) return;
   real s = (real)0;
   for (int b = 0; b < bands; ++b) s += partial[(n * bands + b) * count + i];
@@ -464,7 +464,7 @@ __kernel void sum_bands(const int count, const int bands, __global const real* r
 __kernel void inside_image_mask(const int P, const int Hs, const int Ws, const int use_z,
                                 __global const real* restrict coords, __global const real* restrict z,
                                 __global real* restrict mask) {
-  const int i = get_global_id(0);
+  const int i = flat_global_id();
   if (i >= P) return;
   const real u = coords[i * 2], v = coords[i * 2 + 1];
   bool ok = u >= (real)0 && u <= (real)(Ws - 1) && v >= (real)0 && v <= (real)(Hs - 1);

@@ -138,7 +138,7 @@ __kernel void ssim_grad_apply(const int P, const int W, const int H, const int C
                               __global const real* restrict Y, __global const real* restrict G,
                               __global const real* restrict coef, __global real* restrict GX,
                               __global real* restrict GY) {
-  const int q = get_global_id(0), plane = get_global_id(1);
+  const int q = flat_global_id(), plane = get_global_id(2);
   if (q >= P) return;
   const int NCP = planes * P;
   const int qx = q % W, qy = q / W;
@@ -236,7 +236,7 @@ __kernel void automask_min(const int P, const int Ki, const int Kr, const uint s
                            const int has_counter, __global const real* restrict ID, __global const real* restrict RP,
                            __global const real* restrict CNT, __global real* restrict out,
                            __global real* restrict mask, __global real* restrict winner) {
-  const int p = get_global_id(0), n = get_global_id(1);
+  const int p = flat_global_id(), n = get_global_id(2);
   if (p >= P) return;
   real v;
   const int k = automask_argmin(P, p, n, Ki, Kr, ID, RP, seed, counter_value(has_counter, CNT), noise_std, &v);
@@ -248,7 +248,7 @@ __kernel void automask_min(const int P, const int Ki, const int Kr, const uint s
 __kernel void automask_min_grad(const int P, const int Ki, const int Kr, __global const real* restrict winner,
                                 __global const real* restrict G, __global real* restrict GID,
                                 __global real* restrict GRP) {
-  const int p = get_global_id(0), n = get_global_id(1);
+  const int p = flat_global_id(), n = get_global_id(2);
   if (p >= P) return;
   const int k = (int)winner[n * P + p];
   const real g = G[n * P + p];
@@ -273,7 +273,7 @@ inline real sgn(const real d) { return d > (real)0 ? (real)1 : (d < (real)0 ? (r
 __kernel void smoothness_map(const int P, const int W, const int H, const int C, const real sx, const real sy,
                              __global const real* restrict D, __global const real* restrict I,
                              __global real* restrict out) {
-  const int p = get_global_id(0), n = get_global_id(1);
+  const int p = flat_global_id(), n = get_global_id(2);
   if (p >= P) return;
   const int x = p % W, y = p / W;
   __global const real* d = D + n * P;
@@ -289,7 +289,7 @@ __kernel void smoothness_map(const int P, const int W, const int H, const int C,
 __kernel void smoothness_grad_disp(const int P, const int W, const int H, const int C, const real sx, const real sy,
                                    __global const real* restrict D, __global const real* restrict I,
                                    __global const real* restrict G, __global real* restrict GD) {
-  const int q = get_global_id(0), n = get_global_id(1);
+  const int q = flat_global_id(), n = get_global_id(2);
   if (q >= P) return;
   const int x = q % W, y = q / W;
   __global const real* d = D + n * P;
@@ -308,7 +308,7 @@ __kernel void smoothness_grad_disp(const int P, const int W, const int H, const 
 __kernel void smoothness_grad_image(const int P, const int W, const int H, const int C, const real sx,
                                     const real sy, __global const real* restrict D, __global const real* restrict I,
                                     __global const real* restrict G, __global real* restrict GI) {
-  const int q = get_global_id(0), n = get_global_id(1);
+  const int q = flat_global_id(), n = get_global_id(2);
   if (q >= P) return;
   const int x = q % W, y = q / W;
   __global const real* d = D + n * P;
@@ -336,7 +336,7 @@ __kernel void smoothness_grad_image(const int P, const int W, const int H, const
 // mask |z - s| / (z + s), exactly 0 (not NaN) where the mask is 0.
 __kernel void depth_consistency_map(const int n, __global const real* restrict Z, __global const real* restrict S,
                                     __global const real* restrict M, __global real* restrict out) {
-  const int i = get_global_id(0);
+  const int i = flat_global_id();
   if (i >= n) return;
   const real z = Z[i], s = S[i];
   out[i] = M[i] > (real)0 ? M[i] * fabs(z - s) / (z + s) : (real)0;
@@ -345,7 +345,7 @@ __kernel void depth_consistency_map(const int n, __global const real* restrict Z
 __kernel void depth_consistency_grad(const int n, __global const real* restrict Z, __global const real* restrict S,
                                      __global const real* restrict M, __global const real* restrict G,
                                      __global real* restrict GZ, __global real* restrict GS) {
-  const int i = get_global_id(0);
+  const int i = flat_global_id();
   if (i >= n) return;
   if (!(M[i] > (real)0)) {
     GZ[i] = (real)0;

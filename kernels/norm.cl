@@ -62,17 +62,18 @@ __kernel void bn_stats(const int N, const int C, const int HW, __global const re
   }
 }
 
-// y = (x - mean) * s * weight + bias
+// y = (x - mean) * s * weight + bias. Launched by launch_tiles over (pixel,
+// channel, image): a work-item covers cw pixels of one channel's plane (ch,
+// always 1 here, is the launch's rows per tile).
 __kernel void bn_apply(const int C, const int HW, const int from_var, const real eps, __global const real* restrict x,
                        __global const real* restrict mean, __global const real* restrict scale,
                        __global const real* restrict weight, __global const real* restrict bias,
-                       __global real* restrict y) {
-  const int i = get_global_id(0), c = get_global_id(1), n = get_global_id(2);
-  if (i >= HW) return;
-  const size_t row = (size_t)n * C + c;
-  const real a = bn_scale(scale, c, from_var, eps) * weight[c];
-  const size_t o = row * HW + i;
-  y[o] = (x[o] - mean[c]) * a + bias[c];
+                       __global real* restrict y, const int cw, const int ch) {
+  const int i0 = get_global_id(0) * cw, c = get_global_id(1), n = get_global_id(2);
+  const int i1 = min(i0 + cw, HW);
+  const size_t row = ((size_t)n * C + c) * HW;
+  const real a = bn_scale(scale, c, from_var, eps) * weight[c], m = mean[c], b = bias[c];
+  for (int i = i0; i < i1; ++i) y[row + i] = (x[row + i] - m) * a + b;
 }
 
 // Per channel: sum(g) and sum(g * xhat), the two reductions every gradient
@@ -112,16 +113,18 @@ __kernel void bn_backward_input(const int C, const int HW, const int train, cons
                                 __global const real* restrict g, __global const real* restrict mean,
                                 __global const real* restrict scale, __global const real* restrict weight,
                                 __global const real* restrict sum_g, __global const real* restrict sum_gxhat,
-                                __global real* restrict dx) {
-  const int i = get_global_id(0), c = get_global_id(1), n = get_global_id(2);
-  if (i >= HW) return;
-  const size_t row = (size_t)n * C + c;
-  const real s = bn_scale(scale, c, from_var, eps);
-  const size_t o = row * HW + i;
-  real v = g[o];
+                                __global real* restrict dx, const int cw, const int ch) {
+  const int i0 = get_global_id(0) * cw, c = get_global_id(1), n = get_global_id(2);
+  const int i1 = min(i0 + cw, HW);
+  const size_t row = ((size_t)n * C + c) * HW;
+  const real s = bn_scale(scale, c, from_var, eps), w = weight[c], m = mean[c];
+  const real sg = sum_g[c], sgx = sum_gxhat[c];
   if (train) {
-    const real xhat = (x[o] - mean[c]) * s;
-    v -= (sum_g[c] + xhat * sum_gxhat[c]) * inv_count;
+    for (int i = i0; i < i1; ++i) {
+      const real xhat = (x[row + i] - m) * s;
+      dx[row + i] = (g[row + i] - (sg + xhat * sgx) * inv_count) * s * w;
+    }
+  } else {
+    for (int i = i0; i < i1; ++i) dx[row + i] = g[row + i] * s * w;
   }
-  dx[o] = v * s * weight[c];
 }

@@ -27,7 +27,7 @@ inline int offset_of(int i, const int rank, const int8 dims, const int8 strides)
                                     const int8 kstr, const int rrank, const int8 rdims, const int8 rstr,       \
                                     __global const real* restrict X, __global real* restrict Y,                \
                                     const real scale) {                                                        \
-    const int o = get_global_id(0);                                                                            \
+    const int o = flat_global_id();                                                                            \
     if (o >= n_out) return;                                                                                    \
     const int base = offset_of(o, krank, kdims, kstr);                                                         \
     real acc = INIT;                                                                                           \
@@ -38,7 +38,8 @@ inline int offset_of(int i, const int rank, const int8 dims, const int8 strides)
                                     const int8 kstr, const int rrank, const int8 rdims, const int8 rstr,       \
                                     __global const real* restrict X, __global real* restrict Y,                \
                                     const real scale, __local real* partial) {                                 \
-    const int o = get_group_id(0);                                                                             \
+    const int o = flat_group_id();                                                                             \
+    if (o >= n_out) return; /* the whole group: a folded launch's last row */                                 \
     const int lid = get_local_id(0);                                                                           \
     const int lsz = get_local_size(0);                                                                         \
     const int base = offset_of(o, krank, kdims, kstr);                                                         \
@@ -71,6 +72,6 @@ DEFINE_REDUCE(min, MIN_INIT, MIN_COMBINE)
 // Y (shape dims) reads X broadcast along axes whose stride is 0.
 __kernel void broadcast(const int n, const int rank, const int8 dims, const int8 xstr, __global const real* restrict X,
                         __global real* restrict Y) {
-  const int i = get_global_id(0);
+  const int i = flat_global_id();
   if (i < n) Y[i] = X[offset_of(i, rank, dims, xstr)];
 }

@@ -5,28 +5,53 @@
 
 // One work-item per INPUT pixel writes its f x f output block: no division
 // maps an output pixel back to its source.
+// Both are launched by launch_tiles over the input pixels: a work-item
+// covers cw x ch of them. Factor 2 (the decoder's) has its own loops, which
+// LLVM vectorises (interleaved pairs of columns).
 __kernel void upsample_nearest_forward(const int H, const int W, const int f, __global const real* restrict x,
-                                       __global real* restrict y) {
-  const int iw = get_global_id(0), ih = get_global_id(1), plane = get_global_id(2);
-  if (iw >= W || ih >= H) return;
+                                       __global real* restrict y, const int cw, const int ch) {
+  const int w0 = get_global_id(0) * cw, h0 = get_global_id(1) * ch, plane = get_global_id(2);
+  const int w1 = min(w0 + cw, W), h1 = min(h0 + ch, H);
   const int OW = W * f;
-  const real v = x[(size_t)plane * H * W + ih * W + iw];
-  __global real* yp = y + (size_t)plane * H * f * OW + (size_t)ih * f * OW + iw * f;
-  for (int a = 0; a < f; ++a)
-    for (int b = 0; b < f; ++b) yp[a * OW + b] = v;
+  for (int ih = h0; ih < h1; ++ih) {
+    __global const real* xr = x + ((size_t)plane * H + ih) * W;
+    __global real* yr = y + ((size_t)plane * H + ih) * f * OW;
+    if (f == 2) {
+      for (int iw = w0; iw < w1; ++iw) {
+        const real v = xr[iw];
+        yr[2 * iw] = v;
+        yr[2 * iw + 1] = v;
+        yr[OW + 2 * iw] = v;
+        yr[OW + 2 * iw + 1] = v;
+      }
+    } else {
+      for (int iw = w0; iw < w1; ++iw)
+        for (int a = 0; a < f; ++a)
+          for (int b = 0; b < f; ++b) yr[a * OW + iw * f + b] = xr[iw];
+    }
+  }
 }
 
 __kernel void upsample_nearest_backward(const int H, const int W, const int f, __global const real* restrict g,
-                                        __global real* restrict dx) {
-  const int iw = get_global_id(0), ih = get_global_id(1), plane = get_global_id(2);
-  if (iw >= W || ih >= H) return;
-  const int i = ih * W + iw;
+                                        __global real* restrict dx, const int cw, const int ch) {
+  const int w0 = get_global_id(0) * cw, h0 = get_global_id(1) * ch, plane = get_global_id(2);
+  const int w1 = min(w0 + cw, W), h1 = min(h0 + ch, H);
   const int OW = W * f;
-  __global const real* gp = g + (size_t)plane * H * f * OW + (size_t)ih * f * OW + iw * f;
-  real acc = (real)0;
-  for (int a = 0; a < f; ++a)
-    for (int b = 0; b < f; ++b) acc += gp[a * OW + b];
-  dx[(size_t)plane * H * W + i] = acc;
+  for (int ih = h0; ih < h1; ++ih) {
+    __global const real* gr = g + ((size_t)plane * H + ih) * f * OW;
+    __global real* dr = dx + ((size_t)plane * H + ih) * W;
+    if (f == 2) {
+      for (int iw = w0; iw < w1; ++iw)
+        dr[iw] = gr[2 * iw] + gr[2 * iw + 1] + gr[OW + 2 * iw] + gr[OW + 2 * iw + 1];
+    } else {
+      for (int iw = w0; iw < w1; ++iw) {
+        real acc = (real)0;
+        for (int a = 0; a < f; ++a)
+          for (int b = 0; b < f; ++b) acc += gr[a * OW + iw * f + b];
+        dr[iw] = acc;
+      }
+    }
+  }
 }
 
 // PyTorch's source index for align_corners=False: (o + 0.5) * in/out - 0.5,

@@ -16,7 +16,7 @@ inline int permuted_offset(int i, const int rank, const int8 dims, const int8 sr
 // Y[i] = X[offset of i's output coordinates under the permuted strides].
 __kernel void permute(const int n, const int rank, const int8 out_dims, const int8 src_strides,
                       __global const real* restrict X, __global real* restrict Y) {
-  const int i = get_global_id(0);
+  const int i = flat_global_id();
   if (i < n) Y[i] = X[permuted_offset(i, rank, out_dims, src_strides)];
 }
 
@@ -27,8 +27,8 @@ __kernel void copy_block(const int outer, const int count, const int inner, cons
                          __global real* restrict dst) {
   // The count x inner block is contiguous on both sides: a straight copy
   // per outer index (no division to find the row, which did not vectorise).
-  const int i = get_global_id(0);
-  const int o = get_global_id(1);
+  const int i = flat_global_id();
+  const int o = get_global_id(2);
   if (i >= count * inner || o >= outer) return;
   dst[((size_t)o * dst_axis + dst_start) * inner + i] = src[((size_t)o * src_axis + src_start) * inner + i];
 }

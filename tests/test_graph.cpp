@@ -4,6 +4,7 @@
 #include <cmath>
 #include <random>
 
+#include "graph/ops/launch.h"
 #include "graph/ops/optim.h"
 #include "op_test_util.h"
 #include "train/optimizer.h"
@@ -274,13 +275,18 @@ TEST(StateStore, SharedBetweenExecutables) {
   EXPECT_THROW(Executable(runtime(), bad, store, {{o}}), GraphError);
 }
 
-// torch.optim.Adam and SGD(momentum), written out in plain C++.
+// torch.optim.Adam and SGD(momentum), written out in plain C++. 600
+// parameters: three work-groups of 256, also folded into three rows of one
+// (launch_flat's fold, exercised here on a small size).
 TEST(Optimizer, AdamAndSgdMatchTheirReferences) {
   CLG_REQUIRE_FP64();
+  const size_t n = 600, default_width = flat_launch_width();
+  for (size_t width : {default_width, size_t{1}})
   for (std::string kind : {"adam", "sgd"}) {
+    set_flat_launch_width(width);
     Graph g(DType::F64);
-    Tensor x = g.input("x", {6});
-    Tensor p = g.param("p", {6}, Init::uniform(-1, 1, 3));
+    Tensor x = g.input("x", {static_cast<int64_t>(n)});
+    Tensor p = g.param("p", {static_cast<int64_t>(n)}, Init::uniform(-1, 1, 3));
     Tensor loss = sum(square(p - x) * p);
     auto gr = backward(loss);
     OptimizerConfig cfg;
@@ -291,13 +297,13 @@ TEST(Optimizer, AdamAndSgdMatchTheirReferences) {
     opt.build(g, gr);
     StateStore store(runtime());
     Executable step(runtime(), g, store, {{loss}});
-    std::vector<double> pv = Init::uniform(-1, 1, 3).materialise(6), xv = random_values(6, -1, 1, 8);
-    std::vector<double> m(6, 0), v(6, 0);
+    std::vector<double> pv = Init::uniform(-1, 1, 3).materialise(n), xv = random_values(n, -1, 1, 8);
+    std::vector<double> m(n, 0), v(n, 0);
     step.set_input(x, xv);
     for (int t = 1; t <= 5; ++t) {
       opt.prepare_step(store, t, cfg.lr);
       step.run();
-      for (size_t i = 0; i < 6; ++i) {
+      for (size_t i = 0; i < n; ++i) {
         double d = pv[i] - xv[i];
         double grad = 2 * d * pv[i] + d * d + cfg.weight_decay * pv[i];
         if (kind == "adam") {
@@ -311,9 +317,11 @@ TEST(Optimizer, AdamAndSgdMatchTheirReferences) {
         }
       }
       auto got = store.read("p");
-      for (size_t i = 0; i < 6; ++i) ASSERT_NEAR(got[i], pv[i], 1e-12) << kind << " step " << t << " element " << i;
+      for (size_t i = 0; i < n; ++i)
+        ASSERT_NEAR(got[i], pv[i], 1e-12) << kind << " step " << t << " element " << i << " launch width " << width;
     }
   }
+  set_flat_launch_width(default_width);
   EXPECT_THROW(Optimizer({"adagrad"}), GraphError);
 }
 

@@ -3,6 +3,7 @@
 // differences in double and float-versus-double agreement.
 #include <cmath>
 
+#include "graph/ops/launch.h"
 #include "graph/ops/norm.h"
 #include "op_test_util.h"
 
@@ -48,8 +49,10 @@ const Shape kShape = {3, 5, 7, 11};
 const Shape kLarge = {2, 4, 37, 41};
 
 TEST(BatchNorm, TrainingForwardAndRunningStatsMatchReference) {
+  for (bool per_pixel : {false, true})
   for (const Shape& s : {kShape, kLarge}) {
-    SCOPED_TRACE(shape_str(s));
+    SCOPED_TRACE(shape_str(s) + (per_pixel ? " a pixel per work-item" : ""));
+    set_pixel_tiles(per_pixel);
     int64_t C = s[1];
     // An offset mean: a one-pass variance would lose digits in float.
     auto x = random_values(numel(s), 2.0, 4.0, 21);
@@ -91,6 +94,7 @@ TEST(BatchNorm, TrainingForwardAndRunningStatsMatchReference) {
       }
     }
   }
+  set_pixel_tiles(false);
 }
 
 TEST(BatchNorm, TrainingWithoutRunningStats) {
@@ -150,8 +154,14 @@ BuildFn train_bn() {
   };
 }
 
+// In both launch shapes of the elementwise passes: a channel plane per
+// work-item (CPUs) and a pixel per work-item (other devices).
 TEST(BatchNorm, TrainingGradients) {
-  expect_gradients_match(train_bn(), {{{2, 3, 5, 7}, -1, 1}, {{3}, 0.5, 1.5}, {{3}, -1, 1}});
+  for (bool per_pixel : {false, true}) {
+    set_pixel_tiles(per_pixel);
+    expect_gradients_match(train_bn(), {{{2, 3, 5, 7}, -1, 1}, {{3}, 0.5, 1.5}, {{3}, -1, 1}});
+  }
+  set_pixel_tiles(false);
 }
 
 // Gradients depend on the batch statistics through every element: a
@@ -178,7 +188,11 @@ BuildFn eval_bn() {
 }
 
 TEST(BatchNorm, EvaluationGradients) {
-  expect_gradients_match(eval_bn(), {{{2, 3, 5, 7}, -1, 1}, {{3}, 0.5, 1.5}, {{3}, -1, 1}});
+  for (bool per_pixel : {false, true}) {
+    set_pixel_tiles(per_pixel);
+    expect_gradients_match(eval_bn(), {{{2, 3, 5, 7}, -1, 1}, {{3}, 0.5, 1.5}, {{3}, -1, 1}});
+  }
+  set_pixel_tiles(false);
 }
 
 TEST(BatchNorm, FloatMatchesDouble) {

@@ -5,6 +5,7 @@
 // float-versus-double agreement.
 #include <cmath>
 
+#include "graph/ops/launch.h"
 #include "graph/ops/resample.h"
 #include "op_test_util.h"
 
@@ -57,23 +58,32 @@ std::vector<double> ref_bilinear(const std::vector<double>& v, const Shape& in, 
   return out;
 }
 
+// Both launch shapes: whole planes per work-item (CPUs) and a pixel per
+// work-item (other devices).
 TEST(UpsampleNearest, MatchesReference) {
+  for (bool per_pixel : {false, true})
   for (int f : {2, 3}) {
+    set_pixel_tiles(per_pixel);
     Shape s = {2, 3, 5, 7};
     auto x = random_values(numel(s), -1, 1, 1);
     Shape os;
     auto y = run_op(DType::F32, [&](Graph&, const std::vector<Tensor>& in) { return upsample_nearest(in[0], f); }, {s},
                     {x}, &os);
     EXPECT_EQ(os, (Shape{2, 3, 5 * f, 7 * f}));
-    EXPECT_LE(max_rel_error(y, ref_nearest(x, s, f)), 1e-7) << "factor " << f;
+    EXPECT_LE(max_rel_error(y, ref_nearest(x, s, f)), 1e-7) << "factor " << f << (per_pixel ? ", per pixel" : "");
   }
+  set_pixel_tiles(false);
 }
 
 TEST(UpsampleNearest, GradientsAndPrecision) {
-  expect_gradients_match([](Graph&, const std::vector<Tensor>& in) { return upsample_nearest2x(in[0]); },
-                         {{{2, 3, 5, 7}, -1, 1}});
-  expect_gradients_match([](Graph&, const std::vector<Tensor>& in) { return upsample_nearest(in[0], 3); },
-                         {{{1, 2, 3, 4}, -1, 1}});
+  for (bool per_pixel : {false, true}) {
+    set_pixel_tiles(per_pixel);
+    expect_gradients_match([](Graph&, const std::vector<Tensor>& in) { return upsample_nearest2x(in[0]); },
+                           {{{2, 3, 5, 7}, -1, 1}});
+    expect_gradients_match([](Graph&, const std::vector<Tensor>& in) { return upsample_nearest(in[0], 3); },
+                           {{{1, 2, 3, 4}, -1, 1}});
+  }
+  set_pixel_tiles(false);
   expect_f32_matches_f64([](Graph&, const std::vector<Tensor>& in) { return upsample_nearest2x(in[0]); },
                          {{{2, 3, 5, 7}, -1, 1}}, 1e-6);
 }

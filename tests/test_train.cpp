@@ -6,6 +6,7 @@
 #include <fstream>
 #include <sstream>
 
+#include "graph/ops/launch.h"
 #include "graph/safetensors.h"
 #include "op_test_util.h"
 #include "train/trainer.h"
@@ -95,6 +96,44 @@ TEST(Train, ResumeGivesTheSameLossesAsAnUninterruptedRun) {
     EXPECT_NE(std::string(e.what()).find("depth_consistency"), std::string::npos) << e.what();
   }
   for (const auto& d : {full.out_dir, first.out_dir, second.out_dir, other.out_dir}) fs::remove_all(d);
+}
+
+// launch_flat folds long launches into rows (PoCL compiles a kernel again for
+// grids 65535 or more wide). Folding every flat launch of a MonoIndoor++
+// training step into rows of one work-group must change nothing: the same
+// kernels do the same arithmetic, so losses and weights agree bit for bit.
+TEST(Train, FoldedFlatLaunchesGiveTheSameRun) {
+  auto run = [](const std::string& name, size_t width) {
+    size_t saved = flat_launch_width();
+    set_flat_launch_width(width);
+    TrainOptions o = small_run(name, false);
+    o.steps = 2;
+    std::ostringstream log;
+    TrainResult r;
+    try {
+      r = train(runtime(), o, log);
+    } catch (...) {
+      set_flat_launch_width(saved);
+      throw;
+    }
+    set_flat_launch_width(saved);
+    auto st = read_safetensors(r.checkpoint);
+    fs::remove_all(o.out_dir);
+    return std::make_pair(r.losses, st);
+  };
+  auto [wide_losses, wide] = run("flat_wide", flat_launch_width());
+  auto [folded_losses, folded] = run("flat_folded", 1);
+  ASSERT_EQ(wide_losses.size(), 2u);
+  EXPECT_EQ(folded_losses, wide_losses);
+  ASSERT_EQ(folded.tensors.size(), wide.tensors.size());
+  size_t compared = 0;
+  for (const auto& [name, t] : wide.tensors) {
+    auto it = folded.tensors.find(name);
+    ASSERT_NE(it, folded.tensors.end()) << name;
+    EXPECT_EQ(it->second.to_doubles(), t.to_doubles()) << name << " differs with folded launches";
+    ++compared;
+  }
+  EXPECT_GT(compared, 100u);
 }
 
 TEST(Train, NonFiniteLossStopsAndKeepsTheLastGoodCheckpoint) {

@@ -4,6 +4,7 @@
 
 #include "graph/op.h"
 #include "graph/ops.h"
+#include "graph/ops/launch.h"
 #include "runtime/runtime.h"
 
 namespace clg {
@@ -51,7 +52,7 @@ class UnaryOp : public OpDef {
     int64_t n = numel(c.out().shape);
     std::vector<KernelArg> args = {KernelArg::i32(n), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.out_buf())};
     for (auto& p : params(c, t)) args.push_back(p);
-    c.launch(k, {static_cast<size_t>(n)}, {group_for(c, k)}, std::move(args));
+    launch_flat(c, k, static_cast<size_t>(n), 1, group_for(c, k), std::move(args));
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     if (!grad_) return OpDef::gradient(c);
@@ -119,7 +120,7 @@ class BinaryOp : public OpDef {
     args.push_back(KernelArg::buffer(c.in_buf(1)));
     args.push_back(KernelArg::buffer(c.out_buf()));
     for (auto& p : params(c, t)) args.push_back(p);
-    c.launch(k, {static_cast<size_t>(n)}, {group_for(c, k)}, std::move(args));
+    launch_flat(c, k, static_cast<size_t>(n), 1, group_for(c, k), std::move(args));
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     if (!grad_) return OpDef::gradient(c);
@@ -147,7 +148,7 @@ class FillOp : public OpDef {
     DType t = c.out().dtype;
     cl_kernel k = c.kernel("elementwise", "fill", c.dtype_options(t));
     int64_t n = numel(c.out().shape);
-    c.launch(k, {static_cast<size_t>(n)}, {group_for(c, k)},
+    launch_flat(c, k, static_cast<size_t>(n), 1, group_for(c, k),
              {KernelArg::i32(n), KernelArg::buffer(c.out_buf()), KernelArg::real(c.attrs().f("value"), t)});
   }
   bool differentiable() const override { return false; }

@@ -11,6 +11,7 @@
 
 #include "graph/op.h"
 #include "graph/ops.h"
+#include "graph/ops/launch.h"
 #include "runtime/runtime.h"
 
 namespace clg {
@@ -50,7 +51,7 @@ class BackprojectOp : public OpDef {
     const Shape& d = c.in(0).shape;
     int64_t P = d[2] * d[3];
     cl_kernel k = c.kernel(kFamily, "backproject", c.dtype_options(c.in(0).dtype));
-    c.launch(k, {sz(P), sz(d[0])}, {group(c, k), 1},
+    launch_flat(c, k, sz(P), sz(d[0]), group(c, k),
              {KernelArg::i32(P), KernelArg::i32(d[3]), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)),
               KernelArg::buffer(c.out_buf())});
   }
@@ -79,7 +80,7 @@ class BackprojectGradDepthOp : public OpDef {
   void emit(EmitContext& c) const override {
     const Shape& g = c.in(1).shape;
     cl_kernel k = c.kernel(kFamily, "backproject_grad_depth", c.dtype_options(c.in(1).dtype));
-    c.launch(k, {sz(g[2]), sz(g[0])}, {group(c, k), 1},
+    launch_flat(c, k, sz(g[2]), sz(g[0]), group(c, k),
              {KernelArg::i32(g[2]), KernelArg::i32(c.attrs().i("width")), KernelArg::buffer(c.in_buf(0)),
               KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.out_buf())});
   }
@@ -129,7 +130,7 @@ class ProjectOp : public OpDef {
   void emit(EmitContext& c) const override {
     const Shape& x = c.in(0).shape;
     cl_kernel k = c.kernel(kFamily, "project", c.dtype_options(c.in(0).dtype));
-    c.launch(k, {sz(x[2]), sz(x[0])}, {group(c, k), 1},
+    launch_flat(c, k, sz(x[2]), sz(x[0]), group(c, k),
              {KernelArg::i32(x[2]), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)),
               KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.out_buf(0)), KernelArg::buffer(c.out_buf(1))});
   }
@@ -180,7 +181,7 @@ class ProjectGradPointsOp : public OpDef {
     std::vector<KernelArg> args = {KernelArg::i32(x[2]), KernelArg::i32(c.node().inputs.size() == 5 ? 1 : 0)};
     for (auto& a : project_grad_args(c)) args.push_back(a);
     args.push_back(KernelArg::buffer(c.out_buf()));
-    c.launch(k, {sz(x[2]), sz(x[0])}, {group(c, k), 1}, std::move(args));
+    launch_flat(c, k, sz(x[2]), sz(x[0]), group(c, k), std::move(args));
   }
   bool differentiable() const override { return false; }
 };
@@ -399,7 +400,7 @@ class BilinearSampleOp : public OpDef {
     const Shape &img = c.in(0).shape, &co = c.in(1).shape;
     int64_t Po = co[1] * co[2];
     cl_kernel k = c.kernel(kFamily, "bilinear_sample", c.dtype_options(c.in(0).dtype));
-    c.launch(k, {sz(Po), sz(img[0])}, {group(c, k), 1},
+    launch_flat(c, k, sz(Po), sz(img[0]), group(c, k),
              {KernelArg::i32(img[1]), KernelArg::i32(img[2]), KernelArg::i32(img[3]), KernelArg::i32(Po),
               KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.out_buf())});
   }
@@ -430,7 +431,7 @@ class BilinearSampleGradCoordsOp : public OpDef {
     const Shape &img = c.in(0).shape, &co = c.in(1).shape;
     int64_t Po = co[1] * co[2];
     cl_kernel k = c.kernel(kFamily, "bilinear_sample_grad_coords", c.dtype_options(c.in(0).dtype));
-    c.launch(k, {sz(Po), sz(img[0])}, {group(c, k), 1},
+    launch_flat(c, k, sz(Po), sz(img[0]), group(c, k),
              {KernelArg::i32(img[1]), KernelArg::i32(img[2]), KernelArg::i32(img[3]), KernelArg::i32(Po),
               KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.in_buf(2)),
               KernelArg::buffer(c.out_buf())});
@@ -477,7 +478,7 @@ class BilinearSampleGradImageOp : public OpDef {
     if (bands > 1) {
       cl_kernel k2 = c.kernel(kFamily, "sum_bands", c.dtype_options(t));
       int64_t count = C * Hs * Ws;
-      c.launch(k2, {sz(count), sz(N)}, {group(c, k2), 1},
+      launch_flat(c, k2, sz(count), sz(N), group(c, k2),
                {KernelArg::i32(count), KernelArg::i32(bands), KernelArg::buffer(partial), KernelArg::buffer(c.out_buf())},
                static_cast<double>(N * count * bands),
                static_cast<double>(image_bytes) * static_cast<double>(bands + 1));
@@ -506,7 +507,7 @@ class InsideImageMaskOp : public OpDef {
     int64_t P = co[0] * co[1] * co[2];
     bool use_z = c.node().inputs.size() == 2;
     cl_kernel k = c.kernel(kFamily, "inside_image_mask", c.dtype_options(c.in(0).dtype));
-    c.launch(k, {sz(P)}, {group(c, k)},
+    launch_flat(c, k, sz(P), 1, group(c, k),
              {KernelArg::i32(P), KernelArg::i32(c.attrs().i("height")), KernelArg::i32(c.attrs().i("width")),
               KernelArg::i32(use_z ? 1 : 0), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(use_z ? 1 : 0)),
               KernelArg::buffer(c.out_buf())});

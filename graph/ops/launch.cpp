@@ -1,6 +1,9 @@
 #include "graph/ops/launch.h"
 
 #include <algorithm>
+#include <atomic>
+
+#include "runtime/runtime.h"
 
 namespace clg {
 
@@ -11,8 +14,11 @@ size_t group_extent(size_t n, size_t limit) {
   return limit;
 }
 
-void launch_planes(EmitContext& c, cl_kernel k, const Shape& shape, std::vector<KernelArg> args) {
-  size_t W = static_cast<size_t>(shape[3]), H = static_cast<size_t>(shape[2]);
+namespace {
+
+// Work-groups over (column, row) of an image-shaped launch: whole rows (and
+// several rows of small maps), up to 256 work-items.
+std::vector<size_t> plane_group(EmitContext& c, cl_kernel k, size_t W, size_t H) {
   size_t limit = std::min<size_t>(256, c.max_work_group(k));
   size_t lx = group_extent(W, limit);
   size_t ly = 1;
@@ -21,7 +27,57 @@ void launch_planes(EmitContext& c, cl_kernel k, const Shape& shape, std::vector<
       ly = d;
       break;
     }
-  c.launch(k, {W, H, static_cast<size_t>(shape[0] * shape[1])}, {lx, ly, 1}, std::move(args));
+  return {lx, ly, 1};
+}
+
+}  // namespace
+
+void launch_planes(EmitContext& c, cl_kernel k, const Shape& shape, std::vector<KernelArg> args) {
+  size_t W = static_cast<size_t>(shape[3]), H = static_cast<size_t>(shape[2]);
+  c.launch(k, {W, H, static_cast<size_t>(shape[0] * shape[1])}, plane_group(c, k, W, H), std::move(args));
+}
+
+namespace {
+// PoCL's CPU driver specialises a kernel's code for grids whose every
+// dimension is under USHRT_MAX work-items ("smallgrid").
+constexpr size_t kPoclGridWidthLimit = 65535;
+std::atomic<size_t> g_flat_width{kPoclGridWidthLimit - 1};
+std::atomic<bool> g_pixel_tiles{false};
+}  // namespace
+
+void set_pixel_tiles(bool per_pixel) { g_pixel_tiles.store(per_pixel); }
+
+size_t flat_launch_width() { return g_flat_width.load(); }
+
+void set_flat_launch_width(size_t width) { g_flat_width.store(std::max<size_t>(1, width)); }
+
+void launch_tiles(EmitContext& c, cl_kernel k, size_t cols, size_t rows, size_t planes, size_t cpu_rows,
+                  std::vector<KernelArg> args, double flops, double bytes) {
+  if (c.runtime().device().is_cpu && !g_pixel_tiles.load()) {
+    size_t ch = std::max<size_t>(1, std::min(cpu_rows, rows));
+    args.push_back(KernelArg::i32(static_cast<int64_t>(cols)));
+    args.push_back(KernelArg::i32(static_cast<int64_t>(ch)));
+    c.launch(k, {1, (rows + ch - 1) / ch, planes}, {1, 1, 1}, std::move(args), flops, bytes);
+    return;
+  }
+  args.push_back(KernelArg::i32(1));
+  args.push_back(KernelArg::i32(1));
+  c.launch(k, {cols, rows, planes}, plane_group(c, k, cols, rows), std::move(args), flops, bytes);
+}
+
+void launch_flat(EmitContext& c, cl_kernel k, size_t n, size_t outer, size_t local, std::vector<KernelArg> args,
+                 double flops, double bytes) {
+  local = std::max<size_t>(1, local);
+  size_t groups = (std::max<size_t>(1, n) + local - 1) / local;
+  size_t widest = std::max<size_t>(1, std::min(groups, flat_launch_width() / local));
+  // As few rows as the width allows, evened out: the last row's groups past
+  // n only check their bounds, at most one per row.
+  size_t rows = (groups + widest - 1) / widest;
+  size_t per_row = (groups + rows - 1) / rows;
+  if (outer <= 1)
+    c.launch(k, {per_row * local, rows}, {local, 1}, std::move(args), flops, bytes);
+  else
+    c.launch(k, {per_row * local, rows, outer}, {local, 1, 1}, std::move(args), flops, bytes);
 }
 
 }  // namespace clg

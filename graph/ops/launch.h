@@ -15,4 +15,32 @@ size_t group_extent(size_t n, size_t limit);
 // small maps), up to 256 work-items.
 void launch_planes(EmitContext& c, cl_kernel k, const Shape& shape, std::vector<KernelArg> args);
 
+// Launches `k` over n work-items along a flat axis, times `outer` along
+// dimension 2, in work-groups of `local`. The flat axis is folded into
+// dimensions 0 and 1 (each under flat_launch_width() work-items; the kernel
+// reads its index with flat_global_id() from kernels/common.cl and guards
+// its bounds): PoCL compiles a second variant of a kernel for any launch
+// 65535 or more work-items wide in some dimension, so every size shares one.
+void launch_flat(EmitContext& c, cl_kernel k, size_t n, size_t outer, size_t local, std::vector<KernelArg> args,
+                 double flops = -1, double bytes = -1);
+
+// Launches `k` over (cols, rows, planes) in tiles: each work-item loops over
+// `cw` columns x `ch` rows, which launch_tiles appends to `args` as the
+// kernel's last two arguments (the kernel clips the last tile). On a CPU a
+// tile is `cpu_rows` whole rows in a work-group of its own, so PoCL generates
+// the kernel's code once whatever the map size (a work-group shape per size
+// had cost 5 code generations per kernel in a training graph) and LLVM
+// vectorises the column loop; other devices get a pixel per work-item, in
+// work-groups as launch_planes makes.
+void launch_tiles(EmitContext& c, cl_kernel k, size_t cols, size_t rows, size_t planes, size_t cpu_rows,
+                  std::vector<KernelArg> args, double flops = -1, double bytes = -1);
+
+// Tests run launch_tiles' per-pixel launch (other devices') on a CPU too.
+void set_pixel_tiles(bool per_pixel);
+
+// The widest dimension launch_flat makes (default 65535 work-items, PoCL's
+// limit). Tests narrow it to fold small launches into many rows.
+size_t flat_launch_width();
+void set_flat_launch_width(size_t width);
+
 }  // namespace clg

@@ -154,7 +154,7 @@ class SsimGradApplyOp : public OpDef {
     DType t = c.in(0).dtype;
     int64_t P = s[2] * s[3], planes = s[0] * s[1];
     cl_kernel k = c.kernel(kFamily, "ssim_grad_apply", c.dtype_options(t));
-    c.launch(k, {sz(P), sz(planes)}, {group(c, k), 1},
+    launch_flat(c, k, sz(P), sz(planes), group(c, k),
              {KernelArg::i32(P), KernelArg::i32(s[3]), KernelArg::i32(s[2]), KernelArg::i32(s[1]),
               KernelArg::i32(c.attrs().i("per_pixel")), KernelArg::real(c.attrs().f("l1"), t), KernelArg::i32(planes),
               KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.in_buf(2)),
@@ -226,7 +226,7 @@ class AutomaskMinOp : public OpDef {
     cl_kernel k = c.kernel(kFamily, "automask_min", c.dtype_options(c.in(0).dtype));
     auto args = automask_args(c);
     for (int i = 0; i < 3; ++i) args.push_back(KernelArg::buffer(c.out_buf(i)));
-    c.launch(k, {sz(rp[2] * rp[3]), sz(rp[0])}, {group(c, k), 1}, std::move(args));
+    launch_flat(c, k, sz(rp[2] * rp[3]), sz(rp[0]), group(c, k), std::move(args));
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     // The mask is piecewise constant: only the minimum carries a gradient.
@@ -266,7 +266,7 @@ class AutomaskMinGradOp : public OpDef {
   void emit(EmitContext& c) const override {
     const Shape& w = c.in(0).shape;
     cl_kernel k = c.kernel(kFamily, "automask_min_grad", c.dtype_options(c.in(0).dtype));
-    c.launch(k, {sz(w[2] * w[3]), sz(w[0])}, {group(c, k), 1},
+    launch_flat(c, k, sz(w[2] * w[3]), sz(w[0]), group(c, k),
              {KernelArg::i32(w[2] * w[3]), KernelArg::i32(c.attrs().i("identity_channels")),
               KernelArg::i32(c.attrs().i("reprojection_channels")), KernelArg::buffer(c.in_buf(0)),
               KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.out_buf(0)), KernelArg::buffer(c.out_buf(1))});
@@ -309,7 +309,7 @@ class SmoothnessMapOp : public OpDef {
     auto args = smoothness_args(c);
     for (size_t i = 0; i < 2; ++i) args.push_back(KernelArg::buffer(c.in_buf(i)));
     args.push_back(KernelArg::buffer(c.out_buf()));
-    c.launch(k, {sz(d[2] * d[3]), sz(d[0])}, {group(c, k), 1}, std::move(args));
+    launch_flat(c, k, sz(d[2] * d[3]), sz(d[0]), group(c, k), std::move(args));
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     std::vector<Tensor> ins = {c.input(0), c.input(1), c.grad_output()};
@@ -338,7 +338,7 @@ class SmoothnessGradOp : public OpDef {
     auto args = smoothness_args(c);
     for (size_t i = 0; i < 3; ++i) args.push_back(KernelArg::buffer(c.in_buf(i)));
     args.push_back(KernelArg::buffer(c.out_buf()));
-    c.launch(k, {sz(d[2] * d[3]), sz(d[0])}, {group(c, k), 1}, std::move(args));
+    launch_flat(c, k, sz(d[2] * d[3]), sz(d[0]), group(c, k), std::move(args));
   }
   bool differentiable() const override { return false; }
 
@@ -361,7 +361,7 @@ class DepthConsistencyMapOp : public OpDef {
   void emit(EmitContext& c) const override {
     int64_t n = numel(c.in(0).shape);
     cl_kernel k = c.kernel(kFamily, "depth_consistency_map", c.dtype_options(c.in(0).dtype));
-    c.launch(k, {sz(n)}, {group(c, k)},
+    launch_flat(c, k, sz(n), 1, group(c, k),
              {KernelArg::i32(n), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)),
               KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.out_buf())});
   }
@@ -386,7 +386,7 @@ class DepthConsistencyGradOp : public OpDef {
   void emit(EmitContext& c) const override {
     int64_t n = numel(c.in(0).shape);
     cl_kernel k = c.kernel(kFamily, "depth_consistency_grad", c.dtype_options(c.in(0).dtype));
-    c.launch(k, {sz(n)}, {group(c, k)},
+    launch_flat(c, k, sz(n), 1, group(c, k),
              {KernelArg::i32(n), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)),
               KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.in_buf(3)), KernelArg::buffer(c.out_buf(0)),
               KernelArg::buffer(c.out_buf(1))});

@@ -23,13 +23,12 @@ struct Nchw {
 
 Nchw nchw(const Shape& s) { return {s[0], s[1], s[2] * s[3]}; }
 
-// The elementwise passes run over (pixel, channel, image); PoCL pays a fixed
-// cost per work-group, so groups are as wide as the plane allows (<= 256).
-std::vector<size_t> rows_global(const Nchw& d) {
-  return {static_cast<size_t>(d.hw), static_cast<size_t>(d.c), static_cast<size_t>(d.n)};
-}
-std::vector<size_t> rows_local(EmitContext& c, cl_kernel k, const Nchw& d) {
-  return {group_extent(static_cast<size_t>(d.hw), std::min<size_t>(256, c.max_work_group(k))), 1, 1};
+// The elementwise passes run over (pixel, channel, image), a work-item per
+// channel plane on CPUs (launch_tiles).
+void launch_rows(EmitContext& c, cl_kernel k, const Nchw& d, std::vector<KernelArg> args, double flops = -1,
+                 double bytes = -1) {
+  launch_tiles(c, k, static_cast<size_t>(d.hw), static_cast<size_t>(d.c), static_cast<size_t>(d.n), 1,
+               std::move(args), flops, bytes);
 }
 
 void expect_nchw(const InferContext& c) {
@@ -82,7 +81,7 @@ class BatchNormTrainOp : public OpDef {
               KernelArg::i32(update ? 1 : 0)},
              4.0 * static_cast<double>(numel(c.in(0).shape)), 2.0 * xbytes);
     cl_kernel ka = c.kernel("norm", "bn_apply", c.dtype_options(t));
-    c.launch(ka, rows_global(d), rows_local(c, ka, d),
+    launch_rows(c, ka, d,
              {KernelArg::i32(d.c), KernelArg::i32(d.hw), KernelArg::i32(0), KernelArg::real(eps, t),
               KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.out_buf(1)), KernelArg::buffer(c.out_buf(2)),
               KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.out_buf(0))},
@@ -114,7 +113,7 @@ class BatchNormEvalOp : public OpDef {
     DType t = c.in(0).dtype;
     Nchw d = nchw(c.in(0).shape);
     cl_kernel k = c.kernel("norm", "bn_apply", c.dtype_options(t));
-    c.launch(k, rows_global(d), rows_local(c, k, d),
+    launch_rows(c, k, d,
              {KernelArg::i32(d.c), KernelArg::i32(d.hw), KernelArg::i32(1), KernelArg::real(c.attrs().f("eps"), t),
               KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(3)), KernelArg::buffer(c.in_buf(4)),
               KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.out_buf())});
@@ -183,7 +182,7 @@ class BatchNormBackwardInputOp : public OpDef {
     // Evaluation reads neither sum; any buffer fills the unused slots.
     cl_mem sg = train ? c.in_buf(5) : c.in_buf(4);
     cl_mem sgx = train ? c.in_buf(6) : c.in_buf(4);
-    c.launch(k, rows_global(d), rows_local(c, k, d),
+    launch_rows(c, k, d,
              {KernelArg::i32(d.c), KernelArg::i32(d.hw), KernelArg::i32(train ? 1 : 0),
               KernelArg::i32(c.attrs().i("from_var")), KernelArg::real(c.attrs().f("eps"), t),
               KernelArg::real(1.0 / static_cast<double>(d.n * d.hw), t), KernelArg::buffer(c.in_buf(0)),

@@ -2,6 +2,7 @@
 // state in place and produce no output, so the schedule keeps them as effects.
 #include "graph/op.h"
 #include "graph/ops.h"
+#include "graph/ops/launch.h"
 #include "graph/ops/optim.h"
 
 namespace clg {
@@ -28,7 +29,7 @@ class UpdateOp : public OpDef {
     int64_t n = numel(c.in(0).shape);
     std::vector<KernelArg> args = {KernelArg::i32(n)};
     for (size_t i = 0; i < 3 + num_state_; ++i) args.push_back(KernelArg::buffer(c.in_buf(i)));
-    c.launch(k, {static_cast<size_t>(n)}, {std::min<size_t>(256, c.max_work_group(k))}, std::move(args));
+    launch_flat(c, k, static_cast<size_t>(n), 1, std::min<size_t>(256, c.max_work_group(k)), std::move(args));
   }
   bool differentiable() const override { return false; }
   double flops(const Graph& g, const Node& n) const override {

@@ -5,6 +5,7 @@
 
 #include "graph/op.h"
 #include "graph/ops.h"
+#include "graph/ops/launch.h"
 
 namespace clg {
 namespace {
@@ -108,14 +109,14 @@ class ReduceOp : public OpDef {
     // Few inputs per output, or many outputs to spread: a loop per work-item.
     if (n_red <= 64 || (n_out >= 4096 && n_red <= 1024)) {
       cl_kernel k = c.kernel("reduce", std::string("reduce_small_") + kernel_, c.dtype_options(t));
-      c.launch(k, {static_cast<size_t>(n_out)}, {std::min<size_t>(64, c.max_work_group(k))}, std::move(args));
+      launch_flat(c, k, static_cast<size_t>(n_out), 1, std::min<size_t>(64, c.max_work_group(k)), std::move(args));
     } else {
       cl_kernel k = c.kernel("reduce", std::string("reduce_group_") + kernel_, c.dtype_options(t));
       size_t group = 1;
       size_t limit = std::min<size_t>(128, c.max_work_group(k));
       while (group * 2 <= limit && static_cast<int64_t>(group * 2) <= n_red) group *= 2;
       args.push_back(KernelArg::local(group * dtype_size(t)));
-      c.launch(k, {static_cast<size_t>(n_out) * group}, {group}, std::move(args));
+      launch_flat(c, k, static_cast<size_t>(n_out) * group, 1, group, std::move(args));
     }
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
@@ -177,9 +178,9 @@ class BroadcastOp : public OpDef {
     DType t = c.in(0).dtype;
     cl_kernel k = c.kernel("reduce", "broadcast", c.dtype_options(t));
     int64_t n = numel(out);
-    c.launch(k, {static_cast<size_t>(n)}, {std::min<size_t>(256, c.max_work_group(k))},
-             {KernelArg::i32(n), KernelArg::i32(r), KernelArg::of(dims), KernelArg::of(xs), KernelArg::buffer(c.in_buf(0)),
-              KernelArg::buffer(c.out_buf())});
+    launch_flat(c, k, static_cast<size_t>(n), 1, std::min<size_t>(256, c.max_work_group(k)),
+                {KernelArg::i32(n), KernelArg::i32(r), KernelArg::of(dims), KernelArg::of(xs),
+                 KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.out_buf())});
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     return {sum_to(c.grad_output(), c.input(0).shape())};

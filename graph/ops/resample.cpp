@@ -19,6 +19,15 @@ void expect_nchw(const InferContext& c, const Shape& s) {
   if (s.size() != 4) c.fail("an NCHW (rank 4) tensor");
 }
 
+// Nearest upsampling and its gradient over the pixels of the (smaller)
+// input `s`, a whole channel plane per work-item on CPUs.
+void launch_input_tiles(EmitContext& c, cl_kernel k, const Shape& s) {
+  launch_tiles(c, k, static_cast<size_t>(s[3]), static_cast<size_t>(s[2]), static_cast<size_t>(s[0] * s[1]),
+               static_cast<size_t>(s[2]),
+               {KernelArg::i32(s[2]), KernelArg::i32(s[3]), KernelArg::i32(c.attrs().i("factor")),
+                KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.out_buf())});
+}
+
 class UpsampleNearestOp : public OpDef {
  public:
   const char* name() const override { return "upsample_nearest"; }
@@ -33,9 +42,7 @@ class UpsampleNearestOp : public OpDef {
   void emit(EmitContext& c) const override {
     const Shape& s = c.in(0).shape;
     cl_kernel k = c.kernel("resample", "upsample_nearest_forward", c.dtype_options(c.in(0).dtype));
-    launch_planes(c, k, s,
-                  {KernelArg::i32(s[2]), KernelArg::i32(s[3]), KernelArg::i32(c.attrs().i("factor")),
-                   KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.out_buf())});
+    launch_input_tiles(c, k, s);
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     return {c.graph().apply1("upsample_nearest_backward", {c.grad_output()}, c.attrs())};
@@ -57,9 +64,7 @@ class UpsampleNearestBackwardOp : public OpDef {
   void emit(EmitContext& c) const override {
     const Shape& s = c.out().shape;
     cl_kernel k = c.kernel("resample", "upsample_nearest_backward", c.dtype_options(c.out().dtype));
-    launch_planes(c, k, s,
-                  {KernelArg::i32(s[2]), KernelArg::i32(s[3]), KernelArg::i32(c.attrs().i("factor")),
-                   KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.out_buf())});
+    launch_input_tiles(c, k, s);
   }
   bool differentiable() const override { return false; }
   double flops(const Graph& g, const Node& n) const override {

@@ -5,6 +5,7 @@
 
 #include "graph/op.h"
 #include "graph/ops.h"
+#include "graph/ops/launch.h"
 
 namespace clg {
 namespace {
@@ -29,7 +30,7 @@ void emit_copy_block(EmitContext& c, cl_mem src, cl_mem dst, int64_t outer, int6
   cl_kernel k = c.kernel("shape", "copy_block", c.dtype_options(t));
   size_t row = static_cast<size_t>(count * inner);
   size_t lx = std::min<size_t>(64, c.max_work_group(k));
-  c.launch(k, {row, static_cast<size_t>(outer)}, {lx, 1},
+  launch_flat(c, k, row, static_cast<size_t>(outer), lx,
            {KernelArg::i32(outer), KernelArg::i32(count), KernelArg::i32(inner), KernelArg::i32(src_axis),
             KernelArg::i32(src_start), KernelArg::i32(dst_axis), KernelArg::i32(dst_start), KernelArg::buffer(src),
             KernelArg::buffer(dst)},
@@ -84,9 +85,9 @@ class TransposeOp : public OpDef {
     DType t = c.in(0).dtype;
     cl_kernel k = c.kernel("shape", "permute", c.dtype_options(t));
     int64_t n = numel(in);
-    c.launch(k, {static_cast<size_t>(n)}, {std::min<size_t>(256, c.max_work_group(k))},
-             {KernelArg::i32(n), KernelArg::i32(r), KernelArg::of(dims), KernelArg::of(src),
-              KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.out_buf())});
+    launch_flat(c, k, static_cast<size_t>(n), 1, std::min<size_t>(256, c.max_work_group(k)),
+                {KernelArg::i32(n), KernelArg::i32(r), KernelArg::of(dims), KernelArg::of(src),
+                 KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.out_buf())});
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     const auto& perm = c.attrs().ints("perm");
