@@ -199,9 +199,13 @@ std::string weight_pack_key(EmitContext& c, size_t weight_input, const Core& a) 
          std::to_string(a.ry) + "," + std::to_string(a.rx);
 }
 
-// The build constants both forward kernels take: taps, stride, phases.
+// The build constants both forward kernels take: taps, stride, phases. The
+// stride only places taps, so a single tap builds as stride 1: the 1x1
+// stride-2 convs share the stride-1 variant (one build and code generation
+// fewer each).
 std::string tap_options(const Core& a) {
-  return " -DKH=" + std::to_string(a.kh) + " -DKW=" + std::to_string(a.kw) + " -DSTRIDE=" + std::to_string(a.S) +
+  int64_t S = a.kh * a.kw == 1 ? 1 : a.S;
+  return " -DKH=" + std::to_string(a.kh) + " -DKW=" + std::to_string(a.kw) + " -DSTRIDE=" + std::to_string(S) +
          " -DPHY=" + std::to_string(a.phy) + " -DPHX=" + std::to_string(a.phx);
 }
 
