@@ -71,6 +71,9 @@ std::string program_stats_line(clg::Runtime& rt) {
                   "kernel programs: %ld built, %.2f s in program builds (binary cache off: the driver keeps its own)",
                   cs.source_builds, cs.build_seconds);
   std::string line = buf;
+  if (cs.bundles)
+    line += "; " + std::to_string(cs.bundled_variants) + " kernel variants in " + std::to_string(cs.bundles) +
+            (cs.bundles == 1 ? " bundle" : " bundles");
   auto h = rt.helper_report();
   if (h.started) {
     line += "; build helper process: " + std::to_string(h.programs) + " programs, " + std::to_string(h.kernels) +
@@ -84,7 +87,11 @@ std::string program_stats_line(clg::Runtime& rt) {
 json helper_json(clg::Runtime& rt) {
   auto h = rt.helper_report();
   if (!h.started) return nullptr;
-  return json{{"programs", h.programs}, {"kernel_launches", h.kernels}, {"errors", h.errors}, {"first_error", h.first_error}};
+  return json{{"programs", h.programs},
+              {"program_builds", h.builds},
+              {"kernel_launches", h.kernels},
+              {"errors", h.errors},
+              {"first_error", h.first_error}};
 }
 
 int cmd_devices(int argc, char** argv) {

@@ -30,3 +30,9 @@ inline int flat_global_id(void) { return (int)(get_global_id(1) * get_global_siz
 // The same for work-groups: the flat index of this work-group.
 inline int flat_group_id(void) { return (int)(get_group_id(1) * get_num_groups(0) + get_group_id(0)); }
 
+// A kernel that exists in build variants (-D constants) is named through
+// this: a bundle of variants in one program (runtime/runtime.h) redefines it
+// to give each copy of the kernel its own name.
+#ifndef CLG_VARIANT_KERNEL
+#define CLG_VARIANT_KERNEL(name) name
+#endif

@@ -12,17 +12,25 @@
 // A program built for one kernel variant (the -D constants below) holds
 // that kernel alone: the shared kernels come from the base program, and
 // compiling them into each of the ~30 variants of a training graph cost
-// a clang and LLVM pass over them per variant on a cold start.
+// a clang and LLVM pass over them per variant on a cold start. Variant
+// kernels are named through CLG_VARIANT_KERNEL, so that the runtime can also
+// build many variants as copies of this file in one program (a bundle,
+// runtime/runtime.h), which is why everything outside the variant sections
+// is guarded against a second definition.
+#undef CONV_VARIANT
 #if defined(KB) || defined(FKV) || defined(TKV) || defined(WKB)
 #define CONV_VARIANT
 #endif
 
+#ifndef CONV_TAP_OFFSET
+#define CONV_TAP_OFFSET
 // Where tap (ky, kx) of output j = 0 reads in the gathered phase planes of
 // one channel: phase plane (ky%S, kx%S) of the phx kept per row, shifted by
 // (ky/S, kx/S). (Constant when its arguments are build constants.)
 inline int tap_offset(const int ky, const int kx, const int S, const int phx, const int plane, const int Wq) {
   return ((ky % S) * phx + kx % S) * plane + (ky / S) * Wq + kx / S;
 }
+#endif
 
 #ifndef CONV_VARIANT
 // ---------------------------------------------------------------------------
@@ -176,11 +184,11 @@ __kernel void conv_repack(const int nkb, const int Kout, const int Cin, const in
 // pixels of one sample in registers. KH, KW, STRIDE, KB, PX are build
 // constants so that the tap loop unrolls into constant offsets.
 #ifdef KB
-__kernel void conv_fwd(const int C, const int K, const int Hout, const int Wout, const int Wq, const int plane,
-                       const int ntiles, const int xoff, __global const real* xq, __global const real* wp,
-                       __global const real* bias, const int has_bias, const int Hfull, const int Wfull,
-                       const int osy, const int osx, const int ooff, const int weights_outer,
-                       const int kb_per_item, __global real* out) {
+__kernel void CLG_VARIANT_KERNEL(conv_fwd)(
+    const int C, const int K, const int Hout, const int Wout, const int Wq, const int plane, const int ntiles,
+    const int xoff, __global const real* xq, __global const real* wp, __global const real* bias, const int has_bias,
+    const int Hfull, const int Wfull, const int osy, const int osx, const int ooff, const int weights_outer,
+    const int kb_per_item, __global real* out) {
   // Launch order (dimension 0 runs fastest): output-channel blocks innermost
   // (neighbouring work-items share the input tile) or, where the weights are
   // the larger operand, pixel tiles and samples innermost (they share the
@@ -294,10 +302,10 @@ __kernel void conv_fwd(const int C, const int K, const int Hout, const int Wout,
 // straight into dx. xoff shifts every read (a phase's window in a gather
 // shared by all phases).
 #ifdef FKV
-__kernel void conv_fwd_t(const int C, const int K, const int Hout, const int Wout, const int Wq, const int plane,
-                         const int xoff, __global const real* xq, __global const real* wp, __global const real* bias,
-                         const int has_bias, const int Hfull, const int Wfull, const int osy, const int osx,
-                         const int ooff, __global real* out) {
+__kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
+    const int C, const int K, const int Hout, const int Wout, const int Wq, const int plane, const int xoff,
+    __global const real* xq, __global const real* wp, __global const real* bias, const int has_bias, const int Hfull,
+    const int Wfull, const int osy, const int osx, const int ooff, __global real* out) {
   // Pixel tiles fastest, output-channel blocks slowest: consecutive
   // work-groups (which PoCL deals to a thread in runs) share one weight block.
   const int tile = get_global_id(0), row = get_global_id(1), kvb = get_global_id(2);
@@ -374,11 +382,10 @@ __kernel void conv_fwd_t(const int C, const int K, const int Hout, const int Wou
 // dropped columns, so the garbage columns of x contribute nothing. One
 // work-item holds a KB x CB register tile of 16-lane partial sums.
 #ifdef WKB
-__kernel void conv_wgrad(const int C, const int K, const int T, const int KW_, const int S, const int phx,
-                         const int nph, const int Wq,
-                         const int plane_x, const int plane_dy, const int nvec, const int total_vec,
-                         const int chunk_vec, const int nkb, const int taps_per_item, __global const real* xq,
-                         __global const real* dyf, __global real* partial) {
+__kernel void CLG_VARIANT_KERNEL(conv_wgrad)(
+    const int C, const int K, const int T, const int KW_, const int S, const int phx, const int nph, const int Wq,
+    const int plane_x, const int plane_dy, const int nvec, const int total_vec, const int chunk_vec, const int nkb,
+    const int taps_per_item, __global const real* xq, __global const real* dyf, __global real* partial) {
   const int t0 = get_global_id(0) * taps_per_item;
   const int cb = get_global_id(1);
   const int z = get_global_id(2);
@@ -502,10 +509,10 @@ __kernel void conv_merge_phases(const int planes, const int S, const int h, cons
 // TTR is TT rounded up to whole passes; the padding taps repeat the last
 // tap and are not written.
 #define TTR (((TT + TTP - 1) / TTP) * TTP)
-__kernel void conv_wgrad_t(const int C, const int K, const int Kpad, const int KW_, const int S, const int phx,
-                           const int nph, const int Wq, const int plane_x, const int plane_dy, const int total_pos,
-                           const int chunk_pos, const int nkvb, __global const real* restrict xq,
-                           __global const real* restrict dyt, __global real* restrict partial) {
+__kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
+    const int C, const int K, const int Kpad, const int KW_, const int S, const int phx, const int nph, const int Wq,
+    const int plane_x, const int plane_dy, const int total_pos, const int chunk_pos, const int nkvb,
+    __global const real* restrict xq, __global const real* restrict dyt, __global real* restrict partial) {
   const int cb = get_global_id(0);
   const int z = get_global_id(1);
   const int kvb = z % nkvb, chunk = z / nkvb;

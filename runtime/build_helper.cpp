@@ -14,6 +14,7 @@
 #include <cstring>
 #include <filesystem>
 #include <fstream>
+#include <algorithm>
 #include <sstream>
 #include <thread>
 
@@ -54,6 +55,16 @@ std::string from_hex(const std::string& h) {
 std::string encode(const std::vector<std::pair<std::string, std::string>>& programs) {
   std::ostringstream os;
   for (const auto& [family, options] : programs) os << to_hex(family) << ' ' << to_hex(options) << '\n';
+  return os.str();
+}
+
+std::string encode(const std::vector<std::pair<std::string, std::vector<std::string>>>& bundles) {
+  std::ostringstream os;
+  for (const auto& [family, members] : bundles) {
+    os << to_hex(family);
+    for (const auto& m : members) os << ' ' << to_hex(m);
+    os << '\n';
+  }
   return os.str();
 }
 
@@ -240,14 +251,35 @@ int build_helper_main(int argc, char** argv) {
     std::istringstream is(cmd);
     std::string what, path;
     is >> what >> path;
-    for (auto& line : read_lines(path)) work.emplace_back(what, std::move(line));
+    for (auto& line : read_lines(path)) {
+      if (what == "bundles") {
+        // Defined at once, so that launches of their kernels find them,
+        // and built by the first of those: the parent builds its bundles
+        // first, while this process builds the other programs, and it has
+        // finished them (they are in PoCL's cache) before it records the
+        // launches.
+        try {
+          std::istringstream ls(line);
+          std::string family, member;
+          ls >> family;
+          std::vector<std::string> members;
+          while (ls >> member) members.push_back(from_hex(member));
+          if (members.empty()) throw Error("build helper: a bundle without members");
+          rt->define_bundle(from_hex(family), members);
+        } catch (const std::exception& e) {
+          ch.report(std::string("E ") + e.what());
+        }
+        continue;
+      }
+      work.emplace_back(what, std::move(line));
+    }
     std::error_code ec;
     fs::remove(path, ec);
   };
   for (std::string cmd;;) {
     while (ch.next(cmd, false)) take(cmd);
     if (work.empty()) {
-      ch.report("I " + std::to_string(commands));
+      ch.report("I " + std::to_string(commands) + " " + std::to_string(rt->cache_stats().source_builds));
       if (!ch.next(cmd, true)) return 0;
       take(cmd);
       continue;
@@ -334,6 +366,10 @@ void BuildHelper::send_programs(const std::vector<std::pair<std::string, std::st
   send_file("programs", encode(programs));
 }
 
+void BuildHelper::send_bundles(const std::vector<std::pair<std::string, std::vector<std::string>>>& bundles) {
+  send_file("bundles", encode(bundles));
+}
+
 void BuildHelper::send_launches(const std::vector<HelperLaunch>& launches) {
   send_file("launches", encode(launches));
 }
@@ -355,7 +391,10 @@ void BuildHelper::read_reports(bool block) {
       } else if (line == "K") {
         report_.kernels++;
       } else if (line.rfind("I ", 0) == 0) {
-        idle_after_ = std::atol(line.c_str() + 2);
+        std::istringstream is(line.substr(2));
+        long builds = 0;
+        is >> idle_after_ >> builds;
+        report_.builds = std::max(report_.builds, builds);
       } else if (line.rfind("E ", 0) == 0) {
         report_.errors++;
         if (report_.first_error.empty()) report_.first_error = line.substr(2);

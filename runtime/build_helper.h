@@ -48,6 +48,7 @@ struct HelperLaunch {
 struct BuildHelperReport {
   bool started = false;
   long programs = 0;  // programs the helper built (or found in PoCL's cache)
+  long builds = 0;    // of those, and of the ones its launches needed: clBuildProgram calls (a bundle is one)
   long kernels = 0;   // launches it ran, each compiling one kernel variant if no one had
   long errors = 0;
   std::string first_error;
@@ -67,6 +68,9 @@ class BuildHelper {
   bool running() const { return pid_ > 0 && fd_ >= 0 && !stop_requested_; }
   // The helper works through each batch from its end.
   void send_programs(const std::vector<std::pair<std::string, std::string>>& programs);
+  // Variants (family, member options) the parent builds as one program
+  // (Runtime::define_bundle): the helper defines them on receipt.
+  void send_bundles(const std::vector<std::pair<std::string, std::vector<std::string>>>& bundles);
   void send_launches(const std::vector<HelperLaunch>& launches);
   // Waits until the helper has worked through everything sent (true), or
   // has died or the time is up (false).

@@ -5,6 +5,7 @@
 #include <cstring>
 #include <filesystem>
 #include <fstream>
+#include <sstream>
 #include <thread>
 
 #include "runtime/cl_error.h"
@@ -17,6 +18,8 @@ namespace fs = std::filesystem;
 namespace {
 
 constexpr char kCacheMagic[8] = {'C', 'L', 'G', 'B', 'I', 'N', '1', '\0'};
+// Selects double precision for `real` (kernels/common.cl).
+constexpr const char* kDoubleOption = "-DCLG_DOUBLE=1";
 
 std::string default_cache_dir() {
   if (const char* env = std::getenv("CLGRAPH_CACHE_DIR"); env && *env) return env;
@@ -69,13 +72,38 @@ bool build_helper_wanted(const RuntimeOptions& opts, const DeviceInfo& dev) {
 
 }  // namespace
 
-std::string kernel_name(cl_kernel k) {
+namespace {
+
+// A bundle's copy i of variant kernel `name` is called name + "__v" + i
+// (kernels/common.cl, CLG_VARIANT_KERNEL).
+constexpr const char* kCopySuffix = "__v";
+
+std::string function_name(cl_kernel k) {
   size_t len = 0;
   clGetKernelInfo(k, CL_KERNEL_FUNCTION_NAME, 0, nullptr, &len);
   std::string name(len, '\0');
   clGetKernelInfo(k, CL_KERNEL_FUNCTION_NAME, len, name.data(), nullptr);
   while (!name.empty() && name.back() == '\0') name.pop_back();
   return name;
+}
+
+// Splits a bundle copy's function name into the source name and the copy.
+bool split_copy_name(const std::string& name, std::string* base, size_t* copy) {
+  size_t at = name.rfind(kCopySuffix);
+  if (at == std::string::npos || at == 0) return false;
+  std::string digits = name.substr(at + std::strlen(kCopySuffix));
+  if (digits.empty() || digits.find_first_not_of("0123456789") != std::string::npos) return false;
+  *base = name.substr(0, at);
+  *copy = static_cast<size_t>(std::stoul(digits));
+  return true;
+}
+
+}  // namespace
+
+std::string kernel_name(cl_kernel k) {
+  std::string name = function_name(k), base;
+  size_t copy = 0;
+  return split_copy_name(name, &base, &copy) ? base : name;
 }
 
 Runtime::Runtime(const RuntimeOptions& opts)
@@ -132,7 +160,7 @@ void Runtime::finish() { CLG_CHECK(clFinish(queue_), "clFinish"); }
 std::string Runtime::dtype_options(bool double_precision) const {
   if (double_precision) {
     if (!dev_.has_fp64) throw Error("device " + dev_.name + " has no fp64 support (cl_khr_fp64)");
-    return "-DCLG_DOUBLE=1";
+    return kDoubleOption;
   }
   return "";
 }
@@ -223,9 +251,12 @@ void Runtime::store_cached(const std::string& path, const std::string& key, cl_p
 }
 
 cl_program Runtime::build(const std::string& family, const std::string& options) {
-  std::string key = cache_key(family, options);
-  std::string path = cache_path(family, options);
   std::string what = "kernels/" + family + ".cl" + (options.empty() ? "" : " [" + options + "]");
+  return build_source(what, full_source(family), options, cache_key(family, options), cache_path(family, options));
+}
+
+cl_program Runtime::build_source(const std::string& what, const std::string& src, const std::string& options,
+                                 const std::string& key, const std::string& path) {
   auto t0 = std::chrono::steady_clock::now();
   if (disk_cache_) {
     if (cl_program prog = load_cached(path, key, what)) {
@@ -235,7 +266,6 @@ cl_program Runtime::build(const std::string& family, const std::string& options)
       return prog;
     }
   }
-  std::string src = full_source(family);
   const char* text = src.c_str();
   size_t len = src.size();
   cl_int err = CL_SUCCESS;
@@ -255,8 +285,7 @@ cl_program Runtime::build(const std::string& family, const std::string& options)
   return prog;
 }
 
-cl_program Runtime::program(const std::string& family, const std::string& options) {
-  std::string id = family + '\n' + options;
+cl_program Runtime::get_or_build(const std::string& id, const std::function<cl_program()>& make) {
   std::shared_ptr<std::mutex> gate;
   {
     std::lock_guard<std::mutex> lock(mu_);
@@ -276,38 +305,180 @@ cl_program Runtime::program(const std::string& family, const std::string& option
     auto it = programs_.find(id);
     if (it != programs_.end()) return it->second;
   }
-  cl_program prog = build(family, options);
+  cl_program prog = make();
   std::lock_guard<std::mutex> lock(mu_);
   programs_[id] = prog;
-  program_ids_[prog] = {family, options};
   return prog;
+}
+
+cl_program Runtime::program(const std::string& family, const std::string& options) {
+  std::string id = family + '\n' + options;
+  const Bundle* bundle = nullptr;
+  std::string bundle_id;
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    auto it = bundled_.find(id);
+    if (it != bundled_.end()) {
+      bundle_id = it->second.first;
+      bundle = &bundles_.at(bundle_id);  // std::map: stays valid as bundles are added
+    }
+  }
+  if (bundle) {
+    return get_or_build(bundle_id, [&] {
+      std::string what = "kernels/" + bundle->family + ".cl, a bundle of " + std::to_string(bundle->members.size()) +
+                         " variants" + (bundle->options.empty() ? "" : " [" + bundle->options + "]");
+      std::string src = bundle_source(*bundle);
+      std::string key = "bundle of " + cache_key(bundle->family, bundle->options) + "members=" +
+                        hex64(fnv1a64(src)) + "\n";
+      cl_program prog = build_source(what, src, bundle->options, key,
+                                     cache_dir_ + "/" + bundle->family + "-bundle-" + hex64(fnv1a64(key)) + ".clbin");
+      std::lock_guard<std::mutex> lock(mu_);
+      bundle_programs_[prog] = bundle_id;
+      ++stats_.bundles;
+      stats_.bundled_variants += static_cast<long>(bundle->members.size());
+      return prog;
+    });
+  }
+  return get_or_build(id, [&] {
+    cl_program prog = build(family, options);
+    std::lock_guard<std::mutex> lock(mu_);
+    program_ids_[prog] = {family, options};
+    return prog;
+  });
+}
+
+bool Runtime::bundleable(const std::string& family) const {
+  const auto& srcs = embedded_kernel_sources();
+  auto it = srcs.find(family);
+  return it != srcs.end() && it->second.find("CLG_VARIANT_KERNEL(") != std::string::npos;
+}
+
+bool Runtime::variant_defines(const std::string& options, std::string* shared,
+                              std::vector<std::pair<std::string, std::string>>* defines) const {
+  std::istringstream is(options);
+  shared->clear();
+  defines->clear();
+  for (std::string tok; is >> tok;) {
+    if (tok == kDoubleOption) {
+      *shared = kDoubleOption;
+      continue;
+    }
+    if (tok.rfind("-D", 0) != 0 || tok.size() < 3) return false;
+    size_t eq = tok.find('=');
+    std::string name = tok.substr(2, eq == std::string::npos ? std::string::npos : eq - 2);
+    std::string value = eq == std::string::npos ? "1" : tok.substr(eq + 1);
+    if (name.empty() || name.find_first_not_of("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789_") !=
+                            std::string::npos)
+      return false;
+    defines->emplace_back(name, value);
+  }
+  return !defines->empty();
+}
+
+std::string Runtime::bundle_source(const Bundle& b) const {
+  const auto& srcs = embedded_kernel_sources();
+  auto common = srcs.find("common");
+  std::string out = common != srcs.end() ? common->second + "\n" : "";
+  const std::string& body = srcs.at(b.family);
+  for (size_t i = 0; i < b.members.size(); ++i) {
+    out += "#undef CLG_VARIANT_KERNEL\n#define CLG_VARIANT_KERNEL(name) name##" + std::string(kCopySuffix) +
+           std::to_string(i) + "\n";
+    for (const auto& [name, value] : b.defines[i]) out += "#define " + name + " " + value + "\n";
+    out += "#line 1\n" + body + "\n";
+    for (const auto& [name, value] : b.defines[i]) out += "#undef " + name + "\n";
+  }
+  return out;
+}
+
+void Runtime::define_bundle(const std::string& family, const std::vector<std::string>& members) {
+  Bundle b;
+  b.family = family;
+  std::string first_shared;
+  for (const auto& m : members) {
+    std::string shared;
+    std::vector<std::pair<std::string, std::string>> defines;
+    if (!variant_defines(m, &shared, &defines))
+      throw Error("kernels/" + family + ".cl: options [" + m + "] are not variant -D constants; no bundle");
+    if (b.members.empty()) first_shared = shared;
+    if (shared != first_shared)
+      throw Error("kernels/" + family + ".cl: a bundle's variants must share their precision options");
+    b.members.push_back(m);
+    b.defines.push_back(std::move(defines));
+  }
+  b.options = first_shared;
+  std::string id = "bundle\n" + family + '\n' + b.options;
+  for (const auto& m : members) id += '\n' + m;
+  std::lock_guard<std::mutex> lock(mu_);
+  if (bundles_.count(id)) return;
+  for (size_t i = 0; i < b.members.size(); ++i) {
+    std::string mid = family + '\n' + b.members[i];
+    if (!programs_.count(mid) && !bundled_.count(mid)) bundled_[mid] = {id, i};
+  }
+  bundles_.emplace(id, std::move(b));
 }
 
 void Runtime::prebuild(const std::vector<std::pair<std::string, std::string>>& programs) {
   if (programs.empty()) return;
+  // Bundles of the variants not built yet, by family and precision.
+  std::map<std::pair<std::string, std::string>, std::vector<std::string>> groups;
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    std::set<std::string> seen;
+    for (const auto& [family, options] : programs) {
+      std::string id = family + '\n' + options;
+      if (programs_.count(id) || bundled_.count(id) || !seen.insert(id).second) continue;
+      std::string shared;
+      std::vector<std::pair<std::string, std::string>> defines;
+      if (bundleable(family) && variant_defines(options, &shared, &defines))
+        groups[{family, shared}].push_back(options);
+    }
+  }
+  std::vector<std::pair<std::string, std::vector<std::string>>> bundles;
+  for (auto& [key, members] : groups)
+    if (members.size() >= kMinBundle) {
+      define_bundle(key.first, members);
+      bundles.emplace_back(key.first, members);
+    }
+  // Bundles first (the longest builds), then the rest.
+  std::vector<std::pair<std::string, std::string>> work;
+  for (const auto& [family, members] : bundles) work.emplace_back(family, members.front());
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    for (const auto& p : programs)
+      if (!bundled_.count(p.first + '\n' + p.second)) work.push_back(p);
+  }
   if (helper_wanted_) {
     if (helper_ && !helper_->running()) collect_helper();
     if (!helper_) helper_ = std::make_unique<BuildHelper>(helper_exe_, dev_.index);
     // Only what neither process has yet: a second graph (train's
-    // evaluation step) shares most programs with the first.
+    // evaluation step) shares most programs with the first. The helper
+    // defines the same bundles (this process builds them, first) and
+    // builds the other programs from the end of the list.
     std::vector<std::pair<std::string, std::string>> fresh;
+    std::vector<std::pair<std::string, std::vector<std::string>>> fresh_bundles;
     {
       std::lock_guard<std::mutex> lock(mu_);
+      for (const auto& b : bundles) {
+        std::string id = "bundle\n" + b.first;
+        for (const auto& m : b.second) id += '\n' + m;
+        if (helper_programs_.insert(id).second) fresh_bundles.push_back(b);
+      }
       for (const auto& p : programs) {
         std::string id = p.first + '\n' + p.second;
-        if (!programs_.count(id) && helper_programs_.insert(id).second) fresh.push_back(p);
+        if (!programs_.count(id) && !bundled_.count(id) && helper_programs_.insert(id).second) fresh.push_back(p);
       }
     }
+    if (!fresh_bundles.empty()) helper_->send_bundles(fresh_bundles);
     if (!fresh.empty()) helper_->send_programs(fresh);
   }
-  unsigned n = std::max(1u, std::min<unsigned>(std::thread::hardware_concurrency(), static_cast<unsigned>(programs.size())));
+  unsigned n = std::max(1u, std::min<unsigned>(std::thread::hardware_concurrency(), static_cast<unsigned>(work.size())));
   std::atomic<size_t> next{0};
   std::vector<std::exception_ptr> errors(n);
   std::vector<std::thread> threads;
   for (unsigned t = 0; t < n; ++t) {
     threads.emplace_back([&, t] {
       try {
-        for (size_t i = next++; i < programs.size(); i = next++) program(programs[i].first, programs[i].second);
+        for (size_t i = next++; i < work.size(); i = next++) program(work[i].first, work[i].second);
       } catch (...) {
         errors[t] = std::current_exception();
       }
@@ -320,8 +491,14 @@ void Runtime::prebuild(const std::vector<std::pair<std::string, std::string>>& p
 
 cl_kernel Runtime::create_kernel(const std::string& family, const std::string& kernel, const std::string& options) {
   cl_program prog = program(family, options);
+  std::string name = kernel;
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    auto it = bundled_.find(family + '\n' + options);
+    if (it != bundled_.end() && bundle_programs_.count(prog)) name += kCopySuffix + std::to_string(it->second.second);
+  }
   cl_int err = CL_SUCCESS;
-  cl_kernel k = clCreateKernel(prog, kernel.c_str(), &err);
+  cl_kernel k = clCreateKernel(prog, name.c_str(), &err);
   if (err != CL_SUCCESS) throw_cl_error(err, "clCreateKernel '" + kernel + "' from kernels/" + family + ".cl");
   return k;
 }
@@ -332,14 +509,28 @@ void Runtime::note_launch(cl_kernel k, cl_uint dims, const size_t* global, const
   cl_program prog = nullptr;
   if (clGetKernelInfo(k, CL_KERNEL_PROGRAM, sizeof prog, &prog, nullptr) != CL_SUCCESS) return;
   HelperLaunch l;
+  l.kernel = function_name(k);
   {
+    // The helper names a bundle's kernel as a member of the bundle: (family,
+    // member options, source name).
     std::lock_guard<std::mutex> lock(mu_);
     auto it = program_ids_.find(prog);
-    if (it == program_ids_.end()) return;
-    l.family = it->second.first;
-    l.options = it->second.second;
+    auto bt = bundle_programs_.find(prog);
+    size_t copy = 0;
+    std::string base;
+    if (it != program_ids_.end()) {
+      l.family = it->second.first;
+      l.options = it->second.second;
+    } else if (bt != bundle_programs_.end() && split_copy_name(l.kernel, &base, &copy)) {
+      const Bundle& b = bundles_.at(bt->second);
+      if (copy >= b.members.size()) return;
+      l.family = b.family;
+      l.options = b.members[copy];
+      l.kernel = base;
+    } else {
+      return;
+    }
   }
-  l.kernel = kernel_name(k);
   l.dims = dims;
   for (cl_uint d = 0; d < dims; ++d) l.global[d] = global[d], l.local[d] = local ? local[d] : 0;
   // PoCL compiles one variant per program, kernel and work-group size (the
@@ -377,6 +568,7 @@ void Runtime::collect_helper() {
   helper_done_.started = helper_done_.started || r.started;
   helper_done_.programs += r.programs;
   helper_done_.kernels += r.kernels;
+  helper_done_.builds += r.builds;
   helper_done_.errors += r.errors;
   if (helper_done_.first_error.empty()) helper_done_.first_error = r.first_error;
   helper_.reset();

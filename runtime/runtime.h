@@ -4,6 +4,7 @@
 #include <CL/cl.h>
 
 #include <atomic>
+#include <functional>
 #include <map>
 #include <memory>
 #include <mutex>
@@ -44,11 +45,13 @@ struct ProgramCacheStats {
   long memory_hits = 0;
   long disk_hits = 0;
   long source_builds = 0;
+  long bundles = 0, bundled_variants = 0;  // of the source builds: bundles, and the variants they hold
   long rejected_entries = 0;  // corrupt or stale files that were rebuilt
   double build_seconds = 0;   // wall time spent in clBuildProgram
 };
 
-// The function name of a kernel object.
+// The function name of a kernel object (for a bundle's copy of a variant
+// kernel, the name it has in its source: without the copy's suffix).
 std::string kernel_name(cl_kernel k);
 
 class Runtime {
@@ -77,7 +80,22 @@ class Runtime {
   // Programs are built once per process and cached on disk across processes.
   cl_program program(const std::string& family, const std::string& options);
   // Builds several programs in parallel threads (the cold start of a graph).
+  // Where the list holds kMinBundle or more variants (-D options) of a family
+  // whose variant kernels are named with CLG_VARIANT_KERNEL
+  // (kernels/common.cl), they are built as one program, a bundle of copies
+  // of the source: PoCL spends about 0.17 s of every program build parsing
+  // the OpenCL headers, as long as a conv variant's own code takes. program()
+  // and create_kernel() then hand out the bundle and its copy of a kernel.
+  // A bundle is cached (by PoCL, or on disk) as a whole: a graph with other
+  // variants builds a bundle of its own, so small lists (tests, benchmarks
+  // of one op) keep a program per variant.
   void prebuild(const std::vector<std::pair<std::string, std::string>>& programs);
+  static constexpr size_t kMinBundle = 8;
+  // Makes the variants `members` (build options) of `family` one bundle,
+  // built at the first program() or create_kernel() of any of them (the
+  // build helper repeats its parent's bundles). Members already built alone
+  // or in another bundle stay there.
+  void define_bundle(const std::string& family, const std::vector<std::string>& members);
   // A fresh kernel object: each recorded launch owns one, so that its bound
   // arguments survive from record to replay.
   cl_kernel create_kernel(const std::string& family, const std::string& kernel, const std::string& options);
@@ -108,9 +126,25 @@ class Runtime {
   std::string dtype_options(bool double_precision) const;
 
  private:
+  struct Bundle {
+    std::string family, options;       // options shared by the members (the precision)
+    std::vector<std::string> members;  // each member's own options
+    std::vector<std::vector<std::pair<std::string, std::string>>> defines;  // ...as (name, value)
+  };
   std::string full_source(const std::string& family) const;
+  std::string bundle_source(const Bundle& b) const;
   std::string cache_key(const std::string& family, const std::string& options) const;
+  // Returns the program under `id`, building it with make() in one thread
+  // while others that want it wait.
+  cl_program get_or_build(const std::string& id, const std::function<cl_program()>& make);
   cl_program build(const std::string& family, const std::string& options);
+  cl_program build_source(const std::string& what, const std::string& src, const std::string& options,
+                          const std::string& key, const std::string& path);
+  // Splits options into the shared precision option and -D defines; false
+  // if they are not all -D defines or there are no others.
+  bool variant_defines(const std::string& options, std::string* shared,
+                       std::vector<std::pair<std::string, std::string>>* defines) const;
+  bool bundleable(const std::string& family) const;
   cl_program load_cached(const std::string& path, const std::string& key, const std::string& what);
   void store_cached(const std::string& path, const std::string& key, cl_program prog);
 
@@ -126,6 +160,9 @@ class Runtime {
   mutable std::mutex mu_;
   std::map<std::string, cl_program> programs_;
   std::map<std::string, std::shared_ptr<std::mutex>> building_;
+  std::map<std::string, Bundle> bundles_;                          // by bundle id
+  std::map<std::string, std::pair<std::string, size_t>> bundled_;  // member id -> (bundle id, copy)
+  std::map<cl_program, std::string> bundle_programs_;              // built bundle -> bundle id
   ProgramCacheStats stats_;
 
   bool helper_wanted_ = false;

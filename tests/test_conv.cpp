@@ -184,6 +184,61 @@ void check_against_reference(DType dtype, const std::vector<ConvCase>& cases, do
 
 TEST(Conv2d, ForwardAndGradientsMatchReference) { check_against_reference(DType::F32, kCases, 2e-6); }
 
+// Every case in one graph, on a runtime of its own (nothing built yet): the
+// graph's many kernel variants build as bundles (Runtime::prebuild), whose
+// copies of the kernels must compute what the programs of one variant do.
+TEST(Conv2d, AllCasesInOneGraphBuildAsBundles) {
+  Runtime rt;
+  Graph g(DType::F32);
+  struct Item {
+    ConvCase k;
+    std::vector<Tensor> ins;
+    Tensor y;
+    std::vector<double> x, w, b, gw;
+  };
+  std::vector<Item> items;
+  Tensor loss;
+  for (size_t i = 0; i < kCases.size(); ++i) {
+    const ConvCase& k = kCases[i];
+    Item it{k, {}, {}, floats(k.N * k.C * k.H * k.W, -1, 1, 1), floats(k.K * k.C * k.kh * k.kw, -0.5, 0.5, 2),
+            floats(k.K, -1, 1, 3), floats(k.N * k.K * k.hout() * k.wout(), -1, 1, 4)};
+    std::string s = std::to_string(i);
+    it.ins = {g.input("x" + s, {k.N, k.C, k.H, k.W}), g.input("w" + s, {k.K, k.C, k.kh, k.kw})};
+    if (k.bias) it.ins.push_back(g.input("b" + s, {k.K}));
+    it.y = build_conv(k, it.ins);
+    Tensor l = sum(mul(it.y, g.constant("g" + s, it.y.shape(), it.gw)));
+    loss = i == 0 ? l : loss + l;
+    items.push_back(std::move(it));
+  }
+  std::vector<Tensor> wrt;
+  for (const auto& it : items) wrt.insert(wrt.end(), it.ins.begin(), it.ins.end());
+  Gradients gr = backward(loss, wrt);
+  std::vector<Tensor> outs;
+  for (const auto& it : items) {
+    outs.push_back(it.y);
+    for (const auto& t : it.ins) outs.push_back(gr[t]);
+  }
+  StateStore store(rt);
+  Executable exe(rt, g, store, {outs});
+  EXPECT_GE(rt.cache_stats().bundled_variants, static_cast<long>(Runtime::kMinBundle));
+  for (const auto& it : items) {
+    exe.set_input(it.ins[0], it.x);
+    exe.set_input(it.ins[1], it.w);
+    if (it.k.bias) exe.set_input(it.ins[2], it.b);
+  }
+  exe.run();
+  for (const auto& it : items) {
+    SCOPED_TRACE(it.k.str());
+    Ref r = reference(it.k, it.x, it.w, it.b, it.gw);
+    EXPECT_LE(max_rel_error(exe.read(it.y), r.y), 2e-6) << "forward";
+    EXPECT_LE(max_rel_error(exe.read(gr[it.ins[0]]), r.dx), 2e-6) << "input gradient";
+    EXPECT_LE(max_rel_error(exe.read(gr[it.ins[1]]), r.dw), 4e-6) << "weight gradient";
+    if (it.k.bias) {
+      EXPECT_LE(max_rel_error(exe.read(gr[it.ins[2]]), r.db), 2e-6) << "bias gradient";
+    }
+  }
+}
+
 TEST(Conv2d, WithoutKeptGathersMatchesReference) { check_against_reference(DType::F32, kCases, 2e-6, false); }
 
 // The kept gather holds exactly what the weight gradient would gather: the

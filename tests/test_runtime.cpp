@@ -173,6 +173,71 @@ TEST(ProgramCache, ParallelPrebuild) {
   fs::remove_all(dir);
 }
 
+// kMinBundle conv variants (distinct tap and tile constants).
+std::vector<std::string> conv_variants(size_t n, int first_fp = 6) {
+  std::vector<std::string> v;
+  for (int fp = first_fp; v.size() < n; ++fp)
+    for (int kh = 1; kh <= 2 && v.size() < n; ++kh)
+      v.push_back(" -DFKV=2 -DFP=" + std::to_string(fp) + " -DKH=" + std::to_string(kh) +
+                  " -DKW=1 -DSTRIDE=1 -DPHY=1 -DPHX=1");
+  return v;
+}
+
+std::string function_name_of(cl_kernel k) {
+  char name[128] = {0};
+  clGetKernelInfo(k, CL_KERNEL_FUNCTION_NAME, sizeof name - 1, name, nullptr);
+  return name;
+}
+
+// Many variants asked of one prebuild build as one program (a bundle); each
+// member's kernel is its own copy in it, under the kernel's own name.
+// Fewer variants keep a program each, and a variant built before stays.
+TEST(ProgramCache, ManyVariantsBuildAsOneBundle) {
+  Runtime rt;
+  auto vars = conv_variants(Runtime::kMinBundle);
+  std::vector<std::pair<std::string, std::string>> list;
+  for (const auto& o : vars) list.emplace_back("conv", o);
+  list.emplace_back("shape", "");
+  rt.prebuild(list);
+  auto cs = rt.cache_stats();
+  EXPECT_EQ(cs.source_builds, 2);
+  EXPECT_EQ(cs.bundles, 1);
+  EXPECT_EQ(cs.bundled_variants, static_cast<long>(vars.size()));
+  cl_program bundle = rt.program("conv", vars[0]);
+  for (size_t i = 0; i < vars.size(); ++i) {
+    EXPECT_EQ(rt.program("conv", vars[i]), bundle);
+    cl_kernel k = rt.create_kernel("conv", "conv_fwd_t", vars[i]);
+    EXPECT_EQ(kernel_name(k), "conv_fwd_t");
+    EXPECT_EQ(function_name_of(k), "conv_fwd_t__v" + std::to_string(i));
+    clReleaseKernel(k);
+  }
+  EXPECT_EQ(rt.cache_stats().source_builds, 2);
+
+  auto few = conv_variants(Runtime::kMinBundle - 1, 40);
+  list.clear();
+  for (const auto& o : few) list.emplace_back("conv", o);
+  list.emplace_back("conv", vars[0]);  // already in the bundle
+  rt.prebuild(list);
+  EXPECT_EQ(rt.cache_stats().source_builds, 2 + static_cast<long>(few.size()));
+  EXPECT_EQ(rt.cache_stats().bundles, 1);
+  cl_kernel k = rt.create_kernel("conv", "conv_fwd_t", few[0]);
+  EXPECT_EQ(function_name_of(k), "conv_fwd_t");
+  clReleaseKernel(k);
+}
+
+// Only -D constants make a variant: other options are refused by name.
+TEST(ProgramCache, BundleOfNonVariantOptionsIsRefused) {
+  Runtime rt;
+  try {
+    rt.define_bundle("conv", {" -DFKV=2 -DFP=6 -DKH=1 -DKW=1 -DSTRIDE=1 -DPHY=1 -DPHX=1", "-cl-fast-relaxed-math"});
+    ADD_FAILURE() << "a bundle took a non-variant option";
+  } catch (const std::exception& e) {
+    std::string msg = e.what();
+    EXPECT_NE(msg.find("kernels/conv.cl"), std::string::npos) << msg;
+    EXPECT_NE(msg.find("-cl-fast-relaxed-math"), std::string::npos) << msg;
+  }
+}
+
 std::string clgraph_binary() {
   const char* dir = std::getenv("CLGRAPH_BINARY_DIR");
   return std::string(dir ? dir : ".") + "/clgraph";
@@ -244,6 +309,44 @@ TEST_F(ForcedHelper, BuildsAndLaunchesWhatItIsSent) {
   std::vector<float> after(37);
   rt.read(out->mem, 0, after.size() * sizeof(float), after.data(), "fill output");
   EXPECT_EQ(after, before);
+  clReleaseKernel(k);
+}
+
+// The helper defines its parent's bundle, and a launch of a bundle's kernel
+// there builds the bundle (found in PoCL's cache), not a program of its
+// own: one build in all.
+TEST_F(ForcedHelper, BuildsTheParentsBundles) {
+  Runtime& rt = *rt_;
+  auto vars = conv_variants(Runtime::kMinBundle, 20);
+  std::vector<std::pair<std::string, std::string>> list;
+  for (const auto& o : vars) list.emplace_back("conv", o);
+  rt.prebuild(list);
+  ASSERT_TRUE(rt.helper_running()) << rt.helper_report().first_error;
+  ASSERT_EQ(rt.cache_stats().bundles, 1);
+  cl_kernel k = rt.create_kernel("conv", "conv_fwd_t", vars[3]);
+  // conv_fwd_t (kernels/conv.cl) with every size zero (nothing to compute)
+  // and small zeroed buffers for xq, wp, bias and out.
+  cl_uint nargs = 0;
+  clGetKernelInfo(k, CL_KERNEL_NUM_ARGS, sizeof nargs, &nargs, nullptr);
+  ASSERT_EQ(nargs, 17u) << "conv_fwd_t's arguments changed: update this test";
+  std::vector<HelperArg> args(nargs);
+  for (cl_uint i = 0; i < nargs; ++i) {
+    if (i == 7 || i == 8 || i == 9 || i == 16) {
+      args[i].kind = HelperArg::Mem;
+      args[i].bytes = 256;
+    } else {
+      args[i].value.assign(4, 0);
+    }
+  }
+  const size_t global[3] = {1, 1, 1}, local[3] = {1, 1, 1};
+  rt.note_launch(k, 3, global, local, args);
+  rt.send_noted_launches();
+  EXPECT_TRUE(rt.wait_for_helper(120));
+  auto r = rt.helper_report();
+  EXPECT_EQ(r.errors, 0) << r.first_error;
+  EXPECT_EQ(r.programs, 0) << "the helper builds a bundle only for a launch";
+  EXPECT_EQ(r.kernels, 1);
+  EXPECT_EQ(r.builds, 1) << "the helper built a program of its own for the bundle's kernel";
   clReleaseKernel(k);
 }
 
