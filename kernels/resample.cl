@@ -98,22 +98,30 @@ inline int2 reader_range(const int i, const real scale, const int n_out) {
   return (int2)(max((int)floor(lo) - 1, 0), min((int)ceil(hi) + 1, n_out - 1));
 }
 
+// Launched by launch_tiles over the input pixels (cw x ch per work-item):
+// the per-pixel loops over the outputs that read a pixel have no fixed trip
+// count, so nothing vectorises across pixels either way.
 __kernel void bilinear_backward(const int H, const int W, const int OH, const int OW, const real sh, const real sw,
-                                __global const real* restrict g, __global real* restrict dx) {
-  const int iw = get_global_id(0), ih = get_global_id(1), plane = get_global_id(2);
-  if (iw >= W || ih >= H) return;
-  const int i = ih * W + iw;
-  const int2 rh = reader_range(ih, sh, OH), rw = reader_range(iw, sw, OW);
+                                __global const real* restrict g, __global real* restrict dx, const int cw,
+                                const int ch) {
+  const int w0 = get_global_id(0) * cw, h0 = get_global_id(1) * ch, plane = get_global_id(2);
+  const int w1 = min(w0 + cw, W), h1 = min(h0 + ch, H);
   __global const real* gp = g + (size_t)plane * OH * OW;
-  real acc = (real)0;
-  for (int oh = rh.x; oh <= rh.y; ++oh) {
-    const real wy = tap_weight(taps_of(oh, sh, H), ih);
-    if (wy == (real)0) continue;
-    real row = (real)0;
-    for (int ow = rw.x; ow <= rw.y; ++ow) row += tap_weight(taps_of(ow, sw, W), iw) * gp[oh * OW + ow];
-    acc += wy * row;
+  for (int ih = h0; ih < h1; ++ih) {
+    const int2 rh = reader_range(ih, sh, OH);
+    for (int iw = w0; iw < w1; ++iw) {
+      const int2 rw = reader_range(iw, sw, OW);
+      real acc = (real)0;
+      for (int oh = rh.x; oh <= rh.y; ++oh) {
+        const real wy = tap_weight(taps_of(oh, sh, H), ih);
+        if (wy == (real)0) continue;
+        real row = (real)0;
+        for (int ow = rw.x; ow <= rw.y; ++ow) row += tap_weight(taps_of(ow, sw, W), iw) * gp[oh * OW + ow];
+        acc += wy * row;
+      }
+      dx[((size_t)plane * H + ih) * W + iw] = acc;
+    }
   }
-  dx[(size_t)plane * H * W + i] = acc;
 }
 
 // Channel 0: the row index, channel 1: the column index, each mapped

@@ -54,6 +54,7 @@ const std::vector<std::pair<Shape, std::vector<int>>> kReductions = {
     {{3, 5, 7, 9}, {}},         // everything
     {{1000, 3}, {0}},           // long reduction, strided
     {{2, 3001}, {1}},           // long contiguous reduction (work-group path)
+    {{5, 100}, {1}},            // work-group path, fewer values than the group's 128 lanes
     {{7, 1, 13}, {1}},          // size-1 axis
 };
 

@@ -130,11 +130,15 @@ TEST(ResizeBilinear, MatchesReference) {
 }
 
 // The gather-form input gradient equals R^T g at every element, not only at
-// the sampled finite-difference points.
+// the sampled finite-difference points, with a row per work-item (CPUs) and
+// a pixel per work-item (other devices).
 TEST(ResizeBilinear, BackwardIsTheAdjoint) {
   if (!device_has_fp64()) GTEST_SKIP() << "device has no fp64 support";
+  for (bool per_pixel : {false, true})
   for (const auto& c : kResizes) {
-    SCOPED_TRACE(shape_str(c.in) + " -> " + std::to_string(c.oh) + "x" + std::to_string(c.ow));
+    SCOPED_TRACE(shape_str(c.in) + " -> " + std::to_string(c.oh) + "x" + std::to_string(c.ow) +
+                 (per_pixel ? ", a pixel per work-item" : ""));
+    set_pixel_tiles(per_pixel);
     Graph g(DType::F64);
     Tensor xi = g.input("x", c.in);
     Tensor y = resize_bilinear(xi, c.oh, c.ow);
@@ -147,6 +151,7 @@ TEST(ResizeBilinear, BackwardIsTheAdjoint) {
     exe.run();
     EXPECT_LE(max_rel_error(exe.read(dx), ref_bilinear(w, c.in, c.oh, c.ow, true)), 1e-12);
   }
+  set_pixel_tiles(false);
 }
 
 TEST(ResizeBilinear, Gradients) {

@@ -112,9 +112,12 @@ class ReduceOp : public OpDef {
       launch_flat(c, k, static_cast<size_t>(n_out), 1, std::min<size_t>(64, c.max_work_group(k)), std::move(args));
     } else {
       cl_kernel k = c.kernel("reduce", std::string("reduce_group_") + kernel_, c.dtype_options(t));
+      // One group width for every size (PoCL compiles a kernel once per
+      // work-group size): 128, the largest power of two the device allows
+      // up to that. Reductions of 65 to 127 leave some lanes idle once.
       size_t group = 1;
       size_t limit = std::min<size_t>(128, c.max_work_group(k));
-      while (group * 2 <= limit && static_cast<int64_t>(group * 2) <= n_red) group *= 2;
+      while (group * 2 <= limit) group *= 2;
       args.push_back(KernelArg::local(group * dtype_size(t)));
       launch_flat(c, k, static_cast<size_t>(n_out) * group, 1, group, std::move(args));
     }

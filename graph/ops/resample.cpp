@@ -135,7 +135,10 @@ class ResizeBilinearBackwardOp : public OpDef {
     auto args = bilinear_args(c.out().shape, c.in(0).shape, t);
     args.push_back(KernelArg::buffer(c.in_buf(0)));
     args.push_back(KernelArg::buffer(c.out_buf()));
-    launch_planes(c, k, c.out().shape, std::move(args));
+    const Shape& s = c.out().shape;
+    // A row per work-item on CPUs (rows x planes work-items for the cores).
+    launch_tiles(c, k, static_cast<size_t>(s[3]), static_cast<size_t>(s[2]), static_cast<size_t>(s[0] * s[1]), 1,
+                 std::move(args));
   }
   bool differentiable() const override { return false; }
   double flops(const Graph& g, const Node& n) const override {
