@@ -14,7 +14,13 @@ size_t BufferPool::size_class(size_t bytes) {
 }
 
 DeviceBuffer BufferPool::acquire(size_t bytes, const std::string& what) {
+  if (max_alloc_ && bytes > max_alloc_)
+    throw Error("clCreateBuffer of " + std::to_string(bytes) + " bytes for " + what + ": the device allows at most " +
+                std::to_string(max_alloc_) + " bytes in one buffer (CL_DEVICE_MAX_MEM_ALLOC_SIZE)");
+  // A size class past the limit would fail where the exact size does not
+  // (a training step's activation arena of 8.1 GiB against 8 GiB).
   size_t cls = size_class(bytes);
+  if (max_alloc_ && cls > max_alloc_) cls = bytes;
   cl_mem mem = nullptr;
   {
     std::lock_guard<std::mutex> lock(mu_);

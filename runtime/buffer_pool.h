@@ -26,7 +26,9 @@ using DeviceBuffer = std::shared_ptr<BufferBlock>;
 
 class BufferPool {
  public:
-  explicit BufferPool(cl_context ctx) : ctx_(ctx) {}
+  // max_alloc: the device's largest buffer (CL_DEVICE_MAX_MEM_ALLOC_SIZE),
+  // which a size class never rounds past; 0 for no limit.
+  explicit BufferPool(cl_context ctx, size_t max_alloc = 0) : ctx_(ctx), max_alloc_(max_alloc) {}
   ~BufferPool();
   BufferPool(const BufferPool&) = delete;
   BufferPool& operator=(const BufferPool&) = delete;
@@ -37,10 +39,12 @@ class BufferPool {
   void trim();  // release every idle buffer to the driver
 
   static size_t size_class(size_t bytes);
+  size_t max_alloc() const { return max_alloc_; }
 
  private:
   void release(BufferBlock* b);
   cl_context ctx_;
+  size_t max_alloc_ = 0;
   std::mutex mu_;
   std::multimap<size_t, cl_mem> idle_;
   size_t in_use_ = 0;

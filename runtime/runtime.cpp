@@ -127,7 +127,7 @@ Runtime::Runtime(const RuntimeOptions& opts)
 #pragma GCC diagnostic pop
 #endif
   if (err != CL_SUCCESS) throw_cl_error(err, "clCreateCommandQueue for device " + dev_.name);
-  pool_ = std::make_unique<BufferPool>(ctx_);
+  pool_ = std::make_unique<BufferPool>(ctx_, static_cast<size_t>(dev_.max_alloc_bytes));
 }
 
 Runtime::~Runtime() {

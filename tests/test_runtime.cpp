@@ -441,5 +441,27 @@ TEST(BufferPool, ReusesFreedBuffers) {
   EXPECT_EQ(host, back);
 }
 
+// A size class never rounds past the device's largest buffer (the default
+// training step's 8.1 GiB arena had asked for a 10 GiB class against 8 GiB),
+// and a buffer past it is refused by name, with the limit.
+TEST(BufferPool, SizeClassesStopAtTheLargestBuffer) {
+  Runtime rt;
+  BufferPool pool(rt.context(), 10000);
+  ASSERT_GT(BufferPool::size_class(9999), 10000u);
+  auto a = pool.acquire(9999, "test arena");
+  EXPECT_EQ(a->bytes, 9999u);
+  auto b = pool.acquire(5000, "test");
+  EXPECT_EQ(b->bytes, BufferPool::size_class(5000));
+  try {
+    pool.acquire(10001, "test arena");
+    ADD_FAILURE() << "a buffer past the device's limit was handed out";
+  } catch (const std::exception& e) {
+    std::string msg = e.what();
+    EXPECT_NE(msg.find("test arena"), std::string::npos) << msg;
+    EXPECT_NE(msg.find("at most 10000 bytes"), std::string::npos) << msg;
+  }
+  EXPECT_EQ(rt.pool().max_alloc(), static_cast<size_t>(rt.device().max_alloc_bytes));
+}
+
 }  // namespace
 }  // namespace clg

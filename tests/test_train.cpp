@@ -189,7 +189,10 @@ TEST(Train, BadSettingsAreRefused) {
 TEST(Train, KeptIntermediatesOnlyWhereTheyFit) {
   models::MonoIndoorConfig cfg = small_run("fit", false).model;
   EXPECT_TRUE(kept_intermediates_fit(cfg, uint64_t{24} << 30));
+  EXPECT_TRUE(kept_intermediates_fit(cfg, uint64_t{24} << 30, uint64_t{8} << 30));
   EXPECT_FALSE(kept_intermediates_fit(cfg, uint64_t{256} << 20));
+  // Room enough in all, but not in one buffer (the activation arena).
+  EXPECT_FALSE(kept_intermediates_fit(cfg, uint64_t{24} << 30, uint64_t{4} << 20));
 }
 
 }  // namespace

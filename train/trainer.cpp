@@ -177,7 +177,7 @@ void plot_losses(const std::string& path, const std::vector<nlohmann::json>& rec
   if (!cv::imwrite(path, img)) throw Error("cannot write " + path);
 }
 
-bool kept_intermediates_fit(const models::MonoIndoorConfig& cfg, uint64_t device_bytes) {
+bool kept_intermediates_fit(const models::MonoIndoorConfig& cfg, uint64_t device_bytes, uint64_t max_alloc_bytes) {
   Graph g;
   g.options().keep_intermediates = true;
   auto nets = models::make_monoindoor_nets(g, cfg);
@@ -189,7 +189,10 @@ bool kept_intermediates_fit(const models::MonoIndoorConfig& cfg, uint64_t device
   double params = 0;
   for (const Tensor& p : g.params(false)) params += static_cast<double>(p.numel() * dtype_size(p.dtype()));
   double need = static_cast<double>(plan.arena_bytes + plan.grad_bytes) + 3 * params;
-  return need <= 0.8 * static_cast<double>(device_bytes);
+  // (The executor adds kReadSlackBytes to each arena.)
+  bool buffers_fit = max_alloc_bytes == 0 || (plan.arena_bytes + kReadSlackBytes <= max_alloc_bytes &&
+                                              plan.grad_bytes + kReadSlackBytes <= max_alloc_bytes);
+  return buffers_fit && need <= 0.8 * static_cast<double>(device_bytes);
 }
 
 TrainResult train(Runtime& rt, const TrainOptions& o, std::ostream& out) {
@@ -218,10 +221,13 @@ TrainResult train(Runtime& rt, const TrainOptions& o, std::ostream& out) {
   data::DataLoader loader(ds, lo);
 
   Graph g;
-  g.options().keep_intermediates = o.keep_intermediates && kept_intermediates_fit(cfg, rt.device().global_mem_bytes);
+  g.options().keep_intermediates =
+      o.keep_intermediates &&
+      kept_intermediates_fit(cfg, rt.device().global_mem_bytes, rt.device().max_alloc_bytes);
   if (o.keep_intermediates && !g.options().keep_intermediates)
     out << "note: the step with kept intermediates would not fit in the device's "
-        << rt.device().global_mem_bytes / (1 << 20) << " MiB; training as with --low-memory\n";
+        << rt.device().global_mem_bytes / (1 << 20) << " MiB (or its buffers of at most "
+        << rt.device().max_alloc_bytes / (1 << 20) << " MiB); training as with --low-memory\n";
   auto nets = models::make_monoindoor_nets(g, cfg);
   auto in = models::make_monoindoor_inputs(g, cfg);
   auto step = models::build_monoindoor_step(g, nets, in);

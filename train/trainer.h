@@ -59,8 +59,11 @@ TrainResult train(Runtime& rt, const TrainOptions& opts, std::ostream& out);
 // Whether a training step of `cfg` that keeps forward intermediates for its
 // gradients (GraphOptions::keep_intermediates) fits in device_bytes: its
 // activation plan, the gradients, and the parameters with Adam's two
-// moments within 80% of it. train() recomputes them where it would not.
-bool kept_intermediates_fit(const models::MonoIndoorConfig& cfg, uint64_t device_bytes);
+// moments within 80% of it, and the activation and gradient arenas each
+// within max_alloc_bytes (one buffer each; 0: no limit). train() recomputes
+// them where it would not.
+bool kept_intermediates_fit(const models::MonoIndoorConfig& cfg, uint64_t device_bytes,
+                            uint64_t max_alloc_bytes = 0);
 
 // A picture of the loss curves (PNG), from the JSONL log's records.
 void plot_losses(const std::string& path, const std::vector<nlohmann::json>& records);
