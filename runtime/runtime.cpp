@@ -98,6 +98,17 @@ bool split_copy_name(const std::string& name, std::string* base, size_t* copy) {
   return true;
 }
 
+// Bundles pay where each program build has a large fixed cost: PoCL parses
+// the OpenCL headers twice per program (0.17 s). Other drivers compile a
+// program's kernels in clBuildProgram, where prebuild's threads may overlap
+// separate programs; they keep a program per variant unless asked.
+// CLGRAPH_BUNDLES=0 or 1 overrides.
+bool bundles_wanted(const DeviceInfo& dev) {
+  if (env_set("CLGRAPH_BUNDLES", "0")) return false;
+  if (env_set("CLGRAPH_BUNDLES", "1")) return true;
+  return dev.platform_name.find("Portable Computing Language") != std::string::npos;
+}
+
 }  // namespace
 
 std::string kernel_name(cl_kernel k) {
@@ -111,6 +122,7 @@ Runtime::Runtime(const RuntimeOptions& opts)
   cache_dir_ = opts.cache_dir.empty() ? default_cache_dir() : opts.cache_dir;
   disk_cache_ = disk_cache_wanted(opts.disk_cache, dev_);
   helper_wanted_ = build_helper_wanted(opts, dev_);
+  make_bundles_ = bundles_wanted(dev_);
   helper_exe_ = opts.build_helper;
   cl_int err = CL_SUCCESS;
   cl_context_properties props[] = {CL_CONTEXT_PLATFORM, reinterpret_cast<cl_context_properties>(dev_.platform), 0};
@@ -429,7 +441,7 @@ void Runtime::prebuild(const std::vector<std::pair<std::string, std::string>>& p
       if (programs_.count(id) || bundled_.count(id) || !seen.insert(id).second) continue;
       std::string shared;
       std::vector<std::pair<std::string, std::string>> defines;
-      if (bundleable(family) && variant_defines(options, &shared, &defines))
+      if (make_bundles_ && bundleable(family) && variant_defines(options, &shared, &defines))
         groups[{family, shared}].push_back(options);
     }
   }

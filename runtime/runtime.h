@@ -88,7 +88,8 @@ class Runtime {
   // and create_kernel() then hand out the bundle and its copy of a kernel.
   // A bundle is cached (by PoCL, or on disk) as a whole: a graph with other
   // variants builds a bundle of its own, so small lists (tests, benchmarks
-  // of one op) keep a program per variant.
+  // of one op) keep a program per variant. On PoCL only, unless
+  // CLGRAPH_BUNDLES=1 (0 turns them off there).
   void prebuild(const std::vector<std::pair<std::string, std::string>>& programs);
   static constexpr size_t kMinBundle = 8;
   // Makes the variants `members` (build options) of `family` one bundle,
@@ -166,6 +167,7 @@ class Runtime {
   ProgramCacheStats stats_;
 
   bool helper_wanted_ = false;
+  bool make_bundles_ = true;  // prebuild makes bundles (bundles_wanted)
   std::string helper_exe_;
   std::unique_ptr<BuildHelper> helper_;
   BuildHelperReport helper_done_;  // helpers already stopped

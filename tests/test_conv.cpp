@@ -2,6 +2,7 @@
 // gradients against a reference backward and against central differences
 // (double), float versus double, and shape errors.
 #include <cmath>
+#include <cstdlib>
 #include <map>
 #include <string>
 
@@ -188,7 +189,14 @@ TEST(Conv2d, ForwardAndGradientsMatchReference) { check_against_reference(DType:
 // graph's many kernel variants build as bundles (Runtime::prebuild), whose
 // copies of the kernels must compute what the programs of one variant do.
 TEST(Conv2d, AllCasesInOneGraphBuildAsBundles) {
+  const char* was = std::getenv("CLGRAPH_BUNDLES");
+  std::string saved = was ? was : "";
+  setenv("CLGRAPH_BUNDLES", "1", 1);  // whatever the driver
   Runtime rt;
+  if (was)
+    setenv("CLGRAPH_BUNDLES", saved.c_str(), 1);
+  else
+    unsetenv("CLGRAPH_BUNDLES");
   Graph g(DType::F32);
   struct Item {
     ConvCase k;

@@ -173,6 +173,25 @@ TEST(ProgramCache, ParallelPrebuild) {
   fs::remove_all(dir);
 }
 
+// Sets an environment variable for one scope.
+struct ScopedEnv {
+  std::string name;
+  std::string old;
+  bool had;
+  ScopedEnv(const char* n, const char* v) : name(n) {
+    const char* o = std::getenv(n);
+    had = o != nullptr;
+    if (o) old = o;
+    setenv(n, v, 1);
+  }
+  ~ScopedEnv() {
+    if (had)
+      setenv(name.c_str(), old.c_str(), 1);
+    else
+      unsetenv(name.c_str());
+  }
+};
+
 // kMinBundle conv variants (distinct tap and tile constants).
 std::vector<std::string> conv_variants(size_t n, int first_fp = 6) {
   std::vector<std::string> v;
@@ -193,6 +212,7 @@ std::string function_name_of(cl_kernel k) {
 // member's kernel is its own copy in it, under the kernel's own name.
 // Fewer variants keep a program each, and a variant built before stays.
 TEST(ProgramCache, ManyVariantsBuildAsOneBundle) {
+  ScopedEnv on("CLGRAPH_BUNDLES", "1");  // whatever the driver
   Runtime rt;
   auto vars = conv_variants(Runtime::kMinBundle);
   std::vector<std::pair<std::string, std::string>> list;
@@ -225,6 +245,18 @@ TEST(ProgramCache, ManyVariantsBuildAsOneBundle) {
   clReleaseKernel(k);
 }
 
+// CLGRAPH_BUNDLES=0: a program per variant however many there are.
+TEST(ProgramCache, BundlesCanBeTurnedOff) {
+  ScopedEnv off("CLGRAPH_BUNDLES", "0");
+  Runtime rt;
+  auto vars = conv_variants(Runtime::kMinBundle, 60);
+  std::vector<std::pair<std::string, std::string>> list;
+  for (const auto& o : vars) list.emplace_back("conv", o);
+  rt.prebuild(list);
+  EXPECT_EQ(rt.cache_stats().source_builds, static_cast<long>(vars.size()));
+  EXPECT_EQ(rt.cache_stats().bundles, 0);
+}
+
 // Only -D constants make a variant: other options are refused by name.
 TEST(ProgramCache, BundleOfNonVariantOptionsIsRefused) {
   Runtime rt;
@@ -242,25 +274,6 @@ std::string clgraph_binary() {
   const char* dir = std::getenv("CLGRAPH_BINARY_DIR");
   return std::string(dir ? dir : ".") + "/clgraph";
 }
-
-// Sets an environment variable for one scope.
-struct ScopedEnv {
-  std::string name;
-  std::string old;
-  bool had;
-  ScopedEnv(const char* n, const char* v) : name(n) {
-    const char* o = std::getenv(n);
-    had = o != nullptr;
-    if (o) old = o;
-    setenv(n, v, 1);
-  }
-  ~ScopedEnv() {
-    if (had)
-      setenv(name.c_str(), old.c_str(), 1);
-    else
-      unsetenv(name.c_str());
-  }
-};
 
 // A runtime with the build helper forced on, whatever the driver and cores.
 class ForcedHelper : public ::testing::Test {
@@ -316,7 +329,10 @@ TEST_F(ForcedHelper, BuildsAndLaunchesWhatItIsSent) {
 // there builds the bundle (found in PoCL's cache), not a program of its
 // own: one build in all.
 TEST_F(ForcedHelper, BuildsTheParentsBundles) {
-  Runtime& rt = *rt_;
+  ScopedEnv on("CLGRAPH_BUNDLES", "1");
+  RuntimeOptions o;
+  o.build_helper = clgraph_binary();
+  Runtime rt(o);
   auto vars = conv_variants(Runtime::kMinBundle, 20);
   std::vector<std::pair<std::string, std::string>> list;
   for (const auto& o : vars) list.emplace_back("conv", o);
