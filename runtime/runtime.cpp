@@ -396,7 +396,8 @@ std::string Runtime::bundle_source(const Bundle& b) const {
     out += "#undef CLG_VARIANT_KERNEL\n#define CLG_VARIANT_KERNEL(name) name##" + std::string(kCopySuffix) +
            std::to_string(i) + "\n";
     for (const auto& [name, value] : b.defines[i]) out += "#define " + name + " " + value + "\n";
-    out += "#line 1\n" + body + "\n";
+    // A build log then names the copy a message is about.
+    out += "#line 1 \"kernels/" + b.family + ".cl [" + b.members[i] + "]\"\n" + body + "\n";
     for (const auto& [name, value] : b.defines[i]) out += "#undef " + name + "\n";
   }
   return out;

@@ -257,6 +257,24 @@ TEST(ProgramCache, BundlesCanBeTurnedOff) {
   EXPECT_EQ(rt.cache_stats().bundles, 0);
 }
 
+// A bundle that does not compile is reported with the build log, whose
+// messages name the variant (the copy's options) they are about.
+TEST(ProgramCache, BundleBuildFailureNamesTheVariant) {
+  Runtime rt;
+  auto vars = conv_variants(2, 80);
+  vars.push_back(" -DFKV=2 -DFP=no_such_value -DKH=1 -DKW=1 -DSTRIDE=1 -DPHY=1 -DPHX=1");
+  rt.define_bundle("conv", vars);
+  try {
+    rt.program("conv", vars[0]);
+    ADD_FAILURE() << "a bundle with a broken variant built";
+  } catch (const ClError& e) {
+    std::string msg = e.what();
+    EXPECT_NE(msg.find("a bundle of 3 variants"), std::string::npos) << msg;
+    EXPECT_NE(msg.find("build log"), std::string::npos) << msg;
+    EXPECT_NE(msg.find("kernels/conv.cl [ -DFKV=2 -DFP=no_such_value"), std::string::npos) << msg;
+  }
+}
+
 // Only -D constants make a variant: other options are refused by name.
 TEST(ProgramCache, BundleOfNonVariantOptionsIsRefused) {
   Runtime rt;
