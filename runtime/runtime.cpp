@@ -404,6 +404,9 @@ std::string Runtime::bundle_source(const Bundle& b) const {
 }
 
 void Runtime::define_bundle(const std::string& family, const std::vector<std::string>& members) {
+  if (members.empty()) return;
+  if (!bundleable(family))
+    throw Error("kernels/" + family + ".cl has no kernels named through CLG_VARIANT_KERNEL; no bundle");
   Bundle b;
   b.family = family;
   std::string first_shared;

@@ -286,6 +286,14 @@ TEST(ProgramCache, BundleOfNonVariantOptionsIsRefused) {
     EXPECT_NE(msg.find("kernels/conv.cl"), std::string::npos) << msg;
     EXPECT_NE(msg.find("-cl-fast-relaxed-math"), std::string::npos) << msg;
   }
+  // A family whose kernels have one name whatever the variant cannot be
+  // copied into one program.
+  try {
+    rt.define_bundle("gemm", {"-DGEMM_K=64 -DGEMM_AK=1", "-DGEMM_K=80 -DGEMM_AK=1"});
+    ADD_FAILURE() << "a bundle of a family without CLG_VARIANT_KERNEL";
+  } catch (const std::exception& e) {
+    EXPECT_NE(std::string(e.what()).find("kernels/gemm.cl"), std::string::npos) << e.what();
+  }
 }
 
 std::string clgraph_binary() {
