@@ -6,6 +6,7 @@
 #include <filesystem>
 #include <cstring>
 #include <fstream>
+#include <functional>
 #include <memory>
 #include <unistd.h>
 
@@ -43,15 +44,22 @@ TEST(Devices, SelectorByIndexAndName) {
   EXPECT_EQ(select_device(part).id, devs[0].id);
 }
 
-TEST(Devices, BadSelectorGivesClearError) {
+// f must throw an E whose message holds every one of `parts`.
+template <typename E = std::exception>
+void expect_error(const std::function<void()>& f, const std::vector<std::string>& parts, const char* what) {
   try {
-    select_device("no-such-device-xyz");
-    FAIL() << "an unmatched selector was accepted";
-  } catch (const Error& e) {
+    f();
+    ADD_FAILURE() << what << ": no error";
+  } catch (const E& e) {
     std::string msg = e.what();
-    EXPECT_NE(msg.find("no-such-device-xyz"), std::string::npos) << msg;
-    EXPECT_NE(msg.find("[0]"), std::string::npos) << "the message should list the devices: " << msg;
+    for (const auto& p : parts) EXPECT_NE(msg.find(p), std::string::npos) << what << ": '" << p << "' missing in: " << msg;
   }
+}
+
+TEST(Devices, BadSelectorGivesClearError) {
+  // The message lists the devices ([0] ...).
+  expect_error<Error>([] { select_device("no-such-device-xyz"); }, {"no-such-device-xyz", "[0]"},
+                      "an unmatched selector");
   EXPECT_THROW(select_device("99"), Error);
   setenv("CLGRAPH_DEVICE", "nothing-matches-this", 1);
   EXPECT_THROW(select_device(""), Error);
@@ -264,36 +272,23 @@ TEST(ProgramCache, BundleBuildFailureNamesTheVariant) {
   auto vars = conv_variants(2, 80);
   vars.push_back(" -DFKV=2 -DFP=no_such_value -DKH=1 -DKW=1 -DSTRIDE=1 -DPHY=1 -DPHX=1");
   rt.define_bundle("conv", vars);
-  try {
-    rt.program("conv", vars[0]);
-    ADD_FAILURE() << "a bundle with a broken variant built";
-  } catch (const ClError& e) {
-    std::string msg = e.what();
-    EXPECT_NE(msg.find("a bundle of 3 variants"), std::string::npos) << msg;
-    EXPECT_NE(msg.find("build log"), std::string::npos) << msg;
-    EXPECT_NE(msg.find("kernels/conv.cl [ -DFKV=2 -DFP=no_such_value"), std::string::npos) << msg;
-  }
+  expect_error<ClError>([&] { rt.program("conv", vars[0]); },
+                        {"a bundle of 3 variants", "build log", "kernels/conv.cl [ -DFKV=2 -DFP=no_such_value"},
+                        "a bundle with a broken variant");
 }
 
 // Only -D constants make a variant: other options are refused by name.
 TEST(ProgramCache, BundleOfNonVariantOptionsIsRefused) {
   Runtime rt;
-  try {
-    rt.define_bundle("conv", {" -DFKV=2 -DFP=6 -DKH=1 -DKW=1 -DSTRIDE=1 -DPHY=1 -DPHX=1", "-cl-fast-relaxed-math"});
-    ADD_FAILURE() << "a bundle took a non-variant option";
-  } catch (const std::exception& e) {
-    std::string msg = e.what();
-    EXPECT_NE(msg.find("kernels/conv.cl"), std::string::npos) << msg;
-    EXPECT_NE(msg.find("-cl-fast-relaxed-math"), std::string::npos) << msg;
-  }
+  expect_error<Error>(
+      [&] {
+        rt.define_bundle("conv", {" -DFKV=2 -DFP=6 -DKH=1 -DKW=1 -DSTRIDE=1 -DPHY=1 -DPHX=1", "-cl-fast-relaxed-math"});
+      },
+      {"kernels/conv.cl", "-cl-fast-relaxed-math"}, "a bundle with a non-variant option");
   // A family whose kernels have one name whatever the variant cannot be
   // copied into one program.
-  try {
-    rt.define_bundle("gemm", {"-DGEMM_K=64 -DGEMM_AK=1", "-DGEMM_K=80 -DGEMM_AK=1"});
-    ADD_FAILURE() << "a bundle of a family without CLG_VARIANT_KERNEL";
-  } catch (const std::exception& e) {
-    EXPECT_NE(std::string(e.what()).find("kernels/gemm.cl"), std::string::npos) << e.what();
-  }
+  expect_error<Error>([&] { rt.define_bundle("gemm", {"-DGEMM_K=64 -DGEMM_AK=1", "-DGEMM_K=80 -DGEMM_AK=1"}); },
+                      {"kernels/gemm.cl", "CLG_VARIANT_KERNEL"}, "a bundle of a family without CLG_VARIANT_KERNEL");
 }
 
 std::string clgraph_binary() {
@@ -437,24 +432,11 @@ TEST(BuildHelper, MissingOrDeadHelperIsHarmless) {
 
 TEST(Errors, BuildFailureReportsTheLogAndKernel) {
   Runtime rt;
-  try {
-    rt.program("elementwise", "-DOP_neg -Dx=))");
-    FAIL() << "a broken build succeeded";
-  } catch (const ClError& e) {
-    std::string msg = e.what();
-    EXPECT_EQ(e.code(), CL_BUILD_PROGRAM_FAILURE) << msg;
-    EXPECT_NE(msg.find("CL_BUILD_PROGRAM_FAILURE"), std::string::npos) << msg;
-    EXPECT_NE(msg.find("kernels/elementwise.cl"), std::string::npos) << msg;
-    EXPECT_NE(msg.find("build log"), std::string::npos) << msg;
-  }
+  expect_error<ClError>([&] { rt.program("elementwise", "-DOP_neg -Dx=))"); },
+                        {"CL_BUILD_PROGRAM_FAILURE", "kernels/elementwise.cl", "build log"}, "a broken build");
   EXPECT_THROW(rt.program("no_such_family", ""), Error);
-  try {
-    rt.create_kernel("elementwise", "no_such_kernel", "-DOP_add");
-    FAIL();
-  } catch (const ClError& e) {
-    EXPECT_NE(std::string(e.what()).find("CL_INVALID_KERNEL_NAME"), std::string::npos) << e.what();
-    EXPECT_NE(std::string(e.what()).find("no_such_kernel"), std::string::npos) << e.what();
-  }
+  expect_error<ClError>([&] { rt.create_kernel("elementwise", "no_such_kernel", "-DOP_add"); },
+                        {"CL_INVALID_KERNEL_NAME", "no_such_kernel"}, "an unknown kernel");
 }
 
 TEST(Errors, NamesOfOpenCLErrors) {
@@ -494,14 +476,8 @@ TEST(BufferPool, SizeClassesStopAtTheLargestBuffer) {
   EXPECT_EQ(a->bytes, 9999u);
   auto b = pool.acquire(5000, "test");
   EXPECT_EQ(b->bytes, BufferPool::size_class(5000));
-  try {
-    pool.acquire(10001, "test arena");
-    ADD_FAILURE() << "a buffer past the device's limit was handed out";
-  } catch (const std::exception& e) {
-    std::string msg = e.what();
-    EXPECT_NE(msg.find("test arena"), std::string::npos) << msg;
-    EXPECT_NE(msg.find("at most 10000 bytes"), std::string::npos) << msg;
-  }
+  expect_error<Error>([&] { pool.acquire(10001, "test arena"); }, {"test arena", "at most 10000 bytes"},
+                      "a buffer past the device's limit");
   EXPECT_EQ(rt.pool().max_alloc(), static_cast<size_t>(rt.device().max_alloc_bytes));
 }
 
