@@ -149,7 +149,7 @@ class FillOp : public OpDef {
     cl_kernel k = c.kernel("elementwise", "fill", c.dtype_options(t));
     int64_t n = numel(c.out().shape);
     launch_flat(c, k, static_cast<size_t>(n), 1, group_for(c, k),
-             {KernelArg::i32(n), KernelArg::buffer(c.out_buf()), KernelArg::real(c.attrs().f("value"), t)});
+                {KernelArg::i32(n), KernelArg::buffer(c.out_buf()), KernelArg::real(c.attrs().f("value"), t)});
   }
   bool differentiable() const override { return false; }
   double bytes(const Graph& g, const Node& n) const override {

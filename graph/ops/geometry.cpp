@@ -52,8 +52,8 @@ class BackprojectOp : public OpDef {
     int64_t P = d[2] * d[3];
     cl_kernel k = c.kernel(kFamily, "backproject", c.dtype_options(c.in(0).dtype));
     launch_flat(c, k, sz(P), sz(d[0]), group(c, k),
-             {KernelArg::i32(P), KernelArg::i32(d[3]), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)),
-              KernelArg::buffer(c.out_buf())});
+                {KernelArg::i32(P), KernelArg::i32(d[3]), KernelArg::buffer(c.in_buf(0)),
+                 KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.out_buf())});
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     Tensor g = c.grad_output();
@@ -81,8 +81,8 @@ class BackprojectGradDepthOp : public OpDef {
     const Shape& g = c.in(1).shape;
     cl_kernel k = c.kernel(kFamily, "backproject_grad_depth", c.dtype_options(c.in(1).dtype));
     launch_flat(c, k, sz(g[2]), sz(g[0]), group(c, k),
-             {KernelArg::i32(g[2]), KernelArg::i32(c.attrs().i("width")), KernelArg::buffer(c.in_buf(0)),
-              KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.out_buf())});
+                {KernelArg::i32(g[2]), KernelArg::i32(c.attrs().i("width")), KernelArg::buffer(c.in_buf(0)),
+                 KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.out_buf())});
   }
   bool differentiable() const override { return false; }
 };
@@ -131,8 +131,8 @@ class ProjectOp : public OpDef {
     const Shape& x = c.in(0).shape;
     cl_kernel k = c.kernel(kFamily, "project", c.dtype_options(c.in(0).dtype));
     launch_flat(c, k, sz(x[2]), sz(x[0]), group(c, k),
-             {KernelArg::i32(x[2]), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)),
-              KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.out_buf(0)), KernelArg::buffer(c.out_buf(1))});
+                {KernelArg::i32(x[2]), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)),
+                 KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.out_buf(0)), KernelArg::buffer(c.out_buf(1))});
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     Tensor gc = c.grad_output_or_zeros(0);
@@ -401,8 +401,8 @@ class BilinearSampleOp : public OpDef {
     int64_t Po = co[1] * co[2];
     cl_kernel k = c.kernel(kFamily, "bilinear_sample", c.dtype_options(c.in(0).dtype));
     launch_flat(c, k, sz(Po), sz(img[0]), group(c, k),
-             {KernelArg::i32(img[1]), KernelArg::i32(img[2]), KernelArg::i32(img[3]), KernelArg::i32(Po),
-              KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.out_buf())});
+                {KernelArg::i32(img[1]), KernelArg::i32(img[2]), KernelArg::i32(img[3]), KernelArg::i32(Po),
+                 KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.out_buf())});
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     Tensor gi, gc;
@@ -432,9 +432,9 @@ class BilinearSampleGradCoordsOp : public OpDef {
     int64_t Po = co[1] * co[2];
     cl_kernel k = c.kernel(kFamily, "bilinear_sample_grad_coords", c.dtype_options(c.in(0).dtype));
     launch_flat(c, k, sz(Po), sz(img[0]), group(c, k),
-             {KernelArg::i32(img[1]), KernelArg::i32(img[2]), KernelArg::i32(img[3]), KernelArg::i32(Po),
-              KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.in_buf(2)),
-              KernelArg::buffer(c.out_buf())});
+                {KernelArg::i32(img[1]), KernelArg::i32(img[2]), KernelArg::i32(img[3]), KernelArg::i32(Po),
+                 KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.in_buf(2)),
+                 KernelArg::buffer(c.out_buf())});
   }
   bool differentiable() const override { return false; }
   double flops(const Graph& g, const Node& n) const override {
@@ -479,9 +479,10 @@ class BilinearSampleGradImageOp : public OpDef {
       cl_kernel k2 = c.kernel(kFamily, "sum_bands", c.dtype_options(t));
       int64_t count = C * Hs * Ws;
       launch_flat(c, k2, sz(count), sz(N), group(c, k2),
-               {KernelArg::i32(count), KernelArg::i32(bands), KernelArg::buffer(partial), KernelArg::buffer(c.out_buf())},
-               static_cast<double>(N * count * bands),
-               static_cast<double>(image_bytes) * static_cast<double>(bands + 1));
+                  {KernelArg::i32(count), KernelArg::i32(bands), KernelArg::buffer(partial),
+                   KernelArg::buffer(c.out_buf())},
+                  static_cast<double>(N * count * bands),
+                  static_cast<double>(image_bytes) * static_cast<double>(bands + 1));
     }
   }
   bool differentiable() const override { return false; }
@@ -508,9 +509,9 @@ class InsideImageMaskOp : public OpDef {
     bool use_z = c.node().inputs.size() == 2;
     cl_kernel k = c.kernel(kFamily, "inside_image_mask", c.dtype_options(c.in(0).dtype));
     launch_flat(c, k, sz(P), 1, group(c, k),
-             {KernelArg::i32(P), KernelArg::i32(c.attrs().i("height")), KernelArg::i32(c.attrs().i("width")),
-              KernelArg::i32(use_z ? 1 : 0), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(use_z ? 1 : 0)),
-              KernelArg::buffer(c.out_buf())});
+                {KernelArg::i32(P), KernelArg::i32(c.attrs().i("height")), KernelArg::i32(c.attrs().i("width")),
+                 KernelArg::i32(use_z ? 1 : 0), KernelArg::buffer(c.in_buf(0)),
+                 KernelArg::buffer(c.in_buf(use_z ? 1 : 0)), KernelArg::buffer(c.out_buf())});
   }
   bool differentiable() const override { return false; }
 };

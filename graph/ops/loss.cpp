@@ -155,10 +155,11 @@ class SsimGradApplyOp : public OpDef {
     int64_t P = s[2] * s[3], planes = s[0] * s[1];
     cl_kernel k = c.kernel(kFamily, "ssim_grad_apply", c.dtype_options(t));
     launch_flat(c, k, sz(P), sz(planes), group(c, k),
-             {KernelArg::i32(P), KernelArg::i32(s[3]), KernelArg::i32(s[2]), KernelArg::i32(s[1]),
-              KernelArg::i32(c.attrs().i("per_pixel")), KernelArg::real(c.attrs().f("l1"), t), KernelArg::i32(planes),
-              KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.in_buf(2)),
-              KernelArg::buffer(c.in_buf(3)), KernelArg::buffer(c.out_buf(0)), KernelArg::buffer(c.out_buf(1))});
+                {KernelArg::i32(P), KernelArg::i32(s[3]), KernelArg::i32(s[2]), KernelArg::i32(s[1]),
+                 KernelArg::i32(c.attrs().i("per_pixel")), KernelArg::real(c.attrs().f("l1"), t),
+                 KernelArg::i32(planes), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)),
+                 KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.in_buf(3)), KernelArg::buffer(c.out_buf(0)),
+                 KernelArg::buffer(c.out_buf(1))});
   }
   bool differentiable() const override { return false; }
   double flops(const Graph& g, const Node& n) const override {
@@ -267,9 +268,9 @@ class AutomaskMinGradOp : public OpDef {
     const Shape& w = c.in(0).shape;
     cl_kernel k = c.kernel(kFamily, "automask_min_grad", c.dtype_options(c.in(0).dtype));
     launch_flat(c, k, sz(w[2] * w[3]), sz(w[0]), group(c, k),
-             {KernelArg::i32(w[2] * w[3]), KernelArg::i32(c.attrs().i("identity_channels")),
-              KernelArg::i32(c.attrs().i("reprojection_channels")), KernelArg::buffer(c.in_buf(0)),
-              KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.out_buf(0)), KernelArg::buffer(c.out_buf(1))});
+                {KernelArg::i32(w[2] * w[3]), KernelArg::i32(c.attrs().i("identity_channels")),
+                 KernelArg::i32(c.attrs().i("reprojection_channels")), KernelArg::buffer(c.in_buf(0)),
+                 KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.out_buf(0)), KernelArg::buffer(c.out_buf(1))});
   }
   bool differentiable() const override { return false; }
 };
@@ -362,8 +363,8 @@ class DepthConsistencyMapOp : public OpDef {
     int64_t n = numel(c.in(0).shape);
     cl_kernel k = c.kernel(kFamily, "depth_consistency_map", c.dtype_options(c.in(0).dtype));
     launch_flat(c, k, sz(n), 1, group(c, k),
-             {KernelArg::i32(n), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)),
-              KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.out_buf())});
+                {KernelArg::i32(n), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)),
+                 KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.out_buf())});
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     auto r = c.graph().apply("depth_consistency_grad", {c.input(0), c.input(1), c.input(2), c.grad_output()});
@@ -387,9 +388,9 @@ class DepthConsistencyGradOp : public OpDef {
     int64_t n = numel(c.in(0).shape);
     cl_kernel k = c.kernel(kFamily, "depth_consistency_grad", c.dtype_options(c.in(0).dtype));
     launch_flat(c, k, sz(n), 1, group(c, k),
-             {KernelArg::i32(n), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)),
-              KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.in_buf(3)), KernelArg::buffer(c.out_buf(0)),
-              KernelArg::buffer(c.out_buf(1))});
+                {KernelArg::i32(n), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)),
+                 KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.in_buf(3)), KernelArg::buffer(c.out_buf(0)),
+                 KernelArg::buffer(c.out_buf(1))});
   }
   bool differentiable() const override { return false; }
 };

@@ -82,10 +82,10 @@ class BatchNormTrainOp : public OpDef {
              4.0 * static_cast<double>(numel(c.in(0).shape)), 2.0 * xbytes);
     cl_kernel ka = c.kernel("norm", "bn_apply", c.dtype_options(t));
     launch_rows(c, ka, d,
-             {KernelArg::i32(d.c), KernelArg::i32(d.hw), KernelArg::i32(0), KernelArg::real(eps, t),
-              KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.out_buf(1)), KernelArg::buffer(c.out_buf(2)),
-              KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.out_buf(0))},
-             3.0 * static_cast<double>(numel(c.in(0).shape)), 2.0 * xbytes);
+                {KernelArg::i32(d.c), KernelArg::i32(d.hw), KernelArg::i32(0), KernelArg::real(eps, t),
+                 KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.out_buf(1)), KernelArg::buffer(c.out_buf(2)),
+                 KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.out_buf(0))},
+                3.0 * static_cast<double>(numel(c.in(0).shape)), 2.0 * xbytes);
   }
   std::vector<Tensor> gradient(GradContext& c) const override;
   double flops(const Graph& g, const Node& n) const override {
@@ -114,9 +114,9 @@ class BatchNormEvalOp : public OpDef {
     Nchw d = nchw(c.in(0).shape);
     cl_kernel k = c.kernel("norm", "bn_apply", c.dtype_options(t));
     launch_rows(c, k, d,
-             {KernelArg::i32(d.c), KernelArg::i32(d.hw), KernelArg::i32(1), KernelArg::real(c.attrs().f("eps"), t),
-              KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(3)), KernelArg::buffer(c.in_buf(4)),
-              KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.out_buf())});
+                {KernelArg::i32(d.c), KernelArg::i32(d.hw), KernelArg::i32(1), KernelArg::real(c.attrs().f("eps"), t),
+                 KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(3)), KernelArg::buffer(c.in_buf(4)),
+                 KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.out_buf())});
   }
   std::vector<Tensor> gradient(GradContext& c) const override;
   double flops(const Graph& g, const Node& n) const override {
@@ -183,12 +183,12 @@ class BatchNormBackwardInputOp : public OpDef {
     cl_mem sg = train ? c.in_buf(5) : c.in_buf(4);
     cl_mem sgx = train ? c.in_buf(6) : c.in_buf(4);
     launch_rows(c, k, d,
-             {KernelArg::i32(d.c), KernelArg::i32(d.hw), KernelArg::i32(train ? 1 : 0),
-              KernelArg::i32(c.attrs().i("from_var")), KernelArg::real(c.attrs().f("eps"), t),
-              KernelArg::real(1.0 / static_cast<double>(d.n * d.hw), t), KernelArg::buffer(c.in_buf(0)),
-              KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.in_buf(3)),
-              KernelArg::buffer(c.in_buf(4)), KernelArg::buffer(sg), KernelArg::buffer(sgx),
-              KernelArg::buffer(c.out_buf())});
+                {KernelArg::i32(d.c), KernelArg::i32(d.hw), KernelArg::i32(train ? 1 : 0),
+                 KernelArg::i32(c.attrs().i("from_var")), KernelArg::real(c.attrs().f("eps"), t),
+                 KernelArg::real(1.0 / static_cast<double>(d.n * d.hw), t), KernelArg::buffer(c.in_buf(0)),
+                 KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.in_buf(3)),
+                 KernelArg::buffer(c.in_buf(4)), KernelArg::buffer(sg), KernelArg::buffer(sgx),
+                 KernelArg::buffer(c.out_buf())});
   }
   bool differentiable() const override { return false; }
   double flops(const Graph& g, const Node& n) const override {

@@ -31,10 +31,10 @@ void emit_copy_block(EmitContext& c, cl_mem src, cl_mem dst, int64_t outer, int6
   size_t row = static_cast<size_t>(count * inner);
   size_t lx = std::min<size_t>(64, c.max_work_group(k));
   launch_flat(c, k, row, static_cast<size_t>(outer), lx,
-           {KernelArg::i32(outer), KernelArg::i32(count), KernelArg::i32(inner), KernelArg::i32(src_axis),
-            KernelArg::i32(src_start), KernelArg::i32(dst_axis), KernelArg::i32(dst_start), KernelArg::buffer(src),
-            KernelArg::buffer(dst)},
-           -1, static_cast<double>(2 * outer * count * inner) * static_cast<double>(dtype_size(t)));
+              {KernelArg::i32(outer), KernelArg::i32(count), KernelArg::i32(inner), KernelArg::i32(src_axis),
+               KernelArg::i32(src_start), KernelArg::i32(dst_axis), KernelArg::i32(dst_start), KernelArg::buffer(src),
+               KernelArg::buffer(dst)},
+              -1, static_cast<double>(2 * outer * count * inner) * static_cast<double>(dtype_size(t)));
 }
 
 class ReshapeOp : public OpDef {
