@@ -74,10 +74,7 @@ void launch_flat(EmitContext& c, cl_kernel k, size_t n, size_t outer, size_t loc
   // n only check their bounds, at most one per row.
   size_t rows = (groups + widest - 1) / widest;
   size_t per_row = (groups + rows - 1) / rows;
-  if (outer <= 1)
-    c.launch(k, {per_row * local, rows}, {local, 1}, std::move(args), flops, bytes);
-  else
-    c.launch(k, {per_row * local, rows, outer}, {local, 1, 1}, std::move(args), flops, bytes);
+  c.launch(k, {per_row * local, rows, std::max<size_t>(1, outer)}, {local, 1, 1}, std::move(args), flops, bytes);
 }
 
 }  // namespace clg
