@@ -30,6 +30,28 @@ inline int flat_global_id(void) { return (int)(get_global_id(1) * get_global_siz
 // The same for work-groups: the flat index of this work-group.
 inline int flat_group_id(void) { return (int)(get_group_id(1) * get_num_groups(0) + get_group_id(0)); }
 
+// Stores lanes [lo, hi) of v to p[lo], ..., p[hi - 1] (0 <= lo <= hi <= 16),
+// leaving the memory of the other lanes untouched, which may belong to
+// another work-item or lie outside the buffer. With AVX-512 that is one
+// masked store (PoCL's CPU devices compile with the host's features; the
+// builds of a kernel that calls this take partial_store_options(),
+// graph/ops/launch.h, so that tests can turn it off).
+inline void store16_lanes(const real16 v, __global real* p, const int lo, const int hi) {
+#if defined(__AVX512F__) && !defined(CLG_LANE_BY_LANE_STORES)
+  const uint m = ((1u << hi) - 1u) & ~((1u << lo) - 1u);
+#ifdef CLG_DOUBLE
+  __builtin_ia32_storeupd512_mask((__global void*)p, v.lo, (uchar)m);
+  __builtin_ia32_storeupd512_mask((__global void*)(p + 8), v.hi, (uchar)(m >> 8));
+#else
+  __builtin_ia32_storeups512_mask((__global void*)p, v, (ushort)m);
+#endif
+#else
+  real t[16];
+  vstore16(v, 0, t);
+  for (int l = lo; l < hi; ++l) p[l] = t[l];
+#endif
+}
+
 // A kernel that exists in build variants (-D constants) is named through
 // this: a bundle of variants in one program (runtime/runtime.h) redefines it
 // to give each copy of the kernel its own name.

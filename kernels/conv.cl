@@ -269,6 +269,13 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
       __global real* o = out + (size_t)(n * K + k0 + k) * Hfull * Wfull + ooff;
       if (whole) {
         vstore16(r, 0, o + oy * osy * Wfull + ox);
+      } else if (osx == 1) {
+        // Row by row: lanes [lo, hi) are row y's real pixels.
+        for (int y = oy; y < Hout; ++y) {
+          const int lo = max(0, y * Wq - j), hi = min(16, y * Wq - j + Wout);
+          if (lo >= 16) break;
+          if (hi > lo) store16_lanes(r, o + y * osy * Wfull + (j - y * Wq), lo, hi);
+        }
       } else {
         real tmp[16];
         vstore16(r, 0, tmp);

@@ -7,6 +7,7 @@
 #include <string>
 
 #include "graph/ops/conv.h"
+#include "graph/ops/launch.h"
 #include "op_test_util.h"
 
 namespace clg::test {
@@ -248,6 +249,22 @@ TEST(Conv2d, AllCasesInOneGraphBuildAsBundles) {
 }
 
 TEST(Conv2d, WithoutKeptGathersMatchesReference) { check_against_reference(DType::F32, kCases, 2e-6, false); }
+
+// The vectors that cross a row end (or the plane's) are stored lane by lane
+// where the device has no masked stores (kernels/common.cl,
+// store16_lanes): the pixel-vector kernel's cases (fewer than 32 output
+// channels, or a large map) with that path forced, in both precisions.
+TEST(Conv2d, LaneByLaneStoresMatchReference) {
+  std::vector<ConvCase> cases;
+  for (const ConvCase& k : kCases)
+    if (k.K < 32) cases.push_back(k);
+  cases.push_back({2, 32, 24, 15, 19, 3, 3, 1, 1, PaddingMode::Zeros, true});
+  ASSERT_GE(cases.size(), 10u);
+  set_masked_stores(false);
+  check_against_reference(DType::F32, cases, 2e-6);
+  if (runtime().device().has_fp64) check_against_reference(DType::F64, {cases.front(), cases.back()}, 1e-12);
+  set_masked_stores(true);
+}
 
 // The kept gather holds exactly what the weight gradient would gather: the
 // weight gradients agree bit for bit (stride 1 and 2, both paddings).

@@ -245,7 +245,7 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
     return;
   }
   std::string opts = c.dtype_options(t) + " -DKB=" + std::to_string(a.KB) + " -DPX=" + std::to_string(a.PX) +
-                     tap_options(a);
+                     tap_options(a) + partial_store_options();
   cl_kernel kf = c.kernel("conv", "conv_fwd", opts);
   // Work-groups of one work-item: the tile already fills the vector registers
   // and there is nothing to share between work-items.

@@ -1,5 +1,6 @@
 #pragma once
 // Launch shapes shared by the image-shaped op families.
+#include <string>
 #include <vector>
 
 #include "graph/op.h"
@@ -37,6 +38,13 @@ void launch_tiles(EmitContext& c, cl_kernel k, size_t cols, size_t rows, size_t 
 
 // Tests run launch_tiles' per-pixel launch (other devices') on a CPU too.
 void set_pixel_tiles(bool per_pixel);
+
+// Build options of kernels that store part of a vector (store16_lanes,
+// kernels/common.cl: one masked store where the device compiles with
+// AVX-512). Tests turn the masked stores off to cover the lane-by-lane path
+// other devices take.
+std::string partial_store_options();
+void set_masked_stores(bool on);
 
 // The widest dimension launch_flat makes (default 65535 work-items, PoCL's
 // limit). Tests narrow it to fold small launches into many rows.
