@@ -4,7 +4,7 @@
 // work-item owns one (outer, inner) row of L strided elements. Neighbouring
 // work-items take neighbouring inner indices, so PoCL's vectorised loop over
 // work-items reads contiguous memory whenever inner > 1.
-inline size_t row_base(const int row, const int L, const int inner) {
+CLG_INLINE size_t row_base(const int row, const int L, const int inner) {
   const int o = row / inner;
   const int in = row - o * inner;
   return (size_t)o * L * inner + in;
@@ -57,7 +57,7 @@ __kernel void softmax_backward(const int rows, const int L, const int inner, con
 // A bijective 32-bit integer mix ("lowbias32", C. Wellons): consecutive
 // inputs give statistically independent outputs. dropout_mask_value() in
 // graph/ops/activation.cpp is the host twin of this and dropout_key.
-inline uint mix32(uint v) {
+CLG_INLINE uint mix32(uint v) {
   v ^= v >> 16;
   v *= 0x7feb352du;
   v ^= v >> 15;
@@ -67,7 +67,7 @@ inline uint mix32(uint v) {
 }
 
 // The per-(seed, step) key; the element index is mixed in last.
-inline uint dropout_key(const uint seed_lo, const uint seed_hi, const uint step) {
+CLG_INLINE uint dropout_key(const uint seed_lo, const uint seed_hi, const uint step) {
   return mix32(mix32(seed_lo ^ mix32(seed_hi + 0x9e3779b9u)) ^ mix32(step + 0x632be5abu));
 }
 

@@ -22,13 +22,20 @@ typedef uint16 mask16;
 #define REAL_EPS FLT_EPSILON
 #endif
 
+// Kernel helpers are inlined whatever LLVM's cost estimate says: PoCL
+// vectorises a kernel across its work-items only where no call is left in
+// it, and a helper over the inliner's threshold (ssim_stats, gauss_noise)
+// had kept its callers scalar (POCL_VECTORIZER_REMARKS=1: "not inlined ...
+// too costly", then "call instruction cannot be vectorized").
+#define CLG_INLINE inline __attribute__((always_inline))
+
 // The flat index of a work-item launched by launch_flat (graph/ops/launch.h),
 // which folds a long axis into dimensions 0 and 1: PoCL generates a second
 // copy of a kernel's code for launches 65535 or more work-items wide, so no
 // dimension is. Dimension 2 is the kernel's own (an image, a plane).
-inline int flat_global_id(void) { return (int)(get_global_id(1) * get_global_size(0) + get_global_id(0)); }
+CLG_INLINE int flat_global_id(void) { return (int)(get_global_id(1) * get_global_size(0) + get_global_id(0)); }
 // The same for work-groups: the flat index of this work-group.
-inline int flat_group_id(void) { return (int)(get_group_id(1) * get_num_groups(0) + get_group_id(0)); }
+CLG_INLINE int flat_group_id(void) { return (int)(get_group_id(1) * get_num_groups(0) + get_group_id(0)); }
 
 // Stores lanes [lo, hi) of v to p[lo], ..., p[hi - 1] (0 <= lo <= hi <= 16),
 // leaving the memory of the other lanes untouched, which may belong to
@@ -36,7 +43,7 @@ inline int flat_group_id(void) { return (int)(get_group_id(1) * get_num_groups(0
 // masked store (PoCL's CPU devices compile with the host's features; the
 // builds of a kernel that calls this take partial_store_options(),
 // graph/ops/launch.h, so that tests can turn it off).
-inline void store16_lanes(const real16 v, __global real* p, const int lo, const int hi) {
+CLG_INLINE void store16_lanes(const real16 v, __global real* p, const int lo, const int hi) {
 #if defined(__AVX512F__) && !defined(CLG_LANE_BY_LANE_STORES)
   const uint m = ((1u << hi) - 1u) & ~((1u << lo) - 1u);
 #ifdef CLG_DOUBLE

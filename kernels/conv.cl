@@ -27,7 +27,7 @@
 // Where tap (ky, kx) of output j = 0 reads in the gathered phase planes of
 // one channel: phase plane (ky%S, kx%S) of the phx kept per row, shifted by
 // (ky/S, kx/S). (Constant when its arguments are build constants.)
-inline int tap_offset(const int ky, const int kx, const int S, const int phx, const int plane, const int Wq) {
+CLG_INLINE int tap_offset(const int ky, const int kx, const int S, const int phx, const int plane, const int Wq) {
   return ((ky % S) * phx + kx % S) * plane + (ky / S) * Wq + kx / S;
 }
 #endif
@@ -42,7 +42,7 @@ inline int tap_offset(const int ky, const int kx, const int S, const int phx, co
 // reads are kept: phx x (nph/phx) of the S x S.
 
 // One element of a gathered row, every case handled (the row's edges).
-inline real gather_one(__global const real* restrict srow, const int v, const int S, const int px, const int W,
+CLG_INLINE real gather_one(__global const real* restrict srow, const int v, const int S, const int px, const int W,
                        const int Wp, const int pad_l, const int up, const int mode) {
   const int X = v * S + px;
   int xi = X - pad_l;
@@ -602,7 +602,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
 // Transposes the 16 x 16 block r in registers: four perfect-shuffle passes
 // (each interleaving rows i and i+8) rotate the 8-bit element address by
 // one bit each, and four rotations swap row and column.
-inline void transpose16(real16 r[16]) {
+CLG_INLINE void transpose16(real16 r[16]) {
   const mask16 lo = (mask16)(0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
   const mask16 hi = (mask16)(8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31);
 #pragma unroll
@@ -678,7 +678,7 @@ __kernel void reflect_pad2d_fwd(const int H, const int W, const int pad, __globa
 // One padded row folded into one row of dx: its interior, then the
 // columns the reflection copied (1..pad from the left pad, W-1-pad..W-2
 // from the right one). `add` accumulates rather than assigns.
-inline void reflect_fold_row(__global real* restrict d, __global const real* restrict g, const int W, const int pad,
+CLG_INLINE void reflect_fold_row(__global real* restrict d, __global const real* restrict g, const int W, const int pad,
                              const int add) {
   if (add)
     for (int x = 0; x < W; ++x) d[x] += g[x + pad];

@@ -74,7 +74,7 @@ __kernel void backproject_grad_invk_final(const int N, const int G, __global con
 
 // P = (K T)[:3, :], recomputed per work-item: 36 multiply-adds are cheaper
 // than another launch and a round trip through memory.
-inline void proj_matrix(__global const real* K, __global const real* T, real* Pm) {
+CLG_INLINE void proj_matrix(__global const real* K, __global const real* T, real* Pm) {
   for (int r = 0; r < 3; ++r)
     for (int c = 0; c < 4; ++c)
       Pm[r * 4 + c] = K[r * 4 + 0] * T[c] + K[r * 4 + 1] * T[4 + c] + K[r * 4 + 2] * T[8 + c] + K[r * 4 + 3] * T[12 + c];
@@ -99,7 +99,7 @@ __kernel void project(const int P, __global const real* restrict X, __global con
 }
 
 // d loss / d (x0, x1, x2) of one pixel, from the gradients of (u', v').
-inline void proj_dx(const real* Pm, const real X0, const real X1, const real X2, const real X3, const real gu,
+CLG_INLINE void proj_dx(const real* Pm, const real X0, const real X1, const real X2, const real X3, const real gu,
                     const real gv, real* gx) {
   const real x0 = Pm[0] * X0 + Pm[1] * X1 + Pm[2] * X2 + Pm[3] * X3;
   const real x1 = Pm[4] * X0 + Pm[5] * X1 + Pm[6] * X2 + Pm[7] * X3;
@@ -188,7 +188,7 @@ __kernel void project_grad_pose_final(const int N, const int G, __global const r
 
 // Spec 1.7, as Monodepth2's rot_from_axisangle: theta = |v|,
 // a = v / (theta + 1e-7), R = cos I + (1 - cos) a a^T + sin [a]x.
-inline void rodrigues(const real vx, const real vy, const real vz, real* R) {
+CLG_INLINE void rodrigues(const real vx, const real vy, const real vz, real* R) {
   const real th = sqrt(vx * vx + vy * vy + vz * vz);
   const real s = th + ROD_EPS;
   const real ax = vx / s, ay = vy / s, az = vz / s;
@@ -207,7 +207,7 @@ inline void rodrigues(const real vx, const real vy, const real vz, real* R) {
 // Gradient of rodrigues() given G = dL/dR (3x3). At theta = 0 the norm's
 // derivative is taken as 0 (PyTorch's convention), which is also the limit:
 // every term of R - I is O(theta^2 / 1e-7) there.
-inline void rodrigues_grad(const real vx, const real vy, const real vz, const real* G, real* gv) {
+CLG_INLINE void rodrigues_grad(const real vx, const real vy, const real vz, const real* G, real* gv) {
   const real th = sqrt(vx * vx + vy * vy + vz * vz);
   const real s = th + ROD_EPS;
   const real a[3] = {vx / s, vy / s, vz / s};
@@ -361,7 +361,7 @@ __kernel void rigid_inverse_grad(const int N, __global const real* restrict M, _
 // Border padding as grid_sample(padding_mode='border', align_corners=True):
 // the coordinate is clamped to [0, size-1]; its gradient is 0 when clamped,
 // including exactly on the border, as in PyTorch's clip_coordinates_set_grad.
-inline void border_tap(const real c, const int size, int* i0, int* i1, real* w, real* mask) {
+CLG_INLINE void border_tap(const real c, const int size, int* i0, int* i1, real* w, real* mask) {
   const real hi = (real)(size - 1);
   const real cc = fmin(fmax(c, (real)0), hi);  // fmax maps NaN to 0
   int i = (int)floor(cc);

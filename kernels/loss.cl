@@ -7,7 +7,7 @@
 #define SSIM_C2 ((real)0.0009)
 
 // Reflection padding by one (ReflectionPad2d(1)): -1 -> 1, n -> n-2.
-inline int reflect1(const int i, const int n) { return i < 0 ? -i : (i >= n ? 2 * n - 2 - i : i); }
+CLG_INLINE int reflect1(const int i, const int n) { return i < 0 ? -i : (i >= n ? 2 * n - 2 - i : i); }
 
 // SSIM reads its windows from reflection-padded copies (ReflectionPad2d(1),
 // made by ssim_pad) on (column, row, plane) launches: the taps of
@@ -27,7 +27,7 @@ __kernel void ssim_pad(const int H, const int W, __global const real* restrict X
 
 // The five 3x3 window means around (x, y) of a padded plane (Wp = W + 2
 // wide): mu_x, mu_y, E[x^2], E[y^2], E[xy].
-inline void ssim_stats(__global const real* Xp, __global const real* Yp, const int x, const int y, const int Wp,
+CLG_INLINE void ssim_stats(__global const real* Xp, __global const real* Yp, const int x, const int y, const int Wp,
                        real* s) {
   real mx = 0, my = 0, xx = 0, yy = 0, xy = 0;
 #pragma unroll
@@ -53,7 +53,7 @@ inline void ssim_stats(__global const real* Xp, __global const real* Yp, const i
 
 // clamp((1 - SSIM) / 2, 0, 1) and, when grad is given, d/d(stats) scaled by
 // g (zero where the clamp is active, as torch.clamp's backward).
-inline real ssim_loss(const real* s, const real g, real* grad) {
+CLG_INLINE real ssim_loss(const real* s, const real g, real* grad) {
   const real mx = s[0], my = s[1];
   const real sx = s[2] - mx * mx, sy = s[3] - my * my, sxy = s[4] - mx * my;
   const real A1 = (real)2 * mx * my + SSIM_C1, A2 = (real)2 * sxy + SSIM_C2;
@@ -125,7 +125,7 @@ __kernel void ssim_grad_stats(const int H, const int W, const int C, const int g
 }
 
 // How many taps of the reflected 3-window centred at p read index q.
-inline int reflect_taps(const int p, const int q, const int n) {
+CLG_INLINE int reflect_taps(const int p, const int q, const int n) {
   return (reflect1(p - 1, n) == q) + (p == q) + (reflect1(p + 1, n) == q);
 }
 
@@ -177,7 +177,7 @@ __kernel void ssim_grad_apply(const int P, const int W, const int H, const int C
 // ---------------------------------------------------------------- auto-mask minimum
 
 // murmur3's finaliser: a full-avalanche 32-bit mix.
-inline uint mix32(uint h) {
+CLG_INLINE uint mix32(uint h) {
   h ^= h >> 16;
   h *= 0x85ebca6bu;
   h ^= h >> 13;
@@ -186,21 +186,57 @@ inline uint mix32(uint h) {
   return h;
 }
 
+// Box-Muller's logarithm and cosine, as polynomials of the two 24-bit
+// uniforms' integers: PoCL's log and cos cost 12 and 20 ns an element
+// here (exp 1 ns: they are not vectorised), which made the noise most of
+// the automask's time (17 ms a call at 256x320, batch 2). Both agree with
+// the library functions to 1e-12 (tests/test_loss.cpp, which computes the
+// same polynomials in double as the reference).
+//
+// log(k / 2^24) for k in [1, 2^24]: k = 2^e m with m in [sqrt(1/2), sqrt(2)),
+// log m = 2 atanh(s), s = (m - 1) / (m + 1), |s| < 0.172, to s^13.
+CLG_INLINE real noise_log(const uint k) {
+  int e = 31 - (int)clz(k);
+  real m = (real)k / (real)(1u << e);  // exact: a power of two
+  if (m > (real)1.4142135623730951) {
+    m *= (real)0.5;
+    ++e;
+  }
+  const real s = (m - (real)1) / (m + (real)1), s2 = s * s;
+  const real series =
+      (real)1 + s2 * ((real)(1.0 / 3) + s2 * ((real)(1.0 / 5) + s2 * ((real)(1.0 / 7) + s2 * ((real)(1.0 / 9) + s2 * ((real)(1.0 / 11) + s2 * (real)(1.0 / 13))))));
+  return (real)2 * s * series + (real)(e - 24) * (real)0.6931471805599453;
+}
+
+// cos(2 pi j / 2^24) for j in [0, 2^24): the quadrant from j's top two bits,
+// the angle within it folded to [0, pi/4] (exactly, on the integer), and
+// Taylor series of its cosine and sine to t^12 and t^13.
+CLG_INLINE real noise_cos(const uint j) {
+  const uint q = j >> 22, r = j & 0x3FFFFFu;
+  const bool folded = r > 0x200000u;  // past pi/4: cos t = sin(pi/2 - t)
+  const real t = (real)(folded ? 0x400000u - r : r) * (real)(6.283185307179586 / 16777216.0), t2 = t * t;
+  const real c =
+      (real)1 - t2 / (real)2 * ((real)1 - t2 / (real)12 * ((real)1 - t2 / (real)30 * ((real)1 - t2 / (real)56 * ((real)1 - t2 / (real)90 * ((real)1 - t2 / (real)132)))));
+  const real sn =
+      t * ((real)1 - t2 / (real)6 * ((real)1 - t2 / (real)20 * ((real)1 - t2 / (real)42 * ((real)1 - t2 / (real)72 * ((real)1 - t2 / (real)110 * ((real)1 - t2 / (real)156))))));
+  const real cos_r = folded ? sn : c, sin_r = folded ? c : sn;
+  return q == 0u ? cos_r : (q == 1u ? -sin_r : (q == 2u ? -cos_r : sin_r));
+}
+
 // N(0,1) for element `index` of the run keyed by (seed, counter): two
-// hashed uniforms through Box-Muller. Stateless, so the backward pass
-// regenerates exactly the noise of the forward pass.
-inline real gauss_noise(const uint seed, const uint counter, const uint index) {
+// hashed uniforms u1 = (h1/2^8 + 1) / 2^24 in (0, 1] and u2 = (h2/2^8) / 2^24
+// in [0, 1) through Box-Muller, sqrt(-2 log u1) cos(2 pi u2). Stateless,
+// so the backward pass could regenerate exactly the noise of the forward pass.
+CLG_INLINE real gauss_noise(const uint seed, const uint counter, const uint index) {
   const uint base = mix32(seed ^ mix32(counter + 0x9e3779b9u));
   const uint h1 = mix32(base ^ (index * 2u + 1u));
   const uint h2 = mix32(base ^ (index * 2u + 2u));
-  const real u1 = ((real)(h1 >> 8) + (real)1) * (real)(1.0 / 16777216.0);  // (0, 1]
-  const real u2 = (real)(h2 >> 8) * (real)(1.0 / 16777216.0);              // [0, 1)
-  return sqrt((real)-2 * log(u1)) * cos((real)6.283185307179586 * u2);
+  return sqrt((real)-2 * noise_log((h1 >> 8) + 1u)) * noise_cos(h2 >> 8);
 }
 
 // Index of the smallest candidate (first on ties): identity terms (with the
 // noise) first, then the reprojection terms, as Monodepth2 concatenates them.
-inline int automask_argmin(const int P, const int p, const int n, const int Ki, const int Kr,
+CLG_INLINE int automask_argmin(const int P, const int p, const int n, const int Ki, const int Kr,
                            __global const real* ID, __global const real* RP, const uint seed, const uint counter,
                            const real noise_std, real* best_value) {
   int best = -1;
@@ -225,7 +261,7 @@ inline int automask_argmin(const int P, const int p, const int n, const int Ki, 
   return best;
 }
 
-inline uint counter_value(const int has_counter, __global const real* CNT) {
+CLG_INLINE uint counter_value(const int has_counter, __global const real* CNT) {
   return has_counter ? (uint)(long)CNT[0] : 0u;
 }
 
@@ -259,13 +295,13 @@ __kernel void automask_min_grad(const int P, const int Ki, const int Kr, __globa
 // ---------------------------------------------------------------- edge-aware smoothness
 
 // exp(-mean_c |I(a) - I(b)|) for two pixel offsets of image n.
-inline real edge_weight(__global const real* I, const int C, const int P, const int a, const int b) {
+CLG_INLINE real edge_weight(__global const real* I, const int C, const int P, const int a, const int b) {
   real s = 0;
   for (int c = 0; c < C; ++c) s += fabs(I[c * P + a] - I[c * P + b]);
   return exp(-s / (real)C);
 }
 
-inline real sgn(const real d) { return d > (real)0 ? (real)1 : (d < (real)0 ? (real)-1 : (real)0); }
+CLG_INLINE real sgn(const real d) { return d > (real)0 ? (real)1 : (d < (real)0 ? (real)-1 : (real)0); }
 
 // Per pixel: sx |d(x) - d(x+1)| e_x + sy |d(y) - d(y+1)| e_y, where sx, sy
 // are 1 / (number of terms), so the sum over all pixels is

@@ -7,7 +7,7 @@
 // one) over 16-lane partial sums: explicit vectors because OpenCL C may not
 // reassociate a scalar float sum, and one work-item because PoCL's barriers
 // split a work-group into loops (the local-memory tree ran at 1.7 GB/s).
-inline real hsum16(const real16 a) {
+CLG_INLINE real hsum16(const real16 a) {
   const real8 h8 = a.lo + a.hi;
   const real4 h4 = h8.lo + h8.hi;
   const real2 h2 = h4.lo + h4.hi;
@@ -16,7 +16,7 @@ inline real hsum16(const real16 a) {
 
 // The per-channel factor 1/sqrt(var + eps): stored directly by the training
 // forward (invstd), derived from the running variance in evaluation mode.
-inline real bn_scale(__global const real* restrict s, const int c, const int from_var, const real eps) {
+CLG_INLINE real bn_scale(__global const real* restrict s, const int c, const int from_var, const real eps) {
   return from_var ? rsqrt(s[c] + eps) : s[c];
 }
 

@@ -13,7 +13,7 @@
 
 // Tap (dh, dw) of the window starting at (h0, w0): its flat index in the
 // plane, and whether it lies inside (index 0 otherwise, a safe address).
-inline int window_tap(const int h0, const int w0, const int dh, const int dw, const int H, const int W, bool* ok) {
+CLG_INLINE int window_tap(const int h0, const int w0, const int dh, const int dw, const int H, const int W, bool* ok) {
   const int h = h0 + dh, w = w0 + dw;
   *ok = h >= 0 && h < H && w >= 0 && w < W;
   return *ok ? h * W + w : 0;
@@ -21,7 +21,7 @@ inline int window_tap(const int h0, const int w0, const int dh, const int dw, co
 
 // Candidate (th, tw) of the windows covering input (ih, iw): its flat index
 // in the output plane, and whether that window exists and reaches the pixel.
-inline int covering_window(const int ih, const int iw, const int th, const int tw, const int OH, const int OW,
+CLG_INLINE int covering_window(const int ih, const int iw, const int th, const int tw, const int OH, const int OW,
                            bool* ok) {
   const int oh = (ih + POOL_P) / POOL_S - th, ow = (iw + POOL_P) / POOL_S - tw;
   *ok = oh >= 0 && oh < OH && oh * POOL_S - POOL_P + POOL_K > ih && ow >= 0 && ow < OW &&

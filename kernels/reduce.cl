@@ -2,7 +2,7 @@
 // kept and the reduced index spaces have few dimensions each; an output
 // element's inputs are then base(kept index) + offset(reduced index).
 
-inline int offset_of(int i, const int rank, const int8 dims, const int8 strides) {
+CLG_INLINE int offset_of(int i, const int rank, const int8 dims, const int8 strides) {
   const int d[8] = {dims.s0, dims.s1, dims.s2, dims.s3, dims.s4, dims.s5, dims.s6, dims.s7};
   const int s[8] = {strides.s0, strides.s1, strides.s2, strides.s3, strides.s4, strides.s5, strides.s6, strides.s7};
   int off = 0;

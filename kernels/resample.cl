@@ -61,7 +61,7 @@ typedef struct {
   real l;  // weight of i1; i0 gets 1 - l
 } taps;
 
-inline taps taps_of(const int o, const real scale, const int n) {
+CLG_INLINE taps taps_of(const int o, const real scale, const int n) {
   real src = ((real)o + (real)0.5) * scale - (real)0.5;
   src = fmax(src, (real)0);
   taps t;
@@ -72,7 +72,7 @@ inline taps taps_of(const int o, const real scale, const int n) {
 }
 
 // The weight output o gives input i (both taps may be i at the border).
-inline real tap_weight(const taps t, const int i) {
+CLG_INLINE real tap_weight(const taps t, const int i) {
   return (t.i0 == i ? (real)1 - t.l : (real)0) + (t.i1 == i ? t.l : (real)0);
 }
 
@@ -92,7 +92,7 @@ __kernel void bilinear_forward(const int H, const int W, const int OH, const int
 // coordinate in [i - 1, i + 1), widened by one on each side so that rounding
 // cannot drop one; tap_weight() then decides exactly, with the same
 // arithmetic as the forward pass.
-inline int2 reader_range(const int i, const real scale, const int n_out) {
+CLG_INLINE int2 reader_range(const int i, const real scale, const int n_out) {
   const real lo = ((real)i - (real)0.5) / scale - (real)0.5;
   const real hi = ((real)i + (real)1.5) / scale - (real)0.5;
   return (int2)(max((int)floor(lo) - 1, 0), min((int)ceil(hi) + 1, n_out - 1));

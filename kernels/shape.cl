@@ -1,7 +1,7 @@
 // Data movement: permutations and block copies along one axis (slice,
 // concat and the gradient of slice).
 
-inline int permuted_offset(int i, const int rank, const int8 dims, const int8 src_strides) {
+CLG_INLINE int permuted_offset(int i, const int rank, const int8 dims, const int8 src_strides) {
   const int d[8] = {dims.s0, dims.s1, dims.s2, dims.s3, dims.s4, dims.s5, dims.s6, dims.s7};
   const int s[8] = {src_strides.s0, src_strides.s1, src_strides.s2, src_strides.s3,
                     src_strides.s4, src_strides.s5, src_strides.s6, src_strides.s7};

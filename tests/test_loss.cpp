@@ -124,12 +124,29 @@ uint32_t mix32(uint32_t h) {
   h ^= h >> 16;
   return h;
 }
-// The kernel's noise, in double.
+// The kernel's noise, in double: the same polynomials for the logarithm
+// and the cosine (kernels/loss.cl).
+double noise_log_ref(uint32_t k) {
+  int e = 31 - __builtin_clz(k);
+  double m = double(k) / double(1u << e);
+  if (m > 1.4142135623730951) m *= 0.5, ++e;
+  double s = (m - 1) / (m + 1), s2 = s * s;
+  double series = 1 + s2 * (1.0 / 3 + s2 * (1.0 / 5 + s2 * (1.0 / 7 + s2 * (1.0 / 9 + s2 * (1.0 / 11 + s2 * (1.0 / 13))))));
+  return 2 * s * series + (e - 24) * 0.6931471805599453;
+}
+double noise_cos_ref(uint32_t j) {
+  uint32_t q = j >> 22, r = j & 0x3FFFFFu;
+  bool folded = r > 0x200000u;
+  double t = double(folded ? 0x400000u - r : r) * (6.283185307179586 / 16777216.0), t2 = t * t;
+  double c = 1 - t2 / 2 * (1 - t2 / 12 * (1 - t2 / 30 * (1 - t2 / 56 * (1 - t2 / 90 * (1 - t2 / 132)))));
+  double sn = t * (1 - t2 / 6 * (1 - t2 / 20 * (1 - t2 / 42 * (1 - t2 / 72 * (1 - t2 / 110 * (1 - t2 / 156))))));
+  double cos_r = folded ? sn : c, sin_r = folded ? c : sn;
+  return q == 0 ? cos_r : (q == 1 ? -sin_r : (q == 2 ? -cos_r : sin_r));
+}
 double gauss_ref(uint32_t seed, uint32_t counter, uint32_t index) {
   uint32_t base = mix32(seed ^ mix32(counter + 0x9e3779b9u));
   uint32_t h1 = mix32(base ^ (index * 2u + 1u)), h2 = mix32(base ^ (index * 2u + 2u));
-  double u1 = (double(h1 >> 8) + 1) / 16777216.0, u2 = double(h2 >> 8) / 16777216.0;
-  return std::sqrt(-2 * std::log(u1)) * std::cos(6.283185307179586 * u2);
+  return std::sqrt(-2 * noise_log_ref((h1 >> 8) + 1)) * noise_cos_ref(h2 >> 8);
 }
 
 struct AutomaskRef {
@@ -158,6 +175,23 @@ AutomaskRef automask_ref(const std::vector<double>& id, const std::vector<double
       r.arg.push_back(best);
     }
   return r;
+}
+
+TEST(Loss, NoisePolynomialsMatchTheLibraryFunctions) {
+  // Every 24-bit input's neighbourhood at a stride, and the ends.
+  double worst_log = 0, worst_cos = 0;
+  for (uint32_t k = 1; k <= (1u << 24); k += k < 4096 ? 1 : 4093) {
+    worst_log = std::max(worst_log, std::fabs(noise_log_ref(k) - std::log(k / 16777216.0)));
+    uint32_t j = k - 1;
+    worst_cos = std::max(worst_cos, std::fabs(noise_cos_ref(j) - std::cos(6.283185307179586 * (j / 16777216.0))));
+  }
+  EXPECT_LE(worst_log, 1e-12);
+  EXPECT_LE(worst_cos, 1e-12);
+  EXPECT_EQ(noise_log_ref(1u << 24), 0.0);
+  EXPECT_NEAR(noise_log_ref(1), -24 * std::log(2.0), 1e-14);
+  EXPECT_EQ(noise_cos_ref(0), 1.0);
+  EXPECT_NEAR(noise_cos_ref(1u << 22), 0.0, 1e-15);  // a quarter turn
+  EXPECT_NEAR(noise_cos_ref(1u << 23), -1.0, 1e-15);
 }
 
 TEST(Loss, NoiseIsStandardNormal) {
