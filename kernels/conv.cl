@@ -32,6 +32,39 @@ CLG_INLINE int tap_offset(const int ky, const int kx, const int S, const int phx
 }
 #endif
 
+#ifndef CONV_STORE_VECTOR_ROWS
+#define CONV_STORE_VECTOR_ROWS
+// The 16 outputs of flattened grid positions j..j+15 (row oy, column ox of
+// the Wq-wide grid) that are real pixels (column < Wout, row < Hout), stored
+// at o + row * row_stride + column * osx: one masked store per row where
+// osx is 1 (store16_lanes), element by element otherwise. Not inlined: the
+// forward kernel's KB*PX unrolled stores would each carry a copy (0.6 s
+// more code generation per variant), and it runs work-groups of one, so
+// there is nothing to vectorise across work-items.
+__attribute__((noinline)) void store_vector_rows(const real16 r, __global real* o, const int j, const int oy,
+                                                 const int ox, const int Hout, const int Wout, const int Wq,
+                                                 const int row_stride, const int osx) {
+  if (osx == 1) {
+    for (int y = oy; y < Hout; ++y) {
+      const int lo = max(0, y * Wq - j), hi = min(16, y * Wq - j + Wout);
+      if (lo >= 16) break;
+      if (hi > lo) store16_lanes(r, o + y * row_stride + (j - y * Wq), lo, hi);
+    }
+    return;
+  }
+  real tmp[16];
+  vstore16(r, 0, tmp);
+  int y = oy, x = ox;
+  for (int l = 0; l < 16; ++l) {
+    if (y < Hout && x < Wout) o[y * row_stride + x * osx] = tmp[l];
+    if (++x == Wq) {
+      x = 0;
+      ++y;
+    }
+  }
+}
+#endif
+
 #ifndef CONV_VARIANT
 // ---------------------------------------------------------------------------
 // Gather: dst[n][c][py*phx+px][r] for r < plane, r = u*Wq + v, takes the
@@ -269,24 +302,8 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
       __global real* o = out + (size_t)(n * K + k0 + k) * Hfull * Wfull + ooff;
       if (whole) {
         vstore16(r, 0, o + oy * osy * Wfull + ox);
-      } else if (osx == 1) {
-        // Row by row: lanes [lo, hi) are row y's real pixels.
-        for (int y = oy; y < Hout; ++y) {
-          const int lo = max(0, y * Wq - j), hi = min(16, y * Wq - j + Wout);
-          if (lo >= 16) break;
-          if (hi > lo) store16_lanes(r, o + y * osy * Wfull + (j - y * Wq), lo, hi);
-        }
       } else {
-        real tmp[16];
-        vstore16(r, 0, tmp);
-        int y = oy, x = ox;
-        for (int l = 0; l < 16; ++l) {
-          if (y < Hout && x < Wout) o[y * osy * Wfull + x * osx] = tmp[l];
-          if (++x == Wq) {
-            x = 0;
-            ++y;
-          }
-        }
+        store_vector_rows(r, o, j, oy, ox, Hout, Wout, Wq, osy * Wfull, osx);
       }
     }
   }
