@@ -3,6 +3,10 @@
 // the depth-consistency term. Images are N x C x H x W; per-pixel kernels run
 // over (pixel, image or plane) so that PoCL vectorises along the pixels.
 
+// A program built with AUTOMASK_KI and AUTOMASK_KR (the numbers of identity
+// and reprojection terms) holds automask_min alone; the other kernels come
+// from the program built without them.
+#ifndef AUTOMASK_KI
 #define SSIM_C1 ((real)0.0001)
 #define SSIM_C2 ((real)0.0009)
 
@@ -174,6 +178,8 @@ __kernel void ssim_grad_apply(const int P, const int W, const int H, const int C
   GY[i] = gy;
 }
 
+#endif  // AUTOMASK_KI
+
 // ---------------------------------------------------------------- auto-mask minimum
 
 // murmur3's finaliser: a full-avalanche 32-bit mix.
@@ -216,11 +222,14 @@ CLG_INLINE real noise_cos(const uint j) {
   const bool folded = r > 0x200000u;  // past pi/4: cos t = sin(pi/2 - t)
   const real t = (real)(folded ? 0x400000u - r : r) * (real)(6.283185307179586 / 16777216.0), t2 = t * t;
   const real c =
-      (real)1 - t2 / (real)2 * ((real)1 - t2 / (real)12 * ((real)1 - t2 / (real)30 * ((real)1 - t2 / (real)56 * ((real)1 - t2 / (real)90 * ((real)1 - t2 / (real)132)))));
+      (real)1 - t2 * (real)(1.0 / 2) * ((real)1 - t2 * (real)(1.0 / 12) * ((real)1 - t2 * (real)(1.0 / 30) * ((real)1 - t2 * (real)(1.0 / 56) * ((real)1 - t2 * (real)(1.0 / 90) * ((real)1 - t2 * (real)(1.0 / 132))))));
   const real sn =
-      t * ((real)1 - t2 / (real)6 * ((real)1 - t2 / (real)20 * ((real)1 - t2 / (real)42 * ((real)1 - t2 / (real)72 * ((real)1 - t2 / (real)110 * ((real)1 - t2 / (real)156))))));
+      t * ((real)1 - t2 * (real)(1.0 / 6) * ((real)1 - t2 * (real)(1.0 / 20) * ((real)1 - t2 * (real)(1.0 / 42) * ((real)1 - t2 * (real)(1.0 / 72) * ((real)1 - t2 * (real)(1.0 / 110) * ((real)1 - t2 * (real)(1.0 / 156)))))));
   const real cos_r = folded ? sn : c, sin_r = folded ? c : sn;
-  return q == 0u ? cos_r : (q == 1u ? -sin_r : (q == 2u ? -cos_r : sin_r));
+  // Quadrants 1 and 3 take the sine, 1 and 2 the minus sign. (As two
+  // selects: a chain of four compares kept the kernel scalar, 3x slower.)
+  const real v = (q & 1u) ? sin_r : cos_r;
+  return ((q + 1u) & 2u) ? -v : v;
 }
 
 // N(0,1) for element `index` of the run keyed by (seed, counter): two
@@ -234,52 +243,47 @@ CLG_INLINE real gauss_noise(const uint seed, const uint counter, const uint inde
   return sqrt((real)-2 * noise_log((h1 >> 8) + 1u)) * noise_cos(h2 >> 8);
 }
 
-// Index of the smallest candidate (first on ties): identity terms (with the
-// noise) first, then the reprojection terms, as Monodepth2 concatenates them.
-CLG_INLINE int automask_argmin(const int P, const int p, const int n, const int Ki, const int Kr,
-                           __global const real* ID, __global const real* RP, const uint seed, const uint counter,
-                           const real noise_std, real* best_value) {
+CLG_INLINE uint counter_value(const int has_counter, __global const real* CNT) {
+  return has_counter ? (uint)(long)CNT[0] : 0u;
+}
+
+#ifdef AUTOMASK_KI
+// The smallest candidate (first on ties): identity terms (with the noise)
+// first, then the reprojection terms, as Monodepth2 concatenates them. The
+// numbers of terms are build constants: PoCL vectorises a kernel across
+// work-items only when no loop is left inside it (LLVM vectorises innermost
+// loops), and with loops over runtime counts automask_min ran scalar (7 ms a
+// call at 256x320, batch 2). The winner's index is kept for the gradient,
+// which so needs neither the candidates nor the noise.
+__kernel void automask_min(const int P, const uint seed, const real noise_std, const int has_counter,
+                           __global const real* restrict ID, __global const real* restrict RP,
+                           __global const real* restrict CNT, __global real* restrict out,
+                           __global real* restrict mask, __global real* restrict winner) {
+  const int p = flat_global_id(), n = get_global_id(2);
+  if (p >= P) return;
+  const uint counter = counter_value(has_counter, CNT);
   int best = -1;
   real bv = (real)0;
-  for (int k = 0; k < Ki; ++k) {
-    const int i = (n * Ki + k) * P + p;
-    real v = ID[i];
-    if (noise_std != (real)0) v += noise_std * gauss_noise(seed, counter, (uint)i);
+#pragma unroll
+  for (int k = 0; k < AUTOMASK_KI + AUTOMASK_KR; ++k) {
+    real v;
+    if (k < AUTOMASK_KI) {
+      const int i = (n * AUTOMASK_KI + k) * P + p;
+      v = ID[i];
+      if (noise_std != (real)0) v += noise_std * gauss_noise(seed, counter, (uint)i);
+    } else {
+      v = RP[(n * AUTOMASK_KR + k - AUTOMASK_KI) * P + p];
+    }
     if (best < 0 || v < bv) {
       best = k;
       bv = v;
     }
   }
-  for (int k = 0; k < Kr; ++k) {
-    const real v = RP[(n * Kr + k) * P + p];
-    if (best < 0 || v < bv) {
-      best = Ki + k;
-      bv = v;
-    }
-  }
-  *best_value = bv;
-  return best;
+  out[n * P + p] = bv;
+  mask[n * P + p] = best >= AUTOMASK_KI ? (real)1 : (real)0;
+  winner[n * P + p] = (real)best;
 }
-
-CLG_INLINE uint counter_value(const int has_counter, __global const real* CNT) {
-  return has_counter ? (uint)(long)CNT[0] : 0u;
-}
-
-// The winner's index is kept for the gradient, which so needs neither the
-// candidates nor the noise (regenerating the noise took as long as the
-// forward pass: a logarithm and a cosine per identity term).
-__kernel void automask_min(const int P, const int Ki, const int Kr, const uint seed, const real noise_std,
-                           const int has_counter, __global const real* restrict ID, __global const real* restrict RP,
-                           __global const real* restrict CNT, __global real* restrict out,
-                           __global real* restrict mask, __global real* restrict winner) {
-  const int p = flat_global_id(), n = get_global_id(2);
-  if (p >= P) return;
-  real v;
-  const int k = automask_argmin(P, p, n, Ki, Kr, ID, RP, seed, counter_value(has_counter, CNT), noise_std, &v);
-  out[n * P + p] = v;
-  mask[n * P + p] = k >= Ki ? (real)1 : (real)0;
-  winner[n * P + p] = (real)k;
-}
+#else
 
 __kernel void automask_min_grad(const int P, const int Ki, const int Kr, __global const real* restrict winner,
                                 __global const real* restrict G, __global real* restrict GID,
@@ -393,3 +397,4 @@ __kernel void depth_consistency_grad(const int n, __global const real* restrict 
   GZ[i] = g * (sg - f);
   GS[i] = g * (-sg - f);
 }
+#endif  // AUTOMASK_KI

@@ -138,10 +138,11 @@ double noise_cos_ref(uint32_t j) {
   uint32_t q = j >> 22, r = j & 0x3FFFFFu;
   bool folded = r > 0x200000u;
   double t = double(folded ? 0x400000u - r : r) * (6.283185307179586 / 16777216.0), t2 = t * t;
-  double c = 1 - t2 / 2 * (1 - t2 / 12 * (1 - t2 / 30 * (1 - t2 / 56 * (1 - t2 / 90 * (1 - t2 / 132)))));
-  double sn = t * (1 - t2 / 6 * (1 - t2 / 20 * (1 - t2 / 42 * (1 - t2 / 72 * (1 - t2 / 110 * (1 - t2 / 156))))));
+  double c = 1 - t2 * (1.0 / 2) * (1 - t2 * (1.0 / 12) * (1 - t2 * (1.0 / 30) * (1 - t2 * (1.0 / 56) * (1 - t2 * (1.0 / 90) * (1 - t2 * (1.0 / 132))))));
+  double sn = t * (1 - t2 * (1.0 / 6) * (1 - t2 * (1.0 / 20) * (1 - t2 * (1.0 / 42) * (1 - t2 * (1.0 / 72) * (1 - t2 * (1.0 / 110) * (1 - t2 * (1.0 / 156)))))));
   double cos_r = folded ? sn : c, sin_r = folded ? c : sn;
-  return q == 0 ? cos_r : (q == 1 ? -sin_r : (q == 2 ? -cos_r : sin_r));
+  double v = (q & 1u) ? sin_r : cos_r;
+  return ((q + 1u) & 2u) ? -v : v;
 }
 double gauss_ref(uint32_t seed, uint32_t counter, uint32_t index) {
   uint32_t base = mix32(seed ^ mix32(counter + 0x9e3779b9u));
@@ -245,6 +246,24 @@ TEST(Loss, MinReprojectionMatchesReference) {
                       {{N, Kr, H, W}}, {rp});
   for (int n = 0; n < N; ++n)
     for (int p = 0; p < P; ++p) EXPECT_EQ(plain[n * P + p], std::min(rp[(n * 2) * P + p], rp[(n * 2 + 1) * P + p]));
+}
+
+// The kernel is built for its numbers of terms: other counts than the
+// model's two and two.
+TEST(Loss, MinReprojectionWithOtherTermCounts) {
+  CLG_REQUIRE_FP64();
+  const int N = 2, H = 3, W = 5, P = H * W;
+  for (auto [Ki, Kr] : {std::pair<int, int>{3, 1}, {1, 4}, {5, 2}}) {
+    auto id = random_values(N * Ki * P, 0, 1, 11), rp = random_values(N * Kr * P, 0, 1, 12);
+    AutomaskOptions o;
+    o.noise_std = 0.3;
+    o.seed = 77;
+    auto mn = run_op(DType::F64,
+                     [&](Graph&, const std::vector<Tensor>& in) { return min_reprojection(in[0], in[1], o).min; },
+                     {{N, Ki, H, W}, {N, Kr, H, W}}, {id, rp});
+    auto ref = automask_ref(id, rp, N, Ki, Kr, P, 0.3, 77, 0);
+    for (int i = 0; i < N * P; ++i) ASSERT_NEAR(mn[i], ref.min[i], 1e-12) << Ki << " identity, " << Kr << " at " << i;
+  }
 }
 
 TEST(Loss, MinReprojectionGradientGoesToTheWinner) {

@@ -195,15 +195,22 @@ void expect_automask_inputs(const InferContext& c) {
   if (l.counter && numel(c.shape(l.counter)) != 1) c.fail("the noise counter must hold one value");
 }
 
+// automask_min is built for its numbers of identity and reprojection terms
+// (kernels/loss.cl): loops of constant counts unroll, and PoCL then
+// vectorises it.
+std::string automask_options(EmitContext& c) {
+  AutomaskInputs l = automask_layout(c.attrs());
+  int64_t Ki = l.identity ? c.in(l.identity).shape[1] : 0;
+  return c.dtype_options(c.in(0).dtype) + " -DAUTOMASK_KI=" + std::to_string(Ki) +
+         " -DAUTOMASK_KR=" + std::to_string(c.in(0).shape[1]);
+}
+
 std::vector<KernelArg> automask_args(EmitContext& c) {
   AutomaskInputs l = automask_layout(c.attrs());
   const Shape& rp = c.in(0).shape;
-  int64_t Ki = l.identity ? c.in(l.identity).shape[1] : 0;
   DType t = c.in(0).dtype;
   // Absent inputs are never read by the kernel; any bound buffer will do.
   return {KernelArg::i32(rp[2] * rp[3]),
-          KernelArg::i32(Ki),
-          KernelArg::i32(rp[1]),
           KernelArg::of(static_cast<cl_uint>(c.attrs().i("seed"))),
           KernelArg::real(c.attrs().f("noise_std"), t),
           KernelArg::i32(l.counter ? 1 : 0),
@@ -224,7 +231,7 @@ class AutomaskMinOp : public OpDef {
   }
   void emit(EmitContext& c) const override {
     const Shape& rp = c.in(0).shape;
-    cl_kernel k = c.kernel(kFamily, "automask_min", c.dtype_options(c.in(0).dtype));
+    cl_kernel k = c.kernel(kFamily, "automask_min", automask_options(c));
     auto args = automask_args(c);
     for (int i = 0; i < 3; ++i) args.push_back(KernelArg::buffer(c.out_buf(i)));
     launch_flat(c, k, sz(rp[2] * rp[3]), sz(rp[0]), group(c, k), std::move(args));
