@@ -372,9 +372,16 @@ CLG_INLINE void border_tap(const real c, const int size, int* i0, int* i1, real*
   *mask = (c > (real)0 && c < hi) ? (real)1 : (real)0;
 }
 
-__kernel void bilinear_sample(const int C, const int Hs, const int Ws, const int Po,
-                              __global const real* restrict img, __global const real* restrict coords,
-                              __global real* restrict out) {
+// Bilinear sampling loops over the image's channels. PoCL vectorises a
+// kernel across work-items only where no loop is left inside it (LLVM
+// vectorises innermost loops), so it comes twice: up to kUnrolledChannels
+// channels with the loop unrolled (the channels past C skipped), and any C,
+// scalar (bilinear_sample_any).
+#define kUnrolledChannels 4
+
+CLG_INLINE void bilinear_sample_pixel(const int C, const int Hs, const int Ws, const int Po,
+                                      __global const real* restrict img, __global const real* restrict coords,
+                                      __global real* restrict out, const int max_channels) {
   const int p = flat_global_id(), n = get_global_id(2);
   if (p >= Po) return;
   int x0, x1, y0, y1;
@@ -382,14 +389,32 @@ __kernel void bilinear_sample(const int C, const int Hs, const int Ws, const int
   border_tap(coords[(n * Po + p) * 2], Ws, &x0, &x1, &wx, &mx);
   border_tap(coords[(n * Po + p) * 2 + 1], Hs, &y0, &y1, &wy, &my);
   const int Ps = Hs * Ws;
-  for (int c = 0; c < C; ++c) {
-    __global const real* I = img + (n * C + c) * Ps;
-    const real top = I[y0 * Ws + x0] + wx * (I[y0 * Ws + x1] - I[y0 * Ws + x0]);
-    const real bot = I[y1 * Ws + x0] + wx * (I[y1 * Ws + x1] - I[y1 * Ws + x0]);
-    out[(n * C + c) * Po + p] = top + wy * (bot - top);
+#pragma unroll
+  for (int c = 0; c < max_channels; ++c) {
+    if (c < C) {
+      __global const real* I = img + (n * C + c) * Ps;
+      const real top = I[y0 * Ws + x0] + wx * (I[y0 * Ws + x1] - I[y0 * Ws + x0]);
+      const real bot = I[y1 * Ws + x0] + wx * (I[y1 * Ws + x1] - I[y1 * Ws + x0]);
+      out[(n * C + c) * Po + p] = top + wy * (bot - top);
+    }
   }
 }
 
+__kernel void bilinear_sample(const int C, const int Hs, const int Ws, const int Po,
+                              __global const real* restrict img, __global const real* restrict coords,
+                              __global real* restrict out) {
+  bilinear_sample_pixel(C, Hs, Ws, Po, img, coords, out, kUnrolledChannels);
+}
+
+__kernel void bilinear_sample_any(const int C, const int Hs, const int Ws, const int Po,
+                                  __global const real* restrict img, __global const real* restrict coords,
+                                  __global real* restrict out) {
+  bilinear_sample_pixel(C, Hs, Ws, Po, img, coords, out, C);
+}
+
+// (Its channel loop stays: unrolled, with or without branches, the kernel
+// still ran scalar, POCL_VECTORIZER_REMARKS=1 giving "instruction return
+// type cannot be vectorized", and no faster.)
 __kernel void bilinear_sample_grad_coords(const int C, const int Hs, const int Ws, const int Po,
                                           __global const real* restrict img, __global const real* restrict coords,
                                           __global const real* restrict g, __global real* restrict gcoords) {

@@ -371,9 +371,12 @@ TEST(Geometry, Mat4MulAndRigidInverse) {
 
 // ---------------------------------------------------------------- bilinear sampling
 
+// 1 and 3 channels take the unrolled kernel, 6 the one for any count.
 TEST(Geometry, BilinearSampleMatchesGridSampleBorder) {
   CLG_REQUIRE_FP64();
-  const int N = 2, C = 3, Hs = 5, Ws = 8, Ho = 6, Wo = 7;
+  for (const int C : {1, 3, 6}) {
+  SCOPED_TRACE("channels " + std::to_string(C));
+  const int N = 2, Hs = 5, Ws = 8, Ho = 6, Wo = 7;
   auto img = random_values(N * C * Hs * Ws, -1, 1, 20);
   // Coordinates reaching 3 pixels past every border: many samples are clamped.
   auto co = random_values(N * Ho * Wo * 2, -3, 10, 21);
@@ -394,6 +397,7 @@ TEST(Geometry, BilinearSampleMatchesGridSampleBorder) {
           ASSERT_NEAR(out[(n * C + c) * Ho * Wo + p], ref, t == DType::F64 ? 1e-13 : 2e-6) << n << "," << c << "," << p;
         }
   }
+  }
 }
 
 TEST(Geometry, BilinearSampleGradients) {
@@ -401,6 +405,7 @@ TEST(Geometry, BilinearSampleGradients) {
   // Gradient to the image (scatter) and to the coordinates, sub-pixel and
   // outside the image.
   expect_gradients_match(f, {{{2, 3, 5, 8}, -1, 1}, {{2, 6, 7, 2}, -2, 9}});
+  expect_gradients_match(f, {{{1, 6, 4, 5}, -1, 1}, {{1, 3, 4, 2}, -2, 7}});  // the kernels for any channel count
   // Several bands: the deterministic two-pass image gradient.
   auto banded = [](Graph& g, const std::vector<Tensor>& in) {
     return g.apply1("bilinear_sample", {in[0], in[1]}, {{"bands", int64_t{3}}});
