@@ -9,8 +9,9 @@
 // Every pass is a gather; nothing is accumulated atomically.
 
 // The table row of P-column r (r < RH: height table, else width table).
-CLG_INLINE __global const real* table_row(const int r, const int RH, const int H, const int W, const int Hm, const int Wm,
-                                      const int dk, __global const real* restrict rh, __global const real* restrict rw) {
+CLG_INLINE __global const real* table_row(const int r, const int RH, const int H, const int W, const int Hm,
+                                          const int Wm, const int dk, __global const real* restrict rh,
+                                          __global const real* restrict rw) {
   return r < RH ? rh + (size_t)(Hm - H + r) * dk : rw + (size_t)(Wm - W + r - RH) * dk;
 }
 

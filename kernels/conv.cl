@@ -76,7 +76,7 @@ __attribute__((noinline)) void store_vector_rows(const real16 r, __global real* 
 
 // One element of a gathered row, every case handled (the row's edges).
 CLG_INLINE real gather_one(__global const real* restrict srow, const int v, const int S, const int px, const int W,
-                       const int Wp, const int pad_l, const int up, const int mode) {
+                           const int Wp, const int pad_l, const int up, const int mode) {
   const int X = v * S + px;
   int xi = X - pad_l;
   bool ok = X < Wp;
@@ -696,7 +696,7 @@ __kernel void reflect_pad2d_fwd(const int H, const int W, const int pad, __globa
 // columns the reflection copied (1..pad from the left pad, W-1-pad..W-2
 // from the right one). `add` accumulates rather than assigns.
 CLG_INLINE void reflect_fold_row(__global real* restrict d, __global const real* restrict g, const int W, const int pad,
-                             const int add) {
+                                 const int add) {
   if (add)
     for (int x = 0; x < W; ++x) d[x] += g[x + pad];
   else

@@ -41,7 +41,7 @@ DEFINE_UNARY(detach, x)
 // Decomposes a flat output index over up to 8 dimensions and returns the
 // offsets into two broadcast operands (stride 0 along stretched axes).
 CLG_INLINE void broadcast_offsets(int i, const int rank, const int8 dims, const int8 sa, const int8 sb, int* oa,
-                              int* ob) {
+                                  int* ob) {
   const int d[8] = {dims.s0, dims.s1, dims.s2, dims.s3, dims.s4, dims.s5, dims.s6, dims.s7};
   const int ea[8] = {sa.s0, sa.s1, sa.s2, sa.s3, sa.s4, sa.s5, sa.s6, sa.s7};
   const int eb[8] = {sb.s0, sb.s1, sb.s2, sb.s3, sb.s4, sb.s5, sb.s6, sb.s7};

@@ -100,7 +100,7 @@ __kernel void project(const int P, __global const real* restrict X, __global con
 
 // d loss / d (x0, x1, x2) of one pixel, from the gradients of (u', v').
 CLG_INLINE void proj_dx(const real* Pm, const real X0, const real X1, const real X2, const real X3, const real gu,
-                    const real gv, real* gx) {
+                        const real gv, real* gx) {
   const real x0 = Pm[0] * X0 + Pm[1] * X1 + Pm[2] * X2 + Pm[3] * X3;
   const real x1 = Pm[4] * X0 + Pm[5] * X1 + Pm[6] * X2 + Pm[7] * X3;
   const real x2 = Pm[8] * X0 + Pm[9] * X1 + Pm[10] * X2 + Pm[11] * X3;

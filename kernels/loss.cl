@@ -32,7 +32,7 @@ __kernel void ssim_pad(const int H, const int W, __global const real* restrict X
 // The five 3x3 window means around (x, y) of a padded plane (Wp = W + 2
 // wide): mu_x, mu_y, E[x^2], E[y^2], E[xy].
 CLG_INLINE void ssim_stats(__global const real* Xp, __global const real* Yp, const int x, const int y, const int Wp,
-                       real* s) {
+                           real* s) {
   real mx = 0, my = 0, xx = 0, yy = 0, xy = 0;
 #pragma unroll
   for (int dy = 0; dy < 3; ++dy) {
@@ -209,8 +209,13 @@ CLG_INLINE real noise_log(const uint k) {
     ++e;
   }
   const real s = (m - (real)1) / (m + (real)1), s2 = s * s;
-  const real series =
-      (real)1 + s2 * ((real)(1.0 / 3) + s2 * ((real)(1.0 / 5) + s2 * ((real)(1.0 / 7) + s2 * ((real)(1.0 / 9) + s2 * ((real)(1.0 / 11) + s2 * (real)(1.0 / 13))))));
+  real series = (real)(1.0 / 13);  // 1 + s^2/3 + s^4/5 + ... + s^12/13
+  series = (real)(1.0 / 11) + s2 * series;
+  series = (real)(1.0 / 9) + s2 * series;
+  series = (real)(1.0 / 7) + s2 * series;
+  series = (real)(1.0 / 5) + s2 * series;
+  series = (real)(1.0 / 3) + s2 * series;
+  series = (real)1 + s2 * series;
   return (real)2 * s * series + (real)(e - 24) * (real)0.6931471805599453;
 }
 
@@ -221,10 +226,20 @@ CLG_INLINE real noise_cos(const uint j) {
   const uint q = j >> 22, r = j & 0x3FFFFFu;
   const bool folded = r > 0x200000u;  // past pi/4: cos t = sin(pi/2 - t)
   const real t = (real)(folded ? 0x400000u - r : r) * (real)(6.283185307179586 / 16777216.0), t2 = t * t;
-  const real c =
-      (real)1 - t2 * (real)(1.0 / 2) * ((real)1 - t2 * (real)(1.0 / 12) * ((real)1 - t2 * (real)(1.0 / 30) * ((real)1 - t2 * (real)(1.0 / 56) * ((real)1 - t2 * (real)(1.0 / 90) * ((real)1 - t2 * (real)(1.0 / 132))))));
-  const real sn =
-      t * ((real)1 - t2 * (real)(1.0 / 6) * ((real)1 - t2 * (real)(1.0 / 20) * ((real)1 - t2 * (real)(1.0 / 42) * ((real)1 - t2 * (real)(1.0 / 72) * ((real)1 - t2 * (real)(1.0 / 110) * ((real)1 - t2 * (real)(1.0 / 156)))))));
+  // 1 - t^2/2! (1 - t^2/(3*4) (1 - ...)), and t (1 - t^2/3! (1 - t^2/(4*5) ...)).
+  real c = (real)1 - t2 * (real)(1.0 / 132);
+  c = (real)1 - t2 * (real)(1.0 / 90) * c;
+  c = (real)1 - t2 * (real)(1.0 / 56) * c;
+  c = (real)1 - t2 * (real)(1.0 / 30) * c;
+  c = (real)1 - t2 * (real)(1.0 / 12) * c;
+  c = (real)1 - t2 * (real)(1.0 / 2) * c;
+  real sn = (real)1 - t2 * (real)(1.0 / 156);
+  sn = (real)1 - t2 * (real)(1.0 / 110) * sn;
+  sn = (real)1 - t2 * (real)(1.0 / 72) * sn;
+  sn = (real)1 - t2 * (real)(1.0 / 42) * sn;
+  sn = (real)1 - t2 * (real)(1.0 / 20) * sn;
+  sn = (real)1 - t2 * (real)(1.0 / 6) * sn;
+  sn *= t;
   const real cos_r = folded ? sn : c, sin_r = folded ? c : sn;
   // Quadrants 1 and 3 take the sine, 1 and 2 the minus sign. (As two
   // selects: a chain of four compares kept the kernel scalar, 3x slower.)

@@ -22,7 +22,7 @@ CLG_INLINE int window_tap(const int h0, const int w0, const int dh, const int dw
 // Candidate (th, tw) of the windows covering input (ih, iw): its flat index
 // in the output plane, and whether that window exists and reaches the pixel.
 CLG_INLINE int covering_window(const int ih, const int iw, const int th, const int tw, const int OH, const int OW,
-                           bool* ok) {
+                               bool* ok) {
   const int oh = (ih + POOL_P) / POOL_S - th, ow = (iw + POOL_P) / POOL_S - tw;
   *ok = oh >= 0 && oh < OH && oh * POOL_S - POOL_P + POOL_K > ih && ow >= 0 && ow < OW &&
         ow * POOL_S - POOL_P + POOL_K > iw;

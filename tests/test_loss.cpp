@@ -131,15 +131,19 @@ double noise_log_ref(uint32_t k) {
   double m = double(k) / double(1u << e);
   if (m > 1.4142135623730951) m *= 0.5, ++e;
   double s = (m - 1) / (m + 1), s2 = s * s;
-  double series = 1 + s2 * (1.0 / 3 + s2 * (1.0 / 5 + s2 * (1.0 / 7 + s2 * (1.0 / 9 + s2 * (1.0 / 11 + s2 * (1.0 / 13))))));
+  double series = 1.0 / 13;
+  for (double a : {1.0 / 11, 1.0 / 9, 1.0 / 7, 1.0 / 5, 1.0 / 3, 1.0}) series = a + s2 * series;
   return 2 * s * series + (e - 24) * 0.6931471805599453;
 }
 double noise_cos_ref(uint32_t j) {
   uint32_t q = j >> 22, r = j & 0x3FFFFFu;
   bool folded = r > 0x200000u;
   double t = double(folded ? 0x400000u - r : r) * (6.283185307179586 / 16777216.0), t2 = t * t;
-  double c = 1 - t2 * (1.0 / 2) * (1 - t2 * (1.0 / 12) * (1 - t2 * (1.0 / 30) * (1 - t2 * (1.0 / 56) * (1 - t2 * (1.0 / 90) * (1 - t2 * (1.0 / 132))))));
-  double sn = t * (1 - t2 * (1.0 / 6) * (1 - t2 * (1.0 / 20) * (1 - t2 * (1.0 / 42) * (1 - t2 * (1.0 / 72) * (1 - t2 * (1.0 / 110) * (1 - t2 * (1.0 / 156)))))));
+  double c = 1 - t2 * (1.0 / 132);
+  for (double a : {1.0 / 90, 1.0 / 56, 1.0 / 30, 1.0 / 12, 1.0 / 2}) c = 1 - t2 * a * c;
+  double sn = 1 - t2 * (1.0 / 156);
+  for (double a : {1.0 / 110, 1.0 / 72, 1.0 / 42, 1.0 / 20, 1.0 / 6}) sn = 1 - t2 * a * sn;
+  sn *= t;
   double cos_r = folded ? sn : c, sin_r = folded ? c : sn;
   double v = (q & 1u) ? sin_r : cos_r;
   return ((q + 1u) & 2u) ? -v : v;
