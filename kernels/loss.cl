@@ -219,6 +219,19 @@ CLG_INLINE real noise_log(const uint k) {
   return (real)2 * s * series + (real)(e - 24) * (real)0.6931471805599453;
 }
 
+// 1 - t2 r5 (1 - t2 r4 (... (1 - t2 r0))): the Taylor series of cos t
+// (r = 1/(11*12), ..., 1/(1*2)) and of sin(t)/t (r = 1/(12*13), ..., 1/(2*3))
+// in nested form.
+CLG_INLINE real nested_series(const real t2, const real r0, const real r1, const real r2, const real r3,
+                              const real r4, const real r5) {
+  real v = (real)1 - t2 * r0;
+  v = (real)1 - t2 * r1 * v;
+  v = (real)1 - t2 * r2 * v;
+  v = (real)1 - t2 * r3 * v;
+  v = (real)1 - t2 * r4 * v;
+  return (real)1 - t2 * r5 * v;
+}
+
 // cos(2 pi j / 2^24) for j in [0, 2^24): the quadrant from j's top two bits,
 // the angle within it folded to [0, pi/4] (exactly, on the integer), and
 // Taylor series of its cosine and sine to t^12 and t^13.
@@ -226,20 +239,10 @@ CLG_INLINE real noise_cos(const uint j) {
   const uint q = j >> 22, r = j & 0x3FFFFFu;
   const bool folded = r > 0x200000u;  // past pi/4: cos t = sin(pi/2 - t)
   const real t = (real)(folded ? 0x400000u - r : r) * (real)(6.283185307179586 / 16777216.0), t2 = t * t;
-  // 1 - t^2/2! (1 - t^2/(3*4) (1 - ...)), and t (1 - t^2/3! (1 - t^2/(4*5) ...)).
-  real c = (real)1 - t2 * (real)(1.0 / 132);
-  c = (real)1 - t2 * (real)(1.0 / 90) * c;
-  c = (real)1 - t2 * (real)(1.0 / 56) * c;
-  c = (real)1 - t2 * (real)(1.0 / 30) * c;
-  c = (real)1 - t2 * (real)(1.0 / 12) * c;
-  c = (real)1 - t2 * (real)(1.0 / 2) * c;
-  real sn = (real)1 - t2 * (real)(1.0 / 156);
-  sn = (real)1 - t2 * (real)(1.0 / 110) * sn;
-  sn = (real)1 - t2 * (real)(1.0 / 72) * sn;
-  sn = (real)1 - t2 * (real)(1.0 / 42) * sn;
-  sn = (real)1 - t2 * (real)(1.0 / 20) * sn;
-  sn = (real)1 - t2 * (real)(1.0 / 6) * sn;
-  sn *= t;
+  const real c = nested_series(t2, (real)(1.0 / 132), (real)(1.0 / 90), (real)(1.0 / 56), (real)(1.0 / 30),
+                               (real)(1.0 / 12), (real)(1.0 / 2));
+  const real sn = t * nested_series(t2, (real)(1.0 / 156), (real)(1.0 / 110), (real)(1.0 / 72), (real)(1.0 / 42),
+                                    (real)(1.0 / 20), (real)(1.0 / 6));
   const real cos_r = folded ? sn : c, sin_r = folded ? c : sn;
   // Quadrants 1 and 3 take the sine, 1 and 2 the minus sign. (As two
   // selects: a chain of four compares kept the kernel scalar, 3x slower.)

@@ -386,12 +386,6 @@ void check_sample_inputs(const InferContext& c, size_t coords_index) {
   if (co.size() != 4 || co[3] != 2 || co[0] != img[0]) c.fail("coords must be [N,H',W',2] with N of the image");
 }
 
-// Bilinear sampling comes unrolled for up to 4 channels (vectorised by
-// PoCL) and as *_any for more (kernels/geometry.cl).
-std::string channel_kernel(const std::string& name, int64_t channels) {
-  return channels <= 4 ? name : name + "_any";
-}
-
 class BilinearSampleOp : public OpDef {
  public:
   const char* name() const override { return "bilinear_sample"; }
@@ -405,7 +399,9 @@ class BilinearSampleOp : public OpDef {
   void emit(EmitContext& c) const override {
     const Shape &img = c.in(0).shape, &co = c.in(1).shape;
     int64_t Po = co[1] * co[2];
-    cl_kernel k = c.kernel(kFamily, channel_kernel("bilinear_sample", img[1]), c.dtype_options(c.in(0).dtype));
+    // Up to 4 channels unrolled (vectorised by PoCL), more in bilinear_sample_any (kernels/geometry.cl).
+    cl_kernel k = c.kernel(kFamily, img[1] <= 4 ? "bilinear_sample" : "bilinear_sample_any",
+                           c.dtype_options(c.in(0).dtype));
     launch_flat(c, k, sz(Po), sz(img[0]), group(c, k),
                 {KernelArg::i32(img[1]), KernelArg::i32(img[2]), KernelArg::i32(img[3]), KernelArg::i32(Po),
                  KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.out_buf())});
