@@ -6,14 +6,15 @@
 // move a value).
 //
 //   gcc -O2 -o /tmp/conv_fwd_ab bench/conv_fwd_ab.c -lOpenCL
-//   /tmp/conv_fwd_ab OLD_TREE NEW_TREE N C K H W KERNEL STRIDE [ROUNDS]
+//   /tmp/conv_fwd_ab OLD_TREE NEW_TREE N C K H W KERNEL STRIDE [ROUNDS [t]]
 //
 // OLD_TREE and NEW_TREE are checkouts (a `git worktree` of the base commit
 // and this one). The conv is KERNEL x KERNEL with padding KERNEL/2 and no
 // bias, tiled as graph/ops/conv.cpp plans it for conv_fwd (8 output channels
-// x PX vectors of 16 pixels); it times the kernel alone, on an input already
-// gathered (random values), 5 launches per round. Keep its argument list in
-// step with conv_fwd's.
+// x PX vectors of 16 pixels), or with a last argument t for conv_fwd_t (2
+// vectors of 16 output channels x FP pixels of a row); it times the kernel
+// alone, on an input already gathered (random values), 5 launches per round.
+// Keep the argument lists in step with the kernels'.
 #define CL_TARGET_OPENCL_VERSION 120
 #include <CL/cl.h>
 #include <stdio.h>
@@ -66,11 +67,12 @@ static void check(cl_int e, const char* what) {
 
 int main(int argc, char** argv) {
   if (argc < 10) {
-    fprintf(stderr, "usage: %s OLD_TREE NEW_TREE N C K H W KERNEL STRIDE [ROUNDS]\n", argv[0]);
+    fprintf(stderr, "usage: %s OLD_TREE NEW_TREE N C K H W KERNEL STRIDE [ROUNDS [t]]\n", argv[0]);
     return 2;
   }
   int N = atoi(argv[3]), C = atoi(argv[4]), K = atoi(argv[5]), H = atoi(argv[6]), W = atoi(argv[7]);
   int KH = atoi(argv[8]), S = atoi(argv[9]), rounds = argc > 10 ? atoi(argv[10]) : 30;
+  int lanes = argc > 11 && strcmp(argv[11], "t") == 0;
   if (rounds < 1 || rounds > 1000 || N < 1 || C < 1 || K < 1 || KH < 1 || S < 1) return 2;
   int pad = KH / 2, Hp = H + 2 * pad, Wp = W + 2 * pad;
   int Hout = (Hp - KH) / S + 1, Wout = (Wp - KH) / S + 1;
@@ -78,10 +80,24 @@ int main(int argc, char** argv) {
   int plane = Hq * Wq, KB = 8;
   long flat = (long)Hout * Wq, lanes3 = (flat + 47) / 48 * 48, lanes2 = (flat + 31) / 32 * 32;
   int PX = (double)lanes3 <= 1.1 * (double)lanes2 ? 3 : 2;
-  int ntiles = (int)((flat + 16 * PX - 1) / (16 * PX)), nkb = (K + KB - 1) / KB;
+  int ntiles = (int)((flat + 16 * PX - 1) / (16 * PX));
+  // conv_fwd_t: the pixel tile of a row that wastes the fewest computed
+  // pixels, the longer one on ties (use_lanes_kernel's choice).
+  int FP = 10, best = 1 << 30;
+  for (int fp = 12; fp >= 6; fp -= 2) {
+    int waste = (Wout + fp - 1) / fp * fp - Wout;
+    if (waste < best) best = waste, FP = fp;
+  }
+  if (lanes) KB = 32;
+  int nkb = (K + KB - 1) / KB, row_tiles = (Wout + FP - 1) / FP;
+  int taps_s = KH == 1 ? 1 : S;  // a single tap builds as stride 1 (tap_options)
   char opts[256];
-  snprintf(opts, sizeof opts, "-DKB=%d -DPX=%d -DKH=%d -DKW=%d -DSTRIDE=%d -DPHY=%d -DPHX=%d", KB, PX, KH, KH, S, ph,
-           ph);
+  if (lanes)
+    snprintf(opts, sizeof opts, "-DFKV=2 -DFP=%d -DKH=%d -DKW=%d -DSTRIDE=%d -DPHY=%d -DPHX=%d", FP, KH, KH, taps_s,
+             ph, ph);
+  else
+    snprintf(opts, sizeof opts, "-DKB=%d -DPX=%d -DKH=%d -DKW=%d -DSTRIDE=%d -DPHY=%d -DPHX=%d", KB, PX, KH, KH,
+             taps_s, ph, ph);
 
   cl_platform_id platform;
   cl_device_id dev;
@@ -103,8 +119,8 @@ int main(int argc, char** argv) {
       fprintf(stderr, "build of %s failed:\n%s\n", argv[1 + i], log);
       return 1;
     }
-    k[i] = clCreateKernel(prog, "conv_fwd", &e);
-    check(e, "clCreateKernel conv_fwd");
+    k[i] = clCreateKernel(prog, lanes ? "conv_fwd_t" : "conv_fwd", &e);
+    check(e, "clCreateKernel");
   }
   size_t nx = (size_t)N * C * ph * ph * plane + 8192, nw = (size_t)nkb * KB * C * KH * KH;
   size_t no = (size_t)N * K * Hout * Wout;
@@ -122,7 +138,7 @@ int main(int argc, char** argv) {
     check(e, "output buffer");
   }
   int zero = 0, one = 1;
-  for (int i = 0; i < 2; ++i) {
+  for (int i = 0; i < 2 && !lanes; ++i) {
     // C, K, Hout, Wout, Wq, plane, ntiles, xoff, xq, wp, bias, has_bias,
     // Hfull, Wfull, osy, osx, ooff, weights_outer, kb_per_item, out
     const void* vals[20] = {&C,    &K,    &Hout, &Wout, &Wq,   &plane, &ntiles, &zero, &bx,  &bw,
@@ -132,11 +148,29 @@ int main(int argc, char** argv) {
       check(clSetKernelArg(k[i], a, size, vals[a]), "clSetKernelArg");
     }
   }
+  for (int i = 0; i < 2 && lanes; ++i) {
+    // C, K, Hout, Wout, Wq, plane, xoff, xq, wp, bias, has_bias, Hfull,
+    // Wfull, osy, osx, ooff, out
+    const void* vals[17] = {&C,    &K,    &Hout, &Wout, &Wq,  &plane, &zero, &bx,    &bw,
+                            &bw,   &zero, &Hout, &Wout, &one, &one,   &zero, &bo[i]};
+    for (cl_uint a = 0; a < 17; ++a) {
+      size_t size = (a == 7 || a == 8 || a == 9 || a == 16) ? sizeof(cl_mem) : sizeof(int);
+      check(clSetKernelArg(k[i], a, size, vals[a]), "clSetKernelArg");
+    }
+  }
   size_t global[3] = {(size_t)nkb, (size_t)ntiles, (size_t)N}, local[3] = {1, 1, 1};
+  if (lanes) global[0] = (size_t)row_tiles, global[1] = (size_t)N * Hout, global[2] = (size_t)nkb;
   const int launches = 5;
   double* t[2] = {malloc(sizeof(double) * rounds), malloc(sizeof(double) * rounds)};
-  for (int i = 0; i < 2; ++i) check(clEnqueueNDRangeKernel(q, k[i], 3, NULL, global, local, 0, NULL, NULL), "warm-up");
-  clFinish(q);
+  // The first launch includes PoCL's code generation for this work-group
+  // size (with an empty POCL_CACHE_DIR, what the kernel costs a cold start).
+  double first[2];
+  for (int i = 0; i < 2; ++i) {
+    double t0 = now_s();
+    check(clEnqueueNDRangeKernel(q, k[i], 3, NULL, global, local, 0, NULL, NULL), "warm-up");
+    clFinish(q);
+    first[i] = now_s() - t0;
+  }
   for (int r = 0; r < rounds; ++r)
     for (int s = 0; s < 2; ++s) {
       int i = (r & 1) ? 1 - s : s;  // who goes first alternates
@@ -152,12 +186,12 @@ int main(int argc, char** argv) {
   size_t differ = 0;
   for (size_t i = 0; i < no; ++i) differ += memcmp(&o[0][i], &o[1][i], sizeof(float)) != 0;
   double flops = 2.0 * N * K * C * KH * KH * (double)Hout * Wout;
-  printf("conv_fwd %s, N%d C%d K%d %dx%d -> %dx%d, %d rounds of %d launches\n", opts, N, C, K, H, W, Hout, Wout,
+  printf("%s %s, N%d C%d K%d %dx%d -> %dx%d, %d rounds of %d launches\n", lanes ? "conv_fwd_t" : "conv_fwd", opts, N, C, K, H, W, Hout, Wout,
          rounds, launches);
   for (int i = 0; i < 2; ++i) {
     qsort(t[i], (size_t)rounds, sizeof(double), cmp_double);
-    printf("%s %s: min %.3f ms (%.0f GFLOP/s), median %.3f ms\n", i ? "new" : "old", argv[1 + i], t[i][0],
-           flops / t[i][0] / 1e6, t[i][rounds / 2]);
+    printf("%s %s: min %.3f ms (%.0f GFLOP/s), median %.3f ms, first launch %.2f s\n", i ? "new" : "old",
+           argv[1 + i], t[i][0], flops / t[i][0] / 1e6, t[i][rounds / 2], first[i]);
   }
   printf("outputs that differ: %zu of %zu\n", differ, no);
   return differ ? 3 : 0;

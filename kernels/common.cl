@@ -59,6 +59,33 @@ CLG_INLINE void store16_lanes(const real16 v, __global real* p, const int lo, co
 #endif
 }
 
+// The part of a broadcast that work-item flat_global_id() covers
+// (graph/ops/launch.h, launch_broadcast_rows): elements [x0, x1) of output
+// row `row`, and the operands' offsets at the row's start, from the row's
+// index over `rank` outer axes. False past the last row.
+CLG_INLINE bool broadcast_row(const int rows, const int inner, const int chunk, const int rank, const int8 dims,
+                              const int8 sa, const int8 sb, int* row, int* x0, int* x1, int* oa, int* ob) {
+  const int u = flat_global_id(), per_row = (inner + chunk - 1) / chunk;
+  const int r = u / per_row;
+  if (r >= rows) return false;
+  *row = r;
+  *x0 = (u - r * per_row) * chunk;
+  *x1 = min(inner, *x0 + chunk);
+  const int d[8] = {dims.s0, dims.s1, dims.s2, dims.s3, dims.s4, dims.s5, dims.s6, dims.s7};
+  const int ea[8] = {sa.s0, sa.s1, sa.s2, sa.s3, sa.s4, sa.s5, sa.s6, sa.s7};
+  const int eb[8] = {sb.s0, sb.s1, sb.s2, sb.s3, sb.s4, sb.s5, sb.s6, sb.s7};
+  int i = r, a = 0, b = 0;
+  for (int k = rank - 1; k >= 0; --k) {
+    const int c = i % d[k];
+    i /= d[k];
+    a += c * ea[k];
+    b += c * eb[k];
+  }
+  *oa = a;
+  *ob = b;
+  return true;
+}
+
 // A kernel that exists in build variants (-D constants) is named through
 // this: a bundle of variants in one program (runtime/runtime.h) redefines it
 // to give each copy of the kernel its own name.

@@ -38,46 +38,49 @@ DEFINE_UNARY(softplus, x > (real)20 ? x : log1p(exp(x)))
 DEFINE_UNARY(copy, x)
 DEFINE_UNARY(detach, x)
 
-// Decomposes a flat output index over up to 8 dimensions and returns the
-// offsets into two broadcast operands (stride 0 along stretched axes).
-CLG_INLINE void broadcast_offsets(int i, const int rank, const int8 dims, const int8 sa, const int8 sb, int* oa,
-                                  int* ob) {
-  const int d[8] = {dims.s0, dims.s1, dims.s2, dims.s3, dims.s4, dims.s5, dims.s6, dims.s7};
-  const int ea[8] = {sa.s0, sa.s1, sa.s2, sa.s3, sa.s4, sa.s5, sa.s6, sa.s7};
-  const int eb[8] = {sb.s0, sb.s1, sb.s2, sb.s3, sb.s4, sb.s5, sb.s6, sb.s7};
-  int a = 0, b = 0;
-  for (int k = rank - 1; k >= 0; --k) {
-    const int c = i % d[k];
-    i /= d[k];
-    a += c * ea[k];
-    b += c * eb[k];
+#define DEFINE_BINARY(name, expr)                                                                       \
+  __kernel void binary_##name(const int n, __global const real* restrict A_,                            \
+                              __global const real* restrict B_, __global real* restrict Y_,             \
+                              const real p0, const real p1) {                                           \
+    const int i = flat_global_id();                                                                     \
+    if (i < n) {                                                                                        \
+      const real a = A_[i], b = B_[i];                                                                  \
+      Y_[i] = (expr);                                                                                   \
+    }                                                                                                   \
+  }                                                                                                     \
+  __kernel void bcast_##name(const int rows, const int inner, const int chunk, const int rank,          \
+                             const int8 dims, const int8 sa, const int8 sb, const int ia, const int ib, \
+                             __global const real* restrict A_, __global const real* restrict B_,        \
+                             __global real* restrict Y_, const real p0, const real p1) {                \
+    int row, x0, x1, oa, ob;                                                                            \
+    if (!broadcast_row(rows, inner, chunk, rank, dims, sa, sb, &row, &x0, &x1, &oa, &ob)) return;       \
+    __global const real* restrict pa = A_ + oa;                                                         \
+    __global const real* restrict pb = B_ + ob;                                                         \
+    __global real* restrict y = Y_ + (size_t)row * inner;                                               \
+    /* One loop per stride pattern along the row, each one LLVM vectorises. */                          \
+    if (ia && ib) {                                                                                     \
+      for (int x = x0; x < x1; ++x) {                                                                   \
+        const real a = pa[x], b = pb[x];                                                                \
+        y[x] = (expr);                                                                                  \
+      }                                                                                                 \
+    } else if (ia) {                                                                                    \
+      const real b = pb[0];                                                                             \
+      for (int x = x0; x < x1; ++x) {                                                                   \
+        const real a = pa[x];                                                                           \
+        y[x] = (expr);                                                                                  \
+      }                                                                                                 \
+    } else if (ib) {                                                                                    \
+      const real a = pa[0];                                                                             \
+      for (int x = x0; x < x1; ++x) {                                                                   \
+        const real b = pb[x];                                                                           \
+        y[x] = (expr);                                                                                  \
+      }                                                                                                 \
+    } else {                                                                                            \
+      const real a = pa[0], b = pb[0];                                                                  \
+      for (int x = x0; x < x1; ++x) y[x] = (expr);                                                      \
+    }                                                                                                   \
   }
-  *oa = a;
-  *ob = b;
-}
 
-#define DEFINE_BINARY(name, expr)                                                                  \
-  __kernel void binary_##name(const int n, __global const real* restrict A_,                      \
-                              __global const real* restrict B_, __global real* restrict Y_,       \
-                              const real p0, const real p1) {                                     \
-    const int i = flat_global_id();                                                                \
-    if (i < n) {                                                                                   \
-      const real a = A_[i], b = B_[i];                                                             \
-      Y_[i] = (expr);                                                                              \
-    }                                                                                              \
-  }                                                                                                \
-  __kernel void bcast_##name(const int n, const int rank, const int8 dims, const int8 sa,          \
-                             const int8 sb, __global const real* restrict A_,                      \
-                             __global const real* restrict B_, __global real* restrict Y_,         \
-                             const real p0, const real p1) {                                       \
-    const int i = flat_global_id();                                                                \
-    if (i < n) {                                                                                   \
-      int oa, ob;                                                                                  \
-      broadcast_offsets(i, rank, dims, sa, sb, &oa, &ob);                                          \
-      const real a = A_[oa], b = B_[ob];                                                           \
-      Y_[i] = (expr);                                                                              \
-    }                                                                                              \
-  }
 // Binary: a and b are the operands (for the *_grad ops, a is the forward
 // input or output and b the incoming gradient).
 DEFINE_BINARY(add, a + b)

@@ -69,9 +69,19 @@ DEFINE_REDUCE(sum, SUM_INIT, SUM_COMBINE)
 DEFINE_REDUCE(max, MAX_INIT, MAX_COMBINE)
 DEFINE_REDUCE(min, MIN_INIT, MIN_COMBINE)
 
-// Y (shape dims) reads X broadcast along axes whose stride is 0.
-__kernel void broadcast(const int n, const int rank, const int8 dims, const int8 xstr, __global const real* restrict X,
-                        __global real* restrict Y) {
-  const int i = flat_global_id();
-  if (i < n) Y[i] = X[offset_of(i, rank, dims, xstr)];
+// Y reads X broadcast along axes whose stride is 0, by rows
+// (launch_broadcast_rows; the second operand's strides are unused).
+__kernel void broadcast(const int rows, const int inner, const int chunk, const int rank, const int8 dims,
+                        const int8 xstr, const int8 unused, const int ix, const int unused_inner,
+                        __global const real* restrict X, __global real* restrict Y) {
+  int row, x0, x1, ox, unused_offset;
+  if (!broadcast_row(rows, inner, chunk, rank, dims, xstr, unused, &row, &x0, &x1, &ox, &unused_offset)) return;
+  __global const real* restrict px = X + ox;
+  __global real* restrict y = Y + (size_t)row * inner;
+  if (ix) {
+    for (int x = x0; x < x1; ++x) y[x] = px[x];
+  } else {
+    const real v = px[0];
+    for (int x = x0; x < x1; ++x) y[x] = v;
+  }
 }

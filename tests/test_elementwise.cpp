@@ -3,6 +3,7 @@
 #include <cmath>
 #include <functional>
 
+#include "graph/ops/launch.h"
 #include "op_test_util.h"
 
 namespace clg::test {
@@ -121,9 +122,23 @@ const std::vector<std::pair<Shape, Shape>> kBroadcastPairs = {
     {{2, 1, 33}, {2, 17, 1}},
 };
 
+// Rows longer than a work-item's 4096-element chunk (launch_broadcast_rows)
+// and not a multiple of it, a broadcast first operand, and an output of one
+// element.
+const std::vector<std::pair<Shape, Shape>> kBroadcastRowPairs = {
+    {{2, 3, 67, 71}, {2, 1, 67, 71}},  // per-pixel operand: rows of 4757
+    {{5, 1, 1}, {3, 5, 7, 9}},         // the first operand broadcast
+    {{2, 3, 9000}, {3, 1}},            // three chunks a row, the last partial
+    {{1, 1}, {1}},
+};
+
 TEST(Elementwise, BinaryBroadcastMatchesReference) {
+  std::vector<std::pair<Shape, Shape>> pairs = kBroadcastPairs;
+  pairs.insert(pairs.end(), kBroadcastRowPairs.begin(), kBroadcastRowPairs.end());
+  for (bool per_element : {false, true})
   for (const auto& c : binary_cases()) {
-    for (const auto& [sa, sb] : kBroadcastPairs) {
+    set_pixel_tiles(per_element);
+    for (const auto& [sa, sb] : pairs) {
       auto a = random_values(numel(sa), -2, 2, 3);
       auto b = random_values(numel(sb), 0.5, 2, 4);  // positive: division is safe
       for (auto& v : a) v = static_cast<float>(v);
@@ -133,9 +148,11 @@ TEST(Elementwise, BinaryBroadcastMatchesReference) {
                       {a, b}, &so);
       EXPECT_EQ(so, broadcast_shapes(sa, sb, "test"));
       auto ref = broadcast_ref(c.ref, a, sa, b, sb, so);
-      EXPECT_LE(max_rel_error(y, ref), 1e-6) << c.name << " " << shape_str(sa) << " with " << shape_str(sb);
+      EXPECT_LE(max_rel_error(y, ref), 1e-6) << c.name << " " << shape_str(sa) << " with " << shape_str(sb)
+                                              << (per_element ? ", an element per work-item" : "");
     }
   }
+  set_pixel_tiles(false);
 }
 
 TEST(Elementwise, BinaryGradientsWithBroadcasting) {

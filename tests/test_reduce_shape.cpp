@@ -4,6 +4,7 @@
 #include <cmath>
 #include <numeric>
 
+#include "graph/ops/launch.h"
 #include "op_test_util.h"
 
 namespace clg::test {
@@ -133,6 +134,23 @@ TEST(Reduce, SumToAndBroadcastTo) {
   for (size_t i = 0; i < 15; ++i) EXPECT_NEAR(z[i], 8 * x[i], 1e-5);
   expect_gradients_match([](Graph&, const std::vector<Tensor>& in) { return broadcast_to(in[0], {2, 3, 4, 5}); },
                          {{s}});
+  // Rows of 4133 (two chunks of launch_broadcast_rows), the source read along
+  // them, and the same with an element per work-item (other devices).
+  for (bool per_element : {false, true}) {
+    set_pixel_tiles(per_element);
+    auto v = random_values(3 * 4133, -1, 1, 3);
+    auto w = run_op(DType::F32, [](Graph&, const std::vector<Tensor>& in) { return broadcast_to(in[0], {2, 3, 2, 4133}); },
+                    {{3, 1, 4133}}, {v});
+    ASSERT_EQ(w.size(), 2u * 3 * 2 * 4133);
+    size_t wrong = 0;
+    for (size_t a = 0; a < 2; ++a)
+      for (size_t b = 0; b < 3; ++b)
+        for (size_t c = 0; c < 2; ++c)
+          for (size_t d = 0; d < 4133; ++d)
+            wrong += static_cast<float>(w[((a * 3 + b) * 2 + c) * 4133 + d]) != static_cast<float>(v[b * 4133 + d]);
+    EXPECT_EQ(wrong, 0u) << (per_element ? "an element per work-item" : "rows");
+  }
+  set_pixel_tiles(false);
   Graph g;
   EXPECT_THROW(sum_to(g.input("a", {2, 3}), {4}), GraphError);
   EXPECT_THROW(sum(g.input("b", {2, 3}), {2}), GraphError);

@@ -89,38 +89,20 @@ class BinaryOp : public OpDef {
   void emit(EmitContext& c) const override {
     DType t = c.in(0).dtype;
     const Shape& out = c.out().shape;
-    int64_t n = numel(out);
-    bool same = c.in(0).shape == out && c.in(1).shape == out;
-    std::vector<KernelArg> args = {KernelArg::i32(n)};
-    cl_kernel k = nullptr;
-    if (same) {
-      k = c.kernel("elementwise", std::string("binary_") + name_, c.dtype_options(t));
-    } else {
-      k = c.kernel("elementwise", std::string("bcast_") + name_, c.dtype_options(t));
-      cl_int dims[8] = {1, 1, 1, 1, 1, 1, 1, 1}, sa[8] = {0}, sb[8] = {0};
-      int r = static_cast<int>(out.size());
-      auto strides = [&](const Shape& s, cl_int* st) {
-        int64_t acc = 1;
-        for (int i = r - 1; i >= 0; --i) {
-          int j = i - (r - static_cast<int>(s.size()));
-          int64_t d = j >= 0 ? s[static_cast<size_t>(j)] : 1;
-          st[i] = d == 1 ? 0 : static_cast<cl_int>(acc);
-          acc *= d;
-        }
-      };
-      for (int i = 0; i < r; ++i) dims[i] = static_cast<cl_int>(out[static_cast<size_t>(i)]);
-      strides(c.in(0).shape, sa);
-      strides(c.in(1).shape, sb);
-      args.push_back(KernelArg::i32(r));
-      args.push_back(KernelArg::of(dims));
-      args.push_back(KernelArg::of(sa));
-      args.push_back(KernelArg::of(sb));
+    std::vector<KernelArg> operands = {KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)),
+                                       KernelArg::buffer(c.out_buf())};
+    for (auto& p : params(c, t)) operands.push_back(p);
+    if (c.in(0).shape == out && c.in(1).shape == out) {
+      int64_t n = numel(out);
+      cl_kernel k = c.kernel("elementwise", std::string("binary_") + name_, c.dtype_options(t));
+      std::vector<KernelArg> args = {KernelArg::i32(n)};
+      for (auto& a : operands) args.push_back(std::move(a));
+      launch_flat(c, k, static_cast<size_t>(n), 1, group_for(c, k), std::move(args));
+      return;
     }
-    args.push_back(KernelArg::buffer(c.in_buf(0)));
-    args.push_back(KernelArg::buffer(c.in_buf(1)));
-    args.push_back(KernelArg::buffer(c.out_buf()));
-    for (auto& p : params(c, t)) args.push_back(p);
-    launch_flat(c, k, static_cast<size_t>(n), 1, group_for(c, k), std::move(args));
+    cl_kernel k = c.kernel("elementwise", std::string("bcast_") + name_, c.dtype_options(t));
+    launch_broadcast_rows(c, k, broadcast_rows(out, c.in(0).shape, c.in(1).shape), std::move(operands),
+                          group_for(c, k));
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     if (!grad_) return OpDef::gradient(c);

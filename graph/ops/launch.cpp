@@ -70,6 +70,71 @@ void launch_tiles(EmitContext& c, cl_kernel k, size_t cols, size_t rows, size_t 
   c.launch(k, {cols, rows, planes}, plane_group(c, k, cols, rows), std::move(args), flops, bytes);
 }
 
+BroadcastRows broadcast_rows(const Shape& out, const Shape& a, const Shape& b) {
+  struct Axis {
+    int64_t d, sa, sb;
+  };
+  const int r = static_cast<int>(out.size());
+  auto natural = [&](const Shape& s, std::vector<int64_t>& st) {
+    st.assign(static_cast<size_t>(r), 0);
+    int64_t acc = 1;
+    for (int i = r - 1; i >= 0; --i) {
+      int j = i - (r - static_cast<int>(s.size()));
+      int64_t d = j >= 0 ? s[static_cast<size_t>(j)] : 1;
+      st[static_cast<size_t>(i)] = d == 1 ? 0 : acc;
+      acc *= d;
+    }
+  };
+  std::vector<int64_t> sta, stb;
+  natural(a, sta);
+  natural(b, stb);
+  // Axes of extent 1 dropped; an axis merged into the next inner one where
+  // both operands step through the two as through one.
+  std::vector<Axis> axes;
+  for (int i = r - 1; i >= 0; --i) {
+    auto u = static_cast<size_t>(i);
+    if (out[u] == 1) continue;
+    if (!axes.empty()) {
+      Axis& in = axes.back();
+      if (sta[u] == in.sa * in.d && stb[u] == in.sb * in.d) {
+        in.d *= out[u];
+        continue;
+      }
+    }
+    axes.push_back({out[u], sta[u], stb[u]});
+  }
+  BroadcastRows br;
+  if (axes.empty()) return br;
+  br.inner = axes.front().d;
+  br.inner_a = static_cast<int>(axes.front().sa);
+  br.inner_b = static_cast<int>(axes.front().sb);
+  br.rank = static_cast<int>(axes.size()) - 1;
+  for (int k = 0; k < br.rank; ++k) {
+    const Axis& x = axes[static_cast<size_t>(br.rank - k)];
+    br.dims[k] = static_cast<int>(x.d);
+    br.sa[k] = static_cast<int>(x.sa);
+    br.sb[k] = static_cast<int>(x.sb);
+    br.rows *= x.d;
+  }
+  return br;
+}
+
+void launch_broadcast_rows(EmitContext& c, cl_kernel k, const BroadcastRows& b, std::vector<KernelArg> args,
+                           size_t gpu_local, double flops, double bytes) {
+  // 4096 elements a work-item: PoCL's cost per work-group (a few
+  // microseconds) is then under a tenth of the row's copy.
+  bool cpu = c.runtime().device().is_cpu && !g_pixel_tiles.load();
+  int64_t chunk = cpu ? std::min<int64_t>(b.inner, 4096) : 1;
+  int64_t units = b.rows * ((b.inner + chunk - 1) / chunk);
+  cl_int dims[8], sa[8], sb[8];
+  for (int i = 0; i < 8; ++i) dims[i] = b.dims[i], sa[i] = b.sa[i], sb[i] = b.sb[i];
+  std::vector<KernelArg> all = {KernelArg::i32(b.rows),  KernelArg::i32(b.inner), KernelArg::i32(chunk),
+                                KernelArg::i32(b.rank),  KernelArg::of(dims),      KernelArg::of(sa),
+                                KernelArg::of(sb),       KernelArg::i32(b.inner_a), KernelArg::i32(b.inner_b)};
+  for (auto& a : args) all.push_back(std::move(a));
+  launch_flat(c, k, static_cast<size_t>(units), 1, cpu ? 1 : gpu_local, std::move(all), flops, bytes);
+}
+
 void launch_flat(EmitContext& c, cl_kernel k, size_t n, size_t outer, size_t local, std::vector<KernelArg> args,
                  double flops, double bytes) {
   local = std::max<size_t>(1, local);

@@ -36,8 +36,31 @@ void launch_flat(EmitContext& c, cl_kernel k, size_t n, size_t outer, size_t loc
 void launch_tiles(EmitContext& c, cl_kernel k, size_t cols, size_t rows, size_t planes, size_t cpu_rows,
                   std::vector<KernelArg> args, double flops = -1, double bytes = -1);
 
-// Tests run launch_tiles' per-pixel launch (other devices') on a CPU too.
+// Tests run launch_tiles' per-pixel launch and launch_broadcast_rows'
+// element per work-item (other devices') on a CPU too.
 void set_pixel_tiles(bool per_pixel);
+
+// A broadcast of one or two operands to the shape `out` (NumPy rules), as
+// rows: the output is `rows` runs of `inner` contiguous elements, along which
+// each operand's stride is 0 or 1 (inner_a, inner_b), and a row's operand
+// offsets come from `rank` outer axes (dims, strides; outermost first).
+// Adjacent axes that both operands read alike are merged, so that a
+// per-channel or per-pixel operand needs one decomposition per row, not per
+// element (kernels/common.cl, broadcast_row_offsets).
+struct BroadcastRows {
+  int rank = 0;
+  int dims[8] = {1, 1, 1, 1, 1, 1, 1, 1}, sa[8] = {0}, sb[8] = {0};
+  int64_t rows = 1, inner = 1;
+  int inner_a = 0, inner_b = 0;
+};
+BroadcastRows broadcast_rows(const Shape& out, const Shape& a, const Shape& b);
+
+// Launches `k`, whose first arguments are a BroadcastRows' (rows, inner,
+// chunk, rank, dims, sa, sb, inner_a, inner_b), then `args`. A work-item
+// covers `chunk` elements of a row: long runs on CPUs (loops LLVM
+// vectorises), one element elsewhere, in work-groups of `gpu_local`.
+void launch_broadcast_rows(EmitContext& c, cl_kernel k, const BroadcastRows& b, std::vector<KernelArg> args,
+                           size_t gpu_local, double flops = -1, double bytes = -1);
 
 // Build options of kernels that store part of a vector (store16_lanes,
 // kernels/common.cl: one masked store where the device compiles with

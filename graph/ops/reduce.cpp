@@ -167,23 +167,10 @@ class BroadcastOp : public OpDef {
   }
   void emit(EmitContext& c) const override {
     const Shape& out = c.out().shape;
-    const Shape& in = c.in(0).shape;
-    int r = static_cast<int>(out.size());
-    cl_int dims[8] = {1, 1, 1, 1, 1, 1, 1, 1}, xs[8] = {0};
-    int64_t acc = 1;
-    for (int i = r - 1; i >= 0; --i) {
-      int j = i - (r - static_cast<int>(in.size()));
-      int64_t d = j >= 0 ? in[static_cast<size_t>(j)] : 1;
-      xs[i] = d == 1 ? 0 : static_cast<cl_int>(acc);
-      acc *= d;
-      dims[i] = static_cast<cl_int>(out[static_cast<size_t>(i)]);
-    }
-    DType t = c.in(0).dtype;
-    cl_kernel k = c.kernel("reduce", "broadcast", c.dtype_options(t));
-    int64_t n = numel(out);
-    launch_flat(c, k, static_cast<size_t>(n), 1, std::min<size_t>(256, c.max_work_group(k)),
-                {KernelArg::i32(n), KernelArg::i32(r), KernelArg::of(dims), KernelArg::of(xs),
-                 KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.out_buf())});
+    cl_kernel k = c.kernel("reduce", "broadcast", c.dtype_options(c.in(0).dtype));
+    launch_broadcast_rows(c, k, broadcast_rows(out, c.in(0).shape, {}),
+                          {KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.out_buf())},
+                          std::min<size_t>(256, c.max_work_group(k)));
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     return {sum_to(c.grad_output(), c.input(0).shape())};
