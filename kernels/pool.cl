@@ -29,19 +29,12 @@ CLG_INLINE int covering_window(const int ih, const int iw, const int th, const i
   return *ok ? oh * OW + ow : 0;
 }
 
-// Padding never wins: only in-range pixels are scanned. Ties keep the first
-// maximum in scan order and NaN propagates, as PyTorch's CPU kernel. The
-// argmax is stored as the flat index within the input plane (exact in float
-// for planes below 2^24 pixels, which the op checks).
-__kernel void max_pool2d_forward(const int H, const int W, const int OH, const int OW, const int k_arg, const int s_arg,
-                                 const int p_arg, __global const real* restrict x, __global real* restrict y,
-                                 __global real* restrict arg) {
-  const int ow = get_global_id(0), oh = get_global_id(1), plane = get_global_id(2);
-  if (ow >= OW || oh >= OH) return;
-  const int h0 = oh * POOL_S - POOL_P, w0 = ow * POOL_S - POOL_P;
-  __global const real* xp = x + (size_t)plane * H * W;
+// The maximum of the window at (h0, w0) and its flat index, taps checked
+// one by one (the windows that reach past a row's ends).
+CLG_INLINE real max_window_checked(__global const real* xp, const int h0, const int w0, const int H, const int W,
+                                   int* bi) {
   real best = -INFINITY;
-  int bi = max(h0, 0) * W + max(w0, 0);
+  *bi = max(h0, 0) * W + max(w0, 0);
 #pragma unroll
   for (int dh = 0; dh < POOL_K; ++dh)
 #pragma unroll
@@ -51,12 +44,68 @@ __kernel void max_pool2d_forward(const int H, const int W, const int OH, const i
       const real v = xp[idx];
       if (ok && (v > best || isnan(v))) {
         best = v;
-        bi = idx;
+        *bi = idx;
       }
     }
-  const size_t oo = (size_t)plane * OH * OW + oh * OW + ow;
-  y[oo] = best;
-  arg[oo] = (real)bi;
+  return best;
+}
+
+// Padding never wins: only in-range pixels are scanned. Ties keep the first
+// maximum in scan order and NaN propagates, as PyTorch's CPU kernel. The
+// argmax is stored as the flat index within the input plane (exact in float
+// for planes below 2^24 pixels, which the op checks). A work-item covers cw
+// x ch outputs of a plane (launch_tiles). The columns whose windows lie
+// within the row read without checks (a work-item per output, reading
+// through checked addresses, had PoCL gather every tap: 2 GB/s); rows past
+// the plane's edges read the edge row again, which cannot change the
+// result: an equal value does not replace the maximum, and a NaN met again
+// leaves the same index.
+__kernel void max_pool2d_forward(const int H, const int W, const int OH, const int OW, const int k_arg, const int s_arg,
+                                 const int p_arg, __global const real* restrict x, __global real* restrict y,
+                                 __global real* restrict arg, const int cw, const int ch) {
+  const int ow0 = get_global_id(0) * cw, oh0 = get_global_id(1) * ch, plane = get_global_id(2);
+  const int ow1 = min(ow0 + cw, OW), oh1 = min(oh0 + ch, OH);
+  // Inner columns: w0 = ow*S - P >= 0 and w0 + K <= W.
+  const int inner_lo = clamp((POOL_P + POOL_S - 1) / POOL_S, ow0, ow1);
+  const int inner_hi = clamp(W + POOL_P - POOL_K >= 0 ? (W + POOL_P - POOL_K) / POOL_S + 1 : 0, inner_lo, ow1);
+  __global const real* xp = x + (size_t)plane * H * W;
+  for (int oh = oh0; oh < oh1; ++oh) {
+    const int h0 = oh * POOL_S - POOL_P;
+    int rows[POOL_K];
+#pragma unroll
+    for (int dh = 0; dh < POOL_K; ++dh) rows[dh] = clamp(h0 + dh, 0, H - 1) * W;
+    const size_t o = (size_t)plane * OH * OW + (size_t)oh * OW;
+    __global real* restrict yo = y + o;
+    __global real* restrict ao = arg + o;
+    for (int ow = ow0; ow < inner_lo; ++ow) {
+      int bi;
+      yo[ow] = max_window_checked(xp, h0, ow * POOL_S - POOL_P, H, W, &bi);
+      ao[ow] = (real)bi;
+    }
+    for (int ow = inner_lo; ow < inner_hi; ++ow) {
+      const int w0 = ow * POOL_S - POOL_P;
+      real best = -INFINITY;
+      int bi = rows[0] + w0;
+#pragma unroll
+      for (int dh = 0; dh < POOL_K; ++dh)
+#pragma unroll
+        for (int dw = 0; dw < POOL_K; ++dw) {
+          const int idx = rows[dh] + w0 + dw;
+          const real v = xp[idx];
+          if (v > best || isnan(v)) {
+            best = v;
+            bi = idx;
+          }
+        }
+      yo[ow] = best;
+      ao[ow] = (real)bi;
+    }
+    for (int ow = inner_hi; ow < ow1; ++ow) {
+      int bi;
+      yo[ow] = max_window_checked(xp, h0, ow * POOL_S - POOL_P, H, W, &bi);
+      ao[ow] = (real)bi;
+    }
+  }
 }
 
 // A scatter of each output's gradient to its argmax, one work-item per

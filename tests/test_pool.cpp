@@ -3,6 +3,7 @@
 // differences in double and float-versus-double agreement.
 #include <cmath>
 
+#include "graph/ops/launch.h"
 #include "graph/ops/pool.h"
 #include "op_test_util.h"
 
@@ -50,11 +51,16 @@ const std::vector<std::pair<Shape, Win>> kCases = {
     {{1, 3, 9, 10}, {3, 1, 1}},
     {{3, 2, 11, 8}, {5, 3, 2}},
     {{2, 3, 10, 13}, {3, 1, 0}},  // the SSIM pool
+    {{2, 3, 5, 1}, {3, 2, 1}},    // one column: every window reaches past the row
+    {{1, 2, 9, 2}, {3, 2, 1}},
 };
 
 TEST(MaxPool, MatchesReference) {
+  for (bool per_pixel : {false, true})
   for (const auto& [s, w] : kCases) {
-    SCOPED_TRACE(shape_str(s) + " k" + std::to_string(w.k) + " s" + std::to_string(w.s) + " p" + std::to_string(w.p));
+    SCOPED_TRACE(shape_str(s) + " k" + std::to_string(w.k) + " s" + std::to_string(w.s) + " p" + std::to_string(w.p) +
+                 (per_pixel ? ", a pixel per work-item" : ""));
+    set_pixel_tiles(per_pixel);
     auto x = random_values(numel(s), -1, 1, 1);
     for (auto& v : x) v = static_cast<float>(v);
     Shape os;
@@ -64,6 +70,7 @@ TEST(MaxPool, MatchesReference) {
     ASSERT_EQ(static_cast<size_t>(numel(os)), ref.size());
     EXPECT_EQ(y, ref);
   }
+  set_pixel_tiles(false);
 }
 
 // Zero padding must not win against negative inputs.
@@ -77,8 +84,10 @@ TEST(MaxPool, PaddingNeverWins) {
 // With many ties, the whole gradient lands on the first maximum in scan
 // order, as PyTorch's CPU kernel does.
 TEST(MaxPool, TiesRouteGradientToFirstMaximum) {
+  for (bool per_pixel : {false, true})
   for (const auto& [s, w] : kCases) {
-    SCOPED_TRACE(shape_str(s) + " k" + std::to_string(w.k));
+    SCOPED_TRACE(shape_str(s) + " k" + std::to_string(w.k) + (per_pixel ? ", a pixel per work-item" : ""));
+    set_pixel_tiles(per_pixel);
     auto x = random_values(numel(s), 0, 3, 3);
     for (auto& v : x) v = std::floor(v);  // values 0, 1, 2: ties everywhere
     std::vector<int64_t> argmax;
@@ -98,6 +107,7 @@ TEST(MaxPool, TiesRouteGradientToFirstMaximum) {
     exe.run();
     EXPECT_LE(max_rel_error(exe.read(dx), ref_dx), 1e-6);
   }
+  set_pixel_tiles(false);
 }
 
 TEST(MaxPool, Gradients) {

@@ -61,6 +61,10 @@ std::string window_options(EmitContext& c, DType t) {
          " -DPOOL_P=" + std::to_string(w.p);
 }
 
+// Output rows a work-item of the max pool's forward covers on a CPU
+// (launch_tiles).
+constexpr size_t kMaxPoolRowsPerItem = 4;
+
 class MaxPoolOp : public OpDef {
  public:
   const char* name() const override { return "max_pool2d"; }
@@ -75,7 +79,8 @@ class MaxPoolOp : public OpDef {
     cl_kernel k = c.kernel("pool", "max_pool2d_forward", window_options(c, c.in(0).dtype));
     auto args = geometry(in, out, window_of(c.attrs()));
     for (cl_mem m : {c.in_buf(0), c.out_buf(0), c.out_buf(1)}) args.push_back(KernelArg::buffer(m));
-    launch_planes(c, k, out, std::move(args));
+    launch_tiles(c, k, static_cast<size_t>(out[3]), static_cast<size_t>(out[2]), static_cast<size_t>(out[0] * out[1]),
+                 kMaxPoolRowsPerItem, std::move(args));
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     return {c.graph().apply1("max_pool2d_backward", {c.grad_output(0), c.output(1)},
