@@ -98,29 +98,44 @@ CLG_INLINE int2 reader_range(const int i, const real scale, const int n_out) {
   return (int2)(max((int)floor(lo) - 1, 0), min((int)ceil(hi) + 1, n_out - 1));
 }
 
-// Launched by launch_tiles over the input pixels (cw x ch per work-item):
-// the per-pixel loops over the outputs that read a pixel have no fixed trip
-// count, so nothing vectorises across pixels either way.
-__kernel void bilinear_backward(const int H, const int W, const int OH, const int OW, const real sh, const real sw,
-                                __global const real* restrict g, __global real* restrict dx, const int cw,
-                                const int ch) {
-  const int w0 = get_global_id(0) * cw, h0 = get_global_id(1) * ch, plane = get_global_id(2);
-  const int w1 = min(w0 + cw, W), h1 = min(h0 + ch, H);
-  __global const real* gp = g + (size_t)plane * OH * OW;
-  for (int ih = h0; ih < h1; ++ih) {
-    const int2 rh = reader_range(ih, sh, OH);
-    for (int iw = w0; iw < w1; ++iw) {
-      const int2 rw = reader_range(iw, sw, OW);
-      real acc = (real)0;
-      for (int oh = rh.x; oh <= rh.y; ++oh) {
-        const real wy = tap_weight(taps_of(oh, sh, H), ih);
-        if (wy == (real)0) continue;
-        real row = (real)0;
-        for (int ow = rw.x; ow <= rw.y; ++ow) row += tap_weight(taps_of(ow, sw, W), iw) * gp[oh * OW + ow];
-        acc += wy * row;
-      }
-      dx[((size_t)plane * H + ih) * W + iw] = acc;
-    }
+// The backward pass is separable, rows then columns; a work-item per row of
+// its output, looping over the row (on a CPU, work-groups of one). (One
+// work-item per input pixel, summing over the 2D range of outputs that
+// might read it, recomputed the column taps for every output row: 0.2 GB/s.)
+// Pass 1: t[plane][oh][iw] = sum over ow of the weight output column ow
+// gives iw times g[plane][oh][ow], scattered in increasing ow within the
+// work-item's own row.
+__kernel void bilinear_backward_rows(const int W, const int OW, const real sw, const int rows,
+                                     __global const real* restrict g, __global real* restrict t) {
+  const int r = flat_global_id();
+  if (r >= rows) return;
+  __global const real* restrict gr = g + (size_t)r * OW;
+  __global real* restrict tr = t + (size_t)r * W;
+  for (int iw = 0; iw < W; ++iw) tr[iw] = (real)0;
+  for (int ow = 0; ow < OW; ++ow) {
+    const taps tw = taps_of(ow, sw, W);
+    const real v = gr[ow];
+    tr[tw.i0] += ((real)1 - tw.l) * v;
+    tr[tw.i1] += tw.l * v;
+  }
+}
+
+// Pass 2: dx[plane][ih][:] = sum over the output rows oh that read input row
+// ih, in increasing oh, of their weight times t[plane][oh][:] (a loop over
+// the row that LLVM vectorises).
+__kernel void bilinear_backward_cols(const int H, const int W, const int OH, const real sh, const int rows,
+                                     __global const real* restrict t, __global real* restrict dx) {
+  const int r = flat_global_id();
+  if (r >= rows) return;
+  const int plane = r / H, ih = r - plane * H;
+  __global real* restrict dr = dx + (size_t)r * W;
+  for (int iw = 0; iw < W; ++iw) dr[iw] = (real)0;
+  const int2 rh = reader_range(ih, sh, OH);
+  for (int oh = rh.x; oh <= rh.y; ++oh) {
+    const real wy = tap_weight(taps_of(oh, sh, H), ih);
+    if (wy == (real)0) continue;
+    __global const real* restrict tr = t + ((size_t)plane * OH + oh) * W;
+    for (int iw = 0; iw < W; ++iw) dr[iw] += wy * tr[iw];
   }
 }
 

@@ -129,9 +129,9 @@ TEST(ResizeBilinear, MatchesReference) {
   }
 }
 
-// The gather-form input gradient equals R^T g at every element, not only at
-// the sampled finite-difference points, with a row per work-item (CPUs) and
-// a pixel per work-item (other devices).
+// The separable input gradient (rows, then columns) equals R^T g at every
+// element, not only at the sampled finite-difference points, in work-groups
+// of one (CPUs) and of 64 work-items (other devices).
 TEST(ResizeBilinear, BackwardIsTheAdjoint) {
   if (!device_has_fp64()) GTEST_SKIP() << "device has no fp64 support";
   for (bool per_pixel : {false, true})

@@ -52,13 +52,15 @@ void set_masked_stores(bool on) { g_masked_stores.store(on); }
 
 void set_pixel_tiles(bool per_pixel) { g_pixel_tiles.store(per_pixel); }
 
+bool loops_per_item(EmitContext& c) { return c.runtime().device().is_cpu && !g_pixel_tiles.load(); }
+
 size_t flat_launch_width() { return g_flat_width.load(); }
 
 void set_flat_launch_width(size_t width) { g_flat_width.store(std::max<size_t>(1, width)); }
 
 void launch_tiles(EmitContext& c, cl_kernel k, size_t cols, size_t rows, size_t planes, size_t cpu_rows,
                   std::vector<KernelArg> args, double flops, double bytes) {
-  if (c.runtime().device().is_cpu && !g_pixel_tiles.load()) {
+  if (loops_per_item(c)) {
     size_t ch = std::max<size_t>(1, std::min(cpu_rows, rows));
     args.push_back(KernelArg::i32(static_cast<int64_t>(cols)));
     args.push_back(KernelArg::i32(static_cast<int64_t>(ch)));
@@ -123,7 +125,7 @@ void launch_broadcast_rows(EmitContext& c, cl_kernel k, const BroadcastRows& b, 
                            size_t gpu_local, double flops, double bytes) {
   // 4096 elements a work-item: PoCL's cost per work-group (a few
   // microseconds) is then under a tenth of the row's copy.
-  bool cpu = c.runtime().device().is_cpu && !g_pixel_tiles.load();
+  bool cpu = loops_per_item(c);
   int64_t chunk = cpu ? std::min<int64_t>(b.inner, 4096) : 1;
   int64_t units = b.rows * ((b.inner + chunk - 1) / chunk);
   cl_int dims[8], sa[8], sb[8];

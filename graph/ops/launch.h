@@ -40,6 +40,11 @@ void launch_tiles(EmitContext& c, cl_kernel k, size_t cols, size_t rows, size_t 
 // element per work-item (other devices') on a CPU too.
 void set_pixel_tiles(bool per_pixel);
 
+// Whether work-items loop over rows or planes in work-groups of one (CPUs)
+// rather than take a pixel each in larger groups (other devices, and tests
+// after set_pixel_tiles(true)).
+bool loops_per_item(EmitContext& c);
+
 // A broadcast of one or two operands to the shape `out` (NumPy rules), as
 // rows: the output is `rows` runs of `inner` contiguous elements, along which
 // each operand's stride is 0 or 1 (inner_a, inner_b), and a row's operand

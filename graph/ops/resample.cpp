@@ -131,14 +131,20 @@ class ResizeBilinearBackwardOp : public OpDef {
   }
   void emit(EmitContext& c) const override {
     DType t = c.out().dtype;
-    cl_kernel k = c.kernel("resample", "bilinear_backward", c.dtype_options(t));
-    auto args = bilinear_args(c.out().shape, c.in(0).shape, t);
-    args.push_back(KernelArg::buffer(c.in_buf(0)));
-    args.push_back(KernelArg::buffer(c.out_buf()));
-    const Shape& s = c.out().shape;
-    // A row per work-item on CPUs (rows x planes work-items for the cores).
-    launch_tiles(c, k, static_cast<size_t>(s[3]), static_cast<size_t>(s[2]), static_cast<size_t>(s[0] * s[1]), 1,
-                 std::move(args));
+    const Shape& in = c.out().shape;
+    const Shape& g = c.in(0).shape;
+    int64_t planes = in[0] * in[1], H = in[2], W = in[3], OH = g[2], OW = g[3];
+    // Work-groups of one on CPUs: each work-item loops over a whole row.
+    size_t local = loops_per_item(c) ? 1 : 64;
+    cl_mem rows_done = c.scratch(static_cast<size_t>(planes * OH * W) * dtype_size(t));
+    cl_kernel kr = c.kernel("resample", "bilinear_backward_rows", c.dtype_options(t));
+    launch_flat(c, kr, static_cast<size_t>(planes * OH), 1, local,
+                {KernelArg::i32(W), KernelArg::i32(OW), KernelArg::real(resize_scale(W, OW), t),
+                 KernelArg::i32(planes * OH), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(rows_done)});
+    cl_kernel kc = c.kernel("resample", "bilinear_backward_cols", c.dtype_options(t));
+    launch_flat(c, kc, static_cast<size_t>(planes * H), 1, local,
+                {KernelArg::i32(H), KernelArg::i32(W), KernelArg::i32(OH), KernelArg::real(resize_scale(H, OH), t),
+                 KernelArg::i32(planes * H), KernelArg::buffer(rows_done), KernelArg::buffer(c.out_buf())});
   }
   bool differentiable() const override { return false; }
   double flops(const Graph& g, const Node& n) const override {
