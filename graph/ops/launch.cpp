@@ -123,8 +123,8 @@ BroadcastRows broadcast_rows(const Shape& out, const Shape& a, const Shape& b) {
 
 void launch_broadcast_rows(EmitContext& c, cl_kernel k, const BroadcastRows& b, std::vector<KernelArg> args,
                            size_t gpu_local, double flops, double bytes) {
-  // 4096 elements a work-item: PoCL's cost per work-group (a few
-  // microseconds) is then under a tenth of the row's copy.
+  // Up to 4096 elements a work-item (16 KiB in float): loops long enough
+  // for LLVM's vector code, and few work-groups for PoCL to deal out.
   bool cpu = loops_per_item(c);
   int64_t chunk = cpu ? std::min<int64_t>(b.inner, 4096) : 1;
   int64_t units = b.rows * ((b.inner + chunk - 1) / chunk);
