@@ -53,6 +53,7 @@ const std::vector<std::pair<Shape, Win>> kCases = {
     {{2, 3, 10, 13}, {3, 1, 0}},  // the SSIM pool
     {{2, 3, 5, 1}, {3, 2, 1}},    // one column: every window reaches past the row
     {{1, 2, 9, 2}, {3, 2, 1}},
+    {{1, 2, 9, 70}, {3, 2, 1}},   // 34 inner columns: two 16-wide blocks and a tail
 };
 
 TEST(MaxPool, MatchesReference) {
@@ -121,6 +122,8 @@ TEST(MaxPool, Gradients) {
 TEST(MaxPool, FloatMatchesDouble) {
   expect_f32_matches_f64([](Graph&, const std::vector<Tensor>& in) { return max_pool2d(in[0], 3, 2, 1); },
                          {{{2, 3, 13, 17}, -1, 1}}, 1e-7);
+  expect_f32_matches_f64([](Graph&, const std::vector<Tensor>& in) { return max_pool2d(in[0], 3, 2, 1); },
+                         {{{1, 2, 9, 70}, -1, 1}}, 1e-7);
 }
 
 TEST(AvgPool, MatchesReference) {
