@@ -111,21 +111,31 @@ __kernel void photometric_error(const int H, const int W, const int C, const rea
 // every pixel, divided by 9 (the pool), written as 5 planes of [N*C*H*W].
 // g_per_pixel: g is [N,1,H,W] shared by the C channels (photometric error),
 // else [N,C,H,W]. scale multiplies g (alpha / C for the photometric error).
+// A work-item covers cw x ch pixels of a plane (launch_tiles) and loops over
+// them: in PoCL's loop over work-items, the SLP vectorizer had already paired
+// the x and y statistics into 2-lane vectors, which kept the loop scalar
+// ("instruction return type cannot be vectorized"); LLVM's loop vectorizer
+// takes the column loop first.
 __kernel void ssim_grad_stats(const int H, const int W, const int C, const int g_per_pixel, const real scale,
                               const int planes, __global const real* restrict Xp, __global const real* restrict Yp,
-                              __global const real* restrict G, __global real* restrict coef) {
-  const int x = get_global_id(0), y = get_global_id(1), plane = get_global_id(2);
-  if (x >= W || y >= H) return;
-  const int P = H * W, p = y * W + x;
+                              __global const real* restrict G, __global real* restrict coef, const int cw,
+                              const int ch) {
+  const int x0 = get_global_id(0) * cw, y0 = get_global_id(1) * ch, plane = get_global_id(2);
+  const int x1 = min(x0 + cw, W), y1 = min(y0 + ch, H);
+  const int P = H * W, NCP = planes * P;
   const size_t pp = (size_t)plane * (H + 2) * (W + 2);
-  real s[5], d[5];
-  ssim_stats(Xp + pp, Yp + pp, x, y, W + 2, s);
-  const real g = (g_per_pixel ? G[(plane / C) * P + p] : G[plane * P + p]) * scale;
-  ssim_loss(s, g, d);
-  const int NCP = planes * P;
+  __global const real* gp = G + (size_t)(g_per_pixel ? plane / C : plane) * P;
+  __global real* restrict cp = coef + (size_t)plane * P;
   const real k = (real)1 / (real)9;
+  for (int y = y0; y < y1; ++y)
+    for (int x = x0; x < x1; ++x) {
+      const int p = y * W + x;
+      real s[5], d[5];
+      ssim_stats(Xp + pp, Yp + pp, x, y, W + 2, s);
+      ssim_loss(s, gp[p] * scale, d);
 #pragma unroll
-  for (int j = 0; j < 5; ++j) coef[j * NCP + plane * P + p] = d[j] * k;
+      for (int j = 0; j < 5; ++j) cp[j * NCP + p] = d[j] * k;
+    }
 }
 
 // How many taps of the reflected 3-window centred at p read index q.
@@ -136,34 +146,35 @@ CLG_INLINE int reflect_taps(const int p, const int q, const int n) {
 // Backward pass 2: the transpose of the reflected pool, gathered: a pixel q
 // receives from the windows (at most 3 x 3 centres) that read it, counting
 // reflected taps twice. Then the chain rule through the window means, and
-// the L1 term's sign(x - y).
-__kernel void ssim_grad_apply(const int P, const int W, const int H, const int C, const int g_per_pixel,
-                              const real l1_scale, const int planes, __global const real* restrict X,
-                              __global const real* restrict Y, __global const real* restrict G,
-                              __global const real* restrict coef, __global real* restrict GX,
-                              __global real* restrict GY) {
-  const int q = flat_global_id(), plane = get_global_id(2);
-  if (q >= P) return;
-  const int NCP = planes * P;
-  const int qx = q % W, qy = q / W;
-  // A constant 3 x 3 scan with the range checks as weights (0 outside): it
-  // unrolls and vectorises across work-items, where loops with per-pixel
-  // bounds and skips ran at 0.8 GB/s. Same sums, in the same order.
-  real S[5] = {0, 0, 0, 0, 0};
+// the L1 term's sign(x - y). A work-item covers cw x ch pixels of a plane
+// (launch_tiles). Rows are weighted as a whole (wy below); columns 2 to
+// W - 3 take the three windows beside them once each, so their sums read
+// the coefficients at consecutive addresses; the two columns at each end
+// weigh every tap (a per-pixel scan with conditional addresses had PoCL
+// gather every coefficient: 2.5 GB/s). The same sums in the same order
+// either way: dy, then dx, with weights 0 for windows that do not exist.
+
+// Pixel (qx, qy)'s sums S over the columns of its windows, taps weighed
+// one by one; rows as ssim_grad_apply prepares them.
+CLG_INLINE void ssim_apply_sums_checked(__global const real* cp, const int NCP, const int qx, const int W,
+                                        const real* wy, const int* rofs, real* S) {
 #pragma unroll
-  for (int dy = -1; dy <= 1; ++dy) {
-    const int py = qy + dy;
-    const int wy = (py >= 0 && py < H) ? reflect_taps(py, qy, H) : 0;
+  for (int dy = 0; dy < 3; ++dy)
 #pragma unroll
     for (int dx = -1; dx <= 1; ++dx) {
       const int px = qx + dx;
-      const int w = (px >= 0 && px < W) ? wy * reflect_taps(px, qx, W) : 0;
-      const int i = plane * P + (w ? py * W + px : q);
+      const real w = (px >= 0 && px < W) ? wy[dy] * (real)reflect_taps(px, qx, W) : (real)0;
+      const int i = rofs[dy] + (w != (real)0 ? px : qx);
 #pragma unroll
-      for (int j = 0; j < 5; ++j) S[j] += (real)w * coef[j * NCP + i];
+      for (int j = 0; j < 5; ++j) S[j] += w * cp[j * NCP + i];
     }
-  }
-  const int i = plane * P + q;
+}
+
+// The gradients of pixel i (q within its plane) from its sums S.
+CLG_INLINE void ssim_apply_finish(const real* S, const int i, const int q, const int plane, const int P, const int C,
+                                  const int g_per_pixel, const real l1_scale, __global const real* restrict X,
+                                  __global const real* restrict Y, __global const real* restrict G,
+                                  __global real* restrict GX, __global real* restrict GY) {
   const real x = X[i], y = Y[i];
   real gx = S[0] + (real)2 * x * S[2] + y * S[4];
   real gy = S[1] + (real)2 * y * S[3] + x * S[4];
@@ -176,6 +187,51 @@ __kernel void ssim_grad_apply(const int P, const int W, const int H, const int C
   }
   GX[i] = gx;
   GY[i] = gy;
+}
+
+__kernel void ssim_grad_apply(const int P, const int W, const int H, const int C, const int g_per_pixel,
+                              const real l1_scale, const int planes, __global const real* restrict X,
+                              __global const real* restrict Y, __global const real* restrict G,
+                              __global const real* restrict coef, __global real* restrict GX,
+                              __global real* restrict GY, const int cw, const int ch) {
+  const int x0 = get_global_id(0) * cw, y0 = get_global_id(1) * ch, plane = get_global_id(2);
+  const int x1 = min(x0 + cw, W), y1 = min(y0 + ch, H);
+  const int NCP = planes * P;
+  __global const real* cp = coef + (size_t)plane * P;
+  const int inner_lo = clamp(2, x0, x1), inner_hi = clamp(W - 2, inner_lo, x1);
+  for (int qy = y0; qy < y1; ++qy) {
+    // The rows of the windows that read row qy, weighted by how many of
+    // their taps land on it (0: no such window; its row index then qy's).
+    real wy[3];
+    int rofs[3];
+#pragma unroll
+    for (int dy = 0; dy < 3; ++dy) {
+      const int py = qy + dy - 1;
+      const int w = (py >= 0 && py < H) ? reflect_taps(py, qy, H) : 0;
+      wy[dy] = (real)w;
+      rofs[dy] = (w ? py : qy) * W;
+    }
+    for (int qx = x0; qx < inner_lo; ++qx) {
+      real S[5] = {0, 0, 0, 0, 0};
+      ssim_apply_sums_checked(cp, NCP, qx, W, wy, rofs, S);
+      ssim_apply_finish(S, plane * P + qy * W + qx, qy * W + qx, plane, P, C, g_per_pixel, l1_scale, X, Y, G, GX, GY);
+    }
+    for (int qx = inner_lo; qx < inner_hi; ++qx) {
+      real S[5] = {0, 0, 0, 0, 0};
+#pragma unroll
+      for (int dy = 0; dy < 3; ++dy)
+#pragma unroll
+        for (int dx = -1; dx <= 1; ++dx)
+#pragma unroll
+          for (int j = 0; j < 5; ++j) S[j] += wy[dy] * cp[j * NCP + rofs[dy] + qx + dx];
+      ssim_apply_finish(S, plane * P + qy * W + qx, qy * W + qx, plane, P, C, g_per_pixel, l1_scale, X, Y, G, GX, GY);
+    }
+    for (int qx = max(inner_hi, inner_lo); qx < x1; ++qx) {
+      real S[5] = {0, 0, 0, 0, 0};
+      ssim_apply_sums_checked(cp, NCP, qx, W, wy, rofs, S);
+      ssim_apply_finish(S, plane * P + qy * W + qx, qy * W + qx, plane, P, C, g_per_pixel, l1_scale, X, Y, G, GX, GY);
+    }
+  }
 }
 
 #endif  // AUTOMASK_KI

@@ -7,6 +7,7 @@
 #include <cstdint>
 
 #include "graph/ops/geometry.h"
+#include "graph/ops/launch.h"
 #include "op_test_util.h"
 
 namespace clg::test {
@@ -55,6 +56,15 @@ TEST(Loss, SsimGradients) {
   // 2 x 3 exercises both reflections of every index; 5 x 7 the interior.
   for (Shape s : {Shape{2, 3, 5, 7}, Shape{1, 1, 2, 3}, Shape{1, 2, 4, 2}})
     expect_gradients_match(f, {{s, 0, 1}, {s, 0, 1}}, {1e-6, 1e-5, 1e-8, 64, 7});
+  // Every element of a map whose rows have inner columns (2 to W - 3, summed
+  // without per-tap weights) and border columns, in tiles of two rows with a
+  // partial last one, and with a pixel per work-item (other devices).
+  for (bool per_pixel : {false, true}) {
+    SCOPED_TRACE(per_pixel ? "a pixel per work-item" : "row tiles");
+    set_pixel_tiles(per_pixel);
+    expect_gradients_match(f, {{{1, 2, 7, 9}, 0, 1}, {{1, 2, 7, 9}, 0, 1}}, {1e-6, 1e-5, 1e-8, 256, 9});
+  }
+  set_pixel_tiles(false);
   expect_f32_matches_f64(f, {{{2, 3, 17, 23}, 0, 1}, {{2, 3, 17, 23}, 0, 1}}, 1e-5);
 }
 

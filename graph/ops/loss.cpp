@@ -115,6 +115,10 @@ void expect_ssim_grad_inputs(const InferContext& c, size_t n) {
   if (x.size() != 4 || c.shape(1) != x || gs != want) c.fail("x, y [N,C,H,W] and a gradient " + shape_str(want));
 }
 
+// Image rows a work-item of the SSIM backward kernels covers on a CPU
+// (launch_tiles).
+constexpr size_t kSsimRowsPerItem = 2;
+
 class SsimGradStatsOp : public OpDef {
  public:
   const char* name() const override { return "ssim_grad_stats"; }
@@ -130,11 +134,11 @@ class SsimGradStatsOp : public OpDef {
     int64_t planes = s[0] * s[1];
     auto [xp, yp] = ssim_padded(c, s, t);
     cl_kernel k = c.kernel(kFamily, "ssim_grad_stats", c.dtype_options(t));
-    launch_planes(c, k, s,
-                  {KernelArg::i32(s[2]), KernelArg::i32(s[3]), KernelArg::i32(s[1]),
-                   KernelArg::i32(c.attrs().i("per_pixel")), KernelArg::real(c.attrs().f("scale"), t),
-                   KernelArg::i32(planes), KernelArg::buffer(xp), KernelArg::buffer(yp), KernelArg::buffer(c.in_buf(2)),
-                   KernelArg::buffer(c.out_buf())});
+    launch_tiles(c, k, sz(s[3]), sz(s[2]), sz(planes), kSsimRowsPerItem,
+                 {KernelArg::i32(s[2]), KernelArg::i32(s[3]), KernelArg::i32(s[1]),
+                  KernelArg::i32(c.attrs().i("per_pixel")), KernelArg::real(c.attrs().f("scale"), t),
+                  KernelArg::i32(planes), KernelArg::buffer(xp), KernelArg::buffer(yp), KernelArg::buffer(c.in_buf(2)),
+                  KernelArg::buffer(c.out_buf())});
   }
   bool differentiable() const override { return false; }
   double flops(const Graph& g, const Node& n) const override {
@@ -154,12 +158,12 @@ class SsimGradApplyOp : public OpDef {
     DType t = c.in(0).dtype;
     int64_t P = s[2] * s[3], planes = s[0] * s[1];
     cl_kernel k = c.kernel(kFamily, "ssim_grad_apply", c.dtype_options(t));
-    launch_flat(c, k, sz(P), sz(planes), group(c, k),
-                {KernelArg::i32(P), KernelArg::i32(s[3]), KernelArg::i32(s[2]), KernelArg::i32(s[1]),
-                 KernelArg::i32(c.attrs().i("per_pixel")), KernelArg::real(c.attrs().f("l1"), t),
-                 KernelArg::i32(planes), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)),
-                 KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.in_buf(3)), KernelArg::buffer(c.out_buf(0)),
-                 KernelArg::buffer(c.out_buf(1))});
+    launch_tiles(c, k, sz(s[3]), sz(s[2]), sz(planes), kSsimRowsPerItem,
+                 {KernelArg::i32(P), KernelArg::i32(s[3]), KernelArg::i32(s[2]), KernelArg::i32(s[1]),
+                  KernelArg::i32(c.attrs().i("per_pixel")), KernelArg::real(c.attrs().f("l1"), t),
+                  KernelArg::i32(planes), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)),
+                  KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.in_buf(3)), KernelArg::buffer(c.out_buf(0)),
+                  KernelArg::buffer(c.out_buf(1))});
   }
   bool differentiable() const override { return false; }
   double flops(const Graph& g, const Node& n) const override {
