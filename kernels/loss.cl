@@ -88,23 +88,32 @@ __kernel void ssim_map(const int H, const int W, __global const real* restrict X
   out[((size_t)plane * H + y) * W + x] = ssim_loss(s, (real)0, 0);
 }
 
-// alpha mean_c(SSIM) + (1 - alpha) mean_c |x - y|: out [N,1,H,W].
+// alpha mean_c(SSIM) + (1 - alpha) mean_c |x - y|: out [N,1,H,W]. A
+// work-item covers cw x ch pixels of an image (launch_tiles): per row, each
+// channel's terms are added into the output row by a loop over columns,
+// which LLVM vectorises (per pixel, the statistics' x and y sums had been
+// paired into 2-lane vectors first, see ssim_grad_stats).
 __kernel void photometric_error(const int H, const int W, const int C, const real alpha,
                                 __global const real* restrict Xp, __global const real* restrict Yp,
-                                __global real* restrict out) {
-  const int x = get_global_id(0), y = get_global_id(1), n = get_global_id(2);
-  if (x >= W || y >= H) return;
+                                __global real* restrict out, const int cw, const int ch) {
+  const int x0 = get_global_id(0) * cw, y0 = get_global_id(1) * ch, n = get_global_id(2);
+  const int x1 = min(x0 + cw, W), y1 = min(y0 + ch, H);
   const int Wp = W + 2;
-  real ss = 0, l1 = 0;
-  for (int c = 0; c < C; ++c) {
-    const size_t pp = (size_t)(n * C + c) * (H + 2) * Wp;
-    real s[5];
-    ssim_stats(Xp + pp, Yp + pp, x, y, Wp, s);
-    ss += ssim_loss(s, (real)0, 0);
-    const size_t centre = pp + (size_t)(y + 1) * Wp + x + 1;
-    l1 += fabs(Xp[centre] - Yp[centre]);
+  for (int y = y0; y < y1; ++y) {
+    __global real* restrict o = out + ((size_t)n * H + y) * W;
+    for (int x = x0; x < x1; ++x) o[x] = (real)0;
+    for (int c = 0; c < C; ++c) {
+      const size_t pp = (size_t)(n * C + c) * (H + 2) * Wp;
+      __global const real* xc = Xp + pp + (size_t)(y + 1) * Wp + 1;
+      __global const real* yc = Yp + pp + (size_t)(y + 1) * Wp + 1;
+      for (int x = x0; x < x1; ++x) {
+        real s[5];
+        ssim_stats(Xp + pp, Yp + pp, x, y, Wp, s);
+        o[x] += alpha * ssim_loss(s, (real)0, 0) + ((real)1 - alpha) * fabs(xc[x] - yc[x]);
+      }
+    }
+    for (int x = x0; x < x1; ++x) o[x] /= (real)C;
   }
-  out[((size_t)n * H + y) * W + x] = (alpha * ss + ((real)1 - alpha) * l1) / (real)C;
 }
 
 // Backward pass 1: the gradient with respect to the five window means of

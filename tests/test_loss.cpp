@@ -102,21 +102,27 @@ TEST(Loss, SsimAtIdenticalAndOppositeImages) {
 
 TEST(Loss, PhotometricErrorMatchesReference) {
   CLG_REQUIRE_FP64();
-  const Shape s = {2, 3, 6, 11};
+  const Shape s = {2, 3, 7, 11};  // row tiles of two, the last one partial
   auto x = random_values(numel(s), 0, 1, 3), y = random_values(numel(s), 0, 1, 4);
-  auto out = run_op(DType::F64, [](Graph&, const std::vector<Tensor>& in) { return photometric_error(in[0], in[1]); }, {s, s}, {x, y});
-  auto ss = ssim_ref(x, y, 6, 6, 11);
-  ASSERT_EQ(out.size(), size_t(2 * 66));
-  for (int n = 0; n < 2; ++n)
-    for (int p = 0; p < 66; ++p) {
-      double a = 0, l1 = 0;
-      for (int c = 0; c < 3; ++c) {
-        size_t i = static_cast<size_t>((n * 3 + c) * 66 + p);
-        a += ss[i] / 3;
-        l1 += std::fabs(x[i] - y[i]) / 3;
+  auto ss = ssim_ref(x, y, 6, 7, 11);
+  for (bool per_pixel : {false, true}) {
+    SCOPED_TRACE(per_pixel ? "a pixel per work-item" : "row tiles");
+    set_pixel_tiles(per_pixel);
+    auto out = run_op(DType::F64, [](Graph&, const std::vector<Tensor>& in) { return photometric_error(in[0], in[1]); },
+                      {s, s}, {x, y});
+    ASSERT_EQ(out.size(), size_t(2 * 77));
+    for (int n = 0; n < 2; ++n)
+      for (int p = 0; p < 77; ++p) {
+        double a = 0, l1 = 0;
+        for (int c = 0; c < 3; ++c) {
+          size_t i = static_cast<size_t>((n * 3 + c) * 77 + p);
+          a += ss[i] / 3;
+          l1 += std::fabs(x[i] - y[i]) / 3;
+        }
+        EXPECT_NEAR(out[n * 77 + p], 0.85 * a + 0.15 * l1, 1e-12);
       }
-      EXPECT_NEAR(out[n * 66 + p], 0.85 * a + 0.15 * l1, 1e-12);
-    }
+  }
+  set_pixel_tiles(false);
   auto f = [](Graph&, const std::vector<Tensor>& in) { return photometric_error(in[0], in[1]); };
   expect_gradients_match(f, {{s, 0, 1}, {s, 0, 1}}, {1e-6, 1e-5, 1e-8, 64, 7});
   expect_gradients_match([](Graph&, const std::vector<Tensor>& in) { return photometric_error(in[0], in[1], 0.3); },

@@ -71,6 +71,10 @@ class SsimOp : public OpDef {
   }
 };
 
+// Image rows a work-item of the photometric and SSIM-gradient kernels
+// covers on a CPU (launch_tiles).
+constexpr size_t kSsimRowsPerItem = 2;
+
 class PhotometricOp : public OpDef {
  public:
   const char* name() const override { return "photometric_error"; }
@@ -88,10 +92,10 @@ class PhotometricOp : public OpDef {
     DType t = c.in(0).dtype;
     auto [xp, yp] = ssim_padded(c, s, t);
     cl_kernel k = c.kernel(kFamily, "photometric_error", c.dtype_options(t));
-    launch_planes(c, k, {s[0], 1, s[2], s[3]},
-                  {KernelArg::i32(s[2]), KernelArg::i32(s[3]), KernelArg::i32(s[1]),
-                   KernelArg::real(c.attrs().f("alpha"), t), KernelArg::buffer(xp), KernelArg::buffer(yp),
-                   KernelArg::buffer(c.out_buf())});
+    launch_tiles(c, k, sz(s[3]), sz(s[2]), sz(s[0]), kSsimRowsPerItem,
+                 {KernelArg::i32(s[2]), KernelArg::i32(s[3]), KernelArg::i32(s[1]),
+                  KernelArg::real(c.attrs().f("alpha"), t), KernelArg::buffer(xp), KernelArg::buffer(yp),
+                  KernelArg::buffer(c.out_buf())});
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     Graph& g = c.graph();
@@ -114,10 +118,6 @@ void expect_ssim_grad_inputs(const InferContext& c, size_t n) {
   if (per_pixel) want[1] = 1;
   if (x.size() != 4 || c.shape(1) != x || gs != want) c.fail("x, y [N,C,H,W] and a gradient " + shape_str(want));
 }
-
-// Image rows a work-item of the SSIM backward kernels covers on a CPU
-// (launch_tiles).
-constexpr size_t kSsimRowsPerItem = 2;
 
 class SsimGradStatsOp : public OpDef {
  public:
