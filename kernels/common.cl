@@ -59,6 +59,13 @@ CLG_INLINE void store16_lanes(const real16 v, __global real* p, const int lo, co
 #endif
 }
 
+// The elements [*lo, *hi) of n that work-item flat_global_id() covers in a
+// launch_chunks launch (graph/ops/launch.h); empty past the end.
+CLG_INLINE void chunk_range(const int n, const int chunk, int* lo, int* hi) {
+  *lo = min(n, flat_global_id() * chunk);
+  *hi = min(n, *lo + chunk);
+}
+
 // The part of a broadcast that work-item flat_global_id() covers
 // (graph/ops/launch.h, launch_broadcast_rows): elements [x0, x1) of output
 // row `row`, and the operands' offsets at the row's start, from the row's

@@ -81,21 +81,25 @@ CLG_INLINE void proj_matrix(__global const real* K, __global const real* T, real
 }
 
 __kernel void project(const int P, __global const real* restrict X, __global const real* restrict K,
-                      __global const real* restrict T, __global real* restrict coords, __global real* restrict z) {
-  const int p = flat_global_id(), n = get_global_id(2);
-  if (p >= P) return;
+                      __global const real* restrict T, __global real* restrict coords, __global real* restrict z,
+                      const int chunk) {
+  const int n = get_global_id(2);
+  int p0, p1;
+  chunk_range(P, chunk, &p0, &p1);
   real Pm[12];
   __global const real* t = T + n * 16;
   proj_matrix(K + n * 16, t, Pm);
   __global const real* x = X + n * 4 * P;
-  const real X0 = x[p], X1 = x[P + p], X2 = x[2 * P + p], X3 = x[3 * P + p];
-  const real x0 = Pm[0] * X0 + Pm[1] * X1 + Pm[2] * X2 + Pm[3] * X3;
-  const real x1 = Pm[4] * X0 + Pm[5] * X1 + Pm[6] * X2 + Pm[7] * X3;
-  const real x2 = Pm[8] * X0 + Pm[9] * X1 + Pm[10] * X2 + Pm[11] * X3;
-  const real den = x2 + PROJ_EPS;
-  coords[(n * P + p) * 2] = x0 / den;
-  coords[(n * P + p) * 2 + 1] = x1 / den;
-  z[n * P + p] = t[8] * X0 + t[9] * X1 + t[10] * X2 + t[11] * X3;
+  for (int p = p0; p < p1; ++p) {
+    const real X0 = x[p], X1 = x[P + p], X2 = x[2 * P + p], X3 = x[3 * P + p];
+    const real x0 = Pm[0] * X0 + Pm[1] * X1 + Pm[2] * X2 + Pm[3] * X3;
+    const real x1 = Pm[4] * X0 + Pm[5] * X1 + Pm[6] * X2 + Pm[7] * X3;
+    const real x2 = Pm[8] * X0 + Pm[9] * X1 + Pm[10] * X2 + Pm[11] * X3;
+    const real den = x2 + PROJ_EPS;
+    coords[(n * P + p) * 2] = x0 / den;
+    coords[(n * P + p) * 2 + 1] = x1 / den;
+    z[n * P + p] = t[8] * X0 + t[9] * X1 + t[10] * X2 + t[11] * X3;
+  }
 }
 
 // d loss / d (x0, x1, x2) of one pixel, from the gradients of (u', v').
@@ -113,18 +117,22 @@ CLG_INLINE void proj_dx(const real* Pm, const real X0, const real X1, const real
 __kernel void project_grad_points(const int P, const int has_gz, __global const real* restrict X,
                                   __global const real* restrict K, __global const real* restrict T,
                                   __global const real* restrict gc, __global const real* restrict gz,
-                                  __global real* restrict gX) {
-  const int p = flat_global_id(), n = get_global_id(2);
-  if (p >= P) return;
+                                  __global real* restrict gX, const int chunk) {
+  const int n = get_global_id(2);
+  int p0, p1;
+  chunk_range(P, chunk, &p0, &p1);
   real Pm[12];
   __global const real* t = T + n * 16;
   proj_matrix(K + n * 16, t, Pm);
   __global const real* x = X + n * 4 * P;
-  real gx[3];
-  proj_dx(Pm, x[p], x[P + p], x[2 * P + p], x[3 * P + p], gc[(n * P + p) * 2], gc[(n * P + p) * 2 + 1], gx);
-  const real gzp = has_gz ? gz[n * P + p] : (real)0;
   __global real* o = gX + n * 4 * P;
-  for (int j = 0; j < 4; ++j) o[j * P + p] = gx[0] * Pm[j] + gx[1] * Pm[4 + j] + gx[2] * Pm[8 + j] + gzp * t[8 + j];
+  for (int p = p0; p < p1; ++p) {
+    real gx[3];
+    proj_dx(Pm, x[p], x[P + p], x[2 * P + p], x[3 * P + p], gc[(n * P + p) * 2], gc[(n * P + p) * 2 + 1], gx);
+    const real gzp = has_gz ? gz[n * P + p] : (real)0;
+#pragma unroll
+    for (int j = 0; j < 4; ++j) o[j * P + p] = gx[0] * Pm[j] + gx[1] * Pm[4 + j] + gx[2] * Pm[8 + j] + gzp * t[8 + j];
+  }
 }
 
 // Pass 1 of the pose gradient: per chunk of pixels, the 12 sums
@@ -372,69 +380,103 @@ CLG_INLINE void border_tap(const real c, const int size, int* i0, int* i1, real*
   *mask = (c > (real)0 && c < hi) ? (real)1 : (real)0;
 }
 
-// Bilinear sampling loops over the image's channels. PoCL vectorises a
-// kernel across work-items only where no loop is left inside it (LLVM
-// vectorises innermost loops), so it comes twice: up to kUnrolledChannels
-// channels with the loop unrolled (the channels past C skipped), and any C,
-// scalar (bilinear_sample_any).
+// Bilinear sampling loops over the image's channels. In a launch_chunks
+// loop over pixels (graph/ops/launch.h) the pixel loop must be the innermost
+// one for LLVM to vectorise it, so the kernels come twice: up to
+// kUnrolledChannels channels with the loop unrolled (the channels past C
+// skipped), and any C (the _any kernels, scalar).
 #define kUnrolledChannels 4
 
-CLG_INLINE void bilinear_sample_pixel(const int C, const int Hs, const int Ws, const int Po,
-                                      __global const real* restrict img, __global const real* restrict coords,
-                                      __global real* restrict out, const int max_channels) {
-  const int p = flat_global_id(), n = get_global_id(2);
-  if (p >= Po) return;
-  int x0, x1, y0, y1;
-  real wx, wy, mx, my;
-  border_tap(coords[(n * Po + p) * 2], Ws, &x0, &x1, &wx, &mx);
-  border_tap(coords[(n * Po + p) * 2 + 1], Hs, &y0, &y1, &wy, &my);
+// A channel at a time over the work-item's pixels: the taps are found again
+// for each channel (a few operations against four gathered loads), and each
+// loop stores into one plane (stores into the C planes from one loop were
+// "unsafe dependent memory operations" to LLVM, whose distance Po it cannot
+// know, and the loop stayed scalar).
+CLG_INLINE void bilinear_sample_pixels(const int C, const int Hs, const int Ws, const int Po,
+                                       __global const real* restrict img, __global const real* restrict coords,
+                                       __global real* restrict out, const int chunk, const int max_channels) {
+  const int n = get_global_id(2);
+  int p0, p1;
+  chunk_range(Po, chunk, &p0, &p1);
   const int Ps = Hs * Ws;
+  __global const real* restrict cn = coords + (size_t)n * Po * 2;
 #pragma unroll
   for (int c = 0; c < max_channels; ++c) {
     if (c < C) {
-      __global const real* I = img + (n * C + c) * Ps;
-      const real top = I[y0 * Ws + x0] + wx * (I[y0 * Ws + x1] - I[y0 * Ws + x0]);
-      const real bot = I[y1 * Ws + x0] + wx * (I[y1 * Ws + x1] - I[y1 * Ws + x0]);
-      out[(n * C + c) * Po + p] = top + wy * (bot - top);
+      __global const real* restrict I = img + (size_t)(n * C + c) * Ps;
+      __global real* restrict o = out + (size_t)(n * C + c) * Po;
+      for (int p = p0; p < p1; ++p) {
+        int x0, x1, y0, y1;
+        real wx, wy, mx, my;
+        border_tap(cn[p * 2], Ws, &x0, &x1, &wx, &mx);
+        border_tap(cn[p * 2 + 1], Hs, &y0, &y1, &wy, &my);
+        const real top = I[y0 * Ws + x0] + wx * (I[y0 * Ws + x1] - I[y0 * Ws + x0]);
+        const real bot = I[y1 * Ws + x0] + wx * (I[y1 * Ws + x1] - I[y1 * Ws + x0]);
+        o[p] = top + wy * (bot - top);
+      }
     }
   }
 }
 
 __kernel void bilinear_sample(const int C, const int Hs, const int Ws, const int Po,
                               __global const real* restrict img, __global const real* restrict coords,
-                              __global real* restrict out) {
-  bilinear_sample_pixel(C, Hs, Ws, Po, img, coords, out, kUnrolledChannels);
+                              __global real* restrict out, const int chunk) {
+  bilinear_sample_pixels(C, Hs, Ws, Po, img, coords, out, chunk, kUnrolledChannels);
 }
 
 __kernel void bilinear_sample_any(const int C, const int Hs, const int Ws, const int Po,
                                   __global const real* restrict img, __global const real* restrict coords,
-                                  __global real* restrict out) {
-  bilinear_sample_pixel(C, Hs, Ws, Po, img, coords, out, C);
+                                  __global real* restrict out, const int chunk) {
+  bilinear_sample_pixels(C, Hs, Ws, Po, img, coords, out, chunk, C);
 }
 
-// (Its channel loop stays: unrolled, with or without branches, the kernel
-// still ran scalar, POCL_VECTORIZER_REMARKS=1 giving "instruction return
-// type cannot be vectorized", and no faster.)
+CLG_INLINE void bilinear_sample_grad_coords_pixels(const int C, const int Hs, const int Ws, const int Po,
+                                                   __global const real* restrict img,
+                                                   __global const real* restrict coords,
+                                                   __global const real* restrict g,
+                                                   __global real* restrict gcoords, const int chunk,
+                                                   const int max_channels) {
+  const int n = get_global_id(2);
+  int p0, p1;
+  chunk_range(Po, chunk, &p0, &p1);
+  const int Ps = Hs * Ws;
+  for (int p = p0; p < p1; ++p) {
+    int x0, x1, y0, y1;
+    real wx, wy, mx, my;
+    border_tap(coords[(n * Po + p) * 2], Ws, &x0, &x1, &wx, &mx);
+    border_tap(coords[(n * Po + p) * 2 + 1], Hs, &y0, &y1, &wy, &my);
+    real gu = (real)0, gv = (real)0;
+    // Channels past C read channel C - 1 and add nothing: a branch in the
+    // loop body kept LLVM from vectorising it ("loop control flow is not
+    // understood").
+#pragma unroll
+    for (int c = 0; c < max_channels; ++c) {
+      const int cc = min(c, C - 1);
+      __global const real* I = img + (n * C + cc) * Ps;
+      const real i00 = I[y0 * Ws + x0], i01 = I[y0 * Ws + x1], i10 = I[y1 * Ws + x0], i11 = I[y1 * Ws + x1];
+      const real go = g[(n * C + cc) * Po + p];
+      const real du = go * (((real)1 - wy) * (i01 - i00) + wy * (i11 - i10));
+      const real dv = go * (((real)1 - wx) * (i10 - i00) + wx * (i11 - i01));
+      gu += c < C ? du : (real)0;
+      gv += c < C ? dv : (real)0;
+    }
+    gcoords[(n * Po + p) * 2] = gu * mx;
+    gcoords[(n * Po + p) * 2 + 1] = gv * my;
+  }
+}
+
 __kernel void bilinear_sample_grad_coords(const int C, const int Hs, const int Ws, const int Po,
                                           __global const real* restrict img, __global const real* restrict coords,
-                                          __global const real* restrict g, __global real* restrict gcoords) {
-  const int p = flat_global_id(), n = get_global_id(2);
-  if (p >= Po) return;
-  int x0, x1, y0, y1;
-  real wx, wy, mx, my;
-  border_tap(coords[(n * Po + p) * 2], Ws, &x0, &x1, &wx, &mx);
-  border_tap(coords[(n * Po + p) * 2 + 1], Hs, &y0, &y1, &wy, &my);
-  const int Ps = Hs * Ws;
-  real gu = (real)0, gv = (real)0;
-  for (int c = 0; c < C; ++c) {
-    __global const real* I = img + (n * C + c) * Ps;
-    const real i00 = I[y0 * Ws + x0], i01 = I[y0 * Ws + x1], i10 = I[y1 * Ws + x0], i11 = I[y1 * Ws + x1];
-    const real go = g[(n * C + c) * Po + p];
-    gu += go * (((real)1 - wy) * (i01 - i00) + wy * (i11 - i10));
-    gv += go * (((real)1 - wx) * (i10 - i00) + wx * (i11 - i01));
-  }
-  gcoords[(n * Po + p) * 2] = gu * mx;
-  gcoords[(n * Po + p) * 2 + 1] = gv * my;
+                                          __global const real* restrict g, __global real* restrict gcoords,
+                                          const int chunk) {
+  bilinear_sample_grad_coords_pixels(C, Hs, Ws, Po, img, coords, g, gcoords, chunk, kUnrolledChannels);
+}
+
+__kernel void bilinear_sample_grad_coords_any(const int C, const int Hs, const int Ws, const int Po,
+                                              __global const real* restrict img,
+                                              __global const real* restrict coords, __global const real* restrict g,
+                                              __global real* restrict gcoords, const int chunk) {
+  bilinear_sample_grad_coords_pixels(C, Hs, Ws, Po, img, coords, g, gcoords, chunk, C);
 }
 
 // Image gradient, pass 1: one work-item per (band of output rows, image)

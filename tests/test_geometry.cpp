@@ -8,6 +8,7 @@
 #include <cmath>
 
 #include "graph/ops/loss.h"
+#include "graph/ops/launch.h"
 #include "op_test_util.h"
 
 namespace clg::test {
@@ -178,7 +179,10 @@ const Mat4 kI = {1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1};
 
 TEST(Geometry, ProjectMatchesReference) {
   CLG_REQUIRE_FP64();
-  const int N = 3, H = 4, W = 7, P = H * W;
+  // 33 x 37 pixels: two chunks of launch_chunks, the second partial.
+  for (const auto& [H, W] : {std::pair<int, int>{4, 7}, {33, 37}}) {
+  SCOPED_TRACE(std::to_string(H) + "x" + std::to_string(W));
+  const int N = 3, P = H * W;
   auto pts = random_values(N * 4 * P, -1, 1, 5);
   for (int n = 0; n < N; ++n)
     for (int i = 0; i < P; ++i) {
@@ -209,6 +213,9 @@ TEST(Geometry, ProjectMatchesReference) {
       EXPECT_NEAR(z[n * P + i], Tm[8] * X[0] + Tm[9] * X[1] + Tm[10] * X[2] + Tm[11] * X[3], 1e-12);
     }
   }
+  }
+  const int N = 3, P = 4 * 7;
+  Shape ps = {N, 4, P}, ms = {N, 4, 4};
   Graph g;
   EXPECT_THROW(project(g.input("p", ps), g.input("k", ms), g.input("t", ms), 5, 5), GraphError);
 }
@@ -228,6 +235,10 @@ TEST(Geometry, ProjectGradientsToPointsAndPose) {
   expect_f32_matches_f64([&](Graph& g, const std::vector<Tensor>& in) {
     return project(lift_points(g, in[0]), around(g, in[1], kK, "K0"), around(g, in[2], kI, "T0"), 19, 27);
   }, {{{2, 4, 19 * 27}, -1, 1}, {{2, 4, 4}, -0.2, 0.2}, {{2, 4, 4}, -0.2, 0.2}}, 1e-5);
+  // Points past the first chunk of 1024 (launch_chunks).
+  expect_gradients_match([&](Graph& g, const std::vector<Tensor>& in) {
+    return project(lift_points(g, in[0]), around(g, in[1], kK, "K0"), around(g, in[2], kI, "T0"), 33, 37);
+  }, {{{1, 4, 33 * 37}, -1, 1}, {{1, 4, 4}, -0.2, 0.2}, {{1, 4, 4}, -0.2, 0.2}}, {1e-6, 1e-5, 1e-7, 64, 13});
 }
 
 // ---------------------------------------------------------------- pose algebra
@@ -374,9 +385,15 @@ TEST(Geometry, Mat4MulAndRigidInverse) {
 // 1 and 3 channels take the unrolled kernel, 6 the one for any count.
 TEST(Geometry, BilinearSampleMatchesGridSampleBorder) {
   CLG_REQUIRE_FP64();
+  // 37 x 41 outputs: two chunks of launch_chunks, the second partial; also
+  // with a pixel per work-item (other devices).
+  for (bool per_pixel : {false, true})
+  for (const auto& [Ho, Wo] : {std::pair<int, int>{6, 7}, {37, 41}})
   for (const int C : {1, 3, 6}) {
-  SCOPED_TRACE("channels " + std::to_string(C));
-  const int N = 2, Hs = 5, Ws = 8, Ho = 6, Wo = 7;
+  SCOPED_TRACE("channels " + std::to_string(C) + ", " + std::to_string(Ho) + "x" + std::to_string(Wo) +
+               (per_pixel ? ", a pixel per work-item" : ""));
+  set_pixel_tiles(per_pixel);
+  const int N = 2, Hs = 5, Ws = 8;
   auto img = random_values(N * C * Hs * Ws, -1, 1, 20);
   // Coordinates reaching 3 pixels past every border: many samples are clamped.
   auto co = random_values(N * Ho * Wo * 2, -3, 10, 21);
@@ -398,6 +415,7 @@ TEST(Geometry, BilinearSampleMatchesGridSampleBorder) {
         }
   }
   }
+  set_pixel_tiles(false);
 }
 
 TEST(Geometry, BilinearSampleGradients) {
@@ -413,6 +431,10 @@ TEST(Geometry, BilinearSampleGradients) {
   expect_gradients_match(banded, {{{2, 2, 5, 8}, -1, 1}, {{2, 6, 7, 2}, -2, 9}});
   expect_f32_matches_f64(f, {{{2, 3, 13, 17}, -1, 1}, {{2, 11, 19, 2}, -2, 18}}, 2e-6);
   expect_f32_matches_f64(banded, {{{2, 3, 13, 17}, -1, 1}, {{2, 11, 19, 2}, -2, 18}}, 2e-6);
+  // Coordinates past the first chunk of 1024 pixels (launch_chunks), with 3
+  // and 6 channels (the unrolled and the _any coordinate-gradient kernels).
+  expect_gradients_match(f, {{{1, 3, 6, 9}, -1, 1}, {{1, 37, 41, 2}, -2, 10}}, {1e-6, 1e-5, 1e-7, 64, 11});
+  expect_gradients_match(f, {{{1, 6, 6, 9}, -1, 1}, {{1, 37, 41, 2}, -2, 10}}, {1e-6, 1e-5, 1e-7, 64, 12});
 }
 
 TEST(Geometry, BilinearSampleCoordinateGradientIsZeroWhereClamped) {

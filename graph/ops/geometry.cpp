@@ -130,7 +130,7 @@ class ProjectOp : public OpDef {
   void emit(EmitContext& c) const override {
     const Shape& x = c.in(0).shape;
     cl_kernel k = c.kernel(kFamily, "project", c.dtype_options(c.in(0).dtype));
-    launch_flat(c, k, sz(x[2]), sz(x[0]), group(c, k),
+    launch_chunks(c, k, sz(x[2]), sz(x[0]), group(c, k),
                 {KernelArg::i32(x[2]), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)),
                  KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.out_buf(0)), KernelArg::buffer(c.out_buf(1))});
   }
@@ -181,7 +181,7 @@ class ProjectGradPointsOp : public OpDef {
     std::vector<KernelArg> args = {KernelArg::i32(x[2]), KernelArg::i32(c.node().inputs.size() == 5 ? 1 : 0)};
     for (auto& a : project_grad_args(c)) args.push_back(a);
     args.push_back(KernelArg::buffer(c.out_buf()));
-    launch_flat(c, k, sz(x[2]), sz(x[0]), group(c, k), std::move(args));
+    launch_chunks(c, k, sz(x[2]), sz(x[0]), group(c, k), std::move(args));
   }
   bool differentiable() const override { return false; }
 };
@@ -399,10 +399,10 @@ class BilinearSampleOp : public OpDef {
   void emit(EmitContext& c) const override {
     const Shape &img = c.in(0).shape, &co = c.in(1).shape;
     int64_t Po = co[1] * co[2];
-    // Up to 4 channels unrolled (vectorised by PoCL), more in bilinear_sample_any (kernels/geometry.cl).
+    // Up to 4 channels unrolled (a vectorised pixel loop), more in bilinear_sample_any (kernels/geometry.cl).
     cl_kernel k = c.kernel(kFamily, img[1] <= 4 ? "bilinear_sample" : "bilinear_sample_any",
                            c.dtype_options(c.in(0).dtype));
-    launch_flat(c, k, sz(Po), sz(img[0]), group(c, k),
+    launch_chunks(c, k, sz(Po), sz(img[0]), group(c, k),
                 {KernelArg::i32(img[1]), KernelArg::i32(img[2]), KernelArg::i32(img[3]), KernelArg::i32(Po),
                  KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.out_buf())});
   }
@@ -432,8 +432,9 @@ class BilinearSampleGradCoordsOp : public OpDef {
   void emit(EmitContext& c) const override {
     const Shape &img = c.in(0).shape, &co = c.in(1).shape;
     int64_t Po = co[1] * co[2];
-    cl_kernel k = c.kernel(kFamily, "bilinear_sample_grad_coords", c.dtype_options(c.in(0).dtype));
-    launch_flat(c, k, sz(Po), sz(img[0]), group(c, k),
+    cl_kernel k = c.kernel(kFamily, img[1] <= 4 ? "bilinear_sample_grad_coords" : "bilinear_sample_grad_coords_any",
+                           c.dtype_options(c.in(0).dtype));
+    launch_chunks(c, k, sz(Po), sz(img[0]), group(c, k),
                 {KernelArg::i32(img[1]), KernelArg::i32(img[2]), KernelArg::i32(img[3]), KernelArg::i32(Po),
                  KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.in_buf(2)),
                  KernelArg::buffer(c.out_buf())});

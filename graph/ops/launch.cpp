@@ -72,6 +72,16 @@ void launch_tiles(EmitContext& c, cl_kernel k, size_t cols, size_t rows, size_t 
   c.launch(k, {cols, rows, planes}, plane_group(c, k, cols, rows), std::move(args), flops, bytes);
 }
 
+void launch_chunks(EmitContext& c, cl_kernel k, size_t n, size_t outer, size_t gpu_local, std::vector<KernelArg> args,
+                   double flops, double bytes) {
+  // 1024 elements a work-item: long vector loops, and still hundreds of
+  // work-items for the cores at a 64x96 map.
+  size_t chunk = loops_per_item(c) ? 1024 : 1;
+  args.push_back(KernelArg::i32(static_cast<int64_t>(chunk)));
+  launch_flat(c, k, (std::max<size_t>(n, 1) + chunk - 1) / chunk, outer, chunk > 1 ? 1 : gpu_local, std::move(args),
+              flops, bytes);
+}
+
 BroadcastRows broadcast_rows(const Shape& out, const Shape& a, const Shape& b) {
   struct Axis {
     int64_t d, sa, sb;

@@ -45,6 +45,17 @@ void set_pixel_tiles(bool per_pixel);
 // after set_pixel_tiles(true)).
 bool loops_per_item(EmitContext& c);
 
+// Launches `k` over n elements (times `outer` along dimension 2) in chunks:
+// a work-item loops over `chunk` consecutive elements, which launch_chunks
+// appends to `args` as the kernel's last argument (kernels/common.cl,
+// chunk_range). On CPUs chunks are long and work-groups hold one work-item:
+// LLVM's loop vectorizer then takes the loop before the SLP vectorizer can
+// pair neighbouring scalars into small vectors, which keeps PoCL's loop over
+// work-items scalar (interleaved (u, v) pairs, the x and y statistics of
+// SSIM). Elsewhere an element per work-item in groups of `gpu_local`.
+void launch_chunks(EmitContext& c, cl_kernel k, size_t n, size_t outer, size_t gpu_local, std::vector<KernelArg> args,
+                   double flops = -1, double bytes = -1);
+
 // A broadcast of one or two operands to the shape `out` (NumPy rules), as
 // rows: the output is `rows` runs of `inner` contiguous elements, along which
 // each operand's stride is 0 or 1 (inner_a, inner_b), and a row's operand
