@@ -8,29 +8,46 @@
 
 // ---------------------------------------------------------------- backproject
 
+// Both run over row tiles (launch_tiles: cw x ch pixels a work-item), so
+// that a pixel's column and row come from the loops, not from a division of
+// its flat index (which does not vectorise: p % W and p / W had PoCL gather).
 __kernel void backproject(const int P, const int W, __global const real* restrict depth,
-                          __global const real* restrict invK, __global real* restrict out) {
-  const int p = flat_global_id(), n = get_global_id(2);
-  if (p >= P) return;
+                          __global const real* restrict invK, __global real* restrict out, const int cw,
+                          const int ch) {
+  const int x0 = get_global_id(0) * cw, y0 = get_global_id(1) * ch, n = get_global_id(2);
+  const int x1 = min(x0 + cw, W), y1 = min(y0 + ch, P / W);
   __global const real* k = invK + n * 16;
-  const real u = (real)(p % W), v = (real)(p / W);
-  const real d = depth[n * P + p];
   __global real* o = out + n * 4 * P;
-  o[p] = d * (k[0] * u + k[1] * v + k[2]);
-  o[P + p] = d * (k[4] * u + k[5] * v + k[6]);
-  o[2 * P + p] = d * (k[8] * u + k[9] * v + k[10]);
-  o[3 * P + p] = (real)1;
+  for (int y = y0; y < y1; ++y) {
+    const real v = (real)y;
+    for (int x = x0; x < x1; ++x) {
+      const int p = y * W + x;
+      const real u = (real)x;
+      const real d = depth[n * P + p];
+      o[p] = d * (k[0] * u + k[1] * v + k[2]);
+      o[P + p] = d * (k[4] * u + k[5] * v + k[6]);
+      o[2 * P + p] = d * (k[8] * u + k[9] * v + k[10]);
+      o[3 * P + p] = (real)1;
+    }
+  }
 }
 
 __kernel void backproject_grad_depth(const int P, const int W, __global const real* restrict invK,
-                                     __global const real* restrict g, __global real* restrict gdepth) {
-  const int p = flat_global_id(), n = get_global_id(2);
-  if (p >= P) return;
+                                     __global const real* restrict g, __global real* restrict gdepth, const int cw,
+                                     const int ch) {
+  const int x0 = get_global_id(0) * cw, y0 = get_global_id(1) * ch, n = get_global_id(2);
+  const int x1 = min(x0 + cw, W), y1 = min(y0 + ch, P / W);
   __global const real* k = invK + n * 16;
   __global const real* gp = g + n * 4 * P;
-  const real u = (real)(p % W), v = (real)(p / W);
-  gdepth[n * P + p] = gp[p] * (k[0] * u + k[1] * v + k[2]) + gp[P + p] * (k[4] * u + k[5] * v + k[6]) +
-                      gp[2 * P + p] * (k[8] * u + k[9] * v + k[10]);
+  for (int y = y0; y < y1; ++y) {
+    const real v = (real)y;
+    for (int x = x0; x < x1; ++x) {
+      const int p = y * W + x;
+      const real u = (real)x;
+      gdepth[n * P + p] = gp[p] * (k[0] * u + k[1] * v + k[2]) + gp[P + p] * (k[4] * u + k[5] * v + k[6]) +
+                          gp[2 * P + p] * (k[8] * u + k[9] * v + k[10]);
+    }
+  }
 }
 
 // Pass 1 of the inv_K gradient: each work-item sums its chunk of pixels into

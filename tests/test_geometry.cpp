@@ -140,17 +140,23 @@ TEST(Geometry, BackprojectMatchesReference) {
   auto invK = batch_of(inverse_intrinsics(kK), N);
   invK[16 + 1] = 0.01;  // a skewed second camera: every entry of inv_K[:3,:3] is used
   invK[16 + 9] = 0.02;
-  auto out = run_op(DType::F64, [](Graph&, const std::vector<Tensor>& in) { return backproject(in[0], in[1]); },
-                    {{N, 1, H, W}, {N, 4, 4}}, {depth, invK});
-  ASSERT_EQ(out.size(), size_t(N * 4 * H * W));
-  for (int n = 0; n < N; ++n)
-    for (int p = 0; p < H * W; ++p) {
-      double u = p % W, v = p / W, d = depth[n * H * W + p];
-      const double* k = &invK[n * 16];
-      for (int c = 0; c < 3; ++c)
-        EXPECT_NEAR(out[(n * 4 + c) * H * W + p], d * (k[c * 4] * u + k[c * 4 + 1] * v + k[c * 4 + 2]), 1e-12);
-      EXPECT_EQ(out[(n * 4 + 3) * H * W + p], 1.0);
-    }
+  // Row tiles of 4 (the last one partial), and a pixel per work-item.
+  for (bool per_pixel : {false, true}) {
+    SCOPED_TRACE(per_pixel ? "a pixel per work-item" : "row tiles");
+    set_pixel_tiles(per_pixel);
+    auto out = run_op(DType::F64, [](Graph&, const std::vector<Tensor>& in) { return backproject(in[0], in[1]); },
+                      {{N, 1, H, W}, {N, 4, 4}}, {depth, invK});
+    ASSERT_EQ(out.size(), size_t(N * 4 * H * W));
+    for (int n = 0; n < N; ++n)
+      for (int p = 0; p < H * W; ++p) {
+        double u = p % W, v = p / W, d = depth[n * H * W + p];
+        const double* k = &invK[n * 16];
+        for (int c = 0; c < 3; ++c)
+          EXPECT_NEAR(out[(n * 4 + c) * H * W + p], d * (k[c * 4] * u + k[c * 4 + 1] * v + k[c * 4 + 2]), 1e-12);
+        EXPECT_EQ(out[(n * 4 + 3) * H * W + p], 1.0);
+      }
+  }
+  set_pixel_tiles(false);
 }
 
 TEST(Geometry, BackprojectGradients) {

@@ -18,6 +18,9 @@ namespace clg {
 namespace {
 
 constexpr const char* kFamily = "geometry";
+// Image rows a work-item of the per-pixel geometry kernels covers on a CPU
+// (launch_tiles).
+constexpr size_t kRowsPerItem = 4;
 
 size_t group(EmitContext& c, cl_kernel k, size_t want = 64) { return std::min(want, c.max_work_group(k)); }
 
@@ -51,9 +54,9 @@ class BackprojectOp : public OpDef {
     const Shape& d = c.in(0).shape;
     int64_t P = d[2] * d[3];
     cl_kernel k = c.kernel(kFamily, "backproject", c.dtype_options(c.in(0).dtype));
-    launch_flat(c, k, sz(P), sz(d[0]), group(c, k),
-                {KernelArg::i32(P), KernelArg::i32(d[3]), KernelArg::buffer(c.in_buf(0)),
-                 KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.out_buf())});
+    launch_tiles(c, k, sz(d[3]), sz(d[2]), sz(d[0]), kRowsPerItem,
+                 {KernelArg::i32(P), KernelArg::i32(d[3]), KernelArg::buffer(c.in_buf(0)),
+                  KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.out_buf())});
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     Tensor g = c.grad_output();
@@ -80,9 +83,10 @@ class BackprojectGradDepthOp : public OpDef {
   void emit(EmitContext& c) const override {
     const Shape& g = c.in(1).shape;
     cl_kernel k = c.kernel(kFamily, "backproject_grad_depth", c.dtype_options(c.in(1).dtype));
-    launch_flat(c, k, sz(g[2]), sz(g[0]), group(c, k),
-                {KernelArg::i32(g[2]), KernelArg::i32(c.attrs().i("width")), KernelArg::buffer(c.in_buf(0)),
-                 KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.out_buf())});
+    int64_t W = c.attrs().i("width");
+    launch_tiles(c, k, sz(W), sz(g[2] / W), sz(g[0]), kRowsPerItem,
+                 {KernelArg::i32(g[2]), KernelArg::i32(W), KernelArg::buffer(c.in_buf(0)),
+                  KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.out_buf())});
   }
   bool differentiable() const override { return false; }
 };
