@@ -44,7 +44,24 @@ CLG_INLINE int offset_of(int i, const int rank, const int8 dims, const int8 stri
     const int lsz = get_local_size(0);                                                                         \
     const int base = offset_of(o, krank, kdims, kstr);                                                         \
     real acc = INIT;                                                                                           \
-    if (rrank == 1 && rstr.s0 == 1) {                                                                          \
+    if (lsz == 1 && (rrank == 1 || rrank == 2) && rstr.s0 * (rrank == 1) + rstr.s1 * (rrank == 2) == 1) {      \
+      /* CPUs (a work-item per output): its contiguous rows in 16-lane */                                     \
+      /* vectors, combined lane by lane at the end (a loop of 128 work- */                                    \
+      /* items striding through a row read each cache line 16 times and */                                    \
+      /* ran at 2.4 GB/s). */                                                                                 \
+      const int rows = rrank == 2 ? rdims.s0 : 1, len = rrank == 2 ? rdims.s1 : n_red;                         \
+      const int rstep = rrank == 2 ? rstr.s0 : 0;                                                              \
+      real16 acc16 = (real16)(INIT);                                                                           \
+      for (int r0 = 0; r0 < rows; ++r0) {                                                                      \
+        __global const real* row = X + base + r0 * rstep;                                                      \
+        int r = 0;                                                                                             \
+        for (; r + 16 <= len; r += 16) acc16 = COMBINE(acc16, vload16(0, row + r));                            \
+        for (; r < len; ++r) acc = COMBINE(acc, row[r]);                                                       \
+      }                                                                                                        \
+      real lanes[16];                                                                                          \
+      vstore16(acc16, 0, lanes);                                                                               \
+      for (int l = 0; l < 16; ++l) acc = COMBINE(acc, lanes[l]);                                               \
+    } else if (rrank == 1 && rstr.s0 == 1) {                                                                   \
       for (int r = lid; r < n_red; r += lsz) acc = COMBINE(acc, X[base + r]);                                  \
     } else if (rrank == 2 && rstr.s1 == 1) {                                                                   \
       /* Rows of contiguous elements (a bias gradient: N rows of H*W): no */                                  \

@@ -60,7 +60,11 @@ const std::vector<std::pair<Shape, std::vector<int>>> kReductions = {
 };
 
 TEST(Reduce, MatchesReference) {
+  // Work-groups of 128 (other devices) and a work-item per output looping
+  // over 16-lane vectors (CPUs).
+  for (bool per_pixel : {false, true})
   for (std::string kind : {"sum", "mean", "max", "min"}) {
+    set_pixel_tiles(per_pixel);
     for (const auto& [shape, axes] : kReductions) {
       for (bool keep : {false, true}) {
         auto x = random_values(numel(shape), -3, 3, 5);
@@ -80,10 +84,12 @@ TEST(Reduce, MatchesReference) {
           for (int a : all_axes) expect[static_cast<size_t>(a)] = 1;
           EXPECT_EQ(out, expect);
         }
-        EXPECT_LE(max_rel_error(y, ref), 2e-6) << kind << " over " << shape_str(shape);
+        EXPECT_LE(max_rel_error(y, ref), 2e-6) << kind << " over " << shape_str(shape)
+                                               << (per_pixel ? ", work-groups of 128" : "");
       }
     }
   }
+  set_pixel_tiles(false);
 }
 
 TEST(Reduce, Gradients) {

@@ -115,8 +115,9 @@ class ReduceOp : public OpDef {
       // One group width for every size (PoCL compiles a kernel once per
       // work-group size): 128, the largest power of two the device allows
       // up to that. Reductions of 65 to 127 leave some lanes idle once.
+      // On CPUs a work-item per output loops over its rows in vectors.
       size_t group = 1;
-      size_t limit = std::min<size_t>(128, c.max_work_group(k));
+      size_t limit = loops_per_item(c) ? 1 : std::min<size_t>(128, c.max_work_group(k));
       while (group * 2 <= limit) group *= 2;
       args.push_back(KernelArg::local(group * dtype_size(t)));
       launch_flat(c, k, static_cast<size_t>(n_out) * group, 1, group, std::move(args));
