@@ -670,12 +670,19 @@ __kernel void conv_dy_channels_last(const int rows, const int K, const int Kpad,
 }
 
 // Weight gradient, second pass: the sum over chunks, in a fixed order.
-__kernel void conv_wgrad_reduce(const int n, const int nchunks, __global const real* partial, __global real* dw) {
-  const int i = flat_global_id();
-  if (i >= n) return;
-  real s = 0;
-  for (int ch = 0; ch < nchunks; ++ch) s += partial[(size_t)ch * n + i];
-  dw[i] = s;
+// Weight gradient, second pass: dw = the sum of the chunks' partials, in
+// chunk order. A work-item covers a run of dw (launch_chunks) and adds one
+// chunk's partials into it at a time, a loop LLVM vectorises (a loop over
+// the chunks per element ran scalar, at 3.5 GB/s).
+__kernel void conv_wgrad_reduce(const int n, const int nchunks, __global const real* restrict partial,
+                                __global real* restrict dw, const int chunk) {
+  int lo, hi;
+  chunk_range(n, chunk, &lo, &hi);
+  for (int i = lo; i < hi; ++i) dw[i] = (real)0 + partial[i];
+  for (int ch = 1; ch < nchunks; ++ch) {
+    __global const real* restrict pc = partial + (size_t)ch * n;
+    for (int i = lo; i < hi; ++i) dw[i] += pc[i];
+  }
 }
 
 // ---------------------------------------------------------------------------

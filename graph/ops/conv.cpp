@@ -729,10 +729,10 @@ class Conv2dGradWeightOp : public OpDef {
     }
     if (p.nchunks > 1) {
       cl_kernel kr = c.kernel("conv", "conv_wgrad_reduce", c.dtype_options(t));
-      launch_flat(c, kr, static_cast<size_t>(outn), 1, group1d(c, kr),
-                  {KernelArg::i32(outn), KernelArg::i32(p.nchunks), KernelArg::buffer(partial),
-                   KernelArg::buffer(c.out_buf())},
-                  0, total_bytes - bx - bd - bp);
+      launch_chunks(c, kr, static_cast<size_t>(outn), 1, group1d(c, kr),
+                    {KernelArg::i32(outn), KernelArg::i32(p.nchunks), KernelArg::buffer(partial),
+                     KernelArg::buffer(c.out_buf())},
+                    0, total_bytes - bx - bd - bp);
     }
   }
   bool differentiable() const override { return false; }
