@@ -146,17 +146,22 @@ __kernel void conv_gather(const int rows, const int planes, const int S, const i
     if (pairs)
       for (int v = 0; v < a; ++v) drow1[v] = gather_one(srow, v, S, 1, W, Wp, pad_l, up, mode);
     __global const real* restrict sp = srow + px - pad_l;
-    // Constant strides for the common cases: LLVM turns a known stride 2
-    // into wide loads and shuffles, an unknown one into scalar loads.
-    if (pairs) {
-      for (int v = a; v < b; ++v) {
-        drow[v] = sp[2 * v];
-        drow1[v] = sp[2 * v + 1];
+    // Stride 1 and 2 in whole vectors, the row's last part with a masked
+    // store (store16_lanes): rows are short (6 to 82 columns here), and the
+    // scalar remainder of a vectorised loop was most of a short row's time.
+    // The last loads read up to 31 elements past the row, within the next
+    // row or the read slack the executor leaves after every buffer.
+    if (pairs || S == 2) {
+      const mask16 even = (mask16)(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
+      const mask16 odd = even + (mask16)1;
+      for (int v = a; v < b; v += 16) {
+        const real16 lo = vload16(0, sp + 2 * v), hi = vload16(1, sp + 2 * v);
+        const int n = min(16, b - v);
+        store16_lanes(shuffle2(lo, hi, even), drow + v, 0, n);
+        if (pairs) store16_lanes(shuffle2(lo, hi, odd), drow1 + v, 0, n);
       }
     } else if (S == 1) {
-      for (int v = a; v < b; ++v) drow[v] = sp[v];
-    } else if (S == 2) {
-      for (int v = a; v < b; ++v) drow[v] = sp[2 * v];
+      for (int v = a; v < b; v += 16) store16_lanes(vload16(0, sp + v), drow + v, 0, min(16, b - v));
     } else {
       for (int v = a; v < b; ++v) drow[v] = sp[v * S];
     }

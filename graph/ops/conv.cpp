@@ -157,7 +157,7 @@ size_t group1d(EmitContext& c, cl_kernel k) { return std::min<size_t>(256, c.max
 // Gathers `src` into `dst` (a.total elements) in the phase-plane layout; the
 // read slack past the last plane is zeroed.
 void emit_gather(EmitContext& c, const Core& a, cl_mem src, cl_mem dst, DType t, double bytes) {
-  cl_kernel k = c.kernel("conv", "conv_gather", c.dtype_options(t));
+  cl_kernel k = c.kernel("conv", "conv_gather", c.dtype_options(t) + partial_store_options());
   if (a.total > INT32_MAX) throw GraphError("op " + c.node().op + " (" + c.node().label + "): tensor too large");
   int64_t rows = ceil_div(a.plane, a.Wq);
   // Stride 2 with both column phases: a work-item per pair of them (the
