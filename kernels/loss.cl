@@ -381,77 +381,162 @@ __kernel void automask_min_grad(const int P, const int Ki, const int Kr, __globa
 
 // ---------------------------------------------------------------- edge-aware smoothness
 
-// exp(-mean_c |I(a) - I(b)|) for two pixel offsets of image n.
-CLG_INLINE real edge_weight(__global const real* I, const int C, const int P, const int a, const int b) {
+// exp(-mean_c |I(a) - I(b)|) for two pixel offsets of image n. Loops of max_channels (a build constant at
+// the call sites of the unrolled kernels): channels past C read channel
+// C - 1 and add nothing, the same sums in the same order.
+CLG_INLINE real edge_weight(__global const real* I, const int C, const int P, const int a, const int b,
+                            const int max_channels) {
   real s = 0;
-  for (int c = 0; c < C; ++c) s += fabs(I[c * P + a] - I[c * P + b]);
+#pragma unroll
+  for (int c = 0; c < max_channels; ++c) {
+    const int cc = min(c, C - 1);
+    const real t = fabs(I[cc * P + a] - I[cc * P + b]);
+    s += c < C ? t : (real)0;
+  }
   return exp(-s / (real)C);
 }
 
 CLG_INLINE real sgn(const real d) { return d > (real)0 ? (real)1 : (d < (real)0 ? (real)-1 : (real)0); }
 
+// The smoothness kernels run over row tiles (launch_tiles: cw x ch pixels
+// of an image a work-item) and take a pixel's neighbours in the row from
+// the column loop: the left and right ones exist but in the first and last
+// columns, which go through the same code with those terms switched off
+// (has_l, has_r: constants in the inner loop, so that its branches fold and
+// LLVM vectorises it); the upper and lower ones are the same for a whole
+// row, read at the pixel itself where absent and selected out. (A work-item
+// per pixel with p % W, p / W and a channel loop inside ran scalar: 0.5-0.8
+// GB/s.) Up to kSmoothChannels image channels unrolled, any number in the
+// _any kernels.
+#define kSmoothChannels 4
+
 // Per pixel: sx |d(x) - d(x+1)| e_x + sy |d(y) - d(y+1)| e_y, where sx, sy
 // are 1 / (number of terms), so the sum over all pixels is
 // mean(g_x) + mean(g_y).
-__kernel void smoothness_map(const int P, const int W, const int H, const int C, const real sx, const real sy,
-                             __global const real* restrict D, __global const real* restrict I,
-                             __global real* restrict out) {
-  const int p = flat_global_id(), n = get_global_id(2);
-  if (p >= P) return;
-  const int x = p % W, y = p / W;
+CLG_INLINE real smoothness_value(__global const real* d, __global const real* im, const int C, const int P,
+                                 const int p, const int has_r, const int down, const real sx, const real sy,
+                                 const int max_channels) {
+  real v = 0;
+  if (has_r) v += sx * fabs(d[p] - d[p + 1]) * edge_weight(im, C, P, p, p + 1, max_channels);
+  const real t = sy * fabs(d[p] - d[p + down]) * edge_weight(im, C, P, p, p + down, max_channels);
+  v += down ? t : (real)0;
+  return v;
+}
+
+CLG_INLINE void smoothness_map_rows(const int P, const int W, const int H, const int C, const real sx,
+                                    const real sy, __global const real* restrict D, __global const real* restrict I,
+                                    __global real* restrict out, const int cw, const int ch, const int max_channels) {
+  const int x0 = get_global_id(0) * cw, y0 = get_global_id(1) * ch, n = get_global_id(2);
+  const int x1 = min(x0 + cw, W), y1 = min(y0 + ch, H);
   __global const real* d = D + n * P;
   __global const real* im = I + n * C * P;
-  real v = 0;
-  if (x + 1 < W) v += sx * fabs(d[p] - d[p + 1]) * edge_weight(im, C, P, p, p + 1);
-  if (y + 1 < H) v += sy * fabs(d[p] - d[p + W]) * edge_weight(im, C, P, p, p + W);
-  out[n * P + p] = v;
+  __global real* o = out + n * P;
+  for (int y = y0; y < y1; ++y) {
+    const int down = y + 1 < H ? W : 0;
+    for (int x = x0; x < min(x1, W - 1); ++x)
+      o[y * W + x] = smoothness_value(d, im, C, P, y * W + x, 1, down, sx, sy, max_channels);
+    if (x1 == W) o[y * W + W - 1] = smoothness_value(d, im, C, P, y * W + W - 1, 0, down, sx, sy, max_channels);
+  }
+}
+
+__kernel void smoothness_map(const int P, const int W, const int H, const int C, const real sx, const real sy,
+                             __global const real* restrict D, __global const real* restrict I,
+                             __global real* restrict out, const int cw, const int ch) {
+  smoothness_map_rows(P, W, H, C, sx, sy, D, I, out, cw, ch, kSmoothChannels);
+}
+
+__kernel void smoothness_map_any(const int P, const int W, const int H, const int C, const real sx, const real sy,
+                                 __global const real* restrict D, __global const real* restrict I,
+                                 __global real* restrict out, const int cw, const int ch) {
+  smoothness_map_rows(P, W, H, C, sx, sy, D, I, out, cw, ch, C);
 }
 
 // Gather form: pixel q is in the x term of q and q-1 and the y term of q and
 // q-W.
-__kernel void smoothness_grad_disp(const int P, const int W, const int H, const int C, const real sx, const real sy,
-                                   __global const real* restrict D, __global const real* restrict I,
-                                   __global const real* restrict G, __global real* restrict GD) {
-  const int q = flat_global_id(), n = get_global_id(2);
-  if (q >= P) return;
-  const int x = q % W, y = q / W;
+CLG_INLINE real smoothness_grad_value(__global const real* d, __global const real* im, __global const real* g,
+                                      const int C, const int P, const int q, const int has_l, const int has_r,
+                                      const int up, const int down, const real sx, const real sy,
+                                      const int max_channels) {
+  real s = 0;
+  if (has_r) s += sx * g[q] * edge_weight(im, C, P, q, q + 1, max_channels) * sgn(d[q] - d[q + 1]);
+  if (has_l) s -= sx * g[q - 1] * edge_weight(im, C, P, q - 1, q, max_channels) * sgn(d[q - 1] - d[q]);
+  const real td = sy * g[q] * edge_weight(im, C, P, q, q + down, max_channels) * sgn(d[q] - d[q + down]);
+  s += down ? td : (real)0;
+  const real tu = sy * g[q - up] * edge_weight(im, C, P, q - up, q, max_channels) * sgn(d[q - up] - d[q]);
+  s -= up ? tu : (real)0;
+  return s;
+}
+
+CLG_INLINE void smoothness_grad_disp_rows(const int P, const int W, const int H, const int C, const real sx,
+                                          const real sy, __global const real* restrict D,
+                                          __global const real* restrict I, __global const real* restrict G,
+                                          __global real* restrict GD, const int cw, const int ch,
+                                          const int max_channels) {
+  const int x0 = get_global_id(0) * cw, y0 = get_global_id(1) * ch, n = get_global_id(2);
+  const int x1 = min(x0 + cw, W), y1 = min(y0 + ch, H);
   __global const real* d = D + n * P;
   __global const real* im = I + n * C * P;
   __global const real* g = G + n * P;
-  real s = 0;
-  if (x + 1 < W) s += sx * g[q] * edge_weight(im, C, P, q, q + 1) * sgn(d[q] - d[q + 1]);
-  if (x > 0) s -= sx * g[q - 1] * edge_weight(im, C, P, q - 1, q) * sgn(d[q - 1] - d[q]);
-  if (y + 1 < H) s += sy * g[q] * edge_weight(im, C, P, q, q + W) * sgn(d[q] - d[q + W]);
-  if (y > 0) s -= sy * g[q - W] * edge_weight(im, C, P, q - W, q) * sgn(d[q - W] - d[q]);
-  GD[n * P + q] = s;
+  __global real* o = GD + n * P;
+  for (int y = y0; y < y1; ++y) {
+    const int up = y > 0 ? W : 0, down = y + 1 < H ? W : 0;
+    const int inner_lo = clamp(1, x0, x1), inner_hi = clamp(W - 1, inner_lo, x1);
+    for (int x = x0; x < inner_lo; ++x)
+      o[y * W + x] = smoothness_grad_value(d, im, g, C, P, y * W + x, x > 0, x + 1 < W, up, down, sx, sy,
+                                           max_channels);
+    for (int x = inner_lo; x < inner_hi; ++x)
+      o[y * W + x] = smoothness_grad_value(d, im, g, C, P, y * W + x, 1, 1, up, down, sx, sy, max_channels);
+    for (int x = max(inner_hi, inner_lo); x < x1; ++x)
+      o[y * W + x] = smoothness_grad_value(d, im, g, C, P, y * W + x, x > 0, x + 1 < W, up, down, sx, sy,
+                                           max_channels);
+  }
+}
+
+__kernel void smoothness_grad_disp(const int P, const int W, const int H, const int C, const real sx, const real sy,
+                                   __global const real* restrict D, __global const real* restrict I,
+                                   __global const real* restrict G, __global real* restrict GD, const int cw,
+                                   const int ch) {
+  smoothness_grad_disp_rows(P, W, H, C, sx, sy, D, I, G, GD, cw, ch, kSmoothChannels);
+}
+
+__kernel void smoothness_grad_disp_any(const int P, const int W, const int H, const int C, const real sx,
+                                       const real sy, __global const real* restrict D,
+                                       __global const real* restrict I, __global const real* restrict G,
+                                       __global real* restrict GD, const int cw, const int ch) {
+  smoothness_grad_disp_rows(P, W, H, C, sx, sy, D, I, G, GD, cw, ch, C);
 }
 
 // d/dI of t = s |dd| exp(-mean_c |I(a) - I(b)|): -t/C sgn(I(a) - I(b)) at a, the
-// opposite at b.
+// opposite at b. (Not on the training step's path: the images take no
+// gradient. Any C, a pixel at a time.)
 __kernel void smoothness_grad_image(const int P, const int W, const int H, const int C, const real sx,
                                     const real sy, __global const real* restrict D, __global const real* restrict I,
-                                    __global const real* restrict G, __global real* restrict GI) {
-  const int q = flat_global_id(), n = get_global_id(2);
-  if (q >= P) return;
-  const int x = q % W, y = q / W;
+                                    __global const real* restrict G, __global real* restrict GI, const int cw,
+                                    const int ch) {
+  const int x0 = get_global_id(0) * cw, y0 = get_global_id(1) * ch, n = get_global_id(2);
+  const int x1 = min(x0 + cw, W), y1 = min(y0 + ch, H);
   __global const real* d = D + n * P;
   __global const real* im = I + n * C * P;
   __global const real* g = G + n * P;
   const real invC = (real)1 / (real)C;
-  real tr = 0, tl = 0, td = 0, tu = 0;  // terms with the right, left, lower, upper neighbour
-  if (x + 1 < W) tr = sx * g[q] * fabs(d[q] - d[q + 1]) * edge_weight(im, C, P, q, q + 1) * invC;
-  if (x > 0) tl = sx * g[q - 1] * fabs(d[q - 1] - d[q]) * edge_weight(im, C, P, q - 1, q) * invC;
-  if (y + 1 < H) td = sy * g[q] * fabs(d[q] - d[q + W]) * edge_weight(im, C, P, q, q + W) * invC;
-  if (y > 0) tu = sy * g[q - W] * fabs(d[q - W] - d[q]) * edge_weight(im, C, P, q - W, q) * invC;
-  for (int c = 0; c < C; ++c) {
-    __global const real* ic = im + c * P;
-    real s = 0;
-    if (x + 1 < W) s -= tr * sgn(ic[q] - ic[q + 1]);
-    if (x > 0) s += tl * sgn(ic[q - 1] - ic[q]);
-    if (y + 1 < H) s -= td * sgn(ic[q] - ic[q + W]);
-    if (y > 0) s += tu * sgn(ic[q - W] - ic[q]);
-    GI[(n * C + c) * P + q] = s;
-  }
+  for (int y = y0; y < y1; ++y)
+    for (int x = x0; x < x1; ++x) {
+      const int q = y * W + x;
+      real tr = 0, tl = 0, td = 0, tu = 0;  // terms with the right, left, lower, upper neighbour
+      if (x + 1 < W) tr = sx * g[q] * fabs(d[q] - d[q + 1]) * edge_weight(im, C, P, q, q + 1, C) * invC;
+      if (x > 0) tl = sx * g[q - 1] * fabs(d[q - 1] - d[q]) * edge_weight(im, C, P, q - 1, q, C) * invC;
+      if (y + 1 < H) td = sy * g[q] * fabs(d[q] - d[q + W]) * edge_weight(im, C, P, q, q + W, C) * invC;
+      if (y > 0) tu = sy * g[q - W] * fabs(d[q - W] - d[q]) * edge_weight(im, C, P, q - W, q, C) * invC;
+      for (int c = 0; c < C; ++c) {
+        __global const real* ic = im + c * P;
+        real s = 0;
+        if (x + 1 < W) s -= tr * sgn(ic[q] - ic[q + 1]);
+        if (x > 0) s += tl * sgn(ic[q - 1] - ic[q]);
+        if (y + 1 < H) s -= td * sgn(ic[q] - ic[q + W]);
+        if (y > 0) s += tu * sgn(ic[q - W] - ic[q]);
+        GI[(n * C + c) * P + q] = s;
+      }
+    }
 }
 
 // ---------------------------------------------------------------- depth consistency

@@ -349,7 +349,13 @@ TEST(Loss, SmoothnessMatchesReference) {
   struct Case {
     int N, C, H, W;
   };
-  for (Case c : {Case{2, 3, 5, 7}, Case{3, 1, 4, 9}, Case{1, 3, 8, 10}}) {
+  // Row tiles of 4 (5 and 9 rows: the last tile partial), 6 channels (the
+  // _any kernels), 2 columns (no inner column), and a pixel per work-item.
+  for (bool per_pixel : {false, true})
+  for (Case c : {Case{2, 3, 5, 7}, Case{3, 1, 4, 9}, Case{1, 3, 9, 10}, Case{2, 6, 5, 6}, Case{1, 2, 3, 2}}) {
+    SCOPED_TRACE(std::to_string(c.C) + " channels, " + std::to_string(c.H) + "x" + std::to_string(c.W) +
+                 (per_pixel ? ", a pixel per work-item" : ""));
+    set_pixel_tiles(per_pixel);
     Shape ds = {c.N, 1, c.H, c.W}, is = {c.N, c.C, c.H, c.W};
     auto d = random_values(numel(ds), 0.01, 1, 10), im = random_values(numel(is), 0, 1, 11);
     auto out = run_op(DType::F64, [](Graph&, const std::vector<Tensor>& in) { return edge_aware_smoothness(in[0], in[1]); },
@@ -357,8 +363,9 @@ TEST(Loss, SmoothnessMatchesReference) {
     ASSERT_EQ(out.size(), 1u);
     EXPECT_NEAR(out[0], smoothness_ref(d, im, c.N, c.C, c.H, c.W), 1e-12);
     expect_gradients_match([](Graph&, const std::vector<Tensor>& in) { return edge_aware_smoothness(in[0], in[1]); },
-                    {{ds, 0.01, 1}, {is, 0, 1}}, {1e-6, 1e-5, 1e-9, 48, 7});
+                    {{ds, 0.01, 1}, {is, 0, 1}}, {1e-6, 1e-5, 1e-9, 128, 7});
   }
+  set_pixel_tiles(false);
   expect_f32_matches_f64([](Graph&, const std::vector<Tensor>& in) { return edge_aware_smoothness(in[0], in[1]); },
                          {{{2, 1, 32, 40}, 0.01, 1}, {{2, 3, 32, 40}, 0, 1}}, 1e-5);
 }

@@ -308,6 +308,14 @@ std::vector<KernelArg> smoothness_args(EmitContext& c) {
           KernelArg::real(sx, t), KernelArg::real(sy, t)};
 }
 
+// Image rows a work-item of the smoothness kernels covers on a CPU
+// (launch_tiles); up to 4 image channels unrolled (kernels/loss.cl), more
+// in the _any kernels.
+constexpr size_t kSmoothRowsPerItem = 4;
+std::string smoothness_kernel(EmitContext& c, const std::string& name) {
+  return c.in(1).shape[1] <= 4 ? name : name + "_any";
+}
+
 class SmoothnessMapOp : public OpDef {
  public:
   const char* name() const override { return "smoothness_map"; }
@@ -317,11 +325,11 @@ class SmoothnessMapOp : public OpDef {
   }
   void emit(EmitContext& c) const override {
     const Shape& d = c.in(0).shape;
-    cl_kernel k = c.kernel(kFamily, "smoothness_map", c.dtype_options(c.in(0).dtype));
+    cl_kernel k = c.kernel(kFamily, smoothness_kernel(c, "smoothness_map"), c.dtype_options(c.in(0).dtype));
     auto args = smoothness_args(c);
     for (size_t i = 0; i < 2; ++i) args.push_back(KernelArg::buffer(c.in_buf(i)));
     args.push_back(KernelArg::buffer(c.out_buf()));
-    launch_flat(c, k, sz(d[2] * d[3]), sz(d[0]), group(c, k), std::move(args));
+    launch_tiles(c, k, sz(d[3]), sz(d[2]), sz(d[0]), kSmoothRowsPerItem, std::move(args));
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     std::vector<Tensor> ins = {c.input(0), c.input(1), c.grad_output()};
@@ -346,11 +354,12 @@ class SmoothnessGradOp : public OpDef {
   }
   void emit(EmitContext& c) const override {
     const Shape& d = c.in(0).shape;
-    cl_kernel k = c.kernel(kFamily, name_, c.dtype_options(c.in(0).dtype));
+    cl_kernel k = c.kernel(kFamily, image_ ? std::string(name_) : smoothness_kernel(c, name_),
+                           c.dtype_options(c.in(0).dtype));
     auto args = smoothness_args(c);
     for (size_t i = 0; i < 3; ++i) args.push_back(KernelArg::buffer(c.in_buf(i)));
     args.push_back(KernelArg::buffer(c.out_buf()));
-    launch_flat(c, k, sz(d[2] * d[3]), sz(d[0]), group(c, k), std::move(args));
+    launch_tiles(c, k, sz(d[3]), sz(d[2]), sz(d[0]), kSmoothRowsPerItem, std::move(args));
   }
   bool differentiable() const override { return false; }
 
