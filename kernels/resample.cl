@@ -17,12 +17,16 @@ __kernel void upsample_nearest_forward(const int H, const int W, const int f, __
     __global const real* xr = x + ((size_t)plane * H + ih) * W;
     __global real* yr = y + ((size_t)plane * H + ih) * f * OW;
     if (f == 2) {
-      for (int iw = w0; iw < w1; ++iw) {
-        const real v = xr[iw];
-        yr[2 * iw] = v;
-        yr[2 * iw + 1] = v;
-        yr[OW + 2 * iw] = v;
-        yr[OW + 2 * iw + 1] = v;
+      // One loop per output row: stores into both rows from one loop were
+      // "unsafe dependent memory operations" to LLVM (their distance OW is
+      // not known), which left the loop scalar.
+      for (int a = 0; a < 2; ++a) {
+        __global real* restrict yo = yr + a * OW;
+        for (int iw = w0; iw < w1; ++iw) {
+          const real v = xr[iw];
+          yo[2 * iw] = v;
+          yo[2 * iw + 1] = v;
+        }
       }
     } else {
       for (int iw = w0; iw < w1; ++iw)
