@@ -4,7 +4,9 @@
 // the centre of the top-left pixel, with no half-pixel offset.
 //
 // Batched 4x4 matrices are row-major, 16 reals per batch entry. Per-pixel
-// kernels run over (pixel, batch) so that PoCL vectorises along the pixels.
+// kernels run over (pixel, batch); on CPUs the hot ones loop over runs of
+// pixels or rows themselves (launch_chunks, launch_tiles), so that LLVM
+// vectorises the pixel loop (docs/writing_ops.md).
 
 // ---------------------------------------------------------------- backproject
 

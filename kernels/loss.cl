@@ -1,7 +1,9 @@
 // Self-supervised losses (spec 1.9-1.11, 2.6): SSIM and the photometric
 // error, the per-pixel minimum with the auto-mask, edge-aware smoothness and
 // the depth-consistency term. Images are N x C x H x W; per-pixel kernels run
-// over (pixel, image or plane) so that PoCL vectorises along the pixels.
+// over (pixel, image or plane), the SSIM, photometric and smoothness ones
+// over row tiles that loop along the pixels (launch_tiles), so that LLVM
+// vectorises them (docs/writing_ops.md).
 
 // A program built with AUTOMASK_KI and AUTOMASK_KR (the numbers of identity
 // and reprojection terms) holds automask_min alone; the other kernels come

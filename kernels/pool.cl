@@ -1,7 +1,7 @@
 // 2-D max and average pooling over NCHW planes (square window k, stride s,
 // zero padding p, floor output size). Launches are 3-D: (column, row, plane
-// n*C + c), so no work-item divides to find its pixel (integer division does
-// not vectorise on CPUs). The average pool's backward pass is a gather (each
+// n*C + c), or row tiles of them, so no work-item divides to find its pixel
+// (integer division does not vectorise on CPUs). The average pool's backward pass is a gather (each
 // input pixel visits the few windows that contain it) and max pool's a
 // scatter within one work-item per plane: no atomics either way.
 

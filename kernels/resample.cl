@@ -1,7 +1,9 @@
 // Spatial resampling of NCHW planes (nearest x f, bilinear resize with
 // align_corners=False) and the CoordConv coordinate channels. Launches are
-// 2-D: (pixel of a plane, plane index). Backward passes are gathers over the
-// output pixels that read each input pixel: no atomics.
+// over (pixels of a plane, plane index). Backward passes are gathers over
+// the output pixels that read each input pixel, or, for the bilinear resize,
+// separable passes whose scatters stay within a work-item's own row: no
+// atomics.
 
 // One work-item per INPUT pixel writes its f x f output block: no division
 // maps an output pixel back to its source.
