@@ -1,23 +1,24 @@
 // Data movement: permutations and block copies along one axis (slice,
 // concat and the gradient of slice).
 
-CLG_INLINE int permuted_offset(int i, const int rank, const int8 dims, const int8 src_strides) {
-  const int d[8] = {dims.s0, dims.s1, dims.s2, dims.s3, dims.s4, dims.s5, dims.s6, dims.s7};
-  const int s[8] = {src_strides.s0, src_strides.s1, src_strides.s2, src_strides.s3,
-                    src_strides.s4, src_strides.s5, src_strides.s6, src_strides.s7};
-  int off = 0;
-  for (int k = rank - 1; k >= 0; --k) {
-    off += (i % d[k]) * s[k];
-    i /= d[k];
-  }
-  return off;
-}
-
-// Y[i] = X[offset of i's output coordinates under the permuted strides].
-__kernel void permute(const int n, const int rank, const int8 out_dims, const int8 src_strides,
+// Y is X permuted, by rows of the output's innermost (merged) axis
+// (launch_broadcast_rows, graph/ops/launch.h): a work-item decomposes its
+// row's index once and reads the row with the axis's source stride ix (a
+// division per element had run at 0.8 GB/s). The second operand's strides
+// are unused.
+__kernel void permute(const int rows, const int inner, const int chunk, const int rank, const int8 dims,
+                      const int8 src_strides, const int8 unused, const int ix, const int unused_inner,
                       __global const real* restrict X, __global real* restrict Y) {
-  const int i = flat_global_id();
-  if (i < n) Y[i] = X[permuted_offset(i, rank, out_dims, src_strides)];
+  int row, x0, x1, ox, unused_offset;
+  if (!broadcast_row(rows, inner, chunk, rank, dims, src_strides, unused, &row, &x0, &x1, &ox, &unused_offset))
+    return;
+  __global const real* restrict px = X + ox;
+  __global real* restrict y = Y + (size_t)row * inner;
+  if (ix == 1) {
+    for (int x = x0; x < x1; ++x) y[x] = px[x];
+  } else {
+    for (int x = x0; x < x1; ++x) y[x] = px[(size_t)x * ix];
+  }
 }
 
 // Views both tensors as [outer, axis, inner] and copies `count` rows of the

@@ -178,6 +178,32 @@ TEST(Shape, TransposeMatchesReference) {
                           x[static_cast<size_t>(((a * 3 + b) * 5 + c) * 7 + d)]);
   expect_gradients_match([&](Graph&, const std::vector<Tensor>& in) { return transpose(in[0], perm); }, {{s}});
   expect_gradients_match([](Graph&, const std::vector<Tensor>& in) { return transpose(in[0], 0, 1); }, {{{13, 17}}});
+  // By rows (launch_broadcast_rows): a strided row of 70 and a contiguous one
+  // of 5000 (two chunks, the second partial, and an axis of extent 1 that
+  // drops out), each also with an element per work-item (other devices).
+  for (bool per_element : {false, true}) {
+    set_pixel_tiles(per_element);
+    SCOPED_TRACE(per_element ? "an element per work-item" : "rows");
+    auto a = random_values(3 * 90 * 70, -1, 1, 10);
+    auto ya = run_op(DType::F32, [](Graph&, const std::vector<Tensor>& in) { return transpose(in[0], {0, 2, 1}); },
+                     {{3, 90, 70}}, {a});
+    size_t wrong = 0;
+    for (size_t i = 0; i < 3; ++i)
+      for (size_t j = 0; j < 90; ++j)
+        for (size_t k = 0; k < 70; ++k)
+          wrong += static_cast<float>(ya[(i * 70 + k) * 90 + j]) != static_cast<float>(a[(i * 90 + j) * 70 + k]);
+    EXPECT_EQ(wrong, 0u);
+    auto b = random_values(2 * 3 * 5000, -1, 1, 11);
+    auto yb = run_op(DType::F32, [](Graph&, const std::vector<Tensor>& in) { return transpose(in[0], {2, 1, 0, 3}); },
+                     {{2, 3, 1, 5000}}, {b});
+    wrong = 0;
+    for (size_t i = 0; i < 2; ++i)
+      for (size_t j = 0; j < 3; ++j)
+        for (size_t k = 0; k < 5000; ++k)
+          wrong += static_cast<float>(yb[(j * 2 + i) * 5000 + k]) != static_cast<float>(b[(i * 3 + j) * 5000 + k]);
+    EXPECT_EQ(wrong, 0u);
+  }
+  set_pixel_tiles(false);
 }
 
 TEST(Shape, SliceAndConcat) {

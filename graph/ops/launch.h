@@ -58,8 +58,9 @@ void launch_chunks(EmitContext& c, cl_kernel k, size_t n, size_t outer, size_t g
 
 // A broadcast of one or two operands to the shape `out` (NumPy rules), as
 // rows: the output is `rows` runs of `inner` contiguous elements, along which
-// each operand's stride is 0 or 1 (inner_a, inner_b), and a row's operand
-// offsets come from `rank` outer axes (dims, strides; outermost first).
+// each operand's stride is 0 or 1 (inner_a, inner_b; a permute fills in any
+// stride), and a row's operand offsets come from `rank` outer axes (dims,
+// strides; outermost first).
 // Adjacent axes that both operands read alike are merged, so that a
 // per-channel or per-pixel operand needs one decomposition per row, not per
 // element (kernels/common.cl, broadcast_row_offsets).
