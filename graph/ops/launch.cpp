@@ -82,12 +82,41 @@ void launch_chunks(EmitContext& c, cl_kernel k, size_t n, size_t outer, size_t g
               flops, bytes);
 }
 
+BroadcastRows rows_of_axes(const std::vector<RowAxis>& innermost_first) {
+  // Axes of extent 1 dropped; an axis merged into the next inner one where
+  // both operands step through the two as through one.
+  std::vector<RowAxis> axes;
+  for (const RowAxis& x : innermost_first) {
+    if (x.extent == 1) continue;
+    if (!axes.empty()) {
+      RowAxis& in = axes.back();
+      if (x.sa == in.sa * in.extent && x.sb == in.sb * in.extent) {
+        in.extent *= x.extent;
+        continue;
+      }
+    }
+    axes.push_back(x);
+  }
+  BroadcastRows br;
+  if (axes.empty()) return br;
+  br.inner = axes.front().extent;
+  br.inner_a = static_cast<int>(axes.front().sa);
+  br.inner_b = static_cast<int>(axes.front().sb);
+  br.rank = static_cast<int>(axes.size()) - 1;
+  for (int k = 0; k < br.rank; ++k) {
+    const RowAxis& x = axes[static_cast<size_t>(br.rank - k)];
+    br.dims[k] = static_cast<int>(x.extent);
+    br.sa[k] = static_cast<int>(x.sa);
+    br.sb[k] = static_cast<int>(x.sb);
+    br.rows *= x.extent;
+  }
+  return br;
+}
+
 BroadcastRows broadcast_rows(const Shape& out, const Shape& a, const Shape& b) {
-  struct Axis {
-    int64_t d, sa, sb;
-  };
   const int r = static_cast<int>(out.size());
-  auto natural = [&](const Shape& s, std::vector<int64_t>& st) {
+  // An operand's stride along output axis i: 0 where it is stretched.
+  auto stride_of = [&](const Shape& s, std::vector<int64_t>& st) {
     st.assign(static_cast<size_t>(r), 0);
     int64_t acc = 1;
     for (int i = r - 1; i >= 0; --i) {
@@ -98,37 +127,14 @@ BroadcastRows broadcast_rows(const Shape& out, const Shape& a, const Shape& b) {
     }
   };
   std::vector<int64_t> sta, stb;
-  natural(a, sta);
-  natural(b, stb);
-  // Axes of extent 1 dropped; an axis merged into the next inner one where
-  // both operands step through the two as through one.
-  std::vector<Axis> axes;
+  stride_of(a, sta);
+  stride_of(b, stb);
+  std::vector<RowAxis> axes;
   for (int i = r - 1; i >= 0; --i) {
     auto u = static_cast<size_t>(i);
-    if (out[u] == 1) continue;
-    if (!axes.empty()) {
-      Axis& in = axes.back();
-      if (sta[u] == in.sa * in.d && stb[u] == in.sb * in.d) {
-        in.d *= out[u];
-        continue;
-      }
-    }
     axes.push_back({out[u], sta[u], stb[u]});
   }
-  BroadcastRows br;
-  if (axes.empty()) return br;
-  br.inner = axes.front().d;
-  br.inner_a = static_cast<int>(axes.front().sa);
-  br.inner_b = static_cast<int>(axes.front().sb);
-  br.rank = static_cast<int>(axes.size()) - 1;
-  for (int k = 0; k < br.rank; ++k) {
-    const Axis& x = axes[static_cast<size_t>(br.rank - k)];
-    br.dims[k] = static_cast<int>(x.d);
-    br.sa[k] = static_cast<int>(x.sa);
-    br.sb[k] = static_cast<int>(x.sb);
-    br.rows *= x.d;
-  }
-  return br;
+  return rows_of_axes(axes);
 }
 
 void launch_broadcast_rows(EmitContext& c, cl_kernel k, const BroadcastRows& b, std::vector<KernelArg> args,

@@ -72,6 +72,13 @@ struct BroadcastRows {
 };
 BroadcastRows broadcast_rows(const Shape& out, const Shape& a, const Shape& b);
 
+// The same from the output's axes listed innermost first, each with its
+// extent and the two operands' strides along it (a permute: the source's).
+struct RowAxis {
+  int64_t extent, sa, sb;
+};
+BroadcastRows rows_of_axes(const std::vector<RowAxis>& innermost_first);
+
 // Launches `k`, whose first arguments are a BroadcastRows' (rows, inner,
 // chunk, rank, dims, sa, sb, inner_a, inner_b), then `args`. A work-item
 // covers `chunk` elements of a row: long runs on CPUs (loops LLVM

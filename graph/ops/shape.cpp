@@ -77,32 +77,14 @@ class TransposeOp : public OpDef {
     int r = static_cast<int>(in.size());
     std::vector<int64_t> stride(static_cast<size_t>(r), 1);
     for (int i = r - 2; i >= 0; --i) stride[static_cast<size_t>(i)] = stride[static_cast<size_t>(i + 1)] * in[static_cast<size_t>(i + 1)];
-    // Output axes (outermost first) with their source strides; axes of
-    // extent 1 dropped, and an axis merged into the next inner one where the
-    // source runs through the two as through one. The output is then rows
-    // of the innermost axis, read with its source stride.
-    std::vector<std::pair<int64_t, int64_t>> axes;  // (extent, source stride), innermost first
+    // Rows of the output's innermost (merged) axis, read with its source
+    // stride.
+    std::vector<RowAxis> axes;
     for (int i = r - 1; i >= 0; --i) {
       auto p = static_cast<size_t>(perm[static_cast<size_t>(i)]);
-      if (in[p] == 1) continue;
-      if (!axes.empty() && stride[p] == axes.back().second * axes.back().first) {
-        axes.back().first *= in[p];
-        continue;
-      }
-      axes.push_back({in[p], stride[p]});
+      axes.push_back({in[p], stride[p], 0});
     }
-    BroadcastRows rows;
-    if (!axes.empty()) {
-      rows.inner = axes.front().first;
-      rows.inner_a = static_cast<int>(axes.front().second);
-      rows.rank = static_cast<int>(axes.size()) - 1;
-      for (int k = 0; k < rows.rank; ++k) {
-        const auto& ax = axes[static_cast<size_t>(rows.rank - k)];
-        rows.dims[k] = static_cast<int>(ax.first);
-        rows.sa[k] = static_cast<int>(ax.second);
-        rows.rows *= ax.first;
-      }
-    }
+    BroadcastRows rows = rows_of_axes(axes);
     cl_kernel k = c.kernel("shape", "permute", c.dtype_options(c.in(0).dtype));
     launch_broadcast_rows(c, k, rows, {KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.out_buf())},
                           std::min<size_t>(256, c.max_work_group(k)));
