@@ -135,14 +135,14 @@ class ResizeBilinearBackwardOp : public OpDef {
     const Shape& g = c.in(0).shape;
     int64_t planes = in[0] * in[1], H = in[2], W = in[3], OH = g[2], OW = g[3];
     // Work-groups of one on CPUs: each work-item loops over a whole row.
-    size_t local = loops_per_item(c) ? 1 : 64;
+    auto local = [&](cl_kernel k) { return loops_per_item(c) ? size_t{1} : std::min<size_t>(64, c.max_work_group(k)); };
     cl_mem rows_done = c.scratch(static_cast<size_t>(planes * OH * W) * dtype_size(t));
     cl_kernel kr = c.kernel("resample", "bilinear_backward_rows", c.dtype_options(t));
-    launch_flat(c, kr, static_cast<size_t>(planes * OH), 1, local,
+    launch_flat(c, kr, static_cast<size_t>(planes * OH), 1, local(kr),
                 {KernelArg::i32(W), KernelArg::i32(OW), KernelArg::real(resize_scale(W, OW), t),
                  KernelArg::i32(planes * OH), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(rows_done)});
     cl_kernel kc = c.kernel("resample", "bilinear_backward_cols", c.dtype_options(t));
-    launch_flat(c, kc, static_cast<size_t>(planes * H), 1, local,
+    launch_flat(c, kc, static_cast<size_t>(planes * H), 1, local(kc),
                 {KernelArg::i32(H), KernelArg::i32(W), KernelArg::i32(OH), KernelArg::real(resize_scale(H, OH), t),
                  KernelArg::i32(planes * H), KernelArg::buffer(rows_done), KernelArg::buffer(c.out_buf())});
   }
