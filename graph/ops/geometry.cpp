@@ -21,6 +21,9 @@ constexpr const char* kFamily = "geometry";
 // Image rows a work-item of the per-pixel geometry kernels covers on a CPU
 // (launch_tiles).
 constexpr size_t kRowsPerItem = 4;
+// Image channels the bilinear sampling kernels unroll (kUnrolledChannels in
+// kernels/geometry.cl); more go to the _any kernels.
+constexpr int64_t kUnrolledChannels = 4;
 
 size_t group(EmitContext& c, cl_kernel k, size_t want = 64) { return std::min(want, c.max_work_group(k)); }
 
@@ -404,7 +407,7 @@ class BilinearSampleOp : public OpDef {
     const Shape &img = c.in(0).shape, &co = c.in(1).shape;
     int64_t Po = co[1] * co[2];
     // Up to 4 channels unrolled (a vectorised pixel loop), more in bilinear_sample_any (kernels/geometry.cl).
-    cl_kernel k = c.kernel(kFamily, img[1] <= 4 ? "bilinear_sample" : "bilinear_sample_any",
+    cl_kernel k = c.kernel(kFamily, img[1] <= kUnrolledChannels ? "bilinear_sample" : "bilinear_sample_any",
                            c.dtype_options(c.in(0).dtype));
     launch_chunks(c, k, sz(Po), sz(img[0]), group(c, k),
                 {KernelArg::i32(img[1]), KernelArg::i32(img[2]), KernelArg::i32(img[3]), KernelArg::i32(Po),
@@ -436,7 +439,7 @@ class BilinearSampleGradCoordsOp : public OpDef {
   void emit(EmitContext& c) const override {
     const Shape &img = c.in(0).shape, &co = c.in(1).shape;
     int64_t Po = co[1] * co[2];
-    cl_kernel k = c.kernel(kFamily, img[1] <= 4 ? "bilinear_sample_grad_coords" : "bilinear_sample_grad_coords_any",
+    cl_kernel k = c.kernel(kFamily, img[1] <= kUnrolledChannels ? "bilinear_sample_grad_coords" : "bilinear_sample_grad_coords_any",
                            c.dtype_options(c.in(0).dtype));
     launch_chunks(c, k, sz(Po), sz(img[0]), group(c, k),
                 {KernelArg::i32(img[1]), KernelArg::i32(img[2]), KernelArg::i32(img[3]), KernelArg::i32(Po),

@@ -309,11 +309,12 @@ std::vector<KernelArg> smoothness_args(EmitContext& c) {
 }
 
 // Image rows a work-item of the smoothness kernels covers on a CPU
-// (launch_tiles); up to 4 image channels unrolled (kernels/loss.cl), more
-// in the _any kernels.
+// (launch_tiles), and the image channels they unroll (kSmoothChannels in
+// kernels/loss.cl); more go to the _any kernels.
 constexpr size_t kSmoothRowsPerItem = 4;
+constexpr int64_t kSmoothChannels = 4;
 std::string smoothness_kernel(EmitContext& c, const std::string& name) {
-  return c.in(1).shape[1] <= 4 ? name : name + "_any";
+  return c.in(1).shape[1] <= kSmoothChannels ? name : name + "_any";
 }
 
 class SmoothnessMapOp : public OpDef {
