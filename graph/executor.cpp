@@ -1,6 +1,9 @@
 #include "graph/executor.h"
 
 #include <chrono>
+#include <atomic>
+#include <exception>
+#include <thread>
 
 #include "runtime/cl_error.h"
 
@@ -32,7 +35,11 @@ std::vector<double> decode(const std::vector<unsigned char>& bytes, DType t) {
 
 }  // namespace
 
-cl_mem StateStore::bind(const TensorInfo& t) {
+std::vector<unsigned char> initial_bytes_of(const TensorInfo& t) {
+  return encode(t.init.materialise(numel(t.shape)), t.dtype);
+}
+
+cl_mem StateStore::bind(const TensorInfo& t, const std::vector<unsigned char>* initial_bytes) {
   auto it = entries_.find(t.name);
   if (it != entries_.end()) {
     if (it->second.shape != t.shape || it->second.dtype != t.dtype)
@@ -42,9 +49,20 @@ cl_mem StateStore::bind(const TensorInfo& t) {
     return it->second.buf->mem;
   }
   Entry e{rt_.alloc(t.bytes() + kReadSlackBytes, "'" + t.name + "'"), t.shape, t.dtype};
-  auto bytes = encode(t.init.materialise(numel(t.shape)), t.dtype);
-  rt_.write(e.buf->mem, 0, bytes.size(), bytes.data(), "initial value of '" + t.name + "'");
-  rt_.fill_zero(e.buf->mem, t.bytes(), kReadSlackBytes, "'" + t.name + "'");
+  if (t.init.kind == Init::Zeros) {
+    // (Optimizer moments: twice the parameters, which as host vectors of
+    // doubles had cost a warm start half a second of page faults.)
+    rt_.fill_zero(e.buf->mem, 0, t.bytes() + kReadSlackBytes, "'" + t.name + "'");
+  } else {
+    std::vector<unsigned char> drawn;
+    if (!initial_bytes) drawn = initial_bytes_of(t);
+    const std::vector<unsigned char>& bytes = initial_bytes ? *initial_bytes : drawn;
+    if (bytes.size() != t.bytes())
+      throw GraphError("initial value of '" + t.name + "' has " + std::to_string(bytes.size()) + " bytes, not " +
+                       std::to_string(t.bytes()));
+    rt_.write(e.buf->mem, 0, bytes.size(), bytes.data(), "initial value of '" + t.name + "'");
+    rt_.fill_zero(e.buf->mem, t.bytes(), kReadSlackBytes, "'" + t.name + "'");
+  }
   cl_mem m = e.buf->mem;
   entries_.emplace(t.name, std::move(e));
   return m;
@@ -65,12 +83,14 @@ const StateStore::Entry& StateStore::entry(const std::string& name) const {
 const Shape& StateStore::shape(const std::string& name) const { return entry(name).shape; }
 DType StateStore::dtype(const std::string& name) const { return entry(name).dtype; }
 
-std::vector<double> StateStore::read(const std::string& name) {
+std::vector<unsigned char> StateStore::read_bytes(const std::string& name) {
   const Entry& e = entry(name);
   std::vector<unsigned char> bytes(static_cast<size_t>(numel(e.shape)) * dtype_size(e.dtype));
   rt_.read(e.buf->mem, 0, bytes.size(), bytes.data(), "'" + name + "'");
-  return decode(bytes, e.dtype);
+  return bytes;
 }
+
+std::vector<double> StateStore::read(const std::string& name) { return decode(read_bytes(name), dtype(name)); }
 
 void StateStore::write(const std::string& name, const std::vector<double>& values) {
   const Entry& e = entry(name);
@@ -91,8 +111,29 @@ Executable::Executable(Runtime& rt, const Graph& g, StateStore& store, const Com
   schedule_ = schedule_nodes(g, outputs_, opts.gradients);
   size_t align = std::max<size_t>(rt.device().mem_base_addr_align_bytes, 256);
   plan_ = plan_memory(g, schedule_, outputs_, align, opts.reuse_memory);
-  allocate();
-  record();
+  // The buffers, and the initial values drawn on the host for every new
+  // parameter (MonoIndoor++: 28M normal samples, about 1.4 s), come from a
+  // second thread while this one collects the step's programs and builds
+  // them: before, a cold start's builds and its build helper waited for
+  // the draws, with one core idle.
+  std::exception_ptr alloc_error;
+  std::thread allocator([this, &alloc_error] {
+    try {
+      allocate();
+    } catch (...) {
+      alloc_error = std::current_exception();
+    }
+  });
+  ScratchArena arena;
+  try {
+    arena = build_programs();
+  } catch (...) {
+    allocator.join();
+    throw;
+  }
+  allocator.join();
+  if (alloc_error) std::rethrow_exception(alloc_error);
+  record(arena);
   compile_seconds_ = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
 }
 
@@ -133,13 +174,36 @@ void Executable::allocate() {
     for (int t : n.mutates) used[static_cast<size_t>(t)] = 1;
   }
   for (int t : outputs_) used[static_cast<size_t>(t)] = 1;
+  // The random initial values of new parameters, drawn on every core
+  // (MonoIndoor++: 28M normal samples, 1.4 s on one); each tensor's own
+  // seed makes them the same however the work is split.
+  std::vector<const TensorInfo*> to_draw;
+  for (size_t id = 0; id < g_.num_tensors(); ++id) {
+    const TensorInfo& t = g_.tensor(static_cast<int>(id));
+    if (used[id] && (t.kind == TensorKind::Param || t.kind == TensorKind::State) && !store_.has(t.name) &&
+        t.init.kind != Init::Zeros)
+      to_draw.push_back(&t);
+  }
+  std::map<std::string, std::vector<unsigned char>> initial;
+  for (const TensorInfo* t : to_draw) initial[t->name];
+  {
+    std::atomic<size_t> next{0};
+    auto work = [&] {
+      for (size_t i = next++; i < to_draw.size(); i = next++) initial.at(to_draw[i]->name) = initial_bytes_of(*to_draw[i]);
+    };
+    unsigned n = std::max(1u, std::min<unsigned>(std::thread::hardware_concurrency(), 8));
+    std::vector<std::thread> threads;
+    for (unsigned i = 1; i < n && i < to_draw.size(); ++i) threads.emplace_back(work);
+    work();
+    for (auto& th : threads) th.join();
+  }
   for (size_t id = 0; id < g_.num_tensors(); ++id) {
     if (!used[id]) continue;
     const TensorInfo& t = g_.tensor(static_cast<int>(id));
     switch (t.kind) {
       case TensorKind::Param:
       case TensorKind::State:
-        buffer_of_[id] = store_.bind(t);
+        buffer_of_[id] = store_.bind(t, initial.count(t.name) ? &initial.at(t.name) : nullptr);
         break;
       case TensorKind::Input:
         owned_.push_back(rt_.alloc(t.bytes() + kReadSlackBytes, "input '" + t.name + "'"));
@@ -169,23 +233,34 @@ void Executable::allocate() {
   }
 }
 
-void Executable::record() {
+// Pass 1 of the recording: every program the step needs, built in
+// parallel, and the scratch and kept memory its ops ask for. Buffers are
+// not bound yet (allocate() may still be running): ops that collect
+// programs read no buffer.
+ScratchArena Executable::build_programs() {
+  std::vector<std::pair<std::string, std::string>> programs;
+  ScratchArena arena;
+  arena.alignment = plan_.alignment;
+  arena.sub_buffers = &sub_buffers_;
+  auto no_buffer = [](int) -> cl_mem { return nullptr; };
+  for (int nid : schedule_) {
+    const Node& n = g_.node(nid);
+    arena.cursor = 0;
+    EmitContext ctx(rt_, g_, n, no_buffer, true, nullptr, &programs, &arena);
+    n.def->emit(ctx);
+  }
+  std::sort(programs.begin(), programs.end());
+  programs.erase(std::unique(programs.begin(), programs.end()), programs.end());
+  rt_.prebuild(programs);
+  return arena;
+}
+
+void Executable::record(ScratchArena& arena) {
   auto buffer_of = [this](int id) -> cl_mem {
     cl_mem m = buffer_of_.at(static_cast<size_t>(id));
     if (!m) throw GraphError("tensor '" + g_.tensor(id).name + "' has no memory in this executable");
     return m;
   };
-  // Pass 1 collects every program the step needs and builds them in parallel.
-  std::vector<std::pair<std::string, std::string>> programs;
-  ScratchArena arena;
-  arena.alignment = plan_.alignment;
-  arena.sub_buffers = &sub_buffers_;
-  for (int nid : schedule_) {
-    const Node& n = g_.node(nid);
-    arena.cursor = 0;
-    EmitContext ctx(rt_, g_, n, buffer_of, true, nullptr, &programs, &arena);
-    n.def->emit(ctx);
-  }
   if (arena.needed) {
     scratch_ = rt_.alloc(arena.needed, "node scratch");
     arena.mem = scratch_->mem;
@@ -195,9 +270,6 @@ void Executable::record() {
     arena.kept_mem = kept_->mem;
   }
   arena.kept_produced.clear();
-  std::sort(programs.begin(), programs.end());
-  programs.erase(std::unique(programs.begin(), programs.end()), programs.end());
-  rt_.prebuild(programs);
   // Pass 2 records the launches with their arguments bound.
   for (int nid : schedule_) {
     const Node& n = g_.node(nid);

@@ -14,17 +14,25 @@
 
 namespace clg {
 
+// A persistent tensor's initial value (its Init) in its dtype's encoding.
+std::vector<unsigned char> initial_bytes_of(const TensorInfo& t);
+
 class StateStore {
  public:
   explicit StateStore(Runtime& rt) : rt_(rt) {}
   // The buffer of a persistent tensor, created and initialised on first use.
   // A tensor of the same name but another shape or dtype is an error.
-  cl_mem bind(const TensorInfo& t);
+  // initial_bytes: the tensor's initial value already encoded (from
+  // initial_bytes_of), else it is drawn here.
+  cl_mem bind(const TensorInfo& t, const std::vector<unsigned char>* initial_bytes = nullptr);
   bool has(const std::string& name) const { return entries_.count(name) != 0; }
   std::vector<std::string> names() const;
   const Shape& shape(const std::string& name) const;
   DType dtype(const std::string& name) const;
   std::vector<double> read(const std::string& name);
+  // The tensor's bytes as the device holds them (its dtype's encoding):
+  // checkpoints copy them without a round trip through doubles.
+  std::vector<unsigned char> read_bytes(const std::string& name);
   void write(const std::string& name, const std::vector<double>& values);
   Runtime& runtime() { return rt_; }
 
@@ -76,7 +84,8 @@ class Executable {
 
  private:
   void allocate();
-  void record();
+  ScratchArena build_programs();
+  void record(ScratchArena& arena);
   void enqueue(const Launch& l);
   void check_readable(Tensor t) const;
 

@@ -275,6 +275,38 @@ TEST(StateStore, SharedBetweenExecutables) {
   EXPECT_THROW(Executable(runtime(), bad, store, {{o}}), GraphError);
 }
 
+
+// The executor draws the initial values of new parameters on several
+// threads and fills zero-initialised ones on the device: every kind of
+// Init must still land exactly as Init::materialise gives it, in float
+// and double tensors of odd sizes, with the read slack after each zeroed.
+TEST(StateStore, InitialValuesMatchTheirInitWhateverDrawsThem) {
+  for (DType t : {DType::F32, DType::F64}) {
+    Graph g(t);
+    std::vector<std::pair<Tensor, Init>> params;
+    for (int i = 0; i < 9; ++i) {
+      int64_t n = 37 + 101 * i;
+      Init init = i % 5 == 0   ? Init::normal(0.1, 0.7, 11 + i)
+                  : i % 5 == 1 ? Init::uniform(-2, 3, 5 + i)
+                  : i % 5 == 2 ? Init::zeros()
+                  : i % 5 == 3 ? Init::constant(0.25 * i)
+                               : Init::values(Init::uniform(-1, 1, 99 + i).materialise(n));
+      params.emplace_back(g.param("p" + std::to_string(i), {n}, init), init);
+    }
+    Tensor loss = sum(params[0].first * 1.0);
+    for (size_t i = 1; i < params.size(); ++i) loss = loss + sum(params[i].first * 1.0);
+    StateStore store(runtime());
+    Executable exe(runtime(), g, store, {{loss}});
+    for (const auto& [p, init] : params) {
+      std::vector<double> want = init.materialise(p.numel()), got = store.read(p.name());
+      ASSERT_EQ(got.size(), want.size());
+      for (size_t i = 0; i < want.size(); ++i) {
+        double expect = t == DType::F32 ? static_cast<double>(static_cast<float>(want[i])) : want[i];
+        ASSERT_EQ(got[i], expect) << p.name() << " element " << i << " " << dtype_name(t);
+      }
+    }
+  }
+}
 // torch.optim.Adam and SGD(momentum), written out in plain C++. 600
 // parameters: three work-groups of 256, also folded into three rows of one
 // (launch_flat's fold, exercised here on a small size).
