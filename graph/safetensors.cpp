@@ -198,7 +198,14 @@ void save_state(const std::string& path, StateStore& store, const std::vector<st
                 const std::map<std::string, std::string>& metadata) {
   SafeTensors st;
   st.metadata = metadata;
-  for (const auto& n : names) st.tensors[n] = StoredTensor::from_doubles(store.read(n), store.shape(n), store.dtype(n));
+  for (const auto& n : names) {
+    // The device's bytes are already the file's encoding (F32 or F64,
+    // little-endian as every OpenCL device we target and the format are).
+    StoredTensor& t = st.tensors[n];
+    t.dtype = store.dtype(n) == DType::F64 ? "F64" : "F32";
+    t.shape = store.shape(n);
+    t.data = store.read_bytes(n);
+  }
   write_safetensors(path, st);
 }
 
