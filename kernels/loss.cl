@@ -222,7 +222,12 @@ __kernel void ssim_grad_apply(const int P, const int W, const int H, const int C
       wy[dy] = (real)w;
       rofs[dy] = (w ? py : qy) * W;
     }
-    for (int qx = x0; qx < inner_lo; ++qx) {
+    // The edge columns (at most two at each end of the map) through one
+    // loop: a copy of the checked sums per end had made the kernel's code
+    // generation 1.8 s.
+    const int left = inner_lo - x0, edges = left + (x1 - max(inner_hi, inner_lo));
+    for (int e = 0; e < edges; ++e) {
+      const int qx = e < left ? x0 + e : max(inner_hi, inner_lo) + (e - left);
       real S[5] = {0, 0, 0, 0, 0};
       ssim_apply_sums_checked(cp, NCP, qx, W, wy, rofs, S);
       ssim_apply_finish(S, plane * P + qy * W + qx, qy * W + qx, plane, P, C, g_per_pixel, l1_scale, X, Y, G, GX, GY);
@@ -235,11 +240,6 @@ __kernel void ssim_grad_apply(const int P, const int W, const int H, const int C
         for (int dx = -1; dx <= 1; ++dx)
 #pragma unroll
           for (int j = 0; j < 5; ++j) S[j] += wy[dy] * cp[j * NCP + rofs[dy] + qx + dx];
-      ssim_apply_finish(S, plane * P + qy * W + qx, qy * W + qx, plane, P, C, g_per_pixel, l1_scale, X, Y, G, GX, GY);
-    }
-    for (int qx = max(inner_hi, inner_lo); qx < x1; ++qx) {
-      real S[5] = {0, 0, 0, 0, 0};
-      ssim_apply_sums_checked(cp, NCP, qx, W, wy, rofs, S);
       ssim_apply_finish(S, plane * P + qy * W + qx, qy * W + qx, plane, P, C, g_per_pixel, l1_scale, X, Y, G, GX, GY);
     }
   }
@@ -483,14 +483,16 @@ CLG_INLINE void smoothness_grad_disp_rows(const int P, const int W, const int H,
   for (int y = y0; y < y1; ++y) {
     const int up = y > 0 ? W : 0, down = y + 1 < H ? W : 0;
     const int inner_lo = clamp(1, x0, x1), inner_hi = clamp(W - 1, inner_lo, x1);
-    for (int x = x0; x < inner_lo; ++x)
+    // The first and last columns through one loop (a copy of the checked
+    // code per end had made the kernel's code generation 1.2 s).
+    const int left = inner_lo - x0, edges = left + (x1 - max(inner_hi, inner_lo));
+    for (int e = 0; e < edges; ++e) {
+      const int x = e < left ? x0 + e : max(inner_hi, inner_lo) + (e - left);
       o[y * W + x] = smoothness_grad_value(d, im, g, C, P, y * W + x, x > 0, x + 1 < W, up, down, sx, sy,
                                            max_channels);
+    }
     for (int x = inner_lo; x < inner_hi; ++x)
       o[y * W + x] = smoothness_grad_value(d, im, g, C, P, y * W + x, 1, 1, up, down, sx, sy, max_channels);
-    for (int x = max(inner_hi, inner_lo); x < x1; ++x)
-      o[y * W + x] = smoothness_grad_value(d, im, g, C, P, y * W + x, x > 0, x + 1 < W, up, down, sx, sy,
-                                           max_channels);
   }
 }
 

@@ -77,7 +77,11 @@ __kernel void max_pool2d_forward(const int H, const int W, const int OH, const i
     const size_t o = (size_t)plane * OH * OW + (size_t)oh * OW;
     __global real* restrict yo = y + o;
     __global real* restrict ao = arg + o;
-    for (int ow = ow0; ow < inner_lo; ++ow) {
+    // The columns at both ends through one loop: a copy of the checked
+    // window per end had made the kernel's code generation 0.95 s.
+    const int left = inner_lo - ow0, edges = left + (ow1 - inner_hi);
+    for (int e = 0; e < edges; ++e) {
+      const int ow = e < left ? ow0 + e : inner_hi + (e - left);
       int bi;
       yo[ow] = max_window_checked(xp, h0, ow * POOL_S - POOL_P, H, W, &bi);
       ao[ow] = (real)bi;
@@ -98,11 +102,6 @@ __kernel void max_pool2d_forward(const int H, const int W, const int OH, const i
           }
         }
       yo[ow] = best;
-      ao[ow] = (real)bi;
-    }
-    for (int ow = inner_hi; ow < ow1; ++ow) {
-      int bi;
-      yo[ow] = max_window_checked(xp, h0, ow * POOL_S - POOL_P, H, W, &bi);
       ao[ow] = (real)bi;
     }
   }
