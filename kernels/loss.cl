@@ -169,9 +169,11 @@ CLG_INLINE int reflect_taps(const int p, const int q, const int n) {
 // one by one; rows as ssim_grad_apply prepares them.
 CLG_INLINE void ssim_apply_sums_checked(__global const real* cp, const int NCP, const int qx, const int W,
                                         const real* wy, const int* rofs, real* S) {
-#pragma unroll
+  // Rolled: at most four columns a row take this path, and its nine
+  // unrolled taps had been half the kernel's code generation (0.55 s).
+#pragma unroll 1
   for (int dy = 0; dy < 3; ++dy)
-#pragma unroll
+#pragma unroll 1
     for (int dx = -1; dx <= 1; ++dx) {
       const int px = qx + dx;
       const real w = (px >= 0 && px < W) ? wy[dy] * (real)reflect_taps(px, qx, W) : (real)0;

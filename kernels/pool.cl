@@ -35,9 +35,10 @@ CLG_INLINE real max_window_checked(__global const real* xp, const int h0, const 
                                    int* bi) {
   real best = -INFINITY;
   *bi = max(h0, 0) * W + max(w0, 0);
-#pragma unroll
+  // Rolled: only the columns at a row's ends take this path.
+#pragma unroll 1
   for (int dh = 0; dh < POOL_K; ++dh)
-#pragma unroll
+#pragma unroll 1
     for (int dw = 0; dw < POOL_K; ++dw) {
       bool ok;
       const int idx = window_tap(h0, w0, dh, dw, H, W, &ok);
