@@ -59,6 +59,18 @@ CLG_INLINE void store16_lanes(const real16 v, __global real* p, const int lo, co
 #endif
 }
 
+// v with lanes n..15 set to zero (0 <= n <= 16): a vector load that ran
+// past the end of a row, cleaned without a conditional load per lane.
+CLG_INLINE real16 lanes_below(const real16 v, const int n) {
+#ifdef CLG_DOUBLE
+  const long16 lane = (long16)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+  return select((real16)0, v, lane < (long16)n);
+#else
+  const int16 lane = (int16)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+  return select((real16)0, v, lane < (int16)n);
+#endif
+}
+
 // The elements [*lo, *hi) of n that work-item flat_global_id() covers in a
 // launch_chunks launch (graph/ops/launch.h); empty past the end.
 CLG_INLINE void chunk_range(const int n, const int chunk, int* lo, int* hi) {

@@ -142,9 +142,15 @@ __kernel void conv_gather(const int rows, const int planes, const int S, const i
     }
     __global const real* restrict srow = src + ((size_t)nc * H + yi) * W;
     const int a = min(v0, nv), b = min(v1, nv);
-    for (int v = 0; v < a; ++v) drow[v] = gather_one(srow, v, S, px, W, Wp, pad_l, up, mode);
-    if (pairs)
-      for (int v = 0; v < a; ++v) drow1[v] = gather_one(srow, v, S, 1, W, Wp, pad_l, up, mode);
+    // The columns before the interior and after it through one loop (a
+    // copy of the checked element per end and phase had been most of the
+    // kernel's code generation).
+    const int edges = a + (nv - b);
+    for (int e = 0; e < edges; ++e) {
+      const int v = e < a ? e : b + (e - a);
+      drow[v] = gather_one(srow, v, S, px, W, Wp, pad_l, up, mode);
+      if (pairs) drow1[v] = gather_one(srow, v, S, 1, W, Wp, pad_l, up, mode);
+    }
     __global const real* restrict sp = srow + px - pad_l;
     // Stride 1 and 2 in whole vectors, the row's last part with a masked
     // store (store16_lanes): rows are short (6 to 82 columns here), and the
@@ -165,9 +171,6 @@ __kernel void conv_gather(const int rows, const int planes, const int S, const i
     } else {
       for (int v = a; v < b; ++v) drow[v] = sp[v * S];
     }
-    for (int v = b; v < nv; ++v) drow[v] = gather_one(srow, v, S, px, W, Wp, pad_l, up, mode);
-    if (pairs)
-      for (int v = b; v < nv; ++v) drow1[v] = gather_one(srow, v, S, 1, W, Wp, pad_l, up, mode);
   }
 }
 
@@ -662,11 +665,11 @@ __kernel void conv_dy_channels_last(const int rows, const int K, const int Kpad,
 #pragma unroll
       for (int k = 0; k < 16; ++k) b[k] = vload16(0, src + k * kstride + x0);
     } else {
-      for (int k = 0; k < 16; ++k) {
-        real t[16];
-        for (int x = 0; x < 16; ++x) t[x] = k < kn && x < xn ? src[k * kstride + x0 + x] : (real)0;
-        b[k] = vload16(0, t);
-      }
+      // A row's last part (its loads run into the next row, or the read
+      // slack after the buffer) and the channels past K. (A conditional
+      // load per element had been half the kernel's code generation.)
+#pragma unroll 1
+      for (int k = 0; k < 16; ++k) b[k] = k < kn ? lanes_below(vload16(0, src + k * kstride + x0), xn) : (real16)0;
     }
     transpose16(b);
     const int xw = min(16, Wq - x0);
