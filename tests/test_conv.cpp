@@ -63,6 +63,10 @@ const std::vector<ConvCase> kCases = {
     // conv1's weight-gradient tile (3 channels x 2 taps, 49 taps' sums in
     // private memory: 77 KiB per work-item in double precision).
     {1, 3, 64, 12, 14, 7, 7, 2, 3, PaddingMode::Zeros, false},
+    // The pose encoders' stem (8 channels, 7x7 stride 2) through the same
+    // kernel: two blocks of 6 input channels, the second partial, and the
+    // 49 taps' sums of 24 vectors in private memory (150 KiB in double).
+    {1, 8, 64, 12, 14, 7, 7, 2, 3, PaddingMode::Zeros, false},
     // Stride 6: 36 input-gradient phases, more than the merge's bit mask.
     {1, 3, 4, 20, 19, 3, 3, 6, 1, PaddingMode::Zeros, true},
     // 1x1 without padding, stride 1: every pass reads its source in place

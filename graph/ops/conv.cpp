@@ -613,9 +613,11 @@ Wgrad wgrad_plan(const Shape& dy, const Shape& xs, const Attrs& at) {
   if (p.total_vec < p.chunk_vec) p.taps_per_item = T;
   p.dy_total = p.g.N * p.g.K * p.plane_dy;
   // Enough output and input channels for the channels-last kernel (every
-  // accumulator of its 24-register tile does useful work), and a kernel
-  // small enough for its taps' accumulators to wait in L1.
-  if (p.g.K >= 32 && p.g.C >= 6 && T <= 9) {
+  // accumulator of its 24-register tile does useful work). Its taps'
+  // accumulators wait in private memory between blocks: in L1 up to 3x3,
+  // in L2 for the pose encoders' 7x7 stem over 6-8 channels (75 KiB in
+  // float), which conv_wgrad had run at 76-90 GFLOP/s.
+  if (p.g.K >= 32 && p.g.C >= 6 && T <= 64) {
     p.lanes_k = true;
     p.TKV = p.g.K >= 64 ? 4 : 2;
     p.TCB = 24 / p.TKV;
