@@ -259,6 +259,7 @@ int cmd_train(int argc, char** argv) {
       {"seed", "N", "seed of weights, data order and augmentation", "0"},
       {"device", "SEL", "device index or name substring", ""},
       {"profile", "", "print a per-kernel time table at the end", ""},
+      {"profile-top", "N", "with --profile, also the N launches (node:kernel) that took longest", "0"},
       {"json", "", "print the result as JSON at the end", ""}};
   for (auto& o : model_switches()) opts.push_back(o);
   Args a("train", "Trains MonoIndoor++ (spec sections 1-2) self-supervised on a video; prints metrics before and after.",
@@ -296,12 +297,16 @@ int cmd_train(int argc, char** argv) {
   if (t.steps < 0 || t.epochs < 1 || t.lr <= 0) throw clg::Error("train: --steps >= 0, --epochs >= 1 and --lr > 0 are required");
   clg::RuntimeOptions ro = runtime_options(a.str("device"));
   ro.profile = a.flag("profile");
+  const int64_t profile_top = a.integer("profile-top");
+  if (profile_top < 0) throw clg::Error("train: --profile-top must be >= 0, got " + std::to_string(profile_top));
+  if (profile_top > 0 && !ro.profile) throw clg::Error("train: --profile-top needs --profile");
   clg::Runtime rt(ro);
   std::cout << "device: " << rt.device().name << "\nconfiguration: " << t.to_json().dump() << "\n";
   std::signal(SIGINT, on_sigint);
   auto r = clg::train(rt, t, std::cout);
   std::printf("%s\n", program_stats_line(rt).c_str());
   if (ro.profile) std::fputs(rt.profiler().table().c_str(), stdout);
+  if (profile_top > 0) std::fputs(rt.profiler().launch_table(static_cast<size_t>(profile_top)).c_str(), stdout);
   if (a.flag("json"))
     std::cout << json{{"steps", r.steps}, {"seconds", r.seconds}, {"compile_seconds", r.compile_seconds},
                       {"build_helper", helper_json(rt)},

@@ -27,6 +27,9 @@ class Profiler {
   void reset();
   std::vector<KernelStats> stats() const;  // per launch name, sorted by total time, descending
   std::string table() const;               // per group (kernel), with GFLOP/s and GB/s
+  // The `top` launches (node label:kernel) that took longest in total, the
+  // same columns: which nodes a slow kernel's time comes from.
+  std::string launch_table(size_t top) const;
   bool empty() const { return by_name_.empty() && pending_.empty(); }
 
  private:

@@ -92,9 +92,39 @@ TEST(Cli, BadInputGivesClearErrors) {
   r = run("train --height 50");
   EXPECT_EQ(r.code, 1);
   EXPECT_NE(r.out.find("multiples of 32"), std::string::npos) << r.out;
+  r = run("train --profile-top 3");
+  EXPECT_EQ(r.code, 1);
+  EXPECT_NE(r.out.find("--profile-top needs --profile"), std::string::npos) << r.out;
+  r = run("train --profile --profile-top -1");
+  EXPECT_EQ(r.code, 1);
+  EXPECT_NE(r.out.find("--profile-top must be >= 0"), std::string::npos) << r.out;
   r = run("dump --model nothing");
   EXPECT_EQ(r.code, 1);
   EXPECT_NE(r.out.find("unknown --model"), std::string::npos) << r.out;
+}
+
+// A profile leaves the first step out (it generates kernel code) and can
+// list the longest launches by node.
+TEST(Cli, TrainProfileLeavesOutTheFirstStepAndListsLaunches) {
+  if (!std::filesystem::exists(binary())) GTEST_SKIP() << binary() << " is not built";
+  auto dir = std::filesystem::temp_directory_path() / ("clgraph_profile_" + std::to_string(::getpid()));
+  auto r = run("train --monodepth2 --height 64 --width 96 --batch 2 --steps 3 --synthetic-frames 6 --no-eval "
+               "--profile --profile-top 4 --out " + dir.string());
+  std::filesystem::remove_all(dir);
+  ASSERT_EQ(r.code, 0) << r.out;
+  EXPECT_NE(r.out.find("profile: steps 2-3"), std::string::npos) << r.out;
+  size_t launches = r.out.find("launch (node:kernel)");
+  ASSERT_NE(launches, std::string::npos) << r.out;
+  size_t rows = 0, at = r.out.find('\n', launches) + 1;
+  for (size_t end; (end = r.out.find('\n', at)) != std::string::npos && r.out.compare(at, 5, "total") != 0; at = end + 1) {
+    std::string row = r.out.substr(at, end - at);
+    EXPECT_NE(row.find(':'), std::string::npos) << row;
+    // Two profiled steps: every launch ran an even number of times.
+    long calls = std::atol(row.substr(72).c_str());
+    EXPECT_TRUE(calls > 0 && calls % 2 == 0) << row;
+    ++rows;
+  }
+  EXPECT_EQ(rows, 4u) << r.out.substr(launches);
 }
 
 TEST(Cli, TrainJsonReportsFallingLoss) {

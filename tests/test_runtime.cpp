@@ -12,6 +12,7 @@
 
 #include "runtime/cl_error.h"
 #include "runtime/device.h"
+#include "runtime/profiler.h"
 #include "runtime/runtime.h"
 
 namespace clg {
@@ -479,6 +480,34 @@ TEST(BufferPool, SizeClassesStopAtTheLargestBuffer) {
   expect_error<Error>([&] { pool.acquire(10001, "test arena"); }, {"test arena", "at most 10000 bytes"},
                       "a buffer past the device's limit");
   EXPECT_EQ(rt.pool().max_alloc(), static_cast<size_t>(rt.device().max_alloc_bytes));
+}
+
+// The launch table: the longest launches first, only `top` of them, the
+// total over all, and long names cut at their start (the kernel is at the
+// end); the kernel table groups the same launches by kernel.
+TEST(Profiler, LaunchTableListsTheLongestLaunchesFirst) {
+  Profiler p;
+  p.add("encoder/conv2d:conv_fwd", "conv2d:conv_fwd", 3e6, 6e9, 1e6);
+  p.add("encoder/conv2d:conv_fwd", "conv2d:conv_fwd", 1e6, 2e9, 1e6);
+  p.add("decoder/conv2d:conv_fwd", "conv2d:conv_fwd", 2e6, 1e9, 1e6);
+  std::string long_name(100, 'x');
+  p.add(long_name + "/add:binary_add", "add:binary_add", 5e6, 0, 4e7);
+  p.add("tiny:fill", "fill:fill", 1e3, 0, 1);
+  std::string t = p.launch_table(2);
+  std::vector<std::string> lines;
+  for (size_t a = 0, b; (b = t.find('\n', a)) != std::string::npos; a = b + 1) lines.push_back(t.substr(a, b - a));
+  ASSERT_EQ(lines.size(), 4u) << t;  // header, 2 rows, total
+  EXPECT_NE(lines[1].find("...xxx"), std::string::npos) << t;
+  EXPECT_NE(lines[1].find("/add:binary_add"), std::string::npos) << t;
+  EXPECT_NE(lines[1].find("5.000"), std::string::npos) << t;  // 5 ms
+  EXPECT_EQ(lines[2].rfind("encoder/conv2d:conv_fwd", 0), 0u) << t;
+  EXPECT_NE(lines[2].find(" 2 "), std::string::npos) << t;      // two calls
+  EXPECT_NE(lines[2].find("2000.00"), std::string::npos) << t;  // 8 GFLOP in 4 ms
+  EXPECT_EQ(t.find("decoder"), std::string::npos) << t;
+  EXPECT_NE(lines[3].find("11.001"), std::string::npos) << t;  // every launch in the total
+  std::string k = p.table();
+  EXPECT_NE(k.find("conv2d:conv_fwd"), std::string::npos) << k;
+  EXPECT_NE(k.find("6.000"), std::string::npos) << k;  // the three conv launches together
 }
 
 }  // namespace

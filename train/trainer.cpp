@@ -332,6 +332,15 @@ TrainResult train(Runtime& rt, const TrainOptions& o, std::ostream& out) {
     ++run_steps;
     ++batch_in_epoch;
     res.losses.push_back(loss);
+    if (run_steps == 1 && total - done > 0 && rt.profiling()) {
+      // The first step generates every kernel's code beside the build
+      // helper and touches fresh memory: its kernels ran up to twice as
+      // slowly as later steps', which a short profile would report.
+      rt.profiler().collect();
+      rt.profiler().reset();
+      out << "profile: steps " << done + 1 << "-" << total
+          << " (the first step, which generates kernel code, is left out)\n";
+    }
     double elapsed = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
     nlohmann::json rec = {{"step", done},     {"epoch", epoch},   {"lr", lr},        {"loss", loss},
                           {"photometric", photo}, {"smoothness", smooth}, {"seconds", elapsed}};
