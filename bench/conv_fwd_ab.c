@@ -140,11 +140,10 @@ int main(int argc, char** argv) {
   int zero = 0, one = 1;
   for (int i = 0; i < 2 && !lanes; ++i) {
     // C, K, Hout, Wout, Wq, plane, ntiles, xoff, xq, wp, bias, has_bias,
-    // Hfull, Wfull, osy, osx, ooff, weights_outer, kb_per_item, out, and
-    // the taps (read by the KH=0 build only)
-    const void* vals[22] = {&C,    &K,    &Hout, &Wout, &Wq,   &plane, &ntiles, &zero, &bx,  &bw,  &bw,
-                            &zero, &Hout, &Wout, &one,  &one,  &zero,  &zero,   &one,  &bo[i], &KH, &KH};
-    for (cl_uint a = 0; a < 22; ++a) {
+    // Hfull, Wfull, osy, osx, ooff, weights_outer, kb_per_item, out
+    const void* vals[20] = {&C,    &K,    &Hout, &Wout, &Wq,   &plane, &ntiles, &zero, &bx,  &bw,
+                            &bw,   &zero, &Hout, &Wout, &one,  &one,   &zero,   &zero, &one, &bo[i]};
+    for (cl_uint a = 0; a < 20; ++a) {
       size_t size = (a == 8 || a == 9 || a == 10 || a == 19) ? sizeof(cl_mem) : sizeof(int);
       check(clSetKernelArg(k[i], a, size, vals[a]), "clSetKernelArg");
     }

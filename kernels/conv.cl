@@ -229,16 +229,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
     const int C, const int K, const int Hout, const int Wout, const int Wq, const int plane, const int ntiles,
     const int xoff, __global const real* xq, __global const real* wp, __global const real* bias, const int has_bias,
     const int Hfull, const int Wfull, const int osy, const int osx, const int ooff, const int weights_outer,
-    const int kb_per_item, __global real* out, const int kh_rt, const int kw_rt) {
-  // KH = 0: the taps are arguments (kh_rt x kw_rt), for the kernels over
-  // 3x3 (conv1's input-gradient phases: 4x4, 4x3 and 3x4), which loop over
-  // their rows anyway: one code generation for all three instead of three
-  // of 0.8 s each.
-#if KH == 0
-  const int kh_n = kh_rt, kw_n = kw_rt;
-#else
-  const int kh_n = KH, kw_n = KW;
-#endif
+    const int kb_per_item, __global real* out) {
   // Launch order (dimension 0 runs fastest): output-channel blocks innermost
   // (neighbouring work-items share the input tile) or, where the weights are
   // the larger operand, pixel tiles and samples innermost (they share the
@@ -258,7 +249,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
   // next block it is not fetched again from L2 by another work-item.
 #pragma unroll 1
   for (int kb = kbg * kb_per_item; kb < min((kbg + 1) * kb_per_item, (K + KB - 1) / KB); ++kb) {
-  __global const real* wk = wp + (size_t)kb * C * (kh_n * kw_n * KB);
+  __global const real* wk = wp + (size_t)kb * C * (KH * KW * KB);
   real16 acc[KB][PX];
 #pragma unroll
   for (int k = 0; k < KB; ++k)
@@ -269,26 +260,22 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
 #pragma unroll 1
   for (int c = 0; c < C; ++c) {
     __global const real* xc = xn + (size_t)c * SS * plane;
-    __global const real* wc = wk + c * (kh_n * kw_n * KB);
+    __global const real* wc = wk + c * (KH * KW * KB);
 // Over 3x3 taps (the input gradients' phases of a 7x7 stride-2 conv: up
 // to 4x4) the row loop stays, as in conv_fwd_t.
-#if KH == 0 || KH * KW > 9
+#if KH * KW > 9
 #pragma unroll 1
 #else
 #pragma unroll
 #endif
-    for (int ky = 0; ky < kh_n; ++ky) {
-#if KH == 0
-#pragma unroll 1
-#else
+    for (int ky = 0; ky < KH; ++ky) {
 #pragma unroll
-#endif
-      for (int kx = 0; kx < kw_n; ++kx) {
+      for (int kx = 0; kx < KW; ++kx) {
         __global const real* s = xc + tap_offset(ky, kx, STRIDE, PHX, plane, Wq);
         real16 v[PX];
 #pragma unroll
         for (int p = 0; p < PX; ++p) v[p] = vload16(p, s);
-        __global const real* wt = wc + (ky * kw_n + kx) * KB;
+        __global const real* wt = wc + (ky * KW + kx) * KB;
 #pragma unroll
         for (int k = 0; k < KB; ++k) {
           const real16 wv = (real16)wt[k];

@@ -203,13 +203,7 @@ std::string weight_pack_key(EmitContext& c, size_t weight_input, const Core& a) 
 // stride only places taps, so a single tap builds as stride 1: the 1x1
 // stride-2 convs share the stride-1 variant (one build and code generation
 // fewer each).
-// conv_fwd kernels over 3x3 taps at stride 1 (conv1's input-gradient
-// phases: 4x4, 4x3, 3x4) take their taps as arguments: they loop over
-// their rows anyway, and one code generation replaces three of 0.8 s each.
-bool runtime_taps(const Core& a) { return !a.lanes && a.kh * a.kw > 9 && a.S == 1 && a.phy == 1 && a.phx == 1; }
-
 std::string tap_options(const Core& a) {
-  if (runtime_taps(a)) return " -DKH=0 -DKW=0 -DSTRIDE=1 -DPHY=1 -DPHX=1";
   int64_t S = a.kh * a.kw == 1 ? 1 : a.S;
   return " -DKH=" + std::to_string(a.kh) + " -DKW=" + std::to_string(a.kw) + " -DSTRIDE=" + std::to_string(S) +
          " -DPHY=" + std::to_string(a.phy) + " -DPHX=" + std::to_string(a.phx);
@@ -265,7 +259,7 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
             KernelArg::buffer(wp), KernelArg::buffer(bias ? bias : wp), KernelArg::i32(bias ? 1 : 0),
             KernelArg::i32(a.Hfull), KernelArg::i32(a.Wfull), KernelArg::i32(a.osy), KernelArg::i32(a.osx),
             KernelArg::i32(a.phase_offset + a.oa * a.Wfull + a.ob), KernelArg::i32(weights_outer ? 1 : 0),
-            KernelArg::i32(a.kb_per_item), KernelArg::buffer(out), KernelArg::i32(a.kh), KernelArg::i32(a.kw)},
+            KernelArg::i32(a.kb_per_item), KernelArg::buffer(out)},
            flops, b.conv);
 }
 
