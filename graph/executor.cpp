@@ -178,24 +178,32 @@ void Executable::allocate() {
   // (MonoIndoor++: 28M normal samples, 1.4 s on one); each tensor's own
   // seed makes them the same however the work is split.
   std::vector<const TensorInfo*> to_draw;
+  std::map<std::string, std::vector<unsigned char>> initial;  // one entry per name, filled by one thread
   for (size_t id = 0; id < g_.num_tensors(); ++id) {
     const TensorInfo& t = g_.tensor(static_cast<int>(id));
     if (used[id] && (t.kind == TensorKind::Param || t.kind == TensorKind::State) && !store_.has(t.name) &&
-        t.init.kind != Init::Zeros)
+        t.init.kind != Init::Zeros && initial.emplace(t.name, std::vector<unsigned char>()).second)
       to_draw.push_back(&t);
   }
-  std::map<std::string, std::vector<unsigned char>> initial;
-  for (const TensorInfo* t : to_draw) initial[t->name];
   {
     std::atomic<size_t> next{0};
+    std::vector<std::exception_ptr> errors(to_draw.size());
     auto work = [&] {
-      for (size_t i = next++; i < to_draw.size(); i = next++) initial.at(to_draw[i]->name) = initial_bytes_of(*to_draw[i]);
+      for (size_t i = next++; i < to_draw.size(); i = next++) {
+        try {
+          initial.at(to_draw[i]->name) = initial_bytes_of(*to_draw[i]);
+        } catch (...) {
+          errors[i] = std::current_exception();
+        }
+      }
     };
     unsigned n = std::max(1u, std::min<unsigned>(std::thread::hardware_concurrency(), 8));
     std::vector<std::thread> threads;
     for (unsigned i = 1; i < n && i < to_draw.size(); ++i) threads.emplace_back(work);
     work();
     for (auto& th : threads) th.join();
+    for (auto& e : errors)
+      if (e) std::rethrow_exception(e);
   }
   for (size_t id = 0; id < g_.num_tensors(); ++id) {
     if (!used[id]) continue;

@@ -306,6 +306,20 @@ TEST(StateStore, InitialValuesMatchTheirInitWhateverDrawsThem) {
       }
     }
   }
+  // A draw that fails on a helper thread is reported, not a crash.
+  Graph bad;
+  std::vector<Tensor> ps;
+  for (int i = 0; i < 4; ++i) ps.push_back(bad.param("q" + std::to_string(i), {5}, Init::uniform(0, 1, i)));
+  ps.push_back(bad.param("wrong", {5}, Init::values({1, 2, 3})));
+  Tensor loss = sum(ps[0] * 1.0);
+  for (size_t i = 1; i < ps.size(); ++i) loss = loss + sum(ps[i] * 1.0);
+  StateStore store(runtime());
+  try {
+    Executable exe(runtime(), bad, store, {{loss}});
+    FAIL() << "a parameter with 3 initial values for 5 elements was accepted";
+  } catch (const GraphError& e) {
+    EXPECT_NE(std::string(e.what()).find("3 values for a tensor of 5"), std::string::npos) << e.what();
+  }
 }
 // torch.optim.Adam and SGD(momentum), written out in plain C++. 600
 // parameters: three work-groups of 256, also folded into three rows of one
