@@ -44,11 +44,7 @@ Gradients backward(Tensor loss, const std::vector<Tensor>& wrt_in) {
   auto gather = [&](int id) -> Tensor {
     auto& parts = contributions[static_cast<size_t>(id)];
     if (parts.empty()) return {};
-    if (!total[static_cast<size_t>(id)].valid()) {
-      Tensor s = parts[0];
-      for (size_t i = 1; i < parts.size(); ++i) s = add(s, parts[i]);
-      total[static_cast<size_t>(id)] = s;
-    }
+    if (!total[static_cast<size_t>(id)].valid()) total[static_cast<size_t>(id)] = sum_of(parts);
     return total[static_cast<size_t>(id)];
   };
 

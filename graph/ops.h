@@ -11,6 +11,10 @@ namespace clg {
 // Binary ops broadcast NumPy-style (trailing dimensions aligned, size-1 axes
 // stretched), so an NCHW tensor combines with [C,1,1], [1,C,1,1] or a scalar.
 Tensor add(Tensor a, Tensor b);
+// The sum of same-shape tensors, added left to right (each with the next) as
+// a chain of add() would, with up to four read in one pass: gradient
+// accumulation.
+Tensor sum_of(const std::vector<Tensor>& parts);
 Tensor sub(Tensor a, Tensor b);
 Tensor mul(Tensor a, Tensor b);
 Tensor div(Tensor a, Tensor b);

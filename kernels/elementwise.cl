@@ -103,6 +103,20 @@ DEFINE_BINARY(tanh_grad, b * ((real)1 - a * a))
 DEFINE_BINARY(elu_grad, a > (real)0 ? b : b * p0 * exp(a))
 DEFINE_BINARY(softplus_grad, a > (real)20 ? b : b / ((real)1 + exp(-a)))
 
+// Gradient accumulation (graph/autodiff.cpp): the sum of 3 or 4 tensors of
+// one shape in one pass, added left to right as a chain of adds would (the
+// same rounding), reading each once.
+__kernel void sum3(const int n, __global const real* restrict A_, __global const real* restrict B_,
+                   __global const real* restrict C_, __global real* restrict Y_) {
+  const int i = flat_global_id();
+  if (i < n) Y_[i] = (A_[i] + B_[i]) + C_[i];
+}
+__kernel void sum4(const int n, __global const real* restrict A_, __global const real* restrict B_,
+                   __global const real* restrict C_, __global const real* restrict D_, __global real* restrict Y_) {
+  const int i = flat_global_id();
+  if (i < n) Y_[i] = ((A_[i] + B_[i]) + C_[i]) + D_[i];
+}
+
 __kernel void fill(const int n, __global real* restrict Y_, const real value) {
   const int i = flat_global_id();
   if (i < n) Y_[i] = value;

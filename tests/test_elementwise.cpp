@@ -190,6 +190,62 @@ TEST(Elementwise, MaximumTiesSplitTheGradient) {
   EXPECT_DOUBLE_EQ(exe.read(loss)[0], 1 + 5 + 3 + 4);
 }
 
+// sum_of adds left to right, up to four tensors a pass: the same values,
+// bit for bit, as the chain of adds it replaces in gradient accumulation,
+// for 1 to 9 parts (sum3, sum4 and add passes), on sizes that are no
+// multiple of the work-group, folded into rows or not.
+TEST(Elementwise, SumOfMatchesAChainOfAdds) {
+  const size_t default_width = flat_launch_width();
+  for (size_t width : {default_width, size_t{512}})
+    for (int64_t n : {int64_t{1}, int64_t{255}, int64_t{1000}, int64_t{66001}})
+      for (size_t k = 1; k <= 9; ++k) {
+        set_flat_launch_width(width);
+        std::vector<Shape> shapes(k, Shape{n});
+        std::vector<std::vector<double>> vals;
+        for (size_t i = 0; i < k; ++i) {
+          vals.push_back(random_values(n, -3, 3, 11 + i));
+          for (auto& v : vals.back()) v = static_cast<float>(v);
+        }
+        auto got = run_op(DType::F32, [](Graph&, const std::vector<Tensor>& in) { return sum_of(in); }, shapes, vals);
+        auto chain = run_op(DType::F32,
+                            [](Graph&, const std::vector<Tensor>& in) {
+                              Tensor t = in[0];
+                              for (size_t i = 1; i < in.size(); ++i) t = add(t, in[i]);
+                              return t;
+                            },
+                            shapes, vals);
+        ASSERT_EQ(got.size(), static_cast<size_t>(n));
+        for (int64_t i = 0; i < n; ++i) {
+          float ref = static_cast<float>(vals[0][static_cast<size_t>(i)]);
+          for (size_t j = 1; j < k; ++j) ref += static_cast<float>(vals[j][static_cast<size_t>(i)]);
+          ASSERT_EQ(got[static_cast<size_t>(i)], chain[static_cast<size_t>(i)]) << k << " parts, element " << i;
+          ASSERT_EQ(got[static_cast<size_t>(i)], static_cast<double>(ref)) << k << " parts, element " << i;
+        }
+      }
+  set_flat_launch_width(default_width);
+}
+
+TEST(Elementwise, SumOfGradients) {
+  for (size_t k : {3, 4, 6}) {
+    SCOPED_TRACE(std::to_string(k) + " parts");
+    std::vector<InputSpec> ins(k, InputSpec{{3, 5, 7}, -2, 2});
+    auto build = [](Graph&, const std::vector<Tensor>& in) { return sum_of(in); };
+    expect_gradients_match(build, ins);
+    expect_f32_matches_f64(build, ins, 3e-6);
+  }
+  Graph g;
+  Tensor a = g.input("a", {2, 3}), b = g.input("b", {2, 3}), c = g.input("c", {3});
+  try {
+    sum_of({a, b, c});
+    FAIL() << "sum_of accepted a [3] beside [2,3]";
+  } catch (const GraphError& e) {
+    std::string msg = e.what();
+    EXPECT_NE(msg.find("sum_of"), std::string::npos) << msg;
+    EXPECT_NE(msg.find("[3]"), std::string::npos) << msg;
+  }
+  EXPECT_THROW(sum_of({}), GraphError);
+}
+
 TEST(Elementwise, ShapeErrorsNameTheOpAndShapes) {
   Graph g;
   Tensor a = g.input("a", {2, 3});

@@ -119,6 +119,38 @@ class BinaryOp : public OpDef {
   bool differentiable_;
 };
 
+// sum_of's kernel: 3 or 4 inputs of one shape, summed left to right.
+class SumOfOp : public OpDef {
+ public:
+  const char* name() const override { return "sum_of"; }
+  std::vector<TensorType> infer(const InferContext& c) const override {
+    if (c.num_inputs() != 3 && c.num_inputs() != 4) c.fail("takes 3 or 4 inputs");
+    c.expect_same_dtype();
+    for (size_t i = 1; i < c.num_inputs(); ++i)
+      if (c.shape(i) != c.shape(0))
+        c.fail("input " + std::to_string(i) + " has shape " + shape_str(c.shape(i)) + ", input 0 " +
+               shape_str(c.shape(0)) + " (no broadcasting)");
+    return {{c.shape(0), c.dtype(0)}};
+  }
+  void emit(EmitContext& c) const override {
+    DType t = c.in(0).dtype;
+    size_t k = c.node().inputs.size();
+    cl_kernel kern = c.kernel("elementwise", "sum" + std::to_string(k), c.dtype_options(t));
+    int64_t n = numel(c.out().shape);
+    std::vector<KernelArg> args = {KernelArg::i32(n)};
+    for (size_t i = 0; i < k; ++i) args.push_back(KernelArg::buffer(c.in_buf(i)));
+    args.push_back(KernelArg::buffer(c.out_buf()));
+    launch_flat(c, kern, static_cast<size_t>(n), 1, group_for(c, kern), std::move(args));
+  }
+  std::vector<Tensor> gradient(GradContext& c) const override {
+    return std::vector<Tensor>(c.node().inputs.size(), c.grad_output());
+  }
+  double flops(const Graph& g, const Node& n) const override {
+    return static_cast<double>(n.inputs.size() - 1) * static_cast<double>(numel(g.tensor(n.outputs[0]).shape));
+  }
+};
+CLG_REGISTER_OP(new SumOfOp());
+
 class FillOp : public OpDef {
  public:
   const char* name() const override { return "fill"; }
@@ -241,6 +273,24 @@ CLG_REGISTER_OP(new BinaryOp("softplus_grad", nullptr, false));
 CLG_REGISTER_OP(new FillOp());
 
 Tensor add(Tensor a, Tensor b) { return binary("add", a, b); }
+Tensor sum_of(const std::vector<Tensor>& parts) {
+  if (parts.empty()) throw GraphError("sum_of: no tensors to sum");
+  Tensor s = parts[0];
+  // Up to three more parts a pass, left to right: the same sums, in the same
+  // order, as a chain of adds.
+  for (size_t i = 1; i < parts.size();) {
+    size_t take = std::min<size_t>(3, parts.size() - i);
+    if (take == 1) {
+      s = add(s, parts[i]);
+    } else {
+      std::vector<Tensor> ins = {s};
+      for (size_t j = 0; j < take; ++j) ins.push_back(parts[i + j]);
+      s = s.graph().apply1("sum_of", ins);
+    }
+    i += take;
+  }
+  return s;
+}
 Tensor sub(Tensor a, Tensor b) { return binary("sub", a, b); }
 Tensor mul(Tensor a, Tensor b) { return binary("mul", a, b); }
 Tensor div(Tensor a, Tensor b) { return binary("div", a, b); }
