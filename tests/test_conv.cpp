@@ -392,6 +392,7 @@ TEST(Conv2d, GradientsMatchFiniteDifferences) {
       {2, 4, 1, 6, 7, 5, 5, 1, 2, PaddingMode::Reflect, true},
       {2, 5, 9, 5, 6, 1, 1, 2, 0, PaddingMode::Zeros, true},
       {1, 6, 32, 4, 5, 3, 3, 1, 1, PaddingMode::Zeros, false},  // channels-last weight gradient
+      {1, 7, 32, 9, 8, 5, 5, 2, 2, PaddingMode::Zeros, false},  // the same over 25 taps, a partial channel block
       {1, 32, 33, 5, 6, 3, 3, 2, 1, PaddingMode::Zeros, true},  // channels in the lanes, shared dy gather
       {1, 2, 32, 6, 7, 3, 3, 2, 1, PaddingMode::Zeros, false},  // weight gradient tile of channels x taps
       {2, 4, 5, 5, 7, 1, 1, 1, 0, PaddingMode::Zeros, true},    // 1x1 passes reading their source in place
