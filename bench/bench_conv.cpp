@@ -2,7 +2,7 @@
 // training graph runs them (conv2d, then clg::backward with respect to input
 // and weight, compiled into one Executable), from OpenCL profiling events of
 // each pass's launches (gathers and weight repacks included), median of the
-// repeats after warm-up runs. Each pass is timed twice: inside whole steps,
+// repeats after a warm-up of at least --warmup seconds (warm_up). Each pass is timed twice: inside whole steps,
 // where it finds its inputs wherever the rest of the step left them, and
 // looped (its launches replayed back to back), the way a timing loop over
 // one call (PyTorch's in bench/conv_vs_torch.py) finds them: in cache.
@@ -47,6 +47,27 @@ int64_t positive(const std::string& flag, const char* v, bool allow_zero = false
   return x;
 }
 
+// Short kernels run up to 3x slower until the load has been sustained for
+// a while: conv_fwd_t of a 1x1 conv at 16x20 took 0.5-1.2 ms a launch over
+// its first ~0.2 s, then 0.31-0.33 ms. PoCL's worker threads sleep between
+// bursts and the (virtual) cores come back slowly. A fixed count of warm-up
+// runs is a few milliseconds for such a pass, so every timing starts after
+// the same work has run for `seconds` (and at least twice).
+template <class Work>
+void warm_up(double seconds, Work&& work) {
+  auto t0 = std::chrono::steady_clock::now();
+  for (int r = 0; r < 2 || std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() < seconds; ++r)
+    work();
+}
+
+double positive_seconds(const std::string& flag, const char* v) {
+  char* end = nullptr;
+  double x = std::strtod(v, &end);
+  if (!end || *end || !(x >= 0) || x > 60)
+    throw std::runtime_error(flag + " needs seconds between 0 and 60, got '" + v + "'");
+  return x;
+}
+
 double median(std::vector<double> v) {
   std::sort(v.begin(), v.end());
   return v.empty() ? 0 : v[v.size() / 2];
@@ -57,6 +78,7 @@ double median(std::vector<double> v) {
 int bench_conv_main(int argc, char** argv) {
   int64_t N = 4, C = 64, K = 64, H = 64, W = 80, ks = 3, stride = 1, pad = -1;
   int repeat = 10;
+  double warm_seconds = 0.3;
   bool json = false, bias = false, kernels = false;
   PaddingMode mode = PaddingMode::Zeros;
   std::string device;
@@ -72,6 +94,8 @@ int bench_conv_main(int argc, char** argv) {
           "  --padding P                      padding (default: kernel/2)\n"
           "  --mode zeros|reflect --bias     padding mode, with bias\n"
           "  --repeat R                       timed runs (10)\n"
+          "  --warmup SECONDS                 run each timed thing this long first (0.3): short kernels on idle\n"
+          "                                   cores run up to 3x slower for the first ~0.2 s\n"
           "  --kernels                        also each kernel's share of its pass (gather, repack, conv, ...)\n"
           "  --device SEL --json              device, machine-readable output\n");
       return 0;
@@ -92,6 +116,7 @@ int bench_conv_main(int argc, char** argv) {
       else if (a == "--stride") stride = positive(a, value());
       else if (a == "--padding") pad = positive(a, value(), true);
       else if (a == "--repeat") repeat = static_cast<int>(positive(a, value()));
+      else if (a == "--warmup") warm_seconds = positive_seconds(a, value());
       else if (a == "--device") device = value();
       else if (a == "--json") json = true;
       else if (a == "--bias") bias = true;
@@ -151,14 +176,18 @@ int bench_conv_main(int argc, char** argv) {
     std::map<std::string, std::vector<double>> kernel_seconds;
     std::map<std::string, std::pair<double, double>> kernel_work;
     std::vector<double> step;
-    for (int r = 0; r < repeat + 2; ++r) {
+    warm_up(warm_seconds, [&] {
+      exe.run();
+      exe.finish();
+      rt.profiler().reset();
+    });
+    for (int r = 0; r < repeat; ++r) {
       rt.profiler().reset();
       auto s0 = std::chrono::steady_clock::now();
       exe.run();
       exe.finish();
       double wall = std::chrono::duration<double>(std::chrono::steady_clock::now() - s0).count();
       rt.profiler().collect();
-      if (r < 2) continue;  // warm-up: page faults of fresh buffers, frequency ramp
       step.push_back(wall);
       std::map<std::string, double> ns, kns;
       std::map<std::string, std::pair<double, double>> kwork;
@@ -177,7 +206,7 @@ int bench_conv_main(int argc, char** argv) {
       for (const auto& p : passes) seconds[p].push_back(ns[p] * 1e-9);
     }
     // The same passes looped: each one's launches replayed `repeat` times
-    // after two warm-up replays.
+    // after warming up on them.
     std::map<std::string, std::vector<size_t>> launches_of;
     const auto& launches = exe.launches();
     for (size_t i = 0; i < launches.size(); ++i) {
@@ -186,12 +215,16 @@ int bench_conv_main(int argc, char** argv) {
     }
     std::map<std::string, std::vector<double>> loop_seconds, loop_kernel_seconds;
     for (const auto& p : passes) {
-      for (int r = 0; r < repeat + 2; ++r) {
+      warm_up(warm_seconds, [&] {
+        exe.replay(launches_of[p]);
+        exe.finish();
+        rt.profiler().reset();
+      });
+      for (int r = 0; r < repeat; ++r) {
         rt.profiler().reset();
         exe.replay(launches_of[p]);
         exe.finish();
         rt.profiler().collect();
-        if (r < 2) continue;
         double ns = 0;
         std::map<std::string, double> kns;
         for (const auto& st : rt.profiler().stats()) {
@@ -214,6 +247,7 @@ int bench_conv_main(int argc, char** argv) {
                           {"peak_gflops", peak},
                           {"peak_isa", fp32_peak_isa()},
                           {"repeat", repeat},
+                          {"warmup_seconds", warm_seconds},
                           {"compile_seconds", compile_s},
                           {"step_wall_seconds", median(step)}};
     if (!json) {

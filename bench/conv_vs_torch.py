@@ -46,6 +46,9 @@ SHAPES = [
     ("layer4 512 3x3", 512, 512, 8, 10, 3, 1, 1),
 ]
 PASSES = ["forward", "input_grad", "weight_grad"]
+# Both sides run each pass this long before timing it: short kernels on cores
+# that were idle run up to 3x slower for the first ~0.2 s.
+WARMUP_SECONDS = 0.3
 
 
 def median(v):
@@ -60,8 +63,13 @@ def time_torch(torch, F, n, c, k, h, w, ks, s, p, repeat):
     out = {}
 
     def bench(fn):
+        # The same warm-up as clgraph bench conv --warmup: the call runs for
+        # WARMUP_SECONDS (at least twice) before it is timed.
+        t_end = time.perf_counter() + WARMUP_SECONDS
         fn()
         fn()
+        while time.perf_counter() < t_end:
+            fn()
         ts = []
         for _ in range(repeat):
             t0 = time.perf_counter()

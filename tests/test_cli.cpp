@@ -260,9 +260,10 @@ TEST(Cli, EvalAndInferUseTheCheckpoint) {
 // GFLOP/s that follow from the FLOP count and the time.
 TEST(Cli, BenchConvTimesEachPassInStepAndLooped) {
   if (!std::filesystem::exists(binary())) GTEST_SKIP() << binary() << " is not built";
-  auto r = run("bench conv --json --n 1 --c 5 --k 7 --h 9 --w 11 --kernel 3 --stride 2 --repeat 2");
+  auto r = run("bench conv --json --n 1 --c 5 --k 7 --h 9 --w 11 --kernel 3 --stride 2 --repeat 2 --warmup 0.05");
   ASSERT_EQ(r.code, 0) << r.out;
   auto j = nlohmann::json::parse(r.out.substr(r.out.find('{')));
+  EXPECT_DOUBLE_EQ(j.at("warmup_seconds").get<double>(), 0.05);
   double flops = j.at("flops_per_pass").get<double>();
   EXPECT_DOUBLE_EQ(flops, 2.0 * 1 * 7 * 5 * 9 * 5 * 6);
   for (const char* pass : {"forward", "input_grad", "weight_grad"}) {
@@ -271,6 +272,12 @@ TEST(Cli, BenchConvTimesEachPassInStepAndLooped) {
     EXPECT_GT(s, 0) << pass;
     EXPECT_GT(sl, 0) << pass;
     EXPECT_NEAR(p.at("looped_gflops").get<double>(), flops / sl * 1e-9, 1e-9 * flops / sl * 1e-9) << pass;
+  }
+  for (const char* bad : {"-1", "soon", "61"}) {
+    r = run(std::string("bench conv --n 1 --c 2 --k 2 --h 5 --w 5 --warmup ") + bad);
+    EXPECT_EQ(r.code, 2) << bad;
+    EXPECT_NE(r.out.find("--warmup needs seconds between 0 and 60, got '" + std::string(bad) + "'"), std::string::npos)
+        << r.out;
   }
 }
 
