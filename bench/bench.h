@@ -1,7 +1,23 @@
 #pragma once
 // Benchmarks behind `clgraph bench ...`.
 
+#include <chrono>
+
 namespace clg {
+
+// Short kernels run up to 3x slower until the load has been sustained for
+// a while: conv_fwd_t of a 1x1 conv at 16x20 took 0.5-1.2 ms a launch over
+// its first ~0.2 s, then 0.31-0.33 ms. PoCL's worker threads sleep between
+// bursts and the (virtual) cores come back slowly. A fixed count of warm-up
+// runs is a few milliseconds for such a pass, so a benchmark runs the work
+// it times for `seconds` first (and at least twice).
+constexpr double kBenchWarmupSeconds = 0.3;
+template <class Work>
+void warm_up(double seconds, Work&& work) {
+  auto t0 = std::chrono::steady_clock::now();
+  for (int r = 0; r < 2 || std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() < seconds; ++r)
+    work();
+}
 
 // The machine's fp32 FMA throughput in GFLOP/s: `threads` host threads (0:
 // one per hardware thread), each running 12 independent register-resident

@@ -47,19 +47,6 @@ int64_t positive(const std::string& flag, const char* v, bool allow_zero = false
   return x;
 }
 
-// Short kernels run up to 3x slower until the load has been sustained for
-// a while: conv_fwd_t of a 1x1 conv at 16x20 took 0.5-1.2 ms a launch over
-// its first ~0.2 s, then 0.31-0.33 ms. PoCL's worker threads sleep between
-// bursts and the (virtual) cores come back slowly. A fixed count of warm-up
-// runs is a few milliseconds for such a pass, so every timing starts after
-// the same work has run for `seconds` (and at least twice).
-template <class Work>
-void warm_up(double seconds, Work&& work) {
-  auto t0 = std::chrono::steady_clock::now();
-  for (int r = 0; r < 2 || std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() < seconds; ++r)
-    work();
-}
-
 double positive_seconds(const std::string& flag, const char* v) {
   char* end = nullptr;
   double x = std::strtod(v, &end);
@@ -78,7 +65,7 @@ double median(std::vector<double> v) {
 int bench_conv_main(int argc, char** argv) {
   int64_t N = 4, C = 64, K = 64, H = 64, W = 80, ks = 3, stride = 1, pad = -1;
   int repeat = 10;
-  double warm_seconds = 0.3;
+  double warm_seconds = kBenchWarmupSeconds;
   bool json = false, bias = false, kernels = false;
   PaddingMode mode = PaddingMode::Zeros;
   std::string device;

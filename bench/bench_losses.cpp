@@ -68,10 +68,11 @@ std::map<std::string, Timing> time_case(Runtime& rt, const Case& c, int repeat) 
   }
   std::map<std::string, std::string> op_of_label;
   for (const auto& n : g.nodes()) op_of_label[n.label] = n.op;
-  exe.run();
-  exe.finish();
-  rt.profiler().collect();
-  rt.profiler().reset();
+  warm_up(kBenchWarmupSeconds, [&] {
+    exe.run();
+    exe.finish();
+    rt.profiler().reset();
+  });
   for (int r = 0; r < repeat; ++r) exe.run();
   exe.finish();
   rt.profiler().collect();
