@@ -180,6 +180,126 @@ __kernel void conv_gather(const int rows, const int planes, const int S, const i
 // gives the weights of an input gradient from w [Cin][Kout][wkh][wkw]: tap
 // (ty, tx) is w's tap (ry + ws*(KH-1-ty), rx + ws*(KW-1-tx)), flipped, and
 // for a strided conv only the taps reaching one phase of the input.
+// In-register transpose of a 16 x 16 tile (r[j] is row j; afterwards r[j]
+// is column j): four stages, each swapping the off-diagonal s x s blocks of
+// every 2s x 2s block with two-input shuffles. Clang's
+// __builtin_shufflevector becomes one vpermt2ps; PoCL's shuffle2 with the
+// same constant mask went element by element (the repack ran slower than
+// its scalar loop).
+#if defined(__clang__)
+#define CLG_SHUFFLE2(a, b, ...) __builtin_shufflevector(a, b, __VA_ARGS__)
+#else
+#define CLG_SHUFFLE2(a, b, ...) shuffle2(a, b, (mask16)(__VA_ARGS__))
+#endif
+CLG_INLINE void transpose16x16(real16* r) {
+#define CLG_T16_STAGE(S, LO, HI)           \
+  _Pragma("unroll") for (int j = 0; j < 16; ++j) \
+    if ((j & S) == 0) {                    \
+      const real16 a = r[j], b = r[j + S]; \
+      r[j] = CLG_SHUFFLE2(a, b, LO);       \
+      r[j + S] = CLG_SHUFFLE2(a, b, HI);   \
+    }
+#define CLG_LANES(...) __VA_ARGS__
+  CLG_T16_STAGE(8, CLG_LANES(0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19, 20, 21, 22, 23),
+                CLG_LANES(8, 9, 10, 11, 12, 13, 14, 15, 24, 25, 26, 27, 28, 29, 30, 31))
+  CLG_T16_STAGE(4, CLG_LANES(0, 1, 2, 3, 16, 17, 18, 19, 8, 9, 10, 11, 24, 25, 26, 27),
+                CLG_LANES(4, 5, 6, 7, 20, 21, 22, 23, 12, 13, 14, 15, 28, 29, 30, 31))
+  CLG_T16_STAGE(2, CLG_LANES(0, 1, 16, 17, 4, 5, 20, 21, 8, 9, 24, 25, 12, 13, 28, 29),
+                CLG_LANES(2, 3, 18, 19, 6, 7, 22, 23, 10, 11, 26, 27, 14, 15, 30, 31))
+  CLG_T16_STAGE(1, CLG_LANES(0, 16, 2, 18, 4, 20, 6, 22, 8, 24, 10, 26, 12, 28, 14, 30),
+                CLG_LANES(1, 17, 3, 19, 5, 21, 7, 23, 9, 25, 11, 27, 13, 29, 15, 31))
+#undef CLG_LANES
+#undef CLG_T16_STAGE
+}
+
+// Weight tap (ty, tx) of a KH_ x KW_ phase (ry, rx) of a wkw-wide kernel
+// with stride ws, flipped: the input gradient's tap order.
+CLG_INLINE int transposed_src_tap(const int ty, const int tx, const int KH_, const int KW_, const int wkw,
+                                  const int ws, const int ry, const int rx) {
+  return (ry + ws * (KH_ - 1 - ty)) * wkw + rx + ws * (KW_ - 1 - tx);
+}
+
+// The transposed packing of input channel ci (w's dim 0, a row block of
+// Kout x wkh*wkw values) for one phase (ry, rx) of KH_ x KW_ taps, from
+// output channel k_from on (the rows before it packed elsewhere).
+CLG_INLINE void repack_transposed(__global const real* restrict src, __global real* restrict wp, const int ci,
+                                  const int Cin, const int Kout, const int KBv, const int KH_, const int KW_,
+                                  const int wkh, const int wkw, const int ws, const int ry, const int rx,
+                                  const int k_from) {
+  const int wt = wkh * wkw, T = KH_ * KW_, nkb = (Kout + KBv - 1) / KBv;
+  for (int kb = k_from / KBv; kb < nkb; ++kb) {
+    const int k0 = max(kb * KBv, k_from) - kb * KBv, kvalid = min(KBv, Kout - kb * KBv);
+    __global real* restrict dst = wp + ((size_t)kb * Cin + ci) * T * KBv;
+    for (int ty = 0; ty < KH_; ++ty)
+      for (int tx = 0; tx < KW_; ++tx) {
+        const int src_tap = transposed_src_tap(ty, tx, KH_, KW_, wkw, ws, ry, rx);
+        __global real* restrict d = dst + (ty * KW_ + tx) * KBv;
+        for (int kk = k0; kk < kvalid; ++kk) d[kk] = src[(kb * KBv + kk) * wt + src_tap];
+        for (int kk = max(k0, kvalid); kk < KBv; ++kk) d[kk] = (real)0;
+      }
+  }
+}
+
+// Stores tap columns of 16 output channels k0..k0+15 (transposed rows of w)
+// into one phase's packing [kb][ci][tap][KBv], KBv 8 or a multiple of 16.
+CLG_INLINE void store_transposed_group(const real16* cols, __global real* restrict wp, const int ci, const int Cin,
+                                       const int KBv, const int KH_, const int KW_, const int wkw, const int ws,
+                                       const int ry, const int rx, const int k0) {
+  const int T = KH_ * KW_;
+  for (int ty = 0; ty < KH_; ++ty)
+    for (int tx = 0; tx < KW_; ++tx) {
+      const real16 v = cols[transposed_src_tap(ty, tx, KH_, KW_, wkw, ws, ry, rx)];
+      const int tap = ty * KW_ + tx;
+      if (KBv == 8) {
+        vstore8(v.lo, 0, wp + (((size_t)(k0 / 8) * Cin + ci) * T + tap) * 8);
+        vstore8(v.hi, 0, wp + (((size_t)(k0 / 8 + 1) * Cin + ci) * T + tap) * 8);
+      } else {  // a multiple of 16
+        vstore16(v, 0, wp + (((size_t)(k0 / KBv) * Cin + ci) * T + tap) * KBv + k0 % KBv);
+      }
+    }
+}
+
+// Every phase's transposed packing of an input gradient (one phase at
+// stride 1, up to four at stride 2) in one pass over w, one work-item per
+// input channel ci (w's dim 0). Kernels of up to 16 taps go 16 output
+// channels at a time through a 16 x 16 register transpose (rows of w as
+// vectors, out come the tap columns every phase stores whole); the element
+// by element loop, once per phase, ran at 10-20 GB/s and read all of w per
+// phase: 0.6-0.9 ms of layer 4's 4-5 ms stride-2 input gradient. Phase p
+// has kh.sp x kw.sp taps from (ry.sp, rx.sp), output-channel blocks of
+// kbv.sp.
+__kernel void conv_repack_phases(const int Kout, const int Cin, const int wkh, const int wkw, const int ws,
+                                 const int nph, const int4 ry, const int4 rx, const int4 kh, const int4 kw,
+                                 const int4 kbv, __global const real* restrict w, __global real* restrict wp0,
+                                 __global real* restrict wp1, __global real* restrict wp2,
+                                 __global real* restrict wp3) {
+  const int ci = get_global_id(0);
+  if (ci >= Cin) return;
+  const int wt = wkh * wkw;
+  __global const real* restrict src = w + (size_t)ci * Kout * wt;
+  __global real* restrict wp[4] = {wp0, wp1, wp2, wp3};
+  const int pry[4] = {ry.s0, ry.s1, ry.s2, ry.s3}, prx[4] = {rx.s0, rx.s1, rx.s2, rx.s3};
+  const int pkh[4] = {kh.s0, kh.s1, kh.s2, kh.s3}, pkw[4] = {kw.s0, kw.s1, kw.s2, kw.s3};
+  const int pkb[4] = {kbv.s0, kbv.s1, kbv.s2, kbv.s3};
+  // Whole groups of 16 output channels; the vector loads of the last rows
+  // run up to 15 - wt values past the block (into the next one, or the read
+  // slack after the buffer). (Blocks of fewer than 8 channels come with
+  // fewer than 8 output channels: no whole group.)
+  bool whole_vectors = wt <= 16;
+  for (int p = 0; p < nph; ++p) whole_vectors = whole_vectors && (pkb[p] == 8 || pkb[p] % 16 == 0);
+  const int k_fast = whole_vectors ? Kout / 16 * 16 : 0;
+  for (int k0 = 0; k0 < k_fast; k0 += 16) {
+    real16 r[16];
+#pragma unroll
+    for (int j = 0; j < 16; ++j) r[j] = vload16(0, src + (size_t)(k0 + j) * wt);
+    transpose16x16(r);
+    for (int p = 0; p < nph; ++p)
+      store_transposed_group(r, wp[p], ci, Cin, pkb[p], pkh[p], pkw[p], wkw, ws, pry[p], prx[p], k0);
+  }
+  for (int p = 0; p < nph; ++p)
+    repack_transposed(src, wp[p], ci, Cin, Kout, pkb[p], pkh[p], pkw[p], wkh, wkw, ws, pry[p], prx[p], k_fast);
+}
+
 __kernel void conv_repack(const int nkb, const int Kout, const int Cin, const int KH_, const int KW_,
                           const int KBv, const int transpose, const int wkh, const int wkw, const int ws,
                           const int ry, const int rx, __global const real* restrict w, __global real* restrict wp) {
@@ -195,26 +315,35 @@ __kernel void conv_repack(const int nkb, const int Kout, const int Cin, const in
     const int kvalid = min(KBv, Kout - kb * KBv);
     __global real* restrict dst = wp + (size_t)kb * Cin * T * KBv;
     __global const real* restrict src = w + (size_t)kb * KBv * Cin * T;
-    for (int i = 0; i < Cin * T; ++i) {
+    // 16 x 16 tiles (output channel x c*T + tap) through a register
+    // transpose for blocks of 8 or 16k channels (rows past the block or
+    // past Kout are zeros); the columns after the last whole tile element
+    // by element below.
+    const int CT = Cin * T;
+    const int i_fast = KBv == 8 || KBv % 16 == 0 ? CT / 16 * 16 : 0;
+    for (int i0 = 0; i0 < i_fast; i0 += 16)
+      for (int k0 = 0; k0 < KBv; k0 += 16) {
+        real16 r[16];
+#pragma unroll
+        for (int j = 0; j < 16; ++j)
+          r[j] = k0 + j < min(KBv, kvalid) ? vload16(0, src + (size_t)(k0 + j) * CT + i0) : (real16)0;
+        transpose16x16(r);
+#pragma unroll
+        for (int j = 0; j < 16; ++j) {
+          if (KBv == 8)
+            vstore8(r[j].lo, 0, dst + (size_t)(i0 + j) * 8);
+          else
+            vstore16(r[j], 0, dst + (size_t)(i0 + j) * KBv + k0);
+        }
+      }
+    for (int i = i_fast; i < CT; ++i) {
       for (int kk = 0; kk < kvalid; ++kk) dst[(size_t)i * KBv + kk] = src[(size_t)kk * Cin * T + i];
       for (int kk = kvalid; kk < KBv; ++kk) dst[(size_t)i * KBv + kk] = (real)0;
     }
   } else {
     const int ci = get_global_id(0);
     if (ci >= Cin) return;
-    const int wt = wkh * wkw;
-    __global const real* restrict src = w + (size_t)ci * Kout * wt;
-    for (int kb = 0; kb < nkb; ++kb) {
-      const int kvalid = min(KBv, Kout - kb * KBv);
-      __global real* restrict dst = wp + ((size_t)kb * Cin + ci) * T * KBv;
-      for (int ty = 0; ty < KH_; ++ty)
-        for (int tx = 0; tx < KW_; ++tx) {
-          const int src_tap = (ry + ws * (KH_ - 1 - ty)) * wkw + rx + ws * (KW_ - 1 - tx);
-          __global real* restrict d = dst + (ty * KW_ + tx) * KBv;
-          for (int kk = 0; kk < kvalid; ++kk) d[kk] = src[(kb * KBv + kk) * wt + src_tap];
-          for (int kk = kvalid; kk < KBv; ++kk) d[kk] = (real)0;
-        }
-    }
+    repack_transposed(w + (size_t)ci * Kout * wkh * wkw, wp, ci, Cin, Kout, KBv, KH_, KW_, wkh, wkw, ws, ry, rx, 0);
   }
 }
 

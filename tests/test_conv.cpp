@@ -478,6 +478,47 @@ TEST(Conv2d, SharedParameterWeightsArePackedOncePerRun) {
   }
 }
 
+// The input gradients' weight packings (conv_repack_phases: every phase of
+// a stride-2 conv in one pass, 16 output channels at a time through a
+// register transpose, the rest element by element): 37 input channels (two
+// whole groups of 16 and a remainder), two stride-2 convs of one shape (the
+// second reads the first one's packings) and one of another shape (its own
+// tiles), a stride-1 conv beside them, two runs with the weight changed.
+TEST(Conv2d, PhasePackingsServeEveryInputGradientOfTheWeight) {
+  const ConvCase b{2, 37, 18, 12, 9, 3, 3, 2, 1, PaddingMode::Zeros, false};
+  const ConvCase c{1, 37, 18, 24, 30, 3, 3, 2, 1, PaddingMode::Zeros, false};
+  const ConvCase d{1, 37, 18, 9, 11, 3, 3, 1, 1, PaddingMode::Zeros, false};
+  Graph g(DType::F32);
+  Tensor x1 = g.input("x1", {b.N, b.C, b.H, b.W}), x2 = g.input("x2", {b.N, b.C, b.H, b.W});
+  Tensor x3 = g.input("x3", {c.N, c.C, c.H, c.W}), x4 = g.input("x4", {d.N, d.C, d.H, d.W});
+  Tensor w = g.param("w", {b.K, b.C, b.kh, b.kw}, Init::uniform(-0.5, 0.5, 3));
+  Tensor y1 = conv2d(x1, w, {}, b.stride, b.pad), y2 = conv2d(x2, w, {}, b.stride, b.pad);
+  Tensor y3 = conv2d(x3, w, {}, c.stride, c.pad), y4 = conv2d(x4, w, {}, d.stride, d.pad);
+  auto g1 = floats(b.N * b.K * b.hout() * b.wout(), -1, 1, 41), g2 = floats(b.N * b.K * b.hout() * b.wout(), -1, 1, 42);
+  auto g3 = floats(c.N * c.K * c.hout() * c.wout(), -1, 1, 43), g4 = floats(d.N * d.K * d.hout() * d.wout(), -1, 1, 44);
+  Tensor loss = sum(mul(y1, g.constant("g1", y1.shape(), g1))) + sum(mul(y2, g.constant("g2", y2.shape(), g2))) +
+                sum(mul(y3, g.constant("g3", y3.shape(), g3))) + sum(mul(y4, g.constant("g4", y4.shape(), g4)));
+  Gradients gr = backward(loss, {x1, x2, x3, x4});
+  StateStore store(runtime());
+  Executable exe(runtime(), g, store, {{gr[x1], gr[x2], gr[x3], gr[x4]}});
+  auto v1 = floats(b.N * b.C * b.H * b.W, -1, 1, 45), v2 = floats(b.N * b.C * b.H * b.W, -1, 1, 46);
+  auto v3 = floats(c.N * c.C * c.H * c.W, -1, 1, 47), v4 = floats(d.N * d.C * d.H * d.W, -1, 1, 48);
+  exe.set_input(x1, v1);
+  exe.set_input(x2, v2);
+  exe.set_input(x3, v3);
+  exe.set_input(x4, v4);
+  for (int run = 0; run < 2; ++run) {
+    SCOPED_TRACE("run " + std::to_string(run));
+    auto wv = floats(b.K * b.C * b.kh * b.kw, -0.5, 0.5, 50 + static_cast<uint64_t>(run));
+    store.write("w", wv);
+    exe.run();
+    EXPECT_LE(max_rel_error(exe.read(gr[x1]), reference(b, v1, wv, {}, g1).dx), 2e-5) << "dx1";
+    EXPECT_LE(max_rel_error(exe.read(gr[x2]), reference(b, v2, wv, {}, g2).dx), 2e-5) << "dx2";
+    EXPECT_LE(max_rel_error(exe.read(gr[x3]), reference(c, v3, wv, {}, g3).dx), 2e-5) << "dx3";
+    EXPECT_LE(max_rel_error(exe.read(gr[x4]), reference(d, v4, wv, {}, g4).dx), 2e-5) << "dx4";
+  }
+}
+
 TEST(Conv2d, BadShapesGiveClearErrors) {
   Graph g;
   Tensor x = g.input("x", {2, 3, 9, 13});

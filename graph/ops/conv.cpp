@@ -209,12 +209,22 @@ std::string tap_options(const Core& a) {
          " -DPHY=" + std::to_string(a.phy) + " -DPHX=" + std::to_string(a.phx);
 }
 
-void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias, cl_mem out, DType t, double flops,
-               const std::string& pack_key = {}, cl_mem gathered = nullptr) {
-  CoreBytes b = core_bytes(a, dtype_size(t));
+// The packed weights of `a`: kept for the whole run under the parameter's
+// key (made by the first node that asks: *produce), else scratch.
+cl_mem packed_weights(EmitContext& c, const Core& a, DType t, const std::string& pack_key, bool* produce) {
   size_t wp_bytes = static_cast<size_t>(a.wp_elems) * dtype_size(t);
-  bool pack = true;
-  cl_mem wp = pack_key.empty() ? c.scratch(wp_bytes) : c.kept(pack_key, wp_bytes, &pack);
+  *produce = true;
+  return pack_key.empty() ? c.scratch(wp_bytes) : c.kept(pack_key, wp_bytes, produce);
+}
+
+// `packed`: weights already packed for `a` (emit_phase_packings); else
+// emit_core packs them (or finds them packed under pack_key).
+void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias, cl_mem out, DType t, double flops,
+               const std::string& pack_key = {}, cl_mem gathered = nullptr, cl_mem packed = nullptr) {
+  CoreBytes b = core_bytes(a, dtype_size(t));
+  bool pack = false;
+  cl_mem wp = packed;
+  if (!packed) wp = packed_weights(c, a, t, pack_key, &pack);
   cl_mem xq = gathered;
   if (!xq && reads_source_in_place(a, a.total, dtype_size(t))) xq = src;
   if (!xq) {
@@ -261,6 +271,14 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
             KernelArg::i32(a.phase_offset + a.oa * a.Wfull + a.ob), KernelArg::i32(weights_outer ? 1 : 0),
             KernelArg::i32(a.kb_per_item), KernelArg::buffer(out)},
            flops, b.conv);
+}
+
+// Bytes of the phases' one repack: w once, every phase's packing written.
+double phase_packing_bytes(const std::vector<Core>& phases, size_t es) {
+  const Core& a = phases.front();
+  double b = static_cast<double>(a.Kout * a.Cin * a.wkh * a.wkw);
+  for (const Core& p : phases) b += static_cast<double>(p.wp_elems);
+  return static_cast<double>(es) * b;
 }
 
 struct Geometry {
@@ -334,6 +352,45 @@ Core shared_dy_gather(std::vector<Core>& phases) {
   }
   g.total = g.body + slack + 16;
   return g;
+}
+
+// One repack for all phases of an input gradient (one at stride 1, up to
+// four at stride 2): conv_repack_phases reads each row block of w once for
+// every phase's packing (a repack per phase read all of w each time), 16
+// output channels at a time through a register transpose. Returns each
+// phase's packed weights, in the order of `phases`; empty where there are
+// too many phases for one launch (stride 3 and up).
+bool one_phase_repack(const std::vector<Core>& phases) { return !phases.empty() && phases.size() <= 4; }
+
+std::vector<cl_mem> emit_phase_packings(EmitContext& c, const std::vector<Core>& phases, size_t weight_input,
+                                        DType t) {
+  if (!one_phase_repack(phases)) return {};
+  std::vector<cl_mem> wp;
+  bool produce = false;
+  for (const Core& a : phases) {
+    bool p = false;
+    wp.push_back(packed_weights(c, a, t, weight_pack_key(c, weight_input, a), &p));
+    // Keys are asked for together, so either all of them are made here or
+    // an earlier node made them all; making them again is harmless.
+    produce = produce || p;
+  }
+  if (!produce) return wp;
+  cl_int4 ry{}, rx{}, kh{}, kw{}, kbv{};
+  for (size_t i = 0; i < phases.size(); ++i) {
+    const Core& a = phases[i];
+    ry.s[i] = static_cast<cl_int>(a.ry), rx.s[i] = static_cast<cl_int>(a.rx);
+    kh.s[i] = static_cast<cl_int>(a.kh), kw.s[i] = static_cast<cl_int>(a.kw), kbv.s[i] = a.KB;
+  }
+  const Core& a = phases.front();
+  std::vector<KernelArg> args = {KernelArg::i32(a.Kout), KernelArg::i32(a.Cin), KernelArg::i32(a.wkh),
+                                 KernelArg::i32(a.wkw), KernelArg::i32(a.ws),
+                                 KernelArg::i32(static_cast<int64_t>(phases.size())), KernelArg::of(ry),
+                                 KernelArg::of(rx), KernelArg::of(kh), KernelArg::of(kw), KernelArg::of(kbv),
+                                 KernelArg::buffer(c.in_buf(weight_input))};
+  for (size_t i = 0; i < 4; ++i) args.push_back(KernelArg::buffer(wp[std::min(i, wp.size() - 1)]));
+  c.launch(c.kernel("conv", "conv_repack_phases", c.dtype_options(t)), {static_cast<size_t>(a.Cin)}, {1},
+           std::move(args), 0, phase_packing_bytes(phases, dtype_size(t)));
+  return wp;
 }
 
 // The input gradient of a zero-padded conv, split by the phase (a, b) of the
@@ -490,10 +547,12 @@ class Conv2dGradInputOp : public OpDef {
     const int64_t st = at.i("stride"), h = at.i("h"), wd = at.i("w");
     DType t = c.in(0).dtype;
     size_t es = dtype_size(t);
+    std::vector<cl_mem> packed = emit_phase_packings(c, ig.phases, 1, t);
+    auto packed_for = [&](size_t i) { return packed.empty() ? nullptr : packed[i]; };
     if (st == 1) {
-      for (const Core& a : ig.phases)
-        emit_core(c, a, c.in_buf(0), c.in_buf(1), nullptr, c.out_buf(), t, flops(c.graph(), c.node()),
-                  weight_pack_key(c, 1, a));
+      for (size_t i = 0; i < ig.phases.size(); ++i)
+        emit_core(c, ig.phases[i], c.in_buf(0), c.in_buf(1), nullptr, c.out_buf(), t, flops(c.graph(), c.node()),
+                  weight_pack_key(c, 1, ig.phases[i]), nullptr, packed_for(i));
       return;
     }
     cl_mem dyq = nullptr;
@@ -508,9 +567,11 @@ class Conv2dGradInputOp : public OpDef {
     // phase straight into its pixels of dx.
     if (std::all_of(ig.phases.begin(), ig.phases.end(), [](const Core& a) { return a.lanes; })) {
       if (ig.zero_fill) c.fill_zero(c.out_buf(), 0, c.out().bytes());
-      for (const Core& a : ig.phases)
+      for (size_t i = 0; i < ig.phases.size(); ++i) {
+        const Core& a = ig.phases[i];
         emit_core(c, a, c.in_buf(0), c.in_buf(1), nullptr, c.out_buf(), t, phase_flops(a), weight_pack_key(c, 1, a),
-                  dyq);
+                  dyq, packed_for(i));
+      }
       return;
     }
     // Pixels in the lanes: each phase writes its own [N,C,h/s,w/s] plane
@@ -535,12 +596,14 @@ class Conv2dGradInputOp : public OpDef {
       present = -1;
       if (ig.zero_fill) c.fill_zero(phases, 0, static_cast<size_t>(st * st * phase_elems) * es);
     }
-    for (Core a : ig.phases) {
+    for (size_t i = 0; i < ig.phases.size(); ++i) {
+      Core a = ig.phases[i];
       int64_t index = a.oa * st + a.ob;
       if (st * st <= 31) present |= 1 << index;
       a.Hfull = Hph, a.Wfull = Wph, a.osy = 1, a.osx = 1, a.oa = 0, a.ob = 0;
       a.phase_offset = index * phase_elems;
-      emit_core(c, a, c.in_buf(0), c.in_buf(1), nullptr, phases, t, phase_flops(a), weight_pack_key(c, 1, a), dyq);
+      emit_core(c, a, c.in_buf(0), c.in_buf(1), nullptr, phases, t, phase_flops(a), weight_pack_key(c, 1, a), dyq,
+                packed_for(i));
     }
     cl_kernel km = c.kernel("conv", "conv_merge_phases", c.dtype_options(t));
     c.launch(km, {static_cast<size_t>(N * C)}, {1},
@@ -561,9 +624,12 @@ class Conv2dGradInputOp : public OpDef {
                                    n.attrs.i("padding"), n.attrs.i("h"), n.attrs.i("w"));
     double b = ig.zero_fill ? static_cast<double>(gr.tensor(n.outputs[0]).bytes()) : 0;
     if (ig.shared) b += core_bytes(ig.dy_gather, dtype_size(dy.dtype)).gather;
+    // One repack for all phases (emit_phase_packings).
+    bool one_repack = one_phase_repack(ig.phases);
+    if (one_repack) b += phase_packing_bytes(ig.phases, dtype_size(dy.dtype));
     for (const Core& a : ig.phases) {
       CoreBytes cb = core_bytes(a, dtype_size(dy.dtype));
-      b += (ig.shared ? 0 : cb.gather) + cb.repack + cb.conv;
+      b += (ig.shared ? 0 : cb.gather) + (one_repack ? 0 : cb.repack) + cb.conv;
     }
     return b;
   }
