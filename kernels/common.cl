@@ -8,7 +8,7 @@ typedef double2 real2;
 typedef double4 real4;
 typedef double8 real8;
 typedef double16 real16;
-typedef ulong16 mask16;  // shuffle2 masks of real16
+typedef ulong16 mask16;  // shuffle2 masks of real16 (CLG_SHUFFLE2 without clang)
 #define REAL_MAX DBL_MAX
 #define REAL_EPS DBL_EPSILON
 #else
@@ -28,6 +28,18 @@ typedef uint16 mask16;
 // had kept its callers scalar (POCL_VECTORIZER_REMARKS=1: "not inlined ...
 // too costly", then "call instruction cannot be vectorized").
 #define CLG_INLINE inline __attribute__((always_inline))
+
+// A two-input shuffle of real16 vectors by constant lane indices (0-15 the
+// first, 16-31 the second). Clang's __builtin_shufflevector becomes one
+// vpermt2ps; PoCL 3.1's shuffle2 with the same constant mask went element
+// by element: a 16 x 16 register transpose of 64 of them took twice as
+// long as its element-by-element loop (the conv weight repack, 0.9-2.2
+// against 0.3-0.8 ms).
+#if defined(__clang__)
+#define CLG_SHUFFLE2(a, b, ...) __builtin_shufflevector(a, b, __VA_ARGS__)
+#else
+#define CLG_SHUFFLE2(a, b, ...) shuffle2(a, b, (mask16)(__VA_ARGS__))
+#endif
 
 // The flat index of a work-item launched by launch_flat (graph/ops/launch.h),
 // which folds a long axis into dimensions 0 and 1: PoCL generates a second

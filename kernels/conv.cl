@@ -158,13 +158,13 @@ __kernel void conv_gather(const int rows, const int planes, const int S, const i
     // The last loads read up to 31 elements past the row, within the next
     // row or the read slack the executor leaves after every buffer.
     if (pairs || S == 2) {
-      const mask16 even = (mask16)(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
-      const mask16 odd = even + (mask16)1;
       for (int v = a; v < b; v += 16) {
         const real16 lo = vload16(0, sp + 2 * v), hi = vload16(1, sp + 2 * v);
         const int n = min(16, b - v);
-        store16_lanes(shuffle2(lo, hi, even), drow + v, 0, n);
-        if (pairs) store16_lanes(shuffle2(lo, hi, odd), drow1 + v, 0, n);
+        store16_lanes(CLG_SHUFFLE2(lo, hi, 0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30), drow + v, 0, n);
+        if (pairs)
+          store16_lanes(CLG_SHUFFLE2(lo, hi, 1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31), drow1 + v, 0,
+                        n);
       }
     } else if (S == 1) {
       for (int v = a; v < b; v += 16) store16_lanes(vload16(0, sp + v), drow + v, 0, min(16, b - v));
@@ -180,36 +180,21 @@ __kernel void conv_gather(const int rows, const int planes, const int S, const i
 // gives the weights of an input gradient from w [Cin][Kout][wkh][wkw]: tap
 // (ty, tx) is w's tap (ry + ws*(KH-1-ty), rx + ws*(KW-1-tx)), flipped, and
 // for a strided conv only the taps reaching one phase of the input.
-// In-register transpose of a 16 x 16 tile (r[j] is row j; afterwards r[j]
-// is column j): four stages, each swapping the off-diagonal s x s blocks of
-// every 2s x 2s block with two-input shuffles. Clang's
-// __builtin_shufflevector becomes one vpermt2ps; PoCL's shuffle2 with the
-// same constant mask went element by element (the repack ran slower than
-// its scalar loop).
-#if defined(__clang__)
-#define CLG_SHUFFLE2(a, b, ...) __builtin_shufflevector(a, b, __VA_ARGS__)
-#else
-#define CLG_SHUFFLE2(a, b, ...) shuffle2(a, b, (mask16)(__VA_ARGS__))
-#endif
-CLG_INLINE void transpose16x16(real16* r) {
-#define CLG_T16_STAGE(S, LO, HI)           \
-  _Pragma("unroll") for (int j = 0; j < 16; ++j) \
-    if ((j & S) == 0) {                    \
-      const real16 a = r[j], b = r[j + S]; \
-      r[j] = CLG_SHUFFLE2(a, b, LO);       \
-      r[j + S] = CLG_SHUFFLE2(a, b, HI);   \
+// Transposes the 16 x 16 block r in registers: four perfect-shuffle passes
+// (each interleaving rows i and i+8) rotate the 8-bit element address by
+// one bit each, and four rotations swap row and column.
+CLG_INLINE void transpose16(real16 r[16]) {
+#pragma unroll
+  for (int pass = 0; pass < 4; ++pass) {
+    real16 t[16];
+#pragma unroll
+    for (int i = 0; i < 8; ++i) {
+      t[2 * i] = CLG_SHUFFLE2(r[i], r[i + 8], 0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
+      t[2 * i + 1] = CLG_SHUFFLE2(r[i], r[i + 8], 8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31);
     }
-#define CLG_LANES(...) __VA_ARGS__
-  CLG_T16_STAGE(8, CLG_LANES(0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19, 20, 21, 22, 23),
-                CLG_LANES(8, 9, 10, 11, 12, 13, 14, 15, 24, 25, 26, 27, 28, 29, 30, 31))
-  CLG_T16_STAGE(4, CLG_LANES(0, 1, 2, 3, 16, 17, 18, 19, 8, 9, 10, 11, 24, 25, 26, 27),
-                CLG_LANES(4, 5, 6, 7, 20, 21, 22, 23, 12, 13, 14, 15, 28, 29, 30, 31))
-  CLG_T16_STAGE(2, CLG_LANES(0, 1, 16, 17, 4, 5, 20, 21, 8, 9, 24, 25, 12, 13, 28, 29),
-                CLG_LANES(2, 3, 18, 19, 6, 7, 22, 23, 10, 11, 26, 27, 14, 15, 30, 31))
-  CLG_T16_STAGE(1, CLG_LANES(0, 16, 2, 18, 4, 20, 6, 22, 8, 24, 10, 26, 12, 28, 14, 30),
-                CLG_LANES(1, 17, 3, 19, 5, 21, 7, 23, 9, 25, 11, 27, 13, 29, 15, 31))
-#undef CLG_LANES
-#undef CLG_T16_STAGE
+#pragma unroll
+    for (int i = 0; i < 16; ++i) r[i] = t[i];
+  }
 }
 
 // Weight tap (ty, tx) of a KH_ x KW_ phase (ry, rx) of a wkw-wide kernel
@@ -292,7 +277,7 @@ __kernel void conv_repack_phases(const int Kout, const int Cin, const int wkh, c
     real16 r[16];
 #pragma unroll
     for (int j = 0; j < 16; ++j) r[j] = vload16(0, src + (size_t)(k0 + j) * wt);
-    transpose16x16(r);
+    transpose16(r);
     for (int p = 0; p < nph; ++p)
       store_transposed_group(r, wp[p], ci, Cin, pkb[p], pkh[p], pkw[p], wkw, ws, pry[p], prx[p], k0);
   }
@@ -327,7 +312,7 @@ __kernel void conv_repack(const int nkb, const int Kout, const int Cin, const in
 #pragma unroll
         for (int j = 0; j < 16; ++j)
           r[j] = k0 + j < min(KBv, kvalid) ? vload16(0, src + (size_t)(k0 + j) * CT + i0) : (real16)0;
-        transpose16x16(r);
+        transpose16(r);
 #pragma unroll
         for (int j = 0; j < 16; ++j) {
           if (KBv == 8)
@@ -753,25 +738,6 @@ __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
 #endif
 
 #ifndef CONV_VARIANT
-// Transposes the 16 x 16 block r in registers: four perfect-shuffle passes
-// (each interleaving rows i and i+8) rotate the 8-bit element address by
-// one bit each, and four rotations swap row and column.
-CLG_INLINE void transpose16(real16 r[16]) {
-  const mask16 lo = (mask16)(0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
-  const mask16 hi = (mask16)(8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31);
-#pragma unroll
-  for (int pass = 0; pass < 4; ++pass) {
-    real16 t[16];
-#pragma unroll
-    for (int i = 0; i < 8; ++i) {
-      t[2 * i] = shuffle2(r[i], r[i + 8], lo);
-      t[2 * i + 1] = shuffle2(r[i], r[i + 8], hi);
-    }
-#pragma unroll
-    for (int i = 0; i < 16; ++i) r[i] = t[i];
-  }
-}
-
 // dy [N][K][Hout][Wout] -> dyt [N][Hout*Wq][Kpad], zeros in the columns
 // ox >= Wout and the channels k >= K. One work-item per output row and block
 // of 16 channels (work-groups of one): 16 x 16 blocks are read as 16 row
