@@ -174,12 +174,13 @@ __kernel void conv_gather(const int rows, const int planes, const int S, const i
   }
 }
 
-// Weight repack: wp[kb][ci][tap][kk] = weight of output channel kb*KB+kk and
+// Weight repacks: wp[kb][ci][tap][kk] = weight of output channel kb*KB+kk and
 // input channel ci at tap (ty, tx) of a KH x KW kernel, zero past Kout, so that
-// the forward inner loop reads KB consecutive scalars per tap. transpose != 0
-// gives the weights of an input gradient from w [Cin][Kout][wkh][wkw]: tap
-// (ty, tx) is w's tap (ry + ws*(KH-1-ty), rx + ws*(KW-1-tx)), flipped, and
-// for a strided conv only the taps reaching one phase of the input.
+// the forward kernels read KB consecutive values per tap. An input
+// gradient's packing comes from w [Cin][Kout][wkh][wkw]: tap (ty, tx) is w's
+// tap (ry + ws*(KH-1-ty), rx + ws*(KW-1-tx)), flipped, and for a strided conv
+// only the taps reaching one phase of the input.
+
 // Transposes the 16 x 16 block r in registers: four perfect-shuffle passes
 // (each interleaving rows i and i+8) rotate the 8-bit element address by
 // one bit each, and four rotations swap row and column.
@@ -226,26 +227,20 @@ CLG_INLINE void repack_transposed(__global const real* restrict src, __global re
 }
 
 // Stores tap columns of 16 output channels k0..k0+15 (transposed rows of w)
-// into one phase's packing [kb][ci][tap][KBv], KBv 8 or a multiple of 16.
+// into one phase's packing [kb][ci][tap][KBv], KBv a multiple of 16.
 CLG_INLINE void store_transposed_group(const real16* cols, __global real* restrict wp, const int ci, const int Cin,
                                        const int KBv, const int KH_, const int KW_, const int wkw, const int ws,
                                        const int ry, const int rx, const int k0) {
   const int T = KH_ * KW_;
+  __global real* restrict dst = wp + ((size_t)(k0 / KBv) * Cin + ci) * T * KBv + k0 % KBv;
   for (int ty = 0; ty < KH_; ++ty)
-    for (int tx = 0; tx < KW_; ++tx) {
-      const real16 v = cols[transposed_src_tap(ty, tx, KH_, KW_, wkw, ws, ry, rx)];
-      const int tap = ty * KW_ + tx;
-      if (KBv == 8) {
-        vstore8(v.lo, 0, wp + (((size_t)(k0 / 8) * Cin + ci) * T + tap) * 8);
-        vstore8(v.hi, 0, wp + (((size_t)(k0 / 8 + 1) * Cin + ci) * T + tap) * 8);
-      } else {  // a multiple of 16
-        vstore16(v, 0, wp + (((size_t)(k0 / KBv) * Cin + ci) * T + tap) * KBv + k0 % KBv);
-      }
-    }
+    for (int tx = 0; tx < KW_; ++tx)
+      vstore16(cols[transposed_src_tap(ty, tx, KH_, KW_, wkw, ws, ry, rx)], 0, dst + (ty * KW_ + tx) * KBv);
 }
 
-// Every phase's transposed packing of an input gradient (one phase at
-// stride 1, up to four at stride 2) in one pass over w, one work-item per
+// Up to four phases' transposed packings of an input gradient (one phase
+// at stride 1, four at stride 2, groups of four beyond) in one pass over w,
+// one work-item per
 // input channel ci (w's dim 0). Kernels of up to 16 taps go 16 output
 // channels at a time through a 16 x 16 register transpose (rows of w as
 // vectors, out come the tap columns every phase stores whole); the element
@@ -266,12 +261,13 @@ __kernel void conv_repack_phases(const int Kout, const int Cin, const int wkh, c
   const int pry[4] = {ry.s0, ry.s1, ry.s2, ry.s3}, prx[4] = {rx.s0, rx.s1, rx.s2, rx.s3};
   const int pkh[4] = {kh.s0, kh.s1, kh.s2, kh.s3}, pkw[4] = {kw.s0, kw.s1, kw.s2, kw.s3};
   const int pkb[4] = {kbv.s0, kbv.s1, kbv.s2, kbv.s3};
-  // Whole groups of 16 output channels; the vector loads of the last rows
-  // run up to 15 - wt values past the block (into the next one, or the read
-  // slack after the buffer). (Blocks of fewer than 8 channels come with
-  // fewer than 8 output channels: no whole group.)
+  // Whole groups of 16 output channels, for conv_fwd_t's blocks of 32 (the
+  // small maps, whose weights are the large ones; conv_fwd's blocks of 8
+  // go element by element); the vector loads of the last rows run up to
+  // 15 - wt values past the block (into the next one, or the read slack
+  // after the buffer).
   bool whole_vectors = wt <= 16;
-  for (int p = 0; p < nph; ++p) whole_vectors = whole_vectors && (pkb[p] == 8 || pkb[p] % 16 == 0);
+  for (int p = 0; p < nph; ++p) whole_vectors = whole_vectors && pkb[p] % 16 == 0;
   const int k_fast = whole_vectors ? Kout / 16 * 16 : 0;
   for (int k0 = 0; k0 < k_fast; k0 += 16) {
     real16 r[16];
@@ -285,50 +281,24 @@ __kernel void conv_repack_phases(const int Kout, const int Cin, const int wkh, c
     repack_transposed(src, wp[p], ci, Cin, Kout, pkb[p], pkh[p], pkw[p], wkh, wkw, ws, pry[p], prx[p], k_fast);
 }
 
-__kernel void conv_repack(const int nkb, const int Kout, const int Cin, const int KH_, const int KW_,
-                          const int KBv, const int transpose, const int wkh, const int wkw, const int ws,
-                          const int ry, const int rx, __global const real* restrict w, __global real* restrict wp) {
-  // Work-groups of one, each writing whole runs in order from sequential
-  // source runs: a work-item per output-channel block for the forward
-  // weights ([K][C][taps] rows), a work-item per input channel for the
-  // transposed ones (w's [Cin][Kout][taps] rows). (A work-item per element
-  // ran at 3 GB/s: strided reads and PoCL's cost per work-group.)
-  const int T = KH_ * KW_;
-  if (!transpose) {
-    const int kb = get_global_id(0);
-    if (kb >= nkb) return;
-    const int kvalid = min(KBv, Kout - kb * KBv);
-    __global real* restrict dst = wp + (size_t)kb * Cin * T * KBv;
-    __global const real* restrict src = w + (size_t)kb * KBv * Cin * T;
-    // 16 x 16 tiles (output channel x c*T + tap) through a register
-    // transpose for blocks of 8 or 16k channels (rows past the block or
-    // past Kout are zeros); the columns after the last whole tile element
-    // by element below.
-    const int CT = Cin * T;
-    const int i_fast = KBv == 8 || KBv % 16 == 0 ? CT / 16 * 16 : 0;
-    for (int i0 = 0; i0 < i_fast; i0 += 16)
-      for (int k0 = 0; k0 < KBv; k0 += 16) {
-        real16 r[16];
-#pragma unroll
-        for (int j = 0; j < 16; ++j)
-          r[j] = k0 + j < min(KBv, kvalid) ? vload16(0, src + (size_t)(k0 + j) * CT + i0) : (real16)0;
-        transpose16(r);
-#pragma unroll
-        for (int j = 0; j < 16; ++j) {
-          if (KBv == 8)
-            vstore8(r[j].lo, 0, dst + (size_t)(i0 + j) * 8);
-          else
-            vstore16(r[j], 0, dst + (size_t)(i0 + j) * KBv + k0);
-        }
-      }
-    for (int i = i_fast; i < CT; ++i) {
-      for (int kk = 0; kk < kvalid; ++kk) dst[(size_t)i * KBv + kk] = src[(size_t)kk * Cin * T + i];
-      for (int kk = kvalid; kk < KBv; ++kk) dst[(size_t)i * KBv + kk] = (real)0;
-    }
-  } else {
-    const int ci = get_global_id(0);
-    if (ci >= Cin) return;
-    repack_transposed(w + (size_t)ci * Kout * wkh * wkw, wp, ci, Cin, Kout, KBv, KH_, KW_, wkh, wkw, ws, ry, rx, 0);
+// The forward weights: wp[kb][ci][tap][kk] = w[kb*KBv + kk][ci][tap], zero
+// past Kout. A work-item per output-channel block (work-groups of one; a
+// work-item per element ran at 3 GB/s: strided reads and PoCL's cost per
+// work-group).
+__kernel void conv_repack(const int nkb, const int Kout, const int Cin, const int T, const int KBv,
+                          __global const real* restrict w, __global real* restrict wp) {
+  const int kb = get_global_id(0);
+  if (kb >= nkb) return;
+  const int kvalid = min(KBv, Kout - kb * KBv);
+  __global real* restrict dst = wp + (size_t)kb * Cin * T * KBv;
+  __global const real* restrict src = w + (size_t)kb * KBv * Cin * T;
+  // (Through 16 x 16 register transposes, as conv_repack_phases, it was no
+  // faster in the training step, where most packed weights are small, and
+  // cost 0.2 s more code generation.)
+  const int CT = Cin * T;
+  for (int i = 0; i < CT; ++i) {
+    for (int kk = 0; kk < kvalid; ++kk) dst[(size_t)i * KBv + kk] = src[(size_t)kk * CT + i];
+    for (int kk = kvalid; kk < KBv; ++kk) dst[(size_t)i * KBv + kk] = (real)0;
   }
 }
 

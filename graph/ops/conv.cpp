@@ -217,14 +217,15 @@ cl_mem packed_weights(EmitContext& c, const Core& a, DType t, const std::string&
   return pack_key.empty() ? c.scratch(wp_bytes) : c.kept(pack_key, wp_bytes, produce);
 }
 
-// `packed`: weights already packed for `a` (emit_phase_packings); else
-// emit_core packs them (or finds them packed under pack_key).
+// A forward core packs its weights (or finds them packed under pack_key);
+// an input gradient's phase is given them (`packed`, from
+// emit_phase_packings; null in the collecting pass).
 void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias, cl_mem out, DType t, double flops,
                const std::string& pack_key = {}, cl_mem gathered = nullptr, cl_mem packed = nullptr) {
   CoreBytes b = core_bytes(a, dtype_size(t));
   bool pack = false;
   cl_mem wp = packed;
-  if (!packed) wp = packed_weights(c, a, t, pack_key, &pack);
+  if (!a.transpose) wp = packed_weights(c, a, t, pack_key, &pack);
   cl_mem xq = gathered;
   if (!xq && reads_source_in_place(a, a.total, dtype_size(t))) xq = src;
   if (!xq) {
@@ -233,12 +234,11 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
   }
   // (A kernel object is created only for a launch: the executable releases
   // the kernels of its launches, and an unlaunched one would leak.)
-  if (pack) c.launch(c.kernel("conv", "conv_repack", c.dtype_options(t)), {static_cast<size_t>(a.transpose ? a.Cin : ceil_div(a.Kout, a.KB))}, {1},
-           {KernelArg::i32(ceil_div(a.Kout, a.KB)), KernelArg::i32(a.Kout), KernelArg::i32(a.Cin), KernelArg::i32(a.kh),
-            KernelArg::i32(a.kw), KernelArg::i32(a.KB), KernelArg::i32(a.transpose ? 1 : 0), KernelArg::i32(a.wkh),
-            KernelArg::i32(a.wkw), KernelArg::i32(a.ws), KernelArg::i32(a.ry), KernelArg::i32(a.rx),
-            KernelArg::buffer(w), KernelArg::buffer(wp)},
-           0, b.repack);
+  if (pack)
+    c.launch(c.kernel("conv", "conv_repack", c.dtype_options(t)), {static_cast<size_t>(ceil_div(a.Kout, a.KB))}, {1},
+             {KernelArg::i32(ceil_div(a.Kout, a.KB)), KernelArg::i32(a.Kout), KernelArg::i32(a.Cin),
+              KernelArg::i32(a.kh * a.kw), KernelArg::i32(a.KB), KernelArg::buffer(w), KernelArg::buffer(wp)},
+             0, b.repack);
   if (a.lanes) {
     std::string opts = c.dtype_options(t) + " -DFKV=" + std::to_string(a.FKV) + " -DFP=" + std::to_string(a.FP) +
                        tap_options(a);
@@ -354,17 +354,9 @@ Core shared_dy_gather(std::vector<Core>& phases) {
   return g;
 }
 
-// One repack for all phases of an input gradient (one at stride 1, up to
-// four at stride 2): conv_repack_phases reads each row block of w once for
-// every phase's packing (a repack per phase read all of w each time), 16
-// output channels at a time through a register transpose. Returns each
-// phase's packed weights, in the order of `phases`; empty where there are
-// too many phases for one launch (stride 3 and up).
-bool one_phase_repack(const std::vector<Core>& phases) { return !phases.empty() && phases.size() <= 4; }
-
-std::vector<cl_mem> emit_phase_packings(EmitContext& c, const std::vector<Core>& phases, size_t weight_input,
-                                        DType t) {
-  if (!one_phase_repack(phases)) return {};
+// One conv_repack_phases launch for up to four phases (a group of them).
+std::vector<cl_mem> emit_packing_group(EmitContext& c, const std::vector<Core>& phases, size_t weight_input,
+                                       DType t) {
   std::vector<cl_mem> wp;
   bool produce = false;
   for (const Core& a : phases) {
@@ -390,6 +382,22 @@ std::vector<cl_mem> emit_phase_packings(EmitContext& c, const std::vector<Core>&
   for (size_t i = 0; i < 4; ++i) args.push_back(KernelArg::buffer(wp[std::min(i, wp.size() - 1)]));
   c.launch(c.kernel("conv", "conv_repack_phases", c.dtype_options(t)), {static_cast<size_t>(a.Cin)}, {1},
            std::move(args), 0, phase_packing_bytes(phases, dtype_size(t)));
+  return wp;
+}
+
+// The packings of every phase of an input gradient (one at stride 1, four
+// at stride 2): conv_repack_phases makes up to four in one pass over w (a
+// repack per phase read all of w each time), 16 output channels at a time
+// through a register transpose. Returns each phase's packed weights, in the
+// order of `phases`.
+std::vector<cl_mem> emit_phase_packings(EmitContext& c, const std::vector<Core>& phases, size_t weight_input,
+                                        DType t) {
+  std::vector<cl_mem> wp;
+  for (size_t first = 0; first < phases.size(); first += 4) {
+    std::vector<Core> group(phases.begin() + static_cast<std::ptrdiff_t>(first),
+                            phases.begin() + static_cast<std::ptrdiff_t>(std::min(phases.size(), first + 4)));
+    for (cl_mem m : emit_packing_group(c, group, weight_input, t)) wp.push_back(m);
+  }
   return wp;
 }
 
@@ -548,11 +556,11 @@ class Conv2dGradInputOp : public OpDef {
     DType t = c.in(0).dtype;
     size_t es = dtype_size(t);
     std::vector<cl_mem> packed = emit_phase_packings(c, ig.phases, 1, t);
-    auto packed_for = [&](size_t i) { return packed.empty() ? nullptr : packed[i]; };
+    auto packed_for = [&](size_t i) { return packed.at(i); };
     if (st == 1) {
       for (size_t i = 0; i < ig.phases.size(); ++i)
         emit_core(c, ig.phases[i], c.in_buf(0), c.in_buf(1), nullptr, c.out_buf(), t, flops(c.graph(), c.node()),
-                  weight_pack_key(c, 1, ig.phases[i]), nullptr, packed_for(i));
+                  {}, nullptr, packed_for(i));
       return;
     }
     cl_mem dyq = nullptr;
@@ -569,8 +577,8 @@ class Conv2dGradInputOp : public OpDef {
       if (ig.zero_fill) c.fill_zero(c.out_buf(), 0, c.out().bytes());
       for (size_t i = 0; i < ig.phases.size(); ++i) {
         const Core& a = ig.phases[i];
-        emit_core(c, a, c.in_buf(0), c.in_buf(1), nullptr, c.out_buf(), t, phase_flops(a), weight_pack_key(c, 1, a),
-                  dyq, packed_for(i));
+        emit_core(c, a, c.in_buf(0), c.in_buf(1), nullptr, c.out_buf(), t, phase_flops(a), {}, dyq,
+                  packed_for(i));
       }
       return;
     }
@@ -602,8 +610,7 @@ class Conv2dGradInputOp : public OpDef {
       if (st * st <= 31) present |= 1 << index;
       a.Hfull = Hph, a.Wfull = Wph, a.osy = 1, a.osx = 1, a.oa = 0, a.ob = 0;
       a.phase_offset = index * phase_elems;
-      emit_core(c, a, c.in_buf(0), c.in_buf(1), nullptr, phases, t, phase_flops(a), weight_pack_key(c, 1, a), dyq,
-                packed_for(i));
+      emit_core(c, a, c.in_buf(0), c.in_buf(1), nullptr, phases, t, phase_flops(a), {}, dyq, packed_for(i));
     }
     cl_kernel km = c.kernel("conv", "conv_merge_phases", c.dtype_options(t));
     c.launch(km, {static_cast<size_t>(N * C)}, {1},
@@ -624,12 +631,14 @@ class Conv2dGradInputOp : public OpDef {
                                    n.attrs.i("padding"), n.attrs.i("h"), n.attrs.i("w"));
     double b = ig.zero_fill ? static_cast<double>(gr.tensor(n.outputs[0]).bytes()) : 0;
     if (ig.shared) b += core_bytes(ig.dy_gather, dtype_size(dy.dtype)).gather;
-    // One repack for all phases (emit_phase_packings).
-    bool one_repack = one_phase_repack(ig.phases);
-    if (one_repack) b += phase_packing_bytes(ig.phases, dtype_size(dy.dtype));
+    // The phases' packings, w read once per group of four (emit_phase_packings).
+    for (size_t first = 0; first < ig.phases.size(); first += 4)
+      b += phase_packing_bytes({ig.phases.begin() + static_cast<std::ptrdiff_t>(first),
+                                ig.phases.begin() + static_cast<std::ptrdiff_t>(std::min(ig.phases.size(), first + 4))},
+                               dtype_size(dy.dtype));
     for (const Core& a : ig.phases) {
       CoreBytes cb = core_bytes(a, dtype_size(dy.dtype));
-      b += (ig.shared ? 0 : cb.gather) + (one_repack ? 0 : cb.repack) + cb.conv;
+      b += (ig.shared ? 0 : cb.gather) + cb.conv;
     }
     return b;
   }
