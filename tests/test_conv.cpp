@@ -442,40 +442,61 @@ void expect_error(const std::function<void()>& f, const std::vector<std::string>
   }
 }
 
-// A parameter's packed weights are made once per run and read by every
-// conv that uses it: two convolutions of one weight (stride 1 and stride 2,
-// so both the plain and the phase-split transposed packings are shared), run
-// twice with the weight changed in between (the packing must follow it).
-TEST(Conv2d, SharedParameterWeightsArePackedOncePerRun) {
-  const ConvCase a{2, 6, 40, 11, 13, 3, 3, 1, 1, PaddingMode::Zeros, false};
-  const ConvCase b{2, 6, 40, 12, 9, 3, 3, 2, 1, PaddingMode::Zeros, false};
+// Convolutions of one weight parameter (same K, C, kernel; any input
+// sizes and strides), compiled into one step with the gradients of every
+// input and of the weight, run twice with the weight changed in between:
+// outputs and gradients against the reference each time.
+void check_convs_of_one_weight(const std::vector<ConvCase>& cases, uint64_t seed) {
+  const ConvCase& k0 = cases.front();
   Graph g(DType::F32);
-  Tensor xa = g.input("xa", {a.N, a.C, a.H, a.W}), xb = g.input("xb", {b.N, b.C, b.H, b.W});
-  Tensor w = g.param("w", {a.K, a.C, a.kh, a.kw}, Init::uniform(-0.5, 0.5, 3));
-  Tensor ya = conv2d(xa, w, {}, a.stride, a.pad), yb = conv2d(xb, w, {}, b.stride, b.pad);
-  auto ga = floats(a.N * a.K * a.hout() * a.wout(), -1, 1, 21), gb = floats(b.N * b.K * b.hout() * b.wout(), -1, 1, 22);
-  Tensor loss = sum(mul(ya, g.constant("ga", ya.shape(), ga))) + sum(mul(yb, g.constant("gb", yb.shape(), gb)));
-  Gradients gr = backward(loss, {xa, xb, w});
+  Tensor w = g.param("w", {k0.K, k0.C, k0.kh, k0.kw}, Init::uniform(-0.5, 0.5, 3));
+  std::vector<Tensor> xs, ys;
+  std::vector<std::vector<double>> xv, gv;
+  Tensor loss;
+  for (size_t i = 0; i < cases.size(); ++i) {
+    const ConvCase& k = cases[i];
+    std::string id = std::to_string(i);
+    xs.push_back(g.input("x" + id, {k.N, k.C, k.H, k.W}));
+    ys.push_back(conv2d(xs.back(), w, {}, k.stride, k.pad));
+    xv.push_back(floats(k.N * k.C * k.H * k.W, -1, 1, seed + 2 * i));
+    gv.push_back(floats(k.N * k.K * k.hout() * k.wout(), -1, 1, seed + 2 * i + 1));
+    Tensor term = sum(mul(ys.back(), g.constant("g" + id, ys.back().shape(), gv.back())));
+    loss = i == 0 ? term : loss + term;
+  }
+  std::vector<Tensor> wrt = xs;
+  wrt.push_back(w);
+  Gradients gr = backward(loss, wrt);
+  std::vector<Tensor> outs = ys;
+  for (Tensor t : wrt) outs.push_back(gr[t]);
   StateStore store(runtime());
-  Executable exe(runtime(), g, store, {{ya, yb, gr[xa], gr[xb], gr[w]}});
+  Executable exe(runtime(), g, store, {outs});
   EXPECT_GT(exe.kept_bytes(), 0u);
-  auto x1 = floats(a.N * a.C * a.H * a.W, -1, 1, 23), x2 = floats(b.N * b.C * b.H * b.W, -1, 1, 24);
-  exe.set_input(xa, x1);
-  exe.set_input(xb, x2);
+  for (size_t i = 0; i < cases.size(); ++i) exe.set_input(xs[i], xv[i]);
   for (int run = 0; run < 2; ++run) {
     SCOPED_TRACE("run " + std::to_string(run));
-    auto wv = floats(a.K * a.C * a.kh * a.kw, -0.5, 0.5, 30 + static_cast<uint64_t>(run));
+    auto wv = floats(k0.K * k0.C * k0.kh * k0.kw, -0.5, 0.5, seed + 100 + static_cast<uint64_t>(run));
     store.write("w", wv);
     exe.run();
-    Ref ra = reference(a, x1, wv, {}, ga), rb = reference(b, x2, wv, {}, gb);
-    std::vector<double> dw(ra.dw.size());
-    for (size_t i = 0; i < dw.size(); ++i) dw[i] = ra.dw[i] + rb.dw[i];
-    EXPECT_LE(max_rel_error(exe.read(ya), ra.y), 2e-5) << "ya";
-    EXPECT_LE(max_rel_error(exe.read(yb), rb.y), 2e-5) << "yb";
-    EXPECT_LE(max_rel_error(exe.read(gr[xa]), ra.dx), 2e-5) << "dxa";
-    EXPECT_LE(max_rel_error(exe.read(gr[xb]), rb.dx), 2e-5) << "dxb";
+    std::vector<double> dw;
+    for (size_t i = 0; i < cases.size(); ++i) {
+      SCOPED_TRACE(cases[i].str());
+      Ref r = reference(cases[i], xv[i], wv, {}, gv[i]);
+      EXPECT_LE(max_rel_error(exe.read(ys[i]), r.y), 2e-5) << "y" << i;
+      EXPECT_LE(max_rel_error(exe.read(gr[xs[i]]), r.dx), 2e-5) << "dx" << i;
+      if (dw.empty()) dw.assign(r.dw.size(), 0.0);
+      for (size_t j = 0; j < dw.size(); ++j) dw[j] += r.dw[j];
+    }
     EXPECT_LE(max_rel_error(exe.read(gr[w]), dw), 5e-5) << "dw";
   }
+}
+
+// A parameter's packed weights are made once per run and read by every
+// conv that uses it: two convolutions of one weight (stride 1 and stride 2,
+// so both the plain and the phase-split transposed packings are shared).
+TEST(Conv2d, SharedParameterWeightsArePackedOncePerRun) {
+  check_convs_of_one_weight({{2, 6, 40, 11, 13, 3, 3, 1, 1, PaddingMode::Zeros, false},
+                             {2, 6, 40, 12, 9, 3, 3, 2, 1, PaddingMode::Zeros, false}},
+                            21);
 }
 
 // The input gradients' weight packings (conv_repack_phases: every phase of
@@ -483,40 +504,13 @@ TEST(Conv2d, SharedParameterWeightsArePackedOncePerRun) {
 // register transpose, the rest element by element): 37 input channels (two
 // whole groups of 16 and a remainder), two stride-2 convs of one shape (the
 // second reads the first one's packings) and one of another shape (its own
-// tiles), a stride-1 conv beside them, two runs with the weight changed.
+// tiles), a stride-1 conv beside them.
 TEST(Conv2d, PhasePackingsServeEveryInputGradientOfTheWeight) {
   const ConvCase b{2, 37, 18, 12, 9, 3, 3, 2, 1, PaddingMode::Zeros, false};
-  const ConvCase c{1, 37, 18, 24, 30, 3, 3, 2, 1, PaddingMode::Zeros, false};
-  const ConvCase d{1, 37, 18, 9, 11, 3, 3, 1, 1, PaddingMode::Zeros, false};
-  Graph g(DType::F32);
-  Tensor x1 = g.input("x1", {b.N, b.C, b.H, b.W}), x2 = g.input("x2", {b.N, b.C, b.H, b.W});
-  Tensor x3 = g.input("x3", {c.N, c.C, c.H, c.W}), x4 = g.input("x4", {d.N, d.C, d.H, d.W});
-  Tensor w = g.param("w", {b.K, b.C, b.kh, b.kw}, Init::uniform(-0.5, 0.5, 3));
-  Tensor y1 = conv2d(x1, w, {}, b.stride, b.pad), y2 = conv2d(x2, w, {}, b.stride, b.pad);
-  Tensor y3 = conv2d(x3, w, {}, c.stride, c.pad), y4 = conv2d(x4, w, {}, d.stride, d.pad);
-  auto g1 = floats(b.N * b.K * b.hout() * b.wout(), -1, 1, 41), g2 = floats(b.N * b.K * b.hout() * b.wout(), -1, 1, 42);
-  auto g3 = floats(c.N * c.K * c.hout() * c.wout(), -1, 1, 43), g4 = floats(d.N * d.K * d.hout() * d.wout(), -1, 1, 44);
-  Tensor loss = sum(mul(y1, g.constant("g1", y1.shape(), g1))) + sum(mul(y2, g.constant("g2", y2.shape(), g2))) +
-                sum(mul(y3, g.constant("g3", y3.shape(), g3))) + sum(mul(y4, g.constant("g4", y4.shape(), g4)));
-  Gradients gr = backward(loss, {x1, x2, x3, x4});
-  StateStore store(runtime());
-  Executable exe(runtime(), g, store, {{gr[x1], gr[x2], gr[x3], gr[x4]}});
-  auto v1 = floats(b.N * b.C * b.H * b.W, -1, 1, 45), v2 = floats(b.N * b.C * b.H * b.W, -1, 1, 46);
-  auto v3 = floats(c.N * c.C * c.H * c.W, -1, 1, 47), v4 = floats(d.N * d.C * d.H * d.W, -1, 1, 48);
-  exe.set_input(x1, v1);
-  exe.set_input(x2, v2);
-  exe.set_input(x3, v3);
-  exe.set_input(x4, v4);
-  for (int run = 0; run < 2; ++run) {
-    SCOPED_TRACE("run " + std::to_string(run));
-    auto wv = floats(b.K * b.C * b.kh * b.kw, -0.5, 0.5, 50 + static_cast<uint64_t>(run));
-    store.write("w", wv);
-    exe.run();
-    EXPECT_LE(max_rel_error(exe.read(gr[x1]), reference(b, v1, wv, {}, g1).dx), 2e-5) << "dx1";
-    EXPECT_LE(max_rel_error(exe.read(gr[x2]), reference(b, v2, wv, {}, g2).dx), 2e-5) << "dx2";
-    EXPECT_LE(max_rel_error(exe.read(gr[x3]), reference(c, v3, wv, {}, g3).dx), 2e-5) << "dx3";
-    EXPECT_LE(max_rel_error(exe.read(gr[x4]), reference(d, v4, wv, {}, g4).dx), 2e-5) << "dx4";
-  }
+  check_convs_of_one_weight({b, b,
+                             {1, 37, 18, 24, 30, 3, 3, 2, 1, PaddingMode::Zeros, false},
+                             {1, 37, 18, 9, 11, 3, 3, 1, 1, PaddingMode::Zeros, false}},
+                            41);
 }
 
 TEST(Conv2d, BadShapesGiveClearErrors) {
