@@ -627,7 +627,7 @@ __kernel void conv_merge_phases(const int planes, const int S, const int h, cons
 #define TTR (((TT + TTP - 1) / TTP) * TTP)
 __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
     const int C, const int K, const int Kpad, const int KW_, const int S, const int phx, const int nph, const int Wq,
-    const int plane_x, const int plane_dy, const int total_pos, const int chunk_pos, const int nkvb,
+    const int Wout, const int plane_x, const int plane_dy, const int total_pos, const int chunk_pos, const int nkvb,
     __global const real* restrict xq, __global const real* restrict dyt, __global real* restrict partial) {
   const int cb = get_global_id(0);
   const int z = get_global_id(1);
@@ -668,7 +668,11 @@ __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
       for (int q = 0; q < TTP; ++q)
 #pragma unroll
         for (int c = 0; c < TCB; ++c) xp[q][c] = xq + (size_t)(n * C + cidx[c]) * nph * plane_x + offs[t0 + q];
-      for (int j = j0; j < j1; ++j) {
+      // Row by row over the real columns only: dy is zero in the grid's
+      // Wq - Wout dropped columns (2 of 12 at 8x10, where they had been a
+      // sixth of the FMAs).
+      for (int row = j0 / Wq; row * Wq < j1; ++row)
+      for (int j = max(j0, row * Wq); j < min(j1, row * Wq + Wout); ++j) {
         real16 d[TKV];
 #pragma unroll
         for (int v = 0; v < TKV; ++v) d[v] = vload16(v, dp + (size_t)j * Kpad);

@@ -778,7 +778,7 @@ class Conv2dGradWeightOp : public OpDef {
       c.launch(kw, {static_cast<size_t>(ceil_div(g.C, p.TCB)), static_cast<size_t>(p.nkvb * p.nchunks)}, {1, 1},
                {KernelArg::i32(g.C), KernelArg::i32(g.K), KernelArg::i32(p.Kpad), KernelArg::i32(g.kw),
                 KernelArg::i32(g.s), KernelArg::i32(p.x.phx), KernelArg::i32(p.x.phy * p.x.phx), KernelArg::i32(p.x.Wq),
-                KernelArg::i32(p.x.plane), KernelArg::i32(g.Hout * p.x.Wq), KernelArg::i32(p.total_pos),
+                KernelArg::i32(g.Wout), KernelArg::i32(p.x.plane), KernelArg::i32(g.Hout * p.x.Wq), KernelArg::i32(p.total_pos),
                 KernelArg::i32(p.chunk_pos), KernelArg::i32(p.nkvb), KernelArg::buffer(xq), KernelArg::buffer(dyt),
                 KernelArg::buffer(partial)},
                flops(c.graph(), c.node()), bp);
