@@ -33,7 +33,7 @@ void usage(FILE* f) {
   std::fprintf(f,
                "usage: clgraph bench conv [--n N] [--c C] [--k K] [--h H] [--w W] [--kernel KS] [--stride S]\n"
                "                          [--padding P] [--mode zeros|reflect] [--bias] [--repeat R]\n"
-               "                          [--device SEL] [--json]\n"
+               "                          [--warmup SECONDS] [--kernels] [--device SEL] [--json]\n"
                "Times forward, input gradient and weight gradient of conv2d(x [N,C,H,W], w [K,C,KS,KS]).\n"
                "Defaults: N 4, C 64, K 64, H 64, W 80, kernel 3, stride 1, padding kernel/2, zeros, 10 repeats.\n");
 }
