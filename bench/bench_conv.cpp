@@ -2,8 +2,9 @@
 // training graph runs them (conv2d, then clg::backward with respect to input
 // and weight, compiled into one Executable), from OpenCL profiling events of
 // each pass's launches (gathers and weight repacks included), median of the
-// repeats after a warm-up of at least --warmup seconds (warm_up). Each pass is timed twice: inside whole steps,
-// where it finds its inputs wherever the rest of the step left them, and
+// repeats after a warm-up of at least --warmup seconds (warm_up). Each pass
+// is timed twice: inside whole steps, where it finds its inputs wherever
+// the rest of the step left them, and
 // looped (its launches replayed back to back), the way a timing loop over
 // one call (PyTorch's in bench/conv_vs_torch.py) finds them: in cache.
 #include "bench/bench_conv.h"

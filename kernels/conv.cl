@@ -240,11 +240,10 @@ CLG_INLINE void store_transposed_group(const real16* cols, __global real* restri
 
 // Up to four phases' transposed packings of an input gradient (one phase
 // at stride 1, four at stride 2, groups of four beyond) in one pass over w,
-// one work-item per
-// input channel ci (w's dim 0). Kernels of up to 16 taps go 16 output
-// channels at a time through a 16 x 16 register transpose (rows of w as
-// vectors, out come the tap columns every phase stores whole); the element
-// by element loop, once per phase, ran at 10-20 GB/s and read all of w per
+// one work-item per input channel ci (w's dim 0). Kernels of up to 16 taps
+// go 16 output channels at a time through a 16 x 16 register transpose
+// (rows of w as vectors, out come the tap columns every phase stores
+// whole); a repack per phase, element by element, had read all of w per
 // phase: 0.6-0.9 ms of layer 4's 4-5 ms stride-2 input gradient. Phase p
 // has kh.sp x kw.sp taps from (ry.sp, rx.sp), output-channel blocks of
 // kbv.sp.

@@ -446,9 +446,11 @@ void expect_error(const std::function<void()>& f, const std::vector<std::string>
 // sizes and strides), compiled into one step with the gradients of every
 // input and of the weight, run twice with the weight changed in between:
 // outputs and gradients against the reference each time.
-void check_convs_of_one_weight(const std::vector<ConvCase>& cases, uint64_t seed) {
+void check_convs_of_one_weight(const std::vector<ConvCase>& cases, uint64_t seed, DType dtype = DType::F32) {
   const ConvCase& k0 = cases.front();
-  Graph g(DType::F32);
+  // Double precision agrees with the reference to rounding.
+  const double tol = dtype == DType::F64 ? 1e-10 : 2e-5;
+  Graph g(dtype);
   Tensor w = g.param("w", {k0.K, k0.C, k0.kh, k0.kw}, Init::uniform(-0.5, 0.5, 3));
   std::vector<Tensor> xs, ys;
   std::vector<std::vector<double>> xv, gv;
@@ -481,12 +483,12 @@ void check_convs_of_one_weight(const std::vector<ConvCase>& cases, uint64_t seed
     for (size_t i = 0; i < cases.size(); ++i) {
       SCOPED_TRACE(cases[i].str());
       Ref r = reference(cases[i], xv[i], wv, {}, gv[i]);
-      EXPECT_LE(max_rel_error(exe.read(ys[i]), r.y), 2e-5) << "y" << i;
-      EXPECT_LE(max_rel_error(exe.read(gr[xs[i]]), r.dx), 2e-5) << "dx" << i;
+      EXPECT_LE(max_rel_error(exe.read(ys[i]), r.y), tol) << "y" << i;
+      EXPECT_LE(max_rel_error(exe.read(gr[xs[i]]), r.dx), tol) << "dx" << i;
       if (dw.empty()) dw.assign(r.dw.size(), 0.0);
       for (size_t j = 0; j < dw.size(); ++j) dw[j] += r.dw[j];
     }
-    EXPECT_LE(max_rel_error(exe.read(gr[w]), dw), 5e-5) << "dw";
+    EXPECT_LE(max_rel_error(exe.read(gr[w]), dw), 2.5 * tol) << "dw";
   }
 }
 
@@ -504,13 +506,16 @@ TEST(Conv2d, SharedParameterWeightsArePackedOncePerRun) {
 // register transpose, the rest element by element): 37 input channels (two
 // whole groups of 16 and a remainder), two stride-2 convs of one shape (the
 // second reads the first one's packings) and one of another shape (its own
-// tiles), a stride-1 conv beside them.
+// tiles), a stride-1 conv beside them; in float and in double (the
+// transpose's shuffles over double16).
 TEST(Conv2d, PhasePackingsServeEveryInputGradientOfTheWeight) {
   const ConvCase b{2, 37, 18, 12, 9, 3, 3, 2, 1, PaddingMode::Zeros, false};
-  check_convs_of_one_weight({b, b,
-                             {1, 37, 18, 24, 30, 3, 3, 2, 1, PaddingMode::Zeros, false},
-                             {1, 37, 18, 9, 11, 3, 3, 1, 1, PaddingMode::Zeros, false}},
-                            41);
+  const std::vector<ConvCase> cases = {b, b, {1, 37, 18, 24, 30, 3, 3, 2, 1, PaddingMode::Zeros, false},
+                                       {1, 37, 18, 9, 11, 3, 3, 1, 1, PaddingMode::Zeros, false}};
+  for (DType t : {DType::F32, DType::F64}) {
+    SCOPED_TRACE(dtype_name(t));
+    check_convs_of_one_weight(cases, 41, t);
+  }
 }
 
 TEST(Conv2d, BadShapesGiveClearErrors) {

@@ -385,6 +385,15 @@ std::vector<cl_mem> emit_packing_group(EmitContext& c, const std::vector<Core>& 
   return wp;
 }
 
+// The phases in runs of up to four, one conv_repack_phases launch each.
+std::vector<std::vector<Core>> packing_groups(const std::vector<Core>& phases) {
+  std::vector<std::vector<Core>> groups;
+  for (size_t first = 0; first < phases.size(); first += 4)
+    groups.emplace_back(phases.begin() + static_cast<std::ptrdiff_t>(first),
+                        phases.begin() + static_cast<std::ptrdiff_t>(std::min(phases.size(), first + 4)));
+  return groups;
+}
+
 // The packings of every phase of an input gradient (one at stride 1, four
 // at stride 2): conv_repack_phases makes up to four in one pass over w (a
 // repack per phase read all of w each time), 16 output channels at a time
@@ -393,11 +402,8 @@ std::vector<cl_mem> emit_packing_group(EmitContext& c, const std::vector<Core>& 
 std::vector<cl_mem> emit_phase_packings(EmitContext& c, const std::vector<Core>& phases, size_t weight_input,
                                         DType t) {
   std::vector<cl_mem> wp;
-  for (size_t first = 0; first < phases.size(); first += 4) {
-    std::vector<Core> group(phases.begin() + static_cast<std::ptrdiff_t>(first),
-                            phases.begin() + static_cast<std::ptrdiff_t>(std::min(phases.size(), first + 4)));
+  for (const auto& group : packing_groups(phases))
     for (cl_mem m : emit_packing_group(c, group, weight_input, t)) wp.push_back(m);
-  }
   return wp;
 }
 
@@ -631,11 +637,8 @@ class Conv2dGradInputOp : public OpDef {
                                    n.attrs.i("padding"), n.attrs.i("h"), n.attrs.i("w"));
     double b = ig.zero_fill ? static_cast<double>(gr.tensor(n.outputs[0]).bytes()) : 0;
     if (ig.shared) b += core_bytes(ig.dy_gather, dtype_size(dy.dtype)).gather;
-    // The phases' packings, w read once per group of four (emit_phase_packings).
-    for (size_t first = 0; first < ig.phases.size(); first += 4)
-      b += phase_packing_bytes({ig.phases.begin() + static_cast<std::ptrdiff_t>(first),
-                                ig.phases.begin() + static_cast<std::ptrdiff_t>(std::min(ig.phases.size(), first + 4))},
-                               dtype_size(dy.dtype));
+    // The phases' packings, w read once per group (emit_phase_packings).
+    for (const auto& group : packing_groups(ig.phases)) b += phase_packing_bytes(group, dtype_size(dy.dtype));
     for (const Core& a : ig.phases) {
       CoreBytes cb = core_bytes(a, dtype_size(dy.dtype));
       b += (ig.shared ? 0 : cb.gather) + cb.conv;
