@@ -49,7 +49,8 @@ const char* kUsage =
     "Environment: CLGRAPH_DEVICE (device index or name), CLGRAPH_CACHE_DIR (kernel binary cache),\n"
     "  CLGRAPH_DISK_CACHE=0/1 (binary cache off/on; by default off on PoCL, which keeps its own),\n"
     "  CLGRAPH_BUILD_HELPER=0/1 (a second process compiling kernels in a cold start; by default on PoCL\n"
-    "  with two or more cores).\n";
+    "  with two or more cores), CLGRAPH_STAGED_BUILDS=0/1 (a cold start's first steps run generic\n"
+    "  convolution kernels while the helper compiles the specialised ones; by default where the helper runs).\n";
 
 // A cold start builds kernels in a helper process too: this executable,
 // rerun with kBuildHelperFlag (runtime/build_helper.h).
@@ -57,6 +58,8 @@ clg::RuntimeOptions runtime_options(const std::string& device) {
   clg::RuntimeOptions ro;
   ro.device = device;
   ro.build_helper = clg::this_executable();
+  // Benchmarks keep Staging::Off: they time the specialised kernels.
+  ro.staging = clg::Staging::Auto;
   return ro;
 }
 
@@ -74,6 +77,16 @@ std::string program_stats_line(clg::Runtime& rt) {
   if (cs.bundles)
     line += "; " + std::to_string(cs.bundled_variants) + " kernel variants in " + std::to_string(cs.bundles) +
             (cs.bundles == 1 ? " bundle" : " bundles");
+  auto st = rt.staging_report();
+  if (st.staged) {
+    char when[160];
+    if (st.ready)
+      std::snprintf(when, sizeof when, "; staged builds: specialised kernels swapped in %.1f s after start",
+                    st.ready_seconds);
+    else
+      std::snprintf(when, sizeof when, "; staged builds: generic kernels to the end (specialised ones not compiled yet)");
+    line += when;
+  }
   auto h = rt.helper_report();
   if (h.started) {
     line += "; build helper process: " + std::to_string(h.programs) + " programs, " + std::to_string(h.kernels) +
@@ -92,6 +105,13 @@ json helper_json(clg::Runtime& rt) {
               {"kernel_launches", h.kernels},
               {"errors", h.errors},
               {"first_error", h.first_error}};
+}
+
+// Staged builds, for --json (null when the run did not stage).
+json staging_json(clg::Runtime& rt) {
+  auto st = rt.staging_report();
+  if (!st.staged) return nullptr;
+  return json{{"specialised_ready", st.ready}, {"ready_seconds", st.ready ? json(st.ready_seconds) : json(nullptr)}};
 }
 
 int cmd_devices(int argc, char** argv) {
@@ -177,6 +197,7 @@ int cmd_train_demo(int argc, char** argv) {
                       {"seconds", r.seconds},
                       {"compile_seconds", r.compile_seconds},
                       {"build_helper", helper_json(rt)},
+                      {"staged_builds", staging_json(rt)},
                       {"losses", r.losses}}
                      .dump(2)
               << "\n";
@@ -310,6 +331,7 @@ int cmd_train(int argc, char** argv) {
   if (a.flag("json"))
     std::cout << json{{"steps", r.steps}, {"seconds", r.seconds}, {"compile_seconds", r.compile_seconds},
                       {"build_helper", helper_json(rt)},
+                      {"staged_builds", staging_json(rt)},
                       {"losses", r.losses}, {"interrupted", r.interrupted}, {"checkpoint", r.checkpoint},
                       {"before", r.before}, {"after", r.after}}
                      .dump(2)

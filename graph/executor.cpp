@@ -255,8 +255,12 @@ ScratchArena Executable::build_programs() {
     const Node& n = g_.node(nid);
     arena.cursor = 0;
     EmitContext ctx(rt_, g_, n, no_buffer, true, nullptr, &programs, &arena);
+    ctx.set_staging(&staging_);
     n.def->emit(ctx);
   }
+  staging_.staged = rt_.stage_builds(staging_.specialised);
+  const auto& chosen = staging_.staged ? staging_.generic : staging_.specialised;
+  programs.insert(programs.end(), chosen.begin(), chosen.end());
   std::sort(programs.begin(), programs.end());
   programs.erase(std::unique(programs.begin(), programs.end()), programs.end());
   rt_.prebuild(programs);
@@ -284,6 +288,7 @@ void Executable::record(ScratchArena& arena) {
     size_t before = launches_.size();
     arena.cursor = 0;
     EmitContext ctx(rt_, g_, n, buffer_of, false, &launches_, nullptr, &arena);
+    ctx.set_staging(&staging_);
     n.def->emit(ctx);
     // Unless the op split its counts itself, the node's totals are spread
     // over its launches so that profiles add up per node.
@@ -300,6 +305,9 @@ void Executable::record(ScratchArena& arena) {
 }
 
 void Executable::run() {
+  // Between two runs, never before the first: the generic builds run at
+  // least once.
+  if (ran_ && staging_.staged && rt_.specialised_ready()) swap_in_specialised();
   for (const auto& l : launches_) enqueue(l);
   if (rt_.profiling()) rt_.profiler().collect();
   // The first run compiles every kernel variant of this step that the
@@ -309,6 +317,28 @@ void Executable::run() {
     rt_.step_ran();
   }
   ran_ = true;
+}
+
+void Executable::swap_in_specialised() {
+  for (auto& l : launches_) {
+    if (!l.specialised) continue;
+    const SpecialisedKernel& sp = *l.specialised;
+    cl_kernel k = nullptr;
+    try {
+      k = rt_.create_kernel(sp.family, sp.kernel, sp.options);
+      set_kernel_args(k, sp.args, l.name);
+    } catch (const std::exception& e) {
+      if (k) clReleaseKernel(k);
+      throw GraphError(l.name + ": swapping in the specialised build: " + e.what());
+    }
+    // (A kernel still queued keeps its own reference.)
+    clReleaseKernel(l.kernel);
+    l.kernel = k;
+    std::copy(sp.global, sp.global + 3, l.global);
+    l.specialised.reset();
+    ++specialised_swaps_;
+  }
+  staging_.staged = false;
 }
 
 void Executable::replay(const std::vector<size_t>& which) {

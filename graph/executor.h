@@ -81,8 +81,13 @@ class Executable {
   size_t scratch_bytes() const { return scratch_ ? scratch_->bytes : 0; }
   size_t kept_bytes() const { return kept_ ? kept_->bytes : 0; }
   cl_mem buffer(Tensor t) const;
+  // Staged builds (Runtime::stage_builds): whether launches still run a
+  // generic build, and how many were swapped to their specialised one.
+  bool staged() const { return staging_.staged; }
+  long specialised_swaps() const { return specialised_swaps_; }
 
  private:
+  void swap_in_specialised();
   void allocate();
   ScratchArena build_programs();
   void record(ScratchArena& arena);
@@ -103,6 +108,8 @@ class Executable {
   std::vector<cl_mem> buffer_of_;       // per tensor id
   std::vector<Launch> launches_;
   double compile_seconds_ = 0;
+  KernelStaging staging_;
+  long specialised_swaps_ = 0;
   bool recorded_ = false, ran_ = false;
 };
 

@@ -66,6 +66,21 @@ KernelArg KernelArg::real(double v, DType t) {
   return t == DType::F64 ? of(static_cast<cl_double>(v)) : of(static_cast<cl_float>(v));
 }
 
+void set_kernel_args(cl_kernel k, const std::vector<KernelArg>& args, const std::string& what) {
+  for (size_t i = 0; i < args.size(); ++i) {
+    const auto& a = args[i];
+    cl_int err = CL_SUCCESS;
+    if (a.kind == KernelArg::Mem) {
+      err = clSetKernelArg(k, static_cast<cl_uint>(i), sizeof(cl_mem), &a.mem);
+    } else if (a.kind == KernelArg::Local) {
+      err = clSetKernelArg(k, static_cast<cl_uint>(i), a.local_bytes, nullptr);
+    } else {
+      err = clSetKernelArg(k, static_cast<cl_uint>(i), a.value.size(), a.value.data());
+    }
+    if (err != CL_SUCCESS) throw_cl_error(err, "clSetKernelArg " + std::to_string(i) + " of " + what);
+  }
+}
+
 EmitContext::EmitContext(Runtime& rt, const Graph& g, const Node& n, std::function<cl_mem(int)> buffer_of,
                          bool collect_only, std::vector<Launch>* out,
                          std::vector<std::pair<std::string, std::string>>* programs, ScratchArena* scratch)
@@ -92,6 +107,20 @@ cl_kernel EmitContext::kernel(const std::string& family, const std::string& name
   }
 }
 
+cl_kernel EmitContext::kernel(const std::string& family, const std::string& name, const std::string& options,
+                              const std::string& generic_options) {
+  if (!staging_) return kernel(family, name, options);
+  if (collect_only_) {
+    staging_->generic.emplace_back(family, generic_options);
+    staging_->specialised.emplace_back(family, options);
+    return nullptr;
+  }
+  if (!staging_->staged) return kernel(family, name, options);
+  cl_kernel k = kernel(family, name, generic_options);
+  specialised_of_[k] = SpecialisedKernel{family, name, options, {}};
+  return k;
+}
+
 size_t EmitContext::max_work_group(cl_kernel k) const {
   if (!k) return rt_.device().max_work_group_size;
   size_t wg = 0;
@@ -108,7 +137,8 @@ void EmitContext::push(Launch l, double flops, double bytes) {
 }
 
 void EmitContext::launch(cl_kernel k, std::vector<size_t> global, std::vector<size_t> local,
-                         std::vector<KernelArg> args, double flops, double bytes) {
+                         std::vector<KernelArg> args, double flops, double bytes,
+                         std::vector<size_t> generic_global) {
   if (collect_only_) return;
   Launch l;
   l.kind = Launch::Kernel;
@@ -119,27 +149,29 @@ void EmitContext::launch(cl_kernel k, std::vector<size_t> global, std::vector<si
   if (global.empty() || global.size() > 3) throw GraphError(l.name + ": launch needs 1 to 3 dimensions");
   if (!local.empty() && local.size() != global.size())
     throw GraphError(l.name + ": local and global sizes differ in rank");
+  if (!generic_global.empty() && generic_global.size() != global.size())
+    throw GraphError(l.name + ": the generic build's global size differs in rank");
   l.dims = static_cast<cl_uint>(global.size());
-  for (size_t i = 0; i < global.size(); ++i) {
-    size_t g = std::max<size_t>(global[i], 1);
-    if (!local.empty()) {
-      size_t lo = std::max<size_t>(local[i], 1);
-      g = (g + lo - 1) / lo * lo;
-      l.local[i] = lo;
+  auto rounded = [&](const std::vector<size_t>& sizes, size_t* out) {
+    for (size_t i = 0; i < sizes.size(); ++i) {
+      size_t g = std::max<size_t>(sizes[i], 1);
+      if (!local.empty()) {
+        size_t lo = std::max<size_t>(local[i], 1);
+        g = (g + lo - 1) / lo * lo;
+        l.local[i] = lo;
+      }
+      out[i] = g;
     }
-    l.global[i] = g;
-  }
-  for (size_t i = 0; i < args.size(); ++i) {
-    const auto& a = args[i];
-    cl_int err = CL_SUCCESS;
-    if (a.kind == KernelArg::Mem) {
-      err = clSetKernelArg(k, static_cast<cl_uint>(i), sizeof(cl_mem), &a.mem);
-    } else if (a.kind == KernelArg::Local) {
-      err = clSetKernelArg(k, static_cast<cl_uint>(i), a.local_bytes, nullptr);
-    } else {
-      err = clSetKernelArg(k, static_cast<cl_uint>(i), a.value.size(), a.value.data());
-    }
-    if (err != CL_SUCCESS) throw_cl_error(err, "clSetKernelArg " + std::to_string(i) + " of " + l.name);
+  };
+  rounded(global, l.global);
+  set_kernel_args(k, args, l.name);
+  auto spec = specialised_of_.find(k);
+  if (spec != specialised_of_.end()) {
+    SpecialisedKernel sp = spec->second;
+    sp.args = args;
+    std::copy(l.global, l.global + 3, sp.global);
+    if (!generic_global.empty()) rounded(generic_global, l.global);
+    l.specialised = std::make_shared<const SpecialisedKernel>(std::move(sp));
   }
   if (rt_.helper_running()) {
     std::vector<HelperArg> hargs(args.size());
@@ -154,6 +186,17 @@ void EmitContext::launch(cl_kernel k, std::vector<size_t> global, std::vector<si
       } else {
         hargs[i].value = a.value;
       }
+    }
+    if (l.specialised) {
+      HelperLaunch h;
+      h.family = l.specialised->family;
+      h.options = l.specialised->options;
+      h.kernel = l.specialised->kernel;
+      h.dims = l.dims;
+      for (cl_uint d = 0; d < l.dims; ++d)
+        h.global[d] = l.specialised->global[d], h.local[d] = local.empty() ? 0 : l.local[d];
+      h.args = hargs;
+      rt_.note_deferred_launch(std::move(h));
     }
     rt_.note_launch(k, l.dims, l.global, local.empty() ? nullptr : l.local, std::move(hargs));
   }

@@ -71,6 +71,26 @@ struct KernelArg {
   static KernelArg real(double v, DType t);
 };
 
+// Binds args to k's arguments in order; errors name `what`.
+void set_kernel_args(cl_kernel k, const std::vector<KernelArg>& args, const std::string& what);
+
+// The specialised build of a launch's kernel, recorded beside the generic
+// build the launch runs until the runtime has compiled this one
+// (EmitContext::kernel with generic options; Runtime::stage_builds).
+struct SpecialisedKernel {
+  std::string family, kernel, options;
+  std::vector<KernelArg> args;
+  size_t global[3] = {1, 1, 1};
+};
+
+// Which kernels with a generic build an executable launches (Runtime::
+// stage_builds): the collecting pass lists both builds of each, the
+// recording pass takes the generic ones where `staged`.
+struct KernelStaging {
+  bool staged = false;
+  std::vector<std::pair<std::string, std::string>> generic, specialised;  // (family, options)
+};
+
 // One recorded command. A step is a list of these, recorded once with bound
 // arguments and replayed every run.
 struct Launch {
@@ -86,6 +106,7 @@ struct Launch {
   std::function<void(cl_command_queue)> host;  // enqueues work itself (CLBlast)
   double flops = 0;
   double bytes = 0;
+  std::shared_ptr<const SpecialisedKernel> specialised;  // to swap in for `kernel`
 };
 
 // Private device memory of nodes. Nodes run one after another on an
@@ -134,10 +155,22 @@ class EmitContext {
   // A kernel from kernels/<family>.cl. In the collecting pass this only
   // records the program to prebuild and returns nullptr.
   cl_kernel kernel(const std::string& family, const std::string& name, const std::string& options);
+  // The same, for a kernel that also builds without its specialising
+  // constants: generic_options must build the same code, taking the same
+  // arguments and giving the same results, only slower to run and quicker
+  // to compile. A cold start launches that build until the specialised one
+  // is compiled (set_staging).
+  cl_kernel kernel(const std::string& family, const std::string& name, const std::string& options,
+                   const std::string& generic_options);
+  // The executor's staging (both passes); without it kernels with a
+  // generic build launch their specialised one.
+  void set_staging(KernelStaging* s) { staging_ = s; }
   // Records a kernel launch. `global` is rounded up to a multiple of `local`
-  // when local is given; kernels guard their own bounds.
+  // when local is given; kernels guard their own bounds. generic_global:
+  // the global size of a generic build (kernel() with generic options)
+  // where it differs from the specialised build's.
   void launch(cl_kernel k, std::vector<size_t> global, std::vector<size_t> local, std::vector<KernelArg> args,
-              double flops = -1, double bytes = -1);
+              double flops = -1, double bytes = -1, std::vector<size_t> generic_global = {});
   void copy(cl_mem src, size_t src_offset, cl_mem dst, size_t dst_offset, size_t bytes);
   void fill_zero(cl_mem dst, size_t offset, size_t bytes);
   void host(const std::string& what, std::function<void(cl_command_queue)> fn, double flops = -1, double bytes = -1);
@@ -163,6 +196,8 @@ class EmitContext {
   std::vector<Launch>* out_;
   std::vector<std::pair<std::string, std::string>>* programs_;
   ScratchArena* scratch_;
+  KernelStaging* staging_ = nullptr;
+  std::map<cl_kernel, SpecialisedKernel> specialised_of_;  // generic kernels made by this context
 };
 
 class GradContext {

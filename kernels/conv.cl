@@ -304,6 +304,33 @@ __kernel void conv_repack(const int nkb, const int Kout, const int Cin, const in
 #endif  // CONV_VARIANT
 
 // ---------------------------------------------------------------------------
+// The tap geometry of both forward kernels: build constants in a specialised
+// variant (-DKH -DKW -DSTRIDE -DPHY -DPHX: the taps unroll into constant
+// offsets), the launch's taps_* arguments in a generic one (built without
+// them: one build serves every kernel size, stride and phase set of a tile
+// shape, with the tap loops rolled). A cold start runs the generic builds
+// while the specialised ones are compiled beside it (graph/ops/conv.cpp);
+// both take the same arguments and sum in the same order.
+#undef TKH
+#undef TKW
+#undef TSTRIDE
+#undef TPHY
+#undef TPHX
+#ifdef KH
+#define TKH KH
+#define TKW KW
+#define TSTRIDE STRIDE
+#define TPHY PHY
+#define TPHX PHX
+#else
+#define TKH taps_kh
+#define TKW taps_kw
+#define TSTRIDE taps_stride
+#define TPHY taps_phy
+#define TPHX taps_phx
+#endif
+
+// ---------------------------------------------------------------------------
 // Forward: one work-item computes KB output channels x PX*16 flattened output
 // pixels of one sample in registers. KH, KW, STRIDE, KB, PX are build
 // constants so that the tap loop unrolls into constant offsets.
@@ -312,7 +339,8 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
     const int C, const int K, const int Hout, const int Wout, const int Wq, const int plane, const int ntiles,
     const int xoff, __global const real* xq, __global const real* wp, __global const real* bias, const int has_bias,
     const int Hfull, const int Wfull, const int osy, const int osx, const int ooff, const int weights_outer,
-    const int kb_per_item, __global real* out) {
+    const int kb_per_item, __global real* out, const int taps_kh, const int taps_kw, const int taps_stride,
+    const int taps_phy, const int taps_phx) {
   // Launch order (dimension 0 runs fastest): output-channel blocks innermost
   // (neighbouring work-items share the input tile) or, where the weights are
   // the larger operand, pixel tiles and samples innermost (they share the
@@ -325,14 +353,14 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
   const int n = g2 + weights_outer * (g0 - g2);
   if (tile >= ntiles) return;
   const int j0 = tile * (16 * PX);
-  const int SS = PHY * PHX;
+  const int SS = TPHY * TPHX;
   __global const real* xn = xq + (size_t)n * C * SS * plane + j0 + xoff;
   // kb_per_item output-channel blocks one after the other: with few taps
   // the input tile is used by few FMAs per load, and kept in L1 for the
   // next block it is not fetched again from L2 by another work-item.
 #pragma unroll 1
   for (int kb = kbg * kb_per_item; kb < min((kbg + 1) * kb_per_item, (K + KB - 1) / KB); ++kb) {
-  __global const real* wk = wp + (size_t)kb * C * (KH * KW * KB);
+  __global const real* wk = wp + (size_t)kb * C * (TKH * TKW * KB);
   real16 acc[KB][PX];
 #pragma unroll
   for (int k = 0; k < KB; ++k)
@@ -343,22 +371,26 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
 #pragma unroll 1
   for (int c = 0; c < C; ++c) {
     __global const real* xc = xn + (size_t)c * SS * plane;
-    __global const real* wc = wk + c * (KH * KW * KB);
+    __global const real* wc = wk + c * (TKH * TKW * KB);
 // Over 3x3 taps (the input gradients' phases of a 7x7 stride-2 conv: up
 // to 4x4) the row loop stays, as in conv_fwd_t.
-#if KH * KW > 9
+#if !defined(KH) || KH * KW > 9
 #pragma unroll 1
 #else
 #pragma unroll
 #endif
-    for (int ky = 0; ky < KH; ++ky) {
+    for (int ky = 0; ky < TKH; ++ky) {
+#ifdef KH
 #pragma unroll
-      for (int kx = 0; kx < KW; ++kx) {
-        __global const real* s = xc + tap_offset(ky, kx, STRIDE, PHX, plane, Wq);
+#else
+#pragma unroll 1
+#endif
+      for (int kx = 0; kx < TKW; ++kx) {
+        __global const real* s = xc + tap_offset(ky, kx, TSTRIDE, TPHX, plane, Wq);
         real16 v[PX];
 #pragma unroll
         for (int p = 0; p < PX; ++p) v[p] = vload16(p, s);
-        __global const real* wt = wc + (ky * KW + kx) * KB;
+        __global const real* wt = wc + (ky * TKW + kx) * KB;
 #pragma unroll
         for (int k = 0; k < KB; ++k) {
           const real16 wv = (real16)wt[k];
@@ -420,15 +452,16 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
 __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
     const int C, const int K, const int Hout, const int Wout, const int Wq, const int plane, const int xoff,
     __global const real* xq, __global const real* wp, __global const real* bias, const int has_bias, const int Hfull,
-    const int Wfull, const int osy, const int osx, const int ooff, __global real* out) {
+    const int Wfull, const int osy, const int osx, const int ooff, __global real* out, const int taps_kh,
+    const int taps_kw, const int taps_stride, const int taps_phy, const int taps_phx) {
   // Pixel tiles fastest, output-channel blocks slowest: consecutive
   // work-groups (which PoCL deals to a thread in runs) share one weight block.
   const int tile = get_global_id(0), row = get_global_id(1), kvb = get_global_id(2);
   const int n = row / Hout, oy = row - n * Hout;
   const int ox0 = max(0, min(tile * FP, Wout - FP));
-  const int SS = PHY * PHX;
+  const int SS = TPHY * TPHX;
   __global const real* xn = xq + (size_t)n * C * SS * plane + oy * Wq + ox0 + xoff;
-  __global const real* wk = wp + (size_t)kvb * C * (KH * KW * FKV * 16);
+  __global const real* wk = wp + (size_t)kvb * C * (TKH * TKW * FKV * 16);
   real16 acc[FP][FKV];
 #pragma unroll
   for (int p = 0; p < FP; ++p)
@@ -437,20 +470,24 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
 #pragma unroll 1
   for (int c = 0; c < C; ++c) {
     __global const real* xc = xn + (size_t)c * SS * plane;
-    __global const real* wc = wk + c * (KH * KW * FKV * 16);
+    __global const real* wc = wk + c * (TKH * TKW * FKV * 16);
 // Kernels over 3x3 (conv1's 7x7: 49 taps x 24 FMAs) keep the row loop:
 // unrolled, its code generation alone took 2.3 s of a cold start, and one
 // row is already KW*FP*FKV FMAs per iteration.
-#if KH * KW > 9
+#if !defined(KH) || KH * KW > 9
 #pragma unroll 1
 #else
 #pragma unroll
 #endif
-    for (int ky = 0; ky < KH; ++ky) {
+    for (int ky = 0; ky < TKH; ++ky) {
+#ifdef KH
 #pragma unroll
-      for (int kx = 0; kx < KW; ++kx) {
-        __global const real* s = xc + tap_offset(ky, kx, STRIDE, PHX, plane, Wq);
-        __global const real* wt = wc + (ky * KW + kx) * (FKV * 16);
+#else
+#pragma unroll 1
+#endif
+      for (int kx = 0; kx < TKW; ++kx) {
+        __global const real* s = xc + tap_offset(ky, kx, TSTRIDE, TPHX, plane, Wq);
+        __global const real* wt = wc + (ky * TKW + kx) * (FKV * 16);
         real16 wv[FKV];
 #pragma unroll
         for (int v = 0; v < FKV; ++v) wv[v] = vload16(v, wt);
@@ -474,7 +511,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
       if (k >= K) break;
       const real b = has_bias ? bias[k] : (real)0;
       __global real* o = out + (size_t)(n * K + k) * Hfull * Wfull + ooff + oy * osy * Wfull + ox0 * osx;
-#if KH * KW == 1
+#if defined(KH) && KH * KW == 1
       // 1x1: the stores weigh on few FMAs; a whole contiguous run gets
       // constant-trip stores LLVM can merge (1.47 -> 1.24 ms at 16x20). With
       // more taps the same code made the main loop 8-10% slower.

@@ -245,6 +245,9 @@ int build_helper_main(int argc, char** argv) {
   // runs its step from the front while it is still recording the rest, so
   // the latest launches are the ones it reaches last.
   std::vector<std::pair<std::string, std::string>> work;  // (kind, line)
+  // Deferred launches (specialised builds of kernels whose generic builds
+  // the parent runs first) wait until everything else is done.
+  std::vector<std::string> deferred;
   long commands = 0;
   auto take = [&](const std::string& cmd) {
     ++commands;
@@ -271,13 +274,22 @@ int build_helper_main(int argc, char** argv) {
         }
         continue;
       }
-      work.emplace_back(what, std::move(line));
+      if (what == "deferred")
+        deferred.push_back(std::move(line));
+      else
+        work.emplace_back(what, std::move(line));
     }
     std::error_code ec;
     fs::remove(path, ec);
   };
   for (std::string cmd;;) {
     while (ch.next(cmd, false)) take(cmd);
+    if (work.empty() && !deferred.empty()) {
+      // In the order sent: the parent's first launches first.
+      std::reverse(deferred.begin(), deferred.end());
+      for (auto& line : deferred) work.emplace_back("launches", std::move(line));
+      deferred.clear();
+    }
     if (work.empty()) {
       ch.report("I " + std::to_string(commands) + " " + std::to_string(rt->cache_stats().source_builds));
       if (!ch.next(cmd, true)) return 0;
@@ -370,8 +382,14 @@ void BuildHelper::send_bundles(const std::vector<std::pair<std::string, std::vec
   send_file("bundles", encode(bundles));
 }
 
-void BuildHelper::send_launches(const std::vector<HelperLaunch>& launches) {
-  send_file("launches", encode(launches));
+void BuildHelper::send_launches(const std::vector<HelperLaunch>& launches, bool deferred) {
+  send_file(deferred ? "deferred" : "launches", encode(launches));
+}
+
+bool BuildHelper::idle() {
+  if (!running()) return false;
+  read_reports(false);
+  return idle_after_ >= sent_;
 }
 
 void BuildHelper::read_reports(bool block) {
@@ -420,14 +438,14 @@ void BuildHelper::request_stop() {
   stop_requested_ = true;
 }
 
-void BuildHelper::stop() {
+void BuildHelper::stop(double grace_seconds) {
   if (pid_ > 0) {
     request_stop();
     auto t0 = std::chrono::steady_clock::now();
     int status = 0;
     pid_t r = 0;
     while ((r = waitpid(pid_, &status, WNOHANG)) == 0 &&
-           std::chrono::steady_clock::now() - t0 < std::chrono::seconds(5))
+           std::chrono::steady_clock::now() - t0 < std::chrono::duration<double>(grace_seconds))
       read_reports(true);
     if (r == 0) {
       kill(pid_, SIGKILL);

@@ -71,15 +71,18 @@ class BuildHelper {
   // Variants (family, member options) the parent builds as one program
   // (Runtime::define_bundle): the helper defines them on receipt.
   void send_bundles(const std::vector<std::pair<std::string, std::vector<std::string>>>& bundles);
-  void send_launches(const std::vector<HelperLaunch>& launches);
+  // Deferred launches run only once the helper has nothing else to do.
+  void send_launches(const std::vector<HelperLaunch>& launches, bool deferred = false);
+  // Whether the helper has worked through everything sent (no waiting).
+  bool idle();
   // Waits until the helper has worked through everything sent (true), or
   // has died or the time is up (false).
   bool wait_idle(double seconds);
   // Asks the helper to finish its current item and exit; returns at once.
   void request_stop();
-  // request_stop(), then waits for the helper (at most a few seconds, then
+  // request_stop(), then waits for the helper (at most grace_seconds, then
   // kills it) and collects its report.
-  void stop();
+  void stop(double grace_seconds = 5);
   const BuildHelperReport& report() const { return report_; }
 
  private:

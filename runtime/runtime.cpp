@@ -1,5 +1,6 @@
 #include "runtime/runtime.h"
 
+#include <algorithm>
 #include <chrono>
 #include <cstdlib>
 #include <cstring>
@@ -124,6 +125,9 @@ Runtime::Runtime(const RuntimeOptions& opts)
   helper_wanted_ = build_helper_wanted(opts, dev_);
   make_bundles_ = bundles_wanted(dev_);
   helper_exe_ = opts.build_helper;
+  staging_ = opts.staging;
+  if (env_set("CLGRAPH_STAGED_BUILDS", "0")) staging_ = Staging::Off;
+  if (env_set("CLGRAPH_STAGED_BUILDS", "1")) staging_ = Staging::Always;
   cl_int err = CL_SUCCESS;
   cl_context_properties props[] = {CL_CONTEXT_PLATFORM, reinterpret_cast<cl_context_properties>(dev_.platform), 0};
   ctx_ = clCreateContext(props, 1, &dev_.id, nullptr, nullptr, &err);
@@ -433,8 +437,8 @@ void Runtime::define_bundle(const std::string& family, const std::vector<std::st
   bundles_.emplace(id, std::move(b));
 }
 
-void Runtime::prebuild(const std::vector<std::pair<std::string, std::string>>& programs) {
-  if (programs.empty()) return;
+std::vector<std::pair<std::string, std::vector<std::string>>> Runtime::define_bundles(
+    const std::vector<std::pair<std::string, std::string>>& programs) {
   // Bundles of the variants not built yet, by family and precision.
   std::map<std::pair<std::string, std::string>, std::vector<std::string>> groups;
   {
@@ -455,6 +459,12 @@ void Runtime::prebuild(const std::vector<std::pair<std::string, std::string>>& p
       define_bundle(key.first, members);
       bundles.emplace_back(key.first, members);
     }
+  return bundles;
+}
+
+void Runtime::prebuild(const std::vector<std::pair<std::string, std::string>>& programs) {
+  if (programs.empty()) return;
+  auto bundles = define_bundles(programs);
   // Bundles first (the longest builds), then the rest.
   std::vector<std::pair<std::string, std::string>> work;
   for (const auto& [family, members] : bundles) work.emplace_back(family, members.front());
@@ -484,6 +494,10 @@ void Runtime::prebuild(const std::vector<std::pair<std::string, std::string>>& p
         if (!programs_.count(id) && !bundled_.count(id) && helper_programs_.insert(id).second) fresh.push_back(p);
       }
     }
+    // The staged kernels' bundles too, so that the helper's builds of them
+    // (deferred launches) have the source this process builds at the swap.
+    fresh_bundles.insert(fresh_bundles.end(), staged_bundles_.begin(), staged_bundles_.end());
+    staged_bundles_.clear();
     if (!fresh_bundles.empty()) helper_->send_bundles(fresh_bundles);
     if (!fresh.empty()) helper_->send_programs(fresh);
   }
@@ -568,18 +582,94 @@ void Runtime::send_noted_launches() {
   noted_.clear();
 }
 
+std::string Runtime::staged_marker(const std::vector<std::pair<std::string, std::string>>& specialised) const {
+  // PoCL keeps the compiled kernels under its own cache directory: another
+  // one has not seen them.
+  std::string key = "pocl_cache=" + std::string(std::getenv("POCL_CACHE_DIR") ? std::getenv("POCL_CACHE_DIR") : "") +
+                    "\nxdg_cache=" + std::string(std::getenv("XDG_CACHE_HOME") ? std::getenv("XDG_CACHE_HOME") : "") +
+                    "\n";
+  auto sorted = specialised;
+  std::sort(sorted.begin(), sorted.end());
+  sorted.erase(std::unique(sorted.begin(), sorted.end()), sorted.end());
+  for (const auto& [family, options] : sorted) key += cache_key(family, options);
+  return cache_dir_ + "/staged-" + hex64(fnv1a64(key));
+}
+
+bool Runtime::stage_builds(const std::vector<std::pair<std::string, std::string>>& specialised) {
+  if (specialised.empty() || staging_ == Staging::Off) return false;
+  std::string marker = staged_marker(specialised);
+  if (staging_ == Staging::Auto) {
+    if (!helper_wanted_ || staging_done_) return false;
+    std::error_code ec;
+    if (std::filesystem::exists(marker, ec)) return false;
+  }
+  auto bundles = define_bundles(specialised);
+  staged_bundles_.insert(staged_bundles_.end(), bundles.begin(), bundles.end());
+  staged_markers_.push_back(marker);
+  staging_active_ = true;
+  staging_report_.staged = true;
+  return true;
+}
+
+void Runtime::note_deferred_launch(HelperLaunch l) {
+  if (!helper_running()) return;
+  std::string key = l.family + '\n' + l.options + '\n' + l.kernel + '\n' + std::to_string(l.dims);
+  for (int d = 0; d < 3; ++d) key += ' ' + std::to_string(l.local[d]);
+  if (!l.local[0])
+    for (int d = 0; d < 3; ++d) key += ' ' + std::to_string(l.global[d]);
+  if (!noted_keys_.insert(key).second) return;
+  deferred_.push_back(std::move(l));
+}
+
+bool Runtime::specialised_ready() {
+  if (!staging_active_) return true;
+  if (helper_running()) {
+    send_noted_launches();
+    if (!deferred_.empty()) helper_->send_launches(deferred_, true);
+    deferred_.clear();
+    if (!helper_->idle()) return false;
+    // Compiled by the helper into the driver's cache: a later process on
+    // this machine starts with the specialised builds.
+    if (helper_->report().errors == 0) {
+      std::error_code ec;
+      std::filesystem::create_directories(cache_dir_, ec);
+      for (const auto& m : staged_markers_) std::ofstream(m, std::ios::trunc) << "specialised builds compiled\n";
+    }
+  }
+  // Without a helper (it died, or staging was forced) this process compiles
+  // them itself at their first launch.
+  staging_active_ = false;
+  staging_done_ = true;
+  staging_report_.ready = true;
+  staging_report_.ready_seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - started_).count();
+  staged_markers_.clear();
+  if (steps_not_run_ <= 0 && helper_) helper_->request_stop();
+  return true;
+}
+
 void Runtime::step_recorded() {
   send_noted_launches();
   ++steps_not_run_;
 }
 
 void Runtime::step_ran() {
-  if (--steps_not_run_ <= 0 && helper_) helper_->request_stop();
+  // The deferred launches go out once every recorded step has been
+  // enqueued: the helper then works on them while this process trains.
+  if (--steps_not_run_ > 0 || !helper_) return;
+  if (staging_active_) {
+    specialised_ready();
+    return;
+  }
+  helper_->request_stop();
 }
 
 void Runtime::collect_helper() {
   if (!helper_) return;
-  helper_->stop();
+  // A helper still on deferred work (specialised builds for later steps)
+  // has nothing this process waits for: it is killed at once, not waited
+  // for through a code generation of up to a second. (PoCL writes each
+  // cache entry to a temporary file and renames it.)
+  helper_->stop(staging_active_ ? 0.0 : 5.0);
   const auto& r = helper_->report();
   helper_done_.started = helper_done_.started || r.started;
   helper_done_.programs += r.programs;

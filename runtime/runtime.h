@@ -4,6 +4,7 @@
 #include <CL/cl.h>
 
 #include <atomic>
+#include <chrono>
 #include <functional>
 #include <map>
 #include <memory>
@@ -28,6 +29,12 @@ namespace clg {
 // compiled kernels between processes.
 enum class DiskCache { Auto, On, Off };
 
+// Staged builds (Runtime::stage_builds): Off; Auto, where a build helper
+// runs and the specialised builds have not been compiled on this machine
+// before; Always (tests: without a helper the swap comes at the second run).
+// $CLGRAPH_STAGED_BUILDS=0 turns them off, =1 forces them.
+enum class Staging { Off, Auto, Always };
+
 struct RuntimeOptions {
   std::string device;     // selector; empty: $CLGRAPH_DEVICE, then GPU, then first device
   bool profile = false;   // enable per-kernel profiling events
@@ -39,6 +46,7 @@ struct RuntimeOptions {
   // (runtime/build_helper.h); $CLGRAPH_BUILD_HELPER=0 turns it off, =1 on
   // whatever the driver and core count.
   std::string build_helper;
+  Staging staging = Staging::Off;
 };
 
 struct ProgramCacheStats {
@@ -97,6 +105,10 @@ class Runtime {
   // build helper repeats its parent's bundles). Members already built alone
   // or in another bundle stay there.
   void define_bundle(const std::string& family, const std::vector<std::string>& members);
+  // The bundles prebuild() makes of a list (kMinBundle or more variants of
+  // a family not built yet), defined; returned as (family, members).
+  std::vector<std::pair<std::string, std::vector<std::string>>> define_bundles(
+      const std::vector<std::pair<std::string, std::string>>& programs);
   // A fresh kernel object: each recorded launch owns one, so that its bound
   // arguments survive from record to replay.
   cl_kernel create_kernel(const std::string& family, const std::string& kernel, const std::string& options);
@@ -115,6 +127,26 @@ class Runtime {
   void send_noted_launches();
   void step_recorded();
   void step_ran();
+  // Staged builds, for a quick cold start. Kernels with a generic build
+  // (quick to compile, the same arguments as their specialised builds:
+  // EmitContext::kernel) are recorded with the generic build if
+  // stage_builds(the specialised builds) says so; their specialised
+  // launches go to the build helper as deferred work (after everything
+  // else: note_deferred_launch) once every recorded step has run, and
+  // specialised_ready() turns true when the helper has compiled them (at
+  // once where there is no helper: this process then compiles them at
+  // their first launch). The executable swaps them in between two runs.
+  // A marker in the cache directory remembers a compiled set, whose next
+  // process starts specialised.
+  bool stage_builds(const std::vector<std::pair<std::string, std::string>>& specialised);
+  struct StagingReport {
+    bool staged = false;       // some executable started on generic builds
+    bool ready = false;        // their specialised builds were compiled
+    double ready_seconds = 0;  // ...this long after the runtime started
+  };
+  StagingReport staging_report() const { return staging_report_; }
+  void note_deferred_launch(HelperLaunch l);
+  bool specialised_ready();
   // Waits for the helper to work through what it was sent (tests); false if
   // there is none or it died.
   bool wait_for_helper(double seconds) { return helper_ && helper_->wait_idle(seconds); }
@@ -176,6 +208,15 @@ class Runtime {
   std::set<std::string> noted_keys_;
   std::set<std::string> helper_programs_;  // programs sent to a helper
   int steps_not_run_ = 0;
+  Staging staging_ = Staging::Off;
+  bool staging_active_ = false;  // staged kernels wait for their specialised builds
+  bool staging_done_ = false;    // a staging of this process has finished
+  StagingReport staging_report_;
+  std::chrono::steady_clock::time_point started_ = std::chrono::steady_clock::now();
+  std::vector<std::pair<std::string, std::vector<std::string>>> staged_bundles_;  // for the helper
+  std::vector<std::string> staged_markers_;
+  std::vector<HelperLaunch> deferred_;
+  std::string staged_marker(const std::vector<std::pair<std::string, std::string>>& specialised) const;
   void collect_helper();
 };
 

@@ -1,6 +1,7 @@
 // conv2d and reflect_pad2d against plain C++ references on awkward shapes,
 // gradients against a reference backward and against central differences
 // (double), float versus double, and shape errors.
+#include <cstring>
 #include <cmath>
 #include <cstdlib>
 #include <map>
@@ -190,6 +191,62 @@ void check_against_reference(DType dtype, const std::vector<ConvCase>& cases, do
 
 TEST(Conv2d, ForwardAndGradientsMatchReference) { check_against_reference(DType::F32, kCases, 2e-6); }
 
+// Every case (of kCases) in one graph, forward and all gradients.
+struct AllCasesGraph {
+  struct Item {
+    ConvCase k;
+    std::vector<Tensor> ins;
+    Tensor y;
+    std::vector<double> x, w, b, gw;
+  };
+  Graph g;
+  std::vector<Item> items;
+  Gradients gr;
+  std::vector<Tensor> outs;
+
+  explicit AllCasesGraph(DType t, const std::vector<ConvCase>& cases = kCases) : g(t) {
+    Tensor loss;
+    for (size_t i = 0; i < cases.size(); ++i) {
+      const ConvCase& k = cases[i];
+      Item it{k, {}, {}, floats(k.N * k.C * k.H * k.W, -1, 1, 1), floats(k.K * k.C * k.kh * k.kw, -0.5, 0.5, 2),
+              floats(k.K, -1, 1, 3), floats(k.N * k.K * k.hout() * k.wout(), -1, 1, 4)};
+      std::string s = std::to_string(i);
+      it.ins = {g.input("x" + s, {k.N, k.C, k.H, k.W}), g.input("w" + s, {k.K, k.C, k.kh, k.kw})};
+      if (k.bias) it.ins.push_back(g.input("b" + s, {k.K}));
+      it.y = build_conv(k, it.ins);
+      Tensor l = sum(mul(it.y, g.constant("g" + s, it.y.shape(), it.gw)));
+      loss = i == 0 ? l : loss + l;
+      items.push_back(std::move(it));
+    }
+    std::vector<Tensor> wrt;
+    for (const auto& it : items) wrt.insert(wrt.end(), it.ins.begin(), it.ins.end());
+    gr = backward(loss, wrt);
+    for (const auto& it : items) {
+      outs.push_back(it.y);
+      for (const auto& t : it.ins) outs.push_back(gr[t]);
+    }
+  }
+  void set_inputs(Executable& exe) const {
+    for (const auto& it : items) {
+      exe.set_input(it.ins[0], it.x);
+      exe.set_input(it.ins[1], it.w);
+      if (it.k.bias) exe.set_input(it.ins[2], it.b);
+    }
+  }
+  void check(Executable& exe, double tol) const {
+    for (const auto& it : items) {
+      SCOPED_TRACE(it.k.str());
+      Ref r = reference(it.k, it.x, it.w, it.b, it.gw);
+      EXPECT_LE(max_rel_error(exe.read(it.y), r.y), tol) << "forward";
+      EXPECT_LE(max_rel_error(exe.read(gr[it.ins[0]]), r.dx), tol) << "input gradient";
+      EXPECT_LE(max_rel_error(exe.read(gr[it.ins[1]]), r.dw), 2 * tol) << "weight gradient";
+      if (it.k.bias) {
+        EXPECT_LE(max_rel_error(exe.read(gr[it.ins[2]]), r.db), tol) << "bias gradient";
+      }
+    }
+  }
+};
+
 // Every case in one graph, on a runtime of its own (nothing built yet): the
 // graph's many kernel variants build as bundles (Runtime::prebuild), whose
 // copies of the kernels must compute what the programs of one variant do.
@@ -202,52 +259,53 @@ TEST(Conv2d, AllCasesInOneGraphBuildAsBundles) {
     setenv("CLGRAPH_BUNDLES", saved.c_str(), 1);
   else
     unsetenv("CLGRAPH_BUNDLES");
-  Graph g(DType::F32);
-  struct Item {
-    ConvCase k;
-    std::vector<Tensor> ins;
-    Tensor y;
-    std::vector<double> x, w, b, gw;
-  };
-  std::vector<Item> items;
-  Tensor loss;
-  for (size_t i = 0; i < kCases.size(); ++i) {
-    const ConvCase& k = kCases[i];
-    Item it{k, {}, {}, floats(k.N * k.C * k.H * k.W, -1, 1, 1), floats(k.K * k.C * k.kh * k.kw, -0.5, 0.5, 2),
-            floats(k.K, -1, 1, 3), floats(k.N * k.K * k.hout() * k.wout(), -1, 1, 4)};
-    std::string s = std::to_string(i);
-    it.ins = {g.input("x" + s, {k.N, k.C, k.H, k.W}), g.input("w" + s, {k.K, k.C, k.kh, k.kw})};
-    if (k.bias) it.ins.push_back(g.input("b" + s, {k.K}));
-    it.y = build_conv(k, it.ins);
-    Tensor l = sum(mul(it.y, g.constant("g" + s, it.y.shape(), it.gw)));
-    loss = i == 0 ? l : loss + l;
-    items.push_back(std::move(it));
-  }
-  std::vector<Tensor> wrt;
-  for (const auto& it : items) wrt.insert(wrt.end(), it.ins.begin(), it.ins.end());
-  Gradients gr = backward(loss, wrt);
-  std::vector<Tensor> outs;
-  for (const auto& it : items) {
-    outs.push_back(it.y);
-    for (const auto& t : it.ins) outs.push_back(gr[t]);
-  }
+  AllCasesGraph all(DType::F32);
   StateStore store(rt);
-  Executable exe(rt, g, store, {outs});
+  Executable exe(rt, all.g, store, {all.outs});
   EXPECT_GE(rt.cache_stats().bundled_variants, static_cast<long>(Runtime::kMinBundle));
-  for (const auto& it : items) {
-    exe.set_input(it.ins[0], it.x);
-    exe.set_input(it.ins[1], it.w);
-    if (it.k.bias) exe.set_input(it.ins[2], it.b);
-  }
+  all.set_inputs(exe);
   exe.run();
-  for (const auto& it : items) {
-    SCOPED_TRACE(it.k.str());
-    Ref r = reference(it.k, it.x, it.w, it.b, it.gw);
-    EXPECT_LE(max_rel_error(exe.read(it.y), r.y), 2e-6) << "forward";
-    EXPECT_LE(max_rel_error(exe.read(gr[it.ins[0]]), r.dx), 2e-6) << "input gradient";
-    EXPECT_LE(max_rel_error(exe.read(gr[it.ins[1]]), r.dw), 4e-6) << "weight gradient";
-    if (it.k.bias) {
-      EXPECT_LE(max_rel_error(exe.read(gr[it.ins[2]]), r.db), 2e-6) << "bias gradient";
+  all.check(exe, 2e-6);
+}
+
+// Staged builds (a cold start, Runtime::stage_builds): the first run
+// launches the forward kernels' generic builds (taps as arguments, one
+// pixel tile for conv_fwd_t), a later run their specialised builds, swapped
+// in between the runs. Both sum in the same order: every output of every
+// case is bit-identical across the swap; in float for every case, in double
+// for one of each forward kernel's kinds (pixel and channel vectors,
+// strided phases, a 7x7 row loop) to keep the code generations few.
+TEST(Conv2d, StagedBuildsGiveTheSameBitsBeforeAndAfterTheSwap) {
+  RuntimeOptions o;
+  o.staging = Staging::Always;  // no helper: the swap comes at the second run
+  Runtime rt(o);
+  const std::vector<ConvCase> some = {kCases[0], kCases[2], kCases[15], kCases[16]};
+  for (DType t : {DType::F32, DType::F64}) {
+    if (t == DType::F64 && !rt.device().has_fp64) continue;
+    SCOPED_TRACE(dtype_name(t));
+    const std::vector<ConvCase>& cases = t == DType::F64 ? some : kCases;
+    AllCasesGraph all(t, cases);
+    StateStore store(rt);
+    Executable exe(rt, all.g, store, {all.outs});
+    ASSERT_TRUE(exe.staged());
+    long generic = 0;
+    for (const auto& l : exe.launches()) generic += l.specialised ? 1 : 0;
+    EXPECT_GE(generic, static_cast<long>(cases.size())) << "every case's forward and input gradient";
+    all.set_inputs(exe);
+    exe.run();
+    all.check(exe, t == DType::F64 ? 1e-10 : 2e-6);
+    std::vector<std::vector<double>> first;
+    for (Tensor o : all.outs) first.push_back(exe.read(o));
+    exe.run();
+    EXPECT_FALSE(exe.staged());
+    EXPECT_EQ(exe.specialised_swaps(), generic);
+    for (const auto& l : exe.launches()) EXPECT_FALSE(l.specialised) << l.name;
+    for (size_t i = 0; i < all.outs.size(); ++i) {
+      auto again = exe.read(all.outs[i]);
+      ASSERT_EQ(again.size(), first[i].size());
+      size_t differ = 0;
+      for (size_t j = 0; j < again.size(); ++j) differ += std::memcmp(&again[j], &first[i][j], sizeof(double)) != 0;
+      EXPECT_EQ(differ, 0u) << all.outs[i].name();
     }
   }
 }

@@ -363,10 +363,11 @@ TEST_F(ForcedHelper, BuildsTheParentsBundles) {
   ASSERT_EQ(rt.cache_stats().bundles, 1);
   cl_kernel k = rt.create_kernel("conv", "conv_fwd_t", vars[3]);
   // conv_fwd_t (kernels/conv.cl) with every size zero (nothing to compute)
-  // and small zeroed buffers for xq, wp, bias and out.
+  // and small zeroed buffers for xq, wp, bias and out (the tap arguments,
+  // read by a generic build only, zero too).
   cl_uint nargs = 0;
   clGetKernelInfo(k, CL_KERNEL_NUM_ARGS, sizeof nargs, &nargs, nullptr);
-  ASSERT_EQ(nargs, 17u) << "conv_fwd_t's arguments changed: update this test";
+  ASSERT_EQ(nargs, 22u) << "conv_fwd_t's arguments changed: update this test";
   std::vector<HelperArg> args(nargs);
   for (cl_uint i = 0; i < nargs; ++i) {
     if (i == 7 || i == 8 || i == 9 || i == 16) {
@@ -401,6 +402,63 @@ TEST_F(ForcedHelper, StopsOnceEveryRecordedStepHasRun) {
   rt.step_ran();
   EXPECT_FALSE(rt.helper_running());
   EXPECT_EQ(rt.helper_report().errors, 0) << rt.helper_report().first_error;
+}
+
+// Staged builds at the runtime's level: the specialised launches go to the
+// helper as deferred work once the recorded step has run, the helper stays
+// until it has compiled them, specialised_ready() then turns true and leaves
+// a marker in the cache directory, and a later runtime on the same cache
+// (the next process) starts specialised. Another set of specialised builds
+// is staged again.
+TEST_F(ForcedHelper, StagedBuildsDeferTheSpecialisedLaunchesAndRememberThem) {
+  fs::path cache = fresh_dir("staged");
+  RuntimeOptions o;
+  o.build_helper = clgraph_binary();
+  o.cache_dir = cache.string();
+  o.staging = Staging::Auto;
+  const std::string spec = " -DFKV=2 -DFP=8 -DKH=3 -DKW=3 -DSTRIDE=1 -DPHY=1 -DPHX=1";
+  {
+    Runtime rt(o);
+    ASSERT_TRUE(rt.stage_builds({{"conv", spec}}));
+    rt.prebuild({{"conv", " -DFKV=2 -DFP=6"}});
+    ASSERT_TRUE(rt.helper_running()) << rt.helper_report().first_error;
+    // conv_fwd_t (kernels/conv.cl) with every size zero, small zeroed
+    // buffers for xq, wp, bias and out.
+    HelperLaunch l;
+    l.family = "conv";
+    l.options = spec;
+    l.kernel = "conv_fwd_t";
+    l.dims = 3;
+    for (int d = 0; d < 3; ++d) l.global[d] = l.local[d] = 1;
+    l.args.resize(22);
+    for (size_t i = 0; i < l.args.size(); ++i) {
+      if (i == 7 || i == 8 || i == 9 || i == 16) {
+        l.args[i].kind = HelperArg::Mem;
+        l.args[i].bytes = 256;
+      } else {
+        l.args[i].value.assign(4, 0);
+      }
+    }
+    rt.note_deferred_launch(l);
+    rt.step_recorded();
+    rt.step_ran();
+    EXPECT_TRUE(rt.helper_running()) << "the helper stays for the deferred work";
+    bool ready = false;
+    for (int i = 0; i < 1200 && !(ready = rt.specialised_ready()); ++i) usleep(100000);
+    ASSERT_TRUE(ready) << "the helper did not compile the deferred launch in 120 s";
+    EXPECT_TRUE(rt.staging_report().ready);
+    EXPECT_FALSE(rt.helper_running()) << "stopped once its deferred work was done";
+    auto r = rt.helper_report();
+    EXPECT_EQ(r.errors, 0) << r.first_error;
+    EXPECT_EQ(r.kernels, 1);
+  }
+  long markers = 0;
+  for (const auto& e : fs::directory_iterator(cache)) markers += e.path().filename().string().rfind("staged-", 0) == 0;
+  EXPECT_EQ(markers, 1);
+  Runtime again(o);
+  EXPECT_FALSE(again.stage_builds({{"conv", spec}})) << "compiled before: starts specialised";
+  EXPECT_TRUE(again.stage_builds({{"conv", " -DFKV=2 -DFP=10 -DKH=3 -DKW=3 -DSTRIDE=1 -DPHY=1 -DPHX=1"}}));
+  fs::remove_all(cache);
 }
 
 // A helper that cannot start, or dies, costs nothing but its help: no

@@ -52,6 +52,12 @@ struct Core {
   int64_t Hq = 0, Wq = 0, plane = 0, ntiles = 0, body = 0, total = 0, wp_elems = 0;
 };
 
+// conv_fwd_t's pixel tiles (FP pixels of a row): the specialised builds
+// pick the FP that wastes fewest pixels per row; the generic build, the
+// smallest.
+constexpr int kFPChoices[] = {12, 10, 8, 6};
+constexpr int kGenericFP = 6;
+
 // Whether conv_fwd_t (output channels in the lanes) computes this conv
 // rather than conv_fwd (pixels in the lanes): where conv_fwd's vectors hold
 // under 90% real pixels (the 16x20 and 8x10 maps of layers 3 and 4: 0.7x
@@ -94,7 +100,7 @@ void plan(Core& a) {
     // 4 x 6 ran 10-20% slower).
     int64_t best = INT64_MAX;
     a.FKV = 2;
-    for (int fp : {12, 10, 8, 6}) {
+    for (int fp : kFPChoices) {
       int64_t waste = ceil_div(a.Wout, fp) * fp - a.Wout;
       if (waste < best) best = waste, a.FP = fp;
     }
@@ -203,10 +209,18 @@ std::string weight_pack_key(EmitContext& c, size_t weight_input, const Core& a) 
 // stride only places taps, so a single tap builds as stride 1: the 1x1
 // stride-2 convs share the stride-1 variant (one build and code generation
 // fewer each).
+int64_t tap_stride(const Core& a) { return a.kh * a.kw == 1 ? 1 : a.S; }
+
 std::string tap_options(const Core& a) {
-  int64_t S = a.kh * a.kw == 1 ? 1 : a.S;
-  return " -DKH=" + std::to_string(a.kh) + " -DKW=" + std::to_string(a.kw) + " -DSTRIDE=" + std::to_string(S) +
-         " -DPHY=" + std::to_string(a.phy) + " -DPHX=" + std::to_string(a.phx);
+  return " -DKH=" + std::to_string(a.kh) + " -DKW=" + std::to_string(a.kw) + " -DSTRIDE=" +
+         std::to_string(tap_stride(a)) + " -DPHY=" + std::to_string(a.phy) + " -DPHX=" + std::to_string(a.phx);
+}
+
+// The same values as the kernels' last arguments, which a generic build
+// (without tap_options: a cold start's first steps, kernels/conv.cl) reads
+// and a specialised one ignores.
+void append_tap_args(std::vector<KernelArg>& args, const Core& a) {
+  for (int64_t v : {a.kh, a.kw, tap_stride(a), a.phy, a.phx}) args.push_back(KernelArg::i32(v));
 }
 
 // The packed weights of `a`: kept for the whole run under the parameter's
@@ -240,37 +254,41 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
               KernelArg::i32(a.kh * a.kw), KernelArg::i32(a.KB), KernelArg::buffer(w), KernelArg::buffer(wp)},
              0, b.repack);
   if (a.lanes) {
-    std::string opts = c.dtype_options(t) + " -DFKV=" + std::to_string(a.FKV) + " -DFP=" + std::to_string(a.FP) +
-                       tap_options(a);
-    c.launch(c.kernel("conv", "conv_fwd_t", opts),
-             {static_cast<size_t>(a.row_tiles), static_cast<size_t>(a.N * a.Hout),
-              static_cast<size_t>(ceil_div(a.Kout, a.KB))},
-             {1, 1, 1},
-             {KernelArg::i32(a.Cin), KernelArg::i32(a.Kout), KernelArg::i32(a.Hout), KernelArg::i32(a.Wout),
-              KernelArg::i32(a.Wq), KernelArg::i32(a.plane), KernelArg::i32(a.xoff), KernelArg::buffer(xq),
-              KernelArg::buffer(wp), KernelArg::buffer(bias ? bias : wp), KernelArg::i32(bias ? 1 : 0),
-              KernelArg::i32(a.Hfull), KernelArg::i32(a.Wfull), KernelArg::i32(a.osy), KernelArg::i32(a.osx),
-              KernelArg::i32(a.phase_offset + a.oa * a.Wfull + a.ob), KernelArg::buffer(out)},
-             flops, b.conv);
+    std::string precision = c.dtype_options(t) + " -DFKV=" + std::to_string(a.FKV);
+    std::vector<KernelArg> args = {
+        KernelArg::i32(a.Cin),    KernelArg::i32(a.Kout),  KernelArg::i32(a.Hout), KernelArg::i32(a.Wout),
+        KernelArg::i32(a.Wq),     KernelArg::i32(a.plane), KernelArg::i32(a.xoff), KernelArg::buffer(xq),
+        KernelArg::buffer(wp),    KernelArg::buffer(bias ? bias : wp), KernelArg::i32(bias ? 1 : 0),
+        KernelArg::i32(a.Hfull),  KernelArg::i32(a.Wfull), KernelArg::i32(a.osy),  KernelArg::i32(a.osx),
+        KernelArg::i32(a.phase_offset + a.oa * a.Wfull + a.ob), KernelArg::buffer(out)};
+    append_tap_args(args, a);
+    // The generic build takes the smallest pixel tile whatever the map: one
+    // build for all, and its reads past a row stay within the FP + 16
+    // elements of slack planned for the specialised tile.
+    size_t rows = static_cast<size_t>(a.N * a.Hout), kblocks = static_cast<size_t>(ceil_div(a.Kout, a.KB));
+    c.launch(c.kernel("conv", "conv_fwd_t", precision + " -DFP=" + std::to_string(a.FP) + tap_options(a),
+                      precision + " -DFP=" + std::to_string(kGenericFP)),
+             {static_cast<size_t>(a.row_tiles), rows, kblocks}, {1, 1, 1}, std::move(args), flops, b.conv,
+             {static_cast<size_t>(ceil_div(a.Wout, kGenericFP)), rows, kblocks});
     return;
   }
-  std::string opts = c.dtype_options(t) + " -DKB=" + std::to_string(a.KB) + " -DPX=" + std::to_string(a.PX) +
-                     tap_options(a) + partial_store_options();
-  cl_kernel kf = c.kernel("conv", "conv_fwd", opts);
+  std::string tile = c.dtype_options(t) + " -DKB=" + std::to_string(a.KB) + " -DPX=" + std::to_string(a.PX) +
+                     partial_store_options();
+  cl_kernel kf = c.kernel("conv", "conv_fwd", tile + tap_options(a), tile);
   // Work-groups of one work-item: the tile already fills the vector registers
   // and there is nothing to share between work-items.
   bool weights_outer = weights_outer_order(a);
   size_t nkb = static_cast<size_t>(ceil_div(ceil_div(a.Kout, a.KB), a.kb_per_item)), nt = static_cast<size_t>(a.ntiles),
          nn = static_cast<size_t>(a.N);
-  c.launch(kf, {weights_outer ? nn : nkb, nt, weights_outer ? nkb : nn}, {1, 1, 1},
-           {KernelArg::i32(a.Cin), KernelArg::i32(a.Kout), KernelArg::i32(a.Hout), KernelArg::i32(a.Wout),
+  std::vector<KernelArg> args = {KernelArg::i32(a.Cin), KernelArg::i32(a.Kout), KernelArg::i32(a.Hout), KernelArg::i32(a.Wout),
             KernelArg::i32(a.Wq), KernelArg::i32(a.plane), KernelArg::i32(a.ntiles), KernelArg::i32(a.xoff),
             KernelArg::buffer(xq),
             KernelArg::buffer(wp), KernelArg::buffer(bias ? bias : wp), KernelArg::i32(bias ? 1 : 0),
             KernelArg::i32(a.Hfull), KernelArg::i32(a.Wfull), KernelArg::i32(a.osy), KernelArg::i32(a.osx),
             KernelArg::i32(a.phase_offset + a.oa * a.Wfull + a.ob), KernelArg::i32(weights_outer ? 1 : 0),
-            KernelArg::i32(a.kb_per_item), KernelArg::buffer(out)},
-           flops, b.conv);
+            KernelArg::i32(a.kb_per_item), KernelArg::buffer(out)};
+  append_tap_args(args, a);
+  c.launch(kf, {weights_outer ? nn : nkb, nt, weights_outer ? nkb : nn}, {1, 1, 1}, std::move(args), flops, b.conv);
 }
 
 // Bytes of the phases' one repack: w once, every phase's packing written.
