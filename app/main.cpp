@@ -77,6 +77,9 @@ std::string program_stats_line(clg::Runtime& rt) {
   if (cs.bundles)
     line += "; " + std::to_string(cs.bundled_variants) + " kernel variants in " + std::to_string(cs.bundles) +
             (cs.bundles == 1 ? " bundle" : " bundles");
+  if (cs.merged)
+    line += "; " + std::to_string(cs.merged_families) + " kernel families in " + std::to_string(cs.merged) +
+            (cs.merged == 1 ? " merged program" : " merged programs");
   auto st = rt.staging_report();
   if (st.staged) {
     char when[160];

@@ -57,7 +57,7 @@ __kernel void softmax_backward(const int rows, const int L, const int inner, con
 // A bijective 32-bit integer mix ("lowbias32", C. Wellons): consecutive
 // inputs give statistically independent outputs. dropout_mask_value() in
 // graph/ops/activation.cpp is the host twin of this and dropout_key.
-CLG_INLINE uint mix32(uint v) {
+CLG_INLINE uint lowbias32(uint v) {
   v ^= v >> 16;
   v *= 0x7feb352du;
   v ^= v >> 15;
@@ -68,7 +68,7 @@ CLG_INLINE uint mix32(uint v) {
 
 // The per-(seed, step) key; the element index is mixed in last.
 CLG_INLINE uint dropout_key(const uint seed_lo, const uint seed_hi, const uint step) {
-  return mix32(mix32(seed_lo ^ mix32(seed_hi + 0x9e3779b9u)) ^ mix32(step + 0x632be5abu));
+  return lowbias32(lowbias32(seed_lo ^ lowbias32(seed_hi + 0x9e3779b9u)) ^ lowbias32(step + 0x632be5abu));
 }
 
 // Keeps element i unless hash(seed, step, i) < threshold (= p * 2^32); kept
@@ -81,7 +81,7 @@ __kernel void dropout_forward(const int n, __global const real* restrict x, __gl
   const int i = get_global_id(0);
   if (i >= n) return;
   const uint key = dropout_key(seed_lo, seed_hi, (uint)step[0]);
-  const real m = mix32(key ^ (uint)i) < threshold ? (real)0 : scale;
+  const real m = lowbias32(key ^ (uint)i) < threshold ? (real)0 : scale;
   mask[i] = m;
   y[i] = x[i] * m;
 }

@@ -814,8 +814,11 @@ __kernel void reflect_pad2d_fwd(const int H, const int W, const int pad, __globa
 }
 // One padded row folded into one row of dx: its interior, then the
 // columns the reflection copied (1..pad from the left pad, W-1-pad..W-2
-// from the right one). `add` accumulates rather than assigns.
-CLG_INLINE void reflect_fold_row(__global real* restrict d, __global const real* restrict g, const int W, const int pad,
+// from the right one). `add` accumulates rather than assigns. Not inlined:
+// the kernel runs one work-item per plane (nothing to vectorise across
+// work-items), and its three inlined copies, each with vectorised loops and
+// their remainders, had cost 0.56 s of code generation.
+__attribute__((noinline)) void reflect_fold_row(__global real* restrict d, __global const real* restrict g, const int W, const int pad,
                                  const int add) {
   if (add)
     for (int x = 0; x < W; ++x) d[x] += g[x + pad];

@@ -252,7 +252,7 @@ __kernel void ssim_grad_apply(const int P, const int W, const int H, const int C
 // ---------------------------------------------------------------- auto-mask minimum
 
 // murmur3's finaliser: a full-avalanche 32-bit mix.
-CLG_INLINE uint mix32(uint h) {
+CLG_INLINE uint murmur3_fmix32(uint h) {
   h ^= h >> 16;
   h *= 0x85ebca6bu;
   h ^= h >> 13;
@@ -324,9 +324,9 @@ CLG_INLINE real noise_cos(const uint j) {
 // in [0, 1) through Box-Muller, sqrt(-2 log u1) cos(2 pi u2). Stateless,
 // so the backward pass could regenerate exactly the noise of the forward pass.
 CLG_INLINE real gauss_noise(const uint seed, const uint counter, const uint index) {
-  const uint base = mix32(seed ^ mix32(counter + 0x9e3779b9u));
-  const uint h1 = mix32(base ^ (index * 2u + 1u));
-  const uint h2 = mix32(base ^ (index * 2u + 2u));
+  const uint base = murmur3_fmix32(seed ^ murmur3_fmix32(counter + 0x9e3779b9u));
+  const uint h1 = murmur3_fmix32(base ^ (index * 2u + 1u));
+  const uint h2 = murmur3_fmix32(base ^ (index * 2u + 2u));
   return sqrt((real)-2 * noise_log((h1 >> 8) + 1u)) * noise_cos(h2 >> 8);
 }
 

@@ -255,6 +255,19 @@ int build_helper_main(int argc, char** argv) {
     std::string what, path;
     is >> what >> path;
     for (auto& line : read_lines(path)) {
+      if (what == "merged") {
+        try {
+          std::istringstream ls(line);
+          std::string options, family;
+          ls >> options;
+          std::vector<std::string> families;
+          while (ls >> family) families.push_back(from_hex(family));
+          rt->define_merged(from_hex(options), families);
+        } catch (const std::exception& e) {
+          ch.report(std::string("E ") + e.what());
+        }
+        continue;
+      }
       if (what == "bundles") {
         // Defined at once, so that launches of their kernels find them,
         // and built by the first of those: the parent builds its bundles
@@ -378,12 +391,33 @@ void BuildHelper::send_programs(const std::vector<std::pair<std::string, std::st
   send_file("programs", encode(programs));
 }
 
+void BuildHelper::send_merged(const std::vector<std::pair<std::string, std::vector<std::string>>>& merged) {
+  send_file("merged", encode(merged));
+}
+
 void BuildHelper::send_bundles(const std::vector<std::pair<std::string, std::vector<std::string>>>& bundles) {
   send_file("bundles", encode(bundles));
 }
 
 void BuildHelper::send_launches(const std::vector<HelperLaunch>& launches, bool deferred) {
   send_file(deferred ? "deferred" : "launches", encode(launches));
+}
+
+// (Errors count too: a program the helper failed on is one it will not
+// build.)
+long BuildHelper::programs_reported() {
+  read_reports(false);
+  return report_.programs + report_.errors;
+}
+
+bool BuildHelper::wait_programs(long count, double seconds) {
+  auto t0 = std::chrono::steady_clock::now();
+  while (running() && report_.programs + report_.errors < count) {
+    if (std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() > seconds) return false;
+    if (waitpid(pid_, nullptr, WNOHANG) != 0) return false;
+    read_reports(true);
+  }
+  return running();
 }
 
 bool BuildHelper::idle() {

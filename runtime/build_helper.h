@@ -71,10 +71,16 @@ class BuildHelper {
   // Variants (family, member options) the parent builds as one program
   // (Runtime::define_bundle): the helper defines them on receipt.
   void send_bundles(const std::vector<std::pair<std::string, std::vector<std::string>>>& bundles);
+  // Merged programs (Runtime::define_merged), as (options, families).
+  void send_merged(const std::vector<std::pair<std::string, std::vector<std::string>>>& merged);
   // Deferred launches run only once the helper has nothing else to do.
   void send_launches(const std::vector<HelperLaunch>& launches, bool deferred = false);
   // Whether the helper has worked through everything sent (no waiting).
   bool idle();
+  // The programs it has reported built (or failed) so far, no waiting, and
+  // a wait until it has reported `count` (false: it died or the time is up).
+  long programs_reported();
+  bool wait_programs(long count, double seconds);
   // Waits until the helper has worked through everything sent (true), or
   // has died or the time is up (false).
   bool wait_idle(double seconds);

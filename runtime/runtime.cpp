@@ -128,6 +128,9 @@ Runtime::Runtime(const RuntimeOptions& opts)
   staging_ = opts.staging;
   if (env_set("CLGRAPH_STAGED_BUILDS", "0")) staging_ = Staging::Off;
   if (env_set("CLGRAPH_STAGED_BUILDS", "1")) staging_ = Staging::Always;
+  // Started now, its LLVM start-up (0.7 s) overlaps the graph's
+  // construction rather than delaying the first builds.
+  if (helper_wanted_) helper_ = std::make_unique<BuildHelper>(helper_exe_, dev_.index);
   cl_int err = CL_SUCCESS;
   cl_context_properties props[] = {CL_CONTEXT_PLATFORM, reinterpret_cast<cl_context_properties>(dev_.platform), 0};
   ctx_ = clCreateContext(props, 1, &dev_.id, nullptr, nullptr, &err);
@@ -330,7 +333,8 @@ cl_program Runtime::get_or_build(const std::string& id, const std::function<cl_p
 cl_program Runtime::program(const std::string& family, const std::string& options) {
   std::string id = family + '\n' + options;
   const Bundle* bundle = nullptr;
-  std::string bundle_id;
+  const Merged* merged = nullptr;
+  std::string bundle_id, merged_id;
   {
     std::lock_guard<std::mutex> lock(mu_);
     auto it = bundled_.find(id);
@@ -338,6 +342,30 @@ cl_program Runtime::program(const std::string& family, const std::string& option
       bundle_id = it->second.first;
       bundle = &bundles_.at(bundle_id);  // std::map: stays valid as bundles are added
     }
+    auto mt = merged_of_.find(id);
+    if (mt != merged_of_.end()) {
+      merged_id = mt->second;
+      merged = &merged_.at(merged_id);
+    }
+  }
+  if (merged) {
+    return get_or_build(merged_id, [&] {
+      std::string what = "kernels/{";
+      std::string key = "merged\n";
+      for (const auto& f : merged->families) {
+        what += (f == merged->families.front() ? "" : ",") + f;
+        key += cache_key(f, merged->options);
+      }
+      what += "}.cl, one program" + (merged->options.empty() ? "" : " [" + merged->options + "]");
+      cl_program prog = build_source(what, merged_source(*merged), merged->options, key,
+                                     cache_dir_ + "/merged-" + hex64(fnv1a64(key)) + ".clbin");
+      std::lock_guard<std::mutex> lock(mu_);
+      // The helper names its kernels' program by any one member.
+      program_ids_[prog] = {merged->families.front(), merged->options};
+      ++stats_.merged;
+      stats_.merged_families += static_cast<long>(merged->families.size());
+      return prog;
+    });
   }
   if (bundle) {
     return get_or_build(bundle_id, [&] {
@@ -437,51 +465,97 @@ void Runtime::define_bundle(const std::string& family, const std::vector<std::st
   bundles_.emplace(id, std::move(b));
 }
 
-std::vector<std::pair<std::string, std::vector<std::string>>> Runtime::define_bundles(
-    const std::vector<std::pair<std::string, std::string>>& programs) {
-  // Bundles of the variants not built yet, by family and precision.
+Runtime::Groups Runtime::define_bundles(const std::vector<std::pair<std::string, std::string>>& programs) {
+  // Bundles of the variants not built yet, by family and precision; merged
+  // programs of the plain ones, by precision.
   std::map<std::pair<std::string, std::string>, std::vector<std::string>> groups;
+  std::map<std::string, std::vector<std::string>> plain;
+  if (!make_bundles_) return {};
   {
     std::lock_guard<std::mutex> lock(mu_);
     std::set<std::string> seen;
     for (const auto& [family, options] : programs) {
       std::string id = family + '\n' + options;
-      if (programs_.count(id) || bundled_.count(id) || !seen.insert(id).second) continue;
+      if (programs_.count(id) || bundled_.count(id) || merged_of_.count(id) || !seen.insert(id).second) continue;
       std::string shared;
       std::vector<std::pair<std::string, std::string>> defines;
-      if (make_bundles_ && bundleable(family) && variant_defines(options, &shared, &defines))
-        groups[{family, shared}].push_back(options);
+      if (variant_defines(options, &shared, &defines)) {
+        if (bundleable(family)) groups[{family, shared}].push_back(options);
+      } else if (family != "common" && (options.find_first_not_of(' ') == std::string::npos ||
+                                        options.substr(options.find_first_not_of(' ')) == kDoubleOption)) {
+        plain[options].push_back(family);
+      }
     }
   }
-  std::vector<std::pair<std::string, std::vector<std::string>>> bundles;
+  Groups out;
   for (auto& [key, members] : groups)
     if (members.size() >= kMinBundle) {
       define_bundle(key.first, members);
-      bundles.emplace_back(key.first, members);
+      out.bundles.emplace_back(key.first, members);
     }
-  return bundles;
+  for (auto& [options, families] : plain)
+    if (families.size() >= 2) {
+      define_merged(options, families);
+      out.merged.emplace_back(options, families);
+    }
+  return out;
+}
+
+void Runtime::define_merged(const std::string& options, const std::vector<std::string>& families) {
+  if (families.size() < 2) return;
+  const auto& srcs = embedded_kernel_sources();
+  Merged m{options, families};
+  std::string id = "merged\n" + options;
+  for (const auto& f : families) {
+    if (!srcs.count(f)) throw Error("no kernel source kernels/" + f + ".cl is embedded in this build; no merged program");
+    id += '\n' + f;
+  }
+  std::lock_guard<std::mutex> lock(mu_);
+  if (merged_.count(id)) return;
+  for (const auto& f : families) {
+    std::string mid = f + '\n' + options;
+    if (!programs_.count(mid) && !bundled_.count(mid) && !merged_of_.count(mid)) merged_of_[mid] = id;
+  }
+  merged_.emplace(id, std::move(m));
+}
+
+std::string Runtime::merged_source(const Merged& m) const {
+  const auto& srcs = embedded_kernel_sources();
+  auto common = srcs.find("common");
+  std::string out = common != srcs.end() ? common->second + "\n" : "";
+  for (const auto& f : m.families) out += "#line 1 \"kernels/" + f + ".cl\"\n" + srcs.at(f) + "\n";
+  return out;
 }
 
 void Runtime::prebuild(const std::vector<std::pair<std::string, std::string>>& programs) {
   if (programs.empty()) return;
-  auto bundles = define_bundles(programs);
-  // Bundles first (the longest builds), then the rest.
+  Groups groups = define_bundles(programs);
+  const auto& bundles = groups.bundles;
+  // Bundles first (the longest builds), the merged programs last: the
+  // helper, which takes the list from its end, builds them while this
+  // process builds the bundles.
   std::vector<std::pair<std::string, std::string>> work;
   for (const auto& [family, members] : bundles) work.emplace_back(family, members.front());
   {
     std::lock_guard<std::mutex> lock(mu_);
-    for (const auto& p : programs)
-      if (!bundled_.count(p.first + '\n' + p.second)) work.push_back(p);
+    for (const auto& p : programs) {
+      std::string id = p.first + '\n' + p.second;
+      if (!bundled_.count(id) && !merged_of_.count(id)) work.push_back(p);
+    }
   }
+  for (const auto& [options, families] : groups.merged) work.emplace_back(families.front(), options);
+  std::vector<long> helper_position(work.size(), -1);  // in the list sent to the helper
+  long reported_before = 0, sent_to_helper = 0;
   if (helper_wanted_) {
     if (helper_ && !helper_->running()) collect_helper();
     if (!helper_) helper_ = std::make_unique<BuildHelper>(helper_exe_, dev_.index);
     // Only what neither process has yet: a second graph (train's
     // evaluation step) shares most programs with the first. The helper
-    // defines the same bundles (this process builds them, first) and
-    // builds the other programs from the end of the list.
+    // defines the same bundles and merged programs, and builds this
+    // process's list but its bundles (built here, first) from the end;
+    // this process stops where the helper has got to (below).
     std::vector<std::pair<std::string, std::string>> fresh;
-    std::vector<std::pair<std::string, std::vector<std::string>>> fresh_bundles;
+    std::vector<std::pair<std::string, std::vector<std::string>>> fresh_bundles, fresh_merged;
     {
       std::lock_guard<std::mutex> lock(mu_);
       for (const auto& b : bundles) {
@@ -489,26 +563,65 @@ void Runtime::prebuild(const std::vector<std::pair<std::string, std::string>>& p
         for (const auto& m : b.second) id += '\n' + m;
         if (helper_programs_.insert(id).second) fresh_bundles.push_back(b);
       }
-      for (const auto& p : programs) {
-        std::string id = p.first + '\n' + p.second;
-        if (!programs_.count(id) && !bundled_.count(id) && helper_programs_.insert(id).second) fresh.push_back(p);
+      for (const auto& m : groups.merged) {
+        std::string id = "merged\n" + m.first;
+        for (const auto& f : m.second) id += '\n' + f;
+        if (helper_programs_.insert(id).second) fresh_merged.push_back(m);
+      }
+      for (size_t i = 0; i < work.size(); ++i) {
+        std::string id = work[i].first + '\n' + work[i].second;
+        if (!programs_.count(id) && !bundled_.count(id) && helper_programs_.insert(id).second) {
+          helper_position[i] = static_cast<long>(fresh.size());
+          fresh.push_back(work[i]);
+        }
       }
     }
     // The staged kernels' bundles too, so that the helper's builds of them
     // (deferred launches) have the source this process builds at the swap.
-    fresh_bundles.insert(fresh_bundles.end(), staged_bundles_.begin(), staged_bundles_.end());
-    staged_bundles_.clear();
+    fresh_bundles.insert(fresh_bundles.end(), staged_groups_.bundles.begin(), staged_groups_.bundles.end());
+    fresh_merged.insert(fresh_merged.end(), staged_groups_.merged.begin(), staged_groups_.merged.end());
+    staged_groups_ = {};
     if (!fresh_bundles.empty()) helper_->send_bundles(fresh_bundles);
-    if (!fresh.empty()) helper_->send_programs(fresh);
+    if (!fresh_merged.empty()) helper_->send_merged(fresh_merged);
+    if (!fresh.empty()) {
+      std::lock_guard<std::mutex> lock(helper_mu_);
+      reported_before = helper_->programs_reported();
+      helper_->send_programs(fresh);
+    }
+    sent_to_helper = static_cast<long>(fresh.size());
   }
-  unsigned n = std::max(1u, std::min<unsigned>(std::thread::hardware_concurrency(), static_cast<unsigned>(work.size())));
+  // Whether the helper has built work[i] or is building it: it takes its
+  // list from the end and reports each program, so after `done` reports it
+  // is on fresh[m - 1 - done]. Building it here as well would only repeat
+  // it (a merged program: 1.5 s).
+  std::atomic<bool> left_to_helper{false};
+  auto helper_has = [&](size_t i) {
+    if (helper_position[i] < 0) return false;
+    std::lock_guard<std::mutex> lock(helper_mu_);
+    if (!helper_running()) return false;
+    long done = helper_->programs_reported() - reported_before;
+    return helper_position[i] >= sent_to_helper - 1 - done;
+  };
+  // One thread beside a helper: PoCL builds under one lock per process, and
+  // a second thread waiting on it would claim a program the helper gets to
+  // first.
+  unsigned n = helper_running()
+                   ? 1u
+                   : std::max(1u, std::min<unsigned>(std::thread::hardware_concurrency(),
+                                                     static_cast<unsigned>(work.size())));
   std::atomic<size_t> next{0};
   std::vector<std::exception_ptr> errors(n);
   std::vector<std::thread> threads;
   for (unsigned t = 0; t < n; ++t) {
     threads.emplace_back([&, t] {
       try {
-        for (size_t i = next++; i < work.size(); i = next++) program(work[i].first, work[i].second);
+        for (size_t i = next++; i < work.size(); i = next++) {
+          if (helper_has(i)) {
+            left_to_helper = true;
+            continue;
+          }
+          program(work[i].first, work[i].second);
+        }
       } catch (...) {
         errors[t] = std::current_exception();
       }
@@ -517,6 +630,13 @@ void Runtime::prebuild(const std::vector<std::pair<std::string, std::string>>& p
   for (auto& th : threads) th.join();
   for (auto& e : errors)
     if (e) std::rethrow_exception(e);
+  // The recording's kernels need them: wait for the helper's builds (they
+  // land in PoCL's cache). One that dies or stalls leaves the rest to
+  // program(), at the first kernel of each.
+  if (left_to_helper) {
+    std::lock_guard<std::mutex> lock(helper_mu_);
+    if (helper_running()) helper_->wait_programs(reported_before + sent_to_helper, 300);
+  }
 }
 
 cl_kernel Runtime::create_kernel(const std::string& family, const std::string& kernel, const std::string& options) {
@@ -603,8 +723,9 @@ bool Runtime::stage_builds(const std::vector<std::pair<std::string, std::string>
     std::error_code ec;
     if (std::filesystem::exists(marker, ec)) return false;
   }
-  auto bundles = define_bundles(specialised);
-  staged_bundles_.insert(staged_bundles_.end(), bundles.begin(), bundles.end());
+  Groups groups = define_bundles(specialised);
+  staged_groups_.bundles.insert(staged_groups_.bundles.end(), groups.bundles.begin(), groups.bundles.end());
+  staged_groups_.merged.insert(staged_groups_.merged.end(), groups.merged.begin(), groups.merged.end());
   staged_markers_.push_back(marker);
   staging_active_ = true;
   staging_report_.staged = true;

@@ -54,6 +54,7 @@ struct ProgramCacheStats {
   long disk_hits = 0;
   long source_builds = 0;
   long bundles = 0, bundled_variants = 0;  // of the source builds: bundles, and the variants they hold
+  long merged = 0, merged_families = 0;    // ...and merged programs, and the families they hold
   long rejected_entries = 0;  // corrupt or stale files that were rebuilt
   double build_seconds = 0;   // wall time spent in clBuildProgram
 };
@@ -105,10 +106,20 @@ class Runtime {
   // build helper repeats its parent's bundles). Members already built alone
   // or in another bundle stay there.
   void define_bundle(const std::string& family, const std::vector<std::string>& members);
-  // The bundles prebuild() makes of a list (kMinBundle or more variants of
-  // a family not built yet), defined; returned as (family, members).
-  std::vector<std::pair<std::string, std::vector<std::string>>> define_bundles(
-      const std::vector<std::pair<std::string, std::string>>& programs);
+  // Makes the plain programs (no -D constants but the precision's) of
+  // several families with the same options one program, a merged program:
+  // PoCL's fixed cost of a program build, about 0.1-0.2 s of parsing the
+  // OpenCL headers, is paid once for all of them. Their kernel names are
+  // unique across kernels/, so the families' sources just follow each other.
+  void define_merged(const std::string& options, const std::vector<std::string>& families);
+  // The bundles and merged programs prebuild() makes of a list (kMinBundle
+  // or more variants of a family, two or more plain programs of one
+  // precision, not built yet), defined; returned as (family, members) and
+  // (options, families). On PoCL only, as bundles.
+  struct Groups {
+    std::vector<std::pair<std::string, std::vector<std::string>>> bundles, merged;
+  };
+  Groups define_bundles(const std::vector<std::pair<std::string, std::string>>& programs);
   // A fresh kernel object: each recorded launch owns one, so that its bound
   // arguments survive from record to replay.
   cl_kernel create_kernel(const std::string& family, const std::string& kernel, const std::string& options);
@@ -196,12 +207,20 @@ class Runtime {
   std::map<std::string, Bundle> bundles_;                          // by bundle id
   std::map<std::string, std::pair<std::string, size_t>> bundled_;  // member id -> (bundle id, copy)
   std::map<cl_program, std::string> bundle_programs_;              // built bundle -> bundle id
+  struct Merged {
+    std::string options;
+    std::vector<std::string> families;
+  };
+  std::map<std::string, Merged> merged_;       // by merged id
+  std::map<std::string, std::string> merged_of_;  // member id (family, options) -> merged id
+  std::string merged_source(const Merged& m) const;
   ProgramCacheStats stats_;
 
   bool helper_wanted_ = false;
   bool make_bundles_ = true;  // prebuild makes bundles (bundles_wanted)
   std::string helper_exe_;
   std::unique_ptr<BuildHelper> helper_;
+  std::mutex helper_mu_;  // prebuild's threads reading the helper's reports
   BuildHelperReport helper_done_;  // helpers already stopped
   std::map<cl_program, std::pair<std::string, std::string>> program_ids_;
   std::vector<HelperLaunch> noted_;
@@ -213,7 +232,7 @@ class Runtime {
   bool staging_done_ = false;    // a staging of this process has finished
   StagingReport staging_report_;
   std::chrono::steady_clock::time_point started_ = std::chrono::steady_clock::now();
-  std::vector<std::pair<std::string, std::vector<std::string>>> staged_bundles_;  // for the helper
+  Groups staged_groups_;  // for the helper
   std::vector<std::string> staged_markers_;
   std::vector<HelperLaunch> deferred_;
   std::string staged_marker(const std::vector<std::pair<std::string, std::string>>& specialised) const;

@@ -132,7 +132,7 @@ TEST(Loss, PhotometricErrorMatchesReference) {
 
 // ---------------------------------------------------------------- auto-mask minimum
 
-uint32_t mix32(uint32_t h) {
+uint32_t murmur3_fmix32(uint32_t h) {
   h ^= h >> 16;
   h *= 0x85ebca6bu;
   h ^= h >> 13;
@@ -165,8 +165,8 @@ double noise_cos_ref(uint32_t j) {
   return ((q + 1u) & 2u) ? -v : v;
 }
 double gauss_ref(uint32_t seed, uint32_t counter, uint32_t index) {
-  uint32_t base = mix32(seed ^ mix32(counter + 0x9e3779b9u));
-  uint32_t h1 = mix32(base ^ (index * 2u + 1u)), h2 = mix32(base ^ (index * 2u + 2u));
+  uint32_t base = murmur3_fmix32(seed ^ murmur3_fmix32(counter + 0x9e3779b9u));
+  uint32_t h1 = murmur3_fmix32(base ^ (index * 2u + 1u)), h2 = murmur3_fmix32(base ^ (index * 2u + 2u));
   return std::sqrt(-2 * noise_log_ref((h1 >> 8) + 1)) * noise_cos_ref(h2 >> 8);
 }
 

@@ -176,10 +176,45 @@ TEST(ProgramCache, ParallelPrebuild) {
   RuntimeOptions o;
   o.disk_cache = DiskCache::On;
   o.cache_dir = dir.string();
+  setenv("CLGRAPH_BUNDLES", "0", 1);  // a program per family, whatever the driver
   Runtime rt(o);
+  unsetenv("CLGRAPH_BUNDLES");
   rt.prebuild({{"elementwise", "-DOP_mul"}, {"reduce", ""}, {"shape", ""}, {"optim", ""}, {"reduce", ""}});
   EXPECT_EQ(rt.cache_stats().source_builds, 4);
+  EXPECT_EQ(rt.cache_stats().merged, 0);
   fs::remove_all(dir);
+}
+
+// Plain programs (no -D constants of their own) of several families and one
+// precision build as one merged program; each family's kernels come from
+// it; a variant program, and another precision, stay apart.
+TEST(ProgramCache, PlainProgramsOfSeveralFamiliesBuildAsOneMergedProgram) {
+  setenv("CLGRAPH_BUNDLES", "1", 1);  // whatever the driver
+  Runtime rt;
+  unsetenv("CLGRAPH_BUNDLES");
+  std::vector<std::pair<std::string, std::string>> list = {
+      {"elementwise", "-DOP_mul"}, {"reduce", ""}, {"shape", ""}, {"optim", ""}, {"reduce", ""}};
+  if (rt.device().has_fp64) list.emplace_back("norm", rt.dtype_options(true));
+  rt.prebuild(list);
+  auto cs = rt.cache_stats();
+  EXPECT_EQ(cs.merged, 1);
+  EXPECT_EQ(cs.merged_families, 3);
+  EXPECT_EQ(cs.source_builds, rt.device().has_fp64 ? 3 : 2);
+  cl_program merged = rt.program("reduce", "");
+  EXPECT_EQ(rt.program("shape", ""), merged);
+  EXPECT_EQ(rt.program("optim", ""), merged);
+  EXPECT_NE(rt.program("elementwise", "-DOP_mul"), merged);
+  for (auto [family, kernel] : std::vector<std::pair<std::string, std::string>>{
+           {"reduce", "reduce_small_sum"}, {"shape", "permute"}, {"optim", "adam"}}) {
+    cl_kernel k = rt.create_kernel(family, kernel, "");
+    ASSERT_NE(k, nullptr) << kernel;
+    cl_program p = nullptr;
+    clGetKernelInfo(k, CL_KERNEL_PROGRAM, sizeof p, &p, nullptr);
+    EXPECT_EQ(p, merged) << kernel;
+    EXPECT_EQ(kernel_name(k), kernel);
+    clReleaseKernel(k);
+  }
+  EXPECT_EQ(rt.cache_stats().source_builds, cs.source_builds) << "nothing built twice";
 }
 
 // Sets an environment variable for one scope.

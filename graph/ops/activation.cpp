@@ -86,7 +86,7 @@ class SoftmaxBackwardOp : public OpDef {
   }
 };
 
-uint32_t mix32(uint32_t v) {
+uint32_t lowbias32(uint32_t v) {
   v ^= v >> 16;
   v *= 0x7feb352du;
   v ^= v >> 15;
@@ -182,8 +182,8 @@ Tensor dropout(Tensor x, double p, bool training, uint64_t seed, Tensor step) {
 
 double dropout_mask_value(double p, uint64_t seed, uint32_t step, uint32_t index) {
   uint32_t lo = static_cast<uint32_t>(seed & 0xffffffffu), hi = static_cast<uint32_t>(seed >> 32);
-  uint32_t key = mix32(mix32(lo ^ mix32(hi + 0x9e3779b9u)) ^ mix32(step + 0x632be5abu));
-  return mix32(key ^ index) < dropout_threshold(p) ? 0.0 : 1.0 / (1.0 - p);
+  uint32_t key = lowbias32(lowbias32(lo ^ lowbias32(hi + 0x9e3779b9u)) ^ lowbias32(step + 0x632be5abu));
+  return lowbias32(key ^ index) < dropout_threshold(p) ? 0.0 : 1.0 / (1.0 - p);
 }
 
 }  // namespace clg
