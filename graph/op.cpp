@@ -108,7 +108,7 @@ cl_kernel EmitContext::kernel(const std::string& family, const std::string& name
 }
 
 cl_kernel EmitContext::kernel(const std::string& family, const std::string& name, const std::string& options,
-                              const std::string& generic_options) {
+                              const std::string& generic_options, const std::string& generic_name) {
   if (!staging_) return kernel(family, name, options);
   if (collect_only_) {
     staging_->generic.emplace_back(family, generic_options);
@@ -116,7 +116,7 @@ cl_kernel EmitContext::kernel(const std::string& family, const std::string& name
     return nullptr;
   }
   if (!staging_->staged) return kernel(family, name, options);
-  cl_kernel k = kernel(family, name, generic_options);
+  cl_kernel k = kernel(family, generic_name.empty() ? name : generic_name, generic_options);
   specialised_of_[k] = SpecialisedKernel{family, name, options, {}};
   return k;
 }

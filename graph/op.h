@@ -160,8 +160,11 @@ class EmitContext {
   // arguments and giving the same results, only slower to run and quicker
   // to compile. A cold start launches that build until the specialised one
   // is compiled (set_staging).
+  // generic_name: the generic build's kernel where it is another kernel of
+  // the family (one that loops where `name` unrolls, taking the same
+  // arguments and summing in the same order).
   cl_kernel kernel(const std::string& family, const std::string& name, const std::string& options,
-                   const std::string& generic_options);
+                   const std::string& generic_options, const std::string& generic_name = "");
   // The executor's staging (both passes); without it kernels with a
   // generic build launch their specialised one.
   void set_staging(KernelStaging* s) { staging_ = s; }

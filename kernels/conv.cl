@@ -247,11 +247,11 @@ CLG_INLINE void store_transposed_group(const real16* cols, __global real* restri
 // phase: 0.6-0.9 ms of layer 4's 4-5 ms stride-2 input gradient. Phase p
 // has kh.sp x kw.sp taps from (ry.sp, rx.sp), output-channel blocks of
 // kbv.sp.
-__kernel void conv_repack_phases(const int Kout, const int Cin, const int wkh, const int wkw, const int ws,
-                                 const int nph, const int4 ry, const int4 rx, const int4 kh, const int4 kw,
-                                 const int4 kbv, __global const real* restrict w, __global real* restrict wp0,
-                                 __global real* restrict wp1, __global real* restrict wp2,
-                                 __global real* restrict wp3) {
+CLG_INLINE void repack_phases(const int Kout, const int Cin, const int wkh, const int wkw, const int ws, const int nph,
+                              const int4 ry, const int4 rx, const int4 kh, const int4 kw, const int4 kbv,
+                              __global const real* restrict w, __global real* restrict wp0,
+                              __global real* restrict wp1, __global real* restrict wp2, __global real* restrict wp3,
+                              const bool transposed_groups) {
   const int ci = get_global_id(0);
   if (ci >= Cin) return;
   const int wt = wkh * wkw;
@@ -265,7 +265,7 @@ __kernel void conv_repack_phases(const int Kout, const int Cin, const int wkh, c
   // go element by element); the vector loads of the last rows run up to
   // 15 - wt values past the block (into the next one, or the read slack
   // after the buffer).
-  bool whole_vectors = wt <= 16;
+  bool whole_vectors = transposed_groups && wt <= 16;
   for (int p = 0; p < nph; ++p) whole_vectors = whole_vectors && pkb[p] % 16 == 0;
   const int k_fast = whole_vectors ? Kout / 16 * 16 : 0;
   for (int k0 = 0; k0 < k_fast; k0 += 16) {
@@ -278,6 +278,25 @@ __kernel void conv_repack_phases(const int Kout, const int Cin, const int wkh, c
   }
   for (int p = 0; p < nph; ++p)
     repack_transposed(src, wp[p], ci, Cin, Kout, pkb[p], pkh[p], pkw[p], wkh, wkw, ws, pry[p], prx[p], k_fast);
+}
+
+__kernel void conv_repack_phases(const int Kout, const int Cin, const int wkh, const int wkw, const int ws,
+                                 const int nph, const int4 ry, const int4 rx, const int4 kh, const int4 kw,
+                                 const int4 kbv, __global const real* restrict w, __global real* restrict wp0,
+                                 __global real* restrict wp1, __global real* restrict wp2,
+                                 __global real* restrict wp3) {
+  repack_phases(Kout, Cin, wkh, wkw, ws, nph, ry, rx, kh, kw, kbv, w, wp0, wp1, wp2, wp3, true);
+}
+
+// The same packings element by element only: a copy, so the same bits. A
+// cold start's first steps run it (EmitContext::kernel's generic build):
+// 0.1 s of code generation against 0.4 s with the transpose.
+__kernel void conv_repack_phases_plain(const int Kout, const int Cin, const int wkh, const int wkw, const int ws,
+                                       const int nph, const int4 ry, const int4 rx, const int4 kh, const int4 kw,
+                                       const int4 kbv, __global const real* restrict w,
+                                       __global real* restrict wp0, __global real* restrict wp1,
+                                       __global real* restrict wp2, __global real* restrict wp3) {
+  repack_phases(Kout, Cin, wkh, wkw, ws, nph, ry, rx, kh, kw, kbv, w, wp0, wp1, wp2, wp3, false);
 }
 
 // The forward weights: wp[kb][ci][tap][kk] = w[kb*KBv + kk][ci][tap], zero

@@ -465,7 +465,8 @@ void Runtime::define_bundle(const std::string& family, const std::vector<std::st
   bundles_.emplace(id, std::move(b));
 }
 
-Runtime::Groups Runtime::define_bundles(const std::vector<std::pair<std::string, std::string>>& programs) {
+Runtime::Groups Runtime::define_bundles(const std::vector<std::pair<std::string, std::string>>& programs,
+                                        bool merge_plain) {
   // Bundles of the variants not built yet, by family and precision; merged
   // programs of the plain ones, by precision.
   std::map<std::pair<std::string, std::string>, std::vector<std::string>> groups;
@@ -481,7 +482,7 @@ Runtime::Groups Runtime::define_bundles(const std::vector<std::pair<std::string,
       std::vector<std::pair<std::string, std::string>> defines;
       if (variant_defines(options, &shared, &defines)) {
         if (bundleable(family)) groups[{family, shared}].push_back(options);
-      } else if (family != "common" && (options.find_first_not_of(' ') == std::string::npos ||
+      } else if (merge_plain && family != "common" && (options.find_first_not_of(' ') == std::string::npos ||
                                         options.substr(options.find_first_not_of(' ')) == kDoubleOption)) {
         plain[options].push_back(family);
       }
@@ -723,7 +724,9 @@ bool Runtime::stage_builds(const std::vector<std::pair<std::string, std::string>
     std::error_code ec;
     if (std::filesystem::exists(marker, ec)) return false;
   }
-  Groups groups = define_bundles(specialised);
+  // (Plain programs among them are the generic builds' own programs too:
+  // prebuild merges them.)
+  Groups groups = define_bundles(specialised, false);
   staged_groups_.bundles.insert(staged_groups_.bundles.end(), groups.bundles.begin(), groups.bundles.end());
   staged_groups_.merged.insert(staged_groups_.merged.end(), groups.merged.begin(), groups.merged.end());
   staged_markers_.push_back(marker);

@@ -119,7 +119,7 @@ class Runtime {
   struct Groups {
     std::vector<std::pair<std::string, std::vector<std::string>>> bundles, merged;
   };
-  Groups define_bundles(const std::vector<std::pair<std::string, std::string>>& programs);
+  Groups define_bundles(const std::vector<std::pair<std::string, std::string>>& programs, bool merge_plain = true);
   // A fresh kernel object: each recorded launch owns one, so that its bound
   // arguments survive from record to replay.
   cl_kernel create_kernel(const std::string& family, const std::string& kernel, const std::string& options);

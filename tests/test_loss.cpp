@@ -5,6 +5,7 @@
 
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 
 #include "graph/ops/geometry.h"
 #include "graph/ops/launch.h"
@@ -371,6 +372,41 @@ TEST(Loss, SmoothnessMatchesReference) {
 }
 
 // ---------------------------------------------------------------- depth consistency
+
+// Staged builds (a cold start): the first run launches the _any kernels of
+// edge-aware smoothness and bilinear sampling (loops over the channels),
+// the second their unrolled kernels, swapped in between: the loss and every
+// gradient are bit-identical across the swap.
+TEST(Loss, StagedSmoothnessAndSamplingGiveTheSameBitsBeforeAndAfterTheSwap) {
+  RuntimeOptions o;
+  o.staging = Staging::Always;  // no helper: the swap comes at the second run
+  Runtime rt(o);
+  Graph g(DType::F32);
+  Tensor disp = g.input("disp", {2, 1, 9, 13}), image = g.input("image", {2, 3, 9, 13});
+  Tensor coords = g.input("coords", {2, 7, 11, 2});
+  Tensor loss = add(edge_aware_smoothness(disp, image), sum(bilinear_sample(image, coords)));
+  Gradients gr = backward(loss, {disp, image, coords});
+  std::vector<Tensor> outs = {loss, gr[disp], gr[image], gr[coords]};
+  StateStore store(rt);
+  Executable exe(rt, g, store, {outs});
+  ASSERT_TRUE(exe.staged());
+  exe.set_input(disp, random_values(2 * 9 * 13, 0.1, 1, 1));
+  exe.set_input(image, random_values(2 * 3 * 9 * 13, 0, 1, 2));
+  exe.set_input(coords, random_values(2 * 7 * 11 * 2, -1.2, 1.2, 3));
+  exe.run();
+  std::vector<std::vector<double>> first;
+  for (Tensor t : outs) first.push_back(exe.read(t));
+  exe.run();
+  EXPECT_FALSE(exe.staged());
+  EXPECT_GE(exe.specialised_swaps(), 4) << "smoothness, its disparity gradient, sampling, its coordinate gradient";
+  for (size_t i = 0; i < outs.size(); ++i) {
+    auto again = exe.read(outs[i]);
+    ASSERT_EQ(again.size(), first[i].size());
+    size_t differ = 0;
+    for (size_t j = 0; j < again.size(); ++j) differ += std::memcmp(&again[j], &first[i][j], sizeof(double)) != 0;
+    EXPECT_EQ(differ, 0u) << outs[i].name();
+  }
+}
 
 TEST(Loss, DepthConsistencyMapAndMask) {
   CLG_REQUIRE_FP64();

@@ -398,7 +398,8 @@ std::vector<cl_mem> emit_packing_group(EmitContext& c, const std::vector<Core>& 
                                  KernelArg::of(rx), KernelArg::of(kh), KernelArg::of(kw), KernelArg::of(kbv),
                                  KernelArg::buffer(c.in_buf(weight_input))};
   for (size_t i = 0; i < 4; ++i) args.push_back(KernelArg::buffer(wp[std::min(i, wp.size() - 1)]));
-  c.launch(c.kernel("conv", "conv_repack_phases", c.dtype_options(t)), {static_cast<size_t>(a.Cin)}, {1},
+  std::string opts = c.dtype_options(t);
+  c.launch(c.kernel("conv", "conv_repack_phases", opts, opts, "conv_repack_phases_plain"), {static_cast<size_t>(a.Cin)}, {1},
            std::move(args), 0, phase_packing_bytes(phases, dtype_size(t)));
   return wp;
 }

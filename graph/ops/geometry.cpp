@@ -25,6 +25,15 @@ constexpr size_t kRowsPerItem = 4;
 // kernels/geometry.cl); more go to the _any kernels.
 constexpr int64_t kUnrolledChannels = 4;
 
+// `name` for images of up to kUnrolledChannels channels, name_any beyond;
+// a cold start's first steps run name_any for both (EmitContext::kernel:
+// quicker to compile, the same sums in the same order).
+cl_kernel channel_kernel(EmitContext& c, const std::string& name, int64_t channels) {
+  std::string opts = c.dtype_options(c.in(0).dtype);
+  if (channels > kUnrolledChannels) return c.kernel(kFamily, name + "_any", opts);
+  return c.kernel(kFamily, name, opts, opts, name + "_any");
+}
+
 size_t group(EmitContext& c, cl_kernel k, size_t want = 64) { return std::min(want, c.max_work_group(k)); }
 
 size_t sz(int64_t v) { return static_cast<size_t>(v); }
@@ -407,8 +416,7 @@ class BilinearSampleOp : public OpDef {
     const Shape &img = c.in(0).shape, &co = c.in(1).shape;
     int64_t Po = co[1] * co[2];
     // Up to 4 channels unrolled (a vectorised pixel loop), more in bilinear_sample_any (kernels/geometry.cl).
-    cl_kernel k = c.kernel(kFamily, img[1] <= kUnrolledChannels ? "bilinear_sample" : "bilinear_sample_any",
-                           c.dtype_options(c.in(0).dtype));
+    cl_kernel k = channel_kernel(c, "bilinear_sample", img[1]);
     launch_chunks(c, k, sz(Po), sz(img[0]), group(c, k),
                 {KernelArg::i32(img[1]), KernelArg::i32(img[2]), KernelArg::i32(img[3]), KernelArg::i32(Po),
                  KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.out_buf())});
@@ -439,8 +447,7 @@ class BilinearSampleGradCoordsOp : public OpDef {
   void emit(EmitContext& c) const override {
     const Shape &img = c.in(0).shape, &co = c.in(1).shape;
     int64_t Po = co[1] * co[2];
-    cl_kernel k = c.kernel(kFamily, img[1] <= kUnrolledChannels ? "bilinear_sample_grad_coords" : "bilinear_sample_grad_coords_any",
-                           c.dtype_options(c.in(0).dtype));
+    cl_kernel k = channel_kernel(c, "bilinear_sample_grad_coords", img[1]);
     launch_chunks(c, k, sz(Po), sz(img[0]), group(c, k),
                 {KernelArg::i32(img[1]), KernelArg::i32(img[2]), KernelArg::i32(img[3]), KernelArg::i32(Po),
                  KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.in_buf(2)),

@@ -313,8 +313,11 @@ std::vector<KernelArg> smoothness_args(EmitContext& c) {
 // kernels/loss.cl); more go to the _any kernels.
 constexpr size_t kSmoothRowsPerItem = 4;
 constexpr int64_t kSmoothChannels = 4;
-std::string smoothness_kernel(EmitContext& c, const std::string& name) {
-  return c.in(1).shape[1] <= kSmoothChannels ? name : name + "_any";
+// A cold start's first steps run the _any kernel where the unrolled one
+// serves (EmitContext::kernel: quicker to compile, the same sums).
+cl_kernel smoothness_kernel(EmitContext& c, const std::string& name, const std::string& options) {
+  if (c.in(1).shape[1] > kSmoothChannels) return c.kernel(kFamily, name + "_any", options);
+  return c.kernel(kFamily, name, options, options, name + "_any");
 }
 
 class SmoothnessMapOp : public OpDef {
@@ -326,7 +329,7 @@ class SmoothnessMapOp : public OpDef {
   }
   void emit(EmitContext& c) const override {
     const Shape& d = c.in(0).shape;
-    cl_kernel k = c.kernel(kFamily, smoothness_kernel(c, "smoothness_map"), c.dtype_options(c.in(0).dtype));
+    cl_kernel k = smoothness_kernel(c, "smoothness_map", c.dtype_options(c.in(0).dtype));
     auto args = smoothness_args(c);
     for (size_t i = 0; i < 2; ++i) args.push_back(KernelArg::buffer(c.in_buf(i)));
     args.push_back(KernelArg::buffer(c.out_buf()));
@@ -355,8 +358,8 @@ class SmoothnessGradOp : public OpDef {
   }
   void emit(EmitContext& c) const override {
     const Shape& d = c.in(0).shape;
-    cl_kernel k = c.kernel(kFamily, image_ ? std::string(name_) : smoothness_kernel(c, name_),
-                           c.dtype_options(c.in(0).dtype));
+    std::string opts = c.dtype_options(c.in(0).dtype);
+    cl_kernel k = image_ ? c.kernel(kFamily, name_, opts) : smoothness_kernel(c, name_, opts);
     auto args = smoothness_args(c);
     for (size_t i = 0; i < 3; ++i) args.push_back(KernelArg::buffer(c.in_buf(i)));
     args.push_back(KernelArg::buffer(c.out_buf()));
