@@ -801,6 +801,25 @@ __kernel void conv_dy_channels_last(const int rows, const int K, const int Kpad,
   }
 }
 
+// The same copy element by element: a cold start's first steps run it
+// (EmitContext::kernel's generic build), 0.15 s of code generation fewer.
+__kernel void conv_dy_channels_last_plain(const int rows, const int K, const int Kpad, const int Hout,
+                                          const int Wout, const int Wq, __global const real* restrict dy,
+                                          __global real* restrict dyt) {
+  const int r = get_global_id(0);
+  if (r >= rows) return;
+  const int n = r / Hout, oy = r - n * Hout;
+  const size_t kstride = (size_t)Hout * Wout;
+  __global real* restrict dst = dyt + ((size_t)n * Hout * Wq + (size_t)oy * Wq) * Kpad;
+  __global const real* restrict src = dy + ((size_t)n * K * Hout + oy) * Wout;
+  for (int x = 0; x < Wq; ++x)
+    for (int k = 0; k < Kpad; ++k) {
+      real v = (real)0;
+      if (x < Wout && k < K) v = src[k * kstride + x];
+      dst[(size_t)x * Kpad + k] = v;
+    }
+}
+
 // Weight gradient, second pass: the sum over chunks, in a fixed order.
 // Weight gradient, second pass: dw = the sum of the chunks' partials, in
 // chunk order. A work-item covers a run of dw (launch_chunks) and adds one

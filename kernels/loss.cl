@@ -202,16 +202,17 @@ CLG_INLINE void ssim_apply_finish(const real* S, const int i, const int q, const
   GY[i] = gy;
 }
 
-__kernel void ssim_grad_apply(const int P, const int W, const int H, const int C, const int g_per_pixel,
-                              const real l1_scale, const int planes, __global const real* restrict X,
-                              __global const real* restrict Y, __global const real* restrict G,
-                              __global const real* restrict coef, __global real* restrict GX,
-                              __global real* restrict GY, const int cw, const int ch) {
+CLG_INLINE void ssim_grad_apply_tile(const int P, const int W, const int H, const int C, const int g_per_pixel,
+                                     const real l1_scale, const int planes, __global const real* restrict X,
+                                     __global const real* restrict Y, __global const real* restrict G,
+                                     __global const real* restrict coef, __global real* restrict GX,
+                                     __global real* restrict GY, const int cw, const int ch, const bool interior) {
   const int x0 = get_global_id(0) * cw, y0 = get_global_id(1) * ch, plane = get_global_id(2);
   const int x1 = min(x0 + cw, W), y1 = min(y0 + ch, H);
   const int NCP = planes * P;
   __global const real* cp = coef + (size_t)plane * P;
-  const int inner_lo = clamp(2, x0, x1), inner_hi = clamp(W - 2, inner_lo, x1);
+  // Without the interior loop every column takes the checked sums.
+  const int inner_lo = interior ? clamp(2, x0, x1) : x1, inner_hi = interior ? clamp(W - 2, inner_lo, x1) : x1;
   for (int qy = y0; qy < y1; ++qy) {
     // The rows of the windows that read row qy, weighted by how many of
     // their taps land on it (0: no such window; its row index then qy's).
@@ -245,6 +246,25 @@ __kernel void ssim_grad_apply(const int P, const int W, const int H, const int C
       ssim_apply_finish(S, plane * P + qy * W + qx, qy * W + qx, plane, P, C, g_per_pixel, l1_scale, X, Y, G, GX, GY);
     }
   }
+}
+
+__kernel void ssim_grad_apply(const int P, const int W, const int H, const int C, const int g_per_pixel,
+                              const real l1_scale, const int planes, __global const real* restrict X,
+                              __global const real* restrict Y, __global const real* restrict G,
+                              __global const real* restrict coef, __global real* restrict GX,
+                              __global real* restrict GY, const int cw, const int ch) {
+  ssim_grad_apply_tile(P, W, H, C, g_per_pixel, l1_scale, planes, X, Y, G, coef, GX, GY, cw, ch, true);
+}
+
+// Every column through the checked sums (the same sums in the same order):
+// a cold start's first steps run it, 0.2 s of code generation fewer
+// (EmitContext::kernel's generic build).
+__kernel void ssim_grad_apply_checked(const int P, const int W, const int H, const int C, const int g_per_pixel,
+                                      const real l1_scale, const int planes, __global const real* restrict X,
+                                      __global const real* restrict Y, __global const real* restrict G,
+                                      __global const real* restrict coef, __global real* restrict GX,
+                                      __global real* restrict GY, const int cw, const int ch) {
+  ssim_grad_apply_tile(P, W, H, C, g_per_pixel, l1_scale, planes, X, Y, G, coef, GX, GY, cw, ch, false);
 }
 
 #endif  // AUTOMASK_KI

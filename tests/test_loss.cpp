@@ -374,17 +374,19 @@ TEST(Loss, SmoothnessMatchesReference) {
 // ---------------------------------------------------------------- depth consistency
 
 // Staged builds (a cold start): the first run launches the _any kernels of
-// edge-aware smoothness and bilinear sampling (loops over the channels),
-// the second their unrolled kernels, swapped in between: the loss and every
+// edge-aware smoothness and bilinear sampling (loops over the channels) and
+// the SSIM gradient with every column through its checked sums, the second
+// their specialised kernels, swapped in between: the loss and every
 // gradient are bit-identical across the swap.
-TEST(Loss, StagedSmoothnessAndSamplingGiveTheSameBitsBeforeAndAfterTheSwap) {
+TEST(Loss, StagedLossKernelsGiveTheSameBitsBeforeAndAfterTheSwap) {
   RuntimeOptions o;
   o.staging = Staging::Always;  // no helper: the swap comes at the second run
   Runtime rt(o);
   Graph g(DType::F32);
   Tensor disp = g.input("disp", {2, 1, 9, 13}), image = g.input("image", {2, 3, 9, 13});
-  Tensor coords = g.input("coords", {2, 7, 11, 2});
-  Tensor loss = add(edge_aware_smoothness(disp, image), sum(bilinear_sample(image, coords)));
+  Tensor coords = g.input("coords", {2, 7, 11, 2}), target = g.input("target", {2, 3, 7, 11});
+  Tensor loss = add(edge_aware_smoothness(disp, image),
+                    sum(photometric_error(bilinear_sample(image, coords), target)));
   Gradients gr = backward(loss, {disp, image, coords});
   std::vector<Tensor> outs = {loss, gr[disp], gr[image], gr[coords]};
   StateStore store(rt);
@@ -393,12 +395,14 @@ TEST(Loss, StagedSmoothnessAndSamplingGiveTheSameBitsBeforeAndAfterTheSwap) {
   exe.set_input(disp, random_values(2 * 9 * 13, 0.1, 1, 1));
   exe.set_input(image, random_values(2 * 3 * 9 * 13, 0, 1, 2));
   exe.set_input(coords, random_values(2 * 7 * 11 * 2, -1.2, 1.2, 3));
+  exe.set_input(target, random_values(2 * 3 * 7 * 11, 0, 1, 4));
   exe.run();
   std::vector<std::vector<double>> first;
   for (Tensor t : outs) first.push_back(exe.read(t));
   exe.run();
   EXPECT_FALSE(exe.staged());
-  EXPECT_GE(exe.specialised_swaps(), 4) << "smoothness, its disparity gradient, sampling, its coordinate gradient";
+  EXPECT_GE(exe.specialised_swaps(), 5)
+      << "smoothness, its disparity gradient, sampling, its coordinate gradient, the SSIM gradient";
   for (size_t i = 0; i < outs.size(); ++i) {
     auto again = exe.read(outs[i]);
     ASSERT_EQ(again.size(), first[i].size());

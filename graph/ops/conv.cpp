@@ -789,7 +789,9 @@ class Conv2dGradWeightOp : public OpDef {
     cl_mem partial = p.nchunks > 1 ? c.scratch(static_cast<size_t>(outn * p.nchunks) * es) : c.out_buf();
     if (p.lanes_k) {
       cl_mem dyt = c.scratch(static_cast<size_t>(p.dy_total) * es);
-      cl_kernel kt = c.kernel("conv", "conv_dy_channels_last", c.dtype_options(t));
+      std::string precision = c.dtype_options(t);
+      cl_kernel kt =
+          c.kernel("conv", "conv_dy_channels_last", precision, precision, "conv_dy_channels_last_plain");
       c.launch(kt, {static_cast<size_t>(g.N * g.Hout)}, {1},
                {KernelArg::i32(g.N * g.Hout), KernelArg::i32(g.K), KernelArg::i32(p.Kpad), KernelArg::i32(g.Hout),
                 KernelArg::i32(g.Wout), KernelArg::i32(p.x.Wq), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(dyt)},

@@ -157,7 +157,8 @@ class SsimGradApplyOp : public OpDef {
     const Shape& s = c.in(0).shape;
     DType t = c.in(0).dtype;
     int64_t P = s[2] * s[3], planes = s[0] * s[1];
-    cl_kernel k = c.kernel(kFamily, "ssim_grad_apply", c.dtype_options(t));
+    std::string opts = c.dtype_options(t);
+    cl_kernel k = c.kernel(kFamily, "ssim_grad_apply", opts, opts, "ssim_grad_apply_checked");
     launch_tiles(c, k, sz(s[3]), sz(s[2]), sz(planes), kSsimRowsPerItem,
                  {KernelArg::i32(P), KernelArg::i32(s[3]), KernelArg::i32(s[2]), KernelArg::i32(s[1]),
                   KernelArg::i32(c.attrs().i("per_pixel")), KernelArg::real(c.attrs().f("l1"), t),
