@@ -248,24 +248,21 @@ CLG_INLINE void ssim_grad_apply_tile(const int P, const int W, const int H, cons
   }
 }
 
-__kernel void ssim_grad_apply(const int P, const int W, const int H, const int C, const int g_per_pixel,
-                              const real l1_scale, const int planes, __global const real* restrict X,
-                              __global const real* restrict Y, __global const real* restrict G,
-                              __global const real* restrict coef, __global real* restrict GX,
-                              __global real* restrict GY, const int cw, const int ch) {
-  ssim_grad_apply_tile(P, W, H, C, g_per_pixel, l1_scale, planes, X, Y, G, coef, GX, GY, cw, ch, true);
-}
-
-// Every column through the checked sums (the same sums in the same order):
-// a cold start's first steps run it, 0.2 s of code generation fewer
-// (EmitContext::kernel's generic build).
-__kernel void ssim_grad_apply_checked(const int P, const int W, const int H, const int C, const int g_per_pixel,
-                                      const real l1_scale, const int planes, __global const real* restrict X,
-                                      __global const real* restrict Y, __global const real* restrict G,
-                                      __global const real* restrict coef, __global real* restrict GX,
-                                      __global real* restrict GY, const int cw, const int ch) {
-  ssim_grad_apply_tile(P, W, H, C, g_per_pixel, l1_scale, planes, X, Y, G, coef, GX, GY, cw, ch, false);
-}
+// ssim_grad_apply, and ssim_grad_apply_checked with every column through
+// the checked sums (the same sums in the same order): a cold start's first
+// steps run that one, 0.35 s of code generation fewer (EmitContext::kernel's
+// generic build).
+#define SSIM_GRAD_APPLY_KERNEL(name, interior)                                                                  \
+  __kernel void name(const int P, const int W, const int H, const int C, const int g_per_pixel,                 \
+                     const real l1_scale, const int planes, __global const real* restrict X,                    \
+                     __global const real* restrict Y, __global const real* restrict G,                          \
+                     __global const real* restrict coef, __global real* restrict GX, __global real* restrict GY, \
+                     const int cw, const int ch) {                                                              \
+    ssim_grad_apply_tile(P, W, H, C, g_per_pixel, l1_scale, planes, X, Y, G, coef, GX, GY, cw, ch, interior);   \
+  }
+SSIM_GRAD_APPLY_KERNEL(ssim_grad_apply, true)
+SSIM_GRAD_APPLY_KERNEL(ssim_grad_apply_checked, false)
+#undef SSIM_GRAD_APPLY_KERNEL
 
 #endif  // AUTOMASK_KI
 

@@ -255,33 +255,24 @@ int build_helper_main(int argc, char** argv) {
     std::string what, path;
     is >> what >> path;
     for (auto& line : read_lines(path)) {
-      if (what == "merged") {
-        try {
-          std::istringstream ls(line);
-          std::string options, family;
-          ls >> options;
-          std::vector<std::string> families;
-          while (ls >> family) families.push_back(from_hex(family));
-          rt->define_merged(from_hex(options), families);
-        } catch (const std::exception& e) {
-          ch.report(std::string("E ") + e.what());
-        }
-        continue;
-      }
-      if (what == "bundles") {
+      if (what == "bundles" || what == "merged") {
         // Defined at once, so that launches of their kernels find them,
         // and built by the first of those: the parent builds its bundles
-        // first, while this process builds the other programs, and it has
-        // finished them (they are in PoCL's cache) before it records the
-        // launches.
+        // first, while this process builds the other programs (merged ones
+        // included), and it has finished them (they are in PoCL's cache)
+        // before it records the launches. A line: the family (bundles) or
+        // the options (merged), then the members or families.
         try {
           std::istringstream ls(line);
-          std::string family, member;
-          ls >> family;
-          std::vector<std::string> members;
-          while (ls >> member) members.push_back(from_hex(member));
-          if (members.empty()) throw Error("build helper: a bundle without members");
-          rt->define_bundle(from_hex(family), members);
+          std::string head, item;
+          ls >> head;
+          std::vector<std::string> items;
+          while (ls >> item) items.push_back(from_hex(item));
+          if (items.empty()) throw Error("build helper: a " + what + " line without members");
+          if (what == "bundles")
+            rt->define_bundle(from_hex(head), items);
+          else
+            rt->define_merged(from_hex(head), items);
         } catch (const std::exception& e) {
           ch.report(std::string("E ") + e.what());
         }
