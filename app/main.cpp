@@ -180,6 +180,8 @@ int cmd_train_demo(int argc, char** argv) {
   if (!a.parse(argc, argv)) return 0;
   clg::RuntimeOptions ro = runtime_options(a.str("device"));
   ro.profile = a.flag("profile");
+  // A profile times the kernels a long run runs: the specialised ones.
+  if (ro.profile) ro.staging = clg::Staging::Off;
   clg::Runtime rt(ro);
   clg::DemoOptions o;
   o.steps = static_cast<int>(a.integer("steps"));
@@ -321,6 +323,8 @@ int cmd_train(int argc, char** argv) {
   if (t.steps < 0 || t.epochs < 1 || t.lr <= 0) throw clg::Error("train: --steps >= 0, --epochs >= 1 and --lr > 0 are required");
   clg::RuntimeOptions ro = runtime_options(a.str("device"));
   ro.profile = a.flag("profile");
+  // A profile times the kernels a long run runs: the specialised ones.
+  if (ro.profile) ro.staging = clg::Staging::Off;
   const int64_t profile_top = a.integer("profile-top");
   if (profile_top < 0) throw clg::Error("train: --profile-top must be >= 0, got " + std::to_string(profile_top));
   if (profile_top > 0 && !ro.profile) throw clg::Error("train: --profile-top needs --profile");

@@ -335,6 +335,8 @@ void Executable::swap_in_specialised() {
     clReleaseKernel(l.kernel);
     l.kernel = k;
     std::copy(sp.global, sp.global + 3, l.global);
+    l.name = sp.name;
+    l.profile = sp.profile;
     l.specialised.reset();
     ++specialised_swaps_;
   }

@@ -169,6 +169,8 @@ void EmitContext::launch(cl_kernel k, std::vector<size_t> global, std::vector<si
   if (spec != specialised_of_.end()) {
     SpecialisedKernel sp = spec->second;
     sp.args = args;
+    sp.name = n_.label + ":" + sp.kernel;
+    sp.profile = n_.op + ":" + sp.kernel;
     std::copy(l.global, l.global + 3, sp.global);
     if (!generic_global.empty()) rounded(generic_global, l.global);
     l.specialised = std::make_shared<const SpecialisedKernel>(std::move(sp));

@@ -81,6 +81,7 @@ struct SpecialisedKernel {
   std::string family, kernel, options;
   std::vector<KernelArg> args;
   size_t global[3] = {1, 1, 1};
+  std::string name, profile;  // the launch's, once swapped in
 };
 
 // Which kernels with a generic build an executable launches (Runtime::

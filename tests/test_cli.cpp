@@ -169,6 +169,34 @@ TEST(Cli, BuildHelperCompilesBesideAColdStart) {
   std::filesystem::remove_all(dir);
 }
 
+// A cold start stages its builds: the first step runs the generic kernels,
+// and without a helper (CLGRAPH_BUILD_HELPER=0) the specialised ones are
+// swapped in for the second, which train reports; the losses are those of
+// a run without staging, to the last bit.
+TEST(Cli, TrainStagesAColdStartWithTheSameLosses) {
+  if (!std::filesystem::exists(binary())) GTEST_SKIP() << binary() << " is not built";
+  auto dir = std::filesystem::temp_directory_path() / ("clg-staged-" + std::to_string(getpid()));
+  std::filesystem::remove_all(dir);
+  std::string env = "POCL_CACHE_DIR=" + (dir / "pocl").string() + " CLGRAPH_CACHE_DIR=" + (dir / "clg").string() +
+                    " CLGRAPH_BUILD_HELPER=0";
+#ifdef __SANITIZE_ADDRESS__
+  env += " ASAN_OPTIONS=detect_leaks=0";  // PoCL's compiler leaks (BuildHelperCompilesBesideAColdStart)
+#endif
+  const std::string args = "train --height 64 --width 96 --batch 1 --steps 2 --no-eval --json --out " + (dir / "run").string();
+  auto staged = run_env(env + " CLGRAPH_STAGED_BUILDS=1", args);
+  ASSERT_EQ(staged.code, 0) << staged.out;
+  EXPECT_NE(staged.out.find("staged builds: specialised kernels swapped in"), std::string::npos) << staged.out;
+  auto js = nlohmann::json::parse(staged.out.substr(staged.out.find("{\n")));
+  ASSERT_TRUE(js["staged_builds"].is_object()) << staged.out;
+  EXPECT_TRUE(js["staged_builds"]["specialised_ready"].get<bool>());
+  auto plain = run_env(env + " CLGRAPH_STAGED_BUILDS=0", args);
+  ASSERT_EQ(plain.code, 0) << plain.out;
+  auto jp = nlohmann::json::parse(plain.out.substr(plain.out.find("{\n")));
+  EXPECT_TRUE(jp["staged_builds"].is_null());
+  EXPECT_EQ(js["losses"], jp["losses"]);
+  std::filesystem::remove_all(dir);
+}
+
 // Ctrl-C during training writes a checkpoint of the completed steps and exits.
 TEST(Cli, InterruptWritesACheckpointAndExitsCleanly) {
   if (!std::filesystem::exists(binary())) GTEST_SKIP() << binary() << " is not built";

@@ -392,6 +392,13 @@ TEST(Loss, StagedLossKernelsGiveTheSameBitsBeforeAndAfterTheSwap) {
   StateStore store(rt);
   Executable exe(rt, g, store, {outs});
   ASSERT_TRUE(exe.staged());
+  auto generic_launches = [&] {
+    long n = 0;
+    for (const auto& l : exe.launches())
+      n += l.name.find("_any") != std::string::npos || l.name.find("_checked") != std::string::npos;
+    return n;
+  };
+  EXPECT_GE(generic_launches(), 5);
   exe.set_input(disp, random_values(2 * 9 * 13, 0.1, 1, 1));
   exe.set_input(image, random_values(2 * 3 * 9 * 13, 0, 1, 2));
   exe.set_input(coords, random_values(2 * 7 * 11 * 2, -1.2, 1.2, 3));
@@ -401,6 +408,7 @@ TEST(Loss, StagedLossKernelsGiveTheSameBitsBeforeAndAfterTheSwap) {
   for (Tensor t : outs) first.push_back(exe.read(t));
   exe.run();
   EXPECT_FALSE(exe.staged());
+  EXPECT_EQ(generic_launches(), 0) << "launches (and profile rows) are named after the kernels they run";
   EXPECT_GE(exe.specialised_swaps(), 5)
       << "smoothness, its disparity gradient, sampling, its coordinate gradient, the SSIM gradient";
   for (size_t i = 0; i < outs.size(); ++i) {
