@@ -1,6 +1,7 @@
 // Elementwise ops against plain C++ references, broadcasting, gradients by
 // central differences (double) and float-versus-double agreement.
 #include <cmath>
+#include <cstring>
 #include <functional>
 
 #include "graph/ops/launch.h"
@@ -244,6 +245,72 @@ TEST(Elementwise, SumOfGradients) {
     EXPECT_NE(msg.find("[3]"), std::string::npos) << msg;
   }
   EXPECT_THROW(sum_of({}), GraphError);
+}
+
+// Staged builds (a cold start): the first run launches the _switch kernels
+// (one per kind, switching on the op code, graph/ops/elementwise.cpp reads
+// from kernels/elementwise.cl's lists), the second the stamped kernel of
+// each op, swapped in between. Every unary and binary op, contiguous and
+// broadcast: the first run matches the references, the second gives the
+// same bits.
+TEST(Elementwise, StagedSwitchKernelsGiveTheSameBitsAsTheStampedOnes) {
+  RuntimeOptions o;
+  o.staging = Staging::Always;  // no helper: the swap comes at the second run
+  Runtime rt(o);
+  Graph g(DType::F32);
+  const Shape sb = {1, 5, 1, 11};
+  struct Out {
+    std::string name;
+    Tensor t;
+    std::vector<double> ref;
+  };
+  std::vector<Out> outs;
+  std::vector<std::pair<Tensor, std::vector<double>>> inputs;
+  for (const auto& c : unary_cases()) {
+    Tensor x = g.input(std::string("x_") + c.name, kAwkward);
+    auto v = random_values(numel(kAwkward), c.lo, c.hi, 1);
+    for (auto& e : v) e = static_cast<float>(e);
+    inputs.emplace_back(x, v);
+    std::vector<double> ref(v.size());
+    for (size_t i = 0; i < v.size(); ++i) ref[i] = c.ref(v[i]);
+    outs.push_back({c.name, c.op(x), ref});
+  }
+  for (const auto& c : binary_cases()) {
+    Tensor a = g.input(std::string("a_") + c.name, kAwkward), b = g.input(std::string("b_") + c.name, kAwkward);
+    Tensor bb = g.input(std::string("bb_") + c.name, sb);
+    auto av = random_values(numel(kAwkward), -2, 2, 3), bv = random_values(numel(kAwkward), 0.5, 2, 4);
+    auto bbv = random_values(numel(sb), 0.5, 2, 5);
+    for (auto* vec : {&av, &bv, &bbv})
+      for (auto& e : *vec) e = static_cast<float>(e);
+    inputs.emplace_back(a, av);
+    inputs.emplace_back(b, bv);
+    inputs.emplace_back(bb, bbv);
+    std::vector<double> ref(av.size());
+    for (size_t i = 0; i < av.size(); ++i) ref[i] = c.ref(av[i], bv[i]);
+    outs.push_back({c.name, c.op(a, b), ref});
+    outs.push_back({std::string(c.name) + " broadcast", c.op(a, bb), broadcast_ref(c.ref, av, kAwkward, bbv, sb, kAwkward)});
+  }
+  std::vector<Tensor> ts;
+  for (const auto& out : outs) ts.push_back(out.t);
+  StateStore store(rt);
+  Executable exe(rt, g, store, {ts, true, false});
+  ASSERT_TRUE(exe.staged());
+  for (const auto& [t, v] : inputs) exe.set_input(t, v);
+  exe.run();
+  std::vector<std::vector<double>> first;
+  for (const auto& out : outs) {
+    first.push_back(exe.read(out.t));
+    EXPECT_LE(max_rel_error(first.back(), out.ref), 2e-6) << out.name;
+  }
+  exe.run();
+  EXPECT_FALSE(exe.staged());
+  EXPECT_GE(exe.specialised_swaps(), static_cast<long>(outs.size()));
+  for (size_t i = 0; i < outs.size(); ++i) {
+    auto again = exe.read(outs[i].t);
+    size_t differ = 0;
+    for (size_t j = 0; j < again.size(); ++j) differ += std::memcmp(&again[j], &first[i][j], sizeof(double)) != 0;
+    EXPECT_EQ(differ, 0u) << outs[i].name;
+  }
 }
 
 TEST(Elementwise, ShapeErrorsNameTheOpAndShapes) {

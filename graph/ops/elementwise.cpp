@@ -1,10 +1,12 @@
 // Elementwise ops: kernels/elementwise.cl. Binary ops broadcast NumPy-style.
 #include <cmath>
 #include <functional>
+#include <map>
 
 #include "graph/op.h"
 #include "graph/ops.h"
 #include "graph/ops/launch.h"
+#include "runtime/kernel_sources.h"
 #include "runtime/runtime.h"
 
 namespace clg {
@@ -35,6 +37,40 @@ std::vector<KernelArg> params(const EmitContext& c, DType t) {
 
 // Every op is in one program per precision (see kernels/elementwise.cl).
 
+// An op's position in kernels/elementwise.cl's UNARY_OPS or BINARY_OPS: the
+// op code its _switch kernels take (every kernel of the family takes it
+// last). Read from the embedded source, which holds the one list.
+int op_code(const std::string& list, const std::string& op) {
+  static const std::map<std::string, std::vector<std::string>> lists = [] {
+    std::map<std::string, std::vector<std::string>> out;
+    const std::string& src = embedded_kernel_sources().at("elementwise");
+    for (const char* name : {"UNARY_OPS", "BINARY_OPS"}) {
+      size_t at = src.find(std::string("#define ") + name + "(X)");
+      if (at == std::string::npos) continue;
+      // The list's lines end in a backslash, but the last.
+      size_t end = at;
+      for (;;) {
+        size_t nl = src.find('\n', end);
+        if (nl == std::string::npos || nl == 0 || src[nl - 1] != '\\') {
+          end = nl;
+          break;
+        }
+        end = nl + 1;
+      }
+      std::string text = src.substr(at, end - at);
+      std::vector<std::string>& ops = out[name];
+      for (size_t x = text.find("X("); x != std::string::npos; x = text.find("X(", x + 2))
+        ops.push_back(text.substr(x + 2, text.find(',', x) - x - 2));
+    }
+    return out;
+  }();
+  auto it = lists.find(list);
+  if (it != lists.end())
+    for (size_t i = 0; i < it->second.size(); ++i)
+      if (it->second[i] == op) return static_cast<int>(i);
+  throw GraphError("kernels/elementwise.cl: no op '" + op + "' in " + list);
+}
+
 using GradFn = std::function<std::vector<Tensor>(GradContext&)>;
 
 class UnaryOp : public OpDef {
@@ -48,10 +84,12 @@ class UnaryOp : public OpDef {
   }
   void emit(EmitContext& c) const override {
     DType t = c.in(0).dtype;
-    cl_kernel k = c.kernel("elementwise", std::string("unary_") + name_, c.dtype_options(t));
+    std::string opts = c.dtype_options(t);
+    cl_kernel k = c.kernel("elementwise", std::string("unary_") + name_, opts, opts, "unary_switch");
     int64_t n = numel(c.out().shape);
     std::vector<KernelArg> args = {KernelArg::i32(n), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.out_buf())};
     for (auto& p : params(c, t)) args.push_back(p);
+    args.push_back(KernelArg::i32(op_code("UNARY_OPS", name_)));
     launch_flat(c, k, static_cast<size_t>(n), 1, group_for(c, k), std::move(args));
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
@@ -92,15 +130,17 @@ class BinaryOp : public OpDef {
     std::vector<KernelArg> operands = {KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)),
                                        KernelArg::buffer(c.out_buf())};
     for (auto& p : params(c, t)) operands.push_back(p);
+    operands.push_back(KernelArg::i32(op_code("BINARY_OPS", name_)));
+    std::string opts = c.dtype_options(t);
     if (c.in(0).shape == out && c.in(1).shape == out) {
       int64_t n = numel(out);
-      cl_kernel k = c.kernel("elementwise", std::string("binary_") + name_, c.dtype_options(t));
+      cl_kernel k = c.kernel("elementwise", std::string("binary_") + name_, opts, opts, "binary_switch");
       std::vector<KernelArg> args = {KernelArg::i32(n)};
       for (auto& a : operands) args.push_back(std::move(a));
       launch_flat(c, k, static_cast<size_t>(n), 1, group_for(c, k), std::move(args));
       return;
     }
-    cl_kernel k = c.kernel("elementwise", std::string("bcast_") + name_, c.dtype_options(t));
+    cl_kernel k = c.kernel("elementwise", std::string("bcast_") + name_, opts, opts, "bcast_switch");
     launch_broadcast_rows(c, k, broadcast_rows(out, c.in(0).shape, c.in(1).shape), std::move(operands),
                           group_for(c, k));
   }
