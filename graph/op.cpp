@@ -117,7 +117,10 @@ cl_kernel EmitContext::kernel(const std::string& family, const std::string& name
   }
   if (!staging_->staged) return kernel(family, name, options);
   cl_kernel k = kernel(family, generic_name.empty() ? name : generic_name, generic_options);
-  specialised_of_[k] = SpecialisedKernel{family, name, options, {}};
+  SpecialisedKernel& sp = specialised_of_[k];
+  sp.family = family;
+  sp.kernel = name;
+  sp.options = options;
   return k;
 }
 

@@ -223,7 +223,7 @@ struct AllCasesGraph {
     gr = backward(loss, wrt);
     for (const auto& it : items) {
       outs.push_back(it.y);
-      for (const auto& t : it.ins) outs.push_back(gr[t]);
+      for (const auto& in : it.ins) outs.push_back(gr[in]);
     }
   }
   void set_inputs(Executable& exe) const {
@@ -295,7 +295,7 @@ TEST(Conv2d, StagedBuildsGiveTheSameBitsBeforeAndAfterTheSwap) {
     exe.run();
     all.check(exe, t == DType::F64 ? 1e-10 : 2e-6);
     std::vector<std::vector<double>> first;
-    for (Tensor o : all.outs) first.push_back(exe.read(o));
+    for (Tensor out : all.outs) first.push_back(exe.read(out));
     exe.run();
     EXPECT_FALSE(exe.staged());
     EXPECT_EQ(exe.specialised_swaps(), generic);

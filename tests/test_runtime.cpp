@@ -392,7 +392,7 @@ TEST_F(ForcedHelper, BuildsTheParentsBundles) {
   Runtime rt(o);
   auto vars = conv_variants(Runtime::kMinBundle, 20);
   std::vector<std::pair<std::string, std::string>> list;
-  for (const auto& o : vars) list.emplace_back("conv", o);
+  for (const auto& v : vars) list.emplace_back("conv", v);
   rt.prebuild(list);
   ASSERT_TRUE(rt.helper_running()) << rt.helper_report().first_error;
   ASSERT_EQ(rt.cache_stats().bundles, 1);
