@@ -104,6 +104,17 @@ bool split_copy_name(const std::string& name, std::string* base, size_t* copy) {
 // program's kernels in clBuildProgram, where prebuild's threads may overlap
 // separate programs; they keep a program per variant unless asked.
 // CLGRAPH_BUNDLES=0 or 1 overrides.
+// What PoCL compiles a launch's kernel for: one variant per program, kernel
+// and work-group size (the global size matters only where the driver picks
+// the work-group size).
+std::string compile_key(const HelperLaunch& l) {
+  std::string key = l.family + '\n' + l.options + '\n' + l.kernel + '\n' + std::to_string(l.dims);
+  for (int d = 0; d < 3; ++d) key += ' ' + std::to_string(l.local[d]);
+  if (!l.local[0])
+    for (int d = 0; d < 3; ++d) key += ' ' + std::to_string(l.global[d]);
+  return key;
+}
+
 bool bundles_wanted(const DeviceInfo& dev) {
   if (env_set("CLGRAPH_BUNDLES", "0")) return false;
   if (env_set("CLGRAPH_BUNDLES", "1")) return true;
@@ -684,13 +695,7 @@ void Runtime::note_launch(cl_kernel k, cl_uint dims, const size_t* global, const
   }
   l.dims = dims;
   for (cl_uint d = 0; d < dims; ++d) l.global[d] = global[d], l.local[d] = local ? local[d] : 0;
-  // PoCL compiles one variant per program, kernel and work-group size (the
-  // global size matters only where the driver picks the work-group size).
-  std::string key = l.family + '\n' + l.options + '\n' + l.kernel + '\n' + std::to_string(dims);
-  for (int d = 0; d < 3; ++d) key += ' ' + std::to_string(l.local[d]);
-  if (!local || !local[0])
-    for (int d = 0; d < 3; ++d) key += ' ' + std::to_string(l.global[d]);
-  if (!noted_keys_.insert(key).second) return;
+  if (!noted_keys_.insert(compile_key(l)).second) return;
   l.args = std::move(args);
   noted_.push_back(std::move(l));
   // In batches while the step is being recorded, so that the helper starts
@@ -737,11 +742,7 @@ bool Runtime::stage_builds(const std::vector<std::pair<std::string, std::string>
 
 void Runtime::note_deferred_launch(HelperLaunch l) {
   if (!helper_running()) return;
-  std::string key = l.family + '\n' + l.options + '\n' + l.kernel + '\n' + std::to_string(l.dims);
-  for (int d = 0; d < 3; ++d) key += ' ' + std::to_string(l.local[d]);
-  if (!l.local[0])
-    for (int d = 0; d < 3; ++d) key += ' ' + std::to_string(l.global[d]);
-  if (!noted_keys_.insert(key).second) return;
+  if (!noted_keys_.insert(compile_key(l)).second) return;
   deferred_.push_back(std::move(l));
 }
 
