@@ -35,6 +35,29 @@ std::vector<double> decode(const std::vector<unsigned char>& bytes, DType t) {
 
 }  // namespace
 
+SlackBuffer::SlackBuffer(Runtime& rt, size_t bytes, const std::string& what, bool zero_all)
+    : block_(rt.alloc(bytes + 2 * kReadSlackBytes, what)) {
+  if (zero_all) {
+    rt.fill_zero(block_->mem, 0, bytes + 2 * kReadSlackBytes, what);
+  } else {
+    rt.fill_zero(block_->mem, 0, kReadSlackBytes, what);
+    rt.fill_zero(block_->mem, kReadSlackBytes + bytes, kReadSlackBytes, what);
+  }
+  view_ = sub_buffer(0, std::max<size_t>(bytes, 1), what);
+}
+
+SlackBuffer::~SlackBuffer() {
+  if (view_) clReleaseMemObject(view_);
+}
+
+cl_mem SlackBuffer::sub_buffer(size_t offset, size_t bytes, const std::string& what) const {
+  cl_buffer_region region{kReadSlackBytes + offset, bytes};
+  cl_int err = CL_SUCCESS;
+  cl_mem m = clCreateSubBuffer(block_->mem, CL_MEM_READ_WRITE, CL_BUFFER_CREATE_TYPE_REGION, &region, &err);
+  if (err != CL_SUCCESS) throw_cl_error(err, "clCreateSubBuffer for " + what);
+  return m;
+}
+
 std::vector<unsigned char> initial_bytes_of(const TensorInfo& t) {
   return encode(t.init.materialise(numel(t.shape)), t.dtype);
 }
@@ -46,24 +69,22 @@ cl_mem StateStore::bind(const TensorInfo& t, const std::vector<unsigned char>* i
       throw GraphError("persistent tensor '" + t.name + "' is " + shape_str(it->second.shape) + " " +
                        dtype_name(it->second.dtype) + " in the state store but the graph wants " + shape_str(t.shape) +
                        " " + dtype_name(t.dtype));
-    return it->second.buf->mem;
+    return it->second.buf->mem();
   }
-  Entry e{rt_.alloc(t.bytes() + kReadSlackBytes, "'" + t.name + "'"), t.shape, t.dtype};
-  if (t.init.kind == Init::Zeros) {
-    // (Optimizer moments: twice the parameters, which as host vectors of
-    // doubles had cost a warm start half a second of page faults.)
-    rt_.fill_zero(e.buf->mem, 0, t.bytes() + kReadSlackBytes, "'" + t.name + "'");
-  } else {
+  // (Optimizer moments, Init::Zeros: twice the parameters, which as host
+  // vectors of doubles had cost a warm start half a second of page faults.)
+  Entry e{std::make_unique<SlackBuffer>(rt_, t.bytes(), "'" + t.name + "'", t.init.kind == Init::Zeros), t.shape,
+          t.dtype};
+  if (t.init.kind != Init::Zeros) {
     std::vector<unsigned char> drawn;
     if (!initial_bytes) drawn = initial_bytes_of(t);
     const std::vector<unsigned char>& bytes = initial_bytes ? *initial_bytes : drawn;
     if (bytes.size() != t.bytes())
       throw GraphError("initial value of '" + t.name + "' has " + std::to_string(bytes.size()) + " bytes, not " +
                        std::to_string(t.bytes()));
-    rt_.write(e.buf->mem, 0, bytes.size(), bytes.data(), "initial value of '" + t.name + "'");
-    rt_.fill_zero(e.buf->mem, t.bytes(), kReadSlackBytes, "'" + t.name + "'");
+    rt_.write(e.buf->mem(), 0, bytes.size(), bytes.data(), "initial value of '" + t.name + "'");
   }
-  cl_mem m = e.buf->mem;
+  cl_mem m = e.buf->mem();
   entries_.emplace(t.name, std::move(e));
   return m;
 }
@@ -86,7 +107,7 @@ DType StateStore::dtype(const std::string& name) const { return entry(name).dtyp
 std::vector<unsigned char> StateStore::read_bytes(const std::string& name) {
   const Entry& e = entry(name);
   std::vector<unsigned char> bytes(static_cast<size_t>(numel(e.shape)) * dtype_size(e.dtype));
-  rt_.read(e.buf->mem, 0, bytes.size(), bytes.data(), "'" + name + "'");
+  rt_.read(e.buf->mem(), 0, bytes.size(), bytes.data(), "'" + name + "'");
   return bytes;
 }
 
@@ -98,7 +119,7 @@ void StateStore::write(const std::string& name, const std::vector<double>& value
     throw GraphError("writing " + std::to_string(values.size()) + " values into '" + name + "' of shape " +
                      shape_str(e.shape));
   auto bytes = encode(values, e.dtype);
-  rt_.write(e.buf->mem, 0, bytes.size(), bytes.data(), "'" + name + "'");
+  rt_.write(e.buf->mem(), 0, bytes.size(), bytes.data(), "'" + name + "'");
 }
 
 Executable::Executable(Runtime& rt, const Graph& g, StateStore& store, const CompileOptions& opts)
@@ -148,21 +169,14 @@ Executable::~Executable() {
 void Executable::allocate() {
   buffer_of_.assign(g_.num_tensors(), nullptr);
   if (plan_.arena_bytes) {
-    arena_ = rt_.alloc(plan_.arena_bytes + kReadSlackBytes, "activation arena");
     // Reads past the last tensor land in zeros, not in whatever the pool
     // left there (denormal garbage would slow the lanes that are dropped).
-    rt_.fill_zero(arena_->mem, plan_.arena_bytes, kReadSlackBytes, "activation arena");
+    arena_ = std::make_unique<SlackBuffer>(rt_, plan_.arena_bytes, "activation arena", false);
   }
-  if (plan_.grad_bytes) {
-    grad_arena_ = rt_.alloc(plan_.grad_bytes + kReadSlackBytes, "gradient arena");
-    // Gradients that are only accumulated into must start from zero.
-    rt_.fill_zero(grad_arena_->mem, 0, plan_.grad_bytes + kReadSlackBytes, "gradient arena");
-  }
-  auto sub = [&](cl_mem parent, int64_t offset, size_t bytes, const std::string& what) {
-    cl_buffer_region region{static_cast<size_t>(offset), bytes};
-    cl_int err = CL_SUCCESS;
-    cl_mem m = clCreateSubBuffer(parent, CL_MEM_READ_WRITE, CL_BUFFER_CREATE_TYPE_REGION, &region, &err);
-    if (err != CL_SUCCESS) throw_cl_error(err, "clCreateSubBuffer for " + what);
+  // Gradients that are only accumulated into must start from zero.
+  if (plan_.grad_bytes) grad_arena_ = std::make_unique<SlackBuffer>(rt_, plan_.grad_bytes, "gradient arena", true);
+  auto sub = [&](const SlackBuffer& arena, int64_t offset, size_t bytes, const std::string& what) {
+    cl_mem m = arena.sub_buffer(static_cast<size_t>(offset), bytes, what);
     sub_buffers_.push_back(m);
     return m;
   };
@@ -214,23 +228,21 @@ void Executable::allocate() {
         buffer_of_[id] = store_.bind(t, initial.count(t.name) ? &initial.at(t.name) : nullptr);
         break;
       case TensorKind::Input:
-        owned_.push_back(rt_.alloc(t.bytes() + kReadSlackBytes, "input '" + t.name + "'"));
-        rt_.fill_zero(owned_.back()->mem, 0, t.bytes() + kReadSlackBytes, "input '" + t.name + "'");
-        buffer_of_[id] = owned_.back()->mem;
+        owned_.push_back(std::make_unique<SlackBuffer>(rt_, t.bytes(), "input '" + t.name + "'", true));
+        buffer_of_[id] = owned_.back()->mem();
         break;
       case TensorKind::Const: {
-        owned_.push_back(rt_.alloc(t.bytes() + kReadSlackBytes, "constant '" + t.name + "'"));
+        owned_.push_back(std::make_unique<SlackBuffer>(rt_, t.bytes(), "constant '" + t.name + "'", false));
         auto bytes = encode(t.init.materialise(numel(t.shape)), t.dtype);
-        rt_.write(owned_.back()->mem, 0, bytes.size(), bytes.data(), "constant '" + t.name + "'");
-        rt_.fill_zero(owned_.back()->mem, t.bytes(), kReadSlackBytes, "constant '" + t.name + "'");
-        buffer_of_[id] = owned_.back()->mem;
+        rt_.write(owned_.back()->mem(), 0, bytes.size(), bytes.data(), "constant '" + t.name + "'");
+        buffer_of_[id] = owned_.back()->mem();
         break;
       }
       case TensorKind::Intermediate:
         if (plan_.grad_offset[id] >= 0)
-          buffer_of_[id] = sub(grad_arena_->mem, plan_.grad_offset[id], t.bytes(), "gradient " + t.name);
+          buffer_of_[id] = sub(*grad_arena_, plan_.grad_offset[id], t.bytes(), "gradient " + t.name);
         else if (plan_.arena_offset[id] >= 0)
-          buffer_of_[id] = sub(arena_->mem, plan_.arena_offset[id], t.bytes(), t.name);
+          buffer_of_[id] = sub(*arena_, plan_.arena_offset[id], t.bytes(), t.name);
         break;
     }
   }

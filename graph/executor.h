@@ -14,6 +14,28 @@
 
 namespace clg {
 
+// A buffer with kReadSlackBytes (graph/op.h) of zeros before and after its
+// bytes, which kernels may read but never write: the pooled block, and a
+// sub-buffer over the bytes themselves that kernels and host copies are
+// given. (Conv2d's direct forward reads up to a few rows before and after
+// its input's planes, where the lanes are left out of its sums.)
+class SlackBuffer {
+ public:
+  // zero_all: zeros in the bytes too, else only in the slack.
+  SlackBuffer(Runtime& rt, size_t bytes, const std::string& what, bool zero_all);
+  ~SlackBuffer();
+  SlackBuffer(const SlackBuffer&) = delete;
+  SlackBuffer& operator=(const SlackBuffer&) = delete;
+  cl_mem mem() const { return view_; }
+  // A sub-buffer of `bytes` at `offset` into the bytes, which the caller
+  // releases.
+  cl_mem sub_buffer(size_t offset, size_t bytes, const std::string& what) const;
+
+ private:
+  DeviceBuffer block_;
+  cl_mem view_ = nullptr;
+};
+
 // A persistent tensor's initial value (its Init) in its dtype's encoding.
 std::vector<unsigned char> initial_bytes_of(const TensorInfo& t);
 
@@ -38,7 +60,7 @@ class StateStore {
 
  private:
   struct Entry {
-    DeviceBuffer buf;
+    std::unique_ptr<SlackBuffer> buf;
     Shape shape;
     DType dtype;
   };
@@ -76,7 +98,7 @@ class Executable {
   const std::vector<Launch>& launches() const { return launches_; }
   double compile_seconds() const { return compile_seconds_; }
   // All parameter gradients, one contiguous buffer (a view per parameter).
-  cl_mem gradient_buffer() const { return grad_arena_ ? grad_arena_->mem : nullptr; }
+  cl_mem gradient_buffer() const { return grad_arena_ ? grad_arena_->mem() : nullptr; }
   size_t gradient_bytes() const { return plan_.grad_bytes; }
   size_t scratch_bytes() const { return scratch_ ? scratch_->bytes : 0; }
   size_t kept_bytes() const { return kept_ ? kept_->bytes : 0; }
@@ -100,8 +122,8 @@ class Executable {
   std::vector<int> outputs_;
   std::vector<int> schedule_;
   MemoryPlan plan_;
-  DeviceBuffer arena_, grad_arena_;
-  std::vector<DeviceBuffer> owned_;     // inputs and consts
+  std::unique_ptr<SlackBuffer> arena_, grad_arena_;
+  std::vector<std::unique_ptr<SlackBuffer>> owned_;  // inputs and consts
   DeviceBuffer scratch_;                // node-private memory, shared over time
   DeviceBuffer kept_;                   // memory one node writes and later nodes read (packed weights)
   std::vector<cl_mem> sub_buffers_;     // released on destruction

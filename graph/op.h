@@ -129,11 +129,13 @@ struct ScratchArena {
 };
 
 // Every buffer the executor binds to a kernel (activation and gradient
-// arenas, inputs, constants, the state store) has at least this many bytes
-// after it that may be read, never written: kernels whose vector loads run
-// over a flattened image (conv2d reading a 1x1 conv's input in place) need
-// not bound the loads of their last tile, whose extra lanes are dropped.
-constexpr size_t kReadSlackBytes = 1024;
+// arenas, inputs, constants, the state store: SlackBuffer, executor.h) has
+// at least this many bytes before and after it that may be read, never
+// written: kernels whose vector loads run over a flattened image (conv2d
+// reading its input in place) need not bound the loads of their first and
+// last tiles, whose extra lanes are dropped. (A multiple of every device's
+// sub-buffer alignment.)
+constexpr size_t kReadSlackBytes = 4096;
 
 class EmitContext {
  public:

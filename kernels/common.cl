@@ -71,6 +71,36 @@ CLG_INLINE void store16_lanes(const real16 v, __global real* p, const int lo, co
 #endif
 }
 
+// v in the lanes whose bit of m is set, zero in the others.
+CLG_INLINE real16 lanes_in_mask(const real16 v, const uint m) {
+#ifdef CLG_DOUBLE
+  const ulong16 bit = (ulong16)(1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024, 2048, 4096, 8192, 16384, 32768);
+  return select((real16)0, v, ((ulong16)m & bit) != (ulong16)0);
+#else
+  const uint16 bit = (uint16)(1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024, 2048, 4096, 8192, 16384, 32768);
+  return select((real16)0, v, ((uint16)m & bit) != (uint16)0);
+#endif
+}
+
+// fma(a, b, c) in the lanes whose bit of m is set, c in the others: one
+// merge-masked FMA where PoCL compiles with AVX-512 (CLG_MASKED_FMA), as
+// fast as a plain one. (Zeroing the loaded vector instead, by a masked load
+// or a blend, took a vector-port slot per load: 15% of a 3x3 conv.)
+// Elsewhere kernels zero their loaded vectors with lanes_in_mask.
+#if defined(__AVX512F__) && !defined(CLG_LANE_BY_LANE_STORES)
+#define CLG_MASKED_FMA 1
+CLG_INLINE real16 fma_lanes(const real16 a, const real16 b, const real16 c, const uint m) {
+#ifdef CLG_DOUBLE
+  real16 r;
+  r.lo = __builtin_ia32_vfmaddpd512_mask3(a.lo, b.lo, c.lo, (uchar)m, 4);
+  r.hi = __builtin_ia32_vfmaddpd512_mask3(a.hi, b.hi, c.hi, (uchar)(m >> 8), 4);
+  return r;
+#else
+  return __builtin_ia32_vfmaddps512_mask3(a, b, c, (ushort)m, 4);
+#endif
+}
+#endif
+
 // v with lanes n..15 set to zero (0 <= n <= 16): a vector load that ran
 // past the end of a row, cleaned without a conditional load per lane.
 CLG_INLINE real16 lanes_below(const real16 v, const int n) {

@@ -349,6 +349,41 @@ __kernel void conv_repack(const int nkb, const int Kout, const int Cin, const in
 #define TPHX taps_phx
 #endif
 
+#ifndef CONV_DIRECT_MASK
+#define CONV_DIRECT_MASK
+// A direct forward (-DDIRECT: stride 1, zero padding, output as large as
+// the input, graph/ops/conv.cpp) reads x in place instead of a padded
+// gather: output j = oy*W + ox reads tap (ky, kx) at j + (ky - pad_t)*W +
+// (kx - pad_l), a constant offset (xoff carries the pads), and the lanes
+// whose input pixel (oy + dy, ox + dx) lies outside the H x W image, which
+// the loads read from the neighbouring row or plane (or the read slack
+// around every buffer), are left out of the FMAs. The bit mask of the lanes
+// inside for the 16 outputs from jb on, those past the last output (nout)
+// left out too.
+CLG_INLINE uint direct_lane_mask(const int jb, const int W, const int H, const int nout, const int dy, const int dx) {
+  uint bits = 0;
+  const int col_lo = max(0, -dx), col_hi = min(W, W - dx);
+  for (int y = jb / W; y * W < min(jb + 16, nout); ++y) {
+    if (y + dy < 0 || y + dy >= H) continue;
+    const int lo = max(0, y * W + col_lo - jb), hi = min(16, min(y * W + col_hi, nout) - jb);
+    if (hi > lo) bits |= (0xffffffffu >> (32 - hi)) & ~((1u << lo) - 1u);
+  }
+  return bits;
+}
+#endif
+// The masks are kept per tap (up to 7x7 in a generic build), but for the
+// centre tap of a specialised build, which reads inside the image wherever
+// its output is (the lanes past the last output are computed and dropped).
+#undef DIRECT_TAPS
+#undef DIRECT_CENTRE
+#ifdef KH
+#define DIRECT_TAPS (KH * KW)
+#define DIRECT_CENTRE(ky, kx) ((ky) == (KH - 1) / 2 && (kx) == (KW - 1) / 2)
+#else
+#define DIRECT_TAPS 49
+#define DIRECT_CENTRE(ky, kx) 0
+#endif
+
 // ---------------------------------------------------------------------------
 // Forward: one work-item computes KB output channels x PX*16 flattened output
 // pixels of one sample in registers. KH, KW, STRIDE, KB, PX are build
@@ -359,7 +394,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
     const int xoff, __global const real* xq, __global const real* wp, __global const real* bias, const int has_bias,
     const int Hfull, const int Wfull, const int osy, const int osx, const int ooff, const int weights_outer,
     const int kb_per_item, __global real* out, const int taps_kh, const int taps_kw, const int taps_stride,
-    const int taps_phy, const int taps_phx) {
+    const int taps_phy, const int taps_phx, const int direct_h, const int direct_pad_t, const int direct_pad_l) {
   // Launch order (dimension 0 runs fastest): output-channel blocks innermost
   // (neighbouring work-items share the input tile) or, where the weights are
   // the larger operand, pixel tiles and samples innermost (they share the
@@ -374,6 +409,16 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
   const int j0 = tile * (16 * PX);
   const int SS = TPHY * TPHX;
   __global const real* xn = xq + (size_t)n * C * SS * plane + j0 + xoff;
+#ifdef DIRECT
+  // Which lanes of each tap's vectors lie inside the image (the rest read
+  // as the zero padding), the same for every channel and block.
+  uint msk[DIRECT_TAPS][PX];
+  for (int t = 0; t < TKH * TKW; ++t)
+#pragma unroll
+    for (int p = 0; p < PX; ++p)
+      msk[t][p] = direct_lane_mask(j0 + 16 * p, Wq, direct_h, Hout * Wq, t / TKW - direct_pad_t,
+                                   t % TKW - direct_pad_l);
+#endif
   // kb_per_item output-channel blocks one after the other: with few taps
   // the input tile is used by few FMAs per load, and kept in L1 for the
   // next block it is not fetched again from L2 by another work-item.
@@ -408,13 +453,24 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
         __global const real* s = xc + tap_offset(ky, kx, TSTRIDE, TPHX, plane, Wq);
         real16 v[PX];
 #pragma unroll
+#if defined(DIRECT) && !defined(CLG_MASKED_FMA)
+        for (int p = 0; p < PX; ++p)
+          v[p] = DIRECT_CENTRE(ky, kx) ? vload16(p, s) : lanes_in_mask(vload16(p, s), msk[ky * TKW + kx][p]);
+#else
         for (int p = 0; p < PX; ++p) v[p] = vload16(p, s);
+#endif
         __global const real* wt = wc + (ky * TKW + kx) * KB;
 #pragma unroll
         for (int k = 0; k < KB; ++k) {
           const real16 wv = (real16)wt[k];
 #pragma unroll
+#if defined(DIRECT) && defined(CLG_MASKED_FMA)
+          for (int p = 0; p < PX; ++p)
+            acc[k][p] = DIRECT_CENTRE(ky, kx) ? fma(v[p], wv, acc[k][p])
+                                              : fma_lanes(v[p], wv, acc[k][p], msk[ky * TKW + kx][p]);
+#else
           for (int p = 0; p < PX; ++p) acc[k][p] = fma(v[p], wv, acc[k][p]);
+#endif
         }
       }
     }
@@ -680,10 +736,14 @@ __kernel void conv_merge_phases(const int planes, const int S, const int h, cons
 // TTR is TT rounded up to whole passes; the padding taps repeat the last
 // tap and are not written.
 #define TTR (((TT + TTP - 1) / TTP) * TTP)
+#if defined(DIRECT) && TTP != 1
+#error "conv_wgrad_t reads x in place only with one tap per pass"
+#endif
 __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
     const int C, const int K, const int Kpad, const int KW_, const int S, const int phx, const int nph, const int Wq,
     const int Wout, const int plane_x, const int plane_dy, const int total_pos, const int chunk_pos, const int nkvb,
-    __global const real* restrict xq, __global const real* restrict dyt, __global real* restrict partial) {
+    __global const real* restrict xq, __global const real* restrict dyt, __global real* restrict partial,
+    const int direct_h, const int direct_pad_t, const int direct_pad_l) {
   const int cb = get_global_id(0);
   const int z = get_global_id(1);
   const int kvb = z % nkvb, chunk = z / nkvb;
@@ -694,7 +754,11 @@ __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
   for (int t = 0; t < TTR; ++t) {
     const int tap = min(t, TT - 1);
     const int ky = tap / KW_, kx = tap - ky * KW_;
+#ifdef DIRECT
+    offs[t] = (ky - direct_pad_t) * Wq + kx - direct_pad_l;
+#else
     offs[t] = tap_offset(ky, kx, S, phx, plane_x, Wq);
+#endif
   }
   real16 saved[TTR][TKV][TCB];
   for (int tap = 0; tap < TTR; ++tap)
@@ -725,9 +789,20 @@ __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
         for (int c = 0; c < TCB; ++c) xp[q][c] = xq + (size_t)(n * C + cidx[c]) * nph * plane_x + offs[t0 + q];
       // Row by row over the real columns only: dy is zero in the grid's
       // Wq - Wout dropped columns (2 of 12 at 8x10, where they had been a
-      // sixth of the FMAs).
+      // sixth of the FMAs). Reading x in place (-DDIRECT: stride 1, one tap
+      // per pass, Wq == W), only over the outputs whose tap pixel lies
+      // inside x: the padding's products are zeros.
+#ifdef DIRECT
+      const int tdy = t0 / KW_ - direct_pad_t, tdx = t0 % KW_ - direct_pad_l;
+      const int col_lo = max(0, -tdx), col_hi = min(Wout, Wq - tdx);
+#else
+      const int col_lo = 0, col_hi = Wout;
+#endif
       for (int row = j0 / Wq; row * Wq < j1; ++row)
-      for (int j = max(j0, row * Wq); j < min(j1, row * Wq + Wout); ++j) {
+#ifdef DIRECT
+      if (row + tdy >= 0 && row + tdy < direct_h)
+#endif
+      for (int j = max(j0, row * Wq + col_lo); j < min(j1, row * Wq + col_hi); ++j) {
         real16 d[TKV];
 #pragma unroll
         for (int v = 0; v < TKV; ++v) d[v] = vload16(v, dp + (size_t)j * Kpad);

@@ -77,9 +77,6 @@ const std::vector<ConvCase> kCases = {
     {1, 12, 35, 5, 7, 1, 1, 1, 0, PaddingMode::Zeros, false},
 };
 
-// Whether conv2d reads x in place (so keeps no gather for the weight
-// gradient): 1x1, stride 1, no padding.
-bool reads_x_in_place(const ConvCase& k) { return k.kh == 1 && k.kw == 1 && k.stride == 1 && k.pad == 0; }
 
 int64_t reflect(int64_t i, int64_t n) { return i < 0 ? -i : (i >= n ? 2 * (n - 1) - i : i); }
 
@@ -164,11 +161,16 @@ void check_against_reference(DType dtype, const std::vector<ConvCase>& cases, do
     Tensor loss = sum(mul(y, g.constant("g", y.shape(), gw)));
     g.options().keep_intermediates = keep_intermediates;
     Gradients gr = backward(loss, ins);
+    // The weight gradient reads the forward's gather wherever it keeps one
+    // (a placeholder of one element where the forward reads x in place).
+    int64_t kept_gather = 0;
+    for (const Node& n : g.nodes())
+      if (n.op == "conv2d") kept_gather = numel(g.tensor(n.outputs[1]).shape);
     int weight_gradients = 0;
     for (const Node& n : g.nodes())
       if (n.op == "conv2d_grad_weight") {
         ++weight_gradients;
-        EXPECT_EQ(n.inputs.size(), keep_intermediates && !reads_x_in_place(k) ? 3u : 2u) << "weight gradient inputs";
+        EXPECT_EQ(n.inputs.size(), keep_intermediates && kept_gather > 1 ? 3u : 2u) << "weight gradient inputs";
       }
     EXPECT_EQ(weight_gradients, 1);
     std::vector<Tensor> outs = {y, gr[ins[0]], gr[ins[1]]};
@@ -356,19 +358,29 @@ TEST(Conv2d, KeptGatherGivesTheSameWeightGradient) {
 
 // The passes whose gather would be a plain copy launch none: the forward
 // and weight gradient of a 1x1 stride-1 conv without padding, and the input
-// gradient of a 1x1 stride-2 conv (a 1x1 conv of dy into one phase).
-// Without kept gathers, so that the weight gradient would gather x itself.
-TEST(Conv2d, OneByOneConvsReadTheirSourceInPlace) {
+// gradient of a 1x1 stride-2 conv (a 1x1 conv of dy into one phase). Nor do
+// the direct passes of a zero-padded stride-1 conv centred on each pixel
+// (the forward and input gradient through conv_fwd, the weight gradient
+// through conv_wgrad_t), which leave the padding out by lane masks; with
+// direct convs off they gather. Without kept gathers, so that the weight
+// gradient would gather x itself.
+TEST(Conv2d, ConvsReadTheirSourceInPlaceWhereTheyCan) {
   struct Want {
     ConvCase k;
+    bool direct;
     int fwd, dx, dw;  // gathers launched by each pass
   };
   // dw: x's gather (none in place) and, without the lanes kernel (K < 32),
-  // dy's gather onto x's grid.
-  for (const Want& c : {Want{kCases[kCases.size() - 2], 0, 0, 1}, Want{kCases.back(), 0, 0, 0},
-                        Want{kCases[11], 1, 0, 2}, Want{kCases[0], 1, 1, 2}}) {
+  // dy's gather onto x's grid. kCases[7] and [14] (3x3, 37 and 40 output
+  // channels) take conv_fwd and conv_wgrad_t; kCases[0] (7 output
+  // channels) conv_wgrad, whose gathered x it makes itself.
+  for (const Want& c : {Want{kCases[kCases.size() - 2], true, 0, 0, 1}, Want{kCases.back(), true, 0, 0, 0},
+                        Want{kCases[11], true, 1, 0, 2}, Want{kCases[0], true, 0, 0, 2},
+                        Want{kCases[7], true, 0, 0, 0}, Want{kCases[14], true, 0, 0, 0},
+                        Want{kCases[0], false, 1, 1, 2}, Want{kCases[7], false, 1, 1, 1}}) {
     const ConvCase& k = c.k;
-    SCOPED_TRACE(k.str());
+    SCOPED_TRACE(k.str() + (c.direct ? "" : " direct convs off"));
+    set_direct_convs(c.direct);
     Graph g(DType::F32);
     g.options().keep_intermediates = false;
     Tensor x = g.input("x", {k.N, k.C, k.H, k.W}), w = g.input("w", {k.K, k.C, k.kh, k.kw});
@@ -383,10 +395,55 @@ TEST(Conv2d, OneByOneConvsReadTheirSourceInPlace) {
     for (const Launch& l : exe.launches())
       if (l.name.size() > gather.size() && l.name.compare(l.name.size() - gather.size(), gather.size(), gather) == 0)
         ++gathers[op_of[l.name.substr(0, l.name.rfind(':'))]];
+    set_direct_convs(true);
     EXPECT_EQ(gathers["conv2d"], c.fwd);
     EXPECT_EQ(gathers["conv2d_grad_input"], c.dx);
     EXPECT_EQ(gathers["conv2d_grad_weight"], c.dw);
   }
+}
+
+// Reading x in place gives the bits of the gathered path: the forward and
+// input gradient make the same FMAs in the same order (a masked lane keeps
+// its sum where the gathered path adds zero times the weight), the weight
+// gradient leaves out the padding's zero products (equal sums; only the
+// sign of a zero could differ, which == ignores). Every case in float,
+// four in double.
+TEST(Conv2d, DirectConvsGiveTheBitsOfTheGatheredOnes) {
+  auto run = [](const ConvCase& k, DType dtype, bool direct) {
+    set_direct_convs(direct);
+    Graph g(dtype);
+    std::vector<Tensor> ins = {g.input("x", {k.N, k.C, k.H, k.W}), g.input("w", {k.K, k.C, k.kh, k.kw})};
+    if (k.bias) ins.push_back(g.input("b", {k.K}));
+    Tensor y = build_conv(k, ins);
+    Gradients gr = backward(sum(mul(y, g.constant("g", y.shape(), floats(y.numel(), -1, 1, 4)))), ins);
+    StateStore store(runtime());
+    Executable exe(runtime(), g, store, {{y, gr[ins[0]], gr[ins[1]]}});
+    set_direct_convs(true);
+    exe.set_input(ins[0], floats(k.N * k.C * k.H * k.W, -1, 1, 1));
+    exe.set_input(ins[1], floats(k.K * k.C * k.kh * k.kw, -0.5, 0.5, 2));
+    if (k.bias) exe.set_input(ins[2], floats(k.K, -1, 1, 3));
+    exe.run();
+    int gathers = 0;
+    for (const Launch& l : exe.launches()) gathers += l.name.find(":conv_gather") != std::string::npos;
+    return std::make_pair(std::vector<std::vector<double>>{exe.read(y), exe.read(gr[ins[0]]), exe.read(gr[ins[1]])},
+                          gathers);
+  };
+  int direct_cases = 0;
+  for (DType dtype : {DType::F32, DType::F64}) {
+    if (dtype == DType::F64 && !device_has_fp64()) continue;
+    const std::vector<ConvCase> cases =
+        dtype == DType::F32 ? kCases : std::vector<ConvCase>{kCases[0], kCases[7], kCases[14], kCases[9]};
+    for (const ConvCase& k : cases) {
+      SCOPED_TRACE(k.str() + " " + dtype_name(dtype));
+      auto [gathered, gathered_count] = run(k, dtype, false);
+      auto [direct, direct_count] = run(k, dtype, true);
+      direct_cases += direct_count < gathered_count;
+      EXPECT_EQ(direct[0], gathered[0]) << "forward";
+      EXPECT_EQ(direct[1], gathered[1]) << "input gradient";
+      EXPECT_EQ(direct[2], gathered[2]) << "weight gradient";
+    }
+  }
+  EXPECT_GE(direct_cases, 3) << "cases that read x in place";
 }
 
 // In double the kernels must agree with the reference to rounding.

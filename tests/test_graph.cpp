@@ -229,26 +229,28 @@ TEST(Executor, ReplayRecomputesTheChosenLaunches) {
   EXPECT_THROW(exe.replay({all.size()}), GraphError);
 }
 
-// The read slack kernels may rely on (kReadSlackBytes): after every input,
-// parameter and intermediate there are that many bytes of its allocation.
-TEST(Executor, EveryBufferHasReadSlackAfterIt) {
+// The read slack kernels may rely on (kReadSlackBytes): before and after
+// every input, parameter and intermediate there are that many bytes of its
+// allocation.
+TEST(Executor, EveryBufferHasReadSlackAroundIt) {
   Graph g;
   Tensor x = g.input("x", {5, 7});
   Tensor p = g.param("p", {7}, Init::constant(0.5));
+  Tensor k = g.constant("k", {7}, std::vector<double>(7, 2.0));
   Tensor y = exp(x) * p;
-  Tensor z = log(y + 3.0);
+  Tensor z = log(y + 3.0) * k;
   StateStore store(runtime());
   Executable exe(runtime(), g, store, {{y, z}});
-  for (Tensor t : {x, p, y, z}) {
+  for (Tensor t : {x, p, k, y, z}) {
     SCOPED_TRACE(t.name());
     cl_mem m = exe.buffer(t), parent = nullptr;
     size_t size = 0, offset = 0;
     ASSERT_EQ(clGetMemObjectInfo(m, CL_MEM_ASSOCIATED_MEMOBJECT, sizeof(parent), &parent, nullptr), CL_SUCCESS);
-    if (parent) {
-      ASSERT_EQ(clGetMemObjectInfo(m, CL_MEM_OFFSET, sizeof(offset), &offset, nullptr), CL_SUCCESS);
-      m = parent;
-    }
+    ASSERT_NE(parent, nullptr) << "a view into a larger allocation";
+    ASSERT_EQ(clGetMemObjectInfo(m, CL_MEM_OFFSET, sizeof(offset), &offset, nullptr), CL_SUCCESS);
+    m = parent;
     ASSERT_EQ(clGetMemObjectInfo(m, CL_MEM_SIZE, sizeof(size), &size, nullptr), CL_SUCCESS);
+    EXPECT_GE(offset, kReadSlackBytes);
     EXPECT_GE(size, offset + t.info().bytes() + kReadSlackBytes);
   }
 }

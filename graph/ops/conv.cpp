@@ -49,6 +49,12 @@ struct Core {
   // Phase planes kept per channel: only those some tap reads (a 1x1 stride-2
   // conv needs one of the four).
   int64_t phy = 1, phx = 1;
+  // conv_fwd reads the source in place, its padding left out of the FMAs
+  // by lane masks (-DDIRECT, kernels/conv.cl), instead of a padded gather:
+  // where plan() finds it possible, unless the caller needs the gathered
+  // layout.
+  bool allow_direct = true;
+  bool direct = false;
   int64_t Hq = 0, Wq = 0, plane = 0, ntiles = 0, body = 0, total = 0, wp_elems = 0;
 };
 
@@ -72,9 +78,31 @@ bool use_lanes_kernel(const Core& a) {
   return useful < 0.9 * computed || a.kh * a.kw > 9;
 }
 
-void plan(Core& a) {
-  a.Hq = ceil_div(a.Hp, a.S);
-  a.Wq = ceil_div(a.Wp, a.S);
+// Whether conv_fwd can read the source in place (Core::direct): stride 1,
+// zero padding, an output as large as the input with the kernel centred on
+// each pixel (pads (k-1)/2: the centre tap then needs no mask), the taps
+// within a generic build's masks, and every read the kernel makes outside
+// the source's planes within the read slack the executor leaves before and
+// after every buffer (counted in doubles, so that float and double builds
+// take the same path). The lanes of the flattened output grid then are all
+// real pixels, and the gather (a pass at 10-20 GB/s: 0.5-1.6 ms of a 64x80
+// layer's 8-10 ms) goes.
+bool direct_possible(const Core& a) {
+  if (!a.allow_direct || !direct_convs() || a.S != 1 || a.up != 1 || a.mode != 0 || a.kh * a.kw <= 1 || a.kh * a.kw > 49) return false;
+  if (a.Hout != a.H || a.Wout != a.W || a.pad_t != (a.kh - 1) / 2 || a.pad_l != (a.kw - 1) / 2) return false;
+  if (a.Hp != a.H + a.kh - 1 || a.Wp != a.W + a.kw - 1 || a.xoff != 0) return false;
+  const int64_t slack = static_cast<int64_t>(kReadSlackBytes / sizeof(double));
+  const int64_t before = a.pad_t * a.W + a.pad_l;
+  const int64_t after = a.ntiles * 16 * a.PX - a.Hout * a.W + (a.kh - 1 - a.pad_t) * a.W + (a.kw - 1 - a.pad_l);
+  return before <= slack && after <= slack;
+}
+
+// The flattened output grid, its tile and the kernel (conv_fwd or
+// conv_fwd_t) on the gathered layout or, where possible, in place.
+void plan_grid(Core& a, bool direct) {
+  a.direct = direct;
+  a.Hq = direct ? a.H : ceil_div(a.Hp, a.S);
+  a.Wq = direct ? a.W : ceil_div(a.Wp, a.S);
   // Register tiles: KB accumulating channels x PX 16-lane vectors. 8 x 3
   // (24 of the 32 AVX-512 registers) ran fastest at 64x80 (72% of peak against
   // 61% for 8 x 2); 8 x 2 where the flattened map fits 32-pixel tiles much
@@ -94,6 +122,11 @@ void plan(Core& a) {
   a.plane = a.Hq * a.Wq;
   a.ntiles = ceil_div(a.Hout * a.Wq, 16 * a.PX);
   a.lanes = use_lanes_kernel(a);
+}
+
+void plan(Core& a) {
+  plan_grid(a, true);
+  if (a.lanes || !direct_possible(a)) plan_grid(a, false);
   if (a.lanes) {
     // 2 vectors x the pixel tile that wastes the fewest computed pixels per
     // row, the longer one on ties (2 x 12, 2 x 10: 24 or 20 accumulators;
@@ -149,7 +182,7 @@ CoreBytes core_bytes(const Core& a, size_t es) {
   double src = static_cast<double>(a.N * a.Cin * a.H * a.W);
   double w = static_cast<double>(a.Kout * a.Cin * a.kh * a.kw);
   double out = static_cast<double>(a.N * a.Kout * a.Hout * a.Wout);
-  double gather = reads_source_in_place(a, a.total, es) ? 0 : e * (src + static_cast<double>(a.total));
+  double gather = a.direct || reads_source_in_place(a, a.total, es) ? 0 : e * (src + static_cast<double>(a.total));
   return {gather, e * (w + static_cast<double>(a.wp_elems)),
           e * (static_cast<double>(a.body) + static_cast<double>(a.wp_elems) + out + static_cast<double>(a.Kout))};
 }
@@ -241,7 +274,7 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
   cl_mem wp = packed;
   if (!a.transpose) wp = packed_weights(c, a, t, pack_key, &pack);
   cl_mem xq = gathered;
-  if (!xq && reads_source_in_place(a, a.total, dtype_size(t))) xq = src;
+  if (!xq && (a.direct || reads_source_in_place(a, a.total, dtype_size(t)))) xq = src;
   if (!xq) {
     xq = c.scratch(static_cast<size_t>(a.total) * dtype_size(t));
     emit_gather(c, a, src, xq, t, b.gather);
@@ -273,7 +306,7 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
     return;
   }
   std::string tile = c.dtype_options(t) + " -DKB=" + std::to_string(a.KB) + " -DPX=" + std::to_string(a.PX) +
-                     partial_store_options();
+                     partial_store_options() + (a.direct ? " -DDIRECT" : "");
   cl_kernel kf = c.kernel("conv", "conv_fwd", tile + tap_options(a), tile);
   // Work-groups of one work-item: the tile already fills the vector registers
   // and there is nothing to share between work-items.
@@ -281,13 +314,15 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
   size_t nkb = static_cast<size_t>(ceil_div(ceil_div(a.Kout, a.KB), a.kb_per_item)), nt = static_cast<size_t>(a.ntiles),
          nn = static_cast<size_t>(a.N);
   std::vector<KernelArg> args = {KernelArg::i32(a.Cin), KernelArg::i32(a.Kout), KernelArg::i32(a.Hout), KernelArg::i32(a.Wout),
-            KernelArg::i32(a.Wq), KernelArg::i32(a.plane), KernelArg::i32(a.ntiles), KernelArg::i32(a.xoff),
+            KernelArg::i32(a.Wq), KernelArg::i32(a.plane), KernelArg::i32(a.ntiles),
+            KernelArg::i32(a.xoff - (a.direct ? a.pad_t * a.W + a.pad_l : 0)),
             KernelArg::buffer(xq),
             KernelArg::buffer(wp), KernelArg::buffer(bias ? bias : wp), KernelArg::i32(bias ? 1 : 0),
             KernelArg::i32(a.Hfull), KernelArg::i32(a.Wfull), KernelArg::i32(a.osy), KernelArg::i32(a.osx),
             KernelArg::i32(a.phase_offset + a.oa * a.Wfull + a.ob), KernelArg::i32(weights_outer ? 1 : 0),
             KernelArg::i32(a.kb_per_item), KernelArg::buffer(out)};
   append_tap_args(args, a);
+  for (int64_t v : {a.H, a.pad_t, a.pad_l}) args.push_back(KernelArg::i32(v));
   c.launch(kf, {weights_outer ? nn : nkb, nt, weights_outer ? nkb : nn}, {1, 1, 1}, std::move(args), flops, b.conv);
 }
 
@@ -314,8 +349,9 @@ Geometry geometry(const Shape& x, const Shape& w, const Attrs& at) {
   return g;
 }
 
-Core forward_core(const Geometry& g) {
+Core forward_core(const Geometry& g, bool allow_direct = true) {
   Core a;
+  a.allow_direct = allow_direct;
   a.N = g.N, a.Cin = g.C, a.Kout = g.K, a.H = g.H, a.W = g.W, a.Hp = g.Hp, a.Wp = g.Wp, a.pad_t = g.p, a.pad_l = g.p;
   a.mode = g.mode, a.S = g.s, a.kh = g.kh, a.kw = g.kw, a.Hout = g.Hout, a.Wout = g.Wout;
   plan(a);
@@ -342,7 +378,7 @@ Core forward_gather(const Geometry& g) {
 }
 bool forward_in_place(const Geometry& g, DType t) {
   Core a = forward_gather(g);
-  return reads_source_in_place(a, a.total, dtype_size(t));
+  return a.direct || reads_source_in_place(a, a.total, dtype_size(t));
 }
 
 // One gather of dy for all phases of a strided input gradient (stride 1,
@@ -465,6 +501,8 @@ InputGrad input_grad_plan(const Shape& dy, const Shape& w, int64_t s, int64_t p,
       a.Hp = a.Hout + a.kh - 1, a.Wp = a.Wout + a.kw - 1;
       a.up = 1, a.mode = 0, a.S = 1;
       a.Hfull = h, a.Wfull = wd, a.osy = s, a.osx = s, a.oa = pa, a.ob = pb;
+      // A strided conv's phases read one shared gather of dy.
+      a.allow_direct = s == 1;
       plan(a);
       g.phases.push_back(a);
     }
@@ -686,23 +724,7 @@ Wgrad wgrad_plan(const Shape& dy, const Shape& xs, const Attrs& at) {
   Wgrad p;
   Shape w = {dy[1], xs[1], at.i("kh"), at.i("kw")};
   p.g = geometry(xs, w, at);
-  p.x = forward_core(p.g);
-  p.plane_dy = round_up(p.g.Hout * p.x.Wq, 16);
-  p.nvec = p.plane_dy / 16;
-  p.total_vec = p.g.N * p.nvec;
-  // Chunks of ~64 vectors keep the KB+CB streamed rows (4 KiB each) in L1
-  // while the work-items of neighbouring taps reuse them.
-  p.chunk_vec = 64;
-  // Few input channels (the 3-channel image of conv1): 8 output channels by
-  // all of them, so that no accumulator of the 4 x 6 tile sits idle.
-  if (p.g.C < p.CB) p.CB = static_cast<int>(p.g.C), p.KB = 8;
-  p.nchunks = ceil_div(p.total_vec, p.chunk_vec);
-  // A work-item's reduction of under a chunk (small maps, e.g. 8x10 at
-  // batch 4: 20 vectors) covers all taps, so that each work-group does
-  // enough work to pay for itself.
   int64_t T = p.g.kh * p.g.kw;
-  if (p.total_vec < p.chunk_vec) p.taps_per_item = T;
-  p.dy_total = p.g.N * p.g.K * p.plane_dy;
   // Enough output and input channels for the channels-last kernel (every
   // accumulator of its 24-register tile does useful work). Its taps'
   // accumulators wait in private memory between blocks: in L1 up to 3x3,
@@ -721,6 +743,26 @@ Wgrad wgrad_plan(const Shape& dy, const Shape& xs, const Attrs& at) {
     p.TCB = static_cast<int>(p.g.C);
     p.TTP = static_cast<int>(24 / p.TKV / p.g.C);
   }
+  // x in place where the forward reads it so (it keeps no gather) and the
+  // channels-last kernel takes one tap per pass (it then bounds each tap's
+  // columns and rows); else x gathered, here if the forward did not.
+  p.x = forward_core(p.g);
+  if (p.x.direct && !(p.lanes_k && p.TTP == 1)) p.x = forward_core(p.g, false);
+  p.plane_dy = round_up(p.g.Hout * p.x.Wq, 16);
+  p.nvec = p.plane_dy / 16;
+  p.total_vec = p.g.N * p.nvec;
+  // Chunks of ~64 vectors keep the KB+CB streamed rows (4 KiB each) in L1
+  // while the work-items of neighbouring taps reuse them.
+  p.chunk_vec = 64;
+  // Few input channels (the 3-channel image of conv1): 8 output channels by
+  // all of them, so that no accumulator of the 4 x 6 tile sits idle.
+  if (p.g.C < p.CB) p.CB = static_cast<int>(p.g.C), p.KB = 8;
+  p.nchunks = ceil_div(p.total_vec, p.chunk_vec);
+  // A work-item's reduction of under a chunk (small maps, e.g. 8x10 at
+  // batch 4: 20 vectors) covers all taps, so that each work-group does
+  // enough work to pay for itself.
+  if (p.total_vec < p.chunk_vec) p.taps_per_item = T;
+  p.dy_total = p.g.N * p.g.K * p.plane_dy;
   if (p.lanes_k) {
     p.nkvb = ceil_div(p.g.K, 16 * p.TKV);
     p.Kpad = p.nkvb * p.TKV * 16;
@@ -738,8 +780,9 @@ double wgrad_bytes(const Wgrad& p, size_t es, double* gather_x, double* gather_d
   double e = static_cast<double>(es);
   const Geometry& g = p.g;
   double out = static_cast<double>(g.K * g.C * g.kh * g.kw);
-  double gx =
-      reads_source_in_place(p.x, p.x.total, es) ? 0 : e * static_cast<double>(g.N * g.C * g.H * g.W + p.x.total);
+  double gx = p.x.direct || reads_source_in_place(p.x, p.x.total, es)
+                  ? 0
+                  : e * static_cast<double>(g.N * g.C * g.H * g.W + p.x.total);
   double gd = e * static_cast<double>(g.N * g.K * g.Hout * g.Wout + p.dy_total);
   double part = e * (static_cast<double>(p.x.body + p.dy_total) + out * static_cast<double>(p.nchunks));
   double red = p.nchunks > 1 ? e * out * static_cast<double>(p.nchunks + 1) : 0;
@@ -781,7 +824,7 @@ class Conv2dGradWeightOp : public OpDef {
     double total_bytes = wgrad_bytes(p, dtype_size(t), &bx, &bd, &bp);
     size_t es = dtype_size(t);
     const bool gathered = c.node().inputs.size() == 3;
-    const bool in_place = reads_source_in_place(p.x, p.x.total, es);
+    const bool in_place = p.x.direct || reads_source_in_place(p.x, p.x.total, es);
     cl_mem xq = gathered ? c.in_buf(2) : in_place ? c.in_buf(1) : c.scratch(static_cast<size_t>(p.x.total) * es);
     if (!gathered && !in_place) emit_gather(c, p.x, c.in_buf(1), xq, t, bx);
     int64_t T = g.kh * g.kw;
@@ -797,14 +840,15 @@ class Conv2dGradWeightOp : public OpDef {
                 KernelArg::i32(g.Wout), KernelArg::i32(p.x.Wq), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(dyt)},
                0, bd);
       std::string opts = c.dtype_options(t) + " -DTKV=" + std::to_string(p.TKV) + " -DTCB=" + std::to_string(p.TCB) +
-                         " -DTT=" + std::to_string(T) + " -DTTP=" + std::to_string(p.TTP);
+                         " -DTT=" + std::to_string(T) + " -DTTP=" + std::to_string(p.TTP) +
+                         (p.x.direct ? " -DDIRECT" : "");
       cl_kernel kw = c.kernel("conv", "conv_wgrad_t", opts);
       c.launch(kw, {static_cast<size_t>(ceil_div(g.C, p.TCB)), static_cast<size_t>(p.nkvb * p.nchunks)}, {1, 1},
                {KernelArg::i32(g.C), KernelArg::i32(g.K), KernelArg::i32(p.Kpad), KernelArg::i32(g.kw),
                 KernelArg::i32(g.s), KernelArg::i32(p.x.phx), KernelArg::i32(p.x.phy * p.x.phx), KernelArg::i32(p.x.Wq),
                 KernelArg::i32(g.Wout), KernelArg::i32(p.x.plane), KernelArg::i32(g.Hout * p.x.Wq), KernelArg::i32(p.total_pos),
                 KernelArg::i32(p.chunk_pos), KernelArg::i32(p.nkvb), KernelArg::buffer(xq), KernelArg::buffer(dyt),
-                KernelArg::buffer(partial)},
+                KernelArg::buffer(partial), KernelArg::i32(g.H), KernelArg::i32(p.x.pad_t), KernelArg::i32(p.x.pad_l)},
                flops(c.graph(), c.node()), bp);
     } else {
       // dy onto the Wq-wide grid, zeros in the dropped columns and tail.

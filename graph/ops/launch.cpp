@@ -44,11 +44,16 @@ constexpr size_t kPoclGridWidthLimit = 65535;
 std::atomic<size_t> g_flat_width{kPoclGridWidthLimit - 1};
 std::atomic<bool> g_pixel_tiles{false};
 std::atomic<bool> g_masked_stores{true};
+std::atomic<bool> g_direct_convs{true};
 }  // namespace
 
 std::string partial_store_options() { return g_masked_stores.load() ? "" : " -DCLG_LANE_BY_LANE_STORES=1"; }
 
 void set_masked_stores(bool on) { g_masked_stores.store(on); }
+
+bool direct_convs() { return g_direct_convs.load(); }
+
+void set_direct_convs(bool on) { g_direct_convs.store(on); }
 
 void set_pixel_tiles(bool per_pixel) { g_pixel_tiles.store(per_pixel); }
 

@@ -93,6 +93,12 @@ void launch_broadcast_rows(EmitContext& c, cl_kernel k, const BroadcastRows& b, 
 std::string partial_store_options();
 void set_masked_stores(bool on);
 
+// Whether conv2d may read its input in place with lane masks instead of a
+// padded gather (graph/ops/conv.cpp, direct_possible; default on). Tests
+// turn it off to compare the two paths.
+bool direct_convs();
+void set_direct_convs(bool on);
+
 // The widest dimension launch_flat makes (default 65535 work-items, PoCL's
 // limit). Tests narrow it to fold small launches into many rows.
 size_t flat_launch_width();
