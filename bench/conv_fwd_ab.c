@@ -138,22 +138,28 @@ int main(int argc, char** argv) {
     check(e, "output buffer");
   }
   int zero = 0, one = 1;
+  // The tap geometry a generic build reads (ignored by these specialised
+  // ones) and, for conv_fwd, a direct build's image height and pads
+  // (ignored without -DDIRECT).
+  int taps[5] = {KH, KH, taps_s, ph, ph};
   for (int i = 0; i < 2 && !lanes; ++i) {
     // C, K, Hout, Wout, Wq, plane, ntiles, xoff, xq, wp, bias, has_bias,
-    // Hfull, Wfull, osy, osx, ooff, weights_outer, kb_per_item, out
-    const void* vals[20] = {&C,    &K,    &Hout, &Wout, &Wq,   &plane, &ntiles, &zero, &bx,  &bw,
-                            &bw,   &zero, &Hout, &Wout, &one,  &one,   &zero,   &zero, &one, &bo[i]};
-    for (cl_uint a = 0; a < 20; ++a) {
+    // Hfull, Wfull, osy, osx, ooff, weights_outer, kb_per_item, out, taps
+    // (5), direct_h, direct_pad_t, direct_pad_l
+    const void* vals[28] = {&C,       &K,       &Hout,    &Wout,    &Wq,      &plane, &ntiles, &zero, &bx,   &bw,
+                            &bw,      &zero,    &Hout,    &Wout,    &one,     &one,   &zero,   &zero, &one,  &bo[i],
+                            &taps[0], &taps[1], &taps[2], &taps[3], &taps[4], &H,     &pad,    &pad};
+    for (cl_uint a = 0; a < 28; ++a) {
       size_t size = (a == 8 || a == 9 || a == 10 || a == 19) ? sizeof(cl_mem) : sizeof(int);
       check(clSetKernelArg(k[i], a, size, vals[a]), "clSetKernelArg");
     }
   }
   for (int i = 0; i < 2 && lanes; ++i) {
     // C, K, Hout, Wout, Wq, plane, xoff, xq, wp, bias, has_bias, Hfull,
-    // Wfull, osy, osx, ooff, out
-    const void* vals[17] = {&C,    &K,    &Hout, &Wout, &Wq,  &plane, &zero, &bx,    &bw,
-                            &bw,   &zero, &Hout, &Wout, &one, &one,   &zero, &bo[i]};
-    for (cl_uint a = 0; a < 17; ++a) {
+    // Wfull, osy, osx, ooff, out, taps (5)
+    const void* vals[22] = {&C,    &K,    &Hout, &Wout, &Wq,  &plane, &zero,   &bx,     &bw,     &bw,     &zero,
+                            &Hout, &Wout, &one,  &one,  &zero, &bo[i], &taps[0], &taps[1], &taps[2], &taps[3], &taps[4]};
+    for (cl_uint a = 0; a < 22; ++a) {
       size_t size = (a == 7 || a == 8 || a == 9 || a == 16) ? sizeof(cl_mem) : sizeof(int);
       check(clSetKernelArg(k[i], a, size, vals[a]), "clSetKernelArg");
     }

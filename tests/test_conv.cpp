@@ -70,6 +70,11 @@ const std::vector<ConvCase> kCases = {
     {1, 8, 64, 12, 14, 7, 7, 2, 3, PaddingMode::Zeros, false},
     // Stride 6: 36 input-gradient phases, more than the merge's bit mask.
     {1, 3, 4, 20, 19, 3, 3, 6, 1, PaddingMode::Zeros, true},
+    // 3x3 stride 2 on even maps (ResNet's downsampling convs): the input
+    // gradient's four phases read dy in place (three through masked lanes,
+    // the 1-tap one as a plain 1x1 conv), with 6 and 16 input channels.
+    {2, 6, 10, 12, 10, 3, 3, 2, 1, PaddingMode::Zeros, true},
+    {2, 16, 24, 16, 20, 3, 3, 2, 1, PaddingMode::Zeros, false},
     // 1x1 without padding, stride 1: every pass reads its source in place
     // (no gather; the last tile's vectors run into the executor's read
     // slack), with pixel vectors and with channels in the lanes.
@@ -377,7 +382,9 @@ TEST(Conv2d, ConvsReadTheirSourceInPlaceWhereTheyCan) {
   for (const Want& c : {Want{kCases[kCases.size() - 2], true, 0, 0, 1}, Want{kCases.back(), true, 0, 0, 0},
                         Want{kCases[11], true, 1, 0, 2}, Want{kCases[0], true, 0, 0, 2},
                         Want{kCases[7], true, 0, 0, 0}, Want{kCases[14], true, 0, 0, 0},
-                        Want{kCases[0], false, 1, 1, 2}, Want{kCases[7], false, 1, 1, 1}}) {
+                        Want{kCases[kCases.size() - 4], true, 1, 0, 2},
+                        Want{kCases[0], false, 1, 1, 2}, Want{kCases[7], false, 1, 1, 1},
+                        Want{kCases[kCases.size() - 4], false, 1, 1, 2}}) {
     const ConvCase& k = c.k;
     SCOPED_TRACE(k.str() + (c.direct ? "" : " direct convs off"));
     set_direct_convs(c.direct);
@@ -432,7 +439,8 @@ TEST(Conv2d, DirectConvsGiveTheBitsOfTheGatheredOnes) {
   for (DType dtype : {DType::F32, DType::F64}) {
     if (dtype == DType::F64 && !device_has_fp64()) continue;
     const std::vector<ConvCase> cases =
-        dtype == DType::F32 ? kCases : std::vector<ConvCase>{kCases[0], kCases[7], kCases[14], kCases[9]};
+        dtype == DType::F32 ? kCases
+                            : std::vector<ConvCase>{kCases[0], kCases[7], kCases[14], kCases[9], kCases[kCases.size() - 4]};
     for (const ConvCase& k : cases) {
       SCOPED_TRACE(k.str() + " " + dtype_name(dtype));
       auto [gathered, gathered_count] = run(k, dtype, false);

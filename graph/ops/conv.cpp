@@ -479,7 +479,8 @@ struct InputGrad {
   Core dy_gather;
 };
 
-InputGrad input_grad_plan(const Shape& dy, const Shape& w, int64_t s, int64_t p, int64_t h, int64_t wd) {
+InputGrad input_grad_phases(const Shape& dy, const Shape& w, int64_t s, int64_t p, int64_t h, int64_t wd,
+                             bool allow_direct) {
   InputGrad g;
   for (int64_t pa = 0; pa < s; ++pa)
     for (int64_t pb = 0; pb < s; ++pb) {
@@ -501,15 +502,27 @@ InputGrad input_grad_plan(const Shape& dy, const Shape& w, int64_t s, int64_t p,
       a.Hp = a.Hout + a.kh - 1, a.Wp = a.Wout + a.kw - 1;
       a.up = 1, a.mode = 0, a.S = 1;
       a.Hfull = h, a.Wfull = wd, a.osy = s, a.osx = s, a.oa = pa, a.ob = pb;
-      // A strided conv's phases read one shared gather of dy.
-      a.allow_direct = s == 1;
+      a.allow_direct = allow_direct;
       plan(a);
       g.phases.push_back(a);
     }
-  if (g.phases.size() > 1) {
-    g.shared = true;
-    g.dy_gather = shared_dy_gather(g.phases);
-  }
+  return g;
+}
+
+// The phases of a strided input gradient read dy in place where every one
+// of them can (a 3x3 stride-2 conv of an even-sized map: phases of 1, 2, 2
+// and 4 taps, each a conv centred on its pixels or without padding), else
+// one gather of dy that all of them share.
+InputGrad input_grad_plan(const Shape& dy, const Shape& w, int64_t s, int64_t p, int64_t h, int64_t wd) {
+  InputGrad g = input_grad_phases(dy, w, s, p, h, wd, true);
+  if (g.phases.size() < 2) return g;
+  bool in_place = std::all_of(g.phases.begin(), g.phases.end(), [](const Core& a) {
+    return a.direct || reads_source_in_place(a, a.total, sizeof(double));
+  });
+  if (in_place) return g;
+  g = input_grad_phases(dy, w, s, p, h, wd, false);
+  g.shared = true;
+  g.dy_gather = shared_dy_gather(g.phases);
   return g;
 }
 
