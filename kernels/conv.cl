@@ -18,7 +18,7 @@
 // runtime/runtime.h), which is why everything outside the variant sections
 // is guarded against a second definition.
 #undef CONV_VARIANT
-#if defined(KB) || defined(FKV) || defined(TKV) || defined(WKB)
+#if defined(KB) || defined(FKV) || defined(TKV) || defined(WKB) || defined(PKB)
 #define CONV_VARIANT
 #endif
 
@@ -227,15 +227,31 @@ CLG_INLINE void repack_transposed(__global const real* restrict src, __global re
 }
 
 // Stores tap columns of 16 output channels k0..k0+15 (transposed rows of w)
-// into one phase's packing [kb][ci][tap][KBv], KBv a multiple of 16.
+// into one phase's packing [kb][ci][tap][KBv], KBv a multiple of 16 (a
+// vector per tap) or 4 or 8 (the column split over 16 / KBv blocks; element
+// by element, the packing for blocks of 4 had taken 1-2 ms of layer 3's
+// stride-2 input gradient).
 CLG_INLINE void store_transposed_group(const real16* cols, __global real* restrict wp, const int ci, const int Cin,
                                        const int KBv, const int KH_, const int KW_, const int wkw, const int ws,
                                        const int ry, const int rx, const int k0) {
   const int T = KH_ * KW_;
-  __global real* restrict dst = wp + ((size_t)(k0 / KBv) * Cin + ci) * T * KBv + k0 % KBv;
-  for (int ty = 0; ty < KH_; ++ty)
-    for (int tx = 0; tx < KW_; ++tx)
-      vstore16(cols[transposed_src_tap(ty, tx, KH_, KW_, wkw, ws, ry, rx)], 0, dst + (ty * KW_ + tx) * KBv);
+  for (int sub = 0; sub < max(1, 16 / KBv); ++sub) {
+    const int k = k0 + sub * KBv;
+    __global real* restrict dst = wp + ((size_t)(k / KBv) * Cin + ci) * T * KBv + k % KBv;
+    for (int ty = 0; ty < KH_; ++ty)
+      for (int tx = 0; tx < KW_; ++tx) {
+        const real16 col = cols[transposed_src_tap(ty, tx, KH_, KW_, wkw, ws, ry, rx)];
+        __global real* restrict d = dst + (ty * KW_ + tx) * KBv;
+        if (KBv >= 16) {
+          vstore16(col, 0, d);
+        } else if (KBv == 8) {
+          vstore8(sub == 0 ? col.lo : col.hi, 0, d);
+        } else {
+          const real8 h8 = sub < 2 ? col.lo : col.hi;
+          vstore4((sub & 1) == 0 ? h8.lo : h8.hi, 0, d);
+        }
+      }
+  }
 }
 
 // Up to four phases' transposed packings of an input gradient (one phase
@@ -260,13 +276,12 @@ CLG_INLINE void repack_phases(const int Kout, const int Cin, const int wkh, cons
   const int pry[4] = {ry.s0, ry.s1, ry.s2, ry.s3}, prx[4] = {rx.s0, rx.s1, rx.s2, rx.s3};
   const int pkh[4] = {kh.s0, kh.s1, kh.s2, kh.s3}, pkw[4] = {kw.s0, kw.s1, kw.s2, kw.s3};
   const int pkb[4] = {kbv.s0, kbv.s1, kbv.s2, kbv.s3};
-  // Whole groups of 16 output channels, for conv_fwd_t's blocks of 32 (the
-  // small maps, whose weights are the large ones; conv_fwd's blocks of 8
-  // go element by element); the vector loads of the last rows run up to
-  // 15 - wt values past the block (into the next one, or the read slack
-  // after the buffer).
+  // Whole groups of 16 output channels, for conv_fwd_t's blocks of 32 and
+  // conv_fwd's and conv_igrad_pair's of 8 and 4; the vector loads of the
+  // last rows run up to 15 - wt values past the block (into the next one,
+  // or the read slack after the buffer).
   bool whole_vectors = transposed_groups && wt <= 16;
-  for (int p = 0; p < nph; ++p) whole_vectors = whole_vectors && pkb[p] % 16 == 0;
+  for (int p = 0; p < nph; ++p) whole_vectors = whole_vectors && (pkb[p] % 16 == 0 || pkb[p] == 8 || pkb[p] == 4);
   const int k_fast = whole_vectors ? Kout / 16 * 16 : 0;
   for (int k0 = 0; k0 < k_fast; k0 += 16) {
     real16 r[16];
@@ -505,6 +520,122 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
       }
     }
   }
+  }
+}
+#endif
+
+// ---------------------------------------------------------------------------
+// The input gradient of a stride-2 conv whose four phases all read dy in
+// place (input_grad_plan, graph/ops/conv.cpp: an even-sized map, phases
+// centred on their pixels): the two column phases (py, 0) and (py, 1) of
+// one row phase, computed together over the same H x W grid of dy, each
+// with its taps (KH x KW0, KH x KW1, pads (k-1)/2, masked as conv_fwd's
+// direct reads) and packed weights, and interleaved in registers into
+// whole rows 2*oy + py of dx. Written so, no phase planes are stored and
+// merged (conv_merge_phases: 0.4-0.8 ms of a 5-7 ms pass at 64x80). One
+// work-item: PKB channels of dx x PX vectors of 16 positions, for both
+// phases (2 * PKB * PX accumulators).
+#ifdef PKB
+#undef TKW0
+#undef TKW1
+#undef PAIR_CENTRE
+#undef PAIR_TAPS0
+#undef PAIR_TAPS1
+#undef PAIR_UNROLL
+#ifdef KH
+#define TKW0 KW0
+#define TKW1 KW1
+#define PAIR_TAPS0 (KH * KW0)
+#define PAIR_TAPS1 (KH * KW1)
+#define PAIR_CENTRE(ky, kx, kw) ((ky) == (KH - 1) / 2 && (kx) == ((kw) - 1) / 2)
+#define PAIR_UNROLL _Pragma("unroll")
+#else
+#define TKW0 taps_kw0
+#define TKW1 taps_kw1
+#define PAIR_TAPS0 49
+#define PAIR_TAPS1 49
+#define PAIR_CENTRE(ky, kx, kw) 0
+#define PAIR_UNROLL _Pragma("unroll 1")
+#endif
+// The taps of one phase over one channel: acc += w * dy at each tap, the
+// lanes outside dy left out (kernels/common.cl, fma_lanes).
+#if defined(CLG_MASKED_FMA)
+#define PAIR_TAP_FMA(centre, v, wv, a, m) ((centre) ? fma(v, wv, a) : fma_lanes(v, wv, a, m))
+#define PAIR_TAP_LOAD(centre, s, p, m) vload16(p, s)
+#else
+#define PAIR_TAP_FMA(centre, v, wv, a, m) fma(v, wv, a)
+#define PAIR_TAP_LOAD(centre, s, p, m) ((centre) ? vload16(p, s) : lanes_in_mask(vload16(p, s), m))
+#endif
+#define PAIR_PHASE_TAPS(TKWP, mskp, wpp, accp)                                                          \
+  PAIR_UNROLL for (int kx = 0; kx < TKWP; ++kx) {                                                                  \
+    __global const real* s = dc + (ky - (TKH - 1) / 2) * W + kx - (TKWP - 1) / 2;                      \
+    __global const real* wt = wpp + (c * TKH * TKWP + ky * TKWP + kx) * PKB;                          \
+    const bool centre = PAIR_CENTRE(ky, kx, TKWP);                                                     \
+    real16 v[PX];                                                                                      \
+    _Pragma("unroll") for (int p = 0; p < PX; ++p) v[p] = PAIR_TAP_LOAD(centre, s, p, mskp[ky * TKWP + kx][p]); \
+    _Pragma("unroll") for (int k = 0; k < PKB; ++k) {                                                  \
+      const real16 wv = (real16)wt[k];                                                                 \
+      _Pragma("unroll") for (int p = 0; p < PX; ++p)                                                   \
+        accp[k][p] = PAIR_TAP_FMA(centre, v[p], wv, accp[k][p], mskp[ky * TKWP + kx][p]);              \
+    }                                                                                                  \
+  }
+__kernel void CLG_VARIANT_KERNEL(conv_igrad_pair)(
+    const int C, const int K, const int H, const int W, const int ntiles, __global const real* dy,
+    __global const real* wp0, __global const real* wp1, const int py, const int Hfull, const int Wfull,
+    __global real* dx, const int taps_kh, const int taps_kw0, const int taps_kw1) {
+  const int kb = get_global_id(0), tile = get_global_id(1), n = get_global_id(2);
+  if (tile >= ntiles) return;
+  const int j0 = tile * (16 * PX), plane = H * W;
+  uint m0[PAIR_TAPS0][PX], m1[PAIR_TAPS1][PX];
+  for (int t = 0; t < TKH * TKW0; ++t)
+#pragma unroll
+    for (int p = 0; p < PX; ++p)
+      m0[t][p] = direct_lane_mask(j0 + 16 * p, W, H, plane, t / TKW0 - (TKH - 1) / 2, t % TKW0 - (TKW0 - 1) / 2);
+  for (int t = 0; t < TKH * TKW1; ++t)
+#pragma unroll
+    for (int p = 0; p < PX; ++p)
+      m1[t][p] = direct_lane_mask(j0 + 16 * p, W, H, plane, t / TKW1 - (TKH - 1) / 2, t % TKW1 - (TKW1 - 1) / 2);
+  __global const real* dn = dy + (size_t)n * C * plane + j0;
+  __global const real* w0 = wp0 + (size_t)kb * C * (TKH * TKW0 * PKB);
+  __global const real* w1 = wp1 + (size_t)kb * C * (TKH * TKW1 * PKB);
+  real16 a0[PKB][PX], a1[PKB][PX];
+#pragma unroll
+  for (int k = 0; k < PKB; ++k)
+#pragma unroll
+    for (int p = 0; p < PX; ++p) a0[k][p] = a1[k][p] = (real16)0;
+#pragma unroll 1
+  for (int c = 0; c < C; ++c) {
+    __global const real* dc = dn + (size_t)c * plane;
+    PAIR_UNROLL for (int ky = 0; ky < TKH; ++ky) {
+      PAIR_PHASE_TAPS(TKW0, m0, w0, a0)
+      PAIR_PHASE_TAPS(TKW1, m1, w1, a1)
+    }
+  }
+  // Lanes l of the two phases' vectors are dx columns 2*(ox + l) and
+  // 2*(ox + l) + 1: interleaved, 32 consecutive columns of row 2*oy + py
+  // (a grid twice as wide, rows 2*Wfull apart).
+  const int k0 = kb * PKB;
+#pragma unroll
+  for (int p = 0; p < PX; ++p) {
+    const int j = j0 + p * 16;
+    const int oy = j / W, ox = j - oy * W;
+#pragma unroll
+    for (int k = 0; k < PKB; ++k) {
+      // (Conditions, not breaks: with a break LLVM left these loops rolled.)
+      if (oy >= H || k0 + k >= K) continue;
+      const real16 lo = CLG_SHUFFLE2(a0[k][p], a1[k][p], 0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
+      const real16 hi =
+          CLG_SHUFFLE2(a0[k][p], a1[k][p], 8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31);
+      __global real* o = dx + (size_t)(n * K + k0 + k) * Hfull * Wfull + py * Wfull;
+      if (ox + 16 <= W) {
+        vstore16(lo, 0, o + oy * 2 * Wfull + 2 * ox);
+        vstore16(hi, 0, o + oy * 2 * Wfull + 2 * ox + 16);
+      } else {
+        const int jh = 2 * j + 16, oyh = jh / (2 * W);
+        store_vector_rows(lo, o, 2 * j, oy, 2 * ox, H, Wfull, 2 * W, 2 * Wfull, 1);
+        store_vector_rows(hi, o, jh, oyh, jh - oyh * 2 * W, H, Wfull, 2 * W, 2 * Wfull, 1);
+      }
+    }
   }
 }
 #endif

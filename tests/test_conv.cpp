@@ -383,8 +383,10 @@ TEST(Conv2d, ConvsReadTheirSourceInPlaceWhereTheyCan) {
                         Want{kCases[11], true, 1, 0, 2}, Want{kCases[0], true, 0, 0, 2},
                         Want{kCases[7], true, 0, 0, 0}, Want{kCases[14], true, 0, 0, 0},
                         Want{kCases[kCases.size() - 4], true, 1, 0, 2},
+                        Want{kCases[kCases.size() - 3], true, 1, 0, 2},
                         Want{kCases[0], false, 1, 1, 2}, Want{kCases[7], false, 1, 1, 1},
-                        Want{kCases[kCases.size() - 4], false, 1, 1, 2}}) {
+                        Want{kCases[kCases.size() - 4], false, 1, 1, 2},
+                        Want{kCases[kCases.size() - 3], false, 1, 1, 2}}) {
     const ConvCase& k = c.k;
     SCOPED_TRACE(k.str() + (c.direct ? "" : " direct convs off"));
     set_direct_convs(c.direct);
@@ -397,15 +399,24 @@ TEST(Conv2d, ConvsReadTheirSourceInPlaceWhereTheyCan) {
     Executable exe(runtime(), g, store, {{y, gr[x], gr[w]}});
     std::map<std::string, std::string> op_of;
     for (const Node& n : g.nodes()) op_of[n.label] = n.op;
-    std::map<std::string, int> gathers;
-    const std::string gather = ":conv_gather";
-    for (const Launch& l : exe.launches())
-      if (l.name.size() > gather.size() && l.name.compare(l.name.size() - gather.size(), gather.size(), gather) == 0)
-        ++gathers[op_of[l.name.substr(0, l.name.rfind(':'))]];
+    std::map<std::string, int> gathers, input_grad_kernels;
+    for (const Launch& l : exe.launches()) {
+      const std::string op = op_of[l.name.substr(0, l.name.rfind(':'))], kernel = l.name.substr(l.name.rfind(':') + 1);
+      if (kernel == "conv_gather") ++gathers[op];
+      if (op == "conv2d_grad_input") ++input_grad_kernels[kernel];
+    }
     set_direct_convs(true);
     EXPECT_EQ(gathers["conv2d"], c.fwd);
     EXPECT_EQ(gathers["conv2d_grad_input"], c.dx);
     EXPECT_EQ(gathers["conv2d_grad_weight"], c.dw);
+    // A stride-2 input gradient reading dy in place with 8+ channels of dx
+    // (the second even case) pairs its column phases: no merge.
+    const bool paired = c.direct && k.stride == 2 && k.C >= 8 && c.dx == 0 && k.H % 2 == 0 && k.W % 2 == 0 &&
+                        k.kh == 3;
+    EXPECT_EQ(input_grad_kernels["conv_igrad_pair"], paired ? 2 : 0);
+    if (k.stride > 1) {
+      EXPECT_EQ(input_grad_kernels["conv_merge_phases"], paired ? 0 : 1);
+    }
   }
 }
 
@@ -440,7 +451,8 @@ TEST(Conv2d, DirectConvsGiveTheBitsOfTheGatheredOnes) {
     if (dtype == DType::F64 && !device_has_fp64()) continue;
     const std::vector<ConvCase> cases =
         dtype == DType::F32 ? kCases
-                            : std::vector<ConvCase>{kCases[0], kCases[7], kCases[14], kCases[9], kCases[kCases.size() - 4]};
+                            : std::vector<ConvCase>{kCases[0], kCases[7], kCases[14], kCases[9], kCases[kCases.size() - 4],
+                                                    kCases[kCases.size() - 3]};
     for (const ConvCase& k : cases) {
       SCOPED_TRACE(k.str() + " " + dtype_name(dtype));
       auto [gathered, gathered_count] = run(k, dtype, false);

@@ -477,7 +477,24 @@ struct InputGrad {
   // arithmetic.
   bool shared = false;
   Core dy_gather;
+  // Stride 2 with every phase reading dy in place on an even map: each row
+  // phase's two column phases in one conv_igrad_pair launch, written
+  // interleaved into dx (no phase planes and no merge). Their tiles have
+  // kPairKB channels.
+  bool paired = false;
 };
+
+constexpr int kPairKB = 4;
+
+// Whether the phases (in order (0,0), (0,1), (1,0), (1,1)) can be paired:
+// stride 2, all four with taps and on dy's own grid (so dx is twice dy's
+// size), pixels in the lanes, and enough channels for the pair's tile.
+bool pairable(const std::vector<Core>& phases, int64_t s, int64_t h, int64_t wd) {
+  if (s != 2 || phases.size() != 4) return false;
+  for (const Core& a : phases)
+    if (a.lanes || a.Hout != a.H || a.Wout != a.W || 2 * a.H != h || 2 * a.W != wd || a.Kout < 8) return false;
+  return phases[0].kh == phases[1].kh && phases[2].kh == phases[3].kh;
+}
 
 InputGrad input_grad_phases(const Shape& dy, const Shape& w, int64_t s, int64_t p, int64_t h, int64_t wd,
                              bool allow_direct) {
@@ -519,7 +536,16 @@ InputGrad input_grad_plan(const Shape& dy, const Shape& w, int64_t s, int64_t p,
   bool in_place = std::all_of(g.phases.begin(), g.phases.end(), [](const Core& a) {
     return a.direct || reads_source_in_place(a, a.total, sizeof(double));
   });
-  if (in_place) return g;
+  if (in_place) {
+    g.paired = pairable(g.phases, s, h, wd);
+    if (g.paired)
+      for (Core& a : g.phases) {
+        a.KB = kPairKB;
+        a.ntiles = ceil_div(a.Hout * a.W, 16 * a.PX);
+        a.wp_elems = ceil_div(a.Kout, a.KB) * a.KB * a.Cin * a.kh * a.kw;
+      }
+    return g;
+  }
   g = input_grad_phases(dy, w, s, p, h, wd, false);
   g.shared = true;
   g.dy_gather = shared_dy_gather(g.phases);
@@ -655,6 +681,29 @@ class Conv2dGradInputOp : public OpDef {
         const Core& a = ig.phases[i];
         emit_core(c, a, c.in_buf(0), c.in_buf(1), nullptr, c.out_buf(), t, phase_flops(a), {}, dyq,
                   packed_for(i));
+      }
+      return;
+    }
+    if (ig.paired) {
+      for (size_t row = 0; row < 2; ++row) {
+        const Core& a = ig.phases[2 * row];
+        const Core& b = ig.phases[2 * row + 1];
+        std::string tile = c.dtype_options(t) + " -DPKB=" + std::to_string(kPairKB) + " -DPX=" +
+                           std::to_string(a.PX) + partial_store_options();
+        cl_kernel kp = c.kernel("conv", "conv_igrad_pair",
+                                tile + " -DKH=" + std::to_string(a.kh) + " -DKW0=" + std::to_string(a.kw) +
+                                    " -DKW1=" + std::to_string(b.kw),
+                                tile);
+        c.launch(kp,
+                 {static_cast<size_t>(ceil_div(a.Kout, kPairKB)), static_cast<size_t>(a.ntiles),
+                  static_cast<size_t>(a.N)},
+                 {1, 1, 1},
+                 {KernelArg::i32(a.Cin), KernelArg::i32(a.Kout), KernelArg::i32(a.H), KernelArg::i32(a.W),
+                  KernelArg::i32(a.ntiles), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(packed_for(2 * row)),
+                  KernelArg::buffer(packed_for(2 * row + 1)), KernelArg::i32(static_cast<int64_t>(row)),
+                  KernelArg::i32(h), KernelArg::i32(wd), KernelArg::buffer(c.out_buf()), KernelArg::i32(a.kh),
+                  KernelArg::i32(a.kw), KernelArg::i32(b.kw)},
+                 phase_flops(a) + phase_flops(b), core_bytes(a, es).conv + core_bytes(b, es).conv);
       }
       return;
     }
