@@ -65,6 +65,26 @@ __attribute__((noinline)) void store_vector_rows(const real16 r, __global real* 
 }
 #endif
 
+#ifndef CONV_TRANSPOSE16
+#define CONV_TRANSPOSE16
+// Transposes the 16 x 16 block r in registers: four perfect-shuffle passes
+// (each interleaving rows i and i+8) rotate the 8-bit element address by
+// one bit each, and four rotations swap row and column.
+CLG_INLINE void transpose16(real16 r[16]) {
+#pragma unroll
+  for (int pass = 0; pass < 4; ++pass) {
+    real16 t[16];
+#pragma unroll
+    for (int i = 0; i < 8; ++i) {
+      t[2 * i] = CLG_SHUFFLE2(r[i], r[i + 8], 0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
+      t[2 * i + 1] = CLG_SHUFFLE2(r[i], r[i + 8], 8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31);
+    }
+#pragma unroll
+    for (int i = 0; i < 16; ++i) r[i] = t[i];
+  }
+}
+#endif
+
 #ifndef CONV_VARIANT
 // ---------------------------------------------------------------------------
 // Gather: dst[n][c][py*phx+px][r] for r < plane, r = u*Wq + v, takes the
@@ -180,23 +200,6 @@ __kernel void conv_gather(const int rows, const int planes, const int S, const i
 // gradient's packing comes from w [Cin][Kout][wkh][wkw]: tap (ty, tx) is w's
 // tap (ry + ws*(KH-1-ty), rx + ws*(KW-1-tx)), flipped, and for a strided conv
 // only the taps reaching one phase of the input.
-
-// Transposes the 16 x 16 block r in registers: four perfect-shuffle passes
-// (each interleaving rows i and i+8) rotate the 8-bit element address by
-// one bit each, and four rotations swap row and column.
-CLG_INLINE void transpose16(real16 r[16]) {
-#pragma unroll
-  for (int pass = 0; pass < 4; ++pass) {
-    real16 t[16];
-#pragma unroll
-    for (int i = 0; i < 8; ++i) {
-      t[2 * i] = CLG_SHUFFLE2(r[i], r[i + 8], 0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
-      t[2 * i + 1] = CLG_SHUFFLE2(r[i], r[i + 8], 8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31);
-    }
-#pragma unroll
-    for (int i = 0; i < 16; ++i) r[i] = t[i];
-  }
-}
 
 // Weight tap (ty, tx) of a KH_ x KW_ phase (ry, rx) of a wkw-wide kernel
 // with stride ws, flipped: the input gradient's tap order.
@@ -903,7 +906,43 @@ __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
     const int n = b0 / plane_dy;
     const int j0 = b0 - n * plane_dy;
     const int j1 = min(min(plane_dy, j0 + SUB), j0 + (g1 - b0));
+#ifdef DY_NCHW
+    // dy as the graph holds it ([N][K][Hout][Wout], -DDY_NCHW: one block
+    // of input channels, as conv1's 3), the block's positions of the
+    // Wq-wide grid put channels-last here, 16 x 16 at a time through a
+    // register transpose: the transposing pass over dy (conv_dy_channels_last,
+    // 3.5-4 ms of conv1's 11 ms weight gradient) goes. With more blocks of
+    // input channels each would transpose the same dy again.
+    real16 dblk[SUB][TKV];
+    {
+      const int Hout = plane_dy / Wq;
+#pragma unroll 1
+      for (int v = 0; v < TKV; ++v)
+#pragma unroll 1
+        for (int row = j0 / Wq; row * Wq < j1; ++row) {
+          // The row's real columns in the block, 16 at a time (the last
+          // loads run past the row: into the next one, or the read slack
+          // after the buffer).
+          const int a = max(j0, row * Wq), b = min(j1, row * Wq + Wout);
+#pragma unroll 1
+          for (int jb = a; jb < b; jb += 16) {
+            const int nq = min(16, b - jb);
+            __global const real* src = dyt + ((size_t)n * K * Hout + row) * Wout + (jb - row * Wq);
+            real16 r[16];
+#pragma unroll
+            for (int l = 0; l < 16; ++l) {
+              const int k = (kvb * TKV + v) * 16 + l;
+              r[l] = k < K ? lanes_below(vload16(0, src + (size_t)k * Hout * Wout), nq) : (real16)0;
+            }
+            transpose16(r);
+#pragma unroll 1
+            for (int q = 0; q < nq; ++q) dblk[jb - j0 + q][v] = r[q];
+          }
+        }
+    }
+#else
     __global const real* dp = dyt + (size_t)n * plane_dy * Kpad + kvb * (TKV * 16);
+#endif
 #pragma unroll 1
     for (int t0 = 0; t0 < TTR; t0 += TTP) {
       real16 acc[TTP][TKV][TCB];
@@ -936,7 +975,11 @@ __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
       for (int j = max(j0, row * Wq + col_lo); j < min(j1, row * Wq + col_hi); ++j) {
         real16 d[TKV];
 #pragma unroll
+#ifdef DY_NCHW
+        for (int v = 0; v < TKV; ++v) d[v] = dblk[j - j0][v];
+#else
         for (int v = 0; v < TKV; ++v) d[v] = vload16(v, dp + (size_t)j * Kpad);
+#endif
 #pragma unroll
         for (int q = 0; q < TTP; ++q)
 #pragma unroll

@@ -778,6 +778,10 @@ struct Wgrad {
   // 16 output channels x TCB input channels, chunks of chunk_pos positions.
   bool lanes_k = false;
   int TKV = 4, TCB = 6, TTP = 1;
+  // The channels-last kernel reads dy as it is and transposes each block
+  // itself (-DDY_NCHW), where one block of input channels covers them all
+  // (conv1, the pose stems): nothing else would transpose the same dy.
+  bool dy_nchw = false;
   int64_t Kpad = 0, nkvb = 0, total_pos = 0, chunk_pos = 0;
   int64_t plane_dy = 0, nvec = 0, total_vec = 0, chunk_vec = 0, nchunks = 0, dy_total = 0;
 };
@@ -831,7 +835,8 @@ Wgrad wgrad_plan(const Shape& dy, const Shape& xs, const Attrs& at) {
     p.total_pos = p.g.N * p.g.Hout * p.x.Wq;
     p.chunk_pos = 2048;
     p.nchunks = ceil_div(p.total_pos, p.chunk_pos);
-    p.dy_total = p.total_pos * p.Kpad;
+    p.dy_nchw = ceil_div(p.g.C, p.TCB) == 1;
+    p.dy_total = p.dy_nchw ? p.g.N * p.g.K * p.g.Hout * p.g.Wout : p.total_pos * p.Kpad;
   }
   // The x gather must cover reads of plane_dy past any plane start.
   p.x.total = shared_gather_total(p.x);
@@ -845,7 +850,7 @@ double wgrad_bytes(const Wgrad& p, size_t es, double* gather_x, double* gather_d
   double gx = p.x.direct || reads_source_in_place(p.x, p.x.total, es)
                   ? 0
                   : e * static_cast<double>(g.N * g.C * g.H * g.W + p.x.total);
-  double gd = e * static_cast<double>(g.N * g.K * g.Hout * g.Wout + p.dy_total);
+  double gd = p.dy_nchw ? 0 : e * static_cast<double>(g.N * g.K * g.Hout * g.Wout + p.dy_total);
   double part = e * (static_cast<double>(p.x.body + p.dy_total) + out * static_cast<double>(p.nchunks));
   double red = p.nchunks > 1 ? e * out * static_cast<double>(p.nchunks + 1) : 0;
   if (gather_x) *gather_x = gx;
@@ -893,17 +898,21 @@ class Conv2dGradWeightOp : public OpDef {
     int64_t outn = g.K * g.C * T;
     cl_mem partial = p.nchunks > 1 ? c.scratch(static_cast<size_t>(outn * p.nchunks) * es) : c.out_buf();
     if (p.lanes_k) {
-      cl_mem dyt = c.scratch(static_cast<size_t>(p.dy_total) * es);
-      std::string precision = c.dtype_options(t);
-      cl_kernel kt =
-          c.kernel("conv", "conv_dy_channels_last", precision, precision, "conv_dy_channels_last_plain");
-      c.launch(kt, {static_cast<size_t>(g.N * g.Hout)}, {1},
-               {KernelArg::i32(g.N * g.Hout), KernelArg::i32(g.K), KernelArg::i32(p.Kpad), KernelArg::i32(g.Hout),
-                KernelArg::i32(g.Wout), KernelArg::i32(p.x.Wq), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(dyt)},
-               0, bd);
+      cl_mem dyt = c.in_buf(0);
+      if (!p.dy_nchw) {
+        dyt = c.scratch(static_cast<size_t>(p.dy_total) * es);
+        std::string precision = c.dtype_options(t);
+        cl_kernel kt =
+            c.kernel("conv", "conv_dy_channels_last", precision, precision, "conv_dy_channels_last_plain");
+        c.launch(kt, {static_cast<size_t>(g.N * g.Hout)}, {1},
+                 {KernelArg::i32(g.N * g.Hout), KernelArg::i32(g.K), KernelArg::i32(p.Kpad), KernelArg::i32(g.Hout),
+                  KernelArg::i32(g.Wout), KernelArg::i32(p.x.Wq), KernelArg::buffer(c.in_buf(0)),
+                  KernelArg::buffer(dyt)},
+                 0, bd);
+      }
       std::string opts = c.dtype_options(t) + " -DTKV=" + std::to_string(p.TKV) + " -DTCB=" + std::to_string(p.TCB) +
                          " -DTT=" + std::to_string(T) + " -DTTP=" + std::to_string(p.TTP) +
-                         (p.x.direct ? " -DDIRECT" : "");
+                         (p.x.direct ? " -DDIRECT" : "") + (p.dy_nchw ? " -DDY_NCHW" : "");
       cl_kernel kw = c.kernel("conv", "conv_wgrad_t", opts);
       c.launch(kw, {static_cast<size_t>(ceil_div(g.C, p.TCB)), static_cast<size_t>(p.nkvb * p.nchunks)}, {1, 1},
                {KernelArg::i32(g.C), KernelArg::i32(g.K), KernelArg::i32(p.Kpad), KernelArg::i32(g.kw),
