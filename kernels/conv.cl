@@ -394,12 +394,23 @@ CLG_INLINE uint direct_lane_mask(const int jb, const int W, const int H, const i
 // its output is (the lanes past the last output are computed and dropped).
 #undef DIRECT_TAPS
 #undef DIRECT_CENTRE
+#undef CONV_MASKS
+// A generic build (no -DKH) carries the masks whatever the launch, and a
+// launch that is not direct (direct_h 0) sets them all: one generic build
+// fewer for a cold start, and a masked FMA with every lane set is the
+// plain one, bit for bit.
+#if defined(DIRECT) || !defined(KH)
+#define CONV_MASKS 1
+#endif
 #ifdef KH
 #define DIRECT_TAPS (KH * KW)
 #define DIRECT_CENTRE(ky, kx) ((ky) == (KH - 1) / 2 && (kx) == (KW - 1) / 2)
+#define DIRECT_MASK_AT(ky, kx) ((ky) * KW + (kx))
 #else
 #define DIRECT_TAPS 49
 #define DIRECT_CENTRE(ky, kx) 0
+// (Kernels over 7x7 are never direct: their taps share the last mask, set.)
+#define DIRECT_MASK_AT(ky, kx) min((ky) * TKW + (kx), DIRECT_TAPS - 1)
 #endif
 
 // ---------------------------------------------------------------------------
@@ -427,15 +438,16 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
   const int j0 = tile * (16 * PX);
   const int SS = TPHY * TPHX;
   __global const real* xn = xq + (size_t)n * C * SS * plane + j0 + xoff;
-#ifdef DIRECT
+#ifdef CONV_MASKS
   // Which lanes of each tap's vectors lie inside the image (the rest read
   // as the zero padding), the same for every channel and block.
   uint msk[DIRECT_TAPS][PX];
-  for (int t = 0; t < TKH * TKW; ++t)
+  for (int t = 0; t < (direct_h > 0 ? TKH * TKW : DIRECT_TAPS); ++t)
 #pragma unroll
     for (int p = 0; p < PX; ++p)
-      msk[t][p] = direct_lane_mask(j0 + 16 * p, Wq, direct_h, Hout * Wq, t / TKW - direct_pad_t,
-                                   t % TKW - direct_pad_l);
+      msk[t][p] = direct_h > 0 ? direct_lane_mask(j0 + 16 * p, Wq, direct_h, Hout * Wq, t / TKW - direct_pad_t,
+                                                  t % TKW - direct_pad_l)
+                               : 0xffffffffu;
 #endif
   // kb_per_item output-channel blocks one after the other: with few taps
   // the input tile is used by few FMAs per load, and kept in L1 for the
@@ -471,9 +483,9 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
         __global const real* s = xc + tap_offset(ky, kx, TSTRIDE, TPHX, plane, Wq);
         real16 v[PX];
 #pragma unroll
-#if defined(DIRECT) && !defined(CLG_MASKED_FMA)
+#if defined(CONV_MASKS) && !defined(CLG_MASKED_FMA)
         for (int p = 0; p < PX; ++p)
-          v[p] = DIRECT_CENTRE(ky, kx) ? vload16(p, s) : lanes_in_mask(vload16(p, s), msk[ky * TKW + kx][p]);
+          v[p] = DIRECT_CENTRE(ky, kx) ? vload16(p, s) : lanes_in_mask(vload16(p, s), msk[DIRECT_MASK_AT(ky, kx)][p]);
 #else
         for (int p = 0; p < PX; ++p) v[p] = vload16(p, s);
 #endif
@@ -482,10 +494,10 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
         for (int k = 0; k < KB; ++k) {
           const real16 wv = (real16)wt[k];
 #pragma unroll
-#if defined(DIRECT) && defined(CLG_MASKED_FMA)
+#if defined(CONV_MASKS) && defined(CLG_MASKED_FMA)
           for (int p = 0; p < PX; ++p)
             acc[k][p] = DIRECT_CENTRE(ky, kx) ? fma(v[p], wv, acc[k][p])
-                                              : fma_lanes(v[p], wv, acc[k][p], msk[ky * TKW + kx][p]);
+                                              : fma_lanes(v[p], wv, acc[k][p], msk[DIRECT_MASK_AT(ky, kx)][p]);
 #else
           for (int p = 0; p < PX; ++p) acc[k][p] = fma(v[p], wv, acc[k][p]);
 #endif
@@ -870,9 +882,6 @@ __kernel void conv_merge_phases(const int planes, const int S, const int h, cons
 // TTR is TT rounded up to whole passes; the padding taps repeat the last
 // tap and are not written.
 #define TTR (((TT + TTP - 1) / TTP) * TTP)
-#if defined(DIRECT) && TTP != 1
-#error "conv_wgrad_t reads x in place only with one tap per pass"
-#endif
 __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
     const int C, const int K, const int Kpad, const int KW_, const int S, const int phx, const int nph, const int Wq,
     const int Wout, const int plane_x, const int plane_dy, const int total_pos, const int chunk_pos, const int nkvb,
@@ -881,6 +890,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
   const int cb = get_global_id(0);
   const int z = get_global_id(1);
   const int kvb = z % nkvb, chunk = z / nkvb;
+  const bool direct = direct_h > 0;
   int cidx[TCB];
 #pragma unroll
   for (int c = 0; c < TCB; ++c) cidx[c] = min(cb * TCB + c, C - 1);
@@ -888,11 +898,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
   for (int t = 0; t < TTR; ++t) {
     const int tap = min(t, TT - 1);
     const int ky = tap / KW_, kx = tap - ky * KW_;
-#ifdef DIRECT
-    offs[t] = (ky - direct_pad_t) * Wq + kx - direct_pad_l;
-#else
-    offs[t] = tap_offset(ky, kx, S, phx, plane_x, Wq);
-#endif
+    offs[t] = direct ? (ky - direct_pad_t) * Wq + kx - direct_pad_l : tap_offset(ky, kx, S, phx, plane_x, Wq);
   }
   real16 saved[TTR][TKV][TCB];
   for (int tap = 0; tap < TTR; ++tap)
@@ -959,19 +965,13 @@ __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
         for (int c = 0; c < TCB; ++c) xp[q][c] = xq + (size_t)(n * C + cidx[c]) * nph * plane_x + offs[t0 + q];
       // Row by row over the real columns only: dy is zero in the grid's
       // Wq - Wout dropped columns (2 of 12 at 8x10, where they had been a
-      // sixth of the FMAs). Reading x in place (-DDIRECT: stride 1, one tap
-      // per pass, Wq == W), only over the outputs whose tap pixel lies
-      // inside x: the padding's products are zeros.
-#ifdef DIRECT
+      // sixth of the FMAs). Reading x in place (direct_h > 0: stride 1,
+      // one tap per pass, Wq == W), only over the outputs whose tap pixel
+      // lies inside x: the padding's products are zeros.
       const int tdy = t0 / KW_ - direct_pad_t, tdx = t0 % KW_ - direct_pad_l;
-      const int col_lo = max(0, -tdx), col_hi = min(Wout, Wq - tdx);
-#else
-      const int col_lo = 0, col_hi = Wout;
-#endif
+      const int col_lo = direct ? max(0, -tdx) : 0, col_hi = direct ? min(Wout, Wq - tdx) : Wout;
       for (int row = j0 / Wq; row * Wq < j1; ++row)
-#ifdef DIRECT
-      if (row + tdy >= 0 && row + tdy < direct_h)
-#endif
+      if (!direct || (row + tdy >= 0 && row + tdy < direct_h))
       for (int j = max(j0, row * Wq + col_lo); j < min(j1, row * Wq + col_hi); ++j) {
         real16 d[TKV];
 #pragma unroll

@@ -306,8 +306,9 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
     return;
   }
   std::string tile = c.dtype_options(t) + " -DKB=" + std::to_string(a.KB) + " -DPX=" + std::to_string(a.PX) +
-                     partial_store_options() + (a.direct ? " -DDIRECT" : "");
-  cl_kernel kf = c.kernel("conv", "conv_fwd", tile + tap_options(a), tile);
+                     partial_store_options();
+  // (The generic build serves direct and gathered launches alike.)
+  cl_kernel kf = c.kernel("conv", "conv_fwd", tile + tap_options(a) + (a.direct ? " -DDIRECT" : ""), tile);
   // Work-groups of one work-item: the tile already fills the vector registers
   // and there is nothing to share between work-items.
   bool weights_outer = weights_outer_order(a);
@@ -322,7 +323,7 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
             KernelArg::i32(a.phase_offset + a.oa * a.Wfull + a.ob), KernelArg::i32(weights_outer ? 1 : 0),
             KernelArg::i32(a.kb_per_item), KernelArg::buffer(out)};
   append_tap_args(args, a);
-  for (int64_t v : {a.H, a.pad_t, a.pad_l}) args.push_back(KernelArg::i32(v));
+  for (int64_t v : {a.direct ? a.H : 0, a.pad_t, a.pad_l}) args.push_back(KernelArg::i32(v));
   c.launch(kf, {weights_outer ? nn : nkb, nt, weights_outer ? nkb : nn}, {1, 1, 1}, std::move(args), flops, b.conv);
 }
 
@@ -912,14 +913,15 @@ class Conv2dGradWeightOp : public OpDef {
       }
       std::string opts = c.dtype_options(t) + " -DTKV=" + std::to_string(p.TKV) + " -DTCB=" + std::to_string(p.TCB) +
                          " -DTT=" + std::to_string(T) + " -DTTP=" + std::to_string(p.TTP) +
-                         (p.x.direct ? " -DDIRECT" : "") + (p.dy_nchw ? " -DDY_NCHW" : "");
+                         (p.dy_nchw ? " -DDY_NCHW" : "");
       cl_kernel kw = c.kernel("conv", "conv_wgrad_t", opts);
       c.launch(kw, {static_cast<size_t>(ceil_div(g.C, p.TCB)), static_cast<size_t>(p.nkvb * p.nchunks)}, {1, 1},
                {KernelArg::i32(g.C), KernelArg::i32(g.K), KernelArg::i32(p.Kpad), KernelArg::i32(g.kw),
                 KernelArg::i32(g.s), KernelArg::i32(p.x.phx), KernelArg::i32(p.x.phy * p.x.phx), KernelArg::i32(p.x.Wq),
                 KernelArg::i32(g.Wout), KernelArg::i32(p.x.plane), KernelArg::i32(g.Hout * p.x.Wq), KernelArg::i32(p.total_pos),
                 KernelArg::i32(p.chunk_pos), KernelArg::i32(p.nkvb), KernelArg::buffer(xq), KernelArg::buffer(dyt),
-                KernelArg::buffer(partial), KernelArg::i32(g.H), KernelArg::i32(p.x.pad_t), KernelArg::i32(p.x.pad_l)},
+                KernelArg::buffer(partial), KernelArg::i32(p.x.direct ? g.H : 0), KernelArg::i32(p.x.pad_t),
+                KernelArg::i32(p.x.pad_l)},
                flops(c.graph(), c.node()), bp);
     } else {
       // dy onto the Wq-wide grid, zeros in the dropped columns and tail.
