@@ -2,6 +2,8 @@
 
 #include <algorithm>
 #include <atomic>
+#include <cstdlib>
+#include <string>
 
 #include "runtime/runtime.h"
 
@@ -44,7 +46,13 @@ constexpr size_t kPoclGridWidthLimit = 65535;
 std::atomic<size_t> g_flat_width{kPoclGridWidthLimit - 1};
 std::atomic<bool> g_pixel_tiles{false};
 std::atomic<bool> g_masked_stores{true};
-std::atomic<bool> g_direct_convs{true};
+// CLGRAPH_DIRECT_CONVS=0 turns the direct convolutions off (an A/B, or a
+// device whose masked FMAs are slow).
+bool direct_convs_from_env() {
+  const char* env = std::getenv("CLGRAPH_DIRECT_CONVS");
+  return !(env && std::string(env) == "0");
+}
+std::atomic<bool> g_direct_convs{direct_convs_from_env()};
 }  // namespace
 
 std::string partial_store_options() { return g_masked_stores.load() ? "" : " -DCLG_LANE_BY_LANE_STORES=1"; }
