@@ -7,7 +7,10 @@
 // that on the flattened index j = oy*Wq + ox every tap is a constant offset:
 // 16 neighbouring outputs read 16 neighbouring inputs with one unaligned
 // vector load, no bounds checks and no stride. Columns ox >= Wout of the
-// flattened grid are computed and dropped (a 2p/(W+2p) overhead).
+// flattened grid are computed and dropped (a 2p/(W+2p) overhead). Where
+// the padding is zeros and the conv is stride 1 and centred (DIRECT below),
+// the kernels read the source itself on its own W-wide grid instead and
+// leave the padding's lanes out of their FMAs.
 
 // A program built for one kernel variant (the -D constants below) holds
 // that kernel alone: the shared kernels come from the base program, and
