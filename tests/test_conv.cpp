@@ -425,7 +425,7 @@ TEST(Conv2d, ConvsReadTheirSourceInPlaceWhereTheyCan) {
 // its sum where the gathered path adds zero times the weight), the weight
 // gradient leaves out the padding's zero products (equal sums; only the
 // sign of a zero could differ, which == ignores). Every case in float,
-// four in double.
+// six in double (the direct, paired and 1x1 ones).
 TEST(Conv2d, DirectConvsGiveTheBitsOfTheGatheredOnes) {
   auto run = [](const ConvCase& k, DType dtype, bool direct) {
     set_direct_convs(direct);
@@ -449,10 +449,9 @@ TEST(Conv2d, DirectConvsGiveTheBitsOfTheGatheredOnes) {
   int direct_cases = 0;
   for (DType dtype : {DType::F32, DType::F64}) {
     if (dtype == DType::F64 && !device_has_fp64()) continue;
-    const std::vector<ConvCase> cases =
-        dtype == DType::F32 ? kCases
-                            : std::vector<ConvCase>{kCases[0], kCases[7], kCases[14], kCases[9], kCases[kCases.size() - 4],
-                                                    kCases[kCases.size() - 3]};
+    const std::vector<ConvCase> in_double = {kCases[0], kCases[7],  kCases[14], kCases[9], kCases[kCases.size() - 4],
+                                             kCases[kCases.size() - 3]};
+    const std::vector<ConvCase>& cases = dtype == DType::F32 ? kCases : in_double;
     for (const ConvCase& k : cases) {
       SCOPED_TRACE(k.str() + " " + dtype_name(dtype));
       auto [gathered, gathered_count] = run(k, dtype, false);

@@ -88,7 +88,8 @@ bool use_lanes_kernel(const Core& a) {
 // real pixels, and the gather (a pass at 10-20 GB/s: 0.5-1.6 ms of a 64x80
 // layer's 8-10 ms) goes.
 bool direct_possible(const Core& a) {
-  if (!a.allow_direct || !direct_convs() || a.S != 1 || a.up != 1 || a.mode != 0 || a.kh * a.kw <= 1 || a.kh * a.kw > 49) return false;
+  if (!a.allow_direct || !direct_convs() || a.S != 1 || a.up != 1 || a.mode != 0) return false;
+  if (a.kh * a.kw <= 1 || a.kh * a.kw > 49) return false;
   if (a.Hout != a.H || a.Wout != a.W || a.pad_t != (a.kh - 1) / 2 || a.pad_l != (a.kw - 1) / 2) return false;
   if (a.Hp != a.H + a.kh - 1 || a.Wp != a.W + a.kw - 1 || a.xoff != 0) return false;
   const int64_t slack = static_cast<int64_t>(kReadSlackBytes / sizeof(double));
