@@ -19,7 +19,10 @@ timings can say anything. Each shape is measured in --rounds rounds, the two
 sides back to back in each (in alternating order); a round's ratio compares
 timings taken seconds apart, and the table shows the median ratio over the
 rounds with its range (lowest-highest): a range that straddles 1 says the
-two are not told apart on this machine today.
+two are not told apart on this machine today. The "best" column divides
+clgraph's fastest round by PyTorch's fastest: a slow phase only adds time,
+so each side's minimum over the rounds is its least disturbed timing, and
+this ratio moves less between runs than a single round's.
 
 usage: /usr/bin/python3 bench/conv_vs_torch.py [--clgraph build/clgraph]
            [--repeat R] [--rounds N] [--threads 2] [--batch 4] [--json out.json]
@@ -114,8 +117,8 @@ def main():
             F.conv2d(torch.rand(a.batch, 64, 128, 160), torch.rand(64, 64, 3, 3), padding=1)
 
     results = []
-    hdr = "%-20s %-11s %9s %9s %7s %11s %9s %7s %9s" % ("shape", "pass", "clg ms", "torch ms", "ratio", "range",
-                                                         "clg GF/s", "% peak", "step ms")
+    hdr = "%-20s %-11s %9s %9s %7s %11s %6s %9s %7s %9s" % ("shape", "pass", "clg ms", "torch ms", "ratio", "range",
+                                                              "best", "clg GF/s", "% peak", "step ms")
     print("torch %s, %d threads; ratio = clgraph time / PyTorch time, median of %d rounds (range: lowest-highest)" %
           (torch.__version__, a.threads, a.rounds))
     print(hdr)
@@ -151,10 +154,10 @@ def main():
             best = rounds[mid]["clgraph"]["passes"][ps]
             row["passes"][ps] = {"clgraph_seconds": median(cs), "torch_seconds": median(ts), "ratio": median(ratios),
                                  "ratio_low": min(ratios), "ratio_high": max(ratios),
-                                 "clgraph_step_seconds": median(steps)}
-            print("%-20s %-11s %9.3f %9.3f %7.2f %5.2f-%-5.2f %9.1f %6.1f%% %9.3f" %
+                                 "ratio_of_best": min(cs) / min(ts), "clgraph_step_seconds": median(steps)}
+            print("%-20s %-11s %9.3f %9.3f %7.2f %5.2f-%-5.2f %6.2f %9.1f %6.1f%% %9.3f" %
                   (name, ps, median(cs) * 1e3, median(ts) * 1e3, median(ratios), min(ratios), max(ratios),
-                   best["looped_gflops"], 100 * best["looped_share_of_peak"], median(steps) * 1e3))
+                   min(cs) / min(ts), best["looped_gflops"], 100 * best["looped_share_of_peak"], median(steps) * 1e3))
         results.append(row)
         sys.stdout.flush()
     if results:
@@ -169,9 +172,13 @@ def main():
         for label, key in (("total (looped, like for like)", "looped_seconds"), ("total (clgraph in step)", "seconds")):
             tot = totals(key)
             ratios = [x / y for x, y in tot]
-            print("%s: clgraph %.1f ms, PyTorch %.1f ms (medians over rounds), ratio %.2f (range %.2f-%.2f)" %
-                  (label, median([x for x, _ in tot]) * 1e3, median([y for _, y in tot]) * 1e3, median(ratios),
-                   min(ratios), max(ratios)))
+            print("%s: clgraph %.1f ms, PyTorch %.1f ms (medians over rounds), ratio %.2f (range %.2f-%.2f), "
+                  "best %.2f" % (label, median([x for x, _ in tot]) * 1e3, median([y for _, y in tot]) * 1e3,
+                                 median(ratios), min(ratios), max(ratios),
+                                 min(x for x, _ in tot) / min(y for _, y in tot)))
+        passes = [r["passes"][ps] for r in results for ps in PASSES]
+        print("passes behind PyTorch: %d of %d by the median ratio, %d by the best-of-rounds ratio" %
+              (sum(q["ratio"] > 1 for q in passes), len(passes), sum(q["ratio_of_best"] > 1 for q in passes)))
         print("peak measured by clgraph %.0f-%.0f GFLOP/s" % (min(peaks), max(peaks)))
     if a.json:
         with open(a.json, "w") as f:
