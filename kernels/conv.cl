@@ -370,6 +370,26 @@ __kernel void conv_repack(const int nkb, const int Kout, const int Cin, const in
 #define TPHX taps_phx
 #endif
 
+// Where tap (ky, kx) reads, from a channel's first gathered plane. In a
+// specialised build the offsets are loop invariants that LLVM hoists out
+// of the channel loop; a generic build computes them once per work-item
+// into tap_offs (up to 7x7; beyond, per use): with the stride an argument,
+// each costs four integer divisions, which per channel and tap had slowed
+// the generic kernels' first steps several times over.
+#undef CONV_TAP_TABLE
+#undef CONV_TAP_OFFSET_AT
+#ifdef KH
+#define CONV_TAP_TABLE
+#define CONV_TAP_OFFSET_AT(ky, kx) tap_offset(ky, kx, TSTRIDE, TPHX, plane, Wq)
+#else
+#define CONV_TAP_TABLE                                                  \
+  int tap_offs[49];                                                     \
+  for (int t = 0; t < min(TKH * TKW, 49); ++t)                          \
+    tap_offs[t] = tap_offset(t / TKW, t % TKW, TSTRIDE, TPHX, plane, Wq);
+#define CONV_TAP_OFFSET_AT(ky, kx) \
+  ((ky) * TKW + (kx) < 49 ? tap_offs[(ky) * TKW + (kx)] : tap_offset(ky, kx, TSTRIDE, TPHX, plane, Wq))
+#endif
+
 #ifndef CONV_DIRECT_MASK
 #define CONV_DIRECT_MASK
 // A direct forward (-DDIRECT: stride 1, zero padding, output as large as
@@ -441,6 +461,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
   const int j0 = tile * (16 * PX);
   const int SS = TPHY * TPHX;
   __global const real* xn = xq + (size_t)n * C * SS * plane + j0 + xoff;
+  CONV_TAP_TABLE
 #ifdef CONV_MASKS
   // Which lanes of each tap's vectors lie inside the image (the rest read
   // as the zero padding), the same for every channel and block.
@@ -483,7 +504,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
 #pragma unroll 1
 #endif
       for (int kx = 0; kx < TKW; ++kx) {
-        __global const real* s = xc + tap_offset(ky, kx, TSTRIDE, TPHX, plane, Wq);
+        __global const real* s = xc + CONV_TAP_OFFSET_AT(ky, kx);
         real16 v[PX];
 #pragma unroll
 #if defined(CONV_MASKS) && !defined(CLG_MASKED_FMA)
@@ -685,6 +706,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
   const int ox0 = max(0, min(tile * FP, Wout - FP));
   const int SS = TPHY * TPHX;
   __global const real* xn = xq + (size_t)n * C * SS * plane + oy * Wq + ox0 + xoff;
+  CONV_TAP_TABLE
   __global const real* wk = wp + (size_t)kvb * C * (TKH * TKW * FKV * 16);
   real16 acc[FP][FKV];
 #pragma unroll
@@ -710,7 +732,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
 #pragma unroll 1
 #endif
       for (int kx = 0; kx < TKW; ++kx) {
-        __global const real* s = xc + tap_offset(ky, kx, TSTRIDE, TPHX, plane, Wq);
+        __global const real* s = xc + CONV_TAP_OFFSET_AT(ky, kx);
         __global const real* wt = wc + (ky * TKW + kx) * (FKV * 16);
         real16 wv[FKV];
 #pragma unroll
