@@ -374,8 +374,8 @@ __kernel void conv_repack(const int nkb, const int Kout, const int Cin, const in
 // specialised build the offsets are loop invariants that LLVM hoists out
 // of the channel loop; a generic build computes them once per work-item
 // into tap_offs (up to 7x7; beyond, per use): with the stride an argument,
-// each costs four integer divisions, which per channel and tap had slowed
-// the generic kernels' first steps several times over.
+// each costs four integer divisions, which per channel and tap had been
+// 10-11% of a generic conv_fwd's time (layers 1 and 2 at 256x320).
 #undef CONV_TAP_TABLE
 #undef CONV_TAP_OFFSET_AT
 #ifdef KH
