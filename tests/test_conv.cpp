@@ -531,6 +531,7 @@ TEST(Conv2d, GradientsMatchFiniteDifferences) {
       {1, 2, 32, 6, 7, 3, 3, 2, 1, PaddingMode::Zeros, false},  // weight gradient tile of channels x taps
       {2, 4, 5, 5, 7, 1, 1, 1, 0, PaddingMode::Zeros, true},    // 1x1 passes reading their source in place
       {1, 6, 33, 4, 5, 1, 1, 1, 0, PaddingMode::Zeros, false},  // the same with channels in the lanes
+      {1, 8, 3, 6, 8, 3, 3, 2, 1, PaddingMode::Zeros, false},   // stride-2 input gradient, paired phases
   };
   for (const auto& k : cases) {
     auto sp = specs(k);
@@ -559,6 +560,7 @@ TEST(Conv2d, FloatMatchesDouble) {
       {2, 8, 16, 21, 17, 7, 7, 2, 3, PaddingMode::Reflect, false},
       {2, 12, 40, 11, 13, 3, 3, 2, 1, PaddingMode::Zeros, false},
       {2, 33, 36, 7, 9, 3, 3, 2, 1, PaddingMode::Reflect, true},
+      {2, 12, 40, 12, 14, 3, 3, 2, 1, PaddingMode::Zeros, false},  // paired input-gradient phases
   };
   for (const auto& k : cases) {
     SCOPED_TRACE(k.str());
