@@ -178,12 +178,16 @@ bool reads_source_in_place(const Core& a, int64_t total, size_t es) {
          static_cast<size_t>(total - a.body) * es <= kReadSlackBytes;
 }
 
+// Whether a pass reads its source without a gather: as a plain copy would
+// (above), or directly with the padding masked (Core::direct).
+bool no_gather(const Core& a, size_t es) { return a.direct || reads_source_in_place(a, a.total, es); }
+
 CoreBytes core_bytes(const Core& a, size_t es) {
   double e = static_cast<double>(es);
   double src = static_cast<double>(a.N * a.Cin * a.H * a.W);
   double w = static_cast<double>(a.Kout * a.Cin * a.kh * a.kw);
   double out = static_cast<double>(a.N * a.Kout * a.Hout * a.Wout);
-  double gather = a.direct || reads_source_in_place(a, a.total, es) ? 0 : e * (src + static_cast<double>(a.total));
+  double gather = no_gather(a, es) ? 0 : e * (src + static_cast<double>(a.total));
   return {gather, e * (w + static_cast<double>(a.wp_elems)),
           e * (static_cast<double>(a.body) + static_cast<double>(a.wp_elems) + out + static_cast<double>(a.Kout))};
 }
@@ -275,7 +279,7 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
   cl_mem wp = packed;
   if (!a.transpose) wp = packed_weights(c, a, t, pack_key, &pack);
   cl_mem xq = gathered;
-  if (!xq && (a.direct || reads_source_in_place(a, a.total, dtype_size(t)))) xq = src;
+  if (!xq && no_gather(a, dtype_size(t))) xq = src;
   if (!xq) {
     xq = c.scratch(static_cast<size_t>(a.total) * dtype_size(t));
     emit_gather(c, a, src, xq, t, b.gather);
@@ -380,7 +384,7 @@ Core forward_gather(const Geometry& g) {
 }
 bool forward_in_place(const Geometry& g, DType t) {
   Core a = forward_gather(g);
-  return a.direct || reads_source_in_place(a, a.total, dtype_size(t));
+  return no_gather(a, dtype_size(t));
 }
 
 // One gather of dy for all phases of a strided input gradient (stride 1,
@@ -536,7 +540,7 @@ InputGrad input_grad_plan(const Shape& dy, const Shape& w, int64_t s, int64_t p,
   InputGrad g = input_grad_phases(dy, w, s, p, h, wd, true);
   if (g.phases.size() < 2) return g;
   bool in_place = std::all_of(g.phases.begin(), g.phases.end(), [](const Core& a) {
-    return a.direct || reads_source_in_place(a, a.total, sizeof(double));
+    return no_gather(a, sizeof(double));
   });
   if (in_place) {
     g.paired = pairable(g.phases, s, h, wd);
@@ -849,7 +853,7 @@ double wgrad_bytes(const Wgrad& p, size_t es, double* gather_x, double* gather_d
   double e = static_cast<double>(es);
   const Geometry& g = p.g;
   double out = static_cast<double>(g.K * g.C * g.kh * g.kw);
-  double gx = p.x.direct || reads_source_in_place(p.x, p.x.total, es)
+  double gx = no_gather(p.x, es)
                   ? 0
                   : e * static_cast<double>(g.N * g.C * g.H * g.W + p.x.total);
   double gd = p.dy_nchw ? 0 : e * static_cast<double>(g.N * g.K * g.Hout * g.Wout + p.dy_total);
@@ -893,7 +897,7 @@ class Conv2dGradWeightOp : public OpDef {
     double total_bytes = wgrad_bytes(p, dtype_size(t), &bx, &bd, &bp);
     size_t es = dtype_size(t);
     const bool gathered = c.node().inputs.size() == 3;
-    const bool in_place = p.x.direct || reads_source_in_place(p.x, p.x.total, es);
+    const bool in_place = no_gather(p.x, es);
     cl_mem xq = gathered ? c.in_buf(2) : in_place ? c.in_buf(1) : c.scratch(static_cast<size_t>(p.x.total) * es);
     if (!gathered && !in_place) emit_gather(c, p.x, c.in_buf(1), xq, t, bx);
     int64_t T = g.kh * g.kw;
