@@ -398,17 +398,28 @@ __kernel void conv_repack(const int nkb, const int Kout, const int Cin, const in
 // (kx - pad_l), a constant offset (xoff carries the pads), and the lanes
 // whose input pixel (oy + dy, ox + dx) lies outside the H x W image, which
 // the loads read from the neighbouring row or plane (or the read slack
-// around every buffer), are left out of the FMAs. The bit mask of the lanes
-// inside for the 16 outputs from jb on, those past the last output (nout)
-// left out too.
-CLG_INLINE uint direct_lane_mask(const int jb, const int W, const int H, const int nout, const int dy, const int dx) {
+// around every buffer), are left out of the FMAs. For the 16 outputs from
+// jb on, the mask of tap (dy, dx) is direct_row_bits(dy) (lanes whose row
+// y + dy is inside, those past the last output, nout, left out too) &
+// direct_col_bits(dx), both over the rows the vector spans from y0 = jb / W
+// on. (y0 is passed in: one division per vector instead of one per tap and
+// vector, which had cost 10% of a 64x80 forward: 6.0 against 5.3 ms with
+// the masks given.)
+// Lanes lo .. hi-1 of 16 set (lo >= 0, hi <= 16).
+CLG_INLINE uint lane_range(const int lo, const int hi) {
+  return hi > lo ? (0xffffffffu >> (32 - hi)) & ~((1u << lo) - 1u) : 0u;
+}
+CLG_INLINE uint direct_row_bits(const int jb, const int y0, const int W, const int H, const int nout, const int dy) {
+  uint bits = 0;
+  const int end = min(jb + 16, nout);
+  for (int y = y0, s = y0 * W; s < end; ++y, s += W)
+    if (y + dy >= 0 && y + dy < H) bits |= lane_range(max(s, jb) - jb, min(s + W, end) - jb);
+  return bits;
+}
+CLG_INLINE uint direct_col_bits(const int jb, const int y0, const int W, const int dx) {
   uint bits = 0;
   const int col_lo = max(0, -dx), col_hi = min(W, W - dx);
-  for (int y = jb / W; y * W < min(jb + 16, nout); ++y) {
-    if (y + dy < 0 || y + dy >= H) continue;
-    const int lo = max(0, y * W + col_lo - jb), hi = min(16, min(y * W + col_hi, nout) - jb);
-    if (hi > lo) bits |= (0xffffffffu >> (32 - hi)) & ~((1u << lo) - 1u);
-  }
+  for (int s = y0 * W; s < jb + 16; s += W) bits |= lane_range(max(s + col_lo, jb) - jb, min(s + col_hi, jb + 16) - jb);
   return bits;
 }
 #endif
@@ -435,6 +446,60 @@ CLG_INLINE uint direct_lane_mask(const int jb, const int W, const int H, const i
 // (Kernels over 7x7 are never direct: their taps share the last mask, set.)
 #define DIRECT_MASK_AT(ky, kx) min((ky) * TKW + (kx), DIRECT_TAPS - 1)
 #endif
+
+#undef CONV_INTERIOR
+#if defined(DIRECT) && defined(KH)
+#define CONV_INTERIOR 1
+#endif
+// A tap's vectors with the lanes outside the image left out: by masked
+// FMAs (kernels/common.cl, fma_lanes), or elsewhere by zeroing them as
+// they are loaded; not at all where plain.
+#ifndef MASKED_TAP_FMA
+#if defined(CLG_MASKED_FMA)
+#define MASKED_TAP_LOAD(plain, s, p, m) vload16(p, s)
+#define MASKED_TAP_FMA(plain, v, wv, a, m) ((plain) ? fma(v, wv, a) : fma_lanes(v, wv, a, m))
+#else
+#define MASKED_TAP_LOAD(plain, s, p, m) ((plain) ? vload16(p, s) : lanes_in_mask(vload16(p, s), m))
+#define MASKED_TAP_FMA(plain, v, wv, a, m) fma(v, wv, a)
+#endif
+#endif
+#undef CONV_ROW_UNROLL
+#undef CONV_COL_UNROLL
+// Over 3x3 taps (the input gradients' phases of a 7x7 stride-2 conv: up
+// to 4x4) the row loop stays, as in conv_fwd_t; generic builds keep both.
+#if !defined(KH) || KH * KW > 9
+#define CONV_ROW_UNROLL _Pragma("unroll 1")
+#else
+#define CONV_ROW_UNROLL _Pragma("unroll")
+#endif
+#ifdef KH
+#define CONV_COL_UNROLL _Pragma("unroll")
+#else
+#define CONV_COL_UNROLL _Pragma("unroll 1")
+#endif
+// conv_fwd's channel loop: acc += w * x over C x the taps, the lanes of
+// tap (ky, kx) left out by MASK(ky, kx, p) unless PLAIN(ky, kx). The
+// channel loop is not unrolled: one iteration is already KH*KW*KB*PX
+// FMAs, and unrolling it only multiplies PoCL's code-generation time.
+#undef CONV_FWD_CHANNELS
+#define CONV_FWD_CHANNELS(PLAIN, MASK)                                                                 \
+  _Pragma("unroll 1") for (int c = 0; c < C; ++c) {                                                    \
+    __global const real* xc = xn + (size_t)c * SS * plane;                                             \
+    __global const real* wc = wk + c * (TKH * TKW * KB);                                               \
+    CONV_ROW_UNROLL for (int ky = 0; ky < TKH; ++ky) {                                                 \
+      CONV_COL_UNROLL for (int kx = 0; kx < TKW; ++kx) {                                               \
+        __global const real* s = xc + CONV_TAP_OFFSET_AT(ky, kx);                                      \
+        __global const real* wt = wc + (ky * TKW + kx) * KB;                                           \
+        real16 v[PX];                                                                                  \
+        _Pragma("unroll") for (int p = 0; p < PX; ++p) v[p] = MASKED_TAP_LOAD(PLAIN, s, p, MASK);      \
+        _Pragma("unroll") for (int k = 0; k < KB; ++k) {                                               \
+          const real16 wv = (real16)wt[k];                                                             \
+          _Pragma("unroll") for (int p = 0; p < PX; ++p)                                               \
+            acc[k][p] = MASKED_TAP_FMA(PLAIN, v[p], wv, acc[k][p], MASK);                              \
+        }                                                                                              \
+      }                                                                                                \
+    }                                                                                                  \
+  }
 
 // ---------------------------------------------------------------------------
 // Forward: one work-item computes KB output channels x PX*16 flattened output
@@ -466,12 +531,39 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
   // Which lanes of each tap's vectors lie inside the image (the rest read
   // as the zero padding), the same for every channel and block.
   uint msk[DIRECT_TAPS][PX];
-  for (int t = 0; t < (direct_h > 0 ? TKH * TKW : DIRECT_TAPS); ++t)
+#ifdef CONV_INTERIOR
+  // A tile whose rows are all at least the padding away from the top and
+  // bottom needs only the column masks (KW x PX, most of them kept in mask
+  // registers): with all KH*KW x PX masks LLVM reloaded them from the
+  // stack inside the channel loop (41 reloads per channel against 20), and
+  // the direct forward ran 10% slower than with cheaper masks.
+  uint cmsk[KW][PX];
+  const int y_first = j0 / Wq, y_last = (min(j0 + 16 * PX, Hout * Wq) - 1) / Wq;
+  const bool interior = direct_h > 0 && y_first >= direct_pad_t && y_last + (KH - 1 - direct_pad_t) < direct_h;
+#else
+  const bool interior = false;
+#endif
+  if (interior) {
+#ifdef CONV_INTERIOR
 #pragma unroll
     for (int p = 0; p < PX; ++p)
-      msk[t][p] = direct_h > 0 ? direct_lane_mask(j0 + 16 * p, Wq, direct_h, Hout * Wq, t / TKW - direct_pad_t,
-                                                  t % TKW - direct_pad_l)
-                               : 0xffffffffu;
+#pragma unroll
+      for (int kx = 0; kx < KW; ++kx) cmsk[kx][p] = direct_col_bits(j0 + 16 * p, (j0 + 16 * p) / Wq, Wq, kx - direct_pad_l);
+#endif
+  } else if (direct_h > 0) {
+#pragma unroll
+    for (int p = 0; p < PX; ++p) {
+      const int jb = j0 + 16 * p, y0 = jb / Wq;
+      for (int ky = 0; ky < TKH; ++ky) {
+        const uint rows = direct_row_bits(jb, y0, Wq, direct_h, Hout * Wq, ky - direct_pad_t);
+        for (int kx = 0; kx < TKW; ++kx) msk[ky * TKW + kx][p] = rows & direct_col_bits(jb, y0, Wq, kx - direct_pad_l);
+      }
+    }
+  } else {
+    for (int t = 0; t < DIRECT_TAPS; ++t)
+#pragma unroll
+      for (int p = 0; p < PX; ++p) msk[t][p] = 0xffffffffu;
+  }
 #endif
   // kb_per_item output-channel blocks one after the other: with few taps
   // the input tile is used by few FMAs per load, and kept in L1 for the
@@ -484,51 +576,17 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
   for (int k = 0; k < KB; ++k)
 #pragma unroll
     for (int p = 0; p < PX; ++p) acc[k][p] = (real16)0;
-  // Not unrolled further: one iteration is already KH*KW*KB*PX FMAs, and
-  // unrolling it only multiplies PoCL's code-generation time.
-#pragma unroll 1
-  for (int c = 0; c < C; ++c) {
-    __global const real* xc = xn + (size_t)c * SS * plane;
-    __global const real* wc = wk + c * (TKH * TKW * KB);
-// Over 3x3 taps (the input gradients' phases of a 7x7 stride-2 conv: up
-// to 4x4) the row loop stays, as in conv_fwd_t.
-#if !defined(KH) || KH * KW > 9
-#pragma unroll 1
-#else
-#pragma unroll
-#endif
-    for (int ky = 0; ky < TKH; ++ky) {
-#ifdef KH
-#pragma unroll
-#else
-#pragma unroll 1
-#endif
-      for (int kx = 0; kx < TKW; ++kx) {
-        __global const real* s = xc + CONV_TAP_OFFSET_AT(ky, kx);
-        real16 v[PX];
-#pragma unroll
-#if defined(CONV_MASKS) && !defined(CLG_MASKED_FMA)
-        for (int p = 0; p < PX; ++p)
-          v[p] = DIRECT_CENTRE(ky, kx) ? vload16(p, s) : lanes_in_mask(vload16(p, s), msk[DIRECT_MASK_AT(ky, kx)][p]);
-#else
-        for (int p = 0; p < PX; ++p) v[p] = vload16(p, s);
-#endif
-        __global const real* wt = wc + (ky * TKW + kx) * KB;
-#pragma unroll
-        for (int k = 0; k < KB; ++k) {
-          const real16 wv = (real16)wt[k];
-#pragma unroll
-#if defined(CONV_MASKS) && defined(CLG_MASKED_FMA)
-          for (int p = 0; p < PX; ++p)
-            acc[k][p] = DIRECT_CENTRE(ky, kx) ? fma(v[p], wv, acc[k][p])
-                                              : fma_lanes(v[p], wv, acc[k][p], msk[DIRECT_MASK_AT(ky, kx)][p]);
-#else
-          for (int p = 0; p < PX; ++p) acc[k][p] = fma(v[p], wv, acc[k][p]);
-#endif
-        }
-      }
-    }
+#if defined(CONV_INTERIOR)
+  if (interior) {
+    CONV_FWD_CHANNELS((kx) == (KW - 1) / 2, cmsk[kx][p])
+  } else {
+    CONV_FWD_CHANNELS(DIRECT_CENTRE(ky, kx), msk[DIRECT_MASK_AT(ky, kx)][p])
   }
+#elif defined(CONV_MASKS)
+  CONV_FWD_CHANNELS(DIRECT_CENTRE(ky, kx), msk[DIRECT_MASK_AT(ky, kx)][p])
+#else
+  CONV_FWD_CHANNELS(1, 0u)
+#endif
   // Output (oy, ox) lands at (oy*osy, ox*osx) + ooff of its Hfull x Wfull
   // plane: osy = osx = 1 but for the phases of a strided input gradient.
   const int k0 = kb * KB;
@@ -581,6 +639,8 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
 #undef PAIR_TAPS0
 #undef PAIR_TAPS1
 #undef PAIR_UNROLL
+#undef PAIR_PHASE_TAPS
+#undef PAIR_CHANNELS
 #ifdef KH
 #define TKW0 KW0
 #define TKW1 KW1
@@ -597,26 +657,27 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
 #define PAIR_UNROLL _Pragma("unroll 1")
 #endif
 // The taps of one phase over one channel: acc += w * dy at each tap, the
-// lanes outside dy left out (kernels/common.cl, fma_lanes).
-#if defined(CLG_MASKED_FMA)
-#define PAIR_TAP_FMA(centre, v, wv, a, m) ((centre) ? fma(v, wv, a) : fma_lanes(v, wv, a, m))
-#define PAIR_TAP_LOAD(centre, s, p, m) vload16(p, s)
-#else
-#define PAIR_TAP_FMA(centre, v, wv, a, m) fma(v, wv, a)
-#define PAIR_TAP_LOAD(centre, s, p, m) ((centre) ? vload16(p, s) : lanes_in_mask(vload16(p, s), m))
-#endif
-#define PAIR_PHASE_TAPS(TKWP, mskp, wpp, accp)                                                          \
-  PAIR_UNROLL for (int kx = 0; kx < TKWP; ++kx) {                                                                  \
+// lanes outside dy left out.
+#define PAIR_PHASE_TAPS(TKWP, PLAIN, MASK, wpp, accp)                                                  \
+  PAIR_UNROLL for (int kx = 0; kx < TKWP; ++kx) {                                                      \
     __global const real* s = dc + (ky - (TKH - 1) / 2) * W + kx - (TKWP - 1) / 2;                      \
     __global const real* wt = wpp + (c * TKH * TKWP + ky * TKWP + kx) * PKB;                          \
-    const bool centre = PAIR_CENTRE(ky, kx, TKWP);                                                     \
     real16 v[PX];                                                                                      \
-    _Pragma("unroll") for (int p = 0; p < PX; ++p) v[p] = PAIR_TAP_LOAD(centre, s, p, mskp[ky * TKWP + kx][p]); \
+    _Pragma("unroll") for (int p = 0; p < PX; ++p) v[p] = MASKED_TAP_LOAD(PLAIN, s, p, MASK);          \
     _Pragma("unroll") for (int k = 0; k < PKB; ++k) {                                                  \
       const real16 wv = (real16)wt[k];                                                                 \
       _Pragma("unroll") for (int p = 0; p < PX; ++p)                                                   \
-        accp[k][p] = PAIR_TAP_FMA(centre, v[p], wv, accp[k][p], mskp[ky * TKWP + kx][p]);              \
+        accp[k][p] = MASKED_TAP_FMA(PLAIN, v[p], wv, accp[k][p], MASK);                                \
     }                                                                                                  \
+  }
+// Both phases over all channels.
+#define PAIR_CHANNELS(PLAIN0, MASK0, PLAIN1, MASK1)                   \
+  _Pragma("unroll 1") for (int c = 0; c < C; ++c) {                   \
+    __global const real* dc = dn + (size_t)c * plane;                 \
+    PAIR_UNROLL for (int ky = 0; ky < TKH; ++ky) {                    \
+      PAIR_PHASE_TAPS(TKW0, PLAIN0, MASK0, w0, a0)                    \
+      PAIR_PHASE_TAPS(TKW1, PLAIN1, MASK1, w1, a1)                    \
+    }                                                                 \
   }
 __kernel void CLG_VARIANT_KERNEL(conv_igrad_pair)(
     const int C, const int K, const int H, const int W, const int ntiles, __global const real* dy,
@@ -626,14 +687,37 @@ __kernel void CLG_VARIANT_KERNEL(conv_igrad_pair)(
   if (tile >= ntiles) return;
   const int j0 = tile * (16 * PX), plane = H * W;
   uint m0[PAIR_TAPS0][PX], m1[PAIR_TAPS1][PX];
-  for (int t = 0; t < TKH * TKW0; ++t)
+#ifdef KH
+  // As conv_fwd's direct tiles: away from the top and bottom rows only the
+  // column masks.
+  uint c0[KW0][PX], c1[KW1][PX];
+  const int y_first = j0 / W, y_last = (min(j0 + 16 * PX, plane) - 1) / W;
+  const bool interior = y_first >= (KH - 1) / 2 && y_last + (KH - 1 - (KH - 1) / 2) < H;
+#else
+  const bool interior = false;
+#endif
+  if (interior) {
+#ifdef KH
 #pragma unroll
-    for (int p = 0; p < PX; ++p)
-      m0[t][p] = direct_lane_mask(j0 + 16 * p, W, H, plane, t / TKW0 - (TKH - 1) / 2, t % TKW0 - (TKW0 - 1) / 2);
-  for (int t = 0; t < TKH * TKW1; ++t)
+    for (int p = 0; p < PX; ++p) {
+      const int jb = j0 + 16 * p, y0 = jb / W;
 #pragma unroll
-    for (int p = 0; p < PX; ++p)
-      m1[t][p] = direct_lane_mask(j0 + 16 * p, W, H, plane, t / TKW1 - (TKH - 1) / 2, t % TKW1 - (TKW1 - 1) / 2);
+      for (int kx = 0; kx < KW0; ++kx) c0[kx][p] = direct_col_bits(jb, y0, W, kx - (KW0 - 1) / 2);
+#pragma unroll
+      for (int kx = 0; kx < KW1; ++kx) c1[kx][p] = direct_col_bits(jb, y0, W, kx - (KW1 - 1) / 2);
+    }
+#endif
+  } else {
+#pragma unroll
+    for (int p = 0; p < PX; ++p) {
+      const int jb = j0 + 16 * p, y0 = jb / W;
+      for (int ky = 0; ky < TKH; ++ky) {
+        const uint rows = direct_row_bits(jb, y0, W, H, plane, ky - (TKH - 1) / 2);
+        for (int kx = 0; kx < TKW0; ++kx) m0[ky * TKW0 + kx][p] = rows & direct_col_bits(jb, y0, W, kx - (TKW0 - 1) / 2);
+        for (int kx = 0; kx < TKW1; ++kx) m1[ky * TKW1 + kx][p] = rows & direct_col_bits(jb, y0, W, kx - (TKW1 - 1) / 2);
+      }
+    }
+  }
   __global const real* dn = dy + (size_t)n * C * plane + j0;
   __global const real* w0 = wp0 + (size_t)kb * C * (TKH * TKW0 * PKB);
   __global const real* w1 = wp1 + (size_t)kb * C * (TKH * TKW1 * PKB);
@@ -642,14 +726,15 @@ __kernel void CLG_VARIANT_KERNEL(conv_igrad_pair)(
   for (int k = 0; k < PKB; ++k)
 #pragma unroll
     for (int p = 0; p < PX; ++p) a0[k][p] = a1[k][p] = (real16)0;
-#pragma unroll 1
-  for (int c = 0; c < C; ++c) {
-    __global const real* dc = dn + (size_t)c * plane;
-    PAIR_UNROLL for (int ky = 0; ky < TKH; ++ky) {
-      PAIR_PHASE_TAPS(TKW0, m0, w0, a0)
-      PAIR_PHASE_TAPS(TKW1, m1, w1, a1)
-    }
+#ifdef KH
+  if (interior) {
+    PAIR_CHANNELS((kx) == (KW0 - 1) / 2, c0[kx][p], (kx) == (KW1 - 1) / 2, c1[kx][p])
+  } else {
+    PAIR_CHANNELS(PAIR_CENTRE(ky, kx, KW0), m0[ky * KW0 + kx][p], PAIR_CENTRE(ky, kx, KW1), m1[ky * KW1 + kx][p])
   }
+#else
+  PAIR_CHANNELS(0, m0[ky * TKW0 + kx][p], 0, m1[ky * TKW1 + kx][p])
+#endif
   // Lanes l of the two phases' vectors are dx columns 2*(ox + l) and
   // 2*(ox + l) + 1: interleaved, 32 consecutive columns of row 2*oy + py
   // (a grid twice as wide, rows 2*Wfull apart).
