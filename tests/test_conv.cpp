@@ -484,6 +484,9 @@ TEST(Conv2d, LargerShapesMatchReference) {
   const std::vector<ConvCase> cases = {
       {2, 24, 40, 30, 37, 3, 3, 1, 1, PaddingMode::Zeros, false},
       {3, 16, 24, 33, 29, 3, 3, 2, 1, PaddingMode::Reflect, true},
+      // Enough pixel tiles for 4 output-channel blocks per forward
+      // work-item (the first case has 2), the last work-item's 1 block.
+      {2, 8, 36, 40, 48, 3, 3, 1, 1, PaddingMode::Zeros, true},
       // The channels-last weight gradient with 64-channel vectors, a tail of
       // 6 channels and stride 2.
       {2, 8, 70, 40, 44, 3, 3, 2, 1, PaddingMode::Zeros, false},

@@ -125,6 +125,8 @@ void plan_grid(Core& a, bool direct) {
   a.lanes = use_lanes_kernel(a);
 }
 
+bool weights_outer_order(const Core& a);
+
 void plan(Core& a) {
   plan_grid(a, true);
   if (a.lanes || !direct_possible(a)) plan_grid(a, false);
@@ -153,6 +155,17 @@ void plan(Core& a) {
     int64_t nkb = ceil_div(a.Kout, a.KB);
     int64_t items = a.ntiles * a.N;
     a.kb_per_item = std::max<int64_t>(1, std::min<int64_t>(nkb, items * nkb / 64));
+  } else if (!a.lanes && !weights_outer_order(a)) {
+    // More taps: 4 blocks in sequence too, where the input is the larger
+    // operand (launched with the blocks fastest, weights_outer_order) and
+    // 128 work-items remain. Each block reads the whole tile over all
+    // channels, which L1 cannot hold, but the 4 reads come from one core's
+    // L2: 4-13% off the direct 3x3 forwards (64x80 to 16x20, 64-256
+    // channels; in-process alternation, minimum of 20 rounds).
+    int64_t nkb = ceil_div(a.Kout, a.KB);
+    int64_t items = a.ntiles * a.N;
+    a.kb_per_item = std::min<int64_t>(nkb, 4);
+    while (a.kb_per_item > 1 && items * ceil_div(nkb, a.kb_per_item) < 128) a.kb_per_item /= 2;
   }
   int64_t offmax = (a.kh - 1) / a.S * a.Wq + (a.kw - 1) / a.S;
   // The last tile's vector loads run past the last plane by up to this much.
