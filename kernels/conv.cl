@@ -682,8 +682,8 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
 __kernel void CLG_VARIANT_KERNEL(conv_igrad_pair)(
     const int C, const int K, const int H, const int W, const int ntiles, __global const real* dy,
     __global const real* wp0, __global const real* wp1, const int py, const int Hfull, const int Wfull,
-    __global real* dx, const int taps_kh, const int taps_kw0, const int taps_kw1) {
-  const int kb = get_global_id(0), tile = get_global_id(1), n = get_global_id(2);
+    __global real* dx, const int taps_kh, const int taps_kw0, const int taps_kw1, const int kb_per_item) {
+  const int kbg = get_global_id(0), tile = get_global_id(1), n = get_global_id(2);
   if (tile >= ntiles) return;
   const int j0 = tile * (16 * PX), plane = H * W;
   uint m0[PAIR_TAPS0][PX], m1[PAIR_TAPS1][PX];
@@ -719,6 +719,10 @@ __kernel void CLG_VARIANT_KERNEL(conv_igrad_pair)(
     }
   }
   __global const real* dn = dy + (size_t)n * C * plane + j0;
+  // kb_per_item blocks of dx channels in sequence over one tile of dy, as
+  // conv_fwd's.
+#pragma unroll 1
+  for (int kb = kbg * kb_per_item; kb < min((kbg + 1) * kb_per_item, (K + PKB - 1) / PKB); ++kb) {
   __global const real* w0 = wp0 + (size_t)kb * C * (TKH * TKW0 * PKB);
   __global const real* w1 = wp1 + (size_t)kb * C * (TKH * TKW1 * PKB);
   real16 a0[PKB][PX], a1[PKB][PX];
@@ -760,6 +764,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_igrad_pair)(
         store_vector_rows(hi, o, jh, oyh, jh - oyh * 2 * W, H, Wfull, 2 * W, 2 * Wfull, 1);
       }
     }
+  }
   }
 }
 #endif

@@ -487,6 +487,9 @@ TEST(Conv2d, LargerShapesMatchReference) {
       // Enough pixel tiles for 4 output-channel blocks per forward
       // work-item (the first case has 2), the last work-item's 1 block.
       {2, 8, 36, 40, 48, 3, 3, 1, 1, PaddingMode::Zeros, true},
+      // The same for the paired stride-2 input gradient (5 blocks of 4 dx
+      // channels).
+      {2, 20, 8, 96, 80, 3, 3, 2, 1, PaddingMode::Zeros, false},
       // The channels-last weight gradient with 64-channel vectors, a tail of
       // 6 channels and stride 2.
       {2, 8, 70, 40, 44, 3, 3, 2, 1, PaddingMode::Zeros, false},

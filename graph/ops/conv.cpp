@@ -127,6 +127,15 @@ void plan_grid(Core& a, bool direct) {
 
 bool weights_outer_order(const Core& a);
 
+// Output-channel blocks per work-item for the many-tap kernels, of nkb,
+// over `items` pixel tiles (all samples): 4, or fewer where under 128
+// work-items would remain.
+int64_t blocks_per_item(int64_t nkb, int64_t items) {
+  int64_t per_item = std::min<int64_t>(nkb, 4);
+  while (per_item > 1 && items * ceil_div(nkb, per_item) < 128) per_item /= 2;
+  return per_item;
+}
+
 void plan(Core& a) {
   plan_grid(a, true);
   if (a.lanes || !direct_possible(a)) plan_grid(a, false);
@@ -160,12 +169,10 @@ void plan(Core& a) {
     // operand (launched with the blocks fastest, weights_outer_order) and
     // 128 work-items remain. Each block reads the whole tile over all
     // channels, which L1 cannot hold, but the 4 reads come from one core's
-    // L2: 4-13% off the direct 3x3 forwards (64x80 to 16x20, 64-256
-    // channels; in-process alternation, minimum of 20 rounds).
-    int64_t nkb = ceil_div(a.Kout, a.KB);
-    int64_t items = a.ntiles * a.N;
-    a.kb_per_item = std::min<int64_t>(nkb, 4);
-    while (a.kb_per_item > 1 && items * ceil_div(nkb, a.kb_per_item) < 128) a.kb_per_item /= 2;
+    // L2: 4-13% off the direct 3x3 forwards in a standalone harness (64x80
+    // to 16x20, 64-256 channels; in-process alternation, minimum of 20
+    // rounds), within the noise (+-4%) in `clgraph bench conv`.
+    a.kb_per_item = blocks_per_item(ceil_div(a.Kout, a.KB), a.ntiles * a.N);
   }
   int64_t offmax = (a.kh - 1) / a.S * a.Wq + (a.kw - 1) / a.S;
   // The last tile's vector loads run past the last plane by up to this much.
@@ -707,6 +714,7 @@ class Conv2dGradInputOp : public OpDef {
       for (size_t row = 0; row < 2; ++row) {
         const Core& a = ig.phases[2 * row];
         const Core& b = ig.phases[2 * row + 1];
+        const int64_t nkb = ceil_div(a.Kout, kPairKB), per_item = blocks_per_item(nkb, a.ntiles * a.N);
         std::string tile = c.dtype_options(t) + " -DPKB=" + std::to_string(kPairKB) + " -DPX=" +
                            std::to_string(a.PX) + partial_store_options();
         cl_kernel kp = c.kernel("conv", "conv_igrad_pair",
@@ -714,14 +722,14 @@ class Conv2dGradInputOp : public OpDef {
                                     " -DKW1=" + std::to_string(b.kw),
                                 tile);
         c.launch(kp,
-                 {static_cast<size_t>(ceil_div(a.Kout, kPairKB)), static_cast<size_t>(a.ntiles),
+                 {static_cast<size_t>(ceil_div(nkb, per_item)), static_cast<size_t>(a.ntiles),
                   static_cast<size_t>(a.N)},
                  {1, 1, 1},
                  {KernelArg::i32(a.Cin), KernelArg::i32(a.Kout), KernelArg::i32(a.H), KernelArg::i32(a.W),
                   KernelArg::i32(a.ntiles), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(packed_for(2 * row)),
                   KernelArg::buffer(packed_for(2 * row + 1)), KernelArg::i32(static_cast<int64_t>(row)),
                   KernelArg::i32(h), KernelArg::i32(wd), KernelArg::buffer(c.out_buf()), KernelArg::i32(a.kh),
-                  KernelArg::i32(a.kw), KernelArg::i32(b.kw)},
+                  KernelArg::i32(a.kw), KernelArg::i32(b.kw), KernelArg::i32(per_item)},
                  phase_flops(a) + phase_flops(b), core_bytes(a, es).conv + core_bytes(b, es).conv);
       }
       return;
