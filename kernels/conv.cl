@@ -482,11 +482,11 @@ CLG_INLINE uint direct_col_bits(const int jb, const int y0, const int W, const i
 // channel loop is not unrolled: one iteration is already KH*KW*KB*PX
 // FMAs, and unrolling it only multiplies PoCL's code-generation time.
 #undef CONV_FWD_CHANNELS
-#define CONV_FWD_CHANNELS(PLAIN, MASK)                                                                 \
+#define CONV_FWD_CHANNELS(ROW_UNROLL, PLAIN, MASK)                                                     \
   _Pragma("unroll 1") for (int c = 0; c < C; ++c) {                                                    \
     __global const real* xc = xn + (size_t)c * SS * plane;                                             \
     __global const real* wc = wk + c * (TKH * TKW * KB);                                               \
-    CONV_ROW_UNROLL for (int ky = 0; ky < TKH; ++ky) {                                                 \
+    ROW_UNROLL for (int ky = 0; ky < TKH; ++ky) {                                                      \
       CONV_COL_UNROLL for (int kx = 0; kx < TKW; ++kx) {                                               \
         __global const real* s = xc + CONV_TAP_OFFSET_AT(ky, kx);                                      \
         __global const real* wt = wc + (ky * TKW + kx) * KB;                                           \
@@ -578,14 +578,17 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
     for (int p = 0; p < PX; ++p) acc[k][p] = (real16)0;
 #if defined(CONV_INTERIOR)
   if (interior) {
-    CONV_FWD_CHANNELS((kx) == (KW - 1) / 2, cmsk[kx][p])
+    CONV_FWD_CHANNELS(CONV_ROW_UNROLL, (kx) == (KW - 1) / 2, cmsk[kx][p])
   } else {
-    CONV_FWD_CHANNELS(DIRECT_CENTRE(ky, kx), msk[DIRECT_MASK_AT(ky, kx)][p])
+    // The few border tiles with the row loop rolled: a second unrolled
+    // copy of the loop cost each variant more code generation.
+
+    CONV_FWD_CHANNELS(_Pragma("unroll 1"), DIRECT_CENTRE(ky, kx), msk[DIRECT_MASK_AT(ky, kx)][p])
   }
 #elif defined(CONV_MASKS)
-  CONV_FWD_CHANNELS(DIRECT_CENTRE(ky, kx), msk[DIRECT_MASK_AT(ky, kx)][p])
+  CONV_FWD_CHANNELS(CONV_ROW_UNROLL, DIRECT_CENTRE(ky, kx), msk[DIRECT_MASK_AT(ky, kx)][p])
 #else
-  CONV_FWD_CHANNELS(1, 0u)
+  CONV_FWD_CHANNELS(CONV_ROW_UNROLL, 1, 0u)
 #endif
   // Output (oy, ox) lands at (oy*osy, ox*osx) + ooff of its Hfull x Wfull
   // plane: osy = osx = 1 but for the phases of a strided input gradient.
@@ -687,35 +690,17 @@ __kernel void CLG_VARIANT_KERNEL(conv_igrad_pair)(
   if (tile >= ntiles) return;
   const int j0 = tile * (16 * PX), plane = H * W;
   uint m0[PAIR_TAPS0][PX], m1[PAIR_TAPS1][PX];
-#ifdef KH
-  // As conv_fwd's direct tiles: away from the top and bottom rows only the
-  // column masks.
-  uint c0[KW0][PX], c1[KW1][PX];
-  const int y_first = j0 / W, y_last = (min(j0 + 16 * PX, plane) - 1) / W;
-  const bool interior = y_first >= (KH - 1) / 2 && y_last + (KH - 1 - (KH - 1) / 2) < H;
-#else
-  const bool interior = false;
-#endif
-  if (interior) {
-#ifdef KH
+  // (Unlike conv_fwd's direct tiles, no second copy of the channel loop
+  // with only column masks for tiles away from the top and bottom: it
+  // doubled these kernels' code generation, 0.3-0.8 s each, without a
+  // speed-up measurable through the noise.)
 #pragma unroll
-    for (int p = 0; p < PX; ++p) {
-      const int jb = j0 + 16 * p, y0 = jb / W;
-#pragma unroll
-      for (int kx = 0; kx < KW0; ++kx) c0[kx][p] = direct_col_bits(jb, y0, W, kx - (KW0 - 1) / 2);
-#pragma unroll
-      for (int kx = 0; kx < KW1; ++kx) c1[kx][p] = direct_col_bits(jb, y0, W, kx - (KW1 - 1) / 2);
-    }
-#endif
-  } else {
-#pragma unroll
-    for (int p = 0; p < PX; ++p) {
-      const int jb = j0 + 16 * p, y0 = jb / W;
-      for (int ky = 0; ky < TKH; ++ky) {
-        const uint rows = direct_row_bits(jb, y0, W, H, plane, ky - (TKH - 1) / 2);
-        for (int kx = 0; kx < TKW0; ++kx) m0[ky * TKW0 + kx][p] = rows & direct_col_bits(jb, y0, W, kx - (TKW0 - 1) / 2);
-        for (int kx = 0; kx < TKW1; ++kx) m1[ky * TKW1 + kx][p] = rows & direct_col_bits(jb, y0, W, kx - (TKW1 - 1) / 2);
-      }
+  for (int p = 0; p < PX; ++p) {
+    const int jb = j0 + 16 * p, y0 = jb / W;
+    for (int ky = 0; ky < TKH; ++ky) {
+      const uint rows = direct_row_bits(jb, y0, W, H, plane, ky - (TKH - 1) / 2);
+      for (int kx = 0; kx < TKW0; ++kx) m0[ky * TKW0 + kx][p] = rows & direct_col_bits(jb, y0, W, kx - (TKW0 - 1) / 2);
+      for (int kx = 0; kx < TKW1; ++kx) m1[ky * TKW1 + kx][p] = rows & direct_col_bits(jb, y0, W, kx - (TKW1 - 1) / 2);
     }
   }
   __global const real* dn = dy + (size_t)n * C * plane + j0;
@@ -730,15 +715,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_igrad_pair)(
   for (int k = 0; k < PKB; ++k)
 #pragma unroll
     for (int p = 0; p < PX; ++p) a0[k][p] = a1[k][p] = (real16)0;
-#ifdef KH
-  if (interior) {
-    PAIR_CHANNELS((kx) == (KW0 - 1) / 2, c0[kx][p], (kx) == (KW1 - 1) / 2, c1[kx][p])
-  } else {
-    PAIR_CHANNELS(PAIR_CENTRE(ky, kx, KW0), m0[ky * KW0 + kx][p], PAIR_CENTRE(ky, kx, KW1), m1[ky * KW1 + kx][p])
-  }
-#else
-  PAIR_CHANNELS(0, m0[ky * TKW0 + kx][p], 0, m1[ky * TKW1 + kx][p])
-#endif
+  PAIR_CHANNELS(PAIR_CENTRE(ky, kx, TKW0), m0[ky * TKW0 + kx][p], PAIR_CENTRE(ky, kx, TKW1), m1[ky * TKW1 + kx][p])
   // Lanes l of the two phases' vectors are dx columns 2*(ox + l) and
   // 2*(ox + l) + 1: interleaved, 32 consecutive columns of row 2*oy + py
   // (a grid twice as wide, rows 2*Wfull apart).

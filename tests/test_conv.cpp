@@ -72,9 +72,8 @@ const std::vector<ConvCase> kCases = {
     {1, 3, 4, 20, 19, 3, 3, 6, 1, PaddingMode::Zeros, true},
     // 3x3 stride 2 on even maps (ResNet's downsampling convs): the input
     // gradient's four phases read dy in place (three through masked lanes,
-    // the 1-tap one as a plain 1x1 conv), with 6 and 16 input channels;
-    // the second tall enough for pixel tiles away from dy's top and bottom
-    // rows (which need only column masks).
+    // the 1-tap one as a plain 1x1 conv), with 6 and 16 input channels,
+    // the second over several rows of pixel tiles.
     {2, 6, 10, 12, 10, 3, 3, 2, 1, PaddingMode::Zeros, true},
     {2, 16, 24, 32, 20, 3, 3, 2, 1, PaddingMode::Zeros, false},
     // 1x1 without padding, stride 1: every pass reads its source in place
