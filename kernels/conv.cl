@@ -402,9 +402,7 @@ __kernel void conv_repack(const int nkb, const int Kout, const int Cin, const in
 // jb on, the mask of tap (dy, dx) is direct_row_bits(dy) (lanes whose row
 // y + dy is inside, those past the last output, nout, left out too) &
 // direct_col_bits(dx), both over the rows the vector spans from y0 = jb / W
-// on. (y0 is passed in: one division per vector instead of one per tap and
-// vector, which had cost 10% of a 64x80 forward: 6.0 against 5.3 ms with
-// the masks given.)
+// on (y0 passed in: one division per vector, not one per tap and vector).
 // Lanes lo .. hi-1 of 16 set (lo >= 0, hi <= 16).
 CLG_INLINE uint lane_range(const int lo, const int hi) {
   return hi > lo ? (0xffffffffu >> (32 - hi)) & ~((1u << lo) - 1u) : 0u;
@@ -534,9 +532,10 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
 #ifdef CONV_INTERIOR
   // A tile whose rows are all at least the padding away from the top and
   // bottom needs only the column masks (KW x PX, most of them kept in mask
-  // registers): with all KH*KW x PX masks LLVM reloaded them from the
-  // stack inside the channel loop (41 reloads per channel against 20), and
-  // the direct forward ran 10% slower than with cheaper masks.
+  // registers): with all KH*KW x PX masks live LLVM reloaded them from
+  // the stack inside the channel loop (41 stack reads per channel, 6 in
+  // this loop), and the direct forward ran 10-18% slower than with cheap
+  // masks.
   uint cmsk[KW][PX];
   const int y_first = j0 / Wq, y_last = (min(j0 + 16 * PX, Hout * Wq) - 1) / Wq;
   const bool interior = direct_h > 0 && y_first >= direct_pad_t && y_last + (KH - 1 - direct_pad_t) < direct_h;
@@ -582,7 +581,6 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
   } else {
     // The few border tiles with the row loop rolled: a second unrolled
     // copy of the loop cost each variant more code generation.
-
     CONV_FWD_CHANNELS(_Pragma("unroll 1"), DIRECT_CENTRE(ky, kx), msk[DIRECT_MASK_AT(ky, kx)][p])
   }
 #elif defined(CONV_MASKS)
