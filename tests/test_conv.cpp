@@ -70,6 +70,9 @@ const std::vector<ConvCase> kCases = {
     {1, 8, 64, 12, 14, 7, 7, 2, 3, PaddingMode::Zeros, false},
     // Stride 6: 36 input-gradient phases, more than the merge's bit mask.
     {1, 3, 4, 20, 19, 3, 3, 6, 1, PaddingMode::Zeros, true},
+    // A direct 3x3 conv on rows narrower than a vector (10 columns): tiles
+    // away from the top and bottom whose vectors span two or three rows.
+    {1, 5, 11, 40, 10, 3, 3, 1, 1, PaddingMode::Zeros, true},
     // 3x3 stride 2 on even maps (ResNet's downsampling convs): the input
     // gradient's four phases read dy in place (three through masked lanes,
     // the 1-tap one as a plain 1x1 conv), with 6 and 16 input channels,
