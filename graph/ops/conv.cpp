@@ -171,7 +171,8 @@ void plan(Core& a) {
     // channels, which L1 cannot hold, but the 4 reads come from one core's
     // L2: 4-13% off the direct 3x3 forwards in a standalone harness (64x80
     // to 16x20, 64-256 channels; in-process alternation, minimum of 20
-    // rounds), within the noise (+-4%) in `clgraph bench conv`.
+    // rounds), 0-8% once the direct tiles took only their column masks,
+    // within the noise (+-4%) in `clgraph bench conv`.
     a.kb_per_item = blocks_per_item(ceil_div(a.Kout, a.KB), a.ntiles * a.N);
   }
   int64_t offmax = (a.kh - 1) / a.S * a.Wq + (a.kw - 1) / a.S;
