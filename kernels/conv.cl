@@ -118,20 +118,22 @@ CLG_INLINE real gather_one(__global const real* restrict srow, const int v, cons
 // interior, where every column reads the source directly, is a plain copy
 // that LLVM vectorises.
 __kernel void conv_gather(const int rows, const int planes, const int S, const int phx, const int nph,
-                          const int plane, const int Wq, const int Hq, const int H, const int W, const int Hp,
+                          const int quads, const int plane, const int Wq, const int Hq, const int H, const int W, const int Hp,
                           const int Wp, const int pad_t, const int pad_l, const int up, const int mode,
                           __global const real* restrict src, __global real* restrict dst) {
   // planes counts work-items: one per phase plane, or, for stride 2 with
   // both column phases kept (pairs), one per pair of column phases, which
   // reads each source row once, contiguously, and splits it into the two
-  // planes (each phase reading every other element ran at 10 GB/s).
+  // planes (each phase reading every other element ran at 10 GB/s), or,
+  // with all four phases kept (quads, set by the caller for pairs only),
+  // one per channel plane, which reads the source's rows in order.
   const int pairs = S == 2 && phx == 2 && up == 1;
   const int q = get_global_id(0);
   if (q >= planes) return;
-  const int ph = pairs ? 2 * (q % (nph / 2)) : q % nph;
-  const int nc = pairs ? q / (nph / 2) : q / nph;
-  const int px = ph % phx;
-  const int py = ph / phx;
+  const int ph0 = quads ? 0 : pairs ? 2 * (q % (nph / 2)) : q % nph;
+  const int nc = quads ? q : pairs ? q / (nph / 2) : q / nph;
+  const int px = ph0 % phx;
+  const int row_phases = quads ? 2 : 1;
   // Interior columns: 0 <= v*S + px - pad_l < W and X < Wp (for a pair:
   // of both phases).
   int v0 = Wq, v1 = Wq;
@@ -144,55 +146,58 @@ __kernel void conv_gather(const int rows, const int planes, const int S, const i
     }
   }
   for (int u = 0; u < rows; ++u) {
-    const int Y = u * S + py;
-    int yi = Y - pad_t;
-    bool rowok = u < Hq && Y < Hp;
-    if (up > 1) {
-      rowok = rowok && yi >= 0 && yi % up == 0;
-      yi /= up;
-    }
-    if (mode == 1) yi = yi < 0 ? -yi : (yi >= H ? 2 * (H - 1) - yi : yi);
-    rowok = rowok && yi >= 0 && yi < H;
-    const size_t q0 = (size_t)nc * nph + ph;
-    __global real* restrict drow = dst + q0 * plane + u * Wq;
-    __global real* restrict drow1 = drow + plane;
-    const int nv = min(Wq, plane - u * Wq);
-    if (!rowok) {
-      for (int v = 0; v < nv; ++v) drow[v] = (real)0;
-      if (pairs)
-        for (int v = 0; v < nv; ++v) drow1[v] = (real)0;
-      continue;
-    }
-    __global const real* restrict srow = src + ((size_t)nc * H + yi) * W;
-    const int a = min(v0, nv), b = min(v1, nv);
-    // The columns before the interior and after it through one loop (a
-    // copy of the checked element per end and phase had been most of the
-    // kernel's code generation).
-    const int edges = a + (nv - b);
-    for (int e = 0; e < edges; ++e) {
-      const int v = e < a ? e : b + (e - a);
-      drow[v] = gather_one(srow, v, S, px, W, Wp, pad_l, up, mode);
-      if (pairs) drow1[v] = gather_one(srow, v, S, 1, W, Wp, pad_l, up, mode);
-    }
-    __global const real* restrict sp = srow + px - pad_l;
-    // Stride 1 and 2 in whole vectors, the row's last part with a masked
-    // store (store16_lanes): rows are short (6 to 82 columns here), and the
-    // scalar remainder of a vectorised loop was most of a short row's time.
-    // The last loads read up to 31 elements past the row, within the next
-    // row or the read slack the executor leaves after every buffer.
-    if (pairs || S == 2) {
-      for (int v = a; v < b; v += 16) {
-        const real16 lo = vload16(0, sp + 2 * v), hi = vload16(1, sp + 2 * v);
-        const int n = min(16, b - v);
-        store16_lanes(CLG_SHUFFLE2(lo, hi, 0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30), drow + v, 0, n);
-        if (pairs)
-          store16_lanes(CLG_SHUFFLE2(lo, hi, 1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31), drow1 + v, 0,
-                        n);
+    for (int r = 0; r < row_phases; ++r) {
+      const int ph = ph0 + r * phx, py = ph / phx;
+      const int Y = u * S + py;
+      int yi = Y - pad_t;
+      bool rowok = u < Hq && Y < Hp;
+      if (up > 1) {
+        rowok = rowok && yi >= 0 && yi % up == 0;
+        yi /= up;
       }
-    } else if (S == 1) {
-      for (int v = a; v < b; v += 16) store16_lanes(vload16(0, sp + v), drow + v, 0, min(16, b - v));
-    } else {
-      for (int v = a; v < b; ++v) drow[v] = sp[v * S];
+      if (mode == 1) yi = yi < 0 ? -yi : (yi >= H ? 2 * (H - 1) - yi : yi);
+      rowok = rowok && yi >= 0 && yi < H;
+      const size_t q0 = (size_t)nc * nph + ph;
+      __global real* restrict drow = dst + q0 * plane + u * Wq;
+      __global real* restrict drow1 = drow + plane;
+      const int nv = min(Wq, plane - u * Wq);
+      if (!rowok) {
+        for (int v = 0; v < nv; ++v) drow[v] = (real)0;
+        if (pairs)
+          for (int v = 0; v < nv; ++v) drow1[v] = (real)0;
+        continue;
+      }
+      __global const real* restrict srow = src + ((size_t)nc * H + yi) * W;
+      const int a = min(v0, nv), b = min(v1, nv);
+      // The columns before the interior and after it through one loop (a
+      // copy of the checked element per end and phase had been most of the
+      // kernel's code generation).
+      const int edges = a + (nv - b);
+      for (int e = 0; e < edges; ++e) {
+        const int v = e < a ? e : b + (e - a);
+        drow[v] = gather_one(srow, v, S, px, W, Wp, pad_l, up, mode);
+        if (pairs) drow1[v] = gather_one(srow, v, S, 1, W, Wp, pad_l, up, mode);
+      }
+      __global const real* restrict sp = srow + px - pad_l;
+      // Stride 1 and 2 in whole vectors, the row's last part with a masked
+      // store (store16_lanes): rows are short (6 to 82 columns here), and the
+      // scalar remainder of a vectorised loop was most of a short row's time.
+      // The last loads read up to 31 elements past the row, within the next
+      // row or the read slack the executor leaves after every buffer.
+      if (pairs || S == 2) {
+        for (int v = a; v < b; v += 16) {
+          const real16 lo = vload16(0, sp + 2 * v), hi = vload16(1, sp + 2 * v);
+          const int n = min(16, b - v);
+          store16_lanes(CLG_SHUFFLE2(lo, hi, 0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30), drow + v, 0, n);
+          if (pairs)
+            store16_lanes(CLG_SHUFFLE2(lo, hi, 1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31), drow1 + v, 0,
+                          n);
+        }
+      } else if (S == 1) {
+        for (int v = a; v < b; v += 16) store16_lanes(vload16(0, sp + v), drow + v, 0, min(16, b - v));
+      } else {
+        for (int v = a; v < b; ++v) drow[v] = sp[v * S];
+      }
     }
   }
 }

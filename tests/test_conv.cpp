@@ -495,6 +495,9 @@ TEST(Conv2d, LargerShapesMatchReference) {
       // The channels-last weight gradient with 64-channel vectors, a tail of
       // 6 channels and stride 2.
       {2, 8, 70, 40, 44, 3, 3, 2, 1, PaddingMode::Zeros, false},
+      // A gather with a work-item per channel plane (stride 2, rows of 64
+      // and more) on an odd-sized map with reflections.
+      {1, 5, 9, 35, 67, 3, 3, 2, 1, PaddingMode::Reflect, false},
       // The channels-last weight gradient with channels x taps tiles (conv1:
       // 3 channels, 7x7 stride 2, two chunks; 1 channel, 5x5 reflect).
       {2, 3, 33, 80, 90, 7, 7, 2, 3, PaddingMode::Zeros, true},

@@ -226,12 +226,17 @@ void emit_gather(EmitContext& c, const Core& a, cl_mem src, cl_mem dst, DType t,
   if (a.total > INT32_MAX) throw GraphError("op " + c.node().op + " (" + c.node().label + "): tensor too large");
   int64_t rows = ceil_div(a.plane, a.Wq);
   // Stride 2 with both column phases: a work-item per pair of them (the
-  // kernel splits each source row once).
+  // kernel splits each source row once), or, with all four phases and rows
+  // of 64 and more, per channel, reading the rows in order: 11-16% off the
+  // gather at 64x80 (stride 2, 64 channels, batch 4; conv1's 256x320: 0-6%)
+  // in a standalone harness (in-process alternation, minimum of 30
+  // rounds), and 0-14% slower at 32x40 and 16x20.
   bool pairs = a.S == 2 && a.phx == 2 && a.up == 1;
-  int64_t planes = a.N * a.Cin * a.phy * a.phx / (pairs ? 2 : 1);
+  bool quads = pairs && a.phy == 2 && a.W >= 64;
+  int64_t planes = a.N * a.Cin * a.phy * a.phx / (quads ? 4 : pairs ? 2 : 1);
   c.launch(k, {static_cast<size_t>(planes)}, {1},
            {KernelArg::i32(rows), KernelArg::i32(planes), KernelArg::i32(a.S), KernelArg::i32(a.phx),
-            KernelArg::i32(a.phy * a.phx), KernelArg::i32(a.plane),
+            KernelArg::i32(a.phy * a.phx), KernelArg::i32(quads ? 1 : 0), KernelArg::i32(a.plane),
             KernelArg::i32(a.Wq), KernelArg::i32(a.Hq), KernelArg::i32(a.H), KernelArg::i32(a.W),
             KernelArg::i32(a.Hp), KernelArg::i32(a.Wp), KernelArg::i32(a.pad_t), KernelArg::i32(a.pad_l),
             KernelArg::i32(a.up), KernelArg::i32(a.mode), KernelArg::buffer(src), KernelArg::buffer(dst)},
