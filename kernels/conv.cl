@@ -764,11 +764,21 @@ __kernel void CLG_VARIANT_KERNEL(conv_igrad_pair)(
 // straight into dx. xoff shifts every read (a phase's window in a gather
 // shared by all phases).
 #ifdef FKV
+#undef FWDT_SKIPPED
+#if defined(KH) && defined(DIRECT)
+#define FWDT_SKIPPED(p, kx) ((p) + (kx) < (KW - 1) / 2 || (p) + (kx) - (KW - 1) / 2 >= FP)
+#elif defined(KH)
+#define FWDT_SKIPPED(p, kx) 0
+#else
+#define FWDT_SKIPPED(p, kx) \
+  (direct_h > 0 && (ox0 + (p) + (kx) < direct_pad_l || ox0 + (p) + (kx) - direct_pad_l >= Wout))
+#endif
 __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
     const int C, const int K, const int Hout, const int Wout, const int Wq, const int plane, const int xoff,
     __global const real* xq, __global const real* wp, __global const real* bias, const int has_bias, const int Hfull,
     const int Wfull, const int osy, const int osx, const int ooff, __global real* out, const int taps_kh,
-    const int taps_kw, const int taps_stride, const int taps_phy, const int taps_phx) {
+    const int taps_kw, const int taps_stride, const int taps_phy, const int taps_phx, const int direct_h,
+    const int direct_pad_t, const int direct_pad_l) {
   // Pixel tiles fastest, output-channel blocks slowest: consecutive
   // work-groups (which PoCL deals to a thread in runs) share one weight block.
   const int tile = get_global_id(0), row = get_global_id(1), kvb = get_global_id(2);
@@ -777,6 +787,18 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
   const int SS = TPHY * TPHX;
   __global const real* xn = xq + (size_t)n * C * SS * plane + oy * Wq + ox0 + xoff;
   CONV_TAP_TABLE
+  // Read in place (direct_h > 0: stride 1, zero padding, output as large as
+  // the input, the kernel centred; Wq = W and xoff carries the pads): the
+  // rows outside the image are left out by the bounds of the row loop, the
+  // pixels' columns outside it by FWDT_SKIPPED, with the tile a whole row
+  // (FP = Wout) in a specialised build (-DDIRECT), so that those are the
+  // first and last pixels' outer taps, known when it is compiled.
+#if defined(KH) && !defined(DIRECT)
+  const int ky_lo = 0, ky_hi = KH;
+#else
+  const int ky_lo = direct_h > 0 ? max(0, direct_pad_t - oy) : 0;
+  const int ky_hi = direct_h > 0 ? min(TKH, direct_h + direct_pad_t - oy) : TKH;
+#endif
   __global const real* wk = wp + (size_t)kvb * C * (TKH * TKW * FKV * 16);
   real16 acc[FP][FKV];
 #pragma unroll
@@ -789,13 +811,14 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
     __global const real* wc = wk + c * (TKH * TKW * FKV * 16);
 // Kernels over 3x3 (conv1's 7x7: 49 taps x 24 FMAs) keep the row loop:
 // unrolled, its code generation alone took 2.3 s of a cold start, and one
-// row is already KW*FP*FKV FMAs per iteration.
-#if !defined(KH) || KH * KW > 9
+// row is already KW*FP*FKV FMAs per iteration. So do direct builds, whose
+// row bounds are the work-item's.
+#if !defined(KH) || KH * KW > 9 || defined(DIRECT)
 #pragma unroll 1
 #else
 #pragma unroll
 #endif
-    for (int ky = 0; ky < TKH; ++ky) {
+    for (int ky = ky_lo; ky < ky_hi; ++ky) {
 #ifdef KH
 #pragma unroll
 #else
@@ -809,6 +832,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
         for (int v = 0; v < FKV; ++v) wv[v] = vload16(v, wt);
 #pragma unroll
         for (int p = 0; p < FP; ++p) {
+          if (FWDT_SKIPPED(p, kx)) continue;
           const real16 xv = (real16)s[p];
 #pragma unroll
           for (int v = 0; v < FKV; ++v) acc[p][v] = fma(wv[v], xv, acc[p][v]);

@@ -86,12 +86,17 @@ bool use_lanes_kernel(const Core& a) {
 // after every buffer (counted in doubles, so that float and double builds
 // take the same path). The lanes of the flattened output grid then are all
 // real pixels, and the gather (a pass at 10-20 GB/s: 0.5-1.6 ms of a 64x80
-// layer's 8-10 ms) goes.
-bool direct_possible(const Core& a) {
+// layer's 8-10 ms) goes. centred_in_place: the conditions but the last,
+// which conv_fwd_t (lanes_direct_possible) does not need.
+bool centred_in_place(const Core& a) {
   if (!a.allow_direct || !direct_convs() || a.S != 1 || a.up != 1 || a.mode != 0) return false;
   if (a.kh * a.kw <= 1 || a.kh * a.kw > 49) return false;
   if (a.Hout != a.H || a.Wout != a.W || a.pad_t != (a.kh - 1) / 2 || a.pad_l != (a.kw - 1) / 2) return false;
-  if (a.Hp != a.H + a.kh - 1 || a.Wp != a.W + a.kw - 1 || a.xoff != 0) return false;
+  return a.Hp == a.H + a.kh - 1 && a.Wp == a.W + a.kw - 1 && a.xoff == 0;
+}
+
+bool direct_possible(const Core& a) {
+  if (!centred_in_place(a)) return false;
   const int64_t slack = static_cast<int64_t>(kReadSlackBytes / sizeof(double));
   const int64_t before = a.pad_t * a.W + a.pad_l;
   const int64_t after = a.ntiles * 16 * a.PX - a.Hout * a.W + (a.kh - 1 - a.pad_t) * a.W + (a.kw - 1 - a.pad_l);
@@ -136,19 +141,32 @@ int64_t blocks_per_item(int64_t nkb, int64_t items) {
   return per_item;
 }
 
+// conv_fwd_t's pixel tile: the one that wastes the fewest computed pixels
+// per row, the longer one on ties (2 x 12, 2 x 10: 24 or 20 accumulators;
+// 4 x 6 ran 10-20% slower).
+int fwd_t_pixels(int64_t Wout) {
+  int64_t best = INT64_MAX;
+  int FP = kGenericFP;
+  for (int fp : kFPChoices) {
+    int64_t waste = ceil_div(Wout, fp) * fp - Wout;
+    if (waste < best) best = waste, FP = fp;
+  }
+  return FP;
+}
+
+// Whether conv_fwd_t can read the source in place: as conv_fwd (centred,
+// zero padding, stride 1), where its tile is a whole row, so that a
+// specialised build knows which pixels' taps fall on the padding (layer
+// 4's 8x10 maps: the gather's 0.2-0.3 ms gone, and 7% off the kernel,
+// whose FMAs on the padding go too).
+bool lanes_direct_possible(const Core& a) { return centred_in_place(a) && fwd_t_pixels(a.Wout) == a.Wout; }
+
 void plan(Core& a) {
   plan_grid(a, true);
-  if (a.lanes || !direct_possible(a)) plan_grid(a, false);
+  if (!(a.lanes ? lanes_direct_possible(a) : direct_possible(a))) plan_grid(a, false);
   if (a.lanes) {
-    // 2 vectors x the pixel tile that wastes the fewest computed pixels per
-    // row, the longer one on ties (2 x 12, 2 x 10: 24 or 20 accumulators;
-    // 4 x 6 ran 10-20% slower).
-    int64_t best = INT64_MAX;
     a.FKV = 2;
-    for (int fp : kFPChoices) {
-      int64_t waste = ceil_div(a.Wout, fp) * fp - a.Wout;
-      if (waste < best) best = waste, a.FP = fp;
-    }
+    a.FP = fwd_t_pixels(a.Wout);
     a.KB = 16 * a.FKV;
     a.row_tiles = ceil_div(a.Wout, a.FP);
   }
@@ -321,16 +339,20 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
     std::string precision = c.dtype_options(t) + " -DFKV=" + std::to_string(a.FKV);
     std::vector<KernelArg> args = {
         KernelArg::i32(a.Cin),    KernelArg::i32(a.Kout),  KernelArg::i32(a.Hout), KernelArg::i32(a.Wout),
-        KernelArg::i32(a.Wq),     KernelArg::i32(a.plane), KernelArg::i32(a.xoff), KernelArg::buffer(xq),
+        KernelArg::i32(a.Wq),     KernelArg::i32(a.plane),
+        KernelArg::i32(a.xoff - (a.direct ? a.pad_t * a.W + a.pad_l : 0)), KernelArg::buffer(xq),
         KernelArg::buffer(wp),    KernelArg::buffer(bias ? bias : wp), KernelArg::i32(bias ? 1 : 0),
         KernelArg::i32(a.Hfull),  KernelArg::i32(a.Wfull), KernelArg::i32(a.osy),  KernelArg::i32(a.osx),
         KernelArg::i32(a.phase_offset + a.oa * a.Wfull + a.ob), KernelArg::buffer(out)};
     append_tap_args(args, a);
+    for (int64_t v : {a.direct ? a.H : 0, a.pad_t, a.pad_l}) args.push_back(KernelArg::i32(v));
     // The generic build takes the smallest pixel tile whatever the map: one
     // build for all, and its reads past a row stay within the FP + 16
-    // elements of slack planned for the specialised tile.
+    // elements of slack planned for the specialised tile (or, direct, within
+    // the image).
     size_t rows = static_cast<size_t>(a.N * a.Hout), kblocks = static_cast<size_t>(ceil_div(a.Kout, a.KB));
-    c.launch(c.kernel("conv", "conv_fwd_t", precision + " -DFP=" + std::to_string(a.FP) + tap_options(a),
+    c.launch(c.kernel("conv", "conv_fwd_t",
+                      precision + " -DFP=" + std::to_string(a.FP) + tap_options(a) + (a.direct ? " -DDIRECT" : ""),
                       precision + " -DFP=" + std::to_string(kGenericFP)),
              {static_cast<size_t>(a.row_tiles), rows, kblocks}, {1, 1, 1}, std::move(args), flops, b.conv,
              {static_cast<size_t>(ceil_div(a.Wout, kGenericFP)), rows, kblocks});
