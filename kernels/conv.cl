@@ -766,7 +766,8 @@ __kernel void CLG_VARIANT_KERNEL(conv_igrad_pair)(
 #ifdef FKV
 #undef FWDT_SKIPPED
 #if defined(KH) && defined(DIRECT)
-#define FWDT_SKIPPED(p, kx) ((p) + (kx) < (KW - 1) / 2 || (p) + (kx) - (KW - 1) / 2 >= FP)
+#define FWDT_SKIPPED(p, kx) \
+  ((p) >= DIRECT_W || (p) + (kx) < (KW - 1) / 2 || (p) + (kx) - (KW - 1) / 2 >= DIRECT_W)
 #elif defined(KH)
 #define FWDT_SKIPPED(p, kx) 0
 #else
@@ -790,9 +791,10 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
   // Read in place (direct_h > 0: stride 1, zero padding, output as large as
   // the input, the kernel centred; Wq = W and xoff carries the pads): the
   // rows outside the image are left out by the bounds of the row loop, the
-  // pixels' columns outside it by FWDT_SKIPPED, with the tile a whole row
-  // (FP = Wout) in a specialised build (-DDIRECT), so that those are the
-  // first and last pixels' outer taps, known when it is compiled.
+  // pixels' columns outside it by FWDT_SKIPPED. A specialised build
+  // (-DDIRECT -DDIRECT_W=Wout) has one tile per row (FP >= Wout), so that
+  // the taps it leaves out, and the pixels past the row, are known when it
+  // is compiled.
 #if defined(KH) && !defined(DIRECT)
   const int ky_lo = 0, ky_hi = KH;
 #else

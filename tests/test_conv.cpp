@@ -29,12 +29,14 @@ struct ConvCase {
   int64_t wout() const { return (W + 2 * pad - kw) / stride + 1; }
 };
 
-// conv_fwd_t reading its source in place (rows as wide as its pixel tile:
-// 10 and 8): 3x3 with a partial second block of 32 output channels and an
-// input gradient of 35 channels through the same kernel, and 5x5 (its row
-// loop rolled; the input gradient's 6 channels through conv_fwd).
+// conv_fwd_t reading its source in place (one pixel tile per row): 3x3 on
+// rows as wide as the tile (10), with a partial second block of 32 output
+// channels and an input gradient of 35 channels through the same kernel;
+// on rows narrower than it (5 of 6), and 5x5 (7 of 8, its row loop
+// rolled; the input gradient's 6 channels through conv_fwd).
 const ConvCase kLanesDirect3x3 = {2, 35, 33, 7, 10, 3, 3, 1, 1, PaddingMode::Zeros, true};
-const ConvCase kLanesDirect5x5 = {1, 6, 32, 8, 8, 5, 5, 1, 2, PaddingMode::Zeros, false};
+const ConvCase kLanesDirectNarrow = {2, 33, 40, 4, 5, 3, 3, 1, 1, PaddingMode::Zeros, false};
+const ConvCase kLanesDirect5x5 = {1, 6, 32, 8, 7, 5, 5, 1, 2, PaddingMode::Zeros, false};
 
 // Kernel sizes 1/3/5/7 and a non-square one, strides 1 and 2, both padding
 // modes, channel counts that are no multiple of the register tiles (8 output
@@ -69,6 +71,7 @@ const std::vector<ConvCase> kCases = {
     {2, 33, 40, 9, 11, 1, 1, 2, 0, PaddingMode::Zeros, true},
     {1, 32, 32, 13, 11, 2, 2, 3, 1, PaddingMode::Zeros, false},
     kLanesDirect3x3,
+    kLanesDirectNarrow,
     kLanesDirect5x5,
     // conv1's weight-gradient tile (3 channels x 2 taps, 49 taps' sums in
     // private memory: 77 KiB per work-item in double precision).
@@ -400,7 +403,8 @@ TEST(Conv2d, ConvsReadTheirSourceInPlaceWhereTheyCan) {
                         Want{kCases[0], false, 1, 1, 2}, Want{kCases[7], false, 1, 1, 1},
                         Want{kCases[kCases.size() - 4], false, 1, 1, 2},
                         Want{kCases[kCases.size() - 3], false, 1, 1, 2}, Want{kLanesDirect3x3, true, 0, 0, 0},
-                        Want{kLanesDirect5x5, true, 0, 0, 0}, Want{kLanesDirect3x3, false, 1, 1, 1}}) {
+                        Want{kLanesDirectNarrow, true, 0, 0, 0}, Want{kLanesDirect5x5, true, 0, 0, 0},
+                        Want{kLanesDirect3x3, false, 1, 1, 1}}) {
     const ConvCase& k = c.k;
     SCOPED_TRACE(k.str() + (c.direct ? "" : " direct convs off"));
     set_direct_convs(c.direct);

@@ -155,11 +155,11 @@ int fwd_t_pixels(int64_t Wout) {
 }
 
 // Whether conv_fwd_t can read the source in place: as conv_fwd (centred,
-// zero padding, stride 1), where its tile is a whole row, so that a
-// specialised build knows which pixels' taps fall on the padding (layer
-// 4's 8x10 maps: the gather's 0.2-0.3 ms gone, and 7% off the kernel,
-// whose FMAs on the padding go too).
-bool lanes_direct_possible(const Core& a) { return centred_in_place(a) && fwd_t_pixels(a.Wout) == a.Wout; }
+// zero padding, stride 1), where one tile covers a row (up to 12 wide), so
+// that a specialised build knows which pixels' taps fall on the padding
+// (layer 4's 8x10 maps at 256x320: the gather's 0.2-0.3 ms gone, and 7%
+// off the kernel, whose FMAs on the padding go too).
+bool lanes_direct_possible(const Core& a) { return centred_in_place(a) && fwd_t_pixels(a.Wout) >= a.Wout; }
 
 void plan(Core& a) {
   plan_grid(a, true);
@@ -352,7 +352,8 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
     // the image).
     size_t rows = static_cast<size_t>(a.N * a.Hout), kblocks = static_cast<size_t>(ceil_div(a.Kout, a.KB));
     c.launch(c.kernel("conv", "conv_fwd_t",
-                      precision + " -DFP=" + std::to_string(a.FP) + tap_options(a) + (a.direct ? " -DDIRECT" : ""),
+                      precision + " -DFP=" + std::to_string(a.FP) + tap_options(a) +
+                          (a.direct ? " -DDIRECT -DDIRECT_W=" + std::to_string(a.Wout) : ""),
                       precision + " -DFP=" + std::to_string(kGenericFP)),
              {static_cast<size_t>(a.row_tiles), rows, kblocks}, {1, 1, 1}, std::move(args), flops, b.conv,
              {static_cast<size_t>(ceil_div(a.Wout, kGenericFP)), rows, kblocks});
