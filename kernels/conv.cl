@@ -771,42 +771,73 @@ __kernel void CLG_VARIANT_KERNEL(conv_igrad_pair)(
 // straight into dx. xoff shifts every read (a phase's window in a gather
 // shared by all phases).
 #ifdef FKV
+// Read in place (direct_h > 0: zero padding, the kernel centred, pads
+// (k-1)/2; Wq = W, plane = H*W and xoff carries the pads): pixel (oy, ox)
+// reads tap (ky, kx) at source row S*oy + ky - pad_t and column S*ox + kx -
+// pad_l (S = direct_s: strided loads are free for broadcasts), no gather.
+// Rows outside the image are left out by the bounds of the row loop. Of
+// the columns, a specialised build (-DDIRECT -DDIRECT_S -DDIRECT_W=W
+// -DDIRECT_WOUT=Wout) knows at compile time which (pixel, tap) pairs fall
+// outside the image in a row's first and last tiles (FWDT_CHECKED: the
+// others are inside in every tile) and leaves those out, where the tile is
+// the whole row, or zeroes their broadcast where the tile's position says
+// so (the read itself lands in the neighbouring row or the read slack).
 #undef FWDT_SKIPPED
+#undef FWDT_CHECKED
+#undef FWDT_PX_STEP
+#undef FWDT_TAP_AT
+#undef FWDT_PLANES
+#undef FWDT_COL
+#undef FWDT_COL_IN
+#undef FWDT_OX_LAST
 #if defined(KH) && defined(DIRECT)
-#define FWDT_SKIPPED(p, kx) \
-  ((p) >= DIRECT_W || (p) + (kx) < (KW - 1) / 2 || (p) + (kx) - (KW - 1) / 2 >= DIRECT_W)
+#define FWDT_COL(ox, p, kx) (DIRECT_S * ((ox) + (p)) + (kx) - (KW - 1) / 2)
+#define FWDT_COL_IN(ox, p, kx) (FWDT_COL(ox, p, kx) >= 0 && FWDT_COL(ox, p, kx) < DIRECT_W)
+#define FWDT_OX_LAST (FP >= DIRECT_WOUT ? 0 : DIRECT_WOUT - FP)
+#define FWDT_SKIPPED(p, kx) (FP >= DIRECT_WOUT && ((p) >= DIRECT_WOUT || !FWDT_COL_IN(0, p, kx)))
+#define FWDT_CHECKED(p, kx) (!FWDT_COL_IN(0, p, kx) || !FWDT_COL_IN(FWDT_OX_LAST, p, kx))
+#define FWDT_PX_STEP DIRECT_S
+#define FWDT_TAP_AT(ky, kx) ((ky) * Wq + (kx))
+#define FWDT_PLANES 1
 #elif defined(KH)
 #define FWDT_SKIPPED(p, kx) 0
+#define FWDT_CHECKED(p, kx) 0
+#define FWDT_PX_STEP 1
+#define FWDT_TAP_AT(ky, kx) CONV_TAP_OFFSET_AT(ky, kx)
+#define FWDT_PLANES (TPHY * TPHX)
 #else
-#define FWDT_SKIPPED(p, kx) \
-  (direct_h > 0 && (ox0 + (p) + (kx) < direct_pad_l || ox0 + (p) + (kx) - direct_pad_l >= Wout))
+#define FWDT_SKIPPED(p, kx) 0
+#define FWDT_CHECKED(p, kx) (direct_h > 0)
+#define FWDT_PX_STEP (direct_h > 0 ? direct_s : 1)
+#define FWDT_TAP_AT(ky, kx) (direct_h > 0 ? (ky) * Wq + (kx) : CONV_TAP_OFFSET_AT(ky, kx))
+#define FWDT_PLANES (direct_h > 0 ? 1 : TPHY * TPHX)
 #endif
 __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
     const int C, const int K, const int Hout, const int Wout, const int Wq, const int plane, const int xoff,
     __global const real* xq, __global const real* wp, __global const real* bias, const int has_bias, const int Hfull,
     const int Wfull, const int osy, const int osx, const int ooff, __global real* out, const int taps_kh,
     const int taps_kw, const int taps_stride, const int taps_phy, const int taps_phx, const int direct_h,
-    const int direct_pad_t, const int direct_pad_l) {
-  // Pixel tiles fastest, output-channel blocks slowest: consecutive
-  // work-groups (which PoCL deals to a thread in runs) share one weight block.
-  const int tile = get_global_id(0), row = get_global_id(1), kvb = get_global_id(2);
+    const int direct_pad_t, const int direct_pad_l, const int direct_s, const int blocks_fastest) {
+  // Launch order: pixel tiles fastest, output-channel blocks slowest, so
+  // that consecutive work-groups (which PoCL deals to a thread in runs)
+  // share one weight block; or, where the input is the larger operand
+  // (blocks_fastest), the blocks fastest, sharing the input rows (layer 2's
+  // 64->128 stride-2 conv: 17% off the kernel). (Arithmetic, not a ?: of
+  // get_global_id calls: see conv_fwd.)
+  const int g0 = get_global_id(0), g1 = get_global_id(1), g2 = get_global_id(2);
+  const int tile = g0 + blocks_fastest * (g1 - g0), row = g1 + blocks_fastest * (g2 - g1);
+  const int kvb = g2 + blocks_fastest * (g0 - g2);
   const int n = row / Hout, oy = row - n * Hout;
   const int ox0 = max(0, min(tile * FP, Wout - FP));
-  const int SS = TPHY * TPHX;
-  __global const real* xn = xq + (size_t)n * C * SS * plane + oy * Wq + ox0 + xoff;
+  const int SS = FWDT_PLANES;
+  const int step = FWDT_PX_STEP;
+  __global const real* xn = xq + (size_t)n * C * SS * plane + oy * step * Wq + ox0 * step + xoff;
   CONV_TAP_TABLE
-  // Read in place (direct_h > 0: stride 1, zero padding, output as large as
-  // the input, the kernel centred; Wq = W and xoff carries the pads): the
-  // rows outside the image are left out by the bounds of the row loop, the
-  // pixels' columns outside it by FWDT_SKIPPED. A specialised build
-  // (-DDIRECT -DDIRECT_W=Wout) has one tile per row (FP >= Wout), so that
-  // the taps it leaves out, and the pixels past the row, are known when it
-  // is compiled.
 #if defined(KH) && !defined(DIRECT)
   const int ky_lo = 0, ky_hi = KH;
 #else
-  const int ky_lo = direct_h > 0 ? max(0, direct_pad_t - oy) : 0;
-  const int ky_hi = direct_h > 0 ? min(TKH, direct_h + direct_pad_t - oy) : TKH;
+  const int ky_lo = direct_h > 0 ? max(0, direct_pad_t - step * oy) : 0;
+  const int ky_hi = direct_h > 0 ? min(TKH, direct_h + direct_pad_t - step * oy) : TKH;
 #endif
   __global const real* wk = wp + (size_t)kvb * C * (TKH * TKW * FKV * 16);
   real16 acc[FP][FKV];
@@ -834,7 +865,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
 #pragma unroll 1
 #endif
       for (int kx = 0; kx < TKW; ++kx) {
-        __global const real* s = xc + CONV_TAP_OFFSET_AT(ky, kx);
+        __global const real* s = xc + FWDT_TAP_AT(ky, kx);
         __global const real* wt = wc + (ky * TKW + kx) * (FKV * 16);
         real16 wv[FKV];
 #pragma unroll
@@ -842,7 +873,8 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
 #pragma unroll
         for (int p = 0; p < FP; ++p) {
           if (FWDT_SKIPPED(p, kx)) continue;
-          const real16 xv = (real16)s[p];
+          real16 xv = (real16)s[p * step];
+          if (FWDT_CHECKED(p, kx) && (uint)(step * (ox0 + p) + kx - direct_pad_l) >= (uint)Wq) xv = (real16)0;
 #pragma unroll
           for (int v = 0; v < FKV; ++v) acc[p][v] = fma(wv[v], xv, acc[p][v]);
         }

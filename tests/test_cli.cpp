@@ -333,12 +333,14 @@ TEST(Cli, DumpWritesDotAndJson) {
 }
 
 // --low-memory: the convolutions' weight gradients gather their input again
-// instead of reading the forward pass's gather, so less is planned.
+// instead of reading the forward pass's gather, so less is planned (at
+// 256x320: at 64x96 the convs that still gather, those with reflection
+// padding and the 1x1 stride-2 ones, keep it off the peak).
 TEST(Cli, LowMemoryPlansLessActivationMemory) {
   if (!std::filesystem::exists(binary())) GTEST_SKIP() << binary() << " is not built";
   int64_t planned[2] = {0, 0};
   for (int low = 0; low < 2; ++low) {
-    auto r = run(std::string("dump --model monoindoor --summary --json --backward --height 64 --width 96") +
+    auto r = run(std::string("dump --model monoindoor --summary --json --backward --height 256 --width 320") +
                  (low ? " --low-memory" : ""));
     ASSERT_EQ(r.code, 0) << r.out;
     planned[low] = nlohmann::json::parse(r.out)["planned_peak_bytes"].get<int64_t>();

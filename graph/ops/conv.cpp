@@ -154,23 +154,42 @@ int fwd_t_pixels(int64_t Wout) {
   return FP;
 }
 
-// Whether conv_fwd_t can read the source in place: as conv_fwd (centred,
-// zero padding, stride 1), where one tile covers a row (up to 12 wide), so
-// that a specialised build knows which pixels' taps fall on the padding
-// (layer 4's 8x10 maps at 256x320: the gather's 0.2-0.3 ms gone, and 7%
-// off the kernel, whose FMAs on the padding go too).
-bool lanes_direct_possible(const Core& a) { return centred_in_place(a) && fwd_t_pixels(a.Wout) >= a.Wout; }
+// Whether conv_fwd_t can read a strided conv's source in place: zero
+// padding, pads (k-1)/2 (ResNet's 3x3 and 1x1 stride-2 convs, conv1's
+// 7x7), 32+ output channels. Its broadcasts read x with the stride, and
+// the padding's taps are left out (kernels/conv.cl, FWDT_CHECKED): no
+// gather (0.3-0.7 ms of layer 2's 3.5-4 ms 64->128 forward).
+bool strided_in_place(const Core& a) {
+  if (!a.allow_direct || !direct_convs() || a.S < 2 || a.up != 1 || a.mode != 0 || a.Kout < 32) return false;
+  if (a.kh * a.kw > 49 || a.pad_t != (a.kh - 1) / 2 || a.pad_l != (a.kw - 1) / 2 || a.xoff != 0) return false;
+  return a.Hp == a.H + 2 * a.pad_t && a.Wp == a.W + 2 * a.pad_l;
+}
 
 void plan(Core& a) {
   plan_grid(a, true);
-  if (!(a.lanes ? lanes_direct_possible(a) : direct_possible(a))) plan_grid(a, false);
+  // conv_fwd_t in place at stride 1 (the lanes kernel chosen on the
+  // source's grid; layer 4's 8x10 maps at 256x320: the gather's 0.2-0.3 ms
+  // gone, and 7% off the kernel, whose FMAs on the padding go too), conv_fwd
+  // with its masks (direct_possible), else gathered, and at stride 2
+  // conv_fwd_t in place for kernels of several taps (as fast as conv_fwd on
+  // the gather alone, launched with the blocks fastest: harness, 64->128 at
+  // 64x80) and for 1x1 convs that would take conv_fwd_t anyway (conv_fwd
+  // on a 1x1 conv's gathered phase is faster on larger maps: its stores).
+  if (!(a.lanes ? centred_in_place(a) : direct_possible(a))) {
+    plan_grid(a, false);
+    if (strided_in_place(a) && (a.lanes || a.kh * a.kw > 1)) {
+      plan_grid(a, true);
+      a.lanes = true;
+    }
+  }
   if (a.lanes) {
     a.FKV = 2;
     a.FP = fwd_t_pixels(a.Wout);
     a.KB = 16 * a.FKV;
     a.row_tiles = ceil_div(a.Wout, a.FP);
   }
-  a.phy = std::min(a.S, a.kh), a.phx = std::min(a.S, a.kw);
+  // (A direct pass reads the source's one plane per channel.)
+  a.phy = a.direct ? 1 : std::min(a.S, a.kh), a.phx = a.direct ? 1 : std::min(a.S, a.kw);
   a.body = a.N * a.Cin * a.phy * a.phx * a.plane;
   // Few taps (1x1 convs, the phases of strided input gradients) use each
   // loaded input vector for only KB FMAs per tap: 1x1 and 2x2 ran at half
@@ -345,18 +364,24 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
         KernelArg::i32(a.Hfull),  KernelArg::i32(a.Wfull), KernelArg::i32(a.osy),  KernelArg::i32(a.osx),
         KernelArg::i32(a.phase_offset + a.oa * a.Wfull + a.ob), KernelArg::buffer(out)};
     append_tap_args(args, a);
-    for (int64_t v : {a.direct ? a.H : 0, a.pad_t, a.pad_l}) args.push_back(KernelArg::i32(v));
+    const bool blocks_fastest = !weights_outer_order(a);
+    for (int64_t v : {a.direct ? a.H : 0, a.pad_t, a.pad_l, a.S, blocks_fastest ? int64_t{1} : int64_t{0}})
+      args.push_back(KernelArg::i32(v));
     // The generic build takes the smallest pixel tile whatever the map: one
     // build for all, and its reads past a row stay within the FP + 16
     // elements of slack planned for the specialised tile (or, direct, within
-    // the image).
+    // the image and the read slack around it).
     size_t rows = static_cast<size_t>(a.N * a.Hout), kblocks = static_cast<size_t>(ceil_div(a.Kout, a.KB));
-    c.launch(c.kernel("conv", "conv_fwd_t",
-                      precision + " -DFP=" + std::to_string(a.FP) + tap_options(a) +
-                          (a.direct ? " -DDIRECT -DDIRECT_W=" + std::to_string(a.Wout) : ""),
+    auto grid = [&](int64_t tiles) {
+      return blocks_fastest ? std::vector<size_t>{kblocks, static_cast<size_t>(tiles), rows}
+                            : std::vector<size_t>{static_cast<size_t>(tiles), rows, kblocks};
+    };
+    std::string direct = a.direct ? " -DDIRECT -DDIRECT_S=" + std::to_string(a.S) + " -DDIRECT_W=" +
+                                        std::to_string(a.W) + " -DDIRECT_WOUT=" + std::to_string(a.Wout)
+                                  : "";
+    c.launch(c.kernel("conv", "conv_fwd_t", precision + " -DFP=" + std::to_string(a.FP) + tap_options(a) + direct,
                       precision + " -DFP=" + std::to_string(kGenericFP)),
-             {static_cast<size_t>(a.row_tiles), rows, kblocks}, {1, 1, 1}, std::move(args), flops, b.conv,
-             {static_cast<size_t>(ceil_div(a.Wout, kGenericFP)), rows, kblocks});
+             grid(a.row_tiles), {1, 1, 1}, std::move(args), flops, b.conv, grid(ceil_div(a.Wout, kGenericFP)));
     return;
   }
   std::string tile = c.dtype_options(t) + " -DKB=" + std::to_string(a.KB) + " -DPX=" + std::to_string(a.PX) +
@@ -865,11 +890,14 @@ Wgrad wgrad_plan(const Shape& dy, const Shape& xs, const Attrs& at) {
     p.TCB = static_cast<int>(p.g.C);
     p.TTP = static_cast<int>(24 / p.TKV / p.g.C);
   }
-  // x in place where the forward reads it so (it keeps no gather) and the
-  // channels-last kernel takes one tap per pass (it then bounds each tap's
-  // columns and rows); else x gathered, here if the forward did not.
+  // x in place where the forward reads it so (it keeps no gather) at stride
+  // 1 and the channels-last kernel takes one tap per pass (it then bounds
+  // each tap's columns and rows); else x gathered, here if the forward did
+  // not. (Read in place with the stride, layer 2's 64->128 stride-2 weight
+  // gradient ran 10-25% slower than on the gathered planes: twice the
+  // cache lines per broadcast stream.)
   p.x = forward_core(p.g);
-  if (p.x.direct && !(p.lanes_k && p.TTP == 1)) p.x = forward_core(p.g, false);
+  if (p.x.direct && !(p.lanes_k && p.TTP == 1 && p.g.s == 1)) p.x = forward_core(p.g, false);
   p.plane_dy = round_up(p.g.Hout * p.x.Wq, 16);
   p.nvec = p.plane_dy / 16;
   p.total_vec = p.g.N * p.nvec;
