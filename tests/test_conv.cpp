@@ -514,6 +514,10 @@ TEST(Conv2d, LargerShapesMatchReference) {
       // The channels-last weight gradient with 64-channel vectors, a tail of
       // 6 channels and stride 2.
       {2, 8, 70, 40, 44, 3, 3, 2, 1, PaddingMode::Zeros, false},
+      // A stride-2 forward reading x in place over two pixel tiles per row
+      // of an odd-width map: the first tile's first pixel and the last
+      // tile's last pixel each have a tap on the padding.
+      {1, 6, 33, 14, 47, 3, 3, 2, 1, PaddingMode::Zeros, false},
       // A gather with a work-item per channel plane (stride 2, rows of 64
       // and more) on an odd-sized map with reflections.
       {1, 5, 9, 35, 67, 3, 3, 2, 1, PaddingMode::Reflect, false},

@@ -155,13 +155,14 @@ int fwd_t_pixels(int64_t Wout) {
 }
 
 // Whether conv_fwd_t can read a strided conv's source in place: zero
-// padding, pads (k-1)/2 (ResNet's 3x3 and 1x1 stride-2 convs, conv1's
-// 7x7), 32+ output channels. Its broadcasts read x with the stride, and
+// padding, pads (k-1)/2, up to 3x3 taps (ResNet's 3x3 and 1x1 stride-2
+// convs), 32+ output channels. Its broadcasts read x with the stride, and
 // the padding's taps are left out (kernels/conv.cl, FWDT_CHECKED): no
-// gather (0.3-0.7 ms of layer 2's 3.5-4 ms 64->128 forward).
+// gather (0.3-0.7 ms of layer 2's 3.5-4 ms 64->128 forward). conv1's 7x7
+// over 3 channels ran 1.4x slower so than on its gather.
 bool strided_in_place(const Core& a) {
   if (!a.allow_direct || !direct_convs() || a.S < 2 || a.up != 1 || a.mode != 0 || a.Kout < 32) return false;
-  if (a.kh * a.kw > 49 || a.pad_t != (a.kh - 1) / 2 || a.pad_l != (a.kw - 1) / 2 || a.xoff != 0) return false;
+  if (a.kh * a.kw > 9 || a.pad_t != (a.kh - 1) / 2 || a.pad_l != (a.kw - 1) / 2 || a.xoff != 0) return false;
   return a.Hp == a.H + 2 * a.pad_t && a.Wp == a.W + 2 * a.pad_l;
 }
 
@@ -364,7 +365,12 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
         KernelArg::i32(a.Hfull),  KernelArg::i32(a.Wfull), KernelArg::i32(a.osy),  KernelArg::i32(a.osx),
         KernelArg::i32(a.phase_offset + a.oa * a.Wfull + a.ob), KernelArg::buffer(out)};
     append_tap_args(args, a);
-    const bool blocks_fastest = !weights_outer_order(a);
+    // The blocks fastest where the input is the larger operand and a
+    // block's weights would not stay in L1 across work-items anyway (32 KiB,
+    // counted in floats): consecutive work-items then share the input rows.
+    // Layer 2's 64->128 stride-2 conv: 17% off the kernel (harness), layer
+    // 3's 6%; conv1's (3 channels, 19 KiB a block) 1.6x slower.
+    const bool blocks_fastest = !weights_outer_order(a) && a.Cin * a.kh * a.kw * a.KB * 4 > 32 * 1024;
     for (int64_t v : {a.direct ? a.H : 0, a.pad_t, a.pad_l, a.S, blocks_fastest ? int64_t{1} : int64_t{0}})
       args.push_back(KernelArg::i32(v));
     // The generic build takes the smallest pixel tile whatever the map: one
