@@ -1037,6 +1037,21 @@ __kernel void conv_merge_phases(const int planes, const int S, const int h, cons
 // memory between blocks.
 #ifdef TKV
 #define SUB 64
+#undef WG_DIRECT
+#undef WG_STEP
+#undef WG_SRC_W
+#undef WG_X_INDEX
+#ifdef WDIRECT_S
+#define WG_DIRECT 1
+#define WG_STEP WDIRECT_S
+#define WG_SRC_W direct_w
+#define WG_X_INDEX(row, j) ((row) * row_skew + WDIRECT_S * (j))
+#else
+#define WG_DIRECT (direct_h > 0)
+#define WG_STEP 1
+#define WG_SRC_W Wq
+#define WG_X_INDEX(row, j) (j)
+#endif
 // TTP taps per pass over a block: with few input channels (conv1's 3) the
 // tile is TCB channels x TTP taps, so that it still holds 24 accumulators.
 // TTR is TT rounded up to whole passes; the padding taps repeat the last
@@ -1046,11 +1061,11 @@ __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
     const int C, const int K, const int Kpad, const int KW_, const int S, const int phx, const int nph, const int Wq,
     const int Wout, const int plane_x, const int plane_dy, const int total_pos, const int chunk_pos, const int nkvb,
     __global const real* restrict xq, __global const real* restrict dyt, __global real* restrict partial,
-    const int direct_h, const int direct_pad_t, const int direct_pad_l) {
+    const int direct_h, const int direct_pad_t, const int direct_pad_l, const int direct_w) {
   const int cb = get_global_id(0);
   const int z = get_global_id(1);
   const int kvb = z % nkvb, chunk = z / nkvb;
-  const bool direct = direct_h > 0;
+  const bool direct = WG_DIRECT;
   int cidx[TCB];
 #pragma unroll
   for (int c = 0; c < TCB; ++c) cidx[c] = min(cb * TCB + c, C - 1);
@@ -1058,8 +1073,14 @@ __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
   for (int t = 0; t < TTR; ++t) {
     const int tap = min(t, TT - 1);
     const int ky = tap / KW_, kx = tap - ky * KW_;
-    offs[t] = direct ? (ky - direct_pad_t) * Wq + kx - direct_pad_l : tap_offset(ky, kx, S, phx, plane_x, Wq);
+    offs[t] = direct ? (ky - direct_pad_t) * WG_SRC_W + kx - direct_pad_l : tap_offset(ky, kx, S, phx, plane_x, Wq);
   }
+#ifdef WDIRECT_S
+  // In place with a stride (-DWDIRECT_S): output position j (row, col) of
+  // the Wout-wide grid reads x at (S*row + ky - pad_t, S*col + kx - pad_l)
+  // of the direct_w-wide source, a per-row skew and a column step.
+  const int row_skew = WDIRECT_S * (direct_w - Wq);
+#endif
   real16 saved[TTR][TKV][TCB];
   for (int tap = 0; tap < TTR; ++tap)
 #pragma unroll
@@ -1125,13 +1146,14 @@ __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
         for (int c = 0; c < TCB; ++c) xp[q][c] = xq + (size_t)(n * C + cidx[c]) * nph * plane_x + offs[t0 + q];
       // Row by row over the real columns only: dy is zero in the grid's
       // Wq - Wout dropped columns (2 of 12 at 8x10, where they had been a
-      // sixth of the FMAs). Reading x in place (direct_h > 0: stride 1,
-      // one tap per pass, Wq == W), only over the outputs whose tap pixel
-      // lies inside x: the padding's products are zeros.
+      // sixth of the FMAs). Reading x in place (direct_h > 0: one tap per
+      // pass, Wq == Wout), only over the outputs whose tap pixel lies
+      // inside x: the padding's products are zeros.
       const int tdy = t0 / KW_ - direct_pad_t, tdx = t0 % KW_ - direct_pad_l;
-      const int col_lo = direct ? max(0, -tdx) : 0, col_hi = direct ? min(Wout, Wq - tdx) : Wout;
+      const int col_lo = direct ? max(0, (WG_STEP - 1 - tdx) / WG_STEP) : 0;
+      const int col_hi = direct ? min(Wout, max(0, (WG_SRC_W - 1 - tdx) / WG_STEP + 1)) : Wout;
       for (int row = j0 / Wq; row * Wq < j1; ++row)
-      if (!direct || (row + tdy >= 0 && row + tdy < direct_h))
+      if (!direct || (WG_STEP * row + tdy >= 0 && WG_STEP * row + tdy < direct_h))
       for (int j = max(j0, row * Wq + col_lo); j < min(j1, row * Wq + col_hi); ++j) {
         real16 d[TKV];
 #pragma unroll
@@ -1144,7 +1166,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
         for (int q = 0; q < TTP; ++q)
 #pragma unroll
           for (int c = 0; c < TCB; ++c) {
-            const real16 xv = (real16)xp[q][c][j];
+            const real16 xv = (real16)xp[q][c][WG_X_INDEX(row, j)];
 #pragma unroll
             for (int v = 0; v < TKV; ++v) acc[q][v][c] = fma(d[v], xv, acc[q][v][c]);
           }

@@ -37,9 +37,9 @@ struct ConvCase {
 const ConvCase kLanesDirect3x3 = {2, 35, 33, 7, 10, 3, 3, 1, 1, PaddingMode::Zeros, true};
 const ConvCase kLanesDirectNarrow = {2, 33, 40, 4, 5, 3, 3, 1, 1, PaddingMode::Zeros, false};
 const ConvCase kLanesDirect5x5 = {1, 6, 32, 8, 7, 5, 5, 1, 2, PaddingMode::Zeros, false};
-// A stride-2 conv whose forward reads x in place with the stride
-// (conv_fwd_t: 32+ output channels; its weight gradient gathers x), its
-// input gradient reading dy in place in pairs of phases (an even map).
+// A stride-2 conv whose forward and weight gradient read x in place with
+// the stride (conv_fwd_t and conv_wgrad_t: 32+ output channels), its input
+// gradient reading dy in place in pairs of phases (an even map).
 const ConvCase kStridedInPlace = {2, 8, 40, 12, 14, 3, 3, 2, 1, PaddingMode::Zeros, true};
 
 // Kernel sizes 1/3/5/7 and a non-square one, strides 1 and 2, both padding
@@ -409,7 +409,7 @@ TEST(Conv2d, ConvsReadTheirSourceInPlaceWhereTheyCan) {
                         Want{kCases[kCases.size() - 4], false, 1, 1, 2},
                         Want{kCases[kCases.size() - 3], false, 1, 1, 2}, Want{kLanesDirect3x3, true, 0, 0, 0},
                         Want{kLanesDirectNarrow, true, 0, 0, 0}, Want{kLanesDirect5x5, true, 0, 0, 0},
-                        Want{kLanesDirect3x3, false, 1, 1, 1}, Want{kStridedInPlace, true, 0, 0, 1}}) {
+                        Want{kLanesDirect3x3, false, 1, 1, 1}, Want{kStridedInPlace, true, 0, 0, 0}}) {
     const ConvCase& k = c.k;
     SCOPED_TRACE(k.str() + (c.direct ? "" : " direct convs off"));
     set_direct_convs(c.direct);

@@ -871,6 +871,9 @@ struct Wgrad {
   bool dy_nchw = false;
   int64_t Kpad = 0, nkvb = 0, total_pos = 0, chunk_pos = 0;
   int64_t plane_dy = 0, nvec = 0, total_vec = 0, chunk_vec = 0, nchunks = 0, dy_total = 0;
+  // The width of dy's grid: x's gathered planes', or, in place, the
+  // output's (the source's at stride 1).
+  int64_t grid_w = 0;
 };
 
 Wgrad wgrad_plan(const Shape& dy, const Shape& xs, const Attrs& at) {
@@ -896,15 +899,17 @@ Wgrad wgrad_plan(const Shape& dy, const Shape& xs, const Attrs& at) {
     p.TCB = static_cast<int>(p.g.C);
     p.TTP = static_cast<int>(24 / p.TKV / p.g.C);
   }
-  // x in place where the forward reads it so (it keeps no gather) at stride
-  // 1 and the channels-last kernel takes one tap per pass (it then bounds
-  // each tap's columns and rows); else x gathered, here if the forward did
-  // not. (Read in place with the stride, layer 2's 64->128 stride-2 weight
-  // gradient ran 10-25% slower than on the gathered planes: twice the
-  // cache lines per broadcast stream.)
+  // x in place where the forward reads it so (it keeps no gather) and the
+  // channels-last kernel takes one tap per pass (it then bounds each tap's
+  // columns and rows); else x gathered, here if the forward did not. With
+  // a stride the kernel is built for it (-DWDIRECT_S): with the stride an
+  // argument, layer 2's 64->128 stride-2 weight gradient had run 10-25%
+  // slower than on the gathered planes; built so, it is as fast or faster
+  // (layers 2-4, 3x3 and 1x1: the passes 8-15% faster without the gather).
   p.x = forward_core(p.g);
-  if (p.x.direct && !(p.lanes_k && p.TTP == 1 && p.g.s == 1)) p.x = forward_core(p.g, false);
-  p.plane_dy = round_up(p.g.Hout * p.x.Wq, 16);
+  if (p.x.direct && !(p.lanes_k && p.TTP == 1)) p.x = forward_core(p.g, false);
+  p.grid_w = p.x.direct ? p.g.Wout : p.x.Wq;
+  p.plane_dy = round_up(p.g.Hout * p.grid_w, 16);
   p.nvec = p.plane_dy / 16;
   p.total_vec = p.g.N * p.nvec;
   // Chunks of ~64 vectors keep the KB+CB streamed rows (4 KiB each) in L1
@@ -922,7 +927,7 @@ Wgrad wgrad_plan(const Shape& dy, const Shape& xs, const Attrs& at) {
   if (p.lanes_k) {
     p.nkvb = ceil_div(p.g.K, 16 * p.TKV);
     p.Kpad = p.nkvb * p.TKV * 16;
-    p.total_pos = p.g.N * p.g.Hout * p.x.Wq;
+    p.total_pos = p.g.N * p.g.Hout * p.grid_w;
     p.chunk_pos = 2048;
     p.nchunks = ceil_div(p.total_pos, p.chunk_pos);
     p.dy_nchw = ceil_div(p.g.C, p.TCB) == 1;
@@ -996,21 +1001,22 @@ class Conv2dGradWeightOp : public OpDef {
             c.kernel("conv", "conv_dy_channels_last", precision, precision, "conv_dy_channels_last_plain");
         c.launch(kt, {static_cast<size_t>(g.N * g.Hout)}, {1},
                  {KernelArg::i32(g.N * g.Hout), KernelArg::i32(g.K), KernelArg::i32(p.Kpad), KernelArg::i32(g.Hout),
-                  KernelArg::i32(g.Wout), KernelArg::i32(p.x.Wq), KernelArg::buffer(c.in_buf(0)),
+                  KernelArg::i32(g.Wout), KernelArg::i32(p.grid_w), KernelArg::buffer(c.in_buf(0)),
                   KernelArg::buffer(dyt)},
                  0, bd);
       }
       std::string opts = c.dtype_options(t) + " -DTKV=" + std::to_string(p.TKV) + " -DTCB=" + std::to_string(p.TCB) +
                          " -DTT=" + std::to_string(T) + " -DTTP=" + std::to_string(p.TTP) +
-                         (p.dy_nchw ? " -DDY_NCHW" : "");
+                         (p.dy_nchw ? " -DDY_NCHW" : "") +
+                         (p.x.direct && g.s > 1 ? " -DWDIRECT_S=" + std::to_string(g.s) : "");
       cl_kernel kw = c.kernel("conv", "conv_wgrad_t", opts);
       c.launch(kw, {static_cast<size_t>(ceil_div(g.C, p.TCB)), static_cast<size_t>(p.nkvb * p.nchunks)}, {1, 1},
                {KernelArg::i32(g.C), KernelArg::i32(g.K), KernelArg::i32(p.Kpad), KernelArg::i32(g.kw),
-                KernelArg::i32(g.s), KernelArg::i32(p.x.phx), KernelArg::i32(p.x.phy * p.x.phx), KernelArg::i32(p.x.Wq),
-                KernelArg::i32(g.Wout), KernelArg::i32(p.x.plane), KernelArg::i32(g.Hout * p.x.Wq), KernelArg::i32(p.total_pos),
+                KernelArg::i32(g.s), KernelArg::i32(p.x.phx), KernelArg::i32(p.x.phy * p.x.phx), KernelArg::i32(p.grid_w),
+                KernelArg::i32(g.Wout), KernelArg::i32(p.x.plane), KernelArg::i32(g.Hout * p.grid_w), KernelArg::i32(p.total_pos),
                 KernelArg::i32(p.chunk_pos), KernelArg::i32(p.nkvb), KernelArg::buffer(xq), KernelArg::buffer(dyt),
                 KernelArg::buffer(partial), KernelArg::i32(p.x.direct ? g.H : 0), KernelArg::i32(p.x.pad_t),
-                KernelArg::i32(p.x.pad_l)},
+                KernelArg::i32(p.x.pad_l), KernelArg::i32(g.W)},
                flops(c.graph(), c.node()), bp);
     } else {
       // dy onto the Wq-wide grid, zeros in the dropped columns and tail.
