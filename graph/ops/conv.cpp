@@ -87,7 +87,8 @@ bool use_lanes_kernel(const Core& a) {
 // take the same path). The lanes of the flattened output grid then are all
 // real pixels, and the gather (a pass at 10-20 GB/s: 0.5-1.6 ms of a 64x80
 // layer's 8-10 ms) goes. centred_in_place: the conditions but the last,
-// which conv_fwd_t (lanes_direct_possible) does not need.
+// which conv_fwd_t (its broadcasts read only inside the image and the read
+// slack) does not need.
 bool centred_in_place(const Core& a) {
   if (!a.allow_direct || !direct_convs() || a.S != 1 || a.up != 1 || a.mode != 0) return false;
   if (a.kh * a.kw <= 1 || a.kh * a.kw > 49) return false;
@@ -159,7 +160,7 @@ int fwd_t_pixels(int64_t Wout) {
 // convs), 32+ output channels. Its broadcasts read x with the stride, and
 // the padding's taps are left out (kernels/conv.cl, FWDT_CHECKED): no
 // gather (0.3-0.7 ms of layer 2's 3.5-4 ms 64->128 forward). conv1's 7x7
-// over 3 channels ran 1.4x slower so than on its gather.
+// over 3 channels ran 1.4x slower in place than on its gather.
 bool strided_in_place(const Core& a) {
   if (!a.allow_direct || !direct_convs() || a.S < 2 || a.up != 1 || a.mode != 0 || a.Kout < 32) return false;
   if (a.kh * a.kw > 9 || a.pad_t != (a.kh - 1) / 2 || a.pad_l != (a.kw - 1) / 2 || a.xoff != 0) return false;
