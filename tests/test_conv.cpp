@@ -37,6 +37,11 @@ struct ConvCase {
 const ConvCase kLanesDirect3x3 = {2, 35, 33, 7, 10, 3, 3, 1, 1, PaddingMode::Zeros, true};
 const ConvCase kLanesDirectNarrow = {2, 33, 40, 4, 5, 3, 3, 1, 1, PaddingMode::Zeros, false};
 const ConvCase kLanesDirect5x5 = {1, 6, 32, 8, 7, 5, 5, 1, 2, PaddingMode::Zeros, false};
+// A 3x3 conv in place on a map conv_fwd's pixel vectors would fill (9x37:
+// 94%), with 32 channels in and out: forward and input gradient through
+// conv_fwd_t, four pixel tiles a row, the last moved back to end at the
+// row's end.
+const ConvCase kLanesDirectWide = {1, 32, 32, 9, 37, 3, 3, 1, 1, PaddingMode::Zeros, true};
 // A stride-2 conv whose forward and weight gradient read x in place with
 // the stride (conv_fwd_t and conv_wgrad_t: 32+ output channels), its input
 // gradient reading dy in place in pairs of phases (an even map).
@@ -78,6 +83,7 @@ const std::vector<ConvCase> kCases = {
     kLanesDirectNarrow,
     kLanesDirect5x5,
     kStridedInPlace,
+    kLanesDirectWide,
     // conv1's weight-gradient tile (3 channels x 2 taps, 49 taps' sums in
     // private memory: 77 KiB per work-item in double precision).
     {1, 3, 64, 12, 14, 7, 7, 2, 3, PaddingMode::Zeros, false},
@@ -409,7 +415,8 @@ TEST(Conv2d, ConvsReadTheirSourceInPlaceWhereTheyCan) {
                         Want{kCases[kCases.size() - 4], false, 1, 1, 2},
                         Want{kCases[kCases.size() - 3], false, 1, 1, 2}, Want{kLanesDirect3x3, true, 0, 0, 0},
                         Want{kLanesDirectNarrow, true, 0, 0, 0}, Want{kLanesDirect5x5, true, 0, 0, 0},
-                        Want{kLanesDirect3x3, false, 1, 1, 1}, Want{kStridedInPlace, true, 0, 0, 0}}) {
+                        Want{kLanesDirect3x3, false, 1, 1, 1}, Want{kStridedInPlace, true, 0, 0, 0},
+                        Want{kLanesDirectWide, true, 0, 0, 0}}) {
     const ConvCase& k = c.k;
     SCOPED_TRACE(k.str() + (c.direct ? "" : " direct convs off"));
     set_direct_convs(c.direct);
@@ -422,13 +429,20 @@ TEST(Conv2d, ConvsReadTheirSourceInPlaceWhereTheyCan) {
     Executable exe(runtime(), g, store, {{y, gr[x], gr[w]}});
     std::map<std::string, std::string> op_of;
     for (const Node& n : g.nodes()) op_of[n.label] = n.op;
-    std::map<std::string, int> gathers, input_grad_kernels;
+    std::map<std::string, int> gathers, input_grad_kernels, lanes_kernels;
     for (const Launch& l : exe.launches()) {
       const std::string op = op_of[l.name.substr(0, l.name.rfind(':'))], kernel = l.name.substr(l.name.rfind(':') + 1);
       if (kernel == "conv_gather") ++gathers[op];
+      if (kernel == "conv_fwd_t") ++lanes_kernels[op];
       if (op == "conv2d_grad_input") ++input_grad_kernels[kernel];
     }
     set_direct_convs(true);
+    // In place, a 3x3 stride-1 conv whose 32+ channels fill the lanes takes
+    // conv_fwd_t, forward and input gradient alike.
+    if (c.direct && k.stride == 1 && k.kh * k.kw == 9 && k.K % 32 == 0) EXPECT_EQ(lanes_kernels["conv2d"], 1);
+    if (c.direct && k.stride == 1 && k.kh * k.kw == 9 && k.C % 32 == 0) {
+      EXPECT_EQ(lanes_kernels["conv2d_grad_input"], 1);
+    }
     EXPECT_EQ(gathers["conv2d"], c.fwd);
     EXPECT_EQ(gathers["conv2d_grad_input"], c.dx);
     EXPECT_EQ(gathers["conv2d_grad_weight"], c.dw);
@@ -568,6 +582,7 @@ TEST(Conv2d, GradientsMatchFiniteDifferences) {
       {2, 4, 5, 5, 7, 1, 1, 1, 0, PaddingMode::Zeros, true},    // 1x1 passes reading their source in place
       {1, 6, 33, 4, 5, 1, 1, 1, 0, PaddingMode::Zeros, false},  // the same with channels in the lanes
       {1, 8, 3, 6, 8, 3, 3, 2, 1, PaddingMode::Zeros, false},   // stride-2 input gradient, paired phases
+      {1, 4, 32, 5, 30, 3, 3, 1, 1, PaddingMode::Zeros, true},  // in place, channels in the lanes, 3 tiles a row
   };
   for (const auto& k : cases) {
     auto sp = specs(k);

@@ -64,15 +64,25 @@ struct Core {
 constexpr int kFPChoices[] = {12, 10, 8, 6};
 constexpr int kGenericFP = 6;
 
+bool centred_in_place(const Core& a);
+
 // Whether conv_fwd_t (output channels in the lanes) computes this conv
 // rather than conv_fwd (pixels in the lanes): where conv_fwd's vectors hold
-// under 90% real pixels (the 16x20 and 8x10 maps of layers 3 and 4: 0.7x
-// the time there), and for kernels over 3x3 (conv1's 7x7: 0.75x). On
-// 64x80 and 32x40 maps conv_fwd was as fast or faster (1x1 stride 2 at
-// 32x40: 0.6x the time of conv_fwd_t, whose element-by-element stores
-// weigh on few FMAs). Both need 32+ output channels to fill the lanes.
+// under 90% real pixels (the 16x20 and 8x10 maps of layers 3 and 4 on a
+// gather: 0.7x the time there), for kernels over 3x3 (conv1's 7x7: 0.75x),
+// and for 3x3 convs read in place at stride 1 whose channels fill 90% of
+// the lanes (`clgraph bench conv --kernel 3 --stride 1`, 4 alternated
+// rounds, medians, forward and input gradient alike: 256ch at 16x20 4.7
+// against 5.6 ms, 128ch at 32x40 4.7 against 5.0, 256ch at 32x40 18.7
+// against 20.8, 64ch at 32x40 1.22 against 1.27; at 64x80 and 128x160, 64
+// and 128 channels, within +-2%). conv_fwd stays faster for the fewer taps
+// on larger gathered maps (1x1 stride 2 at 32x40: 0.6x the time of
+// conv_fwd_t, whose element-by-element stores weigh on few FMAs) and for
+// the phases of strided input gradients (conv_igrad_pair). Both need 32+
+// output channels to fill the lanes.
 bool use_lanes_kernel(const Core& a) {
   if (a.Kout < 32) return false;
+  if (a.direct && a.kh * a.kw >= 9 && centred_in_place(a)) return 10 * a.Kout >= 9 * round_up(a.Kout, 32);
   double useful = static_cast<double>(a.Hout * a.Wout);
   double computed = static_cast<double>(a.ntiles * 16 * a.PX);
   return useful < 0.9 * computed || a.kh * a.kw > 9;
@@ -170,8 +180,9 @@ bool strided_in_place(const Core& a) {
 void plan(Core& a) {
   plan_grid(a, true);
   // conv_fwd_t in place at stride 1 (the lanes kernel chosen on the
-  // source's grid; layer 4's 8x10 maps at 256x320: the gather's 0.2-0.3 ms
-  // gone, and 7% off the kernel, whose FMAs on the padding go too), conv_fwd
+  // source's grid: ResNet's 3x3 convs; at layer 4's 8x10 maps the gather's
+  // 0.2-0.3 ms went, and 7% off the kernel, whose FMAs on the padding go
+  // too), conv_fwd
   // with its masks (direct_possible), else gathered, and at stride 2
   // conv_fwd_t in place for kernels of several taps (as fast as conv_fwd on
   // the gather alone, launched with the blocks fastest: harness, 64->128 at
@@ -294,6 +305,19 @@ bool weights_outer_order(const Core& a) {
   return weights > input;
 }
 
+// conv_fwd_t's launch order: the output-channel blocks fastest, sharing the
+// input rows, where the input is the larger operand, a block's weights
+// exceed a 32 KiB L1 (conv1's 19 KiB blocks: 1.6x slower in that order)
+// and all the weights fit in a core's 2 MiB L2, which every block's
+// weights then pass through for each row of pixel tiles (`clgraph bench
+// conv`, 4 alternated rounds, medians: 128->256 stride 2 at 64x80, 1.2 MB
+// of weights, 12.9 against 15.4 ms; 256->512 stride 2 at 32x40, 4.7 MB,
+// 19.4 against 15.0; 256ch 3x3 at 32x40, 2.4 MB, 28.6 against 18.7).
+bool lanes_blocks_fastest(const Core& a) {
+  const double weight_bytes = static_cast<double>(a.Kout * a.Cin * a.kh * a.kw) * 4;
+  return !weights_outer_order(a) && a.Cin * a.kh * a.kw * a.KB * 4 > 32 * 1024 && weight_bytes <= 2.0 * 1024 * 1024;
+}
+
 // The whole convolution: gather, weight repack, register-tiled kernel.
 // A parameter's packed weights are made once per run and shared by every
 // node that convolves with it (the pose encoder runs several times a step,
@@ -371,7 +395,7 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
     // counted in floats): consecutive work-items then share the input rows.
     // Layer 2's 64->128 stride-2 conv: 17% off the kernel (harness), layer
     // 3's 6%; conv1's (3 channels, 19 KiB a block) 1.6x slower.
-    const bool blocks_fastest = !weights_outer_order(a) && a.Cin * a.kh * a.kw * a.KB * 4 > 32 * 1024;
+    const bool blocks_fastest = lanes_blocks_fastest(a);
     for (int64_t v : {a.direct ? a.H : 0, a.pad_t, a.pad_l, a.S, blocks_fastest ? int64_t{1} : int64_t{0}})
       args.push_back(KernelArg::i32(v));
     // The generic build takes the smallest pixel tile whatever the map: one
