@@ -766,10 +766,11 @@ __kernel void CLG_VARIANT_KERNEL(conv_igrad_pair)(
 // and every lane is an output channel. Pixels need not be contiguous, so
 // only real output pixels are computed; the last tile of a row is moved back
 // to end at Wout (its overlap is computed twice, written twice with equal
-// values). Stores are scalar (FKV*16*FP per work-item against C*KH*KW times
-// that many FMAs), which lets a strided input gradient's phase write
-// straight into dx. xoff shifts every read (a phase's window in a gather
-// shared by all phases).
+// values). A row's tile is transposed into per-channel runs of pixels
+// (fwd_t_store_rows); a strided input gradient's phase writes straight into
+// dx with scalar stores (FKV*16*FP per work-item against C*KH*KW times that
+// many FMAs). xoff shifts every read (a phase's window in a gather shared by
+// all phases).
 #ifdef FKV
 // Read in place (direct_h > 0: zero padding, the kernel centred, pads
 // (k-1)/2; Wq = W, plane = H*W and xoff carries the pads): pixel (oy, ox)
@@ -812,6 +813,35 @@ __kernel void CLG_VARIANT_KERNEL(conv_igrad_pair)(
 #define FWDT_TAP_AT(ky, kx) (direct_h > 0 ? (ky) * Wq + (kx) : CONV_TAP_OFFSET_AT(ky, kx))
 #define FWDT_PLANES (direct_h > 0 ? 1 : TPHY * TPHX)
 #endif
+// conv_fwd_t's stores where a tile is FP consecutive pixels of an output
+// row (osx == 1): tile[v][p] (FKV x FP vectors of 16 output channels)
+// transposed 16 x 16 in registers, then one masked store of np pixels per
+// channel (out + k * kstride), against 16 x np scalar stores per vector:
+// 12% off layer 4's 1x1 stride-2 forward. Kept out of line (noinline): next
+// to the live accumulators, the transpose's registers had the allocator
+// spill accumulators inside the channel loop (5 stack stores per channel,
+// the 3x3 forwards 10-20% slower).
+__attribute__((noinline)) void CLG_VARIANT_KERNEL(fwd_t_store_rows)(const real16* tile, const int K, const int kvb,
+                                                                     const int has_bias, __global const real* bias,
+                                                                     __global real* out, const int kstride,
+                                                                     const int np) {
+#pragma unroll
+  for (int v = 0; v < FKV; ++v) {
+    real16 r[16];
+#pragma unroll
+    for (int p = 0; p < FP; ++p) r[p] = tile[v * FP + p];
+#pragma unroll
+    for (int p = FP; p < 16; ++p) r[p] = (real16)0;
+    transpose16(r);
+    // (Conditions, not breaks: with a break LLVM left these loops rolled.)
+#pragma unroll
+    for (int l = 0; l < 16; ++l) {
+      const int k = (kvb * FKV + v) * 16 + l;
+      if (k < K) store16_lanes(r[l] + (has_bias ? bias[k] : (real)0), out + (size_t)k * kstride, 0, np);
+    }
+  }
+}
+
 __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
     const int C, const int K, const int Hout, const int Wout, const int Wq, const int plane, const int xoff,
     __global const real* xq, __global const real* wp, __global const real* bias, const int has_bias, const int Hfull,
@@ -882,6 +912,19 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
     }
   }
   const int np = min(FP, Wout - ox0);
+  if (osx == 1) {
+    real16 tile[FKV][FP];
+#pragma unroll
+    for (int v = 0; v < FKV; ++v)
+#pragma unroll
+      for (int p = 0; p < FP; ++p) tile[v][p] = acc[p][v];
+    CLG_VARIANT_KERNEL(fwd_t_store_rows)
+    (&tile[0][0], K, kvb, has_bias, bias, out + (size_t)n * K * Hfull * Wfull + ooff + oy * osy * Wfull + ox0,
+     Hfull * Wfull, np);
+    return;
+  }
+  // A strided input gradient's phase, every osx-th column of dx: scalar
+  // stores.
 #pragma unroll
   for (int v = 0; v < FKV; ++v) {
     real tile_v[FP][16];
@@ -892,16 +935,6 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
       if (k >= K) break;
       const real b = has_bias ? bias[k] : (real)0;
       __global real* o = out + (size_t)(n * K + k) * Hfull * Wfull + ooff + oy * osy * Wfull + ox0 * osx;
-#if defined(KH) && KH * KW == 1
-      // 1x1: the stores weigh on few FMAs; a whole contiguous run gets
-      // constant-trip stores LLVM can merge (1.47 -> 1.24 ms at 16x20). With
-      // more taps the same code made the main loop 8-10% slower.
-      if (np == FP && osx == 1) {
-#pragma unroll
-        for (int p = 0; p < FP; ++p) o[p] = tile_v[p][l] + b;
-        continue;
-      }
-#endif
       for (int p = 0; p < np; ++p) o[p * osx] = tile_v[p][l] + b;
     }
   }

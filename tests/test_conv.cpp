@@ -46,6 +46,9 @@ const ConvCase kLanesDirectWide = {1, 32, 32, 9, 37, 3, 3, 1, 1, PaddingMode::Ze
 // the stride (conv_fwd_t and conv_wgrad_t: 32+ output channels), its input
 // gradient reading dy in place in pairs of phases (an even map).
 const ConvCase kStridedInPlace = {2, 8, 40, 12, 14, 3, 3, 2, 1, PaddingMode::Zeros, true};
+// A 1x1 stride-2 conv with 128 input channels, read in place by conv_fwd_t:
+// two pixel tiles of 8 a row of 13, the second moved back over the first.
+const ConvCase kStrided1x1InPlace = {1, 128, 32, 6, 26, 1, 1, 2, 0, PaddingMode::Zeros, true};
 
 // Kernel sizes 1/3/5/7 and a non-square one, strides 1 and 2, both padding
 // modes, channel counts that are no multiple of the register tiles (8 output
@@ -84,6 +87,7 @@ const std::vector<ConvCase> kCases = {
     kLanesDirect5x5,
     kStridedInPlace,
     kLanesDirectWide,
+    kStrided1x1InPlace,
     // conv1's weight-gradient tile (3 channels x 2 taps, 49 taps' sums in
     // private memory: 77 KiB per work-item in double precision).
     {1, 3, 64, 12, 14, 7, 7, 2, 3, PaddingMode::Zeros, false},
@@ -349,16 +353,22 @@ TEST(Conv2d, WithoutKeptGathersMatchesReference) { check_against_reference(DType
 // The vectors that cross a row end (or the plane's) are stored lane by lane
 // where the device has no masked stores (kernels/common.cl,
 // store16_lanes): the pixel-vector kernel's cases (fewer than 32 output
-// channels, or a large map) with that path forced, in both precisions.
+// channels, or a large map) with that path forced, in both precisions, and
+// conv_fwd_t's runs of a row's pixels (rows narrower than the tile, a tile
+// moved back over its neighbour).
 TEST(Conv2d, LaneByLaneStoresMatchReference) {
   std::vector<ConvCase> cases;
   for (const ConvCase& k : kCases)
     if (k.K < 32) cases.push_back(k);
   cases.push_back({2, 32, 24, 15, 19, 3, 3, 1, 1, PaddingMode::Zeros, true});
   ASSERT_GE(cases.size(), 10u);
+  cases.push_back(kLanesDirectNarrow);
+  cases.push_back(kStrided1x1InPlace);
   set_masked_stores(false);
   check_against_reference(DType::F32, cases, 2e-6);
-  if (runtime().device().has_fp64) check_against_reference(DType::F64, {cases.front(), cases.back()}, 1e-12);
+  if (runtime().device().has_fp64) {
+    check_against_reference(DType::F64, {cases.front(), cases[cases.size() - 3], kLanesDirectNarrow}, 1e-12);
+  }
   set_masked_stores(true);
 }
 
@@ -416,7 +426,7 @@ TEST(Conv2d, ConvsReadTheirSourceInPlaceWhereTheyCan) {
                         Want{kCases[kCases.size() - 3], false, 1, 1, 2}, Want{kLanesDirect3x3, true, 0, 0, 0},
                         Want{kLanesDirectNarrow, true, 0, 0, 0}, Want{kLanesDirect5x5, true, 0, 0, 0},
                         Want{kLanesDirect3x3, false, 1, 1, 1}, Want{kStridedInPlace, true, 0, 0, 0},
-                        Want{kLanesDirectWide, true, 0, 0, 0}}) {
+                        Want{kLanesDirectWide, true, 0, 0, 0}, Want{kStrided1x1InPlace, true, 0, 0, 0}}) {
     const ConvCase& k = c.k;
     SCOPED_TRACE(k.str() + (c.direct ? "" : " direct convs off"));
     set_direct_convs(c.direct);
@@ -451,8 +461,10 @@ TEST(Conv2d, ConvsReadTheirSourceInPlaceWhereTheyCan) {
     const bool paired = c.direct && k.stride == 2 && k.C >= 8 && c.dx == 0 && k.H % 2 == 0 && k.W % 2 == 0 &&
                         k.kh == 3;
     EXPECT_EQ(input_grad_kernels["conv_igrad_pair"], paired ? 2 : 0);
+    // Nor does one whose phases have dx's channels in the lanes (conv_fwd_t
+    // stores straight into dx's columns).
     if (k.stride > 1) {
-      EXPECT_EQ(input_grad_kernels["conv_merge_phases"], paired ? 0 : 1);
+      EXPECT_EQ(input_grad_kernels["conv_merge_phases"], paired || input_grad_kernels["conv_fwd_t"] > 0 ? 0 : 1);
     }
   }
 }

@@ -186,11 +186,14 @@ void plan(Core& a) {
   // with its masks (direct_possible), else gathered, and at stride 2
   // conv_fwd_t in place for kernels of several taps (as fast as conv_fwd on
   // the gather alone, launched with the blocks fastest: harness, 64->128 at
-  // 64x80) and for 1x1 convs that would take conv_fwd_t anyway (conv_fwd
-  // on a 1x1 conv's gathered phase is faster on larger maps: its stores).
+  // 64x80) and for 1x1 convs that would take conv_fwd_t anyway or have
+  // 128+ input channels (layer 3's 128->256: 0.58 against 0.60-0.62 ms,
+  // 8 alternated rounds of `clgraph bench conv`, medians); with fewer, a
+  // work-item's stores weigh on fewer FMAs, and conv_fwd on the gathered
+  // phase is faster (layer 2's 64->128: 0.74 against 0.90 ms).
   if (!(a.lanes ? centred_in_place(a) : direct_possible(a))) {
     plan_grid(a, false);
-    if (strided_in_place(a) && (a.lanes || a.kh * a.kw > 1)) {
+    if (strided_in_place(a) && (a.lanes || a.kh * a.kw > 1 || a.Cin >= 128)) {
       plan_grid(a, true);
       a.lanes = true;
     }
@@ -381,7 +384,7 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
               KernelArg::i32(a.kh * a.kw), KernelArg::i32(a.KB), KernelArg::buffer(w), KernelArg::buffer(wp)},
              0, b.repack);
   if (a.lanes) {
-    std::string precision = c.dtype_options(t) + " -DFKV=" + std::to_string(a.FKV);
+    std::string precision = c.dtype_options(t) + " -DFKV=" + std::to_string(a.FKV) + partial_store_options();
     std::vector<KernelArg> args = {
         KernelArg::i32(a.Cin),    KernelArg::i32(a.Kout),  KernelArg::i32(a.Hout), KernelArg::i32(a.Wout),
         KernelArg::i32(a.Wq),     KernelArg::i32(a.plane),
