@@ -817,14 +817,19 @@ __kernel void CLG_VARIANT_KERNEL(conv_igrad_pair)(
 // row (osx == 1): tile[v][p] (FKV x FP vectors of 16 output channels)
 // transposed 16 x 16 in registers, then one masked store of np pixels per
 // channel (out + k * kstride), against 16 x np scalar stores per vector:
-// 12% off layer 4's 1x1 stride-2 forward. Kept out of line (noinline): next
-// to the live accumulators, the transpose's registers had the allocator
-// spill accumulators inside the channel loop (5 stack stores per channel,
-// the 3x3 forwards 10-20% slower).
+// 12% off layer 4's 1x1 stride-2 forward. With zero_gaps (the one phase of
+// a 1x1 stride-2 input gradient, osy = osx = 2), each channel's pixels are
+// interleaved with zeros into its row of dx (wlim columns left in it) and
+// the row below (if second_row) gets zeros: dx needs no fill. Kept out of
+// line (noinline): next to the live accumulators, the transpose's
+// registers had the allocator spill accumulators inside the channel loop
+// (5 stack stores per channel, the 3x3 forwards 10-20% slower).
 __attribute__((noinline)) void CLG_VARIANT_KERNEL(fwd_t_store_rows)(const real16* tile, const int K, const int kvb,
                                                                      const int has_bias, __global const real* bias,
                                                                      __global real* out, const int kstride,
-                                                                     const int np) {
+                                                                     const int np, const int zero_gaps,
+                                                                     const int wlim, const int row_stride,
+                                                                     const int second_row) {
 #pragma unroll
   for (int v = 0; v < FKV; ++v) {
     real16 r[16];
@@ -837,7 +842,23 @@ __attribute__((noinline)) void CLG_VARIANT_KERNEL(fwd_t_store_rows)(const real16
 #pragma unroll
     for (int l = 0; l < 16; ++l) {
       const int k = (kvb * FKV + v) * 16 + l;
-      if (k < K) store16_lanes(r[l] + (has_bias ? bias[k] : (real)0), out + (size_t)k * kstride, 0, np);
+      if (k >= K) continue;
+      const real16 y = r[l] + (has_bias ? bias[k] : (real)0);
+      __global real* o = out + (size_t)k * kstride;
+      if (!zero_gaps) {
+        store16_lanes(y, o, 0, np);
+        continue;
+      }
+      const real16 z = (real16)0;
+      const int cols = min(2 * np, wlim);
+      store16_lanes(CLG_SHUFFLE2(y, z, 0, 16, 1, 16, 2, 16, 3, 16, 4, 16, 5, 16, 6, 16, 7, 16), o, 0, min(16, cols));
+      if (cols > 16)
+        store16_lanes(CLG_SHUFFLE2(y, z, 8, 16, 9, 16, 10, 16, 11, 16, 12, 16, 13, 16, 14, 16, 15, 16), o + 16, 0,
+                      cols - 16);
+      if (second_row) {
+        store16_lanes(z, o + row_stride, 0, min(16, cols));
+        if (cols > 16) store16_lanes(z, o + row_stride + 16, 0, cols - 16);
+      }
     }
   }
 }
@@ -847,7 +868,8 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
     __global const real* xq, __global const real* wp, __global const real* bias, const int has_bias, const int Hfull,
     const int Wfull, const int osy, const int osx, const int ooff, __global real* out, const int taps_kh,
     const int taps_kw, const int taps_stride, const int taps_phy, const int taps_phx, const int direct_h,
-    const int direct_pad_t, const int direct_pad_l, const int direct_s, const int blocks_fastest) {
+    const int direct_pad_t, const int direct_pad_l, const int direct_s, const int blocks_fastest,
+    const int zero_gaps) {
   // Launch order: pixel tiles fastest, output-channel blocks slowest, so
   // that consecutive work-groups (which PoCL deals to a thread in runs)
   // share one weight block; or, where the input is the larger operand
@@ -912,15 +934,15 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
     }
   }
   const int np = min(FP, Wout - ox0);
-  if (osx == 1) {
+  if (osx == 1 || zero_gaps) {
     real16 tile[FKV][FP];
 #pragma unroll
     for (int v = 0; v < FKV; ++v)
 #pragma unroll
       for (int p = 0; p < FP; ++p) tile[v][p] = acc[p][v];
     CLG_VARIANT_KERNEL(fwd_t_store_rows)
-    (&tile[0][0], K, kvb, has_bias, bias, out + (size_t)n * K * Hfull * Wfull + ooff + oy * osy * Wfull + ox0,
-     Hfull * Wfull, np);
+    (&tile[0][0], K, kvb, has_bias, bias, out + (size_t)n * K * Hfull * Wfull + ooff + oy * osy * Wfull + ox0 * osx,
+     Hfull * Wfull, np, zero_gaps, Wfull - ox0 * osx, Wfull, oy * osy + 1 < Hfull);
     return;
   }
   // A strided input gradient's phase, every osx-th column of dx: scalar

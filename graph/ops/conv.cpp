@@ -35,6 +35,10 @@ struct Core {
   // (oy*osy + oa, ox*osx + ob), the phases of a strided input gradient.
   int64_t Hfull = 0, Wfull = 0, osy = 1, osx = 1, oa = 0, ob = 0;
   int64_t phase_offset = 0;  // added to the output offset (a phase's own planes)
+  // conv_fwd_t writes the zeros between and below its pixels too (osy = osx
+  // = 2, the one phase with taps of a 1x1 stride-2 conv's input gradient):
+  // dx needs no fill.
+  bool zero_gaps = false;
   int64_t xoff = 0;          // added to every read of the gathered input
   // Derived by plan().
   int KB = 8, PX = 2;
@@ -399,7 +403,8 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
     // Layer 2's 64->128 stride-2 conv: 17% off the kernel (harness), layer
     // 3's 6%; conv1's (3 channels, 19 KiB a block) 1.6x slower.
     const bool blocks_fastest = lanes_blocks_fastest(a);
-    for (int64_t v : {a.direct ? a.H : 0, a.pad_t, a.pad_l, a.S, blocks_fastest ? int64_t{1} : int64_t{0}})
+    for (int64_t v : {a.direct ? a.H : 0, a.pad_t, a.pad_l, a.S, blocks_fastest ? int64_t{1} : int64_t{0},
+                      a.zero_gaps ? int64_t{1} : int64_t{0}})
       args.push_back(KernelArg::i32(v));
     // The generic build takes the smallest pixel tile whatever the map: one
     // build for all, and its reads past a row stay within the FP + 16
@@ -646,6 +651,16 @@ InputGrad input_grad_phases(const Shape& dy, const Shape& w, int64_t s, int64_t 
 // one gather of dy that all of them share.
 InputGrad input_grad_plan(const Shape& dy, const Shape& w, int64_t s, int64_t p, int64_t h, int64_t wd) {
   InputGrad g = input_grad_phases(dy, w, s, p, h, wd, true);
+  if (g.phases.size() == 1) {
+    // A 1x1 stride-2 conv without padding: dx is the one phase's pixels
+    // (2*oy, 2*ox) and zeros, which conv_fwd_t writes along with them,
+    // pairs of rows whole: no fill of dx (layer 4's 256->512: 0.69 -> 0.59
+    // ms, `clgraph bench conv --kernel 1 --stride 2 --padding 0`, 8
+    // alternated rounds, medians). Layers 2 and 3 keep conv_fwd and the
+    // merge: conv_fwd_t so was 20-30% slower there.
+    Core& a = g.phases.front();
+    a.zero_gaps = a.lanes && s == 2 && p == 0 && w[2] == 1 && w[3] == 1 && g.zero_fill;
+  }
   if (g.phases.size() < 2) return g;
   bool in_place = std::all_of(g.phases.begin(), g.phases.end(), [](const Core& a) {
     return no_gather(a, sizeof(double));
@@ -790,7 +805,7 @@ class Conv2dGradInputOp : public OpDef {
     // Output channels in the lanes: the kernel's scalar stores put each
     // phase straight into its pixels of dx.
     if (std::all_of(ig.phases.begin(), ig.phases.end(), [](const Core& a) { return a.lanes; })) {
-      if (ig.zero_fill) c.fill_zero(c.out_buf(), 0, c.out().bytes());
+      if (ig.zero_fill && !ig.phases.front().zero_gaps) c.fill_zero(c.out_buf(), 0, c.out().bytes());
       for (size_t i = 0; i < ig.phases.size(); ++i) {
         const Core& a = ig.phases[i];
         emit_core(c, a, c.in_buf(0), c.in_buf(1), nullptr, c.out_buf(), t, phase_flops(a), {}, dyq,
