@@ -158,14 +158,22 @@ int64_t blocks_per_item(int64_t nkb, int64_t items) {
 
 // conv_fwd_t's pixel tile: the one that wastes the fewest computed pixels
 // per row, the longer one on ties (2 x 12, 2 x 10: 24 or 20 accumulators;
-// 4 x 6 ran 10-20% slower).
-int fwd_t_pixels(int64_t Wout) {
+// 4 x 6 ran 10-20% slower); read in place with a stride and several taps
+// a row, 8 on ties: a row of 3 taps then reads 2*FP + 1 input pixels, and
+// with FP = 10 their 21 broadcasts next to the 20 accumulators had LLVM
+// spill 2 vectors per row inside the channel loop (objdump of the kernel
+// in PoCL's cache; none at FP = 8). Layer 2's 64->128 stride-2 forward, 12
+// alternated rounds of `clgraph bench conv`: kernel 3.26 -> 2.93 ms
+// (medians; minima 2.74 -> 2.66).
+int fwd_t_pixels(int64_t Wout, bool prefer_short) {
   int64_t best = INT64_MAX;
   int FP = kGenericFP;
-  for (int fp : kFPChoices) {
+  auto consider = [&](int fp) {
     int64_t waste = ceil_div(Wout, fp) * fp - Wout;
     if (waste < best) best = waste, FP = fp;
-  }
+  };
+  if (prefer_short) consider(8);
+  for (int fp : kFPChoices) consider(fp);
   return FP;
 }
 
@@ -204,7 +212,7 @@ void plan(Core& a) {
   }
   if (a.lanes) {
     a.FKV = 2;
-    a.FP = fwd_t_pixels(a.Wout);
+    a.FP = fwd_t_pixels(a.Wout, a.direct && a.S > 1 && a.kw > 1);
     a.KB = 16 * a.FKV;
     a.row_tiles = ceil_div(a.Wout, a.FP);
   }
