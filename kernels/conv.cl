@@ -838,7 +838,7 @@ __attribute__((noinline)) void CLG_VARIANT_KERNEL(fwd_t_store_rows)(const real16
 #pragma unroll
     for (int p = FP; p < 16; ++p) r[p] = (real16)0;
     transpose16(r);
-    // (Conditions, not breaks: with a break LLVM left these loops rolled.)
+    // (continue, not break: with a break LLVM left these loops rolled.)
 #pragma unroll
     for (int l = 0; l < 16; ++l) {
       const int k = (kvb * FKV + v) * 16 + l;

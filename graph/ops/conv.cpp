@@ -194,8 +194,8 @@ void plan(Core& a) {
   // conv_fwd_t in place at stride 1 (the lanes kernel chosen on the
   // source's grid: ResNet's 3x3 convs; at layer 4's 8x10 maps the gather's
   // 0.2-0.3 ms went, and 7% off the kernel, whose FMAs on the padding go
-  // too), conv_fwd
-  // with its masks (direct_possible), else gathered, and at stride 2
+  // too), conv_fwd with its masks (direct_possible), else gathered, and at
+  // stride 2
   // conv_fwd_t in place for kernels of several taps (as fast as conv_fwd on
   // the gather alone, launched with the blocks fastest: harness, 64->128 at
   // 64x80) and for 1x1 convs that would take conv_fwd_t anyway or have
@@ -321,8 +321,10 @@ bool weights_outer_order(const Core& a) {
 }
 
 // conv_fwd_t's launch order: the output-channel blocks fastest, sharing the
-// input rows, where the input is the larger operand, a block's weights
-// exceed a 32 KiB L1 (conv1's 19 KiB blocks: 1.6x slower in that order)
+// input rows (layer 2's 64->128 stride-2 kernel: 17% faster, layer 3's 6%,
+// in a harness), where the input is the larger operand (counted in
+// floats), a block's weights exceed a 32 KiB L1 (conv1's 19 KiB blocks:
+// 1.6x slower in that order)
 // and all the weights fit in a core's 2 MiB L2, which every block's
 // weights then pass through for each row of pixel tiles (`clgraph bench
 // conv`, 4 alternated rounds, medians: 128->256 stride 2 at 64x80, 1.2 MB
@@ -405,11 +407,7 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
         KernelArg::i32(a.Hfull),  KernelArg::i32(a.Wfull), KernelArg::i32(a.osy),  KernelArg::i32(a.osx),
         KernelArg::i32(a.phase_offset + a.oa * a.Wfull + a.ob), KernelArg::buffer(out)};
     append_tap_args(args, a);
-    // The blocks fastest where the input is the larger operand and a
-    // block's weights would not stay in L1 across work-items anyway (32 KiB,
-    // counted in floats): consecutive work-items then share the input rows.
-    // Layer 2's 64->128 stride-2 conv: 17% off the kernel (harness), layer
-    // 3's 6%; conv1's (3 channels, 19 KiB a block) 1.6x slower.
+    // (Launch order: lanes_blocks_fastest.)
     const bool blocks_fastest = lanes_blocks_fastest(a);
     for (int64_t v : {a.direct ? a.H : 0, a.pad_t, a.pad_l, a.S, blocks_fastest ? int64_t{1} : int64_t{0},
                       a.zero_gaps ? int64_t{1} : int64_t{0}})
