@@ -1254,59 +1254,69 @@ __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
 
 #ifndef CONV_VARIANT
 // dy [N][K][Hout][Wout] -> dyt [N][Hout*Wq][Kpad], zeros in the columns
-// ox >= Wout and the channels k >= K. One work-item per output row and block
-// of 16 channels (work-groups of one): 16 x 16 blocks are read as 16 row
-// vectors, transposed in registers and written as 16 channel vectors
-// (element-by-element stores 256 bytes apart ran at 6-8 GB/s).
-__kernel void conv_dy_channels_last(const int rows, const int K, const int Kpad, const int Hout, const int Wout,
-                                    const int Wq, __global const real* restrict dy, __global real* restrict dyt) {
-  const int r = get_global_id(0);
-  if (r >= rows) return;
-  const int n = r / Hout, oy = r - n * Hout;
+// ox >= Wout and the channels k >= K. One work-item per block of 16
+// channels and run of rows_per_item output rows (work-groups of one): 16 x
+// 16 blocks are read as 16 row vectors, transposed in registers and written
+// as 16 channel vectors (element-by-element stores 256 bytes apart ran at
+// 6-8 GB/s). Each of a work-item's 16 read streams runs on through its
+// rows, which the prefetchers follow (a work-item per row, switching
+// channel blocks every few lines, ran 20-25% slower at 64x80 and 32x40).
+// The ends of rows, and the channels past K, take the same unrolled code
+// with masks: with a rolled loop there, the block went through the stack
+// (0.48 against 0.35 ms at 128 channels and 32x40, 4 x 8 of them at 40
+// columns).
+__kernel void conv_dy_channels_last(const int K, const int Kpad, const int Hout, const int Wout, const int Wq,
+                                    const int rows_per_item, __global const real* restrict dy,
+                                    __global real* restrict dyt) {
+  const int oy0 = get_global_id(0) * rows_per_item, k0 = get_global_id(1) * 16, n = get_global_id(2);
+  const int oy1 = min(Hout, oy0 + rows_per_item);
   const size_t kstride = (size_t)Hout * Wout;
-  for (int k0 = 0; k0 < Kpad; k0 += 16)
+  const int kn = min(16, K - k0);
+  for (int oy = oy0; oy < oy1; ++oy)
   for (int x0 = 0; x0 < Wq; x0 += 16) {
-    __global real* restrict dst = dyt + ((size_t)n * Hout * Wq + (size_t)oy * Wq) * Kpad + k0;
-    __global const real* restrict src = dy + (((size_t)n * K + k0) * Hout + oy) * Wout;
-    const int kn = min(16, K - k0);
+    __global real* restrict dst = dyt + ((size_t)n * Hout * Wq + (size_t)oy * Wq + x0) * Kpad + k0;
+    __global const real* restrict src = dy + (((size_t)n * K + k0) * Hout + oy) * Wout + x0;
     real16 b[16];
     const int xn = clamp(Wout - x0, 0, 16);
     if (kn == 16 && xn == 16) {
 #pragma unroll
-      for (int k = 0; k < 16; ++k) b[k] = vload16(0, src + k * kstride + x0);
+      for (int k = 0; k < 16; ++k) b[k] = vload16(0, src + k * kstride);
     } else {
-      // A row's last part (its loads run into the next row, or the read
-      // slack after the buffer) and the channels past K. (A conditional
-      // load per element had been half the kernel's code generation.)
-#pragma unroll 1
-      for (int k = 0; k < 16; ++k) b[k] = k < kn ? lanes_below(vload16(0, src + k * kstride + x0), xn) : (real16)0;
+#pragma unroll
+      for (int k = 0; k < 16; ++k) b[k] = k < kn ? lanes_below(vload16(0, src + k * kstride), xn) : (real16)0;
     }
     transpose16(b);
     const int xw = min(16, Wq - x0);
-    for (int x = 0; x < xw; ++x) vstore16(b[x], 0, dst + (size_t)(x0 + x) * Kpad);
+    if (xw == 16) {
+#pragma unroll
+      for (int x = 0; x < 16; ++x) vstore16(b[x], 0, dst + (size_t)x * Kpad);
+    } else {
+#pragma unroll
+      for (int x = 0; x < 16; ++x)
+        if (x < xw) vstore16(b[x], 0, dst + (size_t)x * Kpad);
+    }
   }
 }
 
 // The same copy element by element: a cold start's first steps run it
 // (EmitContext::kernel's generic build), 0.15 s of code generation fewer.
-__kernel void conv_dy_channels_last_plain(const int rows, const int K, const int Kpad, const int Hout,
-                                          const int Wout, const int Wq, __global const real* restrict dy,
+__kernel void conv_dy_channels_last_plain(const int K, const int Kpad, const int Hout, const int Wout, const int Wq,
+                                          const int rows_per_item, __global const real* restrict dy,
                                           __global real* restrict dyt) {
-  const int r = get_global_id(0);
-  if (r >= rows) return;
-  const int n = r / Hout, oy = r - n * Hout;
+  const int oy0 = get_global_id(0) * rows_per_item, k0 = get_global_id(1) * 16, n = get_global_id(2);
   const size_t kstride = (size_t)Hout * Wout;
-  __global real* restrict dst = dyt + ((size_t)n * Hout * Wq + (size_t)oy * Wq) * Kpad;
-  __global const real* restrict src = dy + ((size_t)n * K * Hout + oy) * Wout;
-  for (int x = 0; x < Wq; ++x)
-    for (int k = 0; k < Kpad; ++k) {
-      real v = (real)0;
-      if (x < Wout && k < K) v = src[k * kstride + x];
-      dst[(size_t)x * Kpad + k] = v;
-    }
+  for (int oy = oy0; oy < min(Hout, oy0 + rows_per_item); ++oy) {
+    __global real* restrict dst = dyt + ((size_t)n * Hout * Wq + (size_t)oy * Wq) * Kpad + k0;
+    __global const real* restrict src = dy + ((size_t)n * K * Hout + oy) * Wout;
+    for (int x = 0; x < Wq; ++x)
+      for (int k = k0; k < k0 + 16; ++k) {
+        real v = (real)0;
+        if (x < Wout && k < K) v = src[k * kstride + x];
+        dst[(size_t)x * Kpad + k - k0] = v;
+      }
+  }
 }
 
-// Weight gradient, second pass: the sum over chunks, in a fixed order.
 // Weight gradient, second pass: dw = the sum of the chunks' partials, in
 // chunk order. A work-item covers a run of dw (launch_chunks) and adds one
 // chunk's partials into it at a time, a loop LLVM vectorises (a loop over

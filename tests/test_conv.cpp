@@ -95,6 +95,10 @@ const std::vector<ConvCase> kCases = {
     // kernel: two blocks of 6 input channels, the second partial, and the
     // 49 taps' sums of 24 vectors in private memory (150 KiB in double).
     {1, 8, 64, 12, 14, 7, 7, 2, 3, PaddingMode::Zeros, false},
+    // A map tall enough for dy's channels-last copy (the weight gradient's
+    // conv_dy_channels_last, there with 13 input channels: two blocks of
+    // 12) to take two runs of rows, the second shorter.
+    {1, 13, 32, 50, 18, 3, 3, 1, 1, PaddingMode::Zeros, false},
     // Stride 6: 36 input-gradient phases, more than the merge's bit mask.
     {1, 3, 4, 20, 19, 3, 3, 6, 1, PaddingMode::Zeros, true},
     // A direct 3x3 conv on rows narrower than a vector (10 columns): tiles
@@ -449,7 +453,9 @@ TEST(Conv2d, ConvsReadTheirSourceInPlaceWhereTheyCan) {
     set_direct_convs(true);
     // In place, a 3x3 stride-1 conv whose 32+ channels fill the lanes takes
     // conv_fwd_t, forward and input gradient alike.
-    if (c.direct && k.stride == 1 && k.kh * k.kw == 9 && k.K % 32 == 0) EXPECT_EQ(lanes_kernels["conv2d"], 1);
+    if (c.direct && k.stride == 1 && k.kh * k.kw == 9 && k.K % 32 == 0) {
+      EXPECT_EQ(lanes_kernels["conv2d"], 1);
+    }
     if (c.direct && k.stride == 1 && k.kh * k.kw == 9 && k.C % 32 == 0) {
       EXPECT_EQ(lanes_kernels["conv2d_grad_input"], 1);
     }

@@ -1048,9 +1048,15 @@ class Conv2dGradWeightOp : public OpDef {
         std::string precision = c.dtype_options(t);
         cl_kernel kt =
             c.kernel("conv", "conv_dy_channels_last", precision, precision, "conv_dy_channels_last_plain");
-        c.launch(kt, {static_cast<size_t>(g.N * g.Hout)}, {1},
-                 {KernelArg::i32(g.N * g.Hout), KernelArg::i32(g.K), KernelArg::i32(p.Kpad), KernelArg::i32(g.Hout),
-                  KernelArg::i32(g.Wout), KernelArg::i32(p.grid_w), KernelArg::buffer(c.in_buf(0)),
+        // Runs of rows of about 512 positions per work-item (the kernel's
+        // comment says why).
+        const int64_t rows_per_item = std::clamp<int64_t>(512 / p.grid_w, 1, g.Hout);
+        c.launch(kt,
+                 {static_cast<size_t>(ceil_div(g.Hout, rows_per_item)), static_cast<size_t>(p.Kpad / 16),
+                  static_cast<size_t>(g.N)},
+                 {1, 1, 1},
+                 {KernelArg::i32(g.K), KernelArg::i32(p.Kpad), KernelArg::i32(g.Hout), KernelArg::i32(g.Wout),
+                  KernelArg::i32(p.grid_w), KernelArg::i32(rows_per_item), KernelArg::buffer(c.in_buf(0)),
                   KernelArg::buffer(dyt)},
                  0, bd);
       }
