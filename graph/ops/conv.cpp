@@ -925,6 +925,10 @@ struct Wgrad {
   int64_t grid_w = 0;
 };
 
+// Positions per work-item of conv_wgrad_t (its partial sums per chunk are
+// added by conv_wgrad_reduce).
+constexpr int64_t kWgradChunkPositions = 2048;
+
 Wgrad wgrad_plan(const Shape& dy, const Shape& xs, const Attrs& at) {
   Wgrad p;
   Shape w = {dy[1], xs[1], at.i("kh"), at.i("kw")};
@@ -938,6 +942,19 @@ Wgrad wgrad_plan(const Shape& dy, const Shape& xs, const Attrs& at) {
   if (p.g.K >= 32 && p.g.C >= 6 && T <= 64) {
     p.lanes_k = true;
     p.TKV = p.g.K >= 64 ? 4 : 2;
+    // conv_wgrad_t's work-items run input-channel blocks fastest, so those
+    // of one block of output channels follow each other and share its dy.
+    // Where 2 vectors of output channels keep that dy and a work-item's x
+    // within 64 KiB and 4 would not, take 2 (L1 has 48 KiB; the bound lies
+    // between the cases measured):
+    // layer 4's 512-channel 3x3 at 8x10 (batch 4), 6-10% off the kernel
+    // (in-process alternation, 3 runs of 40 pairs); at layer 4's stride-2
+    // conv, whose x is 4x larger, 2 was 4-6% slower.
+    const auto l1_bytes = [&](int tkv) {
+      return std::min<int64_t>(p.g.N * p.g.Hout * p.g.Wout, kWgradChunkPositions) * tkv * 64 +
+             (24 / tkv) * p.g.N * p.g.H * p.g.W * 4;
+    };
+    if (p.TKV == 4 && l1_bytes(2) <= 64 * 1024 && l1_bytes(4) > 64 * 1024) p.TKV = 2;
     p.TCB = 24 / p.TKV;
   } else if (p.g.K >= 32 && p.g.C <= 3 && T <= 64) {
     // conv1 (3 channels, 7x7): the tile is all channels x TTP taps, and
@@ -977,7 +994,7 @@ Wgrad wgrad_plan(const Shape& dy, const Shape& xs, const Attrs& at) {
     p.nkvb = ceil_div(p.g.K, 16 * p.TKV);
     p.Kpad = p.nkvb * p.TKV * 16;
     p.total_pos = p.g.N * p.g.Hout * p.grid_w;
-    p.chunk_pos = 2048;
+    p.chunk_pos = kWgradChunkPositions;
     p.nchunks = ceil_div(p.total_pos, p.chunk_pos);
     p.dy_nchw = ceil_div(p.g.C, p.TCB) == 1;
     p.dy_total = p.dy_nchw ? p.g.N * p.g.K * p.g.Hout * p.g.Wout : p.total_pos * p.Kpad;
