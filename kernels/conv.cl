@@ -901,6 +901,18 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
   for (int c = 0; c < C; ++c) {
     __global const real* xc = xn + (size_t)c * SS * plane;
     __global const real* wc = wk + c * (TKH * TKW * FKV * 16);
+#ifdef FWDT_PREFETCH
+    // Strided and 1x1 convs use few of a line's values per FMA, and each
+    // channel's rows lie a plane away from the last channel's: the lines
+    // of channel c + FWDT_PREFETCH's rows are asked for now (clang's
+    // builtin: PoCL 3.1 compiles OpenCL's prefetch() to nothing; past the
+    // last channel the hint reads nothing).
+    for (int ky = ky_lo; ky < ky_hi; ++ky) {
+      __global const real* r = xc + (size_t)FWDT_PREFETCH * SS * plane + FWDT_TAP_AT(ky, 0);
+      __builtin_prefetch(r);
+      __builtin_prefetch(r + (FP - 1) * step + TKW - 1);
+    }
+#endif
 // Kernels over 3x3 (conv1's 7x7: 49 taps x 24 FMAs) keep the row loop:
 // unrolled, its code generation alone took 2.3 s of a cold start, and one
 // row is already KW*FP*FKV FMAs per iteration. So do direct builds, whose

@@ -9,6 +9,7 @@
 #include "graph/op.h"
 #include "graph/ops/launch.h"
 #include "graph/ops.h"
+#include "runtime/runtime.h"
 
 namespace clg {
 namespace {
@@ -424,7 +425,17 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
     std::string direct = a.direct ? " -DDIRECT -DDIRECT_S=" + std::to_string(a.S) + " -DDIRECT_W=" +
                                         std::to_string(a.W) + " -DDIRECT_WOUT=" + std::to_string(a.Wout)
                                   : "";
-    c.launch(c.kernel("conv", "conv_fwd_t", precision + " -DFP=" + std::to_string(a.FP) + tap_options(a) + direct,
+    // Software prefetches of the next channels' rows (FWDT_PREFETCH) on
+    // CPUs, for the reads in place with a stride and the 1x1 convs: the
+    // 3x3 stride-2 forwards 4-9% faster, the 1x1 stride-2 ones 6-21%
+    // (ResNet-18's at 256x320; in-process alternation, medians of 40
+    // pairs), while the 3x3 stride-1 ones, whose rows run on in one plane,
+    // were 2-5% slower with them. Specialised builds only, so that the
+    // generic build stays one program.
+    const bool prefetch = c.runtime().device().is_cpu && ((a.direct && a.S > 1) || a.kh * a.kw == 1);
+    c.launch(c.kernel("conv", "conv_fwd_t",
+                      precision + " -DFP=" + std::to_string(a.FP) + tap_options(a) + direct +
+                          (prefetch ? " -DFWDT_PREFETCH=4" : ""),
                       precision + " -DFP=" + std::to_string(kGenericFP)),
              grid(a.row_tiles), {1, 1, 1}, std::move(args), flops, b.conv, grid(ceil_div(a.Wout, kGenericFP)));
     return;
