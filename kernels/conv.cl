@@ -491,11 +491,25 @@ CLG_INLINE uint direct_col_bits(const int jb, const int y0, const int W, const i
 // tap (ky, kx) left out by MASK(ky, kx, p) unless PLAIN(ky, kx). The
 // channel loop is not unrolled: one iteration is already KH*KW*KB*PX
 // FMAs, and unrolling it only multiplies PoCL's code-generation time.
+// With -DFWD_PREFETCH=d (CPU builds of 1x1 convs, graph/ops/conv.cpp),
+// the tile's lines of channel c + d are asked for at channel c: one tap
+// per channel is too little work to hide each channel's new lines, a plane
+// away from the last channel's (clang's builtin: PoCL 3.1 compiles
+// OpenCL's prefetch() to nothing; past the last channel the hint reads
+// nothing).
+#undef CONV_FWD_PREFETCH
+#ifdef FWD_PREFETCH
+#define CONV_FWD_PREFETCH(xc) \
+  _Pragma("unroll") for (int p = 0; p < PX; ++p) __builtin_prefetch((xc) + (size_t)FWD_PREFETCH * SS * plane + 16 * p);
+#else
+#define CONV_FWD_PREFETCH(xc)
+#endif
 #undef CONV_FWD_CHANNELS
 #define CONV_FWD_CHANNELS(ROW_UNROLL, PLAIN, MASK)                                                     \
   _Pragma("unroll 1") for (int c = 0; c < C; ++c) {                                                    \
     __global const real* xc = xn + (size_t)c * SS * plane;                                             \
     __global const real* wc = wk + c * (TKH * TKW * KB);                                               \
+    CONV_FWD_PREFETCH(xc)                                                                              \
     ROW_UNROLL for (int ky = 0; ky < TKH; ++ky) {                                                      \
       CONV_COL_UNROLL for (int kx = 0; kx < TKW; ++kx) {                                               \
         __global const real* s = xc + CONV_TAP_OFFSET_AT(ky, kx);                                      \

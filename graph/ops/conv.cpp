@@ -442,8 +442,16 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
   }
   std::string tile = c.dtype_options(t) + " -DKB=" + std::to_string(a.KB) + " -DPX=" + std::to_string(a.PX) +
                      partial_store_options();
-  // (The generic build serves direct and gathered launches alike.)
-  cl_kernel kf = c.kernel("conv", "conv_fwd", tile + tap_options(a) + (a.direct ? " -DDIRECT" : ""), tile);
+  // (The generic build serves direct and gathered launches alike.) 1x1
+  // convs on CPUs prefetch the next channels' lines (FWD_PREFETCH, in the
+  // specialised build): layer 2's 1x1 stride-2 forward 11-16% faster, and
+  // the 1x1 passes of layers 2 and 3's input gradients 6-11% (in-process
+  // alternation, medians of 40 pairs); 3x3 convs were as fast or up to 5%
+  // slower with it.
+  const bool prefetch = c.runtime().device().is_cpu && a.kh * a.kw == 1;
+  cl_kernel kf = c.kernel("conv", "conv_fwd",
+                          tile + tap_options(a) + (a.direct ? " -DDIRECT" : "") + (prefetch ? " -DFWD_PREFETCH=4" : ""),
+                          tile);
   // Work-groups of one work-item: the tile already fills the vector registers
   // and there is nothing to share between work-items.
   bool weights_outer = weights_outer_order(a);
