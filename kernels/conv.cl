@@ -882,17 +882,15 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
     __global const real* xq, __global const real* wp, __global const real* bias, const int has_bias, const int Hfull,
     const int Wfull, const int osy, const int osx, const int ooff, __global real* out, const int taps_kh,
     const int taps_kw, const int taps_stride, const int taps_phy, const int taps_phx, const int direct_h,
-    const int direct_pad_t, const int direct_pad_l, const int direct_s, const int blocks_fastest,
-    const int zero_gaps) {
+    const int direct_pad_t, const int direct_pad_l, const int direct_s, const int zero_gaps) {
   // Launch order: pixel tiles fastest, output-channel blocks slowest, so
   // that consecutive work-groups (which PoCL deals to a thread in runs)
-  // share one weight block; or, where the input is the larger operand
-  // (blocks_fastest), the blocks fastest, sharing the input rows (layer 2's
-  // 64->128 stride-2 conv: 17% off the kernel). (Arithmetic, not a ?: of
-  // get_global_id calls: see conv_fwd.)
-  const int g0 = get_global_id(0), g1 = get_global_id(1), g2 = get_global_id(2);
-  const int tile = g0 + blocks_fastest * (g1 - g0), row = g1 + blocks_fastest * (g2 - g1);
-  const int kvb = g2 + blocks_fastest * (g0 - g2);
+  // share one weight block. (Until session 17 the blocks ran fastest where
+  // the input was the larger operand, sharing the input rows; with the
+  // prefetch of the strided and 1x1 convs' rows that order was as fast or
+  // slower everywhere: layer 3's 128->256 stride-2 kernel 5-9% slower,
+  // layer 2's 128-channel 3x3 1-5%.)
+  const int tile = get_global_id(0), row = get_global_id(1), kvb = get_global_id(2);
   const int n = row / Hout, oy = row - n * Hout;
   const int ox0 = max(0, min(tile * FP, Wout - FP));
   const int SS = FWDT_PLANES;

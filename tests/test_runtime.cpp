@@ -402,7 +402,7 @@ TEST_F(ForcedHelper, BuildsTheParentsBundles) {
   // read by a generic build only, zero too).
   cl_uint nargs = 0;
   clGetKernelInfo(k, CL_KERNEL_NUM_ARGS, sizeof nargs, &nargs, nullptr);
-  ASSERT_EQ(nargs, 28u) << "conv_fwd_t's arguments changed: update this test";
+  ASSERT_EQ(nargs, 27u) << "conv_fwd_t's arguments changed: update this test";
   std::vector<HelperArg> args(nargs);
   for (cl_uint i = 0; i < nargs; ++i) {
     if (i == 7 || i == 8 || i == 9 || i == 16) {
@@ -465,7 +465,7 @@ TEST_F(ForcedHelper, StagedBuildsDeferTheSpecialisedLaunchesAndRememberThem) {
     l.kernel = "conv_fwd_t";
     l.dims = 3;
     for (int d = 0; d < 3; ++d) l.global[d] = l.local[d] = 1;
-    l.args.resize(28);
+    l.args.resize(27);
     for (size_t i = 0; i < l.args.size(); ++i) {
       if (i == 7 || i == 8 || i == 9 || i == 16) {
         l.args[i].kind = HelperArg::Mem;

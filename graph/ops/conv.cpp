@@ -321,21 +321,6 @@ bool weights_outer_order(const Core& a) {
   return weights > input;
 }
 
-// conv_fwd_t's launch order: the output-channel blocks fastest, sharing the
-// input rows (layer 2's 64->128 stride-2 kernel: 17% faster, layer 3's 6%,
-// in a harness), where the input is the larger operand (counted in
-// floats), a block's weights exceed a 32 KiB L1 (conv1's 19 KiB blocks:
-// 1.6x slower in that order)
-// and all the weights fit in a core's 2 MiB L2, which every block's
-// weights then pass through for each row of pixel tiles (`clgraph bench
-// conv`, 4 alternated rounds, medians: 128->256 stride 2 at 64x80, 1.2 MB
-// of weights, 12.9 against 15.4 ms; 256->512 stride 2 at 32x40, 4.7 MB,
-// 19.4 against 15.0; 256ch 3x3 at 32x40, 2.4 MB, 28.6 against 18.7).
-bool lanes_blocks_fastest(const Core& a) {
-  const double weight_bytes = static_cast<double>(a.Kout * a.Cin * a.kh * a.kw) * 4;
-  return !weights_outer_order(a) && a.Cin * a.kh * a.kw * a.KB * 4 > 32 * 1024 && weight_bytes <= 2.0 * 1024 * 1024;
-}
-
 // The whole convolution: gather, weight repack, register-tiled kernel.
 // A parameter's packed weights are made once per run and shared by every
 // node that convolves with it (the pose encoder runs several times a step,
@@ -408,20 +393,14 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
         KernelArg::i32(a.Hfull),  KernelArg::i32(a.Wfull), KernelArg::i32(a.osy),  KernelArg::i32(a.osx),
         KernelArg::i32(a.phase_offset + a.oa * a.Wfull + a.ob), KernelArg::buffer(out)};
     append_tap_args(args, a);
-    // (Launch order: lanes_blocks_fastest.)
-    const bool blocks_fastest = lanes_blocks_fastest(a);
-    for (int64_t v : {a.direct ? a.H : 0, a.pad_t, a.pad_l, a.S, blocks_fastest ? int64_t{1} : int64_t{0},
-                      a.zero_gaps ? int64_t{1} : int64_t{0}})
+    for (int64_t v : {a.direct ? a.H : 0, a.pad_t, a.pad_l, a.S, a.zero_gaps ? int64_t{1} : int64_t{0}})
       args.push_back(KernelArg::i32(v));
     // The generic build takes the smallest pixel tile whatever the map: one
     // build for all, and its reads past a row stay within the FP + 16
     // elements of slack planned for the specialised tile (or, direct, within
     // the image and the read slack around it).
     size_t rows = static_cast<size_t>(a.N * a.Hout), kblocks = static_cast<size_t>(ceil_div(a.Kout, a.KB));
-    auto grid = [&](int64_t tiles) {
-      return blocks_fastest ? std::vector<size_t>{kblocks, static_cast<size_t>(tiles), rows}
-                            : std::vector<size_t>{static_cast<size_t>(tiles), rows, kblocks};
-    };
+    auto grid = [&](int64_t tiles) { return std::vector<size_t>{static_cast<size_t>(tiles), rows, kblocks}; };
     std::string direct = a.direct ? " -DDIRECT -DDIRECT_S=" + std::to_string(a.S) + " -DDIRECT_W=" +
                                         std::to_string(a.W) + " -DDIRECT_WOUT=" + std::to_string(a.Wout)
                                   : "";
