@@ -1287,8 +1287,8 @@ __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
 // channel blocks every few lines, ran 20-25% slower at 64x80 and 32x40).
 // The ends of rows, and the channels past K, take the same unrolled code
 // with masks: with a rolled loop there, the block went through the stack
-// (0.48 against 0.35 ms at 128 channels and 32x40, 4 x 8 of them at 40
-// columns).
+// (0.68 against 0.54 ms at 128 channels and 32x40, whose rows end in 8 of
+// 16 columns).
 __kernel void conv_dy_channels_last(const int K, const int Kpad, const int Hout, const int Wout, const int Wq,
                                     const int rows_per_item, __global const real* restrict dy,
                                     __global real* restrict dyt) {

@@ -321,6 +321,18 @@ bool weights_outer_order(const Core& a) {
   return weights > input;
 }
 
+// The build option that has a forward kernel prefetch the rows of the
+// channel kChannelsAhead beyond the one it reads (FWDT_PREFETCH,
+// FWD_PREFETCH in kernels/conv.cl), where `wanted` and the device is a CPU
+// (measured there only; other drivers' compilers need not know clang's
+// builtin). For specialised builds only, so that each generic build stays
+// one program.
+std::string prefetch_option(EmitContext& c, const char* define, bool wanted) {
+  constexpr int kChannelsAhead = 4;
+  if (!wanted || !c.runtime().device().is_cpu) return {};
+  return std::string(" -D") + define + "=" + std::to_string(kChannelsAhead);
+}
+
 // The whole convolution: gather, weight repack, register-tiled kernel.
 // A parameter's packed weights are made once per run and shared by every
 // node that convolves with it (the pose encoder runs several times a step,
@@ -404,32 +416,28 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
     std::string direct = a.direct ? " -DDIRECT -DDIRECT_S=" + std::to_string(a.S) + " -DDIRECT_W=" +
                                         std::to_string(a.W) + " -DDIRECT_WOUT=" + std::to_string(a.Wout)
                                   : "";
-    // Software prefetches of the next channels' rows (FWDT_PREFETCH) on
-    // CPUs, for the reads in place with a stride and the 1x1 convs: the
+    // Prefetch for the reads in place with a stride and the 1x1 convs: the
     // 3x3 stride-2 forwards 4-9% faster, the 1x1 stride-2 ones 6-21%
     // (ResNet-18's at 256x320; in-process alternation, medians of 40
     // pairs), while the 3x3 stride-1 ones, whose rows run on in one plane,
-    // were 2-5% slower with them. Specialised builds only, so that the
-    // generic build stays one program.
-    const bool prefetch = c.runtime().device().is_cpu && ((a.direct && a.S > 1) || a.kh * a.kw == 1);
+    // were 2-5% slower with it.
     c.launch(c.kernel("conv", "conv_fwd_t",
                       precision + " -DFP=" + std::to_string(a.FP) + tap_options(a) + direct +
-                          (prefetch ? " -DFWDT_PREFETCH=4" : ""),
+                          prefetch_option(c, "FWDT_PREFETCH", (a.direct && a.S > 1) || a.kh * a.kw == 1),
                       precision + " -DFP=" + std::to_string(kGenericFP)),
              grid(a.row_tiles), {1, 1, 1}, std::move(args), flops, b.conv, grid(ceil_div(a.Wout, kGenericFP)));
     return;
   }
   std::string tile = c.dtype_options(t) + " -DKB=" + std::to_string(a.KB) + " -DPX=" + std::to_string(a.PX) +
                      partial_store_options();
-  // (The generic build serves direct and gathered launches alike.) 1x1
-  // convs on CPUs prefetch the next channels' lines (FWD_PREFETCH, in the
-  // specialised build): layer 2's 1x1 stride-2 forward 11-16% faster, and
-  // the 1x1 passes of layers 2 and 3's input gradients 6-11% (in-process
-  // alternation, medians of 40 pairs); 3x3 convs were as fast or up to 5%
-  // slower with it.
-  const bool prefetch = c.runtime().device().is_cpu && a.kh * a.kw == 1;
+  // (The generic build serves direct and gathered launches alike.)
+  // Prefetch for 1x1 convs: layer 2's 1x1 stride-2 forward 11-16% faster,
+  // and the 1x1 passes of layers 2 and 3's input gradients 6-11%
+  // (in-process alternation, medians of 40 pairs); 3x3 convs were as fast
+  // or up to 5% slower with it.
   cl_kernel kf = c.kernel("conv", "conv_fwd",
-                          tile + tap_options(a) + (a.direct ? " -DDIRECT" : "") + (prefetch ? " -DFWD_PREFETCH=4" : ""),
+                          tile + tap_options(a) + (a.direct ? " -DDIRECT" : "") +
+                              prefetch_option(c, "FWD_PREFETCH", a.kh * a.kw == 1),
                           tile);
   // Work-groups of one work-item: the tile already fills the vector registers
   // and there is nothing to share between work-items.
