@@ -33,6 +33,14 @@
 CLG_INLINE int tap_offset(const int ky, const int kx, const int S, const int phx, const int plane, const int Wq) {
   return ((ky % S) * phx + kx % S) * plane + (ky / S) * Wq + kx / S;
 }
+
+// Where sample n's panel of the KG channels from k0 on starts in dy's
+// channels-last copy, dyt[N][Kpad/KG][Hout*Wq][KG] (conv_dy_channels_last
+// writes it, conv_wgrad_t reads it).
+CLG_INLINE size_t dyt_panel_offset(const int n, const int k0, const int Kpad, const int KG, const int Hout,
+                                   const int Wq) {
+  return ((size_t)n * (Kpad / KG) + k0 / KG) * Hout * Wq * KG + k0 % KG;
+}
 #endif
 
 #ifndef CONV_STORE_VECTOR_ROWS
@@ -1106,8 +1114,9 @@ __kernel void conv_merge_phases(const int planes, const int S, const int h, cons
 #endif  // CONV_VARIANT
 
 // Weight gradient with output channels in the vector lanes. dyt is the
-// output gradient channels-last on the Wq-wide flattened grid,
-// dyt[n][j][Kpad] (zeros in the dropped columns and past K). Per position j
+// output gradient channels-last on the Wq-wide flattened grid in panels of
+// TKV*16 channels, dyt[n][Kpad/(TKV*16)][j][TKV*16] (zeros in the dropped
+// columns and past K). Per position j
 // the tile (TKV vectors of 16 output channels) x (TCB input channels) costs
 // TKV vector loads and TCB broadcasts for TKV*TCB FMAs, like the forward
 // kernel, with no horizontal sums. A work-item runs its chunk in blocks of
@@ -1207,7 +1216,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
         }
     }
 #else
-    __global const real* dp = dyt + (size_t)n * plane_dy * Kpad + kvb * (TKV * 16);
+    __global const real* dp = dyt + dyt_panel_offset(n, kvb * TKV * 16, Kpad, TKV * 16, plane_dy / Wq, Wq);
 #endif
 #pragma unroll 1
     for (int t0 = 0; t0 < TTR; t0 += TTP) {
@@ -1239,7 +1248,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
 #ifdef DY_NCHW
         for (int v = 0; v < TKV; ++v) d[v] = dblk[j - j0][v];
 #else
-        for (int v = 0; v < TKV; ++v) d[v] = vload16(v, dp + (size_t)j * Kpad);
+        for (int v = 0; v < TKV; ++v) d[v] = vload16(v, dp + (size_t)j * (TKV * 16));
 #endif
 #pragma unroll
         for (int q = 0; q < TTP; ++q)
@@ -1277,8 +1286,14 @@ __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
 #endif
 
 #ifndef CONV_VARIANT
-// dy [N][K][Hout][Wout] -> dyt [N][Hout*Wq][Kpad], zeros in the columns
-// ox >= Wout and the channels k >= K. One work-item per block of 16
+// dy [N][K][Hout][Wout] -> dyt [N][Kpad/KG][Hout*Wq][KG], zeros in the
+// columns ox >= Wout and the channels k >= K: panels of KG channels (the
+// weight gradient's TKV vectors), so that its block of SUB positions is
+// one contiguous run. Rows of all Kpad channels had put that block's lines
+// Kpad*4 bytes apart, into a half (Kpad 128) or a quarter (256) of L1's
+// sets, more lines a set than its 12 ways: the kernel re-read them from L2
+// at every tap (layer 3's 256-channel 3x3 at 16x20, 13% off conv_wgrad_t;
+// layer 3's 1x1 stride-2, 30%). One work-item per block of 16
 // channels and run of rows_per_item output rows (work-groups of one): 16 x
 // 16 blocks are read as 16 row vectors, transposed in registers and written
 // as 16 channel vectors (element-by-element stores 256 bytes apart ran at
@@ -1289,16 +1304,17 @@ __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
 // with masks: with a rolled loop there, the block went through the stack
 // (0.68 against 0.54 ms at 128 channels and 32x40, whose rows end in 8 of
 // 16 columns).
-__kernel void conv_dy_channels_last(const int K, const int Kpad, const int Hout, const int Wout, const int Wq,
-                                    const int rows_per_item, __global const real* restrict dy,
+__kernel void conv_dy_channels_last(const int K, const int Kpad, const int KG, const int Hout, const int Wout,
+                                    const int Wq, const int rows_per_item, __global const real* restrict dy,
                                     __global real* restrict dyt) {
   const int oy0 = get_global_id(0) * rows_per_item, k0 = get_global_id(1) * 16, n = get_global_id(2);
   const int oy1 = min(Hout, oy0 + rows_per_item);
   const size_t kstride = (size_t)Hout * Wout;
   const int kn = min(16, K - k0);
+  const size_t panel_offset = dyt_panel_offset(n, k0, Kpad, KG, Hout, Wq);
   for (int oy = oy0; oy < oy1; ++oy)
   for (int x0 = 0; x0 < Wq; x0 += 16) {
-    __global real* restrict dst = dyt + ((size_t)n * Hout * Wq + (size_t)oy * Wq + x0) * Kpad + k0;
+    __global real* restrict dst = dyt + panel_offset + ((size_t)oy * Wq + x0) * KG;
     __global const real* restrict src = dy + (((size_t)n * K + k0) * Hout + oy) * Wout + x0;
     real16 b[16];
     const int xn = clamp(Wout - x0, 0, 16);
@@ -1313,30 +1329,31 @@ __kernel void conv_dy_channels_last(const int K, const int Kpad, const int Hout,
     const int xw = min(16, Wq - x0);
     if (xw == 16) {
 #pragma unroll
-      for (int x = 0; x < 16; ++x) vstore16(b[x], 0, dst + (size_t)x * Kpad);
+      for (int x = 0; x < 16; ++x) vstore16(b[x], 0, dst + (size_t)x * KG);
     } else {
 #pragma unroll
       for (int x = 0; x < 16; ++x)
-        if (x < xw) vstore16(b[x], 0, dst + (size_t)x * Kpad);
+        if (x < xw) vstore16(b[x], 0, dst + (size_t)x * KG);
     }
   }
 }
 
 // The same copy element by element: a cold start's first steps run it
 // (EmitContext::kernel's generic build), 0.15 s of code generation fewer.
-__kernel void conv_dy_channels_last_plain(const int K, const int Kpad, const int Hout, const int Wout, const int Wq,
-                                          const int rows_per_item, __global const real* restrict dy,
+__kernel void conv_dy_channels_last_plain(const int K, const int Kpad, const int KG, const int Hout,
+                                          const int Wout, const int Wq, const int rows_per_item,
+                                          __global const real* restrict dy,
                                           __global real* restrict dyt) {
   const int oy0 = get_global_id(0) * rows_per_item, k0 = get_global_id(1) * 16, n = get_global_id(2);
   const size_t kstride = (size_t)Hout * Wout;
   for (int oy = oy0; oy < min(Hout, oy0 + rows_per_item); ++oy) {
-    __global real* restrict dst = dyt + ((size_t)n * Hout * Wq + (size_t)oy * Wq) * Kpad + k0;
+    __global real* restrict dst = dyt + dyt_panel_offset(n, k0, Kpad, KG, Hout, Wq) + (size_t)oy * Wq * KG;
     __global const real* restrict src = dy + ((size_t)n * K * Hout + oy) * Wout;
     for (int x = 0; x < Wq; ++x)
       for (int k = k0; k < k0 + 16; ++k) {
         real v = (real)0;
         if (x < Wout && k < K) v = src[k * kstride + x];
-        dst[(size_t)x * Kpad + k - k0] = v;
+        dst[(size_t)x * KG + k - k0] = v;
       }
   }
 }

@@ -99,6 +99,9 @@ const std::vector<ConvCase> kCases = {
     // conv_dy_channels_last, there with 13 input channels: two blocks of
     // 12) to take two runs of rows, the second shorter.
     {1, 13, 32, 50, 18, 3, 3, 1, 1, PaddingMode::Zeros, false},
+    // 80 output channels: dy's channels-last copy in two panels of 64
+    // (the weight gradient's 4 x 6 tile), the second with 16 real ones.
+    {2, 7, 80, 9, 11, 3, 3, 1, 1, PaddingMode::Zeros, true},
     // Stride 6: 36 input-gradient phases, more than the merge's bit mask.
     {1, 3, 4, 20, 19, 3, 3, 6, 1, PaddingMode::Zeros, true},
     // A direct 3x3 conv on rows narrower than a vector (10 columns): tiles

@@ -1078,9 +1078,9 @@ class Conv2dGradWeightOp : public OpDef {
                  {static_cast<size_t>(ceil_div(g.Hout, rows_per_item)), static_cast<size_t>(p.Kpad / 16),
                   static_cast<size_t>(g.N)},
                  {1, 1, 1},
-                 {KernelArg::i32(g.K), KernelArg::i32(p.Kpad), KernelArg::i32(g.Hout), KernelArg::i32(g.Wout),
-                  KernelArg::i32(p.grid_w), KernelArg::i32(rows_per_item), KernelArg::buffer(c.in_buf(0)),
-                  KernelArg::buffer(dyt)},
+                 {KernelArg::i32(g.K), KernelArg::i32(p.Kpad), KernelArg::i32(16 * p.TKV), KernelArg::i32(g.Hout),
+                  KernelArg::i32(g.Wout), KernelArg::i32(p.grid_w), KernelArg::i32(rows_per_item),
+                  KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(dyt)},
                  0, bd);
       }
       std::string opts = c.dtype_options(t) + " -DTKV=" + std::to_string(p.TKV) + " -DTCB=" + std::to_string(p.TCB) +
