@@ -7,6 +7,8 @@
 // the rest of the step left them, and
 // looped (its launches replayed back to back), the way a timing loop over
 // one call (PyTorch's in bench/conv_vs_torch.py) finds them: in cache.
+// With --serve it then times passes on request from stdin, so that a
+// comparison can alternate with another timer every few milliseconds.
 #include "bench/bench_conv.h"
 
 #include <nlohmann/json.hpp>
@@ -15,6 +17,7 @@
 #include <chrono>
 #include <cstdio>
 #include <cstdlib>
+#include <cstring>
 #include <map>
 #include <stdexcept>
 #include <string>
@@ -34,7 +37,7 @@ void usage(FILE* f) {
   std::fprintf(f,
                "usage: clgraph bench conv [--n N] [--c C] [--k K] [--h H] [--w W] [--kernel KS] [--stride S]\n"
                "                          [--padding P] [--mode zeros|reflect] [--bias] [--repeat R]\n"
-               "                          [--warmup SECONDS] [--kernels] [--device SEL] [--json]\n"
+               "                          [--warmup SECONDS] [--kernels] [--device SEL] [--json] [--serve]\n"
                "Times forward, input gradient and weight gradient of conv2d(x [N,C,H,W], w [K,C,KS,KS]).\n"
                "Defaults: N 4, C 64, K 64, H 64, W 80, kernel 3, stride 1, padding kernel/2, zeros, 10 repeats.\n");
 }
@@ -67,7 +70,7 @@ int bench_conv_main(int argc, char** argv) {
   int64_t N = 4, C = 64, K = 64, H = 64, W = 80, ks = 3, stride = 1, pad = -1;
   int repeat = 10;
   double warm_seconds = kBenchWarmupSeconds;
-  bool json = false, bias = false, kernels = false;
+  bool json = false, bias = false, kernels = false, serve = false;
   PaddingMode mode = PaddingMode::Zeros;
   std::string device;
   for (int i = 1; i < argc; ++i)
@@ -85,7 +88,11 @@ int bench_conv_main(int argc, char** argv) {
           "  --warmup SECONDS                 run each timed thing this long first (0.3): short kernels on idle\n"
           "                                   cores run up to 3x slower for the first ~0.2 s\n"
           "  --kernels                        also each kernel's share of its pass (gather, repack, conv, ...)\n"
-          "  --device SEL --json              device, machine-readable output\n");
+          "  --device SEL --json              device, machine-readable output\n"
+          "  --serve                          after the results (one JSON line), read lines 'PASS R' from stdin\n"
+          "                                   (PASS: forward, input_grad or weight_grad) and answer each with a\n"
+          "                                   JSON line {\"seconds\": [...]}: R looped runs of that pass; ends at\n"
+          "                                   end of input (bench/conv_vs_torch.py pairs them with PyTorch's)\n");
       return 0;
     }
   try {
@@ -109,6 +116,7 @@ int bench_conv_main(int argc, char** argv) {
       else if (a == "--json") json = true;
       else if (a == "--bias") bias = true;
       else if (a == "--kernels") kernels = true;
+      else if (a == "--serve") serve = true, json = true;
       else if (a == "--mode") {
         std::string m = value();
         if (m != "zeros" && m != "reflect") throw std::runtime_error("--mode is zeros or reflect, got '" + m + "'");
@@ -202,26 +210,30 @@ int bench_conv_main(int argc, char** argv) {
       if (it != pass_of.end()) launches_of[it->second].push_back(i);
     }
     std::map<std::string, std::vector<double>> loop_seconds, loop_kernel_seconds;
+    // One looped run of pass p: its launches' profiled seconds, per kernel
+    // into `per_kernel` where given.
+    auto looped_run = [&](const std::string& p, std::map<std::string, std::vector<double>>* per_kernel) {
+      rt.profiler().reset();
+      exe.replay(launches_of[p]);
+      exe.finish();
+      rt.profiler().collect();
+      double ns = 0;
+      std::map<std::string, double> kns;
+      for (const auto& st : rt.profiler().stats()) {
+        ns += st.total_ns;
+        kns[p + "/" + st.name.substr(st.name.rfind(':') + 1)] += st.total_ns * 1e-9;
+      }
+      if (per_kernel)
+        for (const auto& [key, v] : kns) (*per_kernel)[key].push_back(v);
+      return ns * 1e-9;
+    };
     for (const auto& p : passes) {
       warm_up(warm_seconds, [&] {
         exe.replay(launches_of[p]);
         exe.finish();
         rt.profiler().reset();
       });
-      for (int r = 0; r < repeat; ++r) {
-        rt.profiler().reset();
-        exe.replay(launches_of[p]);
-        exe.finish();
-        rt.profiler().collect();
-        double ns = 0;
-        std::map<std::string, double> kns;
-        for (const auto& st : rt.profiler().stats()) {
-          ns += st.total_ns;
-          kns[p + "/" + st.name.substr(st.name.rfind(':') + 1)] += st.total_ns * 1e-9;
-        }
-        loop_seconds[p].push_back(ns * 1e-9);
-        for (const auto& [key, v] : kns) loop_kernel_seconds[key].push_back(v);
-      }
+      for (int r = 0; r < repeat; ++r) loop_seconds[p].push_back(looped_run(p, &loop_kernel_seconds));
     }
     double peak = measure_fp32_peak_gflops(0);
     double flops = 2.0 * static_cast<double>(N * K * C * ks * ks) * static_cast<double>(y.dim(2) * y.dim(3));
@@ -273,10 +285,30 @@ int bench_conv_main(int argc, char** argv) {
         if (!json) std::printf("%-34s %10.3f %10.1f %10.1f %10.3f\n", key.c_str(), s * 1e3, gf, gb, sl * 1e3);
       }
     }
-    if (json)
+    if (serve) {
+      std::printf("%s\n", out.dump().c_str());
+      std::fflush(stdout);
+      char line[256];
+      while (std::fgets(line, sizeof line, stdin)) {
+        char name[64] = {0};
+        int runs = 0;
+        nlohmann::json answer;
+        if (std::sscanf(line, "%63s %d", name, &runs) != 2 || !launches_of.count(name) || runs < 1 || runs > 10000) {
+          answer["error"] = std::string("expected 'PASS R' (PASS forward, input_grad or weight_grad, R 1-10000), got '") +
+                            std::string(line, strcspn(line, "\n")) + "'";
+        } else {
+          std::vector<double> secs;
+          for (int r = 0; r < runs; ++r) secs.push_back(looped_run(name, nullptr));
+          answer["seconds"] = secs;
+        }
+        std::printf("%s\n", answer.dump().c_str());
+        std::fflush(stdout);
+      }
+    } else if (json) {
       std::printf("%s\n", out.dump(2).c_str());
-    else
+    } else {
       std::printf("whole step (wall, incl. loss and sums) %.3f ms\n", median(step) * 1e3);
+    }
     return 0;
   } catch (const std::exception& e) {
     std::fprintf(stderr, "clgraph bench conv: %s\n", e.what());

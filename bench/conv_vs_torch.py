@@ -52,6 +52,11 @@ PASSES = ["forward", "input_grad", "weight_grad"]
 # Both sides run each pass this long before timing it: short kernels on cores
 # that were idle run up to 3x slower for the first ~0.2 s.
 WARMUP_SECONDS = 0.3
+# Timed runs per side and pair (their median), after untimed runs for
+# TURN_WARMUP_SECONDS (at least one): after the other side's turn, or any
+# pause, PyTorch's next calls ran up to 10-15% slower than back to back.
+PAIR_RUNS = 3
+TURN_WARMUP_SECONDS = 0.02
 
 
 def median(v):
@@ -59,36 +64,113 @@ def median(v):
     return v[len(v) // 2]
 
 
-def time_torch(torch, F, n, c, k, h, w, ks, s, p, repeat):
+def torch_calls(torch, F, n, c, k, h, w, ks, s, p):
+    """One call of each pass on fixed inputs, by pass name."""
     g = torch.Generator().manual_seed(0)
     x = torch.rand(n, c, h, w, generator=g) * 2 - 1
     wt = (torch.rand(k, c, ks, ks, generator=g) * 2 - 1) * 0.1
-    out = {}
 
-    def bench(fn):
-        # The same warm-up as clgraph bench conv --warmup: the call runs for
-        # WARMUP_SECONDS (at least twice) before it is timed.
-        t_end = time.perf_counter() + WARMUP_SECONDS
-        fn()
-        fn()
-        while time.perf_counter() < t_end:
-            fn()
-        ts = []
-        for _ in range(repeat):
-            t0 = time.perf_counter()
-            fn()
-            ts.append(time.perf_counter() - t0)
-        return median(ts)
+    def forward():
+        with torch.no_grad():
+            F.conv2d(x, wt, stride=s, padding=p)
 
-    with torch.no_grad():
-        out["forward"] = bench(lambda: F.conv2d(x, wt, stride=s, padding=p))
     xg = x.clone().requires_grad_(True)
     y = F.conv2d(xg, wt, stride=s, padding=p)
     gy = torch.rand(y.shape, generator=g) * 2 - 1
-    out["input_grad"] = bench(lambda: torch.autograd.grad(y, xg, gy, retain_graph=True))
     wg = wt.clone().requires_grad_(True)
     y2 = F.conv2d(x, wg, stride=s, padding=p)
-    out["weight_grad"] = bench(lambda: torch.autograd.grad(y2, wg, gy, retain_graph=True))
+    return {"forward": forward,
+            "input_grad": lambda: torch.autograd.grad(y, xg, gy, retain_graph=True),
+            "weight_grad": lambda: torch.autograd.grad(y2, wg, gy, retain_graph=True)}
+
+
+def warm(fn):
+    # The same warm-up as clgraph bench conv --warmup: the call runs for
+    # WARMUP_SECONDS (at least twice) before it is timed.
+    t_end = time.perf_counter() + WARMUP_SECONDS
+    fn()
+    fn()
+    while time.perf_counter() < t_end:
+        fn()
+
+
+def time_torch(calls, repeat):
+    out = {}
+    for ps in PASSES:
+        warm(calls[ps])
+        ts = []
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            calls[ps]()
+            ts.append(time.perf_counter() - t0)
+        out[ps] = median(ts)
+    return out
+
+
+def quantile(v, q):
+    v = sorted(v)
+    return v[min(len(v) - 1, int(q * len(v)))]
+
+
+def time_pairs(cmd, calls, pairs):
+    """Per pass, `pairs` pairs of turns, one clgraph's (looped runs, from
+    `clgraph bench conv --serve`) and one PyTorch's, in alternating order, a
+    turn's timed runs (their median) after untimed ones: the other side's
+    turn has just gone through the caches. A slow phase of the machine that
+    lasts longer than a pair (some tens of milliseconds) then slows both
+    sides of it alike, so the pair ratios spread less than whole rounds'."""
+    proc = subprocess.Popen(cmd + ["--serve"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1)
+
+    def ask(ps, runs):
+        proc.stdin.write("%s %d\n" % (ps, runs))
+        proc.stdin.flush()
+        line = proc.stdout.readline()
+        if not line:
+            sys.exit("%s --serve ended early (%s)" % (" ".join(cmd), proc.wait()))
+        answer = json.loads(line)
+        if "error" in answer:
+            sys.exit("%s --serve: %s" % (" ".join(cmd), answer["error"]))
+        return answer["seconds"]
+
+    if not proc.stdout.readline():
+        sys.exit("%s --serve failed (%s)" % (" ".join(cmd), proc.wait()))
+    out = {}
+    for ps in PASSES:
+        fn = calls[ps]
+        warm(fn)
+        t_end = time.perf_counter() + WARMUP_SECONDS
+        while time.perf_counter() < t_end:
+            ask(ps, 4)
+        cs, ts = [], []
+        # Untimed runs of clgraph's turn that fill TURN_WARMUP_SECONDS.
+        c_warm = max(1, int(TURN_WARMUP_SECONDS / max(median(ask(ps, 3)), 1e-5)))
+
+        def torch_turn():
+            t_end = time.perf_counter() + TURN_WARMUP_SECONDS
+            fn()
+            while time.perf_counter() < t_end:
+                fn()
+            runs = []
+            for _ in range(PAIR_RUNS):
+                t0 = time.perf_counter()
+                fn()
+                runs.append(time.perf_counter() - t0)
+            return median(runs)
+
+        for i in range(pairs):
+            if i % 2 == 0:
+                c = median(ask(ps, c_warm + PAIR_RUNS)[c_warm:])
+                t = torch_turn()
+            else:
+                t = torch_turn()
+                c = median(ask(ps, c_warm + PAIR_RUNS)[c_warm:])
+            cs.append(c)
+            ts.append(t)
+        ratios = [c / t for c, t in zip(cs, ts)]
+        out[ps] = {"ratio": median(ratios), "ratio_q25": quantile(ratios, 0.25), "ratio_q75": quantile(ratios, 0.75),
+                   "clgraph_seconds": median(cs), "torch_seconds": median(ts)}
+    proc.stdin.close()
+    proc.wait()
     return out
 
 
@@ -97,13 +179,15 @@ def main():
     ap.add_argument("--clgraph", default="build/clgraph", help="the clgraph executable")
     ap.add_argument("--repeat", type=int, default=10, help="timed runs per pass (median)")
     ap.add_argument("--rounds", type=int, default=3, help="rounds of both sides per shape (median ratio, range)")
+    ap.add_argument("--pairs", type=int, default=30,
+                    help="alternated pairs of single runs per pass (median pair ratio, quartiles); 0: none")
     ap.add_argument("--threads", type=int, default=2, help="torch.set_num_threads")
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--only", default="", help="run the shapes whose name contains this")
     ap.add_argument("--json", default="", help="also write the results here")
     a = ap.parse_args()
-    if a.rounds < 1 or a.repeat < 1:
-        sys.exit("--rounds and --repeat must be at least 1")
+    if a.rounds < 1 or a.repeat < 1 or a.pairs < 0:
+        sys.exit("--rounds and --repeat must be at least 1, --pairs at least 0")
     try:
         import torch
         import torch.nn.functional as F
@@ -117,10 +201,12 @@ def main():
             F.conv2d(torch.rand(a.batch, 64, 128, 160), torch.rand(64, 64, 3, 3), padding=1)
 
     results = []
-    hdr = "%-20s %-11s %9s %9s %7s %11s %6s %9s %7s %9s" % ("shape", "pass", "clg ms", "torch ms", "ratio", "range",
-                                                              "best", "clg GF/s", "% peak", "step ms")
-    print("torch %s, %d threads; ratio = clgraph time / PyTorch time, median of %d rounds (range: lowest-highest)" %
-          (torch.__version__, a.threads, a.rounds))
+    hdr = "%-20s %-11s %9s %9s %7s %11s %6s %7s %11s %9s %7s %9s" % (
+        "shape", "pass", "clg ms", "torch ms", "ratio", "range", "best", "paired", "quartiles", "clg GF/s", "% peak",
+        "step ms")
+    print("torch %s, %d threads; ratio = clgraph time / PyTorch time, median of %d rounds (range: lowest-highest);"
+          " paired: median over %d pairs of single runs, milliseconds apart (quartiles)" %
+          (torch.__version__, a.threads, a.rounds, a.pairs))
     print(hdr)
     print("-" * len(hdr))
     for name, c, k, h, w, ks, s, p in SHAPES:
@@ -135,16 +221,18 @@ def main():
                 sys.exit("%s failed (%d):\n%s%s" % (" ".join(cmd), r.returncode, r.stdout, r.stderr))
             return json.loads(r.stdout)
 
+        calls = torch_calls(torch, F, a.batch, c, k, h, w, ks, s, p)
         rounds = []
         for i in range(a.rounds):
             if i % 2 == 0:
                 clg = run_clgraph()
-                tt = time_torch(torch, F, a.batch, c, k, h, w, ks, s, p, a.repeat)
+                tt = time_torch(calls, a.repeat)
             else:
-                tt = time_torch(torch, F, a.batch, c, k, h, w, ks, s, p, a.repeat)
+                tt = time_torch(calls, a.repeat)
                 clg = run_clgraph()
             rounds.append({"clgraph": clg, "torch_seconds": tt})
-        row = {"shape": name, "command": " ".join(cmd), "rounds": rounds, "passes": {}}
+        pairs = time_pairs(cmd, calls, a.pairs) if a.pairs else {}
+        row = {"shape": name, "command": " ".join(cmd), "rounds": rounds, "passes": {}, "pairs": pairs}
         for ps in PASSES:
             cs = [r["clgraph"]["passes"][ps]["looped_seconds"] for r in rounds]
             steps = [r["clgraph"]["passes"][ps]["seconds"] for r in rounds]
@@ -155,9 +243,13 @@ def main():
             row["passes"][ps] = {"clgraph_seconds": median(cs), "torch_seconds": median(ts), "ratio": median(ratios),
                                  "ratio_low": min(ratios), "ratio_high": max(ratios),
                                  "ratio_of_best": min(cs) / min(ts), "clgraph_step_seconds": median(steps)}
-            print("%-20s %-11s %9.3f %9.3f %7.2f %5.2f-%-5.2f %6.2f %9.1f %6.1f%% %9.3f" %
+            pr = pairs.get(ps)
+            paired = ("%7.2f %5.2f-%-5.2f" % (pr["ratio"], pr["ratio_q25"], pr["ratio_q75"])) if pr else "%7s %11s" % (
+                "-", "-")
+            print("%-20s %-11s %9.3f %9.3f %7.2f %5.2f-%-5.2f %6.2f %s %9.1f %6.1f%% %9.3f" %
                   (name, ps, median(cs) * 1e3, median(ts) * 1e3, median(ratios), min(ratios), max(ratios),
-                   min(cs) / min(ts), best["looped_gflops"], 100 * best["looped_share_of_peak"], median(steps) * 1e3))
+                   min(cs) / min(ts), paired, best["looped_gflops"], 100 * best["looped_share_of_peak"],
+                   median(steps) * 1e3))
         results.append(row)
         sys.stdout.flush()
     if results:
@@ -176,9 +268,19 @@ def main():
                   "best %.2f" % (label, median([x for x, _ in tot]) * 1e3, median([y for _, y in tot]) * 1e3,
                                  median(ratios), min(ratios), max(ratios),
                                  min(x for x, _ in tot) / min(y for _, y in tot)))
+        if a.pairs:
+            pc = sum(r["pairs"][ps]["clgraph_seconds"] for r in results for ps in PASSES)
+            pt = sum(r["pairs"][ps]["torch_seconds"] for r in results for ps in PASSES)
+            print("total (paired, medians of the pairs' runs): clgraph %.1f ms, PyTorch %.1f ms, ratio %.2f" %
+                  (pc * 1e3, pt * 1e3, pc / pt))
         passes = [r["passes"][ps] for r in results for ps in PASSES]
-        print("passes behind PyTorch: %d of %d by the median ratio, %d by the best-of-rounds ratio" %
-              (sum(q["ratio"] > 1 for q in passes), len(passes), sum(q["ratio_of_best"] > 1 for q in passes)))
+        behind = "passes behind PyTorch: %d of %d by the median ratio, %d by the best-of-rounds ratio" % (
+            sum(q["ratio"] > 1 for q in passes), len(passes), sum(q["ratio_of_best"] > 1 for q in passes))
+        if a.pairs:
+            paired = [r["pairs"][ps] for r in results for ps in PASSES]
+            behind += ", %d by the paired ratio (%d with its lower quartile above 1)" % (
+                sum(q["ratio"] > 1 for q in paired), sum(q["ratio_q25"] > 1 for q in paired))
+        print(behind)
         print("peak measured by clgraph %.0f-%.0f GFLOP/s" % (min(peaks), max(peaks)))
     if a.json:
         with open(a.json, "w") as f:

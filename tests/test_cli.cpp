@@ -309,6 +309,31 @@ TEST(Cli, BenchConvTimesEachPassInStepAndLooped) {
   }
 }
 
+// bench conv --serve: the results as one JSON line, then one answer per
+// request line: R looped runs of the named pass, or an error naming what
+// it expected; it ends at the end of its input.
+TEST(Cli, BenchConvServesTimedPassesOnRequest) {
+  if (!std::filesystem::exists(binary())) GTEST_SKIP() << binary() << " is not built";
+  auto r = run_cmd("printf 'weight_grad 3\\nforward 0\\nbackward 2\\nforward 1\\n' | " + binary() +
+                   " bench conv --serve --n 1 --c 5 --k 7 --h 9 --w 11 --repeat 2 --warmup 0.05");
+  ASSERT_EQ(r.code, 0) << r.out;
+  std::vector<nlohmann::json> lines;
+  size_t pos = 0;
+  // (Lines of the driver's own on stderr, which run_cmd merges, skipped.)
+  for (size_t e; (e = r.out.find('\n', pos)) != std::string::npos; pos = e + 1)
+    if (r.out[pos] == '{') lines.push_back(nlohmann::json::parse(r.out.substr(pos, e - pos)));
+  ASSERT_EQ(lines.size(), 5u) << r.out;
+  EXPECT_GT(lines[0].at("passes").at("weight_grad").at("looped_seconds").get<double>(), 0);
+  ASSERT_EQ(lines[1].at("seconds").size(), 3u) << lines[1];
+  for (const auto& s : lines[1].at("seconds")) EXPECT_GT(s.get<double>(), 0);
+  for (int i : {2, 3}) {
+    std::string e = lines[static_cast<size_t>(i)].at("error").get<std::string>();
+    EXPECT_NE(e.find("expected 'PASS R'"), std::string::npos) << e;
+  }
+  EXPECT_NE(lines[3].at("error").get<std::string>().find("'backward 2'"), std::string::npos) << lines[3];
+  EXPECT_EQ(lines[4].at("seconds").size(), 1u) << lines[4];
+}
+
 TEST(Cli, DumpWritesDotAndJson) {
   if (!std::filesystem::exists(binary())) GTEST_SKIP() << binary() << " is not built";
   auto dir = std::filesystem::temp_directory_path();
