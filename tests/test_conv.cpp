@@ -560,6 +560,11 @@ TEST(Conv2d, LargerShapesMatchReference) {
       // 3 channels, 7x7 stride 2, two chunks; 1 channel, 5x5 reflect).
       {2, 3, 33, 80, 90, 7, 7, 2, 3, PaddingMode::Zeros, true},
       {1, 1, 32, 20, 24, 5, 5, 1, 2, PaddingMode::Reflect, false},
+      // Weight-gradient chunks of equal length that start inside a row:
+      // 3 of 1634 positions at 70x70 (dy transposed in the kernel), 2 of
+      // 1275 at 51x50 (dy's channels-last copy).
+      {1, 3, 32, 70, 70, 7, 7, 1, 3, PaddingMode::Zeros, false},
+      {1, 8, 40, 51, 50, 3, 3, 1, 1, PaddingMode::Zeros, false},
       // A 1x1 conv with 2 of its 5 output-channel blocks per work-item (the
       // last work-item gets one).
       {2, 8, 40, 30, 30, 1, 1, 1, 0, PaddingMode::Zeros, true},

@@ -931,8 +931,8 @@ struct Wgrad {
   int64_t grid_w = 0;
 };
 
-// Positions per work-item of conv_wgrad_t (its partial sums per chunk are
-// added by conv_wgrad_reduce).
+// Positions per work-item of conv_wgrad_t at most (its partial sums per
+// chunk are added by conv_wgrad_reduce).
 constexpr int64_t kWgradChunkPositions = 2048;
 
 Wgrad wgrad_plan(const Shape& dy, const Shape& xs, const Attrs& at) {
@@ -1000,8 +1000,14 @@ Wgrad wgrad_plan(const Shape& dy, const Shape& xs, const Attrs& at) {
     p.nkvb = ceil_div(p.g.K, 16 * p.TKV);
     p.Kpad = p.nkvb * p.TKV * 16;
     p.total_pos = p.g.N * p.g.Hout * p.grid_w;
-    p.chunk_pos = kWgradChunkPositions;
-    p.nchunks = ceil_div(p.total_pos, p.chunk_pos);
+    // Chunks of equal length, up to kWgradChunkPositions: every work-item
+    // then takes as long, and the two cores finish together. With chunks
+    // of 2048 and a short last one (5120 positions at 32x40, batch 4: 2048,
+    // 2048 and 1024), the weight gradients of layer 2's 3x3 convs ran
+    // 12-16% slower (bench/ab_conv.py, 30 pairs: 128 channels 0.88 with
+    // equal chunks, the 64->128 stride-2 one 0.84).
+    p.nchunks = ceil_div(p.total_pos, kWgradChunkPositions);
+    p.chunk_pos = ceil_div(p.total_pos, p.nchunks);
     p.dy_nchw = ceil_div(p.g.C, p.TCB) == 1;
     p.dy_total = p.dy_nchw ? p.g.N * p.g.K * p.g.Hout * p.g.Wout : p.total_pos * p.Kpad;
   }
