@@ -885,6 +885,18 @@ __attribute__((noinline)) void CLG_VARIANT_KERNEL(fwd_t_store_rows)(const real16
   }
 }
 
+// FWDT_ROWS (-D, a specialised build's): rows of pixel tiles per
+// work-item, which must divide Hout. They take turns over runs of 16
+// channels, their accumulators in private memory between turns: each
+// run's weights (16 x taps x FKV vectors: 18 KiB at 3x3) are read from L2
+// once for all rows. The sums keep their order: the same bits.
+#ifdef FWDT_ROWS
+#define FWDT_RT FWDT_ROWS
+#define FWDT_CCH 16
+#else
+#define FWDT_RT 1
+#define FWDT_CCH C
+#endif
 __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
     const int C, const int K, const int Hout, const int Wout, const int Wq, const int plane, const int xoff,
     __global const real* xq, __global const real* wp, __global const real* bias, const int has_bias, const int Hfull,
@@ -898,27 +910,49 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
   // prefetch of the strided and 1x1 convs' rows that order was as fast or
   // slower everywhere: layer 3's 128->256 stride-2 kernel 5-9% slower,
   // layer 2's 128-channel 3x3 1-5%.)
-  const int tile = get_global_id(0), row = get_global_id(1), kvb = get_global_id(2);
-  const int n = row / Hout, oy = row - n * Hout;
+  const int tile = get_global_id(0), row0 = get_global_id(1) * FWDT_RT, kvb = get_global_id(2);
   const int ox0 = max(0, min(tile * FP, Wout - FP));
   const int SS = FWDT_PLANES;
   const int step = FWDT_PX_STEP;
-  __global const real* xn = xq + (size_t)n * C * SS * plane + oy * step * Wq + ox0 * step + xoff;
   CONV_TAP_TABLE
-#if defined(KH) && !defined(DIRECT)
-  const int ky_lo = 0, ky_hi = KH;
-#else
-  const int ky_lo = direct_h > 0 ? max(0, direct_pad_t - step * oy) : 0;
-  const int ky_hi = direct_h > 0 ? min(TKH, direct_h + direct_pad_t - step * oy) : TKH;
-#endif
   __global const real* wk = wp + (size_t)kvb * C * (TKH * TKW * FKV * 16);
   real16 acc[FP][FKV];
 #pragma unroll
   for (int p = 0; p < FP; ++p)
 #pragma unroll
     for (int v = 0; v < FKV; ++v) acc[p][v] = (real16)0;
+#if FWDT_RT > 1
+  real16 saved[FWDT_RT][FP][FKV];
+  for (int t = 0; t < FWDT_RT; ++t)
+#pragma unroll
+    for (int p = 0; p < FP; ++p)
+#pragma unroll
+      for (int v = 0; v < FKV; ++v) saved[t][p][v] = (real16)0;
+#endif
+  // FWDT_RT rows of tiles take turns over runs of FWDT_CCH channels, whose
+  // weights the later rows then find in L1 (with one row, one run of all
+  // channels).
 #pragma unroll 1
-  for (int c = 0; c < C; ++c) {
+  for (int c0 = 0; c0 < C; c0 += FWDT_CCH) {
+#pragma unroll 1
+  for (int t = 0; t < FWDT_RT; ++t) {
+  const int row = row0 + t;
+  const int n = row / Hout, oy = row - n * Hout;
+  __global const real* xn = xq + (size_t)n * C * SS * plane + oy * step * Wq + ox0 * step + xoff;
+#if defined(KH) && !defined(DIRECT)
+  const int ky_lo = 0, ky_hi = KH;
+#else
+  const int ky_lo = direct_h > 0 ? max(0, direct_pad_t - step * oy) : 0;
+  const int ky_hi = direct_h > 0 ? min(TKH, direct_h + direct_pad_t - step * oy) : TKH;
+#endif
+#if FWDT_RT > 1
+#pragma unroll
+  for (int p = 0; p < FP; ++p)
+#pragma unroll
+    for (int v = 0; v < FKV; ++v) acc[p][v] = saved[t][p][v];
+#endif
+#pragma unroll 1
+  for (int c = c0; c < min(C, c0 + FWDT_CCH); ++c) {
     __global const real* xc = xn + (size_t)c * SS * plane;
     __global const real* wc = wk + c * (TKH * TKW * FKV * 16);
 #ifdef FWDT_PREFETCH
@@ -965,7 +999,25 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
       }
     }
   }
+#if FWDT_RT > 1
+#pragma unroll
+  for (int p = 0; p < FP; ++p)
+#pragma unroll
+    for (int v = 0; v < FKV; ++v) saved[t][p][v] = acc[p][v];
+#endif
+  }
+  }
   const int np = min(FP, Wout - ox0);
+#pragma unroll 1
+  for (int t = 0; t < FWDT_RT; ++t) {
+  const int row = row0 + t;
+  const int n = row / Hout, oy = row - n * Hout;
+#if FWDT_RT > 1
+#pragma unroll
+  for (int p = 0; p < FP; ++p)
+#pragma unroll
+    for (int v = 0; v < FKV; ++v) acc[p][v] = saved[t][p][v];
+#endif
   if (osx == 1 || zero_gaps) {
     real16 tile[FKV][FP];
 #pragma unroll
@@ -975,7 +1027,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
     CLG_VARIANT_KERNEL(fwd_t_store_rows)
     (&tile[0][0], K, kvb, has_bias, bias, out + (size_t)n * K * Hfull * Wfull + ooff + oy * osy * Wfull + ox0 * osx,
      Hfull * Wfull, np, zero_gaps, Wfull - ox0 * osx, Wfull, oy * osy + 1 < Hfull);
-    return;
+    continue;
   }
   // A strided input gradient's phase, every osx-th column of dx: scalar
   // stores.
@@ -992,7 +1044,10 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
       for (int p = 0; p < np; ++p) o[p * osx] = tile_v[p][l] + b;
     }
   }
+  }
 }
+#undef FWDT_RT
+#undef FWDT_CCH
 #endif
 
 // ---------------------------------------------------------------------------

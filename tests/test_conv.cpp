@@ -565,6 +565,10 @@ TEST(Conv2d, LargerShapesMatchReference) {
       // 1275 at 51x50 (dy's channels-last copy).
       {1, 3, 32, 70, 70, 7, 7, 1, 3, PaddingMode::Zeros, false},
       {1, 8, 40, 51, 50, 3, 3, 1, 1, PaddingMode::Zeros, false},
+      // 232 channels: 261 KiB of weights per block of 32 output channels,
+      // so conv_fwd_t's work-items take two rows of tiles each, in the
+      // forward and the input gradient.
+      {1, 232, 232, 6, 10, 3, 3, 1, 1, PaddingMode::Zeros, false},
       // A 1x1 conv with 2 of its 5 output-channel blocks per work-item (the
       // last work-item gets one).
       {2, 8, 40, 30, 30, 1, 1, 1, 0, PaddingMode::Zeros, true},

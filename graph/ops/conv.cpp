@@ -365,6 +365,23 @@ void append_tap_args(std::vector<KernelArg>& args, const Core& a) {
   for (int64_t v : {a.kh, a.kw, tap_stride(a), a.phy, a.phx}) args.push_back(KernelArg::i32(v));
 }
 
+// Rows of pixel tiles per conv_fwd_t work-item (its specialised build's
+// FWDT_ROWS): 2 where a block of output channels reads 256 KiB of weights
+// or more (ResNet-18's 256- and 512-channel 3x3 convs), so that the second
+// row finds each run of 16 channels' weights in L1; with a weight block in
+// L1 (an experiment with wrong results), those passes had run 10-19%
+// faster. With 2 rows (bench/ab_conv.py, 30-40 pairs, the time against
+// one row's): layer 3's 256-channel forward and input gradient 0.84-0.97
+// in 3 runs, layer 4's 512-channel 0.96-0.97 and 1.02-1.04 in 2, layer
+// 2's 128-channel (147 KiB of weights) 1.00. Not for the strided forwards
+// and the strided input gradients' phases (layer 3's 128->256 forward 1.12,
+// layer 4's input gradient 1.07-1.15), and 4 rows were no better than 2.
+int64_t fwd_t_rows_per_item(const Core& a, size_t es) {
+  const int64_t weight_block = a.Cin * a.kh * a.kw * a.FKV * 16 * static_cast<int64_t>(es);
+  const bool strided = a.S > 1 || a.osx > 1 || a.osy > 1 || a.zero_gaps;
+  return !strided && a.kh * a.kw > 1 && a.Hout % 2 == 0 && weight_block >= 256 * 1024 ? 2 : 1;
+}
+
 // The packed weights of `a`: kept for the whole run under the parameter's
 // key (made by the first node that asks: *produce), else scratch.
 cl_mem packed_weights(EmitContext& c, const Core& a, DType t, const std::string& pack_key, bool* produce) {
@@ -421,11 +438,15 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
     // (ResNet-18's at 256x320; in-process alternation, medians of 40
     // pairs), while the 3x3 stride-1 ones, whose rows run on in one plane,
     // were 2-5% slower with it.
+    const int64_t rows_per_item = fwd_t_rows_per_item(a, dtype_size(t));
+    std::vector<size_t> specialised_grid = grid(a.row_tiles);
+    specialised_grid[1] /= static_cast<size_t>(rows_per_item);
     c.launch(c.kernel("conv", "conv_fwd_t",
                       precision + " -DFP=" + std::to_string(a.FP) + tap_options(a) + direct +
-                          prefetch_option(c, "FWDT_PREFETCH", (a.direct && a.S > 1) || a.kh * a.kw == 1),
+                          prefetch_option(c, "FWDT_PREFETCH", (a.direct && a.S > 1) || a.kh * a.kw == 1) +
+                          (rows_per_item > 1 ? " -DFWDT_ROWS=" + std::to_string(rows_per_item) : ""),
                       precision + " -DFP=" + std::to_string(kGenericFP)),
-             grid(a.row_tiles), {1, 1, 1}, std::move(args), flops, b.conv, grid(ceil_div(a.Wout, kGenericFP)));
+             specialised_grid, {1, 1, 1}, std::move(args), flops, b.conv, grid(ceil_div(a.Wout, kGenericFP)));
     return;
   }
   std::string tile = c.dtype_options(t) + " -DKB=" + std::to_string(a.KB) + " -DPX=" + std::to_string(a.PX) +
