@@ -24,8 +24,15 @@ clgraph's fastest round by PyTorch's fastest: a slow phase only adds time,
 so each side's minimum over the rounds is its least disturbed timing, and
 this ratio moves less between runs than a single round's.
 
+With --pairs P (default 30) it then alternates single turns of both
+sides, P pairs per pass, milliseconds apart (`clgraph bench conv --serve`),
+and prints the median pair ratio with its quartiles ("paired"): slow
+phases that outlast a pair slow both sides alike. PyTorch's turns can run
+slower after the other process's than back to back, so this column can
+favour clgraph (docs/performance_conv.md, Commands).
+
 usage: /usr/bin/python3 bench/conv_vs_torch.py [--clgraph build/clgraph]
-           [--repeat R] [--rounds N] [--threads 2] [--batch 4] [--json out.json]
+           [--repeat R] [--rounds N] [--pairs P] [--threads 2] [--batch 4] [--json out.json]
 """
 import argparse
 import json

@@ -372,10 +372,11 @@ void append_tap_args(std::vector<KernelArg>& args, const Core& a) {
 // L1 (an experiment with wrong results), those passes had run 10-19%
 // faster. With 2 rows (bench/ab_conv.py, 30-40 pairs, the time against
 // one row's): layer 3's 256-channel forward and input gradient 0.84-0.97
-// in 3 runs, layer 4's 512-channel 0.96-0.97 and 1.02-1.04 in 2, layer
-// 2's 128-channel (147 KiB of weights) 1.00. Not for the strided forwards
-// and the strided input gradients' phases (layer 3's 128->256 forward 1.12,
-// layer 4's input gradient 1.07-1.15), and 4 rows were no better than 2.
+// in 4 runs, layer 4's 512-channel 0.96-0.99 in 2 and 1.02-1.04 in a
+// third, layer 2's 128-channel (147 KiB of weights) 1.00. Not for the
+// strided forwards and the strided input gradients' phases (layer 3's
+// 128->256 forward 1.12, layer 4's input gradient 1.07-1.15), and 4 rows
+// were no better than 2.
 int64_t fwd_t_rows_per_item(const Core& a, size_t es) {
   const int64_t weight_block = a.Cin * a.kh * a.kw * a.FKV * 16 * static_cast<int64_t>(es);
   const bool strided = a.S > 1 || a.osx > 1 || a.osy > 1 || a.zero_gaps;
