@@ -34,6 +34,17 @@ CLG_INLINE int tap_offset(const int ky, const int kx, const int S, const int phx
   return ((ky % S) * phx + kx % S) * plane + (ky / S) * Wq + kx / S;
 }
 
+// Accumulators that wait in private memory between passes start at zero,
+// and move between there and the registers whole (n a build constant: the
+// copy unrolls, and register arrays stay in registers).
+CLG_INLINE void zero_vectors(real16* v, const int n) {
+  for (int i = 0; i < n; ++i) v[i] = (real16)0;
+}
+CLG_INLINE void copy_vectors(real16* dst, const real16* src, const int n) {
+#pragma unroll
+  for (int i = 0; i < n; ++i) dst[i] = src[i];
+}
+
 // Where sample n's panel of the KG channels from k0 on starts in dy's
 // channels-last copy, dyt[N][Kpad/KG][Hout*Wq][KG] (conv_dy_channels_last
 // writes it, conv_wgrad_t reads it).
@@ -923,11 +934,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
     for (int v = 0; v < FKV; ++v) acc[p][v] = (real16)0;
 #if FWDT_RT > 1
   real16 saved[FWDT_RT][FP][FKV];
-  for (int t = 0; t < FWDT_RT; ++t)
-#pragma unroll
-    for (int p = 0; p < FP; ++p)
-#pragma unroll
-      for (int v = 0; v < FKV; ++v) saved[t][p][v] = (real16)0;
+  zero_vectors(&saved[0][0][0], FWDT_RT * FP * FKV);
 #endif
   // FWDT_RT rows of tiles take turns over runs of FWDT_CCH channels, whose
   // weights the later rows then find in L1 (with one row, one run of all
@@ -946,10 +953,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
   const int ky_hi = direct_h > 0 ? min(TKH, direct_h + direct_pad_t - step * oy) : TKH;
 #endif
 #if FWDT_RT > 1
-#pragma unroll
-  for (int p = 0; p < FP; ++p)
-#pragma unroll
-    for (int v = 0; v < FKV; ++v) acc[p][v] = saved[t][p][v];
+  copy_vectors(&acc[0][0], &saved[t][0][0], FP * FKV);
 #endif
 #pragma unroll 1
   for (int c = c0; c < min(C, c0 + FWDT_CCH); ++c) {
@@ -1000,10 +1004,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
     }
   }
 #if FWDT_RT > 1
-#pragma unroll
-  for (int p = 0; p < FP; ++p)
-#pragma unroll
-    for (int v = 0; v < FKV; ++v) saved[t][p][v] = acc[p][v];
+  copy_vectors(&saved[t][0][0], &acc[0][0], FP * FKV);
 #endif
   }
   }
@@ -1013,10 +1014,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
   const int row = row0 + t;
   const int n = row / Hout, oy = row - n * Hout;
 #if FWDT_RT > 1
-#pragma unroll
-  for (int p = 0; p < FP; ++p)
-#pragma unroll
-    for (int v = 0; v < FKV; ++v) acc[p][v] = saved[t][p][v];
+  copy_vectors(&acc[0][0], &saved[t][0][0], FP * FKV);
 #endif
   if (osx == 1 || zero_gaps) {
     real16 tile[FKV][FP];
@@ -1225,11 +1223,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
   const int row_skew = WDIRECT_S * (direct_w - Wq);
 #endif
   real16 saved[TTR][TKV][TCB];
-  for (int tap = 0; tap < TTR; ++tap)
-#pragma unroll
-    for (int v = 0; v < TKV; ++v)
-#pragma unroll
-      for (int c = 0; c < TCB; ++c) saved[tap][v][c] = (real16)0;
+  zero_vectors(&saved[0][0][0], TTR * TKV * TCB);
   const int g1 = min((chunk + 1) * chunk_pos, total_pos);
   for (int b0 = chunk * chunk_pos; b0 < g1;) {
     // A block of up to SUB positions inside one sample.
