@@ -526,11 +526,15 @@ TEST(Conv2d, DirectConvsGiveTheBitsOfTheGatheredOnes) {
 // In double the kernels must agree with the reference to rounding.
 TEST(Conv2d, DoubleMatchesReferenceClosely) {
   CLG_REQUIRE_FP64();
-  // The last case takes the channels-last weight gradient (K >= 32, C >= 6).
+  // {2, 7, 37, ...} takes the channels-last weight gradient (K >= 32, C >=
+  // 6); {1, 8, 40, 51, 50, ...} its two equal chunks that start inside a
+  // row; {1, 120, 64, 6, 10, ...} conv_fwd_t's two rows of tiles (in double,
+  // 120 channels read 270 KiB of weights per block).
   check_against_reference(DType::F64,
                           {kCases[0], kCases[1], {2, 3, 4, 9, 7, 3, 3, 2, 1, PaddingMode::Reflect, true},
                            {2, 7, 37, 9, 11, 3, 3, 1, 1, PaddingMode::Zeros, true}, kCases[kCases.size() - 2],
-                           kCases.back()},
+                           kCases.back(), {1, 8, 40, 51, 50, 3, 3, 1, 1, PaddingMode::Zeros, false},
+                           {1, 120, 64, 6, 10, 3, 3, 1, 1, PaddingMode::Zeros, false}},
                           1e-12);
 }
 
