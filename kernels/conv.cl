@@ -677,7 +677,13 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
 // whole rows 2*oy + py of dx. Written so, no phase planes are stored and
 // merged (conv_merge_phases: 0.4-0.8 ms of a 5-7 ms pass at 64x80). One
 // work-item: PKB channels of dx x PX vectors of 16 positions, for both
-// phases (2 * PKB * PX accumulators).
+// phases (2 * PKB * PX accumulators). The weights are broadcast from the
+// forward's packing ([C/PFKB][K][WKH*WKW][PFKB], dy's channels C in blocks
+// of PFKB: conv_repack), which the forward pass has made: a block of dx's
+// channels finds a run of dy's channels' values on each line. A packing of
+// its own (conv_repack_phases, blocks of PKB) had taken 0.24-0.45 ms of
+// layer 3's 3.3-4 ms 128->256 input gradient; w read as it is (a page
+// further for each channel) made the kernel 16% slower.
 #ifdef PKB
 #undef TKW0
 #undef TKW1
@@ -687,9 +693,22 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
 #undef PAIR_UNROLL
 #undef PAIR_PHASE_TAPS
 #undef PAIR_CHANNELS
+#undef TRY
+#undef TRX0
+#undef TRX1
+#undef TWKW
+#undef TWT
+#undef TFKB
+#undef PAIR_SRC_TAP
 #ifdef KH
 #define TKW0 KW0
 #define TKW1 KW1
+#define TRY RY
+#define TRX0 RX0
+#define TRX1 RX1
+#define TWKW WKW
+#define TWT (WKH * WKW)
+#define TFKB PFKB
 #define PAIR_TAPS0 (KH * KW0)
 #define PAIR_TAPS1 (KH * KW1)
 #define PAIR_CENTRE(ky, kx, kw) ((ky) == (KH - 1) / 2 && (kx) == ((kw) - 1) / 2)
@@ -697,21 +716,30 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
 #else
 #define TKW0 taps_kw0
 #define TKW1 taps_kw1
+#define TRY taps_ry
+#define TRX0 taps_rx0
+#define TRX1 taps_rx1
+#define TWKW taps_wkw
+#define TWT (taps_wkh * taps_wkw)
+#define TFKB taps_fkb
 #define PAIR_TAPS0 49
 #define PAIR_TAPS1 49
 #define PAIR_CENTRE(ky, kx, kw) 0
 #define PAIR_UNROLL _Pragma("unroll 1")
 #endif
+// w's tap of the phase's tap (ky, kx) (the phase with column rx), flipped
+// (transposed_src_tap at stride 2).
+#define PAIR_SRC_TAP(ky, kx, TKWP, rx) ((TRY + 2 * (TKH - 1 - (ky))) * TWKW + (rx) + 2 * ((TKWP) - 1 - (kx)))
 // The taps of one phase over one channel: acc += w * dy at each tap, the
 // lanes outside dy left out.
-#define PAIR_PHASE_TAPS(TKWP, PLAIN, MASK, wpp, accp)                                                  \
+#define PAIR_PHASE_TAPS(TKWP, RXP, PLAIN, MASK, accp)                                                  \
   PAIR_UNROLL for (int kx = 0; kx < TKWP; ++kx) {                                                      \
     __global const real* s = dc + (ky - (TKH - 1) / 2) * W + kx - (TKWP - 1) / 2;                      \
-    __global const real* wt = wpp + (c * TKH * TKWP + ky * TKWP + kx) * PKB;                          \
+    __global const real* wt = wc + PAIR_SRC_TAP(ky, kx, TKWP, RXP) * TFKB;                             \
     real16 v[PX];                                                                                      \
     _Pragma("unroll") for (int p = 0; p < PX; ++p) v[p] = MASKED_TAP_LOAD(PLAIN, s, p, MASK);          \
     _Pragma("unroll") for (int k = 0; k < PKB; ++k) {                                                  \
-      const real16 wv = (real16)wt[k];                                                                 \
+      const real16 wv = (real16)wt[krow[k]];                                                           \
       _Pragma("unroll") for (int p = 0; p < PX; ++p)                                                   \
         accp[k][p] = MASKED_TAP_FMA(PLAIN, v[p], wv, accp[k][p], MASK);                                \
     }                                                                                                  \
@@ -720,15 +748,17 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
 #define PAIR_CHANNELS(PLAIN0, MASK0, PLAIN1, MASK1)                   \
   _Pragma("unroll 1") for (int c = 0; c < C; ++c) {                   \
     __global const real* dc = dn + (size_t)c * plane;                 \
+    __global const real* wc = wp + (size_t)(c / TFKB) * K * TWT * TFKB + c % TFKB; \
     PAIR_UNROLL for (int ky = 0; ky < TKH; ++ky) {                    \
-      PAIR_PHASE_TAPS(TKW0, PLAIN0, MASK0, w0, a0)                    \
-      PAIR_PHASE_TAPS(TKW1, PLAIN1, MASK1, w1, a1)                    \
+      PAIR_PHASE_TAPS(TKW0, TRX0, PLAIN0, MASK0, a0)                  \
+      PAIR_PHASE_TAPS(TKW1, TRX1, PLAIN1, MASK1, a1)                  \
     }                                                                 \
   }
 __kernel void CLG_VARIANT_KERNEL(conv_igrad_pair)(
     const int C, const int K, const int H, const int W, const int ntiles, __global const real* dy,
-    __global const real* wp0, __global const real* wp1, const int py, const int Hfull, const int Wfull,
-    __global real* dx, const int taps_kh, const int taps_kw0, const int taps_kw1, const int kb_per_item) {
+    __global const real* wp, const int py, const int Hfull, const int Wfull, __global real* dx, const int taps_kh,
+    const int taps_kw0, const int taps_kw1, const int taps_ry, const int taps_rx0, const int taps_rx1,
+    const int taps_wkh, const int taps_wkw, const int taps_fkb, const int kb_per_item) {
   const int kbg = get_global_id(0), tile = get_global_id(1), n = get_global_id(2);
   if (tile >= ntiles) return;
   const int j0 = tile * (16 * PX), plane = H * W;
@@ -751,8 +781,11 @@ __kernel void CLG_VARIANT_KERNEL(conv_igrad_pair)(
   // conv_fwd's.
 #pragma unroll 1
   for (int kb = kbg * kb_per_item; kb < min((kbg + 1) * kb_per_item, (K + PKB - 1) / PKB); ++kb) {
-  __global const real* w0 = wp0 + (size_t)kb * C * (TKH * TKW0 * PKB);
-  __global const real* w1 = wp1 + (size_t)kb * C * (TKH * TKW1 * PKB);
+  // The block's dx channels in the packing; those past K read channel
+  // K-1's values, whose sums are not stored.
+  int krow[PKB];
+#pragma unroll
+  for (int k = 0; k < PKB; ++k) krow[k] = min(kb * PKB + k, K - 1) * TWT * TFKB;
   real16 a0[PKB][PX], a1[PKB][PX];
 #pragma unroll
   for (int k = 0; k < PKB; ++k)

@@ -102,6 +102,10 @@ const std::vector<ConvCase> kCases = {
     // 80 output channels: dy's channels-last copy in two panels of 64
     // (the weight gradient's 4 x 6 tile), the second with 16 real ones.
     {2, 7, 80, 9, 11, 3, 3, 1, 1, PaddingMode::Zeros, true},
+    // Paired input-gradient phases (conv_igrad_pair) over 10 channels of
+    // dx: the last block of 4 has 2, whose other lanes read channel 9's
+    // weights.
+    {1, 10, 12, 8, 10, 3, 3, 2, 1, PaddingMode::Zeros, false},
     // Stride 6: 36 input-gradient phases, more than the merge's bit mask.
     {1, 3, 4, 20, 19, 3, 3, 6, 1, PaddingMode::Zeros, true},
     // A direct 3x3 conv on rows narrower than a vector (10 columns): tiles
@@ -470,6 +474,12 @@ TEST(Conv2d, ConvsReadTheirSourceInPlaceWhereTheyCan) {
     const bool paired = c.direct && k.stride == 2 && k.C >= 8 && c.dx == 0 && k.H % 2 == 0 && k.W % 2 == 0 &&
                         k.kh == 3;
     EXPECT_EQ(input_grad_kernels["conv_igrad_pair"], paired ? 2 : 0);
+    // Paired phases read the forward's packing of w, which an input (no
+    // parameter: nothing kept) has them make themselves.
+    if (paired) {
+      EXPECT_EQ(input_grad_kernels["conv_repack_phases"], 0);
+      EXPECT_EQ(input_grad_kernels["conv_repack"], 1);
+    }
     // Nor does one whose phases have dx's channels in the lanes (conv_fwd_t
     // stores straight into dx's columns).
     if (k.stride > 1) {
@@ -529,9 +539,11 @@ TEST(Conv2d, DoubleMatchesReferenceClosely) {
   // {2, 7, 37, ...} takes the channels-last weight gradient (K >= 32, C >=
   // 6); {1, 8, 40, 51, 50, ...} its two equal chunks that start inside a
   // row; {1, 120, 64, 6, 10, ...} conv_fwd_t's two rows of tiles (in double,
-  // 120 channels read 270 KiB of weights per block).
+  // 120 channels read 270 KiB of weights per block); {1, 10, 12, 8, 10, ...}
+  // the paired input-gradient phases with a partial block of dx channels.
   check_against_reference(DType::F64,
                           {kCases[0], kCases[1], {2, 3, 4, 9, 7, 3, 3, 2, 1, PaddingMode::Reflect, true},
+                           {1, 10, 12, 8, 10, 3, 3, 2, 1, PaddingMode::Zeros, false},
                            {2, 7, 37, 9, 11, 3, 3, 1, 1, PaddingMode::Zeros, true}, kCases[kCases.size() - 2],
                            kCases.back(), {1, 8, 40, 51, 50, 3, 3, 1, 1, PaddingMode::Zeros, false},
                            {1, 120, 64, 6, 10, 3, 3, 1, 1, PaddingMode::Zeros, false}},
@@ -667,7 +679,9 @@ void expect_error(const std::function<void()>& f, const std::vector<std::string>
 // sizes and strides), compiled into one step with the gradients of every
 // input and of the weight, run twice with the weight changed in between:
 // outputs and gradients against the reference each time.
-void check_convs_of_one_weight(const std::vector<ConvCase>& cases, uint64_t seed, DType dtype = DType::F32) {
+// kernel_launches, if given, gets the number of launches of each kernel.
+void check_convs_of_one_weight(const std::vector<ConvCase>& cases, uint64_t seed, DType dtype = DType::F32,
+                               std::map<std::string, int>* kernel_launches = nullptr) {
   const ConvCase& k0 = cases.front();
   // Double precision agrees with the reference to rounding.
   const double tol = dtype == DType::F64 ? 1e-10 : 2e-5;
@@ -694,6 +708,8 @@ void check_convs_of_one_weight(const std::vector<ConvCase>& cases, uint64_t seed
   StateStore store(runtime());
   Executable exe(runtime(), g, store, {outs});
   EXPECT_GT(exe.kept_bytes(), 0u);
+  if (kernel_launches)
+    for (const Launch& l : exe.launches()) ++(*kernel_launches)[l.name.substr(l.name.rfind(':') + 1)];
   for (size_t i = 0; i < cases.size(); ++i) exe.set_input(xs[i], xv[i]);
   for (int run = 0; run < 2; ++run) {
     SCOPED_TRACE("run " + std::to_string(run));
@@ -722,13 +738,26 @@ TEST(Conv2d, SharedParameterWeightsArePackedOncePerRun) {
                             21);
 }
 
+// A stride-2 input gradient whose phases pair (an even map, 8+ channels of
+// dx: conv_igrad_pair) reads the forward's packed weights of the parameter:
+// one packing in all, renewed each run (the runs' weights differ), here
+// with a partial block of dx channels (10 = 4 + 4 + 2).
+TEST(Conv2d, PairedInputGradientReadsTheForwardsPacking) {
+  std::map<std::string, int> launches;
+  check_convs_of_one_weight({{2, 10, 40, 12, 14, 3, 3, 2, 1, PaddingMode::Zeros, false}}, 61, DType::F32, &launches);
+  EXPECT_EQ(launches["conv_igrad_pair"], 2);
+  EXPECT_EQ(launches["conv_repack"], 1);
+  EXPECT_EQ(launches["conv_repack_phases"], 0);
+}
+
 // The input gradients' weight packings (conv_repack_phases: every phase of
 // a stride-2 conv in one pass, 16 output channels at a time through a
 // register transpose, the rest element by element): 37 input channels (two
 // whole groups of 16 and a remainder), two stride-2 convs of one shape (the
-// second reads the first one's packings) and one of another shape (its own
-// tiles), a stride-1 conv beside them; in float and in double (the
-// transpose's shuffles over double16).
+// second reads the first one's packings) and one of another shape (an even
+// map, whose paired phases read the forward's packing), a stride-1 conv
+// beside them; in float and in double (the transpose's shuffles over
+// double16).
 TEST(Conv2d, PhasePackingsServeEveryInputGradientOfTheWeight) {
   const ConvCase b{2, 37, 18, 12, 9, 3, 3, 2, 1, PaddingMode::Zeros, false};
   const std::vector<ConvCase> cases = {b, b, {1, 37, 18, 24, 30, 3, 3, 2, 1, PaddingMode::Zeros, false},

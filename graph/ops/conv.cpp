@@ -391,28 +391,35 @@ cl_mem packed_weights(EmitContext& c, const Core& a, DType t, const std::string&
   return pack_key.empty() ? c.scratch(wp_bytes) : c.kept(pack_key, wp_bytes, produce);
 }
 
-// A forward core packs its weights (or finds them packed under pack_key);
-// an input gradient's phase is given them (`packed`, from
-// emit_phase_packings; null in the collecting pass).
-void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias, cl_mem out, DType t, double flops,
-               const std::string& pack_key = {}, cl_mem gathered = nullptr, cl_mem packed = nullptr) {
-  CoreBytes b = core_bytes(a, dtype_size(t));
+// The packed weights of forward core a, [Kout/KB][Cin][taps][KB] (w
+// [Kout][Cin][taps]): conv_repack's, or those an earlier node made under
+// pack_key (the forward's, which a paired input gradient reads too).
+cl_mem emit_forward_packing(EmitContext& c, const Core& a, cl_mem w, DType t, const std::string& pack_key) {
   bool pack = false;
-  cl_mem wp = packed;
-  if (!a.transpose) wp = packed_weights(c, a, t, pack_key, &pack);
-  cl_mem xq = gathered;
-  if (!xq && no_gather(a, dtype_size(t))) xq = src;
-  if (!xq) {
-    xq = c.scratch(static_cast<size_t>(a.total) * dtype_size(t));
-    emit_gather(c, a, src, xq, t, b.gather);
-  }
+  cl_mem wp = packed_weights(c, a, t, pack_key, &pack);
   // (A kernel object is created only for a launch: the executable releases
   // the kernels of its launches, and an unlaunched one would leak.)
   if (pack)
     c.launch(c.kernel("conv", "conv_repack", c.dtype_options(t)), {static_cast<size_t>(ceil_div(a.Kout, a.KB))}, {1},
              {KernelArg::i32(ceil_div(a.Kout, a.KB)), KernelArg::i32(a.Kout), KernelArg::i32(a.Cin),
               KernelArg::i32(a.kh * a.kw), KernelArg::i32(a.KB), KernelArg::buffer(w), KernelArg::buffer(wp)},
-             0, b.repack);
+             0, core_bytes(a, dtype_size(t)).repack);
+  return wp;
+}
+
+// A forward core packs its weights (or finds them packed under pack_key);
+// an input gradient's phase is given them (`packed`, from
+// emit_phase_packings; null in the collecting pass).
+void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias, cl_mem out, DType t, double flops,
+               const std::string& pack_key = {}, cl_mem gathered = nullptr, cl_mem packed = nullptr) {
+  CoreBytes b = core_bytes(a, dtype_size(t));
+  cl_mem wp = a.transpose ? packed : emit_forward_packing(c, a, w, t, pack_key);
+  cl_mem xq = gathered;
+  if (!xq && no_gather(a, dtype_size(t))) xq = src;
+  if (!xq) {
+    xq = c.scratch(static_cast<size_t>(a.total) * dtype_size(t));
+    emit_gather(c, a, src, xq, t, b.gather);
+  }
   if (a.lanes) {
     std::string precision = c.dtype_options(t) + " -DFKV=" + std::to_string(a.FKV) + partial_store_options();
     std::vector<KernelArg> args = {
@@ -633,7 +640,8 @@ struct InputGrad {
   // Stride 2 with every phase reading dy in place on an even map: each row
   // phase's two column phases in one conv_igrad_pair launch, written
   // interleaved into dx (no phase planes and no merge). Their tiles have
-  // kPairKB channels.
+  // kPairKB channels, and read the forward's packed weights
+  // (paired_forward_core).
   bool paired = false;
 };
 
@@ -794,6 +802,13 @@ class Conv2dOp : public OpDef {
   }
 };
 
+// The forward core of the zero-padded conv whose input gradient (dy, w,
+// attributes stride, padding, h, w) pairs its phases: whose packed weights
+// conv_igrad_pair reads.
+Core paired_forward_core(const Shape& dy, const Shape& w, const Attrs& at) {
+  return forward_gather(geometry({dy[0], w[1], at.i("h"), at.i("w")}, w, at));
+}
+
 class Conv2dGradInputOp : public OpDef {
  public:
   const char* name() const override { return "conv2d_grad_input"; }
@@ -820,7 +835,7 @@ class Conv2dGradInputOp : public OpDef {
     const int64_t st = at.i("stride"), h = at.i("h"), wd = at.i("w");
     DType t = c.in(0).dtype;
     size_t es = dtype_size(t);
-    std::vector<cl_mem> packed = emit_phase_packings(c, ig.phases, 1, t);
+    std::vector<cl_mem> packed = ig.paired ? std::vector<cl_mem>{} : emit_phase_packings(c, ig.phases, 1, t);
     auto packed_for = [&](size_t i) { return packed.at(i); };
     if (st == 1) {
       for (size_t i = 0; i < ig.phases.size(); ++i)
@@ -848,6 +863,8 @@ class Conv2dGradInputOp : public OpDef {
       return;
     }
     if (ig.paired) {
+      const Core fwd = paired_forward_core(c.in(0).shape, c.in(1).shape, at);
+      cl_mem wf = emit_forward_packing(c, fwd, c.in_buf(1), t, weight_pack_key(c, 1, fwd));
       for (size_t row = 0; row < 2; ++row) {
         const Core& a = ig.phases[2 * row];
         const Core& b = ig.phases[2 * row + 1];
@@ -856,17 +873,21 @@ class Conv2dGradInputOp : public OpDef {
                            std::to_string(a.PX) + partial_store_options();
         cl_kernel kp = c.kernel("conv", "conv_igrad_pair",
                                 tile + " -DKH=" + std::to_string(a.kh) + " -DKW0=" + std::to_string(a.kw) +
-                                    " -DKW1=" + std::to_string(b.kw),
+                                    " -DKW1=" + std::to_string(b.kw) + " -DRY=" + std::to_string(a.ry) +
+                                    " -DRX0=" + std::to_string(a.rx) + " -DRX1=" + std::to_string(b.rx) +
+                                    " -DWKH=" + std::to_string(a.wkh) + " -DWKW=" + std::to_string(a.wkw) +
+                                    " -DPFKB=" + std::to_string(fwd.KB),
                                 tile);
         c.launch(kp,
                  {static_cast<size_t>(ceil_div(nkb, per_item)), static_cast<size_t>(a.ntiles),
                   static_cast<size_t>(a.N)},
                  {1, 1, 1},
                  {KernelArg::i32(a.Cin), KernelArg::i32(a.Kout), KernelArg::i32(a.H), KernelArg::i32(a.W),
-                  KernelArg::i32(a.ntiles), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(packed_for(2 * row)),
-                  KernelArg::buffer(packed_for(2 * row + 1)), KernelArg::i32(static_cast<int64_t>(row)),
-                  KernelArg::i32(h), KernelArg::i32(wd), KernelArg::buffer(c.out_buf()), KernelArg::i32(a.kh),
-                  KernelArg::i32(a.kw), KernelArg::i32(b.kw), KernelArg::i32(per_item)},
+                  KernelArg::i32(a.ntiles), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(wf),
+                  KernelArg::i32(static_cast<int64_t>(row)), KernelArg::i32(h), KernelArg::i32(wd),
+                  KernelArg::buffer(c.out_buf()), KernelArg::i32(a.kh), KernelArg::i32(a.kw), KernelArg::i32(b.kw),
+                  KernelArg::i32(a.ry), KernelArg::i32(a.rx), KernelArg::i32(b.rx), KernelArg::i32(a.wkh),
+                  KernelArg::i32(a.wkw), KernelArg::i32(fwd.KB), KernelArg::i32(per_item)},
                  phase_flops(a) + phase_flops(b), core_bytes(a, es).conv + core_bytes(b, es).conv);
       }
       return;
@@ -920,8 +941,15 @@ class Conv2dGradInputOp : public OpDef {
                                    n.attrs.i("padding"), n.attrs.i("h"), n.attrs.i("w"));
     double b = ig.zero_fill ? static_cast<double>(gr.tensor(n.outputs[0]).bytes()) : 0;
     if (ig.shared) b += core_bytes(ig.dy_gather, dtype_size(dy.dtype)).gather;
-    // The phases' packings, w read once per group (emit_phase_packings).
-    for (const auto& group : packing_groups(ig.phases)) b += phase_packing_bytes(group, dtype_size(dy.dtype));
+    // The phases' packings, w read once per group (emit_phase_packings);
+    // paired phases read the forward's, which they make only where the
+    // weight is no parameter (the forward's packing is kept under its name).
+    if (!ig.paired) {
+      for (const auto& group : packing_groups(ig.phases)) b += phase_packing_bytes(group, dtype_size(dy.dtype));
+    } else if (gr.tensor(n.inputs[1]).kind != TensorKind::Param) {
+      b += core_bytes(paired_forward_core(dy.shape, gr.tensor(n.inputs[1]).shape, n.attrs), dtype_size(dy.dtype))
+               .repack;
+    }
     for (const Core& a : ig.phases) {
       CoreBytes cb = core_bytes(a, dtype_size(dy.dtype));
       b += (ig.shared ? 0 : cb.gather) + cb.conv;
