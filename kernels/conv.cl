@@ -847,8 +847,10 @@ __kernel void CLG_VARIANT_KERNEL(conv_igrad_pair)(
 // -DDIRECT_WOUT=Wout) knows at compile time which (pixel, tap) pairs fall
 // outside the image in a row's first and last tiles (FWDT_CHECKED: the
 // others are inside in every tile) and leaves those out, where the tile is
-// the whole row, or zeroes their broadcast where the tile's position says
-// so (the read itself lands in the neighbouring row or the read slack).
+// the whole row, or leaves them out where the tile's position says so (the
+// read itself lands in the neighbouring row or the read slack): by
+// merge-masked FMAs where PoCL compiles with AVX-512 (FWDT_EDGE_MASKS),
+// else by zeroing the broadcast.
 #undef FWDT_SKIPPED
 #undef FWDT_CHECKED
 #undef FWDT_PX_STEP
@@ -857,6 +859,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_igrad_pair)(
 #undef FWDT_COL
 #undef FWDT_COL_IN
 #undef FWDT_OX_LAST
+#undef FWDT_EDGE_MASKS
 #if defined(KH) && defined(DIRECT)
 #define FWDT_COL(ox, p, kx) (DIRECT_S * ((ox) + (p)) + (kx) - (KW - 1) / 2)
 #define FWDT_COL_IN(ox, p, kx) (FWDT_COL(ox, p, kx) >= 0 && FWDT_COL(ox, p, kx) < DIRECT_W)
@@ -866,6 +869,9 @@ __kernel void CLG_VARIANT_KERNEL(conv_igrad_pair)(
 #define FWDT_PX_STEP DIRECT_S
 #define FWDT_TAP_AT(ky, kx) ((ky) * Wq + (kx))
 #define FWDT_PLANES 1
+#ifdef CLG_MASKED_FMA
+#define FWDT_EDGE_MASKS 1
+#endif
 #elif defined(KH)
 #define FWDT_SKIPPED(p, kx) 0
 #define FWDT_CHECKED(p, kx) 0
@@ -960,6 +966,18 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
   const int step = FWDT_PX_STEP;
   CONV_TAP_TABLE
   __global const real* wk = wp + (size_t)kvb * C * (TKH * TKW * FKV * 16);
+#ifdef FWDT_EDGE_MASKS
+  // Whether each checked (pixel, tap) of this tile reads inside the row,
+  // as the masks of merge-masked FMAs: where the broadcast was zeroed in
+  // the channel loop, LLVM branched on each check and copied 16 vectors
+  // between registers to join the paths.
+  uint edge_mask[FP][KW];
+#pragma unroll
+  for (int p = 0; p < FP; ++p)
+#pragma unroll
+    for (int kx = 0; kx < KW; ++kx)
+      edge_mask[p][kx] = (uint)(step * (ox0 + p) + kx - direct_pad_l) < (uint)Wq ? 0xffffu : 0u;
+#endif
   real16 acc[FP][FKV];
 #pragma unroll
   for (int p = 0; p < FP; ++p)
@@ -1029,7 +1047,15 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
         for (int p = 0; p < FP; ++p) {
           if (FWDT_SKIPPED(p, kx)) continue;
           real16 xv = (real16)s[p * step];
+#ifdef FWDT_EDGE_MASKS
+          if (FWDT_CHECKED(p, kx)) {
+#pragma unroll
+            for (int v = 0; v < FKV; ++v) acc[p][v] = fma_lanes(wv[v], xv, acc[p][v], edge_mask[p][kx]);
+            continue;
+          }
+#else
           if (FWDT_CHECKED(p, kx) && (uint)(step * (ox0 + p) + kx - direct_pad_l) >= (uint)Wq) xv = (real16)0;
+#endif
 #pragma unroll
           for (int v = 0; v < FKV; ++v) acc[p][v] = fma(wv[v], xv, acc[p][v]);
         }
