@@ -35,6 +35,8 @@ usage: /usr/bin/python3 bench/conv_vs_torch.py [--clgraph build/clgraph]
            [--repeat R] [--rounds N] [--pairs P] [--threads 2] [--batch 4] [--json out.json]
 """
 import argparse
+import ctypes
+import ctypes.util
 import json
 import subprocess
 import sys
@@ -201,6 +203,15 @@ def main():
     except ImportError as e:
         sys.exit("PyTorch is needed (/usr/bin/python3 -c 'import torch'): %s" % e)
     torch.set_num_threads(a.threads)
+    # glibc malloc serves large blocks (PyTorch's outputs) by mmap until a
+    # freed one raises its threshold, and every fresh mapping page-faults:
+    # conv1's forward (a 21 MB output, as large as the warm-up's below)
+    # took PyTorch 16.9 ms in one run and 5.6 in another. No mmap, no trim:
+    # PyTorch's memory is reused as in a long training run.
+    libc = ctypes.CDLL(ctypes.util.find_library("c"))
+    M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4
+    if not (libc.mallopt(M_MMAP_MAX, 0) and libc.mallopt(M_TRIM_THRESHOLD, 1 << 30)):
+        print("warning: mallopt failed; PyTorch's first large outputs may page-fault", file=sys.stderr)
     # Warm-up: the first fresh large outputs page-fault in glibc malloc and
     # would make the first timings several times slower.
     with torch.no_grad():
