@@ -745,14 +745,14 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
     }                                                                                                  \
   }
 // Both phases over all channels.
-#define PAIR_CHANNELS(PLAIN0, MASK0, PLAIN1, MASK1)                   \
-  _Pragma("unroll 1") for (int c = 0; c < C; ++c) {                   \
-    __global const real* dc = dn + (size_t)c * plane;                 \
+#define PAIR_CHANNELS(PLAIN0, MASK0, PLAIN1, MASK1)                                \
+  _Pragma("unroll 1") for (int c = 0; c < C; ++c) {                                \
+    __global const real* dc = dn + (size_t)c * plane;                              \
     __global const real* wc = wp + (size_t)(c / TFKB) * K * TWT * TFKB + c % TFKB; \
-    PAIR_UNROLL for (int ky = 0; ky < TKH; ++ky) {                    \
-      PAIR_PHASE_TAPS(TKW0, TRX0, PLAIN0, MASK0, a0)                  \
-      PAIR_PHASE_TAPS(TKW1, TRX1, PLAIN1, MASK1, a1)                  \
-    }                                                                 \
+    PAIR_UNROLL for (int ky = 0; ky < TKH; ++ky) {                                 \
+      PAIR_PHASE_TAPS(TKW0, TRX0, PLAIN0, MASK0, a0)                               \
+      PAIR_PHASE_TAPS(TKW1, TRX1, PLAIN1, MASK1, a1)                               \
+    }                                                                              \
   }
 __kernel void CLG_VARIANT_KERNEL(conv_igrad_pair)(
     const int C, const int K, const int H, const int W, const int ntiles, __global const real* dy,
