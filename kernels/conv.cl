@@ -457,6 +457,7 @@ CLG_INLINE uint direct_col_bits(const int jb, const int y0, const int W, const i
 // its output is (the lanes past the last output are computed and dropped).
 #undef DIRECT_TAPS
 #undef DIRECT_CENTRE
+#undef DIRECT_MASK_AT
 #undef CONV_MASKS
 // A generic build (no -DKH) carries the masks whatever the launch, and a
 // launch that is not direct (direct_h 0) sets them all: one generic build
@@ -1257,6 +1258,12 @@ __kernel void conv_merge_phases(const int planes, const int S, const int h, cons
 // TTR is TT rounded up to whole passes; the padding taps repeat the last
 // tap and are not written.
 #define TTR (((TT + TTP - 1) / TTP) * TTP)
+#undef WG_T_DY_LOADS
+#ifdef DY_NCHW
+#define WG_T_DY_LOADS _Pragma("unroll") for (int v = 0; v < TKV; ++v) d[v] = dblk[j - j0][v];
+#else
+#define WG_T_DY_LOADS _Pragma("unroll") for (int v = 0; v < TKV; ++v) d[v] = vload16(v, dp + (size_t)j * (TKV * 16));
+#endif
 __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
     const int C, const int K, const int Kpad, const int KW_, const int S, const int phx, const int nph, const int Wq,
     const int Wout, const int plane_x, const int plane_dy, const int total_pos, const int chunk_pos, const int nkvb,
@@ -1342,31 +1349,73 @@ __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
         for (int c = 0; c < TCB; ++c) xp[q][c] = xq + (size_t)(n * C + cidx[c]) * nph * plane_x + offs[t0 + q];
       // Row by row over the real columns only: dy is zero in the grid's
       // Wq - Wout dropped columns (2 of 12 at 8x10, where they had been a
-      // sixth of the FMAs). Reading x in place (direct_h > 0: one tap per
-      // pass, Wq == Wout), only over the outputs whose tap pixel lies
+      // sixth of the FMAs). Reading x in place (direct_h > 0, Wq == Wout),
+      // only over the outputs whose pixel of some tap of the pass lies
       // inside x: the padding's products are zeros.
+#define WG_T_POSITION(INSIDE)                                                                      \
+  {                                                                                                \
+    real16 d[TKV];                                                                                 \
+    WG_T_DY_LOADS                                                                                  \
+    _Pragma("unroll") for (int q = 0; q < TTP; ++q) {                                              \
+      const bool inside = (INSIDE);                                                                \
+      _Pragma("unroll") for (int c = 0; c < TCB; ++c) {                                            \
+        const real xs = *(inside ? xp[q][c] + WG_X_INDEX(row, j) : xp[q][c] - offs[t0 + q]);        \
+        const real16 xv = (real16)(inside ? xs : (real)0);                                         \
+        _Pragma("unroll") for (int v = 0; v < TKV; ++v) acc[q][v][c] = fma(d[v], xv, acc[q][v][c]); \
+      }                                                                                            \
+    }                                                                                              \
+  }
+#if TTP == 1
+      // One tap: its rows and columns inside bound the loops. (The
+      // several taps' loop below, run with one, had LLVM spill an
+      // accumulator in the position loop.)
       const int tdy = t0 / KW_ - direct_pad_t, tdx = t0 % KW_ - direct_pad_l;
       const int col_lo = direct ? max(0, (WG_STEP - 1 - tdx) / WG_STEP) : 0;
       const int col_hi = direct ? min(Wout, max(0, (WG_SRC_W - 1 - tdx) / WG_STEP + 1)) : Wout;
       for (int row = j0 / Wq; row * Wq < j1; ++row)
       if (!direct || (WG_STEP * row + tdy >= 0 && WG_STEP * row + tdy < direct_h))
-      for (int j = max(j0, row * Wq + col_lo); j < min(j1, row * Wq + col_hi); ++j) {
-        real16 d[TKV];
-#pragma unroll
-#ifdef DY_NCHW
-        for (int v = 0; v < TKV; ++v) d[v] = dblk[j - j0][v];
+      for (int j = max(j0, row * Wq + col_lo); j < min(j1, row * Wq + col_hi); ++j) WG_T_POSITION(true)
 #else
-        for (int v = 0; v < TKV; ++v) d[v] = vload16(v, dp + (size_t)j * (TKV * 16));
-#endif
+      // Several taps (a 7x7 stem's few channels): where every tap's pixel
+      // is inside, plainly; else (at a row's ends, and in the rows where
+      // only some taps are inside) each tap's broadcast is zeroed where it
+      // is outside, read from the channel's first element instead.
+      int tdy[TTP], col_lo[TTP], col_hi[TTP];
+      int lo_any = Wout, hi_any = 0, lo_all = 0, hi_all = Wout;
 #pragma unroll
-        for (int q = 0; q < TTP; ++q)
-#pragma unroll
-          for (int c = 0; c < TCB; ++c) {
-            const real16 xv = (real16)xp[q][c][WG_X_INDEX(row, j)];
-#pragma unroll
-            for (int v = 0; v < TKV; ++v) acc[q][v][c] = fma(d[v], xv, acc[q][v][c]);
-          }
+      for (int q = 0; q < TTP; ++q) {
+        const int tap = min(t0 + q, TT - 1);
+        const int tdx = tap % KW_ - direct_pad_l;
+        tdy[q] = tap / KW_ - direct_pad_t;
+        col_lo[q] = direct ? max(0, (WG_STEP - 1 - tdx) / WG_STEP) : 0;
+        col_hi[q] = direct ? min(Wout, max(0, (WG_SRC_W - 1 - tdx) / WG_STEP + 1)) : Wout;
+        lo_any = min(lo_any, col_lo[q]), hi_any = max(hi_any, col_hi[q]);
+        lo_all = max(lo_all, col_lo[q]), hi_all = min(hi_all, col_hi[q]);
       }
+#pragma unroll 1
+      for (int row = j0 / Wq; row * Wq < j1; ++row) {
+        bool row_in[TTP];
+        bool any_in = false, all_in = true;
+#pragma unroll
+        for (int q = 0; q < TTP; ++q) {
+          row_in[q] = !direct || (WG_STEP * row + tdy[q] >= 0 && WG_STEP * row + tdy[q] < direct_h);
+          any_in |= row_in[q], all_in &= row_in[q];
+        }
+        if (!any_in) continue;
+        const int base = row * Wq, ja = max(j0, base + lo_any), jz = min(j1, base + hi_any);
+        const int pa = all_in ? min(jz, max(ja, base + lo_all)) : jz;
+        const int pz = max(pa, min(jz, base + hi_all));
+#define WG_T_TAP_INSIDE (row_in[q] && j - base >= col_lo[q] && j - base < col_hi[q])
+#pragma unroll 1
+        for (int j = ja; j < pa; ++j) WG_T_POSITION(WG_T_TAP_INSIDE)
+#pragma unroll 1
+        for (int j = pa; j < pz; ++j) WG_T_POSITION(true)
+#pragma unroll 1
+        for (int j = pz; j < jz; ++j) WG_T_POSITION(WG_T_TAP_INSIDE)
+#undef WG_T_TAP_INSIDE
+      }
+#endif
+#undef WG_T_POSITION
 #pragma unroll
       for (int q = 0; q < TTP; ++q)
 #pragma unroll

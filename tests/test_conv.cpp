@@ -49,6 +49,13 @@ const ConvCase kStridedInPlace = {2, 8, 40, 12, 14, 3, 3, 2, 1, PaddingMode::Zer
 // A 1x1 stride-2 conv with 128 input channels, read in place by conv_fwd_t:
 // two pixel tiles of 8 a row of 13, the second moved back over the first.
 const ConvCase kStrided1x1InPlace = {1, 128, 32, 6, 26, 1, 1, 2, 0, PaddingMode::Zeros, true};
+// 7x7 stride-2 stems read in place (conv_fwd_t with the stride, the
+// weight gradient's several taps a pass, conv_wgrad_t): 3 channels and 40
+// output channels (4 taps a pass), rows of 19 in two overlapping pixel
+// tiles whose first and last pixels' outer taps fall outside; one channel
+// (12 taps a pass), with rows where only some of a pass's taps are inside.
+const ConvCase kStemInPlace = {1, 3, 40, 9, 37, 7, 7, 2, 3, PaddingMode::Zeros, true};
+const ConvCase kStemOneChannel = {1, 1, 32, 11, 16, 7, 7, 2, 3, PaddingMode::Zeros, false};
 
 // Kernel sizes 1/3/5/7 and a non-square one, strides 1 and 2, both padding
 // modes, channel counts that are no multiple of the register tiles (8 output
@@ -106,6 +113,8 @@ const std::vector<ConvCase> kCases = {
     // dx: the last block of 4 has 2, whose other lanes read channel 9's
     // weights.
     {1, 10, 12, 8, 10, 3, 3, 2, 1, PaddingMode::Zeros, false},
+    kStemInPlace,
+    kStemOneChannel,
     // Stride 6: 36 input-gradient phases, more than the merge's bit mask.
     {1, 3, 4, 20, 19, 3, 3, 6, 1, PaddingMode::Zeros, true},
     // A direct 3x3 conv on rows narrower than a vector (10 columns): tiles
@@ -437,7 +446,9 @@ TEST(Conv2d, ConvsReadTheirSourceInPlaceWhereTheyCan) {
                         Want{kCases[kCases.size() - 3], false, 1, 1, 2}, Want{kLanesDirect3x3, true, 0, 0, 0},
                         Want{kLanesDirectNarrow, true, 0, 0, 0}, Want{kLanesDirect5x5, true, 0, 0, 0},
                         Want{kLanesDirect3x3, false, 1, 1, 1}, Want{kStridedInPlace, true, 0, 0, 0},
-                        Want{kLanesDirectWide, true, 0, 0, 0}, Want{kStrided1x1InPlace, true, 0, 0, 0}}) {
+                        Want{kLanesDirectWide, true, 0, 0, 0}, Want{kStrided1x1InPlace, true, 0, 0, 0},
+                        Want{kStemInPlace, true, 0, 1, 0}, Want{kStemOneChannel, true, 0, 1, 0},
+                        Want{kStemInPlace, false, 1, 1, 1}}) {
     const ConvCase& k = c.k;
     SCOPED_TRACE(k.str() + (c.direct ? "" : " direct convs off"));
     set_direct_convs(c.direct);

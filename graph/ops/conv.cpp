@@ -179,14 +179,19 @@ int fwd_t_pixels(int64_t Wout, bool prefer_short) {
 }
 
 // Whether conv_fwd_t can read a strided conv's source in place: zero
-// padding, pads (k-1)/2, up to 3x3 taps (ResNet's 3x3 and 1x1 stride-2
-// convs), 32+ output channels. Its broadcasts read x with the stride, and
-// the padding's taps are left out (kernels/conv.cl, FWDT_CHECKED): no
-// gather (0.3-0.7 ms of layer 2's 3.5-4 ms 64->128 forward). conv1's 7x7
-// over 3 channels ran 1.4x slower in place than on its gather.
+// padding, pads (k-1)/2, up to 7x7 taps (ResNet's 3x3 and 1x1 stride-2
+// convs and its 7x7 stems), 32+ output channels. Its broadcasts read x with
+// the stride, and the padding's taps are left out (kernels/conv.cl,
+// FWDT_CHECKED): no gather (0.3-0.7 ms of layer 2's 3.5-4 ms 64->128
+// forward). conv1's 7x7 had run 1.4x slower in place than on its gather
+// while the edge checks were branches in the channel loop; with them as
+// masked FMAs and tiles of 8 it ran at 0.81-0.84 of the gathered time,
+// gather included (bench/ab_conv.py, 3 runs of 20-30 pairs; the 6- and
+// 8-channel pose stems 0.80 and 0.83; tiles of 10 in place 0.93, tiles of
+// 8 on the gather 1.02).
 bool strided_in_place(const Core& a) {
   if (!a.allow_direct || !direct_convs() || a.S < 2 || a.up != 1 || a.mode != 0 || a.Kout < 32) return false;
-  if (a.kh * a.kw > 9 || a.pad_t != (a.kh - 1) / 2 || a.pad_l != (a.kw - 1) / 2 || a.xoff != 0) return false;
+  if (a.kh * a.kw > 49 || a.pad_t != (a.kh - 1) / 2 || a.pad_l != (a.kw - 1) / 2 || a.xoff != 0) return false;
   return a.Hp == a.H + 2 * a.pad_t && a.Wp == a.W + 2 * a.pad_l;
 }
 
@@ -1022,14 +1027,17 @@ Wgrad wgrad_plan(const Shape& dy, const Shape& xs, const Attrs& at) {
     p.TTP = static_cast<int>(24 / p.TKV / p.g.C);
   }
   // x in place where the forward reads it so (it keeps no gather) and the
-  // channels-last kernel takes one tap per pass (it then bounds each tap's
-  // columns and rows); else x gathered, here if the forward did not. With
+  // channels-last kernel takes it (it then bounds each tap's columns and
+  // rows, or with several taps a pass zeroes the broadcasts of the taps
+  // outside: the 7x7 stems); else x gathered, here if the forward did not.
+  // (conv1's weight gradient on its own gather of x had run 1.10-1.19 of
+  // the time on the forward's.) With
   // a stride the kernel is built for it (-DWDIRECT_S): with the stride an
   // argument, layer 2's 64->128 stride-2 weight gradient had run 10-25%
   // slower than on the gathered planes; built so, it is as fast or faster
   // (layers 2-4, 3x3 and 1x1: the passes 8-15% faster without the gather).
   p.x = forward_core(p.g);
-  if (p.x.direct && !(p.lanes_k && p.TTP == 1)) p.x = forward_core(p.g, false);
+  if (p.x.direct && !p.lanes_k) p.x = forward_core(p.g, false);
   p.grid_w = p.x.direct ? p.g.Wout : p.x.Wq;
   p.plane_dy = round_up(p.g.Hout * p.grid_w, 16);
   p.nvec = p.plane_dy / 16;
