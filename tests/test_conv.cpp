@@ -56,6 +56,11 @@ const ConvCase kStrided1x1InPlace = {1, 128, 32, 6, 26, 1, 1, 2, 0, PaddingMode:
 // (12 taps a pass), with rows where only some of a pass's taps are inside.
 const ConvCase kStemInPlace = {1, 3, 40, 9, 37, 7, 7, 2, 3, PaddingMode::Zeros, true};
 const ConvCase kStemOneChannel = {1, 1, 32, 11, 16, 7, 7, 2, 3, PaddingMode::Zeros, false};
+// Other kernels read in place with a stride: 5x5 (its weight gradient, 5
+// channels, through conv_wgrad on a gather of its own) and 4x4 over 2
+// channels (6 taps a weight-gradient pass, an even kernel).
+const ConvCase kInPlace5x5 = {1, 5, 32, 11, 13, 5, 5, 2, 2, PaddingMode::Zeros, true};
+const ConvCase kInPlace4x4 = {1, 2, 33, 10, 12, 4, 4, 2, 1, PaddingMode::Zeros, false};
 
 // Kernel sizes 1/3/5/7 and a non-square one, strides 1 and 2, both padding
 // modes, channel counts that are no multiple of the register tiles (8 output
@@ -115,6 +120,8 @@ const std::vector<ConvCase> kCases = {
     {1, 10, 12, 8, 10, 3, 3, 2, 1, PaddingMode::Zeros, false},
     kStemInPlace,
     kStemOneChannel,
+    kInPlace5x5,
+    kInPlace4x4,
     // Stride 6: 36 input-gradient phases, more than the merge's bit mask.
     {1, 3, 4, 20, 19, 3, 3, 6, 1, PaddingMode::Zeros, true},
     // A direct 3x3 conv on rows narrower than a vector (10 columns): tiles
@@ -448,7 +455,8 @@ TEST(Conv2d, ConvsReadTheirSourceInPlaceWhereTheyCan) {
                         Want{kLanesDirect3x3, false, 1, 1, 1}, Want{kStridedInPlace, true, 0, 0, 0},
                         Want{kLanesDirectWide, true, 0, 0, 0}, Want{kStrided1x1InPlace, true, 0, 0, 0},
                         Want{kStemInPlace, true, 0, 1, 0}, Want{kStemOneChannel, true, 0, 1, 0},
-                        Want{kStemInPlace, false, 1, 1, 1}}) {
+                        Want{kStemInPlace, false, 1, 1, 1}, Want{kInPlace5x5, true, 0, 1, 2},
+                        Want{kInPlace4x4, true, 0, 1, 0}}) {
     const ConvCase& k = c.k;
     SCOPED_TRACE(k.str() + (c.direct ? "" : " direct convs off"));
     set_direct_convs(c.direct);
@@ -551,13 +559,14 @@ TEST(Conv2d, DoubleMatchesReferenceClosely) {
   // 6); {1, 8, 40, 51, 50, ...} its two equal chunks that start inside a
   // row; {1, 120, 64, 6, 10, ...} conv_fwd_t's two rows of tiles (in double,
   // 120 channels read 270 KiB of weights per block); {1, 10, 12, 8, 10, ...}
-  // the paired input-gradient phases with a partial block of dx channels.
+  // the paired input-gradient phases with a partial block of dx channels;
+  // kStemInPlace a 7x7 stem read in place.
   check_against_reference(DType::F64,
                           {kCases[0], kCases[1], {2, 3, 4, 9, 7, 3, 3, 2, 1, PaddingMode::Reflect, true},
                            {1, 10, 12, 8, 10, 3, 3, 2, 1, PaddingMode::Zeros, false},
                            {2, 7, 37, 9, 11, 3, 3, 1, 1, PaddingMode::Zeros, true}, kCases[kCases.size() - 2],
                            kCases.back(), {1, 8, 40, 51, 50, 3, 3, 1, 1, PaddingMode::Zeros, false},
-                           {1, 120, 64, 6, 10, 3, 3, 1, 1, PaddingMode::Zeros, false}},
+                           {1, 120, 64, 6, 10, 3, 3, 1, 1, PaddingMode::Zeros, false}, kStemInPlace},
                           1e-12);
 }
 
@@ -640,6 +649,7 @@ TEST(Conv2d, GradientsMatchFiniteDifferences) {
       {1, 6, 33, 4, 5, 1, 1, 1, 0, PaddingMode::Zeros, false},  // the same with channels in the lanes
       {1, 8, 3, 6, 8, 3, 3, 2, 1, PaddingMode::Zeros, false},   // stride-2 input gradient, paired phases
       {1, 4, 32, 5, 30, 3, 3, 1, 1, PaddingMode::Zeros, true},  // in place, channels in the lanes, 3 tiles a row
+      {1, 2, 32, 9, 10, 7, 7, 2, 3, PaddingMode::Zeros, false}, // a stem in place, 6 taps a weight-gradient pass
   };
   for (const auto& k : cases) {
     auto sp = specs(k);
