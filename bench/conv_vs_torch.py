@@ -24,12 +24,13 @@ clgraph's fastest round by PyTorch's fastest: a slow phase only adds time,
 so each side's minimum over the rounds is its least disturbed timing, and
 this ratio moves less between runs than a single round's.
 
-With --pairs P (default 30) it then alternates single turns of both
-sides, P pairs per pass, milliseconds apart (`clgraph bench conv --serve`),
-and prints the median pair ratio with its quartiles ("paired"): slow
-phases that outlast a pair slow both sides alike. PyTorch's turns can run
-slower after the other process's than back to back, so this column can
-favour clgraph (docs/performance_conv.md, Commands).
+With --pairs P (default 16) it then alternates turns of both sides, P
+pairs per pass (`clgraph bench conv --serve`), and prints the median pair
+ratio with its quartiles ("paired"): slow phases that outlast a pair (about
+0.7 s) slow both sides alike. Each turn runs its pass for 0.3 s before
+timing it: after the other process's turn, or any pause, PyTorch's calls
+ran 13-25% slower for the first 20 ms and 7-12% for the first 100 ms than
+back to back, clgraph's within 3% (docs/performance_conv.md, Commands).
 
 usage: /usr/bin/python3 bench/conv_vs_torch.py [--clgraph build/clgraph]
            [--repeat R] [--rounds N] [--pairs P] [--threads 2] [--batch 4] [--json out.json]
@@ -63,9 +64,13 @@ PASSES = ["forward", "input_grad", "weight_grad"]
 WARMUP_SECONDS = 0.3
 # Timed runs per side and pair (their median), after untimed runs for
 # TURN_WARMUP_SECONDS (at least one): after the other side's turn, or any
-# pause, PyTorch's next calls ran up to 10-15% slower than back to back.
+# pause, PyTorch's next calls ran slower than back to back (layer 3's
+# 128->256 stride-2 input gradient and layer 1's: 1.21-1.26 with 20 ms of
+# untimed runs, 1.07-1.12 with 100 ms, against 300 ms), clgraph's within 3%
+# whatever the warm-up. Until session 20 the turns warmed for 20 ms, and
+# the paired ratio favoured clgraph by about that much.
 PAIR_RUNS = 3
-TURN_WARMUP_SECONDS = 0.02
+TURN_WARMUP_SECONDS = 0.3
 
 
 def median(v):
@@ -124,10 +129,11 @@ def quantile(v, q):
 def time_pairs(cmd, calls, pairs):
     """Per pass, `pairs` pairs of turns, one clgraph's (looped runs, from
     `clgraph bench conv --serve`) and one PyTorch's, in alternating order, a
-    turn's timed runs (their median) after untimed ones: the other side's
-    turn has just gone through the caches. A slow phase of the machine that
-    lasts longer than a pair (some tens of milliseconds) then slows both
-    sides of it alike, so the pair ratios spread less than whole rounds'."""
+    turn's timed runs (their median) after TURN_WARMUP_SECONDS of untimed
+    ones: the other side's turn has just gone through the caches. A slow
+    phase of the machine that lasts longer than a pair (under a second)
+    then slows both sides of it alike, so the pair ratios spread less than
+    whole rounds'."""
     proc = subprocess.Popen(cmd + ["--serve"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1)
 
     def ask(ps, runs):
@@ -188,7 +194,7 @@ def main():
     ap.add_argument("--clgraph", default="build/clgraph", help="the clgraph executable")
     ap.add_argument("--repeat", type=int, default=10, help="timed runs per pass (median)")
     ap.add_argument("--rounds", type=int, default=3, help="rounds of both sides per shape (median ratio, range)")
-    ap.add_argument("--pairs", type=int, default=30,
+    ap.add_argument("--pairs", type=int, default=16,
                     help="alternated pairs of single runs per pass (median pair ratio, quartiles); 0: none")
     ap.add_argument("--threads", type=int, default=2, help="torch.set_num_threads")
     ap.add_argument("--batch", type=int, default=4)
@@ -223,7 +229,7 @@ def main():
         "shape", "pass", "clg ms", "torch ms", "ratio", "range", "best", "paired", "quartiles", "clg GF/s", "% peak",
         "step ms")
     print("torch %s, %d threads; ratio = clgraph time / PyTorch time, median of %d rounds (range: lowest-highest);"
-          " paired: median over %d pairs of single runs, milliseconds apart (quartiles)" %
+          " paired: median over %d alternated pairs of turns, each after 0.3 s of untimed runs (quartiles)" %
           (torch.__version__, a.threads, a.rounds, a.pairs))
     print(hdr)
     print("-" * len(hdr))
