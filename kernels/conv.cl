@@ -1258,6 +1258,14 @@ __kernel void conv_merge_phases(const int planes, const int S, const int h, cons
 // TTR is TT rounded up to whole passes; the padding taps repeat the last
 // tap and are not written.
 #define TTR (((TT + TTP - 1) / TTP) * TTP)
+// In place, the output columns [lo, hi) and the rows whose pixel of a tap
+// (offset tdx, tdy from the output's source pixel) lies inside x.
+#undef WG_TAP_COL_LO
+#undef WG_TAP_COL_HI
+#undef WG_TAP_ROW_IN
+#define WG_TAP_COL_LO(tdx) (direct ? max(0, (WG_STEP - 1 - (tdx)) / WG_STEP) : 0)
+#define WG_TAP_COL_HI(tdx) (direct ? min(Wout, max(0, (WG_SRC_W - 1 - (tdx)) / WG_STEP + 1)) : Wout)
+#define WG_TAP_ROW_IN(row, tdy) (!direct || (WG_STEP * (row) + (tdy) >= 0 && WG_STEP * (row) + (tdy) < direct_h))
 #undef WG_T_DY_LOADS
 #ifdef DY_NCHW
 #define WG_T_DY_LOADS _Pragma("unroll") for (int v = 0; v < TKV; ++v) d[v] = dblk[j - j0][v];
@@ -1370,10 +1378,9 @@ __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
       // several taps' loop below, run with one, had LLVM spill an
       // accumulator in the position loop.)
       const int tdy = t0 / KW_ - direct_pad_t, tdx = t0 % KW_ - direct_pad_l;
-      const int col_lo = direct ? max(0, (WG_STEP - 1 - tdx) / WG_STEP) : 0;
-      const int col_hi = direct ? min(Wout, max(0, (WG_SRC_W - 1 - tdx) / WG_STEP + 1)) : Wout;
+      const int col_lo = WG_TAP_COL_LO(tdx), col_hi = WG_TAP_COL_HI(tdx);
       for (int row = j0 / Wq; row * Wq < j1; ++row)
-      if (!direct || (WG_STEP * row + tdy >= 0 && WG_STEP * row + tdy < direct_h))
+      if (WG_TAP_ROW_IN(row, tdy))
       for (int j = max(j0, row * Wq + col_lo); j < min(j1, row * Wq + col_hi); ++j) WG_T_POSITION(true)
 #else
       // Several taps (a 7x7 stem's few channels): where every tap's pixel
@@ -1387,8 +1394,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
         const int tap = min(t0 + q, TT - 1);
         const int tdx = tap % KW_ - direct_pad_l;
         tdy[q] = tap / KW_ - direct_pad_t;
-        col_lo[q] = direct ? max(0, (WG_STEP - 1 - tdx) / WG_STEP) : 0;
-        col_hi[q] = direct ? min(Wout, max(0, (WG_SRC_W - 1 - tdx) / WG_STEP + 1)) : Wout;
+        col_lo[q] = WG_TAP_COL_LO(tdx), col_hi[q] = WG_TAP_COL_HI(tdx);
         lo_any = min(lo_any, col_lo[q]), hi_any = max(hi_any, col_hi[q]);
         lo_all = max(lo_all, col_lo[q]), hi_all = min(hi_all, col_hi[q]);
       }
@@ -1398,7 +1404,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
         bool any_in = false, all_in = true;
 #pragma unroll
         for (int q = 0; q < TTP; ++q) {
-          row_in[q] = !direct || (WG_STEP * row + tdy[q] >= 0 && WG_STEP * row + tdy[q] < direct_h);
+          row_in[q] = WG_TAP_ROW_IN(row, tdy[q]);
           any_in |= row_in[q], all_in &= row_in[q];
         }
         if (!any_in) continue;
