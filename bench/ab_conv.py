@@ -11,7 +11,7 @@ the same build. Prints the median ratio with its quartiles; A against
 itself gives the method's own spread (docs/performance_conv.md).
 
 usage: bench/ab_conv.py --a BUILD_A/clgraph --b BUILD_B/clgraph [--n 4 --c 64 --k 64 --h 64 --w 80
-           --kernel 3 --stride 1 --padding P] [--pairs 40] [--runs 3] [--env-b VAR=VALUE ...] [--json]
+           --kernel 3 --stride 1 --padding P --mode zeros|reflect] [--pairs 40] [--runs 3] [--env-b VAR=VALUE ...] [--json]
 """
 import argparse
 import json
@@ -68,6 +68,7 @@ def main():
     for flag, default in (("n", 4), ("c", 64), ("k", 64), ("h", 64), ("w", 80), ("kernel", 3), ("stride", 1)):
         ap.add_argument("--" + flag, type=int, default=default)
     ap.add_argument("--padding", type=int, default=-1, help="default: kernel/2")
+    ap.add_argument("--mode", choices=("zeros", "reflect"), default="zeros", help="padding mode")
     ap.add_argument("--pairs", type=int, default=40)
     ap.add_argument("--runs", type=int, default=3, help="timed looped runs per turn (their median)")
     ap.add_argument("--turn-warmup", type=float, default=0.02, help="untimed seconds at the start of each turn")
@@ -78,7 +79,7 @@ def main():
         sys.exit("--pairs and --runs must be at least 1")
     pad = a.padding if a.padding >= 0 else a.kernel // 2
     shape = ["--n", str(a.n), "--c", str(a.c), "--k", str(a.k), "--h", str(a.h), "--w", str(a.w), "--kernel",
-             str(a.kernel), "--stride", str(a.stride), "--padding", str(pad), "--repeat", "3"]
+             str(a.kernel), "--stride", str(a.stride), "--padding", str(pad), "--mode", a.mode, "--repeat", "3"]
     env_b = dict(os.environ)
     for kv in a.env_b:
         if "=" not in kv:

@@ -1258,6 +1258,17 @@ __kernel void conv_merge_phases(const int planes, const int S, const int h, cons
 // TTR is TT rounded up to whole passes; the padding taps repeat the last
 // tap and are not written.
 #define TTR (((TT + TTP - 1) / TTP) * TTP)
+// TCBG blocks of TCB input channels per work-item, one after the other over
+// each block of positions, which transposes dy (-DDY_NCHW) once for all.
+#undef WG_CBG
+#undef WG_FOR_EACH_BLOCK
+#ifdef TCBG
+#define WG_CBG TCBG
+#define WG_FOR_EACH_BLOCK for (int g = 0; g < WG_CBG && (cbg * WG_CBG + g) * TCB < C; ++g)
+#else
+#define WG_CBG 1
+#define WG_FOR_EACH_BLOCK for (int g = 0; g < 1; ++g)
+#endif
 // In place, the output columns [lo, hi) and the rows whose pixel of a tap
 // (offset tdx, tdy from the output's source pixel) lies inside x.
 #undef WG_TAP_COL_LO
@@ -1277,13 +1288,15 @@ __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
     const int Wout, const int plane_x, const int plane_dy, const int total_pos, const int chunk_pos, const int nkvb,
     __global const real* restrict xq, __global const real* restrict dyt, __global real* restrict partial,
     const int direct_h, const int direct_pad_t, const int direct_pad_l, const int direct_w) {
-  const int cb = get_global_id(0);
+  const int cbg = get_global_id(0);
   const int z = get_global_id(1);
   const int kvb = z % nkvb, chunk = z / nkvb;
   const bool direct = WG_DIRECT;
-  int cidx[TCB];
+  // The blocks' input channels (past C, channel C - 1's, not written).
+  int cidx[WG_CBG][TCB];
+  for (int g = 0; g < WG_CBG; ++g)
 #pragma unroll
-  for (int c = 0; c < TCB; ++c) cidx[c] = min(cb * TCB + c, C - 1);
+    for (int c = 0; c < TCB; ++c) cidx[g][c] = min((cbg * WG_CBG + g) * TCB + c, C - 1);
   int offs[TTR];
   for (int t = 0; t < TTR; ++t) {
     const int tap = min(t, TT - 1);
@@ -1296,8 +1309,8 @@ __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
   // of the direct_w-wide source, a per-row skew and a column step.
   const int row_skew = WDIRECT_S * (direct_w - Wq);
 #endif
-  real16 saved[TTR][TKV][TCB];
-  zero_vectors(&saved[0][0][0], TTR * TKV * TCB);
+  real16 saved[WG_CBG][TTR][TKV][TCB];
+  zero_vectors(&saved[0][0][0][0], WG_CBG * TTR * TKV * TCB);
   const int g1 = min((chunk + 1) * chunk_pos, total_pos);
   for (int b0 = chunk * chunk_pos; b0 < g1;) {
     // A block of up to SUB positions inside one sample.
@@ -1342,24 +1355,26 @@ __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
     __global const real* dp = dyt + dyt_panel_offset(n, kvb * TKV * 16, Kpad, TKV * 16, plane_dy / Wq, Wq);
 #endif
 #pragma unroll 1
-    for (int t0 = 0; t0 < TTR; t0 += TTP) {
-      real16 acc[TTP][TKV][TCB];
-      __global const real* xp[TTP][TCB];
+    WG_FOR_EACH_BLOCK {
+#pragma unroll 1
+      for (int t0 = 0; t0 < TTR; t0 += TTP) {
+        real16 acc[TTP][TKV][TCB];
+        __global const real* xp[TTP][TCB];
 #pragma unroll
-      for (int q = 0; q < TTP; ++q)
+        for (int q = 0; q < TTP; ++q)
 #pragma unroll
-        for (int v = 0; v < TKV; ++v)
+          for (int v = 0; v < TKV; ++v)
 #pragma unroll
-          for (int c = 0; c < TCB; ++c) acc[q][v][c] = saved[t0 + q][v][c];
+            for (int c = 0; c < TCB; ++c) acc[q][v][c] = saved[g][t0 + q][v][c];
 #pragma unroll
-      for (int q = 0; q < TTP; ++q)
+        for (int q = 0; q < TTP; ++q)
 #pragma unroll
-        for (int c = 0; c < TCB; ++c) xp[q][c] = xq + (size_t)(n * C + cidx[c]) * nph * plane_x + offs[t0 + q];
-      // Row by row over the real columns only: dy is zero in the grid's
-      // Wq - Wout dropped columns (2 of 12 at 8x10, where they had been a
-      // sixth of the FMAs). Reading x in place (direct_h > 0, Wq == Wout),
-      // only over the outputs whose pixel of some tap of the pass lies
-      // inside x: the padding's products are zeros.
+          for (int c = 0; c < TCB; ++c) xp[q][c] = xq + (size_t)(n * C + cidx[g][c]) * nph * plane_x + offs[t0 + q];
+        // Row by row over the real columns only: dy is zero in the grid's
+        // Wq - Wout dropped columns (2 of 12 at 8x10, where they had been a
+        // sixth of the FMAs). Reading x in place (direct_h > 0, Wq == Wout),
+        // only over the outputs whose pixel of some tap of the pass lies
+        // inside x: the padding's products are zeros.
 #define WG_T_POSITION(INSIDE)                                                                      \
   {                                                                                                \
     real16 d[TKV];                                                                                 \
@@ -1374,78 +1389,84 @@ __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
     }                                                                                              \
   }
 #if TTP == 1
-      // One tap: its rows and columns inside bound the loops. (The
-      // several taps' loop below, run with one, had LLVM spill an
-      // accumulator in the position loop.)
-      const int tdy = t0 / KW_ - direct_pad_t, tdx = t0 % KW_ - direct_pad_l;
-      const int col_lo = WG_TAP_COL_LO(tdx), col_hi = WG_TAP_COL_HI(tdx);
-      for (int row = j0 / Wq; row * Wq < j1; ++row)
-      if (WG_TAP_ROW_IN(row, tdy))
-      for (int j = max(j0, row * Wq + col_lo); j < min(j1, row * Wq + col_hi); ++j) WG_T_POSITION(true)
+        // One tap: its rows and columns inside bound the loops. (The
+        // several taps' loop below, run with one, had LLVM spill an
+        // accumulator in the position loop.)
+        const int tdy = t0 / KW_ - direct_pad_t, tdx = t0 % KW_ - direct_pad_l;
+        const int col_lo = WG_TAP_COL_LO(tdx), col_hi = WG_TAP_COL_HI(tdx);
+        for (int row = j0 / Wq; row * Wq < j1; ++row)
+        if (WG_TAP_ROW_IN(row, tdy))
+        for (int j = max(j0, row * Wq + col_lo); j < min(j1, row * Wq + col_hi); ++j) WG_T_POSITION(true)
 #else
-      // Several taps (a 7x7 stem's few channels): where every tap's pixel
-      // is inside, plainly; else (at a row's ends, and in the rows where
-      // only some taps are inside) each tap's broadcast is zeroed where it
-      // is outside, read from the channel's first element instead.
-      int tdy[TTP], col_lo[TTP], col_hi[TTP];
-      int lo_any = Wout, hi_any = 0, lo_all = 0, hi_all = Wout;
-#pragma unroll
-      for (int q = 0; q < TTP; ++q) {
-        const int tap = min(t0 + q, TT - 1);
-        const int tdx = tap % KW_ - direct_pad_l;
-        tdy[q] = tap / KW_ - direct_pad_t;
-        col_lo[q] = WG_TAP_COL_LO(tdx), col_hi[q] = WG_TAP_COL_HI(tdx);
-        lo_any = min(lo_any, col_lo[q]), hi_any = max(hi_any, col_hi[q]);
-        lo_all = max(lo_all, col_lo[q]), hi_all = min(hi_all, col_hi[q]);
-      }
-#pragma unroll 1
-      for (int row = j0 / Wq; row * Wq < j1; ++row) {
-        bool row_in[TTP];
-        bool any_in = false, all_in = true;
+        // Several taps (a 7x7 stem's few channels): where every tap's pixel
+        // is inside, plainly; else (at a row's ends, and in the rows where
+        // only some taps are inside) each tap's broadcast is zeroed where it
+        // is outside, read from the channel's first element instead.
+        int tdy[TTP], col_lo[TTP], col_hi[TTP];
+        int lo_any = Wout, hi_any = 0, lo_all = 0, hi_all = Wout;
 #pragma unroll
         for (int q = 0; q < TTP; ++q) {
-          row_in[q] = WG_TAP_ROW_IN(row, tdy[q]);
-          any_in |= row_in[q], all_in &= row_in[q];
+          const int tap = min(t0 + q, TT - 1);
+          const int tdx = tap % KW_ - direct_pad_l;
+          tdy[q] = tap / KW_ - direct_pad_t;
+          col_lo[q] = WG_TAP_COL_LO(tdx), col_hi[q] = WG_TAP_COL_HI(tdx);
+          lo_any = min(lo_any, col_lo[q]), hi_any = max(hi_any, col_hi[q]);
+          lo_all = max(lo_all, col_lo[q]), hi_all = min(hi_all, col_hi[q]);
         }
-        if (!any_in) continue;
-        const int base = row * Wq, ja = max(j0, base + lo_any), jz = min(j1, base + hi_any);
-        const int pa = all_in ? min(jz, max(ja, base + lo_all)) : jz;
-        const int pz = max(pa, min(jz, base + hi_all));
+#pragma unroll 1
+        for (int row = j0 / Wq; row * Wq < j1; ++row) {
+          bool row_in[TTP];
+          bool any_in = false, all_in = true;
+#pragma unroll
+          for (int q = 0; q < TTP; ++q) {
+            row_in[q] = WG_TAP_ROW_IN(row, tdy[q]);
+            any_in |= row_in[q], all_in &= row_in[q];
+          }
+          if (!any_in) continue;
+          const int base = row * Wq, ja = max(j0, base + lo_any), jz = min(j1, base + hi_any);
+          const int pa = all_in ? min(jz, max(ja, base + lo_all)) : jz;
+          const int pz = max(pa, min(jz, base + hi_all));
 #define WG_T_TAP_INSIDE (row_in[q] && j - base >= col_lo[q] && j - base < col_hi[q])
 #pragma unroll 1
-        for (int j = ja; j < pa; ++j) WG_T_POSITION(WG_T_TAP_INSIDE)
+          for (int j = ja; j < pa; ++j) WG_T_POSITION(WG_T_TAP_INSIDE)
 #pragma unroll 1
-        for (int j = pa; j < pz; ++j) WG_T_POSITION(true)
+          for (int j = pa; j < pz; ++j) WG_T_POSITION(true)
 #pragma unroll 1
-        for (int j = pz; j < jz; ++j) WG_T_POSITION(WG_T_TAP_INSIDE)
+          for (int j = pz; j < jz; ++j) WG_T_POSITION(WG_T_TAP_INSIDE)
 #undef WG_T_TAP_INSIDE
-      }
+        }
 #endif
 #undef WG_T_POSITION
 #pragma unroll
-      for (int q = 0; q < TTP; ++q)
+        for (int q = 0; q < TTP; ++q)
 #pragma unroll
-        for (int v = 0; v < TKV; ++v)
+          for (int v = 0; v < TKV; ++v)
 #pragma unroll
-          for (int c = 0; c < TCB; ++c) saved[t0 + q][v][c] = acc[q][v][c];
+            for (int c = 0; c < TCB; ++c) saved[g][t0 + q][v][c] = acc[q][v][c];
+      }
     }
     b0 += j1 - j0;
   }
   // Written in dw's order: per output channel, the tile's (c, tap) block is
   // one contiguous run of TCB*TT values.
   __global real* restrict pc = partial + (size_t)chunk * K * C * TT;
-  const int nc = min(TCB, C - cb * TCB);
-  for (int v = 0; v < TKV; ++v)
-    for (int l = 0; l < 16; ++l) {
-      const int k = (kvb * TKV + v) * 16 + l;
-      if (k >= K) break;
-      __global real* restrict row = pc + ((size_t)k * C + cb * TCB) * TT;
-      for (int c = 0; c < nc; ++c)
-        for (int tap = 0; tap < TT; ++tap) row[c * TT + tap] = ((const real*)&saved[tap][v][c])[l];
-    }
+  WG_FOR_EACH_BLOCK {
+    const int cb = cbg * WG_CBG + g;
+    const int nc = min(TCB, C - cb * TCB);
+    for (int v = 0; v < TKV; ++v)
+      for (int l = 0; l < 16; ++l) {
+        const int k = (kvb * TKV + v) * 16 + l;
+        if (k >= K) break;
+        __global real* restrict row = pc + ((size_t)k * C + cb * TCB) * TT;
+        for (int c = 0; c < nc; ++c)
+          for (int tap = 0; tap < TT; ++tap) row[c * TT + tap] = ((const real*)&saved[g][tap][v][c])[l];
+      }
+  }
 }
 #undef TTR
 #undef SUB
+#undef WG_CBG
+#undef WG_FOR_EACH_BLOCK
 #endif
 
 #ifndef CONV_VARIANT

@@ -634,6 +634,36 @@ TEST(Conv2d, LargerShapesMatchReference) {
   }
 }
 
+// Few input channels and 64+ output channels on a large map: each
+// conv_wgrad_t work-item takes every block of input channels, so dy is
+// transposed in the kernel once (no conv_dy_channels_last), with at least 8
+// chunks. 3 blocks (6, 6, 1) and two of 64 output channels, in place; 4
+// blocks over a reflected map (x gathered, the grid wider than the output,
+// chunks that start inside rows); a 1x1 stride-2 conv.
+TEST(Conv2d, WeightGradientOverAllInputChannelBlocksMatchesReference) {
+  const std::vector<ConvCase> cases = {{2, 13, 70, 67, 63, 3, 3, 1, 1, PaddingMode::Zeros, false},
+                                       {1, 20, 64, 90, 101, 3, 3, 1, 1, PaddingMode::Reflect, true},
+                                       {2, 20, 64, 129, 131, 1, 1, 2, 0, PaddingMode::Zeros, false}};
+  for (const ConvCase& k : cases) {
+    SCOPED_TRACE(k.str());
+    Graph g(DType::F32);
+    Tensor x = g.input("x", {k.N, k.C, k.H, k.W}), w = g.input("w", {k.K, k.C, k.kh, k.kw});
+    Tensor y = conv2d(x, w, Tensor(), k.stride, k.pad, k.mode);
+    Gradients gr = backward(sum(mul(y, g.constant("g", y.shape(), floats(y.numel(), -1, 1, 5)))), {w});
+    StateStore store(runtime());
+    Executable exe(runtime(), g, store, {{gr[w]}});
+    int transposes = 0, wgrads = 0;
+    for (const Launch& l : exe.launches()) {
+      transposes += l.name.find(":conv_dy_channels_last") != std::string::npos;
+      wgrads += l.name.find(":conv_wgrad_t") != std::string::npos;
+    }
+    EXPECT_EQ(transposes, 0) << "dy's channels-last copy";
+    EXPECT_EQ(wgrads, 1) << "conv_wgrad_t launches";
+  }
+  check_against_reference(DType::F32, cases, 2e-6);
+  if (device_has_fp64()) check_against_reference(DType::F64, {cases[0], cases[2]}, 1e-12);
+}
+
 TEST(Conv2d, GradientsMatchFiniteDifferences) {
   const std::vector<ConvCase> cases = {
       {2, 3, 5, 7, 9, 3, 3, 1, 1, PaddingMode::Zeros, true},

@@ -976,9 +976,11 @@ struct Wgrad {
   bool lanes_k = false;
   int TKV = 4, TCB = 6, TTP = 1;
   // The channels-last kernel reads dy as it is and transposes each block
-  // itself (-DDY_NCHW), where one block of input channels covers them all
-  // (conv1, the pose stems): nothing else would transpose the same dy.
+  // itself (-DDY_NCHW), where one work-item's TCBG blocks of input channels
+  // cover them all (conv1, the pose stems with one block; layer 1 with
+  // all): nothing else would transpose the same dy.
   bool dy_nchw = false;
+  int TCBG = 1;
   int64_t Kpad = 0, nkvb = 0, total_pos = 0, chunk_pos = 0;
   int64_t plane_dy = 0, nvec = 0, total_vec = 0, chunk_vec = 0, nchunks = 0, dy_total = 0;
   // The width of dy's grid: x's gathered planes', or, in place, the
@@ -1067,6 +1069,27 @@ Wgrad wgrad_plan(const Shape& dy, const Shape& xs, const Attrs& at) {
     p.nchunks = ceil_div(p.total_pos, kWgradChunkPositions);
     p.chunk_pos = ceil_div(p.total_pos, p.nchunks);
     p.dy_nchw = ceil_div(p.g.C, p.TCB) == 1;
+    // Few input channels (ResNet's layer 1, 64 -> 64 3x3, and its 64 -> 128
+    // 1x1 stride-2 downsample): dy's channels-last copy is a tenth of the
+    // pass, so each work-item takes every block of input channels over its
+    // chunk and transposes dy itself, once (-DDY_NCHW -DTCBG). Their
+    // accumulators wait in private memory, at most 104 taps x blocks (160
+    // KiB in float). bench/ab_conv.py, 12-20 pairs: layer 1's weight
+    // gradient 0.91-0.92 at batch 4, 0.96 at batches 2 and 12; the 1x1
+    // downsample 0.72-0.87. Not where it measured slower: 32 output
+    // channels (2 x 12 tiles; the decoder's 64 -> 32 0.98-1.04, 96 -> 32
+    // 1.09), 3x3 stride 2 (64 -> 128, 1.01-1.02), chunks under 1024
+    // positions (layer 1 at 32x40, batch 4, 8 chunks of 640: 1.07). At
+    // least 8 work-items, so that 2 cores still share the work evenly.
+    const int64_t blocks = ceil_div(p.g.C, p.TCB);
+    const int64_t cbg_chunks = std::max<int64_t>(p.nchunks, ceil_div(8, p.nkvb));
+    if (!p.dy_nchw && p.TTP == 1 && blocks * T <= 104 && p.g.C <= 64 && p.g.K >= 64 && (p.g.s == 1 || T == 1) &&
+        p.total_pos / cbg_chunks >= 1024) {
+      p.TCBG = static_cast<int>(blocks);
+      p.dy_nchw = true;
+      p.nchunks = cbg_chunks;
+      p.chunk_pos = ceil_div(p.total_pos, p.nchunks);
+    }
     p.dy_total = p.dy_nchw ? p.g.N * p.g.K * p.g.Hout * p.g.Wout : p.total_pos * p.Kpad;
   }
   // The x gather must cover reads of plane_dy past any plane start.
@@ -1150,9 +1173,10 @@ class Conv2dGradWeightOp : public OpDef {
       std::string opts = c.dtype_options(t) + " -DTKV=" + std::to_string(p.TKV) + " -DTCB=" + std::to_string(p.TCB) +
                          " -DTT=" + std::to_string(T) + " -DTTP=" + std::to_string(p.TTP) +
                          (p.dy_nchw ? " -DDY_NCHW" : "") +
+                         (p.TCBG > 1 ? " -DTCBG=" + std::to_string(p.TCBG) : "") +
                          (p.x.direct && g.s > 1 ? " -DWDIRECT_S=" + std::to_string(g.s) : "");
       cl_kernel kw = c.kernel("conv", "conv_wgrad_t", opts);
-      c.launch(kw, {static_cast<size_t>(ceil_div(g.C, p.TCB)), static_cast<size_t>(p.nkvb * p.nchunks)}, {1, 1},
+      c.launch(kw, {static_cast<size_t>(ceil_div(g.C, p.TCB * p.TCBG)), static_cast<size_t>(p.nkvb * p.nchunks)}, {1, 1},
                {KernelArg::i32(g.C), KernelArg::i32(g.K), KernelArg::i32(p.Kpad), KernelArg::i32(g.kw),
                 KernelArg::i32(g.s), KernelArg::i32(p.x.phx), KernelArg::i32(p.x.phy * p.x.phx), KernelArg::i32(p.grid_w),
                 KernelArg::i32(g.Wout), KernelArg::i32(p.x.plane), KernelArg::i32(g.Hout * p.grid_w), KernelArg::i32(p.total_pos),
