@@ -185,6 +185,7 @@ void EmitContext::launch(cl_kernel k, std::vector<size_t> global, std::vector<si
       if (a.kind == KernelArg::Mem) {
         hargs[i].kind = HelperArg::Mem;
         clGetMemObjectInfo(a.mem, CL_MEM_SIZE, sizeof hargs[i].bytes, &hargs[i].bytes, nullptr);
+        hargs[i].slack = kReadSlackBytes;
       } else if (a.kind == KernelArg::Local) {
         hargs[i].kind = HelperArg::Local;
         hargs[i].bytes = a.local_bytes;

@@ -4,6 +4,7 @@
 #include <poll.h>
 #include <signal.h>
 #include <sys/prctl.h>
+#include <sys/mman.h>
 #include <sys/socket.h>
 #include <sys/wait.h>
 #include <unistd.h>
@@ -15,6 +16,7 @@
 #include <cstring>
 #include <filesystem>
 #include <fstream>
+#include <memory>
 #include <sstream>
 #include <thread>
 
@@ -76,7 +78,7 @@ std::string encode(const std::vector<HelperLaunch>& launches) {
     for (size_t g : l.local) os << ' ' << g;
     os << ' ' << l.args.size();
     for (const auto& a : l.args) {
-      if (a.kind == HelperArg::Mem) os << " m " << a.bytes;
+      if (a.kind == HelperArg::Mem) os << " m " << a.bytes << ' ' << a.slack;
       if (a.kind == HelperArg::Local) os << " l " << a.bytes;
       if (a.kind == HelperArg::Value)
         os << " v " << to_hex(std::string(a.value.begin(), a.value.end()));
@@ -105,6 +107,7 @@ HelperLaunch decode_launch(const std::string& line) {
     if (kind == "m" || kind == "l") {
       a.kind = kind == "m" ? HelperArg::Mem : HelperArg::Local;
       a.bytes = std::stoull(v);
+      if (kind == "m" && !(is >> a.slack)) throw Error("build helper: malformed buffer argument of " + l.kernel);
     } else {
       std::string bytes = from_hex(v);
       a.value.assign(bytes.begin(), bytes.end());
@@ -177,12 +180,51 @@ class Channel {
   bool eof_ = false;
 };
 
+// Host memory for one of the helper's buffers that ends where an
+// inaccessible page begins (up to the device's base-address alignment
+// before it) and starts less than a page after another: a kernel that reads
+// past the slack its launch declared faults here, in the helper, whose
+// death the parent reports (first_error), instead of reading whatever lies
+// beside the buffer.
+class GuardedBlock {
+ public:
+  GuardedBlock(size_t bytes, size_t align) {
+    const size_t page = static_cast<size_t>(sysconf(_SC_PAGESIZE));
+    const size_t body = (bytes + align + page - 1) / page * page;
+    map_bytes_ = body + 2 * page;
+    map_ = mmap(nullptr, map_bytes_, PROT_NONE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
+    if (map_ == MAP_FAILED) throw Error("build helper: cannot map " + std::to_string(map_bytes_) + " bytes");
+    char* lo = static_cast<char*>(map_) + page;
+    if (mprotect(lo, body, PROT_READ | PROT_WRITE) != 0) {
+      munmap(map_, map_bytes_);
+      throw Error("build helper: cannot unprotect a buffer of " + std::to_string(bytes) + " bytes");
+    }
+    const uintptr_t end = reinterpret_cast<uintptr_t>(lo + body);
+    data_ = reinterpret_cast<void*>((end - bytes) / align * align);
+  }
+  ~GuardedBlock() { munmap(map_, map_bytes_); }
+  GuardedBlock(const GuardedBlock&) = delete;
+  GuardedBlock& operator=(const GuardedBlock&) = delete;
+  void* data() const { return data_; }
+
+ private:
+  void* map_ = nullptr;
+  size_t map_bytes_ = 0;
+  void* data_ = nullptr;
+};
+
 void run_launch(Runtime& rt, const HelperLaunch& l) {
   cl_kernel k = rt.create_kernel(l.family, l.kernel, l.options);
+  cl_uint align_bits = 0;
+  clGetDeviceInfo(rt.device().id, CL_DEVICE_MEM_BASE_ADDR_ALIGN, sizeof align_bits, &align_bits, nullptr);
+  const size_t align = std::max<size_t>(64, align_bits / 8);
   std::vector<cl_mem> mems;
+  std::vector<std::unique_ptr<GuardedBlock>> blocks;
   auto release = [&] {
-    for (cl_mem m : mems) clReleaseMemObject(m);
+    // Views before the buffers they are in, and those before their memory.
+    for (auto m = mems.rbegin(); m != mems.rend(); ++m) clReleaseMemObject(*m);
     clReleaseKernel(k);
+    blocks.clear();
   };
   try {
     for (size_t i = 0; i < l.args.size(); ++i) {
@@ -191,12 +233,21 @@ void run_launch(Runtime& rt, const HelperLaunch& l) {
       if (a.kind == HelperArg::Mem) {
         cl_int err = CL_SUCCESS;
         size_t bytes = std::max<size_t>(a.bytes, 16);
-        cl_mem m = clCreateBuffer(rt.context(), CL_MEM_READ_WRITE, bytes, nullptr, &err);
+        blocks.push_back(std::make_unique<GuardedBlock>(bytes + 2 * a.slack, align));
+        cl_mem block = clCreateBuffer(rt.context(), CL_MEM_READ_WRITE | CL_MEM_USE_HOST_PTR, bytes + 2 * a.slack,
+                                      blocks.back()->data(), &err);
         if (err != CL_SUCCESS) throw_cl_error(err, "clCreateBuffer for " + l.kernel);
-        mems.push_back(m);
+        mems.push_back(block);
         // Zeros, so that indices read from memory (pooling's argmax) stay
         // in range.
-        rt.fill_zero(m, 0, bytes, l.kernel + " argument");
+        rt.fill_zero(block, 0, bytes + 2 * a.slack, l.kernel + " argument");
+        cl_mem m = block;
+        if (a.slack) {
+          cl_buffer_region region{a.slack, bytes};
+          m = clCreateSubBuffer(block, CL_MEM_READ_WRITE, CL_BUFFER_CREATE_TYPE_REGION, &region, &err);
+          if (err != CL_SUCCESS) throw_cl_error(err, "clCreateSubBuffer for " + l.kernel);
+          mems.push_back(m);
+        }
         CLG_CHECK(clSetKernelArg(k, idx, sizeof(cl_mem), &m), "clSetKernelArg of " + l.kernel);
       } else if (a.kind == HelperArg::Local) {
         CLG_CHECK(clSetKernelArg(k, idx, a.bytes, nullptr), "clSetKernelArg of " + l.kernel);
@@ -405,7 +456,7 @@ bool BuildHelper::wait_programs(long count, double seconds) {
   auto t0 = std::chrono::steady_clock::now();
   while (running() && report_.programs + report_.errors < count) {
     if (std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() > seconds) return false;
-    if (waitpid(pid_, nullptr, WNOHANG) != 0) return false;
+    if (ended()) return false;
     read_reports(true);
   }
   return running();
@@ -446,11 +497,32 @@ void BuildHelper::read_reports(bool block) {
   }
 }
 
+bool BuildHelper::ended() {
+  if (pid_ <= 0) return true;
+  int status = 0;
+  const pid_t r = waitpid(pid_, &status, WNOHANG);
+  if (r == 0) return false;
+  read_reports(false);
+  if (r > 0) note_exit(status);
+  pid_ = -1;
+  return true;
+}
+
+void BuildHelper::note_exit(int status) {
+  if (WIFEXITED(status) && WEXITSTATUS(status) == 127)
+    report_.first_error = "the helper executable could not be started";
+  if (WIFSIGNALED(status)) {
+    report_.errors++;
+    if (report_.first_error.empty())
+      report_.first_error = "the helper was killed by signal " + std::to_string(WTERMSIG(status));
+  }
+}
+
 bool BuildHelper::wait_idle(double seconds) {
   auto t0 = std::chrono::steady_clock::now();
   while (running() && idle_after_ < sent_) {
     if (std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() > seconds) return false;
-    if (waitpid(pid_, nullptr, WNOHANG) != 0) return false;
+    if (ended()) return false;
     read_reports(true);
   }
   return running();
@@ -477,13 +549,7 @@ void BuildHelper::stop(double grace_seconds) {
       waitpid(pid_, &status, 0);
     }
     read_reports(false);
-    if (r > 0 && WIFEXITED(status) && WEXITSTATUS(status) == 127)
-      report_.first_error = "the helper executable could not be started";
-    if (r > 0 && WIFSIGNALED(status)) {
-      report_.errors++;
-      if (report_.first_error.empty())
-        report_.first_error = "the helper was killed by signal " + std::to_string(WTERMSIG(status));
-    }
+    if (r > 0) note_exit(status);
     pid_ = -1;
   }
   if (fd_ >= 0) close(fd_);

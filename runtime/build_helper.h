@@ -34,6 +34,12 @@ int build_helper_main(int argc, char** argv);
 struct HelperArg {
   enum Kind { Mem, Value, Local } kind = Value;
   size_t bytes = 0;
+  // Bytes before and after a buffer that its kernel may read (the read
+  // slack the caller's own buffers have): the helper's buffer is a view
+  // with as many zeros around it. Without them, a kernel whose loads run
+  // past its source's ends (conv2d reading it in place) read outside the
+  // helper's allocation, and at 256x320 the helper died of a SIGSEGV.
+  size_t slack = 0;
   std::vector<unsigned char> value;
 };
 
@@ -94,6 +100,10 @@ class BuildHelper {
  private:
   void send_file(const std::string& command, const std::string& contents);
   void read_reports(bool block);
+  // Whether the helper process has ended; reaps it and notes how it ended
+  // (note_exit: one that died of a signal is an error the report names).
+  bool ended();
+  void note_exit(int status);
 
   pid_t pid_ = -1;
   int fd_ = -1;  // our end of the socket pair

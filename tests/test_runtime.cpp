@@ -382,6 +382,56 @@ TEST_F(ForcedHelper, BuildsAndLaunchesWhatItIsSent) {
   clReleaseKernel(k);
 }
 
+// copy_block reading 1024 floats before and after a 64-float source, as
+// conv2d reads its source in place into the read slack: the helper's
+// buffers have the slack the launch declares around them and end at an
+// inaccessible page, so with 4096 bytes declared the helper runs it, and
+// with none its reads fault in the helper, which the parent reports.
+void send_reads_around_source(Runtime& rt, size_t slack) {
+  const std::string dtype = "";
+  cl_kernel k = rt.create_kernel("shape", "copy_block", dtype);
+  const int outer = 1, count = 1024 + 64 + 1024, inner = 1, src_axis = 64, src_start = -1024, dst_axis = count,
+            dst_start = 0;
+  std::vector<HelperArg> args(9);
+  int ints[7] = {outer, count, inner, src_axis, src_start, dst_axis, dst_start};
+  for (int i = 0; i < 7; ++i) {
+    args[i].value.resize(sizeof(int));
+    std::memcpy(args[i].value.data(), &ints[i], sizeof(int));
+  }
+  args[7].kind = args[8].kind = HelperArg::Mem;
+  args[7].bytes = 64 * sizeof(float);
+  args[8].bytes = count * sizeof(float);
+  args[7].slack = args[8].slack = slack;
+  const size_t global[3] = {static_cast<size_t>(count), 1, 1};
+  rt.note_launch(k, 3, global, nullptr, args);
+  rt.send_noted_launches();
+  clReleaseKernel(k);
+}
+
+TEST_F(ForcedHelper, GivesBuffersTheReadSlackTheirLaunchDeclares) {
+  Runtime& rt = *rt_;
+  rt.prebuild({{"shape", ""}});
+  ASSERT_TRUE(rt.helper_running()) << rt.helper_report().first_error;
+  send_reads_around_source(rt, 4096);
+  EXPECT_TRUE(rt.wait_for_helper(120));
+  auto r = rt.helper_report();
+  EXPECT_EQ(r.errors, 0) << r.first_error;
+  EXPECT_EQ(r.kernels, 1);
+}
+
+TEST_F(ForcedHelper, DiesOfReadsPastTheDeclaredSlackAndSaysSo) {
+  Runtime& rt = *rt_;
+  rt.prebuild({{"shape", ""}});
+  ASSERT_TRUE(rt.helper_running()) << rt.helper_report().first_error;
+  send_reads_around_source(rt, 0);
+  rt.wait_for_helper(120);
+  auto r = rt.helper_report();
+  EXPECT_GE(r.errors, 1) << "kernels " << r.kernels << ", programs " << r.programs;
+  EXPECT_NE(r.first_error.find("signal 11"), std::string::npos) << r.first_error;
+  EXPECT_FALSE(rt.helper_running());
+}
+
+
 // The helper defines its parent's bundle, and a launch of a bundle's kernel
 // there builds the bundle (found in PoCL's cache), not a program of its
 // own: one build in all.
