@@ -1033,6 +1033,40 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
 #pragma unroll
 #endif
     for (int ky = ky_lo; ky < ky_hi; ++ky) {
+#ifdef FWDT_PIXELS_OUTER
+      // Pixels outer, the row's TKW x FKV weight vectors held (specialised
+      // builds reading x in place with a stride, 2 or 3 taps a row): with
+      // the taps outer, LLVM kept the row's (FP - 1) * S + TKW broadcasts
+      // live beside the accumulators and spilled (layer 3's 128->256
+      // stride-2 forward, FP 10: 126 instructions a row with a spill and
+      // a reload, now 96 for the same 60 FMAs).
+      {
+        real16 wr[TKW][FKV];
+#pragma unroll
+        for (int kx = 0; kx < TKW; ++kx)
+#pragma unroll
+          for (int v = 0; v < FKV; ++v) wr[kx][v] = vload16(v, wc + (ky * TKW + kx) * (FKV * 16));
+        __global const real* s = xc + FWDT_TAP_AT(ky, 0);
+#pragma unroll
+        for (int p = 0; p < FP; ++p)
+#pragma unroll
+          for (int kx = 0; kx < TKW; ++kx) {
+            if (FWDT_SKIPPED(p, kx)) continue;
+            real16 xv = (real16)s[p * step + kx];
+#ifdef FWDT_EDGE_MASKS
+            if (FWDT_CHECKED(p, kx)) {
+#pragma unroll
+              for (int v = 0; v < FKV; ++v) acc[p][v] = fma_lanes(wr[kx][v], xv, acc[p][v], edge_mask[p][kx]);
+              continue;
+            }
+#else
+            if (FWDT_CHECKED(p, kx) && (uint)(step * (ox0 + p) + kx - direct_pad_l) >= (uint)Wq) xv = (real16)0;
+#endif
+#pragma unroll
+            for (int v = 0; v < FKV; ++v) acc[p][v] = fma(wr[kx][v], xv, acc[p][v]);
+          }
+      }
+#else
 #ifdef KH
 #pragma unroll
 #else
@@ -1061,6 +1095,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
           for (int v = 0; v < FKV; ++v) acc[p][v] = fma(wv[v], xv, acc[p][v]);
         }
       }
+#endif
     }
   }
 #if FWDT_RT > 1

@@ -457,7 +457,8 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
     c.launch(c.kernel("conv", "conv_fwd_t",
                       precision + " -DFP=" + std::to_string(a.FP) + tap_options(a) + direct +
                           prefetch_option(c, "FWDT_PREFETCH", (a.direct && a.S > 1) || a.kh * a.kw == 1) +
-                          (rows_per_item > 1 ? " -DFWDT_ROWS=" + std::to_string(rows_per_item) : ""),
+                          (rows_per_item > 1 ? " -DFWDT_ROWS=" + std::to_string(rows_per_item) : "") +
+                          (a.direct && a.S > 1 && a.kw > 1 && a.kw <= 3 ? " -DFWDT_PIXELS_OUTER" : ""),
                       precision + " -DFP=" + std::to_string(kGenericFP)),
              specialised_grid, {1, 1, 1}, std::move(args), flops, b.conv, grid(ceil_div(a.Wout, kGenericFP)));
     return;
