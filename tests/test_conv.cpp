@@ -661,7 +661,11 @@ TEST(Conv2d, WeightGradientOverAllInputChannelBlocksMatchesReference) {
     EXPECT_EQ(wgrads, 1) << "conv_wgrad_t launches";
   }
   check_against_reference(DType::F32, cases, 2e-6);
-  if (device_has_fp64()) check_against_reference(DType::F64, {cases[0], cases[2]}, 1e-12);
+  // In double, layer 1's 11 blocks x 9 taps of accumulators take 304 KiB
+  // of private memory per work-item.
+  if (device_has_fp64())
+    check_against_reference(DType::F64, {cases[0], cases[2], {2, 64, 64, 64, 64, 3, 3, 1, 1, PaddingMode::Zeros, false}},
+                            1e-12);
 }
 
 TEST(Conv2d, GradientsMatchFiniteDifferences) {
