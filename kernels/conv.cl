@@ -1354,11 +1354,12 @@ __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
     const int j1 = min(min(plane_dy, j0 + SUB), j0 + (g1 - b0));
 #ifdef DY_NCHW
     // dy as the graph holds it ([N][K][Hout][Wout], -DDY_NCHW: one block
-    // of input channels, as conv1's 3), the block's positions of the
-    // Wq-wide grid put channels-last here, 16 x 16 at a time through a
-    // register transpose: the transposing pass over dy (conv_dy_channels_last,
-    // 3.5-4 ms of conv1's 11 ms weight gradient) goes. With more blocks of
-    // input channels each would transpose the same dy again.
+    // of input channels, as conv1's 3, or all of them per work-item,
+    // -DTCBG), the block's positions of the Wq-wide grid put channels-last
+    // here, 16 x 16 at a time through a register transpose: the
+    // transposing pass over dy (conv_dy_channels_last, 3.5-4 ms of conv1's
+    // 11 ms weight gradient) goes. Work-items of several blocks each would
+    // transpose the same dy again.
     real16 dblk[SUB][TKV];
     {
       const int Hout = plane_dy / Wq;
