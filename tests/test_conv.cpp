@@ -684,6 +684,8 @@ TEST(Conv2d, GradientsMatchFiniteDifferences) {
       {1, 8, 3, 6, 8, 3, 3, 2, 1, PaddingMode::Zeros, false},   // stride-2 input gradient, paired phases
       {1, 4, 32, 5, 30, 3, 3, 1, 1, PaddingMode::Zeros, true},  // in place, channels in the lanes, 3 tiles a row
       {1, 2, 32, 9, 10, 7, 7, 2, 3, PaddingMode::Zeros, false}, // a stem in place, 6 taps a weight-gradient pass
+      // every block of input channels in one weight-gradient work-item
+      {2, 13, 70, 67, 63, 3, 3, 1, 1, PaddingMode::Zeros, false},
   };
   for (const auto& k : cases) {
     auto sp = specs(k);
@@ -713,6 +715,7 @@ TEST(Conv2d, FloatMatchesDouble) {
       {2, 12, 40, 11, 13, 3, 3, 2, 1, PaddingMode::Zeros, false},
       {2, 33, 36, 7, 9, 3, 3, 2, 1, PaddingMode::Reflect, true},
       {2, 12, 40, 12, 14, 3, 3, 2, 1, PaddingMode::Zeros, false},  // paired input-gradient phases
+      {2, 13, 70, 67, 63, 3, 3, 1, 1, PaddingMode::Zeros, false},  // all input-channel blocks per weight-gradient item
   };
   for (const auto& k : cases) {
     SCOPED_TRACE(k.str());
