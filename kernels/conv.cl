@@ -936,6 +936,30 @@ __attribute__((noinline)) void CLG_VARIANT_KERNEL(fwd_t_store_rows)(const real16
   }
 }
 
+// acc[p] += w * x for pixel p at tap column kx (wv: the tap's FKV weight
+// vectors, xs: the pixel's source value), unless the tap lies outside the
+// source in every tile (FWDT_SKIPPED) or in this one (FWDT_CHECKED: masked
+// FMAs, or a zeroed broadcast without them).
+#undef FWDT_TAP_FMAS
+#ifdef FWDT_EDGE_MASKS
+#define FWDT_TAP_FMAS(p, kx, wv, xs)                                                                 \
+  if (!FWDT_SKIPPED(p, kx)) {                                                                        \
+    const real16 xv = (real16)(xs);                                                                  \
+    if (FWDT_CHECKED(p, kx)) {                                                                       \
+      _Pragma("unroll") for (int v = 0; v < FKV; ++v) acc[p][v] =                                    \
+          fma_lanes((wv)[v], xv, acc[p][v], edge_mask[p][kx]);                                       \
+    } else {                                                                                         \
+      _Pragma("unroll") for (int v = 0; v < FKV; ++v) acc[p][v] = fma((wv)[v], xv, acc[p][v]);       \
+    }                                                                                                \
+  }
+#else
+#define FWDT_TAP_FMAS(p, kx, wv, xs)                                                                 \
+  if (!FWDT_SKIPPED(p, kx)) {                                                                        \
+    real16 xv = (real16)(xs);                                                                        \
+    if (FWDT_CHECKED(p, kx) && (uint)(step * (ox0 + p) + kx - direct_pad_l) >= (uint)Wq) xv = (real16)0; \
+    _Pragma("unroll") for (int v = 0; v < FKV; ++v) acc[p][v] = fma((wv)[v], xv, acc[p][v]);         \
+  }
+#endif
 // FWDT_ROWS (-D, a specialised build's): rows of pixel tiles per
 // work-item, which must divide Hout. They take turns over runs of 16
 // channels, their accumulators in private memory between turns: each
@@ -1050,21 +1074,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
 #pragma unroll
         for (int p = 0; p < FP; ++p)
 #pragma unroll
-          for (int kx = 0; kx < TKW; ++kx) {
-            if (FWDT_SKIPPED(p, kx)) continue;
-            real16 xv = (real16)s[p * step + kx];
-#ifdef FWDT_EDGE_MASKS
-            if (FWDT_CHECKED(p, kx)) {
-#pragma unroll
-              for (int v = 0; v < FKV; ++v) acc[p][v] = fma_lanes(wr[kx][v], xv, acc[p][v], edge_mask[p][kx]);
-              continue;
-            }
-#else
-            if (FWDT_CHECKED(p, kx) && (uint)(step * (ox0 + p) + kx - direct_pad_l) >= (uint)Wq) xv = (real16)0;
-#endif
-#pragma unroll
-            for (int v = 0; v < FKV; ++v) acc[p][v] = fma(wr[kx][v], xv, acc[p][v]);
-          }
+          for (int kx = 0; kx < TKW; ++kx) FWDT_TAP_FMAS(p, kx, wr[kx], s[p * step + kx])
       }
 #else
 #ifdef KH
@@ -1079,21 +1089,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
 #pragma unroll
         for (int v = 0; v < FKV; ++v) wv[v] = vload16(v, wt);
 #pragma unroll
-        for (int p = 0; p < FP; ++p) {
-          if (FWDT_SKIPPED(p, kx)) continue;
-          real16 xv = (real16)s[p * step];
-#ifdef FWDT_EDGE_MASKS
-          if (FWDT_CHECKED(p, kx)) {
-#pragma unroll
-            for (int v = 0; v < FKV; ++v) acc[p][v] = fma_lanes(wv[v], xv, acc[p][v], edge_mask[p][kx]);
-            continue;
-          }
-#else
-          if (FWDT_CHECKED(p, kx) && (uint)(step * (ox0 + p) + kx - direct_pad_l) >= (uint)Wq) xv = (real16)0;
-#endif
-#pragma unroll
-          for (int v = 0; v < FKV; ++v) acc[p][v] = fma(wv[v], xv, acc[p][v]);
-        }
+        for (int p = 0; p < FP; ++p) FWDT_TAP_FMAS(p, kx, wv, s[p * step])
       }
 #endif
     }
