@@ -50,7 +50,8 @@ const char* kUsage =
     "  CLGRAPH_DISK_CACHE=0/1 (binary cache off/on; by default off on PoCL, which keeps its own),\n"
     "  CLGRAPH_BUILD_HELPER=0/1 (a second process compiling kernels in a cold start; by default on PoCL\n"
     "  with two or more cores), CLGRAPH_STAGED_BUILDS=0/1 (a cold start's first steps run generic\n"
-    "  convolution kernels while the helper compiles the specialised ones; by default where the helper runs).\n";
+    "  convolution kernels while the helper compiles the specialised ones; by default where the helper runs),\n"
+    "  CLGRAPH_HUGE_PAGES=0 (a CPU device's large buffers in the driver's memory instead of huge pages).\n";
 
 // A cold start builds kernels in a helper process too: this executable,
 // rerun with kBuildHelperFlag (runtime/build_helper.h).

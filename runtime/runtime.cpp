@@ -157,7 +157,8 @@ Runtime::Runtime(const RuntimeOptions& opts)
 #pragma GCC diagnostic pop
 #endif
   if (err != CL_SUCCESS) throw_cl_error(err, "clCreateCommandQueue for device " + dev_.name);
-  pool_ = std::make_unique<BufferPool>(ctx_, static_cast<size_t>(dev_.max_alloc_bytes));
+  pool_ = std::make_unique<BufferPool>(ctx_, static_cast<size_t>(dev_.max_alloc_bytes),
+                                       dev_.is_cpu && !env_set("CLGRAPH_HUGE_PAGES", "0"));
 }
 
 Runtime::~Runtime() {

@@ -8,7 +8,11 @@
 #include <fstream>
 #include <functional>
 #include <memory>
+#include <sys/mman.h>
 #include <unistd.h>
+
+#include <numeric>
+#include <sstream>
 
 #include "runtime/cl_error.h"
 #include "runtime/device.h"
@@ -623,6 +627,71 @@ TEST(BufferPool, SizeClassesStopAtTheLargestBuffer) {
   expect_error<Error>([&] { pool.acquire(10001, "test arena"); }, {"test arena", "at most 10000 bytes"},
                       "a buffer past the device's limit");
   EXPECT_EQ(rt.pool().max_alloc(), static_cast<size_t>(rt.device().max_alloc_bytes));
+}
+
+// The VmFlags of the mapping of this process that holds `address`
+// (/proc/self/smaps), or "" where none does.
+std::string vm_flags_at(const void* address) {
+  std::ifstream smaps("/proc/self/smaps");
+  const auto a = reinterpret_cast<uintptr_t>(address);
+  bool inside = false;
+  for (std::string line; std::getline(smaps, line);) {
+    unsigned long lo = 0, hi = 0;
+    char dash = 0;
+    std::istringstream head(line);
+    if (line.find(':') > line.find(' ') && (head >> std::hex >> lo >> dash >> hi) && dash == '-') {
+      inside = a >= lo && a < hi;
+    } else if (inside && line.rfind("VmFlags:", 0) == 0) {
+      return line;
+    }
+  }
+  return "";
+}
+
+// A CPU device's buffers of 2 MiB and more are this process's memory, from
+// a huge-page boundary and marked for huge pages (VmFlags "hg"), used by
+// the driver in place; smaller ones, and CLGRAPH_HUGE_PAGES=0, leave the
+// allocation to the driver; the mapping goes once the driver drops the
+// buffer.
+TEST(BufferPool, GivesLargeCpuBuffersHugePages) {
+  Runtime rt;
+  if (!rt.device().is_cpu) GTEST_SKIP() << "host pages are for CPU devices; this one is " << rt.device().name;
+  EXPECT_TRUE(rt.pool().host_pages());
+  BufferPool pool(rt.context(), 0, true);
+  const size_t n = (3u << 20) / sizeof(float) + 7;
+  auto big = pool.acquire(n * sizeof(float), "test");
+  void* host = nullptr;
+  cl_mem_flags flags = 0;
+  ASSERT_EQ(clGetMemObjectInfo(big->mem, CL_MEM_HOST_PTR, sizeof host, &host, nullptr), CL_SUCCESS);
+  ASSERT_EQ(clGetMemObjectInfo(big->mem, CL_MEM_FLAGS, sizeof flags, &flags, nullptr), CL_SUCCESS);
+  ASSERT_NE(host, nullptr);
+  EXPECT_TRUE(flags & CL_MEM_USE_HOST_PTR);
+  EXPECT_EQ(reinterpret_cast<uintptr_t>(host) % BufferPool::kHugePage, 0u);
+  if (fs::exists("/sys/kernel/mm/transparent_hugepage/enabled")) {
+    EXPECT_NE(vm_flags_at(host).find(" hg"), std::string::npos) << vm_flags_at(host);
+  }
+  // The driver works on that memory: what the queue writes is there.
+  std::vector<float> in(n), out(n);
+  std::iota(in.begin(), in.end(), 1.0f);
+  rt.write(big->mem, 0, n * sizeof(float), in.data(), "test");
+  rt.finish();
+  EXPECT_EQ(std::memcmp(host, in.data(), n * sizeof(float)), 0);
+  rt.read(big->mem, 0, n * sizeof(float), out.data(), "test");
+  EXPECT_EQ(in, out);
+
+  auto small = pool.acquire(1u << 20, "test");
+  void* small_host = nullptr;
+  ASSERT_EQ(clGetMemObjectInfo(small->mem, CL_MEM_HOST_PTR, sizeof small_host, &small_host, nullptr), CL_SUCCESS);
+  EXPECT_EQ(small_host, nullptr);
+
+  big.reset();
+  pool.trim();
+  EXPECT_EQ(vm_flags_at(host), "") << "the mapping outlived its buffer";
+
+  setenv("CLGRAPH_HUGE_PAGES", "0", 1);
+  Runtime plain;
+  unsetenv("CLGRAPH_HUGE_PAGES");
+  EXPECT_FALSE(plain.pool().host_pages());
 }
 
 // The launch table: the longest launches first, only `top` of them, the
