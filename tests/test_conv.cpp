@@ -643,7 +643,10 @@ TEST(Conv2d, LargerShapesMatchReference) {
 TEST(Conv2d, WeightGradientOverAllInputChannelBlocksMatchesReference) {
   const std::vector<ConvCase> cases = {{2, 13, 70, 67, 63, 3, 3, 1, 1, PaddingMode::Zeros, false},
                                        {1, 20, 64, 90, 101, 3, 3, 1, 1, PaddingMode::Reflect, true},
-                                       {2, 20, 64, 129, 131, 1, 1, 2, 0, PaddingMode::Zeros, false}};
+                                       {2, 20, 64, 129, 131, 1, 1, 2, 0, PaddingMode::Zeros, false},
+                                       // 1x1 over more channels (12 blocks of 6), in chunks of 280 positions
+                                       {2, 70, 130, 40, 42, 1, 1, 2, 0, PaddingMode::Zeros, false},
+                                       {2, 100, 128, 23, 29, 1, 1, 1, 0, PaddingMode::Zeros, true}};
   for (const ConvCase& k : cases) {
     SCOPED_TRACE(k.str());
     Graph g(DType::F32);
@@ -664,7 +667,8 @@ TEST(Conv2d, WeightGradientOverAllInputChannelBlocksMatchesReference) {
   // In double, layer 1's 11 blocks x 9 taps of accumulators take 304 KiB
   // of private memory per work-item.
   if (device_has_fp64())
-    check_against_reference(DType::F64, {cases[0], cases[2], {2, 64, 64, 64, 64, 3, 3, 1, 1, PaddingMode::Zeros, false}},
+    check_against_reference(DType::F64,
+                            {cases[0], cases[2], cases[3], {2, 64, 64, 64, 64, 3, 3, 1, 1, PaddingMode::Zeros, false}},
                             1e-12);
 }
 
@@ -686,6 +690,7 @@ TEST(Conv2d, GradientsMatchFiniteDifferences) {
       {1, 2, 32, 9, 10, 7, 7, 2, 3, PaddingMode::Zeros, false}, // a stem in place, 6 taps a weight-gradient pass
       // every block of input channels in one weight-gradient work-item
       {2, 13, 70, 67, 63, 3, 3, 1, 1, PaddingMode::Zeros, false},
+      {1, 70, 128, 64, 64, 1, 1, 2, 0, PaddingMode::Zeros, false},  // the same for a 1x1 over 12 blocks
   };
   for (const auto& k : cases) {
     auto sp = specs(k);
@@ -716,6 +721,7 @@ TEST(Conv2d, FloatMatchesDouble) {
       {2, 33, 36, 7, 9, 3, 3, 2, 1, PaddingMode::Reflect, true},
       {2, 12, 40, 12, 14, 3, 3, 2, 1, PaddingMode::Zeros, false},  // paired input-gradient phases
       {2, 13, 70, 67, 63, 3, 3, 1, 1, PaddingMode::Zeros, false},  // all input-channel blocks per weight-gradient item
+      {2, 70, 130, 40, 42, 1, 1, 2, 0, PaddingMode::Zeros, false},  // the same for a 1x1 over 12 blocks
   };
   for (const auto& k : cases) {
     SCOPED_TRACE(k.str());

@@ -1082,10 +1082,19 @@ Wgrad wgrad_plan(const Shape& dy, const Shape& xs, const Attrs& at) {
     // 1.09), 3x3 stride 2 (64 -> 128, 1.01-1.02), chunks under 1024
     // positions (layer 1 at 32x40, batch 4, 8 chunks of 640: 1.07). At
     // least 8 work-items, so that 2 cores still share the work evenly.
+    // 1x1 convs with more input channels too, down to chunks of 256
+    // positions: their work-items had been short (layer 4's 256 -> 512
+    // stride-2 downsample at batch 4: 344 of 7680 FMAs a position block),
+    // and the transposing pass a tenth of the pass. bench/ab_conv.py, 12-16
+    // pairs: that downsample 0.92, 128 -> 128 at 32x40 0.90, 512 -> 512 at
+    // 8x10 0.92, layer 3's 128 -> 256 downsample 0.98; not 512 -> 64 at
+    // 8x10 (8 chunks of 40 positions: 1.52).
     const int64_t blocks = ceil_div(p.g.C, p.TCB);
     const int64_t cbg_chunks = std::max<int64_t>(p.nchunks, ceil_div(8, p.nkvb));
-    if (!p.dy_nchw && p.TTP == 1 && blocks * T <= 104 && p.g.C <= 64 && p.g.K >= 64 && (p.g.s == 1 || T == 1) &&
-        p.total_pos / cbg_chunks >= 1024) {
+    const int64_t cbg_positions = p.total_pos / cbg_chunks;
+    const bool cbg_few_channels = p.g.C <= 64 && (p.g.s == 1 || T == 1) && cbg_positions >= 1024;
+    const bool cbg_1x1 = T == 1 && cbg_positions >= 256;
+    if (!p.dy_nchw && p.TTP == 1 && blocks * T <= 104 && p.g.K >= 64 && (cbg_few_channels || cbg_1x1)) {
       p.TCBG = static_cast<int>(blocks);
       p.dy_nchw = true;
       p.nchunks = cbg_chunks;
