@@ -63,6 +63,17 @@ CLG_INLINE size_t dyt_panel_offset(const int n, const int k0, const int Kpad, co
 // forward kernel's KB*PX unrolled stores would each carry a copy (0.6 s
 // more code generation per variant), and it runs work-groups of one, so
 // there is nothing to vectorise across work-items.
+// A vector of 16 consecutive positions of a flattened grid whose rows of
+// wd >= 16 columns lie row_stride apart, from column x of `row`: the lanes
+// up to the row's end there, the others (if next_row) at the start of the
+// next row; two masked stores.
+CLG_INLINE void store16_across_row(const real16 v, __global real* row, const int x, const int wd, const int row_stride,
+                                   const bool next_row) {
+  const int n1 = min(16, wd - x);
+  store16_lanes(v, row + x, 0, n1);
+  if (n1 < 16 && next_row) store16_lanes(v, row + row_stride + x - wd, n1, 16);
+}
+
 __attribute__((noinline)) void store_vector_rows(const real16 r, __global real* o, const int j, const int oy,
                                                  const int ox, const int Hout, const int Wout, const int Wq,
                                                  const int row_stride, const int osx) {
@@ -812,6 +823,10 @@ __kernel void CLG_VARIANT_KERNEL(conv_igrad_pair)(
       if (ox + 16 <= W) {
         vstore16(lo, 0, o + oy * 2 * Wfull + 2 * ox);
         vstore16(hi, 0, o + oy * 2 * Wfull + 2 * ox + 16);
+      } else if (2 * W >= 16) {
+        const int jh = 2 * j + 16, oyh = jh / (2 * W);
+        store16_across_row(lo, o + oy * 2 * Wfull, 2 * ox, 2 * W, 2 * Wfull, oy + 1 < H);
+        if (oyh < H) store16_across_row(hi, o + oyh * 2 * Wfull, jh - oyh * 2 * W, 2 * W, 2 * Wfull, oyh + 1 < H);
       } else {
         const int jh = 2 * j + 16, oyh = jh / (2 * W);
         store_vector_rows(lo, o, 2 * j, oy, 2 * ox, H, Wfull, 2 * W, 2 * Wfull, 1);

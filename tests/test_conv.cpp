@@ -122,6 +122,10 @@ const std::vector<ConvCase> kCases = {
     kStemOneChannel,
     kInPlace5x5,
     kInPlace4x4,
+    // Paired phases on dy rows of 11 (9x11, 99 positions): the interleaved
+    // vectors across row ends go out in two masked stores, and the last
+    // tile's past the map's end not at all.
+    {2, 9, 16, 18, 22, 3, 3, 2, 1, PaddingMode::Zeros, false},
     // Stride 6: 36 input-gradient phases, more than the merge's bit mask.
     {1, 3, 4, 20, 19, 3, 3, 6, 1, PaddingMode::Zeros, true},
     // A direct 3x3 conv on rows narrower than a vector (10 columns): tiles
@@ -686,6 +690,7 @@ TEST(Conv2d, GradientsMatchFiniteDifferences) {
       {2, 4, 5, 5, 7, 1, 1, 1, 0, PaddingMode::Zeros, true},    // 1x1 passes reading their source in place
       {1, 6, 33, 4, 5, 1, 1, 1, 0, PaddingMode::Zeros, false},  // the same with channels in the lanes
       {1, 8, 3, 6, 8, 3, 3, 2, 1, PaddingMode::Zeros, false},   // stride-2 input gradient, paired phases
+      {1, 8, 3, 18, 22, 3, 3, 2, 1, PaddingMode::Zeros, false}, // the same, stores across dy's rows of 11
       {1, 4, 32, 5, 30, 3, 3, 1, 1, PaddingMode::Zeros, true},  // in place, channels in the lanes, 3 tiles a row
       {1, 2, 32, 9, 10, 7, 7, 2, 3, PaddingMode::Zeros, false}, // a stem in place, 6 taps a weight-gradient pass
       // every block of input channels in one weight-gradient work-item
