@@ -74,6 +74,29 @@ CLG_INLINE void store16_across_row(const real16 v, __global real* row, const int
   if (n1 < 16 && next_row) store16_lanes(v, row + row_stride + x - wd, n1, 16);
 }
 
+// 16 outputs of a 1x1 stride-2 input gradient's one phase with taps, from
+// (oy, ox) of its Hout x wd grid (flattened, rows of wd >= 8), into dx of
+// 2 Hout x 2 wd at (2 oy, 2 ox): each value followed by a zero in the even
+// rows, zeros in the odd rows below them, so that dx needs no fill and no
+// merge of phase planes.
+CLG_INLINE void store_zero_gaps(const real16 r, __global real* o, const int oy, const int ox, const int Hout,
+                                const int wd) {
+  const real16 z = (real16)0;
+  const real16 lo = CLG_SHUFFLE2(r, z, 0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
+  const real16 hi = CLG_SHUFFLE2(r, z, 8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31);
+  // On the grid of the even rows (rows of 2 wd, 4 wd apart), hi starts 16
+  // positions after lo.
+  const int w2 = 2 * wd, xh = 2 * ox + 16, yh = oy + xh / w2, xhr = xh - (yh - oy) * w2;
+  __global real* even = o + oy * 2 * w2;
+  store16_across_row(lo, even, 2 * ox, w2, 2 * w2, oy + 1 < Hout);
+  store16_across_row(z, even + w2, 2 * ox, w2, 2 * w2, oy + 1 < Hout);
+  if (yh < Hout) {
+    __global real* even_h = o + yh * 2 * w2;
+    store16_across_row(hi, even_h, xhr, w2, 2 * w2, yh + 1 < Hout);
+    store16_across_row(z, even_h + w2, xhr, w2, 2 * w2, yh + 1 < Hout);
+  }
+}
+
 __attribute__((noinline)) void store_vector_rows(const real16 r, __global real* o, const int j, const int oy,
                                                  const int ox, const int Hout, const int Wout, const int Wq,
                                                  const int row_stride, const int osx) {
@@ -566,7 +589,8 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
     const int xoff, __global const real* xq, __global const real* wp, __global const real* bias, const int has_bias,
     const int Hfull, const int Wfull, const int osy, const int osx, const int ooff, const int weights_outer,
     const int kb_per_item, __global real* out, const int taps_kh, const int taps_kw, const int taps_stride,
-    const int taps_phy, const int taps_phx, const int direct_h, const int direct_pad_t, const int direct_pad_l) {
+    const int taps_phy, const int taps_phx, const int direct_h, const int direct_pad_t, const int direct_pad_l,
+    const int zero_gaps) {
   // Launch order (dimension 0 runs fastest): output-channel blocks innermost
   // (neighbouring work-items share the input tile) or, where the weights are
   // the larger operand, pixel tiles and samples innermost (they share the
@@ -668,7 +692,9 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
       real16 r = acc[k][p];
       if (has_bias) r += (real16)bias[k0 + k];
       __global real* o = out + (size_t)(n * K + k0 + k) * Hfull * Wfull + ooff;
-      if (whole) {
+      if (zero_gaps) {
+        store_zero_gaps(r, o, oy, ox, Hout, Wout);
+      } else if (whole) {
         vstore16(r, 0, o + oy * osy * Wfull + ox);
       } else {
         store_vector_rows(r, o, j, oy, ox, Hout, Wout, Wq, osy * Wfull, osx);

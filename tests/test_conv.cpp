@@ -1,6 +1,7 @@
 // conv2d and reflect_pad2d against plain C++ references on awkward shapes,
 // gradients against a reference backward and against central differences
 // (double), float versus double, and shape errors.
+#include <algorithm>
 #include <cstring>
 #include <cmath>
 #include <cstdlib>
@@ -126,6 +127,10 @@ const std::vector<ConvCase> kCases = {
     // vectors across row ends go out in two masked stores, and the last
     // tile's past the map's end not at all.
     {2, 9, 16, 18, 22, 3, 3, 2, 1, PaddingMode::Zeros, false},
+    // A 1x1 stride-2 input gradient through conv_fwd (20 channels of dx) on
+    // an even dx of 18x34: its phase's 9x17 outputs interleaved with zeros
+    // into dx, vectors across row ends and past the map's end.
+    {2, 20, 24, 18, 34, 1, 1, 2, 0, PaddingMode::Zeros, true},
     // Stride 6: 36 input-gradient phases, more than the merge's bit mask.
     {1, 3, 4, 20, 19, 3, 3, 6, 1, PaddingMode::Zeros, true},
     // A direct 3x3 conv on rows narrower than a vector (10 columns): tiles
@@ -504,9 +509,16 @@ TEST(Conv2d, ConvsReadTheirSourceInPlaceWhereTheyCan) {
       EXPECT_EQ(input_grad_kernels["conv_repack"], 1);
     }
     // Nor does one whose phases have dx's channels in the lanes (conv_fwd_t
-    // stores straight into dx's columns).
+    // stores straight into dx's columns), nor a 1x1 stride-2 one on an even
+    // dx with rows of 16+ (its one phase interleaved with zeros into dx).
+    const bool zero_gaps = k.stride == 2 && k.kh == 1 && k.kw == 1 && k.pad == 0 && k.H % 2 == 0 && k.W % 2 == 0 &&
+                           k.W >= 16;
     if (k.stride > 1) {
-      EXPECT_EQ(input_grad_kernels["conv_merge_phases"], paired || input_grad_kernels["conv_fwd_t"] > 0 ? 0 : 1);
+      EXPECT_EQ(input_grad_kernels["conv_merge_phases"],
+                paired || zero_gaps || input_grad_kernels["conv_fwd_t"] > 0 ? 0 : 1);
+    }
+    if (zero_gaps) {
+      EXPECT_EQ(input_grad_kernels["fill"], 0) << "dx zero-filled";
     }
   }
 }
@@ -683,6 +695,7 @@ TEST(Conv2d, GradientsMatchFiniteDifferences) {
       {1, 2, 3, 11, 10, 7, 7, 2, 3, PaddingMode::Zeros, false},
       {2, 4, 1, 6, 7, 5, 5, 1, 2, PaddingMode::Reflect, true},
       {2, 5, 9, 5, 6, 1, 1, 2, 0, PaddingMode::Zeros, true},
+      {1, 4, 3, 8, 18, 1, 1, 2, 0, PaddingMode::Zeros, false},  // its input gradient straight into dx with zeros
       {1, 6, 32, 4, 5, 3, 3, 1, 1, PaddingMode::Zeros, false},  // channels-last weight gradient
       {1, 7, 32, 9, 8, 5, 5, 2, 2, PaddingMode::Zeros, false},  // the same over 25 taps, a partial channel block
       {1, 32, 33, 5, 6, 3, 3, 2, 1, PaddingMode::Zeros, true},  // channels in the lanes, shared dy gather
@@ -805,6 +818,40 @@ TEST(Conv2d, SharedParameterWeightsArePackedOncePerRun) {
   check_convs_of_one_weight({{2, 6, 40, 11, 13, 3, 3, 1, 1, PaddingMode::Zeros, false},
                              {2, 6, 40, 12, 9, 3, 3, 2, 1, PaddingMode::Zeros, false}},
                             21);
+}
+
+// A 1x1 stride-2 input gradient on an even dx writes all of dx, the zeros
+// between its pixels included, with no fill and no merge of phase planes:
+// with dx's memory full of NaNs before a run, it comes out as before. Its
+// one phase through conv_fwd (20 channels of dx, rows of 17 outputs) and
+// through conv_fwd_t (128, channels in the lanes).
+TEST(Conv2d, StridedOneByOneInputGradientWritesAllOfDx) {
+  for (const ConvCase& k : {ConvCase{2, 20, 24, 18, 34, 1, 1, 2, 0, PaddingMode::Zeros, false}, kStrided1x1InPlace}) {
+    SCOPED_TRACE(k.str());
+    Graph g(DType::F32);
+    Tensor x = g.input("x", {k.N, k.C, k.H, k.W}), w = g.input("w", {k.K, k.C, 1, 1});
+    Tensor y = conv2d(x, w, Tensor(), k.stride, k.pad, k.mode);
+    Gradients gr = backward(sum(mul(y, g.constant("g", y.shape(), floats(y.numel(), -1, 1, 5)))), {x});
+    StateStore store(runtime());
+    Executable exe(runtime(), g, store, {{gr[x]}});
+    std::map<std::string, int> kernels;
+    for (const Launch& l : exe.launches())
+      if (l.name.find("conv2d_grad_input") != std::string::npos) ++kernels[l.name.substr(l.name.rfind(':') + 1)];
+    EXPECT_EQ(kernels["conv_merge_phases"], 0);
+    EXPECT_EQ(kernels["fill"], 0);
+    EXPECT_EQ(kernels[k.C >= 32 ? "conv_fwd_t" : "conv_fwd"], 1);
+    exe.set_input(x, floats(k.N * k.C * k.H * k.W, -1, 1, 1));
+    exe.set_input(w, floats(k.K * k.C, -0.5, 0.5, 2));
+    exe.run();
+    const std::vector<double> clean = exe.read(gr[x]);
+    ASSERT_NE(std::count(clean.begin(), clean.end(), 0.0), 0) << "dx has its zeros between the pixels";
+    const std::vector<float> nans(clean.size(), NAN);
+    runtime().write(exe.buffer(gr[x]), 0, nans.size() * sizeof(float), nans.data(), "dx filled with NaNs");
+    exe.run();
+    const std::vector<double> again = exe.read(gr[x]);
+    EXPECT_EQ(std::count_if(again.begin(), again.end(), [](double v) { return std::isnan(v); }), 0);
+    EXPECT_EQ(again, clean);
+  }
 }
 
 // A stride-2 input gradient whose phases pair (an even map, 8+ channels of

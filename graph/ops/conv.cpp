@@ -488,7 +488,8 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
             KernelArg::i32(a.phase_offset + a.oa * a.Wfull + a.ob), KernelArg::i32(weights_outer ? 1 : 0),
             KernelArg::i32(a.kb_per_item), KernelArg::buffer(out)};
   append_tap_args(args, a);
-  for (int64_t v : {a.direct ? a.H : 0, a.pad_t, a.pad_l}) args.push_back(KernelArg::i32(v));
+  for (int64_t v : {a.direct ? a.H : 0, a.pad_t, a.pad_l, a.zero_gaps ? int64_t{1} : int64_t{0}})
+    args.push_back(KernelArg::i32(v));
   c.launch(kf, {weights_outer ? nn : nkb, nt, weights_outer ? nkb : nn}, {1, 1, 1}, std::move(args), flops, b.conv);
 }
 
@@ -704,10 +705,13 @@ InputGrad input_grad_plan(const Shape& dy, const Shape& w, int64_t s, int64_t p,
     // (2*oy, 2*ox) and zeros, which conv_fwd_t writes along with them,
     // pairs of rows whole: no fill of dx (layer 4's 256->512: 0.69 -> 0.59
     // ms, `clgraph bench conv --kernel 1 --stride 2 --padding 0`, 8
-    // alternated rounds, medians). Layers 2 and 3 keep conv_fwd and the
-    // merge: conv_fwd_t so was 20-30% slower there.
+    // alternated rounds, medians). Layers 2 and 3 keep conv_fwd (conv_fwd_t
+    // so was 20-30% slower there), which on an even dx with rows of 16+
+    // interleaves its vectors with zeros into dx the same way: no phase
+    // plane and no merge pass (a third of layer 2's pass).
     Core& a = g.phases.front();
-    a.zero_gaps = a.lanes && s == 2 && p == 0 && w[2] == 1 && w[3] == 1 && g.zero_fill;
+    const bool even = h == 2 * a.Hout && wd == 2 * a.Wout && a.Wq == a.Wout && a.Wout >= 8;
+    a.zero_gaps = (a.lanes || even) && s == 2 && p == 0 && w[2] == 1 && w[3] == 1 && g.zero_fill;
   }
   if (g.phases.size() < 2) return g;
   bool in_place = std::all_of(g.phases.begin(), g.phases.end(), [](const Core& a) {
@@ -858,8 +862,9 @@ class Conv2dGradInputOp : public OpDef {
       return flops(c.graph(), c.node()) * static_cast<double>(a.kh * a.kw * a.Hout * a.Wout) / taps;
     };
     // Output channels in the lanes: the kernel's scalar stores put each
-    // phase straight into its pixels of dx.
-    if (std::all_of(ig.phases.begin(), ig.phases.end(), [](const Core& a) { return a.lanes; })) {
+    // phase straight into its pixels of dx; so does a 1x1 conv's one phase
+    // with zeros between its pixels.
+    if (std::all_of(ig.phases.begin(), ig.phases.end(), [](const Core& a) { return a.lanes || a.zero_gaps; })) {
       if (ig.zero_fill && !ig.phases.front().zero_gaps) c.fill_zero(c.out_buf(), 0, c.out().bytes());
       for (size_t i = 0; i < ig.phases.size(); ++i) {
         const Core& a = ig.phases[i];
