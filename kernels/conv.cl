@@ -74,6 +74,16 @@ CLG_INLINE void store16_across_row(const real16 v, __global real* row, const int
   if (n1 < 16 && next_row) store16_lanes(v, row + row_stride + x - wd, n1, 16);
 }
 
+// A vector of 16 consecutive positions of a flattened grid (Hout rows of
+// Wq >= 16 positions, the first Wout of them real; rows row_stride apart
+// in o) from (oy, ox): its real lanes, in at most two masked stores.
+CLG_INLINE void store16_grid(const real16 r, __global real* o, const int oy, const int ox, const int Hout,
+                             const int Wout, const int Wq, const int row_stride) {
+  const int n1 = min(16, Wout - ox), next = Wq - ox;
+  if (n1 > 0) store16_lanes(r, o + oy * row_stride + ox, 0, n1);
+  if (next < 16 && oy + 1 < Hout) store16_lanes(r, o + (oy + 1) * row_stride - next, next, min(16, next + Wout));
+}
+
 // 16 outputs of a 1x1 stride-2 input gradient's one phase with taps, from
 // (oy, ox) of its Hout x wd grid (flattened, rows of wd >= 8), into dx of
 // 2 Hout x 2 wd at (2 oy, 2 ox): each value followed by a zero in the even
@@ -696,6 +706,8 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
         store_zero_gaps(r, o, oy, ox, Hout, Wout);
       } else if (whole) {
         vstore16(r, 0, o + oy * osy * Wfull + ox);
+      } else if (osx == 1 && Wq >= 16) {
+        store16_grid(r, o, oy, ox, Hout, Wout, Wq, osy * Wfull);
       } else {
         store_vector_rows(r, o, j, oy, ox, Hout, Wout, Wq, osy * Wfull, osx);
       }
