@@ -1089,7 +1089,7 @@ Wgrad wgrad_plan(const Shape& dy, const Shape& xs, const Attrs& at) {
     // least 8 work-items, so that 2 cores still share the work evenly.
     // 1x1 convs with more input channels too, down to chunks of 256
     // positions: their work-items had been short (layer 4's 256 -> 512
-    // stride-2 downsample at batch 4: 344 of 7680 FMAs a position block),
+    // stride-2 downsample at batch 4: 344 work-items of 7680 FMAs each),
     // and the transposing pass a tenth of the pass. bench/ab_conv.py, 12-16
     // pairs: that downsample 0.92, 128 -> 128 at 32x40 0.90, 512 -> 512 at
     // 8x10 0.92, layer 3's 128 -> 256 downsample 0.98; not 512 -> 64 at
