@@ -56,24 +56,6 @@ CLG_INLINE size_t dyt_panel_offset(const int n, const int k0, const int Kpad, co
 
 #ifndef CONV_STORE_VECTOR_ROWS
 #define CONV_STORE_VECTOR_ROWS
-// The 16 outputs of flattened grid positions j..j+15 (row oy, column ox of
-// the Wq-wide grid) that are real pixels (column < Wout, row < Hout), stored
-// at o + row * row_stride + column * osx: one masked store per row where
-// osx is 1 (store16_lanes), element by element otherwise. Not inlined: the
-// forward kernel's KB*PX unrolled stores would each carry a copy (0.6 s
-// more code generation per variant), and it runs work-groups of one, so
-// there is nothing to vectorise across work-items.
-// A vector of 16 consecutive positions of a flattened grid whose rows of
-// wd >= 16 columns lie row_stride apart, from column x of `row`: the lanes
-// up to the row's end there, the others (if next_row) at the start of the
-// next row; two masked stores.
-CLG_INLINE void store16_across_row(const real16 v, __global real* row, const int x, const int wd, const int row_stride,
-                                   const bool next_row) {
-  const int n1 = min(16, wd - x);
-  store16_lanes(v, row + x, 0, n1);
-  if (n1 < 16 && next_row) store16_lanes(v, row + row_stride + x - wd, n1, 16);
-}
-
 // A vector of 16 consecutive positions of a flattened grid (Hout rows of
 // Wq >= 16 positions, the first Wout of them real; rows row_stride apart
 // in o) from (oy, ox): its real lanes, in at most two masked stores.
@@ -82,6 +64,14 @@ CLG_INLINE void store16_grid(const real16 r, __global real* o, const int oy, con
   const int n1 = min(16, Wout - ox), next = Wq - ox;
   if (n1 > 0) store16_lanes(r, o + oy * row_stride + ox, 0, n1);
   if (next < 16 && oy + 1 < Hout) store16_lanes(r, o + (oy + 1) * row_stride - next, next, min(16, next + Wout));
+}
+
+// The same on a grid without dropped columns (rows of wd >= 16), from
+// column x of `row`: the lanes past the row's end (if next_row) at the
+// start of the next row.
+CLG_INLINE void store16_across_row(const real16 v, __global real* row, const int x, const int wd, const int row_stride,
+                                   const bool next_row) {
+  store16_grid(v, row, 0, x, next_row ? 2 : 1, wd, wd, row_stride);
 }
 
 // 16 outputs of a 1x1 stride-2 input gradient's one phase with taps, from
@@ -107,6 +97,13 @@ CLG_INLINE void store_zero_gaps(const real16 r, __global real* o, const int oy, 
   }
 }
 
+// The 16 outputs of flattened grid positions j..j+15 (row oy, column ox of
+// the Wq-wide grid) that are real pixels (column < Wout, row < Hout), stored
+// at o + row * row_stride + column * osx: one masked store per row where
+// osx is 1 (store16_lanes), element by element otherwise. Not inlined: the
+// forward kernel's KB*PX unrolled stores would each carry a copy (0.6 s
+// more code generation per variant), and it runs work-groups of one, so
+// there is nothing to vectorise across work-items.
 __attribute__((noinline)) void store_vector_rows(const real16 r, __global real* o, const int j, const int oy,
                                                  const int ox, const int Hout, const int Wout, const int Wq,
                                                  const int row_stride, const int osx) {
