@@ -67,8 +67,8 @@ WARMUP_SECONDS = 0.3
 # pause, PyTorch's next calls ran slower than back to back (layer 3's
 # 128->256 stride-2 input gradient and layer 1's: 1.21-1.26 with 20 ms of
 # untimed runs, 1.07-1.12 with 100 ms, against 300 ms), clgraph's within 3%
-# whatever the warm-up. Until session 20 the turns warmed for 20 ms, and
-# the paired ratio favoured clgraph by about that much.
+# whatever the warm-up: turns warmed for 20 ms would favour clgraph's paired
+# ratio by about that much.
 PAIR_RUNS = 3
 TURN_WARMUP_SECONDS = 0.3
 

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The benchmarks behind docs/performance.md, one after the other in one
-# session (absolute times drift on shared machines: compare within a run).
+# run (absolute times drift on shared machines: compare within a run).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 B=build/clgraph

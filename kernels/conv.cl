@@ -14,8 +14,8 @@
 
 // A program built for one kernel variant (the -D constants below) holds
 // that kernel alone: the shared kernels come from the base program, and
-// compiling them into each of the ~30 variants of a training graph cost
-// a clang and LLVM pass over them per variant on a cold start. Variant
+// compiling them into each of the ~30 variants of a training graph would
+// cost a clang and LLVM pass over them per variant on a cold start. Variant
 // kernels are named through CLG_VARIANT_KERNEL, so that the runtime can also
 // build many variants as copies of this file in one program (a bundle,
 // runtime/runtime.h), which is why everything outside the variant sections
@@ -173,8 +173,8 @@ CLG_INLINE real gather_one(__global const real* restrict srow, const int v, cons
 }
 
 // One work-item per phase plane (work-groups of one: PoCL's cost per
-// work-group is paid per plane, not per row, which made the per-row version
-// run at 6-8 GB/s); the index arithmetic is done once per row, and the row's
+// work-group is paid per plane, not per row: a work-item per row runs at
+// 6-8 GB/s); the index arithmetic is done once per row, and the row's
 // interior, where every column reads the source directly, is a plain copy
 // that LLVM vectorises.
 __kernel void conv_gather(const int rows, const int planes, const int S, const int phx, const int nph,
@@ -184,7 +184,7 @@ __kernel void conv_gather(const int rows, const int planes, const int S, const i
   // planes counts work-items: one per phase plane, or, for stride 2 with
   // both column phases kept (pairs), one per pair of column phases, which
   // reads each source row once, contiguously, and splits it into the two
-  // planes (each phase reading every other element ran at 10 GB/s), or,
+  // planes (each phase reading every other element runs at 10 GB/s), or,
   // with all four phases kept (quads, set by the caller for pairs only),
   // one per channel plane, which reads the source's rows in order.
   const int pairs = S == 2 && phx == 2 && up == 1;
@@ -230,7 +230,7 @@ __kernel void conv_gather(const int rows, const int planes, const int S, const i
       __global const real* restrict srow = src + ((size_t)nc * H + yi) * W;
       const int a = min(v0, nv), b = min(v1, nv);
       // The columns before the interior and after it through one loop (a
-      // copy of the checked element per end and phase had been most of the
+      // copy of the checked element per end and phase would be most of the
       // kernel's code generation).
       const int edges = a + (nv - b);
       for (int e = 0; e < edges; ++e) {
@@ -241,7 +241,7 @@ __kernel void conv_gather(const int rows, const int planes, const int S, const i
       __global const real* restrict sp = srow + px - pad_l;
       // Stride 1 and 2 in whole vectors, the row's last part with a masked
       // store (store16_lanes): rows are short (6 to 82 columns here), and the
-      // scalar remainder of a vectorised loop was most of a short row's time.
+      // scalar remainder of a vectorised loop is most of a short row's time.
       // The last loads read up to 31 elements past the row, within the next
       // row or the read slack the executor leaves after every buffer.
       if (pairs || S == 2) {
@@ -300,8 +300,8 @@ CLG_INLINE void repack_transposed(__global const real* restrict src, __global re
 // Stores tap columns of 16 output channels k0..k0+15 (transposed rows of w)
 // into one phase's packing [kb][ci][tap][KBv], KBv a multiple of 16 (a
 // vector per tap) or 4 or 8 (the column split over 16 / KBv blocks; element
-// by element, the packing for blocks of 4 had taken 1-2 ms of layer 3's
-// stride-2 input gradient).
+// by element, the packing for blocks of 4 takes 1-2 ms of layer 3's
+// stride-2 input gradient, against 0.3-0.6 ms this way).
 CLG_INLINE void store_transposed_group(const real16* cols, __global real* restrict wp, const int ci, const int Cin,
                                        const int KBv, const int KH_, const int KW_, const int wkw, const int ws,
                                        const int ry, const int rx, const int k0) {
@@ -330,7 +330,7 @@ CLG_INLINE void store_transposed_group(const real16* cols, __global real* restri
 // one work-item per input channel ci (w's dim 0). Kernels of up to 16 taps
 // go 16 output channels at a time through a 16 x 16 register transpose
 // (rows of w as vectors, out come the tap columns every phase stores
-// whole); a repack per phase, element by element, had read all of w per
+// whole); a repack per phase, element by element, reads all of w per
 // phase: 0.6-0.9 ms of layer 4's 4-5 ms stride-2 input gradient. Phase p
 // has kh.sp x kw.sp taps from (ry.sp, rx.sp), output-channel blocks of
 // kbv.sp.
@@ -358,8 +358,8 @@ CLG_INLINE void repack_phases(const int Kout, const int Cin, const int wkh, cons
     real16 r[16];
     if (wt == 1) {
       // One tap (1x1 kernels): its column is a row of w (through the
-      // transpose, the packing had run at 7-8 GB/s: 0.13-0.16 ms of layer
-      // 4's 0.7-0.8 ms 1x1 stride-2 input gradient, 0.06-0.07 without).
+      // transpose, the packing runs at 7-8 GB/s: 0.13-0.16 ms of layer 4's
+      // 0.7-0.8 ms 1x1 stride-2 input gradient, against 0.06-0.07 without).
       r[0] = vload16(0, src + k0);
     } else {
 #pragma unroll
@@ -394,7 +394,7 @@ __kernel void conv_repack_phases_plain(const int Kout, const int Cin, const int 
 
 // The forward weights: wp[kb][ci][tap][kk] = w[kb*KBv + kk][ci][tap], zero
 // past Kout. A work-item per output-channel block (work-groups of one; a
-// work-item per element ran at 3 GB/s: strided reads and PoCL's cost per
+// work-item per element runs at 3 GB/s: strided reads and PoCL's cost per
 // work-group).
 __kernel void conv_repack(const int nkb, const int Kout, const int Cin, const int T, const int KBv,
                           __global const real* restrict w, __global real* restrict wp) {
@@ -403,9 +403,9 @@ __kernel void conv_repack(const int nkb, const int Kout, const int Cin, const in
   const int kvalid = min(KBv, Kout - kb * KBv);
   __global real* restrict dst = wp + (size_t)kb * Cin * T * KBv;
   __global const real* restrict src = w + (size_t)kb * KBv * Cin * T;
-  // (Through 16 x 16 register transposes, as conv_repack_phases, it was no
+  // (Through 16 x 16 register transposes, as conv_repack_phases, it is no
   // faster in the training step, where most packed weights are small, and
-  // cost 0.2 s more code generation.)
+  // costs 0.2 s more code generation.)
   const int CT = Cin * T;
   for (int i = 0; i < CT; ++i) {
     for (int kk = 0; kk < kvalid; ++kk) dst[(size_t)i * KBv + kk] = src[(size_t)kk * CT + i];
@@ -446,7 +446,7 @@ __kernel void conv_repack(const int nkb, const int Kout, const int Cin, const in
 // specialised build the offsets are loop invariants that LLVM hoists out
 // of the channel loop; a generic build computes them once per work-item
 // into tap_offs (up to 7x7; beyond, per use): with the stride an argument,
-// each costs four integer divisions, which per channel and tap had been
+// each costs four integer divisions, which per channel and tap would be
 // 10-11% of a generic conv_fwd's time (layers 1 and 2 at 256x320).
 #undef CONV_TAP_TABLE
 #undef CONV_TAP_OFFSET_AT
@@ -620,10 +620,10 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
 #ifdef CONV_INTERIOR
   // A tile whose rows are all at least the padding away from the top and
   // bottom needs only the column masks (KW x PX, most of them kept in mask
-  // registers): with all KH*KW x PX masks live LLVM reloaded them from
-  // the stack inside the channel loop (41 stack reads per channel, 6 in
-  // this loop), and the direct forward ran 10-18% slower than with cheap
-  // masks.
+  // registers): with all KH*KW x PX masks live LLVM reloads them from
+  // the stack inside the channel loop (41 stack reads per channel, against
+  // 6 in this loop), and the direct forward runs 10-18% slower than with
+  // cheap masks.
   uint cmsk[KW][PX];
   const int y_first = j0 / Wq, y_last = (min(j0 + 16 * PX, Hout * Wq) - 1) / Wq;
   const bool interior = direct_h > 0 && y_first >= direct_pad_t && y_last + (KH - 1 - direct_pad_t) < direct_h;
@@ -668,7 +668,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
     CONV_FWD_CHANNELS(CONV_ROW_UNROLL, (kx) == (KW - 1) / 2, cmsk[kx][p])
   } else {
     // The few border tiles with the row loop rolled: a second unrolled
-    // copy of the loop cost each variant more code generation.
+    // copy of the loop would cost each variant more code generation.
     CONV_FWD_CHANNELS(_Pragma("unroll 1"), DIRECT_CENTRE(ky, kx), msk[DIRECT_MASK_AT(ky, kx)][p])
   }
 #elif defined(CONV_MASKS)
@@ -689,8 +689,8 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
     // whose grid drops no columns, or a strided input gradient's phase
     // planes, which keep the dropped columns as row padding), anywhere
     // before the plane's end. (Moving the lanes of a vector across 1 or 2
-    // dropped columns with a shuffle and storing it whole made 3x3 convs
-    // slower: 4.9-5.3 -> 5.1-6.3 ms at 64x80 stride 2.)
+    // dropped columns with a shuffle and storing it whole makes 3x3 convs
+    // slower: 5.1-6.3 against 4.9-5.3 ms at 64x80 stride 2.)
     const bool flat = osy == 1 && Wfull == Wq;
     const bool whole = osx == 1 && (ox + 16 <= Wout || (flat && j + 16 <= Hout * Wq));
 #pragma unroll
@@ -728,9 +728,9 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
 // forward's packing ([C/PFKB][K][WKH*WKW][PFKB], dy's channels C in blocks
 // of PFKB: conv_repack), which the forward pass has made: a block of dx's
 // channels finds a run of dy's channels' values on each line. A packing of
-// its own (conv_repack_phases, blocks of PKB) had taken 0.24-0.45 ms of
+// its own (conv_repack_phases, blocks of PKB) would take 0.24-0.45 ms of
 // layer 3's 3.3-4 ms 128->256 input gradient; w read as it is (a page
-// further for each channel) made the kernel 16% slower.
+// further for each channel) makes the kernel 16% slower.
 #ifdef PKB
 #undef TKW0
 #undef TKW1
@@ -945,7 +945,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_igrad_pair)(
 // interleaved with zeros into its row of dx (wlim columns left in it) and
 // the row below (if second_row) gets zeros: dx needs no fill. Kept out of
 // line (noinline): next to the live accumulators, the transpose's
-// registers had the allocator spill accumulators inside the channel loop
+// registers make the allocator spill accumulators inside the channel loop
 // (5 stack stores per channel, the 3x3 forwards 10-20% slower).
 __attribute__((noinline)) void CLG_VARIANT_KERNEL(fwd_t_store_rows)(const real16* tile, const int K, const int kvb,
                                                                      const int has_bias, __global const real* bias,
@@ -1030,11 +1030,10 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
     const int direct_pad_t, const int direct_pad_l, const int direct_s, const int zero_gaps) {
   // Launch order: pixel tiles fastest, output-channel blocks slowest, so
   // that consecutive work-groups (which PoCL deals to a thread in runs)
-  // share one weight block. (Until session 17 the blocks ran fastest where
-  // the input was the larger operand, sharing the input rows; with the
-  // prefetch of the strided and 1x1 convs' rows that order was as fast or
-  // slower everywhere: layer 3's 128->256 stride-2 kernel 5-9% slower,
-  // layer 2's 128-channel 3x3 1-5%.)
+  // share one weight block. (Blocks fastest, sharing the input rows
+  // instead, is as fast or slower on every shape once the strided and 1x1
+  // convs prefetch their rows: layer 3's 128->256 stride-2 kernel 5-9%
+  // slower, layer 2's 128-channel 3x3 1-5%.)
   const int tile = get_global_id(0), row0 = get_global_id(1) * FWDT_RT, kvb = get_global_id(2);
   const int ox0 = max(0, min(tile * FP, Wout - FP));
   const int SS = FWDT_PLANES;
@@ -1043,8 +1042,8 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
   __global const real* wk = wp + (size_t)kvb * C * (TKH * TKW * FKV * 16);
 #ifdef FWDT_EDGE_MASKS
   // Whether each checked (pixel, tap) of this tile reads inside the row,
-  // as the masks of merge-masked FMAs: where the broadcast was zeroed in
-  // the channel loop, LLVM branched on each check and copied 16 vectors
+  // as the masks of merge-masked FMAs: with the broadcast zeroed in the
+  // channel loop, LLVM branches on each check and copies 16 vectors
   // between registers to join the paths.
   uint edge_mask[FP][KW];
 #pragma unroll
@@ -1098,7 +1097,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
     }
 #endif
 // Kernels over 3x3 (conv1's 7x7: 49 taps x 24 FMAs) keep the row loop:
-// unrolled, its code generation alone took 2.3 s of a cold start, and one
+// unrolled, its code generation alone takes 2.3 s of a cold start, and one
 // row is already KW*FP*FKV FMAs per iteration. So do direct builds, whose
 // row bounds are the work-item's.
 #if !defined(KH) || KH * KW > 9 || defined(DIRECT)
@@ -1453,7 +1452,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
 #pragma unroll
           for (int c = 0; c < TCB; ++c) xp[q][c] = xq + (size_t)(n * C + cidx[g][c]) * nph * plane_x + offs[t0 + q];
         // Row by row over the real columns only: dy is zero in the grid's
-        // Wq - Wout dropped columns (2 of 12 at 8x10, where they had been a
+        // Wq - Wout dropped columns (2 of 12 at 8x10, where they would be a
         // sixth of the FMAs). Reading x in place (direct_h > 0, Wq == Wout),
         // only over the outputs whose pixel of some tap of the pass lies
         // inside x: the padding's products are zeros.
@@ -1472,7 +1471,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
   }
 #if TTP == 1
         // One tap: its rows and columns inside bound the loops. (The
-        // several taps' loop below, run with one, had LLVM spill an
+        // several taps' loop below, run with one, has LLVM spill an
         // accumulator in the position loop.)
         const int tdy = t0 / KW_ - direct_pad_t, tdx = t0 % KW_ - direct_pad_l;
         const int col_lo = WG_TAP_COL_LO(tdx), col_hi = WG_TAP_COL_HI(tdx);
@@ -1555,19 +1554,19 @@ __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
 // dy [N][K][Hout][Wout] -> dyt [N][Kpad/KG][Hout*Wq][KG], zeros in the
 // columns ox >= Wout and the channels k >= K: panels of KG channels (the
 // weight gradient's TKV vectors), so that its block of SUB positions is
-// one contiguous run. Rows of all Kpad channels had put that block's lines
-// Kpad*4 bytes apart, into a half (Kpad 128) or a quarter (256) of L1's
-// sets, more lines a set than its 12 ways: the kernel re-read them from L2
-// at every tap (layer 3's 256-channel 3x3 at 16x20, 13% off conv_wgrad_t;
-// layer 3's 1x1 stride-2, 30%). One work-item per block of 16
-// channels and run of rows_per_item output rows (work-groups of one): 16 x
+// one contiguous run. Rows of all Kpad channels would put that block's
+// lines Kpad*4 bytes apart, into a half (Kpad 128) or a quarter (256) of
+// L1's sets, more lines a set than its 12 ways: the kernel would re-read
+// them from L2 at every tap: the panels take 13% off conv_wgrad_t at layer
+// 3's 256-channel 3x3 (16x20), 30% at its 1x1 stride-2. One work-item per
+// block of 16 channels and run of rows_per_item output rows (work-groups of one): 16 x
 // 16 blocks are read as 16 row vectors, transposed in registers and written
-// as 16 channel vectors (element-by-element stores 256 bytes apart ran at
+// as 16 channel vectors (element-by-element stores 256 bytes apart run at
 // 6-8 GB/s). Each of a work-item's 16 read streams runs on through its
 // rows, which the prefetchers follow (a work-item per row, switching
-// channel blocks every few lines, ran 20-25% slower at 64x80 and 32x40).
+// channel blocks every few lines, runs 20-25% slower at 64x80 and 32x40).
 // The ends of rows, and the channels past K, take the same unrolled code
-// with masks: with a rolled loop there, the block went through the stack
+// with masks: with a rolled loop there, the block goes through the stack
 // (0.68 against 0.54 ms at 128 channels and 32x40, whose rows end in 8 of
 // 16 columns).
 __kernel void conv_dy_channels_last(const int K, const int Kpad, const int KG, const int Hout, const int Wout,
@@ -1627,7 +1626,7 @@ __kernel void conv_dy_channels_last_plain(const int K, const int Kpad, const int
 // Weight gradient, second pass: dw = the sum of the chunks' partials, in
 // chunk order. A work-item covers a run of dw (launch_chunks) and adds one
 // chunk's partials into it at a time, a loop LLVM vectorises (a loop over
-// the chunks per element ran scalar, at 3.5 GB/s).
+// the chunks per element runs scalar, at 3.5 GB/s).
 __kernel void conv_wgrad_reduce(const int n, const int nchunks, __global const real* restrict partial,
                                 __global real* restrict dw, const int chunk) {
   int lo, hi;
@@ -1658,7 +1657,7 @@ __kernel void reflect_pad2d_fwd(const int H, const int W, const int pad, __globa
 // from the right one). `add` accumulates rather than assigns. Not inlined:
 // the kernel runs one work-item per plane (nothing to vectorise across
 // work-items), and its three inlined copies, each with vectorised loops and
-// their remainders, had cost 0.56 s of code generation.
+// their remainders, would cost 0.56 s of code generation.
 __attribute__((noinline)) void reflect_fold_row(__global real* restrict d, __global const real* restrict g, const int W, const int pad,
                                  const int add) {
   if (add)
@@ -1672,7 +1671,7 @@ __attribute__((noinline)) void reflect_fold_row(__global real* restrict d, __glo
 // Gradient of reflection padding: each input pixel sums the (up to 3 x 3)
 // padded pixels that copy it. One work-item per plane folds whole rows:
 // contiguous copies that LLVM vectorises, where a work-item per pixel with
-// nine conditional loads ran at 2-5 GB/s (gathers).
+// nine conditional loads runs at 2-5 GB/s (gathers).
 __kernel void reflect_pad2d_bwd(const int H, const int W, const int pad, const int planes,
                                 __global const real* restrict dy, __global real* restrict dx) {
   const int q = get_global_id(0);

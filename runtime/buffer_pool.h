@@ -32,9 +32,9 @@ class BufferPool {
   // driver with CL_MEM_USE_HOST_PTR, which PoCL's CPU devices then use as
   // the buffer. Debian's kernels make transparent huge pages only where
   // asked (madvise mode), and glibc's allocations, PoCL's, do not ask: each
-  // 4 KiB page of an activation then costs its own TLB entry, and a
-  // training step at 256x320 ran 2% longer (kernel totals, mean of 3
-  // alternated pairs; Adam 10%: docs/performance.md, Session 22).
+  // 4 KiB page of an activation then costs its own TLB entry: a training
+  // step at 256x320 takes 2% longer without huge pages, Adam 10%
+  // (docs/performance.md, "The performance model").
   static constexpr size_t kHugePage = size_t(1) << 21;
   // max_alloc: the device's largest buffer (CL_DEVICE_MAX_MEM_ALLOC_SIZE),
   // which a size class never rounds past; 0 for no limit.
