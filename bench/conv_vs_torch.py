@@ -30,7 +30,7 @@ ratio with its quartiles ("paired"): slow phases that outlast a pair (about
 0.7 s) slow both sides alike. Each turn runs its pass for 0.3 s before
 timing it: after the other process's turn, or any pause, PyTorch's calls
 ran 13-25% slower for the first 20 ms and 7-12% for the first 100 ms than
-back to back, clgraph's within 3% (docs/performance_conv.md, Commands).
+back to back, clgraph's within 3% (docs/performance_conv.md, "How to measure").
 
 usage: /usr/bin/python3 bench/conv_vs_torch.py [--clgraph build/clgraph]
            [--repeat R] [--rounds N] [--pairs P] [--threads 2] [--batch 4] [--json out.json]
