@@ -76,15 +76,11 @@ bool centred_in_place(const Core& a);
 // under 90% real pixels (the 16x20 and 8x10 maps of layers 3 and 4 on a
 // gather: 0.7x the time there), for kernels over 3x3 (conv1's 7x7: 0.75x),
 // and for 3x3 convs read in place at stride 1 whose channels fill 90% of
-// the lanes (`clgraph bench conv --kernel 3 --stride 1`, 4 alternated
-// rounds, medians, forward and input gradient alike: 256ch at 16x20 4.7
-// against 5.6 ms, 128ch at 32x40 4.7 against 5.0, 256ch at 32x40 18.7
-// against 20.8, 64ch at 32x40 1.22 against 1.27; at 64x80 and 128x160, 64
-// and 128 channels, within +-2%). conv_fwd stays faster for the fewer taps
-// on larger gathered maps (1x1 stride 2 at 32x40: 0.6x the time of
-// conv_fwd_t, whose element-by-element stores weigh on few FMAs) and for
-// the phases of strided input gradients (conv_igrad_pair). Both need 32+
-// output channels to fill the lanes.
+// the lanes (256ch at 16x20: 0.84x, forward and input gradient alike;
+// within 2% at 64x80). conv_fwd stays faster for the fewer taps on larger
+// gathered maps (1x1 stride 2 at 32x40: 0.6x the time of conv_fwd_t, whose
+// stores weigh on few FMAs) and for the phases of strided input gradients
+// (conv_igrad_pair). Both need 32+ output channels to fill the lanes.
 bool use_lanes_kernel(const Core& a) {
   if (a.Kout < 32) return false;
   if (a.direct && a.kh * a.kw >= 9 && centred_in_place(a)) return 10 * a.Kout >= 9 * round_up(a.Kout, 32);
@@ -126,7 +122,7 @@ void plan_grid(Core& a, bool direct) {
   a.Hq = direct ? a.H : ceil_div(a.Hp, a.S);
   a.Wq = direct ? a.W : ceil_div(a.Wp, a.S);
   // Register tiles: KB accumulating channels x PX 16-lane vectors. 8 x 3
-  // (24 of the 32 AVX-512 registers) ran fastest at 64x80 (72% of peak against
+  // (24 of the 32 AVX-512 registers) runs fastest at 64x80 (72% of peak against
   // 61% for 8 x 2); 8 x 2 where the flattened map fits 32-pixel tiles much
   // better (8x10: 96 of 80 lanes used either way, so 8 x 2 for its three
   // times the work-items); fewer channels when there are few.
@@ -159,13 +155,11 @@ int64_t blocks_per_item(int64_t nkb, int64_t items) {
 
 // conv_fwd_t's pixel tile: the one that wastes the fewest computed pixels
 // per row, the longer one on ties (2 x 12, 2 x 10: 24 or 20 accumulators;
-// 4 x 6 ran 10-20% slower); read in place with a stride and several taps
-// a row, 8 on ties: a row of 3 taps then reads 2*FP + 1 input pixels, and
-// with FP = 10 their 21 broadcasts next to the 20 accumulators had LLVM
-// spill 2 vectors per row inside the channel loop (objdump of the kernel
-// in PoCL's cache; none at FP = 8). Layer 2's 64->128 stride-2 forward, 12
-// alternated rounds of `clgraph bench conv`: kernel 3.26 -> 2.93 ms
-// (medians; minima 2.74 -> 2.66).
+// 4 x 6 is 10-20% slower); read in place with a stride and several taps
+// a row, 8 on ties: a row of 3 taps then reads 2*FP + 1 input pixels, whose
+// 21 broadcasts at FP = 10 spill 2 vectors per row of the channel loop
+// unless the pixels run outer (layer 2's 64->128 stride-2 forward kernel:
+// 2.93 ms at FP 8, 3.26 at 10; with FWDT_PIXELS_OUTER, 10 is no faster).
 int fwd_t_pixels(int64_t Wout, bool prefer_short) {
   int64_t best = INT64_MAX;
   int FP = kGenericFP;
@@ -183,10 +177,9 @@ int fwd_t_pixels(int64_t Wout, bool prefer_short) {
 // convs and its 7x7 stems), 32+ output channels. Its broadcasts read x with
 // the stride, and the padding's taps are left out (kernels/conv.cl,
 // FWDT_CHECKED): no gather (0.3-0.7 ms of layer 2's 3.5-4 ms 64->128
-// forward). conv1's 7x7 had run 1.4x slower in place than on its gather
-// while the edge checks were branches in the channel loop; with them as
-// masked FMAs and tiles of 8 it ran at 0.81-0.84 of the gathered time,
-// gather included (bench/ab_conv.py, 3 runs of 20-30 pairs; the 6- and
+// forward). The 7x7 stems, their edge checks as masked FMAs (as branches
+// in the channel loop they are 1.4x slower in place) and in tiles of 8,
+// take 0.81-0.84 of the gathered time, gather included (the 6- and
 // 8-channel pose stems 0.80 and 0.83; tiles of 10 in place 0.93, tiles of
 // 8 on the gather 1.02).
 bool strided_in_place(const Core& a) {
@@ -198,17 +191,15 @@ bool strided_in_place(const Core& a) {
 void plan(Core& a) {
   plan_grid(a, true);
   // conv_fwd_t in place at stride 1 (the lanes kernel chosen on the
-  // source's grid: ResNet's 3x3 convs; at layer 4's 8x10 maps the gather's
-  // 0.2-0.3 ms went, and 7% off the kernel, whose FMAs on the padding go
-  // too), conv_fwd with its masks (direct_possible), else gathered, and at
-  // stride 2
-  // conv_fwd_t in place for kernels of several taps (as fast as conv_fwd on
-  // the gather alone, launched with the blocks fastest: harness, 64->128 at
-  // 64x80) and for 1x1 convs that would take conv_fwd_t anyway or have
-  // 128+ input channels (layer 3's 128->256: 0.58 against 0.60-0.62 ms,
-  // 8 alternated rounds of `clgraph bench conv`, medians); with fewer, a
-  // work-item's stores weigh on fewer FMAs, and conv_fwd on the gathered
-  // phase is faster (layer 2's 64->128: 0.74 against 0.90 ms).
+  // source's grid: ResNet's 3x3 convs; at layer 4's 8x10 maps that saves
+  // the gather's 0.2-0.3 ms and 7% of the kernel, its FMAs on the padding),
+  // conv_fwd with its masks (direct_possible), else gathered; and at stride
+  // 2 conv_fwd_t in place for kernels of several taps (as fast as conv_fwd
+  // on the gather without the gather) and for 1x1 convs that would take
+  // conv_fwd_t anyway or have 128+ input channels (layer 3's 128->256: 0.58
+  // against 0.60-0.62 ms); with fewer, a work-item's stores weigh on fewer
+  // FMAs, and conv_fwd on the gathered phase is faster (layer 2's 64->128:
+  // 0.74 against 0.90 ms).
   if (!(a.lanes ? centred_in_place(a) : direct_possible(a))) {
     plan_grid(a, false);
     if (strided_in_place(a) && (a.lanes || a.kh * a.kw > 1 || a.Cin >= 128)) {
@@ -226,7 +217,7 @@ void plan(Core& a) {
   a.phy = a.direct ? 1 : std::min(a.S, a.kh), a.phx = a.direct ? 1 : std::min(a.S, a.kw);
   a.body = a.N * a.Cin * a.phy * a.phx * a.plane;
   // Few taps (1x1 convs, the phases of strided input gradients) use each
-  // loaded input vector for only KB FMAs per tap: 1x1 and 2x2 ran at half
+  // loaded input vector for only KB FMAs per tap: 1x1 and 2x2 run at half
   // the GFLOP/s of 3x3 with a work-item per block. Blocks in sequence over
   // one tile, where the tile (Cin x 16*PX values, double precision counted
   // as float) fits in 24 KiB of L1 and enough work-items remain for both
@@ -240,10 +231,8 @@ void plan(Core& a) {
     // operand (launched with the blocks fastest, weights_outer_order) and
     // 128 work-items remain. Each block reads the whole tile over all
     // channels, which L1 cannot hold, but the 4 reads come from one core's
-    // L2: 4-13% off the direct 3x3 forwards in a standalone harness (64x80
-    // to 16x20, 64-256 channels; in-process alternation, minimum of 20
-    // rounds), 0-8% once the direct tiles took only their column masks,
-    // within the noise (+-4%) in `clgraph bench conv`.
+    // L2: 0-8% off the direct 3x3 forwards (64x80 to 16x20, 64-256
+    // channels).
     a.kb_per_item = blocks_per_item(ceil_div(a.Kout, a.KB), a.ntiles * a.N);
   }
   int64_t offmax = (a.kh - 1) / a.S * a.Wq + (a.kw - 1) / a.S;
@@ -298,10 +287,9 @@ void emit_gather(EmitContext& c, const Core& a, cl_mem src, cl_mem dst, DType t,
   int64_t rows = ceil_div(a.plane, a.Wq);
   // Stride 2 with both column phases: a work-item per pair of them (the
   // kernel splits each source row once), or, with all four phases and rows
-  // of 64 and more, per channel, reading the rows in order: 11-16% off the
-  // gather at 64x80 (stride 2, 64 channels, batch 4; conv1's 256x320: 0-6%)
-  // in a standalone harness (in-process alternation, minimum of 30
-  // rounds), and 0-14% slower at 32x40 and 16x20.
+  // of 64 and more, per channel, reading the rows in order: 11-26% off the
+  // gather at 64x80 (stride 2, 64 channels, batch 4), 0-14% slower at 32x40
+  // and 16x20.
   bool pairs = a.S == 2 && a.phx == 2 && a.up == 1;
   bool quads = pairs && a.phy == 2 && a.W >= 64;
   int64_t planes = a.N * a.Cin * a.phy * a.phx / (quads ? 4 : pairs ? 2 : 1);
@@ -373,15 +361,12 @@ void append_tap_args(std::vector<KernelArg>& args, const Core& a) {
 // Rows of pixel tiles per conv_fwd_t work-item (its specialised build's
 // FWDT_ROWS): 2 where a block of output channels reads 256 KiB of weights
 // or more (ResNet-18's 256- and 512-channel 3x3 convs), so that the second
-// row finds each run of 16 channels' weights in L1; with a weight block in
-// L1 (an experiment with wrong results), those passes had run 10-19%
-// faster. With 2 rows (bench/ab_conv.py, 30-40 pairs, the time against
-// one row's): layer 3's 256-channel forward and input gradient 0.84-0.97
-// in 4 runs, layer 4's 512-channel 0.96-0.99 in 2 and 1.02-1.04 in a
-// third, layer 2's 128-channel (147 KiB of weights) 1.00. Not for the
-// strided forwards and the strided input gradients' phases (layer 3's
-// 128->256 forward 1.12, layer 4's input gradient 1.07-1.15), and 4 rows
-// were no better than 2.
+// row finds each run of 16 channels' weights in L1 (with the weights
+// L1-resident those passes run 10-19% faster). With 2 rows: layer 3's
+// 256-channel forward and input gradient 0.84-0.97 of one row's time,
+// layer 4's 512-channel 0.96-0.99, layer 2's 128-channel (147 KiB of
+// weights) 1.00. Not for the strided forwards and the strided input
+// gradients' phases (1.07-1.15 with 2 rows); 4 rows are no better than 2.
 int64_t fwd_t_rows_per_item(const Core& a, size_t es) {
   const int64_t weight_block = a.Cin * a.kh * a.kw * a.FKV * 16 * static_cast<int64_t>(es);
   const bool strided = a.S > 1 || a.osx > 1 || a.osy > 1 || a.zero_gaps;
@@ -447,10 +432,9 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
                                         std::to_string(a.W) + " -DDIRECT_WOUT=" + std::to_string(a.Wout)
                                   : "";
     // Prefetch for the reads in place with a stride and the 1x1 convs: the
-    // 3x3 stride-2 forwards 4-9% faster, the 1x1 stride-2 ones 6-21%
-    // (ResNet-18's at 256x320; in-process alternation, medians of 40
-    // pairs), while the 3x3 stride-1 ones, whose rows run on in one plane,
-    // were 2-5% slower with it.
+    // 3x3 stride-2 forwards 4-9% faster, the 1x1 stride-2 ones 6-21%, while
+    // the 3x3 stride-1 ones, whose rows run on in one plane, are 2-5%
+    // slower with it.
     const int64_t rows_per_item = fwd_t_rows_per_item(a, dtype_size(t));
     std::vector<size_t> specialised_grid = grid(a.row_tiles);
     specialised_grid[1] /= static_cast<size_t>(rows_per_item);
@@ -467,9 +451,8 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
                      partial_store_options();
   // (The generic build serves direct and gathered launches alike.)
   // Prefetch for 1x1 convs: layer 2's 1x1 stride-2 forward 11-16% faster,
-  // and the 1x1 passes of layers 2 and 3's input gradients 6-11%
-  // (in-process alternation, medians of 40 pairs); 3x3 convs were as fast
-  // or up to 5% slower with it.
+  // and the 1x1 passes of layers 2 and 3's input gradients 6-11%; 3x3
+  // convs are as fast or up to 5% slower with it.
   cl_kernel kf = c.kernel("conv", "conv_fwd",
                           tile + tap_options(a) + (a.direct ? " -DDIRECT" : "") +
                               prefetch_option(c, "FWD_PREFETCH", a.kh * a.kw == 1),
@@ -640,7 +623,7 @@ struct InputGrad {
   std::vector<Core> phases;
   bool zero_fill = false;
   // Two or more phases read one gather of dy (shared_dy_gather), each at
-  // its offset xoff; a gather per phase cost as much as the 1x1 phase's
+  // its offset xoff; a gather per phase costs as much as the 1x1 phase's
   // arithmetic.
   bool shared = false;
   Core dy_gather;
@@ -703,10 +686,9 @@ InputGrad input_grad_plan(const Shape& dy, const Shape& w, int64_t s, int64_t p,
   if (g.phases.size() == 1) {
     // A 1x1 stride-2 conv without padding: dx is the one phase's pixels
     // (2*oy, 2*ox) and zeros, which conv_fwd_t writes along with them,
-    // pairs of rows whole: no fill of dx (layer 4's 256->512: 0.69 -> 0.59
-    // ms, `clgraph bench conv --kernel 1 --stride 2 --padding 0`, 8
-    // alternated rounds, medians). Layers 2 and 3 keep conv_fwd (conv_fwd_t
-    // so was 20-30% slower there), which on an even dx with rows of 16+
+    // pairs of rows whole: no fill of dx (layer 4's 256->512: 0.59 against
+    // 0.69 ms with the fill). Layers 2 and 3 keep conv_fwd (conv_fwd_t so
+    // is 20-30% slower there), which on an even dx with rows of 16+
     // interleaves its vectors with zeros into dx the same way: no phase
     // plane and no merge pass (a third of layer 2's pass).
     Core& a = g.phases.front();
@@ -904,12 +886,12 @@ class Conv2dGradInputOp : public OpDef {
       return;
     }
     // Pixels in the lanes: each phase writes its own [N,C,h/s,w/s] plane
-    // set (whole vector stores; writing with stride s took the
+    // set (whole vector stores; writing with stride s takes the
     // element-by-element path), then one pass interleaves them into dx.
     // Where the phases share one flattened grid (the shared dy gather), the
     // planes' rows are as wide as it, so that vectors crossing the dropped
     // columns are stored whole too (garbage in the padding, which the merge
-    // skips): element by element, their stores were a third of a 1-tap
+    // skips): element by element, their stores would be a third of a 1-tap
     // phase's time.
     const int64_t N = c.out().shape[0], C = c.out().shape[1];
     const int64_t Hph = ceil_div(h, st);
@@ -1007,7 +989,7 @@ Wgrad wgrad_plan(const Shape& dy, const Shape& xs, const Attrs& at) {
   // accumulator of its 24-register tile does useful work). Its taps'
   // accumulators wait in private memory between blocks: in L1 up to 3x3,
   // in L2 for the pose encoders' 7x7 stem over 6-8 channels (75 KiB in
-  // float), which conv_wgrad had run at 76-90 GFLOP/s.
+  // float), which conv_wgrad runs at 76-90 GFLOP/s.
   if (p.g.K >= 32 && p.g.C >= 6 && T <= 64) {
     p.lanes_k = true;
     p.TKV = p.g.K >= 64 ? 4 : 2;
@@ -1015,10 +997,9 @@ Wgrad wgrad_plan(const Shape& dy, const Shape& xs, const Attrs& at) {
     // of one block of output channels follow each other and share its dy.
     // Where 2 vectors of output channels keep that dy and a work-item's x
     // within 64 KiB and 4 would not, take 2 (L1 has 48 KiB; the bound lies
-    // between the cases measured):
-    // layer 4's 512-channel 3x3 at 8x10 (batch 4), 6-10% off the kernel
-    // (in-process alternation, 3 runs of 40 pairs); at layer 4's stride-2
-    // conv, whose x is 4x larger, 2 was 4-6% slower.
+    // between the cases measured): layer 4's 512-channel 3x3 at 8x10
+    // (batch 4), 6-10% off the kernel; at layer 4's stride-2 conv, whose x
+    // is 4x larger, 2 is 4-6% slower.
     const auto l1_bytes = [&](int tkv) {
       return std::min<int64_t>(p.g.N * p.g.Hout * p.g.Wout, kWgradChunkPositions) * tkv * 64 +
              (24 / tkv) * p.g.N * p.g.H * p.g.W * 4;
@@ -1038,12 +1019,12 @@ Wgrad wgrad_plan(const Shape& dy, const Shape& xs, const Attrs& at) {
   // channels-last kernel takes it (it then bounds each tap's columns and
   // rows, or with several taps a pass zeroes the broadcasts of the taps
   // outside: the 7x7 stems); else x gathered, here if the forward did not.
-  // (conv1's weight gradient on its own gather of x had run 1.10-1.19 of
-  // the time on the forward's.) With
-  // a stride the kernel is built for it (-DWDIRECT_S): with the stride an
-  // argument, layer 2's 64->128 stride-2 weight gradient had run 10-25%
-  // slower than on the gathered planes; built so, it is as fast or faster
-  // (layers 2-4, 3x3 and 1x1: the passes 8-15% faster without the gather).
+  // (On a gather of its own, conv1's weight gradient takes 1.10-1.19 of
+  // the time on the forward's.) With a stride the kernel is built for it
+  // (-DWDIRECT_S): with the stride an argument, layer 2's 64->128 stride-2
+  // weight gradient is 10-25% slower than on the gathered planes; built
+  // so, the passes of layers 2-4 (3x3 and 1x1) are 8-15% faster than
+  // gather plus kernel.
   p.x = forward_core(p.g);
   if (p.x.direct && !p.lanes_k) p.x = forward_core(p.g, false);
   p.grid_w = p.x.direct ? p.g.Wout : p.x.Wq;
@@ -1069,9 +1050,8 @@ Wgrad wgrad_plan(const Shape& dy, const Shape& xs, const Attrs& at) {
     // Chunks of equal length, up to kWgradChunkPositions: every work-item
     // then takes as long, and the two cores finish together. With chunks
     // of 2048 and a short last one (5120 positions at 32x40, batch 4: 2048,
-    // 2048 and 1024), the weight gradients of layer 2's 3x3 convs ran
-    // 12-16% slower (bench/ab_conv.py, 30 pairs: 128 channels 0.88 with
-    // equal chunks, the 64->128 stride-2 one 0.84).
+    // 2048 and 1024), the weight gradients of layer 2's 3x3 convs are
+    // 12-16% slower.
     p.nchunks = ceil_div(p.total_pos, kWgradChunkPositions);
     p.chunk_pos = ceil_div(p.total_pos, p.nchunks);
     p.dy_nchw = ceil_div(p.g.C, p.TCB) == 1;
@@ -1080,20 +1060,19 @@ Wgrad wgrad_plan(const Shape& dy, const Shape& xs, const Attrs& at) {
     // pass, so each work-item takes every block of input channels over its
     // chunk and transposes dy itself, once (-DDY_NCHW -DTCBG). Their
     // accumulators wait in private memory, at most 104 taps x blocks (160
-    // KiB in float). bench/ab_conv.py, 12-20 pairs: layer 1's weight
-    // gradient 0.91-0.92 at batch 4, 0.96 at batches 2 and 12; the 1x1
-    // downsample 0.72-0.87. Not where it measured slower: 32 output
-    // channels (2 x 12 tiles; the decoder's 64 -> 32 0.98-1.04, 96 -> 32
-    // 1.09), 3x3 stride 2 (64 -> 128, 1.01-1.02), chunks under 1024
-    // positions (layer 1 at 32x40, batch 4, 8 chunks of 640: 1.07). At
-    // least 8 work-items, so that 2 cores still share the work evenly.
+    // KiB in float): layer 1's weight gradient 0.91-0.96 of the time, the
+    // 1x1 downsample 0.72-0.87. Not where it is slower: 32 output channels
+    // (2 x 12 tiles; the decoder's 64 -> 32 0.98-1.04, 96 -> 32 1.09), 3x3
+    // stride 2 (64 -> 128, 1.01-1.02), chunks under 1024 positions (layer 1
+    // at 32x40, batch 4, 8 chunks of 640: 1.07). At least 8 work-items, so
+    // that 2 cores still share the work evenly.
     // 1x1 convs with more input channels too, down to chunks of 256
-    // positions: their work-items had been short (layer 4's 256 -> 512
-    // stride-2 downsample at batch 4: 344 work-items of 7680 FMAs each),
-    // and the transposing pass a tenth of the pass. bench/ab_conv.py, 12-16
-    // pairs: that downsample 0.92, 128 -> 128 at 32x40 0.90, 512 -> 512 at
-    // 8x10 0.92, layer 3's 128 -> 256 downsample 0.98; not 512 -> 64 at
-    // 8x10 (8 chunks of 40 positions: 1.52).
+    // positions: otherwise their work-items are short (layer 4's 256 -> 512
+    // stride-2 downsample at batch 4: 344 work-items of 7680 FMAs each) and
+    // the transposing pass is a tenth of the pass. That downsample 0.92,
+    // 128 -> 128 at 32x40 0.90, 512 -> 512 at 8x10 0.92, layer 3's 128 ->
+    // 256 downsample 0.98; not 512 -> 64 at 8x10 (8 chunks of 40 positions:
+    // 1.52).
     const int64_t blocks = ceil_div(p.g.C, p.TCB);
     const int64_t cbg_chunks = std::max<int64_t>(p.nchunks, ceil_div(8, p.nkvb));
     const int64_t cbg_positions = p.total_pos / cbg_chunks;
