@@ -24,9 +24,9 @@ namespace clg {
 // The on-disk program cache. Auto: on, except on PoCL with its own kernel
 // cache on: there, exporting a program binary (clGetProgramInfo
 // CL_PROGRAM_BINARIES) makes PoCL compile every kernel of the program for a
-// dynamic work-group size, which made the cold start of the training graph
-// 5x slower (docs/performance.md), while PoCL's cache already keeps the
-// compiled kernels between processes.
+// dynamic work-group size, which makes the cold start of the training graph
+// 5x slower (docs/performance.md, "Cold start"), while PoCL's cache already
+// keeps the compiled kernels between processes.
 enum class DiskCache { Auto, On, Off };
 
 // Staged builds (Runtime::stage_builds): Off; Auto, where a build helper
