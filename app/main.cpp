@@ -271,7 +271,13 @@ int cmd_train(int argc, char** argv) {
       {"data", "PATH", "dataset folder or video, or 'synthetic' for the embedded room", "synthetic"},
       {"format", "NAME", "dataset layout (auto, dvmvs, tum, 7scenes, scannet, euroc, nyu_raw, nyu_labelled, folder, video)", "auto"},
       {"frame-stride", "N", "distance of the source frames from the target", "1"},
-      {"synthetic-frames", "N", "frames of the embedded room", "90"},
+      {"synthetic-frames", "N", "frames of the embedded room's training walk", "90"},
+      {"val-split", "SPEC", "held-out frames, never trained on: auto (the embedded room: a second walk; "
+                            "a dataset: none), none, last:N, or a fraction of each sequence from its end", "auto"},
+      {"val-frames", "N", "frames of the embedded room's held-out walk", "24"},
+      {"val-every", "N", "score the held-out frames every N steps into log.jsonl and loss.png (0: before and after)", "0"},
+      {"warmup-steps", "N", "raise the learning rate linearly over the first N steps", "0"},
+      {"init", "FILE", "start from these weights (converted or trained); unlike --resume, a fresh run", ""},
       {"steps", "N", "stop after N steps (0: run the epochs)", "0"},
       {"epochs", "N", "epochs", "40"},
       {"lr", "X", "Adam learning rate", "1e-4"},
@@ -308,6 +314,11 @@ int cmd_train(int argc, char** argv) {
   if (a.given("format")) t.format = a.str("format");
   if (a.given("frame-stride")) t.frame_stride = static_cast<int>(a.integer("frame-stride"));
   if (a.given("synthetic-frames")) t.synthetic_frames = static_cast<int>(a.integer("synthetic-frames"));
+  if (a.given("val-split")) t.val_split = a.str("val-split");
+  if (a.given("val-frames")) t.synthetic_val_frames = static_cast<int>(a.integer("val-frames"));
+  if (a.given("val-every")) t.val_every = static_cast<int>(a.integer("val-every"));
+  if (a.given("warmup-steps")) t.warmup_steps = static_cast<int>(a.integer("warmup-steps"));
+  if (a.given("init")) t.init = a.str("init");
   if (a.given("steps")) t.steps = a.integer("steps");
   if (a.given("epochs")) t.epochs = static_cast<int>(a.integer("epochs"));
   if (a.given("lr")) t.lr = a.number("lr");
@@ -341,7 +352,8 @@ int cmd_train(int argc, char** argv) {
                       {"build_helper", helper_json(rt)},
                       {"staged_builds", staging_json(rt)},
                       {"losses", r.losses}, {"interrupted", r.interrupted}, {"checkpoint", r.checkpoint},
-                      {"before", r.before}, {"after", r.after}}
+                      {"eval_frames", r.eval_frames}, {"baseline", r.baseline},
+                      {"before", r.before}, {"after", r.after}, {"warnings", r.warnings}}
                      .dump(2)
               << "\n";
   return r.interrupted ? 130 : 0;

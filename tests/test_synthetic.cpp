@@ -115,7 +115,9 @@ TEST(Synthetic, TexturesHaveHighFrequencyDetail) {
   }
 }
 
-TEST(Synthetic, CameraRotatesSeveralDegreesPerFrame) {
+// The walk that makes the room learnable: a few centimetres and about a
+// degree a frame, across the back of the room.
+TEST(Synthetic, CameraWalksAFewCentimetresAndAboutADegreePerFrame) {
   const Sequence& s = default_sequence();
   double rot_sum = 0, rot_max = 0, tr_sum = 0, tr_max = 0;
   for (size_t i = 0; i + 1 < s.size(); ++i) {
@@ -126,15 +128,52 @@ TEST(Synthetic, CameraRotatesSeveralDegreesPerFrame) {
     // Looks mostly forward: the optical axis stays within 30 degrees of horizontal.
     const Eigen::Vector3d fwd = s.frames[i].cam_to_world.block<3, 1>(0, 2);
     EXPECT_LT(std::abs(std::asin(fwd.y())) * 180 / M_PI, 30.0);
-    EXPECT_LT(c.norm(), 2.5);
+    EXPECT_LE(std::abs(c.x()), SyntheticScene::kWalkHalfWidth + 1e-9) << "frame " << i;
+    EXPECT_LE(std::abs(c.z() - SyntheticScene::kWalkCentreZ), SyntheticScene::kWalkHalfDepth + 1e-9) << "frame " << i;
   }
   const double n = s.size() - 1.0;
   std::printf("[synthetic] per frame: rotation mean %.2f max %.2f deg, translation mean %.3f max %.3f m\n", rot_sum / n,
               rot_max, tr_sum / n, tr_max);
-  EXPECT_GT(rot_sum / n, 3.0);
-  EXPECT_LT(rot_max, 15.0);
-  EXPECT_GT(tr_sum / n, 0.04);
-  EXPECT_LT(tr_max, 0.25);
+  EXPECT_GT(rot_sum / n, 0.2);
+  EXPECT_LT(rot_max, 2.0);
+  EXPECT_GT(tr_sum / n, 0.03);
+  EXPECT_LT(tr_max, 0.1);
+}
+
+// The motion between neighbouring frames does not depend on how many frames
+// are rendered: a short sequence is the start of a long one.
+TEST(Synthetic, ShortWalkIsTheStartOfALongOne) {
+  SyntheticScene scene(4);
+  const auto short_walk = scene.camera_path(12, 9), long_walk = scene.camera_path(300, 9);
+  for (size_t i = 0; i < short_walk.size(); ++i) EXPECT_TRUE(short_walk[i].isApprox(long_walk[i], 1e-12)) << i;
+}
+
+// Objects stand in front of walls: every frame spans near and far depths,
+// so a constant depth is a poor answer (the baseline a model has to beat).
+TEST(Synthetic, EveryFrameSpansNearAndFarDepths) {
+  const Sequence& s = default_sequence();
+  for (size_t i = 0; i < s.size(); i += 9) {
+    cv::Mat d = s.load_depth(i);
+    std::vector<float> v(d.begin<float>(), d.end<float>());
+    std::sort(v.begin(), v.end());
+    const double p10 = v[v.size() / 10], p90 = v[v.size() * 9 / 10];
+    EXPECT_GT(p90 / p10, 1.8) << "frame " << i << ": depths " << p10 << "-" << p90 << " m";
+  }
+}
+
+// A held-out walk sees the same room from other places.
+TEST(Synthetic, OtherWalksThroughTheSameRoom) {
+  SyntheticOptions o;
+  o.frames = 4;
+  o.height = 32;
+  o.width = 48;
+  const Sequence a = make_synthetic_sequence(o);
+  o.walk = 1;
+  const Sequence b = make_synthetic_sequence(o);
+  EXPECT_NE(a.name, b.name);
+  EXPECT_FALSE(a.frames[0].cam_to_world.isApprox(b.frames[0].cam_to_world, 1e-3));
+  o.walk = -1;
+  EXPECT_THROW(make_synthetic_sequence(o), DatasetError);
 }
 
 TEST(Synthetic, DepthIsZDepthOfTheKnownWall) {

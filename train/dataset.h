@@ -64,7 +64,8 @@ struct SyntheticOptions {
   int frames = 90;
   int height = 256;
   int width = 320;
-  uint64_t seed = 1;
+  uint64_t seed = 1;  // the room
+  int walk = 0;       // which walk through it: 0 trains, 1 and up are other walks (held-out frames)
   int supersample = 1;  // rays per pixel per axis; 2 also anti-aliases edges (4x the time). Textures are prefiltered either way
   int threads = 2;
 };

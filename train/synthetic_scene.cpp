@@ -40,7 +40,7 @@ float value_noise(double u, double v, uint32_t salt) {
 // scale of a pixel (about 1 cm at 3 m for a 320-wide image). Octaves finer
 // than about two pixels of the footprint fade to their mean, a cheap
 // prefilter that keeps single-ray pixels from aliasing.
-float fbm(double u, double v, uint32_t salt, int octaves, double freq, double footprint) {
+float fbm(double u, double v, uint32_t salt, int octaves, double freq, double footprint, float gain = 0.55f) {
   float sum = 0.0f, amp = 0.5f, norm = 0.0f;
   u *= freq;
   v *= freq;
@@ -49,7 +49,7 @@ float fbm(double u, double v, uint32_t salt, int octaves, double freq, double fo
     if (fade > 0.0f) sum += amp * (0.5f + fade * (value_noise(u, v, salt + static_cast<uint32_t>(o) * 101u) - 0.5f));
     else sum += amp * 0.5f;
     norm += amp;
-    amp *= 0.55f;
+    amp *= gain;
     freq *= 2.03;
     u = u * 2.03 + 17.1;
     v = v * 2.03 - 5.3;
@@ -59,94 +59,75 @@ float fbm(double u, double v, uint32_t salt, int octaves, double freq, double fo
 
 Eigen::Vector3f mix(const Eigen::Vector3f& a, const Eigen::Vector3f& b, float t) { return a + (b - a) * t; }
 
+float contrast(float t, float gain) { return std::clamp(0.5f + gain * (t - 0.5f), 0.0f, 1.0f); }
+
+// A box of the given size standing on the floor (or hanging below the
+// ceiling), its centre at (x, z) in the floor plane.
+SyntheticScene::Box box_at(double x, double z, double half_w, double half_d, double height, double floor_y, int material) {
+  SyntheticScene::Box b;
+  b.lo = Eigen::Vector3d(x - half_w, floor_y - height, z - half_d);
+  b.hi = Eigen::Vector3d(x + half_w, floor_y, z + half_d);
+  b.material = material;
+  return b;
+}
+
 }  // namespace
 
 SyntheticScene::SyntheticScene(uint64_t seed) {
   Rng rng(mix_seed(seed, 0x5CE7E));
-  room_lo_ = Eigen::Vector3d(-3.2, -1.5, -3.8);
-  room_hi_ = Eigen::Vector3d(3.2, 1.3, 3.8);
-  light_ = Eigen::Vector3d(rng.uniform(-0.8, 0.8), room_lo_.y() + 0.35, rng.uniform(-0.8, 0.8));
+  room_lo_ = Eigen::Vector3d(-kRoomHalf, -1.5, -kRoomHalf);
+  room_hi_ = Eigen::Vector3d(kRoomHalf, 1.3, kRoomHalf);
+  // Two lights of different colour at different places: the shading varies
+  // over the room, so brightness alone does not tell where a surface is.
+  lights_[0] = {Eigen::Vector3d(rng.uniform(-2.5, 2.5), room_lo_.y() + 0.3, rng.uniform(-2.5, 2.5)),
+                Eigen::Vector3f(1.0f, 0.93f, 0.82f)};
+  lights_[1] = {Eigen::Vector3d(rng.uniform(-2.5, 2.5), room_lo_.y() + 0.5, rng.uniform(-2.5, 2.5)),
+                Eigen::Vector3f(0.75f, 0.85f, 1.0f)};
 
   auto color = [&](double lo, double hi) {
     return Eigen::Vector3f(static_cast<float>(rng.uniform(lo, hi)), static_cast<float>(rng.uniform(lo, hi)),
                            static_cast<float>(rng.uniform(lo, hi)));
   };
+  auto add_material = [&](double dark_lo, double dark_hi, double light_lo, double light_hi) {
+    Material m;
+    m.style = static_cast<int>(rng.below(3));
+    m.c0 = color(dark_lo, dark_hi);
+    m.c1 = color(light_lo, light_hi);
+    m.c2 = color(0.05, 0.95);
+    m.scale = rng.uniform(0.7, 1.5);
+    m.salt = static_cast<uint32_t>(rng.next());
+    materials_.push_back(m);
+    return static_cast<int>(materials_.size()) - 1;
+  };
   // Room faces: 0 floor, 1 ceiling, 2 wall -x, 3 wall +x, 4 wall -z, 5 wall +z.
-  const int room_patterns[6] = {1, 0, 2, 4, 0, 2};
-  for (int i = 0; i < 6; ++i) {
-    Material m;
-    m.pattern = room_patterns[i];
-    m.c0 = color(0.1, 0.5);
-    m.c1 = color(0.5, 0.95);
-    m.scale = rng.uniform(0.8, 1.4);
-    m.salt = static_cast<uint32_t>(rng.next());
-    materials_.push_back(m);
-  }
+  for (int i = 0; i < 6; ++i) add_material(0.08, 0.45, 0.5, 0.95);
 
-  // Furniture against the walls, outside the band the camera walks in, plus a
-  // low table in the middle of the loop.
-  const double clear = 2.1;
-  int tries = 0;
-  while (boxes_.size() < 7 && tries++ < 500) {
-    const double w = rng.uniform(0.5, 1.6), d = rng.uniform(0.35, 0.85), h = rng.uniform(0.45, 2.1);
-    const int wall = static_cast<int>(rng.below(4));
-    Box b;
-    const bool hanging = rng.uniform() < 0.2;
-    const double bottom = hanging ? room_hi_.y() - rng.uniform(1.2, 1.8) : room_hi_.y();
-    const double hh = hanging ? std::min(h, 0.5) : h;
-    b.hi.y() = bottom;
-    b.lo.y() = bottom - hh;
-    if (wall < 2) {
-      const double z = rng.uniform(room_lo_.z() + w / 2 + 0.05, room_hi_.z() - w / 2 - 0.05);
-      b.lo.z() = z - w / 2;
-      b.hi.z() = z + w / 2;
-      if (wall == 0) {
-        b.lo.x() = room_lo_.x();
-        b.hi.x() = room_lo_.x() + d;
-      } else {
-        b.lo.x() = room_hi_.x() - d;
-        b.hi.x() = room_hi_.x();
-      }
-    } else {
-      const double x = rng.uniform(room_lo_.x() + w / 2 + 0.05, room_hi_.x() - w / 2 - 0.05);
-      b.lo.x() = x - w / 2;
-      b.hi.x() = x + w / 2;
-      if (wall == 2) {
-        b.lo.z() = room_lo_.z();
-        b.hi.z() = room_lo_.z() + d;
-      } else {
-        b.lo.z() = room_hi_.z() - d;
-        b.hi.z() = room_hi_.z();
-      }
-    }
-    // Distance in the floor plane from the room centre to the box.
-    const double dx = std::max({b.lo.x(), -b.hi.x(), 0.0});
-    const double dz = std::max({b.lo.z(), -b.hi.z(), 0.0});
-    if (std::hypot(dx, dz) < clear) continue;
-    b.material = static_cast<int>(materials_.size());
-    boxes_.push_back(b);
-    Material m;
-    m.pattern = static_cast<int>(rng.below(5));
-    m.c0 = color(0.1, 0.6);
-    m.c1 = color(0.35, 1.0);
-    m.scale = rng.uniform(1.0, 2.5);
-    m.salt = static_cast<uint32_t>(rng.next());
-    materials_.push_back(m);
+  // Objects in the middle of the room, inside kCentreRadius, which the
+  // camera circles and looks at: they stand 1-3 m in front of walls 4-7 m
+  // away, so neighbouring frames see them move against the background.
+  const double floor_y = room_hi_.y();
+  const int centre_objects = 3 + static_cast<int>(rng.below(3));
+  for (int i = 0; i < centre_objects; ++i) {
+    const double angle = rng.uniform(0.0, 2.0 * M_PI), dist = rng.uniform(0.0, kCentreRadius - 0.45);
+    const double hw = rng.uniform(0.12, 0.35), hd = rng.uniform(0.12, 0.35);
+    const double h = rng.uniform() < 0.2 ? floor_y - room_lo_.y() : rng.uniform(0.3, 1.6);  // some are pillars
+    boxes_.push_back(box_at(dist * std::cos(angle), dist * std::sin(angle), hw, hd, h, floor_y,
+                            add_material(0.03, 0.4, 0.55, 1.0)));
   }
-  {
-    Box t;
-    const double s = rng.uniform(0.25, 0.4);
-    t.lo = Eigen::Vector3d(-s, room_hi_.y() - rng.uniform(0.6, 0.9), -s);
-    t.hi = Eigen::Vector3d(s, room_hi_.y(), s);
-    t.material = static_cast<int>(materials_.size());
-    boxes_.push_back(t);
-    Material m;
-    m.pattern = 3;
-    m.c0 = color(0.2, 0.45);
-    m.c1 = color(0.5, 0.8);
-    m.scale = 2.0;
-    m.salt = static_cast<uint32_t>(rng.next());
-    materials_.push_back(m);
+  // Furniture against the walls, shallow enough to stay clear of the walk.
+  const int wall_objects = 5 + static_cast<int>(rng.below(4));
+  for (int i = 0; i < wall_objects; ++i) {
+    const int wall = static_cast<int>(rng.below(4));
+    const double hw = rng.uniform(0.3, 0.9), hd = rng.uniform(0.15, 0.35);
+    const bool hanging = rng.uniform() < 0.25;
+    const double h = hanging ? rng.uniform(0.3, 0.6) : rng.uniform(0.45, 2.1);
+    const double bottom = hanging ? floor_y - rng.uniform(1.1, 1.7) : floor_y;
+    const double along = rng.uniform(-kRoomHalf + hw + 0.05, kRoomHalf - hw - 0.05);
+    const double across = (wall & 1 ? 1.0 : -1.0) * (kRoomHalf - hd);
+    const bool x_wall = wall < 2;  // against the wall x = +-kRoomHalf
+    Box b = x_wall ? box_at(across, along, hd, hw, h, bottom, 0) : box_at(along, across, hw, hd, h, bottom, 0);
+    b.material = add_material(0.03, 0.4, 0.55, 1.0);
+    boxes_.push_back(b);
   }
 }
 
@@ -193,6 +174,11 @@ SyntheticScene::Hit SyntheticScene::intersect(const Eigen::Vector3d& o, const Ei
   return h;
 }
 
+// Non-periodic texture at every scale from about a metre down to a
+// centimetre: a photometric match is unique only where the texture never
+// repeats, and the coarse octaves keep it unique at low resolutions too.
+// Three styles (marbled, patchy, speckled) so that surfaces differ in kind,
+// not only in colour.
 Eigen::Vector3f SyntheticScene::albedo(int material, const Eigen::Vector3d& p, const Eigen::Vector3d& n,
                                        double footprint) const {
   const Material& m = materials_[static_cast<size_t>(material)];
@@ -211,53 +197,46 @@ Eigen::Vector3f SyntheticScene::albedo(int material, const Eigen::Vector3d& p, c
   u *= m.scale;
   v *= m.scale;
   const double fp = footprint * m.scale;
-  const float grain = fbm(u, v, m.salt ^ 0xA5A5u, 2, 24.0, fp);  // centimetre detail on every surface
-  const float broad = fbm(u, v, m.salt, 4, 3.0, fp);
-  float t = 0.0f;
-  switch (m.pattern) {
-    case 0:  // plaster: blotchy noise
-      t = broad;
-      break;
-    case 1: {  // tiles with grout lines
-      const double tu = u * 2.5, tv = v * 2.5;
-      const double fu = tu - std::floor(tu), fv = tv - std::floor(tv);
-      const bool grout = fu < 0.06 || fv < 0.06;
-      const bool odd = (static_cast<int64_t>(std::floor(tu)) + static_cast<int64_t>(std::floor(tv))) & 1;
-      t = grout ? 0.05f : (odd ? 0.75f : 0.35f) + 0.25f * (broad - 0.5f);
+  // Gains near 1 keep the fine octaves strong: the detail at a few pixels
+  // is what a photometric loss matches at any resolution.
+  const float broad = fbm(u, v, m.salt, 8, 0.9, fp, 0.7f);
+  const float second = fbm(u + 31.7, v - 12.9, m.salt ^ 0x5A5Au, 6, 2.3, fp, 0.75f);
+  const float grain = fbm(u, v, m.salt ^ 0xA5A5u, 5, 5.0, fp, 0.85f);
+  float t = 0.0f, accent = 0.0f;
+  switch (m.style) {
+    case 0: {  // marbled: the broad field warped by a second one
+      const float w = fbm(u + 2.2 * second, v - 1.7 * second, m.salt + 11u, 6, 1.4, fp);
+      t = contrast(w, 3.0f);
+      accent = contrast(second, 2.5f) > 0.8f ? 0.6f : 0.0f;
       break;
     }
-    case 2: {  // wallpaper stripes with a printed dot grid
-      const double s = std::sin(u * 18.0 + 2.0 * broad);
-      const double du = u * 10.0 - std::floor(u * 10.0) - 0.5, dv = v * 10.0 - std::floor(v * 10.0) - 0.5;
-      t = static_cast<float>(0.5 + 0.35 * s) - (du * du + dv * dv < 0.04 ? 0.3f : 0.0f);
+    case 1: {  // patchy: soft-edged blotches of a third colour over the broad field
+      t = contrast(broad, 2.6f);
+      accent = std::clamp((second - 0.52f) * 8.0f, 0.0f, 1.0f);
       break;
     }
-    case 3: {  // wood grain: warped rings
-      const double r = v * 6.0 + 3.0 * fbm(u * 0.25, v, m.salt + 7u, 3, 6.0, fp);
-      t = static_cast<float>(0.5 + 0.5 * std::sin(r * 6.2831853));
-      break;
-    }
-    default: {  // bricks with mortar
-      const double bv = v * 6.0, row = std::floor(bv);
-      const double bu = u * 3.0 + (static_cast<int64_t>(row) & 1 ? 0.5 : 0.0);
-      const double fu = bu - std::floor(bu), fv = bv - row;
-      const bool mortar = fu < 0.05 || fv < 0.08;
-      t = mortar ? 0.95f : 0.2f + 0.5f * lattice(static_cast<int32_t>(std::floor(bu)), static_cast<int32_t>(row), m.salt);
+    default: {  // speckled: strong fine detail over a mild broad field
+      t = contrast(broad, 1.8f);
+      accent = std::clamp((grain - 0.55f) * 6.0f, 0.0f, 0.8f);
       break;
     }
   }
-  t = std::clamp(t, 0.0f, 1.0f);
-  Eigen::Vector3f c = mix(m.c0, m.c1, t);
-  return c * (0.55f + 0.9f * grain);
+  Eigen::Vector3f c = mix(mix(m.c0, m.c1, t), m.c2, accent);
+  return c * (0.6f + 0.8f * contrast(grain, 2.0f));
 }
 
 Eigen::Vector3f SyntheticScene::shade(const Hit& h, double footprint) const {
   if (h.material < 0) return Eigen::Vector3f::Zero();
-  Eigen::Vector3d l = light_ - h.point;
-  const double dist2 = l.squaredNorm();
-  const double ndl = std::max(0.0, h.normal.dot(l) / std::sqrt(dist2));
-  const float lit = static_cast<float>(0.45 + 0.9 * ndl / (1.0 + 0.06 * dist2));
-  Eigen::Vector3f c = albedo(h.material, h.point, h.normal, footprint) * lit;
+  // Lambertian, hence the same from every viewpoint (as the photometric
+  // loss assumes), with two lights and an ambient term.
+  Eigen::Vector3f light = Eigen::Vector3f::Constant(0.45f);
+  for (const Light& l : lights_) {
+    const Eigen::Vector3d to = l.position - h.point;
+    const double dist2 = to.squaredNorm();
+    const double ndl = std::max(0.0, h.normal.dot(to) / std::sqrt(dist2));
+    light += l.colour * static_cast<float>(0.8 * ndl / (1.0 + 0.04 * dist2));
+  }
+  Eigen::Vector3f c = albedo(h.material, h.point, h.normal, footprint).cwiseProduct(light);
   return c.cwiseMax(0.0f).cwiseMin(1.0f);
 }
 
@@ -322,27 +301,22 @@ void SyntheticScene::render(const Eigen::Matrix4d& cam_to_world, const Eigen::Ma
 
 std::vector<Eigen::Matrix4d> SyntheticScene::camera_path(int frames, uint64_t seed) const {
   Rng rng(mix_seed(seed, 0xCA3E7A));
-  const double dir = rng.uniform() < 0.5 ? -1.0 : 1.0;
-  const double theta0 = rng.uniform(0.0, 2.0 * M_PI);
-  const double radius = rng.uniform(1.2, 1.35);
-  // About one loop per 90 frames: ~4 degrees of yaw per frame from walking
-  // alone, before the sway.
-  const double loops = std::max(0.4, frames / 90.0);
-  const double ph[6] = {rng.uniform(0, 6.3), rng.uniform(0, 6.3), rng.uniform(0, 6.3),
-                        rng.uniform(0, 6.3), rng.uniform(0, 6.3), rng.uniform(0, 6.3)};
-  const double inward = rng.uniform(0.2, 0.45);  // rad: look partly across the room
+  double ph[8];
+  for (double& p : ph) p = rng.uniform(0.0, 2.0 * M_PI);
+  // The wobbles have periods in frames, not in fractions of the sequence:
+  // the motion between neighbouring frames is the same however many frames
+  // are rendered (a longer sequence walks further).
+  auto wave = [&](int i, double period, int k) { return std::sin(2.0 * M_PI * i / period + ph[k]); };
   std::vector<Eigen::Matrix4d> out;
   for (int i = 0; i < frames; ++i) {
-    const double s = frames > 1 ? static_cast<double>(i) / frames : 0.0;
-    const double theta = theta0 + dir * 2.0 * M_PI * loops * s;
-    const double r = radius + 0.18 * std::sin(2.0 * M_PI * 3.0 * s + ph[0]);
-    Eigen::Vector3d p(r * std::cos(theta), 0.06 * std::sin(2.0 * M_PI * 5.0 * s + ph[1]), r * std::sin(theta));
-    // Direction of travel in the floor plane, then sway, pitch and roll.
-    const double tx = -std::sin(theta) * dir, tz = std::cos(theta) * dir;
-    double yaw = std::atan2(tx, tz) - dir * inward;
-    yaw += 0.22 * std::sin(2.0 * M_PI * 4.0 * s + ph[2]);
-    const double pitch = 0.10 + 0.07 * std::sin(2.0 * M_PI * 3.5 * s + ph[3]);
-    const double roll = 0.05 * std::sin(2.0 * M_PI * 2.5 * s + ph[4]);
+    // A meander across the back of the room (a Lissajous figure), facing
+    // the objects in the middle and the far wall: the motion is mostly
+    // sideways to the view, so parallax, not rotation, tells depths apart.
+    const Eigen::Vector3d p(kWalkHalfWidth * wave(i, 140.0, 0), -0.1 + 0.05 * wave(i, 47.0, 1),
+                            kWalkCentreZ + kWalkHalfDepth * wave(i, 97.0, 2));
+    const double yaw = 0.35 * wave(i, 151.0, 3) + 0.08 * wave(i, 37.0, 4);  // about the down axis
+    const double pitch = 0.16 + 0.05 * wave(i, 61.0, 5);                    // looking a little down
+    const double roll = 0.03 * wave(i, 53.0, 6);
     Eigen::Matrix3d Ry, Rx, Rz;
     Ry << std::cos(yaw), 0, std::sin(yaw), 0, 1, 0, -std::sin(yaw), 0, std::cos(yaw);
     Rx << 1, 0, 0, 0, std::cos(pitch), std::sin(pitch), 0, -std::sin(pitch), std::cos(pitch);
@@ -361,13 +335,14 @@ Sequence make_synthetic_sequence(const SyntheticOptions& o) {
                        " frames of " + std::to_string(o.width) + "x" + std::to_string(o.height) + ")");
   SyntheticScene scene(o.seed);
   Sequence s;
-  s.name = "synthetic_room_seed" + std::to_string(o.seed);
+  if (o.walk < 0) throw DatasetError("synthetic scene: walk must be >= 0 (got " + std::to_string(o.walk) + ")");
+  s.name = "synthetic_room_seed" + std::to_string(o.seed) + (o.walk ? "_walk" + std::to_string(o.walk) : "");
   s.root = "synthetic";
   s.format = DatasetFormat::Synthetic;
   s.width = o.width;
   s.height = o.height;
   s.K = SyntheticScene::default_intrinsics(o.height, o.width);
-  auto path = scene.camera_path(o.frames, o.seed);
+  auto path = scene.camera_path(o.frames, o.walk == 0 ? o.seed : mix_seed(o.seed, 0x3A1C0 + static_cast<uint64_t>(o.walk)));
   s.frames.resize(static_cast<size_t>(o.frames));
   for (int i = 0; i < o.frames; ++i) {
     Frame& f = s.frames[static_cast<size_t>(i)];

@@ -1,7 +1,14 @@
 #pragma once
-// The embedded default dataset: a procedurally textured room with furniture
-// boxes, seen by a hand-held camera, rendered by a CPU ray caster with exact
-// z-depth and camera-to-world poses. Needs no files; deterministic by seed.
+// The embedded default dataset: a procedurally textured room with objects
+// in its middle and furniture along its walls, seen by a hand-held camera
+// that meanders across the back of it, rendered by a CPU ray caster with exact z-depth
+// and camera-to-world poses. Needs no files; deterministic by seed.
+//
+// It is made to be learnable by self-supervision: non-periodic texture at
+// every scale (a photometric match is unique), objects 1-3 m in front of
+// walls 5-7 m away (parallax between neighbouring frames), and a walk whose
+// frame-to-frame motion is a few centimetres and under a degree or so,
+// mostly sideways to the view (translation large against the depth).
 //
 // Coordinates follow the camera convention: x right, y down, z forward; the
 // world uses the same axes (floor at larger y).
@@ -26,6 +33,12 @@ class SyntheticScene {
     int material = -1;
   };
 
+  // Half the room's width and depth; the objects in its middle stay within
+  // kCentreRadius of it. The camera meanders within +-kWalkHalfWidth (x)
+  // and kWalkCentreZ +- kWalkHalfDepth (z), across the back of the room.
+  static constexpr double kRoomHalf = 4.0, kCentreRadius = 1.3;
+  static constexpr double kWalkHalfWidth = 1.7, kWalkCentreZ = -2.6, kWalkHalfDepth = 0.45;
+
   explicit SyntheticScene(uint64_t seed);
 
   const Eigen::Vector3d& room_lo() const { return room_lo_; }
@@ -46,8 +59,9 @@ class SyntheticScene {
   void render(const Eigen::Matrix4d& cam_to_world, const Eigen::Matrix3d& K, int height, int width, int supersample,
               int threads, cv::Mat* rgb, cv::Mat* depth) const;
 
-  // A smooth hand-held loop around the room: yaw follows the walk plus sway,
-  // with pitch and roll wobble, staying clear of the furniture.
+  // A hand-held walk across the back of the room, facing its middle, with
+  // slow yaw, pitch, height and roll wobble; seed picks the wobbles'
+  // phases, so another seed is another walk through the same room.
   std::vector<Eigen::Matrix4d> camera_path(int frames, uint64_t seed) const;
 
   static Eigen::Matrix3d default_intrinsics(int height, int width);
@@ -58,13 +72,17 @@ class SyntheticScene {
   Eigen::Vector3d room_lo_, room_hi_;
   std::vector<Box> boxes_;
   struct Material {
-    int pattern;
-    Eigen::Vector3f c0, c1;
+    int style;                  // 0 marbled, 1 patchy, 2 speckled
+    Eigen::Vector3f c0, c1, c2;  // dark, light, accent
     double scale;
     uint32_t salt;
   };
   std::vector<Material> materials_;
-  Eigen::Vector3d light_;
+  struct Light {
+    Eigen::Vector3d position;
+    Eigen::Vector3f colour;
+  };
+  Light lights_[2];
 };
 
 // The synthetic room as a Sequence (frames in memory, GT depth and poses).

@@ -31,6 +31,11 @@ nlohmann::json TrainOptions::to_json() const {
           {"format", format},
           {"frame_stride", frame_stride},
           {"synthetic_frames", synthetic_frames},
+          {"val_split", val_split},
+          {"synthetic_val_frames", synthetic_val_frames},
+          {"val_every", val_every},
+          {"warmup_steps", warmup_steps},
+          {"init", init},
           {"loader_workers", loader_workers},
           {"keep_intermediates", keep_intermediates},
           {"epochs", epochs},
@@ -62,6 +67,11 @@ TrainOptions TrainOptions::from_json(const nlohmann::json& j, TrainOptions o) {
       else if (k == "format") o.format = v.get<std::string>();
       else if (k == "frame_stride") o.frame_stride = v.get<int>();
       else if (k == "synthetic_frames") o.synthetic_frames = v.get<int>();
+      else if (k == "val_split") o.val_split = v.get<std::string>();
+      else if (k == "synthetic_val_frames") o.synthetic_val_frames = v.get<int>();
+      else if (k == "val_every") o.val_every = v.get<int>();
+      else if (k == "warmup_steps") o.warmup_steps = v.get<int>();
+      else if (k == "init") o.init = v.get<std::string>();
       else if (k == "loader_workers") o.loader_workers = v.get<int>();
       else if (k == "keep_intermediates") o.keep_intermediates = v.get<bool>();
       else if (k == "epochs") o.epochs = v.get<int>();
@@ -84,18 +94,30 @@ TrainOptions TrainOptions::from_json(const nlohmann::json& j, TrainOptions o) {
 
 namespace {
 
-std::vector<data::Sequence> open_training_data(const TrainOptions& o) {
+data::SyntheticOptions synthetic_options(const TrainOptions& o, int walk) {
+  data::SyntheticOptions so;
+  so.frames = walk == 0 ? o.synthetic_frames : o.synthetic_val_frames;
+  so.height = static_cast<int>(o.model.height);
+  so.width = static_cast<int>(o.model.width);
+  so.seed = o.seed + 1;
+  so.walk = walk;
+  return so;
+}
+
+// The training sequences, and in *val the held-out ones (o.val_split).
+std::vector<data::Sequence> open_training_data(const TrainOptions& o, std::vector<data::Sequence>* val) {
+  val->clear();
   if (o.data == "synthetic") {
-    data::SyntheticOptions so;
-    so.frames = o.synthetic_frames;
-    so.height = static_cast<int>(o.model.height);
-    so.width = static_cast<int>(o.model.width);
-    so.seed = o.seed + 1;
-    return {data::make_synthetic_sequence(so)};
+    std::vector<data::Sequence> train = {data::make_synthetic_sequence(synthetic_options(o, 0))};
+    if (o.val_split == "auto") {
+      *val = {data::make_synthetic_sequence(synthetic_options(o, 1))};
+      return train;
+    }
+    return split_validation(std::move(train), o.val_split, val);
   }
   data::ReaderOptions ro;
   ro.format = data::parse_format(o.format);
-  return data::open_dataset(o.data, ro);
+  return split_validation(data::open_dataset(o.data, ro), o.val_split == "auto" ? "none" : o.val_split, val);
 }
 
 std::string format_duration(double s) {
@@ -105,18 +127,106 @@ std::string format_duration(double s) {
   return buf;
 }
 
-// The input frame next to its colour-mapped disparity.
-void write_depth_picture(const std::string& path, Predictor& model, const cv::Mat& rgb) {
+// The input frame, its predicted disparity and, where the frame has one,
+// the ground truth's (1 / depth), side by side at the network's size.
+void write_depth_picture(const std::string& path, Predictor& model, const data::Sequence& seq, size_t frame) {
+  const cv::Mat rgb = seq.load_image(frame);
   auto pred = model.depth(rgb);
-  cv::Mat colour = data::colormap_disparity(pred.disp);
-  cv::Mat frame;
-  cv::resize(rgb, frame, pred.disp.size(), 0, 0, cv::INTER_AREA);
-  if (colour.type() != frame.type()) colour.convertTo(colour, frame.type());
-  cv::Mat both;
-  cv::hconcat(frame, colour, both);
-  cv::Mat bgr;
-  cv::cvtColor(both, bgr, cv::COLOR_RGB2BGR);
+  std::vector<cv::Mat> panels(1);
+  cv::resize(rgb, panels[0], pred.disp.size(), 0, 0, cv::INTER_AREA);
+  panels.push_back(data::colormap_disparity(pred.disp));
+  if (seq.has_depth(frame)) {
+    cv::Mat gt, gt_disp;
+    cv::resize(seq.load_depth(frame), gt, pred.disp.size(), 0, 0, cv::INTER_NEAREST);
+    gt_disp = cv::Mat::zeros(gt.size(), CV_32F);
+    for (int r = 0; r < gt.rows; ++r)
+      for (int c = 0; c < gt.cols; ++c)
+        if (gt.at<float>(r, c) > 0) gt_disp.at<float>(r, c) = 1.0f / gt.at<float>(r, c);
+    panels.push_back(data::colormap_disparity(gt_disp));
+  }
+  for (cv::Mat& m : panels)
+    if (m.type() != panels[0].type()) m.convertTo(m, panels[0].type());
+  cv::Mat all, bgr;
+  cv::hconcat(panels, all);
+  if (all.rows < 160) cv::resize(all, all, cv::Size(), 2.0, 2.0, cv::INTER_NEAREST);
+  cv::cvtColor(all, bgr, cv::COLOR_RGB2BGR);
   if (!cv::imwrite(path, bgr)) throw Error("cannot write " + path);
+}
+
+// Spread of the predicted disparity over a frame (coefficient of
+// variation): near zero, the network predicts one depth everywhere, the
+// collapse that self-supervision falls into when it explains the motion by
+// rotation alone (everything infinitely far).
+double disparity_spread(Predictor& model, const cv::Mat& rgb) {
+  cv::Scalar mean, sd;
+  cv::meanStdDev(model.depth(rgb).disp, mean, sd);
+  return mean[0] > 0 ? sd[0] / mean[0] : 0.0;
+}
+
+double parse_fraction(const std::string& spec, bool* ok) {
+  char* end = nullptr;
+  const double f = std::strtod(spec.c_str(), &end);
+  *ok = end && *end == '\0' && !spec.empty() && f > 0 && f < 1;
+  return f;
+}
+
+}  // namespace
+
+std::vector<data::Sequence> split_validation(std::vector<data::Sequence> seqs, const std::string& spec,
+                                             std::vector<data::Sequence>* val) {
+  val->clear();
+  if (spec == "none") return seqs;
+  bool fraction_ok = false;
+  const double fraction = parse_fraction(spec, &fraction_ok);
+  long last = -1;
+  if (spec.rfind("last:", 0) == 0) {
+    char* end = nullptr;
+    last = std::strtol(spec.c_str() + 5, &end, 10);
+    if (!end || *end != '\0' || last < 1) last = -1;
+  }
+  if (!fraction_ok && last < 1)
+    throw Error("--val-split '" + spec + "': expected none, auto, last:N (N >= 1) or a fraction in (0, 1)");
+  for (data::Sequence& s : seqs) {
+    const size_t n = s.size();
+    const size_t held = last > 0 ? static_cast<size_t>(last) : static_cast<size_t>(std::lround(fraction * n));
+    // Training needs triplets (3 frames) on its side of the split.
+    if (held < 1 || held + 3 > n)
+      throw Error("--val-split '" + spec + "': sequence " + s.name + " has " + std::to_string(n) +
+                  " frames, which leaves no training triplets beside " + std::to_string(held) + " held-out frames");
+    data::Sequence v = s;
+    v.name += " (held out)";
+    v.frames.assign(s.frames.end() - static_cast<std::ptrdiff_t>(held), s.frames.end());
+    s.frames.resize(n - held);
+    val->push_back(std::move(v));
+  }
+  return seqs;
+}
+
+double learning_rate(const TrainOptions& o, int64_t step, int epoch) {
+  double lr = o.lr * (epoch >= o.lr_drop_epoch ? o.lr_gamma : 1.0);
+  if (o.warmup_steps > 0 && step < o.warmup_steps) lr *= static_cast<double>(step) / o.warmup_steps;
+  return lr;
+}
+
+namespace {
+
+struct PlotSeries {
+  const char* key;
+  cv::Scalar colour;
+  std::vector<std::pair<double, double>> points;  // (step, log10 value)
+};
+
+// Trailing mean over `window` points: the per-step losses are noisy (one
+// batch each), the trend is what the reader looks for.
+std::vector<std::pair<double, double>> moving_average(const std::vector<std::pair<double, double>>& pts, size_t window) {
+  std::vector<std::pair<double, double>> out;
+  double sum = 0;
+  for (size_t i = 0; i < pts.size(); ++i) {
+    sum += pts[i].second;
+    if (i >= window) sum -= pts[i - window].second;
+    out.emplace_back(pts[i].first, sum / static_cast<double>(std::min(i + 1, window)));
+  }
+  return out;
 }
 
 }  // namespace
@@ -124,56 +234,61 @@ void write_depth_picture(const std::string& path, Predictor& model, const cv::Ma
 void plot_losses(const std::string& path, const std::vector<nlohmann::json>& records) {
   const int W = 900, H = 420, L = 70, R = 20, T = 30, B = 50;
   cv::Mat img(H, W, CV_8UC3, cv::Scalar(255, 255, 255));
-  struct Series {
-    const char* key;
-    cv::Scalar colour;
-  };
-  std::vector<Series> series = {{"loss", {40, 40, 200}},
-                                {"photometric", {200, 120, 30}},
-                                {"consistency", {40, 160, 40}},
-                                {"smoothness", {160, 40, 160}}};
-  double lo = INFINITY, hi = -INFINITY;
-  int64_t s0 = 0, s1 = 1;
+  std::vector<PlotSeries> series = {{"loss", {40, 40, 200}, {}},
+                                    {"photometric", {200, 120, 30}, {}},
+                                    {"consistency", {40, 160, 40}, {}},
+                                    {"smoothness", {160, 40, 160}, {}},
+                                    {"val_abs_rel", {0, 0, 0}, {}}};
+  double lo = INFINITY, hi = -INFINITY, s0 = INFINITY, s1 = -INFINITY;
   for (const auto& r : records)
-    for (const auto& s : series)
-      if (r.contains(s.key) && r[s.key].is_number()) {
-        double v = r[s.key].get<double>();
-        if (std::isfinite(v) && v > 0) {
-          lo = std::min(lo, std::log10(v));
-          hi = std::max(hi, std::log10(v));
-        }
+    for (auto& s : series)
+      if (r.contains(s.key) && r[s.key].is_number() && r[s.key].get<double>() > 0 &&
+          std::isfinite(r[s.key].get<double>())) {
+        const double step = r.value("step", 0.0), v = std::log10(r[s.key].get<double>());
+        s.points.emplace_back(step, v);
+        lo = std::min(lo, v), hi = std::max(hi, v), s0 = std::min(s0, step), s1 = std::max(s1, step);
       }
-  if (!records.empty()) {
-    s0 = records.front().value("step", int64_t{0});
-    s1 = std::max(s0 + 1, records.back().value("step", int64_t{1}));
-  }
-  if (!std::isfinite(lo)) lo = -1, hi = 0;
+  if (!std::isfinite(lo)) lo = -1, hi = 0, s0 = 0, s1 = 1;
   if (hi - lo < 1e-6) hi = lo + 1;
+  if (s1 - s0 < 1) s1 = s0 + 1;
   cv::rectangle(img, {L, T}, {W - R, H - B}, cv::Scalar(180, 180, 180));
   auto px = [&](double step, double lv) {
-    double x = L + (W - L - R) * (step - static_cast<double>(s0)) / static_cast<double>(s1 - s0);
-    double y = (H - B) - (H - T - B) * (lv - lo) / (hi - lo);
-    return cv::Point(static_cast<int>(x), static_cast<int>(y));
+    return cv::Point(static_cast<int>(L + (W - L - R) * (step - s0) / (s1 - s0)),
+                     static_cast<int>((H - B) - (H - T - B) * (lv - lo) / (hi - lo)));
   };
   for (int d = static_cast<int>(std::floor(lo)); d <= static_cast<int>(std::ceil(hi)); ++d) {
     if (d < lo || d > hi) continue;
-    cv::line(img, px(static_cast<double>(s0), d), px(static_cast<double>(s1), d), cv::Scalar(230, 230, 230));
-    cv::putText(img, "1e" + std::to_string(d), px(static_cast<double>(s0), d) + cv::Point(-60, 4),
-                cv::FONT_HERSHEY_SIMPLEX, 0.4, cv::Scalar(90, 90, 90));
+    cv::line(img, px(s0, d), px(s1, d), cv::Scalar(230, 230, 230));
+    cv::putText(img, "1e" + std::to_string(d), px(s0, d) + cv::Point(-60, 4), cv::FONT_HERSHEY_SIMPLEX, 0.4,
+                cv::Scalar(90, 90, 90));
   }
   int legend = 0;
   for (const auto& s : series) {
-    std::vector<cv::Point> pts;
-    for (const auto& r : records)
-      if (r.contains(s.key) && r[s.key].is_number() && r[s.key].get<double>() > 0)
-        pts.push_back(px(static_cast<double>(r.value("step", int64_t{0})), std::log10(r[s.key].get<double>())));
-    if (pts.empty()) continue;
-    cv::polylines(img, pts, false, s.colour, 1, cv::LINE_AA);
-    cv::putText(img, s.key, {L + 10 + 130 * legend++, T - 10}, cv::FONT_HERSHEY_SIMPLEX, 0.5, s.colour, 1, cv::LINE_AA);
+    if (s.points.empty()) continue;
+    auto polyline = [&](const std::vector<std::pair<double, double>>& pts, const cv::Scalar& c, int width) {
+      std::vector<cv::Point> p;
+      for (const auto& [x, y] : pts) p.push_back(px(x, y));
+      cv::polylines(img, p, false, c, width, cv::LINE_AA);
+      if (p.size() == 1) cv::circle(img, p[0], 3, c, cv::FILLED);
+    };
+    const bool per_step = std::string(s.key) != "val_abs_rel";
+    if (per_step) {
+      // The raw curve faint, its moving average (a twentieth of the run) bold.
+      polyline(s.points, s.colour * 0.35 + cv::Scalar(165, 165, 165), 1);
+      polyline(moving_average(s.points, std::max<size_t>(1, s.points.size() / 20)), s.colour, 2);
+    } else {
+      polyline(s.points, s.colour, 2);
+      for (const auto& [x, y] : s.points) cv::circle(img, px(x, y), 3, s.colour, cv::FILLED);
+    }
+    cv::putText(img, per_step ? s.key : "held-out abs_rel", {L + 10 + 130 * legend++, T - 10},
+                cv::FONT_HERSHEY_SIMPLEX, 0.5, s.colour, 1, cv::LINE_AA);
   }
-  cv::putText(img, "step " + std::to_string(s0), {L, H - B + 20}, cv::FONT_HERSHEY_SIMPLEX, 0.45, {90, 90, 90});
-  cv::putText(img, "step " + std::to_string(s1), {W - R - 90, H - B + 20}, cv::FONT_HERSHEY_SIMPLEX, 0.45, {90, 90, 90});
-  cv::putText(img, "loss terms (log scale)", {W / 2 - 90, H - 12}, cv::FONT_HERSHEY_SIMPLEX, 0.5, {60, 60, 60});
+  cv::putText(img, "step " + std::to_string(static_cast<int64_t>(s0)), {L, H - B + 20}, cv::FONT_HERSHEY_SIMPLEX, 0.45,
+              {90, 90, 90});
+  cv::putText(img, "step " + std::to_string(static_cast<int64_t>(s1)), {W - R - 90, H - B + 20},
+              cv::FONT_HERSHEY_SIMPLEX, 0.45, {90, 90, 90});
+  cv::putText(img, "log scale; bold: moving average", {W / 2 - 120, H - 12}, cv::FONT_HERSHEY_SIMPLEX, 0.5,
+              {60, 60, 60});
   if (!cv::imwrite(path, img)) throw Error("cannot write " + path);
 }
 
@@ -195,190 +310,320 @@ bool kept_intermediates_fit(const models::MonoIndoorConfig& cfg, uint64_t device
   return buffers_fit && need <= 0.8 * static_cast<double>(device_bytes);
 }
 
-TrainResult train(Runtime& rt, const TrainOptions& o, std::ostream& out) {
+namespace {
+
+// The input tensors of a step from a batch.
+void set_step_inputs(Executable& exe, const models::MonoIndoorInputs& in, const data::Batch& b, int64_t step) {
+  for (int f = 0; f < 3; ++f) {
+    const int id = f == 0 ? 0 : f == 1 ? -1 : 1;
+    exe.set_input(in.color[static_cast<size_t>(f)], b.color.at({id, 0}));
+    exe.set_input(in.color_aug[static_cast<size_t>(f)], b.color_aug.at({id, 0}));
+  }
+  for (int s = 1; s < 4; ++s) exe.set_input(in.target_scaled[static_cast<size_t>(s)], b.color.at({0, s}));
+  exe.set_input(in.K, b.K[0]);
+  exe.set_input(in.inv_K, b.inv_K[0]);
+  exe.set_input(in.step, std::vector<double>{static_cast<double>(step)});
+}
+
+// Copies the model tensors of a weights file into the store, none of its
+// optimizer state: a start, not a resume. Every shape is checked before
+// anything is written.
+size_t init_weights(const std::string& path, StateStore& store) {
+  const SafeTensors st = read_safetensors(path);
+  std::vector<std::string> take;
+  for (const std::string& name : store.names()) {
+    if (name.rfind("optimizer.", 0) == 0) continue;
+    auto it = st.tensors.find(name);
+    if (it == st.tensors.end()) continue;
+    if (it->second.shape != store.shape(name))
+      throw Error(path + ": tensor '" + name + "' has shape " + shape_str(it->second.shape) + " but the model expects " +
+                  shape_str(store.shape(name)));
+    take.push_back(name);
+  }
+  if (take.empty()) throw Error(path + ": none of its tensors are tensors of this model (--init)");
+  for (const std::string& name : take) store.write(name, st.tensors.at(name).to_doubles());
+  return take.size();
+}
+
+// A training run: the data, the compiled step, its state and its logs.
+class TrainingRun {
+ public:
+  TrainingRun(Runtime& rt, const TrainOptions& o, std::ostream& out);
+  TrainResult run();
+
+ private:
+  void start_from_files();
+  EvalReport score(bool baseline);
+  void score_validation();
+  void step(const data::Batch& b);
+  void watch_for_collapse(double smoothness);
+  void save(const std::string& why);
+  void finish();
+
+  Runtime& rt_;
+  const TrainOptions& o_;
+  std::ostream& out_;
+  std::vector<data::Sequence> seqs_, val_;
+  std::shared_ptr<data::TripletDataset> ds_;
+  std::unique_ptr<data::DataLoader> loader_;
+  Graph g_;
+  std::optional<models::MonoIndoorInputs> in_;
+  std::optional<models::MonoIndoorStep> step_;
+  std::unique_ptr<Optimizer> opt_;
+  StateStore store_;
+  std::unique_ptr<Executable> exe_;
+  std::unique_ptr<Predictor> predictor_;
+  std::vector<std::string> names_;
+  std::ofstream log_;
+  std::vector<nlohmann::json> records_;
+  TrainResult res_;
+  int64_t done_ = 0, run_steps_ = 0, flat_smoothness_steps_ = 0;
+  int epoch_ = 0;
+  size_t batch_in_epoch_ = 0;
+  bool collapse_reported_ = false;
+};
+
+TrainingRun::TrainingRun(Runtime& rt, const TrainOptions& o, std::ostream& out)
+    : rt_(rt), o_(o), out_(out), store_(rt) {
   const auto& cfg = o.model;
   cfg.validate();
-  namespace fs = std::filesystem;
-  fs::create_directories(o.out_dir);
-  const std::string ckpt_path = o.out_dir + "/checkpoint.safetensors";
-  const std::string log_path = o.out_dir + "/log.jsonl";
-
-  auto seqs = open_training_data(o);
+  if (o.warmup_steps < 0 || o.val_every < 0)
+    throw Error("train: --warmup-steps and --val-every must be >= 0");
+  std::filesystem::create_directories(o.out_dir);
+  seqs_ = open_training_data(o, &val_);
   data::SampleOptions so;
   so.height = static_cast<int>(cfg.height);
   so.width = static_cast<int>(cfg.width);
   so.num_scales = 4;
   so.stride = o.frame_stride;
-  auto ds = std::make_shared<data::TripletDataset>(seqs, so);
-  if (ds->size() < static_cast<size_t>(cfg.batch))
-    throw Error(o.data + ": " + std::to_string(ds->size()) + " frame triplets, fewer than one batch of " +
+  ds_ = std::make_shared<data::TripletDataset>(seqs_, so);
+  if (ds_->size() < static_cast<size_t>(cfg.batch))
+    throw Error(o.data + ": " + std::to_string(ds_->size()) + " frame triplets, fewer than one batch of " +
                 std::to_string(cfg.batch));
   data::LoaderOptions lo;
   lo.batch_size = static_cast<int>(cfg.batch);
   lo.workers = o.loader_workers;
   lo.seed = o.seed;
   lo.on_skip = [&out](const std::string& m) { out << "warning: skipped " << m << "\n"; };
-  data::DataLoader loader(ds, lo);
+  loader_ = std::make_unique<data::DataLoader>(ds_, lo);
 
-  Graph g;
-  g.options().keep_intermediates =
-      o.keep_intermediates &&
-      kept_intermediates_fit(cfg, rt.device().global_mem_bytes, rt.device().max_alloc_bytes);
-  if (o.keep_intermediates && !g.options().keep_intermediates)
+  g_.options().keep_intermediates =
+      o.keep_intermediates && kept_intermediates_fit(cfg, rt.device().global_mem_bytes, rt.device().max_alloc_bytes);
+  if (o.keep_intermediates && !g_.options().keep_intermediates)
     out << "note: the step with kept intermediates would not fit in the device's "
         << rt.device().global_mem_bytes / (1 << 20) << " MiB (or its buffers of at most "
         << rt.device().max_alloc_bytes / (1 << 20) << " MiB); training as with --low-memory\n";
-  auto nets = models::make_monoindoor_nets(g, cfg);
-  auto in = models::make_monoindoor_inputs(g, cfg);
-  auto step = models::build_monoindoor_step(g, nets, in);
-  auto grads = backward(step.loss);
-  Optimizer opt({"adam", o.lr});
-  opt.build(g, grads);
-  StateStore store(rt);
-  std::vector<Tensor> outs = {step.loss, step.photometric, step.smoothness};
-  if (step.consistency.valid()) outs.push_back(step.consistency);
-  Executable exe(rt, g, store, {outs});
-  TrainResult res;
-  res.compile_seconds = exe.compile_seconds();
+  auto nets = models::make_monoindoor_nets(g_, cfg);
+  in_ = models::make_monoindoor_inputs(g_, cfg);
+  step_ = models::build_monoindoor_step(g_, nets, *in_);
+  auto grads = backward(step_->loss);
+  opt_ = std::make_unique<Optimizer>(OptimizerConfig{"adam", o.lr});
+  opt_->build(g_, grads);
+  std::vector<Tensor> outs = {step_->loss, step_->photometric, step_->smoothness};
+  if (step_->consistency.valid()) outs.push_back(step_->consistency);
+  CompileOptions co;
+  co.outputs = outs;
+  exe_ = std::make_unique<Executable>(rt, g_, store_, co);
+  res_.compile_seconds = exe_->compile_seconds();
+  names_ = store_.names();
+  start_from_files();
+  res_.eval_frames = val_.empty() ? "training frames (no held-out split)"
+                                  : std::to_string(val_.size()) + " held-out sequence(s) (" + val_.front().name + ", " +
+                                        std::to_string(val_.front().size()) + " frames), never trained on";
+  log_.open(o.out_dir + "/log.jsonl", o.resume.empty() ? std::ios::trunc : std::ios::app);
+  if (!log_) throw Error("cannot write " + o.out_dir + "/log.jsonl");
+}
 
-  int64_t done = 0;
-  int epoch = 0;
-  size_t batch_in_epoch = 0;
-  if (!o.resume.empty()) {
-    std::map<std::string, std::string> meta;
-    load_state(o.resume, store, true, &meta);
-    auto saved = nlohmann::json::parse(meta.at("config"));
-    if (saved.at("model") != cfg.to_json())
-      for (auto it = saved["model"].begin(); it != saved["model"].end(); ++it)
-        if (cfg.to_json().value(it.key(), nlohmann::json()) != it.value())
-          throw Error(o.resume + ": was trained with model setting " + it.key() + " = " + it.value().dump() +
-                      ", this run has " + cfg.to_json()[it.key()].dump());
-    done = std::stoll(meta.at("step"));
-    epoch = std::stoi(meta.at("epoch"));
-    batch_in_epoch = std::stoull(meta.at("batch"));
-    out << "resumed " << o.resume << " at step " << done << " (epoch " << epoch << ", batch " << batch_in_epoch << ")\n";
+// --resume continues a checkpoint exactly; --init only takes its weights.
+void TrainingRun::start_from_files() {
+  if (!o_.resume.empty() && !o_.init.empty()) throw Error("train: --resume and --init exclude each other");
+  if (!o_.init.empty()) {
+    const size_t loaded = init_weights(o_.init, store_);
+    out_ << "initialised " << loaded << " of " << names_.size() << " tensors from " << o_.init
+         << " (the rest keep their random initialisation; optimizer state starts afresh)\n";
+    return;
   }
-  std::vector<std::string> names = store.names();
-  auto save = [&](const std::string& why) {
-    nlohmann::json conf = o.to_json();
-    save_state(ckpt_path, store, names,
-               {{"format", "clgraph-checkpoint-1"},
-                {"step", std::to_string(done)},
-                {"epoch", std::to_string(epoch)},
-                {"batch", std::to_string(batch_in_epoch)},
-                {"config", conf.dump()}});
-    res.checkpoint = ckpt_path;
-    out << "checkpoint (" << why << "): " << ckpt_path << " at step " << done << "\n";
-  };
+  if (o_.resume.empty()) return;
+  std::map<std::string, std::string> meta;
+  load_state(o_.resume, store_, true, &meta);
+  if (!meta.count("config")) throw Error(o_.resume + ": not a training checkpoint (no config); use --init for weights");
+  auto saved = nlohmann::json::parse(meta.at("config"));
+  const auto cfg = o_.model.to_json();
+  for (auto it = saved["model"].begin(); it != saved["model"].end(); ++it)
+    if (cfg.value(it.key(), nlohmann::json()) != it.value())
+      throw Error(o_.resume + ": was trained with model setting " + it.key() + " = " + it.value().dump() +
+                  ", this run has " + cfg[it.key()].dump());
+  done_ = std::stoll(meta.at("step"));
+  epoch_ = std::stoi(meta.at("epoch"));
+  batch_in_epoch_ = std::stoull(meta.at("batch"));
+  out_ << "resumed " << o_.resume << " at step " << done_ << " (epoch " << epoch_ << ", batch " << batch_in_epoch_
+       << ")\n";
+}
 
-  std::unique_ptr<Predictor> predictor;
-  std::vector<data::Sequence> eval_seqs = {seqs.front()};
+// The held-out frames where there are any, else the training frames.
+EvalReport TrainingRun::score(bool baseline) {
+  if (!predictor_) predictor_ = std::make_unique<Predictor>(rt_, store_, o_.model);
   EvalOptions eo;
-  eo.max_frames = o.eval_frames;
-  if (o.evaluate && o.resume.empty()) {
-    predictor = std::make_unique<Predictor>(rt, store, cfg);
-    auto rep = evaluate(*predictor, eval_seqs, eo);
-    res.before = rep.to_json();
-    out << "before training:\n" << rep.to_text();
-  }
+  eo.max_frames = o_.eval_frames;
+  eo.constant_baseline = baseline;
+  return evaluate(*predictor_, val_.empty() ? std::vector<data::Sequence>{seqs_.front()} : val_, eo);
+}
 
-  std::ofstream log(log_path, o.resume.empty() ? std::ios::trunc : std::ios::app);
-  if (!log) throw Error("cannot write " + log_path);
-  std::vector<nlohmann::json> records;
-  int64_t per_epoch = static_cast<int64_t>(loader.batches_per_epoch());
-  int64_t total = o.steps > 0 ? o.steps : per_epoch * o.epochs;
-  out << "training " << total - done << " steps of batch " << cfg.batch << " at " << cfg.height << "x" << cfg.width
-      << " (" << per_epoch << " steps per epoch), graph compiled in " << res.compile_seconds << " s\n"
-      << std::flush;
-  int64_t print_every = std::max<int64_t>(1, (total - done) / 25);
-  loader.start_epoch(epoch);
-  for (size_t i = 0; i < batch_in_epoch; ++i) loader.next();
-  auto t0 = std::chrono::steady_clock::now();
-  int64_t run_steps = 0;
-  while (done < total && epoch < (o.steps > 0 ? INT32_MAX : o.epochs)) {
-    auto batch = loader.next();
+void TrainingRun::score_validation() {
+  const EvalReport rep = score(false);
+  nlohmann::json rec = {{"step", done_}, {"val_abs_rel", rep.depth.abs_rel}, {"val_delta1", rep.depth.a1}};
+  if (rep.has_pose) rec["val_ate_m"] = rep.ate.rmse;
+  log_ << rec.dump() << "\n" << std::flush;
+  records_.push_back(rec);
+  out_ << "held-out frames at step " << done_ << ": abs_rel " << rep.depth.abs_rel << ", delta1 " << rep.depth.a1
+       << "\n";
+}
+
+void TrainingRun::save(const std::string& why) {
+  save_state(o_.out_dir + "/checkpoint.safetensors", store_, names_,
+             {{"format", "clgraph-checkpoint-1"},
+              {"step", std::to_string(done_)},
+              {"epoch", std::to_string(epoch_)},
+              {"batch", std::to_string(batch_in_epoch_)},
+              {"config", o_.to_json().dump()}});
+  res_.checkpoint = o_.out_dir + "/checkpoint.safetensors";
+  out_ << "checkpoint (" << why << "): " << res_.checkpoint << " at step " << done_ << "\n";
+}
+
+// The smoothness term is exactly zero only where the disparity is constant
+// over every image: the collapse to one depth everywhere. Said once.
+void TrainingRun::watch_for_collapse(double smoothness) {
+  flat_smoothness_steps_ = smoothness < 1e-6 ? flat_smoothness_steps_ + 1 : 0;
+  if (flat_smoothness_steps_ < 10 || collapse_reported_) return;
+  collapse_reported_ = true;
+  const std::string w = "the predicted disparity is constant over every image (smoothness " + std::to_string(smoothness) +
+                        " for 10 steps from step " + std::to_string(done_ - 9) +
+                        "): the network has collapsed to one depth everywhere; try a lower --lr, --warmup-steps, "
+                        "or data with more translation between frames (--frame-stride)";
+  res_.warnings.push_back(w);
+  out_ << "warning: " << w << "\n";
+}
+
+void TrainingRun::step(const data::Batch& b) {
+  set_step_inputs(*exe_, *in_, b, done_ + 1);
+  const double lr = learning_rate(o_, done_ + 1, epoch_);
+  opt_->prepare_step(store_, done_ + 1, lr);
+  exe_->run();
+  const double loss = exe_->read(step_->loss)[0];
+  const double photo = exe_->read(step_->photometric)[0], smooth = exe_->read(step_->smoothness)[0];
+  const double cons = step_->consistency.valid() ? exe_->read(step_->consistency)[0] : 0.0;
+  if (!std::isfinite(loss))
+    throw Error("the loss became " + std::string(std::isnan(loss) ? "NaN" : "infinite") + " at step " +
+                std::to_string(done_ + 1) + " (photometric " + std::to_string(photo) + ", smoothness " +
+                std::to_string(smooth) + ", consistency " + std::to_string(cons) + "); stopping. " +
+                (res_.checkpoint.empty() && o_.resume.empty()
+                     ? "No checkpoint was written yet."
+                     : "The last good checkpoint is kept: " + (res_.checkpoint.empty() ? o_.resume : res_.checkpoint)));
+  ++done_, ++run_steps_, ++batch_in_epoch_;
+  res_.losses.push_back(loss);
+  if (run_steps_ == 1 && rt_.profiling()) {
+    // The first step generates every kernel's code beside the build helper
+    // and touches fresh memory: its kernels run up to twice as slowly as
+    // later steps', which a short profile would report.
+    rt_.profiler().collect();
+    rt_.profiler().reset();
+    out_ << "profile: from step " << done_ + 1 << " (the first step, which generates kernel code, is left out)\n";
+  }
+  nlohmann::json rec = {{"step", done_},        {"epoch", epoch_},          {"lr", lr}, {"loss", loss},
+                        {"photometric", photo}, {"smoothness", smooth}};
+  if (step_->consistency.valid()) rec["consistency"] = cons;
+  records_.push_back(rec);
+  watch_for_collapse(smooth);
+}
+
+TrainResult TrainingRun::run() {
+  if (o_.evaluate && o_.resume.empty()) {
+    const EvalReport base = score(true), before = score(false);
+    res_.baseline = base.to_json();
+    res_.before = before.to_json();
+    out_ << "scored on " << res_.eval_frames << ":\nconstant depth, zero motion:\n"
+         << base.to_text() << "before training:\n" << before.to_text();
+  }
+  const int64_t per_epoch = static_cast<int64_t>(loader_->batches_per_epoch());
+  const int64_t total = o_.steps > 0 ? o_.steps : per_epoch * o_.epochs;
+  out_ << "training " << total - done_ << " steps of batch " << o_.model.batch << " at " << o_.model.height << "x"
+       << o_.model.width << " (" << per_epoch << " steps per epoch), graph compiled in " << res_.compile_seconds
+       << " s\n" << std::flush;
+  const int64_t print_every = std::max<int64_t>(1, (total - done_) / 25);
+  loader_->start_epoch(epoch_);
+  for (size_t i = 0; i < batch_in_epoch_; ++i) loader_->next();
+  const auto t0 = std::chrono::steady_clock::now();
+  double scoring_seconds = 0;  // validation inside the loop, not training
+  while (done_ < total && epoch_ < (o_.steps > 0 ? INT32_MAX : o_.epochs)) {
+    auto batch = loader_->next();
     if (!batch) {
-      ++epoch;
-      batch_in_epoch = 0;
-      loader.start_epoch(epoch);
+      ++epoch_;
+      batch_in_epoch_ = 0;
+      loader_->start_epoch(epoch_);
       continue;
     }
-    const auto& b = *batch;
-    exe.set_input(in.color[0], b.color.at({0, 0}));
-    exe.set_input(in.color[1], b.color.at({-1, 0}));
-    exe.set_input(in.color[2], b.color.at({1, 0}));
-    exe.set_input(in.color_aug[0], b.color_aug.at({0, 0}));
-    exe.set_input(in.color_aug[1], b.color_aug.at({-1, 0}));
-    exe.set_input(in.color_aug[2], b.color_aug.at({1, 0}));
-    for (int s = 1; s < 4; ++s) exe.set_input(in.target_scaled[static_cast<size_t>(s)], b.color.at({0, s}));
-    exe.set_input(in.K, b.K[0]);
-    exe.set_input(in.inv_K, b.inv_K[0]);
-    exe.set_input(in.step, std::vector<double>{static_cast<double>(done + 1)});
-    double lr = o.lr * (epoch >= o.lr_drop_epoch ? o.lr_gamma : 1.0);
-    opt.prepare_step(store, done + 1, lr);
-    exe.run();
-    double loss = exe.read(step.loss)[0];
-    double photo = exe.read(step.photometric)[0], smooth = exe.read(step.smoothness)[0];
-    double cons = step.consistency.valid() ? exe.read(step.consistency)[0] : 0.0;
-    if (!std::isfinite(loss)) {
-      throw Error("the loss became " + std::string(std::isnan(loss) ? "NaN" : "infinite") + " at step " +
-                  std::to_string(done + 1) + " (photometric " + std::to_string(photo) + ", smoothness " +
-                  std::to_string(smooth) + ", consistency " + std::to_string(cons) + "); stopping. " +
-                  (res.checkpoint.empty() && o.resume.empty() ? "No checkpoint was written yet."
-                                                              : "The last good checkpoint is kept: " +
-                                                                    (res.checkpoint.empty() ? o.resume : res.checkpoint)));
-    }
-    ++done;
-    ++run_steps;
-    ++batch_in_epoch;
-    res.losses.push_back(loss);
-    if (run_steps == 1 && total - done > 0 && rt.profiling()) {
-      // The first step generates every kernel's code beside the build
-      // helper and touches fresh memory: its kernels ran up to twice as
-      // slowly as later steps', which a short profile would report.
-      rt.profiler().collect();
-      rt.profiler().reset();
-      out << "profile: steps " << done + 1 << "-" << total
-          << " (the first step, which generates kernel code, is left out)\n";
-    }
-    double elapsed = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-    nlohmann::json rec = {{"step", done},     {"epoch", epoch},   {"lr", lr},        {"loss", loss},
-                          {"photometric", photo}, {"smoothness", smooth}, {"seconds", elapsed}};
-    if (step.consistency.valid()) rec["consistency"] = cons;
-    log << rec.dump() << "\n" << std::flush;
-    records.push_back(rec);
-    if (o.progress && (run_steps == 1 || done % print_every == 0 || done == total)) {
-      double rate = static_cast<double>(run_steps) / std::max(elapsed, 1e-9);
+    step(*batch);
+    const double elapsed = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() - scoring_seconds;
+    records_.back()["seconds"] = elapsed;
+    log_ << records_.back().dump() << "\n" << std::flush;
+    if (o_.progress && (run_steps_ == 1 || done_ % print_every == 0 || done_ == total)) {
+      const double rate = static_cast<double>(run_steps_) / std::max(elapsed, 1e-9);
+      const auto& r = records_.back();
       char line[256];
-      std::snprintf(line, sizeof line,
-                    "step %6lld/%lld  %5.2f steps/s  ETA %s  loss %.5f  photometric %.5f  smoothness %.5f%s\n",
-                    static_cast<long long>(done), static_cast<long long>(total), rate,
-                    format_duration(static_cast<double>(total - done) / rate).c_str(), loss, photo, smooth,
-                    step.consistency.valid() ? ("  consistency " + std::to_string(cons)).c_str() : "");
-      out << line << std::flush;
+      std::snprintf(line, sizeof line, "step %6lld/%lld  %5.2f steps/s  ETA %s  loss %.5f  photometric %.5f  smoothness %.5f%s\n",
+                    static_cast<long long>(done_), static_cast<long long>(total), rate,
+                    format_duration(static_cast<double>(total - done_) / rate).c_str(), r["loss"].get<double>(),
+                    r["photometric"].get<double>(), r["smoothness"].get<double>(),
+                    r.contains("consistency") ? ("  consistency " + std::to_string(r["consistency"].get<double>())).c_str() : "");
+      out_ << line << std::flush;
     }
-    if (o.checkpoint_every > 0 && done % o.checkpoint_every == 0) {
-      save("every " + std::to_string(o.checkpoint_every) + " steps");
-      plot_losses(o.out_dir + "/loss.png", records);
+    if (o_.val_every > 0 && done_ % o_.val_every == 0 && done_ < total) {
+      const auto v0 = std::chrono::steady_clock::now();
+      score_validation();
+      scoring_seconds += std::chrono::duration<double>(std::chrono::steady_clock::now() - v0).count();
+    }
+    if (o_.checkpoint_every > 0 && done_ % o_.checkpoint_every == 0) {
+      save("every " + std::to_string(o_.checkpoint_every) + " steps");
+      plot_losses(o_.out_dir + "/loss.png", records_);
     }
     if (g_stop_training) {
-      res.interrupted = true;
+      res_.interrupted = true;
       break;
     }
   }
-  res.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-  res.steps = done;
-  save(res.interrupted ? "interrupted" : "end of training");
-  if (!records.empty()) plot_losses(o.out_dir + "/loss.png", records);
-  if (o.evaluate && !res.interrupted) {
-    if (!predictor) predictor = std::make_unique<Predictor>(rt, store, cfg);
-    auto rep = evaluate(*predictor, eval_seqs, eo);
-    res.after = rep.to_json();
-    out << "after training:\n" << rep.to_text();
-    write_depth_picture(o.out_dir + "/depth.png", *predictor, seqs.front().load_image(0));
-    out << "depth picture: " << o.out_dir << "/depth.png, loss curves: " << o.out_dir << "/loss.png\n";
+  res_.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() - scoring_seconds;
+  res_.steps = done_;
+  save(res_.interrupted ? "interrupted" : "end of training");
+  finish();
+  return res_;
+}
+
+void TrainingRun::finish() {
+  if (o_.evaluate && !res_.interrupted) {
+    score_validation();
+    const EvalReport after = score(false);
+    res_.after = after.to_json();
+    out_ << "after training (" << res_.eval_frames << "):\n" << after.to_text();
+    const data::Sequence& shown = val_.empty() ? seqs_.front() : val_.front();
+    const size_t frame = shown.size() / 2;
+    const double spread = disparity_spread(*predictor_, shown.load_image(frame));
+    if (spread < 0.02) {
+      res_.warnings.push_back("the predicted disparity hardly varies over the image (spread " + std::to_string(spread) +
+                              "): the network predicts about one depth everywhere");
+      out_ << "warning: " << res_.warnings.back() << "\n";
+    }
+    write_depth_picture(o_.out_dir + "/depth.png", *predictor_, shown, frame);
+    out_ << "depth picture: " << o_.out_dir << "/depth.png (input | prediction | ground truth), loss curves: "
+         << o_.out_dir << "/loss.png\n";
   }
-  return res;
+  if (!records_.empty()) plot_losses(o_.out_dir + "/loss.png", records_);
+}
+
+}  // namespace
+
+TrainResult train(Runtime& rt, const TrainOptions& o, std::ostream& out) {
+  TrainingRun run(rt, o, out);
+  return run.run();
 }
 
 }  // namespace clg

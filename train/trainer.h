@@ -10,6 +10,7 @@
 
 #include "models/monoindoor.h"
 #include "runtime/runtime.h"
+#include "train/dataset.h"
 #include "train/optimizer.h"
 
 namespace clg {
@@ -20,6 +21,14 @@ struct TrainOptions {
   std::string format = "auto";
   int frame_stride = 1;
   int synthetic_frames = 90;
+  // Held-out frames, scored before, during and after training and never
+  // trained on: "auto" (the embedded room: a second walk through the same
+  // room of synthetic_val_frames frames; a dataset: none), "none",
+  // "last:N" (the last N frames of every sequence) or a fraction in (0, 1)
+  // (that share of every sequence, from its end).
+  std::string val_split = "auto";
+  int synthetic_val_frames = 24;
+  int val_every = 0;  // steps between validation scores in log.jsonl; 0: before and after only
   int loader_workers = 2;
   bool keep_intermediates = true;  // GraphOptions::keep_intermediates
   // Schedule (spec 2.1): epochs, with the learning rate multiplied by
@@ -28,10 +37,15 @@ struct TrainOptions {
   int lr_drop_epoch = 20;
   double lr = 1e-4;
   double lr_gamma = 0.1;
+  // Linear warm-up of the learning rate over the first warmup_steps steps:
+  // from random initialisation, Adam's first steps at the full rate push
+  // batch norm and the sigmoid outputs into saturation.
+  int warmup_steps = 0;
   int64_t steps = 0;
   int checkpoint_every = 0;  // steps; 0: only at the end
   std::string out_dir = "runs/latest";
   std::string resume;        // checkpoint to continue from
+  std::string init;          // weights to start from (converted or trained); tensors it lacks keep their initialisation
   bool evaluate = true;      // metrics before and after training
   int eval_frames = 12;
   bool progress = true;
@@ -48,8 +62,20 @@ struct TrainResult {
   double seconds = 0, compile_seconds = 0;
   bool interrupted = false;
   std::string checkpoint;      // last checkpoint written
-  nlohmann::json before, after;  // evaluation reports
+  nlohmann::json before, after;  // evaluation reports (of the held-out frames where there are any)
+  nlohmann::json baseline;       // constant depth and zero motion on the same frames
+  std::string eval_frames;       // which frames those reports score
+  std::vector<std::string> warnings;  // e.g. a disparity that collapsed to a constant
 };
+
+// The learning rate of a step (1-based): warm-up, then the epoch drop.
+double learning_rate(const TrainOptions& o, int64_t step, int epoch);
+
+// Splits off the held-out frames that o.val_split names (see TrainOptions):
+// returns the training sequences and fills *val. Throws an Error naming the
+// option when the split is malformed or leaves a sequence too short.
+std::vector<data::Sequence> split_validation(std::vector<data::Sequence> seqs, const std::string& spec,
+                                             std::vector<data::Sequence>* val);
 
 // Set from a SIGINT handler: the run checkpoints and returns.
 extern std::atomic<bool> g_stop_training;
