@@ -4,6 +4,9 @@
 #include "graph/ops/activation.h"
 #include "graph/ops/pool.h"
 
+#include <algorithm>
+#include <cmath>
+
 namespace clg::models {
 
 Tensor ScaleRegressor::operator()(Tensor f4, bool training, uint64_t dropout_seed) const {
@@ -58,6 +61,32 @@ ScaleRegressor make_scale_regressor(Graph& g, const std::string& prefix, int64_t
   r.fc2 = nn::make_linear(g, prefix + ".fc.3", 1024, 1024, seed);
   r.fc3 = nn::make_linear(g, prefix + ".fc.6", 1024, opts.probabilistic ? opts.bins : 1, seed);
   return r;
+}
+
+bool is_relative_position_table(const std::string& name) {
+  auto ends_with = [&](const std::string& tail) {
+    return name.size() >= tail.size() && name.compare(name.size() - tail.size(), tail.size(), tail) == 0;
+  };
+  return ends_with(".attention.rel_h") || ends_with(".attention.rel_w");
+}
+
+std::vector<double> resample_relative_position_table(const std::vector<double>& table, int64_t rows, int64_t cols,
+                                                     int64_t rows_out) {
+  if (rows < 1 || cols < 1 || rows_out < 1 || static_cast<int64_t>(table.size()) != rows * cols)
+    throw GraphError("resample_relative_position_table: a [" + std::to_string(rows) + ", " + std::to_string(cols) +
+                     "] table to " + std::to_string(rows_out) + " rows, given " + std::to_string(table.size()) +
+                     " values");
+  std::vector<double> out(static_cast<size_t>(rows_out * cols));
+  const double step = static_cast<double>(rows) / static_cast<double>(rows_out);
+  for (int64_t r = 0; r < rows_out; ++r) {
+    double src = std::max(0.0, (static_cast<double>(r) + 0.5) * step - 0.5);
+    int64_t r0 = std::min(static_cast<int64_t>(std::floor(src)), rows - 1), r1 = std::min(r0 + 1, rows - 1);
+    double w1 = src - static_cast<double>(r0), w0 = 1.0 - w1;
+    for (int64_t c = 0; c < cols; ++c)
+      out[static_cast<size_t>(r * cols + c)] =
+          w0 * table[static_cast<size_t>(r0 * cols + c)] + w1 * table[static_cast<size_t>(r1 * cols + c)];
+  }
+  return out;
 }
 
 }  // namespace clg::models

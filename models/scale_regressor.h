@@ -4,6 +4,7 @@
 // depth encoder's last feature map.
 #include <array>
 #include <string>
+#include <vector>
 
 #include "graph/ops/attention.h"
 #include "graph/ops/norm.h"
@@ -41,5 +42,21 @@ struct ScaleRegressor {
 // Dropout, Linear, ReLU, Dropout, Linear).
 ScaleRegressor make_scale_regressor(Graph& g, const std::string& prefix, int64_t channels, int64_t h_max,
                                     int64_t w_max, const ScaleRegressorOptions& opts, uint64_t seed);
+
+// Whether a tensor is an attention's relative-position table
+// (<prefix>.attention.rel_h or .rel_w): its row count, 2m - 1 for a map m
+// cells long, follows the resolution the model was built for.
+bool is_relative_position_table(const std::string& name);
+
+// A relative-position table [rows, cols] (rows = 2m - 1) for a map of
+// another length: [rows_out, cols], resampled linearly along the offsets
+// with half-cell centres and clamped ends, as PyTorch's
+// interpolate(mode="linear", align_corners=False) does and as vision
+// transformers resize their tables for another input size. Offset o of the
+// new map reads offset o (2m - 1) / (rows_out) of the old one: about the same
+// fraction of the image, which is what a cell offset means once the image is
+// resized to the network input.
+std::vector<double> resample_relative_position_table(const std::vector<double>& table, int64_t rows, int64_t cols,
+                                                     int64_t rows_out);
 
 }  // namespace clg::models

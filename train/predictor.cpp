@@ -3,9 +3,13 @@
 #include <Eigen/LU>
 #include <opencv2/imgproc.hpp>
 
+#include <set>
+
 #include "graph/ops.h"
+#include "graph/plan.h"
 #include "runtime/cl_error.h"
 #include "train/data_loader.h"
+#include "train/weights_file.h"
 
 namespace clg {
 
@@ -40,34 +44,89 @@ struct Predictor::DepthGraph {
 struct Predictor::PoseGraph {
   Graph g;
   Tensor target, source, K, inv_K, pose;
+  std::vector<std::string> names;
   std::unique_ptr<Executable> exe;
 };
+
+namespace {
+
+// The persistent tensors (parameters, statistics) that computing `outputs` reads.
+std::vector<std::string> persistent_inputs(const Graph& g, const std::vector<Tensor>& outputs) {
+  std::vector<int> ids;
+  for (const auto& t : outputs) ids.push_back(t.id());
+  std::set<std::string> names;
+  for (int n : schedule_nodes(g, ids, /*gradients=*/false))
+    for (int id : g.node(n).inputs) {
+      const TensorInfo& t = g.tensor(id);
+      if (t.kind == TensorKind::Param || t.kind == TensorKind::State) names.insert(t.name);
+    }
+  return {names.begin(), names.end()};
+}
+
+}  // namespace
 
 Predictor::Predictor(Runtime& rt, StateStore& store, const models::MonoIndoorConfig& cfg_in)
     : rt_(rt), store_(store), cfg_(cfg_in) {
   cfg_.batch = 1;
   depth_ = std::make_unique<DepthGraph>();
-  {
-    auto& d = *depth_;
-    auto nets = models::make_monoindoor_nets(d.g, cfg_);
-    d.image = d.g.input("image", {1, 3, cfg_.height, cfg_.width});
-    auto p = models::predict_depth(nets, d.image, false, 1);
-    d.disp = p.disp[0];
-    d.depth = p.depth[0];
-    d.exe = std::make_unique<Executable>(rt_, d.g, store_, CompileOptions{{d.disp, d.depth}, true, false});
-  }
+  auto& d = *depth_;
+  auto nets = models::make_monoindoor_nets(d.g, cfg_);
+  d.image = d.g.input("image", {1, 3, cfg_.height, cfg_.width});
+  auto p = models::predict_depth(nets, d.image, false, 1);
+  d.disp = p.disp[0];
+  d.depth = p.depth[0];
+  depth_names_ = persistent_inputs(d.g, {d.disp, d.depth});
+  d.exe = std::make_unique<Executable>(rt_, d.g, store_, CompileOptions{{d.disp, d.depth}, true, false});
+}
+
+Predictor::PoseGraph& Predictor::pose_graph() {
+  if (pose_) return *pose_;
   pose_ = std::make_unique<PoseGraph>();
-  {
-    auto& q = *pose_;
-    auto nets = models::make_monoindoor_nets(q.g, cfg_);
-    q.target = q.g.input("target", {1, 3, cfg_.height, cfg_.width});
-    q.source = q.g.input("source", {1, 3, cfg_.height, cfg_.width});
-    q.K = q.g.input("K", {1, 4, 4});
-    q.inv_K = q.g.input("inv_K", {1, 4, 4});
-    Tensor depth_t = cfg_.residual_pose ? models::predict_depth(nets, q.target, false, 1).depth[0] : Tensor();
-    q.pose = models::pose_chain(nets, q.target, q.source, false, depth_t, q.K, q.inv_K, false).back();
-    q.exe = std::make_unique<Executable>(rt_, q.g, store_, CompileOptions{{q.pose}, true, false});
-  }
+  auto& q = *pose_;
+  auto nets = models::make_monoindoor_nets(q.g, cfg_);
+  q.target = q.g.input("target", {1, 3, cfg_.height, cfg_.width});
+  q.source = q.g.input("source", {1, 3, cfg_.height, cfg_.width});
+  q.K = q.g.input("K", {1, 4, 4});
+  q.inv_K = q.g.input("inv_K", {1, 4, 4});
+  Tensor depth_t = cfg_.residual_pose ? models::predict_depth(nets, q.target, false, 1).depth[0] : Tensor();
+  q.pose = models::pose_chain(nets, q.target, q.source, false, depth_t, q.K, q.inv_K, false).back();
+  q.names = persistent_inputs(q.g, {q.pose});
+  return q;
+}
+
+const std::vector<std::string>& Predictor::pose_tensors() { return pose_graph().names; }
+
+namespace {
+
+std::string lacks(const std::string& path, const std::vector<std::string>& missing, size_t of, const char* what) {
+  return path + ": lacks " + std::to_string(missing.size()) + " of the " + std::to_string(of) + " tensors " + what +
+         " reads, e.g. '" + missing.front() + "'";
+}
+
+}  // namespace
+
+bool Predictor::load(const SafeTensors& file, const std::string& path, bool pose, std::vector<std::string>* notes) {
+  auto rep = load_tensors(file, path, store_, depth_names_);
+  if (!rep.missing.empty())
+    throw Error(lacks(path, rep.missing, depth_names_.size(), "depth prediction with this configuration") +
+                (cfg_.depth_factorization ? " (depth factorisation is on: the scale network's weights are needed; "
+                                            "Monodepth2 weights run with --model monodepth2)"
+                                          : ""));
+  if (notes) *notes = rep.resampled;
+  if (!pose) return false;
+  std::set<std::string> depth(depth_names_.begin(), depth_names_.end());
+  std::vector<std::string> pose_only, absent;
+  for (const auto& n : pose_tensors())
+    if (!depth.count(n)) {
+      pose_only.push_back(n);
+      if (!file.tensors.count(n)) absent.push_back(n);
+    }
+  if (absent.size() == pose_only.size()) return false;  // depth weights alone: no pose network
+  if (!absent.empty()) throw Error(lacks(path, absent, pose_only.size(), "the pose network"));
+  auto& q = pose_graph();
+  if (!q.exe) q.exe = std::make_unique<Executable>(rt_, q.g, store_, CompileOptions{{q.pose}, true, false});
+  load_tensors(file, path, store_, pose_only);
+  return true;
 }
 
 Predictor::~Predictor() = default;
@@ -89,7 +148,8 @@ Predictor::Depth Predictor::depth(const cv::Mat& rgb) {
 }
 
 Eigen::Matrix4d Predictor::relative_pose(const cv::Mat& target_rgb, const cv::Mat& source_rgb, const Eigen::Matrix3d& K) {
-  auto& q = *pose_;
+  auto& q = pose_graph();
+  if (!q.exe) q.exe = std::make_unique<Executable>(rt_, q.g, store_, CompileOptions{{q.pose}, true, false});
   int h = static_cast<int>(cfg_.height), w = static_cast<int>(cfg_.width);
   if (target_rgb.size() != source_rgb.size()) throw Error("relative_pose: the two frames differ in size");
   Eigen::Matrix4d Ks = data::scale_K(data::normalized_K(K, target_rgb.cols, target_rgb.rows), w, h, 0);

@@ -6,14 +6,19 @@
 #include <Eigen/Core>
 #include <memory>
 #include <opencv2/core.hpp>
+#include <string>
+#include <vector>
 
 #include "graph/executor.h"
+#include "graph/safetensors.h"
 #include "models/monoindoor.h"
 
 namespace clg {
 
 class Predictor {
  public:
+  // Compiles the depth graph; the pose graph waits for its first use, so
+  // that depth alone reads no pose weights.
   Predictor(Runtime& rt, StateStore& store, const models::MonoIndoorConfig& cfg);
   ~Predictor();
   struct Depth {
@@ -29,14 +34,30 @@ class Predictor {
   Eigen::Matrix4d relative_pose(const cv::Mat& target_rgb, const cv::Mat& source_rgb, const Eigen::Matrix3d& K);
   const models::MonoIndoorConfig& config() const { return cfg_; }
 
+  // The parameters and BatchNorm statistics that depth() reads, and those
+  // that relative_pose() reads (the pose networks, and the depth network
+  // too with residual pose).
+  const std::vector<std::string>& depth_tensors() const { return depth_names_; }
+  const std::vector<std::string>& pose_tensors();
+
+  // Loads a weights file (train/weights_file.h) into the store: what depth()
+  // reads, each of which the file must have (an error names what it
+  // lacks), and with `pose` what relative_pose() reads, where the file has a
+  // pose network (all of it, else an error). Returns whether the pose
+  // network was loaded; `notes` gets the relative-position tables that were
+  // resampled to this resolution.
+  bool load(const SafeTensors& file, const std::string& path, bool pose, std::vector<std::string>* notes = nullptr);
+
  private:
   struct DepthGraph;
   struct PoseGraph;
+  PoseGraph& pose_graph();  // built on first use, compiled by relative_pose
   Runtime& rt_;
   StateStore& store_;
   models::MonoIndoorConfig cfg_;
   std::unique_ptr<DepthGraph> depth_;
   std::unique_ptr<PoseGraph> pose_;
+  std::vector<std::string> depth_names_;
 };
 
 // CHW float RGB in [0,1] at the given size (area interpolation).
