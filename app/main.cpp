@@ -1,4 +1,5 @@
 // build/clgraph: one program, one subcommand per job.
+#include <csignal>
 #include <cstdio>
 #include <cstring>
 #include <fstream>
@@ -7,10 +8,10 @@
 #include <string>
 
 #include "app/cli.h"
+#include "app/commands.h"
 #include "bench/bench.h"
-#include "bench/bench_losses.h"
 #include "bench/bench_conv.h"
-#include "train/synthetic_scene.h"
+#include "bench/bench_losses.h"
 #include "graph/autodiff.h"
 #include "graph/dump.h"
 #include "graph/plan.h"
@@ -19,20 +20,23 @@
 #include "runtime/cl_error.h"
 #include "runtime/runtime.h"
 #include "train/demo.h"
-#include "train/evaluate.h"
-#include "train/eval_io.h"
-#include "train/predictor.h"
-#include "train/trainer.h"
-#include "graph/safetensors.h"
-#include <csignal>
-#include <filesystem>
-#include <opencv2/imgcodecs.hpp>
-#include <opencv2/imgproc.hpp>
-#include <opencv2/videoio.hpp>
 #include "train/optimizer.h"
+#include "train/trainer.h"
+
+// A cold start builds kernels in a helper process too: this executable,
+// rerun with kBuildHelperFlag (runtime/build_helper.h).
+clg::RuntimeOptions clg::app::runtime_options(const std::string& device) {
+  clg::RuntimeOptions ro;
+  ro.device = device;
+  ro.build_helper = clg::this_executable();
+  // Benchmarks keep Staging::Off: they time the specialised kernels.
+  ro.staging = clg::Staging::Auto;
+  return ro;
+}
 
 namespace {
 
+using clg::app::runtime_options;
 using clg::cli::Args;
 using nlohmann::json;
 
@@ -43,8 +47,10 @@ const char* kUsage =
     "  train     train MonoIndoor++ (default: on the embedded synthetic room), or the engine demo\n"
     "  eval      depth and pose metrics of trained weights against ground truth\n"
     "  infer     depth maps (16-bit PNG, colour PNG, .npy, PLY) from images, folders or videos\n"
+    "  export    the inference weights of a checkpoint (no optimizer state): for eval and infer\n"
     "  dump      write a graph as DOT (for dot -Tsvg) or JSON\n"
-    "  bench     kernel benchmarks (gemm, conv, losses, peak)\n\n"
+    "  bench     kernel benchmarks (gemm, conv, losses, peak)\n"
+    "  options   every command's options with their types and accepted ranges\n\n"
     "Run 'clgraph <command> --help' for the options of a command.\n"
     "Environment: CLGRAPH_DEVICE (device index or name), CLGRAPH_CACHE_DIR (kernel binary cache),\n"
     "  CLGRAPH_DISK_CACHE=0/1 (binary cache off/on; by default off on PoCL, which keeps its own),\n"
@@ -52,17 +58,6 @@ const char* kUsage =
     "  with two or more cores), CLGRAPH_STAGED_BUILDS=0/1 (a cold start's first steps run generic\n"
     "  convolution kernels while the helper compiles the specialised ones; by default where the helper runs),\n"
     "  CLGRAPH_HUGE_PAGES=0 (a CPU device's large buffers in the driver's memory instead of huge pages).\n";
-
-// A cold start builds kernels in a helper process too: this executable,
-// rerun with kBuildHelperFlag (runtime/build_helper.h).
-clg::RuntimeOptions runtime_options(const std::string& device) {
-  clg::RuntimeOptions ro;
-  ro.device = device;
-  ro.build_helper = clg::this_executable();
-  // Benchmarks keep Staging::Off: they time the specialised kernels.
-  ro.staging = clg::Staging::Auto;
-  return ro;
-}
 
 std::string program_stats_line(clg::Runtime& rt) {
   auto cs = rt.cache_stats();
@@ -119,8 +114,7 @@ json staging_json(clg::Runtime& rt) {
 }
 
 int cmd_devices(int argc, char** argv) {
-  Args a("devices", "Lists every OpenCL device of every platform with its key limits.",
-         {{"json", "", "machine-readable output", ""}});
+  Args a = clg::app::devices_args();
   if (!a.parse(argc, argv)) return 0;
   auto devs = clg::list_devices();
   std::string chosen;
@@ -167,17 +161,7 @@ int cmd_devices(int argc, char** argv) {
 }
 
 int cmd_train_demo(int argc, char** argv) {
-  Args a("train --demo",
-         "Trains the engine demo: an MLP (2-64-64-1, tanh) regressing sin(1.5x)cos(1.5y) with Adam on the device.",
-         {{"device", "SEL", "device index or name substring", ""},
-          {"steps", "N", "training steps", "300"},
-          {"batch", "N", "batch size", "256"},
-          {"hidden", "N", "hidden width", "64"},
-          {"lr", "X", "Adam learning rate", "0.01"},
-          {"seed", "N", "seed of weights and data", "1"},
-          {"profile", "", "print a per-kernel time table at the end", ""},
-          {"json", "", "print the result as JSON", ""},
-          {"demo", "", "(selects this demo)", ""}});
+  Args a = clg::app::train_demo_args();
   if (!a.parse(argc, argv)) return 0;
   clg::RuntimeOptions ro = runtime_options(a.str("device"));
   ro.profile = a.flag("profile");
@@ -190,7 +174,6 @@ int cmd_train_demo(int argc, char** argv) {
   o.hidden = a.integer("hidden");
   o.lr = a.number("lr");
   o.seed = static_cast<uint64_t>(a.integer("seed"));
-  if (o.steps < 1 || o.batch < 1 || o.hidden < 1) throw clg::Error("train: --steps, --batch and --hidden must be positive");
   bool js = a.flag("json");
   if (!js) std::printf("device: %s\n", rt.device().name.c_str());
   auto r = clg::run_demo(rt, o, js ? nullptr : &std::cout);
@@ -219,78 +202,10 @@ int cmd_train_demo(int argc, char** argv) {
 
 void on_sigint(int) { clg::g_stop_training = true; }
 
-std::vector<clg::cli::Option> model_switches() {
-  return {{"monodepth2", "", "every MonoIndoor++ switch off: exactly Monodepth2", ""},
-          {"residual-pose", "on|off", "residual pose module", "on"},
-          {"residual-iterations", "K", "residual pose iterations", "1"},
-          {"depth-factorization", "on|off", "scale network and depth factorisation", "on"},
-          {"attention", "on|off", "self-attention in the scale network", "on"},
-          {"probabilistic-scale", "on|off", "probabilistic (soft-argmin) scale head", "on"},
-          {"coords", "on|off", "coordinate channels in the pose encoder", "on"},
-          {"depth-consistency", "on|off", "depth consistency loss", "on"},
-          {"gamma", "X", "depth consistency weight", "0.035"},
-          {"height", "H", "training height (multiple of 32)", "256"},
-          {"width", "W", "training width (multiple of 32)", "320"},
-          {"batch", "N", "batch size", "12"}};
-}
-
-bool on_off(const Args& a, const std::string& name) {
-  std::string v = a.str(name);
-  if (v == "on" || v == "1" || v == "true") return true;
-  if (v == "off" || v == "0" || v == "false") return false;
-  throw clg::Error("--" + name + " expects on or off, got '" + v + "'");
-}
-
-clg::models::MonoIndoorConfig apply_model_switches(const Args& a, clg::models::MonoIndoorConfig c) {
-  if (a.flag("monodepth2")) {
-    auto m = clg::models::MonoIndoorConfig::monodepth2();
-    m.height = c.height, m.width = c.width, m.batch = c.batch, m.seed = c.seed;
-    c = m;
-  }
-  if (a.given("residual-pose")) c.residual_pose = on_off(a, "residual-pose");
-  if (a.given("residual-iterations")) c.residual_iterations = static_cast<int>(a.integer("residual-iterations"));
-  if (a.given("depth-factorization")) c.depth_factorization = on_off(a, "depth-factorization");
-  if (a.given("attention")) c.scale.attention = on_off(a, "attention");
-  if (a.given("probabilistic-scale")) c.scale.probabilistic = on_off(a, "probabilistic-scale");
-  if (a.given("coords")) c.coord_encoding = on_off(a, "coords");
-  if (a.given("depth-consistency")) c.depth_consistency = on_off(a, "depth-consistency");
-  if (a.given("gamma")) c.consistency_weight = a.number("gamma");
-  if (a.given("height")) c.height = a.integer("height");
-  if (a.given("width")) c.width = a.integer("width");
-  if (a.given("batch")) c.batch = a.integer("batch");
-  c.validate();
-  return c;
-}
-
 int cmd_train(int argc, char** argv) {
   for (int i = 0; i < argc; ++i)
     if (std::string(argv[i]) == "--demo") return cmd_train_demo(argc, argv);
-  std::vector<clg::cli::Option> opts = {
-      {"demo", "", "train the engine demo MLP instead (see train --demo --help)", ""},
-      {"config", "FILE", "JSON file of training settings (the command line overrides it)", ""},
-      {"data", "PATH", "dataset folder or video, or 'synthetic' for the embedded room", "synthetic"},
-      {"format", "NAME", "dataset layout (auto, dvmvs, tum, 7scenes, scannet, euroc, nyu_raw, nyu_labelled, folder, video)", "auto"},
-      {"frame-stride", "N", "distance of the source frames from the target", "1"},
-      {"synthetic-frames", "N", "frames of the embedded room", "90"},
-      {"steps", "N", "stop after N steps (0: run the epochs)", "0"},
-      {"epochs", "N", "epochs", "40"},
-      {"lr", "X", "Adam learning rate", "1e-4"},
-      {"lr-drop-epoch", "N", "epoch from which the learning rate is multiplied by 0.1", "20"},
-      {"checkpoint-every", "N", "write a checkpoint every N steps (always at the end)", "0"},
-      {"out", "DIR", "output folder: checkpoint, log.jsonl, loss.png, depth.png", "runs/latest"},
-      {"resume", "FILE", "continue from a checkpoint", ""},
-      {"no-eval", "", "skip the metrics before and after training", ""},
-      {"workers", "N", "data loader threads", "2"},
-      {"low-memory", "", "keep no forward intermediates for the gradients: about a quarter less activation memory, "
-                         "slower steps", ""},
-      {"seed", "N", "seed of weights, data order and augmentation", "0"},
-      {"device", "SEL", "device index or name substring", ""},
-      {"profile", "", "print a per-kernel time table at the end", ""},
-      {"profile-top", "N", "with --profile, also the N launches (node:kernel) that took longest", "0"},
-      {"json", "", "print the result as JSON at the end", ""}};
-  for (auto& o : model_switches()) opts.push_back(o);
-  Args a("train", "Trains MonoIndoor++ (spec sections 1-2) self-supervised on a video; prints metrics before and after.",
-         opts);
+  Args a = clg::app::train_args();
   if (!a.parse(argc, argv)) return 0;
   clg::TrainOptions t;
   if (a.given("config")) {
@@ -302,6 +217,7 @@ int cmd_train(int argc, char** argv) {
     } catch (const std::exception& e) {
       throw clg::Error(a.str("config") + ": not valid JSON: " + e.what());
     }
+    clg::app::check_train_config(j, a.str("config"), a);
     t = clg::TrainOptions::from_json(j, t);
   }
   if (a.given("data")) t.data = a.str("data");
@@ -320,14 +236,12 @@ int cmd_train(int argc, char** argv) {
   if (a.flag("low-memory")) t.keep_intermediates = false;
   if (a.given("seed")) t.seed = static_cast<uint64_t>(a.integer("seed"));
   t.model.seed = t.seed;
-  t.model = apply_model_switches(a, t.model);
-  if (t.steps < 0 || t.epochs < 1 || t.lr <= 0) throw clg::Error("train: --steps >= 0, --epochs >= 1 and --lr > 0 are required");
+  t.model = clg::app::apply_model_switches(a, t.model);
   clg::RuntimeOptions ro = runtime_options(a.str("device"));
   ro.profile = a.flag("profile");
   // A profile times the kernels a long run runs: the specialised ones.
   if (ro.profile) ro.staging = clg::Staging::Off;
   const int64_t profile_top = a.integer("profile-top");
-  if (profile_top < 0) throw clg::Error("train: --profile-top must be >= 0, got " + std::to_string(profile_top));
   if (profile_top > 0 && !ro.profile) throw clg::Error("train: --profile-top needs --profile");
   clg::Runtime rt(ro);
   std::cout << "device: " << rt.device().name << "\nconfiguration: " << t.to_json().dump() << "\n";
@@ -347,180 +261,6 @@ int cmd_train(int argc, char** argv) {
   return r.interrupted ? 130 : 0;
 }
 
-// The model configuration a weights file was written with (a checkpoint's
-// metadata), else the default of --model.
-clg::models::MonoIndoorConfig config_of(const std::string& weights, const Args& a) {
-  clg::models::MonoIndoorConfig c;
-  auto st = clg::read_safetensors(weights);
-  auto it = st.metadata.find("config");
-  if (it != st.metadata.end()) {
-    auto j = json::parse(it->second);
-    c = clg::models::MonoIndoorConfig::from_json(j.contains("model") ? j["model"] : j);
-  } else if (a.str("model") == "monodepth2") {
-    c = clg::models::MonoIndoorConfig::monodepth2();
-  }
-  if (a.given("height")) c.height = a.integer("height");
-  if (a.given("width")) c.width = a.integer("width");
-  c.validate();
-  return c;
-}
-
-void load_weights(const std::string& path, clg::StateStore& store) {
-  auto rep = clg::load_state(path, store, false);
-  if (!rep.missing.empty())
-    throw clg::Error(path + ": lacks " + std::to_string(rep.missing.size()) + " tensors the model needs, e.g. '" +
-                     rep.missing.front() + "'");
-}
-
-int cmd_eval(int argc, char** argv) {
-  Args a("eval", "Depth (abs_rel, sq_rel, rmse, rmse_log, log10, delta1-3, median scaling) and pose (ATE, snippet ATE, RPE) metrics.",
-         {{"weights", "FILE", "checkpoint or converted weights (.safetensors)", ""},
-          {"data", "PATH", "dataset with ground truth, or 'synthetic'", ""},
-          {"format", "NAME", "dataset layout", "auto"},
-          {"protocol", "NAME", "nyu | euroc | scannet | 7scenes | generic", "generic"},
-          {"cap", "M", "depth cap in metres (0: the protocol's)", "0"},
-          {"max-frames", "N", "frames per sequence, evenly spaced (0: all)", "0"},
-          {"save-pred", "DIR", "write every prediction as float32 .npy named after its frame", ""},
-          {"baseline", "", "score a constant depth and zero motion instead of the weights", ""},
-          {"model", "NAME", "monoindoor | monodepth2, for weights without a stored configuration", "monoindoor"},
-          {"height", "H", "network input height", ""},
-          {"width", "W", "network input width", ""},
-          {"device", "SEL", "device index or name substring", ""},
-          {"json", "", "machine-readable output", ""}});
-  if (!a.parse(argc, argv)) return 0;
-  if ((a.str("weights").empty() && !a.flag("baseline")) || a.str("data").empty())
-    throw clg::Error("eval: --weights (or --baseline) and --data are required");
-  clg::models::MonoIndoorConfig cfg;
-  if (!a.str("weights").empty()) {
-    cfg = config_of(a.str("weights"), a);
-  } else {
-    if (a.given("height")) cfg.height = a.integer("height");
-    if (a.given("width")) cfg.width = a.integer("width");
-  }
-  clg::RuntimeOptions ro = runtime_options(a.str("device"));
-  clg::Runtime rt(ro);
-  clg::StateStore store(rt);
-  clg::Predictor model(rt, store, cfg);
-  if (!a.str("weights").empty()) load_weights(a.str("weights"), store);
-  std::vector<clg::data::Sequence> seqs;
-  if (a.str("data") == "synthetic") {
-    clg::data::SyntheticOptions so;
-    so.height = static_cast<int>(cfg.height), so.width = static_cast<int>(cfg.width);
-    seqs = {clg::data::make_synthetic_sequence(so)};
-  } else {
-    clg::data::ReaderOptions r;
-    r.format = clg::data::parse_format(a.str("format"));
-    seqs = clg::data::open_dataset(a.str("data"), r);
-  }
-  clg::EvalOptions eo;
-  eo.protocol = a.str("protocol");
-  eo.cap = a.number("cap");
-  eo.max_frames = static_cast<int>(a.integer("max-frames"));
-  eo.save_pred_dir = a.str("save-pred");
-  eo.constant_baseline = a.flag("baseline");
-  auto rep = clg::evaluate(model, seqs, eo);
-  if (a.flag("json"))
-    std::cout << rep.to_json().dump(2) << "\n";
-  else
-    std::cout << rep.to_text();
-  return 0;
-}
-
-int cmd_infer(int argc, char** argv) {
-  Args a("infer", "Depth maps from an image, a folder of images or a video: 16-bit depth PNG (mm) and colour-mapped disparity PNG.",
-         {{"weights", "FILE", "checkpoint or converted weights (.safetensors)", ""},
-          {"input", "PATH", "image, folder of images, or video file", ""},
-          {"out", "DIR", "output folder", "infer_out"},
-          {"save-raw", "", "also write float32 disparity and depth as .npy", ""},
-          {"ply", "", "also write a PLY point cloud (needs --intrinsics)", ""},
-          {"intrinsics", "FILE", "camera intrinsics for the PLY (fx fy cx cy, or 3x3)", ""},
-          {"model", "NAME", "monoindoor | monodepth2, for weights without a stored configuration", "monoindoor"},
-          {"height", "H", "network input height", ""},
-          {"width", "W", "network input width", ""},
-          {"device", "SEL", "device index or name substring", ""},
-          {"json", "", "print the written files as JSON", ""}});
-  if (!a.parse(argc, argv)) return 0;
-  if (a.str("weights").empty() || a.str("input").empty()) throw clg::Error("infer: --weights and --input are required");
-  namespace fs = std::filesystem;
-  auto cfg = config_of(a.str("weights"), a);
-  clg::RuntimeOptions ro = runtime_options(a.str("device"));
-  clg::Runtime rt(ro);
-  clg::StateStore store(rt);
-  clg::Predictor model(rt, store, cfg);
-  load_weights(a.str("weights"), store);
-  std::string out = a.str("out");
-  fs::create_directories(out);
-  std::vector<std::pair<std::string, cv::Mat>> frames;  // name, RGB
-  std::string input = a.str("input");
-  auto read_rgb = [](const std::string& p) {
-    cv::Mat bgr = cv::imread(p, cv::IMREAD_COLOR);
-    if (bgr.empty()) throw clg::Error(p + ": cannot decode the image");
-    cv::Mat rgb;
-    cv::cvtColor(bgr, rgb, cv::COLOR_BGR2RGB);
-    return rgb;
-  };
-  if (!fs::exists(input)) throw clg::Error("infer: " + input + " does not exist");
-  std::vector<std::string> images;
-  if (fs::is_directory(input)) {
-    for (const auto& e : fs::directory_iterator(input)) {
-      std::string ext = e.path().extension().string();
-      for (auto& ch : ext) ch = static_cast<char>(std::tolower(static_cast<unsigned char>(ch)));
-      if (ext == ".png" || ext == ".jpg" || ext == ".jpeg" || ext == ".bmp" || ext == ".ppm") images.push_back(e.path().string());
-    }
-    std::sort(images.begin(), images.end());
-    if (images.empty()) throw clg::Error("infer: " + input + " holds no images (.png, .jpg, .jpeg, .bmp, .ppm)");
-  } else {
-    cv::Mat probe = cv::imread(input, cv::IMREAD_COLOR);
-    if (!probe.empty()) images.push_back(input);
-  }
-  Eigen::Matrix3d K = Eigen::Matrix3d::Identity();
-  bool has_K = !a.str("intrinsics").empty();
-  if (has_K) K = clg::data::read_intrinsics_file(a.str("intrinsics"));
-  if (a.flag("ply") && !has_K) throw clg::Error("infer: --ply needs --intrinsics");
-  json written = json::array();
-  auto process = [&](const std::string& name, const cv::Mat& rgb) {
-    auto pred = model.depth(rgb);
-    cv::Mat disp, depth;
-    cv::resize(pred.disp, disp, rgb.size(), 0, 0, cv::INTER_LINEAR);
-    cv::Mat inv = 1.0 / pred.depth, inv_full;
-    cv::resize(inv, inv_full, rgb.size(), 0, 0, cv::INTER_LINEAR);
-    depth = 1.0 / inv_full;
-    std::string base = out + "/" + name;
-    clg::data::save_depth_png16(base + "_depth.png", depth);
-    clg::data::save_colormapped_disparity(base + "_disp.png", disp);
-    json files = {base + "_depth.png", base + "_disp.png"};
-    if (a.flag("save-raw")) {
-      clg::data::save_npy(base + "_disp.npy", pred.disp.ptr<float>(), {pred.disp.rows, pred.disp.cols});
-      clg::data::save_npy(base + "_depth.npy", pred.depth.ptr<float>(), {pred.depth.rows, pred.depth.cols});
-      files.push_back(base + "_disp.npy");
-      files.push_back(base + "_depth.npy");
-    }
-    if (a.flag("ply")) {
-      clg::data::save_ply(base + ".ply", depth, K, &rgb);
-      files.push_back(base + ".ply");
-    }
-    written.push_back({{"input", name}, {"files", files}});
-    if (!a.flag("json")) std::cout << name << " -> " << base << "_depth.png, " << base << "_disp.png\n";
-  };
-  if (!images.empty()) {
-    for (const auto& p : images) process(fs::path(p).stem().string(), read_rgb(p));
-  } else {
-    cv::VideoCapture cap(input);
-    if (!cap.isOpened()) throw clg::Error("infer: " + input + " is neither an image, a folder of images nor a readable video");
-    cv::Mat bgr;
-    for (int i = 0; cap.read(bgr); ++i) {
-      cv::Mat rgb;
-      cv::cvtColor(bgr, rgb, cv::COLOR_BGR2RGB);
-      char name[32];
-      std::snprintf(name, sizeof name, "frame_%06d", i);
-      process(name, rgb);
-    }
-    if (written.empty()) throw clg::Error("infer: " + input + " has no decodable frames");
-  }
-  if (a.flag("json")) std::cout << written.dump(2) << "\n";
-  return 0;
-}
-
 // The MonoIndoor++ training graph: forward, loss, backward and Adam.
 struct MonoIndoorGraph {
   clg::models::MonoIndoorStep step;
@@ -538,26 +278,47 @@ MonoIndoorGraph build_monoindoor_graph(clg::Graph& g, const clg::models::MonoInd
   return m;
 }
 
-int cmd_dump(int argc, char** argv) {
-  Args a("dump", "Writes a model's graph as DOT (render with dot -Tsvg) or JSON, or prints its parameter summary.",
-         {{"model", "NAME", "graph to dump: demo | monoindoor | monodepth2", "demo"},
-          {"backward", "", "include the backward pass and optimizer", ""},
-          {"format", "dot|json", "output format", "dot"},
-          {"json", "", "same as --format json", ""},
-          {"summary", "", "print parameters per module and totals instead of the graph", ""},
-          {"out", "FILE", "write to FILE instead of standard output", ""},
-          {"batch", "N", "batch size", ""},
-          {"height", "H", "input height (monoindoor)", "256"},
-          {"width", "W", "input width (monoindoor)", "320"},
-          {"low-memory", "", "plan the backward pass without kept intermediates (as train --low-memory)", ""}});
-  if (!a.parse(argc, argv)) return 0;
+// The parameter summary of a dumped graph, as text or JSON.
+std::string dump_summary(const clg::Graph& g, const clg::DumpOptions& d, const clg::MemoryPlan& plan,
+                         const std::string& model, const std::string& format, bool bwd) {
+  auto j = clg::to_json(g, d, &plan);
+  json modules = json::object();
+  int64_t total = 0;
+  for (const auto& [name, count] : clg::models::parameter_counts(g)) {
+    modules[name] = count;
+    total += count;
+  }
+  if (format == "json")
+    return json{{"model", model},
+                {"parameters", modules},
+                {"total_parameters", total},
+                {"flops_per_step", j["totals"]["flops"]},
+                {"planned_peak_bytes", plan.arena_bytes},
+                {"naive_bytes", plan.naive_bytes},
+                {"gradient_bytes", plan.grad_bytes},
+                {"nodes", g.num_nodes()}}
+               .dump(2) +
+           "\n";
+  char line[256];
+  std::string text = "module                 parameters\n";
+  for (const auto& [name, count] : clg::models::parameter_counts(g)) {
+    std::snprintf(line, sizeof line, "%-20s %12lld  (%.2f M)\n", name.c_str(), static_cast<long long>(count),
+                  static_cast<double>(count) * 1e-6);
+    text += line;
+  }
+  std::snprintf(line, sizeof line,
+                "%-20s %12lld  (%.2f M)\n%.2f GFLOP per %s, planned activation memory %.1f MiB (%.1f MiB without "
+                "reuse), %zu nodes\n",
+                "total", static_cast<long long>(total), static_cast<double>(total) * 1e-6,
+                j["totals"]["flops"].get<double>() * 1e-9, bwd ? "training step" : "forward pass",
+                static_cast<double>(plan.arena_bytes) / (1 << 20), static_cast<double>(plan.naive_bytes) / (1 << 20),
+                g.num_nodes());
+  return text + line;
+}
+
+// The graph of dump --model: its outputs.
+std::vector<int> build_dump_graph(clg::Graph& g, const Args& a, bool bwd) {
   std::string model = a.str("model");
-  std::string format = a.flag("json") ? "json" : a.str("format");
-  if (format != "dot" && format != "json") throw clg::Error("dump: --format must be dot or json, not '" + format + "'");
-  bool bwd = a.flag("backward");
-  clg::Graph g;
-  g.options().keep_intermediates = !a.flag("low-memory");
-  std::vector<int> outputs;
   if (model == "demo") {
     auto net = clg::models::build_demo_net(g, a.given("batch") ? a.integer("batch") : 256, 64, 1);
     if (bwd) {
@@ -565,57 +326,30 @@ int cmd_dump(int argc, char** argv) {
       clg::Optimizer opt({"adam", 1e-2});
       opt.build(g, grads);
     }
-    outputs = {net.loss.id(), net.pred.id()};
-  } else if (model == "monoindoor" || model == "monodepth2") {
-    auto cfg = model == "monoindoor" ? clg::models::MonoIndoorConfig{} : clg::models::MonoIndoorConfig::monodepth2();
-    cfg.batch = a.given("batch") ? a.integer("batch") : 1;
-    cfg.height = a.integer("height");
-    cfg.width = a.integer("width");
-    auto m = build_monoindoor_graph(g, cfg, bwd);
-    outputs = {m.step.loss.id()};
-  } else {
-    throw clg::Error("dump: unknown --model '" + model + "' (available: demo, monoindoor, monodepth2)");
+    return {net.loss.id(), net.pred.id()};
   }
+  auto cfg = model == "monoindoor" ? clg::models::MonoIndoorConfig{} : clg::models::MonoIndoorConfig::monodepth2();
+  cfg.batch = a.given("batch") ? a.integer("batch") : 1;
+  cfg.height = a.integer("height");
+  cfg.width = a.integer("width");
+  return {build_monoindoor_graph(g, cfg, bwd).step.loss.id()};
+}
+
+int cmd_dump(int argc, char** argv) {
+  Args a = clg::app::dump_args();
+  if (!a.parse(argc, argv)) return 0;
+  std::string format = a.flag("json") ? "json" : a.str("format");
+  bool bwd = a.flag("backward");
+  clg::Graph g;
+  g.options().keep_intermediates = !a.flag("low-memory");
+  std::vector<int> outputs = build_dump_graph(g, a, bwd);
   clg::DumpOptions d;
   d.include_gradients = bwd;
   std::string text;
   auto sched = clg::schedule_nodes(g, outputs);
   auto plan = clg::plan_memory(g, sched, outputs, 256);
   if (a.flag("summary")) {
-    auto j = clg::to_json(g, d, &plan);
-    json modules = json::object();
-    int64_t total = 0;
-    for (const auto& [name, count] : clg::models::parameter_counts(g)) {
-      modules[name] = count;
-      total += count;
-    }
-    json summary = {{"model", model},
-                    {"parameters", modules},
-                    {"total_parameters", total},
-                    {"flops_per_step", j["totals"]["flops"]},
-                    {"planned_peak_bytes", plan.arena_bytes},
-                    {"naive_bytes", plan.naive_bytes},
-                    {"gradient_bytes", plan.grad_bytes},
-                    {"nodes", g.num_nodes()}};
-    if (format == "json") {
-      text = summary.dump(2) + "\n";
-    } else {
-      char line[256];
-      text = "module                 parameters\n";
-      for (const auto& [name, count] : clg::models::parameter_counts(g)) {
-        std::snprintf(line, sizeof line, "%-20s %12lld  (%.2f M)\n", name.c_str(), static_cast<long long>(count),
-                      static_cast<double>(count) * 1e-6);
-        text += line;
-      }
-      std::snprintf(line, sizeof line,
-                    "%-20s %12lld  (%.2f M)\n%.2f GFLOP per %s, planned activation memory %.1f MiB (%.1f MiB without "
-                    "reuse), %zu nodes\n",
-                    "total", static_cast<long long>(total), static_cast<double>(total) * 1e-6,
-                    j["totals"]["flops"].get<double>() * 1e-9, bwd ? "training step" : "forward pass",
-                    static_cast<double>(plan.arena_bytes) / (1 << 20), static_cast<double>(plan.naive_bytes) / (1 << 20),
-                    g.num_nodes());
-      text += line;
-    }
+    text = dump_summary(g, d, plan, a.str("model"), format, bwd);
   } else if (format == "dot") {
     text = clg::to_dot(g, d);
   } else {
@@ -638,10 +372,7 @@ int cmd_dump(int argc, char** argv) {
 }
 
 int cmd_bench_peak(int argc, char** argv) {
-  Args a("bench peak",
-         "Measures the machine's fp32 FMA peak: one thread per core, each running 12 independent register-resident "
-         "FMA chains.",
-         {{"threads", "N", "threads (0: one per hardware thread)", "0"}, {"json", "", "machine-readable output", ""}});
+  Args a = clg::app::bench_peak_args();
   if (!a.parse(argc, argv)) return 0;
   double peak = clg::measure_fp32_peak_gflops(static_cast<int>(a.integer("threads")));
   if (a.flag("json"))
@@ -672,6 +403,80 @@ int cmd_bench(int argc, char** argv) {
   return 2;
 }
 
+int dispatch(const std::string& cmd, int argc, char** argv);
+
+// options --check FILE: each line a JSON array of arguments ("train", "--lr",
+// "nan"), run through the command's own option parsing, which stops there
+// (cli::set_check_only); the results as one JSON array.
+int check_command_lines(const std::string& path) {
+  std::ifstream f(path);
+  if (!f) throw clg::Error("options: cannot read --check " + path);
+  json results = json::array();
+  clg::cli::set_check_only(true);
+  std::string line;
+  for (int n = 1; std::getline(f, line); ++n) {
+    if (line.empty()) continue;
+    std::vector<std::string> args;
+    try {
+      args = json::parse(line).get<std::vector<std::string>>();
+    } catch (const std::exception& e) {
+      throw clg::Error(path + ":" + std::to_string(n) + ": not a JSON array of strings: " + e.what());
+    }
+    if (args.empty()) throw clg::Error(path + ":" + std::to_string(n) + ": no command");
+    std::vector<char*> argv;
+    for (auto& s : args) argv.push_back(s.data());
+    json r = {{"args", args}, {"code", 0}, {"error", ""}};
+    try {
+      r["code"] = dispatch(args[0], static_cast<int>(argv.size()) - 1, argv.data() + 1);
+    } catch (const std::exception& e) {
+      r["code"] = 1;
+      r["error"] = e.what();
+    }
+    results.push_back(r);
+  }
+  clg::cli::set_check_only(false);
+  std::cout << results.dump(1) << "\n";
+  return 0;
+}
+
+int cmd_options(int argc, char** argv) {
+  Args a = clg::app::options_args();
+  if (!a.parse(argc, argv)) return 0;
+  if (!a.str("check").empty()) return check_command_lines(a.str("check"));
+  auto commands = clg::app::all_commands();
+  if (a.flag("json")) {
+    json out = json::array();
+    for (const auto& c : commands) out.push_back(c.to_json());
+    std::cout << out.dump(1) << "\n";
+    return 0;
+  }
+  for (const auto& c : commands) {
+    std::cout << "clgraph " << c.command() << "\n";
+    for (const auto& o : c.options())
+      std::cout << "  --" << o.name << ": " << (o.type == clg::cli::Type::Text ? "text" : o.accepts())
+                << (o.default_value.empty() ? "" : " (default " + o.default_value + ")") << "\n";
+  }
+  return 0;
+}
+
+// A command and its arguments (after the command's name); errors propagate.
+int dispatch(const std::string& cmd, int argc, char** argv) {
+  if (cmd == "--help" || cmd == "-h" || cmd == "help") {
+    std::fputs(kUsage, stdout);
+    return 0;
+  }
+  if (cmd == "devices") return cmd_devices(argc, argv);
+  if (cmd == "train") return cmd_train(argc, argv);
+  if (cmd == "dump") return cmd_dump(argc, argv);
+  if (cmd == "eval") return clg::app::cmd_eval(argc, argv);
+  if (cmd == "infer") return clg::app::cmd_infer(argc, argv);
+  if (cmd == "export") return clg::app::cmd_export(argc, argv);
+  if (cmd == "options") return cmd_options(argc, argv);
+  if (cmd == "bench") return cmd_bench(argc, argv);
+  std::fprintf(stderr, "clgraph: unknown command '%s'\n\n%s", cmd.c_str(), kUsage);
+  return 2;
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -682,18 +487,7 @@ int main(int argc, char** argv) {
   std::string cmd = argv[1];
   if (cmd == clg::kBuildHelperFlag) return clg::build_helper_main(argc, argv);
   try {
-    if (cmd == "--help" || cmd == "-h" || cmd == "help") {
-      std::fputs(kUsage, stdout);
-      return 0;
-    }
-    if (cmd == "devices") return cmd_devices(argc - 2, argv + 2);
-    if (cmd == "train") return cmd_train(argc - 2, argv + 2);
-    if (cmd == "dump") return cmd_dump(argc - 2, argv + 2);
-    if (cmd == "eval") return cmd_eval(argc - 2, argv + 2);
-    if (cmd == "infer") return cmd_infer(argc - 2, argv + 2);
-    if (cmd == "bench") return cmd_bench(argc - 2, argv + 2);
-    std::fprintf(stderr, "clgraph: unknown command '%s'\n\n%s", cmd.c_str(), kUsage);
-    return 2;
+    return dispatch(cmd, argc - 2, argv + 2);
   } catch (const std::exception& e) {
     std::fprintf(stderr, "clgraph %s: error: %s\n", cmd.c_str(), e.what());
     return 1;

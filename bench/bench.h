@@ -3,6 +3,8 @@
 
 #include <chrono>
 
+#include "app/cli.h"
+
 namespace clg {
 
 // Short kernels run up to 3x slower until the load has been sustained for
@@ -27,9 +29,10 @@ double measure_fp32_peak_gflops(int threads = 0);
 const char* fp32_peak_isa();
 
 // `clgraph bench gemm`: own tiled kernel vs CLBlast, GFLOP/s and share of the
-// measured peak. Options: --m --n --k --batch --dtype f32|f64 --repeat N
-// --device SEL --json; argv[0] is the command name, as for main. Returns
-// the process exit code.
+// measured peak. Its options (`clgraph options` lists them); the main
+// parses them from argv after argv[0], the command name, and returns the
+// process exit code.
+cli::Args bench_gemm_args();
 int bench_gemm_main(int argc, char** argv);
 
 }  // namespace clg

@@ -23,6 +23,7 @@
 #include <string>
 #include <vector>
 
+#include "app/cli.h"
 #include "bench/bench.h"
 #include "graph/autodiff.h"
 #include "graph/executor.h"
@@ -33,32 +34,6 @@
 namespace clg::bench {
 namespace {
 
-void usage(FILE* f) {
-  std::fprintf(f,
-               "usage: clgraph bench conv [--n N] [--c C] [--k K] [--h H] [--w W] [--kernel KS] [--stride S]\n"
-               "                          [--padding P] [--mode zeros|reflect] [--bias] [--repeat R]\n"
-               "                          [--warmup SECONDS] [--kernels] [--device SEL] [--json] [--serve]\n"
-               "Times forward, input gradient and weight gradient of conv2d(x [N,C,H,W], w [K,C,KS,KS]).\n"
-               "Defaults: N 4, C 64, K 64, H 64, W 80, kernel 3, stride 1, padding kernel/2, zeros, 10 repeats.\n");
-}
-
-int64_t positive(const std::string& flag, const char* v, bool allow_zero = false) {
-  char* end = nullptr;
-  long long x = std::strtoll(v, &end, 10);
-  if (!end || *end || x < (allow_zero ? 0 : 1))
-    throw std::runtime_error(flag + " needs a " + (allow_zero ? "non-negative" : "positive") + " integer, got '" + v +
-                             "'");
-  return x;
-}
-
-double positive_seconds(const std::string& flag, const char* v) {
-  char* end = nullptr;
-  double x = std::strtod(v, &end);
-  if (!end || *end || !(x >= 0) || x > 60)
-    throw std::runtime_error(flag + " needs seconds between 0 and 60, got '" + v + "'");
-  return x;
-}
-
 double median(std::vector<double> v) {
   std::sort(v.begin(), v.end());
   return v.empty() ? 0 : v[v.size() / 2];
@@ -66,73 +41,42 @@ double median(std::vector<double> v) {
 
 }  // namespace
 
+cli::Args bench_conv_args() {
+  char warmup[32];
+  std::snprintf(warmup, sizeof warmup, "%g", kBenchWarmupSeconds);
+  return cli::Args(
+      "bench conv",
+      "Times forward, input-gradient and weight-gradient of one conv2d(x [N,C,H,W], w [K,C,KS,KS]) and prints GFLOP/s "
+      "and the share of the machine's measured fp32 peak. Each pass is timed inside whole steps (in step) and with "
+      "its launches replayed back to back (looped, inputs in cache, as a timing loop over one call finds them). "
+      "Short kernels on idle cores run up to 3x slower for the first ~0.2 s: --warmup runs each timed thing that "
+      "long first. With --serve, after the results (one JSON line) it reads lines 'PASS R' from stdin (PASS: "
+      "forward, input_grad or weight_grad) and answers each with a JSON line {\"seconds\": [...]}: R looped runs of "
+      "that pass; it ends at the end of its input (bench/conv_vs_torch.py pairs them with PyTorch's).",
+      {cli::integer("n", "N", "batch", "4", 1, 1024), cli::integer("c", "C", "input channels", "64", 1, 4096),
+       cli::integer("k", "K", "output channels", "64", 1, 4096), cli::integer("h", "H", "input height", "64", 1, 4096),
+       cli::integer("w", "W", "input width", "80", 1, 4096), cli::integer("kernel", "KS", "kernel size", "3", 1, 15),
+       cli::integer("stride", "S", "stride", "1", 1, 8),
+       cli::integer("padding", "P", "padding (default: kernel/2)", "", 0, 15),
+       cli::choice("mode", "padding mode", "zeros", {"zeros", "reflect"}), cli::flag("bias", "with a bias"),
+       cli::integer("repeat", "R", "timed runs", "10", 1, 10000),
+       cli::number("warmup", "SECONDS", "run each timed thing this long first", warmup, cli::Bounds{0, 60}),
+       cli::flag("kernels", "also each kernel's share of its pass (gather, repack, conv, ...)"),
+       cli::text("device", "SEL", "device index or name substring"), cli::flag("json", "machine-readable output"),
+       cli::flag("serve", "then time passes on request from stdin (implies --json)")});
+}
+
 int bench_conv_main(int argc, char** argv) {
-  int64_t N = 4, C = 64, K = 64, H = 64, W = 80, ks = 3, stride = 1, pad = -1;
-  int repeat = 10;
-  double warm_seconds = kBenchWarmupSeconds;
-  bool json = false, bias = false, kernels = false, serve = false;
-  PaddingMode mode = PaddingMode::Zeros;
-  std::string device;
-  for (int i = 1; i < argc; ++i)
-    if (std::string(argv[i]) == "--help" || std::string(argv[i]) == "-h") {
-      std::printf(
-          "usage: clgraph bench conv [options]\n\n"
-          "Times forward, input-gradient and weight-gradient of one conv2d and prints GFLOP/s and the share of the\n"
-          "machine's measured fp32 peak. Each pass is timed inside whole steps (in step) and with its launches\n"
-          "replayed back to back (looped, inputs in cache, as a timing loop over one call finds them).\n\noptions:\n"
-          "  --n N --c C --k K --h H --w W   batch, input channels, output channels, input size (4 64 64 64 80)\n"
-          "  --kernel S --stride S            kernel size and stride (3, 1)\n"
-          "  --padding P                      padding (default: kernel/2)\n"
-          "  --mode zeros|reflect --bias     padding mode, with bias\n"
-          "  --repeat R                       timed runs (10)\n"
-          "  --warmup SECONDS                 run each timed thing this long first (0.3): short kernels on idle\n"
-          "                                   cores run up to 3x slower for the first ~0.2 s\n"
-          "  --kernels                        also each kernel's share of its pass (gather, repack, conv, ...)\n"
-          "  --device SEL --json              device, machine-readable output\n"
-          "  --serve                          after the results (one JSON line), read lines 'PASS R' from stdin\n"
-          "                                   (PASS: forward, input_grad or weight_grad) and answer each with a\n"
-          "                                   JSON line {\"seconds\": [...]}: R looped runs of that pass; ends at\n"
-          "                                   end of input (bench/conv_vs_torch.py pairs them with PyTorch's)\n");
-      return 0;
-    }
-  try {
-    for (int i = 1; i < argc; ++i) {
-      std::string a = argv[i];
-      auto value = [&]() -> const char* {
-        if (i + 1 >= argc) throw std::runtime_error(a + " needs a value");
-        return argv[++i];
-      };
-      if (a == "--n") N = positive(a, value());
-      else if (a == "--c") C = positive(a, value());
-      else if (a == "--k") K = positive(a, value());
-      else if (a == "--h") H = positive(a, value());
-      else if (a == "--w") W = positive(a, value());
-      else if (a == "--kernel") ks = positive(a, value());
-      else if (a == "--stride") stride = positive(a, value());
-      else if (a == "--padding") pad = positive(a, value(), true);
-      else if (a == "--repeat") repeat = static_cast<int>(positive(a, value()));
-      else if (a == "--warmup") warm_seconds = positive_seconds(a, value());
-      else if (a == "--device") device = value();
-      else if (a == "--json") json = true;
-      else if (a == "--bias") bias = true;
-      else if (a == "--kernels") kernels = true;
-      else if (a == "--serve") serve = true, json = true;
-      else if (a == "--mode") {
-        std::string m = value();
-        if (m != "zeros" && m != "reflect") throw std::runtime_error("--mode is zeros or reflect, got '" + m + "'");
-        mode = m == "reflect" ? PaddingMode::Reflect : PaddingMode::Zeros;
-      } else if (a == "--help" || a == "-h") {
-        usage(stdout);
-        return 0;
-      } else {
-        throw std::runtime_error("unknown option '" + a + "'");
-      }
-    }
-  } catch (const std::exception& e) {
-    std::fprintf(stderr, "clgraph bench conv: %s\n", e.what());
-    usage(stderr);
-    return 2;
-  }
+  cli::Args a = bench_conv_args();
+  if (!a.parse(argc - 1, argv + 1)) return 0;
+  const int64_t N = a.integer("n"), C = a.integer("c"), K = a.integer("k"), H = a.integer("h"), W = a.integer("w");
+  const int64_t ks = a.integer("kernel"), stride = a.integer("stride");
+  int64_t pad = a.given("padding") ? a.integer("padding") : -1;
+  const int repeat = static_cast<int>(a.integer("repeat"));
+  const double warm_seconds = a.number("warmup");
+  const bool serve = a.flag("serve"), json = a.flag("json") || serve, bias = a.flag("bias"), kernels = a.flag("kernels");
+  const PaddingMode mode = a.str("mode") == "reflect" ? PaddingMode::Reflect : PaddingMode::Zeros;
+  const std::string device = a.str("device");
   if (pad < 0) pad = ks / 2;
 
   try {

@@ -2,12 +2,14 @@
 // `clgraph bench conv`: one convolution's forward, input-gradient and
 // weight-gradient passes through the graph executor.
 
+#include "app/cli.h"
+
 namespace clg::bench {
 
-// Options: --n --c --k --h --w --kernel --stride [--padding P (default
-// kernel/2)] [--mode zeros|reflect] [--bias] [--repeat R] [--device SEL]
-// [--json]; argv[0] is the subcommand name. Prints per-pass time, GFLOP/s and
-// share of the measured fp32 peak. Returns the process exit code.
+// Its options (`clgraph options` lists them). The main parses them from
+// argv after argv[0], the subcommand name, prints per-pass time, GFLOP/s and
+// share of the measured fp32 peak, and returns the process exit code.
+cli::Args bench_conv_args();
 int bench_conv_main(int argc, char** argv);
 
 }  // namespace clg::bench

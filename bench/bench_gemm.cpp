@@ -8,73 +8,39 @@
 #include <exception>
 #include <string>
 
+#include "app/cli.h"
 #include "bench/bench.h"
 #include "graph/ops/matmul.h"
 #include "runtime/runtime.h"
 
 namespace clg {
-namespace {
 
-void usage() {
-  std::fprintf(stderr,
-               "usage: clgraph bench gemm [--m M] [--n N] [--k K] [--batch B] [--ta] [--tb]\n"
-               "                          [--dtype f32|f64] [--repeat R] [--backend both|own|clblast]\n"
-               "                          [--device SEL] [--json]\n"
-               "C[b] = op(A[b]) * op(B[b]), row-major; defaults 1024^3, f32, 5 repeats, both backends.\n");
+cli::Args bench_gemm_args() {
+  return cli::Args("bench gemm",
+                   "C[b] = op(A[b]) * op(B[b]), row-major, with the own tiled kernel and with CLBlast: GFLOP/s and "
+                   "share of the measured fp32 peak.",
+                   {cli::integer("m", "M", "rows of C", "1024", 1, 65536),
+                    cli::integer("n", "N", "columns of C", "1024", 1, 65536),
+                    cli::integer("k", "K", "inner dimension", "1024", 1, 65536),
+                    cli::integer("batch", "B", "matrices per call", "1", 1, 4096),
+                    cli::flag("ta", "A transposed"), cli::flag("tb", "B transposed"),
+                    cli::choice("dtype", "element type", "f32", {"f32", "f64"}),
+                    cli::integer("repeat", "R", "timed runs (best of)", "5", 1, 10000),
+                    cli::choice("backend", "which kernels to time", "both", {"both", "own", "clblast"}),
+                    cli::text("device", "SEL", "device index or name substring"),
+                    cli::flag("json", "machine-readable output")});
 }
-
-int64_t parse_positive(const char* flag, const char* v) {
-  char* end = nullptr;
-  long long x = std::strtoll(v, &end, 10);
-  if (!end || *end || x <= 0) throw std::runtime_error(std::string(flag) + " needs a positive integer, got '" + v + "'");
-  return x;
-}
-
-}  // namespace
 
 int bench_gemm_main(int argc, char** argv) {
+  cli::Args a = bench_gemm_args();
+  if (!a.parse(argc - 1, argv + 1)) return 0;
   GemmDims d;
-  d.m = d.n = d.k = 1024;
-  int repeat = 5;
-  bool json = false;
-  std::string device, backends = "both";
-  try {
-    for (int i = 1; i < argc; ++i) {
-      std::string a = argv[i];
-      auto value = [&]() -> const char* {
-        if (i + 1 >= argc) throw std::runtime_error(a + " needs a value");
-        return argv[++i];
-      };
-      if (a == "--m") d.m = parse_positive("--m", value());
-      else if (a == "--n") d.n = parse_positive("--n", value());
-      else if (a == "--k") d.k = parse_positive("--k", value());
-      else if (a == "--batch") d.batch = parse_positive("--batch", value());
-      else if (a == "--repeat") repeat = static_cast<int>(parse_positive("--repeat", value()));
-      else if (a == "--ta") d.trans_a = true;
-      else if (a == "--tb") d.trans_b = true;
-      else if (a == "--json") json = true;
-      else if (a == "--device") device = value();
-      else if (a == "--backend") {
-        backends = value();
-        if (backends != "both" && backends != "own" && backends != "clblast")
-          throw std::runtime_error("--backend is both, own or clblast, got '" + backends + "'");
-      } else if (a == "--dtype") {
-        std::string t = value();
-        if (t == "f32") d.dtype = DType::F32;
-        else if (t == "f64") d.dtype = DType::F64;
-        else throw std::runtime_error("--dtype is f32 or f64, got '" + t + "'");
-      } else if (a == "-h" || a == "--help") {
-        usage();
-        return 0;
-      } else {
-        throw std::runtime_error("unknown option '" + a + "'");
-      }
-    }
-  } catch (const std::exception& e) {
-    std::fprintf(stderr, "bench gemm: %s\n", e.what());
-    usage();
-    return 2;
-  }
+  d.m = a.integer("m"), d.n = a.integer("n"), d.k = a.integer("k"), d.batch = a.integer("batch");
+  d.trans_a = a.flag("ta"), d.trans_b = a.flag("tb");
+  d.dtype = a.str("dtype") == "f64" ? DType::F64 : DType::F32;
+  const int repeat = static_cast<int>(a.integer("repeat"));
+  const bool json = a.flag("json");
+  const std::string device = a.str("device"), backends = a.str("backend");
   try {
     RuntimeOptions ro;
     ro.device = device;

@@ -128,19 +128,23 @@ double measure_stream_bandwidth_gbs(Runtime& rt) {
   return best;
 }
 
+cli::Args bench_losses_args() {
+  return cli::Args("bench losses",
+                   "Forward and backward of warp (bilinear sampling), SSIM, photometric error and edge-aware "
+                   "smoothness at the training shape, in GB/s against the measured triad bandwidth.",
+                   {cli::integer("batch", "N", "batch size", "4", 1, 64),
+                    cli::integer("height", "H", "image height", "256", 8, 4096),
+                    cli::integer("width", "W", "image width", "320", 8, 4096),
+                    cli::integer("repeat", "R", "timed runs per case", "10", 1, 10000),
+                    cli::text("device", "SEL", "OpenCL device index or name"),
+                    cli::flag("json", "machine-readable output")});
+}
+
 int bench_losses_main(int argc, char** argv) {
-  cli::Args a("bench losses",
-              "Forward and backward of warp (bilinear sampling), SSIM, photometric error and edge-aware smoothness "
-              "at the training shape, in GB/s against the measured triad bandwidth.",
-              {{"batch", "N", "batch size", "4"},
-               {"height", "H", "image height", "256"},
-               {"width", "W", "image width", "320"},
-               {"repeat", "R", "timed runs per case", "10"},
-               {"device", "SEL", "OpenCL device index or name", ""},
-               {"json", "", "machine-readable output", ""}});
+  cli::Args a = bench_losses_args();
   if (!a.parse(argc, argv)) return 0;
   const int64_t N = a.integer("batch"), H = a.integer("height"), W = a.integer("width");
-  const int repeat = static_cast<int>(std::max(1L, a.integer("repeat")));
+  const int repeat = static_cast<int>(a.integer("repeat"));
   RuntimeOptions ro;
   ro.device = a.str("device");
   ro.profile = true;

@@ -4,14 +4,17 @@
 // forward and backward, in GB/s against the machine's measured streaming
 // bandwidth (an OpenCL triad kernel), with the fp32 FMA peak alongside.
 
+#include "app/cli.h"
+
 namespace clg {
 class Runtime;
 }
 
 namespace clg::bench {
 
-// Options: --batch --height --width --repeat --device --json. Returns the
-// process exit code.
+// Its options (`clgraph options` lists them).
+cli::Args bench_losses_args();
+// Parses bench_losses_args() from argv and runs; returns the process exit code.
 int bench_losses_main(int argc, char** argv);
 
 // Best-of-five OpenCL triad (a = b + s c over float4, three 64 MiB arrays)

@@ -49,8 +49,8 @@ TEST(Cli, EverySubcommandHasHelp) {
   if (!std::filesystem::exists(binary())) GTEST_SKIP() << binary() << " is not built";
   auto top = run("--help");
   EXPECT_EQ(top.code, 0);
-  for (std::string cmd : {"devices", "train", "train --demo", "eval", "infer", "dump", "bench", "bench gemm", "bench peak",
-                          "bench conv", "bench losses"}) {
+  for (std::string cmd : {"devices", "train", "train --demo", "eval", "infer", "export", "dump", "bench", "bench gemm",
+                          "bench peak", "bench conv", "bench losses", "options"}) {
     auto r = run(cmd + " --help");
     EXPECT_EQ(r.code, 0) << cmd << ": " << r.out;
     EXPECT_NE(r.out.find("usage: clgraph"), std::string::npos) << cmd << ": " << r.out;
@@ -91,16 +91,16 @@ TEST(Cli, BadInputGivesClearErrors) {
   EXPECT_NE(r.out.find("--residual-pose expects on or off"), std::string::npos) << r.out;
   r = run("train --height 50");
   EXPECT_EQ(r.code, 1);
-  EXPECT_NE(r.out.find("multiples of 32"), std::string::npos) << r.out;
+  EXPECT_NE(r.out.find("--height expects a multiple of 32 in [32, "), std::string::npos) << r.out;
   r = run("train --profile-top 3");
   EXPECT_EQ(r.code, 1);
   EXPECT_NE(r.out.find("--profile-top needs --profile"), std::string::npos) << r.out;
   r = run("train --profile --profile-top -1");
   EXPECT_EQ(r.code, 1);
-  EXPECT_NE(r.out.find("--profile-top must be >= 0"), std::string::npos) << r.out;
+  EXPECT_NE(r.out.find("--profile-top expects an integer in [0, "), std::string::npos) << r.out;
   r = run("dump --model nothing");
   EXPECT_EQ(r.code, 1);
-  EXPECT_NE(r.out.find("unknown --model"), std::string::npos) << r.out;
+  EXPECT_NE(r.out.find("--model expects demo, monoindoor or monodepth2, got 'nothing'"), std::string::npos) << r.out;
 }
 
 // A profile leaves the first step out (it generates kernel code) and can
@@ -303,8 +303,8 @@ TEST(Cli, BenchConvTimesEachPassInStepAndLooped) {
   }
   for (const char* bad : {"-1", "soon", "61"}) {
     r = run(std::string("bench conv --n 1 --c 2 --k 2 --h 5 --w 5 --warmup ") + bad);
-    EXPECT_EQ(r.code, 2) << bad;
-    EXPECT_NE(r.out.find("--warmup needs seconds between 0 and 60, got '" + std::string(bad) + "'"), std::string::npos)
+    EXPECT_EQ(r.code, 1) << bad;
+    EXPECT_NE(r.out.find("--warmup expects a number in [0, 60], got '" + std::string(bad) + "'"), std::string::npos)
         << r.out;
   }
 }
