@@ -14,6 +14,8 @@
 #include <nlohmann/json.hpp>
 #include <opencv2/imgcodecs.hpp>
 
+#include "graph/safetensors.h"
+#include "models/monoindoor.h"
 #include "train/eval_io.h"
 #include <string>
 
@@ -252,6 +254,18 @@ TEST(Cli, EvalAndInferUseTheCheckpoint) {
   EXPECT_GT(abs_rel, 0.0);
   EXPECT_LT(abs_rel, 1.0);
   EXPECT_TRUE(j.contains("pose"));
+  // Its weights-only export: about a third of the checkpoint (no Adam
+  // moments), and eval gives the same metrics from it.
+  std::string weights = (dir / "weights.safetensors").string();
+  r = run("export --weights " + ckpt + " --out " + weights);
+  ASSERT_EQ(r.code, 0) << r.out;
+  double ratio = static_cast<double>(std::filesystem::file_size(weights)) /
+                 static_cast<double>(std::filesystem::file_size(ckpt));
+  EXPECT_GT(ratio, 0.3);
+  EXPECT_LT(ratio, 0.4);
+  r = run("eval --weights " + weights + " --data synthetic --max-frames 4 --json");
+  ASSERT_EQ(r.code, 0) << r.out;
+  EXPECT_EQ(nlohmann::json::parse(r.out.substr(r.out.find('{'))), j) << "the export scores as the checkpoint";
   r = run("eval --baseline --height 64 --width 96 --data synthetic --max-frames 4 --json");
   ASSERT_EQ(r.code, 0) << r.out;
   r = run("eval --weights " + ckpt + " --data synthetic --max-frames 2 --save-pred " + (dir / "pred").string());
@@ -372,6 +386,58 @@ TEST(Cli, LowMemoryPlansLessActivationMemory) {
   }
   EXPECT_GT(planned[1], 0);
   EXPECT_LT(planned[1], planned[0]);
+}
+
+// Weights of a fresh MonoIndoor++ at 64x96 (its initial values), holding
+// only the modules under `keep`, with the configuration in the metadata.
+void write_fresh_weights(const std::string& path, const std::vector<std::string>& keep) {
+  clg::models::MonoIndoorConfig cfg;
+  cfg.height = 64, cfg.width = 96;
+  clg::Graph g;
+  clg::models::make_monoindoor_nets(g, cfg);
+  clg::SafeTensors st;
+  for (const auto& t : g.tensors()) {
+    bool kept = false;
+    for (const auto& k : keep) kept = kept || t.name.rfind(k, 0) == 0;
+    if ((t.kind == clg::TensorKind::Param || t.kind == clg::TensorKind::State) && kept)
+      st.tensors[t.name] = clg::StoredTensor::from_doubles(t.init.materialise(clg::numel(t.shape)), t.shape, clg::DType::F32);
+  }
+  st.metadata["config"] = nlohmann::json{{"model", cfg.to_json()}}.dump();
+  clg::write_safetensors(path, st);
+}
+
+// Depth weights alone (no pose network) run infer, at another resolution
+// than they were trained at, and eval, which then gives depth metrics only.
+TEST(Cli, DepthOnlyWeightsRunAtAnotherResolution) {
+  if (!std::filesystem::exists(binary())) GTEST_SKIP() << binary() << " is not built";
+  auto dir = std::filesystem::temp_directory_path() / ("clgraph_depthonly_" + std::to_string(::getpid()));
+  std::filesystem::remove_all(dir);
+  std::filesystem::create_directories(dir);
+  std::string weights = (dir / "depth.safetensors").string(), img = (dir / "room.png").string();
+  write_fresh_weights(weights, {"encoder.", "decoder.", "scale."});
+  cv::Mat pic(100, 130, CV_8UC3);
+  for (int y = 0; y < pic.rows; ++y)
+    for (int x = 0; x < pic.cols; ++x) pic.at<cv::Vec3b>(y, x) = cv::Vec3b(x % 256, (y * 5) % 256, (x + y) % 256);
+  ASSERT_TRUE(cv::imwrite(img, pic));
+  std::string out = (dir / "out").string();
+  auto r = run("infer --weights " + weights + " --input " + img + " --height 128 --width 160 --save-raw --out " + out);
+  ASSERT_EQ(r.code, 0) << r.out;
+  EXPECT_NE(r.out.find("scale.attention.rel_h [3,64] -> [7,64] resampled for 128x160"), std::string::npos) << r.out;
+  EXPECT_EQ(clg::data::load_npy(out + "/room_depth.npy").shape, (std::vector<int64_t>{128, 160}));
+  EXPECT_EQ(cv::imread(out + "/room_depth.png", cv::IMREAD_UNCHANGED).size(), pic.size());
+  r = run("eval --weights " + weights + " --data synthetic --max-frames 2 --json");
+  ASSERT_EQ(r.code, 0) << r.out;
+  EXPECT_NE(r.out.find("holds no pose network: depth metrics only"), std::string::npos) << r.out;
+  auto j = nlohmann::json::parse(r.out.substr(r.out.find('{')));
+  EXPECT_EQ(j["depth"]["images"].get<int>(), 2);
+  EXPECT_FALSE(j.contains("pose"));
+  // Without the scale network the depth network is incomplete: named.
+  write_fresh_weights(weights, {"encoder.", "decoder."});
+  r = run("infer --weights " + weights + " --input " + img + " --out " + out);
+  EXPECT_EQ(r.code, 1) << r.out;
+  EXPECT_NE(r.out.find("tensors depth prediction with this configuration reads, e.g. 'scale."), std::string::npos)
+      << r.out;
+  std::filesystem::remove_all(dir);
 }
 
 }  // namespace

@@ -15,7 +15,9 @@
 #include "graph/executor.h"
 #include "graph/safetensors.h"
 #include "models/monoindoor.h"
+#include "models/scale_regressor.h"
 #include "op_test_util.h"
+#include "train/weights_file.h"
 
 namespace clg::test {
 namespace {
@@ -367,6 +369,89 @@ TEST(Convert, ConvertedMonodepth2InferenceMatchesPyTorch) {
   EXPECT_GT(*hi - *lo, 1e-2) << "a flat disparity would make the comparison weak";
   std::printf("[convert infer] disp_0 max abs err %.3g (range %.4f..%.4f), depth max err / max depth %.3g\n", err, *lo,
               *hi, depth_err);
+}
+
+// The converted file records the model configuration its tensors make, so
+// that eval and infer need no --model: Monodepth2's depth files alone run
+// infer (no pose network needed).
+TEST(Convert, RecordsTheModelConfiguration) {
+  CLG_REQUIRE_TORCH("the converter");
+  const auto& d = checkpoints();
+  std::string out;
+  ASSERT_EQ(convert("--encoder " + (d / "encoder.pth") + " --depth " + (d / "depth.pth") + " --out " +
+                        (d / "md2_depth.safetensors"),
+                    &out),
+            0)
+      << out;
+  SafeTensors depth = read_safetensors(d / "md2_depth.safetensors");
+  auto cfg = stored_config(depth, "md2_depth");
+  ASSERT_TRUE(cfg.has_value());
+  EXPECT_FALSE(cfg->depth_factorization || cfg->residual_pose || cfg->coord_encoding || cfg->depth_consistency);
+  EXPECT_EQ(cfg->height, 192) << "encoder.pth's training size";
+  EXPECT_EQ(cfg->width, 640);
+  EXPECT_EQ(depth.metadata["format"], kWeightsFormat);
+  ASSERT_EQ(convert("--encoder " + (d / "encoder.pth") + " --depth " + (d / "depth.pth") + " --pose-encoder " +
+                        (d / "pose_encoder.pth") + " --pose " + (d / "pose.pth") + " --pose-residual-from-pose --out " +
+                        (d / "md2_all.safetensors"),
+                    &out),
+            0)
+      << out;
+  cfg = stored_config(read_safetensors(d / "md2_all.safetensors"), "md2_all");
+  ASSERT_TRUE(cfg.has_value());
+  EXPECT_TRUE(cfg->residual_pose && cfg->coord_encoding);
+  EXPECT_FALSE(cfg->depth_factorization);
+  // --config gives the configuration as it is.
+  MonoIndoorConfig md2 = MonoIndoorConfig::monodepth2();
+  md2.height = 128;
+  std::ofstream(d / "md2_128.json") << md2.to_json().dump();
+  ASSERT_EQ(convert("--imagenet " + (d / "resnet18.pth") + " --config " + (d / "md2_128.json") + " --out " +
+                        (d / "in_cfg.safetensors"),
+                    &out),
+            0)
+      << out;
+  cfg = stored_config(read_safetensors(d / "in_cfg.safetensors"), "in_cfg");
+  ASSERT_TRUE(cfg.has_value());
+  EXPECT_EQ(cfg->to_json(), md2.to_json());
+
+  // The program: infer with the depth files alone, no --model.
+  const char* bin_dir = std::getenv("CLGRAPH_BINARY_DIR");
+  std::string bin = std::string(bin_dir ? bin_dir : ".") + "/clgraph";
+  if (!fs::exists(bin)) GTEST_SKIP() << bin << " is not built";
+  {
+    std::ofstream ppm(d / "frame.ppm", std::ios::binary);
+    ppm << "P6\n40 30\n255\n";
+    for (int i = 0; i < 40 * 30; ++i) ppm << static_cast<char>(i % 251) << static_cast<char>(i % 13 * 19) << '\x80';
+  }
+  ASSERT_EQ(run(bin + " infer --weights " + (d / "md2_depth.safetensors") + " --input " + (d / "frame.ppm") +
+                    " --height 64 --width 96 --out " + (d / "infer_out"),
+                &out),
+            0)
+      << out;
+  EXPECT_TRUE(fs::exists(d / "infer_out/frame_depth.png")) << out;
+}
+
+// models::resample_relative_position_table is PyTorch's linear
+// interpolation (align_corners=False) along the offsets, up and down.
+TEST(Convert, RelativePositionTablesResampleAsPyTorchInterpolates) {
+  CLG_REQUIRE_TORCH("the reference interpolation");
+  const auto& d = checkpoints();
+  std::ofstream(d / "interp.py") << R"PY(
+import sys, torch, torch.nn.functional as F
+sys.path.insert(0, sys.argv[2])
+import safetensors_io
+torch.manual_seed(3)
+t = torch.randn(3, 64, dtype=torch.float64)
+big = torch.randn(15, 64, dtype=torch.float64)
+up = F.interpolate(t.T[None], size=15, mode="linear", align_corners=False)[0].T
+down = F.interpolate(big.T[None], size=5, mode="linear", align_corners=False)[0].T
+safetensors_io.write(sys.argv[1], {k: v.numpy().copy() for k, v in dict(t=t, big=big, up=up, down=down).items()})
+)PY";
+  std::string out;
+  ASSERT_EQ(run(std::string(kPython) + " " + (d / "interp.py") + " " + (d / "interp.safetensors") + " " + tools(), &out), 0)
+      << out;
+  auto m = read(d / "interp.safetensors");
+  EXPECT_LT(max_diff(models::resample_relative_position_table(values(m, "t"), 3, 64, 15), values(m, "up")), 1e-12);
+  EXPECT_LT(max_diff(models::resample_relative_position_table(values(m, "big"), 15, 64, 5), values(m, "down")), 1e-12);
 }
 
 }  // namespace

@@ -29,9 +29,16 @@ coordinate channels, 6 without):
 Dropped: fc.*, num_batches_tracked, and Monodepth2's height/width/use_stereo
 entries (kept as metadata). Every written tensor is checked against the
 model's name and shape; anything unknown is an error.
+
+The file's metadata "config" holds the model configuration its tensors make
+(so that clgraph eval/infer need no --model): --config's when given, else
+Monodepth2's (no scale network, no depth factorisation) with coordinate
+channels where an 8-channel pose encoder is written, residual pose where
+pose_residual is, and encoder.pth's training height and width.
 """
 
 import argparse
+import json
 import math
 import os
 import sys
@@ -114,12 +121,28 @@ def resnet_entries(tensors, path):
     return {k: v for k, v in tensors.items() if not k.startswith("fc.")}
 
 
+def model_config(args, out, scalars, channels):
+    """The configuration of the model that the converted tensors make."""
+    if args.config:
+        return torch_reference.load_config(args.config)
+    cfg = dict(torch_reference.DEFAULTS, **torch_reference.MONODEPTH2)
+    cfg["coord_encoding"] = channels == 8 and any(k.startswith("pose_encoder.") for k in out)
+    cfg["residual_pose"] = any(k.startswith("pose_residual.") for k in out)
+    try:
+        h, w = int(scalars["height"]), int(scalars["width"])
+        if h > 0 and w > 0 and h % 32 == 0 and w % 32 == 0:
+            cfg["height"], cfg["width"] = h, w
+    except (KeyError, TypeError, ValueError):
+        pass  # no (usable) recorded size: the default
+    return cfg
+
+
 def convert(args):
     channels = args.pose_channels
     if args.config:
         channels = 8 if torch_reference.load_config(args.config)["coord_encoding"] else 6
     gen = torch.Generator().manual_seed(args.seed)
-    out, sources, meta = {}, {}, {}
+    out, sources, meta, md2_scalars = {}, {}, {}, {}
 
     def put(name, value, origin):
         out[name] = value
@@ -136,8 +159,8 @@ def convert(args):
                 v = pose_conv1(v, channels, args.coord_init, gen, args.imagenet)
             put("pose_encoder.encoder." + k, v, args.imagenet)
     if args.encoder:
-        t, scalars = load_pth(args.encoder)
-        meta.update({f"monodepth2_{k}": str(v) for k, v in scalars.items()})
+        t, md2_scalars = load_pth(args.encoder)
+        meta.update({f"monodepth2_{k}": str(v) for k, v in md2_scalars.items()})
         for k, v in resnet_entries(strip_prefix(t, "encoder.", args.encoder), args.encoder).items():
             put("encoder." + k, v, args.encoder)
     if args.depth:
@@ -190,6 +213,8 @@ def convert(args):
             "converted_from": ";".join(sorted(set(sources.values()))),
             "pose_input_channels": str(channels),
             "coord_init": args.coord_init,
+            "format": "clgraph-weights-1",
+            "config": json.dumps({"model": model_config(args, out, md2_scalars, channels)}),
         }
     )
     safetensors_io.write(args.out, {k: v.numpy().astype(np.float32) for k, v in out.items()}, meta)
