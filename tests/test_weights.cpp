@@ -245,5 +245,33 @@ TEST(Weights, AttentionTablesFollowTheResolution) {
       << e;
 }
 
+// From a live store (a training run's): the same tensors as an export.
+TEST(Weights, SaveInferenceWeightsFromAStore) {
+  MonoIndoorConfig cfg = at(MonoIndoorConfig::monodepth2(), 64, 96);
+  Graph g;
+  models::make_monoindoor_nets(g, cfg);
+  std::vector<Tensor> persistent;
+  for (const auto& t : g.tensors())
+    if (t.kind == TensorKind::Param || t.kind == TensorKind::State) persistent.push_back(g.find(t.name));
+  StateStore store(runtime());
+  Executable exe(runtime(), g, store, {persistent});
+  std::string out = (fs::temp_directory_path() / ("clgraph_store_weights_" + std::to_string(::getpid()))).string();
+  save_inference_weights(out, store, cfg, {{"step", "7"}});
+  SafeTensors w = read_safetensors(out);
+  fs::remove(out);
+  auto want = inference_tensors(cfg);
+  EXPECT_EQ(w.tensors.size(), want.size());
+  EXPECT_EQ(w.tensors.at("decoder.13.conv.bias").to_doubles(), store.read("decoder.13.conv.bias"));
+  EXPECT_EQ(w.metadata.at("step"), "7");
+  EXPECT_EQ(w.metadata.at("format"), kWeightsFormat);
+  EXPECT_EQ(stored_config(w, out)->to_json(), cfg.to_json());
+  // A store without the whole model (a predictor's) is refused by name.
+  StateStore partial(runtime());
+  Predictor model(runtime(), partial, cfg);
+  std::string e = error_of([&] { save_inference_weights(out, partial, cfg); });
+  EXPECT_NE(e.find("the state store has no '"), std::string::npos) << e;
+  EXPECT_FALSE(fs::exists(out));
+}
+
 }  // namespace
 }  // namespace clg::test
