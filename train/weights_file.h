@@ -39,7 +39,7 @@ models::MonoIndoorConfig config_from_tensors(const SafeTensors& file);
 // tensor and both shapes, raised before anything is written.
 struct TensorLoad {
   std::vector<std::string> missing;    // names the file lacks
-  std::vector<std::string> resampled;  // relative-position tables resampled, as "name [3, 64] -> [15, 64]"
+  std::vector<std::string> resampled;  // relative-position tables resampled, as "name [3,64] -> [15,64]"
 };
 TensorLoad load_tensors(const SafeTensors& file, const std::string& path, StateStore& store,
                         const std::vector<std::string>& names);
