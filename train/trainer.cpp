@@ -20,6 +20,7 @@
 #include "train/evaluate.h"
 #include "train/predictor.h"
 #include "train/synthetic_scene.h"
+#include "train/weights_file.h"
 
 namespace clg {
 
@@ -326,23 +327,17 @@ void set_step_inputs(Executable& exe, const models::MonoIndoorInputs& in, const 
 }
 
 // Copies the model tensors of a weights file into the store, none of its
-// optimizer state: a start, not a resume. Every shape is checked before
-// anything is written.
-size_t init_weights(const std::string& path, StateStore& store) {
+// optimizer state: a start, not a resume. Shapes are checked before
+// anything is written; attention tables of another resolution are resampled.
+size_t init_weights(const std::string& path, StateStore& store, std::ostream& out) {
   const SafeTensors st = read_safetensors(path);
-  std::vector<std::string> take;
-  for (const std::string& name : store.names()) {
-    if (name.rfind("optimizer.", 0) == 0) continue;
-    auto it = st.tensors.find(name);
-    if (it == st.tensors.end()) continue;
-    if (it->second.shape != store.shape(name))
-      throw Error(path + ": tensor '" + name + "' has shape " + shape_str(it->second.shape) + " but the model expects " +
-                  shape_str(store.shape(name)));
-    take.push_back(name);
-  }
-  if (take.empty()) throw Error(path + ": none of its tensors are tensors of this model (--init)");
-  for (const std::string& name : take) store.write(name, st.tensors.at(name).to_doubles());
-  return take.size();
+  std::vector<std::string> names;
+  for (const std::string& name : store.names())
+    if (name.rfind("optimizer.", 0) != 0) names.push_back(name);
+  const TensorLoad load = load_tensors(st, path, store, names);
+  if (load.missing.size() == names.size()) throw Error(path + ": none of its tensors are tensors of this model (--init)");
+  for (const std::string& r : load.resampled) out << "note: --init resampled " << r << "\n";
+  return names.size() - load.missing.size();
 }
 
 // A training run: the data, the compiled step, its state and its logs.
@@ -438,7 +433,7 @@ TrainingRun::TrainingRun(Runtime& rt, const TrainOptions& o, std::ostream& out)
 void TrainingRun::start_from_files() {
   if (!o_.resume.empty() && !o_.init.empty()) throw Error("train: --resume and --init exclude each other");
   if (!o_.init.empty()) {
-    const size_t loaded = init_weights(o_.init, store_);
+    const size_t loaded = init_weights(o_.init, store_, out_);
     out_ << "initialised " << loaded << " of " << names_.size() << " tensors from " << o_.init
          << " (the rest keep their random initialisation; optimizer state starts afresh)\n";
     return;
@@ -487,7 +482,11 @@ void TrainingRun::save(const std::string& why) {
               {"batch", std::to_string(batch_in_epoch_)},
               {"config", o_.to_json().dump()}});
   res_.checkpoint = o_.out_dir + "/checkpoint.safetensors";
-  out_ << "checkpoint (" << why << "): " << res_.checkpoint << " at step " << done_ << "\n";
+  // Beside it, what eval and infer need: a third of the size, no moments.
+  save_inference_weights(o_.out_dir + "/weights.safetensors", store_, o_.model,
+                         {{"step", std::to_string(done_)}, {"epoch", std::to_string(epoch_)}});
+  out_ << "checkpoint (" << why << "): " << res_.checkpoint << " at step " << done_ << " (inference weights: "
+       << o_.out_dir << "/weights.safetensors)\n";
 }
 
 // The smoothness term is exactly zero only where the disparity is constant
