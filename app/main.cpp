@@ -229,6 +229,7 @@ int cmd_train(int argc, char** argv) {
   if (a.given("val-every")) t.val_every = static_cast<int>(a.integer("val-every"));
   if (a.given("warmup-steps")) t.warmup_steps = static_cast<int>(a.integer("warmup-steps"));
   if (a.given("init")) t.init = a.str("init");
+  if (a.given("dump-steps")) t.dump_dir = a.str("dump-steps");
   if (a.given("steps")) t.steps = a.integer("steps");
   if (a.given("epochs")) t.epochs = static_cast<int>(a.integer("epochs"));
   if (a.given("lr")) t.lr = a.number("lr");

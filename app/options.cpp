@@ -79,6 +79,8 @@ Args train_args() {
                    "and after only)", "0", 0, kMaxSteps),
       cli::integer("warmup-steps", "N", "raise the learning rate linearly over the first N steps", "0", 0, kMaxSteps),
       cli::text("init", "FILE", "start from these weights (converted or trained); unlike --resume, a fresh run"),
+      cli::text("dump-steps", "DIR", "write the configuration, the initial weights and every step's inputs there "
+                "(tools/side_by_side.py)"),
       cli::integer("steps", "N", "stop after N steps (0: run the epochs)", "0", 0, kMaxSteps),
       cli::integer("epochs", "N", "epochs", "40", 1, 100000),
       cli::number("lr", "X", "Adam learning rate", "1e-4", Bounds{0, 1, true}),

@@ -37,6 +37,7 @@ nlohmann::json TrainOptions::to_json() const {
           {"val_every", val_every},
           {"warmup_steps", warmup_steps},
           {"init", init},
+          {"dump_dir", dump_dir},
           {"loader_workers", loader_workers},
           {"keep_intermediates", keep_intermediates},
           {"epochs", epochs},
@@ -73,6 +74,7 @@ TrainOptions TrainOptions::from_json(const nlohmann::json& j, TrainOptions o) {
       else if (k == "val_every") o.val_every = v.get<int>();
       else if (k == "warmup_steps") o.warmup_steps = v.get<int>();
       else if (k == "init") o.init = v.get<std::string>();
+      else if (k == "dump_dir") o.dump_dir = v.get<std::string>();
       else if (k == "loader_workers") o.loader_workers = v.get<int>();
       else if (k == "keep_intermediates") o.keep_intermediates = v.get<bool>();
       else if (k == "epochs") o.epochs = v.get<int>();
@@ -340,6 +342,23 @@ size_t init_weights(const std::string& path, StateStore& store, std::ostream& ou
   return names.size() - load.missing.size();
 }
 
+// One step's inputs under the graph's input names, for tools/side_by_side.py.
+void dump_step_inputs(const std::string& path, const models::MonoIndoorInputs& in, const data::Batch& b) {
+  SafeTensors st;
+  auto put = [&](const Tensor& t, const std::vector<float>& v) {
+    st.tensors[t.name()] = StoredTensor::from_doubles(std::vector<double>(v.begin(), v.end()), t.shape(), DType::F32);
+  };
+  for (int f = 0; f < 3; ++f) {
+    const int id = f == 0 ? 0 : f == 1 ? -1 : 1;
+    put(in.color[static_cast<size_t>(f)], b.color.at({id, 0}));
+    put(in.color_aug[static_cast<size_t>(f)], b.color_aug.at({id, 0}));
+  }
+  for (int s = 1; s < 4; ++s) put(in.target_scaled[static_cast<size_t>(s)], b.color.at({0, s}));
+  put(in.K, b.K[0]);
+  put(in.inv_K, b.inv_K[0]);
+  write_safetensors(path, st);
+}
+
 // A training run: the data, the compiled step, its state and its logs.
 class TrainingRun {
  public:
@@ -422,6 +441,14 @@ TrainingRun::TrainingRun(Runtime& rt, const TrainOptions& o, std::ostream& out)
   res_.compile_seconds = exe_->compile_seconds();
   names_ = store_.names();
   start_from_files();
+  if (!o.dump_dir.empty()) {
+    std::filesystem::create_directories(o.dump_dir);
+    std::vector<std::string> model_names;
+    for (const std::string& n : names_)
+      if (n.rfind("optimizer.", 0) != 0) model_names.push_back(n);
+    save_state(o.dump_dir + "/initial.safetensors", store_, model_names, {{"format", "clgraph-weights-1"}});
+    std::ofstream(o.dump_dir + "/config.json") << o.model.to_json().dump(2) << "\n";
+  }
   res_.eval_frames = val_.empty() ? "training frames (no held-out split)"
                                   : std::to_string(val_.size()) + " held-out sequence(s) (" + val_.front().name + ", " +
                                         std::to_string(val_.front().size()) + " frames), never trained on";
@@ -505,6 +532,11 @@ void TrainingRun::watch_for_collapse(double smoothness) {
 
 void TrainingRun::step(const data::Batch& b) {
   set_step_inputs(*exe_, *in_, b, done_ + 1);
+  if (!o_.dump_dir.empty()) {
+    char name[32];
+    std::snprintf(name, sizeof name, "/step_%06lld.safetensors", static_cast<long long>(done_ + 1));
+    dump_step_inputs(o_.dump_dir + name, *in_, b);
+  }
   const double lr = learning_rate(o_, done_ + 1, epoch_);
   opt_->prepare_step(store_, done_ + 1, lr);
   exe_->run();

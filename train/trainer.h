@@ -45,6 +45,10 @@ struct TrainOptions {
   int checkpoint_every = 0;  // steps; 0: only at the end
   std::string out_dir = "runs/latest";
   std::string resume;        // checkpoint to continue from
+  // Writes what a side-by-side run with another implementation needs
+  // (tools/side_by_side.py): the model configuration, the initial weights
+  // and every step's inputs as safetensors under the graph's input names.
+  std::string dump_dir;
   std::string init;          // weights to start from (converted or trained); tensors it lacks keep their initialisation
   bool evaluate = true;      // metrics before and after training
   int eval_frames = 12;
