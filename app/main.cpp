@@ -228,6 +228,7 @@ int cmd_train(int argc, char** argv) {
   if (a.given("val-frames")) t.synthetic_val_frames = static_cast<int>(a.integer("val-frames"));
   if (a.given("val-every")) t.val_every = static_cast<int>(a.integer("val-every"));
   if (a.given("warmup-steps")) t.warmup_steps = static_cast<int>(a.integer("warmup-steps"));
+  if (a.flag("lr-cosine")) t.cosine_decay = true;
   if (a.given("init")) t.init = a.str("init");
   if (a.given("dump-steps")) t.dump_dir = a.str("dump-steps");
   if (a.given("steps")) t.steps = a.integer("steps");

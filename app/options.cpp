@@ -78,6 +78,8 @@ Args train_args() {
       cli::integer("val-every", "N", "score the held-out frames every N steps into log.jsonl and loss.png (0: before "
                    "and after only)", "0", 0, kMaxSteps),
       cli::integer("warmup-steps", "N", "raise the learning rate linearly over the first N steps", "0", 0, kMaxSteps),
+      cli::flag("lr-cosine", "after the warm-up, lower the learning rate along a half cosine to 5% of --lr at the "
+                             "last step"),
       cli::text("init", "FILE", "start from these weights (converted or trained); unlike --resume, a fresh run"),
       cli::text("dump-steps", "DIR", "write the configuration, the initial weights and every step's inputs there "
                 "(tools/side_by_side.py)"),
@@ -234,7 +236,9 @@ const std::vector<std::pair<std::string, std::string>> kConfigKeys = {
 const std::vector<std::pair<std::string, Option>>& config_only_keys() {
   static const std::vector<std::pair<std::string, Option>> keys = {
       {"lr_gamma", cli::number("lr_gamma", "X", "learning-rate factor from lr_drop_epoch on", "", Bounds{0, 1, true})},
-      {"eval_frames", cli::integer("eval_frames", "N", "frames of the before/after metrics", "", 1, 100000)}};
+      {"eval_frames", cli::integer("eval_frames", "N", "frames of the before/after metrics", "", 1, 100000)},
+      {"cosine_floor", cli::number("cosine_floor", "X", "the cosine decay's last rate as a fraction of lr", "",
+                                   Bounds{0, 1, false})}};
   return keys;
 }
 

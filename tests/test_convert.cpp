@@ -430,6 +430,40 @@ TEST(Convert, RecordsTheModelConfiguration) {
   EXPECT_TRUE(fs::exists(d / "infer_out/frame_depth.png")) << out;
 }
 
+// train --init starts from converted weights: after one Adam step every
+// encoder weight is within the step's size (the learning rate) of the
+// ImageNet one, where a random start would differ everywhere.
+TEST(Convert, TrainStartsFromConvertedImageNetWeights) {
+  CLG_REQUIRE_TORCH("the converter");
+  const auto& d = checkpoints();
+  const char* bin_dir = std::getenv("CLGRAPH_BINARY_DIR");
+  std::string bin = std::string(bin_dir ? bin_dir : ".") + "/clgraph";
+  if (!fs::exists(bin)) GTEST_SKIP() << bin << " is not built";
+  std::ofstream(d / "init_md2.json") << MonoIndoorConfig::monodepth2().to_json().dump();
+  std::string out;
+  ASSERT_EQ(convert("--imagenet " + (d / "resnet18.pth") + " --config " + (d / "init_md2.json") + " --out " +
+                        (d / "init6.safetensors"),
+                    &out),
+            0)
+      << out;
+  ASSERT_EQ(run(bin + " train --monodepth2 --init " + (d / "init6.safetensors") +
+                    " --height 64 --width 96 --batch 2 --steps 1 --lr 1e-4 --synthetic-frames 6 --no-eval --out " +
+                    (d / "init_run"),
+                &out),
+            0)
+      << out;
+  EXPECT_NE(out.find("initialised"), std::string::npos) << out;
+  auto start = read(d / "init6.safetensors"), after = read(d / "init_run/weights.safetensors");
+  for (const char* name : {"encoder.conv1.weight", "encoder.layer3.1.conv2.weight", "pose_encoder.encoder.conv1.weight"})
+    EXPECT_LE(max_diff(values(after, name), values(start, name)), 1.5e-4) << name;
+  EXPECT_NE(run(bin + " train --monodepth2 --init " + (d / "missing.safetensors") +
+                    " --height 64 --width 96 --batch 2 --steps 1 --synthetic-frames 6 --no-eval --out " +
+                    (d / "init_bad"),
+                &out),
+            0);
+  EXPECT_NE(out.find("missing.safetensors"), std::string::npos) << out;
+}
+
 // models::resample_relative_position_table is PyTorch's linear
 // interpolation (align_corners=False) along the offsets, up and down.
 TEST(Convert, RelativePositionTablesResampleAsPyTorchInterpolates) {

@@ -137,7 +137,7 @@ TEST(Synthetic, CameraWalksAFewCentimetresAndAboutADegreePerFrame) {
   EXPECT_GT(rot_sum / n, 0.2);
   EXPECT_LT(rot_max, 2.0);
   EXPECT_GT(tr_sum / n, 0.03);
-  EXPECT_LT(tr_max, 0.1);
+  EXPECT_LT(tr_max, 0.15);
 }
 
 // The motion between neighbouring frames does not depend on how many frames

@@ -310,10 +310,11 @@ std::vector<Eigen::Matrix4d> SyntheticScene::camera_path(int frames, uint64_t se
   std::vector<Eigen::Matrix4d> out;
   for (int i = 0; i < frames; ++i) {
     // A meander across the back of the room (a Lissajous figure), facing
-    // the objects in the middle and the far wall: the motion is mostly
-    // sideways to the view, so parallax, not rotation, tells depths apart.
-    const Eigen::Vector3d p(kWalkHalfWidth * wave(i, 140.0, 0), -0.1 + 0.05 * wave(i, 47.0, 1),
-                            kWalkCentreZ + kWalkHalfDepth * wave(i, 97.0, 2));
+    // the objects in the middle and the far wall: about 10 cm a frame,
+    // sideways and towards or away from them, and under a degree of turn,
+    // so that parallax, not rotation, explains most of the image motion.
+    const Eigen::Vector3d p(kWalkHalfWidth * wave(i, 110.0, 0), -0.1 + 0.05 * wave(i, 47.0, 1),
+                            kWalkCentreZ + kWalkHalfDepth * wave(i, 83.0, 2));
     const double yaw = 0.35 * wave(i, 151.0, 3) + 0.08 * wave(i, 37.0, 4);  // about the down axis
     const double pitch = 0.16 + 0.05 * wave(i, 61.0, 5);                    // looking a little down
     const double roll = 0.03 * wave(i, 53.0, 6);

@@ -37,7 +37,7 @@ class SyntheticScene {
   // kCentreRadius of it. The camera meanders within +-kWalkHalfWidth (x)
   // and kWalkCentreZ +- kWalkHalfDepth (z), across the back of the room.
   static constexpr double kRoomHalf = 4.0, kCentreRadius = 1.3;
-  static constexpr double kWalkHalfWidth = 1.7, kWalkCentreZ = -2.6, kWalkHalfDepth = 0.45;
+  static constexpr double kWalkHalfWidth = 1.7, kWalkCentreZ = -2.5, kWalkHalfDepth = 1.0;
 
   explicit SyntheticScene(uint64_t seed);
 

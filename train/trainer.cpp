@@ -36,6 +36,8 @@ nlohmann::json TrainOptions::to_json() const {
           {"synthetic_val_frames", synthetic_val_frames},
           {"val_every", val_every},
           {"warmup_steps", warmup_steps},
+          {"cosine_decay", cosine_decay},
+          {"cosine_floor", cosine_floor},
           {"init", init},
           {"dump_dir", dump_dir},
           {"loader_workers", loader_workers},
@@ -73,6 +75,8 @@ TrainOptions TrainOptions::from_json(const nlohmann::json& j, TrainOptions o) {
       else if (k == "synthetic_val_frames") o.synthetic_val_frames = v.get<int>();
       else if (k == "val_every") o.val_every = v.get<int>();
       else if (k == "warmup_steps") o.warmup_steps = v.get<int>();
+      else if (k == "cosine_decay") o.cosine_decay = v.get<bool>();
+      else if (k == "cosine_floor") o.cosine_floor = v.get<double>();
       else if (k == "init") o.init = v.get<std::string>();
       else if (k == "dump_dir") o.dump_dir = v.get<std::string>();
       else if (k == "loader_workers") o.loader_workers = v.get<int>();
@@ -205,9 +209,13 @@ std::vector<data::Sequence> split_validation(std::vector<data::Sequence> seqs, c
   return seqs;
 }
 
-double learning_rate(const TrainOptions& o, int64_t step, int epoch) {
+double learning_rate(const TrainOptions& o, int64_t step, int epoch, int64_t total_steps) {
   double lr = o.lr * (epoch >= o.lr_drop_epoch ? o.lr_gamma : 1.0);
-  if (o.warmup_steps > 0 && step < o.warmup_steps) lr *= static_cast<double>(step) / o.warmup_steps;
+  if (o.warmup_steps > 0 && step < o.warmup_steps) return lr * static_cast<double>(step) / o.warmup_steps;
+  if (o.cosine_decay && total_steps > o.warmup_steps) {
+    const double t = std::clamp(static_cast<double>(step - o.warmup_steps) / static_cast<double>(total_steps - o.warmup_steps), 0.0, 1.0);
+    lr *= o.cosine_floor + (1.0 - o.cosine_floor) * 0.5 * (1.0 + std::cos(M_PI * t));
+  }
   return lr;
 }
 
@@ -391,7 +399,7 @@ class TrainingRun {
   std::ofstream log_;
   std::vector<nlohmann::json> records_;
   TrainResult res_;
-  int64_t done_ = 0, run_steps_ = 0, flat_smoothness_steps_ = 0;
+  int64_t done_ = 0, run_steps_ = 0, flat_smoothness_steps_ = 0, total_steps_ = 0;
   int epoch_ = 0;
   size_t batch_in_epoch_ = 0;
   bool collapse_reported_ = false;
@@ -537,7 +545,7 @@ void TrainingRun::step(const data::Batch& b) {
     std::snprintf(name, sizeof name, "/step_%06lld.safetensors", static_cast<long long>(done_ + 1));
     dump_step_inputs(o_.dump_dir + name, *in_, b);
   }
-  const double lr = learning_rate(o_, done_ + 1, epoch_);
+  const double lr = learning_rate(o_, done_ + 1, epoch_, total_steps_);
   opt_->prepare_step(store_, done_ + 1, lr);
   exe_->run();
   const double loss = exe_->read(step_->loss)[0];
@@ -577,6 +585,7 @@ TrainResult TrainingRun::run() {
   }
   const int64_t per_epoch = static_cast<int64_t>(loader_->batches_per_epoch());
   const int64_t total = o_.steps > 0 ? o_.steps : per_epoch * o_.epochs;
+  total_steps_ = total;
   out_ << "training " << total - done_ << " steps of batch " << o_.model.batch << " at " << o_.model.height << "x"
        << o_.model.width << " (" << per_epoch << " steps per epoch), graph compiled in " << res_.compile_seconds
        << " s\n" << std::flush;

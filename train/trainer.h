@@ -41,6 +41,12 @@ struct TrainOptions {
   // from random initialisation, Adam's first steps at the full rate push
   // batch norm and the sigmoid outputs into saturation.
   int warmup_steps = 0;
+  // After the warm-up, lower the rate along a half cosine to lr x
+  // cosine_floor at the last step (of `steps`, else of the epochs): a short
+  // run from scratch keeps what it learnt early instead of wandering off
+  // at the full rate.
+  bool cosine_decay = false;
+  double cosine_floor = 0.05;
   int64_t steps = 0;
   int checkpoint_every = 0;  // steps; 0: only at the end
   std::string out_dir = "runs/latest";
@@ -72,8 +78,9 @@ struct TrainResult {
   std::vector<std::string> warnings;  // e.g. a disparity that collapsed to a constant
 };
 
-// The learning rate of a step (1-based): warm-up, then the epoch drop.
-double learning_rate(const TrainOptions& o, int64_t step, int epoch);
+// The learning rate of a step (1-based) of a run of total_steps: warm-up,
+// then the epoch drop or the cosine decay.
+double learning_rate(const TrainOptions& o, int64_t step, int epoch, int64_t total_steps);
 
 // Splits off the held-out frames that o.val_split names (see TrainOptions):
 // returns the training sequences and fills *val. Throws an Error naming the
