@@ -128,6 +128,11 @@ Args eval_args() {
       cli::integer("max-frames", "N", "frames per sequence, evenly spaced (0: all)", "0", 0, kMaxSteps),
       cli::text("save-pred", "DIR", "write every prediction as float32 .npy named after its frame"),
       cli::flag("baseline", "score a constant depth and zero motion instead of the weights"),
+      cli::text("val-split", "SPEC",
+                "score only the frames that train --val-split SPEC holds out: none (all frames), auto (the embedded "
+                "room's second walk), last:N, or a fraction in (0, 1) of each sequence from its end",
+                "none"),
+      cli::integer("val-frames", "N", "frames of the embedded room's held-out walk (--val-split auto)", "24", 3, 100000),
       cli::flag("json", "machine-readable output")};
   for (auto& o : weights_options()) opts.push_back(o);
   return Args("eval",

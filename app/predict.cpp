@@ -18,6 +18,7 @@
 #include "train/evaluate.h"
 #include "train/predictor.h"
 #include "train/synthetic_scene.h"
+#include "train/trainer.h"
 #include "train/weights_file.h"
 
 namespace clg::app {
@@ -52,15 +53,34 @@ void print_notes(const std::vector<std::string>& resampled, const models::MonoIn
                  r.c_str(), static_cast<long long>(cfg.height), static_cast<long long>(cfg.width));
 }
 
+// The frames to score: all of them, or the held-out part that train's
+// --val-split of the same value leaves out (the embedded room: "auto" is
+// its second walk, as train holds out by default).
 std::vector<data::Sequence> eval_data(const Args& a, const models::MonoIndoorConfig& cfg) {
+  const std::string split = a.str("val-split");
   if (a.str("data") == "synthetic") {
     data::SyntheticOptions so;
     so.height = static_cast<int>(cfg.height), so.width = static_cast<int>(cfg.width);
-    return {data::make_synthetic_sequence(so)};
+    if (split == "auto") {
+      so.walk = 1;
+      so.frames = static_cast<int>(a.integer("val-frames"));
+      return {data::make_synthetic_sequence(so)};
+    }
+    std::vector<data::Sequence> val;
+    auto all = std::vector<data::Sequence>{data::make_synthetic_sequence(so)};
+    if (split == "none") return all;
+    split_validation(std::move(all), split, &val);
+    return val;
   }
   data::ReaderOptions r;
   r.format = data::parse_format(a.str("format"));
-  return data::open_dataset(a.str("data"), r);
+  auto all = data::open_dataset(a.str("data"), r);
+  if (split == "none") return all;
+  if (split == "auto") throw Error("eval: --val-split auto holds out frames of the embedded room only; for " +
+                                   a.str("data") + " give last:N or a fraction");
+  std::vector<data::Sequence> val;
+  split_validation(std::move(all), split, &val);
+  return val;
 }
 
 bool any_poses(const std::vector<data::Sequence>& seqs) {

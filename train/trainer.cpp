@@ -644,6 +644,14 @@ void TrainingRun::finish() {
     const EvalReport after = score(false);
     res_.after = after.to_json();
     out_ << "after training (" << res_.eval_frames << "):\n" << after.to_text();
+    if (res_.before.is_object() && res_.baseline.is_object()) {
+      const double b = res_.before["depth"]["abs_rel"].get<double>(), c = res_.baseline["depth"]["abs_rel"].get<double>();
+      char line[200];
+      std::snprintf(line, sizeof line,
+                    "learnt: abs_rel %.4f -> %.4f (%.2fx of the untrained network's, %.2fx of constant depth's %.4f)\n",
+                    b, after.depth.abs_rel, after.depth.abs_rel / b, after.depth.abs_rel / c, c);
+      out_ << line;
+    }
     const data::Sequence& shown = val_.empty() ? seqs_.front() : val_.front();
     const size_t frame = shown.size() / 2;
     const double spread = disparity_spread(*predictor_, shown.load_image(frame));
