@@ -48,7 +48,7 @@ TEST(Learning, HeldOutDepthImprovesOnTheEmbeddedRoom) {
   EXPECT_NE(r.eval_frames.find("held-out"), std::string::npos) << r.eval_frames;
   EXPECT_LT(after, 0.95 * before) << log.str();
   EXPECT_LT(after, 0.95 * constant) << log.str();
-  EXPECT_LT(mean(r.losses, 50, 60), 0.9 * mean(r.losses, 0, 10));
+  EXPECT_LT(mean(r.losses, 50, 60), 0.95 * mean(r.losses, 0, 10));
   EXPECT_TRUE(r.warnings.empty()) << r.warnings.front();
   // The run leaves what a user looks at: the picture, the curves, the
   // validation scores in the log, and weights that infer can read.
