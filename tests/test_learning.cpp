@@ -23,22 +23,28 @@ double mean(const std::vector<double>& v, size_t from, size_t to) {
          static_cast<double>(to - from);
 }
 
-TEST(Learning, HeldOutDepthImprovesOnTheEmbeddedRoom) {
+// A Monodepth2 run at 64x96 on the embedded room, scored on its held-out walk.
+TrainOptions room_run(const std::string& name, int64_t batch, int frames, int val_frames, int eval_frames) {
   TrainOptions o;
   o.model = models::MonoIndoorConfig::monodepth2();
   o.model.height = 64;
   o.model.width = 96;
-  o.model.batch = 4;
-  o.synthetic_frames = 120;
-  o.synthetic_val_frames = 12;
-  o.eval_frames = 6;
+  o.model.batch = batch;
+  o.synthetic_frames = frames;
+  o.synthetic_val_frames = val_frames;
+  o.eval_frames = eval_frames;
+  o.progress = false;
+  o.loader_workers = 1;
+  o.out_dir = (fs::temp_directory_path() / ("clgraph_learning_" + name + std::to_string(::getpid()))).string();
+  return o;
+}
+
+TEST(Learning, HeldOutDepthImprovesOnTheEmbeddedRoom) {
+  TrainOptions o = room_run("improves", 4, 120, 12, 6);
   o.frame_stride = 2;
   o.steps = 60;
   o.lr = 5e-4;
   o.warmup_steps = 20;
-  o.progress = false;
-  o.loader_workers = 1;
-  o.out_dir = (fs::temp_directory_path() / ("clgraph_learning_" + std::to_string(::getpid()))).string();
   std::ostringstream log;
   const TrainResult r = train(runtime(), o, log);
   ASSERT_EQ(r.losses.size(), 60u) << log.str();
@@ -66,19 +72,10 @@ TEST(Learning, HeldOutDepthImprovesOnTheEmbeddedRoom) {
 // own seed would have initialised other weights.
 TEST(Learning, InitStartsFromTheGivenWeights) {
   auto small = [](const std::string& name, uint64_t seed) {
-    TrainOptions o;
-    o.model = models::MonoIndoorConfig::monodepth2();
-    o.model.height = 64;
-    o.model.width = 96;
-    o.model.batch = 2;
-    o.synthetic_frames = 8;
-    o.synthetic_val_frames = 4;
-    o.eval_frames = 2;
+    TrainOptions o = room_run("init_" + name, 2, 8, 4, 2);
     o.steps = 2;
     o.seed = seed;
     o.model.seed = seed;
-    o.progress = false;
-    o.out_dir = (fs::temp_directory_path() / ("clgraph_init_" + name + std::to_string(::getpid()))).string();
     return o;
   };
   std::ostringstream log;
