@@ -560,13 +560,14 @@ void TrainingRun::step(const data::Batch& b) {
                      : "The last good checkpoint is kept: " + (res_.checkpoint.empty() ? o_.resume : res_.checkpoint)));
   ++done_, ++run_steps_, ++batch_in_epoch_;
   res_.losses.push_back(loss);
-  if (run_steps_ == 1 && rt_.profiling()) {
+  if (run_steps_ == 1 && total_steps_ > done_ && rt_.profiling()) {
     // The first step generates every kernel's code beside the build helper
     // and touches fresh memory: its kernels run up to twice as slowly as
     // later steps', which a short profile would report.
     rt_.profiler().collect();
     rt_.profiler().reset();
-    out_ << "profile: from step " << done_ + 1 << " (the first step, which generates kernel code, is left out)\n";
+    out_ << "profile: steps " << done_ + 1 << "-" << total_steps_
+         << " (the first step, which generates kernel code, is left out)\n";
   }
   nlohmann::json rec = {{"step", done_},        {"epoch", epoch_},          {"lr", lr}, {"loss", loss},
                         {"photometric", photo}, {"smoothness", smooth}};
