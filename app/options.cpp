@@ -198,9 +198,15 @@ std::vector<Args> all_commands() {
 
 models::MonoIndoorConfig apply_model_switches(const Args& a, models::MonoIndoorConfig c) {
   if (a.flag("monodepth2")) {
-    auto seed = c.seed;
-    c = models::MonoIndoorConfig::monodepth2();
-    c.seed = seed;
+    // Only the architecture switches: the other model settings of a --config
+    // file (dropout, automask noise, loss weights) still apply.
+    const auto md2 = models::MonoIndoorConfig::monodepth2();
+    c.residual_pose = md2.residual_pose;
+    c.depth_factorization = md2.depth_factorization;
+    c.coord_encoding = md2.coord_encoding;
+    c.depth_consistency = md2.depth_consistency;
+    c.scale.attention = md2.scale.attention;
+    c.scale.probabilistic = md2.scale.probabilistic;
   }
   if (a.given("residual-pose")) c.residual_pose = a.on("residual-pose");
   if (a.given("residual-iterations")) c.residual_iterations = static_cast<int>(a.integer("residual-iterations"));
