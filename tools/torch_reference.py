@@ -22,6 +22,16 @@ reads the tensor "image" [N,3,H,W] and writes disp_0 (disp_1..3 when the
 weights hold their dispconvs), depth (full resolution, from disp_0) and scale
 (with depth factorisation).
 
+Multi-step training mode: the steps that `clgraph train --dump-steps DIR`
+recorded, from the same initial weights, with torch.optim.Adam and the
+engine's learning-rate schedule (tools/side_by_side.py drives it):
+  torch_reference.py --mode train-steps --steps-dir DIR --steps N --lr X \
+      --warmup-steps W --out-log LOG.jsonl [--save-state S.safetensors]
+reads DIR/config.json, DIR/initial.safetensors and DIR/step_NNNNNN.safetensors
+and writes one JSON line per step (step, lr, loss, photometric, smoothness,
+consistency); --save-state writes the parameters, BatchNorm statistics and
+Adam moments after the last step under the names of a clgraph checkpoint.
+
   torch_reference.py --list-params [--config C.json]
 prints every parameter and state name with its shape as a Markdown table.
 
@@ -648,9 +658,61 @@ INPUT_NAMES = [
 ]
 
 
+def learning_rate(base, warmup_steps, step):
+    """learning_rate() of train/trainer.cpp before its epoch drop: linear
+    warm-up over the first warmup_steps steps (1-based), then constant."""
+    if warmup_steps > 0 and step < warmup_steps:
+        return base * step / warmup_steps
+    return base
+
+
+def train_steps(a, cfg, model, dtype):
+    """Runs the dumped steps; returns the process exit status."""
+    steps_dir = a.steps_dir
+    load_weights(model, os.path.join(steps_dir, "initial.safetensors"), dtype)
+    # The engine's Adam updates every parameter the backward reaches, with one
+    # step count for all; torch's Adam skips parameters whose grad is None, so
+    # gradients are zeroed, not freed, to keep the two counts equal.
+    opt = torch.optim.Adam(model.parameters(), lr=a.lr, betas=(0.9, 0.999), eps=1e-8, weight_decay=0.0)
+    model.train()
+    with open(a.out_log, "w") as log:
+        for step in range(1, a.steps + 1):
+            path = os.path.join(steps_dir, f"step_{step:06d}.safetensors")
+            if not os.path.exists(path):
+                print(f"{path}: missing; stopping after {step - 1} steps", file=sys.stderr)
+                return 1
+            lr = learning_rate(a.lr, a.warmup_steps, step)
+            for group in opt.param_groups:
+                group["lr"] = lr
+            inp = load_inputs(path, dtype, INPUT_NAMES)
+            opt.zero_grad(set_to_none=False)
+            res = model.training_step(inp)
+            res["loss"].sum().backward()
+            opt.step()
+            rec = {"step": step, "lr": lr}
+            for k in ("loss", "photometric", "smoothness", "consistency"):
+                if k in res:
+                    rec[k] = float(res[k].detach().reshape(-1)[0])
+            log.write(json.dumps(rec) + "\n")
+            log.flush()
+            if not math.isfinite(rec["loss"]):
+                print(f"the loss became {rec['loss']} at step {step}; stopping", file=sys.stderr)
+                return 1
+    if a.save_state:
+        npdtype = np.float64 if a.double else np.float32
+        out = {k: to_numpy(v, npdtype) for k, v in model.state_dict().items() if not k.endswith("num_batches_tracked")}
+        for name, p in model.named_parameters():
+            st = opt.state.get(p, {})
+            for moment in ("exp_avg", "exp_avg_sq"):
+                if moment in st:
+                    out[f"optimizer.{name}.{moment}"] = to_numpy(st[moment], npdtype)
+        safetensors_io.write(a.save_state, out, {"step": str(a.steps)})
+    return 0
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--mode", choices=["train", "infer"], default="train")
+    ap.add_argument("--mode", choices=["train", "infer", "train-steps"], default="train")
     ap.add_argument("--weights", help="safetensors with every parameter and BN statistic")
     ap.add_argument("--inputs", help="train mode: safetensors with " + ", ".join(INPUT_NAMES))
     ap.add_argument("--image", help="infer mode: safetensors holding 'image' [N,3,H,W]")
@@ -659,8 +721,18 @@ def main(argv=None):
     ap.add_argument("--double", action="store_true", help="run in float64 (outputs stored as F64)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--list-params", action="store_true", help="print parameter names and shapes as Markdown")
+    ap.add_argument("--steps-dir", help="train-steps mode: a clgraph train --dump-steps folder")
+    ap.add_argument("--steps", type=int, help="train-steps mode: how many steps to run")
+    ap.add_argument("--lr", type=float, default=1e-4, help="train-steps mode: Adam learning rate")
+    ap.add_argument("--warmup-steps", type=int, default=0, help="train-steps mode: linear warm-up steps")
+    ap.add_argument("--out-log", help="train-steps mode: JSON lines of each step's loss terms")
+    ap.add_argument("--save-state", help="train-steps mode: weights and Adam moments after the last step")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
+    if a.mode == "train-steps":
+        if not (a.steps_dir and a.steps and a.out_log):
+            ap.error("--mode train-steps needs --steps-dir, --steps and --out-log")
+        a.config = a.config or os.path.join(a.steps_dir, "config.json")
     cfg = load_config(a.config)
     model = MonoIndoor(cfg)
     if a.list_params:
@@ -670,11 +742,13 @@ def main(argv=None):
             if not k.endswith("num_batches_tracked"):
                 print(f"| `{k}` | {list(v.shape)} | {'param' if k in params else 'state'} |")
         return 0
-    if not (a.weights and a.config and a.out):
-        ap.error("--weights, --config and --out are required")
     dtype = torch.float64 if a.double else torch.float32
     npdtype = np.float64 if a.double else np.float32
     model = model.to(dtype)
+    if a.mode == "train-steps":
+        return train_steps(a, cfg, model, dtype)
+    if not (a.weights and a.config and a.out):
+        ap.error("--weights, --config and --out are required")
     if a.mode == "infer":
         if not a.image:
             ap.error("--mode infer needs --image")
