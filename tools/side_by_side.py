@@ -1,0 +1,219 @@
+#!/usr/bin/python3
+"""clgraph and the PyTorch reference trained side by side on the same steps.
+
+Runs `clgraph train --dump-steps` for N steps (dropout and the automask noise
+off, the two things the sides cannot draw alike), then
+`tools/torch_reference.py --mode train-steps` on the dumped initial weights
+and batches with torch.optim.Adam and the same learning-rate schedule, and
+prints both loss curves side by side:
+
+  tools/side_by_side.py --steps 200 --height 64 --width 96 --batch 4 \\
+      --lr 5e-4 --warmup-steps 50 --synthetic-frames 200 [--monodepth2]
+
+OUT (--out, default runs/side_by_side) receives clgraph.jsonl, torch.jsonl,
+curves.csv and curves.png (when PIL is there). The dumps (~100-160 MB of
+initial weights plus ~1 MB a step) go under OUT/dump and are removed at the
+end unless --keep-dumps. --compare-state also compares the final weights,
+BatchNorm statistics and Adam moments of the two sides tensor by tensor.
+"""
+
+import argparse
+import csv
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+
+sys.dont_write_bytecode = True
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+sys.path.insert(0, HERE)
+import safetensors_io  # noqa: E402
+
+TERMS = ["loss", "photometric", "smoothness", "consistency"]
+
+
+def read_log(path):
+    """Per-step records of a JSON-lines log (validation records left out)."""
+    out = {}
+    with open(path) as f:
+        for line in f:
+            r = json.loads(line)
+            if "loss" in r:
+                out[r["step"]] = r
+    return out
+
+
+def rel(a, b):
+    return abs(a - b) / max(abs(b), 1e-30)
+
+
+def mean(v):
+    return sum(v) / len(v) if v else float("nan")
+
+
+def run(cmd, log_path):
+    print("+ " + " ".join(cmd), flush=True)
+    with open(log_path, "w") as log:
+        rc = subprocess.call(cmd, stdout=log, stderr=subprocess.STDOUT)
+    if rc != 0:
+        with open(log_path) as f:
+            sys.stdout.write(f.read()[-4000:])
+        raise SystemExit(f"{cmd[0]} failed (exit {rc}); its output: {log_path}")
+
+
+def compare_state(cg_path, ref_path):
+    """Relative difference ||a - b|| / ||b|| per tensor, summarised by kind."""
+    cg, _ = safetensors_io.read(cg_path)
+    ref, _ = safetensors_io.read(ref_path)
+    kinds = {}
+    for name, b in ref.items():
+        if name not in cg:
+            continue
+        a = cg[name].astype("float64").ravel()
+        b = b.astype("float64").ravel()
+        nb = math.sqrt(float((b * b).sum()))
+        e = math.sqrt(float(((a - b) ** 2).sum())) / max(nb, 1e-30)
+        kind = (
+            "adam exp_avg" if name.endswith(".exp_avg")
+            else "adam exp_avg_sq" if name.endswith(".exp_avg_sq")
+            else "bn running stats" if ".running_" in name
+            else "parameters"
+        )
+        kinds.setdefault(kind, []).append((e, name))
+    print("\nfinal state, ||clgraph - torch|| / ||torch|| per tensor:")
+    for kind, errs in sorted(kinds.items()):
+        errs.sort()
+        worst = ", ".join(f"{n} {e:.3g}" for e, n in errs[-3:][::-1])
+        print(f"  {kind:17s} {len(errs):4d} tensors, median {errs[len(errs) // 2][0]:.3g}, worst: {worst}")
+
+
+def plot(path, steps, cg, ref):
+    """Both total-loss curves (log scale) as a PNG; skipped without PIL."""
+    try:
+        from PIL import Image, ImageDraw
+    except ImportError:
+        return False
+    W, H, M = 900, 420, 60
+    img = Image.new("RGB", (W, H), "white")
+    d = ImageDraw.Draw(img)
+    vals = [math.log10(v) for v in cg + ref if v > 0]
+    lo, hi = min(vals), max(vals)
+    hi = hi if hi > lo else lo + 1
+    s0, s1 = steps[0], max(steps[-1], steps[0] + 1)
+
+    def xy(s, v):
+        return (M + (W - 2 * M) * (s - s0) / (s1 - s0), H - M - (H - 2 * M) * (math.log10(v) - lo) / (hi - lo))
+
+    d.rectangle([M, M, W - M, H - M], outline=(180, 180, 180))
+    for series, colour, label, y in ((cg, (200, 40, 40), "clgraph", 20), (ref, (40, 40, 200), "torch", 36)):
+        d.line([xy(s, v) for s, v in zip(steps, series) if v > 0], fill=colour, width=1)
+        d.text((M, y), label, fill=colour)
+    d.text((W - M - 260, 20), f"total loss (log10 {lo:.2f} .. {hi:.2f})", fill=(0, 0, 0))
+    d.text((M, H - M + 10), f"step {s0}", fill=(0, 0, 0))
+    d.text((W - M - 60, H - M + 10), f"step {s1}", fill=(0, 0, 0))
+    img.save(path)
+    return True
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--height", type=int, default=64)
+    ap.add_argument("--width", type=int, default=96)
+    ap.add_argument("--batch", type=int, default=4)
+    ap.add_argument("--lr", type=float, default=5e-4)
+    ap.add_argument("--warmup-steps", type=int, default=50)
+    ap.add_argument("--monodepth2", action="store_true", help="every MonoIndoor++ switch off")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--data", default="synthetic")
+    ap.add_argument("--synthetic-frames", type=int, default=200)
+    ap.add_argument("--every", type=int, default=10, help="table row every N steps")
+    ap.add_argument("--out", default=os.path.join(ROOT, "runs", "side_by_side"))
+    ap.add_argument("--clgraph", default=os.path.join(ROOT, "build", "clgraph"))
+    ap.add_argument("--threads", type=int, default=2, help="torch threads")
+    ap.add_argument("--keep-dumps", action="store_true", help="keep OUT/dump (config, initial weights, step inputs)")
+    ap.add_argument("--reuse-dumps", action="store_true", help="skip clgraph; use OUT/dump and OUT/clgraph.jsonl")
+    ap.add_argument("--compare-state", action="store_true", help="compare final weights and Adam moments")
+    a = ap.parse_args(argv)
+
+    os.makedirs(a.out, exist_ok=True)
+    dump, cg_out = os.path.join(a.out, "dump"), os.path.join(a.out, "clgraph")
+    cg_log, ref_log = os.path.join(a.out, "clgraph.jsonl"), os.path.join(a.out, "torch.jsonl")
+    if not a.reuse_dumps:
+        shutil.rmtree(dump, ignore_errors=True)
+        # Dropout masks and the automask noise come from different generators
+        # on the two sides: both are off, so the sides see the same maths.
+        cfg_path = os.path.join(a.out, "train_config.json")
+        with open(cfg_path, "w") as f:
+            json.dump({"model": {"scale_dropout": 0.0, "automask_noise": False}}, f)
+        cmd = [a.clgraph, "train", "--config", cfg_path, "--data", a.data, "--height", str(a.height),
+               "--width", str(a.width), "--batch", str(a.batch), "--steps", str(a.steps), "--lr", str(a.lr),
+               "--warmup-steps", str(a.warmup_steps), "--seed", str(a.seed), "--no-eval",
+               "--dump-steps", dump, "--out", cg_out]
+        if a.data == "synthetic":
+            cmd += ["--synthetic-frames", str(a.synthetic_frames)]
+        if a.monodepth2:
+            cmd.append("--monodepth2")
+        run(cmd, os.path.join(a.out, "clgraph.txt"))
+        shutil.copy(os.path.join(cg_out, "log.jsonl"), cg_log)
+    ref_cmd = [sys.executable, os.path.join(HERE, "torch_reference.py"), "--mode", "train-steps", "--steps-dir", dump,
+               "--steps", str(a.steps), "--lr", str(a.lr), "--warmup-steps", str(a.warmup_steps),
+               "--threads", str(a.threads), "--out-log", ref_log]
+    if a.compare_state:
+        ref_cmd += ["--save-state", os.path.join(a.out, "torch_state.safetensors")]
+    run(ref_cmd, os.path.join(a.out, "torch.txt"))
+
+    cg, ref = read_log(cg_log), read_log(ref_log)
+    steps = sorted(set(cg) & set(ref))
+    if not steps:
+        raise SystemExit("no step in both logs")
+    terms = [t for t in TERMS if t in cg[steps[0]] and t in ref[steps[0]]]
+    lr_gap = max(rel(cg[s]["lr"], ref[s]["lr"]) for s in steps)
+    if lr_gap > 1e-9:
+        print(f"warning: the learning rates differ (by up to {lr_gap:.3g} relative): an epoch drop inside the run?")
+
+    with open(os.path.join(a.out, "curves.csv"), "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["step", "lr"] + [f"{side}_{t}" for t in terms for side in ("clgraph", "torch")])
+        for s in steps:
+            w.writerow([s, cg[s]["lr"]] + [r[s][t] for t in terms for r in (cg, ref)])
+    png = plot(os.path.join(a.out, "curves.png"), steps, [cg[s]["loss"] for s in steps], [ref[s]["loss"] for s in steps])
+
+    print(f"\n{'step':>6} {'lr':>9} {'clgraph loss':>13} {'torch loss':>11} {'rel diff':>9}"
+          f" {'clgraph photo':>14} {'torch photo':>12}")
+    for s in steps:
+        if s == 1 or s % a.every == 0 or s == steps[-1]:
+            c, r = cg[s], ref[s]
+            print(f"{s:6d} {c['lr']:9.2e} {c['loss']:13.6f} {r['loss']:11.6f} {rel(c['loss'], r['loss']):9.2e}"
+                  f" {c['photometric']:14.6f} {r['photometric']:12.6f}")
+    print()
+    for t in terms:
+        d100 = mean([rel(cg[s][t], ref[s][t]) for s in steps if s <= 100])
+        dall = mean([rel(cg[s][t], ref[s][t]) for s in steps])
+        print(f"{t:12s} mean |clgraph - torch| / torch: first 100 steps {d100:.2e}, all {len(steps)} steps {dall:.2e}")
+    # Whether the loss falls: the mean of the first and the last tenth.
+    tenth = max(1, len(steps) // 10)
+    for name, r in (("clgraph", cg), ("torch", ref)):
+        first = mean([r[s]["loss"] for s in steps[:tenth]])
+        last = mean([r[s]["loss"] for s in steps[-tenth:]])
+        print(f"{name:8s} loss, mean of steps {steps[0]}-{steps[tenth - 1]}: {first:.5f}, "
+              f"of steps {steps[-tenth]}-{steps[-1]}: {last:.5f} ({100 * (last / first - 1):+.1f}%)")
+    print(f"\ncurves: {os.path.join(a.out, 'curves.csv')}" + (f", {os.path.join(a.out, 'curves.png')}" if png else ""))
+
+    if a.compare_state:
+        compare_state(os.path.join(cg_out, "checkpoint.safetensors"), os.path.join(a.out, "torch_state.safetensors"))
+    if not a.keep_dumps:
+        shutil.rmtree(dump, ignore_errors=True)
+    # The checkpoints are large (weights and both Adam moments).
+    if not a.compare_state:
+        for f in ("checkpoint.safetensors", "weights.safetensors"):
+            if os.path.exists(os.path.join(cg_out, f)):
+                os.remove(os.path.join(cg_out, f))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
