@@ -1,7 +1,8 @@
 // Parity of the C++ MonoIndoor++ graph with the PyTorch reference
 // (tools/torch_reference.py): one training step's outputs, loss and every
 // parameter gradient, for all switches on and for Monodepth2, plus the depth
-// network in eval mode. Both sides run in float32; a float64 run of both
+// network in eval mode, and three training steps of `clgraph train` against
+// the reference's Adam on the same dumped batches. Both sides run in float32; a float64 run of both
 // separates maths mismatches from rounding. Skipped when /usr/bin/python3 has
 // no torch.
 #include <gtest/gtest.h>
@@ -14,6 +15,7 @@
 #include <fstream>
 #include <random>
 #include <set>
+#include <sstream>
 #include <unistd.h>
 
 #include "graph/autodiff.h"
@@ -21,6 +23,7 @@
 #include "graph/safetensors.h"
 #include "models/monoindoor.h"
 #include "op_test_util.h"
+#include "train/trainer.h"
 
 namespace clg::test {
 namespace {
@@ -466,6 +469,52 @@ TEST(Parity, TrainingStepAllSwitchesOn) {
 TEST(Parity, TrainingStepMonodepth2) {
   CLG_REQUIRE_TORCH("parity with the PyTorch reference");
   check_training_parity(tiny(MonoIndoorConfig::monodepth2()), "monodepth2");
+}
+
+// Three steps of the training run (data loader, warm-up schedule, Adam and its
+// state) against torch_reference.py --mode train-steps on the batches that
+// --dump-steps writes: the loss of steps 2 and 3 depends on both sides'
+// optimizer updates, which the single-step tests do not exercise.
+TEST(Parity, TrainingRunThreeSteps) {
+  CLG_REQUIRE_TORCH("parity with the PyTorch reference");
+  TempDir dir("train_steps");
+  TrainOptions o;
+  o.model = tiny(MonoIndoorConfig::monodepth2());
+  o.synthetic_frames = 8;
+  o.steps = 3;
+  o.lr = 1e-3;
+  o.warmup_steps = 2;
+  o.evaluate = false;
+  o.progress = false;
+  o.out_dir = dir / "run";
+  o.dump_dir = dir / "dump";
+  std::ostringstream out;
+  const TrainResult res = train(runtime(), o, out);
+  ASSERT_EQ(res.losses.size(), 3u);
+  run_reference("--mode train-steps --steps-dir " + o.dump_dir + " --steps 3 --lr 1e-3 --warmup-steps 2 --out-log " +
+                    (dir / "ref.jsonl"),
+                dir / "ref.log");
+  if (HasFatalFailure()) return;
+  std::ifstream f(dir / "ref.jsonl");
+  std::vector<double> ref, lr;
+  for (std::string line; std::getline(f, line);) {
+    const auto j = nlohmann::json::parse(line);
+    ref.push_back(j.at("loss").get<double>());
+    lr.push_back(j.at("lr").get<double>());
+  }
+  ASSERT_EQ(ref.size(), 3u);
+  // Adam's first updates are about lr * sign(g), so float32 rounding of
+  // gradients near zero already moves step 3's loss by ~5e-4 (PyTorch
+  // float32 against float64: 1e-4); a learning rate 10% off moves step 2's
+  // by 7e-3.
+  const double tol[3] = {kOutputTol, 1e-3, 2e-3};
+  for (size_t i = 0; i < 3; ++i) {
+    EXPECT_NEAR(lr[i], learning_rate(o, static_cast<int64_t>(i + 1), 0), 1e-12) << "step " << i + 1;
+    EXPECT_LE(std::fabs(res.losses[i] - ref[i]), tol[i] * ref[i])
+        << "step " << i + 1 << ": clgraph loss " << res.losses[i] << ", PyTorch " << ref[i];
+  }
+  std::printf("[parity train-steps] losses %.6f %.6f %.6f, PyTorch %.6f %.6f %.6f\n", res.losses[0], res.losses[1],
+              res.losses[2], ref[0], ref[1], ref[2]);
 }
 
 // The depth and scale networks in eval mode (BN running statistics, no

@@ -47,7 +47,9 @@ def read_log(path):
 
 
 def rel(a, b):
-    return abs(a - b) / max(abs(b), 1e-30)
+    """|a - b| relative to the larger of the two: bounded by 1 where one side's
+    term falls to ~0 (a smoothness of a collapsed, constant disparity)."""
+    return abs(a - b) / max(abs(a), abs(b), 1e-30)
 
 
 def mean(v):
@@ -136,13 +138,18 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=2, help="torch threads")
     ap.add_argument("--keep-dumps", action="store_true", help="keep OUT/dump (config, initial weights, step inputs)")
     ap.add_argument("--reuse-dumps", action="store_true", help="skip clgraph; use OUT/dump and OUT/clgraph.jsonl")
+    ap.add_argument("--compare-only", action="store_true", help="run nothing; compare the logs already in OUT")
     ap.add_argument("--compare-state", action="store_true", help="compare final weights and Adam moments")
+    ap.add_argument("--double", action="store_true", help="the reference in float64: the exact steps")
+    ap.add_argument("--ref-name", help="name of the reference's log in OUT (default torch, or torch_f64 with "
+                    "--double): another reference run (other --threads, --double) beside the first one")
     a = ap.parse_args(argv)
 
     os.makedirs(a.out, exist_ok=True)
     dump, cg_out = os.path.join(a.out, "dump"), os.path.join(a.out, "clgraph")
-    cg_log, ref_log = os.path.join(a.out, "clgraph.jsonl"), os.path.join(a.out, "torch.jsonl")
-    if not a.reuse_dumps:
+    ref_name = a.ref_name or ("torch_f64" if a.double else "torch")
+    cg_log, ref_log = os.path.join(a.out, "clgraph.jsonl"), os.path.join(a.out, ref_name + ".jsonl")
+    if not (a.reuse_dumps or a.compare_only):
         shutil.rmtree(dump, ignore_errors=True)
         # Dropout masks and the automask noise come from different generators
         # on the two sides: both are off, so the sides see the same maths.
@@ -161,10 +168,12 @@ def main(argv=None):
         shutil.copy(os.path.join(cg_out, "log.jsonl"), cg_log)
     ref_cmd = [sys.executable, os.path.join(HERE, "torch_reference.py"), "--mode", "train-steps", "--steps-dir", dump,
                "--steps", str(a.steps), "--lr", str(a.lr), "--warmup-steps", str(a.warmup_steps),
-               "--threads", str(a.threads), "--out-log", ref_log]
+               "--threads", str(a.threads), "--out-log", ref_log] + (["--double"] if a.double else [])
+    ref_state = os.path.join(a.out, ref_name + "_state.safetensors")
     if a.compare_state:
-        ref_cmd += ["--save-state", os.path.join(a.out, "torch_state.safetensors")]
-    run(ref_cmd, os.path.join(a.out, "torch.txt"))
+        ref_cmd += ["--save-state", ref_state]
+    if not a.compare_only:
+        run(ref_cmd, os.path.join(a.out, ref_name + ".txt"))
 
     cg, ref = read_log(cg_log), read_log(ref_log)
     steps = sorted(set(cg) & set(ref))
@@ -191,21 +200,40 @@ def main(argv=None):
                   f" {c['photometric']:14.6f} {r['photometric']:12.6f}")
     print()
     for t in terms:
+        d10 = mean([rel(cg[s][t], ref[s][t]) for s in steps if s <= 10])
         d100 = mean([rel(cg[s][t], ref[s][t]) for s in steps if s <= 100])
         dall = mean([rel(cg[s][t], ref[s][t]) for s in steps])
-        print(f"{t:12s} mean |clgraph - torch| / torch: first 100 steps {d100:.2e}, all {len(steps)} steps {dall:.2e}")
-    # Whether the loss falls: the mean of the first and the last tenth.
-    tenth = max(1, len(steps) // 10)
-    for name, r in (("clgraph", cg), ("torch", ref)):
-        first = mean([r[s]["loss"] for s in steps[:tenth]])
-        last = mean([r[s]["loss"] for s in steps[-tenth:]])
-        print(f"{name:8s} loss, mean of steps {steps[0]}-{steps[tenth - 1]}: {first:.5f}, "
-              f"of steps {steps[-tenth]}-{steps[-1]}: {last:.5f} ({100 * (last / first - 1):+.1f}%)")
+        print(f"{t:12s} mean relative difference, clgraph against {ref_name}: first 10 steps {d10:.2e}, "
+              f"first 100 {d100:.2e}, all {len(steps)} {dall:.2e}")
+    # The batches of an epoch are the same frames in another order (with
+    # other augmentation): per-epoch means show whether the loss falls.
+    print("\nmean per epoch (clgraph / " + ref_name + "):")
+    for t in ("loss", "smoothness"):
+        epochs = {}
+        for s in steps:
+            epochs.setdefault(cg[s].get("epoch", 0), []).append(s)
+        full = max(len(v) for v in epochs.values())
+        cells = [f"{e}: {mean([cg[s][t] for s in v]):.4f} / {mean([ref[s][t] for s in v]):.4f}"
+                 + (f" ({len(v)} steps)" if len(v) < full else "") for e, v in sorted(epochs.items())]
+        print(f"  {t:10s} " + ", ".join(cells))
+    # Rounding alone separates two runs of the same maths (float32 against
+    # float64, or another thread count): where other reference logs are in
+    # OUT, their distance from this one is the floor to judge clgraph by.
+    for other in sorted(f for f in os.listdir(a.out) if f.startswith("torch") and f.endswith(".jsonl")):
+        if other == ref_name + ".jsonl":
+            continue
+        o = read_log(os.path.join(a.out, other))
+        common = [s for s in steps if s in o]
+        for n in sorted({min(100, common[-1]), common[-1]} if common else []):
+            part = [s for s in common if s <= n]
+            print(f"loss, mean relative difference over steps 1-{n}: {other[:-6]} against {ref_name} "
+                  f"{mean([rel(o[s]['loss'], ref[s]['loss']) for s in part]):.2e}, clgraph against {ref_name} "
+                  f"{mean([rel(cg[s]['loss'], ref[s]['loss']) for s in part]):.2e}")
     print(f"\ncurves: {os.path.join(a.out, 'curves.csv')}" + (f", {os.path.join(a.out, 'curves.png')}" if png else ""))
 
-    if a.compare_state:
-        compare_state(os.path.join(cg_out, "checkpoint.safetensors"), os.path.join(a.out, "torch_state.safetensors"))
-    if not a.keep_dumps:
+    if a.compare_state and os.path.exists(ref_state):
+        compare_state(os.path.join(cg_out, "checkpoint.safetensors"), ref_state)
+    if not (a.keep_dumps or a.compare_only):
         shutil.rmtree(dump, ignore_errors=True)
     # The checkpoints are large (weights and both Adam moments).
     if not a.compare_state:

@@ -31,6 +31,9 @@ reads DIR/config.json, DIR/initial.safetensors and DIR/step_NNNNNN.safetensors
 and writes one JSON line per step (step, lr, loss, photometric, smoothness,
 consistency); --save-state writes the parameters, BatchNorm statistics and
 Adam moments after the last step under the names of a clgraph checkpoint.
+--resume-state CKPT --first-step K starts from such a state instead (a clgraph
+checkpoint written after step K-1, its Adam moments included) and runs steps
+K..N: the reference continuing the engine's trajectory.
 
   torch_reference.py --list-params [--config C.json]
 prints every parameter and state name with its shape as a Markdown table.
@@ -669,14 +672,38 @@ def learning_rate(base, warmup_steps, step):
 def train_steps(a, cfg, model, dtype):
     """Runs the dumped steps; returns the process exit status."""
     steps_dir = a.steps_dir
-    load_weights(model, os.path.join(steps_dir, "initial.safetensors"), dtype)
+    first = a.first_step
+    start = a.resume_state or os.path.join(steps_dir, "initial.safetensors")
+    if a.resume_state and first < 2:
+        raise SystemExit("--resume-state needs --first-step K >= 2 (the state is that after step K-1)")
     # The engine's Adam updates every parameter the backward reaches, with one
     # step count for all; torch's Adam skips parameters whose grad is None, so
     # gradients are zeroed, not freed, to keep the two counts equal.
     opt = torch.optim.Adam(model.parameters(), lr=a.lr, betas=(0.9, 0.999), eps=1e-8, weight_decay=0.0)
+    if a.resume_state:
+        tensors, _ = safetensors_io.read(start)
+        state = model.state_dict()
+        missing = [k for k in state if not k.endswith("num_batches_tracked") and k not in tensors]
+        if missing:
+            raise SystemExit(f"{start}: not a checkpoint of this model: missing {missing[:5]}")
+        with torch.no_grad():
+            for k in state:
+                if not k.endswith("num_batches_tracked"):
+                    state[k].copy_(torch.from_numpy(np.asarray(tensors[k], dtype=np.float64)).to(dtype))
+        for name, p in model.named_parameters():
+            if f"optimizer.{name}.exp_avg" in tensors:
+                opt.state[p] = {
+                    "step": torch.tensor(float(first - 1)),
+                    "exp_avg": torch.from_numpy(np.asarray(tensors[f"optimizer.{name}.exp_avg"], np.float64)).to(dtype),
+                    "exp_avg_sq": torch.from_numpy(
+                        np.asarray(tensors[f"optimizer.{name}.exp_avg_sq"], np.float64)
+                    ).to(dtype),
+                }
+    else:
+        load_weights(model, start, dtype)
     model.train()
     with open(a.out_log, "w") as log:
-        for step in range(1, a.steps + 1):
+        for step in range(first, a.steps + 1):
             path = os.path.join(steps_dir, f"step_{step:06d}.safetensors")
             if not os.path.exists(path):
                 print(f"{path}: missing; stopping after {step - 1} steps", file=sys.stderr)
@@ -727,6 +754,8 @@ def main(argv=None):
     ap.add_argument("--warmup-steps", type=int, default=0, help="train-steps mode: linear warm-up steps")
     ap.add_argument("--out-log", help="train-steps mode: JSON lines of each step's loss terms")
     ap.add_argument("--save-state", help="train-steps mode: weights and Adam moments after the last step")
+    ap.add_argument("--resume-state", help="train-steps mode: start from this clgraph checkpoint (after step K-1)")
+    ap.add_argument("--first-step", type=int, default=1, help="train-steps mode: with --resume-state, K")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     if a.mode == "train-steps":
