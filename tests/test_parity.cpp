@@ -509,7 +509,7 @@ TEST(Parity, TrainingRunThreeSteps) {
   // by 7e-3.
   const double tol[3] = {kOutputTol, 1e-3, 2e-3};
   for (size_t i = 0; i < 3; ++i) {
-    EXPECT_NEAR(lr[i], learning_rate(o, static_cast<int64_t>(i + 1), 0), 1e-12) << "step " << i + 1;
+    EXPECT_NEAR(lr[i], learning_rate(o, static_cast<int64_t>(i + 1), 0, o.steps), 1e-12) << "step " << i + 1;
     EXPECT_LE(std::fabs(res.losses[i] - ref[i]), tol[i] * ref[i])
         << "step " << i + 1 << ": clgraph loss " << res.losses[i] << ", PyTorch " << ref[i];
   }
