@@ -293,6 +293,26 @@ TEST(Options, TrainConfigFileValuesAreCheckedLikeTheOptions) {
   std::filesystem::remove_all(dir);
 }
 
+// --monodepth2 turns the architecture switches off and leaves a --config
+// file's other model settings as they are (a side-by-side run needs its
+// dropout and automask noise off). The configuration is printed before the
+// data is opened, so a missing dataset ends the run there.
+TEST(Options, Monodepth2KeepsTheConfigFilesOtherModelSettings) {
+  if (!std::filesystem::exists(binary())) GTEST_SKIP() << binary() << " is not built";
+  auto path = std::filesystem::temp_directory_path() / ("clgraph_md2_config_" + std::to_string(::getpid()) + ".json");
+  std::ofstream(path) << json{{"model", {{"automask_noise", false}, {"scale_dropout", 0.0}, {"ssim_weight", 0.5}}}}.dump();
+  Result r = run("train --no-eval --monodepth2 --config " + path.string() + " --data /nonexistent/clgraph_dataset");
+  std::filesystem::remove(path);
+  const size_t at = r.out.find("configuration: ");
+  ASSERT_NE(at, std::string::npos) << r.out;
+  const json cfg = json::parse(r.out.substr(at + 15, r.out.find('\n', at) - at - 15))["model"];
+  EXPECT_FALSE(cfg["residual_pose"].get<bool>());
+  EXPECT_FALSE(cfg["depth_factorization"].get<bool>());
+  EXPECT_FALSE(cfg["automask_noise"].get<bool>());
+  EXPECT_EQ(cfg["scale_dropout"].get<double>(), 0.0);
+  EXPECT_EQ(cfg["ssim_weight"].get<double>(), 0.5);
+}
+
 // The program itself, one process per command: the first numeric option
 // of each refuses NaN with exit status 1 and the message the check gives.
 TEST(Options, TheProgramExitsWithTheCheckedError) {

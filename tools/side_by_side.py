@@ -120,6 +120,76 @@ def plot(path, steps, cg, ref):
     return True
 
 
+def clgraph_cmd(a, steps, out, extra):
+    # Dropout masks and the automask noise come from different generators on
+    # the two sides: both are off, so the sides see the same maths.
+    cfg_path = os.path.join(a.out, "train_config.json")
+    with open(cfg_path, "w") as f:
+        json.dump({"model": {"scale_dropout": 0.0, "automask_noise": False}}, f)
+    cmd = [a.clgraph, "train", "--config", cfg_path, "--data", a.data, "--height", str(a.height),
+           "--width", str(a.width), "--batch", str(a.batch), "--steps", str(steps), "--lr", str(a.lr),
+           "--warmup-steps", str(a.warmup_steps), "--seed", str(a.seed), "--no-eval", "--out", out] + extra
+    if a.data == "synthetic":
+        cmd += ["--synthetic-frames", str(a.synthetic_frames)]
+    return cmd + (["--monodepth2"] if a.monodepth2 else [])
+
+
+def reference_cmd(a, dump, steps, log):
+    return [sys.executable, os.path.join(HERE, "torch_reference.py"), "--mode", "train-steps", "--steps-dir", dump,
+            "--steps", str(steps), "--lr", str(a.lr), "--warmup-steps", str(a.warmup_steps),
+            "--threads", str(a.threads), "--out-log", log]
+
+
+def swap(a, dump):
+    """Each side continues the other's weights and Adam moments after step K
+    on the remaining dumped steps: where an outcome (a collapse, a falling
+    loss) follows the state and not the engine, it is the trajectory's."""
+    k, work = a.swap_at, os.path.join(a.out, "swap")
+    os.makedirs(work, exist_ok=True)
+    cg_k, ref_k = os.path.join(work, f"clgraph_{k}"), os.path.join(work, f"torch_{k}.safetensors")
+    # Both sides are deterministic: these reruns retrace the first K steps.
+    run(clgraph_cmd(a, k, cg_k, []), cg_k + ".txt")
+    run(reference_cmd(a, dump, k, os.devnull) + ["--save-state", ref_k], ref_k + ".txt")
+    run(reference_cmd(a, dump, a.steps, os.path.join(a.out, "swap_torch_from_clgraph.jsonl"))
+        + ["--resume-state", os.path.join(cg_k, "checkpoint.safetensors"), "--first-step", str(k + 1)],
+        os.path.join(work, "torch_from_clgraph.txt"))
+    # The reference's state as a clgraph checkpoint: its tensors under the
+    # same names, the step counters and configuration of clgraph's own.
+    cg_ckpt, meta = safetensors_io.read(os.path.join(cg_k, "checkpoint.safetensors"))
+    ref_state, _ = safetensors_io.read(ref_k)
+    ckpt = os.path.join(work, f"torch_{k}_checkpoint.safetensors")
+    safetensors_io.write(ckpt, {n: ref_state.get(n, t) for n, t in cg_ckpt.items()}, meta)
+    out = os.path.join(work, "clgraph_from_torch")
+    run(clgraph_cmd(a, a.steps, out, ["--resume", ckpt]), out + ".txt")
+    shutil.copy(os.path.join(out, "log.jsonl"), os.path.join(a.out, "swap_clgraph_from_torch.jsonl"))
+    for f in (ref_k, ckpt):
+        os.remove(f)
+    for d in (cg_k, out):
+        for f in ("checkpoint.safetensors", "weights.safetensors"):
+            if os.path.exists(os.path.join(d, f)):
+                os.remove(os.path.join(d, f))
+
+
+def print_swap(a, cg, ref, ref_name):
+    """Per-epoch means after the swap step of the four runs."""
+    logs = [("clgraph", cg), (ref_name, ref)]
+    for name in ("swap_torch_from_clgraph", "swap_clgraph_from_torch"):
+        if os.path.exists(os.path.join(a.out, name + ".jsonl")):
+            logs.append((name[5:], read_log(os.path.join(a.out, name + ".jsonl"))))
+    k = min(min(r) for _, r in logs[2:]) - 1 if len(logs) > 2 else 0
+    if not k:
+        return
+    epoch = {s: r.get("epoch", 0) for s, r in cg.items()}
+    print(f"\nafter step {k}, each side continuing its own and the other's state (mean per epoch):")
+    for t in ("loss", "smoothness"):
+        for name, r in logs:
+            by = {}
+            for s in r:
+                if s > k and s in epoch:
+                    by.setdefault(epoch[s], []).append(r[s][t])
+            print(f"  {t:10s} {name:20s} " + "  ".join(f"{e}: {mean(v):.4f}" for e, v in sorted(by.items())))
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--steps", type=int, default=200)
@@ -140,6 +210,8 @@ def main(argv=None):
     ap.add_argument("--reuse-dumps", action="store_true", help="skip clgraph; use OUT/dump and OUT/clgraph.jsonl")
     ap.add_argument("--compare-only", action="store_true", help="run nothing; compare the logs already in OUT")
     ap.add_argument("--compare-state", action="store_true", help="compare final weights and Adam moments")
+    ap.add_argument("--swap-at", type=int, default=0, metavar="K",
+                    help="also run each side on from the other's state after step K (weights and Adam moments)")
     ap.add_argument("--double", action="store_true", help="the reference in float64: the exact steps")
     ap.add_argument("--ref-name", help="name of the reference's log in OUT (default torch, or torch_f64 with "
                     "--double): another reference run (other --threads, --double) beside the first one")
@@ -151,29 +223,16 @@ def main(argv=None):
     cg_log, ref_log = os.path.join(a.out, "clgraph.jsonl"), os.path.join(a.out, ref_name + ".jsonl")
     if not (a.reuse_dumps or a.compare_only):
         shutil.rmtree(dump, ignore_errors=True)
-        # Dropout masks and the automask noise come from different generators
-        # on the two sides: both are off, so the sides see the same maths.
-        cfg_path = os.path.join(a.out, "train_config.json")
-        with open(cfg_path, "w") as f:
-            json.dump({"model": {"scale_dropout": 0.0, "automask_noise": False}}, f)
-        cmd = [a.clgraph, "train", "--config", cfg_path, "--data", a.data, "--height", str(a.height),
-               "--width", str(a.width), "--batch", str(a.batch), "--steps", str(a.steps), "--lr", str(a.lr),
-               "--warmup-steps", str(a.warmup_steps), "--seed", str(a.seed), "--no-eval",
-               "--dump-steps", dump, "--out", cg_out]
-        if a.data == "synthetic":
-            cmd += ["--synthetic-frames", str(a.synthetic_frames)]
-        if a.monodepth2:
-            cmd.append("--monodepth2")
-        run(cmd, os.path.join(a.out, "clgraph.txt"))
+        run(clgraph_cmd(a, a.steps, cg_out, ["--dump-steps", dump]), os.path.join(a.out, "clgraph.txt"))
         shutil.copy(os.path.join(cg_out, "log.jsonl"), cg_log)
-    ref_cmd = [sys.executable, os.path.join(HERE, "torch_reference.py"), "--mode", "train-steps", "--steps-dir", dump,
-               "--steps", str(a.steps), "--lr", str(a.lr), "--warmup-steps", str(a.warmup_steps),
-               "--threads", str(a.threads), "--out-log", ref_log] + (["--double"] if a.double else [])
+    ref_cmd = reference_cmd(a, dump, a.steps, ref_log) + (["--double"] if a.double else [])
     ref_state = os.path.join(a.out, ref_name + "_state.safetensors")
     if a.compare_state:
         ref_cmd += ["--save-state", ref_state]
     if not a.compare_only:
         run(ref_cmd, os.path.join(a.out, ref_name + ".txt"))
+    if a.swap_at and not a.compare_only:
+        swap(a, dump)
 
     cg, ref = read_log(cg_log), read_log(ref_log)
     steps = sorted(set(cg) & set(ref))
@@ -229,6 +288,7 @@ def main(argv=None):
             print(f"loss, mean relative difference over steps 1-{n}: {other[:-6]} against {ref_name} "
                   f"{mean([rel(o[s]['loss'], ref[s]['loss']) for s in part]):.2e}, clgraph against {ref_name} "
                   f"{mean([rel(cg[s]['loss'], ref[s]['loss']) for s in part]):.2e}")
+    print_swap(a, cg, ref, ref_name)
     print(f"\ncurves: {os.path.join(a.out, 'curves.csv')}" + (f", {os.path.join(a.out, 'curves.png')}" if png else ""))
 
     if a.compare_state and os.path.exists(ref_state):
