@@ -15,6 +15,13 @@ curves.csv and curves.png (when PIL is there). The dumps (~100-160 MB of
 initial weights plus ~1 MB a step) go under OUT/dump and are removed at the
 end unless --keep-dumps. --compare-state also compares the final weights,
 BatchNorm statistics and Adam moments of the two sides tensor by tensor.
+
+Two float32 runs of the same maths separate within tens of steps (the
+training is chaotic), so a difference means little without the floor:
+--reuse-dumps --ref-name NAME with --threads 1 or --double adds another
+reference run to OUT, and every such log is compared with the first one.
+--swap-at K lets each side continue the other's state after step K, to tell
+an engine's difference from a trajectory's. docs/results.md has the runs.
 """
 
 import argparse
@@ -92,7 +99,7 @@ def compare_state(cg_path, ref_path):
         print(f"  {kind:17s} {len(errs):4d} tensors, median {errs[len(errs) // 2][0]:.3g}, worst: {worst}")
 
 
-def plot(path, steps, cg, ref):
+def plot(path, steps, cg, ref, ref_name):
     """Both total-loss curves (log scale) as a PNG; skipped without PIL."""
     try:
         from PIL import Image, ImageDraw
@@ -110,7 +117,7 @@ def plot(path, steps, cg, ref):
         return (M + (W - 2 * M) * (s - s0) / (s1 - s0), H - M - (H - 2 * M) * (math.log10(v) - lo) / (hi - lo))
 
     d.rectangle([M, M, W - M, H - M], outline=(180, 180, 180))
-    for series, colour, label, y in ((cg, (200, 40, 40), "clgraph", 20), (ref, (40, 40, 200), "torch", 36)):
+    for series, colour, label, y in ((cg, (200, 40, 40), "clgraph", 20), (ref, (40, 40, 200), ref_name, 36)):
         d.line([xy(s, v) for s, v in zip(steps, series) if v > 0], fill=colour, width=1)
         d.text((M, y), label, fill=colour)
     d.text((W - M - 260, 20), f"total loss (log10 {lo:.2f} .. {hi:.2f})", fill=(0, 0, 0))
@@ -245,10 +252,11 @@ def main(argv=None):
 
     with open(os.path.join(a.out, "curves.csv"), "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["step", "lr"] + [f"{side}_{t}" for t in terms for side in ("clgraph", "torch")])
+        w.writerow(["step", "lr"] + [f"{side}_{t}" for t in terms for side in ("clgraph", ref_name)])
         for s in steps:
             w.writerow([s, cg[s]["lr"]] + [r[s][t] for t in terms for r in (cg, ref)])
-    png = plot(os.path.join(a.out, "curves.png"), steps, [cg[s]["loss"] for s in steps], [ref[s]["loss"] for s in steps])
+    png = plot(os.path.join(a.out, "curves.png"), steps, [cg[s]["loss"] for s in steps],
+               [ref[s]["loss"] for s in steps], ref_name)
 
     print(f"\n{'step':>6} {'lr':>9} {'clgraph loss':>13} {'torch loss':>11} {'rel diff':>9}"
           f" {'clgraph photo':>14} {'torch photo':>12}")
