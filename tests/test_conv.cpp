@@ -6,6 +6,8 @@
 #include <cmath>
 #include <cstdlib>
 #include <map>
+#include <set>
+#include <sstream>
 #include <string>
 
 #include "graph/ops/conv.h"
@@ -62,6 +64,8 @@ const ConvCase kStemOneChannel = {1, 1, 32, 11, 16, 7, 7, 2, 3, PaddingMode::Zer
 // channels (6 taps a weight-gradient pass, an even kernel).
 const ConvCase kInPlace5x5 = {1, 5, 32, 11, 13, 5, 5, 2, 2, PaddingMode::Zeros, true};
 const ConvCase kInPlace4x4 = {1, 2, 33, 10, 12, 4, 4, 2, 1, PaddingMode::Zeros, false};
+// The pixel-vector kernel (fewer than 32 output channels) on a larger map.
+const ConvCase kLargeMapPixelVectors = {2, 32, 24, 15, 19, 3, 3, 1, 1, PaddingMode::Zeros, true};
 
 // Kernel sizes 1/3/5/7 and a non-square one, strides 1 and 2, both padding
 // modes, channel counts that are no multiple of the register tiles (8 output
@@ -148,6 +152,34 @@ const std::vector<ConvCase> kCases = {
     {2, 6, 9, 7, 11, 1, 1, 1, 0, PaddingMode::Zeros, true},
     {1, 12, 35, 5, 7, 1, 1, 1, 0, PaddingMode::Zeros, false},
 };
+
+// The cases of kCases that the default suite checks; the Conv2d*Long tests
+// (ctest label long) check the others. Between them these build every kind
+// of program that all of kCases build (CoreCasesBuildEveryKindOfProgram):
+// they are the cases that ConvsReadTheirSourceInPlaceWhereTheyCan names,
+// the 5x5 reflected stride-2 conv (1), conv_fwd_t on strided and small maps
+// (15, 16, 19), and awkward ones besides: 1 and 3 output channels (4, 6), a
+// padding larger than the kernel (9) and a stride of 6 (37).
+const std::vector<size_t> kCoreIndices = {0,  1,  4,  6,  7,  9,  11, 14, 15, 16, 19, 20, 21,
+                                          22, 23, 24, 25, 31, 32, 33, 34, 37, 39, 40, 41, 42};
+
+// The cases of `all` that are not among `these`.
+std::vector<ConvCase> except(const std::vector<ConvCase>& all, const std::vector<ConvCase>& these) {
+  std::set<std::string> drop;
+  for (const ConvCase& k : these) drop.insert(k.str());
+  std::vector<ConvCase> rest;
+  for (const ConvCase& k : all)
+    if (!drop.count(k.str())) rest.push_back(k);
+  return rest;
+}
+
+std::vector<ConvCase> core_cases() {
+  std::vector<ConvCase> v;
+  for (size_t i : kCoreIndices) v.push_back(kCases.at(i));
+  return v;
+}
+
+std::vector<ConvCase> other_cases() { return except(kCases, core_cases()); }
 
 
 int64_t reflect(int64_t i, int64_t n) { return i < 0 ? -i : (i >= n ? 2 * (n - 1) - i : i); }
@@ -263,9 +295,10 @@ void check_against_reference(DType dtype, const std::vector<ConvCase>& cases, do
   }
 }
 
-TEST(Conv2d, ForwardAndGradientsMatchReference) { check_against_reference(DType::F32, kCases, 2e-6); }
+TEST(Conv2d, ForwardAndGradientsMatchReference) { check_against_reference(DType::F32, core_cases(), 2e-6); }
+TEST(Conv2dLong, ForwardAndGradientsMatchReference) { check_against_reference(DType::F32, other_cases(), 2e-6); }
 
-// Every case (of kCases) in one graph, forward and all gradients.
+// Cases (all of kCases by default) in one graph, forward and all gradients.
 struct AllCasesGraph {
   struct Item {
     ConvCase k;
@@ -321,10 +354,10 @@ struct AllCasesGraph {
   }
 };
 
-// Every case in one graph, on a runtime of its own (nothing built yet): the
+// Cases in one graph, on a runtime of its own (nothing built yet): the
 // graph's many kernel variants build as bundles (Runtime::prebuild), whose
 // copies of the kernels must compute what the programs of one variant do.
-TEST(Conv2d, AllCasesInOneGraphBuildAsBundles) {
+void check_bundles(const std::vector<ConvCase>& cases) {
   const char* was = std::getenv("CLGRAPH_BUNDLES");
   std::string saved = was ? was : "";
   setenv("CLGRAPH_BUNDLES", "1", 1);  // whatever the driver
@@ -333,7 +366,7 @@ TEST(Conv2d, AllCasesInOneGraphBuildAsBundles) {
     setenv("CLGRAPH_BUNDLES", saved.c_str(), 1);
   else
     unsetenv("CLGRAPH_BUNDLES");
-  AllCasesGraph all(DType::F32);
+  AllCasesGraph all(DType::F32, cases);
   StateStore store(rt);
   Executable exe(rt, all.g, store, {all.outs});
   EXPECT_GE(rt.cache_stats().bundled_variants, static_cast<long>(Runtime::kMinBundle));
@@ -342,49 +375,63 @@ TEST(Conv2d, AllCasesInOneGraphBuildAsBundles) {
   all.check(exe, 2e-6);
 }
 
+// Two cases of 10 variants between them, one or more of every kernel that
+// bundles hold: conv_fwd (a stride-2 conv's phases), conv_fwd_t,
+// conv_igrad_pair, conv_wgrad and conv_wgrad_t.
+TEST(Conv2d, CasesInOneGraphBuildAsBundles) { check_bundles({kCases[6], kCases[23]}); }
+TEST(Conv2dBuildsLong, AllCasesInOneGraphBuildAsBundles) { check_bundles(kCases); }
+
 // Staged builds (a cold start, Runtime::stage_builds): the first run
 // launches the forward kernels' generic builds (taps as arguments, one
 // pixel tile for conv_fwd_t), a later run their specialised builds, swapped
 // in between the runs. Both sum in the same order: every output of every
-// case is bit-identical across the swap; in float for every case, in double
-// for one of each forward kernel's kinds (pixel and channel vectors,
-// strided phases, a 7x7 row loop) to keep the code generations few.
-TEST(Conv2d, StagedBuildsGiveTheSameBitsBeforeAndAfterTheSwap) {
+// case is bit-identical across the swap.
+void check_staged_builds(DType t, const std::vector<ConvCase>& cases) {
   RuntimeOptions o;
   o.staging = Staging::Always;  // no helper: the swap comes at the second run
   Runtime rt(o);
-  const std::vector<ConvCase> some = {kCases[0], kCases[2], kCases[15], kCases[16]};
-  for (DType t : {DType::F32, DType::F64}) {
-    if (t == DType::F64 && !rt.device().has_fp64) continue;
-    SCOPED_TRACE(dtype_name(t));
-    const std::vector<ConvCase>& cases = t == DType::F64 ? some : kCases;
-    AllCasesGraph all(t, cases);
-    StateStore store(rt);
-    Executable exe(rt, all.g, store, {all.outs});
-    ASSERT_TRUE(exe.staged());
-    long generic = 0;
-    for (const auto& l : exe.launches()) generic += l.specialised ? 1 : 0;
-    EXPECT_GE(generic, static_cast<long>(cases.size())) << "every case's forward and input gradient";
-    all.set_inputs(exe);
-    exe.run();
-    all.check(exe, t == DType::F64 ? 1e-10 : 2e-6);
-    std::vector<std::vector<double>> first;
-    for (Tensor out : all.outs) first.push_back(exe.read(out));
-    exe.run();
-    EXPECT_FALSE(exe.staged());
-    EXPECT_EQ(exe.specialised_swaps(), generic);
-    for (const auto& l : exe.launches()) EXPECT_FALSE(l.specialised) << l.name;
-    for (size_t i = 0; i < all.outs.size(); ++i) {
-      auto again = exe.read(all.outs[i]);
-      ASSERT_EQ(again.size(), first[i].size());
-      size_t differ = 0;
-      for (size_t j = 0; j < again.size(); ++j) differ += std::memcmp(&again[j], &first[i][j], sizeof(double)) != 0;
-      EXPECT_EQ(differ, 0u) << all.outs[i].name();
-    }
+  if (t == DType::F64 && !rt.device().has_fp64) GTEST_SKIP() << "device has no fp64 support";
+  SCOPED_TRACE(dtype_name(t));
+  AllCasesGraph all(t, cases);
+  StateStore store(rt);
+  Executable exe(rt, all.g, store, {all.outs});
+  ASSERT_TRUE(exe.staged());
+  long generic = 0;
+  for (const auto& l : exe.launches()) generic += l.specialised ? 1 : 0;
+  EXPECT_GE(generic, static_cast<long>(cases.size())) << "every case's forward and input gradient";
+  all.set_inputs(exe);
+  exe.run();
+  all.check(exe, t == DType::F64 ? 1e-10 : 2e-6);
+  std::vector<std::vector<double>> first;
+  for (Tensor out : all.outs) first.push_back(exe.read(out));
+  exe.run();
+  EXPECT_FALSE(exe.staged());
+  EXPECT_EQ(exe.specialised_swaps(), generic);
+  for (const auto& l : exe.launches()) EXPECT_FALSE(l.specialised) << l.name;
+  for (size_t i = 0; i < all.outs.size(); ++i) {
+    auto again = exe.read(all.outs[i]);
+    ASSERT_EQ(again.size(), first[i].size());
+    size_t differ = 0;
+    for (size_t j = 0; j < again.size(); ++j) differ += std::memcmp(&again[j], &first[i][j], sizeof(double)) != 0;
+    EXPECT_EQ(differ, 0u) << all.outs[i].name();
   }
 }
 
-TEST(Conv2d, WithoutKeptGathersMatchesReference) { check_against_reference(DType::F32, kCases, 2e-6, false); }
+// One case of each forward kernel's kinds (pixel and channel vectors, each
+// read in place, strided phases, a 7x7 row loop); the long test has every
+// other case, and these in double.
+const std::vector<ConvCase> kStagedCases = {kCases[0], kCases[2], kCases[15], kCases[16]};
+
+TEST(Conv2d, StagedBuildsGiveTheSameBitsBeforeAndAfterTheSwap) { check_staged_builds(DType::F32, kStagedCases); }
+TEST(Conv2dBuildsLong, StagedBuildsGiveTheSameBitsBeforeAndAfterTheSwap) {
+  check_staged_builds(DType::F32, except(kCases, kStagedCases));
+  check_staged_builds(DType::F64, kStagedCases);
+}
+
+TEST(Conv2d, WithoutKeptGathersMatchesReference) { check_against_reference(DType::F32, core_cases(), 2e-6, false); }
+TEST(Conv2dLong, WithoutKeptGathersMatchesReference) {
+  check_against_reference(DType::F32, other_cases(), 2e-6, false);
+}
 
 // The vectors that cross a row end (or the plane's) are stored lane by lane
 // where the device has no masked stores (kernels/common.cl,
@@ -392,20 +439,35 @@ TEST(Conv2d, WithoutKeptGathersMatchesReference) { check_against_reference(DType
 // channels, or a large map) with that path forced, in both precisions, and
 // conv_fwd_t's runs of a row's pixels (rows narrower than the tile, a tile
 // moved back over its neighbour).
-TEST(Conv2d, LaneByLaneStoresMatchReference) {
+std::vector<ConvCase> lane_by_lane_cases() {
   std::vector<ConvCase> cases;
   for (const ConvCase& k : kCases)
     if (k.K < 32) cases.push_back(k);
-  cases.push_back({2, 32, 24, 15, 19, 3, 3, 1, 1, PaddingMode::Zeros, true});
-  ASSERT_GE(cases.size(), 10u);
+  cases.push_back(kLargeMapPixelVectors);
   cases.push_back(kLanesDirectNarrow);
   cases.push_back(kStrided1x1InPlace);
+  return cases;
+}
+
+// Of lane_by_lane_cases(), one or more for each kernel that stores lane by
+// lane, read in place and gathered (CoreCasesBuildEveryKindOfProgram):
+// strided phases of conv_fwd and conv_igrad_pair, and the gather (kCases[30]),
+// conv_fwd in place, conv_fwd_t in place and not. (Lane-by-lane builds of
+// conv_fwd compile slowly: 10 s and more each on PoCL.)
+const std::vector<ConvCase> kLaneByLaneCore = {kCases[30], kLanesDirectNarrow, kStrided1x1InPlace};
+
+void check_lane_by_lane(const std::vector<ConvCase>& f32, const std::vector<ConvCase>& f64) {
   set_masked_stores(false);
-  check_against_reference(DType::F32, cases, 2e-6);
-  if (runtime().device().has_fp64) {
-    check_against_reference(DType::F64, {cases.front(), cases[cases.size() - 3], kLanesDirectNarrow}, 1e-12);
-  }
+  check_against_reference(DType::F32, f32, 2e-6);
+  if (runtime().device().has_fp64) check_against_reference(DType::F64, f64, 1e-12);
   set_masked_stores(true);
+}
+
+TEST(Conv2d, LaneByLaneStoresMatchReference) { check_lane_by_lane(kLaneByLaneCore, {}); }
+TEST(Conv2dLanesLong, LaneByLaneStoresMatchReference) {
+  const auto cases = lane_by_lane_cases();
+  ASSERT_GE(cases.size(), 10u);
+  check_lane_by_lane(except(cases, kLaneByLaneCore), {kCases[0], kLargeMapPixelVectors, kLanesDirectNarrow});
 }
 
 // The kept gather holds exactly what the weight gradient would gather: the
@@ -527,9 +589,8 @@ TEST(Conv2d, ConvsReadTheirSourceInPlaceWhereTheyCan) {
 // input gradient make the same FMAs in the same order (a masked lane keeps
 // its sum where the gathered path adds zero times the weight), the weight
 // gradient leaves out the padding's zero products (equal sums; only the
-// sign of a zero could differ, which == ignores). Every case in float,
-// six in double (the direct, paired and 1x1 ones).
-TEST(Conv2d, DirectConvsGiveTheBitsOfTheGatheredOnes) {
+// sign of a zero could differ, which == ignores). In float and in double.
+void check_direct_against_gathered(const std::vector<ConvCase>& f32, const std::vector<ConvCase>& f64) {
   auto run = [](const ConvCase& k, DType dtype, bool direct) {
     set_direct_convs(direct);
     Graph g(dtype);
@@ -552,9 +613,7 @@ TEST(Conv2d, DirectConvsGiveTheBitsOfTheGatheredOnes) {
   int direct_cases = 0;
   for (DType dtype : {DType::F32, DType::F64}) {
     if (dtype == DType::F64 && !device_has_fp64()) continue;
-    const std::vector<ConvCase> in_double = {kCases[0], kCases[7],  kCases[14], kCases[9], kCases[kCases.size() - 4],
-                                             kCases[kCases.size() - 3]};
-    const std::vector<ConvCase>& cases = dtype == DType::F32 ? kCases : in_double;
+    const std::vector<ConvCase>& cases = dtype == DType::F32 ? f32 : f64;
     for (const ConvCase& k : cases) {
       SCOPED_TRACE(k.str() + " " + dtype_name(dtype));
       auto [gathered, gathered_count] = run(k, dtype, false);
@@ -568,22 +627,122 @@ TEST(Conv2d, DirectConvsGiveTheBitsOfTheGatheredOnes) {
   EXPECT_GE(direct_cases, 3) << "cases that read x in place";
 }
 
+// Cases that build every kind of program of kCases, read in place and
+// gathered (CoreCasesBuildEveryKindOfProgram), in float, and one
+// in double (3x3, 37 output channels: conv_fwd and conv_wgrad_t in place);
+// the long test has the others, and more in double (the paired and 1x1 ones).
+const std::vector<ConvCase> kDirectCases = {kCases[0],  kCases[1],  kCases[6],  kCases[15], kCases[16], kCases[19],
+                                            kCases[22], kCases[23], kCases[24], kCases[25], kCases[31]};
+const std::vector<ConvCase> kDirectInDouble = {kCases[0], kCases[7], kCases[14], kCases[9], kCases[kCases.size() - 4],
+                                               kCases[kCases.size() - 3]};
+
+TEST(Conv2d, DirectConvsGiveTheBitsOfTheGatheredOnes) { check_direct_against_gathered(kDirectCases, {kCases[7]}); }
+TEST(Conv2dDirectLong, DirectConvsGiveTheBitsOfTheGatheredOnes) {
+  check_direct_against_gathered(except(kCases, kDirectCases), except(kDirectInDouble, {kCases[7]}));
+}
+
+// The build options of every conv program that a case's forward pass and
+// gradients build, as the executor's collecting pass lists them: nothing
+// is compiled.
+std::vector<std::string> conv_program_options(const ConvCase& k, DType dtype) {
+  Graph g(dtype);
+  std::vector<Tensor> ins = {g.input("x", {k.N, k.C, k.H, k.W}), g.input("w", {k.K, k.C, k.kh, k.kw})};
+  if (k.bias) ins.push_back(g.input("b", {k.K}));
+  Tensor y = build_conv(k, ins);
+  backward(sum(mul(y, g.constant("g", y.shape(), floats(y.numel(), -1, 1, 4)))), ins);
+  std::vector<std::pair<std::string, std::string>> programs;
+  std::vector<cl_mem> sub_buffers;
+  ScratchArena arena;
+  arena.sub_buffers = &sub_buffers;
+  for (const Node& n : g.nodes()) {
+    if (n.op.rfind("conv2d", 0) != 0) continue;
+    arena.cursor = 0;
+    EmitContext ctx(runtime(), g, n, [](int) -> cl_mem { return nullptr; }, true, nullptr, &programs, &arena);
+    n.def->emit(ctx);
+  }
+  std::vector<std::string> options;
+  for (const auto& [family, o] : programs)
+    if (family == "conv") options.push_back(o);
+  return options;
+}
+
+// A conv program's kind: the names of its build options (what
+// kernels/conv.cl tests with #ifdef), with the values it branches on (more
+// than 9 taps, TTP == 1) and whether its strides are 1. Programs of one
+// kind differ only in sizes and tiles.
+std::string program_kind(const std::string& options) {
+  std::map<std::string, std::string> d;
+  std::istringstream in(options);
+  for (std::string t; in >> t;)
+    if (t.rfind("-D", 0) == 0) {
+      size_t eq = t.find('=');
+      d[t.substr(2, eq == std::string::npos ? std::string::npos : eq - 2)] =
+          eq == std::string::npos ? "" : t.substr(eq + 1);
+    }
+  std::string kind;
+  for (const auto& [name, value] : d) kind += name + " ";
+  if (d.count("KH") && d.count("KW")) kind += std::stoi(d["KH"]) * std::stoi(d["KW"]) > 9 ? "taps>9 " : "taps<=9 ";
+  if (d.count("TTP")) kind += d["TTP"] == "1" ? "TTP==1 " : "TTP>1 ";
+  for (const char* stride : {"STRIDE", "DIRECT_S"})
+    if (d.count(stride)) kind += std::string(stride) + (d[stride] == "1" ? "==1 " : ">1 ");
+  return kind;
+}
+
+// Coarser: the kernel, and whether it reads its source in place.
+std::string program_kernel(const std::string& options) {
+  std::set<std::string> names;
+  std::istringstream in(options);
+  for (std::string t; in >> t;)
+    if (t.rfind("-D", 0) == 0) names.insert(t.substr(2, t.find('=') == std::string::npos ? std::string::npos : t.find('=') - 2));
+  std::string kernel = names.count("FKV")   ? "conv_fwd_t"
+                       : names.count("PKB") ? "conv_igrad_pair"
+                       : names.count("KB")  ? "conv_fwd"
+                       : names.count("TKV") ? "conv_wgrad_t"
+                       : names.count("WKB") ? "conv_wgrad"
+                                            : "the plain kernels";
+  if (names.count("DIRECT") || names.count("WDIRECT_S")) kernel += " in place";
+  return kernel;
+}
+
+std::set<std::string> program_kinds(const std::vector<ConvCase>& cases, DType dtype, bool coarse = false) {
+  std::set<std::string> kinds;
+  for (const ConvCase& k : cases)
+    for (const std::string& o : conv_program_options(k, dtype)) kinds.insert(coarse ? program_kernel(o) : program_kind(o));
+  return kinds;
+}
+
+std::vector<ConvCase> joined(std::initializer_list<std::vector<ConvCase>> lists) {
+  std::vector<ConvCase> all;
+  for (const auto& l : lists) all.insert(all.end(), l.begin(), l.end());
+  return all;
+}
+
 // In double the kernels must agree with the reference to rounding.
+// {1, 8, 40, 51, 50, ...} takes the channels-last weight gradient's two
+// equal chunks that start inside a row; {1, 120, 64, 6, 10, ...}
+// conv_fwd_t's two rows of tiles (in double, 120 channels read 270 KiB of
+// weights per block); {1, 10, 12, 8, 10, ...} the paired input-gradient
+// phases with a partial block of dx channels; kStemInPlace a 7x7 stem read
+// in place. Between them they build every kind of program in double that
+// the long test's cases build (CoreCasesBuildEveryKindOfProgram).
+const std::vector<ConvCase> kDoubleCases = {kCases[1],
+                                            {2, 3, 4, 9, 7, 3, 3, 2, 1, PaddingMode::Reflect, true},
+                                            {1, 10, 12, 8, 10, 3, 3, 2, 1, PaddingMode::Zeros, false},
+                                            kCases.back(),
+                                            {1, 8, 40, 51, 50, 3, 3, 1, 1, PaddingMode::Zeros, false},
+                                            {1, 120, 64, 6, 10, 3, 3, 1, 1, PaddingMode::Zeros, false},
+                                            kStemInPlace};
+// {2, 7, 37, ...} takes the channels-last weight gradient (K >= 32, C >= 6).
+const std::vector<ConvCase> kDoubleLongCases = {kCases[0], {2, 7, 37, 9, 11, 3, 3, 1, 1, PaddingMode::Zeros, true},
+                                                kCases[kCases.size() - 2]};
+
 TEST(Conv2d, DoubleMatchesReferenceClosely) {
   CLG_REQUIRE_FP64();
-  // {2, 7, 37, ...} takes the channels-last weight gradient (K >= 32, C >=
-  // 6); {1, 8, 40, 51, 50, ...} its two equal chunks that start inside a
-  // row; {1, 120, 64, 6, 10, ...} conv_fwd_t's two rows of tiles (in double,
-  // 120 channels read 270 KiB of weights per block); {1, 10, 12, 8, 10, ...}
-  // the paired input-gradient phases with a partial block of dx channels;
-  // kStemInPlace a 7x7 stem read in place.
-  check_against_reference(DType::F64,
-                          {kCases[0], kCases[1], {2, 3, 4, 9, 7, 3, 3, 2, 1, PaddingMode::Reflect, true},
-                           {1, 10, 12, 8, 10, 3, 3, 2, 1, PaddingMode::Zeros, false},
-                           {2, 7, 37, 9, 11, 3, 3, 1, 1, PaddingMode::Zeros, true}, kCases[kCases.size() - 2],
-                           kCases.back(), {1, 8, 40, 51, 50, 3, 3, 1, 1, PaddingMode::Zeros, false},
-                           {1, 120, 64, 6, 10, 3, 3, 1, 1, PaddingMode::Zeros, false}, kStemInPlace},
-                          1e-12);
+  check_against_reference(DType::F64, kDoubleCases, 1e-12);
+}
+TEST(Conv2dLong, DoubleMatchesReferenceClosely) {
+  CLG_REQUIRE_FP64();
+  check_against_reference(DType::F64, kDoubleLongCases, 1e-12);
 }
 
 // Many output pixels: several forward tiles per row and several weight-
@@ -656,13 +815,16 @@ TEST(Conv2d, LargerShapesMatchReference) {
 // chunks. 3 blocks (6, 6, 1) and two of 64 output channels, in place; 4
 // blocks over a reflected map (x gathered, the grid wider than the output,
 // chunks that start inside rows); a 1x1 stride-2 conv.
+const std::vector<ConvCase> kWeightGradientOverAllBlocks = {
+    {2, 13, 70, 67, 63, 3, 3, 1, 1, PaddingMode::Zeros, false},
+    {1, 20, 64, 90, 101, 3, 3, 1, 1, PaddingMode::Reflect, true},
+    {2, 20, 64, 129, 131, 1, 1, 2, 0, PaddingMode::Zeros, false},
+    // 1x1 over more channels (12 blocks of 6), in chunks of 280 positions
+    {2, 70, 130, 40, 42, 1, 1, 2, 0, PaddingMode::Zeros, false},
+    {2, 100, 128, 23, 29, 1, 1, 1, 0, PaddingMode::Zeros, true}};
+
 TEST(Conv2d, WeightGradientOverAllInputChannelBlocksMatchesReference) {
-  const std::vector<ConvCase> cases = {{2, 13, 70, 67, 63, 3, 3, 1, 1, PaddingMode::Zeros, false},
-                                       {1, 20, 64, 90, 101, 3, 3, 1, 1, PaddingMode::Reflect, true},
-                                       {2, 20, 64, 129, 131, 1, 1, 2, 0, PaddingMode::Zeros, false},
-                                       // 1x1 over more channels (12 blocks of 6), in chunks of 280 positions
-                                       {2, 70, 130, 40, 42, 1, 1, 2, 0, PaddingMode::Zeros, false},
-                                       {2, 100, 128, 23, 29, 1, 1, 1, 0, PaddingMode::Zeros, true}};
+  const std::vector<ConvCase>& cases = kWeightGradientOverAllBlocks;
   for (const ConvCase& k : cases) {
     SCOPED_TRACE(k.str());
     Graph g(DType::F32);
@@ -680,36 +842,47 @@ TEST(Conv2d, WeightGradientOverAllInputChannelBlocksMatchesReference) {
     EXPECT_EQ(wgrads, 1) << "conv_wgrad_t launches";
   }
   check_against_reference(DType::F32, cases, 2e-6);
-  // In double, layer 1's 11 blocks x 9 taps of accumulators take 304 KiB
-  // of private memory per work-item.
-  if (device_has_fp64())
-    check_against_reference(DType::F64,
-                            {cases[0], cases[2], cases[3], {2, 64, 64, 64, 64, 3, 3, 1, 1, PaddingMode::Zeros, false}},
-                            1e-12);
 }
 
-TEST(Conv2d, GradientsMatchFiniteDifferences) {
-  const std::vector<ConvCase> cases = {
-      {2, 3, 5, 7, 9, 3, 3, 1, 1, PaddingMode::Zeros, true},
-      {2, 3, 4, 9, 7, 3, 3, 2, 1, PaddingMode::Reflect, true},
-      {1, 2, 3, 11, 10, 7, 7, 2, 3, PaddingMode::Zeros, false},
-      {2, 4, 1, 6, 7, 5, 5, 1, 2, PaddingMode::Reflect, true},
-      {2, 5, 9, 5, 6, 1, 1, 2, 0, PaddingMode::Zeros, true},
-      {1, 4, 3, 8, 18, 1, 1, 2, 0, PaddingMode::Zeros, false},  // its input gradient straight into dx with zeros
-      {1, 6, 32, 4, 5, 3, 3, 1, 1, PaddingMode::Zeros, false},  // channels-last weight gradient
-      {1, 7, 32, 9, 8, 5, 5, 2, 2, PaddingMode::Zeros, false},  // the same over 25 taps, a partial channel block
-      {1, 32, 33, 5, 6, 3, 3, 2, 1, PaddingMode::Zeros, true},  // channels in the lanes, shared dy gather
-      {1, 2, 32, 6, 7, 3, 3, 2, 1, PaddingMode::Zeros, false},  // weight gradient tile of channels x taps
-      {2, 4, 5, 5, 7, 1, 1, 1, 0, PaddingMode::Zeros, true},    // 1x1 passes reading their source in place
-      {1, 6, 33, 4, 5, 1, 1, 1, 0, PaddingMode::Zeros, false},  // the same with channels in the lanes
-      {1, 8, 3, 6, 8, 3, 3, 2, 1, PaddingMode::Zeros, false},   // stride-2 input gradient, paired phases
-      {1, 8, 3, 18, 22, 3, 3, 2, 1, PaddingMode::Zeros, false}, // the same, stores across dy's rows of 11
-      {1, 4, 32, 5, 30, 3, 3, 1, 1, PaddingMode::Zeros, true},  // in place, channels in the lanes, 3 tiles a row
-      {1, 2, 32, 9, 10, 7, 7, 2, 3, PaddingMode::Zeros, false}, // a stem in place, 6 taps a weight-gradient pass
-      // every block of input channels in one weight-gradient work-item
-      {2, 13, 70, 67, 63, 3, 3, 1, 1, PaddingMode::Zeros, false},
-      {1, 70, 128, 64, 64, 1, 1, 2, 0, PaddingMode::Zeros, false},  // the same for a 1x1 over 12 blocks
-  };
+// In double, layer 1's 11 blocks x 9 taps of accumulators take 304 KiB of
+// private memory per work-item.
+TEST(Conv2dLong, WeightGradientOverAllInputChannelBlocksMatchesReferenceInDouble) {
+  CLG_REQUIRE_FP64();
+  check_against_reference(DType::F64,
+                          {kWeightGradientOverAllBlocks[0], kWeightGradientOverAllBlocks[2],
+                           kWeightGradientOverAllBlocks[3], {2, 64, 64, 64, 64, 3, 3, 1, 1, PaddingMode::Zeros, false}},
+                          1e-12);
+}
+
+// Central differences in double, one input at a time: every kind of
+// program in double that the long test's cases build as well
+// (CoreCasesBuildEveryKindOfProgram), and awkward ones.
+const std::vector<ConvCase> kFiniteDifferenceCases = {
+    {2, 3, 4, 9, 7, 3, 3, 2, 1, PaddingMode::Reflect, true},
+    {1, 2, 3, 11, 10, 7, 7, 2, 3, PaddingMode::Zeros, false},
+    {1, 4, 3, 8, 18, 1, 1, 2, 0, PaddingMode::Zeros, false},  // its input gradient straight into dx with zeros
+    {1, 6, 32, 4, 5, 3, 3, 1, 1, PaddingMode::Zeros, false},  // channels-last weight gradient
+    {1, 7, 32, 9, 8, 5, 5, 2, 2, PaddingMode::Zeros, false},  // the same over 25 taps, a partial channel block
+    {1, 32, 33, 5, 6, 3, 3, 2, 1, PaddingMode::Zeros, true},  // channels in the lanes, shared dy gather
+    {2, 4, 5, 5, 7, 1, 1, 1, 0, PaddingMode::Zeros, true},    // 1x1 passes reading their source in place
+    {1, 8, 3, 6, 8, 3, 3, 2, 1, PaddingMode::Zeros, false},   // stride-2 input gradient, paired phases
+    {1, 2, 32, 9, 10, 7, 7, 2, 3, PaddingMode::Zeros, false}, // a stem in place, 6 taps a weight-gradient pass
+    // every block of input channels in one weight-gradient work-item
+    {2, 13, 70, 67, 63, 3, 3, 1, 1, PaddingMode::Zeros, false},
+};
+const std::vector<ConvCase> kFiniteDifferenceLongCases = {
+    {2, 3, 5, 7, 9, 3, 3, 1, 1, PaddingMode::Zeros, true},
+    {2, 4, 1, 6, 7, 5, 5, 1, 2, PaddingMode::Reflect, true},
+    {2, 5, 9, 5, 6, 1, 1, 2, 0, PaddingMode::Zeros, true},
+    {1, 2, 32, 6, 7, 3, 3, 2, 1, PaddingMode::Zeros, false},  // weight gradient tile of channels x taps
+    {1, 6, 33, 4, 5, 1, 1, 1, 0, PaddingMode::Zeros, false},  // 1x1 in place with channels in the lanes
+    {1, 8, 3, 18, 22, 3, 3, 2, 1, PaddingMode::Zeros, false}, // paired phases, stores across dy's rows of 11
+    {1, 4, 32, 5, 30, 3, 3, 1, 1, PaddingMode::Zeros, true},  // in place, channels in the lanes, 3 tiles a row
+    // every block of input channels in one weight-gradient work-item, a 1x1 over 12 blocks
+    {1, 70, 128, 64, 64, 1, 1, 2, 0, PaddingMode::Zeros, false},
+};
+
+void check_finite_differences(const std::vector<ConvCase>& cases) {
   for (const auto& k : cases) {
     auto sp = specs(k);
     // One input at a time, the others constants: expect_gradients_match reads
@@ -731,20 +904,62 @@ TEST(Conv2d, GradientsMatchFiniteDifferences) {
   }
 }
 
-TEST(Conv2d, FloatMatchesDouble) {
-  const std::vector<ConvCase> cases = {
-      {2, 32, 24, 15, 19, 3, 3, 1, 1, PaddingMode::Zeros, true},
+TEST(Conv2d, GradientsMatchFiniteDifferences) { check_finite_differences(kFiniteDifferenceCases); }
+TEST(Conv2dLong, GradientsMatchFiniteDifferences) { check_finite_differences(kFiniteDifferenceLongCases); }
+
+void check_float_against_double(const std::vector<ConvCase>& cases) {
+  for (const auto& k : cases) {
+    SCOPED_TRACE(k.str());
+    expect_f32_matches_f64([&](Graph&, const std::vector<Tensor>& in) { return build_conv(k, in); }, specs(k), 1e-5);
+  }
+}
+
+// The reference tests hold float to 2e-6 of the double reference already;
+// the long test compares the builds on larger sums.
+TEST(Conv2d, FloatMatchesDouble) { check_float_against_double({kLargeMapPixelVectors}); }
+TEST(Conv2dLong, FloatMatchesDouble) {
+  check_float_against_double({
       {2, 8, 16, 21, 17, 7, 7, 2, 3, PaddingMode::Reflect, false},
       {2, 12, 40, 11, 13, 3, 3, 2, 1, PaddingMode::Zeros, false},
       {2, 33, 36, 7, 9, 3, 3, 2, 1, PaddingMode::Reflect, true},
       {2, 12, 40, 12, 14, 3, 3, 2, 1, PaddingMode::Zeros, false},  // paired input-gradient phases
       {2, 13, 70, 67, 63, 3, 3, 1, 1, PaddingMode::Zeros, false},  // all input-channel blocks per weight-gradient item
       {2, 70, 130, 40, 42, 1, 1, 2, 0, PaddingMode::Zeros, false},  // the same for a 1x1 over 12 blocks
+  });
+}
+
+// What the default suite leaves to the long tests are only more sizes of
+// the kinds of programs that it checks: its cases build every kind that the
+// long tests' cases build, read in place and gathered, in float and in
+// double; with lane-by-lane stores, every kernel.
+TEST(Conv2d, CoreCasesBuildEveryKindOfProgram) {
+  struct Set {
+    const char* what;
+    DType dtype;
+    bool masked, coarse;
+    std::vector<bool> direct;
+    std::vector<ConvCase> all, core;
   };
-  for (const auto& k : cases) {
-    SCOPED_TRACE(k.str());
-    expect_f32_matches_f64([&](Graph&, const std::vector<Tensor>& in) { return build_conv(k, in); }, specs(k), 1e-5);
-  }
+  const std::vector<Set> sets = {
+      {"reference", DType::F32, true, false, {true, false}, kCases, core_cases()},
+      {"in place against gathered", DType::F32, true, false, {true, false}, kCases, kDirectCases},
+      {"lane by lane", DType::F32, false, true, {true, false}, lane_by_lane_cases(), kLaneByLaneCore},
+      {"in double", DType::F64, true, false, {true},
+       joined({kDoubleCases, kDoubleLongCases, kFiniteDifferenceCases, kFiniteDifferenceLongCases, kDirectInDouble}),
+       joined({kDoubleCases, kFiniteDifferenceCases, {kCases[7]}})},
+  };
+  for (const Set& set : sets)
+    for (bool direct : set.direct) {
+      SCOPED_TRACE(std::string(set.what) + (direct ? "" : ", direct convs off"));
+      set_direct_convs(direct);
+      set_masked_stores(set.masked);
+      const auto all = program_kinds(set.all, set.dtype, set.coarse);
+      const auto core = program_kinds(set.core, set.dtype, set.coarse);
+      set_direct_convs(true);
+      set_masked_stores(true);
+      EXPECT_GE(core.size(), 4u);
+      for (const std::string& kind : all) EXPECT_TRUE(core.count(kind)) << "built by the long tests only: " << kind;
+    }
 }
 
 void expect_error(const std::function<void()>& f, const std::vector<std::string>& parts) {
