@@ -172,8 +172,8 @@ TEST(Cli, BuildHelperCompilesBesideAColdStart) {
 // A cold start stages its builds: the first step runs the generic kernels,
 // and without a helper (CLGRAPH_BUILD_HELPER=0) the specialised ones are
 // swapped in for the second, which train reports; the losses are those of
-// a run without staging, to the last bit.
-TEST(Cli, TrainStagesAColdStartWithTheSameLosses) {
+// a run without staging, to the last bit. args: train's options but --json.
+void expect_staged_cold_start_gives_the_same_losses(const std::string& args) {
   if (!std::filesystem::exists(binary())) GTEST_SKIP() << binary() << " is not built";
   auto dir = std::filesystem::temp_directory_path() / ("clg-staged-" + std::to_string(getpid()));
   std::filesystem::remove_all(dir);
@@ -182,19 +182,36 @@ TEST(Cli, TrainStagesAColdStartWithTheSameLosses) {
 #ifdef __SANITIZE_ADDRESS__
   env += " ASAN_OPTIONS=detect_leaks=0";  // PoCL's compiler leaks (BuildHelperCompilesBesideAColdStart)
 #endif
-  const std::string args = "train --height 64 --width 96 --batch 1 --steps 2 --no-eval --json --out " + (dir / "run").string();
-  auto staged = run_env(env + " CLGRAPH_STAGED_BUILDS=1", args);
+  const std::string train = "train " + args + " --json";
+  auto staged = run_env(env + " CLGRAPH_STAGED_BUILDS=1", train);
   ASSERT_EQ(staged.code, 0) << staged.out;
-  EXPECT_NE(staged.out.find("staged builds: specialised kernels swapped in"), std::string::npos) << staged.out;
   auto js = nlohmann::json::parse(staged.out.substr(staged.out.find("{\n")));
   ASSERT_TRUE(js["staged_builds"].is_object()) << staged.out;
   EXPECT_TRUE(js["staged_builds"]["specialised_ready"].get<bool>());
-  auto plain = run_env(env + " CLGRAPH_STAGED_BUILDS=0", args);
+  // The demo's --json prints the JSON alone.
+  if (args.find("--demo") == std::string::npos) {
+    EXPECT_NE(staged.out.find("staged builds: specialised kernels swapped in"), std::string::npos) << staged.out;
+  }
+  auto plain = run_env(env + " CLGRAPH_STAGED_BUILDS=0", train);
   ASSERT_EQ(plain.code, 0) << plain.out;
   auto jp = nlohmann::json::parse(plain.out.substr(plain.out.find("{\n")));
   EXPECT_TRUE(jp["staged_builds"].is_null());
   EXPECT_EQ(js["losses"], jp["losses"]);
   std::filesystem::remove_all(dir);
+}
+
+// The demo MLP (elementwise kernels with generic builds, a few seconds to
+// compile from empty caches). MonoIndoor++, whose every kernel family with a
+// generic build (convolutions, losses, sampling, elementwise ops) compiles
+// for minutes from empty caches, is a long test (ctest label long).
+TEST(Cli, TrainStagesAColdStartWithTheSameLosses) {
+  expect_staged_cold_start_gives_the_same_losses("--demo --steps 3");
+}
+TEST(CliLong, TrainStagesAColdStartWithTheSameLosses) {
+  auto out = std::filesystem::temp_directory_path() / ("clg-staged-run-" + std::to_string(getpid()));
+  expect_staged_cold_start_gives_the_same_losses("--height 64 --width 96 --batch 1 --steps 2 --no-eval --out " +
+                                                 out.string());
+  std::filesystem::remove_all(out);
 }
 
 // Ctrl-C during training writes a checkpoint of the completed steps and exits.

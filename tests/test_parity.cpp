@@ -455,7 +455,11 @@ void check_training_parity(const MonoIndoorConfig& cfg, const std::string& name)
   }
 }
 
-TEST(Parity, TrainingStepAllSwitchesOn) {
+// The training steps compile every kernel of the training graph twice, in
+// float and in double (minutes from empty kernel caches on 2 cores): long
+// tests (ctest label long). The default suite compares the depth and scale
+// networks' inference (all switches on).
+TEST(ParityLong, TrainingStepAllSwitchesOn) {
   CLG_REQUIRE_TORCH("parity with the PyTorch reference");
   MonoIndoorConfig cfg = tiny(MonoIndoorConfig{});
   ASSERT_TRUE(cfg.residual_pose && cfg.depth_factorization && cfg.coord_encoding && cfg.depth_consistency &&
@@ -463,7 +467,7 @@ TEST(Parity, TrainingStepAllSwitchesOn) {
   check_training_parity(cfg, "monoindoor");
 }
 
-TEST(Parity, TrainingStepMonodepth2) {
+TEST(ParityLong, TrainingStepMonodepth2) {
   CLG_REQUIRE_TORCH("parity with the PyTorch reference");
   check_training_parity(tiny(MonoIndoorConfig::monodepth2()), "monodepth2");
 }

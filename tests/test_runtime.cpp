@@ -71,6 +71,8 @@ TEST(Devices, BadSelectorGivesClearError) {
   unsetenv("CLGRAPH_DEVICE");
 }
 
+// The small shape family (two kernels): a binary for the disk cache has
+// every kernel of the program compiled, on PoCL one at a time.
 TEST(ProgramCache, SecondProcessHitsTheDiskCache) {
   fs::path dir = fresh_dir("cache-hit");
   RuntimeOptions o;
@@ -78,19 +80,19 @@ TEST(ProgramCache, SecondProcessHitsTheDiskCache) {
   o.cache_dir = dir.string();
   {
     Runtime rt(o);
-    rt.program("elementwise", "-DOP_add");
+    rt.program("shape", "-DCLG_TEST_KEY=1");
     EXPECT_EQ(rt.cache_stats().source_builds, 1);
     EXPECT_EQ(rt.cache_stats().disk_hits, 0);
-    rt.program("elementwise", "-DOP_add");
+    rt.program("shape", "-DCLG_TEST_KEY=1");
     EXPECT_EQ(rt.cache_stats().memory_hits, 1);
-    EXPECT_TRUE(fs::exists(rt.cache_path("elementwise", "-DOP_add")));
+    EXPECT_TRUE(fs::exists(rt.cache_path("shape", "-DCLG_TEST_KEY=1")));
   }
   Runtime rt2(o);
-  rt2.program("elementwise", "-DOP_add");
+  rt2.program("shape", "-DCLG_TEST_KEY=1");
   EXPECT_EQ(rt2.cache_stats().disk_hits, 1);
   EXPECT_EQ(rt2.cache_stats().source_builds, 0);
   // Other options are another entry.
-  rt2.program("elementwise", "-DOP_sub");
+  rt2.program("shape", "-DCLG_TEST_KEY=2");
   EXPECT_EQ(rt2.cache_stats().source_builds, 1);
   fs::remove_all(dir);
 }
