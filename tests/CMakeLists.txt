@@ -1,5 +1,43 @@
-# One executable per test file; each is one CTest entry so that the PoCL
-# start-up is paid once per file, not once per test case.
+# One executable per test file, one CTest entry per file by default: the
+# PoCL start-up, and the kernels that a file's cases share, are paid once.
+#
+# Two ways to make more entries, so that `ctest -j` balances the cores and
+# no entry runs long:
+# - clgraph_test_entries(<file> <suffix> <gtest filter> ...): entry
+#   <file>.<suffix> runs the cases the filter names; the file's other cases
+#   stay in entry <file>, so no case is left out by a split.
+# - A gtest suite whose name ends in "Long" (Conv2dLong) holds exhaustive
+#   sweeps and long runs: entry <file>.<suite>, labelled `long`, which the
+#   default suite leaves out (scripts/run_tests.sh runs `ctest -LE long`;
+#   --long runs every entry).
+#
+# The default suite's entries each stay under 2 minutes on 2 cores with
+# PoCL's kernel cache empty (a new machine compiles every kernel), and time
+# out at 3x that; a long entry gets CLGRAPH_LONG_TIMEOUT, or
+# CLGRAPH_TIMEOUT_<entry> where set.
+set(CLGRAPH_TEST_TIMEOUT 360)
+set(CLGRAPH_LONG_TIMEOUT 1800)
+
+function(clgraph_test_entries file)
+  set(CLGRAPH_ENTRIES_${file} ${ARGN} PARENT_SCOPE)
+endfunction()
+
+# Splits of the default suite. Cases that build the same kernels stay in
+# one entry: each entry compiles what it launches (PoCL compiles at launch).
+clgraph_test_entries(test_conv
+  builds "Conv2d.CasesInOneGraphBuildAsBundles:Conv2d.StagedBuilds*"
+  lanes "Conv2d.LaneByLane*"
+  direct "Conv2d.DirectConvs*"
+  double "Conv2d.DoubleMatches*:Conv2d.GradientsMatchFiniteDifferences:Conv2d.FloatMatchesDouble:Conv2d.LargerShapes*:Conv2d.WeightGradientOverAll*")
+# The cold starts (empty caches of their own) and the benchmarks apart from
+# the training runs, which share their kernels.
+clgraph_test_entries(test_cli
+  cold "Cli.TrainStages*:Cli.BuildHelper*:Cli.BenchConv*")
+
+# A gtest run that selects no case passes: an entry whose filter has gone
+# stale must fail instead.
+set(CLGRAPH_NO_CASE_RAN "\\[==========\\] 0 tests from")
+
 file(GLOB CLGRAPH_TEST_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/test_*.cpp)
 add_library(clgraph_test_util STATIC op_test_util.cpp)
 target_link_libraries(clgraph_test_util PUBLIC clgraph_train GTest::gtest)
@@ -9,8 +47,49 @@ foreach(src ${CLGRAPH_TEST_SOURCES})
   add_executable(${name} ${src})
   target_link_libraries(${name} PRIVATE clgraph_test_util GTest::gtest_main)
   target_compile_options(${name} PRIVATE ${CLGRAPH_WARNINGS} -Wno-conversion)
-  add_test(NAME ${name} COMMAND ${name} --gtest_brief=1)
-  set_tests_properties(${name} PROPERTIES
-    ENVIRONMENT "CLGRAPH_SOURCE_DIR=${CMAKE_SOURCE_DIR};CLGRAPH_BINARY_DIR=${CMAKE_BINARY_DIR}"
-    TIMEOUT 900)
+  set(env "CLGRAPH_SOURCE_DIR=${CMAKE_SOURCE_DIR};CLGRAPH_BINARY_DIR=${CMAKE_BINARY_DIR}")
+
+  # One long entry per *Long suite.
+  file(STRINGS ${src} long_lines REGEX "^TEST(_F|_P)?\\([A-Za-z0-9_]+Long,")
+  set(long_suites "")
+  foreach(line ${long_lines})
+    string(REGEX REPLACE "^TEST(_F|_P)?\\(([A-Za-z0-9_]+Long),.*" "\\2" suite "${line}")
+    list(APPEND long_suites ${suite})
+  endforeach()
+  list(REMOVE_DUPLICATES long_suites)
+  foreach(suite ${long_suites})
+    set(entry ${name}.${suite})
+    add_test(NAME ${entry} COMMAND ${name} --gtest_brief=1 "--gtest_filter=${suite}.*")
+    set(timeout ${CLGRAPH_LONG_TIMEOUT})
+    if(DEFINED CLGRAPH_TIMEOUT_${entry})
+      set(timeout ${CLGRAPH_TIMEOUT_${entry}})
+    endif()
+    set_tests_properties(${entry} PROPERTIES ENVIRONMENT "${env}" TIMEOUT ${timeout} LABELS long
+                         FAIL_REGULAR_EXPRESSION "${CLGRAPH_NO_CASE_RAN}")
+  endforeach()
+
+  # The default suite: the named splits, then the rest of the file.
+  set(rest "*Long.*")
+  set(splits ${CLGRAPH_ENTRIES_${name}})
+  list(LENGTH splits n)
+  math(EXPR odd "${n} % 2")
+  if(odd)
+    message(FATAL_ERROR "clgraph_test_entries(${name}): expected pairs of a suffix and a gtest filter")
+  endif()
+  while(splits)
+    list(POP_FRONT splits suffix filter)
+    set(entry ${name}.${suffix})
+    add_test(NAME ${entry} COMMAND ${name} --gtest_brief=1 "--gtest_filter=${filter}-*Long.*")
+    set_tests_properties(${entry} PROPERTIES ENVIRONMENT "${env}" TIMEOUT ${CLGRAPH_TEST_TIMEOUT}
+                         FAIL_REGULAR_EXPRESSION "${CLGRAPH_NO_CASE_RAN}")
+    string(APPEND rest ":${filter}")
+  endwhile()
+  add_test(NAME ${name} COMMAND ${name} --gtest_brief=1 "--gtest_filter=-${rest}")
+  set_tests_properties(${name} PROPERTIES ENVIRONMENT "${env}" TIMEOUT ${CLGRAPH_TEST_TIMEOUT}
+                       FAIL_REGULAR_EXPRESSION "${CLGRAPH_NO_CASE_RAN}")
 endforeach()
+
+# The direct convs' cases read in place are test_conv's: started after it,
+# the entry finds their kernels in PoCL's cache and compiles only the
+# gathered ones.
+set_tests_properties(test_conv.direct PROPERTIES DEPENDS test_conv)
