@@ -23,16 +23,22 @@ function(clgraph_test_entries file)
 endfunction()
 
 # Splits of the default suite. Cases that build the same kernels stay in
-# one entry: each entry compiles what it launches (PoCL compiles at launch).
+# one entry: each entry compiles what it launches (PoCL compiles at launch,
+# and keeps what it compiled in its cache for later processes).
 clgraph_test_entries(test_conv
+  in_place "Conv2d.*ReadingInPlace*:Conv2d.ConvsReadTheirSourceInPlaceWhereTheyCan"
   builds "Conv2d.CasesInOneGraphBuildAsBundles:Conv2d.StagedBuilds*"
   lanes "Conv2d.LaneByLane*"
   direct "Conv2d.DirectConvs*"
-  double "Conv2d.DoubleMatches*:Conv2d.GradientsMatchFiniteDifferences:Conv2d.FloatMatchesDouble:Conv2d.LargerShapes*:Conv2d.WeightGradientOverAll*")
+  double "Conv2d.DoubleMatches*:Conv2d.GradientsMatchFiniteDifferences:Conv2d.FloatMatchesDouble"
+  larger "Conv2d.LargerShapes*:Conv2d.WeightGradientOverAll*")
 # The cold starts (empty caches of their own) and the benchmarks apart from
-# the training runs, which share their kernels.
+# the training runs; eval and infer after them, on their kernels.
 clgraph_test_entries(test_cli
-  cold "Cli.TrainStages*:Cli.BuildHelper*:Cli.BenchConv*")
+  cold "Cli.TrainStages*:Cli.BuildHelper*:Cli.BenchConv*"
+  eval "Cli.EvalAndInfer*")
+clgraph_test_entries(test_matmul
+  clblast "Matmul.CLBlast*:Matmul.GradientsThroughCLBlast:Matmul.BackendsAgree*")
 
 # A gtest run that selects no case passes: an entry whose filter has gone
 # stale must fail instead.
@@ -89,7 +95,20 @@ foreach(src ${CLGRAPH_TEST_SOURCES})
                        FAIL_REGULAR_EXPRESSION "${CLGRAPH_NO_CASE_RAN}")
 endforeach()
 
-# The direct convs' cases read in place are test_conv's: started after it,
-# the entry finds their kernels in PoCL's cache and compiles only the
-# gathered ones.
-set_tests_properties(test_conv.direct PROPERTIES DEPENDS test_conv)
+# Entries that launch the kernels of others start after them and find
+# those in PoCL's cache: the direct convs' cases are test_conv's and
+# test_conv.in_place's; eval and infer train on test_cli's kernels.
+set_tests_properties(test_conv.direct PROPERTIES DEPENDS "test_conv;test_conv.in_place")
+set_tests_properties(test_cli.eval PROPERTIES DEPENDS test_cli)
+
+# ctest -j starts the entries of highest COST first. CTest keeps the times
+# of the last run in the build directory; a new one has none, and in name
+# order a run could end on one long entry. COST: seconds, cold, 2 cores.
+foreach(entry_cost test_conv:100 test_train:70 test_cli:65 test_conv.double:60 test_matmul.clblast:50
+                   test_conv.in_place:40 test_conv.builds:40 test_loss:35 test_runtime:35 test_convert:30
+                   test_conv.larger:30 test_conv.lanes:25 test_parity:25)
+  string(REPLACE ":" ";" pair ${entry_cost})
+  list(GET pair 0 entry)
+  list(GET pair 1 cost)
+  set_tests_properties(${entry} PROPERTIES COST ${cost})
+endforeach()

@@ -159,9 +159,11 @@ const std::vector<ConvCase> kCases = {
 // they are the cases that ConvsReadTheirSourceInPlaceWhereTheyCan names,
 // the 5x5 reflected stride-2 conv (1), conv_fwd_t on strided and small maps
 // (15, 16, 19), and awkward ones besides: 1 and 3 output channels (4, 6), a
-// padding larger than the kernel (9) and a stride of 6 (37).
-const std::vector<size_t> kCoreIndices = {0,  1,  4,  6,  7,  9,  11, 14, 15, 16, 19, 20, 21,
-                                          22, 23, 24, 25, 31, 32, 33, 34, 37, 39, 40, 41, 42};
+// padding larger than the kernel (9) and a stride of 6 (37). In two lists,
+// for two tests that run side by side: the second holds the cases named
+// for reading their source in place.
+const std::vector<size_t> kCoreIndices = {0, 1, 4, 6, 7, 9, 11, 14, 15, 16, 19, 37};
+const std::vector<size_t> kCoreInPlaceIndices = {20, 21, 22, 23, 24, 25, 31, 32, 33, 34, 39, 40, 41, 42};
 
 // The cases of `all` that are not among `these`.
 std::vector<ConvCase> except(const std::vector<ConvCase>& all, const std::vector<ConvCase>& these) {
@@ -173,9 +175,15 @@ std::vector<ConvCase> except(const std::vector<ConvCase>& all, const std::vector
   return rest;
 }
 
-std::vector<ConvCase> core_cases() {
+std::vector<ConvCase> cases_at(const std::vector<size_t>& indices) {
   std::vector<ConvCase> v;
-  for (size_t i : kCoreIndices) v.push_back(kCases.at(i));
+  for (size_t i : indices) v.push_back(kCases.at(i));
+  return v;
+}
+
+std::vector<ConvCase> core_cases() {
+  std::vector<ConvCase> v = cases_at(kCoreIndices), in_place = cases_at(kCoreInPlaceIndices);
+  v.insert(v.end(), in_place.begin(), in_place.end());
   return v;
 }
 
@@ -295,7 +303,10 @@ void check_against_reference(DType dtype, const std::vector<ConvCase>& cases, do
   }
 }
 
-TEST(Conv2d, ForwardAndGradientsMatchReference) { check_against_reference(DType::F32, core_cases(), 2e-6); }
+TEST(Conv2d, ForwardAndGradientsMatchReference) { check_against_reference(DType::F32, cases_at(kCoreIndices), 2e-6); }
+TEST(Conv2d, ForwardAndGradientsReadingInPlaceMatchReference) {
+  check_against_reference(DType::F32, cases_at(kCoreInPlaceIndices), 2e-6);
+}
 TEST(Conv2dLong, ForwardAndGradientsMatchReference) { check_against_reference(DType::F32, other_cases(), 2e-6); }
 
 // Cases (all of kCases by default) in one graph, forward and all gradients.
@@ -428,7 +439,12 @@ TEST(Conv2dBuildsLong, StagedBuildsGiveTheSameBitsBeforeAndAfterTheSwap) {
   check_staged_builds(DType::F64, kStagedCases);
 }
 
-TEST(Conv2d, WithoutKeptGathersMatchesReference) { check_against_reference(DType::F32, core_cases(), 2e-6, false); }
+TEST(Conv2d, WithoutKeptGathersMatchesReference) {
+  check_against_reference(DType::F32, cases_at(kCoreIndices), 2e-6, false);
+}
+TEST(Conv2d, ReadingInPlaceWithoutKeptGathersMatchesReference) {
+  check_against_reference(DType::F32, cases_at(kCoreInPlaceIndices), 2e-6, false);
+}
 TEST(Conv2dLong, WithoutKeptGathersMatchesReference) {
   check_against_reference(DType::F32, other_cases(), 2e-6, false);
 }
@@ -717,24 +733,40 @@ std::vector<ConvCase> joined(std::initializer_list<std::vector<ConvCase>> lists)
   return all;
 }
 
+// Few input channels and 64+ output channels on large maps
+// (WeightGradientOverAllInputChannelBlocksMatchesReference).
+const std::vector<ConvCase> kWeightGradientOverAllBlocks = {
+    {2, 13, 70, 67, 63, 3, 3, 1, 1, PaddingMode::Zeros, false},
+    {1, 20, 64, 90, 101, 3, 3, 1, 1, PaddingMode::Reflect, true},
+    {2, 20, 64, 129, 131, 1, 1, 2, 0, PaddingMode::Zeros, false},
+    // 1x1 over more channels (12 blocks of 6), in chunks of 280 positions
+    {2, 70, 130, 40, 42, 1, 1, 2, 0, PaddingMode::Zeros, false},
+    {2, 100, 128, 23, 29, 1, 1, 1, 0, PaddingMode::Zeros, true}};
+
 // In double the kernels must agree with the reference to rounding.
 // {1, 8, 40, 51, 50, ...} takes the channels-last weight gradient's two
 // equal chunks that start inside a row; {1, 120, 64, 6, 10, ...}
 // conv_fwd_t's two rows of tiles (in double, 120 channels read 270 KiB of
 // weights per block); {1, 10, 12, 8, 10, ...} the paired input-gradient
 // phases with a partial block of dx channels; kStemInPlace a 7x7 stem read
-// in place. Between them they build every kind of program in double that
-// the long test's cases build (CoreCasesBuildEveryKindOfProgram).
-const std::vector<ConvCase> kDoubleCases = {kCases[1],
-                                            {2, 3, 4, 9, 7, 3, 3, 2, 1, PaddingMode::Reflect, true},
-                                            {1, 10, 12, 8, 10, 3, 3, 2, 1, PaddingMode::Zeros, false},
-                                            kCases.back(),
-                                            {1, 8, 40, 51, 50, 3, 3, 1, 1, PaddingMode::Zeros, false},
+// in place. With the finite-difference cases they take every kernel in
+// double, read in place and gathered, that the long tests' cases take
+// (CoreCasesBuildEveryKindOfProgram); in float the kinds of programs are
+// the reference tests'.
+const std::vector<ConvCase> kDoubleCases = {{1, 8, 40, 51, 50, 3, 3, 1, 1, PaddingMode::Zeros, false},
                                             {1, 120, 64, 6, 10, 3, 3, 1, 1, PaddingMode::Zeros, false},
+                                            {1, 10, 12, 8, 10, 3, 3, 2, 1, PaddingMode::Zeros, false},
                                             kStemInPlace};
-// {2, 7, 37, ...} takes the channels-last weight gradient (K >= 32, C >= 6).
-const std::vector<ConvCase> kDoubleLongCases = {kCases[0], {2, 7, 37, 9, 11, 3, 3, 1, 1, PaddingMode::Zeros, true},
-                                                kCases[kCases.size() - 2]};
+// {2, 7, 37, ...} takes the channels-last weight gradient (K >= 32, C >=
+// 6); {2, 13, 70, 67, 63, ...} every block of input channels in one
+// weight-gradient work-item.
+const std::vector<ConvCase> kDoubleLongCases = {kCases[0],
+                                                kCases[1],
+                                                {2, 3, 4, 9, 7, 3, 3, 2, 1, PaddingMode::Reflect, true},
+                                                {2, 7, 37, 9, 11, 3, 3, 1, 1, PaddingMode::Zeros, true},
+                                                kCases[kCases.size() - 2],
+                                                kCases.back(),
+                                                kWeightGradientOverAllBlocks[0]};
 
 TEST(Conv2d, DoubleMatchesReferenceClosely) {
   CLG_REQUIRE_FP64();
@@ -815,13 +847,6 @@ TEST(Conv2d, LargerShapesMatchReference) {
 // chunks. 3 blocks (6, 6, 1) and two of 64 output channels, in place; 4
 // blocks over a reflected map (x gathered, the grid wider than the output,
 // chunks that start inside rows); a 1x1 stride-2 conv.
-const std::vector<ConvCase> kWeightGradientOverAllBlocks = {
-    {2, 13, 70, 67, 63, 3, 3, 1, 1, PaddingMode::Zeros, false},
-    {1, 20, 64, 90, 101, 3, 3, 1, 1, PaddingMode::Reflect, true},
-    {2, 20, 64, 129, 131, 1, 1, 2, 0, PaddingMode::Zeros, false},
-    // 1x1 over more channels (12 blocks of 6), in chunks of 280 positions
-    {2, 70, 130, 40, 42, 1, 1, 2, 0, PaddingMode::Zeros, false},
-    {2, 100, 128, 23, 29, 1, 1, 1, 0, PaddingMode::Zeros, true}};
 
 TEST(Conv2d, WeightGradientOverAllInputChannelBlocksMatchesReference) {
   const std::vector<ConvCase>& cases = kWeightGradientOverAllBlocks;
@@ -854,32 +879,31 @@ TEST(Conv2dLong, WeightGradientOverAllInputChannelBlocksMatchesReferenceInDouble
                           1e-12);
 }
 
-// Central differences in double, one input at a time: every kind of
-// program in double that the long test's cases build as well
-// (CoreCasesBuildEveryKindOfProgram), and awkward ones.
+// Central differences in double, one input at a time, on awkward shapes:
+// each pass of 3x3, 5x5, 7x7 and 1x1 convs, strides 1 and 2, reflected,
+// read in place and gathered; the long test has the others.
 const std::vector<ConvCase> kFiniteDifferenceCases = {
     {2, 3, 4, 9, 7, 3, 3, 2, 1, PaddingMode::Reflect, true},
     {1, 2, 3, 11, 10, 7, 7, 2, 3, PaddingMode::Zeros, false},
     {1, 4, 3, 8, 18, 1, 1, 2, 0, PaddingMode::Zeros, false},  // its input gradient straight into dx with zeros
-    {1, 6, 32, 4, 5, 3, 3, 1, 1, PaddingMode::Zeros, false},  // channels-last weight gradient
-    {1, 7, 32, 9, 8, 5, 5, 2, 2, PaddingMode::Zeros, false},  // the same over 25 taps, a partial channel block
     {1, 32, 33, 5, 6, 3, 3, 2, 1, PaddingMode::Zeros, true},  // channels in the lanes, shared dy gather
     {2, 4, 5, 5, 7, 1, 1, 1, 0, PaddingMode::Zeros, true},    // 1x1 passes reading their source in place
     {1, 8, 3, 6, 8, 3, 3, 2, 1, PaddingMode::Zeros, false},   // stride-2 input gradient, paired phases
     {1, 2, 32, 9, 10, 7, 7, 2, 3, PaddingMode::Zeros, false}, // a stem in place, 6 taps a weight-gradient pass
-    // every block of input channels in one weight-gradient work-item
-    {2, 13, 70, 67, 63, 3, 3, 1, 1, PaddingMode::Zeros, false},
+    {1, 7, 32, 9, 8, 5, 5, 2, 2, PaddingMode::Zeros, false},  // 25 taps in place, a partial channel block
 };
 const std::vector<ConvCase> kFiniteDifferenceLongCases = {
     {2, 3, 5, 7, 9, 3, 3, 1, 1, PaddingMode::Zeros, true},
     {2, 4, 1, 6, 7, 5, 5, 1, 2, PaddingMode::Reflect, true},
     {2, 5, 9, 5, 6, 1, 1, 2, 0, PaddingMode::Zeros, true},
+    {1, 6, 32, 4, 5, 3, 3, 1, 1, PaddingMode::Zeros, false},  // channels-last weight gradient
     {1, 2, 32, 6, 7, 3, 3, 2, 1, PaddingMode::Zeros, false},  // weight gradient tile of channels x taps
     {1, 6, 33, 4, 5, 1, 1, 1, 0, PaddingMode::Zeros, false},  // 1x1 in place with channels in the lanes
     {1, 8, 3, 18, 22, 3, 3, 2, 1, PaddingMode::Zeros, false}, // paired phases, stores across dy's rows of 11
     {1, 4, 32, 5, 30, 3, 3, 1, 1, PaddingMode::Zeros, true},  // in place, channels in the lanes, 3 tiles a row
-    // every block of input channels in one weight-gradient work-item, a 1x1 over 12 blocks
-    {1, 70, 128, 64, 64, 1, 1, 2, 0, PaddingMode::Zeros, false},
+    // every block of input channels in one weight-gradient work-item
+    {2, 13, 70, 67, 63, 3, 3, 1, 1, PaddingMode::Zeros, false},
+    {1, 70, 128, 64, 64, 1, 1, 2, 0, PaddingMode::Zeros, false},  // the same for a 1x1 over 12 blocks
 };
 
 void check_finite_differences(const std::vector<ConvCase>& cases) {
@@ -930,8 +954,9 @@ TEST(Conv2dLong, FloatMatchesDouble) {
 
 // What the default suite leaves to the long tests are only more sizes of
 // the kinds of programs that it checks: its cases build every kind that the
-// long tests' cases build, read in place and gathered, in float and in
-// double; with lane-by-lane stores, every kernel.
+// long tests' cases build, read in place and gathered; in double and with
+// lane-by-lane stores (the same sources with other types or stores), every
+// kernel read in place and gathered.
 TEST(Conv2d, CoreCasesBuildEveryKindOfProgram) {
   struct Set {
     const char* what;
@@ -944,7 +969,7 @@ TEST(Conv2d, CoreCasesBuildEveryKindOfProgram) {
       {"reference", DType::F32, true, false, {true, false}, kCases, core_cases()},
       {"in place against gathered", DType::F32, true, false, {true, false}, kCases, kDirectCases},
       {"lane by lane", DType::F32, false, true, {true, false}, lane_by_lane_cases(), kLaneByLaneCore},
-      {"in double", DType::F64, true, false, {true},
+      {"in double", DType::F64, true, true, {true},
        joined({kDoubleCases, kDoubleLongCases, kFiniteDifferenceCases, kFiniteDifferenceLongCases, kDirectInDouble}),
        joined({kDoubleCases, kFiniteDifferenceCases, {kCases[7]}})},
   };

@@ -84,16 +84,17 @@ TEST(Train, ResumeGivesTheSameLossesAsAnUninterruptedRun) {
   EXPECT_EQ(meta.at("step"), "4");
   EXPECT_TRUE(nlohmann::json::parse(meta.at("config")).contains("model"));
 
-  // A checkpoint of another model configuration is refused by name.
+  // A checkpoint of another model configuration is refused by name. (The
+  // setting changes no kernel: the refusal comes after the step is compiled.)
   TrainOptions other = small_run("other", false);
-  other.model.depth_consistency = false;
+  other.model.random_coord_init = !other.model.random_coord_init;
   other.steps = 3;
   other.resume = second.resume;
   try {
     train(runtime(), other, log);
     ADD_FAILURE() << "resumed a checkpoint of another configuration";
   } catch (const std::exception& e) {
-    EXPECT_NE(std::string(e.what()).find("depth_consistency"), std::string::npos) << e.what();
+    EXPECT_NE(std::string(e.what()).find("random_coord_init"), std::string::npos) << e.what();
   }
   for (const auto& d : {full.out_dir, first.out_dir, second.out_dir, other.out_dir}) fs::remove_all(d);
 }
