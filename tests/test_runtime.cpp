@@ -174,7 +174,7 @@ TEST(ProgramCache, UnwritableCacheDirOnlyCostsSpeed) {
   o.disk_cache = DiskCache::On;
   o.cache_dir = "/proc/clgraph-cannot-write-here";
   Runtime rt(o);
-  EXPECT_NE(rt.program("reduce", ""), nullptr);
+  EXPECT_NE(rt.program("shape", ""), nullptr);
 }
 
 TEST(ProgramCache, ParallelPrebuild) {
