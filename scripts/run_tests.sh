@@ -1,11 +1,18 @@
 #!/usr/bin/env bash
 # Quick start, tests: set everything up, then run the test suite.
-# Usage: scripts/run_tests.sh [ctest arguments...] (e.g. -R conv, -j 1).
-# At the end the slowest tests are listed, so that one growing slow shows
-# in every log.
+# Usage: scripts/run_tests.sh [--long] [ctest arguments...]
+#   (default)  every test but the exhaustive sweeps (ctest -LE long)
+#   --long     every test, the sweeps (label long) included
+# Other arguments go to ctest (e.g. -R conv, -L long, -j 1). At the end the
+# slowest tests are listed, so that one growing slow shows in every log.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BUILD_DIR="${CLGRAPH_BUILD_DIR:-build}"
+SELECT=(-LE long)
+ARGS=()
+for a in "$@"; do
+  if [ "$a" = "--long" ]; then SELECT=(); else ARGS+=("$a"); fi
+done
 scripts/setup.sh "$BUILD_DIR"
 # Kernel binaries are cached per checkout so that a run never trusts a cache
 # another build wrote; the cache itself is exercised by the runtime tests.
@@ -22,7 +29,7 @@ cd "$BUILD_DIR"
 # listed just before its summary ("100% tests passed, 0 tests failed out
 # of 24"), which stays where CI reads it. The exit status is ctest's.
 set +e
-ctest --output-on-failure -j "$(nproc)" "$@" 2>&1 | awk -v top=8 '
+ctest --output-on-failure -j "$(nproc)" "${SELECT[@]}" "${ARGS[@]}" 2>&1 | awk -v top=8 '
   function slowest(   i) {
     if (listed || n == 0) return
     listed = 1
