@@ -19,6 +19,7 @@
 #include "models/monoindoor.h"
 #include "runtime/cl_error.h"
 #include "runtime/runtime.h"
+#include "runtime/settings.h"
 #include "train/demo.h"
 #include "train/optimizer.h"
 #include "train/trainer.h"
@@ -52,12 +53,8 @@ const char* kUsage =
     "  bench     kernel benchmarks (gemm, conv, losses, peak)\n"
     "  options   every command's options with their types and accepted ranges\n\n"
     "Run 'clgraph <command> --help' for the options of a command.\n"
-    "Environment: CLGRAPH_DEVICE (device index or name), CLGRAPH_CACHE_DIR (kernel binary cache),\n"
-    "  CLGRAPH_DISK_CACHE=0/1 (binary cache off/on; by default off on PoCL, which keeps its own),\n"
-    "  CLGRAPH_BUILD_HELPER=0/1 (a second process compiling kernels in a cold start; by default on PoCL\n"
-    "  with two or more cores), CLGRAPH_STAGED_BUILDS=0/1 (a cold start's first steps run generic\n"
-    "  convolution kernels while the helper compiles the specialised ones; by default where the helper runs),\n"
-    "  CLGRAPH_HUGE_PAGES=0 (a CPU device's large buffers in the driver's memory instead of huge pages).\n";
+    "Environment: CLGRAPH_DEVICE, CLGRAPH_CACHE_DIR and the runtime's other switches; 'clgraph devices\n"
+    "  --settings' lists every setting with its type, default and current value.\n";
 
 std::string program_stats_line(clg::Runtime& rt) {
   auto cs = rt.cache_stats();
@@ -113,9 +110,33 @@ json staging_json(clg::Runtime& rt) {
   return json{{"specialised_ready", st.ready}, {"ready_seconds", st.ready ? json(st.ready_seconds) : json(nullptr)}};
 }
 
+int list_settings(bool as_json) {
+  auto table = clg::setting_table();
+  if (as_json) {
+    json out = json::array();
+    for (const auto& s : table)
+      out.push_back({{"name", s.name},
+                     {"type", s.type},
+                     {"default", s.default_value},
+                     {"value", s.value},
+                     {"source", s.source},
+                     {"help", s.help}});
+    std::cout << out.dump(2) << "\n";
+    return 0;
+  }
+  for (const auto& s : table) {
+    const std::string default_text = s.default_value.empty() ? "unset" : s.default_value;
+    std::printf("%s=%s  (%s, default %s; from the %s)\n", s.name.c_str(), s.value.c_str(), s.type.c_str(),
+                default_text.c_str(), s.source == "scoped" ? "program" : s.source.c_str());
+    std::printf("    %s\n", s.help.c_str());
+  }
+  return 0;
+}
+
 int cmd_devices(int argc, char** argv) {
   Args a = clg::app::devices_args();
   if (!a.parse(argc, argv)) return 0;
+  if (a.flag("settings")) return list_settings(a.flag("json"));
   auto devs = clg::list_devices();
   std::string chosen;
   try {
@@ -495,6 +516,7 @@ int main(int argc, char** argv) {
   std::string cmd = argv[1];
   if (cmd == clg::kBuildHelperFlag) return clg::build_helper_main(argc, argv);
   try {
+    clg::check_settings();
     return dispatch(cmd, argc - 2, argv + 2);
   } catch (const std::exception& e) {
     std::fprintf(stderr, "clgraph %s: error: %s\n", cmd.c_str(), e.what());

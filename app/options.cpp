@@ -59,7 +59,9 @@ std::vector<Option> weights_options() {
 
 Args devices_args() {
   return Args("devices", "Lists every OpenCL device of every platform with its key limits.",
-              {cli::flag("json", "machine-readable output")});
+              {cli::flag("json", "machine-readable output"),
+               cli::flag("settings", "list the environment settings (CLGRAPH_*) instead: type, default, current "
+                                     "value and where it comes from")});
 }
 
 Args train_args() {

@@ -6,6 +6,7 @@
 #include <sstream>
 
 #include "runtime/cl_error.h"
+#include "runtime/settings.h"
 
 namespace clg {
 namespace {
@@ -88,8 +89,8 @@ DeviceInfo select_device(const std::string& selector_in) {
   std::string selector = selector_in;
   std::string source = "--device";
   if (selector.empty()) {
-    if (const char* env = std::getenv("CLGRAPH_DEVICE"); env && *env) {
-      selector = env;
+    if (std::string from_settings = settings().device; !from_settings.empty()) {
+      selector = from_settings;
       source = "CLGRAPH_DEVICE";
     }
   }

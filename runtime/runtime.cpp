@@ -12,6 +12,7 @@
 #include "runtime/cl_error.h"
 #include "runtime/hash.h"
 #include "runtime/kernel_sources.h"
+#include "runtime/settings.h"
 
 namespace clg {
 namespace fs = std::filesystem;
@@ -23,7 +24,7 @@ constexpr char kCacheMagic[8] = {'C', 'L', 'G', 'B', 'I', 'N', '1', '\0'};
 constexpr const char* kDoubleOption = "-DCLG_DOUBLE=1";
 
 std::string default_cache_dir() {
-  if (const char* env = std::getenv("CLGRAPH_CACHE_DIR"); env && *env) return env;
+  if (std::string dir = settings().cache_dir; !dir.empty()) return dir;
   if (const char* xdg = std::getenv("XDG_CACHE_HOME"); xdg && *xdg) return std::string(xdg) + "/clgraph";
   if (const char* home = std::getenv("HOME"); home && *home) return std::string(home) + "/.cache/clgraph";
   return "/tmp/clgraph-cache";
@@ -53,17 +54,16 @@ bool env_set(const char* name, const char* value) {
 }
 
 bool disk_cache_wanted(DiskCache mode, const DeviceInfo& dev) {
-  if (const char* env = std::getenv("CLGRAPH_NO_DISK_CACHE"); env && *env && std::string(env) != "0") return false;
   if (mode != DiskCache::Auto) return mode == DiskCache::On;
-  if (env_set("CLGRAPH_DISK_CACHE", "1")) return true;
-  if (env_set("CLGRAPH_DISK_CACHE", "0")) return false;
+  if (Switch s = settings().disk_cache; s != Switch::Auto) return s == Switch::On;
   bool pocl = dev.platform_name.find("Portable Computing Language") != std::string::npos;
   return !pocl || env_set("POCL_KERNEL_CACHE", "0");
 }
 
 bool build_helper_wanted(const RuntimeOptions& opts, const DeviceInfo& dev) {
-  if (opts.build_helper.empty() || env_set("CLGRAPH_BUILD_HELPER", "0")) return false;
-  if (env_set("CLGRAPH_BUILD_HELPER", "1")) return true;
+  const Switch forced = settings().build_helper;
+  if (opts.build_helper.empty() || forced == Switch::Off) return false;
+  if (forced == Switch::On) return true;
   // Only PoCL compiles at launch under one lock per process and hands
   // results between processes through its cache; other drivers build in
   // clBuildProgram, and prebuild's threads already overlap them.
@@ -116,8 +116,7 @@ std::string compile_key(const HelperLaunch& l) {
 }
 
 bool bundles_wanted(const DeviceInfo& dev) {
-  if (env_set("CLGRAPH_BUNDLES", "0")) return false;
-  if (env_set("CLGRAPH_BUNDLES", "1")) return true;
+  if (Switch s = settings().bundles; s != Switch::Auto) return s == Switch::On;
   return dev.platform_name.find("Portable Computing Language") != std::string::npos;
 }
 
@@ -137,8 +136,8 @@ Runtime::Runtime(const RuntimeOptions& opts)
   make_bundles_ = bundles_wanted(dev_);
   helper_exe_ = opts.build_helper;
   staging_ = opts.staging;
-  if (env_set("CLGRAPH_STAGED_BUILDS", "0")) staging_ = Staging::Off;
-  if (env_set("CLGRAPH_STAGED_BUILDS", "1")) staging_ = Staging::Always;
+  if (settings().staged_builds == Switch::Off) staging_ = Staging::Off;
+  if (settings().staged_builds == Switch::On) staging_ = Staging::Always;
   // Started now, its LLVM start-up (0.7 s) overlaps the graph's
   // construction rather than delaying the first builds.
   if (helper_wanted_) helper_ = std::make_unique<BuildHelper>(helper_exe_, dev_.index);
@@ -158,7 +157,7 @@ Runtime::Runtime(const RuntimeOptions& opts)
 #endif
   if (err != CL_SUCCESS) throw_cl_error(err, "clCreateCommandQueue for device " + dev_.name);
   pool_ = std::make_unique<BufferPool>(ctx_, static_cast<size_t>(dev_.max_alloc_bytes),
-                                       dev_.is_cpu && !env_set("CLGRAPH_HUGE_PAGES", "0"));
+                                       dev_.is_cpu && settings().huge_pages);
 }
 
 Runtime::~Runtime() {

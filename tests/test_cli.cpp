@@ -71,6 +71,28 @@ TEST(Cli, DevicesJson) {
   EXPECT_TRUE(j[0].contains("fp64"));
 }
 
+// The settings table, as the environment sets it; a malformed variable stops
+// every command before it starts work.
+TEST(Cli, DevicesListsTheSettings) {
+  if (!std::filesystem::exists(binary())) GTEST_SKIP() << binary() << " is not built";
+  auto r = run_env("CLGRAPH_BUNDLES=0", "devices --settings --json");
+  ASSERT_EQ(r.code, 0) << r.out;
+  auto j = nlohmann::json::parse(r.out);
+  ASSERT_TRUE(j.is_array());
+  bool seen = false;
+  for (const auto& s : j)
+    if (s["name"] == "CLGRAPH_BUNDLES") {
+      seen = true;
+      EXPECT_EQ(s["value"], "0");
+      EXPECT_EQ(s["source"], "environment");
+      EXPECT_EQ(s["default"], "auto");
+    }
+  EXPECT_TRUE(seen) << r.out;
+  r = run_env("CLGRAPH_HUGE_PAGES=off", "train --demo --steps 1");
+  EXPECT_EQ(r.code, 1) << r.out;
+  EXPECT_NE(r.out.find("CLGRAPH_HUGE_PAGES='off' (from the environment): expected 0 or 1"), std::string::npos) << r.out;
+}
+
 TEST(Cli, BadInputGivesClearErrors) {
   if (!std::filesystem::exists(binary())) GTEST_SKIP() << binary() << " is not built";
   auto r = run("train --device no-such-device-qq --steps 1");

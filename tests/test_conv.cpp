@@ -6,6 +6,7 @@
 #include <cmath>
 #include <cstdlib>
 #include <map>
+#include <optional>
 #include <set>
 #include <sstream>
 #include <string>
@@ -13,6 +14,7 @@
 #include "graph/ops/conv.h"
 #include "graph/ops/launch.h"
 #include "op_test_util.h"
+#include "runtime/settings.h"
 
 namespace clg::test {
 namespace {
@@ -369,14 +371,12 @@ struct AllCasesGraph {
 // graph's many kernel variants build as bundles (Runtime::prebuild), whose
 // copies of the kernels must compute what the programs of one variant do.
 void check_bundles(const std::vector<ConvCase>& cases) {
-  const char* was = std::getenv("CLGRAPH_BUNDLES");
-  std::string saved = was ? was : "";
-  setenv("CLGRAPH_BUNDLES", "1", 1);  // whatever the driver
-  Runtime rt;
-  if (was)
-    setenv("CLGRAPH_BUNDLES", saved.c_str(), 1);
-  else
-    unsetenv("CLGRAPH_BUNDLES");
+  std::optional<Runtime> bundling;
+  {
+    ScopedSetting bundles("CLGRAPH_BUNDLES", "1");  // whatever the driver
+    bundling.emplace();
+  }
+  Runtime& rt = *bundling;
   AllCasesGraph all(DType::F32, cases);
   StateStore store(rt);
   Executable exe(rt, all.g, store, {all.outs});
@@ -473,10 +473,9 @@ std::vector<ConvCase> lane_by_lane_cases() {
 const std::vector<ConvCase> kLaneByLaneCore = {kCases[30], kLanesDirectNarrow, kStrided1x1InPlace};
 
 void check_lane_by_lane(const std::vector<ConvCase>& f32, const std::vector<ConvCase>& f64) {
-  set_masked_stores(false);
+  ScopedMaskedStores lane_by_lane(false);
   check_against_reference(DType::F32, f32, 2e-6);
   if (runtime().device().has_fp64) check_against_reference(DType::F64, f64, 1e-12);
-  set_masked_stores(true);
 }
 
 TEST(Conv2d, LaneByLaneStoresMatchReference) { check_lane_by_lane(kLaneByLaneCore, {}); }
@@ -546,7 +545,7 @@ TEST(Conv2d, ConvsReadTheirSourceInPlaceWhereTheyCan) {
                         Want{kInPlace4x4, true, 0, 1, 0}}) {
     const ConvCase& k = c.k;
     SCOPED_TRACE(k.str() + (c.direct ? "" : " direct convs off"));
-    set_direct_convs(c.direct);
+    std::optional<ScopedSetting> direct_setting(std::in_place, "CLGRAPH_DIRECT_CONVS", c.direct ? "1" : "0");
     Graph g(DType::F32);
     g.options().keep_intermediates = false;
     Tensor x = g.input("x", {k.N, k.C, k.H, k.W}), w = g.input("w", {k.K, k.C, k.kh, k.kw});
@@ -563,7 +562,7 @@ TEST(Conv2d, ConvsReadTheirSourceInPlaceWhereTheyCan) {
       if (kernel == "conv_fwd_t") ++lanes_kernels[op];
       if (op == "conv2d_grad_input") ++input_grad_kernels[kernel];
     }
-    set_direct_convs(true);
+    direct_setting.reset();
     // In place, a 3x3 stride-1 conv whose 32+ channels fill the lanes takes
     // conv_fwd_t, forward and input gradient alike.
     if (c.direct && k.stride == 1 && k.kh * k.kw == 9 && k.K % 32 == 0) {
@@ -608,7 +607,7 @@ TEST(Conv2d, ConvsReadTheirSourceInPlaceWhereTheyCan) {
 // sign of a zero could differ, which == ignores). In float and in double.
 void check_direct_against_gathered(const std::vector<ConvCase>& f32, const std::vector<ConvCase>& f64) {
   auto run = [](const ConvCase& k, DType dtype, bool direct) {
-    set_direct_convs(direct);
+    std::optional<ScopedSetting> direct_setting(std::in_place, "CLGRAPH_DIRECT_CONVS", direct ? "1" : "0");
     Graph g(dtype);
     std::vector<Tensor> ins = {g.input("x", {k.N, k.C, k.H, k.W}), g.input("w", {k.K, k.C, k.kh, k.kw})};
     if (k.bias) ins.push_back(g.input("b", {k.K}));
@@ -616,7 +615,7 @@ void check_direct_against_gathered(const std::vector<ConvCase>& f32, const std::
     Gradients gr = backward(sum(mul(y, g.constant("g", y.shape(), floats(y.numel(), -1, 1, 4)))), ins);
     StateStore store(runtime());
     Executable exe(runtime(), g, store, {{y, gr[ins[0]], gr[ins[1]]}});
-    set_direct_convs(true);
+    direct_setting.reset();
     exe.set_input(ins[0], floats(k.N * k.C * k.H * k.W, -1, 1, 1));
     exe.set_input(ins[1], floats(k.K * k.C * k.kh * k.kw, -0.5, 0.5, 2));
     if (k.bias) exe.set_input(ins[2], floats(k.K, -1, 1, 3));
@@ -976,12 +975,10 @@ TEST(Conv2d, CoreCasesBuildEveryKindOfProgram) {
   for (const Set& set : sets)
     for (bool direct : set.direct) {
       SCOPED_TRACE(std::string(set.what) + (direct ? "" : ", direct convs off"));
-      set_direct_convs(direct);
-      set_masked_stores(set.masked);
+      ScopedSetting direct_convs("CLGRAPH_DIRECT_CONVS", direct ? "1" : "0");
+      ScopedMaskedStores masked(set.masked);
       const auto all = program_kinds(set.all, set.dtype, set.coarse);
       const auto core = program_kinds(set.core, set.dtype, set.coarse);
-      set_direct_convs(true);
-      set_masked_stores(true);
       EXPECT_GE(core.size(), 4u);
       for (const std::string& kind : all) EXPECT_TRUE(core.count(kind)) << "built by the long tests only: " << kind;
     }

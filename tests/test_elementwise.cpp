@@ -138,7 +138,7 @@ TEST(Elementwise, BinaryBroadcastMatchesReference) {
   pairs.insert(pairs.end(), kBroadcastRowPairs.begin(), kBroadcastRowPairs.end());
   for (bool per_element : {false, true})
   for (const auto& c : binary_cases()) {
-    set_pixel_tiles(per_element);
+    ScopedPixelTiles pixel_tiles(per_element);
     for (const auto& [sa, sb] : pairs) {
       auto a = random_values(numel(sa), -2, 2, 3);
       auto b = random_values(numel(sb), 0.5, 2, 4);  // positive: division is safe
@@ -153,7 +153,6 @@ TEST(Elementwise, BinaryBroadcastMatchesReference) {
                                               << (per_element ? ", an element per work-item" : "");
     }
   }
-  set_pixel_tiles(false);
 }
 
 TEST(Elementwise, BinaryGradientsWithBroadcasting) {
@@ -200,7 +199,7 @@ TEST(Elementwise, SumOfMatchesAChainOfAdds) {
   for (size_t width : {default_width, size_t{512}})
     for (int64_t n : {int64_t{1}, int64_t{255}, int64_t{1000}, int64_t{66001}})
       for (size_t k = 1; k <= 9; ++k) {
-        set_flat_launch_width(width);
+        ScopedFlatLaunchWidth folded(width);
         std::vector<Shape> shapes(k, Shape{n});
         std::vector<std::vector<double>> vals;
         for (size_t i = 0; i < k; ++i) {
@@ -223,7 +222,6 @@ TEST(Elementwise, SumOfMatchesAChainOfAdds) {
           ASSERT_EQ(got[static_cast<size_t>(i)], static_cast<double>(ref)) << k << " parts, element " << i;
         }
       }
-  set_flat_launch_width(default_width);
 }
 
 TEST(Elementwise, SumOfGradients) {

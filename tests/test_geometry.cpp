@@ -143,7 +143,7 @@ TEST(Geometry, BackprojectMatchesReference) {
   // Row tiles of 4 (the last one partial), and a pixel per work-item.
   for (bool per_pixel : {false, true}) {
     SCOPED_TRACE(per_pixel ? "a pixel per work-item" : "row tiles");
-    set_pixel_tiles(per_pixel);
+    ScopedPixelTiles pixel_tiles(per_pixel);
     auto out = run_op(DType::F64, [](Graph&, const std::vector<Tensor>& in) { return backproject(in[0], in[1]); },
                       {{N, 1, H, W}, {N, 4, 4}}, {depth, invK});
     ASSERT_EQ(out.size(), size_t(N * 4 * H * W));
@@ -156,7 +156,6 @@ TEST(Geometry, BackprojectMatchesReference) {
         EXPECT_EQ(out[(n * 4 + 3) * H * W + p], 1.0);
       }
   }
-  set_pixel_tiles(false);
 }
 
 TEST(Geometry, BackprojectGradients) {
@@ -398,7 +397,7 @@ TEST(Geometry, BilinearSampleMatchesGridSampleBorder) {
   for (const int C : {1, 3, 6}) {
   SCOPED_TRACE("channels " + std::to_string(C) + ", " + std::to_string(Ho) + "x" + std::to_string(Wo) +
                (per_pixel ? ", a pixel per work-item" : ""));
-  set_pixel_tiles(per_pixel);
+  ScopedPixelTiles pixel_tiles(per_pixel);
   const int N = 2, Hs = 5, Ws = 8;
   auto img = random_values(N * C * Hs * Ws, -1, 1, 20);
   // Coordinates reaching 3 pixels past every border: many samples are clamped.
@@ -421,7 +420,6 @@ TEST(Geometry, BilinearSampleMatchesGridSampleBorder) {
         }
   }
   }
-  set_pixel_tiles(false);
 }
 
 TEST(Geometry, BilinearSampleGradients) {

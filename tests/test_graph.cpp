@@ -331,7 +331,7 @@ TEST(Optimizer, AdamAndSgdMatchTheirReferences) {
   const size_t n = 600, default_width = flat_launch_width();
   for (size_t width : {default_width, size_t{1}})
   for (std::string kind : {"adam", "sgd"}) {
-    set_flat_launch_width(width);
+    ScopedFlatLaunchWidth folded(width);
     Graph g(DType::F64);
     Tensor x = g.input("x", {static_cast<int64_t>(n)});
     Tensor p = g.param("p", {static_cast<int64_t>(n)}, Init::uniform(-1, 1, 3));
@@ -369,7 +369,6 @@ TEST(Optimizer, AdamAndSgdMatchTheirReferences) {
         ASSERT_NEAR(got[i], pv[i], 1e-12) << kind << " step " << t << " element " << i << " launch width " << width;
     }
   }
-  set_flat_launch_width(default_width);
   EXPECT_THROW(Optimizer({"adagrad"}), GraphError);
 }
 

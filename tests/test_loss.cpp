@@ -62,10 +62,9 @@ TEST(Loss, SsimGradients) {
   // partial last one, and with a pixel per work-item (other devices).
   for (bool per_pixel : {false, true}) {
     SCOPED_TRACE(per_pixel ? "a pixel per work-item" : "row tiles");
-    set_pixel_tiles(per_pixel);
+    ScopedPixelTiles pixel_tiles(per_pixel);
     expect_gradients_match(f, {{{1, 2, 7, 9}, 0, 1}, {{1, 2, 7, 9}, 0, 1}}, {1e-6, 1e-5, 1e-8, 256, 9});
   }
-  set_pixel_tiles(false);
   expect_f32_matches_f64(f, {{{2, 3, 17, 23}, 0, 1}, {{2, 3, 17, 23}, 0, 1}}, 1e-5);
 }
 
@@ -108,7 +107,7 @@ TEST(Loss, PhotometricErrorMatchesReference) {
   auto ss = ssim_ref(x, y, 6, 7, 11);
   for (bool per_pixel : {false, true}) {
     SCOPED_TRACE(per_pixel ? "a pixel per work-item" : "row tiles");
-    set_pixel_tiles(per_pixel);
+    ScopedPixelTiles pixel_tiles(per_pixel);
     auto out = run_op(DType::F64, [](Graph&, const std::vector<Tensor>& in) { return photometric_error(in[0], in[1]); },
                       {s, s}, {x, y});
     ASSERT_EQ(out.size(), size_t(2 * 77));
@@ -123,7 +122,6 @@ TEST(Loss, PhotometricErrorMatchesReference) {
         EXPECT_NEAR(out[n * 77 + p], 0.85 * a + 0.15 * l1, 1e-12);
       }
   }
-  set_pixel_tiles(false);
   auto f = [](Graph&, const std::vector<Tensor>& in) { return photometric_error(in[0], in[1]); };
   expect_gradients_match(f, {{s, 0, 1}, {s, 0, 1}}, {1e-6, 1e-5, 1e-8, 64, 7});
   expect_gradients_match([](Graph&, const std::vector<Tensor>& in) { return photometric_error(in[0], in[1], 0.3); },
@@ -356,7 +354,7 @@ TEST(Loss, SmoothnessMatchesReference) {
   for (Case c : {Case{2, 3, 5, 7}, Case{3, 1, 4, 9}, Case{1, 3, 9, 10}, Case{2, 6, 5, 6}, Case{1, 2, 3, 2}}) {
     SCOPED_TRACE(std::to_string(c.C) + " channels, " + std::to_string(c.H) + "x" + std::to_string(c.W) +
                  (per_pixel ? ", a pixel per work-item" : ""));
-    set_pixel_tiles(per_pixel);
+    ScopedPixelTiles pixel_tiles(per_pixel);
     Shape ds = {c.N, 1, c.H, c.W}, is = {c.N, c.C, c.H, c.W};
     auto d = random_values(numel(ds), 0.01, 1, 10), im = random_values(numel(is), 0, 1, 11);
     auto out = run_op(DType::F64, [](Graph&, const std::vector<Tensor>& in) { return edge_aware_smoothness(in[0], in[1]); },
@@ -366,7 +364,6 @@ TEST(Loss, SmoothnessMatchesReference) {
     expect_gradients_match([](Graph&, const std::vector<Tensor>& in) { return edge_aware_smoothness(in[0], in[1]); },
                     {{ds, 0.01, 1}, {is, 0, 1}}, {1e-6, 1e-5, 1e-9, 128, 7});
   }
-  set_pixel_tiles(false);
   expect_f32_matches_f64([](Graph&, const std::vector<Tensor>& in) { return edge_aware_smoothness(in[0], in[1]); },
                          {{{2, 1, 32, 40}, 0.01, 1}, {{2, 3, 32, 40}, 0, 1}}, 1e-5);
 }

@@ -2,10 +2,13 @@
 // multiple of the 6x32 register tile, batched and shared operands, both GEMM
 // backends, float-versus-double agreement and finite-difference gradients.
 #include <cmath>
+#include <optional>
 #include <string>
 
 #include "graph/ops/matmul.h"
 #include "op_test_util.h"
+#include "runtime/cl_error.h"
+#include "runtime/settings.h"
 
 namespace clg::test {
 namespace {
@@ -242,8 +245,7 @@ TEST(Matmul, GlobalBackendSetting) {
   EXPECT_EQ(parse_gemm_backend("own"), GemmBackend::Own);
   EXPECT_EQ(parse_gemm_backend("clblast"), GemmBackend::CLBlast);
   EXPECT_THROW(parse_gemm_backend("cublas"), GraphError);
-  const GemmBackend before = gemm_backend();
-  set_gemm_backend(GemmBackend::CLBlast);
+  std::optional<ScopedSetting> backend(std::in_place, "CLGRAPH_GEMM", "clblast");
   EXPECT_EQ(gemm_backend(), GemmBackend::CLBlast);
   // The op follows the global setting: a CLBlast launch is a host step.
   Graph g;
@@ -258,12 +260,13 @@ TEST(Matmul, GlobalBackendSetting) {
     for (const auto& l : exe.launches()) host = host || l.kind == Launch::Host;
     EXPECT_TRUE(host);
   }
-  set_gemm_backend(GemmBackend::Own);
+  backend.emplace("CLGRAPH_GEMM", "own");
   {
     Executable exe(runtime(), g, store, opts);
     for (const auto& l : exe.launches()) EXPECT_NE(l.kind, Launch::Host) << l.name;
   }
-  set_gemm_backend(before);
+  backend.reset();
+  EXPECT_THROW(ScopedSetting("CLGRAPH_GEMM", "cublas"), Error) << "a setting's value is checked like the environment's";
 }
 
 }  // namespace

@@ -52,7 +52,7 @@ TEST(BatchNorm, TrainingForwardAndRunningStatsMatchReference) {
   for (bool per_pixel : {false, true})
   for (const Shape& s : {kShape, kLarge}) {
     SCOPED_TRACE(shape_str(s) + (per_pixel ? " a pixel per work-item" : ""));
-    set_pixel_tiles(per_pixel);
+    ScopedPixelTiles pixel_tiles(per_pixel);
     int64_t C = s[1];
     // An offset mean: a one-pass variance would lose digits in float.
     auto x = random_values(numel(s), 2.0, 4.0, 21);
@@ -94,7 +94,6 @@ TEST(BatchNorm, TrainingForwardAndRunningStatsMatchReference) {
       }
     }
   }
-  set_pixel_tiles(false);
 }
 
 TEST(BatchNorm, TrainingWithoutRunningStats) {
@@ -158,10 +157,9 @@ BuildFn train_bn() {
 // work-item (CPUs) and a pixel per work-item (other devices).
 TEST(BatchNorm, TrainingGradients) {
   for (bool per_pixel : {false, true}) {
-    set_pixel_tiles(per_pixel);
+    ScopedPixelTiles pixel_tiles(per_pixel);
     expect_gradients_match(train_bn(), {{{2, 3, 5, 7}, -1, 1}, {{3}, 0.5, 1.5}, {{3}, -1, 1}});
   }
-  set_pixel_tiles(false);
 }
 
 // Gradients depend on the batch statistics through every element: a
@@ -189,10 +187,9 @@ BuildFn eval_bn() {
 
 TEST(BatchNorm, EvaluationGradients) {
   for (bool per_pixel : {false, true}) {
-    set_pixel_tiles(per_pixel);
+    ScopedPixelTiles pixel_tiles(per_pixel);
     expect_gradients_match(eval_bn(), {{{2, 3, 5, 7}, -1, 1}, {{3}, 0.5, 1.5}, {{3}, -1, 1}});
   }
-  set_pixel_tiles(false);
 }
 
 TEST(BatchNorm, FloatMatchesDouble) {

@@ -61,7 +61,7 @@ TEST(MaxPool, MatchesReference) {
   for (const auto& [s, w] : kCases) {
     SCOPED_TRACE(shape_str(s) + " k" + std::to_string(w.k) + " s" + std::to_string(w.s) + " p" + std::to_string(w.p) +
                  (per_pixel ? ", a pixel per work-item" : ""));
-    set_pixel_tiles(per_pixel);
+    ScopedPixelTiles pixel_tiles(per_pixel);
     auto x = random_values(numel(s), -1, 1, 1);
     for (auto& v : x) v = static_cast<float>(v);
     Shape os;
@@ -71,7 +71,6 @@ TEST(MaxPool, MatchesReference) {
     ASSERT_EQ(static_cast<size_t>(numel(os)), ref.size());
     EXPECT_EQ(y, ref);
   }
-  set_pixel_tiles(false);
 }
 
 // Zero padding must not win against negative inputs.
@@ -88,7 +87,7 @@ TEST(MaxPool, TiesRouteGradientToFirstMaximum) {
   for (bool per_pixel : {false, true})
   for (const auto& [s, w] : kCases) {
     SCOPED_TRACE(shape_str(s) + " k" + std::to_string(w.k) + (per_pixel ? ", a pixel per work-item" : ""));
-    set_pixel_tiles(per_pixel);
+    ScopedPixelTiles pixel_tiles(per_pixel);
     auto x = random_values(numel(s), 0, 3, 3);
     for (auto& v : x) v = std::floor(v);  // values 0, 1, 2: ties everywhere
     std::vector<int64_t> argmax;
@@ -108,7 +107,6 @@ TEST(MaxPool, TiesRouteGradientToFirstMaximum) {
     exe.run();
     EXPECT_LE(max_rel_error(exe.read(dx), ref_dx), 1e-6);
   }
-  set_pixel_tiles(false);
 }
 
 TEST(MaxPool, Gradients) {

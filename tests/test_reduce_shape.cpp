@@ -64,7 +64,7 @@ TEST(Reduce, MatchesReference) {
   // over 16-lane vectors (CPUs).
   for (bool per_pixel : {false, true})
   for (std::string kind : {"sum", "mean", "max", "min"}) {
-    set_pixel_tiles(per_pixel);
+    ScopedPixelTiles pixel_tiles(per_pixel);
     for (const auto& [shape, axes] : kReductions) {
       for (bool keep : {false, true}) {
         auto x = random_values(numel(shape), -3, 3, 5);
@@ -89,7 +89,6 @@ TEST(Reduce, MatchesReference) {
       }
     }
   }
-  set_pixel_tiles(false);
 }
 
 TEST(Reduce, Gradients) {
@@ -143,7 +142,7 @@ TEST(Reduce, SumToAndBroadcastTo) {
   // Rows of 4133 (two chunks of launch_broadcast_rows), the source read along
   // them, and the same with an element per work-item (other devices).
   for (bool per_element : {false, true}) {
-    set_pixel_tiles(per_element);
+    ScopedPixelTiles pixel_tiles(per_element);
     auto v = random_values(3 * 4133, -1, 1, 3);
     auto w = run_op(DType::F32, [](Graph&, const std::vector<Tensor>& in) { return broadcast_to(in[0], {2, 3, 2, 4133}); },
                     {{3, 1, 4133}}, {v});
@@ -156,7 +155,6 @@ TEST(Reduce, SumToAndBroadcastTo) {
             wrong += static_cast<float>(w[((a * 3 + b) * 2 + c) * 4133 + d]) != static_cast<float>(v[b * 4133 + d]);
     EXPECT_EQ(wrong, 0u) << (per_element ? "an element per work-item" : "rows");
   }
-  set_pixel_tiles(false);
   Graph g;
   EXPECT_THROW(sum_to(g.input("a", {2, 3}), {4}), GraphError);
   EXPECT_THROW(sum(g.input("b", {2, 3}), {2}), GraphError);
@@ -182,7 +180,7 @@ TEST(Shape, TransposeMatchesReference) {
   // of 5000 (two chunks, the second partial, and an axis of extent 1 that
   // drops out), each also with an element per work-item (other devices).
   for (bool per_element : {false, true}) {
-    set_pixel_tiles(per_element);
+    ScopedPixelTiles pixel_tiles(per_element);
     SCOPED_TRACE(per_element ? "an element per work-item" : "rows");
     auto a = random_values(3 * 90 * 70, -1, 1, 10);
     auto ya = run_op(DType::F32, [](Graph&, const std::vector<Tensor>& in) { return transpose(in[0], {0, 2, 1}); },
@@ -203,7 +201,6 @@ TEST(Shape, TransposeMatchesReference) {
           wrong += static_cast<float>(yb[(j * 2 + i) * 5000 + k]) != static_cast<float>(b[(i * 3 + j) * 5000 + k]);
     EXPECT_EQ(wrong, 0u);
   }
-  set_pixel_tiles(false);
 }
 
 TEST(Shape, SliceAndConcat) {

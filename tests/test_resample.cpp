@@ -63,7 +63,7 @@ std::vector<double> ref_bilinear(const std::vector<double>& v, const Shape& in, 
 TEST(UpsampleNearest, MatchesReference) {
   for (bool per_pixel : {false, true})
   for (int f : {2, 3}) {
-    set_pixel_tiles(per_pixel);
+    ScopedPixelTiles pixel_tiles(per_pixel);
     Shape s = {2, 3, 5, 7};
     auto x = random_values(numel(s), -1, 1, 1);
     Shape os;
@@ -72,18 +72,16 @@ TEST(UpsampleNearest, MatchesReference) {
     EXPECT_EQ(os, (Shape{2, 3, 5 * f, 7 * f}));
     EXPECT_LE(max_rel_error(y, ref_nearest(x, s, f)), 1e-7) << "factor " << f << (per_pixel ? ", per pixel" : "");
   }
-  set_pixel_tiles(false);
 }
 
 TEST(UpsampleNearest, GradientsAndPrecision) {
   for (bool per_pixel : {false, true}) {
-    set_pixel_tiles(per_pixel);
+    ScopedPixelTiles pixel_tiles(per_pixel);
     expect_gradients_match([](Graph&, const std::vector<Tensor>& in) { return upsample_nearest2x(in[0]); },
                            {{{2, 3, 5, 7}, -1, 1}});
     expect_gradients_match([](Graph&, const std::vector<Tensor>& in) { return upsample_nearest(in[0], 3); },
                            {{{1, 2, 3, 4}, -1, 1}});
   }
-  set_pixel_tiles(false);
   expect_f32_matches_f64([](Graph&, const std::vector<Tensor>& in) { return upsample_nearest2x(in[0]); },
                          {{{2, 3, 5, 7}, -1, 1}}, 1e-6);
 }
@@ -138,7 +136,7 @@ TEST(ResizeBilinear, BackwardIsTheAdjoint) {
   for (const auto& c : kResizes) {
     SCOPED_TRACE(shape_str(c.in) + " -> " + std::to_string(c.oh) + "x" + std::to_string(c.ow) +
                  (per_pixel ? ", a pixel per work-item" : ""));
-    set_pixel_tiles(per_pixel);
+    ScopedPixelTiles pixel_tiles(per_pixel);
     Graph g(DType::F64);
     Tensor xi = g.input("x", c.in);
     Tensor y = resize_bilinear(xi, c.oh, c.ow);
@@ -151,7 +149,6 @@ TEST(ResizeBilinear, BackwardIsTheAdjoint) {
     exe.run();
     EXPECT_LE(max_rel_error(exe.read(dx), ref_bilinear(w, c.in, c.oh, c.ow, true)), 1e-12);
   }
-  set_pixel_tiles(false);
 }
 
 TEST(ResizeBilinear, Gradients) {

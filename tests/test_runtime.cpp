@@ -18,6 +18,7 @@
 #include "runtime/device.h"
 #include "runtime/profiler.h"
 #include "runtime/runtime.h"
+#include "runtime/settings.h"
 
 namespace clg {
 namespace {
@@ -66,9 +67,8 @@ TEST(Devices, BadSelectorGivesClearError) {
   expect_error<Error>([] { select_device("no-such-device-xyz"); }, {"no-such-device-xyz", "[0]"},
                       "an unmatched selector");
   EXPECT_THROW(select_device("99"), Error);
-  setenv("CLGRAPH_DEVICE", "nothing-matches-this", 1);
-  EXPECT_THROW(select_device(""), Error);
-  unsetenv("CLGRAPH_DEVICE");
+  ScopedSetting device("CLGRAPH_DEVICE", "nothing-matches-this");
+  expect_error<Error>([] { select_device(""); }, {"CLGRAPH_DEVICE", "nothing-matches-this"}, "a device setting");
 }
 
 // The small shape family (two kernels): a binary for the disk cache has
@@ -142,10 +142,10 @@ TEST(ProgramCache, CorruptEntryIsRebuiltNotTrusted) {
 
 // Auto: off on PoCL with its kernel cache on (PoCL keeps generated code; our
 // binary export made it generate every kernel again), on elsewhere; the
-// environment overrides Auto, CLGRAPH_NO_DISK_CACHE every mode.
-TEST(ProgramCache, DiskCacheModeFollowsDriverAndEnvironment) {
-  unsetenv("CLGRAPH_DISK_CACHE");
-  unsetenv("CLGRAPH_NO_DISK_CACHE");
+// setting CLGRAPH_DISK_CACHE overrides Auto, an explicit mode overrides the
+// setting.
+TEST(ProgramCache, DiskCacheModeFollowsDriverAndSetting) {
+  ScopedSetting automatic("CLGRAPH_DISK_CACHE", "auto");
   RuntimeOptions o;
   bool expect_auto;
   {
@@ -155,18 +155,18 @@ TEST(ProgramCache, DiskCacheModeFollowsDriverAndEnvironment) {
     expect_auto = !pocl || (pc && std::string(pc) == "0");
     EXPECT_EQ(rt.disk_cache_enabled(), expect_auto) << rt.device().platform_name;
   }
-  setenv("CLGRAPH_DISK_CACHE", expect_auto ? "0" : "1", 1);
-  EXPECT_EQ(Runtime(o).disk_cache_enabled(), !expect_auto);
+  {
+    ScopedSetting forced("CLGRAPH_DISK_CACHE", expect_auto ? "0" : "1");
+    EXPECT_EQ(Runtime(o).disk_cache_enabled(), !expect_auto);
+  }
   o.disk_cache = DiskCache::On;
-  setenv("CLGRAPH_DISK_CACHE", "0", 1);
-  EXPECT_TRUE(Runtime(o).disk_cache_enabled()) << "an explicit mode is not overridden by CLGRAPH_DISK_CACHE";
-  setenv("CLGRAPH_NO_DISK_CACHE", "1", 1);
-  EXPECT_FALSE(Runtime(o).disk_cache_enabled());
-  unsetenv("CLGRAPH_NO_DISK_CACHE");
+  {
+    ScopedSetting off("CLGRAPH_DISK_CACHE", "0");
+    EXPECT_TRUE(Runtime(o).disk_cache_enabled()) << "an explicit mode is not overridden by CLGRAPH_DISK_CACHE";
+  }
   o.disk_cache = DiskCache::Off;
-  setenv("CLGRAPH_DISK_CACHE", "1", 1);
+  ScopedSetting on("CLGRAPH_DISK_CACHE", "1");
   EXPECT_FALSE(Runtime(o).disk_cache_enabled());
-  unsetenv("CLGRAPH_DISK_CACHE");
 }
 
 TEST(ProgramCache, UnwritableCacheDirOnlyCostsSpeed) {
@@ -182,9 +182,8 @@ TEST(ProgramCache, ParallelPrebuild) {
   RuntimeOptions o;
   o.disk_cache = DiskCache::On;
   o.cache_dir = dir.string();
-  setenv("CLGRAPH_BUNDLES", "0", 1);  // a program per family, whatever the driver
+  ScopedSetting bundles("CLGRAPH_BUNDLES", "0");  // a program per family, whatever the driver
   Runtime rt(o);
-  unsetenv("CLGRAPH_BUNDLES");
   rt.prebuild({{"elementwise", "-DOP_mul"}, {"reduce", ""}, {"shape", ""}, {"optim", ""}, {"reduce", ""}});
   EXPECT_EQ(rt.cache_stats().source_builds, 4);
   EXPECT_EQ(rt.cache_stats().merged, 0);
@@ -195,9 +194,8 @@ TEST(ProgramCache, ParallelPrebuild) {
 // precision build as one merged program; each family's kernels come from
 // it; a variant program, and another precision, stay apart.
 TEST(ProgramCache, PlainProgramsOfSeveralFamiliesBuildAsOneMergedProgram) {
-  setenv("CLGRAPH_BUNDLES", "1", 1);  // whatever the driver
+  ScopedSetting bundles("CLGRAPH_BUNDLES", "1");  // whatever the driver
   Runtime rt;
-  unsetenv("CLGRAPH_BUNDLES");
   std::vector<std::pair<std::string, std::string>> list = {
       {"elementwise", "-DOP_mul"}, {"reduce", ""}, {"shape", ""}, {"optim", ""}, {"reduce", ""}};
   if (rt.device().has_fp64) list.emplace_back("norm", rt.dtype_options(true));
@@ -223,24 +221,6 @@ TEST(ProgramCache, PlainProgramsOfSeveralFamiliesBuildAsOneMergedProgram) {
   EXPECT_EQ(rt.cache_stats().source_builds, cs.source_builds) << "nothing built twice";
 }
 
-// Sets an environment variable for one scope.
-struct ScopedEnv {
-  std::string name;
-  std::string old;
-  bool had;
-  ScopedEnv(const char* n, const char* v) : name(n) {
-    const char* o = std::getenv(n);
-    had = o != nullptr;
-    if (o) old = o;
-    setenv(n, v, 1);
-  }
-  ~ScopedEnv() {
-    if (had)
-      setenv(name.c_str(), old.c_str(), 1);
-    else
-      unsetenv(name.c_str());
-  }
-};
 
 // kMinBundle conv variants (distinct tap and tile constants).
 std::vector<std::string> conv_variants(size_t n, int first_fp = 6) {
@@ -262,7 +242,7 @@ std::string function_name_of(cl_kernel k) {
 // member's kernel is its own copy in it, under the kernel's own name.
 // Fewer variants keep a program each, and a variant built before stays.
 TEST(ProgramCache, ManyVariantsBuildAsOneBundle) {
-  ScopedEnv on("CLGRAPH_BUNDLES", "1");  // whatever the driver
+  ScopedSetting on("CLGRAPH_BUNDLES", "1");  // whatever the driver
   Runtime rt;
   auto vars = conv_variants(Runtime::kMinBundle);
   std::vector<std::pair<std::string, std::string>> list;
@@ -297,7 +277,7 @@ TEST(ProgramCache, ManyVariantsBuildAsOneBundle) {
 
 // CLGRAPH_BUNDLES=0: a program per variant however many there are.
 TEST(ProgramCache, BundlesCanBeTurnedOff) {
-  ScopedEnv off("CLGRAPH_BUNDLES", "0");
+  ScopedSetting off("CLGRAPH_BUNDLES", "0");
   Runtime rt;
   auto vars = conv_variants(Runtime::kMinBundle, 60);
   std::vector<std::pair<std::string, std::string>> list;
@@ -347,7 +327,7 @@ class ForcedHelper : public ::testing::Test {
     o.build_helper = clgraph_binary();
     rt_ = std::make_unique<Runtime>(o);
   }
-  ScopedEnv force_{"CLGRAPH_BUILD_HELPER", "1"};
+  ScopedSetting force_{"CLGRAPH_BUILD_HELPER", "1"};
   std::unique_ptr<Runtime> rt_;
 };
 
@@ -442,7 +422,7 @@ TEST_F(ForcedHelper, DiesOfReadsPastTheDeclaredSlackAndSaysSo) {
 // there builds the bundle (found in PoCL's cache), not a program of its
 // own: one build in all.
 TEST_F(ForcedHelper, BuildsTheParentsBundles) {
-  ScopedEnv on("CLGRAPH_BUNDLES", "1");
+  ScopedSetting on("CLGRAPH_BUNDLES", "1");
   RuntimeOptions o;
   o.build_helper = clgraph_binary();
   Runtime rt(o);
@@ -571,7 +551,7 @@ TEST(BuildHelper, MissingOrDeadHelperIsHarmless) {
     EXPECT_GE(h.report().errors, 1);
     EXPECT_NE(h.report().first_error.find("stopped reading"), std::string::npos) << h.report().first_error;
   }
-  ScopedEnv off("CLGRAPH_BUILD_HELPER", "0");
+  ScopedSetting off("CLGRAPH_BUILD_HELPER", "0");
   RuntimeOptions o;
   o.build_helper = clgraph_binary();
   Runtime rt(o);
@@ -690,9 +670,8 @@ TEST(BufferPool, GivesLargeCpuBuffersHugePages) {
   pool.trim();
   EXPECT_EQ(vm_flags_at(host), "") << "the mapping outlived its buffer";
 
-  setenv("CLGRAPH_HUGE_PAGES", "0", 1);
+  ScopedSetting no_huge_pages("CLGRAPH_HUGE_PAGES", "0");
   Runtime plain;
-  unsetenv("CLGRAPH_HUGE_PAGES");
   EXPECT_FALSE(plain.pool().host_pages());
 }
 
@@ -722,6 +701,41 @@ TEST(Profiler, LaunchTableListsTheLongestLaunchesFirst) {
   std::string k = p.table();
   EXPECT_NE(k.find("conv2d:conv_fwd"), std::string::npos) << k;
   EXPECT_NE(k.find("6.000"), std::string::npos) << k;  // the three conv launches together
+}
+
+// Every setting is in the table with a help line; a scope sets one and gives
+// the previous value back, also when scopes nest; a malformed value names the
+// variable and what it accepts.
+TEST(Settings, TableScopesAndChecks) {
+  auto table = setting_table();
+  ASSERT_GE(table.size(), 9u);
+  for (const auto& s : table) {
+    EXPECT_EQ(s.name.rfind("CLGRAPH_", 0), 0u) << s.name;
+    EXPECT_FALSE(s.help.empty()) << s.name;
+  }
+  const bool before = settings().direct_convs;
+  {
+    ScopedSetting off("CLGRAPH_DIRECT_CONVS", "0");
+    EXPECT_FALSE(settings().direct_convs);
+    {
+      ScopedSetting on("CLGRAPH_DIRECT_CONVS", "1");
+      EXPECT_TRUE(settings().direct_convs);
+    }
+    EXPECT_FALSE(settings().direct_convs);
+    for (const auto& s : setting_table())
+      if (s.name == "CLGRAPH_DIRECT_CONVS") EXPECT_EQ(s.source, "scoped");
+  }
+  EXPECT_EQ(settings().direct_convs, before);
+  {
+    ScopedSetting helper("CLGRAPH_BUILD_HELPER", "1");
+    EXPECT_EQ(settings().build_helper, Switch::On);
+  }
+  expect_error<Error>([] { ScopedSetting bad("CLGRAPH_BUNDLES", "yes"); }, {"CLGRAPH_BUNDLES", "'yes'", "auto, 0 or 1"},
+                      "a malformed switch");
+  expect_error<Error>([] { ScopedSetting bad("CLGRAPH_GEMM", "cublas"); }, {"CLGRAPH_GEMM", "auto, own or clblast"},
+                      "an unknown choice");
+  expect_error<Error>([] { ScopedSetting bad("CLGRAPH_NO_SUCH_THING", "1"); }, {"CLGRAPH_NO_SUCH_THING"},
+                      "an unknown setting");
 }
 
 }  // namespace

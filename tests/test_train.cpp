@@ -105,19 +105,11 @@ TEST(Train, ResumeGivesTheSameLossesAsAnUninterruptedRun) {
 // kernels do the same arithmetic, so losses and weights agree bit for bit.
 TEST(Train, FoldedFlatLaunchesGiveTheSameRun) {
   auto run = [](const std::string& name, size_t width) {
-    size_t saved = flat_launch_width();
-    set_flat_launch_width(width);
+    ScopedFlatLaunchWidth folded(width);
     TrainOptions o = small_run(name, false);
     o.steps = 2;
     std::ostringstream log;
-    TrainResult r;
-    try {
-      r = train(runtime(), o, log);
-    } catch (...) {
-      set_flat_launch_width(saved);
-      throw;
-    }
-    set_flat_launch_width(saved);
+    TrainResult r = train(runtime(), o, log);
     auto st = read_safetensors(r.checkpoint);
     fs::remove_all(o.out_dir);
     return std::make_pair(r.losses, st);

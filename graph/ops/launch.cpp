@@ -6,6 +6,7 @@
 #include <string>
 
 #include "runtime/runtime.h"
+#include "runtime/settings.h"
 
 namespace clg {
 
@@ -46,30 +47,25 @@ constexpr size_t kPoclGridWidthLimit = 65535;
 std::atomic<size_t> g_flat_width{kPoclGridWidthLimit - 1};
 std::atomic<bool> g_pixel_tiles{false};
 std::atomic<bool> g_masked_stores{true};
-// CLGRAPH_DIRECT_CONVS=0 turns the direct convolutions off (an A/B, or a
-// device whose masked FMAs are slow).
-bool direct_convs_from_env() {
-  const char* env = std::getenv("CLGRAPH_DIRECT_CONVS");
-  return !(env && std::string(env) == "0");
-}
-std::atomic<bool> g_direct_convs{direct_convs_from_env()};
 }  // namespace
 
 std::string partial_store_options() { return g_masked_stores.load() ? "" : " -DCLG_LANE_BY_LANE_STORES=1"; }
 
-void set_masked_stores(bool on) { g_masked_stores.store(on); }
+ScopedMaskedStores::ScopedMaskedStores(bool on) : previous_(g_masked_stores.exchange(on)) {}
+ScopedMaskedStores::~ScopedMaskedStores() { g_masked_stores.store(previous_); }
 
-bool direct_convs() { return g_direct_convs.load(); }
+bool direct_convs() { return settings().direct_convs; }
 
-void set_direct_convs(bool on) { g_direct_convs.store(on); }
-
-void set_pixel_tiles(bool per_pixel) { g_pixel_tiles.store(per_pixel); }
+ScopedPixelTiles::ScopedPixelTiles(bool per_pixel) : previous_(g_pixel_tiles.exchange(per_pixel)) {}
+ScopedPixelTiles::~ScopedPixelTiles() { g_pixel_tiles.store(previous_); }
 
 bool loops_per_item(EmitContext& c) { return c.runtime().device().is_cpu && !g_pixel_tiles.load(); }
 
 size_t flat_launch_width() { return g_flat_width.load(); }
 
-void set_flat_launch_width(size_t width) { g_flat_width.store(std::max<size_t>(1, width)); }
+ScopedFlatLaunchWidth::ScopedFlatLaunchWidth(size_t width)
+    : previous_(g_flat_width.exchange(std::max<size_t>(1, width))) {}
+ScopedFlatLaunchWidth::~ScopedFlatLaunchWidth() { g_flat_width.store(previous_); }
 
 void launch_tiles(EmitContext& c, cl_kernel k, size_t cols, size_t rows, size_t planes, size_t cpu_rows,
                   std::vector<KernelArg> args, double flops, double bytes) {

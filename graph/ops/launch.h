@@ -37,12 +37,21 @@ void launch_tiles(EmitContext& c, cl_kernel k, size_t cols, size_t rows, size_t 
                   std::vector<KernelArg> args, double flops = -1, double bytes = -1);
 
 // Tests run launch_tiles' per-pixel launch and launch_broadcast_rows'
-// element per work-item (other devices') on a CPU too.
-void set_pixel_tiles(bool per_pixel);
+// element per work-item (other devices') on a CPU too, for a scope.
+class ScopedPixelTiles {
+ public:
+  explicit ScopedPixelTiles(bool per_pixel);
+  ~ScopedPixelTiles();
+  ScopedPixelTiles(const ScopedPixelTiles&) = delete;
+  ScopedPixelTiles& operator=(const ScopedPixelTiles&) = delete;
+
+ private:
+  bool previous_;
+};
 
 // Whether work-items loop over rows or planes in work-groups of one (CPUs)
 // rather than take a pixel each in larger groups (other devices, and tests
-// after set_pixel_tiles(true)).
+// under ScopedPixelTiles(true)).
 bool loops_per_item(EmitContext& c);
 
 // Launches `k` over n elements (times `outer` along dimension 2) in chunks:
@@ -88,20 +97,38 @@ void launch_broadcast_rows(EmitContext& c, cl_kernel k, const BroadcastRows& b, 
 
 // Build options of kernels that store part of a vector (store16_lanes,
 // kernels/common.cl: one masked store where the device compiles with
-// AVX-512). Tests turn the masked stores off to cover the lane-by-lane path
-// other devices take.
+// AVX-512). Tests turn the masked stores off for a scope to cover the
+// lane-by-lane path other devices take.
 std::string partial_store_options();
-void set_masked_stores(bool on);
+class ScopedMaskedStores {
+ public:
+  explicit ScopedMaskedStores(bool on);
+  ~ScopedMaskedStores();
+  ScopedMaskedStores(const ScopedMaskedStores&) = delete;
+  ScopedMaskedStores& operator=(const ScopedMaskedStores&) = delete;
+
+ private:
+  bool previous_;
+};
 
 // Whether conv2d may read its input in place with lane masks instead of a
-// padded gather (graph/ops/conv.cpp, direct_possible; default on). Tests
-// turn it off to compare the two paths.
+// padded gather (graph/ops/conv.cpp, direct_possible): the setting
+// CLGRAPH_DIRECT_CONVS (runtime/settings.h; tests set it with ScopedSetting
+// to compare the two paths).
 bool direct_convs();
-void set_direct_convs(bool on);
 
 // The widest dimension launch_flat makes (default 65535 work-items, PoCL's
-// limit). Tests narrow it to fold small launches into many rows.
+// limit). Tests narrow it for a scope to fold small launches into many rows.
 size_t flat_launch_width();
-void set_flat_launch_width(size_t width);
+class ScopedFlatLaunchWidth {
+ public:
+  explicit ScopedFlatLaunchWidth(size_t width);
+  ~ScopedFlatLaunchWidth();
+  ScopedFlatLaunchWidth(const ScopedFlatLaunchWidth&) = delete;
+  ScopedFlatLaunchWidth& operator=(const ScopedFlatLaunchWidth&) = delete;
+
+ private:
+  size_t previous_;
+};
 
 }  // namespace clg

@@ -20,6 +20,7 @@
 #include "graph/ops.h"
 #include "runtime/cl_error.h"
 #include "runtime/runtime.h"
+#include "runtime/settings.h"
 
 namespace clg {
 namespace {
@@ -30,9 +31,6 @@ constexpr int64_t kTileN = 32;
 constexpr int64_t kPackRows = 64;  // kernels/gemm.cl PACK_ROWS
 // Products of at least this many FLOPs get K baked into their program.
 constexpr double kSpecializeMinFlops = 8e6;
-
-// -1: not set by set_gemm_backend, read $CLGRAPH_GEMM.
-std::atomic<int> g_backend{-1};
 
 GemmBackend backend_from_attrs(const Attrs& attrs) {
   if (attrs.has("backend") && !attrs.s("backend").empty()) return parse_gemm_backend(attrs.s("backend"));
@@ -360,20 +358,13 @@ class MatmulOp : public OpDef {
 
 CLG_REGISTER_OP(new MatmulOp());
 
-void set_gemm_backend(GemmBackend b) { g_backend.store(static_cast<int>(b)); }
-
-GemmBackend gemm_backend() {
-  int v = g_backend.load();
-  if (v >= 0) return static_cast<GemmBackend>(v);
-  const char* env = std::getenv("CLGRAPH_GEMM");
-  return env && *env ? parse_gemm_backend(env) : GemmBackend::Auto;
-}
+GemmBackend gemm_backend() { return parse_gemm_backend(settings().gemm); }
 
 GemmBackend parse_gemm_backend(const std::string& s) {
   if (s == "auto") return GemmBackend::Auto;
   if (s == "own") return GemmBackend::Own;
   if (s == "clblast") return GemmBackend::CLBlast;
-  throw GraphError("unknown GEMM backend '" + s + "' (expected auto, own or clblast; see $CLGRAPH_GEMM)");
+  throw GraphError("unknown GEMM backend '" + s + "' (expected auto, own or clblast; the setting CLGRAPH_GEMM or an op's backend attribute)");
 }
 
 const char* gemm_backend_name(GemmBackend b) {

@@ -17,9 +17,8 @@ class Runtime;
 // remembered in <cache_dir>/gemm_backend.txt.
 enum class GemmBackend { Auto, Own, CLBlast };
 
-// The process-wide backend: the last set_gemm_backend, else $CLGRAPH_GEMM
-// (auto|own|clblast), else Auto. An op's "backend" attribute overrides it.
-void set_gemm_backend(GemmBackend b);
+// The process-wide backend: the setting CLGRAPH_GEMM (runtime/settings.h;
+// auto|own|clblast). An op's "backend" attribute overrides it.
 GemmBackend gemm_backend();
 GemmBackend parse_gemm_backend(const std::string& s);  // throws GraphError on other names
 const char* gemm_backend_name(GemmBackend b);
