@@ -152,21 +152,16 @@ CLG_INLINE void transpose16(real16 r[16]) {
 // ---------------------------------------------------------------------------
 // Gather: dst[n][c][py*phx+px][r] for r < plane, r = u*Wq + v, takes the
 // virtual padded image at (Y, X) = (u*S+py, v*S+px). The virtual image is the
-// source shifted by (pad_t, pad_l), optionally upsampled by `up` (zeros
-// between the samples), with zeros (mode 0) or reflections (mode 1) outside
-// it and zeros beyond Hp x Wp and past row Hq. Only the phases some tap
+// source shifted by (pad_t, pad_l), with zeros (mode 0) or reflections
+// (mode 1) outside it and zeros beyond Hp x Wp and past row Hq. Only the phases some tap
 // reads are kept: phx x (nph/phx) of the S x S.
 
 // One element of a gathered row, every case handled (the row's edges).
 CLG_INLINE real gather_one(__global const real* restrict srow, const int v, const int S, const int px, const int W,
-                           const int Wp, const int pad_l, const int up, const int mode) {
+                           const int Wp, const int pad_l, const int mode) {
   const int X = v * S + px;
   int xi = X - pad_l;
   bool ok = X < Wp;
-  if (up > 1) {
-    ok = ok && xi >= 0 && xi % up == 0;
-    xi /= up;
-  }
   if (mode == 1) xi = xi < 0 ? -xi : (xi >= W ? 2 * (W - 1) - xi : xi);
   ok = ok && xi >= 0 && xi < W;
   return ok ? srow[xi] : (real)0;
@@ -179,7 +174,7 @@ CLG_INLINE real gather_one(__global const real* restrict srow, const int v, cons
 // that LLVM vectorises.
 __kernel void conv_gather(const int rows, const int planes, const int S, const int phx, const int nph,
                           const int quads, const int plane, const int Wq, const int Hq, const int H, const int W, const int Hp,
-                          const int Wp, const int pad_t, const int pad_l, const int up, const int mode,
+                          const int Wp, const int pad_t, const int pad_l, const int mode,
                           __global const real* restrict src, __global real* restrict dst) {
   // planes counts work-items: one per phase plane, or, for stride 2 with
   // both column phases kept (pairs), one per pair of column phases, which
@@ -187,7 +182,7 @@ __kernel void conv_gather(const int rows, const int planes, const int S, const i
   // planes (each phase reading every other element runs at 10 GB/s), or,
   // with all four phases kept (quads, set by the caller for pairs only),
   // one per channel plane, which reads the source's rows in order.
-  const int pairs = S == 2 && phx == 2 && up == 1;
+  const int pairs = S == 2 && phx == 2;
   const int q = get_global_id(0);
   if (q >= planes) return;
   const int ph0 = quads ? 0 : pairs ? 2 * (q % (nph / 2)) : q % nph;
@@ -196,14 +191,11 @@ __kernel void conv_gather(const int rows, const int planes, const int S, const i
   const int row_phases = quads ? 2 : 1;
   // Interior columns: 0 <= v*S + px - pad_l < W and X < Wp (for a pair:
   // of both phases).
-  int v0 = Wq, v1 = Wq;
-  if (up == 1) {
-    v0 = clamp((pad_l - px + S - 1) / S, 0, Wq);
-    v1 = clamp((min(pad_l + W, Wp) - px + S - 1) / S, v0, Wq);
-    if (pairs) {
-      v0 = max(v0, clamp((pad_l - 1 + S - 1) / S, 0, Wq));
-      v1 = max(v0, min(v1, clamp((min(pad_l + W, Wp) - 1 + S - 1) / S, 0, Wq)));
-    }
+  int v0 = clamp((pad_l - px + S - 1) / S, 0, Wq);
+  int v1 = clamp((min(pad_l + W, Wp) - px + S - 1) / S, v0, Wq);
+  if (pairs) {
+    v0 = max(v0, clamp((pad_l - 1 + S - 1) / S, 0, Wq));
+    v1 = max(v0, min(v1, clamp((min(pad_l + W, Wp) - 1 + S - 1) / S, 0, Wq)));
   }
   for (int u = 0; u < rows; ++u) {
     for (int r = 0; r < row_phases; ++r) {
@@ -211,10 +203,6 @@ __kernel void conv_gather(const int rows, const int planes, const int S, const i
       const int Y = u * S + py;
       int yi = Y - pad_t;
       bool rowok = u < Hq && Y < Hp;
-      if (up > 1) {
-        rowok = rowok && yi >= 0 && yi % up == 0;
-        yi /= up;
-      }
       if (mode == 1) yi = yi < 0 ? -yi : (yi >= H ? 2 * (H - 1) - yi : yi);
       rowok = rowok && yi >= 0 && yi < H;
       const size_t q0 = (size_t)nc * nph + ph;
@@ -235,8 +223,8 @@ __kernel void conv_gather(const int rows, const int planes, const int S, const i
       const int edges = a + (nv - b);
       for (int e = 0; e < edges; ++e) {
         const int v = e < a ? e : b + (e - a);
-        drow[v] = gather_one(srow, v, S, px, W, Wp, pad_l, up, mode);
-        if (pairs) drow1[v] = gather_one(srow, v, S, 1, W, Wp, pad_l, up, mode);
+        drow[v] = gather_one(srow, v, S, px, W, Wp, pad_l, mode);
+        if (pairs) drow1[v] = gather_one(srow, v, S, 1, W, Wp, pad_l, mode);
       }
       __global const real* restrict sp = srow + px - pad_l;
       // Stride 1 and 2 in whole vectors, the row's last part with a masked

@@ -25,7 +25,6 @@ struct Core {
   int64_t H = 0, W = 0;          // source image
   int64_t Hp = 0, Wp = 0;        // extent of the virtual image
   int64_t pad_t = 0, pad_l = 0;  // where the source starts in it (may be < 0)
-  int64_t up = 1;                // source samples are `up` apart
   int64_t mode = 0;              // 0 zeros, 1 reflect
   int64_t S = 1, kh = 1, kw = 1, Hout = 0, Wout = 0;
   // Weights given as [Cin][Kout][wkh][wkw] (an input gradient): the taps used
@@ -101,7 +100,7 @@ bool use_lanes_kernel(const Core& a) {
 // which conv_fwd_t (its broadcasts read only inside the image and the read
 // slack) does not need.
 bool centred_in_place(const Core& a) {
-  if (!a.allow_direct || !direct_convs() || a.S != 1 || a.up != 1 || a.mode != 0) return false;
+  if (!a.allow_direct || !direct_convs() || a.S != 1 || a.mode != 0) return false;
   if (a.kh * a.kw <= 1 || a.kh * a.kw > 49) return false;
   if (a.Hout != a.H || a.Wout != a.W || a.pad_t != (a.kh - 1) / 2 || a.pad_l != (a.kw - 1) / 2) return false;
   return a.Hp == a.H + a.kh - 1 && a.Wp == a.W + a.kw - 1 && a.xoff == 0;
@@ -183,7 +182,7 @@ int fwd_t_pixels(int64_t Wout, bool prefer_short) {
 // 8-channel pose stems 0.80 and 0.83; tiles of 10 in place 0.93, tiles of
 // 8 on the gather 1.02).
 bool strided_in_place(const Core& a) {
-  if (!a.allow_direct || !direct_convs() || a.S < 2 || a.up != 1 || a.mode != 0 || a.Kout < 32) return false;
+  if (!a.allow_direct || !direct_convs() || a.S < 2 || a.mode != 0 || a.Kout < 32) return false;
   if (a.kh * a.kw > 49 || a.pad_t != (a.kh - 1) / 2 || a.pad_l != (a.kw - 1) / 2 || a.xoff != 0) return false;
   return a.Hp == a.H + 2 * a.pad_t && a.Wp == a.W + 2 * a.pad_l;
 }
@@ -254,7 +253,7 @@ struct CoreBytes {
 // vector loads running into the read slack the executor leaves after
 // every buffer (kReadSlackBytes).
 bool reads_source_in_place(const Core& a, int64_t total, size_t es) {
-  return a.S == 1 && a.up == 1 && a.pad_t == 0 && a.pad_l == 0 && a.Hp == a.H && a.Wp == a.W && a.Hq == a.H &&
+  return a.S == 1 && a.pad_t == 0 && a.pad_l == 0 && a.Hp == a.H && a.Wp == a.W && a.Hq == a.H &&
          a.Wq == a.W && a.phy == 1 && a.phx == 1 && a.xoff == 0 &&
          static_cast<size_t>(total - a.body) * es <= kReadSlackBytes;
 }
@@ -290,7 +289,7 @@ void emit_gather(EmitContext& c, const Core& a, cl_mem src, cl_mem dst, DType t,
   // of 64 and more, per channel, reading the rows in order: 11-26% off the
   // gather at 64x80 (stride 2, 64 channels, batch 4), 0-14% slower at 32x40
   // and 16x20.
-  bool pairs = a.S == 2 && a.phx == 2 && a.up == 1;
+  bool pairs = a.S == 2 && a.phx == 2;
   bool quads = pairs && a.phy == 2 && a.W >= 64;
   int64_t planes = a.N * a.Cin * a.phy * a.phx / (quads ? 4 : pairs ? 2 : 1);
   c.launch(k, {static_cast<size_t>(planes)}, {1},
@@ -298,7 +297,7 @@ void emit_gather(EmitContext& c, const Core& a, cl_mem src, cl_mem dst, DType t,
             KernelArg::i32(a.phy * a.phx), KernelArg::i32(quads ? 1 : 0), KernelArg::i32(a.plane),
             KernelArg::i32(a.Wq), KernelArg::i32(a.Hq), KernelArg::i32(a.H), KernelArg::i32(a.W),
             KernelArg::i32(a.Hp), KernelArg::i32(a.Wp), KernelArg::i32(a.pad_t), KernelArg::i32(a.pad_l),
-            KernelArg::i32(a.up), KernelArg::i32(a.mode), KernelArg::buffer(src), KernelArg::buffer(dst)},
+            KernelArg::i32(a.mode), KernelArg::buffer(src), KernelArg::buffer(dst)},
            0, bytes);
   size_t es = dtype_size(t);
   if (a.total > a.body)
@@ -668,7 +667,7 @@ InputGrad input_grad_phases(const Shape& dy, const Shape& w, int64_t s, int64_t 
       int64_t dya = (pa + p - a.ry) / s, dxb = (pb + p - a.rx) / s;
       a.pad_t = a.kh - 1 - dya, a.pad_l = a.kw - 1 - dxb;
       a.Hp = a.Hout + a.kh - 1, a.Wp = a.Wout + a.kw - 1;
-      a.up = 1, a.mode = 0, a.S = 1;
+      a.mode = 0, a.S = 1;
       a.Hfull = h, a.Wfull = wd, a.osy = s, a.osx = s, a.oa = pa, a.ob = pb;
       a.allow_direct = allow_direct;
       plan(a);
