@@ -279,6 +279,103 @@ std::string this_executable() {
   return ec ? std::string() : p.string();
 }
 
+namespace {
+
+// A line of a "bundles" or "merged" command: the family (bundles) or the
+// options (merged), then the members or families, hex-encoded. Defined at
+// once, so that launches of their kernels find them, and built by the first
+// of those: the parent builds its bundles first, while this process builds
+// the other programs (merged ones included), and it has finished them (they
+// are in PoCL's cache) before it records the launches.
+void define_group(Runtime& rt, const std::string& what, const std::string& line) {
+  std::istringstream ls(line);
+  std::string head, item;
+  ls >> head;
+  std::vector<std::string> items;
+  while (ls >> item) items.push_back(from_hex(item));
+  if (items.empty()) throw Error("build helper: a " + what + " line without members");
+  if (what == "bundles")
+    rt.define_bundle(from_hex(head), items);
+  else
+    rt.define_merged(from_hex(head), items);
+}
+
+// The helper's queue. A stack: the newest work first, each batch from its
+// end. The parent runs its step from the front while it is still recording
+// the rest, so the latest launches are the ones it reaches last. Deferred
+// launches (specialised builds of kernels whose generic builds the parent
+// runs first) wait until everything else is done.
+class HelperQueue {
+ public:
+  HelperQueue(Runtime& rt, Channel& ch) : rt_(rt), ch_(ch) {}
+
+  // A command from the parent: the kind and the file that lists its items.
+  void take(const std::string& cmd) {
+    ++commands_;
+    std::istringstream is(cmd);
+    std::string what, path;
+    is >> what >> path;
+    for (auto& line : read_lines(path)) {
+      if (what == "bundles" || what == "merged") {
+        try {
+          define_group(rt_, what, line);
+        } catch (const std::exception& e) {
+          ch_.report(std::string("E ") + e.what());
+        }
+      } else if (what == "deferred") {
+        deferred_.push_back(std::move(line));
+      } else {
+        work_.emplace_back(what, std::move(line));
+      }
+    }
+    std::error_code ec;
+    fs::remove(path, ec);
+  }
+
+  // The next item; false when there is none, deferred ones included.
+  bool next(std::pair<std::string, std::string>* item) {
+    if (work_.empty() && !deferred_.empty()) {
+      // In the order sent: the parent's first launches first.
+      std::reverse(deferred_.begin(), deferred_.end());
+      for (auto& line : deferred_) work_.emplace_back("launches", std::move(line));
+      deferred_.clear();
+    }
+    if (work_.empty()) return false;
+    *item = std::move(work_.back());
+    work_.pop_back();
+    return true;
+  }
+
+  void run(const std::pair<std::string, std::string>& item) {
+    const auto& [what, line] = item;
+    try {
+      if (what == "programs") {
+        std::istringstream ls(line);
+        std::string family, options;
+        ls >> family >> options;
+        rt_.program(from_hex(family), from_hex(options));
+        ch_.report("P");
+      } else if (what == "launches") {
+        run_launch(rt_, decode_launch(line));
+        ch_.report("K");
+      }
+    } catch (const std::exception& e) {
+      ch_.report(std::string("E ") + e.what());
+    }
+  }
+
+  long commands() const { return commands_; }
+
+ private:
+  Runtime& rt_;
+  Channel& ch_;
+  std::vector<std::pair<std::string, std::string>> work_;  // (kind, line)
+  std::vector<std::string> deferred_;
+  long commands_ = 0;
+};
+
+}  // namespace
+
 int build_helper_main(int argc, char** argv) {
   if (argc < 3) return 2;
   Channel ch(0);
@@ -292,82 +389,19 @@ int build_helper_main(int argc, char** argv) {
     ch.report(std::string("E ") + e.what());
     return 1;
   }
-  // A stack: the newest work first, each batch from its end. The parent
-  // runs its step from the front while it is still recording the rest, so
-  // the latest launches are the ones it reaches last.
-  std::vector<std::pair<std::string, std::string>> work;  // (kind, line)
-  // Deferred launches (specialised builds of kernels whose generic builds
-  // the parent runs first) wait until everything else is done.
-  std::vector<std::string> deferred;
-  long commands = 0;
-  auto take = [&](const std::string& cmd) {
-    ++commands;
-    std::istringstream is(cmd);
-    std::string what, path;
-    is >> what >> path;
-    for (auto& line : read_lines(path)) {
-      if (what == "bundles" || what == "merged") {
-        // Defined at once, so that launches of their kernels find them,
-        // and built by the first of those: the parent builds its bundles
-        // first, while this process builds the other programs (merged ones
-        // included), and it has finished them (they are in PoCL's cache)
-        // before it records the launches. A line: the family (bundles) or
-        // the options (merged), then the members or families.
-        try {
-          std::istringstream ls(line);
-          std::string head, item;
-          ls >> head;
-          std::vector<std::string> items;
-          while (ls >> item) items.push_back(from_hex(item));
-          if (items.empty()) throw Error("build helper: a " + what + " line without members");
-          if (what == "bundles")
-            rt->define_bundle(from_hex(head), items);
-          else
-            rt->define_merged(from_hex(head), items);
-        } catch (const std::exception& e) {
-          ch.report(std::string("E ") + e.what());
-        }
-        continue;
-      }
-      if (what == "deferred")
-        deferred.push_back(std::move(line));
-      else
-        work.emplace_back(what, std::move(line));
-    }
-    std::error_code ec;
-    fs::remove(path, ec);
-  };
+  HelperQueue queue(*rt, ch);
+  std::pair<std::string, std::string> item;
   for (std::string cmd;;) {
-    while (ch.next(cmd, false)) take(cmd);
-    if (work.empty() && !deferred.empty()) {
-      // In the order sent: the parent's first launches first.
-      std::reverse(deferred.begin(), deferred.end());
-      for (auto& line : deferred) work.emplace_back("launches", std::move(line));
-      deferred.clear();
-    }
-    if (work.empty()) {
-      ch.report("I " + std::to_string(commands) + " " + std::to_string(rt->cache_stats().source_builds));
+    while (ch.next(cmd, false)) queue.take(cmd);
+    if (!queue.next(&item)) {
+      // Idle: say so (commands taken, programs built), then wait.
+      ch.report("I " + std::to_string(queue.commands()) + " " + std::to_string(rt->cache_stats().source_builds));
       if (!ch.next(cmd, true)) return 0;
-      take(cmd);
+      queue.take(cmd);
       continue;
     }
     if (ch.stop_requested()) return 0;
-    auto [what, line] = std::move(work.back());
-    work.pop_back();
-    try {
-      if (what == "programs") {
-        std::istringstream ls(line);
-        std::string family, options;
-        ls >> family >> options;
-        rt->program(from_hex(family), from_hex(options));
-        ch.report("P");
-      } else if (what == "launches") {
-        run_launch(*rt, decode_launch(line));
-        ch.report("K");
-      }
-    } catch (const std::exception& e) {
-      ch.report(std::string("E ") + e.what());
-    }
+    queue.run(item);
   }
 }
 

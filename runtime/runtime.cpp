@@ -539,15 +539,13 @@ std::string Runtime::merged_source(const Merged& m) const {
   return out;
 }
 
-void Runtime::prebuild(const std::vector<std::pair<std::string, std::string>>& programs) {
-  if (programs.empty()) return;
-  Groups groups = define_bundles(programs);
-  const auto& bundles = groups.bundles;
-  // Bundles first (the longest builds), the merged programs last: the
-  // helper, which takes the list from its end, builds them while this
-  // process builds the bundles.
+// Bundles first (the longest builds), the merged programs last: the
+// helper, which takes the list from its end, builds them while this process
+// builds the bundles.
+std::vector<std::pair<std::string, std::string>> Runtime::prebuild_order(
+    const Groups& groups, const std::vector<std::pair<std::string, std::string>>& programs) {
   std::vector<std::pair<std::string, std::string>> work;
-  for (const auto& [family, members] : bundles) work.emplace_back(family, members.front());
+  for (const auto& [family, members] : groups.bundles) work.emplace_back(family, members.front());
   {
     std::lock_guard<std::mutex> lock(mu_);
     for (const auto& p : programs) {
@@ -556,64 +554,77 @@ void Runtime::prebuild(const std::vector<std::pair<std::string, std::string>>& p
     }
   }
   for (const auto& [options, families] : groups.merged) work.emplace_back(families.front(), options);
-  std::vector<long> helper_position(work.size(), -1);  // in the list sent to the helper
-  long reported_before = 0, sent_to_helper = 0;
-  if (helper_wanted_) {
-    if (helper_ && !helper_->running()) collect_helper();
-    if (!helper_) helper_ = std::make_unique<BuildHelper>(helper_exe_, dev_.index);
-    // Only what neither process has yet: a second graph (train's
-    // evaluation step) shares most programs with the first. The helper
-    // defines the same bundles and merged programs, and builds this
-    // process's list but its bundles (built here, first) from the end;
-    // this process stops where the helper has got to (below).
-    std::vector<std::pair<std::string, std::string>> fresh;
-    std::vector<std::pair<std::string, std::vector<std::string>>> fresh_bundles, fresh_merged;
-    {
-      std::lock_guard<std::mutex> lock(mu_);
-      for (const auto& b : bundles) {
-        std::string id = "bundle\n" + b.first;
-        for (const auto& m : b.second) id += '\n' + m;
-        if (helper_programs_.insert(id).second) fresh_bundles.push_back(b);
-      }
-      for (const auto& m : groups.merged) {
-        std::string id = "merged\n" + m.first;
-        for (const auto& f : m.second) id += '\n' + f;
-        if (helper_programs_.insert(id).second) fresh_merged.push_back(m);
-      }
-      for (size_t i = 0; i < work.size(); ++i) {
-        std::string id = work[i].first + '\n' + work[i].second;
-        if (!programs_.count(id) && !bundled_.count(id) && helper_programs_.insert(id).second) {
-          helper_position[i] = static_cast<long>(fresh.size());
-          fresh.push_back(work[i]);
-        }
+  return work;
+}
+
+// Only what neither process has yet: a second graph (train's evaluation
+// step) shares most programs with the first. The helper defines the same
+// bundles and merged programs, and builds this process's list but its
+// bundles (built here, first) from the end.
+Runtime::HelperShare Runtime::send_to_helper(const Groups& groups,
+                                             const std::vector<std::pair<std::string, std::string>>& work) {
+  HelperShare share;
+  share.position.assign(work.size(), -1);
+  if (helper_ && !helper_->running()) collect_helper();
+  if (!helper_) helper_ = std::make_unique<BuildHelper>(helper_exe_, dev_.index);
+  std::vector<std::pair<std::string, std::string>> fresh;
+  std::vector<std::pair<std::string, std::vector<std::string>>> fresh_bundles, fresh_merged;
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    for (const auto& b : groups.bundles) {
+      std::string id = "bundle\n" + b.first;
+      for (const auto& m : b.second) id += '\n' + m;
+      if (helper_programs_.insert(id).second) fresh_bundles.push_back(b);
+    }
+    for (const auto& m : groups.merged) {
+      std::string id = "merged\n" + m.first;
+      for (const auto& f : m.second) id += '\n' + f;
+      if (helper_programs_.insert(id).second) fresh_merged.push_back(m);
+    }
+    for (size_t i = 0; i < work.size(); ++i) {
+      std::string id = work[i].first + '\n' + work[i].second;
+      if (!programs_.count(id) && !bundled_.count(id) && helper_programs_.insert(id).second) {
+        share.position[i] = static_cast<long>(fresh.size());
+        fresh.push_back(work[i]);
       }
     }
-    // The staged kernels' bundles too, so that the helper's builds of them
-    // (deferred launches) have the source this process builds at the swap.
-    fresh_bundles.insert(fresh_bundles.end(), staged_groups_.bundles.begin(), staged_groups_.bundles.end());
-    fresh_merged.insert(fresh_merged.end(), staged_groups_.merged.begin(), staged_groups_.merged.end());
-    staged_groups_ = {};
-    if (!fresh_bundles.empty()) helper_->send_bundles(fresh_bundles);
-    if (!fresh_merged.empty()) helper_->send_merged(fresh_merged);
-    if (!fresh.empty()) {
-      std::lock_guard<std::mutex> lock(helper_mu_);
-      reported_before = helper_->programs_reported();
-      helper_->send_programs(fresh);
-    }
-    sent_to_helper = static_cast<long>(fresh.size());
   }
-  // Whether the helper has built work[i] or is building it: it takes its
-  // list from the end and reports each program, so after `done` reports it
-  // is on fresh[m - 1 - done]. Building it here as well would only repeat
-  // it (a merged program: 1.5 s).
-  std::atomic<bool> left_to_helper{false};
-  auto helper_has = [&](size_t i) {
-    if (helper_position[i] < 0) return false;
+  // The staged kernels' bundles too, so that the helper's builds of them
+  // (deferred launches) have the source this process builds at the swap.
+  fresh_bundles.insert(fresh_bundles.end(), staged_groups_.bundles.begin(), staged_groups_.bundles.end());
+  fresh_merged.insert(fresh_merged.end(), staged_groups_.merged.begin(), staged_groups_.merged.end());
+  staged_groups_ = {};
+  if (!fresh_bundles.empty()) helper_->send_bundles(fresh_bundles);
+  if (!fresh_merged.empty()) helper_->send_merged(fresh_merged);
+  if (!fresh.empty()) {
     std::lock_guard<std::mutex> lock(helper_mu_);
-    if (!helper_running()) return false;
-    long done = helper_->programs_reported() - reported_before;
-    return helper_position[i] >= sent_to_helper - 1 - done;
-  };
+    share.reported_before = helper_->programs_reported();
+    helper_->send_programs(fresh);
+  }
+  share.sent = static_cast<long>(fresh.size());
+  return share;
+}
+
+// Whether the helper has built work[i] or is building it: it takes its list
+// from the end and reports each program, so after `done` reports it is on
+// fresh[sent - 1 - done]. Building it here as well would only repeat it (a
+// merged program: 1.5 s).
+bool Runtime::helper_has(const HelperShare& share, size_t i) {
+  if (share.position[i] < 0) return false;
+  std::lock_guard<std::mutex> lock(helper_mu_);
+  if (!helper_running()) return false;
+  long done = helper_->programs_reported() - share.reported_before;
+  return share.position[i] >= share.sent - 1 - done;
+}
+
+void Runtime::prebuild(const std::vector<std::pair<std::string, std::string>>& programs) {
+  if (programs.empty()) return;
+  Groups groups = define_bundles(programs);
+  std::vector<std::pair<std::string, std::string>> work = prebuild_order(groups, programs);
+  HelperShare share;
+  share.position.assign(work.size(), -1);
+  if (helper_wanted_) share = send_to_helper(groups, work);
+  std::atomic<bool> left_to_helper{false};
   // One thread beside a helper: PoCL builds under one lock per process, and
   // a second thread waiting on it would claim a program the helper gets to
   // first.
@@ -628,7 +639,7 @@ void Runtime::prebuild(const std::vector<std::pair<std::string, std::string>>& p
     threads.emplace_back([&, t] {
       try {
         for (size_t i = next++; i < work.size(); i = next++) {
-          if (helper_has(i)) {
+          if (helper_has(share, i)) {
             left_to_helper = true;
             continue;
           }
@@ -647,7 +658,7 @@ void Runtime::prebuild(const std::vector<std::pair<std::string, std::string>>& p
   // program(), at the first kernel of each.
   if (left_to_helper) {
     std::lock_guard<std::mutex> lock(helper_mu_);
-    if (helper_running()) helper_->wait_programs(reported_before + sent_to_helper, 300);
+    if (helper_running()) helper_->wait_programs(share.reported_before + share.sent, 300);
   }
 }
 

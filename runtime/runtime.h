@@ -237,6 +237,17 @@ class Runtime {
   std::vector<HelperLaunch> deferred_;
   std::string staged_marker(const std::vector<std::pair<std::string, std::string>>& specialised) const;
   void collect_helper();
+  // prebuild's steps: the order of the builds, the part sent to the helper
+  // (position: where each item is in the helper's list, -1 where not sent),
+  // and whether the helper has got to an item.
+  struct HelperShare {
+    std::vector<long> position;
+    long reported_before = 0, sent = 0;
+  };
+  std::vector<std::pair<std::string, std::string>> prebuild_order(
+      const Groups& groups, const std::vector<std::pair<std::string, std::string>>& programs);
+  HelperShare send_to_helper(const Groups& groups, const std::vector<std::pair<std::string, std::string>>& work);
+  bool helper_has(const HelperShare& share, size_t i);
 };
 
 }  // namespace clg
