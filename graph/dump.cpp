@@ -54,13 +54,20 @@ std::vector<int> dump_nodes(const Graph& g, const DumpOptions& opts) {
   return out;
 }
 
-std::string to_dot(const Graph& g, const DumpOptions& opts) {
-  std::vector<int> nodes = dump_nodes(g, opts);
-  std::set<int> shown(nodes.begin(), nodes.end());
-  std::ostringstream os;
-  os << "digraph clgraph {\n"
-     << "  rankdir=TB;\n  node [fontname=\"Helvetica\", fontsize=10];\n  edge [fontname=\"Helvetica\", fontsize=8];\n";
-  // Leaf tensors (inputs, params, state, consts) used by the shown nodes.
+namespace {
+
+const char* leaf_style(TensorKind kind) {
+  switch (kind) {
+    case TensorKind::Input: return "shape=parallelogram, style=filled, fillcolor=\"#cfe8ff\"";
+    case TensorKind::Param: return "shape=ellipse, style=filled, fillcolor=\"#ffe9a8\"";
+    case TensorKind::State: return "shape=ellipse, style=\"filled,dashed\", fillcolor=\"#eeeeee\"";
+    case TensorKind::Const: return "shape=note, style=filled, fillcolor=\"#f4f4f4\"";
+    default: return "shape=ellipse, style=filled, fillcolor=\"#e0e0e0\"";
+  }
+}
+
+// Leaf tensors (inputs, params, state, consts) used by the shown nodes.
+std::set<int> dot_leaves(const Graph& g, const std::vector<int>& nodes) {
   std::set<int> leaves;
   for (int nid : nodes) {
     const Node& n = g.node(nid);
@@ -68,25 +75,22 @@ std::string to_dot(const Graph& g, const DumpOptions& opts) {
       if (g.tensor(t).producer < 0) leaves.insert(t);
     for (int t : n.mutates) leaves.insert(t);
   }
-  for (int t : leaves) {
-    const auto& ti = g.tensor(t);
-    const char* style = "shape=ellipse, style=filled, fillcolor=\"#e0e0e0\"";
-    switch (ti.kind) {
-      case TensorKind::Input: style = "shape=parallelogram, style=filled, fillcolor=\"#cfe8ff\""; break;
-      case TensorKind::Param: style = "shape=ellipse, style=filled, fillcolor=\"#ffe9a8\""; break;
-      case TensorKind::State: style = "shape=ellipse, style=\"filled,dashed\", fillcolor=\"#eeeeee\""; break;
-      case TensorKind::Const: style = "shape=note, style=filled, fillcolor=\"#f4f4f4\""; break;
-      default: break;
-    }
-    os << "  t" << t << " [" << style << ", label=\"" << escape(ti.name) << "\\n" << shape_str(ti.shape) << " "
-       << dtype_name(ti.dtype) << "\"];\n";
-  }
-  double param_bytes = 0, flops = 0;
-  for (int t : leaves)
-    if (g.tensor(t).kind == TensorKind::Param) param_bytes += static_cast<double>(g.tensor(t).bytes());
-  for (int nid : nodes) flops += g.node(nid).def->flops(g, g.node(nid));
-  os << "  labelloc=t; label=\"" << nodes.size() << " ops, " << human_flops(flops) << ", parameters "
-     << human_bytes(param_bytes) << "\";\n";
+  return leaves;
+}
+
+// An op's box: gradient ops dashed and red, ops that update state green.
+void dot_node(std::ostream& os, const Graph& g, const Node& n, const std::string& indent) {
+  double f = n.def->flops(g, n);
+  std::string out_shapes;
+  for (int o : n.outputs) out_shapes += (out_shapes.empty() ? "" : " ") + shape_str(g.tensor(o).shape);
+  os << indent << "n" << n.id << " [shape=box, style=\"" << (n.is_grad ? "filled,dashed" : "filled,rounded")
+     << "\", fillcolor=\"" << (n.is_grad ? "#fbd3d3" : (n.mutates.empty() ? "#ffffff" : "#d8f0d0"))
+     << "\", label=\"" << escape(n.op) << (n.label == n.op ? "" : "\\n" + escape(n.label))
+     << (out_shapes.empty() ? "" : "\\n" + out_shapes) << (f > 0 ? "\\n" + human_flops(f) : "") << "\"];\n";
+}
+
+// The ops, in a cluster per top-level scope where asked.
+void dot_clusters(std::ostream& os, const Graph& g, const std::vector<int>& nodes, const DumpOptions& opts) {
   std::map<std::string, std::vector<int>> clusters;
   for (int nid : nodes) clusters[opts.cluster_scopes ? top_scope(g.node(nid).label) : ""].push_back(nid);
   for (const auto& [scope, ids] : clusters) {
@@ -96,32 +100,49 @@ std::string to_dot(const Graph& g, const DumpOptions& opts) {
          << "\"; style=rounded; color=\"#999999\";\n";
       indent = "    ";
     }
-    for (int nid : ids) {
-      const Node& n = g.node(nid);
-      double f = n.def->flops(g, n);
-      std::string out_shapes;
-      for (int o : n.outputs) out_shapes += (out_shapes.empty() ? "" : " ") + shape_str(g.tensor(o).shape);
-      os << indent << "n" << nid << " [shape=box, style=\"" << (n.is_grad ? "filled,dashed" : "filled,rounded")
-         << "\", fillcolor=\"" << (n.is_grad ? "#fbd3d3" : (n.mutates.empty() ? "#ffffff" : "#d8f0d0"))
-         << "\", label=\"" << escape(n.op) << (n.label == n.op ? "" : "\\n" + escape(n.label)) << (out_shapes.empty() ? "" : "\\n" + out_shapes)
-         << (f > 0 ? "\\n" + human_flops(f) : "") << "\"];\n";
-    }
+    for (int nid : ids) dot_node(os, g, g.node(nid), indent);
     if (!scope.empty()) os << "  }\n";
   }
+}
+
+void dot_edges(std::ostream& os, const Graph& g, const std::vector<int>& nodes) {
+  std::set<int> shown(nodes.begin(), nodes.end());
   for (int nid : nodes) {
     const Node& n = g.node(nid);
     for (int t : n.inputs) {
       const auto& ti = g.tensor(t);
-      std::string label = shape_str(ti.shape);
       if (ti.producer < 0) {
         os << "  t" << t << " -> n" << nid << ";\n";
       } else if (shown.count(ti.producer)) {
-        os << "  n" << ti.producer << " -> n" << nid << " [label=\"" << label << "\""
+        os << "  n" << ti.producer << " -> n" << nid << " [label=\"" << shape_str(ti.shape) << "\""
            << (ti.is_grad ? ", color=\"#c03030\"" : "") << "];\n";
       }
     }
     for (int t : n.mutates) os << "  n" << nid << " -> t" << t << " [style=dashed, color=\"#208020\", label=\"update\"];\n";
   }
+}
+
+}  // namespace
+
+std::string to_dot(const Graph& g, const DumpOptions& opts) {
+  std::vector<int> nodes = dump_nodes(g, opts);
+  std::ostringstream os;
+  os << "digraph clgraph {\n"
+     << "  rankdir=TB;\n  node [fontname=\"Helvetica\", fontsize=10];\n  edge [fontname=\"Helvetica\", fontsize=8];\n";
+  std::set<int> leaves = dot_leaves(g, nodes);
+  for (int t : leaves) {
+    const auto& ti = g.tensor(t);
+    os << "  t" << t << " [" << leaf_style(ti.kind) << ", label=\"" << escape(ti.name) << "\\n" << shape_str(ti.shape)
+       << " " << dtype_name(ti.dtype) << "\"];\n";
+  }
+  double param_bytes = 0, flops = 0;
+  for (int t : leaves)
+    if (g.tensor(t).kind == TensorKind::Param) param_bytes += static_cast<double>(g.tensor(t).bytes());
+  for (int nid : nodes) flops += g.node(nid).def->flops(g, g.node(nid));
+  os << "  labelloc=t; label=\"" << nodes.size() << " ops, " << human_flops(flops) << ", parameters "
+     << human_bytes(param_bytes) << "\";\n";
+  dot_clusters(os, g, nodes, opts);
+  dot_edges(os, g, nodes);
   os << "}\n";
   return os.str();
 }
