@@ -800,6 +800,101 @@ Core paired_forward_core(const Shape& dy, const Shape& w, const Attrs& at) {
   return forward_gather(geometry({dy[0], w[1], at.i("h"), at.i("w")}, w, at));
 }
 
+// The input gradient of a stride-2 conv whose phases pair up by rows
+// (conv_igrad_pair): each kernel writes two phases straight into dx,
+// reading the forward's packed weights.
+void emit_igrad_pairs(EmitContext& c, const InputGrad& ig, DType t,
+                      const std::function<double(const Core&)>& phase_flops) {
+  const Attrs& at = c.attrs();
+  const int64_t h = at.i("h"), wd = at.i("w");
+  const size_t es = dtype_size(t);
+  const Core fwd = paired_forward_core(c.in(0).shape, c.in(1).shape, at);
+  cl_mem wf = emit_forward_packing(c, fwd, c.in_buf(1), t, weight_pack_key(c, 1, fwd));
+  for (size_t row = 0; row < 2; ++row) {
+    const Core& a = ig.phases[2 * row];
+    const Core& b = ig.phases[2 * row + 1];
+    const int64_t nkb = ceil_div(a.Kout, kPairKB), per_item = blocks_per_item(nkb, a.ntiles * a.N);
+    std::string tile = c.dtype_options(t) + " -DPKB=" + std::to_string(kPairKB) + " -DPX=" + std::to_string(a.PX) +
+                       partial_store_options();
+    cl_kernel kp = c.kernel(
+        "conv", "conv_igrad_pair",
+        tile + " -DKH=" + std::to_string(a.kh) + " -DKW0=" + std::to_string(a.kw) + " -DKW1=" + std::to_string(b.kw) +
+            " -DRY=" + std::to_string(a.ry) + " -DRX0=" + std::to_string(a.rx) + " -DRX1=" + std::to_string(b.rx) +
+            " -DWKH=" + std::to_string(a.wkh) + " -DWKW=" + std::to_string(a.wkw) + " -DPFKB=" + std::to_string(fwd.KB),
+        tile);
+    c.launch(kp,
+             {static_cast<size_t>(ceil_div(nkb, per_item)), static_cast<size_t>(a.ntiles), static_cast<size_t>(a.N)},
+             {1, 1, 1},
+             {KernelArg::i32(a.Cin),
+              KernelArg::i32(a.Kout),
+              KernelArg::i32(a.H),
+              KernelArg::i32(a.W),
+              KernelArg::i32(a.ntiles),
+              KernelArg::buffer(c.in_buf(0)),
+              KernelArg::buffer(wf),
+              KernelArg::i32(static_cast<int64_t>(row)),
+              KernelArg::i32(h),
+              KernelArg::i32(wd),
+              KernelArg::buffer(c.out_buf()),
+              KernelArg::i32(a.kh),
+              KernelArg::i32(a.kw),
+              KernelArg::i32(b.kw),
+              KernelArg::i32(a.ry),
+              KernelArg::i32(a.rx),
+              KernelArg::i32(b.rx),
+              KernelArg::i32(a.wkh),
+              KernelArg::i32(a.wkw),
+              KernelArg::i32(fwd.KB),
+              KernelArg::i32(per_item)},
+             phase_flops(a) + phase_flops(b), core_bytes(a, es).conv + core_bytes(b, es).conv);
+  }
+}
+
+// The input gradient with pixels in the lanes, through planes of its own
+// per phase and one merge.
+void emit_igrad_phase_planes(EmitContext& c, const InputGrad& ig, DType t, cl_mem dyq,
+                             const std::vector<cl_mem>& packed, const std::function<double(const Core&)>& phase_flops) {
+  const Attrs& at = c.attrs();
+  const int64_t st = at.i("stride"), h = at.i("h"), wd = at.i("w");
+  const size_t es = dtype_size(t);
+  // Pixels in the lanes: each phase writes its own [N,C,h/s,w/s] plane
+  // set (whole vector stores; writing with stride s takes the
+  // element-by-element path), then one pass interleaves them into dx.
+  // Where the phases share one flattened grid (the shared dy gather), the
+  // planes' rows are as wide as it, so that vectors crossing the dropped
+  // columns are stored whole too (garbage in the padding, which the merge
+  // skips): element by element, their stores would be a third of a 1-tap
+  // phase's time.
+  const int64_t N = c.out().shape[0], C = c.out().shape[1];
+  const int64_t Hph = ceil_div(h, st);
+  int64_t Wph = ceil_div(wd, st);
+  if (ig.shared && ig.dy_gather.Wq >= Wph) Wph = ig.dy_gather.Wq;
+  const int64_t phase_elems = N * C * Hph * Wph;
+  cl_mem phases = c.scratch(static_cast<size_t>(st * st * phase_elems) * es);
+  // Phases without taps are zeros that the merge writes, unless there are
+  // too many phases for the bit mask: then they are zero-filled and all
+  // read (OpenCL masks shift counts, and all bits set reads every phase).
+  int present = 0;
+  if (st * st > 31) {
+    present = -1;
+    if (ig.zero_fill) c.fill_zero(phases, 0, static_cast<size_t>(st * st * phase_elems) * es);
+  }
+  for (size_t i = 0; i < ig.phases.size(); ++i) {
+    Core a = ig.phases[i];
+    int64_t index = a.oa * st + a.ob;
+    if (st * st <= 31) present |= 1 << index;
+    a.Hfull = Hph, a.Wfull = Wph, a.osy = 1, a.osx = 1, a.oa = 0, a.ob = 0;
+    a.phase_offset = index * phase_elems;
+    emit_core(c, a, c.in_buf(0), c.in_buf(1), nullptr, phases, t, phase_flops(a), {}, dyq, packed.at(i));
+  }
+  cl_kernel km = c.kernel("conv", "conv_merge_phases", c.dtype_options(t));
+  c.launch(km, {static_cast<size_t>(N * C)}, {1},
+           {KernelArg::i32(N * C), KernelArg::i32(st), KernelArg::i32(h), KernelArg::i32(wd), KernelArg::i32(Hph),
+            KernelArg::i32(Wph), KernelArg::i32(phase_elems), KernelArg::i32(present), KernelArg::buffer(phases),
+            KernelArg::buffer(c.out_buf())},
+           0, 2.0 * static_cast<double>(c.out().bytes()));
+}
+
 class Conv2dGradInputOp : public OpDef {
  public:
   const char* name() const override { return "conv2d_grad_input"; }
@@ -823,15 +918,14 @@ class Conv2dGradInputOp : public OpDef {
     InputGrad ig = input_grad_plan(c.in(0).shape, c.in(1).shape, at.i("stride"), at.i("padding"), at.i("h"), at.i("w"));
     double taps = 0;
     for (const Core& a : ig.phases) taps += static_cast<double>(a.kh * a.kw * a.Hout * a.Wout);
-    const int64_t st = at.i("stride"), h = at.i("h"), wd = at.i("w");
+    const int64_t st = at.i("stride");
     DType t = c.in(0).dtype;
     size_t es = dtype_size(t);
     std::vector<cl_mem> packed = ig.paired ? std::vector<cl_mem>{} : emit_phase_packings(c, ig.phases, 1, t);
-    auto packed_for = [&](size_t i) { return packed.at(i); };
     if (st == 1) {
       for (size_t i = 0; i < ig.phases.size(); ++i)
         emit_core(c, ig.phases[i], c.in_buf(0), c.in_buf(1), nullptr, c.out_buf(), t, flops(c.graph(), c.node()),
-                  {}, nullptr, packed_for(i));
+                  {}, nullptr, packed.at(i));
       return;
     }
     cl_mem dyq = nullptr;
@@ -850,76 +944,15 @@ class Conv2dGradInputOp : public OpDef {
       for (size_t i = 0; i < ig.phases.size(); ++i) {
         const Core& a = ig.phases[i];
         emit_core(c, a, c.in_buf(0), c.in_buf(1), nullptr, c.out_buf(), t, phase_flops(a), {}, dyq,
-                  packed_for(i));
+                  packed.at(i));
       }
       return;
     }
     if (ig.paired) {
-      const Core fwd = paired_forward_core(c.in(0).shape, c.in(1).shape, at);
-      cl_mem wf = emit_forward_packing(c, fwd, c.in_buf(1), t, weight_pack_key(c, 1, fwd));
-      for (size_t row = 0; row < 2; ++row) {
-        const Core& a = ig.phases[2 * row];
-        const Core& b = ig.phases[2 * row + 1];
-        const int64_t nkb = ceil_div(a.Kout, kPairKB), per_item = blocks_per_item(nkb, a.ntiles * a.N);
-        std::string tile = c.dtype_options(t) + " -DPKB=" + std::to_string(kPairKB) + " -DPX=" +
-                           std::to_string(a.PX) + partial_store_options();
-        cl_kernel kp = c.kernel("conv", "conv_igrad_pair",
-                                tile + " -DKH=" + std::to_string(a.kh) + " -DKW0=" + std::to_string(a.kw) +
-                                    " -DKW1=" + std::to_string(b.kw) + " -DRY=" + std::to_string(a.ry) +
-                                    " -DRX0=" + std::to_string(a.rx) + " -DRX1=" + std::to_string(b.rx) +
-                                    " -DWKH=" + std::to_string(a.wkh) + " -DWKW=" + std::to_string(a.wkw) +
-                                    " -DPFKB=" + std::to_string(fwd.KB),
-                                tile);
-        c.launch(kp,
-                 {static_cast<size_t>(ceil_div(nkb, per_item)), static_cast<size_t>(a.ntiles),
-                  static_cast<size_t>(a.N)},
-                 {1, 1, 1},
-                 {KernelArg::i32(a.Cin), KernelArg::i32(a.Kout), KernelArg::i32(a.H), KernelArg::i32(a.W),
-                  KernelArg::i32(a.ntiles), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(wf),
-                  KernelArg::i32(static_cast<int64_t>(row)), KernelArg::i32(h), KernelArg::i32(wd),
-                  KernelArg::buffer(c.out_buf()), KernelArg::i32(a.kh), KernelArg::i32(a.kw), KernelArg::i32(b.kw),
-                  KernelArg::i32(a.ry), KernelArg::i32(a.rx), KernelArg::i32(b.rx), KernelArg::i32(a.wkh),
-                  KernelArg::i32(a.wkw), KernelArg::i32(fwd.KB), KernelArg::i32(per_item)},
-                 phase_flops(a) + phase_flops(b), core_bytes(a, es).conv + core_bytes(b, es).conv);
-      }
+      emit_igrad_pairs(c, ig, t, phase_flops);
       return;
     }
-    // Pixels in the lanes: each phase writes its own [N,C,h/s,w/s] plane
-    // set (whole vector stores; writing with stride s takes the
-    // element-by-element path), then one pass interleaves them into dx.
-    // Where the phases share one flattened grid (the shared dy gather), the
-    // planes' rows are as wide as it, so that vectors crossing the dropped
-    // columns are stored whole too (garbage in the padding, which the merge
-    // skips): element by element, their stores would be a third of a 1-tap
-    // phase's time.
-    const int64_t N = c.out().shape[0], C = c.out().shape[1];
-    const int64_t Hph = ceil_div(h, st);
-    int64_t Wph = ceil_div(wd, st);
-    if (ig.shared && ig.dy_gather.Wq >= Wph) Wph = ig.dy_gather.Wq;
-    const int64_t phase_elems = N * C * Hph * Wph;
-    cl_mem phases = c.scratch(static_cast<size_t>(st * st * phase_elems) * es);
-    // Phases without taps are zeros that the merge writes, unless there are
-    // too many phases for the bit mask: then they are zero-filled and all
-    // read (OpenCL masks shift counts, and all bits set reads every phase).
-    int present = 0;
-    if (st * st > 31) {
-      present = -1;
-      if (ig.zero_fill) c.fill_zero(phases, 0, static_cast<size_t>(st * st * phase_elems) * es);
-    }
-    for (size_t i = 0; i < ig.phases.size(); ++i) {
-      Core a = ig.phases[i];
-      int64_t index = a.oa * st + a.ob;
-      if (st * st <= 31) present |= 1 << index;
-      a.Hfull = Hph, a.Wfull = Wph, a.osy = 1, a.osx = 1, a.oa = 0, a.ob = 0;
-      a.phase_offset = index * phase_elems;
-      emit_core(c, a, c.in_buf(0), c.in_buf(1), nullptr, phases, t, phase_flops(a), {}, dyq, packed_for(i));
-    }
-    cl_kernel km = c.kernel("conv", "conv_merge_phases", c.dtype_options(t));
-    c.launch(km, {static_cast<size_t>(N * C)}, {1},
-             {KernelArg::i32(N * C), KernelArg::i32(st), KernelArg::i32(h), KernelArg::i32(wd), KernelArg::i32(Hph),
-              KernelArg::i32(Wph), KernelArg::i32(phase_elems), KernelArg::i32(present), KernelArg::buffer(phases),
-              KernelArg::buffer(c.out_buf())},
-             0, 2.0 * static_cast<double>(c.out().bytes()));
+    emit_igrad_phase_planes(c, ig, t, dyq, packed, phase_flops);
   }
   bool differentiable() const override { return false; }
   double flops(const Graph& gr, const Node& n) const override {
