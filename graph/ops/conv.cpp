@@ -1012,11 +1012,9 @@ struct Wgrad {
 // chunk are added by conv_wgrad_reduce).
 constexpr int64_t kWgradChunkPositions = 2048;
 
-Wgrad wgrad_plan(const Shape& dy, const Shape& xs, const Attrs& at) {
-  Wgrad p;
-  Shape w = {dy[1], xs[1], at.i("kh"), at.i("kw")};
-  p.g = geometry(xs, w, at);
-  int64_t T = p.g.kh * p.g.kw;
+// The channels-last kernel's tile (conv_wgrad_t), where the channels fill
+// it; else p keeps the channels-first kernel's.
+void plan_wgrad_tile(Wgrad& p, int64_t T) {
   // Enough output and input channels for the channels-last kernel (every
   // accumulator of its 24-register tile does useful work). Its taps'
   // accumulators wait in private memory between blocks: in L1 up to 3x3,
@@ -1047,6 +1045,59 @@ Wgrad wgrad_plan(const Shape& dy, const Shape& xs, const Attrs& at) {
     p.TCB = static_cast<int>(p.g.C);
     p.TTP = static_cast<int>(24 / p.TKV / p.g.C);
   }
+}
+
+// The channels-last kernel's chunks of positions and dy's layout.
+void plan_wgrad_lanes_chunks(Wgrad& p, int64_t T) {
+  p.nkvb = ceil_div(p.g.K, 16 * p.TKV);
+  p.Kpad = p.nkvb * p.TKV * 16;
+  p.total_pos = p.g.N * p.g.Hout * p.grid_w;
+  // Chunks of equal length, up to kWgradChunkPositions: every work-item
+  // then takes as long, and the two cores finish together. With chunks
+  // of 2048 and a short last one (5120 positions at 32x40, batch 4: 2048,
+  // 2048 and 1024), the weight gradients of layer 2's 3x3 convs are
+  // 12-16% slower.
+  p.nchunks = ceil_div(p.total_pos, kWgradChunkPositions);
+  p.chunk_pos = ceil_div(p.total_pos, p.nchunks);
+  p.dy_nchw = ceil_div(p.g.C, p.TCB) == 1;
+  // Few input channels (ResNet's layer 1, 64 -> 64 3x3, and its 64 -> 128
+  // 1x1 stride-2 downsample): dy's channels-last copy is a tenth of the
+  // pass, so each work-item takes every block of input channels over its
+  // chunk and transposes dy itself, once (-DDY_NCHW -DTCBG). Their
+  // accumulators wait in private memory, at most 104 taps x blocks (160
+  // KiB in float): layer 1's weight gradient 0.91-0.96 of the time, the
+  // 1x1 downsample 0.72-0.87. Not where it is slower: 32 output channels
+  // (2 x 12 tiles; the decoder's 64 -> 32 0.98-1.04, 96 -> 32 1.09), 3x3
+  // stride 2 (64 -> 128, 1.01-1.02), chunks under 1024 positions (layer 1
+  // at 32x40, batch 4, 8 chunks of 640: 1.07). At least 8 work-items, so
+  // that 2 cores still share the work evenly.
+  // 1x1 convs with more input channels too, down to chunks of 256
+  // positions: otherwise their work-items are short (layer 4's 256 -> 512
+  // stride-2 downsample at batch 4: 344 work-items of 7680 FMAs each) and
+  // the transposing pass is a tenth of the pass. That downsample 0.92,
+  // 128 -> 128 at 32x40 0.90, 512 -> 512 at 8x10 0.92, layer 3's 128 ->
+  // 256 downsample 0.98; not 512 -> 64 at 8x10 (8 chunks of 40 positions:
+  // 1.52).
+  const int64_t blocks = ceil_div(p.g.C, p.TCB);
+  const int64_t cbg_chunks = std::max<int64_t>(p.nchunks, ceil_div(8, p.nkvb));
+  const int64_t cbg_positions = p.total_pos / cbg_chunks;
+  const bool cbg_few_channels = p.g.C <= 64 && (p.g.s == 1 || T == 1) && cbg_positions >= 1024;
+  const bool cbg_1x1 = T == 1 && cbg_positions >= 256;
+  if (!p.dy_nchw && p.TTP == 1 && blocks * T <= 104 && p.g.K >= 64 && (cbg_few_channels || cbg_1x1)) {
+    p.TCBG = static_cast<int>(blocks);
+    p.dy_nchw = true;
+    p.nchunks = cbg_chunks;
+    p.chunk_pos = ceil_div(p.total_pos, p.nchunks);
+  }
+  p.dy_total = p.dy_nchw ? p.g.N * p.g.K * p.g.Hout * p.g.Wout : p.total_pos * p.Kpad;
+}
+
+Wgrad wgrad_plan(const Shape& dy, const Shape& xs, const Attrs& at) {
+  Wgrad p;
+  Shape w = {dy[1], xs[1], at.i("kh"), at.i("kw")};
+  p.g = geometry(xs, w, at);
+  int64_t T = p.g.kh * p.g.kw;
+  plan_wgrad_tile(p, T);
   // x in place where the forward reads it so (it keeps no gather) and the
   // channels-last kernel takes it (it then bounds each tap's columns and
   // rows, or with several taps a pass zeroes the broadcasts of the taps
@@ -1075,49 +1126,7 @@ Wgrad wgrad_plan(const Shape& dy, const Shape& xs, const Attrs& at) {
   // enough work to pay for itself.
   if (p.total_vec < p.chunk_vec) p.taps_per_item = T;
   p.dy_total = p.g.N * p.g.K * p.plane_dy;
-  if (p.lanes_k) {
-    p.nkvb = ceil_div(p.g.K, 16 * p.TKV);
-    p.Kpad = p.nkvb * p.TKV * 16;
-    p.total_pos = p.g.N * p.g.Hout * p.grid_w;
-    // Chunks of equal length, up to kWgradChunkPositions: every work-item
-    // then takes as long, and the two cores finish together. With chunks
-    // of 2048 and a short last one (5120 positions at 32x40, batch 4: 2048,
-    // 2048 and 1024), the weight gradients of layer 2's 3x3 convs are
-    // 12-16% slower.
-    p.nchunks = ceil_div(p.total_pos, kWgradChunkPositions);
-    p.chunk_pos = ceil_div(p.total_pos, p.nchunks);
-    p.dy_nchw = ceil_div(p.g.C, p.TCB) == 1;
-    // Few input channels (ResNet's layer 1, 64 -> 64 3x3, and its 64 -> 128
-    // 1x1 stride-2 downsample): dy's channels-last copy is a tenth of the
-    // pass, so each work-item takes every block of input channels over its
-    // chunk and transposes dy itself, once (-DDY_NCHW -DTCBG). Their
-    // accumulators wait in private memory, at most 104 taps x blocks (160
-    // KiB in float): layer 1's weight gradient 0.91-0.96 of the time, the
-    // 1x1 downsample 0.72-0.87. Not where it is slower: 32 output channels
-    // (2 x 12 tiles; the decoder's 64 -> 32 0.98-1.04, 96 -> 32 1.09), 3x3
-    // stride 2 (64 -> 128, 1.01-1.02), chunks under 1024 positions (layer 1
-    // at 32x40, batch 4, 8 chunks of 640: 1.07). At least 8 work-items, so
-    // that 2 cores still share the work evenly.
-    // 1x1 convs with more input channels too, down to chunks of 256
-    // positions: otherwise their work-items are short (layer 4's 256 -> 512
-    // stride-2 downsample at batch 4: 344 work-items of 7680 FMAs each) and
-    // the transposing pass is a tenth of the pass. That downsample 0.92,
-    // 128 -> 128 at 32x40 0.90, 512 -> 512 at 8x10 0.92, layer 3's 128 ->
-    // 256 downsample 0.98; not 512 -> 64 at 8x10 (8 chunks of 40 positions:
-    // 1.52).
-    const int64_t blocks = ceil_div(p.g.C, p.TCB);
-    const int64_t cbg_chunks = std::max<int64_t>(p.nchunks, ceil_div(8, p.nkvb));
-    const int64_t cbg_positions = p.total_pos / cbg_chunks;
-    const bool cbg_few_channels = p.g.C <= 64 && (p.g.s == 1 || T == 1) && cbg_positions >= 1024;
-    const bool cbg_1x1 = T == 1 && cbg_positions >= 256;
-    if (!p.dy_nchw && p.TTP == 1 && blocks * T <= 104 && p.g.K >= 64 && (cbg_few_channels || cbg_1x1)) {
-      p.TCBG = static_cast<int>(blocks);
-      p.dy_nchw = true;
-      p.nchunks = cbg_chunks;
-      p.chunk_pos = ceil_div(p.total_pos, p.nchunks);
-    }
-    p.dy_total = p.dy_nchw ? p.g.N * p.g.K * p.g.Hout * p.g.Wout : p.total_pos * p.Kpad;
-  }
+  if (p.lanes_k) plan_wgrad_lanes_chunks(p, T);
   // The x gather must cover reads of plane_dy past any plane start.
   p.x.total = shared_gather_total(p.x);
   return p;
