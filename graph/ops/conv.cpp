@@ -396,56 +396,49 @@ cl_mem emit_forward_packing(EmitContext& c, const Core& a, cl_mem w, DType t, co
   return wp;
 }
 
-// A forward core packs its weights (or finds them packed under pack_key);
-// an input gradient's phase is given them (`packed`, from
-// emit_phase_packings; null in the collecting pass).
-void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias, cl_mem out, DType t, double flops,
-               const std::string& pack_key = {}, cl_mem gathered = nullptr, cl_mem packed = nullptr) {
-  CoreBytes b = core_bytes(a, dtype_size(t));
-  cl_mem wp = a.transpose ? packed : emit_forward_packing(c, a, w, t, pack_key);
-  cl_mem xq = gathered;
-  if (!xq && no_gather(a, dtype_size(t))) xq = src;
-  if (!xq) {
-    xq = c.scratch(static_cast<size_t>(a.total) * dtype_size(t));
-    emit_gather(c, a, src, xq, t, b.gather);
-  }
-  if (a.lanes) {
-    std::string precision = c.dtype_options(t) + " -DFKV=" + std::to_string(a.FKV) + partial_store_options();
-    std::vector<KernelArg> args = {
-        KernelArg::i32(a.Cin),    KernelArg::i32(a.Kout),  KernelArg::i32(a.Hout), KernelArg::i32(a.Wout),
-        KernelArg::i32(a.Wq),     KernelArg::i32(a.plane),
-        KernelArg::i32(a.xoff - (a.direct ? a.pad_t * a.W + a.pad_l : 0)), KernelArg::buffer(xq),
-        KernelArg::buffer(wp),    KernelArg::buffer(bias ? bias : wp), KernelArg::i32(bias ? 1 : 0),
-        KernelArg::i32(a.Hfull),  KernelArg::i32(a.Wfull), KernelArg::i32(a.osy),  KernelArg::i32(a.osx),
-        KernelArg::i32(a.phase_offset + a.oa * a.Wfull + a.ob), KernelArg::buffer(out)};
-    append_tap_args(args, a);
-    for (int64_t v : {a.direct ? a.H : 0, a.pad_t, a.pad_l, a.S, a.zero_gaps ? int64_t{1} : int64_t{0}})
-      args.push_back(KernelArg::i32(v));
-    // The generic build takes the smallest pixel tile whatever the map: one
-    // build for all, and its reads past a row stay within the FP + 16
-    // elements of slack planned for the specialised tile (or, direct, within
-    // the image and the read slack around it).
-    size_t rows = static_cast<size_t>(a.N * a.Hout), kblocks = static_cast<size_t>(ceil_div(a.Kout, a.KB));
-    auto grid = [&](int64_t tiles) { return std::vector<size_t>{static_cast<size_t>(tiles), rows, kblocks}; };
-    std::string direct = a.direct ? " -DDIRECT -DDIRECT_S=" + std::to_string(a.S) + " -DDIRECT_W=" +
-                                        std::to_string(a.W) + " -DDIRECT_WOUT=" + std::to_string(a.Wout)
-                                  : "";
-    // Prefetch for the reads in place with a stride and the 1x1 convs: the
-    // 3x3 stride-2 forwards 4-9% faster, the 1x1 stride-2 ones 6-21%, while
-    // the 3x3 stride-1 ones, whose rows run on in one plane, are 2-5%
-    // slower with it.
-    const int64_t rows_per_item = fwd_t_rows_per_item(a, dtype_size(t));
-    std::vector<size_t> specialised_grid = grid(a.row_tiles);
-    specialised_grid[1] /= static_cast<size_t>(rows_per_item);
-    c.launch(c.kernel("conv", "conv_fwd_t",
-                      precision + " -DFP=" + std::to_string(a.FP) + tap_options(a) + direct +
-                          prefetch_option(c, "FWDT_PREFETCH", (a.direct && a.S > 1) || a.kh * a.kw == 1) +
-                          (rows_per_item > 1 ? " -DFWDT_ROWS=" + std::to_string(rows_per_item) : "") +
-                          (a.direct && a.S > 1 && a.kw > 1 && a.kw <= 3 ? " -DFWDT_PIXELS_OUTER" : ""),
-                      precision + " -DFP=" + std::to_string(kGenericFP)),
-             specialised_grid, {1, 1, 1}, std::move(args), flops, b.conv, grid(ceil_div(a.Wout, kGenericFP)));
-    return;
-  }
+// Output channels in the lanes (conv_fwd_t), over the gathered input xq or
+// in place, with the packed weights wp.
+void emit_conv_fwd_t(EmitContext& c, const Core& a, cl_mem xq, cl_mem wp, cl_mem bias, cl_mem out, DType t,
+                     double flops, double conv_bytes) {
+  std::string precision = c.dtype_options(t) + " -DFKV=" + std::to_string(a.FKV) + partial_store_options();
+  std::vector<KernelArg> args = {
+      KernelArg::i32(a.Cin),    KernelArg::i32(a.Kout),  KernelArg::i32(a.Hout), KernelArg::i32(a.Wout),
+      KernelArg::i32(a.Wq),     KernelArg::i32(a.plane),
+      KernelArg::i32(a.xoff - (a.direct ? a.pad_t * a.W + a.pad_l : 0)), KernelArg::buffer(xq),
+      KernelArg::buffer(wp),    KernelArg::buffer(bias ? bias : wp), KernelArg::i32(bias ? 1 : 0),
+      KernelArg::i32(a.Hfull),  KernelArg::i32(a.Wfull), KernelArg::i32(a.osy),  KernelArg::i32(a.osx),
+      KernelArg::i32(a.phase_offset + a.oa * a.Wfull + a.ob), KernelArg::buffer(out)};
+  append_tap_args(args, a);
+  for (int64_t v : {a.direct ? a.H : 0, a.pad_t, a.pad_l, a.S, a.zero_gaps ? int64_t{1} : int64_t{0}})
+    args.push_back(KernelArg::i32(v));
+  // The generic build takes the smallest pixel tile whatever the map: one
+  // build for all, and its reads past a row stay within the FP + 16
+  // elements of slack planned for the specialised tile (or, direct, within
+  // the image and the read slack around it).
+  size_t rows = static_cast<size_t>(a.N * a.Hout), kblocks = static_cast<size_t>(ceil_div(a.Kout, a.KB));
+  auto grid = [&](int64_t tiles) { return std::vector<size_t>{static_cast<size_t>(tiles), rows, kblocks}; };
+  std::string direct = a.direct ? " -DDIRECT -DDIRECT_S=" + std::to_string(a.S) + " -DDIRECT_W=" +
+                                      std::to_string(a.W) + " -DDIRECT_WOUT=" + std::to_string(a.Wout)
+                                : "";
+  // Prefetch for the reads in place with a stride and the 1x1 convs: the
+  // 3x3 stride-2 forwards 4-9% faster, the 1x1 stride-2 ones 6-21%, while
+  // the 3x3 stride-1 ones, whose rows run on in one plane, are 2-5%
+  // slower with it.
+  const int64_t rows_per_item = fwd_t_rows_per_item(a, dtype_size(t));
+  std::vector<size_t> specialised_grid = grid(a.row_tiles);
+  specialised_grid[1] /= static_cast<size_t>(rows_per_item);
+  c.launch(c.kernel("conv", "conv_fwd_t",
+                    precision + " -DFP=" + std::to_string(a.FP) + tap_options(a) + direct +
+                        prefetch_option(c, "FWDT_PREFETCH", (a.direct && a.S > 1) || a.kh * a.kw == 1) +
+                        (rows_per_item > 1 ? " -DFWDT_ROWS=" + std::to_string(rows_per_item) : "") +
+                        (a.direct && a.S > 1 && a.kw > 1 && a.kw <= 3 ? " -DFWDT_PIXELS_OUTER" : ""),
+                    precision + " -DFP=" + std::to_string(kGenericFP)),
+           specialised_grid, {1, 1, 1}, std::move(args), flops, conv_bytes, grid(ceil_div(a.Wout, kGenericFP)));
+}
+
+// Pixels in the lanes (conv_fwd), over the gathered input xq or in place.
+void emit_conv_fwd(EmitContext& c, const Core& a, cl_mem xq, cl_mem wp, cl_mem bias, cl_mem out, DType t,
+                   double flops, double conv_bytes) {
   std::string tile = c.dtype_options(t) + " -DKB=" + std::to_string(a.KB) + " -DPX=" + std::to_string(a.PX) +
                      partial_store_options();
   // (The generic build serves direct and gathered launches alike.)
@@ -472,7 +465,26 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
   append_tap_args(args, a);
   for (int64_t v : {a.direct ? a.H : 0, a.pad_t, a.pad_l, a.zero_gaps ? int64_t{1} : int64_t{0}})
     args.push_back(KernelArg::i32(v));
-  c.launch(kf, {weights_outer ? nn : nkb, nt, weights_outer ? nkb : nn}, {1, 1, 1}, std::move(args), flops, b.conv);
+  c.launch(kf, {weights_outer ? nn : nkb, nt, weights_outer ? nkb : nn}, {1, 1, 1}, std::move(args), flops, conv_bytes);
+}
+
+// A forward core packs its weights (or finds them packed under pack_key);
+// an input gradient's phase is given them (`packed`, from
+// emit_phase_packings; null in the collecting pass).
+void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias, cl_mem out, DType t, double flops,
+               const std::string& pack_key = {}, cl_mem gathered = nullptr, cl_mem packed = nullptr) {
+  CoreBytes b = core_bytes(a, dtype_size(t));
+  cl_mem wp = a.transpose ? packed : emit_forward_packing(c, a, w, t, pack_key);
+  cl_mem xq = gathered;
+  if (!xq && no_gather(a, dtype_size(t))) xq = src;
+  if (!xq) {
+    xq = c.scratch(static_cast<size_t>(a.total) * dtype_size(t));
+    emit_gather(c, a, src, xq, t, b.gather);
+  }
+  if (a.lanes)
+    emit_conv_fwd_t(c, a, xq, wp, bias, out, t, flops, b.conv);
+  else
+    emit_conv_fwd(c, a, xq, wp, bias, out, t, flops, b.conv);
 }
 
 // Bytes of the phases' one repack: w once, every phase's packing written.
