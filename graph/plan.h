@@ -27,6 +27,8 @@ struct MemoryPlan {
   size_t grad_bytes = 0;    // gradient arena size
   size_t alignment = 0;
   int planned_tensors = 0;
+  // b rounded up to the alignment.
+  size_t aligned(size_t b) const { return (b + alignment - 1) / alignment * alignment; }
 };
 
 // Liveness-based offset assignment: tensors whose lifetimes overlap never

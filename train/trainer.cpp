@@ -195,7 +195,7 @@ std::vector<data::Sequence> split_validation(std::vector<data::Sequence> seqs, c
     throw Error("--val-split '" + spec + "': expected none, auto, last:N (N >= 1) or a fraction in (0, 1)");
   for (data::Sequence& s : seqs) {
     const size_t n = s.size();
-    const size_t held = last > 0 ? static_cast<size_t>(last) : static_cast<size_t>(std::lround(fraction * n));
+    const size_t held = last > 0 ? static_cast<size_t>(last) : static_cast<size_t>(std::lround(fraction * static_cast<double>(n)));
     // Training needs triplets (3 frames) on its side of the split.
     if (held < 1 || held + 3 > n)
       throw Error("--val-split '" + spec + "': sequence " + s.name + " has " + std::to_string(n) +
@@ -541,7 +541,7 @@ void TrainingRun::watch_for_collapse(double smoothness) {
 void TrainingRun::step(const data::Batch& b) {
   set_step_inputs(*exe_, *in_, b, done_ + 1);
   if (!o_.dump_dir.empty()) {
-    char name[32];
+    char name[48];
     std::snprintf(name, sizeof name, "/step_%06lld.safetensors", static_cast<long long>(done_ + 1));
     dump_step_inputs(o_.dump_dir + name, *in_, b);
   }
