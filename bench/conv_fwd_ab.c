@@ -14,13 +14,25 @@
 // x PX vectors of 16 pixels), or with a last argument t for conv_fwd_t (2
 // vectors of 16 output channels x FP pixels of a row); it times the kernel
 // alone, on an input already gathered (random values), 5 launches per round.
-// Keep the argument lists in step with the kernels'.
+// Its argument lists follow the kernels' (checked at start).
 #define CL_TARGET_OPENCL_VERSION 120
 #include <CL/cl.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 #include <time.h>
+
+// The argument lists below follow graph/ops/conv.cpp's; a kernel that takes
+// another number of arguments stops the run instead of reading garbage.
+static void check_arg_count(cl_kernel k, cl_uint expected) {
+  cl_uint n = 0;
+  clGetKernelInfo(k, CL_KERNEL_NUM_ARGS, sizeof n, &n, NULL);
+  if (n != expected) {
+    fprintf(stderr, "the kernel takes %u arguments, this program passes %u: update it from graph/ops/conv.cpp\n", n,
+            expected);
+    exit(1);
+  }
+}
 
 static char* read_tree_source(const char* tree) {
   const char* files[2] = {"kernels/common.cl", "kernels/conv.cl"};
@@ -145,21 +157,25 @@ int main(int argc, char** argv) {
   for (int i = 0; i < 2 && !lanes; ++i) {
     // C, K, Hout, Wout, Wq, plane, ntiles, xoff, xq, wp, bias, has_bias,
     // Hfull, Wfull, osy, osx, ooff, weights_outer, kb_per_item, out, taps
-    // (5), direct_h, direct_pad_t, direct_pad_l
-    const void* vals[28] = {&C,       &K,       &Hout,    &Wout,    &Wq,      &plane, &ntiles, &zero, &bx,   &bw,
+    // (5), direct_h, direct_pad_t, direct_pad_l, zero_gaps
+    const void* vals[29] = {&C,       &K,       &Hout,    &Wout,    &Wq,      &plane, &ntiles, &zero, &bx,   &bw,
                             &bw,      &zero,    &Hout,    &Wout,    &one,     &one,   &zero,   &zero, &one,  &bo[i],
-                            &taps[0], &taps[1], &taps[2], &taps[3], &taps[4], &H,     &pad,    &pad};
-    for (cl_uint a = 0; a < 28; ++a) {
+                            &taps[0], &taps[1], &taps[2], &taps[3], &taps[4], &H,     &pad,    &pad,  &zero};
+    check_arg_count(k[i], 29);
+    for (cl_uint a = 0; a < 29; ++a) {
       size_t size = (a == 8 || a == 9 || a == 10 || a == 19) ? sizeof(cl_mem) : sizeof(int);
       check(clSetKernelArg(k[i], a, size, vals[a]), "clSetKernelArg");
     }
   }
   for (int i = 0; i < 2 && lanes; ++i) {
     // C, K, Hout, Wout, Wq, plane, xoff, xq, wp, bias, has_bias, Hfull,
-    // Wfull, osy, osx, ooff, out, taps (5)
-    const void* vals[22] = {&C,    &K,    &Hout, &Wout, &Wq,  &plane, &zero,   &bx,     &bw,     &bw,     &zero,
-                            &Hout, &Wout, &one,  &one,  &zero, &bo[i], &taps[0], &taps[1], &taps[2], &taps[3], &taps[4]};
-    for (cl_uint a = 0; a < 22; ++a) {
+    // Wfull, osy, osx, ooff, out, taps (5), direct_h, direct_pad_t,
+    // direct_pad_l, direct_stride, zero_gaps
+    const void* vals[27] = {&C,       &K,       &Hout,    &Wout,    &Wq,      &plane, &zero, &bx,   &bw,
+                            &bw,      &zero,    &Hout,    &Wout,    &one,     &one,   &zero, &bo[i], &taps[0],
+                            &taps[1], &taps[2], &taps[3], &taps[4], &H,       &pad,   &pad,  &one,  &zero};
+    check_arg_count(k[i], 27);
+    for (cl_uint a = 0; a < 27; ++a) {
       size_t size = (a == 7 || a == 8 || a == 9 || a == 16) ? sizeof(cl_mem) : sizeof(int);
       check(clSetKernelArg(k[i], a, size, vals[a]), "clSetKernelArg");
     }

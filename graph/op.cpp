@@ -66,7 +66,68 @@ KernelArg KernelArg::real(double v, DType t) {
   return t == DType::F64 ? of(static_cast<cl_double>(v)) : of(static_cast<cl_float>(v));
 }
 
+namespace {
+
+std::string arg_info_string(cl_kernel k, cl_uint i, cl_kernel_arg_info param) {
+  size_t n = 0;
+  if (clGetKernelArgInfo(k, i, param, 0, nullptr, &n) != CL_SUCCESS || n == 0) return {};
+  std::string out(n, '\0');
+  if (clGetKernelArgInfo(k, i, param, n, out.data(), nullptr) != CL_SUCCESS) return {};
+  while (!out.empty() && out.back() == '\0') out.pop_back();
+  return out;
+}
+
+// The size of a scalar OpenCL type by name, 0 where the name is no plain
+// scalar (a typedef such as `real` is resolved by the driver on some
+// platforms and not on others).
+size_t scalar_size(const std::string& type) {
+  if (type == "int" || type == "uint" || type == "float") return 4;
+  if (type == "long" || type == "ulong" || type == "double") return 8;
+  if (type == "short" || type == "ushort" || type == "half") return 2;
+  if (type == "char" || type == "uchar") return 1;
+  return 0;
+}
+
+const char* host_kind(const KernelArg& a) {
+  return a.kind == KernelArg::Mem ? "a buffer" : a.kind == KernelArg::Local ? "local memory" : "a value";
+}
+
+}  // namespace
+
+void check_kernel_signature(cl_kernel k, const std::vector<KernelArg>& args, const std::string& what) {
+  cl_uint n = 0;
+  CLG_CHECK(clGetKernelInfo(k, CL_KERNEL_NUM_ARGS, sizeof n, &n, nullptr), "the arguments of " + what);
+  if (n != args.size())
+    throw GraphError("kernel " + what + " takes " + std::to_string(n) + " arguments, the host passes " +
+                     std::to_string(args.size()));
+  for (cl_uint i = 0; i < n; ++i) {
+    cl_kernel_arg_address_qualifier q = 0;
+    // Without the driver's argument information (OpenCL asks for
+    // -cl-kernel-arg-info; PoCL keeps it anyway) only the count is checked.
+    if (clGetKernelArgInfo(k, i, CL_KERNEL_ARG_ADDRESS_QUALIFIER, sizeof q, &q, nullptr) != CL_SUCCESS) return;
+    const KernelArg& a = args[i];
+    const std::string name = arg_info_string(k, i, CL_KERNEL_ARG_NAME);
+    const std::string type = arg_info_string(k, i, CL_KERNEL_ARG_TYPE_NAME);
+    const std::string arg = "argument " + std::to_string(i) + (name.empty() ? "" : " '" + name + "'") + " of kernel " + what;
+    const bool buffer = q == CL_KERNEL_ARG_ADDRESS_GLOBAL || q == CL_KERNEL_ARG_ADDRESS_CONSTANT;
+    const bool local = q == CL_KERNEL_ARG_ADDRESS_LOCAL;
+    if (buffer && a.kind != KernelArg::Mem)
+      throw GraphError(arg + " is a buffer (" + type + "), the host passes " + host_kind(a));
+    if (local && a.kind != KernelArg::Local)
+      throw GraphError(arg + " is local memory (" + type + "), the host passes " + host_kind(a));
+    if (!buffer && !local) {
+      if (a.kind != KernelArg::Value)
+        throw GraphError(arg + " is a value (" + type + "), the host passes " + host_kind(a));
+      const size_t want = scalar_size(type);
+      if (want && want != a.value.size())
+        throw GraphError(arg + " is " + type + " (" + std::to_string(want) + " bytes), the host passes " +
+                         std::to_string(a.value.size()) + " bytes");
+    }
+  }
+}
+
 void set_kernel_args(cl_kernel k, const std::vector<KernelArg>& args, const std::string& what) {
+  check_kernel_signature(k, args, what);
   for (size_t i = 0; i < args.size(); ++i) {
     const auto& a = args[i];
     cl_int err = CL_SUCCESS;

@@ -71,8 +71,14 @@ struct KernelArg {
   static KernelArg real(double v, DType t);
 };
 
-// Binds args to k's arguments in order; errors name `what`.
+// Binds args to k's arguments in order, after check_kernel_signature;
+// errors name `what`.
 void set_kernel_args(cl_kernel k, const std::vector<KernelArg>& args, const std::string& what);
+// The host's arguments against the kernel's parameter list as the driver
+// reports it: their count, and where the driver keeps argument information,
+// each one's kind (buffer, local memory or value) and a scalar's size. A
+// mismatch is a GraphError naming the kernel, the argument and both sides.
+void check_kernel_signature(cl_kernel k, const std::vector<KernelArg>& args, const std::string& what);
 
 // The specialised build of a launch's kernel, recorded beside the generic
 // build the launch runs until the runtime has compiled this one

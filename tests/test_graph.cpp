@@ -372,5 +372,45 @@ TEST(Optimizer, AdamAndSgdMatchTheirReferences) {
   EXPECT_THROW(Optimizer({"adagrad"}), GraphError);
 }
 
+// The host's arguments are checked against the kernel's parameter list
+// before they are bound: copy_block (kernels/shape.cl) takes seven ints and
+// two buffers. Every launch of every test goes through the same check: the
+// count always, the kinds and sizes where the driver keeps argument
+// information (here asked for with -cl-kernel-arg-info).
+TEST(KernelSignature, MismatchesNameTheKernelAndTheArgument) {
+  cl_kernel k = runtime().create_kernel("shape", "copy_block", runtime().dtype_options(false) + " -cl-kernel-arg-info");
+  DeviceBuffer a = runtime().alloc(64, "a"), b = runtime().alloc(64, "b");
+  std::vector<KernelArg> args;
+  for (int i = 0; i < 7; ++i) args.push_back(KernelArg::i32(1));
+  args.push_back(KernelArg::buffer(a->mem));
+  args.push_back(KernelArg::buffer(b->mem));
+  EXPECT_NO_THROW(check_kernel_signature(k, args, "copy_block"));
+  auto message = [&](std::vector<KernelArg> wrong) {
+    try {
+      check_kernel_signature(k, wrong, "copy_block");
+    } catch (const GraphError& e) {
+      return std::string(e.what());
+    }
+    return std::string("no error");
+  };
+  std::vector<KernelArg> short_list(args.begin(), args.end() - 1);
+  EXPECT_NE(message(short_list).find("kernel copy_block takes 9 arguments, the host passes 8"), std::string::npos)
+      << message(short_list);
+  std::vector<KernelArg> value_for_buffer = args;
+  value_for_buffer[7] = KernelArg::i32(0);
+  std::string m = message(value_for_buffer);
+  EXPECT_NE(m.find("argument 7"), std::string::npos) << m;
+  EXPECT_NE(m.find("is a buffer"), std::string::npos) << m;
+  std::vector<KernelArg> buffer_for_value = args;
+  buffer_for_value[0] = KernelArg::buffer(a->mem);
+  m = message(buffer_for_value);
+  EXPECT_NE(m.find("argument 0 'outer'"), std::string::npos) << m;
+  std::vector<KernelArg> wide_int = args;
+  wide_int[1] = KernelArg::of(int64_t{1});
+  m = message(wide_int);
+  EXPECT_NE(m.find("is int (4 bytes), the host passes 8 bytes"), std::string::npos) << m;
+  clReleaseKernel(k);
+}
+
 }  // namespace
 }  // namespace clg::test
