@@ -21,6 +21,7 @@
 #include "runtime/runtime.h"
 #include "runtime/settings.h"
 #include "train/demo.h"
+#include "train/memory_report.h"
 #include "train/optimizer.h"
 #include "train/trainer.h"
 
@@ -325,6 +326,7 @@ std::string dump_summary(const clg::Graph& g, const clg::DumpOptions& d, const c
                 {"planned_peak_bytes", plan.arena_bytes},
                 {"naive_bytes", plan.naive_bytes},
                 {"gradient_bytes", plan.grad_bytes},
+                {"memory", clg::memory_breakdown(g, plan).to_json()},
                 {"nodes", g.num_nodes()}}
                .dump(2) +
            "\n";
@@ -342,7 +344,7 @@ std::string dump_summary(const clg::Graph& g, const clg::DumpOptions& d, const c
                 j["totals"]["flops"].get<double>() * 1e-9, bwd ? "training step" : "forward pass",
                 static_cast<double>(plan.arena_bytes) / (1 << 20), static_cast<double>(plan.naive_bytes) / (1 << 20),
                 g.num_nodes());
-  return text + line;
+  return text + line + "device memory: " + clg::memory_breakdown(g, plan).to_text() + "\n";
 }
 
 // The graph of dump --model: its outputs.

@@ -12,6 +12,7 @@
 #include "graph/op.h"
 #include "graph/ops.h"
 #include "graph/plan.h"
+#include "train/memory_report.h"
 #include "train/optimizer.h"
 
 namespace clg {
@@ -107,6 +108,31 @@ TEST(Dump, ForwardOnlyLeavesOutGradients) {
   auto j = to_json(b.g, o);
   for (const auto& n : j["nodes"]) EXPECT_FALSE(n["gradient"].get<bool>());
   EXPECT_LT(j["nodes"].size(), b.g.num_nodes());
+}
+
+// The memory breakdown's parts: 6 parameters (24 bytes), Adam's two moments
+// of each (48) and its hyperparameters, gradients and activations as
+// planned, the input; packed weights and workspace only once compiled.
+TEST(Dump, MemoryBreakdownCountsEachPart) {
+  Built b;
+  build(b, true);
+  std::vector<int> outs = {b.loss.id()};
+  auto sched = schedule_nodes(b.g, outs, true);
+  auto plan = plan_memory(b.g, sched, outs, 256);
+  MemoryBreakdown m = memory_breakdown(b.g, plan);
+  EXPECT_EQ(m.weights, 6 * 4);
+  EXPECT_GE(m.optimizer_state, 2 * 6 * 4);
+  EXPECT_LT(m.optimizer_state, 2 * 6 * 4 + 256);
+  EXPECT_EQ(m.gradients, static_cast<double>(plan.grad_bytes));
+  EXPECT_GT(m.gradients, 0);
+  EXPECT_EQ(m.activations, static_cast<double>(plan.arena_bytes));
+  EXPECT_EQ(m.inputs, 4 * 3 * 5 * 7 * 4);
+  EXPECT_FALSE(m.compiled);
+  EXPECT_DOUBLE_EQ(m.total(), m.weights + m.statistics + m.gradients + m.optimizer_state + m.activations + m.inputs);
+  auto j = m.to_json();
+  EXPECT_FALSE(j.contains("workspace_bytes"));
+  EXPECT_EQ(j["weights_bytes"], 24);
+  EXPECT_NE(m.to_text().find("optimizer state"), std::string::npos) << m.to_text();
 }
 
 }  // namespace

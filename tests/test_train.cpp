@@ -37,6 +37,8 @@ TEST(Train, LossFallsOnTheSyntheticRoom) {
   std::ostringstream log;
   auto r = train(runtime(), o, log);
   ASSERT_EQ(r.losses.size(), 40u) << log.str();
+  EXPECT_NE(log.str().find("device memory: weights"), std::string::npos) << log.str();
+  EXPECT_NE(log.str().find("workspace"), std::string::npos) << log.str();
   auto avg = [&](size_t from, size_t to) {
     double s = 0;
     for (size_t i = from; i < to; ++i) s += r.losses[i];

@@ -18,6 +18,7 @@
 #include "train/data_loader.h"
 #include "train/eval_io.h"
 #include "train/evaluate.h"
+#include "train/memory_report.h"
 #include "train/predictor.h"
 #include "train/synthetic_scene.h"
 #include "train/weights_file.h"
@@ -589,7 +590,8 @@ TrainResult TrainingRun::run() {
   total_steps_ = total;
   out_ << "training " << total - done_ << " steps of batch " << o_.model.batch << " at " << o_.model.height << "x"
        << o_.model.width << " (" << per_epoch << " steps per epoch), graph compiled in " << res_.compile_seconds
-       << " s\n" << std::flush;
+       << " s\ndevice memory: " << memory_breakdown(g_, exe_->plan(), exe_.get()).to_text() << "\n"
+       << std::flush;
   const int64_t print_every = std::max<int64_t>(1, (total - done_) / 25);
   loader_->start_epoch(epoch_);
   for (size_t i = 0; i < batch_in_epoch_; ++i) loader_->next();
