@@ -20,6 +20,7 @@ cli::Args infer_args();
 cli::Args export_args();
 cli::Args dump_args();
 cli::Args bench_peak_args();
+cli::Args bench_infer_args();
 cli::Args options_args();
 // Every command's table, in the order of the top-level help; `clgraph
 // options --json` prints them and tests/test_options walks them.
@@ -37,5 +38,6 @@ RuntimeOptions runtime_options(const std::string& device);
 int cmd_eval(int argc, char** argv);
 int cmd_infer(int argc, char** argv);
 int cmd_export(int argc, char** argv);
+int cmd_bench_infer(int argc, char** argv);
 
 }  // namespace clg::app

@@ -51,7 +51,7 @@ const char* kUsage =
     "  infer     depth maps (16-bit PNG, colour PNG, .npy, PLY) from images, folders or videos\n"
     "  export    the inference weights of a checkpoint (no optimizer state): for eval and infer\n"
     "  dump      write a graph as DOT (for dot -Tsvg) or JSON\n"
-    "  bench     kernel benchmarks (gemm, conv, losses, peak)\n"
+    "  bench     benchmarks (gemm, conv, losses, peak, infer)\n"
     "  options   every command's options with their types and accepted ranges\n\n"
     "Run 'clgraph <command> --help' for the options of a command.\n"
     "Environment: CLGRAPH_DEVICE, CLGRAPH_CACHE_DIR and the runtime's other switches; 'clgraph devices\n"
@@ -419,7 +419,8 @@ int cmd_bench(int argc, char** argv) {
       "  gemm    matrix product: own tiled kernel and CLBlast, GFLOP/s and share of peak\n"
       "  peak    the machine's measured fp32 FMA peak\n"
       "  conv    conv2d forward / input-grad / weight-grad, GFLOP/s, share of peak\n"
-      "  losses  warp, SSIM, photometric, smoothness forward/backward: GB/s vs measured bandwidth\n\n"
+      "  losses  warp, SSIM, photometric, smoothness forward/backward: GB/s vs measured bandwidth\n"
+      "  infer   depth inference over a folder of images, pipelined and one at a time: images/s\n\n"
       "Run 'clgraph bench <kernel> --help' for its options.\n";
   if (argc < 1 || !std::strcmp(argv[0], "--help") || !std::strcmp(argv[0], "-h")) {
     std::fputs(usage, argc < 1 ? stderr : stdout);
@@ -430,6 +431,7 @@ int cmd_bench(int argc, char** argv) {
   if (which == "peak") return cmd_bench_peak(argc - 1, argv + 1);
   if (which == "conv") return clg::bench::bench_conv_main(argc, argv);
   if (which == "losses") return clg::bench::bench_losses_main(argc - 1, argv + 1);
+  if (which == "infer") return clg::app::cmd_bench_infer(argc - 1, argv + 1);
   std::fprintf(stderr, "clgraph bench: unknown kernel '%s'\n%s", which.c_str(), usage);
   return 2;
 }

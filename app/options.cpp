@@ -181,6 +181,22 @@ Args dump_args() {
                cli::flag("low-memory", "plan the backward pass without kept intermediates (as train --low-memory)")});
 }
 
+Args bench_infer_args() {
+  return Args("bench infer",
+              "Depth inference over a folder of images as `infer` runs it (decoding, network, resizing, PNG "
+              "writing), pipelined and one image at a time, in one run: images/s and the share of the time in "
+              "the network. Without --weights the network has its seeded initial weights.",
+              {cli::text("weights", "FILE", "weights or checkpoint (default: seeded initial weights)"),
+               cli::choice("model", "architecture without --weights", "monoindoor", {"monoindoor", "monodepth2"}),
+               cli::integer("height", "H", "network input height", "256", 32, 4096, 32),
+               cli::integer("width", "W", "network input width", "320", 32, 4096, 32),
+               cli::integer("images", "N", "images in the folder", "20", 1, 100000),
+               cli::integer("image-height", "H", "the images' height", "480", 8, 8192),
+               cli::integer("image-width", "W", "the images' width", "640", 8, 8192),
+               cli::text("device", "SEL", "device index or name substring"),
+               cli::flag("json", "machine-readable output")});
+}
+
 Args bench_peak_args() {
   return Args("bench peak",
               "Measures the machine's fp32 FMA peak: one thread per core, each running 12 independent "
@@ -202,7 +218,7 @@ Args options_args() {
 std::vector<Args> all_commands() {
   return {devices_args(), train_args(),      train_demo_args(),          eval_args(),
           infer_args(),   export_args(),     dump_args(),                bench_gemm_args(),
-          bench_peak_args(), bench::bench_conv_args(), bench::bench_losses_args(), options_args()};
+          bench_peak_args(), bench_infer_args(), bench::bench_conv_args(), bench::bench_losses_args(), options_args()};
 }
 
 models::MonoIndoorConfig apply_model_switches(const Args& a, models::MonoIndoorConfig c) {

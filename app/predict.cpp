@@ -2,9 +2,13 @@
 // use. Each reads only the tensors it needs, from a training checkpoint, a
 // weights-only file or converted Monodepth2 weights, at the resolution the
 // weights were trained at or another one.
+#include <unistd.h>
+
 #include <algorithm>
 #include <cstdio>
 #include <filesystem>
+#include <functional>
+#include <memory>
 #include <iostream>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
@@ -16,6 +20,7 @@
 #include "runtime/runtime.h"
 #include "train/eval_io.h"
 #include "train/evaluate.h"
+#include "train/inference_pipeline.h"
 #include "train/predictor.h"
 #include "train/synthetic_scene.h"
 #include "train/trainer.h"
@@ -169,14 +174,16 @@ struct InferOutput {
 };
 
 // One frame's depth maps at the input's own size.
-void write_prediction(Predictor& model, const std::string& name, const cv::Mat& rgb, InferOutput& o) {
-  auto pred = model.depth(rgb);
+// The outputs of one prediction: depth and disparity at the image's size.
+void write_prediction(const InferItem& item, InferOutput& o) {
+  const auto& pred = item.pred;
+  const cv::Mat& rgb = item.rgb;
   cv::Mat disp, inv_full;
   cv::resize(pred.disp, disp, rgb.size(), 0, 0, cv::INTER_LINEAR);
   cv::Mat inv = 1.0 / pred.depth;
   cv::resize(inv, inv_full, rgb.size(), 0, 0, cv::INTER_LINEAR);
   cv::Mat depth = 1.0 / inv_full;
-  std::string base = o.dir + "/" + name;
+  std::string base = o.dir + "/" + item.name;
   data::save_depth_png16(base + "_depth.png", depth);
   data::save_colormapped_disparity(base + "_disp.png", disp);
   json files = {base + "_depth.png", base + "_disp.png"};
@@ -190,22 +197,36 @@ void write_prediction(Predictor& model, const std::string& name, const cv::Mat& 
     data::save_ply(base + ".ply", depth, o.K, &rgb);
     files.push_back(base + ".ply");
   }
-  o.written.push_back({{"input", name}, {"files", files}});
-  if (!o.quiet) std::cout << name << " -> " << base << "_depth.png, " << base << "_disp.png\n";
+  o.written.push_back({{"input", item.name}, {"files", files}});
+  if (!o.quiet) std::cout << item.name << " -> " << base << "_depth.png, " << base << "_disp.png\n";
 }
 
-void infer_video(Predictor& model, const std::string& input, InferOutput& o) {
-  cv::VideoCapture cap(input);
-  if (!cap.isOpened()) throw Error("infer: " + input + " is neither an image, a folder of images nor a readable video");
-  cv::Mat bgr;
-  for (int i = 0; cap.read(bgr); ++i) {
-    cv::Mat rgb;
-    cv::cvtColor(bgr, rgb, cv::COLOR_BGR2RGB);
+// Reads the images of a list one after another.
+std::function<bool(InferItem&)> image_reader(const std::vector<std::string>& images) {
+  auto next = std::make_shared<size_t>(0);
+  return [images, next](InferItem& item) {
+    if (*next >= images.size()) return false;
+    const std::string& p = images[(*next)++];
+    item.name = fs::path(p).stem().string();
+    item.rgb = read_rgb(p);
+    return true;
+  };
+}
+
+// Reads a video's frames one after another (frame_000000, ...).
+std::function<bool(InferItem&)> video_reader(const std::string& input) {
+  auto cap = std::make_shared<cv::VideoCapture>(input);
+  if (!cap->isOpened()) throw Error("infer: " + input + " is neither an image, a folder of images nor a readable video");
+  auto index = std::make_shared<int>(0);
+  return [cap, index](InferItem& item) {
+    cv::Mat bgr;
+    if (!cap->read(bgr)) return false;
+    cv::cvtColor(bgr, item.rgb, cv::COLOR_BGR2RGB);
     char name[32];
-    std::snprintf(name, sizeof name, "frame_%06d", i);
-    write_prediction(model, name, rgb, o);
-  }
-  if (o.written.empty()) throw Error("infer: " + input + " has no decodable frames");
+    std::snprintf(name, sizeof name, "frame_%06d", (*index)++);
+    item.name = name;
+    return true;
+  };
 }
 
 }  // namespace
@@ -230,9 +251,113 @@ int cmd_infer(int argc, char** argv) {
   print_notes(resampled, cfg);
   file = {};
   fs::create_directories(o.dir);
-  if (images.empty()) infer_video(model, input, o);
-  for (const auto& p : images) write_prediction(model, fs::path(p).stem().string(), read_rgb(p), o);
-  if (a.flag("json")) std::cout << o.written.dump(2) << "\n";
+  auto read = images.empty() ? video_reader(input) : image_reader(images);
+  InferStats st = run_depth_pipeline(model, read, [&](InferItem& item) { write_prediction(item, o); });
+  if (images.empty() && st.images == 0) throw Error("infer: " + input + " has no decodable frames");
+  if (a.flag("json")) {
+    std::cout << json{{"written", o.written},
+                      {"images", st.images},
+                      {"seconds", st.seconds},
+                      {"images_per_second", st.images_per_second()},
+                      {"network_seconds", st.network_seconds}}
+                     .dump(2)
+              << "\n";
+  } else {
+    std::printf("%zu images in %.2f s (%.2f images/s, %.0f%% of it in the network)\n", st.images, st.seconds,
+                st.images_per_second(), 100 * st.network_share());
+  }
+  return 0;
+}
+
+namespace {
+
+// The folder bench infer reads: frames of the embedded room at the images'
+// size, as PNG files (decoding is part of what it measures).
+std::vector<std::string> write_bench_images(const Args& a, const fs::path& dir) {
+  data::SyntheticOptions so;
+  so.height = static_cast<int>(a.integer("image-height"));
+  so.width = static_cast<int>(a.integer("image-width"));
+  so.frames = static_cast<int>(std::min<int64_t>(a.integer("images"), 8));
+  so.walk = 1;
+  data::Sequence seq = data::make_synthetic_sequence(so);
+  std::vector<std::string> images;
+  for (int64_t i = 0; i < a.integer("images"); ++i) {
+    cv::Mat rgb = seq.load_image(static_cast<size_t>(i) % seq.size()), bgr;
+    cv::cvtColor(rgb, bgr, cv::COLOR_RGB2BGR);
+    char name[32];
+    std::snprintf(name, sizeof name, "image_%05lld.png", static_cast<long long>(i));
+    images.push_back((dir / name).string());
+    if (!cv::imwrite(images.back(), bgr)) throw Error("bench infer: cannot write " + images.back());
+  }
+  return images;
+}
+
+json infer_stats_json(const InferStats& st) {
+  return {{"images", st.images},
+          {"seconds", st.seconds},
+          {"images_per_second", st.images_per_second()},
+          {"ms_per_image", st.images ? 1e3 * st.seconds / static_cast<double>(st.images) : 0},
+          {"network_seconds", st.network_seconds},
+          {"network_share", st.network_share()},
+          {"read_seconds", st.read_seconds},
+          {"write_seconds", st.write_seconds}};
+}
+
+}  // namespace
+
+int cmd_bench_infer(int argc, char** argv) {
+  Args a = bench_infer_args();
+  if (!a.parse(argc, argv)) return 0;
+  models::MonoIndoorConfig cfg =
+      a.str("model") == "monodepth2" ? models::MonoIndoorConfig::monodepth2() : models::MonoIndoorConfig{};
+  SafeTensors file;
+  if (!a.str("weights").empty()) {
+    file = read_safetensors(a.str("weights"));
+    cfg = model_config(file, a.str("weights"), a);
+  }
+  cfg.height = a.integer("height"), cfg.width = a.integer("width");
+  cfg.validate();
+  const fs::path dir = fs::temp_directory_path() / ("clgraph-bench-infer-" + std::to_string(::getpid()));
+  fs::create_directories(dir / "out");
+  struct Cleanup {
+    fs::path d;
+    ~Cleanup() {
+      std::error_code ec;
+      fs::remove_all(d, ec);
+    }
+  } cleanup{dir};
+  const auto images = write_bench_images(a, dir);
+  Runtime rt(runtime_options(a.str("device")));
+  StateStore store(rt);
+  Predictor model(rt, store, cfg);
+  if (!a.str("weights").empty()) model.load(file, a.str("weights"), /*pose=*/false);
+  InferOutput o;
+  o.dir = (dir / "out").string(), o.quiet = true;
+  auto write = [&](InferItem& item) { write_prediction(item, o); };
+  // A first image compiles what the first launch compiles; then one image
+  // at a time, then pipelined, in the same process.
+  run_depth_pipeline(model, image_reader({images.front()}), write, false);
+  InferStats serial = run_depth_pipeline(model, image_reader(images), write, false);
+  InferStats piped = run_depth_pipeline(model, image_reader(images), write, true);
+  if (a.flag("json")) {
+    std::cout << json{{"network", std::to_string(cfg.height) + "x" + std::to_string(cfg.width)},
+                      {"image", std::to_string(a.integer("image-height")) + "x" + std::to_string(a.integer("image-width"))},
+                      {"one_at_a_time", infer_stats_json(serial)},
+                      {"pipelined", infer_stats_json(piped)},
+                      {"pipelined_over_one_at_a_time", piped.seconds / serial.seconds}}
+                     .dump(2)
+              << "\n";
+    return 0;
+  }
+  std::printf("depth inference, network %lldx%lld, %zu images of %lldx%lld (PNG) on %s\n",
+              static_cast<long long>(cfg.height), static_cast<long long>(cfg.width), images.size(),
+              static_cast<long long>(a.integer("image-height")), static_cast<long long>(a.integer("image-width")),
+              rt.device().name.c_str());
+  for (const auto& [what, st] : {std::pair<const char*, const InferStats&>{"one at a time", serial}, {"pipelined", piped}})
+    std::printf("  %-14s %6.2f images/s, %7.1f ms an image, network %5.1f ms an image (%.0f%% of the time)\n", what,
+                st.images_per_second(), 1e3 * st.seconds / static_cast<double>(st.images),
+                1e3 * st.network_seconds / static_cast<double>(st.images), 100 * st.network_share());
+  std::printf("  pipelined / one at a time: %.2f of the time\n", piped.seconds / serial.seconds);
   return 0;
 }
 

@@ -139,10 +139,19 @@ cv::Mat to_mat(const std::vector<float>& v, int h, int w) {
 }
 }  // namespace
 
-Predictor::Depth Predictor::depth(const cv::Mat& rgb) {
+Predictor::Depth Predictor::depth(const cv::Mat& rgb) { return depth_of_input(input_of(rgb)); }
+
+std::vector<float> Predictor::input_of(const cv::Mat& rgb) const {
+  return image_to_chw(rgb, static_cast<int>(cfg_.height), static_cast<int>(cfg_.width));
+}
+
+Predictor::Depth Predictor::depth_of_input(const std::vector<float>& input) {
   auto& d = *depth_;
   int h = static_cast<int>(cfg_.height), w = static_cast<int>(cfg_.width);
-  d.exe->set_input(d.image, image_to_chw(rgb, h, w));
+  if (input.size() != static_cast<size_t>(3 * h * w))
+    throw Error("depth: an input of " + std::to_string(input.size()) + " values, expected 3x" + std::to_string(h) +
+                "x" + std::to_string(w));
+  d.exe->set_input(d.image, input);
   d.exe->run();
   return {to_mat(d.exe->read_f32(d.disp), h, w), to_mat(d.exe->read_f32(d.depth), h, w)};
 }

@@ -28,6 +28,11 @@ class Predictor {
   // An RGB image (CV_8UC3, or CV_32FC3 in [0,1]) of any size, resized with
   // area interpolation to the network size.
   Depth depth(const cv::Mat& rgb);
+  // depth() in two halves, so that the resizing can run on another thread
+  // than the network: the network's input for an image (no device work;
+  // safe on any thread), and the prediction from it.
+  std::vector<float> input_of(const cv::Mat& rgb) const;
+  Depth depth_of_input(const std::vector<float>& input);
   // Target-to-source transform (X_src = T X_tgt) for an ordered pair of
   // frames with intrinsics K at the images' native size, with the residual
   // refinement when the model has it.
