@@ -111,6 +111,14 @@ std::vector<unsigned char> StateStore::read_bytes(const std::string& name) {
   return bytes;
 }
 
+void StateStore::write_bytes(const std::string& name, const std::vector<unsigned char>& bytes) {
+  const Entry& e = entry(name);
+  if (bytes.size() != static_cast<size_t>(numel(e.shape)) * dtype_size(e.dtype))
+    throw GraphError("writing " + std::to_string(bytes.size()) + " bytes into '" + name + "' of shape " +
+                     shape_str(e.shape));
+  rt_.write(e.buf->mem(), 0, bytes.size(), bytes.data(), "'" + name + "'");
+}
+
 std::vector<double> StateStore::read(const std::string& name) { return decode(read_bytes(name), dtype(name)); }
 
 void StateStore::write(const std::string& name, const std::vector<double>& values) {
@@ -295,8 +303,8 @@ void Executable::record(ScratchArena& arena) {
   }
   arena.kept_produced.clear();
   // Pass 2 records the launches with their arguments bound.
-  for (int nid : schedule_) {
-    const Node& n = g_.node(nid);
+  for (size_t pos = 0; pos < schedule_.size(); ++pos) {
+    const Node& n = g_.node(schedule_[pos]);
     size_t before = launches_.size();
     arena.cursor = 0;
     EmitContext ctx(rt_, g_, n, buffer_of, false, &launches_, nullptr, &arena);
@@ -305,6 +313,7 @@ void Executable::record(ScratchArena& arena) {
     // Unless the op split its counts itself, the node's totals are spread
     // over its launches so that profiles add up per node.
     size_t count = launches_.size() - before;
+    launch_pos_.resize(launches_.size(), static_cast<int>(pos));
     if (count == 0) continue;
     double f = n.def->flops(g_, n), b = n.def->bytes(g_, n);
     for (size_t i = before; i < launches_.size(); ++i) {
@@ -320,7 +329,16 @@ void Executable::run() {
   // Between two runs, never before the first: the generic builds run at
   // least once.
   if (ran_ && staging_.staged && rt_.specialised_ready()) swap_in_specialised();
-  for (const auto& l : launches_) enqueue(l);
+  if (hooks_.empty()) {
+    for (const auto& l : launches_) enqueue(l);
+  } else {
+    auto hook = hooks_.begin();
+    for (size_t i = 0; i < launches_.size(); ++i) {
+      for (; hook != hooks_.end() && hook->first <= i; ++hook) hook->second();
+      enqueue(launches_[i]);
+    }
+    for (; hook != hooks_.end(); ++hook) hook->second();
+  }
   if (rt_.profiling()) rt_.profiler().collect();
   // The first run compiles every kernel variant of this step that the
   // helper has not.

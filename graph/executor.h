@@ -2,6 +2,7 @@
 // Compiles a graph into a recorded list of launches with bound arguments, and
 // replays it. Persistent tensors (params, state) live in a StateStore that
 // several executables (training step, evaluation) share.
+#include <functional>
 #include <map>
 #include <memory>
 #include <string>
@@ -55,6 +56,8 @@ class StateStore {
   // The tensor's bytes as the device holds them (its dtype's encoding):
   // checkpoints copy them without a round trip through doubles.
   std::vector<unsigned char> read_bytes(const std::string& name);
+  // Writes bytes in the tensor's dtype encoding (read_bytes' inverse).
+  void write_bytes(const std::string& name, const std::vector<unsigned char>& bytes);
   void write(const std::string& name, const std::vector<double>& values);
   Runtime& runtime() { return rt_; }
 
@@ -82,8 +85,15 @@ class Executable {
   Executable(const Executable&) = delete;
   Executable& operator=(const Executable&) = delete;
 
-  // Enqueues the whole step and returns; reads wait for it.
+  // Enqueues the whole step and returns; reads wait for it. The hooks
+  // (set_hooks) run on the calling thread as the step is enqueued.
   void run();
+  // hooks[i] is called just before launch i is enqueued, hooks[launches().size()]
+  // after the last: a data-parallel step reads its gradients as they are
+  // done and writes back the averaged ones before the optimizer reads them.
+  void set_hooks(std::map<size_t, std::function<void()>> hooks) { hooks_ = std::move(hooks); }
+  // Per launch: its node's position in schedule().
+  const std::vector<int>& launch_positions() const { return launch_pos_; }
   // Enqueues only the given launches (indices into launches()), in that
   // order, after a first run(): a benchmark repeats one pass back to back.
   void replay(const std::vector<size_t>& which);
@@ -129,6 +139,8 @@ class Executable {
   std::vector<cl_mem> sub_buffers_;     // released on destruction
   std::vector<cl_mem> buffer_of_;       // per tensor id
   std::vector<Launch> launches_;
+  std::vector<int> launch_pos_;
+  std::map<size_t, std::function<void()>> hooks_;
   double compile_seconds_ = 0;
   KernelStaging staging_;
   long specialised_swaps_ = 0;

@@ -136,6 +136,11 @@ struct GraphOptions {
   // gradient 5.9 -> 4.7 ms), and more activation memory (MonoIndoor++ at
   // 256x320: 525 -> 704 MiB per image).
   bool keep_intermediates = true;
+  // Training batch norm takes its statistics over the batches of every
+  // process of a data-parallel job (graph/collective.h), as PyTorch's
+  // SyncBatchNorm: the forward pass sums the batch means and variances,
+  // the backward pass the two per-channel sums of its input gradient.
+  bool sync_batch_norm = false;
 };
 
 class Graph {

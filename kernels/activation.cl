@@ -77,11 +77,15 @@ CLG_INLINE uint dropout_key(const uint seed_lo, const uint seed_hi, const uint s
 // launches replay unchanged while masks differ from step to step.
 __kernel void dropout_forward(const int n, __global const real* restrict x, __global const real* restrict step,
                               const uint seed_lo, const uint seed_hi, const uint threshold, const real scale,
-                              __global real* restrict y, __global real* restrict mask) {
+                              __global real* restrict y, __global real* restrict mask, const int per_sample,
+                              const int n_mul, const int n_add) {
   const int i = get_global_id(0);
   if (i >= n) return;
   const uint key = dropout_key(seed_lo, seed_hi, (uint)step[0]);
-  const real m = lowbias32(key ^ (uint)i) < threshold ? (real)0 : scale;
+  // The element's index in a data-parallel job's global batch (sample
+  // i / per_sample is the global batch's sample * n_mul + n_add).
+  const uint gi = (uint)((i / per_sample) * n_mul + n_add) * (uint)per_sample + (uint)(i % per_sample);
+  const real m = lowbias32(key ^ gi) < threshold ? (real)0 : scale;
   mask[i] = m;
   y[i] = x[i] * m;
 }

@@ -361,9 +361,12 @@ CLG_INLINE uint counter_value(const int has_counter, __global const real* CNT) {
 // which so needs neither the candidates nor the noise.
 __kernel void automask_min(const int P, const uint seed, const real noise_std, const int has_counter,
                            __global const real* restrict ID, __global const real* restrict RP,
-                           __global const real* restrict CNT, __global real* restrict out,
-                           __global real* restrict mask, __global real* restrict winner) {
-  const int p = flat_global_id(), n = get_global_id(2);
+                           __global const real* restrict CNT, const int n_mul, const int n_add,
+                           __global real* restrict out, __global real* restrict mask,
+                           __global real* restrict winner) {
+  // n_mul, n_add: this process's sample n is sample n * n_mul + n_add of a
+  // data-parallel job's global batch, whose index the noise hashes.
+  const int p = flat_global_id(), n = get_global_id(2), gn = n * n_mul + n_add;
   if (p >= P) return;
   const uint counter = counter_value(has_counter, CNT);
   int best = -1;
@@ -374,7 +377,7 @@ __kernel void automask_min(const int P, const uint seed, const real noise_std, c
     if (k < AUTOMASK_KI) {
       const int i = (n * AUTOMASK_KI + k) * P + p;
       v = ID[i];
-      if (noise_std != (real)0) v += noise_std * gauss_noise(seed, counter, (uint)i);
+      if (noise_std != (real)0) v += noise_std * gauss_noise(seed, counter, (uint)((gn * AUTOMASK_KI + k) * P + p));
     } else {
       v = RP[(n * AUTOMASK_KR + k - AUTOMASK_KI) * P + p];
     }

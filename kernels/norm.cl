@@ -22,8 +22,10 @@ CLG_INLINE real bn_scale(__global const real* restrict s, const int c, const int
 
 // Batch mean and biased variance per channel. Two passes over the data (mean,
 // then centred squares) keep the variance accurate in float when |mean| is
-// large against the spread. With `update`, the running statistics move
-// towards the batch ones with the unbiased variance, as torch.nn.BatchNorm2d.
+// large against the spread. With `update` 1, the running statistics move
+// towards the batch ones with the unbiased variance, as torch.nn.BatchNorm2d;
+// with 2 (synchronised batch norm), invstd_out receives the biased variance
+// and the host takes the job's statistics from it.
 __kernel void bn_stats(const int N, const int C, const int HW, __global const real* restrict x,
                        __global real* restrict mean_out, __global real* restrict invstd_out,
                        __global real* restrict run_mean, __global real* restrict run_var, const real momentum,
@@ -55,8 +57,8 @@ __kernel void bn_stats(const int N, const int C, const int HW, __global const re
   }
   const real var = (hsum16(q16) + q1) / count;
   mean_out[c] = mean;
-  invstd_out[c] = rsqrt(var + eps);
-  if (update) {
+  invstd_out[c] = update == 2 ? var : rsqrt(var + eps);
+  if (update == 1) {
     run_mean[c] = ((real)1 - momentum) * run_mean[c] + momentum * mean;
     run_var[c] = ((real)1 - momentum) * run_var[c] + momentum * var * count / (count - (real)1);
   }

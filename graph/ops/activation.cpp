@@ -4,6 +4,8 @@
 //   dropout                       (x, step) -> (y, mask); advances step when it mutates it
 #include "graph/ops/activation.h"
 
+#include "graph/collective.h"
+
 #include <algorithm>
 #include <cmath>
 
@@ -122,7 +124,9 @@ class DropoutOp : public OpDef {
              {KernelArg::i32(n), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)),
               KernelArg::of(static_cast<cl_uint>(seed & 0xffffffffu)), KernelArg::of(static_cast<cl_uint>(seed >> 32)),
               KernelArg::of(static_cast<cl_uint>(dropout_threshold(p))), KernelArg::real(1.0 / (1.0 - p), t),
-              KernelArg::buffer(c.out_buf(0)), KernelArg::buffer(c.out_buf(1))});
+              KernelArg::buffer(c.out_buf(0)), KernelArg::buffer(c.out_buf(1)),
+              KernelArg::i32(c.in(0).shape.empty() || c.in(0).shape[0] == 0 ? n : n / c.in(0).shape[0]),
+              KernelArg::i32(sample_map().mul), KernelArg::i32(sample_map().add)});
     if (!c.node().mutates.empty()) {
       if (c.node().mutates.size() != 1 || c.node().mutates[0] != c.node().inputs[1])
         throw GraphError("op dropout (" + c.node().label + ") may only advance its own step counter");

@@ -5,6 +5,8 @@
 // pool, with the means' intermediate a planned graph tensor.
 #include "graph/ops/loss.h"
 
+#include "graph/collective.h"
+
 #include <algorithm>
 
 #include "graph/op.h"
@@ -221,7 +223,9 @@ std::vector<KernelArg> automask_args(EmitContext& c) {
           KernelArg::i32(l.counter ? 1 : 0),
           KernelArg::buffer(c.in_buf(l.identity)),
           KernelArg::buffer(c.in_buf(0)),
-          KernelArg::buffer(c.in_buf(l.counter))};
+          KernelArg::buffer(c.in_buf(l.counter)),
+          KernelArg::i32(sample_map().mul),
+          KernelArg::i32(sample_map().add)};
 }
 
 class AutomaskMinOp : public OpDef {

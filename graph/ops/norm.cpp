@@ -9,10 +9,14 @@
 #include "graph/ops/norm.h"
 
 #include <algorithm>
+#include <cmath>
+
+#include "graph/collective.h"
 
 #include "graph/op.h"
 #include "graph/ops/launch.h"
 #include "graph/ops.h"
+#include "runtime/runtime.h"
 
 namespace clg {
 namespace {
@@ -39,6 +43,36 @@ void expect_channel_vector(const InferContext& c, size_t i, const char* what) {
   const Shape& s = c.shape(i);
   if (s.size() != 1 || s[0] != c.shape(0)[1])
     c.fail(std::string(what) + " must be [C] with C = " + std::to_string(c.shape(0)[1]) + " channels of x");
+}
+
+// The job's reductions where a synchronised batch norm takes its statistics
+// over several processes, else nullptr (one process: the local statistics
+// are the job's).
+Collective* sync_collective(const EmitContext& c) {
+  Collective* coll = collective();
+  return c.attrs().i("sync", 0) && coll && coll->size() > 1 ? coll : nullptr;
+}
+
+// Values of a small device tensor as doubles, and back (host steps).
+std::vector<double> read_values(Runtime& rt, cl_mem m, size_t n, DType t, const char* what) {
+  std::vector<double> v(n);
+  if (t == DType::F64) {
+    rt.read(m, 0, n * sizeof(double), v.data(), what);
+  } else {
+    std::vector<float> f(n);
+    rt.read(m, 0, n * sizeof(float), f.data(), what);
+    std::copy(f.begin(), f.end(), v.begin());
+  }
+  return v;
+}
+
+void write_values(Runtime& rt, cl_mem m, const std::vector<double>& v, DType t, const char* what) {
+  if (t == DType::F64) {
+    rt.write(m, 0, v.size() * sizeof(double), v.data(), what);
+  } else {
+    std::vector<float> f(v.begin(), v.end());
+    rt.write(m, 0, f.size() * sizeof(float), f.data(), what);
+  }
 }
 
 class BatchNormTrainOp : public OpDef {
@@ -72,14 +106,51 @@ class BatchNormTrainOp : public OpDef {
     cl_mem rm = update ? c.mutated_buf(0) : c.out_buf(1);
     cl_mem rv = update ? c.mutated_buf(1) : c.out_buf(2);
     double momentum = c.attrs().f("momentum"), eps = c.attrs().f("eps");
+    Collective* sync = sync_collective(c);
     cl_kernel ks = c.kernel("norm", "bn_stats", c.dtype_options(t));
     double xbytes = static_cast<double>(c.in(0).bytes());
     c.launch(ks, {static_cast<size_t>(d.c)}, {1},
              {KernelArg::i32(d.n), KernelArg::i32(d.c), KernelArg::i32(d.hw), KernelArg::buffer(c.in_buf(0)),
               KernelArg::buffer(c.out_buf(1)), KernelArg::buffer(c.out_buf(2)), KernelArg::buffer(rm),
               KernelArg::buffer(rv), KernelArg::real(momentum, t), KernelArg::real(eps, t),
-              KernelArg::i32(update ? 1 : 0)},
+              KernelArg::i32(sync ? 2 : update ? 1 : 0)},
              4.0 * static_cast<double>(numel(c.in(0).shape)), 2.0 * xbytes);
+    if (sync) {
+      // bn_stats left this process's mean and biased variance (mode 2): the
+      // job's come from the sums over the processes (equal batches), then
+      // the running statistics move as one process's over the whole batch.
+      Runtime& rt = c.runtime();
+      cl_mem mean_buf = c.out_buf(1), s_buf = c.out_buf(2);
+      const size_t C = static_cast<size_t>(d.c);
+      const double count = static_cast<double>(d.n * d.hw) * sync->size();
+      c.host("synchronised batch statistics", [=, &rt](cl_command_queue) {
+        std::vector<double> mean = read_values(rt, mean_buf, C, t, "batch mean");
+        std::vector<double> var = read_values(rt, s_buf, C, t, "batch variance");
+        std::vector<double> sums(3 * C);
+        for (size_t i = 0; i < C; ++i) sums[i] = mean[i], sums[C + i] = var[i], sums[2 * C + i] = mean[i] * mean[i];
+        sync->allreduce_sum(sums, "synchronised batch norm statistics");
+        const double p = sync->size();
+        std::vector<double> invstd(C);
+        for (size_t i = 0; i < C; ++i) {
+          mean[i] = sums[i] / p;
+          // Within-process variance plus the spread of the process means.
+          var[i] = std::max(0.0, sums[C + i] / p + sums[2 * C + i] / p - mean[i] * mean[i]);
+          invstd[i] = 1.0 / std::sqrt(var[i] + eps);
+        }
+        write_values(rt, mean_buf, mean, t, "batch mean");
+        write_values(rt, s_buf, invstd, t, "batch invstd");
+        if (update) {
+          std::vector<double> run_mean = read_values(rt, rm, C, t, "running mean");
+          std::vector<double> run_var = read_values(rt, rv, C, t, "running variance");
+          for (size_t i = 0; i < C; ++i) {
+            run_mean[i] = (1 - momentum) * run_mean[i] + momentum * mean[i];
+            run_var[i] = (1 - momentum) * run_var[i] + momentum * var[i] * count / (count - 1);
+          }
+          write_values(rt, rm, run_mean, t, "running mean");
+          write_values(rt, rv, run_var, t, "running variance");
+        }
+      });
+    }
     cl_kernel ka = c.kernel("norm", "bn_apply", c.dtype_options(t));
     launch_rows(c, ka, d,
                 {KernelArg::i32(d.c), KernelArg::i32(d.hw), KernelArg::i32(0), KernelArg::real(eps, t),
@@ -185,7 +256,8 @@ class BatchNormBackwardInputOp : public OpDef {
     launch_rows(c, k, d,
                 {KernelArg::i32(d.c), KernelArg::i32(d.hw), KernelArg::i32(train ? 1 : 0),
                  KernelArg::i32(c.attrs().i("from_var")), KernelArg::real(c.attrs().f("eps"), t),
-                 KernelArg::real(1.0 / static_cast<double>(d.n * d.hw), t), KernelArg::buffer(c.in_buf(0)),
+                 KernelArg::real(1.0 / (static_cast<double>(d.n * d.hw) * (sync_collective(c) ? collective()->size() : 1)), t),
+                 KernelArg::buffer(c.in_buf(0)),
                  KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.in_buf(3)),
                  KernelArg::buffer(c.in_buf(4)), KernelArg::buffer(sg), KernelArg::buffer(sgx),
                  KernelArg::buffer(c.out_buf())});
@@ -196,9 +268,47 @@ class BatchNormBackwardInputOp : public OpDef {
   }
 };
 
+// (sum g, sum g xhat) over every process of a job (graph/collective.h):
+// the input gradient of a synchronised batch norm takes the job's sums,
+// while its weight and bias keep this process's (their gradients are
+// averaged over the processes with the others').
+class BatchNormSyncSumsOp : public OpDef {
+ public:
+  const char* name() const override { return "batch_norm2d_sync_sums"; }
+  std::vector<TensorType> infer(const InferContext& c) const override {
+    c.expect_inputs(2);
+    c.expect_same_dtype();
+    if (c.shape(0).size() != 1 || c.shape(1) != c.shape(0)) c.fail("expected two [C] sums");
+    return {{c.shape(0), c.dtype(0)}, {c.shape(0), c.dtype(0)}};
+  }
+  void emit(EmitContext& c) const override {
+    const size_t bytes = c.in(0).bytes();
+    Collective* sync = sync_collective(c);
+    if (!sync) {
+      c.copy(c.in_buf(0), 0, c.out_buf(0), 0, bytes);
+      c.copy(c.in_buf(1), 0, c.out_buf(1), 0, bytes);
+      return;
+    }
+    Runtime& rt = c.runtime();
+    const DType t = c.in(0).dtype;
+    const size_t C = static_cast<size_t>(c.in(0).shape[0]);
+    cl_mem a = c.in_buf(0), b = c.in_buf(1), oa = c.out_buf(0), ob = c.out_buf(1);
+    c.host("synchronised batch norm gradient sums", [=, &rt](cl_command_queue) {
+      std::vector<double> v = read_values(rt, a, C, t, "sum g");
+      std::vector<double> w = read_values(rt, b, C, t, "sum g xhat");
+      v.insert(v.end(), w.begin(), w.end());
+      sync->allreduce_sum(v, "synchronised batch norm gradient sums");
+      write_values(rt, oa, std::vector<double>(v.begin(), v.begin() + static_cast<std::ptrdiff_t>(C)), t, "sum g");
+      write_values(rt, ob, std::vector<double>(v.begin() + static_cast<std::ptrdiff_t>(C), v.end()), t, "sum g xhat");
+    });
+  }
+  bool differentiable() const override { return false; }
+};
+
 // Shared by both modes: mean/scale are (batch mean, invstd) in training and
 // (running mean, running var) in evaluation.
-std::vector<Tensor> bn_gradient(GradContext& c, Tensor mean, Tensor scale, bool train, bool from_var, double eps) {
+std::vector<Tensor> bn_gradient(GradContext& c, Tensor mean, Tensor scale, bool train, bool from_var, double eps,
+                                bool sync = false) {
   Graph& g = c.graph();
   Tensor x = c.input(0), w = c.input(1);
   Tensor gy = c.grad_output_or_zeros(0);
@@ -210,7 +320,12 @@ std::vector<Tensor> bn_gradient(GradContext& c, Tensor mean, Tensor scale, bool 
   if (c.needs_grad(0)) {
     Attrs ia{{"train", int64_t{train}}, {"from_var", int64_t{from_var}}, {"eps", eps}};
     std::vector<Tensor> ins = {x, gy, mean, scale, w};
-    if (train) {
+    if (train && sync) {
+      ia.set("sync", int64_t{1});
+      std::vector<Tensor> job = g.apply("batch_norm2d_sync_sums", {sums[0], sums[1]}, Attrs{{"sync", int64_t{1}}});
+      ins.push_back(job[0]);
+      ins.push_back(job[1]);
+    } else if (train) {
       ins.push_back(sums[0]);
       ins.push_back(sums[1]);
     }
@@ -224,7 +339,7 @@ std::vector<Tensor> bn_gradient(GradContext& c, Tensor mean, Tensor scale, bool 
 std::vector<Tensor> BatchNormTrainOp::gradient(GradContext& c) const {
   // The batch statistics are outputs 1 and 2: their own incoming gradients
   // are not used (the builder never exposes them).
-  return bn_gradient(c, c.output(1), c.output(2), true, false, c.attrs().f("eps"));
+  return bn_gradient(c, c.output(1), c.output(2), true, false, c.attrs().f("eps"), c.attrs().i("sync", 0) != 0);
 }
 
 std::vector<Tensor> BatchNormEvalOp::gradient(GradContext& c) const {
@@ -237,6 +352,7 @@ CLG_REGISTER_OP(new BatchNormTrainOp());
 CLG_REGISTER_OP(new BatchNormEvalOp());
 CLG_REGISTER_OP(new BatchNormBackwardReduceOp());
 CLG_REGISTER_OP(new BatchNormBackwardInputOp());
+CLG_REGISTER_OP(new BatchNormSyncSumsOp());
 
 Tensor batch_norm2d(Tensor x, Tensor weight, Tensor bias, Tensor running_mean, Tensor running_var, bool training,
                     double momentum, double eps) {
@@ -247,6 +363,7 @@ Tensor batch_norm2d(Tensor x, Tensor weight, Tensor bias, Tensor running_mean, T
   if (!(eps > 0)) throw GraphError("batch_norm2d of '" + x.name() + "': eps must be positive");
   Graph& g = x.graph();
   Attrs attrs{{"momentum", momentum}, {"eps", eps}};
+  if (training && g.options().sync_batch_norm) attrs.set("sync", int64_t{1});
   if (training) {
     if (!(momentum >= 0 && momentum <= 1))
       throw GraphError("batch_norm2d of '" + x.name() + "': momentum " + std::to_string(momentum) +
