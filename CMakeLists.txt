@@ -33,6 +33,14 @@ find_library(CLBLAST_LIBRARY clblast REQUIRED)
 find_path(CLBLAST_INCLUDE_DIR clblast.h REQUIRED)
 find_package(OpenCV REQUIRED COMPONENTS core imgproc imgcodecs videoio calib3d)
 find_package(Eigen3 REQUIRED NO_MODULE)
+# Data-parallel training (mpirun -np N clgraph train): on where an MPI is
+# found (Debian: libopenmpi-dev); off, clgraph is one process as before.
+set(MPI_CXX_SKIP_MPICXX ON)  # the C API only, no C++ bindings
+find_package(MPI QUIET COMPONENTS CXX)
+option(CLGRAPH_MPI "Data-parallel training over MPI (default: on where MPI is found)" ${MPI_CXX_FOUND})
+if(CLGRAPH_MPI)
+  find_package(MPI REQUIRED COMPONENTS CXX)
+endif()
 
 # OpenCL C sources are embedded into the binary so that it runs from any directory.
 file(GLOB CLGRAPH_KERNEL_SOURCES CONFIGURE_DEPENDS ${CMAKE_SOURCE_DIR}/kernels/*.cl)
@@ -71,6 +79,10 @@ add_library(clgraph_train STATIC ${CLGRAPH_TRAIN_SOURCES})
 target_link_libraries(clgraph_train PUBLIC clgraph_models ${OpenCV_LIBS} Eigen3::Eigen)
 target_include_directories(clgraph_train PUBLIC ${OpenCV_INCLUDE_DIRS})
 target_compile_options(clgraph_train PRIVATE ${CLGRAPH_WARNINGS})
+if(CLGRAPH_MPI)
+  target_link_libraries(clgraph_train PUBLIC MPI::MPI_CXX)
+  target_compile_definitions(clgraph_train PUBLIC CLGRAPH_HAVE_MPI=1)
+endif()
 
 file(GLOB CLGRAPH_BENCH_SOURCES CONFIGURE_DEPENDS bench/*.cpp)
 file(GLOB CLGRAPH_APP_SOURCES CONFIGURE_DEPENDS app/*.cpp)

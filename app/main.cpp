@@ -1,6 +1,8 @@
 // build/clgraph: one program, one subcommand per job.
 #include <csignal>
 #include <cstdio>
+#include <cstdlib>
+#include <thread>
 #include <cstring>
 #include <fstream>
 #include <iostream>
@@ -20,6 +22,7 @@
 #include "runtime/cl_error.h"
 #include "runtime/runtime.h"
 #include "train/demo.h"
+#include "train/distributed.h"
 #include "train/optimizer.h"
 #include "train/trainer.h"
 
@@ -202,7 +205,54 @@ int cmd_train_demo(int argc, char** argv) {
 
 void on_sigint(int) { clg::g_stop_training = true; }
 
+// Discards what is written to it: the training report of ranks other than 0.
+struct NullBuffer : std::streambuf {
+  int overflow(int c) override { return c; }
+};
+
+// A rank of a data-parallel job takes its device from its rank on the
+// host: one GPU each where there are enough, else they share one device
+// (a CPU: each rank's driver threads are its share of the cores). --device
+// and CLGRAPH_DEVICE still choose.
+std::string pick_rank_device(const clg::dist::Job& job, const std::string& given) {
+  if (!job.active()) return given;
+  // PoCL reads this when it starts (before any OpenCL call).
+  if (job.local_size > 1 && !std::getenv("POCL_MAX_PTHREAD_COUNT")) {
+    const unsigned cores = std::max(1u, std::thread::hardware_concurrency());
+    const std::string share = std::to_string(std::max(1u, cores / static_cast<unsigned>(job.local_size)));
+    setenv("POCL_MAX_PTHREAD_COUNT", share.c_str(), 0);
+    setenv("POCL_CPU_MAX_CU_COUNT", share.c_str(), 0);
+  }
+  if (!given.empty() || std::getenv("CLGRAPH_DEVICE")) return given;
+  std::vector<clg::DeviceInfo> gpus;
+  for (const auto& d : clg::list_devices())
+    if (d.is_gpu) gpus.push_back(d);
+  if (gpus.empty()) return given;  // the default device, shared
+  return std::to_string(gpus[static_cast<size_t>(job.local_rank) % gpus.size()].index);
+}
+
+int cmd_train_job(int argc, char** argv);
+
+// A data-parallel job's ranks start MPI first; an error on one rank ends
+// every rank (the others would wait for it) with a message naming it.
 int cmd_train(int argc, char** argv) {
+  const clg::dist::Job& job = clg::dist::init(&argc, &argv);
+  if (!job.active()) {
+    const int rc = cmd_train_job(argc, argv);
+    clg::dist::finalize();
+    return rc;
+  }
+  int rc = 0;
+  try {
+    rc = cmd_train_job(argc, argv);
+  } catch (const std::exception& e) {
+    clg::dist::abort_job(std::string("train: ") + e.what());
+  }
+  clg::dist::finalize();
+  return rc;
+}
+
+int cmd_train_job(int argc, char** argv) {
   for (int i = 0; i < argc; ++i)
     if (std::string(argv[i]) == "--demo") return cmd_train_demo(argc, argv);
   Args a = clg::app::train_args();
@@ -242,18 +292,30 @@ int cmd_train(int argc, char** argv) {
   if (a.given("workers")) t.loader_workers = static_cast<int>(a.integer("workers"));
   if (a.flag("low-memory")) t.keep_intermediates = false;
   if (a.given("seed")) t.seed = static_cast<uint64_t>(a.integer("seed"));
+  if (a.flag("sync-bn")) t.sync_bn = true;
+  if (a.flag("check-replicas")) t.check_replicas = true;
   t.model.seed = t.seed;
   t.model = clg::app::apply_model_switches(a, t.model);
-  clg::RuntimeOptions ro = runtime_options(a.str("device"));
+  const clg::dist::Job& job = clg::dist::job();
+  clg::RuntimeOptions ro = runtime_options(pick_rank_device(job, a.str("device")));
   ro.profile = a.flag("profile");
   // A profile times the kernels a long run runs: the specialised ones.
   if (ro.profile) ro.staging = clg::Staging::Off;
   const int64_t profile_top = a.integer("profile-top");
   if (profile_top > 0 && !ro.profile) throw clg::Error("train: --profile-top needs --profile");
   clg::Runtime rt(ro);
-  std::cout << "device: " << rt.device().name << "\nconfiguration: " << t.to_json().dump() << "\n";
+  NullBuffer null_buffer;
+  std::ostream null_stream(&null_buffer);
+  std::ostream& out = job.rank == 0 ? std::cout : null_stream;
+  out << "device: " << rt.device().name << "\n";
+  if (job.active())
+    out << "ranks: " << job.size << " (" << job.local_size << " on this host; rank 0 writes the logs and checkpoints)\n";
+  out << "configuration: " << t.to_json().dump() << "\n";
   std::signal(SIGINT, on_sigint);
-  auto r = clg::train(rt, t, std::cout);
+  // mpirun passes a Ctrl-C on to the ranks as SIGTERM.
+  if (job.active()) std::signal(SIGTERM, on_sigint);
+  auto r = clg::train(rt, t, out);
+  if (job.rank != 0) return r.interrupted ? 130 : 0;
   std::printf("%s\n", program_stats_line(rt).c_str());
   if (ro.profile) std::fputs(rt.profiler().table().c_str(), stdout);
   if (profile_top > 0) std::fputs(rt.profiler().launch_table(static_cast<size_t>(profile_top)).c_str(), stdout);
@@ -262,6 +324,8 @@ int cmd_train(int argc, char** argv) {
                       {"build_helper", helper_json(rt)},
                       {"staged_builds", staging_json(rt)},
                       {"losses", r.losses}, {"interrupted", r.interrupted}, {"checkpoint", r.checkpoint},
+                      {"ranks", r.ranks}, {"allreduce_seconds", r.allreduce_seconds},
+                      {"allreduce_hidden_seconds", r.allreduce_hidden_seconds},
                       {"eval_frames", r.eval_frames}, {"baseline", r.baseline},
                       {"before", r.before}, {"after", r.after}, {"warnings", r.warnings}}
                      .dump(2)

@@ -95,7 +95,11 @@ Args train_args() {
       cli::flag("low-memory", "keep no forward intermediates for the gradients: about a quarter less activation "
                               "memory, slower steps"),
       cli::integer("seed", "N", "seed of weights, data order and augmentation", "0", 0, kMaxSeed),
-      cli::text("device", "SEL", "device index or name substring"),
+      cli::flag("sync-bn", "under mpirun: batch norm statistics over every rank's batch (SyncBatchNorm) instead of "
+                           "each rank's own"),
+      cli::flag("check-replicas", "under mpirun: after every step, compare a checksum of every rank's weights and "
+                                  "optimizer state with rank 0's (slow; a check of the job)"),
+      cli::text("device", "SEL", "device index or name substring (under mpirun: default, one GPU per local rank)"),
       cli::flag("profile", "print a per-kernel time table at the end"),
       cli::integer("profile-top", "N", "with --profile, also the N launches (node:kernel) that took longest", "0", 0,
                    100000),

@@ -10,6 +10,7 @@ PACKAGES=(
   ocl-icd-opencl-dev opencl-headers pocl-opencl-icd clinfo
   libclblast-dev clblast-utils
   libeigen3-dev libopencv-dev libgtest-dev nlohmann-json3-dev
+  libopenmpi-dev openmpi-bin
   graphviz
   python3 python3-numpy python3-torch python3-torchvision
 )

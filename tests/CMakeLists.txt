@@ -37,6 +37,11 @@ clgraph_test_entries(test_conv
 clgraph_test_entries(test_cli
   cold "Cli.TrainStages*:Cli.BuildHelper*:Cli.BenchConv*"
   eval "Cli.EvalAndInfer*")
+# Whole jobs under mpirun (two ranks): the equivalence run, and the runs
+# that lose a rank, apart from the rest.
+clgraph_test_entries(test_distributed
+  equal "Distributed.TwoRanks*"
+  faults "Distributed.AKilled*:Distributed.AHung*")
 clgraph_test_entries(test_matmul
   clblast "Matmul.CLBlast*:Matmul.GradientsThroughCLBlast:Matmul.BackendsAgree*")
 

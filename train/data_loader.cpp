@@ -190,16 +190,23 @@ DataLoader::DataLoader(std::shared_ptr<const TripletDataset> ds, LoaderOptions o
   if (opts_.batch_size < 1) throw DatasetError("DataLoader: batch size must be >= 1");
   if (opts_.workers < 0) throw DatasetError("DataLoader: workers must be >= 0");
   if (opts_.prefetch < 1) opts_.prefetch = 1;
-  if (opts_.drop_last && ds_->size() < static_cast<size_t>(opts_.batch_size))
+  if (opts_.drop_last && (ds_->size() + static_cast<size_t>(std::max(opts_.world, 1)) - 1) / static_cast<size_t>(std::max(opts_.world, 1)) < static_cast<size_t>(opts_.batch_size))
     throw DatasetError("DataLoader: the dataset has " + std::to_string(ds_->size()) + " samples, fewer than one batch of " +
                        std::to_string(opts_.batch_size) + " (drop_last)");
+  if (opts_.world < 1 || opts_.rank < 0 || opts_.rank >= opts_.world)
+    throw DatasetError("DataLoader: rank " + std::to_string(opts_.rank) + " of " + std::to_string(opts_.world));
   if (!opts_.on_skip) opts_.on_skip = [](const std::string& m) { std::cerr << "warning: " << m << "; sample skipped\n"; };
 }
 
 DataLoader::~DataLoader() { stop(); }
 
+size_t DataLoader::share() const {
+  const size_t w = static_cast<size_t>(opts_.world);
+  return (ds_->size() + w - 1) / w;
+}
+
 size_t DataLoader::batches_per_epoch() const {
-  const size_t n = ds_->size(), b = static_cast<size_t>(opts_.batch_size);
+  const size_t n = share(), b = static_cast<size_t>(opts_.batch_size);
   return opts_.drop_last ? n / b : (n + b - 1) / b;
 }
 
@@ -237,14 +244,17 @@ void DataLoader::start_epoch(int epoch) {
 }
 
 Batch DataLoader::build(size_t b) {
-  const size_t n = order_.size(), bs = static_cast<size_t>(opts_.batch_size);
+  const size_t n = order_.size(), bs = static_cast<size_t>(opts_.batch_size), w = static_cast<size_t>(opts_.world);
   std::vector<Sample> samples;
-  for (size_t p = b * bs; p < std::min(n, (b + 1) * bs); ++p) {
+  for (size_t local = b * bs; local < std::min(share(), (b + 1) * bs); ++local) {
+    // This rank's position `local` is position p of the epoch's order (one
+    // process: p = local); past its end, the padding wraps to its start.
+    const size_t p = local * w + static_cast<size_t>(opts_.rank);
     // A frame that cannot be decoded is reported once and replaced by the
     // next position of the epoch order: deterministic, whatever the timing.
     bool done = false;
     for (size_t k = 0; k < n && !done; ++k) {
-      const size_t q = (p + k) % n;
+      const size_t q = (p + k) % n;  // padding (p >= n) repeats the first positions
       try {
         samples.push_back(ds_->get(order_[q], mix_seed(opts_.seed, static_cast<uint64_t>(epoch_), q)));
         done = true;

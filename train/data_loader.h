@@ -98,6 +98,13 @@ struct LoaderOptions {
   bool shuffle = true;
   bool drop_last = true;
   uint64_t seed = 0;
+  // Data-parallel training (PyTorch's DistributedSampler): rank r of
+  // `world` takes positions r, r + world, ... of each epoch's order, padded
+  // at the end with the order's first positions to equal shares. A sample's
+  // augmentation is seeded by (seed, epoch, position in the epoch's order),
+  // never by rank: `world` ranks of batch b see what one process of batch
+  // world x b sees.
+  int rank = 0, world = 1;
   // Receives one message per undecodable file (default: stderr).
   std::function<void(const std::string&)> on_skip;
 };
@@ -110,6 +117,8 @@ class DataLoader {
   DataLoader& operator=(const DataLoader&) = delete;
 
   size_t batches_per_epoch() const;
+  // Positions of each epoch's order that this rank takes (its share).
+  size_t share() const;
   // Dataset order of an epoch (a seeded permutation when shuffling).
   std::vector<size_t> epoch_order(int epoch) const;
   // Starts (or restarts) the workers on `epoch`.

@@ -16,6 +16,7 @@
 #include "graph/plan.h"
 #include "graph/safetensors.h"
 #include "train/data_loader.h"
+#include "train/distributed.h"
 #include "train/eval_io.h"
 #include "train/evaluate.h"
 #include "train/predictor.h"
@@ -51,7 +52,8 @@ nlohmann::json TrainOptions::to_json() const {
           {"out_dir", out_dir},
           {"evaluate", evaluate},
           {"eval_frames", eval_frames},
-          {"seed", seed}};
+          {"seed", seed},
+          {"sync_bn", sync_bn}};
 }
 
 TrainOptions TrainOptions::from_json(const nlohmann::json& j, TrainOptions o) {
@@ -91,6 +93,7 @@ TrainOptions TrainOptions::from_json(const nlohmann::json& j, TrainOptions o) {
       else if (k == "evaluate") o.evaluate = v.get<bool>();
       else if (k == "eval_frames") o.eval_frames = v.get<int>();
       else if (k == "seed") o.seed = v.get<uint64_t>();
+      else if (k == "sync_bn") o.sync_bn = v.get<bool>();
       else throw Error("unknown training setting '" + k + "'");
     } catch (const nlohmann::json::exception& e) {
       throw Error("training setting '" + k + "' has the wrong type: " + e.what());
@@ -381,6 +384,7 @@ class TrainingRun {
   void watch_for_collapse(double smoothness);
   void save(const std::string& why);
   void finish();
+  void broadcast_state();
 
   Runtime& rt_;
   const TrainOptions& o_;
@@ -394,6 +398,11 @@ class TrainingRun {
   std::unique_ptr<Optimizer> opt_;
   StateStore store_;
   std::unique_ptr<Executable> exe_;
+  std::unique_ptr<dist::GradientReducer> reducer_;
+  const dist::Job& job_ = dist::job();
+  bool writer_ = job_.rank == 0;  // rank 0 writes the logs, pictures and checkpoints
+  bool stop_ = false;             // every rank's: a rank was asked to stop
+  int64_t replicas_checked_ = 0;  // steps after which dist::check_replicas() found every rank alike
   std::unique_ptr<Predictor> predictor_;
   std::vector<std::string> names_;
   std::ofstream log_;
@@ -411,7 +420,7 @@ TrainingRun::TrainingRun(Runtime& rt, const TrainOptions& o, std::ostream& out)
   cfg.validate();
   if (o.warmup_steps < 0 || o.val_every < 0)
     throw Error("train: --warmup-steps and --val-every must be >= 0");
-  std::filesystem::create_directories(o.out_dir);
+  if (writer_) std::filesystem::create_directories(o.out_dir);
   seqs_ = open_training_data(o, &val_);
   data::SampleOptions so;
   so.height = static_cast<int>(cfg.height);
@@ -426,6 +435,11 @@ TrainingRun::TrainingRun(Runtime& rt, const TrainOptions& o, std::ostream& out)
   lo.batch_size = static_cast<int>(cfg.batch);
   lo.workers = o.loader_workers;
   lo.seed = o.seed;
+  lo.rank = job_.rank;
+  lo.world = job_.size;
+  if (ds_->size() < static_cast<size_t>(job_.size))
+    throw Error(o.data + ": " + std::to_string(ds_->size()) + " frame triplets, fewer than the job's " +
+                std::to_string(job_.size) + " ranks");
   lo.on_skip = [&out](const std::string& m) { out << "warning: skipped " << m << "\n"; };
   loader_ = std::make_unique<data::DataLoader>(ds_, lo);
 
@@ -435,6 +449,7 @@ TrainingRun::TrainingRun(Runtime& rt, const TrainOptions& o, std::ostream& out)
     out << "note: the step with kept intermediates would not fit in the device's "
         << rt.device().global_mem_bytes / (1 << 20) << " MiB (or its buffers of at most "
         << rt.device().max_alloc_bytes / (1 << 20) << " MiB); training as with --low-memory\n";
+  g_.options().sync_batch_norm = o.sync_bn && job_.active();
   auto nets = models::make_monoindoor_nets(g_, cfg);
   in_ = models::make_monoindoor_inputs(g_, cfg);
   step_ = models::build_monoindoor_step(g_, nets, *in_);
@@ -448,8 +463,11 @@ TrainingRun::TrainingRun(Runtime& rt, const TrainOptions& o, std::ostream& out)
   exe_ = std::make_unique<Executable>(rt, g_, store_, co);
   res_.compile_seconds = exe_->compile_seconds();
   names_ = store_.names();
-  start_from_files();
-  if (!o.dump_dir.empty()) {
+  if (job_.active()) reducer_ = std::make_unique<dist::GradientReducer>(rt, *exe_, g_);
+  // Rank 0 reads --init or --resume; every rank starts from its state.
+  if (writer_) start_from_files();
+  broadcast_state();
+  if (writer_ && !o.dump_dir.empty()) {
     std::filesystem::create_directories(o.dump_dir);
     std::vector<std::string> model_names;
     for (const std::string& n : names_)
@@ -460,6 +478,7 @@ TrainingRun::TrainingRun(Runtime& rt, const TrainOptions& o, std::ostream& out)
   res_.eval_frames = val_.empty() ? "training frames (no held-out split)"
                                   : std::to_string(val_.size()) + " held-out sequence(s) (" + val_.front().name + ", " +
                                         std::to_string(val_.front().size()) + " frames), never trained on";
+  if (!writer_) return;
   log_.open(o.out_dir + "/log.jsonl", o.resume.empty() ? std::ios::trunc : std::ios::app);
   if (!log_) throw Error("cannot write " + o.out_dir + "/log.jsonl");
 }
@@ -486,8 +505,28 @@ void TrainingRun::start_from_files() {
   done_ = std::stoll(meta.at("step"));
   epoch_ = std::stoi(meta.at("epoch"));
   batch_in_epoch_ = std::stoull(meta.at("batch"));
+  // A checkpoint of a job of another size: the same samples of the epoch
+  // are done, in this job's global batches.
+  if (meta.count("samples")) {
+    const size_t global = static_cast<size_t>(o_.model.batch) * static_cast<size_t>(job_.size);
+    const size_t samples = std::stoull(meta.at("samples"));
+    batch_in_epoch_ = samples / global;
+    if (meta.count("ranks") && meta.at("ranks") != std::to_string(job_.size))
+      out_ << "note: " << o_.resume << " was written by a job of " << meta.at("ranks") << " rank(s); this one has "
+           << job_.size << ": it continues from the same weights and optimizer state at sample " << samples
+           << " of epoch " << epoch_ << (samples % global ? " (rounded down to a whole global batch)" : "") << "\n";
+  }
   out_ << "resumed " << o_.resume << " at step " << done_ << " (epoch " << epoch_ << ", batch " << batch_in_epoch_
        << ")\n";
+}
+
+// One model: rank 0's weights, batch norm statistics and (on resume)
+// optimizer state and position in the data, on every rank.
+void TrainingRun::broadcast_state() {
+  if (!job_.active()) return;
+  const nlohmann::json pos = dist::broadcast_json({{"done", done_}, {"epoch", epoch_}, {"batch", batch_in_epoch_}});
+  done_ = pos["done"].get<int64_t>(), epoch_ = pos["epoch"].get<int>(), batch_in_epoch_ = pos["batch"].get<size_t>();
+  dist::broadcast_tensors(store_, names_);
 }
 
 // The held-out frames where there are any, else the training frames.
@@ -510,11 +549,16 @@ void TrainingRun::score_validation() {
 }
 
 void TrainingRun::save(const std::string& why) {
+  dist::average_running_statistics(store_, names_);
+  if (!writer_) return;
   save_state(o_.out_dir + "/checkpoint.safetensors", store_, names_,
              {{"format", "clgraph-checkpoint-1"},
               {"step", std::to_string(done_)},
               {"epoch", std::to_string(epoch_)},
               {"batch", std::to_string(batch_in_epoch_)},
+              {"samples", std::to_string(batch_in_epoch_ * static_cast<size_t>(o_.model.batch) *
+                                         static_cast<size_t>(job_.size))},
+              {"ranks", std::to_string(job_.size)},
               {"config", o_.to_json().dump()}});
   res_.checkpoint = o_.out_dir + "/checkpoint.safetensors";
   // Beside it, what eval and infer need: a third of the size, no moments.
@@ -540,7 +584,7 @@ void TrainingRun::watch_for_collapse(double smoothness) {
 
 void TrainingRun::step(const data::Batch& b) {
   set_step_inputs(*exe_, *in_, b, done_ + 1);
-  if (!o_.dump_dir.empty()) {
+  if (writer_ && !o_.dump_dir.empty()) {
     char name[32];
     std::snprintf(name, sizeof name, "/step_%06lld.safetensors", static_cast<long long>(done_ + 1));
     dump_step_inputs(o_.dump_dir + name, *in_, b);
@@ -548,9 +592,28 @@ void TrainingRun::step(const data::Batch& b) {
   const double lr = learning_rate(o_, done_ + 1, epoch_, total_steps_);
   opt_->prepare_step(store_, done_ + 1, lr);
   exe_->run();
-  const double loss = exe_->read(step_->loss)[0];
-  const double photo = exe_->read(step_->photometric)[0], smooth = exe_->read(step_->smoothness)[0];
-  const double cons = step_->consistency.valid() ? exe_->read(step_->consistency)[0] : 0.0;
+  double loss = exe_->read(step_->loss)[0];
+  double photo = exe_->read(step_->photometric)[0], smooth = exe_->read(step_->smoothness)[0];
+  double cons = step_->consistency.valid() ? exe_->read(step_->consistency)[0] : 0.0;
+  dist::GradientReducer::Times comm;
+  if (job_.active()) {
+    // The job's losses (the mean of the ranks' means over equal batches: one
+    // process's over the global batch), and whether any rank was asked to
+    // stop, so that every rank stops after the same step.
+    comm = reducer_->last_step();
+    std::vector<double> v = {loss, photo, smooth, cons, g_stop_training ? 1.0 : 0.0};
+    dist::allreduce_sum(v, "the step's losses");
+    loss = v[0] / job_.size, photo = v[1] / job_.size, smooth = v[2] / job_.size, cons = v[3] / job_.size;
+    stop_ = v[4] > 0;
+    dist::report_progress(done_ + 1);
+    if (o_.check_replicas) {
+      dist::check_replicas(store_, names_, g_.options().sync_batch_norm, done_ + 1);
+      ++replicas_checked_;
+    }
+    dist::inject_fault(done_ + 1);
+  } else {
+    stop_ = g_stop_training;
+  }
   if (!std::isfinite(loss))
     throw Error("the loss became " + std::string(std::isnan(loss) ? "NaN" : "infinite") + " at step " +
                 std::to_string(done_ + 1) + " (photometric " + std::to_string(photo) + ", smoothness " +
@@ -572,12 +635,19 @@ void TrainingRun::step(const data::Batch& b) {
   nlohmann::json rec = {{"step", done_},        {"epoch", epoch_},          {"lr", lr}, {"loss", loss},
                         {"photometric", photo}, {"smoothness", smooth}};
   if (step_->consistency.valid()) rec["consistency"] = cons;
+  if (job_.active()) {
+    rec["allreduce_s"] = comm.allreduce_seconds;
+    rec["allreduce_hidden_s"] = comm.hidden_seconds();
+    res_.allreduce_seconds += comm.allreduce_seconds;
+    res_.allreduce_hidden_seconds += comm.hidden_seconds();
+  }
   records_.push_back(rec);
   watch_for_collapse(smooth);
 }
 
 TrainResult TrainingRun::run() {
-  if (o_.evaluate && o_.resume.empty()) {
+  res_.ranks = job_.size;
+  if (writer_ && o_.evaluate && o_.resume.empty()) {
     const EvalReport base = score(true), before = score(false);
     res_.baseline = base.to_json();
     res_.before = before.to_json();
@@ -589,7 +659,13 @@ TrainResult TrainingRun::run() {
   total_steps_ = total;
   out_ << "training " << total - done_ << " steps of batch " << o_.model.batch << " at " << o_.model.height << "x"
        << o_.model.width << " (" << per_epoch << " steps per epoch), graph compiled in " << res_.compile_seconds
-       << " s\n" << std::flush;
+       << " s\n";
+  if (job_.active())
+    out_ << "data-parallel over " << job_.size << " ranks: global batch " << o_.model.batch * job_.size << ", "
+         << static_cast<double>(reducer_->bytes()) / 1e6 << " MB of gradients averaged per step in " << reducer_->buckets()
+         << " buckets during the backward pass, " << (g_.options().sync_batch_norm ? "synchronised" : "per-rank")
+         << " batch norm\n";
+  out_ << std::flush;
   const int64_t print_every = std::max<int64_t>(1, (total - done_) / 25);
   loader_->start_epoch(epoch_);
   for (size_t i = 0; i < batch_in_epoch_; ++i) loader_->next();
@@ -606,7 +682,7 @@ TrainResult TrainingRun::run() {
     step(*batch);
     const double elapsed = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() - scoring_seconds;
     records_.back()["seconds"] = elapsed;
-    log_ << records_.back().dump() << "\n" << std::flush;
+    if (writer_) log_ << records_.back().dump() << "\n" << std::flush;
     if (o_.progress && (run_steps_ == 1 || done_ % print_every == 0 || done_ == total)) {
       const double rate = static_cast<double>(run_steps_) / std::max(elapsed, 1e-9);
       const auto& r = records_.back();
@@ -618,21 +694,24 @@ TrainResult TrainingRun::run() {
                     r.contains("consistency") ? ("  consistency " + std::to_string(r["consistency"].get<double>())).c_str() : "");
       out_ << line << std::flush;
     }
-    if (o_.val_every > 0 && done_ % o_.val_every == 0 && done_ < total) {
+    if (writer_ && o_.val_every > 0 && done_ % o_.val_every == 0 && done_ < total) {
       const auto v0 = std::chrono::steady_clock::now();
       score_validation();
       scoring_seconds += std::chrono::duration<double>(std::chrono::steady_clock::now() - v0).count();
     }
     if (o_.checkpoint_every > 0 && done_ % o_.checkpoint_every == 0) {
       save("every " + std::to_string(o_.checkpoint_every) + " steps");
-      plot_losses(o_.out_dir + "/loss.png", records_);
+      if (writer_) plot_losses(o_.out_dir + "/loss.png", records_);
     }
-    if (g_stop_training) {
+    if (stop_) {
       res_.interrupted = true;
       break;
     }
   }
   res_.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() - scoring_seconds;
+  if (replicas_checked_ > 0)
+    out_ << "replicas: the weights and optimizer state were identical on all " << job_.size << " ranks after each of "
+         << replicas_checked_ << " steps\n";
   res_.steps = done_;
   save(res_.interrupted ? "interrupted" : "end of training");
   finish();
@@ -640,6 +719,7 @@ TrainResult TrainingRun::run() {
 }
 
 void TrainingRun::finish() {
+  if (!writer_) return;
   if (o_.evaluate && !res_.interrupted) {
     score_validation();
     const EvalReport after = score(false);

@@ -60,6 +60,12 @@ struct TrainOptions {
   int eval_frames = 12;
   bool progress = true;
   uint64_t seed = 0;
+  // Data-parallel job (mpirun): batch norm takes its statistics over every
+  // rank's batch (GraphOptions::sync_batch_norm) instead of its own.
+  bool sync_bn = false;
+  // After every step, a checksum of the weights and optimizer state is
+  // compared over the ranks (a check of the job, not saved in configs).
+  bool check_replicas = false;
 
   nlohmann::json to_json() const;
   // Keys of to_json(); the model's keys are nested under "model".
@@ -76,6 +82,8 @@ struct TrainResult {
   nlohmann::json baseline;       // constant depth and zero motion on the same frames
   std::string eval_frames;       // which frames those reports score
   std::vector<std::string> warnings;  // e.g. a disparity that collapsed to a constant
+  int ranks = 1;                      // processes of the data-parallel job
+  double allreduce_seconds = 0, allreduce_hidden_seconds = 0;  // gradient allreduce over the run's steps
 };
 
 // The learning rate of a step (1-based) of a run of total_steps: warm-up,
