@@ -312,8 +312,13 @@ int cmd_train_job(int argc, char** argv) {
     out << "ranks: " << job.size << " (" << job.local_size << " on this host; rank 0 writes the logs and checkpoints)\n";
   out << "configuration: " << t.to_json().dump() << "\n";
   std::signal(SIGINT, on_sigint);
-  // mpirun passes a Ctrl-C on to the ranks as SIGTERM.
-  if (job.active()) std::signal(SIGTERM, on_sigint);
+  // Under mpirun a Ctrl-C ends the job (SIGTERM, SIGKILL a second later;
+  // the last checkpoint stays whole), while SIGUSR1 to mpirun reaches every
+  // rank, which then stop after the same step and checkpoint.
+  if (job.active()) {
+    std::signal(SIGTERM, on_sigint);
+    std::signal(SIGUSR1, on_sigint);
+  }
   auto r = clg::train(rt, t, out);
   if (job.rank != 0) return r.interrupted ? 130 : 0;
   std::printf("%s\n", program_stats_line(rt).c_str());
