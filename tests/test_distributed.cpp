@@ -49,35 +49,8 @@ Result run_cmd(const std::string& command) {
   return {WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status), out, s};
 }
 
-std::string tmp_dir(const std::string& name) {
-  return (fs::temp_directory_path() / ("clgraph_dist_" + name + "_" + std::to_string(::getpid()))).string();
-}
-
-// The Monodepth2 configuration at a small size, a few steps.
-std::string small_run(int batch, int steps, const std::string& out) {
-  return "train --monodepth2 --height 64 --width 96 --synthetic-frames 16 --no-eval --workers 1 --batch " +
-         std::to_string(batch) + " --steps " + std::to_string(steps) + " --out " + out;
-}
-
-// mpirun of 2 ranks on this machine (as root, as CI runs); env: VAR=value
-// pairs passed to the ranks.
-Result mpirun2(const std::string& args, const std::vector<std::string>& env = {}) {
-  std::string cmd = "timeout 300 mpirun -np 2 --oversubscribe --allow-run-as-root";
-  for (const std::string& e : env) cmd += " -x " + e;
-  return run_cmd(cmd + " " + binary() + " " + args);
-}
-
-bool have_mpirun() { return run_cmd("command -v mpirun").code == 0; }
-
-#define SKIP_WITHOUT_MPI()                                                                      \
-  do {                                                                                          \
-    if (!fs::exists(binary())) GTEST_SKIP() << binary() << " is not built";                   \
-    if (!have_mpirun()) GTEST_SKIP() << "no mpirun (scripts/setup.sh installs openmpi-bin)"; \
-  } while (0)
-
 }  // namespace
 
-#ifdef CLGRAPH_HAVE_MPI
 
 // N ranks of batch b take, batch for batch, the samples of one process of
 // batch N x b, with the same augmentation: positions r, r + N, ... of the
@@ -142,6 +115,38 @@ TEST(DistributedSampler, RanksTogetherSeeWhatOneProcessSees) {
     EXPECT_FALSE(single.next());
   }
 }
+
+#ifdef CLGRAPH_HAVE_MPI
+
+namespace {
+
+std::string tmp_dir(const std::string& name) {
+  return (fs::temp_directory_path() / ("clgraph_dist_" + name + "_" + std::to_string(::getpid()))).string();
+}
+
+// The Monodepth2 configuration at a small size, a few steps.
+std::string small_run(int batch, int steps, const std::string& out) {
+  return "train --monodepth2 --height 64 --width 96 --synthetic-frames 16 --no-eval --workers 1 --batch " +
+         std::to_string(batch) + " --steps " + std::to_string(steps) + " --out " + out;
+}
+
+// mpirun of 2 ranks on this machine (as root, as CI runs); env: VAR=value
+// pairs passed to the ranks.
+Result mpirun2(const std::string& args, const std::vector<std::string>& env = {}) {
+  std::string cmd = "timeout 300 mpirun -np 2 --oversubscribe --allow-run-as-root";
+  for (const std::string& e : env) cmd += " -x " + e;
+  return run_cmd(cmd + " " + binary() + " " + args);
+}
+
+bool have_mpirun() { return run_cmd("command -v mpirun").code == 0; }
+
+#define SKIP_WITHOUT_MPI()                                                                      \
+  do {                                                                                          \
+    if (!fs::exists(binary())) GTEST_SKIP() << binary() << " is not built";                   \
+    if (!have_mpirun()) GTEST_SKIP() << "no mpirun (scripts/setup.sh installs openmpi-bin)"; \
+  } while (0)
+
+}  // namespace
 
 // The acceptance test of data-parallel training: 2 ranks x batch 1 with
 // synchronised batch norm are one process of batch 2, to float rounding
@@ -274,6 +279,14 @@ TEST(Distributed, AHungRankEndsTheJobWithinTheTimeout) {
 
 #else
 
-TEST(Distributed, BuiltWithoutMpi) { GTEST_SKIP() << "CLGRAPH_MPI is off"; }
+// A build without MPI that an MPI launcher starts as one of several ranks
+// says so instead of training N separate models.
+TEST(Distributed, ABuildWithoutMpiRefusesToRunAsOneOfSeveralRanks) {
+  if (!fs::exists(binary())) GTEST_SKIP() << binary() << " is not built";
+  Result r = run_cmd("env OMPI_COMM_WORLD_SIZE=2 OMPI_COMM_WORLD_RANK=0 " + binary() +
+                     " train --monodepth2 --height 64 --width 96 --steps 1 --no-eval");
+  EXPECT_EQ(r.code, 1) << r.out;
+  EXPECT_NE(r.out.find("built without MPI"), std::string::npos) << r.out;
+}
 
 #endif

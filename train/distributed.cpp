@@ -25,9 +25,9 @@ namespace clg::dist {
 namespace {
 
 Job g_job;
-bool g_initialised = false;
+[[maybe_unused]] bool g_initialised = false;
 
-double now_seconds() {
+[[maybe_unused]] double now_seconds() {
   return std::chrono::duration<double>(std::chrono::steady_clock::now().time_since_epoch()).count();
 }
 
@@ -529,6 +529,9 @@ std::vector<BucketPlan> plan_buckets(const Executable& exe, const Graph& g, size
     const size_t off = static_cast<size_t>(plan.grad_offset[static_cast<size_t>(t)]);
     const BucketPlan one{off, off + g.tensor(t).bytes(), last_write[t], first_read.count(t) ? first_read[t] : never,
                          g.tensor(t).dtype};
+    if (one.dtype != DType::F32 && one.dtype != DType::F64)
+      throw Error("data-parallel training: the gradient of '" + g.tensor(t).name + "' is " + dtype_name(one.dtype) +
+                  ", and only F32 and F64 gradients are averaged");
     BucketPlan* cur = out.empty() ? nullptr : &out.back();
     const size_t limit = out.size() <= 1 ? first_bucket_bytes : bucket_bytes;
     // A bucket closes when full, at a change of dtype, or where one of its
