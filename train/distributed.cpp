@@ -155,7 +155,7 @@ void poll_progress() {
   }
 }
 
-[[noreturn]] void timed_out(const char* what) {
+[[noreturn]] void timed_out(const char* what, double seconds) {
   std::string who;
   if (g_job.rank == 0) {
     // The ranks that wait in this collective too have said so by now.
@@ -179,25 +179,29 @@ void poll_progress() {
   std::snprintf(line, sizeof line,
                 "clgraph rank %d: error: %s: no answer from the other ranks within %.0f s (CLGRAPH_MPI_TIMEOUT)%s; "
                 "ending the job\n",
-                g_job.rank, what, g_job.timeout_seconds, who.c_str());
+                g_job.rank, what, seconds, who.c_str());
   std::fputs(line, stderr);
   std::fflush(stderr);
   MPI_Abort(MPI_COMM_WORLD, 124);
   std::_Exit(124);
 }
 
-// Waits for a request, at most the job's timeout.
-void wait_request(MPI_Request* req, const char* what) {
+// Broadcasts happen at the start, after each rank compiled its step: ranks
+// that compile at different speeds (a cold kernel cache) wait longer.
+constexpr double kStartTimeoutSeconds = 1800;
+
+// Waits for a request, at most the job's timeout (at least `at_least`).
+void wait_request(MPI_Request* req, const char* what, double at_least = 0) {
   ++g_me.seq;
   poll_progress();
-  const double deadline = now_seconds() + g_job.timeout_seconds;
+  const double limit = std::max(g_job.timeout_seconds, at_least), deadline = now_seconds() + limit;
   for (long spins = 0;; ++spins) {
     int flag = 0;
     MPI_Test(req, &flag, MPI_STATUS_IGNORE);
     if (flag) return;
     if ((spins & 1023) == 0) {
       poll_progress();
-      if (now_seconds() > deadline) timed_out(what);
+      if (now_seconds() > deadline) timed_out(what, limit);
     }
     if (spins < 20000)
       std::this_thread::yield();
@@ -294,13 +298,13 @@ void broadcast(std::vector<unsigned char>& bytes, int root) {
     uint64_t n = bytes.size();
     MPI_Request r;
     MPI_Ibcast(&n, 1, MPI_UINT64_T, root, g_comm, &r);
-    wait_request(&r, "broadcast");
+    wait_request(&r, "broadcast", kStartTimeoutSeconds);
     bytes.resize(n);
     // In pieces: MPI counts are ints.
     constexpr uint64_t kPiece = 1u << 30;
     for (uint64_t off = 0; off < n; off += kPiece) {
       MPI_Ibcast(bytes.data() + off, static_cast<int>(std::min(kPiece, n - off)), MPI_BYTE, root, g_comm, &r);
-      wait_request(&r, "broadcast of the model");
+      wait_request(&r, "broadcast of the model", kStartTimeoutSeconds);
     }
   });
 }

@@ -8,8 +8,9 @@
 // order the calls are made: the bucket reductions that a step starts as its
 // gradients are done, the synchronised batch norm of the step's own graph
 // (graph/collective.h) and the trainer's calls between steps. Every call
-// waits at most Job::timeout_seconds for the other ranks; past that the job
-// ends (MPI_Abort) with a message naming the rank that fell behind.
+// waits at most Job::timeout_seconds for the other ranks (the broadcasts at
+// the start, after each rank compiled its step, 30 minutes); past that the
+// job ends (MPI_Abort) with a message naming the rank that fell behind.
 //
 // Built without MPI (CMake option CLGRAPH_MPI off), or in a process not
 // started by an MPI launcher, the job is one process and none of this runs.
