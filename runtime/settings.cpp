@@ -1,5 +1,6 @@
 #include "runtime/settings.h"
 
+#include <cmath>
 #include <cstdlib>
 #include <map>
 #include <mutex>
@@ -9,7 +10,7 @@
 namespace clg {
 namespace {
 
-enum class Kind { Switch, Bool, Text, Choice };
+enum class Kind { Switch, Bool, Seconds, Text, Choice };
 
 struct Row {
   const char* name;
@@ -61,6 +62,10 @@ const Row kRows[] = {
     {"CLGRAPH_GEMM", Kind::Choice, "auto|own|clblast", "auto",
      "matrix products: auto (clgraph's kernels where they win, CLBlast elsewhere), own, or clblast",
      [](Settings& s, const std::string& v) { s.gemm = v; }},
+    {"CLGRAPH_MPI_TIMEOUT", Kind::Seconds, "", "600",
+     "under mpirun: how long a rank waits for the others at a collective before it ends the job naming the "
+     "rank that fell behind (the start-up broadcasts wait at least 30 minutes)",
+     [](Settings& s, const std::string& v) { s.mpi_timeout = std::strtod(v.c_str(), nullptr); }},
 };
 
 const Row* find_row(const std::string& name) {
@@ -73,6 +78,7 @@ std::string accepted(const Row& r) {
   switch (r.kind) {
     case Kind::Switch: return "auto, 0 or 1";
     case Kind::Bool: return "0 or 1";
+    case Kind::Seconds: return "a number of seconds above 0";
     case Kind::Choice: {
       std::string c = r.choices;
       size_t last = c.rfind('|');
@@ -89,6 +95,11 @@ bool valid(const Row& r, const std::string& v) {
   switch (r.kind) {
     case Kind::Switch: return v == "auto" || v == "0" || v == "1";
     case Kind::Bool: return v == "0" || v == "1";
+    case Kind::Seconds: {
+      char* end = nullptr;
+      const double s = std::strtod(v.c_str(), &end);
+      return !v.empty() && end && *end == '\0' && std::isfinite(s) && s > 0;
+    }
     case Kind::Choice: return ("|" + std::string(r.choices) + "|").find("|" + v + "|") != std::string::npos;
     default: return true;
   }
@@ -155,7 +166,11 @@ std::vector<SettingInfo> setting_table() {
   std::lock_guard<std::mutex> lock(store.mutex);
   std::vector<SettingInfo> out;
   for (const Row& r : kRows) {
-    std::string type = r.kind == Kind::Switch ? "switch" : r.kind == Kind::Bool ? "bool" : r.kind == Kind::Text ? "text" : r.choices;
+    std::string type = r.kind == Kind::Switch    ? "switch"
+                       : r.kind == Kind::Bool    ? "bool"
+                       : r.kind == Kind::Seconds ? "seconds"
+                       : r.kind == Kind::Text    ? "text"
+                                                 : r.choices;
     const Value& v = store.values.at(r.name);
     out.push_back({r.name, type, r.default_value, r.help, v.text, v.source});
   }

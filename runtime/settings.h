@@ -24,12 +24,13 @@ struct Settings {
   bool huge_pages = true;              // CLGRAPH_HUGE_PAGES
   bool direct_convs = true;            // CLGRAPH_DIRECT_CONVS
   std::string gemm = "auto";           // CLGRAPH_GEMM: auto, own or clblast
+  double mpi_timeout = 600;            // CLGRAPH_MPI_TIMEOUT: seconds a rank waits for the others
 };
 
 // One row of the table, for listings.
 struct SettingInfo {
   std::string name;
-  std::string type;           // "switch" (auto, 0, 1), "bool" (0, 1), "text", or the choices "a|b|c"
+  std::string type;           // "switch" (auto, 0, 1), "bool" (0, 1), "seconds", "text", or the choices "a|b|c"
   std::string default_value;  // as the variable would spell it; "" for text that is found otherwise
   std::string help;
   std::string value;          // current value, as set; the default where unset

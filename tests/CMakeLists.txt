@@ -37,6 +37,11 @@ clgraph_test_entries(test_conv
 clgraph_test_entries(test_cli
   cold "Cli.TrainStages*:Cli.BuildHelper*:Cli.BenchConv*"
   eval "Cli.EvalAndInfer*")
+# Whole jobs under mpirun (two ranks): the equivalence run, and the runs
+# that lose a rank, apart from the rest.
+clgraph_test_entries(test_distributed
+  equal "Distributed.TwoRanks*"
+  faults "Distributed.AKilled*:Distributed.AHung*")
 clgraph_test_entries(test_matmul
   clblast "Matmul.CLBlast*:Matmul.GradientsThroughCLBlast:Matmul.BackendsAgree*")
 # Whole training runs (each builds a MonoIndoor++ or Monodepth2 training
@@ -116,8 +121,9 @@ set_tests_properties(test_cli.eval PROPERTIES DEPENDS test_cli)
 # order a run could end on one long entry. COST: seconds, cold, 2 cores.
 foreach(entry_cost test_learning.held_out:110 test_conv:100 test_parity.training:80 test_train.resume:80
                    test_train:70 test_cli:65 test_conv.double:60 test_convert:50 test_matmul.clblast:50
-                   test_cli.eval:45 test_options:45 test_convert.train:40 test_learning:40 test_conv.in_place:40
-                   test_conv.builds:40 test_loss:35 test_runtime:35 test_conv.larger:30 test_conv.lanes:25
+                   test_cli.eval:45 test_options:45 test_distributed.faults:45 test_convert.train:40
+                   test_learning:40 test_distributed.equal:40 test_conv.in_place:40 test_conv.builds:40
+                   test_distributed:35 test_loss:35 test_runtime:35 test_conv.larger:30 test_conv.lanes:25
                    test_parity:25)
   string(REPLACE ":" ";" pair ${entry_cost})
   list(GET pair 0 entry)

@@ -722,8 +722,15 @@ TEST(Settings, TableScopesAndChecks) {
       EXPECT_TRUE(settings().direct_convs);
     }
     EXPECT_FALSE(settings().direct_convs);
-    for (const auto& s : setting_table())
-      if (s.name == "CLGRAPH_DIRECT_CONVS") EXPECT_EQ(s.source, "scoped");
+    for (const auto& s : setting_table()) {
+      if (s.name == "CLGRAPH_DIRECT_CONVS") {
+        EXPECT_EQ(s.source, "scoped");
+      }
+    }
+  }
+  {
+    ScopedSetting timeout("CLGRAPH_MPI_TIMEOUT", "2.5");
+    EXPECT_EQ(settings().mpi_timeout, 2.5);
   }
   EXPECT_EQ(settings().direct_convs, before);
   {
@@ -734,6 +741,9 @@ TEST(Settings, TableScopesAndChecks) {
                       "a malformed switch");
   expect_error<Error>([] { ScopedSetting bad("CLGRAPH_GEMM", "cublas"); }, {"CLGRAPH_GEMM", "auto, own or clblast"},
                       "an unknown choice");
+  for (const char* bad_seconds : {"0", "-1", "nan", "inf", "10s", ""})
+    expect_error<Error>([&] { ScopedSetting bad("CLGRAPH_MPI_TIMEOUT", bad_seconds); },
+                        {"CLGRAPH_MPI_TIMEOUT", "a number of seconds above 0"}, bad_seconds);
   expect_error<Error>([] { ScopedSetting bad("CLGRAPH_NO_SUCH_THING", "1"); }, {"CLGRAPH_NO_SUCH_THING"},
                       "an unknown setting");
 }
