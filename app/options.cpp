@@ -154,6 +154,10 @@ Args infer_args() {
       cli::flag("save-raw", "also write float32 disparity and depth as .npy"),
       cli::flag("ply", "also write a PLY point cloud (needs --intrinsics)"),
       cli::text("intrinsics", "FILE", "camera intrinsics for the PLY (fx fy cx cy, or 3x3)"),
+      cli::choice("pipeline",
+                  "read, network and write on three threads: auto (on, unless the device is the CPU, whose cores "
+                  "the network already fills), on or off",
+                  "auto", {"auto", "on", "off"}),
       cli::flag("json", "print the written files as JSON")};
   for (auto& o : weights_options()) opts.push_back(o);
   return Args("infer",

@@ -252,7 +252,10 @@ int cmd_infer(int argc, char** argv) {
   file = {};
   fs::create_directories(o.dir);
   auto read = images.empty() ? video_reader(input) : image_reader(images);
-  InferStats st = run_depth_pipeline(model, read, [&](InferItem& item) { write_prediction(item, o); });
+  // On a CPU device the network's threads already use every core: decoding
+  // and encoding beside them slow it as much as they save (bench infer).
+  const bool overlap = a.str("pipeline") == "on" || (a.str("pipeline") == "auto" && !rt.device().is_cpu);
+  InferStats st = run_depth_pipeline(model, read, [&](InferItem& item) { write_prediction(item, o); }, overlap);
   if (images.empty() && st.images == 0) throw Error("infer: " + input + " has no decodable frames");
   if (a.flag("json")) {
     std::cout << json{{"written", o.written},
@@ -263,8 +266,9 @@ int cmd_infer(int argc, char** argv) {
                      .dump(2)
               << "\n";
   } else {
-    std::printf("%zu images in %.2f s (%.2f images/s, %.0f%% of it in the network)\n", st.images, st.seconds,
-                st.images_per_second(), 100 * st.network_share());
+    std::printf("%zu images in %.2f s (%.2f images/s, %.0f%% of it in the network; %s)\n", st.images, st.seconds,
+                st.images_per_second(), 100 * st.network_share(),
+                overlap ? "reading and writing on threads of their own" : "one image at a time");
   }
   return 0;
 }
@@ -327,7 +331,11 @@ int cmd_bench_infer(int argc, char** argv) {
     }
   } cleanup{dir};
   const auto images = write_bench_images(a, dir);
-  Runtime rt(runtime_options(a.str("device")));
+  // The specialised kernels from the first image on, as the other
+  // benchmarks time them (infer starts on generic builds while they compile).
+  RuntimeOptions ro = runtime_options(a.str("device"));
+  ro.staging = Staging::Off;
+  Runtime rt(ro);
   StateStore store(rt);
   Predictor model(rt, store, cfg);
   if (!a.str("weights").empty()) model.load(file, a.str("weights"), /*pose=*/false);
