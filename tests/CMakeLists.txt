@@ -50,8 +50,6 @@ clgraph_test_entries(test_train
   resume "Train.ResumeGivesTheSameLossesAsAnUninterruptedRun")
 clgraph_test_entries(test_learning
   held_out "Learning.HeldOutDepthImprovesOnTheEmbeddedRoom")
-clgraph_test_entries(test_parity
-  training "Parity.TrainingRunThreeSteps")
 clgraph_test_entries(test_convert
   train "Convert.TrainStartsFromConvertedImageNetWeights:Convert.RecordsTheModelConfiguration")
 
@@ -119,7 +117,7 @@ set_tests_properties(test_cli.eval PROPERTIES DEPENDS test_cli)
 # ctest -j starts the entries of highest COST first. CTest keeps the times
 # of the last run in the build directory; a new one has none, and in name
 # order a run could end on one long entry. COST: seconds, cold, 2 cores.
-foreach(entry_cost test_learning.held_out:110 test_conv:100 test_parity.training:80 test_train.resume:80
+foreach(entry_cost test_learning.held_out:110 test_conv:100 test_train.resume:80
                    test_train:70 test_cli:65 test_conv.double:60 test_convert:50 test_matmul.clblast:50
                    test_cli.eval:45 test_options:45 test_distributed.faults:45 test_convert.train:40
                    test_learning:40 test_distributed.equal:40 test_conv.in_place:40 test_conv.builds:40

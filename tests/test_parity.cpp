@@ -478,8 +478,11 @@ TEST(ParityLong, TrainingStepMonodepth2) {
 // Three steps of the training run (data loader, warm-up schedule, Adam and its
 // state) against torch_reference.py --mode train-steps on the batches that
 // --dump-steps writes: the loss of steps 2 and 3 depends on both sides'
-// optimizer updates, which the single-step tests do not exercise.
-TEST(Parity, TrainingRunThreeSteps) {
+// optimizer updates, which the single-step tests do not exercise. A long
+// test (ctest label long) beside the single steps: PyTorch trains too. The
+// default suite checks Adam against a plain C++ reference over five steps
+// (test_graph) and the schedule itself (test_learning).
+TEST(ParityLong, TrainingRunThreeSteps) {
   CLG_REQUIRE_TORCH("parity with the PyTorch reference");
   TempDir dir("train_steps");
   TrainOptions o;
