@@ -67,17 +67,23 @@ class StageQueue {
   bool closed_ = false;
 };
 
+// The reading stage's work for one item: false at the end of the stream.
+bool read_item(Predictor& model, const std::function<bool(InferItem&)>& read, InferItem& item, InferStats& st) {
+  const auto t = Clock::now();
+  if (!read(item)) return false;
+  item.input = model.input_of(item.rgb);
+  st.read_seconds += seconds_since(t);
+  return true;
+}
+
 InferStats run_serially(Predictor& model, const std::function<bool(InferItem&)>& read,
                         const std::function<void(InferItem&)>& write) {
   InferStats st;
   const auto t0 = Clock::now();
   for (;;) {
     InferItem item;
+    if (!read_item(model, read, item, st)) break;
     auto t = Clock::now();
-    if (!read(item)) break;
-    item.input = model.input_of(item.rgb);
-    st.read_seconds += seconds_since(t);
-    t = Clock::now();
     item.pred = model.depth_of_input(item.input);
     st.network_seconds += seconds_since(t);
     t = Clock::now();
@@ -102,11 +108,7 @@ InferStats run_depth_pipeline(Predictor& model, const std::function<bool(InferIt
     try {
       for (;;) {
         InferItem item;
-        auto t = Clock::now();
-        if (!read(item)) break;
-        item.input = model.input_of(item.rgb);
-        st.read_seconds += seconds_since(t);
-        if (!to_network.push(std::move(item))) break;
+        if (!read_item(model, read, item, st) || !to_network.push(std::move(item))) break;
       }
     } catch (...) {
       read_error = std::current_exception();
