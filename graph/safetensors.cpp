@@ -3,13 +3,12 @@
 #include <cmath>
 #include <cstdio>
 #include <cstring>
-#include <filesystem>
 #include <fstream>
 #include <nlohmann/json.hpp>
 #include <set>
-#include <unistd.h>
 
 #include "graph/executor.h"
+#include "runtime/atomic_file.h"
 
 namespace clg {
 namespace {
@@ -164,34 +163,14 @@ void write_safetensors(const std::string& path, const SafeTensors& st) {
   }
   std::string h = header.dump();
   while ((h.size() + 8) % 8) h += ' ';  // keeps the data section 8-byte aligned
-  std::string tmp = path + ".tmp." + std::to_string(::getpid());
-  {
-    std::ofstream out(tmp, std::ios::binary | std::ios::trunc);
-    if (!out) throw GraphError(path + ": cannot create " + tmp);
-    uint64_t len = h.size();
-    unsigned char lb[8];
-    for (int i = 0; i < 8; ++i) lb[i] = static_cast<unsigned char>(len >> (8 * i));
-    out.write(reinterpret_cast<const char*>(lb), 8);
-    out.write(h.data(), static_cast<std::streamsize>(h.size()));
-    for (const auto& [name, t] : st.tensors)
-      out.write(reinterpret_cast<const char*>(t.data.data()), static_cast<std::streamsize>(t.data.size()));
-    out.flush();
-    if (!out) {
-      std::filesystem::remove(tmp);
-      throw GraphError(path + ": write failed (disk full?); the previous file is untouched");
-    }
-  }
-  // Flush to disk before the rename so a crash cannot leave an empty file.
-  if (FILE* fp = std::fopen(tmp.c_str(), "rb")) {
-    ::fsync(::fileno(fp));
-    std::fclose(fp);
-  }
-  std::error_code ec;
-  std::filesystem::rename(tmp, path, ec);
-  if (ec) {
-    std::filesystem::remove(tmp);
-    throw GraphError(path + ": cannot rename the temporary file into place: " + ec.message());
-  }
+  AtomicFile out(path);
+  const uint64_t len = h.size();
+  unsigned char lb[8];
+  for (int i = 0; i < 8; ++i) lb[i] = static_cast<unsigned char>(len >> (8 * i));
+  out.write(lb, 8);
+  out.write(h);
+  for (const auto& [name, t] : st.tensors) out.write(t.data.data(), t.data.size());
+  out.commit();
 }
 
 void save_state(const std::string& path, StateStore& store, const std::vector<std::string>& names,

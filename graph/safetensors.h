@@ -3,8 +3,8 @@
 // an 8-byte little-endian header length, a JSON header naming each tensor's
 // dtype, shape and byte range, then the raw little-endian data. Reading
 // validates every field and names the file and tensor on any problem;
-// writing goes to a temporary file that is renamed into place, so an
-// interrupted write never leaves a corrupt checkpoint behind.
+// writing is atomic (runtime/atomic_file.h), so a crash, a kill or a full
+// disk during a write never leaves a corrupt checkpoint behind.
 #include <map>
 #include <string>
 #include <vector>

@@ -3,11 +3,14 @@
 #include <algorithm>
 #include <cmath>
 #include <cstring>
+#include <filesystem>
 #include <fstream>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 #include <sstream>
 #include <stdexcept>
+
+#include "runtime/atomic_file.h"
 
 namespace clg::data {
 
@@ -15,17 +18,20 @@ namespace {
 
 [[noreturn]] void io_fail(const std::string& msg) { throw std::runtime_error(msg); }
 
-void write_png(const std::string& path, const cv::Mat& m) {
+}  // namespace
+
+void write_image(const std::string& path, const cv::Mat& m) {
+  const std::string ext = std::filesystem::path(path).extension().string();
+  std::vector<unsigned char> bytes;
   bool ok = false;
   try {
-    ok = cv::imwrite(path, m);
+    ok = !ext.empty() && cv::imencode(ext, m, bytes);
   } catch (const cv::Exception& e) {
     io_fail("cannot write '" + path + "': " + e.what());
   }
-  if (!ok) io_fail("cannot write '" + path + "' (missing directory or unsupported extension?)");
+  if (!ok) io_fail("cannot write '" + path + "' (unsupported extension '" + ext + "'?)");
+  write_file_atomically(path, std::string_view(reinterpret_cast<const char*>(bytes.data()), bytes.size()));
 }
-
-}  // namespace
 
 void save_npy(const std::string& path, const float* data, const std::vector<int64_t>& shape) {
   int64_t n = 1;
@@ -143,7 +149,7 @@ void save_depth_png16(const std::string& path, const cv::Mat& depth_m, double sc
       o[c] = (std::isfinite(v) && v > 0) ? static_cast<uint16_t>(std::min(65535.0, std::round(v * scale))) : 0;
     }
   }
-  write_png(path, out);
+  write_image(path, out);
 }
 
 double percentile(std::vector<float> values, double q) {
@@ -212,7 +218,7 @@ cv::Mat colormap_disparity(const cv::Mat& disp, double vmax_percentile) {
 void save_colormapped_disparity(const std::string& path, const cv::Mat& disp, double vmax_percentile) {
   cv::Mat rgb = colormap_disparity(disp, vmax_percentile), bgr;
   cv::cvtColor(rgb, bgr, cv::COLOR_RGB2BGR);
-  write_png(path, bgr);
+  write_image(path, bgr);
 }
 
 size_t save_ply(const std::string& path, const cv::Mat& depth_m, const Eigen::Matrix3d& K, const cv::Mat* rgb,

@@ -9,6 +9,11 @@
 
 namespace clg::data {
 
+// An image in the format its extension names (.png, .jpg), written
+// atomically (runtime/atomic_file.h): a kill mid-write leaves the previous
+// picture. Throws naming the file.
+void write_image(const std::string& path, const cv::Mat& m);
+
 // NumPy format v1.0: '<f4', C order. Throws std::runtime_error naming the file.
 void save_npy(const std::string& path, const float* data, const std::vector<int64_t>& shape);
 inline void save_npy(const std::string& path, const std::vector<float>& data, const std::vector<int64_t>& shape) {

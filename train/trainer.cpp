@@ -19,6 +19,7 @@
 #include "train/eval_io.h"
 #include "train/evaluate.h"
 #include "train/predictor.h"
+#include "train/run_log.h"
 #include "train/synthetic_scene.h"
 #include "train/weights_file.h"
 
@@ -157,7 +158,7 @@ void write_depth_picture(const std::string& path, Predictor& model, const data::
   cv::hconcat(panels, all);
   if (all.rows < 160) cv::resize(all, all, cv::Size(), 2.0, 2.0, cv::INTER_NEAREST);
   cv::cvtColor(all, bgr, cv::COLOR_RGB2BGR);
-  if (!cv::imwrite(path, bgr)) throw Error("cannot write " + path);
+  data::write_image(path, bgr);
 }
 
 // Spread of the predicted disparity over a frame (coefficient of
@@ -300,7 +301,7 @@ void plot_losses(const std::string& path, const std::vector<nlohmann::json>& rec
               cv::FONT_HERSHEY_SIMPLEX, 0.45, {90, 90, 90});
   cv::putText(img, "log scale; bold: moving average", {W / 2 - 120, H - 12}, cv::FONT_HERSHEY_SIMPLEX, 0.5,
               {60, 60, 60});
-  if (!cv::imwrite(path, img)) throw Error("cannot write " + path);
+  data::write_image(path, img);
 }
 
 bool kept_intermediates_fit(const models::MonoIndoorConfig& cfg, uint64_t device_bytes, uint64_t max_alloc_bytes) {
@@ -396,12 +397,13 @@ class TrainingRun {
   std::unique_ptr<Executable> exe_;
   std::unique_ptr<Predictor> predictor_;
   std::vector<std::string> names_;
-  std::ofstream log_;
+  RunLog log_;
   std::vector<nlohmann::json> records_;
   TrainResult res_;
   int64_t done_ = 0, run_steps_ = 0, flat_smoothness_steps_ = 0, total_steps_ = 0;
   int epoch_ = 0;
   size_t batch_in_epoch_ = 0;
+  int64_t saved_step_ = -1;  // the step of the checkpoint this run last wrote
   bool collapse_reported_ = false;
 };
 
@@ -460,8 +462,7 @@ TrainingRun::TrainingRun(Runtime& rt, const TrainOptions& o, std::ostream& out)
   res_.eval_frames = val_.empty() ? "training frames (no held-out split)"
                                   : std::to_string(val_.size()) + " held-out sequence(s) (" + val_.front().name + ", " +
                                         std::to_string(val_.front().size()) + " frames), never trained on";
-  log_.open(o.out_dir + "/log.jsonl", o.resume.empty() ? std::ios::trunc : std::ios::app);
-  if (!log_) throw Error("cannot write " + o.out_dir + "/log.jsonl");
+  log_.open(o.out_dir + "/log.jsonl", o.resume.empty() ? -1 : done_);
 }
 
 // --resume continues a checkpoint exactly; --init only takes its weights.
@@ -503,13 +504,18 @@ void TrainingRun::score_validation() {
   const EvalReport rep = score(false);
   nlohmann::json rec = {{"step", done_}, {"val_abs_rel", rep.depth.abs_rel}, {"val_delta1", rep.depth.a1}};
   if (rep.has_pose) rec["val_ate_m"] = rep.ate.rmse;
-  log_ << rec.dump() << "\n" << std::flush;
+  log_.append(rec);
   records_.push_back(rec);
   out_ << "held-out frames at step " << done_ << ": abs_rel " << rep.depth.abs_rel << ", delta1 " << rep.depth.a1
        << "\n";
 }
 
 void TrainingRun::save(const std::string& why) {
+  // The end of a run whose last step wrote one: 430 MB need not go twice.
+  if (saved_step_ == done_) {
+    out_ << "checkpoint (" << why << "): " << res_.checkpoint << " at step " << done_ << " (written at this step)\n";
+    return;
+  }
   save_state(o_.out_dir + "/checkpoint.safetensors", store_, names_,
              {{"format", "clgraph-checkpoint-1"},
               {"step", std::to_string(done_)},
@@ -520,6 +526,7 @@ void TrainingRun::save(const std::string& why) {
   // Beside it, what eval and infer need: a third of the size, no moments.
   save_inference_weights(o_.out_dir + "/weights.safetensors", store_, o_.model,
                          {{"step", std::to_string(done_)}, {"epoch", std::to_string(epoch_)}});
+  saved_step_ = done_;
   out_ << "checkpoint (" << why << "): " << res_.checkpoint << " at step " << done_ << " (inference weights: "
        << o_.out_dir << "/weights.safetensors)\n";
 }
@@ -606,7 +613,7 @@ TrainResult TrainingRun::run() {
     step(*batch);
     const double elapsed = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() - scoring_seconds;
     records_.back()["seconds"] = elapsed;
-    log_ << records_.back().dump() << "\n" << std::flush;
+    log_.append(records_.back());
     if (o_.progress && (run_steps_ == 1 || done_ % print_every == 0 || done_ == total)) {
       const double rate = static_cast<double>(run_steps_) / std::max(elapsed, 1e-9);
       const auto& r = records_.back();
