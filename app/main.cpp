@@ -200,7 +200,14 @@ int cmd_train_demo(int argc, char** argv) {
 }
 
 
-void on_sigint(int) { clg::g_stop_training = true; }
+// SIGINT (Ctrl-C) and SIGTERM (kill, a job scheduler's stop) end training
+// after the current step with a checkpoint; the exit status is 128 + the
+// signal's number, as a shell reports a signalled program.
+volatile std::sig_atomic_t g_stop_signal = 0;
+void on_stop_signal(int sig) {
+  g_stop_signal = sig;
+  clg::g_stop_training = true;
+}
 
 int cmd_train(int argc, char** argv) {
   for (int i = 0; i < argc; ++i)
@@ -252,7 +259,8 @@ int cmd_train(int argc, char** argv) {
   if (profile_top > 0 && !ro.profile) throw clg::Error("train: --profile-top needs --profile");
   clg::Runtime rt(ro);
   std::cout << "device: " << rt.device().name << "\nconfiguration: " << t.to_json().dump() << "\n";
-  std::signal(SIGINT, on_sigint);
+  std::signal(SIGINT, on_stop_signal);
+  std::signal(SIGTERM, on_stop_signal);
   auto r = clg::train(rt, t, std::cout);
   std::printf("%s\n", program_stats_line(rt).c_str());
   if (ro.profile) std::fputs(rt.profiler().table().c_str(), stdout);
@@ -266,7 +274,7 @@ int cmd_train(int argc, char** argv) {
                       {"before", r.before}, {"after", r.after}, {"warnings", r.warnings}}
                      .dump(2)
               << "\n";
-  return r.interrupted ? 130 : 0;
+  return r.interrupted ? 128 + (g_stop_signal ? g_stop_signal : SIGINT) : 0;
 }
 
 // The MonoIndoor++ training graph: forward, loss, backward and Adam.
