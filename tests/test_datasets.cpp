@@ -803,8 +803,14 @@ TEST(Samples, DeterministicBySeedAndConfigErrors) {
   so.height = 60;
   expect_error([&] { TripletDataset bad({s}, so); }, {"60x96", "multiples of 32"});
   so.height = 64;
+  // Frames -1, 0, +1 at stride 5 span 11 frames; the 8 there fit stride 3.
   so.stride = 5;
-  expect_error([&] { TripletDataset bad({s}, so); }, {"no training samples"});
+  expect_error([&] { TripletDataset bad({s}, so); },
+               {"no training samples", "needs 11 frames at frame stride 5", "has 8 frames", "at most 3"});
+  so.stride = 3;
+  EXPECT_EQ(TripletDataset({s}, so).size(), 2u);  // frames 3 and 4
+  so.stride = 4;
+  expect_error([&] { TripletDataset bad({s}, so); }, {"needs 9 frames at frame stride 4", "at most 3"});
 }
 
 // ------------------------------------------------------------ loader

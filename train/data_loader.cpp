@@ -64,9 +64,19 @@ TripletDataset::TripletDataset(std::vector<Sequence> sequences, SampleOptions op
     const long last = static_cast<long>(q.size()) - 1 - static_cast<long>(hi) * opts_.stride;
     for (long f = first; f <= last; ++f) entries_.emplace_back(static_cast<uint32_t>(s), static_cast<uint32_t>(f));
   }
-  if (entries_.empty())
-    throw DatasetError("no training samples: every sequence is shorter than the " + std::to_string(hi - lo + 1) +
-                       " frames (stride " + std::to_string(opts_.stride) + ") a sample needs");
+  if (entries_.empty()) {
+    // A sample spans (hi - lo) strides: frames -1, 0, +1 at stride 5 are 11 frames.
+    const long span = static_cast<long>(hi - lo);
+    size_t longest = 0;
+    for (const Sequence& q : seqs_) longest = std::max(longest, q.size());
+    const long fitting = span > 0 ? (static_cast<long>(longest) - 1) / span : 0;
+    throw DatasetError("no training samples: a sample needs " + std::to_string(span * opts_.stride + 1) +
+                       " frames at frame stride " + std::to_string(opts_.stride) + " (--frame-stride), but the " +
+                       "longest sequence has " + std::to_string(longest) + " frames" +
+                       (fitting >= 1 ? "; a stride of at most " + std::to_string(fitting) + " fits"
+                                     : "; no stride fits, the data needs at least " + std::to_string(span + 1) +
+                                           " frames"));
+  }
 }
 
 Sample TripletDataset::get(size_t index, uint64_t seed) const {
