@@ -74,9 +74,18 @@ target_compile_options(clgraph_train PRIVATE ${CLGRAPH_WARNINGS})
 
 file(GLOB CLGRAPH_BENCH_SOURCES CONFIGURE_DEPENDS bench/*.cpp)
 file(GLOB CLGRAPH_APP_SOURCES CONFIGURE_DEPENDS app/*.cpp)
-add_executable(clgraph ${CLGRAPH_APP_SOURCES} ${CLGRAPH_BENCH_SOURCES})
-target_link_libraries(clgraph PRIVATE clgraph_train)
+list(REMOVE_ITEM CLGRAPH_APP_SOURCES ${CMAKE_SOURCE_DIR}/app/main.cpp)
+# The commands without main(): the fuzz targets and their regression test
+# check configuration files against the same option tables.
+add_library(clgraph_app OBJECT ${CLGRAPH_APP_SOURCES} ${CLGRAPH_BENCH_SOURCES})
+target_link_libraries(clgraph_app PUBLIC clgraph_train)
+target_compile_options(clgraph_app PRIVATE ${CLGRAPH_WARNINGS})
+add_executable(clgraph app/main.cpp)
+target_link_libraries(clgraph PRIVATE clgraph_app clgraph_train)
 target_compile_options(clgraph PRIVATE ${CLGRAPH_WARNINGS})
 
 enable_testing()
 add_subdirectory(tests)
+if(CLGRAPH_FUZZ)
+  add_subdirectory(fuzz)
+endif()

@@ -30,6 +30,9 @@ models::MonoIndoorConfig apply_model_switches(const cli::Args& a, models::MonoIn
 // Checks the values of a --config file against the option each key sets:
 // the same ranges as on the command line, with the file and key named.
 void check_train_config(const nlohmann::json& j, const std::string& path, const cli::Args& a);
+// The keys of a --config file that no option sets ("model.num_scales"),
+// each with the range check_train_config holds it to.
+const std::vector<std::pair<std::string, cli::Option>>& config_only_keys();
 
 // The runtime of a command that runs on a device.
 RuntimeOptions runtime_options(const std::string& device);

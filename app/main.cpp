@@ -23,17 +23,6 @@
 #include "train/optimizer.h"
 #include "train/trainer.h"
 
-// A cold start builds kernels in a helper process too: this executable,
-// rerun with kBuildHelperFlag (runtime/build_helper.h).
-clg::RuntimeOptions clg::app::runtime_options(const std::string& device) {
-  clg::RuntimeOptions ro;
-  ro.device = device;
-  ro.build_helper = clg::this_executable();
-  // Benchmarks keep Staging::Off: they time the specialised kernels.
-  ro.staging = clg::Staging::Auto;
-  return ro;
-}
-
 namespace {
 
 using clg::app::runtime_options;

@@ -8,6 +8,7 @@
 #include "bench/bench.h"
 #include "bench/bench_conv.h"
 #include "bench/bench_losses.h"
+#include "runtime/build_helper.h"
 #include "runtime/cl_error.h"
 
 namespace clg::app {
@@ -197,6 +198,17 @@ Args options_args() {
                          "print each line's exit status and error as JSON")});
 }
 
+// A cold start builds kernels in a helper process too: this executable,
+// rerun with kBuildHelperFlag (runtime/build_helper.h).
+RuntimeOptions runtime_options(const std::string& device) {
+  RuntimeOptions ro;
+  ro.device = device;
+  ro.build_helper = this_executable();
+  // Benchmarks keep Staging::Off: they time the specialised kernels.
+  ro.staging = Staging::Auto;
+  return ro;
+}
+
 std::vector<Args> all_commands() {
   return {devices_args(), train_args(),      train_demo_args(),          eval_args(),
           infer_args(),   export_args(),     dump_args(),                bench_gemm_args(),
@@ -243,15 +255,40 @@ const std::vector<std::pair<std::string, std::string>> kConfigKeys = {
     {"model.consistency_weight", "gamma"}, {"synthetic_val_frames", "val-frames"}, {"val_every", "val-every"},
     {"warmup_steps", "warmup-steps"}};
 
-// Keys without an option of their own.
+}  // namespace
+
+// Keys without an option of their own. The model's ranges are what
+// MonoIndoorConfig::validate() and the networks can take, with room.
 const std::vector<std::pair<std::string, Option>>& config_only_keys() {
+  auto model_number = [](const std::string& key, const std::string& help, Bounds b) {
+    return std::pair<std::string, Option>{"model." + key, cli::number(key, "X", help, "", b)};
+  };
+  auto model_integer = [](const std::string& key, const std::string& help, int64_t lo, int64_t hi) {
+    return std::pair<std::string, Option>{"model." + key, cli::integer(key, "N", help, "", lo, hi)};
+  };
   static const std::vector<std::pair<std::string, Option>> keys = {
       {"lr_gamma", cli::number("lr_gamma", "X", "learning-rate factor from lr_drop_epoch on", "", Bounds{0, 1, true})},
       {"eval_frames", cli::integer("eval_frames", "N", "frames of the before/after metrics", "", 1, 100000)},
       {"cosine_floor", cli::number("cosine_floor", "X", "the cosine decay's last rate as a fraction of lr", "",
-                                   Bounds{0, 1, false})}};
+                                   Bounds{0, 1, false})},
+      model_integer("num_scales", "scales of the loss", 1, 4),
+      model_number("scale_d_max", "the scale network's largest depth, metres", Bounds{0, 1000, true}),
+      model_integer("scale_bins", "bins of the probabilistic scale head", 2, 1024),
+      model_integer("attention_heads", "heads of the scale network's attention (dividing 512)", 1, 512),
+      model_integer("attention_key_dim", "the attention's key width (a multiple of the heads)", 1, 4096),
+      model_number("scale_dropout", "dropout of the scale network", Bounds{0, 1, false, true}),
+      model_number("scale_min_fraction", "the smallest scale as a fraction of scale_d_max", Bounds{0, 1}),
+      model_number("ssim_weight", "SSIM's share of the photometric error (alpha)", Bounds{0, 1}),
+      model_number("smoothness_weight", "the disparity smoothness weight (tau)", Bounds{0, 10}),
+      model_number("min_depth", "the depth range's near end without factorisation, metres", Bounds{0, 1000, true}),
+      model_number("max_depth", "the depth range's far end without factorisation, metres", Bounds{0, 1000, true}),
+      model_number("relative_min_depth", "r_min of the relative depth", Bounds{0, 1, true, true}),
+      model_number("automask_noise_std", "the automask's tie-breaking noise", Bounds{0, 1}),
+      model_integer("seed", "seed of the weights (train --seed sets it too)", 0, kMaxSeed)};
   return keys;
 }
+
+namespace {
 
 const nlohmann::json* lookup(const nlohmann::json& j, const std::string& dotted) {
   const nlohmann::json* at = &j;

@@ -95,6 +95,9 @@ foreach(src ${CLGRAPH_TEST_SOURCES})
                        FAIL_REGULAR_EXPRESSION "${CLGRAPH_NO_CASE_RAN}")
 endforeach()
 
+# The configuration file's checks live in the program's option tables.
+target_link_libraries(test_config_keys PRIVATE clgraph_app)
+
 # Entries that launch the kernels of others start after them and find
 # those in PoCL's cache: the direct convs' cases are test_conv's and
 # test_conv.in_place's; eval and infer train on test_cli's kernels.
