@@ -134,8 +134,18 @@ int cmd_eval(int argc, char** argv) {
 
 namespace {
 
+// OpenCV's own errors (a size over its limits, a decoder's assertion) are
+// exceptions; each becomes an error naming the file.
+cv::Mat decode(const std::string& p) {
+  try {
+    return cv::imread(p, cv::IMREAD_COLOR);
+  } catch (const cv::Exception& e) {
+    throw Error(p + ": cannot decode the image: " + e.what());
+  }
+}
+
 cv::Mat read_rgb(const std::string& p) {
-  cv::Mat bgr = cv::imread(p, cv::IMREAD_COLOR);
+  cv::Mat bgr = decode(p);
   if (bgr.empty()) throw Error(p + ": cannot decode the image");
   cv::Mat rgb;
   cv::cvtColor(bgr, rgb, cv::COLOR_BGR2RGB);
@@ -155,7 +165,7 @@ std::vector<std::string> input_images(const std::string& input) {
     }
     std::sort(images.begin(), images.end());
     if (images.empty()) throw Error("infer: " + input + " holds no images (.png, .jpg, .jpeg, .bmp, .ppm)");
-  } else if (!cv::imread(input, cv::IMREAD_COLOR).empty()) {
+  } else if (!decode(input).empty()) {
     images.push_back(input);
   }
   return images;

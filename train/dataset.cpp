@@ -261,6 +261,16 @@ DatasetFormat parse_format(const std::string& name) {
 
 // ---- image headers ----
 
+// cv::imread, whose errors (a size over OpenCV's limits, a decoder's
+// assertion) become errors naming the file; an empty Mat when it cannot decode.
+static cv::Mat read_image(const std::string& path, int flags) {
+  try {
+    return cv::imread(path, flags);
+  } catch (const cv::Exception& e) {
+    throw FrameError(path, "cannot decode image '" + path + "': " + e.what());
+  }
+}
+
 static uint32_t be32(const unsigned char* p) {
   return (uint32_t(p[0]) << 24) | (uint32_t(p[1]) << 16) | (uint32_t(p[2]) << 8) | uint32_t(p[3]);
 }
@@ -295,7 +305,9 @@ cv::Size probe_image_size(const std::string& path) {
       if (c >= 0xC0 && c <= 0xCF && c != 0xC4 && c != 0xC8 && c != 0xCC) {
         unsigned char sof[5];
         if (!f.read(reinterpret_cast<char*>(sof), 5)) break;
-        return {(sof[3] << 8) | sof[4], (sof[1] << 8) | sof[2]};
+        const int w = (sof[3] << 8) | sof[4], hh = (sof[1] << 8) | sof[2];
+        if (w <= 0 || hh <= 0) fail("corrupt JPEG '" + path + "': size " + std::to_string(w) + "x" + std::to_string(hh));
+        return {w, hh};
       }
       if (len < 2) break;
       f.seekg(len - 2, std::ios::cur);
@@ -320,7 +332,7 @@ cv::Size probe_image_size(const std::string& path) {
   if (ext == ".png" || ext == ".jpg" || ext == ".jpeg" || ext == ".ppm" || ext == ".pgm")
     fail("corrupt image '" + path + "': the file does not start with a " + ext.substr(1) + " header" +
          (got == 0 ? " (it is empty)" : ""));
-  cv::Mat m = cv::imread(path, cv::IMREAD_UNCHANGED);
+  cv::Mat m = read_image(path, cv::IMREAD_UNCHANGED);
   if (m.empty()) fail("cannot decode image '" + path + "'");
   return m.size();
 }
@@ -379,7 +391,7 @@ cv::Mat resample_depth(const cv::Mat& depth, const Eigen::Matrix3d& K_from, cons
 cv::Mat Sequence::load_image(size_t i) const {
   const Frame& f = frames.at(i);
   if (!f.image.empty()) return f.image;
-  cv::Mat raw = cv::imread(f.image_path, cv::IMREAD_UNCHANGED);
+  cv::Mat raw = read_image(f.image_path, cv::IMREAD_UNCHANGED);
   if (raw.empty()) throw FrameError(f.image_path, "cannot decode image '" + f.image_path + "' (corrupt or truncated)");
   if (raw.depth() == CV_16U) raw.convertTo(raw, CV_8U, 1.0 / 257.0);
   cv::Mat rgb;
@@ -427,7 +439,7 @@ cv::Mat Sequence::load_depth(size_t i) const {
       throw FrameError(f.depth_path, "depth '" + f.depth_path + "' must be H x W (or 1 x H x W)");
     d = cv::Mat(h, w, CV_32F, a.data.data()).clone();
   } else {
-    cv::Mat raw = cv::imread(f.depth_path, cv::IMREAD_ANYDEPTH | cv::IMREAD_GRAYSCALE);
+    cv::Mat raw = read_image(f.depth_path, cv::IMREAD_ANYDEPTH | cv::IMREAD_GRAYSCALE);
     if (raw.empty()) throw FrameError(f.depth_path, "cannot decode depth map '" + f.depth_path + "' (corrupt or truncated)");
     if (raw.depth() == CV_16U) {
       d.create(raw.size(), CV_32F);

@@ -184,11 +184,13 @@ std::vector<Sequence> read_tum(const fs::path& root, const ReaderOptions& o) {
     Frame f;
     f.name = fs::path(rgb[i].second).filename().string();
     f.image_path = (root / rgb[i].second).string();
-    if (!fs::is_regular_file(f.image_path)) fail("image '" + f.image_path + "' listed in rgb.txt does not exist");
+    if (!fs::is_regular_file(f.image_path))
+      fail("image '" + f.image_path + "' listed in '" + (root / "rgb.txt").string() + "' does not exist");
     f.timestamp = rgb[i].first;
     if (depth_of[i] >= 0) {
       f.depth_path = (root / depth[static_cast<size_t>(depth_of[i])].second).string();
-      if (!fs::is_regular_file(f.depth_path)) fail("depth map '" + f.depth_path + "' listed in depth.txt does not exist");
+      if (!fs::is_regular_file(f.depth_path))
+        fail("depth map '" + f.depth_path + "' listed in '" + (root / "depth.txt").string() + "' does not exist");
     }
     long g = nearest_index(gt_t, f.timestamp, o.max_time_diff);
     if (g >= 0) {
@@ -367,7 +369,8 @@ std::vector<Sequence> read_euroc(const fs::path& root, const ReaderOptions& o) {
   s.K = pinhole(intr[0], intr[1], intr[2], intr[3]);
   size_t dm = y.find("distortion_model:");
   if (dm != std::string::npos) {
-    std::string model = tokens(y.substr(dm + 17, y.find('\n', dm) - dm - 17)).at(0);
+    const auto t = tokens(y.substr(dm + 17, y.find('\n', dm) - dm - 17));
+    const std::string model = t.empty() ? "" : t[0];
     if (model != "radial-tangential" && model != "radtan")
       fail("'" + yaml.string() + "': distortion model '" + model + "' is not supported (expected radial-tangential)");
   }
@@ -437,7 +440,8 @@ std::vector<Sequence> read_nyu_raw(const fs::path& root, const ReaderOptions& o)
       Frame f;
       f.name = n;
       f.image_path = (root / n).string();
-      if (!fs::is_regular_file(f.image_path)) fail("image '" + f.image_path + "' listed in INDEX.txt does not exist");
+      if (!fs::is_regular_file(f.image_path))
+        fail("image '" + f.image_path + "' listed in '" + (root / "INDEX.txt").string() + "' does not exist");
       f.timestamp = t;
       s.frames.push_back(std::move(f));
     }
