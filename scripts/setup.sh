@@ -2,6 +2,8 @@
 # Installs every Debian 12 package clgraph needs, then configures and builds.
 # Idempotent: packages already present are not reinstalled, and the build is
 # incremental. Usage: scripts/setup.sh [build-dir] (default: build)
+#        scripts/setup.sh --fuzz   also the fuzzing packages (clang-16 and
+#                                  libFuzzer; then scripts/fuzz.sh, docs/fuzzing.md)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -13,6 +15,13 @@ PACKAGES=(
   graphviz
   python3 python3-numpy python3-torch python3-torchvision
 )
+
+# Optional: only scripts/fuzz.sh needs them.
+FUZZ_PACKAGES=(clang-16 libfuzzer-16-dev libclang-rt-16-dev llvm-16)
+if [ "${1:-}" = "--fuzz" ]; then
+  PACKAGES+=("${FUZZ_PACKAGES[@]}")
+  shift
+fi
 
 missing=()
 for p in "${PACKAGES[@]}"; do

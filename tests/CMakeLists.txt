@@ -95,7 +95,11 @@ foreach(src ${CLGRAPH_TEST_SOURCES})
                        FAIL_REGULAR_EXPRESSION "${CLGRAPH_NO_CASE_RAN}")
 endforeach()
 
-# The configuration file's checks live in the program's option tables.
+# The fuzz targets' bodies, without libFuzzer's entry point, and the option
+# tables that the configuration target checks against.
+file(GLOB CLGRAPH_FUZZ_SOURCES CONFIGURE_DEPENDS ${CMAKE_SOURCE_DIR}/fuzz/*.cpp)
+target_sources(test_fuzz_regressions PRIVATE ${CLGRAPH_FUZZ_SOURCES})
+target_link_libraries(test_fuzz_regressions PRIVATE clgraph_app)
 target_link_libraries(test_config_keys PRIVATE clgraph_app)
 
 # Entries that launch the kernels of others start after them and find
