@@ -64,6 +64,15 @@ void save_npy(const std::string& path, const float* data, const std::vector<int6
   if (!f) io_fail("error writing '" + path + "'");
 }
 
+// Bytes from the read position to the end of the file.
+static uint64_t bytes_left(std::ifstream& f) {
+  const std::streampos at = f.tellg();
+  f.seekg(0, std::ios::end);
+  const std::streampos end = f.tellg();
+  f.seekg(at);
+  return at < 0 || end < at ? 0 : static_cast<uint64_t>(end - at);
+}
+
 static std::string npy_header(std::ifstream& f, const std::string& path) {
   unsigned char pre[8];
   if (!f.read(reinterpret_cast<char*>(pre), 8) || pre[0] != 0x93 || std::memcmp(pre + 1, "NUMPY", 5) != 0)
@@ -80,6 +89,9 @@ static std::string npy_header(std::ifstream& f, const std::string& path) {
   } else {
     io_fail("'" + path + "': unsupported .npy version " + std::to_string(pre[6]));
   }
+  // The length is checked against the file before anything is allocated:
+  // a version 2 header may claim up to 4 GiB.
+  if (hl > bytes_left(f)) io_fail("'" + path + "': truncated .npy header (it claims " + std::to_string(hl) + " bytes)");
   std::string h(hl, '\0');
   if (!f.read(h.data(), hl)) io_fail("'" + path + "': truncated .npy header");
   return h;
@@ -119,10 +131,20 @@ NpyArray load_npy(const std::string& path) {
     std::replace(inner.begin(), inner.end(), ',', ' ');
     std::istringstream in(inner);
     int64_t d;
-    while (in >> d) a.shape.push_back(d);
+    while (in >> d) {
+      if (d < 0) io_fail("'" + path + "': negative dimension " + std::to_string(d) + " in the shape");
+      a.shape.push_back(d);
+    }
   }
-  int64_t n = 1;
-  for (int64_t d : a.shape) n *= d;
+  // The values the shape asks for must be in the file, checked before the
+  // allocation (a shape of (1000000, 1000000) in a 100-byte file).
+  uint64_t n = 1;
+  for (int64_t d : a.shape)
+    if (__builtin_mul_overflow(n, static_cast<uint64_t>(d), &n)) io_fail("'" + path + "': the shape's size overflows");
+  const uint64_t item = a.descr == "<f8" ? 8 : 4, have = bytes_left(f);
+  if (n > have / item)
+    io_fail("'" + path + "': truncated data (the shape holds " + std::to_string(n) + " values of " +
+            std::to_string(item) + " bytes, the file " + std::to_string(have) + " bytes after the header)");
   const size_t count = static_cast<size_t>(n);
   if (a.descr == "<f4") {
     a.data.resize(count);
