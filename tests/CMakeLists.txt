@@ -111,7 +111,7 @@ set_tests_properties(test_cli.eval PROPERTIES DEPENDS test_cli)
 # ctest -j starts the entries of highest COST first. CTest keeps the times
 # of the last run in the build directory; a new one has none, and in name
 # order a run could end on one long entry. COST: seconds, cold, 2 cores.
-foreach(entry_cost test_conv:100 test_train:70 test_cli:65 test_conv.double:60 test_matmul.clblast:50
+foreach(entry_cost test_conv:100 test_crash:90 test_train:70 test_cli:65 test_conv.double:60 test_matmul.clblast:50
                    test_conv.in_place:40 test_conv.builds:40 test_loss:35 test_runtime:35 test_convert:30
                    test_conv.larger:30 test_conv.lanes:25 test_parity:25)
   string(REPLACE ":" ";" pair ${entry_cost})
