@@ -25,11 +25,19 @@ void fail(const std::string& why) {
 }
 
 fs::path fresh_scratch() {
-  static const fs::path dir = fs::temp_directory_path() / ("clgraph_fuzz_" + std::to_string(::getpid()));
+  // Removed at exit, so that neither a fuzzer nor the regression test
+  // leaves its folder behind.
+  static const struct Scratch {
+    fs::path dir = fs::temp_directory_path() / ("clgraph_fuzz_" + std::to_string(::getpid()));
+    ~Scratch() {
+      std::error_code ec;
+      fs::remove_all(dir, ec);
+    }
+  } scratch;
   std::error_code ec;
-  fs::remove_all(dir, ec);
-  fs::create_directories(dir);
-  return dir;
+  fs::remove_all(scratch.dir, ec);
+  fs::create_directories(scratch.dir);
+  return scratch.dir;
 }
 
 std::vector<std::string_view> split(const uint8_t* data, size_t size, size_t parts) {
