@@ -1,6 +1,7 @@
 #include "graph/safetensors.h"
 
 #include <cmath>
+#include <cstdint>
 #include <cstdio>
 #include <cstring>
 #include <fstream>
@@ -125,17 +126,28 @@ SafeTensors read_safetensors(const std::string& path) {
     if (!e.is_object() || !e.contains("dtype") || !e.contains("shape") || !e.contains("data_offsets"))
       fail("tensor '" + name + "' lacks dtype, shape or data_offsets");
     StoredTensor t;
+    if (!e["dtype"].is_string()) fail("tensor '" + name + "' has a dtype that is not a string");
     t.dtype = e["dtype"].get<std::string>();
-    size_t esize = dtype_bytes(t.dtype);
+    const size_t esize = dtype_bytes(t.dtype);
     if (!esize) fail("tensor '" + name + "' has unknown dtype " + t.dtype);
+    if (!e["shape"].is_array()) fail("tensor '" + name + "' has a shape that is not a list");
+    // Each side and the byte count are checked as they are multiplied: a
+    // shape from the file must not overflow the sizes computed from it.
+    uint64_t count = 1;
     for (const auto& d : e["shape"]) {
-      if (!d.is_number_integer() || d.get<int64_t>() < 0) fail("tensor '" + name + "' has a bad shape");
+      if (!d.is_number_integer() || d.get<int64_t>() < 0 || d.get<int64_t>() > INT32_MAX)
+        fail("tensor '" + name + "' has a bad shape (sides must be integers in [0, 2^31))");
       t.shape.push_back(d.get<int64_t>());
+      if (__builtin_mul_overflow(count, static_cast<uint64_t>(d.get<int64_t>()), &count))
+        fail("tensor '" + name + "' has a shape whose size overflows");
     }
     const auto& off = e["data_offsets"];
-    if (!off.is_array() || off.size() != 2) fail("tensor '" + name + "' has bad data_offsets");
-    uint64_t b = off[0].get<uint64_t>(), en = off[1].get<uint64_t>();
-    uint64_t want = static_cast<uint64_t>(numel(t.shape)) * esize;
+    if (!off.is_array() || off.size() != 2 || !off[0].is_number_unsigned() || !off[1].is_number_unsigned())
+      fail("tensor '" + name + "' has bad data_offsets (expected [begin, end], byte offsets)");
+    const uint64_t b = off[0].get<uint64_t>(), en = off[1].get<uint64_t>();
+    uint64_t want = 0;
+    if (__builtin_mul_overflow(count, static_cast<uint64_t>(esize), &want))
+      fail("tensor '" + name + "' has a shape whose size overflows");
     if (en < b || en - b != want)
       fail("tensor '" + name + "' of shape " + shape_str(t.shape) + " " + t.dtype + " needs " + std::to_string(want) +
            " bytes but its data_offsets span " + std::to_string(en - b));

@@ -2,6 +2,8 @@
 
 #include <cmath>
 #include <functional>
+#include <limits>
+#include <type_traits>
 #include <map>
 
 #include "graph/op.h"
@@ -58,16 +60,44 @@ nlohmann::json MonoIndoorConfig::to_json() const {
           {"seed", seed}};
 }
 
+namespace {
+
+// A JSON integer that fits T. Anything else (1.5, 1e300, "3") is refused
+// before a conversion whose overflow would be undefined: the configuration
+// comes from files (--config, a weights file's metadata).
+template <class T>
+T whole(const nlohmann::json& v, const std::string& key) {
+  const auto refuse = [&](const std::string& why) -> T {
+    throw GraphError("model setting '" + key + "' has the wrong type: expected " + why + ", got " + v.dump());
+  };
+  if (!v.is_number_integer()) return refuse("an integer");
+  constexpr auto lo = std::numeric_limits<T>::min();
+  constexpr auto hi = std::numeric_limits<T>::max();
+  const std::string range = "an integer in [" + std::to_string(lo) + ", " + std::to_string(hi) + "]";
+  if (v.is_number_unsigned()) {
+    const uint64_t u = v.get<uint64_t>();
+    return u > static_cast<uint64_t>(hi) ? refuse(range) : static_cast<T>(u);
+  }
+  const int64_t i = v.get<int64_t>();
+  if constexpr (std::is_unsigned_v<T>) {
+    return i < 0 ? refuse(range) : static_cast<T>(i);
+  } else {
+    return i < static_cast<int64_t>(lo) || i > static_cast<int64_t>(hi) ? refuse(range) : static_cast<T>(i);
+  }
+}
+
+}  // namespace
+
 MonoIndoorConfig MonoIndoorConfig::from_json(const nlohmann::json& j) {
   MonoIndoorConfig c;
   if (!j.is_object()) throw GraphError("model configuration must be a JSON object");
   std::map<std::string, std::function<void(const nlohmann::json&)>> set = {
-      {"height", [&](const auto& v) { c.height = v.template get<int64_t>(); }},
-      {"width", [&](const auto& v) { c.width = v.template get<int64_t>(); }},
-      {"batch", [&](const auto& v) { c.batch = v.template get<int64_t>(); }},
-      {"num_scales", [&](const auto& v) { c.num_scales = v.template get<int>(); }},
+      {"height", [&](const auto& v) { c.height = whole<int64_t>(v, "height"); }},
+      {"width", [&](const auto& v) { c.width = whole<int64_t>(v, "width"); }},
+      {"batch", [&](const auto& v) { c.batch = whole<int64_t>(v, "batch"); }},
+      {"num_scales", [&](const auto& v) { c.num_scales = whole<int>(v, "num_scales"); }},
       {"residual_pose", [&](const auto& v) { c.residual_pose = v.template get<bool>(); }},
-      {"residual_iterations", [&](const auto& v) { c.residual_iterations = v.template get<int>(); }},
+      {"residual_iterations", [&](const auto& v) { c.residual_iterations = whole<int>(v, "residual_iterations"); }},
       {"depth_factorization", [&](const auto& v) { c.depth_factorization = v.template get<bool>(); }},
       {"factorization_alt_b", [&](const auto& v) { c.factorization_alt_b = v.template get<bool>(); }},
       {"coord_encoding", [&](const auto& v) { c.coord_encoding = v.template get<bool>(); }},
@@ -76,9 +106,9 @@ MonoIndoorConfig MonoIndoorConfig::from_json(const nlohmann::json& j) {
       {"scale_attention", [&](const auto& v) { c.scale.attention = v.template get<bool>(); }},
       {"scale_probabilistic", [&](const auto& v) { c.scale.probabilistic = v.template get<bool>(); }},
       {"scale_d_max", [&](const auto& v) { c.scale.d_max = v.template get<double>(); }},
-      {"scale_bins", [&](const auto& v) { c.scale.bins = v.template get<int64_t>(); }},
-      {"attention_heads", [&](const auto& v) { c.scale.heads = v.template get<int>(); }},
-      {"attention_key_dim", [&](const auto& v) { c.scale.key_dim = v.template get<int64_t>(); }},
+      {"scale_bins", [&](const auto& v) { c.scale.bins = whole<int64_t>(v, "scale_bins"); }},
+      {"attention_heads", [&](const auto& v) { c.scale.heads = whole<int>(v, "attention_heads"); }},
+      {"attention_key_dim", [&](const auto& v) { c.scale.key_dim = whole<int64_t>(v, "attention_key_dim"); }},
       {"attention_scale_logits", [&](const auto& v) { c.scale.scale_logits = v.template get<bool>(); }},
       {"scale_dropout", [&](const auto& v) { c.scale.dropout = v.template get<double>(); }},
       {"scale_min_fraction", [&](const auto& v) { c.scale.min_scale_fraction = v.template get<double>(); }},
@@ -93,7 +123,7 @@ MonoIndoorConfig MonoIndoorConfig::from_json(const nlohmann::json& j) {
       {"intermediate_view_loss", [&](const auto& v) { c.intermediate_view_loss = v.template get<bool>(); }},
       {"random_coord_init", [&](const auto& v) { c.random_coord_init = v.template get<bool>(); }},
       {"batch_pose_calls", [&](const auto& v) { c.batch_pose_calls = v.template get<bool>(); }},
-      {"seed", [&](const auto& v) { c.seed = v.template get<uint64_t>(); }},
+      {"seed", [&](const auto& v) { c.seed = whole<uint64_t>(v, "seed"); }},
   };
   for (auto it = j.begin(); it != j.end(); ++it) {
     auto s = set.find(it.key());
@@ -110,15 +140,17 @@ MonoIndoorConfig MonoIndoorConfig::from_json(const nlohmann::json& j) {
 
 void MonoIndoorConfig::validate() const {
   auto bad = [](const std::string& m) { throw GraphError("model configuration: " + m); };
-  if (height <= 0 || width <= 0 || height % 32 || width % 32)
-    bad("height and width must be positive multiples of 32, got " + std::to_string(height) + "x" + std::to_string(width));
-  if (batch < 1) bad("batch must be at least 1");
+  if (height <= 0 || width <= 0 || height % 32 || width % 32 || height > 4096 || width > 4096)
+    bad("height and width must be positive multiples of 32 up to 4096, got " + std::to_string(height) + "x" +
+        std::to_string(width));
+  if (batch < 1 || batch > 1024) bad("batch must be 1 to 1024");
   if (num_scales < 1 || num_scales > 4) bad("num_scales must be 1 to 4");
   if (residual_pose && residual_iterations < 1) bad("residual_iterations must be at least 1");
   if (!(min_depth > 0 && max_depth > min_depth)) bad("need 0 < min_depth < max_depth");
   if (!(relative_min_depth > 0 && relative_min_depth < 1)) bad("relative_min_depth must lie in (0, 1)");
   if (scale.bins < 2 && scale.probabilistic) bad("the probabilistic scale head needs at least 2 bins");
   if (scale.dropout < 0 || scale.dropout >= 1) bad("scale_dropout must lie in [0, 1)");
+  if (scale.heads < 1 || scale.key_dim < 1) bad("attention_heads and attention_key_dim must be at least 1");
   if (scale.key_dim % scale.heads || 512 % scale.heads) bad("attention_key_dim and 512 must be divisible by the heads");
 }
 

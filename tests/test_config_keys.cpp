@@ -9,6 +9,8 @@
 #include <string>
 
 #include "app/commands.h"
+#include "graph/graph.h"
+#include "models/monoindoor.h"
 #include "runtime/cl_error.h"
 #include "train/trainer.h"
 
@@ -81,6 +83,29 @@ TEST(ConfigKeys, EveryConfigOnlyKeyIsRangeChecked) {
   }
   // The model's settings without an option: every numeric one has a range.
   EXPECT_GE(model_keys, 14u);
+}
+
+// A weights file's stored configuration skips the option tables: the model
+// refuses integers that do not fit their setting, and heads of 0 (a
+// division by zero in validate()) before anything is computed from them.
+TEST(ConfigKeys, StoredModelSettingsMustFitTheirTypes) {
+  using clg::models::MonoIndoorConfig;
+  const std::vector<std::pair<json, std::string>> cases = {
+      {{{"attention_heads", 1e300}}, "'attention_heads' has the wrong type: expected an integer, got 1e+300"},
+      {{{"attention_heads", int64_t{1} << 40}}, "'attention_heads' has the wrong type: expected an integer in [-2147483648, 2147483647]"},
+      {{{"height", 1.5}}, "'height' has the wrong type: expected an integer, got 1.5"},
+      {{{"seed", -1}}, "'seed' has the wrong type: expected an integer in [0, 18446744073709551615], got -1"},
+      {{{"attention_heads", 0}}, "attention_heads and attention_key_dim must be at least 1"},
+      {{{"height", 8192}}, "height and width must be positive multiples of 32 up to 4096, got 8192x320"}};
+  for (const auto& [j, expect] : cases) {
+    try {
+      (void)MonoIndoorConfig::from_json(j);
+      ADD_FAILURE() << j.dump() << " was accepted";
+    } catch (const clg::GraphError& e) {
+      EXPECT_NE(std::string(e.what()).find(expect), std::string::npos) << e.what();
+    }
+  }
+  EXPECT_EQ(MonoIndoorConfig::from_json(json{{"attention_heads", 2}, {"seed", 7}}).scale.heads, 2);
 }
 
 }  // namespace

@@ -343,6 +343,8 @@ Eigen::Matrix3d read_intrinsics_file(const std::string& path, cv::Size* size) {
     auto nums = parse_numbers(line, path, n);
     v.insert(v.end(), nums.begin(), nums.end());
   }
+  for (double x : v)
+    if (!std::isfinite(x)) fail("intrinsics file '" + path + "' holds a number that is not finite");
   Eigen::Matrix3d K = Eigen::Matrix3d::Identity();
   auto take3x3 = [&](int stride) {
     for (int r = 0; r < 3; ++r)
@@ -351,6 +353,9 @@ Eigen::Matrix3d read_intrinsics_file(const std::string& path, cv::Size* size) {
   switch (v.size()) {
     case 4: K(0, 0) = v[0], K(1, 1) = v[1], K(0, 2) = v[2], K(1, 2) = v[3]; break;
     case 6:
+      if (!(v[0] >= 1 && v[0] <= 65535 && v[1] >= 1 && v[1] <= 65535 && v[0] == std::floor(v[0]) &&
+            v[1] == std::floor(v[1])))
+        fail("intrinsics file '" + path + "': the image size W H must be whole numbers of pixels in [1, 65535]");
       if (size) *size = cv::Size(static_cast<int>(v[0]), static_cast<int>(v[1]));
       K(0, 0) = v[2], K(1, 1) = v[3], K(0, 2) = v[4], K(1, 2) = v[5];
       break;
