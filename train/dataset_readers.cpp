@@ -48,6 +48,13 @@ double to_double(const std::string& s, const fs::path& file, size_t line_no) {
 
 std::string stem_of(const fs::path& p) { return p.stem().string(); }
 
+// A path from an index file: one the system refuses (a name too long, a
+// NUL) does not exist, so that the error names the index file.
+bool listed_file_exists(const std::string& path) {
+  std::error_code ec;
+  return fs::is_regular_file(path, ec);
+}
+
 // Last run of digits in a name ("rgb_00012" -> "12"), empty when there is none.
 std::string last_number(const std::string& name) {
   size_t e = name.find_last_of("0123456789");
@@ -184,12 +191,12 @@ std::vector<Sequence> read_tum(const fs::path& root, const ReaderOptions& o) {
     Frame f;
     f.name = fs::path(rgb[i].second).filename().string();
     f.image_path = (root / rgb[i].second).string();
-    if (!fs::is_regular_file(f.image_path))
+    if (!listed_file_exists(f.image_path))
       fail("image '" + f.image_path + "' listed in '" + (root / "rgb.txt").string() + "' does not exist");
     f.timestamp = rgb[i].first;
     if (depth_of[i] >= 0) {
       f.depth_path = (root / depth[static_cast<size_t>(depth_of[i])].second).string();
-      if (!fs::is_regular_file(f.depth_path))
+      if (!listed_file_exists(f.depth_path))
         fail("depth map '" + f.depth_path + "' listed in '" + (root / "depth.txt").string() + "' does not exist");
     }
     long g = nearest_index(gt_t, f.timestamp, o.max_time_diff);
@@ -399,7 +406,8 @@ std::vector<Sequence> read_euroc(const fs::path& root, const ReaderOptions& o) {
     Frame f;
     f.name = t[1];
     f.image_path = (cam / "data" / t[1]).string();
-    if (!fs::is_regular_file(f.image_path)) fail("image '" + f.image_path + "' listed in '" + csv.string() + "' does not exist");
+    if (!listed_file_exists(f.image_path))
+      fail("image '" + f.image_path + "' listed in '" + csv.string() + "' does not exist");
     f.timestamp = to_double(t[0], csv, n) * 1e-9;
     long g = nearest_index(gt_t, f.timestamp, o.max_time_diff);
     if (g >= 0) {
@@ -440,7 +448,7 @@ std::vector<Sequence> read_nyu_raw(const fs::path& root, const ReaderOptions& o)
       Frame f;
       f.name = n;
       f.image_path = (root / n).string();
-      if (!fs::is_regular_file(f.image_path))
+      if (!listed_file_exists(f.image_path))
         fail("image '" + f.image_path + "' listed in '" + (root / "INDEX.txt").string() + "' does not exist");
       f.timestamp = t;
       s.frames.push_back(std::move(f));
