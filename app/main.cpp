@@ -28,17 +28,6 @@
 #include "train/optimizer.h"
 #include "train/trainer.h"
 
-// A cold start builds kernels in a helper process too: this executable,
-// rerun with kBuildHelperFlag (runtime/build_helper.h).
-clg::RuntimeOptions clg::app::runtime_options(const std::string& device) {
-  clg::RuntimeOptions ro;
-  ro.device = device;
-  ro.build_helper = clg::this_executable();
-  // Benchmarks keep Staging::Off: they time the specialised kernels.
-  ro.staging = clg::Staging::Auto;
-  return ro;
-}
-
 namespace {
 
 using clg::app::runtime_options;
@@ -225,7 +214,14 @@ int cmd_train_demo(int argc, char** argv) {
 }
 
 
-void on_sigint(int) { clg::g_stop_training = true; }
+// SIGINT (Ctrl-C) and SIGTERM (kill, a job scheduler's stop) end training
+// after the current step with a checkpoint; the exit status is 128 + the
+// signal's number, as a shell reports a signalled program.
+volatile std::sig_atomic_t g_stop_signal = 0;
+void on_stop_signal(int sig) {
+  g_stop_signal = sig;
+  clg::g_stop_training = true;
+}
 
 // Discards what is written to it: the training report of ranks other than 0.
 struct NullBuffer : std::streambuf {
@@ -333,16 +329,14 @@ int cmd_train_job(int argc, char** argv) {
   if (job.active())
     out << "ranks: " << job.size << " (" << job.local_size << " on this host; rank 0 writes the logs and checkpoints)\n";
   out << "configuration: " << t.to_json().dump() << "\n";
-  std::signal(SIGINT, on_sigint);
+  std::signal(SIGINT, on_stop_signal);
+  std::signal(SIGTERM, on_stop_signal);
   // Under mpirun a Ctrl-C ends the job (SIGTERM, SIGKILL a second later;
   // the last checkpoint stays whole), while SIGUSR1 to mpirun reaches every
   // rank, which then stop after the same step and checkpoint.
-  if (job.active()) {
-    std::signal(SIGTERM, on_sigint);
-    std::signal(SIGUSR1, on_sigint);
-  }
+  if (job.active()) std::signal(SIGUSR1, on_stop_signal);
   auto r = clg::train(rt, t, out);
-  if (job.rank != 0) return r.interrupted ? 130 : 0;
+  if (job.rank != 0) return r.interrupted ? 128 + (g_stop_signal ? g_stop_signal : SIGINT) : 0;
   std::printf("%s\n", program_stats_line(rt).c_str());
   if (ro.profile) std::fputs(rt.profiler().table().c_str(), stdout);
   if (profile_top > 0) std::fputs(rt.profiler().launch_table(static_cast<size_t>(profile_top)).c_str(), stdout);
@@ -357,7 +351,7 @@ int cmd_train_job(int argc, char** argv) {
                       {"before", r.before}, {"after", r.after}, {"warnings", r.warnings}}
                      .dump(2)
               << "\n";
-  return r.interrupted ? 130 : 0;
+  return r.interrupted ? 128 + (g_stop_signal ? g_stop_signal : SIGINT) : 0;
 }
 
 // The MonoIndoor++ training graph: forward, loss, backward and Adam.

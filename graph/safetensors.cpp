@@ -1,15 +1,15 @@
 #include "graph/safetensors.h"
 
 #include <cmath>
+#include <cstdint>
 #include <cstdio>
 #include <cstring>
-#include <filesystem>
 #include <fstream>
 #include <nlohmann/json.hpp>
 #include <set>
-#include <unistd.h>
 
 #include "graph/executor.h"
+#include "runtime/atomic_file.h"
 
 namespace clg {
 namespace {
@@ -126,17 +126,28 @@ SafeTensors read_safetensors(const std::string& path) {
     if (!e.is_object() || !e.contains("dtype") || !e.contains("shape") || !e.contains("data_offsets"))
       fail("tensor '" + name + "' lacks dtype, shape or data_offsets");
     StoredTensor t;
+    if (!e["dtype"].is_string()) fail("tensor '" + name + "' has a dtype that is not a string");
     t.dtype = e["dtype"].get<std::string>();
-    size_t esize = dtype_bytes(t.dtype);
+    const size_t esize = dtype_bytes(t.dtype);
     if (!esize) fail("tensor '" + name + "' has unknown dtype " + t.dtype);
+    if (!e["shape"].is_array()) fail("tensor '" + name + "' has a shape that is not a list");
+    // Each side and the byte count are checked as they are multiplied: a
+    // shape from the file must not overflow the sizes computed from it.
+    uint64_t count = 1;
     for (const auto& d : e["shape"]) {
-      if (!d.is_number_integer() || d.get<int64_t>() < 0) fail("tensor '" + name + "' has a bad shape");
+      if (!d.is_number_integer() || d.get<int64_t>() < 0 || d.get<int64_t>() > INT32_MAX)
+        fail("tensor '" + name + "' has a bad shape (sides must be integers in [0, 2^31))");
       t.shape.push_back(d.get<int64_t>());
+      if (__builtin_mul_overflow(count, static_cast<uint64_t>(d.get<int64_t>()), &count))
+        fail("tensor '" + name + "' has a shape whose size overflows");
     }
     const auto& off = e["data_offsets"];
-    if (!off.is_array() || off.size() != 2) fail("tensor '" + name + "' has bad data_offsets");
-    uint64_t b = off[0].get<uint64_t>(), en = off[1].get<uint64_t>();
-    uint64_t want = static_cast<uint64_t>(numel(t.shape)) * esize;
+    if (!off.is_array() || off.size() != 2 || !off[0].is_number_unsigned() || !off[1].is_number_unsigned())
+      fail("tensor '" + name + "' has bad data_offsets (expected [begin, end], byte offsets)");
+    const uint64_t b = off[0].get<uint64_t>(), en = off[1].get<uint64_t>();
+    uint64_t want = 0;
+    if (__builtin_mul_overflow(count, static_cast<uint64_t>(esize), &want))
+      fail("tensor '" + name + "' has a shape whose size overflows");
     if (en < b || en - b != want)
       fail("tensor '" + name + "' of shape " + shape_str(t.shape) + " " + t.dtype + " needs " + std::to_string(want) +
            " bytes but its data_offsets span " + std::to_string(en - b));
@@ -164,34 +175,14 @@ void write_safetensors(const std::string& path, const SafeTensors& st) {
   }
   std::string h = header.dump();
   while ((h.size() + 8) % 8) h += ' ';  // keeps the data section 8-byte aligned
-  std::string tmp = path + ".tmp." + std::to_string(::getpid());
-  {
-    std::ofstream out(tmp, std::ios::binary | std::ios::trunc);
-    if (!out) throw GraphError(path + ": cannot create " + tmp);
-    uint64_t len = h.size();
-    unsigned char lb[8];
-    for (int i = 0; i < 8; ++i) lb[i] = static_cast<unsigned char>(len >> (8 * i));
-    out.write(reinterpret_cast<const char*>(lb), 8);
-    out.write(h.data(), static_cast<std::streamsize>(h.size()));
-    for (const auto& [name, t] : st.tensors)
-      out.write(reinterpret_cast<const char*>(t.data.data()), static_cast<std::streamsize>(t.data.size()));
-    out.flush();
-    if (!out) {
-      std::filesystem::remove(tmp);
-      throw GraphError(path + ": write failed (disk full?); the previous file is untouched");
-    }
-  }
-  // Flush to disk before the rename so a crash cannot leave an empty file.
-  if (FILE* fp = std::fopen(tmp.c_str(), "rb")) {
-    ::fsync(::fileno(fp));
-    std::fclose(fp);
-  }
-  std::error_code ec;
-  std::filesystem::rename(tmp, path, ec);
-  if (ec) {
-    std::filesystem::remove(tmp);
-    throw GraphError(path + ": cannot rename the temporary file into place: " + ec.message());
-  }
+  AtomicFile out(path);
+  const uint64_t len = h.size();
+  unsigned char lb[8];
+  for (int i = 0; i < 8; ++i) lb[i] = static_cast<unsigned char>(len >> (8 * i));
+  out.write(lb, 8);
+  out.write(h);
+  for (const auto& [name, t] : st.tensors) out.write(t.data.data(), t.data.size());
+  out.commit();
 }
 
 void save_state(const std::string& path, StateStore& store, const std::vector<std::string>& names,

@@ -108,6 +108,13 @@ foreach(src ${CLGRAPH_TEST_SOURCES})
                        FAIL_REGULAR_EXPRESSION "${CLGRAPH_NO_CASE_RAN}")
 endforeach()
 
+# The fuzz targets' bodies, without libFuzzer's entry point, and the option
+# tables that the configuration target checks against.
+file(GLOB CLGRAPH_FUZZ_SOURCES CONFIGURE_DEPENDS ${CMAKE_SOURCE_DIR}/fuzz/*.cpp)
+target_sources(test_fuzz_regressions PRIVATE ${CLGRAPH_FUZZ_SOURCES})
+target_link_libraries(test_fuzz_regressions PRIVATE clgraph_app)
+target_link_libraries(test_config_keys PRIVATE clgraph_app)
+
 # Entries that launch the kernels of others start after them and find
 # those in PoCL's cache: the direct convs' cases are test_conv's and
 # test_conv.in_place's; eval and infer train on test_cli's kernels.
@@ -117,7 +124,7 @@ set_tests_properties(test_cli.eval PROPERTIES DEPENDS test_cli)
 # ctest -j starts the entries of highest COST first. CTest keeps the times
 # of the last run in the build directory; a new one has none, and in name
 # order a run could end on one long entry. COST: seconds, cold, 2 cores.
-foreach(entry_cost test_learning.held_out:110 test_conv:100 test_train.resume:80
+foreach(entry_cost test_learning.held_out:110 test_conv:100 test_crash:90 test_train.resume:80
                    test_train:70 test_cli:65 test_conv.double:60 test_convert:50 test_matmul.clblast:50
                    test_cli.eval:45 test_options:45 test_distributed.faults:45 test_convert.train:40
                    test_learning:40 test_distributed.equal:40 test_conv.in_place:40 test_conv.builds:40
