@@ -1,6 +1,11 @@
 #include "op_test_util.h"
 
+#include <sys/wait.h>
+
 #include <algorithm>
+#include <array>
+#include <chrono>
+#include <cstdio>
 #include <cmath>
 #include <cstdlib>
 #include <string>
@@ -162,6 +167,25 @@ void expect_f32_matches_f64(const BuildFn& build, const std::vector<InputSpec>& 
   for (size_t i = 0; i < results[0].size(); ++i)
     EXPECT_LE(max_rel_error(results[0][i], results[1][i]), rtol)
         << (i == 0 ? "forward output" : "gradient of input " + std::to_string(i - 1));
+}
+
+std::string clgraph_binary() {
+  const char* dir = std::getenv("CLGRAPH_BINARY_DIR");
+  return std::string(dir ? dir : ".") + "/clgraph";
+}
+
+CommandResult run_command(const std::string& command) {
+  CommandResult r;
+  const auto t0 = std::chrono::steady_clock::now();
+  FILE* p = popen((command + " 2>&1").c_str(), "r");
+  if (!p) return r;
+  std::array<char, 4096> buf;
+  size_t n;
+  while ((n = fread(buf.data(), 1, buf.size(), p)) > 0) r.out.append(buf.data(), n);
+  const int status = pclose(p);
+  r.code = WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status);
+  r.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  return r;
 }
 
 }  // namespace clg::test

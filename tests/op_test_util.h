@@ -73,6 +73,17 @@ bool python_has_torch();
                    << what << " is not checked";                                                           \
   } while (0)
 
+// build/clgraph ($CLGRAPH_BINARY_DIR, set by CTest).
+std::string clgraph_binary();
+// A shell command's exit status (128 + the signal where one ended it), its
+// stdout and stderr together, and its wall time.
+struct CommandResult {
+  int code = -1;
+  std::string out;
+  double seconds = 0;
+};
+CommandResult run_command(const std::string& command);
+
 // max |a - b| / max(1, max |b|)
 double max_rel_error(const std::vector<double>& a, const std::vector<double>& b);
 

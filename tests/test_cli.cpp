@@ -14,6 +14,7 @@
 #include <nlohmann/json.hpp>
 #include <opencv2/imgcodecs.hpp>
 
+#include "op_test_util.h"
 #include "graph/safetensors.h"
 #include "models/monoindoor.h"
 #include "train/eval_io.h"
@@ -21,27 +22,11 @@
 
 namespace {
 
-std::string binary() {
-  const char* dir = std::getenv("CLGRAPH_BINARY_DIR");
-  return std::string(dir ? dir : ".") + "/clgraph";
-}
+std::string binary() { return clg::test::clgraph_binary(); }
 
-struct Result {
-  int code;
-  std::string out;
-};
+using Result = clg::test::CommandResult;
 
-Result run_cmd(const std::string& command) {
-  std::string cmd = command + " 2>&1";
-  FILE* p = popen(cmd.c_str(), "r");
-  if (!p) return {-1, ""};
-  std::string out;
-  std::array<char, 4096> buf;
-  size_t n;
-  while ((n = fread(buf.data(), 1, buf.size(), p)) > 0) out.append(buf.data(), n);
-  int status = pclose(p);
-  return {WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status), out};
-}
+Result run_cmd(const std::string& command) { return clg::test::run_command(command); }
 
 Result run(const std::string& args) { return run_cmd(binary() + " " + args); }
 

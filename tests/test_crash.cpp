@@ -21,6 +21,7 @@
 #include <thread>
 #include <vector>
 
+#include "op_test_util.h"
 #include "graph/safetensors.h"
 
 namespace {
@@ -28,10 +29,7 @@ namespace {
 namespace fs = std::filesystem;
 using Clock = std::chrono::steady_clock;
 
-std::string binary() {
-  const char* dir = std::getenv("CLGRAPH_BINARY_DIR");
-  return std::string(dir ? dir : ".") + "/clgraph";
-}
+std::string binary() { return clg::test::clgraph_binary(); }
 
 // The smallest training run: Monodepth2 at 64x64, batch 1 (at 32x32 the last encoder stage is 1x1, too small for batch norm), by default a
 // checkpoint every step.

@@ -18,6 +18,7 @@
 #include <nlohmann/json.hpp>
 #include <string>
 
+#include "op_test_util.h"
 #include "graph/safetensors.h"
 #include "train/data_loader.h"
 #include "train/synthetic_scene.h"
@@ -25,29 +26,11 @@
 namespace {
 namespace fs = std::filesystem;
 
-std::string binary() {
-  const char* dir = std::getenv("CLGRAPH_BINARY_DIR");
-  return std::string(dir ? dir : ".") + "/clgraph";
-}
+std::string binary() { return clg::test::clgraph_binary(); }
 
-struct Result {
-  int code;
-  std::string out;
-  double seconds;
-};
+using Result = clg::test::CommandResult;
 
-Result run_cmd(const std::string& command) {
-  const auto t0 = std::chrono::steady_clock::now();
-  FILE* p = popen((command + " 2>&1").c_str(), "r");
-  if (!p) return {-1, "", 0};
-  std::string out;
-  std::array<char, 4096> buf;
-  size_t n;
-  while ((n = fread(buf.data(), 1, buf.size(), p)) > 0) out.append(buf.data(), n);
-  const int status = pclose(p);
-  const double s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-  return {WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status), out, s};
-}
+Result run_cmd(const std::string& command) { return clg::test::run_command(command); }
 
 }  // namespace
 

@@ -26,31 +26,17 @@
 #include <thread>
 #include <vector>
 
+#include "op_test_util.h"
+
 namespace {
 
 using nlohmann::json;
 
-std::string binary() {
-  const char* dir = std::getenv("CLGRAPH_BINARY_DIR");
-  return std::string(dir ? dir : ".") + "/clgraph";
-}
+std::string binary() { return clg::test::clgraph_binary(); }
 
-struct Result {
-  int code = -1;
-  std::string out;
-};
+using Result = clg::test::CommandResult;
 
-Result run(const std::string& args) {
-  FILE* p = popen((binary() + " " + args + " 2>&1").c_str(), "r");
-  if (!p) return {};
-  Result r;
-  std::array<char, 4096> buf;
-  size_t n;
-  while ((n = fread(buf.data(), 1, buf.size(), p)) > 0) r.out.append(buf.data(), n);
-  int status = pclose(p);
-  r.code = WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status);
-  return r;
-}
+Result run(const std::string& args) { return clg::test::run_command(binary() + " " + args); }
 
 // A command line and what it must give.
 struct Case {
