@@ -210,6 +210,14 @@ TEST(Readers, TUMAssociationAndUnits) {
   // camera.txt (W H fx fy cx cy) wins over the path.
   write_text(root / "camera.txt", "# w h fx fy cx cy\n640 480 520 521 316 242\n");
   EXPECT_DOUBLE_EQ(open_dataset(root.string()).at(0).K(1, 1), 521);
+  // NaN sorts and associates arbitrarily: refused with the file and line.
+  write_text(root / "rgb.txt", rgb + "nan rgb/100.000000.png\n");
+  expect_error([&] { open_dataset(root.string()); }, {"rgb.txt", "line 7", "timestamp is not a finite number"});
+  write_text(root / "rgb.txt", rgb);
+  write_text(root / "groundtruth.txt", gt + "100.3 1 2 nan 0 0 0 1\n");
+  expect_error([&] { open_dataset(root.string()); }, {"groundtruth.txt", "line 202", "pose value 3 is not a finite number"});
+  write_text(root / "groundtruth.txt", gt + "-inf 1 2 3 0 0 0 1\n");
+  expect_error([&] { open_dataset(root.string()); }, {"groundtruth.txt", "line 202", "timestamp is not a finite number"});
 }
 
 TEST(Readers, TUMIntrinsicsFromThePathOrAnError) {
@@ -365,6 +373,23 @@ TEST(Readers, EuRoCUndistortsAndComposesTheBodyToCameraPose) {
   EXPECT_FALSE(s.frames[2].has_pose);  // 50 ms after the last GT sample
   EXPECT_NEAR(s.frames[1].cam_to_world(0, 3), 1.5 + 0.1, 1e-9);
   EXPECT_NEAR(s.frames[1].cam_to_world(0, 1), -1.0, 1e-9);
+  // Ground truth out of time order pairs as sorted would.
+  const fs::path gt = root / "mav0" / "state_groundtruth_estimate0" / "data.csv";
+  write_text(gt, "#timestamp, p, q\n1403715273312142976,1.5,2.0,3.0,1.0,0.0,0.0,0.0\n"
+                 "1403715273262142976,1.0,2.0,3.0,1.0,0.0,0.0,0.0\n");
+  Sequence unsorted = open_dataset(root.string()).at(0);
+  ASSERT_TRUE(unsorted.frames[0].has_pose && unsorted.frames[1].has_pose);
+  EXPECT_NEAR(unsorted.frames[0].cam_to_world(0, 3), 1.0 + 0.1, 1e-9);
+  EXPECT_NEAR(unsorted.frames[1].cam_to_world(0, 3), 1.5 + 0.1, 1e-9);
+  // A timestamp or pose value that is not finite is refused, naming the line.
+  write_text(gt, "#timestamp, p, q\nnan,1.0,2.0,3.0,1.0,0.0,0.0,0.0\n");
+  expect_error([&] { open_dataset(root.string()); }, {"data.csv", "line 2", "timestamp is not a finite number"});
+  write_text(gt, "#timestamp, p, q\n1403715273262142976,1.0,nan,3.0,1.0,0.0,0.0,0.0\n");
+  expect_error([&] { open_dataset(root.string()); }, {"data.csv", "line 2", "pose value 2 is not a finite number"});
+  fs::remove(gt);
+  write_text(cam / "data.csv", csv + "inf,1403715273262142976.png\n");
+  expect_error([&] { open_dataset(root.string()); }, {"cam0/data.csv", "line 5", "timestamp is not a finite number"});
+  write_text(cam / "data.csv", csv);
   std::string y = "intrinsics: [100.0, 101.0, 80.0, 60.0]\ndistortion_model: equidistant\ndistortion_coefficients: [0.1, 0, 0, 0]\n";
   write_text(cam / "sensor.yaml", y);
   expect_error([&] { open_dataset(root.string()); }, {"sensor.yaml", "equidistant"});

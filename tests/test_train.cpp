@@ -86,6 +86,20 @@ TEST(Train, ResumeGivesTheSameLossesAsAnUninterruptedRun) {
   EXPECT_EQ(meta.at("step"), "4");
   EXPECT_TRUE(nlohmann::json::parse(meta.at("config")).contains("model"));
 
+  // Resuming with --steps not past the checkpoint's step says so instead of
+  // training a negative number of steps.
+  TrainOptions done = small_run("done", false);
+  done.steps = 3;
+  done.resume = second.out_dir + "/checkpoint.safetensors";
+  try {
+    train(runtime(), done, log);
+    ADD_FAILURE() << "resumed a step-4 checkpoint with --steps 3";
+  } catch (const std::exception& e) {
+    for (const char* needle : {"is at step 4", "--steps 3", "nothing is left to train", "above 4"})
+      EXPECT_NE(std::string(e.what()).find(needle), std::string::npos) << e.what() << "\n  lacks: " << needle;
+  }
+  fs::remove_all(done.out_dir);
+
   // A checkpoint of another model configuration is refused by name. (The
   // setting changes no kernel: the refusal comes after the step is compiled.)
   TrainOptions other = small_run("other", false);

@@ -46,6 +46,24 @@ double to_double(const std::string& s, const fs::path& file, size_t line_no) {
   return v;
 }
 
+// A timestamp that is not finite would sort and associate arbitrarily
+// (NaN compares false with everything), pairing poses and depth maps wrongly
+// without a word; so it is refused, naming the line.
+double checked_timestamp(double t, const fs::path& file, size_t line_no) {
+  if (!std::isfinite(t))
+    fail("'" + file.string() + "' line " + std::to_string(line_no) + ": the timestamp is not a finite number");
+  return t;
+}
+
+// Ground-truth pose numbers (translation, quaternion) must be finite: a NaN
+// would reach every pose metric of the frames it is paired with.
+void check_finite_pose(const std::vector<double>& v, const fs::path& file, size_t line_no) {
+  for (size_t i = 1; i < v.size(); ++i)
+    if (!std::isfinite(v[i]))
+      fail("'" + file.string() + "' line " + std::to_string(line_no) + ": pose value " + std::to_string(i) +
+           " is not a finite number");
+}
+
 std::string stem_of(const fs::path& p) { return p.stem().string(); }
 
 // A path from an index file: one the system refuses (a name too long, a
@@ -138,7 +156,7 @@ std::vector<Sequence> read_tum(const fs::path& root, const ReaderOptions& o) {
       auto t = tokens(line);
       if (t.size() < 2)
         fail("'" + file.string() + "' line " + std::to_string(n) + ": expected 'timestamp filename', found '" + line + "'");
-      out.emplace_back(to_double(t[0], file, n), t[1]);
+      out.emplace_back(checked_timestamp(to_double(t[0], file, n), file, n), t[1]);
     }
     std::sort(out.begin(), out.end());
     return out;
@@ -178,7 +196,8 @@ std::vector<Sequence> read_tum(const fs::path& root, const ReaderOptions& o) {
       if (v.size() != 8)
         fail("'" + gt_file.string() + "' line " + std::to_string(n) + ": expected 'timestamp tx ty tz qx qy qz qw', found " +
              std::to_string(v.size()) + " numbers");
-      gt.emplace_back(v[0], pose_from_tq(v[1], v[2], v[3], v[4], v[5], v[6], v[7]));
+      check_finite_pose(v, gt_file, n);
+      gt.emplace_back(checked_timestamp(v[0], gt_file, n), pose_from_tq(v[1], v[2], v[3], v[4], v[5], v[6], v[7]));
     }
     std::sort(gt.begin(), gt.end(), [](const auto& a, const auto& b) { return a.first < b.first; });
     for (auto& g : gt) {
@@ -391,11 +410,20 @@ std::vector<Sequence> read_euroc(const fs::path& root, const ReaderOptions& o) {
   std::vector<Eigen::Matrix4d> gt_p;
   const fs::path gt = cam.parent_path() / "state_groundtruth_estimate0" / "data.csv";
   if (fs::is_regular_file(gt)) {
+    std::vector<std::pair<double, Eigen::Matrix4d>> rows;
     for (const auto& [n, line] : data_lines(gt)) {
       auto v = parse_numbers(line, gt, n);
       if (v.size() < 8) fail("'" + gt.string() + "' line " + std::to_string(n) + ": expected timestamp, p xyz, q wxyz");
-      gt_t.push_back(v[0] * 1e-9);
-      gt_p.push_back(pose_from_tq(v[1], v[2], v[3], v[5], v[6], v[7], v[4]) * T_BS);
+      v.resize(8);  // the velocity and bias columns that follow are not used
+      check_finite_pose(v, gt, n);
+      rows.emplace_back(checked_timestamp(v[0], gt, n) * 1e-9,
+                        pose_from_tq(v[1], v[2], v[3], v[5], v[6], v[7], v[4]) * T_BS);
+    }
+    // The nearest-timestamp search below needs the poses in time order.
+    std::sort(rows.begin(), rows.end(), [](const auto& a, const auto& b) { return a.first < b.first; });
+    for (auto& r : rows) {
+      gt_t.push_back(r.first);
+      gt_p.push_back(r.second);
     }
   }
   for (const auto& [n, line] : data_lines(csv)) {
@@ -408,7 +436,7 @@ std::vector<Sequence> read_euroc(const fs::path& root, const ReaderOptions& o) {
     f.image_path = (cam / "data" / t[1]).string();
     if (!listed_file_exists(f.image_path))
       fail("image '" + f.image_path + "' listed in '" + csv.string() + "' does not exist");
-    f.timestamp = to_double(t[0], csv, n) * 1e-9;
+    f.timestamp = checked_timestamp(to_double(t[0], csv, n), csv, n) * 1e-9;
     long g = nearest_index(gt_t, f.timestamp, o.max_time_diff);
     if (g >= 0) {
       f.has_pose = true;

@@ -507,6 +507,14 @@ void TrainingRun::start_from_files() {
   done_ = std::stoll(meta.at("step"));
   epoch_ = std::stoi(meta.at("epoch"));
   batch_in_epoch_ = std::stoull(meta.at("batch"));
+  if (o_.steps > 0 && o_.steps <= done_)
+    throw Error("train: " + o_.resume + " is at step " + std::to_string(done_) + " and --steps " +
+                std::to_string(o_.steps) + " ends there: nothing is left to train (give --steps above " +
+                std::to_string(done_) + " to continue)");
+  if (o_.steps == 0 && epoch_ >= o_.epochs)
+    throw Error("train: " + o_.resume + " is in epoch " + std::to_string(epoch_) + " and --epochs " +
+                std::to_string(o_.epochs) + " ends before it: nothing is left to train (give --epochs above " +
+                std::to_string(epoch_) + " or --steps above " + std::to_string(done_) + ")");
   // A checkpoint of a job of another size: the same samples of the epoch
   // are done, in this job's global batches.
   if (meta.count("samples")) {
