@@ -51,21 +51,18 @@ std::atomic<bool> g_masked_stores{true};
 
 std::string partial_store_options() { return g_masked_stores.load() ? "" : " -DCLG_LANE_BY_LANE_STORES=1"; }
 
-ScopedMaskedStores::ScopedMaskedStores(bool on) : previous_(g_masked_stores.exchange(on)) {}
-ScopedMaskedStores::~ScopedMaskedStores() { g_masked_stores.store(previous_); }
+ScopedMaskedStores::ScopedMaskedStores(bool on) : ScopedLaunchSwitch(g_masked_stores, on) {}
 
 bool direct_convs() { return settings().direct_convs; }
 
-ScopedPixelTiles::ScopedPixelTiles(bool per_pixel) : previous_(g_pixel_tiles.exchange(per_pixel)) {}
-ScopedPixelTiles::~ScopedPixelTiles() { g_pixel_tiles.store(previous_); }
+ScopedPixelTiles::ScopedPixelTiles(bool per_pixel) : ScopedLaunchSwitch(g_pixel_tiles, per_pixel) {}
 
 bool loops_per_item(EmitContext& c) { return c.runtime().device().is_cpu && !g_pixel_tiles.load(); }
 
 size_t flat_launch_width() { return g_flat_width.load(); }
 
 ScopedFlatLaunchWidth::ScopedFlatLaunchWidth(size_t width)
-    : previous_(g_flat_width.exchange(std::max<size_t>(1, width))) {}
-ScopedFlatLaunchWidth::~ScopedFlatLaunchWidth() { g_flat_width.store(previous_); }
+    : ScopedLaunchSwitch(g_flat_width, std::max<size_t>(1, width)) {}
 
 void launch_tiles(EmitContext& c, cl_kernel k, size_t cols, size_t rows, size_t planes, size_t cpu_rows,
                   std::vector<KernelArg> args, double flops, double bytes) {

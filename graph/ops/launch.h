@@ -1,5 +1,6 @@
 #pragma once
 // Launch shapes shared by the image-shaped op families.
+#include <atomic>
 #include <string>
 #include <vector>
 
@@ -36,17 +37,26 @@ void launch_flat(EmitContext& c, cl_kernel k, size_t n, size_t outer, size_t loc
 void launch_tiles(EmitContext& c, cl_kernel k, size_t cols, size_t rows, size_t planes, size_t cpu_rows,
                   std::vector<KernelArg> args, double flops = -1, double bytes = -1);
 
-// Tests run launch_tiles' per-pixel launch and launch_broadcast_rows'
-// element per work-item (other devices') on a CPU too, for a scope.
-class ScopedPixelTiles {
+// Sets one of the process-wide launch switches below for a scope and
+// restores the previous value after it, also when a test assertion leaves
+// the scope early.
+template <typename T>
+class ScopedLaunchSwitch {
  public:
-  explicit ScopedPixelTiles(bool per_pixel);
-  ~ScopedPixelTiles();
-  ScopedPixelTiles(const ScopedPixelTiles&) = delete;
-  ScopedPixelTiles& operator=(const ScopedPixelTiles&) = delete;
+  ScopedLaunchSwitch(std::atomic<T>& which, T value) : which_(which), previous_(which.exchange(value)) {}
+  ~ScopedLaunchSwitch() { which_.store(previous_); }
+  ScopedLaunchSwitch(const ScopedLaunchSwitch&) = delete;
+  ScopedLaunchSwitch& operator=(const ScopedLaunchSwitch&) = delete;
 
  private:
-  bool previous_;
+  std::atomic<T>& which_;
+  T previous_;
+};
+
+// Tests run launch_tiles' per-pixel launch and launch_broadcast_rows'
+// element per work-item (other devices') on a CPU too, for a scope.
+struct ScopedPixelTiles : ScopedLaunchSwitch<bool> {
+  explicit ScopedPixelTiles(bool per_pixel);
 };
 
 // Whether work-items loop over rows or planes in work-groups of one (CPUs)
@@ -100,15 +110,8 @@ void launch_broadcast_rows(EmitContext& c, cl_kernel k, const BroadcastRows& b, 
 // AVX-512). Tests turn the masked stores off for a scope to cover the
 // lane-by-lane path other devices take.
 std::string partial_store_options();
-class ScopedMaskedStores {
- public:
+struct ScopedMaskedStores : ScopedLaunchSwitch<bool> {
   explicit ScopedMaskedStores(bool on);
-  ~ScopedMaskedStores();
-  ScopedMaskedStores(const ScopedMaskedStores&) = delete;
-  ScopedMaskedStores& operator=(const ScopedMaskedStores&) = delete;
-
- private:
-  bool previous_;
 };
 
 // Whether conv2d may read its input in place with lane masks instead of a
@@ -120,15 +123,8 @@ bool direct_convs();
 // The widest dimension launch_flat makes (default 65535 work-items, PoCL's
 // limit). Tests narrow it for a scope to fold small launches into many rows.
 size_t flat_launch_width();
-class ScopedFlatLaunchWidth {
- public:
+struct ScopedFlatLaunchWidth : ScopedLaunchSwitch<size_t> {
   explicit ScopedFlatLaunchWidth(size_t width);
-  ~ScopedFlatLaunchWidth();
-  ScopedFlatLaunchWidth(const ScopedFlatLaunchWidth&) = delete;
-  ScopedFlatLaunchWidth& operator=(const ScopedFlatLaunchWidth&) = delete;
-
- private:
-  size_t previous_;
 };
 
 }  // namespace clg
