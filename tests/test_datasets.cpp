@@ -291,6 +291,27 @@ TEST(Readers, SevenScenesSequencesSplitsAndInvalidDepth) {
   EXPECT_EQ(ts[0].name, "chess/seq-02");
   fs::remove(root / "seq-01" / "frame-000001.pose.txt");
   expect_error([&] { open_dataset(root.string()); }, {"frame-000001.pose.txt"});
+
+  // TSDF fusion's copy: the frames in the scene folder itself, JPEG colour,
+  // and a camera-intrinsics.txt (3x3) that replaces the published values.
+  const fs::path flat = t / "tsdf";
+  for (int i = 0; i < 3; ++i) {
+    char stem[64];
+    std::snprintf(stem, sizeof(stem), "frame-%06d", i);
+    write_flat(flat / (std::string(stem) + ".color.jpg"), 640, 480, 10 + i);
+    cv::imwrite((flat / (std::string(stem) + ".depth.png")).string(), cv::Mat(480, 640, CV_16U, cv::Scalar(900)));
+    write_text(flat / (std::string(stem) + ".pose.txt"), "1 0 0 " + std::to_string(0.5 * i) + "\n0 1 0 0\n0 0 1 0\n0 0 0 1\n");
+  }
+  write_text(flat / "camera-intrinsics.txt", "5.8e+02 0 3.2e+02\n0 5.81e+02 2.4e+02\n0 0 1\n");
+  EXPECT_EQ(detect_format(flat.string()), DatasetFormat::SevenScenes);
+  auto one = open_dataset(flat.string());
+  ASSERT_EQ(one.size(), 1u);
+  ASSERT_EQ(one[0].size(), 3u);
+  EXPECT_EQ(one[0].frames[2].name, "frame-000002");
+  EXPECT_DOUBLE_EQ(one[0].K(1, 1), 581.0);
+  EXPECT_NEAR(one[0].frames[2].cam_to_world(0, 3), 1.0, 1e-12);
+  EXPECT_FLOAT_EQ(one[0].load_depth(0).at<float>(5, 5), 0.9f);
+  EXPECT_EQ(one[0].load_image(1).cols, 640);
 }
 
 TEST(Readers, ScanNetDepthResampledIntoTheColourCamera) {
@@ -611,6 +632,35 @@ TEST(RealData, HololensDeepVideoMVS) {
   EXPECT_EQ(smp.color.at(1)[3].h, 32);
   const double cxn = 269.5029 / 540.0;
   EXPECT_NEAR(smp.K[0](0, 2), (smp.flipped ? 1.0 - cxn : cxn) * 320, 1e-3);
+}
+
+TEST(RealData, SevenScenesTsdfFusion) {
+  const fs::path root = shared_data_dir() / "7scenes_tsdf_fusion";
+  if (!fs::is_directory(root)) GTEST_SKIP() << "shared data not found at " << root << " (set CLGRAPH_SHARED_DIR)";
+  EXPECT_EQ(detect_format(root.string()), DatasetFormat::SevenScenes);
+  Sequence s = open_dataset(root.string()).at(0);
+  ASSERT_EQ(s.size(), 800u);
+  EXPECT_EQ(s.width, 640);
+  EXPECT_EQ(s.height, 480);
+  EXPECT_DOUBLE_EQ(s.K(0, 0), 585.0);
+  EXPECT_DOUBLE_EQ(s.K(1, 2), 240.0);
+  EXPECT_EQ(s.count_poses(), 800u);
+  EXPECT_EQ(s.frames[799].name, "frame-000799");
+  // README: about 7 mm a frame at 30 fps, at most 3.6 cm.
+  double tr = 0, most = 0;
+  for (size_t i = 0; i + 1 < s.size(); ++i) {
+    const double d = (s.frames[i + 1].cam_to_world.block<3, 1>(0, 3) - s.frames[i].cam_to_world.block<3, 1>(0, 3)).norm();
+    tr += d;
+    most = std::max(most, d);
+  }
+  EXPECT_NEAR(tr / 799.0, 0.007, 0.003);
+  EXPECT_LT(most, 0.04);
+  cv::Mat d = s.load_depth(400);
+  double mn, mx;
+  cv::minMaxLoc(d, &mn, &mx, nullptr, nullptr, d > 0);
+  EXPECT_GT(mn, 0.2);
+  EXPECT_LT(mx, 8.0);
+  EXPECT_GT(cv::countNonZero(d), static_cast<int>(d.total() / 2));
 }
 
 TEST(RealData, TumLongOfficeHousehold) {

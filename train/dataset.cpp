@@ -119,6 +119,13 @@ Eigen::Matrix4d pose_from_tq(double tx, double ty, double tz, double qx, double 
   return m;
 }
 
+std::string seven_scenes_stem(const std::string& file_name) {
+  for (const std::string ext : {".color.png", ".color.jpg"})
+    if (file_name.size() > ext.size() && file_name.compare(file_name.size() - ext.size(), ext.size(), ext) == 0)
+      return file_name.substr(0, file_name.size() - ext.size());
+  return "";
+}
+
 long nearest_index(const std::vector<double>& sorted, double t, double tol) {
   if (sorted.empty()) return -1;
   auto it = std::lower_bound(sorted.begin(), sorted.end(), t);
@@ -525,7 +532,7 @@ DatasetFormat detect_format(const std::string& path) {
   if (has_dir(p, "color") && has_dir(p, "intrinsic")) return DatasetFormat::ScanNet;
   if (any_entry(p, [](const fs::directory_entry& e) {
         const std::string n = e.path().filename().string();
-        return (e.is_directory() && n.rfind("seq-", 0) == 0) || n.find(".color.png") != std::string::npos;
+        return (e.is_directory() && n.rfind("seq-", 0) == 0) || !seven_scenes_stem(n).empty();
       }))
     return DatasetFormat::SevenScenes;
   if (has_file(p, "INDEX.txt") || any_entry(p, [](const fs::directory_entry& e) {
@@ -543,7 +550,7 @@ DatasetFormat detect_format(const std::string& path) {
   }
   fail("'" + path +
        "' matches no known dataset layout (looked for rgb.txt [TUM], mav0/cam0 [EuRoC], images/+poses.txt+K.txt "
-       "[DeepVideoMVS], color/+intrinsic/ [ScanNet], seq-XX/ [7-Scenes], INDEX.txt or r-*.ppm [NYUv2 raw], "
+       "[DeepVideoMVS], color/+intrinsic/ [ScanNet], seq-XX/ or frame-*.color.png|jpg [7-Scenes], INDEX.txt or r-*.ppm [NYUv2 raw], "
        "rgb/+depth/ [NYUv2 labelled], images + intrinsics file [folder])");
 }
 

@@ -27,6 +27,9 @@ void validate_sizes(Sequence& s);
 void setup_undistortion(Sequence& s, const std::vector<double>& dist, bool enable);
 void apply_crop(Sequence& s, int border);
 void limit_frames(Sequence& s, int max_frames);
+// "frame-000012.color.png" (or .color.jpg) -> "frame-000012"; empty for any
+// other name. Detection and the 7-Scenes reader share it.
+std::string seven_scenes_stem(const std::string& file_name);
 // Nearest timestamp within tol in a sorted vector; -1 when none.
 long nearest_index(const std::vector<double>& sorted, double t, double tol);
 

@@ -252,6 +252,8 @@ std::vector<Sequence> read_tum(const fs::path& root, const ReaderOptions& o) {
 }
 
 // ---- 7-Scenes: seq-XX/frame-NNNNNN.{color.png,depth.png,pose.txt} ----
+// The frames may also lie in the scene folder itself, and the colour images
+// may be JPEG (frame-NNNNNN.color.jpg), as in TSDF-fusion's copy.
 std::vector<Sequence> read_7scenes(const fs::path& root, const ReaderOptions& o) {
   std::vector<fs::path> seq_dirs;
   for (const auto& e : fs::directory_iterator(root))
@@ -279,17 +281,14 @@ std::vector<Sequence> read_7scenes(const fs::path& root, const ReaderOptions& o)
     Sequence s = make_seq(dir, DatasetFormat::SevenScenes);
     if (dir != root) s.name = root.filename().string() + "/" + dir.filename().string();
     std::vector<fs::path> colors;
-    for (const auto& e : fs::directory_iterator(dir)) {
-      const std::string n = e.path().filename().string();
-      if (n.size() > 10 && n.compare(n.size() - 10, 10, ".color.png") == 0) colors.push_back(e.path());
-    }
+    for (const auto& e : fs::directory_iterator(dir))
+      if (!seven_scenes_stem(e.path().filename().string()).empty()) colors.push_back(e.path());
     std::sort(colors.begin(), colors.end(), [](const fs::path& a, const fs::path& b) {
       return natural_less(a.filename().string(), b.filename().string());
     });
-    if (colors.empty()) fail("7-Scenes sequence '" + dir.string() + "' holds no frame-*.color.png files");
+    if (colors.empty()) fail("7-Scenes sequence '" + dir.string() + "' holds no frame-*.color.png (or .color.jpg) files");
     for (const auto& c : colors) {
-      const std::string n = c.filename().string();
-      const std::string stem = n.substr(0, n.size() - 10);
+      const std::string stem = seven_scenes_stem(c.filename().string());
       Frame f;
       f.name = stem;
       f.image_path = c.string();
@@ -307,9 +306,16 @@ std::vector<Sequence> read_7scenes(const fs::path& root, const ReaderOptions& o)
       f.timestamp = static_cast<double>(s.frames.size()) / 30.0;
       s.frames.push_back(std::move(f));
     }
-    // Published 7-Scenes values; the depth comes from the Kinect's IR camera
-    // and is not registered to the colour image.
+    // camera-intrinsics.txt (a 3x3, as copies of 7-Scenes for TSDF fusion
+    // ship) in the sequence or the scene folder; else the published values.
+    // The depth comes from the Kinect's IR camera and is not registered to
+    // the colour image.
     s.K = pinhole(585.0, 585.0, 320.0, 240.0);
+    for (const fs::path& k : {dir / "camera-intrinsics.txt", root / "camera-intrinsics.txt"})
+      if (fs::is_regular_file(k)) {
+        s.K = read_intrinsics_file(k.string());
+        break;
+      }
     s.depth_scale = 1000.0;
     s.depth_invalid_value = 65535;
     s.depth_registered = false;
