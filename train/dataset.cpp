@@ -282,6 +282,60 @@ static uint32_t be32(const unsigned char* p) {
   return (uint32_t(p[0]) << 24) | (uint32_t(p[1]) << 16) | (uint32_t(p[2]) << 8) | uint32_t(p[3]);
 }
 
+namespace {
+
+// The size in a PNG's IHDR chunk (h: the file's first 24 bytes or more).
+cv::Size png_size(const unsigned char* h, const std::string& path) {
+  if (std::string(reinterpret_cast<const char*>(h + 12), 4) != "IHDR") fail("corrupt PNG '" + path + "': no IHDR chunk");
+  int w = static_cast<int>(be32(h + 16)), hh = static_cast<int>(be32(h + 20));
+  if (w <= 0 || hh <= 0) fail("corrupt PNG '" + path + "': size " + std::to_string(w) + "x" + std::to_string(hh));
+  return {w, hh};
+}
+
+// Walks the JPEG segments to the first start-of-frame marker.
+cv::Size jpeg_size(std::ifstream& f, const std::string& path) {
+  f.clear();
+  f.seekg(2);
+  for (;;) {
+    int c = f.get();
+    while (c != EOF && c != 0xFF) c = f.get();
+    while (c == 0xFF) c = f.get();
+    if (c == EOF) break;
+    unsigned char lenb[2];
+    if (!f.read(reinterpret_cast<char*>(lenb), 2)) break;
+    const int len = (lenb[0] << 8) | lenb[1];
+    if (c >= 0xC0 && c <= 0xCF && c != 0xC4 && c != 0xC8 && c != 0xCC) {
+      unsigned char sof[5];
+      if (!f.read(reinterpret_cast<char*>(sof), 5)) break;
+      const int w = (sof[3] << 8) | sof[4], hh = (sof[1] << 8) | sof[2];
+      if (w <= 0 || hh <= 0) fail("corrupt JPEG '" + path + "': size " + std::to_string(w) + "x" + std::to_string(hh));
+      return {w, hh};
+    }
+    if (len < 2) break;
+    f.seekg(len - 2, std::ios::cur);
+  }
+  fail("corrupt JPEG '" + path + "': no start-of-frame marker");
+}
+
+// Width and height from a PNM header, skipping its comment lines.
+cv::Size pnm_size(std::ifstream& f, const std::string& path) {
+  f.clear();
+  f.seekg(2);
+  int vals[2];
+  for (int& v : vals) {
+    f >> std::ws;
+    while (f.peek() == '#') {
+      std::string skip;
+      std::getline(f, skip);
+      f >> std::ws;
+    }
+    if (!(f >> v) || v <= 0) fail("corrupt PNM '" + path + "': bad width/height in the header");
+  }
+  return {vals[0], vals[1]};
+}
+
+}  // namespace
+
 cv::Size probe_image_size(const std::string& path) {
   std::ifstream f(path, std::ios::binary);
   if (!f) fail("cannot open image '" + path + "' (missing or unreadable)");
@@ -291,51 +345,9 @@ cv::Size probe_image_size(const std::string& path) {
   std::string ext = fs::path(path).extension().string();
   std::transform(ext.begin(), ext.end(), ext.begin(), [](unsigned char c) { return static_cast<char>(std::tolower(c)); });
   static const unsigned char png_sig[8] = {0x89, 'P', 'N', 'G', 0x0D, 0x0A, 0x1A, 0x0A};
-  if (got >= 24 && std::equal(png_sig, png_sig + 8, h)) {
-    if (std::string(reinterpret_cast<char*>(h + 12), 4) != "IHDR") fail("corrupt PNG '" + path + "': no IHDR chunk");
-    int w = static_cast<int>(be32(h + 16)), hh = static_cast<int>(be32(h + 20));
-    if (w <= 0 || hh <= 0) fail("corrupt PNG '" + path + "': size " + std::to_string(w) + "x" + std::to_string(hh));
-    return {w, hh};
-  }
-  if (got >= 4 && h[0] == 0xFF && h[1] == 0xD8) {
-    // Walk the JPEG segments to the first start-of-frame marker.
-    f.clear();
-    f.seekg(2);
-    for (;;) {
-      int c = f.get();
-      while (c != EOF && c != 0xFF) c = f.get();
-      while (c == 0xFF) c = f.get();
-      if (c == EOF) break;
-      unsigned char lenb[2];
-      if (!f.read(reinterpret_cast<char*>(lenb), 2)) break;
-      const int len = (lenb[0] << 8) | lenb[1];
-      if (c >= 0xC0 && c <= 0xCF && c != 0xC4 && c != 0xC8 && c != 0xCC) {
-        unsigned char sof[5];
-        if (!f.read(reinterpret_cast<char*>(sof), 5)) break;
-        const int w = (sof[3] << 8) | sof[4], hh = (sof[1] << 8) | sof[2];
-        if (w <= 0 || hh <= 0) fail("corrupt JPEG '" + path + "': size " + std::to_string(w) + "x" + std::to_string(hh));
-        return {w, hh};
-      }
-      if (len < 2) break;
-      f.seekg(len - 2, std::ios::cur);
-    }
-    fail("corrupt JPEG '" + path + "': no start-of-frame marker");
-  }
-  if (got >= 2 && h[0] == 'P' && h[1] >= '1' && h[1] <= '6') {
-    f.clear();
-    f.seekg(2);
-    int vals[2];
-    for (int& v : vals) {
-      f >> std::ws;
-      while (f.peek() == '#') {
-        std::string skip;
-        std::getline(f, skip);
-        f >> std::ws;
-      }
-      if (!(f >> v) || v <= 0) fail("corrupt PNM '" + path + "': bad width/height in the header");
-    }
-    return {vals[0], vals[1]};
-  }
+  if (got >= 24 && std::equal(png_sig, png_sig + 8, h)) return png_size(h, path);
+  if (got >= 4 && h[0] == 0xFF && h[1] == 0xD8) return jpeg_size(f, path);
+  if (got >= 2 && h[0] == 'P' && h[1] >= '1' && h[1] <= '6') return pnm_size(f, path);
   if (ext == ".png" || ext == ".jpg" || ext == ".jpeg" || ext == ".ppm" || ext == ".pgm")
     fail("corrupt image '" + path + "': the file does not start with a " + ext.substr(1) + " header" +
          (got == 0 ? " (it is empty)" : ""));
@@ -513,17 +525,10 @@ static bool has_intrinsics_file(const fs::path& d) {
   return false;
 }
 
-DatasetFormat detect_format(const std::string& path) {
-  if (path == "synthetic") return DatasetFormat::Synthetic;
-  fs::path p(path);
-  std::error_code ec;
-  if (!fs::exists(p, ec)) fail("dataset path '" + path + "' does not exist");
-  if (fs::is_regular_file(p)) {
-    if (is_video_ext(p)) return DatasetFormat::Video;
-    fail("dataset path '" + path + "' is a file but not a video (.mp4, .avi, .mov, .mkv, .webm, ...)");
-  }
-  if (!fs::is_directory(p)) fail("dataset path '" + path + "' is neither a directory nor a video file");
-  if (fs::is_empty(p)) fail("dataset directory '" + path + "' is empty");
+namespace {
+
+// The layout of a dataset folder by its marker files; Auto when none matches.
+DatasetFormat layout_of_folder(const fs::path& p) {
   if (has_file(p, "rgb.txt")) return DatasetFormat::TUM;
   if (fs::is_directory(p / "mav0" / "cam0") || (has_dir(p, "cam0") && has_file(p / "cam0", "data.csv")) ||
       (has_file(p, "data.csv") && has_file(p, "sensor.yaml") && has_dir(p, "data")))
@@ -541,6 +546,24 @@ DatasetFormat detect_format(const std::string& path) {
       }))
     return DatasetFormat::NYURaw;
   if (has_dir(p, "rgb") && has_dir(p, "depth")) return DatasetFormat::NYULabelled;
+  return DatasetFormat::Auto;
+}
+
+}  // namespace
+
+DatasetFormat detect_format(const std::string& path) {
+  if (path == "synthetic") return DatasetFormat::Synthetic;
+  fs::path p(path);
+  std::error_code ec;
+  if (!fs::exists(p, ec)) fail("dataset path '" + path + "' does not exist");
+  if (fs::is_regular_file(p)) {
+    if (is_video_ext(p)) return DatasetFormat::Video;
+    fail("dataset path '" + path + "' is a file but not a video (.mp4, .avi, .mov, .mkv, .webm, ...)");
+  }
+  if (!fs::is_directory(p)) fail("dataset path '" + path + "' is neither a directory nor a video file");
+  if (fs::is_empty(p)) fail("dataset directory '" + path + "' is empty");
+  const DatasetFormat layout = layout_of_folder(p);
+  if (layout != DatasetFormat::Auto) return layout;
   const size_t n_images = list_images(p).size();
   if (n_images > 0) {
     if (has_intrinsics_file(p)) return DatasetFormat::Folder;

@@ -147,64 +147,113 @@ std::vector<Sequence> read_deepvideomvs(const fs::path& root, const ReaderOption
   return {std::move(s)};
 }
 
+namespace {
+
+// Ground-truth poses by time, sorted for the nearest-timestamp search.
+struct TimedPoses {
+  std::vector<std::pair<double, Eigen::Matrix4d>> rows;
+  std::vector<double> times;
+
+  void sort() {
+    std::sort(rows.begin(), rows.end(), [](const auto& a, const auto& b) { return a.first < b.first; });
+    times.clear();
+    for (const auto& r : rows) times.push_back(r.first);
+  }
+  // The pose nearest to t within tol, into f; none: f keeps has_pose false.
+  void pair(Frame& f, double tol) const {
+    const long g = nearest_index(times, f.timestamp, tol);
+    if (g < 0) return;
+    f.has_pose = true;
+    f.cam_to_world = rows[static_cast<size_t>(g)].second;
+  }
+};
+
 // ---- TUM RGB-D: rgb.txt, depth.txt, groundtruth.txt (timestamp tx ty tz qx qy qz qw) ----
+
+// "timestamp filename" lines, sorted by time.
+std::vector<std::pair<double, std::string>> read_tum_list(const fs::path& file) {
+  std::vector<std::pair<double, std::string>> out;
+  for (const auto& [n, line] : data_lines(file)) {
+    auto t = tokens(line);
+    if (t.size() < 2)
+      fail("'" + file.string() + "' line " + std::to_string(n) + ": expected 'timestamp filename', found '" + line + "'");
+    out.emplace_back(checked_timestamp(to_double(t[0], file, n), file, n), t[1]);
+  }
+  std::sort(out.begin(), out.end());
+  return out;
+}
+
+// Greedy one-to-one association by smallest time difference, as TUM's
+// associate.py: for each rgb entry the index of its depth entry, or -1.
+std::vector<long> associate_depth(const std::vector<std::pair<double, std::string>>& rgb,
+                                  const std::vector<std::pair<double, std::string>>& depth, double tol) {
+  std::vector<long> depth_of(rgb.size(), -1);
+  std::vector<std::tuple<double, size_t, size_t>> cand;
+  std::vector<double> dts;
+  for (const auto& d : depth) dts.push_back(d.first);
+  for (size_t i = 0; i < rgb.size(); ++i) {
+    auto lo = std::lower_bound(dts.begin(), dts.end(), rgb[i].first - tol);
+    for (auto it = lo; it != dts.end() && *it <= rgb[i].first + tol; ++it)
+      cand.emplace_back(std::abs(*it - rgb[i].first), i, static_cast<size_t>(it - dts.begin()));
+  }
+  std::sort(cand.begin(), cand.end());
+  std::vector<bool> used(depth.size(), false);
+  for (const auto& [dt, i, j] : cand)
+    if (depth_of[i] < 0 && !used[j]) {
+      depth_of[i] = static_cast<long>(j);
+      used[j] = true;
+    }
+  return depth_of;
+}
+
+TimedPoses read_tum_groundtruth(const fs::path& gt_file) {
+  TimedPoses gt;
+  if (!fs::is_regular_file(gt_file)) return gt;
+  for (const auto& [n, line] : data_lines(gt_file)) {
+    auto v = parse_numbers(line, gt_file, n);
+    if (v.size() != 8)
+      fail("'" + gt_file.string() + "' line " + std::to_string(n) + ": expected 'timestamp tx ty tz qx qy qz qw', found " +
+           std::to_string(v.size()) + " numbers");
+    check_finite_pose(v, gt_file, n);
+    gt.rows.emplace_back(checked_timestamp(v[0], gt_file, n), pose_from_tq(v[1], v[2], v[3], v[4], v[5], v[6], v[7]));
+  }
+  gt.sort();
+  return gt;
+}
+
+// camera.txt where there is one, else the published calibration of the
+// Freiburg camera the path names (TUM "file formats" page); `dist` gets the
+// distortion of fr1 and fr2.
+Eigen::Matrix3d tum_intrinsics(const fs::path& root, std::vector<double>* dist) {
+  if (fs::is_regular_file(root / "camera.txt")) {
+    cv::Size sz;
+    return read_intrinsics_file((root / "camera.txt").string(), &sz);
+  }
+  const std::string p = fs::absolute(root).string();
+  auto names = [&](const char* a, const char* b) { return p.find(a) != std::string::npos || p.find(b) != std::string::npos; };
+  if (names("freiburg1", "fr1")) {
+    *dist = {0.2624, -0.9531, -0.0054, 0.0026, 1.1633};
+    return pinhole(517.3, 516.5, 318.6, 255.3);
+  }
+  if (names("freiburg2", "fr2")) {
+    *dist = {0.2312, -0.7849, -0.0033, -0.0001, 0.9172};
+    return pinhole(520.9, 521.0, 325.1, 249.7);
+  }
+  if (names("freiburg3", "fr3")) return pinhole(535.4, 539.2, 320.1, 247.6);
+  fail("TUM sequence '" + root.string() +
+       "' has no camera.txt and its path names none of freiburg1/2/3, so its intrinsics are unknown");
+}
+
+}  // namespace
+
 std::vector<Sequence> read_tum(const fs::path& root, const ReaderOptions& o) {
   Sequence s = make_seq(root, DatasetFormat::TUM);
-  auto read_list = [&](const fs::path& file) {
-    std::vector<std::pair<double, std::string>> out;
-    for (const auto& [n, line] : data_lines(file)) {
-      auto t = tokens(line);
-      if (t.size() < 2)
-        fail("'" + file.string() + "' line " + std::to_string(n) + ": expected 'timestamp filename', found '" + line + "'");
-      out.emplace_back(checked_timestamp(to_double(t[0], file, n), file, n), t[1]);
-    }
-    std::sort(out.begin(), out.end());
-    return out;
-  };
-  auto rgb = read_list(root / "rgb.txt");
+  const auto rgb = read_tum_list(root / "rgb.txt");
   if (rgb.empty()) fail("'" + (root / "rgb.txt").string() + "' lists no images");
   std::vector<std::pair<double, std::string>> depth;
-  if (fs::is_regular_file(root / "depth.txt")) depth = read_list(root / "depth.txt");
-
-  // Greedy one-to-one association by smallest time difference, as TUM's associate.py.
-  std::vector<long> depth_of(rgb.size(), -1);
-  {
-    std::vector<std::tuple<double, size_t, size_t>> cand;
-    std::vector<double> dts;
-    for (const auto& d : depth) dts.push_back(d.first);
-    for (size_t i = 0; i < rgb.size(); ++i) {
-      auto lo = std::lower_bound(dts.begin(), dts.end(), rgb[i].first - o.max_time_diff);
-      for (auto it = lo; it != dts.end() && *it <= rgb[i].first + o.max_time_diff; ++it)
-        cand.emplace_back(std::abs(*it - rgb[i].first), i, static_cast<size_t>(it - dts.begin()));
-    }
-    std::sort(cand.begin(), cand.end());
-    std::vector<bool> used(depth.size(), false);
-    for (const auto& [dt, i, j] : cand)
-      if (depth_of[i] < 0 && !used[j]) {
-        depth_of[i] = static_cast<long>(j);
-        used[j] = true;
-      }
-  }
-
-  std::vector<double> gt_t;
-  std::vector<Eigen::Matrix4d> gt_p;
-  const fs::path gt_file = root / "groundtruth.txt";
-  if (fs::is_regular_file(gt_file)) {
-    std::vector<std::pair<double, Eigen::Matrix4d>> gt;
-    for (const auto& [n, line] : data_lines(gt_file)) {
-      auto v = parse_numbers(line, gt_file, n);
-      if (v.size() != 8)
-        fail("'" + gt_file.string() + "' line " + std::to_string(n) + ": expected 'timestamp tx ty tz qx qy qz qw', found " +
-             std::to_string(v.size()) + " numbers");
-      check_finite_pose(v, gt_file, n);
-      gt.emplace_back(checked_timestamp(v[0], gt_file, n), pose_from_tq(v[1], v[2], v[3], v[4], v[5], v[6], v[7]));
-    }
-    std::sort(gt.begin(), gt.end(), [](const auto& a, const auto& b) { return a.first < b.first; });
-    for (auto& g : gt) {
-      gt_t.push_back(g.first);
-      gt_p.push_back(g.second);
-    }
-  }
+  if (fs::is_regular_file(root / "depth.txt")) depth = read_tum_list(root / "depth.txt");
+  const std::vector<long> depth_of = associate_depth(rgb, depth, o.max_time_diff);
+  const TimedPoses gt = read_tum_groundtruth(root / "groundtruth.txt");
 
   for (size_t i = 0; i < rgb.size(); ++i) {
     Frame f;
@@ -218,34 +267,11 @@ std::vector<Sequence> read_tum(const fs::path& root, const ReaderOptions& o) {
       if (!listed_file_exists(f.depth_path))
         fail("depth map '" + f.depth_path + "' listed in '" + (root / "depth.txt").string() + "' does not exist");
     }
-    long g = nearest_index(gt_t, f.timestamp, o.max_time_diff);
-    if (g >= 0) {
-      f.has_pose = true;
-      f.cam_to_world = gt_p[static_cast<size_t>(g)];
-    }
+    gt.pair(f, o.max_time_diff);
     s.frames.push_back(std::move(f));
   }
-
   std::vector<double> dist;
-  if (fs::is_regular_file(root / "camera.txt")) {
-    cv::Size sz;
-    s.K = read_intrinsics_file((root / "camera.txt").string(), &sz);
-  } else {
-    // The published per-camera calibrations (TUM "file formats" page).
-    const std::string p = fs::absolute(root).string();
-    if (p.find("freiburg1") != std::string::npos || p.find("fr1") != std::string::npos) {
-      s.K = pinhole(517.3, 516.5, 318.6, 255.3);
-      dist = {0.2624, -0.9531, -0.0054, 0.0026, 1.1633};
-    } else if (p.find("freiburg2") != std::string::npos || p.find("fr2") != std::string::npos) {
-      s.K = pinhole(520.9, 521.0, 325.1, 249.7);
-      dist = {0.2312, -0.7849, -0.0033, -0.0001, 0.9172};
-    } else if (p.find("freiburg3") != std::string::npos || p.find("fr3") != std::string::npos) {
-      s.K = pinhole(535.4, 539.2, 320.1, 247.6);
-    } else {
-      fail("TUM sequence '" + root.string() +
-           "' has no camera.txt and its path names none of freiburg1/2/3, so its intrinsics are unknown");
-    }
-  }
+  s.K = tum_intrinsics(root, &dist);
   s.depth_scale = 5000.0;
   finish(s, o, dist, o.undistort);
   return {std::move(s)};
@@ -254,7 +280,11 @@ std::vector<Sequence> read_tum(const fs::path& root, const ReaderOptions& o) {
 // ---- 7-Scenes: seq-XX/frame-NNNNNN.{color.png,depth.png,pose.txt} ----
 // The frames may also lie in the scene folder itself, and the colour images
 // may be JPEG (frame-NNNNNN.color.jpg), as in TSDF-fusion's copy.
-std::vector<Sequence> read_7scenes(const fs::path& root, const ReaderOptions& o) {
+namespace {
+
+// The seq-XX folders (those of the split's file where a split is asked for),
+// or the scene folder itself where its frames lie there.
+std::vector<fs::path> seven_scenes_sequence_dirs(const fs::path& root, const ReaderOptions& o) {
   std::vector<fs::path> seq_dirs;
   for (const auto& e : fs::directory_iterator(root))
     if (e.is_directory() && e.path().filename().string().rfind("seq-", 0) == 0) seq_dirs.push_back(e.path());
@@ -276,8 +306,34 @@ std::vector<Sequence> read_7scenes(const fs::path& root, const ReaderOptions& o)
     if (seq_dirs.empty()) fail("no sequence of '" + sf.string() + "' exists under '" + root.string() + "'");
   }
   if (seq_dirs.empty()) seq_dirs.push_back(root);
+  return seq_dirs;
+}
+
+Frame read_7scenes_frame(const fs::path& dir, const fs::path& color, double timestamp) {
+  const std::string stem = seven_scenes_stem(color.filename().string());
+  Frame f;
+  f.name = stem;
+  f.image_path = color.string();
+  const fs::path d = dir / (stem + ".depth.png"), p = dir / (stem + ".pose.txt");
+  if (!fs::is_regular_file(d)) fail("missing depth map '" + d.string() + "' for '" + color.string() + "'");
+  if (!fs::is_regular_file(p)) fail("missing pose '" + p.string() + "' for '" + color.string() + "'");
+  f.depth_path = d.string();
+  std::vector<double> v;
+  for (const auto& [ln, line] : data_lines(p)) {
+    auto x = parse_numbers(line, p, ln);
+    v.insert(v.end(), x.begin(), x.end());
+  }
+  f.cam_to_world = pose_from_numbers(v, p, 0);
+  f.has_pose = f.cam_to_world.allFinite();
+  f.timestamp = timestamp;
+  return f;
+}
+
+}  // namespace
+
+std::vector<Sequence> read_7scenes(const fs::path& root, const ReaderOptions& o) {
   std::vector<Sequence> out;
-  for (const auto& dir : seq_dirs) {
+  for (const auto& dir : seven_scenes_sequence_dirs(root, o)) {
     Sequence s = make_seq(dir, DatasetFormat::SevenScenes);
     if (dir != root) s.name = root.filename().string() + "/" + dir.filename().string();
     std::vector<fs::path> colors;
@@ -287,25 +343,7 @@ std::vector<Sequence> read_7scenes(const fs::path& root, const ReaderOptions& o)
       return natural_less(a.filename().string(), b.filename().string());
     });
     if (colors.empty()) fail("7-Scenes sequence '" + dir.string() + "' holds no frame-*.color.png (or .color.jpg) files");
-    for (const auto& c : colors) {
-      const std::string stem = seven_scenes_stem(c.filename().string());
-      Frame f;
-      f.name = stem;
-      f.image_path = c.string();
-      const fs::path d = dir / (stem + ".depth.png"), p = dir / (stem + ".pose.txt");
-      if (!fs::is_regular_file(d)) fail("missing depth map '" + d.string() + "' for '" + c.string() + "'");
-      if (!fs::is_regular_file(p)) fail("missing pose '" + p.string() + "' for '" + c.string() + "'");
-      f.depth_path = d.string();
-      std::vector<double> v;
-      for (const auto& [ln, line] : data_lines(p)) {
-        auto x = parse_numbers(line, p, ln);
-        v.insert(v.end(), x.begin(), x.end());
-      }
-      f.cam_to_world = pose_from_numbers(v, p, 0);
-      f.has_pose = f.cam_to_world.allFinite();
-      f.timestamp = static_cast<double>(s.frames.size()) / 30.0;
-      s.frames.push_back(std::move(f));
-    }
+    for (const auto& c : colors) s.frames.push_back(read_7scenes_frame(dir, c, static_cast<double>(s.frames.size()) / 30.0));
     // camera-intrinsics.txt (a 3x3, as copies of 7-Scenes for TSDF fusion
     // ship) in the sequence or the scene folder; else the published values.
     // The depth comes from the Kinect's IR camera and is not registered to
@@ -412,25 +450,18 @@ std::vector<Sequence> read_euroc(const fs::path& root, const ReaderOptions& o) {
   size_t tbs = y.find("T_BS:");
   if (tbs != std::string::npos) T_BS = pose_from_numbers(yaml_list(y, "data", tbs, yaml), yaml, 0);
 
-  std::vector<double> gt_t;
-  std::vector<Eigen::Matrix4d> gt_p;
+  TimedPoses poses;
   const fs::path gt = cam.parent_path() / "state_groundtruth_estimate0" / "data.csv";
   if (fs::is_regular_file(gt)) {
-    std::vector<std::pair<double, Eigen::Matrix4d>> rows;
     for (const auto& [n, line] : data_lines(gt)) {
       auto v = parse_numbers(line, gt, n);
       if (v.size() < 8) fail("'" + gt.string() + "' line " + std::to_string(n) + ": expected timestamp, p xyz, q wxyz");
       v.resize(8);  // the velocity and bias columns that follow are not used
       check_finite_pose(v, gt, n);
-      rows.emplace_back(checked_timestamp(v[0], gt, n) * 1e-9,
-                        pose_from_tq(v[1], v[2], v[3], v[5], v[6], v[7], v[4]) * T_BS);
+      poses.rows.emplace_back(checked_timestamp(v[0], gt, n) * 1e-9,
+                              pose_from_tq(v[1], v[2], v[3], v[5], v[6], v[7], v[4]) * T_BS);
     }
-    // The nearest-timestamp search below needs the poses in time order.
-    std::sort(rows.begin(), rows.end(), [](const auto& a, const auto& b) { return a.first < b.first; });
-    for (auto& r : rows) {
-      gt_t.push_back(r.first);
-      gt_p.push_back(r.second);
-    }
+    poses.sort();
   }
   for (const auto& [n, line] : data_lines(csv)) {
     std::string l = line;
@@ -443,11 +474,7 @@ std::vector<Sequence> read_euroc(const fs::path& root, const ReaderOptions& o) {
     if (!listed_file_exists(f.image_path))
       fail("image '" + f.image_path + "' listed in '" + csv.string() + "' does not exist");
     f.timestamp = checked_timestamp(to_double(t[0], csv, n), csv, n) * 1e-9;
-    long g = nearest_index(gt_t, f.timestamp, o.max_time_diff);
-    if (g >= 0) {
-      f.has_pose = true;
-      f.cam_to_world = gt_p[static_cast<size_t>(g)];
-    }
+    poses.pair(f, o.max_time_diff);
     s.frames.push_back(std::move(f));
   }
   if (s.frames.empty()) fail("'" + csv.string() + "' lists no images");
