@@ -4,6 +4,7 @@
 
 #include <algorithm>
 #include <array>
+#include <filesystem>
 #include <chrono>
 #include <cstdio>
 #include <cmath>
@@ -172,6 +173,13 @@ void expect_f32_matches_f64(const BuildFn& build, const std::vector<InputSpec>& 
 std::string clgraph_binary() {
   const char* dir = std::getenv("CLGRAPH_BINARY_DIR");
   return std::string(dir ? dir : ".") + "/clgraph";
+}
+
+std::string shared_data_dir() {
+  if (const char* s = std::getenv("CLGRAPH_SHARED_DIR")) return std::string(s) + "/data";
+  const std::string src = std::getenv("CLGRAPH_SOURCE_DIR") ? std::getenv("CLGRAPH_SOURCE_DIR")
+                                                            : std::filesystem::path(__FILE__).parent_path().parent_path().string();
+  return src + "/../shared/data";
 }
 
 CommandResult run_command(const std::string& command) {

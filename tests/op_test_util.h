@@ -75,6 +75,10 @@ bool python_has_torch();
 
 // build/clgraph ($CLGRAPH_BINARY_DIR, set by CTest).
 std::string clgraph_binary();
+// ../shared/data beside the source tree: $CLGRAPH_SHARED_DIR/data, else
+// $CLGRAPH_SOURCE_DIR/../shared/data (CTest sets it), else this file's
+// source tree's. Tests that use it skip, naming the path, where it is absent.
+std::string shared_data_dir();
 // A shell command's exit status (128 + the signal where one ended it), its
 // stdout and stderr together, and its wall time.
 struct CommandResult {

@@ -7,6 +7,7 @@
 #include <fcntl.h>
 #include <sys/wait.h>
 #include <unistd.h>
+#include <cmath>
 #include <cstdio>
 #include <cstdlib>
 #include <filesystem>
@@ -324,6 +325,40 @@ TEST(Cli, EvalAndInferUseTheCheckpoint) {
 
 // bench conv --json: every pass timed both inside steps and looped, with
 // GFLOP/s that follow from the FLOP count and the time.
+// A folder of two datasets is scored as one: each sequence aligned on its
+// own, the pose errors pooled over all pairs (RMSE of the union).
+TEST(Cli, EvalPoolsThePoseErrorsOfSeveralSequences) {
+  if (!std::filesystem::exists(binary())) GTEST_SKIP() << binary() << " is not built";
+  const std::filesystem::path data = clg::test::shared_data_dir();
+  if (!std::filesystem::is_directory(data / "hololens_dvmvs_000") ||
+      !std::filesystem::is_directory(data / "tum_fr3_long_office_household"))
+    GTEST_SKIP() << "shared data not found at " << data << " (set CLGRAPH_SHARED_DIR)";
+  auto dir = std::filesystem::temp_directory_path() / ("clgraph_evalboth_" + std::to_string(::getpid()));
+  std::filesystem::remove_all(dir);
+  std::filesystem::create_directories(dir);
+  std::filesystem::create_directory_symlink(std::filesystem::absolute(data / "hololens_dvmvs_000"), dir / "a_office");
+  std::filesystem::create_directory_symlink(std::filesystem::absolute(data / "tum_fr3_long_office_household"), dir / "b_tum");
+  auto pose_of = [&](const std::filesystem::path& d) {
+    auto r = run("eval --baseline --height 64 --width 96 --json --data " + d.string());
+    EXPECT_EQ(r.code, 0) << r.out;
+    return nlohmann::json::parse(r.out.substr(r.out.find('{')))["pose"];
+  };
+  const auto a = pose_of(dir / "a_office"), b = pose_of(dir / "b_tum"), both = pose_of(dir);
+  const double pa = a["pairs"].get<double>(), pb = b["pairs"].get<double>();
+  ASSERT_EQ(both["pairs"].get<double>(), pa + pb);
+  auto pooled = [&](const char* key, double na, double nb) {
+    const double x = a[key].get<double>(), y = b[key].get<double>();
+    return std::sqrt((na * x * x + nb * y * y) / (na + nb));
+  };
+  // ATE counts camera centres (pairs + 1), RPE the pairs.
+  EXPECT_NEAR(both["ate_rmse_m"].get<double>(), pooled("ate_rmse_m", pa + 1, pb + 1), 1e-9);
+  EXPECT_NEAR(both["rpe_trans_rmse_m"].get<double>(), pooled("rpe_trans_rmse_m", pa, pb), 1e-9);
+  EXPECT_NEAR(both["rpe_rot_rmse_deg"].get<double>(), pooled("rpe_rot_rmse_deg", pa, pb), 1e-9);
+  EXPECT_GT(both["snippet_ate_mean"].get<double>(), std::min(a["snippet_ate_mean"].get<double>(), b["snippet_ate_mean"].get<double>()));
+  EXPECT_LT(both["snippet_ate_mean"].get<double>(), std::max(a["snippet_ate_mean"].get<double>(), b["snippet_ate_mean"].get<double>()));
+  std::filesystem::remove_all(dir);
+}
+
 TEST(Cli, BenchConvTimesEachPassInStepAndLooped) {
   if (!std::filesystem::exists(binary())) GTEST_SKIP() << binary() << " is not built";
   auto r = run("bench conv --json --n 1 --c 5 --k 7 --h 9 --w 11 --kernel 3 --stride 2 --repeat 2 --warmup 0.05");

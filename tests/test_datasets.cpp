@@ -15,6 +15,7 @@
 #include <opencv2/imgproc.hpp>
 #include <opencv2/videoio.hpp>
 
+#include "op_test_util.h"
 #include "train/augment.h"
 #include "train/data_loader.h"
 #include "train/dataset.h"
@@ -98,11 +99,7 @@ fs::path make_dvmvs(const TempDir& t, int n = 5) {
   return root;
 }
 
-fs::path shared_data_dir() {
-  if (const char* s = std::getenv("CLGRAPH_SHARED_DIR")) return fs::path(s) / "data";
-  if (const char* s = std::getenv("CLGRAPH_SOURCE_DIR")) return fs::path(s) / ".." / "shared" / "data";
-  return fs::path("/nonexistent-shared-dir");
-}
+fs::path shared_data_dir() { return clg::test::shared_data_dir(); }
 
 cv::Mat chw_to_mat(const Image& im) {
   cv::Mat m(im.h, im.w, CV_32FC3);

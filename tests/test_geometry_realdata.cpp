@@ -30,14 +30,8 @@ namespace {
 
 namespace fs = std::filesystem;
 
-// $CLGRAPH_SHARED_DIR, else <source dir>/../shared with the source dir from
-// $CLGRAPH_SOURCE_DIR (set by CTest) or this file's location.
-fs::path shared_dir() {
-  if (const char* s = std::getenv("CLGRAPH_SHARED_DIR")) return s;
-  fs::path src = std::getenv("CLGRAPH_SOURCE_DIR") ? fs::path(std::getenv("CLGRAPH_SOURCE_DIR"))
-                                                   : fs::path(__FILE__).parent_path().parent_path();
-  return src / ".." / "shared";
-}
+// The folder holding data/ (op_test_util.h, shared_data_dir).
+fs::path shared_dir() { return fs::path(shared_data_dir()).parent_path(); }
 
 #ifdef CLG_HAVE_OPENCV
 

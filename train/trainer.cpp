@@ -29,74 +29,73 @@ namespace clg {
 
 std::atomic<bool> g_stop_training{false};
 
+namespace {
+
+// Every training setting but the model's, by its configuration key: one list
+// that both to_json and from_json walk, so a new setting is added once.
+template <typename Options, typename Visit>
+void for_each_setting(Options& o, Visit&& visit) {
+  visit("data", o.data);
+  visit("format", o.format);
+  visit("frame_stride", o.frame_stride);
+  visit("synthetic_frames", o.synthetic_frames);
+  visit("val_split", o.val_split);
+  visit("synthetic_val_frames", o.synthetic_val_frames);
+  visit("val_every", o.val_every);
+  visit("warmup_steps", o.warmup_steps);
+  visit("cosine_decay", o.cosine_decay);
+  visit("cosine_floor", o.cosine_floor);
+  visit("init", o.init);
+  visit("dump_dir", o.dump_dir);
+  visit("loader_workers", o.loader_workers);
+  visit("keep_intermediates", o.keep_intermediates);
+  visit("epochs", o.epochs);
+  visit("lr_drop_epoch", o.lr_drop_epoch);
+  visit("lr", o.lr);
+  visit("lr_gamma", o.lr_gamma);
+  visit("steps", o.steps);
+  visit("checkpoint_every", o.checkpoint_every);
+  visit("out_dir", o.out_dir);
+  visit("evaluate", o.evaluate);
+  visit("eval_frames", o.eval_frames);
+  visit("seed", o.seed);
+  visit("sync_bn", o.sync_bn);
+}
+
+// The model's settings from `v` over those of `base`; an unknown key throws.
+models::MonoIndoorConfig model_from_json(const nlohmann::json& v, const models::MonoIndoorConfig& base) {
+  nlohmann::json m = base.to_json();
+  for (auto mi = v.begin(); mi != v.end(); ++mi) {
+    if (!m.contains(mi.key())) throw Error("unknown model setting '" + mi.key() + "'");
+    m[mi.key()] = mi.value();
+  }
+  return models::MonoIndoorConfig::from_json(m);
+}
+
+}  // namespace
+
 nlohmann::json TrainOptions::to_json() const {
-  return {{"model", model.to_json()},
-          {"data", data},
-          {"format", format},
-          {"frame_stride", frame_stride},
-          {"synthetic_frames", synthetic_frames},
-          {"val_split", val_split},
-          {"synthetic_val_frames", synthetic_val_frames},
-          {"val_every", val_every},
-          {"warmup_steps", warmup_steps},
-          {"cosine_decay", cosine_decay},
-          {"cosine_floor", cosine_floor},
-          {"init", init},
-          {"dump_dir", dump_dir},
-          {"loader_workers", loader_workers},
-          {"keep_intermediates", keep_intermediates},
-          {"epochs", epochs},
-          {"lr_drop_epoch", lr_drop_epoch},
-          {"lr", lr},
-          {"lr_gamma", lr_gamma},
-          {"steps", steps},
-          {"checkpoint_every", checkpoint_every},
-          {"out_dir", out_dir},
-          {"evaluate", evaluate},
-          {"eval_frames", eval_frames},
-          {"seed", seed},
-          {"sync_bn", sync_bn}};
+  nlohmann::json j = {{"model", model.to_json()}};
+  for_each_setting(*this, [&](const char* key, const auto& value) { j[key] = value; });
+  return j;
 }
 
 TrainOptions TrainOptions::from_json(const nlohmann::json& j, TrainOptions o) {
   if (!j.is_object()) throw Error("training configuration must be a JSON object");
   for (auto it = j.begin(); it != j.end(); ++it) {
     const std::string& k = it.key();
-    const auto& v = it.value();
     try {
       if (k == "model") {
-        nlohmann::json m = o.model.to_json();
-        for (auto mi = v.begin(); mi != v.end(); ++mi) {
-          if (!m.contains(mi.key())) throw Error("unknown model setting '" + mi.key() + "'");
-          m[mi.key()] = mi.value();
-        }
-        o.model = models::MonoIndoorConfig::from_json(m);
-      } else if (k == "data") o.data = v.get<std::string>();
-      else if (k == "format") o.format = v.get<std::string>();
-      else if (k == "frame_stride") o.frame_stride = v.get<int>();
-      else if (k == "synthetic_frames") o.synthetic_frames = v.get<int>();
-      else if (k == "val_split") o.val_split = v.get<std::string>();
-      else if (k == "synthetic_val_frames") o.synthetic_val_frames = v.get<int>();
-      else if (k == "val_every") o.val_every = v.get<int>();
-      else if (k == "warmup_steps") o.warmup_steps = v.get<int>();
-      else if (k == "cosine_decay") o.cosine_decay = v.get<bool>();
-      else if (k == "cosine_floor") o.cosine_floor = v.get<double>();
-      else if (k == "init") o.init = v.get<std::string>();
-      else if (k == "dump_dir") o.dump_dir = v.get<std::string>();
-      else if (k == "loader_workers") o.loader_workers = v.get<int>();
-      else if (k == "keep_intermediates") o.keep_intermediates = v.get<bool>();
-      else if (k == "epochs") o.epochs = v.get<int>();
-      else if (k == "lr_drop_epoch") o.lr_drop_epoch = v.get<int>();
-      else if (k == "lr") o.lr = v.get<double>();
-      else if (k == "lr_gamma") o.lr_gamma = v.get<double>();
-      else if (k == "steps") o.steps = v.get<int64_t>();
-      else if (k == "checkpoint_every") o.checkpoint_every = v.get<int>();
-      else if (k == "out_dir") o.out_dir = v.get<std::string>();
-      else if (k == "evaluate") o.evaluate = v.get<bool>();
-      else if (k == "eval_frames") o.eval_frames = v.get<int>();
-      else if (k == "seed") o.seed = v.get<uint64_t>();
-      else if (k == "sync_bn") o.sync_bn = v.get<bool>();
-      else throw Error("unknown training setting '" + k + "'");
+        o.model = model_from_json(it.value(), o.model);
+        continue;
+      }
+      bool known = false;
+      for_each_setting(o, [&](const char* key, auto& field) {
+        if (k != key) return;
+        known = true;
+        field = it.value().get<std::decay_t<decltype(field)>>();
+      });
+      if (!known) throw Error("unknown training setting '" + k + "'");
     } catch (const nlohmann::json::exception& e) {
       throw Error("training setting '" + k + "' has the wrong type: " + e.what());
     }
@@ -381,7 +380,10 @@ class TrainingRun {
  private:
   void start_from_files();
   EvalReport score(bool baseline);
+  void score_before_training();
   void score_validation();
+  void print_plan(int64_t total, int64_t per_epoch);
+  void print_progress(int64_t total, double elapsed);
   void step(const data::Batch& b);
   void watch_for_collapse(double smoothness);
   void save(const std::string& why);
@@ -661,18 +663,18 @@ void TrainingRun::step(const data::Batch& b) {
   watch_for_collapse(smooth);
 }
 
-TrainResult TrainingRun::run() {
-  res_.ranks = job_.size;
-  if (writer_ && o_.evaluate && o_.resume.empty()) {
-    const EvalReport base = score(true), before = score(false);
-    res_.baseline = base.to_json();
-    res_.before = before.to_json();
-    out_ << "scored on " << res_.eval_frames << ":\nconstant depth, zero motion:\n"
-         << base.to_text() << "before training:\n" << before.to_text();
-  }
-  const int64_t per_epoch = static_cast<int64_t>(loader_->batches_per_epoch());
-  const int64_t total = o_.steps > 0 ? o_.steps : per_epoch * o_.epochs;
-  total_steps_ = total;
+// The constant-depth baseline and the untrained network, on the held-out
+// frames (not again on resume: the run's first part printed them).
+void TrainingRun::score_before_training() {
+  if (!writer_ || !o_.evaluate || !o_.resume.empty()) return;
+  const EvalReport base = score(true), before = score(false);
+  res_.baseline = base.to_json();
+  res_.before = before.to_json();
+  out_ << "scored on " << res_.eval_frames << ":\nconstant depth, zero motion:\n"
+       << base.to_text() << "before training:\n" << before.to_text();
+}
+
+void TrainingRun::print_plan(int64_t total, int64_t per_epoch) {
   out_ << "training " << total - done_ << " steps of batch " << o_.model.batch << " at " << o_.model.height << "x"
        << o_.model.width << " (" << per_epoch << " steps per epoch), graph compiled in " << res_.compile_seconds
        << " s\ndevice memory: " << memory_breakdown(g_, exe_->plan(), exe_.get()).to_text() << "\n";
@@ -682,6 +684,28 @@ TrainResult TrainingRun::run() {
          << " buckets during the backward pass, " << (g_.options().sync_batch_norm ? "synchronised" : "per-rank")
          << " batch norm\n";
   out_ << std::flush;
+}
+
+void TrainingRun::print_progress(int64_t total, double elapsed) {
+  const double rate = static_cast<double>(run_steps_) / std::max(elapsed, 1e-9);
+  const auto& r = records_.back();
+  const std::string consistency =
+      r.contains("consistency") ? "  consistency " + std::to_string(r["consistency"].get<double>()) : "";
+  char line[256];
+  std::snprintf(line, sizeof line, "step %6lld/%lld  %5.2f steps/s  ETA %s  loss %.5f  photometric %.5f  smoothness %.5f%s\n",
+                static_cast<long long>(done_), static_cast<long long>(total), rate,
+                format_duration(static_cast<double>(total - done_) / rate).c_str(), r["loss"].get<double>(),
+                r["photometric"].get<double>(), r["smoothness"].get<double>(), consistency.c_str());
+  out_ << line << std::flush;
+}
+
+TrainResult TrainingRun::run() {
+  res_.ranks = job_.size;
+  score_before_training();
+  const int64_t per_epoch = static_cast<int64_t>(loader_->batches_per_epoch());
+  const int64_t total = o_.steps > 0 ? o_.steps : per_epoch * o_.epochs;
+  total_steps_ = total;
+  print_plan(total, per_epoch);
   const int64_t print_every = std::max<int64_t>(1, (total - done_) / 25);
   loader_->start_epoch(epoch_);
   for (size_t i = 0; i < batch_in_epoch_; ++i) loader_->next();
@@ -699,17 +723,7 @@ TrainResult TrainingRun::run() {
     const double elapsed = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() - scoring_seconds;
     records_.back()["seconds"] = elapsed;
     if (writer_) log_.append(records_.back());
-    if (o_.progress && (run_steps_ == 1 || done_ % print_every == 0 || done_ == total)) {
-      const double rate = static_cast<double>(run_steps_) / std::max(elapsed, 1e-9);
-      const auto& r = records_.back();
-      char line[256];
-      std::snprintf(line, sizeof line, "step %6lld/%lld  %5.2f steps/s  ETA %s  loss %.5f  photometric %.5f  smoothness %.5f%s\n",
-                    static_cast<long long>(done_), static_cast<long long>(total), rate,
-                    format_duration(static_cast<double>(total - done_) / rate).c_str(), r["loss"].get<double>(),
-                    r["photometric"].get<double>(), r["smoothness"].get<double>(),
-                    r.contains("consistency") ? ("  consistency " + std::to_string(r["consistency"].get<double>())).c_str() : "");
-      out_ << line << std::flush;
-    }
+    if (o_.progress && (run_steps_ == 1 || done_ % print_every == 0 || done_ == total)) print_progress(total, elapsed);
     if (writer_ && o_.val_every > 0 && done_ % o_.val_every == 0 && done_ < total) {
       const auto v0 = std::chrono::steady_clock::now();
       score_validation();
