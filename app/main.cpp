@@ -270,11 +270,8 @@ int cmd_train(int argc, char** argv) {
   return rc;
 }
 
-int cmd_train_job(int argc, char** argv) {
-  for (int i = 0; i < argc; ++i)
-    if (std::string(argv[i]) == "--demo") return cmd_train_demo(argc, argv);
-  Args a = clg::app::train_args();
-  if (!a.parse(argc, argv)) return 0;
+// The training settings: --config's file, then the command line over it.
+clg::TrainOptions train_options_from(const Args& a) {
   clg::TrainOptions t;
   if (a.given("config")) {
     std::ifstream f(a.str("config"));
@@ -288,32 +285,58 @@ int cmd_train_job(int argc, char** argv) {
     clg::app::check_train_config(j, a.str("config"), a);
     t = clg::TrainOptions::from_json(j, t);
   }
-  if (a.given("data")) t.data = a.str("data");
-  if (a.given("format")) t.format = a.str("format");
-  if (a.given("frame-stride")) t.frame_stride = static_cast<int>(a.integer("frame-stride"));
-  if (a.given("synthetic-frames")) t.synthetic_frames = static_cast<int>(a.integer("synthetic-frames"));
-  if (a.given("val-split")) t.val_split = a.str("val-split");
-  if (a.given("val-frames")) t.synthetic_val_frames = static_cast<int>(a.integer("val-frames"));
-  if (a.given("val-every")) t.val_every = static_cast<int>(a.integer("val-every"));
-  if (a.given("warmup-steps")) t.warmup_steps = static_cast<int>(a.integer("warmup-steps"));
+  auto text = [&](const char* option, std::string& field) {
+    if (a.given(option)) field = a.str(option);
+  };
+  auto whole = [&](const char* option, auto& field) {
+    if (a.given(option)) field = static_cast<std::decay_t<decltype(field)>>(a.integer(option));
+  };
+  text("data", t.data);
+  text("format", t.format);
+  whole("frame-stride", t.frame_stride);
+  whole("synthetic-frames", t.synthetic_frames);
+  text("val-split", t.val_split);
+  whole("val-frames", t.synthetic_val_frames);
+  whole("val-every", t.val_every);
+  whole("warmup-steps", t.warmup_steps);
   if (a.flag("lr-cosine")) t.cosine_decay = true;
-  if (a.given("init")) t.init = a.str("init");
-  if (a.given("dump-steps")) t.dump_dir = a.str("dump-steps");
-  if (a.given("steps")) t.steps = a.integer("steps");
-  if (a.given("epochs")) t.epochs = static_cast<int>(a.integer("epochs"));
+  text("init", t.init);
+  text("dump-steps", t.dump_dir);
+  whole("steps", t.steps);
+  whole("epochs", t.epochs);
   if (a.given("lr")) t.lr = a.number("lr");
-  if (a.given("lr-drop-epoch")) t.lr_drop_epoch = static_cast<int>(a.integer("lr-drop-epoch"));
-  if (a.given("checkpoint-every")) t.checkpoint_every = static_cast<int>(a.integer("checkpoint-every"));
-  if (a.given("out")) t.out_dir = a.str("out");
-  if (a.given("resume")) t.resume = a.str("resume");
+  whole("lr-drop-epoch", t.lr_drop_epoch);
+  whole("checkpoint-every", t.checkpoint_every);
+  text("out", t.out_dir);
+  text("resume", t.resume);
   if (a.flag("no-eval")) t.evaluate = false;
-  if (a.given("workers")) t.loader_workers = static_cast<int>(a.integer("workers"));
+  whole("workers", t.loader_workers);
   if (a.flag("low-memory")) t.keep_intermediates = false;
-  if (a.given("seed")) t.seed = static_cast<uint64_t>(a.integer("seed"));
+  whole("seed", t.seed);
   if (a.flag("sync-bn")) t.sync_bn = true;
   if (a.flag("check-replicas")) t.check_replicas = true;
   t.model.seed = t.seed;
   t.model = clg::app::apply_model_switches(a, t.model);
+  return t;
+}
+
+json train_result_json(clg::Runtime& rt, const clg::TrainResult& r) {
+  return json{{"steps", r.steps}, {"seconds", r.seconds}, {"compile_seconds", r.compile_seconds},
+              {"build_helper", helper_json(rt)},
+              {"staged_builds", staging_json(rt)},
+              {"losses", r.losses}, {"interrupted", r.interrupted}, {"checkpoint", r.checkpoint},
+              {"ranks", r.ranks}, {"allreduce_seconds", r.allreduce_seconds},
+              {"allreduce_hidden_seconds", r.allreduce_hidden_seconds},
+              {"eval_frames", r.eval_frames}, {"baseline", r.baseline},
+              {"before", r.before}, {"after", r.after}, {"warnings", r.warnings}};
+}
+
+int cmd_train_job(int argc, char** argv) {
+  for (int i = 0; i < argc; ++i)
+    if (std::string(argv[i]) == "--demo") return cmd_train_demo(argc, argv);
+  Args a = clg::app::train_args();
+  if (!a.parse(argc, argv)) return 0;
+  const clg::TrainOptions t = train_options_from(a);
   const clg::dist::Job& job = clg::dist::job();
   clg::RuntimeOptions ro = runtime_options(pick_rank_device(job, a.str("device")));
   ro.profile = a.flag("profile");
@@ -336,22 +359,13 @@ int cmd_train_job(int argc, char** argv) {
   // rank, which then stop after the same step and checkpoint.
   if (job.active()) std::signal(SIGUSR1, on_stop_signal);
   auto r = clg::train(rt, t, out);
-  if (job.rank != 0) return r.interrupted ? 128 + (g_stop_signal ? g_stop_signal : SIGINT) : 0;
+  const int status = r.interrupted ? 128 + (g_stop_signal ? g_stop_signal : SIGINT) : 0;
+  if (job.rank != 0) return status;
   std::printf("%s\n", program_stats_line(rt).c_str());
   if (ro.profile) std::fputs(rt.profiler().table().c_str(), stdout);
   if (profile_top > 0) std::fputs(rt.profiler().launch_table(static_cast<size_t>(profile_top)).c_str(), stdout);
-  if (a.flag("json"))
-    std::cout << json{{"steps", r.steps}, {"seconds", r.seconds}, {"compile_seconds", r.compile_seconds},
-                      {"build_helper", helper_json(rt)},
-                      {"staged_builds", staging_json(rt)},
-                      {"losses", r.losses}, {"interrupted", r.interrupted}, {"checkpoint", r.checkpoint},
-                      {"ranks", r.ranks}, {"allreduce_seconds", r.allreduce_seconds},
-                      {"allreduce_hidden_seconds", r.allreduce_hidden_seconds},
-                      {"eval_frames", r.eval_frames}, {"baseline", r.baseline},
-                      {"before", r.before}, {"after", r.after}, {"warnings", r.warnings}}
-                     .dump(2)
-              << "\n";
-  return r.interrupted ? 128 + (g_stop_signal ? g_stop_signal : SIGINT) : 0;
+  if (a.flag("json")) std::cout << train_result_json(rt, r).dump(2) << "\n";
+  return status;
 }
 
 // The MonoIndoor++ training graph: forward, loss, backward and Adam.

@@ -174,6 +174,57 @@ Executable::~Executable() {
   for (cl_mem m : sub_buffers_) clReleaseMemObject(m);
 }
 
+namespace {
+
+// The tensors the schedule or the requested outputs touch; the rest get no memory.
+std::vector<char> used_tensors(const Graph& g, const std::vector<int>& schedule, const std::vector<int>& outputs) {
+  std::vector<char> used(g.num_tensors(), 0);
+  for (int nid : schedule) {
+    const Node& n = g.node(nid);
+    for (int t : n.inputs) used[static_cast<size_t>(t)] = 1;
+    for (int t : n.outputs) used[static_cast<size_t>(t)] = 1;
+    for (int t : n.mutates) used[static_cast<size_t>(t)] = 1;
+  }
+  for (int t : outputs) used[static_cast<size_t>(t)] = 1;
+  return used;
+}
+
+// The random initial values of the used parameters and states the store
+// lacks, drawn on every core (MonoIndoor++: 28M normal samples, 1.4 s on
+// one); each tensor's own seed makes them the same however the work is split.
+std::map<std::string, std::vector<unsigned char>> draw_initial_values(const Graph& g, const std::vector<char>& used,
+                                                                      const StateStore& store) {
+  std::vector<const TensorInfo*> to_draw;
+  std::map<std::string, std::vector<unsigned char>> initial;  // one entry per name, filled by one thread
+  for (size_t id = 0; id < g.num_tensors(); ++id) {
+    const TensorInfo& t = g.tensor(static_cast<int>(id));
+    if (used[id] && (t.kind == TensorKind::Param || t.kind == TensorKind::State) && !store.has(t.name) &&
+        t.init.kind != Init::Zeros && initial.emplace(t.name, std::vector<unsigned char>()).second)
+      to_draw.push_back(&t);
+  }
+  std::atomic<size_t> next{0};
+  std::vector<std::exception_ptr> errors(to_draw.size());
+  auto work = [&] {
+    for (size_t i = next++; i < to_draw.size(); i = next++) {
+      try {
+        initial.at(to_draw[i]->name) = initial_bytes_of(*to_draw[i]);
+      } catch (...) {
+        errors[i] = std::current_exception();
+      }
+    }
+  };
+  unsigned n = std::max(1u, std::min<unsigned>(std::thread::hardware_concurrency(), 8));
+  std::vector<std::thread> threads;
+  for (unsigned i = 1; i < n && i < to_draw.size(); ++i) threads.emplace_back(work);
+  work();
+  for (auto& th : threads) th.join();
+  for (auto& e : errors)
+    if (e) std::rethrow_exception(e);
+  return initial;
+}
+
+}  // namespace
+
 void Executable::allocate() {
   buffer_of_.assign(g_.num_tensors(), nullptr);
   if (plan_.arena_bytes) {
@@ -183,81 +234,47 @@ void Executable::allocate() {
   }
   // Gradients that are only accumulated into must start from zero.
   if (plan_.grad_bytes) grad_arena_ = std::make_unique<SlackBuffer>(rt_, plan_.grad_bytes, "gradient arena", true);
-  auto sub = [&](const SlackBuffer& arena, int64_t offset, size_t bytes, const std::string& what) {
-    cl_mem m = arena.sub_buffer(static_cast<size_t>(offset), bytes, what);
-    sub_buffers_.push_back(m);
-    return m;
-  };
-  std::vector<char> used(g_.num_tensors(), 0);
-  for (int nid : schedule_) {
-    const Node& n = g_.node(nid);
-    for (int t : n.inputs) used[static_cast<size_t>(t)] = 1;
-    for (int t : n.outputs) used[static_cast<size_t>(t)] = 1;
-    for (int t : n.mutates) used[static_cast<size_t>(t)] = 1;
-  }
-  for (int t : outputs_) used[static_cast<size_t>(t)] = 1;
-  // The random initial values of new parameters, drawn on every core
-  // (MonoIndoor++: 28M normal samples, 1.4 s on one); each tensor's own
-  // seed makes them the same however the work is split.
-  std::vector<const TensorInfo*> to_draw;
-  std::map<std::string, std::vector<unsigned char>> initial;  // one entry per name, filled by one thread
-  for (size_t id = 0; id < g_.num_tensors(); ++id) {
-    const TensorInfo& t = g_.tensor(static_cast<int>(id));
-    if (used[id] && (t.kind == TensorKind::Param || t.kind == TensorKind::State) && !store_.has(t.name) &&
-        t.init.kind != Init::Zeros && initial.emplace(t.name, std::vector<unsigned char>()).second)
-      to_draw.push_back(&t);
-  }
-  {
-    std::atomic<size_t> next{0};
-    std::vector<std::exception_ptr> errors(to_draw.size());
-    auto work = [&] {
-      for (size_t i = next++; i < to_draw.size(); i = next++) {
-        try {
-          initial.at(to_draw[i]->name) = initial_bytes_of(*to_draw[i]);
-        } catch (...) {
-          errors[i] = std::current_exception();
-        }
-      }
-    };
-    unsigned n = std::max(1u, std::min<unsigned>(std::thread::hardware_concurrency(), 8));
-    std::vector<std::thread> threads;
-    for (unsigned i = 1; i < n && i < to_draw.size(); ++i) threads.emplace_back(work);
-    work();
-    for (auto& th : threads) th.join();
-    for (auto& e : errors)
-      if (e) std::rethrow_exception(e);
-  }
-  for (size_t id = 0; id < g_.num_tensors(); ++id) {
-    if (!used[id]) continue;
-    const TensorInfo& t = g_.tensor(static_cast<int>(id));
-    switch (t.kind) {
-      case TensorKind::Param:
-      case TensorKind::State:
-        buffer_of_[id] = store_.bind(t, initial.count(t.name) ? &initial.at(t.name) : nullptr);
-        break;
-      case TensorKind::Input:
-        owned_.push_back(std::make_unique<SlackBuffer>(rt_, t.bytes(), "input '" + t.name + "'", true));
-        buffer_of_[id] = owned_.back()->mem();
-        break;
-      case TensorKind::Const: {
-        owned_.push_back(std::make_unique<SlackBuffer>(rt_, t.bytes(), "constant '" + t.name + "'", false));
-        auto bytes = encode(t.init.materialise(numel(t.shape)), t.dtype);
-        rt_.write(owned_.back()->mem(), 0, bytes.size(), bytes.data(), "constant '" + t.name + "'");
-        buffer_of_[id] = owned_.back()->mem();
-        break;
-      }
-      case TensorKind::Intermediate:
-        if (plan_.grad_offset[id] >= 0)
-          buffer_of_[id] = sub(*grad_arena_, plan_.grad_offset[id], t.bytes(), "gradient " + t.name);
-        else if (plan_.arena_offset[id] >= 0)
-          buffer_of_[id] = sub(*arena_, plan_.arena_offset[id], t.bytes(), t.name);
-        break;
-    }
-  }
+  const std::vector<char> used = used_tensors(g_, schedule_, outputs_);
+  const auto initial = draw_initial_values(g_, used, store_);
+  for (size_t id = 0; id < g_.num_tensors(); ++id)
+    if (used[id]) bind_tensor(g_.tensor(static_cast<int>(id)), id, initial);
   // Views take their root's memory (roots precede views in creation order).
   for (size_t id = 0; id < g_.num_tensors(); ++id) {
     int r = plan_.alias_root[id];
     if (r != static_cast<int>(id) && used[id]) buffer_of_[id] = buffer_of_[static_cast<size_t>(r)];
+  }
+}
+
+// Memory for one tensor by its kind: the store's for parameters and states,
+// its own buffer for inputs and constants, the arenas' for intermediates.
+void Executable::bind_tensor(const TensorInfo& t, size_t id, const std::map<std::string, std::vector<unsigned char>>& initial) {
+  auto sub = [&](const SlackBuffer& arena, int64_t offset, const std::string& what) {
+    cl_mem m = arena.sub_buffer(static_cast<size_t>(offset), t.bytes(), what);
+    sub_buffers_.push_back(m);
+    return m;
+  };
+  switch (t.kind) {
+    case TensorKind::Param:
+    case TensorKind::State:
+      buffer_of_[id] = store_.bind(t, initial.count(t.name) ? &initial.at(t.name) : nullptr);
+      break;
+    case TensorKind::Input:
+      owned_.push_back(std::make_unique<SlackBuffer>(rt_, t.bytes(), "input '" + t.name + "'", true));
+      buffer_of_[id] = owned_.back()->mem();
+      break;
+    case TensorKind::Const: {
+      owned_.push_back(std::make_unique<SlackBuffer>(rt_, t.bytes(), "constant '" + t.name + "'", false));
+      auto bytes = encode(t.init.materialise(numel(t.shape)), t.dtype);
+      rt_.write(owned_.back()->mem(), 0, bytes.size(), bytes.data(), "constant '" + t.name + "'");
+      buffer_of_[id] = owned_.back()->mem();
+      break;
+    }
+    case TensorKind::Intermediate:
+      if (plan_.grad_offset[id] >= 0)
+        buffer_of_[id] = sub(*grad_arena_, plan_.grad_offset[id], "gradient " + t.name);
+      else if (plan_.arena_offset[id] >= 0)
+        buffer_of_[id] = sub(*arena_, plan_.arena_offset[id], t.name);
+      break;
   }
 }
 

@@ -121,6 +121,7 @@ class Executable {
  private:
   void swap_in_specialised();
   void allocate();
+  void bind_tensor(const TensorInfo& t, size_t id, const std::map<std::string, std::vector<unsigned char>>& initial);
   ScratchArena build_programs();
   void record(ScratchArena& arena);
   void enqueue(const Launch& l);

@@ -92,70 +92,86 @@ StoredTensor StoredTensor::from_doubles(const std::vector<double>& v, const Shap
   return t;
 }
 
+namespace {
+
+[[noreturn]] void invalid_file(const std::string& path, const std::string& why) {
+  throw GraphError(path + ": not a valid safetensors file: " + why);
+}
+
+std::map<std::string, std::string> read_metadata(const nlohmann::json& m, const std::string& path) {
+  if (!m.is_object()) invalid_file(path, "__metadata__ is not an object");
+  std::map<std::string, std::string> out;
+  for (auto it = m.begin(); it != m.end(); ++it) {
+    if (!it.value().is_string()) invalid_file(path, "metadata value '" + it.key() + "' is not a string");
+    out[it.key()] = it.value().get<std::string>();
+  }
+  return out;
+}
+
+// One tensor's header entry, checked against the data section
+// [data_start, data_start + data_len) of `bytes`: its dtype, a shape whose
+// size cannot overflow, and offsets that span exactly its bytes.
+StoredTensor read_tensor_entry(const std::string& name, const nlohmann::json& e, const std::string& bytes,
+                               size_t data_start, size_t data_len, const std::string& path) {
+  auto fail = [&](const std::string& why) { invalid_file(path, "tensor '" + name + "' " + why); };
+  if (!e.is_object() || !e.contains("dtype") || !e.contains("shape") || !e.contains("data_offsets"))
+    fail("lacks dtype, shape or data_offsets");
+  StoredTensor t;
+  if (!e["dtype"].is_string()) fail("has a dtype that is not a string");
+  t.dtype = e["dtype"].get<std::string>();
+  const size_t esize = dtype_bytes(t.dtype);
+  if (!esize) fail("has unknown dtype " + t.dtype);
+  if (!e["shape"].is_array()) fail("has a shape that is not a list");
+  uint64_t count = 1;
+  for (const auto& d : e["shape"]) {
+    if (!d.is_number_integer() || d.get<int64_t>() < 0 || d.get<int64_t>() > INT32_MAX)
+      fail("has a bad shape (sides must be integers in [0, 2^31))");
+    t.shape.push_back(d.get<int64_t>());
+    if (__builtin_mul_overflow(count, static_cast<uint64_t>(d.get<int64_t>()), &count))
+      fail("has a shape whose size overflows");
+  }
+  const auto& off = e["data_offsets"];
+  if (!off.is_array() || off.size() != 2 || !off[0].is_number_unsigned() || !off[1].is_number_unsigned())
+    fail("has bad data_offsets (expected [begin, end], byte offsets)");
+  const uint64_t b = off[0].get<uint64_t>(), en = off[1].get<uint64_t>();
+  uint64_t want = 0;
+  if (__builtin_mul_overflow(count, static_cast<uint64_t>(esize), &want)) fail("has a shape whose size overflows");
+  if (en < b || en - b != want)
+    fail("of shape " + shape_str(t.shape) + " " + t.dtype + " needs " + std::to_string(want) +
+         " bytes but its data_offsets span " + std::to_string(en - b));
+  if (en > data_len)
+    fail("needs bytes up to " + std::to_string(en) + " but the data section has only " + std::to_string(data_len) +
+         " (truncated file)");
+  t.data.assign(bytes.begin() + static_cast<long>(data_start + b), bytes.begin() + static_cast<long>(data_start + en));
+  return t;
+}
+
+}  // namespace
+
 SafeTensors read_safetensors(const std::string& path) {
   std::ifstream f(path, std::ios::binary);
   if (!f) throw GraphError(path + ": cannot open safetensors file");
   std::string bytes((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
-  auto fail = [&](const std::string& why) -> void { throw GraphError(path + ": not a valid safetensors file: " + why); };
-  if (bytes.size() < 8) fail("shorter than the 8-byte header length");
+  if (bytes.size() < 8) invalid_file(path, "shorter than the 8-byte header length");
   uint64_t header_len = 0;
   for (int i = 7; i >= 0; --i) header_len = (header_len << 8) | static_cast<unsigned char>(bytes[static_cast<size_t>(i)]);
   if (header_len > bytes.size() - 8)
-    fail("header claims " + std::to_string(header_len) + " bytes but the file has " + std::to_string(bytes.size() - 8) +
-         " after the length (truncated?)");
+    invalid_file(path, "header claims " + std::to_string(header_len) + " bytes but the file has " +
+                           std::to_string(bytes.size() - 8) + " after the length (truncated?)");
   nlohmann::json header;
   try {
     header = nlohmann::json::parse(bytes.substr(8, header_len));
   } catch (const std::exception& e) {
-    fail(std::string("header is not JSON: ") + e.what());
+    invalid_file(path, std::string("header is not JSON: ") + e.what());
   }
-  if (!header.is_object()) fail("header is not a JSON object");
-  size_t data_start = 8 + header_len, data_len = bytes.size() - data_start;
+  if (!header.is_object()) invalid_file(path, "header is not a JSON object");
+  const size_t data_start = 8 + header_len, data_len = bytes.size() - data_start;
   SafeTensors st;
   for (auto it = header.begin(); it != header.end(); ++it) {
-    if (it.key() == "__metadata__") {
-      if (!it.value().is_object()) fail("__metadata__ is not an object");
-      for (auto m = it.value().begin(); m != it.value().end(); ++m) {
-        if (!m.value().is_string()) fail("metadata value '" + m.key() + "' is not a string");
-        st.metadata[m.key()] = m.value().get<std::string>();
-      }
-      continue;
-    }
-    const auto& e = it.value();
-    const std::string& name = it.key();
-    if (!e.is_object() || !e.contains("dtype") || !e.contains("shape") || !e.contains("data_offsets"))
-      fail("tensor '" + name + "' lacks dtype, shape or data_offsets");
-    StoredTensor t;
-    if (!e["dtype"].is_string()) fail("tensor '" + name + "' has a dtype that is not a string");
-    t.dtype = e["dtype"].get<std::string>();
-    const size_t esize = dtype_bytes(t.dtype);
-    if (!esize) fail("tensor '" + name + "' has unknown dtype " + t.dtype);
-    if (!e["shape"].is_array()) fail("tensor '" + name + "' has a shape that is not a list");
-    // Each side and the byte count are checked as they are multiplied: a
-    // shape from the file must not overflow the sizes computed from it.
-    uint64_t count = 1;
-    for (const auto& d : e["shape"]) {
-      if (!d.is_number_integer() || d.get<int64_t>() < 0 || d.get<int64_t>() > INT32_MAX)
-        fail("tensor '" + name + "' has a bad shape (sides must be integers in [0, 2^31))");
-      t.shape.push_back(d.get<int64_t>());
-      if (__builtin_mul_overflow(count, static_cast<uint64_t>(d.get<int64_t>()), &count))
-        fail("tensor '" + name + "' has a shape whose size overflows");
-    }
-    const auto& off = e["data_offsets"];
-    if (!off.is_array() || off.size() != 2 || !off[0].is_number_unsigned() || !off[1].is_number_unsigned())
-      fail("tensor '" + name + "' has bad data_offsets (expected [begin, end], byte offsets)");
-    const uint64_t b = off[0].get<uint64_t>(), en = off[1].get<uint64_t>();
-    uint64_t want = 0;
-    if (__builtin_mul_overflow(count, static_cast<uint64_t>(esize), &want))
-      fail("tensor '" + name + "' has a shape whose size overflows");
-    if (en < b || en - b != want)
-      fail("tensor '" + name + "' of shape " + shape_str(t.shape) + " " + t.dtype + " needs " + std::to_string(want) +
-           " bytes but its data_offsets span " + std::to_string(en - b));
-    if (en > data_len)
-      fail("tensor '" + name + "' needs bytes up to " + std::to_string(en) + " but the data section has only " +
-           std::to_string(data_len) + " (truncated file)");
-    t.data.assign(bytes.begin() + static_cast<long>(data_start + b), bytes.begin() + static_cast<long>(data_start + en));
-    st.tensors.emplace(name, std::move(t));
+    if (it.key() == "__metadata__")
+      st.metadata = read_metadata(it.value(), path);
+    else
+      st.tensors.emplace(it.key(), read_tensor_entry(it.key(), it.value(), bytes, data_start, data_len, path));
   }
   return st;
 }
