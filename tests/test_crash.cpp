@@ -11,6 +11,7 @@
 #include <sys/wait.h>
 #include <unistd.h>
 
+#include <atomic>
 #include <chrono>
 #include <cstring>
 #include <filesystem>
@@ -271,6 +272,94 @@ TEST(Crash, FileSizeLimitGivesAClearErrorAndKeepsTheCheckpoint) {
   const std::string before = first_checkpoint(dir.path, out);
   ASSERT_FALSE(before.empty());
   expect_refused_write(dir.path, out, before, std::strerror(EFBIG), before.size() / 2);
+}
+
+// The disk fills while a step's record is appended to log.jsonl: once the
+// resumed run has logged a step, its file size limit is lowered to just
+// above the log's size (prlimit; no kernel is built after the first step
+// with staged builds and the build helper off). The run stops with an error
+// that names the log, the checkpoint stays as it was, and the next resume
+// drops the torn line and the records past the checkpoint, so each step is
+// in the log once.
+TEST(Crash, FullDiskDuringALogAppendStopsAndTheNextResumeDropsTheTornLine) {
+  if (!fs::exists(binary())) GTEST_SKIP() << binary() << " is not built";
+  TempDir dir("logfull");
+  const fs::path out = dir.path / "run";
+  const std::string before = first_checkpoint(dir.path, out);
+  ASSERT_FALSE(before.empty());
+  const uintmax_t first_log = fs::file_size(out / "log.jsonl");
+  ::setenv("CLGRAPH_STAGED_BUILDS", "0", 1);
+  ::setenv("CLGRAPH_BUILD_HELPER", "0", 1);
+  auto args = train_args(out, 1000000, 0);
+  args.insert(args.end(), {"--resume", (out / "checkpoint.safetensors").string()});
+  // The limit holds for every file the process writes, so its output goes
+  // to a pipe, which it does not limit; SIGXFSZ is ignored, as in spawn().
+  int pipe_fds[2];
+  ASSERT_EQ(::pipe(pipe_fds), 0);
+  Child c;
+  c.pid = fork();
+  if (c.pid == 0) {
+    dup2(pipe_fds[1], 1);
+    dup2(pipe_fds[1], 2);
+    ::close(pipe_fds[0]);
+    signal(SIGXFSZ, SIG_IGN);
+    std::vector<char*> argv = {const_cast<char*>("clgraph")};
+    for (const auto& a : args) argv.push_back(const_cast<char*>(a.c_str()));
+    argv.push_back(nullptr);
+    execv(binary().c_str(), argv.data());
+    _exit(127);
+  }
+  ::close(pipe_fds[1]);
+  ::unsetenv("CLGRAPH_STAGED_BUILDS");
+  ::unsetenv("CLGRAPH_BUILD_HELPER");
+  const bool logged = wait_until(c, 120, [&] {
+    std::error_code ec;
+    return fs::file_size(out / "log.jsonl", ec) > first_log && !ec;
+  });
+  bool limited = false;
+  if (logged) {
+    const rlimit low{static_cast<rlim_t>(fs::file_size(out / "log.jsonl")) + 40, rlim_t(1) << 40};
+    limited = ::prlimit(c.pid, RLIMIT_FSIZE, &low, nullptr) == 0;
+    EXPECT_TRUE(limited) << "prlimit: " << std::strerror(errno);
+  }
+  if (!limited) kill(c.pid, SIGKILL);
+  // A run that goes on despite the limit would train for ever: it is killed
+  // after two minutes, and the checks below fail.
+  std::atomic<bool> ended{false};
+  std::thread watchdog([&] {
+    for (int i = 0; i < 1200 && !ended; ++i) std::this_thread::sleep_for(std::chrono::milliseconds(100));
+    if (!ended) kill(c.pid, SIGKILL);
+  });
+  std::string text;  // read to the end before the wait: a full pipe would stop the child
+  char buf[4096];
+  for (ssize_t n; (n = ::read(pipe_fds[0], buf, sizeof buf)) > 0;) text.append(buf, static_cast<size_t>(n));
+  ::close(pipe_fds[0]);
+  const int status = wait_for(c);
+  ended = true;
+  watchdog.join();
+  ASSERT_TRUE(logged) << "the resumed run logged no step:\n" << text;
+  ASSERT_TRUE(WIFEXITED(status)) << "the run crashed:\n" << text;
+  EXPECT_EQ(WEXITSTATUS(status), 1) << text;
+  // A short write where the limit cuts a record, EFBIG where a record was
+  // appended between the size read and the limit.
+  const std::string expected = (out / "log.jsonl").string() + ": cannot append the step record (";
+  EXPECT_NE(text.find(expected), std::string::npos) << "expected '" << expected << "' in:\n" << text;
+  EXPECT_TRUE(text.find("the disk is full or the file size limit is reached") != std::string::npos ||
+              text.find(std::strerror(EFBIG)) != std::string::npos)
+      << text;
+  EXPECT_TRUE(read_all(out / "checkpoint.safetensors") == before) << "the checkpoint changed";
+
+  auto resume = train_args(out, 3, 0);
+  resume.insert(resume.end(), {"--resume", (out / "checkpoint.safetensors").string()});
+  const Child again = spawn(resume, dir.path / "third.txt");
+  const int again_status = wait_for(again);
+  ASSERT_TRUE(WIFEXITED(again_status) && WEXITSTATUS(again_status) == 0) << read_all(again.output);
+  EXPECT_EQ(checkpoint_step(out / "checkpoint.safetensors"), 3);
+  std::ifstream log(out / "log.jsonl");
+  int64_t expect = 1;
+  for (std::string line; std::getline(log, line); ++expect)
+    ASSERT_EQ(nlohmann::json::parse(line).at("step").get<int64_t>(), expect) << line;
+  EXPECT_EQ(expect, 4);
 }
 
 TEST(Crash, FullDiskGivesAClearErrorAndKeepsTheCheckpoint) {
