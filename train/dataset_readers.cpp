@@ -64,6 +64,17 @@ void check_finite_pose(const std::vector<double>& v, const fs::path& file, size_
            " is not a finite number");
 }
 
+// A 4x4 camera-to-world pose, one file per frame (7-Scenes, ScanNet): its
+// numbers over however many lines.
+Eigen::Matrix4d read_pose_file(const fs::path& p) {
+  std::vector<double> v;
+  for (const auto& [ln, line] : data_lines(p)) {
+    auto x = parse_numbers(line, p, ln);
+    v.insert(v.end(), x.begin(), x.end());
+  }
+  return pose_from_numbers(v, p, 0);
+}
+
 std::string stem_of(const fs::path& p) { return p.stem().string(); }
 
 // A path from an index file: one the system refuses (a name too long, a
@@ -318,12 +329,7 @@ Frame read_7scenes_frame(const fs::path& dir, const fs::path& color, double time
   if (!fs::is_regular_file(d)) fail("missing depth map '" + d.string() + "' for '" + color.string() + "'");
   if (!fs::is_regular_file(p)) fail("missing pose '" + p.string() + "' for '" + color.string() + "'");
   f.depth_path = d.string();
-  std::vector<double> v;
-  for (const auto& [ln, line] : data_lines(p)) {
-    auto x = parse_numbers(line, p, ln);
-    v.insert(v.end(), x.begin(), x.end());
-  }
-  f.cam_to_world = pose_from_numbers(v, p, 0);
+  f.cam_to_world = read_pose_file(p);
   f.has_pose = f.cam_to_world.allFinite();
   f.timestamp = timestamp;
   return f;
@@ -391,12 +397,7 @@ std::vector<Sequence> read_scannet(const fs::path& root, const ReaderOptions& o)
     if (have_pose) {
       fs::path p = root / "pose" / (stem + ".txt");
       if (!fs::is_regular_file(p)) fail("missing pose '" + p.string() + "' for '" + img.string() + "'");
-      std::vector<double> v;
-      for (const auto& [ln, line] : data_lines(p)) {
-        auto x = parse_numbers(line, p, ln);
-        v.insert(v.end(), x.begin(), x.end());
-      }
-      f.cam_to_world = pose_from_numbers(v, p, 0);
+      f.cam_to_world = read_pose_file(p);
       // ScanNet marks frames where tracking failed with -inf poses.
       f.has_pose = f.cam_to_world.allFinite();
     }
