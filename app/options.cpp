@@ -75,7 +75,8 @@ Args train_args() {
       cli::integer("synthetic-frames", "N", "frames of the embedded room's training walk", "90", 3, 100000),
       cli::text("val-split", "SPEC",
                 "held-out frames, never trained on: auto (the embedded room: a second walk through it; a dataset: "
-                "none), none, last:N, or a fraction in (0, 1) of each sequence from its end",
+                "none), none, last:N, last:N1,N2,... (one count per sequence, in the dataset's order), or a fraction in (0, 1) "
+                "of each sequence from its end",
                 "auto"),
       cli::integer("val-frames", "N", "frames of the embedded room's held-out walk", "24", 3, 100000),
       cli::integer("val-every", "N", "score the held-out frames every N steps into log.jsonl and loss.png (0: before "
@@ -137,7 +138,7 @@ Args eval_args() {
       cli::flag("baseline", "score a constant depth and zero motion instead of the weights"),
       cli::text("val-split", "SPEC",
                 "score only the frames that train --val-split SPEC holds out: none (all frames), auto (the embedded "
-                "room's second walk), last:N, or a fraction in (0, 1) of each sequence from its end",
+                "room's second walk), last:N, last:N1,N2,..., or a fraction in (0, 1) of each sequence from its end",
                 "none"),
       cli::integer("val-frames", "N", "frames of the embedded room's held-out walk (--val-split auto)", "24", 3, 100000),
       cli::flag("json", "machine-readable output")};

@@ -111,7 +111,24 @@ TEST(Learning, ValidationSplitsAreCheckedAndCut) {
   train_part = split_validation(seqs, "none", &val);
   EXPECT_TRUE(val.empty());
   EXPECT_EQ(train_part[0].size(), 20u);
-  for (const char* bad : {"last:0", "last:x", "1.5", "0", "-0.2", "half", "last:18"}) {
+  // One count per sequence, in order (two datasets of different lengths).
+  std::vector<data::Sequence> two(2);
+  two[0].name = "office", two[1].name = "kitchen";
+  two[0].frames.resize(20), two[1].frames.resize(50);
+  auto both = split_validation(two, "last:4,10", &val);
+  ASSERT_EQ(val.size(), 2u);
+  EXPECT_EQ(both[0].size(), 16u);
+  EXPECT_EQ(val[0].size(), 4u);
+  EXPECT_EQ(both[1].size(), 40u);
+  EXPECT_EQ(val[1].size(), 10u);
+  try {
+    split_validation(two, "last:4,10,3", &val);
+    ADD_FAILURE() << "accepted three counts for two sequences";
+  } catch (const std::exception& e) {
+    EXPECT_NE(std::string(e.what()).find("3 counts for 2 sequence(s) (office, kitchen)"), std::string::npos) << e.what();
+  }
+  for (const char* bad : {"last:0", "last:x", "1.5", "0", "-0.2", "half", "last:18", "last:4,", "last:4,0", "last:,4",
+                          "last:3,3"}) {
     try {
       split_validation(seqs, bad, &val);
       ADD_FAILURE() << "accepted --val-split " << bad;

@@ -183,23 +183,48 @@ double parse_fraction(const std::string& spec, bool* ok) {
 
 }  // namespace
 
+namespace {
+
+// "last:N" (every sequence) or "last:N1,N2,..." (one count per sequence, in
+// the order the dataset lists them); empty when spec is not of that form.
+std::vector<long> parse_last_counts(const std::string& spec) {
+  std::vector<long> counts;
+  if (spec.rfind("last:", 0) != 0) return counts;
+  const char* p = spec.c_str() + 5;
+  for (;;) {
+    char* end = nullptr;
+    const long n = std::strtol(p, &end, 10);
+    if (end == p || n < 1) return {};
+    counts.push_back(n);
+    if (*end == '\0') return counts;
+    if (*end != ',') return {};
+    p = end + 1;
+  }
+}
+
+}  // namespace
+
 std::vector<data::Sequence> split_validation(std::vector<data::Sequence> seqs, const std::string& spec,
                                              std::vector<data::Sequence>* val) {
   val->clear();
   if (spec == "none") return seqs;
   bool fraction_ok = false;
   const double fraction = parse_fraction(spec, &fraction_ok);
-  long last = -1;
-  if (spec.rfind("last:", 0) == 0) {
-    char* end = nullptr;
-    last = std::strtol(spec.c_str() + 5, &end, 10);
-    if (!end || *end != '\0' || last < 1) last = -1;
+  const std::vector<long> last = parse_last_counts(spec);
+  if (!fraction_ok && last.empty())
+    throw Error("--val-split '" + spec +
+                "': expected none, auto, last:N (N >= 1), last:N1,N2,... (one count per sequence) or a fraction in (0, 1)");
+  if (last.size() > 1 && last.size() != seqs.size()) {
+    std::string names;
+    for (const auto& s : seqs) names += (names.empty() ? "" : ", ") + s.name;
+    throw Error("--val-split '" + spec + "': " + std::to_string(last.size()) + " counts for " +
+                std::to_string(seqs.size()) + " sequence(s) (" + names + ")");
   }
-  if (!fraction_ok && last < 1)
-    throw Error("--val-split '" + spec + "': expected none, auto, last:N (N >= 1) or a fraction in (0, 1)");
-  for (data::Sequence& s : seqs) {
+  for (size_t k = 0; k < seqs.size(); ++k) {
+    data::Sequence& s = seqs[k];
     const size_t n = s.size();
-    const size_t held = last > 0 ? static_cast<size_t>(last) : static_cast<size_t>(std::lround(fraction * static_cast<double>(n)));
+    const size_t held = !last.empty() ? static_cast<size_t>(last[last.size() > 1 ? k : 0])
+                                      : static_cast<size_t>(std::lround(fraction * static_cast<double>(n)));
     // Training needs triplets (3 frames) on its side of the split.
     if (held < 1 || held + 3 > n)
       throw Error("--val-split '" + spec + "': sequence " + s.name + " has " + std::to_string(n) +
