@@ -298,6 +298,7 @@ clg::TrainOptions train_options_from(const Args& a) {
   text("val-split", t.val_split);
   whole("val-frames", t.synthetic_val_frames);
   whole("val-every", t.val_every);
+  whole("val-images", t.eval_frames);
   whole("warmup-steps", t.warmup_steps);
   if (a.flag("lr-cosine")) t.cosine_decay = true;
   text("init", t.init);

@@ -79,6 +79,9 @@ Args train_args() {
                 "of each sequence from its end",
                 "auto"),
       cli::integer("val-frames", "N", "frames of the embedded room's held-out walk", "24", 3, 100000),
+      cli::integer("val-images", "N", "images of each held-out sequence that the scores before, during and after "
+                   "training use, spread evenly over it (0: every one; the pose metrics use the first N + 1 frames)",
+                   "12", 0, 100000),
       cli::integer("val-every", "N", "score the held-out frames every N steps into log.jsonl and loss.png (0: before "
                    "and after only)", "0", 0, kMaxSteps),
       cli::integer("warmup-steps", "N", "raise the learning rate linearly over the first N steps", "0", 0, kMaxSteps),
@@ -280,7 +283,7 @@ const std::vector<std::pair<std::string, std::string>> kConfigKeys = {
     {"format", "format"},              {"model.height", "height"},               {"model.width", "width"},
     {"model.batch", "batch"},          {"model.residual_iterations", "residual-iterations"},
     {"model.consistency_weight", "gamma"}, {"synthetic_val_frames", "val-frames"}, {"val_every", "val-every"},
-    {"warmup_steps", "warmup-steps"}};
+    {"warmup_steps", "warmup-steps"},  {"eval_frames", "val-images"}};
 
 }  // namespace
 
@@ -295,7 +298,6 @@ const std::vector<std::pair<std::string, Option>>& config_only_keys() {
   };
   static const std::vector<std::pair<std::string, Option>> keys = {
       {"lr_gamma", cli::number("lr_gamma", "X", "learning-rate factor from lr_drop_epoch on", "", Bounds{0, 1, true})},
-      {"eval_frames", cli::integer("eval_frames", "N", "frames of the before/after metrics", "", 1, 100000)},
       {"cosine_floor", cli::number("cosine_floor", "X", "the cosine decay's last rate as a fraction of lr", "",
                                    Bounds{0, 1, false})},
       model_integer("num_scales", "scales of the loss", 1, 4),

@@ -267,7 +267,7 @@ TEST(Options, TrainConfigFileValuesAreCheckedLikeTheOptions) {
       {{{"model", {{"height", 50}}}}, "\"model.height\" (as --height) expects a multiple of 32"},
       {{{"model", {{"consistency_weight", -0.5}}}}, "\"model.consistency_weight\" (as --gamma) expects a number in [0, "},
       {{{"lr_gamma", 0}}, "\"lr_gamma\" expects a number in (0, 1], got '0'"},
-      {{{"eval_frames", -3}}, "\"eval_frames\" expects an integer in [1, "}};
+      {{{"eval_frames", -3}}, "\"eval_frames\" (as --val-images) expects an integer in [0, 100000]"}};
   for (size_t i = 0; i < configs.size(); ++i) {
     std::string path = (dir / ("c" + std::to_string(i) + ".json")).string();
     std::ofstream(path) << configs[i].config.dump();

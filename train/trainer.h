@@ -57,7 +57,7 @@ struct TrainOptions {
   std::string dump_dir;
   std::string init;          // weights to start from (converted or trained); tensors it lacks keep their initialisation
   bool evaluate = true;      // metrics before and after training
-  int eval_frames = 12;
+  int eval_frames = 12;      // images of each held-out sequence scored (0: all), spread evenly; --val-images
   bool progress = true;
   uint64_t seed = 0;
   // Data-parallel job (mpirun): batch norm takes its statistics over every
