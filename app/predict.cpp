@@ -139,13 +139,12 @@ int cmd_eval(int argc, char** argv) {
 
 namespace {
 
-// OpenCV's own errors (a size over its limits, a decoder's assertion) are
-// exceptions; each becomes an error naming the file.
+// The dataset readers' guarded decoder; its errors name the file.
 cv::Mat decode(const std::string& p) {
   try {
-    return cv::imread(p, cv::IMREAD_COLOR);
-  } catch (const cv::Exception& e) {
-    throw Error(p + ": cannot decode the image: " + e.what());
+    return data::read_image(p, cv::IMREAD_COLOR);
+  } catch (const data::DatasetError& e) {
+    throw Error(e.what());
   }
 }
 

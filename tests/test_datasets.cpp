@@ -581,6 +581,16 @@ TEST(Readers, ProbeImageSize) {
   EXPECT_EQ(probe_image_size((t / "a.png").string()), cv::Size(37, 19));
   EXPECT_EQ(probe_image_size((t / "b.jpg").string()), cv::Size(41, 23));
   EXPECT_EQ(probe_image_size((t / "c.ppm").string()), cv::Size(13, 7));
+  // Formats whose headers the probe does not parse are decoded, but only
+  // those of the well-kept decoders: a BMP and a TIFF are, a DICOM-like file
+  // (which makes GDCM abort the process) named .tif is refused by name.
+  ASSERT_TRUE(cv::imwrite((t / "d.bmp").string(), random_bgr(11, 5, 2)));
+  ASSERT_TRUE(cv::imwrite((t / "e.tif").string(), random_bgr(9, 4, 3)));
+  EXPECT_EQ(probe_image_size((t / "d.bmp").string()), cv::Size(11, 5));
+  EXPECT_EQ(probe_image_size((t / "e.tif").string()), cv::Size(9, 4));
+  write_text(t / "f.tif", std::string(128, '\0') + "DICM" + std::string(64, '\x95'));
+  expect_error([&] { probe_image_size((t / "f.tif").string()); },
+               {"f.tif", "not a PNG, JPEG, PPM/PGM, BMP, TIFF or WebP file"});
   EXPECT_TRUE(natural_less("frame-2.png", "frame-10.png"));
   EXPECT_FALSE(natural_less("frame-10.png", "frame-2.png"));
   EXPECT_TRUE(natural_less("a", "b"));

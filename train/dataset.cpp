@@ -6,6 +6,7 @@
 #include <cctype>
 #include <functional>
 #include <cmath>
+#include <cstring>
 #include <fstream>
 #include <opencv2/calib3d.hpp>
 #include <opencv2/imgcodecs.hpp>
@@ -268,9 +269,31 @@ DatasetFormat parse_format(const std::string& name) {
 
 // ---- image headers ----
 
-// cv::imread, whose errors (a size over OpenCV's limits, a decoder's
-// assertion) become errors naming the file; an empty Mat when it cannot decode.
-static cv::Mat read_image(const std::string& path, int flags) {
+namespace {
+
+// Whether the file starts like one of the formats OpenCV is let decode.
+// cv::imread picks its decoder by the content, and some of Debian's
+// (GDCM's DICOM reader, GDAL) abort the process on a corrupt file instead of
+// failing, so only the well-kept decoders get a file.
+bool has_image_signature(const std::string& path) {
+  std::ifstream f(path, std::ios::binary);
+  unsigned char h[12] = {0};
+  f.read(reinterpret_cast<char*>(h), sizeof(h));
+  const std::streamsize n = f.gcount();
+  auto starts = [&](const char* sig, size_t len, size_t at = 0) {
+    return static_cast<size_t>(n) >= at + len && std::memcmp(h + at, sig, len) == 0;
+  };
+  return starts("\x89PNG\r\n\x1a\n", 8) || starts("\xff\xd8\xff", 3) || starts("BM", 2) ||
+         (n >= 2 && h[0] == 'P' && h[1] >= '1' && h[1] <= '7') || starts("II*\0", 4) || starts("MM\0*", 4) ||
+         (starts("RIFF", 4) && starts("WEBP", 4, 8));
+}
+
+}  // namespace
+
+cv::Mat read_image(const std::string& path, int flags) {
+  if (!has_image_signature(path))
+    throw FrameError(path, "cannot decode image '" + path +
+                               "': it is not a PNG, JPEG, PPM/PGM, BMP, TIFF or WebP file (its first bytes say otherwise)");
   try {
     return cv::imread(path, flags);
   } catch (const cv::Exception& e) {
