@@ -591,6 +591,17 @@ TEST(Readers, ProbeImageSize) {
   write_text(t / "f.tif", std::string(128, '\0') + "DICM" + std::string(64, '\x95'));
   expect_error([&] { probe_image_size((t / "f.tif").string()); },
                {"f.tif", "not a PNG, JPEG, PPM/PGM, BMP, TIFF or WebP file"});
+  // A PGM header, which the probe parses, with DICOM's marker at byte 128:
+  // OpenCV would still hand it to GDCM, so decoding it is refused.
+  std::string pgm = "P5\n4 3\n255\n";
+  pgm += std::string(128 - pgm.size(), '\x20') + "DICM";
+  write_text(t / "g.pgm", pgm);
+  EXPECT_EQ(probe_image_size((t / "g.pgm").string()), cv::Size(4, 3));
+  Sequence dicom;
+  dicom.width = 4, dicom.height = 3;
+  dicom.frames.resize(1);
+  dicom.frames[0].image_path = (t / "g.pgm").string();
+  expect_error([&] { dicom.load_image(0); }, {"g.pgm", "not a PNG, JPEG, PPM/PGM, BMP, TIFF or WebP file"});
   EXPECT_TRUE(natural_less("frame-2.png", "frame-10.png"));
   EXPECT_FALSE(natural_less("frame-10.png", "frame-2.png"));
   EXPECT_TRUE(natural_less("a", "b"));

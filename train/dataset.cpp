@@ -272,17 +272,20 @@ DatasetFormat parse_format(const std::string& name) {
 namespace {
 
 // Whether the file starts like one of the formats OpenCV is let decode.
-// cv::imread picks its decoder by the content, and some of Debian's
-// (GDCM's DICOM reader, GDAL) abort the process on a corrupt file instead of
-// failing, so only the well-kept decoders get a file.
+// cv::imread picks its decoder by the content, and Debian's GDCM (DICOM)
+// decoder aborts the process on a corrupt file instead of failing, so only
+// the well-kept decoders get a file: one that also carries DICOM's marker
+// ("DICM" after a 128-byte preamble) is refused, as OpenCV would ask GDCM
+// first whatever its first bytes say.
 bool has_image_signature(const std::string& path) {
   std::ifstream f(path, std::ios::binary);
-  unsigned char h[12] = {0};
+  unsigned char h[132] = {0};
   f.read(reinterpret_cast<char*>(h), sizeof(h));
   const std::streamsize n = f.gcount();
   auto starts = [&](const char* sig, size_t len, size_t at = 0) {
     return static_cast<size_t>(n) >= at + len && std::memcmp(h + at, sig, len) == 0;
   };
+  if (starts("DICM", 4, 128)) return false;
   return starts("\x89PNG\r\n\x1a\n", 8) || starts("\xff\xd8\xff", 3) || starts("BM", 2) ||
          (n >= 2 && h[0] == 'P' && h[1] >= '1' && h[1] <= '7') || starts("II*\0", 4) || starts("MM\0*", 4) ||
          (starts("RIFF", 4) && starts("WEBP", 4, 8));
@@ -293,7 +296,7 @@ bool has_image_signature(const std::string& path) {
 cv::Mat read_image(const std::string& path, int flags) {
   if (!has_image_signature(path))
     throw FrameError(path, "cannot decode image '" + path +
-                               "': it is not a PNG, JPEG, PPM/PGM, BMP, TIFF or WebP file (its first bytes say otherwise)");
+                               "': it is not a PNG, JPEG, PPM/PGM, BMP, TIFF or WebP file by its first bytes, or it carries a DICOM marker");
   try {
     return cv::imread(path, flags);
   } catch (const cv::Exception& e) {

@@ -140,7 +140,7 @@ std::vector<Sequence> open_dataset(const std::string& path, const ReaderOptions&
 // ---- helpers shared by the readers (exposed for tests) ----
 
 // cv::imread of a PNG, JPEG, PPM/PGM, BMP, TIFF or WebP file: any other
-// content, and OpenCV's own errors (a size over its limits, a decoder's
+// content (a DICOM marker too), and OpenCV's own errors (a size over its limits, a decoder's
 // assertion), throw FrameError naming the file; an empty Mat where OpenCV
 // cannot decode it.
 cv::Mat read_image(const std::string& path, int flags);
