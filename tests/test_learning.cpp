@@ -3,6 +3,7 @@
 // the room) than before training and than a constant depth, and its loss
 // falls. The main job (scripts/main_job.sh) is the long version of this.
 #include <cmath>
+#include <cstdio>
 #include <filesystem>
 #include <fstream>
 #include <numeric>
@@ -84,8 +85,18 @@ TEST(Learning, InitStartsFromTheGivenWeights) {
   TrainOptions b = small("b", 7);
   b.seed = 0;  // the same data and held-out walk, other initial weights
   b.init = a.out_dir + "/weights.safetensors";
-  const TrainResult rb = train(runtime(), b, log);
-  EXPECT_EQ(abs_rel(rb.before), abs_rel(ra.after)) << log.str();
+  std::ostringstream b_log;
+  const TrainResult rb = train(runtime(), b, b_log);
+  EXPECT_EQ(abs_rel(rb.before), abs_rel(ra.after)) << b_log.str();
+  // A run's weights file holds every tensor of the model (the optimizer's
+  // state, which starts afresh, is not counted as one).
+  const std::string text = b_log.str();
+  const size_t at = text.find("initialised ");
+  ASSERT_NE(at, std::string::npos) << text;
+  unsigned loaded = 0, of = 0;
+  ASSERT_EQ(std::sscanf(text.c_str() + at, "initialised %u of the model's %u tensors", &loaded, &of), 2) << text;
+  EXPECT_EQ(loaded, of) << text;
+  EXPECT_EQ(text.find("the rest keep their random initialisation"), std::string::npos) << text;
   TrainOptions c = small("c", 7);
   c.seed = 0;
   c.steps = 1;

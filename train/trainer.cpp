@@ -368,7 +368,10 @@ void set_step_inputs(Executable& exe, const models::MonoIndoorInputs& in, const 
 // Copies the model tensors of a weights file into the store, none of its
 // optimizer state: a start, not a resume. Shapes are checked before
 // anything is written; attention tables of another resolution are resampled.
-size_t init_weights(const std::string& path, StateStore& store, std::ostream& out) {
+// The model's parameters and BatchNorm statistics from `path`; returns how
+// many it held and (in *model_tensors) how many the model has, the
+// optimizer's state left out of both.
+size_t init_weights(const std::string& path, StateStore& store, std::ostream& out, size_t* model_tensors) {
   const SafeTensors st = read_safetensors(path);
   std::vector<std::string> names;
   for (const std::string& name : store.names())
@@ -376,6 +379,7 @@ size_t init_weights(const std::string& path, StateStore& store, std::ostream& ou
   const TensorLoad load = load_tensors(st, path, store, names);
   if (load.missing.size() == names.size()) throw Error(path + ": none of its tensors are tensors of this model (--init)");
   for (const std::string& r : load.resampled) out << "note: --init resampled " << r << "\n";
+  *model_tensors = names.size();
   return names.size() - load.missing.size();
 }
 
@@ -516,9 +520,11 @@ TrainingRun::TrainingRun(Runtime& rt, const TrainOptions& o, std::ostream& out)
 void TrainingRun::start_from_files() {
   if (!o_.resume.empty() && !o_.init.empty()) throw Error("train: --resume and --init exclude each other");
   if (!o_.init.empty()) {
-    const size_t loaded = init_weights(o_.init, store_, out_);
-    out_ << "initialised " << loaded << " of " << names_.size() << " tensors from " << o_.init
-         << " (the rest keep their random initialisation; optimizer state starts afresh)\n";
+    size_t model_tensors = 0;
+    const size_t loaded = init_weights(o_.init, store_, out_, &model_tensors);
+    out_ << "initialised " << loaded << " of the model's " << model_tensors << " tensors from " << o_.init
+         << (loaded < model_tensors ? " (the rest keep their random initialisation" : " (")
+         << (loaded < model_tensors ? "; " : "") << "optimizer state starts afresh)\n";
     return;
   }
   if (o_.resume.empty()) return;
