@@ -45,6 +45,15 @@ struct Child {
   fs::path output;  // stdout and stderr
 };
 
+// In a forked child: becomes clgraph with `args`.
+[[noreturn]] void exec_clgraph(const std::vector<std::string>& args) {
+  std::vector<char*> argv = {const_cast<char*>("clgraph")};
+  for (const auto& a : args) argv.push_back(const_cast<char*>(a.c_str()));
+  argv.push_back(nullptr);
+  execv(binary().c_str(), argv.data());
+  _exit(127);
+}
+
 // Starts clgraph with `args`; with `file_size_limit` > 0, under that
 // RLIMIT_FSIZE and with SIGXFSZ ignored, so that a write past it fails
 // with EFBIG as a full disk fails with ENOSPC.
@@ -61,11 +70,7 @@ Child spawn(const std::vector<std::string>& args, const fs::path& output, rlim_t
       rlimit r{file_size_limit, file_size_limit};
       setrlimit(RLIMIT_FSIZE, &r);
     }
-    std::vector<char*> argv = {const_cast<char*>("clgraph")};
-    for (const auto& a : args) argv.push_back(const_cast<char*>(a.c_str()));
-    argv.push_back(nullptr);
-    execv(binary().c_str(), argv.data());
-    _exit(127);
+    exec_clgraph(args);
   }
   return c;
 }
@@ -303,11 +308,7 @@ TEST(Crash, FullDiskDuringALogAppendStopsAndTheNextResumeDropsTheTornLine) {
     dup2(pipe_fds[1], 2);
     ::close(pipe_fds[0]);
     signal(SIGXFSZ, SIG_IGN);
-    std::vector<char*> argv = {const_cast<char*>("clgraph")};
-    for (const auto& a : args) argv.push_back(const_cast<char*>(a.c_str()));
-    argv.push_back(nullptr);
-    execv(binary().c_str(), argv.data());
-    _exit(127);
+    exec_clgraph(args);
   }
   ::close(pipe_fds[1]);
   ::unsetenv("CLGRAPH_STAGED_BUILDS");
