@@ -62,6 +62,7 @@ cli::Args bench_conv_args() {
        cli::integer("repeat", "R", "timed runs", "10", 1, 10000),
        cli::number("warmup", "SECONDS", "run each timed thing this long first", warmup, cli::Bounds{0, 60}),
        cli::flag("kernels", "also each kernel's share of its pass (gather, repack, conv, ...)"),
+       cli::flag("list-algorithms", "list the algorithms CLGRAPH_CONV_ALGORITHMS may force, and stop"),
        cli::text("device", "SEL", "device index or name substring"), cli::flag("json", "machine-readable output"),
        cli::flag("serve", "then time passes on request from stdin (implies --json)")});
 }
@@ -69,6 +70,10 @@ cli::Args bench_conv_args() {
 int bench_conv_main(int argc, char** argv) {
   cli::Args a = bench_conv_args();
   if (!a.parse(argc - 1, argv + 1)) return 0;
+  if (a.flag("list-algorithms")) {
+    for (const std::string& name : conv_algorithm_names()) std::printf("%s\n", name.c_str());
+    return 0;
+  }
   const int64_t N = a.integer("n"), C = a.integer("c"), K = a.integer("k"), H = a.integer("h"), W = a.integer("w");
   const int64_t ks = a.integer("kernel"), stride = a.integer("stride");
   int64_t pad = a.given("padding") ? a.integer("padding") : -1;
@@ -202,9 +207,13 @@ int bench_conv_main(int argc, char** argv) {
       std::printf("%.3f GFLOP per pass; measured fp32 peak %.0f GFLOP/s (%s); median of %d runs\n", flops * 1e-9,
                   peak, fp32_peak_isa(), repeat);
       std::printf("in step: each pass inside whole steps; looped: the pass repeated back to back\n");
-      std::printf("%-12s %10s %10s %8s %10s %10s %8s\n", "pass", "step ms", "GFLOP/s", "% peak", "looped ms",
-                  "GFLOP/s", "% peak");
+      std::printf("%-12s %10s %10s %8s %10s %10s %8s  %s\n", "pass", "step ms", "GFLOP/s", "% peak", "looped ms",
+                  "GFLOP/s", "% peak", "algorithm");
     }
+    const ConvAlgorithmChoice choice = conv_algorithms({N, C, H, W}, {K, C, ks, ks}, static_cast<int>(stride),
+                                                       static_cast<int>(pad), mode);
+    const std::map<std::string, std::string> algorithm_of = {
+        {"forward", choice.forward}, {"input_grad", choice.input_grad}, {"weight_grad", choice.weight_grad}};
     for (const auto& p : passes) {
       double s = median(seconds[p]), sl = median(loop_seconds[p]);
       double gf = s > 0 ? flops / s * 1e-9 : 0, gfl = sl > 0 ? flops / sl * 1e-9 : 0;
@@ -213,10 +222,11 @@ int bench_conv_main(int argc, char** argv) {
                           {"share_of_peak", gf / peak},
                           {"looped_seconds", sl},
                           {"looped_gflops", gfl},
-                          {"looped_share_of_peak", gfl / peak}};
+                          {"looped_share_of_peak", gfl / peak},
+                          {"algorithm", algorithm_of.at(p)}};
       if (!json)
-        std::printf("%-12s %10.3f %10.1f %7.1f%% %10.3f %10.1f %7.1f%%\n", p.c_str(), s * 1e3, gf, 100 * gf / peak,
-                    sl * 1e3, gfl, 100 * gfl / peak);
+        std::printf("%-12s %10.3f %10.1f %7.1f%% %10.3f %10.1f %7.1f%%  %s\n", p.c_str(), s * 1e3, gf,
+                    100 * gf / peak, sl * 1e3, gfl, 100 * gfl / peak, algorithm_of.at(p).c_str());
     }
     if (kernels) {
       if (!json)

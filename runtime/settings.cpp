@@ -59,6 +59,10 @@ const Row kRows[] = {
      "the direct convolution kernels where they apply (0: the GEMM-based paths only, an A/B or a device "
      "whose masked FMAs are slow)",
      [](Settings& s, const std::string& v) { s.direct_convs = v == "1"; }},
+    {"CLGRAPH_CONV_ALGORITHMS", Kind::Text, "", "",
+     "convolution algorithms to run where they can, comma-separated, one per pass at most (`clgraph bench conv "
+     "--list-algorithms` names them; `clgraph bench conv` prints which ran); empty: each pass's own choice",
+     [](Settings& s, const std::string& v) { s.conv_algorithms = v; }},
     {"CLGRAPH_GEMM", Kind::Choice, "auto|own|clblast", "auto",
      "matrix products: auto (clgraph's kernels where they win, CLBlast elsewhere), own, or clblast",
      [](Settings& s, const std::string& v) { s.gemm = v; }},

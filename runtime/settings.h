@@ -23,6 +23,7 @@ struct Settings {
   Switch staged_builds = Switch::Auto; // CLGRAPH_STAGED_BUILDS
   bool huge_pages = true;              // CLGRAPH_HUGE_PAGES
   bool direct_convs = true;            // CLGRAPH_DIRECT_CONVS
+  std::string conv_algorithms;         // CLGRAPH_CONV_ALGORITHMS: comma-separated names to force
   std::string gemm = "auto";           // CLGRAPH_GEMM: auto, own or clblast
   double mpi_timeout = 600;            // CLGRAPH_MPI_TIMEOUT: seconds a rank waits for the others
 };

@@ -31,7 +31,8 @@ clgraph_test_entries(test_conv
   lanes "Conv2d.LaneByLane*"
   direct "Conv2d.DirectConvs*"
   double "Conv2d.DoubleMatches*:Conv2d.GradientsMatchFiniteDifferences:Conv2d.FloatMatchesDouble"
-  larger "Conv2d.LargerShapes*:Conv2d.WeightGradientOverAll*")
+  larger "Conv2d.LargerShapes*:Conv2d.WeightGradientOverAll*"
+  algorithms "Conv2d.EveryForcedAlgorithm*:Conv2d.AlgorithmsAreReported*")
 # The cold starts (empty caches of their own) and the benchmarks apart from
 # the training runs; eval and infer after them, on their kernels.
 clgraph_test_entries(test_cli

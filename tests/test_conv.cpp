@@ -14,6 +14,7 @@
 #include "graph/ops/conv.h"
 #include "graph/ops/launch.h"
 #include "op_test_util.h"
+#include "runtime/cl_error.h"
 #include "runtime/settings.h"
 
 namespace clg::test {
@@ -302,6 +303,62 @@ void check_against_reference(DType dtype, const std::vector<ConvCase>& cases, do
     if (k.bias) {
       EXPECT_LE(max_rel_error(exe.read(gr[ins[2]]), r.db), tol) << "bias gradient";
     }
+  }
+}
+
+// The names in an algorithm description (conv_algorithms): its words of
+// lower-case letters and underscores.
+std::set<std::string> algorithm_names_in(const std::string& description) {
+  std::set<std::string> names;
+  std::string word;
+  for (char ch : description + " ") {
+    if ((ch >= 'a' && ch <= 'z') || ch == '_') {
+      word += ch;
+    } else {
+      if (word.find('_') != std::string::npos) names.insert(word);
+      word.clear();
+    }
+  }
+  return names;
+}
+
+// Every algorithm, forced through CLGRAPH_CONV_ALGORITHMS, runs on some
+// case (as conv_algorithms reports) and computes the reference's results
+// on every case, whether it ran there or the pass fell back to its own
+// choice.
+TEST(Conv2d, EveryForcedAlgorithmRunsAndMatchesTheReference) {
+  const std::vector<ConvCase> cases = {kLanesDirect3x3, kStridedInPlace, kStrided1x1InPlace, kCases[0], kCases[1],
+                                       kCases[15]};
+  std::map<std::string, int> ran;
+  for (const std::string& name : conv_algorithm_names()) {
+    SCOPED_TRACE("CLGRAPH_CONV_ALGORITHMS=" + name);
+    ScopedSetting forced("CLGRAPH_CONV_ALGORITHMS", name);
+    for (const ConvCase& k : cases) {
+      ConvAlgorithmChoice choice =
+          conv_algorithms({k.N, k.C, k.H, k.W}, {k.K, k.C, k.kh, k.kw}, k.stride, k.pad, k.mode);
+      for (const std::string* pass : {&choice.forward, &choice.input_grad, &choice.weight_grad})
+        if (algorithm_names_in(*pass).count(name)) ++ran[name];
+    }
+    check_against_reference(DType::F32, cases, 2e-6);
+  }
+  for (const std::string& name : conv_algorithm_names()) EXPECT_GT(ran[name], 0) << name << " never ran when forced";
+}
+
+TEST(Conv2d, AlgorithmsAreReportedAndAnUnknownOneNamesTheSetting) {
+  const ConvCase& k = kStridedInPlace;
+  ConvAlgorithmChoice choice = conv_algorithms({k.N, k.C, k.H, k.W}, {k.K, k.C, k.kh, k.kw}, k.stride, k.pad, k.mode);
+  EXPECT_EQ(choice.forward, "lanes_strided_in_place");
+  EXPECT_EQ(choice.input_grad, "igrad_phase_pairs");
+  EXPECT_EQ(choice.weight_grad, "wgrad_channels_last");
+  ScopedSetting forced("CLGRAPH_CONV_ALGORITHMS", "pixels_gathered,no_such_algorithm");
+  try {
+    conv_algorithms({k.N, k.C, k.H, k.W}, {k.K, k.C, k.kh, k.kw}, k.stride, k.pad, k.mode);
+    FAIL() << "an unknown algorithm was accepted";
+  } catch (const Error& e) {
+    const std::string what = e.what();
+    EXPECT_NE(what.find("CLGRAPH_CONV_ALGORITHMS"), std::string::npos) << what;
+    EXPECT_NE(what.find("no_such_algorithm"), std::string::npos) << what;
+    EXPECT_NE(what.find("lanes_in_place"), std::string::npos) << what;
   }
 }
 

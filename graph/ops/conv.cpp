@@ -4,18 +4,24 @@
 #include "graph/ops/conv.h"
 
 #include <algorithm>
+#include <functional>
 #include <string>
+#include <vector>
 
 #include "graph/op.h"
 #include "graph/ops/launch.h"
 #include "graph/ops.h"
+#include "runtime/cl_error.h"
 #include "runtime/runtime.h"
+#include "runtime/settings.h"
 
 namespace clg {
 namespace {
 
 int64_t ceil_div(int64_t a, int64_t b) { return (a + b - 1) / b; }
 int64_t round_up(int64_t a, int64_t b) { return ceil_div(a, b) * b; }
+
+struct CoreAlgorithm;
 
 // One direct convolution as conv_fwd computes it: out[n][ko][oy][ox] = sum
 // over ci, ky, kx of wt(ko, ci, ky, kx) * V[n][ci][oy*S+ky][ox*S+kx], where V
@@ -59,6 +65,7 @@ struct Core {
   // layout.
   bool allow_direct = true;
   bool direct = false;
+  const CoreAlgorithm* algorithm = nullptr;  // select_core_algorithm's choice
   int64_t Hq = 0, Wq = 0, plane = 0, ntiles = 0, body = 0, total = 0, wp_elems = 0;
 };
 
@@ -114,8 +121,8 @@ bool direct_possible(const Core& a) {
   return before <= slack && after <= slack;
 }
 
-// The flattened output grid, its tile and the kernel (conv_fwd or
-// conv_fwd_t) on the gathered layout or, where possible, in place.
+// The flattened output grid and conv_fwd's tile, on the source's grid
+// (direct) or the gathered layout.
 void plan_grid(Core& a, bool direct) {
   a.direct = direct;
   a.Hq = direct ? a.H : ceil_div(a.Hp, a.S);
@@ -138,7 +145,6 @@ void plan_grid(Core& a, bool direct) {
   }
   a.plane = a.Hq * a.Wq;
   a.ntiles = ceil_div(a.Hout * a.Wq, 16 * a.PX);
-  a.lanes = use_lanes_kernel(a);
 }
 
 bool weights_outer_order(const Core& a);
@@ -187,25 +193,101 @@ bool strided_in_place(const Core& a) {
   return a.Hp == a.H + 2 * a.pad_t && a.Wp == a.W + 2 * a.pad_l;
 }
 
-void plan(Core& a) {
-  plan_grid(a, true);
-  // conv_fwd_t in place at stride 1 (the lanes kernel chosen on the
-  // source's grid: ResNet's 3x3 convs; at layer 4's 8x10 maps that saves
-  // the gather's 0.2-0.3 ms and 7% of the kernel, its FMAs on the padding),
-  // conv_fwd with its masks (direct_possible), else gathered; and at stride
-  // 2 conv_fwd_t in place for kernels of several taps (as fast as conv_fwd
-  // on the gather without the gather) and for 1x1 convs that would take
-  // conv_fwd_t anyway or have 128+ input channels (layer 3's 128->256: 0.58
-  // against 0.60-0.62 ms); with fewer, a work-item's stores weigh on fewer
-  // FMAs, and conv_fwd on the gathered phase is faster (layer 2's 64->128:
-  // 0.74 against 0.90 ms).
-  if (!(a.lanes ? centred_in_place(a) : direct_possible(a))) {
-    plan_grid(a, false);
-    if (strided_in_place(a) && (a.lanes || a.kh * a.kw > 1 || a.Cin >= 128)) {
-      plan_grid(a, true);
-      a.lanes = true;
+void emit_conv_fwd_t(EmitContext& c, const Core& a, cl_mem xq, cl_mem wp, cl_mem bias, cl_mem out, DType t,
+                     double flops, double conv_bytes);
+void emit_conv_fwd(EmitContext& c, const Core& a, cl_mem xq, cl_mem wp, cl_mem bias, cl_mem out, DType t,
+                   double flops, double conv_bytes);
+
+// The algorithms CLGRAPH_CONV_ALGORITHMS forces (one per pass at most),
+// checked against every table's names.
+std::vector<std::string> forced_algorithms();
+
+// The name of `table`'s algorithm that CLGRAPH_CONV_ALGORITHMS forces, or
+// null where it forces none of them.
+template <typename Table>
+const char* forced_in(const Table& table) {
+  for (const std::string& f : forced_algorithms())
+    for (const auto& algo : table)
+      if (f == algo.name) return algo.name;
+  return nullptr;
+}
+
+// One way to run a convolution core (a forward conv, or one phase of an
+// input gradient): its kernel, conv_fwd_t (output channels in the lanes)
+// or conv_fwd (pixels in the lanes), over the source where it lies or over
+// a gather into the phase-plane layout (kernels/conv.cl).
+struct CoreAlgorithm {
+  const char* name;
+  bool lanes;     // conv_fwd_t
+  bool in_place;  // reads the source where it lies (the grid plan_grid lays out)
+  // Whether it computes core `a` correctly (planned on its grid).
+  bool (*possible)(const Core& a);
+  // Whether select_core_algorithm takes it where it is possible.
+  bool (*preferred)(const Core& a);
+  void (*emit)(EmitContext& c, const Core& a, cl_mem xq, cl_mem wp, cl_mem bias, cl_mem out, DType t,
+               double flops, double conv_bytes);
+};
+
+bool lanes_possible(const Core& a) { return a.Kout >= 32; }
+bool lanes_in_place_possible(const Core& a) { return lanes_possible(a) && centred_in_place(a); }
+bool pixels_preferred(const Core& a) { return !use_lanes_kernel(a); }
+// At stride 2, conv_fwd_t in place for kernels of several taps (as fast as
+// conv_fwd on the gather, without the gather) and for 1x1 convs that would
+// take conv_fwd_t on the gather anyway or have 128+ input channels (layer
+// 3's 128->256: 0.58 against 0.60-0.62 ms); with fewer, a work-item's
+// stores weigh on fewer FMAs, and conv_fwd on the gathered phase is faster
+// (layer 2's 64->128: 0.74 against 0.90 ms).
+bool strided_in_place_preferred(const Core& a) {
+  Core gathered = a;
+  plan_grid(gathered, false);
+  return use_lanes_kernel(gathered) || a.kh * a.kw > 1 || a.Cin >= 128;
+}
+bool always(const Core&) { return true; }
+
+// select_core_algorithm's table: the first algorithm that is possible and
+// preferred runs (a forced one first, where possible).
+// - lanes_in_place: conv_fwd_t at stride 1, the kernel centred on every
+//   pixel (ResNet's 3x3 convs), where the lanes kernel wins on the source's
+//   grid (use_lanes_kernel): at layer 4's 8x10 maps the gather's 0.2-0.3 ms
+//   and 7% of the kernel (its FMAs on the padding) go.
+// - pixels_in_place: conv_fwd with the padding masked out of its FMAs
+//   (direct_possible), where pixels fill the lanes.
+// - lanes_strided_in_place: conv_fwd_t reading a strided conv's source with
+//   the stride (strided_in_place, strided_in_place_preferred).
+// - lanes_gathered / pixels_gathered: over the gathered phase planes, the
+//   kernel use_lanes_kernel prefers; pixels_gathered computes every conv.
+//   (Where the gather would copy the source unchanged, the kernel reads it
+//   as it is: reads_source_in_place.)
+constexpr CoreAlgorithm kCoreAlgorithms[] = {
+    {"lanes_in_place", true, true, lanes_in_place_possible, use_lanes_kernel, emit_conv_fwd_t},
+    {"pixels_in_place", false, true, direct_possible, pixels_preferred, emit_conv_fwd},
+    {"lanes_strided_in_place", true, true, strided_in_place, strided_in_place_preferred, emit_conv_fwd_t},
+    {"lanes_gathered", true, false, lanes_possible, use_lanes_kernel, emit_conv_fwd_t},
+    {"pixels_gathered", false, false, always, always, emit_conv_fwd},
+};
+
+// Lays a out for the algorithm select() picks, and records it.
+void select_core_algorithm(Core& a) {
+  const char* forced = forced_in(kCoreAlgorithms);
+  for (const CoreAlgorithm& algo : kCoreAlgorithms)
+    if (forced && algo.name == std::string(forced)) {
+      plan_grid(a, algo.in_place);
+      if (algo.possible(a)) {
+        a.lanes = algo.lanes, a.algorithm = &algo;
+        return;
+      }
+    }
+  for (const CoreAlgorithm& algo : kCoreAlgorithms) {
+    plan_grid(a, algo.in_place);
+    if (algo.possible(a) && algo.preferred(a)) {
+      a.lanes = algo.lanes, a.algorithm = &algo;
+      return;
     }
   }
+}
+
+void plan(Core& a) {
+  select_core_algorithm(a);
   if (a.lanes) {
     a.FKV = 2;
     a.FP = fwd_t_pixels(a.Wout, a.direct && a.S > 1 && a.kw > 1);
@@ -481,10 +563,7 @@ void emit_core(EmitContext& c, const Core& a, cl_mem src, cl_mem w, cl_mem bias,
     xq = c.scratch(static_cast<size_t>(a.total) * dtype_size(t));
     emit_gather(c, a, src, xq, t, b.gather);
   }
-  if (a.lanes)
-    emit_conv_fwd_t(c, a, xq, wp, bias, out, t, flops, b.conv);
-  else
-    emit_conv_fwd(c, a, xq, wp, bias, out, t, flops, b.conv);
+  a.algorithm->emit(c, a, xq, wp, bias, out, t, flops, b.conv);
 }
 
 // Bytes of the phases' one repack: w once, every phase's packing written.
@@ -630,7 +709,10 @@ std::vector<cl_mem> emit_phase_packings(EmitContext& c, const std::vector<Core>&
 // (Upsampling dy by s instead would multiply zeros in 1 - 1/s^2 of the FMAs.)
 // Output [N,C,h,w]; phases without taps (kernel smaller than the stride)
 // are zero.
+struct InputGradAlgorithm;
+
 struct InputGrad {
+  int64_t stride = 1;
   std::vector<Core> phases;
   bool zero_fill = false;
   // Two or more phases read one gather of dy (shared_dy_gather), each at
@@ -644,6 +726,7 @@ struct InputGrad {
   // kPairKB channels, and read the forward's packed weights
   // (paired_forward_core).
   bool paired = false;
+  const InputGradAlgorithm* algorithm = nullptr;  // input_grad_plan's choice
 };
 
 constexpr int kPairKB = 4;
@@ -692,9 +775,22 @@ InputGrad input_grad_phases(const Shape& dy, const Shape& w, int64_t s, int64_t 
 // of them can (a 3x3 stride-2 conv of an even-sized map: phases of 1, 2, 2
 // and 4 taps, each a conv centred on its pixels or without padding), else
 // one gather of dy that all of them share.
-InputGrad input_grad_plan(const Shape& dy, const Shape& w, int64_t s, int64_t p, int64_t h, int64_t wd) {
+// The input gradient algorithm that writes every phase into planes of its
+// own and merges them: any strided input gradient (kInputGradAlgorithms).
+constexpr const char* kPhasePlanes = "igrad_phase_planes";
+
+bool forced(const char* name) {
+  for (const std::string& f : forced_algorithms())
+    if (f == name) return true;
+  return false;
+}
+
+InputGrad input_grad_layout(const Shape& dy, const Shape& w, int64_t s, int64_t p, int64_t h, int64_t wd) {
   InputGrad g = input_grad_phases(dy, w, s, p, h, wd, true);
-  if (g.phases.size() == 1) {
+  // (Forced phase planes: the phases are laid out for their planes, with
+  // neither zeros between their pixels nor pairs.)
+  const bool planes = forced(kPhasePlanes);
+  if (g.phases.size() == 1 && !planes) {
     // A 1x1 stride-2 conv without padding: dx is the one phase's pixels
     // (2*oy, 2*ox) and zeros, which conv_fwd_t writes along with them,
     // pairs of rows whole: no fill of dx (layer 4's 256->512: 0.59 against
@@ -711,7 +807,7 @@ InputGrad input_grad_plan(const Shape& dy, const Shape& w, int64_t s, int64_t p,
     return no_gather(a, sizeof(double));
   });
   if (in_place) {
-    g.paired = pairable(g.phases, s, h, wd);
+    g.paired = !planes && pairable(g.phases, s, h, wd);
     if (g.paired)
       for (Core& a : g.phases) {
         a.KB = kPairKB;
@@ -907,6 +1003,76 @@ void emit_igrad_phase_planes(EmitContext& c, const InputGrad& ig, DType t, cl_me
            0, 2.0 * static_cast<double>(c.out().bytes()));
 }
 
+// What an input gradient's algorithm launches with.
+struct InputGradLaunch {
+  EmitContext& c;
+  const InputGrad& ig;
+  DType t;
+  cl_mem dyq;                         // the shared gather of dy, or null
+  const std::vector<cl_mem>& packed;  // each phase's packed weights (none where paired)
+  double flops;                       // the whole pass's
+  std::function<double(const Core&)> phase_flops;
+};
+
+// One way to compute an input gradient from its phases (input_grad_phases).
+struct InputGradAlgorithm {
+  const char* name;
+  bool (*possible)(const InputGrad& ig);
+  void (*emit)(const InputGradLaunch& l);
+};
+
+bool every_phase_into_dx(const InputGrad& ig) {
+  return ig.stride > 1 && std::all_of(ig.phases.begin(), ig.phases.end(),
+                                      [](const Core& a) { return a.lanes || a.zero_gaps; });
+}
+
+void emit_igrad_one_phase(const InputGradLaunch& l) {
+  for (size_t i = 0; i < l.ig.phases.size(); ++i)
+    emit_core(l.c, l.ig.phases[i], l.c.in_buf(0), l.c.in_buf(1), nullptr, l.c.out_buf(), l.t, l.flops, {}, nullptr,
+              l.packed.at(i));
+}
+
+void emit_igrad_into_dx(const InputGradLaunch& l) {
+  if (l.ig.zero_fill && !l.ig.phases.front().zero_gaps) l.c.fill_zero(l.c.out_buf(), 0, l.c.out().bytes());
+  for (size_t i = 0; i < l.ig.phases.size(); ++i) {
+    const Core& a = l.ig.phases[i];
+    emit_core(l.c, a, l.c.in_buf(0), l.c.in_buf(1), nullptr, l.c.out_buf(), l.t, l.phase_flops(a), {}, l.dyq,
+              l.packed.at(i));
+  }
+}
+
+// select_input_grad_algorithm's table, in order (a forced one first, where
+// possible):
+// - igrad_one_phase: stride 1, whose one phase is a convolution of dy.
+// - igrad_phases_into_dx: every phase's kernel stores straight into its
+//   pixels of dx: conv_fwd_t's scalar stores, or a 1x1 conv's one phase
+//   with the zeros between its pixels (Core::zero_gaps).
+// - igrad_phase_pairs: stride 2 with every phase reading dy in place on an
+//   even map (InputGrad::paired): two column phases per conv_igrad_pair.
+// - igrad_phase_planes: each phase into planes of its own, whole vector
+//   stores, then one merge into dx; computes every strided input gradient.
+constexpr InputGradAlgorithm kInputGradAlgorithms[] = {
+    {"igrad_one_phase", [](const InputGrad& ig) { return ig.stride == 1; }, emit_igrad_one_phase},
+    {"igrad_phases_into_dx", every_phase_into_dx, emit_igrad_into_dx},
+    {"igrad_phase_pairs", [](const InputGrad& ig) { return ig.paired; },
+     [](const InputGradLaunch& l) { emit_igrad_pairs(l.c, l.ig, l.t, l.phase_flops); }},
+    {kPhasePlanes, [](const InputGrad& ig) { return ig.stride > 1; },
+     [](const InputGradLaunch& l) { emit_igrad_phase_planes(l.c, l.ig, l.t, l.dyq, l.packed, l.phase_flops); }},
+};
+
+// The phases of the input gradient, laid out (input_grad_layout), and the
+// algorithm that computes them.
+InputGrad input_grad_plan(const Shape& dy, const Shape& w, int64_t s, int64_t p, int64_t h, int64_t wd) {
+  InputGrad ig = input_grad_layout(dy, w, s, p, h, wd);
+  ig.stride = s;
+  const char* forced_name = forced_in(kInputGradAlgorithms);
+  for (const InputGradAlgorithm& algo : kInputGradAlgorithms)
+    if (forced_name && forced_name == std::string(algo.name) && algo.possible(ig)) ig.algorithm = &algo;
+  for (const InputGradAlgorithm& algo : kInputGradAlgorithms)
+    if (!ig.algorithm && algo.possible(ig)) ig.algorithm = &algo;
+  return ig;
+}
+
 class Conv2dGradInputOp : public OpDef {
  public:
   const char* name() const override { return "conv2d_grad_input"; }
@@ -930,16 +1096,9 @@ class Conv2dGradInputOp : public OpDef {
     InputGrad ig = input_grad_plan(c.in(0).shape, c.in(1).shape, at.i("stride"), at.i("padding"), at.i("h"), at.i("w"));
     double taps = 0;
     for (const Core& a : ig.phases) taps += static_cast<double>(a.kh * a.kw * a.Hout * a.Wout);
-    const int64_t st = at.i("stride");
     DType t = c.in(0).dtype;
     size_t es = dtype_size(t);
     std::vector<cl_mem> packed = ig.paired ? std::vector<cl_mem>{} : emit_phase_packings(c, ig.phases, 1, t);
-    if (st == 1) {
-      for (size_t i = 0; i < ig.phases.size(); ++i)
-        emit_core(c, ig.phases[i], c.in_buf(0), c.in_buf(1), nullptr, c.out_buf(), t, flops(c.graph(), c.node()),
-                  {}, nullptr, packed.at(i));
-      return;
-    }
     cl_mem dyq = nullptr;
     if (ig.shared) {
       dyq = c.scratch(static_cast<size_t>(ig.dy_gather.total) * es);
@@ -948,23 +1107,7 @@ class Conv2dGradInputOp : public OpDef {
     auto phase_flops = [&](const Core& a) {
       return flops(c.graph(), c.node()) * static_cast<double>(a.kh * a.kw * a.Hout * a.Wout) / taps;
     };
-    // Output channels in the lanes: the kernel's scalar stores put each
-    // phase straight into its pixels of dx; so does a 1x1 conv's one phase
-    // with zeros between its pixels.
-    if (std::all_of(ig.phases.begin(), ig.phases.end(), [](const Core& a) { return a.lanes || a.zero_gaps; })) {
-      if (ig.zero_fill && !ig.phases.front().zero_gaps) c.fill_zero(c.out_buf(), 0, c.out().bytes());
-      for (size_t i = 0; i < ig.phases.size(); ++i) {
-        const Core& a = ig.phases[i];
-        emit_core(c, a, c.in_buf(0), c.in_buf(1), nullptr, c.out_buf(), t, phase_flops(a), {}, dyq,
-                  packed.at(i));
-      }
-      return;
-    }
-    if (ig.paired) {
-      emit_igrad_pairs(c, ig, t, phase_flops);
-      return;
-    }
-    emit_igrad_phase_planes(c, ig, t, dyq, packed, phase_flops);
+    ig.algorithm->emit({c, ig, t, dyq, packed, flops(c.graph(), c.node()), phase_flops});
   }
   bool differentiable() const override { return false; }
   double flops(const Graph& gr, const Node& n) const override {
@@ -1018,7 +1161,16 @@ struct Wgrad {
   // The width of dy's grid: x's gathered planes', or, in place, the
   // output's (the source's at stride 1).
   int64_t grid_w = 0;
+  const char* algorithm = nullptr;  // kWeightGradAlgorithms' name
 };
+
+// The weight gradient's algorithms: conv_wgrad_t, output channels in the
+// lanes over dy channels-last (transposed by conv_dy_channels_last, or by
+// the kernel itself: Wgrad::dy_nchw), where plan_wgrad_tile finds channels
+// enough to fill its tile; else conv_wgrad, channels first over the
+// gathered planes of x and dy, which computes every weight gradient.
+constexpr const char* kWeightGradChannelsLast = "wgrad_channels_last";
+constexpr const char* kWeightGradChannelsFirst = "wgrad_channels_first";
 
 // Positions per work-item of conv_wgrad_t at most (its partial sums per
 // chunk are added by conv_wgrad_reduce).
@@ -1109,7 +1261,8 @@ Wgrad wgrad_plan(const Shape& dy, const Shape& xs, const Attrs& at) {
   Shape w = {dy[1], xs[1], at.i("kh"), at.i("kw")};
   p.g = geometry(xs, w, at);
   int64_t T = p.g.kh * p.g.kw;
-  plan_wgrad_tile(p, T);
+  if (!forced(kWeightGradChannelsFirst)) plan_wgrad_tile(p, T);
+  p.algorithm = p.lanes_k ? kWeightGradChannelsLast : kWeightGradChannelsFirst;
   // x in place where the forward reads it so (it keeps no gather) and the
   // channels-last kernel takes it (it then bounds each tap's columns and
   // rows, or with several taps a pass zeroes the broadcasts of the taps
@@ -1160,6 +1313,98 @@ double wgrad_bytes(const Wgrad& p, size_t es, double* gather_x, double* gather_d
   return gx + gd + part + red;
 }
 
+// What a weight gradient's algorithm launches with.
+struct WeightGradLaunch {
+  EmitContext& c;
+  const Wgrad& p;
+  DType t;
+  cl_mem xq = nullptr;       // x, gathered or in place
+  cl_mem partial = nullptr;  // the chunks' partial sums (dw itself for one chunk)
+  double flops = 0, gather_x_bytes = 0, dy_bytes = 0, partial_bytes = 0;
+};
+
+void emit_wgrad_channels_last(const WeightGradLaunch& l) {
+  EmitContext& c = l.c;
+  const Wgrad& p = l.p;
+  const Geometry& g = p.g;
+  cl_mem dyt = c.in_buf(0);
+  if (!p.dy_nchw) {
+    dyt = c.scratch(static_cast<size_t>(p.dy_total) * dtype_size(l.t));
+    std::string precision = c.dtype_options(l.t);
+    cl_kernel kt = c.kernel("conv", "conv_dy_channels_last", precision, precision, "conv_dy_channels_last_plain");
+    // Runs of rows of about 512 positions per work-item (the kernel's
+    // comment says why).
+    const int64_t rows_per_item = std::clamp<int64_t>(512 / p.grid_w, 1, g.Hout);
+    c.launch(kt,
+             {static_cast<size_t>(ceil_div(g.Hout, rows_per_item)), static_cast<size_t>(p.Kpad / 16),
+              static_cast<size_t>(g.N)},
+             {1, 1, 1},
+             {KernelArg::i32(g.K), KernelArg::i32(p.Kpad), KernelArg::i32(16 * p.TKV), KernelArg::i32(g.Hout),
+              KernelArg::i32(g.Wout), KernelArg::i32(p.grid_w), KernelArg::i32(rows_per_item),
+              KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(dyt)},
+             0, l.dy_bytes);
+  }
+  const int64_t T = g.kh * g.kw;
+  std::string opts = c.dtype_options(l.t) + " -DTKV=" + std::to_string(p.TKV) + " -DTCB=" + std::to_string(p.TCB) +
+                     " -DTT=" + std::to_string(T) + " -DTTP=" + std::to_string(p.TTP) + (p.dy_nchw ? " -DDY_NCHW" : "") +
+                     (p.TCBG > 1 ? " -DTCBG=" + std::to_string(p.TCBG) : "") +
+                     (p.x.direct && g.s > 1 ? " -DWDIRECT_S=" + std::to_string(g.s) : "");
+  cl_kernel kw = c.kernel("conv", "conv_wgrad_t", opts);
+  c.launch(kw, {static_cast<size_t>(ceil_div(g.C, p.TCB * p.TCBG)), static_cast<size_t>(p.nkvb * p.nchunks)}, {1, 1},
+           {KernelArg::i32(g.C), KernelArg::i32(g.K), KernelArg::i32(p.Kpad), KernelArg::i32(g.kw),
+            KernelArg::i32(g.s), KernelArg::i32(p.x.phx), KernelArg::i32(p.x.phy * p.x.phx), KernelArg::i32(p.grid_w),
+            KernelArg::i32(g.Wout), KernelArg::i32(p.x.plane), KernelArg::i32(g.Hout * p.grid_w),
+            KernelArg::i32(p.total_pos), KernelArg::i32(p.chunk_pos), KernelArg::i32(p.nkvb), KernelArg::buffer(l.xq),
+            KernelArg::buffer(dyt), KernelArg::buffer(l.partial), KernelArg::i32(p.x.direct ? g.H : 0),
+            KernelArg::i32(p.x.pad_t), KernelArg::i32(p.x.pad_l), KernelArg::i32(g.W)},
+           l.flops, l.partial_bytes);
+}
+
+void emit_wgrad_channels_first(const WeightGradLaunch& l) {
+  EmitContext& c = l.c;
+  const Wgrad& p = l.p;
+  const Geometry& g = p.g;
+  // dy onto the Wq-wide grid, zeros in the dropped columns and tail.
+  Core d;
+  d.N = g.N, d.Cin = g.K, d.H = g.Hout, d.W = g.Wout, d.Hp = g.Hout, d.Wp = g.Wout, d.S = 1;
+  d.Hq = g.Hout, d.Wq = p.x.Wq, d.plane = p.plane_dy, d.body = p.dy_total, d.total = p.dy_total;
+  cl_mem dyf = c.scratch(static_cast<size_t>(p.dy_total) * dtype_size(l.t));
+  emit_gather(c, d, c.in_buf(0), dyf, l.t, l.dy_bytes);
+  const int64_t nkb = ceil_div(g.K, p.KB), T = g.kh * g.kw;
+  std::string opts = c.dtype_options(l.t) + " -DWKB=" + std::to_string(p.KB) + " -DWCB=" + std::to_string(p.CB);
+  cl_kernel kw = c.kernel("conv", "conv_wgrad", opts);
+  c.launch(kw,
+           {static_cast<size_t>(ceil_div(T, p.taps_per_item)), static_cast<size_t>(ceil_div(g.C, p.CB)),
+            static_cast<size_t>(nkb * p.nchunks)},
+           {1, 1, 1},
+           {KernelArg::i32(g.C), KernelArg::i32(g.K), KernelArg::i32(T), KernelArg::i32(g.kw), KernelArg::i32(g.s),
+            KernelArg::i32(p.x.phx), KernelArg::i32(p.x.phy * p.x.phx), KernelArg::i32(p.x.Wq),
+            KernelArg::i32(p.x.plane), KernelArg::i32(p.plane_dy), KernelArg::i32(p.nvec), KernelArg::i32(p.total_vec),
+            KernelArg::i32(p.chunk_vec), KernelArg::i32(nkb), KernelArg::i32(p.taps_per_item),
+            KernelArg::buffer(l.xq), KernelArg::buffer(dyf), KernelArg::buffer(l.partial)},
+           l.flops, l.partial_bytes);
+}
+
+// One way to compute a weight gradient.
+struct WeightGradAlgorithm {
+  const char* name;
+  void (*emit)(const WeightGradLaunch& l);
+};
+
+// wgrad_plan picks one (Wgrad::algorithm): channels last where
+// plan_wgrad_tile finds channels enough to fill its tile, else channels
+// first, which computes every weight gradient.
+constexpr WeightGradAlgorithm kWeightGradAlgorithms[] = {
+    {kWeightGradChannelsLast, emit_wgrad_channels_last},
+    {kWeightGradChannelsFirst, emit_wgrad_channels_first},
+};
+
+const WeightGradAlgorithm& weight_grad_algorithm(const Wgrad& p) {
+  for (const WeightGradAlgorithm& algo : kWeightGradAlgorithms)
+    if (algo.name == std::string(p.algorithm)) return algo;
+  throw GraphError(std::string("conv2d_grad_weight: no algorithm ") + p.algorithm);
+}
+
 class Conv2dGradWeightOp : public OpDef {
  public:
   const char* name() const override { return "conv2d_grad_weight"; }
@@ -1188,77 +1433,23 @@ class Conv2dGradWeightOp : public OpDef {
     DType t = c.in(0).dtype;
     Wgrad p = wgrad_plan(c.in(0).shape, c.in(1).shape, c.attrs());
     const Geometry& g = p.g;
-    double bx = 0, bd = 0, bp = 0;
-    double total_bytes = wgrad_bytes(p, dtype_size(t), &bx, &bd, &bp);
+    WeightGradLaunch l{c, p, t};
+    double total_bytes = wgrad_bytes(p, dtype_size(t), &l.gather_x_bytes, &l.dy_bytes, &l.partial_bytes);
     size_t es = dtype_size(t);
     const bool gathered = c.node().inputs.size() == 3;
     const bool in_place = no_gather(p.x, es);
-    cl_mem xq = gathered ? c.in_buf(2) : in_place ? c.in_buf(1) : c.scratch(static_cast<size_t>(p.x.total) * es);
-    if (!gathered && !in_place) emit_gather(c, p.x, c.in_buf(1), xq, t, bx);
-    int64_t T = g.kh * g.kw;
-    int64_t outn = g.K * g.C * T;
-    cl_mem partial = p.nchunks > 1 ? c.scratch(static_cast<size_t>(outn * p.nchunks) * es) : c.out_buf();
-    if (p.lanes_k) {
-      cl_mem dyt = c.in_buf(0);
-      if (!p.dy_nchw) {
-        dyt = c.scratch(static_cast<size_t>(p.dy_total) * es);
-        std::string precision = c.dtype_options(t);
-        cl_kernel kt =
-            c.kernel("conv", "conv_dy_channels_last", precision, precision, "conv_dy_channels_last_plain");
-        // Runs of rows of about 512 positions per work-item (the kernel's
-        // comment says why).
-        const int64_t rows_per_item = std::clamp<int64_t>(512 / p.grid_w, 1, g.Hout);
-        c.launch(kt,
-                 {static_cast<size_t>(ceil_div(g.Hout, rows_per_item)), static_cast<size_t>(p.Kpad / 16),
-                  static_cast<size_t>(g.N)},
-                 {1, 1, 1},
-                 {KernelArg::i32(g.K), KernelArg::i32(p.Kpad), KernelArg::i32(16 * p.TKV), KernelArg::i32(g.Hout),
-                  KernelArg::i32(g.Wout), KernelArg::i32(p.grid_w), KernelArg::i32(rows_per_item),
-                  KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(dyt)},
-                 0, bd);
-      }
-      std::string opts = c.dtype_options(t) + " -DTKV=" + std::to_string(p.TKV) + " -DTCB=" + std::to_string(p.TCB) +
-                         " -DTT=" + std::to_string(T) + " -DTTP=" + std::to_string(p.TTP) +
-                         (p.dy_nchw ? " -DDY_NCHW" : "") +
-                         (p.TCBG > 1 ? " -DTCBG=" + std::to_string(p.TCBG) : "") +
-                         (p.x.direct && g.s > 1 ? " -DWDIRECT_S=" + std::to_string(g.s) : "");
-      cl_kernel kw = c.kernel("conv", "conv_wgrad_t", opts);
-      c.launch(kw, {static_cast<size_t>(ceil_div(g.C, p.TCB * p.TCBG)), static_cast<size_t>(p.nkvb * p.nchunks)}, {1, 1},
-               {KernelArg::i32(g.C), KernelArg::i32(g.K), KernelArg::i32(p.Kpad), KernelArg::i32(g.kw),
-                KernelArg::i32(g.s), KernelArg::i32(p.x.phx), KernelArg::i32(p.x.phy * p.x.phx), KernelArg::i32(p.grid_w),
-                KernelArg::i32(g.Wout), KernelArg::i32(p.x.plane), KernelArg::i32(g.Hout * p.grid_w), KernelArg::i32(p.total_pos),
-                KernelArg::i32(p.chunk_pos), KernelArg::i32(p.nkvb), KernelArg::buffer(xq), KernelArg::buffer(dyt),
-                KernelArg::buffer(partial), KernelArg::i32(p.x.direct ? g.H : 0), KernelArg::i32(p.x.pad_t),
-                KernelArg::i32(p.x.pad_l), KernelArg::i32(g.W)},
-               flops(c.graph(), c.node()), bp);
-    } else {
-      // dy onto the Wq-wide grid, zeros in the dropped columns and tail.
-      Core d;
-      d.N = g.N, d.Cin = g.K, d.H = g.Hout, d.W = g.Wout, d.Hp = g.Hout, d.Wp = g.Wout, d.S = 1;
-      d.Hq = g.Hout, d.Wq = p.x.Wq, d.plane = p.plane_dy, d.body = p.dy_total, d.total = p.dy_total;
-      cl_mem dyf = c.scratch(static_cast<size_t>(p.dy_total) * es);
-      emit_gather(c, d, c.in_buf(0), dyf, t, bd);
-      int64_t nkb = ceil_div(g.K, p.KB);
-      std::string opts = c.dtype_options(t) + " -DWKB=" + std::to_string(p.KB) + " -DWCB=" + std::to_string(p.CB);
-      cl_kernel kw = c.kernel("conv", "conv_wgrad", opts);
-      c.launch(kw,
-               {static_cast<size_t>(ceil_div(T, p.taps_per_item)), static_cast<size_t>(ceil_div(g.C, p.CB)),
-                static_cast<size_t>(nkb * p.nchunks)},
-               {1, 1, 1},
-               {KernelArg::i32(g.C), KernelArg::i32(g.K), KernelArg::i32(T), KernelArg::i32(g.kw),
-                KernelArg::i32(g.s), KernelArg::i32(p.x.phx), KernelArg::i32(p.x.phy * p.x.phx),
-                KernelArg::i32(p.x.Wq), KernelArg::i32(p.x.plane), KernelArg::i32(p.plane_dy), KernelArg::i32(p.nvec),
-                KernelArg::i32(p.total_vec), KernelArg::i32(p.chunk_vec), KernelArg::i32(nkb),
-                KernelArg::i32(p.taps_per_item), KernelArg::buffer(xq), KernelArg::buffer(dyf),
-                KernelArg::buffer(partial)},
-               flops(c.graph(), c.node()), bp);
-    }
+    l.xq = gathered ? c.in_buf(2) : in_place ? c.in_buf(1) : c.scratch(static_cast<size_t>(p.x.total) * es);
+    if (!gathered && !in_place) emit_gather(c, p.x, c.in_buf(1), l.xq, t, l.gather_x_bytes);
+    int64_t outn = g.K * g.C * g.kh * g.kw;
+    l.partial = p.nchunks > 1 ? c.scratch(static_cast<size_t>(outn * p.nchunks) * es) : c.out_buf();
+    l.flops = flops(c.graph(), c.node());
+    weight_grad_algorithm(p).emit(l);
     if (p.nchunks > 1) {
       cl_kernel kr = c.kernel("conv", "conv_wgrad_reduce", c.dtype_options(t));
       launch_chunks(c, kr, static_cast<size_t>(outn), 1, group1d(c, kr),
-                    {KernelArg::i32(outn), KernelArg::i32(p.nchunks), KernelArg::buffer(partial),
+                    {KernelArg::i32(outn), KernelArg::i32(p.nchunks), KernelArg::buffer(l.partial),
                      KernelArg::buffer(c.out_buf())},
-                    0, total_bytes - bx - bd - bp);
+                    0, total_bytes - l.gather_x_bytes - l.dy_bytes - l.partial_bytes);
     }
   }
   bool differentiable() const override { return false; }
@@ -1333,7 +1524,73 @@ class ReflectPad2dGradOp : public OpDef {
   bool differentiable() const override { return false; }
 };
 
+template <typename Table>
+void append_names(const Table& table, std::vector<std::string>* names) {
+  for (const auto& algo : table) names->push_back(algo.name);
+}
+
+std::vector<std::string> forced_algorithms() {
+  std::vector<std::string> forced;
+  const std::string list = settings().conv_algorithms;
+  const std::vector<std::string> known = conv_algorithm_names();
+  for (size_t start = 0; start < list.size();) {
+    size_t end = std::min(list.find(',', start), list.size());
+    std::string name = list.substr(start, end - start);
+    start = end + 1;
+    if (name.empty()) continue;
+    if (std::find(known.begin(), known.end(), name) == known.end()) {
+      std::string all;
+      for (const std::string& k : known) all += (all.empty() ? "" : ", ") + k;
+      throw Error("CLGRAPH_CONV_ALGORITHMS names '" + name + "': expected a comma-separated list of " + all);
+    }
+    forced.push_back(name);
+  }
+  return forced;
+}
+
+// A core's algorithm, and where it reads the source as it is though the
+// algorithm gathers (the gather would copy it unchanged).
+std::string core_description(const Core& a, DType t) {
+  std::string name = a.algorithm->name;
+  if (!a.algorithm->in_place && no_gather(a, dtype_size(t))) name += " (source read as it is)";
+  return name;
+}
+
+std::string input_grad_description(const InputGrad& ig, DType t) {
+  std::string d = ig.algorithm->name;
+  if (ig.paired) return d;
+  std::vector<std::string> phases;
+  for (const Core& a : ig.phases) {
+    std::string p = core_description(a, t);
+    if (std::find(phases.begin(), phases.end(), p) == phases.end()) phases.push_back(p);
+  }
+  for (size_t i = 0; i < phases.size(); ++i) d += (i ? ", " : ": ") + phases[i];
+  return d + (ig.shared ? "; one gather of dy" : "");
+}
+
 }  // namespace
+
+std::vector<std::string> conv_algorithm_names() {
+  std::vector<std::string> names;
+  append_names(kCoreAlgorithms, &names);
+  append_names(kInputGradAlgorithms, &names);
+  append_names(kWeightGradAlgorithms, &names);
+  return names;
+}
+
+ConvAlgorithmChoice conv_algorithms(const Shape& x, const Shape& w, int stride, int padding, PaddingMode mode,
+                                    DType t) {
+  const Attrs at = {{"stride", int64_t{stride}}, {"padding", int64_t{padding}},
+                    {"mode", int64_t{mode == PaddingMode::Reflect ? 1 : 0}}, {"kh", w[2]}, {"kw", w[3]}};
+  const Geometry g = geometry(x, w, at);
+  ConvAlgorithmChoice choice;
+  choice.forward = core_description(forward_gather(g), t);
+  // A reflect-padded conv's input gradient is that of the padded image.
+  const int64_t p = g.mode == 1 ? 0 : g.p, h = g.mode == 1 ? g.Hp : g.H, wd = g.mode == 1 ? g.Wp : g.W;
+  choice.input_grad = input_grad_description(input_grad_plan({g.N, g.K, g.Hout, g.Wout}, w, g.s, p, h, wd), t);
+  choice.weight_grad = wgrad_plan({g.N, g.K, g.Hout, g.Wout}, x, at).algorithm;
+  return choice;
+}
 
 CLG_REGISTER_OP(new Conv2dOp());
 CLG_REGISTER_OP(new Conv2dGradInputOp());
