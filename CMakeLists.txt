@@ -52,6 +52,36 @@ if(CLGRAPH_MPI)
   find_package(MPI REQUIRED COMPONENTS CXX)
 endif()
 
+# Each kernel's parameters are declared once, in kernels/<family>.args
+# (tools/kernel_args/declaration.h): clgraph_kernel_args writes from them
+# the OpenCL parameter lists (CLG_PARAMS_<kernel>, embedded ahead of the
+# family's source) and the host's argument structs
+# (generated/kernel_args/<family>.h).
+add_library(clgraph_kernel_decl STATIC tools/kernel_args/declaration.cpp)
+target_include_directories(clgraph_kernel_decl PUBLIC ${CMAKE_SOURCE_DIR})
+target_compile_options(clgraph_kernel_decl PRIVATE ${CLGRAPH_WARNINGS})
+add_executable(clgraph_kernel_args tools/kernel_args/generate.cpp)
+target_link_libraries(clgraph_kernel_args PRIVATE clgraph_kernel_decl)
+target_compile_options(clgraph_kernel_args PRIVATE ${CLGRAPH_WARNINGS})
+file(GLOB CLGRAPH_KERNEL_DECLARATIONS CONFIGURE_DEPENDS ${CMAKE_SOURCE_DIR}/kernels/*.args)
+set(CLGRAPH_KERNEL_PARAMS_DIR ${CMAKE_BINARY_DIR}/generated/kernel_params)
+set(CLGRAPH_KERNEL_PARAMS "")
+set(CLGRAPH_KERNEL_ARG_HEADERS "")
+foreach(decl ${CLGRAPH_KERNEL_DECLARATIONS})
+  get_filename_component(family ${decl} NAME_WE)
+  set(params ${CLGRAPH_KERNEL_PARAMS_DIR}/${family}.cl)
+  set(header ${CMAKE_BINARY_DIR}/generated/kernel_args/${family}.h)
+  add_custom_command(
+    OUTPUT ${params} ${header}
+    COMMAND ${CMAKE_COMMAND} -E make_directory ${CLGRAPH_KERNEL_PARAMS_DIR} ${CMAKE_BINARY_DIR}/generated/kernel_args
+    COMMAND clgraph_kernel_args ${decl} ${family} ${params} ${header}
+    DEPENDS clgraph_kernel_args ${decl}
+    COMMENT "Generating the kernel arguments of kernels/${family}.cl"
+    VERBATIM)
+  list(APPEND CLGRAPH_KERNEL_PARAMS ${params})
+  list(APPEND CLGRAPH_KERNEL_ARG_HEADERS ${header})
+endforeach()
+
 # OpenCL C sources are embedded into the binary so that it runs from any directory.
 file(GLOB CLGRAPH_KERNEL_SOURCES CONFIGURE_DEPENDS ${CMAKE_SOURCE_DIR}/kernels/*.cl)
 set(CLGRAPH_EMBEDDED ${CMAKE_BINARY_DIR}/generated/embedded_kernels.cpp)
@@ -59,8 +89,8 @@ string(REPLACE ";" "|" CLGRAPH_KERNEL_LIST "${CLGRAPH_KERNEL_SOURCES}")
 add_custom_command(
   OUTPUT ${CLGRAPH_EMBEDDED}
   COMMAND ${CMAKE_COMMAND} -DOUT=${CLGRAPH_EMBEDDED} "-DSOURCES=${CLGRAPH_KERNEL_LIST}"
-          -P ${CMAKE_SOURCE_DIR}/cmake/embed_kernels.cmake
-  DEPENDS ${CLGRAPH_KERNEL_SOURCES} ${CMAKE_SOURCE_DIR}/cmake/embed_kernels.cmake
+          -DPARAMS_DIR=${CLGRAPH_KERNEL_PARAMS_DIR} -P ${CMAKE_SOURCE_DIR}/cmake/embed_kernels.cmake
+  DEPENDS ${CLGRAPH_KERNEL_SOURCES} ${CLGRAPH_KERNEL_PARAMS} ${CMAKE_SOURCE_DIR}/cmake/embed_kernels.cmake
   COMMENT "Embedding OpenCL kernels"
   VERBATIM)
 
@@ -74,8 +104,8 @@ target_compile_options(clgraph_runtime PRIVATE ${CLGRAPH_WARNINGS})
 # Ops register themselves from static initialisers, so the graph library is an
 # object library: a static archive would let the linker drop unreferenced ops.
 file(GLOB CLGRAPH_GRAPH_SOURCES CONFIGURE_DEPENDS graph/*.cpp graph/ops/*.cpp)
-add_library(clgraph_graph OBJECT ${CLGRAPH_GRAPH_SOURCES})
-target_include_directories(clgraph_graph PUBLIC ${CMAKE_SOURCE_DIR} ${CLBLAST_INCLUDE_DIR})
+add_library(clgraph_graph OBJECT ${CLGRAPH_GRAPH_SOURCES} ${CLGRAPH_KERNEL_ARG_HEADERS})
+target_include_directories(clgraph_graph PUBLIC ${CMAKE_SOURCE_DIR} ${CMAKE_BINARY_DIR}/generated ${CLBLAST_INCLUDE_DIR})
 target_link_libraries(clgraph_graph PUBLIC clgraph_runtime nlohmann_json::nlohmann_json ${CLBLAST_LIBRARY})
 target_compile_options(clgraph_graph PRIVATE ${CLGRAPH_WARNINGS})
 

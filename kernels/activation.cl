@@ -11,8 +11,7 @@ CLG_INLINE size_t row_base(const int row, const int L, const int inner) {
 }
 
 // Numerically stable: the row maximum is subtracted before exponentiating.
-__kernel void softmax_forward(const int rows, const int L, const int inner, const int log_mode,
-                              __global const real* restrict x, __global real* restrict y) {
+__kernel void softmax_forward(CLG_PARAMS_softmax_forward) {
   const int row = get_global_id(0);
   if (row >= rows) return;
   const size_t b = row_base(row, L, inner);
@@ -32,9 +31,7 @@ __kernel void softmax_forward(const int rows, const int L, const int inner, cons
 // From the forward output y and the incoming gradient g:
 //   softmax:     dx = y (g - sum(g y))
 //   log_softmax: dx = g - exp(y) sum(g)
-__kernel void softmax_backward(const int rows, const int L, const int inner, const int log_mode,
-                               __global const real* restrict y, __global const real* restrict g,
-                               __global real* restrict dx) {
+__kernel void softmax_backward(CLG_PARAMS_softmax_backward) {
   const int row = get_global_id(0);
   if (row >= rows) return;
   const size_t b = row_base(row, L, inner);
@@ -75,10 +72,7 @@ CLG_INLINE uint dropout_key(const uint seed_lo, const uint seed_hi, const uint s
 // elements are scaled by 1/(1-p). The mask (0 or the scale) is stored for
 // the gradient. The step is read from a device buffer so that recorded
 // launches replay unchanged while masks differ from step to step.
-__kernel void dropout_forward(const int n, __global const real* restrict x, __global const real* restrict step,
-                              const uint seed_lo, const uint seed_hi, const uint threshold, const real scale,
-                              __global real* restrict y, __global real* restrict mask, const int per_sample,
-                              const int n_mul, const int n_add) {
+__kernel void dropout_forward(CLG_PARAMS_dropout_forward) {
   const int i = get_global_id(0);
   if (i >= n) return;
   const uint key = dropout_key(seed_lo, seed_hi, (uint)step[0]);
@@ -92,6 +86,6 @@ __kernel void dropout_forward(const int n, __global const real* restrict x, __gl
 
 // Runs after dropout_forward on the in-order queue; a separate launch because
 // a kernel cannot order its own reads of the step before one item's write.
-__kernel void dropout_advance(__global real* restrict step) {
+__kernel void dropout_advance(CLG_PARAMS_dropout_advance) {
   if (get_global_id(0) == 0) step[0] += (real)1;
 }

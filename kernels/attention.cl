@@ -16,9 +16,7 @@ CLG_INLINE __global const real* table_row(const int r, const int RH, const int H
 }
 
 // P[bi, r] for bi over B*HW query rows, r over RH + RW used offsets.
-__kernel void rel_pos_project(const int rows, const int H, const int W, const int Hm, const int Wm, const int dk,
-                              __global const real* restrict q, __global const real* restrict rh,
-                              __global const real* restrict rw, __global real* restrict P) {
+__kernel void rel_pos_project(CLG_PARAMS_rel_pos_project) {
   const int r = get_global_id(0);
   const int bi = get_global_id(1);
   const int RH = 2 * H - 1, R = RH + 2 * W - 1;
@@ -31,8 +29,7 @@ __kernel void rel_pos_project(const int rows, const int H, const int W, const in
 }
 
 // out[bi, j] = P[bi, y_j - y_i + H - 1] + P[bi, RH + x_j - x_i + W - 1]
-__kernel void rel_pos_expand(const int rows, const int H, const int W, __global const real* restrict P,
-                             __global real* restrict out) {
+__kernel void rel_pos_expand(CLG_PARAMS_rel_pos_expand) {
   const int j = get_global_id(0);
   const int bi = get_global_id(1);
   const int HW = H * W;
@@ -47,8 +44,7 @@ __kernel void rel_pos_expand(const int rows, const int H, const int W, __global 
 
 // Gp[bi, r]: the sum of g[bi, j] over the keys j at offset r from query i
 // (a row of keys for a height offset, a column for a width offset).
-__kernel void rel_pos_reduce(const int rows, const int H, const int W, __global const real* restrict g,
-                             __global real* restrict Gp) {
+__kernel void rel_pos_reduce(CLG_PARAMS_rel_pos_reduce) {
   const int r = get_global_id(0);
   const int bi = get_global_id(1);
   const int RH = 2 * H - 1, R = RH + 2 * W - 1;
@@ -71,9 +67,7 @@ __kernel void rel_pos_reduce(const int rows, const int H, const int W, __global 
 }
 
 // dq[bi, d] = sum_r Gp[bi, r] T[r, d]
-__kernel void rel_pos_grad_q(const int rows, const int H, const int W, const int Hm, const int Wm, const int dk,
-                             __global const real* restrict Gp, __global const real* restrict rh,
-                             __global const real* restrict rw, __global real* restrict dq) {
+__kernel void rel_pos_grad_q(CLG_PARAMS_rel_pos_grad_q) {
   const int d = get_global_id(0);
   const int bi = get_global_id(1);
   if (d >= dk || bi >= rows) return;
@@ -86,9 +80,7 @@ __kernel void rel_pos_grad_q(const int rows, const int H, const int W, const int
 
 // d table[row, d] = sum_bi Gp[bi, r(row)] q[bi, d]; rows of offsets that do
 // not occur on an H x W map get zero. Launched over both tables' rows.
-__kernel void rel_pos_grad_tables(const int rows, const int H, const int W, const int Hm, const int Wm, const int dk,
-                                  __global const real* restrict Gp, __global const real* restrict q,
-                                  __global real* restrict drh, __global real* restrict drw) {
+__kernel void rel_pos_grad_tables(CLG_PARAMS_rel_pos_grad_tables) {
   const int d = get_global_id(0);
   const int trow = get_global_id(1);  // [0, 2Hm-1) height table, then width table
   const int TH = 2 * Hm - 1, TW = 2 * Wm - 1;

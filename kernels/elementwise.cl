@@ -59,9 +59,7 @@
 // Every kernel takes the op last: a stamped kernel and its _switch kernel
 // take the same arguments (EmitContext::kernel's generic build).
 #define DEFINE_UNARY(name, expr)                                                              \
-  __kernel void unary_##name(const int n, __global const real* restrict X_,                  \
-                             __global real* restrict Y_, const real p0, const real p1,        \
-                             const int op) {                                                  \
+  __kernel void unary_##name(CLG_PARAMS_unary) {                                              \
     const int i = flat_global_id();                                                           \
     if (i < n) {                                                                              \
       const real x = X_[i];                                                                   \
@@ -70,19 +68,14 @@
   }
 
 #define DEFINE_BINARY(name, expr)                                                                       \
-  __kernel void binary_##name(const int n, __global const real* restrict A_,                            \
-                              __global const real* restrict B_, __global real* restrict Y_,             \
-                              const real p0, const real p1, const int op) {                             \
+  __kernel void binary_##name(CLG_PARAMS_binary) {                                                      \
     const int i = flat_global_id();                                                                     \
     if (i < n) {                                                                                        \
       const real a = A_[i], b = B_[i];                                                                  \
       Y_[i] = (expr);                                                                                   \
     }                                                                                                   \
   }                                                                                                     \
-  __kernel void bcast_##name(const int rows, const int inner, const int chunk, const int rank,          \
-                             const int8 dims, const int8 sa, const int8 sb, const int ia, const int ib, \
-                             __global const real* restrict A_, __global const real* restrict B_,        \
-                             __global real* restrict Y_, const real p0, const real p1, const int op) {  \
+  __kernel void bcast_##name(CLG_PARAMS_bcast) {                                                        \
     int row, x0, x1, oa, ob;                                                                            \
     if (!broadcast_row(rows, inner, chunk, rank, dims, sa, sb, &row, &x0, &x1, &oa, &ob)) return;       \
     __global const real* restrict pa = A_ + oa;                                                         \
@@ -143,22 +136,17 @@ CLG_INLINE real binary_apply(const int op, const real a, const real b, const rea
 #undef UNARY_CASE
 #undef BINARY_CASE
 
-__kernel void unary_switch(const int n, __global const real* restrict X_, __global real* restrict Y_, const real p0,
-                           const real p1, const int op) {
+__kernel void unary_switch(CLG_PARAMS_unary) {
   const int i = flat_global_id();
   if (i < n) Y_[i] = unary_apply(op, X_[i], p0, p1);
 }
 
-__kernel void binary_switch(const int n, __global const real* restrict A_, __global const real* restrict B_,
-                            __global real* restrict Y_, const real p0, const real p1, const int op) {
+__kernel void binary_switch(CLG_PARAMS_binary) {
   const int i = flat_global_id();
   if (i < n) Y_[i] = binary_apply(op, A_[i], B_[i], p0, p1);
 }
 
-__kernel void bcast_switch(const int rows, const int inner, const int chunk, const int rank, const int8 dims,
-                           const int8 sa, const int8 sb, const int ia, const int ib, __global const real* restrict A_,
-                           __global const real* restrict B_, __global real* restrict Y_, const real p0, const real p1,
-                           const int op) {
+__kernel void bcast_switch(CLG_PARAMS_bcast) {
   int row, x0, x1, oa, ob;
   if (!broadcast_row(rows, inner, chunk, rank, dims, sa, sb, &row, &x0, &x1, &oa, &ob)) return;
   __global const real* restrict pa = A_ + oa;
@@ -170,18 +158,16 @@ __kernel void bcast_switch(const int rows, const int inner, const int chunk, con
 // Gradient accumulation (graph/autodiff.cpp): the sum of 3 or 4 tensors of
 // one shape in one pass, added left to right as a chain of adds would (the
 // same rounding), reading each once.
-__kernel void sum3(const int n, __global const real* restrict A_, __global const real* restrict B_,
-                   __global const real* restrict C_, __global real* restrict Y_) {
+__kernel void sum3(CLG_PARAMS_sum3) {
   const int i = flat_global_id();
   if (i < n) Y_[i] = (A_[i] + B_[i]) + C_[i];
 }
-__kernel void sum4(const int n, __global const real* restrict A_, __global const real* restrict B_,
-                   __global const real* restrict C_, __global const real* restrict D_, __global real* restrict Y_) {
+__kernel void sum4(CLG_PARAMS_sum4) {
   const int i = flat_global_id();
   if (i < n) Y_[i] = ((A_[i] + B_[i]) + C_[i]) + D_[i];
 }
 
-__kernel void fill(const int n, __global real* restrict Y_, const real value) {
+__kernel void fill(CLG_PARAMS_fill) {
   const int i = flat_global_id();
   if (i < n) Y_[i] = value;
 }

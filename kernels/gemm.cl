@@ -43,8 +43,7 @@
 // vector loads; a transposed one is gathered, the work-item's consecutive
 // rows reading consecutive addresses of each of the 32 columns.
 // Global: (ceil(K/PACK_ROWS), ceil(N/32), batch).
-__kernel void gemm_pack_b(const int N, const int K, __global const real* restrict B, const int bk, const int bn,
-                          const long b_batch, __global real* restrict Bp) {
+__kernel void gemm_pack_b(CLG_PARAMS_gemm_pack_b) {
   // A work-item packs PACK_ROWS rows of one panel (work-groups of one on
   // CPUs): one work-group size for every GEMM, so PoCL generates this
   // kernel's code once, and enough work per work-group to pay for it.
@@ -67,10 +66,7 @@ __kernel void gemm_pack_b(const int N, const int K, __global const real* restric
 
 // Global: (ceil(M/TM), ceil(N/32), batch); Bp is gemm_pack_b's output with
 // b_batch its per-batch stride (0 for a B shared by the batch).
-__kernel void gemm_tile(const int M, const int N, __global const real* restrict A, const int apanel, const int am,
-                        const long a_batch, __global const real* restrict Bp, const long b_batch,
-                        __global real* restrict C, const int ldc, const long c_batch, const int K_arg,
-                        const int ak_arg) {
+__kernel void gemm_tile(CLG_PARAMS_gemm_tile) {
 #ifdef GEMM_K
   const int K = GEMM_K;
   const int ak = GEMM_AK;

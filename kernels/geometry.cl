@@ -13,9 +13,7 @@
 // Both run over row tiles (launch_tiles: cw x ch pixels a work-item), so
 // that a pixel's column and row come from the loops, not from a division of
 // its flat index (which does not vectorise: p % W and p / W had PoCL gather).
-__kernel void backproject(const int P, const int W, __global const real* restrict depth,
-                          __global const real* restrict invK, __global real* restrict out, const int cw,
-                          const int ch) {
+__kernel void backproject(CLG_PARAMS_backproject) {
   const int x0 = get_global_id(0) * cw, y0 = get_global_id(1) * ch, n = get_global_id(2);
   const int x1 = min(x0 + cw, W), y1 = min(y0 + ch, P / W);
   __global const real* k = invK + n * 16;
@@ -34,9 +32,7 @@ __kernel void backproject(const int P, const int W, __global const real* restric
   }
 }
 
-__kernel void backproject_grad_depth(const int P, const int W, __global const real* restrict invK,
-                                     __global const real* restrict g, __global real* restrict gdepth, const int cw,
-                                     const int ch) {
+__kernel void backproject_grad_depth(CLG_PARAMS_backproject_grad_depth) {
   const int x0 = get_global_id(0) * cw, y0 = get_global_id(1) * ch, n = get_global_id(2);
   const int x1 = min(x0 + cw, W), y1 = min(y0 + ch, P / W);
   __global const real* k = invK + n * 16;
@@ -54,9 +50,7 @@ __kernel void backproject_grad_depth(const int P, const int W, __global const re
 
 // Pass 1 of the inv_K gradient: each work-item sums its chunk of pixels into
 // 9 partials (no float atomics; pass 2 adds the chunks in a fixed order).
-__kernel void backproject_grad_invk_partial(const int P, const int W, const int chunk, const int G,
-                                            __global const real* restrict depth, __global const real* restrict g,
-                                            __global real* restrict partial) {
+__kernel void backproject_grad_invk_partial(CLG_PARAMS_backproject_grad_invk_partial) {
   const int b = get_global_id(0), n = get_global_id(1);
   if (b >= G) return;
   __global const real* gp = g + n * 4 * P;
@@ -74,8 +68,7 @@ __kernel void backproject_grad_invk_partial(const int P, const int W, const int 
   for (int i = 0; i < 9; ++i) out[i] = acc[i];
 }
 
-__kernel void backproject_grad_invk_final(const int N, const int G, __global const real* restrict partial,
-                                          __global real* restrict ginvK) {
+__kernel void backproject_grad_invk_final(CLG_PARAMS_backproject_grad_invk_final) {
   const int n = get_global_id(0);
   if (n >= N) return;
   real acc[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
@@ -99,9 +92,7 @@ CLG_INLINE void proj_matrix(__global const real* K, __global const real* T, real
       Pm[r * 4 + c] = K[r * 4 + 0] * T[c] + K[r * 4 + 1] * T[4 + c] + K[r * 4 + 2] * T[8 + c] + K[r * 4 + 3] * T[12 + c];
 }
 
-__kernel void project(const int P, __global const real* restrict X, __global const real* restrict K,
-                      __global const real* restrict T, __global real* restrict coords, __global real* restrict z,
-                      const int chunk) {
+__kernel void project(CLG_PARAMS_project) {
   const int n = get_global_id(2);
   int p0, p1;
   chunk_range(P, chunk, &p0, &p1);
@@ -133,10 +124,7 @@ CLG_INLINE void proj_dx(const real* Pm, const real X0, const real X1, const real
   gx[2] = -(gu * x0 + gv * x1) * inv * inv;
 }
 
-__kernel void project_grad_points(const int P, const int has_gz, __global const real* restrict X,
-                                  __global const real* restrict K, __global const real* restrict T,
-                                  __global const real* restrict gc, __global const real* restrict gz,
-                                  __global real* restrict gX, const int chunk) {
+__kernel void project_grad_points(CLG_PARAMS_project_grad_points) {
   const int n = get_global_id(2);
   int p0, p1;
   chunk_range(P, chunk, &p0, &p1);
@@ -156,10 +144,7 @@ __kernel void project_grad_points(const int P, const int has_gz, __global const 
 
 // Pass 1 of the pose gradient: per chunk of pixels, the 12 sums
 // d loss / d P[r][j] = sum_p gx_r X_j and the 4 sums of gz X_j.
-__kernel void project_grad_pose_partial(const int P, const int chunk, const int G, const int has_gz,
-                                        __global const real* restrict X, __global const real* restrict K,
-                                        __global const real* restrict T, __global const real* restrict gc,
-                                        __global const real* restrict gz, __global real* restrict partial) {
+__kernel void project_grad_pose_partial(CLG_PARAMS_project_grad_pose_partial) {
   const int b = get_global_id(0), n = get_global_id(1);
   if (b >= G) return;
   real Pm[12];
@@ -186,9 +171,7 @@ __kernel void project_grad_pose_partial(const int P, const int chunk, const int 
 
 // Pass 2: with M = K T, dL/dM has rows 0-2 from the partials and row 3 zero;
 // dL/dT = K^T dL/dM (+ the z row), dL/dK = dL/dM T^T.
-__kernel void project_grad_pose_final(const int N, const int G, __global const real* restrict K,
-                                      __global const real* restrict T, __global const real* restrict partial,
-                                      __global real* restrict gT, __global real* restrict gK) {
+__kernel void project_grad_pose_final(CLG_PARAMS_project_grad_pose_final) {
   const int n = get_global_id(0);
   if (n >= N) return;
   real acc[16];
@@ -258,7 +241,7 @@ CLG_INLINE void rodrigues_grad(const real vx, const real vy, const real vz, cons
   for (int k = 0; k < 3; ++k) gv[k] = ga[k] / s + (gth - gav / (s * s)) * v[k] * inv_th;
 }
 
-__kernel void axisangle_to_rotation(const int N, __global const real* restrict V, __global real* restrict out) {
+__kernel void axisangle_to_rotation(CLG_PARAMS_axisangle_to_rotation) {
   const int n = get_global_id(0);
   if (n >= N) return;
   real R[9];
@@ -272,8 +255,7 @@ __kernel void axisangle_to_rotation(const int N, __global const real* restrict V
   o[15] = (real)1;
 }
 
-__kernel void axisangle_to_rotation_grad(const int N, __global const real* restrict V, __global const real* restrict G,
-                                         __global real* restrict gV) {
+__kernel void axisangle_to_rotation_grad(CLG_PARAMS_axisangle_to_rotation_grad) {
   const int n = get_global_id(0);
   if (n >= N) return;
   real g3[9];
@@ -285,8 +267,7 @@ __kernel void axisangle_to_rotation_grad(const int N, __global const real* restr
 }
 
 // M = [R | t] or, inverted, [R^T | -R^T t].
-__kernel void transformation_from_parameters(const int N, const int invert, __global const real* restrict V,
-                                             __global const real* restrict Tr, __global real* restrict out) {
+__kernel void transformation_from_parameters(CLG_PARAMS_transformation_from_parameters) {
   const int n = get_global_id(0);
   if (n >= N) return;
   real R[9];
@@ -305,9 +286,7 @@ __kernel void transformation_from_parameters(const int N, const int invert, __gl
   o[15] = (real)1;
 }
 
-__kernel void transformation_from_parameters_grad(const int N, const int invert, __global const real* restrict V,
-                                                  __global const real* restrict Tr, __global const real* restrict G,
-                                                  __global real* restrict gV, __global real* restrict gT) {
+__kernel void transformation_from_parameters_grad(CLG_PARAMS_transformation_from_parameters_grad) {
   const int n = get_global_id(0);
   if (n >= N) return;
   __global const real* g = G + n * 16;
@@ -337,8 +316,7 @@ __kernel void transformation_from_parameters_grad(const int N, const int invert,
 
 // C = op(A) op(B) for batched 4x4 matrices; a batch stride of 0 shares one
 // matrix across the batch.
-__kernel void mat4_mul(const int N, const int ta, const int tb, const int sa, const int sb,
-                       __global const real* restrict A, __global const real* restrict B, __global real* restrict C) {
+__kernel void mat4_mul(CLG_PARAMS_mat4_mul) {
   const int e = get_global_id(0);
   if (e >= N * 16) return;
   const int n = e / 16, i = (e / 4) % 4, j = e % 4;
@@ -350,7 +328,7 @@ __kernel void mat4_mul(const int N, const int ta, const int tb, const int sa, co
 }
 
 // Inverse of a rigid transform [R | t; 0 0 0 1]: [R^T | -R^T t].
-__kernel void rigid_inverse(const int N, __global const real* restrict M, __global real* restrict out) {
+__kernel void rigid_inverse(CLG_PARAMS_rigid_inverse) {
   const int n = get_global_id(0);
   if (n >= N) return;
   __global const real* m = M + n * 16;
@@ -367,8 +345,7 @@ __kernel void rigid_inverse(const int N, __global const real* restrict M, __glob
   o[15] = (real)1;
 }
 
-__kernel void rigid_inverse_grad(const int N, __global const real* restrict M, __global const real* restrict G,
-                                 __global real* restrict gM) {
+__kernel void rigid_inverse_grad(CLG_PARAMS_rigid_inverse_grad) {
   const int n = get_global_id(0);
   if (n >= N) return;
   __global const real* m = M + n * 16;
@@ -437,15 +414,11 @@ CLG_INLINE void bilinear_sample_pixels(const int C, const int Hs, const int Ws, 
   }
 }
 
-__kernel void bilinear_sample(const int C, const int Hs, const int Ws, const int Po,
-                              __global const real* restrict img, __global const real* restrict coords,
-                              __global real* restrict out, const int chunk) {
+__kernel void bilinear_sample(CLG_PARAMS_bilinear_sample) {
   bilinear_sample_pixels(C, Hs, Ws, Po, img, coords, out, chunk, kUnrolledChannels);
 }
 
-__kernel void bilinear_sample_any(const int C, const int Hs, const int Ws, const int Po,
-                                  __global const real* restrict img, __global const real* restrict coords,
-                                  __global real* restrict out, const int chunk) {
+__kernel void bilinear_sample_any(CLG_PARAMS_bilinear_sample) {
   bilinear_sample_pixels(C, Hs, Ws, Po, img, coords, out, chunk, C);
 }
 
@@ -484,17 +457,11 @@ CLG_INLINE void bilinear_sample_grad_coords_pixels(const int C, const int Hs, co
   }
 }
 
-__kernel void bilinear_sample_grad_coords(const int C, const int Hs, const int Ws, const int Po,
-                                          __global const real* restrict img, __global const real* restrict coords,
-                                          __global const real* restrict g, __global real* restrict gcoords,
-                                          const int chunk) {
+__kernel void bilinear_sample_grad_coords(CLG_PARAMS_bilinear_sample_grad_coords) {
   bilinear_sample_grad_coords_pixels(C, Hs, Ws, Po, img, coords, g, gcoords, chunk, kUnrolledChannels);
 }
 
-__kernel void bilinear_sample_grad_coords_any(const int C, const int Hs, const int Ws, const int Po,
-                                              __global const real* restrict img,
-                                              __global const real* restrict coords, __global const real* restrict g,
-                                              __global real* restrict gcoords, const int chunk) {
+__kernel void bilinear_sample_grad_coords_any(CLG_PARAMS_bilinear_sample_grad_coords) {
   bilinear_sample_grad_coords_pixels(C, Hs, Ws, Po, img, coords, g, gcoords, chunk, C);
 }
 
@@ -504,10 +471,7 @@ __kernel void bilinear_sample_grad_coords_any(const int C, const int Hs, const i
 // scatter; bands give parallelism beyond the batch on devices with many
 // compute units. Samples of neighbouring output pixels land close together,
 // so the read-modify-writes stay in cache.
-__kernel void bilinear_sample_grad_image_partial(const int C, const int Hs, const int Ws, const int Po,
-                                                 const int band_len, const int bands,
-                                                 __global const real* restrict coords,
-                                                 __global const real* restrict g, __global real* restrict partial) {
+__kernel void bilinear_sample_grad_image_partial(CLG_PARAMS_bilinear_sample_grad_image_partial) {
   const int b = get_global_id(0), n = get_global_id(1);
   if (b >= bands) return;
   const int Ps = Hs * Ws;
@@ -532,8 +496,7 @@ __kernel void bilinear_sample_grad_image_partial(const int C, const int Hs, cons
 }
 
 // Pass 2 (only with several bands): the partials summed in band order.
-__kernel void sum_bands(const int count, const int bands, __global const real* restrict partial,
-                        __global real* restrict out) {
+__kernel void sum_bands(CLG_PARAMS_sum_bands) {
   const int i = flat_global_id(), n = get_global_id(2);
   if (i >= count) return;
   real s = (real)0;
@@ -547,9 +510,7 @@ __kernel void sum_bands(const int count, const int bands, __global const real* r
 
 // 1 where the projected pixel lies inside [0, W-1] x [0, H-1] (and, when
 // asked, the point is in front of the source camera).
-__kernel void inside_image_mask(const int P, const int Hs, const int Ws, const int use_z,
-                                __global const real* restrict coords, __global const real* restrict z,
-                                __global real* restrict mask) {
+__kernel void inside_image_mask(CLG_PARAMS_inside_image_mask) {
   const int i = flat_global_id();
   if (i >= P) return;
   const real u = coords[i * 2], v = coords[i * 2 + 1];

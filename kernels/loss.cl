@@ -20,8 +20,7 @@ CLG_INLINE int reflect1(const int i, const int n) { return i < 0 ? -i : (i >= n 
 // neighbouring work-items are then neighbouring addresses, which PoCL loads
 // as vectors (reflected indices computed per pixel became vector gathers and
 // ran at 0.6 GB/s).
-__kernel void ssim_pad(const int H, const int W, __global const real* restrict X, __global const real* restrict Y,
-                       __global real* restrict Xp, __global real* restrict Yp) {
+__kernel void ssim_pad(CLG_PARAMS_ssim_pad) {
   const int xo = get_global_id(0), yo = get_global_id(1), q = get_global_id(2);
   const int Wp = W + 2, Hp = H + 2;
   if (xo >= Wp || yo >= Hp) return;
@@ -80,8 +79,7 @@ CLG_INLINE real ssim_loss(const real* s, const real g, real* grad) {
 }
 
 // Per channel: out [N,C,H,W].
-__kernel void ssim_map(const int H, const int W, __global const real* restrict Xp, __global const real* restrict Yp,
-                       __global real* restrict out) {
+__kernel void ssim_map(CLG_PARAMS_ssim_map) {
   const int x = get_global_id(0), y = get_global_id(1), plane = get_global_id(2);
   if (x >= W || y >= H) return;
   const size_t pp = (size_t)plane * (H + 2) * (W + 2);
@@ -95,9 +93,7 @@ __kernel void ssim_map(const int H, const int W, __global const real* restrict X
 // channel's terms are added into the output row by a loop over columns,
 // which LLVM vectorises (per pixel, the statistics' x and y sums had been
 // paired into 2-lane vectors first, see ssim_grad_stats).
-__kernel void photometric_error(const int H, const int W, const int C, const real alpha,
-                                __global const real* restrict Xp, __global const real* restrict Yp,
-                                __global real* restrict out, const int cw, const int ch) {
+__kernel void photometric_error(CLG_PARAMS_photometric_error) {
   const int x0 = get_global_id(0) * cw, y0 = get_global_id(1) * ch, n = get_global_id(2);
   const int x1 = min(x0 + cw, W), y1 = min(y0 + ch, H);
   const int Wp = W + 2;
@@ -127,10 +123,7 @@ __kernel void photometric_error(const int H, const int W, const int C, const rea
 // the x and y statistics into 2-lane vectors, which kept the loop scalar
 // ("instruction return type cannot be vectorized"); LLVM's loop vectorizer
 // takes the column loop first.
-__kernel void ssim_grad_stats(const int H, const int W, const int C, const int g_per_pixel, const real scale,
-                              const int planes, __global const real* restrict Xp, __global const real* restrict Yp,
-                              __global const real* restrict G, __global real* restrict coef, const int cw,
-                              const int ch) {
+__kernel void ssim_grad_stats(CLG_PARAMS_ssim_grad_stats) {
   const int x0 = get_global_id(0) * cw, y0 = get_global_id(1) * ch, plane = get_global_id(2);
   const int x1 = min(x0 + cw, W), y1 = min(y0 + ch, H);
   const int P = H * W, NCP = planes * P;
@@ -253,11 +246,7 @@ CLG_INLINE void ssim_grad_apply_tile(const int P, const int W, const int H, cons
 // steps run that one, 0.35 s of code generation fewer (EmitContext::kernel's
 // generic build).
 #define SSIM_GRAD_APPLY_KERNEL(name, interior)                                                                  \
-  __kernel void name(const int P, const int W, const int H, const int C, const int g_per_pixel,                 \
-                     const real l1_scale, const int planes, __global const real* restrict X,                    \
-                     __global const real* restrict Y, __global const real* restrict G,                          \
-                     __global const real* restrict coef, __global real* restrict GX, __global real* restrict GY, \
-                     const int cw, const int ch) {                                                              \
+  __kernel void name(CLG_PARAMS_ssim_grad_apply) {                                                              \
     ssim_grad_apply_tile(P, W, H, C, g_per_pixel, l1_scale, planes, X, Y, G, coef, GX, GY, cw, ch, interior);   \
   }
 SSIM_GRAD_APPLY_KERNEL(ssim_grad_apply, true)
@@ -359,11 +348,7 @@ CLG_INLINE uint counter_value(const int has_counter, __global const real* CNT) {
 // loops), and with loops over runtime counts automask_min ran scalar (7 ms a
 // call at 256x320, batch 2). The winner's index is kept for the gradient,
 // which so needs neither the candidates nor the noise.
-__kernel void automask_min(const int P, const uint seed, const real noise_std, const int has_counter,
-                           __global const real* restrict ID, __global const real* restrict RP,
-                           __global const real* restrict CNT, const int n_mul, const int n_add,
-                           __global real* restrict out, __global real* restrict mask,
-                           __global real* restrict winner) {
+__kernel void automask_min(CLG_PARAMS_automask_min) {
   // n_mul, n_add: this process's sample n is sample n * n_mul + n_add of a
   // data-parallel job's global batch, whose index the noise hashes.
   const int p = flat_global_id(), n = get_global_id(2), gn = n * n_mul + n_add;
@@ -392,9 +377,7 @@ __kernel void automask_min(const int P, const uint seed, const real noise_std, c
 }
 #else
 
-__kernel void automask_min_grad(const int P, const int Ki, const int Kr, __global const real* restrict winner,
-                                __global const real* restrict G, __global real* restrict GID,
-                                __global real* restrict GRP) {
+__kernel void automask_min_grad(CLG_PARAMS_automask_min_grad) {
   const int p = flat_global_id(), n = get_global_id(2);
   if (p >= P) return;
   const int k = (int)winner[n * P + p];
@@ -463,15 +446,11 @@ CLG_INLINE void smoothness_map_rows(const int P, const int W, const int H, const
   }
 }
 
-__kernel void smoothness_map(const int P, const int W, const int H, const int C, const real sx, const real sy,
-                             __global const real* restrict D, __global const real* restrict I,
-                             __global real* restrict out, const int cw, const int ch) {
+__kernel void smoothness_map(CLG_PARAMS_smoothness_map) {
   smoothness_map_rows(P, W, H, C, sx, sy, D, I, out, cw, ch, kSmoothChannels);
 }
 
-__kernel void smoothness_map_any(const int P, const int W, const int H, const int C, const real sx, const real sy,
-                                 __global const real* restrict D, __global const real* restrict I,
-                                 __global real* restrict out, const int cw, const int ch) {
+__kernel void smoothness_map_any(CLG_PARAMS_smoothness_map) {
   smoothness_map_rows(P, W, H, C, sx, sy, D, I, out, cw, ch, C);
 }
 
@@ -518,27 +497,18 @@ CLG_INLINE void smoothness_grad_disp_rows(const int P, const int W, const int H,
   }
 }
 
-__kernel void smoothness_grad_disp(const int P, const int W, const int H, const int C, const real sx, const real sy,
-                                   __global const real* restrict D, __global const real* restrict I,
-                                   __global const real* restrict G, __global real* restrict GD, const int cw,
-                                   const int ch) {
+__kernel void smoothness_grad_disp(CLG_PARAMS_smoothness_grad_disp) {
   smoothness_grad_disp_rows(P, W, H, C, sx, sy, D, I, G, GD, cw, ch, kSmoothChannels);
 }
 
-__kernel void smoothness_grad_disp_any(const int P, const int W, const int H, const int C, const real sx,
-                                       const real sy, __global const real* restrict D,
-                                       __global const real* restrict I, __global const real* restrict G,
-                                       __global real* restrict GD, const int cw, const int ch) {
+__kernel void smoothness_grad_disp_any(CLG_PARAMS_smoothness_grad_disp) {
   smoothness_grad_disp_rows(P, W, H, C, sx, sy, D, I, G, GD, cw, ch, C);
 }
 
 // d/dI of t = s |dd| exp(-mean_c |I(a) - I(b)|): -t/C sgn(I(a) - I(b)) at a, the
 // opposite at b. (Not on the training step's path: the images take no
 // gradient. Any C, a pixel at a time.)
-__kernel void smoothness_grad_image(const int P, const int W, const int H, const int C, const real sx,
-                                    const real sy, __global const real* restrict D, __global const real* restrict I,
-                                    __global const real* restrict G, __global real* restrict GI, const int cw,
-                                    const int ch) {
+__kernel void smoothness_grad_image(CLG_PARAMS_smoothness_grad_image) {
   const int x0 = get_global_id(0) * cw, y0 = get_global_id(1) * ch, n = get_global_id(2);
   const int x1 = min(x0 + cw, W), y1 = min(y0 + ch, H);
   __global const real* d = D + n * P;
@@ -568,17 +538,14 @@ __kernel void smoothness_grad_image(const int P, const int W, const int H, const
 // ---------------------------------------------------------------- depth consistency
 
 // mask |z - s| / (z + s), exactly 0 (not NaN) where the mask is 0.
-__kernel void depth_consistency_map(const int n, __global const real* restrict Z, __global const real* restrict S,
-                                    __global const real* restrict M, __global real* restrict out) {
+__kernel void depth_consistency_map(CLG_PARAMS_depth_consistency_map) {
   const int i = flat_global_id();
   if (i >= n) return;
   const real z = Z[i], s = S[i];
   out[i] = M[i] > (real)0 ? M[i] * fabs(z - s) / (z + s) : (real)0;
 }
 
-__kernel void depth_consistency_grad(const int n, __global const real* restrict Z, __global const real* restrict S,
-                                     __global const real* restrict M, __global const real* restrict G,
-                                     __global real* restrict GZ, __global real* restrict GS) {
+__kernel void depth_consistency_grad(CLG_PARAMS_depth_consistency_grad) {
   const int i = flat_global_id();
   if (i >= n) return;
   if (!(M[i] > (real)0)) {

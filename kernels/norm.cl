@@ -26,10 +26,7 @@ CLG_INLINE real bn_scale(__global const real* restrict s, const int c, const int
 // towards the batch ones with the unbiased variance, as torch.nn.BatchNorm2d;
 // with 2 (synchronised batch norm), invstd_out receives the biased variance
 // and the host takes the job's statistics from it.
-__kernel void bn_stats(const int N, const int C, const int HW, __global const real* restrict x,
-                       __global real* restrict mean_out, __global real* restrict invstd_out,
-                       __global real* restrict run_mean, __global real* restrict run_var, const real momentum,
-                       const real eps, const int update) {
+__kernel void bn_stats(CLG_PARAMS_bn_stats) {
   const int c = get_global_id(0);
   if (c >= C) return;
   const real count = (real)N * (real)HW;
@@ -67,10 +64,7 @@ __kernel void bn_stats(const int N, const int C, const int HW, __global const re
 // y = (x - mean) * s * weight + bias. Launched by launch_tiles over (pixel,
 // channel, image): a work-item covers cw pixels of one channel's plane (ch,
 // always 1 here, is the launch's rows per tile).
-__kernel void bn_apply(const int C, const int HW, const int from_var, const real eps, __global const real* restrict x,
-                       __global const real* restrict mean, __global const real* restrict scale,
-                       __global const real* restrict weight, __global const real* restrict bias,
-                       __global real* restrict y, const int cw, const int ch) {
+__kernel void bn_apply(CLG_PARAMS_bn_apply) {
   const int i0 = get_global_id(0) * cw, c = get_global_id(1), n = get_global_id(2);
   const int i1 = min(i0 + cw, HW);
   const size_t row = ((size_t)n * C + c) * HW;
@@ -80,10 +74,7 @@ __kernel void bn_apply(const int C, const int HW, const int from_var, const real
 
 // Per channel: sum(g) and sum(g * xhat), the two reductions every gradient
 // of batch norm needs (they are also d bias and d weight).
-__kernel void bn_backward_reduce(const int N, const int C, const int HW, const int from_var, const real eps,
-                                 __global const real* restrict x, __global const real* restrict g,
-                                 __global const real* restrict mean, __global const real* restrict scale,
-                                 __global real* restrict sum_g, __global real* restrict sum_gxhat) {
+__kernel void bn_backward_reduce(CLG_PARAMS_bn_backward_reduce) {
   const int c = get_global_id(0);
   if (c >= C) return;
   const real m = mean[c];
@@ -110,12 +101,7 @@ __kernel void bn_backward_reduce(const int N, const int C, const int HW, const i
 
 // Training: dx = w s (g - sum_g / M - xhat sum_gxhat / M), the gradient
 // through the batch statistics. Evaluation: dx = w s g.
-__kernel void bn_backward_input(const int C, const int HW, const int train, const int from_var, const real eps,
-                                const real inv_count, __global const real* restrict x,
-                                __global const real* restrict g, __global const real* restrict mean,
-                                __global const real* restrict scale, __global const real* restrict weight,
-                                __global const real* restrict sum_g, __global const real* restrict sum_gxhat,
-                                __global real* restrict dx, const int cw, const int ch) {
+__kernel void bn_backward_input(CLG_PARAMS_bn_backward_input) {
   const int i0 = get_global_id(0) * cw, c = get_global_id(1), n = get_global_id(2);
   const int i1 = min(i0 + cw, HW);
   const size_t row = ((size_t)n * C + c) * HW;

@@ -3,8 +3,7 @@
 // schedules, Adam's bias corrections), so the recorded launches never change.
 
 // hyper: lr, beta1, beta2, eps, 1 - beta1^t, 1 - beta2^t, weight_decay
-__kernel void adam(const int n, __global real* restrict p, __global const real* restrict g,
-                   __global real* restrict m, __global real* restrict v, __global const real* restrict hyper) {
+__kernel void adam(CLG_PARAMS_adam) {
   const int i = flat_global_id();
   if (i >= n) return;
   const real lr = hyper[0], b1 = hyper[1], b2 = hyper[2], eps = hyper[3];
@@ -20,8 +19,7 @@ __kernel void adam(const int n, __global real* restrict p, __global const real* 
 }
 
 // hyper: lr, momentum, weight_decay
-__kernel void sgd_momentum(const int n, __global real* restrict p, __global const real* restrict g,
-                           __global real* restrict buf, __global const real* restrict hyper) {
+__kernel void sgd_momentum(CLG_PARAMS_sgd_momentum) {
   const int i = flat_global_id();
   if (i >= n) return;
   const real lr = hyper[0], mom = hyper[1], wd = hyper[2];

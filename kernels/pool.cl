@@ -61,9 +61,7 @@ CLG_INLINE real max_window_checked(__global const real* xp, const int h0, const 
 // the plane's edges read the edge row again, which cannot change the
 // result: an equal value does not replace the maximum, and a NaN met again
 // leaves the same index.
-__kernel void max_pool2d_forward(const int H, const int W, const int OH, const int OW, const int k_arg, const int s_arg,
-                                 const int p_arg, __global const real* restrict x, __global real* restrict y,
-                                 __global real* restrict arg, const int cw, const int ch) {
+__kernel void max_pool2d_forward(CLG_PARAMS_max_pool2d_forward) {
   const int ow0 = get_global_id(0) * cw, oh0 = get_global_id(1) * ch, plane = get_global_id(2);
   const int ow1 = min(ow0 + cw, OW), oh1 = min(oh0 + ch, OH);
   // Inner columns: w0 = ow*S - P >= 0 and w0 + K <= W.
@@ -114,9 +112,7 @@ __kernel void max_pool2d_forward(const int H, const int W, const int OH, const i
 // that order, deterministically. (A gather per input pixel over the windows
 // covering it compared four argmaxes per pixel through vector gathers and
 // ran at 0.7 GB/s.)
-__kernel void max_pool2d_backward(const int H, const int W, const int OH, const int OW, const int k_arg, const int s_arg,
-                                  const int p_arg, const int planes, __global const real* restrict g,
-                                  __global const real* restrict arg, __global real* restrict dx) {
+__kernel void max_pool2d_backward(CLG_PARAMS_max_pool2d_backward) {
   const int plane = get_global_id(0);
   if (plane >= planes) return;
   __global real* restrict d = dx + (size_t)plane * H * W;
@@ -126,9 +122,7 @@ __kernel void max_pool2d_backward(const int H, const int W, const int OH, const 
   for (int o = 0; o < OH * OW; ++o) d[(int)ap[o]] += gp[o];
 }
 
-__kernel void avg_pool2d_forward(const int H, const int W, const int OH, const int OW, const int k_arg, const int s_arg,
-                                 const int p_arg, const real inv_area, __global const real* restrict x,
-                                 __global real* restrict y) {
+__kernel void avg_pool2d_forward(CLG_PARAMS_avg_pool2d_forward) {
   const int ow = get_global_id(0), oh = get_global_id(1), plane = get_global_id(2);
   if (ow >= OW || oh >= OH) return;
   const int h0 = oh * POOL_S - POOL_P, w0 = ow * POOL_S - POOL_P;
@@ -145,9 +139,7 @@ __kernel void avg_pool2d_forward(const int H, const int W, const int OH, const i
   y[(size_t)plane * OH * OW + oh * OW + ow] = acc * inv_area;
 }
 
-__kernel void avg_pool2d_backward(const int H, const int W, const int OH, const int OW, const int k_arg, const int s_arg,
-                                  const int p_arg, const real inv_area, __global const real* restrict g,
-                                  __global real* restrict dx) {
+__kernel void avg_pool2d_backward(CLG_PARAMS_avg_pool2d_backward) {
   const int iw = get_global_id(0), ih = get_global_id(1), plane = get_global_id(2);
   if (iw >= W || ih >= H) return;
   __global const real* gp = g + (size_t)plane * OH * OW;

@@ -23,10 +23,7 @@ CLG_INLINE int offset_of(int i, const int rank, const int8 dims, const int8 stri
 // Small reductions: one work-item per output element.
 // Large reductions: one work-group per output element, a tree in local memory.
 #define DEFINE_REDUCE(name, INIT, COMBINE)                                                                     \
-  __kernel void reduce_small_##name(const int n_out, const int n_red, const int krank, const int8 kdims,       \
-                                    const int8 kstr, const int rrank, const int8 rdims, const int8 rstr,       \
-                                    __global const real* restrict X, __global real* restrict Y,                \
-                                    const real scale) {                                                        \
+  __kernel void reduce_small_##name(CLG_PARAMS_reduce_small) {                                                \
     const int o = flat_global_id();                                                                            \
     if (o >= n_out) return;                                                                                    \
     const int base = offset_of(o, krank, kdims, kstr);                                                         \
@@ -34,10 +31,7 @@ CLG_INLINE int offset_of(int i, const int rank, const int8 dims, const int8 stri
     for (int r = 0; r < n_red; ++r) acc = COMBINE(acc, X[base + offset_of(r, rrank, rdims, rstr)]);           \
     Y[o] = acc * scale;                                                                                        \
   }                                                                                                            \
-  __kernel void reduce_group_##name(const int n_out, const int n_red, const int krank, const int8 kdims,       \
-                                    const int8 kstr, const int rrank, const int8 rdims, const int8 rstr,       \
-                                    __global const real* restrict X, __global real* restrict Y,                \
-                                    const real scale, __local real* partial) {                                 \
+  __kernel void reduce_group_##name(CLG_PARAMS_reduce_group) {                                                \
     const int o = flat_group_id();                                                                             \
     if (o >= n_out) return; /* the whole group: a folded launch's last row */                                 \
     const int lid = get_local_id(0);                                                                           \
@@ -88,9 +82,7 @@ DEFINE_REDUCE(min, MIN_INIT, MIN_COMBINE)
 
 // Y reads X broadcast along axes whose stride is 0, by rows
 // (launch_broadcast_rows; the second operand's strides are unused).
-__kernel void broadcast(const int rows, const int inner, const int chunk, const int rank, const int8 dims,
-                        const int8 xstr, const int8 unused, const int ix, const int unused_inner,
-                        __global const real* restrict X, __global real* restrict Y) {
+__kernel void broadcast(CLG_PARAMS_broadcast) {
   int row, x0, x1, ox, unused_offset;
   if (!broadcast_row(rows, inner, chunk, rank, dims, xstr, unused, &row, &x0, &x1, &ox, &unused_offset)) return;
   __global const real* restrict px = X + ox;

@@ -10,8 +10,7 @@
 // Both are launched by launch_tiles over the input pixels: a work-item
 // covers cw x ch of them. Factor 2 (the decoder's) has its own loops, which
 // LLVM vectorises (interleaved pairs of columns).
-__kernel void upsample_nearest_forward(const int H, const int W, const int f, __global const real* restrict x,
-                                       __global real* restrict y, const int cw, const int ch) {
+__kernel void upsample_nearest_forward(CLG_PARAMS_upsample_nearest_forward) {
   const int w0 = get_global_id(0) * cw, h0 = get_global_id(1) * ch, plane = get_global_id(2);
   const int w1 = min(w0 + cw, W), h1 = min(h0 + ch, H);
   const int OW = W * f;
@@ -38,8 +37,7 @@ __kernel void upsample_nearest_forward(const int H, const int W, const int f, __
   }
 }
 
-__kernel void upsample_nearest_backward(const int H, const int W, const int f, __global const real* restrict g,
-                                        __global real* restrict dx, const int cw, const int ch) {
+__kernel void upsample_nearest_backward(CLG_PARAMS_upsample_nearest_backward) {
   const int w0 = get_global_id(0) * cw, h0 = get_global_id(1) * ch, plane = get_global_id(2);
   const int w1 = min(w0 + cw, W), h1 = min(h0 + ch, H);
   const int OW = W * f;
@@ -82,8 +80,7 @@ CLG_INLINE real tap_weight(const taps t, const int i) {
   return (t.i0 == i ? (real)1 - t.l : (real)0) + (t.i1 == i ? t.l : (real)0);
 }
 
-__kernel void bilinear_forward(const int H, const int W, const int OH, const int OW, const real sh, const real sw,
-                               __global const real* restrict x, __global real* restrict y) {
+__kernel void bilinear_forward(CLG_PARAMS_bilinear_forward) {
   const int ow = get_global_id(0), oh = get_global_id(1), plane = get_global_id(2);
   if (ow >= OW || oh >= OH) return;
   const int o = oh * OW + ow;
@@ -111,8 +108,7 @@ CLG_INLINE int2 reader_range(const int i, const real scale, const int n_out) {
 // Pass 1: t[plane][oh][iw] = sum over ow of the weight output column ow
 // gives iw times g[plane][oh][ow], scattered in increasing ow within the
 // work-item's own row.
-__kernel void bilinear_backward_rows(const int W, const int OW, const real sw, const int rows,
-                                     __global const real* restrict g, __global real* restrict t) {
+__kernel void bilinear_backward_rows(CLG_PARAMS_bilinear_backward_rows) {
   const int r = flat_global_id();
   if (r >= rows) return;
   __global const real* restrict gr = g + (size_t)r * OW;
@@ -129,8 +125,7 @@ __kernel void bilinear_backward_rows(const int W, const int OW, const real sw, c
 // Pass 2: dx[plane][ih][:] = sum over the output rows oh that read input row
 // ih, in increasing oh, of their weight times t[plane][oh][:] (a loop over
 // the row that LLVM vectorises).
-__kernel void bilinear_backward_cols(const int H, const int W, const int OH, const real sh, const int rows,
-                                     __global const real* restrict t, __global real* restrict dx) {
+__kernel void bilinear_backward_cols(CLG_PARAMS_bilinear_backward_cols) {
   const int r = flat_global_id();
   if (r >= rows) return;
   const int plane = r / H, ih = r - plane * H;
@@ -147,7 +142,7 @@ __kernel void bilinear_backward_cols(const int H, const int W, const int OH, con
 
 // Channel 0: the row index, channel 1: the column index, each mapped
 // linearly onto [-1, 1] (a size-1 axis gives -1, as torch.linspace).
-__kernel void coord_channels(const int H, const int W, __global real* restrict y) {
+__kernel void coord_channels(CLG_PARAMS_coord_channels) {
   const int w = get_global_id(0), h = get_global_id(1);
   const int plane = get_global_id(2);  // n * 2 + channel
   if (w >= W || h >= H) return;

@@ -6,9 +6,7 @@
 // row's index once and reads the row with the axis's source stride ix (a
 // division per element had run at 0.8 GB/s). The second operand's strides
 // are unused.
-__kernel void permute(const int rows, const int inner, const int chunk, const int rank, const int8 dims,
-                      const int8 src_strides, const int8 unused, const int ix, const int unused_inner,
-                      __global const real* restrict X, __global real* restrict Y) {
+__kernel void permute(CLG_PARAMS_permute) {
   int row, x0, x1, ox, unused_offset;
   if (!broadcast_row(rows, inner, chunk, rank, dims, src_strides, unused, &row, &x0, &x1, &ox, &unused_offset))
     return;
@@ -23,9 +21,7 @@ __kernel void permute(const int rows, const int inner, const int chunk, const in
 
 // Views both tensors as [outer, axis, inner] and copies `count` rows of the
 // axis from src (starting at src_start) to dst (starting at dst_start).
-__kernel void copy_block(const int outer, const int count, const int inner, const int src_axis, const int src_start,
-                         const int dst_axis, const int dst_start, __global const real* restrict src,
-                         __global real* restrict dst) {
+__kernel void copy_block(CLG_PARAMS_copy_block) {
   // The count x inner block is contiguous on both sides: a straight copy
   // per outer index (no division to find the row, which did not vectorise).
   const int i = flat_global_id();

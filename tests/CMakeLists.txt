@@ -114,6 +114,9 @@ file(GLOB CLGRAPH_FUZZ_SOURCES CONFIGURE_DEPENDS ${CMAKE_SOURCE_DIR}/fuzz/*.cpp)
 target_sources(test_fuzz_regressions PRIVATE ${CLGRAPH_FUZZ_SOURCES})
 target_link_libraries(test_fuzz_regressions PRIVATE clgraph_app)
 target_link_libraries(test_config_keys PRIVATE clgraph_app)
+# The kernels' declarations, read as the generator reads them.
+target_link_libraries(test_kernel_signatures PRIVATE clgraph_kernel_decl)
+target_compile_definitions(test_kernel_signatures PRIVATE CLGRAPH_TEST_SOURCE_DIR="${CMAKE_SOURCE_DIR}")
 
 # Entries that launch the kernels of others start after them and find
 # those in PoCL's cache: the direct convs' cases are test_conv's and
