@@ -11,6 +11,7 @@
 
 #include "graph/op.h"
 #include "graph/ops.h"
+#include "kernel_args/activation.h"
 
 namespace clg {
 namespace {
@@ -27,15 +28,9 @@ Rows rows_around(const Shape& s, int64_t axis) {
   return r;
 }
 
-void launch_rows(EmitContext& c, const char* kernel, const Shape& s, int64_t axis, bool log_mode, cl_mem a, cl_mem b,
-                 cl_mem out) {
-  DType t = c.out().dtype;
-  Rows r = rows_around(s, axis);
-  cl_kernel k = c.kernel("activation", kernel, c.dtype_options(t));
-  std::vector<KernelArg> args = {KernelArg::i32(r.rows), KernelArg::i32(r.len), KernelArg::i32(r.inner),
-                                 KernelArg::i32(log_mode ? 1 : 0), KernelArg::buffer(a)};
-  if (b) args.push_back(KernelArg::buffer(b));
-  args.push_back(KernelArg::buffer(out));
+// A work-item per row, in work-groups of up to 64.
+void launch_rows(EmitContext& c, const char* kernel, const Rows& r, std::vector<KernelArg> args) {
+  cl_kernel k = c.kernel("activation", kernel, c.dtype_options(c.out().dtype));
   c.launch(k, {static_cast<size_t>(r.rows)}, {std::min<size_t>(64, c.max_work_group(k))}, std::move(args));
 }
 
@@ -51,7 +46,11 @@ class SoftmaxOp : public OpDef {
     return {{c.shape(0), c.dtype(0)}};
   }
   void emit(EmitContext& c) const override {
-    launch_rows(c, "softmax_forward", c.in(0).shape, c.attrs().i("axis"), log_, c.in_buf(0), nullptr, c.out_buf());
+    const Rows r = rows_around(c.in(0).shape, c.attrs().i("axis"));
+    launch_rows(c, "softmax_forward", r,
+                kernel_args::softmax_forward{.rows = r.rows, .L = r.len, .inner = r.inner, .log_mode = log_ ? 1 : 0,
+                                             .x = c.in_buf(0), .y = c.out_buf()}
+                    .pack());
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     return {c.graph().apply1("softmax_backward", {c.output(), c.grad_output()},
@@ -79,8 +78,12 @@ class SoftmaxBackwardOp : public OpDef {
     return {{c.shape(0), c.dtype(0)}};
   }
   void emit(EmitContext& c) const override {
-    launch_rows(c, "softmax_backward", c.in(0).shape, c.attrs().i("axis"), c.attrs().i("log_mode") != 0, c.in_buf(0),
-                c.in_buf(1), c.out_buf());
+    const Rows r = rows_around(c.in(0).shape, c.attrs().i("axis"));
+    launch_rows(c, "softmax_backward", r,
+                kernel_args::softmax_backward{.rows = r.rows, .L = r.len, .inner = r.inner,
+                                              .log_mode = c.attrs().i("log_mode") != 0 ? 1 : 0, .y = c.in_buf(0),
+                                              .g = c.in_buf(1), .dx = c.out_buf()}
+                    .pack());
   }
   bool differentiable() const override { return false; }
   double flops(const Graph& g, const Node& n) const override {
@@ -119,19 +122,28 @@ class DropoutOp : public OpDef {
     double p = c.attrs().f("p");
     auto seed = static_cast<uint64_t>(c.attrs().i("seed"));
     int64_t n = numel(c.in(0).shape);
+    const int64_t per_sample = c.in(0).shape.empty() || c.in(0).shape[0] == 0 ? n : n / c.in(0).shape[0];
     cl_kernel k = c.kernel("activation", "dropout_forward", c.dtype_options(t));
     c.launch(k, {static_cast<size_t>(n)}, {std::min<size_t>(256, c.max_work_group(k))},
-             {KernelArg::i32(n), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)),
-              KernelArg::of(static_cast<cl_uint>(seed & 0xffffffffu)), KernelArg::of(static_cast<cl_uint>(seed >> 32)),
-              KernelArg::of(static_cast<cl_uint>(dropout_threshold(p))), KernelArg::real(1.0 / (1.0 - p), t),
-              KernelArg::buffer(c.out_buf(0)), KernelArg::buffer(c.out_buf(1)),
-              KernelArg::i32(c.in(0).shape.empty() || c.in(0).shape[0] == 0 ? n : n / c.in(0).shape[0]),
-              KernelArg::i32(sample_map().mul), KernelArg::i32(sample_map().add)});
+             kernel_args::dropout_forward{.n = n,
+                                          .x = c.in_buf(0),
+                                          .step = c.in_buf(1),
+                                          .seed_lo = static_cast<cl_uint>(seed & 0xffffffffu),
+                                          .seed_hi = static_cast<cl_uint>(seed >> 32),
+                                          .threshold = dropout_threshold(p),
+                                          .scale = 1.0 / (1.0 - p),
+                                          .y = c.out_buf(0),
+                                          .mask = c.out_buf(1),
+                                          .per_sample = per_sample,
+                                          .n_mul = sample_map().mul,
+                                          .n_add = sample_map().add}
+                 .pack(t));
     if (!c.node().mutates.empty()) {
       if (c.node().mutates.size() != 1 || c.node().mutates[0] != c.node().inputs[1])
         throw GraphError("op dropout (" + c.node().label + ") may only advance its own step counter");
       cl_kernel ka = c.kernel("activation", "dropout_advance", c.dtype_options(t));
-      c.launch(ka, {1}, {1}, {KernelArg::buffer(c.mutated_buf(0))}, 0, 2.0 * static_cast<double>(dtype_size(t)));
+      c.launch(ka, {1}, {1}, kernel_args::dropout_advance{.step = c.mutated_buf(0)}.pack(), 0,
+               2.0 * static_cast<double>(dtype_size(t)));
     }
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
