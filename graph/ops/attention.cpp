@@ -14,6 +14,7 @@
 #include "graph/ops.h"
 #include "graph/ops/activation.h"
 #include "graph/ops/matmul.h"
+#include "kernel_args/attention.h"
 
 namespace clg {
 namespace {
@@ -45,11 +46,6 @@ void launch2(EmitContext& c, cl_kernel k, int64_t x, int64_t y, std::vector<Kern
   c.launch(k, {static_cast<size_t>(x), static_cast<size_t>(y)}, {lx, 1}, std::move(args));
 }
 
-std::vector<KernelArg> geom_args(int64_t rows, const RelGeom& g) {
-  return {KernelArg::i32(rows), KernelArg::i32(g.H),  KernelArg::i32(g.W),
-          KernelArg::i32(g.Hm), KernelArg::i32(g.Wm), KernelArg::i32(g.dk)};
-}
-
 class RelPosLogitsOp : public OpDef {
  public:
   const char* name() const override { return "rel_pos_logits"; }
@@ -69,13 +65,13 @@ class RelPosLogitsOp : public OpDef {
     int64_t rows = c.in(0).shape[0] * g.H * g.W;
     cl_mem P = c.scratch(static_cast<size_t>(rows * g.R()) * dtype_size(t));
     cl_kernel kp = c.kernel("attention", "rel_pos_project", c.dtype_options(t));
-    auto args = geom_args(rows, g);
-    for (cl_mem m : {c.in_buf(0), c.in_buf(1), c.in_buf(2), P}) args.push_back(KernelArg::buffer(m));
-    launch2(c, kp, g.R(), rows, std::move(args));
+    launch2(c, kp, g.R(), rows,
+            kernel_args::rel_pos_project{.rows = rows, .H = g.H, .W = g.W, .Hm = g.Hm, .Wm = g.Wm, .dk = g.dk,
+                                         .q = c.in_buf(0), .rh = c.in_buf(1), .rw = c.in_buf(2), .P = P}
+                .pack());
     cl_kernel ke = c.kernel("attention", "rel_pos_expand", c.dtype_options(t));
     launch2(c, ke, g.H * g.W, rows,
-            {KernelArg::i32(rows), KernelArg::i32(g.H), KernelArg::i32(g.W), KernelArg::buffer(P),
-             KernelArg::buffer(c.out_buf())});
+            kernel_args::rel_pos_expand{.rows = rows, .H = g.H, .W = g.W, .P = P, .out = c.out_buf()}.pack());
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     Graph& g = c.graph();
@@ -116,8 +112,7 @@ class RelPosReduceOp : public OpDef {
     int64_t rows = c.in(0).shape[0] * H * W;
     cl_kernel k = c.kernel("attention", "rel_pos_reduce", c.dtype_options(t));
     launch2(c, k, 2 * H - 1 + 2 * W - 1, rows,
-            {KernelArg::i32(rows), KernelArg::i32(H), KernelArg::i32(W), KernelArg::buffer(c.in_buf(0)),
-             KernelArg::buffer(c.out_buf())});
+            kernel_args::rel_pos_reduce{.rows = rows, .H = H, .W = W, .g = c.in_buf(0), .Gp = c.out_buf()}.pack());
   }
   bool differentiable() const override { return false; }
   double flops(const Graph& g, const Node& n) const override {
@@ -142,9 +137,10 @@ class RelPosGradQOp : public OpDef {
     RelGeom g = geom_of(c.attrs(), c.in(1).shape, c.in(2).shape);
     int64_t rows = c.in(0).shape[0] * g.H * g.W;
     cl_kernel k = c.kernel("attention", "rel_pos_grad_q", c.dtype_options(t));
-    auto args = geom_args(rows, g);
-    for (cl_mem m : {c.in_buf(0), c.in_buf(1), c.in_buf(2), c.out_buf()}) args.push_back(KernelArg::buffer(m));
-    launch2(c, k, g.dk, rows, std::move(args));
+    launch2(c, k, g.dk, rows,
+            kernel_args::rel_pos_grad_q{.rows = rows, .H = g.H, .W = g.W, .Hm = g.Hm, .Wm = g.Wm, .dk = g.dk,
+                                        .Gp = c.in_buf(0), .rh = c.in_buf(1), .rw = c.in_buf(2), .dq = c.out_buf()}
+                .pack());
   }
   bool differentiable() const override { return false; }
   double flops(const Graph& g, const Node& n) const override {
@@ -173,9 +169,11 @@ class RelPosGradTablesOp : public OpDef {
     RelGeom g = geom_of(c.attrs(), c.out(0).shape, c.out(1).shape);
     int64_t rows = c.in(1).shape[0] * g.H * g.W;
     cl_kernel k = c.kernel("attention", "rel_pos_grad_tables", c.dtype_options(t));
-    auto args = geom_args(rows, g);
-    for (cl_mem m : {c.in_buf(0), c.in_buf(1), c.out_buf(0), c.out_buf(1)}) args.push_back(KernelArg::buffer(m));
-    launch2(c, k, g.dk, c.out(0).shape[0] + c.out(1).shape[0], std::move(args));
+    launch2(c, k, g.dk, c.out(0).shape[0] + c.out(1).shape[0],
+            kernel_args::rel_pos_grad_tables{.rows = rows, .H = g.H, .W = g.W, .Hm = g.Hm, .Wm = g.Wm, .dk = g.dk,
+                                             .Gp = c.in_buf(0), .q = c.in_buf(1), .drh = c.out_buf(0),
+                                             .drw = c.out_buf(1)}
+                .pack());
   }
   bool differentiable() const override { return false; }
   double flops(const Graph& g, const Node& n) const override {
