@@ -6,6 +6,7 @@
 #include "graph/op.h"
 #include "graph/ops.h"
 #include "graph/ops/launch.h"
+#include "kernel_args/elementwise.h"
 #include "runtime/kernel_sources.h"
 #include "runtime/runtime.h"
 
@@ -30,10 +31,6 @@ namespace {
 constexpr size_t kGroup = 256;
 
 size_t group_for(EmitContext& c, cl_kernel k) { return std::min(kGroup, c.max_work_group(k)); }
-
-std::vector<KernelArg> params(const EmitContext& c, DType t) {
-  return {KernelArg::real(c.attrs().f("p0", 0.0), t), KernelArg::real(c.attrs().f("p1", 0.0), t)};
-}
 
 // Every op is in one program per precision (see kernels/elementwise.cl).
 
@@ -87,10 +84,13 @@ class UnaryOp : public OpDef {
     std::string opts = c.dtype_options(t);
     cl_kernel k = c.kernel("elementwise", std::string("unary_") + name_, opts, opts, "unary_switch");
     int64_t n = numel(c.out().shape);
-    std::vector<KernelArg> args = {KernelArg::i32(n), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.out_buf())};
-    for (auto& p : params(c, t)) args.push_back(p);
-    args.push_back(KernelArg::i32(op_code("UNARY_OPS", name_)));
-    launch_flat(c, k, static_cast<size_t>(n), 1, group_for(c, k), std::move(args));
+    const kernel_args::unary args{.n = n,
+                                  .X_ = c.in_buf(0),
+                                  .Y_ = c.out_buf(),
+                                  .p0 = c.attrs().f("p0", 0.0),
+                                  .p1 = c.attrs().f("p1", 0.0),
+                                  .op = op_code("UNARY_OPS", name_)};
+    launch_flat(c, k, static_cast<size_t>(n), 1, group_for(c, k), args.pack(t));
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     if (!grad_) return OpDef::gradient(c);
@@ -127,22 +127,21 @@ class BinaryOp : public OpDef {
   void emit(EmitContext& c) const override {
     DType t = c.in(0).dtype;
     const Shape& out = c.out().shape;
-    std::vector<KernelArg> operands = {KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)),
-                                       KernelArg::buffer(c.out_buf())};
-    for (auto& p : params(c, t)) operands.push_back(p);
-    operands.push_back(KernelArg::i32(op_code("BINARY_OPS", name_)));
+    const double p0 = c.attrs().f("p0", 0.0), p1 = c.attrs().f("p1", 0.0);
+    const int op = op_code("BINARY_OPS", name_);
     std::string opts = c.dtype_options(t);
     if (c.in(0).shape == out && c.in(1).shape == out) {
       int64_t n = numel(out);
       cl_kernel k = c.kernel("elementwise", std::string("binary_") + name_, opts, opts, "binary_switch");
-      std::vector<KernelArg> args = {KernelArg::i32(n)};
-      for (auto& a : operands) args.push_back(std::move(a));
-      launch_flat(c, k, static_cast<size_t>(n), 1, group_for(c, k), std::move(args));
+      const kernel_args::binary args{
+          .n = n, .A_ = c.in_buf(0), .B_ = c.in_buf(1), .Y_ = c.out_buf(), .p0 = p0, .p1 = p1, .op = op};
+      launch_flat(c, k, static_cast<size_t>(n), 1, group_for(c, k), args.pack(t));
       return;
     }
     cl_kernel k = c.kernel("elementwise", std::string("bcast_") + name_, opts, opts, "bcast_switch");
-    launch_broadcast_rows(c, k, broadcast_rows(out, c.in(0).shape, c.in(1).shape), std::move(operands),
-                          group_for(c, k));
+    const kernel_args::bcast args{
+        .A_ = c.in_buf(0), .B_ = c.in_buf(1), .Y_ = c.out_buf(), .p0 = p0, .p1 = p1, .op = op};
+    launch_broadcast_rows(c, k, broadcast_rows(out, c.in(0).shape, c.in(1).shape), args.pack(t), group_for(c, k));
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     if (!grad_) return OpDef::gradient(c);
@@ -177,9 +176,16 @@ class SumOfOp : public OpDef {
     size_t k = c.node().inputs.size();
     cl_kernel kern = c.kernel("elementwise", "sum" + std::to_string(k), c.dtype_options(t));
     int64_t n = numel(c.out().shape);
-    std::vector<KernelArg> args = {KernelArg::i32(n)};
-    for (size_t i = 0; i < k; ++i) args.push_back(KernelArg::buffer(c.in_buf(i)));
-    args.push_back(KernelArg::buffer(c.out_buf()));
+    std::vector<KernelArg> args =
+        k == 3 ? kernel_args::sum3{.n = n, .A_ = c.in_buf(0), .B_ = c.in_buf(1), .C_ = c.in_buf(2), .Y_ = c.out_buf()}
+                     .pack()
+               : kernel_args::sum4{.n = n,
+                                   .A_ = c.in_buf(0),
+                                   .B_ = c.in_buf(1),
+                                   .C_ = c.in_buf(2),
+                                   .D_ = c.in_buf(3),
+                                   .Y_ = c.out_buf()}
+                     .pack();
     launch_flat(c, kern, static_cast<size_t>(n), 1, group_for(c, kern), std::move(args));
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
@@ -203,7 +209,7 @@ class FillOp : public OpDef {
     cl_kernel k = c.kernel("elementwise", "fill", c.dtype_options(t));
     int64_t n = numel(c.out().shape);
     launch_flat(c, k, static_cast<size_t>(n), 1, group_for(c, k),
-                {KernelArg::i32(n), KernelArg::buffer(c.out_buf()), KernelArg::real(c.attrs().f("value"), t)});
+                kernel_args::fill{.n = n, .Y_ = c.out_buf(), .value = c.attrs().f("value")}.pack(t));
   }
   bool differentiable() const override { return false; }
   double bytes(const Graph& g, const Node& n) const override {
