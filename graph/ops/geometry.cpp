@@ -12,6 +12,7 @@
 #include "graph/op.h"
 #include "graph/ops.h"
 #include "graph/ops/launch.h"
+#include "kernel_args/geometry.h"
 #include "runtime/runtime.h"
 
 namespace clg {
@@ -67,8 +68,8 @@ class BackprojectOp : public OpDef {
     int64_t P = d[2] * d[3];
     cl_kernel k = c.kernel(kFamily, "backproject", c.dtype_options(c.in(0).dtype));
     launch_tiles(c, k, sz(d[3]), sz(d[2]), sz(d[0]), kRowsPerItem,
-                 {KernelArg::i32(P), KernelArg::i32(d[3]), KernelArg::buffer(c.in_buf(0)),
-                  KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.out_buf())});
+                 kernel_args::backproject{.P = P, .W = d[3], .depth = c.in_buf(0), .invK = c.in_buf(1), .out = c.out_buf()}
+                     .pack());
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     Tensor g = c.grad_output();
@@ -97,8 +98,9 @@ class BackprojectGradDepthOp : public OpDef {
     cl_kernel k = c.kernel(kFamily, "backproject_grad_depth", c.dtype_options(c.in(1).dtype));
     int64_t W = c.attrs().i("width");
     launch_tiles(c, k, sz(W), sz(g[2] / W), sz(g[0]), kRowsPerItem,
-                 {KernelArg::i32(g[2]), KernelArg::i32(W), KernelArg::buffer(c.in_buf(0)),
-                  KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.out_buf())});
+                 kernel_args::backproject_grad_depth{
+                     .P = g[2], .W = W, .invK = c.in_buf(0), .g = c.in_buf(1), .gdepth = c.out_buf()}
+                     .pack());
   }
   bool differentiable() const override { return false; }
 };
@@ -117,10 +119,12 @@ class BackprojectGradInvKOp : public OpDef {
     cl_mem partial = c.scratch(sz(N * G * 9) * dtype_size(t));
     cl_kernel k1 = c.kernel(kFamily, "backproject_grad_invk_partial", c.dtype_options(t));
     c.launch(k1, {sz(G), sz(N)}, {1, 1},
-             {KernelArg::i32(P), KernelArg::i32(d[3]), KernelArg::i32(chunk), KernelArg::i32(G),
-              KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(partial)});
+             kernel_args::backproject_grad_invk_partial{
+                 .P = P, .W = d[3], .chunk = chunk, .G = G, .depth = c.in_buf(0), .g = c.in_buf(1), .partial = partial}
+                 .pack());
     cl_kernel k2 = c.kernel(kFamily, "backproject_grad_invk_final", c.dtype_options(t));
-    c.launch(k2, {sz(N)}, {1}, {KernelArg::i32(N), KernelArg::i32(G), KernelArg::buffer(partial), KernelArg::buffer(c.out_buf())});
+    c.launch(k2, {sz(N)}, {1},
+             kernel_args::backproject_grad_invk_final{.N = N, .G = G, .partial = partial, .ginvK = c.out_buf()}.pack());
   }
   bool differentiable() const override { return false; }
 };
@@ -147,8 +151,13 @@ class ProjectOp : public OpDef {
     const Shape& x = c.in(0).shape;
     cl_kernel k = c.kernel(kFamily, "project", c.dtype_options(c.in(0).dtype));
     launch_chunks(c, k, sz(x[2]), sz(x[0]), group(c, k),
-                {KernelArg::i32(x[2]), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)),
-                 KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.out_buf(0)), KernelArg::buffer(c.out_buf(1))});
+                  kernel_args::project{.P = x[2],
+                                       .X = c.in_buf(0),
+                                       .K = c.in_buf(1),
+                                       .T = c.in_buf(2),
+                                       .coords = c.out_buf(0),
+                                       .z = c.out_buf(1)}
+                      .pack());
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     Tensor gc = c.grad_output_or_zeros(0);
@@ -169,12 +178,11 @@ class ProjectOp : public OpDef {
   }
 };
 
-std::vector<KernelArg> project_grad_args(EmitContext& c) {
-  bool has_gz = c.node().inputs.size() == 5;
-  // Without gz the kernel never reads it: any bound buffer will do.
-  return {KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.in_buf(2)),
-          KernelArg::buffer(c.in_buf(3)), KernelArg::buffer(c.in_buf(has_gz ? 4 : 3))};
-}
+bool has_depth_gradient(const EmitContext& c) { return c.node().inputs.size() == 5; }
+
+// The depth gradient; without one the kernels never read it: any bound
+// buffer will do.
+cl_mem depth_gradient_or_any(const EmitContext& c) { return c.in_buf(has_depth_gradient(c) ? 4 : 3); }
 
 void check_project_grad_inputs(const InferContext& c) {
   if (c.num_inputs() != 4 && c.num_inputs() != 5) c.fail("expected points, K, T, coordinate gradient [, depth gradient]");
@@ -194,10 +202,15 @@ class ProjectGradPointsOp : public OpDef {
   void emit(EmitContext& c) const override {
     const Shape& x = c.in(0).shape;
     cl_kernel k = c.kernel(kFamily, "project_grad_points", c.dtype_options(c.in(0).dtype));
-    std::vector<KernelArg> args = {KernelArg::i32(x[2]), KernelArg::i32(c.node().inputs.size() == 5 ? 1 : 0)};
-    for (auto& a : project_grad_args(c)) args.push_back(a);
-    args.push_back(KernelArg::buffer(c.out_buf()));
-    launch_chunks(c, k, sz(x[2]), sz(x[0]), group(c, k), std::move(args));
+    const kernel_args::project_grad_points args{.P = x[2],
+                                                .has_gz = has_depth_gradient(c) ? 1 : 0,
+                                                .X = c.in_buf(0),
+                                                .K = c.in_buf(1),
+                                                .T = c.in_buf(2),
+                                                .gc = c.in_buf(3),
+                                                .gz = depth_gradient_or_any(c),
+                                                .gX = c.out_buf()};
+    launch_chunks(c, k, sz(x[2]), sz(x[0]), group(c, k), args.pack());
   }
   bool differentiable() const override { return false; }
 };
@@ -216,15 +229,27 @@ class ProjectGradPoseOp : public OpDef {
     int64_t N = x[0], P = x[2], G = reduction_chunks(P), chunk = (P + G - 1) / G;
     cl_mem partial = c.scratch(sz(N * G * 16) * dtype_size(t));
     cl_kernel k1 = c.kernel(kFamily, "project_grad_pose_partial", c.dtype_options(t));
-    std::vector<KernelArg> args = {KernelArg::i32(P), KernelArg::i32(chunk), KernelArg::i32(G),
-                                   KernelArg::i32(c.node().inputs.size() == 5 ? 1 : 0)};
-    for (auto& a : project_grad_args(c)) args.push_back(a);
-    args.push_back(KernelArg::buffer(partial));
-    c.launch(k1, {sz(G), sz(N)}, {1, 1}, std::move(args));
+    const kernel_args::project_grad_pose_partial args{.P = P,
+                                                      .chunk = chunk,
+                                                      .G = G,
+                                                      .has_gz = has_depth_gradient(c) ? 1 : 0,
+                                                      .X = c.in_buf(0),
+                                                      .K = c.in_buf(1),
+                                                      .T = c.in_buf(2),
+                                                      .gc = c.in_buf(3),
+                                                      .gz = depth_gradient_or_any(c),
+                                                      .partial = partial};
+    c.launch(k1, {sz(G), sz(N)}, {1, 1}, args.pack());
     cl_kernel k2 = c.kernel(kFamily, "project_grad_pose_final", c.dtype_options(t));
     c.launch(k2, {sz(N)}, {1},
-             {KernelArg::i32(N), KernelArg::i32(G), KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.in_buf(2)),
-              KernelArg::buffer(partial), KernelArg::buffer(c.out_buf(0)), KernelArg::buffer(c.out_buf(1))});
+             kernel_args::project_grad_pose_final{.N = N,
+                                                  .G = G,
+                                                  .K = c.in_buf(1),
+                                                  .T = c.in_buf(2),
+                                                  .partial = partial,
+                                                  .gT = c.out_buf(0),
+                                                  .gK = c.out_buf(1)}
+                 .pack());
   }
   bool differentiable() const override { return false; }
 };
@@ -242,7 +267,7 @@ class AxisAngleOp : public OpDef {
   void emit(EmitContext& c) const override {
     int64_t N = c.in(0).shape[0];
     cl_kernel k = c.kernel(kFamily, "axisangle_to_rotation", c.dtype_options(c.in(0).dtype));
-    c.launch(k, {sz(N)}, {1}, {KernelArg::i32(N), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.out_buf())});
+    c.launch(k, {sz(N)}, {1}, kernel_args::axisangle_to_rotation{.N = N, .V = c.in_buf(0), .out = c.out_buf()}.pack());
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     return {c.graph().apply1("axisangle_to_rotation_grad", {c.input(0), c.grad_output()})};
@@ -263,8 +288,8 @@ class AxisAngleGradOp : public OpDef {
     int64_t N = c.in(0).shape[0];
     cl_kernel k = c.kernel(kFamily, "axisangle_to_rotation_grad", c.dtype_options(c.in(0).dtype));
     c.launch(k, {sz(N)}, {1},
-             {KernelArg::i32(N), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)),
-              KernelArg::buffer(c.out_buf())});
+             kernel_args::axisangle_to_rotation_grad{.N = N, .V = c.in_buf(0), .G = c.in_buf(1), .gV = c.out_buf()}
+                 .pack());
   }
   bool differentiable() const override { return false; }
 };
@@ -284,8 +309,9 @@ class TransformFromParamsOp : public OpDef {
     int64_t N = c.in(0).shape[0];
     cl_kernel k = c.kernel(kFamily, "transformation_from_parameters", c.dtype_options(c.in(0).dtype));
     c.launch(k, {sz(N)}, {1},
-             {KernelArg::i32(N), KernelArg::i32(c.attrs().i("invert")), KernelArg::buffer(c.in_buf(0)),
-              KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.out_buf())});
+             kernel_args::transformation_from_parameters{
+                 .N = N, .invert = c.attrs().i("invert"), .V = c.in_buf(0), .Tr = c.in_buf(1), .out = c.out_buf()}
+                 .pack());
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     auto r = c.graph().apply("transformation_from_parameters_grad", {c.input(0), c.input(1), c.grad_output()},
@@ -308,9 +334,14 @@ class TransformFromParamsGradOp : public OpDef {
     int64_t N = c.in(0).shape[0];
     cl_kernel k = c.kernel(kFamily, "transformation_from_parameters_grad", c.dtype_options(c.in(0).dtype));
     c.launch(k, {sz(N)}, {1},
-             {KernelArg::i32(N), KernelArg::i32(c.attrs().i("invert")), KernelArg::buffer(c.in_buf(0)),
-              KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.out_buf(0)),
-              KernelArg::buffer(c.out_buf(1))});
+             kernel_args::transformation_from_parameters_grad{.N = N,
+                                                              .invert = c.attrs().i("invert"),
+                                                              .V = c.in_buf(0),
+                                                              .Tr = c.in_buf(1),
+                                                              .G = c.in_buf(2),
+                                                              .gV = c.out_buf(0),
+                                                              .gT = c.out_buf(1)}
+                 .pack());
   }
   bool differentiable() const override { return false; }
 };
@@ -337,9 +368,15 @@ class Mat4MulOp : public OpDef {
     int sa = mat4_batch(c.in(0).shape) == 1 ? 0 : 16, sb = mat4_batch(c.in(1).shape) == 1 ? 0 : 16;
     cl_kernel k = c.kernel(kFamily, "mat4_mul", c.dtype_options(c.in(0).dtype));
     c.launch(k, {sz(N * 16)}, {16},
-             {KernelArg::i32(N), KernelArg::i32(c.attrs().i("ta")), KernelArg::i32(c.attrs().i("tb")), KernelArg::i32(sa),
-              KernelArg::i32(sb), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)),
-              KernelArg::buffer(c.out_buf())});
+             kernel_args::mat4_mul{.N = N,
+                                   .ta = c.attrs().i("ta"),
+                                   .tb = c.attrs().i("tb"),
+                                   .sa = sa,
+                                   .sb = sb,
+                                   .A = c.in_buf(0),
+                                   .B = c.in_buf(1),
+                                   .C = c.out_buf()}
+                 .pack());
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     // C = A' B' with A' = op(A), B' = op(B): dA' = G B'^T, dB' = A'^T G.
@@ -366,7 +403,7 @@ class RigidInverseOp : public OpDef {
   void emit(EmitContext& c) const override {
     int64_t N = c.in(0).shape[0];
     cl_kernel k = c.kernel(kFamily, "rigid_inverse", c.dtype_options(c.in(0).dtype));
-    c.launch(k, {sz(N)}, {1}, {KernelArg::i32(N), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.out_buf())});
+    c.launch(k, {sz(N)}, {1}, kernel_args::rigid_inverse{.N = N, .M = c.in_buf(0), .out = c.out_buf()}.pack());
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     return {c.graph().apply1("rigid_inverse_grad", {c.input(0), c.grad_output()})};
@@ -387,8 +424,7 @@ class RigidInverseGradOp : public OpDef {
     int64_t N = c.in(0).shape[0];
     cl_kernel k = c.kernel(kFamily, "rigid_inverse_grad", c.dtype_options(c.in(0).dtype));
     c.launch(k, {sz(N)}, {1},
-             {KernelArg::i32(N), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)),
-              KernelArg::buffer(c.out_buf())});
+             kernel_args::rigid_inverse_grad{.N = N, .M = c.in_buf(0), .G = c.in_buf(1), .gM = c.out_buf()}.pack());
   }
   bool differentiable() const override { return false; }
 };
@@ -418,8 +454,14 @@ class BilinearSampleOp : public OpDef {
     // Up to 4 channels unrolled (a vectorised pixel loop), more in bilinear_sample_any (kernels/geometry.cl).
     cl_kernel k = channel_kernel(c, "bilinear_sample", img[1]);
     launch_chunks(c, k, sz(Po), sz(img[0]), group(c, k),
-                {KernelArg::i32(img[1]), KernelArg::i32(img[2]), KernelArg::i32(img[3]), KernelArg::i32(Po),
-                 KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.out_buf())});
+                  kernel_args::bilinear_sample{.C = img[1],
+                                               .Hs = img[2],
+                                               .Ws = img[3],
+                                               .Po = Po,
+                                               .img = c.in_buf(0),
+                                               .coords = c.in_buf(1),
+                                               .out = c.out_buf()}
+                      .pack());
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     Tensor gi, gc;
@@ -449,9 +491,15 @@ class BilinearSampleGradCoordsOp : public OpDef {
     int64_t Po = co[1] * co[2];
     cl_kernel k = channel_kernel(c, "bilinear_sample_grad_coords", img[1]);
     launch_chunks(c, k, sz(Po), sz(img[0]), group(c, k),
-                {KernelArg::i32(img[1]), KernelArg::i32(img[2]), KernelArg::i32(img[3]), KernelArg::i32(Po),
-                 KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.in_buf(2)),
-                 KernelArg::buffer(c.out_buf())});
+                  kernel_args::bilinear_sample_grad_coords{.C = img[1],
+                                                           .Hs = img[2],
+                                                           .Ws = img[3],
+                                                           .Po = Po,
+                                                           .img = c.in_buf(0),
+                                                           .coords = c.in_buf(1),
+                                                           .g = c.in_buf(2),
+                                                           .gcoords = c.out_buf()}
+                      .pack());
   }
   bool differentiable() const override { return false; }
   double flops(const Graph& g, const Node& n) const override {
@@ -487,17 +535,23 @@ class BilinearSampleGradImageOp : public OpDef {
     c.fill_zero(partial, 0, image_bytes * sz(bands));
     cl_kernel k1 = c.kernel(kFamily, "bilinear_sample_grad_image_partial", c.dtype_options(t));
     c.launch(k1, {sz(bands), sz(N)}, {1, 1},
-             {KernelArg::i32(C), KernelArg::i32(Hs), KernelArg::i32(Ws), KernelArg::i32(Po), KernelArg::i32(band_len),
-              KernelArg::i32(bands), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)),
-              KernelArg::buffer(partial)},
+             kernel_args::bilinear_sample_grad_image_partial{.C = C,
+                                                             .Hs = Hs,
+                                                             .Ws = Ws,
+                                                             .Po = Po,
+                                                             .band_len = band_len,
+                                                             .bands = bands,
+                                                             .coords = c.in_buf(0),
+                                                             .g = c.in_buf(1),
+                                                             .partial = partial}
+                 .pack(),
              8.0 * static_cast<double>(N * C * Po),
              static_cast<double>(c.in(0).bytes() + c.in(1).bytes()) + 2.0 * static_cast<double>(image_bytes * sz(bands)));
     if (bands > 1) {
       cl_kernel k2 = c.kernel(kFamily, "sum_bands", c.dtype_options(t));
       int64_t count = C * Hs * Ws;
       launch_flat(c, k2, sz(count), sz(N), group(c, k2),
-                  {KernelArg::i32(count), KernelArg::i32(bands), KernelArg::buffer(partial),
-                   KernelArg::buffer(c.out_buf())},
+                  kernel_args::sum_bands{.count = count, .bands = bands, .partial = partial, .out = c.out_buf()}.pack(),
                   static_cast<double>(N * count * bands),
                   static_cast<double>(image_bytes) * static_cast<double>(bands + 1));
     }
@@ -526,9 +580,14 @@ class InsideImageMaskOp : public OpDef {
     bool use_z = c.node().inputs.size() == 2;
     cl_kernel k = c.kernel(kFamily, "inside_image_mask", c.dtype_options(c.in(0).dtype));
     launch_flat(c, k, sz(P), 1, group(c, k),
-                {KernelArg::i32(P), KernelArg::i32(c.attrs().i("height")), KernelArg::i32(c.attrs().i("width")),
-                 KernelArg::i32(use_z ? 1 : 0), KernelArg::buffer(c.in_buf(0)),
-                 KernelArg::buffer(c.in_buf(use_z ? 1 : 0)), KernelArg::buffer(c.out_buf())});
+                kernel_args::inside_image_mask{.P = P,
+                                               .Hs = c.attrs().i("height"),
+                                               .Ws = c.attrs().i("width"),
+                                               .use_z = use_z ? 1 : 0,
+                                               .coords = c.in_buf(0),
+                                               .z = c.in_buf(use_z ? 1 : 0),
+                                               .mask = c.out_buf()}
+                    .pack());
   }
   bool differentiable() const override { return false; }
 };
