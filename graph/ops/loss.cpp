@@ -13,6 +13,7 @@
 #include "graph/ops.h"
 #include "graph/ops/geometry.h"
 #include "graph/ops/launch.h"
+#include "kernel_args/loss.h"
 #include "runtime/runtime.h"
 
 namespace clg {
@@ -39,8 +40,8 @@ std::pair<cl_mem, cl_mem> ssim_padded(EmitContext& c, const Shape& s, DType t) {
   cl_mem xp = c.scratch(bytes), yp = c.scratch(bytes);
   cl_kernel k = c.kernel(kFamily, "ssim_pad", c.dtype_options(t));
   launch_planes(c, k, {s[0], s[1], s[2] + 2, s[3] + 2},
-                {KernelArg::i32(s[2]), KernelArg::i32(s[3]), KernelArg::buffer(c.in_buf(0)),
-                 KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(xp), KernelArg::buffer(yp)});
+                kernel_args::ssim_pad{.H = s[2], .W = s[3], .X = c.in_buf(0), .Y = c.in_buf(1), .Xp = xp, .Yp = yp}
+                    .pack());
   return {xp, yp};
 }
 
@@ -58,8 +59,7 @@ class SsimOp : public OpDef {
     auto [xp, yp] = ssim_padded(c, s, c.in(0).dtype);
     cl_kernel k = c.kernel(kFamily, "ssim_map", c.dtype_options(c.in(0).dtype));
     launch_planes(c, k, s,
-                  {KernelArg::i32(s[2]), KernelArg::i32(s[3]), KernelArg::buffer(xp), KernelArg::buffer(yp),
-                   KernelArg::buffer(c.out_buf())});
+                  kernel_args::ssim_map{.H = s[2], .W = s[3], .Xp = xp, .Yp = yp, .out = c.out_buf()}.pack());
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     Graph& g = c.graph();
@@ -95,9 +95,14 @@ class PhotometricOp : public OpDef {
     auto [xp, yp] = ssim_padded(c, s, t);
     cl_kernel k = c.kernel(kFamily, "photometric_error", c.dtype_options(t));
     launch_tiles(c, k, sz(s[3]), sz(s[2]), sz(s[0]), kSsimRowsPerItem,
-                 {KernelArg::i32(s[2]), KernelArg::i32(s[3]), KernelArg::i32(s[1]),
-                  KernelArg::real(c.attrs().f("alpha"), t), KernelArg::buffer(xp), KernelArg::buffer(yp),
-                  KernelArg::buffer(c.out_buf())});
+                 kernel_args::photometric_error{.H = s[2],
+                                                .W = s[3],
+                                                .C = s[1],
+                                                .alpha = c.attrs().f("alpha"),
+                                                .Xp = xp,
+                                                .Yp = yp,
+                                                .out = c.out_buf()}
+                     .pack(t));
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     Graph& g = c.graph();
@@ -137,10 +142,17 @@ class SsimGradStatsOp : public OpDef {
     auto [xp, yp] = ssim_padded(c, s, t);
     cl_kernel k = c.kernel(kFamily, "ssim_grad_stats", c.dtype_options(t));
     launch_tiles(c, k, sz(s[3]), sz(s[2]), sz(planes), kSsimRowsPerItem,
-                 {KernelArg::i32(s[2]), KernelArg::i32(s[3]), KernelArg::i32(s[1]),
-                  KernelArg::i32(c.attrs().i("per_pixel")), KernelArg::real(c.attrs().f("scale"), t),
-                  KernelArg::i32(planes), KernelArg::buffer(xp), KernelArg::buffer(yp), KernelArg::buffer(c.in_buf(2)),
-                  KernelArg::buffer(c.out_buf())});
+                 kernel_args::ssim_grad_stats{.H = s[2],
+                                              .W = s[3],
+                                              .C = s[1],
+                                              .g_per_pixel = c.attrs().i("per_pixel"),
+                                              .scale = c.attrs().f("scale"),
+                                              .planes = planes,
+                                              .Xp = xp,
+                                              .Yp = yp,
+                                              .G = c.in_buf(2),
+                                              .coef = c.out_buf()}
+                     .pack(t));
   }
   bool differentiable() const override { return false; }
   double flops(const Graph& g, const Node& n) const override {
@@ -162,11 +174,20 @@ class SsimGradApplyOp : public OpDef {
     std::string opts = c.dtype_options(t);
     cl_kernel k = c.kernel(kFamily, "ssim_grad_apply", opts, opts, "ssim_grad_apply_checked");
     launch_tiles(c, k, sz(s[3]), sz(s[2]), sz(planes), kSsimRowsPerItem,
-                 {KernelArg::i32(P), KernelArg::i32(s[3]), KernelArg::i32(s[2]), KernelArg::i32(s[1]),
-                  KernelArg::i32(c.attrs().i("per_pixel")), KernelArg::real(c.attrs().f("l1"), t),
-                  KernelArg::i32(planes), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)),
-                  KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.in_buf(3)), KernelArg::buffer(c.out_buf(0)),
-                  KernelArg::buffer(c.out_buf(1))});
+                 kernel_args::ssim_grad_apply{.P = P,
+                                              .W = s[3],
+                                              .H = s[2],
+                                              .C = s[1],
+                                              .g_per_pixel = c.attrs().i("per_pixel"),
+                                              .l1_scale = c.attrs().f("l1"),
+                                              .planes = planes,
+                                              .X = c.in_buf(0),
+                                              .Y = c.in_buf(1),
+                                              .G = c.in_buf(2),
+                                              .coef = c.in_buf(3),
+                                              .GX = c.out_buf(0),
+                                              .GY = c.out_buf(1)}
+                     .pack(t));
   }
   bool differentiable() const override { return false; }
   double flops(const Graph& g, const Node& n) const override {
@@ -215,17 +236,20 @@ std::string automask_options(EmitContext& c) {
 std::vector<KernelArg> automask_args(EmitContext& c) {
   AutomaskInputs l = automask_layout(c.attrs());
   const Shape& rp = c.in(0).shape;
-  DType t = c.in(0).dtype;
   // Absent inputs are never read by the kernel; any bound buffer will do.
-  return {KernelArg::i32(rp[2] * rp[3]),
-          KernelArg::of(static_cast<cl_uint>(c.attrs().i("seed"))),
-          KernelArg::real(c.attrs().f("noise_std"), t),
-          KernelArg::i32(l.counter ? 1 : 0),
-          KernelArg::buffer(c.in_buf(l.identity)),
-          KernelArg::buffer(c.in_buf(0)),
-          KernelArg::buffer(c.in_buf(l.counter)),
-          KernelArg::i32(sample_map().mul),
-          KernelArg::i32(sample_map().add)};
+  return kernel_args::automask_min{.P = rp[2] * rp[3],
+                                   .seed = static_cast<cl_uint>(c.attrs().i("seed")),
+                                   .noise_std = c.attrs().f("noise_std"),
+                                   .has_counter = l.counter ? 1 : 0,
+                                   .ID = c.in_buf(l.identity),
+                                   .RP = c.in_buf(0),
+                                   .CNT = c.in_buf(l.counter),
+                                   .n_mul = sample_map().mul,
+                                   .n_add = sample_map().add,
+                                   .out = c.out_buf(0),
+                                   .mask = c.out_buf(1),
+                                   .winner = c.out_buf(2)}
+      .pack(c.in(0).dtype);
 }
 
 class AutomaskMinOp : public OpDef {
@@ -241,9 +265,7 @@ class AutomaskMinOp : public OpDef {
   void emit(EmitContext& c) const override {
     const Shape& rp = c.in(0).shape;
     cl_kernel k = c.kernel(kFamily, "automask_min", automask_options(c));
-    auto args = automask_args(c);
-    for (int i = 0; i < 3; ++i) args.push_back(KernelArg::buffer(c.out_buf(i)));
-    launch_flat(c, k, sz(rp[2] * rp[3]), sz(rp[0]), group(c, k), std::move(args));
+    launch_flat(c, k, sz(rp[2] * rp[3]), sz(rp[0]), group(c, k), automask_args(c));
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     // The mask is piecewise constant: only the minimum carries a gradient.
@@ -284,9 +306,14 @@ class AutomaskMinGradOp : public OpDef {
     const Shape& w = c.in(0).shape;
     cl_kernel k = c.kernel(kFamily, "automask_min_grad", c.dtype_options(c.in(0).dtype));
     launch_flat(c, k, sz(w[2] * w[3]), sz(w[0]), group(c, k),
-                {KernelArg::i32(w[2] * w[3]), KernelArg::i32(c.attrs().i("identity_channels")),
-                 KernelArg::i32(c.attrs().i("reprojection_channels")), KernelArg::buffer(c.in_buf(0)),
-                 KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.out_buf(0)), KernelArg::buffer(c.out_buf(1))});
+                kernel_args::automask_min_grad{.P = w[2] * w[3],
+                                               .Ki = c.attrs().i("identity_channels"),
+                                               .Kr = c.attrs().i("reprojection_channels"),
+                                               .winner = c.in_buf(0),
+                                               .G = c.in_buf(1),
+                                               .GID = c.out_buf(0),
+                                               .GRP = c.out_buf(1)}
+                    .pack());
   }
   bool differentiable() const override { return false; }
 };
@@ -302,15 +329,19 @@ void expect_smoothness_inputs(const InferContext& c, size_t n) {
     c.fail("image must be [N,C,H,W] with N, H, W of the disparity");
 }
 
-std::vector<KernelArg> smoothness_args(EmitContext& c) {
+// The sizes and term weights every smoothness kernel takes first.
+struct SmoothnessSizes {
+  int64_t P, W, H, C;
+  double sx, sy;
+};
+
+SmoothnessSizes smoothness_sizes(EmitContext& c) {
   const Shape &d = c.in(0).shape, &im = c.in(1).shape;
-  DType t = c.in(0).dtype;
   int64_t N = d[0], H = d[2], W = d[3];
   // Each term is a mean over its own count; an axis of size 1 has no terms.
   double sx = W > 1 ? 1.0 / static_cast<double>(N * H * (W - 1)) : 0.0;
   double sy = H > 1 ? 1.0 / static_cast<double>(N * (H - 1) * W) : 0.0;
-  return {KernelArg::i32(H * W), KernelArg::i32(W), KernelArg::i32(H), KernelArg::i32(im[1]),
-          KernelArg::real(sx, t), KernelArg::real(sy, t)};
+  return {H * W, W, H, im[1], sx, sy};
 }
 
 // Image rows a work-item of the smoothness kernels covers on a CPU
@@ -335,10 +366,17 @@ class SmoothnessMapOp : public OpDef {
   void emit(EmitContext& c) const override {
     const Shape& d = c.in(0).shape;
     cl_kernel k = smoothness_kernel(c, "smoothness_map", c.dtype_options(c.in(0).dtype));
-    auto args = smoothness_args(c);
-    for (size_t i = 0; i < 2; ++i) args.push_back(KernelArg::buffer(c.in_buf(i)));
-    args.push_back(KernelArg::buffer(c.out_buf()));
-    launch_tiles(c, k, sz(d[3]), sz(d[2]), sz(d[0]), kSmoothRowsPerItem, std::move(args));
+    const SmoothnessSizes z = smoothness_sizes(c);
+    const kernel_args::smoothness_map args{.P = z.P,
+                                           .W = z.W,
+                                           .H = z.H,
+                                           .C = z.C,
+                                           .sx = z.sx,
+                                           .sy = z.sy,
+                                           .D = c.in_buf(0),
+                                           .I = c.in_buf(1),
+                                           .out = c.out_buf()};
+    launch_tiles(c, k, sz(d[3]), sz(d[2]), sz(d[0]), kSmoothRowsPerItem, args.pack(c.in(0).dtype));
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     std::vector<Tensor> ins = {c.input(0), c.input(1), c.grad_output()};
@@ -365,9 +403,17 @@ class SmoothnessGradOp : public OpDef {
     const Shape& d = c.in(0).shape;
     std::string opts = c.dtype_options(c.in(0).dtype);
     cl_kernel k = image_ ? c.kernel(kFamily, name_, opts) : smoothness_kernel(c, name_, opts);
-    auto args = smoothness_args(c);
-    for (size_t i = 0; i < 3; ++i) args.push_back(KernelArg::buffer(c.in_buf(i)));
-    args.push_back(KernelArg::buffer(c.out_buf()));
+    const SmoothnessSizes z = smoothness_sizes(c);
+    const DType t = c.in(0).dtype;
+    std::vector<KernelArg> args =
+        image_ ? kernel_args::smoothness_grad_image{.P = z.P, .W = z.W, .H = z.H, .C = z.C, .sx = z.sx, .sy = z.sy,
+                                                    .D = c.in_buf(0), .I = c.in_buf(1), .G = c.in_buf(2),
+                                                    .GI = c.out_buf()}
+                     .pack(t)
+               : kernel_args::smoothness_grad_disp{.P = z.P, .W = z.W, .H = z.H, .C = z.C, .sx = z.sx, .sy = z.sy,
+                                                   .D = c.in_buf(0), .I = c.in_buf(1), .G = c.in_buf(2),
+                                                   .GD = c.out_buf()}
+                     .pack(t);
     launch_tiles(c, k, sz(d[3]), sz(d[2]), sz(d[0]), kSmoothRowsPerItem, std::move(args));
   }
   bool differentiable() const override { return false; }
@@ -392,8 +438,9 @@ class DepthConsistencyMapOp : public OpDef {
     int64_t n = numel(c.in(0).shape);
     cl_kernel k = c.kernel(kFamily, "depth_consistency_map", c.dtype_options(c.in(0).dtype));
     launch_flat(c, k, sz(n), 1, group(c, k),
-                {KernelArg::i32(n), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)),
-                 KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.out_buf())});
+                kernel_args::depth_consistency_map{
+                    .n = n, .Z = c.in_buf(0), .S = c.in_buf(1), .M = c.in_buf(2), .out = c.out_buf()}
+                    .pack());
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     auto r = c.graph().apply("depth_consistency_grad", {c.input(0), c.input(1), c.input(2), c.grad_output()});
@@ -417,9 +464,14 @@ class DepthConsistencyGradOp : public OpDef {
     int64_t n = numel(c.in(0).shape);
     cl_kernel k = c.kernel(kFamily, "depth_consistency_grad", c.dtype_options(c.in(0).dtype));
     launch_flat(c, k, sz(n), 1, group(c, k),
-                {KernelArg::i32(n), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)),
-                 KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.in_buf(3)), KernelArg::buffer(c.out_buf(0)),
-                 KernelArg::buffer(c.out_buf(1))});
+                kernel_args::depth_consistency_grad{.n = n,
+                                                    .Z = c.in_buf(0),
+                                                    .S = c.in_buf(1),
+                                                    .M = c.in_buf(2),
+                                                    .G = c.in_buf(3),
+                                                    .GZ = c.out_buf(0),
+                                                    .GS = c.out_buf(1)}
+                    .pack());
   }
   bool differentiable() const override { return false; }
 };
