@@ -15,6 +15,7 @@
 
 #include "graph/op.h"
 #include "graph/ops/launch.h"
+#include "kernel_args/norm.h"
 #include "graph/ops.h"
 #include "runtime/runtime.h"
 
@@ -110,10 +111,10 @@ class BatchNormTrainOp : public OpDef {
     cl_kernel ks = c.kernel("norm", "bn_stats", c.dtype_options(t));
     double xbytes = static_cast<double>(c.in(0).bytes());
     c.launch(ks, {static_cast<size_t>(d.c)}, {1},
-             {KernelArg::i32(d.n), KernelArg::i32(d.c), KernelArg::i32(d.hw), KernelArg::buffer(c.in_buf(0)),
-              KernelArg::buffer(c.out_buf(1)), KernelArg::buffer(c.out_buf(2)), KernelArg::buffer(rm),
-              KernelArg::buffer(rv), KernelArg::real(momentum, t), KernelArg::real(eps, t),
-              KernelArg::i32(sync ? 2 : update ? 1 : 0)},
+             kernel_args::bn_stats{.N = d.n, .C = d.c, .HW = d.hw, .x = c.in_buf(0), .mean_out = c.out_buf(1),
+                                   .invstd_out = c.out_buf(2), .run_mean = rm, .run_var = rv, .momentum = momentum,
+                                   .eps = eps, .update = sync ? 2 : update ? 1 : 0}
+                 .pack(t),
              4.0 * static_cast<double>(numel(c.in(0).shape)), 2.0 * xbytes);
     if (sync) {
       // bn_stats left this process's mean and biased variance (mode 2): the
@@ -153,9 +154,10 @@ class BatchNormTrainOp : public OpDef {
     }
     cl_kernel ka = c.kernel("norm", "bn_apply", c.dtype_options(t));
     launch_rows(c, ka, d,
-                {KernelArg::i32(d.c), KernelArg::i32(d.hw), KernelArg::i32(0), KernelArg::real(eps, t),
-                 KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.out_buf(1)), KernelArg::buffer(c.out_buf(2)),
-                 KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.out_buf(0))},
+                kernel_args::bn_apply{.C = d.c, .HW = d.hw, .from_var = 0, .eps = eps, .x = c.in_buf(0),
+                                      .mean = c.out_buf(1), .scale = c.out_buf(2), .weight = c.in_buf(1),
+                                      .bias = c.in_buf(2), .y = c.out_buf(0)}
+                    .pack(t),
                 3.0 * static_cast<double>(numel(c.in(0).shape)), 2.0 * xbytes);
   }
   std::vector<Tensor> gradient(GradContext& c) const override;
@@ -185,9 +187,17 @@ class BatchNormEvalOp : public OpDef {
     Nchw d = nchw(c.in(0).shape);
     cl_kernel k = c.kernel("norm", "bn_apply", c.dtype_options(t));
     launch_rows(c, k, d,
-                {KernelArg::i32(d.c), KernelArg::i32(d.hw), KernelArg::i32(1), KernelArg::real(c.attrs().f("eps"), t),
-                 KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(3)), KernelArg::buffer(c.in_buf(4)),
-                 KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.out_buf())});
+                kernel_args::bn_apply{.C = d.c,
+                                      .HW = d.hw,
+                                      .from_var = 1,
+                                      .eps = c.attrs().f("eps"),
+                                      .x = c.in_buf(0),
+                                      .mean = c.in_buf(3),
+                                      .scale = c.in_buf(4),
+                                      .weight = c.in_buf(1),
+                                      .bias = c.in_buf(2),
+                                      .y = c.out_buf()}
+                    .pack(t));
   }
   std::vector<Tensor> gradient(GradContext& c) const override;
   double flops(const Graph& g, const Node& n) const override {
@@ -216,10 +226,18 @@ class BatchNormBackwardReduceOp : public OpDef {
     Nchw d = nchw(c.in(0).shape);
     cl_kernel k = c.kernel("norm", "bn_backward_reduce", c.dtype_options(t));
     c.launch(k, {static_cast<size_t>(d.c)}, {1},
-             {KernelArg::i32(d.n), KernelArg::i32(d.c), KernelArg::i32(d.hw), KernelArg::i32(c.attrs().i("from_var")),
-              KernelArg::real(c.attrs().f("eps"), t), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.in_buf(1)),
-              KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.in_buf(3)), KernelArg::buffer(c.out_buf(0)),
-              KernelArg::buffer(c.out_buf(1))});
+             kernel_args::bn_backward_reduce{.N = d.n,
+                                             .C = d.c,
+                                             .HW = d.hw,
+                                             .from_var = c.attrs().i("from_var"),
+                                             .eps = c.attrs().f("eps"),
+                                             .x = c.in_buf(0),
+                                             .g = c.in_buf(1),
+                                             .mean = c.in_buf(2),
+                                             .scale = c.in_buf(3),
+                                             .sum_g = c.out_buf(0),
+                                             .sum_gxhat = c.out_buf(1)}
+                 .pack(t));
   }
   bool differentiable() const override { return false; }
   double flops(const Graph& g, const Node& n) const override {
@@ -254,13 +272,22 @@ class BatchNormBackwardInputOp : public OpDef {
     cl_mem sg = train ? c.in_buf(5) : c.in_buf(4);
     cl_mem sgx = train ? c.in_buf(6) : c.in_buf(4);
     launch_rows(c, k, d,
-                {KernelArg::i32(d.c), KernelArg::i32(d.hw), KernelArg::i32(train ? 1 : 0),
-                 KernelArg::i32(c.attrs().i("from_var")), KernelArg::real(c.attrs().f("eps"), t),
-                 KernelArg::real(1.0 / (static_cast<double>(d.n * d.hw) * (sync_collective(c) ? collective()->size() : 1)), t),
-                 KernelArg::buffer(c.in_buf(0)),
-                 KernelArg::buffer(c.in_buf(1)), KernelArg::buffer(c.in_buf(2)), KernelArg::buffer(c.in_buf(3)),
-                 KernelArg::buffer(c.in_buf(4)), KernelArg::buffer(sg), KernelArg::buffer(sgx),
-                 KernelArg::buffer(c.out_buf())});
+                kernel_args::bn_backward_input{
+                    .C = d.c,
+                    .HW = d.hw,
+                    .train = train ? 1 : 0,
+                    .from_var = c.attrs().i("from_var"),
+                    .eps = c.attrs().f("eps"),
+                    .inv_count = 1.0 / (static_cast<double>(d.n * d.hw) * (sync_collective(c) ? collective()->size() : 1)),
+                    .x = c.in_buf(0),
+                    .g = c.in_buf(1),
+                    .mean = c.in_buf(2),
+                    .scale = c.in_buf(3),
+                    .weight = c.in_buf(4),
+                    .sum_g = sg,
+                    .sum_gxhat = sgx,
+                    .dx = c.out_buf()}
+                    .pack(t));
   }
   bool differentiable() const override { return false; }
   double flops(const Graph& g, const Node& n) const override {
