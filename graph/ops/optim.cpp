@@ -4,14 +4,18 @@
 #include "graph/ops.h"
 #include "graph/ops/launch.h"
 #include "graph/ops/optim.h"
+#include "kernel_args/optim.h"
 
 namespace clg {
 namespace {
 
+// The kernel's arguments for an update of n elements.
+using UpdateArgs = std::vector<KernelArg> (*)(EmitContext& c, int64_t n);
+
 class UpdateOp : public OpDef {
  public:
-  UpdateOp(const char* name, size_t num_state, size_t hyper_len)
-      : name_(name), num_state_(num_state), hyper_len_(hyper_len) {}
+  UpdateOp(const char* name, size_t num_state, size_t hyper_len, UpdateArgs args)
+      : name_(name), num_state_(num_state), hyper_len_(hyper_len), args_(args) {}
   const char* name() const override { return name_; }
   // inputs: param, grad, state..., hyper
   std::vector<TensorType> infer(const InferContext& c) const override {
@@ -27,9 +31,7 @@ class UpdateOp : public OpDef {
     DType t = c.in(0).dtype;
     cl_kernel k = c.kernel("optim", name_, c.dtype_options(t));
     int64_t n = numel(c.in(0).shape);
-    std::vector<KernelArg> args = {KernelArg::i32(n)};
-    for (size_t i = 0; i < 3 + num_state_; ++i) args.push_back(KernelArg::buffer(c.in_buf(i)));
-    launch_flat(c, k, static_cast<size_t>(n), 1, std::min<size_t>(256, c.max_work_group(k)), std::move(args));
+    launch_flat(c, k, static_cast<size_t>(n), 1, std::min<size_t>(256, c.max_work_group(k)), args_(c, n));
   }
   bool differentiable() const override { return false; }
   double flops(const Graph& g, const Node& n) const override {
@@ -43,12 +45,25 @@ class UpdateOp : public OpDef {
  private:
   const char* name_;
   size_t num_state_, hyper_len_;
+  UpdateArgs args_;
 };
+
+std::vector<KernelArg> adam_args(EmitContext& c, int64_t n) {
+  return kernel_args::adam{.n = n, .p = c.in_buf(0), .g = c.in_buf(1), .m = c.in_buf(2), .v = c.in_buf(3),
+                           .hyper = c.in_buf(4)}
+      .pack();
+}
+
+std::vector<KernelArg> sgd_momentum_args(EmitContext& c, int64_t n) {
+  return kernel_args::sgd_momentum{.n = n, .p = c.in_buf(0), .g = c.in_buf(1), .buf = c.in_buf(2),
+                                   .hyper = c.in_buf(3)}
+      .pack();
+}
 
 }  // namespace
 
-CLG_REGISTER_OP(new UpdateOp("adam", 2, kAdamHyperSize));
-CLG_REGISTER_OP(new UpdateOp("sgd_momentum", 1, kSgdHyperSize));
+CLG_REGISTER_OP(new UpdateOp("adam", 2, kAdamHyperSize, adam_args));
+CLG_REGISTER_OP(new UpdateOp("sgd_momentum", 1, kSgdHyperSize, sgd_momentum_args));
 
 void adam_update(Tensor param, Tensor grad, Tensor m, Tensor v, Tensor hyper) {
   param.graph().apply("adam", {param, grad, m, v, hyper}, {}, {param, m, v});

@@ -11,6 +11,7 @@
 #include "graph/op.h"
 #include "graph/ops/launch.h"
 #include "graph/ops.h"
+#include "kernel_args/pool.h"
 
 namespace clg {
 namespace {
@@ -36,11 +37,6 @@ Shape pooled_shape(const InferContext& c, const Shape& in, bool is_max) {
   if (is_max && in[2] * in[3] >= (int64_t{1} << 24))
     c.fail("planes below 2^24 pixels (the argmax is stored exactly in float)");
   return {in[0], in[1], out_size(in[2], w), out_size(in[3], w)};
-}
-
-std::vector<KernelArg> geometry(const Shape& in, const Shape& out, const Window& w) {
-  return {KernelArg::i32(in[2]), KernelArg::i32(in[3]), KernelArg::i32(out[2]), KernelArg::i32(out[3]),
-          KernelArg::i32(w.k),   KernelArg::i32(w.s),   KernelArg::i32(w.p)};
 }
 
 double window_work(const Graph& g, const Node& n, int out_index) {
@@ -77,10 +73,12 @@ class MaxPoolOp : public OpDef {
     const Shape& in = c.in(0).shape;
     const Shape& out = c.out(0).shape;
     cl_kernel k = c.kernel("pool", "max_pool2d_forward", window_options(c, c.in(0).dtype));
-    auto args = geometry(in, out, window_of(c.attrs()));
-    for (cl_mem m : {c.in_buf(0), c.out_buf(0), c.out_buf(1)}) args.push_back(KernelArg::buffer(m));
+    const Window w = window_of(c.attrs());
+    const kernel_args::max_pool2d_forward args{.H = in[2], .W = in[3], .OH = out[2], .OW = out[3], .k_arg = w.k,
+                                               .s_arg = w.s, .p_arg = w.p, .x = c.in_buf(0), .y = c.out_buf(0),
+                                               .arg = c.out_buf(1)};
     launch_tiles(c, k, static_cast<size_t>(out[3]), static_cast<size_t>(out[2]), static_cast<size_t>(out[0] * out[1]),
-                 kMaxPoolRowsPerItem, std::move(args));
+                 kMaxPoolRowsPerItem, args.pack());
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     return {c.graph().apply1("max_pool2d_backward", {c.grad_output(0), c.output(1)},
@@ -103,11 +101,13 @@ class MaxPoolBackwardOp : public OpDef {
   void emit(EmitContext& c) const override {
     const Shape& in = c.out().shape;
     cl_kernel k = c.kernel("pool", "max_pool2d_backward", window_options(c, c.out().dtype));
-    auto args = geometry(in, c.in(0).shape, window_of(c.attrs()));
+    const Shape& out = c.in(0).shape;
+    const Window w = window_of(c.attrs());
     const int64_t planes = in[0] * in[1];
-    args.push_back(KernelArg::i32(planes));
-    for (cl_mem m : {c.in_buf(0), c.in_buf(1), c.out_buf()}) args.push_back(KernelArg::buffer(m));
-    c.launch(k, {static_cast<size_t>(planes)}, {1}, std::move(args));
+    const kernel_args::max_pool2d_backward args{.H = in[2], .W = in[3], .OH = out[2], .OW = out[3], .k_arg = w.k,
+                                                .s_arg = w.s, .p_arg = w.p, .planes = planes, .g = c.in_buf(0),
+                                                .arg = c.in_buf(1), .dx = c.out_buf()};
+    c.launch(k, {static_cast<size_t>(planes)}, {1}, args.pack());
   }
   bool differentiable() const override { return false; }
   double flops(const Graph& g, const Node& n) const override { return window_work(g, n, 0); }
@@ -124,11 +124,12 @@ class AvgPoolOp : public OpDef {
     DType t = c.in(0).dtype;
     Window w = window_of(c.attrs());
     cl_kernel k = c.kernel("pool", "avg_pool2d_forward", window_options(c, t));
-    auto args = geometry(c.in(0).shape, c.out().shape, w);
-    args.push_back(KernelArg::real(1.0 / static_cast<double>(w.k * w.k), t));
-    args.push_back(KernelArg::buffer(c.in_buf(0)));
-    args.push_back(KernelArg::buffer(c.out_buf()));
-    launch_planes(c, k, c.out().shape, std::move(args));
+    const Shape &in = c.in(0).shape, &out = c.out().shape;
+    const kernel_args::avg_pool2d_forward args{.H = in[2], .W = in[3], .OH = out[2], .OW = out[3], .k_arg = w.k,
+                                               .s_arg = w.s, .p_arg = w.p,
+                                               .inv_area = 1.0 / static_cast<double>(w.k * w.k), .x = c.in_buf(0),
+                                               .y = c.out_buf()};
+    launch_planes(c, k, out, args.pack(t));
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     return {c.graph().apply1("avg_pool2d_backward", {c.grad_output()}, with_input_shape(c.attrs(), c.input(0).shape()))};
@@ -150,11 +151,12 @@ class AvgPoolBackwardOp : public OpDef {
     Window w = window_of(c.attrs());
     const Shape& in = c.out().shape;
     cl_kernel k = c.kernel("pool", "avg_pool2d_backward", window_options(c, t));
-    auto args = geometry(in, c.in(0).shape, w);
-    args.push_back(KernelArg::real(1.0 / static_cast<double>(w.k * w.k), t));
-    args.push_back(KernelArg::buffer(c.in_buf(0)));
-    args.push_back(KernelArg::buffer(c.out_buf()));
-    launch_planes(c, k, in, std::move(args));
+    const Shape& out = c.in(0).shape;
+    const kernel_args::avg_pool2d_backward args{.H = in[2], .W = in[3], .OH = out[2], .OW = out[3], .k_arg = w.k,
+                                                .s_arg = w.s, .p_arg = w.p,
+                                                .inv_area = 1.0 / static_cast<double>(w.k * w.k), .g = c.in_buf(0),
+                                                .dx = c.out_buf()};
+    launch_planes(c, k, in, args.pack(t));
   }
   bool differentiable() const override { return false; }
   double flops(const Graph& g, const Node& n) const override { return window_work(g, n, 0); }
