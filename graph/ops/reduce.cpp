@@ -1,11 +1,13 @@
 // Reductions (sum, mean, max, min over chosen axes) and broadcasting:
 // kernels/reduce.cl.
 #include <algorithm>
+#include <cstring>
 #include <numeric>
 
 #include "graph/op.h"
 #include "graph/ops.h"
 #include "graph/ops/launch.h"
+#include "kernel_args/reduce.h"
 
 namespace clg {
 namespace {
@@ -39,6 +41,13 @@ struct Packed {
   cl_int dims[8] = {1, 1, 1, 1, 1, 1, 1, 1};
   cl_int strides[8] = {0, 0, 0, 0, 0, 0, 0, 0};
 };
+
+// The kernels' int8 of eight ints.
+cl_int8 int8_of(const cl_int (&v)[8]) {
+  cl_int8 out;
+  std::memcpy(out.s, v, sizeof out.s);
+  return out;
+}
 
 // Splits the axes of a contiguous tensor into kept and reduced groups,
 // merging neighbours of the same kind.
@@ -102,14 +111,15 @@ class ReduceOp : public OpDef {
     int64_t n_red = numel(in) / n_out;
     DType t = c.in(0).dtype;
     double scale = mean_ ? 1.0 / static_cast<double>(n_red) : 1.0;
-    std::vector<KernelArg> args = {KernelArg::i32(n_out), KernelArg::i32(n_red),     KernelArg::i32(kept.rank),
-                                   KernelArg::of(kept.dims), KernelArg::of(kept.strides), KernelArg::i32(red.rank),
-                                   KernelArg::of(red.dims),  KernelArg::of(red.strides), KernelArg::buffer(c.in_buf(0)),
-                                   KernelArg::buffer(c.out_buf()), KernelArg::real(scale, t)};
     // Few inputs per output, or many outputs to spread: a loop per work-item.
     if (n_red <= 64 || (n_out >= 4096 && n_red <= 1024)) {
       cl_kernel k = c.kernel("reduce", std::string("reduce_small_") + kernel_, c.dtype_options(t));
-      launch_flat(c, k, static_cast<size_t>(n_out), 1, std::min<size_t>(64, c.max_work_group(k)), std::move(args));
+      const kernel_args::reduce_small args{.n_out = n_out, .n_red = n_red, .krank = kept.rank,
+                                           .kdims = int8_of(kept.dims), .kstr = int8_of(kept.strides),
+                                           .rrank = red.rank, .rdims = int8_of(red.dims),
+                                           .rstr = int8_of(red.strides), .X = c.in_buf(0), .Y = c.out_buf(),
+                                           .scale = scale};
+      launch_flat(c, k, static_cast<size_t>(n_out), 1, std::min<size_t>(64, c.max_work_group(k)), args.pack(t));
     } else {
       cl_kernel k = c.kernel("reduce", std::string("reduce_group_") + kernel_, c.dtype_options(t));
       // One group width for every size (PoCL compiles a kernel once per
@@ -119,8 +129,12 @@ class ReduceOp : public OpDef {
       size_t group = 1;
       size_t limit = loops_per_item(c) ? 1 : std::min<size_t>(128, c.max_work_group(k));
       while (group * 2 <= limit) group *= 2;
-      args.push_back(KernelArg::local(group * dtype_size(t)));
-      launch_flat(c, k, static_cast<size_t>(n_out) * group, 1, group, std::move(args));
+      const kernel_args::reduce_group args{.n_out = n_out, .n_red = n_red, .krank = kept.rank,
+                                           .kdims = int8_of(kept.dims), .kstr = int8_of(kept.strides),
+                                           .rrank = red.rank, .rdims = int8_of(red.dims),
+                                           .rstr = int8_of(red.strides), .X = c.in_buf(0), .Y = c.out_buf(),
+                                           .scale = scale, .partial_bytes = group * dtype_size(t)};
+      launch_flat(c, k, static_cast<size_t>(n_out) * group, 1, group, args.pack(t));
     }
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
@@ -170,7 +184,7 @@ class BroadcastOp : public OpDef {
     const Shape& out = c.out().shape;
     cl_kernel k = c.kernel("reduce", "broadcast", c.dtype_options(c.in(0).dtype));
     launch_broadcast_rows(c, k, broadcast_rows(out, c.in(0).shape, {}),
-                          {KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.out_buf())},
+                          kernel_args::broadcast{.X = c.in_buf(0), .Y = c.out_buf()}.pack(),
                           std::min<size_t>(256, c.max_work_group(k)));
   }
   std::vector<Tensor> gradient(GradContext& c) const override {

@@ -6,6 +6,7 @@
 #include "graph/op.h"
 #include "graph/ops.h"
 #include "graph/ops/launch.h"
+#include "kernel_args/shape.h"
 
 namespace clg {
 namespace {
@@ -31,9 +32,10 @@ void emit_copy_block(EmitContext& c, cl_mem src, cl_mem dst, int64_t outer, int6
   size_t row = static_cast<size_t>(count * inner);
   size_t lx = std::min<size_t>(64, c.max_work_group(k));
   launch_flat(c, k, row, static_cast<size_t>(outer), lx,
-              {KernelArg::i32(outer), KernelArg::i32(count), KernelArg::i32(inner), KernelArg::i32(src_axis),
-               KernelArg::i32(src_start), KernelArg::i32(dst_axis), KernelArg::i32(dst_start), KernelArg::buffer(src),
-               KernelArg::buffer(dst)},
+              kernel_args::copy_block{.outer = outer, .count = count, .inner = inner, .src_axis = src_axis,
+                                      .src_start = src_start, .dst_axis = dst_axis, .dst_start = dst_start,
+                                      .src = src, .dst = dst}
+                  .pack(),
               -1, static_cast<double>(2 * outer * count * inner) * static_cast<double>(dtype_size(t)));
 }
 
@@ -86,7 +88,7 @@ class TransposeOp : public OpDef {
     }
     BroadcastRows rows = rows_of_axes(axes);
     cl_kernel k = c.kernel("shape", "permute", c.dtype_options(c.in(0).dtype));
-    launch_broadcast_rows(c, k, rows, {KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.out_buf())},
+    launch_broadcast_rows(c, k, rows, kernel_args::permute{.X = c.in_buf(0), .Y = c.out_buf()}.pack(),
                           std::min<size_t>(256, c.max_work_group(k)));
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
