@@ -10,6 +10,7 @@
 
 #include "graph/op.h"
 #include "graph/ops/launch.h"
+#include "kernel_args/resample.h"
 #include "graph/ops.h"
 
 namespace clg {
@@ -21,11 +22,9 @@ void expect_nchw(const InferContext& c, const Shape& s) {
 
 // Nearest upsampling and its gradient over the pixels of the (smaller)
 // input `s`, a whole channel plane per work-item on CPUs.
-void launch_input_tiles(EmitContext& c, cl_kernel k, const Shape& s) {
+void launch_input_tiles(EmitContext& c, cl_kernel k, const Shape& s, std::vector<KernelArg> args) {
   launch_tiles(c, k, static_cast<size_t>(s[3]), static_cast<size_t>(s[2]), static_cast<size_t>(s[0] * s[1]),
-               static_cast<size_t>(s[2]),
-               {KernelArg::i32(s[2]), KernelArg::i32(s[3]), KernelArg::i32(c.attrs().i("factor")),
-                KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.out_buf())});
+               static_cast<size_t>(s[2]), std::move(args));
 }
 
 class UpsampleNearestOp : public OpDef {
@@ -42,7 +41,10 @@ class UpsampleNearestOp : public OpDef {
   void emit(EmitContext& c) const override {
     const Shape& s = c.in(0).shape;
     cl_kernel k = c.kernel("resample", "upsample_nearest_forward", c.dtype_options(c.in(0).dtype));
-    launch_input_tiles(c, k, s);
+    launch_input_tiles(c, k, s,
+                       kernel_args::upsample_nearest_forward{
+                           .H = s[2], .W = s[3], .f = c.attrs().i("factor"), .x = c.in_buf(0), .y = c.out_buf()}
+                           .pack());
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     return {c.graph().apply1("upsample_nearest_backward", {c.grad_output()}, c.attrs())};
@@ -64,7 +66,10 @@ class UpsampleNearestBackwardOp : public OpDef {
   void emit(EmitContext& c) const override {
     const Shape& s = c.out().shape;
     cl_kernel k = c.kernel("resample", "upsample_nearest_backward", c.dtype_options(c.out().dtype));
-    launch_input_tiles(c, k, s);
+    launch_input_tiles(c, k, s,
+                       kernel_args::upsample_nearest_backward{
+                           .H = s[2], .W = s[3], .f = c.attrs().i("factor"), .g = c.in_buf(0), .dx = c.out_buf()}
+                           .pack());
   }
   bool differentiable() const override { return false; }
   double flops(const Graph& g, const Node& n) const override {
@@ -74,15 +79,6 @@ class UpsampleNearestBackwardOp : public OpDef {
 
 // in -> out scale of PyTorch's area_pixel_compute_scale (align_corners=False).
 double resize_scale(int64_t in, int64_t out) { return static_cast<double>(in) / static_cast<double>(out); }
-
-std::vector<KernelArg> bilinear_args(const Shape& in, const Shape& out, DType t) {
-  return {KernelArg::i32(in[2]),
-          KernelArg::i32(in[3]),
-          KernelArg::i32(out[2]),
-          KernelArg::i32(out[3]),
-          KernelArg::real(resize_scale(in[2], out[2]), t),
-          KernelArg::real(resize_scale(in[3], out[3]), t)};
-}
 
 class ResizeBilinearOp : public OpDef {
  public:
@@ -98,10 +94,11 @@ class ResizeBilinearOp : public OpDef {
   void emit(EmitContext& c) const override {
     DType t = c.in(0).dtype;
     cl_kernel k = c.kernel("resample", "bilinear_forward", c.dtype_options(t));
-    auto args = bilinear_args(c.in(0).shape, c.out().shape, t);
-    args.push_back(KernelArg::buffer(c.in_buf(0)));
-    args.push_back(KernelArg::buffer(c.out_buf()));
-    launch_planes(c, k, c.out().shape, std::move(args));
+    const Shape &in = c.in(0).shape, &out = c.out().shape;
+    const kernel_args::bilinear_forward args{.H = in[2], .W = in[3], .OH = out[2], .OW = out[3],
+                                             .sh = resize_scale(in[2], out[2]), .sw = resize_scale(in[3], out[3]),
+                                             .x = c.in_buf(0), .y = c.out_buf()};
+    launch_planes(c, k, out, args.pack(t));
   }
   std::vector<Tensor> gradient(GradContext& c) const override {
     Attrs a = c.attrs();
@@ -139,12 +136,14 @@ class ResizeBilinearBackwardOp : public OpDef {
     cl_mem rows_done = c.scratch(static_cast<size_t>(planes * OH * W) * dtype_size(t));
     cl_kernel kr = c.kernel("resample", "bilinear_backward_rows", c.dtype_options(t));
     launch_flat(c, kr, static_cast<size_t>(planes * OH), 1, local(kr),
-                {KernelArg::i32(W), KernelArg::i32(OW), KernelArg::real(resize_scale(W, OW), t),
-                 KernelArg::i32(planes * OH), KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(rows_done)});
+                kernel_args::bilinear_backward_rows{.W = W, .OW = OW, .sw = resize_scale(W, OW), .rows = planes * OH,
+                                                    .g = c.in_buf(0), .t = rows_done}
+                    .pack(t));
     cl_kernel kc = c.kernel("resample", "bilinear_backward_cols", c.dtype_options(t));
     launch_flat(c, kc, static_cast<size_t>(planes * H), 1, local(kc),
-                {KernelArg::i32(H), KernelArg::i32(W), KernelArg::i32(OH), KernelArg::real(resize_scale(H, OH), t),
-                 KernelArg::i32(planes * H), KernelArg::buffer(rows_done), KernelArg::buffer(c.out_buf())});
+                kernel_args::bilinear_backward_cols{.H = H, .W = W, .OH = OH, .sh = resize_scale(H, OH),
+                                                    .rows = planes * H, .t = rows_done, .dx = c.out_buf()}
+                    .pack(t));
   }
   bool differentiable() const override { return false; }
   double flops(const Graph& g, const Node& n) const override {
@@ -167,7 +166,7 @@ class CoordChannelsOp : public OpDef {
   void emit(EmitContext& c) const override {
     const Shape& s = c.out().shape;
     cl_kernel k = c.kernel("resample", "coord_channels", c.dtype_options(c.out().dtype));
-    launch_planes(c, k, s, {KernelArg::i32(s[2]), KernelArg::i32(s[3]), KernelArg::buffer(c.out_buf())});
+    launch_planes(c, k, s, kernel_args::coord_channels{.H = s[2], .W = s[3], .y = c.out_buf()}.pack());
   }
   bool differentiable() const override { return false; }
   double bytes(const Graph& g, const Node& n) const override {
