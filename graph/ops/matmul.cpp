@@ -18,6 +18,7 @@
 
 #include "graph/op.h"
 #include "graph/ops.h"
+#include "kernel_args/gemm.h"
 #include "runtime/cl_error.h"
 #include "runtime/runtime.h"
 #include "runtime/settings.h"
@@ -101,8 +102,6 @@ struct KernelCall {
   bool plain_program = false;
 };
 
-KernelArg i64(int64_t v) { return KernelArg::of(static_cast<cl_long>(v)); }
-
 std::string plain_options(const Runtime& rt, const GemmDims& d) { return rt.dtype_options(d.dtype == DType::F64); }
 
 struct OwnPlan {
@@ -131,18 +130,20 @@ OwnPlan own_plan(const Runtime& rt, const GemmDims& d, cl_mem a, cl_mem b, cl_me
   p.calls.push_back({"gemm_pack_b",
                      {sz((d.k + kPackRows - 1) / kPackRows), sz(npanels), sz(zb)},
                      local,
-                     {KernelArg::i32(d.n), KernelArg::i32(d.k), KernelArg::buffer(b), KernelArg::i32(bk),
-                      KernelArg::i32(bn), i64(d.b_batched ? d.k * d.n : 0), KernelArg::buffer(packed)},
+                     kernel_args::gemm_pack_b{.N = d.n, .K = d.k, .B = b, .bk = bk, .bn = bn,
+                                              .b_batch = d.b_batched ? d.k * d.n : 0, .Bp = packed}
+                         .pack(),
                      true});
   // One work-item per group on CPUs (see kernels/gemm.cl); other devices
   // choose their own group size.
   p.calls.push_back({"gemm_tile",
                      {sz((d.m + kTileM - 1) / kTileM), sz(npanels), sz(d.batch)},
                      local,
-                     {KernelArg::i32(d.m), KernelArg::i32(d.n), KernelArg::buffer(a), KernelArg::i32(kTileM * am),
-                      KernelArg::i32(am), i64(d.a_batched ? d.m * d.k : 0), KernelArg::buffer(packed),
-                      i64(packed_batch), KernelArg::buffer(c), KernelArg::i32(d.n), i64(d.m * d.n),
-                      KernelArg::i32(d.k), KernelArg::i32(ak)}});
+                     kernel_args::gemm_tile{.M = d.m, .N = d.n, .A = a, .apanel = kTileM * am, .am = am,
+                                            .a_batch = d.a_batched ? d.m * d.k : 0, .Bp = packed,
+                                            .b_batch = packed_batch, .C = c, .ldc = d.n, .c_batch = d.m * d.n,
+                                            .K_arg = d.k, .ak_arg = ak}
+                         .pack()});
   return p;
 }
 
