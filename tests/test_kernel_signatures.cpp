@@ -238,7 +238,7 @@ TEST(KernelSignatures, EveryKernelTakesTheParametersItsDeclarationLists) {
 // the family's declarations, whichever builds compile it; the families not
 // declared yet have no declarations.
 TEST(KernelSignatures, EveryKernelInTheSourcesIsDeclared) {
-  const std::regex kernel_head(R"(__kernel\s+void\s+([A-Za-z0-9_#]+|CLG_VARIANT_KERNEL\(\w+\))\s*\(([^)]*)\))");
+  const std::regex kernel_head(R"(__kernel\s+void\s+(CLG_VARIANT_KERNEL\(\w+\)|[A-Za-z0-9_#]+)\s*\(([^)]*)\))");
   for (const auto& [family, text] : embedded_kernel_sources()) {
     if (family == "common") continue;
     if (kNotDeclaredYet.count(family)) {
@@ -258,6 +258,19 @@ TEST(KernelSignatures, EveryKernelInTheSourcesIsDeclared) {
     }
     EXPECT_GT(kernels, 0) << "kernels/" << family << ".cl";
   }
+}
+
+// A merged program (runtime/runtime.h) holds several families, each with
+// its parameter lists ahead of it: a name declared in two families would
+// redefine the first's CLG_PARAMS_ macro.
+TEST(KernelSignatures, DeclarationNamesAreUniqueAcrossFamilies) {
+  std::map<std::string, std::string> family_of;
+  for (const std::string& family : declared_families())
+    for (const Declaration& d : declarations_of(family)) {
+      auto [it, added] = family_of.emplace(d.name, family);
+      EXPECT_TRUE(added) << d.name << " is declared in kernels/" << it->second << ".args and kernels/" << family
+                         << ".args";
+    }
 }
 
 // The comparison finds what a wrong declaration gets wrong, so that the
