@@ -172,10 +172,7 @@ CLG_INLINE real gather_one(__global const real* restrict srow, const int v, cons
 // 6-8 GB/s); the index arithmetic is done once per row, and the row's
 // interior, where every column reads the source directly, is a plain copy
 // that LLVM vectorises.
-__kernel void conv_gather(const int rows, const int planes, const int S, const int phx, const int nph,
-                          const int quads, const int plane, const int Wq, const int Hq, const int H, const int W, const int Hp,
-                          const int Wp, const int pad_t, const int pad_l, const int mode,
-                          __global const real* restrict src, __global real* restrict dst) {
+__kernel void conv_gather(CLG_PARAMS_conv_gather) {
   // planes counts work-items: one per phase plane, or, for stride 2 with
   // both column phases kept (pairs), one per pair of column phases, which
   // reads each source row once, contiguously, and splits it into the two
@@ -361,22 +358,14 @@ CLG_INLINE void repack_phases(const int Kout, const int Cin, const int wkh, cons
     repack_transposed(src, wp[p], ci, Cin, Kout, pkb[p], pkh[p], pkw[p], wkh, wkw, ws, pry[p], prx[p], k_fast);
 }
 
-__kernel void conv_repack_phases(const int Kout, const int Cin, const int wkh, const int wkw, const int ws,
-                                 const int nph, const int4 ry, const int4 rx, const int4 kh, const int4 kw,
-                                 const int4 kbv, __global const real* restrict w, __global real* restrict wp0,
-                                 __global real* restrict wp1, __global real* restrict wp2,
-                                 __global real* restrict wp3) {
+__kernel void conv_repack_phases(CLG_PARAMS_conv_repack_phases) {
   repack_phases(Kout, Cin, wkh, wkw, ws, nph, ry, rx, kh, kw, kbv, w, wp0, wp1, wp2, wp3, true);
 }
 
 // The same packings element by element only: a copy, so the same bits. A
 // cold start's first steps run it (EmitContext::kernel's generic build):
 // 0.1 s of code generation against 0.4 s with the transpose.
-__kernel void conv_repack_phases_plain(const int Kout, const int Cin, const int wkh, const int wkw, const int ws,
-                                       const int nph, const int4 ry, const int4 rx, const int4 kh, const int4 kw,
-                                       const int4 kbv, __global const real* restrict w,
-                                       __global real* restrict wp0, __global real* restrict wp1,
-                                       __global real* restrict wp2, __global real* restrict wp3) {
+__kernel void conv_repack_phases_plain(CLG_PARAMS_conv_repack_phases) {
   repack_phases(Kout, Cin, wkh, wkw, ws, nph, ry, rx, kh, kw, kbv, w, wp0, wp1, wp2, wp3, false);
 }
 
@@ -384,8 +373,7 @@ __kernel void conv_repack_phases_plain(const int Kout, const int Cin, const int 
 // past Kout. A work-item per output-channel block (work-groups of one; a
 // work-item per element runs at 3 GB/s: strided reads and PoCL's cost per
 // work-group).
-__kernel void conv_repack(const int nkb, const int Kout, const int Cin, const int T, const int KBv,
-                          __global const real* restrict w, __global real* restrict wp) {
+__kernel void conv_repack(CLG_PARAMS_conv_repack) {
   const int kb = get_global_id(0);
   if (kb >= nkb) return;
   const int kvalid = min(KBv, Kout - kb * KBv);
@@ -579,13 +567,7 @@ CLG_INLINE uint direct_col_bits(const int jb, const int y0, const int W, const i
 // pixels of one sample in registers. KH, KW, STRIDE, KB, PX are build
 // constants so that the tap loop unrolls into constant offsets.
 #ifdef KB
-__kernel void CLG_VARIANT_KERNEL(conv_fwd)(
-    const int C, const int K, const int Hout, const int Wout, const int Wq, const int plane, const int ntiles,
-    const int xoff, __global const real* xq, __global const real* wp, __global const real* bias, const int has_bias,
-    const int Hfull, const int Wfull, const int osy, const int osx, const int ooff, const int weights_outer,
-    const int kb_per_item, __global real* out, const int taps_kh, const int taps_kw, const int taps_stride,
-    const int taps_phy, const int taps_phx, const int direct_h, const int direct_pad_t, const int direct_pad_l,
-    const int zero_gaps) {
+__kernel void CLG_VARIANT_KERNEL(conv_fwd)(CLG_PARAMS_conv_fwd) {
   // Launch order (dimension 0 runs fastest): output-channel blocks innermost
   // (neighbouring work-items share the input tile) or, where the weights are
   // the larger operand, pixel tiles and samples innermost (they share the
@@ -789,11 +771,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd)(
       PAIR_PHASE_TAPS(TKW1, TRX1, PLAIN1, MASK1, a1)                               \
     }                                                                              \
   }
-__kernel void CLG_VARIANT_KERNEL(conv_igrad_pair)(
-    const int C, const int K, const int H, const int W, const int ntiles, __global const real* dy,
-    __global const real* wp, const int py, const int Hfull, const int Wfull, __global real* dx, const int taps_kh,
-    const int taps_kw0, const int taps_kw1, const int taps_ry, const int taps_rx0, const int taps_rx1,
-    const int taps_wkh, const int taps_wkw, const int taps_fkb, const int kb_per_item) {
+__kernel void CLG_VARIANT_KERNEL(conv_igrad_pair)(CLG_PARAMS_conv_igrad_pair) {
   const int kbg = get_global_id(0), tile = get_global_id(1), n = get_global_id(2);
   if (tile >= ntiles) return;
   const int j0 = tile * (16 * PX), plane = H * W;
@@ -1010,12 +988,7 @@ __attribute__((noinline)) void CLG_VARIANT_KERNEL(fwd_t_store_rows)(const real16
 #define FWDT_RT 1
 #define FWDT_CCH C
 #endif
-__kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
-    const int C, const int K, const int Hout, const int Wout, const int Wq, const int plane, const int xoff,
-    __global const real* xq, __global const real* wp, __global const real* bias, const int has_bias, const int Hfull,
-    const int Wfull, const int osy, const int osx, const int ooff, __global real* out, const int taps_kh,
-    const int taps_kw, const int taps_stride, const int taps_phy, const int taps_phx, const int direct_h,
-    const int direct_pad_t, const int direct_pad_l, const int direct_s, const int zero_gaps) {
+__kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(CLG_PARAMS_conv_fwd_t) {
   // Launch order: pixel tiles fastest, output-channel blocks slowest, so
   // that consecutive work-groups (which PoCL deals to a thread in runs)
   // share one weight block. (Blocks fastest, sharing the input rows
@@ -1183,10 +1156,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_fwd_t)(
 // dropped columns, so the garbage columns of x contribute nothing. One
 // work-item holds a KB x CB register tile of 16-lane partial sums.
 #ifdef WKB
-__kernel void CLG_VARIANT_KERNEL(conv_wgrad)(
-    const int C, const int K, const int T, const int KW_, const int S, const int phx, const int nph, const int Wq,
-    const int plane_x, const int plane_dy, const int nvec, const int total_vec, const int chunk_vec, const int nkb,
-    const int taps_per_item, __global const real* xq, __global const real* dyf, __global real* partial) {
+__kernel void CLG_VARIANT_KERNEL(conv_wgrad)(CLG_PARAMS_conv_wgrad) {
   const int t0 = get_global_id(0) * taps_per_item;
   const int cb = get_global_id(1);
   const int z = get_global_id(2);
@@ -1262,9 +1232,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_wgrad)(
 // computed nor zero-filled. One work-item per (sample, channel) plane
 // (work-groups of one); the x loop for S == 2 reads the two phase rows in
 // order.
-__kernel void conv_merge_phases(const int planes, const int S, const int h, const int w, const int Hph,
-                                const int Wph, const int phase_elems, const int present,
-                                __global const real* restrict ph, __global real* restrict dx) {
+__kernel void conv_merge_phases(CLG_PARAMS_conv_merge_phases) {
   const int nc = get_global_id(0);
   if (nc >= planes) return;
   for (int y = 0; y < h; ++y) {
@@ -1351,11 +1319,7 @@ __kernel void conv_merge_phases(const int planes, const int S, const int h, cons
 #else
 #define WG_T_DY_LOADS _Pragma("unroll") for (int v = 0; v < TKV; ++v) d[v] = vload16(v, dp + (size_t)j * (TKV * 16));
 #endif
-__kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
-    const int C, const int K, const int Kpad, const int KW_, const int S, const int phx, const int nph, const int Wq,
-    const int Wout, const int plane_x, const int plane_dy, const int total_pos, const int chunk_pos, const int nkvb,
-    __global const real* restrict xq, __global const real* restrict dyt, __global real* restrict partial,
-    const int direct_h, const int direct_pad_t, const int direct_pad_l, const int direct_w) {
+__kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(CLG_PARAMS_conv_wgrad_t) {
   const int cbg = get_global_id(0);
   const int z = get_global_id(1);
   const int kvb = z % nkvb, chunk = z / nkvb;
@@ -1557,9 +1521,7 @@ __kernel void CLG_VARIANT_KERNEL(conv_wgrad_t)(
 // with masks: with a rolled loop there, the block goes through the stack
 // (0.68 against 0.54 ms at 128 channels and 32x40, whose rows end in 8 of
 // 16 columns).
-__kernel void conv_dy_channels_last(const int K, const int Kpad, const int KG, const int Hout, const int Wout,
-                                    const int Wq, const int rows_per_item, __global const real* restrict dy,
-                                    __global real* restrict dyt) {
+__kernel void conv_dy_channels_last(CLG_PARAMS_conv_dy_channels_last) {
   const int oy0 = get_global_id(0) * rows_per_item, k0 = get_global_id(1) * 16, n = get_global_id(2);
   const int oy1 = min(Hout, oy0 + rows_per_item);
   const size_t kstride = (size_t)Hout * Wout;
@@ -1593,10 +1555,7 @@ __kernel void conv_dy_channels_last(const int K, const int Kpad, const int KG, c
 
 // The same copy element by element: a cold start's first steps run it
 // (EmitContext::kernel's generic build), 0.15 s of code generation fewer.
-__kernel void conv_dy_channels_last_plain(const int K, const int Kpad, const int KG, const int Hout,
-                                          const int Wout, const int Wq, const int rows_per_item,
-                                          __global const real* restrict dy,
-                                          __global real* restrict dyt) {
+__kernel void conv_dy_channels_last_plain(CLG_PARAMS_conv_dy_channels_last) {
   const int oy0 = get_global_id(0) * rows_per_item, k0 = get_global_id(1) * 16, n = get_global_id(2);
   const size_t kstride = (size_t)Hout * Wout;
   for (int oy = oy0; oy < min(Hout, oy0 + rows_per_item); ++oy) {
@@ -1615,8 +1574,7 @@ __kernel void conv_dy_channels_last_plain(const int K, const int Kpad, const int
 // chunk order. A work-item covers a run of dw (launch_chunks) and adds one
 // chunk's partials into it at a time, a loop LLVM vectorises (a loop over
 // the chunks per element runs scalar, at 3.5 GB/s).
-__kernel void conv_wgrad_reduce(const int n, const int nchunks, __global const real* restrict partial,
-                                __global real* restrict dw, const int chunk) {
+__kernel void conv_wgrad_reduce(CLG_PARAMS_conv_wgrad_reduce) {
   int lo, hi;
   chunk_range(n, chunk, &lo, &hi);
   for (int i = lo; i < hi; ++i) dw[i] = (real)0 + partial[i];
@@ -1630,8 +1588,7 @@ __kernel void conv_wgrad_reduce(const int n, const int nchunks, __global const r
 // Reflection padding as PyTorch's ReflectionPad2d (the edge is not repeated).
 // Both run on (column, row, plane) launches of their output: no work-item
 // divides to find its pixel (the flat version did not vectorise).
-__kernel void reflect_pad2d_fwd(const int H, const int W, const int pad, __global const real* restrict x,
-                                __global real* restrict y) {
+__kernel void reflect_pad2d_fwd(CLG_PARAMS_reflect_pad2d_fwd) {
   const int X = get_global_id(0), Y = get_global_id(1), q = get_global_id(2);
   const int Wp = W + 2 * pad, Hp = H + 2 * pad;
   if (X >= Wp || Y >= Hp) return;
@@ -1660,8 +1617,7 @@ __attribute__((noinline)) void reflect_fold_row(__global real* restrict d, __glo
 // padded pixels that copy it. One work-item per plane folds whole rows:
 // contiguous copies that LLVM vectorises, where a work-item per pixel with
 // nine conditional loads runs at 2-5 GB/s (gathers).
-__kernel void reflect_pad2d_bwd(const int H, const int W, const int pad, const int planes,
-                                __global const real* restrict dy, __global real* restrict dx) {
+__kernel void reflect_pad2d_bwd(CLG_PARAMS_reflect_pad2d_bwd) {
   const int q = get_global_id(0);
   if (q >= planes) return;
   const int Wp = W + 2 * pad, Hp = H + 2 * pad;

@@ -26,17 +26,17 @@ namespace {
 using kernel_args::Declaration;
 using kernel_args::Param;
 
-// Families whose kernels still take parameter lists written out in the .cl:
-// conv.cl, whose host code (graph/ops/conv.cpp) moves onto declarations
-// next.
-const std::set<std::string> kNotDeclaredYet = {"conv"};
-
 // The builds of a family that together compile each of its kernels, and
 // each specialised form of one (build constants the host sets with -D);
 // other families build with no options. Each is also built in double
 // precision where the device has fp64.
 const std::map<std::string, std::vector<std::string>> kBuilds = {
     {"loss", {"", "-DAUTOMASK_KI=1 -DAUTOMASK_KR=3"}},
+    // conv.cl's variant kernels compile under their tile constants, each
+    // family of them in a build of its own (the generic builds' options).
+    {"conv",
+     {"", "-DKB=8 -DPX=3", "-DFKV=2 -DFP=6", "-DPKB=4 -DPX=2", "-DWKB=4 -DWCB=6",
+      "-DTKV=4 -DTCB=6 -DTT=9 -DTTP=1"}},
     {"gemm", {"", "-DGEMM_K=64 -DGEMM_AK=64 -DTM=4"}},
     {"pool", {"-DPOOL_K=3 -DPOOL_S=2 -DPOOL_P=1"}},
 };
@@ -65,7 +65,7 @@ std::vector<Declaration> declarations_of(const std::string& family) {
 std::vector<std::string> declared_families() {
   std::vector<std::string> out;
   for (const auto& [family, text] : embedded_kernel_sources())
-    if (family != "common" && !kNotDeclaredYet.count(family)) out.push_back(family);
+    if (family != "common") out.push_back(family);
   return out;
 }
 
@@ -241,11 +241,6 @@ TEST(KernelSignatures, EveryKernelInTheSourcesIsDeclared) {
   const std::regex kernel_head(R"(__kernel\s+void\s+(CLG_VARIANT_KERNEL\(\w+\)|[A-Za-z0-9_#]+)\s*\(([^)]*)\))");
   for (const auto& [family, text] : embedded_kernel_sources()) {
     if (family == "common") continue;
-    if (kNotDeclaredYet.count(family)) {
-      EXPECT_FALSE(has_declarations(family)) << "kernels/" << family << ".args exists: take " << family
-                                             << " off kNotDeclaredYet";
-      continue;
-    }
     std::set<std::string> names;
     for (const Declaration& d : declarations_of(family)) names.insert(d.name);
     const std::string source = read_text(source_path("kernels/" + family + ".cl"));

@@ -8,12 +8,14 @@
 #include <string>
 #include <vector>
 
+#include "graph/kernel_args.h"
 #include "graph/op.h"
 #include "graph/ops/launch.h"
 #include "graph/ops.h"
 #include "runtime/cl_error.h"
 #include "runtime/runtime.h"
 #include "runtime/settings.h"
+#include "kernel_args/conv.h"
 
 namespace clg {
 namespace {
@@ -375,11 +377,11 @@ void emit_gather(EmitContext& c, const Core& a, cl_mem src, cl_mem dst, DType t,
   bool quads = pairs && a.phy == 2 && a.W >= 64;
   int64_t planes = a.N * a.Cin * a.phy * a.phx / (quads ? 4 : pairs ? 2 : 1);
   c.launch(k, {static_cast<size_t>(planes)}, {1},
-           {KernelArg::i32(rows), KernelArg::i32(planes), KernelArg::i32(a.S), KernelArg::i32(a.phx),
-            KernelArg::i32(a.phy * a.phx), KernelArg::i32(quads ? 1 : 0), KernelArg::i32(a.plane),
-            KernelArg::i32(a.Wq), KernelArg::i32(a.Hq), KernelArg::i32(a.H), KernelArg::i32(a.W),
-            KernelArg::i32(a.Hp), KernelArg::i32(a.Wp), KernelArg::i32(a.pad_t), KernelArg::i32(a.pad_l),
-            KernelArg::i32(a.mode), KernelArg::buffer(src), KernelArg::buffer(dst)},
+           kernel_args::conv_gather{.rows = rows, .planes = planes, .S = a.S, .phx = a.phx, .nph = a.phy * a.phx,
+                                    .quads = quads ? 1 : 0, .plane = a.plane, .Wq = a.Wq, .Hq = a.Hq, .H = a.H,
+                                    .W = a.W, .Hp = a.Hp, .Wp = a.Wp, .pad_t = a.pad_t, .pad_l = a.pad_l,
+                                    .mode = a.mode, .src = src, .dst = dst}
+               .pack(),
            0, bytes);
   size_t es = dtype_size(t);
   if (a.total > a.body)
@@ -432,12 +434,9 @@ std::string tap_options(const Core& a) {
          std::to_string(tap_stride(a)) + " -DPHY=" + std::to_string(a.phy) + " -DPHX=" + std::to_string(a.phx);
 }
 
-// The same values as the kernels' last arguments, which a generic build
+// The kernels' taps_* arguments hold the same values, which a generic build
 // (without tap_options: a cold start's first steps, kernels/conv.cl) reads
 // and a specialised one ignores.
-void append_tap_args(std::vector<KernelArg>& args, const Core& a) {
-  for (int64_t v : {a.kh, a.kw, tap_stride(a), a.phy, a.phx}) args.push_back(KernelArg::i32(v));
-}
 
 // Rows of pixel tiles per conv_fwd_t work-item (its specialised build's
 // FWDT_ROWS): 2 where a block of output channels reads 256 KiB of weights
@@ -472,8 +471,9 @@ cl_mem emit_forward_packing(EmitContext& c, const Core& a, cl_mem w, DType t, co
   // the kernels of its launches, and an unlaunched one would leak.)
   if (pack)
     c.launch(c.kernel("conv", "conv_repack", c.dtype_options(t)), {static_cast<size_t>(ceil_div(a.Kout, a.KB))}, {1},
-             {KernelArg::i32(ceil_div(a.Kout, a.KB)), KernelArg::i32(a.Kout), KernelArg::i32(a.Cin),
-              KernelArg::i32(a.kh * a.kw), KernelArg::i32(a.KB), KernelArg::buffer(w), KernelArg::buffer(wp)},
+             kernel_args::conv_repack{.nkb = ceil_div(a.Kout, a.KB), .Kout = a.Kout, .Cin = a.Cin, .T = a.kh * a.kw,
+                                      .KBv = a.KB, .w = w, .wp = wp}
+                 .pack(),
              0, core_bytes(a, dtype_size(t)).repack);
   return wp;
 }
@@ -483,16 +483,33 @@ cl_mem emit_forward_packing(EmitContext& c, const Core& a, cl_mem w, DType t, co
 void emit_conv_fwd_t(EmitContext& c, const Core& a, cl_mem xq, cl_mem wp, cl_mem bias, cl_mem out, DType t,
                      double flops, double conv_bytes) {
   std::string precision = c.dtype_options(t) + " -DFKV=" + std::to_string(a.FKV) + partial_store_options();
-  std::vector<KernelArg> args = {
-      KernelArg::i32(a.Cin),    KernelArg::i32(a.Kout),  KernelArg::i32(a.Hout), KernelArg::i32(a.Wout),
-      KernelArg::i32(a.Wq),     KernelArg::i32(a.plane),
-      KernelArg::i32(a.xoff - (a.direct ? a.pad_t * a.W + a.pad_l : 0)), KernelArg::buffer(xq),
-      KernelArg::buffer(wp),    KernelArg::buffer(bias ? bias : wp), KernelArg::i32(bias ? 1 : 0),
-      KernelArg::i32(a.Hfull),  KernelArg::i32(a.Wfull), KernelArg::i32(a.osy),  KernelArg::i32(a.osx),
-      KernelArg::i32(a.phase_offset + a.oa * a.Wfull + a.ob), KernelArg::buffer(out)};
-  append_tap_args(args, a);
-  for (int64_t v : {a.direct ? a.H : 0, a.pad_t, a.pad_l, a.S, a.zero_gaps ? int64_t{1} : int64_t{0}})
-    args.push_back(KernelArg::i32(v));
+  const kernel_args::conv_fwd_t args{.C = a.Cin,
+                                     .K = a.Kout,
+                                     .Hout = a.Hout,
+                                     .Wout = a.Wout,
+                                     .Wq = a.Wq,
+                                     .plane = a.plane,
+                                     .xoff = a.xoff - (a.direct ? a.pad_t * a.W + a.pad_l : 0),
+                                     .xq = xq,
+                                     .wp = wp,
+                                     .bias = bias ? bias : wp,
+                                     .has_bias = bias ? 1 : 0,
+                                     .Hfull = a.Hfull,
+                                     .Wfull = a.Wfull,
+                                     .osy = a.osy,
+                                     .osx = a.osx,
+                                     .ooff = a.phase_offset + a.oa * a.Wfull + a.ob,
+                                     .out = out,
+                                     .taps_kh = a.kh,
+                                     .taps_kw = a.kw,
+                                     .taps_stride = tap_stride(a),
+                                     .taps_phy = a.phy,
+                                     .taps_phx = a.phx,
+                                     .direct_h = a.direct ? a.H : 0,
+                                     .direct_pad_t = a.pad_t,
+                                     .direct_pad_l = a.pad_l,
+                                     .direct_s = a.S,
+                                     .zero_gaps = a.zero_gaps ? 1 : 0};
   // The generic build takes the smallest pixel tile whatever the map: one
   // build for all, and its reads past a row stay within the FP + 16
   // elements of slack planned for the specialised tile (or, direct, within
@@ -515,7 +532,7 @@ void emit_conv_fwd_t(EmitContext& c, const Core& a, cl_mem xq, cl_mem wp, cl_mem
                         (rows_per_item > 1 ? " -DFWDT_ROWS=" + std::to_string(rows_per_item) : "") +
                         (a.direct && a.S > 1 && a.kw > 1 && a.kw <= 3 ? " -DFWDT_PIXELS_OUTER" : ""),
                     precision + " -DFP=" + std::to_string(kGenericFP)),
-           specialised_grid, {1, 1, 1}, std::move(args), flops, conv_bytes, grid(ceil_div(a.Wout, kGenericFP)));
+           specialised_grid, {1, 1, 1}, args.pack(), flops, conv_bytes, grid(ceil_div(a.Wout, kGenericFP)));
 }
 
 // Pixels in the lanes (conv_fwd), over the gathered input xq or in place.
@@ -536,18 +553,36 @@ void emit_conv_fwd(EmitContext& c, const Core& a, cl_mem xq, cl_mem wp, cl_mem b
   bool weights_outer = weights_outer_order(a);
   size_t nkb = static_cast<size_t>(ceil_div(ceil_div(a.Kout, a.KB), a.kb_per_item)), nt = static_cast<size_t>(a.ntiles),
          nn = static_cast<size_t>(a.N);
-  std::vector<KernelArg> args = {KernelArg::i32(a.Cin), KernelArg::i32(a.Kout), KernelArg::i32(a.Hout), KernelArg::i32(a.Wout),
-            KernelArg::i32(a.Wq), KernelArg::i32(a.plane), KernelArg::i32(a.ntiles),
-            KernelArg::i32(a.xoff - (a.direct ? a.pad_t * a.W + a.pad_l : 0)),
-            KernelArg::buffer(xq),
-            KernelArg::buffer(wp), KernelArg::buffer(bias ? bias : wp), KernelArg::i32(bias ? 1 : 0),
-            KernelArg::i32(a.Hfull), KernelArg::i32(a.Wfull), KernelArg::i32(a.osy), KernelArg::i32(a.osx),
-            KernelArg::i32(a.phase_offset + a.oa * a.Wfull + a.ob), KernelArg::i32(weights_outer ? 1 : 0),
-            KernelArg::i32(a.kb_per_item), KernelArg::buffer(out)};
-  append_tap_args(args, a);
-  for (int64_t v : {a.direct ? a.H : 0, a.pad_t, a.pad_l, a.zero_gaps ? int64_t{1} : int64_t{0}})
-    args.push_back(KernelArg::i32(v));
-  c.launch(kf, {weights_outer ? nn : nkb, nt, weights_outer ? nkb : nn}, {1, 1, 1}, std::move(args), flops, conv_bytes);
+  const kernel_args::conv_fwd args{.C = a.Cin,
+                                   .K = a.Kout,
+                                   .Hout = a.Hout,
+                                   .Wout = a.Wout,
+                                   .Wq = a.Wq,
+                                   .plane = a.plane,
+                                   .ntiles = a.ntiles,
+                                   .xoff = a.xoff - (a.direct ? a.pad_t * a.W + a.pad_l : 0),
+                                   .xq = xq,
+                                   .wp = wp,
+                                   .bias = bias ? bias : wp,
+                                   .has_bias = bias ? 1 : 0,
+                                   .Hfull = a.Hfull,
+                                   .Wfull = a.Wfull,
+                                   .osy = a.osy,
+                                   .osx = a.osx,
+                                   .ooff = a.phase_offset + a.oa * a.Wfull + a.ob,
+                                   .weights_outer = weights_outer ? 1 : 0,
+                                   .kb_per_item = a.kb_per_item,
+                                   .out = out,
+                                   .taps_kh = a.kh,
+                                   .taps_kw = a.kw,
+                                   .taps_stride = tap_stride(a),
+                                   .taps_phy = a.phy,
+                                   .taps_phx = a.phx,
+                                   .direct_h = a.direct ? a.H : 0,
+                                   .direct_pad_t = a.pad_t,
+                                   .direct_pad_l = a.pad_l,
+                                   .zero_gaps = a.zero_gaps ? 1 : 0};
+  c.launch(kf, {weights_outer ? nn : nkb, nt, weights_outer ? nkb : nn}, {1, 1, 1}, args.pack(), flops, conv_bytes);
 }
 
 // A forward core packs its weights (or finds them packed under pack_key);
@@ -668,15 +703,16 @@ std::vector<cl_mem> emit_packing_group(EmitContext& c, const std::vector<Core>& 
     kh.s[i] = static_cast<cl_int>(a.kh), kw.s[i] = static_cast<cl_int>(a.kw), kbv.s[i] = a.KB;
   }
   const Core& a = phases.front();
-  std::vector<KernelArg> args = {KernelArg::i32(a.Kout), KernelArg::i32(a.Cin), KernelArg::i32(a.wkh),
-                                 KernelArg::i32(a.wkw), KernelArg::i32(a.ws),
-                                 KernelArg::i32(static_cast<int64_t>(phases.size())), KernelArg::of(ry),
-                                 KernelArg::of(rx), KernelArg::of(kh), KernelArg::of(kw), KernelArg::of(kbv),
-                                 KernelArg::buffer(c.in_buf(weight_input))};
-  for (size_t i = 0; i < 4; ++i) args.push_back(KernelArg::buffer(wp[std::min(i, wp.size() - 1)]));
+  // Fewer than four phases: the last packing stands in for the missing ones.
+  auto packing = [&](size_t i) { return wp[std::min(i, wp.size() - 1)]; };
+  const kernel_args::conv_repack_phases args{.Kout = a.Kout, .Cin = a.Cin, .wkh = a.wkh, .wkw = a.wkw, .ws = a.ws,
+                                             .nph = static_cast<int64_t>(phases.size()), .ry = ry, .rx = rx,
+                                             .kh = kh, .kw = kw, .kbv = kbv, .w = c.in_buf(weight_input),
+                                             .wp0 = packing(0), .wp1 = packing(1), .wp2 = packing(2),
+                                             .wp3 = packing(3)};
   std::string opts = c.dtype_options(t);
   c.launch(c.kernel("conv", "conv_repack_phases", opts, opts, "conv_repack_phases_plain"), {static_cast<size_t>(a.Cin)}, {1},
-           std::move(args), 0, phase_packing_bytes(phases, dtype_size(t)));
+           args.pack(), 0, phase_packing_bytes(phases, dtype_size(t)));
   return wp;
 }
 
@@ -933,27 +969,28 @@ void emit_igrad_pairs(EmitContext& c, const InputGrad& ig, DType t,
     c.launch(kp,
              {static_cast<size_t>(ceil_div(nkb, per_item)), static_cast<size_t>(a.ntiles), static_cast<size_t>(a.N)},
              {1, 1, 1},
-             {KernelArg::i32(a.Cin),
-              KernelArg::i32(a.Kout),
-              KernelArg::i32(a.H),
-              KernelArg::i32(a.W),
-              KernelArg::i32(a.ntiles),
-              KernelArg::buffer(c.in_buf(0)),
-              KernelArg::buffer(wf),
-              KernelArg::i32(static_cast<int64_t>(row)),
-              KernelArg::i32(h),
-              KernelArg::i32(wd),
-              KernelArg::buffer(c.out_buf()),
-              KernelArg::i32(a.kh),
-              KernelArg::i32(a.kw),
-              KernelArg::i32(b.kw),
-              KernelArg::i32(a.ry),
-              KernelArg::i32(a.rx),
-              KernelArg::i32(b.rx),
-              KernelArg::i32(a.wkh),
-              KernelArg::i32(a.wkw),
-              KernelArg::i32(fwd.KB),
-              KernelArg::i32(per_item)},
+             kernel_args::conv_igrad_pair{.C = a.Cin,
+                                          .K = a.Kout,
+                                          .H = a.H,
+                                          .W = a.W,
+                                          .ntiles = a.ntiles,
+                                          .dy = c.in_buf(0),
+                                          .wp = wf,
+                                          .py = static_cast<int64_t>(row),
+                                          .Hfull = h,
+                                          .Wfull = wd,
+                                          .dx = c.out_buf(),
+                                          .taps_kh = a.kh,
+                                          .taps_kw0 = a.kw,
+                                          .taps_kw1 = b.kw,
+                                          .taps_ry = a.ry,
+                                          .taps_rx0 = a.rx,
+                                          .taps_rx1 = b.rx,
+                                          .taps_wkh = a.wkh,
+                                          .taps_wkw = a.wkw,
+                                          .taps_fkb = fwd.KB,
+                                          .kb_per_item = per_item}
+                 .pack(),
              phase_flops(a) + phase_flops(b), core_bytes(a, es).conv + core_bytes(b, es).conv);
   }
 }
@@ -997,9 +1034,10 @@ void emit_igrad_phase_planes(EmitContext& c, const InputGrad& ig, DType t, cl_me
   }
   cl_kernel km = c.kernel("conv", "conv_merge_phases", c.dtype_options(t));
   c.launch(km, {static_cast<size_t>(N * C)}, {1},
-           {KernelArg::i32(N * C), KernelArg::i32(st), KernelArg::i32(h), KernelArg::i32(wd), KernelArg::i32(Hph),
-            KernelArg::i32(Wph), KernelArg::i32(phase_elems), KernelArg::i32(present), KernelArg::buffer(phases),
-            KernelArg::buffer(c.out_buf())},
+           kernel_args::conv_merge_phases{.planes = N * C, .S = st, .h = h, .w = wd, .Hph = Hph, .Wph = Wph,
+                                          .phase_elems = phase_elems, .present = present, .ph = phases,
+                                          .dx = c.out_buf()}
+               .pack(),
            0, 2.0 * static_cast<double>(c.out().bytes()));
 }
 
@@ -1339,9 +1377,10 @@ void emit_wgrad_channels_last(const WeightGradLaunch& l) {
              {static_cast<size_t>(ceil_div(g.Hout, rows_per_item)), static_cast<size_t>(p.Kpad / 16),
               static_cast<size_t>(g.N)},
              {1, 1, 1},
-             {KernelArg::i32(g.K), KernelArg::i32(p.Kpad), KernelArg::i32(16 * p.TKV), KernelArg::i32(g.Hout),
-              KernelArg::i32(g.Wout), KernelArg::i32(p.grid_w), KernelArg::i32(rows_per_item),
-              KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(dyt)},
+             kernel_args::conv_dy_channels_last{.K = g.K, .Kpad = p.Kpad, .KG = 16 * p.TKV, .Hout = g.Hout,
+                                                .Wout = g.Wout, .Wq = p.grid_w, .rows_per_item = rows_per_item,
+                                                .dy = c.in_buf(0), .dyt = dyt}
+                 .pack(),
              0, l.dy_bytes);
   }
   const int64_t T = g.kh * g.kw;
@@ -1351,12 +1390,28 @@ void emit_wgrad_channels_last(const WeightGradLaunch& l) {
                      (p.x.direct && g.s > 1 ? " -DWDIRECT_S=" + std::to_string(g.s) : "");
   cl_kernel kw = c.kernel("conv", "conv_wgrad_t", opts);
   c.launch(kw, {static_cast<size_t>(ceil_div(g.C, p.TCB * p.TCBG)), static_cast<size_t>(p.nkvb * p.nchunks)}, {1, 1},
-           {KernelArg::i32(g.C), KernelArg::i32(g.K), KernelArg::i32(p.Kpad), KernelArg::i32(g.kw),
-            KernelArg::i32(g.s), KernelArg::i32(p.x.phx), KernelArg::i32(p.x.phy * p.x.phx), KernelArg::i32(p.grid_w),
-            KernelArg::i32(g.Wout), KernelArg::i32(p.x.plane), KernelArg::i32(g.Hout * p.grid_w),
-            KernelArg::i32(p.total_pos), KernelArg::i32(p.chunk_pos), KernelArg::i32(p.nkvb), KernelArg::buffer(l.xq),
-            KernelArg::buffer(dyt), KernelArg::buffer(l.partial), KernelArg::i32(p.x.direct ? g.H : 0),
-            KernelArg::i32(p.x.pad_t), KernelArg::i32(p.x.pad_l), KernelArg::i32(g.W)},
+           kernel_args::conv_wgrad_t{.C = g.C,
+                                     .K = g.K,
+                                     .Kpad = p.Kpad,
+                                     .KW_ = g.kw,
+                                     .S = g.s,
+                                     .phx = p.x.phx,
+                                     .nph = p.x.phy * p.x.phx,
+                                     .Wq = p.grid_w,
+                                     .Wout = g.Wout,
+                                     .plane_x = p.x.plane,
+                                     .plane_dy = g.Hout * p.grid_w,
+                                     .total_pos = p.total_pos,
+                                     .chunk_pos = p.chunk_pos,
+                                     .nkvb = p.nkvb,
+                                     .xq = l.xq,
+                                     .dyt = dyt,
+                                     .partial = l.partial,
+                                     .direct_h = p.x.direct ? g.H : 0,
+                                     .direct_pad_t = p.x.pad_t,
+                                     .direct_pad_l = p.x.pad_l,
+                                     .direct_w = g.W}
+               .pack(),
            l.flops, l.partial_bytes);
 }
 
@@ -1377,11 +1432,25 @@ void emit_wgrad_channels_first(const WeightGradLaunch& l) {
            {static_cast<size_t>(ceil_div(T, p.taps_per_item)), static_cast<size_t>(ceil_div(g.C, p.CB)),
             static_cast<size_t>(nkb * p.nchunks)},
            {1, 1, 1},
-           {KernelArg::i32(g.C), KernelArg::i32(g.K), KernelArg::i32(T), KernelArg::i32(g.kw), KernelArg::i32(g.s),
-            KernelArg::i32(p.x.phx), KernelArg::i32(p.x.phy * p.x.phx), KernelArg::i32(p.x.Wq),
-            KernelArg::i32(p.x.plane), KernelArg::i32(p.plane_dy), KernelArg::i32(p.nvec), KernelArg::i32(p.total_vec),
-            KernelArg::i32(p.chunk_vec), KernelArg::i32(nkb), KernelArg::i32(p.taps_per_item),
-            KernelArg::buffer(l.xq), KernelArg::buffer(dyf), KernelArg::buffer(l.partial)},
+           kernel_args::conv_wgrad{.C = g.C,
+                                   .K = g.K,
+                                   .T = T,
+                                   .KW_ = g.kw,
+                                   .S = g.s,
+                                   .phx = p.x.phx,
+                                   .nph = p.x.phy * p.x.phx,
+                                   .Wq = p.x.Wq,
+                                   .plane_x = p.x.plane,
+                                   .plane_dy = p.plane_dy,
+                                   .nvec = p.nvec,
+                                   .total_vec = p.total_vec,
+                                   .chunk_vec = p.chunk_vec,
+                                   .nkb = nkb,
+                                   .taps_per_item = p.taps_per_item,
+                                   .xq = l.xq,
+                                   .dyf = dyf,
+                                   .partial = l.partial}
+               .pack(),
            l.flops, l.partial_bytes);
 }
 
@@ -1447,8 +1516,9 @@ class Conv2dGradWeightOp : public OpDef {
     if (p.nchunks > 1) {
       cl_kernel kr = c.kernel("conv", "conv_wgrad_reduce", c.dtype_options(t));
       launch_chunks(c, kr, static_cast<size_t>(outn), 1, group1d(c, kr),
-                    {KernelArg::i32(outn), KernelArg::i32(p.nchunks), KernelArg::buffer(l.partial),
-                     KernelArg::buffer(c.out_buf())},
+                    kernel_args::conv_wgrad_reduce{.n = outn, .nchunks = p.nchunks, .partial = l.partial,
+                                                   .dw = c.out_buf()}
+                        .pack(),
                     0, total_bytes - l.gather_x_bytes - l.dy_bytes - l.partial_bytes);
     }
   }
@@ -1473,8 +1543,9 @@ void emit_reflect(EmitContext& c, const char* kernel, int64_t H, int64_t W) {
   const Shape& o = c.out().shape;
   int64_t oh = o[o.size() - 2], ow = o[o.size() - 1];
   launch_planes(c, k, {numel(o) / (oh * ow), 1, oh, ow},
-                {KernelArg::i32(H), KernelArg::i32(W), KernelArg::i32(c.attrs().i("pad")), KernelArg::buffer(c.in_buf(0)),
-                 KernelArg::buffer(c.out_buf())});
+                kernel_args::reflect_pad2d_fwd{.H = H, .W = W, .pad = c.attrs().i("pad"), .x = c.in_buf(0),
+                                               .y = c.out_buf()}
+                    .pack());
 }
 
 class ReflectPad2dOp : public OpDef {
@@ -1518,8 +1589,9 @@ class ReflectPad2dGradOp : public OpDef {
     int64_t H = s[s.size() - 2], W = s[s.size() - 1], planes = numel(s) / (H * W);
     DType t = c.in(0).dtype;
     c.launch(c.kernel("conv", "reflect_pad2d_bwd", c.dtype_options(t)), {static_cast<size_t>(planes)}, {1},
-             {KernelArg::i32(H), KernelArg::i32(W), KernelArg::i32(c.attrs().i("pad")), KernelArg::i32(planes),
-              KernelArg::buffer(c.in_buf(0)), KernelArg::buffer(c.out_buf())});
+             kernel_args::reflect_pad2d_bwd{.H = H, .W = W, .pad = c.attrs().i("pad"), .planes = planes,
+                                            .dy = c.in_buf(0), .dx = c.out_buf()}
+                 .pack());
   }
   bool differentiable() const override { return false; }
 };
