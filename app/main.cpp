@@ -66,7 +66,7 @@ std::string program_stats_line(clg::Runtime& rt) {
   if (cs.merged)
     line += "; " + std::to_string(cs.merged_families) + " kernel families in " + std::to_string(cs.merged) +
             (cs.merged == 1 ? " merged program" : " merged programs");
-  auto st = rt.staging_report();
+  auto st = rt.cold_start().staging_report();
   if (st.staged) {
     char when[160];
     if (st.ready)
@@ -76,7 +76,7 @@ std::string program_stats_line(clg::Runtime& rt) {
       std::snprintf(when, sizeof when, "; staged builds: generic kernels to the end (specialised ones not compiled yet)");
     line += when;
   }
-  auto h = rt.helper_report();
+  auto h = rt.cold_start().helper_report();
   if (h.started) {
     line += "; build helper process: " + std::to_string(h.programs) + " programs, " + std::to_string(h.kernels) +
             " kernel launches";
@@ -87,7 +87,7 @@ std::string program_stats_line(clg::Runtime& rt) {
 
 // What the build helper did, for --json (null when none ran).
 json helper_json(clg::Runtime& rt) {
-  auto h = rt.helper_report();
+  auto h = rt.cold_start().helper_report();
   if (!h.started) return nullptr;
   return json{{"programs", h.programs},
               {"program_builds", h.builds},
@@ -98,7 +98,7 @@ json helper_json(clg::Runtime& rt) {
 
 // Staged builds, for --json (null when the run did not stage).
 json staging_json(clg::Runtime& rt) {
-  auto st = rt.staging_report();
+  auto st = rt.cold_start().staging_report();
   if (!st.staged) return nullptr;
   return json{{"specialised_ready", st.ready}, {"ready_seconds", st.ready ? json(st.ready_seconds) : json(nullptr)}};
 }

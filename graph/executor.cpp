@@ -167,7 +167,7 @@ Executable::Executable(Runtime& rt, const Graph& g, StateStore& store, const Com
 }
 
 Executable::~Executable() {
-  if (recorded_ && !ran_) rt_.step_ran();  // a step that will never run needs no help
+  if (recorded_ && !ran_) rt_.cold_start().step_ran();  // a step that will never run needs no help
   clFinish(rt_.queue());
   for (auto& l : launches_)
     if (l.kernel) clReleaseKernel(l.kernel);
@@ -295,7 +295,7 @@ ScratchArena Executable::build_programs() {
     ctx.set_staging(&staging_);
     n.def->emit(ctx);
   }
-  staging_.staged = rt_.stage_builds(staging_.specialised);
+  staging_.staged = rt_.cold_start().stage_builds(staging_.specialised);
   const auto& chosen = staging_.staged ? staging_.generic : staging_.specialised;
   programs.insert(programs.end(), chosen.begin(), chosen.end());
   std::sort(programs.begin(), programs.end());
@@ -338,14 +338,14 @@ void Executable::record(ScratchArena& arena) {
       if (launches_[i].bytes < 0) launches_[i].bytes = b / static_cast<double>(count);
     }
   }
-  rt_.step_recorded();
+  rt_.cold_start().step_recorded();
   recorded_ = true;
 }
 
 void Executable::run() {
   // Between two runs, never before the first: the generic builds run at
   // least once.
-  if (ran_ && staging_.staged && rt_.specialised_ready()) swap_in_specialised();
+  if (ran_ && staging_.staged && rt_.cold_start().specialised_ready()) swap_in_specialised();
   if (hooks_.empty()) {
     for (const auto& l : launches_) enqueue(l);
   } else {
@@ -360,8 +360,8 @@ void Executable::run() {
   // The first run compiles every kernel variant of this step that the
   // helper has not.
   if (!ran_) {
-    if (rt_.helper_running()) rt_.finish();
-    rt_.step_ran();
+    if (rt_.cold_start().helper_running()) rt_.finish();
+    rt_.cold_start().step_ran();
   }
   ran_ = true;
 }

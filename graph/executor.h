@@ -113,7 +113,7 @@ class Executable {
   size_t scratch_bytes() const { return scratch_ ? scratch_->bytes : 0; }
   size_t kept_bytes() const { return kept_ ? kept_->bytes : 0; }
   cl_mem buffer(Tensor t) const;
-  // Staged builds (Runtime::stage_builds): whether launches still run a
+  // Staged builds (ColdStart::stage_builds): whether launches still run a
   // generic build, and how many were swapped to their specialised one.
   bool staged() const { return staging_.staged; }
   long specialised_swaps() const { return specialised_swaps_; }

@@ -239,7 +239,7 @@ void EmitContext::launch(cl_kernel k, std::vector<size_t> global, std::vector<si
     if (!generic_global.empty()) rounded(generic_global, l.global);
     l.specialised = std::make_shared<const SpecialisedKernel>(std::move(sp));
   }
-  if (rt_.helper_running()) {
+  if (rt_.cold_start().helper_running()) {
     std::vector<HelperArg> hargs(args.size());
     for (size_t i = 0; i < args.size(); ++i) {
       const auto& a = args[i];
@@ -263,9 +263,9 @@ void EmitContext::launch(cl_kernel k, std::vector<size_t> global, std::vector<si
       for (cl_uint d = 0; d < l.dims; ++d)
         h.global[d] = l.specialised->global[d], h.local[d] = local.empty() ? 0 : l.local[d];
       h.args = hargs;
-      rt_.note_deferred_launch(std::move(h));
+      rt_.cold_start().note_deferred_launch(std::move(h));
     }
-    rt_.note_launch(k, l.dims, l.global, local.empty() ? nullptr : l.local, std::move(hargs));
+    rt_.cold_start().note_launch(k, l.dims, l.global, local.empty() ? nullptr : l.local, std::move(hargs));
   }
   push(std::move(l), flops, bytes);
 }

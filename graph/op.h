@@ -82,7 +82,7 @@ void check_kernel_signature(cl_kernel k, const std::vector<KernelArg>& args, con
 
 // The specialised build of a launch's kernel, recorded beside the generic
 // build the launch runs until the runtime has compiled this one
-// (EmitContext::kernel with generic options; Runtime::stage_builds).
+// (EmitContext::kernel with generic options; ColdStart::stage_builds).
 struct SpecialisedKernel {
   std::string family, kernel, options;
   std::vector<KernelArg> args;

@@ -295,9 +295,9 @@ void define_group(Runtime& rt, const std::string& what, const std::string& line)
   while (ls >> item) items.push_back(from_hex(item));
   if (items.empty()) throw Error("build helper: a " + what + " line without members");
   if (what == "bundles")
-    rt.define_bundle(from_hex(head), items);
+    rt.cold_start().define_bundle(from_hex(head), items);
   else
-    rt.define_merged(from_hex(head), items);
+    rt.cold_start().define_merged(from_hex(head), items);
 }
 
 // The helper's queue. A stack: the newest work first, each batch from its

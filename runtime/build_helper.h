@@ -75,9 +75,9 @@ class BuildHelper {
   // The helper works through each batch from its end.
   void send_programs(const std::vector<std::pair<std::string, std::string>>& programs);
   // Variants (family, member options) the parent builds as one program
-  // (Runtime::define_bundle): the helper defines them on receipt.
+  // (ColdStart::define_bundle): the helper defines them on receipt.
   void send_bundles(const std::vector<std::pair<std::string, std::vector<std::string>>>& bundles);
-  // Merged programs (Runtime::define_merged), as (options, families).
+  // Merged programs (ColdStart::define_merged), as (options, families).
   void send_merged(const std::vector<std::pair<std::string, std::vector<std::string>>>& merged);
   // Deferred launches run only once the helper has nothing else to do.
   void send_launches(const std::vector<HelperLaunch>& launches, bool deferred = false);

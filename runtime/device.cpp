@@ -120,4 +120,11 @@ DeviceInfo select_device(const std::string& selector_in) {
   throw Error(source + " '" + selector + "' matches no device name or platform; the devices are:" + describe());
 }
 
+bool DeviceInfo::is_pocl() const { return platform_name.find("Portable Computing Language") != std::string::npos; }
+
+bool DeviceInfo::pocl_kernel_cache() const {
+  const char* env = std::getenv("POCL_KERNEL_CACHE");
+  return is_pocl() && !(env && std::string(env) == "0");
+}
+
 }  // namespace clg

@@ -31,6 +31,10 @@ struct DeviceInfo {
   cl_uint preferred_vector_width_float = 0;
 
   std::string type_name() const { return is_gpu ? "GPU" : is_cpu ? "CPU" : "accelerator"; }
+  // PoCL, and PoCL keeping compiled kernels in its own cache between
+  // processes (unless $POCL_KERNEL_CACHE=0): the cold start depends on both.
+  bool is_pocl() const;
+  bool pocl_kernel_cache() const;
 };
 
 // Every device of every platform, in a stable order.

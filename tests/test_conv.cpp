@@ -380,7 +380,7 @@ void check_bundles(const std::vector<ConvCase>& cases) {
   AllCasesGraph all(DType::F32, cases);
   StateStore store(rt);
   Executable exe(rt, all.g, store, {all.outs});
-  EXPECT_GE(rt.cache_stats().bundled_variants, static_cast<long>(Runtime::kMinBundle));
+  EXPECT_GE(rt.cache_stats().bundled_variants, static_cast<long>(PoclColdStart::kMinBundle));
   all.set_inputs(exe);
   exe.run();
   all.check(exe, 2e-6);
@@ -392,7 +392,7 @@ void check_bundles(const std::vector<ConvCase>& cases) {
 TEST(Conv2d, CasesInOneGraphBuildAsBundles) { check_bundles({kCases[6], kCases[23]}); }
 TEST(Conv2dBuildsLong, AllCasesInOneGraphBuildAsBundles) { check_bundles(kCases); }
 
-// Staged builds (a cold start, Runtime::stage_builds): the first run
+// Staged builds (a cold start, ColdStart::stage_builds): the first run
 // launches the forward kernels' generic builds (taps as arguments, one
 // pixel tile for conv_fwd_t), a later run their specialised builds, swapped
 // in between the runs. Both sum in the same order: every output of every

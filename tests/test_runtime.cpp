@@ -244,7 +244,7 @@ std::string function_name_of(cl_kernel k) {
 TEST(ProgramCache, ManyVariantsBuildAsOneBundle) {
   ScopedSetting on("CLGRAPH_BUNDLES", "1");  // whatever the driver
   Runtime rt;
-  auto vars = conv_variants(Runtime::kMinBundle);
+  auto vars = conv_variants(PoclColdStart::kMinBundle);
   std::vector<std::pair<std::string, std::string>> list;
   for (const auto& o : vars) list.emplace_back("conv", o);
   list.emplace_back("shape", "");
@@ -263,7 +263,7 @@ TEST(ProgramCache, ManyVariantsBuildAsOneBundle) {
   }
   EXPECT_EQ(rt.cache_stats().source_builds, 2);
 
-  auto few = conv_variants(Runtime::kMinBundle - 1, 40);
+  auto few = conv_variants(PoclColdStart::kMinBundle - 1, 40);
   list.clear();
   for (const auto& o : few) list.emplace_back("conv", o);
   list.emplace_back("conv", vars[0]);  // already in the bundle
@@ -279,7 +279,7 @@ TEST(ProgramCache, ManyVariantsBuildAsOneBundle) {
 TEST(ProgramCache, BundlesCanBeTurnedOff) {
   ScopedSetting off("CLGRAPH_BUNDLES", "0");
   Runtime rt;
-  auto vars = conv_variants(Runtime::kMinBundle, 60);
+  auto vars = conv_variants(PoclColdStart::kMinBundle, 60);
   std::vector<std::pair<std::string, std::string>> list;
   for (const auto& o : vars) list.emplace_back("conv", o);
   rt.prebuild(list);
@@ -290,10 +290,11 @@ TEST(ProgramCache, BundlesCanBeTurnedOff) {
 // A bundle that does not compile is reported with the build log, whose
 // messages name the variant (the copy's options) they are about.
 TEST(ProgramCache, BundleBuildFailureNamesTheVariant) {
+  ScopedSetting on("CLGRAPH_BUNDLES", "1");  // whatever the driver
   Runtime rt;
   auto vars = conv_variants(2, 80);
   vars.push_back(" -DFKV=2 -DFP=no_such_value -DKH=1 -DKW=1 -DSTRIDE=1 -DPHY=1 -DPHX=1");
-  rt.define_bundle("conv", vars);
+  rt.cold_start().define_bundle("conv", vars);
   expect_error<ClError>([&] { rt.program("conv", vars[0]); },
                         {"a bundle of 3 variants", "build log", "kernels/conv.cl [ -DFKV=2 -DFP=no_such_value"},
                         "a bundle with a broken variant");
@@ -301,21 +302,59 @@ TEST(ProgramCache, BundleBuildFailureNamesTheVariant) {
 
 // Only -D constants make a variant: other options are refused by name.
 TEST(ProgramCache, BundleOfNonVariantOptionsIsRefused) {
+  ScopedSetting on("CLGRAPH_BUNDLES", "1");  // whatever the driver
   Runtime rt;
   expect_error<Error>(
       [&] {
-        rt.define_bundle("conv", {" -DFKV=2 -DFP=6 -DKH=1 -DKW=1 -DSTRIDE=1 -DPHY=1 -DPHX=1", "-cl-fast-relaxed-math"});
+        rt.cold_start().define_bundle(
+            "conv", {" -DFKV=2 -DFP=6 -DKH=1 -DKW=1 -DSTRIDE=1 -DPHY=1 -DPHX=1", "-cl-fast-relaxed-math"});
       },
       {"kernels/conv.cl", "-cl-fast-relaxed-math"}, "a bundle with a non-variant option");
   // A family whose kernels have one name whatever the variant cannot be
   // copied into one program.
-  expect_error<Error>([&] { rt.define_bundle("gemm", {"-DGEMM_K=64 -DGEMM_AK=1", "-DGEMM_K=80 -DGEMM_AK=1"}); },
-                      {"kernels/gemm.cl", "CLG_VARIANT_KERNEL"}, "a bundle of a family without CLG_VARIANT_KERNEL");
+  expect_error<Error>(
+      [&] { rt.cold_start().define_bundle("gemm", {"-DGEMM_K=64 -DGEMM_AK=1", "-DGEMM_K=80 -DGEMM_AK=1"}); },
+      {"kernels/gemm.cl", "CLG_VARIANT_KERNEL"}, "a bundle of a family without CLG_VARIANT_KERNEL");
 }
 
 std::string clgraph_binary() {
   const char* dir = std::getenv("CLGRAPH_BINARY_DIR");
   return std::string(dir ? dir : ".") + "/clgraph";
+}
+
+// With bundles, the build helper and staged builds all off (as on every
+// driver but PoCL), the runtime gets the plain ColdStart: a prebuild builds
+// each program alone, however many variants of a family it lists, and
+// there is no helper to feed and no staging to wait for.
+TEST(ProgramCache, DefaultColdStartBuildsEachProgramAlone) {
+  ScopedSetting bundles("CLGRAPH_BUNDLES", "0");
+  ScopedSetting helper("CLGRAPH_BUILD_HELPER", "0");
+  ScopedSetting staged("CLGRAPH_STAGED_BUILDS", "0");
+  RuntimeOptions o;
+  o.build_helper = clgraph_binary();
+  o.staging = Staging::Auto;
+  Runtime rt(o);
+  EXPECT_EQ(dynamic_cast<PoclColdStart*>(&rt.cold_start()), nullptr);
+  auto vars = conv_variants(PoclColdStart::kMinBundle, 100);
+  ProgramList list;
+  for (const auto& v : vars) list.emplace_back("conv", v);
+  list.emplace_back("reduce", "");
+  list.emplace_back("shape", "");
+  rt.prebuild(list);
+  auto cs = rt.cache_stats();
+  EXPECT_EQ(cs.source_builds + cs.disk_hits, static_cast<long>(list.size()));
+  EXPECT_EQ(cs.bundles, 0);
+  EXPECT_EQ(cs.merged, 0);
+  EXPECT_NE(rt.program("reduce", ""), rt.program("shape", ""));
+  cl_kernel k = rt.create_kernel("conv", "conv_fwd_t", vars[0]);
+  EXPECT_EQ(function_name_of(k), "conv_fwd_t");
+  clReleaseKernel(k);
+  EXPECT_FALSE(rt.cold_start().helper_running());
+  EXPECT_FALSE(rt.cold_start().helper_report().started);
+  EXPECT_FALSE(rt.cold_start().stage_builds({{"conv", vars[0]}}));
+  EXPECT_TRUE(rt.cold_start().specialised_ready());
+  expect_error<Error>([&] { rt.cold_start().define_bundle("conv", vars); }, {"kernels/conv.cl", "alone"},
+                      "a bundle where every program builds alone");
 }
 
 // A runtime with the build helper forced on, whatever the driver and cores.
@@ -337,7 +376,7 @@ class ForcedHelper : public ::testing::Test {
 TEST_F(ForcedHelper, BuildsAndLaunchesWhatItIsSent) {
   Runtime& rt = *rt_;
   rt.prebuild({{"elementwise", "-DOP_fill"}, {"reduce", ""}});
-  ASSERT_TRUE(rt.helper_running()) << rt.helper_report().first_error;
+  ASSERT_TRUE(rt.cold_start().helper_running()) << rt.cold_start().helper_report().first_error;
   cl_kernel k = rt.create_kernel("elementwise", "fill", "-DOP_fill");
   DeviceBuffer out = rt.alloc(37 * sizeof(float), "fill output");
   std::vector<float> before(37, 5.0f);
@@ -350,14 +389,14 @@ TEST_F(ForcedHelper, BuildsAndLaunchesWhatItIsSent) {
   float one = 1.0f;
   args[2].value.resize(sizeof one);
   std::memcpy(args[2].value.data(), &one, sizeof one);
-  rt.note_launch(k, 1, global, local, args);
-  rt.note_launch(k, 1, global, local, args);  // the same variant: sent once
+  rt.cold_start().note_launch(k, 1, global, local, args);
+  rt.cold_start().note_launch(k, 1, global, local, args);  // the same variant: sent once
   // Programs already sent, or built here, are not sent again (a second
   // graph shares most of the first's).
   rt.prebuild({{"elementwise", "-DOP_fill"}, {"reduce", ""}});
-  rt.send_noted_launches();
-  EXPECT_TRUE(rt.wait_for_helper(120));
-  auto r = rt.helper_report();
+  rt.cold_start().send_noted_launches();
+  EXPECT_TRUE(rt.cold_start().wait_for_helper(120));
+  auto r = rt.cold_start().helper_report();
   EXPECT_TRUE(r.started);
   EXPECT_EQ(r.errors, 0) << r.first_error;
   EXPECT_EQ(r.programs, 2);
@@ -389,18 +428,18 @@ void send_reads_around_source(Runtime& rt, size_t slack) {
   args[8].bytes = count * sizeof(float);
   args[7].slack = args[8].slack = slack;
   const size_t global[3] = {static_cast<size_t>(count), 1, 1};
-  rt.note_launch(k, 3, global, nullptr, args);
-  rt.send_noted_launches();
+  rt.cold_start().note_launch(k, 3, global, nullptr, args);
+  rt.cold_start().send_noted_launches();
   clReleaseKernel(k);
 }
 
 TEST_F(ForcedHelper, GivesBuffersTheReadSlackTheirLaunchDeclares) {
   Runtime& rt = *rt_;
   rt.prebuild({{"shape", ""}});
-  ASSERT_TRUE(rt.helper_running()) << rt.helper_report().first_error;
+  ASSERT_TRUE(rt.cold_start().helper_running()) << rt.cold_start().helper_report().first_error;
   send_reads_around_source(rt, 4096);
-  EXPECT_TRUE(rt.wait_for_helper(120));
-  auto r = rt.helper_report();
+  EXPECT_TRUE(rt.cold_start().wait_for_helper(120));
+  auto r = rt.cold_start().helper_report();
   EXPECT_EQ(r.errors, 0) << r.first_error;
   EXPECT_EQ(r.kernels, 1);
 }
@@ -408,13 +447,13 @@ TEST_F(ForcedHelper, GivesBuffersTheReadSlackTheirLaunchDeclares) {
 TEST_F(ForcedHelper, DiesOfReadsPastTheDeclaredSlackAndSaysSo) {
   Runtime& rt = *rt_;
   rt.prebuild({{"shape", ""}});
-  ASSERT_TRUE(rt.helper_running()) << rt.helper_report().first_error;
+  ASSERT_TRUE(rt.cold_start().helper_running()) << rt.cold_start().helper_report().first_error;
   send_reads_around_source(rt, 0);
-  rt.wait_for_helper(120);
-  auto r = rt.helper_report();
+  rt.cold_start().wait_for_helper(120);
+  auto r = rt.cold_start().helper_report();
   EXPECT_GE(r.errors, 1) << "kernels " << r.kernels << ", programs " << r.programs;
   EXPECT_NE(r.first_error.find("signal 11"), std::string::npos) << r.first_error;
-  EXPECT_FALSE(rt.helper_running());
+  EXPECT_FALSE(rt.cold_start().helper_running());
 }
 
 
@@ -426,11 +465,11 @@ TEST_F(ForcedHelper, BuildsTheParentsBundles) {
   RuntimeOptions o;
   o.build_helper = clgraph_binary();
   Runtime rt(o);
-  auto vars = conv_variants(Runtime::kMinBundle, 20);
+  auto vars = conv_variants(PoclColdStart::kMinBundle, 20);
   std::vector<std::pair<std::string, std::string>> list;
   for (const auto& v : vars) list.emplace_back("conv", v);
   rt.prebuild(list);
-  ASSERT_TRUE(rt.helper_running()) << rt.helper_report().first_error;
+  ASSERT_TRUE(rt.cold_start().helper_running()) << rt.cold_start().helper_report().first_error;
   ASSERT_EQ(rt.cache_stats().bundles, 1);
   cl_kernel k = rt.create_kernel("conv", "conv_fwd_t", vars[3]);
   // conv_fwd_t (kernels/conv.cl) with every size zero (nothing to compute)
@@ -449,10 +488,10 @@ TEST_F(ForcedHelper, BuildsTheParentsBundles) {
     }
   }
   const size_t global[3] = {1, 1, 1}, local[3] = {1, 1, 1};
-  rt.note_launch(k, 3, global, local, args);
-  rt.send_noted_launches();
-  EXPECT_TRUE(rt.wait_for_helper(120));
-  auto r = rt.helper_report();
+  rt.cold_start().note_launch(k, 3, global, local, args);
+  rt.cold_start().send_noted_launches();
+  EXPECT_TRUE(rt.cold_start().wait_for_helper(120));
+  auto r = rt.cold_start().helper_report();
   EXPECT_EQ(r.errors, 0) << r.first_error;
   EXPECT_EQ(r.programs, 0) << "the helper builds a bundle only for a launch";
   EXPECT_EQ(r.kernels, 1);
@@ -465,14 +504,14 @@ TEST_F(ForcedHelper, BuildsTheParentsBundles) {
 TEST_F(ForcedHelper, StopsOnceEveryRecordedStepHasRun) {
   Runtime& rt = *rt_;
   rt.prebuild({{"shape", ""}});
-  ASSERT_TRUE(rt.helper_running()) << rt.helper_report().first_error;
-  rt.step_recorded();
-  rt.step_recorded();
-  rt.step_ran();
-  EXPECT_TRUE(rt.helper_running());
-  rt.step_ran();
-  EXPECT_FALSE(rt.helper_running());
-  EXPECT_EQ(rt.helper_report().errors, 0) << rt.helper_report().first_error;
+  ASSERT_TRUE(rt.cold_start().helper_running()) << rt.cold_start().helper_report().first_error;
+  rt.cold_start().step_recorded();
+  rt.cold_start().step_recorded();
+  rt.cold_start().step_ran();
+  EXPECT_TRUE(rt.cold_start().helper_running());
+  rt.cold_start().step_ran();
+  EXPECT_FALSE(rt.cold_start().helper_running());
+  EXPECT_EQ(rt.cold_start().helper_report().errors, 0) << rt.cold_start().helper_report().first_error;
 }
 
 // Staged builds at the runtime's level: the specialised launches go to the
@@ -490,9 +529,9 @@ TEST_F(ForcedHelper, StagedBuildsDeferTheSpecialisedLaunchesAndRememberThem) {
   const std::string spec = " -DFKV=2 -DFP=8 -DKH=3 -DKW=3 -DSTRIDE=1 -DPHY=1 -DPHX=1";
   {
     Runtime rt(o);
-    ASSERT_TRUE(rt.stage_builds({{"conv", spec}}));
+    ASSERT_TRUE(rt.cold_start().stage_builds({{"conv", spec}}));
     rt.prebuild({{"conv", " -DFKV=2 -DFP=6"}});
-    ASSERT_TRUE(rt.helper_running()) << rt.helper_report().first_error;
+    ASSERT_TRUE(rt.cold_start().helper_running()) << rt.cold_start().helper_report().first_error;
     // conv_fwd_t (kernels/conv.cl) with every size zero, small zeroed
     // buffers for xq, wp, bias and out.
     HelperLaunch l;
@@ -510,16 +549,16 @@ TEST_F(ForcedHelper, StagedBuildsDeferTheSpecialisedLaunchesAndRememberThem) {
         l.args[i].value.assign(4, 0);
       }
     }
-    rt.note_deferred_launch(l);
-    rt.step_recorded();
-    rt.step_ran();
-    EXPECT_TRUE(rt.helper_running()) << "the helper stays for the deferred work";
+    rt.cold_start().note_deferred_launch(l);
+    rt.cold_start().step_recorded();
+    rt.cold_start().step_ran();
+    EXPECT_TRUE(rt.cold_start().helper_running()) << "the helper stays for the deferred work";
     bool ready = false;
-    for (int i = 0; i < 1200 && !(ready = rt.specialised_ready()); ++i) usleep(100000);
+    for (int i = 0; i < 1200 && !(ready = rt.cold_start().specialised_ready()); ++i) usleep(100000);
     ASSERT_TRUE(ready) << "the helper did not compile the deferred launch in 120 s";
-    EXPECT_TRUE(rt.staging_report().ready);
-    EXPECT_FALSE(rt.helper_running()) << "stopped once its deferred work was done";
-    auto r = rt.helper_report();
+    EXPECT_TRUE(rt.cold_start().staging_report().ready);
+    EXPECT_FALSE(rt.cold_start().helper_running()) << "stopped once its deferred work was done";
+    auto r = rt.cold_start().helper_report();
     EXPECT_EQ(r.errors, 0) << r.first_error;
     EXPECT_EQ(r.kernels, 1);
   }
@@ -527,8 +566,8 @@ TEST_F(ForcedHelper, StagedBuildsDeferTheSpecialisedLaunchesAndRememberThem) {
   for (const auto& e : fs::directory_iterator(cache)) markers += e.path().filename().string().rfind("staged-", 0) == 0;
   EXPECT_EQ(markers, 1);
   Runtime again(o);
-  EXPECT_FALSE(again.stage_builds({{"conv", spec}})) << "compiled before: starts specialised";
-  EXPECT_TRUE(again.stage_builds({{"conv", " -DFKV=2 -DFP=10 -DKH=3 -DKW=3 -DSTRIDE=1 -DPHY=1 -DPHX=1"}}));
+  EXPECT_FALSE(again.cold_start().stage_builds({{"conv", spec}})) << "compiled before: starts specialised";
+  EXPECT_TRUE(again.cold_start().stage_builds({{"conv", " -DFKV=2 -DFP=10 -DKH=3 -DKW=3 -DSTRIDE=1 -DPHY=1 -DPHX=1"}}));
   fs::remove_all(cache);
 }
 
@@ -556,8 +595,8 @@ TEST(BuildHelper, MissingOrDeadHelperIsHarmless) {
   o.build_helper = clgraph_binary();
   Runtime rt(o);
   rt.prebuild({{"elementwise", "-DOP_fill"}});
-  EXPECT_FALSE(rt.helper_running());
-  EXPECT_FALSE(rt.helper_report().started);
+  EXPECT_FALSE(rt.cold_start().helper_running());
+  EXPECT_FALSE(rt.cold_start().helper_report().started);
 }
 
 TEST(Errors, BuildFailureReportsTheLogAndKernel) {
