@@ -44,6 +44,8 @@ struct StagingReport {
 // kernel, the name it has in its source: without the copy's suffix).
 std::string kernel_name(cl_kernel k);
 
+// The interface a Runtime drives its cold start through, and its default:
+// every program built alone, no helper, no bundles, no staging.
 class ColdStart {
  public:
   explicit ColdStart(Runtime& rt) : rt_(rt) {}
@@ -102,7 +104,7 @@ class ColdStart {
   Runtime& rt_;
 };
 
-// The cold start for PoCL with its kernel cache on.
+// The cold start for PoCL.
 //
 // Bundles: where one prebuild() asks for kMinBundle or more variants (-D
 // options) of a family whose variant kernels are named with
@@ -134,8 +136,9 @@ class ColdStart {
 // specialised.
 class PoclColdStart : public ColdStart {
  public:
+  // The parts wanted (make_cold_start).
   struct Parts {
-    bool bundles = true;  // prebuild makes bundles and merged programs
+    bool bundles = true;     // prebuild makes bundles and merged programs
     std::string helper_exe;  // empty: no build helper
     Staging staging = Staging::Off;
   };
