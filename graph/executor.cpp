@@ -36,7 +36,7 @@ std::vector<double> decode(const std::vector<unsigned char>& bytes, DType t) {
 }  // namespace
 
 SlackBuffer::SlackBuffer(Runtime& rt, size_t bytes, const std::string& what, bool zero_all)
-    : block_(rt.alloc(bytes + 2 * kReadSlackBytes, what)) {
+    : bytes_(bytes), block_(rt.alloc(bytes + 2 * kReadSlackBytes, what)) {
   if (zero_all) {
     rt.fill_zero(block_->mem, 0, bytes + 2 * kReadSlackBytes, what);
   } else {
@@ -56,6 +56,19 @@ cl_mem SlackBuffer::sub_buffer(size_t offset, size_t bytes, const std::string& w
   cl_mem m = clCreateSubBuffer(block_->mem, CL_MEM_READ_WRITE, CL_BUFFER_CREATE_TYPE_REGION, &region, &err);
   if (err != CL_SUCCESS) throw_cl_error(err, "clCreateSubBuffer for " + what);
   return m;
+}
+
+std::string SlackBuffer::slack_damage(Runtime& rt) const {
+  std::vector<unsigned char> slack(kReadSlackBytes);
+  const std::pair<size_t, const char*> sides[] = {{0, "before"}, {kReadSlackBytes + bytes_, "after"}};
+  for (const auto& [offset, side] : sides) {
+    rt.read(block_->mem, offset, slack.size(), slack.data(), "read slack");
+    size_t written = 0;
+    for (unsigned char b : slack) written += b != 0;
+    if (written)
+      return std::to_string(written) + " of the " + std::to_string(kReadSlackBytes) + " read-only bytes " + side;
+  }
+  return "";
 }
 
 std::vector<unsigned char> initial_bytes_of(const TensorInfo& t) {
@@ -139,7 +152,8 @@ Executable::Executable(Runtime& rt, const Graph& g, StateStore& store, const Com
   }
   schedule_ = schedule_nodes(g, outputs_, opts.gradients);
   size_t align = std::max<size_t>(rt.device().mem_base_addr_align_bytes, 256);
-  plan_ = plan_memory(g, schedule_, outputs_, align, opts.reuse_memory);
+  plan_ = plan_memory(g, schedule_, outputs_, align, opts.reuse_memory, opts.guard_bytes);
+  guard_bytes_ = plan_.guard_bytes;
   // The buffers, and the initial values drawn on the host for every new
   // parameter (MonoIndoor++: 28M normal samples, about 1.4 s), come from a
   // second thread while this one collects the step's programs and builds
@@ -238,6 +252,18 @@ void Executable::allocate() {
   const auto initial = draw_initial_values(g_, used, store_);
   for (size_t id = 0; id < g_.num_tensors(); ++id)
     if (used[id]) bind_tensor(g_.tensor(static_cast<int>(id)), id, initial);
+  if (guard_bytes_) {
+    guarded_.reserve(2);
+    if (arena_)
+      fill_guards(guarded_.emplace_back(GuardedArena{arena_.get(), "activation arena", 0, {}}), plan_.arena_offset,
+                  plan_.arena_bytes, false);
+    if (grad_arena_)
+      fill_guards(guarded_.emplace_back(GuardedArena{grad_arena_.get(), "gradient arena", 0, {}}), plan_.grad_offset,
+                  plan_.grad_bytes, true);
+    for (const auto& b : owned_) slack_watched_.emplace_back(b.get(), "an input or constant");
+    if (arena_) slack_watched_.emplace_back(arena_.get(), "the activation arena");
+    if (grad_arena_) slack_watched_.emplace_back(grad_arena_.get(), "the gradient arena");
+  }
   // Views take their root's memory (roots precede views in creation order).
   for (size_t id = 0; id < g_.num_tensors(); ++id) {
     int r = plan_.alias_root[id];
@@ -257,6 +283,7 @@ void Executable::bind_tensor(const TensorInfo& t, size_t id, const std::map<std:
     case TensorKind::Param:
     case TensorKind::State:
       buffer_of_[id] = store_.bind(t, initial.count(t.name) ? &initial.at(t.name) : nullptr);
+      if (guard_bytes_) slack_watched_.emplace_back(&store_.slack_buffer(t.name), "'" + t.name + "'");
       break;
     case TensorKind::Input:
       owned_.push_back(std::make_unique<SlackBuffer>(rt_, t.bytes(), "input '" + t.name + "'", true));
@@ -346,16 +373,18 @@ void Executable::run() {
   // Between two runs, never before the first: the generic builds run at
   // least once.
   if (ran_ && staging_.staged && rt_.specialised_ready()) swap_in_specialised();
-  if (hooks_.empty()) {
-    for (const auto& l : launches_) enqueue(l);
-  } else {
-    auto hook = hooks_.begin();
-    for (size_t i = 0; i < launches_.size(); ++i) {
-      for (; hook != hooks_.end() && hook->first <= i; ++hook) hook->second();
-      enqueue(launches_[i]);
+  if (guard_bytes_) check_guards("between runs, the host or another executable wrote into this one's guard bytes");
+  auto hook = hooks_.begin();
+  for (size_t i = 0; i < launches_.size(); ++i) {
+    for (; hook != hooks_.end() && hook->first <= i; ++hook) hook->second();
+    enqueue(launches_[i]);
+    const int pos = launch_pos_[i];
+    if (guard_bytes_ && (i + 1 == launches_.size() || launch_pos_[i + 1] != pos)) {
+      const Node& n = g_.node(schedule_[static_cast<size_t>(pos)]);
+      check_guards("node '" + n.label + "' (op " + n.op + ") wrote outside its outputs");
     }
-    for (; hook != hooks_.end(); ++hook) hook->second();
   }
+  for (; hook != hooks_.end(); ++hook) hook->second();
   if (rt_.profiling()) rt_.profiler().collect();
   // The first run compiles every kernel variant of this step that the
   // helper has not.
@@ -390,6 +419,60 @@ void Executable::swap_in_specialised() {
   staging_.staged = false;
 }
 
+// The arena's bytes outside its tensors take the guard pattern, and so do
+// the tensors' own bytes (which their producers overwrite) unless
+// zero_tensors (gradients that are only accumulated into start from zero).
+void Executable::fill_guards(GuardedArena& arena, const std::vector<int64_t>& offsets, size_t bytes,
+                             bool zero_tensors) {
+  arena.bytes = bytes;
+  for (size_t id = 0; id < offsets.size(); ++id)
+    if (offsets[id] >= 0) arena.tensors.emplace_back(static_cast<size_t>(offsets[id]), static_cast<int>(id));
+  std::sort(arena.tensors.begin(), arena.tensors.end());
+  std::vector<unsigned char> image(bytes, kGuardByte);
+  if (zero_tensors)
+    for (auto [offset, id] : arena.tensors)
+      std::fill_n(image.begin() + static_cast<std::ptrdiff_t>(offset), g_.tensor(id).bytes(), 0);
+  rt_.write(arena.buffer->mem(), 0, image.size(), image.data(), "guard bytes of the " + arena.what);
+}
+
+// Empty while every byte of the arena outside its tensors holds the guard
+// pattern, else the tensor beside the first changed byte.
+std::string Executable::guard_damage(const GuardedArena& arena) const {
+  std::vector<unsigned char> image(arena.bytes);
+  rt_.read(arena.buffer->mem(), 0, image.size(), image.data(), "guard bytes of the " + arena.what);
+  size_t gap_begin = 0;
+  for (size_t k = 0; k <= arena.tensors.size(); ++k) {
+    const size_t gap_end = k < arena.tensors.size() ? arena.tensors[k].first : arena.bytes;
+    for (size_t b = gap_begin; b < gap_end; ++b) {
+      if (image[b] == kGuardByte) continue;
+      size_t changed = 0;
+      for (size_t c = gap_begin; c < gap_end; ++c) changed += image[c] != kGuardByte;
+      // The nearer neighbour: an overrun of the tensor before the gap, or an
+      // underrun of the one after it.
+      const bool after_previous = k > 0 && (k == arena.tensors.size() || b - gap_begin < gap_end - b);
+      const TensorInfo& t = g_.tensor(arena.tensors[after_previous ? k - 1 : k].second);
+      const size_t distance = after_previous ? b - gap_begin : gap_end - 1 - b;
+      return std::to_string(changed) + " guard bytes " + (after_previous ? "after" : "before") + " tensor '" + t.name +
+             "' " + shape_str(t.shape) + " in the " + arena.what + " changed (the nearest " + std::to_string(distance) +
+             " bytes " + (after_previous ? "past its end" : "before its start") + ")";
+    }
+    if (k < arena.tensors.size()) gap_begin = gap_end + g_.tensor(arena.tensors[k].second).bytes();
+  }
+  return "";
+}
+
+void Executable::check_guards(const std::string& culprit) const {
+  std::string damage;
+  for (const auto& arena : guarded_)
+    if (damage.empty()) damage = guard_damage(arena);
+  for (const auto& [buffer, what] : slack_watched_)
+    if (damage.empty()) {
+      std::string slack = buffer->slack_damage(rt_);
+      if (!slack.empty()) damage = slack + " " + what + " changed";
+    }
+  if (!damage.empty()) throw GraphError(culprit + ": " + damage);
+}
+
 void Executable::replay(const std::vector<size_t>& which) {
   if (!ran_) throw GraphError("replay before the first run of the step");
   for (size_t i : which) {
@@ -397,6 +480,7 @@ void Executable::replay(const std::vector<size_t>& which) {
       throw GraphError("replay: launch " + std::to_string(i) + " of " + std::to_string(launches_.size()));
     enqueue(launches_[i]);
   }
+  if (guard_bytes_) check_guards("the replayed launches wrote outside their outputs");
   if (rt_.profiling()) rt_.profiler().collect();
 }
 

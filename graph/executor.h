@@ -31,8 +31,12 @@ class SlackBuffer {
   // A sub-buffer of `bytes` at `offset` into the bytes, which the caller
   // releases.
   cl_mem sub_buffer(size_t offset, size_t bytes, const std::string& what) const;
+  // Empty while the slack still holds only zeros, else how many of its
+  // bytes changed and on which side (for guarded executables).
+  std::string slack_damage(Runtime& rt) const;
 
  private:
+  size_t bytes_;
   DeviceBuffer block_;
   cl_mem view_ = nullptr;
 };
@@ -60,6 +64,7 @@ class StateStore {
   void write_bytes(const std::string& name, const std::vector<unsigned char>& bytes);
   void write(const std::string& name, const std::vector<double>& values);
   Runtime& runtime() { return rt_; }
+  const SlackBuffer& slack_buffer(const std::string& name) const { return *entry(name).buf; }
 
  private:
   struct Entry {
@@ -76,7 +81,20 @@ struct CompileOptions {
   std::vector<Tensor> outputs;  // tensors to read back after a run
   bool reuse_memory = true;     // false gives every tensor its own bytes
   bool gradients = true;        // compute parameter gradients even if unused
+  // > 0: checks that every op writes only its outputs (a test harness's
+  // mode, slow). Each tensor of the arenas gets this many bytes (rounded up
+  // to the alignment) of kGuardByte before and after it, memory is not
+  // reused, and before a run and after each node run() reads the guards and
+  // the slack of every buffer it binds (which must stay zero), throwing a
+  // GraphError naming the node, its op and the tensor beside the first
+  // changed byte.
+  size_t guard_bytes = 0;
 };
+
+// The pattern of guard bytes: as float (-2.9e-16) and as double (-2.5e-127)
+// a small finite value, so that a kernel that reads past its input (and
+// drops those lanes) computes nothing different.
+constexpr unsigned char kGuardByte = 0xA5;
 
 class Executable {
  public:
@@ -126,6 +144,18 @@ class Executable {
   void record(ScratchArena& arena);
   void enqueue(const Launch& l);
   void check_readable(Tensor t) const;
+  // Guarded executables (CompileOptions::guard_bytes).
+  struct GuardedArena {
+    const SlackBuffer* buffer = nullptr;
+    std::string what;
+    size_t bytes = 0;
+    std::vector<std::pair<size_t, int>> tensors;  // (offset, tensor id), by offset
+  };
+  void fill_guards(GuardedArena& arena, const std::vector<int64_t>& offsets, size_t bytes, bool zero_tensors);
+  std::string guard_damage(const GuardedArena& arena) const;
+  // Throws a GraphError that begins with `culprit` (the node just run, or
+  // the host between runs) where a guard or a slack changed.
+  void check_guards(const std::string& culprit) const;
 
   Runtime& rt_;
   const Graph& g_;
@@ -146,6 +176,9 @@ class Executable {
   KernelStaging staging_;
   long specialised_swaps_ = 0;
   bool recorded_ = false, ran_ = false;
+  size_t guard_bytes_ = 0;
+  std::vector<GuardedArena> guarded_;
+  std::vector<std::pair<const SlackBuffer*, std::string>> slack_watched_;
 };
 
 }  // namespace clg

@@ -60,9 +60,10 @@ void place_parameter_gradients(const Graph& g, const std::vector<int>& schedule,
       if (g.tensor(o).grad_of >= 0 && plan.alias_root[static_cast<size_t>(o)] == o)
         grads.emplace_back(g.tensor(o).grad_of, o);
   std::sort(grads.begin(), grads.end());
+  if (!grads.empty()) plan.grad_bytes = plan.guard_bytes;
   for (auto [p, t] : grads) {
     plan.grad_offset[static_cast<size_t>(t)] = static_cast<int64_t>(plan.grad_bytes);
-    plan.grad_bytes += plan.aligned(g.tensor(t).bytes());
+    plan.grad_bytes += plan.aligned(g.tensor(t).bytes()) + plan.guard_bytes;
   }
 }
 
@@ -130,12 +131,14 @@ void place_reusing(const std::vector<Lifetime>& items, MemoryPlan& plan) {
 }  // namespace
 
 MemoryPlan plan_memory(const Graph& g, const std::vector<int>& schedule, const std::vector<int>& outputs,
-                       size_t alignment, bool reuse) {
+                       size_t alignment, bool reuse, size_t guard) {
   MemoryPlan plan;
   size_t nt = g.num_tensors();
   plan.arena_offset.assign(nt, -1);
   plan.grad_offset.assign(nt, -1);
   plan.alignment = alignment;
+  plan.guard_bytes = guard ? plan.aligned(guard) : 0;
+  reuse = reuse && !guard;
   find_alias_roots(g, schedule, plan);
   place_parameter_gradients(g, schedule, plan);
   std::vector<Lifetime> items = lifetimes(g, schedule, outputs, plan);
@@ -144,10 +147,10 @@ MemoryPlan plan_memory(const Graph& g, const std::vector<int>& schedule, const s
     place_reusing(items, plan);
     return plan;
   }
-  size_t off = 0;
+  size_t off = items.empty() ? 0 : plan.guard_bytes;
   for (auto& it : items) {
     plan.arena_offset[static_cast<size_t>(it.tensor)] = static_cast<int64_t>(off);
-    off += it.bytes;
+    off += it.bytes + plan.guard_bytes;
   }
   plan.arena_bytes = off;
   return plan;

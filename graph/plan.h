@@ -26,6 +26,9 @@ struct MemoryPlan {
   size_t naive_bytes = 0;   // sum of all planned intermediates, no reuse
   size_t grad_bytes = 0;    // gradient arena size
   size_t alignment = 0;
+  // Bytes of guard (a multiple of the alignment) before and after every
+  // tensor of both arenas; 0 when the plan has none (plan_memory's guard).
+  size_t guard_bytes = 0;
   int planned_tensors = 0;
   // b rounded up to the alignment.
   size_t aligned(size_t b) const { return (b + alignment - 1) / alignment * alignment; }
@@ -34,7 +37,10 @@ struct MemoryPlan {
 // Liveness-based offset assignment: tensors whose lifetimes overlap never
 // share bytes; the rest reuse memory (largest first, lowest fitting offset).
 // Outputs stay live to the end of the step.
+// guard > 0: every tensor of both arenas gets its own bytes (no reuse, so
+// that nothing may legitimately write between tensors), with guard bytes,
+// rounded up to the alignment, before the first and after each one.
 MemoryPlan plan_memory(const Graph& g, const std::vector<int>& schedule, const std::vector<int>& outputs,
-                       size_t alignment, bool reuse = true);
+                       size_t alignment, bool reuse = true, size_t guard = 0);
 
 }  // namespace clg
