@@ -4,27 +4,11 @@
 #include <cmath>
 
 #include "graph/ops/activation.h"
+#include "op_reference.h"
 #include "op_test_util.h"
 
 namespace clg::test {
 namespace {
-
-std::vector<double> ref_softmax(const std::vector<double>& x, const Shape& s, int axis, bool log_mode) {
-  int64_t outer = 1, inner = 1, L = s[static_cast<size_t>(axis)];
-  for (int i = 0; i < axis; ++i) outer *= s[static_cast<size_t>(i)];
-  for (size_t i = static_cast<size_t>(axis) + 1; i < s.size(); ++i) inner *= s[i];
-  std::vector<double> y(x.size());
-  for (int64_t o = 0; o < outer; ++o)
-    for (int64_t in = 0; in < inner; ++in) {
-      auto at = [&](int64_t k) { return static_cast<size_t>((o * L + k) * inner + in); };
-      double m = -INFINITY, sum = 0;
-      for (int64_t k = 0; k < L; ++k) m = std::max(m, x[at(k)]);
-      for (int64_t k = 0; k < L; ++k) sum += std::exp(x[at(k)] - m);
-      for (int64_t k = 0; k < L; ++k)
-        y[at(k)] = log_mode ? x[at(k)] - m - std::log(sum) : std::exp(x[at(k)] - m) / sum;
-    }
-  return y;
-}
 
 const Shape kShape = {3, 5, 7, 11};
 

@@ -4,36 +4,14 @@
 #include <cmath>
 
 #include "graph/ops/attention.h"
+#include "op_reference.h"
 #include "op_test_util.h"
 
 namespace clg::test {
 namespace {
 
-struct Geo {
-  int64_t B, H, W, Hm, Wm, dk;
-};
-
-std::vector<double> ref_rel(const std::vector<double>& q, const std::vector<double>& rh, const std::vector<double>& rw,
-                            const Geo& g) {
-  int64_t T = g.H * g.W;
-  std::vector<double> out(static_cast<size_t>(g.B * T * T));
-  for (int64_t b = 0; b < g.B; ++b)
-    for (int64_t i = 0; i < T; ++i)
-      for (int64_t j = 0; j < T; ++j) {
-        int64_t yi = i / g.W, xi = i % g.W, yj = j / g.W, xj = j % g.W;
-        int64_t ry = yj - yi + g.Hm - 1, rx = xj - xi + g.Wm - 1;
-        double acc = 0;
-        for (int64_t d = 0; d < g.dk; ++d) {
-          double qd = q[static_cast<size_t>((b * T + i) * g.dk + d)];
-          acc += qd * (rh[static_cast<size_t>(ry * g.dk + d)] + rw[static_cast<size_t>(rx * g.dk + d)]);
-        }
-        out[static_cast<size_t>((b * T + i) * T + j)] = acc;
-      }
-  return out;
-}
-
 // Tables larger than the map (Hm > H, Wm > W): only the central rows are used.
-const Geo kRel = {3, 3, 5, 4, 7, 6};
+const RelPosGeometry kRel = {3, 3, 5, 4, 7, 6};
 
 // expect_gradients_match reads the analytic gradient of input i > 0 after the
 // finite-difference runs of input i-1 without re-running at the unperturbed
@@ -61,16 +39,16 @@ void expect_gradients_match_each(const BuildFn& build, const std::vector<InputSp
   }
 }
 
-BuildFn rel_build(const Geo& g) {
+BuildFn rel_build(const RelPosGeometry& g) {
   return [g](Graph&, const std::vector<Tensor>& in) { return rel_pos_logits(in[0], in[1], in[2], g.H, g.W); };
 }
 
-std::vector<InputSpec> rel_inputs(const Geo& g) {
+std::vector<InputSpec> rel_inputs(const RelPosGeometry& g) {
   return {{{g.B, g.H * g.W, g.dk}, -1, 1}, {{2 * g.Hm - 1, g.dk}, -1, 1}, {{2 * g.Wm - 1, g.dk}, -1, 1}};
 }
 
 TEST(RelPosLogits, MatchesReference) {
-  for (const Geo& g : {kRel, Geo{2, 4, 4, 4, 4, 8}, Geo{1, 1, 6, 2, 6, 3}}) {
+  for (const RelPosGeometry& g : {kRel, RelPosGeometry{2, 4, 4, 4, 4, 8}, RelPosGeometry{1, 1, 6, 2, 6, 3}}) {
     SCOPED_TRACE("H=" + std::to_string(g.H) + " W=" + std::to_string(g.W));
     auto q = random_values(g.B * g.H * g.W * g.dk, -1, 1, 1);
     auto rh = random_values((2 * g.Hm - 1) * g.dk, -1, 1, 2);
@@ -86,7 +64,7 @@ TEST(RelPosLogits, MatchesReference) {
 TEST(RelPosLogits, Gradients) {
   expect_gradients_match_each(rel_build(kRel), rel_inputs(kRel));
   // Every table row, used or not, is checked here: the unused ones must be 0.
-  Geo small = {2, 2, 3, 3, 4, 2};
+  RelPosGeometry small = {2, 2, 3, 3, 4, 2};
   expect_gradients_match_each(rel_build(small), rel_inputs(small), {1e-6, 1e-5, 1e-7, 64});
 }
 

@@ -13,6 +13,7 @@
 
 #include "graph/ops/conv.h"
 #include "graph/ops/launch.h"
+#include "op_reference.h"
 #include "op_test_util.h"
 #include "runtime/settings.h"
 
@@ -1149,17 +1150,6 @@ TEST(Conv2d, BadShapesGiveClearErrors) {
   // What is valid is accepted and has PyTorch's output size.
   EXPECT_EQ(conv2d(x, w3, {}, 2, 1).shape(), (Shape{2, 8, 5, 7}));
   EXPECT_EQ(reflect_pad2d(x, 3).shape(), (Shape{2, 3, 15, 19}));
-}
-
-std::vector<double> ref_reflect_pad(const std::vector<double>& x, int64_t planes, int64_t H, int64_t W, int p) {
-  int64_t Hp = H + 2 * p, Wp = W + 2 * p;
-  std::vector<double> y(static_cast<size_t>(planes * Hp * Wp));
-  for (int64_t q = 0; q < planes; ++q)
-    for (int64_t Y = 0; Y < Hp; ++Y)
-      for (int64_t X = 0; X < Wp; ++X)
-        y[static_cast<size_t>((q * Hp + Y) * Wp + X)] =
-            x[static_cast<size_t>((q * H + reflect(Y - p, H)) * W + reflect(X - p, W))];
-  return y;
 }
 
 TEST(ReflectPad2d, MatchesReference) {

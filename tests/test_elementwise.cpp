@@ -5,6 +5,7 @@
 #include <functional>
 
 #include "graph/ops/launch.h"
+#include "op_reference.h"
 #include "op_test_util.h"
 
 namespace clg::test {
@@ -90,28 +91,6 @@ std::vector<BinaryCase> binary_cases() {
       {"maximum", [](Tensor a, Tensor b) { return maximum(a, b); }, [](double a, double b) { return std::max(a, b); }},
       {"minimum", [](Tensor a, Tensor b) { return minimum(a, b); }, [](double a, double b) { return std::min(a, b); }},
   };
-}
-
-// Reference broadcasting: index of the output mapped into an operand.
-std::vector<double> broadcast_ref(const Ref2& f, const std::vector<double>& a, const Shape& sa,
-                                  const std::vector<double>& b, const Shape& sb, const Shape& so) {
-  auto at = [&](const std::vector<double>& v, const Shape& s, int64_t flat) {
-    int64_t off = 0, stride = 1;
-    int r = static_cast<int>(so.size()), rs = static_cast<int>(s.size());
-    for (int k = r - 1; k >= 0; --k) {
-      int64_t c = flat % so[static_cast<size_t>(k)];
-      flat /= so[static_cast<size_t>(k)];
-      int j = k - (r - rs);
-      if (j < 0) continue;
-      int64_t d = s[static_cast<size_t>(j)];
-      if (d != 1) off += c * stride;
-      stride *= d;
-    }
-    return v[static_cast<size_t>(off)];
-  };
-  std::vector<double> out(static_cast<size_t>(numel(so)));
-  for (int64_t i = 0; i < numel(so); ++i) out[static_cast<size_t>(i)] = f(at(a, sa, i), at(b, sb, i));
-  return out;
 }
 
 const std::vector<std::pair<Shape, Shape>> kBroadcastPairs = {

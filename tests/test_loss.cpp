@@ -9,36 +9,11 @@
 
 #include "graph/ops/geometry.h"
 #include "graph/ops/launch.h"
+#include "op_reference.h"
 #include "op_test_util.h"
 
 namespace clg::test {
 namespace {
-
-int reflect(int i, int n) { return i < 0 ? -i : (i >= n ? 2 * n - 2 - i : i); }
-
-// Monodepth2's SSIM module, per plane: ReflectionPad2d(1), AvgPool2d(3, 1).
-std::vector<double> ssim_ref(const std::vector<double>& x, const std::vector<double>& y, int planes, int H, int W) {
-  std::vector<double> out(x.size());
-  const double C1 = 0.01 * 0.01, C2 = 0.03 * 0.03;
-  for (int p = 0; p < planes; ++p)
-    for (int r = 0; r < H; ++r)
-      for (int c = 0; c < W; ++c) {
-        double mx = 0, my = 0, xx = 0, yy = 0, xy = 0;
-        for (int dr = -1; dr <= 1; ++dr)
-          for (int dc = -1; dc <= 1; ++dc) {
-            size_t i = static_cast<size_t>((p * H + reflect(r + dr, H)) * W + reflect(c + dc, W));
-            mx += x[i] / 9;
-            my += y[i] / 9;
-            xx += x[i] * x[i] / 9;
-            yy += y[i] * y[i] / 9;
-            xy += x[i] * y[i] / 9;
-          }
-        double sx = xx - mx * mx, sy = yy - my * my, sxy = xy - mx * my;
-        double n = (2 * mx * my + C1) * (2 * sxy + C2), d = (mx * mx + my * my + C1) * (sx + sy + C2);
-        out[static_cast<size_t>((p * H + r) * W + c)] = std::min(std::max((1 - n / d) / 2, 0.0), 1.0);
-      }
-  return out;
-}
 
 TEST(Loss, SsimMatchesReference) {
   CLG_REQUIRE_FP64();
@@ -323,25 +298,6 @@ TEST(Loss, MinReprojectionGradientGoesToTheWinner) {
 }
 
 // ---------------------------------------------------------------- smoothness
-
-double smoothness_ref(const std::vector<double>& d, const std::vector<double>& im, int N, int C, int H, int W) {
-  double gx = 0, gy = 0;
-  for (int n = 0; n < N; ++n) {
-    double m = 0;
-    for (int p = 0; p < H * W; ++p) m += d[n * H * W + p] / (H * W);
-    auto dn = [&](int r, int c) { return d[(n * H + r) * W + c] / (m + 1e-7); };
-    auto edge = [&](int r0, int c0, int r1, int c1) {
-      double s = 0;
-      for (int c = 0; c < C; ++c) s += std::fabs(im[((n * C + c) * H + r0) * W + c0] - im[((n * C + c) * H + r1) * W + c1]);
-      return std::exp(-s / C);
-    };
-    for (int r = 0; r < H; ++r)
-      for (int c = 0; c + 1 < W; ++c) gx += std::fabs(dn(r, c) - dn(r, c + 1)) * edge(r, c, r, c + 1);
-    for (int r = 0; r + 1 < H; ++r)
-      for (int c = 0; c < W; ++c) gy += std::fabs(dn(r, c) - dn(r + 1, c)) * edge(r, c, r + 1, c);
-  }
-  return gx / (N * H * (W - 1)) + gy / (N * (H - 1) * W);
-}
 
 TEST(Loss, SmoothnessMatchesReference) {
   CLG_REQUIRE_FP64();

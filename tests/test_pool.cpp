@@ -5,46 +5,13 @@
 
 #include "graph/ops/launch.h"
 #include "graph/ops/pool.h"
+#include "op_reference.h"
 #include "op_test_util.h"
 
 namespace clg::test {
 namespace {
 
-struct Win {
-  int k, s, p;
-};
-
-// Reference pooling; for max also the argmax (first maximum in scan order)
-// of every output as a flat index into x.
-std::vector<double> ref_pool(const std::vector<double>& x, const Shape& in, Win w, bool is_max,
-                             std::vector<int64_t>* argmax = nullptr) {
-  int64_t P = in[0] * in[1], H = in[2], W = in[3];
-  int64_t OH = (H + 2 * w.p - w.k) / w.s + 1, OW = (W + 2 * w.p - w.k) / w.s + 1;
-  std::vector<double> y;
-  for (int64_t pl = 0; pl < P; ++pl)
-    for (int64_t oh = 0; oh < OH; ++oh)
-      for (int64_t ow = 0; ow < OW; ++ow) {
-        double best = -INFINITY, sum = 0;
-        int64_t bi = -1;
-        for (int64_t dh = 0; dh < w.k; ++dh)
-          for (int64_t dw = 0; dw < w.k; ++dw) {
-            int64_t h = oh * w.s - w.p + dh, ww = ow * w.s - w.p + dw;
-            if (h < 0 || h >= H || ww < 0 || ww >= W) continue;
-            int64_t idx = (pl * H + h) * W + ww;
-            double v = x[static_cast<size_t>(idx)];
-            sum += v;
-            if (v > best) {
-              best = v;
-              bi = idx;
-            }
-          }
-        y.push_back(is_max ? best : sum / (w.k * w.k));
-        if (argmax) argmax->push_back(bi);
-      }
-  return y;
-}
-
-const std::vector<std::pair<Shape, Win>> kCases = {
+const std::vector<std::pair<Shape, PoolWindow>> kCases = {
     {{2, 3, 13, 17}, {3, 2, 1}},  // the ResNet stem pool on odd sizes
     {{3, 2, 12, 9}, {3, 2, 1}},   // even height
     {{2, 2, 11, 8}, {2, 2, 0}},

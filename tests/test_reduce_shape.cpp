@@ -5,40 +5,11 @@
 #include <numeric>
 
 #include "graph/ops/launch.h"
+#include "op_reference.h"
 #include "op_test_util.h"
 
 namespace clg::test {
 namespace {
-
-// Reference reduction over `axes` with keepdims layout.
-std::vector<double> reduce_ref(const std::vector<double>& x, const Shape& s, const std::vector<int>& axes,
-                               const std::string& kind) {
-  Shape out = s;
-  for (int a : axes) out[static_cast<size_t>(a)] = 1;
-  int64_t n_out = numel(out);
-  std::vector<double> acc(static_cast<size_t>(n_out),
-                          kind == "max" ? -INFINITY : (kind == "min" ? INFINITY : 0.0));
-  std::vector<int64_t> count(static_cast<size_t>(n_out), 0);
-  int r = static_cast<int>(s.size());
-  for (int64_t i = 0; i < numel(s); ++i) {
-    int64_t rem = i, o = 0, stride = 1;
-    for (int k = r - 1; k >= 0; --k) {
-      int64_t c = rem % s[static_cast<size_t>(k)];
-      rem /= s[static_cast<size_t>(k)];
-      if (out[static_cast<size_t>(k)] != 1) o += c * stride;
-      stride *= out[static_cast<size_t>(k)];
-    }
-    double v = x[static_cast<size_t>(i)];
-    auto& a = acc[static_cast<size_t>(o)];
-    if (kind == "max") a = std::max(a, v);
-    else if (kind == "min") a = std::min(a, v);
-    else a += v;
-    count[static_cast<size_t>(o)]++;
-  }
-  if (kind == "mean")
-    for (size_t i = 0; i < acc.size(); ++i) acc[i] /= static_cast<double>(count[i]);
-  return acc;
-}
 
 Tensor reduce_by(const std::string& kind, Tensor x, std::vector<int> axes, bool keep) {
   if (kind == "sum") return sum(x, axes, keep);

@@ -7,56 +7,11 @@
 
 #include "graph/ops/launch.h"
 #include "graph/ops/resample.h"
+#include "op_reference.h"
 #include "op_test_util.h"
 
 namespace clg::test {
 namespace {
-
-std::vector<double> ref_nearest(const std::vector<double>& x, const Shape& s, int f) {
-  int64_t P = s[0] * s[1], H = s[2], W = s[3];
-  std::vector<double> y;
-  for (int64_t p = 0; p < P; ++p)
-    for (int64_t oh = 0; oh < H * f; ++oh)
-      for (int64_t ow = 0; ow < W * f; ++ow) y.push_back(x[static_cast<size_t>((p * H + oh / f) * W + ow / f)]);
-  return y;
-}
-
-struct Taps {
-  int64_t i0, i1;
-  double l;
-};
-
-// upsample_bilinear2d, align_corners=False: area_pixel_compute_source_index.
-Taps ref_taps(int64_t o, int64_t in, int64_t out) {
-  double scale = static_cast<double>(in) / static_cast<double>(out);
-  double src = std::max(scale * (static_cast<double>(o) + 0.5) - 0.5, 0.0);
-  int64_t i0 = static_cast<int64_t>(src);
-  int64_t i1 = i0 + (i0 < in - 1 ? 1 : 0);
-  return {i0, i1, src - static_cast<double>(i0)};
-}
-
-// y = R x for one resize; `adjoint` applies R^T to an output-shaped g instead.
-std::vector<double> ref_bilinear(const std::vector<double>& v, const Shape& in, int64_t OH, int64_t OW, bool adjoint) {
-  int64_t P = in[0] * in[1], H = in[2], W = in[3];
-  std::vector<double> out(static_cast<size_t>(adjoint ? P * H * W : P * OH * OW), 0.0);
-  for (int64_t p = 0; p < P; ++p)
-    for (int64_t oh = 0; oh < OH; ++oh)
-      for (int64_t ow = 0; ow < OW; ++ow) {
-        Taps th = ref_taps(oh, H, OH), tw = ref_taps(ow, W, OW);
-        const int64_t hs[2] = {th.i0, th.i1}, ws[2] = {tw.i0, tw.i1};
-        const double wh[2] = {1 - th.l, th.l}, wwt[2] = {1 - tw.l, tw.l};
-        size_t o = static_cast<size_t>((p * OH + oh) * OW + ow);
-        for (int a = 0; a < 2; ++a)
-          for (int b = 0; b < 2; ++b) {
-            size_t i = static_cast<size_t>((p * H + hs[a]) * W + ws[b]);
-            if (adjoint)
-              out[i] += wh[a] * wwt[b] * v[o];
-            else
-              out[o] += wh[a] * wwt[b] * v[i];
-          }
-      }
-  return out;
-}
 
 // Both launch shapes: whole planes per work-item (CPUs) and a pixel per
 // work-item (other devices).
