@@ -58,7 +58,7 @@ clgraph_test_entries(test_convert
 set(CLGRAPH_NO_CASE_RAN "\\[==========\\] 0 tests from")
 
 file(GLOB CLGRAPH_TEST_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/test_*.cpp)
-add_library(clgraph_test_util STATIC op_test_util.cpp op_reference.cpp)
+add_library(clgraph_test_util STATIC op_test_util.cpp op_reference.cpp op_cases.cpp)
 target_link_libraries(clgraph_test_util PUBLIC clgraph_train GTest::gtest)
 target_compile_definitions(clgraph_test_util PRIVATE CLGRAPH_TEST_SOURCE_DIR="${CMAKE_SOURCE_DIR}")
 foreach(src ${CLGRAPH_TEST_SOURCES})

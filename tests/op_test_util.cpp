@@ -20,6 +20,20 @@ Runtime& runtime() {
 
 bool device_has_fp64() { return runtime().device().has_fp64; }
 
+namespace {
+size_t g_guard_bytes = 0;
+}  // namespace
+
+void set_guard_bytes(size_t bytes) { g_guard_bytes = bytes; }
+size_t guard_bytes() { return g_guard_bytes; }
+
+CompileOptions test_compile_options(std::vector<Tensor> outputs) {
+  CompileOptions opts;
+  opts.outputs = std::move(outputs);
+  opts.guard_bytes = g_guard_bytes;
+  return opts;
+}
+
 std::string source_dir() {
   if (const char* s = std::getenv("CLGRAPH_SOURCE_DIR")) return s;
   return CLGRAPH_TEST_SOURCE_DIR;
@@ -55,7 +69,7 @@ std::vector<double> run_op(DType dtype, const BuildFn& build, const std::vector<
   Tensor out = build(g, ins);
   if (out_shape) *out_shape = out.shape();
   StateStore store(runtime());
-  Executable exe(runtime(), g, store, {{out}});
+  Executable exe(runtime(), g, store, test_compile_options({out}));
   for (size_t i = 0; i < ins.size(); ++i) exe.set_input(ins[i], values[i]);
   exe.run();
   return exe.read(out);
@@ -96,7 +110,7 @@ void expect_gradients_match(const BuildFn& build, const std::vector<InputSpec>& 
   for (auto& gt : p.grads)
     if (gt.valid()) outs.push_back(gt);
   StateStore store(runtime());
-  Executable exe(runtime(), p.g, store, {outs});
+  Executable exe(runtime(), p.g, store, test_compile_options(outs));
   for (size_t i = 0; i < p.ins.size(); ++i) exe.set_input(p.ins[i], values[i]);
   exe.run();
   // Every analytic gradient is read before any input is perturbed.
@@ -159,7 +173,7 @@ void expect_f32_matches_f64(const BuildFn& build, const std::vector<InputSpec>& 
     for (auto& gt : p.grads)
       if (gt.valid()) outs.push_back(gt);
     StateStore store(runtime());
-    Executable exe(runtime(), p.g, store, {outs});
+    Executable exe(runtime(), p.g, store, test_compile_options(outs));
     for (size_t i = 0; i < p.ins.size(); ++i) exe.set_input(p.ins[i], values[i]);
     exe.run();
     for (auto& t : outs) results[d].push_back(exe.read(t));

@@ -28,6 +28,14 @@ bool device_has_fp64();
 
 using BuildFn = std::function<Tensor(Graph&, const std::vector<Tensor>&)>;
 
+// Guard bytes (CompileOptions::guard_bytes) of every executable that the
+// helpers below compile: 0, the default, leaves the check off; the op case
+// table (tests/test_op_cases.cpp) turns it on for all of its cases.
+void set_guard_bytes(size_t bytes);
+size_t guard_bytes();
+// The options the helpers compile with: these outputs, the guard bytes.
+CompileOptions test_compile_options(std::vector<Tensor> outputs);
+
 struct InputSpec {
   Shape shape;
   double lo = -1.0, hi = 1.0;  // uniform range of the random values
