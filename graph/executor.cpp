@@ -1,5 +1,6 @@
 #include "graph/executor.h"
 
+#include <algorithm>
 #include <chrono>
 #include <atomic>
 #include <exception>
@@ -260,9 +261,9 @@ void Executable::allocate() {
     if (grad_arena_)
       fill_guards(guarded_.emplace_back(GuardedArena{grad_arena_.get(), "gradient arena", 0, {}}), plan_.grad_offset,
                   plan_.grad_bytes, true);
-    for (const auto& b : owned_) slack_watched_.emplace_back(b.get(), "an input or constant");
-    if (arena_) slack_watched_.emplace_back(arena_.get(), "the activation arena");
-    if (grad_arena_) slack_watched_.emplace_back(grad_arena_.get(), "the gradient arena");
+    for (const auto& b : owned_) slack_watched_.push_back({b.get(), "an input or constant", -1});
+    if (arena_) slack_watched_.push_back({arena_.get(), "the activation arena", -1});
+    if (grad_arena_) slack_watched_.push_back({grad_arena_.get(), "the gradient arena", -1});
   }
   // Views take their root's memory (roots precede views in creation order).
   for (size_t id = 0; id < g_.num_tensors(); ++id) {
@@ -283,7 +284,7 @@ void Executable::bind_tensor(const TensorInfo& t, size_t id, const std::map<std:
     case TensorKind::Param:
     case TensorKind::State:
       buffer_of_[id] = store_.bind(t, initial.count(t.name) ? &initial.at(t.name) : nullptr);
-      if (guard_bytes_) slack_watched_.emplace_back(&store_.slack_buffer(t.name), "'" + t.name + "'");
+      if (guard_bytes_) slack_watched_.push_back({&store_.slack_buffer(t.name), "'" + t.name + "'", t.id});
       break;
     case TensorKind::Input:
       owned_.push_back(std::make_unique<SlackBuffer>(rt_, t.bytes(), "input '" + t.name + "'", true));
@@ -381,9 +382,10 @@ void Executable::run() {
     const int pos = launch_pos_[i];
     if (guard_bytes_ && (i + 1 == launches_.size() || launch_pos_[i + 1] != pos)) {
       const Node& n = g_.node(schedule_[static_cast<size_t>(pos)]);
-      check_guards("node '" + n.label + "' (op " + n.op + ") wrote outside its outputs");
+      check_guards("node '" + n.label + "' (op " + n.op + ") wrote outside its outputs", &n);
     }
   }
+  if (guard_bytes_) check_guards("a node of the run wrote outside its outputs");
   for (; hook != hooks_.end(); ++hook) hook->second();
   if (rt_.profiling()) rt_.profiler().collect();
   // The first run compiles every kernel variant of this step that the
@@ -461,15 +463,16 @@ std::string Executable::guard_damage(const GuardedArena& arena) const {
   return "";
 }
 
-void Executable::check_guards(const std::string& culprit) const {
+void Executable::check_guards(const std::string& culprit, const Node* node) const {
   std::string damage;
   for (const auto& arena : guarded_)
     if (damage.empty()) damage = guard_damage(arena);
-  for (const auto& [buffer, what] : slack_watched_)
-    if (damage.empty()) {
-      std::string slack = buffer->slack_damage(rt_);
-      if (!slack.empty()) damage = slack + " " + what + " changed";
-    }
+  for (const auto& watched : slack_watched_) {
+    if (!damage.empty()) break;
+    if (node && std::find(node->mutates.begin(), node->mutates.end(), watched.tensor) == node->mutates.end()) continue;
+    std::string slack = watched.buffer->slack_damage(rt_);
+    if (!slack.empty()) damage = slack + " " + watched.what + " changed";
+  }
   if (!damage.empty()) throw GraphError(culprit + ": " + damage);
 }
 

@@ -153,9 +153,16 @@ class Executable {
   };
   void fill_guards(GuardedArena& arena, const std::vector<int64_t>& offsets, size_t bytes, bool zero_tensors);
   std::string guard_damage(const GuardedArena& arena) const;
-  // Throws a GraphError that begins with `culprit` (the node just run, or
-  // the host between runs) where a guard or a slack changed.
-  void check_guards(const std::string& culprit) const;
+  struct WatchedSlack {
+    const SlackBuffer* buffer = nullptr;
+    std::string what;
+    int tensor = -1;  // the persistent tensor it holds, else -1
+  };
+  // Throws a GraphError that begins with `culprit` where a guard or a
+  // slack changed. After a node (`node` given): the arenas' guards and the
+  // slack of the persistent tensors the node updates, the only buffers
+  // outside the arenas that it writes; else every guard and slack.
+  void check_guards(const std::string& culprit, const Node* node = nullptr) const;
 
   Runtime& rt_;
   const Graph& g_;
@@ -178,7 +185,7 @@ class Executable {
   bool recorded_ = false, ran_ = false;
   size_t guard_bytes_ = 0;
   std::vector<GuardedArena> guarded_;
-  std::vector<std::pair<const SlackBuffer*, std::string>> slack_watched_;
+  std::vector<WatchedSlack> slack_watched_;
 };
 
 }  // namespace clg
