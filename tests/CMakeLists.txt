@@ -42,6 +42,12 @@ clgraph_test_entries(test_cli
 clgraph_test_entries(test_distributed
   equal "Distributed.TwoRanks*"
   faults "Distributed.AKilled*:Distributed.AHung*")
+# The op case table by mode: float builds against the references (the
+# entry test_op_cases, with the coverage test), gradients in double, and
+# float against double after both, on what they compiled.
+clgraph_test_entries(test_op_cases
+  gradient "Table/OpCaseGradient.*"
+  double "Table/OpCaseFloatDouble.*")
 clgraph_test_entries(test_matmul
   clblast "Matmul.CLBlast*:Matmul.GradientsThroughCLBlast:Matmul.BackendsAgree*")
 # Whole training runs (each builds a MonoIndoor++ or Monodepth2 training
@@ -117,9 +123,12 @@ target_link_libraries(test_config_keys PRIVATE clgraph_app)
 
 # Entries that launch the kernels of others start after them and find
 # those in PoCL's cache: the direct convs' cases are test_conv's and
-# test_conv.in_place's; eval and infer train on test_cli's kernels.
+# test_conv.in_place's; eval and infer train on test_cli's kernels; the
+# op cases' float-against-double runs the float and double kernels of the
+# table's other two entries.
 set_tests_properties(test_conv.direct PROPERTIES DEPENDS "test_conv;test_conv.in_place")
 set_tests_properties(test_cli.eval PROPERTIES DEPENDS test_cli)
+set_tests_properties(test_op_cases.double PROPERTIES DEPENDS "test_op_cases;test_op_cases.gradient")
 
 # ctest -j starts the entries of highest COST first. CTest keeps the times
 # of the last run in the build directory; a new one has none, and in name

@@ -37,6 +37,19 @@ OpCase make_case(std::string name, std::string op, BuildFn build, std::vector<In
   return c;
 }
 
+OpCase with_perf_inputs(OpCase c, std::vector<InputSpec> perf_inputs) {
+  c.perf_inputs = std::move(perf_inputs);
+  return c;
+}
+
+// A MonoIndoor++ decoder feature map at 256 x 320 input: 32 x 64 x 80.
+const Shape kFeatures = {4, 32, 64, 80};
+
+void set_perf_inputs(std::vector<OpCase>& cases, const std::string& name, std::vector<InputSpec> perf_inputs) {
+  for (auto& c : cases)
+    if (c.name == name) c.perf_inputs = perf_inputs;
+}
+
 OpCase not_differentiable(OpCase c) {
   c.differentiable = false;
   return c;
@@ -44,13 +57,15 @@ OpCase not_differentiable(OpCase c) {
 
 OpCase unary_case(std::string name, std::string op, std::function<Tensor(Tensor)> f, std::function<double(double)> ref,
                   double lo, double hi) {
-  return make_case(
-      std::move(name), std::move(op), [f](Graph&, const Ins& in) { return f(in[0]); }, {{kOdd, lo, hi}},
-      [ref](const Inputs& in) {
-        Values y(in[0].size());
-        for (size_t i = 0; i < y.size(); ++i) y[i] = ref(in[0][i]);
-        return y;
-      });
+  return with_perf_inputs(make_case(
+                              std::move(name), std::move(op), [f](Graph&, const Ins& in) { return f(in[0]); },
+                              {{kOdd, lo, hi}},
+                              [ref](const Inputs& in) {
+                                Values y(in[0].size());
+                                for (size_t i = 0; i < y.size(); ++i) y[i] = ref(in[0][i]);
+                                return y;
+                              }),
+                          {{kFeatures, lo, hi}});
 }
 
 std::vector<OpCase> unary_cases() {
@@ -99,10 +114,19 @@ std::vector<OpCase> unary_cases() {
 OpCase binary_case(std::string name, std::string op, std::function<Tensor(Tensor, Tensor)> f, BinaryFn ref, Shape sa,
                    Shape sb, double b_lo = -1, double b_hi = 1) {
   const Shape so = broadcast_shapes(sa, sb, name);
-  return make_case(
-      std::move(name), std::move(op), [f](Graph&, const Ins& in) { return f(in[0], in[1]); },
-      {{sa, -1, 1}, {sb, b_lo, b_hi}},
-      [ref, sa, sb, so](const Inputs& in) { return broadcast_ref(ref, in[0], sa, in[1], sb, so); });
+  // The same broadcast at feature-map size: the operand's size-1 axes stay 1.
+  Shape perf_a = kFeatures, perf_b = kFeatures;
+  perf_a.erase(perf_a.begin(), perf_a.end() - static_cast<std::ptrdiff_t>(sa.size()));
+  perf_b.erase(perf_b.begin(), perf_b.end() - static_cast<std::ptrdiff_t>(sb.size()));
+  for (size_t k = 0; k < sa.size(); ++k)
+    if (sa[k] == 1) perf_a[k] = 1;
+  for (size_t k = 0; k < sb.size(); ++k)
+    if (sb[k] == 1) perf_b[k] = 1;
+  return with_perf_inputs(
+      make_case(std::move(name), std::move(op), [f](Graph&, const Ins& in) { return f(in[0], in[1]); },
+                {{sa, -1, 1}, {sb, b_lo, b_hi}},
+                [ref, sa, sb, so](const Inputs& in) { return broadcast_ref(ref, in[0], sa, in[1], sb, so); }),
+      {{perf_a, -1, 1}, {perf_b, b_lo, b_hi}});
 }
 
 std::vector<OpCase> binary_cases() {
@@ -178,6 +202,8 @@ std::vector<OpCase> reduce_cases() {
         },
         {{shape, -1, 1}}, [kind, shape, all_axes](const Inputs& in) { return reduce_ref(in[0], shape, all_axes, kind); }));
   }
+  set_perf_inputs(cases, "sum_nchw_bias", {{kFeatures, -1, 1}});
+  set_perf_inputs(cases, "mean_spatial", {{kFeatures, -1, 1}});
   cases.push_back(make_case(
       "broadcast_to", "broadcast_to", [](Graph&, const Ins& in) { return broadcast_to(in[0], {3, 5, 7, 9}); },
       {{{5, 1, 9}, -1, 1}}, [](const Inputs& in) {
@@ -219,7 +245,7 @@ std::vector<OpCase> shape_cases() {
 }
 
 std::vector<OpCase> matmul_cases() {
-  return {
+  std::vector<OpCase> cases = {
       make_case("matmul_shared_b", "matmul", [](Graph&, const Ins& in) { return matmul(in[0], in[1]); },
                 {{{2, 5, 7}, -1, 1}, {{7, 3}, -1, 1}},
                 [](const Inputs& in) { return matmul_ref(in[0], in[1], 2, 5, 7, 3, false); }),
@@ -229,11 +255,13 @@ std::vector<OpCase> matmul_cases() {
       make_case("matmul_transposed", "matmul", [](Graph&, const Ins& in) { return matmul(in[0], in[1], true, true); },
                 {{{2, 7, 5}, -1, 1}, {{2, 3, 7}, -1, 1}}),
   };
+  set_perf_inputs(cases, "matmul_batched", {{{4, 256, 320}, -1, 1}, {{4, 320, 256}, -1, 1}});
+  return cases;
 }
 
 std::vector<OpCase> activation_cases() {
   const Shape s = {3, 7, 5};
-  return {
+  std::vector<OpCase> cases = {
       make_case("softmax", "softmax", [](Graph&, const Ins& in) { return softmax(in[0], 1); }, {{s, -2, 2}},
                 [s](const Inputs& in) { return ref_softmax(in[0], s, 1, false); }),
       make_case("log_softmax", "log_softmax", [](Graph&, const Ins& in) { return log_softmax(in[0]); }, {{s, -2, 2}},
@@ -248,6 +276,9 @@ std::vector<OpCase> activation_cases() {
                   return y;
                 }),
   };
+  set_perf_inputs(cases, "softmax", {{{16, 1000, 80}, -2, 2}});
+  set_perf_inputs(cases, "dropout", {{kFeatures, -1, 1}});
+  return cases;
 }
 
 std::vector<OpCase> conv_cases() {
@@ -271,12 +302,16 @@ std::vector<OpCase> conv_cases() {
   };
   // Sums of 27 products in a different order: float rounding of a few ulps of the largest.
   for (auto& c : cases) c.reference_rtol = 1e-5;
+  set_perf_inputs(cases, "conv2d_stride2_bias", {{kFeatures, -1, 1}, {{64, 32, 3, 3}, -0.1, 0.1}, {{64}, -1, 1}});
+  set_perf_inputs(cases, "conv2d_same", {{kFeatures, -1, 1}, {{32, 32, 3, 3}, -0.1, 0.1}});
+  set_perf_inputs(cases, "conv2d_1x1", {{kFeatures, -1, 1}, {{64, 32, 1, 1}, -0.1, 0.1}});
+  set_perf_inputs(cases, "reflect_pad2d", {{kFeatures, -1, 1}});
   return cases;
 }
 
 std::vector<OpCase> pool_resample_cases() {
   const Shape s = {2, 3, 13, 17};
-  return {
+  std::vector<OpCase> cases = {
       make_case("max_pool2d", "max_pool2d", [](Graph&, const Ins& in) { return max_pool2d(in[0], 3, 2, 1); },
                 {{s, -1, 1}}, [s](const Inputs& in) { return ref_pool(in[0], s, {3, 2, 1}, true); }),
       make_case("avg_pool2d", "avg_pool2d", [](Graph&, const Ins& in) { return avg_pool2d(in[0], 3, 1, 0); },
@@ -290,6 +325,9 @@ std::vector<OpCase> pool_resample_cases() {
       not_differentiable(make_case("coord_channels", "coord_channels",
                                    [](Graph& g, const Ins&) { return coord_channels(g, 2, 5, 7); }, {})),
   };
+  for (const char* name : {"max_pool2d", "avg_pool2d", "upsample_nearest", "resize_bilinear"})
+    set_perf_inputs(cases, name, {{kFeatures, -1, 1}});
+  return cases;
 }
 
 BuildFn batch_norm_build(bool training, bool sync) {
@@ -307,9 +345,12 @@ BuildFn batch_norm_build(bool training, bool sync) {
 
 std::vector<OpCase> norm_cases() {
   const std::vector<InputSpec> inputs = {{{2, 3, 5, 7}, -1, 1}, {{3}, 0.5, 1.5}, {{3}, -1, 1}};
+  const std::vector<InputSpec> perf_inputs = {{kFeatures, -1, 1}, {{32}, 0.5, 1.5}, {{32}, -1, 1}};
   return {
-      make_case("batch_norm2d_train", "batch_norm2d", batch_norm_build(true, false), inputs),
-      make_case("batch_norm2d_eval", "batch_norm2d_eval", batch_norm_build(false, false), inputs),
+      with_perf_inputs(make_case("batch_norm2d_train", "batch_norm2d", batch_norm_build(true, false), inputs),
+                       perf_inputs),
+      with_perf_inputs(make_case("batch_norm2d_eval", "batch_norm2d_eval", batch_norm_build(false, false), inputs),
+                       perf_inputs),
       make_case("batch_norm2d_sync", "batch_norm2d_sync_sums", batch_norm_build(true, true), inputs),
   };
 }
@@ -389,6 +430,7 @@ std::vector<OpCase> geometry_cases() {
             return m;
           })),
   };
+  set_perf_inputs(cases, "bilinear_sample", {{{4, 3, 128, 160}, -1, 1}, {{4, 128, 160, 2}, -2, 170}});
   return cases;
 }
 
@@ -423,6 +465,9 @@ std::vector<OpCase> loss_cases() {
   };
   // SSIM's ratio of float sums of squares: a few ulps of its operands.
   cases[0].reference_rtol = 2e-5;
+  const Shape images = {4, 3, 128, 160};
+  set_perf_inputs(cases, "ssim", {{images, 0, 1}, {images, 0, 1}});
+  set_perf_inputs(cases, "photometric_error", {{images, 0, 1}, {images, 0, 1}});
   return cases;
 }
 

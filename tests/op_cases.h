@@ -32,6 +32,9 @@ struct OpCase {
   bool differentiable = true;
   GradCheckOptions grad = {1e-6, 1e-5, 1e-8, 12, 7};
   double f64_rtol = 1e-5;  // float against double, forward and gradients
+  // The perf mode's inputs: sizes a model runs the op at, for the cases
+  // whose builder takes any size; empty: the case's own inputs.
+  std::vector<InputSpec> perf_inputs;
 };
 
 // The whole table, built once.

@@ -133,23 +133,27 @@ TEST(OpCases, NamesAreUnique) {
 }
 
 // Not a timed assertion: each case's float build runs repeatedly (without
-// guard bytes, which read memory back after every node), and its time per
-// run and the rates from the ops' FLOP and byte counts (Launch::flops,
-// Launch::bytes) are printed. What is checked: the results are finite, and
-// every case that launches anything counts the bytes it moves.
+// guard bytes, which read memory back after every node), on its perf
+// inputs where it has them, and its time per run and the rates from the
+// ops' FLOP and byte counts (Launch::flops, Launch::bytes) are printed.
+// What is checked: the results are finite, and every case that launches
+// anything counts the bytes it moves.
 TEST(OpCasesPerfLong, EveryCaseTimeAndRates) {
   set_guard_bytes(0);
-  std::printf("%-42s %-32s %10s %10s %10s\n", "case", "op", "us/run", "GFLOP/s", "GB/s");
+  std::printf("%-40s %-30s %-16s %10s %9s %8s\n", "case", "op", "inputs", "us/run", "GFLOP/s", "GB/s");
   double all_flops = 0;
   for (const auto& c : op_cases()) {
     SCOPED_TRACE(c.name);
+    OpCase perf = c;
+    if (!c.perf_inputs.empty()) perf.inputs = c.perf_inputs;
     Graph g(DType::F32);
     std::vector<Tensor> ins;
-    for (size_t i = 0; i < c.inputs.size(); ++i) ins.push_back(g.input("x" + std::to_string(i), c.inputs[i].shape));
+    for (size_t i = 0; i < perf.inputs.size(); ++i)
+      ins.push_back(g.input("x" + std::to_string(i), perf.inputs[i].shape));
     Tensor out = c.build(g, ins);
     StateStore store(runtime());
     Executable exe(runtime(), g, store, test_compile_options({out}));
-    const auto values = float_inputs(c);
+    const auto values = float_inputs(perf);
     for (size_t i = 0; i < ins.size(); ++i) exe.set_input(ins[i], values[i]);
     exe.run();  // the first run compiles what the build helper has not
     exe.finish();
@@ -168,8 +172,9 @@ TEST(OpCasesPerfLong, EveryCaseTimeAndRates) {
       seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
     }
     const double per_run = seconds / runs;
-    std::printf("%-42s %-32s %10.1f %10.3f %10.3f\n", c.name.c_str(), c.op.c_str(), per_run * 1e6,
-                flops / per_run * 1e-9, bytes / per_run * 1e-9);
+    const std::string first_input = perf.inputs.empty() ? "-" : shape_str(perf.inputs[0].shape);
+    std::printf("%-40s %-30s %-16s %10.1f %9.3f %8.3f\n", c.name.c_str(), c.op.c_str(), first_input.c_str(),
+                per_run * 1e6, flops / per_run * 1e-9, bytes / per_run * 1e-9);
     const std::vector<double> result = exe.read(out);
     EXPECT_TRUE(std::all_of(result.begin(), result.end(), [](double v) { return std::isfinite(v); }));
     if (!exe.launches().empty()) {
