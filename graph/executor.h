@@ -83,11 +83,12 @@ struct CompileOptions {
   bool gradients = true;        // compute parameter gradients even if unused
   // > 0: checks that every op writes only its outputs (a test harness's
   // mode, slow). Each tensor of the arenas gets this many bytes (rounded up
-  // to the alignment) of kGuardByte before and after it, memory is not
-  // reused, and before a run and after each node run() reads the guards and
-  // the slack of every buffer it binds (which must stay zero), throwing a
-  // GraphError naming the node, its op and the tensor beside the first
-  // changed byte.
+  // to the alignment) of kGuardByte before and after it, and memory is not
+  // reused. run() reads the guards after each node, with the slack (which
+  // must stay zero) of the persistent tensors the node updates, and every
+  // guard and the slack of every buffer it binds before and after the run,
+  // throwing a GraphError naming the node, its op and the tensor beside the
+  // first changed byte.
   size_t guard_bytes = 0;
 };
 

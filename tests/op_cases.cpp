@@ -253,7 +253,11 @@ std::vector<OpCase> matmul_cases() {
                 {{{3, 17, 9}, -1, 1}, {{3, 9, 33}, -1, 1}},
                 [](const Inputs& in) { return matmul_ref(in[0], in[1], 3, 17, 9, 33, true); }),
       make_case("matmul_transposed", "matmul", [](Graph&, const Ins& in) { return matmul(in[0], in[1], true, true); },
-                {{{2, 7, 5}, -1, 1}, {{2, 3, 7}, -1, 1}}),
+                {{{2, 7, 5}, -1, 1}, {{2, 3, 7}, -1, 1}},
+                [](const Inputs& in) {
+                  return matmul_ref(transpose_ref(in[0], {2, 7, 5}, {0, 2, 1}), transpose_ref(in[1], {2, 3, 7}, {0, 2, 1}),
+                                    2, 5, 7, 3, true);
+                }),
   };
   set_perf_inputs(cases, "matmul_batched", {{{4, 256, 320}, -1, 1}, {{4, 320, 256}, -1, 1}});
   return cases;
@@ -296,7 +300,10 @@ std::vector<OpCase> conv_cases() {
                 [](const Inputs& in) { return conv2d_ref(in[0], kImage, in[1], {7, 3, 1, 1}, {}, 1, 0); }),
       make_case("conv2d_reflect", "conv2d",
                 [](Graph&, const Ins& in) { return conv2d(in[0], in[1], {}, 1, 1, PaddingMode::Reflect); },
-                {{kImage, -1, 1}, {w3, -0.5, 0.5}}),
+                {{kImage, -1, 1}, {w3, -0.5, 0.5}},
+                [w3](const Inputs& in) {
+                  return conv2d_ref(ref_reflect_pad(in[0], 6, 9, 13, 1), {2, 3, 11, 15}, in[1], w3, {}, 1, 0);
+                }),
       make_case("reflect_pad2d", "reflect_pad2d", [](Graph&, const Ins& in) { return reflect_pad2d(in[0], 2); },
                 {{kImage, -1, 1}}, [](const Inputs& in) { return ref_reflect_pad(in[0], 6, 9, 13, 2); }),
   };
@@ -343,15 +350,47 @@ BuildFn batch_norm_build(bool training, bool sync) {
   };
 }
 
+// tanh(batch_norm2d(x, w, b)) of NCHW x [2,3,5,7]: with the batch's
+// statistics (biased variance) in training, else the running ones that
+// batch_norm_build initialises.
+ReferenceFn batch_norm_ref(bool training) {
+  return [training](const Inputs& in) {
+    const size_t C = 3, plane = 35, N = 2;
+    const Values running_mean = Init::uniform(-0.5, 0.5, 5).materialise(C);
+    const Values running_var = Init::uniform(0.5, 2.0, 6).materialise(C);
+    Values y(in[0].size());
+    for (size_t c = 0; c < C; ++c) {
+      double mean = 0, var = 0;
+      for (size_t n = 0; n < N; ++n)
+        for (size_t p = 0; p < plane; ++p) mean += in[0][(n * C + c) * plane + p] / (N * plane);
+      for (size_t n = 0; n < N; ++n)
+        for (size_t p = 0; p < plane; ++p) var += std::pow(in[0][(n * C + c) * plane + p] - mean, 2) / (N * plane);
+      if (!training) {
+        mean = running_mean[c];
+        var = running_var[c];
+      }
+      for (size_t n = 0; n < N; ++n)
+        for (size_t p = 0; p < plane; ++p) {
+          const size_t i = (n * C + c) * plane + p;
+          y[i] = std::tanh((in[0][i] - mean) / std::sqrt(var + 1e-5) * in[1][c] + in[2][c]);
+        }
+    }
+    return y;
+  };
+}
+
 std::vector<OpCase> norm_cases() {
   const std::vector<InputSpec> inputs = {{{2, 3, 5, 7}, -1, 1}, {{3}, 0.5, 1.5}, {{3}, -1, 1}};
   const std::vector<InputSpec> perf_inputs = {{kFeatures, -1, 1}, {{32}, 0.5, 1.5}, {{32}, -1, 1}};
   return {
-      with_perf_inputs(make_case("batch_norm2d_train", "batch_norm2d", batch_norm_build(true, false), inputs),
+      with_perf_inputs(make_case("batch_norm2d_train", "batch_norm2d", batch_norm_build(true, false), inputs,
+                                 batch_norm_ref(true)),
                        perf_inputs),
-      with_perf_inputs(make_case("batch_norm2d_eval", "batch_norm2d_eval", batch_norm_build(false, false), inputs),
+      with_perf_inputs(make_case("batch_norm2d_eval", "batch_norm2d_eval", batch_norm_build(false, false), inputs,
+                                 batch_norm_ref(false)),
                        perf_inputs),
-      make_case("batch_norm2d_sync", "batch_norm2d_sync_sums", batch_norm_build(true, true), inputs),
+      make_case("batch_norm2d_sync", "batch_norm2d_sync_sums", batch_norm_build(true, true), inputs,
+                batch_norm_ref(true)),
   };
 }
 
@@ -382,7 +421,23 @@ std::vector<OpCase> geometry_cases() {
   std::vector<OpCase> cases = {
       make_case("backproject", "backproject",
                 [](Graph& g, const Ins& in) { return backproject(in[0], around(g, in[1], kIdentity, "inv_K0")); },
-                {{{2, 1, 5, 9}, 0.5, 3}, {mats, -0.2, 0.2}}),
+                {{{2, 1, 5, 9}, 0.5, 3}, {mats, -0.2, 0.2}},
+                [](const Inputs& in) {
+                  // depth * inv_K[:3,:3] (u, v, 1), then 1: [N, 4, H*W].
+                  const size_t P = 45, W = 9;
+                  Values y(2 * 4 * P);
+                  for (size_t n = 0; n < 2; ++n)
+                    for (size_t p = 0; p < P; ++p) {
+                      const double uv1[3] = {double(p % W), double(p / W), 1.0};
+                      for (size_t r = 0; r < 3; ++r) {
+                        double s = 0;
+                        for (size_t k = 0; k < 3; ++k) s += (in[1][n * 16 + r * 4 + k] + kIdentity[r * 4 + k]) * uv1[k];
+                        y[(n * 4 + r) * P + p] = in[0][n * P + p] * s;
+                      }
+                      y[(n * 4 + 3) * P + p] = 1.0;
+                    }
+                  return y;
+                }),
       make_case("project", "project",
                 [H, W](Graph& g, const Ins& in) {
                   Projection pr = project_with_depth(lift_points(g, in[0]), around(g, in[1], kIntrinsics, "K0"),
@@ -411,7 +466,23 @@ std::vector<OpCase> geometry_cases() {
                   return y;
                 }),
       make_case("rigid_inverse", "rigid_inverse", [](Graph&, const Ins& in) { return rigid_inverse(in[0]); },
-                {{{3, 4, 4}, -1, 1}}),
+                {{{3, 4, 4}, -1, 1}},
+                [](const Inputs& in) {
+                  // [R t; 0 1]^-1 = [R^T  -R^T t; 0 1], whatever the input's last row.
+                  Values y(48, 0.0);
+                  for (size_t n = 0; n < 3; ++n) {
+                    const double* m = &in[0][n * 16];
+                    double* o = &y[n * 16];
+                    for (size_t i = 0; i < 3; ++i) {
+                      for (size_t j = 0; j < 3; ++j) {
+                        o[i * 4 + j] = m[j * 4 + i];
+                        o[i * 4 + 3] -= m[j * 4 + i] * m[j * 4 + 3];
+                      }
+                    }
+                    o[15] = 1;
+                  }
+                  return y;
+                }),
       make_case("bilinear_sample", "bilinear_sample", [](Graph&, const Ins& in) { return bilinear_sample(in[0], in[1]); },
                 {{{2, 3, 5, 8}, -1, 1}, {{2, 6, 7, 2}, -2, 9}}),
       make_case("bilinear_sample_banded", "bilinear_sample",
