@@ -484,10 +484,12 @@ std::vector<OpCase> geometry_cases() {
                   return y;
                 }),
       make_case("bilinear_sample", "bilinear_sample", [](Graph&, const Ins& in) { return bilinear_sample(in[0], in[1]); },
-                {{{2, 3, 5, 8}, -1, 1}, {{2, 6, 7, 2}, -2, 9}}),
+                {{{2, 3, 5, 8}, -1, 1}, {{2, 6, 7, 2}, -2, 9}},
+                [](const Inputs& in) { return bilinear_sample_ref(in[0], {2, 3, 5, 8}, in[1], {2, 6, 7, 2}); }),
       make_case("bilinear_sample_banded", "bilinear_sample",
                 [](Graph& g, const Ins& in) { return g.apply1("bilinear_sample", {in[0], in[1]}, {{"bands", int64_t{3}}}); },
-                {{{2, 2, 5, 8}, -1, 1}, {{2, 6, 7, 2}, -2, 9}}),
+                {{{2, 2, 5, 8}, -1, 1}, {{2, 6, 7, 2}, -2, 9}},
+                [](const Inputs& in) { return bilinear_sample_ref(in[0], {2, 2, 5, 8}, in[1], {2, 6, 7, 2}); }),
       not_differentiable(make_case(
           "inside_image_mask", "inside_image_mask",
           [](Graph&, const Ins& in) { return inside_image_mask(in[0], 4, 6, in[1]); },

@@ -220,6 +220,33 @@ std::vector<double> ref_reflect_pad(const std::vector<double>& x, int64_t planes
   return y;
 }
 
+double grid_sample_border_ref(const double* img, int H, int W, double u, double v) {
+  double gx = 2 * u / (W - 1) - 1, gy = 2 * v / (H - 1) - 1;
+  double ix = (gx + 1) / 2 * (W - 1), iy = (gy + 1) / 2 * (H - 1);
+  ix = std::min(std::max(ix, 0.0), double(W - 1));
+  iy = std::min(std::max(iy, 0.0), double(H - 1));
+  int x0 = static_cast<int>(std::floor(ix)), y0 = static_cast<int>(std::floor(iy)), x1 = x0 + 1, y1 = y0 + 1;
+  auto at = [&](int y, int x) { return (x >= 0 && x < W && y >= 0 && y < H) ? img[y * W + x] : 0.0; };
+  double nw = (x1 - ix) * (y1 - iy), ne = (ix - x0) * (y1 - iy), sw = (x1 - ix) * (iy - y0), se = (ix - x0) * (iy - y0);
+  return at(y0, x0) * nw + at(y0, x1) * ne + at(y1, x0) * sw + at(y1, x1) * se;
+}
+
+
+std::vector<double> bilinear_sample_ref(const std::vector<double>& image, const Shape& image_shape,
+                                        const std::vector<double>& coords, const Shape& coords_shape) {
+  const int64_t N = image_shape[0], C = image_shape[1], H = image_shape[2], W = image_shape[3];
+  const int64_t P = coords_shape[1] * coords_shape[2];
+  std::vector<double> out(static_cast<size_t>(N * C * P));
+  for (int64_t n = 0; n < N; ++n)
+    for (int64_t c = 0; c < C; ++c)
+      for (int64_t p = 0; p < P; ++p) {
+        const double u = coords[static_cast<size_t>((n * P + p) * 2)], v = coords[static_cast<size_t>((n * P + p) * 2 + 1)];
+        out[static_cast<size_t>((n * C + c) * P + p)] = grid_sample_border_ref(
+            &image[static_cast<size_t>((n * C + c) * H * W)], static_cast<int>(H), static_cast<int>(W), u, v);
+      }
+  return out;
+}
+
 std::vector<double> matmul_ref(const std::vector<double>& a, const std::vector<double>& b, int64_t batch, int64_t m,
                                int64_t k, int64_t n, bool b_batched) {
   std::vector<double> out(static_cast<size_t>(batch * m * n));

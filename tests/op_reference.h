@@ -56,6 +56,14 @@ struct RelPosGeometry {
 std::vector<double> ref_rel(const std::vector<double>& q, const std::vector<double>& rh, const std::vector<double>& rw,
                             const RelPosGeometry& g);
 
+// PyTorch's grid_sample (bilinear, padding_mode='border', align_corners=True)
+// applied to the normalised grid of pixel coordinates, written as PyTorch
+// computes it (unnormalise, clip, four corners with bounds checks).
+double grid_sample_border_ref(const double* img, int H, int W, double u, double v);
+// bilinear_sample: image [N,C,H,W] at pixel coordinates [N,Ho,Wo,2] (u, v).
+std::vector<double> bilinear_sample_ref(const std::vector<double>& image, const Shape& image_shape,
+                                        const std::vector<double>& coords, const Shape& coords_shape);
+
 // a [batch, m, k] times b [batch or 1, k, n].
 std::vector<double> matmul_ref(const std::vector<double>& a, const std::vector<double>& b, int64_t batch, int64_t m,
                                int64_t k, int64_t n, bool b_batched);

@@ -9,6 +9,7 @@
 
 #include "graph/ops/loss.h"
 #include "graph/ops/launch.h"
+#include "op_reference.h"
 #include "op_test_util.h"
 
 namespace clg::test {
@@ -58,20 +59,6 @@ std::vector<double> batch_of(const Mat4& m, int n) {
   std::vector<double> v;
   for (int i = 0; i < n; ++i) v.insert(v.end(), m.begin(), m.end());
   return v;
-}
-
-// PyTorch's grid_sample (bilinear, padding_mode='border', align_corners=True)
-// applied to the normalised grid of pixel coordinates, written as PyTorch
-// computes it (unnormalise, clip, four corners with bounds checks).
-double grid_sample_border_ref(const double* img, int H, int W, double u, double v) {
-  double gx = 2 * u / (W - 1) - 1, gy = 2 * v / (H - 1) - 1;
-  double ix = (gx + 1) / 2 * (W - 1), iy = (gy + 1) / 2 * (H - 1);
-  ix = std::min(std::max(ix, 0.0), double(W - 1));
-  iy = std::min(std::max(iy, 0.0), double(H - 1));
-  int x0 = static_cast<int>(std::floor(ix)), y0 = static_cast<int>(std::floor(iy)), x1 = x0 + 1, y1 = y0 + 1;
-  auto at = [&](int y, int x) { return (x >= 0 && x < W && y >= 0 && y < H) ? img[y * W + x] : 0.0; };
-  double nw = (x1 - ix) * (y1 - iy), ne = (ix - x0) * (y1 - iy), sw = (x1 - ix) * (iy - y0), se = (ix - x0) * (iy - y0);
-  return at(y0, x0) * nw + at(y0, x1) * ne + at(y1, x0) * sw + at(y1, x1) * se;
 }
 
 // F.interpolate(mode='bilinear', align_corners=False), as upsample_bilinear2d.
