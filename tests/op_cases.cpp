@@ -446,7 +446,34 @@ std::vector<OpCase> geometry_cases() {
                   return add(reshape(pr.coords, {2, H * W * 2}),
                              reshape(broadcast_to(pr.depth, {2, 2, H, W}), {2, H * W * 2}));
                 },
-                {{{2, 4, H * W}, -1, 1}, {mats, -0.2, 0.2}, {mats, -0.2, 0.2}}),
+                {{{2, 4, H * W}, -1, 1}, {mats, -0.2, 0.2}, {mats, -0.2, 0.2}},
+                [H, W](const Inputs& in) {
+                  // x = (K T)[:3,:] X gives the pixel (x0, x1) / (x2 + 1e-7);
+                  // (T X)_z the depth, broadcast over the two halves.
+                  const size_t P = static_cast<size_t>(H * W);
+                  Values y(2 * 2 * P, 0.0);
+                  for (size_t n = 0; n < 2; ++n) {
+                    double K[16], T[16], M[16] = {};
+                    for (size_t i = 0; i < 16; ++i) {
+                      K[i] = in[1][n * 16 + i] + kIntrinsics[i];
+                      T[i] = in[2][n * 16 + i] + kIdentity[i];
+                    }
+                    for (size_t i = 0; i < 4; ++i)
+                      for (size_t j = 0; j < 4; ++j)
+                        for (size_t k = 0; k < 4; ++k) M[i * 4 + j] += K[i * 4 + k] * T[k * 4 + j];
+                    for (size_t p = 0; p < P; ++p) {
+                      double X[4], x[3];
+                      for (size_t c = 0; c < 4; ++c) X[c] = in[0][(n * 4 + c) * P + p] + (c == 2 ? 3.0 : 0.0);
+                      X[3] += 1.0;
+                      for (size_t r = 0; r < 3; ++r)
+                        x[r] = M[r * 4] * X[0] + M[r * 4 + 1] * X[1] + M[r * 4 + 2] * X[2] + M[r * 4 + 3] * X[3];
+                      const double z = T[8] * X[0] + T[9] * X[1] + T[10] * X[2] + T[11] * X[3];
+                      for (size_t j = 0; j < 2; ++j) y[n * 2 * P + p * 2 + j] += x[j] / (x[2] + 1e-7);
+                      for (size_t half = 0; half < 2; ++half) y[n * 2 * P + half * P + p] += z;
+                    }
+                  }
+                  return y;
+                }),
       make_case("axisangle_to_rotation", "axisangle_to_rotation",
                 [](Graph&, const Ins& in) { return axisangle_to_rotation(in[0]); }, {{vecs, -1.5, 1.5}}),
       make_case("transformation_from_parameters", "transformation_from_parameters",
