@@ -415,6 +415,18 @@ Tensor lift_points(Graph& g, Tensor p) {
   return add(p, g.constant("point_offset", p.shape(), offset));
 }
 
+// transformation_from_parameters of axis-angles and translations [3,1,3].
+ReferenceFn transformation_ref(bool invert) {
+  return [invert](const Inputs& in) {
+    Values y;
+    for (size_t n = 0; n < 3; ++n) {
+      const Mat4 M = transform_ref(&in[0][n * 3], &in[1][n * 3], invert);
+      y.insert(y.end(), M.begin(), M.end());
+    }
+    return y;
+  };
+}
+
 std::vector<OpCase> geometry_cases() {
   const int64_t H = 3, W = 5;
   const Shape mats = {2, 4, 4}, vecs = {3, 1, 3};
@@ -475,13 +487,21 @@ std::vector<OpCase> geometry_cases() {
                   return y;
                 }),
       make_case("axisangle_to_rotation", "axisangle_to_rotation",
-                [](Graph&, const Ins& in) { return axisangle_to_rotation(in[0]); }, {{vecs, -1.5, 1.5}}),
+                [](Graph&, const Ins& in) { return axisangle_to_rotation(in[0]); }, {{vecs, -1.5, 1.5}},
+                [](const Inputs& in) {
+                  Values y;
+                  for (size_t n = 0; n < 3; ++n) {
+                    const Mat4 R = rodrigues_ref(in[0][n * 3], in[0][n * 3 + 1], in[0][n * 3 + 2]);
+                    y.insert(y.end(), R.begin(), R.end());
+                  }
+                  return y;
+                }),
       make_case("transformation_from_parameters", "transformation_from_parameters",
                 [](Graph&, const Ins& in) { return transformation_from_parameters(in[0], in[1], false); },
-                {{vecs, -1, 1}, {vecs, -2, 2}}),
+                {{vecs, -1, 1}, {vecs, -2, 2}}, transformation_ref(false)),
       make_case("transformation_from_parameters_inverted", "transformation_from_parameters",
                 [](Graph&, const Ins& in) { return transformation_from_parameters(in[0], in[1], true); },
-                {{vecs, -1, 1}, {vecs, -2, 2}}),
+                {{vecs, -1, 1}, {vecs, -2, 2}}, transformation_ref(true)),
       make_case("mat4_mul", "mat4_mul", [](Graph&, const Ins& in) { return mat4_mul(in[0], in[1], true, false); },
                 {{{3, 4, 4}, -1, 1}, {{3, 4, 4}, -1, 1}},
                 [](const Inputs& in) {

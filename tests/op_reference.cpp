@@ -247,6 +247,36 @@ std::vector<double> bilinear_sample_ref(const std::vector<double>& image, const 
   return out;
 }
 
+Mat4 matmul4(const Mat4& a, const Mat4& b) {
+  Mat4 c{};
+  for (int i = 0; i < 4; ++i)
+    for (int j = 0; j < 4; ++j)
+      for (int k = 0; k < 4; ++k) c[i * 4 + j] += a[i * 4 + k] * b[k * 4 + j];
+  return c;
+}
+
+Mat4 rodrigues_ref(double vx, double vy, double vz) {
+  double th = std::sqrt(vx * vx + vy * vy + vz * vz), s = th + 1e-7;
+  double x = vx / s, y = vy / s, z = vz / s, ca = std::cos(th), sa = std::sin(th), C = 1 - ca;
+  return {x * x * C + ca,     x * y * C - z * sa, x * z * C + y * sa, 0,  //
+          y * x * C + z * sa, y * y * C + ca,     y * z * C - x * sa, 0,  //
+          z * x * C - y * sa, z * y * C + x * sa, z * z * C + ca,     0,  //
+          0,                  0,                  0,                  1};
+}
+
+Mat4 transform_ref(const double* v, const double* t, bool invert) {
+  Mat4 R = rodrigues_ref(v[0], v[1], v[2]);
+  Mat4 M = R;
+  if (!invert) {
+    for (int i = 0; i < 3; ++i) M[i * 4 + 3] = t[i];
+    return M;
+  }
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) M[i * 4 + j] = R[j * 4 + i];
+  for (int i = 0; i < 3; ++i) M[i * 4 + 3] = -(M[i * 4 + 0] * t[0] + M[i * 4 + 1] * t[1] + M[i * 4 + 2] * t[2]);
+  return M;
+}
+
 std::vector<double> matmul_ref(const std::vector<double>& a, const std::vector<double>& b, int64_t batch, int64_t m,
                                int64_t k, int64_t n, bool b_batched) {
   std::vector<double> out(static_cast<size_t>(batch * m * n));

@@ -2,6 +2,7 @@
 // Plain C++ references of ops, in double, shared by the op case table
 // (tests/op_cases.cpp) and the per-family tests. Layouts are the ops' own:
 // row-major, NCHW for images.
+#include <array>
 #include <cstdint>
 #include <functional>
 #include <string>
@@ -63,6 +64,14 @@ double grid_sample_border_ref(const double* img, int H, int W, double u, double 
 // bilinear_sample: image [N,C,H,W] at pixel coordinates [N,Ho,Wo,2] (u, v).
 std::vector<double> bilinear_sample_ref(const std::vector<double>& image, const Shape& image_shape,
                                         const std::vector<double>& coords, const Shape& coords_shape);
+
+// Row-major 4x4 matrices (poses, intrinsics).
+using Mat4 = std::array<double, 16>;
+Mat4 matmul4(const Mat4& a, const Mat4& b);
+// Monodepth2's rot_from_axisangle, written out.
+Mat4 rodrigues_ref(double vx, double vy, double vz);
+// Monodepth2's transformation_from_parameters of one axis-angle v[3] and translation t[3].
+Mat4 transform_ref(const double* v, const double* t, bool invert);
 
 // a [batch, m, k] times b [batch or 1, k, n].
 std::vector<double> matmul_ref(const std::vector<double>& a, const std::vector<double>& b, int64_t batch, int64_t m,

@@ -15,39 +15,6 @@
 namespace clg::test {
 namespace {
 
-using Mat4 = std::array<double, 16>;
-
-Mat4 matmul4(const Mat4& a, const Mat4& b) {
-  Mat4 c{};
-  for (int i = 0; i < 4; ++i)
-    for (int j = 0; j < 4; ++j)
-      for (int k = 0; k < 4; ++k) c[i * 4 + j] += a[i * 4 + k] * b[k * 4 + j];
-  return c;
-}
-
-// Monodepth2's rot_from_axisangle, written out.
-Mat4 rodrigues_ref(double vx, double vy, double vz) {
-  double th = std::sqrt(vx * vx + vy * vy + vz * vz), s = th + 1e-7;
-  double x = vx / s, y = vy / s, z = vz / s, ca = std::cos(th), sa = std::sin(th), C = 1 - ca;
-  return {x * x * C + ca,     x * y * C - z * sa, x * z * C + y * sa, 0,  //
-          y * x * C + z * sa, y * y * C + ca,     y * z * C - x * sa, 0,  //
-          z * x * C - y * sa, z * y * C + x * sa, z * z * C + ca,     0,  //
-          0,                  0,                  0,                  1};
-}
-
-Mat4 transform_ref(const double* v, const double* t, bool invert) {
-  Mat4 R = rodrigues_ref(v[0], v[1], v[2]);
-  Mat4 M = R;
-  if (!invert) {
-    for (int i = 0; i < 3; ++i) M[i * 4 + 3] = t[i];
-    return M;
-  }
-  for (int i = 0; i < 3; ++i)
-    for (int j = 0; j < 3; ++j) M[i * 4 + j] = R[j * 4 + i];
-  for (int i = 0; i < 3; ++i) M[i * 4 + 3] = -(M[i * 4 + 0] * t[0] + M[i * 4 + 1] * t[1] + M[i * 4 + 2] * t[2]);
-  return M;
-}
-
 Mat4 intrinsics(double fx, double fy, double cx, double cy) {
   return {fx, 0, cx, 0, 0, fy, cy, 0, 0, 0, 1, 0, 0, 0, 0, 1};
 }
