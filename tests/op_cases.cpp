@@ -328,9 +328,18 @@ std::vector<OpCase> pool_resample_cases() {
       make_case("resize_bilinear", "resize_bilinear",
                 [](Graph&, const Ins& in) { return resize_bilinear(in[0], 11, 9); }, {{{2, 3, 5, 7}, -1, 1}},
                 [](const Inputs& in) { return ref_bilinear(in[0], {2, 3, 5, 7}, 11, 9, false); }),
-      // Without inputs: checked against float-against-double alone.
       not_differentiable(make_case("coord_channels", "coord_channels",
-                                   [](Graph& g, const Ins&) { return coord_channels(g, 2, 5, 7); }, {})),
+                                   [](Graph& g, const Ins&) { return coord_channels(g, 2, 5, 7); }, {},
+                                   [](const Inputs&) {
+                                     // Row, then column index, each scaled to [-1, 1].
+                                     Values y;
+                                     for (int n = 0; n < 2; ++n)
+                                       for (int channel = 0; channel < 2; ++channel)
+                                         for (int r = 0; r < 5; ++r)
+                                           for (int c = 0; c < 7; ++c)
+                                             y.push_back(channel == 0 ? -1 + 2.0 * r / 4 : -1 + 2.0 * c / 6);
+                                     return y;
+                                   })),
   };
   for (const char* name : {"max_pool2d", "avg_pool2d", "upsample_nearest", "resize_bilinear"})
     set_perf_inputs(cases, name, {{kFeatures, -1, 1}});
@@ -561,10 +570,40 @@ std::vector<OpCase> loss_cases() {
       make_case("ssim", "ssim", [](Graph&, const Ins& in) { return ssim(in[0], in[1]); }, {{s, 0, 1}, {s, 0, 1}},
                 [=](const Inputs& in) { return ssim_ref(in[0], in[1], planes, h, w); }),
       make_case("photometric_error", "photometric_error",
-                [](Graph&, const Ins& in) { return photometric_error(in[0], in[1], 0.85); }, {{s, 0, 1}, {s, 0, 1}}),
+                [](Graph&, const Ins& in) { return photometric_error(in[0], in[1], 0.85); }, {{s, 0, 1}, {s, 0, 1}},
+                [=](const Inputs& in) {
+                  // 0.85 mean_c SSIM map + 0.15 mean_c |pred - target| -> [N,1,H,W].
+                  const Values map = ssim_ref(in[0], in[1], planes, h, w);
+                  const size_t P = static_cast<size_t>(h * w), C = 3;
+                  Values y(2 * P, 0.0);
+                  for (size_t n = 0; n < 2; ++n)
+                    for (size_t c = 0; c < C; ++c)
+                      for (size_t p = 0; p < P; ++p) {
+                        const size_t i = (n * C + c) * P + p;
+                        y[n * P + p] += (0.85 * map[i] + 0.15 * std::fabs(in[0][i] - in[1][i])) / C;
+                      }
+                  return y;
+                }),
       make_case("automask_min", "automask_min",
                 [](Graph&, const Ins& in) { return min_reprojection(in[0], in[1]).min; },
                 {{{2, 2, 3, 5}, 0, 1}, {{2, 3, 3, 5}, 0, 1}}),
+      make_case("automask_min_noiseless", "automask_min",
+                [](Graph&, const Ins& in) {
+                  AutomaskOptions opts;
+                  opts.noise_std = 0;
+                  return min_reprojection(in[0], in[1], opts).min;
+                },
+                {{{2, 2, 3, 5}, 0, 1}, {{2, 3, 3, 5}, 0, 1}},
+                [](const Inputs& in) {
+                  // The smallest of the 2 identity and 3 reprojection terms per pixel.
+                  Values y(30, INFINITY);
+                  for (size_t n = 0; n < 2; ++n)
+                    for (size_t p = 0; p < 15; ++p) {
+                      for (size_t c = 0; c < 2; ++c) y[n * 15 + p] = std::min(y[n * 15 + p], in[0][(n * 2 + c) * 15 + p]);
+                      for (size_t c = 0; c < 3; ++c) y[n * 15 + p] = std::min(y[n * 15 + p], in[1][(n * 3 + c) * 15 + p]);
+                    }
+                  return y;
+                }),
       make_case("edge_aware_smoothness", "smoothness_map",
                 [](Graph&, const Ins& in) { return edge_aware_smoothness(in[0], in[1]); },
                 {{{2, 1, 5, 7}, 0.01, 1}, {{2, 3, 5, 7}, 0, 1}},
