@@ -138,7 +138,7 @@ foreach(entry_cost test_learning.held_out:110 test_conv:100 test_crash:90 test_t
                    test_cli.eval:45 test_options:45 test_distributed.faults:45 test_convert.train:40
                    test_learning:40 test_distributed.equal:40 test_conv.in_place:40 test_conv.builds:40
                    test_distributed:35 test_loss:35 test_runtime:35 test_conv.larger:30 test_conv.lanes:25
-                   test_parity:25)
+                   test_parity:25 test_op_cases.gradient:45 test_op_cases.double:20 test_op_cases:15)
   string(REPLACE ":" ";" pair ${entry_cost})
   list(GET pair 0 entry)
   list(GET pair 1 cost)
