@@ -43,6 +43,12 @@ clgraph_test_entries(test_cli
 clgraph_test_entries(test_distributed
   equal "Distributed.TwoRanks*"
   faults "Distributed.AKilled*:Distributed.AHung*")
+# The op case table by mode: float builds against the references (the
+# entry test_op_cases, with the coverage test), gradients in double, and
+# float against double after both, on what they compiled.
+clgraph_test_entries(test_op_cases
+  gradient "Table/OpCaseGradient.*"
+  double "Table/OpCaseFloatDouble.*")
 clgraph_test_entries(test_matmul
   clblast "Matmul.CLBlast*:Matmul.GradientsThroughCLBlast:Matmul.BackendsAgree*")
 # Whole training runs (each builds a MonoIndoor++ or Monodepth2 training
@@ -59,7 +65,7 @@ clgraph_test_entries(test_convert
 set(CLGRAPH_NO_CASE_RAN "\\[==========\\] 0 tests from")
 
 file(GLOB CLGRAPH_TEST_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/test_*.cpp)
-add_library(clgraph_test_util STATIC op_test_util.cpp)
+add_library(clgraph_test_util STATIC op_test_util.cpp op_reference.cpp op_cases.cpp)
 target_link_libraries(clgraph_test_util PUBLIC clgraph_train GTest::gtest)
 target_compile_definitions(clgraph_test_util PRIVATE CLGRAPH_TEST_SOURCE_DIR="${CMAKE_SOURCE_DIR}")
 foreach(src ${CLGRAPH_TEST_SOURCES})
@@ -121,9 +127,12 @@ target_compile_definitions(test_kernel_signatures PRIVATE CLGRAPH_TEST_SOURCE_DI
 
 # Entries that launch the kernels of others start after them and find
 # those in PoCL's cache: the direct convs' cases are test_conv's and
-# test_conv.in_place's; eval and infer train on test_cli's kernels.
+# test_conv.in_place's; eval and infer train on test_cli's kernels; the
+# op cases' float-against-double runs the float and double kernels of the
+# table's other two entries.
 set_tests_properties(test_conv.direct PROPERTIES DEPENDS "test_conv;test_conv.in_place")
 set_tests_properties(test_cli.eval PROPERTIES DEPENDS test_cli)
+set_tests_properties(test_op_cases.double PROPERTIES DEPENDS "test_op_cases;test_op_cases.gradient")
 
 # ctest -j starts the entries of highest COST first. CTest keeps the times
 # of the last run in the build directory; a new one has none, and in name
@@ -133,7 +142,7 @@ foreach(entry_cost test_learning.held_out:110 test_conv:100 test_crash:90 test_t
                    test_cli.eval:45 test_options:45 test_distributed.faults:45 test_convert.train:40
                    test_learning:40 test_distributed.equal:40 test_conv.in_place:40 test_conv.builds:40
                    test_distributed:35 test_loss:35 test_runtime:35 test_conv.larger:30 test_conv.lanes:25
-                   test_parity:25)
+                   test_parity:25 test_op_cases.gradient:45 test_op_cases.double:20 test_op_cases:15)
   string(REPLACE ":" ";" pair ${entry_cost})
   list(GET pair 0 entry)
   list(GET pair 1 cost)

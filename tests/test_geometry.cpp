@@ -9,43 +9,11 @@
 
 #include "graph/ops/loss.h"
 #include "graph/ops/launch.h"
+#include "op_reference.h"
 #include "op_test_util.h"
 
 namespace clg::test {
 namespace {
-
-using Mat4 = std::array<double, 16>;
-
-Mat4 matmul4(const Mat4& a, const Mat4& b) {
-  Mat4 c{};
-  for (int i = 0; i < 4; ++i)
-    for (int j = 0; j < 4; ++j)
-      for (int k = 0; k < 4; ++k) c[i * 4 + j] += a[i * 4 + k] * b[k * 4 + j];
-  return c;
-}
-
-// Monodepth2's rot_from_axisangle, written out.
-Mat4 rodrigues_ref(double vx, double vy, double vz) {
-  double th = std::sqrt(vx * vx + vy * vy + vz * vz), s = th + 1e-7;
-  double x = vx / s, y = vy / s, z = vz / s, ca = std::cos(th), sa = std::sin(th), C = 1 - ca;
-  return {x * x * C + ca,     x * y * C - z * sa, x * z * C + y * sa, 0,  //
-          y * x * C + z * sa, y * y * C + ca,     y * z * C - x * sa, 0,  //
-          z * x * C - y * sa, z * y * C + x * sa, z * z * C + ca,     0,  //
-          0,                  0,                  0,                  1};
-}
-
-Mat4 transform_ref(const double* v, const double* t, bool invert) {
-  Mat4 R = rodrigues_ref(v[0], v[1], v[2]);
-  Mat4 M = R;
-  if (!invert) {
-    for (int i = 0; i < 3; ++i) M[i * 4 + 3] = t[i];
-    return M;
-  }
-  for (int i = 0; i < 3; ++i)
-    for (int j = 0; j < 3; ++j) M[i * 4 + j] = R[j * 4 + i];
-  for (int i = 0; i < 3; ++i) M[i * 4 + 3] = -(M[i * 4 + 0] * t[0] + M[i * 4 + 1] * t[1] + M[i * 4 + 2] * t[2]);
-  return M;
-}
 
 Mat4 intrinsics(double fx, double fy, double cx, double cy) {
   return {fx, 0, cx, 0, 0, fy, cy, 0, 0, 0, 1, 0, 0, 0, 0, 1};
@@ -58,20 +26,6 @@ std::vector<double> batch_of(const Mat4& m, int n) {
   std::vector<double> v;
   for (int i = 0; i < n; ++i) v.insert(v.end(), m.begin(), m.end());
   return v;
-}
-
-// PyTorch's grid_sample (bilinear, padding_mode='border', align_corners=True)
-// applied to the normalised grid of pixel coordinates, written as PyTorch
-// computes it (unnormalise, clip, four corners with bounds checks).
-double grid_sample_border_ref(const double* img, int H, int W, double u, double v) {
-  double gx = 2 * u / (W - 1) - 1, gy = 2 * v / (H - 1) - 1;
-  double ix = (gx + 1) / 2 * (W - 1), iy = (gy + 1) / 2 * (H - 1);
-  ix = std::min(std::max(ix, 0.0), double(W - 1));
-  iy = std::min(std::max(iy, 0.0), double(H - 1));
-  int x0 = static_cast<int>(std::floor(ix)), y0 = static_cast<int>(std::floor(iy)), x1 = x0 + 1, y1 = y0 + 1;
-  auto at = [&](int y, int x) { return (x >= 0 && x < W && y >= 0 && y < H) ? img[y * W + x] : 0.0; };
-  double nw = (x1 - ix) * (y1 - iy), ne = (ix - x0) * (y1 - iy), sw = (x1 - ix) * (iy - y0), se = (ix - x0) * (iy - y0);
-  return at(y0, x0) * nw + at(y0, x1) * ne + at(y1, x0) * sw + at(y1, x1) * se;
 }
 
 // F.interpolate(mode='bilinear', align_corners=False), as upsample_bilinear2d.
