@@ -207,15 +207,20 @@ int bench_conv_main(int argc, char** argv) {
       std::printf("%.3f GFLOP per pass; measured fp32 peak %.0f GFLOP/s (%s); median of %d runs\n", flops * 1e-9,
                   peak, fp32_peak_isa(), repeat);
       std::printf("in step: each pass inside whole steps; looped: the pass repeated back to back\n");
-      std::printf("%-12s %10s %10s %8s %10s %10s %8s  %s\n", "pass", "step ms", "GFLOP/s", "% peak", "looped ms",
-                  "GFLOP/s", "% peak", "algorithm");
+      std::printf("%-12s %10s %10s %8s %8s %10s %10s %8s  %s\n", "pass", "step ms", "GFLOP/s", "% peak", "GB/s",
+                  "looped ms", "GFLOP/s", "% peak", "algorithm");
     }
     const ConvAlgorithmChoice choice = conv_algorithms({N, C, H, W}, {K, C, ks, ks}, static_cast<int>(stride),
                                                        static_cast<int>(pad), mode);
     const std::map<std::string, std::string> algorithm_of = {
         {"forward", choice.forward}, {"input_grad", choice.input_grad}, {"weight_grad", choice.weight_grad}};
+    // Each pass's bytes: its launches' (gathers and repacks included), as
+    // the ops count them.
+    std::map<std::string, double> pass_bytes;
+    for (const auto& [key, work] : kernel_work) pass_bytes[key.substr(0, key.find('/'))] += work.second;
     for (const auto& p : passes) {
       double s = median(seconds[p]), sl = median(loop_seconds[p]);
+      double gbs = s > 0 ? pass_bytes[p] / s * 1e-9 : 0;
       double gf = s > 0 ? flops / s * 1e-9 : 0, gfl = sl > 0 ? flops / sl * 1e-9 : 0;
       out["passes"][p] = {{"seconds", s},
                           {"gflops", gf},
@@ -223,10 +228,12 @@ int bench_conv_main(int argc, char** argv) {
                           {"looped_seconds", sl},
                           {"looped_gflops", gfl},
                           {"looped_share_of_peak", gfl / peak},
+                          {"bytes", pass_bytes[p]},
+                          {"gbytes_per_s", gbs},
                           {"algorithm", algorithm_of.at(p)}};
       if (!json)
-        std::printf("%-12s %10.3f %10.1f %7.1f%% %10.3f %10.1f %7.1f%%  %s\n", p.c_str(), s * 1e3, gf,
-                    100 * gf / peak, sl * 1e3, gfl, 100 * gfl / peak, algorithm_of.at(p).c_str());
+        std::printf("%-12s %10.3f %10.1f %7.1f%% %8.1f %10.3f %10.1f %7.1f%%  %s\n", p.c_str(), s * 1e3, gf,
+                    100 * gf / peak, gbs, sl * 1e3, gfl, 100 * gfl / peak, algorithm_of.at(p).c_str());
     }
     if (kernels) {
       if (!json)

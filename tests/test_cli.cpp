@@ -373,6 +373,9 @@ TEST(Cli, BenchConvTimesEachPassInStepAndLooped) {
     EXPECT_GT(s, 0) << pass;
     EXPECT_GT(sl, 0) << pass;
     EXPECT_NEAR(p.at("looped_gflops").get<double>(), flops / sl * 1e-9, 1e-9 * flops / sl * 1e-9) << pass;
+    EXPECT_GT(p.at("bytes").get<double>(), 0) << pass;
+    EXPECT_NEAR(p.at("gbytes_per_s").get<double>(), p.at("bytes").get<double>() / s * 1e-9, 1e-6) << pass;
+    EXPECT_FALSE(p.at("algorithm").get<std::string>().empty()) << pass;
   }
   for (const char* bad : {"-1", "soon", "61"}) {
     r = run(std::string("bench conv --n 1 --c 2 --k 2 --h 5 --w 5 --warmup ") + bad);
