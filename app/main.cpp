@@ -293,7 +293,7 @@ clg::TrainOptions train_options_from(const Args& a) {
   };
   text("data", t.data);
   text("format", t.format);
-  whole("frame-stride", t.frame_stride);
+  if (a.given("frame-stride")) t.frame_stride = clg::data::FrameStrides::parse(a.str("frame-stride"), "--frame-stride");
   whole("synthetic-frames", t.synthetic_frames);
   text("val-split", t.val_split);
   whole("val-frames", t.synthetic_val_frames);

@@ -71,7 +71,10 @@ Args train_args() {
       cli::text("config", "FILE", "JSON file of training settings (the command line overrides it)"),
       cli::text("data", "PATH", "dataset folder or video, or 'synthetic' for the embedded room", "synthetic"),
       cli::choice("format", "dataset layout", "auto", kFormats),
-      cli::integer("frame-stride", "N", "distance of the source frames from the target", "1", 1, 100),
+      cli::text("frame-stride", "N",
+                "distance of the source frames from the target, in frames: one for every sequence, or N1,N2,... "
+                "one per sequence in the dataset's order (each in [1, 100])",
+                "1"),
       cli::integer("synthetic-frames", "N", "frames of the embedded room's training walk", "90", 3, 100000),
       cli::text("val-split", "SPEC",
                 "held-out frames, never trained on: auto (the embedded room: a second walk through it; a dataset: "

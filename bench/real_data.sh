@@ -8,10 +8,10 @@
 # Usage: bench/real_data.sh SCENE MODEL STEPS [extra clgraph train options]
 #   SCENE  office   hololens_dvmvs_000_train, the last 40 of 275 frames held out, frame stride 1
 #          7scenes  7scenes_tsdf_fusion, the last 100 of 800 frames held out, frame stride 5 (30 fps)
-#          both     the two together, the same frames held out, frame stride 2 (one stride for both)
+#          both     the two together, the same frames held out, each at its own stride (1,5)
 #   MODEL  monodepth2 (every MonoIndoor++ switch off) or monoindoor (all on)
 # Environment: CLGRAPH_H, CLGRAPH_W (default 128x160), CLGRAPH_BATCH (4),
-# CLGRAPH_LR (3e-4), CLGRAPH_STRIDE (the scene's), CLGRAPH_SHARED_DIR.
+# CLGRAPH_LR (3e-4), CLGRAPH_STRIDE (the scene's: N, or N1,N2 for both), CLGRAPH_SHARED_DIR.
 # Writes runs/real/SCENE_MODEL/: the run's checkpoint, log.jsonl, loss.png,
 # depth.png, and eval.json and baseline.json of the held-out frames.
 set -euo pipefail
@@ -34,7 +34,7 @@ case "$SCENE" in
     mkdir -p "$DATA"
     ln -sfn "$(realpath "$DATA_ROOT/hololens_dvmvs_000_train")" "$DATA/a_office"
     ln -sfn "$(realpath "$DATA_ROOT/7scenes_tsdf_fusion")" "$DATA/b_7scenes"
-    SPLIT=last:40,100; STRIDE=2 ;;
+    SPLIT=last:40,100; STRIDE=1,5 ;;
   *) echo "real_data.sh: unknown scene '$SCENE' (office, 7scenes or both)" >&2; exit 2 ;;
 esac
 case "$MODEL" in

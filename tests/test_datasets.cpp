@@ -906,6 +906,48 @@ TEST(Samples, DeterministicBySeedAndConfigErrors) {
   expect_error([&] { TripletDataset bad({s}, so); }, {"needs 9 frames at frame stride 4", "at most 3"});
 }
 
+// One stride per sequence: each sequence's samples reach its own neighbours,
+// the poses with them; a count of strides that fits neither one for all
+// nor one per sequence names the sequences.
+TEST(Samples, EachSequenceTakesItsOwnFrameStride) {
+  Sequence a = small_synthetic(), b = small_synthetic(12);
+  b.name = "second";
+  SampleOptions so;
+  so.height = 64;
+  so.width = 96;
+  so.augment = false;  // no mirrored poses
+  so.stride = FrameStrides({3, 1});
+  TripletDataset ds({a, b}, so);
+  EXPECT_EQ(ds.size(), 2u + 10u);  // a: frames 3 and 4 of 8; b: frames 1..10 of 12
+  Sample first = ds.get(0, 1), last = ds.get(ds.size() - 1, 1);
+  EXPECT_EQ(first.sequence, 0u);
+  EXPECT_EQ(first.frame, 3u);
+  EXPECT_EQ(last.sequence, 1u);
+  EXPECT_EQ(last.frame, 10u);
+  ASSERT_TRUE(first.has_pose && last.has_pose);
+  auto expect_pose = [](const Sample& x, const Sequence& q, int fid, size_t frame) {
+    EXPECT_LE((x.cam_to_world.at(fid) - q.frames[frame].cam_to_world).cwiseAbs().maxCoeff(), 1e-12)
+        << "frame " << fid;
+  };
+  expect_pose(first, a, -1, 0);
+  expect_pose(first, a, 1, 6);
+  expect_pose(last, b, -1, 9);
+  expect_pose(last, b, 1, 11);
+  so.stride = FrameStrides({3, 1, 2});
+  expect_error([&] { TripletDataset bad({a, b}, so); },
+               {"--frame-stride 3,1,2", "3 strides for 2 sequences", "second", "one per sequence"});
+  EXPECT_EQ(FrameStrides::parse("5,1", "--frame-stride").values, (std::vector<int>{5, 1}));
+  EXPECT_EQ(FrameStrides::parse("4", "--frame-stride").str(), "4");
+  for (const char* bad : {"", "0", "5,", "a", "101", "2,,3"})
+    expect_error([&] { FrameStrides::parse(bad, "--frame-stride"); },
+                 {"--frame-stride", "one per sequence", std::string("got '") + bad + "'"});
+  nlohmann::json one = FrameStrides(2), two = FrameStrides({5, 1});
+  EXPECT_EQ(one.dump(), "2");
+  EXPECT_EQ(two.dump(), "[5,1]");
+  EXPECT_EQ(two.get<FrameStrides>().values, (std::vector<int>{5, 1}));
+  EXPECT_EQ(one.get<FrameStrides>().values, (std::vector<int>{2}));
+}
+
 // ------------------------------------------------------------ loader
 
 TEST(Loader, OrderAndDataIndependentOfThreads) {

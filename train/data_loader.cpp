@@ -1,5 +1,7 @@
 #include "train/data_loader.h"
 
+#include <cstdlib>
+
 #include <Eigen/LU>
 #include <algorithm>
 #include <iostream>
@@ -43,13 +45,64 @@ Eigen::Matrix4d scale_K(const Eigen::Matrix4d& Kn, int width, int height, int sc
   return k;
 }
 
+std::string FrameStrides::str() const {
+  std::string s;
+  for (int v : values) s += (s.empty() ? "" : ",") + std::to_string(v);
+  return s;
+}
+
+FrameStrides FrameStrides::parse(const std::string& text, const std::string& what) {
+  std::vector<int> strides;
+  for (size_t start = 0; start <= text.size();) {
+    size_t end = std::min(text.find(',', start), text.size());
+    const std::string part = text.substr(start, end - start);
+    char* stop = nullptr;
+    const long v = std::strtol(part.c_str(), &stop, 10);
+    if (part.empty() || *stop != '\0' || v < 1 || v > 100)
+      throw DatasetError(what + ": expected a stride N or one per sequence N1,N2,... (each an integer in [1, 100]), "
+                         "got '" + text + "'");
+    strides.push_back(static_cast<int>(v));
+    start = end + 1;
+  }
+  return FrameStrides(strides);
+}
+
+void to_json(nlohmann::json& j, const FrameStrides& s) {
+  if (s.values.size() == 1)
+    j = s.values.front();
+  else
+    j = s.values;
+}
+
+void from_json(const nlohmann::json& j, FrameStrides& s) {
+  s.values = j.is_array() ? j.get<std::vector<int>>() : std::vector<int>{j.get<int>()};
+}
+
+namespace {
+
+// The checks of the strides against the sequences they are for.
+void check_strides(const FrameStrides& strides, const std::vector<Sequence>& seqs) {
+  if (strides.values.empty()) throw DatasetError("frame stride: none given");
+  for (int v : strides.values)
+    if (v < 1) throw DatasetError("frame stride must be >= 1 (got " + strides.str() + ")");
+  if (strides.values.size() != 1 && strides.values.size() != seqs.size()) {
+    std::string names;
+    for (const Sequence& q : seqs) names += (names.empty() ? "" : ", ") + q.name;
+    throw DatasetError("--frame-stride " + strides.str() + " gives " + std::to_string(strides.values.size()) +
+                       " strides for " + std::to_string(seqs.size()) + (seqs.size() == 1 ? " sequence (" : " sequences (") + names +
+                       "): give one for all, or one per sequence in this order");
+  }
+}
+
+}  // namespace
+
 TripletDataset::TripletDataset(std::vector<Sequence> sequences, SampleOptions opts)
     : seqs_(std::move(sequences)), opts_(std::move(opts)) {
   if (opts_.height <= 0 || opts_.width <= 0 || opts_.height % 32 || opts_.width % 32)
     throw DatasetError("training size " + std::to_string(opts_.height) + "x" + std::to_string(opts_.width) +
                        " (H x W) must be positive multiples of 32");
   if (opts_.num_scales < 1 || opts_.num_scales > 6) throw DatasetError("num_scales must be in 1..6");
-  if (opts_.stride < 1) throw DatasetError("frame stride must be >= 1");
+  check_strides(opts_.stride, seqs_);
   if (opts_.frame_ids.empty() || opts_.frame_ids[0] != 0)
     throw DatasetError("frame_ids must start with 0 (the target frame)");
   const int lo = *std::min_element(opts_.frame_ids.begin(), opts_.frame_ids.end());
@@ -60,18 +113,21 @@ TripletDataset::TripletDataset(std::vector<Sequence> sequences, SampleOptions op
     if (!q.temporal && !only_target)
       throw DatasetError("sequence '" + q.name + "' is a set of single images (no temporal order); it cannot give frames " +
                          "other than 0");
-    const long first = -static_cast<long>(lo) * opts_.stride;
-    const long last = static_cast<long>(q.size()) - 1 - static_cast<long>(hi) * opts_.stride;
+    const long stride = opts_.stride.of(s);
+    const long first = -static_cast<long>(lo) * stride;
+    const long last = static_cast<long>(q.size()) - 1 - static_cast<long>(hi) * stride;
     for (long f = first; f <= last; ++f) entries_.emplace_back(static_cast<uint32_t>(s), static_cast<uint32_t>(f));
   }
   if (entries_.empty()) {
     // A sample spans (hi - lo) strides: frames -1, 0, +1 at stride 5 are 11 frames.
     const long span = static_cast<long>(hi - lo);
-    size_t longest = 0;
-    for (const Sequence& q : seqs_) longest = std::max(longest, q.size());
+    size_t longest = 0, at = 0;
+    for (size_t s = 0; s < seqs_.size(); ++s)
+      if (seqs_[s].size() > longest) longest = seqs_[s].size(), at = s;
     const long fitting = span > 0 ? (static_cast<long>(longest) - 1) / span : 0;
-    throw DatasetError("no training samples: a sample needs " + std::to_string(span * opts_.stride + 1) +
-                       " frames at frame stride " + std::to_string(opts_.stride) + " (--frame-stride), but the " +
+    const long stride = opts_.stride.of(at);
+    throw DatasetError("no training samples: a sample needs " + std::to_string(span * stride + 1) +
+                       " frames at frame stride " + std::to_string(stride) + " (--frame-stride), but the " +
                        "longest sequence has " + std::to_string(longest) + " frames" +
                        (fitting >= 1 ? "; a stride of at most " + std::to_string(fitting) + " fits"
                                      : "; no stride fits, the data needs at least " + std::to_string(span + 1) +
@@ -82,6 +138,7 @@ TripletDataset::TripletDataset(std::vector<Sequence> sequences, SampleOptions op
 Sample TripletDataset::get(size_t index, uint64_t seed) const {
   const auto [si, fi] = entries_.at(index);
   const Sequence& seq = seqs_[si];
+  const long stride = opts_.stride.of(si);
   Sample out;
   out.index = index;
   out.sequence = si;
@@ -91,7 +148,7 @@ Sample TripletDataset::get(size_t index, uint64_t seed) const {
   out.flipped = opts_.augment && rng.uniform() < opts_.flip_prob;
 
   for (int fid : opts_.frame_ids) {
-    const size_t idx = static_cast<size_t>(static_cast<long>(fi) + static_cast<long>(fid) * opts_.stride);
+    const size_t idx = static_cast<size_t>(static_cast<long>(fi) + static_cast<long>(fid) * stride);
     cv::Mat f32;
     seq.load_image(idx).convertTo(f32, CV_32FC3, 1.0 / 255.0);
     if (out.flipped) cv::flip(f32, f32, 1);
@@ -135,14 +192,14 @@ Sample TripletDataset::get(size_t index, uint64_t seed) const {
   }
 
   out.has_pose = std::all_of(opts_.frame_ids.begin(), opts_.frame_ids.end(), [&](int fid) {
-    return seq.frames[static_cast<size_t>(static_cast<long>(fi) + static_cast<long>(fid) * opts_.stride)].has_pose;
+    return seq.frames[static_cast<size_t>(static_cast<long>(fi) + static_cast<long>(fid) * stride)].has_pose;
   });
   if (out.has_pose) {
     Eigen::Matrix4d F = Eigen::Matrix4d::Identity();
     F(0, 0) = -1.0;
     for (int fid : opts_.frame_ids) {
       const Eigen::Matrix4d& T =
-          seq.frames[static_cast<size_t>(static_cast<long>(fi) + static_cast<long>(fid) * opts_.stride)].cam_to_world;
+          seq.frames[static_cast<size_t>(static_cast<long>(fi) + static_cast<long>(fid) * stride)].cam_to_world;
       out.cam_to_world[fid] = out.flipped ? Eigen::Matrix4d(F * T * F) : T;
     }
   }

@@ -2,6 +2,7 @@
 // Training samples (Monodepth2's data pipeline, spec 1.1) and a threaded
 // loader whose order and augmentation depend only on (seed, epoch, index).
 #include <Eigen/Core>
+#include <nlohmann/json.hpp>
 #include <condition_variable>
 #include <cstdint>
 #include <exception>
@@ -24,11 +25,29 @@ namespace clg::data {
 // mirror of pixel coordinates u -> W-1-u, which gives cx <- W-1-cx.
 enum class FlipCx { OneMinus, PixelExact };
 
+// How far a sample's source frames lie from its target, in frames: one
+// stride for every sequence, or one per sequence in the dataset's order
+// (7-Scenes' 30 Hz frames at 5 beside a slower walk at 1).
+struct FrameStrides {
+  std::vector<int> values{1};
+  FrameStrides() = default;
+  FrameStrides(int stride) : values{stride} {}  // NOLINT(google-explicit-constructor): one stride for all
+  explicit FrameStrides(std::vector<int> strides) : values(std::move(strides)) {}
+  int of(size_t sequence) const { return values.size() == 1 ? values.front() : values.at(sequence); }
+  // "5", or "5,1".
+  std::string str() const;
+  // "N" or "N1,N2,..." with each N in [1, 100]; errors name `what`.
+  static FrameStrides parse(const std::string& text, const std::string& what);
+};
+// JSON: a number for one stride, an array for one per sequence.
+void to_json(nlohmann::json& j, const FrameStrides& s);
+void from_json(const nlohmann::json& j, FrameStrides& s);
+
 struct SampleOptions {
   int height = 256, width = 320;  // training size (H x W), multiples of 32
   int num_scales = 4;
   std::vector<int> frame_ids{0, -1, 1};
-  int stride = 1;  // frame i's neighbours are i +- stride
+  FrameStrides stride;  // frame i's neighbours are i +- its sequence's stride
   ResizeMethod resize = ResizeMethod::Area;
   bool augment = true;  // false: evaluation (no jitter, no flip)
   double color_aug_prob = 0.5;

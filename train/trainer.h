@@ -10,6 +10,7 @@
 
 #include "models/monoindoor.h"
 #include "runtime/runtime.h"
+#include "train/data_loader.h"
 #include "train/dataset.h"
 #include "train/optimizer.h"
 
@@ -19,7 +20,7 @@ struct TrainOptions {
   models::MonoIndoorConfig model;
   std::string data = "synthetic";  // a dataset path, or "synthetic" for the embedded room
   std::string format = "auto";
-  int frame_stride = 1;
+  data::FrameStrides frame_stride;  // one stride, or one per sequence (data::FrameStrides)
   int synthetic_frames = 90;
   // Held-out frames, scored before, during and after training and never
   // trained on: "auto" (the embedded room: a second walk through the same
