@@ -60,7 +60,7 @@ const Row kRows[] = {
      "whose masked FMAs are slow)",
      [](Settings& s, const std::string& v) { s.direct_convs = v == "1"; }},
     {"CLGRAPH_CONV_ALGORITHMS", Kind::Text, "", "",
-     "convolution algorithms to run where they can, comma-separated, one per pass at most (`clgraph bench conv "
+     "convolution algorithms to run where they can, comma-separated, one of each kind at most (`clgraph bench conv "
      "--list-algorithms` names them; `clgraph bench conv` prints which ran); empty: each pass's own choice",
      [](Settings& s, const std::string& v) { s.conv_algorithms = v; }},
     {"CLGRAPH_GEMM", Kind::Choice, "auto|own|clblast", "auto",

@@ -361,6 +361,14 @@ TEST(Conv2d, AlgorithmsAreReportedAndAnUnknownOneNamesTheSetting) {
     EXPECT_NE(what.find("no_such_algorithm"), std::string::npos) << what;
     EXPECT_NE(what.find("lanes_in_place"), std::string::npos) << what;
   }
+  ScopedSetting two("CLGRAPH_CONV_ALGORITHMS", "pixels_gathered,wgrad_channels_first,lanes_gathered");
+  try {
+    conv_algorithms({k.N, k.C, k.H, k.W}, {k.K, k.C, k.kh, k.kw}, k.stride, k.pad, k.mode);
+    FAIL() << "two algorithms of one pass were accepted";
+  } catch (const Error& e) {
+    const std::string what = e.what();
+    EXPECT_NE(what.find("pixels_gathered and lanes_gathered"), std::string::npos) << what;
+  }
 }
 
 TEST(Conv2d, ForwardAndGradientsMatchReference) { check_against_reference(DType::F32, cases_at(kCoreIndices), 2e-6); }

@@ -1601,6 +1601,21 @@ void append_names(const Table& table, std::vector<std::string>* names) {
   for (const auto& algo : table) names->push_back(algo.name);
 }
 
+// At most one forced algorithm of `table`: two would leave which one runs
+// to their order.
+template <typename Table>
+void check_one_forced(const Table& table, const std::vector<std::string>& forced) {
+  std::string first;
+  for (const std::string& f : forced)
+    for (const auto& algo : table) {
+      if (f != algo.name) continue;
+      if (!first.empty())
+        throw Error("CLGRAPH_CONV_ALGORITHMS names " + first + " and " + f +
+                    ", two algorithms for the same pass: name one of each kind at most");
+      first = f;
+    }
+}
+
 std::vector<std::string> forced_algorithms() {
   std::vector<std::string> forced;
   const std::string list = settings().conv_algorithms;
@@ -1617,6 +1632,9 @@ std::vector<std::string> forced_algorithms() {
     }
     forced.push_back(name);
   }
+  check_one_forced(kCoreAlgorithms, forced);
+  check_one_forced(kInputGradAlgorithms, forced);
+  check_one_forced(kWeightGradAlgorithms, forced);
   return forced;
 }
 
