@@ -307,6 +307,17 @@ void check_against_reference(DType dtype, const std::vector<ConvCase>& cases, do
   }
 }
 
+// f throws a clg error (GraphError or Error) whose message holds every part.
+void expect_error(const std::function<void()>& f, const std::vector<std::string>& parts) {
+  try {
+    f();
+    ADD_FAILURE() << "no error";
+  } catch (const std::runtime_error& e) {
+    std::string msg = e.what();
+    for (const auto& p : parts) EXPECT_NE(msg.find(p), std::string::npos) << "'" << p << "' missing in: " << msg;
+  }
+}
+
 // The names in an algorithm description (conv_algorithms): its words of
 // lower-case letters and underscores.
 std::set<std::string> algorithm_names_in(const std::string& description) {
@@ -351,24 +362,13 @@ TEST(Conv2d, AlgorithmsAreReportedAndAnUnknownOneNamesTheSetting) {
   EXPECT_EQ(choice.forward, "lanes_strided_in_place");
   EXPECT_EQ(choice.input_grad, "igrad_phase_pairs");
   EXPECT_EQ(choice.weight_grad, "wgrad_channels_last");
-  ScopedSetting forced("CLGRAPH_CONV_ALGORITHMS", "pixels_gathered,no_such_algorithm");
-  try {
-    conv_algorithms({k.N, k.C, k.H, k.W}, {k.K, k.C, k.kh, k.kw}, k.stride, k.pad, k.mode);
-    FAIL() << "an unknown algorithm was accepted";
-  } catch (const Error& e) {
-    const std::string what = e.what();
-    EXPECT_NE(what.find("CLGRAPH_CONV_ALGORITHMS"), std::string::npos) << what;
-    EXPECT_NE(what.find("no_such_algorithm"), std::string::npos) << what;
-    EXPECT_NE(what.find("lanes_in_place"), std::string::npos) << what;
+  auto report = [&] { conv_algorithms({k.N, k.C, k.H, k.W}, {k.K, k.C, k.kh, k.kw}, k.stride, k.pad, k.mode); };
+  {
+    ScopedSetting forced("CLGRAPH_CONV_ALGORITHMS", "pixels_gathered,no_such_algorithm");
+    expect_error(report, {"CLGRAPH_CONV_ALGORITHMS", "no_such_algorithm", "lanes_in_place"});
   }
   ScopedSetting two("CLGRAPH_CONV_ALGORITHMS", "pixels_gathered,wgrad_channels_first,lanes_gathered");
-  try {
-    conv_algorithms({k.N, k.C, k.H, k.W}, {k.K, k.C, k.kh, k.kw}, k.stride, k.pad, k.mode);
-    FAIL() << "two algorithms of one pass were accepted";
-  } catch (const Error& e) {
-    const std::string what = e.what();
-    EXPECT_NE(what.find("pixels_gathered and lanes_gathered"), std::string::npos) << what;
-  }
+  expect_error(report, {"pixels_gathered and lanes_gathered"});
 }
 
 TEST(Conv2d, ForwardAndGradientsMatchReference) { check_against_reference(DType::F32, cases_at(kCoreIndices), 2e-6); }
@@ -1048,16 +1048,6 @@ TEST(Conv2d, CoreCasesBuildEveryKindOfProgram) {
       EXPECT_GE(core.size(), 4u);
       for (const std::string& kind : all) EXPECT_TRUE(core.count(kind)) << "built by the long tests only: " << kind;
     }
-}
-
-void expect_error(const std::function<void()>& f, const std::vector<std::string>& parts) {
-  try {
-    f();
-    ADD_FAILURE() << "no GraphError";
-  } catch (const GraphError& e) {
-    std::string msg = e.what();
-    for (const auto& p : parts) EXPECT_NE(msg.find(p), std::string::npos) << "'" << p << "' missing in: " << msg;
-  }
 }
 
 // Convolutions of one weight parameter (same K, C, kernel; any input
