@@ -300,6 +300,7 @@ clg::TrainOptions train_options_from(const Args& a) {
   whole("val-every", t.val_every);
   whole("val-images", t.eval_frames);
   whole("warmup-steps", t.warmup_steps);
+  whole("pose-only-steps", t.pose_only_steps);
   if (a.flag("lr-cosine")) t.cosine_decay = true;
   text("init", t.init);
   text("dump-steps", t.dump_dir);

@@ -88,6 +88,9 @@ Args train_args() {
       cli::integer("val-every", "N", "score the held-out frames every N steps into log.jsonl and loss.png (0: before "
                    "and after only)", "0", 0, kMaxSteps),
       cli::integer("warmup-steps", "N", "raise the learning rate linearly over the first N steps", "0", 0, kMaxSteps),
+      cli::integer("pose-only-steps", "N", "train only the pose networks for the first N steps (the depth networks' "
+                   "learning rate is 0, then rises over --warmup-steps), so that the pose finds the camera's motion "
+                   "before depth follows", "0", 0, kMaxSteps),
       cli::flag("lr-cosine", "after the warm-up, lower the learning rate along a half cosine to 5% of --lr at the "
                              "last step"),
       cli::text("init", "FILE", "start from these weights (converted or trained); unlike --resume, a fresh run"),
@@ -286,7 +289,7 @@ const std::vector<std::pair<std::string, std::string>> kConfigKeys = {
     {"format", "format"},              {"model.height", "height"},               {"model.width", "width"},
     {"model.batch", "batch"},          {"model.residual_iterations", "residual-iterations"},
     {"model.consistency_weight", "gamma"}, {"synthetic_val_frames", "val-frames"}, {"val_every", "val-every"},
-    {"warmup_steps", "warmup-steps"},  {"eval_frames", "val-images"}};
+    {"warmup_steps", "warmup-steps"},  {"eval_frames", "val-images"},          {"pose_only_steps", "pose-only-steps"}};
 
 }  // namespace
 

@@ -187,6 +187,8 @@ MonoIndoorNets make_monoindoor_nets(Graph& g, const MonoIndoorConfig& cfg) {
   return n;
 }
 
+std::vector<std::string> depth_parameter_prefixes() { return {"encoder.", "decoder.", "scale."}; }
+
 MonoIndoorInputs make_monoindoor_inputs(Graph& g, const MonoIndoorConfig& cfg) {
   MonoIndoorInputs in;
   const char* names[3] = {"0", "-1", "+1"};

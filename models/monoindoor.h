@@ -67,6 +67,9 @@ struct MonoIndoorNets {
   PoseDecoder pose, pose_residual;
 };
 MonoIndoorNets make_monoindoor_nets(Graph& g, const MonoIndoorConfig& cfg);
+// Name prefixes of the depth path's parameters (the encoder, the depth
+// decoder and the scale network), as make_monoindoor_nets names them.
+std::vector<std::string> depth_parameter_prefixes();
 
 // Frames: index 0 is the target, 1 the source -1, 2 the source +1.
 struct MonoIndoorInputs {

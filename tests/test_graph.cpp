@@ -277,6 +277,33 @@ TEST(StateStore, SharedBetweenExecutables) {
   EXPECT_THROW(Executable(runtime(), bad, store, {{o}}), GraphError);
 }
 
+// A parameter group's own learning rate reaches only its parameters: at 0
+// they stay put while the others move; a rate for no group is refused.
+TEST(Optimizer, AGroupTakesItsOwnLearningRate) {
+  Graph g;
+  Tensor held = g.param("held.w", {5}, Init::constant(1.0));
+  Tensor moved = g.param("moved.w", {5}, Init::constant(1.0));
+  Tensor loss = sum(held * held) + sum(moved * moved);
+  auto gr = backward(loss);
+  OptimizerConfig cfg{"adam", 0.1};
+  cfg.groups.push_back({"still", {"held."}});
+  Optimizer opt(cfg);
+  opt.build(g, gr);
+  StateStore store(runtime());
+  Executable step(runtime(), g, store, {{loss}});
+  for (int64_t s = 1; s <= 3; ++s) {
+    opt.prepare_step(store, s, 0.1, {{"still", 0.0}});
+    step.run();
+  }
+  for (double v : store.read("held.w")) EXPECT_EQ(v, 1.0);
+  for (double v : store.read("moved.w")) EXPECT_NEAR(v, 1.0 - 3 * 0.1, 5e-3);  // Adam: about lr a step
+  opt.prepare_step(store, 4, 0.1, {{"still", 0.1}});
+  step.run();
+  for (double v : store.read("held.w")) EXPECT_NEAR(v, 0.9, 1e-3);
+  EXPECT_THROW(opt.prepare_step(store, 5, 0.1, {{"elsewhere", 0.0}}), GraphError);
+  cfg.groups.push_back({"", {"x."}});
+  EXPECT_THROW(Optimizer{cfg}, GraphError);
+}
 
 // The executor draws the initial values of new parameters on several
 // threads and fills zero-initialised ones on the device: every kind of

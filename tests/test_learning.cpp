@@ -169,5 +169,38 @@ TEST(Learning, WarmUpRaisesTheRateLinearlyThenTheEpochDropApplies) {
   EXPECT_DOUBLE_EQ(learning_rate(o, 1, 0, 100), 1e-3);
 }
 
+TEST(Learning, PoseOnlyStepsHoldTheDepthNetworksStillThenRaiseTheirRate) {
+  TrainOptions o;
+  o.pose_only_steps = 100;
+  o.warmup_steps = 10;
+  EXPECT_EQ(depth_learning_rate(o, 1, 3e-4), 0.0);
+  EXPECT_EQ(depth_learning_rate(o, 100, 3e-4), 0.0);
+  EXPECT_DOUBLE_EQ(depth_learning_rate(o, 101, 3e-4), 3e-5);
+  EXPECT_DOUBLE_EQ(depth_learning_rate(o, 105, 3e-4), 1.5e-4);
+  EXPECT_DOUBLE_EQ(depth_learning_rate(o, 110, 3e-4), 3e-4);
+  EXPECT_DOUBLE_EQ(depth_learning_rate(o, 500, 2e-4), 2e-4);
+  o.warmup_steps = 0;
+  EXPECT_DOUBLE_EQ(depth_learning_rate(o, 101, 3e-4), 3e-4);
+  // The group's prefixes name exactly the depth path's parameters of the
+  // full model: everything else is a pose network's.
+  Graph g;
+  models::MonoIndoorConfig cfg;
+  cfg.height = 64;
+  cfg.width = 96;
+  cfg.batch = 1;
+  models::make_monoindoor_nets(g, cfg);
+  size_t depth = 0, pose = 0;
+  for (const Tensor& p : g.params()) {
+    const std::string& n = p.name();
+    bool in_depth = false;
+    for (const auto& prefix : models::depth_parameter_prefixes()) in_depth |= n.rfind(prefix, 0) == 0;
+    depth += in_depth;
+    pose += !in_depth;
+    EXPECT_EQ(!in_depth, n.rfind("pose", 0) == 0) << n;
+  }
+  EXPECT_GT(depth, 100u);
+  EXPECT_GT(pose, 50u);
+}
+
 }  // namespace
 }  // namespace clg::test

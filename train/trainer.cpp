@@ -45,6 +45,7 @@ void for_each_setting(Options& o, Visit&& visit) {
   visit("warmup_steps", o.warmup_steps);
   visit("cosine_decay", o.cosine_decay);
   visit("cosine_floor", o.cosine_floor);
+  visit("pose_only_steps", o.pose_only_steps);
   visit("init", o.init);
   visit("dump_dir", o.dump_dir);
   visit("loader_workers", o.loader_workers);
@@ -246,6 +247,14 @@ double learning_rate(const TrainOptions& o, int64_t step, int epoch, int64_t tot
     lr *= o.cosine_floor + (1.0 - o.cosine_floor) * 0.5 * (1.0 + std::cos(M_PI * t));
   }
   return lr;
+}
+
+ParamGroup depth_parameter_group() { return {"depth", models::depth_parameter_prefixes()}; }
+
+double depth_learning_rate(const TrainOptions& o, int64_t step, double lr) {
+  if (step <= o.pose_only_steps) return 0.0;
+  if (o.warmup_steps <= 0) return lr;
+  return lr * std::min(1.0, static_cast<double>(step - o.pose_only_steps) / o.warmup_steps);
 }
 
 namespace {
@@ -452,8 +461,8 @@ TrainingRun::TrainingRun(Runtime& rt, const TrainOptions& o, std::ostream& out)
     : rt_(rt), o_(o), out_(out), store_(rt) {
   const auto& cfg = o.model;
   cfg.validate();
-  if (o.warmup_steps < 0 || o.val_every < 0)
-    throw Error("train: --warmup-steps and --val-every must be >= 0");
+  if (o.warmup_steps < 0 || o.val_every < 0 || o.pose_only_steps < 0)
+    throw Error("train: --warmup-steps, --val-every and --pose-only-steps must be >= 0");
   if (writer_) std::filesystem::create_directories(o.out_dir);
   seqs_ = open_training_data(o, &val_);
   data::SampleOptions so;
@@ -488,7 +497,9 @@ TrainingRun::TrainingRun(Runtime& rt, const TrainOptions& o, std::ostream& out)
   in_ = models::make_monoindoor_inputs(g_, cfg);
   step_ = models::build_monoindoor_step(g_, nets, *in_);
   auto grads = backward(step_->loss);
-  opt_ = std::make_unique<Optimizer>(OptimizerConfig{"adam", o.lr});
+  OptimizerConfig oc{"adam", o.lr};
+  if (o.pose_only_steps > 0) oc.groups.push_back(depth_parameter_group());
+  opt_ = std::make_unique<Optimizer>(oc);
   opt_->build(g_, grads);
   std::vector<Tensor> outs = {step_->loss, step_->photometric, step_->smoothness};
   if (step_->consistency.valid()) outs.push_back(step_->consistency);
@@ -639,7 +650,9 @@ void TrainingRun::step(const data::Batch& b) {
     dump_step_inputs(o_.dump_dir + name, *in_, b);
   }
   const double lr = learning_rate(o_, done_ + 1, epoch_, total_steps_);
-  opt_->prepare_step(store_, done_ + 1, lr);
+  std::map<std::string, double> group_lr;
+  if (o_.pose_only_steps > 0) group_lr[depth_parameter_group().name] = depth_learning_rate(o_, done_ + 1, lr);
+  opt_->prepare_step(store_, done_ + 1, lr, group_lr);
   exe_->run();
   double loss = exe_->read(step_->loss)[0];
   double photo = exe_->read(step_->photometric)[0], smooth = exe_->read(step_->smoothness)[0];

@@ -48,6 +48,12 @@ struct TrainOptions {
   // at the full rate.
   bool cosine_decay = false;
   double cosine_floor = 0.05;
+  // For the first pose_only_steps steps the depth networks' learning rate is
+  // 0, then it rises over warmup_steps to the schedule's: from random weights
+  // on frames that turn several degrees apart, the pose network has to find
+  // the camera's motion before the photometric error says anything about
+  // depth; trained together from the start, the disparity flattens first.
+  int pose_only_steps = 0;
   int64_t steps = 0;
   int checkpoint_every = 0;  // steps; 0: only at the end
   std::string out_dir = "runs/latest";
@@ -90,6 +96,9 @@ struct TrainResult {
 // The learning rate of a step (1-based) of a run of total_steps: warm-up,
 // then the epoch drop or the cosine decay.
 double learning_rate(const TrainOptions& o, int64_t step, int epoch, int64_t total_steps);
+// The depth networks' rate at `step` where the schedule gives lr: 0 through
+// pose_only_steps, then rising over warmup_steps to lr.
+double depth_learning_rate(const TrainOptions& o, int64_t step, double lr);
 
 // Splits off the held-out frames that o.val_split names (see TrainOptions):
 // returns the training sequences and fills *val. Throws an Error naming the
