@@ -12,6 +12,7 @@
 #include <cstdlib>
 #include <filesystem>
 #include <fstream>
+#include <nlohmann/json.hpp>
 #include <string>
 
 #include "graph/ops/geometry.h"
@@ -171,6 +172,33 @@ TEST(GeometryRealData, GroundTruthWarpLowersThePhotometricError) {
     EXPECT_GT(e.inverted, 3 * e.warped) << "step " << step;
   }
 #endif
+}
+
+// tools/motion_stats.py on the same walk: the ground-truth warp explains
+// more of the colour error than the pose over a constant depth, which
+// explains more than no warp; the camera moves by pixels and degrees.
+TEST(GeometryRealData, MotionStatsOrderTheWarpsAndMeasureTheMotion) {
+  fs::path dir = shared_dir() / "data" / "hololens_dvmvs_000";
+  if (!fs::exists(dir / "K.txt"))
+    GTEST_SKIP() << "real data not found at " << dir.string()
+                 << " (set CLGRAPH_SHARED_DIR to the folder holding data/hololens_dvmvs_000)";
+  if (run_command(std::string(kPython) + " -c 'import numpy, PIL'").code != 0)
+    GTEST_SKIP() << kPython << " cannot import numpy and PIL (Debian: python3-numpy python3-pil)";
+  const CommandResult r = run_command(std::string(kPython) + " " + source_dir() + "/tools/motion_stats.py " +
+                                      dir.string() + " --stride 2 --pairs 4 --height 64 --width 96 --json");
+  ASSERT_EQ(r.code, 0) << r.out;
+  const auto j = nlohmann::json::parse(r.out.substr(r.out.find('{')));
+  const auto& m = j.at("mean");
+  EXPECT_EQ(j.at("pairs").get<int>(), 4);
+  EXPECT_LT(m.at("gt_depth_pose").get<double>(), m.at("flat_depth_pose").get<double>()) << r.out;
+  EXPECT_LT(m.at("flat_depth_pose").get<double>(), m.at("flat_rotation").get<double>()) << r.out;
+  EXPECT_LT(m.at("flat_rotation").get<double>(), m.at("identity").get<double>()) << r.out;
+  EXPECT_GT(m.at("flow_px").get<double>(), 1.0) << r.out;
+  EXPECT_GT(m.at("rotation_deg").get<double>(), 0.5) << r.out;
+  const CommandResult bad = run_command(std::string(kPython) + " " + source_dir() + "/tools/motion_stats.py " +
+                                        dir.string() + " --stride 40");
+  EXPECT_NE(bad.code, 0);
+  EXPECT_NE(bad.out.find("too few for --stride 40"), std::string::npos) << bad.out;
 }
 
 }  // namespace
