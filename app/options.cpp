@@ -40,6 +40,8 @@ std::vector<Option> model_switches() {
           cli::on_off("coords", "coordinate channels in the pose encoder", "on"),
           cli::on_off("depth-consistency", "depth consistency loss", "on"),
           cli::number("gamma", "X", "depth consistency weight", "0.035", Bounds{0, 10}),
+          cli::integer("coarse-photometric", "S", "also a photometric term on images averaged down to 1/2^S, whose "
+                       "gradient reaches motions of many pixels (0: off; not in the papers)", "0", 0, 5),
           side("height", "training height", "256"),
           side("width", "training width", "320"),
           cli::integer("batch", "N", "batch size", "12", 1, 1024)};
@@ -271,6 +273,7 @@ models::MonoIndoorConfig apply_model_switches(const Args& a, models::MonoIndoorC
   if (a.given("coords")) c.coord_encoding = a.on("coords");
   if (a.given("depth-consistency")) c.depth_consistency = a.on("depth-consistency");
   if (a.given("gamma")) c.consistency_weight = a.number("gamma");
+  if (a.given("coarse-photometric")) c.coarse_photometric_scale = static_cast<int>(a.integer("coarse-photometric"));
   if (a.given("height")) c.height = a.integer("height");
   if (a.given("width")) c.width = a.integer("width");
   if (a.given("batch")) c.batch = a.integer("batch");
@@ -288,7 +291,8 @@ const std::vector<std::pair<std::string, std::string>> kConfigKeys = {
     {"steps", "steps"},                {"checkpoint_every", "checkpoint-every"}, {"seed", "seed"},
     {"format", "format"},              {"model.height", "height"},               {"model.width", "width"},
     {"model.batch", "batch"},          {"model.residual_iterations", "residual-iterations"},
-    {"model.consistency_weight", "gamma"}, {"synthetic_val_frames", "val-frames"}, {"val_every", "val-every"},
+    {"model.consistency_weight", "gamma"}, {"model.coarse_photometric_scale", "coarse-photometric"},
+    {"synthetic_val_frames", "val-frames"}, {"val_every", "val-every"},
     {"warmup_steps", "warmup-steps"},  {"eval_frames", "val-images"},          {"pose_only_steps", "pose-only-steps"}};
 
 }  // namespace
@@ -319,6 +323,7 @@ const std::vector<std::pair<std::string, Option>>& config_only_keys() {
       model_number("max_depth", "the depth range's far end without factorisation, metres", Bounds{0, 1000, true}),
       model_number("relative_min_depth", "r_min of the relative depth", Bounds{0, 1, true, true}),
       model_number("automask_noise_std", "the automask's tie-breaking noise", Bounds{0, 1}),
+      model_number("coarse_photometric_weight", "the coarse photometric term's weight", Bounds{0, 100}),
       model_integer("seed", "seed of the weights (train --seed sets it too)", 0, kMaxSeed)};
   return keys;
 }

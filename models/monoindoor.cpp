@@ -53,6 +53,8 @@ nlohmann::json MonoIndoorConfig::to_json() const {
           {"relative_min_depth", relative_min_depth},
           {"automask_noise", automask_noise},
           {"automask_noise_std", automask_noise_std},
+          {"coarse_photometric_scale", coarse_photometric_scale},
+          {"coarse_photometric_weight", coarse_photometric_weight},
           {"detach_virtual_views", detach_virtual_views},
           {"intermediate_view_loss", intermediate_view_loss},
           {"random_coord_init", random_coord_init},
@@ -119,6 +121,9 @@ MonoIndoorConfig MonoIndoorConfig::from_json(const nlohmann::json& j) {
       {"relative_min_depth", [&](const auto& v) { c.relative_min_depth = v.template get<double>(); }},
       {"automask_noise", [&](const auto& v) { c.automask_noise = v.template get<bool>(); }},
       {"automask_noise_std", [&](const auto& v) { c.automask_noise_std = v.template get<double>(); }},
+      {"coarse_photometric_scale",
+       [&](const auto& v) { c.coarse_photometric_scale = whole<int>(v, "coarse_photometric_scale"); }},
+      {"coarse_photometric_weight", [&](const auto& v) { c.coarse_photometric_weight = v.template get<double>(); }},
       {"detach_virtual_views", [&](const auto& v) { c.detach_virtual_views = v.template get<bool>(); }},
       {"intermediate_view_loss", [&](const auto& v) { c.intermediate_view_loss = v.template get<bool>(); }},
       {"random_coord_init", [&](const auto& v) { c.random_coord_init = v.template get<bool>(); }},
@@ -145,6 +150,10 @@ void MonoIndoorConfig::validate() const {
         std::to_string(width));
   if (batch < 1 || batch > 1024) bad("batch must be 1 to 1024");
   if (num_scales < 1 || num_scales > 4) bad("num_scales must be 1 to 4");
+  if (coarse_photometric_scale < 0 || coarse_photometric_scale > 5)
+    bad("coarse_photometric_scale must be 0 (off) to 5, got " + std::to_string(coarse_photometric_scale));
+  if (!(coarse_photometric_weight >= 0 && coarse_photometric_weight <= 100))
+    bad("coarse_photometric_weight must lie in [0, 100]");
   if (residual_pose && residual_iterations < 1) bad("residual_iterations must be at least 1");
   if (!(min_depth > 0 && max_depth > min_depth)) bad("need 0 < min_depth < max_depth");
   if (!(relative_min_depth > 0 && relative_min_depth < 1)) bad("relative_min_depth must lie in (0, 1)");
@@ -322,6 +331,41 @@ std::array<std::vector<Tensor>, 2> pose_chains_batched(const MonoIndoorNets& net
   return chain;
 }
 
+namespace {
+
+// x averaged down by 2^s: each halving by bilinear resampling at
+// align_corners=False reads the four pixels under each output equally.
+Tensor average_down(Tensor x, int s) {
+  for (int i = 0; i < s; ++i) x = resize_bilinear(x, x.dim(2) / 2, x.dim(3) / 2);
+  return x;
+}
+
+// The automasked minimum reprojection error at 1 / 2^s of the input size:
+// images and the target's depth averaged down, K's first two rows divided
+// by 2^s (inv_K's first two columns multiplied), the final poses.
+Tensor coarse_photometric(const MonoIndoorConfig& cfg, const MonoIndoorInputs& in, Tensor depth,
+                          const std::array<Tensor, 2>& poses, const AutomaskOptions& mask_opts) {
+  Graph& g = depth.graph();
+  Graph::Scope cs(g, "coarse");
+  const int s = cfg.coarse_photometric_scale;
+  const double f = std::pow(2.0, s);
+  std::vector<double> rows(16, 1.0), cols(16, 1.0);
+  for (int j = 0; j < 4; ++j) rows[static_cast<size_t>(j)] = rows[static_cast<size_t>(4 + j)] = 1.0 / f;
+  for (int i = 0; i < 4; ++i) cols[static_cast<size_t>(4 * i)] = cols[static_cast<size_t>(4 * i + 1)] = f;
+  Tensor K = in.K * g.constant("coarse_K_rows", {4, 4}, rows);
+  Tensor inv_K = in.inv_K * g.constant("coarse_inv_K_cols", {4, 4}, cols);
+  Tensor target = average_down(in.color[0], s), d = average_down(depth, s);
+  std::vector<Tensor> identity, reproj;
+  for (size_t k = 0; k < 2; ++k) {
+    Tensor source = average_down(in.color[k + 1], s);
+    identity.push_back(photometric_error(source, target, cfg.ssim_weight));
+    reproj.push_back(photometric_error(warp(source, d, K, inv_K, poses[k]), target, cfg.ssim_weight));
+  }
+  return mean(min_reprojection(concat(identity, 1), concat(reproj, 1), mask_opts).min);
+}
+
+}  // namespace
+
 MonoIndoorStep build_monoindoor_step(Graph& g, const MonoIndoorNets& nets, const MonoIndoorInputs& in) {
   const auto& cfg = nets.cfg;
   MonoIndoorStep st;
@@ -394,6 +438,8 @@ MonoIndoorStep build_monoindoor_step(Graph& g, const MonoIndoorNets& nets, const
     return s * (1.0 / static_cast<double>(v.size()));
   };
   st.loss = average(st.scale_losses);
+  if (cfg.coarse_photometric_scale > 0)
+    st.loss = st.loss + coarse_photometric(cfg, in, depth_t, st.pose, mask_opts) * cfg.coarse_photometric_weight;
   st.photometric = average(photometric);
   st.smoothness = average(smoothness);
   if (!consistency.empty()) st.consistency = average(consistency);

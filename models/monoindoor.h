@@ -37,6 +37,14 @@ struct MonoIndoorConfig {
   double relative_min_depth = 0.01;          // [DECISION] r_min of D_rel
   bool automask_noise = true;                // N(0,1) 1e-5 tie-breaking on the identity terms
   double automask_noise_std = 1e-5;
+  // Not in the papers: an extra photometric term (automasked minimum
+  // reprojection, final pose) on images, depth and K averaged down to
+  // 1 / 2^coarse_photometric_scale, added to the loss with its weight; 0
+  // leaves it out. Its pixels span 2^s of the full-resolution ones, so its
+  // gradient points the pose towards motions that are many full-resolution
+  // pixels away, which the full-resolution terms do not see.
+  int coarse_photometric_scale = 0;
+  double coarse_photometric_weight = 1.0;
 
   // Residual pose options (spec 2.4).
   bool detach_virtual_views = false;   // [DECISION] off: gradients flow through virtual views

@@ -475,6 +475,16 @@ TEST(ParityLong, TrainingStepMonodepth2) {
   check_training_parity(tiny(MonoIndoorConfig::monodepth2()), "monodepth2");
 }
 
+// The coarse photometric term (not in the papers) at 1/4 on the Monodepth2
+// step: its downsampling, scaled intrinsics and automasked minimum.
+TEST(ParityLong, TrainingStepMonodepth2CoarsePhotometric) {
+  CLG_REQUIRE_TORCH("parity with the PyTorch reference");
+  MonoIndoorConfig cfg = tiny(MonoIndoorConfig::monodepth2());
+  cfg.coarse_photometric_scale = 2;
+  cfg.coarse_photometric_weight = 0.7;
+  check_training_parity(cfg, "monodepth2_coarse");
+}
+
 // Three steps of the training run (data loader, warm-up schedule, Adam and its
 // state) against torch_reference.py --mode train-steps on the batches that
 // --dump-steps writes: the loss of steps 2 and 3 depends on both sides'

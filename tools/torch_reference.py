@@ -91,6 +91,8 @@ DEFAULTS = {
     "relative_min_depth": 0.01,
     "automask_noise": True,
     "automask_noise_std": 1e-5,
+    "coarse_photometric_scale": 0,
+    "coarse_photometric_weight": 1.0,
     "detach_virtual_views": False,
     "intermediate_view_loss": False,
     "random_coord_init": False,
@@ -384,6 +386,31 @@ class MonoIndoor(nn.Module):
         axisangle, translation = decoder(self.pose_encoder(x)[4])
         return transformation_from_parameters(axisangle, translation, invert)
 
+    def coarse_photometric(self, color, depth, K, inv_K, final):
+        """The extra term of coarse_photometric_scale (models/monoindoor.h):
+        the automasked minimum reprojection at 1 / 2^s, as the engine's."""
+        cfg, s = self.cfg, self.cfg["coarse_photometric_scale"]
+
+        def down(x):
+            for _ in range(s):
+                x = F.interpolate(x, size=(x.shape[2] // 2, x.shape[3] // 2), mode="bilinear", align_corners=False)
+            return x
+
+        f = 2.0**s
+        rows = torch.ones(4, 4, dtype=K.dtype)
+        rows[:2] = 1 / f
+        cols = torch.ones(4, 4, dtype=K.dtype)
+        cols[:, :2] = f
+        Kc, inv_Kc = K * rows, inv_K * cols
+        target, d = down(color[0]), down(depth)
+        alpha = cfg["ssim_weight"]
+        sources = [down(color[1]), down(color[2])]
+        identity = torch.cat([photometric_error(src, target, alpha) for src in sources], 1)
+        if cfg["automask_noise"]:
+            identity = identity + torch.randn_like(identity) * cfg["automask_noise_std"]
+        reproj = [photometric_error(warp(src, d, Kc, inv_Kc, T), target, alpha) for src, T in zip(sources, final)]
+        return torch.min(torch.cat([identity] + reproj, 1), dim=1)[0].mean()
+
     def training_step(self, inp):
         """One forward pass and the loss (spec 1.9-1.12, 2.1-2.6), as
         build_monoindoor_step. Frames: 0 target, 1 source -1, 2 source +1."""
@@ -458,6 +485,9 @@ class MonoIndoor(nn.Module):
             out["scale"] = target["scale"]
         out["pose_-1"], out["pose_+1"] = final
         out["loss"] = average(totals).reshape(1)
+        if cfg["coarse_photometric_scale"] > 0:
+            out["loss"] = out["loss"] + cfg["coarse_photometric_weight"] * self.coarse_photometric(
+                color, depth_t, K, inv_K, final).reshape(1)
         out["photometric"] = average(photometric).reshape(1)
         out["smoothness"] = average(smoothness).reshape(1)
         if consistency:

@@ -1,0 +1,148 @@
+#!/usr/bin/env python3
+"""Refreshes the table at the top of docs/performance.md: clgraph against
+PyTorch on this machine, one row per measurement, each with its command.
+
+Each part runs its own comparison script, which times both sides one after
+the other in one run and reports the ratio:
+
+  step    bench/step_vs_torch.py      training step and first 20 steps, 256x320 batch 4
+  infer   bench/infer_vs_torch.py     depth network per image, batch 1 and 4
+  memory  bench/memory_vs_torch.py    training peak RSS, batch 4 and 12
+
+The latest results of every part are kept in docs/benchmarks/current_numbers.json,
+so refreshing one part keeps the others' rows. PyTorch is the PyPI build in
+../venv-torch where it exists (a virtual environment: python3 -m venv
+../venv-torch && ../venv-torch/bin/pip install torch torchvision), else
+Debian's /usr/bin/python3.
+
+Usage: bench/current_numbers.py [--parts step,infer,memory] [--clgraph build/clgraph] [--dry-run]
+"""
+import argparse
+import datetime
+import json
+import os
+import platform
+import re
+import subprocess
+import sys
+import tempfile
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+DOC = os.path.join(ROOT, "docs", "performance.md")
+STORE = os.path.join(ROOT, "docs", "benchmarks", "current_numbers.json")
+BEGIN, END = "<!-- torch-numbers:begin -->", "<!-- torch-numbers:end -->"
+
+
+def torch_python():
+    venv = os.path.join(os.path.dirname(ROOT), "venv-torch", "bin", "python")
+    return venv if os.path.exists(venv) else "/usr/bin/python3"
+
+
+def machine():
+    cpu = "unknown CPU"
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{os.cpu_count()} cores, {cpu}"
+
+
+def run_json(cmd):
+    with tempfile.NamedTemporaryFile(suffix=".json") as f:
+        p = subprocess.run(cmd + ["--json", f.name], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                           text=True)
+        if p.returncode != 0:
+            sys.exit(f"current_numbers.py: {' '.join(cmd)} failed ({p.returncode}):\n{p.stdout[-3000:]}")
+        return json.load(open(f.name))
+
+
+def step_rows(a, py):
+    cmd = [sys.executable, "bench/step_vs_torch.py", "--clgraph", a.clgraph, "--python", py]
+    j = run_json(cmd)
+    rows = []
+    for r in j["results"]:
+        name = "MonoIndoor++" if r["model"] == "monoindoor" else "Monodepth2"
+        for key, what in (("steady_step_s", "training step"), ("first_n_s", f"first {j['steps']} steps")):
+            c, t = r["clgraph"][key], r["pytorch"][key]
+            rows.append({"what": f"{name} {what}, {j['height']}x{j['width']} batch {j['batch']}",
+                         "command": " ".join(cmd[1:]), "clgraph": f"{c:.2f} s", "pytorch": f"{t:.2f} s",
+                         "torch": r["torch"], "ratio": c / t})
+    return rows
+
+
+def infer_rows(a, py):
+    cmd = [sys.executable, "bench/infer_vs_torch.py", "--clgraph", a.clgraph, "--torch", py]
+    j = run_json(cmd)
+    rows = []
+    for b in j["batches"]:
+        for side in b["torch"]:
+            rows.append({"what": f"depth network per image, 256x320 batch {b['batch']}", "command": " ".join(cmd[1:]),
+                         "clgraph": f"{b['clgraph_ms']:.1f} ms", "pytorch": f"{side['ms']:.1f} ms",
+                         "torch": side["version"], "ratio": side["ratio"]})
+    return rows
+
+
+def memory_rows(a, py):
+    cmd = [sys.executable, "bench/memory_vs_torch.py", "--clgraph", a.clgraph, "--python", py]
+    j = run_json(cmd)
+    return [{"what": f"{r['model']} training peak RSS, {r['height']}x{r['width']} batch {r['batch']}",
+             "command": " ".join(cmd[1:]), "clgraph": f"{r['clgraph_mib']:.0f} MiB",
+             "pytorch": f"{r['pytorch_mib']:.0f} MiB", "torch": r["torch"], "ratio": r["ratio"]}
+            for r in j["results"]]
+
+
+PARTS = {"step": step_rows, "infer": infer_rows, "memory": memory_rows}
+
+
+def render(store):
+    lines = [BEGIN,
+             "| machine | what | command | clgraph | PyTorch | ratio |",
+             "| --- | --- | --- | --- | --- | --- |"]
+    for part in PARTS:
+        entry = store.get(part)
+        if not entry:
+            continue
+        for r in entry["rows"]:
+            lines.append(f"| {entry['machine']} ({entry['date']}) | {r['what']} | `{r['command']}` | {r['clgraph']} "
+                         f"| {r['pytorch']} (torch {r['torch']}) | {r['ratio']:.2f} |")
+    lines.append(END)
+    return "\n".join(lines)
+
+
+def write_table(table):
+    text = open(DOC).read()
+    pattern = re.compile(re.escape(BEGIN) + ".*?" + re.escape(END), re.S)
+    if not pattern.search(text):
+        sys.exit(f"current_numbers.py: {DOC} has no {BEGIN} ... {END} block")
+    open(DOC, "w").write(pattern.sub(lambda _: table, text))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--parts", default=",".join(PARTS))
+    ap.add_argument("--clgraph", default="build/clgraph")
+    ap.add_argument("--python", default=torch_python(), help="the PyTorch interpreter")
+    ap.add_argument("--dry-run", action="store_true", help="print the table, write nothing")
+    a = ap.parse_args()
+    parts = a.parts.split(",")
+    for p in parts:
+        if p not in PARTS:
+            sys.exit(f"current_numbers.py: --parts: unknown part '{p}' (one of {', '.join(PARTS)})")
+    store = json.load(open(STORE)) if os.path.exists(STORE) else {}
+    for p in parts:
+        store[p] = {"machine": machine(), "date": datetime.date.today().isoformat(),
+                    "kernel": platform.release(), "rows": PARTS[p](a, a.python)}
+    table = render(store)
+    print(table)
+    if a.dry_run:
+        return
+    with open(STORE, "w") as f:
+        json.dump(store, f, indent=1)
+    write_table(table)
+
+
+if __name__ == "__main__":
+    main()
