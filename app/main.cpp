@@ -14,6 +14,7 @@
 #include "bench/bench.h"
 #include "bench/bench_conv.h"
 #include "bench/bench_losses.h"
+#include "bench/bench_tune.h"
 #include "graph/autodiff.h"
 #include "graph/dump.h"
 #include "graph/plan.h"
@@ -43,7 +44,7 @@ const char* kUsage =
     "  infer     depth maps (16-bit PNG, colour PNG, .npy, PLY) from images, folders or videos\n"
     "  export    the inference weights of a checkpoint (no optimizer state): for eval and infer\n"
     "  dump      write a graph as DOT (for dot -Tsvg) or JSON\n"
-    "  bench     benchmarks (gemm, conv, losses, peak, infer)\n"
+    "  bench     benchmarks (gemm, conv, losses, peak, infer) and the tuner (tune)\n"
     "  options   every command's options with their types and accepted ranges\n\n"
     "Run 'clgraph <command> --help' for the options of a command.\n"
     "Environment: CLGRAPH_DEVICE, CLGRAPH_CACHE_DIR and the runtime's other switches; 'clgraph devices\n"
@@ -498,7 +499,8 @@ int cmd_bench(int argc, char** argv) {
       "  peak    the machine's measured fp32 FMA peak\n"
       "  conv    conv2d forward / input-grad / weight-grad, GFLOP/s, share of peak\n"
       "  losses  warp, SSIM, photometric, smoothness forward/backward: GB/s vs measured bandwidth\n"
-      "  infer   depth inference over a folder of images, pipelined and one at a time: images/s\n\n"
+      "  infer   depth inference over a folder of images, pipelined and one at a time: images/s\n"
+      "  tune    time the GEMM and conv kernels' candidate parameters on this device and cache the fastest\n\n"
       "Run 'clgraph bench <kernel> --help' for its options.\n";
   if (argc < 1 || !std::strcmp(argv[0], "--help") || !std::strcmp(argv[0], "-h")) {
     std::fputs(usage, argc < 1 ? stderr : stdout);
@@ -510,6 +512,7 @@ int cmd_bench(int argc, char** argv) {
   if (which == "conv") return clg::bench::bench_conv_main(argc, argv);
   if (which == "losses") return clg::bench::bench_losses_main(argc - 1, argv + 1);
   if (which == "infer") return clg::app::cmd_bench_infer(argc - 1, argv + 1);
+  if (which == "tune") return clg::bench::bench_tune_main(argc, argv);
   std::fprintf(stderr, "clgraph bench: unknown kernel '%s'\n%s", which.c_str(), usage);
   return 2;
 }

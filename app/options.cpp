@@ -8,6 +8,7 @@
 #include "bench/bench.h"
 #include "bench/bench_conv.h"
 #include "bench/bench_losses.h"
+#include "bench/bench_tune.h"
 #include "runtime/build_helper.h"
 #include "runtime/cl_error.h"
 
@@ -245,7 +246,8 @@ RuntimeOptions runtime_options(const std::string& device) {
 std::vector<Args> all_commands() {
   return {devices_args(), train_args(),      train_demo_args(),          eval_args(),
           infer_args(),   export_args(),     dump_args(),                bench_gemm_args(),
-          bench_peak_args(), bench_infer_args(), bench::bench_conv_args(), bench::bench_losses_args(), options_args()};
+          bench_peak_args(), bench_infer_args(), bench::bench_conv_args(), bench::bench_losses_args(),
+          bench::bench_tune_args(), options_args()};
 }
 
 models::MonoIndoorConfig apply_model_switches(const Args& a, models::MonoIndoorConfig c) {

@@ -24,11 +24,16 @@
 // pay (graph/ops/matmul.cpp); without them K and ak are arguments, and every
 // small product shares one program.
 
+// TM and PACK_ROWS are build constants that the host sets where a device's
+// tuning (graph/tuning.h) chose other values than these defaults
+// (graph/ops/matmul.cpp: GemmTiles). TN is the two 16-wide vectors below.
 #ifndef TM
 #define TM 6
 #endif
 #define TN 32
-#define PACK_ROWS 64  // rows of B per gemm_pack_b work-item (graph/ops/matmul.cpp: kPackRows)
+#ifndef PACK_ROWS
+#define PACK_ROWS 64  // rows of B per gemm_pack_b work-item
+#endif
 
 #if defined(GEMM_K) != defined(GEMM_AK)
 #error "GEMM_K and GEMM_AK are set together"
@@ -36,6 +41,10 @@
 
 #if TM < 1 || TM > 14
 #error "TM must be in 1..14"
+#endif
+
+#if PACK_ROWS < 1
+#error "PACK_ROWS must be positive"
 #endif
 
 // Bp[z][nb][k][j] = B(k, nb*32 + j) with B(k, n) = B[k*bk + n*bn], zero where

@@ -66,6 +66,11 @@ const Row kRows[] = {
     {"CLGRAPH_GEMM", Kind::Choice, "auto|own|clblast", "auto",
      "matrix products: auto (clgraph's kernels where they win, CLBlast elsewhere), own, or clblast",
      [](Settings& s, const std::string& v) { s.gemm = v; }},
+    {"CLGRAPH_TUNE", Kind::Choice, "off|use|first-use", "use",
+     "per-device tuning of the GEMM and convolution kernels (`clgraph bench tune`): use (a cached tuning where one "
+     "exists for the device and driver, else the built-in defaults), off (the defaults), or first-use (as use, "
+     "and a quick tuning first where none is cached)",
+     [](Settings& s, const std::string& v) { s.tune = v; }},
     {"CLGRAPH_MPI_TIMEOUT", Kind::Seconds, "", "600",
      "under mpirun: how long a rank waits for the others at a collective before it ends the job naming the "
      "rank that fell behind (the start-up broadcasts wait at least 30 minutes)",

@@ -25,6 +25,7 @@ struct Settings {
   bool direct_convs = true;            // CLGRAPH_DIRECT_CONVS
   std::string conv_algorithms;         // CLGRAPH_CONV_ALGORITHMS: comma-separated names to force
   std::string gemm = "auto";           // CLGRAPH_GEMM: auto, own or clblast
+  std::string tune = "use";            // CLGRAPH_TUNE: off, use or first-use (graph/tuning.h)
   double mpi_timeout = 600;            // CLGRAPH_MPI_TIMEOUT: seconds a rank waits for the others
 };
 

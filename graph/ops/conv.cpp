@@ -5,6 +5,7 @@
 
 #include <algorithm>
 #include <functional>
+#include <optional>
 #include <string>
 #include <vector>
 
@@ -12,6 +13,7 @@
 #include "graph/op.h"
 #include "graph/ops/launch.h"
 #include "graph/ops.h"
+#include "graph/tuning.h"
 #include "runtime/cl_error.h"
 #include "runtime/runtime.h"
 #include "runtime/settings.h"
@@ -24,6 +26,14 @@ int64_t ceil_div(int64_t a, int64_t b) { return (a + b - 1) / b; }
 int64_t round_up(int64_t a, int64_t b) { return ceil_div(a, b) * b; }
 
 struct CoreAlgorithm;
+
+// A device's tuned choice for a forward core (graph/tuning.h): the
+// algorithm (kCoreAlgorithms' name; empty: the tables' own choice) and
+// conv_fwd_t's pixel tile (0: fwd_t_pixels').
+struct CoreChoice {
+  std::string algorithm;
+  int fp = 0;
+};
 
 // One direct convolution as conv_fwd computes it: out[n][ko][oy][ox] = sum
 // over ci, ky, kx of wt(ko, ci, ky, kx) * V[n][ci][oy*S+ky][ox*S+kx], where V
@@ -268,9 +278,12 @@ constexpr CoreAlgorithm kCoreAlgorithms[] = {
     {"pixels_gathered", false, false, always, always, emit_conv_fwd},
 };
 
-// Lays a out for the algorithm select() picks, and records it.
-void select_core_algorithm(Core& a) {
+// Lays a out for the algorithm select() picks, and records it: the forced
+// one (CLGRAPH_CONV_ALGORITHMS), else `preferred` (a tuning's), where
+// possible.
+void select_core_algorithm(Core& a, const std::string& preferred) {
   const char* forced = forced_in(kCoreAlgorithms);
+  if (!forced && !preferred.empty()) forced = preferred.c_str();
   for (const CoreAlgorithm& algo : kCoreAlgorithms)
     if (forced && algo.name == std::string(forced)) {
       plan_grid(a, algo.in_place);
@@ -288,11 +301,11 @@ void select_core_algorithm(Core& a) {
   }
 }
 
-void plan(Core& a) {
-  select_core_algorithm(a);
+void plan(Core& a, const CoreChoice& choice = {}) {
+  select_core_algorithm(a, choice.algorithm);
   if (a.lanes) {
     a.FKV = 2;
-    a.FP = fwd_t_pixels(a.Wout, a.direct && a.S > 1 && a.kw > 1);
+    a.FP = choice.fp ? choice.fp : fwd_t_pixels(a.Wout, a.direct && a.S > 1 && a.kw > 1);
     a.KB = 16 * a.FKV;
     a.row_tiles = ceil_div(a.Wout, a.FP);
   }
@@ -624,12 +637,12 @@ Geometry geometry(const Shape& x, const Shape& w, const Attrs& at) {
   return g;
 }
 
-Core forward_core(const Geometry& g, bool allow_direct = true) {
+Core forward_core(const Geometry& g, bool allow_direct = true, const CoreChoice& choice = {}) {
   Core a;
   a.allow_direct = allow_direct;
   a.N = g.N, a.Cin = g.C, a.Kout = g.K, a.H = g.H, a.W = g.W, a.Hp = g.Hp, a.Wp = g.Wp, a.pad_t = g.p, a.pad_l = g.p;
   a.mode = g.mode, a.S = g.s, a.kh = g.kh, a.kw = g.kw, a.Hout = g.Hout, a.Wout = g.Wout;
-  plan(a);
+  plan(a, choice);
   return a;
 }
 
@@ -646,14 +659,85 @@ int64_t shared_gather_total(const Core& a) {
 // The forward pass's gathered input as conv2d keeps it for the weight
 // gradient: none (a one-element placeholder output) where the kernels read
 // x in place.
-Core forward_gather(const Geometry& g) {
-  Core a = forward_core(g);
+Core forward_gather(const Geometry& g, const CoreChoice& choice = {}) {
+  Core a = forward_core(g, true, choice);
   a.total = shared_gather_total(a);
   return a;
 }
 bool forward_in_place(const Geometry& g, DType t) {
   Core a = forward_gather(g);
   return no_gather(a, dtype_size(t));
+}
+
+// The shape class of a tuning of one pass (graph/tuning.h):
+// "conv/<pass>/<dtype>/taps<kh>x<kw>/s<stride>/<padding mode>/cin<C>/cout<K>/out<pixels>",
+// channels in buckets of powers of 2, output pixels of powers of 4.
+std::string conv_tuning_key(const std::string& pass, const Geometry& g, DType t) {
+  return "conv/" + pass + "/" + dtype_name(t) + "/taps" + std::to_string(g.kh) + "x" + std::to_string(g.kw) + "/s" +
+         std::to_string(g.s) + "/" + (g.mode == 1 ? "reflect" : "zeros") + "/cin" +
+         std::to_string(tuning_bucket(g.C, 2)) + "/cout" + std::to_string(tuning_bucket(g.K, 2)) + "/out" +
+         std::to_string(tuning_bucket(g.Hout * g.Wout, 4));
+}
+
+std::string tuning_entry_name(Runtime& rt, const std::string& key) {
+  return "tuning entry '" + key + "' of " + tuning_path(rt.cache_dir(), rt.device());
+}
+
+// The algorithm named by a tuned choice, where it is one of `table`'s
+// (else a warning and none).
+template <typename Table>
+std::string tuned_algorithm(Runtime& rt, const std::string& key, const nlohmann::json& choice, const Table& table) {
+  const auto it = choice.find("algorithm");
+  if (it != choice.end() && it->is_string())
+    for (const auto& algo : table)
+      if (it->template get<std::string>() == algo.name) return algo.name;
+  std::string names;
+  for (const auto& algo : table) names += (names.empty() ? "" : ", ") + std::string(algo.name);
+  tuning_warning(tuning_entry_name(rt, key) + " has no \"algorithm\" of " + names + " (" + choice.dump() +
+                 "); ignored, the built-in choice is used");
+  return {};
+}
+
+std::optional<CoreChoice> tuned_core_choice(Runtime& rt, const std::string& key) {
+  const std::optional<nlohmann::json> choice = tuned_choice(rt, key);
+  if (!choice) return std::nullopt;
+  CoreChoice c;
+  c.algorithm = tuned_algorithm(rt, key, *choice, kCoreAlgorithms);
+  if (c.algorithm.empty()) return std::nullopt;
+  if (choice->contains("fp")) {
+    const nlohmann::json& fp = (*choice)["fp"];
+    const bool known = fp.is_number_integer() && std::find(std::begin(kFPChoices), std::end(kFPChoices),
+                                                           fp.get<int>()) != std::end(kFPChoices);
+    if (!known) {
+      tuning_warning(tuning_entry_name(rt, key) + " has fp " + fp.dump() +
+                     " (conv_fwd_t's pixel tiles are 12, 10, 8 or 6); ignored, the built-in choice is used");
+      return std::nullopt;
+    }
+    c.fp = fp.get<int>();
+  }
+  return c;
+}
+
+// Whether core t computes the forward conv whose default core is d with
+// the layout the graph was built with (conv2d's infer): the gather or none,
+// the same planes, within the gathered tensor's size.
+bool keeps_forward_layout(const Core& t, const Core& d, size_t es) {
+  if (t.direct != d.direct || no_gather(t, es) != no_gather(d, es)) return false;
+  if (no_gather(d, es)) return true;
+  return t.Hq == d.Hq && t.Wq == d.Wq && t.plane == d.plane && t.phy == d.phy && t.phx == d.phx &&
+         t.body == d.body && t.total <= d.total;
+}
+
+// The forward core of g that rt's device's tuning chose, where it keeps
+// the graph's layout (keeps_forward_layout) and CLGRAPH_CONV_ALGORITHMS
+// forces none; else the default (forward_gather).
+Core tuned_forward(Runtime& rt, const Geometry& g, DType t) {
+  Core d = forward_gather(g);
+  const std::optional<CoreChoice> choice = tuned_core_choice(rt, conv_tuning_key("forward", g, t));
+  if (!choice) return d;
+  Core a = forward_gather(g, *choice);
+  if (a.algorithm->name != choice->algorithm || !keeps_forward_layout(a, d, dtype_size(t))) return d;
+  return a;
 }
 
 // One gather of dy for all phases of a strided input gradient (stride 1,
@@ -821,11 +905,12 @@ bool forced(const char* name) {
   return false;
 }
 
-InputGrad input_grad_layout(const Shape& dy, const Shape& w, int64_t s, int64_t p, int64_t h, int64_t wd) {
+InputGrad input_grad_layout(const Shape& dy, const Shape& w, int64_t s, int64_t p, int64_t h, int64_t wd,
+                            const std::string& preferred) {
   InputGrad g = input_grad_phases(dy, w, s, p, h, wd, true);
-  // (Forced phase planes: the phases are laid out for their planes, with
-  // neither zeros between their pixels nor pairs.)
-  const bool planes = forced(kPhasePlanes);
+  // (Forced or tuned phase planes: the phases are laid out for their
+  // planes, with neither zeros between their pixels nor pairs.)
+  const bool planes = forced(kPhasePlanes) || preferred == kPhasePlanes;
   if (g.phases.size() == 1 && !planes) {
     // A 1x1 stride-2 conv without padding: dx is the one phase's pixels
     // (2*oy, 2*ox) and zeros, which conv_fwd_t writes along with them,
@@ -890,12 +975,14 @@ class Conv2dOp : public OpDef {
   }
   void emit(EmitContext& c) const override {
     Geometry g = geometry(c.in(0).shape, c.in(1).shape, c.attrs());
-    Core a = forward_gather(g);
     DType t = c.in(0).dtype;
+    // The gather as the graph was built (d), the kernels as tuned (a).
+    const Core d = forward_gather(g);
+    const Core a = tuned_forward(c.runtime(), g, t);
     cl_mem xq = c.in_buf(0);
     if (!forward_in_place(g, t)) {
       xq = c.out_buf(1);
-      emit_gather(c, a, c.in_buf(0), xq, t, core_bytes(a, dtype_size(t)).gather);
+      emit_gather(c, d, c.in_buf(0), xq, t, core_bytes(d, dtype_size(t)).gather);
     }
     emit_core(c, a, c.in_buf(0), c.in_buf(1), c.node().inputs.size() == 3 ? c.in_buf(2) : nullptr, c.out_buf(0), t,
               flops(c.graph(), c.node()), weight_pack_key(c, 1, a), xq);
@@ -1099,16 +1186,34 @@ constexpr InputGradAlgorithm kInputGradAlgorithms[] = {
 };
 
 // The phases of the input gradient, laid out (input_grad_layout), and the
-// algorithm that computes them.
-InputGrad input_grad_plan(const Shape& dy, const Shape& w, int64_t s, int64_t p, int64_t h, int64_t wd) {
-  InputGrad ig = input_grad_layout(dy, w, s, p, h, wd);
-  ig.stride = s;
+// algorithm that computes them: the forced one (CLGRAPH_CONV_ALGORITHMS),
+// else `preferred` (a tuning's), where possible, else the table's first
+// possible one.
+InputGrad input_grad_plan(const Shape& dy, const Shape& w, int64_t s, int64_t p, int64_t h, int64_t wd,
+                          const std::string& preferred = {}) {
   const char* forced_name = forced_in(kInputGradAlgorithms);
+  InputGrad ig = input_grad_layout(dy, w, s, p, h, wd, forced_name ? std::string() : preferred);
+  ig.stride = s;
+  if (!forced_name && !preferred.empty()) forced_name = preferred.c_str();
   for (const InputGradAlgorithm& algo : kInputGradAlgorithms)
     if (forced_name && forced_name == std::string(algo.name) && algo.possible(ig)) ig.algorithm = &algo;
   for (const InputGradAlgorithm& algo : kInputGradAlgorithms)
     if (!ig.algorithm && algo.possible(ig)) ig.algorithm = &algo;
   return ig;
+}
+
+// The geometry of the zero-padded conv whose input gradient a
+// conv2d_grad_input node computes (a reflect-padded conv's: of its padded
+// image, at padding 0).
+Geometry input_grad_geometry(const Shape& dy, const Shape& w, const Attrs& at) {
+  return geometry({dy[0], w[1], at.i("h"), at.i("w")}, w, {{"stride", at.i("stride")}, {"padding", at.i("padding")}});
+}
+
+// The input gradient algorithm rt's device's tuning chose (empty: none).
+std::string tuned_input_grad(Runtime& rt, const Shape& dy, const Shape& w, const Attrs& at, DType t) {
+  const std::string key = conv_tuning_key("input_grad", input_grad_geometry(dy, w, at), t);
+  const std::optional<nlohmann::json> choice = tuned_choice(rt, key);
+  return choice ? tuned_algorithm(rt, key, *choice, kInputGradAlgorithms) : std::string();
 }
 
 class Conv2dGradInputOp : public OpDef {
@@ -1131,7 +1236,8 @@ class Conv2dGradInputOp : public OpDef {
   }
   void emit(EmitContext& c) const override {
     const Attrs& at = c.attrs();
-    InputGrad ig = input_grad_plan(c.in(0).shape, c.in(1).shape, at.i("stride"), at.i("padding"), at.i("h"), at.i("w"));
+    InputGrad ig = input_grad_plan(c.in(0).shape, c.in(1).shape, at.i("stride"), at.i("padding"), at.i("h"), at.i("w"),
+                                   tuned_input_grad(c.runtime(), c.in(0).shape, c.in(1).shape, at, c.in(0).dtype));
     double taps = 0;
     for (const Core& a : ig.phases) taps += static_cast<double>(a.kh * a.kw * a.Hout * a.Wout);
     DType t = c.in(0).dtype;
@@ -1294,12 +1400,17 @@ void plan_wgrad_lanes_chunks(Wgrad& p, int64_t T) {
   p.dy_total = p.dy_nchw ? p.g.N * p.g.K * p.g.Hout * p.g.Wout : p.total_pos * p.Kpad;
 }
 
-Wgrad wgrad_plan(const Shape& dy, const Shape& xs, const Attrs& at) {
+// The weight gradient's plan: channels last where plan_wgrad_tile finds
+// channels enough, unless channels first is forced (CLGRAPH_CONV_ALGORITHMS)
+// or, where neither is forced, `preferred` (a tuning's).
+Wgrad wgrad_plan(const Shape& dy, const Shape& xs, const Attrs& at, const std::string& preferred = {}) {
   Wgrad p;
   Shape w = {dy[1], xs[1], at.i("kh"), at.i("kw")};
   p.g = geometry(xs, w, at);
   int64_t T = p.g.kh * p.g.kw;
-  if (!forced(kWeightGradChannelsFirst)) plan_wgrad_tile(p, T);
+  const bool any_forced = forced(kWeightGradChannelsFirst) || forced(kWeightGradChannelsLast);
+  const bool first = any_forced ? forced(kWeightGradChannelsFirst) : preferred == kWeightGradChannelsFirst;
+  if (!first) plan_wgrad_tile(p, T);
   p.algorithm = p.lanes_k ? kWeightGradChannelsLast : kWeightGradChannelsFirst;
   // x in place where the forward reads it so (it keeps no gather) and the
   // channels-last kernel takes it (it then bounds each tap's columns and
@@ -1474,6 +1585,13 @@ const WeightGradAlgorithm& weight_grad_algorithm(const Wgrad& p) {
   throw GraphError(std::string("conv2d_grad_weight: no algorithm ") + p.algorithm);
 }
 
+// The weight gradient algorithm rt's device's tuning chose (empty: none).
+std::string tuned_weight_grad(Runtime& rt, const Shape& dy, const Shape& xs, const Attrs& at, DType t) {
+  const std::string key = conv_tuning_key("weight_grad", geometry(xs, {dy[1], xs[1], at.i("kh"), at.i("kw")}, at), t);
+  const std::optional<nlohmann::json> choice = tuned_choice(rt, key);
+  return choice ? tuned_algorithm(rt, key, *choice, kWeightGradAlgorithms) : std::string();
+}
+
 class Conv2dGradWeightOp : public OpDef {
  public:
   const char* name() const override { return "conv2d_grad_weight"; }
@@ -1500,7 +1618,8 @@ class Conv2dGradWeightOp : public OpDef {
   }
   void emit(EmitContext& c) const override {
     DType t = c.in(0).dtype;
-    Wgrad p = wgrad_plan(c.in(0).shape, c.in(1).shape, c.attrs());
+    Wgrad p = wgrad_plan(c.in(0).shape, c.in(1).shape, c.attrs(),
+                         tuned_weight_grad(c.runtime(), c.in(0).shape, c.in(1).shape, c.attrs(), t));
     const Geometry& g = p.g;
     WeightGradLaunch l{c, p, t};
     double total_bytes = wgrad_bytes(p, dtype_size(t), &l.gather_x_bytes, &l.dy_bytes, &l.partial_bytes);
@@ -1680,6 +1799,75 @@ ConvAlgorithmChoice conv_algorithms(const Shape& x, const Shape& w, int stride, 
   choice.input_grad = input_grad_description(input_grad_plan({g.N, g.K, g.Hout, g.Wout}, w, g.s, p, h, wd), t);
   choice.weight_grad = wgrad_plan({g.N, g.K, g.Hout, g.Wout}, x, at).algorithm;
   return choice;
+}
+
+ConvAlgorithmChoice conv_algorithms(Runtime& rt, const Shape& x, const Shape& w, int stride, int padding,
+                                    PaddingMode mode, DType t) {
+  const Attrs at = {{"stride", int64_t{stride}}, {"padding", int64_t{padding}},
+                    {"mode", int64_t{mode == PaddingMode::Reflect ? 1 : 0}}, {"kh", w[2]}, {"kw", w[3]}};
+  const Geometry g = geometry(x, w, at);
+  ConvAlgorithmChoice choice;
+  choice.forward = core_description(tuned_forward(rt, g, t), t);
+  const int64_t p = g.mode == 1 ? 0 : g.p, h = g.mode == 1 ? g.Hp : g.H, wd = g.mode == 1 ? g.Wp : g.W;
+  const Shape dy = {g.N, g.K, g.Hout, g.Wout};
+  const Attrs igrad_at = {{"stride", g.s}, {"padding", p}, {"h", h}, {"w", wd}};
+  choice.input_grad =
+      input_grad_description(input_grad_plan(dy, w, g.s, p, h, wd, tuned_input_grad(rt, dy, w, igrad_at, t)), t);
+  choice.weight_grad = wgrad_plan(dy, x, at, tuned_weight_grad(rt, dy, x, at, t)).algorithm;
+  return choice;
+}
+
+namespace {
+
+void forward_candidates(const Geometry& g, DType t, bool quick, std::vector<ConvTuningCandidate>* out) {
+  const Core d = forward_gather(g);
+  const std::string key = conv_tuning_key("forward", g, t);
+  auto choice_of = [](const Core& a) {
+    nlohmann::json c = {{"algorithm", a.algorithm->name}};
+    if (a.lanes) c["fp"] = a.FP;
+    return c;
+  };
+  auto name_of = [](const Core& a) {
+    return std::string(a.algorithm->name) + (a.lanes ? " FP=" + std::to_string(a.FP) : "");
+  };
+  out->push_back({"forward", key, name_of(d), choice_of(d), true});
+  for (const CoreAlgorithm& algo : kCoreAlgorithms) {
+    std::vector<int> fps = {0};
+    if (algo.lanes && !quick) fps.assign(std::begin(kFPChoices), std::end(kFPChoices));
+    for (int fp : fps) {
+      const Core a = forward_gather(g, {algo.name, fp});
+      if (a.algorithm != &algo || !keeps_forward_layout(a, d, dtype_size(t))) continue;
+      if (a.algorithm == d.algorithm && (!a.lanes || a.FP == d.FP)) continue;
+      out->push_back({"forward", key, name_of(a), choice_of(a), false});
+    }
+  }
+}
+
+}  // namespace
+
+std::vector<ConvTuningCandidate> conv_tuning_candidates(const Shape& x, const Shape& w, int stride, int padding,
+                                                        PaddingMode mode, DType t, bool quick) {
+  const Attrs at = {{"stride", int64_t{stride}}, {"padding", int64_t{padding}},
+                    {"mode", int64_t{mode == PaddingMode::Reflect ? 1 : 0}}, {"kh", w[2]}, {"kw", w[3]}};
+  const Geometry g = geometry(x, w, at);
+  std::vector<ConvTuningCandidate> out;
+  forward_candidates(g, t, quick, &out);
+  const int64_t p = g.mode == 1 ? 0 : g.p, h = g.mode == 1 ? g.Hp : g.H, wd = g.mode == 1 ? g.Wp : g.W;
+  const Shape dy = {g.N, g.K, g.Hout, g.Wout};
+  const std::string igrad_key =
+      conv_tuning_key("input_grad", input_grad_geometry(dy, w, {{"stride", g.s}, {"padding", p}, {"h", h}, {"w", wd}}), t);
+  const char* igrad_default = input_grad_plan(dy, w, g.s, p, h, wd).algorithm->name;
+  out.push_back({"input_grad", igrad_key, igrad_default, {{"algorithm", igrad_default}}, true});
+  for (const InputGradAlgorithm& algo : kInputGradAlgorithms)
+    if (algo.name != std::string(igrad_default) && input_grad_plan(dy, w, g.s, p, h, wd, algo.name).algorithm == &algo)
+      out.push_back({"input_grad", igrad_key, algo.name, {{"algorithm", algo.name}}, false});
+  const std::string wgrad_key = conv_tuning_key("weight_grad", g, t);
+  const std::string wgrad_default = wgrad_plan(dy, x, at).algorithm;
+  out.push_back({"weight_grad", wgrad_key, wgrad_default, {{"algorithm", wgrad_default}}, true});
+  for (const WeightGradAlgorithm& algo : kWeightGradAlgorithms)
+    if (algo.name != wgrad_default && wgrad_plan(dy, x, at, algo.name).algorithm == std::string(algo.name))
+      out.push_back({"weight_grad", wgrad_key, algo.name, {{"algorithm", algo.name}}, false});
+  return out;
 }
 
 CLG_REGISTER_OP(new Conv2dOp());

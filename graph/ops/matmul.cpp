@@ -14,6 +14,8 @@
 #include <map>
 #include <mutex>
 #include <optional>
+#include <set>
+#include <unordered_map>
 #include <sstream>
 
 #include "graph/op.h"
@@ -21,15 +23,12 @@
 #include "kernel_args/gemm.h"
 #include "runtime/cl_error.h"
 #include "runtime/runtime.h"
+#include "graph/tuning.h"
 #include "runtime/settings.h"
 
 namespace clg {
 namespace {
 
-// Must match TM and TN in kernels/gemm.cl.
-constexpr int64_t kTileM = 6;
-constexpr int64_t kTileN = 32;
-constexpr int64_t kPackRows = 64;  // kernels/gemm.cl PACK_ROWS
 // Products of at least this many FLOPs get K baked into their program.
 constexpr double kSpecializeMinFlops = 8e6;
 
@@ -102,33 +101,47 @@ struct KernelCall {
   bool plain_program = false;
 };
 
-std::string plain_options(const Runtime& rt, const GemmDims& d) { return rt.dtype_options(d.dtype == DType::F64); }
-
 struct OwnPlan {
-  std::string options;
+  GemmBuild build;
   size_t packed_bytes = 0;
   std::vector<KernelCall> calls;
 };
 
-// The own kernel's launches; `packed` is scratch of packed_bytes.
-OwnPlan own_plan(const Runtime& rt, const GemmDims& d, cl_mem a, cl_mem b, cl_mem c, cl_mem packed) {
+// The build options of the own kernel's programs: the defaults' as they
+// have always been (the tile constants are set only where tuned), so that
+// an untuned device builds and caches the same programs.
+GemmBuild build_options(const Runtime& rt, const GemmDims& d, const GemmTiles& t) {
+  const GemmTiles def;
+  GemmBuild b;
+  b.pack_options = rt.dtype_options(d.dtype == DType::F64);
+  if (t.pack_rows != def.pack_rows) b.pack_options += " -DPACK_ROWS=" + std::to_string(t.pack_rows);
+  b.tile_options = rt.dtype_options(d.dtype == DType::F64);
+  if (t.tm != def.tm) b.tile_options += " -DTM=" + std::to_string(t.tm);
+  // K and ak baked in (about 10%) only where that is worth one more program
+  // build and code generation (0.4 s on PoCL).
+  const int64_t ak = d.trans_a ? d.m : 1;
+  if (2.0 * static_cast<double>(d.batch * d.m * d.n * d.k) >= kSpecializeMinFlops)
+    b.tile_options += " -DGEMM_K=" + std::to_string(d.k) + " -DGEMM_AK=" + std::to_string(ak);
+  return b;
+}
+
+// The own kernel's launches with tiles t; `packed` is scratch of packed_bytes.
+OwnPlan own_plan(const Runtime& rt, const GemmDims& d, const GemmTiles& t, cl_mem a, cl_mem b, cl_mem c,
+                 cl_mem packed) {
   OwnPlan p;
-  const int64_t npanels = (d.n + kTileN - 1) / kTileN;
+  const int64_t tm = t.tm, tn = t.tn, pack_rows = t.pack_rows;
+  const int64_t npanels = (d.n + tn - 1) / tn;
   const int64_t am = d.trans_a ? 1 : d.k, ak = d.trans_a ? d.m : 1;
   const int64_t bk = d.trans_b ? 1 : d.n, bn = d.trans_b ? d.k : 1;
   const int64_t zb = d.b_batched ? d.batch : 1;
-  const int64_t packed_batch = d.b_batched ? npanels * kTileN * d.k : 0;
-  p.packed_bytes = static_cast<size_t>(zb * npanels * kTileN * d.k) * dtype_size(d.dtype);
-  // K and ak baked in (about 10%) only where that is worth one more program
-  // build and code generation (0.4 s on PoCL).
-  p.options = rt.dtype_options(d.dtype == DType::F64);
-  if (2.0 * static_cast<double>(d.batch * d.m * d.n * d.k) >= kSpecializeMinFlops)
-    p.options += " -DGEMM_K=" + std::to_string(d.k) + " -DGEMM_AK=" + std::to_string(ak);
+  const int64_t packed_batch = d.b_batched ? npanels * tn * d.k : 0;
+  p.packed_bytes = static_cast<size_t>(zb * npanels * tn * d.k) * dtype_size(d.dtype);
+  p.build = build_options(rt, d, t);
   auto sz = [](int64_t v) { return static_cast<size_t>(v); };
   std::vector<size_t> local;
   if (rt.device().is_cpu) local = {1, 1, 1};
   p.calls.push_back({"gemm_pack_b",
-                     {sz((d.k + kPackRows - 1) / kPackRows), sz(npanels), sz(zb)},
+                     {sz((d.k + pack_rows - 1) / pack_rows), sz(npanels), sz(zb)},
                      local,
                      kernel_args::gemm_pack_b{.N = d.n, .K = d.k, .B = b, .bk = bk, .bn = bn,
                                               .b_batch = d.b_batched ? d.k * d.n : 0, .Bp = packed}
@@ -137,9 +150,9 @@ OwnPlan own_plan(const Runtime& rt, const GemmDims& d, cl_mem a, cl_mem b, cl_me
   // One work-item per group on CPUs (see kernels/gemm.cl); other devices
   // choose their own group size.
   p.calls.push_back({"gemm_tile",
-                     {sz((d.m + kTileM - 1) / kTileM), sz(npanels), sz(d.batch)},
+                     {sz((d.m + tm - 1) / tm), sz(npanels), sz(d.batch)},
                      local,
-                     kernel_args::gemm_tile{.M = d.m, .N = d.n, .A = a, .apanel = kTileM * am, .am = am,
+                     kernel_args::gemm_tile{.M = d.m, .N = d.n, .A = a, .apanel = tm * am, .am = am,
                                             .a_batch = d.a_batched ? d.m * d.k : 0, .Bp = packed,
                                             .b_batch = packed_batch, .C = c, .ldc = d.n, .c_batch = d.m * d.n,
                                             .K_arg = d.k, .ak_arg = ak}
@@ -195,14 +208,15 @@ void set_args(cl_kernel k, const std::vector<KernelArg>& args, const char* what)
 // Enqueues the own kernel's launches directly (outside a graph).
 class DirectOwn {
  public:
-  DirectOwn(Runtime& rt, const GemmDims& d, cl_mem a, cl_mem b, cl_mem c) : rt_(rt) {
-    plan_ = own_plan(rt, d, a, b, c, nullptr);
+  DirectOwn(Runtime& rt, const GemmDims& d, const GemmTiles& t, cl_mem a, cl_mem b, cl_mem c) : rt_(rt) {
+    plan_ = own_plan(rt, d, t, a, b, c, nullptr);
     packed_ = rt.alloc(std::max<size_t>(plan_.packed_bytes, 4), "gemm packed B");
     for (auto& call : plan_.calls)
       for (auto& arg : call.args)
         if (arg.kind == KernelArg::Mem && arg.mem == nullptr) arg.mem = packed_->mem;
     for (auto& call : plan_.calls) {
-      kernels_.push_back(rt.create_kernel("gemm", call.kernel, call.plain_program ? plain_options(rt, d) : plan_.options));
+      kernels_.push_back(rt.create_kernel("gemm", call.kernel,
+                                          call.plain_program ? plan_.build.pack_options : plan_.build.tile_options));
       set_args(kernels_.back(), call.args, call.kernel);
     }
   }
@@ -283,17 +297,19 @@ class MatmulOp : public OpDef {
     GemmBackend use = c.collecting() ? (requested == GemmBackend::CLBlast ? GemmBackend::CLBlast : GemmBackend::Own)
                                      : resolve_gemm_backend(c.runtime(), d, requested);
     if (use == GemmBackend::CLBlast) {
+      apply_clblast_tuning(c.runtime(), d.dtype);
       cl_mem a = c.in_buf(0), b = c.in_buf(1), out = c.out_buf();
       c.host("clblast_gemm", [d, a, b, out](cl_command_queue q) { run_clblast(q, d, a, b, out); }, fl, by);
       return;
     }
-    OwnPlan sizing = own_plan(c.runtime(), d, nullptr, nullptr, nullptr, nullptr);
+    const GemmTiles tiles = gemm_tiles(c.runtime(), d);
+    OwnPlan sizing = own_plan(c.runtime(), d, tiles, nullptr, nullptr, nullptr, nullptr);
     cl_mem packed = c.scratch(sizing.packed_bytes);
-    OwnPlan p = own_plan(c.runtime(), d, c.in_buf(0), c.in_buf(1), c.out_buf(), packed);
+    OwnPlan p = own_plan(c.runtime(), d, tiles, c.in_buf(0), c.in_buf(1), c.out_buf(), packed);
     const double pack_bytes = 2.0 * static_cast<double>(p.packed_bytes);
     for (size_t i = 0; i < p.calls.size(); ++i) {
       auto& call = p.calls[i];
-      cl_kernel k = c.kernel("gemm", call.kernel, call.plain_program ? plain_options(c.runtime(), d) : p.options);
+      cl_kernel k = c.kernel("gemm", call.kernel, call.plain_program ? p.build.pack_options : p.build.tile_options);
       if (c.collecting()) continue;
       const bool tile = i + 1 == p.calls.size();
       c.launch(k, call.global, call.local, std::move(call.args), tile ? fl : 0, tile ? by : pack_bytes);
@@ -411,7 +427,8 @@ GemmBackend resolve_gemm_backend(Runtime& rt, const GemmDims& dims, GemmBackend 
   return pick;
 }
 
-GemmTiming time_gemm(Runtime& rt, const GemmDims& dims, GemmBackend backend, int repeat, bool keep_result) {
+GemmTiming time_gemm(Runtime& rt, const GemmDims& dims, GemmBackend backend, int repeat, bool keep_result,
+                     const GemmTiles* tiles) {
   const GemmDims d = fold_batch(dims);
   if (d.m <= 0 || d.n <= 0 || d.k <= 0 || d.batch <= 0) throw GraphError("time_gemm: every dimension must be positive");
   const GemmBackend use = resolve_gemm_backend(rt, d, backend);
@@ -444,7 +461,10 @@ GemmTiming time_gemm(Runtime& rt, const GemmDims& dims, GemmBackend backend, int
     rt.write(c->mem, 0, nan_bytes.size(), nan_bytes.data(), "gemm C");
   }
   std::unique_ptr<DirectOwn> own;
-  if (use == GemmBackend::Own) own = std::make_unique<DirectOwn>(rt, d, a->mem, b->mem, c->mem);
+  if (use == GemmBackend::Own)
+    own = std::make_unique<DirectOwn>(rt, d, tiles ? *tiles : gemm_tiles(rt, d), a->mem, b->mem, c->mem);
+  else
+    apply_clblast_tuning(rt, d.dtype);
   auto once = [&] {
     if (own)
       own->enqueue();
@@ -458,7 +478,8 @@ GemmTiming time_gemm(Runtime& rt, const GemmDims& dims, GemmBackend backend, int
   for (int r = 0; r < std::max(1, repeat); ++r) {
     auto t0 = std::chrono::steady_clock::now();
     once();
-    t.seconds = std::min(t.seconds, std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count());
+    t.runs.push_back(std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count());
+    t.seconds = std::min(t.seconds, t.runs.back());
   }
   t.gflops = 2.0 * static_cast<double>(d.batch) * static_cast<double>(d.m) * static_cast<double>(d.n) *
              static_cast<double>(d.k) / t.seconds * 1e-9;
@@ -473,6 +494,130 @@ GemmTiming time_gemm(Runtime& rt, const GemmDims& dims, GemmBackend backend, int
     }
   }
   return t;
+}
+
+std::string gemm_tiles_problem(const GemmTiles& t) {
+  if (t.tm < 1 || t.tm > 14) return "TM=" + std::to_string(t.tm) + " (kernels/gemm.cl takes 1..14)";
+  if (t.tn != 32) return "TN=" + std::to_string(t.tn) + " (kernels/gemm.cl computes 32 columns: two 16-wide vectors)";
+  if (t.pack_rows < 1 || t.pack_rows > 4096) return "PACK_ROWS=" + std::to_string(t.pack_rows) + " (expected 1..4096)";
+  return {};
+}
+
+std::string gemm_tiles_name(const GemmTiles& t) {
+  return "TM=" + std::to_string(t.tm) + " TN=" + std::to_string(t.tn) + " PACK_ROWS=" + std::to_string(t.pack_rows);
+}
+
+std::string gemm_tuning_key(const GemmDims& dims) {
+  const GemmDims d = fold_batch(dims);
+  return std::string("gemm/own/") + dtype_name(d.dtype) + "/m" + std::to_string(tuning_bucket(d.m, 4)) + "/n" +
+         std::to_string(tuning_bucket(d.n, 4)) + "/k" + std::to_string(tuning_bucket(d.k, 4));
+}
+
+GemmTiles gemm_tiles(Runtime& rt, const GemmDims& dims) {
+  const std::string key = gemm_tuning_key(dims);
+  const std::optional<nlohmann::json> choice = tuned_choice(rt, key);
+  if (!choice) return {};
+  GemmTiles t;
+  const auto field = [&](const char* name, int& v) {
+    if (!choice->contains(name)) return true;
+    if (!(*choice)[name].is_number_integer()) return false;
+    v = (*choice)[name].get<int>();
+    return true;
+  };
+  const bool typed = field("tm", t.tm) && field("tn", t.tn) && field("pack_rows", t.pack_rows);
+  const std::string problem = typed ? gemm_tiles_problem(t) : "fields tm, tn, pack_rows that are not integers";
+  if (problem.empty()) return t;
+  tuning_warning("tuning entry '" + key + "' of " + tuning_path(rt.cache_dir(), rt.device()) + " has " + problem +
+                 "; ignored, the default tiles are used");
+  return {};
+}
+
+GemmBuild gemm_build(Runtime& rt, const GemmDims& dims, const GemmTiles& t) {
+  return build_options(rt, fold_batch(dims), t);
+}
+
+const std::vector<std::string>& clblast_tuned_kernels() {
+  static const std::vector<std::string> k = {"Xgemm", "XgemmDirect"};
+  return k;
+}
+
+std::string clblast_tuning_key(const std::string& kernel, DType t) {
+  return "clblast/" + kernel + "/" + dtype_name(t);
+}
+
+namespace {
+
+clblast::Precision clblast_precision(DType t) {
+  return t == DType::F64 ? clblast::Precision::kDouble : clblast::Precision::kSingle;
+}
+
+struct ClblastState {
+  std::mutex mu;
+  // (device, kernel, dtype) -> the parameters CLBlast had before the first
+  // override, and those set now.
+  std::map<std::string, std::map<std::string, size_t>> original, current;
+};
+
+ClblastState& clblast_state() {
+  static ClblastState s;
+  return s;
+}
+
+std::string clblast_id(Runtime& rt, const std::string& kernel, DType t) {
+  return rt.device().name + "|" + rt.device().driver_version + "|" + kernel + "|" + dtype_name(t);
+}
+
+std::map<std::string, size_t> retrieve(Runtime& rt, const std::string& kernel, DType t) {
+  std::unordered_map<std::string, size_t> p;
+  const clblast::StatusCode st = clblast::RetrieveParameters(rt.device().id, kernel, clblast_precision(t), p);
+  if (st != clblast::StatusCode::kSuccess)
+    throw GraphError("CLBlast has no parameters for kernel " + kernel + " (status " +
+                     std::to_string(static_cast<int>(st)) + ")");
+  return {p.begin(), p.end()};
+}
+
+}  // namespace
+
+std::map<std::string, size_t> clblast_default_parameters(Runtime& rt, const std::string& kernel, DType t) {
+  ClblastState& s = clblast_state();
+  std::lock_guard<std::mutex> lock(s.mu);
+  const std::string id = clblast_id(rt, kernel, t);
+  if (auto it = s.original.find(id); it != s.original.end()) return it->second;
+  return retrieve(rt, kernel, t);
+}
+
+void set_clblast_parameters(Runtime& rt, const std::string& kernel, DType t, const std::map<std::string, size_t>& p) {
+  ClblastState& s = clblast_state();
+  std::lock_guard<std::mutex> lock(s.mu);
+  const std::string id = clblast_id(rt, kernel, t);
+  // Nothing overridden yet, nothing to restore: CLBlast keeps its own.
+  if (p.empty() && !s.current.count(id)) return;
+  if (!s.original.count(id)) s.original[id] = retrieve(rt, kernel, t);
+  const std::map<std::string, size_t>& use = p.empty() ? s.original[id] : p;
+  if (auto it = s.current.find(id); it != s.current.end() && it->second == use) return;
+  const std::unordered_map<std::string, size_t> u(use.begin(), use.end());
+  const clblast::StatusCode st = clblast::OverrideParameters(rt.device().id, kernel, clblast_precision(t), u);
+  if (st != clblast::StatusCode::kSuccess)
+    throw GraphError("CLBlast refused the parameters for kernel " + kernel + " (status " +
+                     std::to_string(static_cast<int>(st)) + "; it expects exactly the names RetrieveParameters gives)");
+  s.current[id] = use;
+}
+
+void apply_clblast_tuning(Runtime& rt, DType t) {
+  for (const std::string& kernel : clblast_tuned_kernels()) {
+    const std::string key = clblast_tuning_key(kernel, t);
+    const std::optional<nlohmann::json> choice = tuned_choice(rt, key);
+    std::map<std::string, size_t> p;
+    try {
+      if (choice)
+        for (const auto& [name, v] : choice->items()) p[name] = v.get<size_t>();
+      // No entry: CLBlast's own parameters (those before a tuner's candidates).
+      set_clblast_parameters(rt, kernel, t, p);
+    } catch (const std::exception& e) {
+      tuning_warning("tuning entry '" + key + "' of " + tuning_path(rt.cache_dir(), rt.device()) + ": " + e.what() +
+                     "; ignored, CLBlast's own parameters are used");
+    }
+  }
 }
 
 Tensor matmul(Tensor a, Tensor b, bool trans_a, bool trans_b, const std::string& backend) {

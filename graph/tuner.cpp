@@ -1,0 +1,371 @@
+#include "graph/tuner.h"
+
+#include <clblast.h>
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <map>
+#include <memory>
+#include <set>
+#include <unordered_map>
+
+#include "graph/autodiff.h"
+#include "graph/executor.h"
+#include "graph/ops.h"
+#include "runtime/cl_error.h"
+#include "runtime/runtime.h"
+#include "runtime/settings.h"
+
+namespace clg {
+namespace {
+
+double median(std::vector<double> v) {
+  if (v.empty()) return 0;
+  std::sort(v.begin(), v.end());
+  return v[v.size() / 2];
+}
+
+// Runs `work` for `seconds` and at least twice: short kernels on idle
+// cores run slower until the load has lasted a while (bench/bench.h).
+template <class Work>
+void warm_up(double seconds, Work&& work) {
+  const auto t0 = std::chrono::steady_clock::now();
+  for (int r = 0; r < 2 || std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count() < seconds; ++r)
+    work();
+}
+
+// A candidate's result may differ from the default's by the rounding of
+// another summation order, no more.
+double tolerance(DType t) { return t == DType::F64 ? 1e-10 : 1e-4; }
+
+std::string gemm_shape_name(const GemmDims& d) {
+  return std::string(dtype_name(d.dtype)) + " " + std::to_string(d.batch) + "x" + std::to_string(d.m) + "x" +
+         std::to_string(d.n) + "x" + std::to_string(d.k) + (d.trans_a ? " A^T" : "") + (d.trans_b ? " B^T" : "");
+}
+
+TuneRow make_row(std::string kind, std::string key, std::string shape, std::string candidate, nlohmann::json choice,
+                 bool is_default) {
+  TuneRow r;
+  r.kind = std::move(kind), r.key = std::move(key), r.shape = std::move(shape), r.candidate = std::move(candidate);
+  r.choice = std::move(choice), r.is_default = is_default;
+  return r;
+}
+
+nlohmann::json tiles_json(const GemmTiles& t) { return {{"tm", t.tm}, {"tn", t.tn}, {"pack_rows", t.pack_rows}}; }
+
+double gemm_flops(const GemmDims& d) {
+  return 2.0 * static_cast<double>(d.batch) * static_cast<double>(d.m) * static_cast<double>(d.n) *
+         static_cast<double>(d.k);
+}
+
+// Times one GEMM and checks it against `ref` (filled by the first call).
+void measure_gemm(Runtime& rt, const GemmDims& d, GemmBackend backend, const GemmTiles* tiles,
+                  const TuneOptions& o, std::vector<double>* ref, TuneRow* r) {
+  try {
+    warm_up(o.warmup_seconds, [&] { time_gemm(rt, d, backend, 1, false, tiles); });
+    const GemmTiming t = time_gemm(rt, d, backend, o.repeat, true, tiles);
+    r->seconds = median(t.runs);
+    if (ref->empty()) {
+      *ref = t.c;
+    } else {
+      r->max_rel_diff = max_rel_diff(t.c, *ref);
+      if (!(r->max_rel_diff <= tolerance(d.dtype)))
+        r->rejected = true, r->why = "result differs from the default's";
+    }
+  } catch (const std::exception& e) {
+    r->rejected = true, r->why = e.what();
+  }
+}
+
+void tune_gemm(Runtime& rt, const TuneOptions& o, std::vector<TuneRow>* rows) {
+  std::vector<GemmTiles> cands = {GemmTiles{}};
+  for (const GemmTiles& t : o.gemm_candidates.empty() ? default_gemm_candidates(o.quick) : o.gemm_candidates) {
+    const std::string problem = gemm_tiles_problem(t);
+    if (!problem.empty()) throw Error("tuner: GEMM candidate " + gemm_tiles_name(t) + ": " + problem);
+    if (std::find(cands.begin(), cands.end(), t) == cands.end()) cands.push_back(t);
+  }
+  for (const GemmDims& d : o.gemm_shapes.empty() ? default_gemm_shapes(o.quick) : o.gemm_shapes) {
+    std::vector<double> ref;
+    for (size_t i = 0; i < cands.size(); ++i) {
+      TuneRow r = make_row("gemm", gemm_tuning_key(d), gemm_shape_name(d), gemm_tiles_name(cands[i]), tiles_json(cands[i]), i == 0);
+      r.flops = gemm_flops(d);
+      measure_gemm(rt, d, GemmBackend::Own, &cands[i], o, &ref, &r);
+      rows->push_back(r);
+    }
+  }
+}
+
+// CLBlast's own tuner's pick for `kernel` on shape d (TuneXgemm,
+// TuneXgemmDirect over `fraction` of its search space).
+std::map<std::string, size_t> clblast_tuner_pick(Runtime& rt, const std::string& kernel, const GemmDims& d,
+                                                 double fraction) {
+  cl_command_queue q = rt.queue();
+  std::unordered_map<std::string, size_t> p;
+  const auto m = static_cast<size_t>(d.m), n = static_cast<size_t>(d.n), k = static_cast<size_t>(d.k);
+  clblast::StatusCode st;
+  if (d.dtype == DType::F64)
+    st = kernel == "Xgemm" ? clblast::TuneXgemm<double>(&q, m, n, k, fraction, p)
+                           : clblast::TuneXgemmDirect<double>(&q, m, n, k, fraction, p);
+  else
+    st = kernel == "Xgemm" ? clblast::TuneXgemm<float>(&q, m, n, k, fraction, p)
+                           : clblast::TuneXgemmDirect<float>(&q, m, n, k, fraction, p);
+  if (st != clblast::StatusCode::kSuccess)
+    throw Error("CLBlast's tuner for " + kernel + " failed with status " + std::to_string(static_cast<int>(st)));
+  return {p.begin(), p.end()};
+}
+
+std::string parameters_name(const std::map<std::string, size_t>& p) {
+  std::string s;
+  for (const auto& [k, v] : p) s += (s.empty() ? "" : " ") + k + "=" + std::to_string(v);
+  return s;
+}
+
+void tune_clblast(Runtime& rt, const TuneOptions& o, std::vector<TuneRow>* rows) {
+  const std::vector<GemmDims> shapes = o.gemm_shapes.empty() ? default_gemm_shapes(o.quick) : o.gemm_shapes;
+  for (const std::string& kernel : clblast_tuned_kernels()) {
+    const DType t = shapes.front().dtype;
+    const std::string key = clblast_tuning_key(kernel, t);
+    std::vector<std::map<std::string, size_t>> cands = {clblast_default_parameters(rt, kernel, t)};
+    std::string tuner_error;
+    try {
+      cands.push_back(clblast_tuner_pick(rt, kernel, shapes.front(), o.clblast_fraction));
+    } catch (const std::exception& e) {
+      tuner_error = e.what();
+    }
+    for (const GemmDims& d : shapes) {
+      if (d.dtype != t) continue;
+      std::vector<double> ref;
+      for (size_t i = 0; i < cands.size(); ++i) {
+        nlohmann::json choice(cands[i]);
+        TuneRow r = make_row("clblast/" + kernel, key, gemm_shape_name(d), parameters_name(cands[i]), choice, i == 0);
+        r.flops = gemm_flops(d);
+        ScopedTuningOverride scope(i == 0 ? TuningEntries{} : TuningEntries{{key, {{"choice", choice}}}});
+        measure_gemm(rt, d, GemmBackend::CLBlast, nullptr, o, &ref, &r);
+        rows->push_back(r);
+      }
+      if (!tuner_error.empty()) {
+        TuneRow r = make_row("clblast/" + kernel, key, gemm_shape_name(d), "CLBlast's tuner", nlohmann::json::object(), false);
+        r.rejected = true, r.why = tuner_error;
+        rows->push_back(r);
+      }
+    }
+  }
+  ScopedTuningOverride none({});
+  for (const std::string& kernel : clblast_tuned_kernels()) set_clblast_parameters(rt, kernel, shapes.front().dtype, {});
+}
+
+const char* const kPasses[] = {"forward", "input_grad", "weight_grad"};
+
+// One convolution's three passes as the training graph runs them, under a
+// tuning `entries`: each pass's output, and its launches' median seconds
+// replayed back to back (`timed` passes only).
+struct ConvRun {
+  std::map<std::string, std::vector<double>> out;
+  std::map<std::string, double> seconds;
+};
+
+std::vector<double> pattern(int64_t n, int64_t mul) {
+  std::vector<double> v(static_cast<size_t>(n));
+  for (size_t i = 0; i < v.size(); ++i) v[i] = static_cast<double>(i * static_cast<size_t>(mul) % 1000) * 0.002 - 1.0;
+  return v;
+}
+
+ConvRun run_conv(Runtime& rt, const ConvShape& s, DType t, const TuningEntries& entries,
+                 const std::set<std::string>& timed, const TuneOptions& o) {
+  ScopedTuningOverride scope(entries);
+  Graph g(t);
+  Tensor x = g.input("x", {s.n, s.c, s.h, s.w});
+  Tensor w = g.param("w", {s.k, s.c, s.kernel, s.kernel}, Init::uniform(-0.1, 0.1, 1));
+  Tensor y = conv2d(x, w, Tensor(), static_cast<int>(s.stride), static_cast<int>(s.padding), s.mode);
+  Tensor gy = g.input("gy", y.shape());
+  Gradients grads = backward(sum(mul(y, gy)), {x, w});
+  StateStore store(rt);
+  Executable exe(rt, g, store, {{y, grads[x], grads[w]}});
+  exe.set_input(x, pattern(x.numel(), 7919));
+  exe.set_input(gy, pattern(gy.numel(), 104729));
+  exe.run();
+  exe.finish();
+  ConvRun r;
+  r.out["forward"] = exe.read(y);
+  r.out["input_grad"] = exe.read(grads[x]);
+  r.out["weight_grad"] = exe.read(grads[w]);
+  std::map<std::string, std::string> pass_of;
+  for (const auto& n : g.nodes()) {
+    if (n.op == "conv2d") pass_of[n.label] = "forward";
+    if (n.op == "conv2d_grad_input" || n.op == "reflect_pad2d_grad") pass_of[n.label] = "input_grad";
+    if (n.op == "conv2d_grad_weight") pass_of[n.label] = "weight_grad";
+  }
+  std::map<std::string, std::vector<size_t>> launches_of;
+  for (size_t i = 0; i < exe.launches().size(); ++i) {
+    auto it = pass_of.find(exe.launches()[i].name.substr(0, exe.launches()[i].name.rfind(':')));
+    if (it != pass_of.end()) launches_of[it->second].push_back(i);
+  }
+  for (const std::string& p : timed) {
+    auto once = [&] {
+      exe.replay(launches_of[p]);
+      exe.finish();
+    };
+    warm_up(o.warmup_seconds, once);
+    std::vector<double> secs;
+    for (int i = 0; i < std::max(1, o.repeat); ++i) {
+      const auto t0 = std::chrono::steady_clock::now();
+      once();
+      secs.push_back(std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count());
+    }
+    r.seconds[p] = median(secs);
+  }
+  return r;
+}
+
+void tune_conv_shape(Runtime& rt, const ConvShape& s, DType t, const TuneOptions& o, std::vector<TuneRow>* rows) {
+  const Shape x = {s.n, s.c, s.h, s.w}, w = {s.k, s.c, s.kernel, s.kernel};
+  const std::vector<ConvTuningCandidate> cands = conv_tuning_candidates(
+      x, w, static_cast<int>(s.stride), static_cast<int>(s.padding), s.mode, t, o.quick);
+  const int64_t hout = (s.h + 2 * s.padding - s.kernel) / s.stride + 1, wout = (s.w + 2 * s.padding - s.kernel) / s.stride + 1;
+  const double flops = 2.0 * static_cast<double>(s.n * s.k * s.c * s.kernel * s.kernel * hout * wout);
+  const ConvRun ref = run_conv(rt, s, t, {}, {std::begin(kPasses), std::end(kPasses)}, o);
+  for (const ConvTuningCandidate& c : cands) {
+    TuneRow r = make_row("conv/" + c.pass, c.key, conv_shape_name(s), c.name, c.choice, c.is_default);
+    r.flops = flops;
+    if (c.is_default) {
+      r.seconds = ref.seconds.at(c.pass);
+    } else {
+      try {
+        const ConvRun run = run_conv(rt, s, t, {{c.key, {{"choice", c.choice}}}}, {c.pass}, o);
+        r.seconds = run.seconds.at(c.pass);
+        r.max_rel_diff = max_rel_diff(run.out.at(c.pass), ref.out.at(c.pass));
+        if (!(r.max_rel_diff <= tolerance(t))) r.rejected = true, r.why = "result differs from the default's";
+      } catch (const std::exception& e) {
+        r.rejected = true, r.why = e.what();
+      }
+    }
+    rows->push_back(r);
+  }
+}
+
+void tune_conv(Runtime& rt, const TuneOptions& o, std::vector<TuneRow>* rows) {
+  if (!settings().conv_algorithms.empty())
+    throw Error("CLGRAPH_CONV_ALGORITHMS='" + settings().conv_algorithms +
+                "' forces convolution algorithms, which leaves nothing to tune: unset it");
+  for (const ConvShape& s : o.conv_shapes.empty() ? default_conv_shapes(o.quick) : o.conv_shapes)
+    tune_conv_shape(rt, s, DType::F32, o, rows);
+}
+
+// Per shape class, the candidate fastest over all the class's shapes (of
+// those measured on each and never rejected; the default on ties).
+void choose(std::vector<TuneRow>& rows, TuningEntries* entries) {
+  std::map<std::string, std::set<std::string>> shapes_of;
+  for (const TuneRow& r : rows) shapes_of[r.key].insert(r.shape);
+  struct Sum {
+    double seconds = 0;
+    std::set<std::string> shapes;
+    bool rejected = false, is_default = false;
+    std::string name;
+    nlohmann::json choice;
+  };
+  std::map<std::string, std::map<std::string, Sum>> sums;
+  for (const TuneRow& r : rows) {
+    Sum& s = sums[r.key][r.choice.dump()];
+    s.seconds += r.seconds, s.shapes.insert(r.shape), s.rejected = s.rejected || r.rejected;
+    s.is_default = s.is_default || r.is_default, s.name = r.candidate, s.choice = r.choice;
+  }
+  for (auto& [key, by_choice] : sums) {
+    const Sum* best = nullptr;
+    const Sum* def = nullptr;
+    for (const auto& [choice, s] : by_choice) {
+      if (s.is_default) def = &s;
+      if (s.rejected || s.shapes != shapes_of[key]) continue;
+      if (!best || s.seconds < best->seconds || (s.seconds == best->seconds && s.is_default)) best = &s;
+    }
+    if (!best) continue;
+    nlohmann::json e = {{"choice", best->choice},
+                        {"candidate", best->name},
+                        {"seconds", best->seconds},
+                        {"shapes", std::vector<std::string>(best->shapes.begin(), best->shapes.end())},
+                        {"candidates", by_choice.size()}};
+    if (def) e["default_seconds"] = def->seconds;
+    (*entries)[key] = e;
+    for (TuneRow& r : rows)
+      if (r.key == key && r.choice == best->choice) r.chosen = true;
+  }
+}
+
+}  // namespace
+
+std::string conv_shape_name(const ConvShape& s) {
+  return std::to_string(s.n) + "x" + std::to_string(s.c) + "x" + std::to_string(s.h) + "x" + std::to_string(s.w) +
+         " k" + std::to_string(s.kernel) + " s" + std::to_string(s.stride) + " p" + std::to_string(s.padding) +
+         (s.mode == PaddingMode::Reflect ? " reflect" : "") + " -> " + std::to_string(s.k);
+}
+
+double max_rel_diff(const std::vector<double>& a, const std::vector<double>& b) {
+  if (a.size() != b.size()) return NAN;
+  double diff = 0, scale = 1;
+  for (size_t i = 0; i < a.size(); ++i) {
+    const double e = std::fabs(a[i] - b[i]);
+    if (!(e <= diff)) diff = e;  // also takes a NaN, which std::max would drop
+    scale = std::max(scale, std::fabs(b[i]));
+  }
+  return diff / scale;
+}
+
+std::vector<GemmDims> default_gemm_shapes(bool quick) {
+  auto dims = [](int64_t m, int64_t n, int64_t k) {
+    GemmDims d;
+    d.m = m, d.n = n, d.k = k;
+    return d;
+  };
+  if (quick) return {dims(256, 256, 256)};
+  return {dims(256, 256, 256), dims(1024, 1024, 1024), dims(64, 1024, 1024), dims(1024, 64, 1024)};
+}
+
+std::vector<GemmTiles> default_gemm_candidates(bool quick) {
+  std::vector<GemmTiles> c;
+  for (int tm : quick ? std::vector<int>{4, 8} : std::vector<int>{2, 4, 8, 10, 12, 14}) c.push_back({tm, 32, 64});
+  if (!quick)
+    for (int pr : {16, 128}) c.push_back({6, 32, pr});
+  return c;
+}
+
+std::vector<ConvShape> default_conv_shapes(bool quick) {
+  // ResNet-18's kinds of layer at 128x160 input, batch 2: 3x3 at stride 1
+  // and 2, the 1x1 stride-2 downsample, the 7x7 stem.
+  std::vector<ConvShape> s = {{2, 64, 64, 32, 40, 3, 1, 1}, {2, 64, 128, 32, 40, 3, 2, 1}};
+  if (quick) return s;
+  s.push_back({2, 64, 128, 32, 40, 1, 2, 0});
+  s.push_back({2, 128, 128, 16, 20, 3, 1, 1});
+  s.push_back({2, 256, 256, 8, 10, 3, 1, 1});
+  s.push_back({2, 3, 64, 128, 160, 7, 2, 3});
+  return s;
+}
+
+TuneReport run_tuning(Runtime& rt, const TuneOptions& o) {
+  TuneReport rep;
+  if (o.gemm) tune_gemm(rt, o, &rep.rows);
+  if (o.clblast) tune_clblast(rt, o, &rep.rows);
+  if (o.conv) tune_conv(rt, o, &rep.rows);
+  choose(rep.rows, &rep.entries);
+  if (o.store && !rep.entries.empty()) rep.path = store_tuning(rt, rep.entries);
+  return rep;
+}
+
+void run_quick_tuning(Runtime& rt) {
+  std::fprintf(stderr, "clgraph: CLGRAPH_TUNE=first-use: a quick tuning of %s (once; `clgraph bench tune` does a full one)\n",
+               rt.device().name.c_str());
+  TuneOptions o;
+  o.quick = true;
+  o.clblast = !rt.device().is_cpu;
+  o.repeat = 3;
+  o.warmup_seconds = 0.05;
+  try {
+    const TuneReport rep = run_tuning(rt, o);
+    std::fprintf(stderr, "clgraph: tuning written to %s\n", rep.path.c_str());
+  } catch (const std::exception& e) {
+    tuning_warning(std::string("the quick tuning (CLGRAPH_TUNE=first-use) failed: ") + e.what() +
+                   "; the built-in defaults are used");
+  }
+}
+
+}  // namespace clg

@@ -1,0 +1,77 @@
+#pragma once
+// The tuner behind `clgraph bench tune` and CLGRAPH_TUNE=first-use: times
+// the candidate parameters of the own GEMM kernel (its tiles), of CLBlast's
+// GEMM kernels (CLBlast's in-process tuner's pick against its defaults)
+// and of each convolution pass (its algorithm, and conv_fwd_t's pixel
+// tile) on the device at hand, checks each candidate's result against the
+// default's (a candidate that differs is rejected, never cached), and
+// caches each shape class's fastest choice (graph/tuning.h).
+#include <nlohmann/json.hpp>
+
+#include <cstdint>
+#include <string>
+#include <vector>
+
+#include "graph/ops/conv.h"
+#include "graph/ops/matmul.h"
+#include "graph/tuning.h"
+
+namespace clg {
+
+class Runtime;
+
+struct ConvShape {
+  int64_t n = 4, c = 64, k = 64, h = 32, w = 40, kernel = 3, stride = 1, padding = 1;
+  PaddingMode mode = PaddingMode::Zeros;
+};
+std::string conv_shape_name(const ConvShape& s);  // "4x64x32x40 k3 s1 p1 -> 64"
+
+struct TuneOptions {
+  bool gemm = true, conv = true;
+  bool clblast = false;  // CLBlast's GEMM kernels (CLBlast's own tuner, then timed here)
+  bool quick = false;    // fewer shapes and candidates
+  std::vector<GemmDims> gemm_shapes;  // empty: default_gemm_shapes
+  std::vector<ConvShape> conv_shapes;  // empty: default_conv_shapes
+  std::vector<GemmTiles> gemm_candidates;  // empty: default_gemm_candidates (the default tiles always run)
+  int repeat = 5;               // timed runs per candidate (median)
+  double warmup_seconds = 0.1;  // each candidate runs this long first (and at least twice)
+  double clblast_fraction = 0.02;  // the share of CLBlast's search space its tuner tries
+  bool store = true;            // write the winners to the device's tuning file
+};
+
+// One candidate measured on one shape.
+struct TuneRow {
+  std::string kind;       // "gemm", "clblast/<kernel>", "conv/forward", "conv/input_grad", "conv/weight_grad"
+  std::string key;        // the shape class its entry is cached under
+  std::string shape;      // the shape measured
+  std::string candidate;  // e.g. "TM=8 TN=32 PACK_ROWS=64", "lanes_in_place FP=10"
+  nlohmann::json choice;
+  bool is_default = false;
+  double seconds = 0;  // median of the repeats
+  double flops = 0;    // per run
+  double max_rel_diff = 0;  // against the default's result, relative to its largest magnitude
+  bool rejected = false;    // result differs (or it failed to build or run: why)
+  std::string why;
+  bool chosen = false;  // its class's winner
+};
+
+struct TuneReport {
+  std::vector<TuneRow> rows;
+  TuningEntries entries;  // the winners, per shape class
+  std::string path;       // the tuning file written ("" unless stored)
+};
+
+TuneReport run_tuning(Runtime& rt, const TuneOptions& opts);
+
+// CLGRAPH_TUNE=first-use: a quick tuning of GEMM and convolution, stored;
+// a failure is a warning, and the defaults stay.
+void run_quick_tuning(Runtime& rt);
+
+std::vector<GemmDims> default_gemm_shapes(bool quick);
+std::vector<GemmTiles> default_gemm_candidates(bool quick);
+std::vector<ConvShape> default_conv_shapes(bool quick);
+
+// The largest |a - b| over the largest |b| (at least 1); NaN anywhere: NaN.
+double max_rel_diff(const std::vector<double>& a, const std::vector<double>& b);
+
+}  // namespace clg
