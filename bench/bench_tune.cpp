@@ -72,11 +72,15 @@ void parse_shape(const std::string& spec, TuneOptions* o) {
 
 TuneOptions options_from(const cli::Args& a, const Runtime& rt) {
   TuneOptions o;
-  const bool any = a.flag("gemm") || a.flag("conv") || a.flag("clblast");
+  for (const std::string& path : split(a.str("clblast-json"), ','))
+    o.clblast_results.push_back(read_clblast_tuner_json(path));
+  o.clblast_tuner = a.flag("clblast-tuner");
+  const bool clblast = a.flag("clblast") || o.clblast_tuner || !o.clblast_results.empty();
+  const bool any = a.flag("gemm") || a.flag("conv") || clblast;
   o.gemm = !any || a.flag("gemm");
   o.conv = !any || a.flag("conv");
   // CLBlast runs where Auto may pick it: devices other than CPUs.
-  o.clblast = any ? a.flag("clblast") : !rt.device().is_cpu;
+  o.clblast = any ? clblast : !rt.device().is_cpu;
   o.quick = a.flag("quick");
   o.repeat = static_cast<int>(a.integer("repeat"));
   o.warmup_seconds = a.number("warmup");
@@ -120,12 +124,18 @@ cli::Args bench_tune_args() {
       "time, GFLOP/s and the share of the measured fp32 peak, and caches each shape class's winner in "
       "<cache dir>/tuning-<hash>.json, keyed by device name, vendor, driver and OpenCL version. The GEMM "
       "candidates are the own kernel's tiles (TM rows x 32 columns, PACK_ROWS), the convolution ones each pass's "
-      "algorithms and conv_fwd_t's pixel tiles; CLBlast's are its in-process tuner's pick for Xgemm and "
-      "XgemmDirect against its defaults, handed to CLBlast through OverrideParameters. The ops use the cached "
+      "algorithms and conv_fwd_t's pixel tiles; CLBlast's (Xgemm, XgemmDirect) its defaults, a few changes of "
+      "them, the results of CLBlast's tuner binaries given with --clblast-json and, with --clblast-tuner, its "
+      "in-process tuner's pick, handed to CLBlast through OverrideParameters. The ops use the cached "
       "choices under CLGRAPH_TUNE=use (the default); without --gemm, --conv or --clblast all run that apply "
       "(CLBlast not on CPUs, where the own kernel always runs).",
       {cli::flag("gemm", "tune the own GEMM kernel's tiles"), cli::flag("conv", "tune the convolution passes"),
-       cli::flag("clblast", "tune CLBlast's GEMM kernels (CLBlast's tuner, then timed here)"),
+       cli::flag("clblast", "tune CLBlast's GEMM kernels (on the GEMM shapes)"),
+       cli::text("clblast-json", "FILES",
+                 "results of CLBlast's tuner binaries to time as candidates, comma-separated (clblast-utils' "
+                 "clblast_tuner_xgemm and clblast_tuner_xgemm_direct write clblast_xgemm_1_32.json, "
+                 "clblast_xgemm_direct_1_32.json, ... into their working directory); implies --clblast"),
+       cli::flag("clblast-tuner", "also CLBlast's in-process tuner's pick (minutes on PoCL); implies --clblast"),
        cli::flag("quick", "fewer shapes and candidates (what CLGRAPH_TUNE=first-use runs)"),
        cli::text("shapes", "LIST",
                  "shapes to tune instead of the built-in set, comma-separated: gemm:MxNxK, "

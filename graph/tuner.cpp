@@ -6,9 +6,11 @@
 #include <chrono>
 #include <cmath>
 #include <cstdio>
+#include <fstream>
 #include <map>
 #include <memory>
 #include <set>
+#include <sstream>
 #include <unordered_map>
 
 #include "graph/autodiff.h"
@@ -116,44 +118,82 @@ std::map<std::string, size_t> clblast_tuner_pick(Runtime& rt, const std::string&
   return {p.begin(), p.end()};
 }
 
-std::string parameters_name(const std::map<std::string, size_t>& p) {
-  std::string s;
-  for (const auto& [k, v] : p) s += (s.empty() ? "" : " ") + k + "=" + std::to_string(v);
-  return s;
+struct ClblastCandidate {
+  std::string name;
+  std::map<std::string, size_t> parameters;
+};
+
+// Small changes of CLBlast's defaults that keep its kernels' constraints
+// for the defaults CLBlast 1.5 has for CPUs and most GPUs (a set that
+// breaks them on some device fails to build there and is rejected).
+std::vector<std::map<std::string, size_t>> clblast_deltas(const std::string& kernel) {
+  if (kernel == "XgemmDirect") return {{{"WGD", 32}}, {{"WGD", 8}}, {{"VWMD", 2}, {"VWND", 2}}};
+  return {{{"MWG", 64}, {"NWG", 64}}, {{"KWG", 16}}};
+}
+
+std::vector<ClblastCandidate> clblast_candidates(Runtime& rt, const std::string& kernel, const GemmDims& d,
+                                                 const TuneOptions& o) {
+  const std::map<std::string, size_t> def = clblast_default_parameters(rt, kernel, d.dtype);
+  std::vector<ClblastCandidate> c = {{"CLBlast's defaults", def}};
+  auto add = [&](const std::string& name, const std::map<std::string, size_t>& p) {
+    for (const ClblastCandidate& e : c)
+      if (e.parameters == p) return;
+    c.push_back({name, p});
+  };
+  for (const auto& delta : clblast_deltas(kernel)) {
+    std::map<std::string, size_t> p = def;
+    std::string name;
+    for (const auto& [k, v] : delta)
+      if (p.count(k)) p[k] = v, name += (name.empty() ? "" : " ") + k + "=" + std::to_string(v);
+    add(name, p);
+    if (o.quick) break;
+  }
+  for (const ClblastTunerResult& r : o.clblast_results)
+    if (r.kernel == kernel && r.dtype == d.dtype) add("from " + r.path, r.parameters);
+  if (o.clblast_tuner) add("CLBlast's tuner", clblast_tuner_pick(rt, kernel, d, o.clblast_fraction));
+  return c;
+}
+
+// Whether CLBlast's GEMM runs `kernel` for d: XgemmDirect below its
+// GemmRoutine's XGEMM_MIN_INDIRECT_SIZE (cubed, against M*N*K), Xgemm from
+// there on.
+bool clblast_runs(Runtime& rt, const std::string& kernel, const GemmDims& d) {
+  std::unordered_map<std::string, size_t> p;
+  size_t min_indirect = 896;
+  if (clblast::RetrieveParameters(rt.device().id, "GemmRoutine", d.dtype == DType::F64 ? clblast::Precision::kDouble
+                                                                                         : clblast::Precision::kSingle,
+                                  p) == clblast::StatusCode::kSuccess &&
+      p.count("XGEMM_MIN_INDIRECT_SIZE"))
+    min_indirect = p["XGEMM_MIN_INDIRECT_SIZE"];
+  const double cube = static_cast<double>(min_indirect) * static_cast<double>(min_indirect) * static_cast<double>(min_indirect);
+  const bool direct = static_cast<double>(d.m) * static_cast<double>(d.n) * static_cast<double>(d.k) < cube;
+  return direct == (kernel == "XgemmDirect");
 }
 
 void tune_clblast(Runtime& rt, const TuneOptions& o, std::vector<TuneRow>* rows) {
   const std::vector<GemmDims> shapes = o.gemm_shapes.empty() ? default_gemm_shapes(o.quick) : o.gemm_shapes;
+  const DType t = shapes.front().dtype;
   for (const std::string& kernel : clblast_tuned_kernels()) {
-    const DType t = shapes.front().dtype;
     const std::string key = clblast_tuning_key(kernel, t);
-    std::vector<std::map<std::string, size_t>> cands = {clblast_default_parameters(rt, kernel, t)};
-    std::string tuner_error;
-    try {
-      cands.push_back(clblast_tuner_pick(rt, kernel, shapes.front(), o.clblast_fraction));
-    } catch (const std::exception& e) {
-      tuner_error = e.what();
-    }
-    for (const GemmDims& d : shapes) {
-      if (d.dtype != t) continue;
+    std::vector<GemmDims> runs_it;
+    for (const GemmDims& d : shapes)
+      if (d.dtype == t && clblast_runs(rt, kernel, d)) runs_it.push_back(d);
+    if (runs_it.empty()) continue;
+    const std::vector<ClblastCandidate> cands = clblast_candidates(rt, kernel, runs_it.front(), o);
+    for (const GemmDims& d : runs_it) {
       std::vector<double> ref;
       for (size_t i = 0; i < cands.size(); ++i) {
-        nlohmann::json choice(cands[i]);
-        TuneRow r = make_row("clblast/" + kernel, key, gemm_shape_name(d), parameters_name(cands[i]), choice, i == 0);
+        nlohmann::json choice(cands[i].parameters);
+        TuneRow r = make_row("clblast/" + kernel, key, gemm_shape_name(d), cands[i].name, choice, i == 0);
         r.flops = gemm_flops(d);
         ScopedTuningOverride scope(i == 0 ? TuningEntries{} : TuningEntries{{key, {{"choice", choice}}}});
         measure_gemm(rt, d, GemmBackend::CLBlast, nullptr, o, &ref, &r);
         rows->push_back(r);
       }
-      if (!tuner_error.empty()) {
-        TuneRow r = make_row("clblast/" + kernel, key, gemm_shape_name(d), "CLBlast's tuner", nlohmann::json::object(), false);
-        r.rejected = true, r.why = tuner_error;
-        rows->push_back(r);
-      }
     }
   }
   ScopedTuningOverride none({});
-  for (const std::string& kernel : clblast_tuned_kernels()) set_clblast_parameters(rt, kernel, shapes.front().dtype, {});
+  for (const std::string& kernel : clblast_tuned_kernels()) set_clblast_parameters(rt, kernel, t, {});
 }
 
 const char* const kPasses[] = {"forward", "input_grad", "weight_grad"};
@@ -253,8 +293,14 @@ void tune_conv(Runtime& rt, const TuneOptions& o, std::vector<TuneRow>* rows) {
     tune_conv_shape(rt, s, DType::F32, o, rows);
 }
 
+// A candidate replaces the default only where it takes at most this share
+// of the default's time: smaller differences are within the noise of
+// a shared machine, and would cache a choice at random.
+constexpr double kMinGain = 0.97;
+
 // Per shape class, the candidate fastest over all the class's shapes (of
-// those measured on each and never rejected; the default on ties).
+// those measured on each and never rejected), where it beats the default
+// by kMinGain; else the default.
 void choose(std::vector<TuneRow>& rows, TuningEntries* entries) {
   std::map<std::string, std::set<std::string>> shapes_of;
   for (const TuneRow& r : rows) shapes_of[r.key].insert(r.shape);
@@ -277,8 +323,9 @@ void choose(std::vector<TuneRow>& rows, TuningEntries* entries) {
     for (const auto& [choice, s] : by_choice) {
       if (s.is_default) def = &s;
       if (s.rejected || s.shapes != shapes_of[key]) continue;
-      if (!best || s.seconds < best->seconds || (s.seconds == best->seconds && s.is_default)) best = &s;
+      if (!best || s.seconds < best->seconds) best = &s;
     }
+    if (def && best && best != def && !(best->seconds <= kMinGain * def->seconds)) best = def;
     if (!best) continue;
     nlohmann::json e = {{"choice", best->choice},
                         {"candidate", best->name},
@@ -293,6 +340,42 @@ void choose(std::vector<TuneRow>& rows, TuningEntries* entries) {
 }
 
 }  // namespace
+
+ClblastTunerResult read_clblast_tuner_json(const std::string& path) {
+  std::ifstream in(path);
+  if (!in) throw Error("CLBlast tuner result " + path + ": cannot be read");
+  std::stringstream text;
+  text << in.rdbuf();
+  const nlohmann::json j = nlohmann::json::parse(text.str(), nullptr, false);
+  const char* expected = " (expected the JSON a CLBlast tuner writes, e.g. clblast_tuner_xgemm_direct's "
+                         "clblast_xgemm_direct_1_32.json)";
+  if (j.is_discarded() || !j.is_object() || !j.contains("kernel_family") || !j.contains("precision") ||
+      !j.contains("best_parameters") || !j["best_parameters"].is_string())
+    throw Error("CLBlast tuner result " + path + ": no kernel_family, precision and best_parameters" + expected);
+  ClblastTunerResult r;
+  r.path = path;
+  const std::string family = j["kernel_family"].is_string() ? j["kernel_family"].get<std::string>() : "";
+  if (family == "xgemm_1" || family == "xgemm_2")
+    r.kernel = "Xgemm";
+  else if (family == "xgemm_direct_1" || family == "xgemm_direct_2")
+    r.kernel = "XgemmDirect";
+  else
+    throw Error("CLBlast tuner result " + path + ": kernel_family '" + family +
+                "' is none of the GEMM kernels clgraph tunes (xgemm_1, xgemm_2, xgemm_direct_1, xgemm_direct_2)");
+  const std::string precision = j["precision"].is_string() ? j["precision"].get<std::string>() : j["precision"].dump();
+  if (precision != "32" && precision != "64")
+    throw Error("CLBlast tuner result " + path + ": precision " + precision + " (clgraph runs 32 and 64)");
+  r.dtype = precision == "64" ? DType::F64 : DType::F32;
+  std::istringstream params(j["best_parameters"].get<std::string>());
+  std::string kv;
+  while (params >> kv) {
+    const size_t eq = kv.find('=');
+    if (eq == std::string::npos) throw Error("CLBlast tuner result " + path + ": best_parameters has '" + kv + "'");
+    if (kv.substr(0, eq) == "PRECISION") continue;
+    r.parameters[kv.substr(0, eq)] = std::stoul(kv.substr(eq + 1));
+  }
+  return r;
+}
 
 std::string conv_shape_name(const ConvShape& s) {
   return std::to_string(s.n) + "x" + std::to_string(s.c) + "x" + std::to_string(s.h) + "x" + std::to_string(s.w) +

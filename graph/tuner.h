@@ -9,6 +9,7 @@
 #include <nlohmann/json.hpp>
 
 #include <cstdint>
+#include <map>
 #include <string>
 #include <vector>
 
@@ -26,9 +27,23 @@ struct ConvShape {
 };
 std::string conv_shape_name(const ConvShape& s);  // "4x64x32x40 k3 s1 p1 -> 64"
 
+// A CLBlast tuner binary's result (clblast-utils: clblast_tuner_xgemm,
+// clblast_tuner_xgemm_direct write clblast_<family>_<precision>.json into
+// the working directory): the kernel it tuned and its best parameters.
+struct ClblastTunerResult {
+  std::string path, kernel;  // "Xgemm" or "XgemmDirect"
+  DType dtype = DType::F32;
+  std::map<std::string, size_t> parameters;
+};
+ClblastTunerResult read_clblast_tuner_json(const std::string& path);  // throws clg::Error naming the file
+
 struct TuneOptions {
   bool gemm = true, conv = true;
-  bool clblast = false;  // CLBlast's GEMM kernels (CLBlast's own tuner, then timed here)
+  // CLBlast's GEMM kernels: its defaults, a few changes of them, the
+  // results of its tuner binaries given (clblast_results) and, where
+  // clblast_tuner, its in-process tuner's pick (minutes on PoCL).
+  bool clblast = false, clblast_tuner = false;
+  std::vector<ClblastTunerResult> clblast_results;
   bool quick = false;    // fewer shapes and candidates
   std::vector<GemmDims> gemm_shapes;  // empty: default_gemm_shapes
   std::vector<ConvShape> conv_shapes;  // empty: default_conv_shapes
