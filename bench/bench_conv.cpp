@@ -210,7 +210,7 @@ int bench_conv_main(int argc, char** argv) {
       std::printf("%-12s %10s %10s %8s %8s %10s %10s %8s  %s\n", "pass", "step ms", "GFLOP/s", "% peak", "GB/s",
                   "looped ms", "GFLOP/s", "% peak", "algorithm");
     }
-    const ConvAlgorithmChoice choice = conv_algorithms({N, C, H, W}, {K, C, ks, ks}, static_cast<int>(stride),
+    const ConvAlgorithmChoice choice = conv_algorithms(rt, {N, C, H, W}, {K, C, ks, ks}, static_cast<int>(stride),
                                                        static_cast<int>(pad), mode);
     const std::map<std::string, std::string> algorithm_of = {
         {"forward", choice.forward}, {"input_grad", choice.input_grad}, {"weight_grad", choice.weight_grad}};

@@ -337,6 +337,16 @@ TEST_F(Tuning, ClblastTunerResultsReachClblastThroughOverrideParameters) {
   }
 }
 
+TEST_F(Tuning, TheSettingTakesItsThreeModesOnly) {
+  try {
+    ScopedSetting bad("CLGRAPH_TUNE", "always");
+    ADD_FAILURE() << "CLGRAPH_TUNE=always is refused";
+  } catch (const Error& e) {
+    EXPECT_NE(std::string(e.what()).find("off, use or first-use"), std::string::npos) << e.what();
+  }
+  EXPECT_EQ(tune_mode(), TuneMode::Use) << "the default";
+}
+
 TEST_F(Tuning, FirstUseTunesOnceWhereNothingIsCached) {
   ScopedSetting first("CLGRAPH_TUNE", "first-use");
   ASSERT_FALSE(fs::exists(path()));
