@@ -25,7 +25,7 @@ struct State {
   std::map<std::string, std::shared_ptr<const TuningEntries>> files;
   std::set<std::string> warned;
   std::set<std::string> first_use_tried;
-  const TuningEntries* override_entries = nullptr;
+  std::unique_ptr<const TuningEntries> override_entries;
 };
 
 State& state() {
@@ -173,14 +173,13 @@ ScopedTuningOverride::ScopedTuningOverride(TuningEntries entries) {
   State& s = state();
   std::lock_guard<std::mutex> lock(s.mu);
   if (s.override_entries) throw Error("ScopedTuningOverride: scopes do not nest");
-  s.override_entries = new TuningEntries(std::move(entries));
+  s.override_entries = std::make_unique<const TuningEntries>(std::move(entries));
 }
 
 ScopedTuningOverride::~ScopedTuningOverride() {
   State& s = state();
   std::lock_guard<std::mutex> lock(s.mu);
-  delete s.override_entries;
-  s.override_entries = nullptr;
+  s.override_entries.reset();
 }
 
 int64_t tuning_bucket(int64_t v, int64_t base) {

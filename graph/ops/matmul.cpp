@@ -14,16 +14,15 @@
 #include <map>
 #include <mutex>
 #include <optional>
-#include <set>
-#include <unordered_map>
 #include <sstream>
+#include <unordered_map>
 
 #include "graph/op.h"
 #include "graph/ops.h"
+#include "graph/tuning.h"
 #include "kernel_args/gemm.h"
 #include "runtime/cl_error.h"
 #include "runtime/runtime.h"
-#include "graph/tuning.h"
 #include "runtime/settings.h"
 
 namespace clg {
