@@ -6,9 +6,11 @@
 #include <chrono>
 #include <cmath>
 #include <cstdio>
+#include <functional>
 #include <fstream>
 #include <map>
 #include <memory>
+#include <optional>
 #include <set>
 #include <sstream>
 #include <unordered_map>
@@ -62,23 +64,64 @@ double gemm_flops(const GemmDims& d) {
          static_cast<double>(d.k);
 }
 
-// Times one GEMM and checks it against `ref` (filled by the first call).
-void measure_gemm(Runtime& rt, const GemmDims& d, GemmBackend backend, const GemmTiles* tiles,
-                  const TuneOptions& o, std::vector<double>* ref, TuneRow* r) {
-  try {
-    warm_up(o.warmup_seconds, [&] { time_gemm(rt, d, backend, 1, false, tiles); });
-    const GemmTiming t = time_gemm(rt, d, backend, o.repeat, true, tiles);
-    r->seconds = median(t.runs);
-    if (ref->empty()) {
-      *ref = t.c;
-    } else {
-      r->max_rel_diff = max_rel_diff(t.c, *ref);
-      if (!(r->max_rel_diff <= tolerance(d.dtype)))
-        r->rejected = true, r->why = "result differs from the default's";
+// One candidate in a round of alternated timings: its row, and one timed
+// run of it (seconds).
+struct Trial {
+  TuneRow* row;
+  std::function<double()> once;
+  std::vector<double> runs;
+};
+
+// Warms every candidate up, then times them in turn, round after round, so
+// that the load of a shared machine falls on all of them alike (timed one
+// after another, a candidate measured in a busy second loses by chance).
+// A candidate that throws is rejected; each row's seconds are the median of
+// its rounds.
+void alternate(std::vector<Trial>& trials, const TuneOptions& o) {
+  auto guarded = [](Trial& t, const std::function<void()>& f) {
+    if (t.row->rejected) return;
+    try {
+      f();
+    } catch (const std::exception& e) {
+      t.row->rejected = true, t.row->why = e.what();
     }
-  } catch (const std::exception& e) {
-    r->rejected = true, r->why = e.what();
+  };
+  for (Trial& t : trials) guarded(t, [&] { warm_up(o.warmup_seconds, t.once); });
+  for (int r = 0; r < std::max(1, o.repeat); ++r)
+    for (Trial& t : trials) guarded(t, [&] { t.runs.push_back(t.once()); });
+  for (Trial& t : trials) t.row->seconds = median(t.runs);
+}
+
+// Checks row r's result against the default's (`ref`, the first one).
+void check_result(const std::vector<double>& out, DType t, std::vector<double>* ref, TuneRow* r) {
+  if (ref->empty()) {
+    *ref = out;
+    return;
   }
+  r->max_rel_diff = max_rel_diff(out, *ref);
+  if (!(r->max_rel_diff <= tolerance(t))) r->rejected = true, r->why = "result differs from the default's";
+}
+
+// Times the GEMM d of every row (rows[0]: the default) alternated, each
+// run with `tiles` (the own kernel) or under `entries` (CLBlast's).
+void measure_gemms(Runtime& rt, const GemmDims& d, GemmBackend backend, const std::vector<GemmTiles>& tiles,
+                   const std::vector<TuningEntries>& entries, const TuneOptions& o, std::vector<TuneRow>& rows) {
+  std::vector<Trial> trials;
+  std::vector<double> ref;
+  for (size_t i = 0; i < rows.size(); ++i) {
+    auto run = [&rt, &d, backend, &tiles, &entries, i](bool keep) {
+      std::optional<ScopedTuningOverride> scope;
+      if (!entries.empty()) scope.emplace(entries[i]);
+      return time_gemm(rt, d, backend, 1, keep, tiles.empty() ? nullptr : &tiles[i]);
+    };
+    try {
+      check_result(run(true).c, d.dtype, &ref, &rows[i]);
+    } catch (const std::exception& e) {
+      rows[i].rejected = true, rows[i].why = e.what();
+    }
+    trials.push_back({&rows[i], [run] { return run(false).runs.at(0); }, {}});
+  }
+  alternate(trials, o);
 }
 
 void tune_gemm(Runtime& rt, const TuneOptions& o, std::vector<TuneRow>* rows) {
@@ -89,13 +132,14 @@ void tune_gemm(Runtime& rt, const TuneOptions& o, std::vector<TuneRow>* rows) {
     if (std::find(cands.begin(), cands.end(), t) == cands.end()) cands.push_back(t);
   }
   for (const GemmDims& d : o.gemm_shapes.empty() ? default_gemm_shapes(o.quick) : o.gemm_shapes) {
-    std::vector<double> ref;
+    std::vector<TuneRow> shape_rows;
     for (size_t i = 0; i < cands.size(); ++i) {
-      TuneRow r = make_row("gemm", gemm_tuning_key(d), gemm_shape_name(d), gemm_tiles_name(cands[i]), tiles_json(cands[i]), i == 0);
-      r.flops = gemm_flops(d);
-      measure_gemm(rt, d, GemmBackend::Own, &cands[i], o, &ref, &r);
-      rows->push_back(r);
+      shape_rows.push_back(make_row("gemm", gemm_tuning_key(d), gemm_shape_name(d), gemm_tiles_name(cands[i]),
+                                    tiles_json(cands[i]), i == 0));
+      shape_rows.back().flops = gemm_flops(d);
     }
+    measure_gemms(rt, d, GemmBackend::Own, cands, {}, o, shape_rows);
+    rows->insert(rows->end(), shape_rows.begin(), shape_rows.end());
   }
 }
 
@@ -181,30 +225,21 @@ void tune_clblast(Runtime& rt, const TuneOptions& o, std::vector<TuneRow>* rows)
     if (runs_it.empty()) continue;
     const std::vector<ClblastCandidate> cands = clblast_candidates(rt, kernel, runs_it.front(), o);
     for (const GemmDims& d : runs_it) {
-      std::vector<double> ref;
+      std::vector<TuneRow> shape_rows;
+      std::vector<TuningEntries> entries;
       for (size_t i = 0; i < cands.size(); ++i) {
         nlohmann::json choice(cands[i].parameters);
-        TuneRow r = make_row("clblast/" + kernel, key, gemm_shape_name(d), cands[i].name, choice, i == 0);
-        r.flops = gemm_flops(d);
-        ScopedTuningOverride scope(i == 0 ? TuningEntries{} : TuningEntries{{key, {{"choice", choice}}}});
-        measure_gemm(rt, d, GemmBackend::CLBlast, nullptr, o, &ref, &r);
-        rows->push_back(r);
+        shape_rows.push_back(make_row("clblast/" + kernel, key, gemm_shape_name(d), cands[i].name, choice, i == 0));
+        shape_rows.back().flops = gemm_flops(d);
+        entries.push_back(i == 0 ? TuningEntries{} : TuningEntries{{key, {{"choice", choice}}}});
       }
+      measure_gemms(rt, d, GemmBackend::CLBlast, {}, entries, o, shape_rows);
+      rows->insert(rows->end(), shape_rows.begin(), shape_rows.end());
     }
   }
   ScopedTuningOverride none({});
   for (const std::string& kernel : clblast_tuned_kernels()) set_clblast_parameters(rt, kernel, t, {});
 }
-
-const char* const kPasses[] = {"forward", "input_grad", "weight_grad"};
-
-// One convolution's three passes as the training graph runs them, under a
-// tuning `entries`: each pass's output, and its launches' median seconds
-// replayed back to back (`timed` passes only).
-struct ConvRun {
-  std::map<std::string, std::vector<double>> out;
-  std::map<std::string, double> seconds;
-};
 
 std::vector<double> pattern(int64_t n, int64_t mul) {
   std::vector<double> v(static_cast<size_t>(n));
@@ -212,52 +247,53 @@ std::vector<double> pattern(int64_t n, int64_t mul) {
   return v;
 }
 
-ConvRun run_conv(Runtime& rt, const ConvShape& s, DType t, const TuningEntries& entries,
-                 const std::set<std::string>& timed, const TuneOptions& o) {
-  ScopedTuningOverride scope(entries);
-  Graph g(t);
-  Tensor x = g.input("x", {s.n, s.c, s.h, s.w});
-  Tensor w = g.param("w", {s.k, s.c, s.kernel, s.kernel}, Init::uniform(-0.1, 0.1, 1));
-  Tensor y = conv2d(x, w, Tensor(), static_cast<int>(s.stride), static_cast<int>(s.padding), s.mode);
-  Tensor gy = g.input("gy", y.shape());
-  Gradients grads = backward(sum(mul(y, gy)), {x, w});
-  StateStore store(rt);
-  Executable exe(rt, g, store, {{y, grads[x], grads[w]}});
-  exe.set_input(x, pattern(x.numel(), 7919));
-  exe.set_input(gy, pattern(gy.numel(), 104729));
-  exe.run();
-  exe.finish();
-  ConvRun r;
-  r.out["forward"] = exe.read(y);
-  r.out["input_grad"] = exe.read(grads[x]);
-  r.out["weight_grad"] = exe.read(grads[w]);
-  std::map<std::string, std::string> pass_of;
-  for (const auto& n : g.nodes()) {
-    if (n.op == "conv2d") pass_of[n.label] = "forward";
-    if (n.op == "conv2d_grad_input" || n.op == "reflect_pad2d_grad") pass_of[n.label] = "input_grad";
-    if (n.op == "conv2d_grad_weight") pass_of[n.label] = "weight_grad";
-  }
-  std::map<std::string, std::vector<size_t>> launches_of;
-  for (size_t i = 0; i < exe.launches().size(); ++i) {
-    auto it = pass_of.find(exe.launches()[i].name.substr(0, exe.launches()[i].name.rfind(':')));
-    if (it != pass_of.end()) launches_of[it->second].push_back(i);
-  }
-  for (const std::string& p : timed) {
-    auto once = [&] {
-      exe.replay(launches_of[p]);
-      exe.finish();
-    };
-    warm_up(o.warmup_seconds, once);
-    std::vector<double> secs;
-    for (int i = 0; i < std::max(1, o.repeat); ++i) {
-      const auto t0 = std::chrono::steady_clock::now();
-      once();
-      secs.push_back(std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count());
+// One convolution's three passes as the training graph runs them, compiled
+// under a tuning `entries`: each pass's output after one step, and one
+// timed replay of a pass's launches back to back.
+class ConvCase {
+ public:
+  ConvCase(Runtime& rt, const ConvShape& s, DType t, const TuningEntries& entries) : g_(t), store_(rt) {
+    ScopedTuningOverride scope(entries);
+    Tensor x = g_.input("x", {s.n, s.c, s.h, s.w});
+    Tensor w = g_.param("w", {s.k, s.c, s.kernel, s.kernel}, Init::uniform(-0.1, 0.1, 1));
+    Tensor y = conv2d(x, w, Tensor(), static_cast<int>(s.stride), static_cast<int>(s.padding), s.mode);
+    Tensor gy = g_.input("gy", y.shape());
+    Gradients grads = backward(sum(mul(y, gy)), {x, w});
+    exe_ = std::make_unique<Executable>(rt, g_, store_, CompileOptions{{y, grads[x], grads[w]}});
+    exe_->set_input(x, pattern(x.numel(), 7919));
+    exe_->set_input(gy, pattern(gy.numel(), 104729));
+    exe_->run();
+    exe_->finish();
+    out_["forward"] = exe_->read(y);
+    out_["input_grad"] = exe_->read(grads[x]);
+    out_["weight_grad"] = exe_->read(grads[w]);
+    std::map<std::string, std::string> pass_of;
+    for (const auto& n : g_.nodes()) {
+      if (n.op == "conv2d") pass_of[n.label] = "forward";
+      if (n.op == "conv2d_grad_input" || n.op == "reflect_pad2d_grad") pass_of[n.label] = "input_grad";
+      if (n.op == "conv2d_grad_weight") pass_of[n.label] = "weight_grad";
     }
-    r.seconds[p] = median(secs);
+    for (size_t i = 0; i < exe_->launches().size(); ++i) {
+      const std::string& name = exe_->launches()[i].name;
+      auto it = pass_of.find(name.substr(0, name.rfind(':')));
+      if (it != pass_of.end()) launches_of_[it->second].push_back(i);
+    }
   }
-  return r;
-}
+  const std::vector<double>& out(const std::string& pass) const { return out_.at(pass); }
+  double time(const std::string& pass) {
+    const auto t0 = std::chrono::steady_clock::now();
+    exe_->replay(launches_of_[pass]);
+    exe_->finish();
+    return std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  }
+
+ private:
+  Graph g_;
+  StateStore store_;
+  std::unique_ptr<Executable> exe_;
+  std::map<std::string, std::vector<double>> out_;
+  std::map<std::string, std::vector<size_t>> launches_of_;
+};
 
 void tune_conv_shape(Runtime& rt, const ConvShape& s, DType t, const TuneOptions& o, std::vector<TuneRow>* rows) {
   const Shape x = {s.n, s.c, s.h, s.w}, w = {s.k, s.c, s.kernel, s.kernel};
@@ -265,24 +301,27 @@ void tune_conv_shape(Runtime& rt, const ConvShape& s, DType t, const TuneOptions
       x, w, static_cast<int>(s.stride), static_cast<int>(s.padding), s.mode, t, o.quick);
   const int64_t hout = (s.h + 2 * s.padding - s.kernel) / s.stride + 1, wout = (s.w + 2 * s.padding - s.kernel) / s.stride + 1;
   const double flops = 2.0 * static_cast<double>(s.n * s.k * s.c * s.kernel * s.kernel * hout * wout);
-  const ConvRun ref = run_conv(rt, s, t, {}, {std::begin(kPasses), std::end(kPasses)}, o);
+  auto ref = std::make_shared<ConvCase>(rt, s, t, TuningEntries{});
+  std::vector<TuneRow> shape_rows;
+  std::vector<std::shared_ptr<ConvCase>> cases;
   for (const ConvTuningCandidate& c : cands) {
-    TuneRow r = make_row("conv/" + c.pass, c.key, conv_shape_name(s), c.name, c.choice, c.is_default);
-    r.flops = flops;
-    if (c.is_default) {
-      r.seconds = ref.seconds.at(c.pass);
-    } else {
-      try {
-        const ConvRun run = run_conv(rt, s, t, {{c.key, {{"choice", c.choice}}}}, {c.pass}, o);
-        r.seconds = run.seconds.at(c.pass);
-        r.max_rel_diff = max_rel_diff(run.out.at(c.pass), ref.out.at(c.pass));
-        if (!(r.max_rel_diff <= tolerance(t))) r.rejected = true, r.why = "result differs from the default's";
-      } catch (const std::exception& e) {
-        r.rejected = true, r.why = e.what();
-      }
+    shape_rows.push_back(make_row("conv/" + c.pass, c.key, conv_shape_name(s), c.name, c.choice, c.is_default));
+    shape_rows.back().flops = flops;
+    cases.push_back(ref);
+    if (c.is_default) continue;
+    try {
+      cases.back() = std::make_shared<ConvCase>(rt, s, t, TuningEntries{{c.key, {{"choice", c.choice}}}});
+      std::vector<double> reference = ref->out(c.pass);
+      check_result(cases.back()->out(c.pass), t, &reference, &shape_rows.back());
+    } catch (const std::exception& e) {
+      shape_rows.back().rejected = true, shape_rows.back().why = e.what();
     }
-    rows->push_back(r);
   }
+  std::vector<Trial> trials;
+  for (size_t i = 0; i < cands.size(); ++i)
+    trials.push_back({&shape_rows[i], [c = cases[i], pass = cands[i].pass] { return c->time(pass); }, {}});
+  alternate(trials, o);
+  rows->insert(rows->end(), shape_rows.begin(), shape_rows.end());
 }
 
 void tune_conv(Runtime& rt, const TuneOptions& o, std::vector<TuneRow>* rows) {
@@ -293,15 +332,11 @@ void tune_conv(Runtime& rt, const TuneOptions& o, std::vector<TuneRow>* rows) {
     tune_conv_shape(rt, s, DType::F32, o, rows);
 }
 
-// A candidate replaces the default only where it takes at most this share
-// of the default's time: smaller differences are within the noise of
-// a shared machine, and would cache a choice at random.
-constexpr double kMinGain = 0.97;
+}  // namespace
 
-// Per shape class, the candidate fastest over all the class's shapes (of
-// those measured on each and never rejected), where it beats the default
-// by kMinGain; else the default.
-void choose(std::vector<TuneRow>& rows, TuningEntries* entries) {
+TuningEntries choose_winners(std::vector<TuneRow>& rows) {
+  TuningEntries out;
+  TuningEntries* entries = &out;
   std::map<std::string, std::set<std::string>> shapes_of;
   for (const TuneRow& r : rows) shapes_of[r.key].insert(r.shape);
   struct Sum {
@@ -337,9 +372,8 @@ void choose(std::vector<TuneRow>& rows, TuningEntries* entries) {
     for (TuneRow& r : rows)
       if (r.key == key && r.choice == best->choice) r.chosen = true;
   }
+  return out;
 }
-
-}  // namespace
 
 ClblastTunerResult read_clblast_tuner_json(const std::string& path) {
   std::ifstream in(path);
@@ -429,7 +463,7 @@ TuneReport run_tuning(Runtime& rt, const TuneOptions& o) {
   if (o.gemm) tune_gemm(rt, o, &rep.rows);
   if (o.clblast) tune_clblast(rt, o, &rep.rows);
   if (o.conv) tune_conv(rt, o, &rep.rows);
-  choose(rep.rows, &rep.entries);
+  rep.entries = choose_winners(rep.rows);
   if (o.store && !rep.entries.empty()) rep.path = store_tuning(rt, rep.entries);
   return rep;
 }

@@ -78,6 +78,16 @@ struct TuneReport {
 
 TuneReport run_tuning(Runtime& rt, const TuneOptions& opts);
 
+// A candidate replaces the default only where it takes at most this share
+// of the default's time: smaller differences are within the noise of a
+// shared machine, and would cache a choice at random.
+constexpr double kMinGain = 0.97;
+
+// Per shape class, the candidate fastest over all the class's shapes (of
+// those measured on each and never rejected) where it beats the default by
+// kMinGain, else the default; marks the winners' rows chosen.
+TuningEntries choose_winners(std::vector<TuneRow>& rows);
+
 // CLGRAPH_TUNE=first-use: a quick tuning of GEMM and convolution, stored;
 // a failure is a warning, and the defaults stay.
 void run_quick_tuning(Runtime& rt);

@@ -218,6 +218,30 @@ TEST_F(Tuning, ConvTunerCoversEveryPassAndTheOpsFollowTheCache) {
   EXPECT_LE(max_rel_error(tuned.out, def.out), 1e-5);
 }
 
+TuneRow row(const std::string& key, const std::string& shape, int tm, double seconds, bool rejected = false) {
+  TuneRow r;
+  r.kind = "gemm", r.key = key, r.shape = shape, r.candidate = "TM=" + std::to_string(tm);
+  r.choice = {{"tm", tm}}, r.is_default = tm == 6, r.seconds = seconds, r.rejected = rejected;
+  return r;
+}
+
+TEST(TuningChoice, RejectedOrIncompleteCandidatesAndNoiseNeverWin) {
+  std::vector<TuneRow> rows = {
+      row("a", "s1", 6, 1.0),  row("a", "s1", 4, 0.5, true),  // fastest, but its result differed
+      row("a", "s1", 8, 0.99),                                // within the noise margin
+      row("b", "s1", 6, 1.0),  row("b", "s2", 6, 1.0),        // two shapes in class b
+      row("b", "s1", 8, 0.5),                                 // measured on one of them only
+      row("b", "s1", 10, 0.9), row("b", "s2", 10, 0.9),       // 0.9 of the default over both
+  };
+  const TuningEntries e = choose_winners(rows);
+  EXPECT_EQ(e.at("a").at("choice").at("tm"), 6);
+  EXPECT_EQ(e.at("b").at("choice").at("tm"), 10);
+  EXPECT_DOUBLE_EQ(e.at("b").at("seconds").get<double>(), 1.8);
+  EXPECT_DOUBLE_EQ(e.at("b").at("default_seconds").get<double>(), 2.0);
+  EXPECT_FALSE(rows[1].chosen);
+  EXPECT_TRUE(rows[0].chosen && rows[6].chosen && rows[7].chosen);
+}
+
 TEST_F(Tuning, ConvCandidatesKeepTheGraphsLayout) {
   // Stride 2 gathered by default: no in-place candidate may replace it.
   for (const ConvTuningCandidate& c :
