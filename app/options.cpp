@@ -166,6 +166,10 @@ Args infer_args() {
                   "read, network and write on three threads: auto (on, unless the device is the CPU, whose cores "
                   "the network already fills), on or off",
                   "auto", {"auto", "on", "off"}),
+      cli::integer("batch", "N",
+                   "images per run of the network (a folder or a video; the last run takes what is left): "
+                   "the same depth maps as one at a time, in fewer, larger launches",
+                   "1", 1, 64),
       cli::flag("json", "print the written files as JSON")};
   for (auto& o : weights_options()) opts.push_back(o);
   return Args("infer",
@@ -201,14 +205,22 @@ Args bench_infer_args() {
   return Args("bench infer",
               "Depth inference over a folder of images as `infer` runs it (decoding, network, resizing, PNG "
               "writing), pipelined and one image at a time, in one run: images/s and the share of the time in "
-              "the network. Without --weights the network has its seeded initial weights.",
+              "the network. Without --weights the network has its seeded initial weights. With --serve it times "
+              "only the network instead: it prints one JSON line when ready, then reads lines 'R' from stdin and "
+              "answers each with a JSON line {\"seconds\": [...]}, R runs of the network on --batch images "
+              "(bench/infer_vs_torch.py pairs them with PyTorch's); it ends at the end of its input.",
               {cli::text("weights", "FILE", "weights or checkpoint (default: seeded initial weights)"),
                cli::choice("model", "architecture without --weights", "monoindoor", {"monoindoor", "monodepth2"}),
                cli::integer("height", "H", "network input height", "256", 32, 4096, 32),
                cli::integer("width", "W", "network input width", "320", 32, 4096, 32),
+               cli::integer("batch", "N", "images per run of the network (as infer --batch)", "1", 1, 64),
                cli::integer("images", "N", "images in the folder", "20", 1, 100000),
                cli::integer("image-height", "H", "the images' height", "480", 8, 8192),
                cli::integer("image-width", "W", "the images' width", "640", 8, 8192),
+               cli::flag("profile", "also a per-kernel time table of the one-at-a-time pass's network runs"),
+               cli::integer("profile-top", "N", "with --profile, also the N launches (node:kernel) that took longest",
+                            "0", 0, 100000),
+               cli::flag("serve", "time the network's runs on request from stdin (see above)"),
                cli::text("device", "SEL", "device index or name substring"),
                cli::flag("json", "machine-readable output")});
 }

@@ -5,6 +5,8 @@
 #include <unistd.h>
 
 #include <algorithm>
+#include <chrono>
+#include <cstring>
 #include <cstdio>
 #include <filesystem>
 #include <functional>
@@ -254,7 +256,10 @@ int cmd_infer(int argc, char** argv) {
   auto cfg = model_config(file, weights, a);
   Runtime rt(runtime_options(a.str("device")));
   StateStore store(rt);
-  Predictor model(rt, store, cfg);
+  // No larger a batch than the images there are (a video's count is not known).
+  const int64_t batch = images.empty() ? a.integer("batch")
+                                       : std::min<int64_t>(a.integer("batch"), static_cast<int64_t>(images.size()));
+  Predictor model(rt, store, cfg, batch);
   std::vector<std::string> resampled;
   model.load(file, weights, /*pose=*/false, &resampled);
   print_notes(resampled, cfg);
@@ -271,13 +276,14 @@ int cmd_infer(int argc, char** argv) {
                       {"images", st.images},
                       {"seconds", st.seconds},
                       {"images_per_second", st.images_per_second()},
+                      {"batch", batch},
                       {"network_seconds", st.network_seconds}}
                      .dump(2)
               << "\n";
   } else {
-    std::printf("%zu images in %.2f s (%.2f images/s, %.0f%% of it in the network; %s)\n", st.images, st.seconds,
-                st.images_per_second(), 100 * st.network_share(),
-                overlap ? "reading and writing on threads of their own" : "one image at a time");
+    std::printf("%zu images in %.2f s (%.2f images/s, %.0f%% of it in the network, %lld a run; %s)\n", st.images,
+                st.seconds, st.images_per_second(), 100 * st.network_share(), static_cast<long long>(batch),
+                overlap ? "reading and writing on threads of their own" : "one stage at a time");
   }
   return 0;
 }
@@ -318,18 +324,90 @@ json infer_stats_json(const InferStats& st) {
 
 }  // namespace
 
+namespace {
+
+// The network of bench infer: --weights, else seeded initial weights of
+// --model; at --height x --width, --batch images a run.
+struct BenchModel {
+  models::MonoIndoorConfig cfg;
+  SafeTensors file;
+};
+
+BenchModel bench_model(const Args& a) {
+  BenchModel m;
+  m.cfg = a.str("model") == "monodepth2" ? models::MonoIndoorConfig::monodepth2() : models::MonoIndoorConfig{};
+  if (!a.str("weights").empty()) {
+    m.file = read_safetensors(a.str("weights"));
+    m.cfg = model_config(m.file, a.str("weights"), a);
+  }
+  m.cfg.height = a.integer("height"), m.cfg.width = a.integer("width");
+  m.cfg.validate();
+  return m;
+}
+
+// bench infer --serve: answers each line 'R' with R timed runs of the
+// network alone, on a frame of the embedded room repeated --batch times.
+int serve_network(Predictor& model, const models::MonoIndoorConfig& cfg) {
+  data::SyntheticOptions so;
+  so.height = static_cast<int>(cfg.height), so.width = static_cast<int>(cfg.width), so.frames = 1;
+  const std::vector<float> input = model.input_of(data::make_synthetic_sequence(so).load_image(0));
+  const std::vector<const std::vector<float>*> inputs(static_cast<size_t>(model.batch()), &input);
+  model.depth_of_inputs(inputs);  // what the first run compiles
+  std::printf("%s\n", json{{"ready", true}, {"batch", model.batch()}}.dump().c_str());
+  std::fflush(stdout);
+  char line[256];
+  while (std::fgets(line, sizeof line, stdin)) {
+    int runs = 0;
+    json answer;
+    if (std::sscanf(line, "%d", &runs) != 1 || runs < 1 || runs > 10000) {
+      answer["error"] = "expected 'R' (runs, 1-10000), got '" + std::string(line, std::strcspn(line, "\n")) + "'";
+    } else {
+      std::vector<double> secs;
+      for (int r = 0; r < runs; ++r) {
+        const auto t = std::chrono::steady_clock::now();
+        model.depth_of_inputs(inputs);
+        secs.push_back(std::chrono::duration<double>(std::chrono::steady_clock::now() - t).count());
+      }
+      answer["seconds"] = secs;
+    }
+    std::printf("%s\n", answer.dump().c_str());
+    std::fflush(stdout);
+  }
+  return 0;
+}
+
+void print_bench_infer(const Args& a, const models::MonoIndoorConfig& cfg, const Runtime& rt, size_t images,
+                       const InferStats& serial, const InferStats& piped) {
+  std::printf("depth inference, network %lldx%lld, %lld images a run, %zu images of %lldx%lld (PNG) on %s\n",
+              static_cast<long long>(cfg.height), static_cast<long long>(cfg.width),
+              static_cast<long long>(a.integer("batch")), images, static_cast<long long>(a.integer("image-height")),
+              static_cast<long long>(a.integer("image-width")), rt.device().name.c_str());
+  for (const auto& [what, st] : {std::pair<const char*, const InferStats&>{"one at a time", serial}, {"pipelined", piped}})
+    std::printf("  %-14s %6.2f images/s, %7.1f ms an image, network %5.1f ms an image (%.0f%% of the time)\n", what,
+                st.images_per_second(), 1e3 * st.seconds / static_cast<double>(st.images),
+                1e3 * st.network_seconds / static_cast<double>(st.images), 100 * st.network_share());
+  std::printf("  pipelined / one at a time: %.2f of the time\n", piped.seconds / serial.seconds);
+}
+
+}  // namespace
+
 int cmd_bench_infer(int argc, char** argv) {
   Args a = bench_infer_args();
   if (!a.parse(argc, argv)) return 0;
-  models::MonoIndoorConfig cfg =
-      a.str("model") == "monodepth2" ? models::MonoIndoorConfig::monodepth2() : models::MonoIndoorConfig{};
-  SafeTensors file;
-  if (!a.str("weights").empty()) {
-    file = read_safetensors(a.str("weights"));
-    cfg = model_config(file, a.str("weights"), a);
-  }
-  cfg.height = a.integer("height"), cfg.width = a.integer("width");
-  cfg.validate();
+  if (a.integer("profile-top") > 0 && !a.flag("profile")) throw Error("bench infer: --profile-top needs --profile");
+  BenchModel m = bench_model(a);
+  const auto& cfg = m.cfg;
+  // The specialised kernels from the first image on, as the other
+  // benchmarks time them (infer starts on generic builds while they compile).
+  RuntimeOptions ro = runtime_options(a.str("device"));
+  ro.staging = Staging::Off;
+  ro.profile = a.flag("profile");
+  Runtime rt(ro);
+  StateStore store(rt);
+  Predictor model(rt, store, cfg, a.integer("batch"));
+  if (!a.str("weights").empty()) model.load(m.file, a.str("weights"), /*pose=*/false);
+  m.file = {};
+  if (a.flag("serve")) return serve_network(model, cfg);
   const fs::path dir = fs::temp_directory_path() / ("clgraph-bench-infer-" + std::to_string(::getpid()));
   fs::create_directories(dir / "out");
   struct Cleanup {
@@ -340,41 +418,34 @@ int cmd_bench_infer(int argc, char** argv) {
     }
   } cleanup{dir};
   const auto images = write_bench_images(a, dir);
-  // The specialised kernels from the first image on, as the other
-  // benchmarks time them (infer starts on generic builds while they compile).
-  RuntimeOptions ro = runtime_options(a.str("device"));
-  ro.staging = Staging::Off;
-  Runtime rt(ro);
-  StateStore store(rt);
-  Predictor model(rt, store, cfg);
-  if (!a.str("weights").empty()) model.load(file, a.str("weights"), /*pose=*/false);
   InferOutput o;
   o.dir = (dir / "out").string(), o.quiet = true;
   auto write = [&](InferItem& item) { write_prediction(item, o); };
-  // A first image compiles what the first launch compiles; then one image
+  // A first batch compiles what the first launch compiles; then one stage
   // at a time, then pipelined, in the same process.
   run_depth_pipeline(model, image_reader({images.front()}), write, false);
+  rt.profiler().collect();
+  rt.profiler().reset();
   InferStats serial = run_depth_pipeline(model, image_reader(images), write, false);
+  std::string profile;
+  if (ro.profile) {
+    rt.profiler().collect();
+    profile = rt.profiler().table() + rt.profiler().launch_table(static_cast<size_t>(a.integer("profile-top")));
+  }
   InferStats piped = run_depth_pipeline(model, image_reader(images), write, true);
   if (a.flag("json")) {
     std::cout << json{{"network", std::to_string(cfg.height) + "x" + std::to_string(cfg.width)},
                       {"image", std::to_string(a.integer("image-height")) + "x" + std::to_string(a.integer("image-width"))},
+                      {"batch", model.batch()},
                       {"one_at_a_time", infer_stats_json(serial)},
                       {"pipelined", infer_stats_json(piped)},
                       {"pipelined_over_one_at_a_time", piped.seconds / serial.seconds}}
                      .dump(2)
               << "\n";
-    return 0;
+  } else {
+    print_bench_infer(a, cfg, rt, images.size(), serial, piped);
   }
-  std::printf("depth inference, network %lldx%lld, %zu images of %lldx%lld (PNG) on %s\n",
-              static_cast<long long>(cfg.height), static_cast<long long>(cfg.width), images.size(),
-              static_cast<long long>(a.integer("image-height")), static_cast<long long>(a.integer("image-width")),
-              rt.device().name.c_str());
-  for (const auto& [what, st] : {std::pair<const char*, const InferStats&>{"one at a time", serial}, {"pipelined", piped}})
-    std::printf("  %-14s %6.2f images/s, %7.1f ms an image, network %5.1f ms an image (%.0f%% of the time)\n", what,
-                st.images_per_second(), 1e3 * st.seconds / static_cast<double>(st.images),
-                1e3 * st.network_seconds / static_cast<double>(st.images), 100 * st.network_share());
-  std::printf("  pipelined / one at a time: %.2f of the time\n", piped.seconds / serial.seconds);
+  if (ro.profile) std::fputs(profile.c_str(), a.flag("json") ? stderr : stdout);
   return 0;
 }
 

@@ -13,6 +13,7 @@
 #include <filesystem>
 #include <fstream>
 #include <nlohmann/json.hpp>
+#include <opencv2/core.hpp>
 #include <opencv2/imgcodecs.hpp>
 
 #include "op_test_util.h"
@@ -314,6 +315,33 @@ TEST(Cli, EvalAndInferUseTheCheckpoint) {
   EXPECT_FALSE(cv::imread(out + "/frame_disp.png").empty());
   auto raw = clg::data::load_npy(out + "/frame_disp.npy");
   EXPECT_EQ(raw.shape, (std::vector<int64_t>{64, 96}));
+  // A folder of three images, two a run (the second run takes the last
+  // one alone): the depth of one image at a time, to float rounding.
+  std::filesystem::create_directories(dir / "folder");
+  for (int i = 0; i < 3; ++i) {
+    cv::Mat shifted;
+    cv::add(pic, cv::Scalar::all(40 * i), shifted);
+    ASSERT_TRUE(cv::imwrite((dir / "folder" / ("f" + std::to_string(i) + ".png")).string(), shifted));
+  }
+  for (const char* batch : {"1", "2"}) {
+    r = run("infer --weights " + ckpt + " --input " + (dir / "folder").string() + " --save-raw --json --batch " +
+            batch + " --out " + (dir / ("batch" + std::string(batch))).string());
+    ASSERT_EQ(r.code, 0) << r.out;
+    auto bj = nlohmann::json::parse(r.out.substr(r.out.find('{')));
+    EXPECT_EQ(bj["images"].get<int>(), 3);
+    EXPECT_EQ(bj["batch"].get<int>(), std::atoi(batch));
+  }
+  for (int i = 0; i < 3; ++i)
+    for (const char* what : {"_disp.npy", "_depth.npy"}) {
+      const std::string name = "f" + std::to_string(i) + what;
+      auto one = clg::data::load_npy((dir / "batch1" / name).string());
+      auto two = clg::data::load_npy((dir / "batch2" / name).string());
+      ASSERT_EQ(one.data.size(), two.data.size()) << name;
+      double worst = 0, top = 0;
+      for (size_t k = 0; k < one.data.size(); ++k)
+        worst = std::max(worst, std::abs(double(one.data[k]) - two.data[k])), top = std::max(top, std::abs(double(one.data[k])));
+      EXPECT_LE(worst, 1e-5 * std::max(1.0, top)) << name;
+    }
   // A file that is no image is refused by name.
   std::string bad = (dir / "broken.png").string();
   std::ofstream(bad) << "not a png";

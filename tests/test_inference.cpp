@@ -22,6 +22,9 @@ struct Fixture {
   }();
   StateStore store{runtime()};
   Predictor model{runtime(), store, cfg};
+  // Three images a run over the same parameters: 7 images make two full
+  // runs and one of a single image.
+  Predictor batched{runtime(), store, cfg, 3};
   std::vector<cv::Mat> images;
   Fixture() {
     data::SyntheticOptions so;
@@ -74,6 +77,46 @@ TEST(InferencePipeline, EveryImageInOrderWithTheSerialPredictions) {
   EXPECT_GT(p.network_seconds, 0);
   EXPECT_LE(p.network_seconds, p.seconds * 1.01);
   EXPECT_GT(p.network_share(), 0);
+}
+
+// Batches give each image the depth of one image at a time, the partial
+// last one included, serially and pipelined, and in order.
+TEST(InferencePipeline, BatchesPredictWhatOneImageAtATimeDoes) {
+  Fixture& f = fixture();
+  std::atomic<int> reads{0};
+  std::vector<cv::Mat> single, single_depth;
+  run_depth_pipeline(f.model, f.reader(&reads), [&](InferItem& it) {
+    single.push_back(it.pred.disp.clone());
+    single_depth.push_back(it.pred.depth.clone());
+  }, false);
+  ASSERT_EQ(single.size(), f.images.size());
+  for (bool overlap : {false, true}) {
+    reads = 0;
+    std::vector<std::string> names;
+    std::vector<cv::Mat> disp, depth;
+    InferStats st = run_depth_pipeline(f.batched, f.reader(&reads), [&](InferItem& it) {
+      names.push_back(it.name);
+      disp.push_back(it.pred.disp.clone());
+      depth.push_back(it.pred.depth.clone());
+    }, overlap);
+    ASSERT_EQ(st.images, f.images.size()) << (overlap ? "pipelined" : "serial");
+    for (size_t i = 0; i < names.size(); ++i) {
+      EXPECT_EQ(names[i], "image_" + std::to_string(i));
+      ASSERT_EQ(disp[i].rows, 64);
+      // Another batch may take other convolution algorithms: equal to
+      // float rounding, not bit for bit.
+      EXPECT_LE(cv::norm(disp[i], single[i], cv::NORM_INF), 1e-5) << "image " << i << (overlap ? " pipelined" : "");
+      EXPECT_LE(cv::norm(depth[i], single_depth[i], cv::NORM_INF), 1e-4 * cv::norm(single_depth[i], cv::NORM_INF))
+          << "image " << i;
+    }
+  }
+  // A direct call with fewer inputs than the batch, and with too many.
+  std::vector<float> in = f.batched.input_of(f.images[2]);
+  auto one = f.batched.depth_of_inputs({&in});
+  ASSERT_EQ(one.size(), 1u);
+  EXPECT_LE(cv::norm(one[0].disp, single[2], cv::NORM_INF), 1e-5);
+  EXPECT_THROW(f.batched.depth_of_inputs({&in, &in, &in, &in}), Error);
+  EXPECT_THROW(f.batched.depth_of_inputs({}), Error);
 }
 
 TEST(InferencePipeline, AnErrorInAnyStageEndsTheRunWithIt) {

@@ -7,6 +7,7 @@
 #include <mutex>
 #include <optional>
 #include <thread>
+#include <vector>
 
 namespace clg {
 
@@ -76,20 +77,38 @@ bool read_item(Predictor& model, const std::function<bool(InferItem&)>& read, In
   return true;
 }
 
+// One run of the network over `items` (up to the model's batch).
+void predict(Predictor& model, std::vector<InferItem>& items, InferStats& st) {
+  std::vector<const std::vector<float>*> inputs;
+  for (const auto& it : items) inputs.push_back(&it.input);
+  const auto t = Clock::now();
+  std::vector<Predictor::Depth> preds = model.depth_of_inputs(inputs);
+  st.network_seconds += seconds_since(t);
+  for (size_t i = 0; i < items.size(); ++i) {
+    items[i].pred = std::move(preds[i]);
+    items[i].input = {};
+  }
+}
+
 InferStats run_serially(Predictor& model, const std::function<bool(InferItem&)>& read,
                         const std::function<void(InferItem&)>& write) {
   InferStats st;
   const auto t0 = Clock::now();
-  for (;;) {
-    InferItem item;
-    if (!read_item(model, read, item, st)) break;
-    auto t = Clock::now();
-    item.pred = model.depth_of_input(item.input);
-    st.network_seconds += seconds_since(t);
-    t = Clock::now();
-    write(item);
-    st.write_seconds += seconds_since(t);
-    ++st.images;
+  for (bool more = true; more;) {
+    std::vector<InferItem> batch;
+    while (batch.size() < static_cast<size_t>(model.batch())) {
+      InferItem item;
+      if (!(more = read_item(model, read, item, st))) break;
+      batch.push_back(std::move(item));
+    }
+    if (batch.empty()) break;
+    predict(model, batch, st);
+    for (auto& item : batch) {
+      const auto t = Clock::now();
+      write(item);
+      st.write_seconds += seconds_since(t);
+      ++st.images;
+    }
   }
   st.seconds = seconds_since(t0);
   return st;
@@ -101,7 +120,10 @@ InferStats run_depth_pipeline(Predictor& model, const std::function<bool(InferIt
                               const std::function<void(InferItem&)>& write, bool overlap, size_t queue_depth) {
   if (!overlap) return run_serially(model, read, write);
   InferStats st;
-  StageQueue to_network(std::max<size_t>(1, queue_depth)), to_writer(std::max<size_t>(1, queue_depth));
+  // Room for a whole batch either side of the network, so that the reader
+  // fills the next batch while the network runs this one.
+  const size_t depth = std::max<size_t>(std::max<size_t>(1, queue_depth), static_cast<size_t>(model.batch()));
+  StageQueue to_network(depth), to_writer(depth);
   std::exception_ptr read_error, write_error;
   const auto t0 = Clock::now();
   std::thread reader([&] {
@@ -131,12 +153,18 @@ InferStats run_depth_pipeline(Predictor& model, const std::function<bool(InferIt
   });
   std::exception_ptr network_error;
   try {
-    while (auto item = to_network.pop()) {
-      auto t = Clock::now();
-      item->pred = model.depth_of_input(item->input);
-      st.network_seconds += seconds_since(t);
-      item->input = {};
-      if (!to_writer.push(std::move(*item))) break;
+    // A batch waits for batch() items, or the end of the stream.
+    for (bool more = true; more;) {
+      std::vector<InferItem> batch;
+      while (batch.size() < static_cast<size_t>(model.batch())) {
+        auto item = to_network.pop();
+        if (!(more = item.has_value())) break;
+        batch.push_back(std::move(*item));
+      }
+      if (batch.empty()) break;
+      predict(model, batch, st);
+      for (auto& item : batch)
+        if (!to_writer.push(std::move(item))) more = false;
     }
   } catch (...) {
     network_error = std::current_exception();

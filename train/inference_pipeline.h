@@ -23,7 +23,7 @@ struct InferItem {
 struct InferStats {
   size_t images = 0;
   double seconds = 0;          // wall time, first read to last write
-  double network_seconds = 0;  // in Predictor::depth_of_input
+  double network_seconds = 0;  // in Predictor::depth_of_inputs
   double read_seconds = 0;     // in `read` and the input's resizing
   double write_seconds = 0;    // in `write`
   double images_per_second() const { return seconds > 0 ? static_cast<double>(images) / seconds : 0; }
@@ -32,7 +32,9 @@ struct InferStats {
 
 // Reads items with `read` (which fills name and rgb and returns false at the
 // end) until it returns false, predicts each, and hands each to `write`, in
-// order. `queue_depth` items at most wait between two stages. With
+// order, the network taking model.batch() items a run (the last run the
+// rest). `queue_depth` items at most, and at least a batch, wait between
+// two stages. With
 // `overlap` false every stage runs on the calling thread, one image at a
 // time (for comparison). An exception in any stage stops the others and is
 // rethrown here.

@@ -3,6 +3,8 @@
 #include <Eigen/LU>
 #include <opencv2/imgproc.hpp>
 
+#include <algorithm>
+#include <cstring>
 #include <set>
 
 #include "graph/ops.h"
@@ -65,13 +67,14 @@ std::vector<std::string> persistent_inputs(const Graph& g, const std::vector<Ten
 
 }  // namespace
 
-Predictor::Predictor(Runtime& rt, StateStore& store, const models::MonoIndoorConfig& cfg_in)
-    : rt_(rt), store_(store), cfg_(cfg_in) {
+Predictor::Predictor(Runtime& rt, StateStore& store, const models::MonoIndoorConfig& cfg_in, int64_t batch)
+    : rt_(rt), store_(store), cfg_(cfg_in), batch_(batch) {
+  if (batch < 1 || batch > 1024) throw Error("depth prediction: a batch of " + std::to_string(batch) + ", expected 1 to 1024");
   cfg_.batch = 1;
   depth_ = std::make_unique<DepthGraph>();
   auto& d = *depth_;
   auto nets = models::make_monoindoor_nets(d.g, cfg_);
-  d.image = d.g.input("image", {1, 3, cfg_.height, cfg_.width});
+  d.image = d.g.input("image", {batch_, 3, cfg_.height, cfg_.width});
   auto p = models::predict_depth(nets, d.image, false, 1);
   d.disp = p.disp[0];
   d.depth = p.depth[0];
@@ -132,9 +135,9 @@ bool Predictor::load(const SafeTensors& file, const std::string& path, bool pose
 Predictor::~Predictor() = default;
 
 namespace {
-cv::Mat to_mat(const std::vector<float>& v, int h, int w) {
+cv::Mat to_mat(const float* v, int h, int w) {
   cv::Mat m(h, w, CV_32F);
-  std::memcpy(m.ptr<float>(), v.data(), v.size() * sizeof(float));
+  std::memcpy(m.ptr<float>(), v, static_cast<size_t>(h * w) * sizeof(float));
   return m;
 }
 }  // namespace
@@ -146,14 +149,31 @@ std::vector<float> Predictor::input_of(const cv::Mat& rgb) const {
 }
 
 Predictor::Depth Predictor::depth_of_input(const std::vector<float>& input) {
+  return std::move(depth_of_inputs({&input}).front());
+}
+
+std::vector<Predictor::Depth> Predictor::depth_of_inputs(const std::vector<const std::vector<float>*>& inputs) {
   auto& d = *depth_;
-  int h = static_cast<int>(cfg_.height), w = static_cast<int>(cfg_.width);
-  if (input.size() != static_cast<size_t>(3 * h * w))
-    throw Error("depth: an input of " + std::to_string(input.size()) + " values, expected 3x" + std::to_string(h) +
-                "x" + std::to_string(w));
-  d.exe->set_input(d.image, input);
+  const int h = static_cast<int>(cfg_.height), w = static_cast<int>(cfg_.width);
+  const size_t n = static_cast<size_t>(3 * h * w), plane = static_cast<size_t>(h * w);
+  if (inputs.empty() || inputs.size() > static_cast<size_t>(batch_))
+    throw Error("depth: " + std::to_string(inputs.size()) + " inputs for a network of batch " + std::to_string(batch_) +
+                ", expected 1 to " + std::to_string(batch_));
+  batch_input_.resize(n * static_cast<size_t>(batch_));
+  for (size_t i = 0; i < inputs.size(); ++i) {
+    if (inputs[i]->size() != n)
+      throw Error("depth: an input of " + std::to_string(inputs[i]->size()) + " values, expected 3x" + std::to_string(h) +
+                  "x" + std::to_string(w));
+    std::copy(inputs[i]->begin(), inputs[i]->end(), batch_input_.begin() + static_cast<std::ptrdiff_t>(i * n));
+  }
+  std::fill(batch_input_.begin() + static_cast<std::ptrdiff_t>(inputs.size() * n), batch_input_.end(), 0.0f);
+  d.exe->set_input(d.image, batch_input_);
   d.exe->run();
-  return {to_mat(d.exe->read_f32(d.disp), h, w), to_mat(d.exe->read_f32(d.depth), h, w)};
+  const std::vector<float> disp = d.exe->read_f32(d.disp), depth = d.exe->read_f32(d.depth);
+  std::vector<Depth> out;
+  for (size_t i = 0; i < inputs.size(); ++i)
+    out.push_back({to_mat(disp.data() + i * plane, h, w), to_mat(depth.data() + i * plane, h, w)});
+  return out;
 }
 
 Eigen::Matrix4d Predictor::relative_pose(const cv::Mat& target_rgb, const cv::Mat& source_rgb, const Eigen::Matrix3d& K) {

@@ -17,9 +17,10 @@ namespace clg {
 
 class Predictor {
  public:
-  // Compiles the depth graph; the pose graph waits for its first use, so
-  // that depth alone reads no pose weights.
-  Predictor(Runtime& rt, StateStore& store, const models::MonoIndoorConfig& cfg);
+  // Compiles the depth graph for `batch` images a run; the pose graph (one
+  // pair a run) waits for its first use, so that depth alone reads no pose
+  // weights.
+  Predictor(Runtime& rt, StateStore& store, const models::MonoIndoorConfig& cfg, int64_t batch = 1);
   ~Predictor();
   struct Depth {
     cv::Mat disp;   // CV_32F sigmoid output at the network size
@@ -33,6 +34,12 @@ class Predictor {
   // safe on any thread), and the prediction from it.
   std::vector<float> input_of(const cv::Mat& rgb) const;
   Depth depth_of_input(const std::vector<float>& input);
+  // Up to batch() inputs in one run of the network, their predictions in
+  // order. A partial batch runs with zero images in the empty places, whose
+  // predictions are dropped: in evaluation mode every image's prediction
+  // depends on that image alone.
+  std::vector<Depth> depth_of_inputs(const std::vector<const std::vector<float>*>& inputs);
+  int64_t batch() const { return batch_; }
   // Target-to-source transform (X_src = T X_tgt) for an ordered pair of
   // frames with intrinsics K at the images' native size, with the residual
   // refinement when the model has it.
@@ -60,6 +67,8 @@ class Predictor {
   Runtime& rt_;
   StateStore& store_;
   models::MonoIndoorConfig cfg_;
+  int64_t batch_ = 1;
+  std::vector<float> batch_input_;  // the depth graph's input, reused
   std::unique_ptr<DepthGraph> depth_;
   std::unique_ptr<PoseGraph> pose_;
   std::vector<std::string> depth_names_;
