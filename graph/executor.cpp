@@ -100,6 +100,7 @@ cl_mem StateStore::bind(const TensorInfo& t, const std::vector<unsigned char>* i
   }
   cl_mem m = e.buf->mem();
   entries_.emplace(t.name, std::move(e));
+  ++generation_;
   return m;
 }
 
@@ -131,6 +132,7 @@ void StateStore::write_bytes(const std::string& name, const std::vector<unsigned
     throw GraphError("writing " + std::to_string(bytes.size()) + " bytes into '" + name + "' of shape " +
                      shape_str(e.shape));
   rt_.write(e.buf->mem(), 0, bytes.size(), bytes.data(), "'" + name + "'");
+  ++generation_;
 }
 
 std::vector<double> StateStore::read(const std::string& name) { return decode(read_bytes(name), dtype(name)); }
@@ -142,6 +144,7 @@ void StateStore::write(const std::string& name, const std::vector<double>& value
                      shape_str(e.shape));
   auto bytes = encode(values, e.dtype);
   rt_.write(e.buf->mem(), 0, bytes.size(), bytes.data(), "'" + name + "'");
+  ++generation_;
 }
 
 Executable::Executable(Runtime& rt, const Graph& g, StateStore& store, const CompileOptions& opts)
@@ -155,6 +158,8 @@ Executable::Executable(Runtime& rt, const Graph& g, StateStore& store, const Com
   size_t align = std::max<size_t>(rt.device().mem_base_addr_align_bytes, 256);
   plan_ = plan_memory(g, schedule_, outputs_, align, opts.reuse_memory, opts.guard_bytes);
   guard_bytes_ = plan_.guard_bytes;
+  reuse_param_derived_ = opts.reuse_param_derived;
+  for (int n : schedule_) updates_persistent_ = updates_persistent_ || !g.node(n).mutates.empty();
   // The buffers, and the initial values drawn on the host for every new
   // parameter (MonoIndoor++: 28M normal samples, about 1.4 s), come from a
   // second thread while this one collects the step's programs and builds
@@ -375,9 +380,19 @@ void Executable::run() {
   // least once.
   if (ran_ && staging_.staged && rt_.cold_start().specialised_ready()) swap_in_specialised();
   if (guard_bytes_) check_guards("between runs, the host or another executable wrote into this one's guard bytes");
+  // What the parameters alone determine (packed weights) is still in kept
+  // memory from the last run where nothing has written the store since and
+  // this executable updates no persistent tensor.
+  const bool derived_kept =
+      reuse_param_derived_ && ran_ && !updates_persistent_ && derived_generation_ == store_.generation();
+  ++runs_;
   auto hook = hooks_.begin();
   for (size_t i = 0; i < launches_.size(); ++i) {
     for (; hook != hooks_.end() && hook->first <= i; ++hook) hook->second();
+    if (derived_kept && launches_[i].param_derived) {
+      ++derived_skipped_;
+      continue;
+    }
     enqueue(launches_[i]);
     const int pos = launch_pos_[i];
     if (guard_bytes_ && (i + 1 == launches_.size() || launch_pos_[i + 1] != pos)) {
@@ -387,6 +402,8 @@ void Executable::run() {
   }
   if (guard_bytes_) check_guards("a node of the run wrote outside its outputs");
   for (; hook != hooks_.end(); ++hook) hook->second();
+  if (updates_persistent_) store_.note_updated();
+  derived_generation_ = store_.generation();
   if (rt_.profiling()) rt_.profiler().collect();
   // The first run compiles every kernel variant of this step that the
   // helper has not.
@@ -418,6 +435,7 @@ void Executable::swap_in_specialised() {
     l.specialised.reset();
     ++specialised_swaps_;
   }
+  derived_generation_ = UINT64_MAX;  // the next run makes everything with the new kernels
   staging_.staged = false;
 }
 

@@ -65,6 +65,11 @@ class StateStore {
   void write(const std::string& name, const std::vector<double>& values);
   Runtime& runtime() { return rt_; }
   const SlackBuffer& slack_buffer(const std::string& name) const { return *entry(name).buf; }
+  // Counts the changes to the store's contents: every write, every new
+  // tensor, every run of an executable that updates persistent tensors
+  // (note_updated). Equal counts: the same contents.
+  uint64_t generation() const { return generation_; }
+  void note_updated() { ++generation_; }
 
  private:
   struct Entry {
@@ -75,6 +80,7 @@ class StateStore {
   const Entry& entry(const std::string& name) const;
   Runtime& rt_;
   std::map<std::string, Entry> entries_;
+  uint64_t generation_ = 0;
 };
 
 struct CompileOptions {
@@ -90,6 +96,13 @@ struct CompileOptions {
   // throwing a GraphError naming the node, its op and the tensor beside the
   // first changed byte.
   size_t guard_bytes = 0;
+  // Leave Launch::param_derived launches (packed weights) out of a run
+  // where their kept memory already holds what they would make: this
+  // executable updates no persistent tensor, and the state store is
+  // unchanged since its last run (StateStore::generation). For repeated
+  // inference over fixed weights; off, every run makes them again (a
+  // benchmark times a training step's work).
+  bool reuse_param_derived = false;
 };
 
 // The pattern of guard bytes: as float (-2.9e-16) and as double (-2.5e-127)
@@ -136,6 +149,10 @@ class Executable {
   // generic build, and how many were swapped to their specialised one.
   bool staged() const { return staging_.staged; }
   long specialised_swaps() const { return specialised_swaps_; }
+  // Launch::param_derived launches left out of runs so far (their kept
+  // memory still held what they make), and runs so far.
+  long derived_launches_skipped() const { return derived_skipped_; }
+  long runs() const { return runs_; }
 
  private:
   void swap_in_specialised();
@@ -184,6 +201,10 @@ class Executable {
   KernelStaging staging_;
   long specialised_swaps_ = 0;
   bool recorded_ = false, ran_ = false;
+  bool reuse_param_derived_ = false;
+  bool updates_persistent_ = false;  // some scheduled node mutates a persistent tensor
+  uint64_t derived_generation_ = UINT64_MAX;  // the store's generation after the last run
+  long derived_skipped_ = 0, runs_ = 0;
   size_t guard_bytes_ = 0;
   std::vector<GuardedArena> guarded_;
   std::vector<WatchedSlack> slack_watched_;

@@ -197,6 +197,7 @@ void EmitContext::push(Launch l, double flops, double bytes) {
   if (collect_only_) return;
   l.flops = flops;
   l.bytes = bytes;
+  l.param_derived = param_derived_;
   out_->push_back(std::move(l));
 }
 

@@ -114,6 +114,11 @@ struct Launch {
   double flops = 0;
   double bytes = 0;
   std::shared_ptr<const SpecialisedKernel> specialised;  // to swap in for `kernel`
+  // Reads only parameters and state and writes only kept memory (a
+  // parameter's packed weights): an executable that updates no persistent
+  // tensor leaves it out of a run while the state store is unchanged since
+  // its last run (Executable::run).
+  bool param_derived = false;
 };
 
 // Private device memory of nodes. Nodes run one after another on an
@@ -194,6 +199,19 @@ class EmitContext {
   // for later ones (which read what it wrote). Only for contents that do not
   // change during a run before their last reader.
   cl_mem kept(const std::string& key, size_t bytes, bool* produce);
+  // While one lives, the context's launches are Launch::param_derived:
+  // they compute kept memory from parameters and state alone.
+  class ParamDerived {
+   public:
+    ParamDerived(EmitContext& c, bool on) : c_(c), was_(c.param_derived_) { c.param_derived_ = was_ || on; }
+    ~ParamDerived() { c_.param_derived_ = was_; }
+    ParamDerived(const ParamDerived&) = delete;
+    ParamDerived& operator=(const ParamDerived&) = delete;
+
+   private:
+    EmitContext& c_;
+    bool was_;
+  };
   bool collecting() const { return collect_only_; }
   // Largest work-group size usable with this kernel on this device.
   size_t max_work_group(cl_kernel k) const;
@@ -209,6 +227,7 @@ class EmitContext {
   std::vector<std::pair<std::string, std::string>>* programs_;
   ScratchArena* scratch_;
   KernelStaging* staging_ = nullptr;
+  bool param_derived_ = false;
   std::map<cl_kernel, SpecialisedKernel> specialised_of_;  // generic kernels made by this context
 };
 

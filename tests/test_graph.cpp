@@ -4,6 +4,7 @@
 #include <cmath>
 #include <random>
 
+#include "graph/ops/conv.h"
 #include "graph/ops/launch.h"
 #include "graph/ops/optim.h"
 #include "op_test_util.h"
@@ -275,6 +276,59 @@ TEST(StateStore, SharedBetweenExecutables) {
   Tensor wrong = bad.param("w", {4}, Init::zeros());
   Tensor o = wrong * 1.0;
   EXPECT_THROW(Executable(runtime(), bad, store, {{o}}), GraphError);
+}
+
+// An inference executable packs a parameter's convolution weights once and
+// keeps them while nothing changes the store; a write into the store, or a
+// training step updating the parameter, has the next run pack them again.
+// Without reuse_param_derived every run packs them.
+TEST(Executor, PackedWeightsAreKeptUntilTheStoreChanges) {
+  Graph eval, train;
+  Tensor x = eval.input("x", {1, 3, 6, 7});
+  Tensor w = eval.param("w", {40, 3, 3, 3}, Init::uniform(-0.5, 0.5, 3));
+  Tensor y = conv2d(x, w, {}, 1, 1);
+  Tensor xt = train.input("x", {1, 3, 6, 7});
+  Tensor wt = train.param("w", {40, 3, 3, 3}, Init::uniform(-0.5, 0.5, 3));
+  Tensor loss = sum(conv2d(xt, wt, {}, 1, 1));
+  Optimizer opt({"sgd", 0.1, 0.0, 0.999, 1e-8, 0.0, 0.0});
+  opt.build(train, backward(loss));
+  StateStore store(runtime());
+  CompileOptions keep{{y}};
+  keep.gradients = false;
+  keep.reuse_param_derived = true;
+  Executable infer(runtime(), eval, store, keep), fresh(runtime(), eval, store, {{y}, true, false});
+  Executable step(runtime(), train, store, {{loss}});
+  long derived = 0;
+  for (const auto& l : infer.launches()) derived += l.param_derived;
+  ASSERT_GT(derived, 0) << "the weight packing is marked";
+  std::vector<double> xv(3 * 6 * 7);
+  for (size_t i = 0; i < xv.size(); ++i) xv[i] = std::sin(0.7 * static_cast<double>(i));
+  infer.set_input(x, xv);
+  fresh.set_input(x, xv);
+  step.set_input(xt, xv);
+  auto expect_current = [&](long skipped, const char* after) {
+    infer.run();
+    fresh.run();
+    EXPECT_EQ(infer.read(y), fresh.read(y)) << after;
+    EXPECT_EQ(infer.derived_launches_skipped(), skipped) << after;
+  };
+  expect_current(0, "the first run");
+  const std::vector<double> first = fresh.read(y);
+  expect_current(derived, "a second run");
+  expect_current(2 * derived, "a third run");
+  std::vector<double> wv = store.read("w");
+  for (double& v : wv) v = -v;
+  store.write("w", wv);
+  expect_current(2 * derived, "a write into the store");
+  EXPECT_NE(infer.read(y), first);
+  expect_current(3 * derived, "the run after");
+  opt.prepare_step(store, 1, 0.1);
+  step.run();
+  expect_current(3 * derived, "a training step");
+  step.run();
+  infer.run();
+  expect_current(4 * derived, "two runs after a training step");
+  EXPECT_EQ(fresh.derived_launches_skipped(), 0);
 }
 
 

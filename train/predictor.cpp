@@ -65,6 +65,16 @@ std::vector<std::string> persistent_inputs(const Graph& g, const std::vector<Ten
   return {names.begin(), names.end()};
 }
 
+// No gradients; the packed weights made once for as long as the store's
+// contents stay the same (a training step, or loading weights, changes them).
+CompileOptions inference_options(std::vector<Tensor> outputs) {
+  CompileOptions o;
+  o.outputs = std::move(outputs);
+  o.gradients = false;
+  o.reuse_param_derived = true;
+  return o;
+}
+
 }  // namespace
 
 Predictor::Predictor(Runtime& rt, StateStore& store, const models::MonoIndoorConfig& cfg_in, int64_t batch)
@@ -79,7 +89,7 @@ Predictor::Predictor(Runtime& rt, StateStore& store, const models::MonoIndoorCon
   d.disp = p.disp[0];
   d.depth = p.depth[0];
   depth_names_ = persistent_inputs(d.g, {d.disp, d.depth});
-  d.exe = std::make_unique<Executable>(rt_, d.g, store_, CompileOptions{{d.disp, d.depth}, true, false});
+  d.exe = std::make_unique<Executable>(rt_, d.g, store_, inference_options({d.disp, d.depth}));
 }
 
 Predictor::PoseGraph& Predictor::pose_graph() {
@@ -127,7 +137,7 @@ bool Predictor::load(const SafeTensors& file, const std::string& path, bool pose
   if (absent.size() == pose_only.size()) return false;  // depth weights alone: no pose network
   if (!absent.empty()) throw Error(lacks(path, absent, pose_only.size(), "the pose network"));
   auto& q = pose_graph();
-  if (!q.exe) q.exe = std::make_unique<Executable>(rt_, q.g, store_, CompileOptions{{q.pose}, true, false});
+  if (!q.exe) q.exe = std::make_unique<Executable>(rt_, q.g, store_, inference_options({q.pose}));
   load_tensors(file, path, store_, pose_only);
   return true;
 }
@@ -178,7 +188,7 @@ std::vector<Predictor::Depth> Predictor::depth_of_inputs(const std::vector<const
 
 Eigen::Matrix4d Predictor::relative_pose(const cv::Mat& target_rgb, const cv::Mat& source_rgb, const Eigen::Matrix3d& K) {
   auto& q = pose_graph();
-  if (!q.exe) q.exe = std::make_unique<Executable>(rt_, q.g, store_, CompileOptions{{q.pose}, true, false});
+  if (!q.exe) q.exe = std::make_unique<Executable>(rt_, q.g, store_, inference_options({q.pose}));
   int h = static_cast<int>(cfg_.height), w = static_cast<int>(cfg_.width);
   if (target_rgb.size() != source_rgb.size()) throw Error("relative_pose: the two frames differ in size");
   Eigen::Matrix4d Ks = data::scale_K(data::normalized_K(K, target_rgb.cols, target_rgb.rows), w, h, 0);

@@ -469,6 +469,8 @@ cl_mem emit_forward_packing(EmitContext& c, const Core& a, cl_mem w, DType t, co
   cl_mem wp = packed_weights(c, a, t, pack_key, &pack);
   // (A kernel object is created only for a launch: the executable releases
   // the kernels of its launches, and an unlaunched one would leak.)
+  // (With a parameter's key, the packing reads that parameter alone.)
+  EmitContext::ParamDerived derived(c, !pack_key.empty());
   if (pack)
     c.launch(c.kernel("conv", "conv_repack", c.dtype_options(t)), {static_cast<size_t>(ceil_div(a.Kout, a.KB))}, {1},
              kernel_args::conv_repack{.nkb = ceil_div(a.Kout, a.KB), .Kout = a.Kout, .Cin = a.Cin, .T = a.kh * a.kw,
