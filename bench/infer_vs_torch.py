@@ -239,6 +239,10 @@ class Side:
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--clgraph", default="build/clgraph", help="the clgraph executable")
+    ap.add_argument("--baseline", default="",
+                    help="another clgraph executable (with bench infer --serve) to alternate with, e.g. a build of "
+                         "the commit before a change: its ratio to --clgraph is printed too")
+    ap.add_argument("--no-torch", action="store_true", help="clgraph sides only (with --baseline)")
     ap.add_argument("--batches", default="1,4", help="batch sizes, comma-separated")
     ap.add_argument("--pairs", type=int, default=8, help="rounds of turns of every side, per batch")
     ap.add_argument("--threads", type=int, default=2, help="PyTorch's threads (torch.set_num_threads)")
@@ -268,13 +272,20 @@ def main():
                         [a.clgraph, "bench", "infer", "--serve", "--batch", str(b)] + model + size)
         servers.append(clg[b])
     sides = [Side("clgraph", lambda b, r: (clg[b], str(r)))]
-    for py in pythons:
+    if a.baseline:
+        base = {}
+        for b in batches:
+            base[b] = Server("baseline batch %d" % b,
+                             [a.baseline, "bench", "infer", "--serve", "--batch", str(b)] + model + size)
+            servers.append(base[b])
+        sides.append(Side("baseline", lambda b, r: (base[b], str(r))))
+    for py in ([] if a.no_torch else pythons):
         s = Server(py, [py, os.path.abspath(__file__), "--torch-serve", "--threads", str(a.threads),
                         "--warm-batches", a.batches] + (["--monodepth2"] if a.monodepth2 else []) + size)
         servers.append(s)
         sides.append(Side("torch %s" % s.hello["torch"], lambda b, r, s=s: (s, "%d %d" % (b, r))))
     if len(sides) < 2:
-        sys.exit("no PyTorch interpreter found (give --torch)")
+        sys.exit("nothing to compare with: no PyTorch interpreter found (give --torch) and no --baseline")
     print("depth network %s at %dx%d; PyTorch with %d threads; %d rounds per batch, every side's turn %d runs "
           "(median) after %.1f s of untimed ones, the first side rotating" %
           ("Monodepth2" if a.monodepth2 else "MonoIndoor++", a.height, a.width, a.threads, a.pairs, RUNS,

@@ -40,6 +40,32 @@ TEST(MaxPool, MatchesReference) {
   }
 }
 
+// A NaN in a window makes its maximum NaN, in the vectorised inner columns
+// of the stem pool as at the row ends (PyTorch's rule).
+TEST(MaxPool, NaNPropagates) {
+  const Shape s = {1, 2, 9, 70};
+  const PoolWindow w{3, 2, 1};
+  auto x = random_values(numel(s), -1, 1, 7);
+  for (size_t i : {0ul, 75ul, 200ul, 417ul, 639ul, 700ul, 1259ul}) x[i] = std::nan("");
+  auto y = run_op(DType::F32, [&](Graph&, const std::vector<Tensor>& in) { return max_pool2d(in[0], 3, 2, 1); }, {s},
+                  {x});
+  const int64_t OH = 5, OW = 35;
+  ASSERT_EQ(static_cast<int64_t>(y.size()), 2 * OH * OW);
+  int nans = 0;
+  for (int64_t c = 0; c < 2; ++c)
+    for (int64_t oh = 0; oh < OH; ++oh)
+      for (int64_t ow = 0; ow < OW; ++ow) {
+        bool has_nan = false;
+        for (int64_t h = oh * w.s - w.p; h < oh * w.s - w.p + w.k; ++h)
+          for (int64_t col = ow * w.s - w.p; col < ow * w.s - w.p + w.k; ++col)
+            if (h >= 0 && h < 9 && col >= 0 && col < 70) has_nan |= std::isnan(x[static_cast<size_t>((c * 9 + h) * 70 + col)]);
+        const double v = y[static_cast<size_t>((c * OH + oh) * OW + ow)];
+        EXPECT_EQ(std::isnan(v), has_nan) << "channel " << c << " output " << oh << "," << ow;
+        nans += has_nan;
+      }
+  EXPECT_GT(nans, 10);
+}
+
 // Zero padding must not win against negative inputs.
 TEST(MaxPool, PaddingNeverWins) {
   Shape s = {1, 2, 5, 6};
@@ -147,3 +173,4 @@ TEST(Pool, BadWindowsNameTheOp) {
 
 }  // namespace
 }  // namespace clg::test
+
