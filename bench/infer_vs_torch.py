@@ -198,9 +198,9 @@ def torch_serve(a):
 class Server:
     """A process answering one JSON line per request line."""
 
-    def __init__(self, label, cmd):
+    def __init__(self, label, cmd, env=None):
         self.label, self.cmd = label, cmd
-        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1)
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1, env=env)
         self.hello = self.answer()
 
     def answer(self):
@@ -243,6 +243,10 @@ def main():
                     help="another clgraph executable (with bench infer --serve) to alternate with, e.g. a build of "
                          "the commit before a change: its ratio to --clgraph is printed too")
     ap.add_argument("--no-torch", action="store_true", help="clgraph sides only (with --baseline)")
+    ap.add_argument("--omp-passive", action="store_true",
+                    help="PyTorch's OpenMP threads wait passively (OMP_WAIT_POLICY=PASSIVE): on a machine shared "
+                         "with other work, spinning threads that lose their core made its forwards several times "
+                         "slower; on an idle one, spinning is faster")
     ap.add_argument("--batches", default="1,4", help="batch sizes, comma-separated")
     ap.add_argument("--pairs", type=int, default=8, help="rounds of turns of every side, per batch")
     ap.add_argument("--threads", type=int, default=2, help="PyTorch's threads (torch.set_num_threads)")
@@ -279,16 +283,18 @@ def main():
                              [a.baseline, "bench", "infer", "--serve", "--batch", str(b)] + model + size)
             servers.append(base[b])
         sides.append(Side("baseline", lambda b, r: (base[b], str(r))))
+    torch_env = dict(os.environ, OMP_WAIT_POLICY="PASSIVE") if a.omp_passive else None
     for py in ([] if a.no_torch else pythons):
         s = Server(py, [py, os.path.abspath(__file__), "--torch-serve", "--threads", str(a.threads),
-                        "--warm-batches", a.batches] + (["--monodepth2"] if a.monodepth2 else []) + size)
+                        "--warm-batches", a.batches] + (["--monodepth2"] if a.monodepth2 else []) + size, torch_env)
         servers.append(s)
         sides.append(Side("torch %s" % s.hello["torch"], lambda b, r, s=s: (s, "%d %d" % (b, r))))
     if len(sides) < 2:
         sys.exit("nothing to compare with: no PyTorch interpreter found (give --torch) and no --baseline")
-    print("depth network %s at %dx%d; PyTorch with %d threads; %d rounds per batch, every side's turn %d runs "
+    print("depth network %s at %dx%d; PyTorch with %d threads%s; %d rounds per batch, every side's turn %d runs "
           "(median) after %.1f s of untimed ones, the first side rotating" %
-          ("Monodepth2" if a.monodepth2 else "MonoIndoor++", a.height, a.width, a.threads, a.pairs, RUNS,
+          ("Monodepth2" if a.monodepth2 else "MonoIndoor++", a.height, a.width, a.threads,
+           " (OMP_WAIT_POLICY=PASSIVE)" if a.omp_passive else "", a.pairs, RUNS,
            TURN_WARMUP_SECONDS))
     results = {}
     for b in batches:
