@@ -2,6 +2,7 @@
 #include <gtest/gtest.h>
 
 #include <Eigen/Geometry>
+#include <algorithm>
 #include <cmath>
 #include <cstring>
 #include <filesystem>
@@ -282,6 +283,20 @@ TEST(EvalIo, PercentileAndMagma) {
   std::vector<float> r(101);
   for (int i = 0; i <= 100; ++i) r[i] = static_cast<float>(i);
   EXPECT_NEAR(percentile(r, 95), 95.0, 1e-6);
+  // Shuffled values with ties and NaNs: numpy's interpolation between the
+  // sorted finite values, at the ends and between them.
+  std::vector<float> v;
+  for (int i = 0; i < 997; ++i) v.push_back(static_cast<float>((i * 7919) % 613) * 0.25f);
+  for (int i = 0; i < 9; ++i) v.insert(v.begin() + 100 * i, std::nanf(""));
+  std::vector<float> sorted;
+  for (float x : v)
+    if (std::isfinite(x)) sorted.push_back(x);
+  std::sort(sorted.begin(), sorted.end());
+  for (double q : {0.0, 3.3, 50.0, 95.0, 99.9, 100.0}) {
+    const double pos = q / 100.0 * static_cast<double>(sorted.size() - 1);
+    const size_t lo = static_cast<size_t>(std::floor(pos)), hi = std::min(lo + 1, sorted.size() - 1);
+    EXPECT_DOUBLE_EQ(percentile(v, q), sorted[lo] + (static_cast<double>(sorted[hi]) - sorted[lo]) * (pos - lo)) << q;
+  }
   const cv::Vec3f m0 = magma(0.0), m1 = magma(1.0), mid = magma(128.0 / 255.0);
   EXPECT_NEAR(m0[0], 0.001462, 1e-6);
   EXPECT_NEAR(m1[2], 0.749504, 1e-6);

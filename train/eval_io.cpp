@@ -177,11 +177,16 @@ void save_depth_png16(const std::string& path, const cv::Mat& depth_m, double sc
 double percentile(std::vector<float> values, double q) {
   values.erase(std::remove_if(values.begin(), values.end(), [](float v) { return !std::isfinite(v); }), values.end());
   if (values.empty()) return 0.0;
-  std::sort(values.begin(), values.end());
   const double pos = q / 100.0 * static_cast<double>(values.size() - 1);
   const size_t lo = static_cast<size_t>(std::floor(pos));
   const size_t hi = std::min(lo + 1, values.size() - 1);
-  return values[lo] + (static_cast<double>(values[hi]) - values[lo]) * (pos - static_cast<double>(lo));
+  // The lo-th smallest, then the next one up (the least of those above):
+  // linear time, where a sort of a 640x480 map took 20-40 ms of every
+  // image infer writes.
+  std::nth_element(values.begin(), values.begin() + static_cast<std::ptrdiff_t>(lo), values.end());
+  const float at_lo = values[lo];
+  const float at_hi = hi == lo ? at_lo : *std::min_element(values.begin() + static_cast<std::ptrdiff_t>(hi), values.end());
+  return at_lo + (static_cast<double>(at_hi) - at_lo) * (pos - static_cast<double>(lo));
 }
 
 // matplotlib's magma (CC0, BIDS/colormap), entries 0, 8, ..., 248 and 255 of its 256.
