@@ -438,6 +438,39 @@ TEST(Cli, BenchConvServesTimedPassesOnRequest) {
   EXPECT_EQ(lines[4].at("seconds").size(), 1u) << lines[4];
 }
 
+// bench infer --serve: a ready line, then each request 'R' answered with R
+// timings of the network at --batch, a bad request with an error; and
+// bench infer --batch over a folder, with the network's share.
+TEST(Cli, BenchInferServesAndBatches) {
+  if (!std::filesystem::exists(binary())) GTEST_SKIP() << binary() << " is not built";
+  auto r = run_cmd("printf '2\\nlots\\n1\\n' | " + binary() +
+                   " bench infer --serve --batch 2 --model monodepth2 --height 64 --width 96");
+  ASSERT_EQ(r.code, 0) << r.out;
+  std::vector<nlohmann::json> lines;
+  size_t pos = 0;
+  for (size_t e; (e = r.out.find('\n', pos)) != std::string::npos; pos = e + 1)
+    if (r.out[pos] == '{') lines.push_back(nlohmann::json::parse(r.out.substr(pos, e - pos)));
+  ASSERT_EQ(lines.size(), 4u) << r.out;
+  EXPECT_EQ(lines[0].at("batch").get<int>(), 2);
+  ASSERT_EQ(lines[1].at("seconds").size(), 2u) << lines[1];
+  for (const auto& s : lines[1].at("seconds")) EXPECT_GT(s.get<double>(), 0);
+  EXPECT_NE(lines[2].at("error").get<std::string>().find("'lots'"), std::string::npos) << lines[2];
+  EXPECT_EQ(lines[3].at("seconds").size(), 1u) << lines[3];
+  r = run("bench infer --json --batch 3 --images 4 --model monodepth2 --height 64 --width 96 --image-height 60 "
+          "--image-width 80");
+  ASSERT_EQ(r.code, 0) << r.out;
+  auto j = nlohmann::json::parse(r.out.substr(r.out.find('{')));
+  EXPECT_EQ(j.at("batch").get<int>(), 3);
+  for (const char* k : {"one_at_a_time", "pipelined"}) {
+    EXPECT_EQ(j.at(k).at("images").get<int>(), 4) << k;
+    EXPECT_GT(j.at(k).at("network_share").get<double>(), 0) << k;
+    EXPECT_LE(j.at(k).at("network_share").get<double>(), 1.01) << k;
+  }
+  r = run("bench infer --profile-top 3 --images 1");
+  EXPECT_EQ(r.code, 1) << r.out;
+  EXPECT_NE(r.out.find("--profile"), std::string::npos) << r.out;
+}
+
 TEST(Cli, DumpWritesDotAndJson) {
   if (!std::filesystem::exists(binary())) GTEST_SKIP() << binary() << " is not built";
   auto dir = std::filesystem::temp_directory_path();
