@@ -158,20 +158,25 @@ cv::Mat read_rgb(const std::string& p) {
   return rgb;
 }
 
-// The images of --input (one, or a folder's); empty for a video.
+bool image_extension(const fs::path& p) {
+  std::string ext = p.extension().string();
+  for (auto& ch : ext) ch = static_cast<char>(std::tolower(static_cast<unsigned char>(ch)));
+  for (const char* e : {".png", ".jpg", ".jpeg", ".bmp", ".ppm", ".pgm", ".tif", ".tiff", ".webp"})
+    if (ext == e) return true;
+  return false;
+}
+
+// The images of --input (one, or a folder's); empty for a video: a file
+// without an image's extension (an image's decoding errors name the file).
 std::vector<std::string> input_images(const std::string& input) {
   if (!fs::exists(input)) throw Error("infer: " + input + " does not exist");
   std::vector<std::string> images;
   if (fs::is_directory(input)) {
-    for (const auto& e : fs::directory_iterator(input)) {
-      std::string ext = e.path().extension().string();
-      for (auto& ch : ext) ch = static_cast<char>(std::tolower(static_cast<unsigned char>(ch)));
-      if (ext == ".png" || ext == ".jpg" || ext == ".jpeg" || ext == ".bmp" || ext == ".ppm")
-        images.push_back(e.path().string());
-    }
+    for (const auto& e : fs::directory_iterator(input))
+      if (image_extension(e.path())) images.push_back(e.path().string());
     std::sort(images.begin(), images.end());
-    if (images.empty()) throw Error("infer: " + input + " holds no images (.png, .jpg, .jpeg, .bmp, .ppm)");
-  } else if (!decode(input).empty()) {
+    if (images.empty()) throw Error("infer: " + input + " holds no images (.png, .jpg, .jpeg, .bmp, .ppm, .pgm, .tif, .tiff, .webp)");
+  } else if (image_extension(input) && !decode(input).empty()) {
     images.push_back(input);
   }
   return images;

@@ -15,6 +15,7 @@
 #include <nlohmann/json.hpp>
 #include <opencv2/core.hpp>
 #include <opencv2/imgcodecs.hpp>
+#include <opencv2/videoio.hpp>
 
 #include "op_test_util.h"
 #include "graph/safetensors.h"
@@ -342,6 +343,19 @@ TEST(Cli, EvalAndInferUseTheCheckpoint) {
         worst = std::max(worst, std::abs(double(one.data[k]) - two.data[k])), top = std::max(top, std::abs(double(one.data[k])));
       EXPECT_LE(worst, 1e-5 * std::max(1.0, top)) << name;
     }
+  // A video of three frames, two a run: every frame written once.
+  {
+    const std::string video = (dir / "walk.avi").string();
+    cv::VideoWriter vw(video, cv::VideoWriter::fourcc('M', 'J', 'P', 'G'), 10.0, pic.size());
+    ASSERT_TRUE(vw.isOpened());
+    for (int i = 0; i < 3; ++i) vw.write(pic);
+    vw.release();
+    r = run("infer --weights " + ckpt + " --input " + video + " --json --batch 2 --out " + (dir / "video").string());
+    ASSERT_EQ(r.code, 0) << r.out;
+    EXPECT_EQ(nlohmann::json::parse(r.out.substr(r.out.find('{')))["images"].get<int>(), 3);
+    for (int i = 0; i < 3; ++i)
+      EXPECT_TRUE(std::filesystem::exists(dir / "video" / ("frame_00000" + std::to_string(i) + "_depth.png"))) << i;
+  }
   // A file that is no image is refused by name.
   std::string bad = (dir / "broken.png").string();
   std::ofstream(bad) << "not a png";
