@@ -13,7 +13,9 @@
 #include <filesystem>
 #include <fstream>
 #include <nlohmann/json.hpp>
+#include <opencv2/core.hpp>
 #include <opencv2/imgcodecs.hpp>
+#include <opencv2/videoio.hpp>
 
 #include "op_test_util.h"
 #include "graph/safetensors.h"
@@ -314,6 +316,46 @@ TEST(Cli, EvalAndInferUseTheCheckpoint) {
   EXPECT_FALSE(cv::imread(out + "/frame_disp.png").empty());
   auto raw = clg::data::load_npy(out + "/frame_disp.npy");
   EXPECT_EQ(raw.shape, (std::vector<int64_t>{64, 96}));
+  // A folder of three images, two a run (the second run takes the last
+  // one alone): the depth of one image at a time, to float rounding.
+  std::filesystem::create_directories(dir / "folder");
+  for (int i = 0; i < 3; ++i) {
+    cv::Mat shifted;
+    cv::add(pic, cv::Scalar::all(40 * i), shifted);
+    ASSERT_TRUE(cv::imwrite((dir / "folder" / ("f" + std::to_string(i) + ".png")).string(), shifted));
+  }
+  for (const char* batch : {"1", "2"}) {
+    r = run("infer --weights " + ckpt + " --input " + (dir / "folder").string() + " --save-raw --json --batch " +
+            batch + " --out " + (dir / ("batch" + std::string(batch))).string());
+    ASSERT_EQ(r.code, 0) << r.out;
+    auto bj = nlohmann::json::parse(r.out.substr(r.out.find('{')));
+    EXPECT_EQ(bj["images"].get<int>(), 3);
+    EXPECT_EQ(bj["batch"].get<int>(), std::atoi(batch));
+  }
+  for (int i = 0; i < 3; ++i)
+    for (const char* what : {"_disp.npy", "_depth.npy"}) {
+      const std::string name = "f" + std::to_string(i) + what;
+      auto one = clg::data::load_npy((dir / "batch1" / name).string());
+      auto two = clg::data::load_npy((dir / "batch2" / name).string());
+      ASSERT_EQ(one.data.size(), two.data.size()) << name;
+      double worst = 0, top = 0;
+      for (size_t k = 0; k < one.data.size(); ++k)
+        worst = std::max(worst, std::abs(double(one.data[k]) - two.data[k])), top = std::max(top, std::abs(double(one.data[k])));
+      EXPECT_LE(worst, 1e-5 * std::max(1.0, top)) << name;
+    }
+  // A video of three frames, two a run: every frame written once.
+  {
+    const std::string video = (dir / "walk.avi").string();
+    cv::VideoWriter vw(video, cv::VideoWriter::fourcc('M', 'J', 'P', 'G'), 10.0, pic.size());
+    ASSERT_TRUE(vw.isOpened());
+    for (int i = 0; i < 3; ++i) vw.write(pic);
+    vw.release();
+    r = run("infer --weights " + ckpt + " --input " + video + " --json --batch 2 --out " + (dir / "video").string());
+    ASSERT_EQ(r.code, 0) << r.out;
+    EXPECT_EQ(nlohmann::json::parse(r.out.substr(r.out.find('{')))["images"].get<int>(), 3);
+    for (int i = 0; i < 3; ++i)
+      EXPECT_TRUE(std::filesystem::exists(dir / "video" / ("frame_00000" + std::to_string(i) + "_depth.png"))) << i;
+  }
   // A file that is no image is refused by name.
   std::string bad = (dir / "broken.png").string();
   std::ofstream(bad) << "not a png";
@@ -408,6 +450,39 @@ TEST(Cli, BenchConvServesTimedPassesOnRequest) {
   }
   EXPECT_NE(lines[3].at("error").get<std::string>().find("'backward 2'"), std::string::npos) << lines[3];
   EXPECT_EQ(lines[4].at("seconds").size(), 1u) << lines[4];
+}
+
+// bench infer --serve: a ready line, then each request 'R' answered with R
+// timings of the network at --batch, a bad request with an error; and
+// bench infer --batch over a folder, with the network's share.
+TEST(Cli, BenchInferServesAndBatches) {
+  if (!std::filesystem::exists(binary())) GTEST_SKIP() << binary() << " is not built";
+  auto r = run_cmd("printf '2\\nlots\\n1\\n' | " + binary() +
+                   " bench infer --serve --batch 2 --model monodepth2 --height 64 --width 96");
+  ASSERT_EQ(r.code, 0) << r.out;
+  std::vector<nlohmann::json> lines;
+  size_t pos = 0;
+  for (size_t e; (e = r.out.find('\n', pos)) != std::string::npos; pos = e + 1)
+    if (r.out[pos] == '{') lines.push_back(nlohmann::json::parse(r.out.substr(pos, e - pos)));
+  ASSERT_EQ(lines.size(), 4u) << r.out;
+  EXPECT_EQ(lines[0].at("batch").get<int>(), 2);
+  ASSERT_EQ(lines[1].at("seconds").size(), 2u) << lines[1];
+  for (const auto& s : lines[1].at("seconds")) EXPECT_GT(s.get<double>(), 0);
+  EXPECT_NE(lines[2].at("error").get<std::string>().find("'lots'"), std::string::npos) << lines[2];
+  EXPECT_EQ(lines[3].at("seconds").size(), 1u) << lines[3];
+  r = run("bench infer --json --batch 3 --images 4 --model monodepth2 --height 64 --width 96 --image-height 60 "
+          "--image-width 80");
+  ASSERT_EQ(r.code, 0) << r.out;
+  auto j = nlohmann::json::parse(r.out.substr(r.out.find('{')));
+  EXPECT_EQ(j.at("batch").get<int>(), 3);
+  for (const char* k : {"one_at_a_time", "pipelined"}) {
+    EXPECT_EQ(j.at(k).at("images").get<int>(), 4) << k;
+    EXPECT_GT(j.at(k).at("network_share").get<double>(), 0) << k;
+    EXPECT_LE(j.at(k).at("network_share").get<double>(), 1.01) << k;
+  }
+  r = run("bench infer --profile-top 3 --images 1");
+  EXPECT_EQ(r.code, 1) << r.out;
+  EXPECT_NE(r.out.find("--profile"), std::string::npos) << r.out;
 }
 
 TEST(Cli, DumpWritesDotAndJson) {
