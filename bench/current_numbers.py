@@ -7,7 +7,7 @@ the other in one run and reports the ratio:
 
   step    bench/step_vs_torch.py      training step and first 20 steps, 256x320 batch 4
   infer   bench/infer_vs_torch.py     depth network per image, batch 1 and 4
-  memory  bench/memory_vs_torch.py    training peak RSS, batch 4 and 12
+  memory  bench/memory_vs_torch.sh    training peak RSS, batch 4 and 12
 
 The latest results of every part are kept in docs/benchmarks/current_numbers.json,
 so refreshing one part keeps the others' rows. PyTorch is the PyPI build in
@@ -77,21 +77,37 @@ def infer_rows(a, py):
     cmd = [sys.executable, "bench/infer_vs_torch.py", "--clgraph", a.clgraph, "--torch", py]
     j = run_json(cmd)
     rows = []
-    for b in j["batches"]:
-        for side in b["torch"]:
-            rows.append({"what": f"depth network per image, 256x320 batch {b['batch']}", "command": " ".join(cmd[1:]),
-                         "clgraph": f"{b['clgraph_ms']:.1f} ms", "pytorch": f"{side['ms']:.1f} ms",
-                         "torch": side["version"], "ratio": side["ratio"]})
+    for batch, row in sorted(j["batches"].items(), key=lambda kv: int(kv[0])):
+        for side, ratio in row["ratios"].items():
+            rows.append({"what": f"MonoIndoor++ depth network per image, 256x320 batch {batch}",
+                         "command": " ".join(cmd[1:]), "clgraph": f"{row['ms_per_image']['clgraph']:.1f} ms",
+                         "pytorch": f"{row['ms_per_image'][side]:.1f} ms", "torch": side.replace("torch ", ""),
+                         "ratio": ratio["median"]})
     return rows
 
 
 def memory_rows(a, py):
-    cmd = [sys.executable, "bench/memory_vs_torch.py", "--clgraph", a.clgraph, "--python", py]
-    j = run_json(cmd)
-    return [{"what": f"{r['model']} training peak RSS, {r['height']}x{r['width']} batch {r['batch']}",
-             "command": " ".join(cmd[1:]), "clgraph": f"{r['clgraph_mib']:.0f} MiB",
-             "pytorch": f"{r['pytorch_mib']:.0f} MiB", "torch": r["torch"], "ratio": r["ratio"]}
-            for r in j["results"]]
+    # memory_vs_torch.sh prints a table: "model batch clgraph (N steps) MiB", then
+    # "model batch torch VERSION (N steps) MiB RATIOx" per interpreter.
+    cmd = ["bash", "bench/memory_vs_torch.sh", "--bin", a.clgraph]
+    p = subprocess.run(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    if p.returncode != 0:
+        sys.exit(f"current_numbers.py: {' '.join(cmd)} failed ({p.returncode}):\n{p.stdout[-3000:]}")
+    rows, clgraph = [], {}
+    for line in p.stdout.splitlines():
+        m = re.match(r"(\w+)\s+(\d+)\s+clgraph \(\d+ steps\)\s+(\d+)", line)
+        if m:
+            clgraph[(m[1], m[2])] = int(m[3])
+            continue
+        m = re.match(r"(\w+)\s+(\d+)\s+torch (\S+) \(\d+ steps\)\s+(\d+)\s+([\d.]+)x", line)
+        if m and (m[1], m[2]) in clgraph:
+            name = "MonoIndoor++" if m[1] == "monoindoor" else "Monodepth2"
+            rows.append({"what": f"{name} training peak RSS, 256x320 batch {m[2]}", "command": " ".join(cmd[1:]),
+                         "clgraph": f"{clgraph[(m[1], m[2])]} MiB", "pytorch": f"{m[4]} MiB", "torch": m[3],
+                         "ratio": float(m[5])})
+    if not rows:
+        sys.exit(f"current_numbers.py: no results in the output of {' '.join(cmd)}:\n{p.stdout[-3000:]}")
+    return rows
 
 
 PARTS = {"step": step_rows, "infer": infer_rows, "memory": memory_rows}
