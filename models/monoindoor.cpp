@@ -143,6 +143,18 @@ MonoIndoorConfig MonoIndoorConfig::from_json(const nlohmann::json& j) {
   return c;
 }
 
+namespace {
+
+void validate_scale_network(const ScaleRegressorOptions& scale) {
+  auto bad = [](const std::string& m) { throw GraphError("model configuration: " + m); };
+  if (scale.bins < 2 && scale.probabilistic) bad("the probabilistic scale head needs at least 2 bins");
+  if (scale.dropout < 0 || scale.dropout >= 1) bad("scale_dropout must lie in [0, 1)");
+  if (scale.heads < 1 || scale.key_dim < 1) bad("attention_heads and attention_key_dim must be at least 1");
+  if (scale.key_dim % scale.heads || 512 % scale.heads) bad("attention_key_dim and 512 must be divisible by the heads");
+}
+
+}  // namespace
+
 void MonoIndoorConfig::validate() const {
   auto bad = [](const std::string& m) { throw GraphError("model configuration: " + m); };
   if (height <= 0 || width <= 0 || height % 32 || width % 32 || height > 4096 || width > 4096)
@@ -157,10 +169,7 @@ void MonoIndoorConfig::validate() const {
   if (residual_pose && residual_iterations < 1) bad("residual_iterations must be at least 1");
   if (!(min_depth > 0 && max_depth > min_depth)) bad("need 0 < min_depth < max_depth");
   if (!(relative_min_depth > 0 && relative_min_depth < 1)) bad("relative_min_depth must lie in (0, 1)");
-  if (scale.bins < 2 && scale.probabilistic) bad("the probabilistic scale head needs at least 2 bins");
-  if (scale.dropout < 0 || scale.dropout >= 1) bad("scale_dropout must lie in [0, 1)");
-  if (scale.heads < 1 || scale.key_dim < 1) bad("attention_heads and attention_key_dim must be at least 1");
-  if (scale.key_dim % scale.heads || 512 % scale.heads) bad("attention_key_dim and 512 must be divisible by the heads");
+  validate_scale_network(scale);
 }
 
 namespace {
