@@ -23,14 +23,7 @@ import time
 PASSES = ["forward", "input_grad", "weight_grad"]
 
 
-def median(v):
-    v = sorted(v)
-    return v[len(v) // 2]
-
-
-def quantile(v, q):
-    v = sorted(v)
-    return v[min(len(v) - 1, int(q * len(v)))]
+from stats import median, quantile  # noqa: E402  (bench/ is the script's own folder)
 
 
 class Server:

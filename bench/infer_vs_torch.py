@@ -48,14 +48,7 @@ RUNS = 3
 DEFAULT_TORCH = ["/usr/bin/python3", "/work/venv-torch/bin/python"]
 
 
-def median(v):
-    v = sorted(v)
-    return v[len(v) // 2]
-
-
-def quantile(v, q):
-    v = sorted(v)
-    return v[min(len(v) - 1, int(q * len(v)))]
+from stats import median, quantile  # noqa: E402  (bench/ is the script's own folder)
 
 
 # --------------------------------------------------------------------------- PyTorch side
