@@ -5,6 +5,7 @@
 #include <cstdio>
 #include <cstring>
 #include <fstream>
+#include <functional>
 #include <nlohmann/json.hpp>
 #include <set>
 
@@ -176,18 +177,28 @@ SafeTensors read_safetensors(const std::string& path) {
   return st;
 }
 
-void write_safetensors(const std::string& path, const SafeTensors& st) {
+namespace {
+
+struct EntryHeader {
+  std::string dtype;
+  Shape shape;
+};
+
+// Writes the header of the given tensors (in map order, which is the
+// format's byte order here) and then, per tensor, the bytes that
+// `bytes_of` returns, so that only one tensor is in host memory at a time.
+void write_streamed(const std::string& path, const std::map<std::string, std::string>& metadata,
+                    const std::map<std::string, EntryHeader>& entries,
+                    const std::function<void(const std::string&, AtomicFile&)>& write_bytes_of) {
   nlohmann::json header = nlohmann::json::object();
-  if (!st.metadata.empty()) header["__metadata__"] = st.metadata;
+  if (!metadata.empty()) header["__metadata__"] = metadata;
   uint64_t offset = 0;
-  for (const auto& [name, t] : st.tensors) {
-    size_t esize = dtype_bytes(t.dtype);
-    if (!esize) throw GraphError("cannot write tensor '" + name + "' of unknown dtype " + t.dtype);
-    if (t.data.size() != static_cast<size_t>(numel(t.shape)) * esize)
-      throw GraphError("tensor '" + name + "' has " + std::to_string(t.data.size()) + " bytes for shape " +
-                       shape_str(t.shape));
-    header[name] = {{"dtype", t.dtype}, {"shape", t.shape}, {"data_offsets", {offset, offset + t.data.size()}}};
-    offset += t.data.size();
+  for (const auto& [name, e] : entries) {
+    size_t esize = dtype_bytes(e.dtype);
+    if (!esize) throw GraphError("cannot write tensor '" + name + "' of unknown dtype " + e.dtype);
+    const uint64_t bytes = static_cast<uint64_t>(numel(e.shape)) * esize;
+    header[name] = {{"dtype", e.dtype}, {"shape", e.shape}, {"data_offsets", {offset, offset + bytes}}};
+    offset += bytes;
   }
   std::string h = header.dump();
   while ((h.size() + 8) % 8) h += ' ';  // keeps the data section 8-byte aligned
@@ -197,23 +208,40 @@ void write_safetensors(const std::string& path, const SafeTensors& st) {
   for (int i = 0; i < 8; ++i) lb[i] = static_cast<unsigned char>(len >> (8 * i));
   out.write(lb, 8);
   out.write(h);
-  for (const auto& [name, t] : st.tensors) out.write(t.data.data(), t.data.size());
+  for (const auto& [name, e] : entries) write_bytes_of(name, out);
   out.commit();
+}
+
+}  // namespace
+
+void write_safetensors(const std::string& path, const SafeTensors& st) {
+  std::map<std::string, EntryHeader> entries;
+  for (const auto& [name, t] : st.tensors) {
+    size_t esize = dtype_bytes(t.dtype);
+    if (esize && t.data.size() != static_cast<size_t>(numel(t.shape)) * esize)
+      throw GraphError("tensor '" + name + "' has " + std::to_string(t.data.size()) + " bytes for shape " +
+                       shape_str(t.shape));
+    entries[name] = {t.dtype, t.shape};
+  }
+  write_streamed(path, st.metadata, entries, [&](const std::string& name, AtomicFile& out) {
+    const auto& data = st.tensors.at(name).data;
+    out.write(data.data(), data.size());
+  });
 }
 
 void save_state(const std::string& path, StateStore& store, const std::vector<std::string>& names,
                 const std::map<std::string, std::string>& metadata) {
-  SafeTensors st;
-  st.metadata = metadata;
-  for (const auto& n : names) {
-    // The device's bytes are already the file's encoding (F32 or F64,
-    // little-endian as every OpenCL device we target and the format are).
-    StoredTensor& t = st.tensors[n];
-    t.dtype = store.dtype(n) == DType::F64 ? "F64" : "F32";
-    t.shape = store.shape(n);
-    t.data = store.read_bytes(n);
-  }
-  write_safetensors(path, st);
+  // The device's bytes are already the file's encoding (F32 or F64,
+  // little-endian as every OpenCL device we target and the format are).
+  // They are read one tensor at a time: a checkpoint of MonoIndoor++ holds
+  // 455 MiB of weights and moments, which a whole host copy would add to
+  // the run's peak memory.
+  std::map<std::string, EntryHeader> entries;
+  for (const auto& n : names) entries[n] = {store.dtype(n) == DType::F64 ? "F64" : "F32", store.shape(n)};
+  write_streamed(path, metadata, entries, [&](const std::string& name, AtomicFile& out) {
+    const std::vector<unsigned char> bytes = store.read_bytes(name);
+    out.write(bytes.data(), bytes.size());
+  });
 }
 
 LoadReport load_state(const std::string& path, StateStore& store, bool strict,

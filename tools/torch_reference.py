@@ -35,6 +35,13 @@ Adam moments after the last step under the names of a clgraph checkpoint.
 checkpoint written after step K-1, its Adam moments included) and runs steps
 K..N: the reference continuing the engine's trajectory.
 
+Synthetic training mode: N training steps (forward, loss, backward, Adam) on
+random frames at a given size and batch, for measuring time and peak memory
+against `clgraph train` (bench/memory_vs_torch.sh):
+  torch_reference.py --mode bench-train --height H --width W --batch B \
+      --steps N [--monodepth2] [--config C.json]
+prints one line per step with its loss and the step's seconds.
+
   torch_reference.py --list-params [--config C.json]
 prints every parameter and state name with its shape as a Markdown table.
 
@@ -53,7 +60,47 @@ import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-from torchvision.models.resnet import BasicBlock, ResNet
+
+try:
+    from torchvision.models.resnet import BasicBlock, ResNet
+except ImportError:  # a torch without torchvision (the PyPI venv): its ResNet-18, under the same names
+
+    class BasicBlock(nn.Module):
+        def __init__(self, cin, cout, stride=1, downsample=None):
+            super().__init__()
+            self.conv1 = nn.Conv2d(cin, cout, 3, stride, 1, bias=False)
+            self.bn1 = nn.BatchNorm2d(cout)
+            self.relu = nn.ReLU(inplace=True)
+            self.conv2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
+            self.bn2 = nn.BatchNorm2d(cout)
+            self.downsample = downsample
+
+        def forward(self, x):
+            out = self.relu(self.bn1(self.conv1(x)))
+            out = self.bn2(self.conv2(out))
+            identity = x if self.downsample is None else self.downsample(x)
+            out += identity
+            return self.relu(out)
+
+    class ResNet(nn.Module):
+        def __init__(self, block, layers):
+            super().__init__()
+            self.conv1 = nn.Conv2d(3, 64, 7, 2, 3, bias=False)
+            self.bn1 = nn.BatchNorm2d(64)
+            self.relu = nn.ReLU(inplace=True)
+            self.maxpool = nn.MaxPool2d(3, 2, 1)
+            cin = 64
+            for i, (cout, n) in enumerate(zip((64, 128, 256, 512), layers)):
+                stride = 1 if i == 0 else 2
+                down = None
+                if stride != 1 or cin != cout:
+                    down = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout))
+                blocks = [block(cin, cout, stride, down)] + [block(cout, cout) for _ in range(n - 1)]
+                setattr(self, f"layer{i + 1}", nn.Sequential(*blocks))
+                cin = cout
+            self.avgpool = nn.AdaptiveAvgPool2d(1)
+            self.fc = nn.Linear(512, 1000)
+
 
 # The tools run from a source tree: no __pycache__ next to them.
 sys.dont_write_bytecode = True
@@ -737,9 +784,44 @@ def train_steps(a, cfg, model, dtype):
     return 0
 
 
+def synthetic_inputs(n, h, w, dtype, gen):
+    """Random frames in [0, 1] and the intrinsics of a 0.58/1.92 camera
+    (Monodepth2's KITTI-normalised focal lengths)."""
+    inp = {}
+    for name in ("color_0", "color_-1", "color_+1", "color_aug_0", "color_aug_-1", "color_aug_+1"):
+        inp[name] = torch.rand((n, 3, h, w), generator=gen, dtype=dtype)
+    for s in (1, 2, 3):
+        inp[f"color_0_scale{s}"] = F.interpolate(inp["color_0"], [h >> s, w >> s], mode="area")
+    K = torch.eye(4, dtype=dtype)
+    K[0, 0], K[1, 1], K[0, 2], K[1, 2] = 0.58 * w, 1.92 * h, 0.5 * w, 0.5 * h
+    inp["K"] = K[None].repeat(n, 1, 1)
+    inp["inv_K"] = torch.linalg.inv(K)[None].repeat(n, 1, 1)
+    return inp
+
+
+def bench_train(a, model, dtype):
+    """Synthetic training steps; returns the process exit status."""
+    import time
+
+    gen = torch.Generator().manual_seed(0)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-4, betas=(0.9, 0.999), eps=1e-8, weight_decay=0.0)
+    model.train()
+    for step in range(1, a.steps + 1):
+        inp = synthetic_inputs(a.batch, a.height, a.width, dtype, gen)
+        t0 = time.perf_counter()
+        opt.zero_grad(set_to_none=False)
+        res = model.training_step(inp)
+        res["loss"].sum().backward()
+        opt.step()
+        loss = float(res["loss"].detach().reshape(-1)[0])
+        del res
+        print(f"step {step}/{a.steps} loss {loss:.5f} {time.perf_counter() - t0:.3f} s", flush=True)
+    return 0
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--mode", choices=["train", "infer", "train-steps"], default="train")
+    ap.add_argument("--mode", choices=["train", "infer", "train-steps", "bench-train"], default="train")
     ap.add_argument("--weights", help="safetensors with every parameter and BN statistic")
     ap.add_argument("--inputs", help="train mode: safetensors with " + ", ".join(INPUT_NAMES))
     ap.add_argument("--image", help="infer mode: safetensors holding 'image' [N,3,H,W]")
@@ -756,8 +838,20 @@ def main(argv=None):
     ap.add_argument("--save-state", help="train-steps mode: weights and Adam moments after the last step")
     ap.add_argument("--resume-state", help="train-steps mode: start from this clgraph checkpoint (after step K-1)")
     ap.add_argument("--first-step", type=int, default=1, help="train-steps mode: with --resume-state, K")
+    ap.add_argument("--height", type=int, help="bench-train mode: training height (overrides --config)")
+    ap.add_argument("--width", type=int, help="bench-train mode: training width (overrides --config)")
+    ap.add_argument("--batch", type=int, help="bench-train mode: batch size (overrides --config)")
+    ap.add_argument("--monodepth2", action="store_true", help="bench-train mode: every MonoIndoor++ switch off")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
+    if a.mode == "bench-train":
+        if not (a.height and a.width and a.batch and a.steps):
+            ap.error("--mode bench-train needs --height, --width, --batch and --steps")
+        overrides = dict(MONODEPTH2) if a.monodepth2 else {}
+        overrides.update(height=a.height, width=a.width, batch=a.batch)
+        cfg = load_config(a.config, overrides)
+        dtype = torch.float64 if a.double else torch.float32
+        return bench_train(a, MonoIndoor(cfg).to(dtype), dtype)
     if a.mode == "train-steps":
         if not (a.steps_dir and a.steps and a.out_log):
             ap.error("--mode train-steps needs --steps-dir, --steps and --out-log")
