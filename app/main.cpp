@@ -403,6 +403,7 @@ std::string dump_summary(const clg::Graph& g, const clg::DumpOptions& d, const c
                 {"flops_per_step", j["totals"]["flops"]},
                 {"planned_peak_bytes", plan.arena_bytes},
                 {"naive_bytes", plan.naive_bytes},
+                {"peak_live_bytes", plan.peak_live_bytes},
                 {"gradient_bytes", plan.grad_bytes},
                 {"memory", clg::memory_breakdown(g, plan).to_json()},
                 {"nodes", g.num_nodes()}}
@@ -416,11 +417,12 @@ std::string dump_summary(const clg::Graph& g, const clg::DumpOptions& d, const c
     text += line;
   }
   std::snprintf(line, sizeof line,
-                "%-20s %12lld  (%.2f M)\n%.2f GFLOP per %s, planned activation memory %.1f MiB (%.1f MiB without "
-                "reuse), %zu nodes\n",
+                "%-20s %12lld  (%.2f M)\n%.2f GFLOP per %s, planned activation memory %.1f MiB (%.1f MiB live at "
+                "the peak, %.1f MiB without reuse), %zu nodes\n",
                 "total", static_cast<long long>(total), static_cast<double>(total) * 1e-6,
                 j["totals"]["flops"].get<double>() * 1e-9, bwd ? "training step" : "forward pass",
-                static_cast<double>(plan.arena_bytes) / (1 << 20), static_cast<double>(plan.naive_bytes) / (1 << 20),
+                static_cast<double>(plan.arena_bytes) / (1 << 20),
+                static_cast<double>(plan.peak_live_bytes) / (1 << 20), static_cast<double>(plan.naive_bytes) / (1 << 20),
                 g.num_nodes());
   return text + line + "device memory: " + clg::memory_breakdown(g, plan).to_text() + "\n";
 }

@@ -100,7 +100,10 @@ int bench_conv_main(int argc, char** argv) {
     Gradients grads = backward(loss, {x, w});
     StateStore store(rt);
     auto t0 = std::chrono::steady_clock::now();
-    Executable exe(rt, g, store, {{loss, grads[x], grads[w]}});
+    CompileOptions co;
+    co.outputs = {loss, grads[x], grads[w]};
+    co.kept_in_arena = false;  // the passes replayed alone read the forward's packed weights
+    Executable exe(rt, g, store, co);
     double compile_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
     std::vector<float> xv(static_cast<size_t>(x.numel())), gv(static_cast<size_t>(gy.numel()));
     for (size_t i = 0; i < xv.size(); ++i) xv[i] = static_cast<float>(static_cast<double>(i * 7919 % 1000) * 0.002 - 1.0);

@@ -153,7 +153,14 @@ Executable::Executable(Runtime& rt, const Graph& g, StateStore& store, const Com
   }
   schedule_ = schedule_nodes(g, outputs_, opts.gradients);
   size_t align = std::max<size_t>(rt.device().mem_base_addr_align_bytes, 256);
-  plan_ = plan_memory(g, schedule_, outputs_, align, opts.reuse_memory, opts.guard_bytes);
+  std::vector<std::pair<std::string, std::string>> programs;
+  ScratchArena arena = collect(align, programs);
+  plan_ = plan_memory(g, schedule_, outputs_, align, opts.reuse_memory, opts.guard_bytes,
+                      plan_kept_memory(arena, opts));
+  if (kept_in_arena_) {
+    size_t i = 0;  // plan_kept_memory's order: the map's
+    for (auto& [key, where] : arena.kept) where.first = static_cast<size_t>(plan_.extra_offset[i++]);
+  }
   guard_bytes_ = plan_.guard_bytes;
   // The buffers, and the initial values drawn on the host for every new
   // parameter (MonoIndoor++: 28M normal samples, about 1.4 s), come from a
@@ -168,9 +175,8 @@ Executable::Executable(Runtime& rt, const Graph& g, StateStore& store, const Com
       alloc_error = std::current_exception();
     }
   });
-  ScratchArena arena;
   try {
-    arena = build_programs();
+    build_programs(programs);
   } catch (...) {
     allocator.join();
     throw;
@@ -242,10 +248,10 @@ std::map<std::string, std::vector<unsigned char>> draw_initial_values(const Grap
 
 void Executable::allocate() {
   buffer_of_.assign(g_.num_tensors(), nullptr);
-  if (plan_.arena_bytes) {
+  if (plan_.arena_bytes + plan_.extra_bytes) {
     // Reads past the last tensor land in zeros, not in whatever the pool
     // left there (denormal garbage would slow the lanes that are dropped).
-    arena_ = std::make_unique<SlackBuffer>(rt_, plan_.arena_bytes, "activation arena", false);
+    arena_ = std::make_unique<SlackBuffer>(rt_, plan_.arena_bytes + plan_.extra_bytes, "activation arena", false);
   }
   // Gradients that are only accumulated into must start from zero.
   if (plan_.grad_bytes) grad_arena_ = std::make_unique<SlackBuffer>(rt_, plan_.grad_bytes, "gradient arena", true);
@@ -306,30 +312,50 @@ void Executable::bind_tensor(const TensorInfo& t, size_t id, const std::map<std:
   }
 }
 
-// Pass 1 of the recording: every program the step needs, built in
-// parallel, and the scratch and kept memory its ops ask for. Buffers are
-// not bound yet (allocate() may still be running): ops that collect
-// programs read no buffer.
-ScratchArena Executable::build_programs() {
-  std::vector<std::pair<std::string, std::string>> programs;
+// Pass 1 of the recording: every program the step needs, and the scratch
+// and kept memory its ops ask for (with the span of nodes that use each
+// kept block). No buffer exists yet: ops that collect programs read none.
+ScratchArena Executable::collect(size_t alignment, std::vector<std::pair<std::string, std::string>>& programs) {
   ScratchArena arena;
-  arena.alignment = plan_.alignment;
+  arena.alignment = alignment;
   arena.sub_buffers = &sub_buffers_;
   auto no_buffer = [](int) -> cl_mem { return nullptr; };
-  for (int nid : schedule_) {
-    const Node& n = g_.node(nid);
+  for (size_t pos = 0; pos < schedule_.size(); ++pos) {
+    const Node& n = g_.node(schedule_[pos]);
     arena.cursor = 0;
+    arena.position = static_cast<int>(pos);
     EmitContext ctx(rt_, g_, n, no_buffer, true, nullptr, &programs, &arena);
     ctx.set_staging(&staging_);
     n.def->emit(ctx);
   }
+  return arena;
+}
+
+// Kept memory goes into the activation arena, live only between its first
+// and last user, unless the options keep it apart (CompileOptions::
+// kept_in_arena) or the arenas reuse nothing (guarded executables check
+// every byte between their tensors). Gives each key its arena offset and
+// returns the blocks for plan_memory.
+std::vector<ArenaExtra> Executable::plan_kept_memory(ScratchArena& arena, const CompileOptions& opts) {
+  kept_total_ = arena.kept_bytes;
+  kept_in_arena_ = opts.kept_in_arena && opts.reuse_memory && opts.guard_bytes == 0 && arena.kept_bytes > 0;
+  if (!kept_in_arena_) return {};
+  std::vector<ArenaExtra> extras;
+  for (const auto& [key, where] : arena.kept) {
+    const auto& span = arena.kept_span.at(key);
+    extras.push_back({where.second, span.first, span.second});
+  }
+  return extras;
+}
+
+// The programs of pass 1, built in parallel.
+void Executable::build_programs(std::vector<std::pair<std::string, std::string>>& programs) {
   staging_.staged = rt_.cold_start().stage_builds(staging_.specialised);
   const auto& chosen = staging_.staged ? staging_.generic : staging_.specialised;
   programs.insert(programs.end(), chosen.begin(), chosen.end());
   std::sort(programs.begin(), programs.end());
   programs.erase(std::unique(programs.begin(), programs.end()), programs.end());
   rt_.prebuild(programs);
-  return arena;
 }
 
 void Executable::record(ScratchArena& arena) {
@@ -342,7 +368,10 @@ void Executable::record(ScratchArena& arena) {
     scratch_ = rt_.alloc(arena.needed, "node scratch");
     arena.mem = scratch_->mem;
   }
-  if (arena.kept_bytes) {
+  if (kept_in_arena_) {
+    arena.kept_mem = arena_->block();
+    arena.kept_base = kReadSlackBytes;
+  } else if (arena.kept_bytes) {
     kept_ = rt_.alloc(arena.kept_bytes, "kept node memory");
     arena.kept_mem = kept_->mem;
   }

@@ -28,6 +28,9 @@ class SlackBuffer {
   SlackBuffer(const SlackBuffer&) = delete;
   SlackBuffer& operator=(const SlackBuffer&) = delete;
   cl_mem mem() const { return view_; }
+  // The pooled block itself, whose byte kReadSlackBytes is the buffer's
+  // first: for sub-buffers (OpenCL makes none of a sub-buffer).
+  cl_mem block() const { return block_->mem; }
   // A sub-buffer of `bytes` at `offset` into the bytes, which the caller
   // releases.
   cl_mem sub_buffer(size_t offset, size_t bytes, const std::string& what) const;
@@ -90,6 +93,11 @@ struct CompileOptions {
   // throwing a GraphError naming the node, its op and the tensor beside the
   // first changed byte.
   size_t guard_bytes = 0;
+  // Memory that ops keep between nodes (packed weights) lives in the
+  // activation arena between its first and last user, where tensors live
+  // at other times. false: a buffer of its own for the whole run, which a
+  // replay() of a pass whose packing another pass made needs.
+  bool kept_in_arena = true;
 };
 
 // The pattern of guard bytes: as float (-2.9e-16) and as double (-2.5e-127)
@@ -115,6 +123,8 @@ class Executable {
   const std::vector<int>& launch_positions() const { return launch_pos_; }
   // Enqueues only the given launches (indices into launches()), in that
   // order, after a first run(): a benchmark repeats one pass back to back.
+  // (A pass that reads weights another pass packed needs
+  // CompileOptions::kept_in_arena false.)
   void replay(const std::vector<size_t>& which);
   void set_input(Tensor t, const std::vector<double>& values);
   void set_input(Tensor t, const std::vector<float>& values);
@@ -130,7 +140,11 @@ class Executable {
   cl_mem gradient_buffer() const { return grad_arena_ ? grad_arena_->mem() : nullptr; }
   size_t gradient_bytes() const { return plan_.grad_bytes; }
   size_t scratch_bytes() const { return scratch_ ? scratch_->bytes : 0; }
-  size_t kept_bytes() const { return kept_ ? kept_->bytes : 0; }
+  // Memory kept between nodes (packed weights), all of it, and what it adds
+  // to the device memory: beside the tensors in the activation arena
+  // (CompileOptions::kept_in_arena), only what does not fit where they are not.
+  size_t kept_bytes() const { return kept_total_; }
+  size_t kept_added_bytes() const { return kept_in_arena_ ? plan_.extra_bytes : kept_total_; }
   cl_mem buffer(Tensor t) const;
   // Staged builds (ColdStart::stage_builds): whether launches still run a
   // generic build, and how many were swapped to their specialised one.
@@ -141,7 +155,9 @@ class Executable {
   void swap_in_specialised();
   void allocate();
   void bind_tensor(const TensorInfo& t, size_t id, const std::map<std::string, std::vector<unsigned char>>& initial);
-  ScratchArena build_programs();
+  ScratchArena collect(size_t alignment, std::vector<std::pair<std::string, std::string>>& programs);
+  std::vector<ArenaExtra> plan_kept_memory(ScratchArena& arena, const CompileOptions& opts);
+  void build_programs(std::vector<std::pair<std::string, std::string>>& programs);
   void record(ScratchArena& arena);
   void enqueue(const Launch& l);
   void check_readable(Tensor t) const;
@@ -175,6 +191,8 @@ class Executable {
   std::vector<std::unique_ptr<SlackBuffer>> owned_;  // inputs and consts
   DeviceBuffer scratch_;                // node-private memory, shared over time
   DeviceBuffer kept_;                   // memory one node writes and later nodes read (packed weights)
+  size_t kept_total_ = 0;
+  bool kept_in_arena_ = false;          // kept memory lies in arena_ instead of kept_
   std::vector<cl_mem> sub_buffers_;     // released on destruction
   std::vector<cl_mem> buffer_of_;       // per tensor id
   std::vector<Launch> launches_;

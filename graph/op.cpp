@@ -334,8 +334,12 @@ cl_mem EmitContext::kept(const std::string& key, size_t bytes, bool* produce) {
     throw GraphError(n_.label + ": kept memory '" + key + "' requested with two sizes");
   }
   *produce = scratch_->kept_produced.insert(key).second;
-  if (collect_only_) return nullptr;
-  cl_buffer_region region{it->second.first, size};
+  if (collect_only_) {
+    auto span = scratch_->kept_span.emplace(key, std::make_pair(scratch_->position, scratch_->position)).first;
+    span->second.second = std::max(span->second.second, scratch_->position);
+    return nullptr;
+  }
+  cl_buffer_region region{scratch_->kept_base + it->second.first, size};
   cl_int err = CL_SUCCESS;
   cl_mem m = clCreateSubBuffer(scratch_->kept_mem, CL_MEM_READ_WRITE, CL_BUFFER_CREATE_TYPE_REGION, &region, &err);
   if (err != CL_SUCCESS) throw_cl_error(err, "clCreateSubBuffer of kept memory for " + n_.label);

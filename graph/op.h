@@ -125,12 +125,18 @@ struct ScratchArena {
   cl_mem mem = nullptr;      // recording pass: the shared buffer
   size_t cursor = 0;         // this node's next free byte
   std::vector<cl_mem>* sub_buffers = nullptr;  // released by the owner
-  // Memory kept for the whole run under a key, produced by the first node
-  // that asks and read by later ones (weights packed once per step for all
-  // the nodes that use them). Offsets are assigned in the collecting pass.
+  // Memory kept under a key, produced by the first node that asks and read
+  // by later ones (weights packed once per step for all the nodes that use
+  // them). The collecting pass gives each key an offset in a buffer of its
+  // own (kept_bytes in all) and the schedule positions of its first and
+  // last user; the executor may move it into the activation arena, which
+  // then holds it only between those nodes.
   std::map<std::string, std::pair<size_t, size_t>> kept;  // key -> (offset, bytes)
+  std::map<std::string, std::pair<int, int>> kept_span;  // key -> (first, last) position
+  int position = 0;                           // collecting pass: the node's position in the schedule
   size_t kept_bytes = 0;
   cl_mem kept_mem = nullptr;                  // recording pass
+  size_t kept_base = 0;                       // recording pass: the offset of kept memory in kept_mem
   std::set<std::string> kept_produced;        // keys produced so far in this pass
 };
 
@@ -248,6 +254,13 @@ class OpDef {
   virtual double bytes(const Graph& g, const Node& n) const;
   // >= 0: output 0 is a view of that input's memory (no kernel runs).
   virtual int alias_input() const { return -1; }
+  // false: the node's kernels never read input i's bytes, only its shape,
+  // so the memory planner does not keep the input live for this node.
+  virtual bool reads_input(const Node& n, size_t i) const {
+    (void)n;
+    (void)i;
+    return true;
+  }
 };
 
 const OpDef* find_op(const std::string& name);

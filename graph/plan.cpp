@@ -81,8 +81,9 @@ std::vector<Lifetime> lifetimes(const Graph& g, const std::vector<int>& schedule
       if (first[static_cast<size_t>(r)] < 0) first[static_cast<size_t>(r)] = step;
       last[static_cast<size_t>(r)] = std::max(last[static_cast<size_t>(r)], step);
     }
-    for (int in : n.inputs) {
-      int r = plan.alias_root[static_cast<size_t>(in)];
+    for (size_t i = 0; i < n.inputs.size(); ++i) {
+      if (!n.def->reads_input(n, i)) continue;
+      int r = plan.alias_root[static_cast<size_t>(n.inputs[i])];
       last[static_cast<size_t>(r)] = std::max(last[static_cast<size_t>(r)], step);
     }
   }
@@ -98,44 +99,80 @@ std::vector<Lifetime> lifetimes(const Graph& g, const std::vector<int>& schedule
   return items;
 }
 
+// The largest sum of the bytes live at one step (a sweep over lifetime ends).
+size_t peak_live(const std::vector<Lifetime>& items, int steps) {
+  std::vector<int64_t> delta(static_cast<size_t>(steps) + 2, 0);
+  for (const Lifetime& it : items) {
+    delta[static_cast<size_t>(it.first)] += static_cast<int64_t>(it.bytes);
+    delta[static_cast<size_t>(it.last) + 1] -= static_cast<int64_t>(it.bytes);
+  }
+  int64_t live = 0, peak = 0;
+  for (int64_t d : delta) peak = std::max(peak, live += d);
+  return static_cast<size_t>(peak);
+}
+
+// A placed block of the arena: its bytes and the schedule steps it is live.
+struct Placed {
+  size_t offset, bytes;
+  int first, last;
+};
+
+// The lowest offset at which `bytes` live over steps [first, last] overlap
+// no placed block live at any of those steps.
+size_t lowest_free_offset(size_t bytes, int first, int last, const std::vector<Placed>& placed,
+                          std::vector<std::pair<size_t, size_t>>& busy) {
+  busy.clear();
+  for (const Placed& o : placed)
+    if (o.first <= last && first <= o.last) busy.emplace_back(o.offset, o.offset + o.bytes);
+  std::sort(busy.begin(), busy.end());
+  size_t off = 0;
+  for (auto [lo, hi] : busy) {
+    if (off + bytes <= lo) break;
+    off = std::max(off, hi);
+  }
+  return off;
+}
+
 // Greedy by size: each tensor takes the lowest offset that does not overlap
-// any already placed tensor whose lifetime intersects its own.
-void place_reusing(const std::vector<Lifetime>& items, MemoryPlan& plan) {
+// any already placed tensor whose lifetime intersects its own. Then the
+// extras, largest first, in what the tensors leave free.
+void place_reusing(const std::vector<Lifetime>& items, const std::vector<ArenaExtra>& extras, MemoryPlan& plan) {
   std::vector<size_t> order(items.size());
   std::iota(order.begin(), order.end(), 0);
   std::stable_sort(order.begin(), order.end(), [&](size_t a, size_t b) { return items[a].bytes > items[b].bytes; });
-  std::vector<size_t> placed;
+  std::vector<Placed> placed;
   std::vector<std::pair<size_t, size_t>> busy;
   for (size_t idx : order) {
     const Lifetime& it = items[idx];
-    busy.clear();
-    for (size_t p : placed) {
-      const Lifetime& o = items[p];
-      if (o.first <= it.last && it.first <= o.last) {
-        size_t off = static_cast<size_t>(plan.arena_offset[static_cast<size_t>(o.tensor)]);
-        busy.emplace_back(off, off + o.bytes);
-      }
-    }
-    std::sort(busy.begin(), busy.end());
-    size_t off = 0;
-    for (auto [lo, hi] : busy) {
-      if (off + it.bytes <= lo) break;
-      off = std::max(off, hi);
-    }
+    size_t off = lowest_free_offset(it.bytes, it.first, it.last, placed, busy);
     plan.arena_offset[static_cast<size_t>(it.tensor)] = static_cast<int64_t>(off);
     plan.arena_bytes = std::max(plan.arena_bytes, off + it.bytes);
-    placed.push_back(idx);
+    placed.push_back({off, it.bytes, it.first, it.last});
   }
+  order.resize(extras.size());
+  std::iota(order.begin(), order.end(), 0);
+  std::stable_sort(order.begin(), order.end(), [&](size_t a, size_t b) { return extras[a].bytes > extras[b].bytes; });
+  size_t end = plan.arena_bytes;
+  for (size_t idx : order) {
+    const ArenaExtra& e = extras[idx];
+    const size_t bytes = plan.aligned(e.bytes);
+    size_t off = lowest_free_offset(bytes, e.first, e.last, placed, busy);
+    plan.extra_offset[idx] = static_cast<int64_t>(off);
+    end = std::max(end, off + bytes);
+    placed.push_back({off, bytes, e.first, e.last});
+  }
+  plan.extra_bytes = end - plan.arena_bytes;
 }
 
 }  // namespace
 
 MemoryPlan plan_memory(const Graph& g, const std::vector<int>& schedule, const std::vector<int>& outputs,
-                       size_t alignment, bool reuse, size_t guard) {
+                       size_t alignment, bool reuse, size_t guard, const std::vector<ArenaExtra>& extras) {
   MemoryPlan plan;
   size_t nt = g.num_tensors();
   plan.arena_offset.assign(nt, -1);
   plan.grad_offset.assign(nt, -1);
+  plan.extra_offset.assign(extras.size(), -1);
   plan.alignment = alignment;
   plan.guard_bytes = guard ? plan.aligned(guard) : 0;
   reuse = reuse && !guard;
@@ -143,8 +180,9 @@ MemoryPlan plan_memory(const Graph& g, const std::vector<int>& schedule, const s
   place_parameter_gradients(g, schedule, plan);
   std::vector<Lifetime> items = lifetimes(g, schedule, outputs, plan);
   plan.planned_tensors = static_cast<int>(items.size());
+  plan.peak_live_bytes = peak_live(items, static_cast<int>(schedule.size()));
   if (reuse) {
-    place_reusing(items, plan);
+    place_reusing(items, extras, plan);
     return plan;
   }
   size_t off = items.empty() ? 0 : plan.guard_bytes;
@@ -153,6 +191,11 @@ MemoryPlan plan_memory(const Graph& g, const std::vector<int>& schedule, const s
     off += it.bytes + plan.guard_bytes;
   }
   plan.arena_bytes = off;
+  for (size_t i = 0; i < extras.size(); ++i) {
+    plan.extra_offset[i] = static_cast<int64_t>(off);
+    off += plan.aligned(extras[i].bytes) + plan.guard_bytes;
+  }
+  plan.extra_bytes = off - plan.arena_bytes;
   return plan;
 }
 

@@ -113,7 +113,10 @@ Batch collate(const std::vector<Sample>& samples);
 struct LoaderOptions {
   int batch_size = 12;
   int workers = 2;
-  int prefetch = 4;  // batches built ahead of the consumer (bounded queue)
+  // Batches built or being built ahead of the consumer (bounded queue). Two
+  // keep both default workers busy; each more holds a whole batch and its
+  // samples in memory (a 256x320 batch of 12: about 90 MiB each).
+  int prefetch = 2;
   bool shuffle = true;
   bool drop_last = true;
   uint64_t seed = 0;

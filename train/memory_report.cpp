@@ -27,7 +27,8 @@ MemoryBreakdown memory_breakdown(const Graph& g, const MemoryPlan& plan, const E
   m.activations = static_cast<double>(plan.arena_bytes);
   if (exe) {
     m.compiled = true;
-    m.packed = static_cast<double>(exe->kept_bytes());
+    m.packed = static_cast<double>(exe->kept_added_bytes());
+    m.packed_all = static_cast<double>(exe->kept_bytes());
     m.workspace = static_cast<double>(exe->scratch_bytes());
   }
   return m;
@@ -42,6 +43,7 @@ nlohmann::json MemoryBreakdown::to_json() const {
                       {"input_bytes", inputs}};
   if (compiled) {
     j["packed_weight_bytes"] = packed;
+    j["packed_weight_all_bytes"] = packed_all;
     j["workspace_bytes"] = workspace;
   }
   j["total_bytes"] = total();
@@ -57,7 +59,9 @@ std::string MemoryBreakdown::to_text() const {
                 inputs / kMiB);
   std::string s = buf;
   if (compiled) {
-    std::snprintf(buf, sizeof buf, ", packed weights %.1f MiB, workspace %.1f MiB", packed / kMiB, workspace / kMiB);
+    std::snprintf(buf, sizeof buf,
+                  ", packed weights %.1f MiB (of %.1f MiB, the rest between activations), workspace %.1f MiB",
+                  packed / kMiB, packed_all / kMiB, workspace / kMiB);
     s += buf;
   } else {
     s += " (packed weights and workspace: known once compiled, as train reports them)";

@@ -17,7 +17,11 @@ struct MemoryBreakdown {
   double optimizer_state = 0;  // the optimizer's moments and buffers ("optimizer." state)
   double activations = 0;      // the planned activation arena
   double inputs = 0;           // inputs and constants
-  double packed = 0;           // memory kept between nodes (packed weights); after compiling
+  // Memory kept between nodes (packed weights), after compiling: what it
+  // adds to the device memory, and all of it (in the activation arena the
+  // difference lies in bytes that no tensor uses while it lives).
+  double packed = 0;
+  double packed_all = 0;
   double workspace = 0;        // node-private scratch, shared over time; after compiling
   bool compiled = false;       // whether packed and workspace are known
 

@@ -1,5 +1,6 @@
 #include "train/trainer.h"
 
+#include <malloc.h>
 #include <unistd.h>
 
 #include <chrono>
@@ -352,6 +353,18 @@ bool kept_intermediates_fit(const models::MonoIndoorConfig& cfg, uint64_t device
 
 namespace {
 
+// Hands the heap's free pages back to the system. The compile's host copies
+// of the initial weights (drawn on several threads, so in their malloc
+// arenas) and the first step's kernel code generation (LLVM) leave about
+// 100 MiB free but resident that glibc does not return by itself; the
+// activation arena's pages are touched after them, so they would add to
+// the run's peak.
+void release_free_heap() {
+#ifdef __GLIBC__
+  malloc_trim(0);
+#endif
+}
+
 // The input tensors of a step from a batch.
 void set_step_inputs(Executable& exe, const models::MonoIndoorInputs& in, const data::Batch& b, int64_t step) {
   for (int f = 0; f < 3; ++f) {
@@ -468,6 +481,7 @@ TrainingRun::TrainingRun(Runtime& rt, const TrainOptions& o, std::ostream& out)
   data::LoaderOptions lo;
   lo.batch_size = static_cast<int>(cfg.batch);
   lo.workers = o.loader_workers;
+  lo.prefetch = std::max(1, o.loader_workers);  // one batch in flight per worker
   lo.seed = o.seed;
   lo.rank = job_.rank;
   lo.world = job_.size;
@@ -501,6 +515,7 @@ TrainingRun::TrainingRun(Runtime& rt, const TrainOptions& o, std::ostream& out)
   // Rank 0 reads --init or --resume; every rank starts from its state.
   if (writer_) start_from_files();
   broadcast_state();
+  release_free_heap();
   if (writer_ && !o.dump_dir.empty()) {
     std::filesystem::create_directories(o.dump_dir);
     std::vector<std::string> model_names;
@@ -671,6 +686,7 @@ void TrainingRun::step(const data::Batch& b) {
                      ? "No checkpoint was written yet."
                      : "The last good checkpoint is kept: " + (res_.checkpoint.empty() ? o_.resume : res_.checkpoint)));
   ++done_, ++run_steps_, ++batch_in_epoch_;
+  if (run_steps_ == 1) release_free_heap();
   res_.losses.push_back(loss);
   if (run_steps_ == 1 && total_steps_ > done_ && rt_.profiling()) {
     // The first step generates every kernel's code beside the build helper

@@ -1535,6 +1535,9 @@ class Conv2dGradWeightOp : public OpDef {
                              &gather_x, nullptr, nullptr);
     return n.inputs.size() == 3 ? all - gather_x : all;
   }
+  // With the forward's gathered x, x itself is only a shape: the planner
+  // frees it (a decoder's concatenations and ELU outputs) after the forward.
+  bool reads_input(const Node& n, size_t i) const override { return !(i == 1 && n.inputs.size() == 3); }
 };
 
 void emit_reflect(EmitContext& c, const char* kernel, int64_t H, int64_t W) {

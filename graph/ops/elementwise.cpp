@@ -251,7 +251,11 @@ CLG_REGISTER_OP(new UnaryOp("pow_scalar", fused("pow_grad", false)));
 // undefined for negative bases.
 CLG_REGISTER_OP(new UnaryOp("pown_scalar", fused("pown_grad", false)));
 CLG_REGISTER_OP(new UnaryOp("reciprocal", fused("reciprocal_grad", true)));
-CLG_REGISTER_OP(new UnaryOp("relu", fused("relu_grad", false)));
+// From the output: y > 0 exactly where x > 0 (NaN and -0 included), and the
+// output is what the next layer keeps anyway, so the input (a batch norm's
+// or a residual sum's result) is free once the relu has run: 414 MiB less
+// at the peak of a MonoIndoor++ step at 256x320, batch 4.
+CLG_REGISTER_OP(new UnaryOp("relu", fused("relu_grad", true)));
 CLG_REGISTER_OP(new UnaryOp("sigmoid", fused("sigmoid_grad", true)));
 CLG_REGISTER_OP(new UnaryOp("tanh", fused("tanh_grad", true)));
 CLG_REGISTER_OP(new UnaryOp("elu", fused("elu_grad", false)));
