@@ -9,11 +9,14 @@
 
 #include "graph/autodiff.h"
 #include "graph/dump.h"
+#include "graph/executor.h"
 #include "graph/op.h"
 #include "graph/ops.h"
+#include "graph/ops/conv.h"
 #include "graph/plan.h"
 #include "train/memory_report.h"
 #include "train/optimizer.h"
+#include "op_test_util.h"
 
 namespace clg {
 namespace {
@@ -133,6 +136,29 @@ TEST(Dump, MemoryBreakdownCountsEachPart) {
   EXPECT_FALSE(j.contains("workspace_bytes"));
   EXPECT_EQ(j["weights_bytes"], 24);
   EXPECT_NE(m.to_text().find("optimizer state"), std::string::npos) << m.to_text();
+}
+
+// Once compiled, the packed weights (what they add to the arena, and all
+// of them) and the workspace join the parts, which still sum to the total.
+TEST(Dump, CompiledMemoryBreakdownAddsPackedWeightsAndWorkspace) {
+  Graph g;
+  Tensor x = g.input("x", {2, 8, 16, 16});
+  Tensor w = g.param("w", {8, 8, 3, 3}, Init::uniform(-0.5, 0.5, 2));
+  Tensor loss = sum(square(conv2d(tanh(conv2d(x, w, {}, 1, 1)), w, {}, 2, 1)));
+  Gradients gr = backward(loss, {w});
+  StateStore store(test::runtime());
+  Executable exe(test::runtime(), g, store, {{loss, gr[w]}});
+  MemoryBreakdown m = memory_breakdown(g, exe.plan(), &exe);
+  EXPECT_TRUE(m.compiled);
+  EXPECT_EQ(m.packed, static_cast<double>(exe.kept_added_bytes()));
+  EXPECT_EQ(m.packed_all, static_cast<double>(exe.kept_bytes()));
+  EXPECT_GT(m.packed_all, 0);
+  EXPECT_EQ(m.workspace, static_cast<double>(exe.scratch_bytes()));
+  EXPECT_DOUBLE_EQ(m.total(), m.weights + m.statistics + m.gradients + m.optimizer_state + m.activations + m.inputs +
+                                  m.packed + m.workspace);
+  auto j = m.to_json();
+  EXPECT_EQ(j["packed_weight_all_bytes"], m.packed_all);
+  EXPECT_NE(m.to_text().find("packed weights"), std::string::npos) << m.to_text();
 }
 
 }  // namespace

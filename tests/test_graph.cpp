@@ -1,9 +1,11 @@
 // Graph passes: autodiff (fan-out, skipped branches, shared gradients), the
 // schedule, the memory planner (reuse without overlap of live tensors), the
 // gradient arena, persistent state shared between executables, optimizers.
+#include <array>
 #include <cmath>
 #include <random>
 
+#include "graph/ops/conv.h"
 #include "graph/ops/launch.h"
 #include "graph/ops/optim.h"
 #include "op_test_util.h"
@@ -164,6 +166,205 @@ TEST(MemoryPlanner, ChainReusesTwoBuffers) {
   size_t one = (4000 + 255) / 256 * 256;
   EXPECT_EQ(plan.naive_bytes, 20 * one);
   EXPECT_EQ(plan.arena_bytes, 2 * one);
+}
+
+// The arena's tensors live at one step bound the arena from below; a chain
+// needs no more than that.
+TEST(MemoryPlanner, PeakLiveBytesBoundTheArena) {
+  Graph g;
+  Tensor x = g.input("x", {1000});
+  Tensor a = tanh(x), b = tanh(a), c = a * b;  // a lives until c: three 4000-byte tensors at c's step
+  Tensor y = c;
+  for (int i = 0; i < 5; ++i) y = tanh(y);
+  auto outs = std::vector<int>{y.id()};
+  auto plan = plan_memory(g, schedule_nodes(g, outs), outs, 256);
+  size_t one = (4000 + 255) / 256 * 256;
+  EXPECT_EQ(plan.peak_live_bytes, 3 * one);
+  EXPECT_EQ(plan.arena_bytes, 3 * one);
+}
+
+// Extras (kept memory) go where no tensor lives at their steps: after a
+// wide tensor dies its bytes are free; while two are live they are not.
+TEST(MemoryPlanner, ExtrasTakeBytesNoTensorUsesAtTheirSteps) {
+  Graph g;
+  Tensor x = g.input("x", {4096});
+  Tensor a = tanh(x), b = tanh(a);                 // steps 0 and 1: 16 KiB each, both live at 1
+  Tensor s = sum(b, {0}, true), t = tanh(s), u = tanh(t);  // steps 2-4: one alignment each
+  auto outs = std::vector<int>{u.id()};
+  auto sched = schedule_nodes(g, outs);
+  ASSERT_EQ(sched.size(), 5u);
+  const size_t wide = 4096 * 4;
+  auto alone = plan_memory(g, sched, outs, 256);
+  EXPECT_EQ(alone.extra_bytes, 0u);
+  // Live at steps 3-4, where a's and b's bytes are free.
+  auto late = plan_memory(g, sched, outs, 256, true, 0, {{wide, 3, 4}});
+  EXPECT_EQ(late.arena_bytes, alone.arena_bytes) << "the tensors are placed as without extras";
+  EXPECT_EQ(late.extra_bytes, 0u);
+  const int64_t off = late.extra_offset.at(0);
+  for (Tensor live : {t, u}) {
+    const int64_t t0 = late.arena_offset[static_cast<size_t>(live.id())];
+    EXPECT_TRUE(off + static_cast<int64_t>(wide) <= t0 || t0 + 256 <= off) << "the extra overlaps a live tensor";
+  }
+  // Live at step 1 beside a and b: the arena grows by its bytes.
+  auto early = plan_memory(g, sched, outs, 256, true, 0, {{wide, 1, 1}});
+  EXPECT_EQ(early.extra_bytes, wide);
+  EXPECT_EQ(early.extra_offset.at(0), static_cast<int64_t>(early.arena_bytes));
+  // Without reuse every extra gets bytes of its own after the tensors.
+  auto own = plan_memory(g, sched, outs, 256, false, 0, {{wide, 3, 4}, {100, 0, 4}});
+  EXPECT_EQ(own.extra_offset.at(0), static_cast<int64_t>(own.arena_bytes));
+  EXPECT_EQ(own.extra_offset.at(1), static_cast<int64_t>(own.arena_bytes + wide));
+  EXPECT_EQ(own.extra_bytes, wide + 256);
+}
+
+// Random extras beside random tensors: no two blocks live at a common step
+// share a byte.
+TEST(MemoryPlanner, ExtrasNeverOverlapWhatIsLiveWithThem) {
+  for (uint64_t seed = 1; seed <= 5; ++seed) {
+    Graph g;
+    Tensor x = g.input("x", {32, 33});
+    std::vector<Tensor> pool = {x};
+    std::mt19937_64 rng(seed);
+    for (int i = 0; i < 30; ++i) {
+      Tensor a = pool[rng() % pool.size()], b = pool[rng() % pool.size()];
+      pool.push_back(rng() % 2 ? a + b : tanh(a));
+      if (pool.size() > 5) pool.erase(pool.begin() + static_cast<long>(rng() % (pool.size() - 1)));
+    }
+    Tensor out = mean(pool.back());
+    std::vector<int> outs = {out.id()};
+    auto sched = schedule_nodes(g, outs);
+    const int steps = static_cast<int>(sched.size());
+    std::vector<ArenaExtra> extras;
+    for (int i = 0; i < 8; ++i) {
+      int f = static_cast<int>(rng() % static_cast<uint64_t>(steps));
+      extras.push_back({1000 + rng() % 9000, f, f + static_cast<int>(rng() % static_cast<uint64_t>(steps - f))});
+    }
+    auto plan = plan_memory(g, sched, outs, 256, true, 0, extras);
+    // Blocks: (offset, bytes, first, last) of the tensors, then of the extras.
+    std::vector<std::array<int64_t, 4>> blocks;
+    std::vector<int> first(g.num_tensors(), -1), last(g.num_tensors(), -1);
+    for (int st = 0; st < steps; ++st) {
+      const Node& n = g.node(sched[static_cast<size_t>(st)]);
+      for (int o : n.outputs) first[static_cast<size_t>(o)] = st, last[static_cast<size_t>(o)] = st;
+      for (int in : n.inputs) last[static_cast<size_t>(in)] = std::max(last[static_cast<size_t>(in)], st);
+    }
+    last[static_cast<size_t>(out.id())] = steps;
+    for (size_t t = 0; t < g.num_tensors(); ++t)
+      if (plan.arena_offset[t] >= 0)
+        blocks.push_back({plan.arena_offset[t], static_cast<int64_t>(g.tensor(static_cast<int>(t)).bytes()),
+                          first[t], last[t]});
+    const size_t ntensors = blocks.size();
+    for (size_t i = 0; i < extras.size(); ++i) {
+      blocks.push_back({plan.extra_offset[i], static_cast<int64_t>(extras[i].bytes), extras[i].first, extras[i].last});
+      EXPECT_LE(static_cast<size_t>(plan.extra_offset[i]) + extras[i].bytes, plan.arena_bytes + plan.extra_bytes);
+    }
+    for (size_t a = ntensors; a < blocks.size(); ++a)
+      for (size_t b = 0; b < blocks.size(); ++b) {
+        if (a == b || blocks[a][3] < blocks[b][2] || blocks[b][3] < blocks[a][2]) continue;
+        EXPECT_TRUE(blocks[a][0] + blocks[a][1] <= blocks[b][0] || blocks[b][0] + blocks[b][1] <= blocks[a][0])
+            << "seed " << seed << ": extra " << a - ntensors << " overlaps block " << b;
+      }
+    EXPECT_LE(plan.peak_live_bytes, plan.arena_bytes);
+  }
+}
+
+// A conv whose weight gradient reads the forward's gathered input does not
+// keep the input itself: its bytes are reused in the backward pass, and the
+// gradients equal those of a plan that reuses nothing.
+TEST(MemoryPlanner, WeightGradientWithTheGatheredInputFreesTheInput) {
+  Graph g;
+  Tensor x0 = g.input("x0", {2, 3, 12, 12});
+  Tensor w = g.param("w", {4, 3, 3, 3}, Init::uniform(-0.5, 0.5, 1));
+  Tensor x = x0 * 2.0;  // an intermediate whose own gradient needs nothing
+  Tensor y = conv2d(x, w, {}, 1, 1, PaddingMode::Reflect);
+  Tensor loss = sum(y * y);
+  Gradients gr = backward(loss, {x0, w});
+  std::vector<int> outs = {loss.id(), gr[x0].id(), gr[w].id()};
+  auto sched = schedule_nodes(g, outs);
+  auto plan = plan_memory(g, sched, outs, 256);
+  int conv_step = -1;
+  for (size_t s = 0; s < sched.size(); ++s)
+    if (g.node(sched[s]).op == "conv2d") conv_step = static_cast<int>(s);
+  ASSERT_GE(conv_step, 0);
+  const int64_t x_lo = plan.arena_offset[static_cast<size_t>(x.id())];
+  const int64_t x_hi = x_lo + static_cast<int64_t>(x.numel() * 4);
+  bool reused = false;
+  for (size_t s = static_cast<size_t>(conv_step) + 1; s < sched.size(); ++s)
+    for (int o : g.node(sched[s]).outputs) {
+      const int64_t lo = plan.arena_offset[static_cast<size_t>(o)];
+      reused = reused || (lo >= 0 && lo < x_hi && x_lo < lo + static_cast<int64_t>(g.tensor(o).bytes()));
+    }
+  EXPECT_TRUE(reused) << "nothing after the forward conv reuses x's bytes";
+  auto xv = random_values(static_cast<size_t>(x0.numel()), -1, 1, 7);
+  std::vector<double> results[2];
+  for (int reuse = 0; reuse < 2; ++reuse) {
+    StateStore store(runtime());
+    CompileOptions co{{loss, gr[x0], gr[w]}, reuse == 1};
+    Executable exe(runtime(), g, store, co);
+    exe.set_input(x0, xv);
+    exe.run();
+    results[reuse] = exe.read(gr[w]);
+    for (double v : exe.read(gr[x0])) results[reuse].push_back(v);
+  }
+  EXPECT_EQ(results[0], results[1]);
+}
+
+// Relu's gradient reads its output (positive exactly where the input is),
+// so the input is free once the relu has run.
+TEST(MemoryPlanner, ReluGradientKeepsTheOutputNotTheInput) {
+  Graph g;
+  Tensor x0 = g.param("x0", {64}, Init::uniform(-1, 1, 3));
+  Tensor x = x0 * 2.0;
+  Tensor y = relu(x);
+  Tensor loss = sum(y * y);
+  Gradients gr = backward(loss, {x0});
+  int relu_grads = 0;
+  for (const Node& n : g.nodes()) {
+    if (n.op != "relu_grad") continue;
+    ++relu_grads;
+    EXPECT_EQ(n.inputs.at(0), y.id());
+    for (int in : n.inputs) EXPECT_NE(in, x.id()) << "relu_grad reads relu's input";
+  }
+  EXPECT_EQ(relu_grads, 1);
+  StateStore store(runtime());
+  Executable exe(runtime(), g, store, {{gr[x0]}});
+  exe.run();
+  std::vector<double> xv = store.read("x0"), dx = exe.read(gr[x0]);
+  for (size_t i = 0; i < xv.size(); ++i) EXPECT_EQ(dx[i], xv[i] > 0 ? 8 * xv[i] : 0.0) << i;
+}
+
+// Packed weights kept between convs share the activation arena between
+// their first and last user: the same results as in a buffer of their own,
+// and no more memory added than they take.
+TEST(Executor, PackedWeightsShareTheActivationArena) {
+  Graph g;
+  Tensor x = g.input("x", {2, 8, 16, 16});
+  Tensor w = g.param("w", {8, 8, 3, 3}, Init::uniform(-0.5, 0.5, 2));
+  Tensor y1 = conv2d(x, w, {}, 1, 1);
+  Tensor y2 = conv2d(tanh(y1), w, {}, 2, 1);
+  Tensor loss = sum(y2 * y2);
+  Gradients gr = backward(loss, {x, w});
+  auto xv = random_values(static_cast<size_t>(x.numel()), -1, 1, 5);
+  std::vector<double> results[2];
+  size_t kept[2] = {0, 0}, added[2] = {0, 0};
+  for (int in_arena = 0; in_arena < 2; ++in_arena) {
+    StateStore store(runtime());
+    CompileOptions co;
+    co.outputs = {loss, gr[x], gr[w]};
+    co.kept_in_arena = in_arena == 1;
+    Executable exe(runtime(), g, store, co);
+    exe.set_input(x, xv);
+    exe.run();
+    results[in_arena] = exe.read(gr[w]);
+    for (double v : exe.read(gr[x])) results[in_arena].push_back(v);
+    kept[in_arena] = exe.kept_bytes();
+    added[in_arena] = exe.kept_added_bytes();
+    if (in_arena) EXPECT_EQ(added[1], exe.plan().extra_bytes);
+  }
+  EXPECT_EQ(results[0], results[1]);
+  EXPECT_GT(kept[0], 0u) << "the convs keep packed weights";
+  EXPECT_EQ(kept[1], kept[0]);
+  EXPECT_EQ(added[0], kept[0]) << "in a buffer of their own, all of it";
+  EXPECT_LE(added[1], kept[1]);
 }
 
 TEST(Schedule, KeepsOnlyNeededNodesAndStateUpdates) {
