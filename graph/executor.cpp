@@ -164,9 +164,9 @@ Executable::Executable(Runtime& rt, const Graph& g, StateStore& store, const Com
   guard_bytes_ = plan_.guard_bytes;
   // The buffers, and the initial values drawn on the host for every new
   // parameter (MonoIndoor++: 28M normal samples, about 1.4 s), come from a
-  // second thread while this one collects the step's programs and builds
-  // them: before, a cold start's builds and its build helper waited for
-  // the draws, with one core idle.
+  // second thread while this one builds the step's programs (collected
+  // above with the kept memory that the plan places): else a cold start's
+  // builds and its build helper would wait for the draws, one core idle.
   std::exception_ptr alloc_error;
   std::thread allocator([this, &alloc_error] {
     try {
