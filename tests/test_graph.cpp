@@ -358,7 +358,9 @@ TEST(Executor, PackedWeightsShareTheActivationArena) {
     for (double v : exe.read(gr[x])) results[in_arena].push_back(v);
     kept[in_arena] = exe.kept_bytes();
     added[in_arena] = exe.kept_added_bytes();
-    if (in_arena) EXPECT_EQ(added[1], exe.plan().extra_bytes);
+    if (in_arena) {
+      EXPECT_EQ(added[1], exe.plan().extra_bytes);
+    }
   }
   EXPECT_EQ(results[0], results[1]);
   EXPECT_GT(kept[0], 0u) << "the convs keep packed weights";
