@@ -85,9 +85,7 @@ class UnaryOp : public OpDef {
     int64_t n = numel(c.out().shape);
     if (name_ == std::string("elu") && loops_per_item(c)) {
       const kernel_args::elu_vec args{.n = n, .X_ = c.in_buf(0), .Y_ = c.out_buf(), .alpha = c.attrs().f("p0", 0.0)};
-      // (Its own generic build: the switch kernel's scalar exp differs in
-      // the last bits, and a cold start's staged steps give the same bits.)
-      launch_chunks(c, c.kernel("elementwise", "elu_vec", opts, opts), static_cast<size_t>(n), 1, 1, args.pack(t));
+      launch_chunks(c, c.kernel("elementwise", "elu_vec", opts), static_cast<size_t>(n), 1, 1, args.pack(t));
       return;
     }
     cl_kernel k = c.kernel("elementwise", std::string("unary_") + name_, opts, opts, "unary_switch");
