@@ -167,24 +167,6 @@ __kernel void sum4(CLG_PARAMS_sum4) {
   if (i < n) Y_[i] = ((A_[i] + B_[i]) + C_[i]) + D_[i];
 }
 
-// ELU on a CPU: a run of elements a work-item (launch_chunks), 16 at a
-// time through the vector exp. PoCL's work-group vectorisation calls the
-// scalar exp once per lane (unary_elu: 3-3.5 ms for 1.3M floats, relu
-// 0.2); the same expression, element for element.
-__kernel void elu_vec(CLG_PARAMS_elu_vec) {
-  int lo, hi;
-  chunk_range(n, chunk, &lo, &hi);
-  int i = lo;
-  for (; i + 16 <= hi; i += 16) {
-    const real16 x = vload16(0, X_ + i);
-    vstore16(select(alpha * (exp(x) - (real)1), x, x > (real)0), 0, Y_ + i);
-  }
-  for (; i < hi; ++i) {
-    const real x = X_[i];
-    Y_[i] = x > (real)0 ? x : alpha * (exp(x) - (real)1);
-  }
-}
-
 __kernel void fill(CLG_PARAMS_fill) {
   const int i = flat_global_id();
   if (i < n) Y_[i] = value;

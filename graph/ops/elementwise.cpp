@@ -82,13 +82,8 @@ class UnaryOp : public OpDef {
   void emit(EmitContext& c) const override {
     DType t = c.in(0).dtype;
     std::string opts = c.dtype_options(t);
-    int64_t n = numel(c.out().shape);
-    if (name_ == std::string("elu") && loops_per_item(c)) {
-      const kernel_args::elu_vec args{.n = n, .X_ = c.in_buf(0), .Y_ = c.out_buf(), .alpha = c.attrs().f("p0", 0.0)};
-      launch_chunks(c, c.kernel("elementwise", "elu_vec", opts), static_cast<size_t>(n), 1, 1, args.pack(t));
-      return;
-    }
     cl_kernel k = c.kernel("elementwise", std::string("unary_") + name_, opts, opts, "unary_switch");
+    int64_t n = numel(c.out().shape);
     const kernel_args::unary args{.n = n,
                                   .X_ = c.in_buf(0),
                                   .Y_ = c.out_buf(),
