@@ -54,63 +54,6 @@ from stats import median, quantile  # noqa: E402  (bench/ is the script's own fo
 # --------------------------------------------------------------------------- PyTorch side
 
 
-def install_torchvision_resnet_shim():
-    """tools/torch_reference.py builds its ResNet-18 from torchvision's
-    ResNet and BasicBlock; where torchvision is not installed (a bare torch
-    venv), the same modules under the same names."""
-    try:
-        import torchvision.models.resnet  # noqa: F401
-        return
-    except ImportError:
-        pass
-    import types
-    import torch.nn as nn
-
-    class BasicBlock(nn.Module):
-        expansion = 1
-
-        def __init__(self, cin, cout, stride=1, downsample=None):
-            super().__init__()
-            self.conv1 = nn.Conv2d(cin, cout, 3, stride, 1, bias=False)
-            self.bn1 = nn.BatchNorm2d(cout)
-            self.relu = nn.ReLU(inplace=True)
-            self.conv2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
-            self.bn2 = nn.BatchNorm2d(cout)
-            self.downsample = downsample
-
-        def forward(self, x):
-            out = self.relu(self.bn1(self.conv1(x)))
-            out = self.bn2(self.conv2(out))
-            identity = self.downsample(x) if self.downsample is not None else x
-            return self.relu(out + identity)
-
-    class ResNet(nn.Module):
-        def __init__(self, block, layers):
-            super().__init__()
-            self.conv1 = nn.Conv2d(3, 64, 7, 2, 3, bias=False)
-            self.bn1 = nn.BatchNorm2d(64)
-            self.relu = nn.ReLU(inplace=True)
-            self.maxpool = nn.MaxPool2d(3, 2, 1)
-            cin = 64
-            for i, (cout, n) in enumerate(zip([64, 128, 256, 512], layers)):
-                stride = 1 if i == 0 else 2
-                down = None
-                if stride != 1 or cin != cout:
-                    down = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout))
-                blocks = [block(cin, cout, stride, down)] + [block(cout, cout) for _ in range(n - 1)]
-                setattr(self, "layer%d" % (i + 1), nn.Sequential(*blocks))
-                cin = cout
-            self.avgpool = nn.AdaptiveAvgPool2d(1)
-            self.fc = nn.Linear(512, 1000)
-
-    tv = types.ModuleType("torchvision")
-    models = types.ModuleType("torchvision.models")
-    resnet = types.ModuleType("torchvision.models.resnet")
-    resnet.BasicBlock, resnet.ResNet = BasicBlock, ResNet
-    tv.models, models.resnet = models, resnet
-    sys.modules.update({"torchvision": tv, "torchvision.models": models, "torchvision.models.resnet": resnet})
-
-
 def torch_serve(a):
     """Answers 'B R' lines with R timed depth forwards at batch B."""
     libc = ctypes.CDLL(ctypes.util.find_library("c"))
@@ -121,7 +64,6 @@ def torch_serve(a):
     import torch.nn.functional as F
 
     torch.set_num_threads(a.threads)
-    install_torchvision_resnet_shim()
     sys.path.insert(0, os.path.join(HERE, "..", "tools"))
     import torch_reference as ref
 
